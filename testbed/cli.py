@@ -1,0 +1,55 @@
+"""The ``ldt`` command: a thin layer over the library; each group registers its own subcommands.
+
+Bad user input ends in one line on stderr (``ldt: error: ...``) and exit code 2;
+a bug still shows its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from testbed import __version__
+from testbed.errors import UserError
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line naming the command, not a usage dump."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from testbed.net import commands as link_commands
+
+    parser = OneLineParser(
+        prog="ldt",
+        description="LDT testbed: emulated V2X links, RSU/CAV/cloud nodes and KPI checks "
+        "for local-digital-twin assisted hybrid driving.",
+    )
+    parser.add_argument("--version", action="version", version=f"ldt-testbed {__version__}")
+    groups = parser.add_subparsers(dest="group", metavar="COMMAND", parser_class=OneLineParser)
+    groups.required = True
+    link_commands.register(groups)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except UserError as exc:
+        print(f"ldt: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("ldt: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""``ldt link ...``: run, measure and inspect emulated links."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+
+from testbed.errors import UserError
+
+
+def register(groups: argparse._SubParsersAction) -> None:
+    link = groups.add_parser("link", help="emulated V2X links: run relays, benchmark fidelity, list profiles",
+                             description="Emulated V2X links (user-space netem with relays, traces and pcap).")
+    sub = link.add_subparsers(dest="command", metavar="SUBCOMMAND", parser_class=type(link))
+    sub.required = True
+
+    run = sub.add_parser("run", help="relay UDP/TCP through a link profile until Ctrl-C or --duration",
+                         description="Relay UDP datagrams and TCP streams through an emulated link. "
+                         "'up' is client->target, 'down' target->client.")
+    run.add_argument("--profile", required=True, help="profile name (profiles/links/NAME.yaml) or path")
+    run.add_argument("--udp", action="append", default=[], metavar="LISTEN=TARGET",
+                     help="UDP relay, host:port=host:port (repeatable)")
+    run.add_argument("--tcp", action="append", default=[], metavar="LISTEN=TARGET",
+                     help="TCP stream relay, host:port=host:port (repeatable)")
+    run.add_argument("--seed", type=int, default=0, help="random seed of every impairment (default 0)")
+    run.add_argument("--pcap", metavar="FILE", help="write delivered packets, at egress time, to a pcap file")
+    run.add_argument("--log", metavar="FILE", help="one row per packet to FILE.parquet or FILE.csv")
+    run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    run.add_argument("--distance", type=float, metavar="M", help="initial CAV-RSU distance in metres")
+    run.add_argument("--control", metavar="HOST:PORT",
+                     help='UDP control port taking JSON: {"distance_m": 12}, {"outage": true}, '
+                     '{"profile": "NAME"}, {"counters": true}')
+    run.add_argument("--json", action="store_true", help="print the final counters as JSON")
+    run.set_defaults(handler=cmd_run)
+
+    bench = sub.add_parser("bench", help="measure the emulator's fidelity and capacity against a direct path",
+                           description="Fidelity and capacity benchmark of the relays on loopback: delay error, "
+                           "delay distribution, order, loss, shaped rate, capacity and CPU cost, each next to "
+                           "its configured value and a direct loopback path measured in the same run.")
+    bench.add_argument("--profile", default="wifi-5ghz", help="profile whose delay, jitter and loss are measured")
+    bench.add_argument("--json", action="store_true", help="print results as JSON instead of a table")
+    bench.add_argument("--quick", action="store_true", help="fewer packets and rates (a smoke run, not a verdict)")
+    bench.add_argument("--only", action="append", default=[], metavar="CHECK",
+                       help="run only these checks (repeatable): delay, distribution, loss, rate, capacity")
+    bench.add_argument("--seed", type=int, default=1)
+    bench.set_defaults(handler=cmd_bench)
+
+    lst = sub.add_parser("list", help="list the link profiles found", description="List link profiles.")
+    lst.set_defaults(handler=cmd_list)
+
+    show = sub.add_parser("show", help="validate a profile and print what it configures",
+                          description="Validate a link profile and print its parameters and sources.")
+    show.add_argument("profile", help="profile name or path")
+    show.set_defaults(handler=cmd_show)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from testbed.net.profile import load_profile
+    from testbed.net.runtime import LinkRelay
+    from testbed.net.sockets import format_address, parse_address, parse_mapping
+
+    profile = load_profile(args.profile)
+    udp = [parse_mapping(x, "--udp") for x in args.udp]
+    tcp = [parse_mapping(x, "--tcp") for x in args.tcp]
+    control = parse_address(args.control, "--control") if args.control else None
+    if args.duration is not None and args.duration <= 0:
+        raise UserError(f"--duration {args.duration}: allowed: > 0 seconds")
+    if args.distance is not None and args.distance < 0:
+        raise UserError(f"--distance {args.distance}: allowed: >= 0 metres")
+    relay = LinkRelay(profile, udp=udp, tcp=tcp, seed=args.seed, log_path=args.log, pcap_path=args.pcap, control=control)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    started = time.monotonic()
+    try:
+        relay.start()
+        if args.distance is not None:
+            relay.link.set_distance(args.distance)
+        parts = [f"profile={profile.name}", f"seed={args.seed}"]
+        parts += [f"udp={format_address(a)}->{format_address(t)}" for a, (_, t) in zip(relay.udp_addresses, udp)]
+        parts += [f"tcp={format_address(a)}->{format_address(t)}" for a, (_, t) in zip(relay.tcp_addresses, tcp)]
+        if relay.control_bound:
+            parts.append(f"control={format_address(relay.control_bound)}")
+        print("ldt link: ready " + " ".join(parts), flush=True)
+        while not stop.is_set():
+            remaining = None if args.duration is None else args.duration - (time.monotonic() - started)
+            if remaining is not None and remaining <= 0:
+                break
+            stop.wait(0.2 if remaining is None else min(0.2, remaining))
+            if relay.reactor.error is not None:
+                raise RuntimeError("the relay's reactor failed") from relay.reactor.error
+    finally:
+        relay.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    counters = relay.link.counters.as_dict() if relay.link else {}
+    elapsed = time.monotonic() - started
+    if args.json:
+        print(json.dumps({"profile": profile.name, "elapsed_s": round(elapsed, 3), "counters": counters}))
+    else:
+        print_counters(profile.name, counters, elapsed)
+    return 0
+
+
+def print_counters(name: str, counters: dict, elapsed_s: float) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from testbed.net.link import FATE_NAMES
+
+    table = Table(title=f"link {name}: {elapsed_s:.1f} s")
+    table.add_column("direction")
+    for fate in FATE_NAMES:
+        table.add_column(fate, justify="right")
+    for direction in ("down", "up"):
+        row = counters.get(direction, {})
+        table.add_row(direction, *(f"{row[f]['packets']} pkt / {row[f]['bytes']} B" for f in FATE_NAMES))
+    Console(file=sys.stdout).print(table)
+    print(f"kernel socket drops (not made by the emulator): {counters.get('kernel_drops', 0)}")
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from testbed.net import bench
+
+    checks = args.only or list(bench.CHECKS)
+    unknown = [c for c in checks if c not in bench.CHECKS]
+    if unknown:
+        raise UserError(f"--only {unknown[0]!r}: unknown check; allowed: {', '.join(bench.CHECKS)}")
+    report = bench.run_bench(args.profile, checks=checks, quick=args.quick, seed=args.seed, progress=not args.json)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        bench.print_report(report)
+    return 0
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from testbed.net.profile import list_profiles, load_profile
+
+    for path in list_profiles():
+        profile = load_profile(path)
+        print(f"{profile.name:16s} {path}  {profile.description.splitlines()[0] if profile.description else ''}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from testbed.net.profile import load_profile
+
+    profile = load_profile(args.profile)
+    print(f"name: {profile.name}  (from {profile.source_file})")
+    if profile.range_m is not None:
+        print(f"range_m: {profile.range_m}")
+    for o in profile.outages:
+        print(f"outage: start {o.start_s} s for {o.duration_s} s" + (f", every {o.every_s} s" if o.every_s else ""))
+    for name in ("down", "up"):
+        spec = profile.direction(name)
+        print(f"{name}:")
+        for field in dataclasses.fields(spec):
+            value = getattr(spec, field.name)
+            if field.name == "rate" and value is not None and value.trace is not None:
+                value = (f"trace {value.trace.path} ({len(value.trace.opportunities_ms)} opportunities, "
+                         f"period {value.trace.period_ms} ms, mean {value.trace.mean_mbps(spec.mtu):.1f} Mbps), "
+                         f"queue_bytes {value.queue_bytes}")
+            print(f"  {field.name}: {value}")
+        print(f"  mean loss: {spec.loss.mean_loss():.4f}")
+    for key, text in profile.sources.items():
+        print(f"source {key}: {text}")
+    return 0

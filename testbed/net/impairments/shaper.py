@@ -1,0 +1,200 @@
+"""The bottleneck: a serializer at a constant rate or along a capacity trace, behind a drop-tail queue.
+
+Sizes are IP packet bytes (headers included), as tbf and netem count them. A
+packet occupies the queue from its arrival until its last byte is serialized;
+one that would push the queue past ``queue_bytes`` is dropped (drop-tail).
+Times inside a server are kept relative to its epoch so that float arithmetic
+stays exact to well below a nanosecond over hours.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from testbed.net.profile import CapacityTrace, RateSpec
+
+
+class _Backlog:
+    """Bytes accepted and not yet serialized, as (finish_ns, bytes) in finish order."""
+
+    __slots__ = ("entries", "nbytes")
+
+    def __init__(self) -> None:
+        self.entries: deque[tuple[int, int]] = deque()
+        self.nbytes = 0
+
+    def drain(self, t_ns: int) -> None:
+        entries = self.entries
+        while entries and entries[0][0] <= t_ns:
+            self.nbytes -= entries.popleft()[1]
+
+    def push(self, finish_ns: int, nbytes: int) -> None:
+        self.entries.append((finish_ns, nbytes))
+        self.nbytes += nbytes
+
+
+class ConstantRateServer:
+    """Serialization at ``mbps``: a packet of B bytes takes B * 8 / rate after the previous one."""
+
+    def __init__(self, mbps: float, queue_bytes: int, epoch_ns: int) -> None:
+        self.mbps = mbps
+        self.queue_bytes = queue_bytes
+        self.epoch_ns = epoch_ns
+        self.ns_per_byte = 8e3 / mbps
+        self._busy_until = 0.0  # relative to epoch
+        self.backlog = _Backlog()
+
+    def backlog_bytes(self, t_ns: int) -> int:
+        self.backlog.drain(t_ns)
+        return self.backlog.nbytes
+
+    def admit(self, t_ns: int, nbytes: int) -> int:
+        """Finish time of the packet's last byte, or -1 if the queue is full."""
+        backlog = self.backlog
+        backlog.drain(t_ns)
+        if backlog.nbytes + nbytes > self.queue_bytes:
+            return -1
+        rel = t_ns - self.epoch_ns
+        start = self._busy_until if self._busy_until > rel else rel
+        self._busy_until = start + nbytes * self.ns_per_byte
+        finish = self.epoch_ns + int(math.ceil(self._busy_until))
+        backlog.push(finish, nbytes)
+        return finish
+
+    def admit_burst(self, t_ns: int, sizes: list[int]) -> int:
+        """All of ``sizes`` back to back, or none if they do not all fit; finish of the last."""
+        self.backlog.drain(t_ns)
+        if self.backlog.nbytes + sum(sizes) > self.queue_bytes:
+            return -1
+        finish = -1
+        for size in sizes:
+            finish = self.admit(t_ns, size)
+        return finish
+
+    def admit_stream(self, t_ns: int, sizes: np.ndarray) -> np.ndarray:
+        """Finish times of back-to-back segments; streams are never dropped (TCP backpressure)."""
+        rel = t_ns - self.epoch_ns
+        start = self._busy_until if self._busy_until > rel else rel
+        ends = start + np.cumsum(sizes, dtype=np.float64) * self.ns_per_byte
+        self._busy_until = float(ends[-1])
+        finish = self.epoch_ns + np.ceil(ends).astype(np.int64)
+        self.backlog.drain(t_ns)
+        self.backlog.push(int(finish[-1]), int(sizes.sum()))
+        return finish
+
+    def carry_from(self, other: "ConstantRateServer | TraceServer") -> None:
+        """Keep the queue of the server this one replaces (a profile swap mid-run)."""
+        self.backlog = other.backlog
+        if self.backlog.entries:
+            self._busy_until = float(self.backlog.entries[-1][0] - self.epoch_ns)
+
+
+class TraceServer:
+    """Mahimahi semantics: each trace line is a ms at which ``mtu`` bytes may leave.
+
+    Packets are served in FIFO order byte by byte: small packets share an
+    opportunity, a large one spans several; an opportunity nobody uses is lost.
+    The trace loops with its last timestamp as the period.
+    """
+
+    def __init__(self, trace: CapacityTrace, mtu: int, queue_bytes: int, epoch_ns: int) -> None:
+        self.trace = trace
+        self.mtu = mtu
+        self.queue_bytes = queue_bytes
+        self.epoch_ns = epoch_ns
+        self.opp_ns = np.asarray(trace.opportunities_ms, dtype=np.int64) * 1_000_000
+        self.count = len(self.opp_ns)
+        self.period_ns = int(trace.period_ms) * 1_000_000
+        self._opp_list = self.opp_ns.tolist()
+        self._index = 0  # absolute opportunity index (cycles * count + position)
+        self._left = mtu  # bytes still free in the current opportunity
+        self.backlog = _Backlog()
+
+    def opportunity_ns(self, index: int) -> int:
+        cycle, pos = divmod(index, self.count)
+        return self.epoch_ns + cycle * self.period_ns + self._opp_list[pos]
+
+    def _first_at_or_after(self, t_ns: int) -> int:
+        cycle, rem = divmod(t_ns - self.epoch_ns, self.period_ns)
+        pos = int(np.searchsorted(self.opp_ns, rem, side="left"))
+        if pos == self.count:
+            cycle, pos = cycle + 1, 0
+        return cycle * self.count + pos
+
+    def _catch_up(self, t_ns: int) -> None:
+        if self.opportunity_ns(self._index) < t_ns:
+            self._index = self._first_at_or_after(t_ns)
+            self._left = self.mtu
+
+    def backlog_bytes(self, t_ns: int) -> int:
+        self.backlog.drain(t_ns)
+        return self.backlog.nbytes
+
+    def _consume(self, nbytes: int) -> int:
+        if nbytes <= self._left:
+            self._left -= nbytes
+            finish_index = self._index
+        else:
+            need = nbytes - self._left
+            extra = -(-need // self.mtu)
+            finish_index = self._index + extra
+            self._left = extra * self.mtu - need
+            self._index = finish_index
+        finish = self.opportunity_ns(finish_index)
+        if self._left == 0:
+            self._index += 1
+            self._left = self.mtu
+        return finish
+
+    def admit(self, t_ns: int, nbytes: int) -> int:
+        self.backlog.drain(t_ns)
+        if self.backlog.nbytes + nbytes > self.queue_bytes:
+            return -1
+        self._catch_up(t_ns)
+        finish = self._consume(nbytes)
+        self.backlog.push(finish, nbytes)
+        return finish
+
+    def admit_burst(self, t_ns: int, sizes: list[int]) -> int:
+        self.backlog.drain(t_ns)
+        if self.backlog.nbytes + sum(sizes) > self.queue_bytes:
+            return -1
+        finish = -1
+        for size in sizes:
+            finish = self.admit(t_ns, size)
+        return finish
+
+    def admit_stream(self, t_ns: int, sizes: np.ndarray) -> np.ndarray:
+        self._catch_up(t_ns)
+        cum = np.cumsum(sizes, dtype=np.int64)
+        over = cum - self._left
+        extra = np.where(over > 0, -(-over // self.mtu), 0)
+        idx = self._index + extra
+        finish_index = int(idx[-1])
+        total_over = int(over[-1])
+        if total_over <= 0:
+            self._left -= int(cum[-1])
+        else:
+            self._left = int(extra[-1]) * self.mtu - total_over
+        self._index = finish_index
+        if self._left == 0:
+            self._index += 1
+            self._left = self.mtu
+        cycle, pos = np.divmod(idx, self.count)
+        finish = self.epoch_ns + cycle * self.period_ns + self.opp_ns[pos]
+        self.backlog.drain(t_ns)
+        self.backlog.push(int(finish[-1]), int(cum[-1]))
+        return finish
+
+    def carry_from(self, other: "ConstantRateServer | TraceServer") -> None:
+        self.backlog = other.backlog
+
+
+def make_server(rate: RateSpec, mtu: int, epoch_ns: int) -> ConstantRateServer | TraceServer:
+    if rate.trace is not None:
+        return TraceServer(rate.trace, mtu, rate.queue_bytes, epoch_ns)
+    assert rate.mbps is not None
+    return ConstantRateServer(rate.mbps, rate.queue_bytes, epoch_ns)

@@ -1,0 +1,246 @@
+"""A single-threaded event loop that fires timers to within tens of microseconds.
+
+asyncio's epoll selector rounds timeouts up to whole milliseconds and a bare
+``time.sleep`` wakes 0.1-0.3 ms late, both too coarse for a link emulator. This
+loop waits in ``select.select`` (microsecond timeouts) with the thread's timer
+slack set to 1 ns, wakes ``spin_us`` before the next deadline and busy-waits the
+rest. Arrival times do not depend on when the loop reads a socket: the UDP relay
+takes them from the kernel (SO_TIMESTAMPNS).
+
+One reactor owns every socket and timer of the relays in a process, so the relay
+path never contends for the GIL with another relay thread. Clock: ``time.time_ns``
+(CLOCK_REALTIME), the clock the kernel stamps packets with and the testbed's KPI
+stamps use.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import heapq
+import itertools
+import logging
+import os
+import select
+import socket
+import threading
+import time
+from collections import deque
+from typing import Any, Callable
+
+log = logging.getLogger(__name__)
+
+_PR_SET_TIMERSLACK = 29
+#: select(2) cannot watch descriptors >= FD_SETSIZE.
+FD_SETSIZE = 1024
+
+
+def set_timer_slack_ns(slack_ns: int) -> bool:
+    """Shrink this thread's timer slack (default 50 us) so sleeps end on time; Linux only."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+class Reactor:
+    """Timers (``call_at``) and socket readiness callbacks, run by one thread."""
+
+    def __init__(self, spin_us: float = 150.0, idle_s: float = 0.05) -> None:
+        self.spin_ns = int(spin_us * 1000)
+        self.idle_s = idle_s
+        self._timers: list[tuple[int, int, Callable[[Any], None], Any]] = []
+        self._seq = itertools.count()
+        self._readers: dict[int, Callable[[], None]] = {}
+        self._writers: dict[int, Callable[[], None]] = {}
+        self._rlist: list[int] = []
+        self._wlist: list[int] = []
+        self._calls: deque[tuple[Callable[..., None], tuple]] = deque()
+        self._idle_hooks: list[Callable[[int], None]] = []
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._readers[self._wake_r.fileno()] = self._drain_wakeups
+        self._rebuild()
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self.late_timers = 0  # timers fired more than spin_ns after their deadline
+
+    # ------------------------------------------------------------------ registration (reactor thread)
+
+    def call_at(self, deadline_ns: int, fn: Callable[[Any], None], arg: Any = None) -> None:
+        heapq.heappush(self._timers, (deadline_ns, next(self._seq), fn, arg))
+
+    def add_reader(self, sock: socket.socket | int, callback: Callable[[], None]) -> None:
+        fd = sock if isinstance(sock, int) else sock.fileno()
+        if fd >= FD_SETSIZE:
+            raise OSError(f"descriptor {fd} exceeds select()'s limit of {FD_SETSIZE}; too many relay sockets")
+        self._readers[fd] = callback
+        self._rebuild()
+
+    def remove_reader(self, sock: socket.socket | int) -> None:
+        fd = sock if isinstance(sock, int) else sock.fileno()
+        if self._readers.pop(fd, None) is not None:
+            self._rebuild()
+
+    def add_writer(self, sock: socket.socket | int, callback: Callable[[], None]) -> None:
+        fd = sock if isinstance(sock, int) else sock.fileno()
+        self._writers[fd] = callback
+        self._rebuild()
+
+    def remove_writer(self, sock: socket.socket | int) -> None:
+        fd = sock if isinstance(sock, int) else sock.fileno()
+        if self._writers.pop(fd, None) is not None:
+            self._rebuild()
+
+    def add_idle_hook(self, hook: Callable[[int], None]) -> None:
+        """``hook(now_ns)`` runs when the loop has at least ~1 ms to spare (log flushing)."""
+        self._idle_hooks.append(hook)
+
+    def pending_timers(self) -> int:
+        return len(self._timers)
+
+    def _rebuild(self) -> None:
+        self._rlist = list(self._readers)
+        self._wlist = list(self._writers)
+
+    # ------------------------------------------------------------------ cross-thread
+
+    def call_soon_threadsafe(self, fn: Callable[..., None], *args: Any) -> None:
+        self._calls.append((fn, args))
+        try:
+            self._wake_w.send(b"\0")
+        except (BlockingIOError, OSError):
+            pass
+
+    def run_sync(self, fn: Callable[..., Any], *args: Any, timeout: float = 10.0) -> Any:
+        """Run ``fn`` on the reactor thread and return its result (or raise its exception)."""
+        if threading.current_thread() is self._thread or self._thread is None:
+            return fn(*args)
+        done = threading.Event()
+        box: dict[str, Any] = {}
+
+        def call() -> None:
+            try:
+                box["value"] = fn(*args)
+            except BaseException as exc:  # handed back to the caller's thread
+                box["error"] = exc
+            finally:
+                done.set()
+
+        self.call_soon_threadsafe(call)
+        if not done.wait(timeout):
+            raise TimeoutError("reactor did not answer")
+        if "error" in box:
+            raise box["error"]
+        return box.get("value")
+
+    def _drain_wakeups(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+
+    # ------------------------------------------------------------------ running
+
+    def start(self, name: str = "ldt-reactor") -> None:
+        self._thread = threading.Thread(target=self._run_guarded, name=name, daemon=True)
+        self._thread.start()
+
+    def _run_guarded(self) -> None:
+        try:
+            self.run()
+        except BaseException as exc:
+            self._error = exc
+            log.exception("reactor stopped by an error")
+
+    @property
+    def error(self) -> BaseException | None:
+        return self._error
+
+    def stop(self) -> None:
+        """Ask the loop to end; joins the thread if there is one. Safe to call twice."""
+        self._stop = True
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+
+    def close(self) -> None:
+        self.stop()
+        for s in (self._wake_r, self._wake_w):
+            try:
+                s.close()
+            except OSError:
+                pass
+
+    def run(self) -> None:
+        """Run until ``stop``; the caller's thread becomes the reactor thread."""
+        if self._thread is None:
+            self._thread = threading.current_thread()
+        set_timer_slack_ns(1)
+        timers = self._timers
+        calls = self._calls
+        now_ns = time.time_ns
+        spin_ns = self.spin_ns
+        heappop = heapq.heappop
+        idle_after = now_ns()
+        while not self._stop:
+            while calls:
+                fn, args = calls.popleft()
+                fn(*args)
+            now = now_ns()
+            if timers and timers[0][0] <= now:
+                # Fire everything due; the clock is re-read so that a long batch does not fire early.
+                while timers and timers[0][0] <= now:
+                    deadline, _, fn, arg = heappop(timers)
+                    if now - deadline > spin_ns:
+                        self.late_timers += 1
+                    fn(arg)
+                    if not timers or timers[0][0] > now:
+                        now = now_ns()
+            if timers:
+                wait_ns = timers[0][0] - now
+            else:
+                wait_ns = int(self.idle_s * 1e9)
+            if wait_ns > 1_000_000 and self._idle_hooks and now >= idle_after:
+                for hook in self._idle_hooks:
+                    hook(now)
+                idle_after = now + 100_000_000
+                continue
+            if wait_ns > spin_ns:
+                timeout = (wait_ns - spin_ns) / 1e9
+            else:
+                timeout = 0.0
+            try:
+                readable, writable, _ = select.select(self._rlist, self._wlist, [], timeout)
+            except (ValueError, OSError):
+                # a descriptor was closed under us; rebuild from what is still registered
+                self._prune()
+                continue
+            for fd in readable:
+                cb = self._readers.get(fd)
+                if cb is not None:
+                    cb()
+            for fd in writable:
+                cb = self._writers.get(fd)
+                if cb is not None:
+                    cb()
+            if not readable and not writable and timers:
+                deadline = timers[0][0]
+                if deadline - now_ns() <= spin_ns:
+                    while now_ns() < deadline:
+                        pass
+
+    def _prune(self) -> None:
+        for table in (self._readers, self._writers):
+            for fd in list(table):
+                try:
+                    os.fstat(fd)
+                except OSError:
+                    del table[fd]
+        self._rebuild()

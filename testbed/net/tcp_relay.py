@@ -1,0 +1,357 @@
+"""TCP stream relay: every accepted connection is spliced to TARGET through the link.
+
+The relay terminates TCP on both sides (like toxiproxy and Mahimahi's shells
+seen from the application), so the emulated link acts on the byte stream: each
+chunk read is cut into MSS-sized segments (MTU - 40), each segment is scheduled
+by the link model (serialization at the rate or trace, delay, jitter) and
+written to the other side at its egress time, in order.
+
+What loss means here: the kernel's TCP on either side never sees a loss, so the
+model plays the sender's recovery instead. A lost segment is retransmitted one
+retransmission delay later (``tcp.retransmit_ms``, by default one RTT of the
+base delays, as fast retransmit recovers) and may be lost again; it pays its
+serialization once per transmission, and every later byte waits behind it
+(head-of-line blocking). Bytes are never lost, duplicated or corrupted on a TCP
+stream: the real stack would have repaired them. A link that is down (outage,
+out of range) stalls the stream: the relay stops reading until the link is up
+again. The bounded queue acts as backpressure: the relay stops reading while
+more than ``queue_bytes`` wait in the emulated link.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import socket
+import time
+from collections import deque
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from testbed.net.link import DirectionModel, Fate, Link
+from testbed.net.profile import TCP_IPV4_OVERHEAD_BYTES
+from testbed.net.reactor import Reactor
+from testbed.net.sockets import Address, format_address, grow_buffers, listen_tcp
+
+if TYPE_CHECKING:
+    from testbed.net.packet_log import PacketLog
+    from testbed.net.pcap import PcapWriter
+
+log = logging.getLogger(__name__)
+
+UP, DOWN = 1, 0
+CHUNK_BYTES = 256 * 1024
+#: segments due within this window are written together (fewer wake-ups at Gbps rates).
+COALESCE_NS = 100_000
+#: how often a stalled stream (link down) checks whether the link is back.
+STALL_RECHECK_NS = 5_000_000
+UNSHAPED_WATERMARK_BYTES = 4 * 1024 * 1024
+DELIVERED = int(Fate.DELIVERED)
+LOST = int(Fate.LOST)
+
+
+class _Block:
+    """A chunk read from the source, with its segments' schedule."""
+
+    __slots__ = ("data", "t_in", "egress", "end", "sizes", "done_segments", "sent")
+
+    def __init__(self, data: bytes, t_in: int, egress: np.ndarray, end: np.ndarray, sizes: np.ndarray) -> None:
+        self.data = data
+        self.t_in = t_in
+        self.egress = egress
+        self.end = end
+        self.sizes = sizes
+        self.done_segments = 0
+        self.sent = 0
+
+
+class _Pipe:
+    """One direction of one connection."""
+
+    def __init__(self, conn: "_Connection", direction: int, src: socket.socket, dst: socket.socket) -> None:
+        self.conn = conn
+        self.direction = direction
+        self.src = src
+        self.dst = dst
+        self.pending: deque[_Block] = deque()
+        self.pending_bytes = 0
+        self.reading = False
+        self.eof = False
+        self.shut = False
+        self.waiting_write = False
+        self.timer_at = -1
+
+    @property
+    def model(self) -> DirectionModel:
+        return self.conn.relay.link.directions[self.direction]
+
+    def watermark(self) -> int:
+        rate = self.model.spec.rate
+        return max(rate.queue_bytes, CHUNK_BYTES) if rate is not None else UNSHAPED_WATERMARK_BYTES
+
+    def resume(self, _arg=None) -> None:
+        if self.eof or self.reading or self.conn.closed:
+            return
+        self.reading = True
+        self.conn.relay.reactor.add_reader(self.src, self.on_readable)
+
+    def pause(self) -> None:
+        if self.reading:
+            self.reading = False
+            self.conn.relay.reactor.remove_reader(self.src)
+
+    def on_readable(self) -> None:
+        relay = self.conn.relay
+        model = self.model
+        t_ns = time.time_ns()
+        if not model.state.is_up(t_ns):
+            self.pause()
+            relay.stalls += 1
+            relay.reactor.call_at(t_ns + STALL_RECHECK_NS, self.resume)
+            return
+        try:
+            data = self.src.recv(CHUNK_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self.conn.abort(f"recv: {exc}")
+            return
+        if not data:
+            self.eof = True
+            self.pause()
+            self._maybe_shutdown()
+            return
+        t_ns = time.time_ns()
+        if model.transparent:
+            block = _Block(data, t_ns, np.full(1, t_ns, dtype=np.int64), np.array([len(data)], dtype=np.int64), np.array([len(data)], dtype=np.int64))
+            block.sizes = None  # segments are counted at the MSS when delivered
+        else:
+            adm = model.admit_stream(t_ns, len(data))
+            block = _Block(data, t_ns, adm.egress_ns, adm.end_offset, adm.payload_bytes)
+            lost = int(adm.retransmissions.sum())
+            if lost:
+                self._record_losses(adm, t_ns)
+        self.pending.append(block)
+        self.pending_bytes += len(data)
+        if self.pending_bytes >= self.watermark():
+            self.pause()
+        if len(self.pending) == 1 and self.timer_at < 0:
+            self.flush()
+
+    def _record_losses(self, adm, t_ns: int) -> None:
+        relay = self.conn.relay
+        idx = np.flatnonzero(adm.retransmissions)
+        counts = adm.retransmissions[idx]
+        sizes = np.repeat(adm.payload_bytes[idx], counts)
+        relay.link.counters.add(self.direction, LOST, int(sizes.sum()), packets=int(counts.sum()))
+        if relay.packet_log is not None:
+            n = len(sizes)
+            relay.packet_log.record_many(
+                np.full(n, t_ns, dtype=np.int64), np.full(n, -1, dtype=np.int64), sizes, self.direction, LOST, self.conn.flow
+            )
+
+    def flush(self, deadline: int | None = None) -> None:
+        """Write every byte whose egress time has come; arm a timer for the next."""
+        if deadline is not None and deadline != self.timer_at:
+            return  # a timer superseded by a later flush
+        if self.conn.closed or self.waiting_write:
+            return
+        self.timer_at = -1
+        relay = self.conn.relay
+        while self.pending:
+            block = self.pending[0]
+            now = time.time_ns()
+            k = int(np.searchsorted(block.egress, now + COALESCE_NS, side="right"))
+            target = int(block.end[k - 1]) if k > 0 else 0
+            if target > block.sent:
+                try:
+                    n = self.dst.send(memoryview(block.data)[block.sent : target])
+                except (BlockingIOError, InterruptedError):
+                    n = 0
+                except OSError as exc:
+                    self.conn.abort(f"send: {exc}")
+                    return
+                block.sent += n
+                self._delivered(block, time.time_ns())
+                if block.sent < target:
+                    self.waiting_write = True
+                    relay.reactor.add_writer(self.dst, self.on_writable)
+                    return
+            if block.sent == len(block.data):
+                self.pending.popleft()
+                self.pending_bytes -= len(block.data)
+                if not self.reading and not self.eof and self.pending_bytes < self.watermark() // 2:
+                    self.resume()
+                continue
+            self.timer_at = int(block.egress[k])
+            relay.reactor.call_at(self.timer_at, self.flush, self.timer_at)
+            return
+        self._maybe_shutdown()
+
+    def on_writable(self) -> None:
+        self.waiting_write = False
+        self.conn.relay.reactor.remove_writer(self.dst)
+        self.flush()
+
+    def _delivered(self, block: _Block, t_out: int) -> None:
+        """Account the segments whose last byte has now been written."""
+        relay = self.conn.relay
+        mss = self.model.spec.mtu - TCP_IPV4_OVERHEAD_BYTES
+        if block.sizes is None:  # transparent: cut what was written at the MSS
+            start = block.done_segments
+            sent = block.sent
+            if sent <= start:
+                return
+            offsets = np.arange(start, sent, mss, dtype=np.int64)
+            sizes = np.minimum(offsets + mss, sent) - offsets
+            block.done_segments = sent
+        else:
+            first = block.done_segments
+            last = int(np.searchsorted(block.end, block.sent, side="right"))
+            if last <= first:
+                return
+            sizes = block.sizes[first:last]
+            offsets = block.end[first:last] - sizes
+            block.done_segments = last
+        count = len(sizes)
+        relay.link.counters.add(self.direction, DELIVERED, int(sizes.sum()), packets=count)
+        if relay.packet_log is not None:
+            relay.packet_log.record_many(
+                np.full(count, block.t_in, dtype=np.int64), np.full(count, t_out, dtype=np.int64), sizes, self.direction, DELIVERED, self.conn.flow
+            )
+        if relay.pcap is not None:
+            view = memoryview(block.data)
+            direction = "up" if self.direction == UP else "down"
+            for off, size in zip(offsets.tolist(), sizes.tolist()):
+                relay.pcap.tcp_data(self.conn.id, direction, t_out, view[off : off + size])
+
+    def _maybe_shutdown(self) -> None:
+        if self.eof and not self.pending and not self.shut:
+            self.shut = True
+            try:
+                self.dst.shutdown(socket.SHUT_WR)
+            except OSError:
+                pass
+            self.conn.maybe_close()
+
+
+class _Connection:
+    def __init__(self, relay: "TcpRelay", conn_id: int, client: socket.socket, address: Address) -> None:
+        self.relay = relay
+        self.id = conn_id
+        self.client = client
+        self.address = address
+        self.closed = False
+        family = socket.AF_INET6 if ":" in relay.target[0] else socket.AF_INET
+        self.upstream = socket.socket(family, socket.SOCK_STREAM)
+        for s in (client, self.upstream):
+            s.setblocking(False)
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            grow_buffers(s, 4 * 1024 * 1024)
+        self.flow = -1
+        if relay.packet_log is not None:
+            self.flow = relay.packet_log.flow_id(f"tcp {format_address(address)}>{format_address(relay.target)}")
+        self.up = _Pipe(self, UP, client, self.upstream)
+        self.down = _Pipe(self, DOWN, self.upstream, client)
+
+    def connect(self) -> None:
+        err = self.upstream.connect_ex(self.relay.target)
+        if err in (0, errno.EINPROGRESS, errno.EALREADY, errno.EWOULDBLOCK):
+            self.relay.reactor.add_writer(self.upstream, self._on_connected)
+        else:
+            self.abort(f"connect to {format_address(self.relay.target)}: {errno.errorcode.get(err, err)}")
+
+    def _on_connected(self) -> None:
+        self.relay.reactor.remove_writer(self.upstream)
+        err = self.upstream.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        if err:
+            self.abort(f"connect to {format_address(self.relay.target)}: {errno.errorcode.get(err, err)}")
+            return
+        if self.relay.pcap is not None:
+            self.relay.pcap.tcp_open(self.id, self.address, self.relay.target, time.time_ns())
+        self.up.resume()
+        self.down.resume()
+
+    def maybe_close(self) -> None:
+        if self.up.shut and self.down.shut:
+            self.close()
+
+    def abort(self, why: str) -> None:
+        log.debug("tcp relay %s conn %d: %s", self.relay.address, self.id, why)
+        for pipe in (self.up, self.down):
+            if pipe.pending_bytes:
+                self.relay.link.counters.add(pipe.direction, int(Fate.ERROR), pipe.pending_bytes)
+        self.close()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        reactor = self.relay.reactor
+        for s in (self.client, self.upstream):
+            reactor.remove_reader(s)
+            reactor.remove_writer(s)
+            s.close()
+        if self.relay.pcap is not None:
+            self.relay.pcap.tcp_close(self.id, time.time_ns())
+        self.relay.connections.pop(self.id, None)
+
+
+class TcpRelay:
+    """Accepts connections on LISTEN and splices each to TARGET through the link."""
+
+    def __init__(
+        self,
+        reactor: Reactor,
+        link: Link,
+        listen: Address,
+        target: Address,
+        packet_log: "PacketLog | None" = None,
+        pcap: "PcapWriter | None" = None,
+        max_connections: int = 256,
+    ) -> None:
+        self.reactor = reactor
+        self.link = link
+        self.target = target
+        self.packet_log = packet_log
+        self.pcap = pcap
+        self.max_connections = max_connections
+        self.sock = listen_tcp(listen)
+        self.address: Address = self.sock.getsockname()[:2]
+        self.connections: dict[int, _Connection] = {}
+        self._next_id = 0
+        self.stalls = 0
+        self.refused = 0
+        self._closed = False
+
+    def start(self) -> None:
+        self.reactor.add_reader(self.sock, self._on_accept)
+
+    def _on_accept(self) -> None:
+        for _ in range(16):
+            try:
+                client, address = self.sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                log.warning("tcp relay %s: accept failed: %s", self.address, exc)
+                return
+            if len(self.connections) >= self.max_connections:
+                self.refused += 1
+                client.close()
+                continue
+            conn = _Connection(self, self._next_id, client, address[:2])
+            self._next_id += 1
+            self.connections[conn.id] = conn
+            conn.connect()
+
+    def close(self) -> None:
+        """Close the listener and every connection; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        self.reactor.remove_reader(self.sock)
+        self.sock.close()
+        for conn in list(self.connections.values()):
+            conn.close()

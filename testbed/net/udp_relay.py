@@ -1,0 +1,200 @@
+"""UDP datagram relay: LISTEN -> link (up) -> TARGET, and replies back through the down direction.
+
+Each client address gets its own upstream socket connected to the target, so the
+target sees one peer per client and its replies find their way back. Arrival
+times come from the kernel (SO_TIMESTAMPNS), so a datagram read late by the loop
+still gets its delay from the moment it really arrived.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from typing import TYPE_CHECKING
+
+from testbed.net.impairments import flip_bit
+from testbed.net.link import Fate, Link
+from testbed.net.reactor import Reactor
+from testbed.net.sockets import (
+    ANCILLARY_BYTES,
+    MAX_DATAGRAM,
+    Address,
+    bind_udp,
+    enable_rx_stamps,
+    format_address,
+    grow_buffers,
+    parse_ancillary,
+)
+
+if TYPE_CHECKING:
+    from testbed.net.packet_log import PacketLog
+    from testbed.net.pcap import PcapWriter
+
+log = logging.getLogger(__name__)
+
+UP, DOWN = 1, 0
+#: datagrams read per readiness callback before timers get their turn.
+READ_BATCH = 64
+DELIVERED = int(Fate.DELIVERED)
+ERROR = int(Fate.ERROR)
+
+
+class _Client:
+    __slots__ = ("address", "upstream", "flow", "kernel_drops")
+
+    def __init__(self, address: Address, upstream: socket.socket, flow: int) -> None:
+        self.address = address
+        self.upstream = upstream
+        self.flow = flow
+        self.kernel_drops = 0
+
+
+class UdpRelay:
+    """One LISTEN=TARGET pair of a link; lives on a reactor thread."""
+
+    def __init__(
+        self,
+        reactor: Reactor,
+        link: Link,
+        listen: Address,
+        target: Address,
+        packet_log: "PacketLog | None" = None,
+        pcap: "PcapWriter | None" = None,
+        max_clients: int = 256,
+    ) -> None:
+        self.reactor = reactor
+        self.link = link
+        self.target = target
+        self.packet_log = packet_log
+        self.pcap = pcap
+        self.max_clients = max_clients
+        self.sock = bind_udp(listen)
+        self.address: Address = self.sock.getsockname()[:2]
+        self.clients: dict[Address, _Client] = {}
+        self._kernel_drops_listen = 0
+        self._closed = False
+        self._rejected_clients = 0
+
+    def start(self) -> None:
+        self.reactor.add_reader(self.sock, self._on_listen_readable)
+
+    # ------------------------------------------------------------------ up: client -> target
+
+    def _client(self, address: Address) -> _Client | None:
+        client = self.clients.get(address)
+        if client is not None:
+            return client
+        if len(self.clients) >= self.max_clients:
+            self._rejected_clients += 1
+            if self._rejected_clients == 1:
+                log.warning("udp relay %s: more than %d clients; extra clients are refused", self.address, self.max_clients)
+            return None
+        family = socket.AF_INET6 if ":" in self.target[0] else socket.AF_INET
+        upstream = socket.socket(family, socket.SOCK_DGRAM)
+        upstream.setblocking(False)
+        grow_buffers(upstream)
+        enable_rx_stamps(upstream)
+        upstream.connect(self.target)
+        flow = -1
+        if self.packet_log is not None:
+            flow = self.packet_log.flow_id(f"udp {format_address(address)}>{format_address(self.target)}")
+        client = _Client(address, upstream, flow)
+        self.clients[address] = client
+        self.reactor.add_reader(upstream, lambda c=client: self._on_upstream_readable(c))
+        return client
+
+    def _on_listen_readable(self) -> None:
+        sock = self.sock
+        for _ in range(READ_BATCH):
+            try:
+                data, anc, _flags, address = sock.recvmsg(MAX_DATAGRAM + 1, ANCILLARY_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ICMP errors surfacing on the socket
+                log.debug("udp relay %s: recv error %s", self.address, exc)
+                return
+            t_ns, drops = parse_ancillary(anc, time.time_ns())
+            if drops > self._kernel_drops_listen:
+                self.link.counters.kernel_drops += drops - self._kernel_drops_listen
+                self._kernel_drops_listen = drops
+            client = self._client(address[:2])
+            if client is None:
+                self._count(UP, ERROR, len(data), t_ns, -1, -1)
+                continue
+            self._admit(UP, data, t_ns, client.upstream, None, client, address[:2], self.target)
+
+    # ------------------------------------------------------------------ down: target -> client
+
+    def _on_upstream_readable(self, client: _Client) -> None:
+        sock = client.upstream
+        for _ in range(READ_BATCH):
+            try:
+                data, anc, _flags, _address = sock.recvmsg(MAX_DATAGRAM + 1, ANCILLARY_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionRefusedError:
+                continue  # ICMP port unreachable from an earlier send: the target is not up (yet)
+            except OSError as exc:
+                log.debug("udp relay %s: upstream recv error %s", self.address, exc)
+                return
+            t_ns, drops = parse_ancillary(anc, time.time_ns())
+            if drops > client.kernel_drops:
+                self.link.counters.kernel_drops += drops - client.kernel_drops
+                client.kernel_drops = drops
+            self._admit(DOWN, data, t_ns, self.sock, client.address, client, self.target, client.address)
+
+    # ------------------------------------------------------------------ shared path
+
+    def _admit(self, direction: int, data: bytes, t_ns: int, out_sock, dest, client: _Client, src, dst) -> None:
+        model = self.link.directions[direction]
+        if model.transparent and model.state.is_up(t_ns) and len(data) + 28 <= model.spec.mtu:
+            self._send((out_sock, dest, data, direction, t_ns, 0, False, client.flow, src, dst))
+            return
+        for fate, egress_ns, copy, bit in model.admit_datagram(t_ns, len(data)):
+            if fate != DELIVERED:
+                self._count(direction, fate, len(data), t_ns, client.flow, -1, copy)
+                continue
+            payload = data if bit < 0 else flip_bit(data, bit)
+            item = (out_sock, dest, payload, direction, t_ns, copy, bit >= 0, client.flow, src, dst)
+            self.reactor.call_at(egress_ns, self._send, item)
+
+    def _send(self, item: tuple) -> None:
+        out_sock, dest, payload, direction, t_in, copy, corrupted, flow, src, dst = item
+        if self._closed:
+            return
+        t_out = time.time_ns()
+        try:
+            if dest is None:
+                out_sock.send(payload)
+            else:
+                out_sock.sendto(payload, dest)
+        except OSError as exc:
+            log.debug("udp relay %s: send error %s", self.address, exc)
+            self._count(direction, ERROR, len(payload), t_in, flow, -1, copy)
+            return
+        self.link.counters.add(direction, DELIVERED, len(payload))
+        if self.packet_log is not None:
+            self.packet_log.record(t_in, t_out, len(payload), direction, DELIVERED, flow, copy, corrupted)
+        if self.pcap is not None:
+            self.pcap.udp(t_out, src, dst, payload, self.link.directions[direction].spec.mtu)
+
+    def _count(self, direction: int, fate: int, nbytes: int, t_in: int, flow: int, t_out: int, copy: int = 0) -> None:
+        self.link.counters.add(direction, fate, nbytes)
+        if self.packet_log is not None:
+            self.packet_log.record(t_in, t_out, nbytes, direction, fate, flow, copy, False)
+
+    # ------------------------------------------------------------------ shutdown
+
+    def close(self) -> None:
+        """Unregister and close every socket; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        for sock in [self.sock] + [c.upstream for c in self.clients.values()]:
+            try:
+                self.reactor.remove_reader(sock)
+            except (ValueError, OSError):
+                pass
+            sock.close()
+        self.clients.clear()
