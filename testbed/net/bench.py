@@ -470,7 +470,7 @@ def check_rate(profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
 def check_capacity(profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
     results = []
     seconds = 1.0 if quick else 3.0
-    p = _only(profile, "unshaped")
+    p = dataclasses.replace(_only(profile, "unshaped"), down=DirectionSpec(mtu=65535), up=DirectionSpec(mtu=65535))
     for size, pps, what, target in (
         (1000, 20_000.0, "UDP 1000-B datagrams at 20,000/s", ">= 20,000/s, no drop"),
         (65_000, 2.1e9 / 8 / 65_028, "UDP 64-KB datagrams at 2.1 Gbps", ">= 2 Gbps, no drop"),

@@ -91,7 +91,7 @@ class LossSpec:
         return pi_bad * self.one_minus_h + (1.0 - pi_bad) * self.one_minus_k
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True)
 class CapacityTrace:
     """A Mahimahi trace: delivery opportunities (ms timestamps), looping with its last one."""
 
@@ -138,7 +138,11 @@ class DirectionSpec:
 
     @property
     def is_transparent(self) -> bool:
-        """True when this direction changes nothing: packets may take the fast path."""
+        """True when this direction changes nothing but the MTU: packets may take the fast path.
+
+        The MTU still applies: the UDP relay only takes the fast path for
+        datagrams that fit it, and the TCP relay cuts segments at it.
+        """
         return (
             self.delay.base_ms == 0.0
             and self.delay.jitter_ms == 0.0
@@ -237,14 +241,17 @@ class _Reader:
     ) -> float | None:
         if key not in self.data:
             if required:
-                self.fail(key, "is required" + _range_text(minimum, maximum, min_exclusive))
+                self.fail(key, "is required;" + _range_text(minimum, maximum, min_exclusive))
             return default
         value = self.raw(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             self.fail(key, f"expected a number, got {_kind(value)} {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            value = math.inf
         if not math.isfinite(value):
-            self.fail(key, f"{value} is not finite")
+            self.fail(key, f"{value} is not finite;{_range_text(minimum, maximum, min_exclusive)}")
         too_low = minimum is not None and (value <= minimum if min_exclusive else value < minimum)
         too_high = maximum is not None and value > maximum
         if too_low or too_high:
@@ -277,6 +284,8 @@ class _Reader:
                 self.fail(key, "is required (a string)")
             return default
         value = self.raw(key)
+        if value is None and not required:
+            return default
         if not isinstance(value, str) or (required and not value.strip()):
             self.fail(key, f"expected a non-empty string, got {_kind(value)} {value!r}")
         return value
@@ -289,9 +298,10 @@ class _Reader:
 
 
 def _kind(value: Any) -> str:
-    return {dict: "a mapping", list: "a list", str: "a string", bool: "a boolean"}.get(
-        type(value), type(value).__name__
-    )
+    if isinstance(value, Mapping):
+        return "a mapping"
+    return {list: "a list", str: "a string", bool: "a boolean", int: "an integer", float: "a number",
+            type(None): "nothing (null)"}.get(type(value), type(value).__name__)
 
 
 def _fmt(value: float) -> str:
@@ -354,23 +364,24 @@ def _parse_loss(r: _Reader) -> LossSpec:
 
 def load_trace(path: Path, source: str, key_path: str) -> CapacityTrace:
     """Read a Mahimahi trace: one integer millisecond timestamp per line, non-decreasing."""
-    if not path.is_file():
+    if not path.exists():
         raise ProfileError(source, key_path, f"trace file {str(path)!r} does not exist")
+    if not path.is_file():
+        raise ProfileError(source, key_path, f"trace file {str(path)!r} is not a regular file")
     stamps: list[int] = []
     with path.open() as handle:
         for lineno, line in enumerate(handle, 1):
             line = line.strip()
             if not line:
                 continue
-            try:
-                stamp = int(line)
-            except ValueError:
+            if not (line.isascii() and line.isdigit()):
                 raise ProfileError(
                     source, key_path, f"{path}:{lineno}: {line!r} is not an integer millisecond timestamp"
-                ) from None
-            if stamp < 0 or (stamps and stamp < stamps[-1]):
+                )
+            stamp = int(line)
+            if stamps and stamp < stamps[-1]:
                 raise ProfileError(
-                    source, key_path, f"{path}:{lineno}: timestamps must be >= 0 and non-decreasing"
+                    source, key_path, f"{path}:{lineno}: timestamps must be non-decreasing"
                 )
             stamps.append(stamp)
     if not stamps or stamps[-1] <= 0:
@@ -416,7 +427,7 @@ def _parse_direction(r: _Reader, base_dir: Path, defaults: DirectionSpec) -> Dir
     r.finish(_DIRECTION_KEYS)
     spec = dataclasses.replace(defaults, **values)
     rate = spec.rate
-    if rate is not None and rate.trace is not None and rate.queue_bytes < spec.mtu:
+    if rate is not None and rate.queue_bytes < spec.mtu:
         r.fail("rate.queue_bytes", f"{rate.queue_bytes} is smaller than the MTU ({spec.mtu}); allowed: >= mtu")
     if spec.reorder.p > 0 and spec.delay.base_ms == 0 and spec.delay.jitter_ms == 0:
         r.fail("reorder", "reordering needs a delay to jump over (as in netem); set delay.base_ms > 0")
@@ -510,7 +521,9 @@ def load_profile(name_or_path: str | Path) -> LinkProfile:
     """Load and validate a link profile by name (``wifi-5ghz``) or path."""
     path = resolve_profile_path(name_or_path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ProfileError(str(path), "", f"not a text file (UTF-8 decoding failed at byte {exc.start})") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
