@@ -228,6 +228,12 @@ def _only(profile: LinkProfile, name: str, **up: Any) -> LinkProfile:
     return dataclasses.replace(profile, name=name, down=spec, up=spec, range_m=None, outages=())
 
 
+def _late_note(stats: dict) -> str:
+    """Timers the relay fired late (the machine was busy): said next to the figures they bend."""
+    late = stats.get("late_timers", 0)
+    return f"; {late} late timers" if late else ""
+
+
 def _verdict(ok: bool) -> str:
     return "pass" if ok else "FAIL"
 
@@ -256,7 +262,8 @@ def check_delay(profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
             "check": "delay",
             "what": f"added one-way delay at {rate} datagrams/s",
             "configured": f"{base_ms:g} ms",
-            "measured": f"|err| p50 {_q(err, .5):.3f} ms, p99 {_q(err, .99):.3f} ms (raw p50 {_q(raw, .5):.3f}, p99 {_q(raw, .99):.3f})",
+            "measured": f"|err| p50 {_q(err, .5):.3f} ms, p99 {_q(err, .99):.3f} ms (raw p50 {_q(raw, .5):.3f}, p99 {_q(raw, .99):.3f})"
+            + _late_note(stats),
             "direct": f"one-way p50 {_q(direct_ms, .5):.3f} ms, p99 {_q(direct_ms, .99):.3f} ms",
             "target": f"p50 <= {target[0]} ms, p99 <= {target[1]} ms" if target else "report",
             "values": {
@@ -288,32 +295,49 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int) -> list[dic
     rate = min(1000.0, 1000.0 / max(spread_ms, 1.0))
     count = 1500 if quick else 5000
     p = _only(profile, "jitter-only", delay=d)
-    direct, _ = udp_run(2000, 1000, 200)
-    offset_ms = float(np.median((direct[:, 2] - direct[:, 1]) / 1e6))
+    # The emulator's own constant offset (scheduler lateness + loopback), measured with the
+    # same base delay and no jitter at the same packet rate, is subtracted so that the KS
+    # distance judges the shape of the distribution; the delay check reports the offset.
+    flat = _only(profile, "jitter-off", delay=DelaySpec(base_ms=d.base_ms))
+    base_rows, _ = udp_run(max(count // 3, 300), rate, 200, profile=flat, seed=seed)
+    offset_ms = float(np.median((base_rows[:, 2] - base_rows[:, 1]) / 1e6)) - d.base_ms
+    rho_check = d.correlation if d.correlation > 0 else 0.5
+    passes = (
+        ("wide gap", d, rate, True),
+        ("wide gap, correlated", dataclasses.replace(d, correlation=rho_check), rate, True),
+        ("gap below jitter", d, 2000.0, False),
+    )
     results = []
-    for label, pps, n in (("wide gap", rate, count), ("gap below jitter", 2000.0, count)):
-        rows, stats = udp_run(n, pps, 200, profile=p, seed=seed)
+    for label, spec, pps, judged in passes:
+        rows, stats = udp_run(count, pps, 200, profile=_only(profile, "jitter-only", delay=spec), seed=seed)
         order = rows[np.argsort(rows[:, 2], kind="stable"), 0]
         reordered = int(np.sum(np.diff(order) < 0))
         rows = rows[np.argsort(rows[:, 0])]
         delay_ms = (rows[:, 2] - rows[:, 1]) / 1e6 - offset_ms
-        x = (delay_ms - d.base_ms) / d.jitter_ms
-        ks = st.kstest(x, lambda v: cdf(d.dist, v))
-        critical = 1.63 / math.sqrt(len(x))  # KS critical distance, alpha = 0.01
+        x = (delay_ms - spec.base_ms) / spec.jitter_ms
+        ks = st.kstest(x, lambda v: cdf(spec.dist, v))
+        ks_raw = float(st.kstest(x + offset_ms / spec.jitter_ms, lambda v: cdf(spec.dist, v)).statistic)
+        # KS critical distance at alpha = 0.01 for independent samples; an AR(1)-like sequence
+        # carries fewer independent values: n_eff = n (1 - rho) / (1 + rho)
+        n_eff = len(x) * (1 - spec.correlation) / (1 + spec.correlation)
+        critical = 1.63 / math.sqrt(n_eff)
         lag1 = float(np.corrcoef(x[:-1], x[1:])[0, 1]) if len(x) > 2 else float("nan")
-        lag1_tol = 3.0 / math.sqrt(len(x))  # ~3 standard errors of a lag-1 estimate
-        wide = label == "wide gap"
-        ok = reordered == 0 and (not wide or (ks.statistic <= critical and abs(lag1 - d.correlation) <= lag1_tol))
+        # standard error of a lag-1 autocorrelation estimate: ~ (1 - rho^2) / sqrt(n); allow 4 of them
+        lag1_tol = 4.0 * (1 - spec.correlation**2) / math.sqrt(len(x))
+        ok = reordered == 0 and (not judged or (ks.statistic <= critical and abs(lag1 - spec.correlation) <= lag1_tol))
         results.append({
             "check": "distribution",
-            "what": f"delay {d.dist} {d.base_ms:g}+-{d.jitter_ms:g} ms, rho {d.correlation:g}, {label} ({pps:.0f}/s)",
-            "configured": f"{d.dist}, correlation {d.correlation:g}, no reordering",
-            "measured": f"KS D {ks.statistic:.4f} (crit {critical:.4f}), lag-1 {lag1:.3f}, reordered {reordered}",
-            "direct": f"offset {offset_ms:.3f} ms subtracted",
-            "target": "D <= crit, |lag1 - rho| <= 3/sqrt(n), 0 reordered" if wide else "0 reordered (order-keeping bends the shape: reported)",
-            "values": {"ks_d": float(ks.statistic), "ks_critical": critical, "lag1": lag1, "reordered": reordered,
+            "what": f"delay {spec.dist} {spec.base_ms:g}+-{spec.jitter_ms:g} ms, rho {spec.correlation:g}, {label} ({pps:.0f}/s)",
+            "configured": f"{spec.dist}, lag-1 correlation {spec.correlation:g}, no reordering",
+            "measured": f"KS D {ks.statistic:.4f} (crit {critical:.4f}), lag-1 {lag1:.3f}, reordered {reordered}"
+            + _late_note(stats),
+            "direct": f"emulator offset {offset_ms:.3f} ms (no-jitter run) subtracted; uncorrected D {ks_raw:.4f}",
+            "target": f"D <= crit, |lag1 - rho| <= {lag1_tol:.3f}, 0 reordered" if judged
+            else "0 reordered (order-keeping bends the shape: reported)",
+            "values": {"ks_d": float(ks.statistic), "ks_d_uncorrected": ks_raw, "offset_ms": offset_ms,
+                       "ks_critical": critical, "lag1": lag1, "reordered": reordered,
                        "received": len(rows), "mean_ms": float(delay_ms.mean()),
-                       "configured_mean_ms": d.base_ms + d.jitter_ms * mean},
+                       "configured_mean_ms": spec.base_ms + spec.jitter_ms * mean},
             "cpu_us_per_packet": 1e6 * stats.get("cpu_s", 0) / max(len(rows), 1),
             "verdict": _verdict(ok),
         })

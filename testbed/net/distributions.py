@@ -99,7 +99,7 @@ def cdf(dist: str, x: np.ndarray) -> np.ndarray:
         return np.clip((x + 1.0) / 2.0, 0.0, 1.0)
     if dist == "pareto":
         lo = (1.0 - _PARETO_MEAN) / _PARETO_SD
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             base = 1.0 - np.power(np.maximum(x * _PARETO_SD + _PARETO_MEAN, 1e-300), -PARETO_SHAPE)
         out = np.where(x < lo, 0.0, base)
         return np.where(x >= TAIL_CAP, 1.0, out)

@@ -1,0 +1,352 @@
+"""UDP and TCP relays over loopback: bytes arrive, in order, late by what the profile says,
+replies find their way back, concurrent clients stay apart, and nothing is left behind."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import struct
+import threading
+import time
+
+import pytest
+
+from testbed.net.packet_log import read_packet_log
+from testbed.net.runtime import LinkRelay
+from tests.net.conftest import make_profile
+
+LOCAL = ("127.0.0.1", 0)
+
+
+def udp_client(timeout: float = 2.0) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.settimeout(timeout)
+    return sock
+
+
+def echo_round_trips(sock: socket.socket, address, count: int, size: int = 200, gap_s: float = 0.002):
+    """Send ``count`` numbered datagrams and collect (seq, rtt_s) of the echoes."""
+    out = []
+    for seq in range(count):
+        t0 = time.perf_counter()
+        sock.sendto(struct.pack("<I", seq) + b"x" * (size - 4), address)
+        data, _ = sock.recvfrom(65536)
+        out.append((struct.unpack_from("<I", data)[0], time.perf_counter() - t0))
+        time.sleep(gap_s)
+    return out
+
+
+# ----------------------------------------------------------------------------- UDP
+
+
+def test_udp_round_trip_pays_both_directions_delay(udp_echo, no_leaks):
+    profile = make_profile(delay={"base_ms": 3.0})
+    with LinkRelay(profile, udp=[(LOCAL, udp_echo.address)]) as relay:
+        sock = udp_client()
+        trips = echo_round_trips(sock, relay.udp_addresses[0], 50)
+        sock.close()
+        counters = relay.counters()
+    rtts = sorted(rtt for _, rtt in trips)
+    assert [seq for seq, _ in trips] == list(range(50))
+    # 3 ms each way; the scheduler is never early, and loopback + Python add well under 2 ms
+    assert rtts[0] >= 0.006
+    assert rtts[len(rtts) // 2] < 0.008
+    assert counters["up"]["delivered"]["packets"] == 50
+    assert counters["down"]["delivered"]["packets"] == 50
+
+
+def test_udp_each_client_gets_its_own_upstream_socket(udp_echo, no_leaks):
+    profile = make_profile(delay={"base_ms": 1.0})
+    with LinkRelay(profile, udp=[(LOCAL, udp_echo.address)]) as relay:
+        clients = [udp_client() for _ in range(5)]
+        results: dict[int, list] = {}
+
+        def run(i: int) -> None:
+            sock = clients[i]
+            sock.sendto(f"client-{i}".encode(), relay.udp_addresses[0])
+            results[i] = [sock.recvfrom(100)[0] for _ in range(1)]
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(5)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for sock in clients:
+            sock.close()
+    assert {i: r[0] for i, r in results.items()} == {i: f"client-{i}".encode() for i in range(5)}
+    assert len(udp_echo.peers) == 5  # the target saw five distinct relay-side sockets
+
+
+def test_udp_same_seed_same_losses(udp_echo, no_leaks):
+    profile = make_profile(loss={"model": "bernoulli", "p": 0.2})
+
+    def lost_sequence(seed: int) -> list[int]:
+        receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        receiver.bind(("127.0.0.1", 0))
+        receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        receiver.settimeout(0.3)
+        with LinkRelay(profile, udp=[(LOCAL, receiver.getsockname())], seed=seed) as relay:
+            sender = udp_client()
+            for seq in range(400):
+                sender.sendto(struct.pack("<I", seq), relay.udp_addresses[0])
+                if seq % 50 == 49:
+                    time.sleep(0.005)  # keep the receiver's socket buffer from overflowing
+            sender.close()
+            got = set()
+            try:
+                while True:
+                    got.add(struct.unpack("<I", receiver.recv(100))[0])
+            except socket.timeout:
+                pass
+            counters = relay.counters()
+        receiver.close()
+        assert counters["kernel_drops"] == 0
+        assert counters["up"]["lost"]["packets"] + len(got) == 400
+        return sorted(set(range(400)) - got)
+
+    first, again, other = lost_sequence(7), lost_sequence(7), lost_sequence(8)
+    assert first == again
+    assert first != other
+    # 400 draws at p = 0.2: 80 expected, sd 8; 99.9 % of runs fall in [55, 106]
+    assert 55 <= len(first) <= 106
+
+
+def test_udp_range_and_outage_gate_the_link(udp_echo, no_leaks):
+    profile = make_profile(delay={"base_ms": 0.5})
+    profile = type(profile)(**{**profile.__dict__, "range_m": 30.0})
+    with LinkRelay(profile, udp=[(LOCAL, udp_echo.address)]) as relay:
+        sock = udp_client(timeout=0.3)
+        address = relay.udp_addresses[0]
+        relay.link.set_distance(10.0)
+        sock.sendto(b"in range", address)
+        assert sock.recvfrom(100)[0] == b"in range"
+        relay.link.set_distance(45.0)
+        sock.sendto(b"out of range", address)
+        with pytest.raises(socket.timeout):
+            sock.recvfrom(100)
+        relay.link.set_distance(29.0)
+        relay.link.set_outage(True)
+        sock.sendto(b"outage", address)
+        with pytest.raises(socket.timeout):
+            sock.recvfrom(100)
+        relay.link.set_outage(False)
+        sock.sendto(b"back", address)
+        assert sock.recvfrom(100)[0] == b"back"
+        sock.close()
+        counters = relay.counters()
+    assert counters["up"]["outage"]["packets"] == 2
+    assert counters["up"]["delivered"]["packets"] == 2
+
+
+def test_udp_oversize_datagram_fragmented_or_dropped(udp_echo, no_leaks):
+    for policy, expect in (("fragment", True), ("drop", False)):
+        profile = make_profile(mtu=1500, mtu_oversize=policy)
+        with LinkRelay(profile, udp=[(LOCAL, udp_echo.address)]) as relay:
+            sock = udp_client(timeout=0.3)
+            sock.sendto(b"y" * 4000, relay.udp_addresses[0])
+            if expect:
+                assert len(sock.recvfrom(65536)[0]) == 4000
+            else:
+                with pytest.raises(socket.timeout):
+                    sock.recvfrom(65536)
+            sock.close()
+            counters = relay.counters()
+        assert counters["up"]["mtu_drop"]["packets"] == (0 if expect else 1)
+
+
+def test_udp_profile_swap_while_running(udp_echo, no_leaks):
+    slow = make_profile(delay={"base_ms": 20.0})
+    fast = make_profile(delay={"base_ms": 1.0})
+    with LinkRelay(slow, udp=[(LOCAL, udp_echo.address)]) as relay:
+        sock = udp_client()
+        (_, rtt_slow), = echo_round_trips(sock, relay.udp_addresses[0], 1)
+        relay.link.set_profile(fast)
+        (_, rtt_fast), = echo_round_trips(sock, relay.udp_addresses[0], 1)
+        sock.close()
+    assert rtt_slow >= 0.040
+    assert rtt_fast < 0.020
+
+
+def test_udp_log_and_pcap_record_every_packet(tmp_path, udp_echo, no_leaks):
+    from scapy.utils import rdpcap
+
+    profile = make_profile(loss={"model": "bernoulli", "p": 0.3}, delay={"base_ms": 0.5})
+    log_path, pcap_path = tmp_path / "link.parquet", tmp_path / "link.pcap"
+    with LinkRelay(profile, udp=[(LOCAL, udp_echo.address)], log_path=log_path, pcap_path=pcap_path, seed=3) as relay:
+        sock = udp_client(timeout=0.2)
+        for seq in range(100):
+            sock.sendto(struct.pack("<I", seq), relay.udp_addresses[0])
+            time.sleep(0.001)
+        time.sleep(0.1)
+        sock.close()
+        counters = relay.counters()
+    df = read_packet_log(log_path)
+    up = df[df.direction == "up"]
+    assert len(up) == 100
+    assert (up.fate == "lost").sum() == counters["up"]["lost"]["packets"]
+    delivered = df[df.fate == "delivered"]
+    assert delivered.egress_ns.notna().all()
+    assert ((delivered.egress_ns - delivered.ingress_ns) >= 500_000).all()
+    assert df[df.fate == "lost"].egress_ns.isna().all()
+    packets = rdpcap(str(pcap_path))
+    assert len(packets) == len(delivered)
+
+
+def test_udp_control_port_steers_the_link(udp_echo, no_leaks):
+    profile = make_profile(delay={"base_ms": 0.5})
+    with LinkRelay(profile, udp=[(LOCAL, udp_echo.address)], control=LOCAL) as relay:
+        ctl = udp_client()
+
+        def command(obj) -> dict:
+            ctl.sendto(json.dumps(obj).encode() if not isinstance(obj, bytes) else obj, relay.control_bound)
+            return json.loads(ctl.recvfrom(65536)[0])
+
+        assert command({"outage": True})["up"] is False
+        assert command({"outage": False, "distance_m": 5})["up"] is True
+        reply = command({"counters": True})
+        assert "up" in reply["counters"]
+        bad = command({"distnce_m": 5})
+        assert bad["ok"] is False and "distnce_m" in bad["error"]
+        assert command(b"{not json")["ok"] is False
+        assert command({"profile": "no-such-profile"})["ok"] is False
+        ctl.close()
+
+
+# ----------------------------------------------------------------------------- TCP
+
+
+def tcp_exchange(address, payload: bytes, timeout: float = 20.0) -> bytes:
+    """Send ``payload``, half-close, read the echo until EOF."""
+    sock = socket.create_connection(address, timeout=timeout)
+    received = bytearray()
+
+    def reader() -> None:
+        while True:
+            chunk = sock.recv(1 << 16)
+            if not chunk:
+                return
+            received.extend(chunk)
+
+    t = threading.Thread(target=reader)
+    t.start()
+    sock.sendall(payload)
+    sock.shutdown(socket.SHUT_WR)
+    t.join(timeout)
+    sock.close()
+    return bytes(received)
+
+
+def test_tcp_stream_is_intact_and_shaped(tcp_echo, no_leaks):
+    profile = make_profile(delay={"base_ms": 2.0}, rate={"mbps": 40.0, "queue_bytes": 262144})
+    payload = os.urandom(1_000_000)
+    with LinkRelay(profile, tcp=[(LOCAL, tcp_echo.address)]) as relay:
+        t0 = time.perf_counter()
+        echoed = tcp_exchange(relay.tcp_addresses[0], payload)
+        elapsed = time.perf_counter() - t0
+        counters = relay.counters()
+    assert hashlib.sha256(echoed).digest() == hashlib.sha256(payload).digest()
+    # 1 MB of payload + 40 B per 1460-B segment at 40 Mbps: 0.2055 s each way, pipelined
+    # through the echo; the serializer never runs faster than its rate
+    assert elapsed >= 0.2055
+    assert counters["up"]["delivered"]["bytes"] == len(payload)
+    assert counters["up"]["delivered"]["packets"] >= len(payload) // 1460
+
+
+def test_tcp_concurrent_connections_stay_apart(tcp_echo, no_leaks):
+    profile = make_profile(delay={"base_ms": 1.0}, rate={"mbps": 200.0, "queue_bytes": 262144})
+    payloads = [os.urandom(300_000) for _ in range(4)]
+    results: list[bytes | None] = [None] * 4
+    with LinkRelay(profile, tcp=[(LOCAL, tcp_echo.address)]) as relay:
+
+        def run(i: int) -> None:
+            results[i] = tcp_exchange(relay.tcp_addresses[0], payloads[i])
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert results == payloads
+    assert tcp_echo.connections == 4
+
+
+def test_tcp_loss_becomes_delay_not_missing_bytes(tcp_echo, no_leaks):
+    profile = make_profile(delay={"base_ms": 1.0}, loss={"model": "bernoulli", "p": 0.05})
+    payload = os.urandom(500_000)
+    with LinkRelay(profile, tcp=[(LOCAL, tcp_echo.address)]) as relay:
+        echoed = tcp_exchange(relay.tcp_addresses[0], payload)
+        counters = relay.counters()
+    assert echoed == payload
+    # 343 segments each way at p = 0.05: ~17 expected, P(none) = 0.95^343 ~ 2e-8
+    assert counters["up"]["lost"]["packets"] > 0
+    assert counters["up"]["delivered"]["bytes"] == len(payload)
+
+
+def test_tcp_refused_target_closes_the_client(no_leaks):
+    closed = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    closed.bind(("127.0.0.1", 0))
+    target = closed.getsockname()
+    closed.close()  # nothing listens there now
+    with LinkRelay(make_profile(), tcp=[(LOCAL, target)]) as relay:
+        sock = socket.create_connection(relay.tcp_addresses[0], timeout=2)
+        try:
+            assert sock.recv(10) == b""
+        except ConnectionResetError:
+            pass
+        sock.close()
+
+
+def test_tcp_stalls_while_the_link_is_down(tcp_echo, no_leaks):
+    with LinkRelay(make_profile(delay={"base_ms": 0.5}), tcp=[(LOCAL, tcp_echo.address)]) as relay:
+        sock = socket.create_connection(relay.tcp_addresses[0], timeout=0.3)
+        sock.sendall(b"before")
+        assert sock.recv(100) == b"before"
+        relay.link.set_outage(True)
+        sock.sendall(b"during")
+        with pytest.raises(socket.timeout):
+            sock.recv(100)
+        relay.link.set_outage(False)
+        sock.settimeout(2)
+        assert sock.recv(100) == b"during"  # stalled, not lost
+        sock.close()
+
+
+# ----------------------------------------------------------------------------- lifecycle
+
+
+def test_stop_releases_ports_and_is_idempotent(udp_echo, tcp_echo, no_leaks):
+    relay = LinkRelay(make_profile(), udp=[(LOCAL, udp_echo.address)], tcp=[(LOCAL, tcp_echo.address)]).start()
+    udp_port, tcp_port = relay.udp_addresses[0][1], relay.tcp_addresses[0][1]
+    relay.stop()
+    relay.stop()
+    for kind, port in ((socket.SOCK_DGRAM, udp_port), (socket.SOCK_STREAM, tcp_port)):
+        s = socket.socket(socket.AF_INET, kind)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))  # would raise if the relay still held it
+        s.close()
+
+
+def test_a_port_in_use_is_a_clear_error(udp_echo, no_leaks):
+    from testbed.errors import UserError
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    with pytest.raises(UserError, match=r"cannot listen on udp 127\.0\.0\.1:\d+"):
+        LinkRelay(make_profile(), udp=[(busy.getsockname(), udp_echo.address)]).start()
+    busy.close()
+
+
+def test_in_flight_packets_are_delivered_on_stop(no_leaks):
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(1)
+    relay = LinkRelay(make_profile(delay={"base_ms": 100.0}), udp=[(LOCAL, receiver.getsockname())]).start()
+    sender = udp_client()
+    sender.sendto(b"late", relay.udp_addresses[0])
+    time.sleep(0.01)
+    relay.stop()  # drains for up to 0.5 s: the 100-ms datagram still arrives
+    assert receiver.recv(10) == b"late"
+    sender.close()
+    receiver.close()
