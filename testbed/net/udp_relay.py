@@ -104,45 +104,46 @@ class UdpRelay:
         self.reactor.add_reader(upstream, lambda c=client: self._on_upstream_readable(c))
         return client
 
-    def _on_listen_readable(self) -> None:
-        sock = self.sock
+    def _read(self, sock: socket.socket, seen_drops: int, handle) -> int:
+        """Read up to READ_BATCH datagrams, handing each with its kernel arrival time to
+        ``handle(data, t_ns, address)``; returns the socket's kernel drop counter."""
         for _ in range(READ_BATCH):
             try:
                 data, anc, _flags, address = sock.recvmsg(MAX_DATAGRAM + 1, ANCILLARY_BYTES)
             except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:  # e.g. ICMP errors surfacing on the socket
+                break
+            except ConnectionRefusedError:
+                continue  # ICMP port unreachable from an earlier send: the target is not up (yet)
+            except OSError as exc:
                 log.debug("udp relay %s: recv error %s", self.address, exc)
-                return
+                break
             t_ns, drops = parse_ancillary(anc, time.time_ns())
-            if drops > self._kernel_drops_listen:
-                self.link.counters.kernel_drops += drops - self._kernel_drops_listen
-                self._kernel_drops_listen = drops
-            client = self._client(address[:2])
-            if client is None:
-                self._count(UP, ERROR, len(data), t_ns, -1, -1)
-                continue
-            self._admit(UP, data, t_ns, client.upstream, None, client, address[:2], self.target)
+            if drops > seen_drops:
+                self.link.counters.kernel_drops += drops - seen_drops
+                seen_drops = drops
+            handle(data, t_ns, address)
+        return seen_drops
+
+    def _on_listen_readable(self) -> None:
+        self._kernel_drops_listen = self._read(self.sock, self._kernel_drops_listen, self._from_client)
+
+    def _from_client(self, data: bytes, t_ns: int, address) -> None:
+        client = self._client(address[:2])
+        if client is None:
+            self._count(UP, ERROR, len(data), t_ns, self._rejected_flow(), -1)
+            return
+        self._admit(UP, data, t_ns, client.upstream, None, client, address[:2], self.target)
+
+    def _rejected_flow(self) -> int:
+        return self.packet_log.flow_id("udp rejected clients") if self.packet_log is not None else -1
 
     # ------------------------------------------------------------------ down: target -> client
 
     def _on_upstream_readable(self, client: _Client) -> None:
-        sock = client.upstream
-        for _ in range(READ_BATCH):
-            try:
-                data, anc, _flags, _address = sock.recvmsg(MAX_DATAGRAM + 1, ANCILLARY_BYTES)
-            except (BlockingIOError, InterruptedError):
-                return
-            except ConnectionRefusedError:
-                continue  # ICMP port unreachable from an earlier send: the target is not up (yet)
-            except OSError as exc:
-                log.debug("udp relay %s: upstream recv error %s", self.address, exc)
-                return
-            t_ns, drops = parse_ancillary(anc, time.time_ns())
-            if drops > client.kernel_drops:
-                self.link.counters.kernel_drops += drops - client.kernel_drops
-                client.kernel_drops = drops
+        def from_target(data: bytes, t_ns: int, _address) -> None:
             self._admit(DOWN, data, t_ns, self.sock, client.address, client, self.target, client.address)
+
+        client.kernel_drops = self._read(client.upstream, client.kernel_drops, from_target)
 
     # ------------------------------------------------------------------ shared path
 

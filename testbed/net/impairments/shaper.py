@@ -36,7 +36,31 @@ class _Backlog:
         self.nbytes += nbytes
 
 
-class ConstantRateServer:
+class _Server:
+    """What both servers share: the backlog and all-or-nothing bursts (fragments)."""
+
+    queue_bytes: int
+    backlog: _Backlog
+
+    def admit(self, t_ns: int, nbytes: int) -> int:
+        raise NotImplementedError
+
+    def backlog_bytes(self, t_ns: int) -> int:
+        self.backlog.drain(t_ns)
+        return self.backlog.nbytes
+
+    def admit_burst(self, t_ns: int, sizes: list[int]) -> int:
+        """All of ``sizes`` back to back, or none if they do not all fit; finish of the last."""
+        self.backlog.drain(t_ns)
+        if self.backlog.nbytes + sum(sizes) > self.queue_bytes:
+            return -1
+        finish = -1
+        for size in sizes:
+            finish = self.admit(t_ns, size)
+        return finish
+
+
+class ConstantRateServer(_Server):
     """Serialization at ``mbps``: a packet of B bytes takes B * 8 / rate after the previous one."""
 
     def __init__(self, mbps: float, queue_bytes: int, epoch_ns: int) -> None:
@@ -46,10 +70,6 @@ class ConstantRateServer:
         self.ns_per_byte = 8e3 / mbps
         self._busy_until = 0.0  # relative to epoch
         self.backlog = _Backlog()
-
-    def backlog_bytes(self, t_ns: int) -> int:
-        self.backlog.drain(t_ns)
-        return self.backlog.nbytes
 
     def admit(self, t_ns: int, nbytes: int) -> int:
         """Finish time of the packet's last byte, or -1 if the queue is full."""
@@ -62,16 +82,6 @@ class ConstantRateServer:
         self._busy_until = start + nbytes * self.ns_per_byte
         finish = self.epoch_ns + int(math.ceil(self._busy_until))
         backlog.push(finish, nbytes)
-        return finish
-
-    def admit_burst(self, t_ns: int, sizes: list[int]) -> int:
-        """All of ``sizes`` back to back, or none if they do not all fit; finish of the last."""
-        self.backlog.drain(t_ns)
-        if self.backlog.nbytes + sum(sizes) > self.queue_bytes:
-            return -1
-        finish = -1
-        for size in sizes:
-            finish = self.admit(t_ns, size)
         return finish
 
     def admit_stream(self, t_ns: int, sizes: np.ndarray) -> np.ndarray:
@@ -92,7 +102,7 @@ class ConstantRateServer:
             self._busy_until = float(self.backlog.entries[-1][0] - self.epoch_ns)
 
 
-class TraceServer:
+class TraceServer(_Server):
     """Mahimahi semantics: each trace line is a ms at which ``mtu`` bytes may leave.
 
     Packets are served in FIFO order byte by byte: small packets share an
@@ -129,10 +139,6 @@ class TraceServer:
             self._index = self._first_at_or_after(t_ns)
             self._left = self.mtu
 
-    def backlog_bytes(self, t_ns: int) -> int:
-        self.backlog.drain(t_ns)
-        return self.backlog.nbytes
-
     def _consume(self, nbytes: int) -> int:
         if nbytes <= self._left:
             self._left -= nbytes
@@ -156,15 +162,6 @@ class TraceServer:
         self._catch_up(t_ns)
         finish = self._consume(nbytes)
         self.backlog.push(finish, nbytes)
-        return finish
-
-    def admit_burst(self, t_ns: int, sizes: list[int]) -> int:
-        self.backlog.drain(t_ns)
-        if self.backlog.nbytes + sum(sizes) > self.queue_bytes:
-            return -1
-        finish = -1
-        for size in sizes:
-            finish = self.admit(t_ns, size)
         return finish
 
     def admit_stream(self, t_ns: int, sizes: np.ndarray) -> np.ndarray:
