@@ -117,30 +117,85 @@ def _paretonormal_grid() -> tuple[np.ndarray, np.ndarray]:
     return z, shape_vec("paretonormal", z)
 
 
+_Z_LIMIT = 10.0  # |z| beyond this has probability < 2e-23: nothing left to integrate
+
+
+def _kink(dist: str) -> float | None:
+    """z where the Pareto part hits its cap: Q is not smooth there, so quadrature splits at it."""
+    if dist not in ("pareto", "paretonormal"):
+        return None
+    upper = (TAIL_CAP * _PARETO_SD + _PARETO_MEAN) ** (-PARETO_SHAPE)
+    return float(special.ndtri(1.0 - upper))
+
+
 @lru_cache(maxsize=8)
-def _hermite(n: int = 120) -> tuple[np.ndarray, np.ndarray]:
-    nodes, weights = np.polynomial.hermite_e.hermegauss(n)
-    return nodes, weights / math.sqrt(2.0 * math.pi)
+def _legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.polynomial.legendre.leggauss(n)
 
 
+def _normal_rule(lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights (times the N(0, 1) density) on [lo, hi], row-wise."""
+    x, w = _legendre(n)
+    lo = np.asarray(lo, dtype=float)[..., None]
+    hi = np.asarray(hi, dtype=float)[..., None]
+    half = (hi - lo) / 2.0
+    nodes = lo + half * (x + 1.0)
+    weights = half * w * np.exp(-0.5 * nodes**2) / math.sqrt(2.0 * math.pi)
+    return nodes, weights
+
+
+def _pieces(dist: str, lo: np.ndarray | float, hi: np.ndarray | float) -> list[tuple]:
+    """Integration intervals covering [lo, hi] split at the shape's kink."""
+    k = _kink(dist)
+    if k is None:
+        return [(lo, hi)]
+    lo_a, hi_a = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    mid = np.clip(k, lo_a, hi_a)
+    return [(lo_a, mid), (mid, hi_a)]
+
+
+def _rule_1d(dist: str, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    nodes, weights = [], []
+    for lo, hi in _pieces(dist, -_Z_LIMIT, _Z_LIMIT):
+        x, w = _normal_rule(lo, hi, n)
+        nodes.append(x.ravel())
+        weights.append(w.ravel())
+    return np.concatenate(nodes), np.concatenate(weights)
+
+
+@lru_cache(maxsize=8)
 def moments(dist: str) -> tuple[float, float]:
-    """Mean and standard deviation of X (numerical quadrature over z)."""
-    nodes, weights = _hermite()
+    """Mean and standard deviation of X (quadrature over z, split where Q has a kink)."""
+    nodes, weights = _rule_1d(dist)
     q = shape_vec(dist, nodes)
     mean = float(weights @ q)
     return mean, math.sqrt(max(float(weights @ (q - mean) ** 2), 0.0))
 
 
-def lag1_correlation(dist: str, rho_z: float) -> float:
-    """Pearson correlation of (Q(z1), Q(z2)) when corr(z1, z2) = rho_z."""
+def lag1_correlation(dist: str, rho_z: float, n: int = 100) -> float:
+    """Pearson correlation of (Q(z1), Q(z2)) when corr(z1, z2) = rho_z.
+
+    z2 = rho_z z1 + sqrt(1 - rho_z^2) y with y independent; the inner integral over
+    y is split where z2 crosses the kink, so the rule stays exact to ~1e-9.
+    """
     if rho_z == 0.0:
         return 0.0
-    nodes, weights = _hermite()
     mean, sd = moments(dist)
-    z1 = nodes[:, None]
-    z2 = rho_z * nodes[:, None] + math.sqrt(1.0 - rho_z**2) * nodes[None, :]
-    joint = (shape_vec(dist, z1) - mean) * (shape_vec(dist, z2) - mean)
-    return float(weights @ joint @ weights) / sd**2
+    z1, w1 = _rule_1d(dist, n)
+    c = math.sqrt(1.0 - rho_z**2)
+    k = _kink(dist)
+    total = np.zeros_like(z1)
+    if k is None:
+        bounds = [(np.full_like(z1, -_Z_LIMIT), np.full_like(z1, _Z_LIMIT))]
+    else:
+        y_kink = np.clip((k - rho_z * z1) / c, -_Z_LIMIT, _Z_LIMIT)
+        bounds = [(np.full_like(z1, -_Z_LIMIT), y_kink), (y_kink, np.full_like(z1, _Z_LIMIT))]
+    for lo, hi in bounds:
+        y, wy = _normal_rule(lo, hi, n)
+        z2 = rho_z * z1[:, None] + c * y
+        total += (wy * (shape_vec(dist, z2) - mean)).sum(axis=1)
+    joint = float(w1 @ ((shape_vec(dist, z1) - mean) * total))
+    return joint / sd**2
 
 
 @lru_cache(maxsize=256)
@@ -153,7 +208,7 @@ def copula_rho(dist: str, correlation: float) -> float:
     if dist == "uniform":  # closed form: corr(Phi(z1), Phi(z2)) = (6/pi) asin(rho_z / 2)
         return 2.0 * math.sin(math.pi * correlation / 6.0)
     lo, hi = 0.0, 0.9999
-    for _ in range(60):
+    for _ in range(40):
         mid = 0.5 * (lo + hi)
         if lag1_correlation(dist, mid) < correlation:
             lo = mid

@@ -97,12 +97,15 @@ class _Pipeline:
         self.spec = spec
         self.mtu = spec.mtu
         self.fragment = spec.mtu_oversize == "fragment"
-        self.delay = JitterDelay(spec.delay, streams["delay"])
-        if old is not None and old.delay.spec == spec.delay:
-            self.delay._z = old.delay._z
+        # A duplicate draws its loss and delay from streams of its own, so that switching
+        # duplication on leaves every original's fate and delay where it was.
+        self.delay = JitterDelay(spec.delay, streams["delay"], z0=old.delay.z if old else None)
+        self.copy_delay = JitterDelay(spec.delay, streams["copy_delay"], z0=old.copy_delay.z if old else None)
         self.loss = make_loss(spec.loss, streams["loss"])
-        if old is not None and old.loss.spec == spec.loss and hasattr(old.loss, "state"):
+        self.copy_loss = make_loss(spec.loss, streams["copy_loss"])
+        if old is not None and old.loss.spec.model == spec.loss.model and hasattr(old.loss, "state"):
             self.loss.state = old.loss.state
+            self.copy_loss.state = old.copy_loss.state
         self.server = make_server(spec.rate, spec.mtu, epoch_ns) if spec.rate is not None else None
         if self.server is not None and old is not None and old.server is not None:
             self.server.carry_from(old.server)
@@ -127,6 +130,8 @@ class DirectionModel:
             "corrupt": UniformStream(component_rng(seed, index, "corrupt")),
             "reorder": UniformStream(component_rng(seed, index, "reorder")),
             "corrupt_bit": UniformStream(component_rng(seed, index, "corrupt_bit")),
+            "copy_loss": UniformStream(component_rng(seed, index, "copy_loss")),
+            "copy_delay": NormalStream(component_rng(seed, index, "copy_delay")),
         }
         self.last_egress_ns = 0
         self.retransmit_ns = 0
@@ -164,26 +169,26 @@ class DirectionModel:
         return out
 
     def _one(self, p: _Pipeline, t_ns: int, payload: int, wire: int, fragments, copy: int):
+        loss = p.copy_loss if copy else p.loss
         if fragments is None:
-            if p.loss.lose():
+            if loss.lose():
                 return (Fate.LOST, -1, copy, -1)
-            lost = False
             finish = p.server.admit(t_ns, wire) if p.server is not None else t_ns
         else:
-            survivors = [size for size in fragments if not p.loss.lose()]
-            lost = len(survivors) < len(fragments)
+            # surviving fragments still use capacity; a lost fragment loses the datagram
+            survivors = [size for size in fragments if not loss.lose()]
             if p.server is not None and survivors:
                 finish = p.server.admit_burst(t_ns, survivors)
             else:
                 finish = t_ns
+            if len(survivors) < len(fragments):
+                return (Fate.LOST, -1, copy, -1)
         if finish < 0:
             return (Fate.QUEUE_DROP, -1, copy, -1)
-        if lost:
-            return (Fate.LOST, -1, copy, -1)
         if p.reorder.p and p.reorder.hit():
             egress = finish  # jumps the delay line, like netem's reorder
         else:
-            egress = finish + p.delay.sample_ns()
+            egress = finish + (p.copy_delay if copy else p.delay).sample_ns()
             if egress < self.last_egress_ns:
                 egress = self.last_egress_ns
             self.last_egress_ns = egress
@@ -275,7 +280,7 @@ class Link:
 
     def _apply_profile(self, profile: LinkProfile) -> None:
         self.profile = profile
-        retransmit_ns = int(profile.tcp_retransmit_ms() * 1e6)
+        retransmit_ns = round(profile.tcp_retransmit_ms() * 1e6)
         for model in self.directions:
             model.retransmit_ns = retransmit_ns
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 #: stream index of each component; append new ones at the end to keep old seeds valid.
-COMPONENTS = ("delay", "loss", "duplicate", "corrupt", "reorder", "corrupt_bit")
+COMPONENTS = ("delay", "loss", "duplicate", "corrupt", "reorder", "corrupt_bit", "copy_loss", "copy_delay")
 
 _BLOCK = 4096
 

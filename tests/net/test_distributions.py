@@ -184,11 +184,6 @@ def test_moments_closed_form_smooth_shapes(dist, exact):
     assert D.moments(dist) == pytest.approx(exact, abs=1e-10)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: distributions.moments() integrates the capped (kinked) pareto shape with plain "
-    "120-node Gauss-Hermite; sd is 0.73839 vs exact 0.73717 (mean -0.02323 vs -0.02343)",
-)
 def test_moments_pareto_closed_form():
     mean, sd = _pareto_capped_moments()
     # 1e-4: an order of magnitude below the SE of a 1M-sample fidelity check of the sd (~7e-4)
@@ -270,11 +265,6 @@ def _lag1_fine(dist: str, rho: float) -> float:
     return cov / var
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: copula_rho() calibrates against lag1_correlation(), a 120x120 Gauss-Hermite rule on "
-    "the kinked capped pareto; copula_rho('pareto', 0.9) yields a true lag-1 correlation of ~0.9017",
-)
 def test_copula_rho_pareto_calibration_exact():
     rho = D.copula_rho("pareto", 0.9)
     # 5e-4 ~ 2 SE of a 10M-sample fidelity run (batch-means SE of r1 for pareto at 0.9 is

@@ -14,7 +14,8 @@ from testbed.net.rng import NormalStream
 class JitterDelay:
     """Samples one-way delays in integer nanoseconds; negative samples are clamped to 0 (as netem)."""
 
-    def __init__(self, spec: DelaySpec, normals: NormalStream) -> None:
+    def __init__(self, spec: DelaySpec, normals: NormalStream, z0: float | None = None) -> None:
+        """``z0`` carries the latent state over a profile swap (no draw, so the stream stays put)."""
         self.spec = spec
         self.normals = normals
         self.base_ns = int(round(spec.base_ms * 1e6))
@@ -23,7 +24,15 @@ class JitterDelay:
         self.rho = copula_rho(spec.dist, spec.correlation)
         self.innovation = math.sqrt(1.0 - self.rho**2)
         self.shape = SHAPES[spec.dist]
-        self._z = 0.0 if self.rho == 0.0 else normals.next()
+        if z0 is not None:
+            self._z = z0
+        else:
+            self._z = 0.0 if self.rho == 0.0 else normals.next()
+
+    @property
+    def z(self) -> float:
+        """The latent normal of the last sample (the copula's state)."""
+        return self._z
 
     def sample_ns(self) -> int:
         if self.constant:

@@ -9,7 +9,7 @@ class OutageSchedule:
     def __init__(self, specs: tuple[OutageSpec, ...], start_ns: int) -> None:
         self.start_ns = start_ns
         self.windows = [
-            (int(s.start_s * 1e9), int(s.duration_s * 1e9), int(s.every_s * 1e9) if s.every_s else 0)
+            (round(s.start_s * 1e9), round(s.duration_s * 1e9), round(s.every_s * 1e9) if s.every_s else 0)
             for s in specs
         ]
 

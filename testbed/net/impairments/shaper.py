@@ -129,6 +129,8 @@ class TraceServer(_Server):
 
     def _first_at_or_after(self, t_ns: int) -> int:
         cycle, rem = divmod(t_ns - self.epoch_ns, self.period_ns)
+        if rem == 0 and cycle > 0:
+            return cycle * self.count - 1  # the previous cycle's last opportunity is at exactly t
         pos = int(np.searchsorted(self.opp_ns, rem, side="left"))
         if pos == self.count:
             cycle, pos = cycle + 1, 0
@@ -187,7 +189,13 @@ class TraceServer(_Server):
         return finish
 
     def carry_from(self, other: "ConstantRateServer | TraceServer") -> None:
+        """Keep the queue, and never hand out again an opportunity already given to it."""
         self.backlog = other.backlog
+        if isinstance(other, TraceServer) and other.trace == self.trace and other.mtu == self.mtu and other.epoch_ns == self.epoch_ns:
+            self._index, self._left = other._index, other._left
+        elif self.backlog.entries:
+            self._index = self._first_at_or_after(self.backlog.entries[-1][0] + 1)
+            self._left = self.mtu
 
 
 def make_server(rate: RateSpec, mtu: int, epoch_ns: int) -> ConstantRateServer | TraceServer:
