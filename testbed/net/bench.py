@@ -228,6 +228,20 @@ def _only(profile: LinkProfile, name: str, **up: Any) -> LinkProfile:
     return dataclasses.replace(profile, name=name, down=spec, up=spec, range_m=None, outages=())
 
 
+def host_steal_ms() -> float:
+    """CPU time the hypervisor took from this VM (all CPUs, /proc/stat 'steal'), in ms.
+
+    On a shared VM the host may deschedule the guest for a millisecond or more; the
+    relay cannot fire on time then, so each result says how much was stolen while it ran.
+    """
+    try:
+        with open("/proc/stat") as handle:
+            fields = handle.readline().split()
+        return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def _late_note(stats: dict) -> str:
     """Timers the relay fired late (the machine was busy): said next to the figures they bend."""
     late = stats.get("late_timers", 0)
@@ -543,6 +557,15 @@ _CHECK_FUNCS = {
 }
 
 
+def _run_check(name: str, profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
+    steal0 = host_steal_ms()
+    results = _CHECK_FUNCS[name](profile, quick, seed)
+    stolen = host_steal_ms() - steal0
+    for r in results:
+        r["host_steal_ms"] = stolen  # over the whole check, shared by its rows
+    return results
+
+
 def run_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed: int = 1, progress: bool = True) -> dict:
     profile = load_profile(profile_name)
     results: list[dict] = []
@@ -553,11 +576,11 @@ def run_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed: int =
             task = bar.add_task("link bench", total=len(checks))
             for name in checks:
                 bar.update(task, description=f"link bench: {name}")
-                results += _CHECK_FUNCS[name](profile, quick, seed)
+                results += _run_check(name, profile, quick, seed)
                 bar.advance(task)
     else:
         for name in checks:
-            results += _CHECK_FUNCS[name](profile, quick, seed)
+            results += _run_check(name, profile, quick, seed)
     return {
         "profile": profile.name,
         "quick": quick,
@@ -573,9 +596,12 @@ def print_report(report: dict) -> None:
     from rich.table import Table
 
     table = Table(title=f"ldt link bench: {report['profile']}" + (" (quick)" if report["quick"] else ""))
-    for col in ("check", "what", "configured", "measured", "direct path", "target", "cpu us/pkt", "verdict"):
+    for col in ("check", "what", "configured", "measured", "direct path", "target", "cpu us/pkt", "host steal", "verdict"):
         table.add_column(col, overflow="fold")
     for r in report["results"]:
         table.add_row(r["check"], r["what"], r["configured"], r["measured"], r["direct"], r["target"],
-                      f"{r['cpu_us_per_packet']:.1f}", r["verdict"])
-    Console(width=200).print(table)
+                      f"{r['cpu_us_per_packet']:.1f}", f"{r.get('host_steal_ms', float('nan')):.0f} ms", r["verdict"])
+    console = Console(width=220)
+    console.print(table)
+    console.print("host steal: CPU time the hypervisor took from this VM during the check; "
+                  "late timers: relay timers fired > 150 us late. Both bend timing figures.")
