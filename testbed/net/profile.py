@@ -39,6 +39,9 @@ from typing import Any, Mapping
 
 import yaml
 
+from testbed.config import Reader as _Reader
+from testbed.config import fmt as _fmt
+from testbed.config import kind as _kind
 from testbed.errors import ProfileError
 
 JITTER_DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
@@ -200,122 +203,6 @@ class LinkProfile:
 
 
 # ----------------------------------------------------------------------------- parsing
-
-
-class _Reader:
-    """Reads one mapping of a YAML document, keeping the key path for error messages."""
-
-    def __init__(self, source: str, path: str, data: Any) -> None:
-        self.source = source
-        self.path = path
-        if not isinstance(data, Mapping):
-            self.fail("", f"expected a mapping, got {_kind(data)}")
-        self.data = data
-        self.used: set[str] = set()
-
-    def fail(self, key: str, message: str) -> None:
-        raise ProfileError(self.source, self.key(key), message)
-
-    def key(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path and key else (self.path or key)
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def raw(self, key: str) -> Any:
-        self.used.add(key)
-        return self.data[key]
-
-    def sub(self, key: str) -> "_Reader":
-        return _Reader(self.source, self.key(key), self.raw(key))
-
-    def number(
-        self,
-        key: str,
-        default: float | None = None,
-        *,
-        minimum: float | None = None,
-        maximum: float | None = None,
-        min_exclusive: bool = False,
-        required: bool = False,
-    ) -> float | None:
-        if key not in self.data:
-            if required:
-                self.fail(key, "is required;" + _range_text(minimum, maximum, min_exclusive))
-            return default
-        value = self.raw(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            self.fail(key, f"expected a number, got {_kind(value)} {value!r}")
-        try:
-            value = float(value)
-        except OverflowError:
-            value = math.inf
-        if not math.isfinite(value):
-            self.fail(key, f"{value} is not finite;{_range_text(minimum, maximum, min_exclusive)}")
-        too_low = minimum is not None and (value <= minimum if min_exclusive else value < minimum)
-        too_high = maximum is not None and value > maximum
-        if too_low or too_high:
-            self.fail(key, f"{_fmt(value)} is out of range;{_range_text(minimum, maximum, min_exclusive)}")
-        return value
-
-    def integer(
-        self, key: str, default: int, *, minimum: int | None = None, maximum: int | None = None
-    ) -> int:
-        if key not in self.data:
-            return default
-        value = self.raw(key)
-        if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(key, f"expected an integer, got {_kind(value)} {value!r}")
-        if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
-            self.fail(key, f"{value} is out of range;{_range_text(minimum, maximum, False)}")
-        return value
-
-    def choice(self, key: str, default: str, allowed: tuple[str, ...]) -> str:
-        if key not in self.data:
-            return default
-        value = self.raw(key)
-        if value not in allowed:
-            self.fail(key, f"{value!r} is not allowed; allowed: {', '.join(allowed)}")
-        return value
-
-    def text(self, key: str, default: str = "", *, required: bool = False) -> str:
-        if key not in self.data:
-            if required:
-                self.fail(key, "is required (a string)")
-            return default
-        value = self.raw(key)
-        if value is None and not required:
-            return default
-        if not isinstance(value, str) or (required and not value.strip()):
-            self.fail(key, f"expected a non-empty string, got {_kind(value)} {value!r}")
-        return value
-
-    def finish(self, allowed: tuple[str, ...]) -> None:
-        """Reject keys nobody read: a misspelt key must not pass silently."""
-        for key in self.data:
-            if key not in self.used:
-                self.fail(str(key), f"unknown key; allowed here: {', '.join(allowed)}")
-
-
-def _kind(value: Any) -> str:
-    if isinstance(value, Mapping):
-        return "a mapping"
-    return {list: "a list", str: "a string", bool: "a boolean", int: "an integer", float: "a number",
-            type(None): "nothing (null)"}.get(type(value), type(value).__name__)
-
-
-def _fmt(value: float) -> str:
-    return f"{value:g}"
-
-
-def _range_text(minimum: float | None, maximum: float | None, min_exclusive: bool) -> str:
-    parts = []
-    if minimum is not None:
-        parts.append(f"> {_fmt(minimum)}" if min_exclusive else f">= {_fmt(minimum)}")
-    if maximum is not None:
-        parts.append(f"<= {_fmt(maximum)}")
-    return f" allowed: {' and '.join(parts)}" if parts else ""
-
 
 _DELAY_KEYS = ("base_ms", "jitter_ms", "dist", "correlation")
 _LOSS_KEYS = {

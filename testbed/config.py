@@ -1,0 +1,128 @@
+"""Reading YAML configuration with the key path kept for every error.
+
+Every profile of the project (links, twins, scenarios) is read through ``Reader``:
+an unknown key, a wrong type or an out-of-range value raises ``ProfileError``
+naming the file, the key path (``both.loss.p``) and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+from testbed.errors import ProfileError
+
+
+class Reader:
+    """Reads one mapping of a YAML document, keeping the key path for error messages."""
+
+    def __init__(self, source: str, path: str, data: Any) -> None:
+        self.source = source
+        self.path = path
+        if not isinstance(data, Mapping):
+            self.fail("", f"expected a mapping, got {kind(data)}")
+        self.data = data
+        self.used: set[str] = set()
+
+    def fail(self, key: str, message: str) -> None:
+        raise ProfileError(self.source, self.key(key), message)
+
+    def key(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path and key else (self.path or key)
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str) -> Any:
+        self.used.add(key)
+        return self.data[key]
+
+    def sub(self, key: str) -> "Reader":
+        return Reader(self.source, self.key(key), self.raw(key))
+
+    def number(
+        self,
+        key: str,
+        default: float | None = None,
+        *,
+        minimum: float | None = None,
+        maximum: float | None = None,
+        min_exclusive: bool = False,
+        required: bool = False,
+    ) -> float | None:
+        if key not in self.data:
+            if required:
+                self.fail(key, "is required;" + range_text(minimum, maximum, min_exclusive))
+            return default
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(key, f"expected a number, got {kind(value)} {value!r}")
+        try:
+            value = float(value)
+        except OverflowError:
+            value = math.inf
+        if not math.isfinite(value):
+            self.fail(key, f"{value} is not finite;{range_text(minimum, maximum, min_exclusive)}")
+        too_low = minimum is not None and (value <= minimum if min_exclusive else value < minimum)
+        too_high = maximum is not None and value > maximum
+        if too_low or too_high:
+            self.fail(key, f"{fmt(value)} is out of range;{range_text(minimum, maximum, min_exclusive)}")
+        return value
+
+    def integer(
+        self, key: str, default: int, *, minimum: int | None = None, maximum: int | None = None
+    ) -> int:
+        if key not in self.data:
+            return default
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(key, f"expected an integer, got {kind(value)} {value!r}")
+        if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+            self.fail(key, f"{value} is out of range;{range_text(minimum, maximum, False)}")
+        return value
+
+    def choice(self, key: str, default: str, allowed: tuple[str, ...]) -> str:
+        if key not in self.data:
+            return default
+        value = self.raw(key)
+        if value not in allowed:
+            self.fail(key, f"{value!r} is not allowed; allowed: {', '.join(allowed)}")
+        return value
+
+    def text(self, key: str, default: str = "", *, required: bool = False) -> str:
+        if key not in self.data:
+            if required:
+                self.fail(key, "is required (a string)")
+            return default
+        value = self.raw(key)
+        if value is None and not required:
+            return default
+        if not isinstance(value, str) or (required and not value.strip()):
+            self.fail(key, f"expected a non-empty string, got {kind(value)} {value!r}")
+        return value
+
+    def finish(self, allowed: tuple[str, ...]) -> None:
+        """Reject keys nobody read: a misspelt key must not pass silently."""
+        for key in self.data:
+            if key not in self.used:
+                self.fail(str(key), f"unknown key; allowed here: {', '.join(allowed)}")
+
+
+def kind(value: Any) -> str:
+    if isinstance(value, Mapping):
+        return "a mapping"
+    return {list: "a list", str: "a string", bool: "a boolean", int: "an integer", float: "a number",
+            type(None): "nothing (null)"}.get(type(value), type(value).__name__)
+
+
+def fmt(value: float) -> str:
+    return f"{value:g}"
+
+
+def range_text(minimum: float | None, maximum: float | None, min_exclusive: bool) -> str:
+    parts = []
+    if minimum is not None:
+        parts.append(f"> {fmt(minimum)}" if min_exclusive else f">= {fmt(minimum)}")
+    if maximum is not None:
+        parts.append(f"<= {fmt(maximum)}")
+    return f" allowed: {' and '.join(parts)}" if parts else ""
