@@ -23,6 +23,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from testbed.net import commands as link_commands
+    from testbed.twin import commands as twin_commands
 
     parser = OneLineParser(
         prog="ldt",
@@ -33,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     groups = parser.add_subparsers(dest="group", metavar="COMMAND", parser_class=OneLineParser)
     groups.required = True
     link_commands.register(groups)
+    twin_commands.register(groups)
     return parser
 
 

@@ -90,8 +90,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             if remaining is not None and remaining <= 0:
                 break
             stop.wait(0.2 if remaining is None else min(0.2, remaining))
-            if relay.reactor.error is not None:
-                raise RuntimeError("the relay's reactor failed") from relay.reactor.error
+            error = relay.reactor.error
+            if isinstance(error, UserError):
+                raise error  # e.g. the log's disk is full: one line, what was logged is kept
+            if error is not None:
+                raise RuntimeError("the relay's reactor failed") from error
     finally:
         relay.stop()
         for sig, handler in previous.items():
