@@ -1,0 +1,55 @@
+name: intersection-1
+description: >
+  Unsignalised four-way crossing in front of a school (the paper's field-test
+  intersection, route #1): 20 km/h, one lane per direction, stop signs on the
+  north-south road, zebra crossings on all four arms, many pedestrians and
+  cyclists, and a parent's car often stopped on the kerb just past the south
+  approach's right-turn exit (C2E), which drivers pass by swerving inside the
+  wide kerbside lane.
+network: intersection-1
+
+rsu:
+  # SUMO network coordinates; the junction centre is the origin (0, 0)
+  x_m: 9.0           # north-east corner of the junction, on the sidewalk
+  y_m: 9.0
+  sensor_range_m: 50.0
+  area_radius_m: 15.0   # the density count: objects whose centre is within this of the junction centre
+
+traffic:
+  lateral_resolution_m: 0.8
+  warmup_s: 60.0
+  horizon_s: 3600.0
+  vehicle_mix: {car: 0.80, truck: 0.04, bus: 0.03, motorcycle: 0.13}
+  drivers:
+    # the spread of real drivers near a school: many careful, some in a hurry
+    careful:  {share: 0.40, speed_factor_mean: 0.85, speed_factor_dev: 0.08, sigma: 0.3, tau_s: 1.4,
+               action_step_s: 0.3, impatience: 0.0, jm_ignore_foe_prob: 0.0, lc_assertive: 0.8, lc_sublane: 1.0,
+               min_gap_m: 2.5}
+    normal:   {share: 0.45, speed_factor_mean: 1.0, speed_factor_dev: 0.10, sigma: 0.5, tau_s: 1.1,
+               action_step_s: 0.2, impatience: 0.2, jm_ignore_foe_prob: 0.0, lc_assertive: 1.0, lc_sublane: 1.5,
+               min_gap_m: 2.0}
+    hurried:  {share: 0.15, speed_factor_mean: 1.15, speed_factor_dev: 0.10, sigma: 0.7, tau_s: 0.8,
+               action_step_s: 0.2, impatience: 0.6, jm_ignore_foe_prob: 0.05, lc_assertive: 1.5, lc_sublane: 2.0,
+               lc_pushy: 0.3, min_gap_m: 1.5}
+  cyclist: {speed_factor_mean: 0.80, speed_factor_dev: 0.12, max_speed_mps: 6.0, sigma: 0.5, tau_s: 1.0,
+            action_step_s: 0.3, jm_ignore_foe_prob: 0.02}
+  pedestrian: {speed_mps: 1.25, speed_dev: 0.18, jm_crossing_gap_m: 8.0, near_junction_m: 25.0}
+  approaches:
+    # incoming edge: share of vehicles and cyclists, and its turn ratios
+    W2C: {share: 0.32, straight: 0.60, left: 0.20, right: 0.20}
+    E2C: {share: 0.32, straight: 0.60, left: 0.20, right: 0.20}
+    S2C: {share: 0.20, straight: 0.35, left: 0.25, right: 0.40}
+    N2C: {share: 0.16, straight: 0.35, left: 0.35, right: 0.30}
+  densities:
+    low:    {vehicles_per_h: 120, cyclists_per_h: 30, pedestrians_per_h: 60}
+    middle: {vehicles_per_h: 460, cyclists_per_h: 105, pedestrians_per_h: 270}
+    high:   {vehicles_per_h: 760, cyclists_per_h: 180, pedestrians_per_h: 480}
+  mixed: {block_s: 300.0, cycle: [low, middle, high]}
+  parked:
+    enabled: true
+    edge: C2E            # the exit of S2C's right turn (and of W2C straight, N2C left)
+    pos_m: 17.0          # stop end position along C2E (the car stands 12.5-17 m past the junction edge)
+    pos_lat_m: -1.45     # kerbside: C2E's road lane is 5.2 m wide
+    duration_s: [60.0, 300.0]
+    gap_s: [5.0, 60.0]
+    vehicle_class: car

@@ -1,0 +1,145 @@
+"""``ldt twin ...``: record human driving at an intersection, load and show object logs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from testbed.errors import UserError
+
+
+def register(groups: argparse._SubParsersAction) -> None:
+    twin = groups.add_parser("twin", help="local digital twin: record traffic (SUMO), load and show object logs",
+                             description="The local digital twin: SUMO intersections, RSU perception, object logs.")
+    sub = twin.add_subparsers(dest="command", metavar="SUBCOMMAND", parser_class=type(twin))
+    sub.required = True
+
+    rec = sub.add_parser("record", help="record RSU-perceived traffic to Parquet or CSV",
+                         description="Run an intersection's SUMO twin at 10 Hz, perceive it as its RSU does "
+                         "and write one row per object per frame.")
+    rec.add_argument("--intersection", type=int, required=True, choices=(1, 2), help="intersection number")
+    rec.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"),
+                     help="traffic density class (objects in the intersection area: <3, 3-6, >6; mixed cycles them)")
+    rec.add_argument("--minutes", type=float, default=10.0, help="simulated minutes (default 10)")
+    rec.add_argument("--seed", type=int, default=0, help="seed of traffic and perception (default 0)")
+    rec.add_argument("--out", required=True, help="output file (.parquet or .csv)")
+    rec.add_argument("--format", choices=("parquet", "csv"), help="override the format the suffix implies")
+    rec.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo", help="SUMO binding (default libsumo)")
+    rec.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rec.set_defaults(handler=cmd_record)
+
+    load = sub.add_parser("load", help="validate an object log (simulated or from a real RSU) and summarise it",
+                          description="Load an object log in the twin's schema (CSV or Parquet), check columns, "
+                          "units and time order, and print a summary.")
+    load.add_argument("file")
+    load.add_argument("--json", action="store_true")
+    load.set_defaults(handler=cmd_load)
+
+    show = sub.add_parser("show", help="render a top view of a few seconds of a log to PNG",
+                          description="Top view: road geometry, objects as oriented boxes coloured by class "
+                          "and movement, the RSU and its range.")
+    show.add_argument("file")
+    show.add_argument("--out", help="PNG path (default: FILE with .png)")
+    show.add_argument("--intersection", type=int, choices=(1, 2),
+                      help="draw this intersection's roads (default: the one the log's metadata names)")
+    show.add_argument("--t-start", type=float, help="first second to show (default: the busiest stretch)")
+    show.add_argument("--seconds", type=float, default=3.0)
+    show.set_defaults(handler=cmd_show)
+
+    bench = sub.add_parser("bench", help="recording speed against real time, and its growth with simulated time",
+                           description="Record mixed-density traffic for growing durations and report the "
+                           "real-time factor and how the wall time grows with the simulated time.")
+    bench.add_argument("--intersection", type=int, choices=(1, 2), default=1)
+    bench.add_argument("--quick", action="store_true", help="short durations (a smoke run, not a verdict)")
+    bench.add_argument("--json", action="store_true")
+    bench.set_defaults(handler=cmd_bench)
+
+
+def _print_summary(title: str, info: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False)
+    for key, value in info.items():
+        if isinstance(value, dict):
+            value = ", ".join(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}" for k, v in value.items())
+        elif isinstance(value, float):
+            value = f"{value:.4g}"
+        table.add_row(str(key), str(value))
+    Console(file=sys.stdout).print(table)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from testbed.twin.record import record
+
+    out = Path(args.out)
+    interrupted = False
+    try:
+        result = record(args.intersection, args.density, args.minutes, args.seed, out, fmt=args.format,
+                        progress=not args.json, backend=args.backend)
+    except KeyboardInterrupt as exc:
+        if not exc.args:
+            raise
+        result, interrupted = exc.args[0], True
+    info = {
+        "file": str(out), "rows": result.rows, "frames": result.frames, "simulated s": result.sim_s,
+        "wall s": round(result.wall_s, 2), "x real time": round(result.realtime_factor, 1),
+        "density histogram (share of frames)": result.density_histogram(),
+        "tracks per direction": result.summary.get("tracks_per_direction", {}),
+        "tracks per category": result.summary.get("tracks_per_category", {}),
+        "direction accuracy vs SUMO routes": result.accuracy.get("accuracy"),
+        "complete vehicle tracks judged": result.accuracy.get("tracks"),
+    }
+    if args.json:
+        print(json.dumps(info, default=float))
+    else:
+        _print_summary(f"ldt twin record: intersection {args.intersection}, {args.density}, seed {args.seed}", info)
+    if interrupted:
+        print(f"ldt: interrupted after {result.sim_s:.0f} simulated s; what was recorded is in {out}", file=sys.stderr)
+        return 130
+    return 0
+
+
+def cmd_load(args: argparse.Namespace) -> int:
+    from testbed.twin.schema import load_log_with_metadata, summary
+
+    df, meta = load_log_with_metadata(args.file)
+    info = {"file": args.file, "rows": len(df), **{f"meta {k}": v for k, v in meta.items()}, **summary(df)}
+    if args.json:
+        print(json.dumps(info, default=str))
+    else:
+        _print_summary(f"ldt twin load: {args.file}", info)
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from testbed.twin.schema import load_log_with_metadata
+    from testbed.twin.show import render_top_view
+
+    df, meta = load_log_with_metadata(args.file)
+    name = f"intersection-{args.intersection}" if args.intersection else meta.get("intersection")
+    net_path, rsu_xy, sensor_range = None, (0.0, 0.0), None
+    if name:
+        from testbed.twin.world import intersection_geometry
+
+        net_path, rsu_xy, sensor_range = intersection_geometry(str(name))
+    out = Path(args.out) if args.out else Path(args.file).with_suffix(".png")
+    if args.seconds <= 0:
+        raise UserError(f"--seconds {args.seconds}: allowed: > 0")
+    render_top_view(df, out, net_path=net_path, rsu_xy=rsu_xy, sensor_range_m=sensor_range,
+                    t_start=args.t_start, seconds=args.seconds)
+    print(out)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from testbed.twin.bench import print_bench, run_bench
+
+    report = run_bench(args.intersection, quick=args.quick, progress=not args.json)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print_bench(report)
+    return 0

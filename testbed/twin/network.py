@@ -1,0 +1,127 @@
+"""The twin's SUMO networks: plain XML sources in the repo, built with netconvert on first use.
+
+Each intersection is a folder under ``testbed/twin/networks/<name>/`` holding plain
+XML (``*.nod.xml``, ``*.edg.xml``, ``*.con.xml`` with the crossings) and a netconvert
+configuration ``build.netccfg``. ``build_network(name)`` runs
+``netconvert -c build.netccfg`` once and keeps the result in a cache folder keyed by
+a hash of every source file and the SUMO version::
+
+    $LDT_CACHE_DIR/networks/<name>-<hash>/<name>.net.xml     (LDT_CACHE_DIR defaults
+                                                              to ~/.cache/ldt-testbed)
+
+A build writes to a temporary file in that folder and renames it into place, so two
+processes building at once both end with the same complete file. The built
+``.net.xml`` is never committed.
+
+Offset normalisation is off in every ``build.netccfg``: network coordinates are the
+ones written in the node files, and the junction centre node ``C`` is the origin.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import tempfile
+import xml.etree.ElementTree as ET
+from functools import lru_cache
+from pathlib import Path
+
+from testbed.errors import UserError
+
+NETWORKS_DIR = Path(__file__).resolve().parent / "networks"
+CONFIG_NAME = "build.netccfg"
+
+
+class NetworkError(UserError):
+    """A network is unknown or netconvert failed on it."""
+
+
+def available_networks() -> list[str]:
+    return sorted(p.name for p in NETWORKS_DIR.iterdir() if (p / CONFIG_NAME).is_file())
+
+
+def source_dir(name: str) -> Path:
+    directory = NETWORKS_DIR / name
+    if not (directory / CONFIG_NAME).is_file():
+        raise NetworkError(f"unknown network {name!r}; known: {', '.join(available_networks())}")
+    return directory
+
+
+def cache_root() -> Path:
+    base = os.environ.get("LDT_CACHE_DIR")
+    root = Path(base).expanduser() if base else Path.home() / ".cache" / "ldt-testbed"
+    return root / "networks"
+
+
+@lru_cache(maxsize=1)
+def sumo_version() -> str:
+    """The SUMO version the cache key includes (the eclipse-sumo wheel, else ``netconvert --version``)."""
+    try:
+        from importlib.metadata import version
+
+        return version("eclipse-sumo")
+    except Exception:  # noqa: BLE001 - a SUMO not installed from the wheel
+        out = subprocess.run(["netconvert", "--version"], capture_output=True, text=True, check=False)
+        return (out.stdout.splitlines() or ["unknown"])[0].strip()
+
+
+def source_hash(name: str) -> str:
+    """Hash of every file of the network's source folder (names and bytes) and the SUMO version."""
+    digest = hashlib.sha256()
+    digest.update(sumo_version().encode())
+    for path in sorted(p for p in source_dir(name).rglob("*") if p.is_file()):
+        digest.update(b"\0" + str(path.relative_to(source_dir(name))).encode() + b"\0")
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def cached_network_path(name: str) -> Path:
+    return cache_root() / f"{name}-{source_hash(name)}" / f"{name}.net.xml"
+
+
+def build_network(name: str) -> Path:
+    """Path of the built ``.net.xml`` of network ``name``; runs netconvert only when not cached."""
+    target = cached_network_path(name)
+    if target.is_file():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", suffix=".net.xml.tmp", dir=target.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    cmd = ["netconvert", "-c", str(source_dir(name) / CONFIG_NAME), "--output-file", str(tmp),
+           "--no-warnings", "true"]
+    try:
+        try:
+            result = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        except FileNotFoundError:
+            raise NetworkError("netconvert is not on PATH (install eclipse-sumo)") from None
+        if result.returncode != 0 or tmp.stat().st_size == 0:
+            detail = (result.stderr or result.stdout).strip().splitlines()[-5:]
+            raise NetworkError(f"netconvert failed on {source_dir(name) / CONFIG_NAME}: " + " | ".join(detail))
+        os.replace(tmp, target)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return target
+
+
+@lru_cache(maxsize=16)
+def _centre(net_path: str, mtime: float) -> tuple[float, float]:
+    best: tuple[int, float, float] | None = None
+    for _, elem in ET.iterparse(net_path, events=("end",)):
+        if elem.tag == "junction" and elem.get("type") not in ("internal", "dead_end"):
+            n_in = len((elem.get("incLanes") or "").split())
+            if best is None or n_in > best[0]:
+                best = (n_in, float(elem.get("x")), float(elem.get("y")))
+        elif elem.tag == "edge":
+            elem.clear()
+    if best is None:
+        raise NetworkError(f"{net_path}: no junction found")
+    return best[1], best[2]
+
+
+def junction_centre(net_path: str | Path) -> tuple[float, float]:
+    """(x, y) of the network's main junction (the one with most incoming lanes), network coordinates."""
+    path = Path(net_path)
+    return _centre(str(path), path.stat().st_mtime)

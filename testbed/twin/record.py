@@ -1,0 +1,250 @@
+"""Record human driving the way an RSU does: SUMO world -> RSU perception -> object log.
+
+The world steps at 10 Hz, the RSU perceives and tracks what is in its sensor
+range, and every perceived object of every frame becomes one row. Directions
+(straight / left / right) are classified per track from its motion once the
+recording ends, as an RSU would do offline, and written to every row of the
+track. An interrupted recording (Ctrl-C) still writes what it has.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from testbed.errors import UserError
+from testbed.twin.frame import CATEGORIES, DIRECTIONS, FRAME_PERIOD_S, VEHICLE_CATEGORIES
+
+DENSITIES = ("low", "middle", "high", "mixed")
+#: the paper's density classes by objects inside the intersection area
+DENSITY_CLASSES = (("low", 0, 2), ("middle", 3, 6), ("high", 7, 10**9))
+
+
+def density_class(count: int) -> str:
+    for name, lo, hi in DENSITY_CLASSES:
+        if lo <= count <= hi:
+            return name
+    raise ValueError(count)
+
+
+@dataclass
+class Recording:
+    """What one recording produced, with the figures its summary prints."""
+
+    path: Path | None
+    rows: int
+    frames: int
+    sim_s: float
+    wall_s: float
+    area_counts: np.ndarray  # objects inside the intersection area, per frame
+    summary: dict[str, Any] = field(default_factory=dict)
+    accuracy: dict[str, Any] = field(default_factory=dict)
+    interrupted: bool = False
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def density_histogram(self) -> dict[str, float]:
+        """Share of frames in each of the paper's density classes."""
+        n = max(len(self.area_counts), 1)
+        return {name: float(np.sum((self.area_counts >= lo) & (self.area_counts <= hi))) / n
+                for name, lo, hi in DENSITY_CLASSES}
+
+
+class _Columns:
+    """Per-frame arrays, concatenated once at the end (no per-row Python objects)."""
+
+    NAMES = ("t", "frame", "track_id", "category", "length", "width", "x", "y", "yaw", "v", "v_lon", "v_lat")
+
+    def __init__(self) -> None:
+        self.parts: dict[str, list[np.ndarray]] = {n: [] for n in self.NAMES}
+        self.sumo_ids: list[list[str]] = []
+
+    def add(self, pf) -> None:
+        n = len(pf)
+        if n == 0:
+            return
+        p = self.parts
+        p["t"].append(np.full(n, pf.t))
+        p["frame"].append(np.full(n, pf.frame, dtype=np.int64))
+        p["track_id"].append(np.asarray(pf.track_id, dtype=np.int64))
+        p["category"].append(np.asarray(pf.category, dtype=np.int8))
+        for name in ("length", "width", "x", "y", "yaw", "v", "v_lon", "v_lat"):
+            p[name].append(np.asarray(getattr(pf, name), dtype=np.float64))
+        self.sumo_ids.append(list(pf.sumo_id) if len(pf.sumo_id) == n else [""] * n)
+
+    def frame(self, rsu_id: str) -> pd.DataFrame:
+        if not self.parts["t"]:
+            data = {n: np.zeros(0) for n in self.NAMES}
+            df = pd.DataFrame(data)
+            df["category"] = pd.Series(dtype=str)
+        else:
+            df = pd.DataFrame({n: np.concatenate(v) for n, v in self.parts.items()})
+            df["category"] = np.asarray(CATEGORIES, dtype=object)[df["category"].to_numpy()]
+        df["frame"] = df["frame"].astype(np.int64)
+        df["track_id"] = df["track_id"].astype(np.int64)
+        df["rsu_id"] = rsu_id
+        df["sumo_id"] = [s for ids in self.sumo_ids for s in ids]
+        return df
+
+
+def _attach_directions(df: pd.DataFrame) -> dict[int, str]:
+    from testbed.twin.direction import classify_tracks
+
+    vehicles = df[df["category"].isin(VEHICLE_CATEGORIES + ("bicycle",))]
+    classes = classify_tracks(vehicles) if len(vehicles) else {}
+    df["direction"] = df["track_id"].map(classes).fillna("unknown").astype(str)
+    return classes
+
+
+def track_truth(world_truth: dict[str, str], df: pd.DataFrame) -> dict[int, str]:
+    """The true movement of each track, from the SUMO id most of its rows carry."""
+    out: dict[int, str] = {}
+    if not len(df):
+        return out
+    grouped = df[df["sumo_id"] != ""].groupby("track_id")["sumo_id"].agg(lambda s: s.value_counts().index[0])
+    for track, sumo_id in grouped.items():
+        if sumo_id in world_truth:
+            out[int(track)] = world_truth[sumo_id]
+    return out
+
+
+def _in_process(frames: int, **world_args: Any):
+    """The world in this process: (context, metadata source, frame iterator)."""
+    from testbed.twin.world import SumoWorld
+
+    world = SumoWorld(**world_args)
+
+    def frames_of():
+        for _ in range(frames):
+            gt = world.step()
+            yield gt, world.objects_in_area(gt)
+
+    return world, frames_of()
+
+
+def record(
+    intersection: int,
+    density: str = "mixed",
+    minutes: float = 10.0,
+    seed: int = 0,
+    out: str | Path | None = None,
+    fmt: str | None = None,
+    progress: bool = True,
+    backend: str = "libsumo",
+    parallel: bool | None = None,
+) -> Recording:
+    """Record ``minutes`` of traffic at an intersection; write the log to ``out`` if given.
+
+    ``parallel`` (default: when the machine has two cores or more) runs SUMO in a
+    child process next to perception (``testbed.twin.stream``); the frames are the same.
+    """
+    from testbed.twin.perception import RsuPerception
+    from testbed.twin.stream import WorldStream
+
+    if density not in DENSITIES:
+        raise UserError(f"density {density!r} is not allowed; allowed: {', '.join(DENSITIES)}")
+    if not minutes > 0:
+        raise UserError(f"minutes {minutes!r}: allowed: > 0")
+    if out is not None and not Path(out).parent.exists():
+        raise UserError(f"output {str(out)!r}: folder {str(Path(out).parent)!r} does not exist")
+    if parallel is None:
+        parallel = (os.cpu_count() or 1) >= 2
+    frames = int(round(minutes * 60.0 / FRAME_PERIOD_S))
+    world_args = dict(intersection=intersection, density=density, seed=seed, backend=backend,
+                      end_s=minutes * 60.0 + 1.0)
+    columns = _Columns()
+    counts = np.zeros(frames, dtype=np.int32)
+    truth: dict[str, str] = {}
+    interrupted = False
+    done = 0
+    unknown = DIRECTIONS.index("unknown")
+    started = time.perf_counter()
+    rsu_id = f"rsu-{intersection}"
+    if parallel:
+        source = WorldStream(frames, **world_args)  # SUMO in a child process, perception here
+        stream = iter(source)
+    else:
+        source, stream = _in_process(frames, **world_args)
+    with source:
+        profile, info = source.profile, source.intersection
+        perception = RsuPerception(profile.perception, rsu_id, np.random.default_rng([seed, 1]))
+        bar = _progress(progress, frames, f"recording intersection {intersection} ({density})")
+        try:
+            for gt, in_area in stream:
+                counts[done] = in_area
+                for sid, d, parked in zip(gt.sumo_id, gt.true_direction.tolist(), gt.parked.tolist()):
+                    if d != unknown and not parked:
+                        truth[sid] = DIRECTIONS[d]
+                columns.add(perception.perceive(gt))
+                done += 1
+                if bar is not None and done % 200 == 0:
+                    bar.update(200)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            if bar is not None:
+                bar.close()
+    meta = {"intersection": info.name, "density": density, "seed": seed,
+            "minutes": done * FRAME_PERIOD_S / 60.0, "rsu_id": rsu_id, "source": "ldt twin record (SUMO)"}
+    df = columns.frame(rsu_id)
+    _attach_directions(df)
+    wall = time.perf_counter() - started
+    result = Recording(path=Path(out) if out else None, rows=len(df), frames=done, sim_s=done * FRAME_PERIOD_S,
+                       wall_s=wall, area_counts=counts[:done], interrupted=interrupted)
+    result.accuracy = direction_report(df, truth, profile.perception.sensor_range_m, tuple(info.centre_rsu))
+    from testbed.twin.schema import summary, write_log
+
+    if out is not None:
+        write_log(df, out, fmt=fmt, metadata=meta)
+    result.summary = summary(df)
+    if interrupted:
+        raise KeyboardInterrupt(result)
+    return result
+
+
+def direction_report(df: pd.DataFrame, truth: dict[str, str], sensor_range_m: float,
+                     centre: tuple[float, float]) -> dict[str, Any]:
+    """Direction accuracy over complete vehicle tracks against SUMO's true routes.
+
+    Complete (``direction.is_complete``): the track starts and ends beyond 0.6 of the
+    sensor range from the junction centre and passes within 0.3 of it, i.e. the RSU
+    saw the whole movement. An ``unknown`` on a complete track counts as wrong.
+    """
+    from testbed.twin.direction import complete_tracks, direction_accuracy
+
+    vehicles = df[df["category"].isin(VEHICLE_CATEGORIES)]
+    if not len(vehicles):
+        return {"accuracy": float("nan"), "tracks": 0}
+    complete = complete_tracks(vehicles, sensor_range_m, centre=centre)
+    predicted = {int(k): v for k, v in vehicles.groupby("track_id")["direction"].first().items() if complete.get(int(k))}
+    actual = {k: v for k, v in track_truth(truth, vehicles).items() if k in predicted}
+    accuracy, n, confusion = direction_accuracy(predicted, actual)
+    return {"accuracy": accuracy, "tracks": n, "confusion": confusion,
+            "complete_tracks": int(sum(complete.values())), "vehicle_tracks": len(complete)}
+
+
+class _Bar:
+    def __init__(self, total: int, description: str) -> None:
+        from rich.progress import Progress
+
+        self.progress = Progress(transient=True)
+        self.progress.start()
+        self.task = self.progress.add_task(description, total=total)
+
+    def update(self, n: int) -> None:
+        self.progress.advance(self.task, n)
+
+    def close(self) -> None:
+        self.progress.stop()
+
+
+def _progress(enabled: bool, total: int, description: str) -> _Bar | None:
+    return _Bar(total, description) if enabled else None

@@ -1,0 +1,402 @@
+"""The twin's world: one SUMO instance stepping an intersection at 10 Hz, as ground-truth frames.
+
+``SumoWorld(intersection, density, seed)`` loads the twin profile
+(``profiles/twin/intersection-N.yaml``), builds (or reuses) the network, draws the
+demand for ``density`` from ``seed`` into a private run folder, starts SUMO (libsumo
+in-process by default, or traci with a label of its own) and hands out one
+``GroundTruthFrame`` per ``step()``: every vehicle, cyclist and pedestrian, in the RSU
+frame (origin at ``rsu.x_m, rsu.y_m``, x east, y north).
+
+Conventions beyond ``testbed.twin.frame``:
+
+- ``x, y``: the object's centre (SUMO reports a vehicle's front bumper; the world
+  moves it back by half the length along the heading).
+- ``v_lon``: SUMO's speed along the lane; ``v_lat``: SUMO's lateral speed (sublane
+  model, positive to the left); ``v = hypot(v_lon, v_lat)``. Pedestrians: ``v_lat = 0``.
+- ``yaw``: from SUMO's angle (which follows the lateral motion in the sublane model).
+- ``true_direction``: the movement of the vehicle's route at the junction (SUMO's
+  connection direction s/l/L/r/R); ``unknown`` for pedestrians and the parked vehicle.
+- ``parked``: the scenario's stopped vehicle (``traffic.parked``) while it stands.
+- Frame time ``t`` starts after the profile's ``traffic.warmup_s`` (SUMO runs the warm-up
+  before the first frame, so frame 0 already shows traffic).
+
+Density count (``objects_in_area``): objects whose centre lies inside the circle of
+``rsu.area_radius_m`` around the junction centre (a circle, not the junction polygon:
+it is simple, the same for recorded real logs, and includes the crossings).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+
+import itertools
+import math
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from testbed.errors import UserError
+from testbed.twin.frame import CATEGORY_CODE, DIRECTION_CODE, FRAME_PERIOD_S, UNKNOWN_DIRECTION, GroundTruthFrame
+from testbed.twin.network import build_network, junction_centre
+from testbed.twin.traffic import (
+    DENSITIES,
+    TwinProfile,
+    generate_demand,
+    level_at,
+    load_twin_profile,
+    read_layout,
+)
+
+__all__ = ["SumoWorld", "IntersectionInfo", "WorldError", "load_twin_profile", "intersection_geometry",
+           "resolve_intersection", "DENSITIES"]
+
+BACKENDS = ("libsumo", "traci")
+#: SUMO vehicle classes as frame categories
+VCLASS_CATEGORY = {
+    "passenger": "car", "private": "car", "taxi": "car", "evehicle": "car", "emergency": "car", "authority": "car",
+    "delivery": "truck", "truck": "truck", "trailer": "truck", "bus": "bus", "coach": "bus",
+    "motorcycle": "motorcycle", "moped": "motorcycle", "bicycle": "bicycle", "pedestrian": "pedestrian",
+}
+
+_VAR_SPEED = 0x40
+_VAR_POSITION = 0x42
+_VAR_ANGLE = 0x43
+_VAR_SPEED_LAT = 0x32
+_CMD_GET_VEHICLE_VARIABLE = 0xA4
+_CMD_GET_PERSON_VARIABLE = 0xAE
+
+_libsumo_open = False
+_labels = itertools.count()
+
+
+class WorldError(UserError):
+    """SUMO could not start, or the world was asked for something it does not have."""
+
+
+@dataclass(frozen=True)
+class IntersectionInfo:
+    """What later stages need to know about the intersection (reward, perception, plots)."""
+
+    name: str
+    number: int | None
+    net_path: Path
+    #: junction centre and RSU position, SUMO network coordinates (metres)
+    centre_xy: tuple[float, float]
+    rsu_xy: tuple[float, float]
+    #: junction centre in the RSU frame
+    centre_rsu: tuple[float, float]
+    area_radius_m: float
+    sensor_range_m: float
+    #: median width of the road lanes entering the junction (metres)
+    lane_width_m: float
+    #: highest speed limit on the roads entering the junction (m/s)
+    speed_limit_mps: float
+
+
+def resolve_intersection(intersection: int | str) -> str:
+    """``1`` / ``"1"`` / ``"intersection-1"`` / a profile path -> the profile's name or path."""
+    if isinstance(intersection, bool):
+        raise WorldError(f"intersection {intersection!r}: expected a number or a profile name")
+    if isinstance(intersection, int) or (isinstance(intersection, str) and intersection.isdigit()):
+        return f"intersection-{int(intersection)}"
+    return str(intersection)
+
+
+def _number_of(name: str) -> int | None:
+    tail = name.rsplit("-", 1)[-1]
+    return int(tail) if tail.isdigit() else None
+
+
+def _lane_stats(net_path: Path, centre_node: str | None = None) -> tuple[float, float]:
+    import xml.etree.ElementTree as ET
+
+    incoming: set[str] = set()
+    widths, speeds = [], []
+    root = ET.parse(net_path).getroot()
+    junctions = [j for j in root.iter("junction") if j.get("type") not in ("internal", "dead_end")]
+    main = max(junctions, key=lambda j: len((j.get("incLanes") or "").split()))
+    incoming = {lane.rsplit("_", 1)[0] for lane in (main.get("incLanes") or "").split() if not lane.startswith(":")}
+    for edge in root.iter("edge"):
+        if edge.get("id") in incoming:
+            for lane in edge.iter("lane"):
+                if "pedestrian" in (lane.get("allow") or "") and "passenger" not in (lane.get("allow") or ""):
+                    continue
+                widths.append(float(lane.get("width", "3.2")))
+                speeds.append(float(lane.get("speed", "13.89")))
+    return (float(np.median(widths)) if widths else 3.2), (max(speeds) if speeds else 13.89)
+
+
+def intersection_info(profile: TwinProfile, net_path: Path) -> IntersectionInfo:
+    cx, cy = junction_centre(net_path)
+    rx, ry = profile.rsu.x_m, profile.rsu.y_m
+    width, speed = _lane_stats(net_path)
+    return IntersectionInfo(profile.name, _number_of(profile.name), net_path, (cx, cy), (rx, ry), (cx - rx, cy - ry),
+                            profile.rsu.area_radius_m, profile.rsu.sensor_range_m, width, speed)
+
+
+def intersection_geometry(name: str | int) -> tuple[Path, tuple[float, float], float]:
+    """(built network path, RSU position in network coordinates, sensor range) of an intersection."""
+    profile = load_twin_profile(resolve_intersection(name))
+    return build_network(profile.network), (profile.rsu.x_m, profile.rsu.y_m), profile.rsu.sensor_range_m
+
+
+class SumoWorld:
+    """One SUMO instance of one intersection; ``step()`` advances 0.1 s and returns the ground truth."""
+
+    def __init__(self, intersection: int | str, density: str, seed: int, step_s: float = FRAME_PERIOD_S,
+                 backend: str = "libsumo", end_s: float | None = None, keep_run_dir: bool = False) -> None:
+        global _libsumo_open
+        self._closed = True
+        self._run_dir: Path | None = None
+        if density not in DENSITIES:
+            raise WorldError(f"density {density!r} is not allowed; allowed: {', '.join(DENSITIES)}")
+        if backend not in BACKENDS:
+            raise WorldError(f"backend {backend!r} is not allowed; allowed: {', '.join(BACKENDS)}")
+        if not step_s > 0:
+            raise WorldError(f"step_s {step_s!r}: allowed: > 0")
+        if end_s is not None and not end_s > 0:
+            raise WorldError(f"end_s {end_s!r}: allowed: > 0 or None")
+        if backend == "libsumo" and _libsumo_open:
+            raise WorldError("a libsumo world is already open in this process (libsumo allows one instance); "
+                             "close it first or use backend='traci'")
+        self.profile = load_twin_profile(resolve_intersection(intersection))
+        self.density = density
+        self.seed = int(seed)
+        self.step_s = float(step_s)
+        self.backend = backend
+        self.end_s = end_s
+        self.keep_run_dir = keep_run_dir
+        self.net_path = build_network(self.profile.network)
+        self.intersection = intersection_info(self.profile, self.net_path)
+        traffic = self.profile.traffic
+        self.warmup_s = traffic.warmup_s
+        self._run_dir = Path(tempfile.mkdtemp(prefix=f"ldt-world-{self.profile.name}-"))
+        self.layout = read_layout(self.net_path)
+        self.demand = generate_demand(traffic, self.layout, density, self.seed, self._run_dir, end_s=end_s,
+                                      source=self.profile.source)
+        self.error_log = self._run_dir / "sumo-errors.log"
+        self.argv = self._argv()
+        self.label = f"ldt-world-{next(_labels)}"
+        self._start()
+        self._closed = False
+        if backend == "libsumo":
+            _libsumo_open = True
+        self._setup()
+
+    # -- starting and stopping ------------------------------------------------------------------
+
+    def _argv(self) -> list[str]:
+        traffic = self.profile.traffic
+        argv = [
+            "sumo", "--net-file", str(self.net_path), "--route-files", str(self.demand.path),
+            "--step-length", f"{self.step_s:g}", "--seed", str(self.seed),
+            "--lateral-resolution", f"{traffic.lateral_resolution_m:g}",
+            "--step-method.ballistic", "true",
+            "--pedestrian.model", "striping",
+            # deadlock breakers: a vehicle standing inside the junction is ignored by its foes after 20 s
+            # (humans squeeze past), and a vehicle stuck for 120 s is teleported (rare: see docs)
+            "--ignore-junction-blocker", "20", "--time-to-teleport", "120",
+            "--collision.action", "warn", "--collision.check-junctions", "false",
+            "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+            "--error-log", str(self.error_log),
+            "--begin", "0",
+        ]
+        if self.end_s is not None:
+            argv += ["--end", f"{self.warmup_s + self.end_s + self.step_s:g}"]
+        return argv
+
+    def _start(self) -> None:
+        try:
+            if self.backend == "libsumo":
+                # libsumo prints a pyarrow version notice to stdout at import; it would land in
+                # the middle of `--json` output, so it goes to stderr
+                with contextlib.redirect_stdout(sys.stderr):
+                    import libsumo
+
+                libsumo.start(self.argv)
+                self._api = libsumo
+            else:
+                import traci
+
+                traci.start(self.argv, label=self.label)
+                self._api = traci.getConnection(self.label)
+        except Exception as exc:  # noqa: BLE001 - SUMO's errors come as several exception types
+            detail = ""
+            if self.error_log.is_file():
+                detail = " ".join(self.error_log.read_text(errors="replace").split())[-800:]
+            if self.backend == "libsumo":
+                try:
+                    import libsumo
+
+                    libsumo.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            # the run folder stays for inspection
+            raise WorldError(f"SUMO failed to start ({self.backend}) on {self.net_path} and {self.demand.path}: "
+                             f"{detail or exc}") from None
+
+    def _setup(self) -> None:
+        api = self._api
+        cx, cy = self.intersection.centre_xy
+        self._centre_id = self._centre_junction_id()
+        reach = 2000.0
+        api.junction.subscribeContext(self._centre_id, _CMD_GET_VEHICLE_VARIABLE, reach,
+                                      [_VAR_POSITION, _VAR_ANGLE, _VAR_SPEED, _VAR_SPEED_LAT])
+        api.junction.subscribeContext(self._centre_id, _CMD_GET_PERSON_VARIABLE, reach,
+                                      [_VAR_POSITION, _VAR_ANGLE, _VAR_SPEED])
+        self._static: dict[str, tuple[int, float, float, int, bool]] = {}
+        self._vclass_cat: dict[str, int] = {}
+        self._frame = 0
+        self._rsu = np.array(self.intersection.rsu_xy)
+        self._movement_code = {vid: DIRECTION_CODE[m] for vid, m in self.demand.movement_of.items()}
+        if self.warmup_s > 0:
+            api.simulationStep(self.warmup_s)
+        self._t0 = api.simulation.getTime()
+
+    def _centre_junction_id(self) -> str:
+        cx, cy = self.intersection.centre_xy
+        best, dist = None, math.inf
+        for jid in self._api.junction.getIDList():
+            if jid.startswith(":"):
+                continue
+            x, y = self._api.junction.getPosition(jid)
+            d = math.hypot(x - cx, y - cy)
+            if d < dist:
+                best, dist = jid, d
+        return best
+
+    def close(self) -> None:
+        """Stop SUMO and remove the run folder; safe to call more than once."""
+        global _libsumo_open
+        if not self._closed:
+            self._closed = True
+            try:
+                self._api.close()
+            except Exception:  # noqa: BLE001 - closing a SUMO that already ended
+                pass
+            if self.backend == "libsumo":
+                _libsumo_open = False
+        self._cleanup_run_dir()
+
+    def _cleanup_run_dir(self) -> None:
+        if self._run_dir is not None and not self.keep_run_dir:
+            shutil.rmtree(self._run_dir, ignore_errors=True)
+            self._run_dir = None
+
+    def __enter__(self) -> "SumoWorld":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # a forgotten world must not block the next libsumo one
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    # -- stepping -------------------------------------------------------------------------------
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def run_dir(self) -> Path | None:
+        return self._run_dir
+
+    @property
+    def time_s(self) -> float:
+        """Frame time of the last step (seconds after the warm-up)."""
+        return self._frame * self.step_s
+
+    def demand_level(self, t: float | None = None) -> str:
+        """The demand level in force at frame time ``t`` (``mixed`` cycles them)."""
+        return level_at(self.profile.traffic, self.density, self.time_s if t is None else t)
+
+    def _static_of(self, oid: str, is_person: bool) -> tuple[int, float, float, int, bool]:
+        api = self._api
+        if is_person:
+            tid = api.person.getTypeID(oid)
+            info = (CATEGORY_CODE["pedestrian"], api.person.getLength(oid), api.person.getWidth(oid),
+                    UNKNOWN_DIRECTION, False)
+        else:
+            tid = api.vehicle.getTypeID(oid)
+            cat = self._vclass_cat.get(tid)
+            if cat is None:
+                cat = CATEGORY_CODE[VCLASS_CATEGORY.get(api.vehicletype.getVehicleClass(tid), "unknown")]
+                self._vclass_cat[tid] = cat
+            info = (cat, api.vehicle.getLength(oid), api.vehicle.getWidth(oid),
+                    self._movement_code.get(oid, UNKNOWN_DIRECTION), oid.startswith("parked."))
+        self._static[oid] = info
+        return info
+
+    def step(self) -> GroundTruthFrame:
+        """Advance one step and return every object SUMO simulates, in the RSU frame."""
+        if self._closed:
+            raise WorldError("the world is closed")
+        api = self._api
+        api.simulationStep()
+        self._frame += 1
+        res = api.junction.getContextSubscriptionResults(self._centre_id)
+        n = len(res)
+        ids = sorted(res)  # the same order whatever the backend
+        static = self._static
+        cat = np.empty(n, dtype=np.int8)
+        length = np.empty(n)
+        width = np.empty(n)
+        direction = np.empty(n, dtype=np.int8)
+        parked = np.zeros(n, dtype=bool)
+        xy = np.empty((n, 2))
+        angle = np.empty(n)
+        v_lon = np.empty(n)
+        v_lat = np.zeros(n)
+        is_veh = np.zeros(n, dtype=bool)
+        for i, oid in enumerate(ids):
+            vals = res[oid]
+            is_person = _VAR_SPEED_LAT not in vals
+            info = static.get(oid) or self._static_of(oid, is_person)
+            cat[i], length[i], width[i], direction[i], maybe_parked = info
+            xy[i] = vals[_VAR_POSITION]
+            angle[i] = vals[_VAR_ANGLE]
+            v_lon[i] = vals[_VAR_SPEED]
+            if not is_person:
+                is_veh[i] = True
+                v_lat[i] = vals[_VAR_SPEED_LAT]
+                if maybe_parked and api.vehicle.isStopped(oid):
+                    parked[i] = True
+        yaw = np.radians(90.0 - angle)
+        yaw = np.pi - np.mod(np.pi - yaw, 2.0 * np.pi)
+        # SUMO reports the front bumper of a vehicle: move to the centre
+        half = np.where(is_veh, 0.5 * length, 0.0)
+        x = xy[:, 0] - half * np.cos(yaw) - self._rsu[0]
+        y = xy[:, 1] - half * np.sin(yaw) - self._rsu[1]
+        direction[parked] = UNKNOWN_DIRECTION
+        if len(static) > 4096:
+            live = set(ids)
+            for oid in [k for k in static if k not in live]:
+                del static[oid]
+        return GroundTruthFrame(
+            t=round(self._frame * self.step_s - self.step_s, 9), frame=self._frame - 1, sumo_id=ids, category=cat,
+            length=length, width=width, x=x, y=y, yaw=yaw, v=np.hypot(v_lon, v_lat), v_lon=v_lon, v_lat=v_lat,
+            true_direction=direction, parked=parked)
+
+    def objects_in_area(self, frame: GroundTruthFrame) -> int:
+        """The density count: objects whose centre is within ``area_radius_m`` of the junction centre."""
+        cx, cy = self.intersection.centre_rsu
+        r = self.intersection.area_radius_m
+        return int(np.count_nonzero((frame.x - cx) ** 2 + (frame.y - cy) ** 2 <= r * r))
+
+    def run(self, steps: int):
+        """Yield ``steps`` frames."""
+        for _ in range(steps):
+            yield self.step()
+
+
+def density_class(count: int) -> str:
+    """The paper's class of a count: low (< 3), middle (3-6), high (> 6)."""
+    return "low" if count < 3 else ("middle" if count <= 6 else "high")
