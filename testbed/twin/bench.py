@@ -1,8 +1,10 @@
 """``ldt twin bench``: how fast the twin records, and whether its cost grows linearly.
 
 Records mixed-density traffic (world + perception + tracking + direction
-classification, log not written) for growing simulated durations, each in a
-fresh process so that libsumo starts clean, and fits wall = a + b * simulated.
+classification, log not written) for growing simulated durations (whole
+15-minute cycles of the mixed demand), each in a fresh process, and fits
+wall = a + b * simulated. Host CPU steal (the hypervisor taking this VM's
+CPU) is reported per run: on a shared VM it moves the figures by 10-20 %.
 Target: >= 200x real time (an hour in under 18 s) with the growth linear: the
 per-simulated-minute cost of the longest run within 25 % of the shortest one's
 after the fixed start-up cost is taken out.
@@ -34,12 +36,18 @@ def _one(intersection: int, minutes: float, seed: int) -> dict[str, Any]:
 
 
 def run_bench(intersection: int = 1, quick: bool = False, progress: bool = True, seed: int = 1) -> dict[str, Any]:
-    durations = (1.0, 2.0, 4.0) if quick else (5.0, 15.0, 30.0, 60.0)
+    # mixed density cycles low/middle/high in 5-minute blocks: whole 15-minute cycles keep the
+    # traffic mix the same in every run, so the wall time can be compared per simulated minute
+    durations = (1.0, 2.0, 4.0) if quick else (15.0, 30.0, 60.0)
+    from testbed.net.bench import host_steal_ms
+
     runs = []
     for minutes in durations:
         if progress:
             print(f"twin bench: {minutes:g} simulated minutes ...", file=sys.stderr, flush=True)
-        runs.append({"minutes": minutes, **_one(intersection, minutes, seed)})
+        steal0 = host_steal_ms()
+        run = _one(intersection, minutes, seed)
+        runs.append({"minutes": minutes, **run, "host_steal_ms": host_steal_ms() - steal0})
     sim = np.array([r["sim_s"] for r in runs])
     wall = np.array([r["wall_s"] for r in runs])
     slope, intercept = np.polyfit(sim, wall, 1)
@@ -68,12 +76,12 @@ def print_bench(report: dict[str, Any]) -> None:
 
     table = Table(title=f"ldt twin bench: intersection {report['intersection']}, mixed density"
                   + (" (quick)" if report["quick"] else ""))
-    for col in ("simulated min", "wall s", "x real time", "rows", "direction accuracy"):
+    for col in ("simulated min", "wall s", "x real time", "rows", "direction accuracy", "host steal"):
         table.add_column(col, justify="right")
     for r in report["runs"]:
         acc = r.get("accuracy")
         table.add_row(f"{r['minutes']:g}", f"{r['wall_s']:.2f}", f"{r['sim_s'] / r['wall_s']:.0f}", str(r["rows"]),
-                      f"{acc:.4f} of {r.get('tracks')}" if acc is not None else "-")
+                      f"{acc:.4f} of {r.get('tracks')}" if acc is not None else "-", f"{r['host_steal_ms']:.0f} ms")
     console = Console()
     console.print(table)
     fit = report["fit"]

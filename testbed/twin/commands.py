@@ -93,13 +93,24 @@ def cmd_record(args: argparse.Namespace) -> int:
         "complete vehicle tracks judged": result.accuracy.get("tracks"),
     }
     if args.json:
-        print(json.dumps(info, default=float))
+        print(json.dumps(_json_safe(info)))
     else:
         _print_summary(f"ldt twin record: intersection {args.intersection}, {args.density}, seed {args.seed}", info)
     if interrupted:
         print(f"ldt: interrupted after {result.sim_s:.0f} simulated s; what was recorded is in {out}", file=sys.stderr)
         return 130
     return 0
+
+
+def _json_safe(value):
+    """NaN (a figure that could not be measured) becomes null: JSON has no NaN."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, float) and value != value:
+        return None
+    if hasattr(value, "item"):
+        return _json_safe(value.item())
+    return value
 
 
 def cmd_load(args: argparse.Namespace) -> int:

@@ -298,7 +298,7 @@ class RsuPerception:
         # the speed noise added after tracking has a stream of its own, so that the sensor
         # (detect) and the tracker (track) may run in different processes and still
         # reproduce exactly what perceive() gives
-        self._speed_rng = rng.spawn(1)[0]
+        self._speed_rng = rng.spawn(1)[0] if rng is not None else None
         tspec = spec.tracker
         if tspec.measurement_sd_m is None:
             tspec = replace(tspec, measurement_sd_m=max(spec.position_sd_m, 0.02))
@@ -320,24 +320,36 @@ class RsuPerception:
         self.last_covered: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros(0))
 
     # -- the sensor ---------------------------------------------------------------------------------
-    def detect(self, gt: GroundTruthFrame) -> Detections:
-        """The sensor alone: range, occlusion, misses, noise and false positives (no tracking)."""
-        spec, rng = self.spec, self.rng
+    def visibility(self, gt: GroundTruthFrame) -> tuple:
+        """The sensor's geometry, without randomness: objects in range and how much of each
+        nearer objects hide. Deterministic, so it may be computed in another process
+        (``testbed.twin.stream`` does, next to SUMO) and handed to ``detect``."""
+        spec = self.spec
         R = spec.sensor_range_m
         x, y = np.asarray(gt.x, dtype=float), np.asarray(gt.y, dtype=float)
         r2 = x * x + y * y
         cand = (r2 <= R * R).nonzero()[0]
-        n = len(cand)
         G = np.array([x, y, gt.yaw, gt.length, gt.width], dtype=float).T[cand]
         cat = np.asarray(gt.category, dtype=np.int8)[cand]
-        p = self._p_cat[cat]
-        if spec.detection_range_falloff > 0.0:
-            p = p * (1.0 - spec.detection_range_falloff * (r2[cand] / (R * R)))
-        if spec.occlusion.enabled and n > 1:
+        f = None
+        if spec.occlusion.enabled and len(cand) > 1:
             o = spec.occlusion
             f = covered_fraction(G[:, 0], G[:, 1], G[:, 2], G[:, 3], G[:, 4],
                                  None if self._all_occlude else self._occ_cat[cat], self._height[cat],
                                  o.sensor_height_m, o.min_visible_m)
+        return cand, G, cat, r2[cand], f
+
+    def detect(self, gt: GroundTruthFrame, visibility: tuple | None = None) -> Detections:
+        """The sensor alone: range, occlusion, misses, noise and false positives (no tracking)."""
+        spec, rng = self.spec, self.rng
+        R = spec.sensor_range_m
+        cand, G, cat, r2c, f = self.visibility(gt) if visibility is None else visibility
+        n = len(cand)
+        p = self._p_cat[cat]
+        if spec.detection_range_falloff > 0.0:
+            p = p * (1.0 - spec.detection_range_falloff * (r2c / (R * R)))
+        if f is not None:
+            o = spec.occlusion
             self.last_covered = (cand, f)
             if o.full_fraction > o.partial_fraction:
                 scale = (o.full_fraction - f) * (1.0 / (o.full_fraction - o.partial_fraction))
@@ -378,8 +390,8 @@ class RsuPerception:
         return Detections(dcat, Z, label)
 
     # -- sensor + tracker ---------------------------------------------------------------------------
-    def perceive(self, gt: GroundTruthFrame) -> PerceivedFrame:
-        return self.track(gt.t, gt.frame, self.detect(gt))
+    def perceive(self, gt: GroundTruthFrame, visibility: tuple | None = None) -> PerceivedFrame:
+        return self.track(gt.t, gt.frame, self.detect(gt, visibility))
 
     def track(self, t: float, frame: int, det: Detections) -> PerceivedFrame:
         """The tracker's half of ``perceive``: detections of one frame in, published tracks out."""

@@ -125,7 +125,7 @@ def _in_process(frames: int, **world_args: Any):
     def frames_of():
         for _ in range(frames):
             gt = world.step()
-            yield gt, world.objects_in_area(gt)
+            yield gt, world.objects_in_area(gt), None
 
     return world, frames_of()
 
@@ -178,12 +178,12 @@ def record(
         perception = RsuPerception(profile.perception, rsu_id, np.random.default_rng([seed, 1]))
         bar = _progress(progress, frames, f"recording intersection {intersection} ({density})")
         try:
-            for gt, in_area in stream:
+            for gt, in_area, visibility in stream:
                 counts[done] = in_area
                 for sid, d, parked in zip(gt.sumo_id, gt.true_direction.tolist(), gt.parked.tolist()):
                     if d != unknown and not parked:
                         truth[sid] = DIRECTIONS[d]
-                columns.add(perception.perceive(gt))
+                columns.add(perception.perceive(gt, visibility))
                 done += 1
                 if bar is not None and done % 200 == 0:
                     bar.update(200)

@@ -18,9 +18,65 @@ import sys
 import tempfile
 from typing import Any, Iterator
 
+import numpy as np
+
 from testbed.errors import UserError
+from testbed.twin.frame import GroundTruthFrame
 
 BATCH_FRAMES = 50
+#: the child computes the sensor geometry of CHILD_GEOMETRY_FRAMES frames out of every
+#: GEOMETRY_CYCLE, the parent the rest: with SUMO on one side and noise + tracking on the
+#: other, one in two splits the work about evenly between two cores (measured on mixed
+#: traffic: 199x real time, against 188x with all geometry here and 187x with two in three).
+#: The geometry is deterministic, so who computes it does not change the result.
+GEOMETRY_CYCLE, CHILD_GEOMETRY_FRAMES = 2, 1
+
+
+_FLOATS = ("length", "width", "x", "y", "yaw", "v", "v_lon", "v_lat")
+
+
+def _pack(batch: list) -> dict:
+    """A batch of frames as a few concatenated arrays: pickling 50 frames' worth of small
+    arrays one by one costs more than the perception they feed."""
+    sizes = np.array([len(gt) for gt, *_ in batch], dtype=np.int64)
+    covered = [c if c is not None else np.full(len(k), np.nan) for _, _, k, c in batch if k is not None]
+    cands = [k for _, _, k, _ in batch if k is not None]
+    return {
+        "t": [gt.t for gt, *_ in batch], "frame": [gt.frame for gt, *_ in batch],
+        "in_area": [n for _, n, _, _ in batch], "sizes": sizes,
+        "ids": [i for gt, *_ in batch for i in gt.sumo_id],
+        "floats": np.concatenate([np.column_stack([getattr(gt, f) for f in _FLOATS]) if len(gt)
+                                  else np.zeros((0, len(_FLOATS))) for gt, *_ in batch]),
+        "codes": np.concatenate([np.column_stack([gt.category, gt.true_direction, gt.parked]).astype(np.int8)
+                                 if len(gt) else np.zeros((0, 3), dtype=np.int8) for gt, *_ in batch]),
+        "cand_sizes": np.array([len(k) if k is not None else -1 for _, _, k, _ in batch], dtype=np.int64),
+        "cand": np.concatenate(cands) if cands else np.zeros(0, dtype=np.int64),
+        "covered": np.concatenate(covered) if covered else np.zeros(0),
+        "has_covered": [c is not None for _, _, _, c in batch],
+    }
+
+
+def _unpack(msg: dict) -> Iterator[tuple[GroundTruthFrame, int, tuple]]:
+    floats, codes, ids = msg["floats"], msg["codes"], msg["ids"]
+    start = cstart = 0
+    for i, n in enumerate(msg["sizes"].tolist()):
+        F, C = floats[start:start + n], codes[start:start + n]
+        gt = GroundTruthFrame(
+            t=msg["t"][i], frame=msg["frame"][i], sumo_id=ids[start:start + n], category=C[:, 0].copy(),
+            length=F[:, 0], width=F[:, 1], x=F[:, 2], y=F[:, 3], yaw=F[:, 4], v=F[:, 5], v_lon=F[:, 6],
+            v_lat=F[:, 7], true_direction=C[:, 1].copy(), parked=C[:, 2].astype(bool))
+        m = int(msg["cand_sizes"][i])
+        if m < 0:  # computed by the consumer (RsuPerception.detect does when given None)
+            yield gt, msg["in_area"][i], None
+            start += n
+            continue
+        cand = msg["cand"][cstart:cstart + m]
+        covered = msg["covered"][cstart:cstart + m] if msg["has_covered"][i] else None
+        G = np.column_stack([gt.x[cand], gt.y[cand], gt.yaw[cand], gt.length[cand], gt.width[cand]])
+        r2 = gt.x[cand] ** 2 + gt.y[cand] ** 2
+        yield gt, msg["in_area"][i], (cand, G, gt.category[cand], r2, covered)
+        start += n
+        cstart += m
 
 
 def child_main() -> None:
@@ -43,15 +99,24 @@ def child_main() -> None:
         return
     with world:
         pickle.dump(("world", {"profile": world.profile, "intersection": world.intersection}), out)
+        # the sensor's deterministic geometry (range, occlusion) is computed here, next to
+        # SUMO, to share the work between the two cores; noise and misses stay with the parent
+        from testbed.twin.perception import RsuPerception
+
+        geometry = RsuPerception(world.profile.perception, "geometry", None)
         done = 0
         while done < frames:
             batch = []
             for _ in range(min(BATCH_FRAMES, frames - done)):
                 gt = world.step()
-                batch.append((gt, world.objects_in_area(gt)))
+                if gt.frame % GEOMETRY_CYCLE < CHILD_GEOMETRY_FRAMES:
+                    cand, _, _, _, covered = geometry.visibility(gt)
+                else:
+                    cand, covered = None, None  # the parent computes this frame's geometry
+                batch.append((gt, world.objects_in_area(gt), cand, covered))
             done += len(batch)
             try:
-                pickle.dump(("frames", batch), out, protocol=pickle.HIGHEST_PROTOCOL)
+                pickle.dump(("frames", _pack(batch)), out, protocol=pickle.HIGHEST_PROTOCOL)
                 out.flush()
             except BrokenPipeError:
                 return
@@ -89,12 +154,12 @@ class WorldStream:
             raise UserError(f"the SUMO world process ended early: {err[-1] if err else 'no message'}") from None
 
     def __iter__(self) -> Iterator[tuple[Any, int]]:
-        """(GroundTruthFrame, objects in the intersection area) per step, in order."""
+        """(GroundTruthFrame, objects in the intersection area, sensor visibility) per step, in order."""
         while True:
             kind, payload = self._read()
             if kind == "end":
                 return
-            yield from payload
+            yield from _unpack(payload)
 
     def close(self) -> None:
         """Stop the child (if still running) and release its pipes; safe to call twice."""
