@@ -12,7 +12,7 @@ rsu:
   # SUMO network coordinates; the junction centre is the origin (0, 0)
   x_m: 9.0           # north-east corner of the junction, on the sidewalk
   y_m: 9.0
-  sensor_range_m: 50.0
+  sensor_range_m: 50.0  # the RSU LiDAR's range; covers the junction and ~40 m of each approach
   area_radius_m: 15.0   # the density count: objects whose centre is within this of the junction centre
 
 traffic:
@@ -53,3 +53,18 @@ traffic:
     duration_s: [60.0, 300.0]
     gap_s: [5.0, 60.0]
     vehicle_class: car
+
+# RSU perception (testbed/twin/perception.py; docs/twin.md "RSU perception"). Roadside
+# LiDAR + CenterPoint-class detection as in the paper's RSUs; the figures are engineering
+# assumptions of that class of sensor, not measured values: position sd 0.15 m, heading
+# sd 0.05 rad (~3 deg), detection probability 0.98 (pedestrians 0.95: small returns).
+perception:
+  position_sd_m: 0.15
+  heading_sd_rad: 0.05
+  size_sd_m: 0.1
+  speed_sd_mps: 0.0
+  detection_probability: {default: 0.98, pedestrian: 0.95}
+  false_positives_per_frame: 0.1
+  false_positive_lifetime_frames: 3
+  occlusion: {sensor_height_m: 5.0, full_fraction: 0.8, partial_fraction: 0.3}
+  tracker: {confirm_hits: 2, confirm_window: 3, max_coast_frames: 5}

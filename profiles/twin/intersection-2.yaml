@@ -42,3 +42,18 @@ traffic:
     middle: {vehicles_per_h: 600, cyclists_per_h: 40, pedestrians_per_h: 90}
     high:   {vehicles_per_h: 1300, cyclists_per_h: 80, pedestrians_per_h: 200}
   mixed: {block_s: 300.0, cycle: [low, middle, high]}
+
+# RSU perception (testbed/twin/perception.py; docs/twin.md "RSU perception"). Roadside
+# LiDAR + CenterPoint-class detection as in the paper's RSUs; the figures are engineering
+# assumptions of that class of sensor, not measured values: position sd 0.15 m, heading
+# sd 0.05 rad (~3 deg), detection probability 0.98 (pedestrians 0.95: small returns).
+perception:
+  position_sd_m: 0.15
+  heading_sd_rad: 0.05
+  size_sd_m: 0.1
+  speed_sd_mps: 0.0
+  detection_probability: {default: 0.98, pedestrian: 0.95}
+  false_positives_per_frame: 0.1
+  false_positive_lifetime_frames: 3
+  occlusion: {sensor_height_m: 5.0, full_fraction: 0.8, partial_fraction: 0.3}
+  tracker: {confirm_hits: 2, confirm_window: 3, max_coast_frames: 5}

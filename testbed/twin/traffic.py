@@ -349,17 +349,22 @@ def parse_twin_profile(data: Any, source: str = "<memory>") -> TwinProfile:
     raw_perception = r.raw("perception") if r.has("perception") else None
     r.finish(TOP_KEYS)
     profile = TwinProfile(name, description, network, rsu, traffic, None, source, raw_perception)
-    profile.perception = _parse_perception(raw_perception, source)
+    profile.perception = _parse_perception(raw_perception, source, rsu.sensor_range_m)
     return profile
 
 
-def _parse_perception(raw: Any, source: str) -> Any:
-    """The perception section belongs to testbed.twin.perception; None when that module is absent."""
-    try:
-        from testbed.twin.perception import parse_perception
-    except ImportError:
-        return raw
-    return parse_perception({} if raw is None else raw, source=source, path="perception")
+def _parse_perception(raw: Any, source: str, sensor_range_m: float) -> Any:
+    """The perception section (testbed.twin.perception); its sensor range is the RSU's:
+    ``rsu.sensor_range_m`` is the one place it is set."""
+    from testbed.errors import ProfileError
+    from testbed.twin.perception import parse_perception
+
+    data = {} if raw is None else dict(raw)
+    if "sensor_range_m" in data:
+        raise ProfileError(source, "perception.sensor_range_m",
+                           "the sensor range is set once, as rsu.sensor_range_m; remove it here")
+    data["sensor_range_m"] = sensor_range_m
+    return parse_perception(data, source=source, path="perception")
 
 
 def profile_search_dirs() -> list[Path]:
