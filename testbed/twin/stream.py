@@ -79,9 +79,14 @@ def _unpack(msg: dict) -> Iterator[tuple[GroundTruthFrame, int, tuple]]:
         cstart += m
 
 
+def _exit_cleanly(signum, frame) -> None:
+    raise SystemExit(0)  # unwinds `with world`, which stops SUMO and removes its run folder
+
+
 def child_main() -> None:
     """Entry of the world process: pickled arguments (hex) on stdin, pickled messages on stdout."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop ...
+    signal.signal(signal.SIGTERM, _exit_cleanly)  # ... and says so with SIGTERM
     # Keep the real stdout for the frame stream and point fd 1 at stderr, so that whatever
     # a library prints (libsumo does, at import) cannot corrupt the stream.
     out = os.fdopen(os.dup(1), "wb")
@@ -165,7 +170,11 @@ class WorldStream:
         """Stop the child (if still running) and release its pipes; safe to call twice."""
         proc = self.proc
         if proc.poll() is None:
-            proc.kill()
+            proc.terminate()  # the child closes SUMO and removes its run folder
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
         proc.wait()
         for stream in (proc.stdin, proc.stdout, self._stderr):
             if stream and not stream.closed:

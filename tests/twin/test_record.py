@@ -120,3 +120,27 @@ def test_cli_loads_the_real_rsu_fixture():
     proc = subprocess.run([*LDT, "twin", "load", str(fixture), "--json"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["rows"] == 85
+
+
+def test_parallel_recording_equals_in_process(tmp_path):
+    record(2, "mixed", minutes=1.0, seed=9, out=tmp_path / "p.parquet", progress=False, parallel=True)
+    record(2, "mixed", minutes=1.0, seed=9, out=tmp_path / "s.parquet", progress=False, parallel=False)
+    pd.testing.assert_frame_equal(load_log(tmp_path / "p.parquet"), load_log(tmp_path / "s.parquet"))
+
+
+def test_world_stream_stopped_early_leaves_nothing_behind():
+    import glob
+    import tempfile
+
+    from testbed.twin.stream import WorldStream
+
+    pattern = f"{tempfile.gettempdir()}/ldt-world-*"
+    before = set(glob.glob(pattern))
+    source = WorldStream(3000, intersection=1, density="low", seed=1, end_s=301)
+    for i, _ in enumerate(source):
+        if i == 60:
+            break
+    source.close()
+    source.close()
+    assert source.proc.poll() is not None
+    assert set(glob.glob(pattern)) <= before
