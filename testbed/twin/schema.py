@@ -122,7 +122,8 @@ COLUMNS: tuple[Column, ...] = (
     Column("v_lon", "float", "m/s", "velocity along the object's heading", True, max_abs=60.0, unit_hint=_KMH),
     Column("v_lat", "float", "m/s", "velocity to the object's left", True, max_abs=60.0, unit_hint=_KMH),
     Column("direction", "str", "", "movement through the intersection (unknown: pedestrians, parked, "
-           "incomplete tracks)", True, allowed=DIRECTIONS),
+           "incomplete tracks); a log file without it is classified from the tracks' motion on load", True,
+           allowed=DIRECTIONS),
     Column("rsu_id", "str", "", "the RSU that recorded the row", False),
     Column("sumo_id", "str", "", "simulation only: the SUMO object behind the track (\"\" for a false positive)",
            False),
@@ -439,7 +440,18 @@ def load_log_with_metadata(path: str | Path, fmt: str | None = None) -> tuple[pd
     version = meta.get("schema_version", SCHEMA_VERSION)
     if not isinstance(version, int) or version > SCHEMA_VERSION:
         raise UserError(f"{path}: schema_version {version!r} is newer than this testbed's ({SCHEMA_VERSION})")
-    return validate_log(df, str(path), line_offset=line_offset), meta
+    missing_direction = "direction" not in {str(c).strip() for c in df.columns}
+    if missing_direction:
+        df["direction"] = "unknown"
+    df = validate_log(df, str(path), line_offset=line_offset)
+    if missing_direction:
+        # a real RSU's log may carry no movement classes: classify them as the RSU would
+        from testbed.twin.direction import classify_tracks
+
+        classes = classify_tracks(df)
+        df["direction"] = df["track_id"].map(classes).fillna("unknown").astype(df["direction"].dtype)
+        meta = {**meta, "direction": "classified on load from the tracks' motion"}
+    return df, meta
 
 
 def load_log(path: str | Path, fmt: str | None = None) -> pd.DataFrame:

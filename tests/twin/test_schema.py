@@ -289,3 +289,19 @@ def test_summary_numbers():
 def test_summary_of_empty_log():
     s = summary(normalize_log(make_log().iloc[:0]))
     assert s["rows"] == 0 and s["tracks"] == 0 and s["objects_per_frame"]["histogram"] == {}
+
+
+def test_a_log_without_directions_gets_them_from_the_tracks(tmp_path):
+    import pandas as pd
+
+    from testbed.twin.schema import load_log_with_metadata
+
+    fixture = Path(__file__).parent / "fixtures" / "real_rsu_log.csv"
+    raw = pd.read_csv(fixture)
+    raw.drop(columns=["direction"]).to_csv(tmp_path / "nodir.csv", index=False)
+    df, meta = load_log_with_metadata(tmp_path / "nodir.csv")
+    with_dirs = load_log_with_metadata(fixture)[0]
+    assert "classified on load" in meta["direction"]
+    # the fixture's car drives straight through: the classifier finds what the file says
+    car = with_dirs[with_dirs.category == "car"].track_id.iloc[0]
+    assert df[df.track_id == car].direction.iloc[0] == with_dirs[with_dirs.track_id == car].direction.iloc[0]
