@@ -8,7 +8,10 @@ naming the file, the key path (``both.loss.p``) and what is allowed.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any, Mapping
+
+import yaml
 
 from testbed.errors import ProfileError
 
@@ -126,3 +129,53 @@ def range_text(minimum: float | None, maximum: float | None, min_exclusive: bool
     if maximum is not None:
         parts.append(f"<= {fmt(maximum)}")
     return f" allowed: {' and '.join(parts)}" if parts else ""
+
+
+# ----------------------------------------------------------------------------- profile files
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+def profile_dirs(kind: str) -> list[Path]:
+    """Where a bare profile name is looked up: ./profiles/KIND, then the package's own."""
+    dirs = [Path.cwd() / "profiles" / kind, _REPO / "profiles" / kind]
+    return [d for i, d in enumerate(dirs) if d not in dirs[:i]]
+
+
+def resolve_profile(name_or_path: str | Path, kind: str, what: str) -> Path:
+    """``wifi-5ghz`` or ``path/to/x.yaml`` as an existing file of ``profiles/KIND``, or an
+    error naming what was asked for and the profiles that exist."""
+    candidate = Path(name_or_path)
+    if candidate.suffix in (".yaml", ".yml") or candidate.parent != Path("."):
+        if candidate.is_file():
+            return candidate
+        raise ProfileError(str(candidate), "", f"{what} file does not exist")
+    for directory in profile_dirs(kind):
+        for suffix in (".yaml", ".yml"):
+            path = directory / f"{name_or_path}{suffix}"
+            if path.is_file():
+                return path
+    known = sorted({p.stem for d in profile_dirs(kind) if d.is_dir() for p in d.glob("*.y*ml")})
+    raise ProfileError(str(name_or_path), "", f"no such {what}; known: {', '.join(known) or 'none'}")
+
+
+def list_profile_files(kind: str) -> list[Path]:
+    """Every profile file of ``profiles/KIND`` in the search path; the first of each name wins."""
+    seen: dict[str, Path] = {}
+    for directory in profile_dirs(kind):
+        if directory.is_dir():
+            for path in sorted(directory.glob("*.y*ml")):
+                seen.setdefault(path.stem, path)
+    return list(seen.values())
+
+
+def read_yaml(path: Path) -> Any:
+    """A YAML file's data, or a ProfileError naming the file and the line that is wrong."""
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ProfileError(str(path), "", f"not a text file (UTF-8 decoding failed at byte {exc.start})") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ProfileError(str(path), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None

@@ -32,14 +32,13 @@ Layout::
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-import yaml
 
 from testbed.config import Reader as _Reader
+from testbed.config import list_profile_files, profile_dirs, read_yaml, resolve_profile
 from testbed.config import fmt as _fmt
 from testbed.config import kind as _kind
 from testbed.errors import ProfileError
@@ -383,46 +382,20 @@ def parse_profile(data: Any, source: str = "<memory>", base_dir: Path | None = N
 
 def profile_search_dirs() -> list[Path]:
     """Where a bare profile name (``wifi-5ghz``) is looked up: ./profiles/links, then the package's."""
-    here = Path(__file__).resolve().parents[2] / "profiles" / "links"
-    dirs = [Path.cwd() / "profiles" / "links", here]
-    return [d for i, d in enumerate(dirs) if d not in dirs[:i]]
+    return profile_dirs("links")
 
 
 def resolve_profile_path(name_or_path: str | Path) -> Path:
     """Turn ``wifi-5ghz`` or ``path/to/x.yaml`` into an existing file, or say where it looked."""
-    candidate = Path(name_or_path)
-    if candidate.suffix in (".yaml", ".yml") or candidate.parent != Path("."):
-        if candidate.is_file():
-            return candidate
-        raise ProfileError(str(candidate), "", "profile file does not exist")
-    for directory in profile_search_dirs():
-        for suffix in (".yaml", ".yml"):
-            path = directory / f"{name_or_path}{suffix}"
-            if path.is_file():
-                return path
-    known = sorted({p.stem for d in profile_search_dirs() if d.is_dir() for p in d.glob("*.y*ml")})
-    raise ProfileError(str(name_or_path), "", f"no such link profile; known: {', '.join(known) or 'none'}")
+    return resolve_profile(name_or_path, "links", "link profile")
 
 
 def load_profile(name_or_path: str | Path) -> LinkProfile:
     """Load and validate a link profile by name (``wifi-5ghz``) or path."""
     path = resolve_profile_path(name_or_path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as exc:
-        raise ProfileError(str(path), "", f"not a text file (UTF-8 decoding failed at byte {exc.start})") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ProfileError(str(path), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
-    return parse_profile(data, source=str(path), base_dir=path.parent)
+    return parse_profile(read_yaml(path), source=str(path), base_dir=path.parent)
 
 
 def list_profiles() -> list[Path]:
-    """Every profile file in the search path, first occurrence of each name wins."""
-    seen: dict[str, Path] = {}
-    for directory in profile_search_dirs():
-        if directory.is_dir():
-            for path in sorted(directory.glob("*.y*ml")):
-                seen.setdefault(path.stem, path)
-    return list(seen.values())
+    """Every link profile file in the search path, first occurrence of each name wins."""
+    return list_profile_files("links")

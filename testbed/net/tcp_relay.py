@@ -56,7 +56,7 @@ class _Block:
 
     __slots__ = ("data", "t_in", "egress", "end", "sizes", "done_segments", "sent")
 
-    def __init__(self, data: bytes, t_in: int, egress: np.ndarray, end: np.ndarray, sizes: np.ndarray) -> None:
+    def __init__(self, data: bytes, t_in: int, egress: np.ndarray, end: np.ndarray, sizes: np.ndarray | None) -> None:
         self.data = data
         self.t_in = t_in
         self.egress = egress
@@ -124,8 +124,8 @@ class _Pipe:
             return
         t_ns = time.time_ns()
         if model.transparent:
-            block = _Block(data, t_ns, np.full(1, t_ns, dtype=np.int64), np.array([len(data)], dtype=np.int64), np.array([len(data)], dtype=np.int64))
-            block.sizes = None  # segments are counted at the MSS when delivered
+            # one due-now entry for the whole chunk; segments are counted at the MSS when delivered
+            block = _Block(data, t_ns, np.full(1, t_ns, dtype=np.int64), np.array([len(data)], dtype=np.int64), None)
         else:
             adm = model.admit_stream(t_ns, len(data))
             block = _Block(data, t_ns, adm.egress_ns, adm.end_offset, adm.payload_bytes)

@@ -320,30 +320,37 @@ class RsuPerception:
         self.last_covered: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros(0))
 
     # -- the sensor ---------------------------------------------------------------------------------
-    def visibility(self, gt: GroundTruthFrame) -> tuple:
+    def visibility(self, gt: GroundTruthFrame, known: tuple | None = None) -> tuple:
         """The sensor's geometry, without randomness: objects in range and how much of each
-        nearer objects hide. Deterministic, so it may be computed in another process
-        (``testbed.twin.stream`` does, next to SUMO) and handed to ``detect``."""
+        nearer objects hide. Deterministic, so the expensive part, ``(in_range, covered)``,
+        may be computed in another process (``testbed.twin.stream`` does, next to SUMO)
+        and handed back as ``known``."""
         spec = self.spec
-        R = spec.sensor_range_m
         x, y = np.asarray(gt.x, dtype=float), np.asarray(gt.y, dtype=float)
         r2 = x * x + y * y
-        cand = (r2 <= R * R).nonzero()[0]
+        if known is None:
+            cand = (r2 <= spec.sensor_range_m ** 2).nonzero()[0]
+        else:
+            cand = known[0]
         G = np.array([x, y, gt.yaw, gt.length, gt.width], dtype=float).T[cand]
         cat = np.asarray(gt.category, dtype=np.int8)[cand]
-        f = None
-        if spec.occlusion.enabled and len(cand) > 1:
+        if known is not None:
+            f = known[1]
+        elif spec.occlusion.enabled and len(cand) > 1:
             o = spec.occlusion
             f = covered_fraction(G[:, 0], G[:, 1], G[:, 2], G[:, 3], G[:, 4],
                                  None if self._all_occlude else self._occ_cat[cat], self._height[cat],
                                  o.sensor_height_m, o.min_visible_m)
+        else:
+            f = None
         return cand, G, cat, r2[cand], f
 
-    def detect(self, gt: GroundTruthFrame, visibility: tuple | None = None) -> Detections:
-        """The sensor alone: range, occlusion, misses, noise and false positives (no tracking)."""
+    def detect(self, gt: GroundTruthFrame, known: tuple | None = None) -> Detections:
+        """The sensor alone: range, occlusion, misses, noise and false positives (no tracking).
+        ``known``: this frame's ``(in_range, covered)`` if already computed (see ``visibility``)."""
         spec, rng = self.spec, self.rng
         R = spec.sensor_range_m
-        cand, G, cat, r2c, f = self.visibility(gt) if visibility is None else visibility
+        cand, G, cat, r2c, f = self.visibility(gt, known)
         n = len(cand)
         p = self._p_cat[cat]
         if spec.detection_range_falloff > 0.0:
@@ -390,8 +397,8 @@ class RsuPerception:
         return Detections(dcat, Z, label)
 
     # -- sensor + tracker ---------------------------------------------------------------------------
-    def perceive(self, gt: GroundTruthFrame, visibility: tuple | None = None) -> PerceivedFrame:
-        return self.track(gt.t, gt.frame, self.detect(gt, visibility))
+    def perceive(self, gt: GroundTruthFrame, known: tuple | None = None) -> PerceivedFrame:
+        return self.track(gt.t, gt.frame, self.detect(gt, known))
 
     def track(self, t: float, frame: int, det: Detections) -> PerceivedFrame:
         """The tracker's half of ``perceive``: detections of one frame in, published tracks out."""

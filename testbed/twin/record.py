@@ -20,18 +20,8 @@ import pandas as pd
 
 from testbed.errors import UserError
 from testbed.twin.frame import CATEGORIES, DIRECTIONS, FRAME_PERIOD_S, VEHICLE_CATEGORIES
-
-DENSITIES = ("low", "middle", "high", "mixed")
-#: the paper's density classes by objects inside the intersection area
-DENSITY_CLASSES = (("low", 0, 2), ("middle", 3, 6), ("high", 7, 10**9))
-
-
-def density_class(count: int) -> str:
-    for name, lo, hi in DENSITY_CLASSES:
-        if lo <= count <= hi:
-            return name
-    raise ValueError(count)
-
+from testbed.twin.traffic import DENSITIES
+from testbed.twin.world import DENSITY_CLASSES
 
 @dataclass
 class Recording:
@@ -104,20 +94,8 @@ def _attach_directions(df: pd.DataFrame) -> dict[int, str]:
     return classes
 
 
-def track_truth(world_truth: dict[str, str], df: pd.DataFrame) -> dict[int, str]:
-    """The true movement of each track, from the SUMO id most of its rows carry."""
-    out: dict[int, str] = {}
-    if not len(df):
-        return out
-    grouped = df[df["sumo_id"] != ""].groupby("track_id")["sumo_id"].agg(lambda s: s.value_counts().index[0])
-    for track, sumo_id in grouped.items():
-        if sumo_id in world_truth:
-            out[int(track)] = world_truth[sumo_id]
-    return out
-
-
 def _in_process(frames: int, **world_args: Any):
-    """The world in this process: (context, metadata source, frame iterator)."""
+    """The world in this process: (the world, an iterator of what WorldStream yields)."""
     from testbed.twin.world import SumoWorld
 
     world = SumoWorld(**world_args)
@@ -178,12 +156,12 @@ def record(
         perception = RsuPerception(profile.perception, rsu_id, np.random.default_rng([seed, 1]))
         bar = _progress(progress, frames, f"recording intersection {intersection} ({density})")
         try:
-            for gt, in_area, visibility in stream:
+            for gt, in_area, known in stream:
                 counts[done] = in_area
                 for sid, d, parked in zip(gt.sumo_id, gt.true_direction.tolist(), gt.parked.tolist()):
                     if d != unknown and not parked:
                         truth[sid] = DIRECTIONS[d]
-                columns.add(perception.perceive(gt, visibility))
+                columns.add(perception.perceive(gt, known))
                 done += 1
                 if bar is not None and done % 200 == 0:
                     bar.update(200)
@@ -218,14 +196,14 @@ def direction_report(df: pd.DataFrame, truth: dict[str, str], sensor_range_m: fl
     sensor range from the junction centre and passes within 0.3 of it, i.e. the RSU
     saw the whole movement. An ``unknown`` on a complete track counts as wrong.
     """
-    from testbed.twin.direction import complete_tracks, direction_accuracy
+    from testbed.twin.direction import complete_tracks, direction_accuracy, track_truth
 
     vehicles = df[df["category"].isin(VEHICLE_CATEGORIES)]
     if not len(vehicles):
         return {"accuracy": float("nan"), "tracks": 0}
     complete = complete_tracks(vehicles, sensor_range_m, centre=centre)
     predicted = {int(k): v for k, v in vehicles.groupby("track_id")["direction"].first().items() if complete.get(int(k))}
-    actual = {k: v for k, v in track_truth(truth, vehicles).items() if k in predicted}
+    actual = {k: v for k, v in track_truth(vehicles, truth).items() if k in predicted}
     accuracy, n, confusion = direction_accuracy(predicted, actual)
     return {"accuracy": accuracy, "tracks": n, "confusion": confusion,
             "complete_tracks": int(sum(complete.values())), "vehicle_tracks": len(complete)}

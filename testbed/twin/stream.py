@@ -72,9 +72,7 @@ def _unpack(msg: dict) -> Iterator[tuple[GroundTruthFrame, int, tuple]]:
             continue
         cand = msg["cand"][cstart:cstart + m]
         covered = msg["covered"][cstart:cstart + m] if msg["has_covered"][i] else None
-        G = np.column_stack([gt.x[cand], gt.y[cand], gt.yaw[cand], gt.length[cand], gt.width[cand]])
-        r2 = gt.x[cand] ** 2 + gt.y[cand] ** 2
-        yield gt, msg["in_area"][i], (cand, G, gt.category[cand], r2, covered)
+        yield gt, msg["in_area"][i], (cand, covered)
         start += n
         cstart += m
 
@@ -159,7 +157,8 @@ class WorldStream:
             raise UserError(f"the SUMO world process ended early: {err[-1] if err else 'no message'}") from None
 
     def __iter__(self) -> Iterator[tuple[Any, int]]:
-        """(GroundTruthFrame, objects in the intersection area, sensor visibility) per step, in order."""
+        """(GroundTruthFrame, objects in the intersection area, (in_range, covered) or None) per
+        step, in order; the last is ``RsuPerception.detect``'s ``known``."""
         while True:
             kind, payload = self._read()
             if kind == "end":

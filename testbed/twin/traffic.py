@@ -29,8 +29,8 @@ from typing import Any
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
-import yaml
 
+from testbed.config import read_yaml, resolve_profile
 from testbed.config import Reader
 from testbed.errors import ProfileError
 
@@ -367,37 +367,10 @@ def _parse_perception(raw: Any, source: str, sensor_range_m: float) -> Any:
     return parse_perception(data, source=source, path="perception")
 
 
-def profile_search_dirs() -> list[Path]:
-    here = Path(__file__).resolve().parents[2] / "profiles" / "twin"
-    dirs = [Path.cwd() / "profiles" / "twin", here]
-    return [d for i, d in enumerate(dirs) if d not in dirs[:i]]
-
-
-def resolve_twin_profile(name_or_path: str | Path) -> Path:
-    candidate = Path(name_or_path)
-    if candidate.suffix in (".yaml", ".yml") or candidate.parent != Path("."):
-        if candidate.is_file():
-            return candidate
-        raise ProfileError(str(candidate), "", "twin profile file does not exist")
-    for directory in profile_search_dirs():
-        for suffix in (".yaml", ".yml"):
-            path = directory / f"{name_or_path}{suffix}"
-            if path.is_file():
-                return path
-    known = sorted({p.stem for d in profile_search_dirs() if d.is_dir() for p in d.glob("*.y*ml")})
-    raise ProfileError(str(name_or_path), "", f"no such twin profile; known: {', '.join(known) or 'none'}")
-
-
 def load_twin_profile(name_or_path: str | Path) -> TwinProfile:
     """Load and validate a twin profile by bare name (``intersection-1``, looked up in profiles/twin/) or path."""
-    path = resolve_twin_profile(name_or_path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ProfileError(str(path), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
-    return parse_twin_profile(data, source=str(path))
+    path = resolve_profile(name_or_path, "twin", "twin profile")
+    return parse_twin_profile(read_yaml(path), source=str(path))
 
 
 # ---------------------------------------------------------------------------------------------

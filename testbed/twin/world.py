@@ -28,11 +28,10 @@ it is simple, the same for recorded real logs, and includes the crossings).
 from __future__ import annotations
 
 import contextlib
-import sys
-
 import itertools
 import math
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -397,6 +396,10 @@ class SumoWorld:
             yield self.step()
 
 
+#: the paper's density classes by objects inside the intersection area: (name, lowest, highest count)
+DENSITY_CLASSES = (("low", 0, 2), ("middle", 3, 6), ("high", 7, 10**9))
+
+
 def density_class(count: int) -> str:
     """The paper's class of a count: low (< 3), middle (3-6), high (> 6)."""
-    return "low" if count < 3 else ("middle" if count <= 6 else "high")
+    return next(name for name, lo, hi in DENSITY_CLASSES if lo <= count <= hi)

@@ -350,3 +350,13 @@ def test_in_flight_packets_are_delivered_on_stop(no_leaks):
     assert receiver.recv(10) == b"late"
     sender.close()
     receiver.close()
+
+
+def test_plan_describes_the_relay_before_anything_is_bound(no_leaks):
+    profile = make_profile(delay={"base_ms": 1.0})
+    relay = LinkRelay(profile, udp=[(("127.0.0.1", 7447), ("127.0.0.1", 7448))], seed=3, log_path="x.parquet")
+    plan = relay.plan()
+    assert plan.udp == (("127.0.0.1:7447", "127.0.0.1:7448"),) and plan.tcp == ()
+    assert plan.seed == 3 and plan.log_path == "x.parquet" and plan.transparent == {"down": False, "up": False}
+    assert relay.link is None  # nothing started: no socket, no thread
+    relay.stop()
