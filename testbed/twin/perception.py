@@ -68,6 +68,7 @@ import numpy as np
 
 from testbed.config import Reader
 from testbed.twin.frame import CATEGORIES, CATEGORY_CODE, GroundTruthFrame, PerceivedFrame
+from testbed.twin.kernels import covered_fraction_kernel
 from testbed.twin.tracking import Detections, Tracker, TrackerSpec, _wrap
 
 PERCEPTION_KEYS = (
@@ -207,13 +208,6 @@ def parse_perception(data: Any, source: str = "<memory>", path: str = "perceptio
     )
 
 
-_CORNER_L = np.array([0.5, 0.5, -0.5, -0.5])
-_CORNER_W = np.array([0.5, -0.5, -0.5, 0.5])
-_TWO_PI = 2.0 * np.pi
-#: no road user's half-diagonal exceeds this (m): closer to the RSU than this, check whether its box holds the RSU
-_MAX_HALF_DIAGONAL_M = 12.0
-
-
 def covered_fraction(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray,
                      occluder: np.ndarray | None = None, height: np.ndarray | None = None,
                      sensor_height_m: float | None = None, min_visible_m: float = 0.5) -> np.ndarray:
@@ -223,69 +217,21 @@ def covered_fraction(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.n
     ``sensor_height_m`` and ``height`` (per object), a nearer object *j* blocks *i* only if the
     shadow of *j*'s top, seen from the sensor, reaches within ``min_visible_m`` of *i*'s top at
     *i*'s range: ``H - (H - h_j) r_i / r_j > h_i - min_visible_m``. Intervals are
-    measured relative to each object's centre bearing, so nothing wraps. Only
-    the (few) overlapping nearer pairs go through the sorted-union sweep, all rows at once (each row's
-    values offset by 8 rad so one running maximum serves every row).
+    measured relative to each object's centre bearing, so nothing wraps; each object's hidden
+    part is the length of the union of its occluders' intervals (a sorted sweep). The loops run
+    compiled (``testbed.twin.kernels``).
     """
     n = len(x)
-    out = np.zeros(n)
     if n < 2:
-        return out
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl = length[:, None] * _CORNER_L
-    hw = width[:, None] * _CORNER_W
-    ox = hl * c[:, None] - hw * s[:, None]  # corner offsets from the centre
-    oy = hl * s[:, None] + hw * c[:, None]
-    xc, yc = x[:, None], y[:, None]
-    r2 = x * x + y * y
-    # bearing of each corner relative to the centre's bearing: no wrapping needed
-    rel = np.arctan2(xc * oy - yc * ox, r2[:, None] + xc * ox + yc * oy)
-    lo = rel.min(axis=1)
-    hi = rel.max(axis=1)
-    inside = None
-    if r2.min() < _MAX_HALF_DIAGONAL_M ** 2:
-        lx = x * c + y * s  # minus the RSU's coordinates in each object's own frame
-        ly = y * c - x * s
-        inside = (np.abs(lx) <= 0.5 * length) & (np.abs(ly) <= 0.5 * width)
-        if np.count_nonzero(inside):
-            lo = np.where(inside, -np.pi, lo)
-            hi = np.where(inside, np.pi, hi)
-        else:
-            inside = None
-    b = np.arctan2(y, x)
-    d = b - b[:, None]  # bearing of j relative to i, wrapped to [-pi, pi]
-    d -= _TWO_PI * np.round(d * (1.0 / _TWO_PI))
-    lo_i, hi_i = lo[:, None], hi[:, None]
-    clo = np.maximum(d + lo, lo_i)
-    chi = np.minimum(d + hi, hi_i)
-    mask = (chi > clo) & (r2 < r2[:, None])
-    if occluder is not None:
-        mask &= occluder
-    if sensor_height_m is not None and height is not None:
-        r = np.sqrt(np.maximum(r2, 1e-12))
-        shadow = sensor_height_m - (sensor_height_m - height) * (r[:, None] / r)
-        mask &= shadow > (height - min_visible_m)[:, None]
-    if inside is not None:
-        mask |= inside & ~np.eye(n, dtype=bool)
-        clo = np.where(inside, lo_i, clo)
-        chi = np.where(inside, hi_i, chi)
-    ii, jj = np.nonzero(mask)
-    if len(ii) == 0:
-        return out
-    shift = 8.0 * ii - lo[ii]
-    a = clo[ii, jj] + shift
-    e = chi[ii, jj] + shift
-    if len(ii) > 1:
-        order = np.argsort(a)
-        a, e, ii = a[order], e[order], ii[order]
-        prev = np.empty_like(e)
-        prev[0] = -1.0
-        np.maximum.accumulate(e[:-1], out=prev[1:])
-        a = np.maximum(a, prev)
-    gain = np.maximum(e - a, 0.0)
-    covered = np.bincount(ii, weights=gain, minlength=n)
-    span = hi - lo
-    return np.minimum(covered / np.maximum(span, 1e-12), 1.0)
+        return np.zeros(n)
+    f64 = np.float64
+    use_height = sensor_height_m is not None and height is not None
+    return covered_fraction_kernel(
+        np.asarray(x, dtype=f64), np.asarray(y, dtype=f64), np.asarray(yaw, dtype=f64),
+        np.asarray(length, dtype=f64), np.asarray(width, dtype=f64),
+        np.ones(n, dtype=bool) if occluder is None else np.asarray(occluder, dtype=bool),
+        np.asarray(height, dtype=f64) if use_height else np.zeros(n), use_height,
+        float(sensor_height_m) if use_height else 0.0, float(min_visible_m))
 
 
 class RsuPerception:

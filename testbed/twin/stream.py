@@ -26,9 +26,9 @@ from testbed.twin.frame import GroundTruthFrame
 BATCH_FRAMES = 50
 #: the child computes the sensor geometry of CHILD_GEOMETRY_FRAMES frames out of every
 #: GEOMETRY_CYCLE, the parent the rest: with SUMO on one side and noise + tracking on the
-#: other, one in two splits the work about evenly between two cores (measured on mixed
-#: traffic: 199x real time, against 188x with all geometry here and 187x with two in three).
-#: The geometry is deterministic, so who computes it does not change the result.
+#: other, one in two splits the work about evenly between two cores (CPU seconds per process
+#: over 30 mixed minutes, compiled kernels: parent 5.1, child 4.7; with none in the child
+#: 4.9 / 4.5-5.8). The geometry is deterministic, so who computes it does not change the result.
 GEOMETRY_CYCLE, CHILD_GEOMETRY_FRAMES = 2, 1
 
 
@@ -45,10 +45,11 @@ def _pack(batch: list) -> dict:
         "t": [gt.t for gt, *_ in batch], "frame": [gt.frame for gt, *_ in batch],
         "in_area": [n for _, n, _, _ in batch], "sizes": sizes,
         "ids": [i for gt, *_ in batch for i in gt.sumo_id],
-        "floats": np.concatenate([np.column_stack([getattr(gt, f) for f in _FLOATS]) if len(gt)
-                                  else np.zeros((0, len(_FLOATS))) for gt, *_ in batch]),
-        "codes": np.concatenate([np.column_stack([gt.category, gt.true_direction, gt.parked]).astype(np.int8)
-                                 if len(gt) else np.zeros((0, 3), dtype=np.int8) for gt, *_ in batch]),
+        # one concatenation per field over the batch, then one stack: per-frame stacking cost more
+        "floats": np.column_stack([np.concatenate([getattr(gt, f) for gt, *_ in batch]).astype(float)
+                                   for f in _FLOATS]).reshape(-1, len(_FLOATS)),
+        "codes": np.column_stack([np.concatenate([getattr(gt, f) for gt, *_ in batch]).astype(np.int8)
+                                  for f in ("category", "true_direction", "parked")]).reshape(-1, 3),
         "cand_sizes": np.array([len(k) if k is not None else -1 for _, _, k, _ in batch], dtype=np.int64),
         "cand": np.concatenate(cands) if cands else np.zeros(0, dtype=np.int64),
         "covered": np.concatenate(covered) if covered else np.zeros(0),

@@ -49,6 +49,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from testbed.twin.frame import CATEGORY_CODE, FRAME_PERIOD_S
+from testbed.twin.kernels import life_cycle, predict_and_cost, update_tracks
 
 _UNKNOWN = CATEGORY_CODE["unknown"]
 _BIG = 1.0e9
@@ -132,7 +133,6 @@ def _wrap(a):
 _X, _Y, _VX, _VY, _P00, _P01, _P11, _YAW, _LEN, _WID = range(10)
 # integer columns: id (-1 while tentative), hits, age (frames), consecutive misses
 _ID, _HITS, _AGE, _MISS = range(4)
-_AGE_MISS_STEP = np.array([0, 0, 1, 1], dtype=np.int64)
 
 
 class Tracker:
@@ -161,20 +161,12 @@ class Tracker:
         """Tracks alive (tentative and confirmed)."""
         return len(self._I)
 
-    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The whole prediction as one affine map of a state row: M' = M @ F + q (cached per dt)."""
+    def _q_of(self, dt: float) -> tuple[float, float, float]:
+        """Process noise added to ``[p00, p01, p11]`` over ``dt`` (white acceleration; cached per dt)."""
         if dt != self._dt:
             a2 = self.spec.accel_sd_mps2 ** 2
-            F = np.eye(10)
-            F[_VX, _X] = F[_VY, _Y] = dt  # x += dt vx, y += dt vy
-            # [p00, p01, p11] -> [p00 + 2 dt p01 + dt^2 p11, p01 + dt p11, p11]
-            F[_P01, _P00] = 2.0 * dt
-            F[_P11, _P00] = dt * dt
-            F[_P11, _P01] = dt
-            q = np.zeros(10)
-            q[_P00], q[_P01], q[_P11] = 0.25 * dt ** 4 * a2, 0.5 * dt ** 3 * a2, dt * dt * a2
-            self._F, self._q, self._dt = F, q, dt
-        return self._F, self._q
+            self._q, self._dt = (0.25 * dt ** 4 * a2, 0.5 * dt ** 3 * a2, dt * dt * a2), dt
+        return self._q
 
     def step(self, t: float, det: Detections) -> Tracks:
         s = self.spec
@@ -187,46 +179,28 @@ class Tracker:
 
         assigned_d = None
         if n_t:
-            # predict; count every track as missed until an update says otherwise
-            F, q = self._transition(dt)
-            M = self._M = M @ F + q
-            I += _AGE_MISS_STEP
-            if n_d:
-                S = M[:, _P00] + self._r2
-                # squared distances |z|^2 + |p|^2 - 2 p.z (one product); gate: Mahalanobis and Euclidean at once
-                P2 = M[:, 0:2]
-                e2 = (P2 * P2).sum(axis=1)[:, None] + (Z[:, 0:2] * Z[:, 0:2]).sum(axis=1) - 2.0 * (P2 @ Z[:, 0:2].T)
-                ok = e2 <= np.minimum(s.gate_chi2 * S, s.gate_max_m ** 2)[:, None]
-                tc = self._cat[:, None]
-                bad = tc != det.category
-                if np.count_nonzero(bad):
-                    ok &= ~(bad & (tc != _UNKNOWN) & (det.category != _UNKNOWN))
-                if np.count_nonzero(ok):
-                    # cost: the negative log-likelihood (Mahalanobis + 2 ln S: a coasting track's wide gate
-                    # does not win a contest by being vague), plus a penalty for tentative tracks
-                    bias = 2.0 * np.log(S) + _TENTATIVE_PENALTY * (I[:, _ID] < 0)
-                    cost = e2 / S[:, None] + bias[:, None]
-                    rows, cols = linear_sum_assignment(np.where(ok, cost, _BIG))
-                    good = ok[rows, cols]
-                    rows, cols = rows[good], cols[good]
-                    self._update(rows, cols, M, I, Z, det, S)
-                    assigned_d = np.zeros(n_d, dtype=bool)
-                    assigned_d[cols] = True
+            # predict (in place; every track counts as missed until an update says otherwise) and
+            # the association cost; gate: Mahalanobis and Euclidean at once (testbed.twin.kernels)
+            q = self._q_of(dt)
+            cost, S, ok, any_ok = predict_and_cost(
+                M, I, self._cat, Z, det.category, dt, q[0], q[1], q[2], self._r2, s.gate_chi2, s.gate_max_m ** 2,
+                _TENTATIVE_PENALTY, _UNKNOWN, _BIG)
+            if n_d and any_ok:
+                # cost: the negative log-likelihood (Mahalanobis + 2 ln S: a coasting track's wide gate
+                # does not win a contest by being vague), plus a penalty for tentative tracks
+                rows, cols = linear_sum_assignment(cost)
+                good = ok[rows, cols]
+                rows, cols = rows[good], cols[good]
+                update_tracks(M, I, self._cat, Z, det.category, rows, cols, S, s.heading_gain, s.size_gain, _UNKNOWN)
+                self._vote(rows.tolist(), cols.tolist(), det.label)
+                assigned_d = np.zeros(n_d, dtype=bool)
+                assigned_d[cols] = True
 
             # confirm (M of N) and delete
-            tent = I[:, _ID] < 0
-            if np.count_nonzero(tent):
-                new = tent & (I[:, _HITS] >= s.confirm_hits) & (I[:, _AGE] <= s.confirm_window)
-                k = int(np.count_nonzero(new))
-                if k:
-                    I[new, _ID] = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
-                    self._next_id += k
-                    tent &= ~new
-                dead = (tent & (I[:, _AGE] >= s.confirm_window)) | (~tent & (I[:, _MISS] > s.max_coast_frames))
-            else:
-                dead = I[:, _MISS] > s.max_coast_frames
-            if np.count_nonzero(dead):
-                self._keep(~dead)
+            self._next_id, keep, drop = life_cycle(I, self._next_id, s.confirm_hits, s.confirm_window,
+                                                   s.max_coast_frames)
+            if drop:
+                self._keep(keep)
 
         # birth
         if n_d:
@@ -245,34 +219,21 @@ class Tracker:
             misses=B[:, _MISS], label=[best[i] for i in idx.tolist()],
         )
 
-    def _update(self, rows, cols, M, I, Z, det, S) -> None:
-        s = self.spec
-        A = M[rows]
-        zc = Z[cols]
-        Sr = S[rows]
-        k0 = (A[:, _P00] / Sr)[:, None]
-        k1 = (A[:, _P01] / Sr)[:, None]
-        iv = zc[:, 0:2] - A[:, 0:2]
-        A[:, 0:2] += k0 * iv
-        A[:, 2:4] += k1 * iv
-        A[:, _P11] -= k1[:, 0] * A[:, _P01]
-        A[:, 4:6] *= 1.0 - k0
-        A[:, _YAW] += s.heading_gain * _wrap(zc[:, 2] - A[:, _YAW])
-        A[:, 8:10] += s.size_gain * (zc[:, 3:5] - A[:, 8:10])
-        M[rows] = A
-        I[rows, _HITS] += 1
-        I[rows, _MISS] = 0
-        cat = self._cat
-        if np.count_nonzero(cat[rows] == _UNKNOWN):
-            dcat = det.category[cols]
-            cat[rows] = np.where(dcat == _UNKNOWN, cat[rows], dcat)
-        votes, best, best_n, labels = self._votes, self._best, self._best_n, det.label
-        for r, c in zip(rows.tolist(), cols.tolist()):
+    def _vote(self, rows: list[int], cols: list[int], labels: list[str]) -> None:
+        """Count the labels of the detections each track took; ``_best`` holds the majority.
+        ``_best_n`` is authoritative for the leading label (its entry in the vote dict is
+        synced only when another label challenges it), so the common case is one comparison."""
+        votes, best, best_n = self._votes, self._best, self._best_n
+        for r, c in zip(rows, cols):
             lab = labels[c]
+            if lab == best[r]:
+                best_n[r] += 1
+                continue
             v = votes[r]
             k = v.get(lab, 0) + 1
             v[lab] = k
             if k > best_n[r]:
+                v[best[r]] = best_n[r]
                 best_n[r] = k
                 best[r] = lab
 
