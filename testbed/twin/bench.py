@@ -41,6 +41,9 @@ def run_bench(intersection: int = 1, quick: bool = False, progress: bool = True,
     durations = (1.0, 2.0, 4.0) if quick else (15.0, 30.0, 60.0)
     from testbed.net.bench import host_steal_ms
 
+    # a short untimed run first: on a fresh checkout it compiles the perception kernels
+    # (numba caches them), which would otherwise land in the first timed run
+    _one(intersection, 0.2, seed)
     runs = []
     for minutes in durations:
         if progress:
