@@ -1,0 +1,319 @@
+"""The conventional planner the local agents are compared with: OpenPlanner-style stop-and-wait + pure pursuit.
+
+The paper's CAV drives with Autoware (OpenPlanner for planning, pure pursuit for control)
+and the local agents are measured against it. This is a planner in that spirit, small
+enough to read in one sitting:
+
+- **Path**: the route centreline (``testbed.rl.lanes.Route``). It never leaves it: no
+  swerving, no lane change.
+- **Steering**: pure pursuit of the rear axle (Autoware's reference point) towards the point
+  one lookahead ahead (``lookahead = clip(lookahead_time_s * |v|, lookahead_min_m,
+  lookahead_max_m)``), ``delta = atan(l_base * 2 sin(alpha) / L_d)``, on the rear-axle path
+  that keeps the wheelbase midpoint (the state's position) on the centreline: in a curve
+  of radius R that path lies ``R - sqrt(R^2 - (l/2)^2)`` inside it. Lateral error of the
+  midpoint stays under 0.3 m on every route of both intersections (tests/rl/test_baseline.py).
+- **Speed**: ``min(v_max_mps, route.speed_limit_mps)``, lowered in curves to keep the
+  lateral acceleration under ``max_lateral_accel_mps2`` (a profile along the route that
+  already brakes at ``decel_mps2`` before each curve), and by stop points, which are
+  approached on ``v = sqrt(2 decel_mps2 d)``; the command moves towards the target by at
+  most ``accel_mps2 * dt`` up and ``emergency_decel_mps2 * dt`` down.
+- **Objects** (conservative, the behaviour the paper reports of Autoware): the corridor is
+  the centreline from the ego's front bumper to a stopping-distance horizon, as wide as the
+  ego plus ``corridor_margin_m`` each side. Any object whose oriented box (pedestrians and
+  cyclists inflated by ``vru_margin_m``) overlaps it now, or will within
+  ``prediction_time_s`` at constant velocity, puts a stop point ``stop_gap_m`` before the
+  first overlap. The planner stops there and **waits until the object has left**: it never
+  drives around it. With the car parked past intersection 1's right turn (route #1) it waits
+  as long as the car stands, however long that is; there is deliberately no give-up
+  timeout (the paper's Autoware waits too). ``status.waiting`` / ``status.waited_s`` expose
+  the waiting so callers can count it and end a run on their own terms. A moving object
+  ahead in the corridor gives a moving stop point, i.e. plain car following.
+- Objects behind the ego in its own lane (a follower) are ignored, so a faster follower's
+  predicted path never stops it; an object whose centre is within
+  ``self_exclusion_radius_m`` of the ego's is taken to be the ego's own track (the RSU sees
+  the CAV too) and ignored. Traffic rules (stop signs, signals, right of way) are not
+  modelled beyond this: the stop-and-wait rule is what keeps it safe.
+- At the route end it stops with its front at the end (``stop_at_end``); ``status.done``
+  says it has arrived. It drives forwards only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from testbed.rl.kinematics import L_BASE_M, MAX_STEER_RAD, BicycleState
+from testbed.rl.lanes import Route
+from testbed.twin.frame import CATEGORY_CODE
+
+__all__ = ["ConventionalPlanner", "PlannerConfig", "PlannerStatus", "V_MAX_MPS"]
+
+#: the paper's speed limit for the experiments (20 km/h), m/s
+V_MAX_MPS = 20.0 / 3.6
+_VRU_CODES = (CATEGORY_CODE["pedestrian"], CATEGORY_CODE["bicycle"])
+#: spacing of the points sampled on each object box's outline, metres (well under the corridor width)
+_BOX_SAMPLE_M = 0.5
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Every parameter of the conventional planner (units in the names)."""
+
+    #: wheelbase of the ego, metres (the bicycle model's l_base)
+    l_base_m: float = L_BASE_M
+    #: cruise speed when the road allows it, m/s (the paper's 20 km/h)
+    v_max_mps: float = V_MAX_MPS
+    #: ego box, metres: the front bumper is length/2 ahead of the midpoint, the corridor is width + margins
+    ego_length_m: float = 4.5
+    ego_width_m: float = 1.8
+    #: front-wheel steering limit, radians
+    max_steer_rad: float = MAX_STEER_RAD
+    #: pure pursuit lookahead: time * |v|, clipped to [min, max], metres (the min keeps low speeds stable)
+    lookahead_time_s: float = 0.6
+    lookahead_min_m: float = 3.0
+    lookahead_max_m: float = 12.0
+    #: comfortable acceleration and deceleration (speed profile, planned stops), m/s^2
+    accel_mps2: float = 1.5
+    decel_mps2: float = 2.0
+    #: the most it brakes per step when an object shows up closer than a comfortable stop, m/s^2
+    emergency_decel_mps2: float = 5.0
+    #: comfortable lateral acceleration in curves, m/s^2 (sets the turning speed)
+    max_lateral_accel_mps2: float = 2.0
+    #: free space kept beside the ego's body on each side of the corridor, metres
+    corridor_margin_m: float = 0.3
+    #: extra inflation of pedestrian and cyclist boxes, metres each side (they move unpredictably)
+    vru_margin_m: float = 0.5
+    #: distance kept between the ego's front and the first point of an object in the corridor, metres
+    stop_gap_m: float = 3.0
+    #: the corridor runs this far ahead of the front at least, metres ...
+    horizon_min_m: float = 10.0
+    #: ... and at least stop_gap + reaction distance + comfortable braking distance (reaction time, s)
+    reaction_time_s: float = 1.0
+    #: constant-velocity prediction of the objects: how far ahead, in steps of, seconds
+    prediction_time_s: float = 2.0
+    prediction_step_s: float = 0.5
+    #: an object centred this close to the ego's centre is the ego's own track, metres
+    self_exclusion_radius_m: float = 1.0
+    #: below this speed the ego counts as standing (waiting), m/s
+    standstill_mps: float = 0.1
+    #: within this distance of a stop point the target speed is zero, metres
+    stop_tolerance_m: float = 0.2
+    #: stop with the front at the route's end (else cruise on past it along the end tangent)
+    stop_at_end: bool = True
+    #: ``status.done`` once the front is this close to the route's end (and stands, with stop_at_end), metres
+    end_tolerance_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if isinstance(value, bool):
+                continue
+            if not value >= 0 or (name in _POSITIVE and not value > 0):
+                raise ValueError(f"PlannerConfig.{name} = {value!r}: must be {'> 0' if name in _POSITIVE else '>= 0'}")
+        if self.lookahead_min_m > self.lookahead_max_m:
+            raise ValueError("PlannerConfig: lookahead_min_m must not exceed lookahead_max_m")
+
+
+_POSITIVE = {"l_base_m", "v_max_mps", "ego_length_m", "ego_width_m", "max_steer_rad", "lookahead_min_m",
+             "lookahead_max_m", "accel_mps2", "decel_mps2", "emergency_decel_mps2", "max_lateral_accel_mps2",
+             "prediction_step_s"}
+
+
+@dataclass(frozen=True)
+class PlannerStatus:
+    """What the last ``control`` call decided, for logs, KPIs and tests."""
+
+    #: ego midpoint on the route: arc length and signed lateral error (left positive), metres
+    s_m: float = 0.0
+    lateral_m: float = 0.0
+    #: the speed it aimed for and the one it commanded, m/s
+    target_speed_mps: float = 0.0
+    command_speed_mps: float = 0.0
+    #: from the ego's front to the nearest stop point (object or route end), metres; inf when none
+    stop_distance_m: float = math.inf
+    #: an object in (or predicted in) the corridor sets a stop point
+    blocked: bool = False
+    #: blocked and standing still: the stop-and-wait state
+    waiting: bool = False
+    #: total time spent waiting since ``reset``, seconds
+    waited_s: float = 0.0
+    #: row of ``objects`` that blocks (the nearest), -1 when none
+    blocking_object: int = -1
+    lookahead_m: float = 0.0
+    #: the front is within ``end_tolerance_m`` of the route's end (and, with ``stop_at_end``, stands)
+    done: bool = False
+
+
+class ConventionalPlanner:
+    """Pure pursuit on a route with conservative stop-and-wait for objects (see the module docstring)."""
+
+    def __init__(self, route: Route, l_base_m: float = L_BASE_M, v_max_mps: float = V_MAX_MPS,
+                 **params: float) -> None:
+        """``params``: any other ``PlannerConfig`` field (a misspelt name is a TypeError)."""
+        self.route = route
+        self.config = PlannerConfig(l_base_m=l_base_m, v_max_mps=v_max_mps, **params)
+        self._speed_profile = self._curve_profile()
+        self._rear_path = self._rear_axle_path()
+        self.reset()
+
+    @classmethod
+    def from_config(cls, route: Route, config: PlannerConfig) -> "ConventionalPlanner":
+        return cls(route, **asdict(config))
+
+    def reset(self) -> None:
+        """Forget the waiting time and the last status (a new run on the same route)."""
+        self._waited_s = 0.0
+        self.status = PlannerStatus()
+
+    @property
+    def waiting(self) -> bool:
+        return self.status.waiting
+
+    @property
+    def waited_s(self) -> float:
+        return self.status.waited_s
+
+    # -- speed profile ------------------------------------------------------------------------
+
+    def _curve_profile(self) -> np.ndarray:
+        """Allowed speed (m/s) at every centreline point: the road limit, the curve limit, and
+        braking at ``decel_mps2`` ahead of each curve (a backward pass)."""
+        cfg = self.config
+        road = min(cfg.v_max_mps, self.route.speed_limit_mps)
+        kappa = np.abs(self.route.curvature())
+        v = np.minimum(road, np.sqrt(cfg.max_lateral_accel_mps2 / np.maximum(kappa, 1e-9)))
+        ds = np.diff(self.route.s_m)
+        for i in range(len(v) - 2, -1, -1):
+            v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * cfg.decel_mps2 * ds[i]))
+        return v
+
+    def _rear_axle_path(self) -> Route:
+        """The path the rear axle must follow for the wheelbase midpoint to stay on the centreline.
+
+        On a curve of radius R the rear axle runs inside the midpoint's circle, on radius
+        sqrt(R^2 - (l/2)^2); pursuing the centreline itself with the rear axle would leave the
+        midpoint (l/2)^2 / 2R outside it (0.2 m on intersection 1's right turn).
+        """
+        route, half = self.route, 0.5 * self.config.l_base_m
+        kappa = route.curvature()
+        radius = 1.0 / np.maximum(np.abs(kappa), 1e-9)
+        inset = radius - np.sqrt(np.maximum(radius * radius - half * half, 0.0))
+        inset = np.minimum(inset, half)
+        normal = np.column_stack([-np.sin(route.heading), np.cos(route.heading)])  # to the left
+        shifted = route.centreline + (np.sign(kappa) * inset)[:, None] * normal
+        return Route.from_polyline(route.name + "/rear-axle", route.approach, route.exit, route.direction,
+                                   route.lanes, shifted, route.speed_limit_mps)
+
+    def horizon_m(self, v: float) -> float:
+        """Length of the corridor ahead of the front at speed ``v``, metres."""
+        cfg = self.config
+        v = abs(v)
+        return max(cfg.horizon_min_m, cfg.stop_gap_m + v * cfg.reaction_time_s + v * v / (2.0 * cfg.decel_mps2))
+
+    # -- objects --------------------------------------------------------------------------------
+
+    def _first_conflict(self, ego: BicycleState, s_ego: float, s_front: float, objects: np.ndarray,
+                        horizon: float) -> tuple[float, int]:
+        """(arc length of the first corridor overlap, object row), or (inf, -1)."""
+        cfg = self.config
+        if objects is None or len(objects) == 0:
+            return math.inf, -1
+        obj = np.asarray(objects, dtype=float)
+        if obj.ndim != 2 or obj.shape[1] < 9:
+            raise ValueError(f"objects: expected an (N, 9) array [c, l, w, x, y, yaw, v, v_lon, v_lat], "
+                             f"got shape {obj.shape}")
+        cat, length, width, x, y, yaw, _, v_lon, v_lat = obj[:, :9].T
+        half_w = 0.5 * cfg.ego_width_m + cfg.corridor_margin_m
+        dx, dy = x - ego.x, y - ego.y
+        dist = np.hypot(dx, dy)
+        vx = v_lon * np.cos(yaw) - v_lat * np.sin(yaw)
+        vy = v_lon * np.sin(yaw) + v_lat * np.cos(yaw)
+        speed = np.hypot(vx, vy)
+        inflate = np.where(np.isin(cat.astype(int), _VRU_CODES), cfg.vru_margin_m, 0.0)
+        length = np.maximum(length, 0.0) + 2.0 * inflate
+        width = np.maximum(width, 0.0) + 2.0 * inflate
+        reach = 0.5 * cfg.ego_length_m + horizon + speed * cfg.prediction_time_s + 0.5 * np.hypot(length, width)
+        keep = (dist >= cfg.self_exclusion_radius_m) & (dist <= reach + 5.0)
+        if keep.any():
+            s_c, lat_c = self.route.project(x[keep], y[keep], near_s_m=s_ego, window_m=reach.max() + 5.0)
+            follower = (s_c < s_ego) & (np.abs(lat_c) <= half_w + 0.5 * width[keep])
+            keep[np.flatnonzero(keep)[follower]] = False
+        rows = np.flatnonzero(keep)
+        if len(rows) == 0:
+            return math.inf, -1
+        # outline of each box (a unit-square template scaled per object), at each prediction time
+        n_l = int(math.ceil(length[rows].max() / _BOX_SAMPLE_M)) + 1
+        n_w = int(math.ceil(width[rows].max() / _BOX_SAMPLE_M)) + 1
+        u = np.linspace(-0.5, 0.5, n_l)
+        w = np.linspace(-0.5, 0.5, n_w)
+        tu = np.r_[u, u, np.full(n_w, -0.5), np.full(n_w, 0.5)]
+        tw = np.r_[np.full(n_l, -0.5), np.full(n_l, 0.5), w, w]
+        c, s = np.cos(yaw[rows]), np.sin(yaw[rows])
+        bx = tu[None, :] * length[rows, None]
+        by = tw[None, :] * width[rows, None]
+        px = x[rows, None] + bx * c[:, None] - by * s[:, None]
+        py = y[rows, None] + bx * s[:, None] + by * c[:, None]
+        times = np.arange(0.0, cfg.prediction_time_s + 1e-9, cfg.prediction_step_s)
+        px = px[:, None, :] + vx[rows, None, None] * times[None, :, None]
+        py = py[:, None, :] + vy[rows, None, None] * times[None, :, None]
+        s_p, lat_p = self.route.project(px, py, near_s_m=s_front + 0.5 * horizon, window_m=0.5 * horizon + 5.0)
+        inside = (np.abs(lat_p) <= half_w) & (s_p >= s_front) & (s_p <= s_front + horizon)
+        if not inside.any():
+            return math.inf, -1
+        first = np.where(inside, s_p, np.inf).reshape(len(rows), -1).min(axis=1)
+        k = int(np.argmin(first))
+        return float(first[k]), int(rows[k])
+
+    # -- control --------------------------------------------------------------------------------
+
+    def control(self, ego: BicycleState, objects: np.ndarray | None, dt: float = 0.1) -> tuple[float, float]:
+        """``(v_r, delta)`` for the next ``dt`` seconds; ``objects`` is (N, 9) in the RSU frame (may be empty)."""
+        cfg, route = self.config, self.route
+        l = cfg.l_base_m
+        c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+        # a global projection (no tracking hint): a few hundred segments, and no stale state to go wrong
+        s_ego, lat = route.project(ego.x, ego.y)
+        s_front = s_ego + 0.5 * cfg.ego_length_m
+        v_now = float(ego.v)
+
+        # steering: pure pursuit of the rear axle
+        x_r, y_r = ego.x - 0.5 * l * c, ego.y - 0.5 * l * s
+        rear = self._rear_path
+        s_r, _ = rear.project(x_r, y_r)
+        look = min(cfg.lookahead_max_m, max(cfg.lookahead_min_m, cfg.lookahead_time_s * abs(v_now)))
+        gx, gy, _ = rear.point_at(s_r + look)
+        dx, dy = gx - x_r, gy - y_r
+        ly = -s * dx + c * dy
+        d2 = dx * dx + dy * dy
+        delta = math.atan(l * 2.0 * ly / d2) if d2 > 1e-9 else 0.0
+        delta = max(-cfg.max_steer_rad, min(cfg.max_steer_rad, delta))
+
+        # speed: road and curve limits, then the nearest stop point
+        v_target = float(np.interp(s_ego, route.s_m, self._speed_profile))
+        horizon = self.horizon_m(v_now)
+        s_hit, blocker = self._first_conflict(ego, s_ego, s_front, objects, horizon)
+        stop = math.inf
+        if blocker >= 0:
+            stop = s_hit - cfg.stop_gap_m - s_front
+        if cfg.stop_at_end:
+            stop = min(stop, route.length_m - s_front)
+        if stop < math.inf:
+            v_stop = 0.0 if stop <= cfg.stop_tolerance_m else math.sqrt(2.0 * cfg.decel_mps2 * stop)
+            v_target = min(v_target, v_stop)
+        if v_target >= v_now:
+            v_cmd = min(v_target, v_now + cfg.accel_mps2 * dt)
+        else:
+            v_cmd = max(v_target, v_now - cfg.emergency_decel_mps2 * dt)
+        v_cmd = max(v_cmd, 0.0)
+
+        blocked = blocker >= 0
+        waiting = blocked and abs(v_now) < cfg.standstill_mps and v_cmd < cfg.standstill_mps
+        if waiting:
+            self._waited_s += dt
+        self.status = PlannerStatus(
+            s_m=s_ego, lateral_m=lat, target_speed_mps=v_target, command_speed_mps=v_cmd, stop_distance_m=stop,
+            blocked=blocked, waiting=waiting, waited_s=self._waited_s, blocking_object=blocker, lookahead_m=look,
+            done=route.length_m - s_front <= cfg.end_tolerance_m
+            and (not cfg.stop_at_end or abs(v_now) < cfg.standstill_mps))
+        return v_cmd, delta
