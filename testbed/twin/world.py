@@ -20,6 +20,24 @@ Conventions beyond ``testbed.twin.frame``:
 - Frame time ``t`` starts after the profile's ``traffic.warmup_s`` (SUMO runs the warm-up
   before the first frame, so frame 0 already shows traffic).
 
+The ego (``add_ego`` / ``move_ego`` / ``remove_ego``, used by ``testbed.rl.env``): one vehicle
+driven from outside. ``move_ego(x, y, yaw)`` takes the ego's centre in the RSU frame and places
+it for the next ``step()`` with ``vehicle.moveToXY(keepRoute=2)`` (SUMO maps it onto the nearest
+lane, off-road allowed; SUMO derives its speed from the distance moved), so SUMO's drivers see
+it as a leader, a junction occupant and a collision partner (not while it is off-road: then it
+is on no lane). ``step()`` leaves the ego out of the frame (the frame holds the others only);
+with no ego the frames are exactly what they were.
+
+Snapshots (``SumoWorld(..., snapshots=True)``, ``save_state`` / ``load_state``): SUMO's state
+file with its random generators, persons and full precision. ``load_state`` restarts SUMO from
+the file (``--load-state``, ~20 ms): SUMO 1.28's in-place ``simulation.loadState`` crashes a few
+steps later when persons walk with the striping model, and loses the subscriptions. Loading a
+file gives the same frames every time, in any process; they continue the saved run closely
+(the same objects, positions within centimetres at first) but not exactly, so after a while
+the traffic is another sample of the same demand. SUMO writes a random generator's state as its
+number of draws counted since the *process's* first SUMO run; the world subtracts the counts
+its run started with, so that a state file does not depend on what ran before in the process.
+
 Density count (``objects_in_area``): objects whose centre lies inside the circle of
 ``rsu.area_radius_m`` around the junction centre (a circle, not the junction polygon:
 it is simple, the same for recorded real logs, and includes the crossings).
@@ -30,6 +48,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import re
 import shutil
 import sys
 import tempfile
@@ -50,8 +69,8 @@ from testbed.twin.traffic import (
     read_layout,
 )
 
-__all__ = ["SumoWorld", "IntersectionInfo", "WorldError", "load_twin_profile", "intersection_geometry",
-           "resolve_intersection", "DENSITIES"]
+__all__ = ["SumoWorld", "IntersectionInfo", "WorldError", "WorldSnapshot", "load_twin_profile",
+           "intersection_geometry", "resolve_intersection", "DENSITIES"]
 
 BACKENDS = ("libsumo", "traci")
 #: SUMO vehicle classes as frame categories
@@ -70,6 +89,11 @@ _CMD_GET_PERSON_VARIABLE = 0xAE
 
 _libsumo_open = False
 _labels = itertools.count()
+_ego_routes = itertools.count()
+
+#: SUMO options for state files that continue a run exactly (``snapshots=True``)
+SNAPSHOT_OPTIONS = ("--save-state.rng", "true", "--save-state.transportables", "true",
+                    "--save-state.precision", "8")
 
 
 class WorldError(UserError):
@@ -94,6 +118,15 @@ class IntersectionInfo:
     lane_width_m: float
     #: highest speed limit on the roads entering the junction (m/s)
     speed_limit_mps: float
+
+
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """A saved SUMO state (no ego in it) and the world's frame counter at that moment."""
+
+    path: Path
+    sumo_time_s: float
+    frame: int
 
 
 def resolve_intersection(intersection: int | str) -> str:
@@ -147,10 +180,15 @@ class SumoWorld:
     """One SUMO instance of one intersection; ``step()`` advances 0.1 s and returns the ground truth."""
 
     def __init__(self, intersection: int | str, density: str, seed: int, step_s: float = FRAME_PERIOD_S,
-                 backend: str = "libsumo", end_s: float | None = None, keep_run_dir: bool = False) -> None:
+                 backend: str = "libsumo", end_s: float | None = None, keep_run_dir: bool = False,
+                 snapshots: bool = False) -> None:
         global _libsumo_open
         self._closed = True
         self._run_dir: Path | None = None
+        self._ego_id: str | None = None
+        self._ego_length_m = 0.0
+        self._ego_types: set[str] = set()
+        self.snapshots = bool(snapshots)
         if density not in DENSITIES:
             raise WorldError(f"density {density!r} is not allowed; allowed: {', '.join(DENSITIES)}")
         if backend not in BACKENDS:
@@ -206,9 +244,12 @@ class SumoWorld:
         ]
         if self.end_s is not None:
             argv += ["--end", f"{self.warmup_s + self.end_s + self.step_s:g}"]
+        if self.snapshots:
+            argv += list(SNAPSHOT_OPTIONS)
         return argv
 
-    def _start(self) -> None:
+    def _start(self, extra: tuple[str, ...] = ()) -> None:
+        argv = self.argv + list(extra)
         try:
             if self.backend == "libsumo":
                 # libsumo prints a pyarrow version notice to stdout at import; it would land in
@@ -216,12 +257,12 @@ class SumoWorld:
                 with contextlib.redirect_stdout(sys.stderr):
                     import libsumo
 
-                libsumo.start(self.argv)
+                libsumo.start(argv)
                 self._api = libsumo
             else:
                 import traci
 
-                traci.start(self.argv, label=self.label)
+                traci.start(argv, label=self.label)
                 self._api = traci.getConnection(self.label)
         except Exception as exc:  # noqa: BLE001 - SUMO's errors come as several exception types
             detail = ""
@@ -238,15 +279,26 @@ class SumoWorld:
             raise WorldError(f"SUMO failed to start ({self.backend}) on {self.net_path} and {self.demand.path}: "
                              f"{detail or exc}") from None
 
-    def _setup(self) -> None:
+    def _subscribe(self) -> None:
         api = self._api
-        cx, cy = self.intersection.centre_xy
-        self._centre_id = self._centre_junction_id()
         reach = 2000.0
         api.junction.subscribeContext(self._centre_id, _CMD_GET_VEHICLE_VARIABLE, reach,
                                       [_VAR_POSITION, _VAR_ANGLE, _VAR_SPEED, _VAR_SPEED_LAT])
         api.junction.subscribeContext(self._centre_id, _CMD_GET_PERSON_VARIABLE, reach,
                                       [_VAR_POSITION, _VAR_ANGLE, _VAR_SPEED])
+
+    def _setup(self) -> None:
+        api = self._api
+        self._centre_id = self._centre_junction_id()
+        self._subscribe()
+        # SUMO writes each random generator's state as the number of draws, counted since the
+        # process's first SUMO run (the count is not reset when a new run seeds the generator);
+        # the counts at the start of this run make this run's state files independent of that
+        self._rng_offsets: dict[tuple[str, str, str], int] | None = None
+        if self.snapshots:
+            start_file = self._run_dir / "run-start.state.xml"
+            api.simulation.saveState(str(start_file))
+            self._rng_offsets = _rng_counts(start_file.read_text())
         self._static: dict[str, tuple[int, float, float, int, bool]] = {}
         self._vclass_cat: dict[str, int] = {}
         self._frame = 0
@@ -342,8 +394,11 @@ class SumoWorld:
         api.simulationStep()
         self._frame += 1
         res = api.junction.getContextSubscriptionResults(self._centre_id)
-        n = len(res)
         ids = sorted(res)  # the same order whatever the backend
+        ego = self._ego_id
+        if ego is not None and ego in res:
+            ids.remove(ego)  # the frame holds the others only
+        n = len(ids)
         static = self._static
         cat = np.empty(n, dtype=np.int8)
         length = np.empty(n)
@@ -384,6 +439,155 @@ class SumoWorld:
             length=length, width=width, x=x, y=y, yaw=yaw, v=np.hypot(v_lon, v_lat), v_lon=v_lon, v_lat=v_lat,
             true_direction=direction, parked=parked)
 
+    def advance(self, seconds: float) -> None:
+        """Run SUMO for ``seconds`` (whole steps) without building frames (fast-forward)."""
+        if self._closed:
+            raise WorldError("the world is closed")
+        steps = int(round(seconds / self.step_s))
+        if steps > 0:
+            self._frame += steps
+            # SUMO runs to the time it has after `_frame` steps
+            self._api.simulationStep(self._t0 + self._frame * self.step_s)
+
+    # -- the ego --------------------------------------------------------------------------------
+
+    @property
+    def ego_id(self) -> str | None:
+        """The ego's SUMO id while one is in the world, else None."""
+        return self._ego_id
+
+    def add_ego(self, route_edges: list[str], depart_pos_m: float = 0.0, length_m: float = 4.5,
+                width_m: float = 1.8, ego_id: str = "ego", depart_lane: int | str = "best",
+                vehicle_class: str = "passenger") -> None:
+        """Add the ego vehicle on ``route_edges`` (SUMO edge ids), front bumper ``depart_pos_m``
+        along the first edge. SUMO inserts it at the next ``step()``; call ``move_ego`` first to
+        put it exactly where the driving model has it (insertion is then forced, even into a
+        gap SUMO would refuse). SUMO never steers it: lane changes off, and every ``move_ego``
+        overrides its position."""
+        if self._closed:
+            raise WorldError("the world is closed")
+        if self._ego_id is not None:
+            raise WorldError(f"the world already has an ego ({self._ego_id!r}); remove it first")
+        if not (length_m > 0 and width_m > 0):
+            raise WorldError(f"ego size {length_m!r} x {width_m!r}: allowed: > 0")
+        api = self._api
+        type_id = f"ldt.ego.{vehicle_class}.{length_m:g}x{width_m:g}"
+        if type_id not in self._ego_types:
+            api.vehicletype.copy("DEFAULT_VEHTYPE", type_id)
+            api.vehicletype.setVehicleClass(type_id, vehicle_class)
+            api.vehicletype.setLength(type_id, float(length_m))
+            api.vehicletype.setWidth(type_id, float(width_m))
+            api.vehicletype.setImperfection(type_id, 0.0)
+            self._ego_types.add(type_id)
+        route_id = f"ldt.ego.route.{next(_ego_routes)}"
+        try:
+            api.route.add(route_id, list(route_edges))
+            api.vehicle.add(ego_id, route_id, typeID=type_id, depart="now", departLane=str(depart_lane),
+                            departPos=f"{float(depart_pos_m):.3f}", departSpeed="0")
+            api.vehicle.setLaneChangeMode(ego_id, 0)
+        except Exception as exc:  # noqa: BLE001 - TraCIException / libsumo's TraCIException
+            raise WorldError(f"could not add the ego {ego_id!r} on {list(route_edges)}: {exc}") from None
+        self._ego_id = ego_id
+        self._ego_length_m = float(length_m)
+
+    def move_ego(self, x: float, y: float, yaw: float) -> None:
+        """Place the ego's centre at ``(x, y)`` (RSU frame, m) heading ``yaw`` (rad, CCW from east)
+        for the next ``step()``: SUMO's front bumper goes half a length ahead, the angle is
+        ``90 - degrees(yaw)`` (clockwise from north); ``keepRoute=2`` (any lane, or off-road)."""
+        if self._closed:
+            raise WorldError("the world is closed")
+        if self._ego_id is None:
+            raise WorldError("the world has no ego; add_ego first")
+        half = 0.5 * self._ego_length_m
+        fx = float(x) + self._rsu[0] + half * math.cos(yaw)
+        fy = float(y) + self._rsu[1] + half * math.sin(yaw)
+        angle = (90.0 - math.degrees(yaw)) % 360.0
+        self._api.vehicle.moveToXY(self._ego_id, "", -1, fx, fy, angle=angle, keepRoute=2)
+
+    def ego_pose(self) -> tuple[float, float, float, float] | None:
+        """SUMO's view of the ego after the last ``step()``: centre ``(x, y)`` in the RSU frame,
+        yaw (rad) and speed (m/s); None while it is not (yet) in the network."""
+        ego = self._ego_id
+        if ego is None or self._closed:
+            return None
+        api = self._api
+        # asked directly: an off-road ego is in no lane, so the junction's subscription misses it
+        if ego not in api.vehicle.getIDList():
+            return None
+        px, py = api.vehicle.getPosition(ego)
+        yaw = float(np.pi - np.mod(np.pi - math.radians(90.0 - api.vehicle.getAngle(ego)), 2.0 * np.pi))
+        half = 0.5 * self._ego_length_m
+        return (px - half * math.cos(yaw) - self._rsu[0], py - half * math.sin(yaw) - self._rsu[1], yaw,
+                float(api.vehicle.getSpeed(ego)))
+
+    def ego_collisions(self) -> list[str]:
+        """Ids of the objects SUMO saw colliding with the ego in the last step (SUMO checks lanes
+        only, not the junction's inside: ``--collision.check-junctions false``)."""
+        ego = self._ego_id
+        if ego is None or self._closed:
+            return []
+        out = []
+        for c in self._api.simulation.getCollisions():
+            if c.collider == ego:
+                out.append(c.victim)
+            elif c.victim == ego:
+                out.append(c.collider)
+        return sorted(set(out))
+
+    def remove_ego(self) -> None:
+        """Take the ego out of SUMO (safe when there is none)."""
+        ego, self._ego_id = self._ego_id, None
+        if ego is None or self._closed:
+            return
+        try:
+            self._api.vehicle.remove(ego)
+        except Exception:  # noqa: BLE001 - already gone (arrived, or never inserted)
+            pass
+
+    # -- snapshots ------------------------------------------------------------------------------
+
+    def save_state(self, path: str | Path) -> WorldSnapshot:
+        """Save SUMO's state (needs ``snapshots=True``, and no ego in the world)."""
+        if self._closed:
+            raise WorldError("the world is closed")
+        if not self.snapshots:
+            raise WorldError("this world was started without snapshots=True (SUMO would leave its random "
+                             "generators and the pedestrians out of the state file)")
+        if self._ego_id is not None:
+            raise WorldError("remove the ego before saving the state (snapshots hold the human traffic only)")
+        path = Path(path)
+        self._api.simulation.saveState(str(path))
+        if self._rng_offsets:  # a run started without a state file: count from its start
+            path.write_text(_rebase_rng_counts(path.read_text(), self._rng_offsets))
+        return WorldSnapshot(path, float(self._api.simulation.getTime()), self._frame)
+
+    def load_state(self, snapshot: WorldSnapshot) -> None:
+        """Go back to ``snapshot``: SUMO restarts from the state file (see the module docstring);
+        the ego, if any, is gone afterwards."""
+        global _libsumo_open
+        if self._closed:
+            raise WorldError("the world is closed")
+        if not Path(snapshot.path).is_file():
+            raise WorldError(f"state file {str(snapshot.path)!r} does not exist")
+        self._ego_id = None
+        self._ego_types = set()
+        try:
+            self._api.close()
+        except Exception:  # noqa: BLE001
+            pass
+        if self.backend == "traci":
+            self.label = f"ldt-world-{next(_labels)}"
+        try:
+            self._start(("--load-state", str(snapshot.path)))
+        except WorldError:
+            self._closed = True
+            if self.backend == "libsumo":
+                _libsumo_open = False
+            raise
+        self._subscribe()
+        self._frame = snapshot.frame
+        self._rng_offsets = None  # loading a state sets the counts to the file's
+
     def objects_in_area(self, frame: GroundTruthFrame) -> int:
         """The density count: objects whose centre is within ``area_radius_m`` of the junction centre."""
         cx, cy = self.intersection.centre_rsu
@@ -394,6 +598,41 @@ class SumoWorld:
         """Yield ``steps`` frames."""
         for _ in range(steps):
             yield self.step()
+
+
+_RNG_ELEMENT = re.compile(r"<(rng\w+)\b([^>]*)>")
+_ATTRIBUTE = re.compile(r'(\S+?)="([^"]*)"')
+
+
+def _rng_counts(state_xml: str) -> dict[tuple[str, str, str], int]:
+    """{(element, index, attribute): draws} of a state file's random generators (counts only)."""
+    out = {}
+    for tag, attrs in _RNG_ELEMENT.findall(state_xml):
+        values = dict(_ATTRIBUTE.findall(attrs))
+        index = values.pop("index", "")
+        for name, value in values.items():
+            if value.isdigit():
+                out[(tag, index, name)] = int(value)
+    return out
+
+
+def _rebase_rng_counts(state_xml: str, offsets: dict[tuple[str, str, str], int]) -> str:
+    """The state file with each generator's draw count less its count at the run's start
+    (a generator past SUMO's count limit is written as its full state, which needs nothing)."""
+
+    def element(m: re.Match) -> str:
+        tag, attrs = m.group(1), m.group(2)
+        index = dict(_ATTRIBUTE.findall(attrs)).get("index", "")
+
+        def attribute(a: re.Match) -> str:
+            name, value = a.group(1), a.group(2)
+            if name != "index" and value.isdigit():
+                value = str(max(0, int(value) - offsets.get((tag, index, name), 0)))
+            return f'{name}="{value}"'
+
+        return f"<{tag}{_ATTRIBUTE.sub(attribute, attrs)}>"
+
+    return _RNG_ELEMENT.sub(element, state_xml)
 
 
 #: the paper's density classes by objects inside the intersection area: (name, lowest, highest count)
