@@ -1,0 +1,256 @@
+"""train(): held-out split, improvement on a toy, resume == uninterrupted, config checks."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+
+from testbed.errors import UserError
+from testbed.rl.bundle import load_bundle
+from testbed.rl.td3bc import TD3BC, TD3BCConfig
+from testbed.rl.train import (
+    BUNDLE_DIR,
+    CHECKPOINT_FILE,
+    CURVE_FILE,
+    load_train_data,
+    split_episodes,
+    train,
+    train_seeds,
+)
+
+# ---- a 1-D driving toy: keep the lane (offset d, m) at the speed limit (v, m/s)
+DT, VMAX, T, OBS = 0.1, 10.0, 20, 36
+SMALL = TD3BCConfig(hidden_sizes=(64, 64), batch_size=128)
+
+
+def _reward(v, d):
+    eff = np.where(v <= VMAX, v / VMAX, 1 - 2 * (v - VMAX) / VMAX)
+    return eff - np.abs(d)
+
+
+def _obs(d, v):
+    o = np.zeros(OBS, np.float32)
+    o[0], o[1] = d, v
+    return o
+
+
+def make_toy(path, episodes=60, seed=0):
+    """Behaviour of mixed quality: per episode q ~ U(0, 1) sets how fast and how well
+    the driver steers back to the lane centre (q = 1: ~9 m/s, 80 % correction per step)."""
+    rng = np.random.default_rng(seed)
+    cols = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "episode")}
+    for e in range(episodes):
+        q = rng.uniform(0, 1)
+        d, v = rng.uniform(-1, 1), rng.uniform(2, 8)
+        for t in range(T):
+            vx = float(np.clip(3 + 6 * q + rng.normal(0, 0.7), 0, 12))
+            vy = -q * d / DT * 0.8 + rng.normal(0, 1.0)
+            d2, v2 = d + DT * vy, vx
+            for k, val in (("observations", _obs(d, v)), ("actions", [vx, vy, rng.normal(0, 0.05)]),
+                           ("rewards", _reward(v2, d2)), ("next_observations", _obs(d2, v2)), ("terminals", 0.0),
+                           ("timeouts", float(t == T - 1)), ("episode", e)):
+                cols[k].append(val)
+            d, v = d2, v2
+    arrays = {k: np.asarray(v, np.int64 if k == "episode" else np.float32) for k, v in cols.items()}
+    meta = {"intersection": "toy", "direction": "straight", "conditions": {}}
+    np.savez(path, **arrays, meta_json=np.array(json.dumps(meta)))
+    return path, float(arrays["rewards"].mean())
+
+
+def toy_evaluate(act, episodes=8, seed=123):
+    """Mean reward per step of ``act`` in the toy from fixed starts (1.0 is the best)."""
+    rng = np.random.default_rng(seed)
+    total = 0.0
+    for _ in range(episodes):
+        d, v = rng.uniform(-1, 1), rng.uniform(2, 8)
+        for _ in range(T):
+            a = act(_obs(d, v))
+            d, v = d + DT * float(a[1]), float(a[0])
+            total += float(_reward(v, d))
+    return {"normalized_reward": total / (episodes * T)}
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    path, behaviour = make_toy(tmp_path_factory.mktemp("toy") / "toy.npz")
+    return path, behaviour
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    prev = torch.get_num_threads()
+    yield
+    torch.set_num_threads(prev)
+
+
+def _curve(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _no_wall(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+# ---- tests
+
+
+def test_holdout_split_is_by_episode_and_seeded():
+    episode = np.repeat(np.arange(50), 7)
+    mask, held = split_episodes(episode, 0.1, seed=3)
+    assert len(held) == 5
+    assert not set(episode[mask]) & set(held)
+    assert set(episode[mask]) | set(held) == set(range(50))
+    mask2, held2 = split_episodes(episode, 0.1, seed=3)
+    assert np.array_equal(held, held2) and np.array_equal(mask, mask2)
+    assert not np.array_equal(split_episodes(episode, 0.1, seed=4)[1], held)
+    assert len(split_episodes(np.zeros(5, np.int64), 0.5, 0)[1]) == 0  # one episode: nothing held out
+    with pytest.raises(UserError):
+        split_episodes(episode, 1.0, 0)
+
+
+def test_training_improves_the_toy_policy_over_untrained_and_behaviour(toy, tmp_path):
+    path, behaviour = toy
+    res = train(path, tmp_path / "run", lambda_=2.5, steps=1000, eval_every=250, evaluate=toy_evaluate,
+                progress=False, config=SMALL, seed=0)
+    rows = _curve(res.curve_path)
+    assert [int(r["step"]) for r in rows] == [0, 250, 500, 750, 1000]
+    first, last = float(rows[0]["normalized_reward"]), float(rows[-1]["normalized_reward"])
+    # untrained ~ -0.2, behaviour ~ 0.44, trained ~ 0.95 (seeded, deterministic)
+    assert last > first + 0.5
+    assert last > behaviour + 0.2
+    assert all(r["form"] == "normalized" and float(r["lambda"]) == 2.5 for r in rows)
+    for k in ("critic_loss", "actor_loss", "lambda_eff", "mean_q", "holdout_action_mse", "holdout_td_mse"):
+        assert np.isfinite(float(rows[-1][k])), k
+    assert res.steps == 1000 and res.resumed_from == 0
+    b = load_bundle(res.bundle_path)
+    assert res.bundle_path == tmp_path / "run" / BUNDLE_DIR
+    assert b.manifest["training_steps"] == 1000 and b.manifest["lambda_form"] == "normalized"
+    assert b.manifest["dataset_sha256"] == load_train_data(path).sha256
+    assert b.manifest["evaluation"]["normalized_reward"] == pytest.approx(last)
+    assert b.manifest["intersection"] == "toy"
+    assert toy_evaluate(b.act)["normalized_reward"] == pytest.approx(last)
+
+
+def test_resume_gives_the_same_curve_as_an_uninterrupted_run(toy, tmp_path, monkeypatch):
+    path, _ = toy
+    kw = dict(lambda_=2.5, steps=600, eval_every=200, evaluate=toy_evaluate, progress=False, config=SMALL,
+              seed=1, threads=1, chunk_steps=50)
+    full = train(path, tmp_path / "full", **kw)
+
+    # interrupt 1: a SIGINT in the middle of the window 200..400 (after the 7th chunk, step 350)
+    calls = {"n": 0}
+    real = TD3BC.train_steps
+
+    def interrupting(self, buffer, n, read=True, workers=1):
+        out = real(self, buffer, n, read, workers)
+        calls["n"] += 1
+        if calls["n"] == 7:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(TD3BC, "train_steps", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        train(path, tmp_path / "cut", **kw)
+    monkeypatch.setattr(TD3BC, "train_steps", real)
+    rows_at_cut = _curve(tmp_path / "cut" / CURVE_FILE)
+    assert [int(r["step"]) for r in rows_at_cut] == [0, 200]  # what was written stays
+    assert (tmp_path / "cut" / CHECKPOINT_FILE).exists()
+    assert not (tmp_path / "cut" / BUNDLE_DIR).exists()
+
+    # interrupt 2: at an evaluation (step 400)
+    def evaluate_then_interrupt(act):
+        out = toy_evaluate(act)
+        if not hasattr(evaluate_then_interrupt, "done"):
+            evaluate_then_interrupt.done = True
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    with pytest.raises(KeyboardInterrupt):
+        train(path, tmp_path / "cut", **(kw | {"evaluate": evaluate_then_interrupt}))
+    assert [int(r["step"]) for r in _curve(tmp_path / "cut" / CURVE_FILE)] == [0, 200, 400]
+
+    res = train(path, tmp_path / "cut", **(kw | {"workers": 2}))  # the worker count may change: same values
+    assert res.resumed_from == 400
+    assert _no_wall(_curve(res.curve_path)) == _no_wall(_curve(full.curve_path))
+    a, b = load_bundle(full.bundle_path), load_bundle(res.bundle_path)
+    obs = load_train_data(path).arrays["observations"][:50]
+    np.testing.assert_array_equal(a.act(obs), b.act(obs))
+
+    # a finished run reruns as a no-op that rewrites the bundle
+    again = train(path, tmp_path / "cut", **kw)
+    assert again.resumed_from == 600 and len(_curve(again.curve_path)) == 4
+
+
+def test_a_different_config_in_out_dir_is_refused_naming_the_field(toy, tmp_path):
+    path, _ = toy
+    kw = dict(steps=100, eval_every=100, progress=False, config=SMALL)
+    train(path, tmp_path / "run", lambda_=0.05, **kw)
+    with pytest.raises(UserError, match=r"td3bc\.lambda_ is 0\.05 there, 0\.5 now"):
+        train(path, tmp_path / "run", lambda_=0.5, **kw)
+    with pytest.raises(UserError, match=r"td3bc\.form is 'normalized' there, 'raw' now"):
+        train(path, tmp_path / "run", lambda_=0.05, form="raw", **kw)
+    with pytest.raises(UserError, match=r"seed is 0 there, 1 now"):
+        train(path, tmp_path / "run", lambda_=0.05, seed=1, **kw)
+    with pytest.raises(UserError, match="already holds a run"):
+        train(path, tmp_path / "run", lambda_=0.05, resume=False, **kw)
+    res = train(path, tmp_path / "run", lambda_=0.05, **(kw | {"steps": 200}))  # steps may grow
+    assert res.resumed_from == 100 and res.steps == 200
+
+
+def test_raw_form_is_recorded(toy, tmp_path):
+    path, _ = toy
+    res = train(path, tmp_path / "raw", lambda_=0.5, form="raw", steps=100, eval_every=50, progress=False, config=SMALL)
+    rows = _curve(res.curve_path)
+    assert {r["form"] for r in rows} == {"raw"}
+    assert float(rows[-1]["lambda_eff"]) == pytest.approx(0.5)
+    assert load_bundle(res.bundle_path).manifest["lambda_form"] == "raw"
+
+
+def test_missing_or_bad_dataset_is_a_user_error(tmp_path):
+    with pytest.raises(UserError, match="no such dataset"):
+        train(tmp_path / "nope.npz", tmp_path / "out", progress=False)
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, observations=np.zeros((4, 36), np.float32))
+    with pytest.raises(UserError, match="missing key"):
+        train(bad, tmp_path / "out", progress=False)
+    notzip = tmp_path / "text.npz"
+    notzip.write_text("hello")
+    with pytest.raises(UserError, match="not a transition dataset"):
+        train(notzip, tmp_path / "out", progress=False)
+    obj = tmp_path / "obj.npz"
+    np.savez(obj, observations=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(UserError):
+        load_train_data(obj)
+
+
+def test_train_seeds_one_folder_per_seed(toy, tmp_path):
+    path, _ = toy
+    results = train_seeds(path, tmp_path / "seeds", seeds=[0, 1], steps=60, eval_every=30, progress=False, config=SMALL)
+    assert [r.seed for r in results] == [0, 1]
+    assert [r.out_dir.name for r in results] == ["seed_0", "seed_1"]
+    a, b = (load_bundle(r.bundle_path) for r in results)
+    assert a.manifest["seed"] == 0 and b.manifest["seed"] == 1
+    obs = load_train_data(path).arrays["observations"][:5]
+    assert not np.array_equal(a.act(obs), b.act(obs))
+    named = train_seeds(path, tmp_path / "seeds2", seeds=[2], steps=30, eval_every=30, progress=False, config=SMALL,
+                        bundle_path=tmp_path / "agents" / "toy")
+    assert named[0].bundle_path == tmp_path / "agents" / "toy-seed2"
+    load_bundle(named[0].bundle_path)
+
+
+def test_checkpoint_holds_no_pickle(toy, tmp_path):
+    path, _ = toy
+    res = train(path, tmp_path / "run", steps=30, eval_every=30, progress=False, config=SMALL)
+    head = res.checkpoint_path.read_bytes()[:8]
+    n = int.from_bytes(head, "little")
+    header = json.loads(res.checkpoint_path.read_bytes()[8 : 8 + n])  # safetensors: JSON header + raw tensors
+    assert "__metadata__" in header and "adam.critic.exp_avg" in header
+    for p in res.out_dir.rglob("*"):
+        assert p.suffix not in {".pt", ".pth", ".pkl", ".pickle", ".ckpt"}
