@@ -24,6 +24,7 @@ class OneLineParser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     from testbed.net import commands as link_commands
     from testbed.twin import commands as twin_commands
+    from testbed.rl import commands as agents_commands
 
     parser = OneLineParser(
         prog="ldt",
@@ -35,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     groups.required = True
     link_commands.register(groups)
     twin_commands.register(groups)
+    agents_commands.register(groups)
     return parser
 
 

@@ -1,0 +1,281 @@
+"""``ldt agents ...``: datasets from object logs, TD3+BC training and sweeps, evaluation, bundles, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from testbed.errors import UserError
+
+
+def register(groups: argparse._SubParsersAction) -> None:
+    agents = groups.add_parser("agents", help="local driving agents: datasets, TD3+BC training, evaluation, bundles",
+                               description="Local driving agents learned offline (TD3+BC) from the human driving "
+                               "an RSU recorded, evaluated in closed loop in the SUMO twin.")
+    sub = agents.add_subparsers(dest="command", metavar="SUBCOMMAND", parser_class=type(agents))
+    sub.required = True
+
+    ds = sub.add_parser("dataset", help="build POMDP transitions (o, a, r, o') from object logs",
+                        description="Build the transitions of one intersection and movement from recorded "
+                        "object logs (ldt twin record, or a real RSU's log in the same schema).")
+    ds.add_argument("logs", nargs="+", metavar="LOG", help="object logs (.parquet or .csv)")
+    ds.add_argument("--intersection", required=True, help="intersection number or twin profile")
+    ds.add_argument("--direction", required=True, choices=("right", "left", "straight"))
+    ds.add_argument("--out", required=True, help="dataset file (.npz)")
+    ds.add_argument("--condition", action="append", default=[], metavar="COLUMN=VALUE",
+                    help="keep only transitions with this condition tag (repeatable), e.g. weather=rain")
+    ds.add_argument("--reward", default="default", help="reward profile (profiles/rl/NAME.yaml or a path)")
+    ds.add_argument("--json", action="store_true")
+    ds.set_defaults(handler=cmd_dataset)
+
+    tr = sub.add_parser("train", help="train a local agent with TD3+BC (several seeds, best one bundled)",
+                        description="Train TD3+BC on a dataset, one run per seed (resumable), evaluating each "
+                        "in closed loop in the twin; the seed with the best final normalized reward becomes "
+                        "the bundle at --out.")
+    tr.add_argument("dataset")
+    tr.add_argument("--lambda", dest="lambda_", type=float, default=0.05,
+                    help="the paper's lambda (alpha of lambda_eff = alpha / mean|Q| in the normalized form)")
+    tr.add_argument("--form", choices=("normalized", "raw"), default="normalized",
+                    help="normalized: Fujimoto and Gu's lambda / mean|Q| (default); raw: the paper's eq. as printed")
+    tr.add_argument("--seeds", default="1", help="number of seeds, or a comma-separated list (default 1)")
+    tr.add_argument("--steps", type=int, default=20000)
+    tr.add_argument("--eval-every", type=int, default=400)
+    tr.add_argument("--episodes", type=int, default=5, help="closed-loop episodes per evaluation (default 5)")
+    tr.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
+    tr.add_argument("--jobs", type=int, default=2, help="seeds trained side by side (default 2)")
+    tr.add_argument("--out", required=True, help="bundle folder, e.g. agents/intersection-1-right")
+    tr.add_argument("--runs", help="where the per-seed runs go (default runs/agents/<bundle name>)")
+    tr.set_defaults(handler=cmd_train)
+
+    sw = sub.add_parser("sweep", help="the paper's lambda sweep over seeds: learning curves, PNG + CSV (Fig. 7)",
+                        description="Train every (lambda, seed) with closed-loop evaluation, resumable, and "
+                        "plot the mean normalized reward per lambda with its 95 %% interval.")
+    sw.add_argument("dataset")
+    sw.add_argument("--lambdas", default="0.05,0.1,0.5,1,2.5")
+    sw.add_argument("--seeds", default="10", help="number of seeds, or a comma-separated list (default 10)")
+    sw.add_argument("--steps", type=int, default=20000)
+    sw.add_argument("--eval-every", type=int, default=400)
+    sw.add_argument("--episodes", type=int, default=5)
+    sw.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
+    sw.add_argument("--form", choices=("normalized", "raw"), default="normalized")
+    sw.add_argument("--jobs", type=int, default=2)
+    sw.add_argument("--out", required=True, help="sweep folder (runs, sweep_curves.csv, sweep_summary.csv, sweep.png)")
+    sw.add_argument("--json", action="store_true")
+    sw.set_defaults(handler=cmd_sweep)
+
+    ev = sub.add_parser("eval", help="drive an agent (or the conventional planner) through the twin in closed loop",
+                        description="Closed-loop episodes in the SUMO twin: normalized reward, safety, travel time, "
+                        "collisions, for a bundle or for the conventional planner.")
+    ev.add_argument("agent", help="bundle folder, or 'conventional'")
+    ev.add_argument("--intersection", required=True, help="intersection number or twin profile")
+    ev.add_argument("--direction", default="right", choices=("right", "left", "straight"))
+    ev.add_argument("--episodes", type=int, default=10)
+    ev.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(handler=cmd_eval)
+
+    show = sub.add_parser("show", help="verify a bundle (every file's sha256) and print its manifest",
+                          description="Verify an agent bundle and print what it is.")
+    show.add_argument("bundle")
+    show.add_argument("--json", action="store_true")
+    show.set_defaults(handler=cmd_show)
+
+    bench = sub.add_parser("bench", help="TD3+BC training throughput against d3rlpy, inference latency",
+                           description="Gradient steps per second (batch 256, 256x256, obs 36, act 3) of this "
+                           "TD3+BC and d3rlpy's TD3PlusBC side by side in one run, and the CAV's inference time.")
+    bench.add_argument("--steps", type=int, default=2000, help="timed steps per repeat (default 2000)")
+    bench.add_argument("--repeat", type=int, default=3)
+    bench.add_argument("--dataset", help="a dataset file (default: synthetic data of the same shapes)")
+    bench.add_argument("--no-d3rlpy", action="store_true", help="leave d3rlpy out")
+    bench.add_argument("--json", action="store_true")
+    bench.set_defaults(handler=cmd_bench)
+
+
+def _conditions(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key or not value:
+            raise UserError(f"--condition {item!r}: expected COLUMN=VALUE")
+        out[key] = value
+    return out
+
+
+def _out_file(path: str) -> Path:
+    p = Path(path)
+    if not p.parent.exists():
+        raise UserError(f"output {path!r}: folder {str(p.parent)!r} does not exist")
+    return p
+
+
+def cmd_dataset(args: argparse.Namespace) -> int:
+    from testbed.rl.dataset import build_dataset
+    from testbed.rl.reward import load_reward_config
+
+    out = _out_file(args.out)
+    ds = build_dataset(args.logs, args.intersection, args.direction, reward_cfg=load_reward_config(args.reward),
+                       conditions=_conditions(args.condition) or None)
+    ds.save(out)
+    summary = ds.summary()
+    if args.json:
+        print(json.dumps({"out": str(out), "sha256": ds.sha256(), **summary}, default=str, indent=2))
+    else:
+        _print_mapping(f"dataset {out} ({args.direction}, {summary.get('intersection')})",
+                       {"sha256": ds.sha256(), **summary})
+    return 0
+
+
+def _print_mapping(title: str, info: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False)
+    table.add_column("what")
+    table.add_column("value")
+    for k, v in info.items():
+        if isinstance(v, dict):
+            v = ", ".join(f"{a}: {_short(b)}" for a, b in v.items())
+        table.add_row(str(k), _short(v))
+    Console().print(table)
+
+
+def _short(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{a}: {_short(b)}" for a, b in v.items()) + "}"
+    return str(v)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from testbed.rl.bundle import load_bundle
+    from testbed.rl.sweep import SweepSpec, collect_curves, run_sweep, seeds_of
+
+    out = Path(args.out)
+    if not out.parent.exists():
+        raise UserError(f"--out {args.out!r}: folder {str(out.parent)!r} does not exist")
+    runs = Path(args.runs) if args.runs else Path("runs") / "agents" / out.name
+    runs.mkdir(parents=True, exist_ok=True)
+    spec = SweepSpec(dataset=args.dataset, out_dir=str(runs), lambdas=(args.lambda_,), seeds=seeds_of(args.seeds),
+                     steps=args.steps, eval_every=args.eval_every, episodes=args.episodes, density=args.density,
+                     form=args.form, jobs=args.jobs)
+    summary = run_sweep(spec, progress=True)
+    curves = collect_curves(spec)
+    # the converged value of each seed: mean normalized reward of its last five evaluation points
+    last = (curves.sort_values("step").groupby("seed").tail(5).groupby("seed")["normalized_reward"].mean())
+    best_seed = int(last.idxmax())
+    src = runs / f"lambda-{args.lambda_:g}" / f"seed_{best_seed}" / "bundle"
+    agent = load_bundle(src)  # verified before it is served
+    tmp = out.parent / f".{out.name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(src, tmp)
+    if out.exists():
+        if not (out / "manifest.json").is_file():
+            shutil.rmtree(tmp)
+            raise UserError(f"--out {args.out!r} exists and is not an agent bundle; not replacing it")
+        shutil.rmtree(out)
+    tmp.rename(out)
+    load_bundle(out)
+    selection = {"bundle": str(out), "best_seed": best_seed, "lambda": args.lambda_, "form": args.form,
+                 "final_normalized_reward_per_seed": {int(k): float(v) for k, v in last.items()},
+                 "runs": str(runs)}
+    (runs / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
+    final = summary.sort_values("step").iloc[-1]
+    print(f"agent bundle {out}: lambda {args.lambda_:g} ({args.form} form), seed {best_seed} of "
+          f"{len(spec.seeds)}, final normalized reward {last[best_seed]:.4f} "
+          f"(all seeds: mean {final['mean']:.4f}); {sum(agent.manifest['files'][f]['bytes'] for f in agent.manifest['files'])} bytes")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from testbed.rl.sweep import SweepSpec, final_table, parse_floats, run_sweep, seeds_of
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = SweepSpec(dataset=args.dataset, out_dir=str(out), lambdas=parse_floats(args.lambdas, "--lambdas"),
+                     seeds=seeds_of(args.seeds), steps=args.steps, eval_every=args.eval_every, episodes=args.episodes,
+                     density=args.density, form=args.form, jobs=args.jobs)
+    summary = run_sweep(spec, progress=not args.json)
+    table = final_table(summary)
+    if args.json:
+        print(json.dumps({"out": str(out), "form": args.form, "final": table.to_dict(orient="records")}, indent=2))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"lambda sweep ({args.form} form): converged normalized reward (last 5 points), 95 % interval")
+    for col in ("lambda", "seeds", "mean", "95 % interval"):
+        t.add_column(col, justify="right")
+    for r in table.to_dict(orient="records"):
+        t.add_row(f"{r['lambda']:g}", str(r["seeds"]), f"{r['final_mean']:.4f}",
+                  f"[{r['final_ci95_low']:.4f}, {r['final_ci95_high']:.4f}]")
+    Console().print(t)
+    print(f"wrote {out / 'sweep.png'}, {out / 'sweep_summary.csv'}, {out / 'sweep_curves.csv'}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from testbed.rl.env import evaluate_policy
+
+    if args.episodes < 1:
+        raise UserError(f"--episodes {args.episodes}: allowed: >= 1")
+    from testbed.rl.env import LocalDrivingEnv, close_cached_envs
+    from testbed.rl.lanes import LaneMap
+
+    close_cached_envs()  # libsumo holds one world per process
+
+    route = LaneMap.for_intersection(args.intersection).route(args.direction)
+    if args.agent == "conventional":
+        from testbed.rl.baseline import ConventionalPlanner
+
+        policy = ConventionalPlanner(route)
+        label = "conventional planner"
+    else:
+        from testbed.rl.bundle import load_bundle
+
+        agent = load_bundle(args.agent)
+        policy = agent.act
+        label = f"agent {args.agent} (lambda {agent.manifest.get('lambda')}, {agent.manifest.get('form')} form)"
+    with LocalDrivingEnv(args.intersection, route=route, density=args.density, seed=args.seed) as env:
+        res = evaluate_policy(policy, args.intersection, direction=args.direction, episodes=args.episodes,
+                              env=env)
+    flat = {k: v for k, v in res.items() if not isinstance(v, (list, dict))}
+    if args.json:
+        print(json.dumps({"agent": args.agent, **res}, default=str, indent=2))
+    else:
+        _print_mapping(f"{label} at intersection {args.intersection}, {args.direction}, {args.density} density", flat)
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from testbed.rl.bundle import load_bundle
+
+    agent = load_bundle(args.bundle)
+    m = agent.manifest
+    if args.json:
+        print(json.dumps({"verified": True, "tree_sha256": agent.tree_sha256, "manifest": m}, indent=2))
+        return 0
+    info = {k: m[k] for k in ("intersection", "direction", "conditions", "lambda", "form", "seed", "training_steps",
+                              "dataset_sha256") if k in m}
+    info["files"] = {name: f"{f['bytes']} B" for name, f in m.get("files", {}).items()}
+    info["evaluation"] = m.get("evaluation", {})
+    info["verified"] = f"every file's sha256 matches (tree {agent.tree_sha256[:16]})"
+    _print_mapping(f"agent bundle {args.bundle}", info)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from testbed.rl.bench import format_table, run_bench
+
+    res = run_bench(steps=args.steps, repeat=args.repeat, dataset_path=args.dataset,
+                    include_d3rlpy=not args.no_d3rlpy)
+    if args.json:
+        print(json.dumps(res, default=str, indent=2))
+    else:
+        print(format_table(res))
+    return 0

@@ -1,0 +1,94 @@
+"""``ldt agents``: help, one-line errors, and small real runs of dataset, show and eval."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from testbed.cli import main
+
+
+@pytest.mark.parametrize("args", [["agents"], ["agents", "dataset"], ["agents", "train"], ["agents", "sweep"],
+                                  ["agents", "eval"], ["agents", "show"], ["agents", "bench"]])
+def test_every_agents_command_has_help(args, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--help"])
+    assert exc.value.code == 0
+    assert "usage: ldt agents" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    from testbed.twin.record import record
+
+    out = tmp_path_factory.mktemp("cli") / "i1.parquet"
+    record(1, "middle", minutes=2.0, seed=5, out=out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def bundle(log, tmp_path_factory):
+    from testbed.rl.dataset import build_dataset
+    from testbed.rl.train import train
+
+    d = tmp_path_factory.mktemp("bundle")
+    build_dataset([log], 1, "straight").save(d / "ds.npz")
+    return train(d / "ds.npz", d / "run", steps=20, eval_every=10, progress=False).bundle_path
+
+
+def _one_line_error(capsys, expected: str) -> None:
+    err = capsys.readouterr().err
+    assert err.startswith("ldt: error: ") and expected in err and err.count("\n") == 1, err
+
+
+def test_dataset_command_writes_and_summarises(log, tmp_path, capsys):
+    out = tmp_path / "ds.npz"
+    assert main(["agents", "dataset", str(log), "--intersection", "1", "--direction", "straight",
+                 "--out", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert out.is_file() and info["transitions"] > 0 and len(info["sha256"]) == 64
+
+
+@pytest.mark.parametrize("extra, expected", [
+    (["--condition", "weather"], "expected COLUMN=VALUE"),
+    (["--reward", "no-such-reward"], "no-such-reward"),
+])
+def test_dataset_command_rejects_bad_input(log, tmp_path, capsys, extra, expected):
+    args = ["agents", "dataset", str(log), "--intersection", "1", "--direction", "straight",
+            "--out", str(tmp_path / "x.npz"), *extra]
+    assert main(args) == 2
+    _one_line_error(capsys, expected)
+
+
+def test_dataset_command_rejects_missing_log_and_folder(log, tmp_path, capsys):
+    assert main(["agents", "dataset", str(tmp_path / "none.parquet"), "--intersection", "1", "--direction", "right",
+                 "--out", str(tmp_path / "x.npz")]) == 2
+    _one_line_error(capsys, "none.parquet")
+    assert main(["agents", "dataset", str(log), "--intersection", "1", "--direction", "right",
+                 "--out", str(tmp_path / "no" / "x.npz")]) == 2
+    _one_line_error(capsys, "does not exist")
+
+
+def test_show_verifies_and_rejects_a_tampered_bundle(bundle, tmp_path, capsys):
+    assert main(["agents", "show", str(bundle), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["verified"] and info["manifest"]["direction"] == "straight"
+    bad = tmp_path / "bad"
+    shutil.copytree(bundle, bad)
+    data = bytearray((bad / "actor.safetensors").read_bytes())
+    data[-5] ^= 0xFF
+    (bad / "actor.safetensors").write_bytes(bytes(data))
+    assert main(["agents", "show", str(bad)]) == 2
+    _one_line_error(capsys, "actor.safetensors")
+
+
+def test_eval_drives_the_conventional_planner_and_an_agent(bundle, capsys):
+    assert main(["agents", "eval", "conventional", "--intersection", "1", "--direction", "straight",
+                 "--episodes", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["episodes"] == 1 and -3.0 < res["normalized_reward"] <= 1.0
+    assert main(["agents", "eval", str(bundle), "--intersection", "1", "--direction", "straight",
+                 "--episodes", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1
