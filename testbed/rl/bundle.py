@@ -100,6 +100,7 @@ CALLER_FIELDS = {
     "seed": "training seed",
     "training_steps": "gradient steps done",
     "evaluation": "evaluation figures, a dict filled by the caller",
+    "observation": "the observation encoder's settings of the training data (layout, max_range_m, empty slot)",
     "notes": "free text",
 }
 
@@ -254,6 +255,7 @@ def save_bundle(
         "seed": fields.pop("seed", agent.seed),
         "training_steps": fields.pop("training_steps", agent.total_it),
         "evaluation": fields.pop("evaluation", {}),
+        "observation": fields.pop("observation", {}),
         "notes": fields.pop("notes", ""),
         "files": {name: {"bytes": len(b), "sha256": _sha256(b)} for name, b in sorted(blobs.items())},
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),

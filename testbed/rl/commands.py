@@ -91,6 +91,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     bench.add_argument("--repeat", type=int, default=3)
     bench.add_argument("--dataset", help="a dataset file (default: synthetic data of the same shapes)")
     bench.add_argument("--no-d3rlpy", action="store_true", help="leave d3rlpy out")
+    bench.add_argument("--agent", help="bundle for the CAV inference timing (default: an untrained network of the same shape)")
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(handler=cmd_bench)
 
@@ -274,8 +275,40 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     res = run_bench(steps=args.steps, repeat=args.repeat, dataset_path=args.dataset,
                     include_d3rlpy=not args.no_d3rlpy)
+    res["cav_inference"] = _cav_inference(args.agent)
     if args.json:
         print(json.dumps(res, default=str, indent=2))
-    else:
-        print(format_table(res))
+        return 0
+    print(format_table(res))
+    inf = res["cav_inference"]
+    print(f"CAV inference, encode + policy + decode ({inf['agent']}, {inf['objects']} objects, one thread, "
+          f"{inf['calls']} calls): p50 {inf['p50_ms']:.3f} ms, p99 {inf['p99_ms']:.3f} ms, max {inf['max_ms']:.3f} ms "
+          f"(target p99 <= 1 ms: {'pass' if inf['p99_ms'] <= 1.0 else 'FAIL'})")
     return 0
+
+
+def _cav_inference(agent_path: str | None) -> dict:
+    """Time the CAV's whole control step on a bundle (a real one, or an untrained one of the same shape)."""
+    import tempfile
+
+    import numpy as np
+    import torch
+
+    from testbed.rl.bundle import load_bundle, save_bundle
+    from testbed.rl.driver import LocalAgentDriver, measure_inference
+    from testbed.rl.td3bc import TD3BC, TD3BCConfig
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        if agent_path:
+            return {"agent": agent_path, **measure_inference(LocalAgentDriver(load_bundle(agent_path)))}
+        rng = np.random.default_rng(0)
+        obs = rng.normal(size=(1000, 36)).astype(np.float32)
+        act = rng.normal(size=(1000, 3)).astype(np.float32)
+        with tempfile.TemporaryDirectory(prefix="ldt-bench-agent-") as tmp:
+            save_bundle(Path(tmp) / "agent", TD3BC.from_dataset(TD3BCConfig(), obs, act, 0), {"name": "untrained"})
+            driver = LocalAgentDriver(load_bundle(Path(tmp) / "agent"))
+            return {"agent": "untrained 36-256-256-3", **measure_inference(driver)}
+    finally:
+        torch.set_num_threads(threads)

@@ -554,6 +554,8 @@ def train(
             "seed": int(seed),
             "training_steps": int(step),
             "evaluation": evaluation,
+            # the CAV must encode its observation exactly as the training data was encoded
+            "observation": data.meta.get("observation", {}),
         }
         fields.update(manifest_fields or {})
         bpath = Path(bundle_path) if bundle_path is not None else out_dir / BUNDLE_DIR
