@@ -1,0 +1,40 @@
+"""A short real training run: TD3+BC on recorded human right turns beats the untrained policy in closed loop."""
+
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def right_turns(tmp_path_factory):
+    from testbed.rl.dataset import build_dataset
+    from testbed.twin.record import record
+
+    d = tmp_path_factory.mktemp("learn")
+    log = d / "i1.parquet"
+    record(1, "mixed", minutes=60.0, seed=11, out=log, progress=False)
+    path = d / "i1-right.npz"
+    build_dataset([log], 1, "right").save(path)
+    return path
+
+
+def test_training_improves_the_closed_loop_reward(right_turns, tmp_path):
+    from testbed.rl.env import close_cached_envs, evaluate_policy
+    from testbed.rl.train import train
+
+    def evaluate(act):
+        res = evaluate_policy(act, 1, direction="right", episodes=4, seed=0, density="mixed")
+        return {k: res[k] for k in ("normalized_reward", "collisions", "completed_rate")}
+
+    try:
+        result = train(right_turns, tmp_path / "run", lambda_=0.05, seed=0, steps=8000, eval_every=8000,
+                       evaluate=evaluate, progress=False)
+    finally:
+        close_cached_envs()
+    untrained, trained = result.rows[0], result.rows[-1]
+    assert int(untrained["step"]) == 0 and int(trained["step"]) == 8000
+    # same four episode starts at both points (saved SUMO states), deterministic policy and training
+    # (one torch thread): the difference is the learning, not noise. Measured here: 0.50 -> 0.57 after
+    # 8,000 steps on one hour of data (the 5-hour dataset and 10,000 steps reach 0.77-0.80: docs/agents.md)
+    assert float(trained["normalized_reward"]) > float(untrained["normalized_reward"]) + 0.03, result.rows
+    assert float(trained["holdout_action_mae"]) < float(untrained["holdout_action_mae"])
