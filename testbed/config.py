@@ -179,3 +179,17 @@ def read_yaml(path: Path) -> Any:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise ProfileError(str(path), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for what metadata holds besides plain types: numpy scalars
+    and arrays, paths."""
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")

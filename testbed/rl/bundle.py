@@ -54,6 +54,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from testbed import __version__ as TESTBED_VERSION
+from testbed.config import json_default
 from testbed.errors import UserError
 from testbed.rl.td3bc import (
     TD3BC,
@@ -262,7 +263,7 @@ def save_bundle(
         "testbed_version": TESTBED_VERSION,
         "torch_version": torch.__version__,
     }
-    manifest = json.loads(json.dumps(_finite(manifest), default=_json_default, allow_nan=False))
+    manifest = json.loads(json.dumps(_finite(manifest), default=json_default, allow_nan=False))
     manifest["manifest_sha256"] = manifest_sha256(manifest)
 
     if path.exists():
@@ -298,16 +299,6 @@ def _finite(o: Any) -> Any:
     if isinstance(o, (float, np.floating)) and not math.isfinite(float(o)):
         return None
     return o
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON-serialisable in a manifest: {type(o).__name__}")
 
 
 def _write(p: Path, data: bytes) -> None:

@@ -55,6 +55,7 @@ import numpy as np
 import pandas as pd
 
 from testbed import __version__
+from testbed.config import json_default
 from testbed.errors import UserError
 from testbed.rl.observation import (
     DEFAULT_MAX_RANGE_M,
@@ -137,7 +138,7 @@ class Dataset:
         if not path.parent.exists():
             raise UserError(f"{path}: folder {str(path.parent)!r} does not exist")
         _check_arrays(self.arrays(), str(path))
-        meta_json = json.dumps(self.meta, sort_keys=True, default=_json_default)
+        meta_json = json.dumps(self.meta, sort_keys=True, default=json_default)
         with open(path, "wb") as f:  # a file object: np.savez would append ".npz" to a bare name
             np.savez(f, **self.arrays(), meta_json=np.array(meta_json))
         return path
@@ -179,16 +180,6 @@ class Dataset:
                             for i, a in enumerate(("LF", "MF", "RF"))},
             "sha256": self.sha256(),
         }
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
 def _content_sha256(arrays: Mapping[str, np.ndarray]) -> str:

@@ -31,14 +31,12 @@ one after another, one sub-folder each.
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import math
 import os
 import signal
 import threading
 import time
-import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -116,67 +114,17 @@ class TrainData:
         return len(self.arrays["rewards"])
 
 
-def _content_sha256(arrays: Mapping[str, np.ndarray]) -> str:
-    """sha256 over sorted keys of ``key|dtype|shape|`` + bytes; the same rule as
-    ``testbed.rl.dataset.dataset_sha256`` (meta_json excluded)."""
-    h = hashlib.sha256()
-    for key in sorted(arrays):
-        a = np.ascontiguousarray(arrays[key])
-        h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
 def load_train_data(path: str | Path) -> TrainData:
-    """Read a dataset ``.npz`` (``allow_pickle=False``) and check what training needs."""
-    path = Path(path)
-    if not path.exists():
-        raise UserError(f"{path}: no such dataset file")
-    if path.is_dir():
-        raise UserError(f"{path}: is a folder, not a dataset file")
-    if not zipfile.is_zipfile(path):
-        raise UserError(f"{path}: not a transition dataset (expected an .npz)")
-    raw: dict[str, np.ndarray] = {}
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            for k in z.files:
-                raw[k] = z[k]
-    except ValueError as e:  # object arrays would need pickle: refused
-        raise UserError(f"{path}: not a transition dataset: {str(e).splitlines()[0]}") from None
-    except (OSError, zipfile.BadZipFile, EOFError) as e:
-        raise UserError(f"{path}: cannot read as .npz: {e}") from None
-    meta: dict[str, Any] = {}
-    if "meta_json" in raw:
-        m = raw.pop("meta_json")
-        try:
-            meta = json.loads(str(m))
-        except ValueError as e:
-            raise UserError(f"{path}: key 'meta_json' is not valid JSON: {e}") from None
-        if not isinstance(meta, dict):
-            raise UserError(f"{path}: key 'meta_json' must hold a JSON object")
-    missing = [k for k in REQUIRED if k not in raw]
-    if missing:
-        raise UserError(f"{path}: not a transition dataset: missing key(s) {', '.join(missing)}")
-    n = len(raw["observations"])
-    if n == 0:
+    """Read and check a dataset file (``testbed.rl.dataset.load_dataset``: no pickle, UserError
+    naming the key for anything off) and keep what training needs, as float32 / int64."""
+    from testbed.rl.dataset import load_dataset
+
+    ds = load_dataset(path)
+    if len(ds) == 0:
         raise UserError(f"{path}: the dataset holds no transitions")
-    for k, (kind, tail) in REQUIRED.items():
-        a = raw[k]
-        if a.dtype.kind != kind and not (kind == "i" and a.dtype.kind == "u"):
-            raise UserError(f"{path}: key {k!r} has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
-        if a.ndim != 1 + len(tail) or a.shape[0] != n:
-            raise UserError(f"{path}: key {k!r} has shape {a.shape}, expected ({n}{', D' * len(tail)})")
-        if kind == "f" and not np.isfinite(a).all():
-            raise UserError(f"{path}: key {k!r} holds NaN or infinite values")
-    if raw["next_observations"].shape != raw["observations"].shape:
-        raise UserError(f"{path}: next_observations {raw['next_observations'].shape} != observations {raw['observations'].shape}")
-    for k in ("terminals", "timeouts"):
-        if not np.isin(raw[k], (0.0, 1.0)).all():
-            raise UserError(f"{path}: key {k!r} must hold only 0 and 1")
-    sha = _content_sha256(raw)
-    arrays = {k: raw[k].astype(np.float32, copy=False) for k in REQUIRED if k != "episode"}
-    arrays["episode"] = raw["episode"].astype(np.int64, copy=False)
-    return TrainData(path=path, arrays=arrays, meta=meta, sha256=sha)
+    arrays = {k: getattr(ds, k).astype(np.float32, copy=False) for k in REQUIRED if k != "episode"}
+    arrays["episode"] = ds.episode.astype(np.int64, copy=False)
+    return TrainData(path=Path(path), arrays=arrays, meta=ds.meta, sha256=ds.sha256())
 
 
 def load_dataset_arrays(path: str | Path) -> dict[str, np.ndarray]:

@@ -55,6 +55,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from testbed.config import json_default
 from testbed.errors import UserError
 from testbed.twin.frame import CATEGORIES, DIRECTIONS, wrap_angle
 
@@ -365,14 +366,6 @@ def sidecar_path(path: str | Path) -> Path:
     return path.with_name(path.name + ".meta.json")
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, (Path,)):
-        return str(o)
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
-
-
 def write_log(df: pd.DataFrame, path: str | Path, fmt: str | None = None,
               metadata: dict | None = None) -> Path:
     """Validate ``df`` and write it as Parquet (default; by suffix) or CSV (+ ``.meta.json`` sidecar).
@@ -385,7 +378,7 @@ def write_log(df: pd.DataFrame, path: str | Path, fmt: str | None = None,
     df = validate_log(df, f"write_log({path})")
     meta = {"schema_version": SCHEMA_VERSION, "units": dict(UNITS), **(metadata or {})}
     try:
-        meta_json = json.dumps(meta, default=_json_default, sort_keys=True)
+        meta_json = json.dumps(meta, default=json_default, sort_keys=True)
     except (TypeError, ValueError) as e:
         raise UserError(f"{path}: metadata is not JSON-serialisable: {e}") from None
     path.parent.mkdir(parents=True, exist_ok=True)

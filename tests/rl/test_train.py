@@ -8,6 +8,8 @@ import os
 import signal
 
 import numpy as np
+
+from testbed.rl.dataset import Dataset
 import pytest
 import torch
 
@@ -58,8 +60,10 @@ def make_toy(path, episodes=60, seed=0):
                 cols[k].append(val)
             d, v = d2, v2
     arrays = {k: np.asarray(v, np.int64 if k == "episode" else np.float32) for k, v in cols.items()}
-    meta = {"intersection": "toy", "direction": "straight", "conditions": {}}
-    np.savez(path, **arrays, meta_json=np.array(json.dumps(meta)))
+    n = len(arrays["rewards"])
+    Dataset(**arrays, t=np.tile(np.arange(T) * DT, episodes), lateral_offset=np.zeros(n, np.float32),
+            reward_terms=np.zeros((n, 3), np.float32),
+            meta={"intersection": "toy", "direction": "straight", "conditions": {}}).save(path)
     return path, float(arrays["rewards"].mean())
 
 
