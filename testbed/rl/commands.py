@@ -240,7 +240,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         agent = load_bundle(args.agent)
         policy = agent.act
-        label = f"agent {args.agent} (lambda {agent.manifest.get('lambda')}, {agent.manifest.get('form')} form)"
+        label = f"agent {args.agent} (lambda {agent.manifest.get('lambda')}, {agent.manifest.get('lambda_form')} form)"
     with LocalDrivingEnv(args.intersection, route=route, density=args.density, seed=args.seed) as env:
         res = evaluate_policy(policy, args.intersection, direction=args.direction, episodes=args.episodes,
                               env=env)
@@ -260,7 +260,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"verified": True, "tree_sha256": agent.tree_sha256, "manifest": m}, indent=2))
         return 0
-    info = {k: m[k] for k in ("intersection", "direction", "conditions", "lambda", "form", "seed", "training_steps",
+    info = {k: m[k] for k in ("intersection", "direction", "conditions", "lambda", "lambda_form", "seed", "training_steps",
                               "dataset_sha256") if k in m}
     info["files"] = {name: f"{f['bytes']} B" for name, f in m.get("files", {}).items()}
     info["evaluation"] = m.get("evaluation", {})
