@@ -5,8 +5,10 @@ a path is given), with the same network sizes (256 x 256, obs 36, act 3),
 batch 256, alpha 2.5, normalized form and the same torch thread count:
 
 * gradient steps per second of ``TD3BC.train_steps`` for each (matmul
-  precision, workers) variant, at one torch thread ("fp32" is the reference's
-  arithmetic; 2 workers add a helper thread, same values),
+  precision, workers, torch threads) variant ("fp32" is the reference's
+  arithmetic, "bf16" mixed precision; 2 workers add a helper thread, same
+  values as one); the row that ``ldt agents train`` uses (``TRAIN_DEFAULT``:
+  fp32, 1 worker, 1 torch thread per run) is marked,
 * gradient steps per second of d3rlpy 2.8.1's ``TD3PlusBC.update`` on
   mini-batches of the same size drawn with numpy from the same normalised
   arrays (no scalers, no evaluation, no logging), at each torch thread count
@@ -47,6 +49,9 @@ from testbed.rl.td3bc import TD3BC, TD3BCConfig, NumpyPolicy
 __all__ = ["run_bench", "format_table", "cpu_sample", "cpu_usage"]
 
 OBS_DIM, ACT_DIM, HIDDEN, BATCH, ALPHA = 36, 3, (256, 256), 256, 2.5
+# what ``ldt agents train`` runs: TD3BCConfig's default precision, train()'s default
+# worker count, one torch thread per run (the sweep's setting)
+TRAIN_DEFAULT = (TD3BCConfig().matmul_precision, 1, 1)
 
 
 # --------------------------------------------------------------------------
@@ -229,7 +234,7 @@ def run_bench(
     *,
     dataset_path: str | Path | None = None,
     variants: Sequence[tuple[str, int, int]] = (
-        ("fp32", 1, 1), ("fp32", 2, 1), ("fp32", 1, 2), ("bf16", 1, 1), ("bf16", 1, 2),
+        ("fp32", 1, 1), ("fp32", 2, 1), ("fp32", 1, 2), ("bf16", 1, 1), ("bf16", 2, 1), ("bf16", 1, 2),
     ),
     d3rlpy_threads: Sequence[int] = (1, 2),
     include_d3rlpy: bool = True,
@@ -258,7 +263,8 @@ def run_bench(
                 first_agent, first_buf = agent, buf
             name = f"ours {prec}, {workers} worker{'s' if workers > 1 else ''}, {th} thread{'s' if th > 1 else ''}"
             contenders.append((name, int(th), run))
-            rows.append({"name": name, "kind": "ours", "precision": prec, "workers": int(workers), "torch_threads": int(th)})
+            rows.append({"name": name, "kind": "ours", "precision": prec, "workers": int(workers), "torch_threads": int(th),
+                         "train_default": (prec, int(workers), int(th)) == TRAIN_DEFAULT})
         if include_d3rlpy:
             for th in d3rlpy_threads:
                 got = _d3rlpy(first_buf, seed)
@@ -366,11 +372,12 @@ def format_table(result: dict[str, Any]) -> str:
             lines.append(f"{r['name']:<38} {r['skipped']}")
             continue
         rounds = "/".join(f"{v:.0f}" for v in r["rounds_steps_per_s"])
+        name = r["name"] + (" *" if r.get("train_default") else "")
         fl = r.get("final_losses", {})
         steal = max(r["steal_pct"]) if r["steal_pct"] else None
         others = max(r["others_busy_pct"]) if r["others_busy_pct"] else None
         lines.append(
-            f"{r['name']:<38} {_f(r['steps_per_s']):>9} {_f(r.get('ratio_vs_d3rlpy'), '{:.2f}x'):>9} "
+            f"{name:<38} {_f(r['steps_per_s']):>9} {_f(r.get('ratio_vs_d3rlpy'), '{:.2f}x'):>9} "
             f"{_f(r.get('paired_ratio'), '{:.2f}x'):>7} "
             f"{rounds:>24} {_f(fl.get('critic_loss'), '{:.4f}'):>12} {_f(fl.get('actor_loss'), '{:.4f}'):>11} "
             f"{_f(steal):>8} {_f(others):>9}"
@@ -385,5 +392,6 @@ def format_table(result: dict[str, Any]) -> str:
         "ratio to the fastest d3rlpy row of that round.",
         "losses: mean over each contender's last round (critic: sum over the twin critics of the MSE); "
         "steal / others: the worst round, % of all CPUs' time (others: processes other than this one).",
+        "*: the variant `ldt agents train` uses (fp32, 1 worker, 1 torch thread per run).",
     ]
     return "\n".join(lines)

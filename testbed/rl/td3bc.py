@@ -39,8 +39,11 @@ losses are summed as tensors and read only when asked for. What is left is
 the matrix products themselves: about 215 M multiply-adds per step at batch 256
 (256 x 256 layers), 3.5 ms at the ~124 GFLOP/s one core of this machine's CPU
 reaches in float32, so one core tops out near 280 steps/s whatever the
-framework; ``matmul_precision="bf16"`` runs the 256 x 256 products on the
-CPU's bf16 units instead (not bit-faithful, see the field).
+framework; ``matmul_precision="bf16"`` is standard mixed precision instead
+(float32 master weights, Adam and losses; bf16 weight copies refreshed once
+per optimizer step, bf16 activations and gradients through every layer but
+the last, on the CPU's AMX / AVX512-BF16 units; not bit-faithful, see the
+field). Either precision runs on one or two workers.
 """
 
 from __future__ import annotations
@@ -70,9 +73,14 @@ __all__ = [
 
 FORMS = ("normalized", "raw")
 PRECISIONS = ("fp32", "bf16")
-_MKLDNN_MATMUL = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
-if _MKLDNN_MATMUL is not None and not hasattr(_MKLDNN_MATMUL, "fp32_precision"):
-    _MKLDNN_MATMUL = None
+BF16 = torch.bfloat16
+# oneDNN's linear with the bias and ReLU fused (bf16 in, bf16 out, f32 accumulation):
+# saves the bias broadcast and the ReLU pass over bf16 tensors, which are slow in aten
+_MKLDNN = getattr(torch.ops, "mkldnn", None)
+try:
+    _LINEAR_RELU = _MKLDNN._linear_pointwise if _MKLDNN._is_mkldnn_bf16_supported() else None
+except (AttributeError, RuntimeError):
+    _LINEAR_RELU = None
 N_CRITICS = 2  # TD3's twin critics
 _RELU_BWD = torch.ops.aten.threshold_backward.grad_input  # relu': grad where the output > 0
 _TANH_BWD = torch.ops.aten.tanh_backward.grad_input  # tanh': grad * (1 - y^2)
@@ -140,11 +148,18 @@ class TD3BCConfig:
 
     matmul_precision: Literal["fp32", "bf16"] = "fp32"
     """"fp32" (default): IEEE float32 products everywhere, the reference's arithmetic.
-    "bf16": the hidden x hidden products (256 x 256, forward and backward) round
-    their inputs to bfloat16 and run on the CPU's AMX/AVX512-BF16 units through
-    oneDNN, accumulating in float32; weights, Adam, targets and the small first and
-    last layers stay float32. About 3x faster products on CPUs with AMX, same
-    algorithm and parameter count, not bit-faithful (relative error ~3e-3 per product)."""
+    "bf16": standard mixed precision. Float32 master weights, Adam moments,
+    targets and losses; a bfloat16 copy of each network's flat parameters,
+    refreshed by one cast after every optimizer step and soft target update;
+    every layer but the last runs on bfloat16 tensors (the batch's bf16 copy or
+    the previous bf16 activation, bias and ReLU fused through oneDNN, float32
+    accumulation on the CPU's AMX / AVX512-BF16 units), and so do the gradients
+    below the last layer; the last layer (hidden -> Q or action), its input
+    gradient and ReLU mask stay float32 (rounded once to bf16 below it); weight
+    gradients come out of bf16 products and are widened into the float32 flat
+    gradient. Same algorithm and parameter count, not bit-faithful (relative
+    error ~3e-3 per product); ``critic_q``, ``policy`` and ``act`` always run in
+    float32 on the master weights."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
@@ -501,6 +516,14 @@ class TD3BC:
         self.critic_opt = _Adam(self.critic_flat, self.critic_grad_flat, cfg.critic_lr)
         self.gen = torch.Generator().manual_seed(self.seed + 1)
         self.total_it = 0
+        self._bf16 = cfg.matmul_precision == "bf16"
+        if self._bf16:
+            # bfloat16 copies of the flat parameters (views per layer), refreshed
+            # after every change of their float32 masters (_refresh_bf16)
+            self.actor_bf = self.actor_flat.to(BF16)
+            self.critic_bf = self.critic_flat.to(BF16)
+            self.actor_target_bf = self.actor_target_flat.to(BF16)
+            self.critic_target_bf = self.critic_target_flat.to(BF16)
         self._alloc(B)
         self._stats = torch.zeros(len(self.STAT_NAMES))
         self._n_critic = 0
@@ -508,10 +531,6 @@ class TD3BC:
         self._np_policy: NumpyPolicy | None = None
         self._lam_raw = torch.tensor(float(cfg.lambda_))
         self._worker: _Helper | None = None
-        self._bf16 = cfg.matmul_precision == "bf16"
-        if self._bf16 and _MKLDNN_MATMUL is None:
-            raise UserError("TD3BCConfig: matmul_precision 'bf16' needs torch.backends.mkldnn.matmul (torch >= 2.9)")
-        self._prec_saved = _MKLDNN_MATMUL.fp32_precision if self._bf16 else "ieee"
 
     # ---- construction helpers
     @classmethod
@@ -535,20 +554,29 @@ class TD3BC:
         self._noise = z(B, A)
         self._y = z(B, 1)
         self._qmin = z(B, 1)
+        # hidden activations and gradients: bfloat16 in mixed precision
+        hd = {"dtype": BF16} if self._bf16 else {}
+        # the last hidden activation feeds the float32 last layer: float32
+        ha = [{} if i == len(H) - 1 else hd for i in range(len(H))]
         # activations: target actor, target critics, critics, actor, Q1 path
-        self._ta_h = [z(B, h) for h in H] + [z(B, A)]
-        self._tc_h = [z(K, B, h) for h in H] + [z(K, B, 1)]
-        self._c_h = [z(K, B, h) for h in H] + [z(K, B, 1)]
-        self._a_h = [z(B, h) for h in H] + [z(B, A)]
-        self._q1_h = [z(B, h) for h in H] + [z(B, 1)]
+        self._ta_h = [z(B, h, **ha[i]) for i, h in enumerate(H)] + [z(B, A)]
+        self._tc_h = [z(K, B, h, **ha[i]) for i, h in enumerate(H)] + [z(K, B, 1)]
+        self._c_h = [z(K, B, h, **ha[i]) for i, h in enumerate(H)] + [z(K, B, 1)]
+        self._a_h = [z(B, h, **ha[i]) for i, h in enumerate(H)] + [z(B, A)]
+        self._q1_h = [z(B, h, **ha[i]) for i, h in enumerate(H)] + [z(B, 1)]
         # gradient scratch
-        self._c_g = [z(K, B, h) for h in H]
-        self._q1_g = [z(B, h) for h in H]
-        self._a_g = [z(B, h) for h in H]
+        self._c_g = [z(K, B, h, **hd) for h in H]
+        self._q1_g = [z(B, h, **hd) for h in H]
+        self._a_g = [z(B, h, **hd) for h in H]
+        if self._bf16:  # bf16 copies of the batch's inputs and of pi(s)
+            self._sa_b, self._s2a2_b = z(B, S + A, **hd), z(B, S + A, **hd)
+            self._s_b, self._s2_b = z(B, S, **hd), z(B, S, **hd)
+            self._spi_b = z(B, S + A, **hd)  # [s | pi(s)] for Q_1(s, pi(s))
         self._gpi = z(B, A)
         self._tmp = z(B, A)
         self._B = B
         self._tcache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._bcache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self._member_views()
 
     def _member_views(self) -> None:
@@ -575,6 +603,24 @@ class TD3BC:
         self._c0_w_last = C[-2].view(1, -1)  # (1, H): W_last^T of Q_1
         pi = self._a_h[-1]
         half = B // 2
+        # bfloat16 twins of the parameter lists (same layer views), keyed by the list
+        self._bf_of: dict[int, list[torch.Tensor]] = {}
+        if self._bf16:
+            a_shapes, c_shapes = self._a_shapes, self._c_shapes
+
+            def cmember(flat: torch.Tensor, k: int) -> list[torch.Tensor]:
+                return [t[k].view(-1) if i % 2 else t[k] for i, t in enumerate(_views(flat, c_shapes))]
+
+            self._bf_of[id(self.actor)] = _views(self.actor_bf, a_shapes)
+            self._bf_of[id(self.actor_target)] = _views(self.actor_target_bf, a_shapes)
+            for k in range(K):
+                self._bf_of[id(self._cP[k])] = cmember(self.critic_bf, k)
+                self._bf_of[id(self._ctP[k])] = cmember(self.critic_target_bf, k)
+        if self._bf16:
+            self._xb = {id(self._sa): self._sa_b, id(self._s): self._s_b, id(self._s2): self._s2_b,
+                        id(self._s2a2): self._s2a2_b}
+            self._c0_wa_b = self._bf_of[id(C)][0][S:]
+            self._q1_halves_b = [self._spi_b[lo:hi] for lo, hi in ((0, B // 2), (B // 2, B))]
         self._q1_halves = [
             (lo, hi, self._s[lo:hi], pi[lo:hi], [t[lo:hi] for t in self._q1_h], [t[lo:hi] for t in self._q1_g],
              self._gpi[lo:hi], self._c0_w_last.expand(hi - lo, -1))
@@ -589,22 +635,30 @@ class TD3BC:
         return hit[1]
 
     # ---- forward and backward passes (no autograd anywhere: nothing requires grad)
-    def _lp(self, on: bool) -> None:
-        """bf16 products for hidden x hidden layers when matmul_precision is "bf16"."""
-        if self._bf16:
-            _MKLDNN_MATMUL.fp32_precision = "bf16" if on else self._prec_saved
+    def _twin(self, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """A buffer of ``x``'s shape in ``dtype``, paired with the persistent tensor ``x``, made once."""
+        key = (id(x), dtype)
+        hit = self._bcache.get(key)
+        if hit is None or hit[0] is not x:
+            hit = self._bcache[key] = (x, torch.empty(x.shape, dtype=dtype))
+        return hit[1]
 
-    def _mlp(self, x: torch.Tensor, params: list[torch.Tensor], outs: list[torch.Tensor]) -> torch.Tensor:
+    def _refresh_bf16(self, *which: str) -> None:
+        """Re-cast the bfloat16 copies of the named flat parameters (all when none named)."""
+        if not self._bf16:
+            return
+        for name in which or ("actor", "critic", "actor_target", "critic_target"):
+            getattr(self, f"{name}_bf").copy_(getattr(self, f"{name}_flat"))
+
+    def _mlp(self, x: torch.Tensor, params: list[torch.Tensor], outs: list[torch.Tensor],
+             lowp: bool | None = None) -> torch.Tensor:
         """ReLU MLP into preallocated ``outs``; last layer linear. x @ W + b."""
+        if self._bf16 if lowp is None else lowp:
+            return self._mlp_lp(x, params, outs)
         h = x
         n = len(params) // 2
         for i in range(n):
-            hidden = 0 < i < n - 1
-            if hidden:
-                self._lp(True)
             torch.addmm(params[2 * i + 1], h, params[2 * i], out=outs[i])
-            if hidden:
-                self._lp(False)
             h = outs[i]
             if i < n - 1:
                 h.relu_()
@@ -616,34 +670,99 @@ class TD3BC:
         MLP: weight and bias gradients into ``G`` (at ``stop`` only if
         ``weights_at_stop``), starting from ``g`` = dL/d(pre-activation of layer
         ``top``); returns dL/d(pre-activation of layer ``stop``). x @ W + b layout."""
+        if self._bf16:
+            return self._backward_lp(x, g, P, G, acts, gs, top, stop, weights_at_stop)
         n = len(P) // 2
         top = n - 1 if top is None else top
         for i in range(top, stop - 1, -1):
-            hidden = 0 < i < n - 1
             if i > stop or weights_at_stop:
                 self._weight_grad(i, x, g, G, acts)
             if i > stop:
                 gi = gs[i - 1]
-                if hidden:
-                    self._lp(True)
                 torch.mm(g, self._t(P[2 * i]), out=gi)
-                if hidden:
-                    self._lp(False)
                 _RELU_BWD(gi, acts[i - 1], 0.0, grad_input=gi)
                 g = gi
         return g
 
     def _weight_grad(self, i: int, x, g, G, acts) -> None:
         """dW_i and db_i alone (the other half of a split layer)."""
-        n = len(G) // 2
-        hidden = 0 < i < n - 1
+        if self._bf16:
+            return self._weight_grad_lp(i, x, g, G, acts)
         a_in = acts[i - 1] if i > 0 else x
-        if hidden:
-            self._lp(True)
         torch.mm(self._t(a_in), g, out=G[2 * i])
-        if hidden:
-            self._lp(False)
         torch.sum(g, 0, out=G[2 * i + 1])
+
+    # ---- the same passes in mixed precision (matmul_precision "bf16")
+    #
+    # Every layer but the last runs on bfloat16 tensors: its input (the batch's
+    # bf16 copy or the previous layer's bf16 activation), the bf16 weight copy,
+    # a bf16 output with float32 accumulation inside the product; ReLU in place.
+    # The last layer (hidden -> Q or action) is float32 on a float32 copy of the
+    # last hidden activation. Backward: the last layer's input gradient and its
+    # ReLU mask in float32 (its bias gradient summed there), then rounded once
+    # to bf16; below it, bf16 gradients; each weight gradient comes out of a bf16
+    # product and is widened into the float32 flat gradient. Conversions happen
+    # only at those two boundaries (a few 256 x 256 casts per network and step).
+
+    def _lin_relu(self, h: torch.Tensor, W: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``relu(h @ W + b)`` on bf16 tensors, a new bf16 tensor (W stored (in, out))."""
+        if _LINEAR_RELU is not None:
+            return _LINEAR_RELU(h, self._t(W), b, "relu", [], "")
+        return torch.addmm(b, h, W).relu_()
+
+    def _hidden_lp(self, h: torch.Tensor, Pb: list[torch.Tensor], outs: list[torch.Tensor], first: int = 0) -> None:
+        """Layers ``first`` .. n-2 in bf16 from the bf16 input ``h``: activations below the
+        last hidden one are the bf16 results themselves (the list entries are rebound);
+        the last hidden one is widened into its float32 buffer."""
+        n = len(Pb) // 2
+        for i in range(first, n - 1):
+            h = self._lin_relu(h, Pb[2 * i], Pb[2 * i + 1])
+            if i < n - 2:
+                outs[i] = h
+            else:
+                outs[i].copy_(h)
+
+    def _mlp_lp(self, x, P, outs) -> torch.Tensor:
+        self._hidden_lp(self._xb[id(x)], self._bf_of[id(P)], outs)
+        n = len(P) // 2
+        torch.addmm(P[-1], outs[n - 2], P[-2], out=outs[n - 1])
+        return outs[n - 1]
+
+    def _backward_lp(self, x, g, P, G, acts, gs, top, stop, weights_at_stop) -> torch.Tensor:
+        n = len(P) // 2
+        top = n - 1 if top is None else top
+        for i in range(top, stop - 1, -1):
+            if i > stop or weights_at_stop:
+                self._weight_grad_lp(i, x, g, G, acts)
+            if i > stop:
+                gi = gs[i - 1]
+                if i == n - 1:  # float32 layer, then one rounding of its input gradient
+                    gf = self._twin(gi, torch.float32)
+                    torch.mm(g, self._t(P[2 * i]), out=gf)
+                    _RELU_BWD(gf, acts[i - 1], 0.0, grad_input=gf)
+                    gi.copy_(gf)
+                else:
+                    torch.mm(g, self._t(self._bf_of[id(P)][2 * i]), out=gi)
+                    _RELU_BWD(gi, acts[i - 1], 0.0, grad_input=gi)
+                g = gi
+        return g
+
+    def _weight_grad_lp(self, i: int, x, g, G, acts) -> None:
+        n = len(G) // 2
+        if i == n - 1:  # float32 layer on the float32 copy of its input
+            torch.mm(self._t(acts[i - 1]), g, out=G[2 * i])
+            torch.sum(g, 0, out=G[2 * i + 1])
+            return
+        a_in = acts[i - 1] if i > 0 else self._xb[id(x)]
+        wb = self._twin(G[2 * i], BF16)
+        torch.mm(self._t(a_in), g, out=wb)
+        G[2 * i].copy_(wb)  # widened into the float32 flat gradient
+        if i == n - 2:  # the float32 gradient this bf16 one was rounded from
+            torch.sum(self._twin(g, torch.float32), 0, out=G[2 * i + 1])
+        else:  # summed in bf16 (float accumulation inside), widened
+            db = self._twin(G[2 * i + 1], BF16)
+            torch.sum(g, 0, out=db)
+            G[2 * i + 1].copy_(db)
 
     def critic_q(self, obs_n: torch.Tensor, act_s: torch.Tensor, target: bool = False) -> torch.Tensor:
         """Q of both critics, shape (2, B, 1), for normalised obs and scaled actions (allocates)."""
@@ -652,20 +771,14 @@ class TD3BC:
         out = []
         for P in members:
             outs = [torch.empty(x.shape[0], p.shape[-1]) for p in P[0::2]]
-            out.append(self._mlp(x, P, outs).clone())
-        try:
-            return torch.stack(out)
-        finally:
-            self._lp(False)
+            out.append(self._mlp(x, P, outs, lowp=False).clone())
+        return torch.stack(out)
 
     def policy(self, obs_n: torch.Tensor, target: bool = False) -> torch.Tensor:
         """Scaled action in [-1, 1] for normalised observations (B, S) (allocates)."""
         params = self.actor_target if target else self.actor
         outs = [torch.empty(obs_n.shape[0], p.shape[-1]) for p in params[0::2]]
-        try:
-            return self._mlp(obs_n, params, outs).tanh_().clone()
-        finally:
-            self._lp(False)
+        return self._mlp(obs_n, params, outs, lowp=False).tanh_().clone()
 
     # ---- one gradient step, in phases of two halves each
     #
@@ -695,6 +808,12 @@ class TD3BC:
         sa, s2a2 = self._sa, self._s2a2
         s, a, s2, a2, r, nd = self._s, self._a, self._s2, self._a2, self._r, self._nd
 
+        if self._bf16:  # bf16 copies of the inputs (a' columns once a' is known)
+            self._sa_b.copy_(sa)
+            self._s_b.copy_(s)
+            self._s2_b.copy_(s2)
+            self._s2a2_b[:, : cfg.obs_dim].copy_(s2)
+
         # phase 1: a' = clip(pi'(s') + clip(eps, -c, c), -1, 1) | Q_2(s, a)
         def target_action() -> None:
             pi2 = self._mlp(s2, self.actor_target, self._ta_h).tanh_()
@@ -704,6 +823,8 @@ class TD3BC:
             self._noise.clamp_(-cfg.noise_clip, cfg.noise_clip)
             torch.add(pi2, self._noise, out=self._tmp)
             a2.copy_(self._tmp).clamp_(-1.0, 1.0)
+            if self._bf16:
+                self._s2a2_b[:, cfg.obs_dim :].copy_(a2)
 
         self._run(target_action, lambda: self._mlp(sa, self._cP[1], self._c_hk[1]))
 
@@ -735,11 +856,13 @@ class TD3BC:
             lambda: self._backward(sa, g[1], self._cP[1], self._cG[1], self._c_hk[1], self._c_gk[1]),
         )
         self.critic_opt.step()
+        self._refresh_bf16("critic")
         self._n_critic += 1
 
         if actor_step:
             self._actor_step(s, a)
             self.actor_target_flat.lerp_(self.actor_flat, cfg.tau)
+            self._refresh_bf16("actor_target")
 
     def _actor_step(self, s: torch.Tensor, a: torch.Tensor) -> None:
         cfg = self.cfg
@@ -764,26 +887,26 @@ class TD3BC:
             hh[0].addmm_(pi_r, wa)
             hh[0].relu_()
             for i in range(1, n):
-                hidden = i < n - 1
-                if hidden:
-                    self._lp(True)
                 torch.addmm(C[2 * i + 1], hh[i - 1], C[2 * i], out=hh[i])
-                if hidden:
-                    self._lp(False)
+                if i < n - 1:
                     hh[i].relu_()
             torch.mul(w_last, -1.0 / B, out=gg[n - 2])
             for i in range(n - 1, 0, -1):
                 gi = gg[i - 1]
                 if i < n - 1:
-                    self._lp(True)
                     torch.mm(gg[i], self._t(C[2 * i]), out=gi)
-                    self._lp(False)
                 _RELU_BWD(gi, hh[i - 1], 0.0, grad_input=gi)
             torch.mm(gg[0], wa_t, out=gpi_r)
+
+        if self._bf16:
+            q1_half = self._q1_half_lp
+            self._spi_b[:, : cfg.obs_dim].copy_(self._s_b)
+            self._spi_b[:, cfg.obs_dim :].copy_(pi)
 
         def helper4a() -> None:
             q1_half(1)
             self.critic_target_flat.lerp_(self.critic_flat, cfg.tau)
+            self._refresh_bf16("critic_target")
 
         self._run(lambda: q1_half(0), helper4a)
         Q = h[n - 1]  # (B, 1)
@@ -804,18 +927,39 @@ class TD3BC:
         # phase 4b: the layers below | dW, db of the last hidden x hidden layer
         if n >= 3:
             k, dz = n - 2, self._dz
+            Wk = self._bf_of[id(self.actor)][2 * k] if self._bf16 else self.actor[2 * k]
 
             def main4b() -> None:
                 gi = self._a_g[k - 1]
-                self._lp(True)
-                torch.mm(dz, self._t(self.actor[2 * k]), out=gi)
-                self._lp(False)
+                torch.mm(dz, self._t(Wk), out=gi)
                 _RELU_BWD(gi, self._a_h[k - 1], 0.0, grad_input=gi)
                 self._backward(s, gi, self.actor, self.actor_grad, self._a_h, self._a_g, top=k - 1, stop=0)
 
             self._run(main4b, lambda: self._weight_grad(k, s, dz, self.actor_grad, self._a_h))
         self.actor_opt.step()
+        self._refresh_bf16("actor")
         self._n_actor += 1
+
+    def _q1_half_lp(self, part: int) -> None:
+        """Q_1(s, pi) and -(1/B) dQ_1/dpi on one half of the batch, in mixed precision."""
+        B = self._B
+        C = self._cP[0]
+        Cb = self._bf_of[id(C)]
+        n = len(C) // 2
+        lo, hi, s_r, pi_r, hh, gg, gpi_r, w_last = self._q1_halves[part]
+        self._hidden_lp(self._q1_halves_b[part], Cb, hh)  # first layer on [s | pi]
+        hf = hh[n - 2]
+        torch.addmm(C[-1], hf, C[-2], out=hh[n - 1])
+        gf = self._twin(gg[n - 2], torch.float32)
+        torch.mul(w_last, -1.0 / B, out=gf)
+        _RELU_BWD(gf, hf, 0.0, grad_input=gf)
+        gg[n - 2].copy_(gf)
+        for i in range(n - 2, 0, -1):
+            torch.mm(gg[i], self._t(Cb[2 * i]), out=gg[i - 1])
+            _RELU_BWD(gg[i - 1], hh[i - 1], 0.0, grad_input=gg[i - 1])
+        gpi_b = self._twin(gpi_r, BF16)
+        torch.mm(gg[0], self._t(self._c0_wa_b), out=gpi_b)
+        gpi_r.copy_(gpi_b)
 
     # ---- public training API
     def _load_batch(self, batch: Batch) -> None:
@@ -843,10 +987,7 @@ class TD3BC:
             self._noise.copy_(noise)
         self._stats.zero_()
         self._n_critic = self._n_actor = 0
-        try:
-            self._step(noise_given=noise is not None)
-        finally:
-            self._lp(False)
+        self._step(noise_given=noise is not None)
         return self.read_stats(reset=True) | {"actor_updated": float(self.total_it % self.cfg.policy_freq == 0)}
 
     def train_steps(self, buffer: ReplayBuffer, n: int, read: bool = True, workers: int = 1) -> dict[str, float]:
@@ -860,12 +1001,11 @@ class TD3BC:
         the target critic's second member, half of the actor's backward pass)
         on a second thread, each thread with one torch thread: up to ~1.7x on two
         free cores, about 1x when the second core is busy, and the same values as
-        one worker. Leave torch at one thread then (``torch.set_num_threads(1)``).
+        one worker, in either precision. Leave torch at one thread then
+        (``torch.set_num_threads(1)``).
         """
         if workers not in (1, 2):
             raise UserError(f"workers must be 1 or 2, got {workers}")
-        if workers == 2 and self._bf16:
-            raise UserError("matmul_precision 'bf16' runs on one worker: its switch is process-wide")
         B = self.cfg.batch_size
         if self._B != B:
             self._alloc(B)
@@ -881,7 +1021,6 @@ class TD3BC:
                 torch.index_select(rd, 0, idx, out=self._rd)
                 self._step()
         finally:
-            self._lp(False)  # a Ctrl-C mid-step must not leave bf16 products switched on
             if self._worker is not None:
                 self._worker.close()
                 self._worker = None
@@ -970,6 +1109,7 @@ class TD3BC:
         self._n_critic, self._n_actor = (int(x) for x in sd["stats.counts"].tolist())
         self.norm = Normalizer.from_tensors(sd)
         self._np_policy = None
+        self._refresh_bf16()
 
 
 # --------------------------------------------------------------------------

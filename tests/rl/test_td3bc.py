@@ -342,6 +342,94 @@ def test_bf16_products_track_fp32_and_restore_the_global_setting():
         assert outs["bf16"][k] == pytest.approx(outs["fp32"][k], rel=0.05), k
 
 
+def _bf16_and_fp32(**kw):
+    return {prec: _agent(matmul_precision=prec, **kw) for prec in ("fp32", "bf16")}
+
+
+def test_bf16_losses_track_fp32_over_200_steps():
+    """Same start, same 200 batches and noise: the mixed-precision losses follow fp32.
+    Tolerance: per 50-step window, the means of critic loss, actor loss, lambda_eff
+    and mean Q within 5 % (observed here: critic loss 1e-4, the others under 2 %)."""
+    ags = _bf16_and_fp32()
+    assert torch.equal(ags["fp32"].critic_flat, ags["bf16"].critic_flat)
+    gen = torch.Generator().manual_seed(21)
+    rows = {"fp32": [], "bf16": []}
+    for _ in range(200):
+        b = _batch(gen)
+        noise = torch.randn(256, A, generator=gen) * 0.2
+        for prec, ag in ags.items():
+            rows[prec].append(ag.update(b, noise=noise))
+    for lo in range(0, 200, 50):
+        for k in ("critic_loss", "actor_loss", "lambda_eff", "mean_q"):
+            m = {p: np.nanmean([r[k] for r in rows[p][lo : lo + 50]]) for p in rows}
+            assert m["bf16"] == pytest.approx(m["fp32"], rel=0.05, abs=1e-3), (lo, k, m)
+    # the parameters themselves stay close too (float32 masters, Adam in float32)
+    rel = float((ags["bf16"].critic_flat - ags["fp32"].critic_flat).norm() / ags["fp32"].critic_flat.norm())
+    assert rel < 0.05, rel  # observed ~0.017 (Adam's sign-like steps amplify tiny differences)
+
+
+def test_bf16_weight_copies_are_refreshed_after_every_step():
+    ag = _agent(matmul_precision="bf16", policy_freq=2)
+    gen = torch.Generator().manual_seed(22)
+
+    def fresh() -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target"):
+            want = getattr(ag, f"{name}_flat").to(torch.bfloat16)
+            assert torch.equal(getattr(ag, f"{name}_bf"), want), (ag.total_it, name)
+
+    fresh()
+    for _ in range(5):
+        before = ag.critic_bf.clone()
+        ag.update(_batch(gen))
+        fresh()
+        assert not torch.equal(ag.critic_bf, before)  # moved with the masters
+    obs, act = _data()
+    buf = ag.make_buffer(obs, act, np.ones(len(obs)), obs, np.zeros(len(obs)))
+    for n in (1, 2, 3):
+        ag.train_steps(buf, n)
+        fresh()
+    # loading a state re-casts the copies from the loaded masters
+    other = _agent(matmul_precision="bf16")
+    other.load_state_dict(ag.state_dict())
+    assert torch.equal(other.critic_bf, ag.critic_bf) and torch.equal(other.actor_target_bf, ag.actor_target_bf)
+
+
+def test_bf16_two_workers_give_the_same_values_as_one():
+    obs, act = _data()
+    for hidden in ((256, 256), (64, 64, 64)):
+        cfg = TD3BCConfig(hidden_sizes=hidden, batch_size=64, matmul_precision="bf16")
+        runs = []
+        for workers in (1, 2):
+            ag = TD3BC.from_dataset(cfg, obs, act, seed=11)
+            buf = ag.make_buffer(obs, act, np.ones(len(obs)), obs, np.zeros(len(obs)))
+            st = ag.train_steps(buf, 9, workers=workers)
+            runs.append((ag.state_dict(), st))
+        (sd1, st1), (sd2, st2) = runs
+        assert st1 == st2
+        for k in sd1:
+            assert torch.equal(sd1[k], sd2[k]), (hidden, k)
+
+
+def test_bf16_training_reaches_the_fp32_evaluation_on_the_toy(tmp_path):
+    """The 1-D driving toy of test_train.py: 800 steps (256 x 256, batch 256) in each
+    precision from the same seed; the evaluations agree within 0.1 normalised reward
+    (observed: 0.966 vs 0.958) and both beat the behaviour policy (0.44) clearly."""
+    from testbed.rl.train import load_dataset_arrays
+    from tests.rl.test_train import make_toy, toy_evaluate
+
+    path, behaviour = make_toy(tmp_path / "toy.npz")
+    d = load_dataset_arrays(path)
+    scores = {}
+    for prec in ("fp32", "bf16"):
+        cfg = TD3BCConfig(matmul_precision=prec)
+        ag = TD3BC.from_dataset(cfg, d["observations"], d["actions"], seed=0)
+        buf = ag.make_buffer(d["observations"], d["actions"], d["rewards"], d["next_observations"], d["terminals"])
+        ag.train_steps(buf, 800)
+        scores[prec] = toy_evaluate(ag.act)["normalized_reward"]
+    assert scores["bf16"] == pytest.approx(scores["fp32"], abs=0.1), scores
+    assert min(scores.values()) > behaviour + 0.2, (scores, behaviour)
+
+
 def test_config_is_validated():
     with pytest.raises(UserError, match="form"):
         TD3BCConfig(form="sometimes")
