@@ -21,7 +21,8 @@ import csv
 import math
 import multiprocessing as mp
 import os
-from dataclasses import asdict, dataclass
+import signal
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -111,6 +112,20 @@ def _worker_init() -> None:
 
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # SIGTERM from the sweep (or from Linux when the sweep process dies, even by SIGKILL) unwinds
+    # the run like Ctrl-C: the checkpoint of the last evaluation stays, SUMO's run folder is removed
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _interrupt(signum, frame) -> None:  # noqa: ANN001
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _finished(run: SweepRun, steps: int) -> bool:
@@ -135,6 +150,7 @@ def run_sweep(spec: SweepSpec, progress: bool = True) -> pd.DataFrame:
                             completed=len(runs) - len(todo))
         if todo:
             ctx = mp.get_context("spawn")  # fresh interpreters: no inherited SUMO or torch state
+            previous_term = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops the workers too
             pool = cf.ProcessPoolExecutor(max_workers=min(spec.jobs, len(todo)), mp_context=ctx,
                                           initializer=_worker_init)
             try:
@@ -143,11 +159,13 @@ def run_sweep(spec: SweepSpec, progress: bool = True) -> pd.DataFrame:
                     fut.result()  # a failed run stops the sweep; finished runs stay on disk
                     bar.advance(task)
             except BaseException:
-                # Ctrl-C or a failed run: stop the workers now; every run keeps its last checkpoint
+                # Ctrl-C, SIGTERM or a failed run: stop the workers now; every run keeps its last checkpoint
                 for proc in list(getattr(pool, "_processes", {}).values()):
                     proc.terminate()
                 pool.shutdown(wait=True, cancel_futures=True)
                 raise
+            finally:
+                signal.signal(signal.SIGTERM, previous_term)
             pool.shutdown(wait=True)
     curves = collect_curves(spec)
     summary = summarize(curves)
@@ -223,10 +241,6 @@ def plot_sweep(summary: pd.DataFrame, path: str | Path, title: str = "TD3+BC lam
     fig.savefig(path)
     plt.close(fig)
     return path
-
-
-def spec_dict(spec: SweepSpec) -> dict[str, Any]:
-    return asdict(spec)
 
 
 def parse_floats(text: str, what: str) -> tuple[float, ...]:

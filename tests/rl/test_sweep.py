@@ -84,3 +84,49 @@ def test_sweep_runs_resumes_and_plots(straight_dataset, tmp_path):
     pd.testing.assert_frame_equal(summary, again)
     assert len(collect_curves(spec)) == 2 * 2 * 3
     assert list(final_table(summary)["lambda"]) == [0.05, 2.5]
+
+
+def _children(pid: int) -> list[int]:
+    import subprocess
+
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sweep"
+    argv = [sys.executable, "-m", "testbed.cli", "agents", "sweep", str(straight_dataset), "--lambdas", "0.05",
+            "--seeds", "2", "--steps", "600", "--eval-every", "50", "--episodes", "1", "--out", str(out), "--json"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    curve = out / "lambda-0.05" / "seed_0" / "learning_curve.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (curve.is_file() and len(curve.read_text().splitlines()) >= 3):
+        assert proc.poll() is None, proc.stderr.read().decode()[-500:]
+        time.sleep(0.2)
+    workers = _children(proc.pid)
+    assert workers, "the sweep started no worker processes"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 130
+    proc.stderr.close()
+    time.sleep(1.0)
+    assert not [w for w in workers if _alive(w)], "a worker outlived the sweep"
+    rows = len(curve.read_text().splitlines())
+    assert rows >= 3
+    # the rerun continues from the checkpoints and finishes
+    spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(out), lambdas=(0.05,), seeds=(0, 1), steps=600,
+                     eval_every=50, episodes=1, jobs=2)
+    summary = run_sweep(spec, progress=False)
+    assert summary["step"].max() == 600 and (summary["seeds"] == 2).all()
