@@ -153,7 +153,7 @@ def _short(v) -> str:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from testbed.rl.bundle import load_bundle
-    from testbed.rl.sweep import SweepSpec, collect_curves, run_sweep, seeds_of
+    from testbed.rl.sweep import SweepSpec, collect_curves, converged_per_seed, run_sweep, seeds_of
 
     out = Path(args.out)
     if not out.parent.exists():
@@ -165,8 +165,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                      form=args.form, jobs=args.jobs)
     summary = run_sweep(spec, progress=True)
     curves = collect_curves(spec)
-    # the converged value of each seed: mean normalized reward of its last five evaluation points
-    last = (curves.sort_values("step").groupby("seed").tail(5).groupby("seed")["normalized_reward"].mean())
+    last = converged_per_seed(curves, args.lambda_)
     best_seed = int(last.idxmax())
     src = runs / f"lambda-{args.lambda_:g}" / f"seed_{best_seed}" / "bundle"
     agent = load_bundle(src)  # verified before it is served

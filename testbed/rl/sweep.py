@@ -209,7 +209,17 @@ def summarize(curves: pd.DataFrame, metric: str = "normalized_reward") -> pd.Dat
     return pd.DataFrame(rows)
 
 
-def final_table(summary: pd.DataFrame, last_points: int = 5) -> pd.DataFrame:
+#: evaluation points averaged for a run's converged value
+CONVERGED_POINTS = 5
+
+
+def converged_per_seed(curves: pd.DataFrame, lambda_: float, metric: str = "normalized_reward") -> pd.Series:
+    """Per seed of one lambda: the mean ``metric`` of its last ``CONVERGED_POINTS`` evaluation points."""
+    runs = curves[curves["lambda_sweep"] == lambda_].sort_values("step")
+    return runs.groupby("seed").tail(CONVERGED_POINTS).groupby("seed")[metric].mean()
+
+
+def final_table(summary: pd.DataFrame, last_points: int = CONVERGED_POINTS) -> pd.DataFrame:
     """Per lambda: the mean over the last ``last_points`` evaluation points (the converged value)."""
     out = []
     for lam, g in summary.groupby("lambda", sort=True):

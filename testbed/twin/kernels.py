@@ -20,6 +20,12 @@ from numba import njit
 
 _TWO_PI = 2.0 * math.pi
 
+# The tracker's state table (``testbed.twin.tracking.Tracker``), one row per track.
+# float columns: position, velocity, shared covariance [p00, p01, p11], heading (unwrapped), size
+X, Y, VX, VY, P00, P01, P11, YAW, LEN, WID = range(10)
+# integer columns: id (-1 while tentative), hits, age (frames), consecutive misses
+ID, HITS, AGE, MISS = range(4)
+
 
 @njit(cache=True)
 def _wrap1(a: float) -> float:
@@ -131,26 +137,26 @@ def predict_and_cost(M, I, cat, Z, dcat, dt, q00, q01, q11, r2, gate_chi2, gate_
     any_ok = False
     for i in range(nt):
         # x += dt vx, y += dt vy; [p00, p01, p11] -> [p00 + 2 dt p01 + dt^2 p11, p01 + dt p11, p11] + q
-        M[i, 0] += dt * M[i, 2]
-        M[i, 1] += dt * M[i, 3]
-        p01 = M[i, 5]
-        p11 = M[i, 6]
-        M[i, 4] += 2.0 * dt * p01 + dt * dt * p11 + q00
-        M[i, 5] = p01 + dt * p11 + q01
-        M[i, 6] = p11 + q11
-        I[i, 2] += 1
-        I[i, 3] += 1
-        s = M[i, 4] + r2
+        M[i, X] += dt * M[i, VX]
+        M[i, Y] += dt * M[i, VY]
+        p01 = M[i, P01]
+        p11 = M[i, P11]
+        M[i, P00] += 2.0 * dt * p01 + dt * dt * p11 + q00
+        M[i, P01] = p01 + dt * p11 + q01
+        M[i, P11] = p11 + q11
+        I[i, AGE] += 1
+        I[i, MISS] += 1
+        s = M[i, P00] + r2
         S[i] = s
         gate = min(gate_chi2 * s, gate_max2)
-        bias = 2.0 * math.log(s) + (tentative_penalty if I[i, 0] < 0 else 0.0)
+        bias = 2.0 * math.log(s) + (tentative_penalty if I[i, ID] < 0 else 0.0)
         tc = cat[i]
         for j in range(nd):
             dc = dcat[j]
             if tc != dc and tc != unknown and dc != unknown:
                 continue
-            ex = Z[j, 0] - M[i, 0]
-            ey = Z[j, 1] - M[i, 1]
+            ex = Z[j, 0] - M[i, X]
+            ey = Z[j, 1] - M[i, Y]
             e2 = ex * ex + ey * ey
             if e2 <= gate:
                 ok[i, j] = True
@@ -167,22 +173,22 @@ def update_tracks(M, I, cat, Z, dcat, rows, cols, S, heading_gain, size_gain, un
         r = rows[k]
         c = cols[k]
         s = S[r]
-        k0 = M[r, 4] / s
-        k1 = M[r, 5] / s
-        ix = Z[c, 0] - M[r, 0]
-        iy = Z[c, 1] - M[r, 1]
-        M[r, 0] += k0 * ix
-        M[r, 1] += k0 * iy
-        M[r, 2] += k1 * ix
-        M[r, 3] += k1 * iy
-        M[r, 6] -= k1 * M[r, 5]
-        M[r, 4] *= 1.0 - k0
-        M[r, 5] *= 1.0 - k0
-        M[r, 7] += heading_gain * _wrap1(Z[c, 2] - M[r, 7])
-        M[r, 8] += size_gain * (Z[c, 3] - M[r, 8])
-        M[r, 9] += size_gain * (Z[c, 4] - M[r, 9])
-        I[r, 1] += 1
-        I[r, 3] = 0
+        k0 = M[r, P00] / s
+        k1 = M[r, P01] / s
+        ix = Z[c, 0] - M[r, X]
+        iy = Z[c, 1] - M[r, Y]
+        M[r, X] += k0 * ix
+        M[r, Y] += k0 * iy
+        M[r, VX] += k1 * ix
+        M[r, VY] += k1 * iy
+        M[r, P11] -= k1 * M[r, P01]
+        M[r, P00] *= 1.0 - k0
+        M[r, P01] *= 1.0 - k0
+        M[r, YAW] += heading_gain * _wrap1(Z[c, 2] - M[r, YAW])
+        M[r, LEN] += size_gain * (Z[c, 3] - M[r, LEN])
+        M[r, WID] += size_gain * (Z[c, 4] - M[r, WID])
+        I[r, HITS] += 1
+        I[r, MISS] = 0
         if cat[r] == unknown and dcat[c] != unknown:
             cat[r] = dcat[c]
 
@@ -196,15 +202,15 @@ def life_cycle(I, next_id, confirm_hits, confirm_window, max_coast_frames):
     keep = np.ones(n, dtype=np.bool_)
     drop = False
     for i in range(n):
-        if I[i, 0] < 0:
-            if I[i, 1] >= confirm_hits and I[i, 2] <= confirm_window:
-                I[i, 0] = next_id
+        if I[i, ID] < 0:
+            if I[i, HITS] >= confirm_hits and I[i, AGE] <= confirm_window:
+                I[i, ID] = next_id
                 next_id += 1
-            elif I[i, 2] >= confirm_window:
+            elif I[i, AGE] >= confirm_window:
                 keep[i] = False
                 drop = True
                 continue
-        if I[i, 0] >= 0 and I[i, 3] > max_coast_frames:
+        if I[i, ID] >= 0 and I[i, MISS] > max_coast_frames:
             keep[i] = False
             drop = True
     return next_id, keep, drop

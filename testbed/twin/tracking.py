@@ -49,7 +49,9 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from testbed.twin.frame import CATEGORY_CODE, FRAME_PERIOD_S
-from testbed.twin.kernels import life_cycle, predict_and_cost, update_tracks
+from testbed.twin.kernels import (  # the state table's columns and the compiled steps
+    AGE, HITS, ID, LEN, MISS, P00, P11, VX, VY, WID, X, Y, YAW, life_cycle, predict_and_cost, update_tracks,
+)
 
 _UNKNOWN = CATEGORY_CODE["unknown"]
 _BIG = 1.0e9
@@ -129,12 +131,6 @@ def _wrap(a):
     return a - _TWO_PI * np.rint(a * (1.0 / _TWO_PI))
 
 
-# float state columns: position, velocity, shared covariance, heading (unwrapped), size
-_X, _Y, _VX, _VY, _P00, _P01, _P11, _YAW, _LEN, _WID = range(10)
-# integer columns: id (-1 while tentative), hits, age (frames), consecutive misses
-_ID, _HITS, _AGE, _MISS = range(4)
-
-
 class Tracker:
     """Tracks detections frame by frame; ``step`` once per frame, in time order."""
 
@@ -210,13 +206,13 @@ class Tracker:
 
         # publish
         M, I = self._M, self._I
-        idx = ((I[:, _ID] >= 0) & (I[:, _MISS] <= s.publish_coast_frames)).nonzero()[0]
+        idx = ((I[:, ID] >= 0) & (I[:, MISS] <= s.publish_coast_frames)).nonzero()[0]
         A, B = M[idx], I[idx]
         best = self._best
         return Tracks(
-            track_id=B[:, _ID], category=self._cat[idx], length=A[:, _LEN], width=A[:, _WID],
-            x=A[:, _X], y=A[:, _Y], vx=A[:, _VX], vy=A[:, _VY], yaw=_wrap(A[:, _YAW]),
-            misses=B[:, _MISS], label=[best[i] for i in idx.tolist()],
+            track_id=B[:, ID], category=self._cat[idx], length=A[:, LEN], width=A[:, WID],
+            x=A[:, X], y=A[:, Y], vx=A[:, VX], vy=A[:, VY], yaw=_wrap(A[:, YAW]),
+            misses=B[:, MISS], label=[best[i] for i in idx.tolist()],
         )
 
     def _vote(self, rows: list[int], cols: list[int], labels: list[str]) -> None:
@@ -252,17 +248,17 @@ class Tracker:
         zf = det.z[free]
         Mn = np.zeros((k, 10))
         Mn[:, 0:2] = zf[:, 0:2]
-        Mn[:, _P00] = self._r2
-        Mn[:, _P11] = s.init_speed_sd_mps ** 2
+        Mn[:, P00] = self._r2
+        Mn[:, P11] = s.init_speed_sd_mps ** 2
         Mn[:, 7:10] = zf[:, 2:5]
         In = np.zeros((k, 4), dtype=np.int64)
-        In[:, _HITS] = 1
-        In[:, _AGE] = 1
+        In[:, HITS] = 1
+        In[:, AGE] = 1
         if s.confirm_hits <= 1:
-            In[:, _ID] = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+            In[:, ID] = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
             self._next_id += k
         else:
-            In[:, _ID] = -1
+            In[:, ID] = -1
         labs = [det.label[i] for i in free.tolist()] if det.label else [""] * k
         if len(self._M):
             self._M = np.concatenate([self._M, Mn])

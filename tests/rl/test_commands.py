@@ -20,22 +20,16 @@ def test_every_agents_command_has_help(args, capsys):
 
 
 @pytest.fixture(scope="module")
-def log(tmp_path_factory):
-    from testbed.twin.record import record
-
-    out = tmp_path_factory.mktemp("cli") / "i1.parquet"
-    record(1, "middle", minutes=2.0, seed=5, out=out, progress=False)
-    return out
+def log(short_log):
+    return short_log
 
 
 @pytest.fixture(scope="module")
-def bundle(log, tmp_path_factory):
-    from testbed.rl.dataset import build_dataset
+def bundle(straight_dataset, tmp_path_factory):
     from testbed.rl.train import train
 
-    d = tmp_path_factory.mktemp("bundle")
-    build_dataset([log], 1, "straight").save(d / "ds.npz")
-    return train(d / "ds.npz", d / "run", steps=20, eval_every=10, progress=False).bundle_path
+    return train(straight_dataset, tmp_path_factory.mktemp("bundle") / "run", steps=20, eval_every=10,
+                 progress=False).bundle_path
 
 
 def _one_line_error(capsys, expected: str) -> None:
@@ -92,3 +86,16 @@ def test_eval_drives_the_conventional_planner_and_an_agent(bundle, capsys):
     assert main(["agents", "eval", str(bundle), "--intersection", "1", "--direction", "straight",
                  "--episodes", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["episodes"] == 1
+
+
+def test_train_bundles_the_best_seed(straight_dataset, tmp_path, capsys):
+    out = tmp_path / "agents" / "straight"
+    out.parent.mkdir()
+    assert main(["agents", "train", str(straight_dataset), "--seeds", "2", "--steps", "20", "--eval-every", "10",
+                 "--episodes", "1", "--out", str(out), "--runs", str(tmp_path / "runs")]) == 0
+    selection = json.loads((tmp_path / "runs" / "selection.json").read_text())
+    per_seed = {int(k): v for k, v in selection["final_normalized_reward_per_seed"].items()}
+    assert sorted(per_seed) == [0, 1] and selection["best_seed"] == max(per_seed, key=per_seed.get)
+    capsys.readouterr()
+    assert main(["agents", "show", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["manifest"]["seed"] == selection["best_seed"]

@@ -7,15 +7,9 @@ import pytest
 
 @pytest.fixture(scope="module")
 def right_turns(tmp_path_factory):
-    from testbed.rl.dataset import build_dataset
-    from testbed.twin.record import record
+    from tests.rl.conftest import record_dataset
 
-    d = tmp_path_factory.mktemp("learn")
-    log = d / "i1.parquet"
-    record(1, "mixed", minutes=60.0, seed=11, out=log, progress=False)
-    path = d / "i1-right.npz"
-    build_dataset([log], 1, "right").save(path)
-    return path
+    return record_dataset(tmp_path_factory.mktemp("learn"), 60.0, 11, "mixed", "right")[1]
 
 
 def test_training_improves_the_closed_loop_reward(right_turns, tmp_path):

@@ -13,19 +13,6 @@ from testbed.errors import UserError
 from testbed.rl.sweep import SweepSpec, collect_curves, final_table, plan_sweep, run_sweep, seeds_of, summarize
 
 
-@pytest.fixture(scope="module")
-def straight_dataset(tmp_path_factory):
-    from testbed.rl.dataset import build_dataset
-    from testbed.twin.record import record
-
-    d = tmp_path_factory.mktemp("sweep")
-    log = d / "i1.parquet"
-    record(1, "middle", minutes=2.0, seed=4, out=log, progress=False)
-    path = d / "i1-straight.npz"
-    build_dataset([log], 1, "straight").save(path)
-    return path
-
-
 def test_plan_names_one_folder_per_lambda_and_seed(tmp_path):
     runs = plan_sweep(SweepSpec(dataset="d.npz", out_dir=str(tmp_path), lambdas=(0.05, 2.5), seeds=(0, 1, 2)))
     assert [(r.lambda_, r.seed) for r in runs] == [(0.05, 0), (0.05, 1), (0.05, 2), (2.5, 0), (2.5, 1), (2.5, 2)]

@@ -309,9 +309,9 @@ def test_train_steps_is_seeded_and_chunking_does_not_matter():
         assert st == pytest.approx(runs[0][1], rel=1e-6)
 
 
-def test_two_workers_give_the_same_values_as_one():
+def _assert_two_workers_same_as_one(cfg: TD3BCConfig) -> None:
+    """Nine steps with one worker and with two from the same seed: the same stats and every tensor equal."""
     obs, act = _data()
-    cfg = TD3BCConfig(hidden_sizes=(64, 64, 64), batch_size=64)  # three hidden layers: the split paths
     runs = []
     for workers in (1, 2):
         ag = TD3BC.from_dataset(cfg, obs, act, seed=11)
@@ -321,7 +321,15 @@ def test_two_workers_give_the_same_values_as_one():
     (sd1, st1), (sd2, st2) = runs
     assert st1 == st2
     for k in sd1:
-        assert torch.equal(sd1[k], sd2[k]), k
+        assert torch.equal(sd1[k], sd2[k]), (cfg.hidden_sizes, cfg.matmul_precision, k)
+
+
+def test_two_workers_give_the_same_values_as_one():
+    cfg = TD3BCConfig(hidden_sizes=(64, 64, 64), batch_size=64)  # three hidden layers: the split paths
+    _assert_two_workers_same_as_one(cfg)
+    obs, act = _data()
+    ag = TD3BC.from_dataset(cfg, obs, act, seed=11)
+    buf = ag.make_buffer(obs, act, np.ones(len(obs)), obs, np.zeros(len(obs)))
     with pytest.raises(UserError, match="workers"):
         ag.train_steps(buf, 1, workers=3)
 
@@ -395,19 +403,8 @@ def test_bf16_weight_copies_are_refreshed_after_every_step():
 
 
 def test_bf16_two_workers_give_the_same_values_as_one():
-    obs, act = _data()
     for hidden in ((256, 256), (64, 64, 64)):
-        cfg = TD3BCConfig(hidden_sizes=hidden, batch_size=64, matmul_precision="bf16")
-        runs = []
-        for workers in (1, 2):
-            ag = TD3BC.from_dataset(cfg, obs, act, seed=11)
-            buf = ag.make_buffer(obs, act, np.ones(len(obs)), obs, np.zeros(len(obs)))
-            st = ag.train_steps(buf, 9, workers=workers)
-            runs.append((ag.state_dict(), st))
-        (sd1, st1), (sd2, st2) = runs
-        assert st1 == st2
-        for k in sd1:
-            assert torch.equal(sd1[k], sd2[k]), (hidden, k)
+        _assert_two_workers_same_as_one(TD3BCConfig(hidden_sizes=hidden, batch_size=64, matmul_precision="bf16"))
 
 
 def test_bf16_training_reaches_the_fp32_evaluation_on_the_toy(tmp_path):
