@@ -25,6 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     from testbed.net import commands as link_commands
     from testbed.twin import commands as twin_commands
     from testbed.rl import commands as agents_commands
+    from testbed.nodes import commands as node_commands
 
     parser = OneLineParser(
         prog="ldt",
@@ -37,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     link_commands.register(groups)
     twin_commands.register(groups)
     agents_commands.register(groups)
+    node_commands.register(groups)
     return parser
 
 

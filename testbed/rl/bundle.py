@@ -14,6 +14,15 @@ A bundle is a folder (``agents/<name>/``) holding exactly:
   + eps), ``norm.act_low``, ``norm.act_high`` (the [-1, 1] action scaling);
 * optionally ``critic.safetensors``: both critics (``critic.<i>.weight``
   (2, in, out), ``critic.<i>.bias`` (2, 1, out));
+* optionally ``manifest.sig``: the operator's detached Ed25519 signature over
+  the exact bytes of ``manifest.json`` (written by
+  ``testbed.nodes.signing.sign_bundle``). It is the one file the manifest
+  cannot list (it signs the manifest), so loading accepts it unlisted, as a
+  plain file, without reading it: checking it needs the trusted public key,
+  which is the caller's (``signing.verify_bundle_signature``; the CAV's
+  downloader checks it before it fetches the weights). It is left out of
+  ``bundle_sha256_tree``: the tree names the content, and signing (or
+  re-signing with another key) does not change what the agent is;
 * ``manifest.json``: format and version; intersection, direction, conditions;
   lambda and its form; the observation normalisation and action scaling as
   lists; the network shape; dataset sha256, seed, training steps; evaluation
@@ -68,6 +77,7 @@ __all__ = [
     "BUNDLE_FORMAT",
     "FORMAT_VERSION",
     "MANIFEST",
+    "SIGNATURE",
     "ACTOR_FILE",
     "CRITIC_FILE",
     "BundleError",
@@ -82,6 +92,8 @@ __all__ = [
 BUNDLE_FORMAT = "ldt-agent-bundle"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+#: detached signature over manifest.json; the only file a bundle may hold that its manifest does not list
+SIGNATURE = "manifest.sig"
 ACTOR_FILE = "actor.safetensors"
 CRITIC_FILE = "critic.safetensors"
 WEIGHT_FILES = (ACTOR_FILE, CRITIC_FILE)
@@ -158,13 +170,15 @@ def verify_bytes(manifest: Mapping[str, Any], name: str, data: bytes) -> None:
 def bundle_sha256_tree(path: str | Path) -> str:
     """One sha256 naming the whole bundle: over ``name\\0size\\0sha256\\n`` of every
     file, manifest included, sorted by name. Two bundles with the same files give
-    the same value wherever they lie. Reads the folder as it is (no checks)."""
+    the same value wherever they lie. Reads the folder as it is (no checks).
+    The signature file (``manifest.sig``) is left out: signing a bundle does
+    not rename it."""
     path = Path(path)
     if not path.is_dir():
         raise BundleError(path, ".", "not a folder")
     h = hashlib.sha256()
     for p in sorted(path.iterdir(), key=lambda q: q.name):
-        if p.is_file() and not p.is_symlink():
+        if p.is_file() and not p.is_symlink() and p.name != SIGNATURE:
             data = p.read_bytes()
             h.update(f"{p.name}\0{len(data)}\0{_sha256(data)}\n".encode())
     return h.hexdigest()
@@ -270,7 +284,7 @@ def save_bundle(
         if not path.is_dir():
             raise UserError(f"save_bundle: {path} exists and is not a folder")
         names = {p.name for p in path.iterdir()}
-        if names and (MANIFEST not in names or not names <= {MANIFEST, *WEIGHT_FILES}):
+        if names and (MANIFEST not in names or not names <= {MANIFEST, SIGNATURE, *WEIGHT_FILES}):
             raise UserError(f"save_bundle: {path} holds files that are not an agent bundle; refusing to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -417,7 +431,7 @@ def load_bundle(path: str | Path, *, load_critic: bool = False) -> LoadedAgent:
     manifest_bytes = (path / MANIFEST).read_bytes()
     manifest = _read_manifest(path, manifest_bytes)
     listed = set(manifest["files"])
-    for n in sorted(names - listed - {MANIFEST}):
+    for n in sorted(names - listed - {MANIFEST, SIGNATURE}):  # the signature is checked by the caller
         raise BundleError(path, n, "unexpected file, not listed in the manifest")
     for n in sorted(listed - names):
         raise BundleError(path, n, "missing (listed in the manifest)")

@@ -1,4 +1,4 @@
-"""``ldt agents ...``: datasets from object logs, TD3+BC training and sweeps, evaluation, bundles, bench."""
+"""``ldt agents ...``: datasets from object logs, TD3+BC training and sweeps, evaluation, bundles, signing, bench."""
 
 from __future__ import annotations
 
@@ -80,8 +80,27 @@ def register(groups: argparse._SubParsersAction) -> None:
     show = sub.add_parser("show", help="verify a bundle (every file's sha256) and print its manifest",
                           description="Verify an agent bundle and print what it is.")
     show.add_argument("bundle")
+    show.add_argument("--trust", metavar="PUB", help="also verify manifest.sig against this public key (operator.pub)")
     show.add_argument("--json", action="store_true")
     show.set_defaults(handler=cmd_show)
+
+    kg = sub.add_parser("keygen", help="make the operator's Ed25519 signing key pair (operator.key, operator.pub)",
+                        description="Write a new Ed25519 key pair into --out: operator.key (private, mode 0600; "
+                        "keep it off RSUs and CAVs) and operator.pub (the key CAVs trust). Existing files are "
+                        "kept unless --force.")
+    kg.add_argument("--out", required=True, metavar="DIR", help="folder for operator.key and operator.pub (created)")
+    kg.add_argument("--force", action="store_true", help="replace an existing key pair")
+    kg.add_argument("--raw", action="store_true", help="write the raw 32-byte keys instead of PEM")
+    kg.add_argument("--json", action="store_true")
+    kg.set_defaults(handler=cmd_keygen)
+
+    sg = sub.add_parser("sign", help="sign bundles with the operator key (writes manifest.sig beside manifest.json)",
+                        description="Verify each bundle, then write manifest.sig: an Ed25519 signature over the "
+                        "exact manifest.json bytes, naming the key id. An existing signature is replaced.")
+    sg.add_argument("bundles", nargs="+", metavar="BUNDLE", help="bundle folders, e.g. agents/intersection-1-right")
+    sg.add_argument("--key", required=True, metavar="FILE", help="the operator's private key (operator.key)")
+    sg.add_argument("--json", action="store_true")
+    sg.set_defaults(handler=cmd_sign)
 
     bench = sub.add_parser("bench", help="TD3+BC training throughput against d3rlpy, inference latency",
                            description="Gradient steps per second (batch 256, 256x256, obs 36, act 3) of this "
@@ -256,15 +275,57 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     agent = load_bundle(args.bundle)
     m = agent.manifest
+    signature = _signature_of(Path(args.bundle), args.trust)
     if args.json:
-        print(json.dumps({"verified": True, "tree_sha256": agent.tree_sha256, "manifest": m}, indent=2))
+        print(json.dumps({"verified": True, "tree_sha256": agent.tree_sha256, "signature": signature, "manifest": m},
+                         indent=2))
         return 0
     info = {k: m[k] for k in ("intersection", "direction", "conditions", "lambda", "lambda_form", "seed", "training_steps",
                               "dataset_sha256") if k in m}
     info["files"] = {name: f"{f['bytes']} B" for name, f in m.get("files", {}).items()}
     info["evaluation"] = m.get("evaluation", {})
     info["verified"] = f"every file's sha256 matches (tree {agent.tree_sha256[:16]})"
+    info["signature"] = signature
     _print_mapping(f"agent bundle {args.bundle}", info)
+    return 0
+
+
+def _signature_of(bundle: Path, trust: str | None) -> str:
+    """'unsigned', 'present (not checked)', or 'valid, key id ...' (a bad one is a UserError)."""
+    from testbed.nodes.signing import SIG_FILE, load_public_key, verify_bundle_signature
+
+    if trust is None:
+        return "present (not checked; pass --trust PUB)" if (bundle / SIG_FILE).is_file() else "unsigned"
+    return f"valid, key id {verify_bundle_signature(bundle, load_public_key(trust))}"
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    from testbed.nodes.signing import generate_key
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {args.out!r}: exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    keys = generate_key(out / "operator.key", out / "operator.pub", overwrite=args.force,
+                        encoding="raw" if args.raw else "pem")
+    if args.json:
+        print(json.dumps({"private": str(keys.private), "public": str(keys.public), "key_id": keys.key_id}, indent=2))
+    else:
+        print(f"wrote {keys.private} (private, mode 0600) and {keys.public}; key id {keys.key_id}")
+    return 0
+
+
+def cmd_sign(args: argparse.Namespace) -> int:
+    from testbed.nodes.signing import key_id, load_private_key, sign_bundle
+
+    key = load_private_key(args.key)
+    signed = [{"bundle": b, "signature": str(sign_bundle(b, key))} for b in args.bundles]
+    kid = key_id(key)
+    if args.json:
+        print(json.dumps({"key_id": kid, "signed": signed}, indent=2))
+    else:
+        for s in signed:
+            print(f"signed {s['bundle']}: {s['signature']} (key id {kid[:16]}...)")
     return 0
 
 

@@ -1,0 +1,44 @@
+# The scenario `ldt run` takes with no argument: one CAV passes the RSU of intersection 1
+# on the paper's route #1 (S2C -> C2E, a right turn) at 20 km/h among middle-density traffic.
+# It enters the 30 m V2I range ~5 s in: CP starts over Wi-Fi and the local agent is
+# downloaded over mmWave; it crosses the 15 m local driving range and leaves the V2I range
+# again before the end. About 35 s of wall time on a fresh clone (SUMO warm-up, the
+# capacity probe, 25 s of real-time drive, stop and summary).
+name: default
+description: >-
+  One CAV through intersection 1 on route #1 (right turn, 20 km/h), middle density:
+  CP over Wi-Fi, agent download over mmWave (TCP), cellular fallback, cloud control plane.
+seed: 1
+duration_s: 25.0          # real-time seconds the worlds step after `go`
+warmup_s: 30.0            # simulated (fast-forwarded) before real time, so traffic is flowing
+rsus:
+  - id: rsu-1
+    intersection: 1
+    density: middle
+    agents: agents          # the shipped bundles; the RSU serves them signed with this run's operator key
+cavs:
+  - id: cav-1
+    rsu: rsu-1
+    direction: right        # with no approach: the intersection's default route (#1)
+    depart_s: 0.5
+    start_before_m: 45.0    # along the route, before its point nearest the junction centre
+    speed_kmh: 20.0
+links:
+  wifi: wifi-5ghz
+  mmwave: mmwave-60ghz
+  cellular: cellular
+  backhaul: backhaul
+cp:
+  mode: objects
+  max_age_s: 0.15
+  probe_seconds: 1.0
+  probe_mbps: 60.0
+  direct_mirror: true
+download:
+  transport: tcp
+  chunk_kib: 256
+  chunk_timeout_s: 1.0
+  prefer: [mmwave, wifi, cellular]
+faults: []
+security:
+  operator_key: null        # null: a fresh Ed25519 key per run (RUN/keys/operator.pub)

@@ -1,0 +1,371 @@
+"""The RSU's agent store: verified bundles cut into chunks, answered by path, transport-agnostic.
+
+Who does what: ``AgentStore(directory)`` loads every bundle folder under
+``directory`` (each checked with ``load_bundle``; a bad one is skipped and
+its reason logged and kept in ``skipped``); ``select`` picks the bundle the
+cloud says a CAV will need; ``prefetch`` builds transfer images before the
+CAV arrives; ``answer(path)`` returns the bytes of ``"<name>/index"`` or
+``"<name>/chunk/<k>"`` (the zenoh queryable of the RSU process prefixes and
+strips its own key expression around it); ``stats`` says what was served.
+
+Transfer image: the bytes of the bundle's files in a fixed order,
+``manifest.json`` first, then ``manifest.sig`` (when signed), then the other
+files sorted by name, concatenated and cut into ``chunk_size`` pieces (the
+last one shorter). The manifest and its signature come first so that a CAV
+can check the signature from the first chunk(s) and refuse a bundle before it
+fetches the weights. The transfer index (``"<name>/index"``, JSON) says how
+to cut the image back into files and how to check each piece::
+
+    {"format": "ldt-agent-transfer-index", "version": 1, "name": ...,
+     "files": [{"name": "manifest.json", "offset": 0, "bytes": ...}, ...],
+     "signed": true, "key_id": "<signing key id or null>",
+     "total_bytes": ..., "chunk_size": ..., "chunk_count": ...,
+     "chunk_sha256": ["<hex>", ...], "image_sha256": "<hex>",
+     "manifest_sha256": "<the manifest's own manifest_sha256>",
+     "intersection": ..., "direction": ..., "conditions": {...}}
+
+The index is transport metadata, not trusted: the CAV checks it against the
+signed manifest (file list, sizes, intersection, direction) once it holds the
+manifest, and every file against the manifest's sha256 at the end.
+
+Chunk size: 256 KiB by default (``DEFAULT_CHUNK_SIZE``). A shipped bundle
+(0.31 MB) is 2 chunks, a paper-sized one (11-13 MB) about 50, so the index
+stays small (64 hex digits a chunk). It is the unit of resumption: an outage
+costs at most the chunk in flight, 2 ms of mmWave at 1 Gbit/s or ~100 ms of
+a 20 Mbit/s cellular link, and a per-chunk timeout stays short on every link.
+Larger chunks amortise the per-request round trip better (a one-at-a-time
+fetch over a 1 ms RTT mmWave hop spends ~1/3 of the time waiting at 256 KiB);
+the downloader's rate figure shows it, and the zenoh layer may pipeline.
+
+Bundle names are their folder names (the manifest's ``name`` field is
+informative); a name must match ``[A-Za-z0-9][A-Za-z0-9._-]*`` so that it is a
+safe zenoh key chunk and file name. Hidden folders (``.x``, e.g. the
+temporary folders ``save_bundle`` renames into place) are ignored.
+
+Thread-safe: a zenoh queryable answers from its own threads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+from testbed.errors import UserError
+from testbed.rl.bundle import MANIFEST, SIGNATURE, BundleError, load_bundle, verify_bytes
+
+__all__ = [
+    "DEFAULT_CHUNK_SIZE",
+    "INDEX_FORMAT",
+    "INDEX_VERSION",
+    "NAME_RE",
+    "StoreError",
+    "AgentStore",
+    "image_order",
+    "normalize_intersection",
+]
+
+log = logging.getLogger(__name__)
+
+#: bytes per chunk (256 KiB): see the module doc for why
+DEFAULT_CHUNK_SIZE = 256 * 1024
+MIN_CHUNK_SIZE = 1024
+MAX_CHUNK_SIZE = 64 * 1024 * 1024
+INDEX_FORMAT = "ldt-agent-transfer-index"
+INDEX_VERSION = 1
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+_CHUNK_RE = re.compile(r"0|[1-9][0-9]{0,9}")
+
+
+class StoreError(UserError):
+    """A request the store cannot answer: unknown bundle, chunk out of range, bad path."""
+
+
+def image_order(names: Iterable[str]) -> list[str]:
+    """The order of files in a transfer image: manifest.json, manifest.sig, then the rest sorted."""
+    names = set(names)
+    head = [n for n in (MANIFEST, SIGNATURE) if n in names]
+    return head + sorted(names - {MANIFEST, SIGNATURE})
+
+
+def normalize_intersection(value: Any) -> str | None:
+    """An intersection id for comparison: ``1``, ``"1"`` and ``"Intersection-1"`` all become ``"intersection-1"``."""
+    if value is None:
+        return None
+    s = str(value).strip().lower()
+    return f"intersection-{int(s)}" if s.isdigit() else s
+
+
+def _tags(value: Any) -> set[str] | None:
+    """A manifest condition's value as a set of lowercase tags (a string or a list of them); None if absent."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple, set)):
+        return {str(v).strip().lower() for v in value}
+    return {str(value).strip().lower()}
+
+
+@dataclass
+class _Entry:
+    name: str
+    path: Path
+    manifest: dict[str, Any]
+    signed: bool
+    loaded_ns: int
+    image: bytes | None = None
+    index_bytes: bytes | None = None
+    offsets: list[int] = field(default_factory=list)
+    prepared_ns: int | None = None
+    prepared_by: str | None = None
+    index_requests: int = 0
+    chunk_requests: dict[int, int] = field(default_factory=dict)
+    bytes_served: int = 0
+
+
+class AgentStore:
+    """Every valid bundle under ``directory``, answered as an index and chunks (see the module doc).
+
+    ``chunk_size``: bytes per chunk, 1 KiB to 64 MiB (default 256 KiB).
+    ``clock``: nanoseconds, for the prepared-at stamps (default ``time.time_ns``).
+    """
+
+    def __init__(self, directory: str | Path, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 clock: Callable[[], int] = time.time_ns) -> None:
+        self.directory = Path(directory)
+        if not isinstance(chunk_size, int) or not MIN_CHUNK_SIZE <= chunk_size <= MAX_CHUNK_SIZE:
+            raise UserError(f"AgentStore: chunk_size {chunk_size!r}; allowed: an integer {MIN_CHUNK_SIZE}..{MAX_CHUNK_SIZE} bytes")
+        if not self.directory.is_dir():
+            raise UserError(f"agent store {self.directory}: no such folder")
+        self.chunk_size = chunk_size
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._entries: dict[str, _Entry] = {}
+        #: bundle folders that were not loaded, and why
+        self.skipped: dict[str, str] = {}
+        self._bad_requests = 0
+        for p in sorted(self.directory.iterdir(), key=lambda q: q.name):
+            if p.name.startswith(".") or not p.is_dir():
+                continue
+            if not NAME_RE.fullmatch(p.name):
+                self._skip(p.name, f"name {p.name!r} is not [A-Za-z0-9][A-Za-z0-9._-]*")
+                continue
+            try:
+                agent = load_bundle(p)
+            except BundleError as e:
+                self._skip(p.name, str(e))
+                continue
+            self._entries[p.name] = _Entry(name=p.name, path=p, manifest=agent.manifest,
+                                           signed=(p / SIGNATURE).is_file(), loaded_ns=self._clock())
+        log.info("agent store %s: %d bundle(s) %s, %d skipped", self.directory, len(self._entries),
+                 sorted(self._entries), len(self.skipped))
+
+    def _skip(self, name: str, reason: str) -> None:
+        self.skipped[name] = reason
+        log.warning("agent store %s: skipping %s: %s", self.directory, name, reason)
+
+    # ------------------------------------------------------------------ lookup
+
+    @property
+    def names(self) -> list[str]:
+        """The bundles this store serves, sorted."""
+        return sorted(self._entries)
+
+    def _entry(self, name: str) -> _Entry:
+        e = self._entries.get(name)
+        if e is None:
+            raise StoreError(f"agent store {self.directory}: no bundle {name!r} (serving: {', '.join(self.names) or 'none'})")
+        return e
+
+    def manifest(self, name: str) -> dict[str, Any]:
+        """The verified manifest of bundle ``name``."""
+        return self._entry(name).manifest
+
+    def select(self, intersection: Any, direction: str, time_of_day: str | None = None,
+               weather: str | None = None) -> str | None:
+        """The bundle for a CAV that will take ``direction`` at ``intersection``, or None.
+
+        Rule: intersection (compared by ``normalize_intersection``) and
+        direction must equal the manifest's. A requested condition
+        (``time_of_day``, ``weather``; None = unknown) matches when the
+        manifest's ``conditions`` has no such key (a general agent) or lists
+        the value (a string or a list of strings, case-insensitive); a
+        manifest that names another value does not match. Among matches the
+        most specific wins: most requested conditions named explicitly, then
+        fewest condition keys the request left unknown (no rain agent when the
+        weather is unknown if a general one exists), then the name.
+        """
+        want_i, want_d = normalize_intersection(intersection), str(direction).strip().lower()
+        request = {"time_of_day": time_of_day, "weather": weather}
+        ranked = []
+        for name, e in self._entries.items():
+            m = e.manifest
+            if normalize_intersection(m.get("intersection")) != want_i or str(m.get("direction", "")).lower() != want_d:
+                continue
+            conds = m.get("conditions") or {}
+            if not isinstance(conds, Mapping):
+                continue
+            explicit, ok = 0, True
+            for key, value in request.items():
+                if value is None:
+                    continue
+                tags = _tags(conds.get(key))
+                if tags is None:
+                    continue
+                if str(value).strip().lower() in tags:
+                    explicit += 1
+                else:
+                    ok = False
+                    break
+            if not ok:
+                continue
+            unasked = sum(1 for key in conds if request.get(key) is None)
+            ranked.append((-explicit, unasked, name))
+        return min(ranked)[2] if ranked else None
+
+    # ------------------------------------------------------------------ images
+
+    def _build(self, e: _Entry, by: str) -> None:
+        """Read the files once, check them against the verified manifest, cut the image; caller holds the lock."""
+        if e.image is not None:
+            return
+        names = image_order([MANIFEST, *([SIGNATURE] if e.signed else []), *e.manifest["files"]])
+        blobs = {}
+        for n in names:
+            p = e.path / n
+            if p.is_symlink() or not p.is_file():
+                raise StoreError(f"agent store: bundle {e.name}: {n} is missing or not a plain file since it was loaded")
+            blobs[n] = p.read_bytes()
+        try:
+            on_disk = json.loads(blobs[MANIFEST])
+        except ValueError:
+            on_disk = None
+        if on_disk != e.manifest:
+            raise StoreError(f"agent store: bundle {e.name}: {MANIFEST} changed since it was loaded; reload the store")
+        for n in e.manifest["files"]:
+            try:
+                verify_bytes(e.manifest, n, blobs[n])
+            except BundleError as err:
+                raise StoreError(f"agent store: bundle {e.name}: {n} changed since it was loaded: {err.detail}") from None
+        image = b"".join(blobs[n] for n in names)
+        files, pos = [], 0
+        for n in names:
+            files.append({"name": n, "offset": pos, "bytes": len(blobs[n])})
+            pos += len(blobs[n])
+        count = max(1, math.ceil(len(image) / self.chunk_size))
+        offsets = [k * self.chunk_size for k in range(count)]
+        key = None
+        if e.signed:
+            try:
+                key = json.loads(blobs[SIGNATURE]).get("key_id")
+            except (ValueError, AttributeError):
+                key = None  # the CAV will call it malformed
+        index = {
+            "format": INDEX_FORMAT,
+            "version": INDEX_VERSION,
+            "name": e.name,
+            "files": files,
+            "signed": e.signed,
+            "key_id": key if isinstance(key, str) else None,
+            "total_bytes": len(image),
+            "chunk_size": self.chunk_size,
+            "chunk_count": count,
+            "chunk_sha256": [hashlib.sha256(image[o:o + self.chunk_size]).hexdigest() for o in offsets],
+            "image_sha256": hashlib.sha256(image).hexdigest(),
+            "manifest_sha256": e.manifest.get("manifest_sha256"),
+            "intersection": e.manifest.get("intersection"),
+            "direction": e.manifest.get("direction"),
+            "conditions": e.manifest.get("conditions") or {},
+        }
+        e.image, e.offsets = image, offsets
+        e.index_bytes = json.dumps(index, sort_keys=True, separators=(",", ":")).encode()
+        e.prepared_ns, e.prepared_by = self._clock(), by
+        log.info("agent store: prepared %s (%s): %d bytes in %d chunk(s) of %d", e.name, by, len(image), count,
+                 self.chunk_size)
+
+    def prefetch(self, names: Iterable[str]) -> dict[str, int]:
+        """Build the transfer images of ``names`` now (the cloud said a CAV is coming); name -> prepared-at ns.
+
+        Already-built images keep their first stamp. ``StoreError`` for an unknown name.
+        """
+        out = {}
+        for name in names:
+            e = self._entry(name)
+            with self._lock:
+                self._build(e, "prefetch")
+            out[name] = int(e.prepared_ns)  # type: ignore[arg-type]
+        return out
+
+    def prepared(self, name: str) -> tuple[int, str] | None:
+        """(prepared-at ns, "prefetch" or "request") once the image of ``name`` is built, else None."""
+        e = self._entry(name)
+        return None if e.prepared_ns is None else (e.prepared_ns, str(e.prepared_by))
+
+    def index(self, name: str) -> dict[str, Any]:
+        """The transfer index of ``name`` as a dict (builds the image on first use)."""
+        e = self._entry(name)
+        with self._lock:
+            self._build(e, "request")
+        return json.loads(e.index_bytes)  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------------ serving
+
+    def answer(self, path: str) -> bytes:
+        """The reply to ``"<name>/index"`` or ``"<name>/chunk/<k>"`` (k decimal, 0-based); ``StoreError`` otherwise."""
+        if not isinstance(path, str):
+            raise StoreError(f"agent store: request path must be a string, got {type(path).__name__}")
+        parts = path.split("/")
+        try:
+            if len(parts) == 2 and parts[1] == "index":
+                e = self._entry(parts[0])
+                with self._lock:
+                    self._build(e, "request")
+                    e.index_requests += 1
+                    data = e.index_bytes
+                    e.bytes_served += len(data)  # type: ignore[arg-type]
+                return data  # type: ignore[return-value]
+            if len(parts) == 3 and parts[1] == "chunk":
+                e = self._entry(parts[0])
+                if not _CHUNK_RE.fullmatch(parts[2]):
+                    raise StoreError(f"agent store: chunk number {parts[2]!r} in {path!r} is not a decimal integer")
+                k = int(parts[2])
+                with self._lock:
+                    self._build(e, "request")
+                    if k >= len(e.offsets):
+                        raise StoreError(f"agent store: bundle {e.name} has chunks 0..{len(e.offsets) - 1}, not {k}")
+                    o = e.offsets[k]
+                    data = e.image[o:o + self.chunk_size]  # type: ignore[index]
+                    e.chunk_requests[k] = e.chunk_requests.get(k, 0) + 1
+                    e.bytes_served += len(data)
+                return data
+            raise StoreError(f"agent store: bad request path {path!r}; expected '<name>/index' or '<name>/chunk/<k>'")
+        except StoreError:
+            with self._lock:
+                self._bad_requests += 1
+            raise
+
+    def stats(self) -> dict[str, Any]:
+        """What was served: per bundle, index requests, chunks (total and per chunk), bytes; and bad requests."""
+        with self._lock:
+            bundles = {
+                name: {
+                    "index_requests": e.index_requests,
+                    "chunks_served": sum(e.chunk_requests.values()),
+                    "chunk_requests": dict(sorted(e.chunk_requests.items())),
+                    "bytes_served": e.bytes_served,
+                    "image_bytes": None if e.image is None else len(e.image),
+                    "chunk_count": None if e.image is None else len(e.offsets),
+                    "signed": e.signed,
+                    "prepared_ns": e.prepared_ns,
+                    "prepared_by": e.prepared_by,
+                }
+                for name, e in sorted(self._entries.items())
+            }
+            return {"bundles": bundles, "bad_requests": self._bad_requests, "skipped": dict(self.skipped),
+                    "chunk_size": self.chunk_size}

@@ -1,0 +1,131 @@
+"""Zenoh sessions that stay on the path they were given, and the key expressions of the testbed.
+
+The trap this module exists for: a zenoh *peer* listens on a random default
+port and learns other peers by gossip, so two peer sessions of one CAV that
+were connected through two different link relays also connect to each other,
+and traffic can take that direct path around the relays. So:
+
+* every CAV radio session is a **client** with exactly one connect endpoint,
+  its link relay's address (``client_via``); a client never accepts or
+  gossips connections, so all its traffic crosses that relay;
+* RSUs and worlds are **peers** with multicast scouting and gossip off and
+  explicit listen endpoints only (``peer``); the cloud is a **router**
+  (``router``) the RSUs reach through their backhaul relay and the CAVs
+  through their cellular relay.
+
+``tests/nodes/test_bus.py`` proves it: with a link in outage, nothing arrives.
+
+Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
+
+=====================================  =====================================================
+``ldt/world/<rsu>/truth``              ground truth of one twin, 10 Hz (world bus, unimpaired)
+``ldt/world/<rsu>/cavs``               the CAVs' poses in that twin (world bus)
+``ldt/rsu/<rsu>/cp``                   CP object lists (Wi-Fi, UDP, best effort)
+``ldt/rsu/<rsu>/cp/direct``            the same messages on a direct path (middleware cost)
+``ldt/rsu/<rsu>/probe``                query: start a saturating probe towards the asking CAV
+``ldt/rsu/<rsu>/probe/<cav>``          the probe's datagrams
+``ldt/rsu/<rsu>/agents/select``        query ``?intersection=..;direction=..``: the agent's name
+``ldt/rsu/<rsu>/agents/<name>/index``  query: the transfer index of a bundle
+``ldt/rsu/<rsu>/agents/<name>/chunk/<k>``  query: one chunk of its transfer image
+``ldt/rsu/<rsu>/alive``                liveliness token of the RSU
+``ldt/cloud/plan/<rsu>``               the cloud's plan for an RSU: which CAVs need which agent
+=====================================  =====================================================
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from typing import Iterable
+
+import zenoh
+
+__all__ = ["peer", "client_via", "router", "free_port", "free_udp_port", "endpoint", "K"]
+
+
+class K:
+    """Key expressions (see the module docstring)."""
+
+    @staticmethod
+    def truth(rsu: str) -> str:
+        return f"ldt/world/{rsu}/truth"
+
+    @staticmethod
+    def cavs(rsu: str) -> str:
+        return f"ldt/world/{rsu}/cavs"
+
+    @staticmethod
+    def cp(rsu: str) -> str:
+        return f"ldt/rsu/{rsu}/cp"
+
+    @staticmethod
+    def cp_direct(rsu: str) -> str:
+        return f"ldt/rsu/{rsu}/cp/direct"
+
+    @staticmethod
+    def probe(rsu: str) -> str:
+        return f"ldt/rsu/{rsu}/probe"
+
+    @staticmethod
+    def probe_data(rsu: str, cav: str) -> str:
+        return f"ldt/rsu/{rsu}/probe/{cav}"
+
+    @staticmethod
+    def agents(rsu: str) -> str:
+        return f"ldt/rsu/{rsu}/agents"
+
+    @staticmethod
+    def alive(rsu: str) -> str:
+        return f"ldt/rsu/{rsu}/alive"
+
+    @staticmethod
+    def plan(rsu: str) -> str:
+        return f"ldt/cloud/plan/{rsu}"
+
+
+def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    # a lost link is noticed within ~1 s instead of zenoh's default 10 s lease
+    c.insert_json5("transport/link/tx/lease", "1000")
+    c.insert_json5("transport/link/tx/keep_alive", "4")
+    return c
+
+
+def peer(listen: Iterable[str], connect: Iterable[str] = ()) -> zenoh.Session:
+    """A peer that listens only where told, scouts nothing and gossips nothing."""
+    return zenoh.open(_config("peer", listen, connect))
+
+
+def router(listen: Iterable[str]) -> zenoh.Session:
+    return zenoh.open(_config("router", listen))
+
+
+def client_via(endpoint_: str, timeout_ms: int = 2000) -> zenoh.Session:
+    """A client session whose only path is ``endpoint_`` (a link relay's listen address).
+
+    Raises zenoh.ZError when it cannot connect (the link is down or the far end is not up)."""
+    c = _config("client", (), [endpoint_])
+    c.insert_json5("connect/timeout_ms", str(int(timeout_ms)))
+    c.insert_json5("connect/exit_on_failure", "true")
+    return zenoh.open(c)
+
+
+def endpoint(proto: str, port: int, host: str = "127.0.0.1", reliable_udp: bool = False) -> str:
+    """``tcp/127.0.0.1:7447``; ``reliable_udp`` gives zenoh's QUIC-based ``udp/...?rel=1``."""
+    return f"{proto}/{host}:{port}" + ("?rel=1" if reliable_udp else "")
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A loopback port the OS says is free now (bound and released: the caller binds it soon)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    return free_port(socket.SOCK_DGRAM)

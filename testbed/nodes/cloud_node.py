@@ -1,0 +1,46 @@
+"""The cloud process: the control plane. It knows every CAV's route and tells RSUs what to prefetch.
+
+A zenoh router; RSUs reach it through their backhaul relays, CAVs through
+their cellular relays (the CAVs' fallback path to an RSU's agents runs over
+it too: CAV -cellular-> cloud -backhaul-> RSU). Once a second it publishes
+``ldt/cloud/plan/<rsu>``: the CAVs whose route passes that RSU, and the agent
+each will need (intersection, direction, time of day, weather) with the
+expected arrival, so the RSU can prepare the bundle before the CAV arrives.
+If the cloud dies, RSUs and CAVs keep working with what they have.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+from testbed.nodes import bus
+from testbed.nodes.runtime import NodeContext
+
+
+def plans(plan: dict) -> dict[str, dict]:
+    out: dict[str, dict] = {rid: {"rsu": rid, "needs": []} for rid in plan["rsus"]}
+    for cav in plan["cavs"].values():
+        rsu = plan["rsus"][cav["rsu"]]
+        eta = cav["depart_s"] + max(0.0, cav["start_before_m"] - 30.0) / (cav["speed_kmh"] / 3.6)
+        out[cav["rsu"]]["needs"].append({
+            "cav": cav["id"], "intersection": rsu["intersection"], "direction": cav["direction"],
+            "time_of_day": cav.get("time_of_day"), "weather": cav.get("weather"), "eta_s": round(eta, 2)})
+    return out
+
+
+def main(ctx: NodeContext) -> int:
+    session = bus.router([ctx.plan["cloud"]["listen"]])
+    try:
+        pubs = {rid: session.declare_publisher(bus.K.plan(rid)) for rid in ctx.plan["rsus"]}
+        content = plans(ctx.plan)
+        ctx.emit("ready")
+        n = 0
+        while not ctx.stop.is_set():
+            for rid, pub in pubs.items():
+                pub.put(json.dumps({**content[rid], "sent_ns": time.time_ns(), "n": n}).encode())
+            n += 1
+            ctx.stop.wait(1.0)
+        return 0
+    finally:
+        session.close()

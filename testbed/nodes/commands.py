@@ -1,0 +1,88 @@
+"""CLI: ``ldt run [SCENARIO] [--out DIR]`` and ``ldt node ROLE --plan PLAN --id ID`` (what ``ldt run`` starts)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from testbed.errors import UserError
+
+ROLES = ("world", "links", "cloud", "rsu", "cav")
+
+
+def register(groups: argparse._SubParsersAction) -> None:
+    run = groups.add_parser(
+        "run", help="run a scenario: links, world, RSUs, cloud and CAVs as processes; results in a run folder",
+        description="Start the links and every node of a scenario (profiles/scenarios/, default: 'default'), "
+        "drive it in real time, stop them all (also on Ctrl-C or a crashed node) and summarise what was measured. "
+        "Exit code 0 when the run completed, 1 when it failed, 2 for bad input, 130 when interrupted.")
+    run.add_argument("scenario", nargs="?", default=None, help="scenario name or YAML path (default: default)")
+    run.add_argument("--out", help="run folder (default runs/<scenario>-<time>; must be new or empty)")
+    run.add_argument("--duration", type=float, help="override the scenario's duration_s")
+    run.add_argument("--no-progress", action="store_true", help="no live progress display")
+    run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.set_defaults(handler=cmd_run)
+
+    node = groups.add_parser("node", help="one node process (started by ldt run)",
+                             description="Run one node of a planned run: world (SUMO twin), links (every relay), "
+                             "cloud, rsu or cav. ldt run starts these; by hand, give the plan.json of a run folder.")
+    node.add_argument("role", choices=ROLES)
+    node.add_argument("--plan", required=True, help="the run's plan.json")
+    node.add_argument("--id", required=True, help="node id (world-<rsu>, links, cloud, <rsu>, <cav or cav group>)")
+    node.add_argument("--cavs", help="cav role: comma-separated CAV ids this process hosts (default: --id)")
+    node.set_defaults(handler=cmd_node)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from testbed.nodes.orchestrator import run_scenario
+    from testbed.nodes.scenario import load_scenario
+    from testbed.nodes.summary import format_summary
+
+    scn = load_scenario(args.scenario)
+    if args.duration is not None:
+        if not 1.0 <= args.duration <= 3600.0:
+            raise UserError(f"--duration {args.duration:g}: allowed 1-3600 s")
+        scn = dataclasses.replace(scn, duration_s=float(args.duration))
+    result = run_scenario(scn, args.out, progress=not args.no_progress and not args.json,
+                          echo=lambda s: print(s, file=sys.stderr))
+    if args.json:
+        print(json.dumps({"run_dir": str(result.run_dir), "status": result.status, "error": result.error,
+                          "summary": result.summary}, indent=1, default=str))
+    else:
+        print(format_summary(result.summary))
+        print(f"run folder: {result.run_dir} ({result.status})")
+    if result.status == "failed":
+        print(f"ldt: error: {result.error}", file=sys.stderr)
+        return 1
+    return 130 if result.status == "interrupted" else 0
+
+
+def cmd_node(args: argparse.Namespace) -> int:
+    from testbed.nodes.runtime import NodeContext
+
+    ctx = NodeContext(args.plan, args.id, args.role)
+    try:
+        if args.role == "world":
+            from testbed.nodes.world_node import main
+            return main(ctx)
+        if args.role == "links":
+            from testbed.nodes.links_node import main
+            return main(ctx)
+        if args.role == "cloud":
+            from testbed.nodes.cloud_node import main
+            return main(ctx)
+        if args.role == "rsu":
+            from testbed.nodes.rsu_node import main
+            return main(ctx)
+        from testbed.nodes.cav_node import main
+        ids = (args.cavs or args.id).split(",")
+        unknown = [c for c in ids if c not in ctx.plan["cavs"]]
+        if unknown:
+            raise UserError(f"--cavs: {unknown} not in the plan's CAVs {sorted(ctx.plan['cavs'])}")
+        return main(ctx, ids)
+    except BaseException:
+        ctx.log.exception("node %s failed", args.id)
+        raise

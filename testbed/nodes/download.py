@@ -1,0 +1,681 @@
+"""The CAV's agent download: chunks over prioritised links, signature first, resume, fail-over, verified load.
+
+Who does what: a ``Transport`` fetches one store path (``"<name>/index"``,
+``"<name>/chunk/<k>"``, see ``testbed.nodes.agent_store``) over one radio
+link; the zenoh layer implements it (one session per radio) and prefixes the
+key. ``Downloader(transports, trusted_key, out_dir=...)`` runs
+``download(name)``, which returns a ``DownloadResult``: the loaded agent, or
+a refusal (the CAV keeps its onboard planner), or an incomplete download that
+a later call resumes. ``StoreTransport`` serves an ``AgentStore`` in process.
+
+Order of work in ``download(name)``:
+
+1. the index, from the first transport that answers;
+2. the head chunks (those holding ``manifest.json`` and ``manifest.sig``),
+   each checked against the index's sha256; then the signature is verified
+   against the trusted key(s) and the index against the signed manifest
+   (file list, sizes, intersection, direction) BEFORE anything else is
+   fetched. An index without a signature is refused before any chunk;
+3. the other chunks in order, each checked against its sha256;
+4. the whole image against the index's sha256, every file against the signed
+   manifest (``bundle.verify_bytes``); the files are written to a hidden
+   folder in ``out_dir``, loaded with ``load_bundle`` there, and only then
+   renamed to ``out_dir/<name>/`` (a refused bundle never appears there).
+
+Links and fail-over: ``transports`` are in priority order (mmWave, Wi-Fi,
+cellular). Every request goes to the best transport not in hold-off: a
+transport that failed (error, timeout, or a chunk failing its sha256) is
+given ``1 + retries_per_transport`` attempts per chunk, then is held off for
+``retry_after_s`` while the next one carries on; after the hold-off it is
+tried again with one attempt (a probe), and once it delivers it is in good
+standing again, so a download returns to mmWave when mmWave comes back
+(``failbacks`` counts those returns). A chunk that fails its sha256 is
+fetched again (a retry); the same chunk bad ``max_bad_chunk`` times in all is
+refused (``hash_mismatch``, or ``truncated`` when every bad copy was short).
+An error reply from the store (``kind="remote"``) goes straight to the next
+transport.
+
+Outages and resume: chunks that passed their sha256 are kept (in memory,
+and under ``out_dir/.partial/<name>/`` unless ``persist_partial=False``) and
+never fetched again. When no transport is left for a chunk, ``download``
+keeps trying (sleeping until the next hold-off ends) for ``outage_wait_s``
+seconds (default 0: it returns at once), then returns ``ok=False``,
+``reason="incomplete"``, ``resumable=True``; calling ``download(name)``
+again (each call starts with every transport in good standing) fetches the
+index again and, when it is unchanged, continues with the missing chunks only.
+A partial on disk is re-checked chunk by chunk, so a restarted CAV process
+resumes too. A changed index (a new bundle version) starts over.
+
+Measured per call (``DownloadResult``): request, index, last-byte and loaded
+stamps (``clock()``, ns; ``time.time_ns`` by default), bytes received per
+link, verified chunks per link, retries, fail-overs, re-requested chunks,
+and one log row per request (``CHUNK_LOG_COLUMNS``) for Parquet.
+
+A ``Downloader`` runs one download at a time (not thread-safe).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Protocol, Sequence, Union, runtime_checkable
+
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from testbed.errors import UserError
+from testbed.nodes.agent_store import INDEX_FORMAT, INDEX_VERSION, NAME_RE, StoreError, image_order
+from testbed.nodes.signing import SIG_MAX_BYTES, SignatureError, load_public_key, verify_manifest_signature
+from testbed.rl import bundle as _bundle
+from testbed.rl.bundle import MANIFEST, SIGNATURE, BundleError, LoadedAgent, load_bundle, verify_bytes
+
+__all__ = [
+    "Transport",
+    "TransportError",
+    "TransportTimeout",
+    "StoreTransport",
+    "Downloader",
+    "DownloadResult",
+    "REFUSALS",
+    "CHUNK_LOG_COLUMNS",
+]
+
+log = logging.getLogger(__name__)
+
+#: reasons that mean "do not use this bundle" (the CAV keeps its onboard planner)
+REFUSALS = ("unsigned", "malformed_signature", "wrong_key", "bad_signature", "hash_mismatch", "truncated",
+            "index_inconsistent", "load_failed")
+#: reasons of a download that did not finish but may be resumed
+INCOMPLETE = ("unavailable", "incomplete")
+#: columns of ``DownloadResult.chunk_log``; ``chunk`` is -1 for the index
+CHUNK_LOG_COLUMNS = ("name", "chunk", "key", "transport", "bytes", "t_request_ns", "t_done_ns", "attempt", "outcome")
+#: outcomes in the chunk log
+OUTCOMES = ("ok", "timeout", "unreachable", "error", "remote", "bad_hash", "short")
+
+MAX_MANIFEST_BYTES = 1024 * 1024
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+_SIG_REASON = {"unsigned": "unsigned", "malformed": "malformed_signature", "wrong_key": "wrong_key",
+               "bad_signature": "bad_signature"}
+
+
+# --------------------------------------------------------------------------
+# transports
+
+
+class TransportError(Exception):
+    """A fetch that returned no bytes. ``kind``: ``timeout``, ``unreachable`` (link down, no route),
+    ``remote`` (the store answered with an error, e.g. unknown bundle) or ``error`` (anything else)."""
+
+    KINDS = ("timeout", "unreachable", "remote", "error")
+
+    def __init__(self, message: str, *, kind: str = "error") -> None:
+        if kind not in self.KINDS:
+            raise ValueError(f"TransportError kind {kind!r}; allowed: {self.KINDS}")
+        self.kind = kind
+        super().__init__(message)
+
+
+class TransportTimeout(TransportError):
+    """No reply within the timeout."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message, kind="timeout")
+
+
+@runtime_checkable
+class Transport(Protocol):
+    """One radio link to an agent store. ``name``: the link ("mmwave", "wifi", "cellular")."""
+
+    name: str
+
+    def fetch(self, key: str, timeout_s: float) -> bytes:
+        """The store's reply to ``key``; ``TransportError`` on timeout, no route or an error reply."""
+        ...
+
+
+class StoreTransport:
+    """An ``AgentStore`` answered in process (tests, single-process runs): its ``StoreError`` becomes a remote error."""
+
+    def __init__(self, store: Any, name: str = "local") -> None:
+        self.store = store
+        self.name = name
+
+    def fetch(self, key: str, timeout_s: float) -> bytes:
+        try:
+            return self.store.answer(key)
+        except StoreError as e:
+            raise TransportError(str(e), kind="remote") from None
+
+
+# --------------------------------------------------------------------------
+# result
+
+
+@dataclass
+class DownloadResult:
+    """One ``download`` call. Stamps in ns of the downloader's clock; None where that point was not reached."""
+
+    name: str
+    ok: bool
+    reason: str | None  # None when ok; one of REFUSALS or INCOMPLETE
+    detail: str = ""
+    refused: bool = False  # a security or integrity refusal: do not retry this bundle as is
+    resumable: bool = False  # incomplete: call download(name) again to continue
+    t_request_ns: int = 0
+    t_first_request_ns: int = 0  # the first call of a resumed download
+    t_index_ns: int | None = None
+    t_last_byte_ns: int | None = None
+    t_loaded_ns: int | None = None
+    bytes_total: int = 0  # payload bytes received in this call over all links (index, bad chunks included)
+    image_bytes: int | None = None  # the transfer image: the bundle's files
+    bytes_per_transport: dict[str, int] = field(default_factory=dict)
+    chunks_per_transport: dict[str, int] = field(default_factory=dict)  # verified chunks
+    chunk_count: int | None = None
+    chunks_resumed: int = 0  # verified chunks held from an earlier call
+    retries: int = 0  # requests that did not deliver a verified chunk
+    failovers: int = 0  # moves to another transport after a failure
+    failbacks: int = 0  # returns to a higher-priority transport
+    refetched_chunks: int = 0  # chunks requested more than once in this call (the one in flight at a failure)
+    key_id: str | None = None
+    path: Path | None = None
+    agent: LoadedAgent | None = None
+    chunk_log: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def latency_to_last_byte_ms(self) -> float | None:
+        """Request to the last byte of the image, this call."""
+        return None if self.t_last_byte_ns is None else (self.t_last_byte_ns - self.t_request_ns) / 1e6
+
+    @property
+    def latency_to_loaded_ms(self) -> float | None:
+        """Request to a verified, loaded agent, this call."""
+        return None if self.t_loaded_ns is None else (self.t_loaded_ns - self.t_request_ns) / 1e6
+
+    @property
+    def rate_mbps(self) -> float | None:
+        """bytes_total * 8 / (t_last_byte - t_request), in Mbit/s."""
+        if self.t_last_byte_ns is None or self.t_last_byte_ns <= self.t_request_ns:
+            return None
+        return self.bytes_total * 8 / ((self.t_last_byte_ns - self.t_request_ns) / 1e9) / 1e6
+
+    def summary(self) -> dict[str, Any]:
+        """One flat row (no agent, no log) for a results table."""
+        row = {k: getattr(self, k) for k in (
+            "name", "ok", "reason", "detail", "refused", "resumable", "t_request_ns", "t_first_request_ns",
+            "t_index_ns", "t_last_byte_ns", "t_loaded_ns", "bytes_total", "image_bytes", "chunk_count",
+            "chunks_resumed", "retries", "failovers", "failbacks", "refetched_chunks", "key_id")}
+        row["path"] = None if self.path is None else str(self.path)
+        row["bytes_per_transport"] = json.dumps(self.bytes_per_transport, sort_keys=True)
+        row["chunks_per_transport"] = json.dumps(self.chunks_per_transport, sort_keys=True)
+        row["latency_to_last_byte_ms"] = self.latency_to_last_byte_ms
+        row["latency_to_loaded_ms"] = self.latency_to_loaded_ms
+        row["rate_mbps"] = self.rate_mbps
+        return row
+
+
+# --------------------------------------------------------------------------
+# internals
+
+
+class _Refused(Exception):
+    def __init__(self, reason: str, detail: str) -> None:
+        assert reason in REFUSALS, reason
+        self.reason, self.detail = reason, detail
+        super().__init__(f"{reason}: {detail}")
+
+
+class _Incomplete(Exception):
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason, self.detail = reason, detail
+        super().__init__(f"{reason}: {detail}")
+
+
+@dataclass
+class _Partial:
+    index: dict[str, Any]
+    index_bytes: bytes
+    chunks: dict[int, bytes]
+    t_first_request_ns: int
+
+
+@dataclass
+class _Run:
+    name: str
+    result: DownloadResult
+    requested: dict[int, int] = field(default_factory=dict)
+    last_failed: str | None = None
+    last_ok: str | None = None
+    outage_since: int | None = None
+    outage_rounds: int = 0
+
+
+def _parse_index(name: str, data: bytes, max_bytes: int) -> dict[str, Any]:
+    """The index as a dict, checked for shape and internal consistency; ``_Refused`` otherwise."""
+
+    def bad(msg: str) -> _Refused:
+        return _Refused("index_inconsistent", f"index of {name}: {msg}")
+
+    try:
+        ix = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        raise bad(f"not valid JSON ({e})") from None
+    if not isinstance(ix, dict):
+        raise bad("not a JSON object")
+    if ix.get("format") != INDEX_FORMAT or ix.get("version") != INDEX_VERSION:
+        raise bad(f"format {ix.get('format')!r} version {ix.get('version')!r}, expected {INDEX_FORMAT!r} {INDEX_VERSION}")
+    if ix.get("name") != name:
+        raise bad(f"names bundle {ix.get('name')!r}")
+
+    def integer(key: str, lo: int, hi: int) -> int:
+        v = ix.get(key)
+        if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+            raise bad(f"{key} {v!r}; expected an integer {lo}..{hi}")
+        return v
+
+    total = integer("total_bytes", 1, max_bytes)
+    size = integer("chunk_size", 1024, 64 * 1024 * 1024)
+    count = integer("chunk_count", 1, 1 << 30)
+    if count != math.ceil(total / size):
+        raise bad(f"chunk_count {count} but {total} bytes in chunks of {size} make {math.ceil(total / size)}")
+    hashes = ix.get("chunk_sha256")
+    if not isinstance(hashes, list) or len(hashes) != count or not all(isinstance(h, str) and _HEX64.fullmatch(h) for h in hashes):
+        raise bad(f"chunk_sha256 must list {count} sha256 hex digests")
+    if not isinstance(ix.get("image_sha256"), str) or not _HEX64.fullmatch(ix["image_sha256"]):
+        raise bad("image_sha256 must be a sha256 hex digest")
+    files = ix.get("files")
+    if not isinstance(files, list) or not files:
+        raise bad("files must be a non-empty list")
+    pos, seen = 0, set()
+    for f in files:
+        if not isinstance(f, dict) or not isinstance(f.get("name"), str) or not NAME_RE.fullmatch(f["name"]):
+            raise bad(f"file entry {f!r}: needs a plain file name")
+        if f["name"] in seen:
+            raise bad(f"lists {f['name']} twice")
+        seen.add(f["name"])
+        if f.get("offset") != pos or not isinstance(f.get("bytes"), int) or isinstance(f.get("bytes"), bool) or f["bytes"] < 0:
+            raise bad(f"file {f['name']}: offset {f.get('offset')!r} bytes {f.get('bytes')!r}; files must be contiguous from 0")
+        pos += f["bytes"]
+    if pos != total:
+        raise bad(f"files add up to {pos} bytes, total_bytes says {total}")
+    if files[0]["name"] != MANIFEST or not 0 < files[0]["bytes"] <= MAX_MANIFEST_BYTES:
+        raise bad(f"the image must start with {MANIFEST} (1 B..{MAX_MANIFEST_BYTES} B)")
+    sig = [f for f in files if f["name"] == SIGNATURE]
+    if sig and (files[1]["name"] != SIGNATURE or not 0 < sig[0]["bytes"] <= SIG_MAX_BYTES):
+        raise bad(f"{SIGNATURE} must follow {MANIFEST} (1 B..{SIG_MAX_BYTES} B)")
+    return ix
+
+
+def _expected_timeout(timeouts: float | Mapping[str, float], name: str) -> float:
+    if isinstance(timeouts, Mapping):
+        return float(timeouts[name])
+    return float(timeouts)
+
+
+# --------------------------------------------------------------------------
+# the downloader
+
+
+class Downloader:
+    """Downloads agent bundles over ``transports`` (priority order) and loads what ``trusted_key`` signed.
+
+    ``trusted_key``: an Ed25519 public key, several (key rotation), or the path of a public key file.
+    ``out_dir``: where verified bundles are written (``out_dir/<name>/``) and partials kept.
+    ``chunk_timeout_s``: the timeout handed to ``Transport.fetch`` per request (s), one value or one per
+    transport name (cellular is slower). ``retries_per_transport``: further attempts at one request on
+    a transport in good standing before failing over (0: fail over at the first failure).
+    ``retry_after_s``: hold-off of a failed transport before it is probed again (s).
+    ``max_bad_chunk``: copies of one chunk that fail their sha256 before the bundle is refused.
+    ``outage_wait_s``: how long to keep trying when every transport is down, before returning
+    ``incomplete`` (s; 0 = return at once). ``persist_partial``: keep verified chunks on disk too.
+    ``max_bundle_bytes``: an index announcing more is refused. ``clock``: ns; ``sleep``: seconds.
+    """
+
+    def __init__(
+        self,
+        transports: Sequence[Transport],
+        trusted_key: Union[Ed25519PublicKey, Sequence[Ed25519PublicKey], str, Path],
+        *,
+        out_dir: str | Path,
+        chunk_timeout_s: float | Mapping[str, float] = 2.0,
+        retries_per_transport: int = 1,
+        retry_after_s: float = 1.0,
+        max_bad_chunk: int = 3,
+        outage_wait_s: float = 0.0,
+        persist_partial: bool = True,
+        max_bundle_bytes: int = 256 * 1024 * 1024,
+        clock: Callable[[], int] = time.time_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.transports = list(transports)
+        if not self.transports:
+            raise UserError("Downloader: at least one transport is needed")
+        names = [t.name for t in self.transports]
+        if len(set(names)) != len(names):
+            raise UserError(f"Downloader: transport names must be unique, got {names}")
+        if isinstance(trusted_key, (str, Path)):
+            trusted_key = load_public_key(trusted_key)
+        self.trusted_key = trusted_key
+        self.out_dir = Path(out_dir)
+        if isinstance(chunk_timeout_s, Mapping):
+            missing = sorted(set(names) - set(chunk_timeout_s))
+            if missing:
+                raise UserError(f"Downloader: chunk_timeout_s has no value for transport(s) {missing}")
+        if retries_per_transport < 0 or max_bad_chunk < 1 or retry_after_s < 0 or outage_wait_s < 0:
+            raise UserError("Downloader: retries_per_transport >= 0, max_bad_chunk >= 1, retry_after_s >= 0 and "
+                            "outage_wait_s >= 0 are required")
+        self.chunk_timeout_s = chunk_timeout_s
+        self.retries_per_transport = int(retries_per_transport)
+        self.retry_after_s = float(retry_after_s)
+        self.max_bad_chunk = int(max_bad_chunk)
+        self.outage_wait_s = float(outage_wait_s)
+        self.persist_partial = bool(persist_partial)
+        self.max_bundle_bytes = int(max_bundle_bytes)
+        self.clock = clock
+        self.sleep = sleep
+        self._priority = {n: i for i, n in enumerate(names)}
+        self._failed_at: dict[str, int | None] = {n: None for n in names}
+        self._partials: dict[str, _Partial] = {}
+
+    # ------------------------------------------------------------------ partial state
+
+    def _partial_dir(self, name: str) -> Path:
+        return self.out_dir / ".partial" / name
+
+    def held_chunks(self, name: str) -> list[int]:
+        """Chunks of ``name`` verified and kept from earlier calls (memory or disk)."""
+        p = self._partials.get(name) or self._load_partial(name)
+        return sorted(p.chunks) if p else []
+
+    def forget(self, name: str) -> None:
+        """Drop the partial state of ``name`` (memory and disk)."""
+        self._partials.pop(name, None)
+        d = self._partial_dir(name)
+        shutil.rmtree(d, ignore_errors=True)
+        try:
+            d.parent.rmdir()  # only when no other partial is left
+        except OSError:
+            pass
+
+    def _load_partial(self, name: str) -> _Partial | None:
+        d = self._partial_dir(name)
+        if not self.persist_partial or not (d / "index.json").is_file():
+            return None
+        try:
+            meta = json.loads((d / "state.json").read_text())
+            index_bytes = (d / "index.json").read_bytes()
+            ix = _parse_index(name, index_bytes, self.max_bundle_bytes)
+        except (OSError, ValueError, _Refused):
+            shutil.rmtree(d, ignore_errors=True)
+            return None
+        chunks = {}
+        for k, want in enumerate(ix["chunk_sha256"]):
+            p = d / f"chunk-{k:06d}"
+            if p.is_file():
+                data = p.read_bytes()
+                if hashlib.sha256(data).hexdigest() == want:
+                    chunks[k] = data
+        part = _Partial(ix, index_bytes, chunks, int(meta.get("t_first_request_ns", 0)))
+        self._partials[name] = part
+        return part
+
+    def _save_index(self, name: str, part: _Partial) -> None:
+        if not self.persist_partial:
+            return
+        d = self._partial_dir(name)
+        shutil.rmtree(d, ignore_errors=True)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "index.json").write_bytes(part.index_bytes)
+        (d / "state.json").write_text(json.dumps({"t_first_request_ns": part.t_first_request_ns}))
+
+    def _save_chunk(self, name: str, k: int, data: bytes) -> None:
+        if not self.persist_partial:
+            return
+        d = self._partial_dir(name)
+        tmp = d / f".chunk-{k:06d}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, d / f"chunk-{k:06d}")
+
+    # ------------------------------------------------------------------ requests
+
+    def _eligible(self, name: str, now: int) -> bool:
+        t = self._failed_at[name]
+        return t is None or now - t >= self.retry_after_s * 1e9
+
+    def _row(self, run: _Run, chunk: int, key: str, tr: str, nbytes: int, t0: int, t1: int, attempt: int,
+             outcome: str) -> None:
+        run.result.chunk_log.append({"name": run.name, "chunk": chunk, "key": key, "transport": tr, "bytes": nbytes,
+                                     "t_request_ns": t0, "t_done_ns": t1, "attempt": attempt, "outcome": outcome})
+
+    def _get(self, run: _Run, key: str, chunk: int, expect: tuple[int, str] | None) -> tuple[bytes, str]:
+        """Fetch ``key`` over the best transport, failing over; check (size, sha256) when given."""
+        res = run.result
+        spent: set[str] = set()
+        attempt = bad = 0
+        all_short = True
+        last_error = "no transport tried"
+        run.requested[chunk] = run.requested.get(chunk, 0)
+        while True:
+            now = self.clock()
+            cands = [t for t in self.transports if t.name not in spent and self._eligible(t.name, now)]
+            if not cands:
+                if run.outage_since is None:
+                    run.outage_since = now
+                run.outage_rounds += 1
+                waited_s = (now - run.outage_since) / 1e9
+                cap = 10 + math.ceil(self.outage_wait_s / max(self.retry_after_s, 1e-3))
+                if waited_s >= self.outage_wait_s or run.outage_rounds > cap:
+                    what = "the index" if chunk < 0 else f"chunk {chunk}"
+                    raise _Incomplete("unavailable" if chunk < 0 else "incomplete",
+                                      f"no transport delivered {what} of {run.name} ({last_error})")
+                ends = [t + self.retry_after_s * 1e9 for t in self._failed_at.values() if t is not None]
+                wait_s = max(0.0, (min(ends) - now) / 1e9) if ends else self.retry_after_s
+                wait_s = min(max(wait_s, 1e-3), max(self.outage_wait_s - waited_s, 1e-3))
+                self.sleep(wait_s)
+                spent.clear()
+                continue
+            tr = cands[0]
+            budget = 1 if self._failed_at[tr.name] is not None else 1 + self.retries_per_transport
+            for _ in range(budget):
+                attempt += 1
+                if run.last_failed is not None and run.last_failed != tr.name:
+                    res.failovers += 1
+                    run.last_failed = None
+                run.requested[chunk] += 1
+                timeout = _expected_timeout(self.chunk_timeout_s, tr.name)
+                t0 = self.clock()
+                try:
+                    data = tr.fetch(key, timeout)
+                except TransportError as e:
+                    t1 = self.clock()
+                    self._row(run, chunk, key, tr.name, 0, t0, t1, attempt, e.kind)
+                    res.retries += 1
+                    run.last_failed = tr.name
+                    last_error = f"{tr.name}: {e.kind}: {e}"
+                    if e.kind == "remote":
+                        break
+                    continue
+                t1 = self.clock()
+                data = bytes(data)
+                res.bytes_total += len(data)
+                res.bytes_per_transport[tr.name] = res.bytes_per_transport.get(tr.name, 0) + len(data)
+                outcome = "ok"
+                if expect is not None:
+                    size, sha = expect
+                    if len(data) < size:
+                        outcome = "short"
+                    elif len(data) != size or hashlib.sha256(data).hexdigest() != sha:
+                        outcome = "bad_hash"
+                self._row(run, chunk, key, tr.name, len(data), t0, t1, attempt, outcome)
+                if outcome == "ok":
+                    if self._failed_at[tr.name] is not None:
+                        self._failed_at[tr.name] = None
+                    if run.last_ok is not None and self._priority[tr.name] < self._priority[run.last_ok]:
+                        res.failbacks += 1
+                    run.last_ok = tr.name
+                    run.last_failed = None
+                    run.outage_since = None
+                    run.outage_rounds = 0
+                    return data, tr.name
+                res.retries += 1
+                bad += 1
+                all_short = all_short and outcome == "short"
+                run.last_failed = tr.name
+                last_error = f"{tr.name}: {outcome}"
+                if bad >= self.max_bad_chunk:
+                    if all_short:
+                        raise _Refused("truncated", f"chunk {chunk} of {run.name} arrived short {bad} times "
+                                       f"({len(data)} of {expect[0]} bytes)")  # type: ignore[index]
+                    raise _Refused("hash_mismatch", f"chunk {chunk} of {run.name} failed its sha256 {bad} times")
+            spent.add(tr.name)
+            self._failed_at[tr.name] = self.clock()
+
+    def _chunk(self, run: _Run, part: _Partial, k: int) -> None:
+        ix = part.index
+        size = min(ix["chunk_size"], ix["total_bytes"] - k * ix["chunk_size"])
+        data, tr = self._get(run, f"{run.name}/chunk/{k}", k, (size, ix["chunk_sha256"][k]))
+        part.chunks[k] = data
+        self._save_chunk(run.name, k, data)
+        res = run.result
+        res.chunks_per_transport[tr] = res.chunks_per_transport.get(tr, 0) + 1
+        res.t_last_byte_ns = self.clock()
+
+    # ------------------------------------------------------------------ download
+
+    def download(self, name: str) -> DownloadResult:
+        """Download, verify and load bundle ``name`` (see the module doc); never raises for a bad bundle or link."""
+        t_request = self.clock()
+        res = DownloadResult(name=name, ok=False, reason=None, t_request_ns=t_request, t_first_request_ns=t_request)
+        if not isinstance(name, str) or not NAME_RE.fullmatch(name):
+            raise UserError(f"download: bundle name {name!r} is not [A-Za-z0-9][A-Za-z0-9._-]*")
+        self._failed_at = {t.name: None for t in self.transports}  # each call starts with every link in good standing
+        run = _Run(name=name, result=res)
+        try:
+            self._download(run)
+        except _Refused as e:
+            res.ok, res.reason, res.detail, res.refused = False, e.reason, e.detail, True
+            self.forget(name)
+            log.warning("agent download %s refused: %s: %s", name, e.reason, e.detail)
+        except _Incomplete as e:
+            res.ok, res.reason, res.detail, res.resumable = False, e.reason, e.detail, True
+            log.warning("agent download %s %s: %s (%d chunk(s) held)", name, e.reason, e.detail,
+                        len(self._partials[name].chunks) if name in self._partials else 0)
+        res.refetched_chunks = sum(1 for k, n in run.requested.items() if k >= 0 and n > 1)
+        return res
+
+    def _download(self, run: _Run) -> None:
+        name, res = run.name, run.result
+        index_bytes, _ = self._get(run, f"{name}/index", -1, None)
+        res.t_index_ns = self.clock()
+        ix = _parse_index(name, index_bytes, self.max_bundle_bytes)
+        res.chunk_count, res.image_bytes = ix["chunk_count"], ix["total_bytes"]
+        files = {f["name"]: f for f in ix["files"]}
+        if SIGNATURE not in files or not ix.get("signed", True):
+            raise _Refused("unsigned", f"the index of {name} lists no {SIGNATURE}: the bundle is not signed")
+        part = self._partials.get(name) or self._load_partial(name)
+        if part is not None and part.index != ix:
+            log.info("agent download %s: the index changed since the partial download; starting over", name)
+            self.forget(name)
+            part = None
+        if part is None:
+            part = _Partial(ix, index_bytes, {}, res.t_request_ns)
+            self._partials[name] = part
+            self._save_index(name, part)
+        res.t_first_request_ns = part.t_first_request_ns
+        res.chunks_resumed = len(part.chunks)
+
+        # head: manifest + signature, verified before anything else is fetched
+        size = ix["chunk_size"]
+        head_end = files[SIGNATURE]["offset"] + files[SIGNATURE]["bytes"]
+        head = range(0, math.ceil(head_end / size))
+        for k in head:
+            if k not in part.chunks:
+                self._chunk(run, part, k)
+        head_bytes = b"".join(part.chunks[k] for k in head)
+        manifest_bytes = head_bytes[: files[MANIFEST]["bytes"]]
+        sig_bytes = head_bytes[files[SIGNATURE]["offset"]: head_end]
+        try:
+            res.key_id = verify_manifest_signature(manifest_bytes, sig_bytes, self.trusted_key)
+        except SignatureError as e:
+            raise _Refused(_SIG_REASON[e.reason], e.detail) from None
+        try:
+            manifest = _bundle._read_manifest(Path(name), manifest_bytes)
+        except BundleError as e:
+            raise _Refused("load_failed", f"signed manifest refused: {e.detail}") from None
+        self._check_index(name, ix, manifest)
+
+        # the rest, in order
+        for k in range(ix["chunk_count"]):
+            if k not in part.chunks:
+                self._chunk(run, part, k)
+        if res.t_last_byte_ns is None:
+            res.t_last_byte_ns = self.clock()
+        image = b"".join(part.chunks[k] for k in range(ix["chunk_count"]))
+        if hashlib.sha256(image).hexdigest() != ix["image_sha256"]:
+            raise _Refused("hash_mismatch", f"the image of {name} does not match the index's image_sha256")
+        blobs = {f["name"]: image[f["offset"]: f["offset"] + f["bytes"]] for f in ix["files"]}
+        for n in manifest["files"]:
+            try:
+                verify_bytes(manifest, n, blobs[n])
+            except BundleError as e:
+                raise _Refused("hash_mismatch", f"{n}: {e.detail}") from None
+        agent = self._install(name, blobs)
+        res.t_loaded_ns = self.clock()
+        res.ok, res.agent, res.path = True, agent, agent.path
+        self.forget(name)
+        log.info("agent download %s: loaded, %d bytes, %.1f ms to the last byte, %.1f ms to loaded", name,
+                 ix["total_bytes"], res.latency_to_last_byte_ms or 0.0, res.latency_to_loaded_ms or 0.0)
+
+    def _check_index(self, name: str, ix: dict[str, Any], manifest: dict[str, Any]) -> None:
+        """The (unsigned) index against the signed manifest."""
+        want = image_order([MANIFEST, SIGNATURE, *manifest["files"]])
+        got = [f["name"] for f in ix["files"]]
+        sizes = {f["name"]: f["bytes"] for f in ix["files"]}
+        want_total = sizes[MANIFEST] + sizes[SIGNATURE] + sum(int(e["bytes"]) for e in manifest["files"].values())
+        short = [n for n in manifest["files"] if sizes.get(n, 0) < manifest["files"][n]["bytes"]]
+        if ix["total_bytes"] < want_total and short:
+            raise _Refused("truncated", f"the index of {name} holds {ix['total_bytes']} bytes, the signed manifest "
+                           f"needs {want_total} ({', '.join(short)} short)")
+        if got != want:
+            raise _Refused("index_inconsistent", f"the index of {name} lists files {got}, the signed manifest {want}")
+        for n in manifest["files"]:
+            if sizes[n] != manifest["files"][n]["bytes"]:
+                raise _Refused("index_inconsistent", f"the index of {name} gives {n} {sizes[n]} bytes, the signed "
+                               f"manifest {manifest['files'][n]['bytes']}")
+        for key in ("intersection", "direction", "manifest_sha256"):
+            if ix.get(key) != manifest.get(key):
+                raise _Refused("index_inconsistent", f"the index of {name} says {key} {ix.get(key)!r}, the signed "
+                               f"manifest {manifest.get(key)!r}")
+
+    def _install(self, name: str, blobs: dict[str, bytes]) -> LoadedAgent:
+        """Write the verified files to a hidden folder, load them there, then rename into ``out_dir/<name>``."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        final = self.out_dir / name
+        tmp = self.out_dir / f".{name}.tmp-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        try:
+            for n, data in blobs.items():
+                (tmp / n).write_bytes(data)
+            try:
+                agent = load_bundle(tmp)
+            except BundleError as e:
+                raise _Refused("load_failed", f"{e.file}: {e.detail}") from None
+            old = None
+            if final.exists():
+                old = self.out_dir / f".{name}.old-{os.getpid()}"
+                shutil.rmtree(old, ignore_errors=True)
+                os.replace(final, old)
+            os.replace(tmp, final)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        agent.path = final
+        return agent

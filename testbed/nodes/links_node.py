@@ -1,0 +1,104 @@
+"""The links process: every emulated link of the run, on one reactor, following the CAVs.
+
+For each link of the plan a ``LinkRelay`` (UDP and/or TCP relays sharing one
+``Link`` model, so a radio's flows share its capacity and its range), with its
+packet log in ``RUN/links/<link>.parquet``. A CAV's Wi-Fi and mmWave links
+follow its distance to its RSU: the process subscribes to the world bus's CAV
+poses and calls ``Link.set_distance``; ``tables/link_state`` records every
+up/down change (the PDR's "inside the link's range" comes from it). Before the
+drive starts (no pose yet) every link is up. Commands on stdin:
+``outage LINK on|off``. On stop: relays drained and closed, logs flushed,
+``RUN/links/counters.json`` written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+from testbed.nodes import bus
+from testbed.nodes.runtime import NodeContext, unpack_arrays
+from testbed.nodes.tables import Table
+
+
+def _addr(s: str) -> tuple[str, int]:
+    host, port = s.rsplit(":", 1)
+    return host, int(port)
+
+
+def main(ctx: NodeContext) -> int:
+    from testbed.net.profile import load_profile
+    from testbed.net.reactor import Reactor
+    from testbed.net.runtime import LinkRelay
+
+    plan = ctx.plan
+    links_dir = ctx.run_dir / "links"
+    links_dir.mkdir(parents=True, exist_ok=True)
+    reactor = Reactor()
+    relays: dict[str, LinkRelay] = {}
+    state = Table(ctx.run_dir, "link_state", ctx.id)
+    follow: dict[str, list[str]] = {}  # cav -> its links that follow its distance
+    up: dict[str, bool] = {}
+    sessions = []
+    try:
+        for spec in plan["links"]:
+            relay = LinkRelay(load_profile(spec["profile"]), udp=[(_addr(a), _addr(b)) for a, b in spec["udp"]],
+                              tcp=[(_addr(a), _addr(b)) for a, b in spec["tcp"]], seed=int(spec["seed"]),
+                              log_path=links_dir / f"{spec['name']}.parquet", reactor=reactor)
+            relay.start()
+            relays[spec["name"]] = relay
+            up[spec["name"]] = True
+            if spec.get("follow_cav"):
+                follow.setdefault(spec["follow_cav"], []).append(spec["name"])
+        reactor.start(name="ldt-links")
+        t0 = time.time_ns()
+        for name in relays:
+            state.add(t_ns=t0, link=name, up=True, distance_m=None, why="start")
+
+        def set_outage(args: list[str]) -> None:
+            name, value = args[0], args[1]
+            relays[name].link.set_outage(value == "on")
+            state.add(t_ns=time.time_ns(), link=name, up=value != "on", distance_m=None, why=f"outage {value}")
+            ctx.log.info("%s: outage %s", name, value)
+
+        ctx.on_command("outage", set_outage)
+
+        def on_cavs(sample) -> None:
+            meta, _ = unpack_arrays(sample.payload.to_bytes())
+            t_ns = int(meta["wall_ns"])
+            for cav, pose in meta["cavs"].items():
+                d = math.hypot(pose[0], pose[1])
+                for name in follow.get(cav, ()):
+                    relay = relays[name]
+                    relay.link.set_distance(d)
+                    rng = relay.profile.range_m
+                    now_up = rng is None or d <= rng
+                    if now_up != up[name]:
+                        up[name] = now_up
+                        state.add(t_ns=t_ns, link=name, up=now_up, distance_m=d, why="range")
+
+        for rid, rsu in plan["rsus"].items():
+            s = bus.client_via(rsu["world_connect"], timeout_ms=10_000)
+            sessions.append(s)
+            sessions.append(s.declare_subscriber(bus.K.cavs(rid), on_cavs))
+        ctx.emit("ready", links=sorted(relays))
+        while not ctx.stop.is_set():
+            ctx.stop.wait(0.5)
+        return 0
+    finally:
+        for s in reversed(sessions):
+            try:
+                (s.undeclare if hasattr(s, "undeclare") else s.close)()
+            except Exception:  # noqa: BLE001
+                pass
+        counters = {}
+        for name, relay in relays.items():
+            try:
+                counters[name] = relay.counters() if relay.link is not None else {}
+            except Exception as exc:  # noqa: BLE001
+                counters[name] = {"error": str(exc)}
+            relay.stop()
+        reactor.close()
+        (links_dir / "counters.json").write_text(json.dumps(counters, indent=1), encoding="utf-8")
+        state.close()

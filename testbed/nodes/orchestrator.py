@@ -1,0 +1,489 @@
+"""``ldt run``: start the links and every node of a scenario, watch them, stop them all, keep the results.
+
+Order of start (each waits for the previous one's ``ready``): the world
+processes (SUMO; they fast-forward the warm-up), the links process (every
+relay, following the CAVs' poses on the world bus), the cloud, the RSUs, the
+CAV processes (the first CAV probes its Wi-Fi link's capacity here, before
+the drive). Then ``go``: the worlds step in real time for ``duration_s``.
+Faults of the scenario fire at their times. When the worlds are done, the
+nodes are stopped in reverse order (``stop`` on stdin, then SIGTERM, then
+SIGKILL after a grace period), tables killed nodes left behind are
+converted, and the summary is computed and printed.
+
+On Ctrl-C, SIGTERM or a child that died without being told to, the same stop
+runs: every child is stopped, everything measured so far is kept, the run
+folder says how the run ended (``run.json``: ``status``). Children also die
+with the orchestrator (``PR_SET_PDEATHSIG``), so even a SIGKILL of ``ldt
+run`` leaves no node behind.
+
+The run folder::
+
+    RUN/run.json            scenario, versions, seeds, host, status, summary
+    RUN/plan.json           what every node was told (ports, endpoints, seeds)
+    RUN/logs/<node>.log     each process's log (and .stderr)
+    RUN/links/<link>.parquet  per-packet log of every link; counters.json
+    RUN/tables/<table>/<node>.parquet  measurements (cp_rx, cp_tx, downloads, ...)
+    RUN/store/<rsu>/        the bundles each RSU served, signed
+    RUN/keys/operator.pub   the key the CAVs trusted (the private key is deleted at the end
+                            when it was made for this run)
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import queue
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from testbed.config import json_default
+from testbed.errors import UserError
+from testbed.nodes import bus
+from testbed.nodes.scenario import Scenario
+
+__all__ = ["make_plan", "run_scenario", "RunResult", "REPO"]
+
+REPO = Path(__file__).resolve().parents[2]
+READY_TIMEOUT_S = {"world": 180.0, "links": 30.0, "cloud": 30.0, "rsu": 60.0, "cav": 60.0}
+STOP_GRACE_S = 8.0
+
+
+class RunFailed(UserError):
+    exit_code = 1
+
+
+# ----------------------------------------------------------------------------- the plan
+
+
+def _range_of(profile_name: str) -> float | None:
+    from testbed.net.profile import load_profile
+
+    return load_profile(profile_name).range_m
+
+
+def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
+    """Everything the nodes need, with fresh loopback ports (plain JSON, written to plan.json)."""
+    tcp, udp = bus.free_port, bus.free_udp_port
+    ep = bus.endpoint
+    cloud_port = tcp()
+    plan: dict[str, Any] = {
+        "run_dir": str(run_dir), "scenario": scn.name, "seed": scn.seed, "duration_s": scn.duration_s,
+        "warmup_s": scn.warmup_s, "cloud": {"listen": ep("tcp", cloud_port)},
+        "cp": {"mode": scn.cp.mode, "raw_points": scn.cp.raw_points, "max_age_s": scn.cp.max_age_s,
+               "probe_seconds": scn.cp.probe_seconds, "probe_mbps": scn.cp.probe_mbps,
+               "direct_mirror": scn.cp.direct_mirror},
+        "download": {"transport": scn.download.transport, "chunk_kib": scn.download.chunk_kib,
+                     "chunk_timeout_s": scn.download.chunk_timeout_s, "prefer": list(scn.download.prefer)},
+        "rsus": {}, "cavs": {}, "links": [], "trust": str(run_dir / "keys" / "operator.pub"),
+    }
+    quic = scn.download.transport == "quic"
+    for i, r in enumerate(scn.rsus):
+        world_port, cp_port, agents_port, direct_port, backhaul = tcp(), udp(), tcp(), tcp(), tcp()
+        quic_port = udp() if quic else None
+        plan["rsus"][r.id] = {
+            "id": r.id, "numeric_id": i + 1, "intersection": r.intersection, "density": r.density,
+            "seed": scn.seed * 1000 + i, "world_listen": ep("tcp", world_port),
+            "world_connect": ep("tcp", world_port), "cp_listen": ep("udp", cp_port),
+            "agents_listen": ep("tcp", agents_port), "direct_listen": ep("tcp", direct_port),
+            "quic_listen": ep("udp", quic_port, reliable_udp=True) if quic else None,
+            "backhaul_connect": ep("tcp", backhaul), "store": str(run_dir / "store" / r.id),
+            "agents_source": r.agents,
+        }
+        plan["links"].append({"name": f"{r.id}.backhaul", "profile": scn.links.backhaul, "seed": scn.seed * 7919 + i,
+                              "udp": [], "tcp": [[f"127.0.0.1:{backhaul}", f"127.0.0.1:{cloud_port}"]]})
+    v2i = _range_of(scn.links.wifi) or 30.0
+    first_of: set[str] = set()
+    for j, c in enumerate(scn.cavs):
+        rsu = plan["rsus"][c.rsu]
+        wifi_udp, wifi_tcp, mm, cell = udp(), tcp(), (udp() if quic else tcp()), tcp()
+        rsu_cp = int(rsu["cp_listen"].rsplit(":", 1)[1])
+        rsu_agents = int(rsu["agents_listen"].rsplit(":", 1)[1])
+        first = c.rsu not in first_of
+        first_of.add(c.rsu)
+        plan["cavs"][c.id] = {
+            "id": c.id, "rsu": c.rsu, "intersection": rsu["intersection"], "direction": c.direction,
+            "approach": c.approach, "depart_s": c.depart_s, "start_before_m": c.start_before_m,
+            "speed_kmh": c.speed_kmh, "time_of_day": c.time_of_day, "weather": c.weather,
+            "seed": scn.seed * 100_003 + j, "v2i_range_m": v2i,
+            "wifi_connect": ep("udp", wifi_udp), "wifi_tcp_connect": ep("tcp", wifi_tcp),
+            "mmwave_connect": ep("udp", mm, reliable_udp=True) if quic else ep("tcp", mm),
+            "cellular_connect": ep("tcp", cell),
+            "probe": first and j == 0,
+            "direct_connect": rsu["direct_listen"] if (first and scn.cp.direct_mirror) else None,
+        }
+        base = scn.seed * 104_729 + 10 * j
+        plan["links"].append({"name": f"{c.id}.wifi", "profile": scn.links.wifi, "seed": base + 1,
+                              "follow_cav": c.id, "udp": [[f"127.0.0.1:{wifi_udp}", f"127.0.0.1:{rsu_cp}"]],
+                              "tcp": [[f"127.0.0.1:{wifi_tcp}", f"127.0.0.1:{rsu_agents}"]]})
+        if quic:
+            rsu_quic = int(rsu["quic_listen"].split("?")[0].rsplit(":", 1)[1])
+            mm_pairs = {"udp": [[f"127.0.0.1:{mm}", f"127.0.0.1:{rsu_quic}"]], "tcp": []}
+        else:
+            mm_pairs = {"udp": [], "tcp": [[f"127.0.0.1:{mm}", f"127.0.0.1:{rsu_agents}"]]}
+        plan["links"].append({"name": f"{c.id}.mmwave", "profile": scn.links.mmwave, "seed": base + 2,
+                              "follow_cav": c.id, **mm_pairs})
+        plan["links"].append({"name": f"{c.id}.cellular", "profile": scn.links.cellular, "seed": base + 3,
+                              "udp": [], "tcp": [[f"127.0.0.1:{cell}", f"127.0.0.1:{cloud_port}"]]})
+    groups, ids = [], list(plan["cavs"])
+    for k in range(0, len(ids), scn.cavs_per_process):
+        groups.append(ids[k:k + scn.cavs_per_process])
+    plan["cav_processes"] = {f"cavs-{n + 1}" if scn.cavs_per_process > 1 else g[0]: g for n, g in enumerate(groups)}
+    plan["faults"] = [f.__dict__ for f in scn.faults]
+    return plan
+
+
+def _resolve_agents_dir(path: str) -> Path:
+    p = Path(path)
+    for candidate in (p, Path.cwd() / p, REPO / p):
+        if candidate.is_dir():
+            return candidate
+    raise UserError(f"agents folder {path!r} does not exist (looked in ., and {REPO})")
+
+
+def stage_store(plan: dict, scn: Scenario, run_dir: Path) -> dict[str, list[str]]:
+    """Copy each RSU's bundles into the run folder and sign them with the operator key."""
+    from testbed.nodes.signing import generate_key, load_private_key, sign_bundle
+
+    keys = run_dir / "keys"
+    keys.mkdir(parents=True, exist_ok=True)
+    if scn.operator_key:
+        priv_path = Path(scn.operator_key)
+        pub_src = priv_path.with_suffix(".pub")
+        if not pub_src.is_file():
+            raise UserError(f"security.operator_key {priv_path}: its public key {pub_src} does not exist")
+        shutil.copyfile(pub_src, keys / "operator.pub")
+    else:
+        priv_path = keys / "operator.key"
+        generate_key(priv_path, keys / "operator.pub")
+    key = load_private_key(priv_path)
+    staged: dict[str, list[str]] = {}
+    for rid, rsu in plan["rsus"].items():
+        src = _resolve_agents_dir(rsu["agents_source"])
+        dst = Path(rsu["store"])
+        dst.mkdir(parents=True, exist_ok=True)
+        staged[rid] = []
+        for bundle in sorted(p for p in src.iterdir() if (p / "manifest.json").is_file()):
+            target = dst / bundle.name
+            shutil.copytree(bundle, target, dirs_exist_ok=True)
+            sig = target / "manifest.sig"
+            if sig.exists():
+                sig.unlink()
+            sign_bundle(target, key)
+            staged[rid].append(bundle.name)
+    return staged
+
+
+# ----------------------------------------------------------------------------- children
+
+
+@dataclass
+class Child:
+    id: str
+    role: str
+    proc: subprocess.Popen
+    events: "queue.Queue[dict]"
+    ready: threading.Event = field(default_factory=threading.Event)
+    done: threading.Event = field(default_factory=threading.Event)
+    last: dict = field(default_factory=dict)
+    expected_exit: bool = False
+    killed_by_fault: bool = False
+
+
+def _start_child(role: str, node_id: str, plan_path: Path, run_dir: Path, events: queue.Queue,
+                 extra: list[str] = ()) -> Child:
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    stderr = open(logs / f"{node_id}.stderr", "wb")
+    argv = [sys.executable, "-m", "testbed.cli", "node", role, "--plan", str(plan_path), "--id", node_id, *extra]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, env=env,
+                            start_new_session=True, text=True, bufsize=1)
+    stderr.close()
+    child = Child(node_id, role, proc, events)
+
+    def reader() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                continue
+            child.last = ev
+            if ev.get("event") == "ready":
+                child.ready.set()
+            elif ev.get("event") == "done":
+                child.done.set()
+            events.put(ev)
+        events.put({"event": "exit", "node": node_id})
+
+    threading.Thread(target=reader, daemon=True, name=f"read-{node_id}").start()
+    return child
+
+
+def _tell(child: Child, line: str) -> None:
+    try:
+        assert child.proc.stdin is not None
+        child.proc.stdin.write(line + "\n")
+        child.proc.stdin.flush()
+    except (BrokenPipeError, OSError, ValueError):
+        pass
+
+
+def _log_tail(run_dir: Path, node_id: str, lines: int = 8) -> str:
+    out = []
+    for suffix in (".stderr", ".log"):
+        p = run_dir / "logs" / f"{node_id}{suffix}"
+        if p.is_file():
+            text = p.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+            out.extend(text[-lines:])
+    return "\n    ".join(out[-lines:])
+
+
+def _stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None:
+    """Stop in reverse start order: ``stop`` on stdin, SIGTERM, then SIGKILL; reap all."""
+    for child in reversed(children):
+        if child.proc.poll() is None:
+            child.expected_exit = True
+            _tell(child, "stop")
+    deadline = time.monotonic() + grace_s / 2
+    for child in reversed(children):
+        try:
+            child.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            child.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s / 2
+    for child in reversed(children):
+        try:
+            child.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            child.proc.kill()
+            child.proc.wait(timeout=5.0)
+    for child in children:
+        for stream in (child.proc.stdin, child.proc.stdout):
+            try:
+                stream and stream.close()
+            except OSError:
+                pass
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    status: str
+    summary: dict
+    error: str = ""
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("ldt-testbed", "eclipse-zenoh", "eclipse-sumo", "torch", "numpy", "cryptography"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def default_run_dir(scn: Scenario) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{scn.name}-{stamp}"
+
+
+def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = True,
+                 echo=print) -> RunResult:
+    from testbed.nodes.summary import summarize
+
+    run_dir = Path(run_dir or default_run_dir(scn)).resolve()
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise UserError(f"run folder {run_dir} exists and is not empty; give another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    plan = make_plan(scn, run_dir)
+    staged = stage_store(plan, scn, run_dir)
+    plan_path = run_dir / "plan.json"
+    plan_path.write_text(json.dumps(plan, indent=1, default=json_default), encoding="utf-8")
+    meta = {
+        "scenario": scn.raw, "scenario_source": scn.source, "seed": scn.seed, "versions": _versions(),
+        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "cpus": os.cpu_count()},
+        "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "agents_served": staged,
+        "status": "running",
+    }
+    (run_dir / "run.json").write_text(json.dumps(meta, indent=1, default=json_default), encoding="utf-8")
+
+    events: queue.Queue = queue.Queue()
+    children: list[Child] = []
+    status, error = "failed", ""
+    old_term = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum, frame):  # noqa: ANN001
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_term)
+    display = _Display(progress, echo, scn.duration_s)
+    try:
+        def start(role: str, node_id: str, extra: list[str] = ()) -> Child:
+            child = _start_child(role, node_id, plan_path, run_dir, events, list(extra))
+            children.append(child)
+            return child
+
+        def wait_ready(group: list[Child]) -> None:
+            for child in group:
+                deadline = time.monotonic() + READY_TIMEOUT_S[child.role]
+                while not child.ready.is_set():
+                    if child.proc.poll() is not None:
+                        raise RunFailed(f"{child.id} exited (code {child.proc.returncode}) before it was ready:\n"
+                                        f"    {_log_tail(run_dir, child.id)}")
+                    if time.monotonic() > deadline:
+                        raise RunFailed(f"{child.id} was not ready within {READY_TIMEOUT_S[child.role]:.0f} s; "
+                                        f"its log: {run_dir / 'logs' / (child.id + '.log')}")
+                    _drain(events, display)
+                    time.sleep(0.05)
+                display.note(f"{child.id} ready")
+
+        display.note(f"run folder {run_dir}")
+        worlds = [start("world", f"world-{rid}") for rid in plan["rsus"]]
+        wait_ready(worlds)
+        links = start("links", "links")
+        wait_ready([links])
+        cloud = start("cloud", "cloud")
+        wait_ready([cloud])
+        rsus = [start("rsu", rid) for rid in plan["rsus"]]
+        wait_ready(rsus)
+        cav_children = []
+        for pid, ids in plan["cav_processes"].items():
+            cav_children.append(start("cav", pid, ["--cavs", ",".join(ids)]))
+        wait_ready(cav_children)
+        by_id = {c.id: c for c in children}
+        cav_process_of = {cav: pid for pid, ids in plan["cav_processes"].items() for cav in ids}
+        for w in worlds:
+            _tell(w, "go")
+        t_go = time.monotonic()
+        display.start()
+        pending = sorted(scn.faults, key=lambda f: f.at_s)
+        restore: list[tuple[float, str]] = []
+        while not all(w.done.is_set() for w in worlds):
+            now = time.monotonic() - t_go
+            while pending and pending[0].at_s <= now:
+                f = pending.pop(0)
+                if f.kind == "kill":
+                    target = by_id.get(f.node) or by_id.get(cav_process_of.get(f.node, ""))
+                    if target is not None and target.proc.poll() is None:
+                        target.killed_by_fault = True
+                        target.proc.kill()
+                        display.note(f"fault at {now:.1f} s: killed {target.id}")
+                else:
+                    name = f"{f.cav}.{f.link}"
+                    _tell(links, f"outage {name} on")
+                    restore.append((f.at_s + (f.duration_s or 0.0), name))
+                    display.note(f"fault at {now:.1f} s: {name} outage for {f.duration_s:g} s")
+            for item in [r for r in restore if r[0] <= now]:
+                _tell(links, f"outage {item[1]} off")
+                restore.remove(item)
+            for child in children:
+                if child.proc.poll() is not None and not child.expected_exit and not child.killed_by_fault:
+                    raise RunFailed(f"{child.id} died (code {child.proc.returncode}) during the run:\n"
+                                    f"    {_log_tail(run_dir, child.id)}")
+            _drain(events, display)
+            display.update(now)
+            time.sleep(0.05)
+        status = "completed"
+    except KeyboardInterrupt:
+        status, error = "interrupted", "interrupted (Ctrl-C or SIGTERM)"
+        display.note("interrupted: stopping every node")
+    except RunFailed as exc:
+        status, error = "failed", str(exc)
+        display.note(f"failed: {exc}")
+    finally:
+        display.stop()
+        _stop_children(children)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, old_term)
+        from testbed.nodes.tables import finalize
+
+        finalize(run_dir)
+        if not scn.operator_key:
+            (run_dir / "keys" / "operator.key").unlink(missing_ok=True)
+        summary: dict = {}
+        try:
+            summary = summarize(run_dir)
+        except Exception as exc:  # noqa: BLE001 - a summary bug must not lose the run folder
+            summary = {"error": f"summary failed: {exc!r}"}
+        meta.update(status=status, error=error, summary=summary,
+                    ended=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                    exit_codes={c.id: c.proc.returncode for c in children},
+                    killed_by_fault=[c.id for c in children if c.killed_by_fault])
+        (run_dir / "run.json").write_text(json.dumps(meta, indent=1, default=json_default), encoding="utf-8")
+    return RunResult(run_dir, status, summary, error)
+
+
+def _drain(events: queue.Queue, display: "_Display") -> None:
+    while True:
+        try:
+            ev = events.get_nowait()
+        except queue.Empty:
+            return
+        display.event(ev)
+
+
+class _Display:
+    """Live progress: a rich bar on a terminal, plain lines otherwise."""
+
+    def __init__(self, enabled: bool, echo, duration_s: float) -> None:
+        self.enabled = enabled
+        self.echo = echo
+        self.duration = duration_s
+        self.progress = None
+        self.task = None
+        self.status = ""
+        self.counts = {"downloads": 0}
+
+    def note(self, text: str) -> None:
+        if not self.enabled:
+            return
+        if self.progress is not None:
+            self.progress.console.print(text)
+        else:
+            self.echo(text)
+
+    def start(self) -> None:
+        if not self.enabled:
+            return
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.progress = Progress(TextColumn("[bold]drive"), BarColumn(), TextColumn("{task.completed:.0f}/"
+                                 "{task.total:.0f} s"), TimeElapsedColumn(), TextColumn("{task.fields[status]}"))
+        self.progress.start()
+        self.task = self.progress.add_task("drive", total=self.duration, status="")
+
+    def event(self, ev: dict) -> None:
+        kind = ev.get("event")
+        if kind == "tick":
+            self.status = f"objects {ev.get('objects')} · deadline misses {ev.get('misses')}"
+        elif kind == "download":
+            ok = "loaded" if ev.get("ok") else f"refused ({ev.get('reason')})"
+            ms = ev.get("ms")
+            self.note(f"{ev.get('cav')}: agent {ok}" + (f" in {ms:.1f} ms" if isinstance(ms, (int, float)) else ""))
+
+    def update(self, now: float) -> None:
+        if self.progress is not None:
+            self.progress.update(self.task, completed=min(now, self.duration), status=self.status)
+
+    def stop(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+            self.progress = None

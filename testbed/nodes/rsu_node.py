@@ -1,0 +1,214 @@
+"""The RSU process: perceives its twin, publishes CP over Wi-Fi, serves agent bundles.
+
+Sessions: a client on the world bus (ground truth in), and one peer session
+that CAVs reach through their link relays. The peer listens on explicit
+endpoints only: ``cp_listen`` (``udp/``: CP, best effort, what the Wi-Fi
+relay targets), ``agents_listen`` (``tcp/``: downloads through the mmWave or
+Wi-Fi TCP relays), ``quic_listen`` (``udp/...?rel=1``, when the scenario's
+download transport is QUIC) and ``direct_listen`` (``tcp/``: the unemulated
+path that measures the middleware's own cost); it connects to the cloud's
+router through this RSU's backhaul relay. If the cloud is unreachable, the RSU
+keeps serving what it has.
+
+Each frame (10 Hz, driven by the world's ground truth): ``RsuPerception``
+(range, occlusion, misses, noise, tracking) -> ``cp_message`` -> put on
+``ldt/rsu/<id>/cp`` (congestion control DROP, best effort, express: one
+datagram per message, like ROS 2 over UDP), stamped with ``time.time_ns()``
+right before the put; ``tables/cp_tx`` gets one row per message.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from testbed.nodes import bus
+from testbed.nodes import cp_message as cpm
+from testbed.nodes.runtime import NodeContext, unpack_arrays
+from testbed.nodes.tables import Table
+
+PROBE_PAYLOAD = 1200  # bytes per probe message: one Wi-Fi MTU-sized datagram with zenoh's header
+
+
+def gt_from_message(payload: bytes):
+    from testbed.twin.frame import GroundTruthFrame
+
+    meta, a = unpack_arrays(payload)
+    gt = GroundTruthFrame(t=meta["t"], frame=meta["frame"], sumo_id=meta["sumo_id"], category=a["category"],
+                          length=a["length"], width=a["width"], x=a["x"], y=a["y"], yaw=a["yaw"], v=a["v"],
+                          v_lon=a["v_lon"], v_lat=a["v_lat"], true_direction=a["true_direction"],
+                          parked=a["parked"])
+    return meta, gt
+
+
+class RsuNode:
+    def __init__(self, ctx: NodeContext) -> None:
+        from testbed.nodes.agent_store import AgentStore
+        from testbed.twin.perception import RsuPerception
+        from testbed.twin.traffic import load_twin_profile
+        from testbed.twin.world import resolve_intersection
+
+        self.ctx = ctx
+        plan = ctx.plan
+        self.spec = plan["rsus"][ctx.id]
+        self.numeric_id = int(self.spec["numeric_id"])
+        profile = load_twin_profile(resolve_intersection(self.spec["intersection"]))
+        self.origin = (float(profile.rsu.x_m), float(profile.rsu.y_m))
+        self.perception = RsuPerception(profile.perception, ctx.id, np.random.default_rng([self.spec["seed"], 7]))
+        self.cp_mode = plan["cp"]["mode"]
+        self.raw_points = int(plan["cp"]["raw_points"])
+        self.mirror = bool(plan["cp"]["direct_mirror"])
+        self.store = AgentStore(self.spec["store"], chunk_size=int(plan["download"]["chunk_kib"]) * 1024)
+        self.cp_tx = Table(ctx.run_dir, "cp_tx", ctx.id)
+        self.served = Table(ctx.run_dir, "agent_served", ctx.id)
+        self.frames: queue.Queue = queue.Queue(maxsize=4)
+        self.seq = 0
+        self.rng = np.random.default_rng([self.spec["seed"], 8])
+
+    # ---- zenoh callbacks (zenoh's threads: keep them short)
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        try:
+            self.frames.put_nowait(sample.payload.to_bytes())
+        except queue.Full:  # perception is behind: drop the oldest, keep the newest
+            try:
+                self.frames.get_nowait()
+            except queue.Empty:
+                pass
+            self.frames.put_nowait(sample.payload.to_bytes())
+
+    def _on_agents(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        prefix = bus.K.agents(self.ctx.id) + "/"
+        path = key[len(prefix):] if key.startswith(prefix) else ""
+        t_ns = time.time_ns()
+        try:
+            if path == "select":
+                p = query.parameters
+                name = self.store.select(int(p.get("intersection") or 0), p.get("direction") or "",
+                                         p.get("time_of_day") or None, p.get("weather") or None)
+                data = (name or "").encode()
+            else:
+                data = self.store.answer(path)
+            query.reply(query.key_expr, data)
+            self.served.add(t_ns=t_ns, path=path, bytes=len(data), ok=True, error="")
+        except Exception as exc:  # noqa: BLE001 - a bad query gets an error reply, never kills the RSU
+            query.reply_err(str(exc))
+            self.served.add(t_ns=t_ns, path=path, bytes=0, ok=False, error=str(exc)[:200])
+
+    def _on_probe(self, query: zenoh.Query) -> None:
+        p = query.parameters
+        try:
+            cav = p.get("cav") or ""
+            seconds = min(30.0, float(p.get("seconds") or 1.0))
+            mbps = min(10_000.0, float(p.get("mbps") or 60.0))
+        except ValueError as exc:
+            query.reply_err(f"bad probe parameters: {exc}")
+            return
+        query.reply(query.key_expr, b"ok")
+        threading.Thread(target=self._probe, args=(cav, seconds, mbps), daemon=True, name="probe").start()
+
+    def _probe(self, cav: str, seconds: float, mbps: float) -> None:
+        """A saturating flow towards one CAV: PROBE_PAYLOAD-byte messages at ``mbps`` offered."""
+        pub = self.session.declare_publisher(bus.K.probe_data(self.ctx.id, cav),
+                                             congestion_control=zenoh.CongestionControl.DROP,
+                                             reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+        gap = PROBE_PAYLOAD * 8 / (mbps * 1e6)
+        n = int(seconds / gap)
+        body = bytearray(PROBE_PAYLOAD)
+        t0 = time.perf_counter()
+        sent = 0
+        for i in range(n):
+            due = t0 + i * gap
+            while time.perf_counter() < due:
+                pass
+            body[0:8] = i.to_bytes(8, "little")
+            body[8:16] = time.time_ns().to_bytes(8, "little")
+            pub.put(bytes(body))
+            sent += 1
+        pub.undeclare()
+        self.ctx.log.info("probe to %s: %d messages of %d B in %.2f s (offered %.1f Mbps)", cav, sent,
+                          PROBE_PAYLOAD, time.perf_counter() - t0, mbps)
+
+    def _on_plan(self, sample: zenoh.Sample) -> None:
+        import json
+
+        try:
+            plan = json.loads(sample.payload.to_bytes())
+            names = []
+            for need in plan.get("needs", []):
+                name = self.store.select(int(need["intersection"]), str(need["direction"]),
+                                         need.get("time_of_day"), need.get("weather"))
+                if name:
+                    names.append(name)
+            new = [n for n in names if n not in self._prefetched]
+            if new:
+                self.store.prefetch(new)
+                self._prefetched.update(new)
+                self.ctx.log.info("cloud plan: prefetched %s for %s", new,
+                                  [n.get("cav") for n in plan.get("needs", [])])
+        except Exception as exc:  # noqa: BLE001
+            self.ctx.log.error("bad cloud plan: %s", exc)
+
+    # ---- main loop
+    def run(self) -> int:
+        ctx, spec = self.ctx, self.spec
+        listen = [spec["cp_listen"], spec["agents_listen"], spec["direct_listen"]]
+        if spec.get("quic_listen"):
+            listen.append(spec["quic_listen"])
+        self._prefetched: set[str] = set()
+        self.session = bus.peer(listen, connect=[spec["backhaul_connect"]])
+        world = bus.client_via(spec["world_connect"])
+        try:
+            token = self.session.liveliness().declare_token(bus.K.alive(ctx.id))
+            pub = self.session.declare_publisher(bus.K.cp(ctx.id), congestion_control=zenoh.CongestionControl.DROP,
+                                                 reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+            mirror = self.session.declare_publisher(bus.K.cp_direct(ctx.id),
+                                                    congestion_control=zenoh.CongestionControl.DROP,
+                                                    reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+            q_agents = self.session.declare_queryable(bus.K.agents(ctx.id) + "/**", self._on_agents)
+            q_probe = self.session.declare_queryable(bus.K.probe(ctx.id), self._on_probe)
+            s_plan = self.session.declare_subscriber(bus.K.plan(ctx.id), self._on_plan)
+            s_truth = world.declare_subscriber(bus.K.truth(ctx.id), self._on_truth)
+            ctx.emit("ready", agents=list(self.store.names))
+            while not ctx.stop.is_set():
+                try:
+                    payload = self.frames.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                self._publish(payload, pub, mirror)
+            for e in (s_truth, s_plan, q_probe, q_agents, mirror, pub, token):
+                e.undeclare()
+            return 0
+        finally:
+            self.cp_tx.close()
+            self.served.close()
+            world.close()
+            self.session.close()
+
+    def _publish(self, payload: bytes, pub, mirror) -> None:
+        meta, gt = gt_from_message(payload)
+        frame = self.perception.perceive(gt)
+        self.seq += 1
+        msg = cpm.from_perceived(frame, rsu_id=self.numeric_id, seq=self.seq, origin_xy=self.origin)
+        if self.cp_mode == "raw":
+            points = cpm.synthetic_point_cloud(frame, self.raw_points, self.rng)
+            buf = cpm.encode_raw(points, rsu_id=self.numeric_id, frame=msg.frame, seq=self.seq, t=msg.t,
+                                 origin_xy=self.origin)
+        else:
+            buf = cpm.encode(msg)
+        t_send = time.time_ns()
+        cpm.stamp(buf, t_send)
+        data = bytes(buf)
+        pub.put(data)
+        if self.mirror:
+            mirror.put(data)
+        self.cp_tx.add(seq=self.seq, frame=int(meta["frame"]), run_t=float(meta["run_t"]), send_ns=t_send,
+                       bytes=len(data), objects=len(frame), world_to_send_ms=(t_send - meta["wall_ns"]) / 1e6)
+
+
+def main(ctx: NodeContext) -> int:
+    return RsuNode(ctx).run()

@@ -1,0 +1,132 @@
+"""What every node process shares: its plan, log file, events to the orchestrator, stop signal.
+
+A node is started by the orchestrator as ``ldt node ROLE --plan RUN/plan.json
+--id ID``. It logs to ``RUN/logs/ID.log``, reports to the orchestrator with one
+JSON object per line on stdout (``{"event": "ready"}``, progress, ``done``),
+takes commands one per line on stdin (``go``, ``outage LINK on|off``), and
+stops cleanly on SIGTERM or SIGINT (tables flushed and closed, sessions
+closed). It also dies with the orchestrator (``PR_SET_PDEATHSIG``), so a
+killed orchestrator leaves no node behind.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from testbed.config import json_default
+
+__all__ = ["NodeContext", "pack_arrays", "unpack_arrays", "die_with_parent"]
+
+
+def die_with_parent() -> None:
+    """SIGTERM this process when its parent dies (Linux; a no-op elsewhere)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class NodeContext:
+    """The running node: plan, id, logger, stop event, events out, commands in."""
+
+    def __init__(self, plan_path: str | Path, node_id: str, role: str) -> None:
+        self.plan_path = Path(plan_path)
+        self.plan: dict[str, Any] = json.loads(self.plan_path.read_text(encoding="utf-8"))
+        self.id = node_id
+        self.role = role
+        self.run_dir = Path(self.plan["run_dir"])
+        (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        self.log = logging.getLogger(f"ldt.{node_id}")
+        handler = logging.FileHandler(self.run_dir / "logs" / f"{node_id}.log", encoding="utf-8")
+        handler.setFormatter(logging.Formatter("%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s",
+                                               "%H:%M:%S"))
+        root = logging.getLogger()
+        root.handlers[:] = [handler]
+        root.setLevel(logging.INFO)
+        self.stop = threading.Event()
+        self.go = threading.Event()
+        self._out_lock = threading.Lock()
+        self._commands: dict[str, Callable[[list[str]], None]] = {}
+        die_with_parent()
+        # a receive callback must not wait 5 ms (Python's default) for the GIL: its stamp is the receipt time
+        sys.setswitchinterval(0.0005)
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+        threading.Thread(target=self._read_stdin, name="stdin", daemon=True).start()
+
+    def _on_signal(self, signum, frame) -> None:  # noqa: ANN001
+        self.log.info("signal %d: stopping", signum)
+        self.stop.set()
+        self.go.set()
+
+    def on_command(self, name: str, fn: Callable[[list[str]], None]) -> None:
+        self._commands[name] = fn
+
+    def _read_stdin(self) -> None:
+        for line in sys.stdin:
+            words = line.split()
+            if not words:
+                continue
+            if words[0] == "go":
+                self.go.set()
+            elif words[0] == "stop":
+                self.stop.set()
+                self.go.set()
+            elif words[0] in self._commands:
+                try:
+                    self._commands[words[0]](words[1:])
+                except Exception as exc:  # noqa: BLE001 - a bad command must not kill the node
+                    self.log.error("command %r failed: %s", line.strip(), exc)
+            else:
+                self.log.warning("unknown command %r", line.strip())
+        # stdin closed: the orchestrator is gone
+        self.stop.set()
+        self.go.set()
+
+    def emit(self, event: str, **fields: Any) -> None:
+        """One JSON line to the orchestrator."""
+        line = json.dumps({"event": event, "node": self.id, "t": time.time(), **fields}, default=json_default)
+        with self._out_lock:
+            try:
+                sys.stdout.write(line + "\n")
+                sys.stdout.flush()
+            except (BrokenPipeError, ValueError):
+                self.stop.set()
+
+
+# ----------------------------------------------------------------------------- array messages
+
+
+def pack_arrays(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> bytes:
+    """``meta`` (JSON) and named numpy arrays in one buffer (the world bus's trusted format)."""
+    specs, blobs, offset = [], [], 0
+    for name, a in arrays.items():
+        a = np.ascontiguousarray(a)
+        specs.append([name, a.dtype.str, list(a.shape), offset])
+        blobs.append(a.tobytes())
+        offset += a.nbytes
+    head = json.dumps({"meta": meta, "arrays": specs}, default=json_default).encode()
+    return len(head).to_bytes(4, "little") + head + b"".join(blobs)
+
+
+def unpack_arrays(buf: bytes | memoryview) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    mv = memoryview(buf)
+    n = int.from_bytes(mv[:4], "little")
+    head = json.loads(bytes(mv[4:4 + n]))
+    base = 4 + n
+    arrays = {}
+    for name, dtype, shape, offset in head["arrays"]:
+        dt = np.dtype(dtype)
+        count = int(np.prod(shape)) if shape else 1
+        arrays[name] = np.frombuffer(mv, dtype=dt, count=count, offset=base + offset).reshape(shape)
+    return head["meta"], arrays

@@ -1,0 +1,301 @@
+"""A run's scenario: which worlds, RSUs, CAVs, links and faults ``ldt run`` starts.
+
+Scenarios are YAML files in ``profiles/scenarios/`` (or any path), validated on
+load like every profile: an unknown key, a wrong type or a value out of range
+is a ``ProfileError`` naming the file and the key path. ``default.yaml`` is the
+one ``ldt run`` takes with no argument. ``docs/nodes.md`` describes each key.
+
+One RSU watches one intersection and has one world process (SUMO) of its own:
+the twins of different intersections are different SUMO networks. A CAV
+passes one RSU, on a route through its intersection; ``count`` replicates a
+CAV entry (``cav-1`` .. ``cav-N``) departing ``spacing_s`` apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from testbed.config import Reader, kind, read_yaml, resolve_profile
+from testbed.errors import ProfileError
+
+__all__ = [
+    "Scenario", "RsuSpec", "CavSpec", "CpSpec", "DownloadSpec", "FaultSpec", "LinkChoice",
+    "load_scenario", "parse_scenario", "DEFAULT_SCENARIO", "RADIOS",
+]
+
+DEFAULT_SCENARIO = "default"
+#: the radios of a CAV towards an RSU (``cellular`` goes to the cloud)
+RADIOS = ("wifi", "mmwave")
+DENSITIES = ("low", "middle", "high", "mixed")
+DIRECTIONS = ("right", "left", "straight")
+TRANSPORTS = ("tcp", "quic")
+FAULT_KINDS = ("outage", "kill")
+LINK_ROLES = ("wifi", "mmwave", "cellular", "backhaul")
+
+
+@dataclass(frozen=True)
+class LinkChoice:
+    """The link profile of each role (names or paths, see ``ldt link list``)."""
+
+    wifi: str = "wifi-5ghz"
+    mmwave: str = "mmwave-60ghz"
+    cellular: str = "cellular"
+    backhaul: str = "backhaul"
+
+    def of(self, role: str) -> str:
+        return getattr(self, role)
+
+
+@dataclass(frozen=True)
+class RsuSpec:
+    id: str
+    intersection: int
+    density: str = "middle"
+    agents: str = "agents"
+    """Folder of agent bundles this RSU serves (relative paths: to the repository)."""
+
+
+@dataclass(frozen=True)
+class CavSpec:
+    id: str
+    rsu: str
+    direction: str = "right"
+    approach: str | None = None
+    """Approach edge of the route (None: the intersection's default route, the paper's #1 / #2)."""
+    depart_s: float = 1.0
+    """Seconds after the world starts real time that the CAV starts driving."""
+    start_before_m: float = 50.0
+    """Where it starts: this far (along the route) before the stop line."""
+    speed_kmh: float = 20.0
+    time_of_day: str | None = None
+    weather: str | None = None
+
+
+@dataclass(frozen=True)
+class CpSpec:
+    mode: str = "objects"
+    """"objects" (object lists, the SSMS message) or "raw" (point-cloud-sized frames)."""
+    raw_points: int = 57_600
+    max_age_s: float = 0.15
+    """CP older than this is not fused, and the RSU counts as silent (1.5 control periods)."""
+    probe_seconds: float = 1.0
+    """Saturating capacity probe of the first CAV's Wi-Fi link before the drive (0: none)."""
+    probe_mbps: float = 60.0
+    """Offered rate of the probe; above the link's capacity, so that the link, not the sender, limits."""
+    direct_mirror: bool = True
+    """Mirror each CP message to the first CAV over a direct (unemulated) path: the middleware's own cost."""
+
+
+@dataclass(frozen=True)
+class DownloadSpec:
+    transport: str = "tcp"
+    """"tcp": zenoh over the TCP relay; "quic": zenoh's reliable udp (``?rel=1``) through the UDP relay."""
+    chunk_kib: int = 256
+    chunk_timeout_s: float = 1.0
+    prefer: tuple[str, ...] = ("mmwave", "wifi", "cellular")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    kind: str
+    at_s: float
+    """Seconds after the world starts real time."""
+    node: str | None = None
+    cav: str | None = None
+    link: str | None = None
+    duration_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    source: str
+    description: str = ""
+    seed: int = 1
+    duration_s: float = 30.0
+    warmup_s: float = 20.0
+    rsus: tuple[RsuSpec, ...] = ()
+    cavs: tuple[CavSpec, ...] = ()
+    links: LinkChoice = field(default_factory=LinkChoice)
+    cp: CpSpec = field(default_factory=CpSpec)
+    download: DownloadSpec = field(default_factory=DownloadSpec)
+    faults: tuple[FaultSpec, ...] = ()
+    operator_key: str | None = None
+    """Private key that signs the served bundles; None: a fresh key per run (in the run folder)."""
+    cavs_per_process: int = 1
+    raw: dict = field(default_factory=dict, repr=False)
+
+    def rsu(self, rsu_id: str) -> RsuSpec:
+        for r in self.rsus:
+            if r.id == rsu_id:
+                return r
+        raise KeyError(rsu_id)
+
+
+def load_scenario(name_or_path: str | Path | None = None) -> Scenario:
+    """A scenario by name (``default``) or path, validated."""
+    path = resolve_profile(name_or_path or DEFAULT_SCENARIO, "scenarios", "scenario")
+    return parse_scenario(read_yaml(path), source=str(path))
+
+
+def _ident(r: Reader, key: str, default: str | None = None) -> str:
+    value = r.text(key, default or "", required=default is None)
+    if not value.replace("-", "").replace("_", "").isalnum() or len(value) > 32:
+        r.fail(key, f"{value!r}: use letters, digits, '-' and '_' (at most 32)")
+    return value
+
+
+def _optional_text(r: Reader, key: str) -> str | None:
+    if not r.has(key) or r.raw(key) is None:
+        return None
+    return r.text(key, required=True)
+
+
+def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
+    r = Reader(source, "", data)
+    name = r.text("name", required=True)
+    description = r.text("description", "")
+    seed = r.integer("seed", 1, minimum=0, maximum=2**31 - 1)
+    duration = r.number("duration_s", 30.0, minimum=1.0, maximum=3600.0)
+    warmup = r.number("warmup_s", 20.0, minimum=0.0, maximum=3600.0)
+    per_process = r.integer("cavs_per_process", 1, minimum=1, maximum=64)
+
+    links = LinkChoice()
+    if r.has("links"):
+        lr = r.sub("links")
+        links = LinkChoice(**{role: lr.text(role, getattr(links, role)) for role in LINK_ROLES})
+        lr.finish(LINK_ROLES)
+        from testbed.net.profile import load_profile
+
+        for role in LINK_ROLES:
+            try:
+                load_profile(links.of(role))
+            except ProfileError as exc:
+                raise ProfileError(source, f"links.{role}", f"link profile {links.of(role)!r}: {exc}") from None
+
+    rsus: list[RsuSpec] = []
+    if not r.has("rsus") or not isinstance(r.raw("rsus"), list) or not r.raw("rsus"):
+        r.fail("rsus", "is required: a list of at least one RSU (id, intersection)")
+    for i, item in enumerate(r.raw("rsus")):
+        rr = Reader(source, f"rsus[{i}]", item)
+        spec = RsuSpec(
+            id=_ident(rr, "id"),
+            intersection=rr.integer("intersection", 1, minimum=1, maximum=2),
+            density=rr.choice("density", "middle", DENSITIES),
+            agents=rr.text("agents", "agents"),
+        )
+        rr.finish(("id", "intersection", "density", "agents"))
+        if any(s.id == spec.id for s in rsus):
+            rr.fail("id", f"{spec.id!r} is used twice")
+        if any(s.intersection == spec.intersection for s in rsus):
+            rr.fail("intersection", f"intersection {spec.intersection} has an RSU already (one RSU per twin)")
+        rsus.append(spec)
+
+    cavs: list[CavSpec] = []
+    if not r.has("cavs") or not isinstance(r.raw("cavs"), list) or not r.raw("cavs"):
+        r.fail("cavs", "is required: a list of at least one CAV (id, rsu)")
+    for i, item in enumerate(r.raw("cavs")):
+        cr = Reader(source, f"cavs[{i}]", item)
+        base = _ident(cr, "id")
+        rsu = cr.text("rsu", rsus[0].id)
+        if rsu not in {s.id for s in rsus}:
+            cr.fail("rsu", f"{rsu!r} is not one of the RSUs: {', '.join(s.id for s in rsus)}")
+        count = cr.integer("count", 1, minimum=1, maximum=100)
+        spacing = cr.number("spacing_s", 0.0, minimum=0.0, maximum=600.0)
+        common = dict(
+            rsu=rsu,
+            direction=cr.choice("direction", "right", DIRECTIONS),
+            approach=_optional_text(cr, "approach"),
+            start_before_m=cr.number("start_before_m", 50.0, minimum=0.0, maximum=500.0),
+            speed_kmh=cr.number("speed_kmh", 20.0, minimum=1.0, maximum=130.0),
+            time_of_day=_optional_text(cr, "time_of_day"),
+            weather=_optional_text(cr, "weather"),
+        )
+        depart = cr.number("depart_s", 1.0, minimum=0.0, maximum=3600.0)
+        cr.finish(("id", "rsu", "count", "spacing_s", "direction", "approach", "start_before_m", "speed_kmh",
+                   "time_of_day", "weather", "depart_s"))
+        for k in range(count):
+            cid = base if count == 1 else f"{base}-{k + 1}"
+            if any(c.id == cid for c in cavs):
+                cr.fail("id", f"{cid!r} is used twice")
+            cavs.append(CavSpec(id=cid, depart_s=depart + k * spacing, **common))
+
+    cp = CpSpec()
+    if r.has("cp"):
+        pr = r.sub("cp")
+        cp = CpSpec(
+            mode=pr.choice("mode", cp.mode, ("objects", "raw")),
+            raw_points=pr.integer("raw_points", cp.raw_points, minimum=1, maximum=1_000_000),
+            max_age_s=pr.number("max_age_s", cp.max_age_s, minimum=0.0, min_exclusive=True, maximum=10.0),
+            probe_seconds=pr.number("probe_seconds", cp.probe_seconds, minimum=0.0, maximum=30.0),
+            probe_mbps=pr.number("probe_mbps", cp.probe_mbps, minimum=0.0, min_exclusive=True, maximum=10_000.0),
+            direct_mirror=_bool(pr, "direct_mirror", cp.direct_mirror),
+        )
+        pr.finish(("mode", "raw_points", "max_age_s", "probe_seconds", "probe_mbps", "direct_mirror"))
+
+    dl = DownloadSpec()
+    if r.has("download"):
+        dr = r.sub("download")
+        prefer = dl.prefer
+        if dr.has("prefer"):
+            raw = dr.raw("prefer")
+            allowed = ("mmwave", "wifi", "cellular")
+            if not isinstance(raw, list) or not raw or any(p not in allowed for p in raw) or len(set(raw)) != len(raw):
+                dr.fail("prefer", f"expected a list of distinct radios from {allowed}, got {raw!r}")
+            prefer = tuple(raw)
+        dl = DownloadSpec(
+            transport=dr.choice("transport", dl.transport, TRANSPORTS),
+            chunk_kib=dr.integer("chunk_kib", dl.chunk_kib, minimum=4, maximum=16384),
+            chunk_timeout_s=dr.number("chunk_timeout_s", dl.chunk_timeout_s, minimum=0.01, maximum=60.0),
+            prefer=prefer,
+        )
+        dr.finish(("transport", "chunk_kib", "chunk_timeout_s", "prefer"))
+
+    faults: list[FaultSpec] = []
+    if r.has("faults"):
+        raw = r.raw("faults")
+        if raw is not None and not isinstance(raw, list):
+            r.fail("faults", f"expected a list, got {kind(raw)}")
+        names = {s.id for s in rsus} | {c.id for c in cavs} | {"cloud"} | {f"world-{s.id}" for s in rsus}
+        for i, item in enumerate(raw or []):
+            fr = Reader(source, f"faults[{i}]", item)
+            fk = fr.choice("kind", "outage", FAULT_KINDS)
+            at = fr.number("at_s", None, minimum=0.0, maximum=3600.0, required=True)
+            if fk == "kill":
+                node = fr.text("node", required=True)
+                if node not in names:
+                    fr.fail("node", f"{node!r} is not a node of this scenario: {', '.join(sorted(names))}")
+                faults.append(FaultSpec(kind=fk, at_s=at, node=node))
+                fr.finish(("kind", "at_s", "node"))
+            else:
+                cav = fr.text("cav", required=True)
+                if cav not in {c.id for c in cavs}:
+                    fr.fail("cav", f"{cav!r} is not a CAV of this scenario")
+                link = fr.choice("link", "mmwave", ("wifi", "mmwave", "cellular"))
+                dur = fr.number("duration_s", 1.0, minimum=0.0, min_exclusive=True, maximum=3600.0)
+                faults.append(FaultSpec(kind=fk, at_s=at, cav=cav, link=link, duration_s=dur))
+                fr.finish(("kind", "at_s", "cav", "link", "duration_s"))
+
+    key = None
+    if r.has("security"):
+        sr = r.sub("security")
+        key = _optional_text(sr, "operator_key")
+        sr.finish(("operator_key",))
+
+    r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
+              "cp", "download", "faults", "security"))
+    return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
+                    warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl,
+                    faults=tuple(faults), operator_key=key, cavs_per_process=per_process,
+                    raw=data if isinstance(data, dict) else {})
+
+
+def _bool(r: Reader, key: str, default: bool) -> bool:
+    if not r.has(key):
+        return default
+    value = r.raw(key)
+    if not isinstance(value, bool):
+        r.fail(key, f"expected true or false, got {kind(value)} {value!r}")
+    return value

@@ -1,0 +1,133 @@
+"""The sessions of bus.py stay on their relays: every CP byte a CAV gets crossed its link."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+import zenoh
+
+from testbed.net import LinkRelay, load_profile
+from testbed.nodes import bus
+
+
+def _wait(pred, timeout=3.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+@pytest.fixture
+def rsu_peer():
+    cp_port, tcp_port = bus.free_udp_port(), bus.free_port()
+    session = bus.peer([bus.endpoint("udp", cp_port), bus.endpoint("tcp", tcp_port)])
+    yield session, cp_port, tcp_port
+    session.close()
+
+
+def _relay(target_port: int, seed: int = 1) -> LinkRelay:
+    return LinkRelay(load_profile("example"), udp=[(("127.0.0.1", 0), ("127.0.0.1", target_port))], seed=seed).start()
+
+
+def test_cp_crosses_the_link_and_stops_in_an_outage(rsu_peer):
+    rsu, cp_port, _ = rsu_peer
+    relay = _relay(cp_port)
+    try:
+        cav = bus.client_via(bus.endpoint("udp", relay.udp_addresses[0][1]))
+        got: list[bytes] = []
+        lock = threading.Lock()
+
+        def on(sample):
+            with lock:
+                got.append(sample.payload.to_bytes())
+
+        sub = cav.declare_subscriber("ldt/rsu/t/cp", on)
+        pub = rsu.declare_publisher("ldt/rsu/t/cp", congestion_control=zenoh.CongestionControl.DROP,
+                                    reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+        time.sleep(0.3)
+        before = relay.counters()["down"]["delivered"]
+        n = 200
+        for i in range(n):
+            pub.put(i.to_bytes(4, "little") + bytes(996))
+            time.sleep(0.002)
+        time.sleep(0.3)
+        after = relay.counters()["down"]
+        delivered = after["delivered"]["packets"] - before["packets"]
+        lost = after["lost"]["packets"]
+        with lock:
+            received = len(got)
+        # every message the CAV got was a datagram the link delivered; none came another way
+        assert 0 < received <= delivered
+        assert received >= n - lost - 5  # the 2 % loss of the example profile, and nothing else
+        assert after["delivered"]["bytes"] - before["bytes"] >= received * 1000
+        # the client has exactly one neighbour, the RSU, and only through the relay
+        assert len(cav.info.peers_zid()) + len(cav.info.routers_zid()) == 1
+
+        relay.link.set_outage(True)
+        time.sleep(0.05)
+        with lock:
+            base = len(got)
+        for i in range(50):
+            pub.put(b"x" * 1000)
+            time.sleep(0.002)
+        time.sleep(0.3)
+        with lock:
+            assert len(got) == base, "a CP message reached the CAV while its link was in outage: a bypass"
+        sub.undeclare()
+        pub.undeclare()
+        cav.close()
+    finally:
+        relay.stop()
+
+
+def test_two_radios_of_one_cav_do_not_meet_around_their_relays(rsu_peer):
+    rsu, cp_port, _ = rsu_peer
+    relays = [_relay(cp_port, seed=s) for s in (1, 2)]
+    sessions = []
+    try:
+        counts = [0, 0]
+
+        def make(k):
+            def on(sample):
+                counts[k] += 1
+            return on
+
+        for k, r in enumerate(relays):
+            s = bus.client_via(bus.endpoint("udp", r.udp_addresses[0][1]))
+            sessions.append((s, s.declare_subscriber("ldt/rsu/t/cp", make(k))))
+        pub = rsu.declare_publisher("ldt/rsu/t/cp", congestion_control=zenoh.CongestionControl.DROP,
+                                    reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+        time.sleep(0.3)
+        relays[0].link.set_outage(True)
+        for _ in range(60):
+            pub.put(bytes(500))
+            time.sleep(0.002)
+        assert _wait(lambda: counts[1] >= 50)
+        assert counts[0] == 0, "radio 0 got data while its link was down: the two sessions found each other"
+        pub.undeclare()
+    finally:
+        for s, sub in sessions:
+            sub.undeclare()
+            s.close()
+        for r in relays:
+            r.stop()
+
+
+def test_client_via_a_dead_endpoint_fails_fast():
+    port = bus.free_port()
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError):
+        bus.client_via(bus.endpoint("tcp", port), timeout_ms=300)
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_key_expressions_are_distinct():
+    keys = [bus.K.truth("r"), bus.K.cavs("r"), bus.K.cp("r"), bus.K.cp_direct("r"), bus.K.probe("r"),
+            bus.K.probe_data("r", "c"), bus.K.agents("r"), bus.K.alive("r"), bus.K.plan("r")]
+    assert len(set(keys)) == len(keys)
+    # a CP subscriber must not match the direct mirror (else the mirror's copies would be counted as CP)
+    assert not zenoh.KeyExpr(bus.K.cp("r")).intersects(zenoh.KeyExpr(bus.K.cp_direct("r")))

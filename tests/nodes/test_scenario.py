@@ -1,0 +1,80 @@
+"""Scenario files are validated on load: a typo names the file and the key."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+import yaml
+
+from testbed.errors import ProfileError
+from testbed.nodes.orchestrator import make_plan
+from testbed.nodes.scenario import load_scenario, parse_scenario
+
+BASE = {
+    "name": "t",
+    "rsus": [{"id": "rsu-1", "intersection": 1}],
+    "cavs": [{"id": "cav", "rsu": "rsu-1", "count": 3, "spacing_s": 2.0}],
+}
+
+
+def test_default_scenario_loads():
+    scn = load_scenario()
+    assert scn.name == "default"
+    assert [c.id for c in scn.cavs] == ["cav-1"]
+    assert scn.rsus[0].intersection == 1
+
+
+def test_count_replicates_cavs():
+    scn = parse_scenario(copy.deepcopy(BASE))
+    assert [c.id for c in scn.cavs] == ["cav-1", "cav-2", "cav-3"]
+    assert [c.depart_s for c in scn.cavs] == [1.0, 3.0, 5.0]
+
+
+@pytest.mark.parametrize("mutate, where", [
+    (lambda d: d.update(duraton_s=3), "duraton_s"),
+    (lambda d: d["cavs"][0].update(rsu="rsu-9"), "cavs[0].rsu"),
+    (lambda d: d["cavs"][0].update(speed_kmh=-1), "cavs[0].speed_kmh"),
+    (lambda d: d["rsus"][0].update(intersection=3), "rsus[0].intersection"),
+    (lambda d: d["rsus"].append({"id": "rsu-1", "intersection": 2}), "rsus[1].id"),
+    (lambda d: d.update(links={"wifi": "wifi-6ghz"}), "links.wifi"),
+    (lambda d: d.update(cp={"mode": "pointcloud"}), "cp.mode"),
+    (lambda d: d.update(download={"prefer": ["mmwave", "lte"]}), "download.prefer"),
+    (lambda d: d.update(faults=[{"kind": "kill", "at_s": 1, "node": "rsu-7"}]), "faults[0].node"),
+    (lambda d: d.update(faults=[{"kind": "outage", "at_s": 1, "cav": "cav-1", "link": "laser"}]), "faults[0].link"),
+    (lambda d: d.pop("rsus"), "rsus"),
+])
+def test_bad_scenarios_name_the_key(mutate, where):
+    data = copy.deepcopy(BASE)
+    mutate(data)
+    with pytest.raises(ProfileError) as exc:
+        parse_scenario(data, source="s.yaml")
+    assert f"s.yaml: {where}" in str(exc.value)
+
+
+def test_plan_pins_each_radio_to_its_own_relay(tmp_path):
+    scn = parse_scenario(copy.deepcopy(BASE))
+    plan = make_plan(scn, tmp_path)
+    json.dumps(plan)  # plain JSON
+    endpoints = [plan["cavs"][c][k] for c in plan["cavs"] for k in ("wifi_connect", "wifi_tcp_connect",
+                                                                    "mmwave_connect", "cellular_connect")]
+    assert len(set(endpoints)) == len(endpoints)  # no two radios share a relay
+    listen = {l[0] for link in plan["links"] for l in link["udp"] + link["tcp"]}
+    for ep in endpoints:  # every CAV endpoint is a relay's listen address
+        assert ep.split("/", 1)[1].split("?")[0] in listen
+    rsu = plan["rsus"]["rsu-1"]
+    targets = {l[1] for link in plan["links"] for l in link["udp"] + link["tcp"]}
+    assert rsu["cp_listen"].split("/", 1)[1] in targets
+    assert plan["cavs"]["cav-1"]["probe"] and not plan["cavs"]["cav-2"]["probe"]
+
+
+def test_scenario_file_errors(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("name: x\nrsus: [\n", encoding="utf-8")
+    with pytest.raises(ProfileError, match="not valid YAML"):
+        load_scenario(p)
+    with pytest.raises(ProfileError, match="does not exist"):
+        load_scenario(tmp_path / "missing.yaml")
+    p.write_text(yaml.safe_dump(BASE), encoding="utf-8")
+    assert load_scenario(p).name == "t"
