@@ -13,7 +13,12 @@ and traffic can take that direct path around the relays. So:
   (``router``) the RSUs reach through their backhaul relay and the CAVs
   through their cellular relay.
 
-``tests/nodes/test_bus.py`` proves it: with a link in outage, nothing arrives.
+The second trap: zenoh 1.x carries messages of 3 KiB and more between two
+processes of one host through **shared memory** (on by default), and only a
+reference crosses the link; every session here has shared memory off.
+
+``tests/nodes/test_bus.py`` proves both: with a link in outage nothing
+arrives, and a 32 KiB reply takes the shaped link's time and its bytes.
 
 Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 
@@ -90,6 +95,10 @@ def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) 
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")
+    # zenoh 1.x moves puts, queries and replies of >= 3 KiB between processes of one host through
+    # shared memory ("transport_optimization", on by default): only a 56 B reference would cross the
+    # link relay. Every byte of a flow must cross its emulated link, so shared memory is off.
+    c.insert_json5("transport/shared_memory/enabled", "false")
     # a lost link is noticed within ~1 s instead of zenoh's default 10 s lease
     c.insert_json5("transport/link/tx/lease", "1000")
     c.insert_json5("transport/link/tx/keep_alive", "4")

@@ -82,9 +82,24 @@ def main(ctx: NodeContext) -> int:
             s = bus.client_via(rsu["world_connect"], timeout_ms=10_000)
             sessions.append(s)
             sessions.append(s.declare_subscriber(bus.K.cavs(rid), on_cavs))
+        # outages that start once a link has delivered N bytes down (mid-download, whatever the timing)
+        by_bytes = [dict(f) for f in plan.get("faults", []) if f["kind"] == "outage" and f.get("after_bytes") is not None]
         ctx.emit("ready", links=sorted(relays))
         while not ctx.stop.is_set():
-            ctx.stop.wait(0.5)
+            now = time.monotonic()
+            for f in by_bytes:
+                name = f"{f['cav']}.{f['link']}"
+                if "ends" not in f:
+                    c = relays[name].link.counters.as_dict()["down"]["delivered"]["bytes"]
+                    if c >= f["after_bytes"]:
+                        set_outage([name, "on"])
+                        f["ends"] = now + float(f["duration_s"])
+                        ctx.emit("fault", link=name, outage=True, after_bytes=c)
+                elif f["ends"] is not None and now >= f["ends"]:
+                    set_outage([name, "off"])
+                    f["ends"] = None
+                    ctx.emit("fault", link=name, outage=False)
+            ctx.stop.wait(0.002 if by_bytes else 0.5)
         return 0
     finally:
         for s in reversed(sessions):

@@ -180,6 +180,9 @@ def stage_store(plan: dict, scn: Scenario, run_dir: Path) -> dict[str, list[str]
                 sig.unlink()
             sign_bundle(target, key)
             staged[rid].append(bundle.name)
+    if scn.trust_key:  # the CAVs trust another key than the one that signed (a refusal test)
+        shutil.copyfile(scn.trust_key, keys / "trusted.pub")
+        plan["trust"] = str(keys / "trusted.pub")
     return staged
 
 
@@ -314,7 +317,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     run_dir.mkdir(parents=True, exist_ok=True)
     plan = make_plan(scn, run_dir)
     staged = stage_store(plan, scn, run_dir)
-    plan_path = run_dir / "plan.json"
+    plan_path = run_dir / "plan.json"  # written after staging: it may name another trusted key
     plan_path.write_text(json.dumps(plan, indent=1, default=json_default), encoding="utf-8")
     meta = {
         "scenario": scn.raw, "scenario_source": scn.source, "seed": scn.seed, "versions": _versions(),
@@ -327,6 +330,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     events: queue.Queue = queue.Queue()
     children: list[Child] = []
     status, error = "failed", ""
+    go_ns = None
     old_term = signal.getsignal(signal.SIGTERM)
 
     def on_term(signum, frame):  # noqa: ANN001
@@ -372,6 +376,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         cav_process_of = {cav: pid for pid, ids in plan["cav_processes"].items() for cav in ids}
         for w in worlds:
             _tell(w, "go")
+        go_ns = time.time_ns()
         t_go = time.monotonic()
         display.start()
         pending = sorted(scn.faults, key=lambda f: f.at_s)
@@ -380,19 +385,24 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             now = time.monotonic() - t_go
             while pending and pending[0].at_s <= now:
                 f = pending.pop(0)
+                if f.kind == "outage" and f.after_bytes is not None:
+                    continue  # the links process fires it by bytes (plan["faults"])
                 if f.kind == "kill":
                     target = by_id.get(f.node) or by_id.get(cav_process_of.get(f.node, ""))
                     if target is not None and target.proc.poll() is None:
                         target.killed_by_fault = True
                         target.proc.kill()
+                        display.fired.append({"t_ns": time.time_ns(), "kind": "kill", "node": target.id})
                         display.note(f"fault at {now:.1f} s: killed {target.id}")
                 else:
                     name = f"{f.cav}.{f.link}"
                     _tell(links, f"outage {name} on")
+                    display.fired.append({"t_ns": time.time_ns(), "kind": "outage", "link": name, "on": True})
                     restore.append((f.at_s + (f.duration_s or 0.0), name))
                     display.note(f"fault at {now:.1f} s: {name} outage for {f.duration_s:g} s")
             for item in [r for r in restore if r[0] <= now]:
                 _tell(links, f"outage {item[1]} off")
+                display.fired.append({"t_ns": time.time_ns(), "kind": "outage", "link": item[1], "on": False})
                 restore.remove(item)
             for child in children:
                 if child.proc.poll() is not None and not child.expected_exit and not child.killed_by_fault:
@@ -426,7 +436,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         meta.update(status=status, error=error, summary=summary,
                     ended=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                     exit_codes={c.id: c.proc.returncode for c in children},
-                    killed_by_fault=[c.id for c in children if c.killed_by_fault])
+                    killed_by_fault=[c.id for c in children if c.killed_by_fault], faults_fired=display.fired,
+                    go_ns=go_ns)
         (run_dir / "run.json").write_text(json.dumps(meta, indent=1, default=json_default), encoding="utf-8")
     return RunResult(run_dir, status, summary, error)
 
@@ -450,7 +461,7 @@ class _Display:
         self.progress = None
         self.task = None
         self.status = ""
-        self.counts = {"downloads": 0}
+        self.fired: list[dict] = []  # faults as they happened (wall clock), for run.json
 
     def note(self, text: str) -> None:
         if not self.enabled:
@@ -472,7 +483,11 @@ class _Display:
 
     def event(self, ev: dict) -> None:
         kind = ev.get("event")
-        if kind == "tick":
+        if kind == "fault":
+            self.fired.append({"t_ns": int(ev["t"] * 1e9), "kind": "outage", "link": ev.get("link"),
+                               "on": ev.get("outage"), "after_bytes": ev.get("after_bytes")})
+            self.note(f"fault: {ev.get('link')} outage {'on' if ev.get('outage') else 'off'}")
+        elif kind == "tick":
             self.status = f"objects {ev.get('objects')} · deadline misses {ev.get('misses')}"
         elif kind == "download":
             ok = "loaded" if ev.get("ok") else f"refused ({ev.get('reason')})"

@@ -106,6 +106,8 @@ class FaultSpec:
     cav: str | None = None
     link: str | None = None
     duration_s: float | None = None
+    after_bytes: int | None = None
+    """Outage only: start once the link has delivered this many bytes down (mid-download), not at at_s."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,8 @@ class Scenario:
     faults: tuple[FaultSpec, ...] = ()
     operator_key: str | None = None
     """Private key that signs the served bundles; None: a fresh key per run (in the run folder)."""
+    trust_key: str | None = None
+    """Public key the CAVs trust; None: the operator key's (a test of refusal names another)."""
     cavs_per_process: int = 1
     raw: dict = field(default_factory=dict, repr=False)
 
@@ -262,7 +266,9 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         for i, item in enumerate(raw or []):
             fr = Reader(source, f"faults[{i}]", item)
             fk = fr.choice("kind", "outage", FAULT_KINDS)
-            at = fr.number("at_s", None, minimum=0.0, maximum=3600.0, required=True)
+            after = fr.integer("after_bytes", -1, minimum=0, maximum=2**40) if fk == "outage" else -1
+            at = fr.number("at_s", 0.0 if after >= 0 else None, minimum=0.0, maximum=3600.0,
+                           required=after < 0)
             if fk == "kill":
                 node = fr.text("node", required=True)
                 if node not in names:
@@ -275,20 +281,22 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
                     fr.fail("cav", f"{cav!r} is not a CAV of this scenario")
                 link = fr.choice("link", "mmwave", ("wifi", "mmwave", "cellular"))
                 dur = fr.number("duration_s", 1.0, minimum=0.0, min_exclusive=True, maximum=3600.0)
-                faults.append(FaultSpec(kind=fk, at_s=at, cav=cav, link=link, duration_s=dur))
-                fr.finish(("kind", "at_s", "cav", "link", "duration_s"))
+                faults.append(FaultSpec(kind=fk, at_s=at, cav=cav, link=link, duration_s=dur,
+                                        after_bytes=after if after >= 0 else None))
+                fr.finish(("kind", "at_s", "cav", "link", "duration_s", "after_bytes"))
 
-    key = None
+    key = trust = None
     if r.has("security"):
         sr = r.sub("security")
         key = _optional_text(sr, "operator_key")
-        sr.finish(("operator_key",))
+        trust = _optional_text(sr, "trust_key")
+        sr.finish(("operator_key", "trust_key"))
 
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
               "cp", "download", "faults", "security"))
     return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
                     warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl,
-                    faults=tuple(faults), operator_key=key, cavs_per_process=per_process,
+                    faults=tuple(faults), operator_key=key, trust_key=trust, cavs_per_process=per_process,
                     raw=data if isinstance(data, dict) else {})
 
 

@@ -131,3 +131,29 @@ def test_key_expressions_are_distinct():
     assert len(set(keys)) == len(keys)
     # a CP subscriber must not match the direct mirror (else the mirror's copies would be counted as CP)
     assert not zenoh.KeyExpr(bus.K.cp("r")).intersects(zenoh.KeyExpr(bus.K.cp_direct("r")))
+
+
+def test_large_replies_cross_the_link_not_shared_memory():
+    """zenoh would move >= 3 KiB between local processes through shared memory; bus turns it off."""
+    import os
+
+    port = bus.free_port()
+    rsu = bus.peer([bus.endpoint("tcp", port)])
+    q = rsu.declare_queryable("ag/**", lambda query: query.reply(query.key_expr, os.urandom(32768)))
+    profile = load_profile(str(__import__("pathlib").Path(__file__).parent / "profiles" / "mmwave-slow.yaml"))
+    relay = LinkRelay(profile, tcp=[(("127.0.0.1", 0), ("127.0.0.1", port))]).start()
+    try:
+        cav = bus.client_via(bus.endpoint("tcp", relay.tcp_addresses[0][1]))
+        for k in range(4):
+            before = relay.counters()["down"]["delivered"]["bytes"]
+            t0 = time.perf_counter()
+            (reply,) = list(cav.get(f"ag/c{k}", timeout=5.0))
+            dt = time.perf_counter() - t0
+            assert len(reply.ok.payload.to_bytes()) == 32768
+            assert relay.counters()["down"]["delivered"]["bytes"] - before >= 32768
+            assert dt >= 32768 * 8 / 8e6 * 0.9  # the 8 Mbps link's serialisation time
+        cav.close()
+    finally:
+        q.undeclare()
+        relay.stop()
+        rsu.close()

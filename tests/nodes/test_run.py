@@ -1,0 +1,234 @@
+"""``ldt run`` end to end: real processes over real loopback links, faults, and clean shutdown.
+
+Each run is a short real-time scenario (10-16 s of drive); the CAV starts close to the V2I range.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+import zenoh
+
+from testbed.nodes import bus
+from testbed.nodes import cp_message as cpm
+from testbed.nodes.orchestrator import run_scenario
+from testbed.nodes.scenario import parse_scenario
+from testbed.nodes.tables import read_table
+
+HERE = Path(__file__).parent
+
+
+def scenario(**over) -> dict:
+    base = {
+        "name": "test", "seed": 3, "duration_s": 12.0, "warmup_s": 5.0,
+        "rsus": [{"id": "rsu-1", "intersection": 1, "density": "low"}],
+        "cavs": [{"id": "cav-1", "rsu": "rsu-1", "depart_s": 0.0, "start_before_m": 26.0}],
+        "cp": {"probe_seconds": 0.5},
+    }
+    for k, v in over.items():
+        base[k] = v
+    return base
+
+
+def run(tmp_path: Path, data: dict, during=None):
+    scn = parse_scenario(data, source="test.yaml")
+    out = tmp_path / "run"
+    th = None
+    if during is not None:
+        th = threading.Thread(target=during, args=(out,), daemon=True)
+        th.start()
+    result = run_scenario(scn, out, progress=False)
+    if th is not None:
+        th.join(timeout=30)
+    return result
+
+
+def assert_nothing_left(run_dir: Path) -> None:
+    plan = json.loads((run_dir / "plan.json").read_text())
+    out = subprocess.run(["pgrep", "-f", str(run_dir / "plan.json")], capture_output=True, text=True)
+    assert out.stdout.strip() == "", f"node processes left behind: {out.stdout}"
+    ports = []
+    for link in plan["links"]:
+        for a, _ in link["udp"] + link["tcp"]:
+            ports.append(("udp" if [a, _] in link["udp"] else "tcp", int(a.rsplit(":", 1)[1])))
+    for rsu in plan["rsus"].values():
+        for key in ("world_listen", "agents_listen", "direct_listen"):
+            ports.append(("tcp", int(rsu[key].rsplit(":", 1)[1])))
+        ports.append(("udp", int(rsu["cp_listen"].rsplit(":", 1)[1])))
+    for kind, port in ports:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM)
+        if kind == "tcp":  # connections in TIME_WAIT are not a listener left behind
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))  # still bound by a node or relay: this fails
+        finally:
+            s.close()
+    assert not (run_dir / "keys" / "operator.key").exists()
+
+
+def hostile_publisher(run_dir: Path, sent: list) -> None:
+    """From outside, through the RSU's direct endpoint, publish malformed CP on the RSU's CP key."""
+    plan_path = run_dir / "plan.json"
+    end = time.monotonic() + 60
+    while not plan_path.exists() and time.monotonic() < end:
+        time.sleep(0.2)
+    plan = json.loads(plan_path.read_text())
+    rsu = plan["rsus"]["rsu-1"]
+    session = None
+    while session is None and time.monotonic() < end:
+        try:
+            session = bus.client_via(rsu["direct_listen"], timeout_ms=500)
+        except zenoh.ZError:
+            time.sleep(0.3)
+    rng = np.random.default_rng(0)
+    good = cpm.encode(cpm.CpMessage(rsu_id=1, frame=1, seq=1, t=0.0, origin_x=0.0, origin_y=0.0, send_time_ns=1))
+    bad_version = bytearray(good)
+    bad_version[4] = 99
+    kinds = {
+        "truncated": bytes(good[:20]),
+        "version": bytes(bad_version),
+        "magic": b"XXXX" + bytes(good[4:]),
+        "oversize": b"LDCP" + bytes(70_000),
+        "random": rng.bytes(300),
+    }
+    pub = session.declare_publisher(bus.K.cp("rsu-1"))
+    t_stop = time.monotonic() + 25
+    while time.monotonic() < t_stop and not (run_dir / "run.json").exists() or _running(run_dir):
+        for name, data in kinds.items():
+            pub.put(data)
+            sent.append(name)
+            time.sleep(0.04)
+        if time.monotonic() > t_stop:
+            break
+    pub.undeclare()
+    session.close()
+
+
+def _running(run_dir: Path) -> bool:
+    try:
+        return json.loads((run_dir / "run.json").read_text()).get("status") == "running"
+    except (OSError, ValueError):
+        return True
+
+
+def test_default_like_run_measures_cp_and_downloads_the_agent(tmp_path):
+    sent: list = []
+    result = run(tmp_path, scenario(), during=lambda d: hostile_publisher(d, sent))
+    run_dir = result.run_dir
+    assert result.status == "completed", result.error
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["status"] == "completed" and meta["versions"]["eclipse-zenoh"]
+    for node in ("world-rsu-1", "links", "cloud", "rsu-1", "cav-1"):
+        assert (run_dir / "logs" / f"{node}.log").is_file()
+    s = result.summary
+    cav = s["cavs"]["cav-1"]
+    # CP: delivered over the Wi-Fi link, PDR computed over the messages sent while in range
+    assert cav["sent_in_range"] >= 40
+    assert 0.8 <= cav["pdr"] <= 1.0
+    lat = cav["latency_ms"]
+    assert lat["n"] >= 30 and 5.5 < lat["p50"] < 12.0  # the wifi-5ghz profile's ~6.6 ms plus the stack
+    assert s["cp"]["direct_latency_ms"]["p50"] < lat["p50"] - 4.0  # the direct path has no link delay
+    # every CP message the CAV accepted crossed its link: at most as many as the link delivered down
+    from testbed.net.packet_log import read_packet_log
+    import pandas as pd
+    log = pd.DataFrame(read_packet_log(run_dir / "links" / "cav-1.wifi.parquet"))
+    down_udp = log[(log["direction"] == "down") & (log["fate"] == "delivered") & log["flow"].str.startswith("udp")]
+    rx = read_table(run_dir, "cp_rx")
+    assert len(rx) <= len(down_udp[down_udp["bytes"] >= cpm.HEADER_BYTES])
+    # malformed CP from a hostile publisher: dropped and counted, the subscriber kept going
+    rej = read_table(run_dir, "cp_rejects")
+    assert sent and len(rej) > 0
+    assert set(rej["reason"]) <= set(cpm.DECODE_REASONS)
+    assert {"truncated", "version", "magic"} <= set(rej["reason"])
+    assert rx["recv_ns"].max() > rej["recv_ns"].min()
+    # the capacity probe measured the Wi-Fi link (trace mean 32.1 Mbps; its 1 s windows >= 26)
+    assert 18.0 < s["capacity"]["mbps"] < 40.0
+    # the agent came over mmWave, verified and loaded, and drove inside the local range
+    (dl,) = s["downloads"]
+    assert dl["ok"] and dl["bytes_mmwave"] > 300_000 and dl["retries"] == 0
+    assert dl["t_loaded_ns"] > dl["t_request_ns"]
+    assert s["control"]["local_mode_steps"] > 0
+    assert s["world"]["frames"] == 120
+    assert_nothing_left(run_dir)
+
+
+def test_faults_outage_mid_download_rsu_killed_cloud_gone(tmp_path):
+    data = scenario(
+        duration_s=14.0,
+        links={"mmwave": str(HERE / "profiles" / "mmwave-slow.yaml")},
+        download={"chunk_kib": 32, "chunk_timeout_s": 0.4},
+        faults=[
+            {"kind": "kill", "at_s": 0.5, "node": "cloud"},
+            {"kind": "outage", "cav": "cav-1", "link": "mmwave", "after_bytes": 120_000, "duration_s": 3.0},
+            {"kind": "kill", "at_s": 9.0, "node": "rsu-1"},
+        ])
+    result = run(tmp_path, data)
+    run_dir = result.run_dir
+    assert result.status == "completed", result.error
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert set(meta["killed_by_fault"]) == {"cloud", "rsu-1"}
+    (dl,) = result.summary["downloads"]
+    # mmWave went down mid-download: the rest came over Wi-Fi, nothing twice but the chunk in flight
+    assert dl["ok"], dl
+    assert dl["bytes_mmwave"] >= 100_000 and dl.get("bytes_wifi", 0) > 0
+    assert dl["refetched_chunks"] <= 1 and dl["failovers"] >= 1
+    # the RSU was killed mid-stream: the CAV noticed within one control period and fell back
+    kill_ns = next(f["t_ns"] for f in meta["faults_fired"] if f.get("node") == "rsu-1")
+    st = read_table(run_dir, "cav_state").sort_values("wall_ns")
+    after = st[st["wall_ns"] > kill_ns]
+    assert len(after) > 5
+    first_silent = after[~after["cp_fresh"]]["wall_ns"].min()
+    assert first_silent - kill_ns <= 250_000_000  # <= 0.1 s of CP age limit margin + one 0.1 s step
+    assert not (after[after["wall_ns"] >= first_silent]["mode"] == "local").any()
+    assert_nothing_left(run_dir)
+
+
+def test_a_bundle_signed_by_another_key_is_refused(tmp_path):
+    from testbed.nodes.signing import generate_key
+
+    other = generate_key(tmp_path / "other.key", tmp_path / "other.pub")
+    data = scenario(duration_s=9.0, security={"trust_key": str(other.public)}, cp={"probe_seconds": 0.0})
+    result = run(tmp_path, data)
+    assert result.status == "completed", result.error
+    (dl,) = result.summary["downloads"]
+    assert not dl["ok"] and dl["reason"] == "wrong_key"
+    assert result.summary["control"]["local_mode_steps"] == 0  # stayed on the onboard planner
+    assert not (result.run_dir / "cav-agents" / "cav-1" / dl["name"]).exists()
+
+
+def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(scenario(duration_s=60.0, cp={"probe_seconds": 0.0})), encoding="utf-8")
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "run", str(path), "--out", str(out),
+                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        end = time.monotonic() + 120
+        while time.monotonic() < end:  # wait for the drive to be on
+            ticks = out / "tables" / "world_ticks" / "world-rsu-1.jsonl"
+            if ticks.is_file() and ticks.stat().st_size > 0:  # rows are flushed once a second
+                break
+            time.sleep(0.2)
+        time.sleep(2.0)
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, stderr
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "interrupted"
+    assert read_table(out, "world_ticks").shape[0] > 10  # what was measured is kept
+    assert_nothing_left(out)
