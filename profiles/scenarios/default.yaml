@@ -39,6 +39,7 @@ download:
   chunk_kib: 256
   chunk_timeout_s: 1.0
   prefer: [mmwave, wifi, cellular]
+  pipeline: 6               # chunk queries in flight beyond the one asked for
 faults: []
 security:
   operator_key: null        # null: a fresh Ed25519 key per run (RUN/keys/operator.pub)

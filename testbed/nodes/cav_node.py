@@ -46,6 +46,7 @@ from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
 from testbed.nodes.runtime import NodeContext, unpack_arrays
 from testbed.nodes.tables import Table
+from testbed.nodes.transport import ZenohTransport
 
 LOCAL_RANGE_M = 15.0  # the paper's local driving range
 RESUBSCRIBE_S = 0.35  # 3.5 CP periods of silence after subscribing: the declaration was lost
@@ -54,31 +55,6 @@ CAR_LENGTH_M, CAR_WIDTH_M = 4.5, 1.8
 
 def _ms(t_ns: int | None, t0_ns: int | None) -> float | None:
     return None if t_ns is None or not t0_ns else (t_ns - t0_ns) / 1e6
-
-
-class ZenohTransport:
-    """A ``download.Transport`` over one radio session (None while the radio is down)."""
-
-    def __init__(self, name: str, radio: "Radio", prefix: str) -> None:
-        self.name = name
-        self.radio = radio
-        self.prefix = prefix
-
-    def fetch(self, key: str, timeout_s: float) -> bytes:
-        from testbed.nodes.download import TransportError
-
-        session = self.radio.wait_open(min(timeout_s, 0.5))
-        if session is None:
-            raise TransportError(f"{self.name}: no session ({self.radio.why_down})", kind="unreachable")
-        try:
-            replies = session.get(f"{self.prefix}/{key}", timeout=timeout_s)
-            for reply in replies:
-                if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
-                raise TransportError(f"{self.name}: error reply: {reply.err.payload.to_string()}", kind="remote")
-        except zenoh.ZError as exc:
-            raise TransportError(f"{self.name}: {exc}", kind="unreachable") from None
-        raise TransportError(f"{self.name}: no reply within {timeout_s:g} s", kind="timeout")
 
 
 class Radio:
@@ -347,8 +323,15 @@ class Cav:
         prefer = plan["download"]["prefer"]
         prefix = bus.K.agents(self.rsu)
         radio_of = {"mmwave": "mmwave", "wifi": "wifi_tcp", "cellular": "cellular"}
-        transports = [ZenohTransport(p, self.radios[radio_of[p]], prefix) for p in prefer]
+        transports = [ZenohTransport(p, self.radios[radio_of[p]].wait_open, prefix,
+                                     depth=int(plan["download"].get("pipeline", 6)), why_down=lambda r=self.radios[radio_of[p]]: r.why_down) for p in prefer]
         rsu = plan["rsus"][self.rsu]
+        # the request goes out once the first-choice radio has its session (association), or after
+        # a second without one (then the fallbacks carry it); the wait is reported, not counted as download
+        first = self.radios[radio_of[prefer[0]]]
+        t_wait = time.time_ns()
+        first.wait_open(1.0)
+        associate_ms = (time.time_ns() - t_wait) / 1e6
         sel = (f"select?intersection={rsu['intersection']};direction={self.spec['direction']}"
                + (f";time_of_day={self.spec['time_of_day']}" if self.spec.get("time_of_day") else "")
                + (f";weather={self.spec['weather']}" if self.spec.get("weather") else ""))
@@ -387,7 +370,7 @@ class Cav:
             latency_to_loaded_ms=_ms(result.t_loaded_ns, result.t_first_request_ns or result.t_request_ns),
             rate_mbps=result.rate_mbps, retries=result.retries, failovers=result.failovers,
             failbacks=result.failbacks, refetched_chunks=result.refetched_chunks,
-            chunks_resumed=result.chunks_resumed, entered_range_ns=self.entered_ns,
+            chunks_resumed=result.chunks_resumed, entered_range_ns=self.entered_ns, associate_ms=associate_ms,
             **{f"bytes_{k}": v for k, v in result.bytes_per_transport.items()})
         if result.ok:
             self.agent = result.agent

@@ -24,13 +24,25 @@ def register(groups: argparse._SubParsersAction) -> None:
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.set_defaults(handler=cmd_run)
 
-    node = groups.add_parser("node", help="one node process (started by ldt run)",
+    node = groups.add_parser("node", help="one node process (started by ldt run), or the V2I bench",
                              description="Run one node of a planned run: world (SUMO twin), links (every relay), "
-                             "cloud, rsu or cav. ldt run starts these; by hand, give the plan.json of a run folder.")
-    node.add_argument("role", choices=ROLES)
-    node.add_argument("--plan", required=True, help="the run's plan.json")
-    node.add_argument("--id", required=True, help="node id (world-<rsu>, links, cloud, <rsu>, <cav or cav group>)")
-    node.add_argument("--cavs", help="cav role: comma-separated CAV ids this process hosts (default: --id)")
+                             "cloud, rsu or cav; ldt run starts these (by hand, give the plan.json of a run folder). "
+                             "'ldt node bench' measures CP latency, PDR and download time against the configured "
+                             "links for 1-20 CAVs and 1-50 objects per frame, and prints a table.")
+    node.add_argument("role", choices=ROLES + ("bench",))
+    node.add_argument("--plan", help="the run's plan.json (roles)")
+    node.add_argument("--id", help="node id (world-<rsu>, links, cloud, <rsu>, <cav or cav group>)")
+    node.add_argument("--cavs", help="cav role: comma-separated CAV ids this process hosts (default: --id); "
+                      "bench: CAV counts (default 1,5,10,20)")
+    node.add_argument("--objects", default="1,10,25,50", help="bench: objects per CP message (default 1,10,25,50)")
+    node.add_argument("--seconds", type=float, default=5.0, help="bench: seconds of CP per row (default 5)")
+    node.add_argument("--downloads", help="bench: concurrent download counts (default: the CAV counts)")
+    node.add_argument("--transports", default="tcp,quic,direct",
+                      help="bench: download transports: tcp, quic, direct (no link) (default all three)")
+    node.add_argument("--chunk-kib", type=int, default=256, help="bench: download chunk size (default 256)")
+    node.add_argument("--depth", type=int, default=6, help="bench: chunk queries in flight beyond the one asked "
+                      "for (default 6)")
+    node.add_argument("--json", action="store_true", help="bench: print the result as JSON")
     node.set_defaults(handler=cmd_node)
 
 
@@ -60,9 +72,41 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 130 if result.status == "interrupted" else 0
 
 
+def _counts(text: str, what: str) -> tuple[int, ...]:
+    try:
+        out = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise UserError(f"{what}: {text!r} is not a comma-separated list of integers") from None
+    if not out or min(out) < 1 or max(out) > 100:
+        raise UserError(f"{what}: {text!r}: allowed 1-100 each")
+    return out
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from testbed.nodes.bench import format_table, run_bench
+
+    cavs = _counts(args.cavs or "1,5,10,20", "--cavs")
+    transports = tuple(t for t in args.transports.split(",") if t)
+    if set(transports) - {"tcp", "quic", "direct"}:
+        raise UserError(f"--transports {args.transports!r}: allowed tcp, quic, direct")
+    if not 4 <= args.chunk_kib <= 16384:
+        raise UserError(f"--chunk-kib {args.chunk_kib}: allowed 4-16384")
+    if not 0.5 <= args.seconds <= 120:
+        raise UserError(f"--seconds {args.seconds:g}: allowed 0.5-120")
+    result = run_bench(cavs, _counts(args.objects, "--objects"), args.seconds,
+                       _counts(args.downloads, "--downloads") if args.downloads else cavs, transports,
+                       chunk_kib=args.chunk_kib, depth=args.depth, progress=None if args.json else (lambda s: print(s, file=sys.stderr)))
+    print(json.dumps(result, indent=1) if args.json else format_table(result))
+    return 0
+
+
 def cmd_node(args: argparse.Namespace) -> int:
     from testbed.nodes.runtime import NodeContext
 
+    if args.role == "bench":
+        return cmd_bench(args)
+    if not args.plan or not args.id:
+        raise UserError(f"ldt node {args.role} needs --plan and --id (ldt run gives them)")
     ctx = NodeContext(args.plan, args.id, args.role)
     try:
         if args.role == "world":

@@ -83,7 +83,8 @@ def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
                "probe_seconds": scn.cp.probe_seconds, "probe_mbps": scn.cp.probe_mbps,
                "direct_mirror": scn.cp.direct_mirror},
         "download": {"transport": scn.download.transport, "chunk_kib": scn.download.chunk_kib,
-                     "chunk_timeout_s": scn.download.chunk_timeout_s, "prefer": list(scn.download.prefer)},
+                     "chunk_timeout_s": scn.download.chunk_timeout_s, "prefer": list(scn.download.prefer),
+                     "pipeline": scn.download.pipeline},
         "rsus": {}, "cavs": {}, "links": [], "trust": str(run_dir / "keys" / "operator.pub"),
     }
     quic = scn.download.transport == "quic"

@@ -95,6 +95,8 @@ class DownloadSpec:
     chunk_kib: int = 256
     chunk_timeout_s: float = 1.0
     prefer: tuple[str, ...] = ("mmwave", "wifi", "cellular")
+    pipeline: int = 6
+    """Chunk queries in flight beyond the one asked for (``transport.ZenohTransport``)."""
 
 
 @dataclass(frozen=True)
@@ -254,8 +256,9 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             chunk_kib=dr.integer("chunk_kib", dl.chunk_kib, minimum=4, maximum=16384),
             chunk_timeout_s=dr.number("chunk_timeout_s", dl.chunk_timeout_s, minimum=0.01, maximum=60.0),
             prefer=prefer,
+            pipeline=dr.integer("pipeline", dl.pipeline, minimum=0, maximum=64),
         )
-        dr.finish(("transport", "chunk_kib", "chunk_timeout_s", "prefer"))
+        dr.finish(("transport", "chunk_kib", "chunk_timeout_s", "prefer", "pipeline"))
 
     faults: list[FaultSpec] = []
     if r.has("faults"):

@@ -1,0 +1,334 @@
+"""Scale and fidelity of the V2I services: CP and agent download against the configured links.
+
+``ldt node bench`` measures, in one run on this machine:
+
+* **CP vs CAVs and objects**: one RSU publisher (this process, zenoh peer)
+  sends CP messages at 10 Hz to N CAV client sessions (N = 1, 5, 10, 20),
+  each through its own Wi-Fi link (``wifi-5ghz``: a relay of its own, in a
+  separate links process, the same code ``ldt run`` uses), with k objects per
+  message (k = 1 .. 50). Per (N, k): CP latency p50 / p99 over all CAVs, PDR
+  (mean and worst CAV), and the delay the links themselves applied to the
+  same datagrams (from their packet logs): CP latency minus link delay is
+  what the relay, zenoh and Python add. A direct client session (no relay)
+  receives the same messages: the middleware's own cost, in the same run.
+* **Download vs CAVs**: N CAVs download a paper-sized bundle (a 36-1700-1700-3
+  actor, 11.8 MB, signed) at the same time, each over its own mmWave link
+  (``mmwave-60ghz``), with the chunked, verified downloader of the CAVs, once
+  over zenoh/TCP through the TCP relay and once over zenoh's reliable UDP
+  (QUIC, ``?rel=1``) through the UDP relay, and once on a direct session
+  (no link: what zenoh, Python and the downloader cost). Per N: time to the last byte
+  (mean, max) against ``size / rate + delay`` of the link (rate: the capacity
+  trace's mean; delay: the profile's base one-way delay), and the data rate.
+
+Everything but the links runs in this process (GIL and 2 cores shared by
+relays, RSU and CAVs), so the numbers are what this testbed achieves here,
+not what the radio could; the table says so.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from testbed.nodes import bus
+from testbed.nodes import cp_message as cpm
+
+__all__ = ["run_bench", "format_table", "paper_size_bundle"]
+
+
+def paper_size_bundle(directory: Path, private_key, hidden: int = 1700) -> Path:
+    """An untrained agent of the paper's size (11-13 MB), saved and signed as a real bundle."""
+    from testbed.nodes.signing import sign_bundle
+    from testbed.rl.bundle import save_bundle
+    from testbed.rl.td3bc import TD3BC, Normalizer, TD3BCConfig
+
+    cfg = TD3BCConfig(hidden_sizes=(hidden, hidden))
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(256, cfg.obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(256, cfg.act_dim)).astype(np.float32)
+    agent = TD3BC(cfg, Normalizer.fit(obs, act, cfg), seed=0)
+    path = save_bundle(directory / "paper-size", agent, {"intersection": "intersection-1", "direction": "right"})
+    sign_bundle(path, private_key)
+    return path
+
+
+class LinksProcess:
+    """The links of a bench in a separate process (``ldt node links``), so relays do not share our GIL."""
+
+    def __init__(self, run_dir: Path, links: list[dict]) -> None:
+        self.run_dir = run_dir
+        plan = {"run_dir": str(run_dir), "rsus": {}, "links": links, "faults": []}
+        self.plan_path = run_dir / "plan.json"
+        self.plan_path.write_text(json.dumps(plan), encoding="utf-8")
+        self.proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "node", "links", "--plan",
+                                      str(self.plan_path), "--id", "links"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=open(run_dir / "links.stderr", "wb"), text=True)
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            if '"ready"' in line:
+                return
+        raise RuntimeError(f"the links process did not start: {(run_dir / 'links.stderr').read_text()[-2000:]}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.write("stop\n")
+                self.proc.stdin.flush()
+            except OSError:
+                pass
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def _objects_message(k: int, seq: int, rng: np.random.Generator) -> cpm.CpMessage:
+    from testbed.twin.frame import PerceivedFrame
+
+    f = PerceivedFrame(t=seq * 0.1, frame=seq, rsu_id="bench", track_id=np.arange(k), category=np.zeros(k, np.int8),
+                       length=np.full(k, 4.5), width=np.full(k, 1.8), x=rng.uniform(-30, 30, k),
+                       y=rng.uniform(-30, 30, k), yaw=rng.uniform(-3, 3, k), v=np.full(k, 5.0), v_lon=np.full(k, 5.0),
+                       v_lat=np.zeros(k))
+    return cpm.from_perceived(f, rsu_id=1, seq=seq, origin_xy=(0.0, 0.0))
+
+
+def _link_delays(run_dir: Path, names: list[str], t0: int, t1: int) -> np.ndarray:
+    import pandas as pd
+
+    from testbed.net.packet_log import read_packet_log
+
+    out = []
+    for name in names:
+        p = run_dir / "links" / f"{name}.parquet"
+        if not p.exists():
+            continue
+        df = pd.DataFrame(read_packet_log(p))
+        d = df[(df["direction"] == "down") & (df["fate"] == "delivered") & (df["ingress_ns"] >= t0)
+               & (df["ingress_ns"] < t1) & (df["bytes"] >= cpm.HEADER_BYTES)]
+        out.append(((d["egress_ns"] - d["ingress_ns"]) / 1e6).to_numpy())
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _pct(a, q) -> float | None:
+    return float(np.percentile(a, q)) if len(a) else None
+
+
+def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds: float = 5.0,
+              download_counts=(1, 5, 10, 20), transports=("tcp", "quic", "direct"), wifi: str = "wifi-5ghz",
+              mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6, progress=None) -> dict[str, Any]:
+    from testbed.net.profile import load_profile
+    from testbed.nodes.agent_store import AgentStore
+    from testbed.nodes.download import Downloader
+    from testbed.nodes.transport import ZenohTransport
+    from testbed.nodes.signing import generate_key, load_private_key
+
+    sys.setswitchinterval(0.0005)
+    say = progress or (lambda s: None)
+    nmax = max(max(cav_counts), max(download_counts) if download_counts else 0)
+    result: dict[str, Any] = {"cp": [], "downloads": [], "wifi": wifi, "mmwave": mmwave, "seconds": seconds}
+    with tempfile.TemporaryDirectory(prefix="ldt-node-bench-") as tmp:
+        tmp = Path(tmp)
+        keys = generate_key(tmp / "op.key", tmp / "op.pub")
+        store_dir = tmp / "store"
+        store_dir.mkdir()
+        bundle = paper_size_bundle(store_dir, load_private_key(keys.private))
+        size = sum(p.stat().st_size for p in bundle.iterdir())
+        store = AgentStore(store_dir, chunk_size=chunk_kib * 1024)
+        store.prefetch(["paper-size"])
+        cp_port, tcp_port, quic_port, direct_port = bus.free_udp_port(), bus.free_port(), bus.free_udp_port(), bus.free_port()
+        rsu = bus.peer([bus.endpoint("udp", cp_port), bus.endpoint("tcp", tcp_port),
+                        bus.endpoint("udp", quic_port, reliable_udp=True), bus.endpoint("tcp", direct_port)])
+
+        def answer(query: zenoh.Query) -> None:
+            path = str(query.key_expr).split("/agents/", 1)[1]
+            try:
+                query.reply(query.key_expr, store.answer(path))
+            except Exception as exc:  # noqa: BLE001
+                query.reply_err(str(exc))
+
+        qa = rsu.declare_queryable("ldt/rsu/bench/agents/**", answer)
+        pub = rsu.declare_publisher("ldt/rsu/bench/cp", congestion_control=zenoh.CongestionControl.DROP,
+                                    reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+        links, ports = [], []
+        for i in range(nmax):
+            w, m, q = bus.free_udp_port(), bus.free_port(), bus.free_udp_port()
+            ports.append((w, m, q))
+            links.append({"name": f"cav-{i + 1}.wifi", "profile": wifi, "seed": 100 + i, "udp": [
+                [f"127.0.0.1:{w}", f"127.0.0.1:{cp_port}"]], "tcp": []})
+            links.append({"name": f"cav-{i + 1}.mmwave", "profile": mmwave, "seed": 200 + i,
+                          "udp": [[f"127.0.0.1:{q}", f"127.0.0.1:{quic_port}"]],
+                          "tcp": [[f"127.0.0.1:{m}", f"127.0.0.1:{tcp_port}"]]})
+        lp = LinksProcess(tmp, links)
+        sessions: list[zenoh.Session] = []
+        try:
+            say(f"links up: {len(links)} relays; bundle {size / 1e6:.2f} MB")
+            # ---- CP
+            recv: dict[int, list[tuple[int, int, int]]] = {i: [] for i in range(-1, nmax)}
+
+            def on(i):
+                def cb(sample):
+                    t = time.time_ns()
+                    b = sample.payload.to_bytes()
+                    recv[i].append((int.from_bytes(b[12:16], "little"),
+                                    int.from_bytes(b[cpm.SEND_TIME_OFFSET:cpm.SEND_TIME_OFFSET + 8], "little"), t))
+                return cb
+
+            direct = bus.client_via(bus.endpoint("tcp", direct_port))
+            sessions.append(direct)
+            direct.declare_subscriber("ldt/rsu/bench/cp", on(-1))
+            cav_sessions: list[zenoh.Session] = []
+            rng = np.random.default_rng(1)
+            seq = 0
+            def open_cav(i: int) -> zenoh.Session:
+                # the handshake and the first declarations are best-effort datagrams over a lossy link:
+                # a session that did not open, or opened deaf, is opened again (as ldt run's CAVs do)
+                for _attempt in range(6):
+                    try:
+                        s = bus.client_via(bus.endpoint("udp", ports[i][0]), timeout_ms=1000)
+                    except zenoh.ZError:
+                        continue
+                    s.declare_subscriber("ldt/rsu/bench/cp", on(i))
+                    recv[i].clear()
+                    for _ in range(8):
+                        time.sleep(0.05)
+                        pub.put(bytes(16))
+                    time.sleep(0.1)
+                    if recv[i]:
+                        return s
+                    s.close()
+                raise RuntimeError(f"CAV {i + 1}: no working session through its Wi-Fi link after 6 tries")
+
+            for n in cav_counts:
+                while len(cav_sessions) < n:
+                    s = open_cav(len(cav_sessions))
+                    cav_sessions.append(s)
+                    sessions.append(s)
+                time.sleep(0.5)
+                for k in object_counts:
+                    for v in recv.values():
+                        v.clear()
+                    first_seq = seq + 1
+                    t0 = time.time_ns()
+                    m = int(seconds * 10)
+                    start = time.monotonic()
+                    for j in range(m):
+                        due = start + j * 0.1
+                        time.sleep(max(0.0, due - time.monotonic()))
+                        seq += 1
+                        buf = cpm.encode(_objects_message(k, seq, rng))
+                        cpm.stamp(buf, time.time_ns())
+                        pub.put(bytes(buf))
+                    time.sleep(0.3)
+                    t1 = time.time_ns()
+                    lat, pdrs = [], []
+                    for i in range(n):
+                        rows = [r for r in recv[i] if r[0] >= first_seq]
+                        pdrs.append(len({r[0] for r in rows}) / m)
+                        lat.extend((r[2] - r[1]) / 1e6 for r in rows)
+                    dlat = [(r[2] - r[1]) / 1e6 for r in recv[-1] if r[0] >= first_seq]
+                    result["cp"].append({
+                        "cavs": n, "objects": k, "bytes": len(buf), "messages": m,
+                        "latency_p50_ms": _pct(lat, 50), "latency_p99_ms": _pct(lat, 99),
+                        "pdr_mean": float(np.mean(pdrs)), "pdr_min": float(np.min(pdrs)),
+                        "direct_p50_ms": _pct(dlat, 50), "direct_p99_ms": _pct(dlat, 99),
+                        "t0_ns": t0, "t1_ns": t1})
+                    say(f"CP {n} CAVs x {k} objects: p50 {_pct(lat, 50):.2f} ms, PDR {np.mean(pdrs):.3f}")
+            for s in cav_sessions:
+                s.close()
+                sessions.remove(s)
+            # ---- downloads
+            wprof = load_profile(mmwave)
+            r_spec = wprof.down.rate
+            rate = (math.inf if r_spec is None else r_spec.mbps if r_spec.mbps is not None
+                    else r_spec.trace.mean_mbps(wprof.down.mtu))
+            delay_ms = wprof.down.delay.base_ms if wprof.down.delay else 0.0
+            expected_ms = size * 8 / (rate * 1e6) * 1e3 + delay_ms
+            for transport in transports:
+                for n in download_counts:
+                    dl_sessions = []
+                    for i in range(n):
+                        ep = {"tcp": bus.endpoint("tcp", ports[i][1]),
+                              "quic": bus.endpoint("udp", ports[i][2], reliable_udp=True),
+                              "direct": bus.endpoint("tcp", direct_port)}[transport]
+                        dl_sessions.append(bus.client_via(ep, timeout_ms=3000))
+                    results: list = [None] * n
+
+                    def go(i):
+                        tr = ZenohTransport("mmwave", lambda _t, s=dl_sessions[i]: s, "ldt/rsu/bench/agents",
+                                            depth=depth)
+                        d = Downloader([tr], keys.public, out_dir=tmp / f"dl-{transport}-{n}-{i}",
+                                       chunk_timeout_s=10.0)
+                        results[i] = d.download("paper-size")
+
+                    ths = [threading.Thread(target=go, args=(i,)) for i in range(n)]
+                    [t.start() for t in ths]
+                    [t.join() for t in ths]
+                    for s in dl_sessions:
+                        s.close()
+                    ok = [r for r in results if r is not None and r.ok]
+                    times = [r.latency_to_last_byte_ms for r in ok]
+                    row = {"transport": transport, "cavs": n, "ok": len(ok), "bytes": size,
+                           "expected_ms": expected_ms, "mean_ms": float(np.mean(times)) if times else None,
+                           "max_ms": float(np.max(times)) if times else None,
+                           "loaded_mean_ms": float(np.mean([r.latency_to_loaded_ms for r in ok])) if ok else None,
+                           "rate_mbps_mean": float(np.mean([r.rate_mbps for r in ok])) if ok else None,
+                           "retries": int(sum(r.retries for r in results if r is not None))}
+                    result["downloads"].append(row)
+                    say(f"download {transport} x {n}: mean {row['mean_ms']} ms (expected {expected_ms:.1f})")
+        finally:
+            for s in sessions:
+                s.close()
+            qa.undeclare()
+            pub.undeclare()
+            rsu.close()
+            lp.stop()
+        # link delays from the packet logs (written when the links process stopped)
+        for row in result["cp"]:
+            d = _link_delays(tmp, [f"cav-{i + 1}.wifi" for i in range(row["cavs"])], row.pop("t0_ns"),
+                             row.pop("t1_ns"))
+            row["link_delay_p50_ms"] = _pct(d, 50)
+            row["link_delay_p99_ms"] = _pct(d, 99)
+    return result
+
+
+def _f(x, fmt=".2f") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def format_table(r: dict[str, Any]) -> str:
+    lines = [f"CP over {r['wifi']} (10 Hz, {r['seconds']:g} s per row); link = delay the links applied to the same "
+             "datagrams; direct = a session with no link (middleware + Python only)", "",
+             f"{'CAVs':>4} {'objects':>7} {'bytes':>6} {'p50 ms':>7} {'p99 ms':>7} {'link p50':>8} {'over link':>9} "
+             f"{'direct p50':>10} {'direct p99':>10} {'PDR mean':>8} {'PDR min':>7}"]
+    for c in r["cp"]:
+        over = (c["latency_p50_ms"] - c["link_delay_p50_ms"]) if c["latency_p50_ms"] is not None and \
+            c["link_delay_p50_ms"] is not None else None
+        lines.append(f"{c['cavs']:>4} {c['objects']:>7} {c['bytes']:>6} {_f(c['latency_p50_ms']):>7} "
+                     f"{_f(c['latency_p99_ms']):>7} {_f(c['link_delay_p50_ms']):>8} {_f(over, '+.2f'):>9} "
+                     f"{_f(c['direct_p50_ms'], '.3f'):>10} {_f(c['direct_p99_ms'], '.3f'):>10} "
+                     f"{c['pdr_mean']:>8.3f} {c['pdr_min']:>7.3f}")
+    lines += ["", f"agent download over {r['mmwave']}: expected = size / mean rate (IP bytes) + base delay", "",
+              f"{'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'mean ms':>8} {'max ms':>8} "
+              f"{'x expected':>10} {'loaded ms':>9} {'Mbps':>7} {'retries':>7}"]
+    for d in r["downloads"]:
+        ratio = d["mean_ms"] / d["expected_ms"] if d["mean_ms"] else None
+        lines.append(f"{d['transport']:>9} {d['cavs']:>4} {d['ok']:>3} {d['bytes'] / 1e6:>6.2f} "
+                     f"{d['expected_ms']:>8.1f} {_f(d['mean_ms'], '.1f'):>8} {_f(d['max_ms'], '.1f'):>8} "
+                     f"{_f(ratio):>10} {_f(d['loaded_mean_ms'], '.1f'):>9} {_f(d['rate_mbps_mean'], '.0f'):>7} "
+                     f"{d['retries']:>7}")
+    lines.append("")
+    lines.append("All CAVs, the RSU and the downloads share this process (GIL) and the host's 2 cores with the "
+                 "links process: the figures are this testbed's, not the radio's.")
+    return "\n".join(lines)

@@ -1,0 +1,72 @@
+"""The downloader's transport over a zenoh session, with request pipelining.
+
+``download.Downloader`` asks for one chunk at a time (its failover and resume
+logic is simpler so). Stop-and-wait would leave the link idle for a round trip
+and the middleware's turn between chunks: at 1.2 Gbps and 1 MiB chunks that is
+a third of the time. So when chunk *k* is asked for, this transport also sends
+the queries for chunks *k+1 .. k+depth* (zenoh queries are asynchronous:
+``get`` returns at once) and hands their replies over when the downloader asks.
+A speculative query that is never asked for (the last chunks, a failover) is
+dropped; at most ``depth`` chunks beyond the one in flight cross a link that
+then fails.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from typing import Callable
+
+import zenoh
+
+from testbed.nodes.download import TransportError
+
+__all__ = ["ZenohTransport"]
+
+_CHUNK = re.compile(r"^(?P<head>.+/chunk/)(?P<k>\d+)$")
+
+
+class ZenohTransport:
+    """``download.Transport`` over ``session_of()`` (None while the radio is down)."""
+
+    def __init__(self, name: str, session_of: Callable[[float], zenoh.Session | None], prefix: str,
+                 depth: int = 2, why_down: Callable[[], str] = lambda: "no session") -> None:
+        self.name = name
+        self.session_of = session_of
+        self.prefix = prefix
+        self.depth = int(depth)
+        self.why_down = why_down
+        self._pending: dict[str, tuple[zenoh.Session, object, float]] = {}
+
+    def _issue(self, session: zenoh.Session, key: str, timeout_s: float):
+        return session.get(f"{self.prefix}/{key}", timeout=timeout_s)
+
+    def fetch(self, key: str, timeout_s: float) -> bytes:
+        session = self.session_of(min(timeout_s, 0.5))
+        if session is None:
+            self._pending.clear()
+            raise TransportError(f"{self.name}: no session ({self.why_down()})", kind="unreachable")
+        try:
+            held = self._pending.pop(key, None)
+            if held is not None and held[0] is session:
+                handler = held[1]
+            else:
+                handler = self._issue(session, key, timeout_s)
+            m = _CHUNK.match(key)
+            if m and self.depth > 0:
+                k = int(m["k"])
+                for j in range(k + 1, k + 1 + self.depth):
+                    nxt = f"{m['head']}{j}"
+                    if nxt not in self._pending:
+                        self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5), time.monotonic())
+                for old in [p for p in self._pending if _CHUNK.match(p) and int(_CHUNK.match(p)["k"]) <= k]:
+                    del self._pending[old]
+            for reply in handler:
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+                raise TransportError(f"{self.name}: error reply: {reply.err.payload.to_string()}", kind="remote")
+        except zenoh.ZError as exc:
+            self._pending.clear()
+            raise TransportError(f"{self.name}: {exc}", kind="unreachable") from None
+        self._pending.clear()
+        raise TransportError(f"{self.name}: no reply within {timeout_s:g} s", kind="timeout")
