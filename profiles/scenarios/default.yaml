@@ -16,7 +16,7 @@ rsus:
     intersection: 1
     density: middle
     agents: agents          # the shipped bundles; the RSU serves them signed with this run's operator key
-cavs:
+cavs:                       # count: N and spacing_s: S replicate an entry as cav-1..cav-N
   - id: cav-1
     rsu: rsu-1
     direction: right        # with no approach: the intersection's default route (#1)
@@ -41,5 +41,12 @@ download:
   prefer: [mmwave, wifi, cellular]
   pipeline: 6               # chunk queries in flight beyond the one asked for
 faults: []
+# Faults, times in seconds after the drive starts, for example:
+#   - {kind: kill, at_s: 12.0, node: rsu-1}            # any node: rsu-1, cloud, world-rsu-1, cav-1
+#   - {kind: outage, at_s: 6.0, cav: cav-1, link: mmwave, duration_s: 2.0}
+#   - {kind: outage, cav: cav-1, link: mmwave+wifi, after_bytes: 150000, duration_s: 3.0}
+#     (starts once the first link has delivered that many bytes down: mid-download)
 security:
   operator_key: null        # null: a fresh Ed25519 key per run (RUN/keys/operator.pub)
+  trust_key: null           # the public key CAVs trust; null: the operator key's
+cavs_per_process: 1         # CAVs hosted by one cav process (each keeps its own radio sessions)

@@ -129,11 +129,22 @@ def endpoint(proto: str, port: int, host: str = "127.0.0.1", reliable_udp: bool 
     return f"{proto}/{host}:{port}" + ("?rel=1" if reliable_udp else "")
 
 
+_HANDED_OUT: set[int] = set()
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A loopback port the OS says is free now (bound and released: the caller binds it soon)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port the OS says is free now (bound and released: the caller binds it soon).
+
+    The OS may offer a just-released port again, so a port this process has handed out before
+    (TCP or UDP: a plan uses each number once) is never handed out twice."""
+    for _ in range(1000):
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _HANDED_OUT:
+            _HANDED_OUT.add(port)
+            return port
+    raise OSError("no free loopback port found in 1000 tries")
 
 
 def free_udp_port() -> int:

@@ -54,12 +54,19 @@ def main(ctx: NodeContext) -> int:
         reactor.start(name="ldt-links")
         t0 = time.time_ns()
         for name in relays:
-            state.add(t_ns=t0, link=name, up=True, distance_m=None, why="start")
+            state.add(t_ns=t0, link=name, in_range=True, up=True, distance_m=None, why="start")
+
+        outage: dict[str, bool] = {name: False for name in relays}
 
         def set_outage(args: list[str]) -> None:
             name, value = args[0], args[1]
-            relays[name].link.set_outage(value == "on")
-            state.add(t_ns=time.time_ns(), link=name, up=value != "on", distance_m=None, why=f"outage {value}")
+            if name not in relays or value not in ("on", "off"):
+                raise ValueError(f"outage {name} {value}: unknown link or not on/off; links: {sorted(relays)}")
+            outage[name] = value == "on"
+            relays[name].link.set_outage(outage[name])
+            # up = in range and not in outage (what the PDR's "inside the link's range" needs)
+            state.add(t_ns=time.time_ns(), link=name, in_range=up[name], up=up[name] and not outage[name],
+                      distance_m=None, why=f"outage {value}")
             ctx.log.info("%s: outage %s", name, value)
 
         ctx.on_command("outage", set_outage)
@@ -76,7 +83,8 @@ def main(ctx: NodeContext) -> int:
                     now_up = rng is None or d <= rng
                     if now_up != up[name]:
                         up[name] = now_up
-                        state.add(t_ns=t_ns, link=name, up=now_up, distance_m=d, why="range")
+                        state.add(t_ns=t_ns, link=name, in_range=now_up, up=now_up and not outage[name],
+                                  distance_m=d, why="range")
 
         for rid, rsu in plan["rsus"].items():
             s = bus.client_via(rsu["world_connect"], timeout_ms=10_000)
@@ -88,17 +96,19 @@ def main(ctx: NodeContext) -> int:
         while not ctx.stop.is_set():
             now = time.monotonic()
             for f in by_bytes:
-                name = f"{f['cav']}.{f['link']}"
+                names = [f"{f['cav']}.{r}" for r in f["link"].split("+")]
                 if "ends" not in f:
-                    c = relays[name].link.counters.as_dict()["down"]["delivered"]["bytes"]
+                    c = relays[names[0]].link.counters.as_dict()["down"]["delivered"]["bytes"]
                     if c >= f["after_bytes"]:
-                        set_outage([name, "on"])
+                        for name in names:
+                            set_outage([name, "on"])
+                            ctx.emit("fault", link=name, outage=True, after_bytes=c)
                         f["ends"] = now + float(f["duration_s"])
-                        ctx.emit("fault", link=name, outage=True, after_bytes=c)
                 elif f["ends"] is not None and now >= f["ends"]:
-                    set_outage([name, "off"])
+                    for name in names:
+                        set_outage([name, "off"])
+                        ctx.emit("fault", link=name, outage=False)
                     f["ends"] = None
-                    ctx.emit("fault", link=name, outage=False)
             ctx.stop.wait(0.002 if by_bytes else 0.5)
         return 0
     finally:

@@ -396,11 +396,12 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                         display.fired.append({"t_ns": time.time_ns(), "kind": "kill", "node": target.id})
                         display.note(f"fault at {now:.1f} s: killed {target.id}")
                 else:
-                    name = f"{f.cav}.{f.link}"
-                    _tell(links, f"outage {name} on")
-                    display.fired.append({"t_ns": time.time_ns(), "kind": "outage", "link": name, "on": True})
-                    restore.append((f.at_s + (f.duration_s or 0.0), name))
-                    display.note(f"fault at {now:.1f} s: {name} outage for {f.duration_s:g} s")
+                    for radio in f.link.split("+"):
+                        name = f"{f.cav}.{radio}"
+                        _tell(links, f"outage {name} on")
+                        display.fired.append({"t_ns": time.time_ns(), "kind": "outage", "link": name, "on": True})
+                        restore.append((f.at_s + (f.duration_s or 0.0), name))
+                        display.note(f"fault at {now:.1f} s: {name} outage for {f.duration_s:g} s")
             for item in [r for r in restore if r[0] <= now]:
                 _tell(links, f"outage {item[1]} off")
                 display.fired.append({"t_ns": time.time_ns(), "kind": "outage", "link": item[1], "on": False})

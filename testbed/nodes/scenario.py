@@ -282,7 +282,12 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
                 cav = fr.text("cav", required=True)
                 if cav not in {c.id for c in cavs}:
                     fr.fail("cav", f"{cav!r} is not a CAV of this scenario")
-                link = fr.choice("link", "mmwave", ("wifi", "mmwave", "cellular"))
+                link = fr.text("link", "mmwave")
+                radios = link.split("+")
+                if not radios or any(x not in ("wifi", "mmwave", "cellular") for x in radios) or \
+                        len(set(radios)) != len(radios):
+                    fr.fail("link", f"{link!r}: one of wifi, mmwave, cellular, or several joined by '+' "
+                                    "(mmwave+wifi: both at once; after_bytes counts on the first)")
                 dur = fr.number("duration_s", 1.0, minimum=0.0, min_exclusive=True, maximum=3600.0)
                 faults.append(FaultSpec(kind=fk, at_s=at, cav=cav, link=link, duration_s=dur,
                                         after_bytes=after if after >= 0 else None))

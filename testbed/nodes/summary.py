@@ -40,10 +40,12 @@ def stats(values) -> dict[str, Any]:
 
 
 def in_range_intervals(state: pd.DataFrame, link: str, end_ns: int) -> list[tuple[int, int]]:
-    """[start, end) wall-clock intervals where ``link`` was up (range and outages), from link_state."""
-    rows = state[state["link"] == link].sort_values("t_ns") if len(state) else state
+    """[start, end) wall-clock intervals where the CAV was inside ``link``'s range, from link_state
+    (range only: an outage inside the range is a loss of the link, not a time out of range)."""
+    rows = state[state["link"] == link].sort_values("t_ns", kind="stable") if len(state) else state
     out, start = [], None
-    for t, up in zip(rows["t_ns"] if len(rows) else [], rows["up"] if len(rows) else []):
+    col = "in_range" if "in_range" in rows else "up"
+    for t, up in zip(rows["t_ns"] if len(rows) else [], rows[col] if len(rows) else []):
         if up and start is None:
             start = int(t)
         elif not up and start is not None:

@@ -124,11 +124,14 @@ def _running(run_dir: Path) -> bool:
 
 def test_default_like_run_measures_cp_and_downloads_the_agent(tmp_path):
     sent: list = []
-    result = run(tmp_path, scenario(), during=lambda d: hostile_publisher(d, sent))
+    # the cloud dies early: RSUs and CAVs keep serving from what they have
+    data = scenario(faults=[{"kind": "kill", "at_s": 0.5, "node": "cloud"}])
+    result = run(tmp_path, data, during=lambda d: hostile_publisher(d, sent))
     run_dir = result.run_dir
     assert result.status == "completed", result.error
     meta = json.loads((run_dir / "run.json").read_text())
     assert meta["status"] == "completed" and meta["versions"]["eclipse-zenoh"]
+    assert meta["killed_by_fault"] == ["cloud"]
     for node in ("world-rsu-1", "links", "cloud", "rsu-1", "cav-1"):
         assert (run_dir / "logs" / f"{node}.log").is_file()
     s = result.summary
@@ -163,26 +166,31 @@ def test_default_like_run_measures_cp_and_downloads_the_agent(tmp_path):
     assert_nothing_left(run_dir)
 
 
-def test_faults_outage_mid_download_rsu_killed_cloud_gone(tmp_path):
+def test_faults_outage_mid_download_rsu_killed(tmp_path):
     data = scenario(
         duration_s=14.0,
         links={"mmwave": str(HERE / "profiles" / "mmwave-slow.yaml")},
         download={"chunk_kib": 32, "chunk_timeout_s": 0.4},
         faults=[
-            {"kind": "kill", "at_s": 0.5, "node": "cloud"},
-            {"kind": "outage", "cav": "cav-1", "link": "mmwave", "after_bytes": 120_000, "duration_s": 3.0},
+            # mmWave and Wi-Fi both go down mid-download: the rest comes over cellular, via the cloud
+            {"kind": "outage", "cav": "cav-1", "link": "mmwave+wifi", "after_bytes": 120_000, "duration_s": 4.0},
             {"kind": "kill", "at_s": 9.0, "node": "rsu-1"},
         ])
     result = run(tmp_path, data)
     run_dir = result.run_dir
     assert result.status == "completed", result.error
     meta = json.loads((run_dir / "run.json").read_text())
-    assert set(meta["killed_by_fault"]) == {"cloud", "rsu-1"}
+    assert meta["killed_by_fault"] == ["rsu-1"]
+    fired = [f for f in meta["faults_fired"] if f["kind"] == "outage" and f["on"]]
+    assert {f["link"] for f in fired} == {"cav-1.mmwave", "cav-1.wifi"}
     (dl,) = result.summary["downloads"]
-    # mmWave went down mid-download: the rest came over Wi-Fi, nothing twice but the chunk in flight
     assert dl["ok"], dl
-    assert dl["bytes_mmwave"] >= 100_000 and dl.get("bytes_wifi", 0) > 0
-    assert dl["refetched_chunks"] <= 1 and dl["failovers"] >= 1
+    assert dl["bytes_mmwave"] >= 100_000 and dl.get("bytes_cellular", 0) > 0
+    assert dl["failovers"] >= 1
+    # nothing fetched twice beyond what was in flight when the links went down
+    chunks = read_table(run_dir, "download_chunks")
+    ok = chunks[chunks["outcome"] == "ok"]
+    assert ok["chunk"].is_unique
     # the RSU was killed mid-stream: the CAV noticed within one control period and fell back
     kill_ns = next(f["t_ns"] for f in meta["faults_fired"] if f.get("node") == "rsu-1")
     st = read_table(run_dir, "cav_state").sort_values("wall_ns")
@@ -198,9 +206,13 @@ def test_a_bundle_signed_by_another_key_is_refused(tmp_path):
     from testbed.nodes.signing import generate_key
 
     other = generate_key(tmp_path / "other.key", tmp_path / "other.pub")
-    data = scenario(duration_s=9.0, security={"trust_key": str(other.public)}, cp={"probe_seconds": 0.0})
+    # raw mode too: point-cloud frames of 2,000 points (32 kB, 22 IP fragments each)
+    data = scenario(duration_s=9.0, security={"trust_key": str(other.public)},
+                    cp={"probe_seconds": 0.0, "mode": "raw", "raw_points": 2000})
     result = run(tmp_path, data)
     assert result.status == "completed", result.error
+    rx = read_table(result.run_dir, "cp_rx")
+    assert len(rx) > 5 and (rx["bytes"] == cpm.HEADER_BYTES + 2000 * cpm.POINT_BYTES).all()
     (dl,) = result.summary["downloads"]
     assert not dl["ok"] and dl["reason"] == "wrong_key"
     assert result.summary["control"]["local_mode_steps"] == 0  # stayed on the onboard planner
@@ -231,4 +243,31 @@ def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path):
     meta = json.loads((out / "run.json").read_text())
     assert meta["status"] == "interrupted"
     assert read_table(out, "world_ticks").shape[0] > 10  # what was measured is kept
+    assert_nothing_left(out)
+
+
+def test_a_crashed_node_stops_the_run(tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(scenario(duration_s=60.0, cp={"probe_seconds": 0.0})), encoding="utf-8")
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "run", str(path), "--out", str(out),
+                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        ticks = out / "tables" / "world_ticks" / "world-rsu-1.jsonl"
+        end = time.monotonic() + 120
+        while time.monotonic() < end and not (ticks.is_file() and ticks.stat().st_size > 0):
+            time.sleep(0.2)
+        rsu = subprocess.run(["pgrep", "-f", f"node rsu --plan {out / 'plan.json'}"], capture_output=True,
+                             text=True).stdout.split()
+        assert len(rsu) == 1
+        os.kill(int(rsu[0]), signal.SIGKILL)  # not a scenario fault: a crash
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1
+    assert "rsu-1 died" in stderr
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "failed" and "rsu-1" in meta["error"]
     assert_nothing_left(out)
