@@ -1,0 +1,32 @@
+"""The V2I services against the configured links (issue 5's fidelity targets); not in CI.
+
+Run: python3 -m pytest -m bench tests/bench/test_nodes_bench.py -s
+(the same as ``ldt node bench --cavs 1 --downloads 1``, with the targets asserted).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from testbed.nodes.bench import format_table, run_bench
+
+pytestmark = pytest.mark.bench
+
+
+@pytest.fixture(scope="module")
+def single():
+    result = run_bench(cav_counts=(1,), object_counts=(1, 50), seconds=10.0, download_counts=(1,),
+                       transports=("tcp", "direct"))
+    print(format_table(result))
+    return result
+
+
+def test_cp_latency_within_half_a_millisecond_of_the_link_at_p50(single):
+    for row in single["cp"]:
+        assert row["latency_p50_ms"] - row["link_delay_p50_ms"] <= 0.5, row
+
+
+def test_download_within_ten_percent_of_size_over_rate_plus_delay(single):
+    (tcp,) = [d for d in single["downloads"] if d["transport"] == "tcp"]
+    assert tcp["ok"] == 1
+    assert tcp["mean_ms"] <= 1.10 * tcp["expected_ms"], tcp
