@@ -435,7 +435,11 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             summary = summarize(run_dir)
         except Exception as exc:  # noqa: BLE001 - a summary bug must not lose the run folder
             summary = {"error": f"summary failed: {exc!r}"}
-        meta.update(status=status, error=error, summary=summary,
+        forced = [c.id for c in children if c.proc.returncode in (-9, -15) and not c.killed_by_fault]
+        if forced:
+            display.note(f"warning: {', '.join(forced)} had to be killed at the stop; their last second of "
+                         "measurements may be missing")
+        meta.update(status=status, error=error, summary=summary, forced_stop=forced,
                     ended=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                     exit_codes={c.id: c.proc.returncode for c in children},
                     killed_by_fault=[c.id for c in children if c.killed_by_fault], faults_fired=display.fired,
