@@ -105,7 +105,6 @@ class OnboardPerception:
         self.spec = spec
         self.cav_id = cav_id
         self._sensor = RsuPerception(spec, cav_id, rng)  # the sensor model and its tracker
-        self._speed_rng = rng.spawn(1)[0]
 
     def perceive(self, gt: GroundTruthFrame, ego_xy: tuple[float, float] | None = None) -> PerceivedFrame:
         """The CAV's tracks in the RSU frame (``rsu_id`` = the CAV's id), never including the CAV.
@@ -134,27 +133,8 @@ class OnboardPerception:
         det = self._sensor.detect(local)
         det.z[:, 0] += ex
         det.z[:, 1] += ey
-        return self._publish(gt.t, gt.frame, det, ex, ey)
-
-    def _publish(self, t: float, frame: int, det, ex: float, ey: float) -> PerceivedFrame:
-        """Track in the fixed frame; publish the tracks within range of the CAV (cf. ``RsuPerception.track``)."""
-        tr = self._sensor.tracker.step(t, det)
-        R = self.spec.sensor_range_m
-        inr = (tr.x - ex) ** 2 + (tr.y - ey) ** 2 <= R * R
-        sel = lambda a: a[inr]  # noqa: E731
-        vx, vy, yaw = sel(tr.vx), sel(tr.vy), sel(tr.yaw)
-        c, s = np.cos(yaw), np.sin(yaw)
-        v_lon = vx * c + vy * s
-        v_lat = vy * c - vx * s
-        v = np.hypot(vx, vy)
-        if self.spec.speed_sd_mps > 0.0 and len(v):
-            v_new = np.maximum(v + self.spec.speed_sd_mps * self._speed_rng.standard_normal(len(v)), 0.0)
-            scale = np.where(v > 1e-9, v_new / np.maximum(v, 1e-9), 0.0)
-            v, v_lon, v_lat = v_new, v_lon * scale, v_lat * scale
-        return PerceivedFrame(
-            t=t, frame=frame, rsu_id=self.cav_id, track_id=sel(tr.track_id), category=sel(tr.category),
-            length=sel(tr.length), width=sel(tr.width), x=sel(tr.x), y=sel(tr.y), yaw=yaw, v=v, v_lon=v_lon,
-            v_lat=v_lat, sumo_id=[lab for lab, keep in zip(tr.label, inr.tolist()) if keep])
+        # tracked in the fixed (RSU) frame, published within range of the CAV
+        return self._sensor.track(gt.t, gt.frame, det, centre=(ex, ey))
 
 
 @dataclass

@@ -346,11 +346,15 @@ class RsuPerception:
     def perceive(self, gt: GroundTruthFrame, known: tuple | None = None) -> PerceivedFrame:
         return self.track(gt.t, gt.frame, self.detect(gt, known))
 
-    def track(self, t: float, frame: int, det: Detections) -> PerceivedFrame:
-        """The tracker's half of ``perceive``: detections of one frame in, published tracks out."""
+    def track(self, t: float, frame: int, det: Detections, centre: tuple[float, float] = (0.0, 0.0)) -> PerceivedFrame:
+        """The tracker's half of ``perceive``: detections of one frame in, published tracks out.
+
+        ``centre``: where the sensor is in the frame of the detections (the RSU: the origin; a
+        CAV's onboard sensor tracks in the RSU frame and publishes around its own position)."""
         tr = self.tracker.step(t, det)
         R = self.spec.sensor_range_m
-        inr = tr.x * tr.x + tr.y * tr.y <= R * R
+        dx, dy = tr.x - centre[0], tr.y - centre[1]
+        inr = dx * dx + dy * dy <= R * R
         vx, vy, yaw = tr.vx, tr.vy, tr.yaw
         label = tr.label
         if np.count_nonzero(inr) < len(inr):

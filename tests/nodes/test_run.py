@@ -219,21 +219,27 @@ def test_a_bundle_signed_by_another_key_is_refused(tmp_path):
     assert not (result.run_dir / "cav-agents" / "cav-1" / dl["name"]).exists()
 
 
-def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path):
+def _ldt_run_during_drive(tmp_path: Path):
+    """``ldt run`` of a 60 s scenario as a subprocess (own session), returned once the drive is on."""
     path = tmp_path / "s.yaml"
     path.write_text(yaml.safe_dump(scenario(duration_s=60.0, cp={"probe_seconds": 0.0})), encoding="utf-8")
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "run", str(path), "--out", str(out),
                              "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
+    ticks = out / "tables" / "world_ticks" / "world-rsu-1.jsonl"
+    end = time.monotonic() + 120
+    while time.monotonic() < end and proc.poll() is None:
+        if ticks.is_file() and ticks.stat().st_size > 0:  # rows are flushed once a second
+            break
+        time.sleep(0.2)
+    return proc, out
+
+
+def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path):
+    proc, out = _ldt_run_during_drive(tmp_path)
     try:
-        end = time.monotonic() + 120
-        while time.monotonic() < end:  # wait for the drive to be on
-            ticks = out / "tables" / "world_ticks" / "world-rsu-1.jsonl"
-            if ticks.is_file() and ticks.stat().st_size > 0:  # rows are flushed once a second
-                break
-            time.sleep(0.2)
-        time.sleep(2.0)
+        time.sleep(1.0)
         os.killpg(proc.pid, signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
@@ -247,17 +253,8 @@ def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path):
 
 
 def test_a_crashed_node_stops_the_run(tmp_path):
-    path = tmp_path / "s.yaml"
-    path.write_text(yaml.safe_dump(scenario(duration_s=60.0, cp={"probe_seconds": 0.0})), encoding="utf-8")
-    out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "run", str(path), "--out", str(out),
-                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc, out = _ldt_run_during_drive(tmp_path)
     try:
-        ticks = out / "tables" / "world_ticks" / "world-rsu-1.jsonl"
-        end = time.monotonic() + 120
-        while time.monotonic() < end and not (ticks.is_file() and ticks.stat().st_size > 0):
-            time.sleep(0.2)
         rsu = subprocess.run(["pgrep", "-f", f"node rsu --plan {out / 'plan.json'}"], capture_output=True,
                              text=True).stdout.split()
         assert len(rsu) == 1
