@@ -187,6 +187,11 @@ def test_faults_outage_mid_download_rsu_killed(tmp_path):
     assert dl["ok"], dl
     assert dl["bytes_mmwave"] >= 100_000 and dl.get("bytes_cellular", 0) > 0
     assert dl["failovers"] >= 1
+    # the lossy mmWave link lost segments (retransmitted by the TCP relay's model) and still delivered
+    from testbed.net.packet_log import read_packet_log
+    import pandas as pd
+    mm = pd.DataFrame(read_packet_log(run_dir / "links" / "cav-1.mmwave.parquet"))
+    assert (mm["fate"] == "lost").sum() > 0
     # nothing fetched twice beyond what was in flight when the links went down
     chunks = read_table(run_dir, "download_chunks")
     ok = chunks[chunks["outcome"] == "ok"]
