@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     from testbed.twin import commands as twin_commands
     from testbed.rl import commands as agents_commands
     from testbed.nodes import commands as node_commands
+    from testbed.kpi import commands as kpi_commands
 
     parser = OneLineParser(
         prog="ldt",
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     twin_commands.register(groups)
     agents_commands.register(groups)
     node_commands.register(groups)
+    kpi_commands.register(groups)
     return parser
 
 

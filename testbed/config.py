@@ -134,6 +134,7 @@ def range_text(minimum: float | None, maximum: float | None, min_exclusive: bool
 # ----------------------------------------------------------------------------- profile files
 
 _REPO = Path(__file__).resolve().parents[1]
+REPO_ROOT = _REPO  # the checkout: profiles/, agents/, kpi/ live here
 
 
 def profile_dirs(kind: str) -> list[Path]:

@@ -65,6 +65,13 @@ def cmd_run(args: argparse.Namespace) -> int:
                           "summary": result.summary}, indent=1, default=str))
     else:
         print(format_summary(result.summary))
+        if (result.run_dir / "plan.json").is_file():
+            from testbed.kpi.commands import run_check
+
+            try:  # the conformance table (ldt kpi check RUN gives it again, with its exit code)
+                print("\nKPI conformance\n" + run_check(str(result.run_dir))[0])
+            except UserError as exc:
+                print(f"KPI conformance: {exc}")
         print(f"run folder: {result.run_dir} ({result.status})")
     if result.status == "failed":
         print(f"ldt: error: {result.error}", file=sys.stderr)

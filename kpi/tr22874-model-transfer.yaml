@@ -1,0 +1,37 @@
+# 3GPP TR 22.874 (AI/ML model transfer in 5GS), AI/ML based automotive networked systems: the
+# KPIs the source paper takes for downloading one local driving agent (Table I of the paper).
+# The row is not self-consistent as quoted: 40 MB in 1,000 ms needs 320 Mbps, not 100 Mbps
+# (at 100 Mbps about 12.5 MB fit in 1 s); `ldt kpi check` reports that.
+name: tr22874-model-transfer
+title: 3GPP TR 22.874 AI/ML model transfer (automotive networked systems), as quoted by the source paper
+source:
+  document: 3GPP TR 22.874
+  version: "as quoted in the source paper (Wang et al., Table I)"
+  clause: AI/ML based automotive networked systems use case
+requirements:
+  - id: transfer.data_size
+    kpi: download.data_size_mb
+    description: size of one downloaded model (agent bundle)
+    op: ">="
+    range: [2.0, 40.0]    # the sizes the system must carry: strictest at 40 MB
+    unit: MB
+    statistic: max
+    paper: {value: 13.0, text: "agents of 11-13 MB"}
+  - id: transfer.latency
+    kpi: download.latency_ms
+    description: E2E latency of one model download (request to last byte)
+    op: "<="
+    range: [500.0, 1000.0]   # strictest at 500 ms
+    unit: ms
+    statistic: max
+    paper: {value: 146.0, text: "<= 146 ms (83.9 ms mean)"}
+  - id: transfer.peak_data_rate
+    kpi: download.data_rate_mbps
+    description: data rate of a model download
+    op: ">="
+    value: 100.0
+    unit: Mbps
+    statistic: min
+    paper: {value: 711.0, text: ">= 711 Mbps (1240 Mbps mean)"}
+consistency:
+  - {size: transfer.data_size, latency: transfer.latency, rate: transfer.peak_data_rate}

@@ -1,0 +1,1 @@
+"""KPI conformance: requirement tables as data (``kpi/``), measurements from run folders, verdicts."""
