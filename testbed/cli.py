@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     from testbed.rl import commands as agents_commands
     from testbed.nodes import commands as node_commands
     from testbed.kpi import commands as kpi_commands
+    from testbed.drive import commands as drive_commands
 
     parser = OneLineParser(
         prog="ldt",
@@ -41,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     agents_commands.register(groups)
     node_commands.register(groups)
     kpi_commands.register(groups)
+    drive_commands.register(groups)
     return parser
 
 

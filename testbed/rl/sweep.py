@@ -106,7 +106,9 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
                                                         if isinstance(v, (int, float))}}
 
 
-def _worker_init() -> None:
+def worker_init() -> None:
+    """Set up a worker process of a sweep or an experiment matrix: one torch thread, Ctrl-C and
+    SIGTERM unwind it (its files and SUMO folder cleaned up), and it dies with its parent."""
     # one thread per run: two runs on two cores beat one run with two threads (small networks)
     import torch
 
@@ -152,7 +154,7 @@ def run_sweep(spec: SweepSpec, progress: bool = True) -> pd.DataFrame:
             ctx = mp.get_context("spawn")  # fresh interpreters: no inherited SUMO or torch state
             previous_term = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops the workers too
             pool = cf.ProcessPoolExecutor(max_workers=min(spec.jobs, len(todo)), mp_context=ctx,
-                                          initializer=_worker_init)
+                                          initializer=worker_init)
             try:
                 futures = {pool.submit(run_one, spec, r, intersection, direction): r for r in todo}
                 for fut in cf.as_completed(futures):

@@ -260,6 +260,7 @@ def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path):
 def test_a_crashed_node_stops_the_run(tmp_path):
     proc, out = _ldt_run_during_drive(tmp_path)
     try:
+        assert proc.poll() is None, f"ldt run ended before the drive: {proc.communicate()[1][-2000:]}"
         rsu = subprocess.run(["pgrep", "-f", f"node rsu --plan {out / 'plan.json'}"], capture_output=True,
                              text=True).stdout.split()
         assert len(rsu) == 1

@@ -1,0 +1,1 @@
+"""The hybrid driving loop and the paper's experiment matrix."""

@@ -1,0 +1,312 @@
+"""The paper's HiL experiment matrix: routes x densities x agents x runs of closed-loop passes.
+
+One test is one pass of the ego through the local driving range of a route's
+intersection (``testbed.rl.env.LocalDrivingEnv``: the conventional planner
+drives the approach, the agent under test drives inside the 15 m range; the
+conventional agent keeps the planner throughout). A (route, density) cell is
+one SUMO world; within it, run *k* of every agent starts from the same saved
+traffic state (episode seed *k*), so the agents are compared on the same
+traffic, pair by pair.
+
+This is the **fast mode**: no network, as fast as SUMO and the policies run
+(tens of times real time); CP and download KPIs are not part of it (the
+real-time networked loop is ``ldt run``'s). Every output says which mode made
+it. Cells run in worker processes (``--workers``, default 2: both cores); a
+pass is deterministic given its cell and episode seed, so two workers give the
+same KPIs as one (tests/drive/test_experiment.py checks it).
+
+Resumable: each test's row is appended (and flushed) to
+``OUT/cells/<cell>.jsonl`` as soon as it is done; a rerun with the same matrix
+skips what is there. ``OUT/results.csv`` and ``.parquet`` hold every row,
+``OUT/summary.csv`` the change of each local agent against the conventional
+planner with 95 % bootstrap intervals, ``OUT/fig-route-<n>.png`` the box plots
+(the paper's Figs. 8 and 9).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from testbed.config import REPO_ROOT
+from testbed.errors import UserError
+
+__all__ = ["MatrixSpec", "run_matrix", "summarize", "plot_matrix", "AGENTS", "ROUTES", "PAPER"]
+
+#: the paper's agents: RSU #1's and RSU #2's right-turn agents, and the conventional planner
+AGENTS = {"local1": "agents/intersection-1-right", "local2": "agents/intersection-2-right", "conventional": None}
+#: the paper's routes: route number -> (intersection, direction); the route is the intersection's default
+ROUTES = {1: (1, "right"), 2: (2, "right")}
+DENSITIES = ("low", "middle", "high")
+#: the paper's changes against the conventional planner (HiL): (agent, route) -> (safety %, travel time %)
+PAPER = {("local1", 1): (5.8, -8.9), ("local2", 2): (4.1, -9.1)}
+MODE = "fast (no network; closed loop in the SUMO twin, faster than real time)"
+KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "travel_time_s", "min_ttc_s",
+               "collisions", "near_misses", "completed", "timed_out", "inference_ms_mean", "inference_ms_max")
+
+
+@dataclass(frozen=True)
+class MatrixSpec:
+    routes: tuple[int, ...] = (1, 2)
+    densities: tuple[str, ...] = DENSITIES
+    agents: tuple[str, ...] = ("local1", "local2", "conventional")
+    runs: int = 10
+    seed: int = 0
+    """World seed of every cell (traffic); run k uses episode seed k."""
+    mode: str = "fast"
+
+    def __post_init__(self) -> None:
+        bad = [r for r in self.routes if r not in ROUTES]
+        if bad or not self.routes:
+            raise UserError(f"--routes {list(self.routes)}: allowed: {', '.join(map(str, ROUTES))}")
+        bad = [d for d in self.densities if d not in DENSITIES]
+        if bad or not self.densities:
+            raise UserError(f"--densities {list(self.densities)}: allowed: {', '.join(DENSITIES)}")
+        bad = [a for a in self.agents if a not in AGENTS]
+        if bad or not self.agents:
+            raise UserError(f"--agents {list(self.agents)}: allowed: {', '.join(AGENTS)}")
+        if not 1 <= self.runs <= 1000:
+            raise UserError(f"--runs {self.runs}: allowed 1-1000")
+        if self.mode != "fast":
+            raise UserError("only the fast mode (no network) is built; the real-time networked loop is not")
+
+    @property
+    def cells(self) -> list[tuple[int, str]]:
+        return [(r, d) for r in self.routes for d in self.densities]
+
+    @property
+    def n_tests(self) -> int:
+        return len(self.cells) * len(self.agents) * self.runs
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def _cell_name(route: int, density: str) -> str:
+    return f"route-{route}-{density}"
+
+
+def _done(path: Path) -> set[tuple[str, int]]:
+    out = set()
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue  # a line cut by an interrupt
+            out.add((row["agent"], int(row["run"])))
+    return out
+
+
+def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
+    """One (route, density) cell in this process: every agent x run not yet in the cell's file."""
+    from testbed.rl.baseline import ConventionalPlanner
+    from testbed.rl.bundle import load_bundle
+    from testbed.rl.env import LocalDrivingEnv
+    from testbed.rl.sweep import worker_init
+
+    worker_init()
+    spec = MatrixSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})
+    path = Path(out_dir) / "cells" / f"{_cell_name(route, density)}.jsonl"
+    done = _done(path)
+    todo = [(a, k) for k in range(spec.runs) for a in spec.agents if (a, k) not in done]
+    if not todo:
+        return 0
+    intersection, _direction = ROUTES[route]
+    if path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+        with open(path, "a", encoding="utf-8") as fh:  # a row cut by an interrupt: start on a new line
+            fh.write("\n")
+    n = 0
+    with LocalDrivingEnv(intersection, density=density, seed=spec.seed) as env, open(path, "a", encoding="utf-8") as fh:
+        env.prepare(sorted({k for _, k in todo}))
+        policies = {}
+        for a in spec.agents:
+            if AGENTS[a] is None:
+                policies[a] = ConventionalPlanner(env.route, l_base_m=env.config.l_base_m,
+                                                  ego_length_m=env.config.ego_length_m,
+                                                  ego_width_m=env.config.ego_width_m)
+            else:
+                policies[a] = load_bundle(REPO_ROOT / AGENTS[a]).act
+        for agent, k in todo:
+            res = env.run_episode(policies[agent], k)
+            row = {"mode": "fast", "route": route, "intersection": intersection, "density": density,
+                   "agent": agent, "run": k, **{c: getattr(res, c) for c in KPI_COLUMNS},
+                   "start_density_class": res.start_density_class, "start_objects": res.start_objects_in_area,
+                   "steps": res.steps, "wall_s": res.wall_s}
+            fh.write(json.dumps(row, default=float) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+            n += 1
+    return n
+
+
+def _count_rows(cells_dir: Path) -> int:
+    return sum(len(_done(p)) for p in cells_dir.glob("*.jsonl"))
+
+
+def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int = 2, progress: bool = True) -> pd.DataFrame:
+    import multiprocessing as mp
+
+    out = Path(out_dir)
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    meta_path = out / "matrix.json"
+    meta = {"spec": spec.to_dict(), "mode": MODE}
+    if meta_path.is_file():
+        old = json.loads(meta_path.read_text(encoding="utf-8"))
+        if old.get("spec") != meta["spec"]:
+            raise UserError(f"{out} holds another matrix ({old.get('spec')}); give a new --out or the same options")
+    meta_path.write_text(json.dumps(meta, indent=1), encoding="utf-8")
+    if not 1 <= workers <= 8:
+        raise UserError(f"--workers {workers}: allowed 1-8")
+    cells = spec.cells
+    bar = None
+    if progress:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(TextColumn("[bold]HiL matrix (fast mode)"), BarColumn(), MofNCompleteColumn(),
+                       TimeElapsedColumn())
+        bar.start()
+        task = bar.add_task("tests", total=spec.n_tests, completed=_count_rows(out / "cells"))
+    try:
+        with ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(run_cell, r, d, spec.to_dict(), str(out)): (r, d) for r, d in cells}
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    f.result()  # a worker's error surfaces here, naming nothing lost: rows are on disk
+                if bar is not None:
+                    bar.update(task, completed=_count_rows(out / "cells"))
+    finally:
+        if bar is not None:
+            bar.stop()
+    df = load_results(out)
+    df.to_csv(out / "results.csv", index=False)
+    df.to_parquet(out / "results.parquet", index=False)
+    summary = summarize(df)
+    summary.to_csv(out / "summary.csv", index=False)
+    plot_matrix(df, out)
+    return df
+
+
+def load_results(out_dir: str | Path) -> pd.DataFrame:
+    rows = []
+    for p in sorted((Path(out_dir) / "cells").glob("*.jsonl")):
+        for line in p.read_text(encoding="utf-8").splitlines():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                continue
+    df = pd.DataFrame(rows)
+    if len(df):
+        df = df.drop_duplicates(["route", "density", "agent", "run"], keep="last")
+        df = df.sort_values(["route", "density", "agent", "run"]).reset_index(drop=True)
+    return df
+
+
+def _paired_change(local: np.ndarray, conv: np.ndarray, rng: np.random.Generator, n_boot: int = 10_000):
+    """Change of the mean, % of the conventional mean, with a 95 % percentile bootstrap over pairs."""
+    ok = np.isfinite(local) & np.isfinite(conv)
+    local, conv = local[ok], conv[ok]
+    if len(local) < 2 or conv.mean() == 0:
+        return math.nan, math.nan, math.nan, int(len(local))
+    est = 100.0 * (local.mean() - conv.mean()) / abs(conv.mean())
+    idx = rng.integers(0, len(local), size=(n_boot, len(local)))
+    lm, cm = local[idx].mean(axis=1), conv[idx].mean(axis=1)
+    boot = 100.0 * (lm - cm) / np.abs(cm)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return float(est), float(lo), float(hi), int(len(local))
+
+
+def summarize(df: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
+    """Each local agent against the conventional planner, per route: safety reward, travel time, reward."""
+    rows = []
+    if not len(df) or "conventional" not in set(df["agent"]):
+        return pd.DataFrame(rows)
+    rng = np.random.default_rng(seed)
+    key = ["route", "density", "run"]
+    for route in sorted(df["route"].unique()):
+        conv = df[(df["route"] == route) & (df["agent"] == "conventional")].set_index(key)
+        for agent in sorted(a for a in df["agent"].unique() if a != "conventional"):
+            loc = df[(df["route"] == route) & (df["agent"] == agent)].set_index(key)
+            both = loc.index.intersection(conv.index)
+            if not len(both):
+                continue
+            row = {"route": int(route), "agent": agent, "pairs": int(len(both)), "mode": "fast"}
+            for col, name in (("mean_safety", "safety"), ("travel_time_s", "travel_time"),
+                              ("normalized_reward", "combined_reward")):
+                lv = loc.loc[both, col].to_numpy(dtype=float)
+                cv = conv.loc[both, col].to_numpy(dtype=float)
+                if col == "travel_time_s":  # a pass that did not complete has no travel time
+                    done = (loc.loc[both, "completed"].to_numpy(bool) & conv.loc[both, "completed"].to_numpy(bool))
+                    lv, cv = np.where(done, lv, np.nan), np.where(done, cv, np.nan)
+                est, lo, hi, n = _paired_change(lv, cv, rng)
+                row |= {f"{name}_change_pct": est, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi, f"{name}_pairs": n}
+            paper = PAPER.get((agent, int(route)))
+            row |= {"paper_safety_pct": paper[0] if paper else None,
+                    "paper_travel_time_pct": paper[1] if paper else None}
+            row |= {"collisions_local": int(loc.loc[both, "collisions"].sum()),
+                    "collisions_conventional": int(conv.loc[both, "collisions"].sum()),
+                    "completed_local": float(loc.loc[both, "completed"].mean()),
+                    "completed_conventional": float(conv.loc[both, "completed"].mean())}
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def plot_matrix(df: pd.DataFrame, out_dir: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    if not len(df):
+        return paths
+    agents = [a for a in AGENTS if a in set(df["agent"])]
+    for route in sorted(df["route"].unique()):
+        d = df[df["route"] == route]
+        fig, axes = plt.subplots(1, 3, figsize=(12, 4))
+        for ax, (col, title) in zip(axes, (("normalized_reward", "combined reward"), ("mean_safety", "safety reward"),
+                                           ("travel_time_s", "travel time in the local range (s)"))):
+            data = [d[(d["agent"] == a) & (d["completed"] if col == "travel_time_s" else True)][col].dropna()
+                    for a in agents]
+            ax.boxplot(data, tick_labels=agents)
+            ax.set_title(title)
+            ax.grid(alpha=0.3)
+        fig.suptitle(f"route #{route} (intersection {ROUTES[int(route)][0]}), {len(d)} tests, {MODE}", fontsize=9)
+        fig.tight_layout()
+        p = Path(out_dir) / f"fig-route-{int(route)}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def format_summary(summary: pd.DataFrame) -> str:
+    if not len(summary):
+        return "no local agent / conventional pairs to compare"
+    lines = [f"mode: {MODE}",
+             f"{'route':>5} {'agent':<8} {'pairs':>5} {'safety %':>9} {'95 % CI':>17} {'paper':>6} "
+             f"{'travel time %':>13} {'95 % CI':>17} {'paper':>6} {'reward %':>9} {'done loc/conv':>13}"]
+    for _, r in summary.iterrows():
+        def ci(name):
+            return f"[{r[name + '_ci_lo']:+.1f}, {r[name + '_ci_hi']:+.1f}]" if np.isfinite(r[name + "_ci_lo"]) else "-"
+
+        def pv(x):
+            return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:+.1f}"
+
+        lines.append(f"{int(r['route']):>5} {r['agent']:<8} {int(r['pairs']):>5} {r['safety_change_pct']:>+9.1f} "
+                     f"{ci('safety'):>17} {pv(r['paper_safety_pct']):>6} {r['travel_time_change_pct']:>+13.1f} "
+                     f"{ci('travel_time'):>17} {pv(r['paper_travel_time_pct']):>6} "
+                     f"{r['combined_reward_change_pct']:>+9.1f} "
+                     f"{r['completed_local']:>6.0%}/{r['completed_conventional']:<6.0%}")
+    return "\n".join(lines)

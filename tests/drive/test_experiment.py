@@ -1,0 +1,64 @@
+"""The HiL matrix (fast mode): end to end, resumable, one worker = two workers, the paired summary."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from testbed.drive.experiment import MatrixSpec, load_results, run_matrix, summarize
+from testbed.errors import UserError
+
+TIMING = ("wall_s", "inference_ms_mean", "inference_ms_max")
+
+
+def test_quick_matrix_end_to_end_and_resume(tmp_path):
+    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=2)
+    df = run_matrix(spec, tmp_path, workers=1, progress=False)
+    assert len(df) == 4 and set(df["agent"]) == {"local1", "conventional"} and (df["mode"] == "fast").all()
+    for col in ("normalized_reward", "mean_safety", "travel_time_s", "min_ttc_s", "collisions", "near_misses"):
+        assert col in df
+    assert (tmp_path / "fig-route-1.png").stat().st_size > 10_000
+    summary = pd.read_csv(tmp_path / "summary.csv")
+    assert list(summary["agent"]) == ["local1"] and summary["pairs"].iloc[0] == 2
+    # resume: nothing to do again; a lost row (an interrupted test) is run again, the others are not
+    cell = tmp_path / "cells" / "route-1-low.jsonl"
+    lines = cell.read_text().splitlines()
+    cell.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:10])  # the last row cut mid-line
+    again = run_matrix(spec, tmp_path, workers=1, progress=False)
+    pd.testing.assert_frame_equal(again.drop(columns=list(TIMING)), df.drop(columns=list(TIMING)))
+    with pytest.raises(UserError, match="another matrix"):
+        run_matrix(MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=3), tmp_path,
+                   progress=False)
+
+
+def test_two_workers_give_the_kpis_of_one(tmp_path):
+    spec = MatrixSpec(routes=(1,), densities=("low", "middle"), agents=("conventional",), runs=1)
+    one = run_matrix(spec, tmp_path / "one", workers=1, progress=False)
+    two = run_matrix(spec, tmp_path / "two", workers=2, progress=False)
+    assert len(one) == 2
+    pd.testing.assert_frame_equal(one.drop(columns=list(TIMING)), two.drop(columns=list(TIMING)))
+
+
+def test_paired_summary_against_the_conventional_planner():
+    rows = []
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        base = 0.6 + 0.05 * rng.standard_normal()
+        for agent, safety, tt in (("conventional", base, 10.0 + k % 3), ("local1", base * 1.10, (10.0 + k % 3) * 0.9)):
+            rows.append({"route": 1, "density": "low", "run": k, "agent": agent, "mean_safety": safety,
+                         "travel_time_s": tt, "normalized_reward": safety, "completed": True, "collisions": 0})
+    s = summarize(pd.DataFrame(rows)).iloc[0]
+    assert s["safety_change_pct"] == pytest.approx(10.0, abs=1e-9)
+    assert s["safety_ci_lo"] <= 10.0 <= s["safety_ci_hi"] and s["safety_ci_hi"] - s["safety_ci_lo"] < 1e-6 + 1.0
+    assert s["travel_time_change_pct"] == pytest.approx(-10.0, abs=1e-9)
+    assert s["paper_safety_pct"] == 5.8 and s["paper_travel_time_pct"] == -8.9
+
+
+def test_bad_matrix_options_are_named():
+    for kw, what in ((dict(routes=(3,)), "--routes"), (dict(densities=("rush",)), "--densities"),
+                     (dict(agents=("local9",)), "--agents"), (dict(runs=0), "--runs")):
+        with pytest.raises(UserError, match=what):
+            MatrixSpec(**kw)
