@@ -4,10 +4,14 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
-    if ! command -v tshark >/dev/null 2>&1; then
+    # tshark reads the links' pcap files in the tests; headless chromium renders `ldt report` in them
+    missing=""
+    command -v tshark >/dev/null 2>&1 || missing="$missing tshark"
+    command -v chromium >/dev/null 2>&1 || missing="$missing chromium"
+    if [ -n "$missing" ]; then
         export DEBIAN_FRONTEND=noninteractive
         apt-get update -qq
-        apt-get install -y -qq --no-install-recommends tshark >/dev/null
+        apt-get install -y -qq --no-install-recommends $missing >/dev/null
     fi
 fi
 python3 -m pip install --quiet -e ".[dev]"

@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     agents_commands.register(groups)
     node_commands.register(groups)
     kpi_commands.register(groups)
+    kpi_commands.register_report(groups)
     drive_commands.register(groups)
     return parser
 

@@ -74,3 +74,25 @@ def cmd_list(args: argparse.Namespace) -> int:
         for r in s.requirements:
             print(f"  {r.id:<24} {r.kpi:<26} {r.text():<22} on {r.statistic}")
     return 0
+
+
+def register_report(groups: argparse._SubParsersAction) -> None:
+    rep = groups.add_parser("report", help="self-contained HTML report of a run (and CSV files of every table)",
+                            description="Write index.html (plots embedded, no network needed) and CSV files: the "
+                            "verdict table, CP latency CDF and time series against distance, PDR and data rate over "
+                            "time, the download timeline, driving results (--experiment), inference timing.")
+    rep.add_argument("run_dir")
+    rep.add_argument("--out", help="output folder (default reports/<run folder name>)")
+    rep.add_argument("--experiment", help="an ldt experiment hil output folder for the driving results")
+    rep.set_defaults(handler=cmd_report)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from testbed.kpi.report import write_report
+
+    out = Path(args.out) if args.out else Path("reports") / Path(args.run_dir).resolve().name
+    path = write_report(args.run_dir, out, args.experiment)
+    print(f"report: {path}")
+    return 0

@@ -2,8 +2,8 @@
 
 Not part of the default test run (they measure the machine as much as the code):
 
-    python3 -m pytest -m bench tests/bench                 # targets + timings
-    python3 -m pytest -m bench tests/bench --benchmark-only  # timings only
+    python3 -m pytest -m bench tests/bench --benchmark-enable  # targets + timings
+    python3 -m pytest -m bench tests/bench --benchmark-enable --benchmark-only  # timings only
 
 The fidelity targets are those of ``ldt link bench`` (see testbed/net/bench.py),
 judged on this 2-core machine with nothing else running.
