@@ -91,7 +91,12 @@ def measure_run(run_dir: str | Path) -> dict[str, Measurement]:
     inf = cs["inference_ms"].dropna().to_numpy(dtype=float) if len(cs) and "inference_ms" in cs else np.zeros(0)
     out["control.inference_ms"] = Measurement(inf, None, len(inf), "steps driven by the local agent")
     ticks = read_table(run_dir, "world_ticks")
+    misses = 0.0
+    if len(ticks):
+        misses = float(ticks["deadline_miss"].sum())
+        if "control_on_time" in ticks:  # closed loop: a control that had not arrived by the next step
+            misses += float((~ticks["control_on_time"].astype(bool)).sum())
     out["control.deadline_misses"] = Measurement(
-        np.array([float(ticks["deadline_miss"].sum())]) if len(ticks) else np.zeros(0),
-        float(ticks["deadline_miss"].sum()) if len(ticks) else None, len(ticks), "world steps at 10 Hz")
+        np.array([misses]) if len(ticks) else np.zeros(0), misses if len(ticks) else None, len(ticks),
+        "world steps at 10 Hz that ended late, and closed-loop controls that came after their step")
     return out

@@ -33,6 +33,7 @@ per CAV and step), ``downloads`` / ``download_chunks``, ``capacity``.
 
 from __future__ import annotations
 
+import json
 import math
 import queue
 import threading
@@ -145,6 +146,23 @@ class Radio:
         self._close()
 
 
+def _warm_up(cav_id: str) -> None:
+    """Run the perception, fusion and planner code once on a made-up frame before ``ready``: the
+    first call loads numba's compiled kernels (hundreds of ms), which must not land on a control step."""
+    from testbed.nodes.fusion import OnboardPerception, fuse, onboard_spec
+    from testbed.twin.frame import GroundTruthFrame
+
+    n = 3
+    gt = GroundTruthFrame(t=0.0, frame=0, sumo_id=[f"w{i}" for i in range(n)], category=np.zeros(n, np.int8),
+                          length=np.full(n, 4.5), width=np.full(n, 1.8), x=np.array([5.0, 10.0, -8.0]),
+                          y=np.array([1.0, -3.0, 6.0]), yaw=np.zeros(n), v=np.full(n, 3.0), v_lon=np.full(n, 3.0),
+                          v_lat=np.zeros(n))
+    probe = OnboardPerception(onboard_spec(), f"{cav_id}-warm-up", np.random.default_rng(0))
+    for k in range(3):
+        gt.t, gt.frame = 0.1 * k, k
+        fuse(probe.perceive(gt, (0.0, 0.0)), [], (0.0, 0.0), gt.t)
+
+
 class Cav:
     def __init__(self, node: "CavNode", spec: dict) -> None:
         from testbed.nodes.fusion import OnboardPerception, onboard_spec
@@ -158,6 +176,7 @@ class Cav:
         self.range_m = float(spec["v2i_range_m"])
         self.max_age_ns = int(float(ctx.plan["cp"]["max_age_s"]) * 1e9)
         self.onboard = OnboardPerception(onboard_spec(), self.id, np.random.default_rng([spec["seed"], 3]))
+        _warm_up(self.id)
         self.last_cp: tuple[cpm.CpMessage, int] | None = None
         self.pose: list | None = None
         self.entered_ns: int | None = None
@@ -172,6 +191,15 @@ class Cav:
             "cellular": Radio(f"{self.id}.cellular", spec["cellular_connect"], self.log),
         }
         self.radios["cellular"].want(True)  # wide-area coverage: always wanted
+        # closed loop: this CAV's control moves it in the world (drive: closed); the planner drives
+        # outside the local range and whenever no verified agent has arrived
+        self.control_pub = None
+        self.planner = None
+        if spec.get("drive") == "closed":
+            from testbed.nodes.world_node import cav_route
+            from testbed.rl.baseline import ConventionalPlanner
+
+            self.planner = ConventionalPlanner(cav_route(spec["intersection"], spec["direction"], spec.get("approach")))
         self.rsu_alive = True
         self.in_range = False
         self._cp_sub: tuple | None = None
@@ -277,7 +305,7 @@ class Cav:
         self.log.info("probe: %d messages received", len(got))
 
     # ---- one control step
-    def step(self, pose: list, gt, run_t: float, wall_ns: int) -> None:
+    def step(self, pose: list, gt, run_t: float, wall_ns: int, k: int = -1) -> None:
         x, y, yaw, v, driving = pose
         self.pose = pose
         d = math.hypot(x, y)
@@ -301,18 +329,32 @@ class Cav:
         fused = self.node.fuse(onboard, [last[0]] if fresh else [], (x, y), gt.t)
         in_local = d <= LOCAL_RANGE_M
         mode = "local" if (in_local and self.driver is not None and fresh) else "conventional"
-        infer_ms = None
+        infer_ms = control_ms = None
         if mode == "local":
             t0 = time.perf_counter_ns()
-            self.driver.control(ego, fused.states)
+            v_r, delta = self.driver.control(ego, fused.states)
             infer_ms = (time.perf_counter_ns() - t0) / 1e6
+        elif self.planner is not None:
+            from testbed.rl.kinematics import BicycleState
+
+            t0 = time.perf_counter_ns()
+            v_r, delta = self.planner.control(BicycleState(x, y, yaw, v), fused.states, 0.1)
+            control_ms = (time.perf_counter_ns() - t0) / 1e6
+        if self.control_pub is not None:
+            sent = time.time_ns()
+            self.control_pub.put(json.dumps({"frame": k, "v_r": float(v_r), "delta": float(delta), "mode": mode,
+                                             "sent_ns": sent}).encode())
+            control_latency_ms = (sent - wall_ns) / 1e6  # from the world's frame to this step's control
+        else:
+            control_latency_ms = None
         self.node.cav_state.add(
             cav=self.id, rsu=self.rsu, run_t=run_t, wall_ns=wall_ns, x=x, y=y, yaw=yaw, v=v, driving=bool(driving),
             distance_m=d, in_range=in_range, wifi_open=self.radios["wifi"].session is not None,
             mmwave_open=self.radios["mmwave"].session is not None, cp_age_ms=cp_age_ms, cp_fresh=fresh,
             rsu_alive=self.rsu_alive, resubscribes=self.resubscribes, n_onboard=fused.n_onboard, n_cp=fused.n_cp, n_matched=fused.n_matched,
             n_cp_only=fused.n_cp_only, agent_loaded=self.driver is not None, in_local_range=in_local, mode=mode,
-            inference_ms=infer_ms)
+            inference_ms=infer_ms, planner_ms=control_ms, closed_loop=self.control_pub is not None, k=k,
+            control_latency_ms=control_latency_ms)
 
     # ---- the download (its own thread)
     def _download(self) -> None:
@@ -444,6 +486,10 @@ class CavNode:
 
                 handles.append(w.declare_subscriber(bus.K.truth(rid), on_truth))
                 handles.append(w.declare_subscriber(bus.K.cavs(rid), on_cavs))
+                for cav in self.cavs:
+                    if cav.rsu == rid and cav.planner is not None:
+                        cav.control_pub = w.declare_publisher(f"ldt/world/{rid}/control/{cav.id}")
+                        handles.append(cav.control_pub)
             ctx.emit("ready", cavs=[c.id for c in self.cavs])
             decoded: dict[str, tuple[int, object]] = {}
             while not ctx.stop.is_set():
@@ -460,7 +506,8 @@ class CavNode:
                 gt = decoded[rid][1]
                 for cav in self.cavs:
                     if cav.rsu == rid and cav.id in meta["cavs"]:
-                        cav.step(meta["cavs"][cav.id], gt, float(meta["run_t"]), int(meta["wall_ns"]))
+                        cav.step(meta["cavs"][cav.id], gt, float(meta["run_t"]), int(meta["wall_ns"]),
+                                 int(meta.get("k", -1)))
             return 0
         finally:
             for h in handles:

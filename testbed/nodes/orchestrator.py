@@ -114,7 +114,7 @@ def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
         plan["cavs"][c.id] = {
             "id": c.id, "rsu": c.rsu, "intersection": rsu["intersection"], "direction": c.direction,
             "approach": c.approach, "depart_s": c.depart_s, "start_before_m": c.start_before_m,
-            "speed_kmh": c.speed_kmh, "time_of_day": c.time_of_day, "weather": c.weather,
+            "speed_kmh": c.speed_kmh, "time_of_day": c.time_of_day, "weather": c.weather, "drive": c.drive,
             "seed": scn.seed * 100_003 + j, "v2i_range_m": v2i,
             "wifi_connect": ep("udp", wifi_udp), "wifi_tcp_connect": ep("tcp", wifi_tcp),
             "mmwave_connect": ep("udp", mm, reliable_udp=True) if quic else ep("tcp", mm),
@@ -258,6 +258,10 @@ def _stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None
     for child in reversed(children):
         if child.proc.poll() is None:
             child.expected_exit = True
+            try:
+                child.proc.send_signal(signal.SIGCONT)  # a stalled node must hear the stop
+            except OSError:
+                pass
             _tell(child, "stop")
     deadline = time.monotonic() + grace_s / 2
     for child in reversed(children):
@@ -382,6 +386,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         display.start()
         pending = sorted(scn.faults, key=lambda f: f.at_s)
         restore: list[tuple[float, str]] = []
+        stalled: list[tuple[float, Child]] = []
         while not all(w.done.is_set() for w in worlds):
             now = time.monotonic() - t_go
             while pending and pending[0].at_s <= now:
@@ -394,6 +399,12 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                         target.killed_by_fault = True
                         target.proc.kill()
                         display.fired.append({"t_ns": time.time_ns(), "kind": "kill", "node": target.id})
+                elif f.kind == "stall":  # the process is frozen (SIGSTOP), as a CPU hog or a hung node would be
+                    target = by_id.get(f.node) or by_id.get(cav_process_of.get(f.node, ""))
+                    if target is not None and target.proc.poll() is None:
+                        target.proc.send_signal(signal.SIGSTOP)
+                        display.fired.append({"t_ns": time.time_ns(), "kind": "stall", "node": target.id, "on": True})
+                        stalled.append((f.at_s + (f.duration_s or 0.5), target))
                         display.note(f"fault at {now:.1f} s: killed {target.id}")
                 else:
                     for radio in f.link.split("+"):
@@ -402,6 +413,10 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                         display.fired.append({"t_ns": time.time_ns(), "kind": "outage", "link": name, "on": True})
                         restore.append((f.at_s + (f.duration_s or 0.0), name))
                         display.note(f"fault at {now:.1f} s: {name} outage for {f.duration_s:g} s")
+            for item in [r for r in stalled if r[0] <= now]:
+                item[1].proc.send_signal(signal.SIGCONT)
+                display.fired.append({"t_ns": time.time_ns(), "kind": "stall", "node": item[1].id, "on": False})
+                stalled.remove(item)
             for item in [r for r in restore if r[0] <= now]:
                 _tell(links, f"outage {item[1]} off")
                 display.fired.append({"t_ns": time.time_ns(), "kind": "outage", "link": item[1], "on": False})

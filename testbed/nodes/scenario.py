@@ -31,7 +31,7 @@ RADIOS = ("wifi", "mmwave")
 DENSITIES = ("low", "middle", "high", "mixed")
 DIRECTIONS = ("right", "left", "straight")
 TRANSPORTS = ("tcp", "quic")
-FAULT_KINDS = ("outage", "kill")
+FAULT_KINDS = ("outage", "kill", "stall")
 LINK_ROLES = ("wifi", "mmwave", "cellular", "backhaul")
 
 
@@ -71,6 +71,9 @@ class CavSpec:
     speed_kmh: float = 20.0
     time_of_day: str | None = None
     weather: str | None = None
+    drive: str = "scripted"
+    """"scripted": the world moves the CAV along its route at ``speed_kmh``; "closed": the CAV's own
+    control (conventional planner, the local agent inside 15 m) moves it in SUMO (one per twin)."""
 
 
 @dataclass(frozen=True)
@@ -218,10 +221,13 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             speed_kmh=cr.number("speed_kmh", 20.0, minimum=1.0, maximum=130.0),
             time_of_day=_optional_text(cr, "time_of_day"),
             weather=_optional_text(cr, "weather"),
+            drive=cr.choice("drive", "scripted", ("scripted", "closed")),
         )
+        if common["drive"] == "closed" and (count > 1 or any(c.drive == "closed" and c.rsu == rsu for c in cavs)):
+            cr.fail("drive", "one closed-loop CAV per twin (SUMO's ego): the others must be scripted")
         depart = cr.number("depart_s", 1.0, minimum=0.0, maximum=3600.0)
         cr.finish(("id", "rsu", "count", "spacing_s", "direction", "approach", "start_before_m", "speed_kmh",
-                   "time_of_day", "weather", "depart_s"))
+                   "time_of_day", "weather", "depart_s", "drive"))
         for k in range(count):
             cid = base if count == 1 else f"{base}-{k + 1}"
             if any(c.id == cid for c in cavs):
@@ -272,12 +278,14 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             after = fr.integer("after_bytes", -1, minimum=0, maximum=2**40) if fk == "outage" else -1
             at = fr.number("at_s", 0.0 if after >= 0 else None, minimum=0.0, maximum=3600.0,
                            required=after < 0)
-            if fk == "kill":
+            if fk in ("kill", "stall"):
                 node = fr.text("node", required=True)
                 if node not in names:
                     fr.fail("node", f"{node!r} is not a node of this scenario: {', '.join(sorted(names))}")
-                faults.append(FaultSpec(kind=fk, at_s=at, node=node))
-                fr.finish(("kind", "at_s", "node"))
+                dur = fr.number("duration_s", 0.5, minimum=0.0, min_exclusive=True, maximum=60.0) \
+                    if fk == "stall" else None
+                faults.append(FaultSpec(kind=fk, at_s=at, node=node, duration_s=dur))
+                fr.finish(("kind", "at_s", "node") + (("duration_s",) if fk == "stall" else ()))
             else:
                 cav = fr.text("cav", required=True)
                 if cav not in {c.id for c in cavs}:

@@ -141,6 +141,10 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
     if len(ticks):
         out["world"] = {"frames": int(len(ticks)), "deadline_misses": int(ticks["deadline_miss"].sum()),
                         "step_ms": stats(ticks["step_ms"])}
+        if "control_on_time" in ticks:  # a closed-loop CAV: steps whose control had not arrived
+            out["world"]["control_deadline_misses"] = int((~ticks["control_on_time"].astype(bool)).sum())
+            hits = ticks["ego_collisions"].fillna("").astype(str) if "ego_collisions" in ticks else []
+            out["world"]["ego_collision_partners"] = sorted({h for row in hits for h in row.split(",") if h})
     cs = read_table(run_dir, "cav_state")
     if len(cs):
         out["control"] = {"steps": int(len(cs)), "local_range_steps": int(cs["in_local_range"].sum()),
@@ -195,6 +199,9 @@ def format_summary(s: dict[str, Any]) -> str:
     if w:
         lines.append(f"world: {w['frames']} frames at 10 Hz, {w['deadline_misses']} deadline misses, step p99 "
                      f"{_f(w['step_ms'].get('p99'))} ms")
+        if "control_deadline_misses" in w:
+            lines.append(f"closed loop: {w['control_deadline_misses']} control deadline misses (control not there "
+                         f"by the next step), SUMO collisions of the ego with {w['ego_collision_partners'] or 'nothing'}")
     c = s.get("control")
     if c:
         inf = c["inference_ms"]

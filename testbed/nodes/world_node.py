@@ -11,6 +11,15 @@ route's lane centreline at its speed from its departure time (the closed
 driving loop, where a CAV's own control moves it in SUMO, is the next
 stage); they are not SUMO vehicles, so human drivers do not react to them.
 
+A CAV with ``drive: closed`` is SUMO's ego instead (one per twin): its CAV
+process sends ``(v_r, delta)`` on ``ldt/world/<rsu>/control/<cav>`` after each
+frame, and the world moves it through the kinematic bicycle model
+(``testbed.rl.kinematics``, 10 Hz) with ``SumoWorld.move_ego``, so the human
+drivers react to it. Step *k* applies the control computed from frame *k-1*;
+when it has not arrived by then, the step is a **control deadline miss**: the
+previous command is held (a vehicle's actuators keep the last setpoint) and
+the miss is counted (``world_ticks.control_on_time``).
+
 Real time: step *k* is due at ``t0 + k * 0.1 s``; a step that ends after its
 deadline is a deadline miss (``tables/world_ticks``).
 """
@@ -54,6 +63,65 @@ class ScriptedCav:
         return x, y, yaw, (self.v if t >= self.depart else 0.0), t >= self.depart
 
 
+class ClosedLoopCav:
+    """The ego: a kinematic bicycle driven by the CAV process's control, placed in SUMO every step."""
+
+    def __init__(self, spec: dict, world, centre_rsu: tuple[float, float]) -> None:
+        import threading
+
+        from testbed.rl.kinematics import BicycleState, KinematicBicycle
+
+        self.id = spec["id"]
+        scripted = ScriptedCav(spec, centre_rsu)
+        self.route = scripted.route
+        self.depart = scripted.depart
+        x, y, yaw = self.route.point_at(scripted.s0)
+        self.bicycle = KinematicBicycle()
+        self.state = BicycleState(x, y, yaw, 0.0)
+        self.world = world
+        lane = self.route.lanes[0]
+        world.add_ego(self.route.edges, depart_pos_m=max(0.0, scripted.s0 + 2.25), ego_id=self.id,
+                      depart_lane=int(lane.rsplit("_", 1)[1]) if lane.rsplit("_", 1)[-1].isdigit() else "best")
+        world.move_ego(x, y, yaw)
+        self.command = (0.0, 0.0)
+        self.mode = "conventional"
+        self._latest: dict | None = None
+        self._lock = threading.Lock()
+        self.misses = 0
+
+    def on_control(self, sample) -> None:
+        import json
+
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+            with self._lock:
+                self._latest = msg
+        except ValueError:
+            pass
+
+    def before_step(self, k: int, t_run: float) -> dict:
+        """Apply the control computed from frame k-1 (or hold the last one: a deadline miss)."""
+        with self._lock:
+            msg = self._latest
+        on_time = msg is not None and int(msg.get("frame", -1)) == k - 1
+        driving = t_run >= self.depart
+        if on_time:
+            self.command = (float(msg["v_r"]), float(msg["delta"]))
+            self.mode = str(msg.get("mode", "?"))
+        elif driving and k > 0:
+            self.misses += 1
+        if driving:
+            self.state = self.bicycle.step(self.state, *self.command, FRAME_S)
+        self.world.move_ego(self.state.x, self.state.y, self.state.yaw)
+        return {"control_on_time": bool(on_time or not driving or k == 0), "control_frame":
+                None if msg is None else int(msg.get("frame", -1)), "v_r": self.command[0],
+                "delta": self.command[1], "drive_mode": self.mode}
+
+    def pose(self) -> list:
+        st = self.state
+        return [st.x, st.y, st.yaw, st.v, True]
+
+
 def main(ctx: NodeContext) -> int:
     from testbed.twin.world import SumoWorld
 
@@ -68,8 +136,14 @@ def main(ctx: NodeContext) -> int:
     session = None
     try:
         world.advance(float(plan["warmup_s"]))
-        cavs = [ScriptedCav(c, world.intersection.centre_rsu) for c in plan["cavs"].values() if c["rsu"] == rsu_id]
+        mine = [c for c in plan["cavs"].values() if c["rsu"] == rsu_id]
+        cavs = [ScriptedCav(c, world.intersection.centre_rsu) for c in mine if c.get("drive") != "closed"]
         session = bus.peer([rsu["world_listen"]])
+        ego = None
+        for c in mine:
+            if c.get("drive") == "closed":
+                ego = ClosedLoopCav(c, world, world.intersection.centre_rsu)
+                session.declare_subscriber(f"ldt/world/{rsu_id}/control/{c['id']}", ego.on_control)
         pub_truth = session.declare_publisher(bus.K.truth(rsu_id))
         pub_cavs = session.declare_publisher(bus.K.cavs(rsu_id))
         ctx.emit("ready", cavs=len(cavs))
@@ -87,26 +161,33 @@ def main(ctx: NodeContext) -> int:
             if due > now:
                 time.sleep(due - now)
             start = time.monotonic()
-            gt = world.step()
             t_run = k * FRAME_S
+            control = ego.before_step(k, t_run) if ego is not None else {}
+            gt = world.step()
             poses = {c.id: c.pose(t_run) for c in cavs}
+            if ego is not None:
+                poses[ego.id] = ego.pose()
+                hits = world.ego_collisions()
+                control["ego_collisions"] = ",".join(hits)  # SUMO's collision partners in this step
             wall_ns = time.time_ns()
             meta = {"t": gt.t, "frame": gt.frame, "run_t": t_run, "wall_ns": wall_ns, "sumo_id": gt.sumo_id}
             arrays = {f: getattr(gt, f) for f in ("category", "length", "width", "x", "y", "yaw", "v", "v_lon",
                                                   "v_lat", "true_direction", "parked")}
             pub_truth.put(pack_arrays(meta, arrays))
-            pub_cavs.put(pack_arrays({"run_t": t_run, "wall_ns": wall_ns, "frame": gt.frame,
+            pub_cavs.put(pack_arrays({"run_t": t_run, "wall_ns": wall_ns, "frame": gt.frame, "k": k,
                                       "cavs": {cid: list(p) for cid, p in poses.items()}}, {}))
             end = time.monotonic()
             late = end - (due + FRAME_S)
             if late > 0:
                 misses += 1
             ticks.add(frame=k, run_t=t_run, wall_ns=wall_ns, step_ms=(end - start) * 1e3,
-                      start_late_ms=max(0.0, (start - due) * 1e3), deadline_miss=late > 0, objects=len(gt))
+                      start_late_ms=max(0.0, (start - due) * 1e3), deadline_miss=late > 0, objects=len(gt),
+                      **control)
             if k % 10 == 0:
                 ctx.emit("tick", run_t=t_run, objects=len(gt), misses=misses)
             k += 1
-        ctx.log.info("%d frames, %d deadline misses", k, misses)
+        ctx.log.info("%d frames, %d deadline misses, %d control deadline misses", k, misses,
+                     ego.misses if ego is not None else 0)
         ctx.emit("done", frames=k, misses=misses)
         # stay up (publishing nothing) until told to stop, so that nodes still draining see the bus
         ctx.stop.wait()

@@ -211,9 +211,11 @@ def test_a_bundle_signed_by_another_key_is_refused(tmp_path):
     from testbed.nodes.signing import generate_key
 
     other = generate_key(tmp_path / "other.key", tmp_path / "other.pub")
-    # raw mode too: point-cloud frames of 2,000 points (32 kB, 22 IP fragments each)
-    data = scenario(duration_s=9.0, security={"trust_key": str(other.public)},
-                    cp={"probe_seconds": 0.0, "mode": "raw", "raw_points": 2000})
+    # raw mode too: point-cloud frames of 2,000 points (32 kB, 22 IP fragments each); the CAV drives in
+    # closed loop: without a verified agent it stays on its conventional planner, also inside 15 m
+    data = scenario(duration_s=12.0, security={"trust_key": str(other.public)},
+                    cp={"probe_seconds": 0.0, "mode": "raw", "raw_points": 2000},
+                    cavs=[{"id": "cav-1", "rsu": "rsu-1", "depart_s": 0.0, "start_before_m": 26.0, "drive": "closed"}])
     result = run(tmp_path, data)
     assert result.status == "completed", result.error
     rx = read_table(result.run_dir, "cp_rx")
@@ -221,7 +223,33 @@ def test_a_bundle_signed_by_another_key_is_refused(tmp_path):
     (dl,) = result.summary["downloads"]
     assert not dl["ok"] and dl["reason"] == "wrong_key"
     assert result.summary["control"]["local_mode_steps"] == 0  # stayed on the onboard planner
+    st = read_table(result.run_dir, "cav_state")
+    assert st["in_local_range"].any() and (st["mode"] == "conventional").all()
+    assert st["planner_ms"].notna().all()
     assert not (result.run_dir / "cav-agents" / "cav-1" / dl["name"]).exists()
+
+
+def test_closed_loop_switches_at_the_local_range_and_counts_control_deadline_misses(tmp_path):
+    """The CAV's control moves it in SUMO; the agent drives inside 15 m only; a frozen CAV process
+    (SIGSTOP for 0.5 s, after the pass) leaves the world without control: counted misses."""
+    data = scenario(duration_s=15.0, cp={"probe_seconds": 0.0},
+                    cavs=[{"id": "cav-1", "rsu": "rsu-1", "depart_s": 0.0, "start_before_m": 26.0, "drive": "closed"}],
+                    faults=[{"kind": "stall", "at_s": 13.0, "node": "cav-1", "duration_s": 0.5}])
+    result = run(tmp_path, data)
+    assert result.status == "completed", result.error
+    st = read_table(result.run_dir, "cav_state").sort_values("k")
+    local = st[st["mode"] == "local"]
+    assert len(local) > 10, "the downloaded agent never drove"
+    assert (local["distance_m"] <= 15.0).all() and local["agent_loaded"].all()
+    modes = st["mode"].tolist()
+    first, last = modes.index("local"), len(modes) - 1 - modes[::-1].index("local")
+    assert set(modes[:first]) == {"conventional"} and set(modes[last + 1:]) == {"conventional"}
+    assert (st.iloc[last + 1:]["distance_m"] > 15.0).all() and st["distance_m"].iloc[-1] > 25.0  # drove through
+    ticks = read_table(result.run_dir, "world_ticks").sort_values("frame")
+    missed = ticks[~ticks["control_on_time"].astype(bool)]
+    assert 3 <= len(missed) <= 8  # the 0.5 s stall: 5 steps, give or take the edges
+    assert (missed["run_t"] >= 12.9).all()  # and no miss before it
+    assert result.summary["world"]["control_deadline_misses"] == len(missed)
 
 
 def _ldt_run_during_drive(tmp_path: Path):

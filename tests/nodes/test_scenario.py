@@ -44,6 +44,10 @@ def test_count_replicates_cavs():
     (lambda d: d.update(faults=[{"kind": "kill", "at_s": 1, "node": "rsu-7"}]), "faults[0].node"),
     (lambda d: d.update(faults=[{"kind": "outage", "at_s": 1, "cav": "cav-1", "link": "laser"}]), "faults[0].link"),
     (lambda d: d.pop("rsus"), "rsus"),
+    (lambda d: d["cavs"][0].update(drive="closed"), "cavs[0].drive"),  # count 3: one ego per twin
+    (lambda d: d["cavs"][0].update(drive="autopilot"), "cavs[0].drive"),
+    (lambda d: d.update(faults=[{"kind": "stall", "at_s": 1, "node": "cav-1", "duration_s": 0}]),
+     "faults[0].duration_s"),
 ])
 def test_bad_scenarios_name_the_key(mutate, where):
     data = copy.deepcopy(BASE)
