@@ -199,7 +199,13 @@ class Cav:
             from testbed.nodes.world_node import cav_route
             from testbed.rl.baseline import ConventionalPlanner
 
-            self.planner = ConventionalPlanner(cav_route(spec["intersection"], spec["direction"], spec.get("approach")))
+            from testbed.rl.kinematics import BicycleState
+
+            route = cav_route(spec["intersection"], spec["direction"], spec.get("approach"))
+            self.planner = ConventionalPlanner(route)
+            x0, y0, h0 = route.point_at(0.0)  # warm-up: the first call builds the planner's route tables
+            self.planner.control(BicycleState(x0, y0, h0, 5.0), np.zeros((0, 9)), 0.1)
+            self.planner.reset()
         self.rsu_alive = True
         self.in_range = False
         self._cp_sub: tuple | None = None
@@ -416,7 +422,10 @@ class Cav:
             **{f"bytes_{k}": v for k, v in result.bytes_per_transport.items()})
         if result.ok:
             self.agent = result.agent
-            self.driver = LocalAgentDriver(result.agent)
+            driver = LocalAgentDriver(result.agent)
+            driver.control(np.array([0.0, CAR_LENGTH_M, CAR_WIDTH_M, 0.0, -10.0, 1.57, 5.0, 5.0, 0.0]),
+                           np.zeros((0, 9)))  # warm-up, off the control path: the first call is the slow one
+            self.driver = driver
             self.agent_loaded_ns = result.t_loaded_ns
             self.log.info("agent %s loaded (%d B, %.1f ms to last byte)", name, result.bytes_total,
                           result.latency_to_last_byte_ms or float("nan"))
