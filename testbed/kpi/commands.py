@@ -48,13 +48,19 @@ def requirement_sets(extra: list[str], only: list[str]):
     return sets
 
 
-def run_check(run_dir: str, extra: list[str] = (), only: list[str] = (), fmt: str = "table") -> tuple[str, int]:
-    from testbed.kpi.check import check, consistency, exit_code, format_csv, format_json, format_table
+def evaluate(run_dir, extra: list[str] = (), only: list[str] = ()):
+    """(verdicts, consistency rows) of a run folder against the requirement sets."""
+    from testbed.kpi.check import check, consistency
     from testbed.kpi.measure import measure_run
 
     sets = requirement_sets(list(extra), list(only))
-    verdicts = check(sets, measure_run(run_dir))
-    cons = [c for s in sets for c in consistency(s)]
+    return check(sets, measure_run(run_dir)), [c for s in sets for c in consistency(s)]
+
+
+def run_check(run_dir: str, extra: list[str] = (), only: list[str] = (), fmt: str = "table") -> tuple[str, int]:
+    from testbed.kpi.check import exit_code, format_csv, format_json, format_table
+
+    verdicts, cons = evaluate(run_dir, extra, only)
     text = {"table": lambda: format_table(verdicts, cons), "json": lambda: format_json(verdicts, cons),
             "csv": lambda: format_csv(verdicts)}[fmt]()
     return text, exit_code(verdicts)

@@ -39,14 +39,14 @@ class Measurement:
     def stat(self, name: str) -> float | None:
         if name == "value":
             return self.value if self.value is not None else (float(self.values[0]) if len(self.values) == 1 else None)
-        if not len(self.values):
-            return None
-        v = self.values
-        return float({"min": v.min(), "max": v.max(), "mean": v.mean()}.get(name, np.percentile(
-            v, 50 if name == "p50" else 99)))
+        return self.stats()[name]
 
     def stats(self) -> dict:
-        return {k: self.stat(k) for k in ("min", "mean", "p50", "p99", "max")} | {"n": self.samples}
+        """min, mean, p50, p99, max of the samples (None without any) and their count."""
+        from testbed.nodes.summary import stats
+
+        s = stats(self.values)
+        return {k: s.get(k) for k in ("min", "mean", "p50", "p99", "max")} | {"n": self.samples}
 
 
 def measure_run(run_dir: str | Path) -> dict[str, Measurement]:

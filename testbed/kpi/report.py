@@ -204,18 +204,13 @@ def _table(rows: list[dict[str, Any]], cls=None, left=()) -> str:
 
 
 def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Path | None = None) -> Path:
-    from testbed.kpi.check import check, consistency
-    from testbed.kpi.commands import requirement_sets
-    from testbed.kpi.measure import measure_run
+    from testbed.kpi.commands import evaluate
     from testbed.nodes.summary import format_summary, summarize
     from testbed.nodes.tables import read_table
 
     run_dir, out = Path(run_dir), Path(out_dir)
-    measured = measure_run(run_dir)  # UserError for a folder that is not a run
+    verdicts, cons = evaluate(run_dir)  # UserError for a folder that is not a run
     out.mkdir(parents=True, exist_ok=True)
-    sets = requirement_sets([], [])
-    verdicts = check(sets, measured)
-    cons = [c for s in sets for c in consistency(s)]
     summary = summarize(run_dir)
     tables = {name: read_table(run_dir, name) for name in ("cp_rx", "cp_tx", "cp_direct", "cp_rejects", "cav_state",
                                                            "downloads", "download_chunks", "capacity", "world_ticks")}

@@ -16,7 +16,7 @@ User sets (``--requirements FILE``) add rows, or replace rows of the same
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 

@@ -165,6 +165,24 @@ class LinkRelay:
                 if sink is not None:
                     sink.close()
 
+    @staticmethod
+    def stop_all(relays: "Iterable[LinkRelay]", drain_s: float = 0.5) -> None:
+        """Stop relays that share one reactor: all stop taking packets, the packets in flight of
+        all of them arrive (one wait of up to ``drain_s``, not one per relay), then each closes."""
+        relays = [r for r in relays if r._started and not r._stopped]
+        live = [r for r in relays if r.reactor.error is None]
+        try:
+            for r in live:
+                r.reactor.run_sync(r._stop_ingress)
+            deadline = time.monotonic() + drain_s
+            for reactor in {id(r.reactor): r.reactor for r in live}.values():
+                while reactor.run_sync(reactor.pending_timers) and time.monotonic() < deadline:
+                    time.sleep(0.005)
+        except (TimeoutError, OSError):
+            pass
+        for r in relays:
+            r.stop(drain_s=0.0)
+
     def _stop_ingress(self) -> None:
         for relay in (*self.udp_relays, *self.tcp_relays):
             self.reactor.remove_reader(relay.sock)

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import tempfile
@@ -43,6 +42,7 @@ import zenoh
 
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
+from testbed.nodes.summary import link_delays
 
 __all__ = ["run_bench", "format_table", "paper_size_bundle"]
 
@@ -102,23 +102,6 @@ def _objects_message(k: int, seq: int, rng: np.random.Generator) -> cpm.CpMessag
                        y=rng.uniform(-30, 30, k), yaw=rng.uniform(-3, 3, k), v=np.full(k, 5.0), v_lon=np.full(k, 5.0),
                        v_lat=np.zeros(k))
     return cpm.from_perceived(f, rsu_id=1, seq=seq, origin_xy=(0.0, 0.0))
-
-
-def _link_delays(run_dir: Path, names: list[str], t0: int, t1: int) -> np.ndarray:
-    import pandas as pd
-
-    from testbed.net.packet_log import read_packet_log
-
-    out = []
-    for name in names:
-        p = run_dir / "links" / f"{name}.parquet"
-        if not p.exists():
-            continue
-        df = pd.DataFrame(read_packet_log(p))
-        d = df[(df["direction"] == "down") & (df["fate"] == "delivered") & (df["ingress_ns"] >= t0)
-               & (df["ingress_ns"] < t1) & (df["bytes"] >= cpm.HEADER_BYTES)]
-        out.append(((d["egress_ns"] - d["ingress_ns"]) / 1e6).to_numpy())
-    return np.concatenate(out) if out else np.zeros(0)
 
 
 def _pct(a, q) -> float | None:
@@ -296,8 +279,9 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             lp.stop()
         # link delays from the packet logs (written when the links process stopped)
         for row in result["cp"]:
-            d = _link_delays(tmp, [f"cav-{i + 1}.wifi" for i in range(row["cavs"])], row.pop("t0_ns"),
-                             row.pop("t1_ns"))
+            window = [(row.pop("t0_ns"), row.pop("t1_ns"))]
+            d = np.concatenate([link_delays(tmp, f"cav-{i + 1}.wifi", window, min_bytes=cpm.HEADER_BYTES)
+                                for i in range(row["cavs"])])
             row["link_delay_p50_ms"] = _pct(d, 50)
             row["link_delay_p99_ms"] = _pct(d, 99)
     return result

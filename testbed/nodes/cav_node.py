@@ -38,7 +38,6 @@ import math
 import queue
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -48,6 +47,7 @@ from testbed.nodes import cp_message as cpm
 from testbed.nodes.runtime import NodeContext, unpack_arrays
 from testbed.nodes.tables import Table
 from testbed.nodes.transport import ZenohTransport
+from testbed.rl.kinematics import BicycleState
 
 LOCAL_RANGE_M = 15.0  # the paper's local driving range
 RESUBSCRIBE_S = 0.35  # 3.5 CP periods of silence after subscribing: the declaration was lost
@@ -199,8 +199,6 @@ class Cav:
             from testbed.nodes.world_node import cav_route
             from testbed.rl.baseline import ConventionalPlanner
 
-            from testbed.rl.kinematics import BicycleState
-
             route = cav_route(spec["intersection"], spec["direction"], spec.get("approach"))
             self.planner = ConventionalPlanner(route)
             x0, y0, h0 = route.point_at(0.0)  # warm-up: the first call builds the planner's route tables
@@ -227,8 +225,8 @@ class Cav:
 
         Zenoh sends its control messages (declarations, interests) over the transport it has: on
         plain ``udp/`` they are best-effort datagrams, and when one of the first is lost the
-        session stays deaf for good (seen here: a 30 B datagram lost right after the handshake,
-        then keep-alives only; re-declaring the subscriber did not help). A CAV that hears no CP
+        session stays deaf for good (seen in ``ldt run``'s link logs: a 30 B datagram lost right
+        after the handshake, then keep-alives only; re-declaring the subscriber did not help). A CAV that hears no CP
         while in range opens a fresh session, as a radio would re-associate."""
         held = self._cp_sub
         if held is None or self._cp_since_declare or now_ns - self._cp_declared_ns < RESUBSCRIBE_S * 1e9:
@@ -341,8 +339,6 @@ class Cav:
             v_r, delta = self.driver.control(ego, fused.states)
             infer_ms = (time.perf_counter_ns() - t0) / 1e6
         elif self.planner is not None:
-            from testbed.rl.kinematics import BicycleState
-
             t0 = time.perf_counter_ns()
             v_r, delta = self.planner.control(BicycleState(x, y, yaw, v), fused.states, 0.1)
             control_ms = (time.perf_counter_ns() - t0) / 1e6
@@ -465,7 +461,7 @@ class CavNode:
         return self.fuse_fn(onboard, cp_msgs, ego_xy, now_s, max_age_s=float(self.ctx.plan["cp"]["max_age_s"]))
 
     def run(self) -> int:
-        from testbed.nodes.rsu_node import gt_from_message
+        from testbed.nodes.world_node import truth_from_message
 
         ctx, plan = self.ctx, self.ctx.plan
         worlds, handles = [], []
@@ -511,7 +507,7 @@ class CavNode:
                 if raw is None:
                     continue
                 if decoded.get(rid, (None,))[0] is not raw:
-                    decoded[rid] = (raw, gt_from_message(raw)[1])
+                    decoded[rid] = (raw, truth_from_message(raw)[1])
                 gt = decoded[rid][1]
                 for cav in self.cavs:
                     if cav.rsu == rid and cav.id in meta["cavs"]:

@@ -117,22 +117,14 @@ def main(ctx: NodeContext) -> int:
                 (s.undeclare if hasattr(s, "undeclare") else s.close)()
             except Exception:  # noqa: BLE001
                 pass
-        # one shared drain for every relay (packets in flight arrive, up to 0.5 s), then each relay
-        # stops without its own drain: 60 relays draining one after another took longer than the
-        # orchestrator's grace period
-        deadline = time.monotonic() + 0.5
-        try:
-            while reactor.run_sync(reactor.pending_timers) and time.monotonic() < deadline:
-                time.sleep(0.005)
-        except Exception:  # noqa: BLE001 - a dead reactor: nothing left to drain
-            pass
         counters = {}
         for name, relay in relays.items():
             try:
                 counters[name] = relay.counters() if relay.link is not None else {}
             except Exception as exc:  # noqa: BLE001
                 counters[name] = {"error": str(exc)}
-            relay.stop(drain_s=0.0)
+        # one drain for all relays: 60 relays draining one after another outlasted the grace period
+        LinkRelay.stop_all(relays.values(), drain_s=0.5)
         reactor.close()
         (links_dir / "counters.json").write_text(json.dumps(counters, indent=1), encoding="utf-8")
         state.close()

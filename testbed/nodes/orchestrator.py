@@ -46,14 +46,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from testbed.config import json_default
+from testbed.config import REPO_ROOT, json_default
 from testbed.errors import UserError
 from testbed.nodes import bus
 from testbed.nodes.scenario import Scenario
 
-__all__ = ["make_plan", "run_scenario", "RunResult", "REPO"]
+__all__ = ["make_plan", "run_scenario", "RunResult"]
 
-REPO = Path(__file__).resolve().parents[2]
 READY_TIMEOUT_S = {"world": 180.0, "links": 30.0, "cloud": 30.0, "rsu": 60.0, "cav": 60.0}
 STOP_GRACE_S = 8.0
 
@@ -145,10 +144,10 @@ def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
 
 def _resolve_agents_dir(path: str) -> Path:
     p = Path(path)
-    for candidate in (p, Path.cwd() / p, REPO / p):
+    for candidate in (p, Path.cwd() / p, REPO_ROOT / p):
         if candidate.is_dir():
             return candidate
-    raise UserError(f"agents folder {path!r} does not exist (looked in ., and {REPO})")
+    raise UserError(f"agents folder {path!r} does not exist (looked in ., and {REPO_ROOT})")
 
 
 def stage_store(plan: dict, scn: Scenario, run_dir: Path) -> dict[str, list[str]]:

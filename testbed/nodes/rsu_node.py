@@ -28,21 +28,11 @@ import zenoh
 
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
-from testbed.nodes.runtime import NodeContext, unpack_arrays
+from testbed.nodes.runtime import NodeContext
 from testbed.nodes.tables import Table
+from testbed.nodes.world_node import truth_from_message
 
 PROBE_PAYLOAD = 1200  # bytes per probe message: one Wi-Fi MTU-sized datagram with zenoh's header
-
-
-def gt_from_message(payload: bytes):
-    from testbed.twin.frame import GroundTruthFrame
-
-    meta, a = unpack_arrays(payload)
-    gt = GroundTruthFrame(t=meta["t"], frame=meta["frame"], sumo_id=meta["sumo_id"], category=a["category"],
-                          length=a["length"], width=a["width"], x=a["x"], y=a["y"], yaw=a["yaw"], v=a["v"],
-                          v_lon=a["v_lon"], v_lat=a["v_lat"], true_direction=a["true_direction"],
-                          parked=a["parked"])
-    return meta, gt
 
 
 class RsuNode:
@@ -190,7 +180,7 @@ class RsuNode:
             self.session.close()
 
     def _publish(self, payload: bytes, pub, mirror) -> None:
-        meta, gt = gt_from_message(payload)
+        meta, gt = truth_from_message(payload)
         frame = self.perception.perceive(gt)
         self.seq += 1
         msg = cpm.from_perceived(frame, rsu_id=self.numeric_id, seq=self.seq, origin_xy=self.origin)

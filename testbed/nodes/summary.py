@@ -28,7 +28,7 @@ import pandas as pd
 
 from testbed.nodes.tables import read_table
 
-__all__ = ["summarize", "format_summary", "in_range_intervals", "stats"]
+__all__ = ["summarize", "format_summary", "in_range_intervals", "stats", "link_delays"]
 
 
 def stats(values) -> dict[str, Any]:
@@ -63,7 +63,10 @@ def _within(t: np.ndarray, intervals: list[tuple[int, int]]) -> np.ndarray:
     return mask
 
 
-def _link_delays(run_dir: Path, link: str, intervals: list[tuple[int, int]], direction: str = "down") -> np.ndarray:
+def link_delays(run_dir: Path, link: str, intervals: list[tuple[int, int]], direction: str = "down",
+                min_bytes: int = 0) -> np.ndarray:
+    """Delays (ms) the link applied to its delivered packets that entered it in ``intervals``
+    (``min_bytes``: leave out smaller packets, e.g. zenoh's keep-alives)."""
     from testbed.net.packet_log import read_packet_log
 
     path = run_dir / "links" / f"{link}.parquet"
@@ -78,7 +81,7 @@ def _link_delays(run_dir: Path, link: str, intervals: list[tuple[int, int]], dir
         return np.zeros(0)
     d = df[(df["direction"] == direction) & (df["fate"] == "delivered")]
     # in range only: the capacity probe before the drive saturates the queue on purpose
-    d = d[_within(d["ingress_ns"].to_numpy(), intervals)]
+    d = d[_within(d["ingress_ns"].to_numpy(), intervals) & (d["bytes"].to_numpy() >= min_bytes)]
     return ((d["egress_ns"] - d["ingress_ns"]) / 1e6).to_numpy(dtype=float)
 
 
@@ -112,7 +115,7 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
             all_lat.append(rx["latency_ms"].to_numpy())
         all_sent += len(sent)
         all_got += len(got)
-        link_delay = _link_delays(run_dir, f"{cav_id}.wifi", intervals)
+        link_delay = link_delays(run_dir, f"{cav_id}.wifi", intervals)
         if len(link_delay):
             c["link_delay_ms"] = stats(link_delay)
         out["cavs"][cav_id] = c

@@ -59,7 +59,7 @@ class ZenohTransport:
                     nxt = f"{m['head']}{j}"
                     if nxt not in self._pending:
                         self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5), time.monotonic())
-                for old in [p for p in self._pending if _CHUNK.match(p) and int(_CHUNK.match(p)["k"]) <= k]:
+                for old in [p for p in self._pending if (c := _CHUNK.match(p)) and int(c["k"]) <= k]:
                     del self._pending[old]
             for reply in handler:
                 if reply.ok is not None:

@@ -26,16 +26,30 @@ deadline is a deadline miss (``tables/world_ticks``).
 
 from __future__ import annotations
 
-import math
 import time
 
-import numpy as np
-
 from testbed.nodes import bus
-from testbed.nodes.runtime import NodeContext, pack_arrays
+from testbed.nodes.runtime import NodeContext, pack_arrays, unpack_arrays
 from testbed.nodes.tables import Table
 
 FRAME_S = 0.1
+#: the ground-truth arrays a truth message carries (GroundTruthFrame's fields)
+TRUTH_FIELDS = ("category", "length", "width", "x", "y", "yaw", "v", "v_lon", "v_lat", "true_direction", "parked")
+
+
+def truth_message(gt, run_t: float, wall_ns: int) -> bytes:
+    """``ldt/world/<rsu>/truth``: one GroundTruthFrame and the run clock (``truth_from_message`` reads it)."""
+    meta = {"t": gt.t, "frame": gt.frame, "run_t": run_t, "wall_ns": wall_ns, "sumo_id": gt.sumo_id}
+    return pack_arrays(meta, {f: getattr(gt, f) for f in TRUTH_FIELDS})
+
+
+def truth_from_message(payload: bytes):
+    """(meta, GroundTruthFrame) of a truth message."""
+    from testbed.twin.frame import GroundTruthFrame
+
+    meta, a = unpack_arrays(payload)
+    return meta, GroundTruthFrame(t=meta["t"], frame=meta["frame"], sumo_id=meta["sumo_id"],
+                                  **{f: a[f] for f in TRUTH_FIELDS})
 
 
 def cav_route(intersection: int, direction: str, approach: str | None):
@@ -170,10 +184,7 @@ def main(ctx: NodeContext) -> int:
                 hits = world.ego_collisions()
                 control["ego_collisions"] = ",".join(hits)  # SUMO's collision partners in this step
             wall_ns = time.time_ns()
-            meta = {"t": gt.t, "frame": gt.frame, "run_t": t_run, "wall_ns": wall_ns, "sumo_id": gt.sumo_id}
-            arrays = {f: getattr(gt, f) for f in ("category", "length", "width", "x", "y", "yaw", "v", "v_lon",
-                                                  "v_lat", "true_direction", "parked")}
-            pub_truth.put(pack_arrays(meta, arrays))
+            pub_truth.put(truth_message(gt, t_run, wall_ns))
             pub_cavs.put(pack_arrays({"run_t": t_run, "wall_ns": wall_ns, "frame": gt.frame, "k": k,
                                       "cavs": {cid: list(p) for cid, p in poses.items()}}, {}))
             end = time.monotonic()

@@ -21,7 +21,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 import zenoh
 
 from testbed.net import LinkRelay, load_profile

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pandas as pd
 import pytest
 
-from testbed.drive.experiment import MatrixSpec, load_results, run_matrix, summarize
+from testbed.drive.experiment import MatrixSpec, run_matrix, summarize
 from testbed.errors import UserError
 
 TIMING = ("wall_s", "inference_ms_mean", "inference_ms_max")
