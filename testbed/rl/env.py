@@ -61,7 +61,8 @@ from testbed.twin.traffic import DENSITIES
 from testbed.twin.world import SumoWorld, WorldSnapshot, density_class
 
 __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluate_policy", "boxes_overlap",
-           "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES"]
+           "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
+           "truth_objects"]
 
 PERCEPTION_MODES = ("truth", "rsu")
 RANGE_REFERENCES = ("rsu", "centre")
@@ -274,6 +275,141 @@ def _range_crossings(route: Route, centre: tuple[float, float], radius: float) -
     return s_in, s_out
 
 
+# ----------------------------------------------------------------------------- starts and passes
+
+def start_search(seed: int, episode_seed: int, density: str, traffic, config: "EnvConfig",
+                 dt: float = FRAME_PERIOD_S) -> tuple[float, str | None]:
+    """(frame time the start search of ``episode_seed`` begins, wanted density class or None).
+
+    Shared by the fast mode (``LocalDrivingEnv.prepare``) and the networked loop's world
+    process, so that run *k* of a cell starts its search at the same traffic time in both."""
+    cfg = config
+    rng = np.random.default_rng([int(seed), int(episode_seed), 0x57A27])
+    if density == "mixed":
+        cycle = traffic.mixed_cycle
+        level = cycle[int(episode_seed) % len(cycle)]
+        block = traffic.mixed_block_s
+        slack = max(0.0, block - cfg.settle_s - cfg.max_start_search_s)
+        t = (int(episode_seed) % len(cycle)) * block + cfg.settle_s + float(rng.uniform(0.0, slack))
+    else:
+        level = density
+        t = cfg.settle_s + float(rng.uniform(0.0, cfg.start_window_s)) if cfg.start_window_s > 0 else cfg.settle_s
+    if cfg.start_times_s is not None:
+        t = cfg.start_times_s[int(episode_seed) % len(cfg.start_times_s)]
+    return round(t / dt) * dt, (level if cfg.match_density else None)
+
+
+def start_is_clear(gt: GroundTruthFrame, pose: tuple[float, float, float], config: "EnvConfig") -> bool:
+    """No vehicle within ``start_clearance_m`` of the ego's start pose and no object on its box (+1 m)."""
+    x0, y0, h0 = pose
+    if not len(gt):
+        return True
+    d = np.hypot(gt.x - x0, gt.y - y0)
+    vehicles = gt.category != _PEDESTRIAN
+    if np.any(vehicles & (d < config.start_clearance_m)):
+        return False
+    return not boxes_overlap((x0, y0, h0, config.ego_length_m + 2.0, config.ego_width_m + 2.0),
+                             gt.x, gt.y, gt.yaw, gt.length, gt.width).any()
+
+
+def truth_objects(gt: GroundTruthFrame, sensor_range_m: float) -> np.ndarray:
+    """(N, 9) states of the ground-truth objects within the RSU's sensor range (``truth`` perception)."""
+    r = float(sensor_range_m)
+    keep = gt.x * gt.x + gt.y * gt.y <= r * r
+    return np.column_stack([gt.category.astype(float), gt.length, gt.width, gt.x, gt.y, gt.yaw, gt.v,
+                            gt.v_lon, gt.v_lat])[keep]
+
+
+class PassMeter:
+    """The KPIs of one pass through the local range, one 0.1 s step at a time.
+
+    One definition for both modes: ``LocalDrivingEnv`` (fast mode) feeds it what its ego
+    perceives; the world process of the networked loop feeds it the ground truth within the
+    RSU's sensor range, whatever the CAV itself perceived, so the KPIs measure what happened,
+    not what the CAV believed. A step: the observation of the ego among ``objects``, the
+    paper's reward on it, the TTC to the LF / MF / RF objects (a near miss when it drops below
+    ``near_miss_ttc_s``), box overlaps with every ground-truth object (a collision, counted once
+    per object), and the end of the pass: leaving the range (``completed`` when at the route's
+    end, within a lane width of it), ``max_episode_s`` (``timed_out``) or, with
+    ``stop_on_collision``, the first collision.
+    """
+
+    def __init__(self, route: Route, range_centre: tuple[float, float], s_exit_m: float, lane_width_m: float,
+                 reward_cfg: RewardConfig, config: "EnvConfig", inside_at_start: bool = True) -> None:
+        self.route = route
+        self.range_centre = (float(range_centre[0]), float(range_centre[1]))
+        self.s_exit_m = float(s_exit_m)
+        self.lane_width_m = float(lane_width_m)
+        self.reward_cfg = reward_cfg
+        self.config = config
+        self.steps = 0
+        self.sums = np.zeros(4)  # total, safety, effi, dev
+        self.min_ttc = math.inf
+        self.near_misses = 0
+        self.hit: set[str] = set()
+        self.sumo_hit: set[str] = set()
+        self.completed = False
+        self.timed_out = False
+        self.done = False
+        self.s_m = math.nan
+        self.lateral_m = math.nan
+        self._below = False
+        self._was_inside = bool(inside_at_start)
+
+    def inside(self, x: float, y: float) -> bool:
+        return math.hypot(x - self.range_centre[0], y - self.range_centre[1]) <= self.config.local_range_m
+
+    def step(self, state: BicycleState, gt: GroundTruthFrame, objects: np.ndarray,
+             sumo_collisions=()) -> tuple[np.ndarray, RewardTerms, bool, dict[str, Any]]:
+        """Account one step after the ego moved to ``state`` and the world stepped to ``gt``."""
+        cfg = self.config
+        self.steps += 1
+        self.s_m, self.lateral_m = self.route.project(state.x, state.y)
+        ego = state_vector(state, cfg.ego_length_m, cfg.ego_width_m, _CAR, cfg.l_base_m)
+        obs = encode_observation(ego, objects, max_range_m=cfg.observation_range_m)
+        terms = reward_from_observation(obs, self.route.direction, abs(self.lateral_m), self.lane_width_m,
+                                        self.reward_cfg)
+        self.sums += (terms.total, terms.safety, terms.effi, terms.dev)
+        ttc = min(terms.tau_lf, terms.tau_mf, terms.tau_rf)
+        self.min_ttc = min(self.min_ttc, ttc)
+        below = ttc < cfg.near_miss_ttc_s
+        if below and not self._below:
+            self.near_misses += 1
+        self._below = below
+        hit = boxes_overlap((state.x, state.y, state.yaw, cfg.ego_length_m, cfg.ego_width_m), gt.x, gt.y, gt.yaw,
+                            gt.length, gt.width)
+        new_hits = [gt.sumo_id[i] for i in np.flatnonzero(hit) if gt.sumo_id[i] not in self.hit]
+        self.hit.update(new_hits)
+        self.sumo_hit.update(sumo_collisions)
+        inside = self.inside(state.x, state.y)
+        done = False
+        if self._was_inside and not inside:
+            done = True
+            self.completed = (self.s_m >= self.s_exit_m - cfg.completion_tolerance_m
+                              and abs(self.lateral_m) <= self.lane_width_m)
+        self._was_inside = self._was_inside or inside
+        if not done and self.steps * FRAME_PERIOD_S >= cfg.max_episode_s - 1e-9:
+            done = True
+            self.timed_out = True
+        if cfg.stop_on_collision and self.hit:
+            done = True
+        self.done = done
+        info = {"t": gt.t, "step": self.steps, "inside": inside, "s_m": self.s_m, "lateral_m": self.lateral_m,
+                "ttc_s": ttc, "new_collisions": new_hits, "collisions": len(self.hit), "objects": len(objects),
+                "completed": self.completed, "timed_out": self.timed_out}
+        return obs, terms, done, info
+
+    def kpis(self) -> dict[str, Any]:
+        """The pass's KPIs so far (``EpisodeResult``'s driving fields)."""
+        mean = self.sums / max(self.steps, 1)
+        return {"steps": self.steps, "normalized_reward": float(mean[0]), "mean_safety": float(mean[1]),
+                "mean_effi": float(mean[2]), "mean_dev": float(mean[3]),
+                "travel_time_s": round(self.steps * FRAME_PERIOD_S, 9), "min_ttc_s": float(self.min_ttc),
+                "collisions": len(self.hit), "collided_with": tuple(sorted(self.hit)),
+                "near_misses": self.near_misses, "completed": self.completed, "timed_out": self.timed_out,
+                "sumo_collisions": len(self.sumo_hit)}
+
+
 # ----------------------------------------------------------------------------- the environment
 
 Policy = Callable[[np.ndarray], Any]
@@ -360,33 +496,10 @@ class LocalDrivingEnv:
 
     def _target(self, episode_seed: int) -> tuple[float, str | None]:
         """(frame time the start search begins, wanted density class or None)."""
-        cfg = self.config
-        traffic = self.world.profile.traffic
-        rng = np.random.default_rng([self.seed, int(episode_seed), 0x57A27])
-        if self.density == "mixed":
-            cycle = traffic.mixed_cycle
-            level = cycle[int(episode_seed) % len(cycle)]
-            block = traffic.mixed_block_s
-            slack = max(0.0, block - cfg.settle_s - cfg.max_start_search_s)
-            t = (int(episode_seed) % len(cycle)) * block + cfg.settle_s + float(rng.uniform(0.0, slack))
-        else:
-            level = self.density
-            t = cfg.settle_s + float(rng.uniform(0.0, cfg.start_window_s)) if cfg.start_window_s > 0 else cfg.settle_s
-        if cfg.start_times_s is not None:
-            t = cfg.start_times_s[int(episode_seed) % len(cfg.start_times_s)]
-        return round(t / self.dt) * self.dt, (level if cfg.match_density else None)
+        return start_search(self.seed, episode_seed, self.density, self.world.profile.traffic, self.config, self.dt)
 
     def _start_clear(self, gt: GroundTruthFrame) -> bool:
-        x0, y0, h0 = self.start_pose
-        if not len(gt):
-            return True
-        d = np.hypot(gt.x - x0, gt.y - y0)
-        vehicles = gt.category != _PEDESTRIAN
-        if np.any(vehicles & (d < self.config.start_clearance_m)):
-            return False
-        cfg = self.config
-        return not boxes_overlap((x0, y0, h0, cfg.ego_length_m + 2.0, cfg.ego_width_m + 2.0),
-                                 gt.x, gt.y, gt.yaw, gt.length, gt.width).any()
+        return start_is_clear(gt, self.start_pose, self.config)
 
     def prepare(self, episode_seeds) -> None:
         """Find and snapshot the starts of ``episode_seeds`` not prepared yet (one fast-forward pass)."""
@@ -447,10 +560,7 @@ class LocalDrivingEnv:
 
     def _perceive(self, gt: GroundTruthFrame) -> np.ndarray:
         if self.config.perception == "truth":
-            r = self.intersection.sensor_range_m
-            keep = gt.x * gt.x + gt.y * gt.y <= r * r
-            return np.column_stack([gt.category.astype(float), gt.length, gt.width, gt.x, gt.y, gt.yaw, gt.v,
-                                    gt.v_lon, gt.v_lat])[keep]
+            return truth_objects(gt, self.intersection.sensor_range_m)
         # the RSU sees the ego too (it occludes and is tracked); its own track is dropped afterwards
         e = self._ego_vector()
         ego_id = self.config.ego_id
@@ -481,7 +591,6 @@ class LocalDrivingEnv:
         gt = self.world.step()
         self._gt = gt
         self._objects = self._perceive(gt)
-        self._s_m, self._lat_m = self.route.project(st.x, st.y)
         return gt
 
     # -- episodes -------------------------------------------------------------------------------
@@ -514,24 +623,15 @@ class LocalDrivingEnv:
         world.move_ego(x0, y0, h0)
         self._gt = world.step()
         self._objects = self._perceive(self._gt)
-        self._s_m, self._lat_m = self.route.project(x0, y0)
         self._approach_steps = 0
         max_steps = int(round(cfg.max_approach_s / self.dt))
         while not self._inside() and self._approach_steps < max_steps:
             v_r, delta = self.planner.control(self._state, self._objects, self.dt)
             self._advance(v_r, delta)
             self._approach_steps += 1
-        self._steps = 0
-        self._was_inside = self._inside()
         self._t_start = self._gt.t + self.dt
-        self._sum = np.zeros(4)
-        self._min_ttc = math.inf
-        self._below = False
-        self._near_misses = 0
-        self._hit: set[str] = set()
-        self._sumo_hit: set[str] = set()
-        self._completed = False
-        self._timed_out = False
+        self._meter = PassMeter(self.route, self.range_centre, self.s_exit_m, self.lane_width_m, self.reward_cfg,
+                                cfg, inside_at_start=self._inside())
         self._done = False
         self._obs = self._observe()
         return self._obs
@@ -553,43 +653,11 @@ class LocalDrivingEnv:
     def step_control(self, v_r: float, delta: float) -> tuple[np.ndarray, RewardTerms, bool, dict[str, Any]]:
         """Apply the control ``(v_r, delta)`` (rear-axle speed m/s, steering rad) for one step."""
         self._check_running()
-        cfg = self.config
         gt = self._advance(v_r, delta)
-        self._steps += 1
-        obs = self._observe()
+        obs, terms, done, info = self._meter.step(self._state, gt, self._objects, self.world.ego_collisions())
         self._obs = obs
-        lat = abs(self._lat_m)
-        terms = reward_from_observation(obs, self.route.direction, lat, self.lane_width_m, self.reward_cfg)
-        self._sum += (terms.total, terms.safety, terms.effi, terms.dev)
-        ttc = min(terms.tau_lf, terms.tau_mf, terms.tau_rf)
-        self._min_ttc = min(self._min_ttc, ttc)
-        below = ttc < cfg.near_miss_ttc_s
-        if below and not self._below:
-            self._near_misses += 1
-        self._below = below
-        st = self._state
-        hit = boxes_overlap((st.x, st.y, st.yaw, cfg.ego_length_m, cfg.ego_width_m), gt.x, gt.y, gt.yaw,
-                            gt.length, gt.width)
-        new_hits = [gt.sumo_id[i] for i in np.flatnonzero(hit) if gt.sumo_id[i] not in self._hit]
-        self._hit.update(new_hits)
-        self._sumo_hit.update(self.world.ego_collisions())
-        inside = self._inside()
-        done = False
-        if self._was_inside and not inside:
-            done = True
-            self._completed = (self._s_m >= self.s_exit_m - cfg.completion_tolerance_m
-                               and abs(self._lat_m) <= self.lane_width_m)
-        self._was_inside = self._was_inside or inside
-        if not done and self._steps * self.dt >= cfg.max_episode_s - 1e-9:
-            done = True
-            self._timed_out = True
-        if cfg.stop_on_collision and self._hit:
-            done = True
         self._done = done
-        info = {"t": gt.t, "step": self._steps, "inside": inside, "s_m": self._s_m, "lateral_m": self._lat_m,
-                "v_r": float(v_r), "delta": float(delta), "ttc_s": ttc, "new_collisions": new_hits,
-                "collisions": len(self._hit), "objects": len(self._objects), "completed": self._completed,
-                "timed_out": self._timed_out}
+        info |= {"v_r": float(v_r), "delta": float(delta)}
         return obs, terms, done, info
 
     def _check_running(self) -> None:
@@ -600,18 +668,12 @@ class LocalDrivingEnv:
 
     def result(self, inference_ms: list[float] | None = None, wall_s: float = 0.0) -> EpisodeResult:
         """The KPIs of the current (or just finished) episode."""
-        n = max(self._steps, 1)
-        mean = self._sum / n
         inf = inference_ms or [0.0]
         return EpisodeResult(
-            episode_seed=int(self._episode_seed), steps=self._steps, normalized_reward=float(mean[0]),
-            mean_safety=float(mean[1]), mean_effi=float(mean[2]), mean_dev=float(mean[3]),
-            travel_time_s=round(self._steps * self.dt, 9), min_ttc_s=float(self._min_ttc),
-            collisions=len(self._hit), collided_with=tuple(sorted(self._hit)), near_misses=self._near_misses,
-            completed=self._completed, timed_out=self._timed_out, approach_steps=self._approach_steps,
+            episode_seed=int(self._episode_seed), **self._meter.kpis(), approach_steps=self._approach_steps,
             start_time_s=round(self._t_start, 9), start_objects_in_area=int(self._start.objects_in_area),
-            start_density_class=self._start.density_class, sumo_collisions=len(self._sumo_hit),
-            inference_ms_mean=float(np.mean(inf)), inference_ms_max=float(np.max(inf)), wall_s=float(wall_s))
+            start_density_class=self._start.density_class, inference_ms_mean=float(np.mean(inf)),
+            inference_ms_max=float(np.max(inf)), wall_s=float(wall_s))
 
     def run_episode(self, policy: Policy | ConventionalPlanner, episode_seed: int = 0) -> EpisodeResult:
         """Drive one episode with ``policy`` (obs (36,) -> action (3,)) or a ``ConventionalPlanner``."""
