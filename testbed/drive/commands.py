@@ -1,4 +1,4 @@
-"""CLI: ``ldt experiment hil`` (the paper's 180-test HiL matrix) in the fast mode."""
+"""CLI: ``ldt experiment hil`` (the paper's 180-test HiL matrix) and ``ldt experiment poc`` (its 9 field tests)."""
 
 from __future__ import annotations
 
@@ -8,26 +8,45 @@ import sys
 from testbed.errors import UserError
 
 
+def _common(p: argparse.ArgumentParser, out: str) -> None:
+    p.add_argument("--seed", type=int, default=0, help="traffic seed of every cell (default 0)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="tests (networked) or cells (fast) side by side (default: networked 1, fast 2)")
+    p.add_argument("--base", default=None, help="networked: base scenario of a test (default: experiment-pass)")
+    p.add_argument("--max-pass-s", type=float, default=None,
+                   help="networked: a pass longer than this times out (default: the base scenario's, 60 s)")
+    p.add_argument("--out", default=out, help=f"output folder (default {out})")
+    p.add_argument("--no-progress", action="store_true")
+
+
 def register(groups: argparse._SubParsersAction) -> None:
     exp = groups.add_parser("experiment", help="the paper's experiment matrix (closed-loop passes)",
                             description="Closed-loop passes of an ego through the local driving range, local agents "
                             "against the conventional planner.")
     sub = exp.add_subparsers(dest="command", metavar="SUBCOMMAND", parser_class=type(exp))
     sub.required = True
-    hil = sub.add_parser("hil", help="routes x densities x agents x runs (fast mode: no network), resumable",
+    hil = sub.add_parser("hil", help="routes x densities x agents x runs, real time over the links (or --mode fast)",
                          description="The paper's HiL matrix: 2 routes x 3 densities x 3 agents x 10 runs = 180 "
-                         "tests. Fast mode: the SUMO twin without the network, faster than real time; every output "
-                         "says so. Resumable: rerun with the same options and --out to continue.")
+                         "tests. Networked (default): each test is a real-time ldt run of one pass, CP and the agent "
+                         "download across the emulated links, about 30 s each. Fast (--mode fast): the SUMO twin "
+                         "without the network, faster than real time. Every output says which. Resumable: rerun "
+                         "with the same options and --out to continue.")
+    hil.add_argument("--mode", default="networked", choices=("networked", "fast"))
     hil.add_argument("--routes", default="1,2", help="route numbers (default 1,2)")
     hil.add_argument("--densities", default="low,middle,high", help="default low,middle,high")
     hil.add_argument("--agents", default="local1,local2,conventional", help="default local1,local2,conventional")
     hil.add_argument("--runs", type=int, default=10, help="runs per (route, density, agent) (default 10)")
-    hil.add_argument("--seed", type=int, default=0, help="traffic seed of every cell (default 0)")
-    hil.add_argument("--workers", type=int, default=2, help="worker processes, one cell each (default 2)")
-    hil.add_argument("--quick", action="store_true", help="route 1, low density, local1 and conventional, 2 runs")
-    hil.add_argument("--out", default="runs/hil", help="output folder (default runs/hil)")
-    hil.add_argument("--no-progress", action="store_true")
+    hil.add_argument("--quick", action="store_true",
+                     help="route 1, low density, local1 and conventional, 1 run (networked) or 2 runs (fast)")
+    _common(hil, "runs/hil")
     hil.set_defaults(handler=cmd_hil)
+    poc = sub.add_parser("poc", help="the paper's 9 PoC field tests: route 1 x 3 densities x 3 agents, networked",
+                         description="The paper's proof-of-concept field trial as 9 networked tests: route #1, low / "
+                         "middle / high density, local #1, local #2 and the conventional planner, one run each, over "
+                         "the link profiles calibrated to the field test (wifi-5ghz, mmwave-60ghz: the base "
+                         "scenario's links). Resumable.")
+    _common(poc, "runs/poc")
+    poc.set_defaults(handler=cmd_poc)
 
 
 def _list(text: str, cast=str) -> tuple:
@@ -37,16 +56,34 @@ def _list(text: str, cast=str) -> tuple:
         raise UserError(f"{text!r}: expected a comma-separated list") from None
 
 
-def cmd_hil(args: argparse.Namespace) -> int:
-    from testbed.drive.experiment import MODE, MatrixSpec, format_summary, run_matrix, summarize
+def _run(spec, args: argparse.Namespace) -> int:
+    from testbed.drive.experiment import MODES, format_summary, run_matrix, summarize
 
-    if args.quick:
-        spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=2, seed=args.seed)
-    else:
-        spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
-                          runs=args.runs, seed=args.seed)
-    print(f"{spec.n_tests} tests, mode: {MODE}", file=sys.stderr)
+    print(f"{spec.n_tests} tests, mode: {MODES[spec.mode]}", file=sys.stderr)
     df = run_matrix(spec, args.out, workers=args.workers, progress=not args.no_progress)
     print(format_summary(summarize(df)))
     print(f"results: {args.out}/results.csv, summary.csv, fig-route-*.png ({len(df)} tests)")
     return 0
+
+
+def cmd_hil(args: argparse.Namespace) -> int:
+    from testbed.drive.experiment import MatrixSpec
+
+    extra = {"base": args.base, "max_pass_s": args.max_pass_s} if args.mode == "networked" else {}
+    if args.mode == "fast" and (args.base or args.max_pass_s):
+        raise UserError("--base and --max-pass-s apply to the networked mode only")
+    if args.quick:
+        spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
+                          runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode, **extra)
+    else:
+        spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
+                          runs=args.runs, seed=args.seed, mode=args.mode, **extra)
+    return _run(spec, args)
+
+
+def cmd_poc(args: argparse.Namespace) -> int:
+    from testbed.drive.experiment import POC, MatrixSpec
+
+    spec = MatrixSpec(mode="networked", experiment="poc", seed=args.seed, base=args.base, max_pass_s=args.max_pass_s,
+                      **POC)
+    return _run(spec, args)

@@ -8,19 +8,28 @@ one SUMO world; within it, run *k* of every agent starts from the same saved
 traffic state (episode seed *k*), so the agents are compared on the same
 traffic, pair by pair.
 
-This is the **fast mode**: no network, as fast as SUMO and the policies run
-(tens of times real time); CP and download KPIs are not part of it (the
-real-time networked loop is ``ldt run``'s). Every output says which mode made
-it. Cells run in worker processes (``--workers``, default 2: both cores); a
-pass is deterministic given its cell and episode seed, so two workers give the
-same KPIs as one (tests/drive/test_experiment.py checks it).
+Two modes; every output says which made it:
+
+- **networked** (the default of ``ldt experiment hil``, and ``ldt experiment poc``): each test
+  is a real-time ``ldt run`` of one pass (``testbed.drive.networked``): SUMO at 10 Hz, the CAV
+  process drives the ego over zenoh with CP over the emulated Wi-Fi and the agent downloaded
+  over mmWave, the world measures the pass on ground truth. A test takes its real-time
+  duration (about 30 s, more when a pass times out). Tests run one at a time by default
+  (``--workers``); see docs/driving.md for what two side by side do to the KPIs.
+- **fast**: no network, as fast as SUMO and the policies run (tens of times real time), the
+  agent loaded from ``agents/``; no CP or download KPIs. Cells run in worker processes
+  (``--workers``, default 2: both cores); a pass is deterministic given its cell and episode
+  seed, so two workers give the same KPIs as one (tests/drive/test_experiment.py checks it).
+
+Run *k* starts from episode seed *k*'s start in both modes (``testbed.rl.env.find_start``).
 
 Resumable: each test's row is appended (and flushed) to
 ``OUT/cells/<cell>.jsonl`` as soon as it is done; a rerun with the same matrix
 skips what is there. ``OUT/results.csv`` and ``.parquet`` hold every row,
 ``OUT/summary.csv`` the change of each local agent against the conventional
 planner with 95 % bootstrap intervals, ``OUT/fig-route-<n>.png`` the box plots
-(the paper's Figs. 8 and 9).
+(the paper's Figs. 8 and 9). A networked test's run folder stays in ``OUT/runs/<test>``; a test
+whose run failed is logged in ``OUT/cells/<cell>.failed.jsonl`` and run again by the next call.
 """
 
 from __future__ import annotations
@@ -37,16 +46,22 @@ import pandas as pd
 from testbed.config import REPO_ROOT
 from testbed.errors import UserError
 
-__all__ = ["MatrixSpec", "run_matrix", "summarize", "plot_matrix", "AGENTS", "ROUTES", "PAPER"]
+__all__ = ["MatrixSpec", "run_matrix", "summarize", "plot_matrix", "AGENTS", "ROUTES", "PAPER", "MODES", "POC"]
 
 #: the paper's agents: RSU #1's and RSU #2's right-turn agents, and the conventional planner
 AGENTS = {"local1": "agents/intersection-1-right", "local2": "agents/intersection-2-right", "conventional": None}
 #: the paper's routes: route number -> (intersection, direction); the route is the intersection's default
 ROUTES = {1: (1, "right"), 2: (2, "right")}
 DENSITIES = ("low", "middle", "high")
-#: the paper's changes against the conventional planner (HiL): (agent, route) -> (safety %, travel time %)
-PAPER = {("local1", 1): (5.8, -8.9), ("local2", 2): (4.1, -9.1)}
-MODE = "fast (no network; closed loop in the SUMO twin, faster than real time)"
+#: the paper's changes against the conventional planner: (experiment, agent, route) -> (safety %, travel time %)
+PAPER = {("hil", "local1", 1): (5.8, -8.9), ("hil", "local2", 2): (4.1, -9.1), ("poc", "local1", 1): (9.3, -14.6)}
+MODES = {
+    "fast": "fast (no network; closed loop in the SUMO twin, faster than real time)",
+    "networked": "networked (real time: the CAV process drives over zenoh, CP and the agent across the emulated "
+                 "links; the world measures each pass on ground truth)",
+}
+#: the paper's PoC field trial: 9 tests on route #1, 3 agents x 3 densities, one run each
+POC = {"routes": (1,), "densities": DENSITIES, "agents": ("local1", "local2", "conventional"), "runs": 1}
 KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "travel_time_s", "min_ttc_s",
                "collisions", "near_misses", "completed", "timed_out", "inference_ms_mean", "inference_ms_max")
 
@@ -59,7 +74,14 @@ class MatrixSpec:
     runs: int = 10
     seed: int = 0
     """World seed of every cell (traffic); run k uses episode seed k."""
-    mode: str = "fast"
+    mode: str = "networked"
+    """"networked" (real time, over the links) or "fast" (no network)."""
+    experiment: str = "hil"
+    """"hil" or "poc": names the paper's figures the summary is put beside."""
+    base: str | None = None
+    """Networked: the base scenario (name or path; None: ``experiment-pass``)."""
+    max_pass_s: float | None = None
+    """Networked: override the base scenario's ``drive.max_pass_s`` (None: keep it)."""
 
     def __post_init__(self) -> None:
         bad = [r for r in self.routes if r not in ROUTES]
@@ -73,8 +95,14 @@ class MatrixSpec:
             raise UserError(f"--agents {list(self.agents)}: allowed: {', '.join(AGENTS)}")
         if not 1 <= self.runs <= 1000:
             raise UserError(f"--runs {self.runs}: allowed 1-1000")
-        if self.mode != "fast":
-            raise UserError("only the fast mode (no network) is built; the real-time networked loop is not")
+        if self.mode not in MODES:
+            raise UserError(f"--mode {self.mode!r}: allowed: {', '.join(MODES)}")
+        if self.experiment not in ("hil", "poc"):
+            raise UserError(f"experiment {self.experiment!r}: allowed: hil, poc")
+        if self.mode == "fast" and (self.base is not None or self.max_pass_s is not None):
+            raise UserError("--base and --max-pass-s apply to the networked mode only")
+        if self.max_pass_s is not None and not 1.0 <= self.max_pass_s <= 3600.0:
+            raise UserError(f"--max-pass-s {self.max_pass_s}: allowed 1-3600")
 
     @property
     def cells(self) -> list[tuple[int, str]]:
@@ -90,6 +118,10 @@ class MatrixSpec:
 
 def _cell_name(route: int, density: str) -> str:
     return f"route-{route}-{density}"
+
+
+def _test_name(route: int, density: str, agent: str, run: int) -> str:
+    return f"{_cell_name(route, density)}-{agent}-{run}"
 
 
 def _done(path: Path) -> set[tuple[str, int]]:
@@ -135,7 +167,7 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
                 policies[a] = load_bundle(REPO_ROOT / AGENTS[a]).act
         for agent, k in todo:
             res = env.run_episode(policies[agent], k)
-            row = {"mode": "fast", "route": route, "intersection": intersection, "density": density,
+            row = {"mode": "fast", "experiment": spec.experiment, "route": route, "intersection": intersection, "density": density,
                    "agent": agent, "run": k, **{c: getattr(res, c) for c in KPI_COLUMNS},
                    "start_density_class": res.start_density_class, "start_objects": res.start_objects_in_area,
                    "steps": res.steps, "wall_s": res.wall_s}
@@ -146,17 +178,24 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
     return n
 
 
+def _cell_files(cells_dir: Path) -> list[Path]:
+    """The cells' result files (not their ``.failed.jsonl`` logs)."""
+    return sorted(p for p in cells_dir.glob("*.jsonl") if not p.name.endswith(".failed.jsonl"))
+
+
 def _count_rows(cells_dir: Path) -> int:
-    return sum(len(_done(p)) for p in cells_dir.glob("*.jsonl"))
+    return sum(len(_done(p)) for p in _cell_files(cells_dir))
 
 
-def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int = 2, progress: bool = True) -> pd.DataFrame:
-    import multiprocessing as mp
-
+def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None,
+               progress: bool = True) -> pd.DataFrame:
+    """Run every test of ``spec`` not in ``out_dir`` yet; write results, summary and figures."""
+    if workers is None:
+        workers = 2 if spec.mode == "fast" else 1
     out = Path(out_dir)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     meta_path = out / "matrix.json"
-    meta = {"spec": spec.to_dict(), "mode": MODE}
+    meta = {"spec": spec.to_dict(), "mode": MODES[spec.mode]}
     if meta_path.is_file():
         old = json.loads(meta_path.read_text(encoding="utf-8"))
         if old.get("spec") != meta["spec"]:
@@ -164,25 +203,19 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int = 2, progress
     meta_path.write_text(json.dumps(meta, indent=1), encoding="utf-8")
     if not 1 <= workers <= 8:
         raise UserError(f"--workers {workers}: allowed 1-8")
-    cells = spec.cells
     bar = None
     if progress:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        bar = Progress(TextColumn("[bold]HiL matrix (fast mode)"), BarColumn(), MofNCompleteColumn(),
-                       TimeElapsedColumn())
+        bar = Progress(TextColumn(f"[bold]{spec.experiment.upper()} matrix ({spec.mode} mode)"), BarColumn(),
+                       MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[status]}"))
         bar.start()
-        task = bar.add_task("tests", total=spec.n_tests, completed=_count_rows(out / "cells"))
+        task = bar.add_task("tests", total=spec.n_tests, completed=_count_rows(out / "cells"), status="")
     try:
-        with ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(run_cell, r, d, spec.to_dict(), str(out)): (r, d) for r, d in cells}
-            pending = set(futures)
-            while pending:
-                finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    f.result()  # a worker's error surfaces here, naming nothing lost: rows are on disk
-                if bar is not None:
-                    bar.update(task, completed=_count_rows(out / "cells"))
+        if spec.mode == "networked":
+            failed = _run_networked(spec, out, workers, (lambda **kw: bar.update(task, **kw)) if bar else None)
+        else:
+            failed = _run_fast(spec, out, workers, (lambda **kw: bar.update(task, **kw)) if bar else None)
     finally:
         if bar is not None:
             bar.stop()
@@ -192,12 +225,125 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int = 2, progress
     summary = summarize(df)
     summary.to_csv(out / "summary.csv", index=False)
     plot_matrix(df, out)
+    if failed:
+        raise UserError(f"{len(failed)} test(s) failed (their run folders are kept; the same command runs them "
+                        f"again): " + "; ".join(failed[:5]))
     return df
+
+
+def _run_fast(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
+    import multiprocessing as mp
+
+    cells = spec.cells
+    with ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(run_cell, r, d, spec.to_dict(), str(out)): (r, d) for r, d in cells}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for f in finished:
+                f.result()  # a worker's error surfaces here, naming nothing lost: rows are on disk
+            if update is not None:
+                update(completed=_count_rows(out / "cells"))
+    return []
+
+
+def networked_test(route: int, density: str, agent: str, run: int, spec_dict: dict, out_dir: str) -> str | None:
+    """One networked test in this process: its row appended to the cell's file; returns an error or None."""
+    import json as _json
+    import time as _time
+
+    from testbed.drive.networked import load_base, run_test, pass_scenario
+
+    spec = MatrixSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})
+    out = Path(out_dir)
+    name = _test_name(route, density, agent, run)
+    run_dir = out / "runs" / name
+    if run_dir.exists():  # left by an interrupted or failed call: kept aside, the test runs again
+        run_dir.rename(out / "runs" / f"{name}.incomplete-{_time.strftime('%Y%m%d-%H%M%S')}")
+    base, base_path = load_base(spec.base)
+    data = pass_scenario(base, route, density, agent, run, spec.seed, spec.max_pass_s)
+    cells = out / "cells"
+    try:
+        row = run_test(data, run_dir)
+    except UserError as exc:
+        with open(cells / f"{_cell_name(route, density)}.failed.jsonl", "a", encoding="utf-8") as fh:
+            fh.write(_json.dumps({"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}) + "\n")
+        return f"{name}: {exc}"
+    intersection, _ = ROUTES[route]
+    row = {"mode": "networked", "experiment": spec.experiment, "route": route, "intersection": intersection,
+           "density": density, "agent": agent, "run": run, **row, "base": base_path}
+    path = cells / f"{_cell_name(route, density)}.jsonl"
+    if path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+        with open(path, "a", encoding="utf-8") as fh:
+            fh.write("\n")
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(_json.dumps(row, default=_json_value) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    return None
+
+
+def _json_value(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return str(v)
+
+
+def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
+    """Every test not done yet, run k of every cell and agent before run k + 1 (partial results stay paired)."""
+    import multiprocessing as mp
+    import signal
+
+    from testbed.drive.networked import load_base
+
+    load_base(spec.base)  # a bad base scenario fails here, before any test
+    (out / "runs").mkdir(exist_ok=True)
+    done = {cell: _done(out / "cells" / f"{_cell_name(*cell)}.jsonl") for cell in spec.cells}
+    todo = [(r, d, a, k) for k in range(spec.runs) for (r, d) in spec.cells for a in spec.agents
+            if (a, k) not in done[(r, d)]]
+    failed: list[str] = []
+    if workers == 1:  # in this process: Ctrl-C reaches the run directly
+        for r, d, a, k in todo:
+            if update is not None:
+                update(status=_test_name(r, d, a, k))
+            err = networked_test(r, d, a, k, spec.to_dict(), str(out))
+            if err:
+                failed.append(err)
+            if update is not None:
+                update(completed=_count_rows(out / "cells"))
+        return failed
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    try:
+        futures = {pool.submit(networked_test, r, d, a, k, spec.to_dict(), str(out)): (r, d, a, k)
+                   for r, d, a, k in todo}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for f in finished:
+                err = f.result()
+                if err:
+                    failed.append(err)
+            if update is not None:
+                update(completed=_count_rows(out / "cells"))
+    except KeyboardInterrupt:
+        for proc in list(getattr(pool, "_processes", {}).values()):  # each stops its run's nodes and returns
+            try:
+                os.kill(proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return failed
 
 
 def load_results(out_dir: str | Path) -> pd.DataFrame:
     rows = []
-    for p in sorted((Path(out_dir) / "cells").glob("*.jsonl")):
+    for p in _cell_files(Path(out_dir) / "cells"):
         for line in p.read_text(encoding="utf-8").splitlines():
             try:
                 rows.append(json.loads(line))
@@ -238,7 +384,10 @@ def summarize(df: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
             both = loc.index.intersection(conv.index)
             if not len(both):
                 continue
-            row = {"route": int(route), "agent": agent, "pairs": int(len(both)), "mode": "fast"}
+            mode = str(loc["mode"].iloc[0]) if "mode" in loc else "fast"
+            experiment = str(loc["experiment"].iloc[0]) if "experiment" in loc else "hil"
+            row = {"route": int(route), "agent": agent, "pairs": int(len(both)), "mode": mode,
+                   "experiment": experiment}
             for col, name in (("mean_safety", "safety"), ("travel_time_s", "travel_time"),
                               ("normalized_reward", "combined_reward")):
                 lv = loc.loc[both, col].to_numpy(dtype=float)
@@ -248,7 +397,7 @@ def summarize(df: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
                     lv, cv = np.where(done, lv, np.nan), np.where(done, cv, np.nan)
                 est, lo, hi, n = _paired_change(lv, cv, rng)
                 row |= {f"{name}_change_pct": est, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi, f"{name}_pairs": n}
-            paper = PAPER.get((agent, int(route)))
+            paper = PAPER.get((experiment, agent, int(route)))
             row |= {"paper_safety_pct": paper[0] if paper else None,
                     "paper_travel_time_pct": paper[1] if paper else None}
             row |= {"collisions_local": int(loc.loc[both, "collisions"].sum()),
@@ -279,7 +428,8 @@ def plot_matrix(df: pd.DataFrame, out_dir: str | Path) -> list[Path]:
             ax.boxplot(data, tick_labels=agents)
             ax.set_title(title)
             ax.grid(alpha=0.3)
-        fig.suptitle(f"route #{route} (intersection {ROUTES[int(route)][0]}), {len(d)} tests, {MODE}", fontsize=9)
+        mode = MODES.get(str(d["mode"].iloc[0]), str(d["mode"].iloc[0]))
+        fig.suptitle(f"route #{route} (intersection {ROUTES[int(route)][0]}), {len(d)} tests, {mode}", fontsize=8)
         fig.tight_layout()
         p = Path(out_dir) / f"fig-route-{int(route)}.png"
         fig.savefig(p, dpi=110)
@@ -291,7 +441,8 @@ def plot_matrix(df: pd.DataFrame, out_dir: str | Path) -> list[Path]:
 def format_summary(summary: pd.DataFrame) -> str:
     if not len(summary):
         return "no local agent / conventional pairs to compare"
-    lines = [f"mode: {MODE}",
+    mode = str(summary["mode"].iloc[0])
+    lines = [f"mode: {MODES.get(mode, mode)}",
              f"{'route':>5} {'agent':<8} {'pairs':>5} {'safety %':>9} {'95 % CI':>17} {'paper':>6} "
              f"{'travel time %':>13} {'95 % CI':>17} {'paper':>6} {'reward %':>9} {'done loc/conv':>13}"]
     for _, r in summary.iterrows():

@@ -320,8 +320,11 @@ class Cav:
         if in_range and self.entered_ns is None:
             self.entered_ns = wall_ns
             self.log.info("entered the V2I range of %s at %.1f m", self.rsu, d)
-            self.download_thread = threading.Thread(target=self._download, name=f"dl-{self.id}", daemon=True)
-            self.download_thread.start()
+            if self.spec.get("agent", "auto") == "none":
+                self.log.info("agent: none (the scenario's choice): the conventional planner throughout")
+            else:
+                self.download_thread = threading.Thread(target=self._download, name=f"dl-{self.id}", daemon=True)
+                self.download_thread.start()
         now = time.time_ns()
         if in_range:
             self._watch_subscription(now)
@@ -380,8 +383,9 @@ class Cav:
                + (f";time_of_day={self.spec['time_of_day']}" if self.spec.get("time_of_day") else "")
                + (f";weather={self.spec['weather']}" if self.spec.get("weather") else ""))
         t_req = time.time_ns()
-        name = ""
-        for t in transports:
+        forced = self.spec.get("agent", "auto")
+        name = "" if forced == "auto" else forced  # the scenario names the agent: no selection
+        for t in transports if not name else ():
             try:
                 name = t.fetch(sel, 1.0).decode()
                 break

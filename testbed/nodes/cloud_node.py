@@ -5,7 +5,8 @@ their cellular relays (the CAVs' fallback path to an RSU's agents runs over
 it too: CAV -cellular-> cloud -backhaul-> RSU). Once a second it publishes
 ``ldt/cloud/plan/<rsu>``: the CAVs whose route passes that RSU, and the agent
 each will need (intersection, direction, time of day, weather) with the
-expected arrival, so the RSU can prepare the bundle before the CAV arrives.
+expected arrival, so the RSU can prepare the bundle before the CAV arrives
+(``agent``: the bundle by name when the scenario forces one on the CAV).
 If the cloud dies, RSUs and CAVs keep working with what they have.
 """
 
@@ -21,11 +22,14 @@ from testbed.nodes.runtime import NodeContext
 def plans(plan: dict) -> dict[str, dict]:
     out: dict[str, dict] = {rid: {"rsu": rid, "needs": []} for rid in plan["rsus"]}
     for cav in plan["cavs"].values():
+        if cav.get("agent") == "none":
+            continue  # this CAV drives on its planner: nothing to prepare
         rsu = plan["rsus"][cav["rsu"]]
         eta = cav["depart_s"] + max(0.0, cav["start_before_m"] - 30.0) / (cav["speed_kmh"] / 3.6)
         out[cav["rsu"]]["needs"].append({
             "cav": cav["id"], "intersection": rsu["intersection"], "direction": cav["direction"],
-            "time_of_day": cav.get("time_of_day"), "weather": cav.get("weather"), "eta_s": round(eta, 2)})
+            "time_of_day": cav.get("time_of_day"), "weather": cav.get("weather"), "eta_s": round(eta, 2),
+            "agent": None if cav.get("agent", "auto") == "auto" else cav["agent"]})
     return out
 
 

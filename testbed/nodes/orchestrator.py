@@ -84,6 +84,8 @@ def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
         "download": {"transport": scn.download.transport, "chunk_kib": scn.download.chunk_kib,
                      "chunk_timeout_s": scn.download.chunk_timeout_s, "prefer": list(scn.download.prefer),
                      "pipeline": scn.download.pipeline},
+        "drive": {"max_pass_s": scn.drive.max_pass_s, "max_approach_s": scn.drive.max_approach_s,
+                  "end_after_pass_s": scn.drive.end_after_pass_s},
         "rsus": {}, "cavs": {}, "links": [], "trust": str(run_dir / "keys" / "operator.pub"),
     }
     quic = scn.download.transport == "quic"
@@ -114,6 +116,7 @@ def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
             "id": c.id, "rsu": c.rsu, "intersection": rsu["intersection"], "direction": c.direction,
             "approach": c.approach, "depart_s": c.depart_s, "start_before_m": c.start_before_m,
             "speed_kmh": c.speed_kmh, "time_of_day": c.time_of_day, "weather": c.weather, "drive": c.drive,
+            "agent": c.agent, "episode": c.episode, "stopped_car_m": c.stopped_car_m,
             "seed": scn.seed * 100_003 + j, "v2i_range_m": v2i,
             "wifi_connect": ep("udp", wifi_udp), "wifi_tcp_connect": ep("tcp", wifi_tcp),
             "mmwave_connect": ep("udp", mm, reliable_udp=True) if quic else ep("tcp", mm),
@@ -180,6 +183,10 @@ def stage_store(plan: dict, scn: Scenario, run_dir: Path) -> dict[str, list[str]
                 sig.unlink()
             sign_bundle(target, key)
             staged[rid].append(bundle.name)
+    for i, cav in enumerate(scn.cavs):
+        if cav.agent not in ("auto", "none") and cav.agent not in staged[cav.rsu]:
+            raise UserError(f"{scn.source}: cavs[{i}].agent: {cav.agent!r} is not a bundle {cav.rsu} serves "
+                            f"(it has: {', '.join(staged[cav.rsu]) or 'none'})")
     if scn.trust_key:  # the CAVs trust another key than the one that signed (a refusal test)
         shutil.copyfile(scn.trust_key, keys / "trusted.pub")
         plan["trust"] = str(keys / "trusted.pub")
@@ -509,6 +516,9 @@ class _Display:
             self.note(f"fault: {ev.get('link')} outage {'on' if ev.get('outage') else 'off'}")
         elif kind == "tick":
             self.status = f"objects {ev.get('objects')} · deadline misses {ev.get('misses')}"
+        elif kind == "pass":
+            self.note(f"{ev.get('cav')}: pass over ({ev.get('ended_by')}), {ev.get('travel_time_s', 0):.1f} s in the "
+                      f"local range, {ev.get('local_steps')} steps on the local agent, collisions {ev.get('collisions')}")
         elif kind == "download":
             ok = "loaded" if ev.get("ok") else f"refused ({ev.get('reason')})"
             ms = ev.get("ms")

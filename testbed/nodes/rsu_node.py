@@ -130,8 +130,8 @@ class RsuNode:
             plan = json.loads(sample.payload.to_bytes())
             names = []
             for need in plan.get("needs", []):
-                name = self.store.select(int(need["intersection"]), str(need["direction"]),
-                                         need.get("time_of_day"), need.get("weather"))
+                name = need.get("agent") or self.store.select(int(need["intersection"]), str(need["direction"]),
+                                                              need.get("time_of_day"), need.get("weather"))
                 if name:
                     names.append(name)
             new = [n for n in names if n not in self._prefetched]

@@ -21,7 +21,7 @@ from testbed.config import Reader, kind, read_yaml, resolve_profile
 from testbed.errors import ProfileError
 
 __all__ = [
-    "Scenario", "RsuSpec", "CavSpec", "CpSpec", "DownloadSpec", "FaultSpec", "LinkChoice",
+    "Scenario", "RsuSpec", "CavSpec", "CpSpec", "DownloadSpec", "DriveSpec", "FaultSpec", "LinkChoice",
     "load_scenario", "parse_scenario", "DEFAULT_SCENARIO", "RADIOS",
 ]
 
@@ -74,6 +74,16 @@ class CavSpec:
     drive: str = "scripted"
     """"scripted": the world moves the CAV along its route at ``speed_kmh``; "closed": the CAV's own
     control (conventional planner, the local agent inside 15 m) moves it in SUMO (one per twin)."""
+    agent: str = "auto"
+    """"auto": the RSU picks the agent for the CAV's route; "none": no download, the conventional
+    planner throughout; a bundle name (``intersection-2-right``): that agent, whatever the route
+    (the experiment matrix drives local #2 through intersection #1)."""
+    episode: int | None = None
+    """Closed loop only: start like run *k* of the experiment matrix: the world searches the
+    traffic from episode seed *k*'s time for the density class and a free start spot (as the fast
+    mode does), then places the ego; None: the ego starts when the warm-up ends."""
+    stopped_car_m: float | None = None
+    """Closed loop only: a broken-down car stands still on the route this far ahead of the start."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +113,18 @@ class DownloadSpec:
 
 
 @dataclass(frozen=True)
+class DriveSpec:
+    """How the world measures the closed-loop pass (ground truth; ``testbed.rl.env.PassMeter``)."""
+
+    max_pass_s: float = 60.0
+    """A pass longer than this ends as timed out (the fast mode's ``max_episode_s``)."""
+    max_approach_s: float = 60.0
+    """No pass began this long after the CAV departed: the run records that it never arrived."""
+    end_after_pass_s: float | None = None
+    """End the run this long after every closed-loop pass is over (None: run for ``duration_s``)."""
+
+
+@dataclass(frozen=True)
 class FaultSpec:
     kind: str
     at_s: float
@@ -128,6 +150,7 @@ class Scenario:
     links: LinkChoice = field(default_factory=LinkChoice)
     cp: CpSpec = field(default_factory=CpSpec)
     download: DownloadSpec = field(default_factory=DownloadSpec)
+    drive: DriveSpec = field(default_factory=DriveSpec)
     faults: tuple[FaultSpec, ...] = ()
     operator_key: str | None = None
     """Private key that signs the served bundles; None: a fresh key per run (in the run folder)."""
@@ -222,12 +245,21 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             time_of_day=_optional_text(cr, "time_of_day"),
             weather=_optional_text(cr, "weather"),
             drive=cr.choice("drive", "scripted", ("scripted", "closed")),
+            agent=_ident(cr, "agent", "auto"),
         )
+        closed_only = {}
+        if cr.has("episode") and cr.raw("episode") is not None:
+            closed_only["episode"] = cr.integer("episode", 0, minimum=0, maximum=100_000)
+        if cr.has("stopped_car_m") and cr.raw("stopped_car_m") is not None:
+            closed_only["stopped_car_m"] = cr.number("stopped_car_m", 20.0, minimum=6.0, maximum=500.0)
+        if closed_only and common["drive"] != "closed":
+            cr.fail(next(iter(closed_only)), "applies to a closed-loop CAV only (drive: closed)")
+        common |= closed_only
         if common["drive"] == "closed" and (count > 1 or any(c.drive == "closed" and c.rsu == rsu for c in cavs)):
             cr.fail("drive", "one closed-loop CAV per twin (SUMO's ego): the others must be scripted")
         depart = cr.number("depart_s", 1.0, minimum=0.0, maximum=3600.0)
         cr.finish(("id", "rsu", "count", "spacing_s", "direction", "approach", "start_before_m", "speed_kmh",
-                   "time_of_day", "weather", "depart_s", "drive"))
+                   "time_of_day", "weather", "depart_s", "drive", "agent", "episode", "stopped_car_m"))
         for k in range(count):
             cid = base if count == 1 else f"{base}-{k + 1}"
             if any(c.id == cid for c in cavs):
@@ -265,6 +297,18 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             pipeline=dr.integer("pipeline", dl.pipeline, minimum=0, maximum=64),
         )
         dr.finish(("transport", "chunk_kib", "chunk_timeout_s", "prefer", "pipeline"))
+
+    drive = DriveSpec()
+    if r.has("drive"):
+        vr = r.sub("drive")
+        end = None
+        if vr.has("end_after_pass_s") and vr.raw("end_after_pass_s") is not None:
+            end = vr.number("end_after_pass_s", 1.0, minimum=0.0, maximum=600.0)
+        drive = DriveSpec(
+            max_pass_s=vr.number("max_pass_s", drive.max_pass_s, minimum=1.0, maximum=3600.0),
+            max_approach_s=vr.number("max_approach_s", drive.max_approach_s, minimum=1.0, maximum=3600.0),
+            end_after_pass_s=end)
+        vr.finish(("max_pass_s", "max_approach_s", "end_after_pass_s"))
 
     faults: list[FaultSpec] = []
     if r.has("faults"):
@@ -309,9 +353,9 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         sr.finish(("operator_key", "trust_key"))
 
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
-              "cp", "download", "faults", "security"))
+              "cp", "download", "drive", "faults", "security"))
     return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
-                    warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl,
+                    warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl, drive=drive,
                     faults=tuple(faults), operator_key=key, trust_key=trust, cavs_per_process=per_process,
                     raw=data if isinstance(data, dict) else {})
 

@@ -148,6 +148,13 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
             out["world"]["control_deadline_misses"] = int((~ticks["control_on_time"].astype(bool)).sum())
             hits = ticks["ego_collisions"].fillna("").astype(str) if "ego_collisions" in ticks else []
             out["world"]["ego_collision_partners"] = sorted({h for row in hits for h in row.split(",") if h})
+    passes = read_table(run_dir, "passes")
+    if len(passes):  # the closed-loop passes, measured by the world on ground truth
+        keep = ("cav", "started", "ended_by", "steps", "normalized_reward", "mean_safety", "mean_effi", "mean_dev",
+                "travel_time_s", "min_ttc_s", "collisions", "collided_with", "near_misses", "completed", "timed_out",
+                "local_steps", "control_misses", "drive_collisions", "drive_collided_with", "enter_wall_ns",
+                "exit_wall_ns", "start_episode", "start_density_class", "start_objects_in_area", "start_matched")
+        out["passes"] = [{k: r[k] for k in keep if k in r} for r in passes.to_dict(orient="records")]
     cs = read_table(run_dir, "cav_state")
     if len(cs):
         out["control"] = {"steps": int(len(cs)), "local_range_steps": int(cs["in_local_range"].sum()),
@@ -205,6 +212,15 @@ def format_summary(s: dict[str, Any]) -> str:
         if "control_deadline_misses" in w:
             lines.append(f"closed loop: {w['control_deadline_misses']} control deadline misses (control not there "
                          f"by the next step), SUMO collisions of the ego with {w['ego_collision_partners'] or 'nothing'}")
+    for p in s.get("passes", []):
+        if not p.get("started"):
+            lines.append(f"pass {p['cav']}: {p['ended_by']} (drive collisions {p.get('drive_collisions', 0)})")
+            continue
+        lines.append(f"pass {p['cav']} (ground truth): {p['ended_by']}, {_f(p['travel_time_s'], '.1f')} s in 15 m, "
+                     f"{p['local_steps']}/{p['steps']} steps on the local agent, reward {_f(p['normalized_reward'], '.3f')}"
+                     f" (safety {_f(p['mean_safety'], '.3f')}), min TTC {_f(p['min_ttc_s'])} s, collisions "
+                     f"{p['collisions']} (drive {p.get('drive_collisions', 0)}), near misses {p['near_misses']}, "
+                     f"control misses {p['control_misses']}, completed {bool(p['completed'])}")
     c = s.get("control")
     if c:
         inf = c["inference_ms"]

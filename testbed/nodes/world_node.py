@@ -78,30 +78,70 @@ class ScriptedCav:
 
 
 class ClosedLoopCav:
-    """The ego: a kinematic bicycle driven by the CAV process's control, placed in SUMO every step."""
+    """The ego: a kinematic bicycle driven by the CAV process's control, placed in SUMO every step.
 
-    def __init__(self, spec: dict, world, centre_rsu: tuple[float, float]) -> None:
+    The world is the referee of the drive: after each step it measures the ego against the
+    ground truth (``testbed.rl.env.PassMeter``, the fast mode's definitions: the objects within
+    the RSU's sensor range, not what the CAV perceived). The **pass** begins at the first frame
+    the ego's centre is inside the local driving range (15 m of the RSU) and ends when it leaves
+    (completed or not), after ``max_pass_s`` (timed out), or when the run ends; its row goes to
+    ``tables/passes``. Collisions are also counted over the whole drive (the approach too).
+    """
+
+    def __init__(self, spec: dict, world, centre_rsu: tuple[float, float], drive: dict, seed: int,
+                 density: str, table: Table) -> None:
         import threading
 
+        from testbed.rl.env import EnvConfig, find_start, range_crossings
         from testbed.rl.kinematics import BicycleState, KinematicBicycle
+        from testbed.rl.reward import load_reward_config
 
         self.id = spec["id"]
+        self.rsu = spec["rsu"]
         scripted = ScriptedCav(spec, centre_rsu)
         self.route = scripted.route
         self.depart = scripted.depart
+        self.config = EnvConfig(max_episode_s=float(drive["max_pass_s"]))
+        self.max_approach_s = float(drive["max_approach_s"])
+        cfg = self.config
         x, y, yaw = self.route.point_at(scripted.s0)
-        self.bicycle = KinematicBicycle()
+        self.start = {"episode": spec.get("episode")}
+        if spec.get("episode") is not None:
+            self.start |= find_start(world, seed, int(spec["episode"]), density, (x, y, yaw), cfg)
+        else:
+            self.start |= {"start_time_s": round(world.time_s, 9), "objects_in_area": None, "density_class": None,
+                           "matched": None}
+        self.bicycle = KinematicBicycle(l_base_m=cfg.l_base_m)
         self.state = BicycleState(x, y, yaw, 0.0)
         self.world = world
         lane = self.route.lanes[0]
-        world.add_ego(self.route.edges, depart_pos_m=max(0.0, scripted.s0 + 2.25), ego_id=self.id,
+        world.add_ego(self.route.edges, depart_pos_m=max(0.0, scripted.s0 + 0.5 * cfg.ego_length_m),
+                      length_m=cfg.ego_length_m, width_m=cfg.ego_width_m, ego_id=self.id,
                       depart_lane=int(lane.rsplit("_", 1)[1]) if lane.rsplit("_", 1)[-1].isdigit() else "best")
         world.move_ego(x, y, yaw)
+        if spec.get("stopped_car_m") is not None:
+            world.add_stopped_vehicle(f"{self.id}.stopped-car", self.route.edges,
+                                      *self.route.point_at(scripted.s0 + float(spec["stopped_car_m"])))
+        self.range_centre = (0.0, 0.0)  # the CAV switches at 15 m of the RSU, the RSU frame's origin
+        _, self.s_exit_m = range_crossings(self.route, self.range_centre, cfg.local_range_m)
+        self.lane_width_m = float(world.intersection.lane_width_m)
+        self.sensor_range_m = float(world.intersection.sensor_range_m)
+        self.reward_cfg = load_reward_config("default")
+        self.table = table
         self.command = (0.0, 0.0)
         self.mode = "conventional"
+        self.on_time = True
         self._latest: dict | None = None
         self._lock = threading.Lock()
         self.misses = 0
+        self.phase = "waiting"  # waiting -> approach -> pass -> over
+        self.meter = None
+        self.enter: tuple[int, float, int] | None = None
+        self.drive_hits: set[str] = set()
+        self.pass_local_steps = 0
+        self.pass_misses = 0
+        self.over_at_k: int | None = None
+        self.result: dict | None = None
 
     def on_control(self, sample) -> None:
         import json
@@ -124,12 +164,68 @@ class ClosedLoopCav:
             self.mode = str(msg.get("mode", "?"))
         elif driving and k > 0:
             self.misses += 1
+        self.on_time = bool(on_time or not driving or k == 0)
         if driving:
             self.state = self.bicycle.step(self.state, *self.command, FRAME_S)
+            if self.phase == "waiting":
+                self.phase = "approach"
         self.world.move_ego(self.state.x, self.state.y, self.state.yaw)
-        return {"control_on_time": bool(on_time or not driving or k == 0), "control_frame":
-                None if msg is None else int(msg.get("frame", -1)), "v_r": self.command[0],
-                "delta": self.command[1], "drive_mode": self.mode}
+        return {"control_on_time": self.on_time, "control_frame": None if msg is None else int(msg.get("frame", -1)),
+                "v_r": self.command[0], "delta": self.command[1], "drive_mode": self.mode}
+
+    def after_step(self, gt, k: int, t_run: float, wall_ns: int) -> dict:
+        """Measure the step the world just made (ground truth); the world_ticks columns of the drive."""
+        from testbed.rl.env import PassMeter, boxes_overlap, truth_objects
+
+        st, cfg = self.state, self.config
+        sumo_hits = self.world.ego_collisions()
+        hit = boxes_overlap((st.x, st.y, st.yaw, cfg.ego_length_m, cfg.ego_width_m), gt.x, gt.y, gt.yaw,
+                            gt.length, gt.width)
+        self.drive_hits.update(gt.sumo_id[i] for i in hit.nonzero()[0])
+        cols = {"phase": self.phase, "ego_collisions": ",".join(sumo_hits), "ego_overlaps": int(hit.sum()),
+                "r_total": None, "r_safety": None, "ttc_s": None}
+        if self.phase == "approach":
+            inside = (st.x - self.range_centre[0]) ** 2 + (st.y - self.range_centre[1]) ** 2 \
+                <= cfg.local_range_m ** 2
+            if inside:
+                self.phase = "pass"
+                self.enter = (k, t_run, wall_ns)
+                self.meter = PassMeter(self.route, self.range_centre, self.s_exit_m, self.lane_width_m,
+                                       self.reward_cfg, cfg, inside_at_start=True)
+            elif t_run - self.depart >= self.max_approach_s:
+                self.finish("never reached the local range", k, t_run, wall_ns)
+        elif self.phase == "pass":
+            _, terms, done, info = self.meter.step(st, gt, truth_objects(gt, self.sensor_range_m), sumo_hits)
+            self.pass_local_steps += self.mode == "local"
+            self.pass_misses += not self.on_time
+            cols |= {"r_total": terms.total, "r_safety": terms.safety, "ttc_s": info["ttc_s"]}
+            if done:
+                why = ("timed out" if self.meter.timed_out else "left the range" if not self.meter.hit
+                       or not cfg.stop_on_collision else "collision")
+                self.finish(why, k, t_run, wall_ns)
+        return cols
+
+    def finish(self, ended_by: str, k: int, t_run: float, wall_ns: int) -> None:
+        """Write the pass's row (once)."""
+        if self.result is not None:
+            return
+        self.phase = "over"
+        self.over_at_k = k
+        m = self.meter
+        kpis = m.kpis() if m is not None else {}
+        kpis["collided_with"] = ",".join(kpis.get("collided_with", ()))
+        self.result = {
+            "cav": self.id, "rsu": self.rsu, "started": m is not None, "ended_by": ended_by,
+            "enter_frame": None if self.enter is None else self.enter[0],
+            "enter_run_t": None if self.enter is None else self.enter[1],
+            "enter_wall_ns": None if self.enter is None else self.enter[2],
+            "exit_frame": k, "exit_run_t": t_run, "exit_wall_ns": wall_ns, **kpis,
+            "local_steps": self.pass_local_steps, "control_misses": self.pass_misses,
+            "drive_collisions": len(self.drive_hits), "drive_collided_with": ",".join(sorted(self.drive_hits)),
+            **{f"start_{key}": v for key, v in self.start.items()},
+        }
+        self.table.add(**self.result)
+        self.table.flush()
 
     def pose(self) -> list:
         st = self.state
@@ -148,6 +244,8 @@ def main(ctx: NodeContext) -> int:
     world = SumoWorld(rsu["intersection"], rsu["density"], seed=rsu["seed"])
     ticks = Table(ctx.run_dir, "world_ticks", ctx.id)
     session = None
+    ego = None
+    k = 0
     try:
         world.advance(float(plan["warmup_s"]))
         mine = [c for c in plan["cavs"].values() if c["rsu"] == rsu_id]
@@ -156,7 +254,13 @@ def main(ctx: NodeContext) -> int:
         ego = None
         for c in mine:
             if c.get("drive") == "closed":
-                ego = ClosedLoopCav(c, world, world.intersection.centre_rsu)
+                passes = Table(ctx.run_dir, "passes", ctx.id)
+                ego = ClosedLoopCav(c, world, world.intersection.centre_rsu, plan["drive"], rsu["seed"],
+                                    rsu["density"], passes)
+                if ego.start["episode"] is not None:
+                    ctx.log.info("episode %d: start at frame time %.1f s, %s objects in the area (%s, matched: %s)",
+                                 ego.start["episode"], ego.start["start_time_s"], ego.start["objects_in_area"],
+                                 ego.start["density_class"], ego.start["matched"])
                 session.declare_subscriber(f"ldt/world/{rsu_id}/control/{c['id']}", ego.on_control)
         pub_truth = session.declare_publisher(bus.K.truth(rsu_id))
         pub_cavs = session.declare_publisher(bus.K.cavs(rsu_id))
@@ -179,11 +283,17 @@ def main(ctx: NodeContext) -> int:
             control = ego.before_step(k, t_run) if ego is not None else {}
             gt = world.step()
             poses = {c.id: c.pose(t_run) for c in cavs}
+            wall_ns = time.time_ns()
             if ego is not None:
                 poses[ego.id] = ego.pose()
-                hits = world.ego_collisions()
-                control["ego_collisions"] = ",".join(hits)  # SUMO's collision partners in this step
-            wall_ns = time.time_ns()
+                control |= ego.after_step(gt, k, t_run, wall_ns)
+                if ego.over_at_k == k:
+                    ctx.emit("pass", **{key: ego.result[key] for key in ("cav", "ended_by", "travel_time_s",
+                                                                         "collisions", "local_steps")
+                                        if key in ego.result})
+                    end_after = plan["drive"].get("end_after_pass_s")
+                    if end_after is not None:
+                        n_frames = min(n_frames, k + 1 + int(round(float(end_after) / FRAME_S)))
             pub_truth.put(truth_message(gt, t_run, wall_ns))
             pub_cavs.put(pack_arrays({"run_t": t_run, "wall_ns": wall_ns, "frame": gt.frame, "k": k,
                                       "cavs": {cid: list(p) for cid, p in poses.items()}}, {}))
@@ -204,6 +314,9 @@ def main(ctx: NodeContext) -> int:
         ctx.stop.wait()
         return 0
     finally:
+        if ego is not None:
+            ego.finish("run ended", k, k * FRAME_S, time.time_ns())
+            ego.table.close()
         ticks.close()
         if session is not None:
             session.close()

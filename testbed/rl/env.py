@@ -62,7 +62,7 @@ from testbed.twin.world import SumoWorld, WorldSnapshot, density_class
 
 __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluate_policy", "boxes_overlap",
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
-           "truth_objects"]
+           "truth_objects", "range_crossings", "find_start"]
 
 PERCEPTION_MODES = ("truth", "rsu")
 RANGE_REFERENCES = ("rsu", "centre")
@@ -252,7 +252,7 @@ def boxes_overlap(box: tuple[float, float, float, float, float], x, y, yaw, leng
     return out
 
 
-def _range_crossings(route: Route, centre: tuple[float, float], radius: float) -> tuple[float, float]:
+def range_crossings(route: Route, centre: tuple[float, float], radius: float) -> tuple[float, float]:
     """Arc lengths where the route's centreline first enters and last leaves the circle."""
     d = np.hypot(route.centreline[:, 0] - centre[0], route.centreline[:, 1] - centre[1])
     inside = d <= radius
@@ -310,6 +310,28 @@ def start_is_clear(gt: GroundTruthFrame, pose: tuple[float, float, float], confi
         return False
     return not boxes_overlap((x0, y0, h0, config.ego_length_m + 2.0, config.ego_width_m + 2.0),
                              gt.x, gt.y, gt.yaw, gt.length, gt.width).any()
+
+
+def find_start(world: SumoWorld, seed: int, episode_seed: int, density: str, pose: tuple[float, float, float],
+               config: "EnvConfig") -> dict[str, Any]:
+    """Run ``world`` forward to episode ``episode_seed``'s start and stop there (no snapshot).
+
+    The networked loop's form of ``LocalDrivingEnv.prepare`` for one seed: from
+    ``start_search``'s time, step until the density class of the objects in the intersection
+    area is the one asked for and ``pose`` is free, or ``max_start_search_s`` has passed.
+    Returns what ``LocalDrivingEnv.start_info`` returns."""
+    t, wanted = start_search(seed, episode_seed, density, world.profile.traffic, config, world.step_s)
+    if t > world.time_s + 1e-9:
+        world.advance(t - world.time_s)
+    deadline = world.time_s + config.max_start_search_s
+    while True:
+        gt = world.step()
+        count = world.objects_in_area(gt)
+        klass = density_class(count)
+        ok = start_is_clear(gt, pose, config) and (wanted is None or wanted == klass)
+        if ok or gt.t >= deadline - 1e-9:
+            return {"start_time_s": round(world.time_s, 9), "objects_in_area": count, "density_class": klass,
+                    "matched": bool(ok)}
 
 
 def truth_objects(gt: GroundTruthFrame, sensor_range_m: float) -> np.ndarray:
@@ -452,7 +474,7 @@ class LocalDrivingEnv:
             self.lane_width_m = float(self.intersection.lane_width_m)
             self.range_centre = (0.0, 0.0) if config.range_reference == "rsu" else tuple(
                 float(v) for v in self.intersection.centre_rsu)
-            self.s_enter_m, self.s_exit_m = _range_crossings(self.route, self.range_centre, config.local_range_m)
+            self.s_enter_m, self.s_exit_m = range_crossings(self.route, self.range_centre, config.local_range_m)
             self.s_start_m = self.s_enter_m - config.start_before_m
             self.start_pose = self.route.point_at(self.s_start_m)
             v0 = config.initial_speed_mps

@@ -300,6 +300,7 @@ class SumoWorld:
             api.simulation.saveState(str(start_file))
             self._rng_offsets = _rng_counts(start_file.read_text())
         self._static: dict[str, tuple[int, float, float, int, bool]] = {}
+        self._held: dict[str, tuple[float, float, float]] = {}  # stopped cars: SUMO position, angle
         self._vclass_cat: dict[str, int] = {}
         self._frame = 0
         self._rsu = np.array(self.intersection.rsu_xy)
@@ -391,6 +392,9 @@ class SumoWorld:
         if self._closed:
             raise WorldError("the world is closed")
         api = self._api
+        for vid, (fx, fy, angle) in self._held.items():
+            api.vehicle.moveToXY(vid, "", -1, fx, fy, angle=angle, keepRoute=2)
+            api.vehicle.setSpeed(vid, 0.0)
         api.simulationStep()
         self._frame += 1
         res = api.junction.getContextSubscriptionResults(self._centre_id)
@@ -520,6 +524,31 @@ class SumoWorld:
         return (px - half * math.cos(yaw) - self._rsu[0], py - half * math.sin(yaw) - self._rsu[1], yaw,
                 float(api.vehicle.getSpeed(ego)))
 
+    def add_stopped_vehicle(self, vehicle_id: str, route_edges: list[str], x: float, y: float, yaw: float,
+                            length_m: float = 4.5, width_m: float = 1.8) -> None:
+        """A car that stands still at ``(x, y, yaw)`` (RSU frame, centre) from the next step on: a
+        broken-down car on the road, an obstacle the human drivers queue behind and the ego must
+        stop for (or hit). SUMO simulates it like any vehicle; every step puts it back in place."""
+        if self._closed:
+            raise WorldError("the world is closed")
+        api = self._api
+        type_id = f"ldt.stopped.{length_m:g}x{width_m:g}"
+        if type_id not in self._ego_types:
+            api.vehicletype.copy("DEFAULT_VEHTYPE", type_id)
+            api.vehicletype.setLength(type_id, float(length_m))
+            api.vehicletype.setWidth(type_id, float(width_m))
+            self._ego_types.add(type_id)
+        route_id = f"ldt.stopped.route.{next(_ego_routes)}"
+        try:
+            api.route.add(route_id, list(route_edges))
+            api.vehicle.add(vehicle_id, route_id, typeID=type_id, depart="now", departSpeed="0")
+            api.vehicle.setLaneChangeMode(vehicle_id, 0)
+        except Exception as exc:  # noqa: BLE001
+            raise WorldError(f"could not add the stopped car {vehicle_id!r}: {exc}") from None
+        half = 0.5 * float(length_m)
+        self._held[vehicle_id] = (float(x) + self._rsu[0] + half * math.cos(yaw),
+                                  float(y) + self._rsu[1] + half * math.sin(yaw), (90.0 - math.degrees(yaw)) % 360.0)
+
     def ego_collisions(self) -> list[str]:
         """Ids of the objects SUMO saw colliding with the ego in the last step (SUMO checks lanes
         only, not the junction's inside: ``--collision.check-junctions false``)."""
@@ -571,6 +600,7 @@ class SumoWorld:
             raise WorldError(f"state file {str(snapshot.path)!r} does not exist")
         self._ego_id = None
         self._ego_types = set()
+        self._held = {}
         try:
             self._api.close()
         except Exception:  # noqa: BLE001

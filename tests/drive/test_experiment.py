@@ -13,7 +13,7 @@ TIMING = ("wall_s", "inference_ms_mean", "inference_ms_max")
 
 
 def test_quick_matrix_end_to_end_and_resume(tmp_path):
-    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=2)
+    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=2, mode="fast")
     df = run_matrix(spec, tmp_path, workers=1, progress=False)
     assert len(df) == 4 and set(df["agent"]) == {"local1", "conventional"} and (df["mode"] == "fast").all()
     for col in ("normalized_reward", "mean_safety", "travel_time_s", "min_ttc_s", "collisions", "near_misses"):
@@ -28,12 +28,12 @@ def test_quick_matrix_end_to_end_and_resume(tmp_path):
     again = run_matrix(spec, tmp_path, workers=1, progress=False)
     pd.testing.assert_frame_equal(again.drop(columns=list(TIMING)), df.drop(columns=list(TIMING)))
     with pytest.raises(UserError, match="another matrix"):
-        run_matrix(MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=3), tmp_path,
+        run_matrix(MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=3, mode="fast"), tmp_path,
                    progress=False)
 
 
 def test_two_workers_give_the_kpis_of_one(tmp_path):
-    spec = MatrixSpec(routes=(1,), densities=("low", "middle"), agents=("conventional",), runs=1)
+    spec = MatrixSpec(routes=(1,), densities=("low", "middle"), agents=("conventional",), runs=1, mode="fast")
     one = run_matrix(spec, tmp_path / "one", workers=1, progress=False)
     two = run_matrix(spec, tmp_path / "two", workers=2, progress=False)
     assert len(one) == 2

@@ -1,0 +1,121 @@
+"""The networked experiment: real-time passes over the links, measured by the world on ground truth.
+
+Each ``ldt run`` here is a real-time pass (8-25 s of drive); the matrix test runs two of them.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from testbed.drive.experiment import POC, MatrixSpec, run_matrix, summarize
+from testbed.drive.networked import load_base, pass_scenario
+from testbed.errors import ProfileError, UserError
+from testbed.nodes.orchestrator import run_scenario
+from testbed.nodes.scenario import parse_scenario
+from testbed.nodes.tables import read_table
+
+
+def test_quick_networked_matrix_end_to_end_and_resume(tmp_path):
+    """Local #1 and the conventional planner through route #1 at low density, in real time."""
+    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=1, max_pass_s=8.0)
+    df = run_matrix(spec, tmp_path, progress=False)
+    assert len(df) == 2 and (df["mode"] == "networked").all() and (df["run_status"] == "completed").all()
+    rows = {r["agent"]: r for r in df.to_dict(orient="records")}
+    local, conv = rows["local1"], rows["conventional"]
+    # the agent arrived over the links, verified, before the ego reached 15 m, and then drove
+    assert local["agent_bundle"] == "intersection-1-right" and local["download_ok"] and local["download_before_range"]
+    assert local["pass_started"] and local["steps"] > 10 and local["local_steps"] >= local["steps"] - 2
+    # the conventional planner: no download, never the agent
+    assert conv["local_steps"] == 0 and pd.isna(conv["download_ok"]) and conv["pass_started"]
+    for r in (local, conv):
+        assert r["start_density_class"] == "low" and r["start_matched"]
+        assert r["cp_sent"] >= r["steps"] - 1 and r["cp_received"] <= r["cp_sent"]
+        # wifi-5ghz loses ~2.5 % of CP datagrams; a session that opens deaf costs ~4 more (docs/nodes.md)
+        assert r["cp_pdr"] >= 0.75
+        assert 5.0 < r["cp_latency_ms_p50"] < 12.0  # the link's ~6.6 ms plus the middleware's own
+        assert r["inference_ms_p99"] > 0 and r["control_misses"] <= 2
+        assert r["collisions"] == 0 and r["drive_collisions"] == 0
+    assert local["completed"] and 0 < local["travel_time_s"] < 8.0
+    # run k of both agents met the same traffic: the same start as the fast mode's run k
+    starts = []
+    for r in (local, conv):
+        (p,) = read_table(r["run_dir"], "passes").to_dict(orient="records")
+        starts.append((p["start_start_time_s"], p["start_objects_in_area"]))
+    from testbed.rl.env import LocalDrivingEnv
+
+    with LocalDrivingEnv(1, density="low", seed=0) as env:
+        fast = env.start_info(0)
+    assert starts[0] == starts[1] == (fast["start_time_s"], fast["objects_in_area"])
+    assert (tmp_path / "fig-route-1.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "matrix.json").read_text())["mode"].startswith("networked")
+    # resume: nothing left to run, no new run folder
+    before = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    again = run_matrix(spec, tmp_path, progress=False)
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == before and len(again) == 2
+
+
+def _stopped_car_scenario(**over) -> dict:
+    data = {
+        "name": "stopped-car", "seed": 3, "duration_s": 11.0, "warmup_s": 5.0,
+        "rsus": [{"id": "rsu-1", "intersection": 1, "density": "low"}],
+        "cavs": [{"id": "cav-1", "rsu": "rsu-1", "depart_s": 0.0, "start_before_m": 45.0, "drive": "closed",
+                  "agent": "none", "stopped_car_m": 30.0}],
+        "cp": {"probe_seconds": 0.0},
+    }
+    data.update(over)
+    return data
+
+
+def test_a_collision_is_detected_and_counted(tmp_path):
+    """A broken-down car 30 m ahead: the planner stops behind it; a CAV process frozen (SIGSTOP) for
+    3 s at 20 km/h leaves the ego on its last command, and it runs into the car."""
+    calm = run_scenario(parse_scenario(_stopped_car_scenario(), "calm.yaml"), tmp_path / "calm", progress=False)
+    assert calm.status == "completed", calm.error
+    (p,) = calm.summary["passes"]
+    assert p["drive_collisions"] == 0 and calm.summary["world"]["ego_collision_partners"] == []
+    ticks = read_table(calm.run_dir, "world_ticks").sort_values("frame")
+    assert (ticks["v_r"].iloc[-20:] == 0).all()  # it waits behind the car
+
+    crash = run_scenario(parse_scenario(_stopped_car_scenario(
+        faults=[{"kind": "stall", "at_s": 4.0, "node": "cav-1", "duration_s": 3.0}]), "crash.yaml"),
+        tmp_path / "crash", progress=False)
+    assert crash.status == "completed", crash.error
+    (p,) = crash.summary["passes"]
+    assert p["drive_collisions"] == 1 and p["drive_collided_with"] == "cav-1.stopped-car"
+    assert "cav-1.stopped-car" in crash.summary["world"]["ego_collision_partners"]  # SUMO saw it too
+    assert crash.summary["world"]["control_deadline_misses"] >= 20  # the 3 s stall: 30 steps held
+
+
+def test_the_scenario_can_force_an_agent_or_none(tmp_path):
+    base, _ = load_base()
+    data = pass_scenario(base, 1, "low", "local2", 4, seed=0)
+    assert data["cavs"][0]["agent"] == "intersection-2-right" and data["cavs"][0]["episode"] == 4
+    assert data["rsus"][0]["intersection"] == 1 and data["drive"]["end_after_pass_s"] == 1.0
+    assert pass_scenario(base, 2, "high", "conventional", 0, seed=0)["cavs"][0]["agent"] == "none"
+    parse_scenario(data)
+    bad = pass_scenario(base, 1, "low", "local1", 0, seed=0)
+    bad["cavs"][0]["agent"] = "intersection-9-left"
+    with pytest.raises(UserError, match=r"cavs\[0\]\.agent.*intersection-9-left"):
+        run_scenario(parse_scenario(bad, "bad.yaml"), tmp_path / "bad", progress=False)
+    scripted = _stopped_car_scenario()
+    scripted["cavs"][0]["drive"] = "scripted"
+    with pytest.raises(ProfileError, match=r"cavs\[0\]\.stopped_car_m.*closed-loop"):
+        parse_scenario(scripted, "s.yaml")
+    with pytest.raises(ProfileError, match=r"drive\.max_pas"):
+        parse_scenario(_stopped_car_scenario(drive={"max_pas_s": 3}), "s.yaml")
+
+
+def test_poc_is_the_papers_nine_field_tests():
+    spec = MatrixSpec(mode="networked", experiment="poc", **POC)
+    assert spec.n_tests == 9 and spec.routes == (1,)
+    rows = [{"route": 1, "density": d, "run": 0, "agent": a, "mode": "networked", "experiment": "poc",
+             "mean_safety": 0.9, "travel_time_s": 5.0, "normalized_reward": 0.8, "completed": True, "collisions": 0}
+            for d in ("low", "middle", "high") for a in POC["agents"]]
+    s = summarize(pd.DataFrame(rows)).set_index("agent")
+    assert s.loc["local1", "paper_safety_pct"] == 9.3 and s.loc["local1", "paper_travel_time_pct"] == -14.6
+    assert s.loc["local1", "mode"] == "networked"
+    with pytest.raises(UserError, match="networked mode only"):
+        MatrixSpec(mode="fast", max_pass_s=5.0)
