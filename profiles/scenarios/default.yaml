@@ -23,6 +23,10 @@ cavs:                       # count: N and spacing_s: S replicate an entry as ca
     depart_s: 0.5
     start_before_m: 45.0    # along the route, before its point nearest the junction centre
     speed_kmh: 20.0
+    # drive: closed         # SUMO's ego moved by the CAV's own control (one per twin; default scripted)
+    # agent: auto           # auto (the RSU picks by route) | none (planner throughout) | a bundle name
+    # episode: 0            # closed loop: start where run k of the experiment matrix starts
+    # stopped_car_m: 30.0   # closed loop: a broken-down car this far ahead of the start
 links:
   wifi: wifi-5ghz
   mmwave: mmwave-60ghz
@@ -40,6 +44,10 @@ download:
   chunk_timeout_s: 1.0
   prefer: [mmwave, wifi, cellular]
   pipeline: 6               # chunk queries in flight beyond the one asked for
+drive:                      # the closed-loop pass, measured by the world on ground truth
+  max_pass_s: 60.0          # a pass through the 15 m local range longer than this times out
+  max_approach_s: 60.0      # no pass this long after departure: recorded as never reaching the range
+  end_after_pass_s: null    # seconds after the pass to end the run (null: run for duration_s)
 faults: []
 # Faults, times in seconds after the drive starts, for example:
 #   - {kind: kill, at_s: 12.0, node: rsu-1}            # any node: rsu-1, cloud, world-rsu-1, cav-1

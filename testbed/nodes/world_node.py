@@ -6,10 +6,9 @@ and link processes connect to it as clients) and it is never impaired.
 
 Every 100 ms: ``SumoWorld.step()``, then ``ldt/world/<rsu>/truth`` (every
 object, RSU frame, ``pack_arrays``) and ``ldt/world/<rsu>/cavs`` (the pose of
-every CAV of this twin). In this stage the CAVs are scripted: each follows its
-route's lane centreline at its speed from its departure time (the closed
-driving loop, where a CAV's own control moves it in SUMO, is the next
-stage); they are not SUMO vehicles, so human drivers do not react to them.
+every CAV of this twin). A scripted CAV follows its route's lane centreline at
+its speed from its departure time; it is not a SUMO vehicle, so human drivers
+do not react to it.
 
 A CAV with ``drive: closed`` is SUMO's ego instead (one per twin): its CAV
 process sends ``(v_r, delta)`` on ``ldt/world/<rsu>/control/<cav>`` after each
@@ -18,7 +17,9 @@ frame, and the world moves it through the kinematic bicycle model
 drivers react to it. Step *k* applies the control computed from frame *k-1*;
 when it has not arrived by then, the step is a **control deadline miss**: the
 previous command is held (a vehicle's actuators keep the last setpoint) and
-the miss is counted (``world_ticks.control_on_time``).
+the miss is counted (``world_ticks.control_on_time``). The world measures the
+ego's pass through the local range on ground truth (``ClosedLoopCav``,
+``tables/passes``).
 
 Real time: step *k* is due at ``t0 + k * 0.1 s``; a step that ends after its
 deadline is a deadline miss (``tables/world_ticks``).
