@@ -27,6 +27,7 @@ cavs:                       # count: N and spacing_s: S replicate an entry as ca
     # agent: auto           # auto (the RSU picks by route) | none (planner throughout) | a bundle name
     # episode: 0            # closed loop: start where run k of the experiment matrix starts
     # stopped_car_m: 30.0   # closed loop: a broken-down car this far ahead of the start
+    # start_before_range_m: 20.0  # closed loop: start this far before the 15 m range (not start_before_m)
 links:
   wifi: wifi-5ghz
   mmwave: mmwave-60ghz

@@ -404,6 +404,9 @@ def summarize(df: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
                     "collisions_conventional": int(conv.loc[both, "collisions"].sum()),
                     "completed_local": float(loc.loc[both, "completed"].mean()),
                     "completed_conventional": float(conv.loc[both, "completed"].mean())}
+            if "pass_started" in loc:  # networked: a pass needs the ego to reach the local range
+                row |= {"passes_local": int(loc.loc[both, "pass_started"].astype(bool).sum()),
+                        "passes_conventional": int(conv.loc[both, "pass_started"].astype(bool).sum())}
             rows.append(row)
     return pd.DataFrame(rows)
 
@@ -444,7 +447,8 @@ def format_summary(summary: pd.DataFrame) -> str:
     mode = str(summary["mode"].iloc[0])
     lines = [f"mode: {MODES.get(mode, mode)}",
              f"{'route':>5} {'agent':<8} {'pairs':>5} {'safety %':>9} {'95 % CI':>17} {'paper':>6} "
-             f"{'travel time %':>13} {'95 % CI':>17} {'paper':>6} {'reward %':>9} {'done loc/conv':>13}"]
+             f"{'travel time %':>13} {'95 % CI':>17} {'paper':>6} {'reward %':>9} {'done loc/conv':>13}"
+             + (f" {'passes loc/conv':>15}" if "passes_local" in summary else "")]
     for _, r in summary.iterrows():
         def ci(name):
             return f"[{r[name + '_ci_lo']:+.1f}, {r[name + '_ci_hi']:+.1f}]" if np.isfinite(r[name + "_ci_lo"]) else "-"
@@ -456,5 +460,7 @@ def format_summary(summary: pd.DataFrame) -> str:
                      f"{ci('safety'):>17} {pv(r['paper_safety_pct']):>6} {r['travel_time_change_pct']:>+13.1f} "
                      f"{ci('travel_time'):>17} {pv(r['paper_travel_time_pct']):>6} "
                      f"{r['combined_reward_change_pct']:>+9.1f} "
-                     f"{r['completed_local']:>6.0%}/{r['completed_conventional']:<6.0%}")
+                     f"{r['completed_local']:>6.0%}/{r['completed_conventional']:<6.0%}"
+                     + (f" {int(r['passes_local']):>7}/{int(r['passes_conventional']):<7}"
+                        if "passes_local" in summary and np.isfinite(r["passes_local"]) else ""))
     return "\n".join(lines)

@@ -213,7 +213,8 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(run_dir)
     tables = {name: read_table(run_dir, name) for name in ("cp_rx", "cp_tx", "cp_direct", "cp_rejects", "cav_state",
-                                                           "downloads", "download_chunks", "capacity", "world_ticks")}
+                                                           "downloads", "download_chunks", "capacity", "world_ticks",
+                                                           "passes")}
     rows = [v.row() for v in verdicts]
     pd.DataFrame(rows).to_csv(out / "verdicts.csv", index=False)
     pd.DataFrame(cons).to_csv(out / "consistency.csv", index=False)
@@ -242,6 +243,15 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
                                 "paper_travel_time_pct") if c in s]
             parts.append(_table(s[keep].to_dict(orient="records"), left=("agent", "mode")))
         drive_html = "".join(parts) or "<p class='note'>the experiment folder has no figures</p>"
+
+    passes = tables["passes"]
+    pass_html = ""
+    if len(passes):  # this run's closed-loop passes, measured by the world on ground truth
+        cols = [c for c in ("cav", "ended_by", "travel_time_s", "local_steps", "steps", "normalized_reward",
+                            "mean_safety", "min_ttc_s", "collisions", "drive_collisions", "near_misses", "completed",
+                            "control_misses") if c in passes]
+        pass_html = ("<p>This run's pass through the 15 m local driving range (the world's measure, on ground "
+                     "truth):</p>" + _table(passes[cols].to_dict(orient="records"), left=("cav", "ended_by")))
 
     def vclass(r):
         return {"pass": "pass", "fail": "fail"}.get(r["verdict"], "nm")
@@ -280,6 +290,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
 {_table(tables['downloads'][[c for c in ('cav', 'name', 'ok', 'reason', 'bytes', 'latency_to_last_byte_ms', 'latency_to_loaded_ms', 'rate_mbps', 'retries', 'failovers') if c in tables['downloads']]].to_dict(orient='records') if len(tables['downloads']) else [], left=('cav', 'name', 'reason'))}
 <img alt="download timeline" src="{imgs['download']}">
 <h2>Driving results</h2>
+{pass_html}
 {drive_html}
 <h2>Inference timing</h2>
 <img alt="inference histogram" src="{imgs['inference']}">

@@ -117,6 +117,7 @@ def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
             "approach": c.approach, "depart_s": c.depart_s, "start_before_m": c.start_before_m,
             "speed_kmh": c.speed_kmh, "time_of_day": c.time_of_day, "weather": c.weather, "drive": c.drive,
             "agent": c.agent, "episode": c.episode, "stopped_car_m": c.stopped_car_m,
+            "start_before_range_m": c.start_before_range_m,
             "seed": scn.seed * 100_003 + j, "v2i_range_m": v2i,
             "wifi_connect": ep("udp", wifi_udp), "wifi_tcp_connect": ep("tcp", wifi_tcp),
             "mmwave_connect": ep("udp", mm, reliable_udp=True) if quic else ep("tcp", mm),

@@ -84,6 +84,9 @@ class CavSpec:
     mode does), then places the ego; None: the ego starts when the warm-up ends."""
     stopped_car_m: float | None = None
     """Closed loop only: a broken-down car stands still on the route this far ahead of the start."""
+    start_before_range_m: float | None = None
+    """Closed loop only: start this far along the route before the point where it enters the 15 m
+    local driving range (the fast mode's ``start_before_m``), instead of ``start_before_m``."""
 
 
 @dataclass(frozen=True)
@@ -252,6 +255,8 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             closed_only["episode"] = cr.integer("episode", 0, minimum=0, maximum=100_000)
         if cr.has("stopped_car_m") and cr.raw("stopped_car_m") is not None:
             closed_only["stopped_car_m"] = cr.number("stopped_car_m", 20.0, minimum=6.0, maximum=500.0)
+        if cr.has("start_before_range_m") and cr.raw("start_before_range_m") is not None:
+            closed_only["start_before_range_m"] = cr.number("start_before_range_m", 20.0, minimum=0.0, maximum=500.0)
         if closed_only and common["drive"] != "closed":
             cr.fail(next(iter(closed_only)), "applies to a closed-loop CAV only (drive: closed)")
         common |= closed_only
@@ -259,7 +264,8 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             cr.fail("drive", "one closed-loop CAV per twin (SUMO's ego): the others must be scripted")
         depart = cr.number("depart_s", 1.0, minimum=0.0, maximum=3600.0)
         cr.finish(("id", "rsu", "count", "spacing_s", "direction", "approach", "start_before_m", "speed_kmh",
-                   "time_of_day", "weather", "depart_s", "drive", "agent", "episode", "stopped_car_m"))
+                   "time_of_day", "weather", "depart_s", "drive", "agent", "episode", "stopped_car_m",
+                   "start_before_range_m"))
         for k in range(count):
             cid = base if count == 1 else f"{base}-{k + 1}"
             if any(c.id == cid for c in cavs):

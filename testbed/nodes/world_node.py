@@ -105,7 +105,10 @@ class ClosedLoopCav:
         self.config = EnvConfig(max_episode_s=float(drive["max_pass_s"]))
         self.max_approach_s = float(drive["max_approach_s"])
         cfg = self.config
-        x, y, yaw = self.route.point_at(scripted.s0)
+        self.range_centre = (0.0, 0.0)  # the CAV switches at 15 m of the RSU, the RSU frame's origin
+        s_enter, self.s_exit_m = range_crossings(self.route, self.range_centre, cfg.local_range_m)
+        s0 = scripted.s0 if spec.get("start_before_range_m") is None else s_enter - float(spec["start_before_range_m"])
+        x, y, yaw = self.route.point_at(s0)
         self.start = {"episode": spec.get("episode")}
         if spec.get("episode") is not None:
             self.start |= find_start(world, seed, int(spec["episode"]), density, (x, y, yaw), cfg)
@@ -116,15 +119,13 @@ class ClosedLoopCav:
         self.state = BicycleState(x, y, yaw, 0.0)
         self.world = world
         lane = self.route.lanes[0]
-        world.add_ego(self.route.edges, depart_pos_m=max(0.0, scripted.s0 + 0.5 * cfg.ego_length_m),
+        world.add_ego(self.route.edges, depart_pos_m=max(0.0, s0 + 0.5 * cfg.ego_length_m),
                       length_m=cfg.ego_length_m, width_m=cfg.ego_width_m, ego_id=self.id,
                       depart_lane=int(lane.rsplit("_", 1)[1]) if lane.rsplit("_", 1)[-1].isdigit() else "best")
         world.move_ego(x, y, yaw)
         if spec.get("stopped_car_m") is not None:
             world.add_stopped_vehicle(f"{self.id}.stopped-car", self.route.edges,
-                                      *self.route.point_at(scripted.s0 + float(spec["stopped_car_m"])))
-        self.range_centre = (0.0, 0.0)  # the CAV switches at 15 m of the RSU, the RSU frame's origin
-        _, self.s_exit_m = range_crossings(self.route, self.range_centre, cfg.local_range_m)
+                                      *self.route.point_at(s0 + float(spec["stopped_car_m"])))
         self.lane_width_m = float(world.intersection.lane_width_m)
         self.sensor_range_m = float(world.intersection.sensor_range_m)
         self.reward_cfg = load_reward_config("default")
