@@ -29,6 +29,7 @@ cp: {mode: objects, max_age_s: 0.15, probe_seconds: 1.0, probe_mbps: 60.0, direc
 download: {transport: tcp, chunk_kib: 256, chunk_timeout_s: 1.0, prefer: [mmwave, wifi, cellular], pipeline: 6}
 drive:
   max_pass_s: 60.0        # the fast mode's max_episode_s: a longer pass ends as timed out
-  max_approach_s: 60.0    # no pass by then: recorded as never reaching the local range
+  max_approach_s: 120.0   # no pass by then: recorded as never reaching the local range (a cyclist
+                          #  waiting at the stop line can hold the queue on route #1 at high density)
   end_after_pass_s: 1.0
 faults: []
