@@ -258,8 +258,13 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
     out = Path(out_dir)
     name = _test_name(route, density, agent, run)
     run_dir = out / "runs" / name
-    if run_dir.exists():  # left by an interrupted or failed call: kept aside, the test runs again
-        run_dir.rename(out / "runs" / f"{name}.incomplete-{_time.strftime('%Y%m%d-%H%M%S')}")
+    if run_dir.exists():  # left by a failed or interrupted call: kept aside (named by its status), run again
+        try:
+            status = _json.loads((run_dir / "run.json").read_text(encoding="utf-8")).get("status", "incomplete")
+        except (OSError, ValueError):
+            status = "incomplete"
+        status = status if status in ("failed", "interrupted") else "incomplete"
+        run_dir.rename(out / "runs" / f"{name}.{status}-{_time.strftime('%Y%m%d-%H%M%S')}")
     base, base_path = load_base(spec.base)
     data = pass_scenario(base, route, density, agent, run, spec.seed, spec.max_pass_s)
     cells = out / "cells"

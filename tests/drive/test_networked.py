@@ -119,3 +119,32 @@ def test_poc_is_the_papers_nine_field_tests():
     assert s.loc["local1", "mode"] == "networked"
     with pytest.raises(UserError, match="networked mode only"):
         MatrixSpec(mode="fast", max_pass_s=5.0)
+
+
+def test_a_failed_test_is_logged_the_matrix_goes_on_and_the_next_call_runs_it(tmp_path, monkeypatch):
+    import testbed.drive.networked as networked
+
+    calls = []
+
+    def fake_run(data, run_dir):
+        agent = data["cavs"][0]["agent"]
+        calls.append(agent)
+        run_dir.mkdir(parents=True)
+        if agent == "none" and len(calls) <= 2:
+            raise UserError("cav-1 died (code -9) during the run")
+        return {"pass_started": True, "normalized_reward": 0.8, "mean_safety": 0.9, "mean_effi": 0.5,
+                "mean_dev": 0.9, "travel_time_s": 4.0, "min_ttc_s": 2.0, "collisions": 0, "near_misses": 0,
+                "completed": True, "timed_out": False}
+
+    monkeypatch.setattr(networked, "run_test", fake_run)
+    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=1)
+    with pytest.raises(UserError, match=r"1 test\(s\) failed.*route-1-low-conventional-0.*died"):
+        run_matrix(spec, tmp_path, progress=False)
+    failed = (tmp_path / "cells" / "route-1-low.failed.jsonl").read_text().splitlines()
+    assert len(failed) == 1 and json.loads(failed[0])["agent"] == "conventional"
+    assert len(pd.read_csv(tmp_path / "results.csv")) == 1  # what was measured is kept
+    df = run_matrix(spec, tmp_path, progress=False)  # runs only the failed test
+    assert calls == ["intersection-1-right", "none", "none"] and len(df) == 2
+    kept = {p.name for p in (tmp_path / "runs").iterdir()}  # the failed run's folder is kept aside
+    assert "route-1-low-conventional-0" in kept and len(kept) == 3
+    assert any(k.startswith("route-1-low-conventional-0.incomplete-") for k in kept)  # no run.json: a fake run
