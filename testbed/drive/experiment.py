@@ -37,6 +37,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -136,8 +137,26 @@ def _done(path: Path) -> set[tuple[str, int]]:
     return out
 
 
+_CANCEL = None  # the fast mode's workers: set by the parent on Ctrl-C (``_init_fast_worker``)
+
+
+def _init_fast_worker(cancel) -> None:
+    global _CANCEL
+    import signal
+
+    _CANCEL = cancel
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides: it sets the event
+
+
+def _cancelled() -> bool:
+    return _CANCEL is not None and _CANCEL.is_set()
+
+
 def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
-    """One (route, density) cell in this process: every agent x run not yet in the cell's file."""
+    """One (route, density) cell in this process: every agent x run not yet in the cell's file.
+
+    Stops between tests once the parent's cancel event is set (Ctrl-C): SUMO is closed and its
+    temporary folder removed on the way out, the finished rows are on disk."""
     from testbed.rl.baseline import ConventionalPlanner
     from testbed.rl.bundle import load_bundle
     from testbed.rl.env import LocalDrivingEnv
@@ -166,6 +185,8 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
             else:
                 policies[a] = load_bundle(REPO_ROOT / AGENTS[a]).act
         for agent, k in todo:
+            if _cancelled():
+                break
             res = env.run_episode(policies[agent], k)
             row = {"mode": "fast", "experiment": spec.experiment, "route": route, "intersection": intersection, "density": density,
                    "agent": agent, "run": k, **{c: getattr(res, c) for c in KPI_COLUMNS},
@@ -235,7 +256,11 @@ def _run_fast(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
     import multiprocessing as mp
 
     cells = spec.cells
-    with ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=mp.get_context("spawn")) as pool:
+    ctx = mp.get_context("spawn")
+    cancel = ctx.Event()
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=ctx,
+                               initializer=_init_fast_worker, initargs=(cancel,))
+    try:
         futures = {pool.submit(run_cell, r, d, spec.to_dict(), str(out)): (r, d) for r, d in cells}
         pending = set(futures)
         while pending:
@@ -244,11 +269,25 @@ def _run_fast(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
                 f.result()  # a worker's error surfaces here, naming nothing lost: rows are on disk
             if update is not None:
                 update(completed=_count_rows(out / "cells"))
+    except BaseException:
+        cancel.set()  # each worker ends after its current test; queued cells do not start
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
     return []
 
 
-def networked_test(route: int, density: str, agent: str, run: int, spec_dict: dict, out_dir: str) -> str | None:
-    """One networked test in this process: its row appended to the cell's file; returns an error or None."""
+_APPEND = threading.Lock()  # two tests of one cell append to its file from two threads
+
+
+def networked_test(route: int, density: str, agent: str, run: int, spec_dict: dict, out_dir: str,
+                   cancel: threading.Event | None = None) -> str | None:
+    """One networked test: its row appended to the cell's file; returns an error or None.
+
+    ``cancel`` set (Ctrl-C in the matrix): a test not started yet is not started, a running one
+    is interrupted (its nodes stopped, KeyboardInterrupt)."""
+    if cancel is not None and cancel.is_set():
+        raise KeyboardInterrupt
     import json as _json
     import time as _time
 
@@ -269,22 +308,21 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
     data = pass_scenario(base, route, density, agent, run, spec.seed, spec.max_pass_s)
     cells = out / "cells"
     try:
-        row = run_test(data, run_dir)
+        row = run_test(data, run_dir, cancel)
     except UserError as exc:
-        with open(cells / f"{_cell_name(route, density)}.failed.jsonl", "a", encoding="utf-8") as fh:
+        with _APPEND, open(cells / f"{_cell_name(route, density)}.failed.jsonl", "a", encoding="utf-8") as fh:
             fh.write(_json.dumps({"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}) + "\n")
         return f"{name}: {exc}"
     intersection, _ = ROUTES[route]
     row = {"mode": "networked", "experiment": spec.experiment, "route": route, "intersection": intersection,
            "density": density, "agent": agent, "run": run, **row, "base": base_path}
     path = cells / f"{_cell_name(route, density)}.jsonl"
-    if path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+    with _APPEND:
+        cut = path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n")
         with open(path, "a", encoding="utf-8") as fh:
-            fh.write("\n")
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(_json.dumps(row, default=_json_value) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
+            fh.write(("\n" if cut else "") + _json.dumps(row, default=_json_value) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
     return None
 
 
@@ -299,9 +337,13 @@ def _json_value(v):
 
 
 def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
-    """Every test not done yet, run k of every cell and agent before run k + 1 (partial results stay paired)."""
-    import multiprocessing as mp
+    """Every test not done yet, run k of every cell and agent before run k + 1 (partial results stay paired).
+
+    Tests side by side run in threads of this process (each test's nodes are its own
+    processes): Ctrl-C or SIGTERM sets one event that every running test's orchestrator
+    checks, so each stops its nodes and no test starts after it."""
     import signal
+    from concurrent.futures import ThreadPoolExecutor
 
     from testbed.drive.networked import load_base
 
@@ -311,7 +353,7 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
     todo = [(r, d, a, k) for k in range(spec.runs) for (r, d) in spec.cells for a in spec.agents
             if (a, k) not in done[(r, d)]]
     failed: list[str] = []
-    if workers == 1:  # in this process: Ctrl-C reaches the run directly
+    if workers == 1:  # in this thread: Ctrl-C reaches the run directly
         for r, d, a, k in todo:
             if update is not None:
                 update(status=_test_name(r, d, a, k))
@@ -321,10 +363,18 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
             if update is not None:
                 update(completed=_count_rows(out / "cells"))
         return failed
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    cancel = threading.Event()
+    main = threading.current_thread() is threading.main_thread()
+    old_term = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum, frame):  # noqa: ANN001
+        raise KeyboardInterrupt
+
+    if main:
+        signal.signal(signal.SIGTERM, on_term)
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="test")
     try:
-        futures = {pool.submit(networked_test, r, d, a, k, spec.to_dict(), str(out)): (r, d, a, k)
-                   for r, d, a, k in todo}
+        futures = [pool.submit(networked_test, r, d, a, k, spec.to_dict(), str(out), cancel) for r, d, a, k in todo]
         pending = set(futures)
         while pending:
             finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
@@ -334,14 +384,13 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
                     failed.append(err)
             if update is not None:
                 update(completed=_count_rows(out / "cells"))
-    except KeyboardInterrupt:
-        for proc in list(getattr(pool, "_processes", {}).values()):  # each stops its run's nodes and returns
-            try:
-                os.kill(proc.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
+    except BaseException:
+        cancel.set()  # running tests stop their nodes; queued ones do not start
         pool.shutdown(wait=True, cancel_futures=True)
         raise
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, old_term)
     pool.shutdown(wait=True)
     return failed
 

@@ -153,13 +153,15 @@ def pass_row(run_dir: str | Path) -> dict[str, Any]:
     return row
 
 
-def run_test(data: dict, run_dir: Path) -> dict[str, Any]:
-    """Run one test's scenario in real time (no progress display) and read its row."""
+def run_test(data: dict, run_dir: Path, cancel=None) -> dict[str, Any]:
+    """Run one test's scenario in real time (no progress display) and read its row.
+
+    ``cancel`` (a ``threading.Event``): set, it interrupts the run (KeyboardInterrupt here)."""
     from testbed.nodes.orchestrator import run_scenario
     from testbed.nodes.scenario import parse_scenario
 
     scn = parse_scenario(data, source=f"<experiment test {data['name']}>")
-    result = run_scenario(scn, run_dir, progress=False)
+    result = run_scenario(scn, run_dir, progress=False, cancel=cancel)
     if result.status == "interrupted":
         raise KeyboardInterrupt
     if result.status != "completed":

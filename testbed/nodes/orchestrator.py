@@ -320,8 +320,14 @@ def default_run_dir(scn: Scenario) -> Path:
 
 
 def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = True,
-                 echo=print) -> RunResult:
+                 echo=print, cancel: threading.Event | None = None) -> RunResult:
+    """Run ``scn`` in real time. ``cancel``: set from another thread, it stops the run as Ctrl-C
+    would (status ``interrupted``): how the experiment stops runs it drives from threads."""
     from testbed.nodes.summary import summarize
+
+    def check_cancel() -> None:
+        if cancel is not None and cancel.is_set():
+            raise KeyboardInterrupt
 
     run_dir = Path(run_dir or default_run_dir(scn)).resolve()
     if run_dir.exists() and any(run_dir.iterdir()):
@@ -368,6 +374,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                         raise RunFailed(f"{child.id} was not ready within {READY_TIMEOUT_S[child.role]:.0f} s; "
                                         f"its log: {run_dir / 'logs' / (child.id + '.log')}")
                     _drain(events, display)
+                    check_cancel()
                     time.sleep(0.05)
                 display.note(f"{child.id} ready")
 
@@ -434,6 +441,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                                     f"    {_log_tail(run_dir, child.id)}")
             _drain(events, display)
             display.update(now)
+            check_cancel()
             time.sleep(0.05)
         status = "completed"
     except KeyboardInterrupt:

@@ -60,3 +60,44 @@ def test_bad_matrix_options_are_named():
                      (dict(agents=("local9",)), "--agents"), (dict(runs=0), "--runs")):
         with pytest.raises(UserError, match=what):
             MatrixSpec(**kw)
+
+
+def test_ctrl_c_stops_both_workers_and_a_rerun_finishes(tmp_path):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) with two workers: both stop
+    after their current test, no queued cell starts, SUMO's temporary folders go, rows stay."""
+    import glob
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "m"
+    argv = [sys.executable, "-m", "testbed.cli", "experiment", "hil", "--mode", "fast", "--routes", "1,2",
+            "--densities", "low,middle,high", "--agents", "conventional", "--runs", "6", "--workers", "2",
+            "--out", str(out), "--no-progress"]
+    before = set(glob.glob("/tmp/ldt-world-*"))
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        end = time.monotonic() + 120
+        while time.monotonic() < end and proc.poll() is None:
+            rows = sum(len(p.read_text().splitlines()) for p in (out / "cells").glob("*.jsonl")) \
+                if (out / "cells").is_dir() else 0
+            if rows >= 1:
+                break
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, stderr
+    kept = sum(len(p.read_text().splitlines()) for p in (out / "cells").glob("*.jsonl"))
+    assert 1 <= kept < 36  # stopped early, what was measured is there
+    assert set(glob.glob("/tmp/ldt-world-*")) <= before  # SUMO's run folders removed
+    out_ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert out_ps.stdout.strip() == ""
+    spec = MatrixSpec(routes=(1, 2), densities=("low", "middle", "high"), agents=("conventional",), runs=6,
+                      mode="fast")
+    df = run_matrix(spec, out, workers=2, progress=False)
+    assert len(df) == 36
