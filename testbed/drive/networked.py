@@ -3,7 +3,7 @@
 The test's scenario is the base scenario (``profiles/scenarios/experiment-pass.yaml`` or
 ``--base``) with the test's route (RSU intersection, CAV direction), density, agent (a bundle
 name, or ``none`` for the conventional planner) and run (``cavs[0].episode``: the world starts
-the ego where the fast mode's run *k* starts, see ``testbed.rl.env.find_start``). The run
+the ego by the fast mode's start rule for run *k*, see ``testbed.rl.env.find_start``). The run
 folder of every test is kept under ``OUT/runs/<test>``.
 
 The test's row is read back from that folder:

@@ -39,7 +39,8 @@ def test_quick_networked_matrix_end_to_end_and_resume(tmp_path):
         assert r["inference_ms_p99"] > 0 and r["control_misses"] <= 2
         assert r["collisions"] == 0 and r["drive_collisions"] == 0
     assert local["completed"] and 0 < local["travel_time_s"] < 8.0
-    # run k of both agents met the same traffic: the same start as the fast mode's run k
+    # run k of both agents met the same traffic; the search is the fast mode's (same seeded time, same
+    # density rule), with the networked ego's own start spot, so it ends at or after the fast mode's start
     starts = []
     for r in (local, conv):
         (p,) = read_table(r["run_dir"], "passes").to_dict(orient="records")
@@ -48,7 +49,8 @@ def test_quick_networked_matrix_end_to_end_and_resume(tmp_path):
 
     with LocalDrivingEnv(1, density="low", seed=0) as env:
         fast = env.start_info(0)
-    assert starts[0] == starts[1] == (fast["start_time_s"], fast["objects_in_area"])
+    assert starts[0] == starts[1]
+    assert fast["start_time_s"] <= starts[0][0] < fast["start_time_s"] + 120.0
     assert (tmp_path / "fig-route-1.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "matrix.json").read_text())["mode"].startswith("networked")
     # resume: nothing left to run, no new run folder
@@ -126,7 +128,7 @@ def test_a_failed_test_is_logged_the_matrix_goes_on_and_the_next_call_runs_it(tm
 
     calls = []
 
-    def fake_run(data, run_dir):
+    def fake_run(data, run_dir, cancel=None):
         agent = data["cavs"][0]["agent"]
         calls.append(agent)
         run_dir.mkdir(parents=True)
