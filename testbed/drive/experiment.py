@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from testbed.config import REPO_ROOT
+from testbed.config import REPO_ROOT, json_default
 from testbed.errors import UserError
 
 __all__ = ["MatrixSpec", "run_matrix", "summarize", "plot_matrix", "AGENTS", "ROUTES", "PAPER", "MODES", "POC"]
@@ -288,8 +288,7 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
     is interrupted (its nodes stopped, KeyboardInterrupt)."""
     if cancel is not None and cancel.is_set():
         raise KeyboardInterrupt
-    import json as _json
-    import time as _time
+    import time
 
     from testbed.drive.networked import load_base, run_test, pass_scenario
 
@@ -299,11 +298,11 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
     run_dir = out / "runs" / name
     if run_dir.exists():  # left by a failed or interrupted call: kept aside (named by its status), run again
         try:
-            status = _json.loads((run_dir / "run.json").read_text(encoding="utf-8")).get("status", "incomplete")
+            status = json.loads((run_dir / "run.json").read_text(encoding="utf-8")).get("status", "incomplete")
         except (OSError, ValueError):
             status = "incomplete"
         status = status if status in ("failed", "interrupted") else "incomplete"
-        run_dir.rename(out / "runs" / f"{name}.{status}-{_time.strftime('%Y%m%d-%H%M%S')}")
+        run_dir.rename(out / "runs" / f"{name}.{status}-{time.strftime('%Y%m%d-%H%M%S')}")
     base, base_path = load_base(spec.base)
     data = pass_scenario(base, route, density, agent, run, spec.seed, spec.max_pass_s)
     cells = out / "cells"
@@ -311,7 +310,7 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
         row = run_test(data, run_dir, cancel)
     except UserError as exc:
         with _APPEND, open(cells / f"{_cell_name(route, density)}.failed.jsonl", "a", encoding="utf-8") as fh:
-            fh.write(_json.dumps({"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}) + "\n")
+            fh.write(json.dumps({"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}) + "\n")
         return f"{name}: {exc}"
     intersection, _ = ROUTES[route]
     row = {"mode": "networked", "experiment": spec.experiment, "route": route, "intersection": intersection,
@@ -320,20 +319,10 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
     with _APPEND:
         cut = path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n")
         with open(path, "a", encoding="utf-8") as fh:
-            fh.write(("\n" if cut else "") + _json.dumps(row, default=_json_value) + "\n")
+            fh.write(("\n" if cut else "") + json.dumps(row, default=json_default) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
     return None
-
-
-def _json_value(v):
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (np.floating,)):
-        return float(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    return str(v)
 
 
 def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:

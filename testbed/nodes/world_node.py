@@ -93,9 +93,12 @@ class ClosedLoopCav:
                  density: str, table: Table) -> None:
         import threading
 
+        from testbed.rl import env
         from testbed.rl.env import EnvConfig, find_start, range_crossings
         from testbed.rl.kinematics import BicycleState, KinematicBicycle
         from testbed.rl.reward import load_reward_config
+
+        self._env = env  # PassMeter, boxes_overlap, truth_objects: imported once, not in the 10 Hz step
 
         self.id = spec["id"]
         self.rsu = spec["rsu"]
@@ -177,27 +180,28 @@ class ClosedLoopCav:
 
     def after_step(self, gt, k: int, t_run: float, wall_ns: int) -> dict:
         """Measure the step the world just made (ground truth); the world_ticks columns of the drive."""
-        from testbed.rl.env import PassMeter, boxes_overlap, truth_objects
-
+        env = self._env
         st, cfg = self.state, self.config
         sumo_hits = self.world.ego_collisions()
-        hit = boxes_overlap((st.x, st.y, st.yaw, cfg.ego_length_m, cfg.ego_width_m), gt.x, gt.y, gt.yaw,
-                            gt.length, gt.width)
-        self.drive_hits.update(gt.sumo_id[i] for i in hit.nonzero()[0])
-        cols = {"phase": self.phase, "ego_collisions": ",".join(sumo_hits), "ego_overlaps": int(hit.sum()),
-                "r_total": None, "r_safety": None, "ttc_s": None}
+        cols = {"phase": self.phase, "ego_collisions": ",".join(sumo_hits), "r_total": None, "r_safety": None,
+                "ttc_s": None}
+        if self.phase != "pass":  # inside the pass the meter finds the overlaps (once per step)
+            hit = env.boxes_overlap((st.x, st.y, st.yaw, cfg.ego_length_m, cfg.ego_width_m), gt.x, gt.y, gt.yaw,
+                                    gt.length, gt.width)
+            self.drive_hits.update(gt.sumo_id[i] for i in hit.nonzero()[0])
         if self.phase == "approach":
             inside = (st.x - self.range_centre[0]) ** 2 + (st.y - self.range_centre[1]) ** 2 \
                 <= cfg.local_range_m ** 2
             if inside:
                 self.phase = "pass"
                 self.enter = (k, t_run, wall_ns)
-                self.meter = PassMeter(self.route, self.range_centre, self.s_exit_m, self.lane_width_m,
+                self.meter = env.PassMeter(self.route, self.range_centre, self.s_exit_m, self.lane_width_m,
                                        self.reward_cfg, cfg, inside_at_start=True)
             elif t_run - self.depart >= self.max_approach_s:
                 self.finish("never reached the local range", k, t_run, wall_ns)
         elif self.phase == "pass":
-            _, terms, done, info = self.meter.step(st, gt, truth_objects(gt, self.sensor_range_m), sumo_hits)
+            _, terms, done, info = self.meter.step(st, gt, env.truth_objects(gt, self.sensor_range_m), sumo_hits)
+            self.drive_hits.update(info["new_collisions"])
             self.pass_local_steps += self.mode == "local"
             self.pass_misses += not self.on_time
             cols |= {"r_total": terms.total, "r_safety": terms.safety, "ttc_s": info["ttc_s"]}
