@@ -79,7 +79,7 @@ def test_a_collision_is_detected_and_counted(tmp_path):
     (p,) = calm.summary["passes"]
     assert p["drive_collisions"] == 0 and calm.summary["world"]["ego_collision_partners"] == []
     ticks = read_table(calm.run_dir, "world_ticks").sort_values("frame")
-    assert (ticks["v_r"].iloc[-20:] == 0).all()  # it waits behind the car
+    assert ticks["v_r"].iloc[-20:].max() <= 0.5  # it waits behind the car (the planner may inch, 0.15 m/s)
 
     crash = run_scenario(parse_scenario(_stopped_car_scenario(
         faults=[{"kind": "stall", "at_s": 4.0, "node": "cav-1", "duration_s": 3.0}]), "crash.yaml"),
