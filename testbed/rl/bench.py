@@ -14,6 +14,12 @@ batch 256, alpha 2.5, normalized form and the same torch thread count:
   arrays (no scalers, no evaluation, no logging), at each torch thread count
   asked for; a "not installed" row if d3rlpy is absent; ratios are against the
   fastest d3rlpy row,
+* a ceiling per thread count in ``ceiling_threads``: the matrix products of
+  the fp32 step, recorded from a real step and replayed alone
+  (``testbed.rl.products``), in steps/s and as a ratio to d3rlpy: the most
+  any implementation using these kernels could reach here, so a target ratio
+  above it cannot be met on this machine; bf16 variants are skipped (a row
+  says why) on a CPU without bf16 hardware, where they would be emulated,
 * the contenders take turns, ``repeat`` rounds of ``steps`` steps each after
   ``warmup`` steps, so that a noisy neighbour hurts them alike; the reported
   figure is the median round,
@@ -44,7 +50,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from testbed.rl.td3bc import TD3BC, TD3BCConfig, NumpyPolicy
+from testbed.rl.products import Replay, record_step
+from testbed.rl.td3bc import TD3BC, TD3BCConfig, NumpyPolicy, bf16_native
 
 __all__ = ["run_bench", "format_table", "cpu_sample", "cpu_usage"]
 
@@ -52,6 +59,7 @@ OBS_DIM, ACT_DIM, HIDDEN, BATCH, ALPHA = 36, 3, (256, 256), 256, 2.5
 # what ``ldt agents train`` runs: TD3BCConfig's default precision, train()'s default
 # worker count, one torch thread per run (the sweep's setting)
 TRAIN_DEFAULT = (TD3BCConfig().matmul_precision, 1, 1)
+BF16_EMULATED = "skipped: this CPU has no bf16 hardware (AVX512-BF16 / AMX); emulated bf16 is ~60x slower than fp32"
 
 
 # --------------------------------------------------------------------------
@@ -237,6 +245,7 @@ def run_bench(
         ("fp32", 1, 1), ("fp32", 2, 1), ("fp32", 1, 2), ("bf16", 1, 1), ("bf16", 2, 1), ("bf16", 1, 2),
     ),
     d3rlpy_threads: Sequence[int] = (1, 2),
+    ceiling_threads: Sequence[int] = (1, 2),
     include_d3rlpy: bool = True,
     inference_calls: int = 5000,
     synthetic_size: int = 100_000,
@@ -247,7 +256,9 @@ def run_bench(
     ``variants``: (matmul precision, workers, torch threads) of ours; workers=2
     adds a helper thread (use it with one torch thread). ``d3rlpy_threads``:
     torch thread counts d3rlpy runs at (intra-op threads, its only knob); the
-    ratio is taken against the fastest d3rlpy row.
+    ratio is taken against the fastest d3rlpy row. ``ceiling_threads``: thread
+    counts (1, 2) at which the fp32 step's matrix products are replayed alone
+    (``testbed.rl.products``), the bound on any implementation's steps/s here.
     """
     if steps < 1 or repeat < 1 or warmup < 0:
         raise ValueError("steps and repeat must be >= 1, warmup >= 0")
@@ -258,13 +269,26 @@ def run_bench(
         rows: list[dict[str, Any]] = []
         first_agent = first_buf = None
         for prec, workers, th in variants:
+            name = f"ours {prec}, {workers} worker{'s' if workers > 1 else ''}, {th} thread{'s' if th > 1 else ''}"
+            if prec == "bf16" and not bf16_native():
+                rows.append({"name": name, "kind": "ours", "precision": prec, "skipped": BF16_EMULATED})
+                continue
             run, (agent, buf) = _ours(data, prec, int(workers), seed)
             if first_agent is None:
                 first_agent, first_buf = agent, buf
-            name = f"ours {prec}, {workers} worker{'s' if workers > 1 else ''}, {th} thread{'s' if th > 1 else ''}"
             contenders.append((name, int(th), run))
             rows.append({"name": name, "kind": "ours", "precision": prec, "workers": int(workers), "torch_threads": int(th),
                          "train_default": (prec, int(workers), int(th)) == TRAIN_DEFAULT})
+        if ceiling_threads:
+            rec_agent, rec_buf = _ours(data, "fp32", 1, seed)[1]
+            replay = Replay(record_step(rec_agent, rec_buf), seed=seed)
+            for th in ceiling_threads:
+                name = f"ceiling: products alone, {th} thread{'s' if th > 1 else ''}"
+                contenders.append((name, 1, lambda n, th=th: replay.run(n, threads=th) or {}))
+                rows.append({"name": name, "kind": "ceiling", "precision": "fp32", "torch_threads": 1, "threads": int(th),
+                             "products_per_step": replay.products_per_step, "macs_per_step": replay.macs_per_step})
+        if first_agent is None:  # every variant skipped: an fp32 agent for d3rlpy's data and inference
+            first_agent, first_buf = _ours(data, "fp32", 1, seed)[1]
         if include_d3rlpy:
             for th in d3rlpy_threads:
                 got = _d3rlpy(first_buf, seed)
@@ -300,7 +324,7 @@ def run_bench(
         d3 = [r for r in rows if r["kind"] == "d3rlpy" and "steps_per_s" in r]
         base = max((r["steps_per_s"] for r in d3), default=None)
         for row in rows:
-            if row["kind"] == "ours":
+            if row["kind"] in ("ours", "ceiling") and "steps_per_s" in row:
                 row["ratio_vs_d3rlpy"] = (row["steps_per_s"] / base) if base else None
                 # paired: each round against the fastest d3rlpy row of the same round
                 # (neighbours in time share the machine's load)
@@ -393,5 +417,8 @@ def format_table(result: dict[str, Any]) -> str:
         "losses: mean over each contender's last round (critic: sum over the twin critics of the MSE); "
         "steal / others: the worst round, % of all CPUs' time (others: processes other than this one).",
         "*: the variant `ldt agents train` uses (fp32, 1 worker, 1 torch thread per run).",
+        "ceiling: the fp32 step's matrix products replayed alone on tensors of the same layout (no element-wise work, "
+        "no optimizer, no waits; 2 threads: the products dealt to two threads by multiply-adds, running unsynchronised): "
+        "what no implementation that issues these products can pass on this machine.",
     ]
     return "\n".join(lines)

@@ -61,6 +61,7 @@ from testbed.errors import UserError
 
 __all__ = [
     "FORMS",
+    "bf16_native",
     "TD3BCConfig",
     "Normalizer",
     "ReplayBuffer",
@@ -77,10 +78,19 @@ BF16 = torch.bfloat16
 # oneDNN's linear with the bias and ReLU fused (bf16 in, bf16 out, f32 accumulation):
 # saves the bias broadcast and the ReLU pass over bf16 tensors, which are slow in aten
 _MKLDNN = getattr(torch.ops, "mkldnn", None)
-try:
-    _LINEAR_RELU = _MKLDNN._linear_pointwise if _MKLDNN._is_mkldnn_bf16_supported() else None
-except (AttributeError, RuntimeError):
-    _LINEAR_RELU = None
+
+
+def bf16_native() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX, as oneDNN
+    sees it). Without it "bf16" still computes the same mixed-precision arithmetic,
+    emulated: a 256 x 256 x 256 product then takes ~25 ms instead of ~0.4 ms in float32."""
+    try:
+        return bool(_MKLDNN._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+_LINEAR_RELU = _MKLDNN._linear_pointwise if bf16_native() else None
 N_CRITICS = 2  # TD3's twin critics
 _RELU_BWD = torch.ops.aten.threshold_backward.grad_input  # relu': grad where the output > 0
 _TANH_BWD = torch.ops.aten.tanh_backward.grad_input  # tanh': grad * (1 - y^2)

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from testbed.errors import UserError
 from testbed.rl.td3bc import (
     Batch,
+    bf16_native,
     Normalizer,
     NumpyPolicy,
     TD3BC,
@@ -407,6 +408,8 @@ def test_bf16_two_workers_give_the_same_values_as_one():
         _assert_two_workers_same_as_one(TD3BCConfig(hidden_sizes=hidden, batch_size=64, matmul_precision="bf16"))
 
 
+@pytest.mark.skipif(not bf16_native(), reason="no bf16 hardware here: emulated, the 800 steps take minutes "
+                    "(test_bf16_losses_track_fp32_over_200_steps still checks the arithmetic)")
 def test_bf16_training_reaches_the_fp32_evaluation_on_the_toy(tmp_path):
     """The 1-D driving toy of test_train.py: 800 steps (256 x 256, batch 256) in each
     precision from the same seed; the evaluations agree within 0.1 normalised reward
@@ -465,3 +468,19 @@ def test_bench_smoke():
     assert res["inference"]["p99_us"] > 0
     text = format_table(res)
     assert "ours fp32, 1 worker, 1 thread" in text and "p99" in text
+    ceilings = [r for r in res["rows"] if r["kind"] == "ceiling"]
+    assert [r["threads"] for r in ceilings] == [1, 2]
+    assert all(r["steps_per_s"] > 0 and r["macs_per_step"] == pytest.approx(215.4e6, rel=1e-3) for r in ceilings)
+    assert "ceiling: products alone, 2 threads" in text
+
+
+def test_bench_skips_bf16_where_the_cpu_would_emulate_it(monkeypatch):
+    import testbed.rl.bench as bench
+
+    monkeypatch.setattr(bench, "bf16_native", lambda: False)
+    res = bench.run_bench(steps=2, warmup=0, repeat=1, variants=(("bf16", 1, 1),), include_d3rlpy=False,
+                          ceiling_threads=(), inference_calls=20, synthetic_size=2000)
+    (row,) = res["rows"]
+    assert row["kind"] == "ours" and "no bf16 hardware" in row["skipped"] and "steps_per_s" not in row
+    assert res["inference"]["p99_us"] > 0  # measured on an fp32 agent made for it
+    assert "no bf16 hardware" in bench.format_table(res)
