@@ -142,8 +142,11 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
         store = AgentStore(store_dir, chunk_size=chunk_kib * 1024)
         store.prefetch(["paper-size"])
         cp_port, tcp_port, quic_port, direct_port = bus.free_udp_port(), bus.free_port(), bus.free_udp_port(), bus.free_port()
+        # as ldt run's object-mode RSU and CAVs: the CP sessions on zenoh's low-latency transport,
+        # the download clients on the normal one (bus module doc)
         rsu = bus.peer([bus.endpoint("udp", cp_port), bus.endpoint("tcp", tcp_port),
-                        bus.endpoint("udp", quic_port, reliable_udp=True), bus.endpoint("tcp", direct_port)])
+                        bus.endpoint("udp", quic_port, reliable_udp=True), bus.endpoint("tcp", direct_port)],
+                       lowlatency=True)
 
         def answer(query: zenoh.Query) -> None:
             path = str(query.key_expr).split("/agents/", 1)[1]
@@ -179,7 +182,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                                     int.from_bytes(b[cpm.SEND_TIME_OFFSET:cpm.SEND_TIME_OFFSET + 8], "little"), t))
                 return cb
 
-            direct = bus.client_via(bus.endpoint("tcp", direct_port))
+            direct = bus.client_via(bus.endpoint("tcp", direct_port), lowlatency=True)
             sessions.append(direct)
             direct.declare_subscriber("ldt/rsu/bench/cp", on(-1))
             cav_sessions: list[zenoh.Session] = []
@@ -190,7 +193,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                 # a session that did not open, or opened deaf, is opened again (as ldt run's CAVs do)
                 for _attempt in range(6):
                     try:
-                        s = bus.client_via(bus.endpoint("udp", ports[i][0]), timeout_ms=1000)
+                        s = bus.client_via(bus.endpoint("udp", ports[i][0]), timeout_ms=1000, lowlatency=True)
                     except zenoh.ZError:
                         continue
                     s.declare_subscriber("ldt/rsu/bench/cp", on(i))

@@ -20,6 +20,19 @@ reference crosses the link; every session here has shared memory off.
 ``tests/nodes/test_bus.py`` proves both: with a link in outage nothing
 arrives, and a 32 KiB reply takes the shaped link's time and its bytes.
 
+Low latency: the CP flow's sessions (the RSU's peer and the CAVs' Wi-Fi and
+direct clients) ask for zenoh's **low-latency transport** (``lowlatency``:
+no transmission pipeline, the message goes to the socket from the calling
+thread; QoS priorities off, which it requires). Zenoh picks it per transport
+only when both ends ask, so the same RSU session still gives the download
+clients, which do not ask, the normal transport that fragments 256 KiB
+chunks. It does not fragment: measured with zenoh 1.10 here, the largest
+message it delivered was 65,479 B over ``udp/`` and 49,144 B over ``tcp/``,
+anything larger vanished without an error, so senders on it keep under
+``LOWLATENCY_MAX_BYTES`` (raw point-cloud frames never use it). Measured in
+``ldt node bench``: CP p50 over the link's delay went from +0.38..0.55 ms to
++0.32..0.36 ms on this host.
+
 Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 
 =====================================  =====================================================
@@ -45,7 +58,11 @@ from typing import Iterable
 
 import zenoh
 
-__all__ = ["peer", "client_via", "router", "free_port", "free_udp_port", "endpoint", "K"]
+__all__ = ["peer", "client_via", "router", "free_port", "free_udp_port", "endpoint", "K", "LOWLATENCY_MAX_BYTES"]
+
+#: Largest message a sender puts on a low-latency session: under what zenoh 1.10's low-latency
+#: transport delivered over tcp/ here (49,144 B), with room for a longer key expression.
+LOWLATENCY_MAX_BYTES = 48_000
 
 
 class K:
@@ -88,7 +105,7 @@ class K:
         return f"ldt/cloud/plan/{rsu}"
 
 
-def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Config:
+def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (), lowlatency: bool = False) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -102,23 +119,29 @@ def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) 
     # a lost link is noticed within ~1 s instead of zenoh's default 10 s lease
     c.insert_json5("transport/link/tx/lease", "1000")
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    if lowlatency:  # see the module docstring; the transport needs QoS off
+        c.insert_json5("transport/unicast/lowlatency", "true")
+        c.insert_json5("transport/unicast/qos/enabled", "false")
     return c
 
 
-def peer(listen: Iterable[str], connect: Iterable[str] = ()) -> zenoh.Session:
-    """A peer that listens only where told, scouts nothing and gossips nothing."""
-    return zenoh.open(_config("peer", listen, connect))
+def peer(listen: Iterable[str], connect: Iterable[str] = (), lowlatency: bool = False) -> zenoh.Session:
+    """A peer that listens only where told, scouts nothing and gossips nothing.
+
+    ``lowlatency``: offer the low-latency transport to the sessions that ask for it too."""
+    return zenoh.open(_config("peer", listen, connect, lowlatency))
 
 
 def router(listen: Iterable[str]) -> zenoh.Session:
     return zenoh.open(_config("router", listen))
 
 
-def client_via(endpoint_: str, timeout_ms: int = 2000) -> zenoh.Session:
+def client_via(endpoint_: str, timeout_ms: int = 2000, lowlatency: bool = False) -> zenoh.Session:
     """A client session whose only path is ``endpoint_`` (a link relay's listen address).
 
+    ``lowlatency``: ask for the low-latency transport (messages up to ``LOWLATENCY_MAX_BYTES``).
     Raises zenoh.ZError when it cannot connect (the link is down or the far end is not up)."""
-    c = _config("client", (), [endpoint_])
+    c = _config("client", (), [endpoint_], lowlatency)
     c.insert_json5("connect/timeout_ms", str(int(timeout_ms)))
     c.insert_json5("connect/exit_on_failure", "true")
     return zenoh.open(c)

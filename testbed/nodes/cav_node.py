@@ -61,9 +61,10 @@ def _ms(t_ns: int | None, t0_ns: int | None) -> float | None:
 class Radio:
     """One radio's zenoh session, opened and closed from a background thread on request."""
 
-    def __init__(self, name: str, endpoint: str, log, on_open=None) -> None:
+    def __init__(self, name: str, endpoint: str, log, on_open=None, lowlatency: bool = False) -> None:
         self.name = name
         self.endpoint = endpoint
+        self.lowlatency = lowlatency  # zenoh's low-latency transport (bus module doc): the CP radio
         self.log = log
         self.on_open = on_open
         self.session: zenoh.Session | None = None
@@ -108,7 +109,7 @@ class Radio:
                 continue
             if want:
                 try:
-                    s = bus.client_via(self.endpoint, timeout_ms=1000)
+                    s = bus.client_via(self.endpoint, timeout_ms=1000, lowlatency=self.lowlatency)
                 except zenoh.ZError as exc:
                     self.why_down = f"connect failed: {exc}"
                     time.sleep(0.1)
@@ -185,7 +186,8 @@ class Cav:
         self.driver = None
         self.agent_loaded_ns: int | None = None
         self.radios = {
-            "wifi": Radio(f"{self.id}.wifi", spec["wifi_connect"], self.log, self._on_wifi_open),
+            "wifi": Radio(f"{self.id}.wifi", spec["wifi_connect"], self.log, self._on_wifi_open,
+                          lowlatency=bool(ctx.plan["cp"]["lowlatency"])),
             "wifi_tcp": Radio(f"{self.id}.wifi_tcp", spec["wifi_tcp_connect"], self.log),
             "mmwave": Radio(f"{self.id}.mmwave", spec["mmwave_connect"], self.log),
             "cellular": Radio(f"{self.id}.cellular", spec["cellular_connect"], self.log),
@@ -477,7 +479,7 @@ class CavNode:
             direct = None
             for cav in self.cavs:
                 if cav.spec.get("direct_connect"):
-                    direct = bus.client_via(cav.spec["direct_connect"])
+                    direct = bus.client_via(cav.spec["direct_connect"], lowlatency=bool(plan["cp"]["lowlatency"]))
                     handles.append(direct.declare_subscriber(bus.K.cp_direct(cav.rsu), cav.on_cp_direct))
             rsus = sorted({c.rsu for c in self.cavs})
             for rid in rsus:

@@ -81,7 +81,7 @@ def make_plan(scn: Scenario, run_dir: Path) -> dict[str, Any]:
         "warmup_s": scn.warmup_s, "cloud": {"listen": ep("tcp", cloud_port)},
         "cp": {"mode": scn.cp.mode, "raw_points": scn.cp.raw_points, "max_age_s": scn.cp.max_age_s,
                "probe_seconds": scn.cp.probe_seconds, "probe_mbps": scn.cp.probe_mbps,
-               "direct_mirror": scn.cp.direct_mirror},
+               "direct_mirror": scn.cp.direct_mirror, "lowlatency": scn.cp.lowlatency},
         "download": {"transport": scn.download.transport, "chunk_kib": scn.download.chunk_kib,
                      "chunk_timeout_s": scn.download.chunk_timeout_s, "prefer": list(scn.download.prefer),
                      "pipeline": scn.download.pipeline},

@@ -52,6 +52,8 @@ class RsuNode:
         self.cp_mode = plan["cp"]["mode"]
         self.raw_points = int(plan["cp"]["raw_points"])
         self.mirror = bool(plan["cp"]["direct_mirror"])
+        self.lowlatency = bool(plan["cp"]["lowlatency"])
+        self.oversize = 0  # frames too large for the low-latency transport: logged, not sent
         self.store = AgentStore(self.spec["store"], chunk_size=int(plan["download"]["chunk_kib"]) * 1024)
         self.cp_tx = Table(ctx.run_dir, "cp_tx", ctx.id)
         self.served = Table(ctx.run_dir, "agent_served", ctx.id)
@@ -150,7 +152,7 @@ class RsuNode:
         if spec.get("quic_listen"):
             listen.append(spec["quic_listen"])
         self._prefetched: set[str] = set()
-        self.session = bus.peer(listen, connect=[spec["backhaul_connect"]])
+        self.session = bus.peer(listen, connect=[spec["backhaul_connect"]], lowlatency=self.lowlatency)
         world = bus.client_via(spec["world_connect"])
         try:
             token = self.session.liveliness().declare_token(bus.K.alive(ctx.id))
@@ -193,11 +195,28 @@ class RsuNode:
         t_send = time.time_ns()
         cpm.stamp(buf, t_send)
         data = bytes(buf)
+        sent = self._send(data, pub, mirror, frame=msg.frame, objects=len(frame))
+        self.cp_tx.add(seq=self.seq, frame=int(meta["frame"]), run_t=float(meta["run_t"]), send_ns=t_send,
+                       bytes=len(data), objects=len(frame), world_to_send_ms=(t_send - meta["wall_ns"]) / 1e6,
+                       sent=sent)
+
+
+    def _send(self, data: bytes, pub, mirror, *, frame: int, objects: int) -> bool:
+        """Put one CP message (and its direct mirror); False when it was too large to send.
+
+        zenoh's low-latency transport drops a message it cannot carry without a word, so the
+        RSU does not hand it one: the frame is logged (the first, then every 100th) and counted."""
+        if self.lowlatency and len(data) > bus.LOWLATENCY_MAX_BYTES:
+            self.oversize += 1
+            if self.oversize == 1 or self.oversize % 100 == 0:
+                self.ctx.log.error("CP frame %d: %d B (%d objects) is over the %d B zenoh's low-latency transport "
+                                   "carries: not sent (%d so far); set cp.lowlatency: false in the scenario for frames "
+                                   "this large", frame, len(data), objects, bus.LOWLATENCY_MAX_BYTES, self.oversize)
+            return False
         pub.put(data)
         if self.mirror:
             mirror.put(data)
-        self.cp_tx.add(seq=self.seq, frame=int(meta["frame"]), run_t=float(meta["run_t"]), send_ns=t_send,
-                       bytes=len(data), objects=len(frame), world_to_send_ms=(t_send - meta["wall_ns"]) / 1e6)
+        return True
 
 
 def main(ctx: NodeContext) -> int:

@@ -13,6 +13,7 @@ CAV entry (``cav-1`` .. ``cav-N``) departing ``spacing_s`` apart.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,10 @@ class CpSpec:
     """Offered rate of the probe; above the link's capacity, so that the link, not the sender, limits."""
     direct_mirror: bool = True
     """Mirror each CP message to the first CAV over a direct (unemulated) path: the middleware's own cost."""
+    lowlatency: bool = True
+    """The CP sessions use zenoh's low-latency transport (``testbed.nodes.bus``): ~0.1 ms less
+    middleware delay, messages up to 48,000 B (705 objects; a larger frame is logged and not sent).
+    Default: on for "objects", off for "raw", whose frames it cannot carry."""
 
 
 @dataclass(frozen=True)
@@ -283,7 +288,13 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             probe_mbps=pr.number("probe_mbps", cp.probe_mbps, minimum=0.0, min_exclusive=True, maximum=10_000.0),
             direct_mirror=_bool(pr, "direct_mirror", cp.direct_mirror),
         )
-        pr.finish(("mode", "raw_points", "max_age_s", "probe_seconds", "probe_mbps", "direct_mirror"))
+        raw_mode = cp.mode == "raw"
+        lowlatency = _bool(pr, "lowlatency", not raw_mode)
+        if lowlatency and raw_mode:
+            pr.fail("lowlatency", "raw point-cloud frames are larger than the 48,000 B zenoh's low-latency "
+                                  "transport carries; leave it out or set it to false with mode: raw")
+        cp = dataclasses.replace(cp, lowlatency=lowlatency)
+        pr.finish(("mode", "raw_points", "max_age_s", "probe_seconds", "probe_mbps", "direct_mirror", "lowlatency"))
 
     dl = DownloadSpec()
     if r.has("download"):

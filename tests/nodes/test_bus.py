@@ -157,3 +157,37 @@ def test_large_replies_cross_the_link_not_shared_memory():
         q.undeclare()
         relay.stop()
         rsu.close()
+
+
+def test_lowlatency_is_per_transport_and_does_not_fragment():
+    """What the CP sessions rely on (bus module doc): an RSU peer that offers zenoh's low-latency
+    transport still serves a normal client 256 KiB replies (fragmented), gives a low-latency client
+    CP-sized messages, and loses without an error what is larger than it carries; if a zenoh
+    upgrade makes the last assertion fail, the RSU's size guard (rsu_node._send) can go."""
+    udp, tcp = bus.free_udp_port(), bus.free_port()
+    rsu = bus.peer([bus.endpoint("udp", udp), bus.endpoint("tcp", tcp)], lowlatency=True)
+    sessions = [rsu]
+    try:
+        big = bytes(256 * 1024)
+        q = rsu.declare_queryable("ldt/t/chunk", lambda query: query.reply("ldt/t/chunk", big))
+        pub = rsu.declare_publisher("ldt/rsu/t/cp", congestion_control=zenoh.CongestionControl.DROP,
+                                    reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+        normal = bus.client_via(bus.endpoint("tcp", tcp))
+        sessions.append(normal)
+        replies = [r.ok.payload.to_bytes() for r in normal.get("ldt/t/chunk", timeout=5) if r.ok]
+        assert [len(r) for r in replies] == [len(big)]
+        fast = bus.client_via(bus.endpoint("udp", udp), lowlatency=True)
+        sessions.append(fast)
+        got: list[int] = []
+        sub = fast.declare_subscriber("ldt/rsu/t/cp", lambda s: got.append(len(s.payload.to_bytes())))
+        time.sleep(0.3)
+        for n in (3456, bus.LOWLATENCY_MAX_BYTES, 70_000, 100):
+            pub.put(bytes(n))
+            time.sleep(0.1)
+        assert _wait(lambda: 100 in got)
+        assert got == [3456, bus.LOWLATENCY_MAX_BYTES, 100]
+        for h in (sub, pub, q):
+            h.undeclare()
+    finally:
+        for s in reversed(sessions):
+            s.close()

@@ -40,6 +40,8 @@ def test_count_replicates_cavs():
     (lambda d: d["rsus"].append({"id": "rsu-1", "intersection": 2}), "rsus[1].id"),
     (lambda d: d.update(links={"wifi": "wifi-6ghz"}), "links.wifi"),
     (lambda d: d.update(cp={"mode": "pointcloud"}), "cp.mode"),
+    (lambda d: d.update(cp={"mode": "raw", "lowlatency": True}), "cp.lowlatency"),
+    (lambda d: d.update(cp={"lowlatency": "yes"}), "cp.lowlatency"),
     (lambda d: d.update(download={"prefer": ["mmwave", "lte"]}), "download.prefer"),
     (lambda d: d.update(faults=[{"kind": "kill", "at_s": 1, "node": "rsu-7"}]), "faults[0].node"),
     (lambda d: d.update(faults=[{"kind": "outage", "at_s": 1, "cav": "cav-1", "link": "laser"}]), "faults[0].link"),
@@ -55,6 +57,19 @@ def test_bad_scenarios_name_the_key(mutate, where):
     with pytest.raises(ProfileError) as exc:
         parse_scenario(data, source="s.yaml")
     assert f"s.yaml: {where}" in str(exc.value)
+
+
+@pytest.mark.parametrize("cp, want", [
+    (None, True), ({"mode": "objects"}, True), ({"mode": "raw"}, False),
+    ({"mode": "objects", "lowlatency": False}, False), ({"mode": "raw", "lowlatency": False}, False),
+])
+def test_cp_lowlatency_defaults_to_on_for_object_lists_only(cp, want, tmp_path):
+    data = copy.deepcopy(BASE)
+    if cp is not None:
+        data["cp"] = cp
+    scn = parse_scenario(data)
+    assert scn.cp.lowlatency is want
+    assert make_plan(scn, tmp_path)["cp"]["lowlatency"] is want
 
 
 def test_plan_pins_each_radio_to_its_own_relay(tmp_path):
