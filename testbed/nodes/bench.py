@@ -24,8 +24,14 @@
   over zenoh/TCP through the TCP relay and once over zenoh's reliable UDP
   (QUIC, ``?rel=1``) through the UDP relay, and once on a direct session
   (no link: what zenoh, Python and the downloader cost). Per N: time to the last byte
-  (mean, max) against ``size / rate + delay`` of the link (rate: the capacity
-  trace's mean; delay: the profile's base one-way delay), and the data rate.
+  (mean, max) against ``size / rate + delay`` of the link (delay: the profile's
+  base one-way delay), with the rate read two ways: the capacity trace's
+  long-run mean ("expected"), and what the trace offered during that very
+  download ("window": the bundle pushed through an idle copy of the link's
+  trace server, at the link's clock origin, from the request on). The
+  mmWave trace has two body blockages per 5 s at ~60 % capacity, so a
+  download that meets one takes longer than the mean says, by design of the
+  profile; the window figure is the one that tells the emulator's fidelity.
 
 Everything but the links runs in this process (GIL and 2 cores shared by
 relays, RSU and CAVs), so the numbers are what this testbed achieves here,
@@ -84,8 +90,10 @@ class LinksProcess:
                                       str(self.plan_path), "--id", "links"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=open(run_dir / "links.stderr", "wb"), text=True)
         assert self.proc.stdout is not None
+        self.epochs_ns: dict[str, int] = {}  # link name -> its clock origin (the trace's time 0)
         for line in self.proc.stdout:
             if '"ready"' in line:
+                self.epochs_ns = {k: int(v) for k, v in json.loads(line).get("epochs_ns", {}).items()}
                 return
         raise RuntimeError(f"the links process did not start: {(run_dir / 'links.stderr').read_text()[-2000:]}")
 
@@ -264,6 +272,10 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     else r_spec.trace.mean_mbps(wprof.down.mtu))
             delay_ms = wprof.down.delay.base_ms if wprof.down.delay else 0.0
             expected_ms = size * 8 / (rate * 1e6) * 1e3 + delay_ms
+
+            def window_expected_ms(i: int, t0_ns: int) -> float:
+                epoch = lp.epochs_ns.get(f"cav-{i + 1}.mmwave")
+                return expected_ms if epoch is None else download_window_ms(wprof, size, epoch, t0_ns)
             for transport in transports:
                 for n in download_counts:
                     dl_sessions = []
@@ -286,10 +298,17 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     [t.join() for t in ths]
                     for s in dl_sessions:
                         s.close()
-                    ok = [r for r in results if r is not None and r.ok]
-                    times = [r.latency_to_last_byte_ms for r in ok]
+                    ok = [(i, r) for i, r in enumerate(results) if r is not None and r.ok]
+                    times = [r.latency_to_last_byte_ms for _, r in ok]
+                    # the direct session has no link: the mean-rate figure is its only yardstick
+                    windows = [window_expected_ms(i, r.t_request_ns) if transport != "direct" else expected_ms
+                               for i, r in ok]
+                    ok = [r for _, r in ok]
                     row = {"transport": transport, "cavs": n, "ok": len(ok), "bytes": size,
                            "expected_ms": expected_ms, "mean_ms": float(np.mean(times)) if times else None,
+                           "window_expected_ms": float(np.mean(windows)) if windows else None,
+                           "x_window_mean": float(np.mean([t / w for t, w in zip(times, windows)])) if times else None,
+                           "x_window_max": float(np.max([t / w for t, w in zip(times, windows)])) if times else None,
                            "max_ms": float(np.max(times)) if times else None,
                            "loaded_mean_ms": float(np.mean([r.latency_to_loaded_ms for r in ok])) if ok else None,
                            "rate_mbps_mean": float(np.mean([r.rate_mbps for r in ok])) if ok else None,
@@ -313,6 +332,24 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
     return result
 
 
+def download_window_ms(profile, nbytes: int, epoch_ns: int, t0_ns: int) -> float:
+    """Milliseconds the link's down direction needs for ``nbytes`` asked for at ``t0_ns``: an
+    idle copy of its rate server at the link's clock origin ``epoch_ns`` (so a capacity trace
+    is read from the same instant the relay was at), plus the base one-way delay. What the
+    link offered that transfer, where ``size / mean rate`` is what it offers on average."""
+    from testbed.net.impairments.shaper import ConstantRateServer, TraceServer
+
+    down = profile.down
+    delay_ms = down.delay.base_ms if down.delay else 0.0
+    if down.rate is None:
+        return delay_ms
+    if down.rate.trace is not None:
+        server = TraceServer(down.rate.trace, down.mtu, nbytes, epoch_ns)
+    else:
+        server = ConstantRateServer(down.rate.mbps, nbytes, epoch_ns)
+    return (server.admit(t0_ns, nbytes) - t0_ns) / 1e6 + delay_ms
+
+
 def _f(x, fmt=".2f") -> str:
     return "-" if x is None else format(x, fmt)
 
@@ -333,15 +370,18 @@ def format_table(r: dict[str, Any]) -> str:
         lines.append(f"(the {r['warm_probe_hz']:g} Hz row: the same path while the message rate keeps the host's CPUs "
                      f"awake; at {CP_RATE_HZ:g} Hz every message wakes an idle CPU first, which on a virtual machine "
                      "costs a VM exit; the target is judged on the 10 Hz rows)")
-    lines += ["", f"agent download over {r['mmwave']}: expected = size / mean rate (IP bytes) + base delay", "",
-              f"{'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'mean ms':>8} {'max ms':>8} "
-              f"{'x expected':>10} {'loaded ms':>9} {'Mbps':>7} {'retries':>7}"]
+    lines += ["", f"agent download over {r['mmwave']}: expected = size / mean rate (IP bytes) + base delay; "
+              "window = size through the link's capacity trace from each download's request on + base delay "
+              "(what the link offered then: a blockage in the trace makes it longer)", "",
+              f"{'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'window':>7} {'mean ms':>8} "
+              f"{'max ms':>8} {'x expected':>10} {'x window':>8} {'loaded ms':>9} {'Mbps':>7} {'retries':>7}"]
     for d in r["downloads"]:
         ratio = d["mean_ms"] / d["expected_ms"] if d["mean_ms"] else None
         lines.append(f"{d['transport']:>9} {d['cavs']:>4} {d['ok']:>3} {d['bytes'] / 1e6:>6.2f} "
-                     f"{d['expected_ms']:>8.1f} {_f(d['mean_ms'], '.1f'):>8} {_f(d['max_ms'], '.1f'):>8} "
-                     f"{_f(ratio):>10} {_f(d['loaded_mean_ms'], '.1f'):>9} {_f(d['rate_mbps_mean'], '.0f'):>7} "
-                     f"{d['retries']:>7}")
+                     f"{d['expected_ms']:>8.1f} {_f(d.get('window_expected_ms'), '.1f'):>7} "
+                     f"{_f(d['mean_ms'], '.1f'):>8} {_f(d['max_ms'], '.1f'):>8} "
+                     f"{_f(ratio):>10} {_f(d.get('x_window_mean')):>8} {_f(d['loaded_mean_ms'], '.1f'):>9} "
+                     f"{_f(d['rate_mbps_mean'], '.0f'):>7} {d['retries']:>7}")
     lines.append("")
     lines.append("All CAVs, the RSU and the downloads share this process (GIL) and the host's 2 cores with the "
                  "links process: the figures are this testbed's, not the radio's.")

@@ -92,7 +92,8 @@ def main(ctx: NodeContext) -> int:
             sessions.append(s.declare_subscriber(bus.K.cavs(rid), on_cavs))
         # outages that start once a link has delivered N bytes down (mid-download, whatever the timing)
         by_bytes = [dict(f) for f in plan.get("faults", []) if f["kind"] == "outage" and f.get("after_bytes") is not None]
-        ctx.emit("ready", links=sorted(relays))
+        # each link's clock origin: where its capacity trace and outage schedule start (time.time_ns)
+        ctx.emit("ready", links=sorted(relays), epochs_ns={n: r.link.start_ns for n, r in relays.items()})
         while not ctx.stop.is_set():
             now = time.monotonic()
             for f in by_bytes:

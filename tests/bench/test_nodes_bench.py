@@ -29,4 +29,6 @@ def test_cp_latency_within_half_a_millisecond_of_the_link_at_p50(single):
 def test_download_within_ten_percent_of_size_over_rate_plus_delay(single):
     (tcp,) = [d for d in single["downloads"] if d["transport"] == "tcp"]
     assert tcp["ok"] == 1
-    assert tcp["mean_ms"] <= 1.10 * tcp["expected_ms"], tcp
+    # rate: what the link's capacity trace offered during this download (a blockage in the
+    # mmWave trace lowers it for 250-450 ms twice per 5 s); the mean-rate figure is printed beside it
+    assert tcp["x_window_max"] <= 1.10, tcp

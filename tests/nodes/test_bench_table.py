@@ -37,3 +37,33 @@ def test_bench_rejects_a_warm_probe_rate_out_of_range():
                               chunk_kib=256, depth=6, warm_probe_hz=5.0, json=False)
     with pytest.raises(UserError, match="--warm-probe-hz"):
         cmd_bench(args)
+
+
+def test_download_window_is_what_the_link_offered_from_the_request_on():
+    from testbed.net.profile import load_profile
+    from testbed.nodes.bench import download_window_ms
+
+    const = load_profile("example")  # 32 Mbps, 5 ms base delay
+    assert download_window_ms(const, 400_000, 10**18, 10**18 + 123) == pytest.approx(400_000 * 8 / 32e3 + 5.0, abs=1e-6)
+    mm = load_profile("mmwave-60ghz")  # a capacity trace with two blockages per 5 s period
+    n, epoch = 11_840_000, 1_700_000_000_000_000_000
+    period_ms = mm.down.rate.trace.period_ms
+    windows = [download_window_ms(mm, n, epoch, epoch + t * 1_000_000) for t in range(0, period_ms, 10)]
+    mean_rate_ms = n * 8 / (mm.down.rate.trace.mean_mbps(mm.down.mtu) * 1e3) + mm.down.delay.base_ms
+    assert min(windows) < mean_rate_ms < max(windows)
+    assert max(windows) > 1.4 * min(windows)  # a download that meets a blockage takes longer
+    assert sum(windows) / len(windows) == pytest.approx(mean_rate_ms, rel=0.05)
+    # the profile's calibration: any whole 11.8 MB download still gets >= 711 Mbps (the paper's minimum)
+    assert n * 8 / ((max(windows) - mm.down.delay.base_ms) * 1e3) >= 711
+    # the link's clock origin matters: the same request instant, a period later, is the same window
+    assert download_window_ms(mm, n, epoch, epoch + 1_234_000_000) == \
+        download_window_ms(mm, n, epoch, epoch + 1_234_000_000 + period_ms * 1_000_000)
+
+
+def test_table_shows_both_download_yardsticks():
+    d = {"transport": "tcp", "cavs": 1, "ok": 1, "bytes": 11_840_000, "expected_ms": 76.9, "window_expected_ms": 104.0,
+         "mean_ms": 108.0, "max_ms": 108.0, "x_window_mean": 1.04, "x_window_max": 1.04, "loaded_mean_ms": 200.0,
+         "rate_mbps_mean": 877.0, "retries": 0}
+    text = format_table({"cp": [], "downloads": [d], "wifi": "w", "mmwave": "mmwave-60ghz", "seconds": 5.0})
+    (line,) = [ln for ln in text.splitlines() if ln.strip().startswith("tcp")]
+    assert "104.0" in line and "1.40" in line and "1.04" in line  # window, x expected, x window
