@@ -571,6 +571,7 @@ class Downloader:
 
     def _download(self, run: _Run) -> None:
         name, res = run.name, run.result
+        self._prefetch_head(run)
         index_bytes, _ = self._get(run, f"{name}/index", -1, None)
         res.t_index_ns = self.clock()
         ix = _parse_index(name, index_bytes, self.max_bundle_bytes)
@@ -631,6 +632,20 @@ class Downloader:
         self.forget(name)
         log.info("agent download %s: loaded, %d bytes, %.1f ms to the last byte, %.1f ms to loaded", name,
                  ix["total_bytes"], res.latency_to_last_byte_ms or 0.0, res.latency_to_loaded_ms or 0.0)
+
+    def _prefetch_head(self, run: _Run) -> None:
+        """On a fresh download, let the transport the index will come from send the index query
+        and the first chunks' right away (``ZenohTransport.prefetch``); a resumed one holds chunks
+        already. Nothing is trusted earlier for it: each chunk is checked against the signed index."""
+        if run.name in self._partials or (self.persist_partial and (self._partial_dir(run.name) / "index.json").is_file()):
+            return
+        now = self.clock()
+        first = next((t for t in self.transports if self._eligible(t.name, now)), None)
+        prefetch = getattr(first, "prefetch", None)
+        if prefetch is not None:
+            timeout = _expected_timeout(self.chunk_timeout_s, first.name)
+            prefetch(f"{run.name}/index", timeout)
+            prefetch(f"{run.name}/chunk/0", timeout)
 
     def _check_index(self, name: str, ix: dict[str, Any], manifest: dict[str, Any]) -> None:
         """The (unsigned) index against the signed manifest."""

@@ -9,6 +9,14 @@ the queries for chunks *k+1 .. k+depth* (zenoh queries are asynchronous:
 A speculative query that is never asked for (the last chunks, a failover) is
 dropped; at most ``depth`` chunks beyond the one in flight cross a link that
 then fails.
+
+``prefetch`` starts that pipeline before the downloader asks: on a fresh
+download it prefetches the index and then chunk 0 (with the ``depth`` after
+it), in that order, so the first chunks follow the index over the link
+instead of one round trip later (the serial index
+round trip was the largest fixed cost of a download, ~2.3 ms of a 70 ms one
+over mmWave). The downloader still checks every chunk against the signed
+index before it keeps it; a refused index leaves those replies unread.
 """
 
 from __future__ import annotations
@@ -40,6 +48,23 @@ class ZenohTransport:
 
     def _issue(self, session: zenoh.Session, key: str, timeout_s: float):
         return session.get(f"{self.prefix}/{key}", timeout=timeout_s)
+
+    def prefetch(self, key: str, timeout_s: float) -> None:
+        """Send the query for ``key`` now (for a chunk, also the ``depth`` after it), for
+        ``fetch`` to hand over later; nothing when pipelining is off or the radio is down."""
+        if self.depth <= 0:
+            return
+        session = self.session_of(0.0)
+        if session is None:
+            return
+        m = _CHUNK.match(key)
+        keys = [key] if m is None else [f"{m['head']}{j}" for j in range(int(m["k"]), int(m["k"]) + 1 + self.depth)]
+        try:
+            for nxt in keys:
+                if nxt not in self._pending:
+                    self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5), time.monotonic())
+        except zenoh.ZError:
+            self._pending.clear()
 
     def fetch(self, key: str, timeout_s: float) -> bytes:
         session = self.session_of(min(timeout_s, 0.5))

@@ -517,3 +517,24 @@ def test_per_transport_timeouts_and_settings(env):
     timeouts = [r for r in res.chunk_log if r["outcome"] == "timeout"]
     assert timeouts and all(r["t_done_ns"] - r["t_request_ns"] == 10_000_000 for r in timeouts)
     assert set(REFUSALS) >= {"unsigned", "wrong_key", "bad_signature", "hash_mismatch", "truncated"}
+
+
+def test_a_fresh_download_lets_its_first_transport_prefetch_and_a_resumed_one_does_not(env):
+    """The index query and then chunk 0's go out before the downloader waits for the index
+    (ZenohTransport.prefetch); the chunks are still checked against the signed index."""
+    calls: list[tuple[str, str]] = []
+    for link in env.links.values():
+        link.prefetch = lambda key, timeout_s, name=link.name: calls.append((name, key))
+    env.links["mmwave"].die_after_chunks = 7
+    for name in ("wifi", "cellular"):
+        env.links[name].die_after_chunks = 0
+    dl = env.downloader()
+    first = dl.download(NAME)
+    assert not first.ok and first.resumable
+    assert calls == [("mmwave", f"{NAME}/index"), ("mmwave", f"{NAME}/chunk/0")]
+    for link in env.links.values():
+        link.die_after_chunks = None
+    calls.clear()
+    env.clock.advance(5.0)
+    assert dl.download(NAME).ok
+    assert calls == []  # it holds chunks 0-6 already: nothing asked for ahead of time
