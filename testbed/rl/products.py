@@ -44,7 +44,7 @@ class Product:
     """One product call: the operator and the layout of every tensor argument."""
 
     op: Any
-    args: tuple  # ("tensor", shape, stride, dtype) for tensors, the value otherwise
+    args: tuple  # ("tensor", shape, stride, dtype, storage ptr, offset, storage bytes), or the value
     kwargs: tuple  # (name, same encoding) pairs
 
     @property
@@ -120,7 +120,6 @@ class Replay:
         if not steps or not any(steps):
             raise ValueError("no products recorded")
         self.steps = steps
-        self._seed = seed
         one: dict = {}  # the steps of a cycle share their buffers, as in training
         self._calls = [self._materialise(s, seed + i, one) for i, s in enumerate(steps)]
         two: tuple[dict, dict] = ({}, {})  # each thread its own buffers
