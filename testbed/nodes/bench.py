@@ -298,12 +298,12 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     [t.join() for t in ths]
                     for s in dl_sessions:
                         s.close()
-                    ok = [(i, r) for i, r in enumerate(results) if r is not None and r.ok]
-                    times = [r.latency_to_last_byte_ms for _, r in ok]
+                    ok_at = [i for i, r in enumerate(results) if r is not None and r.ok]
+                    ok = [results[i] for i in ok_at]
+                    times = [r.latency_to_last_byte_ms for r in ok]
                     # the direct session has no link: the mean-rate figure is its only yardstick
-                    windows = [window_expected_ms(i, r.t_request_ns) if transport != "direct" else expected_ms
-                               for i, r in ok]
-                    ok = [r for _, r in ok]
+                    windows = [window_expected_ms(i, results[i].t_request_ns) if transport != "direct" else expected_ms
+                               for i in ok_at]
                     row = {"transport": transport, "cavs": n, "ok": len(ok), "bytes": size,
                            "expected_ms": expected_ms, "mean_ms": float(np.mean(times)) if times else None,
                            "window_expected_ms": float(np.mean(windows)) if windows else None,

@@ -31,7 +31,7 @@ message it delivered was 65,479 B over ``udp/`` and 49,144 B over ``tcp/``,
 anything larger vanished without an error, so senders on it keep under
 ``LOWLATENCY_MAX_BYTES`` (raw point-cloud frames never use it). Measured in
 ``ldt node bench``: CP p50 over the link's delay went from +0.38..0.55 ms to
-+0.32..0.36 ms on this host.
++0.21..0.44 ms on this host (docs/nodes.md).
 
 Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 

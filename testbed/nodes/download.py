@@ -403,9 +403,12 @@ class Downloader:
         except OSError:
             pass
 
+    def _partial_on_disk(self, name: str) -> bool:
+        return self.persist_partial and (self._partial_dir(name) / "index.json").is_file()
+
     def _load_partial(self, name: str) -> _Partial | None:
         d = self._partial_dir(name)
-        if not self.persist_partial or not (d / "index.json").is_file():
+        if not self._partial_on_disk(name):
             return None
         try:
             meta = json.loads((d / "state.json").read_text())
@@ -637,7 +640,7 @@ class Downloader:
         """On a fresh download, let the transport the index will come from send the index query
         and the first chunks' right away (``ZenohTransport.prefetch``); a resumed one holds chunks
         already. Nothing is trusted earlier for it: each chunk is checked against the signed index."""
-        if run.name in self._partials or (self.persist_partial and (self._partial_dir(run.name) / "index.json").is_file()):
+        if run.name in self._partials or self._partial_on_disk(run.name):
             return
         now = self.clock()
         first = next((t for t in self.transports if self._eligible(t.name, now)), None)

@@ -291,8 +291,10 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         raw_mode = cp.mode == "raw"
         lowlatency = _bool(pr, "lowlatency", not raw_mode)
         if lowlatency and raw_mode:
-            pr.fail("lowlatency", "raw point-cloud frames are larger than the 48,000 B zenoh's low-latency "
-                                  "transport carries; leave it out or set it to false with mode: raw")
+            from testbed.nodes.bus import LOWLATENCY_MAX_BYTES
+
+            pr.fail("lowlatency", f"raw point-cloud frames are larger than the {LOWLATENCY_MAX_BYTES:,} B zenoh's "
+                                  "low-latency transport carries; leave it out or set it to false with mode: raw")
         cp = dataclasses.replace(cp, lowlatency=lowlatency)
         pr.finish(("mode", "raw_points", "max_age_s", "probe_seconds", "probe_mbps", "direct_mirror", "lowlatency"))
 

@@ -13,9 +13,8 @@ then fails.
 ``prefetch`` starts that pipeline before the downloader asks: on a fresh
 download it prefetches the index and then chunk 0 (with the ``depth`` after
 it), in that order, so the first chunks follow the index over the link
-instead of one round trip later (the serial index
-round trip was the largest fixed cost of a download, ~2.3 ms of a 70 ms one
-over mmWave). The downloader still checks every chunk against the signed
+instead of one round trip later (the serial index round trip was the
+largest fixed cost of a download, ~2.3 ms of a 70 ms one over mmWave). The downloader still checks every chunk against the signed
 index before it keeps it; a refused index leaves those replies unread.
 """
 
@@ -58,13 +57,20 @@ class ZenohTransport:
         if session is None:
             return
         m = _CHUNK.match(key)
-        keys = [key] if m is None else [f"{m['head']}{j}" for j in range(int(m["k"]), int(m["k"]) + 1 + self.depth)]
         try:
-            for nxt in keys:
-                if nxt not in self._pending:
-                    self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5), time.monotonic())
+            self._hold(session, [key] + ([] if m is None else self._following(m, int(m["k"]))), timeout_s)
         except zenoh.ZError:
             self._pending.clear()
+
+    def _following(self, m: re.Match, k: int) -> list[str]:
+        """Keys of the ``depth`` chunks after chunk ``k`` (``m``: a match of a chunk key)."""
+        return [f"{m['head']}{j}" for j in range(k + 1, k + 1 + self.depth)]
+
+    def _hold(self, session: zenoh.Session, keys: list[str], timeout_s: float) -> None:
+        """Send the queries for ``keys`` not in flight yet, for ``fetch`` to hand over."""
+        for nxt in keys:
+            if nxt not in self._pending:
+                self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5), time.monotonic())
 
     def fetch(self, key: str, timeout_s: float) -> bytes:
         session = self.session_of(min(timeout_s, 0.5))
@@ -80,10 +86,7 @@ class ZenohTransport:
             m = _CHUNK.match(key)
             if m and self.depth > 0:
                 k = int(m["k"])
-                for j in range(k + 1, k + 1 + self.depth):
-                    nxt = f"{m['head']}{j}"
-                    if nxt not in self._pending:
-                        self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5), time.monotonic())
+                self._hold(session, self._following(m, k), timeout_s)
                 for old in [p for p in self._pending if (c := _CHUNK.match(p)) and int(c["k"]) <= k]:
                     del self._pending[old]
             for reply in handler:

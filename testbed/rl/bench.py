@@ -279,16 +279,18 @@ def run_bench(
             contenders.append((name, int(th), run))
             rows.append({"name": name, "kind": "ours", "precision": prec, "workers": int(workers), "torch_threads": int(th),
                          "train_default": (prec, int(workers), int(th)) == TRAIN_DEFAULT})
+        if first_agent is None:  # every variant skipped: an fp32 agent for d3rlpy's data and inference
+            first_agent, first_buf = _ours(data, "fp32", 1, seed)[1]
         if ceiling_threads:
-            rec_agent, rec_buf = _ours(data, "fp32", 1, seed)[1]
-            replay = Replay(record_step(rec_agent, rec_buf), seed=seed)
+            # recording restores the agent's state bit for bit, so a contender's fp32 agent serves
+            fp32, fp32_buf = ((first_agent, first_buf) if first_agent.cfg.matmul_precision == "fp32"
+                              else _ours(data, "fp32", 1, seed)[1])
+            replay = Replay(record_step(fp32, fp32_buf), seed=seed)
             for th in ceiling_threads:
                 name = f"ceiling: products alone, {th} thread{'s' if th > 1 else ''}"
                 contenders.append((name, 1, lambda n, th=th: replay.run(n, threads=th) or {}))
                 rows.append({"name": name, "kind": "ceiling", "precision": "fp32", "torch_threads": 1, "threads": int(th),
                              "products_per_step": replay.products_per_step, "macs_per_step": replay.macs_per_step})
-        if first_agent is None:  # every variant skipped: an fp32 agent for d3rlpy's data and inference
-            first_agent, first_buf = _ours(data, "fp32", 1, seed)[1]
         if include_d3rlpy:
             for th in d3rlpy_threads:
                 got = _d3rlpy(first_buf, seed)
