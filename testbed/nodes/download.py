@@ -131,7 +131,11 @@ class TransportTimeout(TransportError):
 
 @runtime_checkable
 class Transport(Protocol):
-    """One radio link to an agent store. ``name``: the link ("mmwave", "wifi", "cellular")."""
+    """One radio link to an agent store. ``name``: the link ("mmwave", "wifi", "cellular").
+
+    A transport that pipelines may also offer ``prefetch(key, timeout_s)`` (send a query now,
+    hand its reply to a later ``fetch``) and ``chunk_count(name, count)`` (the index was read:
+    bundle ``name`` has ``count`` chunks); the downloader calls them where present."""
 
     name: str
 
@@ -579,6 +583,10 @@ class Downloader:
         res.t_index_ns = self.clock()
         ix = _parse_index(name, index_bytes, self.max_bundle_bytes)
         res.chunk_count, res.image_bytes = ix["chunk_count"], ix["total_bytes"]
+        for t in self.transports:  # a pipelining transport asks for no chunk past the last
+            tell = getattr(t, "chunk_count", None)
+            if tell is not None:
+                tell(name, ix["chunk_count"])
         files = {f["name"]: f for f in ix["files"]}
         if SIGNATURE not in files or not ix.get("signed", True):
             raise _Refused("unsigned", f"the index of {name} lists no {SIGNATURE}: the bundle is not signed")

@@ -14,8 +14,20 @@ then fails.
 download it prefetches the index and then chunk 0 (with the ``depth`` after
 it), in that order, so the first chunks follow the index over the link
 instead of one round trip later (the serial index round trip was the
-largest fixed cost of a download, ~2.3 ms of a 70 ms one over mmWave). The downloader still checks every chunk against the signed
-index before it keeps it; a refused index leaves those replies unread.
+largest fixed cost of a download, ~2.3 ms of a 70 ms one over mmWave). The
+downloader still checks every chunk against the signed index before it keeps
+it; a refused index leaves those replies unread. Once it has read the index,
+the downloader tells the transport how many chunks there are
+(``chunk_count``), so that no query goes out for a chunk past the last one
+(before that, a bundle shorter than the prefetch gets error replies for the
+chunks it does not have).
+
+Queries ask for no consolidation: zenoh's default for a plain key expression
+(``AUTO``, which is ``LATEST``) holds every reply back until the queryable's
+final message has arrived, and on a link that final message can sit behind
+the next chunk's first 64 KB batch. Measured over the mmWave link: the index
+reached the downloader 2.4 ms after the relay delivered it. Each key here has
+one queryable (its RSU), so there is nothing to consolidate.
 """
 
 from __future__ import annotations
@@ -44,9 +56,14 @@ class ZenohTransport:
         self.depth = int(depth)
         self.why_down = why_down
         self._pending: dict[str, tuple[zenoh.Session, object, float]] = {}
+        self._chunk_counts: dict[str, int] = {}  # "<name>/chunk/" -> chunks the bundle has
 
     def _issue(self, session: zenoh.Session, key: str, timeout_s: float):
-        return session.get(f"{self.prefix}/{key}", timeout=timeout_s)
+        return session.get(f"{self.prefix}/{key}", timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+
+    def chunk_count(self, name: str, count: int) -> None:
+        """Bundle ``name`` has ``count`` chunks (its index says so): pipelining stops at the last."""
+        self._chunk_counts[f"{name}/chunk/"] = int(count)
 
     def prefetch(self, key: str, timeout_s: float) -> None:
         """Send the query for ``key`` now (for a chunk, also the ``depth`` after it), for
@@ -64,7 +81,8 @@ class ZenohTransport:
 
     def _following(self, m: re.Match, k: int) -> list[str]:
         """Keys of the ``depth`` chunks after chunk ``k`` (``m``: a match of a chunk key)."""
-        return [f"{m['head']}{j}" for j in range(k + 1, k + 1 + self.depth)]
+        end = min(k + 1 + self.depth, self._chunk_counts.get(m["head"], k + 1 + self.depth))
+        return [f"{m['head']}{j}" for j in range(k + 1, end)]
 
     def _hold(self, session: zenoh.Session, keys: list[str], timeout_s: float) -> None:
         """Send the queries for ``keys`` not in flight yet, for ``fetch`` to hand over."""

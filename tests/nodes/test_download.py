@@ -538,3 +538,13 @@ def test_a_fresh_download_lets_its_first_transport_prefetch_and_a_resumed_one_do
     env.clock.advance(5.0)
     assert dl.download(NAME).ok
     assert calls == []  # it holds chunks 0-6 already: nothing asked for ahead of time
+
+
+def test_every_transport_hears_the_chunk_count_from_the_index(env):
+    """A pipelining transport stops its speculative queries at the last chunk (ZenohTransport.chunk_count)."""
+    heard: list[tuple[str, str, int]] = []
+    for link in env.links.values():
+        link.chunk_count = lambda name, count, link_name=link.name: heard.append((link_name, name, count))
+    res = env.downloader().download(NAME)
+    assert res.ok
+    assert sorted(heard) == sorted((n, NAME, res.chunk_count) for n in env.links)

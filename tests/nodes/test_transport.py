@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import zenoh
+
 from testbed.nodes.transport import ZenohTransport
 
 
@@ -28,9 +30,11 @@ class _Session:
 
     def __init__(self) -> None:
         self.asked: list[str] = []
+        self.consolidation: list = []
 
-    def get(self, key: str, timeout: float):
+    def get(self, key: str, timeout: float, consolidation=None):
         self.asked.append(key)
+        self.consolidation.append(consolidation)
         return [_Reply(key.encode())]
 
 
@@ -60,3 +64,25 @@ def test_prefetch_does_nothing_without_pipelining_or_a_session():
     down = ZenohTransport("mmwave", lambda _t: None, "x", depth=3)
     down.prefetch("a/chunk/0", 1.0)  # the radio is down: no error, nothing held
     assert down._pending == {}
+
+
+def test_queries_ask_for_no_consolidation():
+    # zenoh's default (LATEST) would hold each reply until the queryable's final message is in
+    tr, s = _transport(depth=2)
+    tr.prefetch("a/index", 1.0)
+    tr.fetch("a/index", 1.0)
+    tr.fetch("a/chunk/0", 1.0)
+    assert s.consolidation and all(c == zenoh.ConsolidationMode.NONE for c in s.consolidation)
+
+
+def test_no_query_goes_past_the_last_chunk_once_the_count_is_known():
+    tr, s = _transport(depth=3)
+    p = "ldt/rsu/r/agents/"
+    tr.chunk_count("a", 3)
+    tr.fetch("a/chunk/0", 1.0)
+    assert s.asked == [p + f"a/chunk/{j}" for j in range(3)]
+    tr.fetch("a/chunk/1", 1.0)
+    tr.fetch("a/chunk/2", 1.0)
+    assert len(s.asked) == 3
+    tr.fetch("b/chunk/0", 1.0)  # another bundle: its count is not known, the full depth goes out
+    assert s.asked[3:] == [p + f"b/chunk/{j}" for j in range(4)]
