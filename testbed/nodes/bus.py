@@ -33,6 +33,15 @@ anything larger vanished without an error, so senders on it keep under
 ``ldt node bench``: CP p50 over the link's delay went from +0.38..0.55 ms to
 +0.21..0.44 ms on this host (docs/nodes.md).
 
+Transmission queue: zenoh's default holds 2 batches (64 KiB each) per
+priority, and a 256 KiB chunk reply is 5 of them, so the RSU's queryable
+thread blocked in ``reply`` until the single transmission thread had written
+the rest: the replies left in bursts, 0.2-2 ms per chunk, and the link
+relay's queue ran dry in mid-download. Every session here queues up to
+``TX_DATA_BATCHES`` (16, zenoh's maximum) at its data priority; over the
+mmWave link 12 downloads took 1.03-1.08x what the link's trace offered them,
+against 1.03-1.18x with the default (2 cores, the same hour).
+
 Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 
 =====================================  =====================================================
@@ -105,6 +114,10 @@ class K:
         return f"ldt/cloud/plan/{rsu}"
 
 
+#: batches of the transmission queue at the data priority (zenoh's maximum; its default is 2)
+TX_DATA_BATCHES = 16
+
+
 def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (), lowlatency: bool = False) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
@@ -119,6 +132,7 @@ def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (), 
     # a lost link is noticed within ~1 s instead of zenoh's default 10 s lease
     c.insert_json5("transport/link/tx/lease", "1000")
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    c.insert_json5("transport/link/tx/queue/size/data", str(TX_DATA_BATCHES))
     if lowlatency:  # see the module docstring; the transport needs QoS off
         c.insert_json5("transport/unicast/lowlatency", "true")
         c.insert_json5("transport/unicast/qos/enabled", "false")
