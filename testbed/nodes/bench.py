@@ -2,8 +2,9 @@
 
 ``ldt node bench`` measures, in one run on this machine:
 
-* **CP vs CAVs and objects**: one RSU publisher (this process, zenoh peer)
-  sends CP messages at 10 Hz to N CAV client sessions (N = 1, 5, 10, 20),
+* **CP vs CAVs and objects**: one RSU (a process of its own,
+  ``testbed.nodes.bench_rsu``: a zenoh peer serving what ``ldt run``'s RSU
+  serves) sends CP messages at 10 Hz to N CAV client sessions (N = 1, 5, 10, 20),
   each through its own Wi-Fi link (``wifi-5ghz``: a relay of its own, in a
   separate links process, the same code ``ldt run`` uses), with k objects per
   message (k = 1 .. 50). Per (N, k): CP latency p50 / p99 over all CAVs, PDR
@@ -33,15 +34,22 @@
   download that meets one takes longer than the mean says, by design of the
   profile; the window figure is the one that tells the emulator's fidelity.
 
-Everything but the links runs in this process (GIL and 2 cores shared by
-relays, RSU and CAVs), so the numbers are what this testbed achieves here,
-not what the radio could; the table says so.
+Three processes, as in ``ldt run``: the links (every relay, one reactor),
+the RSU, and this one with every CAV session and downloader (their GIL is
+shared, and all three share the host's cores), so the numbers are what this
+testbed achieves here, not what the radio could; the table says so. With the
+RSU in this process too, the relay's queue ran dry for milliseconds at a time
+in mid-download while the CAV side held the GIL: in one download each, the
+link's trace offered 12.3 ms of capacity that went unused, against 5.9 ms
+with the RSU apart (2 cores, the same hour; the packet logs against an idle
+copy of the link's rate server).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import queue
 import subprocess
 import sys
 import tempfile
@@ -78,7 +86,86 @@ def paper_size_bundle(directory: Path, private_key, hidden: int = 1700) -> Path:
     return path
 
 
-class LinksProcess:
+class _Child:
+    """A helper process of the bench: says ``{"event": "ready", ...}`` on a stdout line, then
+    answers each command line on stdin with one JSON line; its stderr goes to a file."""
+
+    def __init__(self, what: str, argv: list[str], stderr_path: Path, stop_line: str,
+                 ready_timeout_s: float = 60.0) -> None:
+        self.what, self.stderr_path, self.stop_line = what, stderr_path, stop_line
+        self._stderr = open(stderr_path, "wb")
+        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr,
+                                     text=True)
+        self._lines: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True, name=f"bench-{what}-stdout").start()
+        try:
+            while True:
+                msg = self._next(ready_timeout_s, "while starting")
+                if msg.get("event") == "ready":
+                    self.ready = msg
+                    return
+        except BaseException:
+            self.stop(grace_s=1.0)
+            raise
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:  # type: ignore[union-attr]
+            self._lines.put(line)
+        self._lines.put(None)
+
+    def _next(self, timeout_s: float, doing: str) -> dict[str, Any]:
+        """The next JSON line; RuntimeError with the stderr's tail if the child died or said nothing."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise RuntimeError(f"the bench's {self.what} process said nothing for {timeout_s:g} s {doing}; "
+                                   f"its stderr ends: {self._tail()}") from None
+            if line is None:
+                self._lines.put(None)  # the end stays the end for the next reader
+                raise RuntimeError(f"the bench's {self.what} process exited {doing} (rc {self.proc.wait()}); "
+                                   f"its stderr ends: {self._tail()}")
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue  # not a protocol line
+            if isinstance(msg, dict):
+                return msg
+
+    def _tail(self) -> str:
+        self._stderr.flush()
+        return self.stderr_path.read_text(errors="replace")[-2000:]
+
+    def ask(self, command: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+        """Send one command, return its answer; RuntimeError if refused, silent or dead."""
+        try:
+            self.proc.stdin.write(json.dumps(command) + "\n")  # type: ignore[union-attr]
+            self.proc.stdin.flush()  # type: ignore[union-attr]
+        except OSError:
+            pass  # it died: _next says so
+        answer = self._next(timeout_s, f"after {command.get('op')!r}")
+        if "error" in answer:
+            raise RuntimeError(f"the bench's {self.what} process refused {command}: {answer['error']}")
+        return answer
+
+    def stop(self, grace_s: float = 20.0) -> None:
+        """Ask it to stop (its stop line, then the end of stdin); killed after ``grace_s``."""
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.write(self.stop_line)  # type: ignore[union-attr]
+                self.proc.stdin.close()  # type: ignore[union-attr]
+            except OSError:
+                pass
+            try:
+                self.proc.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._stderr.close()
+
+
+class LinksProcess(_Child):
     """The links of a bench in a separate process (``ldt node links``), so relays do not share our GIL."""
 
     def __init__(self, run_dir: Path, links: list[dict]) -> None:
@@ -86,39 +173,21 @@ class LinksProcess:
         plan = {"run_dir": str(run_dir), "rsus": {}, "links": links, "faults": []}
         self.plan_path = run_dir / "plan.json"
         self.plan_path.write_text(json.dumps(plan), encoding="utf-8")
-        self.proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "node", "links", "--plan",
-                                      str(self.plan_path), "--id", "links"], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=open(run_dir / "links.stderr", "wb"), text=True)
-        assert self.proc.stdout is not None
-        self.epochs_ns: dict[str, int] = {}  # link name -> its clock origin (the trace's time 0)
-        for line in self.proc.stdout:
-            if '"ready"' in line:
-                self.epochs_ns = {k: int(v) for k, v in json.loads(line).get("epochs_ns", {}).items()}
-                return
-        raise RuntimeError(f"the links process did not start: {(run_dir / 'links.stderr').read_text()[-2000:]}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.proc.stdin.write("stop\n")
-                self.proc.stdin.flush()
-            except OSError:
-                pass
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        super().__init__("links", [sys.executable, "-m", "testbed.cli", "node", "links", "--plan",
+                                   str(self.plan_path), "--id", "links"], run_dir / "links.stderr", "stop\n")
+        # link name -> its clock origin (the trace's time 0)
+        self.epochs_ns: dict[str, int] = {k: int(v) for k, v in self.ready.get("epochs_ns", {}).items()}
 
 
-def _objects_message(k: int, seq: int, rng: np.random.Generator) -> cpm.CpMessage:
-    from testbed.twin.frame import PerceivedFrame
+class RsuProcess(_Child):
+    """The bench's RSU in a separate process (``testbed.nodes.bench_rsu``): CP publisher and agent store."""
 
-    f = PerceivedFrame(t=seq * 0.1, frame=seq, rsu_id="bench", track_id=np.arange(k), category=np.zeros(k, np.int8),
-                       length=np.full(k, 4.5), width=np.full(k, 1.8), x=rng.uniform(-30, 30, k),
-                       y=rng.uniform(-30, 30, k), yaw=rng.uniform(-3, 3, k), v=np.full(k, 5.0), v_lon=np.full(k, 5.0),
-                       v_lat=np.zeros(k))
-    return cpm.from_perceived(f, rsu_id=1, seq=seq, origin_xy=(0.0, 0.0))
+    def __init__(self, run_dir: Path, store_dir: Path, chunk_kib: int, listen: list[str]) -> None:
+        argv = [sys.executable, "-m", "testbed.nodes.bench_rsu", "--store", str(store_dir), "--chunk-kib",
+                str(chunk_kib), "--lowlatency"]
+        for ep in listen:
+            argv += ["--listen", ep]
+        super().__init__("RSU", argv, run_dir / "rsu.stderr", json.dumps({"op": "stop"}) + "\n")
 
 
 def _pct(a, q) -> float | None:
@@ -130,7 +199,6 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
               mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6, warm_probe_hz: float | None = 200.0,
               progress=None) -> dict[str, Any]:
     from testbed.net.profile import load_profile
-    from testbed.nodes.agent_store import AgentStore
     from testbed.nodes.download import Downloader
     from testbed.nodes.transport import ZenohTransport
     from testbed.nodes.signing import generate_key, load_private_key
@@ -147,25 +215,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
         store_dir.mkdir()
         bundle = paper_size_bundle(store_dir, load_private_key(keys.private))
         size = sum(p.stat().st_size for p in bundle.iterdir())
-        store = AgentStore(store_dir, chunk_size=chunk_kib * 1024)
-        store.prefetch(["paper-size"])
         cp_port, tcp_port, quic_port, direct_port = bus.free_udp_port(), bus.free_port(), bus.free_udp_port(), bus.free_port()
-        # as ldt run's object-mode RSU and CAVs: the CP sessions on zenoh's low-latency transport,
-        # the download clients on the normal one (bus module doc)
-        rsu = bus.peer([bus.endpoint("udp", cp_port), bus.endpoint("tcp", tcp_port),
-                        bus.endpoint("udp", quic_port, reliable_udp=True), bus.endpoint("tcp", direct_port)],
-                       lowlatency=True)
-
-        def answer(query: zenoh.Query) -> None:
-            path = str(query.key_expr).split("/agents/", 1)[1]
-            try:
-                query.reply(query.key_expr, store.answer(path))
-            except Exception as exc:  # noqa: BLE001
-                query.reply_err(str(exc))
-
-        qa = rsu.declare_queryable("ldt/rsu/bench/agents/**", answer)
-        pub = rsu.declare_publisher("ldt/rsu/bench/cp", congestion_control=zenoh.CongestionControl.DROP,
-                                    reliability=zenoh.Reliability.BEST_EFFORT, express=True)
         links, ports = [], []
         for i in range(nmax):
             w, m, q = bus.free_udp_port(), bus.free_port(), bus.free_udp_port()
@@ -177,8 +227,14 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                           "tcp": [[f"127.0.0.1:{m}", f"127.0.0.1:{tcp_port}"]]})
         lp = LinksProcess(tmp, links)
         sessions: list[zenoh.Session] = []
+        rsu: RsuProcess | None = None
         try:
-            say(f"links up: {len(links)} relays; bundle {size / 1e6:.2f} MB")
+            # as ldt run's object-mode RSU and CAVs: the CP sessions on zenoh's low-latency transport,
+            # the download clients on the normal one (bus module doc)
+            rsu = RsuProcess(tmp, store_dir, chunk_kib, [
+                bus.endpoint("udp", cp_port), bus.endpoint("tcp", tcp_port),
+                bus.endpoint("udp", quic_port, reliable_udp=True), bus.endpoint("tcp", direct_port)])
+            say(f"links up: {len(links)} relays; RSU up; bundle {size / 1e6:.2f} MB")
             # ---- CP
             recv: dict[int, list[tuple[int, int, int]]] = {i: [] for i in range(-1, nmax)}
 
@@ -194,8 +250,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             sessions.append(direct)
             direct.declare_subscriber("ldt/rsu/bench/cp", on(-1))
             cav_sessions: list[zenoh.Session] = []
-            rng = np.random.default_rng(1)
-            seq = 0
+
             def open_cav(i: int) -> zenoh.Session:
                 # the handshake and the first declarations are best-effort datagrams over a lossy link:
                 # a session that did not open, or opened deaf, is opened again (as ldt run's CAVs do)
@@ -208,7 +263,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     recv[i].clear()
                     for _ in range(8):
                         time.sleep(0.05)
-                        pub.put(bytes(16))
+                        rsu.ask({"op": "hello"}, timeout_s=10.0)
                     time.sleep(0.1)
                     if recv[i]:
                         return s
@@ -216,21 +271,13 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                 raise RuntimeError(f"CAV {i + 1}: no working session through its Wi-Fi link after 6 tries")
 
             def cp_row(n: int, k: int, rate_hz: float, duration_s: float) -> dict[str, Any]:
-                nonlocal seq
                 for v in recv.values():
                     v.clear()
-                first_seq = seq + 1
-                t0 = time.time_ns()
                 m = max(1, int(round(duration_s * rate_hz)))
-                period = 1.0 / rate_hz
-                start = time.monotonic()
-                for j in range(m):
-                    due = start + j * period
-                    time.sleep(max(0.0, due - time.monotonic()))
-                    seq += 1
-                    buf = cpm.encode(_objects_message(k, seq, rng))
-                    cpm.stamp(buf, time.time_ns())
-                    pub.put(bytes(buf))
+                t0 = time.time_ns()
+                sent = rsu.ask({"op": "cp", "objects": k, "rate_hz": rate_hz, "messages": m},
+                               timeout_s=duration_s + 30.0)
+                first_seq = sent["first_seq"]
                 time.sleep(0.3)
                 t1 = time.time_ns()
                 lat, pdrs = [], []
@@ -240,7 +287,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     lat.extend((r[2] - r[1]) / 1e6 for r in rows)
                 dlat = [(r[2] - r[1]) / 1e6 for r in recv[-1] if r[0] >= first_seq]
                 return {
-                    "cavs": n, "objects": k, "rate_hz": rate_hz, "bytes": len(buf), "messages": m,
+                    "cavs": n, "objects": k, "rate_hz": rate_hz, "bytes": sent["bytes"], "messages": m,
                     "latency_p50_ms": _pct(lat, 50), "latency_p99_ms": _pct(lat, 99),
                     "pdr_mean": float(np.mean(pdrs)), "pdr_min": float(np.min(pdrs)),
                     "direct_p50_ms": _pct(dlat, 50), "direct_p99_ms": _pct(dlat, 99),
@@ -318,9 +365,8 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
         finally:
             for s in sessions:
                 s.close()
-            qa.undeclare()
-            pub.undeclare()
-            rsu.close()
+            if rsu is not None:
+                rsu.stop()
             lp.stop()
         # link delays from the packet logs (written when the links process stopped)
         for row in result["cp"] + result["cp_warm"]:
@@ -383,6 +429,6 @@ def format_table(r: dict[str, Any]) -> str:
                      f"{_f(ratio):>10} {_f(d.get('x_window_mean')):>8} {_f(d['loaded_mean_ms'], '.1f'):>9} "
                      f"{_f(d['rate_mbps_mean'], '.0f'):>7} {d['retries']:>7}")
     lines.append("")
-    lines.append("All CAVs, the RSU and the downloads share this process (GIL) and the host's 2 cores with the "
-                 "links process: the figures are this testbed's, not the radio's.")
+    lines.append("The CAVs and their downloads share one process (GIL); the RSU and the links run in two others; "
+                 "all share the host's cores: the figures are this testbed's, not the radio's.")
     return "\n".join(lines)

@@ -35,6 +35,27 @@ from testbed.nodes.world_node import truth_from_message
 PROBE_PAYLOAD = 1200  # bytes per probe message: one Wi-Fi MTU-sized datagram with zenoh's header
 
 
+def answer_agents(store, query: zenoh.Query, prefix: str) -> tuple[str, int, str | None]:
+    """Reply to one query under ``prefix`` (``ldt/rsu/<id>/agents/``) from ``store`` (an
+    ``AgentStore``): ``select?...`` names the agent for a route, anything else is a store path.
+    Returns (path, bytes replied, error or None); a bad query gets an error reply, never raises."""
+    key = str(query.key_expr)
+    path = key[len(prefix):] if key.startswith(prefix) else ""
+    try:
+        if path == "select":
+            p = query.parameters
+            name = store.select(int(p.get("intersection") or 0), p.get("direction") or "",
+                                p.get("time_of_day") or None, p.get("weather") or None)
+            data = (name or "").encode()
+        else:
+            data = store.answer(path)
+        query.reply(query.key_expr, data)
+        return path, len(data), None
+    except Exception as exc:  # noqa: BLE001 - a bad query gets an error reply, never kills the RSU
+        query.reply_err(str(exc))
+        return path, 0, str(exc)
+
+
 class RsuNode:
     def __init__(self, ctx: NodeContext) -> None:
         from testbed.nodes.agent_store import AgentStore
@@ -73,23 +94,9 @@ class RsuNode:
             self.frames.put_nowait(sample.payload.to_bytes())
 
     def _on_agents(self, query: zenoh.Query) -> None:
-        key = str(query.key_expr)
-        prefix = bus.K.agents(self.ctx.id) + "/"
-        path = key[len(prefix):] if key.startswith(prefix) else ""
         t_ns = time.time_ns()
-        try:
-            if path == "select":
-                p = query.parameters
-                name = self.store.select(int(p.get("intersection") or 0), p.get("direction") or "",
-                                         p.get("time_of_day") or None, p.get("weather") or None)
-                data = (name or "").encode()
-            else:
-                data = self.store.answer(path)
-            query.reply(query.key_expr, data)
-            self.served.add(t_ns=t_ns, path=path, bytes=len(data), ok=True, error="")
-        except Exception as exc:  # noqa: BLE001 - a bad query gets an error reply, never kills the RSU
-            query.reply_err(str(exc))
-            self.served.add(t_ns=t_ns, path=path, bytes=0, ok=False, error=str(exc)[:200])
+        path, nbytes, error = answer_agents(self.store, query, bus.K.agents(self.ctx.id) + "/")
+        self.served.add(t_ns=t_ns, path=path, bytes=nbytes, ok=error is None, error=(error or "")[:200])
 
     def _on_probe(self, query: zenoh.Query) -> None:
         p = query.parameters

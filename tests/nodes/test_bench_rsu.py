@@ -1,0 +1,83 @@
+"""The bench's RSU process (testbed.nodes.bench_rsu) and the bench's child-process helper."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import pytest
+
+from testbed.nodes import bus
+from testbed.nodes import cp_message as cpm
+from testbed.nodes.bench import RsuProcess, _Child, paper_size_bundle
+from testbed.nodes.download import Downloader
+from testbed.nodes.signing import generate_key, load_private_key
+from testbed.nodes.transport import ZenohTransport
+
+
+@pytest.fixture
+def rsu(tmp_path):
+    keys = generate_key(tmp_path / "op.key", tmp_path / "op.pub")
+    store = tmp_path / "store"
+    store.mkdir()
+    paper_size_bundle(store, load_private_key(keys.private), hidden=32)
+    port = bus.free_port()
+    proc = RsuProcess(tmp_path, store, 4, [bus.endpoint("tcp", port)])
+    yield proc, port, keys, tmp_path
+    proc.stop()
+
+
+def test_it_publishes_cp_on_command_and_serves_bundles_through_the_rsu_code(rsu):
+    proc, port, keys, tmp = rsu
+    assert proc.ready["agents"] == ["paper-size"]
+    got: list[bytes] = []
+    lock = threading.Lock()
+    cav = bus.client_via(bus.endpoint("tcp", port), lowlatency=True)
+    try:
+        def on_cp(sample):
+            with lock:
+                got.append(sample.payload.to_bytes())
+        cav.declare_subscriber("ldt/rsu/bench/cp", on_cp)
+        for _ in range(50):  # the subscription reaches the RSU asynchronously
+            proc.ask({"op": "hello"}, timeout_s=10)
+            time.sleep(0.02)
+            if got:
+                break
+        assert got, "the CAV never heard the RSU's hello"
+        sent = proc.ask({"op": "cp", "objects": 3, "rate_hz": 200, "messages": 5}, timeout_s=10)
+        time.sleep(0.3)
+        assert sent["last_seq"] - sent["first_seq"] == 4 and sent["t1_ns"] > sent["t0_ns"]
+        with lock:
+            msgs = [cpm.decode(b) for b in got if len(b) > 16]
+        assert [m.seq for m in msgs] == list(range(sent["first_seq"], sent["last_seq"] + 1))
+        assert all(len(m.object_id) == 3 for m in msgs) and len(got[-1]) == sent["bytes"]
+        # the download path: the real downloader against the RSU's agent store (4 KiB chunks)
+        tr = ZenohTransport("direct", lambda _t: cav, "ldt/rsu/bench/agents", depth=3)
+        res = Downloader([tr], keys.public, out_dir=tmp / "dl", chunk_timeout_s=5.0).download("paper-size")
+        assert res.ok and res.chunk_count > 3, res.detail
+    finally:
+        cav.close()
+
+
+def test_a_bad_command_is_refused_by_name_and_the_rsu_goes_on(rsu):
+    proc = rsu[0]
+    with pytest.raises(RuntimeError, match="unknown op 'nope'"):
+        proc.ask({"op": "nope"}, timeout_s=10)
+    with pytest.raises(RuntimeError, match="out of range"):
+        proc.ask({"op": "cp", "objects": 0, "rate_hz": 10, "messages": 1}, timeout_s=10)
+    assert proc.ask({"op": "hello"}, timeout_s=10) == {"ok": True}
+    proc.stop()
+    assert proc.proc.returncode == 0
+
+
+def test_a_child_that_dies_is_reported_with_its_stderr(tmp_path):
+    with pytest.raises(RuntimeError, match=r"exited while starting \(rc 3\).*no store here"):
+        _Child("RSU", [sys.executable, "-c", "import sys; sys.stderr.write('no store here'); sys.exit(3)"],
+               tmp_path / "rsu.stderr", "stop\n")
+
+
+def test_a_silent_child_is_stopped_and_reported(tmp_path):
+    with pytest.raises(RuntimeError, match="said nothing for 0.5 s while starting"):
+        _Child("links", [sys.executable, "-c", "import time; time.sleep(30)"], tmp_path / "x.stderr", "stop\n",
+               ready_timeout_s=0.5)
