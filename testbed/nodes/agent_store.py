@@ -119,9 +119,9 @@ class _Entry:
     manifest: dict[str, Any]
     signed: bool
     loaded_ns: int
-    image: bytes | None = None
+    chunks: list[bytes] | None = None  # the transfer image, cut once (a reply copies nothing more)
+    image_bytes: int = 0
     index_bytes: bytes | None = None
-    offsets: list[int] = field(default_factory=list)
     prepared_ns: int | None = None
     prepared_by: str | None = None
     index_requests: int = 0
@@ -233,7 +233,7 @@ class AgentStore:
 
     def _build(self, e: _Entry, by: str) -> None:
         """Read the files once, check them against the verified manifest, cut the image; caller holds the lock."""
-        if e.image is not None:
+        if e.chunks is not None:
             return
         names = image_order([MANIFEST, *([SIGNATURE] if e.signed else []), *e.manifest["files"]])
         blobs = {}
@@ -259,7 +259,7 @@ class AgentStore:
             files.append({"name": n, "offset": pos, "bytes": len(blobs[n])})
             pos += len(blobs[n])
         count = max(1, math.ceil(len(image) / self.chunk_size))
-        offsets = [k * self.chunk_size for k in range(count)]
+        chunks = [image[k * self.chunk_size:(k + 1) * self.chunk_size] for k in range(count)]
         key = None
         if e.signed:
             try:
@@ -276,14 +276,14 @@ class AgentStore:
             "total_bytes": len(image),
             "chunk_size": self.chunk_size,
             "chunk_count": count,
-            "chunk_sha256": [hashlib.sha256(image[o:o + self.chunk_size]).hexdigest() for o in offsets],
+            "chunk_sha256": [hashlib.sha256(c).hexdigest() for c in chunks],
             "image_sha256": hashlib.sha256(image).hexdigest(),
             "manifest_sha256": e.manifest.get("manifest_sha256"),
             "intersection": e.manifest.get("intersection"),
             "direction": e.manifest.get("direction"),
             "conditions": e.manifest.get("conditions") or {},
         }
-        e.image, e.offsets = image, offsets
+        e.chunks, e.image_bytes = chunks, len(image)
         e.index_bytes = json.dumps(index, sort_keys=True, separators=(",", ":")).encode()
         e.prepared_ns, e.prepared_by = self._clock(), by
         log.info("agent store: prepared %s (%s): %d bytes in %d chunk(s) of %d", e.name, by, len(image), count,
@@ -337,10 +337,10 @@ class AgentStore:
                 k = int(parts[2])
                 with self._lock:
                     self._build(e, "request")
-                    if k >= len(e.offsets):
-                        raise StoreError(f"agent store: bundle {e.name} has chunks 0..{len(e.offsets) - 1}, not {k}")
-                    o = e.offsets[k]
-                    data = e.image[o:o + self.chunk_size]  # type: ignore[index]
+                    chunks = e.chunks or []
+                    if k >= len(chunks):
+                        raise StoreError(f"agent store: bundle {e.name} has chunks 0..{len(chunks) - 1}, not {k}")
+                    data = chunks[k]
                     e.chunk_requests[k] = e.chunk_requests.get(k, 0) + 1
                     e.bytes_served += len(data)
                 return data
@@ -359,8 +359,8 @@ class AgentStore:
                     "chunks_served": sum(e.chunk_requests.values()),
                     "chunk_requests": dict(sorted(e.chunk_requests.items())),
                     "bytes_served": e.bytes_served,
-                    "image_bytes": None if e.image is None else len(e.image),
-                    "chunk_count": None if e.image is None else len(e.offsets),
+                    "image_bytes": None if e.chunks is None else e.image_bytes,
+                    "chunk_count": None if e.chunks is None else len(e.chunks),
                     "signed": e.signed,
                     "prepared_ns": e.prepared_ns,
                     "prepared_by": e.prepared_by,

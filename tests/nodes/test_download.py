@@ -262,8 +262,12 @@ def test_a_restarted_cav_resumes_from_disk(env):
     env.links["mmwave"].die_after_chunks = None
     env.links["wifi"].down = env.links["cellular"].down = False
     # a fresh Downloader (new process) over the same out_dir; one kept chunk was damaged on disk
-    chunk3 = env.out / ".partial" / NAME / "chunk-000003"
-    chunk3.write_bytes(b"garbage")
+    image = env.out / ".partial" / NAME / "image"
+    size = json.loads((env.out / ".partial" / NAME / "index.json").read_bytes())["chunk_size"]
+    assert image.stat().st_size == 4 * size  # chunks 0-3, each at its offset in one file
+    with open(image, "r+b") as f:  # damage chunk 3 in place
+        f.seek(3 * size + 10)
+        f.write(b"garbage")
     fresh = env.downloader()
     assert fresh.held_chunks(NAME) == [0, 1, 2]
     res = fresh.download(NAME)
