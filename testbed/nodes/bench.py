@@ -28,8 +28,9 @@
   (mean, max) against ``size / rate + delay`` of the link (delay: the profile's
   base one-way delay), with the rate read two ways: the capacity trace's
   long-run mean ("expected"), and what the trace offered during that very
-  download ("window": the bundle pushed through an idle copy of the link's
-  trace server, at the link's clock origin, from the request on). The
+  download ("window": the bundle, as full-size TCP segments with their
+  headers, pushed through an idle copy of the link's trace server, at the
+  link's clock origin, from the request on). The
   mmWave trace has two body blockages per 5 s at ~60 % capacity, so a
   download that meets one takes longer than the mean says, by design of the
   profile; the window figure is the one that tells the emulator's fidelity.
@@ -50,6 +51,7 @@ from __future__ import annotations
 import json
 import math
 import queue
+import socket
 import subprocess
 import sys
 import tempfile
@@ -194,8 +196,48 @@ def _pct(a, q) -> float | None:
     return float(np.percentile(a, q)) if len(a) else None
 
 
+def raw_tcp_transfer(via_port: int, server: socket.socket, payload: bytes, timeout_s: float = 30.0) -> tuple[int, int]:
+    """A plain TCP request and reply through a link relay listening on ``via_port`` whose target
+    is ``server`` (a listening socket of this process): 1 byte up, ``payload`` down. Returns
+    (request sent, last byte received) in ns. No middleware, no hashing: what the link emulator
+    alone costs a transfer, beside what zenoh and the downloader add to the same bytes."""
+    done: dict[str, BaseException] = {}
+
+    def serve() -> None:
+        try:
+            conn, _ = server.accept()
+            with conn:
+                conn.settimeout(timeout_s)
+                conn.recv(1)
+                view = memoryview(payload)
+                for o in range(0, len(payload), 1 << 16):  # 64 KiB writes, as zenoh writes its batches:
+                    conn.sendall(view[o:o + (1 << 16)])  # one huge write is first copied, then sent
+        except BaseException as exc:  # noqa: BLE001 - reported by the caller
+            done["error"] = exc
+
+    server.settimeout(timeout_s)
+    th = threading.Thread(target=serve, daemon=True, name="bench-raw-server")
+    th.start()
+    with socket.create_connection(("127.0.0.1", via_port), timeout=timeout_s) as c:
+        c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        time.sleep(0.2)  # the relay opens its upstream connection
+        t0 = time.time_ns()
+        c.sendall(b"?")
+        got = 0
+        while got < len(payload):
+            n = len(c.recv(1 << 20))
+            if n == 0:
+                break
+            got += n
+        t1 = time.time_ns()
+    th.join(timeout_s)
+    if "error" in done or got < len(payload):
+        raise RuntimeError(f"raw TCP transfer through the relay: {got} of {len(payload)} B ({done.get('error')!r})")
+    return t0, t1
+
+
 def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds: float = 5.0,
-              download_counts=(1, 5, 10, 20), transports=("tcp", "quic", "direct"), wifi: str = "wifi-5ghz",
+              download_counts=(1, 5, 10, 20), transports=("tcp", "quic", "direct", "raw"), wifi: str = "wifi-5ghz",
               mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6, warm_probe_hz: float | None = 200.0,
               progress=None) -> dict[str, Any]:
     from testbed.net.profile import load_profile
@@ -225,6 +267,12 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             links.append({"name": f"cav-{i + 1}.mmwave", "profile": mmwave, "seed": 200 + i,
                           "udp": [[f"127.0.0.1:{q}", f"127.0.0.1:{quic_port}"]],
                           "tcp": [[f"127.0.0.1:{m}", f"127.0.0.1:{tcp_port}"]]})
+        raw_server = raw_port = None
+        if "raw" in transports:  # one more mmWave link, as CAV 1's, in front of a plain TCP server
+            raw_server = socket.create_server(("127.0.0.1", 0))
+            raw_port = bus.free_port()
+            links.append({"name": "raw.mmwave", "profile": mmwave, "seed": 200, "udp": [], "tcp": [
+                [f"127.0.0.1:{raw_port}", f"127.0.0.1:{raw_server.getsockname()[1]}"]]})
         lp = LinksProcess(tmp, links)
         sessions: list[zenoh.Session] = []
         rsu: RsuProcess | None = None
@@ -320,10 +368,28 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             delay_ms = wprof.down.delay.base_ms if wprof.down.delay else 0.0
             expected_ms = size * 8 / (rate * 1e6) * 1e3 + delay_ms
 
-            def window_expected_ms(i: int, t0_ns: int) -> float:
-                epoch = lp.epochs_ns.get(f"cav-{i + 1}.mmwave")
+            def window_expected_ms(link: str, t0_ns: int) -> float:
+                epoch = lp.epochs_ns.get(link)
                 return expected_ms if epoch is None else download_window_ms(wprof, size, epoch, t0_ns)
+
+            def row_of(transport: str, n: int, times: list[float], windows: list[float], **more) -> dict[str, Any]:
+                x = [t / w for t, w in zip(times, windows)]
+                return {"transport": transport, "cavs": n, "ok": len(times), "bytes": size,
+                        "expected_ms": expected_ms, "mean_ms": float(np.mean(times)) if times else None,
+                        "window_expected_ms": float(np.mean(windows)) if windows else None,
+                        "x_window_mean": float(np.mean(x)) if x else None,
+                        "x_window_max": float(np.max(x)) if x else None,
+                        "max_ms": float(np.max(times)) if times else None, **more}
             for transport in transports:
+                if transport == "raw":
+                    payload = b"".join((bundle / f).read_bytes() for f in sorted(p.name for p in bundle.iterdir()))
+                    t0, t1 = raw_tcp_transfer(raw_port, raw_server, payload)  # type: ignore[arg-type]
+                    ms = (t1 - t0) / 1e6
+                    result["downloads"].append(row_of("raw", 1, [ms], [window_expected_ms("raw.mmwave", t0)],
+                                                      loaded_mean_ms=None, rate_mbps_mean=size * 8 / (ms * 1e3),
+                                                      retries=0))
+                    say(f"raw TCP through the relay: {ms:.1f} ms (expected {expected_ms:.1f})")
+                    continue
                 for n in download_counts:
                     dl_sessions = []
                     for i in range(n):
@@ -349,17 +415,12 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     ok = [results[i] for i in ok_at]
                     times = [r.latency_to_last_byte_ms for r in ok]
                     # the direct session has no link: the mean-rate figure is its only yardstick
-                    windows = [window_expected_ms(i, results[i].t_request_ns) if transport != "direct" else expected_ms
-                               for i in ok_at]
-                    row = {"transport": transport, "cavs": n, "ok": len(ok), "bytes": size,
-                           "expected_ms": expected_ms, "mean_ms": float(np.mean(times)) if times else None,
-                           "window_expected_ms": float(np.mean(windows)) if windows else None,
-                           "x_window_mean": float(np.mean([t / w for t, w in zip(times, windows)])) if times else None,
-                           "x_window_max": float(np.max([t / w for t, w in zip(times, windows)])) if times else None,
-                           "max_ms": float(np.max(times)) if times else None,
-                           "loaded_mean_ms": float(np.mean([r.latency_to_loaded_ms for r in ok])) if ok else None,
-                           "rate_mbps_mean": float(np.mean([r.rate_mbps for r in ok])) if ok else None,
-                           "retries": int(sum(r.retries for r in results if r is not None))}
+                    windows = [window_expected_ms(f"cav-{i + 1}.mmwave", results[i].t_request_ns)
+                               if transport != "direct" else expected_ms for i in ok_at]
+                    row = row_of(transport, n, times, windows,
+                                 loaded_mean_ms=float(np.mean([r.latency_to_loaded_ms for r in ok])) if ok else None,
+                                 rate_mbps_mean=float(np.mean([r.rate_mbps for r in ok])) if ok else None,
+                                 retries=int(sum(r.retries for r in results if r is not None)))
                     result["downloads"].append(row)
                     say(f"download {transport} x {n}: mean {row['mean_ms']} ms (expected {expected_ms:.1f})")
         finally:
@@ -368,6 +429,8 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             if rsu is not None:
                 rsu.stop()
             lp.stop()
+            if raw_server is not None:
+                raw_server.close()
         # link delays from the packet logs (written when the links process stopped)
         for row in result["cp"] + result["cp_warm"]:
             window = [(row.pop("t0_ns"), row.pop("t1_ns"))]
@@ -379,21 +442,25 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
 
 
 def download_window_ms(profile, nbytes: int, epoch_ns: int, t0_ns: int) -> float:
-    """Milliseconds the link's down direction needs for ``nbytes`` asked for at ``t0_ns``: an
-    idle copy of its rate server at the link's clock origin ``epoch_ns`` (so a capacity trace
-    is read from the same instant the relay was at), plus the base one-way delay. What the
-    link offered that transfer, where ``size / mean rate`` is what it offers on average."""
+    """Milliseconds the link's down direction needs for a TCP stream of ``nbytes`` asked for at
+    ``t0_ns``: its IP packets (full-size segments of MTU - 40 B payload, plus their 40 B of
+    TCP/IPv4 headers, as the TCP relay counts them) through an idle copy of its rate server at
+    the link's clock origin ``epoch_ns`` (so a capacity trace is read from the same instant the
+    relay was at), plus the base one-way delay. What the link offered that transfer, where
+    ``size / mean rate`` is what it offers on average."""
     from testbed.net.impairments.shaper import ConstantRateServer, TraceServer
+    from testbed.net.profile import TCP_IPV4_OVERHEAD_BYTES
 
     down = profile.down
     delay_ms = down.delay.base_ms if down.delay else 0.0
     if down.rate is None:
         return delay_ms
+    wire = nbytes + TCP_IPV4_OVERHEAD_BYTES * math.ceil(nbytes / (down.mtu - TCP_IPV4_OVERHEAD_BYTES))
     if down.rate.trace is not None:
-        server = TraceServer(down.rate.trace, down.mtu, nbytes, epoch_ns)
+        server = TraceServer(down.rate.trace, down.mtu, wire, epoch_ns)
     else:
-        server = ConstantRateServer(down.rate.mbps, nbytes, epoch_ns)
-    return (server.admit(t0_ns, nbytes) - t0_ns) / 1e6 + delay_ms
+        server = ConstantRateServer(down.rate.mbps, wire, epoch_ns)
+    return (server.admit(t0_ns, wire) - t0_ns) / 1e6 + delay_ms
 
 
 def _f(x, fmt=".2f") -> str:
@@ -417,8 +484,8 @@ def format_table(r: dict[str, Any]) -> str:
                      f"awake; at {CP_RATE_HZ:g} Hz every message wakes an idle CPU first, which on a virtual machine "
                      "costs a VM exit; the target is judged on the 10 Hz rows)")
     lines += ["", f"agent download over {r['mmwave']}: expected = size / mean rate (IP bytes) + base delay; "
-              "window = size through the link's capacity trace from each download's request on + base delay "
-              "(what the link offered then: a blockage in the trace makes it longer)", "",
+              "window = the bundle as TCP/IP packets through the link's capacity trace from each download's "
+              "request on + base delay (what the link offered then: a blockage in the trace makes it longer)", "",
               f"{'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'window':>7} {'mean ms':>8} "
               f"{'max ms':>8} {'x expected':>10} {'x window':>8} {'loaded ms':>9} {'Mbps':>7} {'retries':>7}"]
     for d in r["downloads"]:

@@ -37,8 +37,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     node.add_argument("--objects", default="1,10,25,50", help="bench: objects per CP message (default 1,10,25,50)")
     node.add_argument("--seconds", type=float, default=5.0, help="bench: seconds of CP per row (default 5)")
     node.add_argument("--downloads", help="bench: concurrent download counts (default: the CAV counts)")
-    node.add_argument("--transports", default="tcp,quic,direct",
-                      help="bench: download transports: tcp, quic, direct (no link) (default all three)")
+    node.add_argument("--transports", default="tcp,quic,direct,raw",
+                      help="bench: download transports: tcp, quic, direct (no link), raw (plain TCP through a "
+                           "mmWave relay, no middleware; once, 1 CAV) (default all four)")
     node.add_argument("--chunk-kib", type=int, default=256, help="bench: download chunk size (default 256)")
     node.add_argument("--depth", type=int, default=6, help="bench: chunk queries in flight beyond the one asked "
                       "for (default 6)")
@@ -96,8 +97,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     cavs = _counts(args.cavs or "1,5,10,20", "--cavs")
     transports = tuple(t for t in args.transports.split(",") if t)
-    if set(transports) - {"tcp", "quic", "direct"}:
-        raise UserError(f"--transports {args.transports!r}: allowed tcp, quic, direct")
+    if set(transports) - {"tcp", "quic", "direct", "raw"}:
+        raise UserError(f"--transports {args.transports!r}: allowed tcp, quic, direct, raw")
     if not 4 <= args.chunk_kib <= 16384:
         raise UserError(f"--chunk-kib {args.chunk_kib}: allowed 4-16384")
     if not 0.5 <= args.seconds <= 120:

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.bench
 @pytest.fixture(scope="module")
 def single():
     result = run_bench(cav_counts=(1,), object_counts=(1, 50), seconds=10.0, download_counts=(1,),
-                       transports=("tcp", "direct"))
+                       transports=("tcp", "direct", "raw"))
     print(format_table(result))
     return result
 

@@ -44,7 +44,9 @@ def test_download_window_is_what_the_link_offered_from_the_request_on():
     from testbed.nodes.bench import download_window_ms
 
     const = load_profile("example")  # 32 Mbps, 5 ms base delay
-    assert download_window_ms(const, 400_000, 10**18, 10**18 + 123) == pytest.approx(400_000 * 8 / 32e3 + 5.0, abs=1e-6)
+    segments = -(-400_000 // (const.down.mtu - 40))  # full-size TCP segments, each with 40 B of headers
+    assert download_window_ms(const, 400_000, 10**18, 10**18 + 123) == \
+        pytest.approx((400_000 + 40 * segments) * 8 / 32e3 + 5.0, abs=1e-6)
     mm = load_profile("mmwave-60ghz")  # a capacity trace with two blockages per 5 s period
     n, epoch = 11_840_000, 1_700_000_000_000_000_000
     period_ms = mm.down.rate.trace.period_ms
