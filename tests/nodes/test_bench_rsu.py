@@ -81,3 +81,29 @@ def test_a_silent_child_is_stopped_and_reported(tmp_path):
     with pytest.raises(RuntimeError, match="said nothing for 0.5 s while starting"):
         _Child("links", [sys.executable, "-c", "import time; time.sleep(30)"], tmp_path / "x.stderr", "stop\n",
                ready_timeout_s=0.5)
+
+
+def test_the_raw_transfer_takes_at_least_what_the_link_offers():
+    """The bench's raw row: a plain TCP request and reply through a shaped relay (32 Mbps, 5 ms)."""
+    import socket
+
+    from testbed.net import LinkRelay, load_profile
+    from testbed.nodes.bench import download_window_ms, raw_tcp_transfer
+
+    profile = load_profile("example")
+    server = socket.create_server(("127.0.0.1", 0))
+    relay = LinkRelay(profile, tcp=[(("127.0.0.1", 0), ("127.0.0.1", server.getsockname()[1]))], seed=3).start()
+    try:
+        payload = bytes(range(256)) * 800  # 200 kB: 50 ms at 32 Mbps
+        t0, t1 = raw_tcp_transfer(relay.tcp_addresses[0][1], server, payload, timeout_s=10.0)
+        took_ms = (t1 - t0) / 1e6
+        # serialization alone (the constant-rate window less its base delay) is a hard floor; jitter is 1 ms sd
+        floor_ms = download_window_ms(profile, len(payload), 0, 10**18) - profile.down.delay.base_ms
+        assert floor_ms < took_ms < floor_ms + 2 * profile.down.delay.base_ms + 60.0
+        server.close()  # nobody behind the relay any more: an error naming the transfer, not a hang
+        with socket.create_server(("127.0.0.1", 0)) as elsewhere:
+            with pytest.raises(RuntimeError, match=r"raw TCP transfer through the relay: 0 of 204800 B"):
+                raw_tcp_transfer(relay.tcp_addresses[0][1], elsewhere, payload, timeout_s=1.0)
+    finally:
+        relay.stop()
+        server.close()
