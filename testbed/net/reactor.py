@@ -4,8 +4,8 @@ asyncio's epoll selector rounds timeouts up to whole milliseconds and a bare
 ``time.sleep`` wakes 0.1-0.3 ms late, both too coarse for a link emulator. This
 loop waits in ``select.select`` (microsecond timeouts) with the thread's timer
 slack set to 1 ns, wakes ``spin_us`` before the next deadline and busy-waits the
-rest. Arrival times do not depend on when the loop reads a socket: the UDP relay
-takes them from the kernel (SO_TIMESTAMPNS).
+rest. Arrival times do not depend on when the loop reads a socket: the UDP and
+TCP relays take them from the kernel (SO_TIMESTAMPNS).
 
 One reactor owns every socket and timer of the relays in a process, so the relay
 path never contends for the GIL with another relay thread. Clock: ``time.time_ns``

@@ -6,6 +6,15 @@ chunk read is cut into MSS-sized segments (MTU - 40), each segment is scheduled
 by the link model (serialization at the rate or trace, delay, jitter) and
 written to the other side at its egress time, in order.
 
+A chunk enters the link model at the kernel's arrival stamp of its newest
+segment (``SO_TIMESTAMPNS`` on the read), not when the relay's thread got to
+read it, so a relay that waited for a core does not let the link's
+opportunities pass with the bytes already there (measured on 2 cores: a
+plain TCP transfer of 11.8 MB through the mmWave relay took 1.05-1.07x what
+its trace offered with read-time admission, 1.02-1.03x with arrival stamps).
+Admissions never go back in time, and bytes that waited while the pipe was
+paused (queue full, link down) enter when it resumes.
+
 What loss means here: the kernel's TCP on either side never sees a loss, so the
 model plays the sender's recovery instead. A lost segment is retransmitted one
 retransmission delay later (``tcp.retransmit_ms``, by default one RTT of the
@@ -32,7 +41,8 @@ import numpy as np
 from testbed.net.link import DirectionModel, Fate, Link
 from testbed.net.profile import TCP_IPV4_OVERHEAD_BYTES
 from testbed.net.reactor import Reactor
-from testbed.net.sockets import Address, format_address, grow_buffers, listen_tcp
+from testbed.net.sockets import (ANCILLARY_BYTES, SO_TIMESTAMPNS, Address, format_address, grow_buffers,
+                                 listen_tcp, parse_ancillary)
 
 if TYPE_CHECKING:
     from testbed.net.packet_log import PacketLog
@@ -81,6 +91,7 @@ class _Pipe:
         self.shut = False
         self.waiting_write = False
         self.timer_at = -1
+        self.admitted_ns = 0  # the latest admission time: admissions never go back in time
 
     @property
     def model(self) -> DirectionModel:
@@ -93,6 +104,9 @@ class _Pipe:
     def resume(self, _arg=None) -> None:
         if self.eof or self.reading or self.conn.closed:
             return
+        # bytes that waited in the kernel while this pipe was paused (queue full, link down) enter
+        # the link now, not when they arrived
+        self.admitted_ns = max(self.admitted_ns, time.time_ns())
         self.reading = True
         self.conn.relay.reactor.add_reader(self.src, self.on_readable)
 
@@ -111,7 +125,7 @@ class _Pipe:
             relay.reactor.call_at(t_ns + STALL_RECHECK_NS, self.resume)
             return
         try:
-            data = self.src.recv(CHUNK_BYTES)
+            data, anc, _flags, _addr = self.src.recvmsg(CHUNK_BYTES, ANCILLARY_BYTES)
         except (BlockingIOError, InterruptedError):
             return
         except OSError as exc:
@@ -122,7 +136,13 @@ class _Pipe:
             self.pause()
             self._maybe_shutdown()
             return
-        t_ns = time.time_ns()
+        # admitted when the kernel had the last of these bytes (SO_TIMESTAMPNS: the newest segment
+        # read), not when this thread got round to reading them: a relay thread that waited for a
+        # core would otherwise let the link's opportunities pass with the bytes already there
+        now = time.time_ns()
+        arrived, _ = parse_ancillary(anc, now)
+        t_ns = min(now, max(arrived, self.admitted_ns))
+        self.admitted_ns = t_ns
         if model.transparent:
             # one due-now entry for the whole chunk; segments are counted at the MSS when delivered
             block = _Block(data, t_ns, np.full(1, t_ns, dtype=np.int64), np.array([len(data)], dtype=np.int64), None)
@@ -248,6 +268,7 @@ class _Connection:
         for s in (client, self.upstream):
             s.setblocking(False)
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             grow_buffers(s, 4 * 1024 * 1024)
         self.flow = -1
         if relay.packet_log is not None:

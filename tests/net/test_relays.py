@@ -254,6 +254,28 @@ def test_tcp_stream_is_intact_and_shaped(tcp_echo, no_leaks):
     assert counters["up"]["delivered"]["packets"] >= len(payload) // 1460
 
 
+def test_tcp_bytes_enter_the_link_when_the_kernel_had_them_not_when_the_relay_read_them(tcp_echo, no_leaks, tmp_path):
+    """A relay thread that waits for a core must not delay the link: the model admits a read at the
+    kernel's arrival stamp of its newest segment (SO_TIMESTAMPNS), which the packet log records."""
+    log_path = tmp_path / "link.parquet"
+    with LinkRelay(make_profile(delay={"base_ms": 1.0}), tcp=[(LOCAL, tcp_echo.address)], log_path=log_path) as relay:
+        sock = socket.create_connection(relay.tcp_addresses[0], timeout=2)
+        sock.sendall(b"warm")
+        assert sock.recv(100) == b"warm"
+        busy = threading.Thread(target=relay.reactor.run_sync, args=(time.sleep, 0.08))
+        busy.start()  # the relay's thread is held for 80 ms
+        time.sleep(0.01)
+        t_send = time.time_ns()
+        sock.sendall(b"late")
+        assert sock.recv(100) == b"late"
+        busy.join()
+        sock.close()
+    df = read_packet_log(log_path)
+    row = df[(df["direction"] == "up") & (df["ingress_ns"] >= t_send - 1_000_000)].iloc[0]
+    assert row["ingress_ns"] - t_send < 20_000_000  # arrived at once (the relay read it ~70 ms later)
+    assert row["egress_ns"] - t_send >= 60_000_000  # it could only leave once the relay ran again
+
+
 def test_tcp_concurrent_connections_stay_apart(tcp_echo, no_leaks):
     profile = make_profile(delay={"base_ms": 1.0}, rate={"mbps": 200.0, "queue_bytes": 262144})
     payloads = [os.urandom(300_000) for _ in range(4)]
