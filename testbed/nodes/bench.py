@@ -65,7 +65,7 @@ import zenoh
 
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
-from testbed.nodes.summary import link_delays
+from testbed.nodes.summary import link_packets
 
 __all__ = ["run_bench", "format_table", "paper_size_bundle", "CP_RATE_HZ"]
 
@@ -192,6 +192,25 @@ class RsuProcess(_Child):
         super().__init__("RSU", argv, run_dir / "rsu.stderr", json.dumps({"op": "stop"}) + "\n")
 
 
+def paired_excess_ms(messages: list[tuple[int, int]], ingress_ns: np.ndarray, egress_ns: np.ndarray,
+                     match_ns: int = 3_000_000) -> np.ndarray:
+    """Per message, how much later than the link's own delay it reached the application (ms):
+    (receive - send) - (link egress - link ingress) of the datagram that carried it.
+
+    ``messages``: (send ns, receive ns) of the received messages; ``ingress_ns``/``egress_ns``: the
+    link's delivered datagrams, sorted by ingress. A message's datagram is the first one that
+    entered the link within ``match_ns`` after its send and left before its receipt (messages are
+    100 ms apart at 10 Hz, 5 ms at 200 Hz). Why paired: p50(latency) - p50(link delay) mixes the
+    shape of the link's delay distribution (jitter, fragments, capacity ticks) into the figure;
+    this is the relay, zenoh and Python alone, message by message."""
+    out = []
+    for send, recv in messages:
+        j = int(np.searchsorted(ingress_ns, send, side="left"))
+        if j < len(ingress_ns) and ingress_ns[j] - send < match_ns and egress_ns[j] <= recv:
+            out.append(((recv - send) - (egress_ns[j] - ingress_ns[j])) / 1e6)
+    return np.asarray(out, dtype=float)
+
+
 def _pct(a, q) -> float | None:
     return float(np.percentile(a, q)) if len(a) else None
 
@@ -296,7 +315,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
 
             direct = bus.client_via(bus.endpoint("tcp", direct_port), lowlatency=True)
             sessions.append(direct)
-            direct.declare_subscriber("ldt/rsu/bench/cp", on(-1))
+            direct.declare_subscriber(bus.K.cp_direct("bench"), on(-1))  # the RSU's mirror, put after the CAVs'
             cav_sessions: list[zenoh.Session] = []
 
             def open_cav(i: int) -> zenoh.Session:
@@ -328,18 +347,19 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                 first_seq = sent["first_seq"]
                 time.sleep(0.3)
                 t1 = time.time_ns()
-                lat, pdrs = [], []
+                lat, pdrs, msgs = [], [], {}
                 for i in range(n):
                     rows = [r for r in recv[i] if r[0] >= first_seq]
                     pdrs.append(len({r[0] for r in rows}) / m)
                     lat.extend((r[2] - r[1]) / 1e6 for r in rows)
+                    msgs[i] = sorted((r[1], r[2]) for r in rows)
                 dlat = [(r[2] - r[1]) / 1e6 for r in recv[-1] if r[0] >= first_seq]
                 return {
                     "cavs": n, "objects": k, "rate_hz": rate_hz, "bytes": sent["bytes"], "messages": m,
                     "latency_p50_ms": _pct(lat, 50), "latency_p99_ms": _pct(lat, 99),
                     "pdr_mean": float(np.mean(pdrs)), "pdr_min": float(np.min(pdrs)),
                     "direct_p50_ms": _pct(dlat, 50), "direct_p99_ms": _pct(dlat, 99),
-                    "t0_ns": t0, "t1_ns": t1}
+                    "t0_ns": t0, "t1_ns": t1, "_messages": msgs}
 
             for n in cav_counts:
                 while len(cav_sessions) < n:
@@ -434,10 +454,19 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
         # link delays from the packet logs (written when the links process stopped)
         for row in result["cp"] + result["cp_warm"]:
             window = [(row.pop("t0_ns"), row.pop("t1_ns"))]
-            d = np.concatenate([link_delays(tmp, f"cav-{i + 1}.wifi", window, min_bytes=cpm.HEADER_BYTES)
-                                for i in range(row["cavs"])])
+            messages = row.pop("_messages")
+            delays, added = [], []
+            for i in range(row["cavs"]):
+                pk = link_packets(tmp, f"cav-{i + 1}.wifi", window, min_bytes=cpm.HEADER_BYTES)
+                ingress, egress = pk["ingress_ns"].to_numpy(np.int64), pk["egress_ns"].to_numpy(np.int64)
+                delays.append((egress - ingress) / 1e6)
+                added.append(paired_excess_ms(messages[i], ingress, egress))
+            d = np.concatenate(delays)
             row["link_delay_p50_ms"] = _pct(d, 50)
             row["link_delay_p99_ms"] = _pct(d, 99)
+            a = np.concatenate(added)
+            row["added_p50_ms"] = _pct(a, 50)
+            row["added_matched"] = int(len(a))
     return result
 
 
@@ -469,15 +498,18 @@ def _f(x, fmt=".2f") -> str:
 
 def format_table(r: dict[str, Any]) -> str:
     lines = [f"CP over {r['wifi']} ({CP_RATE_HZ:g} Hz, {r['seconds']:g} s per row); link = delay the links applied to "
-             "the same datagrams; direct = a session with no link (middleware + Python only)", "",
+             "the same datagrams; over link = p50 latency - p50 link delay; added = p50 over messages of latency - "
+             "the delay the link applied to that message; direct = a session with no link (middleware + Python "
+             "only)", "",
              f"{'CAVs':>4} {'objects':>7} {'Hz':>5} {'bytes':>6} {'p50 ms':>7} {'p99 ms':>7} {'link p50':>8} "
-             f"{'over link':>9} {'direct p50':>10} {'direct p99':>10} {'PDR mean':>8} {'PDR min':>7}"]
+             f"{'over link':>9} {'added':>6} {'direct p50':>10} {'direct p99':>10} {'PDR mean':>8} {'PDR min':>7}"]
     for c in r["cp"] + r.get("cp_warm", []):
         over = (c["latency_p50_ms"] - c["link_delay_p50_ms"]) if c["latency_p50_ms"] is not None and \
             c["link_delay_p50_ms"] is not None else None
         lines.append(f"{c['cavs']:>4} {c['objects']:>7} {c.get('rate_hz', CP_RATE_HZ):>5g} {c['bytes']:>6} "
                      f"{_f(c['latency_p50_ms']):>7} {_f(c['latency_p99_ms']):>7} {_f(c['link_delay_p50_ms']):>8} "
-                     f"{_f(over, '+.2f'):>9} {_f(c['direct_p50_ms'], '.3f'):>10} {_f(c['direct_p99_ms'], '.3f'):>10} "
+                     f"{_f(over, '+.2f'):>9} {_f(c.get('added_p50_ms'), '+.2f'):>6} "
+                     f"{_f(c['direct_p50_ms'], '.3f'):>10} {_f(c['direct_p99_ms'], '.3f'):>10} "
                      f"{c['pdr_mean']:>8.3f} {c['pdr_min']:>7.3f}")
     if r.get("cp_warm"):
         lines.append(f"(the {r['warm_probe_hz']:g} Hz row: the same path while the message rate keeps the host's CPUs "

@@ -17,8 +17,10 @@ line on stdin, one JSON answer a line on stdout:
 * ``{"op": "hello"}``: one 16-byte message on the CP key (the bench checks
   that a new CAV session hears the RSU); answers ``{"ok": true}``.
 * ``{"op": "cp", "objects": k, "rate_hz": r, "messages": m}``: ``m`` CP
-  messages of ``k`` objects at ``r`` Hz, each stamped right before its put;
-  answers ``{"first_seq", "last_seq", "bytes", "t0_ns", "t1_ns"}``.
+  messages of ``k`` objects at ``r`` Hz, each stamped right before its put
+  on the CP key and then put on the direct mirror key (``cp/direct``), as the
+  RSU node does; answers ``{"first_seq", "last_seq", "bytes", "t0_ns",
+  "t1_ns"}``.
 * ``{"op": "stop"}`` or the end of stdin: close and exit 0.
 
 A malformed command is answered ``{"error": "..."}`` and the process goes on.
@@ -39,7 +41,8 @@ import zenoh
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
 
-KEY = "ldt/rsu/bench"  # the bench RSU's id in every key expression
+RSU_ID = "bench"  # the bench RSU's id in every key expression
+KEY = f"ldt/rsu/{RSU_ID}"
 
 
 def objects_message(k: int, seq: int, rng: np.random.Generator) -> cpm.CpMessage:
@@ -64,8 +67,10 @@ class BenchRsu:
         prefix = KEY + "/agents/"
         self.queryable = self.session.declare_queryable(prefix + "**",
                                                         lambda q: answer_agents(self.store, q, prefix))
-        self.pub = self.session.declare_publisher(KEY + "/cp", congestion_control=zenoh.CongestionControl.DROP,
-                                                  reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+        # as the RSU node: the CAVs' key, and the direct path's mirror put right after it
+        self.pub, self.mirror = (self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                                                reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+                                 for key in (bus.K.cp(RSU_ID), bus.K.cp_direct(RSU_ID)))
         self.rng = np.random.default_rng(1)
         self.seq = 0
 
@@ -83,7 +88,9 @@ class BenchRsu:
             buf = cpm.encode(objects_message(objects, self.seq, self.rng))
             cpm.stamp(buf, time.time_ns())
             nbytes = len(buf)
-            self.pub.put(bytes(buf))
+            data = bytes(buf)
+            self.pub.put(data)
+            self.mirror.put(data)
         return {"first_seq": first, "last_seq": self.seq, "bytes": nbytes, "t0_ns": t0, "t1_ns": time.time_ns()}
 
     def handle(self, line: str) -> dict[str, Any] | None:
@@ -105,6 +112,7 @@ class BenchRsu:
     def close(self) -> None:
         self.queryable.undeclare()
         self.pub.undeclare()
+        self.mirror.undeclare()
         self.session.close()
 
 

@@ -28,7 +28,7 @@ import pandas as pd
 
 from testbed.nodes.tables import read_table
 
-__all__ = ["summarize", "format_summary", "in_range_intervals", "stats", "link_delays"]
+__all__ = ["summarize", "format_summary", "in_range_intervals", "stats", "link_delays", "link_packets"]
 
 
 def stats(values) -> dict[str, Any]:
@@ -63,25 +63,33 @@ def _within(t: np.ndarray, intervals: list[tuple[int, int]]) -> np.ndarray:
     return mask
 
 
-def link_delays(run_dir: Path, link: str, intervals: list[tuple[int, int]], direction: str = "down",
-                min_bytes: int = 0) -> np.ndarray:
-    """Delays (ms) the link applied to its delivered packets that entered it in ``intervals``
-    (``min_bytes``: leave out smaller packets, e.g. zenoh's keep-alives)."""
+def link_packets(run_dir: Path, link: str, intervals: list[tuple[int, int]], direction: str = "down",
+                 min_bytes: int = 0) -> pd.DataFrame:
+    """The link's delivered packets that entered it in ``intervals`` (``ingress_ns``, ``egress_ns``,
+    ``bytes``; ``min_bytes``: leave out smaller packets, e.g. zenoh's keep-alives), by ingress."""
     from testbed.net.packet_log import read_packet_log
 
+    empty = pd.DataFrame({"ingress_ns": [], "egress_ns": [], "bytes": []})
     path = run_dir / "links" / f"{link}.parquet"
     if not path.exists():
-        return np.zeros(0)
+        return empty
     try:
         log = read_packet_log(path)
     except Exception:  # noqa: BLE001 - a damaged log must not stop the summary
-        return np.zeros(0)
+        return empty
     df = log if isinstance(log, pd.DataFrame) else pd.DataFrame(log)
     if not len(df):
-        return np.zeros(0)
+        return empty
     d = df[(df["direction"] == direction) & (df["fate"] == "delivered")]
     # in range only: the capacity probe before the drive saturates the queue on purpose
     d = d[_within(d["ingress_ns"].to_numpy(), intervals) & (d["bytes"].to_numpy() >= min_bytes)]
+    return d[["ingress_ns", "egress_ns", "bytes"]].sort_values("ingress_ns", kind="stable")
+
+
+def link_delays(run_dir: Path, link: str, intervals: list[tuple[int, int]], direction: str = "down",
+                min_bytes: int = 0) -> np.ndarray:
+    """Delays (ms) the link applied to its delivered packets that entered it in ``intervals``."""
+    d = link_packets(run_dir, link, intervals, direction, min_bytes)
     return ((d["egress_ns"] - d["ingress_ns"]) / 1e6).to_numpy(dtype=float)
 
 

@@ -69,3 +69,27 @@ def test_table_shows_both_download_yardsticks():
     text = format_table({"cp": [], "downloads": [d], "wifi": "w", "mmwave": "mmwave-60ghz", "seconds": 5.0})
     (line,) = [ln for ln in text.splitlines() if ln.strip().startswith("tcp")]
     assert "104.0" in line and "1.40" in line and "1.04" in line  # window, x expected, x window
+
+
+def test_paired_excess_is_each_messages_latency_less_its_own_datagrams_link_delay():
+    import numpy as np
+
+    from testbed.nodes.bench import paired_excess_ms
+
+    ms = 1_000_000
+    # three messages 100 ms apart; the link held them 6, 9 and 6 ms; each reached the app 0.4 ms after the link
+    sends = [0, 100 * ms, 200 * ms]
+    ingress = np.array([s + ms // 10 for s in sends], dtype=np.int64)
+    egress = ingress + np.array([6 * ms, 9 * ms, 6 * ms])
+    recv = [int(e + 3 * ms // 10) for e in egress]  # 0.1 ms to the relay, 0.3 ms from it
+    added = paired_excess_ms(list(zip(sends, recv)), ingress, egress)
+    assert np.allclose(added, 0.4)
+    # a lost datagram (no row) matches nothing: a message is never paired with its neighbour's datagram
+    assert np.allclose(paired_excess_ms(list(zip(sends, recv)), ingress[[0, 2]], egress[[0, 2]]), [0.4, 0.4])
+
+
+def test_table_shows_the_paired_figure_beside_the_difference_of_medians():
+    row = {**_row(CP_RATE_HZ, 7.13, 6.61), "added_p50_ms": 0.43}
+    result = {"cp": [row], "downloads": [], "wifi": "w", "mmwave": "m", "seconds": 5.0}
+    (line,) = [ln for ln in format_table(result).splitlines() if "+0.52" in ln]
+    assert "+0.43" in line.split()
