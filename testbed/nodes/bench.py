@@ -10,8 +10,13 @@
   message (k = 1 .. 50). Per (N, k): CP latency p50 / p99 over all CAVs, PDR
   (mean and worst CAV), and the delay the links themselves applied to the
   same datagrams (from their packet logs): CP latency minus link delay is
-  what the relay, zenoh and Python add. A direct client session (no relay)
-  receives the same messages: the middleware's own cost, in the same run.
+  what the relay, zenoh and Python add, read two ways: the difference of the
+  two p50s ("over link"), and message by message ("added": p50 of each
+  message's latency less the delay its own datagram got, ``paired_excess_ms``).
+  A direct client session (no relay) receives the same messages on the
+  RSU's mirror key, put right after the CAVs' key as the RSU node does (on
+  the CAVs' own key it took its turn in zenoh's fan-out before them, +0.05
+  to 0.2 ms on their CP): the middleware's own cost, in the same run.
 * **CP with the host awake** (``warm_probe_hz``, default 200 Hz): the first
   row again, 1 CAV, at a message rate that keeps the CPUs from idling. At
   10 Hz the relay's datagram and the subscriber's wake-up each find an idle
@@ -34,6 +39,10 @@
   mmWave trace has two body blockages per 5 s at ~60 % capacity, so a
   download that meets one takes longer than the mean says, by design of the
   profile; the window figure is the one that tells the emulator's fidelity.
+* **Raw TCP** (transport ``raw``, once, 1 CAV): the same number of bytes as a
+  plain TCP request and reply through one more mmWave relay, no middleware
+  (``raw_tcp_transfer``): what the link emulator alone costs a transfer,
+  against the same window yardstick.
 
 Three processes, as in ``ldt run``: the links (every relay, one reactor),
 the RSU, and this one with every CAV session and downloader (their GIL is
