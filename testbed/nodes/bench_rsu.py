@@ -24,12 +24,15 @@ line on stdin, one JSON answer a line on stdout:
 * ``{"op": "stop"}`` or the end of stdin: close and exit 0.
 
 A malformed command is answered ``{"error": "..."}`` and the process goes on.
+SIGTERM, SIGINT or the bench's death (``PR_SET_PDEATHSIG``) close the session
+and end it.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -38,8 +41,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from testbed.interrupts import raise_interrupt
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
+from testbed.nodes.runtime import die_with_parent
 
 RSU_ID = "bench"  # the bench RSU's id in every key expression
 KEY = f"ldt/rsu/{RSU_ID}"
@@ -128,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", action="append", required=True, help="zenoh endpoint (repeatable)")
     ap.add_argument("--lowlatency", action="store_true", help="offer zenoh's low-latency transport (CP)")
     args = ap.parse_args(argv)
+    die_with_parent()  # SIGTERM, and with it SIGINT, end it as Ctrl-C would: the session is closed
+    signal.signal(signal.SIGTERM, raise_interrupt)
     sys.setswitchinterval(0.0005)
     rsu = BenchRsu(args.store, args.chunk_kib, args.listen, args.lowlatency)
     try:

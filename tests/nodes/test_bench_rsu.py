@@ -107,3 +107,11 @@ def test_the_raw_transfer_takes_at_least_what_the_link_offers():
     finally:
         relay.stop()
         server.close()
+
+
+def test_sigterm_closes_the_rsu_and_it_exits_cleanly(rsu):
+    import signal
+
+    proc = rsu[0]
+    proc.proc.send_signal(signal.SIGTERM)
+    assert proc.proc.wait(timeout=20) == 0
