@@ -301,7 +301,12 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             raw_port = bus.free_port()
             links.append({"name": "raw.mmwave", "profile": mmwave, "seed": 200, "udp": [], "tcp": [
                 [f"127.0.0.1:{raw_port}", f"127.0.0.1:{raw_server.getsockname()[1]}"]]})
-        lp = LinksProcess(tmp, links)
+        try:
+            lp = LinksProcess(tmp, links)
+        except BaseException:
+            if raw_server is not None:
+                raw_server.close()
+            raise
         sessions: list[zenoh.Session] = []
         rsu: RsuProcess | None = None
         try:
