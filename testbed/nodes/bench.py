@@ -74,6 +74,7 @@ import zenoh
 
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
+from testbed.nodes.bench_rsu import RSU_ID
 from testbed.nodes.summary import link_packets
 
 __all__ = ["run_bench", "format_table", "paper_size_bundle", "CP_RATE_HZ"]
@@ -329,7 +330,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
 
             direct = bus.client_via(bus.endpoint("tcp", direct_port), lowlatency=True)
             sessions.append(direct)
-            direct.declare_subscriber(bus.K.cp_direct("bench"), on(-1))  # the RSU's mirror, put after the CAVs'
+            direct.declare_subscriber(bus.K.cp_direct(RSU_ID), on(-1))  # the RSU's mirror, put after the CAVs'
             cav_sessions: list[zenoh.Session] = []
 
             def open_cav(i: int) -> zenoh.Session:
@@ -340,7 +341,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                         s = bus.client_via(bus.endpoint("udp", ports[i][0]), timeout_ms=1000, lowlatency=True)
                     except zenoh.ZError:
                         continue
-                    s.declare_subscriber("ldt/rsu/bench/cp", on(i))
+                    s.declare_subscriber(bus.K.cp(RSU_ID), on(i))
                     recv[i].clear()
                     for _ in range(8):
                         time.sleep(0.05)
@@ -434,7 +435,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     results: list = [None] * n
 
                     def go(i):
-                        tr = ZenohTransport("mmwave", lambda _t, s=dl_sessions[i]: s, "ldt/rsu/bench/agents",
+                        tr = ZenohTransport("mmwave", lambda _t, s=dl_sessions[i]: s, bus.K.agents(RSU_ID),
                                             depth=depth)
                         d = Downloader([tr], keys.public, out_dir=tmp / f"dl-{transport}-{n}-{i}",
                                        chunk_timeout_s=10.0)

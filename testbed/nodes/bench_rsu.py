@@ -46,15 +46,14 @@ from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
 from testbed.nodes.runtime import die_with_parent
 
-RSU_ID = "bench"  # the bench RSU's id in every key expression
-KEY = f"ldt/rsu/{RSU_ID}"
+RSU_ID = "bench"  # the bench RSU's id in every key expression (``bus.K``)
 
 
 def objects_message(k: int, seq: int, rng: np.random.Generator) -> cpm.CpMessage:
     """A CP message with ``k`` car-sized objects at random places around the RSU."""
     from testbed.twin.frame import PerceivedFrame
 
-    f = PerceivedFrame(t=seq * 0.1, frame=seq, rsu_id="bench", track_id=np.arange(k), category=np.zeros(k, np.int8),
+    f = PerceivedFrame(t=seq * 0.1, frame=seq, rsu_id=RSU_ID, track_id=np.arange(k), category=np.zeros(k, np.int8),
                        length=np.full(k, 4.5), width=np.full(k, 1.8), x=rng.uniform(-30, 30, k),
                        y=rng.uniform(-30, 30, k), yaw=rng.uniform(-3, 3, k), v=np.full(k, 5.0), v_lon=np.full(k, 5.0),
                        v_lat=np.zeros(k))
@@ -69,7 +68,7 @@ class BenchRsu:
         self.store = AgentStore(store_dir, chunk_size=chunk_kib * 1024)
         self.store.prefetch(self.store.names)
         self.session = bus.peer(listen, lowlatency=lowlatency)
-        prefix = KEY + "/agents/"
+        prefix = bus.K.agents(RSU_ID) + "/"
         self.queryable = self.session.declare_queryable(prefix + "**",
                                                         lambda q: answer_agents(self.store, q, prefix))
         # as the RSU node: the CAVs' key, and the direct path's mirror put right after it

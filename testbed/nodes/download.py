@@ -323,6 +323,12 @@ def _parse_index(name: str, data: bytes, max_bytes: int) -> dict[str, Any]:
     return ix
 
 
+def _chunk_span(ix: dict[str, Any], k: int) -> tuple[int, int]:
+    """(offset in the image, bytes) of chunk ``k`` of a parsed index (the last one is shorter)."""
+    offset = k * ix["chunk_size"]
+    return offset, min(ix["chunk_size"], ix["total_bytes"] - offset)
+
+
 def _expected_timeout(timeouts: float | Mapping[str, float], name: str) -> float:
     if isinstance(timeouts, Mapping):
         return float(timeouts[name])
@@ -433,10 +439,10 @@ class Downloader:
             image = (d / "image").read_bytes()
         except OSError:
             image = b""
-        size, total = ix["chunk_size"], ix["total_bytes"]
         for k, want in enumerate(ix["chunk_sha256"]):
-            data = image[k * size: min(total, (k + 1) * size)]
-            if len(data) == min(size, total - k * size) and hashlib.sha256(data).hexdigest() == want:
+            offset, size = _chunk_span(ix, k)
+            data = image[offset: offset + size]
+            if len(data) == size and hashlib.sha256(data).hexdigest() == want:
                 chunks[k] = data
         part = _Partial(ix, index_bytes, chunks, int(meta.get("t_first_request_ns", 0)))
         self._partials[name] = part
@@ -556,10 +562,10 @@ class Downloader:
 
     def _chunk(self, run: _Run, part: _Partial, k: int) -> None:
         ix = part.index
-        size = min(ix["chunk_size"], ix["total_bytes"] - k * ix["chunk_size"])
+        offset, size = _chunk_span(ix, k)
         data, tr = self._get(run, f"{run.name}/chunk/{k}", k, (size, ix["chunk_sha256"][k]))
         part.chunks[k] = data
-        self._save_chunk(run.name, k * ix["chunk_size"], data)
+        self._save_chunk(run.name, offset, data)
         res = run.result
         res.chunks_per_transport[tr] = res.chunks_per_transport.get(tr, 0) + 1
         res.t_last_byte_ns = self.clock()

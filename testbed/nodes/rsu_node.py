@@ -207,7 +207,6 @@ class RsuNode:
                        bytes=len(data), objects=len(frame), world_to_send_ms=(t_send - meta["wall_ns"]) / 1e6,
                        sent=sent)
 
-
     def _send(self, data: bytes, pub, mirror, *, frame: int, objects: int) -> bool:
         """Put one CP message (and its direct mirror); False when it was too large to send.
 

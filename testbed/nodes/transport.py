@@ -33,7 +33,6 @@ one queryable (its RSU), so there is nothing to consolidate.
 from __future__ import annotations
 
 import re
-import time
 from typing import Callable
 
 import zenoh
@@ -55,7 +54,7 @@ class ZenohTransport:
         self.prefix = prefix
         self.depth = int(depth)
         self.why_down = why_down
-        self._pending: dict[str, tuple[zenoh.Session, object, float]] = {}
+        self._pending: dict[str, tuple[zenoh.Session, object]] = {}  # key -> (session, reply handler)
         self._chunk_counts: dict[str, int] = {}  # "<name>/chunk/" -> chunks the bundle has
 
     def _issue(self, session: zenoh.Session, key: str, timeout_s: float):
@@ -88,7 +87,7 @@ class ZenohTransport:
         """Send the queries for ``keys`` not in flight yet, for ``fetch`` to hand over."""
         for nxt in keys:
             if nxt not in self._pending:
-                self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5), time.monotonic())
+                self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5))
 
     def fetch(self, key: str, timeout_s: float) -> bytes:
         session = self.session_of(min(timeout_s, 0.5))

@@ -11,6 +11,7 @@ import pytest
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
 from testbed.nodes.bench import RsuProcess, _Child, paper_size_bundle
+from testbed.nodes.bench_rsu import RSU_ID
 from testbed.nodes.download import Downloader
 from testbed.nodes.signing import generate_key, load_private_key
 from testbed.nodes.transport import ZenohTransport
@@ -38,7 +39,7 @@ def test_it_publishes_cp_on_command_and_serves_bundles_through_the_rsu_code(rsu)
         def on_cp(sample):
             with lock:
                 got.append(sample.payload.to_bytes())
-        cav.declare_subscriber("ldt/rsu/bench/cp", on_cp)
+        cav.declare_subscriber(bus.K.cp(RSU_ID), on_cp)
         for _ in range(50):  # the subscription reaches the RSU asynchronously
             proc.ask({"op": "hello"}, timeout_s=10)
             time.sleep(0.02)
@@ -53,7 +54,7 @@ def test_it_publishes_cp_on_command_and_serves_bundles_through_the_rsu_code(rsu)
         assert [m.seq for m in msgs] == list(range(sent["first_seq"], sent["last_seq"] + 1))
         assert all(len(m.object_id) == 3 for m in msgs) and len(got[-1]) == sent["bytes"]
         # the download path: the real downloader against the RSU's agent store (4 KiB chunks)
-        tr = ZenohTransport("direct", lambda _t: cav, "ldt/rsu/bench/agents", depth=3)
+        tr = ZenohTransport("direct", lambda _t: cav, bus.K.agents(RSU_ID), depth=3)
         res = Downloader([tr], keys.public, out_dir=tmp / "dl", chunk_timeout_s=5.0).download("paper-size")
         assert res.ok and res.chunk_count > 3, res.detail
     finally:
