@@ -135,6 +135,7 @@ class DirectionModel:
         }
         self.last_egress_ns = 0
         self.retransmit_ns = 0
+        self._held_since: int | None = None
         self._p = _Pipeline(spec, self.streams, state.start_ns, None)
 
     @property
@@ -230,6 +231,29 @@ class DirectionModel:
             np.maximum(egress, self.last_egress_ns, out=egress)
         self.last_egress_ns = int(egress[-1])
         return StreamAdmission(egress, np.cumsum(sizes), sizes, retrans)
+
+    def hold(self, t_ns: int) -> None:
+        """A stream found the link down at ``t_ns``: nothing it had scheduled after that left.
+
+        A blocked link serves nothing, so the serializer takes back the
+        capacity it had promised after ``t_ns`` and the order line forgets the
+        egress times past it; the relay keeps those bytes and admits them
+        again when the link is back. Datagrams already scheduled are not held
+        (the UDP relay sends them on time): at most one drop-tail queue of
+        them. Several streams of one direction may report one outage: only the
+        first report counts until ``release``.
+        """
+        if self._held_since is not None:
+            return
+        self._held_since = t_ns
+        if self._p.server is not None:
+            self._p.server.void_after(t_ns)
+        if self.last_egress_ns > t_ns:
+            self.last_egress_ns = t_ns
+
+    def release(self) -> None:
+        """The link is up again: the next outage a stream reports takes back capacity anew."""
+        self._held_since = None
 
 
 class Counters:

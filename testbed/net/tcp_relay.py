@@ -21,10 +21,16 @@ retransmission delay later (``tcp.retransmit_ms``, by default one RTT of the
 base delays, as fast retransmit recovers) and may be lost again; it pays its
 serialization once per transmission, and every later byte waits behind it
 (head-of-line blocking). Bytes are never lost, duplicated or corrupted on a TCP
-stream: the real stack would have repaired them. A link that is down (outage,
-out of range) stalls the stream: the relay stops reading until the link is up
-again. The bounded queue acts as backpressure: the relay stops reading while
-more than ``queue_bytes`` wait in the emulated link.
+stream: the real stack would have repaired them.
+
+A link that is down (outage, out of range) stalls the stream at once: the
+relay stops reading, and the bytes it had already scheduled but not written
+wait too (``DirectionModel.hold``: the serializer takes back the capacity it
+had promised them). When the link is back they cross it again from that moment,
+at the rate or trace of then, each keeping its first arrival as its ingress
+time, so the packet log shows what the outage cost. The relay reads ahead up
+to ``max(queue_bytes, CHUNK_BYTES)`` and stops reading while that much waits
+in the emulated link (backpressure).
 """
 
 from __future__ import annotations
@@ -92,6 +98,7 @@ class _Pipe:
         self.waiting_write = False
         self.timer_at = -1
         self.admitted_ns = 0  # the latest admission time: admissions never go back in time
+        self.held = False  # the link went down with bytes of this pipe scheduled and not written
 
     @property
     def model(self) -> DirectionModel:
@@ -143,21 +150,52 @@ class _Pipe:
         arrived, _ = parse_ancillary(anc, now)
         t_ns = min(now, max(arrived, self.admitted_ns))
         self.admitted_ns = t_ns
-        if model.transparent:
-            # one due-now entry for the whole chunk; segments are counted at the MSS when delivered
-            block = _Block(data, t_ns, np.full(1, t_ns, dtype=np.int64), np.array([len(data)], dtype=np.int64), None)
-        else:
-            adm = model.admit_stream(t_ns, len(data))
-            block = _Block(data, t_ns, adm.egress_ns, adm.end_offset, adm.payload_bytes)
-            lost = int(adm.retransmissions.sum())
-            if lost:
-                self._record_losses(adm, t_ns)
-        self.pending.append(block)
+        self.pending.append(self._admit(data, t_ns, t_ns))
         self.pending_bytes += len(data)
         if self.pending_bytes >= self.watermark():
             self.pause()
         if len(self.pending) == 1 and self.timer_at < 0:
             self.flush()
+
+    def _admit(self, data: bytes, t_in: int, t_ns: int) -> _Block:
+        """Schedule ``data`` through the link from ``t_ns``; ``t_in`` is when the relay first had it."""
+        model = self.model
+        if model.transparent:
+            # one due-now entry for the whole chunk; segments are counted at the MSS when delivered
+            return _Block(data, t_in, np.full(1, t_ns, dtype=np.int64), np.array([len(data)], dtype=np.int64), None)
+        adm = model.admit_stream(t_ns, len(data))
+        if int(adm.retransmissions.sum()):
+            self._record_losses(adm, t_ns)
+        return _Block(data, t_in, adm.egress_ns, adm.end_offset, adm.payload_bytes)
+
+    def _hold(self, t_ns: int) -> None:
+        """The link is down with bytes of ours not written: keep them, look again in a while."""
+        if not self.held:
+            self.held = True
+            self.model.hold(t_ns)
+            self.conn.relay.stalls += 1
+        self.timer_at = t_ns + STALL_RECHECK_NS
+        self.conn.relay.reactor.call_at(self.timer_at, self.flush, self.timer_at)
+
+    def _readmit(self, t_ns: int) -> None:
+        """The link is back: what it held crosses it again from now, in order."""
+        self.held = False
+        self.model.release()
+        self.admitted_ns = max(self.admitted_ns, t_ns)
+        held = list(self.pending)
+        self.pending.clear()
+        for block in held:
+            if block.sent:
+                # a segment cut short by a full socket is delivered as far as it was written
+                if block.sizes is not None:  # (a transparent block counts every byte written)
+                    counted = int(block.end[block.done_segments - 1]) if block.done_segments else 0
+                    if block.sent > counted:
+                        self.conn.relay.link.counters.add(self.direction, DELIVERED, block.sent - counted)
+                self.pending_bytes -= block.sent
+                data = block.data[block.sent :]
+            else:
+                data = block.data
+            self.pending.append(self._admit(data, block.t_in, t_ns))
 
     def _record_losses(self, adm, t_ns: int) -> None:
         relay = self.conn.relay
@@ -180,8 +218,13 @@ class _Pipe:
         self.timer_at = -1
         relay = self.conn.relay
         while self.pending:
-            block = self.pending[0]
             now = time.time_ns()
+            if not self.model.state.is_up(now):
+                self._hold(now)
+                return
+            if self.held:
+                self._readmit(now)
+            block = self.pending[0]
             k = int(np.searchsorted(block.egress, now + COALESCE_NS, side="right"))
             target = int(block.end[k - 1]) if k > 0 else 0
             if target > block.sent:

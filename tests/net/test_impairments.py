@@ -545,6 +545,17 @@ def test_constant_rate_stream_is_never_dropped():
     assert fin.tolist() == [EPOCH + 1_000_000 * (k + 1) for k in range(10)]
 
 
+def test_constant_rate_void_after_gives_back_what_an_outage_stopped():
+    server = ConstantRateServer(8.0, queue_bytes=10**9, epoch_ns=EPOCH)  # 1000 B a ms
+    fin = [server.admit(EPOCH, 1000) for _ in range(10)]
+    assert fin[-1] == EPOCH + 10 * MS
+    server.void_after(EPOCH + 3 * MS + MS // 2)  # down at 3.5 ms: packets 4-10 never left
+    assert server.backlog_bytes(EPOCH + 3 * MS + MS // 2) == 0  # the 3 finished ones drained, 7 voided
+    assert server.admit(EPOCH + 5 * MS, 1000) == EPOCH + 6 * MS  # the link is free again, not busy till 10
+    server.void_after(EPOCH + 20 * MS)  # an idle server has nothing to give back
+    assert server.admit(EPOCH + 20 * MS, 1000) == EPOCH + 21 * MS
+
+
 # ============================================================================ trace shaper
 
 
@@ -614,6 +625,16 @@ def test_trace_unused_opportunities_are_lost():
     assert s.admit(EPOCH + 5 * MS, 1500) == EPOCH + 7 * MS  # the second @4 went unused
     assert s.admit(EPOCH + 10 * MS + 1, 10) == EPOCH + 12 * MS  # next loop: 10 + 2
     assert s.admit(EPOCH + 43 * MS, 10) == EPOCH + 44 * MS  # loop 4: 40 + 4
+
+
+def test_trace_void_after_gives_back_the_later_opportunities_only():
+    s = TraceServer(TRACE, mtu=1500, queue_bytes=10**9, epoch_ns=EPOCH)
+    assert [s.admit(EPOCH, 1500) for _ in range(4)] == [EPOCH + t * MS for t in (2, 4, 4, 7)]
+    s.void_after(EPOCH + 4 * MS)  # both 4 ms lines may have carried bytes: only the 7 ms one is voided
+    assert s.backlog_bytes(EPOCH + 4 * MS) == 0
+    assert s.admit(EPOCH + 4 * MS, 1500) == EPOCH + 7 * MS
+    s.void_after(EPOCH + 5 * MS)
+    assert s.admit(EPOCH + 8 * MS, 3000) == EPOCH + 12 * MS  # @10 and @12: the voided @7 is in the past
 
 
 def test_trace_drop_tail():

@@ -402,6 +402,22 @@ def test_stream_segments_at_mss():
         assert arr.dtype == np.int64
 
 
+def test_stream_held_by_an_outage_crosses_again_from_when_the_link_is_back():
+    # 1000 B of wire a ms (8 Mbps), 2 ms of delay: 960 B of payload + 40 B of headers a segment
+    link = make_link(delay={"base_ms": 2.0}, rate={"mbps": 8.0}, mtu=1000)
+    first = link.down.admit_stream(START, 9600)
+    assert first.egress_ns.tolist() == [START + (k + 1) * MS + 2 * MS for k in range(10)]
+    link.down.hold(START + 4 * MS + MS // 2)  # down: 2.5 segments had left the serializer, 2 had egressed
+    link.down.hold(START + 6 * MS)  # a second stream's report of the same outage changes nothing
+    link.down.release()
+    again = link.down.admit_stream(START + 50 * MS, 9600 - 2 * 960)  # what the relay held
+    # served from 50 ms as if the link had been idle: neither the old promises nor their egress times remain
+    assert again.egress_ns.tolist() == [START + 50 * MS + (k + 1) * MS + 2 * MS for k in range(8)]
+    link.down.hold(START + 53 * MS)  # released: a new outage takes back capacity anew
+    link.down.release()
+    assert link.down.admit_stream(START + 53 * MS, 960).egress_ns.tolist() == [START + 54 * MS + 2 * MS]
+
+
 def test_stream_no_retransmissions_without_loss():
     link = make_link(delay={"base_ms": 5.0, "jitter_ms": 3.0}, rate={"mbps": 20.0})
     for i in range(50):

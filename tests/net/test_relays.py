@@ -335,6 +335,50 @@ def test_tcp_stalls_while_the_link_is_down(tcp_echo, no_leaks):
         sock.close()
 
 
+def test_tcp_outage_holds_what_the_relay_had_already_scheduled(tcp_echo, no_leaks, tmp_path):
+    """The relay reads 256 KiB ahead; an outage in mid-stream must stop those bytes too, not only the
+    reading, and they pay for the time the link was down (they cross it again when it is back)."""
+    profile = make_profile(delay={"base_ms": 0.5}, rate={"mbps": 8.0, "queue_bytes": 16384}, mtu=1500)
+    payload = os.urandom(400_000)  # 0.41 s each way at 8 Mbps with the headers, pipelined through the echo
+    arrivals: list[tuple[int, int]] = []
+    log_path = tmp_path / "link.parquet"
+    with LinkRelay(profile, tcp=[(LOCAL, tcp_echo.address)], log_path=log_path) as relay:
+        sock = socket.create_connection(relay.tcp_addresses[0], timeout=10)
+
+        def reader() -> None:
+            while True:
+                chunk = sock.recv(1 << 16)
+                if not chunk:
+                    return
+                arrivals.append((time.time_ns(), len(chunk)))
+
+        t = threading.Thread(target=reader)
+        t.start()
+        t0 = time.time_ns()
+        sock.sendall(payload)
+        sock.shutdown(socket.SHUT_WR)
+        time.sleep(max(0.0, 0.15 - (time.time_ns() - t0) / 1e9))
+        relay.link.set_outage(True)
+        t_on = time.time_ns()
+        time.sleep(0.4)
+        t_off = time.time_ns()
+        relay.link.set_outage(False)
+        t.join(20)
+        sock.close()
+    assert sum(n for _, n in arrivals) == len(payload)
+    # a flush that had just found the link up may still write: 2 ms of grace after the outage begins
+    during = [(ts, n) for ts, n in arrivals if t_on + 2_000_000 < ts < t_off]
+    assert not during, f"{sum(n for _, n in during)} B arrived while the link was down"
+    assert any(ts < t_on for ts, _ in arrivals) and any(ts > t_off for ts, _ in arrivals)
+    # what was left when the link went down crossed it afterwards: the outage adds its whole length
+    assert arrivals[-1][0] - t0 >= 0.41e9 + (t_off - t_on) - 5_000_000
+    log = read_packet_log(log_path)
+    up = log[(log["direction"] == "up") & (log["fate"] == "delivered")]
+    assert not ((up["egress_ns"] > t_on + 2_000_000) & (up["egress_ns"] < t_off)).any()
+    # held segments keep their first arrival: the log shows what the outage cost them
+    assert (up["egress_ns"] - up["ingress_ns"]).max() >= (t_off - t_on)
+
+
 # ----------------------------------------------------------------------------- lifecycle
 
 

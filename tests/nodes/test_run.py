@@ -185,7 +185,9 @@ def test_faults_outage_mid_download_rsu_killed(tmp_path):
     assert {f["link"] for f in fired} == {"cav-1.mmwave", "cav-1.wifi"}
     (dl,) = result.summary["downloads"]
     assert dl["ok"], dl
-    assert dl["bytes_mmwave"] >= 100_000 and dl.get("bytes_cellular", 0) > 0
+    # the links went down after 120 kB on mmWave: the index and 3 whole 32 KiB chunks had crossed;
+    # the chunk then on its way was held by the outage (not let through) and came again over cellular
+    assert dl["bytes_mmwave"] >= 3 * 32 * 1024 and dl.get("bytes_cellular", 0) > 0
     assert dl["failovers"] >= 1
     # the lossy mmWave link lost segments (retransmitted by the TCP relay's model) and still delivered
     from testbed.net.packet_log import read_packet_log

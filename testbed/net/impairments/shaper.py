@@ -35,6 +35,12 @@ class _Backlog:
         self.entries.append((finish_ns, nbytes))
         self.nbytes += nbytes
 
+    def void_after(self, t_ns: int) -> None:
+        """Forget what was to finish after ``t_ns``: it was not served (see ``_Server.void_after``)."""
+        entries = self.entries
+        while entries and entries[-1][0] > t_ns:
+            self.nbytes -= entries.pop()[1]
+
 
 class _Server:
     """What both servers share: the backlog and all-or-nothing bursts (fragments)."""
@@ -43,6 +49,14 @@ class _Server:
     backlog: _Backlog
 
     def admit(self, t_ns: int, nbytes: int) -> int:
+        raise NotImplementedError
+
+    def void_after(self, t_ns: int) -> None:
+        """The link went down at ``t_ns``: the capacity promised after it was never used.
+
+        A stream held by the outage is admitted again when the link is back, so
+        keeping its old promises would make it pay twice for one transmission.
+        """
         raise NotImplementedError
 
     def backlog_bytes(self, t_ns: int) -> int:
@@ -94,6 +108,12 @@ class ConstantRateServer(_Server):
         self.backlog.drain(t_ns)
         self.backlog.push(int(finish[-1]), int(sizes.sum()))
         return finish
+
+    def void_after(self, t_ns: int) -> None:
+        rel = float(t_ns - self.epoch_ns)
+        if self._busy_until > rel:
+            self._busy_until = rel
+        self.backlog.void_after(t_ns)
 
     def carry_from(self, other: "ConstantRateServer | TraceServer") -> None:
         """Keep the queue of the server this one replaces (a profile swap mid-run)."""
@@ -187,6 +207,13 @@ class TraceServer(_Server):
         self.backlog.drain(t_ns)
         self.backlog.push(int(finish[-1]), int(cum[-1]))
         return finish
+
+    def void_after(self, t_ns: int) -> None:
+        # an opportunity at exactly t_ns may have carried bytes already: void only the later ones
+        if self.opportunity_ns(self._index) > t_ns:
+            self._index = self._first_at_or_after(t_ns + 1)
+            self._left = self.mtu
+        self.backlog.void_after(t_ns)
 
     def carry_from(self, other: "ConstantRateServer | TraceServer") -> None:
         """Keep the queue, and never hand out again an opportunity already given to it."""
