@@ -22,6 +22,14 @@ the downloader tells the transport how many chunks there are
 (before that, a bundle shorter than the prefetch gets error replies for the
 chunks it does not have).
 
+The downloader's chunk timeout runs from when it asks for a chunk, also for
+one whose query went out earlier: zenoh's handlers have no timed receive, so
+each query's replies go through a callback into a queue that ``fetch`` waits
+on with the deadline. A speculative query's own zenoh timeout is longer (the
+``depth`` chunks ahead of it may take that long to cross a slow link); a
+query zenoh gave up on (its error reply ``Timeout``) is a timeout, not an
+error from the store.
+
 Queries ask for no consolidation: zenoh's default for a plain key expression
 (``AUTO``, which is ``LATEST``) holds every reply back until the queryable's
 final message has arrived, and on a link that final message can sit behind
@@ -32,7 +40,9 @@ one queryable (its RSU), so there is nothing to consolidate.
 
 from __future__ import annotations
 
+import queue
 import re
+import time
 from typing import Callable
 
 import zenoh
@@ -42,6 +52,29 @@ from testbed.nodes.download import TransportError
 __all__ = ["ZenohTransport"]
 
 _CHUNK = re.compile(r"^(?P<head>.+/chunk/)(?P<k>\d+)$")
+#: the error reply zenoh itself gives a query that outlived its timeout
+ZENOH_TIMEOUT_REPLY = "Timeout"
+_OVER = object()  # the query is over: no more replies
+
+
+class _Replies:
+    """One query's replies, to wait for with a deadline."""
+
+    __slots__ = ("queue",)
+
+    def __init__(self) -> None:
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+
+    def handler(self) -> zenoh.handlers.Callback:
+        # run on zenoh's own thread (indirect=False): a put is all it does, no thread per query
+        return zenoh.handlers.Callback(self.queue.put, lambda: self.queue.put(_OVER), indirect=False)
+
+    def next(self, deadline: float):
+        """The next reply, ``_OVER`` when there are no more, None at ``deadline`` (time.monotonic)."""
+        try:
+            return self.queue.get(timeout=max(deadline - time.monotonic(), 0.0))
+        except queue.Empty:
+            return None
 
 
 class ZenohTransport:
@@ -54,11 +87,14 @@ class ZenohTransport:
         self.prefix = prefix
         self.depth = int(depth)
         self.why_down = why_down
-        self._pending: dict[str, tuple[zenoh.Session, object]] = {}  # key -> (session, reply handler)
+        self._pending: dict[str, tuple[zenoh.Session, _Replies]] = {}  # key -> (session, its replies)
         self._chunk_counts: dict[str, int] = {}  # "<name>/chunk/" -> chunks the bundle has
 
-    def _issue(self, session: zenoh.Session, key: str, timeout_s: float):
-        return session.get(f"{self.prefix}/{key}", timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+    def _issue(self, session: zenoh.Session, key: str, timeout_s: float) -> _Replies:
+        replies = _Replies()
+        session.get(f"{self.prefix}/{key}", replies.handler(), timeout=timeout_s,
+                    consolidation=zenoh.ConsolidationMode.NONE)
+        return replies
 
     def chunk_count(self, name: str, count: int) -> None:
         """Bundle ``name`` has ``count`` chunks (its index says so): pipelining stops at the last."""
@@ -87,9 +123,12 @@ class ZenohTransport:
         """Send the queries for ``keys`` not in flight yet, for ``fetch`` to hand over."""
         for nxt in keys:
             if nxt not in self._pending:
-                self._pending[nxt] = (session, self._issue(session, nxt, timeout_s + 0.5))
+                # it waits behind up to ``depth`` chunks before the downloader asks for it and its own
+                # timeout starts: zenoh must not give up on it first
+                self._pending[nxt] = (session, self._issue(session, nxt, timeout_s * (self.depth + 1)))
 
     def fetch(self, key: str, timeout_s: float) -> bytes:
+        deadline = time.monotonic() + timeout_s
         session = self.session_of(min(timeout_s, 0.5))
         if session is None:
             self._pending.clear()
@@ -97,21 +136,29 @@ class ZenohTransport:
         try:
             held = self._pending.pop(key, None)
             if held is not None and held[0] is session:
-                handler = held[1]
+                replies = held[1]
             else:
-                handler = self._issue(session, key, timeout_s)
+                replies = self._issue(session, key, timeout_s)
             m = _CHUNK.match(key)
             if m and self.depth > 0:
                 k = int(m["k"])
                 self._hold(session, self._following(m, k), timeout_s)
                 for old in [p for p in self._pending if (c := _CHUNK.match(p)) and int(c["k"]) <= k]:
                     del self._pending[old]
-            for reply in handler:
-                if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
-                raise TransportError(f"{self.name}: error reply: {reply.err.payload.to_string()}", kind="remote")
         except zenoh.ZError as exc:
             self._pending.clear()
             raise TransportError(f"{self.name}: {exc}", kind="unreachable") from None
+        reply = replies.next(deadline)
+        if reply is _OVER:
+            # zenoh ends a query at once when no queryable matches it: the session has lost its route
+            self._pending.clear()
+            raise TransportError(f"{self.name}: the query ended without a reply (no store reachable)",
+                                 kind="unreachable")
+        if reply is not None:
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            why = reply.err.payload.to_string()
+            if why != ZENOH_TIMEOUT_REPLY:
+                raise TransportError(f"{self.name}: error reply: {why}", kind="remote")
         self._pending.clear()
         raise TransportError(f"{self.name}: no reply within {timeout_s:g} s", kind="timeout")

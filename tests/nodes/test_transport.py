@@ -1,9 +1,16 @@
-"""ZenohTransport's pipelining, on a stand-in session: what is asked for, in which order, and reused."""
+"""ZenohTransport's pipelining, on a stand-in session: what is asked for, in which order, and reused;
+and on a real zenoh session, how long a chunk is waited for and what a failure is called."""
 
 from __future__ import annotations
 
+import threading
+import time
+
+import pytest
 import zenoh
 
+from testbed.nodes import bus
+from testbed.nodes.download import TransportError
 from testbed.nodes.transport import ZenohTransport
 
 
@@ -32,10 +39,11 @@ class _Session:
         self.asked: list[str] = []
         self.consolidation: list = []
 
-    def get(self, key: str, timeout: float, consolidation=None):
+    def get(self, key: str, handler, timeout: float, consolidation=None) -> None:
         self.asked.append(key)
         self.consolidation.append(consolidation)
-        return [_Reply(key.encode())]
+        handler(_Reply(key.encode()))
+        handler.drop()
 
 
 def _transport(depth: int = 3):
@@ -86,3 +94,66 @@ def test_no_query_goes_past_the_last_chunk_once_the_count_is_known():
     assert len(s.asked) == 3
     tr.fetch("b/chunk/0", 1.0)  # another bundle: its count is not known, the full depth goes out
     assert s.asked[3:] == [p + f"b/chunk/{j}" for j in range(4)]
+
+
+@pytest.fixture
+def silent_store():
+    """A real session whose queryable keeps every query and answers none (a link that went down),
+    except keys under ``gone/``, which get the store's error reply."""
+    session = bus.peer([bus.endpoint("tcp", bus.free_port())])
+    held: list = []
+    lock = threading.Lock()
+
+    def on_query(query) -> None:
+        if "/gone/" in str(query.key_expr):
+            query.reply_err("unknown bundle gone")
+            return
+        with lock:
+            held.append(query)  # never answered: the query stays open until its timeout
+
+    queryable = session.declare_queryable("ldt/rsu/r/agents/**", on_query)
+    yield session
+    queryable.undeclare()
+    with lock:
+        held.clear()
+    session.close()
+
+
+def test_a_pipelined_chunk_times_out_from_when_it_is_asked_for(silent_store):
+    # chunk 1 went out with chunk 0 (depth 3: zenoh may keep it for 4 x 0.3 s); the downloader's
+    # timeout still counts from its ask, so a failover is not 1.2 s late
+    tr = ZenohTransport("mmwave", lambda _t: silent_store, "ldt/rsu/r/agents", depth=3)
+    with pytest.raises(TransportError) as first:
+        tr.fetch("a/chunk/0", 0.3)
+    assert first.value.kind == "timeout"
+    tr.prefetch("a/chunk/1", 0.3)
+    t0 = time.monotonic()
+    with pytest.raises(TransportError) as held:
+        tr.fetch("a/chunk/1", 0.3)
+    waited = time.monotonic() - t0
+    assert held.value.kind == "timeout"
+    assert 0.3 <= waited < 1.0
+
+
+def test_zenohs_own_timeout_is_a_timeout_and_the_stores_error_is_remote(silent_store):
+    tr = ZenohTransport("mmwave", lambda _t: silent_store, "ldt/rsu/r/agents", depth=1)
+    tr.prefetch("a/chunk/0", 0.1)  # zenoh gives up on it after 2 x 0.1 s with its error reply "Timeout"
+    time.sleep(0.5)
+    with pytest.raises(TransportError) as late:
+        tr.fetch("a/chunk/0", 5.0)
+    assert late.value.kind == "timeout"
+    with pytest.raises(TransportError) as gone:
+        tr.fetch("gone/index", 5.0)
+    assert gone.value.kind == "remote" and "unknown bundle gone" in str(gone.value)
+
+
+def test_a_query_nobody_can_answer_is_unreachable_at_once():
+    session = bus.peer([bus.endpoint("tcp", bus.free_port())])  # no queryable anywhere
+    try:
+        tr = ZenohTransport("wifi", lambda _t: session, "ldt/rsu/r/agents", depth=2)
+        t0 = time.monotonic()
+        with pytest.raises(TransportError) as e:
+            tr.fetch("a/index", 5.0)
+        assert e.value.kind == "unreachable" and time.monotonic() - t0 < 2.5
+    finally:
+        session.close()
