@@ -366,15 +366,17 @@ def test_tcp_outage_holds_what_the_relay_had_already_scheduled(tcp_echo, no_leak
         t.join(20)
         sock.close()
     assert sum(n for _, n in arrivals) == len(payload)
-    # a flush that had just found the link up may still write: 2 ms of grace after the outage begins
-    during = [(ts, n) for ts, n in arrivals if t_on + 2_000_000 < ts < t_off]
+    # grace after the outage begins: a flush that had just found the link up may still write, and the
+    # reader thread may stamp a byte late (the old relay went on delivering for ~250 ms of the 400)
+    grace = 20_000_000
+    during = [(ts, n) for ts, n in arrivals if t_on + grace < ts < t_off]
     assert not during, f"{sum(n for _, n in during)} B arrived while the link was down"
     assert any(ts < t_on for ts, _ in arrivals) and any(ts > t_off for ts, _ in arrivals)
     # what was left when the link went down crossed it afterwards: the outage adds its whole length
     assert arrivals[-1][0] - t0 >= 0.41e9 + (t_off - t_on) - 5_000_000
     log = read_packet_log(log_path)
     up = log[(log["direction"] == "up") & (log["fate"] == "delivered")]
-    assert not ((up["egress_ns"] > t_on + 2_000_000) & (up["egress_ns"] < t_off)).any()
+    assert not ((up["egress_ns"] > t_on + grace) & (up["egress_ns"] < t_off)).any()
     # held segments keep their first arrival: the log shows what the outage cost them
     assert (up["egress_ns"] - up["ingress_ns"]).max() >= (t_off - t_on)
 
