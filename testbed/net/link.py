@@ -135,7 +135,7 @@ class DirectionModel:
         }
         self.last_egress_ns = 0
         self.retransmit_ns = 0
-        self._held_since: int | None = None
+        self._holding = False  # an outage was reported and not yet released
         self._p = _Pipeline(spec, self.streams, state.start_ns, None)
 
     @property
@@ -243,9 +243,9 @@ class DirectionModel:
         them. Several streams of one direction may report one outage: only the
         first report counts until ``release``.
         """
-        if self._held_since is not None:
+        if self._holding:
             return
-        self._held_since = t_ns
+        self._holding = True
         if self._p.server is not None:
             self._p.server.void_after(t_ns)
         if self.last_egress_ns > t_ns:
@@ -253,7 +253,7 @@ class DirectionModel:
 
     def release(self) -> None:
         """The link is up again: the next outage a stream reports takes back capacity anew."""
-        self._held_since = None
+        self._holding = False
 
 
 class Counters:

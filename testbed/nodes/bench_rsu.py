@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from testbed.interrupts import raise_interrupt
 from testbed.nodes import bus
@@ -72,9 +71,8 @@ class BenchRsu:
         self.queryable = self.session.declare_queryable(prefix + "**",
                                                         lambda q: answer_agents(self.store, q, prefix))
         # as the RSU node: the CAVs' key, and the direct path's mirror put right after it
-        self.pub, self.mirror = (self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                                                reliability=zenoh.Reliability.BEST_EFFORT, express=True)
-                                 for key in (bus.K.cp(RSU_ID), bus.K.cp_direct(RSU_ID)))
+        self.pub = bus.datagram_publisher(self.session, bus.K.cp(RSU_ID))
+        self.mirror = bus.datagram_publisher(self.session, bus.K.cp_direct(RSU_ID))
         self.rng = np.random.default_rng(1)
         self.seq = 0
 

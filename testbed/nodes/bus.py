@@ -161,6 +161,13 @@ def client_via(endpoint_: str, timeout_ms: int = 2000, lowlatency: bool = False)
     return zenoh.open(c)
 
 
+def datagram_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for a stream that is stale once late (CP, the capacity probe): best effort,
+    express (not held for batching), dropped rather than queued when the transport is congested."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                     reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+
+
 def endpoint(proto: str, port: int, host: str = "127.0.0.1", reliable_udp: bool = False) -> str:
     """``tcp/127.0.0.1:7447``; ``reliable_udp`` gives zenoh's QUIC-based ``udp/...?rel=1``."""
     return f"{proto}/{host}:{port}" + ("?rel=1" if reliable_udp else "")

@@ -112,9 +112,7 @@ class RsuNode:
 
     def _probe(self, cav: str, seconds: float, mbps: float) -> None:
         """A saturating flow towards one CAV: PROBE_PAYLOAD-byte messages at ``mbps`` offered."""
-        pub = self.session.declare_publisher(bus.K.probe_data(self.ctx.id, cav),
-                                             congestion_control=zenoh.CongestionControl.DROP,
-                                             reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+        pub = bus.datagram_publisher(self.session, bus.K.probe_data(self.ctx.id, cav))
         gap = PROBE_PAYLOAD * 8 / (mbps * 1e6)
         n = int(seconds / gap)
         body = bytearray(PROBE_PAYLOAD)
@@ -163,11 +161,8 @@ class RsuNode:
         world = bus.client_via(spec["world_connect"])
         try:
             token = self.session.liveliness().declare_token(bus.K.alive(ctx.id))
-            pub = self.session.declare_publisher(bus.K.cp(ctx.id), congestion_control=zenoh.CongestionControl.DROP,
-                                                 reliability=zenoh.Reliability.BEST_EFFORT, express=True)
-            mirror = self.session.declare_publisher(bus.K.cp_direct(ctx.id),
-                                                    congestion_control=zenoh.CongestionControl.DROP,
-                                                    reliability=zenoh.Reliability.BEST_EFFORT, express=True)
+            pub = bus.datagram_publisher(self.session, bus.K.cp(ctx.id))
+            mirror = bus.datagram_publisher(self.session, bus.K.cp_direct(ctx.id))
             q_agents = self.session.declare_queryable(bus.K.agents(ctx.id) + "/**", self._on_agents)
             q_probe = self.session.declare_queryable(bus.K.probe(ctx.id), self._on_probe)
             s_plan = self.session.declare_subscriber(bus.K.plan(ctx.id), self._on_plan)
