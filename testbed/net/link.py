@@ -257,16 +257,31 @@ class DirectionModel:
 
 
 class Counters:
-    """Packets and bytes per direction and fate; plus kernel drops seen on relay sockets."""
+    """Packets and bytes per direction and fate; plus kernel drops seen on relay sockets.
+
+    Kernel drops are datagrams the kernel discarded because a relay socket's
+    receive buffer was full: the relay did not read in time. They never reached
+    the link model, so they are the emulator's fault, counted per direction
+    apart from every fate the model decides.
+    """
 
     def __init__(self) -> None:
         self.packets = [[0] * len(Fate) for _ in DIRECTION_NAMES]
         self.bytes = [[0] * len(Fate) for _ in DIRECTION_NAMES]
-        self.kernel_drops = 0
+        self.kernel_drops_by_direction = [0] * len(DIRECTION_NAMES)
+
+    @property
+    def kernel_drops(self) -> int:
+        """Kernel drops of both directions."""
+        return sum(self.kernel_drops_by_direction)
 
     def add(self, direction: int, fate: int, nbytes: int, packets: int = 1) -> None:
         self.packets[direction][fate] += packets
         self.bytes[direction][fate] += nbytes
+
+    def add_kernel_drops(self, direction: int, count: int) -> None:
+        """``count`` more datagrams the kernel dropped on a socket receiving for ``direction``."""
+        self.kernel_drops_by_direction[direction] += count
 
     def as_dict(self) -> dict:
         out: dict = {}
@@ -276,6 +291,7 @@ class Counters:
                 for f, name in enumerate(FATE_NAMES)
             }
         out["kernel_drops"] = self.kernel_drops
+        out["kernel_drops_by_direction"] = dict(zip(DIRECTION_NAMES, self.kernel_drops_by_direction))
         return out
 
 

@@ -13,7 +13,11 @@ lines of CSV (header written once, when the file is created).
 Columns, in order::
 
     ingress_ns  int64            when the packet entered the emulated link
-    egress_ns   int64, nullable  when it left; null (empty in CSV) if never delivered
+    egress_ns   int64, nullable  when it left (the relay's clock right before the send);
+                                 null (empty in CSV) if never delivered
+    scheduled_ns int64, nullable when the link model said it should leave (for a packet the
+                                 link passes through untouched: its ingress); null if not
+                                 delivered, or in a log written before the column existed
     bytes       int32            payload size
     direction   string           "down" | "up"              (DIRECTIONS)
     fate        string           one of FATES
@@ -22,6 +26,8 @@ Columns, in order::
     corrupted   bool             the link flipped bits in it
 
 Parquet stores ``direction``, ``fate`` and ``flow`` dictionary-encoded.
+``egress_ns - scheduled_ns`` is the emulator's own timing error for that packet
+(``testbed.net.timing`` sums it up per link and direction).
 
 What a crash loses: only rows not yet handed to the writer thread, plus any it
 had not written yet. CSV is readable as it grows. A Parquet file, though, only
@@ -70,14 +76,14 @@ FATES = ("delivered", "lost", "queue_drop", "outage", "mtu_drop", "error")
 #: Index = direction code. "down": from the listening side to the client that connected.
 DIRECTIONS = ("down", "up")
 #: Output columns, in file order.
-COLUMNS = ("ingress_ns", "egress_ns", "bytes", "direction", "fate", "flow", "copy", "corrupted")
+COLUMNS = ("ingress_ns", "egress_ns", "scheduled_ns", "bytes", "direction", "fate", "flow", "copy", "corrupted")
 #: File suffix -> format name.
 FORMATS = {".parquet": "parquet", ".csv": "csv"}
 
 _JOURNAL_SUFFIX = ".journal"
 
 # Buffer column type codes, in COLUMNS order. 'i' is a C int: 32 bits wherever CPython runs.
-_TYPECODES = ("q", "q", "i", "b", "b", "i", "b", "b")
+_TYPECODES = ("q", "q", "q", "i", "b", "b", "i", "b", "b")
 assert array("i").itemsize == 4 and array("q").itemsize == 8
 
 _DICT8 = pa.dictionary(pa.int8(), pa.string())
@@ -86,6 +92,7 @@ _DICT32 = pa.dictionary(pa.int32(), pa.string())
 SCHEMA = pa.schema([
     pa.field("ingress_ns", pa.int64(), nullable=False),
     pa.field("egress_ns", pa.int64(), nullable=True),
+    pa.field("scheduled_ns", pa.int64(), nullable=True),
     pa.field("bytes", pa.int32(), nullable=False),
     pa.field("direction", _DICT8, nullable=False),
     pa.field("fate", _DICT8, nullable=False),
@@ -146,7 +153,7 @@ def _build_batch(cols: tuple[array, ...], flows: tuple[str, ...]) -> pa.RecordBa
 
     Runs on the writer thread, so the validation done here costs the reactor nothing.
     """
-    ing, egr, nbytes, direction, fate, flow, copy, corrupted = cols
+    ing, egr, sch, nbytes, direction, fate, flow, copy, corrupted = cols
     n = len(ing)
     if any(len(c) != n for c in cols):  # record() keeps them aligned; this is a guard
         raise RuntimeError(f"packet log: column lengths differ: {[len(c) for c in cols]}")
@@ -157,11 +164,10 @@ def _build_batch(cols: tuple[array, ...], flows: tuple[str, ...]) -> pa.RecordBa
     _check_codes("fate", fate_codes, len(FATES))
     _check_codes("flow", flow_codes, len(flows))
     direction_values, fate_values = _code_values()
-    egress = np.frombuffer(egr, np.int64)
-    not_delivered = egress < 0
     arrays = [
         pa.array(np.frombuffer(ing, np.int64)),
-        pa.array(egress, mask=not_delivered) if not_delivered.any() else pa.array(egress),
+        _nullable_ns(egr),
+        _nullable_ns(sch),
         pa.array(np.frombuffer(nbytes, np.int32)),
         pa.DictionaryArray.from_arrays(pa.array(direction_codes), direction_values),
         pa.DictionaryArray.from_arrays(pa.array(fate_codes), fate_values),
@@ -170,6 +176,13 @@ def _build_batch(cols: tuple[array, ...], flows: tuple[str, ...]) -> pa.RecordBa
         pa.array(np.frombuffer(corrupted, np.int8) != 0),
     ]
     return pa.RecordBatch.from_arrays(arrays, schema=SCHEMA)
+
+
+def _nullable_ns(column: array) -> pa.Array:
+    """An int64 column of ns stamps with -1 (any negative value) as null."""
+    values = np.frombuffer(column, np.int64)
+    missing = values < 0
+    return pa.array(values, mask=missing) if missing.any() else pa.array(values)
 
 
 def _decode_for_csv(batch: pa.RecordBatch) -> pa.RecordBatch:
@@ -243,7 +256,7 @@ class PacketLog:
 
     __slots__ = (
         "path", "fmt", "flush_rows", "flush_interval_s",
-        "_cols", "_ing", "_egr", "_nb", "_dir", "_fate", "_flow", "_copy", "_corr", "_ing_col",
+        "_cols", "_ing", "_egr", "_sch", "_nb", "_dir", "_fate", "_flow", "_copy", "_corr", "_ing_col",
         "_flow_ids", "_flow_names", "_rows_written", "_interval_ns", "_queue", "_thread",
         "_error", "_error_reported", "_closed", "_sink", "_writer", "_journal_sink", "_journal",
     )
@@ -298,7 +311,7 @@ class PacketLog:
         cols = tuple(array(code) for code in _TYPECODES)
         self._cols = cols
         self._ing_col = cols[0]
-        (self._ing, self._egr, self._nb, self._dir, self._fate, self._flow, self._copy,
+        (self._ing, self._egr, self._sch, self._nb, self._dir, self._fate, self._flow, self._copy,
          self._corr) = (c.append for c in cols)
 
     def _swap(self) -> None:
@@ -331,17 +344,20 @@ class PacketLog:
         return fid
 
     def record(self, ingress_ns: int, egress_ns: int, nbytes: int, direction: int, fate: int, flow: int,
-               copy: int = 0, corrupted: bool = False) -> None:
+               copy: int = 0, corrupted: bool = False, scheduled_ns: int = -1) -> None:
         """Buffer one packet's row. ``egress_ns`` -1 means not delivered.
 
         ``direction`` indexes DIRECTIONS, ``fate`` FATES, ``flow`` comes from
         ``flow_id``. Codes are range-checked by the writer thread, not here.
+        ``scheduled_ns`` (-1: none) comes last so that the relays, which pass
+        every argument by position (the cheapest call), and older callers both fit.
         """
         if self._error is not None:
             self._raise_error()
         try:
             self._ing(ingress_ns)
             self._egr(egress_ns)
+            self._sch(scheduled_ns)
             self._nb(nbytes)
             self._dir(direction)
             self._fate(fate)
@@ -358,11 +374,11 @@ class PacketLog:
             self._swap()
 
     def record_many(self, ingress_ns: np.ndarray, egress_ns: np.ndarray, nbytes: np.ndarray, direction: int,
-                    fate: np.ndarray | int, flow: int) -> None:
+                    fate: np.ndarray | int, flow: int, scheduled_ns: np.ndarray | None = None) -> None:
         """Buffer many rows at once (e.g. the segments of a TCP write), all with copy=0, corrupted=False.
 
-        The three arrays must have the same length; ``fate`` is one code per
-        row or one code for all.
+        The arrays must have the same length; ``fate`` is one code per
+        row or one code for all; ``scheduled_ns`` None means none (null) for all.
         """
         if self._error is not None:
             self._raise_error()
@@ -375,15 +391,18 @@ class PacketLog:
         if not n:
             return
         egr = _as_column(egress_ns, np.int64, "egress_ns", n)
+        sch = (np.full(n, -1, np.int64) if scheduled_ns is None
+               else _as_column(scheduled_ns, np.int64, "scheduled_ns", n))
         nb = _as_column(nbytes, np.int32, "nbytes", n)
         fates = (_repeated("b", fate, n, "fate") if np.ndim(fate) == 0
                  else memoryview(_as_column(fate, np.int8, "fate", n)).cast("B"))
         direction_bytes = _repeated("b", direction, n, "direction")
         flow_bytes = _repeated("i", flow, n, "flow")
         zeros = bytes(n)
-        ing_col, egr_col, nb_col, dir_col, fate_col, flow_col, copy_col, corr_col = self._cols
+        ing_col, egr_col, sch_col, nb_col, dir_col, fate_col, flow_col, copy_col, corr_col = self._cols
         ing_col.frombytes(memoryview(ing).cast("B"))
         egr_col.frombytes(memoryview(egr).cast("B"))
+        sch_col.frombytes(memoryview(sch).cast("B"))
         nb_col.frombytes(memoryview(nb).cast("B"))
         dir_col.frombytes(direction_bytes)
         fate_col.frombytes(fates)
@@ -434,7 +453,7 @@ class PacketLog:
             if self._error is None:
                 self._swap()
         finally:
-            self._ing = self._egr = self._nb = self._dir = _closed_append
+            self._ing = self._egr = self._sch = self._nb = self._dir = _closed_append
             self._fate = self._flow = self._copy = self._corr = _closed_append
             self._queue.put(_STOP)
             self._thread.join()
@@ -527,7 +546,21 @@ def _read_journal(path: Path) -> pa.Table:
                 break
             except (pa.ArrowInvalid, OSError):
                 break
-    return pa.Table.from_batches(batches, schema=SCHEMA)
+    # the journal's own schema: one written before a column existed lacks it
+    return pa.Table.from_batches(batches, schema=reader.schema)
+
+
+#: Columns added after the first logs were written: a log without one reads it as all null.
+_LATER_COLUMNS = ("scheduled_ns",)
+
+
+def _with_later_columns(table: pa.Table) -> pa.Table:
+    """``table`` with every column of ``_LATER_COLUMNS`` it lacks added, all null, at its place."""
+    for name in _LATER_COLUMNS:
+        if name not in table.column_names:
+            field = SCHEMA.field(name)
+            table = table.add_column(SCHEMA.get_field_index(name), field, pa.nulls(len(table), field.type))
+    return table
 
 
 def _read_parquet(path: Path) -> pa.Table:
@@ -542,26 +575,41 @@ def _read_parquet(path: Path) -> pa.Table:
         return _read_journal(journal)
 
 
+def _csv_header(path: Path) -> list[str]:
+    """The column names of a CSV file's first line ([] if it has none)."""
+    import csv
+
+    try:
+        with open(path, newline="", encoding="utf-8", errors="replace") as f:
+            return next(csv.reader(f), [])
+    except OSError as exc:
+        raise UserError(f"packet log {path}: cannot read it ({exc.strerror or exc})") from exc
+
+
 def _read_csv(path: Path) -> pa.Table:
+    header = set(_csv_header(path))
+    # a column added later may be absent (an older log); every other one must be there
+    columns = [c for c in COLUMNS if c in header or c not in _LATER_COLUMNS]
     try:
         return pa_csv.read_csv(
             path,
             convert_options=pa_csv.ConvertOptions(
                 # Strings read straight into dictionaries, as Parquet stores them.
                 column_types={f.name: _DICT32 if f.type == pa.string() else f.type for f in CSV_SCHEMA},
-                include_columns=list(COLUMNS),
+                include_columns=columns,
                 strings_can_be_null=False,
             ),
         )
-    except (pa.ArrowInvalid, OSError) as exc:
+    except (pa.ArrowInvalid, pa.ArrowKeyError, OSError) as exc:  # KeyError: a column is missing
         raise UserError(f"packet log {path}: not a readable packet-log CSV ({exc})") from exc
 
 
 def read_packet_log(path: str | Path) -> pd.DataFrame:
     """Read a packet log (Parquet or CSV, by suffix) into a DataFrame with the written columns.
 
-    dtypes: ``ingress_ns`` int64, ``egress_ns`` nullable Int64 (NA when not
-    delivered), ``bytes`` int32, ``direction``/``fate``/``flow`` categorical
+    dtypes: ``ingress_ns`` int64, ``egress_ns`` and ``scheduled_ns`` nullable
+    Int64 (NA when not delivered; ``scheduled_ns`` all NA in a log written
+    before it existed), ``bytes`` int32, ``direction``/``fate``/``flow`` categorical
     (``direction`` and ``fate`` with all of DIRECTIONS / FATES as categories,
     so that counts include zeros), ``copy`` int8, ``corrupted`` bool. Both
     formats give the same frame, so analysis code need not care which was written.
@@ -573,14 +621,21 @@ def read_packet_log(path: str | Path) -> pd.DataFrame:
     if not path.is_file():
         raise UserError(f"packet log {path}: no such file")
     table = _read_parquet(path) if fmt == "parquet" else _read_csv(path)
+    missing = [c for c in COLUMNS if c not in table.column_names and c not in _LATER_COLUMNS]
+    if missing:
+        raise UserError(f"packet log {path}: not a packet log: no column {missing[0]!r}")
+    table = _with_later_columns(table)
 
-    # egress_ns goes through a masked integer array: pandas' default turns an
+    # egress_ns and scheduled_ns go through masked integer arrays: pandas' default turns an
     # int64 column with nulls into float64, which cannot hold epoch nanoseconds exactly.
-    egress = table.column("egress_ns")
-    egress_values = egress.fill_null(0).to_numpy().astype(np.int64, copy=False)
-    egress_missing = egress.is_null().to_numpy(zero_copy_only=False)
-    df = table.drop_columns(["egress_ns"]).to_pandas()  # dictionary columns become categoricals
-    df.insert(1, "egress_ns", pd.arrays.IntegerArray(egress_values, egress_missing))
+    stamps = {}
+    for name in ("egress_ns", "scheduled_ns"):
+        col = table.column(name)
+        values = col.fill_null(0).to_numpy().astype(np.int64, copy=False)
+        stamps[name] = pd.arrays.IntegerArray(values, col.is_null().to_numpy(zero_copy_only=False))
+    df = table.drop_columns(list(stamps)).to_pandas()  # dictionary columns become categoricals
+    for name, values in stamps.items():
+        df.insert(COLUMNS.index(name), name, values)
     for name, categories in (("direction", DIRECTIONS), ("fate", FATES)):
         unknown = set(df[name].cat.categories) - set(categories)
         if unknown:

@@ -276,6 +276,7 @@ class _Pipe:
             offsets = np.arange(start, sent, mss, dtype=np.int64)
             sizes = np.minimum(offsets + mss, sent) - offsets
             block.done_segments = sent
+            scheduled = np.full(len(sizes), block.egress[0], dtype=np.int64)  # the whole chunk was due at once
         else:
             first = block.done_segments
             last = int(np.searchsorted(block.end, block.sent, side="right"))
@@ -283,13 +284,14 @@ class _Pipe:
                 return
             sizes = block.sizes[first:last]
             offsets = block.end[first:last] - sizes
+            scheduled = block.egress[first:last]
             block.done_segments = last
         count = len(sizes)
         relay.link.counters.add(self.direction, DELIVERED, int(sizes.sum()), packets=count)
         if relay.packet_log is not None:
             relay.packet_log.record_many(
                 np.full(count, block.t_in, dtype=np.int64), np.full(count, t_out, dtype=np.int64), sizes,
-                self.direction, DELIVERED, self.conn.flow,
+                self.direction, DELIVERED, self.conn.flow, scheduled,
             )
         if relay.pcap is not None:
             view = memoryview(block.data)

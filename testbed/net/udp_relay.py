@@ -105,9 +105,13 @@ class UdpRelay:
         self.reactor.add_reader(upstream, lambda c=client: self._on_upstream_readable(c))
         return client
 
-    def _read(self, sock: socket.socket, seen_drops: int, handle) -> int:
+    def _read(self, sock: socket.socket, seen_drops: int, handle, direction: int) -> int:
         """Read up to READ_BATCH datagrams, handing each with its kernel arrival time to
-        ``handle(data, t_ns, address)``; returns the socket's kernel drop counter."""
+        ``handle(data, t_ns, address)``; returns the socket's kernel drop counter.
+
+        The socket's drops (SO_RXQ_OVFL: its receive buffer was full because this
+        thread did not read in time) count against ``direction``, the direction
+        the socket receives for: they are the emulator's fault, not the link's."""
         for _ in range(READ_BATCH):
             try:
                 data, anc, _flags, address = sock.recvmsg(MAX_DATAGRAM + 1, ANCILLARY_BYTES)
@@ -120,13 +124,13 @@ class UdpRelay:
                 break
             t_ns, drops = parse_ancillary(anc, time.time_ns())
             if drops > seen_drops:
-                self.link.counters.kernel_drops += drops - seen_drops
+                self.link.counters.add_kernel_drops(direction, drops - seen_drops)
                 seen_drops = drops
             handle(data, t_ns, address)
         return seen_drops
 
     def _on_listen_readable(self) -> None:
-        self._kernel_drops_listen = self._read(self.sock, self._kernel_drops_listen, self._from_client)
+        self._kernel_drops_listen = self._read(self.sock, self._kernel_drops_listen, self._from_client, UP)
 
     def _from_client(self, data: bytes, t_ns: int, address) -> None:
         client = self._client(address[:2])
@@ -144,25 +148,26 @@ class UdpRelay:
         def from_target(data: bytes, t_ns: int, _address) -> None:
             self._admit(DOWN, data, t_ns, self.sock, client.address, client, self.target, client.address)
 
-        client.kernel_drops = self._read(client.upstream, client.kernel_drops, from_target)
+        client.kernel_drops = self._read(client.upstream, client.kernel_drops, from_target, DOWN)
 
     # ------------------------------------------------------------------ shared path
 
     def _admit(self, direction: int, data: bytes, t_ns: int, out_sock, dest, client: _Client, src, dst) -> None:
         model = self.link.directions[direction]
         if model.transparent and model.state.is_up(t_ns) and len(data) + 28 <= model.spec.mtu:
-            self._send((out_sock, dest, data, direction, t_ns, 0, False, client.flow, src, dst))
+            self._send((out_sock, dest, data, direction, t_ns, t_ns, 0, False, client.flow, src, dst))
             return
         for fate, egress_ns, copy, bit in model.admit_datagram(t_ns, len(data)):
             if fate != DELIVERED:
                 self._count(direction, fate, len(data), t_ns, client.flow, -1, copy)
                 continue
             payload = data if bit < 0 else flip_bit(data, bit)
-            item = (out_sock, dest, payload, direction, t_ns, copy, bit >= 0, client.flow, src, dst)
+            item = (out_sock, dest, payload, direction, t_ns, egress_ns, copy, bit >= 0, client.flow, src, dst)
             self.reactor.call_at(egress_ns, self._send, item)
 
     def _send(self, item: tuple) -> None:
-        out_sock, dest, payload, direction, t_in, copy, corrupted, flow, src, dst = item
+        """Send one datagram now; the log gets its actual send time beside the model's (``t_sched``)."""
+        out_sock, dest, payload, direction, t_in, t_sched, copy, corrupted, flow, src, dst = item
         if self._closed:
             return
         t_out = time.time_ns()
@@ -177,7 +182,7 @@ class UdpRelay:
             return
         self.link.counters.add(direction, DELIVERED, len(payload))
         if self.packet_log is not None:
-            self.packet_log.record(t_in, t_out, len(payload), direction, DELIVERED, flow, copy, corrupted)
+            self.packet_log.record(t_in, t_out, len(payload), direction, DELIVERED, flow, copy, corrupted, t_sched)
         if self.pcap is not None:
             self.pcap.udp(t_out, src, dst, payload, self.link.directions[direction].spec.mtu)
 

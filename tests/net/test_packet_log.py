@@ -34,7 +34,7 @@ T0 = 1_700_000_000_123_456_789  # epoch nanoseconds: beyond float64's exact rang
 UDP_FLOW = "udp 127.0.0.1:40000>127.0.0.1:7447"
 TCP_FLOW = "tcp 127.0.0.1:40001>127.0.0.1:7447"
 EXPECTED_DTYPES = {
-    "ingress_ns": "int64", "egress_ns": "Int64", "bytes": "int32", "direction": "category",
+    "ingress_ns": "int64", "egress_ns": "Int64", "scheduled_ns": "Int64", "bytes": "int32", "direction": "category",
     "fate": "category", "flow": "category", "copy": "int8", "corrupted": "bool",
 }
 
@@ -62,9 +62,10 @@ def test_round_trip_all_columns_and_dtypes(log_path: Path) -> None:
         (T0 + 5, -1, 9000, 1, 4, UDP_FLOW, 0, False),
         (T0 + 6, -1, 0, 0, 5, TCP_FLOW, 1, True),
     ]
+    scheduled = [T0 + 2_500_000, -1, T0 + 10, -1, -1, -1, -1]  # the model's egress: the relay's may differ
     with PacketLog(log_path) as log:
-        for ing, egr, nb, d, fate, flow, copy, corrupted in rows:
-            log.record(ing, egr, nb, d, fate, log.flow_id(flow), copy=copy, corrupted=corrupted)
+        for (ing, egr, nb, d, fate, flow, copy, corrupted), sch in zip(rows, scheduled):
+            log.record(ing, egr, nb, d, fate, log.flow_id(flow), copy=copy, corrupted=corrupted, scheduled_ns=sch)
     df = read_packet_log(log_path)
 
     check_dtypes(df)
@@ -73,6 +74,8 @@ def test_round_trip_all_columns_and_dtypes(log_path: Path) -> None:
     assert df.egress_ns.tolist() == [pd.NA if r[1] == -1 else r[1] for r in rows]
     assert df.egress_ns.isna().tolist() == [r[1] == -1 for r in rows]
     assert df.egress_ns.iloc[0] == T0 + 2_500_001  # exact: no detour through float
+    assert df.scheduled_ns.tolist() == [pd.NA if t == -1 else t for t in scheduled]
+    assert df.scheduled_ns.iloc[0] == T0 + 2_500_000
     assert df["bytes"].tolist() == [r[2] for r in rows]
     assert df.direction.tolist() == [DIRECTIONS[r[3]] for r in rows]
     assert df.fate.tolist() == [FATES[r[4]] for r in rows]
@@ -161,7 +164,8 @@ def test_record_many(log_path: Path) -> None:
         log.record(T0, T0 + 10, 5, 0, 0, flow, copy=1, corrupted=True)
         ingress = T0 + np.arange(1, 7, dtype=np.int64)
         egress = np.where(np.arange(6) == 2, -1, ingress + 100)
-        log.record_many(ingress, egress, np.full(6, 1460), 1, np.array([0, 0, 1, 0, 0, 0]), flow)
+        log.record_many(ingress, egress, np.full(6, 1460), 1, np.array([0, 0, 1, 0, 0, 0]), flow,
+                        scheduled_ns=np.where(egress < 0, -1, egress - 3))
         log.record_many(ingress[:2] + 10, ingress[:2] + 20, [100, 200], 0, 0, flow)  # scalar fate, list
         log.record_many(np.array([], np.int64), np.array([], np.int64), np.array([], np.int32), 0, 0, flow)
         with pytest.raises(ValueError, match="shape"):
@@ -174,11 +178,16 @@ def test_record_many(log_path: Path) -> None:
             log.record_many(ingress[:1], egress[:1], np.array([1]), 1, 300, flow)
         with pytest.raises(ValueError, match="shape"):
             log.record_many(ingress.reshape(2, 3), egress, np.full(6, 1), 1, 0, flow)
+        with pytest.raises(ValueError, match="scheduled_ns has shape"):
+            log.record_many(ingress, egress, np.full(6, 1), 1, 0, flow, scheduled_ns=egress[:2])
         # None of the failed calls left a partial row behind (checked by the count below).
     df = read_packet_log(log_path)
     assert len(df) == 9
     assert df.ingress_ns.tolist() == [T0, *ingress.tolist(), T0 + 11, T0 + 12]
     assert df.egress_ns.isna().tolist() == [False, False, False, True, False, False, False, False, False]
+    # record() without scheduled_ns and record_many() without it: null; with it: what was given
+    assert df.scheduled_ns.tolist() == [pd.NA, *(pd.NA if e < 0 else e - 3 for e in egress.tolist()),
+                                        pd.NA, pd.NA]
     assert df.fate.tolist() == ["delivered"] * 3 + ["lost"] + ["delivered"] * 5
     assert df.direction.tolist() == ["down"] + ["up"] * 6 + ["down"] * 2
     assert df["bytes"].tolist() == [5] + [1460] * 6 + [100, 200]
@@ -354,6 +363,42 @@ def test_crash_loses_only_what_was_not_flushed(log_path: Path) -> None:
     assert df.ingress_ns.tolist() == [T0 + i for i in range(25)]
     assert df["bytes"].tolist() == list(range(25))
     check_dtypes(df)
+
+
+def _without_scheduled(df: pd.DataFrame) -> pd.DataFrame:
+    return df.drop(columns=["scheduled_ns"])
+
+
+def test_log_written_before_scheduled_ns_still_reads(tmp_path: Path) -> None:
+    """A log from before the scheduled_ns column (Parquet, its journal, CSV) reads with it all null."""
+    old_columns = [c for c in COLUMNS if c != "scheduled_ns"]
+    new = tmp_path / "new.parquet"
+    with PacketLog(new) as log:
+        log.record(T0, T0 + 5, 10, 0, 0, log.flow_id(UDP_FLOW), scheduled_ns=T0 + 4)
+        log.record(T0 + 1, -1, 10, 1, 1, log.flow_id(UDP_FLOW))
+    table = pq.read_table(new).select(old_columns)
+    assert "scheduled_ns" not in table.column_names
+    pq.write_table(table, tmp_path / "old.parquet")
+    (tmp_path / "old.csv").write_text("ingress_ns,egress_ns,bytes,direction,fate,flow,copy,corrupted\n"
+                                      f"{T0},{T0 + 5},10,down,delivered,{UDP_FLOW},0,false\n"
+                                      f"{T0 + 1},,10,up,lost,{UDP_FLOW},0,false\n")
+    # a crash journal of such a log: the Parquet file has no footer
+    (tmp_path / "crashed.parquet").write_bytes(b"PAR1 cut short")
+    with pa.OSFile(str(journal_path(tmp_path / "crashed.parquet")), "wb") as sink:
+        with pa.ipc.new_stream(sink, table.schema) as stream:
+            stream.write_table(table)
+    expected = read_packet_log(new)
+    for name in ("old.parquet", "old.csv", "crashed.parquet"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            df = read_packet_log(tmp_path / name)
+        check_dtypes(df)
+        assert df.scheduled_ns.isna().all(), name
+        pd.testing.assert_frame_equal(_without_scheduled(df), _without_scheduled(expected), check_categorical=False)
+    # a CSV without a column that was always there is refused, not filled in
+    (tmp_path / "bad.csv").write_text("ingress_ns,egress_ns,bytes,direction,flow,copy,corrupted\n")
+    with pytest.raises(UserError, match="fate"):
+        read_packet_log(tmp_path / "bad.csv")
 
 
 def test_unreadable_parquet_without_journal_is_a_user_error(tmp_path: Path) -> None:
