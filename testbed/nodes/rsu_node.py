@@ -195,7 +195,7 @@ class RsuNode:
     def _check_stall(self, watch: StallWatch) -> None:
         stall = watch.tick(time.monotonic())
         if stall is not None:
-            self.stalls.add(t_ns=time.time_ns(), gap_s=stall.gap_s, stalls=stall.count)
+            self.stalls.add(t_ns=time.time_ns(), gap_s=stall.gap_s, stalls=stall.count, restarted=False)
             self.ctx.log.warning("this RSU was stalled for %.1f s (past zenoh's lease): its peers' sessions "
                                  "to it are gone (%d stalls so far)", stall.gap_s, stall.count)
 

@@ -170,6 +170,7 @@ GT_ERROR_M = "gt_error_m"
 GT_NEAREST = "gt_nearest"
 GAP_S = "gap_s"
 STALLS = "stalls"
+RESTARTED = "restarted"
 
 KINDS = ("float", "int", "bool", "str")
 
@@ -475,6 +476,7 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (T_NS, "int", "ns", "when the RSU noticed it (its first turn after the stall)"),
         (GAP_S, "float", "s", "the monotonic clock's jump between two turns of its loop: about how long it was frozen"),
         (STALLS, "int", "", "stalls so far, this one included"),
+        (RESTARTED, "bool", "", "the RSU re-executed itself after it, to free a listener the freeze wedged"),
     )),
 )}
 
