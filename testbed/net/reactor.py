@@ -11,6 +11,11 @@ One reactor owns every socket and timer of the relays in a process, so the relay
 path never contends for the GIL with another relay thread. Clock: ``time.time_ns``
 (CLOCK_REALTIME), the clock the kernel stamps packets with and the testbed's KPI
 stamps use.
+
+How the loop's thread is scheduled and how it waits (SCHED_FIFO, affinity,
+memory lock, timerfd, SO_BUSY_POLL, the spin and its bound) comes from one
+:class:`testbed.net.realtime.RealtimeConfig`; ``timing_info()`` says which of
+them took effect, so a run can say how it was timed.
 """
 
 from __future__ import annotations
@@ -28,11 +33,23 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from testbed.net.realtime import (
+    RealtimeConfig,
+    RealtimeState,
+    TimerFd,
+    apply_thread_policy,
+    reset_thread_policy,
+    set_busy_poll,
+    unlock_memory,
+)
+
 log = logging.getLogger(__name__)
 
 _PR_SET_TIMERSLACK = 29
 #: select(2) cannot watch descriptors >= FD_SETSIZE.
 FD_SETSIZE = 1024
+#: the window over which the spin's share of wall time is bounded (RealtimeConfig.max_spin_share).
+SPIN_WINDOW_NS = 100_000_000
 
 
 def set_timer_slack_ns(slack_ns: int) -> bool:
@@ -47,8 +64,13 @@ def set_timer_slack_ns(slack_ns: int) -> bool:
 class Reactor:
     """Timers (``call_at``) and socket readiness callbacks, run by one thread."""
 
-    def __init__(self, spin_us: float = 150.0, idle_s: float = 0.05) -> None:
-        self.spin_ns = int(spin_us * 1000)
+    def __init__(self, spin_us: float = 150.0, idle_s: float = 0.05, realtime: RealtimeConfig | None = None) -> None:
+        """``realtime`` decides spin and scheduling; without one, ``spin_us`` and normal scheduling."""
+        if realtime is None:
+            realtime = RealtimeConfig(spin_us=spin_us, max_spin_share=1.0)
+        self.realtime = realtime
+        self.realtime_state = RealtimeState(realtime)
+        self.spin_ns = int(realtime.spin_us * 1000)
         self.idle_s = idle_s
         self._timers: list[tuple[int, int, Callable[[Any], None], Any]] = []
         self._seq = itertools.count()
@@ -67,6 +89,8 @@ class Reactor:
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         self.late_timers = 0  # timers fired more than spin_ns after their deadline
+        self.spin_capped = 0  # waits that slept instead of spinning because the spin budget was spent
+        self._busy_poll: dict[int, str] = {}
 
     # ------------------------------------------------------------------ registration (reactor thread)
 
@@ -78,6 +102,9 @@ class Reactor:
         if fd >= FD_SETSIZE:
             raise OSError(f"descriptor {fd} exceeds select()'s limit of {FD_SETSIZE}; too many relay sockets")
         self._readers[fd] = callback
+        if self.realtime.busy_poll_us and isinstance(sock, socket.socket) and sock.type in (
+                socket.SOCK_DGRAM, socket.SOCK_STREAM):
+            self._busy_poll[fd] = set_busy_poll(sock, self.realtime.busy_poll_us)
         self._rebuild()
 
     def remove_reader(self, sock: socket.socket | int) -> None:
@@ -101,6 +128,18 @@ class Reactor:
 
     def pending_timers(self) -> int:
         return len(self._timers)
+
+    def timing_info(self) -> dict[str, Any]:
+        """How this loop was timed: the config, each mechanism's outcome, late and spin-capped waits."""
+        state = self.realtime_state.as_dict()
+        if self.realtime.busy_poll_us:
+            outcomes = set(self._busy_poll.values())
+            refused = sorted(o for o in outcomes if o != "on")
+            state["mechanisms"]["busy_poll"] = refused[0] if refused else ("on" if outcomes else "pending")
+        state["in_effect"] = [k for k, v in state["mechanisms"].items() if v == "on"]
+        state["late_timers"] = self.late_timers
+        state["spin_capped"] = self.spin_capped
+        return state
 
     def _rebuild(self) -> None:
         self._rlist = list(self._readers)
@@ -184,12 +223,50 @@ class Reactor:
         if self._thread is None:
             self._thread = threading.current_thread()
         set_timer_slack_ns(1)
+        try:
+            affinity = os.sched_getaffinity(0)
+        except OSError:
+            affinity = None
+        self.realtime_state = apply_thread_policy(self.realtime)
+        timerfd = None
+        if self.realtime_state.mechanisms.get("timerfd") == "on":
+            timerfd = TimerFd()
+
+            def expired() -> None:
+                timerfd.drain()
+                self._armed = 0  # the next wait arms it again, even for the same time
+
+            self._readers[timerfd.fileno()] = expired
+            self._rebuild()
+        try:
+            self._loop(timerfd)
+        finally:
+            if timerfd is not None:
+                self._readers.pop(timerfd.fileno(), None)
+                self._rebuild()
+                timerfd.close()
+            if self.realtime_state.mechanisms.get("sched_fifo") == "on":
+                reset_thread_policy()
+            if self.realtime_state.mechanisms.get("mlockall") == "on":
+                unlock_memory()
+            if affinity is not None and self.realtime_state.mechanisms.get("cpu_affinity") == "on":
+                try:
+                    os.sched_setaffinity(0, affinity)
+                except OSError:
+                    pass
+
+    def _loop(self, timerfd: TimerFd | None) -> None:
         timers = self._timers
         calls = self._calls
         now_ns = time.time_ns
         spin_ns = self.spin_ns
         heappop = heapq.heappop
         idle_after = now_ns()
+        # the spin's budget: at most max_spin_share of each SPIN_WINDOW_NS is spent busy-waiting
+        spin_budget = int(self.realtime.max_spin_share * SPIN_WINDOW_NS)
+        window_end = idle_after + SPIN_WINDOW_NS
+        spun = 0
+        self._armed = 0
         while not self._stop:
             while calls:
                 fn, args = calls.popleft()
@@ -204,6 +281,9 @@ class Reactor:
                     fn(arg)
                     if not timers or timers[0][0] > now:
                         now = now_ns()
+            if now >= window_end:
+                window_end = now + SPIN_WINDOW_NS
+                spun = 0
             if timers:
                 wait_ns = timers[0][0] - now
             else:
@@ -213,8 +293,21 @@ class Reactor:
                     hook(now)
                 idle_after = now + 100_000_000
                 continue
-            if wait_ns > spin_ns:
-                timeout = (wait_ns - spin_ns) / 1e9
+            lead = spin_ns
+            if spun >= spin_budget and spin_ns:
+                lead = 0  # spin budget spent: sleep to the deadline itself
+                self.spin_capped += 1
+            timeout: float | None
+            if wait_ns > lead:
+                if timerfd is not None and timers:
+                    wake = timers[0][0] - lead
+                    if wake != self._armed:
+                        timerfd.arm(wake)
+                        self._armed = wake
+                    # the timerfd wakes the select; the timeout is only a backstop
+                    timeout = (wait_ns - lead) / 1e9 + 0.002
+                else:
+                    timeout = (wait_ns - lead) / 1e9
             else:
                 timeout = 0.0
             try:
@@ -231,11 +324,14 @@ class Reactor:
                 cb = self._writers.get(fd)
                 if cb is not None:
                     cb()
-            if not readable and not writable and timers:
+            if not readable and not writable and lead and timers:
                 deadline = timers[0][0]
-                if deadline - now_ns() <= spin_ns:
-                    while now_ns() < deadline:
-                        pass
+                t0 = now_ns()
+                if deadline - t0 <= lead:
+                    t = t0
+                    while t < deadline:
+                        t = now_ns()
+                    spun += t - t0
 
     def _prune(self) -> None:
         for table in (self._readers, self._writers):
