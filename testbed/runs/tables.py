@@ -15,6 +15,11 @@ still written, as a Parquet file with the declared columns and no row: a
 reader tells "this node wrote nothing" from "this node's table is missing"
 (deleted, or the node never ran), which is what an incomplete run looks like.
 The Parquet file has the declared dtypes (``schema.TableSchema.typed``).
+
+A ``Table`` opened on a node's table that already has rows appends to them, never overwrites
+them: a node that re-executes itself (the RSU after a freeze, ``testbed.nodes.rsu_node``) or
+is restarted finds its JSON lines (appended to) or its Parquet file (its rows are turned back
+into JSON lines first, so ``close()`` writes old and new rows together).
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ class Table:
         self.dir = Path(run_dir) / TABLES_DIR / table
         self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / f"{node}.jsonl"
+        _reopen(self.path)
         self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - open for the table's life, closed by close()
         self._rows: list[str] = []
         self._lock = threading.Lock()
@@ -93,6 +99,36 @@ class Table:
             self._fh.close()
             self._closed = True
         return _to_parquet(self.path)
+
+
+def _reopen(jsonl: Path) -> None:
+    """Before a node appends to ``jsonl``: the rows an earlier life of the node closed into Parquet go
+    back into JSON lines, so that the next ``close()`` keeps them.
+
+    Written aside and renamed before the Parquet file goes: cut at any moment, the rows are in one
+    of the two files, and a Parquet file beside its JSON lines is the older copy (the orchestrator's
+    finalize drops it, as it drops a conversion that was cut)."""
+    parquet = jsonl.with_suffix(".parquet")
+    if not parquet.is_file():
+        return
+    if not jsonl.exists():
+        rows = pd.read_parquet(parquet).to_dict(orient="records")
+        tmp = jsonl.with_name(jsonl.name + ".tmp")
+        with open(tmp, "w", encoding="utf-8") as fh:
+            for row in rows:
+                fh.write(json.dumps({k: _clean(_native(v)) for k, v in row.items()}, default=json_default) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, jsonl)
+    parquet.unlink()
+
+
+def _native(v: Any) -> Any:
+    """A value read back from Parquet as JSON writes it: numpy scalars as Python ones, missing as None."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return None
+    item = getattr(v, "item", None)
+    return item() if callable(item) else v
 
 
 def jsonl_rows(path: Path) -> list[dict[str, Any]]:

@@ -80,3 +80,51 @@ def test_finalize_keeps_rows_of_the_wrong_kind_rather_than_lose_them(tmp_path):
     (d / "world-rsu-1.jsonl").write_text('{"frame": "seven"}\n', encoding="utf-8")
     (out,) = finalize(tmp_path)
     assert pd.read_parquet(out)[S.FRAME].tolist() == ["seven"]
+
+
+def test_a_table_reopened_after_close_appends_to_the_node_rows(tmp_path):
+    """A node that re-executes itself (the RSU after a freeze) or is restarted opens its tables again:
+    the rows of its earlier life stay, in order, with their dtypes (before, close() rewrote the node's
+    Parquet from the new rows alone)."""
+    t = Table(tmp_path, S.WORLD_TICKS, "world-rsu-1", flush_s=0.0)
+    for k in range(3):
+        t.add(**tick(k, objects=None if k == 1 else k))
+    t.close()
+    again = Table(tmp_path, S.WORLD_TICKS, "world-rsu-1", flush_s=0.0)
+    for k in range(3, 5):
+        again.add(**tick(k, deadline_miss=True))
+    again.close()
+    got = read_table(tmp_path, S.WORLD_TICKS)
+    assert got[S.FRAME].tolist() == [0, 1, 2, 3, 4]
+    assert got[S.DEADLINE_MISS].tolist() == [False, False, False, True, True]
+    assert got[S.OBJECTS].isna().tolist() == [False, True, False, False, False]
+    assert table_nodes(tmp_path, S.WORLD_TICKS) == ["world-rsu-1"]
+
+
+def test_a_table_reopened_on_flushed_lines_appends_to_them(tmp_path):
+    """The re-executed RSU: its earlier life flushed its rows as JSON lines and never closed."""
+    t = Table(tmp_path, S.WORLD_TICKS, "world-rsu-1", flush_s=0.0)
+    for k in range(2):
+        t.add(**tick(k))
+    t.flush()  # and the process is replaced: no close()
+    again = Table(tmp_path, S.WORLD_TICKS, "world-rsu-1", flush_s=0.0)
+    again.add(**tick(2))
+    again.close()
+    assert read_table(tmp_path, S.WORLD_TICKS)[S.FRAME].tolist() == [0, 1, 2]
+
+
+def test_a_reopen_cut_before_the_parquet_went_keeps_each_row_once(tmp_path):
+    """Cut between the rename of the JSON lines and the removal of the Parquet file: both hold the same
+    rows, and finalize (which drops a Parquet file beside its lines) reads them once."""
+    t = Table(tmp_path, S.WORLD_TICKS, "world-rsu-1", flush_s=0.0)
+    for k in range(2):
+        t.add(**tick(k))
+    parquet = t.close()
+    kept = parquet.read_bytes()
+    again = Table(tmp_path, S.WORLD_TICKS, "world-rsu-1", flush_s=0.0)
+    again.flush()
+    parquet.write_bytes(kept)  # as if the process died before the unlink
+    again2 = Table(tmp_path, S.WORLD_TICKS, "world-rsu-1", flush_s=0.0)
+    again2.add(**tick(2))
+    again2.close()
+    assert read_table(tmp_path, S.WORLD_TICKS)[S.FRAME].tolist() == [0, 1, 2]
