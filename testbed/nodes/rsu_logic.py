@@ -21,15 +21,26 @@ the table; none is silent.
 zenoh's lease loses every transport its peers held to it. The RSU cannot see the freeze, only
 its aftermath: a jump of its monotonic clock between two turns of its main loop larger than
 :data:`ZENOH_LEASE_S`. Each such jump is one stall, logged and written to ``tables/rsu_stalls``.
-The RSU does not rebuild its zenoh session after one: with zenoh 1.10, closing a peer whose
-``udp/`` listener is wedged by a freeze blocks for its 10 s close timeout and often keeps the
-port, so a re-opened listener on the same ``cp_listen`` endpoint cannot bind (docs/nodes.md).
+
+After a stall that was a freeze (the process was continued from a stop, or the jump is at least
+:data:`RESTART_GAP_S`) the RSU **re-executes itself** (``Stall.restart``): with zenoh 1.10 the
+``udp/`` listener of a peer frozen past its lease while a client reconnected often accepts no
+session after it, for good, and closing that session in-process blocks for zenoh's 10 s close
+timeout and often keeps the port (docs/nodes.md). A re-executed process (same pid: the
+orchestrator's handle, its signals and fault schedule still hold) starts with every socket of
+the old one closed, so it binds its endpoints at once. What must survive it (the CP sequence
+numbers, the refusal counts, the stall and restart counts, the prefetched agents) goes across
+in :class:`Resume`. A slow turn on a busy host (a jump past the lease, shorter than
+:data:`RESTART_GAP_S`, with no stop) is a stall row and no restart: its peers' transports may
+have outlived it, and a restart would cost CP for the time it takes.
 """
 
 from __future__ import annotations
 
+import json
 from collections import Counter
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -39,7 +50,7 @@ from testbed.twin.traffic import load_twin_profile
 from testbed.twin.world import resolve_intersection
 
 __all__ = ["RsuConfig", "RsuLogic", "CpOut", "Send", "REASON_OVER_LOWLATENCY", "LOG_EVERY", "rsu_map_origin",
-           "ZENOH_LEASE_S", "Stall", "StallWatch"]
+           "ZENOH_LEASE_S", "RESTART_GAP_S", "RESUME_ENV", "Stall", "StallWatch", "Resume"]
 
 #: ``cp_tx.reason`` of a frame larger than the low-latency transport carries
 REASON_OVER_LOWLATENCY = "over_lowlatency_limit"
@@ -49,6 +60,10 @@ LOG_EVERY = 100
 #: that heard nothing from the RSU for this long closed its transport, so a clock jump of more than
 #: this between two turns of the RSU's loop is a stall its peers saw (a turn is <= 0.2 s otherwise)
 ZENOH_LEASE_S = 1.0
+#: a jump this long is a freeze even without a stop seen (a hung host): the RSU re-executes itself
+RESTART_GAP_S = 2.0 * ZENOH_LEASE_S
+#: the environment variable that carries :class:`Resume` into the re-executed RSU process
+RESUME_ENV = "LDT_RSU_RESUME"
 
 
 def rsu_map_origin(intersection: int | str) -> tuple[float, float]:
@@ -109,13 +124,14 @@ class Send:
 class RsuLogic:
     """One RSU's CP decisions; ``rng`` draws the synthetic point clouds of ``raw`` mode."""
 
-    def __init__(self, cfg: RsuConfig, rng: np.random.Generator | None = None) -> None:
+    def __init__(self, cfg: RsuConfig, rng: np.random.Generator | None = None, resume: Resume | None = None) -> None:
         if cfg.cp_mode not in ("objects", "raw"):
             raise ValueError(f"cp_mode {cfg.cp_mode!r}: objects or raw")
         self.cfg = cfg
         self.rng = rng if rng is not None else np.random.default_rng(0)
-        self.seq = 0
-        self.refused: Counter[str] = Counter()
+        # resumed after a re-execution: numbering goes on where it stopped (a CAV's PDR counts over it)
+        self.seq = resume.seq if resume is not None else 0
+        self.refused: Counter[str] = Counter(resume.refused if resume is not None else {})
 
     def encode(self, frame: PerceivedFrame) -> CpOut:
         """The next CP message for ``frame`` (RSU frame positions, the RSU's origin in the header)."""
@@ -168,24 +184,81 @@ class Stall:
     """The monotonic clock's jump between two turns of the loop (s): about how long it was frozen."""
     count: int
     """Stalls so far, this one included."""
+    restart: bool = False
+    """It was a freeze (a stop and continue, or a jump of at least ``restart_s``): re-execute the RSU."""
 
 
 class StallWatch:
     """Notices that the RSU's own process was frozen: a gap in its monotonic clock (``now`` in s,
-    injected) between two :meth:`tick` calls larger than ``stall_s``. Pure: no clock of its own."""
+    injected) between two :meth:`tick` calls larger than ``stall_s``. Pure: no clock of its own.
 
-    def __init__(self, now: float, stall_s: float = ZENOH_LEASE_S) -> None:
-        if stall_s <= 0:
-            raise ValueError(f"stall_s {stall_s}: must be > 0")
+    ``count``: stalls already seen by an earlier life of the process (:class:`Resume`)."""
+
+    def __init__(self, now: float, stall_s: float = ZENOH_LEASE_S, restart_s: float = RESTART_GAP_S,
+                 count: int = 0) -> None:
+        if stall_s <= 0 or restart_s < stall_s:
+            raise ValueError(f"stall_s {stall_s}, restart_s {restart_s}: need 0 < stall_s <= restart_s")
         self.stall_s = stall_s
+        self.restart_s = restart_s
         self._last = float(now)
-        self.stalls = 0
+        self.stalls = int(count)
 
-    def tick(self, now: float) -> Stall | None:
-        """One turn of the loop at ``now``: the stall that ended just before it, or None."""
+    def tick(self, now: float, continued: bool = False) -> Stall | None:
+        """One turn of the loop at ``now``: the stall that ended just before it, or None.
+
+        ``continued``: the process was continued from a stop (SIGCONT) since the last tick: a
+        stall past the lease is then a freeze, to restart from; a stop of at most ``stall_s``
+        is none (its peers' transports outlived it)."""
         gap = float(now) - self._last
         self._last = max(self._last, float(now))  # a clock that went back is no stall, and no reset
         if gap <= self.stall_s:
             return None
         self.stalls += 1
-        return Stall(gap_s=gap, count=self.stalls)
+        return Stall(gap_s=gap, count=self.stalls, restart=bool(continued) or gap >= self.restart_s)
+
+
+@dataclass(frozen=True)
+class Resume:
+    """What an RSU process hands to itself across a re-execution (as JSON in :data:`RESUME_ENV`)."""
+
+    seq: int = 0
+    """The last CP sequence number used."""
+    stalls: int = 0
+    """Stalls seen so far."""
+    restarts: int = 0
+    """Re-executions so far, the one this crosses included."""
+    refused: Mapping[str, int] = field(default_factory=dict)
+    """CP frames refused so far, by reason."""
+    prefetched: tuple[str, ...] = ()
+    """Agents the cloud's plan had the RSU prefetch (the store on disk keeps them; this avoids asking again)."""
+
+    def to_json(self) -> str:
+        return json.dumps({"seq": self.seq, "stalls": self.stalls, "restarts": self.restarts,
+                           "refused": dict(self.refused), "prefetched": list(self.prefetched)})
+
+    @classmethod
+    def from_json(cls, text: str) -> Resume:
+        """The state of :meth:`to_json`; anything else is a ``ValueError`` naming :data:`RESUME_ENV` and the key."""
+        try:
+            d = json.loads(text)
+        except ValueError as exc:
+            raise ValueError(f"{RESUME_ENV}: not JSON: {exc}") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"{RESUME_ENV}: not an object")
+        unknown = sorted(set(d) - {"seq", "stalls", "restarts", "refused", "prefetched"})
+        if unknown:
+            raise ValueError(f"{RESUME_ENV}: unknown key {unknown[0]!r}")
+        for key in ("seq", "stalls", "restarts"):
+            v = d.get(key, 0)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"{RESUME_ENV}: {key}: {v!r} is not a count")
+        refused = d.get("refused", {})
+        if not isinstance(refused, dict) or not all(isinstance(k, str) and isinstance(v, int)
+                                                    and not isinstance(v, bool) and v >= 0
+                                                    for k, v in refused.items()):
+            raise ValueError(f"{RESUME_ENV}: refused: {refused!r} is not counts by reason")
+        prefetched = d.get("prefetched", [])
+        if not isinstance(prefetched, list) or not all(isinstance(n, str) for n in prefetched):
+            raise ValueError(f"{RESUME_ENV}: prefetched: {prefetched!r} is not a list of agent names")
+        return cls(seq=d.get("seq", 0), stalls=d.get("stalls", 0), restarts=d.get("restarts", 0),
+                   refused=dict(refused), prefetched=tuple(prefetched))

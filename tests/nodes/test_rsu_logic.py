@@ -97,3 +97,53 @@ def test_the_stall_bound_is_the_lease_the_sessions_are_opened_with():
     from testbed.nodes.rsu_logic import ZENOH_LEASE_S
 
     assert json.loads(bus._config("peer").get_json("transport/link/tx/lease")) == ZENOH_LEASE_S * 1000
+
+
+def test_a_freeze_asks_for_a_restart_and_a_slow_turn_does_not():
+    """Defect 8 (the RSU side): a stall that was a freeze (a stop seen, or a jump of RESTART_GAP_S) asks
+    the RSU to re-execute itself; a slow turn just past the lease on a busy host is a stall row only."""
+    from testbed.nodes.rsu_logic import RESTART_GAP_S, ZENOH_LEASE_S, StallWatch
+
+    assert ZENOH_LEASE_S < 1.3 < RESTART_GAP_S < 2.5
+    w = StallWatch(now=0.0)
+    slow = w.tick(1.3)  # a busy host, no stop: its peers' transports may have outlived it
+    assert slow is not None and not slow.restart
+    stopped = w.tick(2.6, continued=True)  # the same jump after a SIGSTOP/SIGCONT
+    assert stopped is not None and stopped.restart and stopped.count == 2
+    assert w.tick(3.1, continued=True) is None  # a stop shorter than the lease: no stall, no restart
+    hung = w.tick(5.6)  # frozen 2.5 s with no stop seen (a hung host)
+    assert hung is not None and hung.restart
+    resumed = StallWatch(now=0.0, count=3)  # a re-executed RSU goes on counting
+    assert resumed.tick(RESTART_GAP_S + 1.0).count == 4
+    with pytest.raises(ValueError, match="restart_s"):
+        StallWatch(0.0, stall_s=2.0, restart_s=1.0)
+
+
+def test_a_resumed_rsu_goes_on_numbering_and_counting_where_it_stopped():
+    """The re-executed RSU's CP numbers go on (a CAV's PDR counts over them: starting again at 1 would
+    count the same numbers twice), and so do its refusal counts."""
+    from testbed.nodes.rsu_logic import Resume
+
+    cfg = RsuConfig(numeric_id=1, origin_xy=(9.0, 9.0), lowlatency=True, max_bytes=limit_for(5))
+    first = RsuLogic(cfg)
+    send(first, frame(3))
+    send(first, frame(6))  # refused: over the limit
+    state = Resume.from_json(Resume(seq=first.seq, stalls=1, restarts=1, refused=dict(first.refused),
+                                    prefetched=("intersection-1-right",)).to_json())
+    again = RsuLogic(cfg, resume=state)
+    s = send(again, frame(3))
+    assert cpm.decode(s.data).seq == 3 and s.tx_row["seq"] == 3
+    send(again, frame(6))
+    assert again.oversize == 2 and state.prefetched == ("intersection-1-right",)
+
+
+@pytest.mark.parametrize("text, key", [
+    ("not json", "not JSON"), ("[1]", "not an object"), ('{"seq": -1}', "seq"), ('{"seq": true}', "seq"),
+    ('{"stalls": 1.5}', "stalls"), ('{"refused": {"x": "2"}}', "refused"), ('{"prefetched": "a"}', "prefetched"),
+    ('{"sequence": 3}', "unknown key 'sequence'"),
+])
+def test_a_malformed_resume_state_is_refused_naming_the_key(text, key):
+    from testbed.nodes.rsu_logic import RESUME_ENV, Resume
+
+    with pytest.raises(ValueError, match=f"{RESUME_ENV}: .*{key}|{RESUME_ENV}: {key}"):
+        Resume.from_json(text)
