@@ -46,8 +46,8 @@ def register(groups: argparse._SubParsersAction) -> None:
 
     tr = sub.add_parser("train", help="train a local agent with TD3+BC (several seeds, best one bundled)",
                         description="Train TD3+BC on a dataset, one run per seed (resumable), evaluating each "
-                        "in closed loop in the twin; the seed with the best final normalized reward becomes "
-                        "the bundle at --out.")
+                        "in closed loop in the twin; the seed with the fewest collisions on those evaluation "
+                        "episodes (then the best normalized reward) becomes the bundle at --out.")
     tr.add_argument("dataset")
     tr.add_argument("--lambda", dest="lambda_", type=float, default=0.05,
                     help="the paper's lambda (alpha of lambda_eff = alpha / mean|Q| in the normalized form)")
@@ -216,7 +216,7 @@ def _short(v) -> str:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from testbed.rl.bundle import load_bundle
-    from testbed.rl.sweep import SweepSpec, collect_curves, converged_per_seed, run_sweep, seeds_of
+    from testbed.rl.sweep import SweepSpec, choose_seed, collect_curves, run_sweep, seeds_of
 
     hidden, critic = network_widths_of(args)
     widths = _spec_widths(critic)
@@ -231,8 +231,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                      **widths)
     summary = run_sweep(spec, progress=True)
     curves = collect_curves(spec)
-    last = converged_per_seed(curves, args.lambda_)
-    best_seed = int(last.idxmax())
+    best_seed, per_seed = choose_seed(curves, args.lambda_)  # fewest collisions, then reward
+    last = per_seed["normalized_reward"]
     src = runs / f"lambda-{args.lambda_:g}" / f"seed_{best_seed}" / "bundle"
     agent = load_bundle(src)  # verified before it is served
     tmp = out.parent / f".{out.name}.tmp"
@@ -248,11 +248,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     load_bundle(out)
     selection = {"bundle": str(out), "best_seed": best_seed, "lambda": args.lambda_, "form": args.form,
                  "hidden_sizes": list(hidden), "critic_hidden_sizes": list(critic or hidden), "engine": args.engine,
-                 "final_normalized_reward_per_seed": {int(k): float(v) for k, v in last.items()}, "runs": str(runs)}
+                 "chosen_by": "fewest converged collisions per episode, then converged normalized reward "
+                 "(the sweep's evaluation episodes)",
+                 "final_normalized_reward_per_seed": {int(k): float(v) for k, v in last.items()},
+                 "final_collisions_per_seed": {int(k): float(v) for k, v in per_seed["collisions"].items()},
+                 "runs": str(runs)}
     (runs / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
     final = summary.sort_values("step").iloc[-1]
     print(f"agent bundle {out}: lambda {args.lambda_:g} ({args.form} form, {args.engine} engine), seed {best_seed} of "
-          f"{len(spec.seeds)}, final normalized reward {last[best_seed]:.4f} "
+          f"{len(spec.seeds)} (fewest collisions, then reward), final collisions/episode "
+          f"{per_seed['collisions'][best_seed]:.3f}, normalized reward {last[best_seed]:.4f} "
           f"(all seeds: mean {final['mean']:.4f}); "
           f"{sum(agent.manifest['files'][f]['bytes'] for f in agent.manifest['files'])} bytes")
     return 0

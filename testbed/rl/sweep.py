@@ -228,6 +228,36 @@ def converged_per_seed(curves: pd.DataFrame, lambda_: float, metric: str = "norm
     return runs.groupby("seed").tail(CONVERGED_POINTS).groupby("seed")[metric].mean()
 
 
+#: the figures ``choose_seed`` ranks seeds by, in order: fewer collisions first, then more reward
+CHOICE_METRICS = ("collisions", "normalized_reward")
+
+
+def choose_seed(curves: pd.DataFrame, lambda_: float) -> tuple[int, pd.DataFrame]:
+    """The seed of one lambda to bundle, and the per-seed figures it was chosen on.
+
+    Seeds are ranked by their converged collisions per episode (``converged_per_seed``: the mean
+    over the last ``CONVERGED_POINTS`` evaluation points) first, fewest wins, and by converged
+    normalized reward only among seeds with equally few: safety is one weighted term of the
+    reward, so a seed that clips the parked car in every other episode can still have the best
+    reward, and reward alone would ship it. The figures are the sweep's own closed-loop
+    evaluation episodes (``SweepSpec.episodes``, episode seeds from 0), never the episodes the
+    bundle is judged on afterwards. A remaining tie goes to the lowest seed, so the choice is
+    reproducible."""
+    missing = [m for m in CHOICE_METRICS if m not in curves.columns]
+    if missing:
+        raise UserError(f"sweep: the learning curves have no {', '.join(missing)} column (was the evaluation off?)")
+    per_seed = pd.DataFrame({m: converged_per_seed(curves, lambda_, m) for m in CHOICE_METRICS})
+    if per_seed.empty:
+        raise UserError(f"sweep: no learning curve of lambda {lambda_:g}")
+    if per_seed.isna().any().any():
+        bad = sorted(int(s) for s in per_seed.index[per_seed.isna().any(axis=1)])
+        raise UserError(f"sweep: seeds {bad} of lambda {lambda_:g} have no converged collisions or reward")
+    # the collision means average whole counts over the same episodes: rounding removes summation-order noise
+    ranked = per_seed.assign(_c=per_seed["collisions"].round(9), _r=-per_seed["normalized_reward"],
+                             _s=per_seed.index).sort_values(["_c", "_r", "_s"])
+    return int(ranked.index[0]), per_seed
+
+
 def final_table(summary: pd.DataFrame, last_points: int = CONVERGED_POINTS) -> pd.DataFrame:
     """Per lambda: the mean over the last ``last_points`` evaluation points (the converged value)."""
     out = []

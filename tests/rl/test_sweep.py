@@ -11,7 +11,17 @@ import pandas as pd
 import pytest
 
 from testbed.errors import UserError
-from testbed.rl.sweep import SweepSpec, collect_curves, final_table, plan_sweep, run_sweep, seeds_of, summarize
+from testbed.rl.sweep import (
+    CONVERGED_POINTS,
+    SweepSpec,
+    choose_seed,
+    collect_curves,
+    final_table,
+    plan_sweep,
+    run_sweep,
+    seeds_of,
+    summarize,
+)
 from tests.waiting import wait_until
 
 
@@ -31,6 +41,72 @@ def test_seeds_of():
     for bad in ("x", "0", "-2"):
         with pytest.raises(UserError):
             seeds_of(bad)
+
+
+def _curves(per_seed: dict[int, list[tuple[float, float]]], lambda_: float = 0.05) -> pd.DataFrame:
+    """Learning curves of one lambda: per seed, (collisions per episode, normalized reward) at steps 0, 10, ..."""
+    return pd.DataFrame([{"lambda_sweep": lambda_, "seed": seed, "step": 10 * i, "collisions": c,
+                          "normalized_reward": r} for seed, points in per_seed.items()
+                         for i, (c, r) in enumerate(points)])
+
+
+def test_seed_choice_counts_collisions_before_reward():
+    # seed 0 has the best reward but clips something in 2 of 5 episodes at the end; seed 2 never collides
+    late = CONVERGED_POINTS
+    curves = _curves({0: [(0.0, 0.5)] + [(0.4, 0.90)] * late,
+                      1: [(0.0, 0.5)] + [(0.2, 0.85)] * late,
+                      2: [(0.6, 0.5)] + [(0.0, 0.70)] * late})  # its early collisions are not converged figures
+    seed, per_seed = choose_seed(curves, 0.05)
+    assert seed == 2
+    assert per_seed.loc[0, "normalized_reward"] == pytest.approx(0.90)  # what reward alone would have picked
+    assert per_seed.loc[2, "collisions"] == 0.0 and per_seed.loc[1, "collisions"] == pytest.approx(0.2)
+    # equally few collisions: the reward decides; equal in both: the lowest seed, reproducibly
+    tie = _curves({3: [(0.2, 0.6)] * late, 4: [(0.2, 0.8)] * late, 5: [(0.2, 0.8)] * late})
+    assert choose_seed(tie, 0.05)[0] == 4
+    # collision means that are equal up to summation order are a tie, not a win
+    noisy = _curves({0: [(0.1, 0.5), (0.2, 0.5), (0.3, 0.5)], 1: [(0.3, 0.9), (0.2, 0.9), (0.1, 0.9)]})
+    assert choose_seed(noisy, 0.05)[0] == 1
+
+
+def test_seed_choice_needs_the_closed_loop_figures():
+    curves = _curves({0: [(0.0, 0.5)], 1: [(0.0, 0.6)]})
+    with pytest.raises(UserError, match="collisions"):
+        choose_seed(curves.drop(columns="collisions"), 0.05)
+    with pytest.raises(UserError, match="lambda 2.5"):
+        choose_seed(curves, 2.5)
+    with pytest.raises(UserError, match=r"seeds \[1\]"):
+        choose_seed(curves.assign(collisions=[0.0, math.nan]), 0.05)
+
+
+def test_train_command_bundles_the_seed_with_fewest_collisions(straight_dataset, tmp_path, capsys):
+    """``ldt agents train`` over finished runs (read back, not retrained) bundles the collision-free
+    seed, not the one with the best reward, and says why in selection.json."""
+    from testbed.cli import main
+    from testbed.rl.bundle import save_bundle
+    from testbed.rl.td3bc import TD3BC, TD3BCConfig
+
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(64, 36)).astype(np.float32), rng.normal(size=(64, 3)).astype(np.float32)
+    runs = tmp_path / "runs"
+    figures = {0: (0.4, 0.9), 1: (0.0, 0.7)}  # (collisions, reward) at every point
+    for seed, (c, r) in figures.items():
+        folder = runs / "lambda-0.05" / f"seed_{seed}"
+        folder.mkdir(parents=True)
+        _curves({seed: [(c, r)] * 3}).drop(columns=["lambda_sweep", "seed"]).to_csv(
+            folder / "learning_curve.csv", index=False)
+        save_bundle(folder / "bundle", TD3BC.from_dataset(TD3BCConfig(hidden_sizes=(8,)), obs, act, seed),
+                    {"seed": seed})
+    out = tmp_path / "agents" / "straight"
+    out.parent.mkdir()
+    assert main(["agents", "train", str(straight_dataset), "--seeds", "2", "--steps", "20", "--eval-every", "10",
+                 "--episodes", "1", "--hidden", "8", "--out", str(out), "--runs", str(runs)]) == 0
+    selection = json.loads((runs / "selection.json").read_text())
+    assert selection["best_seed"] == 1
+    assert selection["final_collisions_per_seed"] == {"0": pytest.approx(0.4), "1": 0.0}
+    assert selection["final_normalized_reward_per_seed"]["0"] > selection["final_normalized_reward_per_seed"]["1"]
+    capsys.readouterr()
+    assert main(["agents", "show", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["manifest"]["seed"] == 1
 
 
 def test_summary_is_the_t_interval_of_the_mean():
