@@ -53,6 +53,7 @@ PASSES = "passes"
 AGENT_SERVED = "agent_served"
 CP_FUSED = "cp_fused"
 RSU_STALLS = "rsu_stalls"
+LINK_TIMING = "link_timing"
 
 # ----------------------------------------------------------------------------- column names
 NODE = "node"  # added by the reader: the node whose file held the row
@@ -171,6 +172,15 @@ GT_NEAREST = "gt_nearest"
 GAP_S = "gap_s"
 STALLS = "stalls"
 RESTARTED = "restarted"
+DIRECTION = "direction"
+PACKETS = "packets"
+DELIVERED = "delivered"
+EMULATED_DROPS = "emulated_drops"
+KERNEL_DROPS = "kernel_drops"
+SEND_ERRORS = "send_errors"
+LATE = "late"
+LATE_AFTER_MS = "late_after_ms"
+ERR_P50_MS, ERR_P99_MS, ERR_MAX_MS = "err_p50_ms", "err_p99_ms", "err_max_ms"
 
 KINDS = ("float", "int", "bool", "str")
 
@@ -477,6 +487,26 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (GAP_S, "float", "s", "the monotonic clock's jump between two turns of its loop: about how long it was frozen"),
         (STALLS, "int", "", "stalls so far, this one included"),
         (RESTARTED, "bool", "", "the RSU re-executed itself after it, to free a listener the freeze wedged"),
+    )),
+    TableSchema(LINK_TIMING, "links node (node id: links), at the end of the run",
+                "link, direction and transport that carried traffic: the emulator's own timing error and faults "
+                "(testbed.net.timing, docs/links.md)", _cols(
+        (LINK, "str", "", "the link's name in the plan"),
+        (DIRECTION, "str", "", "down (RSU side to the CAV) or up"),
+        (TRANSPORT, "str", "", "udp or tcp"),
+        (PACKETS, "int", "", "datagrams, or TCP segments, that entered the emulated link (duplicates not counted)"),
+        (DELIVERED, "int", "", "sent on by the relay"),
+        (EMULATED_DROPS, "int", "", "dropped by the link model (lost, queue_drop, outage, mtu_drop): the emulated "
+         "link's behaviour"),
+        (KERNEL_DROPS, "int", "", "datagrams the kernel dropped before the relay read them: the emulator's fault, "
+         "not in emulated_drops"),
+        (SEND_ERRORS, "int", "", "sends that failed (fate error): the emulator's fault"),
+        (LATE, "int", "", "delivered packets sent more than late_after_ms after their scheduled egress (None: a log "
+         "without schedule)"),
+        (LATE_AFTER_MS, "float", "ms", "the lateness threshold used"),
+        (ERR_P50_MS, "float", "ms", "actual - scheduled egress, median over delivered packets (NaN: none)"),
+        (ERR_P99_MS, "float", "ms", "actual - scheduled egress, 99th percentile"),
+        (ERR_MAX_MS, "float", "ms", "actual - scheduled egress, maximum"),
     )),
 )}
 
