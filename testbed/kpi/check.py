@@ -20,6 +20,17 @@ A row is judged in this order:
 4. Otherwise **pass**/**fail**: the statistic of the samples against the
    threshold (a range: its strict end, the other end reported beside it;
    ``within``: every sample in the range).
+5. The emulator's own error (``Measurement.emulator``, from the run's
+   ``link_timing``, docs/kpi.md) is weighed last, for the KPIs whose samples
+   crossed an emulated link: a latency pass or fail whose margin
+   |statistic - threshold| is smaller than the error that applies to that
+   statistic (``testbed.runs.measure.ERROR_STATISTIC``: p99 against the
+   error's p99 of the links crossed, max against its max) is **at risk**; one
+   whose error is as large as the threshold itself is **void**: the emulator
+   could have made or unmade it. A reliability whose Clopper-Pearson verdict
+   changes when the packets the emulator lost by its own fault (kernel drops,
+   failed sends) are counted as delivered is **at risk** too. Neither is a
+   clean pass or fail (exit 3 when nothing else keeps the code from 0).
 
 Every verdict says what its samples measured (``Verdict.what``, ``measured_what``: the CP
 traffic, "sensor data frames (312,504 B) at 25 Mbit/s offered, ..." or "object lists ...")
@@ -40,17 +51,19 @@ from typing import Any
 
 from testbed.kpi.measure import Measurement
 from testbed.kpi.requirements import KPI_NEEDS, KPIS, Requirement, RequirementSet
-from testbed.runs.measure import measure
+from testbed.runs.measure import EmulatorError, KpiEmulatorError, LinkTiming, measure
 from testbed.runs.reader import open_run
 from testbed.runs.tables import read_table
 
 __all__ = [
+    "AT_RISK",
     "FAIL",
     "NOT_APPLICABLE",
     "NOT_MEASURED",
     "NOT_SHOWN",
     "PASS",
     "VERDICTS",
+    "VOID",
     "RunContext",
     "Verdict",
     "check",
@@ -58,7 +71,9 @@ __all__ = [
     "consistency",
     "counts",
     "exit_code",
+    "emulator_lines",
     "format_csv",
+    "format_emulator_csv",
     "format_json",
     "format_table",
     "judge",
@@ -67,9 +82,12 @@ __all__ = [
 ]
 
 PASS, FAIL, NOT_SHOWN, NOT_MEASURED, NOT_APPLICABLE = "pass", "fail", "not shown", "not measured", "not applicable"
-VERDICTS = (PASS, FAIL, NOT_SHOWN, NOT_MEASURED, NOT_APPLICABLE)
-#: verdicts that keep the exit code from 0: a requirement not shown to hold is not a pass
+AT_RISK, VOID = "at risk", "void"
+VERDICTS = (PASS, FAIL, AT_RISK, VOID, NOT_SHOWN, NOT_MEASURED, NOT_APPLICABLE)
+#: verdicts that keep the exit code from 0: a requirement not shown to hold is not a pass (exit 1)
 NOT_PASSING = (FAIL, NOT_SHOWN, NOT_MEASURED)
+#: verdicts the emulator's own error decided: no clean pass either (exit 3 when no row is NOT_PASSING)
+EMULATOR_DECIDED = (AT_RISK, VOID)
 
 
 @dataclass(frozen=True)
@@ -150,6 +168,15 @@ class Verdict:
     """What the KPI's samples are (the traffic or event measured), from the measurement."""
     information: str = ""
     """The row's ``information`` KPIs as measured, shown beside the verdict and never judged."""
+    emulator_error_ms: float | None = None
+    """The emulator's error weighed against the judged statistic (ms; None: not weighed)."""
+    emulator: str = ""
+    """Which error of which links (``KpiEmulatorError.basis``), or "emulator error not measured"; "" for a
+    KPI whose samples cross no emulated link."""
+    emulator_faults: int | None = None
+    """Packets the emulator lost by its own fault on those links (a reliability row)."""
+    without_emulator: str | None = None
+    """The verdict the samples alone give, where the emulator's error made it at risk or void."""
 
     def row(self) -> dict[str, Any]:
         r = self.requirement
@@ -157,6 +184,8 @@ class Verdict:
                 "judged": self.judged, "verdict": self.verdict, "reason": self.reason, "other_end": self.other_end,
                 "basis": "derived" if r.derived else "quoted", "derived": r.derived or None,
                 "measured_what": self.what or None, "information": self.information or None,
+                "emulator_error_ms": self.emulator_error_ms, "emulator_error": self.emulator or None,
+                "emulator_faults": self.emulator_faults, "verdict_without_emulator_error": self.without_emulator,
                 **{f"measured_{k}": v for k, v in self.measured.items()},
                 "paper": None if r.paper is None else r.paper.get("value"),
                 "paper_text": None if r.paper is None else r.paper.get("text")}
@@ -193,7 +222,16 @@ def _judge_proportion(req: Requirement, m: Measurement, stats: dict) -> Verdict:
     share = m.stat("value")
     if share is None or n <= 0:
         return Verdict(req, stats, None, NOT_MEASURED, f"no overall share of {req.kpi} over its trials")
-    x = round(share / 100.0 * n)
+    return _proportion_verdict(req, _successes(share, n), n, stats)
+
+
+def _successes(share_pct: float, n: int) -> int:
+    return round(share_pct / 100.0 * n)
+
+
+def _proportion_verdict(req: Requirement, x: int, n: int, stats: dict) -> Verdict:
+    """The Clopper-Pearson verdict of ``x`` successes in ``n`` trials."""
+    share = 100.0 * x / n
     p = req.threshold / 100.0
     c = req.confidence
     lo, hi = clopper_pearson(x, n, c)
@@ -252,7 +290,74 @@ def judge(req: Requirement, m: Measurement | None, context: RunContext | None = 
     measurements (``measured``, for ``applies_if``) decide whether it applies at all."""
     v = _judge(req, m, context, measured)
     v.information = _information(req, measured)
+    if m is not None and m.emulator is not None:
+        _weigh_emulator(v, req, m, m.emulator)
     return v
+
+
+def _weigh_emulator(v: Verdict, req: Requirement, m: Measurement, e: KpiEmulatorError) -> None:
+    """Make ``v`` at risk or void where the emulator's own error could have decided it (module docstring, 5)."""
+    if v.verdict not in (PASS, FAIL, NOT_SHOWN):
+        return  # nothing judged on the samples
+    v.emulator = e.basis(req.statistic) if e.measured else e.note
+    if not e.measured:
+        return
+    if e.note:
+        v.emulator += f" ({e.note})"
+    if req.is_proportion:
+        _weigh_faults(v, req, m, e)
+        return
+    if v.verdict == NOT_SHOWN or v.judged is None:
+        return
+    if req.op == "within":
+        lo, hi = req.range
+        lo_x, hi_x = m.stat("min"), m.stat("max")
+        if lo_x is None or hi_x is None:
+            lo_x = hi_x = m.stat("value")
+        err, limit = e.error_ms("max"), max(abs(lo), abs(hi))
+        margin = min(abs(lo_x - lo), abs(hi_x - hi))
+    else:
+        err, limit = e.error_ms(req.statistic), abs(req.threshold)
+        margin = abs(v.judged - req.threshold)
+    if err is None:
+        v.emulator = f"emulator error not measured: no packet delivered on the links crossed ({v.emulator})"
+        return
+    v.emulator_error_ms = err
+    unit = req.unit
+    if err >= limit:
+        v.without_emulator, v.verdict = v.verdict, VOID
+        v.reason = (f"void: the {v.emulator}, {err:.4g} {unit}, is as large as the threshold {limit:g} {unit} "
+                    f"itself (the samples alone: {v.without_emulator}, {v.reason})")
+    elif margin < err:
+        v.without_emulator, v.verdict = v.verdict, AT_RISK
+        v.reason = (f"at risk: {v.reason} by {margin:.4g} {unit}, less than the {v.emulator}, {err:.4g} {unit} "
+                    f"(the samples alone: {v.without_emulator})")
+    else:
+        v.reason += f"; margin {margin:.4g} {unit} >= the {v.emulator}, {err:.4g} {unit}"
+
+
+def _weigh_faults(v: Verdict, req: Requirement, m: Measurement, e: KpiEmulatorError) -> None:
+    """A reliability: at risk when counting the packets the emulator lost by its own fault as delivered
+    changes its verdict. One lost datagram loses at most one message, so ``faults`` more successes is the
+    most those faults can have taken."""
+    n, share = int(m.samples), m.stat("value")
+    faults = e.faults
+    v.emulator_faults = faults
+    kd, se = sum(r.kernel_drops for r in e.links), sum(r.send_errors for r in e.links)
+    what = f"{faults} packets the emulator lost by its own fault ({kd} kernel drops, {se} send errors)"
+    if share is None or n <= 0:
+        return
+    x = _successes(share, n)
+    if faults == 0 or x >= n:
+        v.reason += f"; {what}"
+        return
+    alt = _proportion_verdict(req, min(n, x + faults), n, v.measured)
+    if alt.verdict != v.verdict:
+        v.without_emulator, v.verdict = v.verdict, AT_RISK
+        v.reason = (f"at risk: {v.reason}; {what}: counted as delivered, it would be {alt.verdict} "
+                    f"({alt.reason})")
+    else:
+        v.reason += f"; {what} cannot change it"
 
 
 def _judge(req: Requirement, m: Measurement | None, context: RunContext | None,
@@ -337,24 +442,69 @@ def counts(verdicts: list[Verdict]) -> dict[str, int]:
 
 
 def exit_code(verdicts: list[Verdict]) -> int:
-    """0 when every row that applies passes; 1 when one fails, is not shown or is not measured."""
-    return 1 if any(v.verdict in NOT_PASSING for v in verdicts) else 0
+    """0 when every row that applies passes cleanly; 1 when one fails, is not shown or is not measured; 3 when
+    none does but a row is at risk or void: the emulator's own error, not the system, decided it (rerun on a
+    quieter host). A failure outranks the emulator's doubt: 1 says the system missed a requirement."""
+    if any(v.verdict in NOT_PASSING for v in verdicts):
+        return 1
+    return 3 if any(v.verdict in EMULATOR_DECIDED for v in verdicts) else 0
 
 
 def _f(x: Any) -> str:
     return "-" if x is None else f"{x:.4g}" if isinstance(x, float) else str(x)
 
 
-def format_table(verdicts: list[Verdict], cons: list[dict]) -> str:
+def _emu(v: Verdict) -> str:
+    """The table's emulator error cell: ms weighed, "not meas." where the run did not measure it, "-" where
+    no emulated link is crossed or nothing was judged."""
+    if v.emulator_error_ms is not None:
+        return f"{v.emulator_error_ms:.3g}"
+    if v.emulator_faults is not None:
+        return f"{v.emulator_faults} lost"
+    return "not meas." if v.emulator.startswith("emulator error not measured") else "-"
+
+
+#: the emulator section's columns: (row key, header, width)
+_EMU_COLS = (("link", "link", 16), ("transport", "tr", 4), ("direction", "dir", 5), ("packets", "packets", 8),
+             ("delivered", "delivered", 9), ("emulated_drops", "emul.drop", 9), ("kernel_drops", "kern.drop", 9),
+             ("send_errors", "send.err", 8), ("late", "late", 6), ("err_p50_ms", "err p50", 8),
+             ("err_p99_ms", "err p99", 8), ("err_max_ms", "err max", 8))
+
+
+def emulator_lines(emulator: EmulatorError | None) -> list[str]:
+    """The check's section on the emulator's own error: per link, direction and transport, actual - scheduled
+    egress (ms) and the packets it lost by its own fault, counted apart from the emulated loss."""
+    if emulator is None:
+        return []
+    lines = ["emulator timing error (actual - scheduled egress, ms, per link; kernel drops, send errors and late "
+             "packets are the emulator's faults, apart from the emulated loss):"]
+    if not emulator.measured:
+        return [*lines, f"  {emulator.note}"]
+    if not emulator.links:
+        return [*lines, "  the run's link_timing table has no row (no link carried traffic)"]
+    lines.append("  " + " ".join(f"{h:<{w}}" if k == "link" else f"{h:>{w}}" for k, h, w in _EMU_COLS))
+    late_after = sorted({r.late_after_ms for r in emulator.links if math.isfinite(r.late_after_ms)})
+    for r in emulator.rows():
+        lines.append("  " + " ".join(f"{str(r[k])[:w]:<{w}}" if k == "link" else f"{_f(r[k]):>{w}}"
+                                     for k, _, w in _EMU_COLS))
+    if late_after:
+        lines.append(f"  late: delivered more than {', '.join(f'{x:g}' for x in late_after)} ms after scheduled")
+    return lines
+
+
+def format_table(verdicts: list[Verdict], cons: list[dict], emulator: EmulatorError | None = None) -> str:
+    """The verdict table, the derived thresholds, the consistency lines, the emulator's error per link
+    (``emulator``: None leaves the section out) and the counts."""
     head = (f"{'set':<24} {'requirement':<22} {'KPI':<30} {'min':>8} {'mean':>8} {'p50':>8} {'p99':>8} {'max':>8} "
-            f"{'n':>6} {'verdict':<14} {'paper':>7}  reason")
+            f"{'n':>6} {'emu.err':>9} {'verdict':<14} {'paper':>7}  reason")
     lines = [head, "-" * len(head)]
     for v in verdicts:
         m, r = v.measured, v.requirement
         req = r.text() + (" *" if r.derived else "")
         lines.append(f"{r.set_name[:24]:<24} {req[:22]:<22} {r.kpi[:30]:<30} {_f(m.get('min')):>8} "
                      f"{_f(m.get('mean')):>8} {_f(m.get('p50')):>8} {_f(m.get('p99')):>8} {_f(m.get('max')):>8} "
-                     f"{m.get('n', 0):>6} {v.verdict:<14} {_f(r.paper and r.paper.get('value')):>7}  {v.reason}"
+                     f"{m.get('n', 0):>6} {_emu(v):>9} {v.verdict:<14} {_f(r.paper and r.paper.get('value')):>7}  "
+                     f"{v.reason}"
                      + (f"; {v.other_end}" if v.other_end else "")
                      + (f"; measured: {v.what}" if v.what and v.what not in v.reason else "")
                      + (f"; information, not judged: {v.information}" if v.information else ""))
@@ -369,15 +519,33 @@ def format_table(verdicts: list[Verdict], cons: list[dict]) -> str:
         for c in cons:
             end = f" ({c['latency_end']} latency)" if c["latency_end"] else ""
             lines.append(f"  {c['set']}{end}: {c['text']}")
+    emu = emulator_lines(emulator)
+    if emu:
+        lines.append("")
+        lines.extend(emu)
     n = counts(verdicts)
     lines.append("")
     lines.append(", ".join(f"{n[k]} {k}" for k in VERDICTS))
     return "\n".join(lines)
 
 
-def format_json(verdicts: list[Verdict], cons: list[dict]) -> str:
-    return json.dumps({"verdicts": [v.row() for v in verdicts], "consistency": cons, "counts": counts(verdicts),
-                       "exit_code": exit_code(verdicts)}, indent=1)
+def format_json(verdicts: list[Verdict], cons: list[dict], emulator: EmulatorError | None = None) -> str:
+    """The verdict rows, the consistency rows, the counts, the exit code and (``emulator``) the emulator's
+    error: ``{"measured": ..., "note": ..., "links": [link_timing rows]}``."""
+    data: dict[str, Any] = {"verdicts": [v.row() for v in verdicts], "consistency": cons,
+                            "counts": counts(verdicts), "exit_code": exit_code(verdicts)}
+    if emulator is not None:
+        data["emulator"] = {"measured": emulator.measured, "note": emulator.note or None, "links": emulator.rows()}
+    return json.dumps(data, indent=1)
+
+
+def format_emulator_csv(emulator: EmulatorError) -> str:
+    """The emulator's error per link as CSV (the ``link_timing`` columns); only a header when not measured."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=LinkTiming.COLUMNS)
+    w.writeheader()
+    w.writerows(emulator.rows())
+    return buf.getvalue()
 
 
 def format_csv(verdicts: list[Verdict]) -> str:

@@ -15,11 +15,16 @@ def register(groups: argparse._SubParsersAction) -> None:
     sub = kpi.add_subparsers(dest="command", metavar="SUBCOMMAND", parser_class=type(kpi))
     sub.required = True
     chk = sub.add_parser("check", help="verdict per KPI; exit 0 every row measured and passing, 1 a row fails or "
-                         "was not measured, 2 bad input or an incomplete run",
+                         "was not measured, 2 bad input or an incomplete run, 3 no row fails but one is at risk or "
+                         "void (the emulator's own error decided it)",
                          description="Per KPI: requirement, measured (min, mean, p50, p99, max, samples), verdict "
-                         "(pass / fail / not shown / not measured / not applicable) and the reason. A range is judged "
-                         "at its strict end and reported against both. A row that applies and was not measured or "
-                         "not shown is never a pass: exit 1. A run folder "
+                         "(pass / fail / at risk / void / not shown / not measured / not applicable) and the reason. A "
+                         "range is judged at its strict end and reported against both. A row that applies and was "
+                         "not measured or not shown is never a pass: exit 1. The emulator's own timing error per "
+                         "link (the run's link_timing table) is listed after the verdicts; a latency verdict whose "
+                         "margin is smaller than that error is at risk, one whose error reaches the threshold void, "
+                         "a reliability the emulator's own packet losses could flip at risk: exit 3 when no row "
+                         "fails outright. A run folder "
                          "that does not hold the whole run (run.json failed, interrupted or still running, its "
                          "orchestrator died, no run.json, a table the plan implies is missing) is refused with "
                          "exit 2 and one line saying what is missing, unless --allow-incomplete is given.")
@@ -30,6 +35,9 @@ def register(groups: argparse._SubParsersAction) -> None:
                      help="extra requirement sets (YAML); a row whose id a shipped set has replaces it")
     chk.add_argument("--only", nargs="+", default=[], metavar="SET", help="only these sets (names)")
     chk.add_argument("--format", choices=("table", "json", "csv"), default="table")
+    chk.add_argument("--table", choices=("verdicts", "emulator"), default="verdicts",
+                     help="with --format csv: the verdict rows (default) or the emulator's error per link (the "
+                     "table and JSON formats carry both)")
     chk.set_defaults(handler=cmd_check)
     lst = sub.add_parser("list", help="the requirement sets and their rows")
     lst.set_defaults(handler=cmd_list)
@@ -72,11 +80,12 @@ class IncompleteRun(UserError):
 
 
 def _checked(run_dir: str, extra: list[str], only: list[str], fmt: str,
-             allow_incomplete: bool) -> tuple[str, int, str]:
+             allow_incomplete: bool, table: str = "verdicts") -> tuple[str, int, str]:
     """(output, exit code, the incomplete run's one line or '')."""
     import json
 
-    from testbed.kpi.check import exit_code, format_csv, format_json, format_table
+    from testbed.kpi.check import exit_code, format_csv, format_emulator_csv, format_json, format_table
+    from testbed.runs.measure import emulator_error
     from testbed.runs.reader import open_run
 
     run = open_run(run_dir)
@@ -85,30 +94,33 @@ def _checked(run_dir: str, extra: list[str], only: list[str], fmt: str,
     if line and not allow_incomplete:
         raise IncompleteRun(f"{line} (--allow-incomplete judges what is there)")
     verdicts, cons = evaluate(run, extra, only)
+    emulator = emulator_error(run)
     code = exit_code(verdicts)  # a row not measured is never a silent pass: 1
     if fmt == "json":
-        data = json.loads(format_json(verdicts, cons))
+        data = json.loads(format_json(verdicts, cons, emulator))
         data |= {"exit_code": code, "complete": done.complete, "run_status": done.status,
                  "incomplete": list(done.missing)}
         return json.dumps(data, indent=1), code, line
     if fmt == "csv":
-        return format_csv(verdicts), code, line
-    text = format_table(verdicts, cons)
+        return (format_emulator_csv(emulator) if table == "emulator" else format_csv(verdicts)), code, line
+    text = format_table(verdicts, cons, emulator)
     return (f"INCOMPLETE RUN, judged on what it holds: {line}\n\n{text}" if line else text), code, line
 
 
 def run_check(run_dir: str, extra: list[str] = (), only: list[str] = (), fmt: str = "table",
-              allow_incomplete: bool = False) -> tuple[str, int]:
-    """The check's output and exit code (0 every row that applies passes; 1 a row fails, is not shown or was
-    not measured). An incomplete run raises ``IncompleteRun`` (exit 2) unless ``allow_incomplete``: then it is
-    judged on what it holds and the output says so (the table's first line, the JSON's ``complete`` and
-    ``incomplete``; for CSV, ``ldt kpi check`` says it on stderr)."""
-    text, code, _ = _checked(run_dir, list(extra), list(only), fmt, allow_incomplete)
+              allow_incomplete: bool = False, table: str = "verdicts") -> tuple[str, int]:
+    """The check's output and exit code (0 every row that applies passes cleanly; 1 a row fails, is not shown
+    or was not measured; 3 none of those, but a row is at risk or void). An incomplete run raises
+    ``IncompleteRun`` (exit 2) unless ``allow_incomplete``: then it is judged on what it holds and the output
+    says so (the table's first line, the JSON's ``complete`` and ``incomplete``; for CSV, ``ldt kpi check``
+    says it on stderr). ``table``: for CSV, the verdict rows or the emulator's error per link."""
+    text, code, _ = _checked(run_dir, list(extra), list(only), fmt, allow_incomplete, table)
     return text, code
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    text, code, line = _checked(args.run_dir, args.requirements, args.only, args.format, args.allow_incomplete)
+    text, code, line = _checked(args.run_dir, args.requirements, args.only, args.format, args.allow_incomplete,
+                                args.table)
     if line and args.format == "csv":  # the CSV stays a table: the note goes to stderr
         print(f"ldt: note: {line}", file=sys.stderr)
     sys.stdout.write(text if text.endswith("\n") else text + "\n")

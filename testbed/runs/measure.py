@@ -39,6 +39,15 @@ Definitions (``docs/nodes.md`` and the design notes' "Measurement definitions"):
   (the agent's inference or the planner's).
 
 A KPI with no sample is "not measured" (``Measurement.measured`` false): never a pass.
+
+The emulator's own error (``EmulatorError``, from the links node's ``link_timing`` table:
+actual minus scheduled egress per link, direction and transport, and the packets the
+emulator itself lost) is carried beside the KPIs whose samples crossed an emulated link
+(``KPI_PATHS``): CP latency and reliability over the CAV's Wi-Fi link, UDP, RSU -> CAV
+("down": from the relay's listening side, the RSU, to the CAV that connected); the download's
+latencies over the links that carried its bytes, TCP, a request up and its reply down. A run
+without the table (one recorded before the emulator measured itself) says "emulator error not
+measured"; that is no error.
 """
 
 from __future__ import annotations
@@ -46,7 +55,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pandas as pd
@@ -54,6 +63,7 @@ import pandas as pd
 from testbed.net.packet_log import read_packet_log
 from testbed.runs import schema as S
 from testbed.runs.reader import RunFolder, within
+from testbed.runs.tables import TABLES_DIR
 
 __all__ = [
     "KPI_NAMES",
@@ -61,11 +71,17 @@ __all__ = [
     "RATE_STEP_NS",
     "CavCp",
     "CpTraffic",
+    "EmulatorError",
+    "KPI_PATHS",
+    "KpiEmulatorError",
+    "LinkTiming",
     "Measurement",
     "PassMeasure",
     "RunMeasures",
     "link_delays",
+    "emulator_error",
     "link_packets",
+    "link_timings",
     "measure",
     "sliding_rates_mbps",
     "stats",
@@ -75,6 +91,12 @@ __all__ = [
 KPI_NAMES = ("cp.reliability", "cp.latency_ms", "cp.data_rate_mbps", "link.wifi_capacity_mbps", "download.data_size_mb",
              "download.latency_ms", "download.loaded_latency_ms", "download.data_rate_mbps", "download.reliability",
              "control.inference_ms", "control.deadline_misses")
+#: the links node's ``link_timing`` table and its columns (testbed.runs.schema)
+LT_TABLE = "link_timing"
+LT_LINK, LT_DIRECTION, LT_TRANSPORT = "link", "direction", "transport"
+LT_PACKETS, LT_DELIVERED, LT_EMULATED_DROPS = "packets", "delivered", "emulated_drops"
+LT_KERNEL_DROPS, LT_SEND_ERRORS, LT_LATE, LT_LATE_AFTER_MS = "kernel_drops", "send_errors", "late", "late_after_ms"
+LT_ERR_P50_MS, LT_ERR_P99_MS, LT_ERR_MAX_MS = "err_p50_ms", "err_p99_ms", "err_max_ms"
 #: the CP data rate's window and its step: 1 s (bytes per second), sliding by one world step
 RATE_WINDOW_NS = 1_000_000_000
 RATE_STEP_NS = 100_000_000
@@ -117,6 +139,8 @@ class Measurement:
     """The KPI as one number where it is one (a ratio over all samples, a count)."""
     samples: int = 0
     note: str = ""
+    emulator: KpiEmulatorError | None = None
+    """The emulator's error on the links the samples crossed (None: the KPI crosses no emulated link)."""
 
     @property
     def measured(self) -> bool:
@@ -235,6 +259,14 @@ class RunMeasures:
     deadline_misses: float | None
     world_frames: int
     cp_traffic: CpTraffic = field(default_factory=lambda: CpTraffic("", None, None, None))
+    emulator: EmulatorError = field(default_factory=lambda: EmulatorError())
+    """The emulator's own timing error and faults per link (``link_timing``)."""
+    kpi_paths: dict[str, list[list[Crossing]]] = field(default_factory=dict)
+    """KPI -> the paths through emulated links its samples took (``KPI_PATHS``)."""
+
+    def emulator_for(self, kpi: str) -> KpiEmulatorError | None:
+        """The emulator's error on the KPI's samples; None for a KPI that crosses no emulated link."""
+        return self.emulator.for_kpi(kpi, self.kpi_paths.get(kpi, [])) if kpi in KPI_PATHS else None
 
     # ---- the CP totals over all CAVs
     @property
@@ -284,6 +316,8 @@ class RunMeasures:
             out["passes"] = [{k: p.row[k] for k in _PASS_KEEP if k in p.row} for p in self.passes]
         if self.control is not None:
             out["control"] = dict(self.control)
+        if self.emulator.measured:
+            out["emulator"] = self.emulator.rows()
         return out
 
     # ---- one Measurement per KPI
@@ -331,6 +365,8 @@ class RunMeasures:
         out["control.deadline_misses"] = Measurement(
             np.array([misses]) if misses is not None else np.zeros(0), misses, self.world_frames,
             "world steps at 10 Hz that ended late, and closed-loop controls that came after their step")
+        for kpi in KPI_PATHS:
+            out[kpi].emulator = self.emulator_for(kpi)
         return out
 
 
@@ -356,6 +392,200 @@ def _num(v: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return None if np.isnan(f) else f
+
+
+# ----------------------------------------------------------------------------- the emulator's own error
+
+#: the statistic a row judges of a KPI's samples -> the statistic of the emulator's error weighed against it
+#: (docs/kpi.md, "The emulator's error"): the same quantile (where a link's own delay is narrow, a latency's
+#: quantile is the error's quantile plus a constant), the max for the max and for a single value, p99 for the
+#: mean (the table holds no mean; the mean lies below the p99 unless the top 1 % carries most of the error)
+ERROR_STATISTIC = {"min": "p50", "p50": "p50", "mean": "p99", "p99": "p99", "max": "max", "value": "max"}
+#: the KPIs whose samples cross an emulated link, and which link rows they crossed (``_kpi_paths``)
+KPI_PATHS = {
+    "cp.latency_ms": "each CAV's Wi-Fi link, UDP, RSU -> CAV (down)",
+    "cp.reliability": "each CAV's Wi-Fi link, UDP, RSU -> CAV (down)",
+    "download.latency_ms": "the links that carried each verified download's bytes (mmWave unless the downloads "
+                           "table says otherwise), TCP, a request up plus its reply down",
+    "download.loaded_latency_ms": "as download.latency_ms",
+}
+#: a transport of ``schema.BYTES_PER_TRANSPORT`` -> the link transport of its relay (None: whichever it has:
+#: the mmWave link is TCP, or UDP under QUIC)
+_DOWNLOAD_TRANSPORT = {"mmwave": None, "wifi": "tcp", "cellular": "tcp"}
+
+Crossing = tuple[str, str, "str | None"]
+"""(link, direction, transport or None for any) that a sample crossed."""
+
+
+@dataclass(frozen=True)
+class LinkTiming:
+    """One ``link_timing`` row: what the emulator did to the packets of one link, direction and transport."""
+
+    COLUMNS: ClassVar[tuple[str, ...]] = (
+        "link", "direction", "transport", "packets", "delivered", "emulated_drops", "kernel_drops", "send_errors",
+        "late", "late_after_ms", "err_p50_ms", "err_p99_ms", "err_max_ms")
+    """The table's columns, in order (the fields below, named as the table names them)."""
+
+    link: str
+    direction: str
+    transport: str
+    packets: int
+    delivered: int
+    emulated_drops: int
+    """Dropped by the link model (loss, queue, outage, MTU): the emulation, not a fault."""
+    kernel_drops: int
+    send_errors: int
+    late: int
+    late_after_ms: float
+    err_p50_ms: float
+    err_p99_ms: float
+    err_max_ms: float
+
+    @property
+    def faults(self) -> int:
+        """Packets the emulator lost by its own fault (dropped by the kernel before the relay read them, or a
+        failed send): a loss the link model never decided."""
+        return self.kernel_drops + self.send_errors
+
+    @property
+    def name(self) -> str:
+        return f"{self.link} {self.transport} {self.direction}"
+
+    def error_ms(self, stat: str) -> float | None:
+        """|actual - scheduled egress| at ``stat`` (p50, p99, max), ms; None without a delivered packet."""
+        v = {"p50": self.err_p50_ms, "p99": self.err_p99_ms, "max": self.err_max_ms}[stat]
+        f = _num(v)
+        return None if f is None else abs(f)
+
+    def matches(self, crossing: Crossing) -> bool:
+        link, direction, transport = crossing
+        return self.link == link and self.direction == direction and transport in (None, self.transport)
+
+    def row(self) -> dict[str, Any]:
+        """The row as the table has it (an error without a value: None)."""
+        return {k: (_num(getattr(self, k)) if k.startswith("err_") else getattr(self, k)) for k in self.COLUMNS}
+
+
+@dataclass(frozen=True)
+class KpiEmulatorError:
+    """The emulator's error that applies to one KPI's samples.
+
+    ``paths``: the ways a sample went, each the series of link rows it crossed (a download's request up and
+    its reply down); the samples of the KPI pool several (one per CAV), so the error of a statistic is the
+    worst path's sum of its crossings' errors."""
+
+    kpi: str
+    measured: bool
+    """False: the run has no ``link_timing`` table, or no row for any path the KPI's samples took."""
+    paths: tuple[tuple[LinkTiming, ...], ...] = ()
+    note: str = ""
+    """Why it is not measured, or the crossings the table has no row for."""
+
+    def error_ms(self, statistic: str) -> float | None:
+        """The error (ms) weighed against the KPI's ``statistic`` (``ERROR_STATISTIC``); None: not measured."""
+        stat = ERROR_STATISTIC.get(statistic, "max")
+        sums = []
+        for path in self.paths:
+            errs = [r.error_ms(stat) for r in path]
+            if errs and all(e is not None for e in errs):
+                sums.append(sum(errs))
+        return max(sums) if sums else None
+
+    def basis(self, statistic: str) -> str:
+        """"err p99 of cav-1.wifi udp down": which error of which links."""
+        stat = ERROR_STATISTIC.get(statistic, "max")
+        names = sorted({" + ".join(r.name for r in path) for path in self.paths})
+        return f"emulator error {stat} of {', '.join(names)}" if names else "emulator error not measured"
+
+    @property
+    def links(self) -> tuple[LinkTiming, ...]:
+        """Each row the KPI's samples crossed, once."""
+        out: list[LinkTiming] = []
+        for path in self.paths:
+            out.extend(r for r in path if r not in out)
+        return tuple(out)
+
+    @property
+    def faults(self) -> int:
+        """Packets the emulator lost by its own fault on those rows (kernel drops and send errors)."""
+        return sum(r.faults for r in self.links)
+
+    @property
+    def late(self) -> int:
+        return sum(r.late for r in self.links)
+
+
+@dataclass(frozen=True)
+class EmulatorError:
+    """The emulator's own timing error in one run: the ``link_timing`` rows, or "not measured"."""
+
+    links: tuple[LinkTiming, ...] = ()
+    measured: bool = False
+    note: str = "emulator error not measured: the run has no link_timing table (recorded before the emulator " \
+                "measured itself)"
+
+    def for_kpi(self, kpi: str, paths: list[list[Crossing]]) -> KpiEmulatorError:
+        """The error on the ``paths`` (each a series of crossings) the KPI's samples took."""
+        if not self.measured:
+            return KpiEmulatorError(kpi, False, note=self.note)
+        found, missing = [], []
+        for path in paths:
+            rows = []
+            for c in path:
+                hit = [r for r in self.links if r.matches(c)]
+                if not hit:
+                    missing.append(f"{c[0]} {c[2] or ''} {c[1]}".replace("  ", " "))
+                    break
+                rows.append(max(hit, key=lambda r: r.error_ms("max") or 0.0))
+            else:
+                found.append(tuple(rows))
+        note = f"no link_timing row for {', '.join(missing)}" if missing else ""
+        if not found:
+            note = "emulator error not measured: " + (note or "the KPI's samples crossed no link in the table")
+        return KpiEmulatorError(kpi, bool(found), tuple(found), note)
+
+    def rows(self) -> list[dict[str, Any]]:
+        return [r.row() for r in self.links]
+
+
+def link_timings(df: pd.DataFrame) -> list[LinkTiming]:
+    """The ``link_timing`` table's rows (a count without a value reads as 0, an error as NaN)."""
+    def i(v: Any) -> int:
+        f = _num(v)
+        return 0 if f is None else int(f)
+
+    def f(v: Any) -> float:
+        x = _num(v)
+        return float("nan") if x is None else x
+
+    return [LinkTiming(str(r[LT_LINK]), str(r[LT_DIRECTION]), str(r[LT_TRANSPORT]), i(r[LT_PACKETS]),
+                       i(r[LT_DELIVERED]), i(r[LT_EMULATED_DROPS]), i(r[LT_KERNEL_DROPS]), i(r[LT_SEND_ERRORS]),
+                       i(r[LT_LATE]), f(r[LT_LATE_AFTER_MS]), f(r[LT_ERR_P50_MS]), f(r[LT_ERR_P99_MS]),
+                       f(r[LT_ERR_MAX_MS]))
+            for r in _records(df)]
+
+
+def emulator_error(run: RunFolder) -> EmulatorError:
+    """The run's ``link_timing`` table as an :class:`EmulatorError`; "not measured" for a run without it."""
+    if not (run.path / TABLES_DIR / LT_TABLE).is_dir():
+        return EmulatorError()
+    return EmulatorError(tuple(link_timings(run.table(LT_TABLE))), True, "")
+
+
+def _kpi_paths(run: RunFolder, downloads: list[dict[str, Any]]) -> dict[str, list[list[Crossing]]]:
+    """KPI -> the paths its samples took (``KPI_PATHS``), from the plan's CAVs and the downloads' bytes."""
+    cp = [[(f"{cav}.wifi", "down", "udp")] for cav in run.cavs]
+    dl: list[list[Crossing]] = []
+    for d in downloads:
+        if not d.get(S.OK):
+            continue  # its latency is no sample
+        cav = d.get(S.CAV)
+        used = [t for t, col in S.BYTES_PER_TRANSPORT.items() if (_num(d.get(col)) or 0) > 0] or ["mmwave"]
+        for t in used:
+            path = [(f"{cav}.{t}", "up", _DOWNLOAD_TRANSPORT[t]), (f"{cav}.{t}", "down", _DOWNLOAD_TRANSPORT[t])]
+            if path not in dl:
+                dl.append(path)
+    return {"cp.latency_ms": cp, "cp.reliability": cp, "download.latency_ms": dl, "download.loaded_latency_ms": dl}
 
 
 # ----------------------------------------------------------------------------- link logs
@@ -445,7 +675,8 @@ def measure(run: RunFolder) -> RunMeasures:
         capacity=_capacity(run.table(S.CAPACITY)), downloads=downloads, world=world,
         passes=[_pass(run, p, downloads) for p in _records(run.table(S.PASSES))], control=control,
         inference_ms=cs[S.INFERENCE_MS].dropna().to_numpy(dtype=float), deadline_misses=misses,
-        world_frames=len(ticks), cp_traffic=_traffic(run, tx_all, cavs))
+        world_frames=len(ticks), cp_traffic=_traffic(run, tx_all, cavs), emulator=emulator_error(run),
+        kpi_paths=_kpi_paths(run, downloads))
 
 
 def _traffic(run: RunFolder, tx: pd.DataFrame, cavs: dict[str, CavCp]) -> CpTraffic:
