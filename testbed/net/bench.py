@@ -36,9 +36,11 @@ import numpy as np
 
 from testbed.net.profile import DelaySpec, DirectionSpec, LinkProfile, LossSpec, RateSpec, load_profile
 from testbed.net.reactor import set_timer_slack_ns
-from testbed.net.sockets import ANCILLARY_BYTES, enable_rx_stamps, grow_buffers, parse_ancillary
+from testbed.net.realtime import PRESETS, RealtimeConfig
+from testbed.net.realtime import load_config as load_realtime
+from testbed.net.sockets import ANCILLARY_BYTES, SO_TIMESTAMPNS, enable_rx_stamps, grow_buffers, parse_ancillary
 
-CHECKS = ("delay", "distribution", "loss", "rate", "capacity")
+CHECKS = ("delay", "distribution", "loss", "rate", "capacity", "timing")
 _HDR = struct.Struct("<Qq")  # sequence number, sender's time_ns
 LOOPBACK = "127.0.0.1"
 
@@ -51,33 +53,110 @@ def child_main() -> None:
     import json
     import pickle
     import sys
+    import tempfile
 
+    from testbed.net.reactor import Reactor
     from testbed.net.runtime import LinkRelay
 
-    profile, udp_targets, tcp_targets, seed = pickle.loads(bytes.fromhex(sys.stdin.readline().strip()))
+    profile, udp_targets, tcp_targets, seed, variant = pickle.loads(bytes.fromhex(sys.stdin.readline().strip()))
+    variant = variant or Variant()
+    reactor = Reactor(realtime=variant.realtime)
+    tmp = tempfile.TemporaryDirectory(prefix="ldt-bench-") if variant.packet_log else None
     relay = LinkRelay(
         profile,
         udp=[((LOOPBACK, 0), tuple(t)) for t in udp_targets],
         tcp=[((LOOPBACK, 0), tuple(t)) for t in tcp_targets],
         seed=seed,
+        reactor=reactor,
+        log_path=os.path.join(tmp.name, "link.parquet") if tmp else None,
     )
     relay.start()
+    reactor.start(name="ldt-bench-relay")
+    burner = GilBurner() if variant.gil_thread else None
     usage0 = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"udp": relay.udp_addresses, "tcp": relay.tcp_addresses}), flush=True)
     sys.stdin.readline()  # "stop", or EOF when the parent died
     usage1 = resource.getrusage(resource.RUSAGE_SELF)
     counters = relay.counters()
-    late = relay.reactor.late_timers
+    timing = reactor.run_sync(reactor.timing_info)
+    if burner is not None:
+        burner.stop()
     relay.stop(drain_s=0.2)
+    reactor.close()
+    if tmp is not None:
+        tmp.cleanup()
     cpu = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
-    print(json.dumps({"counters": counters, "cpu_s": cpu, "late_timers": late}), flush=True)
+    print(json.dumps({"counters": counters, "cpu_s": cpu, "late_timers": timing["late_timers"], "timing": timing}),
+          flush=True)
+
+
+class GilBurner:
+    """A pure-Python thread in the relay's process, standing in for zenoh callbacks or the log writer:
+    it holds the GIL until the interpreter's switch interval makes it hand over."""
+
+    def __init__(self) -> None:
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="gil-burner", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        x = 0
+        while not self._stop:
+            for i in range(1000):
+                x += i * i
+
+    def stop(self) -> None:
+        self._stop = True
+        self._thread.join()
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """How the relay child is run: its reactor's realtime config, a packet log, a GIL-holding thread."""
+
+    name: str = "off"
+    realtime: RealtimeConfig | None = None
+    packet_log: bool = False
+    gil_thread: bool = False
+
+
+def parse_variant(text: str) -> Variant:
+    """``CONFIG[+log][+gil]``: a realtime preset or YAML file, plus the relay process's extra load.
+
+    ``+log`` writes the packet log (its writer thread shares the GIL), ``+gil`` adds a
+    pure-Python busy thread; one-field overrides such as ``rt-timerfd`` (a preset minus a
+    mechanism) are ``CONFIG-MECHANISM``.
+    """
+    from testbed.errors import UserError
+
+    parts = text.split("+")
+    base, extras = parts[0], parts[1:]
+    unknown = [e for e in extras if e not in ("log", "gil")]
+    if unknown:
+        raise UserError(f"--variant {text!r}: unknown extra {unknown[0]!r}; allowed: +log, +gil")
+    name, *minus = base.split("-") if base not in PRESETS and not os.path.exists(base) else (base,)
+    cfg = load_realtime(name)
+    for m in minus:
+        if m not in _MINUS:
+            raise UserError(f"--variant {text!r}: cannot remove {m!r}; allowed: {', '.join(_MINUS)}")
+        cfg = dataclasses.replace(cfg, **_MINUS[m])
+    return Variant(name=text, realtime=cfg, packet_log="log" in extras, gil_thread="gil" in extras)
+
+
+#: ``rt-NAME`` turns one mechanism of a preset off, for measuring each one against the rest.
+_MINUS: dict[str, dict[str, Any]] = {
+    "fifo": {"sched_fifo_priority": 0}, "mlock": {"lock_memory": False}, "timerfd": {"timerfd": False},
+    "busypoll": {"busy_poll_us": 0}, "switch": {"switch_interval_us": 0.0}, "affinity": {"cpus": ()},
+    "spin": {"spin_us": 0.0},
+}
 
 
 class RelayChild:
     """An emulated link running in its own interpreter, with listen ports chosen by the kernel."""
 
-    def __init__(self, profile: LinkProfile, udp_targets=(), tcp_targets=(), seed: int = 1) -> None:
-        self.args = pickle.dumps((profile, list(udp_targets), list(tcp_targets), seed)).hex()
+    def __init__(self, profile: LinkProfile, udp_targets=(), tcp_targets=(), seed: int = 1,
+                 variant: Variant | None = None) -> None:
+        self.args = pickle.dumps((profile, list(udp_targets), list(tcp_targets), seed, variant)).hex()
         self.proc: subprocess.Popen | None = None
         self.result: dict[str, Any] = {}
 
@@ -198,7 +277,7 @@ def send_udp(address, count: int, rate_pps: float, size: int) -> int:
     return sent
 
 
-def udp_run(count: int, rate_pps: float, size: int, via=None, profile=None, seed=1):
+def udp_run(count: int, rate_pps: float, size: int, via=None, profile=None, seed=1, variant=None):
     """Send through a relay child (when ``profile`` is given) or directly; returns rows and relay stats."""
     receiver = UdpReceiver()
     stats: dict[str, Any] = {}
@@ -206,7 +285,7 @@ def udp_run(count: int, rate_pps: float, size: int, via=None, profile=None, seed
         sent = send_udp(receiver.address, count, rate_pps, size)
         rows = receiver.finish()
     else:
-        with RelayChild(profile, udp_targets=[receiver.address], seed=seed) as child:
+        with RelayChild(profile, udp_targets=[receiver.address], seed=seed, variant=variant) as child:
             sent = send_udp(child.udp[0], count, rate_pps, size)
             rows = receiver.finish(settle_s=_settle_s(profile))
             stats = child.stop()
@@ -558,27 +637,341 @@ def check_capacity(profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
     return results
 
 
+# ============================================================================ host noise, load, relative targets
+
+#: The issue's timing targets: |error| p99 <= max(FLOOR, FACTOR x the direct path's p99).
+TARGET_FLOOR_MS = 0.3
+TARGET_DIRECT_FACTOR = 1.5
+#: A check is void when the hypervisor took more than this share of the host's CPU time during it:
+#: a descheduled guest cannot forward on time, and nothing in the emulator can change that.
+STEAL_VOID_SHARE = 0.05
+
+
+def timing_target_ms(direct_p99_ms: float) -> float:
+    """The relative target of a timing check: max(0.3 ms, 1.5 x the direct path's p99)."""
+    if not math.isfinite(direct_p99_ms):
+        return TARGET_FLOOR_MS
+    return max(TARGET_FLOOR_MS, TARGET_DIRECT_FACTOR * direct_p99_ms)
+
+
+def judge_timing(err_p99_ms: float, direct_p99_ms: float, noise_ms: float, steal_share: float,
+                 unasked_drops: int = 0, direct_drops: int = 0) -> tuple[str, float, str]:
+    """(verdict, target ms, reason) of one timing check from its numbers alone.
+
+    ``noise_ms`` is how late the host wakes a thread scheduled like the relay's
+    (timer lateness p99 beyond the relay's spin lead): when it alone exceeds the
+    target, or the host stole more than STEAL_VOID_SHARE of its CPU time, or the
+    direct path itself dropped datagrams, the check says "void", not "FAIL": the
+    host, not the emulator, decided it. Otherwise: pass when |error| p99 is within
+    the target and the relay dropped nothing it was not asked to.
+    """
+    target = timing_target_ms(direct_p99_ms)
+    if direct_drops > 0:
+        return "void", target, f"direct path dropped {direct_drops}"
+    if steal_share > STEAL_VOID_SHARE:
+        return "void", target, f"host steal {100 * steal_share:.1f} % > {100 * STEAL_VOID_SHARE:.0f} %"
+    if math.isfinite(noise_ms) and noise_ms > target:
+        return "void", target, f"timer lateness {noise_ms:.3f} ms > target"
+    if unasked_drops > 0:
+        return "FAIL", target, f"{unasked_drops} drops not asked for"
+    if not math.isfinite(err_p99_ms):
+        return "FAIL", target, "nothing received"
+    if err_p99_ms > target:
+        return "FAIL", target, f"|err| p99 {err_p99_ms:.3f} ms > {target:.3f} ms"
+    return "pass", target, ""
+
+
+def _burner() -> None:  # pragma: no cover - runs in a child process until killed
+    x = 0
+    while True:
+        x = (x * 1103515245 + 12345) & 0xFFFFFFFF
+
+
+class BackgroundLoad:
+    """One CPU-bound worker per core at normal priority: ``stress-ng --cpu N`` if installed, else
+    pure-Python burners. Started by ``__enter__``, always stopped by ``__exit__`` (also on Ctrl-C);
+    every worker is in one new session, killed as a group."""
+
+    def __init__(self, workers: int | None = None) -> None:
+        import shutil
+
+        self.workers = workers or os.cpu_count() or 1
+        self.stress_ng = shutil.which("stress-ng")
+        self.kind = f"stress-ng --cpu {self.workers}" if self.stress_ng else f"{self.workers} Python burners"
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> BackgroundLoad:
+        try:
+            if self.stress_ng:
+                self.procs.append(subprocess.Popen(
+                    [self.stress_ng, "--cpu", str(self.workers), "--timeout", "3600", "--quiet"],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+            else:
+                for _ in range(self.workers):
+                    self.procs.append(subprocess.Popen(
+                        [sys.executable, "-c", "from testbed.net.bench import _burner; _burner()"],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+            time.sleep(0.3)  # let the workers reach full speed
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self) -> None:
+        import signal
+
+        for proc in self.procs:
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    proc.kill()
+            proc.wait()
+        self.procs.clear()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
+def timer_lateness_ms(realtime: RealtimeConfig | None, waits: int = 400, period_ms: float = 1.0) -> dict:
+    """How late select() to an absolute deadline wakes a thread scheduled as ``realtime`` says.
+
+    Runs on a fresh thread of this process, with the config's scheduling policy (and no spin:
+    the spin is the relay's remedy, subtracted by the caller); returns p50/p99/max in ms.
+    """
+    from testbed.net.realtime import apply_thread_policy, reset_thread_policy
+
+    cfg = realtime or RealtimeConfig()
+    late: list[int] = []
+
+    def probe() -> None:
+        import select
+
+        policy = dataclasses.replace(cfg, lock_memory=False, switch_interval_us=0.0)
+        state = apply_thread_policy(policy)
+        set_timer_slack_ns(1)
+        try:
+            deadline = time.time_ns() + 2_000_000
+            for _ in range(waits):
+                wait = deadline - time.time_ns()
+                if wait > 0:
+                    select.select([], [], [], wait / 1e9)
+                late.append(time.time_ns() - deadline)
+                deadline += int(period_ms * 1e6)
+        finally:
+            if state.mechanisms.get("sched_fifo") == "on":
+                reset_thread_policy()
+
+    thread = threading.Thread(target=probe, name="lateness-probe")
+    thread.start()
+    thread.join()
+    a = np.array(late, dtype=np.float64) / 1e6
+    return {"p50_ms": _q(a, 0.5), "p99_ms": _q(a, 0.99), "max_ms": float(a.max()) if len(a) else float("nan")}
+
+
+class TcpRecordReceiver:
+    """Accepts one connection and stamps each fixed-size record with the kernel's receive time."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.bind((LOOPBACK, 0))
+        self.server.listen(4)
+        self.address = self.server.getsockname()
+        self.rows: list[tuple[int, int, int, int]] = []
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        self.server.settimeout(30)
+        try:
+            conn, _ = self.server.accept()
+        except OSError:
+            return
+        conn.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        buf = b""
+        with conn:
+            while True:
+                try:
+                    data, anc, _, _ = conn.recvmsg(1 << 16, ANCILLARY_BYTES)
+                except OSError:
+                    return
+                if not data:
+                    return
+                t_rx, _ = parse_ancillary(anc, time.time_ns())
+                buf += data
+                while len(buf) >= self.size:
+                    seq, t_tx = _HDR.unpack_from(buf)
+                    self.rows.append((seq, t_tx, t_rx, self.size))
+                    buf = buf[self.size:]
+
+    def finish(self, timeout: float = 10.0) -> np.ndarray:
+        self._thread.join(timeout)
+        self.server.close()
+        return np.array(self.rows, dtype=np.int64).reshape(-1, 4)
+
+
+def tcp_records_run(count: int, rate_pps: float, size: int, profile=None, seed=1, variant=None):
+    """Paced records (seq, send stamp) over one TCP connection with Nagle off; direct or via a relay."""
+    receiver = TcpRecordReceiver(size)
+    stats: dict[str, Any] = {}
+    child = RelayChild(profile, tcp_targets=[receiver.address], seed=seed, variant=variant).__enter__() \
+        if profile else None
+    try:
+        address = child.tcp[0] if child else receiver.address
+        sock = socket.create_connection(address)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        set_timer_slack_ns(1)
+        pad = b"\0" * (size - _HDR.size)
+        gap = 1e9 / rate_pps
+        start = time.time_ns() + 5_000_000
+        for seq in range(count):
+            ahead = start + int(seq * gap) - time.time_ns()
+            if ahead > 0:
+                time.sleep(ahead / 1e9)
+            sock.sendall(_HDR.pack(seq, time.time_ns()) + pad)
+        time.sleep(_settle_s(profile) if profile else 0.1)
+        sock.close()
+        rows = receiver.finish()
+    finally:
+        if child:
+            stats = child.stop()
+    stats["sent"] = count
+    return rows, stats
+
+
+def measure_noise(rates: tuple[float, ...], seconds: float, realtime: RealtimeConfig | None) -> dict:
+    """The host's noise now: steal share, the direct UDP path's one-way p99 at each rate, timer lateness."""
+    steal0, t0 = host_steal_ms(), time.monotonic()
+    direct = {}
+    for rate in rates:
+        rows, _ = udp_run(int(rate * seconds), rate, 200)
+        d = (rows[:, 2] - rows[:, 1]) / 1e6
+        direct[f"{rate:.0f}"] = {"p50_ms": _q(d, 0.5), "p99_ms": _q(d, 0.99)}
+    plain = timer_lateness_ms(None)
+    relay_like = timer_lateness_ms(realtime) if realtime is not None and realtime != RealtimeConfig() else plain
+    wall = time.monotonic() - t0
+    steal = host_steal_ms() - steal0
+    return {"steal_ms": steal, "steal_share": steal / (wall * 1000 * (os.cpu_count() or 1)),
+            "direct": direct, "timer_lateness": plain, "timer_lateness_relay_policy": relay_like,
+            "wall_s": wall}
+
+
+def _timing_row(kind: str, rate: float, load: str, variant: Variant, direct: np.ndarray, rows: np.ndarray,
+                stats: dict, base_ms: float, lateness: dict, steal_share: float, direct_drops: int) -> dict:
+    direct_ms = (direct[:, 2] - direct[:, 1]) / 1e6
+    relay_ms = (rows[:, 2] - rows[:, 1]) / 1e6
+    err = np.abs(relay_ms - float(np.median(direct_ms)) - base_ms) if len(direct_ms) else np.array([])
+    timing = stats.get("timing", {})
+    kernel = int(stats.get("counters", {}).get("kernel_drops", 0) or 0)
+    unasked = max(int(stats.get("sent", 0)) - len(rows), 0) if kind != "tcp" else 0
+    spin_ms = (variant.realtime.spin_us if variant.realtime else 150.0) / 1e3
+    noise = max(0.0, lateness.get("p99_ms", float("nan")) - spin_ms)
+    direct_p99 = _q(direct_ms, 0.99)
+    verdict, target, why = judge_timing(_q(err, 0.99), direct_p99, noise, steal_share,
+                                        unasked_drops=max(unasked, kernel), direct_drops=direct_drops)
+    return {
+        "check": "timing",
+        "what": f"{kind.upper()} {'segment' if kind == 'tcp' else 'datagram'} delay error at {rate:,.0f}/s, "
+        f"{load} host, relay {variant.name}",
+        "configured": f"{base_ms:g} ms, no jitter",
+        "measured": f"|err| p50 {_q(err, .5):.3f}, p99 {_q(err, .99):.3f}, max {_q(err, 1.0):.3f} ms; "
+        f"{kernel} kernel drops, {unasked} lost; {timing.get('late_timers', 0)} late timers; "
+        f"wake-up p99 {lateness.get('p99_ms', float('nan')):.3f} ms at the relay's policy",
+        "direct": f"p50 {_q(direct_ms, .5):.3f}, p99 {direct_p99:.3f} ms",
+        "target": f"|err| p99 <= {target:.3f} ms, no drop" + (f" [{why}]" if why and verdict != "FAIL" else ""),
+        "verdict": verdict,
+        "why": why,
+        "load": load,
+        "variant": variant.name,
+        "in_effect": timing.get("in_effect", []),
+        "mechanisms": timing.get("mechanisms", {}),
+        "values": {"err_p50_ms": _q(err, 0.5), "err_p99_ms": _q(err, 0.99), "err_max_ms": _q(err, 1.0),
+                   "direct_p50_ms": _q(direct_ms, 0.5), "direct_p99_ms": direct_p99, "target_ms": target,
+                   "kernel_drops": kernel, "lost": unasked, "received": len(rows), "sent": stats.get("sent", 0),
+                   "late_timers": timing.get("late_timers", 0), "spin_capped": timing.get("spin_capped", 0),
+                   "noise_ms": noise, "steal_share": steal_share,
+                   "timer_lateness_p99_ms": lateness.get("p99_ms", float("nan"))},
+        "cpu_us_per_packet": 1e6 * stats.get("cpu_s", 0) / max(len(rows), 1),
+    }
+
+
+def check_timing(profile: LinkProfile, quick: bool, seed: int, variants: tuple[Variant, ...] = (Variant(),),
+                 loads: tuple[str, ...] = ("as-is", "busy"), noise_out: list | None = None) -> list[dict]:
+    """The issue's timing targets, on the host as it is and with one CPU-bound worker per core.
+
+    For each load and rate: the direct path, then the relay under each variant, back to back
+    (pairs in the same minute), so each variant is judged against the same noise.
+    """
+    base_ms = profile.up.delay.base_ms or 5.0
+    p = _only(profile, "delay-only", delay=DelaySpec(base_ms=base_ms))
+    seconds = 1.5 if quick else 5.0
+    cases = (("udp", 1000.0, 200), ("udp", 10_000.0, 200), ("udp", 20_000.0, 200), ("tcp", 1000.0, 200),
+             ("tcp", 10_000.0, 200))
+    results = []
+    for load in loads:
+        ctx = BackgroundLoad() if load == "busy" else _NoLoad()
+        with ctx:
+            noise = measure_noise((1000.0, 10_000.0), min(seconds, 1.0), variants[0].realtime)
+            noise["load"] = load if load != "busy" else f"busy ({ctx.kind})"
+            if noise_out is not None:
+                noise_out.append(noise)
+            for kind, rate, size in cases:
+                count = int(rate * seconds)
+                steal0, t0 = host_steal_ms(), time.monotonic()
+                run = udp_run if kind == "udp" else tcp_records_run
+                direct, dstats = run(count, rate, size)
+                direct_drops = max(int(dstats.get("sent", count)) - len(direct), 0)
+                for variant in variants:
+                    rows, stats = run(count, rate, size, profile=p, seed=seed, variant=variant)
+                    lateness = (noise["timer_lateness_relay_policy"] if variant.realtime == variants[0].realtime
+                                else timer_lateness_ms(variant.realtime, waits=200))
+                    share = (host_steal_ms() - steal0) / (1000 * (time.monotonic() - t0) * (os.cpu_count() or 1))
+                    results.append(_timing_row(kind, rate, noise["load"], variant, direct, rows, stats, base_ms,
+                                               lateness, share, direct_drops))
+    return results
+
+
+class _NoLoad:
+    kind = "as is"
+
+    def __enter__(self) -> _NoLoad:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        pass
+
+
 _CHECK_FUNCS = {
     "delay": check_delay,
     "distribution": check_distribution,
     "loss": check_loss,
     "rate": check_rate,
     "capacity": check_capacity,
+    "timing": check_timing,
 }
 
 
-def _run_check(name: str, profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
+def _run_check(name: str, profile: LinkProfile, quick: bool, seed: int, variants: tuple[Variant, ...],
+               loads: tuple[str, ...], noise_out: list) -> list[dict]:
     steal0 = host_steal_ms()
-    results = _CHECK_FUNCS[name](profile, quick, seed)
+    if name == "timing":
+        results = check_timing(profile, quick, seed, variants=variants, loads=loads, noise_out=noise_out)
+    else:
+        results = _CHECK_FUNCS[name](profile, quick, seed)
     stolen = host_steal_ms() - steal0
     for r in results:
         r["host_steal_ms"] = stolen  # over the whole check, shared by its rows
     return results
 
 
-def run_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed: int = 1, progress: bool = True) -> dict:
+def run_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed: int = 1, progress: bool = True,
+              variants: tuple[Variant, ...] = (Variant(),), loads: tuple[str, ...] = ("as-is", "busy")) -> dict:
+    """Every check in ``checks``; the host's noise is measured first and with each load of the timing check."""
     profile = load_profile(profile_name)
     results: list[dict] = []
+    noise: list[dict] = [dict(measure_noise((1000.0, 10_000.0), 0.5 if quick else 1.0, variants[0].realtime),
+                              load="as-is (before the checks)")]
     if progress:
         from rich.progress import Progress
 
@@ -586,25 +979,48 @@ def run_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed: int =
             task = bar.add_task("link bench", total=len(checks))
             for name in checks:
                 bar.update(task, description=f"link bench: {name}")
-                results += _run_check(name, profile, quick, seed)
+                results += _run_check(name, profile, quick, seed, variants, loads, noise)
                 bar.advance(task)
     else:
         for name in checks:
-            results += _run_check(name, profile, quick, seed)
+            results += _run_check(name, profile, quick, seed, variants, loads, noise)
     return {
         "profile": profile.name,
         "quick": quick,
         "seed": seed,
         "host_cpus": os.cpu_count(),
+        "variants": {v.name: {"realtime": v.realtime.as_dict() if v.realtime else None, "packet_log": v.packet_log,
+                              "gil_thread": v.gil_thread} for v in variants},
+        "noise": noise,
         "results": results,
-        "passed": all(r["verdict"] in ("pass", "info") for r in results),
+        "passed": all(r["verdict"] in ("pass", "info", "void") for r in results),
     }
+
+
+def print_noise(report: dict, console) -> None:
+    """The host's noise, printed before any check: what every timing figure sits on."""
+    from rich.table import Table
+
+    table = Table(title="host noise (measured before the checks, and under each load of the timing check)")
+    for col in ("when", "steal", "direct p99 @1k/s", "direct p99 @10k/s", "timer lateness p50/p99/max",
+                "same, relay's policy"):
+        table.add_column(col, overflow="fold")
+    for n in report.get("noise", []):
+        tl, tr = n["timer_lateness"], n["timer_lateness_relay_policy"]
+        table.add_row(n.get("load", ""), f"{n['steal_ms']:.0f} ms ({100 * n['steal_share']:.2f} %)",
+                      f"{n['direct'].get('1000', {}).get('p99_ms', float('nan')):.3f} ms",
+                      f"{n['direct'].get('10000', {}).get('p99_ms', float('nan')):.3f} ms",
+                      f"{tl['p50_ms']:.3f} / {tl['p99_ms']:.3f} / {tl['max_ms']:.3f} ms",
+                      f"{tr['p50_ms']:.3f} / {tr['p99_ms']:.3f} / {tr['max_ms']:.3f} ms")
+    console.print(table)
 
 
 def print_report(report: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    console = Console(width=220)
+    print_noise(report, console)
     table = Table(title=f"ldt link bench: {report['profile']}" + (" (quick)" if report["quick"] else ""))
     for col in ("check", "what", "configured", "measured", "direct path", "target", "cpu us/pkt", "host steal",
                 "verdict"):
@@ -612,7 +1028,16 @@ def print_report(report: dict) -> None:
     for r in report["results"]:
         table.add_row(r["check"], r["what"], r["configured"], r["measured"], r["direct"], r["target"],
                       f"{r['cpu_us_per_packet']:.1f}", f"{r.get('host_steal_ms', float('nan')):.0f} ms", r["verdict"])
-    console = Console(width=220)
     console.print(table)
+    for name, v in report.get("variants", {}).items():
+        effect = sorted({m for r in report["results"] if r.get("variant") == name for m in r.get("in_effect", [])})
+        refused = sorted({f"{k} {s}" for r in report["results"] if r.get("variant") == name
+                          for k, s in r.get("mechanisms", {}).items() if s.startswith("refused")})
+        console.print(f"relay {name}: in effect {', '.join(effect) or 'none'}"
+                      + (f"; refused {', '.join(refused)}" if refused else "")
+                      + (" + packet log" if v["packet_log"] else "")
+                      + (" + GIL-holding thread" if v["gil_thread"] else ""))
+    console.print("void: the host's noise alone (timer lateness beyond the relay's spin, steal, or drops on the "
+                  "direct path) exceeds the target; not a verdict on the emulator.")
     console.print("host steal: CPU time the hypervisor took from this VM during the check; "
                   "late timers: relay timers fired > 150 us late. Both bend timing figures.")

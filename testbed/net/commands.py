@@ -45,7 +45,14 @@ def register(groups: argparse._SubParsersAction) -> None:
     bench.add_argument("--json", action="store_true", help="print results as JSON instead of a table")
     bench.add_argument("--quick", action="store_true", help="fewer packets and rates (a smoke run, not a verdict)")
     bench.add_argument("--only", action="append", default=[], metavar="CHECK",
-                       help="run only these checks (repeatable): delay, distribution, loss, rate, capacity")
+                       help="run only these checks (repeatable): delay, distribution, loss, rate, capacity, timing")
+    bench.add_argument("--variant", action="append", default=[], metavar="CONFIG[+log][+gil]",
+                       help="relay timing config for the timing check (repeatable, measured back to back): a preset "
+                       "(off, rt), a YAML file of realtime settings, or PRESET-MECHANISM to turn one off "
+                       "(e.g. rt-fifo); +log adds the packet log, +gil a GIL-holding thread (default: off)")
+    bench.add_argument("--load", action="append", default=[], choices=("as-is", "busy"),
+                       help="host loads of the timing check (repeatable; default both: as-is and busy, "
+                       "one CPU-bound worker per core)")
     bench.add_argument("--seed", type=int, default=1)
     bench.set_defaults(handler=cmd_bench)
 
@@ -102,10 +109,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
     counters = relay.link.counters.as_dict() if relay.link else {}
     elapsed = time.monotonic() - started
+    timing = relay.timing_rows() if relay.link else []  # the emulator's own error, from the closed log
     if args.json:
-        print(json.dumps({"profile": profile.name, "elapsed_s": round(elapsed, 3), "counters": counters}))
+        print(json.dumps({"profile": profile.name, "elapsed_s": round(elapsed, 3), "counters": counters,
+                          "timing": [{k: None if v != v else v for k, v in row.items()} for row in timing]}))
     else:
         print_counters(profile.name, counters, elapsed)
+        print_timing(timing, logged=args.log is not None)
     return 0
 
 
@@ -123,7 +133,30 @@ def print_counters(name: str, counters: dict, elapsed_s: float) -> None:
         row = counters.get(direction, {})
         table.add_row(direction, *(f"{row[f]['packets']} pkt / {row[f]['bytes']} B" for f in FATE_NAMES))
     Console(file=sys.stdout).print(table)
-    print(f"kernel socket drops (not made by the emulator): {counters.get('kernel_drops', 0)}")
+    by_direction = counters.get("kernel_drops_by_direction", {})
+    print(f"kernel drops (the relay did not read in time; not link loss): {counters.get('kernel_drops', 0)}"
+          + "".join(f", {d} {n}" for d, n in by_direction.items()))
+
+
+def print_timing(rows: list[dict], logged: bool) -> None:
+    """The rows of ``link_timing`` (testbed.net.timing): how far the relay's sends were from the model's."""
+    from rich.console import Console
+    from rich.table import Table
+
+    if not logged:
+        print("emulator timing error: not measured (it is read from the packet log: give --log)")
+        return
+    table = Table(title="emulator timing: actual - scheduled egress")
+    for name in ("direction", "transport", "packets", "delivered", "emulated_drops", "kernel_drops", "send_errors",
+                 "late", "p50 ms", "p99 ms", "max ms"):
+        table.add_column(name, justify="left" if name in ("direction", "transport") else "right")
+    for r in rows:
+        table.add_row(r["direction"], r["transport"], *(str(r[k]) for k in (
+            "packets", "delivered", "emulated_drops", "kernel_drops", "send_errors", "late")),
+            *(f"{r[k]:.3f}" for k in ("err_p50_ms", "err_p99_ms", "err_max_ms")))
+    Console(file=sys.stdout).print(table)
+    if rows:
+        print(f"late: sent more than {rows[0]['late_after_ms']} ms after its scheduled egress")
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -133,7 +166,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     unknown = [c for c in checks if c not in bench.CHECKS]
     if unknown:
         raise UserError(f"--only {unknown[0]!r}: unknown check; allowed: {', '.join(bench.CHECKS)}")
-    report = bench.run_bench(args.profile, checks=checks, quick=args.quick, seed=args.seed, progress=not args.json)
+    variants = tuple(bench.parse_variant(v) for v in args.variant) or (bench.Variant(),)
+    loads = tuple(args.load) or ("as-is", "busy")
+    report = bench.run_bench(args.profile, checks=checks, quick=args.quick, seed=args.seed, progress=not args.json,
+                             variants=variants, loads=loads)
     if args.json:
         print(json.dumps(report, indent=2))
     else:

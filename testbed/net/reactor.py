@@ -91,6 +91,7 @@ class Reactor:
         self.late_timers = 0  # timers fired more than spin_ns after their deadline
         self.spin_capped = 0  # waits that slept instead of spinning because the spin budget was spent
         self._busy_poll: dict[int, str] = {}
+        self._ready = threading.Event()
 
     # ------------------------------------------------------------------ registration (reactor thread)
 
@@ -185,9 +186,12 @@ class Reactor:
 
     # ------------------------------------------------------------------ running
 
-    def start(self, name: str = "ldt-reactor") -> None:
+    def start(self, name: str = "ldt-reactor", ready_timeout: float = 10.0) -> None:
+        """Run on a new thread; returns once its timing policy is in place (mlockall alone can
+        take 0.2 s, and packets that arrive meanwhile would wait for it)."""
         self._thread = threading.Thread(target=self._run_guarded, name=name, daemon=True)
         self._thread.start()
+        self._ready.wait(ready_timeout)
 
     def _run_guarded(self) -> None:
         try:
@@ -227,7 +231,10 @@ class Reactor:
             affinity = os.sched_getaffinity(0)
         except OSError:
             affinity = None
-        self.realtime_state = apply_thread_policy(self.realtime)
+        try:
+            self.realtime_state = apply_thread_policy(self.realtime)
+        finally:
+            self._ready.set()
         timerfd = None
         if self.realtime_state.mechanisms.get("timerfd") == "on":
             timerfd = TimerFd()

@@ -103,9 +103,10 @@ def validate_config(cfg: RealtimeConfig) -> list[str]:
 #: Named configurations for ``--realtime NAME``; a YAML file may name one as its base.
 PRESETS: dict[str, RealtimeConfig] = {
     "off": RealtimeConfig(),
-    # SCHED_FIFO wakes within tens of microseconds, so the spin can be short and bounded
+    # every mechanism; the spin is bounded to 30 % of the thread's time so that it and the forwarding
+    # work stay under the kernel's RT throttling (95 % of each second)
     "rt": RealtimeConfig(sched_fifo_priority=50, lock_memory=True, timerfd=True, busy_poll_us=50,
-                         switch_interval_us=200.0, spin_us=50.0, max_spin_share=0.5),
+                         switch_interval_us=200.0, spin_us=150.0, max_spin_share=0.3),
 }
 
 _TYPES: dict[str, tuple[type, ...]] = {
