@@ -3,7 +3,9 @@
 Describe, then run: ``LinkRelay.plan()`` returns what would be started (plain
 data a test can assert), ``start()`` binds and runs it, ``stop()`` closes every
 socket, flushes the log and the pcap, and is safe to call twice or from a
-``finally``. The ``Link`` it drives can be steered from any thread
+``finally``; after it, ``timing_rows()`` sums up from the log how far the
+relays' sends were from the model's schedule (``testbed.net.timing``). The
+``Link`` it drives can be steered from any thread
 (``set_distance``, ``set_outage``, ``set_profile``).
 """
 
@@ -24,6 +26,7 @@ from testbed.net.profile import LinkProfile, load_profile
 from testbed.net.reactor import Reactor
 from testbed.net.sockets import Address, bind_udp, format_address
 from testbed.net.tcp_relay import TcpRelay
+from testbed.net.timing import LATE_AFTER_NS
 from testbed.net.udp_relay import UdpRelay
 
 log = logging.getLogger(__name__)
@@ -59,6 +62,7 @@ class LinkRelay:
         control: Address | None = None,
         reactor: Reactor | None = None,
         spin_us: float = 150.0,
+        late_after_ns: int = LATE_AFTER_NS,
     ) -> None:
         self.profile = profile
         self.seed = seed
@@ -69,6 +73,8 @@ class LinkRelay:
         self.log_path = Path(log_path) if log_path else None
         self.pcap_path = Path(pcap_path) if pcap_path else None
         self.control_address = control
+        #: a delivered packet sent more than this after its scheduled egress counts as late (timing_rows)
+        self.late_after_ns = late_after_ns
         self._own_reactor = reactor is None
         self.reactor = reactor or Reactor(spin_us=spin_us)
         self.link: Link | None = None
@@ -183,6 +189,23 @@ class LinkRelay:
             pass
         for r in relays:
             r.stop(drain_s=0.0)
+
+    def timing_rows(self, link: str | None = None) -> list[dict[str, Any]]:
+        """The emulator's timing error and faults of this link (rows of the run table ``link_timing``).
+
+        Read from the packet log, so only once ``stop()`` has closed it, and
+        only with a log (``log_path``): [] without one. ``link`` names the
+        rows (default: the profile's name).
+        """
+        if not self._stopped:
+            raise RuntimeError("timing_rows() reads the closed packet log: stop() the relay first")
+        if self.log_path is None or self.link is None:
+            return []
+        from testbed.net.packet_log import read_packet_log
+        from testbed.net.timing import timing_rows
+
+        return timing_rows(read_packet_log(self.log_path), self.link.counters.kernel_drops_by_direction,
+                           self.late_after_ns, link=self.profile.name if link is None else link)
 
     def _stop_ingress(self) -> None:
         for relay in (*self.udp_relays, *self.tcp_relays):

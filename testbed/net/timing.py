@@ -1,0 +1,155 @@
+"""The emulator's own timing error, per link, direction and transport, from its packet log.
+
+The link model decides each packet's egress time exactly; the relay then has to
+send it at that time, on a host that also runs everything else of the run.
+Every delivered row of the packet log carries both: ``scheduled_ns`` (what the
+model decided) and ``egress_ns`` (the relay's clock right before the send). Their
+difference is the emulator's error, and every latency a run measures through an
+emulated link sits on top of it. This module sums it up, together with the
+faults that are the emulator's rather than the link's (kernel drops, failed
+sends), into the rows of the run table ``link_timing`` (testbed/runs/schema.py,
+docs/links.md "The emulator's own error"), which the links process writes at
+the end of a run and ``ldt link run`` prints at exit.
+
+Fates the link model decides (lost, queue_drop, outage, mtu_drop) are the
+emulated link's behaviour and are counted as ``emulated_drops``; kernel drops
+(a relay socket's buffer overflowed because the relay did not read in time)
+and send errors are counted apart, so that a starved relay never passes for a
+lossy link.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from testbed.net.packet_log import DIRECTIONS
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+__all__ = ["COLUMNS", "EMULATED_DROP_FATES", "LATE_AFTER_NS", "TRANSPORTS", "timing_rows"]
+
+#: A delivered packet sent more than this after its scheduled egress is *late*.
+#: 0.3 ms is the floor of issue 23's target for the emulator's |error| p99
+#: (max(0.3 ms, 1.5 x the direct path's p99)): a packet later than that is
+#: outside what the emulator promises even on a quiet host, so it is counted
+#: rather than left to hide in a percentile. One place for the default: the link
+#: runtime and ``ldt link run`` take it from here.
+LATE_AFTER_NS = 300_000
+
+#: Fates decided by the link model: the emulated link's own drops, not faults of the emulator.
+EMULATED_DROP_FATES = ("lost", "queue_drop", "outage", "mtu_drop")
+#: Transports, as the first word of a flow label ("udp 127.0.0.1:4000>127.0.0.1:7447").
+TRANSPORTS = ("udp", "tcp")
+#: Keys of every row timing_rows returns, in table order.
+COLUMNS = ("link", "direction", "transport", "packets", "delivered", "emulated_drops", "kernel_drops",
+           "send_errors", "late", "late_after_ms", "err_p50_ms", "err_p99_ms", "err_max_ms")
+
+
+def _kernel_drops(by_direction: Mapping[str, int] | Sequence[int] | None) -> dict[str, int]:
+    """Kernel drops per direction name, from a {name: n} mapping or a sequence indexed by direction code."""
+    if by_direction is None:
+        return {d: 0 for d in DIRECTIONS}
+    if isinstance(by_direction, Mapping):
+        unknown = set(by_direction) - set(DIRECTIONS)
+        if unknown:
+            raise ValueError(f"kernel drops: unknown direction(s) {sorted(unknown)}; allowed: {', '.join(DIRECTIONS)}")
+        return {d: int(by_direction.get(d, 0)) for d in DIRECTIONS}
+    if len(by_direction) != len(DIRECTIONS):
+        raise ValueError(f"kernel drops: {len(by_direction)} values, one per direction expected ({DIRECTIONS})")
+    return {d: int(n) for d, n in zip(DIRECTIONS, by_direction)}
+
+
+def _transport_of(flows: pd.Series) -> np.ndarray:
+    """The transport of each row, from the first word of its flow label."""
+    labels = flows.astype("category")
+    words = np.array([str(c).split(" ", 1)[0] for c in labels.cat.categories], dtype=object)
+    unknown = set(words) - set(TRANSPORTS)
+    if unknown:
+        raise ValueError(f"packet log: flow labels of unknown transport {sorted(unknown)}; "
+                         f"allowed: {', '.join(TRANSPORTS)}")
+    codes = labels.cat.codes.to_numpy()
+    return words[codes] if len(words) else np.array([], dtype=object)
+
+
+def _stamps(series: pd.Series) -> tuple[np.ndarray, np.ndarray]:
+    """(int64 values, missing mask) of a nullable ns column (NA or -1 is missing)."""
+    missing = series.isna().to_numpy()
+    values = series.fillna(-1).to_numpy(dtype=np.int64)
+    return values, missing | (values < 0)
+
+
+def timing_rows(log: pd.DataFrame, kernel_drops_by_direction: Mapping[str, int] | Sequence[int] | None = None,
+                late_after_ns: int = LATE_AFTER_NS, *, link: str = "") -> list[dict[str, Any]]:
+    """Rows of ``link_timing`` for one link: one per (direction, transport) that carried traffic.
+
+    ``log`` is a packet-log frame (``read_packet_log``); ``kernel_drops_by_direction``
+    the relay's kernel drops, ``{"down": n, "up": m}`` (``Counters.as_dict()``'s
+    ``kernel_drops_by_direction``) or ``[down, up]``: datagrams that never reached
+    the log, so they come from the counters and go to the ``udp`` row (TCP has
+    none: the kernel's TCP never drops what it acknowledged). A direction with
+    kernel drops has a row even if nothing else of it was logged.
+
+    Per row: ``packets`` entered the link (originals: a duplicate the link made
+    is not one more packet in; a TCP segment counts once, its lost
+    transmissions, which the model retransmits, are ``emulated_drops``);
+    ``delivered`` rows sent on (duplicates included); ``err_*_ms`` of
+    ``egress_ns - scheduled_ns`` over delivered rows, NaN when there is none;
+    ``late`` delivered rows with an error over ``late_after_ns``. A log written
+    before ``scheduled_ns`` existed has no error to give: ``err_*`` NaN and
+    ``late`` None.
+    """
+    if isinstance(late_after_ns, bool) or not isinstance(late_after_ns, (int, np.integer)) or late_after_ns < 0:
+        raise ValueError(f"late_after_ns must be a non-negative integer of nanoseconds, got {late_after_ns!r}")
+    drops = _kernel_drops(kernel_drops_by_direction)
+    direction = log["direction"].astype(str).to_numpy() if len(log) else np.array([], dtype=object)
+    fate = log["fate"].astype(str).to_numpy() if len(log) else np.array([], dtype=object)
+    transport = _transport_of(log["flow"]) if len(log) else np.array([], dtype=object)
+    copy = log["copy"].to_numpy() if len(log) else np.array([], dtype=np.int8)
+    egress, egress_missing = _stamps(log["egress_ns"]) if len(log) else (np.array([], np.int64), np.array([], bool))
+    if "scheduled_ns" in log and len(log):
+        scheduled, scheduled_missing = _stamps(log["scheduled_ns"])
+    else:  # a frame from before the column: no schedule known
+        scheduled, scheduled_missing = np.full(len(log), -1, np.int64), np.ones(len(log), bool)
+
+    rows = []
+    for d in DIRECTIONS:
+        for t in TRANSPORTS:
+            sel = (direction == d) & (transport == t)
+            kernel = drops[d] if t == "udp" else 0
+            if not sel.any() and not kernel:
+                continue
+            f = fate[sel]
+            delivered = (f == "delivered") & ~egress_missing[sel]
+            retransmitted = (f == "lost") if t == "tcp" else np.zeros(len(f), bool)
+            rows.append({
+                "link": link, "direction": d, "transport": t,
+                "packets": int(((copy[sel] == 0) & ~retransmitted).sum()),
+                "delivered": int(delivered.sum()),
+                "emulated_drops": int(np.isin(f, EMULATED_DROP_FATES).sum()),
+                "kernel_drops": kernel,
+                "send_errors": int((f == "error").sum()),
+                **_error_stats(egress[sel][delivered], scheduled[sel][delivered], scheduled_missing[sel][delivered],
+                               late_after_ns),
+            })
+    return rows
+
+
+def _error_stats(egress: np.ndarray, scheduled: np.ndarray, scheduled_missing: np.ndarray,
+                 late_after_ns: int) -> dict[str, Any]:
+    """late, late_after_ms and err_p50/p99/max_ms of delivered rows' ``egress - scheduled``."""
+    out: dict[str, Any] = {"late": None, "late_after_ms": late_after_ns / 1e6,
+                           "err_p50_ms": math.nan, "err_p99_ms": math.nan, "err_max_ms": math.nan}
+    known = ~scheduled_missing
+    if len(egress) and not known.any():  # delivered, but the log does not say when they were due
+        return out
+    err_ns = egress[known] - scheduled[known]
+    out["late"] = int((err_ns > late_after_ns).sum())
+    if len(err_ns):
+        p50, p99 = np.percentile(err_ns, [50, 99])
+        out.update(err_p50_ms=float(p50) / 1e6, err_p99_ms=float(p99) / 1e6, err_max_ms=float(err_ns.max()) / 1e6)
+    return out
