@@ -134,29 +134,24 @@ def print_counters(name: str, counters: dict, elapsed_s: float) -> None:
         table.add_row(direction, *(f"{row[f]['packets']} pkt / {row[f]['bytes']} B" for f in FATE_NAMES))
     Console(file=sys.stdout).print(table)
     by_direction = counters.get("kernel_drops_by_direction", {})
-    print(f"kernel drops (the relay did not read in time; not link loss): {counters.get('kernel_drops', 0)}"
-          + "".join(f", {d} {n}" for d, n in by_direction.items()))
+    print("kernel drops (the relay did not read in time; not link loss): "
+          + (", ".join(f"{d} {n}" for d, n in by_direction.items()) or str(counters.get("kernel_drops", 0))))
 
 
 def print_timing(rows: list[dict], logged: bool) -> None:
     """The rows of ``link_timing`` (testbed.net.timing): how far the relay's sends were from the model's."""
-    from rich.console import Console
-    from rich.table import Table
-
     if not logged:
         print("emulator timing error: not measured (it is read from the packet log: give --log)")
         return
-    table = Table(title="emulator timing: actual - scheduled egress")
-    for name in ("direction", "transport", "packets", "delivered", "emulated_drops", "kernel_drops", "send_errors",
-                 "late", "p50 ms", "p99 ms", "max ms"):
-        table.add_column(name, justify="left" if name in ("direction", "transport") else "right")
+    if not rows:
+        print("emulator timing error: no packet crossed the link")
+        return
+    print(f"emulator timing error (actual - scheduled egress; late: over {rows[0]['late_after_ms']} ms):")
     for r in rows:
-        table.add_row(r["direction"], r["transport"], *(str(r[k]) for k in (
-            "packets", "delivered", "emulated_drops", "kernel_drops", "send_errors", "late")),
-            *(f"{r[k]:.3f}" for k in ("err_p50_ms", "err_p99_ms", "err_max_ms")))
-    Console(file=sys.stdout).print(table)
-    if rows:
-        print(f"late: sent more than {rows[0]['late_after_ms']} ms after its scheduled egress")
+        err = "/".join(f"{r[k]:.3f}" for k in ("err_p50_ms", "err_p99_ms", "err_max_ms"))
+        print(f"  {r['direction']:4s} {r['transport']}: p50/p99/max {err} ms, late {r['late']}, "
+              f"{r['packets']} in, {r['delivered']} delivered, {r['emulated_drops']} emulated drops, "
+              f"{r['kernel_drops']} kernel drops, {r['send_errors']} send errors")
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
