@@ -2,9 +2,11 @@
 
 ``index.html`` needs nothing but itself: the plots are PNGs embedded as data
 URIs, the style is inline, there is no script from elsewhere. It opens with the
-overall verdict of the KPI check (PASS, FAIL or INCOMPLETE with the counts of
-the same verdict rows ``ldt kpi check`` prints), then the verdict table (every
-measured value with its unit), the CP latency CDF and its time series against
+overall verdict of the KPI check (PASS, FAIL, VOID, AT RISK or INCOMPLETE with
+the counts of the same verdict rows ``ldt kpi check`` prints), then the verdict
+table (every measured value with its unit, the emulator's error beside every
+row whose samples crossed an emulated link), the emulator's own timing error
+per link (the run's ``link_timing``), the CP latency CDF and its time series against
 the CAV's distance to the RSU, PDR and data rate per second, the download
 timeline (bytes per link over time, retries, the moment the agent was loaded
 against the moment the CAV entered the local driving range), the driving
@@ -22,8 +24,8 @@ Each plot's ``<img>`` carries its axes in ``data-plot`` (JSON: the time
 origin, each axes' x limits, and the x of every marker line it drew, read back
 from matplotlib's artists), and a small inline script records in ``data-``
 attributes of ``<body>`` whether every image loaded, any script error, and the
-layout (page, table and reason column widths): the tests read them from
-headless Chromium's DOM.
+layout (page, table, reason and emulator error column widths): the tests read
+them from headless Chromium's DOM.
 """
 
 from __future__ import annotations
@@ -41,15 +43,17 @@ import numpy as np
 import pandas as pd
 
 from testbed.errors import UserError
-from testbed.kpi.check import FAIL, NOT_APPLICABLE, PASS, exit_code
+from testbed.kpi.check import AT_RISK, FAIL, NOT_APPLICABLE, PASS, VOID, exit_code
 from testbed.runs import schema as S
 
 __all__ = ["write_report", "Overall", "overall", "run_origin", "cp_pdr_per_second"]
 
-#: verdicts of ``testbed.kpi.check`` that leave a run's overall verdict at PASS; a fail makes it FAIL; any
-#: other ("not measured", "not shown", or a word this module does not know) makes it INCOMPLETE: never a pass
+#: verdicts of ``testbed.kpi.check`` that leave a run's overall verdict at PASS; a fail makes it FAIL; a void row
+#: VOID and an at-risk row AT RISK (the emulator's own error decided them); any other ("not measured", "not
+#: shown", or a word this module does not know) makes it INCOMPLETE: never a pass
 _PASSING = (PASS, NOT_APPLICABLE)
 _FAILING = (FAIL,)
+_EMULATOR = (VOID, AT_RISK)
 
 _STYLE = """
 body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:2em auto;max-width:1100px;padding:0 1em;
@@ -68,6 +72,8 @@ img{max-width:100%;border:1px solid #eee}.note{color:#666;font-size:.85em}
 #overall b{font-size:1.3em;margin-right:.6em}
 #overall.PASS{background:#e6f4e6;border-color:#2e7d32}#overall.FAIL{background:#fbe3e3;border-color:#c62828}
 #overall.INCOMPLETE{background:#fff4d6;border-color:#b26a00}
+#overall.AT-RISK,#overall.VOID{background:#fff0e0;border-color:#e65100}
+.risk{background:#fff0e0}.void{background:#f3e5f5}
 """
 
 _CHECK = """
@@ -85,6 +91,8 @@ b.setAttribute('data-body-right',b.getBoundingClientRect().right-parseFloat(cs.p
 b.setAttribute('data-table-width',tw);b.setAttribute('data-table-right',tr);
 var rs=document.querySelector('#verdicts th.reason');
 b.setAttribute('data-reason-width',rs?rs.getBoundingClientRect().width:0);
+var eh=document.getElementById('emulator-error-head'),er=eh?eh.getBoundingClientRect():null;
+b.setAttribute('data-emulator-width',er?er.width:0);b.setAttribute('data-emulator-right',er?er.right:0);
 b.setAttribute('data-errors',window.__errors.length);
 b.setAttribute('data-error-text',window.__errors.join(' | '))});
 """
@@ -98,7 +106,8 @@ class Overall:
 
     verdict: str
     """PASS (every row passes or does not apply, the run completed), FAIL (a row fails in a completed
-    run), INCOMPLETE (the run did not complete, or a row was not measured or not shown)."""
+    run), INCOMPLETE (the run did not complete, or a row was not measured or not shown), VOID (else: a row
+    the emulator's error voided), AT RISK (else: a row closer to its limit than the emulator's error)."""
     counts: dict[str, int] = field(default_factory=dict)
     """verdict word of ``testbed.kpi.check`` -> rows with it"""
     why: str = ""
@@ -125,19 +134,24 @@ def overall(verdicts: Iterable[str], missing: Sequence[str] = ()) -> Overall:
         return Overall("INCOMPLETE", counts, "no requirement row was judged")
     if n_fail:
         return Overall("FAIL", counts, f"{n_fail} of {len(words)} requirement rows fail")
+    open_rows = {w: n for w, n in open_rows.items() if w not in _EMULATOR}
     if open_rows:
         return Overall("INCOMPLETE", counts, ", ".join(f"{n} {w}" for w, n in open_rows.items())
                        + f" of {len(words)} requirement rows")
+    for word in _EMULATOR:  # void outranks at risk: its error is as large as the threshold
+        if counts.get(word):
+            return Overall(word.upper(), counts, f"{counts[word]} of {len(words)} requirement rows {word}: the "
+                           "emulator's own timing error or packet faults could have decided them")
     return Overall("PASS", counts, f"all {len(words)} requirement rows pass or do not apply")
 
 
 def _banner(o: Overall) -> str:
-    order = [PASS, FAIL, "not shown", "not measured", NOT_APPLICABLE]
+    order = [PASS, FAIL, AT_RISK, VOID, "not shown", "not measured", NOT_APPLICABLE]
     words = [w for w in order if w in o.counts] + [w for w in o.counts if w not in order]
     counts = ", ".join(f"{o.counts[w]} {w}" for w in words) or "no rows"
     attrs = " ".join(f"data-{w.replace(' ', '-')}='{o.counts[w]}'" for w in words)
     code = "" if o.exit_code is None else f"; <code>ldt kpi check</code> exits {o.exit_code}"
-    return (f"<div id='overall' class='{o.verdict}' data-verdict='{o.verdict}' data-exit-code='{o.exit_code}' "
+    return (f"<div id='overall' class='{o.verdict.replace(' ', '-')}' data-verdict='{o.verdict}' data-exit-code='{o.exit_code}' "
             f"{attrs}><b>{o.verdict}</b>{html.escape(o.why)} <span class='note'>({html.escape(counts)}: the rows "
             f"of <code>ldt kpi check</code>, below{code})</span></div>")
 
@@ -448,6 +462,11 @@ _HEADERS = {
     "paper_safety_pct": "paper safety (%)", "travel_time_change_pct": "travel time change (%)",
     "travel_time_ci_lo": "travel time CI low (%)", "travel_time_ci_hi": "travel time CI high (%)",
     "paper_travel_time_pct": "paper travel time (%)", "pairs": "pairs (count)",
+    # the emulator's own error per link (link_timing, testbed.runs.measure.LinkTiming)
+    "packets": "packets (count)", "delivered": "delivered (count)", "emulated_drops": "emulated drops (count)",
+    "kernel_drops": "kernel drops (count)", "send_errors": "send errors (count)", "late": "late (count)",
+    "late_after_ms": "late after (ms)", "err_p50_ms": "error p50 (ms)", "err_p99_ms": "error p99 (ms)",
+    "err_max_ms": "error max (ms)",
 }
 
 
@@ -473,7 +492,7 @@ def _table(rows: list[dict[str, Any]], cls: Callable[[dict], str] | None = None,
 
 
 #: columns that name a thing (kept on one line: "cav-1" is not broken at its hyphen)
-_IDS = frozenset({S.CAV, S.NAME, S.RSU, "route", "agent"})
+_IDS = frozenset({S.CAV, S.NAME, S.RSU, "route", "agent", "link"})
 
 _MEASURED = (("min", "min"), ("mean", "mean"), ("p50", "p50"), ("p99", "p99"), ("max", "max"))
 
@@ -481,18 +500,20 @@ _MEASURED = (("min", "min"), ("mean", "mean"), ("p50", "p50"), ("p99", "p99"), (
 def _verdict_table(verdicts: list) -> str:
     """One row per requirement row: every measured statistic (and the paper's figure) with the row's unit."""
     # fixed layout: the columns share the page's width by these shares and wrap inside it, whatever the text
-    widths = (13, 8.5, 6.5, 6.5, 6.5, 6.5, 6.5, 6, 8, 6.5)
+    widths = (12, 8, 6, 6, 6, 6, 6, 5.5, 7.5, 6, 6.5)
     cols = "<colgroup>" + "".join(f"<col style='width:{w}%'>" for w in widths) + "<col></colgroup>"
     head = (cols + "<tr><th class='l' rowspan='2'>set / row</th><th class='l' rowspan='2'>requirement</th>"
             "<th colspan='5' class='c'>measured, in the row's unit</th><th rowspan='2'>samples (n)</th>"
             "<th class='l' rowspan='2'>verdict</th><th rowspan='2' data-measured='1'>paper</th>"
+            "<th rowspan='2' id='emulator-error-head'>emulator error (ms)</th>"
             "<th class='reason' rowspan='2'>reason</th></tr><tr>"
             + "".join(f"<th data-measured='1'>{t}</th>" for _, t in _MEASURED) + "</tr>")
     body = []
     for v in verdicts:
         r, row = v.requirement, v.row()
         unit = html.escape(str(r.unit))
-        cls = {"pass": "pass", "fail": "fail", "not applicable": "na"}.get(row["verdict"], "nm")
+        cls = {"pass": "pass", "fail": "fail", "not applicable": "na", AT_RISK: "risk", VOID: "void"}.get(
+            row["verdict"], "nm")
 
         def num(x: Any, unit: str = unit) -> str:
             t = _text(x)
@@ -507,8 +528,33 @@ def _verdict_table(verdicts: list) -> str:
                     + "".join(num(row.get(f"measured_{k}")) for k, _ in _MEASURED)
                     + f"<td class='num'>{html.escape(_text(row.get('measured_n')))}</td>"
                     f"<td class='l v'>{html.escape(str(row['verdict']))}</td>{num(row.get('paper'))}"
-                    f"<td class='reason'>{html.escape(reason)}</td></tr>")
+                    f"{_emulator_cell(v)}<td class='reason'>{html.escape(reason)}</td></tr>")
     return f"<table id='verdicts'>{head}{''.join(body)}</table>"
+
+
+def _emulator_cell(v: Any) -> str:
+    """The emulator's error weighed against the row (ms; a reliability: the packets the emulator lost by its own
+    fault), "not measured" for a row whose run did not measure it, "-" where no emulated link is crossed."""
+    if v.emulator_error_ms is not None:
+        text = f"{_text(float(v.emulator_error_ms))} ms"
+    elif v.emulator_faults is not None:
+        text = f"{v.emulator_faults} packets lost"
+    else:
+        text = "not measured" if v.emulator.startswith("emulator error not measured") else "-"
+    return (f"<td class='num emu' data-emulator='{html.escape(text, quote=True)}' "
+            f"title='{html.escape(v.emulator, quote=True)}'>{html.escape(text)}</td>")
+
+
+def _emulator_table(e) -> str:
+    """The emulator's own timing error per link (``testbed.runs.measure.EmulatorError``), or why there is none."""
+    if not e.measured:
+        return f"<p class='note' id='emulator-error'>{html.escape(e.note)}</p>"
+    return ("<p class='note'>Actual minus scheduled egress of each packet the relays sent on, per link, direction "
+            "and transport (the links node's <code>link_timing</code>). Kernel drops (datagrams the kernel dropped "
+            "before the relay read them), send errors and late packets are the emulator's own faults, counted apart "
+            "from the emulated loss. A latency verdict closer to its limit than this error is at risk; one whose "
+            "error reaches the threshold is void.</p>"
+            + _table(e.rows(), left=("link", "direction", "transport"), table_id="emulator-error"))
 
 
 # --- the page ------------------------------------------------------------------------------------------------------
@@ -551,7 +597,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
     names what is missing.
     """
     from testbed.kpi.commands import evaluate
-    from testbed.runs.measure import measure
+    from testbed.runs.measure import LinkTiming, measure
     from testbed.runs.reader import open_run
 
     run_dir, out = Path(run_dir), Path(out_dir)
@@ -565,6 +611,8 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
     tables = {name: run.table(name) for name in names}
     rows = [v.row() for v in verdicts]
     pd.DataFrame(rows).to_csv(out / "verdicts.csv", index=False)
+    pd.DataFrame(measured.emulator.rows(), columns=list(LinkTiming.COLUMNS)).to_csv(out / "emulator_error.csv",
+                                                                                  index=False)
     pd.DataFrame(cons).to_csv(out / "consistency.csv", index=False)
     for name, df in tables.items():
         df.to_csv(out / f"{name}.csv", index=False)
@@ -641,9 +689,13 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
  · host {html.escape(str(meta.get('host', {}).get('hostname', '?')))}</p>
 <h2>KPI conformance</h2>
 <p class="note">A range is judged at its strict end; not measured is never a pass. Every measured value is in its
-row's unit.</p>
+row's unit. The emulator error is the relays' own timing error on the links the row's samples crossed, weighed
+against the judged statistic (a reliability: the packets the emulator lost by its own fault); a verdict closer to
+its limit than it is at risk, one whose error reaches the threshold void.</p>
 {_verdict_table(verdicts)}
 <p class="note">{'<br>'.join(html.escape(f"{c['set']}: {c['text']}") for c in cons)}</p>
+<h2>Emulator timing error</h2>
+{_emulator_table(measured.emulator)}
 <h2>Cooperative perception</h2>
 {_cp_table(measured)}
 <p class="note">{html.escape(origin_note)} PDR: per 1 s of send time, over the messages sent while the CAV was in

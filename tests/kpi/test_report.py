@@ -107,7 +107,7 @@ def test_report_files_and_tables(report):
         assert (report / f"{name}.csv").is_file(), name
     verdicts = pd.read_csv(report / "verdicts.csv")
     assert {"verdict", "reason", "measured_p99", "paper"} <= set(verdicts.columns)
-    assert len(verdicts) == len(re.findall(r"<tr class='(pass|fail|nm|na)'>", page))
+    assert len(verdicts) == len(re.findall(r"<tr class='(pass|fail|nm|na|risk|void)'>", page))
     # self-contained: every image is a data URI, nothing is fetched from elsewhere
     srcs = re.findall(r"src=[\"']([^\"']+)", page)
     assert len(srcs) >= 5 and all(s.startswith("data:image/png;base64,") for s in srcs)
@@ -157,6 +157,11 @@ def test_banner_shows_the_verdict_ldt_kpi_check_gives(dom):
     (["pass", "pass"], ("run.json says interrupted",), "INCOMPLETE"),
     (["pass", "fail"], ("the orchestrator died",), "INCOMPLETE"),
     (["pass"], ("no run.json",), "INCOMPLETE"),
+    (["pass", "at risk"], (), "AT RISK"),  # the emulator's error could have decided a row: not a clean pass
+    (["pass", "at risk", "void"], (), "VOID"),
+    (["fail", "at risk"], (), "FAIL"),
+    (["at risk", "not measured"], (), "INCOMPLETE"),
+    (["at risk"], ("run.json says interrupted",), "INCOMPLETE"),
 ])
 def test_overall_verdict(words, missing, expected):
     o = overall(words, missing)
@@ -202,7 +207,7 @@ def test_every_measured_value_has_its_unit(report, dom):
     rows, current = [], None  # each verdict row's cells, in page order
     for e in _elements(dom):
         if e["tag"] == "tr":
-            current = [] if e["attrs"].get("class") in ("pass", "fail", "nm", "na") else None
+            current = [] if e["attrs"].get("class") in ("pass", "fail", "nm", "na", "risk", "void") else None
             if current is not None:
                 rows.append(current)
         elif e["tag"] == "td" and current is not None:
@@ -222,7 +227,8 @@ def test_every_measured_value_has_its_unit(report, dom):
     for h in ("bytes (B)", "to last byte (ms)", "to loaded (ms)", "data rate (Mbps)", "retries (count)",
               "samples (n)", "measured, in the row's unit"):
         assert h in heads, (h, heads)
-    plain = {"cav", "name", "ok", "reason", "verdict", "requirement", "set / row", "ended_by", "completed",
+    plain = {"cav", "name", "ok", "reason", "verdict", "requirement", "set / row", "ended_by", "completed", "link",
+             "direction", "transport",
              "min", "mean", "p50", "p99", "max", "paper", "measured, in the row's unit"}
     assert all(h in plain or re.search(r"\(.+\)$", h) for h in heads), heads
 
@@ -314,3 +320,46 @@ def test_report_bad_input(tmp_path, capsys):
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     assert "not a run folder" in capsys.readouterr().err
     assert main(["report", str(RUN), "--out", str(tmp_path / "r"), "--experiment", str(tmp_path)]) == 2
+
+
+# --- the emulator's own error --------------------------------------------------------------------------------------
+
+def test_a_run_without_link_timing_says_the_emulator_error_was_not_measured(report):
+    page = (report / "index.html").read_text(encoding="utf-8")
+    note = next(e for e in _elements(page) if e["attrs"].get("id") == "emulator-error")
+    assert "emulator error not measured" in note["text"]
+    cells = [e for e in _elements(page) if e["tag"] == "td" and "data-emulator" in e["attrs"]]
+    assert cells and {c["text"] for c in cells} <= {"-", "not measured"}
+    assert any(c["text"] == "not measured" for c in cells)  # the CP rows, whose samples crossed the Wi-Fi link
+    assert list(pd.read_csv(report / "emulator_error.csv").columns)[:3] == ["link", "direction", "transport"]
+
+
+@needs_chromium
+def test_the_page_shows_the_emulator_error_beside_the_latency_rows_and_per_link(tmp_path):
+    """The recorded run's CP latency max (9.30 ms) is 0.7 ms inside <= 10 ms; a Wi-Fi link whose worst packet left
+    1.2 ms after its schedule makes that row at risk: the banner says AT RISK, the row's emulator error column
+    shows the 1.2 ms, visibly inside the page, and the per-link table lists the link's error and faults."""
+    from tests.kpi.test_emulator_error import _link_timing, timing
+
+    run = _copy_run(tmp_path)
+    _link_timing(run, [timing(p50=0.08, p99=0.47, mx=1.2, kernel_drops=3, late=7),
+                       timing("cav-1.mmwave", "up", "tcp", 0.02, 0.1, 0.2),
+                       timing("cav-1.mmwave", "down", "tcp", 0.03, 0.2, 0.4)])
+    out = tmp_path / "r"
+    assert main(["report", str(run), "--out", str(out)]) == 0
+    assert main(["kpi", "check", str(run), "--only", "tr22886-ssms"]) == 3
+    dom = _dom(out / "index.html", 800)
+    els = _elements(dom)
+    b = next(e for e in els if e["attrs"].get("id") == "overall")
+    assert b["attrs"]["data-verdict"] in ("FAIL", "AT RISK") and b["attrs"].get("data-at-risk") == "1"
+    risky = [e for e in els if e["tag"] == "tr" and e["attrs"].get("class") == "risk"]
+    assert len(risky) == 1 and "SSMS" in risky[0]["text"].upper() and "1.2 ms" in risky[0]["text"]
+    table = next(e for e in els if e["attrs"].get("id") == "emulator-error")
+    assert table["tag"] == "table" and "cav-1.wifi" in table["text"] and "0.47" in table["text"]
+    attrs = _body_attrs(dom)
+    assert float(attrs["emulator-width"]) > 20  # the column is laid out, not collapsed
+    assert float(attrs["emulator-right"]) <= float(attrs["body-right"]) + 0.5, attrs
+    assert float(attrs["reason-width"]) >= 140, attrs
+    rows = pd.read_csv(out / "verdicts.csv")
+    assert rows[(rows["set"] == "tr22886-ssms") & (rows["kpi"] == "cp.latency_ms")]["verdict"].tolist() == ["at risk"]
+    assert len(pd.read_csv(out / "emulator_error.csv")) == 3
