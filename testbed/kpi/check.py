@@ -320,7 +320,8 @@ def _weigh_emulator(v: Verdict, req: Requirement, m: Measurement, e: KpiEmulator
         err, limit = e.error_ms(req.statistic), abs(req.threshold)
         margin = abs(v.judged - req.threshold)
     if err is None:
-        v.emulator = f"emulator error not measured: no packet delivered on the links crossed ({v.emulator})"
+        v.emulator = (f"emulator error not measured: no actual - scheduled egress on the links crossed (no packet "
+                      f"delivered, or a log without scheduled egress; {v.emulator.removeprefix('emulator error ')})")
         return
     v.emulator_error_ms = err
     unit = req.unit

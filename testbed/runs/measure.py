@@ -91,12 +91,6 @@ __all__ = [
 KPI_NAMES = ("cp.reliability", "cp.latency_ms", "cp.data_rate_mbps", "link.wifi_capacity_mbps", "download.data_size_mb",
              "download.latency_ms", "download.loaded_latency_ms", "download.data_rate_mbps", "download.reliability",
              "control.inference_ms", "control.deadline_misses")
-#: the links node's ``link_timing`` table and its columns (testbed.runs.schema)
-LT_TABLE = "link_timing"
-LT_LINK, LT_DIRECTION, LT_TRANSPORT = "link", "direction", "transport"
-LT_PACKETS, LT_DELIVERED, LT_EMULATED_DROPS = "packets", "delivered", "emulated_drops"
-LT_KERNEL_DROPS, LT_SEND_ERRORS, LT_LATE, LT_LATE_AFTER_MS = "kernel_drops", "send_errors", "late", "late_after_ms"
-LT_ERR_P50_MS, LT_ERR_P99_MS, LT_ERR_MAX_MS = "err_p50_ms", "err_p99_ms", "err_max_ms"
 #: the CP data rate's window and its step: 1 s (bytes per second), sliding by one world step
 RATE_WINDOW_NS = 1_000_000_000
 RATE_STEP_NS = 100_000_000
@@ -422,9 +416,10 @@ class LinkTiming:
     """One ``link_timing`` row: what the emulator did to the packets of one link, direction and transport."""
 
     COLUMNS: ClassVar[tuple[str, ...]] = (
-        "link", "direction", "transport", "packets", "delivered", "emulated_drops", "kernel_drops", "send_errors",
-        "late", "late_after_ms", "err_p50_ms", "err_p99_ms", "err_max_ms")
-    """The table's columns, in order (the fields below, named as the table names them)."""
+        S.LINK, S.DIRECTION, S.TRANSPORT, S.PACKETS, S.DELIVERED, S.EMULATED_DROPS, S.KERNEL_DROPS, S.SEND_ERRORS,
+        S.LATE, S.LATE_AFTER_MS, S.ERR_P50_MS, S.ERR_P99_MS, S.ERR_MAX_MS)
+    """The table's columns, in order: the fields below are named as the table (``testbed.runs.schema``) names
+    them, so ``row()`` is a row of it."""
 
     link: str
     direction: str
@@ -435,7 +430,8 @@ class LinkTiming:
     """Dropped by the link model (loss, queue, outage, MTU): the emulation, not a fault."""
     kernel_drops: int
     send_errors: int
-    late: int
+    late: int | None
+    """Delivered more than ``late_after_ms`` after scheduled (None: a log without scheduled egress)."""
     late_after_ms: float
     err_p50_ms: float
     err_p99_ms: float
@@ -512,7 +508,7 @@ class KpiEmulatorError:
 
     @property
     def late(self) -> int:
-        return sum(r.late for r in self.links)
+        return sum(r.late or 0 for r in self.links)
 
 
 @dataclass(frozen=True)
@@ -554,22 +550,26 @@ def link_timings(df: pd.DataFrame) -> list[LinkTiming]:
         f = _num(v)
         return 0 if f is None else int(f)
 
+    def maybe(v: Any) -> int | None:
+        f = _num(v)
+        return None if f is None else int(f)
+
     def f(v: Any) -> float:
         x = _num(v)
         return float("nan") if x is None else x
 
-    return [LinkTiming(str(r[LT_LINK]), str(r[LT_DIRECTION]), str(r[LT_TRANSPORT]), i(r[LT_PACKETS]),
-                       i(r[LT_DELIVERED]), i(r[LT_EMULATED_DROPS]), i(r[LT_KERNEL_DROPS]), i(r[LT_SEND_ERRORS]),
-                       i(r[LT_LATE]), f(r[LT_LATE_AFTER_MS]), f(r[LT_ERR_P50_MS]), f(r[LT_ERR_P99_MS]),
-                       f(r[LT_ERR_MAX_MS]))
+    return [LinkTiming(str(r[S.LINK]), str(r[S.DIRECTION]), str(r[S.TRANSPORT]), i(r[S.PACKETS]),
+                       i(r[S.DELIVERED]), i(r[S.EMULATED_DROPS]), i(r[S.KERNEL_DROPS]), i(r[S.SEND_ERRORS]),
+                       maybe(r[S.LATE]), f(r[S.LATE_AFTER_MS]), f(r[S.ERR_P50_MS]), f(r[S.ERR_P99_MS]),
+                       f(r[S.ERR_MAX_MS]))
             for r in _records(df)]
 
 
 def emulator_error(run: RunFolder) -> EmulatorError:
     """The run's ``link_timing`` table as an :class:`EmulatorError`; "not measured" for a run without it."""
-    if not (run.path / TABLES_DIR / LT_TABLE).is_dir():
+    if not (run.path / TABLES_DIR / S.LINK_TIMING).is_dir():
         return EmulatorError()
-    return EmulatorError(tuple(link_timings(run.table(LT_TABLE))), True, "")
+    return EmulatorError(tuple(link_timings(run.table(S.LINK_TIMING))), True, "")
 
 
 def _kpi_paths(run: RunFolder, downloads: list[dict[str, Any]]) -> dict[str, list[list[Crossing]]]:
