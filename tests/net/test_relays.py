@@ -453,3 +453,115 @@ def test_plan_describes_the_relay_before_anything_is_bound(no_leaks):
     assert plan.seed == 3 and plan.log_path == "x.parquet" and plan.transparent == {"down": False, "up": False}
     assert relay.link is None  # nothing started: no socket, no thread
     relay.stop()
+
+
+# ----------------------------------------------------------------------------- the emulator's own timing
+
+
+def udp_sink() -> socket.socket:
+    """A receiver that never answers, with room for every datagram a test sends it."""
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+    sink.bind(("127.0.0.1", 0))
+    return sink
+
+
+def errors_ns(log, direction: str = "up", transport: str = "udp"):
+    """actual - scheduled egress of the delivered rows of one direction and transport, from the log."""
+    rows = log[(log.fate == "delivered") & (log.direction == direction)
+               & log.flow.astype(str).str.startswith(transport + " ")]
+    return rows, (rows.egress_ns - rows.scheduled_ns).to_numpy(dtype="int64")
+
+
+def test_scheduled_and_actual_egress_are_logged_and_summed_up_in_the_table(tmp_path, tcp_echo, no_leaks):
+    """An idle link: every delivered row carries the model's egress (ingress + 5 ms, exactly) beside the
+    relay's; the timing row holds the error the log shows, and never an early UDP send."""
+    import numpy as np
+
+    from testbed.net.tcp_relay import COALESCE_NS
+    from testbed.net.timing import LATE_AFTER_NS
+
+    sink = udp_sink()
+    log_path = tmp_path / "link.parquet"
+    with LinkRelay(make_profile(delay={"base_ms": 5.0}), udp=[(LOCAL, sink.getsockname())],
+                   tcp=[(LOCAL, tcp_echo.address)], log_path=log_path) as relay:
+        sender = udp_client()
+        send_paced(sender, relay.udp_addresses[0], [struct.pack("<I", i) + b"x" * 96 for i in range(200)], relay)
+        sender.close()
+        payload = os.urandom(300_000)
+        assert tcp_exchange(relay.tcp_addresses[0], payload) == payload
+    sink.close()
+    rows = {(r["direction"], r["transport"]): r for r in relay.timing_rows("cav-1.wifi")}
+    log = read_packet_log(log_path)
+
+    delivered, err = errors_ns(log)
+    assert len(delivered) == 200
+    assert ((delivered.scheduled_ns - delivered.ingress_ns) == 5_000_000).all()  # the model, exactly
+    assert err.min() >= 0  # a timer never fires before its deadline
+    udp = rows[("up", "udp")]
+    assert (udp["link"], udp["packets"], udp["delivered"]) == ("cav-1.wifi", 200, 200)
+    assert (udp["emulated_drops"], udp["kernel_drops"], udp["send_errors"]) == (0, 0, 0)
+    # the table's error is the log's: every row within err_max, the percentiles and the late count its own
+    assert udp["err_max_ms"] == err.max() / 1e6 and (err <= udp["err_max_ms"] * 1e6).all()
+    assert udp["err_p50_ms"] == float(np.percentile(err, 50)) / 1e6
+    assert udp["err_p99_ms"] == float(np.percentile(err, 99)) / 1e6
+    assert udp["late"] == int((err > LATE_AFTER_NS).sum()) and udp["late_after_ms"] == LATE_AFTER_NS / 1e6
+
+    # TCP, both directions: each segment's scheduled egress is its chunk's admission + 5 ms; it is written
+    # when due, or up to COALESCE_NS early together with the segments due just after it
+    for direction in ("up", "down"):
+        segments, seg_err = errors_ns(log, direction, "tcp")
+        assert segments["bytes"].sum() == len(payload)
+        assert ((segments.scheduled_ns - segments.ingress_ns) == 5_000_000).all()
+        assert seg_err.min() >= -COALESCE_NS
+        row = rows[(direction, "tcp")]
+        assert (row["packets"], row["delivered"], row["emulated_drops"]) == (len(segments), len(segments), 0)
+        assert row["err_max_ms"] == seg_err.max() / 1e6 and row["late"] == int((seg_err > LATE_AFTER_NS).sum())
+
+
+def test_a_starved_relay_reports_late_packets_and_kernel_drops_not_loss(tmp_path, no_leaks):
+    """The relay's thread is held while a burst arrives at a listen socket with a small buffer: the
+    kernel drops what does not fit, what fits goes out late. Both are reported under their own names,
+    and the lossless link's emulated drops stay 0 (on the old code neither was in any table)."""
+    sink = udp_sink()
+    log_path = tmp_path / "link.parquet"
+    held, release = threading.Event(), threading.Event()
+    burst, tail = 200, 0
+    with LinkRelay(make_profile(delay={"base_ms": 5.0}), udp=[(LOCAL, sink.getsockname())],
+                   log_path=log_path) as relay:
+        relay.udp_relays[0].sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a few datagrams
+        address = relay.udp_addresses[0]
+        relay.reactor.call_soon_threadsafe(lambda: (held.set(), release.wait(DEADLINE_S)))
+        assert held.wait(DEADLINE_S)
+        sender = udp_client()
+        for i in range(burst):
+            sender.sendto(struct.pack("<I", i) + b"x" * 196, address)
+        time.sleep(0.05)  # the starvation itself: held well past the 5 ms delay and the 0.3 ms lateness bound
+        release.set()
+
+        # the kernel tells its drop count with the next datagram it queues: send until the relay has seen it
+        def drops_seen() -> int:
+            nonlocal tail
+            sender.sendto(struct.pack("<I", burst + tail) + b"x" * 196, address)
+            tail += 1
+            return relay.counters()["kernel_drops_by_direction"]["up"]
+
+        wait_until(drops_seen, DEADLINE_S, "the relay to see the kernel's drops", poll_s=0.02)
+        sender.close()
+        wait_until(lambda: up_handled(relay) + relay.counters()["kernel_drops"] >= burst + tail, DEADLINE_S,
+                   "every datagram sent to be handled or dropped by the kernel")
+        counters = relay.counters()
+    sink.close()
+    (row,) = relay.timing_rows()
+    assert row["direction"] == "up" and row["transport"] == "udp"
+    assert row["kernel_drops"] == counters["kernel_drops_by_direction"]["up"] > 0
+    assert counters["kernel_drops_by_direction"]["down"] == 0
+    # on loopback every datagram sent either entered the link or was dropped by the kernel
+    assert row["packets"] + row["kernel_drops"] == burst + tail
+    # what the kernel had queued waited for the held thread: sent late, measured from its kernel arrival
+    assert row["late"] >= 1 and row["err_max_ms"] > row["late_after_ms"]
+    # none of it is passed off as the link's loss
+    assert row["emulated_drops"] == 0 and row["send_errors"] == 0
+    assert counters["up"]["lost"]["packets"] == 0 and row["delivered"] == row["packets"]
+    log = read_packet_log(log_path)
+    assert set(log.fate.astype(str)) == {"delivered"} and len(log) == row["packets"]
