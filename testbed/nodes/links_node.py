@@ -13,7 +13,10 @@ yet) every link is up. Commands on stdin:
 ``outage LINK on|off`` (the orchestrator's time faults). The byte faults (an outage once a link
 has delivered ``after_bytes`` down) it fires itself, from the one fault schedule
 (``testbed.nodes.faults.FaultSchedule``, ``by="bytes"``). On stop: relays drained and closed, logs flushed,
-``RUN/links/counters.json`` written.
+``RUN/links/counters.json`` written, then ``tables/link_timing``: per link,
+direction and transport, the emulator's own timing error (actual minus
+scheduled egress, from the closed packet logs), late packets and kernel drops
+(``testbed.net.timing``), which every latency of the run sits on.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from testbed.net.range import in_range
 from testbed.nodes import bus
 from testbed.nodes.faults import FaultSchedule
 from testbed.nodes.runtime import NodeContext, unpack_arrays
+from testbed.runs.schema import LINK_TIMING
 from testbed.runs.tables import Table
 
 
@@ -130,3 +134,21 @@ def main(ctx: NodeContext) -> int:
         reactor.close()
         (links_dir / "counters.json").write_text(json.dumps(counters, indent=1), encoding="utf-8")
         state.close()
+        _write_timing(ctx, relays)
+
+
+def _write_timing(ctx: NodeContext, relays: dict) -> None:
+    """``tables/link_timing`` from every link's closed packet log; a link whose log cannot be read
+    is logged and left out (its rows would be guesses), the others are still written."""
+    timing = Table(ctx.run_dir, LINK_TIMING, ctx.id)
+    try:
+        for name, relay in relays.items():
+            try:
+                rows = relay.timing_rows(name)
+            except Exception as exc:  # noqa: BLE001
+                ctx.log.warning("%s: no link_timing rows: %s", name, exc)
+                continue
+            for row in rows:
+                timing.add(**row)
+    finally:
+        timing.close()
