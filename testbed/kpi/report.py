@@ -151,9 +151,9 @@ def _banner(o: Overall) -> str:
     counts = ", ".join(f"{o.counts[w]} {w}" for w in words) or "no rows"
     attrs = " ".join(f"data-{w.replace(' ', '-')}='{o.counts[w]}'" for w in words)
     code = "" if o.exit_code is None else f"; <code>ldt kpi check</code> exits {o.exit_code}"
-    return (f"<div id='overall' class='{o.verdict.replace(' ', '-')}' data-verdict='{o.verdict}' data-exit-code='{o.exit_code}' "
-            f"{attrs}><b>{o.verdict}</b>{html.escape(o.why)} <span class='note'>({html.escape(counts)}: the rows "
-            f"of <code>ldt kpi check</code>, below{code})</span></div>")
+    return (f"<div id='overall' class='{o.verdict.replace(' ', '-')}' data-verdict='{o.verdict}' "
+            f"data-exit-code='{o.exit_code}' {attrs}><b>{o.verdict}</b>{html.escape(o.why)} <span class='note'>("
+            f"{html.escape(counts)}: the rows of <code>ldt kpi check</code>, below{code})</span></div>")
 
 
 # --- time origin and ranges ----------------------------------------------------------------------------------------

@@ -459,7 +459,7 @@ class LinkTiming:
 
     def row(self) -> dict[str, Any]:
         """The row as the table has it (an error without a value: None)."""
-        return {k: (_num(getattr(self, k)) if k.startswith("err_") else getattr(self, k)) for k in self.COLUMNS}
+        return {k: (_num(getattr(self, k)) if k.endswith("_ms") else getattr(self, k)) for k in self.COLUMNS}
 
 
 @dataclass(frozen=True)

@@ -235,3 +235,35 @@ def test_a_link_timing_without_the_kpis_link_says_which_row_is_missing(tmp_path)
     run = _run_with(tmp_path, timing("cav-1.mmwave", "down", "tcp"))  # no Wi-Fi row
     k = measure(open_run(run)).kpis()["cp.latency_ms"].emulator
     assert not k.measured and "no link_timing row for cav-1.wifi udp down" in k.note
+
+
+def test_the_rows_the_links_node_computes_from_its_packet_log_are_weighed(tmp_path):
+    """From the producer's side: ``testbed.net.timing.timing_rows`` on a Wi-Fi link's packet log in which 2 % of
+    the datagrams left 0.9-1.2 ms after their schedule and the kernel dropped 5, written as the run's table: the
+    recorded CP latency max (0.695 ms inside its 10 ms) is at risk, and its faults are counted apart."""
+    import pandas as pd
+
+    from testbed.net.timing import timing_rows
+
+    rng = np.random.default_rng(23)
+    n = 1000
+    ingress = 1_700_000_000_000_000_000 + np.arange(n, dtype=np.int64) * 1_000_000
+    scheduled = ingress + 5_000_000
+    err = np.where(rng.random(n) < 0.02, rng.uniform(900_000, 1_200_000, n), rng.uniform(20_000, 80_000, n))
+    log = pd.DataFrame({"ingress_ns": ingress, "egress_ns": scheduled + err.astype(np.int64),
+                        "scheduled_ns": scheduled, "bytes": 300, "direction": "down", "fate": "delivered",
+                        "flow": "udp 127.0.0.1:4000>127.0.0.1:7447", "copy": 0, "corrupted": False})
+    produced = timing_rows(log, {"down": 5}, link="cav-1.wifi")
+    run = tmp_path / "run"
+    shutil.copytree(RUN, run)
+    t = Table(run, S.LINK_TIMING, "links")
+    for r in produced:
+        t.add(**r)
+    t.close()
+    k = measure(open_run(run)).kpis()["cp.latency_ms"].emulator
+    assert k.measured and 0.9 < k.error_ms("max") <= 1.2 and k.error_ms("p50") < 0.1 and k.faults == 5
+    data = json.loads(run_check(str(run), only=["tr22886-ssms"], fmt="json")[0])
+    lat = next(v for v in data["verdicts"] if v["kpi"] == "cp.latency_ms")
+    assert lat["verdict"] == AT_RISK and data["exit_code"] == 3
+    (wifi,) = data["emulator"]["links"]
+    assert (wifi["kernel_drops"], wifi["emulated_drops"], wifi["delivered"]) == (5, 0, n)

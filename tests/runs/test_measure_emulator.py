@@ -77,7 +77,8 @@ def test_a_download_is_weighed_on_the_links_that_carried_its_bytes(tmp_path):
     """Bytes over mmWave and the Wi-Fi TCP relay: both links' round trips are paths; the Wi-Fi one is its TCP
     relay, not the UDP one CP crosses; the worst path counts."""
     rows = [row("cav-1.wifi", "down", "udp", **{S.ERR_MAX_MS: 50.0}),
-            row("cav-1.wifi", "up", "tcp", **{S.ERR_MAX_MS: 2.0}), row("cav-1.wifi", "down", "tcp", **{S.ERR_MAX_MS: 3.0}),
+            row("cav-1.wifi", "up", "tcp", **{S.ERR_MAX_MS: 2.0}),
+            row("cav-1.wifi", "down", "tcp", **{S.ERR_MAX_MS: 3.0}),
             row("cav-1.mmwave", "up", "tcp", **{S.ERR_MAX_MS: 1.0}),
             row("cav-1.mmwave", "down", "tcp", **{S.ERR_MAX_MS: 1.0})]
     both = measure(open_run(run_with(tmp_path / "a", rows, {"bytes_mmwave": 1000, "bytes_wifi": 500}))).kpis()
