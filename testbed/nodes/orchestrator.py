@@ -32,8 +32,10 @@ Anything that goes wrong once the run folder exists (bad input found while stagi
 request at any moment, a second one during the stop, a crashed node, a full disk) ends in
 ``run.json`` with the status and one line of error; a stop request before it exists leaves
 nothing. The cloud is the control plane only: when it dies the run goes on (``notes``,
-``nodes_lost`` in run.json). The plan's ports are reserved host-wide (``bus.reserve_ports``)
-and given back at the end.
+``nodes_lost`` in run.json). An RSU that re-executes itself after a freeze keeps its pid, so
+its handle, signals and faults hold; it says so (``restart``, then ``ready`` again), and
+run.json records each one (``restarts``: when, the freeze, when it was ready again; ``notes``).
+The plan's ports are reserved host-wide (``bus.reserve_ports``) and given back at the end.
 """
 
 from __future__ import annotations
@@ -586,6 +588,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             for action in faults.undo(time.monotonic() - t_go):
                 fire(action, time.monotonic() - t_go)
         _stop_children(children)
+        _drain(events, display)  # the last events (a restart's ready) before run.json is written
         if meta is None:  # stopped before run.json: leave nothing
             if created:
                 shutil.rmtree(run_dir, ignore_errors=True)
@@ -607,8 +610,9 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                              "measurements may be missing")
             notes = [f"{x['node']} died (code {x['code']}) at {x['run_t']:.1f} s of the drive; the nodes carried "
                      "on without it" for x in lost]
+            notes += [restart_note(r) for r in display.restarts]
             meta.update(status=status, error=error, summary=summary, forced_stop=forced, notes=notes,
-                        nodes_lost=lost,
+                        nodes_lost=lost, restarts=display.restarts,
                         ended=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                         exit_codes={c.id: c.proc.returncode for c in children},
                         killed_by_fault=[c.id for c in children if c.killed_by_fault], faults_fired=display.fired,
@@ -627,6 +631,15 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     if stop_signals.received and status != "interrupted":
         raise KeyboardInterrupt  # asked to stop while the run was ending: the run is recorded, then the stop
     return RunResult(run_dir, status, summary if meta is not None else {}, error)
+
+
+def restart_note(r: dict) -> str:
+    """The ``notes`` line of one re-execution (a ``restarts`` entry of run.json)."""
+    head = (f"{r['node']} re-executed itself after a {r['gap_s']:.1f} s freeze (restart {r['restarts']}, "
+            f"CP numbering went on after seq {r['seq']})")
+    if r.get("ready_ns") is None:
+        return head + "; it was never ready again"
+    return head + f"; ready again {(r['ready_ns'] - r['t_ns']) / 1e9:.2f} s later"
 
 
 def _drain(events: queue.Queue, display: _Display) -> None:
@@ -649,6 +662,7 @@ class _Display:
         self.task = None
         self.status = ""
         self.fired: list[dict] = []  # faults as they happened (wall clock), for run.json
+        self.restarts: list[dict] = []  # nodes that re-executed themselves (an RSU after a freeze), for run.json
 
     def note(self, text: str) -> None:
         if not self.enabled:
@@ -674,6 +688,15 @@ class _Display:
             self.fired.append({"t_ns": int(ev["t"] * 1e9), "kind": "outage", "link": ev.get("link"),
                                "on": ev.get("outage"), "after_bytes": ev.get("after_bytes")})
             self.note(f"fault: {ev.get('link')} outage {'on' if ev.get('outage') else 'off'}")
+        elif kind == "restart":
+            self.restarts.append({"node": ev.get("node"), "t_ns": int(ev["t"] * 1e9), "gap_s": ev.get("gap_s"),
+                                  "restarts": ev.get("restarts"), "seq": ev.get("seq"), "ready_ns": None})
+            self.note(f"{ev.get('node')}: frozen for {ev.get('gap_s', 0):.1f} s; re-executing itself")
+        elif kind == "ready" and ev.get("restarts"):  # a re-executed node is up again
+            for r in reversed(self.restarts):
+                if r["node"] == ev.get("node") and r["ready_ns"] is None:
+                    r["ready_ns"] = int(ev["t"] * 1e9)
+                    break
         elif kind == "tick":
             self.status = f"objects {ev.get('objects')} · deadline misses {ev.get('misses')}"
         elif kind == "pass":

@@ -20,13 +20,22 @@ reason in ``cp_tx`` and logged, never dropped silently) is ``rsu_logic.RsuLogic`
 machine; this process moves the messages.
 
 Its own stall (``rsu_logic.StallWatch``): each turn of the main loop ticks the watch with
-``time.monotonic()``; a jump larger than zenoh's lease is a freeze its peers saw, logged and written
-to ``tables/rsu_stalls``. The sessions are not rebuilt after it (rsu_logic's docstring says why).
+``time.monotonic()`` and whether a SIGCONT came since the last turn; a jump larger than zenoh's
+lease is a stall its peers saw, logged and written to ``tables/rsu_stalls``. After one that was a
+freeze the process re-executes itself (``os.execve`` of its own command line: same pid, stdin,
+stdout and log files; every zenoh socket is close-on-exec, so the endpoints are free at once):
+its tables are flushed, not closed (the new life appends to them), the orchestrator is told
+(``restart`` event, then ``ready`` again) and the state that must go on goes across in
+``rsu_logic.Resume`` (rsu_logic's docstring says why a rebuild in the process does not do).
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import queue
+import signal
+import sys
 import threading
 import time
 
@@ -35,7 +44,7 @@ import zenoh
 
 from testbed.bundles.store import AgentStore
 from testbed.nodes import bus
-from testbed.nodes.rsu_logic import RsuConfig, RsuLogic, StallWatch, rsu_map_origin
+from testbed.nodes.rsu_logic import RESUME_ENV, Resume, RsuConfig, RsuLogic, Stall, StallWatch, rsu_map_origin
 from testbed.nodes.runtime import NodeContext
 from testbed.nodes.world_node import truth_from_message
 from testbed.runs.tables import Table
@@ -78,10 +87,13 @@ class RsuNode:
         self.origin = rsu_map_origin(self.spec.intersection)
         self.perception = RsuPerception(profile.perception, ctx.id, np.random.default_rng([self.spec.seed, 7]))
         self.lowlatency = plan.cp.lowlatency
+        # an earlier life of this process re-executed itself after a freeze: go on from its state
+        resumed = os.environ.pop(RESUME_ENV, None)
+        self.resume = Resume.from_json(resumed) if resumed is not None else None
         self.logic = RsuLogic(RsuConfig(numeric_id=self.numeric_id, origin_xy=self.origin, cp_mode=plan.cp.mode,
                                         raw_points=plan.cp.raw_points, lowlatency=plan.cp.lowlatency,
                                         max_bytes=bus.LOWLATENCY_MAX_BYTES, direct_mirror=plan.cp.direct_mirror),
-                              np.random.default_rng([self.spec.seed, 8]))
+                              np.random.default_rng([self.spec.seed, 8]), resume=self.resume)
         self.store = AgentStore(self.spec.store, chunk_size=plan.download.chunk_kib * 1024)
         self.cp_tx = Table(ctx.run_dir, "cp_tx", ctx.id)
         self.served = Table(ctx.run_dir, "agent_served", ctx.id)
@@ -162,7 +174,11 @@ class RsuNode:
         listen = [spec.cp_listen, spec.agents_listen, spec.direct_listen]
         if spec.quic_listen:
             listen.append(spec.quic_listen)
-        self._prefetched: set[str] = set()
+        self._prefetched: set[str] = set(self.resume.prefetched if self.resume else ())
+        # a SIGCONT since the last turn: the process was stopped (a plain flag: a handler that took a
+        # lock could deadlock on the main thread holding it)
+        self._continued = False
+        signal.signal(signal.SIGCONT, self._on_sigcont)
         self.session = bus.peer(listen, connect=[spec.backhaul_connect], lowlatency=self.lowlatency)
         world = bus.client_via(spec.world_connect)
         try:
@@ -173,10 +189,17 @@ class RsuNode:
             q_probe = self.session.declare_queryable(bus.K.probe(ctx.id), self._on_probe)
             s_plan = self.session.declare_subscriber(bus.K.plan(ctx.id), self._on_plan)
             s_truth = world.declare_subscriber(bus.K.truth(ctx.id), self._on_truth)
-            ctx.emit("ready", agents=list(self.store.names))
-            watch = StallWatch(time.monotonic())
+            restarts = self.resume.restarts if self.resume else 0
+            ctx.emit("ready", agents=list(self.store.names), restarts=restarts)
+            if restarts:
+                ctx.log.info("re-executed after a freeze (%d so far): sessions open again, CP from seq %d",
+                             restarts, self.logic.seq + 1)
+            watch = StallWatch(time.monotonic(), count=self.resume.stalls if self.resume else 0)
+            self._continued = False
             while not ctx.stop.is_set():
-                self._check_stall(watch)
+                stall = self._check_stall(watch)
+                if stall is not None and stall.restart and not ctx.stop.is_set():
+                    self._reexec(stall, restarts + 1)  # returns only if the exec failed
                 try:
                     payload = self.frames.get(timeout=0.2)
                 except queue.Empty:
@@ -192,12 +215,39 @@ class RsuNode:
             world.close()
             self.session.close()
 
-    def _check_stall(self, watch: StallWatch) -> None:
-        stall = watch.tick(time.monotonic())
+    def _check_stall(self, watch: StallWatch) -> Stall | None:
+        continued, self._continued = self._continued, False
+        stall = watch.tick(time.monotonic(), continued=continued)
         if stall is not None:
-            self.stalls.add(t_ns=time.time_ns(), gap_s=stall.gap_s, stalls=stall.count, restarted=False)
+            self.stalls.add(t_ns=time.time_ns(), gap_s=stall.gap_s, stalls=stall.count, restarted=stall.restart)
             self.ctx.log.warning("this RSU was stalled for %.1f s (past zenoh's lease): its peers' sessions "
-                                 "to it are gone (%d stalls so far)", stall.gap_s, stall.count)
+                                 "to it are gone (%d stalls so far)%s", stall.gap_s, stall.count,
+                                 "; re-executing it, so that its listeners accept sessions again"
+                                 if stall.restart else "")
+        return stall
+
+    def _reexec(self, stall: Stall, restarts: int) -> None:
+        """Replace this process by a fresh one of the same command line (same pid), after ``stall``.
+
+        Its zenoh sessions are not closed: a close of a wedged peer blocks for zenoh's 10 s and may
+        keep the port, while exec closes every socket (close-on-exec) at once. The tables are
+        flushed, not closed: the new life appends to their JSON lines."""
+        for table in (self.cp_tx, self.served, self.stalls):
+            table.flush()
+        state = Resume(seq=self.logic.seq, stalls=stall.count, restarts=restarts, refused=dict(self.logic.refused),
+                       prefetched=tuple(sorted(self._prefetched)))
+        self.ctx.emit("restart", gap_s=round(stall.gap_s, 3), restarts=restarts, seq=self.logic.seq)
+        for handler in logging.getLogger().handlers:  # the log's last lines; the new life appends to it
+            handler.flush()
+        sys.stderr.flush()
+        env = dict(os.environ, **{RESUME_ENV: state.to_json()})
+        try:
+            os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+        except OSError as exc:  # carry on as before: the stall is recorded, CP may not come back
+            self.ctx.log.error("could not re-execute %s: %s", sys.executable, exc)
+
+    def _on_sigcont(self, signum, frame) -> None:  # noqa: ANN001
+        self._continued = True
 
     def _publish(self, payload: bytes, pub, mirror) -> None:
         meta, gt = truth_from_message(payload)

@@ -289,3 +289,22 @@ def test_a_full_disk_in_finalize_keeps_the_rows_readable_and_fails_the_run_in_on
     assert len(tx) > 10 and set(tx["node"]) == {"rsu-1"}
     assert_no_private_key(out)
     assert wait_gone(out) == []
+
+
+def test_a_node_that_re_executed_itself_is_recorded_with_when_it_was_ready_again():
+    """The RSU re-executes itself after a freeze (same pid: the orchestrator sees no exit); its
+    ``restart`` event and the ``ready`` that follows it give run.json's ``restarts`` and a note."""
+    from testbed.nodes.orchestrator import _Display, restart_note
+
+    d = _Display(False, print, 10.0)
+    d.event({"event": "ready", "node": "rsu-1", "t": 100.0, "restarts": 0})  # the first start: no restart
+    assert d.restarts == []
+    d.event({"event": "restart", "node": "rsu-1", "t": 108.0, "gap_s": 5.0, "restarts": 1, "seq": 42})
+    d.event({"event": "ready", "node": "cav-1", "t": 108.5, "restarts": 1})  # another node's: not this one's
+    assert d.restarts[0]["ready_ns"] is None
+    assert restart_note(d.restarts[0]).endswith("it was never ready again")
+    d.event({"event": "ready", "node": "rsu-1", "t": 109.25, "restarts": 1})
+    assert d.restarts == [{"node": "rsu-1", "t_ns": 108 * 10**9, "gap_s": 5.0, "restarts": 1, "seq": 42,
+                           "ready_ns": 109_250_000_000}]
+    assert restart_note(d.restarts[0]) == ("rsu-1 re-executed itself after a 5.0 s freeze (restart 1, CP numbering "
+                                           "went on after seq 42); ready again 1.25 s later")
