@@ -505,7 +505,7 @@ def _verdict_table(verdicts: list) -> str:
     head = (cols + "<tr><th class='l' rowspan='2'>set / row</th><th class='l' rowspan='2'>requirement</th>"
             "<th colspan='5' class='c'>measured, in the row's unit</th><th rowspan='2'>samples (n)</th>"
             "<th class='l' rowspan='2'>verdict</th><th rowspan='2' data-measured='1'>paper</th>"
-            "<th rowspan='2' id='emulator-error-head'>emulator error (ms)</th>"
+            "<th rowspan='2' id='emulator-error-head'>emulator error (ms, or packets lost)</th>"
             "<th class='reason' rowspan='2'>reason</th></tr><tr>"
             + "".join(f"<th data-measured='1'>{t}</th>" for _, t in _MEASURED) + "</tr>")
     body = []
@@ -559,6 +559,14 @@ def _emulator_table(e) -> str:
 
 # --- the page ------------------------------------------------------------------------------------------------------
 
+def _wifi_error(e, cav: str) -> str | None:
+    """"0.47 / 1.2": the emulator's error on the CAV's Wi-Fi link, UDP, down (what its CP crossed); None without."""
+    rows = [r for r in e.links if r.matches((f"{cav}.wifi", "down", "udp"))]
+    if not rows or rows[0].error_ms("p99") is None:
+        return None
+    return f"{_text(rows[0].error_ms('p99'))} / {_text(rows[0].error_ms('max'))}"
+
+
 def _cp_table(m) -> str:
     """CP per CAV as the verdicts measured it (``testbed.runs.measure``), every figure with its unit."""
     rows = []
@@ -572,6 +580,7 @@ def _cp_table(m) -> str:
                      "latency p99 (ms)": float(np.percentile(lat, 99)) if len(lat) else None,
                      "latency max (ms)": float(lat.max()) if len(lat) else None,
                      "link delay p50 (ms)": float(np.percentile(ld, 50)) if len(ld) else None,
+                     "emulator error p99 / max (ms)": _wifi_error(m.emulator, cav),
                      "data rate mean (Mbps)": float(rate.mean()) if len(rate) else None,
                      "data rate peak (Mbps)": float(rate.max()) if len(rate) else None})
     notes = []

@@ -356,6 +356,8 @@ def test_the_page_shows_the_emulator_error_beside_the_latency_rows_and_per_link(
     assert len(risky) == 1 and "SSMS" in risky[0]["text"].upper() and "1.2 ms" in risky[0]["text"]
     table = next(e for e in els if e["attrs"].get("id") == "emulator-error")
     assert table["tag"] == "table" and "cav-1.wifi" in table["text"] and "0.47" in table["text"]
+    # and beside the CP latency per CAV
+    assert any(e["tag"] == "td" and e["text"] == "0.47 / 1.2" for e in els)
     attrs = _body_attrs(dom)
     assert float(attrs["emulator-width"]) > 20  # the column is laid out, not collapsed
     assert float(attrs["emulator-right"]) <= float(attrs["body-right"]) + 0.5, attrs
