@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from testbed.net.packet_log import DIRECTIONS
+from testbed.net.packet_log import DIRECTIONS, FATES
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -64,23 +64,35 @@ def _kernel_drops(by_direction: Mapping[str, int] | Sequence[int] | None) -> dic
     return {d: int(n) for d, n in zip(DIRECTIONS, by_direction)}
 
 
-def _transport_of(flows: pd.Series) -> np.ndarray:
-    """The transport of each row, from the first word of its flow label."""
+def _codes(series: pd.Series, categories: Sequence[str], name: str) -> np.ndarray:
+    """Each row's index into ``categories`` (int8), from a categorical column (as read) or plain strings."""
+    import pandas as pd
+
+    if isinstance(series.dtype, pd.CategoricalDtype) and list(series.cat.categories) == list(categories):
+        return series.cat.codes.to_numpy(dtype=np.int8)
+    values = series.astype("category")
+    unknown = set(map(str, values.cat.categories)) - set(categories)
+    if unknown:
+        raise ValueError(f"packet log: unknown {name} values {sorted(unknown)}; allowed: {', '.join(categories)}")
+    return pd.Categorical(values.astype(str), categories=list(categories)).codes.astype(np.int8)
+
+
+def _transport_codes(flows: pd.Series) -> np.ndarray:
+    """Each row's index into TRANSPORTS, from the first word of its flow label."""
     labels = flows.astype("category")
-    words = np.array([str(c).split(" ", 1)[0] for c in labels.cat.categories], dtype=object)
+    words = [str(c).split(" ", 1)[0] for c in labels.cat.categories]
     unknown = set(words) - set(TRANSPORTS)
     if unknown:
         raise ValueError(f"packet log: flow labels of unknown transport {sorted(unknown)}; "
                          f"allowed: {', '.join(TRANSPORTS)}")
-    codes = labels.cat.codes.to_numpy()
-    return words[codes] if len(words) else np.array([], dtype=object)
+    lookup = np.array([TRANSPORTS.index(w) for w in words] or [0], dtype=np.int8)
+    return lookup[labels.cat.codes.to_numpy()]
 
 
-def _stamps(series: pd.Series) -> tuple[np.ndarray, np.ndarray]:
-    """(int64 values, missing mask) of a nullable ns column (NA or -1 is missing)."""
-    missing = series.isna().to_numpy()
-    values = series.fillna(-1).to_numpy(dtype=np.int64)
-    return values, missing | (values < 0)
+def _stamps(series: pd.Series) -> np.ndarray:
+    """int64 values of a nullable ns column, -1 where missing (NA or negative)."""
+    values = series.to_numpy(dtype=np.int64, na_value=-1)
+    return np.where(values < 0, -1, values)
 
 
 def timing_rows(log: pd.DataFrame, kernel_drops_by_direction: Mapping[str, int] | Sequence[int] | None = None,
@@ -106,45 +118,52 @@ def timing_rows(log: pd.DataFrame, kernel_drops_by_direction: Mapping[str, int] 
     if isinstance(late_after_ns, bool) or not isinstance(late_after_ns, (int, np.integer)) or late_after_ns < 0:
         raise ValueError(f"late_after_ns must be a non-negative integer of nanoseconds, got {late_after_ns!r}")
     drops = _kernel_drops(kernel_drops_by_direction)
-    direction = log["direction"].astype(str).to_numpy() if len(log) else np.array([], dtype=object)
-    fate = log["fate"].astype(str).to_numpy() if len(log) else np.array([], dtype=object)
-    transport = _transport_of(log["flow"]) if len(log) else np.array([], dtype=object)
-    copy = log["copy"].to_numpy() if len(log) else np.array([], dtype=np.int8)
-    egress, egress_missing = _stamps(log["egress_ns"]) if len(log) else (np.array([], np.int64), np.array([], bool))
-    if "scheduled_ns" in log and len(log):
-        scheduled, scheduled_missing = _stamps(log["scheduled_ns"])
-    else:  # a frame from before the column: no schedule known
-        scheduled, scheduled_missing = np.full(len(log), -1, np.int64), np.ones(len(log), bool)
+    n = len(log)
+    if n:
+        direction = _codes(log["direction"], DIRECTIONS, "direction")
+        fate = _codes(log["fate"], FATES, "fate")
+        transport = _transport_codes(log["flow"])
+        copy = log["copy"].to_numpy()
+        egress = _stamps(log["egress_ns"])
+        scheduled = _stamps(log["scheduled_ns"]) if "scheduled_ns" in log else np.full(n, -1, np.int64)
+    else:
+        direction = fate = transport = copy = np.zeros(0, np.int8)
+        egress = scheduled = np.zeros(0, np.int64)
+    delivered_all = (fate == FATES.index("delivered")) & (egress >= 0)
+    emulated_all = np.isin(fate, [FATES.index(f) for f in EMULATED_DROP_FATES])
+    error_all = fate == FATES.index("error")
+    lost_all = fate == FATES.index("lost")
+    group = direction.astype(np.int16) * len(TRANSPORTS) + transport
 
     rows = []
-    for d in DIRECTIONS:
-        for t in TRANSPORTS:
-            sel = (direction == d) & (transport == t)
+    for di, d in enumerate(DIRECTIONS):
+        for ti, t in enumerate(TRANSPORTS):
+            sel = group == di * len(TRANSPORTS) + ti
             kernel = drops[d] if t == "udp" else 0
             if not sel.any() and not kernel:
                 continue
-            f = fate[sel]
-            delivered = (f == "delivered") & ~egress_missing[sel]
-            retransmitted = (f == "lost") if t == "tcp" else np.zeros(len(f), bool)
+            # a TCP "lost" row is one lost transmission of a segment the model retransmitted
+            entered = sel & (copy == 0)
+            if t == "tcp":
+                entered &= ~lost_all
+            delivered = sel & delivered_all
             rows.append({
                 "link": link, "direction": d, "transport": t,
-                "packets": int(((copy[sel] == 0) & ~retransmitted).sum()),
+                "packets": int(entered.sum()),
                 "delivered": int(delivered.sum()),
-                "emulated_drops": int(np.isin(f, EMULATED_DROP_FATES).sum()),
+                "emulated_drops": int((sel & emulated_all).sum()),
                 "kernel_drops": kernel,
-                "send_errors": int((f == "error").sum()),
-                **_error_stats(egress[sel][delivered], scheduled[sel][delivered], scheduled_missing[sel][delivered],
-                               late_after_ns),
+                "send_errors": int((sel & error_all).sum()),
+                **_error_stats(egress[delivered], scheduled[delivered], late_after_ns),
             })
     return rows
 
 
-def _error_stats(egress: np.ndarray, scheduled: np.ndarray, scheduled_missing: np.ndarray,
-                 late_after_ns: int) -> dict[str, Any]:
-    """late, late_after_ms and err_p50/p99/max_ms of delivered rows' ``egress - scheduled``."""
+def _error_stats(egress: np.ndarray, scheduled: np.ndarray, late_after_ns: int) -> dict[str, Any]:
+    """late, late_after_ms and err_p50/p99/max_ms of delivered rows' ``egress - scheduled`` (-1: unknown)."""
     out: dict[str, Any] = {"late": None, "late_after_ms": late_after_ns / 1e6,
                            "err_p50_ms": math.nan, "err_p99_ms": math.nan, "err_max_ms": math.nan}
-    known = ~scheduled_missing
+    known = scheduled >= 0
     if len(egress) and not known.any():  # delivered, but the log does not say when they were due
         return out
     err_ns = egress[known] - scheduled[known]
