@@ -1,4 +1,5 @@
-"""CLI: ``ldt kpi check RUN_DIR [--requirements FILE...] [--format table|json|csv]`` and ``ldt kpi list``."""
+"""CLI: ``ldt kpi check RUN_DIR [--requirements FILE...] [--format table|json|csv] [--table verdicts|emulator]``
+and ``ldt kpi list``."""
 
 from __future__ import annotations
 
