@@ -122,3 +122,15 @@ def test_bad_arguments_are_refused(tmp_path: Path) -> None:
     write_log(tmp_path / "q.parquet", [(T0, T0 + 9, T0 + 5, UP, DELIVERED, "quic a>b", 0)])
     with pytest.raises(ValueError, match="quic"):
         timing_rows(read_packet_log(tmp_path / "q.parquet"), None)
+
+
+def test_a_frame_with_plain_strings_gives_the_same_rows(tmp_path: Path) -> None:
+    """A frame built by hand (strings, not the reader's categoricals) is summed up the same way."""
+    write_log(tmp_path / "l.parquet", [(T0, T0 + 9, T0 + 5, UP, DELIVERED, UDP, 0), (T0, -1, -1, UP, LOST, UDP, 0),
+                                       (T0, T0 + 7, T0 + 2, DOWN, DELIVERED, TCP, 0)])
+    df = read_packet_log(tmp_path / "l.parquet")
+    plain = df.astype({"direction": str, "fate": str, "flow": str})
+    assert timing_rows(plain, [1, 2]) == timing_rows(df, [1, 2])
+    plain.loc[0, "fate"] = "vanished"
+    with pytest.raises(ValueError, match="vanished"):
+        timing_rows(plain, None)
