@@ -134,7 +134,7 @@ def print_counters(name: str, counters: dict, elapsed_s: float) -> None:
         table.add_row(direction, *(f"{row[f]['packets']} pkt / {row[f]['bytes']} B" for f in FATE_NAMES))
     Console(file=sys.stdout).print(table)
     by_direction = counters.get("kernel_drops_by_direction", {})
-    print("kernel drops (the relay did not read in time; not link loss): "
+    print("kernel socket drops (the relay did not read in time; not link loss): "
           + (", ".join(f"{d} {n}" for d, n in by_direction.items()) or str(counters.get("kernel_drops", 0))))
 
 
