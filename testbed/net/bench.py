@@ -1015,6 +1015,37 @@ def print_noise(report: dict, console) -> None:
     console.print(table)
 
 
+def timing_markdown(report: dict) -> str:
+    """The timing check as a Markdown table (docs/links.md): one row per case and load, one column
+    per variant, each cell |err| p99 / max in ms and the verdict, the direct path's p99 beside it."""
+    rows: dict[tuple[str, str], dict[str, dict]] = {}
+    variants: list[str] = []
+    for r in report["results"]:
+        if r["check"] != "timing":
+            continue
+        case = r["what"].split(", ")[0]
+        rows.setdefault((r["load"], case), {})[r["variant"]] = r
+        if r["variant"] not in variants:
+            variants.append(r["variant"])
+    lines = ["| load | case | direct p99 | " + " | ".join(variants) + " |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in variants) + " |"]
+    for (load, case), by in rows.items():
+        first = next(iter(by.values()))["values"]
+        cells = []
+        for v in variants:
+            r = by.get(v)
+            if r is None:
+                cells.append("-")
+                continue
+            x = r["values"]
+            drops = x["kernel_drops"] + x["lost"]
+            cells.append(f"{x['err_p99_ms']:.2f} / {x['err_max_ms']:.1f}" + (f", {drops} drop" if drops else "")
+                         + f" {r['verdict']}")
+        lines.append(f"| {load} | {case.replace(' delay error', '')} | {first['direct_p99_ms']:.3f} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def print_report(report: dict) -> None:
     from rich.console import Console
     from rich.table import Table

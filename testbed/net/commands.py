@@ -43,6 +43,8 @@ def register(groups: argparse._SubParsersAction) -> None:
                            "its configured value and a direct loopback path measured in the same run.")
     bench.add_argument("--profile", default="wifi-5ghz", help="profile whose delay, jitter and loss are measured")
     bench.add_argument("--json", action="store_true", help="print results as JSON instead of a table")
+    bench.add_argument("--markdown", action="store_true",
+                       help="also print the timing check as a Markdown table (variants side by side)")
     bench.add_argument("--quick", action="store_true", help="fewer packets and rates (a smoke run, not a verdict)")
     bench.add_argument("--only", action="append", default=[], metavar="CHECK",
                        help="run only these checks (repeatable): delay, distribution, loss, rate, capacity, timing")
@@ -169,6 +171,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
     else:
         bench.print_report(report)
+    if args.markdown:
+        print(bench.timing_markdown(report))
     return 0
 
 
