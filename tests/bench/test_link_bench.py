@@ -133,3 +133,17 @@ def test_background_load_is_stopped_even_when_the_bench_is_interrupted(monkeypat
     assert not any(_alive(p) for p in pids)
     assert not _session_members(set(pids))  # stress-ng's forked workers too
     assert load.procs == []
+
+
+def test_timing_markdown_sets_variants_side_by_side():
+    def row(variant, err, verdict, drops=0):
+        return {"check": "timing", "what": "UDP datagram delay error at 1,000/s, busy host, relay " + variant,
+                "load": "busy", "variant": variant, "verdict": verdict,
+                "values": {"err_p99_ms": err, "err_max_ms": 2 * err, "direct_p99_ms": 0.05, "kernel_drops": drops,
+                           "lost": 0}}
+
+    text = bench.timing_markdown({"results": [row("off", 7.5, "FAIL", drops=3), row("rt", 0.21, "pass"),
+                                              {"check": "delay"}]})
+    header, rule, line = text.splitlines()
+    assert header == "| load | case | direct p99 | off | rt |"
+    assert line == "| busy | UDP datagram at 1,000/s | 0.050 | 7.50 / 15.0, 3 drop FAIL | 0.21 / 0.4 pass |"
