@@ -769,8 +769,19 @@ def timer_lateness_ms(realtime: RealtimeConfig | None, waits: int = 400, period_
     return {"p50_ms": _q(a, 0.5), "p99_ms": _q(a, 0.99), "max_ms": float(a.max()) if len(a) else float("nan")}
 
 
+#: SCHED_FIFO priority of the bench's TCP receiver thread (below the relay's 50 of preset rt).
+RECEIVER_FIFO_PRIORITY = 40
+
+
 class TcpRecordReceiver:
-    """Accepts one connection and stamps each fixed-size record with the kernel's receive time."""
+    """Accepts one connection and stamps each fixed-size record with the kernel's receive time.
+
+    A TCP read carries one stamp, that of the newest segment it returned, so a receiver
+    that wakes late stamps every record that waited with the last one's arrival: the
+    receiver's own lateness would enter both paths' figures. The thread therefore asks
+    for SCHED_FIFO (below the relay's priority); where that is refused it runs as is
+    and ``fifo`` says so.
+    """
 
     def __init__(self, size: int) -> None:
         self.size = size
@@ -779,10 +790,15 @@ class TcpRecordReceiver:
         self.server.listen(4)
         self.address = self.server.getsockname()
         self.rows: list[tuple[int, int, int, int]] = []
+        self.fifo = "off"
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
+        from testbed.net.realtime import apply_thread_policy
+
+        state = apply_thread_policy(RealtimeConfig(sched_fifo_priority=RECEIVER_FIFO_PRIORITY))
+        self.fifo = state.mechanisms["sched_fifo"]
         self.server.settimeout(30)
         try:
             conn, _ = self.server.accept()
