@@ -180,7 +180,18 @@ class RsuNode:
         self._continued = False
         signal.signal(signal.SIGCONT, self._on_sigcont)
         self.session = bus.peer(listen, connect=[spec.backhaul_connect], lowlatency=self.lowlatency)
-        world = bus.client_via(spec.world_connect)
+        try:
+            world = bus.client_via(spec.world_connect)
+        except zenoh.ZError as exc:
+            if self.resume is None or not ctx.stop.is_set():
+                self.session.close()
+                raise
+            # re-executed while the run was being stopped: the world is gone, and so is the work
+            ctx.log.info("stopped while it re-executed itself, before the world could be reached (%s)", exc)
+            for table in (self.cp_tx, self.served, self.stalls):
+                table.close()
+            self.session.close()
+            return 0
         try:
             token = self.session.liveliness().declare_token(bus.K.alive(ctx.id))
             pub = bus.datagram_publisher(self.session, bus.K.cp(ctx.id))

@@ -23,10 +23,12 @@ import zenoh
 
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
+from testbed.nodes.cav_logic import DEAD_REOPEN_S, RESUBSCRIBE_S
 from testbed.nodes.orchestrator import run_scenario
 from testbed.runs.plan import read_plan
 from testbed.runs.scenario import load_scenario, parse_scenario
 from testbed.runs.tables import read_table
+from tests.nodes.freeze_repro import FROZEN_RSU
 
 HERE = Path(__file__).parent
 
@@ -395,54 +397,53 @@ def test_cp_comes_back_after_the_rsu_was_frozen(tmp_path):
     """Defect 8: the RSU is frozen (SIGSTOP) for 5 s while the CAV is in range, then SIGCONT. Its sessions'
     1 s lease runs out. Before, the CAV re-subscribed only when nothing had come since subscribing: it
     never tried again and CP never came back. Now, while CP is silent in range, it re-arms its liveliness
-    watch and re-opens the Wi-Fi session (every DEAD_REOPEN_S while the RSU is gone), and once a fresh
-    session is open CP is back within RESUBSCRIBE_S + one re-open.
+    watch and re-opens the Wi-Fi session (every DEAD_REOPEN_S while the RSU is gone).
 
-    The RSU side has a limit of its own: zenoh 1.10's UDP listener of a peer frozen past its lease often
-    accepts no new session after SIGCONT (reproduced with a bare zenoh peer and client, no ldt code; the
-    same family as eclipse-zenoh/zenoh#1343). Then no session can open, CP cannot return, and the test
-    warns rather than blaming the CAV. Re-opening the RSU's session does not cure it: closing the wedged
-    peer blocks for zenoh's 10 s close timeout and often keeps the port (docs/nodes.md). What the RSU
-    does do is notice its stall: one ``rsu_stalls`` row, the freeze's length."""
-    import warnings
-
-    from testbed.nodes.cav_logic import DEAD_REOPEN_S, RESUBSCRIBE_S
-
-    # the CAV enters the 30 m Wi-Fi range ~3.5 s in and is still inside at the end (10 km/h)
-    data = scenario(duration_s=18.0, cp={"probe_seconds": 0.0},
-                    cavs=[{"id": "cav-1", "rsu": "rsu-1", "depart_s": 0.0, "start_before_m": 26.0, "speed_kmh": 10.0}],
-                    faults=[{"kind": "stall", "at_s": 8.0, "node": "rsu-1", "duration_s": 5.0}])
-    result = run(tmp_path, data)
+    The RSU side: zenoh 1.10's UDP listener of a peer frozen past its lease while a client reconnected
+    often accepts no session after SIGCONT, for good (a bare zenoh peer and client: 6 of 10; this run
+    with the RSU as it was: CP came back in 2 of 10). Now the RSU notices its stall (one ``rsu_stalls``
+    row, the freeze's length, ``restarted``) and re-executes itself: same pid, fresh sockets, its CP
+    numbering going on. CP is back within the restart (run.json ``restarts``: when it was ready again)
+    plus one CAV re-open period, the open's connect, and one deaf session's RESUBSCRIBE_S and re-open."""
+    result = run(tmp_path, FROZEN_RSU)  # a 5 s stall at 6 s of 20 s; the CAV stays in range
     assert result.status == "completed", result.error
-    fired = json.loads((result.run_dir / "run.json").read_text())["faults_fired"]
+    meta = json.loads((result.run_dir / "run.json").read_text())
+    fired = meta["faults_fired"]
     stop_ns = next(f["t_ns"] for f in fired if f["kind"] == "stall" and f["on"])
     cont_ns = next(f["t_ns"] for f in fired if f["kind"] == "stall" and not f["on"])
     rx = read_table(result.run_dir, "cp_rx")
     st = read_table(result.run_dir, "cav_state").sort_values("wall_ns")
     assert (rx["recv_ns"] < stop_ns).sum() >= 5, "CP did not flow before the stall"
     assert st[st["wall_ns"] >= cont_ns]["in_range"].all(), "the CAV left the range: the test proves nothing"
-    # the CAV noticed the silence and re-opened its session while the RSU was gone (today's rule: never)
+    # the CAV noticed the silence and re-opened its session while the RSU was gone (the old rule: never)
     reopened = st[st["resubscribes"] >= 1]
     assert len(reopened), "the CAV never re-subscribed while CP was silent"
-    first_reopen_ns = reopened["wall_ns"].min()
-    assert (first_reopen_ns - stop_ns) / 1e9 <= DEAD_REOPEN_S + 0.5
-    # the RSU noticed its own freeze, once, after the SIGCONT (before, it wrote nothing about it); a
-    # turn slowed past the lease by a busy host would be a short row of its own, not this one
+    assert (reopened["wall_ns"].min() - stop_ns) / 1e9 <= DEAD_REOPEN_S + 0.5
+    # the RSU noticed its own freeze, once, after the SIGCONT; a turn slowed past the lease by a busy
+    # host would be a short row of its own, not this one
     stalls = read_table(result.run_dir, "rsu_stalls")
     frozen = stalls[stalls["gap_s"] >= 0.5 * (cont_ns - stop_ns) / 1e9]
     # (the orchestrator stamps its SIGCONT after the signal is sent: the resumed RSU may stamp first)
     assert len(frozen) == 1 and frozen["t_ns"].iloc[0] >= cont_ns - 100_000_000, stalls
     assert abs(frozen["gap_s"].iloc[0] - (cont_ns - stop_ns) / 1e9) <= 0.5
-    # a fresh Wi-Fi session opened after the SIGCONT: CP must follow it
-    fresh = st[(st["wall_ns"] > max(cont_ns, first_reopen_ns)) & st["wifi_open"]]
+    # ... and re-executed itself once, which run.json records with when it was ready again
+    assert frozen["restarted"].iloc[0], stalls
+    restarts = meta["restarts"]
+    assert [r["node"] for r in restarts] == ["rsu-1"] and restarts[0]["ready_ns"] is not None, restarts
+    ready_ns = restarts[0]["ready_ns"]
+    assert ready_ns > cont_ns and any("rsu-1 re-executed itself" in n for n in meta["notes"]), meta["notes"]
+    assert meta["exit_codes"]["rsu-1"] == 0  # the same process, stopped cleanly at the end
+    # CP came back: the CAV's next re-open (every DEAD_REOPEN_S, its connect <= 1 s) finds the fresh
+    # listener; a session that opens deaf costs RESUBSCRIBE_S and one more re-open
     after = rx[rx["recv_ns"] > cont_ns]
-    if not len(fresh):
-        assert not len(after)
-        warnings.warn("the RSU's UDP listener accepted no session after SIGCONT (zenoh): CP could not return",
-                      stacklevel=1)
-        return
-    open_ns = fresh["wall_ns"].min()
-    assert len(after), "a fresh session opened after the RSU resumed, and still no CP"
-    back_s = (after["recv_ns"].min() - open_ns) / 1e9
-    assert back_s <= RESUBSCRIBE_S + 1.5, back_s  # a lost declaration: one more re-open (its connect <= 1 s)
-    assert len(after) >= 20 and st["rsu_alive"].iloc[-1]  # and it keeps coming
+    assert len(after), "CP never came back after the RSU resumed"
+    back_s = (after["recv_ns"].min() - ready_ns) / 1e9
+    assert back_s <= DEAD_REOPEN_S + 1.0 + RESUBSCRIBE_S + 1.0, back_s
+    # and it keeps coming to the end of the drive (the restart's length is the host's: on a loaded one
+    # it took up to 6.3 s, docs/nodes.md, so a count of messages after it would be the host's too)
+    assert len(after) >= 5 and (st["wall_ns"].max() - after["recv_ns"].max()) / 1e9 <= 1.0
+    assert st["rsu_alive"].iloc[-1]
+    # the CP numbering went on across the restart: no number twice (the CAV's PDR counts over them)
+    tx = read_table(result.run_dir, "cp_tx").sort_values("send_ns")
+    assert tx["seq"].tolist() == list(range(1, len(tx) + 1))
+    assert tx[tx["send_ns"] > cont_ns]["seq"].min() == restarts[0]["seq"] + 1
