@@ -6,8 +6,14 @@ loopback path the same way in the same run. One-way delays use the kernel's
 receive stamp (SO_TIMESTAMPNS) against the sender's ``time.time_ns()`` just
 before ``sendto``, so the receiver's own scheduling does not enter the figure.
 
+The host's noise is measured first (steal, the direct path's one-way p99, timer
+lateness) and the timing targets are relative to it: |error| p99 <= max(0.3 ms,
+1.5 x the direct path's p99), "void" when the noise alone exceeds that.
+
 Checks (names for ``--only``):
   delay         added delay error at 1,000 and 10,000 datagrams/s (profile's base delay, no jitter)
+  timing        the same for UDP at 1k/10k/20k and TCP segments at 1k/10k per second, on the host as
+                it is and busy (a CPU-bound worker per core), the relay under each ``--variant``
   distribution  delay distribution (KS distance), lag-1 correlation and reordering with the profile's jitter
   loss          loss rate vs the 99 % binomial interval (Bernoulli) and Gilbert-Elliott burst length
   rate          shaped throughput, UDP 1-100 Mbps and TCP 1 Mbps-2 Gbps
@@ -147,7 +153,7 @@ def parse_variant(text: str) -> Variant:
 _MINUS: dict[str, dict[str, Any]] = {
     "fifo": {"sched_fifo_priority": 0}, "mlock": {"lock_memory": False}, "timerfd": {"timerfd": False},
     "busypoll": {"busy_poll_us": 0}, "switch": {"switch_interval_us": 0.0}, "affinity": {"cpus": ()},
-    "spin": {"spin_us": 0.0},
+    "spin": {"spin_us": 0.0}, "gcfreeze": {"gc_freeze": False},
 }
 
 
@@ -340,38 +346,47 @@ def _q(a: np.ndarray, q: float) -> float:
 
 
 def check_delay(profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
+    """Added delay error at 1,000 and 10,000/s with the relay as ``ldt link run`` starts it, judged
+    against the direct path and the host's timer lateness of the same minute (``judge_timing``)."""
     base_ms = profile.up.delay.base_ms or 5.0
     p = _only(profile, "delay-only", delay=DelaySpec(base_ms=base_ms))
     results = []
-    for rate, target in ((1000, (0.1, 0.3)), (10_000, None)):
+    for rate in (1000, 10_000):
         count = int(rate * (1.5 if quick else 8.0))
-        direct, _ = udp_run(count, rate, 200)
+        steal0, t0 = host_steal_ms(), time.monotonic()
+        lateness = timer_lateness_ms(None, waits=200)
+        direct, dstats = udp_run(count, rate, 200)
         rows, stats = udp_run(count, rate, 200, profile=p, seed=seed)
+        steal_share = (host_steal_ms() - steal0) / (1000 * (time.monotonic() - t0) * (os.cpu_count() or 1))
         direct_ms = (direct[:, 2] - direct[:, 1]) / 1e6
         relay_ms = (rows[:, 2] - rows[:, 1]) / 1e6
         added = relay_ms - float(np.median(direct_ms))
         err = np.abs(added - base_ms)
         raw = np.abs(relay_ms - base_ms)
+        noise = max(0.0, lateness["p99_ms"] - 0.15)  # the default reactor spins 150 us ahead
+        verdict, target, why = judge_timing(_q(err, 0.99), _q(direct_ms, 0.99), noise, steal_share,
+                                            unasked_drops=max(stats["sent"] - len(rows), 0),
+                                            direct_drops=max(dstats["sent"] - len(direct), 0))
         res = {
             "check": "delay",
             "what": f"added one-way delay at {rate} datagrams/s",
             "configured": f"{base_ms:g} ms",
             "measured": f"|err| p50 {_q(err, .5):.3f} ms, p99 {_q(err, .99):.3f} ms "
             f"(raw p50 {_q(raw, .5):.3f}, p99 {_q(raw, .99):.3f})" + _late_note(stats),
-            "direct": f"one-way p50 {_q(direct_ms, .5):.3f} ms, p99 {_q(direct_ms, .99):.3f} ms",
-            "target": f"p50 <= {target[0]} ms, p99 <= {target[1]} ms" if target else "report",
+            "direct": f"one-way p50 {_q(direct_ms, .5):.3f} ms, p99 {_q(direct_ms, .99):.3f} ms; "
+            f"timer lateness p99 {lateness['p99_ms']:.3f} ms",
+            "target": f"|err| p99 <= {target:.3f} ms, no drop" + (f" [{why}]" if why and verdict != "FAIL" else ""),
             "values": {
                 "err_p50_ms": _q(err, 0.5), "err_p99_ms": _q(err, 0.99),
                 "raw_err_p50_ms": _q(raw, 0.5), "raw_err_p99_ms": _q(raw, 0.99),
                 "direct_p50_ms": _q(direct_ms, 0.5), "direct_p99_ms": _q(direct_ms, 0.99),
-                "received": len(rows), "sent": stats["sent"],
+                "received": len(rows), "sent": stats["sent"], "target_ms": target, "noise_ms": noise,
+                "steal_share": steal_share,
             },
             "cpu_us_per_packet": 1e6 * stats.get("cpu_s", 0) / max(len(rows), 1),
+            "verdict": verdict,
+            "why": why,
         }
-        if target:
-            res["verdict"] = _verdict(_q(err, 0.5) <= target[0] and _q(err, 0.99) <= target[1] and len(rows) == count)
-        else:
-            res["verdict"] = "info"
         results.append(res)
     return results
 

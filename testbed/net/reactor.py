@@ -21,6 +21,7 @@ them took effect, so a run can say how it was timed.
 from __future__ import annotations
 
 import ctypes
+import gc
 import heapq
 import itertools
 import logging
@@ -256,6 +257,8 @@ class Reactor:
                 reset_thread_policy()
             if self.realtime_state.mechanisms.get("mlockall") == "on":
                 unlock_memory()
+            if self.realtime_state.mechanisms.get("gc_freeze") == "on":
+                gc.unfreeze()
             if affinity is not None and self.realtime_state.mechanisms.get("cpu_affinity") == "on":
                 try:
                     os.sched_setaffinity(0, affinity)

@@ -18,6 +18,10 @@ stop a relay:
 - ``busy_poll_us``: ``SO_BUSY_POLL`` on every socket the reactor reads;
 - ``switch_interval_us``: the interpreter's GIL switch interval, so a packet-log
   or zenoh thread hands the GIL back sooner;
+- ``gc_freeze``: ``gc.freeze()`` once the relay is set up, so the cyclic garbage
+  collector's full (generation 2) passes no longer walk every module-level object
+  of the process: such a pass stopped the relay for 24 ms at 20,000 datagrams/s
+  (docs/links.md, Relay timing);
 - ``spin_us`` / ``max_spin_share``: how long before a deadline the loop busy-waits,
   and the share of wall time it may spend spinning before it sleeps instead
   (a SCHED_FIFO thread that spins without end starves the host and then meets
@@ -35,6 +39,7 @@ import ctypes
 import ctypes.util
 import dataclasses
 import errno
+import gc
 import logging
 import os
 import socket
@@ -68,6 +73,7 @@ class RealtimeConfig:
     timerfd: bool = False
     busy_poll_us: int = 0
     switch_interval_us: float = 0.0  # 0 leaves sys.getswitchinterval() as it is
+    gc_freeze: bool = False
     spin_us: float = 150.0
     max_spin_share: float = 0.5
 
@@ -106,12 +112,12 @@ PRESETS: dict[str, RealtimeConfig] = {
     # every mechanism; the spin is bounded to 30 % of the thread's time so that it and the forwarding
     # work stay under the kernel's RT throttling (95 % of each second)
     "rt": RealtimeConfig(sched_fifo_priority=50, lock_memory=True, timerfd=True, busy_poll_us=50,
-                         switch_interval_us=200.0, spin_us=150.0, max_spin_share=0.3),
+                         switch_interval_us=200.0, gc_freeze=True, spin_us=150.0, max_spin_share=0.3),
 }
 
 _TYPES: dict[str, tuple[type, ...]] = {
     "sched_fifo_priority": (int,), "lock_memory": (bool,), "cpus": (list,), "timerfd": (bool,),
-    "busy_poll_us": (int,), "switch_interval_us": (int, float), "spin_us": (int, float),
+    "busy_poll_us": (int,), "switch_interval_us": (int, float), "gc_freeze": (bool,), "spin_us": (int, float),
     "max_spin_share": (int, float),
 }
 
@@ -226,7 +232,7 @@ def apply_thread_policy(cfg: RealtimeConfig) -> RealtimeState:
     """Apply ``cfg`` to the calling thread; never raises for a refused call.
 
     Each refusal is logged once, as one line, and recorded in the returned state.
-    Memory lock and the switch interval are process-wide; the rest is per thread.
+    Memory lock, the switch interval and the gc freeze are process-wide; the rest is per thread.
     """
     state = RealtimeState(cfg)
     m = state.mechanisms
@@ -248,6 +254,7 @@ def apply_thread_policy(cfg: RealtimeConfig) -> RealtimeState:
     attempt("mlockall", cfg.lock_memory, lock_memory)
     attempt("sched_fifo", cfg.sched_fifo_priority > 0, set_fifo, cfg.sched_fifo_priority)
     attempt("switch_interval", cfg.switch_interval_us > 0, sys.setswitchinterval, cfg.switch_interval_us / 1e6)
+    attempt("gc_freeze", cfg.gc_freeze, gc.freeze)
     if cfg.timerfd:
         try:
             TimerFd().close()

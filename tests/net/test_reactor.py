@@ -43,7 +43,10 @@ def test_timers_fire_in_deadline_order_and_the_loop_stops(name):
     assert fired == sorted(fired)
     assert len(fired) == len(deadlines)
     info = reactor.timing_info()
-    assert set(info["mechanisms"]) >= {"sched_fifo", "timerfd", "mlockall", "cpu_affinity", "busy_poll"}
+    assert set(info["mechanisms"]) >= {"sched_fifo", "timerfd", "mlockall", "cpu_affinity", "busy_poll", "gc_freeze"}
+    import gc
+
+    assert gc.get_freeze_count() == 0  # undone when the reactor ended
     if name == "no spin budget":
         assert info["spin_capped"] > 0
 

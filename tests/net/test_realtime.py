@@ -106,3 +106,14 @@ def test_timerfd_expires_at_an_absolute_time_in_the_past_at_once():
         assert select.select([fd], [], [], 0)[0] == []
     finally:
         fd.close()
+
+
+def test_gc_freeze_is_applied_and_recorded():
+    import gc
+
+    try:
+        state = apply_thread_policy(RealtimeConfig(gc_freeze=True))
+        assert state.mechanisms["gc_freeze"] == "on"
+        assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
