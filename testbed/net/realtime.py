@@ -75,7 +75,7 @@ class RealtimeConfig:
     switch_interval_us: float = 0.0  # 0 leaves sys.getswitchinterval() as it is
     gc_freeze: bool = False
     spin_us: float = 150.0
-    max_spin_share: float = 0.5
+    max_spin_share: float = 1.0  # 1.0: unbounded, the loop as it was before these settings
 
     def __post_init__(self) -> None:
         problems = validate_config(self)
