@@ -65,7 +65,7 @@ def child_main() -> None:
     from testbed.net.runtime import LinkRelay
 
     profile, udp_targets, tcp_targets, seed, variant = pickle.loads(bytes.fromhex(sys.stdin.readline().strip()))
-    variant = variant or Variant()
+    variant = variant or Variant()  # pickled by the parent: $LDT_REALTIME does not choose it here
     reactor = Reactor(realtime=variant.realtime)
     tmp = tempfile.TemporaryDirectory(prefix="ldt-bench-") if variant.packet_log else None
     relay = LinkRelay(
@@ -121,7 +121,7 @@ class Variant:
     """How the relay child is run: its reactor's realtime config, a packet log, a GIL-holding thread."""
 
     name: str = "off"
-    realtime: RealtimeConfig | None = None
+    realtime: RealtimeConfig = PRESETS["off"]
     packet_log: bool = False
     gil_thread: bool = False
 
@@ -736,12 +736,21 @@ class BackgroundLoad:
         import signal
 
         for proc in self.procs:
-            if proc.poll() is None:
-                try:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    proc.kill()
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)  # stress-ng's forked workers too
+            except (ProcessLookupError, PermissionError):
+                proc.kill()
             proc.wait()
+        # SIGKILL is delivered asynchronously: wait until the groups are empty, so that the next
+        # measurement does not start beside a dying worker
+        deadline = time.monotonic() + 5.0
+        for proc in self.procs:
+            while time.monotonic() < deadline:
+                try:
+                    os.killpg(proc.pid, 0)
+                except (ProcessLookupError, PermissionError):
+                    break
+                time.sleep(0.01)
         self.procs.clear()
 
     def __exit__(self, *exc: Any) -> None:

@@ -39,6 +39,7 @@ from testbed.net.realtime import (
     RealtimeState,
     TimerFd,
     apply_thread_policy,
+    config_from_env,
     reset_thread_policy,
     set_busy_poll,
     unlock_memory,
@@ -66,9 +67,10 @@ class Reactor:
     """Timers (``call_at``) and socket readiness callbacks, run by one thread."""
 
     def __init__(self, spin_us: float = 150.0, idle_s: float = 0.05, realtime: RealtimeConfig | None = None) -> None:
-        """``realtime`` decides spin and scheduling; without one, ``spin_us`` and normal scheduling."""
+        """``realtime`` decides spin and scheduling; without one, ``$LDT_REALTIME`` if set (a preset
+        or YAML file), else ``spin_us`` and normal scheduling."""
         if realtime is None:
-            realtime = RealtimeConfig(spin_us=spin_us, max_spin_share=1.0)
+            realtime = config_from_env(RealtimeConfig(spin_us=spin_us, max_spin_share=1.0))
         self.realtime = realtime
         self.realtime_state = RealtimeState(realtime)
         self.spin_ns = int(realtime.spin_us * 1000)
@@ -236,6 +238,9 @@ class Reactor:
             self.realtime_state = apply_thread_policy(self.realtime)
         finally:
             self._ready.set()
+        if self.realtime_state.mechanisms and self.realtime != RealtimeConfig(spin_us=self.realtime.spin_us,
+                                                                             max_spin_share=1.0):
+            log.info("reactor timing: in effect %s", self.realtime_state.summary())
         timerfd = None
         if self.realtime_state.mechanisms.get("timerfd") == "on":
             timerfd = TimerFd()

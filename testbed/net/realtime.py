@@ -167,6 +167,22 @@ def load_config(name_or_path: str | Path) -> RealtimeConfig:
     return config_from_mapping(data, str(path))
 
 
+#: Environment variable naming the realtime config (preset or YAML file) of every reactor created
+#: without one: ``LDT_REALTIME=rt ldt link run ...``; the links node of ``ldt run`` inherits it.
+ENV_VAR = "LDT_REALTIME"
+
+
+def config_from_env(default: RealtimeConfig) -> RealtimeConfig:
+    """The config ``$LDT_REALTIME`` names, else ``default``; a bad value is a UserError naming the variable."""
+    value = os.environ.get(ENV_VAR, "").strip()
+    if not value:
+        return default
+    try:
+        return load_config(value)
+    except UserError as exc:
+        raise UserError(f"${ENV_VAR}: {exc}") from None
+
+
 # ============================================================================ applying
 
 

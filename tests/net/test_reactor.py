@@ -18,7 +18,8 @@ CONFIGS = {
     "timerfd": RealtimeConfig(timerfd=True),
     # memory lock is process-wide: the test process keeps it off (realtime tests cover mlockall)
     "rt": dataclasses.replace(PRESETS["rt"], lock_memory=False),
-    "no spin budget": RealtimeConfig(spin_us=200, max_spin_share=0.001),
+    # a 10 ms lead spends the 0.1 ms budget on the first wait; every later wait must sleep instead
+    "no spin budget": RealtimeConfig(spin_us=10_000, max_spin_share=0.001),
 }
 
 
@@ -27,7 +28,7 @@ def test_timers_fire_in_deadline_order_and_the_loop_stops(name):
     reactor = Reactor(realtime=CONFIGS[name])
     fired: list[int] = []
     done = threading.Event()
-    t0 = time.time_ns() + 20_000_000
+    t0 = time.time_ns() + 30_000_000
     # pushed out of order, two with the same deadline (kept in insertion order)
     deadlines = [t0 + k * 300_000 for k in (5, 1, 3, 0, 4, 2, 2)]
     for i, d in enumerate(deadlines):

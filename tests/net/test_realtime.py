@@ -117,3 +117,19 @@ def test_gc_freeze_is_applied_and_recorded():
         assert gc.get_freeze_count() > 0
     finally:
         gc.unfreeze()
+
+
+def test_reactors_without_a_config_take_the_environment_s(monkeypatch, tmp_path):
+    from testbed.net.reactor import Reactor
+
+    monkeypatch.delenv(realtime.ENV_VAR, raising=False)
+    plain = Reactor(spin_us=80)
+    assert plain.realtime == RealtimeConfig(spin_us=80, max_spin_share=1.0)
+    plain.close()
+    monkeypatch.setenv(realtime.ENV_VAR, "rt")
+    reactor = Reactor(spin_us=80)
+    assert reactor.realtime == PRESETS["rt"]
+    reactor.close()
+    monkeypatch.setenv(realtime.ENV_VAR, "turbo")
+    with pytest.raises(UserError, match=r"\$LDT_REALTIME: .*'turbo'"):
+        Reactor()
