@@ -95,3 +95,27 @@ def test_a_reactor_whose_fifo_is_refused_still_runs(monkeypatch):
         reactor.stop()
     assert reactor.timing_info()["mechanisms"]["sched_fifo"] == "refused: EPERM"
     assert not reactor._thread.is_alive()
+
+
+def test_a_refused_busy_poll_is_recorded_and_the_socket_still_read():
+    class NoBusyPoll(socket.socket):
+        def setsockopt(self, level, option, value, *rest):
+            if option == realtime.SO_BUSY_POLL:
+                raise PermissionError(1, "Operation not permitted")
+            return super().setsockopt(level, option, value, *rest)
+
+    reactor = Reactor(realtime=RealtimeConfig(busy_poll_us=50))
+    sock = NoBusyPoll(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    got = threading.Event()
+    reactor.add_reader(sock, lambda: (sock.recv(10), got.set()))
+    reactor.start()
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+            sender.sendto(b"x", sock.getsockname())
+        assert got.wait(5.0)
+    finally:
+        reactor.stop()
+        sock.close()
+    assert reactor.timing_info()["mechanisms"]["busy_poll"] == "refused: EPERM"
