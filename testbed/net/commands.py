@@ -34,6 +34,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     run.add_argument("--control", metavar="HOST:PORT",
                      help='UDP control port taking JSON: {"distance_m": 12}, {"outage": true}, '
                      '{"profile": "NAME"}, {"counters": true}')
+    run.add_argument("--realtime", metavar="PRESET|FILE", default=None,
+                     help="how the relay thread is timed: a preset (rt, off) or a YAML file of realtime "
+                     "settings (docs/links.md, Relay timing; default: $LDT_REALTIME, else rt)")
     run.add_argument("--json", action="store_true", help="print the final counters as JSON")
     run.set_defaults(handler=cmd_run)
 
@@ -51,7 +54,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     bench.add_argument("--variant", action="append", default=[], metavar="CONFIG[+log][+gil]",
                        help="relay timing config for the timing check (repeatable, measured back to back): a preset "
                        "(off, rt), a YAML file of realtime settings, or PRESET-MECHANISM to turn one off "
-                       "(e.g. rt-fifo); +log adds the packet log, +gil a GIL-holding thread (default: off)")
+                       "(e.g. rt-fifo); +log adds the packet log, +gil a GIL-holding thread (default: rt, as runs)")
     bench.add_argument("--load", action="append", default=[], choices=("as-is", "busy"),
                        help="host loads of the timing check (repeatable; default both: as-is and busy, "
                        "one CPU-bound worker per core)")
@@ -69,10 +72,13 @@ def register(groups: argparse._SubParsersAction) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from testbed.net.profile import load_profile
+    from testbed.net.realtime import DEFAULT_PRESET, config_from_env, load_config
     from testbed.net.runtime import LinkRelay
     from testbed.net.sockets import format_address, parse_address, parse_mapping
 
     profile = load_profile(args.profile)
+    realtime = (load_config(args.realtime) if args.realtime is not None
+                else config_from_env(load_config(DEFAULT_PRESET)))
     udp = [parse_mapping(x, "--udp") for x in args.udp]
     tcp = [parse_mapping(x, "--tcp") for x in args.tcp]
     control = parse_address(args.control, "--control") if args.control else None
@@ -81,12 +87,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.distance is not None and args.distance < 0:
         raise UserError(f"--distance {args.distance}: allowed: >= 0 metres")
     relay = LinkRelay(profile, udp=udp, tcp=tcp, seed=args.seed, log_path=args.log, pcap_path=args.pcap,
-                      control=control)
+                      control=control, realtime=realtime)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     started = time.monotonic()
     try:
         relay.start()
+        # --duration counts from the moment the relay forwards: its start (mlockall of the process's
+        # memory, under `rt`) can take seconds on a busy host, and packets sent on "ready" must get through
+        started = time.monotonic()
         if args.distance is not None:
             relay.link.set_distance(args.distance)
         parts = [f"profile={profile.name}", f"seed={args.seed}"]
@@ -95,6 +104,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if relay.control_bound:
             parts.append(f"control={format_address(relay.control_bound)}")
         print("ldt link: ready " + " ".join(parts), flush=True)
+        print(f"ldt link: relay timing: {relay.reactor.realtime_state.summary()}", flush=True)
         while not stop.is_set():
             remaining = None if args.duration is None else args.duration - (time.monotonic() - started)
             if remaining is not None and remaining <= 0:

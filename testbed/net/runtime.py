@@ -24,6 +24,7 @@ from testbed.errors import UserError
 from testbed.net.link import Link
 from testbed.net.profile import LinkProfile, load_profile
 from testbed.net.reactor import Reactor
+from testbed.net.realtime import RealtimeConfig
 from testbed.net.sockets import Address, bind_udp, format_address
 from testbed.net.tcp_relay import TcpRelay
 from testbed.net.timing import LATE_AFTER_NS
@@ -45,6 +46,8 @@ class RelayPlan:
     control: str | None
     range_m: float | None
     transparent: dict[str, bool] = field(default_factory=dict)
+    realtime: dict[str, Any] = field(default_factory=dict)
+    """How the reactor thread asks to be timed (``RealtimeConfig.as_dict``)."""
 
 
 class LinkRelay:
@@ -63,7 +66,10 @@ class LinkRelay:
         reactor: Reactor | None = None,
         spin_us: float = 150.0,
         late_after_ns: int = LATE_AFTER_NS,
+        realtime: RealtimeConfig | None = None,
     ) -> None:
+        """``realtime``: how this relay's own reactor thread is timed (``testbed.net.realtime``;
+        None: ``$LDT_REALTIME`` or normal scheduling); a given ``reactor`` keeps its own."""
         self.profile = profile
         self.seed = seed
         self.udp_pairs = list(udp)
@@ -76,7 +82,7 @@ class LinkRelay:
         #: a delivered packet sent more than this after its scheduled egress counts as late (timing_rows)
         self.late_after_ns = late_after_ns
         self._own_reactor = reactor is None
-        self.reactor = reactor or Reactor(spin_us=spin_us)
+        self.reactor = reactor or Reactor(spin_us=spin_us, realtime=realtime)
         self.link: Link | None = None
         self.udp_relays: list[UdpRelay] = []
         self.tcp_relays: list[TcpRelay] = []
@@ -97,6 +103,7 @@ class LinkRelay:
             control=format_address(self.control_address) if self.control_address else None,
             range_m=self.profile.range_m,
             transparent={"down": self.profile.down.is_transparent, "up": self.profile.up.is_transparent},
+            realtime=self.reactor.realtime.as_dict(),
         )
 
     # ------------------------------------------------------------------ lifecycle
@@ -233,11 +240,12 @@ class LinkRelay:
         return self._control.getsockname()[:2] if self._control is not None else None
 
     def counters(self) -> dict:
-        """Packets and bytes per direction and fate, read on the reactor thread."""
+        """Packets and bytes per direction and fate, read on the reactor thread, and how the reactor
+        was timed (``timing``: the realtime mechanisms in effect or refused, late timers)."""
         assert self.link is not None, "start() the relay first"
         if self.reactor.error is not None:
-            return self.link.counters.as_dict()
-        return self.reactor.run_sync(self.link.counters.as_dict)
+            return {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()}
+        return self.reactor.run_sync(lambda: {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()})
 
     # ------------------------------------------------------------------ control port
 
