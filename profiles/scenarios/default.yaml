@@ -33,6 +33,7 @@ links:
   mmwave: mmwave-60ghz
   cellular: cellular
   backhaul: backhaul
+  realtime: rt              # how the relay thread is timed: rt (SCHED_FIFO, mlockall, ...) | off | a YAML file
 cp:
   mode: objects
   max_age_s: 0.15

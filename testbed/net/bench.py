@@ -42,7 +42,7 @@ import numpy as np
 
 from testbed.net.profile import DelaySpec, DirectionSpec, LinkProfile, LossSpec, RateSpec, load_profile
 from testbed.net.reactor import set_timer_slack_ns
-from testbed.net.realtime import PRESETS, RealtimeConfig
+from testbed.net.realtime import DEFAULT_PRESET, PRESETS, RealtimeConfig
 from testbed.net.realtime import load_config as load_realtime
 from testbed.net.sockets import ANCILLARY_BYTES, SO_TIMESTAMPNS, enable_rx_stamps, grow_buffers, parse_ancillary
 
@@ -120,8 +120,8 @@ class GilBurner:
 class Variant:
     """How the relay child is run: its reactor's realtime config, a packet log, a GIL-holding thread."""
 
-    name: str = "off"
-    realtime: RealtimeConfig = PRESETS["off"]
+    name: str = DEFAULT_PRESET
+    realtime: RealtimeConfig = PRESETS[DEFAULT_PRESET]
     packet_log: bool = False
     gil_thread: bool = False
 

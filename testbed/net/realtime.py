@@ -115,6 +115,13 @@ PRESETS: dict[str, RealtimeConfig] = {
                          switch_interval_us=200.0, gc_freeze=True, spin_us=150.0, max_spin_share=0.3),
 }
 
+#: The preset every relay of the testbed runs with unless told otherwise (``ldt run``'s links process
+#: through the scenario's ``links.realtime``, ``ldt link run --realtime``, ``ldt link bench``): on a
+#: busy host the relay at normal priority waits milliseconds for a core (docs/links.md, Relay timing),
+#: and the error lands on every latency a run reports. Where the kernel refuses a mechanism the relay
+#: runs without it and says so (``RealtimeState``).
+DEFAULT_PRESET = "rt"
+
 _TYPES: dict[str, tuple[type, ...]] = {
     "sched_fifo_priority": (int,), "lock_memory": (bool,), "cpus": (list,), "timerfd": (bool,),
     "busy_poll_us": (int,), "switch_interval_us": (int, float), "gc_freeze": (bool,), "spin_us": (int, float),

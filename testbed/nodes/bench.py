@@ -74,6 +74,8 @@ import numpy as np
 import zenoh
 
 from testbed.bundles.signing import generate_key, load_private_key, sign_bundle
+from testbed.net.realtime import DEFAULT_PRESET
+from testbed.net.realtime import load_config as load_realtime
 from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
 from testbed.nodes.bench_rsu import RSU_ID
@@ -200,7 +202,7 @@ def links_only_plan(run_dir: Path, links: list[LinkPlan]) -> Plan:
                 trust="", cp=CpPlan(**dataclasses.asdict(CpSpec())),
                 download=DownloadPlan(**{**dataclasses.asdict(download), "prefer": tuple(download.prefer)}),
                 drive=DrivePlan(**dataclasses.asdict(DriveSpec())), rsus={}, cavs={}, links=tuple(links),
-                cav_processes={}, faults=())
+                cav_processes={}, faults=(), links_realtime=load_realtime(DEFAULT_PRESET))
 
 
 class RsuProcess(_Child):

@@ -45,7 +45,7 @@ def main(ctx: NodeContext) -> int:
     plan = ctx.plan
     links_dir = ctx.run_dir / "links"
     links_dir.mkdir(parents=True, exist_ok=True)
-    reactor = Reactor()
+    reactor = Reactor(realtime=plan.links_realtime)
     relays: dict[str, LinkRelay] = {}
     state = Table(ctx.run_dir, "link_state", ctx.id)
     follow: dict[str, list[str]] = {}  # cav -> its links that follow its distance
@@ -63,6 +63,7 @@ def main(ctx: NodeContext) -> int:
             if spec.follow_cav:
                 follow.setdefault(spec.follow_cav, []).append(spec.name)
         reactor.start(name="ldt-links")
+        ctx.log.info("relay timing (links.realtime): %s", reactor.realtime_state.summary())
         t0 = time.time_ns()
         for name in relays:
             state.add(t_ns=t0, link=name, in_range=True, up=True, distance_m=None, why="start")

@@ -65,6 +65,7 @@ from testbed.bundles.signing import load_private_key, load_public_key, sign_bund
 from testbed.config import REPO_ROOT, json_default
 from testbed.errors import UserError
 from testbed.interrupts import StopSignals
+from testbed.net.realtime import load_config as load_realtime
 from testbed.nodes import bus
 from testbed.nodes.faults import FaultAction, FaultSchedule
 from testbed.runs.plan import (
@@ -168,7 +169,8 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
         drive=DrivePlan(**dataclasses.asdict(scn.drive)),
         rsus=rsus, cavs=cavs, links=tuple(links),
         cav_processes={f"cavs-{n + 1}" if scn.cavs_per_process > 1 else g[0]: g for n, g in enumerate(groups)},
-        faults=tuple(FaultPlan(**dataclasses.asdict(f)) for f in scn.faults))
+        faults=tuple(FaultPlan(**dataclasses.asdict(f)) for f in scn.faults),
+        links_realtime=load_realtime(scn.links.realtime))
 
 
 def _resolve_agents_dir(path: str) -> Path:

@@ -37,6 +37,7 @@ from typing import Any
 from testbed.config import read_yaml
 from testbed.errors import ProfileError, UserError
 from testbed.net.profile import LinkProfile, parse_profile, resolve_profile_path
+from testbed.net.realtime import RealtimeConfig
 
 __all__ = [
     "PLAN_VERSION", "PLAN_FILE", "PlanError", "TraceFile", "ResolvedProfile", "resolve_link_profile",
@@ -45,7 +46,7 @@ __all__ = [
 ]
 
 #: bumped whenever a field is added, removed or changes meaning; a plan of another version is refused
-PLAN_VERSION = 1
+PLAN_VERSION = 2
 PLAN_FILE = "plan.json"
 
 
@@ -290,6 +291,9 @@ class Plan:
     cav_processes: Mapping[str, tuple[str, ...]]
     """cav process id -> the CAVs it hosts."""
     faults: tuple[FaultPlan, ...]
+    links_realtime: RealtimeConfig
+    """How the links process's relay thread asks to be timed (the scenario's ``links.realtime``, resolved);
+    what the kernel granted is in ``RUN/links/counters.json`` (``timing``). Since plan version 2."""
     plan_version: int = PLAN_VERSION
     source: str = field(default=PLAN_FILE, compare=False, repr=False, metadata={"json": False})
     """The file this plan was read from (error messages name it); not part of the JSON."""

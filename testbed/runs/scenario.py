@@ -20,8 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from testbed.config import Reader, kind, read_yaml, resolve_profile
-from testbed.errors import ProfileError
+from testbed.errors import ProfileError, UserError
 from testbed.net.profile import load_profile
+from testbed.net.realtime import DEFAULT_PRESET
+from testbed.net.realtime import load_config as load_realtime
 from testbed.twin.frame import FRAME_PERIOD_S
 
 __all__ = [
@@ -70,6 +72,8 @@ class LinkChoice:
     mmwave: str = "mmwave-60ghz"
     cellular: str = "cellular"
     backhaul: str = "backhaul"
+    realtime: str = DEFAULT_PRESET
+    """How the links process's relay thread is timed: a preset of ``testbed.net.realtime`` or a YAML file."""
 
     def of(self, role: str) -> str:
         return getattr(self, role)
@@ -235,8 +239,12 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
     links = LinkChoice()
     if r.has("links"):
         lr = r.sub("links")
-        links = LinkChoice(**{role: lr.text(role, getattr(links, role)) for role in LINK_ROLES})
-        lr.finish(LINK_ROLES)
+        links = LinkChoice(**{role: lr.text(role, getattr(links, role)) for role in (*LINK_ROLES, "realtime")})
+        lr.finish((*LINK_ROLES, "realtime"))
+        try:
+            load_realtime(links.realtime)
+        except UserError as exc:
+            lr.fail("realtime", str(exc))
         for role in LINK_ROLES:
             try:
                 load_profile(links.of(role))

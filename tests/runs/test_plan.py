@@ -6,6 +6,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -99,7 +100,7 @@ def _link_index(data: dict, name: str) -> int:
 
 @pytest.mark.parametrize("mutate, where", [
     (lambda d: d.pop("plan_version"), "plan_version: None"),
-    (lambda d: d.update(plan_version=PLAN_VERSION + 1), "plan_version: 2"),
+    (lambda d: d.update(plan_version=PLAN_VERSION + 1), f"plan_version: {PLAN_VERSION + 1}"),
     (lambda d: d["cavs"]["cav-1"].pop("speed_kmh"), "cavs.cav-1.speed_kmh: is missing"),
     (lambda d: d["cavs"]["cav-1"].update(speed_kmh="fast"), "cavs.cav-1.speed_kmh: expected a number"),
     (lambda d: d["cavs"]["cav-1"].update(v2i_range_m=30.0), "cavs.cav-1.v2i_range_m: unknown key"),
@@ -209,4 +210,31 @@ def test_the_links_process_runs_its_links_from_the_plan_after_the_profile_is_del
         assert sorted(lp.ready["links"]) == ["cav-1.mmwave", "cav-1.wifi"]
     finally:
         lp.stop()
-    assert (run_dir / "links" / "counters.json").is_file()
+    counters = json.loads((run_dir / "links" / "counters.json").read_text())
+    # how the relays were timed is part of what the run folder says (as root here: SCHED_FIFO was granted)
+    for name in ("cav-1.mmwave", "cav-1.wifi"):
+        timing = counters[name]["timing"]
+        assert timing["config"] == json.loads(json.dumps(plan.links_realtime.as_dict()))
+        assert all(v in ("on", "off") or v.startswith("refused: ") for v in timing["mechanisms"].values())
+        if os.geteuid() == 0:
+            assert timing["mechanisms"]["sched_fifo"] == "on" and timing["mechanisms"]["mlockall"] == "on"
+
+
+def test_the_plan_carries_how_the_relays_are_timed(tmp_path):
+    """The scenario's ``links.realtime`` (default: the testbed's preset) is resolved into the plan, so a run
+    folder says how its relays asked to be timed; a typo is refused naming the key."""
+    from testbed.errors import ProfileError
+    from testbed.net.realtime import DEFAULT_PRESET, PRESETS
+
+    assert _plan(tmp_path).links_realtime == PRESETS[DEFAULT_PRESET]
+    off = _plan(tmp_path, links={"realtime": "off"})
+    assert off.links_realtime == PRESETS["off"] and Plan.from_json(off.to_json()).links_realtime == PRESETS["off"]
+    own = tmp_path / "rt.yaml"
+    own.write_text("base: rt\nsched_fifo_priority: 10\n")
+    assert _plan(tmp_path, links={"realtime": str(own)}).links_realtime.sched_fifo_priority == 10
+    with pytest.raises(ProfileError, match=r"t.yaml: links.realtime: .*'rtt'.*presets: off, rt"):
+        _plan(tmp_path, links={"realtime": "rtt"})
+    raw = json.loads(off.to_json())
+    raw["links_realtime"]["sched_fifo_priority"] = "high"
+    with pytest.raises(PlanError, match="links_realtime.sched_fifo_priority: expected an integer"):
+        Plan.from_json(json.dumps(raw))
