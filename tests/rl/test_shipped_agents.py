@@ -58,9 +58,9 @@ def test_default_run_downloads_a_shipped_bundle() -> None:
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "issue 16, defect 6, open: the shipped bundles are 36-256-256-3 actors (0.30 MB of weights); 1024x1024 "
-    "(4.36 MB) and 1024x1024x1024 (8.56 MB) candidates pass this test but drove worse or collided more in closed "
-    "loop (docs/agents.md, Bundle size). strict: once bundles in range are shipped this passes and the marker "
-    "must go"))
+    "(4.36 MB), 1024x1024x1024 (8.56 MB) and 768x768 (2.49 MB) candidates pass this test but drove worse or "
+    "collided more in closed loop at one intersection or both (docs/agents.md, Bundle size). strict: once "
+    "bundles in range are shipped this passes and the marker must go"))
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_bundle_is_in_tr22874_size_range_by_its_tensors(name: str) -> None:
     folder = data_path("agents", name)
