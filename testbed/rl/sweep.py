@@ -6,7 +6,8 @@ seed), each a ``testbed.rl.train`` folder ``OUT/lambda-<l>/seed_<s>``;
 processes (each owns its own SUMO world for the closed-loop evaluation:
 libsumo allows one per process); ``collect_curves`` reads every learning
 curve back and ``summarize`` gives, per lambda and step, the mean normalized
-reward over seeds with its 95 % t-interval; ``plot_sweep`` draws it.
+reward over seeds with its 95 % t-interval; ``plot_sweep`` draws it;
+``choose_seed`` picks the seed ``ldt agents train`` bundles (fewest collisions, then reward).
 
 Resuming is the train module's: an interrupted run continues from its last
 checkpoint, a finished one is read, not retrained. The closed-loop
