@@ -88,7 +88,7 @@ def test_eval_drives_the_conventional_planner_and_an_agent(bundle, capsys):
     assert json.loads(capsys.readouterr().out)["episodes"] == 1
 
 
-def test_train_bundles_the_best_seed(straight_dataset, tmp_path, capsys):
+def test_train_bundles_the_seed_with_fewest_collisions_then_best_reward(straight_dataset, tmp_path, capsys):
     out = tmp_path / "agents" / "straight"
     out.parent.mkdir()
     assert main(["agents", "train", str(straight_dataset), "--seeds", "2", "--steps", "20", "--eval-every", "10",
@@ -96,7 +96,9 @@ def test_train_bundles_the_best_seed(straight_dataset, tmp_path, capsys):
                  "--runs", str(tmp_path / "runs")]) == 0
     selection = json.loads((tmp_path / "runs" / "selection.json").read_text())
     per_seed = {int(k): v for k, v in selection["final_normalized_reward_per_seed"].items()}
-    assert sorted(per_seed) == [0, 1] and selection["best_seed"] == max(per_seed, key=per_seed.get)
+    collisions = {int(k): v for k, v in selection["final_collisions_per_seed"].items()}
+    assert sorted(per_seed) == [0, 1]
+    assert selection["best_seed"] == min(per_seed, key=lambda s: (round(collisions[s], 9), -per_seed[s], s))
     capsys.readouterr()
     assert main(["agents", "show", str(out), "--json"]) == 0
     manifest = json.loads(capsys.readouterr().out)["manifest"]
