@@ -40,7 +40,10 @@ step), ``downloads`` / ``download_chunks``, ``capacity``.
 from __future__ import annotations
 
 import json
+import logging
+import os
 import queue
+import sys
 import threading
 import time
 
@@ -66,6 +69,12 @@ from testbed.runs.plan import CavPlan, Plan
 from testbed.runs.tables import Table
 
 __all__ = ["cav_ranges", "radio_wants", "RADIO_LINK", "V2I_LINKS", "Radio", "Cav", "CavNode", "main"]
+
+
+#: the most the CAV's stop waits for its threads and zenoh's closes: the orchestrator SIGTERMs a node
+#: that has not exited 4 s after ``stop`` (half its ``STOP_GRACE_S``), and the tables' conversion to
+#: Parquet comes on top
+STOP_BUDGET_S = 2.0
 
 
 def _ms(t_ns: int | None, t0_ns: int | None) -> float | None:
@@ -150,15 +159,21 @@ class Radio:
                     s = bus.client_via(self.endpoint, timeout_ms=1000, lowlatency=self.lowlatency)
                 except zenoh.ZError as exc:
                     self.why_down = f"connect failed: {exc}"
-                    time.sleep(0.1)
+                    with self._cv:  # a pause before the next try, cut short by the stop
+                        self._cv.wait_for(lambda: self._stop, timeout=0.1)
                     continue
                 gen = self.gen + 1
                 handles = self.on_open(s, gen) if self.on_open else []
                 with self._cv:
-                    self.session, self.handles, self.gen = s, handles, gen
-                    self.opened_ns = time.time_ns()
-                    self.why_down = ""
+                    late = self._stop  # opened while the stop was told: nobody will close it but us
+                    if not late:
+                        self.session, self.handles, self.gen = s, handles, gen
+                        self.opened_ns = time.time_ns()
+                        self.why_down = ""
                     self._cv.notify_all()
+                if late:
+                    self._let_go(s, handles, gen)
+                    return
                 if self.on_event:
                     self.on_event(True, gen)
                 self.log.info("%s: session %d open via %s", self.name, gen, self.endpoint)
@@ -179,9 +194,13 @@ class Radio:
         if s is not None:
             if self.on_event:
                 self.on_event(False, gen)
-            closer = threading.Thread(target=self._dispose, args=(s, handles, gen), daemon=True,
-                                      name=f"radio-{self.name}-close-{gen}")
-            closer.start()
+            self._let_go(s, handles, gen)
+
+    def _let_go(self, session: zenoh.Session, handles: list, gen: int) -> None:
+        closer = threading.Thread(target=self._dispose, args=(session, handles, gen), daemon=True,
+                                  name=f"radio-{self.name}-close-{gen}")
+        closer.start()
+        with self._cv:
             self._closers = [t for t in self._closers if t.is_alive()] + [closer]
 
     def _dispose(self, session: zenoh.Session, handles: list, gen: int) -> None:
@@ -197,17 +216,31 @@ class Radio:
             return
         self.log.info("%s: session %d closed", self.name, gen)
 
-    def close(self, timeout_s: float = 3.0) -> None:
-        """Stop the radio and close its sessions (waiting at most ``timeout_s`` for a stuck close:
-        its thread is a daemon, the process's exit ends it)."""
+    def begin_stop(self) -> None:
+        """Stop the radio without waiting for anything: no new session opens, the open one is let
+        go (closed on a thread of its own). A session being opened right now is closed by the
+        radio's thread once its open returns (at most the connect timeout, 1 s)."""
         with self._cv:
             self._stop = True
             self._cv.notify_all()
-        self._thread.join(timeout=5.0)
         self._close()
+
+    def unfinished(self, deadline: float) -> list[str]:
+        """Wait until ``deadline`` (``time.monotonic()``) for the radio's thread and its closes; the
+        names of those still running then (a close to a vanished peer), left to the process's end."""
+        with self._cv:
+            threads = [self._thread, *self._closers]
+        for t in threads:
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
+        with self._cv:  # a session opened late, while we waited, adds its closer
+            threads = [self._thread, *self._closers]
+        return [t.name for t in threads if t.is_alive()]
+
+    def close(self, timeout_s: float = 3.0) -> list[str]:
+        """Stop the radio and close its sessions, waiting at most ``timeout_s`` (see ``unfinished``)."""
         end = time.monotonic() + timeout_s
-        for t in self._closers:
-            t.join(timeout=max(0.0, end - time.monotonic()))
+        self.begin_stop()
+        return self.unfinished(end)
 
 
 def _warm_up(cav_id: str) -> None:
@@ -467,9 +500,21 @@ class Cav:
         self.node.ctx.emit("download", cav=self.id, ok=result.ok, reason=result.reason or "",
                            ms=result.latency_to_last_byte_ms, bytes=result.bytes_total)
 
-    def close(self) -> None:
+    def begin_stop(self) -> None:
+        """Every radio lets go of its session at once (see ``Radio.begin_stop``)."""
         for r in self.radios.values():
-            r.close()
+            r.begin_stop()
+
+    def unfinished(self, deadline: float) -> list[str]:
+        """The download thread and the radios' threads still running at ``deadline``."""
+        left = []
+        if self.download_thread is not None:
+            self.download_thread.join(timeout=max(0.0, deadline - time.monotonic()))
+            if self.download_thread.is_alive():
+                left.append(self.download_thread.name)
+        for r in self.radios.values():
+            left += r.unfinished(deadline)
+        return left
 
 
 class CavNode:
@@ -491,6 +536,7 @@ class CavNode:
         self.cavs = [Cav(self, ctx.plan.cavs[c]) for c in cav_ids]
         self.truth: dict[str, object] = {}
         self.steps: queue.Queue = queue.Queue(maxsize=8)
+        self.left_behind: list[str] = []  # what the stop could not wait for (see ``_stop``)
 
     def run(self) -> int:
         from testbed.nodes.world_node import truth_from_message
@@ -547,22 +593,59 @@ class CavNode:
                                  int(meta.get("k", -1)))
             return 0
         finally:
-            for h in handles:
-                try:
-                    h.undeclare() if hasattr(h, "undeclare") else None
-                except Exception:  # noqa: BLE001
-                    pass
-            for cav in self.cavs:
-                if cav.download_thread is not None:
-                    cav.download_thread.join(timeout=3.0)
-                cav.close()
-            for w in worlds:
-                w.close()
-            if 'direct' in locals() and direct is not None:
-                direct.close()
-            for t in self.tables.values():
-                t.close()
+            self._stop(handles, worlds + ([direct] if 'direct' in locals() and direct is not None else []))
+
+    def _stop(self, handles: list, sessions: list[zenoh.Session]) -> None:
+        """The stop, within ``STOP_BUDGET_S`` whatever zenoh does: every radio lets go of its session
+        at once, the download thread gets until the deadline to write its row, the tables are
+        flushed and closed, and the world and mirror sessions are closed on threads of their own.
+        Nothing here waits on zenoh without a bound: a close to a peer that is frozen or gone (the
+        RSU whose session the CAV was re-opening) blocks ~10 s, past the orchestrator's grace.
+        What is still running at the deadline is named in ``self.left_behind``; ``main`` then ends
+        the process without the interpreter's teardown."""
+        deadline = time.monotonic() + STOP_BUDGET_S
+        for cav in self.cavs:
+            cav.begin_stop()
+        for h in handles:
+            try:
+                h.undeclare() if hasattr(h, "undeclare") else None
+            except Exception:  # noqa: BLE001
+                pass
+        closers = [threading.Thread(target=_close_quietly, args=(s,), daemon=True, name=f"session-close-{i}")
+                   for i, s in enumerate(sessions)]
+        for t in closers:
+            t.start()
+        left: list[str] = []
+        for cav in self.cavs:
+            left += cav.unfinished(deadline)
+        for t in self.tables.values():
+            t.close()
+        for t in closers:
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
+        self.left_behind = left + [t.name for t in closers if t.is_alive()]
+
+
+def _close_quietly(session: zenoh.Session) -> None:
+    try:
+        session.close()
+    except Exception:  # noqa: BLE001 - the stop goes on
+        pass
 
 
 def main(ctx: NodeContext, cav_ids: list[str]) -> int:
-    return CavNode(ctx, cav_ids).run()
+    """Run the CAVs until told to stop; then end the process at once, tables closed and logs flushed.
+
+    The interpreter's own teardown is skipped (``os._exit``): it would drop the zenoh sessions still
+    closing (each drop waits for zenoh's close, ~10 s to a vanished peer) and end daemon threads
+    that are inside zenoh's runtime, which aborts the process ("FATAL: exception not rethrown",
+    exit -6). Only a normal return ends this way; an exception goes up as it always did."""
+    node = CavNode(ctx, cav_ids)
+    code = node.run()
+    if node.left_behind:
+        ctx.log.warning("stopped with %s still running (a session to a peer that is gone): left to the "
+                        "process's end", ", ".join(node.left_behind))
+    ctx.log.info("stopped: exit %d", code)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
