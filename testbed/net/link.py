@@ -114,6 +114,11 @@ class _Pipeline:
         self.reorder = ProbabilityGate(spec.reorder.p, streams["reorder"])
         self.corrupt_bit = streams["corrupt_bit"]
         self.transparent = spec.is_transparent
+        # A constant delay and nothing else that draws or queues: admit_fast may decide a datagram
+        # without the general path (it draws nothing there either, so the streams stay aligned).
+        fixed = (self.delay.constant and spec.loss.model == "none" and self.server is None
+                 and not self.duplicate.p and not self.corrupt.p and not self.reorder.p)
+        self.fixed_delay_ns = self.delay.base_ns if fixed else -1
 
 
 class DirectionModel:
@@ -168,6 +173,24 @@ class DirectionModel:
         if p.duplicate.p and p.duplicate.hit():
             out.append(self._one(p, t_ns, payload_bytes, wire, fragments, 1))
         return out
+
+    def admit_fast(self, t_ns: int, payload_bytes: int) -> int:
+        """Egress time of a datagram when this direction only delays by a constant, else -1.
+
+        The relays' per-packet path: what ``admit_datagram`` returns as its one
+        ``(DELIVERED, egress, 0, -1)`` for such a direction, without building
+        the list and tuples. -1 (the link is down, the datagram exceeds the MTU,
+        or the direction has any other impairment) means: ask ``admit_datagram``.
+        """
+        p = self._p
+        delay = p.fixed_delay_ns
+        if delay < 0 or payload_bytes + UDP_IPV4_OVERHEAD_BYTES > p.mtu or not self.state.is_up(t_ns):
+            return -1
+        egress = t_ns + delay
+        if egress < self.last_egress_ns:
+            egress = self.last_egress_ns
+        self.last_egress_ns = egress
+        return egress
 
     def _one(self, p: _Pipeline, t_ns: int, payload: int, wire: int, fragments, copy: int):
         loss = p.copy_loss if copy else p.loss

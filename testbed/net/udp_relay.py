@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import socket
 import time
+from collections import deque
 from typing import TYPE_CHECKING
 
 from testbed.net.impairments import flip_bit
@@ -75,6 +76,8 @@ class UdpRelay:
         self._kernel_drops_listen = 0
         self._closed = False
         self._rejected_clients = 0
+        #: per direction, the datagrams waiting for their egress time, in egress order (``_schedule``)
+        self._due: tuple[deque[tuple], deque[tuple]] = (deque(), deque())
 
     def start(self) -> None:
         self.reactor.add_reader(self.sock, self._on_listen_readable)
@@ -155,19 +158,95 @@ class UdpRelay:
     def _admit(self, direction: int, data: bytes, t_ns: int, out_sock, dest, client: _Client, src, dst) -> None:
         model = self.link.directions[direction]
         if model.transparent and model.state.is_up(t_ns) and len(data) + 28 <= model.spec.mtu:
-            self._send((out_sock, dest, data, direction, t_ns, t_ns, 0, False, client.flow, src, dst))
+            self._send((t_ns, out_sock, dest, data, direction, t_ns, 0, False, client.flow, src, dst))
+            return
+        egress_ns = model.admit_fast(t_ns, len(data))
+        if egress_ns >= 0:
+            self._schedule(direction, (egress_ns, out_sock, dest, data, direction, t_ns, 0, False, client.flow,
+                                       src, dst))
             return
         for fate, egress_ns, copy, bit in model.admit_datagram(t_ns, len(data)):
             if fate != DELIVERED:
                 self._count(direction, fate, len(data), t_ns, client.flow, -1, copy)
                 continue
             payload = data if bit < 0 else flip_bit(data, bit)
-            item = (out_sock, dest, payload, direction, t_ns, egress_ns, copy, bit >= 0, client.flow, src, dst)
-            self.reactor.call_at(egress_ns, self._send, item)
+            self._schedule(direction, (egress_ns, out_sock, dest, payload, direction, t_ns, copy, bit >= 0,
+                                       client.flow, src, dst))
+
+    def _schedule(self, direction: int, item: tuple) -> None:
+        """Queue a datagram for its egress time (``item[0]``).
+
+        The model never lets a direction's egress go back in time except for a
+        reordered datagram, so each direction keeps a FIFO in egress order with
+        one reactor timer for its head: a burst due together costs one timer and
+        one callback, not one each. A datagram due before the FIFO's tail (a
+        reordered one) gets a timer of its own.
+        """
+        due = self._due[direction]
+        if due:
+            if item[0] >= due[-1][0]:
+                due.append(item)
+            else:
+                self.reactor.call_at(item[0], self._send, item)
+            return
+        due.append(item)
+        self.reactor.call_at(item[0], self._fire, direction)
+
+    def _fire(self, direction: int) -> None:
+        """Send every queued datagram of ``direction`` whose egress time has come; re-arm for the next.
+
+        Never early: a datagram leaves only once the clock has reached its time.
+        The reactor counted the head's lateness; the rest of a late batch is
+        counted here, by the same rule (later than the spin lead).
+        """
+        if self._closed:
+            return
+        due = self._due[direction]
+        now_ns = time.time_ns
+        now = now_ns()
+        late_ns = self.reactor.spin_ns
+        packet_log, pcap, counters = self.packet_log, self.pcap, self.link.counters
+        sent = nbytes = late = 0
+        first = True
+        try:
+            while due:
+                item = due[0]
+                t_sched = item[0]
+                if t_sched > now:
+                    now = now_ns()
+                    if t_sched > now:
+                        break
+                due.popleft()
+                _, out_sock, dest, payload, _, t_in, copy, corrupted, flow, src, dst = item
+                t_out = now_ns()
+                try:
+                    if dest is None:
+                        out_sock.send(payload)
+                    else:
+                        out_sock.sendto(payload, dest)
+                except OSError as exc:
+                    log.debug("udp relay %s: send error %s", self.address, exc)
+                    self._count(direction, ERROR, len(payload), t_in, flow, -1, copy)
+                    continue
+                if not first and t_out - t_sched > late_ns:
+                    late += 1
+                first = False
+                sent += 1
+                nbytes += len(payload)
+                if packet_log is not None:
+                    packet_log.record(t_in, t_out, len(payload), direction, DELIVERED, flow, copy, corrupted, t_sched)
+                if pcap is not None:
+                    pcap.udp(t_out, src, dst, payload, self.link.directions[direction].spec.mtu)
+        finally:
+            if sent:
+                counters.add(direction, DELIVERED, nbytes, sent)
+            self.reactor.late_timers += late
+        if due:
+            self.reactor.call_at(due[0][0], self._fire, direction)
 
     def _send(self, item: tuple) -> None:
         """Send one datagram now; the log gets its actual send time beside the model's (``t_sched``)."""
-        out_sock, dest, payload, direction, t_in, t_sched, copy, corrupted, flow, src, dst = item
+        t_sched, out_sock, dest, payload, direction, t_in, copy, corrupted, flow, src, dst = item
         if self._closed:
             return
         t_out = time.time_ns()

@@ -523,3 +523,51 @@ def test_default_retransmit_is_one_base_rtt():
 
 def test_retransmit_ns_is_rounded_not_truncated():
     assert make_link(top={"tcp": {"retransmit_ms": 1.001}}).down.retransmit_ns == 1_001_000
+
+
+FAST_ELIGIBLE = dict(delay={"base_ms": 5.0}, mtu=1500)
+
+
+@pytest.mark.parametrize("both, takes_fast", [
+    (FAST_ELIGIBLE, True),
+    (dict(delay={"base_ms": 5.0, "jitter_ms": 1.0}), False),
+    (dict(delay={"base_ms": 5.0}, loss={"model": "bernoulli", "p": 0.1}), False),
+    (dict(delay={"base_ms": 5.0}, rate={"mbps": 5.0, "queue_bytes": 20_000}), False),
+    (dict(delay={"base_ms": 5.0}, duplicate={"p": 0.05}), False),
+    (dict(delay={"base_ms": 5.0}, corrupt={"p": 0.05}), False),
+    (dict(delay={"base_ms": 5.0}, reorder={"p": 0.05}), False),
+    (BUSY, False),
+])
+def test_admit_fast_equals_the_general_path(both, takes_fast):
+    """The relays' fast path decides exactly what ``admit_datagram`` decides, packet for packet,
+    on a seeded stream with outages, oversize datagrams and arrivals closer than the order line;
+    a direction with any draw or queue never takes it."""
+    top = {"outages": [{"start_s": 0.2, "duration_s": 0.1}]}
+    fast, general = make_link(7, top, **both), make_link(7, top, **both)
+    arrivals = poisson_arrivals(3, 2000, 0.3 * MS)
+    sizes = np.random.default_rng(4).choice([0, 200, 1472, 1473, 3000], size=len(arrivals))
+    taken = 0
+    for t, size in zip(arrivals.tolist(), sizes.tolist()):
+        expected = general.up.admit_datagram(t, size)
+        egress = fast.up.admit_fast(t, size)
+        if egress >= 0:
+            taken += 1
+            assert [(Fate.DELIVERED, egress, 0, -1)] == expected
+        else:
+            assert fast.up.admit_datagram(t, size) == expected
+    if takes_fast:
+        # every datagram that fits the MTU while the link is up, and nothing else
+        assert 0 < taken < len(arrivals)
+        assert taken == sum(1 for t, s in zip(arrivals.tolist(), sizes.tolist())
+                            if s + 28 <= 1500 and fast.is_up(t))
+    else:
+        assert taken == 0
+
+
+def test_admit_fast_keeps_egress_order_behind_earlier_packets():
+    """A fixed delay cannot reorder, but the order line still holds an arrival stamped earlier than
+    its predecessor (two relay sockets of one direction) behind it, as the general path does."""
+    link = make_link(1, **FAST_ELIGIBLE)
+    first = link.up.admit_fast(START + 10 * MS, 200)
+    second = link.up.admit_fast(START + 9 * MS, 200)
+    assert first == START + 15 * MS and second == first

@@ -565,3 +565,31 @@ def test_a_starved_relay_reports_late_packets_and_kernel_drops_not_loss(tmp_path
     assert counters["up"]["lost"]["packets"] == 0 and row["delivered"] == row["packets"]
     log = read_packet_log(log_path)
     assert set(log.fate.astype(str)) == {"delivered"} and len(log) == row["packets"]
+
+
+def test_udp_batches_and_reordered_datagrams_leave_at_their_times(tmp_path, no_leaks):
+    """Bursts due together leave from one FIFO timer and reordered datagrams from timers of their own:
+    every datagram arrives, none leaves before the model's egress time, and the log's scheduled
+    times are those the same seeded model decides for the logged arrivals, reordered ones included."""
+    import numpy as np
+
+    from testbed.net.link import Link
+
+    sink = udp_sink()
+    log_path = tmp_path / "link.parquet"
+    profile = make_profile(delay={"base_ms": 5.0, "jitter_ms": 2.0}, reorder={"p": 0.3})
+    with LinkRelay(profile, udp=[(LOCAL, sink.getsockname())], seed=3, log_path=log_path) as relay:
+        sender = udp_client()
+        send_paced(sender, relay.udp_addresses[0], [struct.pack("<I", i) + b"x" * 96 for i in range(300)], relay,
+                   window=100)
+        sender.close()
+    sink.close()
+    delivered, err = errors_ns(read_packet_log(log_path))
+    assert len(delivered) == 300
+    assert err.min() >= 0  # never early, from the FIFO or from a reordered datagram's own timer
+    ordered = delivered.sort_values("ingress_ns", kind="stable")
+    scheduled = ordered.scheduled_ns.to_numpy(dtype="int64")
+    assert (np.diff(scheduled) < 0).any()  # some jumped the delay line
+    model = Link(profile, seed=3).up
+    expected = [model.admit_datagram(int(t), int(n))[0][1] for t, n in zip(ordered.ingress_ns, ordered["bytes"])]
+    assert scheduled.tolist() == expected
