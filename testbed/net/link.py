@@ -255,6 +255,24 @@ class DirectionModel:
         self.last_egress_ns = int(egress[-1])
         return StreamAdmission(egress, np.cumsum(sizes), sizes, retrans)
 
+    def admit_segment_fast(self, t_ns: int, payload_bytes: int) -> int:
+        """Egress time of a stream chunk that fits one segment, when this direction only delays
+        by a constant; else -1 (ask ``admit_stream``).
+
+        What ``admit_stream`` schedules for such a chunk (no loss, so no
+        retransmission; no serializer), as one int instead of four arrays: the
+        TCP relay's per-record path at thousands of small writes a second.
+        """
+        p = self._p
+        delay = p.fixed_delay_ns
+        if delay < 0 or not 0 < payload_bytes <= p.mtu - TCP_IPV4_OVERHEAD_BYTES:
+            return -1
+        egress = t_ns + delay
+        if egress < self.last_egress_ns:
+            egress = self.last_egress_ns
+        self.last_egress_ns = egress
+        return egress
+
     def hold(self, t_ns: int) -> None:
         """A stream found the link down at ``t_ns``: nothing it had scheduled after that left.
 

@@ -38,6 +38,7 @@ import errno
 import logging
 import socket
 import time
+from bisect import bisect_right
 from collections import deque
 from typing import TYPE_CHECKING
 
@@ -166,6 +167,11 @@ class _Pipe:
     def _admit(self, data: bytes, t_in: int, t_ns: int) -> _Block:
         """Schedule ``data`` through the link from ``t_ns``; ``t_in`` is when the relay first had it."""
         model = self.model
+        egress = model.admit_segment_fast(t_ns, len(data))
+        if egress >= 0:
+            # one segment at a fixed delay: plain tuples, no arrays (see _delivered)
+            n = len(data)
+            return _Block(data, t_in, (egress,), (n,), (n,))
         if model.transparent:
             # one due-now entry for the whole chunk; segments are counted at the MSS when delivered
             return _Block(data, t_in, np.full(1, t_ns, dtype=np.int64), np.array([len(data)], dtype=np.int64), None)
@@ -232,7 +238,10 @@ class _Pipe:
             if self.held:
                 self._readmit(now)
             block = self.pending[0]
-            k = int(np.searchsorted(block.egress, now + COALESCE_NS, side="right"))
+            if type(block.egress) is tuple:
+                k = bisect_right(block.egress, now + COALESCE_NS)
+            else:
+                k = int(np.searchsorted(block.egress, now + COALESCE_NS, side="right"))
             target = int(block.end[k - 1]) if k > 0 else 0
             if target > block.sent:
                 try:
@@ -277,6 +286,19 @@ class _Pipe:
             sizes = np.minimum(offsets + mss, sent) - offsets
             block.done_segments = sent
             scheduled = np.full(len(sizes), block.egress[0], dtype=np.int64)  # the whole chunk was due at once
+        elif type(block.sizes) is tuple:  # one segment (DirectionModel.admit_segment_fast)
+            size = block.sizes[0]
+            if block.done_segments or block.sent < size:
+                return
+            block.done_segments = 1
+            relay.link.counters.add(self.direction, DELIVERED, size)
+            if relay.packet_log is not None:
+                relay.packet_log.record(block.t_in, t_out, size, self.direction, DELIVERED, self.conn.flow, 0, False,
+                                        block.egress[0])
+            if relay.pcap is not None:
+                relay.pcap.tcp_data(self.conn.id, "up" if self.direction == UP else "down", t_out,
+                                    memoryview(block.data)[:size])
+            return
         else:
             first = block.done_segments
             last = int(np.searchsorted(block.end, block.sent, side="right"))

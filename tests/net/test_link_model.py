@@ -571,3 +571,33 @@ def test_admit_fast_keeps_egress_order_behind_earlier_packets():
     first = link.up.admit_fast(START + 10 * MS, 200)
     second = link.up.admit_fast(START + 9 * MS, 200)
     assert first == START + 15 * MS and second == first
+
+
+@pytest.mark.parametrize("both, takes_fast", [
+    (FAST_ELIGIBLE, True),
+    (dict(delay={"base_ms": 5.0, "jitter_ms": 1.0}), False),
+    (dict(delay={"base_ms": 5.0}, loss={"model": "bernoulli", "p": 0.1}), False),
+    (dict(delay={"base_ms": 5.0}, rate={"mbps": 5.0, "queue_bytes": 20_000}), False),
+])
+def test_admit_segment_fast_equals_admit_stream(both, takes_fast):
+    """The TCP relay's one-segment fast path schedules what ``admit_stream`` schedules for the same
+    chunk, chunk for chunk (arrivals closer than the order line included); a chunk of more than one
+    segment, or a direction with loss, jitter or a serializer, never takes it."""
+    fast, general = make_link(5, **both), make_link(5, **both)
+    arrivals = poisson_arrivals(8, 1500, 0.2 * MS)
+    arrivals[::7] -= 1 * MS  # some stamped before their predecessor's egress - delay
+    sizes = np.random.default_rng(9).choice([1, 200, 1460, 1461, 5000], size=len(arrivals))
+    taken = 0
+    for t, size in zip(arrivals.tolist(), sizes.tolist()):
+        adm = general.up.admit_stream(t, size)
+        egress = fast.up.admit_segment_fast(t, size)
+        if egress >= 0:
+            taken += 1
+            assert adm.egress_ns.tolist() == [egress] and adm.retransmissions.tolist() == [0]
+        else:
+            again = fast.up.admit_stream(t, size)
+            assert again.egress_ns.tolist() == adm.egress_ns.tolist()
+    if takes_fast:
+        assert taken == int((sizes <= 1460).sum())
+    else:
+        assert taken == 0
