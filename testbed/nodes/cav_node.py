@@ -505,16 +505,17 @@ class Cav:
         for r in self.radios.values():
             r.begin_stop()
 
-    def unfinished(self, deadline: float) -> list[str]:
-        """The download thread and the radios' threads still running at ``deadline``."""
-        left = []
-        if self.download_thread is not None:
-            self.download_thread.join(timeout=max(0.0, deadline - time.monotonic()))
-            if self.download_thread.is_alive():
-                left.append(self.download_thread.name)
-        for r in self.radios.values():
-            left += r.unfinished(deadline)
-        return left
+    def download_unfinished(self, deadline: float) -> list[str]:
+        """Wait until ``deadline`` for the download thread (its ``downloads`` row); its name if it still runs."""
+        t = self.download_thread
+        if t is None:
+            return []
+        t.join(timeout=max(0.0, deadline - time.monotonic()))
+        return [t.name] if t.is_alive() else []
+
+    def radios_unfinished(self, deadline: float) -> list[str]:
+        """The radios' threads still running at ``deadline`` (see ``Radio.unfinished``)."""
+        return [name for r in self.radios.values() for name in r.unfinished(deadline)]
 
 
 class CavNode:
@@ -601,9 +602,11 @@ class CavNode:
         flushed and closed, and the world and mirror sessions are closed on threads of their own.
         Nothing here waits on zenoh without a bound: a close to a peer that is frozen or gone (the
         RSU whose session the CAV was re-opening) blocks ~10 s, past the orchestrator's grace.
-        What is still running at the deadline is named in ``self.left_behind``; ``main`` then ends
-        the process without the interpreter's teardown."""
+        The tables are closed before the wait for the closes, so that their conversion does not
+        come on top of it. What is still running at the deadline is named in ``self.left_behind``;
+        ``main`` then ends the process without the interpreter's teardown."""
         deadline = time.monotonic() + STOP_BUDGET_S
+        self.ctx.log.info("stopping: sessions let go, at most %.1f s for the closes", STOP_BUDGET_S)
         for cav in self.cavs:
             cav.begin_stop()
         for h in handles:
@@ -615,11 +618,10 @@ class CavNode:
                    for i, s in enumerate(sessions)]
         for t in closers:
             t.start()
-        left: list[str] = []
-        for cav in self.cavs:
-            left += cav.unfinished(deadline)
+        left = [name for cav in self.cavs for name in cav.download_unfinished(deadline)]
         for t in self.tables.values():
             t.close()
+        left += [name for cav in self.cavs for name in cav.radios_unfinished(deadline)]
         for t in closers:
             t.join(timeout=max(0.0, deadline - time.monotonic()))
         self.left_behind = left + [t.name for t in closers if t.is_alive()]
