@@ -593,3 +593,29 @@ def test_udp_batches_and_reordered_datagrams_leave_at_their_times(tmp_path, no_l
     model = Link(profile, seed=3).up
     expected = [model.admit_datagram(int(t), int(n))[0][1] for t, n in zip(ordered.ingress_ns, ordered["bytes"])]
     assert scheduled.tolist() == expected
+
+
+def test_tcp_small_records_take_one_segment_each_and_leave_at_their_time(tmp_path, tcp_echo, no_leaks):
+    """Records written one by one, each read as a chunk of one segment (the model's one-segment fast
+    path): the echo is intact and in order, each delivered row is one record, scheduled exactly
+    5 ms after its admission, and written no earlier than the relay's coalescing allows."""
+    from testbed.net.tcp_relay import COALESCE_NS
+
+    log_path = tmp_path / "link.parquet"
+    records = [struct.pack("<I", i) + os.urandom(196) for i in range(60)]
+    with LinkRelay(make_profile(delay={"base_ms": 5.0}), tcp=[(LOCAL, tcp_echo.address)],
+                   log_path=log_path) as relay:
+        sock = socket.create_connection(relay.tcp_addresses[0], timeout=DEADLINE_S)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        echoed = bytearray()
+        for i, record in enumerate(records):
+            sock.sendall(record)
+            while len(echoed) < 200 * (i + 1):  # one record through and back before the next
+                echoed.extend(sock.recv(1 << 16))
+        sock.close()
+    assert bytes(echoed) == b"".join(records)
+    for direction in ("up", "down"):
+        segments, err = errors_ns(read_packet_log(log_path), direction, "tcp")
+        assert (segments["bytes"] == 200).all() and len(segments) == len(records)
+        assert ((segments.scheduled_ns - segments.ingress_ns) == 5_000_000).all()
+        assert err.min() >= -COALESCE_NS
