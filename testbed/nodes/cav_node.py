@@ -30,6 +30,12 @@ download thread, control on the world bus, table rows). A CP stream that went si
 link down) is noticed at the first step where the newest message is older than ``max_age_s``:
 the CAV then stays on (or falls back to) its onboard planner.
 
+The stop (``stop`` on stdin, SIGTERM, SIGINT) takes at most ``STOP_BUDGET_S`` plus the tables'
+conversion, whatever zenoh is doing: a zenoh close to a peer that is frozen or gone (an RSU whose
+Wi-Fi session the CAV is re-opening) blocks ~10 s, past the orchestrator's grace, so every session
+is closed on a thread of its own and left running at the deadline, and the process ends with
+``os._exit`` once its tables are closed and its log flushed (``CavNode._stop``, ``main``).
+
 Tables: ``cp_rx`` (one row per CP message received: latency, seq, bytes),
 ``cp_direct`` (the same messages over the direct path: the middleware's own
 cost), ``cp_rejects`` (malformed messages, by reason), ``cav_state`` (one row
