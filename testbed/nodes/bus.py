@@ -71,6 +71,8 @@ import os
 import random
 import socket
 import tempfile
+import threading
+import time
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -78,8 +80,8 @@ import zenoh
 
 from testbed.runs.scenario import LOWLATENCY_MAX_BYTES
 
-__all__ = ["peer", "client_via", "router", "free_port", "free_udp_port", "reserve_ports", "release_ports",
-           "endpoint", "K", "LOWLATENCY_MAX_BYTES"]
+__all__ = ["peer", "client_via", "router", "start_closing", "still_closing", "free_port", "free_udp_port",
+           "reserve_ports", "release_ports", "endpoint", "K", "LOWLATENCY_MAX_BYTES"]
 
 
 
@@ -169,6 +171,34 @@ def client_via(endpoint_: str, timeout_ms: int = 2000, lowlatency: bool = False)
     c.insert_json5("connect/timeout_ms", str(int(timeout_ms)))
     c.insert_json5("connect/exit_on_failure", "true")
     return zenoh.open(c)
+
+
+def start_closing(sessions: Iterable[zenoh.Session], name: str = "session-close") -> list[threading.Thread]:
+    """Close each session on a daemon thread of its own, now: a node's stop must not wait on one.
+
+    zenoh 1.10's close of a session whose peer is frozen or gone blocks for ~10 s
+    (eclipse-zenoh/zenoh#2675), longer than the orchestrator's grace before SIGTERM; and a
+    SIGTERM that lands inside zenoh's runtime can abort the process. Join with ``still_closing``."""
+    def close(session: zenoh.Session) -> None:
+        try:
+            session.close()
+        except Exception:  # noqa: BLE001 - the stop goes on
+            pass
+
+    threads = [threading.Thread(target=close, args=(s,), daemon=True, name=f"{name}-{i}")
+               for i, s in enumerate(sessions)]
+    for t in threads:
+        t.start()
+    return threads
+
+
+def still_closing(threads: Iterable[threading.Thread], deadline: float) -> list[str]:
+    """Wait for ``start_closing``'s threads until ``deadline`` (``time.monotonic``); the names of those
+    still closing then (the node ends its process without them: ``os._exit``)."""
+    threads = list(threads)
+    for t in threads:
+        t.join(timeout=max(0.0, deadline - time.monotonic()))
+    return [t.name for t in threads if t.is_alive()]
 
 
 def datagram_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

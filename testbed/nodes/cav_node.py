@@ -46,10 +46,7 @@ step), ``downloads`` / ``download_chunks``, ``capacity``.
 from __future__ import annotations
 
 import json
-import logging
-import os
 import queue
-import sys
 import threading
 import time
 
@@ -68,19 +65,13 @@ from testbed.nodes.cav_logic import (
     radio_wants,
 )
 from testbed.nodes.rsu_logic import rsu_map_origin
-from testbed.nodes.runtime import NodeContext, unpack_arrays
+from testbed.nodes.runtime import STOP_BUDGET_S, NodeContext, end_process, unpack_arrays
 from testbed.nodes.transport import ZenohTransport
 from testbed.rl.kinematics import BicycleState
 from testbed.runs.plan import CavPlan, Plan
 from testbed.runs.tables import Table
 
 __all__ = ["cav_ranges", "radio_wants", "RADIO_LINK", "V2I_LINKS", "Radio", "Cav", "CavNode", "main"]
-
-
-#: the most the CAV's stop waits for its threads and zenoh's closes: the orchestrator SIGTERMs a node
-#: that has not exited 4 s after ``stop`` (half its ``STOP_GRACE_S``), and the tables' conversion to
-#: Parquet comes on top
-STOP_BUDGET_S = 2.0
 
 
 def _ms(t_ns: int | None, t0_ns: int | None) -> float | None:
@@ -620,40 +611,16 @@ class CavNode:
                 h.undeclare() if hasattr(h, "undeclare") else None
             except Exception:  # noqa: BLE001
                 pass
-        closers = [threading.Thread(target=_close_quietly, args=(s,), daemon=True, name=f"session-close-{i}")
-                   for i, s in enumerate(sessions)]
-        for t in closers:
-            t.start()
+        closers = bus.start_closing(sessions)
         left = [name for cav in self.cavs for name in cav.download_unfinished(deadline)]
         for t in self.tables.values():
             t.close()
         left += [name for cav in self.cavs for name in cav.radios_unfinished(deadline)]
-        for t in closers:
-            t.join(timeout=max(0.0, deadline - time.monotonic()))
-        self.left_behind = left + [t.name for t in closers if t.is_alive()]
-
-
-def _close_quietly(session: zenoh.Session) -> None:
-    try:
-        session.close()
-    except Exception:  # noqa: BLE001 - the stop goes on
-        pass
+        self.left_behind = left + bus.still_closing(closers, deadline)
 
 
 def main(ctx: NodeContext, cav_ids: list[str]) -> int:
-    """Run the CAVs until told to stop; then end the process at once, tables closed and logs flushed.
-
-    The interpreter's own teardown is skipped (``os._exit``): it would drop the zenoh sessions still
-    closing (each drop waits for zenoh's close, ~10 s to a vanished peer) and end daemon threads
-    that are inside zenoh's runtime, which aborts the process ("FATAL: exception not rethrown",
-    exit -6). Only a normal return ends this way; an exception goes up as it always did."""
+    """Run the CAVs until told to stop; then end the process at once (``runtime.end_process``).
+    Only a normal return ends this way; an exception goes up as it always did."""
     node = CavNode(ctx, cav_ids)
-    code = node.run()
-    if node.left_behind:
-        ctx.log.warning("stopped with %s still running (a session to a peer that is gone): left to the "
-                        "process's end", ", ".join(node.left_behind))
-    ctx.log.info("stopped: exit %d", code)
-    logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    end_process(ctx, node.run(), node.left_behind)

@@ -45,7 +45,7 @@ import zenoh
 from testbed.bundles.store import AgentStore
 from testbed.nodes import bus
 from testbed.nodes.rsu_logic import RESUME_ENV, Resume, RsuConfig, RsuLogic, Stall, StallWatch, rsu_map_origin
-from testbed.nodes.runtime import NodeContext
+from testbed.nodes.runtime import STOP_BUDGET_S, NodeContext, end_process
 from testbed.nodes.world_node import truth_from_message
 from testbed.runs.tables import Table
 
@@ -75,6 +75,8 @@ def answer_agents(store, query: zenoh.Query, prefix: str) -> tuple[str, int, str
 
 class RsuNode:
     def __init__(self, ctx: NodeContext) -> None:
+        #: what was still closing at the stop's deadline (``runtime.end_process`` names it)
+        self.left_behind: list[str] = []
         from testbed.twin.perception import RsuPerception
         from testbed.twin.traffic import load_twin_profile
         from testbed.twin.world import resolve_intersection
@@ -188,9 +190,10 @@ class RsuNode:
                 raise
             # re-executed while the run was being stopped: the world is gone, and so is the work
             ctx.log.info("stopped while it re-executed itself, before the world could be reached (%s)", exc)
+            closers = bus.start_closing([self.session])
             for table in (self.cp_tx, self.served, self.stalls):
                 table.close()
-            self.session.close()
+            self.left_behind = bus.still_closing(closers, time.monotonic() + STOP_BUDGET_S)
             return 0
         try:
             token = self.session.liveliness().declare_token(bus.K.alive(ctx.id))
@@ -220,11 +223,13 @@ class RsuNode:
                 e.undeclare()
             return 0
         finally:
+            # bounded, as the CAV's: a close to a peer that is frozen or gone blocks ~10 s (bus.start_closing)
+            deadline = time.monotonic() + STOP_BUDGET_S
+            closers = bus.start_closing([world, self.session])
             self.cp_tx.close()
             self.served.close()
             self.stalls.close()
-            world.close()
-            self.session.close()
+            self.left_behind = bus.still_closing(closers, deadline)
 
     def _check_stall(self, watch: StallWatch) -> Stall | None:
         continued, self._continued = self._continued, False
@@ -281,4 +286,6 @@ class RsuNode:
 
 
 def main(ctx: NodeContext) -> int:
-    return RsuNode(ctx).run()
+    """Run the RSU until told to stop; then end the process at once (``runtime.end_process``)."""
+    node = RsuNode(ctx)
+    end_process(ctx, node.run(), node.left_behind)

@@ -19,6 +19,7 @@ import signal
 import sys
 import threading
 import time
+import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,29 @@ from testbed.config import json_default
 from testbed.runs.plan import Plan, load_plan
 
 __all__ = ["NodeContext", "pack_arrays", "unpack_arrays", "die_with_parent"]
+
+
+#: the most a node's stop waits for its threads and zenoh's closes: the orchestrator SIGTERMs a node
+#: that has not exited 4 s after ``stop`` (half its ``STOP_GRACE_S``), and the tables' conversion to
+#: Parquet comes on top
+STOP_BUDGET_S = 2.0
+
+
+def end_process(ctx: NodeContext, code: int, left_behind: list[str]) -> typing.NoReturn:
+    """End a node's process at once after its normal return, tables closed and logs flushed.
+
+    The interpreter's own teardown is skipped (``os._exit``): it would drop the zenoh sessions still
+    closing (each drop waits for zenoh's close, ~10 s to a vanished peer) and end daemon threads
+    that are inside zenoh's runtime, which aborts the process ("FATAL: exception not rethrown",
+    exit -6). ``left_behind``: what was still closing at the stop's deadline, named in the log."""
+    if left_behind:
+        ctx.log.warning("stopped with %s still running (a session to a peer that is gone): left to the "
+                        "process's end", ", ".join(left_behind))
+    ctx.log.info("stopped: exit %d", code)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def die_with_parent() -> None:
