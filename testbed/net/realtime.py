@@ -36,9 +36,9 @@ rest did not.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import dataclasses
 import errno
+import functools
 import gc
 import logging
 import os
@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from testbed.config import read_yaml
 from testbed.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -60,7 +61,7 @@ CLOCK_REALTIME = 0
 TFD_NONBLOCK = 0o4000
 TFD_CLOEXEC = 0o2000000
 TFD_TIMER_ABSTIME = 1
-MCL_CURRENT, MCL_FUTURE = 1, 2
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
 @dataclass(frozen=True)
@@ -165,13 +166,7 @@ def load_config(name_or_path: str | Path) -> RealtimeConfig:
     path = Path(name_or_path)
     if not path.is_file():
         raise UserError(f"realtime config {name_or_path!r}: no such preset or file; presets: {', '.join(PRESETS)}")
-    import yaml
-
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise UserError(f"{path}: not valid YAML: {exc}") from None
-    return config_from_mapping(data, str(path))
+    return config_from_mapping(read_yaml(path) or {}, str(path))
 
 
 #: Environment variable naming the realtime config (preset or YAML file) of every reactor created
@@ -218,8 +213,11 @@ class RealtimeState:
         return text
 
 
+@functools.cache
 def _libc() -> ctypes.CDLL:
-    return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+    """The C library the process already has loaded (its own symbols, as ``reactor`` does):
+    ``ctypes.util.find_library`` runs ``ldconfig`` in a subprocess, 130 ms at every relay start."""
+    return ctypes.CDLL(None, use_errno=True)
 
 
 def _why(exc: BaseException) -> str:
@@ -234,9 +232,15 @@ def set_fifo(priority: int) -> None:
 
 
 def lock_memory() -> None:
-    """mlockall(MCL_CURRENT | MCL_FUTURE); raises OSError when refused."""
+    """mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT); raises OSError when refused.
+
+    MCL_ONFAULT (Linux 4.4) locks the pages that are resident and each later one as it is first
+    touched, instead of faulting in every mapping of the process at once: that took 110-140 ms in
+    a links process on an idle host and 1-2 s on a busy one, at every relay start, against 9 ms,
+    and without it each new thread stack (8 MB) would be populated whole. A page once touched
+    stays resident either way, which is what a fired timer needs."""
     libc = _libc()
-    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) != 0:
         err = ctypes.get_errno()
         raise OSError(err, os.strerror(err))
 
