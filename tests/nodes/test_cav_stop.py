@@ -3,8 +3,8 @@
 One real CAV node process (``ldt node cav``) and no ``ldt run``: the world bus and the TCP radios'
 far end are a zenoh peer in this test process (alive all along); the Wi-Fi radio's far end, with
 the RSU's liveliness token, is a small process that is frozen (SIGSTOP), as a stalled RSU is.
-The CAV notices the RSU gone and re-opens its Wi-Fi session to it (``cav_logic``'s
-``DEAD_REOPEN_S`` path); then it is told ``stop``. It must exit 0 before the orchestrator would
+The CAV notices the silence (or the RSU gone) and re-opens its Wi-Fi session to it (``cav_logic``'s
+watchdog); then it is told ``stop``. It must exit 0 before the orchestrator would
 SIGTERM it (half its ``STOP_GRACE_S``), its tables flushed and closed. Before the fix the stop
 waited on zenoh's close of the dead session (~10 s) and the interpreter's teardown, and the
 orchestrator's SIGTERM landed inside a zenoh call (exit -15 or -6).
@@ -112,7 +112,10 @@ def test_cav_stops_within_the_grace_while_reopening_to_a_frozen_rsu(tmp_path: Pa
             time.sleep(0.05)
         assert rx.is_file() and rx.stat().st_size, "no CP reached the CAV"
         frozen.send_signal(signal.SIGSTOP)
-        _wait_for(log, "rsu-1 gone and no CP", node, 15.0)  # the re-open to the frozen RSU is under way
+        # the re-open to the frozen RSU is under way: asked by whichever watch fired first, the CP silence
+        # while its token was still alive or its token gone (cav_logic._watch); either way the radio is
+        # now connecting to a peer that does not answer
+        _wait_for(log, "Wi-Fi session re-opened", node, 15.0)
         assert node.stdin is not None
         node.stdin.write("stop\n")
         node.stdin.flush()
