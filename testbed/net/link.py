@@ -174,6 +174,13 @@ class DirectionModel:
             out.append(self._one(p, t_ns, payload_bytes, wire, fragments, 1))
         return out
 
+    def _in_order(self, egress: int) -> int:
+        """The delay line keeps order (netem's default): no packet leaves before the one ahead of it."""
+        if egress < self.last_egress_ns:
+            egress = self.last_egress_ns
+        self.last_egress_ns = egress
+        return egress
+
     def admit_fast(self, t_ns: int, payload_bytes: int) -> int:
         """Egress time of a datagram when this direction only delays by a constant, else -1.
 
@@ -186,11 +193,7 @@ class DirectionModel:
         delay = p.fixed_delay_ns
         if delay < 0 or payload_bytes + UDP_IPV4_OVERHEAD_BYTES > p.mtu or not self.state.is_up(t_ns):
             return -1
-        egress = t_ns + delay
-        if egress < self.last_egress_ns:
-            egress = self.last_egress_ns
-        self.last_egress_ns = egress
-        return egress
+        return self._in_order(t_ns + delay)
 
     def _one(self, p: _Pipeline, t_ns: int, payload: int, wire: int, fragments, copy: int):
         loss = p.copy_loss if copy else p.loss
@@ -212,10 +215,7 @@ class DirectionModel:
         if p.reorder.p and p.reorder.hit():
             egress = finish  # jumps the delay line, like netem's reorder
         else:
-            egress = finish + (p.copy_delay if copy else p.delay).sample_ns()
-            if egress < self.last_egress_ns:
-                egress = self.last_egress_ns
-            self.last_egress_ns = egress
+            egress = self._in_order(finish + (p.copy_delay if copy else p.delay).sample_ns())
         bit = -1
         if p.corrupt.p and payload and p.corrupt.hit():
             bit = int(p.corrupt_bit.next() * payload * 8)
@@ -267,11 +267,7 @@ class DirectionModel:
         delay = p.fixed_delay_ns
         if delay < 0 or not 0 < payload_bytes <= p.mtu - TCP_IPV4_OVERHEAD_BYTES:
             return -1
-        egress = t_ns + delay
-        if egress < self.last_egress_ns:
-            egress = self.last_egress_ns
-        self.last_egress_ns = egress
-        return egress
+        return self._in_order(t_ns + delay)
 
     def hold(self, t_ns: int) -> None:
         """A stream found the link down at ``t_ns``: nothing it had scheduled after that left.

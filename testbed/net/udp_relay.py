@@ -205,7 +205,7 @@ class UdpRelay:
         now_ns = time.time_ns
         now = now_ns()
         late_ns = self.reactor.spin_ns
-        packet_log, pcap, counters = self.packet_log, self.pcap, self.link.counters
+        counters = self.link.counters
         sent = nbytes = late = 0
         first = True
         try:
@@ -217,26 +217,15 @@ class UdpRelay:
                     if t_sched > now:
                         break
                 due.popleft()
-                _, out_sock, dest, payload, _, t_in, copy, corrupted, flow, src, dst = item
                 t_out = now_ns()
-                try:
-                    if dest is None:
-                        out_sock.send(payload)
-                    else:
-                        out_sock.sendto(payload, dest)
-                except OSError as exc:
-                    log.debug("udp relay %s: send error %s", self.address, exc)
-                    self._count(direction, ERROR, len(payload), t_in, flow, -1, copy)
+                n = self._transmit(item, t_out)
+                if n < 0:
                     continue
                 if not first and t_out - t_sched > late_ns:
                     late += 1
                 first = False
                 sent += 1
-                nbytes += len(payload)
-                if packet_log is not None:
-                    packet_log.record(t_in, t_out, len(payload), direction, DELIVERED, flow, copy, corrupted, t_sched)
-                if pcap is not None:
-                    pcap.udp(t_out, src, dst, payload, self.link.directions[direction].spec.mtu)
+                nbytes += n
         finally:
             if sent:
                 counters.add(direction, DELIVERED, nbytes, sent)
@@ -245,11 +234,18 @@ class UdpRelay:
             self.reactor.call_at(due[0][0], self._fire, direction)
 
     def _send(self, item: tuple) -> None:
-        """Send one datagram now; the log gets its actual send time beside the model's (``t_sched``)."""
-        t_sched, out_sock, dest, payload, direction, t_in, copy, corrupted, flow, src, dst = item
+        """Send one datagram now (a pass-through one, or a reordered one on its own timer)."""
         if self._closed:
             return
-        t_out = time.time_ns()
+        n = self._transmit(item, time.time_ns())
+        if n >= 0:
+            self.link.counters.add(item[4], DELIVERED, n)
+
+    def _transmit(self, item: tuple, t_out: int) -> int:
+        """Send ``item`` at ``t_out`` and log it, its actual send time beside the model's (``item[0]``);
+        its size, or -1 after a failed send (counted as an error). The caller counts the delivery, so
+        that ``_fire`` adds a batch at once."""
+        t_sched, out_sock, dest, payload, direction, t_in, copy, corrupted, flow, src, dst = item
         try:
             if dest is None:
                 out_sock.send(payload)
@@ -258,12 +254,12 @@ class UdpRelay:
         except OSError as exc:
             log.debug("udp relay %s: send error %s", self.address, exc)
             self._count(direction, ERROR, len(payload), t_in, flow, -1, copy)
-            return
-        self.link.counters.add(direction, DELIVERED, len(payload))
+            return -1
         if self.packet_log is not None:
             self.packet_log.record(t_in, t_out, len(payload), direction, DELIVERED, flow, copy, corrupted, t_sched)
         if self.pcap is not None:
             self.pcap.udp(t_out, src, dst, payload, self.link.directions[direction].spec.mtu)
+        return len(payload)
 
     def _count(self, direction: int, fate: int, nbytes: int, t_in: int, flow: int, t_out: int, copy: int = 0) -> None:
         self.link.counters.add(direction, fate, nbytes)
