@@ -49,6 +49,10 @@ _PLANNER = textwrap.dedent("""
         time.sleep(0.005)
     plans = [make_plan(scn, out / f"{os.getpid()}-{i}").to_json() for i in range(n)]
     (out / f"{os.getpid()}.json").write_text(json.dumps(plans))
+    print("planned", flush=True)
+    # alive until every planner is done: a dead owner's ports go back to the registry (a run that is
+    # over needs them no more), and a faster process's exit would free them for the others' last plans
+    sys.stdin.readline()
 """)
 
 
@@ -60,11 +64,15 @@ def test_400_plans_made_at_once_by_4_processes_share_no_port(tmp_path, monkeypat
     monkeypatch.setenv(bus.PORTS_FILE_ENV, str(tmp_path / "ports.txt"))
     go = tmp_path / "go"
     procs = [subprocess.Popen([sys.executable, "-c", _PLANNER, str(go), "100", str(tmp_path)],
-                              stdout=subprocess.PIPE, text=True) for _ in range(4)]
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for _ in range(4)]
     try:
         for p in procs:
             assert p.stdout.readline().strip() == "ready"
         go.touch()
+        for p in procs:  # every planner alive until all have planned (the registry frees a dead one's ports)
+            assert p.stdout.readline().strip() == "planned", f"a planner failed (exit {p.poll()})"
+        for p in procs:
+            p.stdin.close()
         for p in procs:
             assert p.wait(timeout=240) == 0
     finally:
