@@ -30,20 +30,33 @@ import math
 import os
 import pickle
 import resource
+import select
+import shutil
+import signal
 import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Any
 
 import numpy as np
 
+from testbed.errors import UserError
 from testbed.net.profile import DelaySpec, DirectionSpec, LinkProfile, LossSpec, RateSpec, load_profile
-from testbed.net.reactor import set_timer_slack_ns
-from testbed.net.realtime import DEFAULT_PRESET, PRESETS, RealtimeConfig
+from testbed.net.reactor import Reactor
+from testbed.net.realtime import (
+    DEFAULT_PRESET,
+    PRESETS,
+    RealtimeConfig,
+    apply_thread_policy,
+    reset_thread_policy,
+    set_timer_slack_ns,
+)
 from testbed.net.realtime import load_config as load_realtime
+from testbed.net.runtime import LinkRelay
 from testbed.net.sockets import ANCILLARY_BYTES, SO_TIMESTAMPNS, enable_rx_stamps, grow_buffers, parse_ancillary
 
 CHECKS = ("delay", "distribution", "loss", "rate", "capacity", "timing")
@@ -56,13 +69,6 @@ LOOPBACK = "127.0.0.1"
 
 def child_main() -> None:
     """Entry of the relay child: pickled arguments (hex) on stdin, JSON lines on stdout."""
-    import json
-    import pickle
-    import sys
-    import tempfile
-
-    from testbed.net.reactor import Reactor
-    from testbed.net.runtime import LinkRelay
 
     profile, udp_targets, tcp_targets, seed, variant = pickle.loads(bytes.fromhex(sys.stdin.readline().strip()))
     variant = variant or Variant()  # pickled by the parent: $LDT_REALTIME does not choose it here
@@ -133,8 +139,6 @@ def parse_variant(text: str) -> Variant:
     pure-Python busy thread; one-field overrides such as ``rt-timerfd`` (a preset minus a
     mechanism) are ``CONFIG-MECHANISM``.
     """
-    from testbed.errors import UserError
-
     parts = text.split("+")
     base, extras = parts[0], parts[1:]
     unknown = [e for e in extras if e not in ("log", "gil")]
@@ -708,8 +712,6 @@ class BackgroundLoad:
     every worker is in one new session, killed as a group."""
 
     def __init__(self, workers: int | None = None) -> None:
-        import shutil
-
         self.workers = workers or os.cpu_count() or 1
         self.stress_ng = shutil.which("stress-ng")
         self.kind = f"stress-ng --cpu {self.workers}" if self.stress_ng else f"{self.workers} Python burners"
@@ -733,8 +735,6 @@ class BackgroundLoad:
         return self
 
     def stop(self) -> None:
-        import signal
-
         for proc in self.procs:
             try:
                 os.killpg(proc.pid, signal.SIGKILL)  # stress-ng's forked workers too
@@ -763,14 +763,10 @@ def timer_lateness_ms(realtime: RealtimeConfig | None, waits: int = 400, period_
     Runs on a fresh thread of this process, with the config's scheduling policy (and no spin:
     the spin is the relay's remedy, subtracted by the caller); returns p50/p99/max in ms.
     """
-    from testbed.net.realtime import apply_thread_policy, reset_thread_policy
-
     cfg = realtime or RealtimeConfig()
     late: list[int] = []
 
     def probe() -> None:
-        import select
-
         policy = dataclasses.replace(cfg, lock_memory=False, switch_interval_us=0.0)
         state = apply_thread_policy(policy)
         set_timer_slack_ns(1)
@@ -819,8 +815,6 @@ class TcpRecordReceiver:
         self._thread.start()
 
     def _run(self) -> None:
-        from testbed.net.realtime import apply_thread_policy
-
         state = apply_thread_policy(RealtimeConfig(sched_fifo_priority=RECEIVER_FIFO_PRIORITY))
         self.fifo = state.mechanisms["sched_fifo"]
         self.server.settimeout(30)
@@ -1101,6 +1095,8 @@ def print_report(report: dict) -> None:
                       f"{r['cpu_us_per_packet']:.1f}", f"{r.get('host_steal_ms', float('nan')):.0f} ms", r["verdict"])
     console.print(table)
     for name, v in report.get("variants", {}).items():
+        if not any(r.get("variant") == name for r in report["results"]):
+            continue  # only the timing check's rows say how their relay was timed
         effect = sorted({m for r in report["results"] if r.get("variant") == name for m in r.get("in_effect", [])})
         refused = sorted({f"{k} {s}" for r in report["results"] if r.get("variant") == name
                           for k, s in r.get("mechanisms", {}).items() if s.startswith("refused")})

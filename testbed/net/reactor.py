@@ -20,7 +20,6 @@ them took effect, so a run can say how it was timed.
 
 from __future__ import annotations
 
-import ctypes
 import gc
 import heapq
 import itertools
@@ -42,25 +41,16 @@ from testbed.net.realtime import (
     config_from_env,
     reset_thread_policy,
     set_busy_poll,
+    set_timer_slack_ns,
     unlock_memory,
 )
 
 log = logging.getLogger(__name__)
 
-_PR_SET_TIMERSLACK = 29
 #: select(2) cannot watch descriptors >= FD_SETSIZE.
 FD_SETSIZE = 1024
 #: the window over which the spin's share of wall time is bounded (RealtimeConfig.max_spin_share).
 SPIN_WINDOW_NS = 100_000_000
-
-
-def set_timer_slack_ns(slack_ns: int) -> bool:
-    """Shrink this thread's timer slack (default 50 us) so sleeps end on time; Linux only."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
 
 
 class Reactor:

@@ -220,6 +220,17 @@ def _libc() -> ctypes.CDLL:
     return ctypes.CDLL(None, use_errno=True)
 
 
+_PR_SET_TIMERSLACK = 29
+
+
+def set_timer_slack_ns(slack_ns: int) -> bool:
+    """Shrink this thread's timer slack (default 50 us) so sleeps end on time; Linux only."""
+    try:
+        return _libc().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 def _why(exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.errno is not None:
         return f"refused: {errno.errorcode.get(exc.errno, exc.errno)}"
