@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import copy
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,10 +15,9 @@ from testbed.cli import main
 from testbed.kpi.check import AT_RISK, FAIL, NOT_SHOWN, PASS, VOID, clopper_pearson, exit_code, judge
 from testbed.kpi.commands import run_check
 from testbed.kpi.requirements import parse_requirement_set
-from testbed.runs import schema as S
 from testbed.runs.measure import EmulatorError, LinkTiming, Measurement, emulator_error, measure
 from testbed.runs.reader import open_run
-from testbed.runs.tables import Table
+from tests.run_folders import fixture_with_link_timing
 
 RUN = Path(__file__).parents[1] / "fixtures" / "run-small"
 
@@ -163,18 +161,8 @@ def test_a_pdr_not_shown_that_the_faults_could_show_is_at_risk():
 # ----------------------------------------------------------------------------- run folders
 
 
-def _link_timing(run: Path, rows_: list[LinkTiming]) -> None:
-    t = Table(run, S.LINK_TIMING, "links")
-    for r in rows_:
-        t.add(**r.row())
-    t.close()
-
-
 def _run_with(tmp_path: Path, *links: LinkTiming) -> Path:
-    run = tmp_path / "run"
-    shutil.copytree(RUN, run)
-    _link_timing(run, list(links))
-    return run
+    return fixture_with_link_timing(tmp_path, [r.row() for r in links])
 
 
 def test_a_run_without_link_timing_says_its_emulator_error_was_not_measured(capsys):
@@ -254,12 +242,7 @@ def test_the_rows_the_links_node_computes_from_its_packet_log_are_weighed(tmp_pa
                         "scheduled_ns": scheduled, "bytes": 300, "direction": "down", "fate": "delivered",
                         "flow": "udp 127.0.0.1:4000>127.0.0.1:7447", "copy": 0, "corrupted": False})
     produced = timing_rows(log, {"down": 5}, link="cav-1.wifi")
-    run = tmp_path / "run"
-    shutil.copytree(RUN, run)
-    t = Table(run, S.LINK_TIMING, "links")
-    for r in produced:
-        t.add(**r)
-    t.close()
+    run = fixture_with_link_timing(tmp_path, produced)
     k = measure(open_run(run)).kpis()["cp.latency_ms"].emulator
     assert k.measured and 0.9 < k.error_ms("max") <= 1.2 and k.error_ms("p50") < 0.1 and k.faults == 5
     data = json.loads(run_check(str(run), only=["tr22886-ssms"], fmt="json")[0])

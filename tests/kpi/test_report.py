@@ -19,6 +19,7 @@ import pytest
 from testbed.cli import main
 from testbed.kpi.commands import run_check
 from testbed.kpi.report import cp_pdr_per_second, overall
+from tests.run_folders import fixture_with_link_timing
 
 RUN = Path(__file__).parents[1] / "fixtures" / "run-small"
 ARTEFACTS = Path(os.environ.get("LDT_TEST_ARTEFACTS", Path(__file__).parents[2] / "reports" / "test-artefacts"))
@@ -339,12 +340,12 @@ def test_the_page_shows_the_emulator_error_beside_the_latency_rows_and_per_link(
     """The recorded run's CP latency max (9.30 ms) is 0.7 ms inside <= 10 ms; a Wi-Fi link whose worst packet left
     1.2 ms after its schedule makes that row at risk: the banner says AT RISK, the row's emulator error column
     shows the 1.2 ms, visibly inside the page, and the per-link table lists the link's error and faults."""
-    from tests.kpi.test_emulator_error import _link_timing, timing
+    from tests.kpi.test_emulator_error import timing
 
-    run = _copy_run(tmp_path)
-    _link_timing(run, [timing(p50=0.08, p99=0.47, mx=1.2, kernel_drops=3, late=7),
-                       timing("cav-1.mmwave", "up", "tcp", 0.02, 0.1, 0.2),
-                       timing("cav-1.mmwave", "down", "tcp", 0.03, 0.2, 0.4)])
+    run = fixture_with_link_timing(tmp_path, [r.row() for r in (
+        timing(p50=0.08, p99=0.47, mx=1.2, kernel_drops=3, late=7),
+        timing("cav-1.mmwave", "up", "tcp", 0.02, 0.1, 0.2),
+        timing("cav-1.mmwave", "down", "tcp", 0.03, 0.2, 0.4))])
     out = tmp_path / "r"
     assert main(["report", str(run), "--out", str(out)]) == 0
     assert main(["kpi", "check", str(run), "--only", "tr22886-ssms"]) == 3

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import shutil
 from pathlib import Path
 
 import pytest
@@ -12,9 +11,7 @@ import pytest
 from testbed.runs import schema as S
 from testbed.runs.measure import ERROR_STATISTIC, KPI_PATHS, LinkTiming, emulator_error, measure
 from testbed.runs.reader import open_run
-from testbed.runs.tables import Table
-
-FIXTURE = Path(__file__).parents[1] / "fixtures" / "run-small"
+from tests.run_folders import fixture_with_link_timing
 
 
 def row(link: str, direction: str, transport: str, **over) -> dict:
@@ -24,12 +21,7 @@ def row(link: str, direction: str, transport: str, **over) -> dict:
 
 
 def run_with(tmp_path: Path, rows: list[dict], downloads: dict | None = None) -> Path:
-    run = tmp_path / "run"
-    shutil.copytree(FIXTURE, run)
-    t = Table(run, S.LINK_TIMING, "links")
-    for r in rows:
-        t.add(**r)
-    t.close()
+    run = fixture_with_link_timing(tmp_path, rows)
     if downloads is not None:  # the fixture's one download, with the bytes per transport replaced
         import pandas as pd
 
