@@ -415,11 +415,9 @@ Crossing = tuple[str, str, "str | None"]
 class LinkTiming:
     """One ``link_timing`` row: what the emulator did to the packets of one link, direction and transport."""
 
-    COLUMNS: ClassVar[tuple[str, ...]] = (
-        S.LINK, S.DIRECTION, S.TRANSPORT, S.PACKETS, S.DELIVERED, S.EMULATED_DROPS, S.KERNEL_DROPS, S.SEND_ERRORS,
-        S.LATE, S.LATE_AFTER_MS, S.ERR_P50_MS, S.ERR_P99_MS, S.ERR_MAX_MS)
-    """The table's columns, in order: the fields below are named as the table (``testbed.runs.schema``) names
-    them, so ``row()`` is a row of it."""
+    COLUMNS: ClassVar[tuple[str, ...]] = S.TABLES[S.LINK_TIMING].names
+    """The table's columns, in order, as ``testbed.runs.schema`` declares them: the fields below are named
+    alike, so ``row()`` is a row of it."""
 
     link: str
     direction: str
