@@ -13,7 +13,8 @@ offset bytes type         field
 ====== ===== ============ ===================================================================
 0      4     char[4]      magic ``b"LDCP"``
 4      1     u8           format version (:data:`VERSION` = 1)
-5      1     u8           flags: bit 0 ``FLAG_RAW`` (a raw point cloud follows); other bits 0
+5      1     u8           flags: bit 0 ``FLAG_RAW`` (a raw point cloud follows), bit 1 ``FLAG_SIGNED``
+                          (a signature trailer ends the message); other bits 0
 6      2     u16          rsu_id (numeric)
 8      4     u32          frame (the RSU's 10 Hz step counter)
 12     4     u32          seq: per-publisher sequence number; the PDR is computed over it
@@ -65,6 +66,27 @@ Why these choices:
   heights; :data:`testbed.twin.perception.CATEGORY_HEIGHT_M`).
 - TRAILER (4) has no twin category: it decodes as ``truck``.
 
+Signature trailer (``FLAG_SIGNED``; ``TRAILER_BYTES = 80``; struct ``<4sBBH8s64s``): the last bytes
+of a signed message, after the objects and points. :mod:`testbed.nodes.cp_auth` writes and checks
+it (the idea of IEEE 1609.2's signed data: the signer's certificate digest and a signature over
+the exact bytes); this module only knows its place and size:
+
+====== ===== ======== ==========================================================================
+offset bytes type     field (offsets from the trailer's start)
+====== ===== ======== ==========================================================================
+0      4     char[4]  magic ``b"LDSG"`` (:data:`TRAILER_MAGIC`)
+4      1     u8       trailer version (:data:`TRAILER_VERSION` = 1)
+5      1     u8       algorithm: 1 = Ed25519 (RFC 8032; :data:`SIG_ED25519`)
+6      2     u16      reserved, 0
+8      8     u8[8]    signer: the first 8 bytes of sha256(the signer's X.509 certificate, DER),
+                      as 1609.2's HashedId8
+16     64    u8[64]   signature over every byte of the message before it: header (flags with
+                      ``FLAG_SIGNED`` set, the send stamp), objects, points and trailer bytes 0..15
+====== ===== ======== ==========================================================================
+
+The signature covers the stamp, so the RSU signs after :func:`stamp`; a message signed is never
+patched again. A 50-object signed message is 3,456 + 80 = 3,536 bytes.
+
 Raw mode (``FLAG_RAW``): SSMS allows raw sensor data, so a CP flow can carry a LiDAR frame to
 exercise the link's peak rate. After the objects (usually none) come ``raw_len / 16`` points,
 float32 little-endian ``x, y, z, intensity`` (RSU frame, m; intensity 0..1). Size of a real frame:
@@ -81,8 +103,9 @@ byte string, with ``reason`` one of :data:`DECODE_REASONS`:
   A subscriber that never wants raw frames passes ``max_bytes=MAX_OBJECT_MESSAGE_BYTES``.
 - ``"truncated"``: shorter than the header. ``"magic"``, ``"version"``: not this format.
 - ``"flags"``: unknown flag bits, or a reserved field not 0.
-- ``"length"``: the buffer size is not exactly ``56 + 68 n_objects + raw_len`` (missing bytes
-  or trailing garbage), ``raw_len`` is not a multiple of 16, or nonzero without ``FLAG_RAW``.
+- ``"length"``: the buffer size is not exactly ``56 + 68 n_objects + raw_len`` (+ 80 with
+  ``FLAG_SIGNED``: the trailer; missing bytes or trailing garbage), ``raw_len`` is not a
+  multiple of 16, or nonzero without ``FLAG_RAW``.
 - ``"absurd"``: a value no sensor reports (:data:`FLOAT_BOUNDS`): non-finite numbers,
   |x| or |y| > 10 km, |z| > 100 m, |yaw| > 2 pi, speed > 100 m/s, |yaw_rate| > 20 rad/s,
   dimensions outside (0, 50] m, probabilities outside [0, 1], variances outside their range,
@@ -108,7 +131,10 @@ from testbed.twin.perception import CATEGORY_HEIGHT_M
 MAGIC = b"LDCP"
 VERSION = 1
 FLAG_RAW = 0x01
-KNOWN_FLAGS = FLAG_RAW
+FLAG_SIGNED = 0x02
+KNOWN_FLAGS = FLAG_RAW | FLAG_SIGNED
+#: byte offset of the flags in the header
+FLAGS_OFFSET = 5
 
 HEADER = struct.Struct("<4sBBHIIQdddHHI")
 HEADER_BYTES = HEADER.size  # 56
@@ -131,6 +157,16 @@ OBJECT_BYTES = OBJECT_DTYPE.itemsize  # 68
 OBJECT_FIELDS = tuple(n for n in OBJECT_DTYPE.names if n != "reserved")
 _FLOAT_FIELDS = OBJECT_FIELDS[1:16]
 _FLOAT_OFFSET = 4  # the floats start after object_id
+
+#: the signature trailer of a FLAG_SIGNED message (module docstring; cp_auth fills it)
+TRAILER = struct.Struct("<4sBBH8s64s")
+TRAILER_BYTES = TRAILER.size  # 80
+TRAILER_MAGIC = b"LDSG"
+TRAILER_VERSION = 1
+SIG_ED25519 = 1
+SIGNATURE_BYTES = 64
+#: the trailer's bytes before the signature (covered by it)
+TRAILER_SIGNED_PREFIX = TRAILER_BYTES - SIGNATURE_BYTES  # 16
 
 POINT_DTYPE = np.dtype("<f4")
 POINT_BYTES = 16  # x, y, z, intensity as float32
@@ -193,7 +229,7 @@ _SCREEN: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.float32), np.zeros(0, n
 _HEIGHT = np.array([CATEGORY_HEIGHT_M[c] for c in CATEGORIES])
 _OBJECT_DTYPES = {n: OBJECT_DTYPE[n] for n in OBJECT_FIELDS}
 
-assert HEADER_BYTES == 56 and OBJECT_BYTES == 68 and len(_FLOAT_FIELDS) == 15
+assert HEADER_BYTES == 56 and OBJECT_BYTES == 68 and len(_FLOAT_FIELDS) == 15 and TRAILER_BYTES == 80
 
 
 class CpDecodeError(UserError):
@@ -245,6 +281,8 @@ class CpMessage:
     shape_type: np.ndarray = _empty("shape_type")
     orientation_availability: np.ndarray = _empty("orientation_availability")
     points: np.ndarray | None = None
+    signed: bool = False
+    """A signature trailer follows (``FLAG_SIGNED``): encode leaves it zeroed for ``cp_auth`` to fill."""
     #: the format version the message was decoded from (encode always writes VERSION)
     version: int = VERSION
 
@@ -262,7 +300,8 @@ class CpMessage:
     @property
     def nbytes(self) -> int:
         """Size of the encoded message."""
-        return HEADER_BYTES + len(self) * OBJECT_BYTES + (0 if self.points is None else len(self.points) * POINT_BYTES)
+        return (HEADER_BYTES + len(self) * OBJECT_BYTES + (0 if self.points is None else len(self.points) * POINT_BYTES)
+                + (TRAILER_BYTES if self.signed else 0))
 
 
 # ----------------------------------------------------------------------------- categories
@@ -286,8 +325,11 @@ def _check_uint(name: str, value: int, bits: int) -> int:
     return v
 
 
-def encode(msg: CpMessage, *, send_time_ns: int | None = None) -> bytearray:
+def encode(msg: CpMessage, *, send_time_ns: int | None = None, signed: bool | None = None) -> bytearray:
     """The message's bytes (a bytearray, so that :func:`stamp` can patch the send time in place).
+
+    ``signed`` (default ``msg.signed``): set ``FLAG_SIGNED`` and end with a zeroed trailer of
+    :data:`TRAILER_BYTES`, for ``cp_auth.CpSigner.sign_into`` to fill once the message is stamped.
 
     ``send_time_ns`` overrides ``msg.send_time_ns``. The values are written as given (float32);
     the decoder, not the encoder, is the check. Raises ValueError for what the format cannot
@@ -301,9 +343,10 @@ def encode(msg: CpMessage, *, send_time_ns: int | None = None) -> bytearray:
         if pts.ndim != 2 or pts.shape[1] != 4:
             raise ValueError(f"points must be (N, 4) x, y, z, intensity; got shape {pts.shape}")
         raw_len = _check_uint("raw payload bytes", pts.nbytes, 32)
-    buf = bytearray(HEADER_BYTES + n * OBJECT_BYTES + raw_len)
+    signed = msg.signed if signed is None else bool(signed)
+    buf = bytearray(HEADER_BYTES + n * OBJECT_BYTES + raw_len + (TRAILER_BYTES if signed else 0))
     HEADER.pack_into(
-        buf, 0, MAGIC, VERSION, FLAG_RAW if pts is not None else 0,
+        buf, 0, MAGIC, VERSION, (FLAG_RAW if pts is not None else 0) | (FLAG_SIGNED if signed else 0),
         _check_uint("rsu_id", msg.rsu_id, 16), _check_uint("frame", msg.frame, 32), _check_uint("seq", msg.seq, 32),
         _check_uint("send_time_ns", msg.send_time_ns if send_time_ns is None else send_time_ns, 64),
         float(msg.t), float(msg.origin_x), float(msg.origin_y), _check_uint("n_objects", n, 16), 0, raw_len)
@@ -329,10 +372,10 @@ def stamp(buf: bytearray | memoryview, t_ns: int) -> None:
 
 
 def encode_raw(points: np.ndarray, *, rsu_id: int, frame: int, seq: int, t: float,
-               origin_xy: tuple[float, float] = (0.0, 0.0), send_time_ns: int = 0) -> bytearray:
+               origin_xy: tuple[float, float] = (0.0, 0.0), send_time_ns: int = 0, signed: bool = False) -> bytearray:
     """A raw-mode message: header + ``points`` ((N, 4) float32 x, y, z, intensity, RSU frame), no objects."""
     return encode(CpMessage(rsu_id=rsu_id, frame=frame, seq=seq, t=t, origin_x=float(origin_xy[0]),
-                            origin_y=float(origin_xy[1]), send_time_ns=send_time_ns, points=points))
+                            origin_y=float(origin_xy[1]), send_time_ns=send_time_ns, points=points, signed=signed))
 
 
 # ----------------------------------------------------------------------------- decode
@@ -341,7 +384,8 @@ def decode(buf: bytes | bytearray | memoryview, *, max_bytes: int | None = None)
     """Parse and validate one message; raises only :class:`CpDecodeError` (see the module docstring).
 
     ``max_bytes``: the largest buffer accepted, checked first; None: 16 MiB, then 68,056 B
-    (header + 1000 objects) for object-mode messages.
+    (header + 1000 objects; + 80 with the trailer) for object-mode messages. The trailer of a
+    signed message is only sized here: ``cp_auth`` checks its content and the signature.
     """
     mv = memoryview(buf)
     if not mv.c_contiguous:
@@ -365,16 +409,18 @@ def decode(buf: bytes | bytearray | memoryview, *, max_bytes: int | None = None)
     if reserved:
         raise CpDecodeError("flags", f"reserved header field is {reserved}, must be 0")
     is_raw = bool(flags & FLAG_RAW)
-    if max_bytes is None and not is_raw and size > MAX_OBJECT_MESSAGE_BYTES:
-        raise CpDecodeError("oversize", f"{size} bytes is more than the {MAX_OBJECT_MESSAGE_BYTES} allowed "
+    trailer = TRAILER_BYTES if flags & FLAG_SIGNED else 0
+    if max_bytes is None and not is_raw and size > MAX_OBJECT_MESSAGE_BYTES + trailer:
+        raise CpDecodeError("oversize", f"{size} bytes is more than the {MAX_OBJECT_MESSAGE_BYTES + trailer} allowed "
                                         f"for an object-list message")
     if raw_len and not is_raw:
         raise CpDecodeError("length", f"raw_len is {raw_len} but the raw flag is not set")
     if raw_len % POINT_BYTES:
         raise CpDecodeError("length", f"raw_len {raw_len} is not a multiple of {POINT_BYTES} (one point)")
-    expected = HEADER_BYTES + n * OBJECT_BYTES + raw_len
+    expected = HEADER_BYTES + n * OBJECT_BYTES + raw_len + trailer
     if size != expected:
-        raise CpDecodeError("length", f"{size} bytes, but n_objects={n} and raw_len={raw_len} make {expected}")
+        raise CpDecodeError("length", f"{size} bytes, but n_objects={n}, raw_len={raw_len}"
+                                      f"{' and the trailer' if trailer else ''} make {expected}")
     if not (math.isfinite(t) and math.isfinite(ox) and math.isfinite(oy)
             and abs(ox) <= MAX_ABS_ORIGIN_M and abs(oy) <= MAX_ABS_ORIGIN_M):
         raise CpDecodeError("absurd", f"header t={t!r}, origin=({ox!r}, {oy!r}): not finite or beyond "
@@ -391,7 +437,7 @@ def decode(buf: bytes | bytearray | memoryview, *, max_bytes: int | None = None)
         pts = pts.reshape(-1, 4)
         _check_points(pts)
     return CpMessage(rsu_id=rsu_id, frame=frame, seq=seq, t=t, origin_x=ox, origin_y=oy, send_time_ns=send_time_ns,
-                     points=pts, version=version, **arrays)
+                     points=pts, signed=bool(trailer), version=version, **arrays)
 
 
 def _screen_bounds(n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -267,7 +267,7 @@ def test_each_rejection_reason():
     assert reason(b"") == "truncated"
     assert reason(b"XDCP" + good[4:]) == "magic"
     assert reason(patched(good, 4, "<B", 2)) == "version"
-    assert reason(patched(good, 5, "<B", 0x02)) == "flags"
+    assert reason(patched(good, 5, "<B", 0x04)) == "flags"  # bit 1 is FLAG_SIGNED now
     assert reason(patched(good, 50, "<H", 1)) == "flags"  # reserved header field
     assert reason(patched(good, field_offset("reserved"), "<B", 1)) == "flags"
     assert reason(good + b"\0") == "length"  # trailing garbage
@@ -410,3 +410,22 @@ def test_fuzz_only_messages_or_decode_errors():
     assert outcomes["ok"] > 1000  # many mutations (low mantissa bits, ids, times) stay valid
     for r in ("truncated", "magic", "length", "absurd", "flags"):
         assert outcomes[r] > 0, outcomes
+
+
+def test_a_signed_message_has_the_flag_and_a_trailer_that_decode_sizes():
+    """FLAG_SIGNED adds exactly TRAILER_BYTES at the end (cp_auth fills them); the decoder checks
+    the length with the trailer, so a signed message without it, or a plain one with 80 bytes more,
+    is refused as ``length``."""
+    rng = np.random.default_rng(3)
+    msg = random_message(4, rng)
+    plain = bytes(encode(msg))
+    signed = bytes(encode(msg, signed=True))
+    assert len(signed) == len(plain) + cpm.TRAILER_BYTES == 56 + 4 * 68 + 80
+    assert signed[cpm.FLAGS_OFFSET] == cpm.FLAG_SIGNED and plain[cpm.FLAGS_OFFSET] == 0
+    assert signed[-cpm.TRAILER_BYTES:] == bytes(cpm.TRAILER_BYTES)  # zeroed for the signer
+    back = decode(signed)
+    assert back.signed and not decode(plain).signed
+    assert_same(msg, back)
+    assert reason(signed[:-cpm.TRAILER_BYTES]) == "length"
+    assert reason(plain + bytes(cpm.TRAILER_BYTES)) == "length"
+    assert cpm.TRAILER.size == cpm.TRAILER_BYTES == cpm.TRAILER_SIGNED_PREFIX + cpm.SIGNATURE_BYTES
