@@ -53,6 +53,7 @@ PASSES = "passes"
 AGENT_SERVED = "agent_served"
 CP_FUSED = "cp_fused"
 RSU_STALLS = "rsu_stalls"
+RSU_REFUSED = "rsu_refused"
 LINK_TIMING = "link_timing"
 
 # ----------------------------------------------------------------------------- column names
@@ -172,6 +173,9 @@ GT_NEAREST = "gt_nearest"
 GAP_S = "gap_s"
 STALLS = "stalls"
 RESTARTED = "restarted"
+SERVICE = "service"
+CLIENT = "client"
+REFUSED = "refused"
 DIRECTION = "direction"
 PACKETS = "packets"
 DELIVERED = "delivered"
@@ -487,6 +491,16 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (GAP_S, "float", "s", "the monotonic clock's jump between two turns of its loop: about how long it was frozen"),
         (STALLS, "int", "", "stalls so far, this one included"),
         (RESTARTED, "bool", "", "the RSU re-executed itself after it, to free a listener the freeze wedged"),
+    )),
+    TableSchema(RSU_REFUSED, "RSU node", "requests to the RSU's probe or agents queryable it refused at once, counted "
+                "(testbed.nodes.limits; at most one row a second per service, client and reason)", _cols(
+        (T_NS, "int", "ns", "when the RSU wrote the count"),
+        (SERVICE, "str", "", "probe (the capacity probe) or agents (the agents queryable)"),
+        (CLIENT, "str", "", "who asked, as the query names itself: its cav=, else the session id it sent, '-' none, "
+         "'?' not an id, '*' one past the 64 names the RSU remembers"),
+        (REASON, "str", "", "bad_request, disabled (no probe in this scenario), total or per_client (concurrency), "
+         "rate (the token bucket), stopping"),
+        (REFUSED, "int", "", "refusals since this service, client and reason's previous row"),
     )),
     TableSchema(LINK_TIMING, "links node (node id: links), at the end of the run",
                 "link, direction and transport that carried traffic: the emulator's own timing error and faults "

@@ -23,7 +23,7 @@ def cp_rx_row(**over):
 def test_every_table_the_nodes_write_is_declared_with_units_and_meanings():
     assert set(TABLES) == {S.CP_TX, S.CP_RX, S.CP_DIRECT, S.CP_REJECTS, S.CAPACITY, S.CAV_STATE, S.DOWNLOADS,
                            S.DOWNLOAD_CHUNKS, S.LINK_STATE, S.WORLD_TICKS, S.PASSES, S.AGENT_SERVED, S.CP_FUSED,
-                           S.RSU_STALLS, S.LINK_TIMING}
+                           S.RSU_STALLS, S.RSU_REFUSED, S.LINK_TIMING}
     for t in TABLES.values():
         assert t.columns and t.row and t.writer
         for c in t.columns:
