@@ -73,15 +73,21 @@ import socket
 import tempfile
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
+from testbed.nodes import pki
+from testbed.nodes.pki import proc_start as _proc_start
+from testbed.runs.plan import Plan
 from testbed.runs.scenario import LOWLATENCY_MAX_BYTES
 
 __all__ = ["peer", "client_via", "router", "start_closing", "still_closing", "free_port", "free_udp_port",
-           "reserve_ports", "release_ports", "endpoint", "K", "LOWLATENCY_MAX_BYTES"]
+           "reserve_ports", "release_ports", "endpoint", "K", "LOWLATENCY_MAX_BYTES", "Identity",
+           "use_identity", "current_identity", "identity_for", "access_control"]
 
 
 
@@ -148,7 +154,164 @@ def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (),
     if lowlatency:  # see the module docstring; the transport needs QoS off
         c.insert_json5("transport/unicast/lowlatency", "true")
         c.insert_json5("transport/unicast/qos/enabled", "false")
+    if _IDENTITY is not None:
+        _secure(c, _IDENTITY, listening=mode != "client")
     return c
+
+
+# ----------------------------------------------------------------------------- the closed bus
+
+
+@dataclass(frozen=True)
+class Identity:
+    """Who this process is on a closed bus: its credentials, and the access control that its
+    listening sessions (peers, the router) enforce on whoever connects."""
+
+    credentials: pki.Credentials
+    acl: Mapping[str, Any] | None = None
+
+
+_IDENTITY: Identity | None = None
+
+
+def use_identity(identity: Identity | None) -> None:
+    """Every session this process opens from now on presents ``identity`` (None: plain, open
+    sessions, as a test's helper or ``ldt node bench`` opens them). Set once per node process by
+    ``runtime.NodeContext``, so that no caller of ``peer``/``client_via``/``router`` changes."""
+    global _IDENTITY
+    _IDENTITY = identity
+
+
+def current_identity() -> Identity | None:
+    return _IDENTITY
+
+
+def identity_for(plan: Plan, role: str, node_id: str) -> Identity | None:
+    """The identity of node (role, id) of the plan's run; None on an open bus."""
+    if plan.bus.mode != "closed":
+        return None
+    return Identity(pki.load_credentials(plan, role, node_id), access_control(plan, role, node_id))
+
+
+def _secure(c: zenoh.Config, ident: Identity, listening: bool) -> None:
+    """Mutual TLS (the run CA; a peer without a certificate of it is refused in the handshake),
+    user/password on every session (zenoh has no TLS for ``udp/``: there the password is what
+    admits a node; a listener refuses an opener that has none), access control on listeners."""
+    cr = ident.credentials
+    c.insert_json5("transport/link/tls", json.dumps({
+        "root_ca_certificate": str(cr.ca), "enable_mtls": True, "verify_name_on_connect": True,
+        "listen_private_key": str(cr.key), "listen_certificate": str(cr.cert),
+        "connect_private_key": str(cr.key), "connect_certificate": str(cr.cert)}))
+    usrpwd = {"user": cr.name, "password": cr.password}
+    if listening:
+        usrpwd["dictionary_file"] = str(cr.dictionary)
+    c.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if listening and ident.acl is not None:
+        c.insert_json5("access_control", json.dumps(ident.acl))
+
+
+#: zenoh's access-control message kinds
+_MSG = {"put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+        "declare_liveliness_subscriber", "liveliness_query"}
+
+
+class _Acl:
+    """Grants collected per subject, then written as zenoh's ``access_control`` (default deny).
+
+    A subject is a node name; it is matched two ways, as zenoh knows it on a transport: by its user
+    name (the opener of a session authenticates with its password: UDP and TLS) and by its
+    certificate's CN (what the opener of a TLS session knows of the listener it reached: the RSU's
+    session to the cloud router)."""
+
+    def __init__(self) -> None:
+        self.grants: list[tuple[str, str, tuple[str, ...], tuple[str, ...]]] = []
+
+    def allow(self, who: str, flow: str, messages: Iterable[str], keys: Iterable[str]) -> None:
+        messages, keys = tuple(messages), tuple(keys)
+        assert flow in ("ingress", "egress") and set(messages) <= _MSG, (flow, messages)
+        if keys:
+            self.grants.append((who, flow, messages, keys))
+
+    def config(self) -> dict[str, Any]:
+        rules, subjects, policies, seen = [], [], [], {}
+        for who, flow, messages, keys in self.grants:
+            if who not in seen:
+                seen[who] = [f"s{len(subjects)}", f"s{len(subjects) + 1}"]
+                subjects += [{"id": seen[who][0], "usernames": [who]},
+                             {"id": seen[who][1], "cert_common_names": [who]}]
+            rid = f"r{len(rules)}"
+            rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages),
+                          "key_exprs": list(keys)})
+            policies.append({"rules": [rid], "subjects": seen[who]})
+        return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+                "policies": policies}
+
+
+def _serve(acl: _Acl, who: str, pub: Iterable[str] = (), queryables: Iterable[str] = (),
+           liveliness: Iterable[str] = ()) -> None:
+    """``who`` may subscribe to ``pub`` (this side puts them), query ``queryables`` (this side
+    replies), watch the liveliness tokens ``liveliness``."""
+    pub, queryables, liveliness = list(pub), list(queryables), list(liveliness)
+    acl.allow(who, "ingress", ["declare_subscriber"], pub)
+    acl.allow(who, "egress", ["put", "delete"], pub)
+    acl.allow(who, "ingress", ["query"], queryables)
+    acl.allow(who, "egress", ["reply", "declare_queryable"], queryables)
+    acl.allow(who, "ingress", ["declare_liveliness_subscriber", "liveliness_query"], liveliness)
+    acl.allow(who, "egress", ["liveliness_token", "reply"], liveliness)
+
+
+def _feed(acl: _Acl, who: str, puts: Iterable[str] = (), queryables: Iterable[str] = (),
+          subscribes: Iterable[str] = ()) -> None:
+    """``who`` may put ``puts`` to this side's subscribers, declare the queryables ``queryables``
+    (and answer this side's queries there), receive this side's puts on ``subscribes``."""
+    puts, queryables, subscribes = list(puts), list(queryables), list(subscribes)
+    acl.allow(who, "ingress", ["put"], puts)
+    acl.allow(who, "egress", ["declare_subscriber"], puts)
+    acl.allow(who, "ingress", ["declare_queryable", "reply"], queryables)
+    acl.allow(who, "egress", ["query"], queryables)
+    acl.allow(who, "ingress", ["declare_subscriber"], subscribes)
+    acl.allow(who, "egress", ["put"], subscribes)
+
+
+def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None:
+    """zenoh's ``access_control`` for the listening session of node (role, id), default deny: who
+    of the run may do what there. Only the world publishes poses and truth, only an RSU publishes
+    CP and answers agent and probe queries on its own keys, only the cloud publishes plans; a CAV
+    subscribes and queries (and puts its own control to the world, in closed loop). None for the
+    roles that only open clients (links, CAVs)."""
+    name = pki.identity_name
+    acl = _Acl()
+    cav_procs = {pid: [plan.cavs[c] for c in ids] for pid, ids in plan.cav_processes.items()}
+    if role == "world":
+        rid = node_id.removeprefix("world-")
+        _serve(acl, name("rsu", rid), pub=[K.truth(rid)])
+        _serve(acl, name("links", "links"), pub=[K.cavs(rid)])
+        for pid, cavs in cav_procs.items():
+            mine = [c for c in cavs if c.rsu == rid]
+            if mine:
+                _serve(acl, name("cav", pid), pub=[K.truth(rid), K.cavs(rid)])
+                _feed(acl, name("cav", pid), puts=[f"ldt/world/{rid}/control/{c.id}" for c in mine])
+    elif role == "rsu":
+        rid = node_id
+        agents = K.agents(rid) + "/**"
+        for pid, cavs in cav_procs.items():
+            mine = [c for c in cavs if c.rsu == rid]
+            if mine:
+                _serve(acl, name("cav", pid), pub=[K.cp(rid), K.cp_direct(rid)] + [K.probe_data(rid, c.id) for c in mine],
+                       queryables=[agents, K.probe(rid)], liveliness=[K.alive(rid)])
+        # the session to the cloud router: agents for the CAVs' cellular fallback, the cloud's plans
+        acl.allow(name("cloud", "cloud"), "egress", ["declare_queryable", "reply"], [agents])
+        acl.allow(name("cloud", "cloud"), "ingress", ["query"], [agents])
+        acl.allow(name("cloud", "cloud"), "ingress", ["put"], [K.plan(rid)])
+        acl.allow(name("cloud", "cloud"), "egress", ["declare_subscriber"], [K.plan(rid)])
+    elif role == "cloud":
+        for rid in plan.rsus:
+            _feed(acl, name("rsu", rid), queryables=[K.agents(rid) + "/**"], subscribes=[K.plan(rid)])
+        for pid, cavs in cav_procs.items():
+            _serve(acl, name("cav", pid), queryables=sorted({K.agents(c.rsu) + "/**" for c in cavs}))
+    else:
+        return None
+    return acl.config()
 
 
 def peer(listen: Iterable[str], connect: Iterable[str] = (), lowlatency: bool = False) -> zenoh.Session:
@@ -250,17 +413,6 @@ def port_range() -> tuple[int, int]:
     if eph_lo - 1 - lo >= 2_000:
         return lo, min(hi, eph_lo - 1)
     return eph_hi + 1, 65_535  # an ephemeral range that starts low: above it
-
-
-def _proc_start(pid: int) -> int | None:
-    """The start time of ``pid`` (clock ticks after boot), which tells it from a later process that
-    got the same pid; None when there is no such process (or no /proc)."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-        return None if fields[0] in ("Z", "X") else int(fields[19])  # a zombie holds no socket
-    except (OSError, IndexError, ValueError):
-        return None
 
 
 def _owner_alive(pid: int, start: int, cache: dict[int, int | None]) -> bool:

@@ -1,0 +1,299 @@
+"""The run's bus credentials: a CA made per run, each node's certificate and password, and the
+folder outside the run folder that holds their private halves (``RunSecrets``).
+
+Why a CA per run: a run's zenoh endpoints take only that run's own nodes (``bus``: mutual TLS on
+every TCP endpoint, user/password on every session, access control per role). Staging makes an
+ECDSA P-256 CA with ``cryptography``, issues one certificate per node identity (CN and SAN say who
+and where: ``rsu.rsu-1`` at 127.0.0.1/localhost), valid only for the run's length plus an hour, and
+drops the CA's private key at once: it never touches a disk, and nothing can be issued later.
+
+Names: ``<role>.<node id>`` (``world.world-rsu-1``, ``links.links``, ``cloud.cloud``,
+``rsu.rsu-1``, ``cav.cav-1``: a CAV process, which may host several CAVs). The same name is the
+certificate's CN and the zenoh user name; zenoh's dictionary file is ``user:password`` per line,
+so a user name may hold no ``:`` (zenoh 1.10 refused every session of a ``rsu:rsu-1``).
+
+Where things live: certificates are public and go to the run folder (``RUN/keys/bus/``); private
+keys, passwords and zenoh's password dictionary go to ``RunSecrets``, a 0700 folder per run under
+``$XDG_RUNTIME_DIR`` (else ``/dev/shm``, else the temp folder), never under the run folder (a run
+folder is shared, archived, uploaded). The orchestrator removes it when the run ends, however it
+ends; the folder of a run whose orchestrator died (``kill -9``) is swept by the next run, by its
+owner's pid and start time, as ``bus.reserve_ports`` does with ports. Other pieces of the run keep
+their private keys there too (``RunSecrets.path``).
+
+Who this keeps out: processes of other users (the folder and the keys are 0700/0600) and any
+process without the run's secrets. A process of the same user can read them: the host's user
+is the trust boundary (docs/security.md).
+"""
+
+from __future__ import annotations
+
+import atexit
+import dataclasses
+import datetime as _dt
+import ipaddress
+import os
+import re
+import secrets as _secrets
+import shutil
+import tempfile
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from testbed.runs.plan import Plan
+
+__all__ = ["RunSecrets", "Credentials", "SECRETS_BASE_ENV", "secrets_base", "sweep", "identity_name",
+           "node_identities", "issue", "stage_bus", "load_credentials", "credentials", "proc_start"]
+
+#: overrides where the runs' secrets folders are made (tests)
+SECRETS_BASE_ENV = "LDT_SECRETS_BASE"
+#: the file in a secrets folder that names its owner: ``pid start``
+OWNER_FILE = "owner"
+#: zenoh's user/password dictionary in a secrets folder
+DICTIONARY_FILE = "users.txt"
+#: a secrets folder without an owner file is left alone this long (it is being made)
+_YOUNG_S = 60.0
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,120}")
+ROLES = ("world", "links", "cloud", "rsu", "cav")
+
+
+def proc_start(pid: int) -> int | None:
+    """The start time of ``pid`` (clock ticks after boot), which tells it from a later process that
+    got the same pid; None when there is no such process (or no /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return None if fields[0] in ("Z", "X") else int(fields[19])  # a zombie holds nothing
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def secrets_base() -> Path:
+    """The folder (0700, this user's) under which each run makes its secrets folder."""
+    env = os.environ.get(SECRETS_BASE_ENV)
+    if env:
+        root = Path(env)
+    else:
+        xdg = os.environ.get("XDG_RUNTIME_DIR")
+        if xdg and os.path.isdir(xdg) and os.access(xdg, os.W_OK):
+            root = Path(xdg)
+        elif os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK):
+            root = Path("/dev/shm")  # memory only: a key never reaches a disk
+        else:
+            root = Path(tempfile.gettempdir())
+    base = root / f"ldt-secrets-{os.getuid()}"
+    base.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = base.lstat()
+    if not base.is_dir() or base.is_symlink() or st.st_uid != os.getuid():
+        raise PermissionError(f"{base}: not a folder of this user; secrets are not kept there")
+    if st.st_mode & 0o077:
+        os.chmod(base, 0o700)
+    return base
+
+
+def _owner_dead(folder: Path) -> bool:
+    try:
+        pid, start = (int(x) for x in (folder / OWNER_FILE).read_text(encoding="ascii").split())
+    except FileNotFoundError:
+        try:
+            return time.time() - folder.stat().st_mtime > _YOUNG_S
+        except OSError:
+            return False
+    except (OSError, ValueError):
+        return True
+    return proc_start(pid) != start
+
+
+def sweep(base: Path | None = None) -> list[Path]:
+    """Remove the secrets folders of runs whose owner is dead (a ``kill -9``'d orchestrator's);
+    the folders removed."""
+    base = base or secrets_base()
+    gone = []
+    for folder in base.iterdir():
+        if folder.is_dir() and not folder.is_symlink() and _owner_dead(folder):
+            shutil.rmtree(folder, ignore_errors=True)
+            gone.append(folder)
+    return gone
+
+
+class RunSecrets:
+    """One run's 0700 folder for private keys and passwords, outside its run folder.
+
+    ``create`` makes it (and sweeps the folders of dead runs); ``remove`` deletes it (safe to call
+    twice; also at this process's exit, a backstop for a path that forgot). Nodes open the
+    run's folder with ``of(plan)``."""
+
+    def __init__(self, path: Path, owned: bool = False) -> None:
+        self.dir = Path(path)
+        self._owned = owned
+
+    @classmethod
+    def create(cls, label: str = "run", base: Path | None = None) -> RunSecrets:
+        base = base or secrets_base()
+        sweep(base)
+        safe = re.sub(r"[^A-Za-z0-9_.-]", "_", label)[:40] or "run"
+        path = Path(tempfile.mkdtemp(prefix=f"{safe}-", dir=base))  # mkdtemp: 0700, a fresh name
+        me = os.getpid()
+        (path / OWNER_FILE).write_text(f"{me} {proc_start(me) or 0}\n", encoding="ascii")
+        out = cls(path, owned=True)
+        atexit.register(out.remove)
+        return out
+
+    @classmethod
+    def of(cls, plan: Plan) -> RunSecrets:
+        """The secrets folder the plan names (a node's view); refused when the plan has none."""
+        if not plan.secrets_dir:
+            raise FileNotFoundError(f"{plan.source}: secrets_dir: the plan names no secrets folder")
+        return cls(Path(plan.secrets_dir))
+
+    def path(self, name: str) -> Path:
+        """Where the secret ``name`` lives (a plain file name: no folders, no leading dot)."""
+        if not _NAME_RE.fullmatch(name) or name == OWNER_FILE:
+            raise ValueError(f"secret name {name!r}: letters, digits, '.', '-', '_' only, not {OWNER_FILE!r}")
+        return self.dir / name
+
+    def write(self, name: str, data: bytes) -> Path:
+        """Write the secret ``name`` (0600; an existing one is refused: secrets are made once)."""
+        p = self.path(name)
+        fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        return p
+
+    def remove(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def __enter__(self) -> RunSecrets:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.remove()
+
+
+# ----------------------------------------------------------------------------- identities
+
+
+def identity_name(role: str, node_id: str) -> str:
+    """A node's name on the bus: its certificate's CN and its zenoh user name."""
+    if role not in ROLES:
+        raise ValueError(f"role {role!r}: one of {', '.join(ROLES)}")
+    return f"{role}.{node_id}"
+
+
+def node_identities(plan: Plan) -> list[tuple[str, str]]:
+    """(role, node id) of every process of the run, as the orchestrator starts them."""
+    out = [("world", f"world-{rid}") for rid in plan.rsus]
+    out += [("links", "links"), ("cloud", "cloud")]
+    out += [("rsu", rid) for rid in plan.rsus]
+    out += [("cav", pid) for pid in plan.cav_processes]
+    return out
+
+
+def _key() -> ec.EllipticCurvePrivateKey:
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: float) -> None:
+    """A fresh CA, and for each name a certificate (``public_dir/<name>.pem``), a private key
+    (``<name>.key``) and a password (``<name>.pwd``) in ``secrets``, plus zenoh's dictionary of
+    every name's password. The CA's key lives only in this call."""
+    names = list(names)
+    for n in names:
+        if ":" in n or not _NAME_RE.fullmatch(n):
+            raise ValueError(f"bus identity {n!r}: letters, digits, '.', '-', '_' only")
+    public_dir.mkdir(parents=True, exist_ok=True)
+    now = _dt.datetime.now(_dt.UTC)
+    start, end = now - _dt.timedelta(minutes=5), now + _dt.timedelta(seconds=valid_s)
+    ca_key = _key()
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "ldt run CA"),
+                         x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, secrets.dir.name)])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=False, key_cert_sign=True, crl_sign=True,
+                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+          .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+          .sign(ca_key, hashes.SHA256()))
+    (public_dir / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    san = x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))])
+    lines = []
+    for n in names:
+        key = _key()
+        cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, n)]))
+                .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(start).not_valid_after(end).add_extension(san, critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
+                                             content_commitment=False, key_encipherment=False,
+                                             data_encipherment=False, key_agreement=False, encipher_only=False,
+                                             decipher_only=False), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
+                               critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        (public_dir / f"{n}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        secrets.write(f"{n}.key", _pem_key(key))
+        password = _secrets.token_urlsafe(24)
+        secrets.write(f"{n}.pwd", password.encode("ascii"))
+        lines.append(f"{n}:{password}\n")
+    secrets.write(DICTIONARY_FILE, "".join(lines).encode("ascii"))
+    del ca_key  # nothing more is issued for this run
+
+
+def stage_bus(plan: Plan, secrets: RunSecrets, valid_s: float, extra: Iterable[tuple[str, str]] = ()) -> Plan:
+    """The plan with its secrets folder and, on a closed bus, every node's credentials issued
+    (certificates to ``RUN/keys/bus``). ``extra``: more (role, id) identities (tests)."""
+    plan = dataclasses.replace(plan, secrets_dir=str(secrets.dir))
+    if plan.bus.mode != "closed":
+        return plan
+    certs = Path(plan.run_dir) / "keys" / "bus"
+    ids = node_identities(plan) + list(extra)
+    issue([identity_name(r, i) for r, i in ids], secrets, certs, valid_s)
+    return dataclasses.replace(plan, bus=dataclasses.replace(plan.bus, certs=str(certs)))
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """What one node's zenoh sessions present and check (paths; the password itself)."""
+
+    name: str
+    ca: Path
+    cert: Path
+    key: Path
+    password: str
+    dictionary: Path
+
+
+def load_credentials(plan: Plan, role: str, node_id: str) -> Credentials:
+    """The credentials of (role, node id) of the plan's closed bus; a missing file names itself."""
+    if plan.bus.mode != "closed" or not plan.bus.certs:
+        raise ValueError(f"{plan.source}: bus: mode {plan.bus.mode!r}: no credentials on an open bus")
+    return credentials(RunSecrets.of(plan), Path(plan.bus.certs), identity_name(role, node_id))
+
+
+def credentials(secrets: RunSecrets, certs: Path, name: str) -> Credentials:
+    """The credentials ``issue`` made for ``name``: certificates from ``certs``, the rest from ``secrets``."""
+    pwd_path = secrets.path(f"{name}.pwd")
+    try:
+        password = pwd_path.read_text(encoding="ascii").strip()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{pwd_path}: no bus password for {name} (the run's secrets are gone?)") from None
+    out = Credentials(name=name, ca=certs / "ca.pem", cert=certs / f"{name}.pem", key=secrets.path(f"{name}.key"),
+                      password=password, dictionary=secrets.path(DICTIONARY_FILE))
+    for p in (out.ca, out.cert, out.key, out.dictionary):
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: missing bus credential of {name}")
+    return out

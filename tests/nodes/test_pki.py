@@ -1,0 +1,99 @@
+"""The run's secrets folder and the bus credentials staging makes (testbed.nodes.pki)."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import stat
+import subprocess
+import sys
+
+import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import NameOID
+
+from testbed.nodes import pki
+
+
+@pytest.fixture
+def base(tmp_path, monkeypatch):
+    b = tmp_path / "secrets-base"
+    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(b))
+    return b
+
+
+def test_the_secrets_folder_is_private_and_outside_and_gone_after(base, tmp_path):
+    with pki.RunSecrets.create("my run") as sec:
+        assert sec.dir.parent == pki.secrets_base()
+        assert stat.S_IMODE(sec.dir.stat().st_mode) == 0o700
+        assert stat.S_IMODE(sec.dir.parent.stat().st_mode) == 0o700
+        p = sec.write("rsu.rsu-1.key", b"secret")
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600
+        with pytest.raises(FileExistsError):  # a secret is made once, never overwritten
+            sec.write("rsu.rsu-1.key", b"other")
+        for bad in ("../x", "a/b", ".hidden", "", pki.OWNER_FILE, "x" * 200):
+            with pytest.raises(ValueError):
+                sec.path(bad)
+    assert not sec.dir.exists()
+    sec.remove()  # twice is fine
+
+
+def test_secrets_of_dead_runs_are_swept_and_live_ones_kept(base):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead_start = pki.proc_start(dead.pid)
+    dead.wait()
+    live = pki.RunSecrets.create("live")
+    gone = pki.secrets_base() / "gone-run"
+    gone.mkdir(mode=0o700)
+    (gone / pki.OWNER_FILE).write_text(f"{dead.pid} {dead_start}\n")
+    (gone / "cav.cav-1.key").write_bytes(b"k")
+    young = pki.secrets_base() / "being-made"  # no owner yet: another run is making it
+    young.mkdir(mode=0o700)
+    swept = pki.sweep()
+    assert swept == [gone] and not gone.exists()
+    assert live.dir.is_dir() and young.is_dir()
+    live.remove()
+
+
+def test_the_base_folder_of_another_user_or_mode_is_not_trusted(base):
+    base.parent.mkdir(parents=True, exist_ok=True)
+    folder = base / f"ldt-secrets-{os.getuid()}"
+    folder.mkdir(parents=True, mode=0o755)
+    os.chmod(folder, 0o755)
+    pki.secrets_base()
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o700  # tightened, not used as it was
+
+
+def test_issue_makes_a_ca_per_run_whose_key_is_nowhere(base, tmp_path):
+    names = ["rsu.rsu-1", "cav.cav-1"]
+    public = tmp_path / "run" / "keys" / "bus"
+    with pki.RunSecrets.create("r") as sec:
+        pki.issue(names, sec, public, valid_s=600)
+        ca = x509.load_pem_x509_certificate((public / "ca.pem").read_bytes())
+        for n in names:
+            cert = x509.load_pem_x509_certificate((public / f"{n}.pem").read_bytes())
+            cert.verify_directly_issued_by(ca)
+            assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == n
+            san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            assert ipaddress.ip_address("127.0.0.1") in san.get_values_for_type(x509.IPAddress)
+            assert (cert.not_valid_after_utc - cert.not_valid_before_utc).total_seconds() <= 600 + 300 + 1
+            key = serialization.load_pem_private_key(sec.path(f"{n}.key").read_bytes(), None)
+            assert key.public_key() == cert.public_key()
+            c = pki.credentials(sec, public, n)
+            assert c.password and f"{n}:{c.password}\n" in c.dictionary.read_text()
+        # no private key in the public folder, and none of the secrets is the CA's
+        assert not any(b"PRIVATE KEY" in p.read_bytes() for p in public.iterdir())
+        keys = [serialization.load_pem_private_key(p.read_bytes(), None) for p in sec.dir.glob("*.key")]
+        assert len(keys) == len(names)
+        assert all(k.public_key() != ca.public_key() for k in keys)
+        assert len({pki.credentials(sec, public, n).password for n in names}) == len(names)
+
+
+def test_a_name_zenoh_cannot_carry_is_refused(base, tmp_path):
+    with pki.RunSecrets.create("r") as sec:
+        with pytest.raises(ValueError, match="rsu:rsu-1"):  # zenoh's dictionary is user:password
+            pki.issue(["rsu:rsu-1"], sec, tmp_path / "pub", valid_s=60)
+    with pytest.raises(ValueError):
+        pki.identity_name("attacker", "x")
+    assert pki.identity_name("cav", "cav-1") == "cav.cav-1"
