@@ -15,7 +15,9 @@ range of the CAV's current position.
 :func:`fuse`: late fusion at object level, in the frame of the onboard objects (the RSU frame
 whose map origin is ``origin_xy``):
 
-1. CP messages whose perception time is more than ``max_age_s`` before ``now`` are dropped.
+1. CP messages whose perception time is more than ``max_age_s`` before ``now`` are dropped, and
+   so are those perceived more than ``max_future_s`` after it (a frame from the future is no
+   sensor's: a message stamped ``t = 1e9`` would otherwise never go stale).
 2. The rest are moved into the frame (``msg.origin - origin_xy``) and, with ``predict``, moved
    forward by constant velocity over their age, ``now - msg.t``; their position variance grows by
    ``(cp_speed_sd_mps * age)^2`` for the velocity's error over that time.
@@ -57,6 +59,8 @@ SOURCE_ONBOARD, SOURCE_CP, SOURCE_BOTH = 0, 1, 2
 
 #: three frames at 10 Hz: older object lists describe a scene that has moved on
 DEFAULT_MAX_AGE_S = 0.3
+#: a CP frame may be perceived a little after the CAV's own frame (it came first); 2.5 frames at 10 Hz
+DEFAULT_MAX_FUTURE_S = 0.25
 DEFAULT_GATE_M = 2.0
 #: CP objects this close to the ego's centre are the RSU's view of the ego (neighbours in the next
 #: lane are ~3.5 m away, a leader's centre >= ~4.5 m)
@@ -156,7 +160,7 @@ class FusedObjects:
     n_cp: int = 0
     n_matched: int = 0
     n_cp_only: int = 0
-    #: CP messages dropped as older than max_age_s
+    #: CP messages dropped as older than max_age_s (or perceived more than max_future_s ahead)
     n_stale: int = 0
     #: CP objects dropped as the ego itself
     n_ego_dropped: int = 0
@@ -198,7 +202,8 @@ def fuse(onboard: PerceivedFrame | np.ndarray, cp: Sequence[CpMessage], ego_xy: 
          max_age_s: float = DEFAULT_MAX_AGE_S, *, origin_xy: tuple[float, float] = (0.0, 0.0),
          gate_m: float = DEFAULT_GATE_M, ego_gate_m: float | None = DEFAULT_EGO_GATE_M,
          onboard_var_m2: float = DEFAULT_ONBOARD_VAR_M2, predict: bool = True,
-         cp_speed_sd_mps: float = DEFAULT_CP_SPEED_SD_MPS) -> FusedObjects:
+         cp_speed_sd_mps: float = DEFAULT_CP_SPEED_SD_MPS,
+         max_future_s: float = DEFAULT_MAX_FUTURE_S) -> FusedObjects:
     """Late fusion of the CAV's onboard objects with the latest CP message of each RSU (module docstring).
 
     ``onboard``: a PerceivedFrame from :class:`OnboardPerception`, or (N, 9) state rows, in the frame
@@ -223,7 +228,7 @@ def fuse(onboard: PerceivedFrame | np.ndarray, cp: Sequence[CpMessage], ego_xy: 
     ex, ey = float(ego_xy[0]), float(ego_xy[1])
     for msg in cp:
         age = now - msg.t
-        if age > max_age_s:
+        if age > max_age_s or age < -max_future_s:
             n_stale += 1
             continue
         used.append(msg.rsu_id)

@@ -8,11 +8,13 @@ The RSU process (``rsu_node``) moves messages; this decides what they are. Per p
    RSU frame with the frame's map origin (``origin_xy``) in its header, not yet stamped.
 2. :meth:`RsuLogic.send`, given the publish stamp the adapter took right before ``put``
    (``time.time_ns()``: the E2E latency excludes encoding, DESIGN.md): the stamped bytes,
-   whether to put them (and on the direct mirror), the ``cp_tx`` row, and a log line.
+   signed (``security.cp: signed``: ``cp_auth.CpSigner`` fills the trailer over the stamped
+   bytes, so the signature's cost is inside the measured latency), whether to put them (and
+   on the direct mirror), the ``cp_tx`` row, and a log line.
 
 The size limit: zenoh's low-latency transport (``cp.lowlatency``) carries messages up to
 ``max_bytes`` (``bus.LOWLATENCY_MAX_BYTES``) and **drops a larger one without a word**, so the
-RSU never hands it one. A refused frame is counted, by reason (:attr:`RsuLogic.refused`, and its
+RSU never hands it one (its size is the signed message's, trailer included). A refused frame is counted, by reason (:attr:`RsuLogic.refused`, and its
 ``cp_tx`` row: ``sent`` false, ``reason`` :data:`REASON_OVER_LOWLATENCY`), and logged (the
 first, then every 100th: a 10 Hz stream of refusals must not flood the log). Every refusal is in
 the table; none is silent.
@@ -45,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from testbed.nodes import cp_message as cpm
+from testbed.nodes.cp_auth import CpSigner
 from testbed.twin.frame import PerceivedFrame
 from testbed.twin.traffic import load_twin_profile
 from testbed.twin.world import resolve_intersection
@@ -91,6 +94,8 @@ class RsuConfig:
     """The low-latency transport's limit (B); None: no limit."""
     direct_mirror: bool = False
     """Put every sent message on the direct (unemulated) path too."""
+    signer: CpSigner | None = None
+    """Signs every message (``security.cp: signed``); None: plain messages."""
 
 
 @dataclass
@@ -138,12 +143,13 @@ class RsuLogic:
         c = self.cfg
         self.seq += 1
         msg = cpm.from_perceived(frame, rsu_id=c.numeric_id, seq=self.seq, origin_xy=c.origin_xy)
+        signed = c.signer is not None
         if c.cp_mode == "raw":
             points = cpm.synthetic_point_cloud(frame, c.raw_points, self.rng)
             buf = cpm.encode_raw(points, rsu_id=c.numeric_id, frame=msg.frame, seq=self.seq, t=msg.t,
-                                 origin_xy=c.origin_xy)
+                                 origin_xy=c.origin_xy, signed=signed)
         else:
-            buf = cpm.encode(msg)
+            buf = cpm.encode(msg, signed=signed)
         return CpOut(seq=self.seq, frame=msg.frame, objects=len(frame), buf=buf)
 
     def send(self, out: CpOut, send_ns: int, *, world_frame: int, run_t: float, world_wall_ns: int) -> Send:
@@ -153,6 +159,8 @@ class RsuLogic:
         and stamp (ns) of the ground truth the message came from (for the ``cp_tx`` row)."""
         c = self.cfg
         cpm.stamp(out.buf, send_ns)
+        if c.signer is not None:
+            c.signer.sign_into(out.buf)  # after the stamp: the signature covers it
         data = bytes(out.buf)
         reason = ""
         log = None

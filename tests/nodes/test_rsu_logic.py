@@ -147,3 +147,47 @@ def test_a_malformed_resume_state_is_refused_naming_the_key(text, key):
 
     with pytest.raises(ValueError, match=f"{RESUME_ENV}: .*{key}|{RESUME_ENV}: {key}"):
         Resume.from_json(text)
+
+
+# ---------------------------------------------------------------- signed CP (cp_auth)
+
+def _pki(tmp_path):
+    import time
+
+    from testbed.nodes import cp_auth
+
+    staged = cp_auth.stage_cp_pki({"rsu-1": 1}, tmp_path / "pub", tmp_path, time.time(), 3600.0)
+    certs = cp_auth.load_certs(staged.root_cert, list(staged.certs.values()), time.time())
+    return cp_auth.load_signer(staged.keys["rsu-1"], staged.certs["rsu-1"]), certs
+
+
+def test_a_signed_message_is_signed_over_the_stamp_and_verifies(tmp_path):
+    """The RSU signs after the stamp (the signature covers send_time_ns): the CAV's verifier accepts
+    exactly the bytes sent, and the stamp patched afterwards breaks the signature."""
+    from testbed.nodes import cp_auth
+
+    import time
+
+    signer, certs = _pki(tmp_path)
+    logic = RsuLogic(RsuConfig(numeric_id=1, origin_xy=(9.0, 9.0), signer=signer))
+    now = time.time_ns()  # inside the certificate's validity
+    s = send(logic, frame(3), now)
+    assert len(s.data) == limit_for(3) + cpm.TRAILER_BYTES and s.tx_row["bytes"] == len(s.data)
+    v = cp_auth.CpVerifier(cp_auth.VerifierConfig(rsu="rsu-1", numeric_id=1, origin_xy=(9.0, 9.0)), certs)
+    msg = v.check(s.data, now + 100_000)
+    assert msg.signed and msg.seq == 1 and msg.send_time_ns == now
+    restamped = bytearray(s.data)
+    cpm.stamp(restamped, now + 1)
+    with pytest.raises(cp_auth.CpRejected) as exc:
+        v.check(bytes(restamped), now + 100_000)
+    assert exc.value.reason == "signature"
+
+
+def test_the_lowlatency_limit_counts_the_trailer(tmp_path):
+    """A frame that fits the limit unsigned but not with its 80-byte trailer is refused, not sent."""
+    signer, _ = _pki(tmp_path)
+    cfg = RsuConfig(numeric_id=1, origin_xy=(0, 0), lowlatency=True, max_bytes=limit_for(5), signer=signer)
+    logic = RsuLogic(cfg)
+    s = send(logic, frame(5))
+    assert not s.publish and s.reason == REASON_OVER_LOWLATENCY and logic.oversize == 1
+    assert send(logic, frame(3)).publish  # 3 objects + trailer = 340 B < 396 B

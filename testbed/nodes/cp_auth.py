@@ -1,0 +1,542 @@
+"""CP authenticated per message, the idea of IEEE 1609.2 / ETSI TS 103 097, with ``cryptography``.
+
+Who holds what:
+
+* **the operator's CP root**: an Ed25519 X.509 CA (:func:`make_root`), made in memory at staging
+  for each run; only its certificate is written (``RUN/keys/cp/root.crt``); its private key is
+  never written anywhere.
+* **each RSU**: an Ed25519 key of its own and a certificate the root issued for it
+  (:func:`issue_rsu_cert`) that binds the RSU's id and numeric id to that key: subject CN and a
+  SAN URI ``ldt:rsu:<id>:<numeric_id>`` (:func:`rsu_uri`), short validity (the run's length plus
+  an hour), key usage digitalSignature only. Certificates are public (``RUN/keys/cp/<rsu>.crt``);
+  the private key goes to the run's secrets folder, outside the run folder.
+* **each CAV**: the root certificate and the RSU certificates (the plan names them). It checks
+  every RSU certificate against the root once (:func:`load_certs`: signature, validity,
+  the SAN) and then every CP message (:class:`CpVerifier`).
+
+The RSU signs each message (:class:`CpSigner`) right after the send stamp is patched in: an
+Ed25519 signature (RFC 8032) over every byte before the signature, in the trailer that
+``cp_message`` lays out (magic, version, algorithm, the signer's ``HashedId8``: the first 8 bytes
+of sha256 of its certificate's DER, then the 64-byte signature).
+
+The CAV accepts a message only if each check passes, in this order; the first that fails is the
+``cp_rejects`` reason (:data:`REJECT_REASONS`):
+
+1. ``oversize`` .. ``flags``: the decoder's own reasons (:data:`testbed.nodes.cp_message.DECODE_REASONS`),
+   checked on the size first, on the rest once the signature is good;
+2. ``unsigned``: no ``FLAG_SIGNED``, or no room for the trailer (signed mode only);
+3. ``signature``: a trailer that is not this format (magic, version, algorithm), or a signature
+   that does not verify over the exact bytes (one flipped bit anywhere);
+4. ``unknown_signer``: the signer digest is none of the certificates that chain to the root;
+5. ``expired``: the signer's certificate is not valid at the receipt time;
+6. ``wrong_rsu``: signed by another RSU's certificate than the one the CAV is associated with
+   (its ``rsu`` in the plan), or a header ``rsu_id`` that is not that certificate's numeric id;
+7. ``stale``: generated (the header's ``send_time_ns``, the RSU's clock) more than
+   ``accept_age_s + skew_s`` before the receipt (the CAV's clock);
+   ``future``: generated more than ``skew_s`` after it;
+8. ``implausible``: the header's origin is not the RSU's position (within ``ORIGIN_TOLERANCE_M``),
+   ``t`` is not consistent with the generation time on the CAV's run clock, or an object lies
+   outside the RSU's sensor range + ``margin_m``, or is faster or larger than its class allows
+   (:data:`CLASS_BOUNDS`, tighter than the decoder's ``FLOAT_BOUNDS``);
+9. ``replay``: its sequence number was accepted before, or lies below the replay window
+   (:class:`ReplayWindow`, RFC 4303 section 3.4.3's sliding bitmap, one per RSU). The window is
+   updated only by a message that passed every other check, so a forgery cannot move it.
+
+Why the acceptance age (``accept_age_s``, 1 s) is not ``cp.max_age_s`` (0.15 s): a genuine
+message that a slow link delivers at 0.4 s is late, not hostile; refusing it would cut the CP
+latency distribution at 0.15 s and hide the link's tail from the KPI. Driving still uses CP only
+while the newest accepted message is younger than ``max_age_s`` by its generation time
+(``cav_logic``); a replay older than the window is refused by the replay window whatever its
+age, and one of a message the CAV never received is refused once it is older than 1 s.
+
+``plain`` mode (``security.cp: plain``, for the side-by-side measurement) skips steps 2 to 6's
+signature and certificate checks; the freshness, plausibility and replay checks stay on.
+
+Pure: no zenoh, no clock of its own (the receipt stamp is passed in), no file but the ones the
+staging helpers are told to write.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from cryptography import x509
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from testbed.errors import UserError
+from testbed.nodes import cp_message as cpm
+from testbed.twin.frame import CATEGORIES
+
+__all__ = [
+    "AUTH_REASONS", "REJECT_REASONS", "MODES", "CLASS_BOUNDS", "DEFAULT_ACCEPT_AGE_S", "DEFAULT_SKEW_S",
+    "DEFAULT_REPLAY_WINDOW", "DEFAULT_MARGIN_M", "ORIGIN_TOLERANCE_M", "T_TOLERANCE_S", "CERT_HOURS",
+    "CpRejected", "CertError", "RsuCert", "CpSigner", "ReplayWindow", "VerifierConfig", "CpVerifier",
+    "make_root", "issue_rsu_cert", "rsu_uri", "parse_rsu_uri", "hashed_id8", "load_certs", "stage_cp_pki",
+    "StagedPki", "load_signer",
+]
+
+#: the reasons this module adds to the decoder's
+AUTH_REASONS = ("unsigned", "signature", "unknown_signer", "expired", "wrong_rsu", "stale", "future",
+                "implausible", "replay")
+#: every ``cp_rejects.reason`` a CAV writes
+REJECT_REASONS = cpm.DECODE_REASONS + AUTH_REASONS
+#: ``security.cp``
+MODES = ("signed", "plain")
+
+DEFAULT_ACCEPT_AGE_S = 1.0  # 10 CP periods: later than this a message is refused as stale (module doc)
+#: the clock skew allowed between an RSU and a CAV: here one host's clock (0 in fact); across hosts
+#: PTP keeps clocks within a microsecond, NTP within a few ms: 10 ms covers NTP on a LAN
+DEFAULT_SKEW_S = 0.010
+DEFAULT_REPLAY_WINDOW = 64  # sequence numbers (RFC 4303's recommended minimum is 32; 64 = 6.4 s at 10 Hz)
+DEFAULT_MARGIN_M = 10.0  # beyond the sensor range: a track the RSU coasts for a few frames after it left
+ORIGIN_TOLERANCE_M = 1.0  # the header's origin against the RSU's position in the plan
+#: ``t`` against the generation time on the CAV's run clock: the frame may be a little older than its
+#: stamp (perception, encoding, the world's step) and the CAV's mapping of wall to run time is its last step's
+T_TOLERANCE_S = 0.25
+CERT_HOURS = 1.0  # an RSU certificate is valid for the run's length plus this
+
+#: per twin category (``CATEGORIES``): max speed (m/s), max length (m), max width (m). The twin's
+#: SUMO types (testbed/twin/traffic.py) are well inside: car 50 m/s, 4.5 x 1.8 m; truck 25 m/s,
+#: 7.5 x 2.3 m; bus 10.5 x 2.5 m; motorcycle 2.2 x 0.8; bicycle 1.8 x 0.65; pedestrian 3 m/s,
+#: 0.3 x 0.5 m; false positives ("unknown") at most 2.5 x 2.0 m and still.
+CLASS_BOUNDS: dict[str, tuple[float, float, float]] = {
+    "car": (70.0, 7.0, 3.0),
+    "truck": (50.0, 25.0, 3.5),
+    "bus": (50.0, 25.0, 3.5),
+    "motorcycle": (70.0, 3.5, 1.5),
+    "bicycle": (25.0, 3.0, 1.5),
+    "pedestrian": (10.0, 1.5, 1.5),
+    "unknown": (70.0, 25.0, 5.0),
+}
+_BOUNDS = np.array([CLASS_BOUNDS[c] for c in CATEGORIES], dtype=np.float64)
+_URI_PREFIX = "ldt:rsu:"
+
+
+class CpRejected(UserError):
+    """A CP message the CAV does not accept; ``reason`` is one of :data:`REJECT_REASONS`."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        assert reason in REJECT_REASONS, reason
+        self.reason = reason
+        super().__init__(f"CP message rejected ({reason}): {message}")
+
+
+class CertError(UserError):
+    """An RSU certificate that does not chain to the root, is not valid now, or binds no RSU id."""
+
+
+# ----------------------------------------------------------------------------- certificates
+
+def rsu_uri(rsu_id: str, numeric_id: int) -> str:
+    """The SAN URI that binds an RSU's id and numeric id to its key: ``ldt:rsu:<id>:<numeric_id>``."""
+    if ":" in rsu_id or not rsu_id:
+        raise ValueError(f"RSU id {rsu_id!r}: must be non-empty and without ':'")
+    return f"{_URI_PREFIX}{rsu_id}:{int(numeric_id)}"
+
+
+def parse_rsu_uri(uri: str) -> tuple[str, int]:
+    """``(rsu_id, numeric_id)`` of :func:`rsu_uri`'s form; ValueError otherwise."""
+    if not uri.startswith(_URI_PREFIX):
+        raise ValueError(f"{uri!r} is not an {_URI_PREFIX}<id>:<numeric> URI")
+    rest = uri[len(_URI_PREFIX):]
+    rid, sep, num = rest.rpartition(":")
+    if not sep or not rid or ":" in rid or not num.isdigit() or int(num) >= 1 << 16:
+        raise ValueError(f"{uri!r} is not an {_URI_PREFIX}<id>:<numeric> URI")
+    return rid, int(num)
+
+
+def hashed_id8(cert: x509.Certificate) -> bytes:
+    """The first 8 bytes of sha256 over the certificate's DER: its name in a trailer (1609.2's HashedId8)."""
+    return hashlib.sha256(cert.public_bytes(serialization.Encoding.DER)).digest()[:8]
+
+
+def _utc(t_s: float) -> _dt.datetime:
+    return _dt.datetime.fromtimestamp(t_s, _dt.UTC)
+
+
+def make_root(now_s: float, valid_s: float, *, name: str = "ldt operator CP root") -> tuple[Ed25519PrivateKey,
+                                                                                                 x509.Certificate]:
+    """A fresh Ed25519 CA: key and self-signed certificate, valid from a minute before ``now_s`` for ``valid_s``."""
+    key = Ed25519PrivateKey.generate()
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(_utc(now_s - 60.0)).not_valid_after(_utc(now_s + valid_s))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False, key_cert_sign=True,
+                                         crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
+            .sign(key, None))
+    return key, cert
+
+
+def issue_rsu_cert(root_key: Ed25519PrivateKey, root_cert: x509.Certificate, rsu_id: str, numeric_id: int,
+                   public_key: Ed25519PublicKey, now_s: float, valid_s: float) -> x509.Certificate:
+    """The root's certificate for one RSU's key: CN and SAN URI :func:`rsu_uri`, signing only, not a CA."""
+    uri = rsu_uri(rsu_id, numeric_id)
+    return (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, uri)]))
+            .issuer_name(root_cert.subject).public_key(public_key).serial_number(x509.random_serial_number())
+            .not_valid_before(_utc(now_s - 60.0)).not_valid_after(_utc(now_s + valid_s))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False, key_cert_sign=False,
+                                         crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CODE_SIGNING]), critical=False)
+            .add_extension(x509.SubjectAlternativeName([x509.UniformResourceIdentifier(uri)]), critical=False)
+            .sign(root_key, None))
+
+
+@dataclass(frozen=True)
+class RsuCert:
+    """One RSU certificate that chains to the root: whom it names, its key, when it is valid."""
+
+    rsu: str
+    numeric_id: int
+    public_key: Ed25519PublicKey
+    digest: bytes
+    """:func:`hashed_id8` of the certificate."""
+    not_before_ns: int
+    not_after_ns: int
+
+
+def _check_rsu_cert(cert: x509.Certificate, root: x509.Certificate, now_s: float, where: str) -> RsuCert:
+    try:
+        cert.verify_directly_issued_by(root)
+    except (ValueError, TypeError, InvalidSignature) as exc:
+        raise CertError(f"{where}: not issued by the CP root {root.subject.rfc4514_string()} "
+                        f"({type(exc).__name__}: {exc})") from None
+    nb, na = cert.not_valid_before_utc.timestamp(), cert.not_valid_after_utc.timestamp()
+    if not nb <= now_s <= na:
+        raise CertError(f"{where}: valid {cert.not_valid_before_utc:%Y-%m-%d %H:%M:%S} to "
+                        f"{cert.not_valid_after_utc:%Y-%m-%d %H:%M:%S} UTC, not now ({_utc(now_s):%Y-%m-%d %H:%M:%S})")
+    try:
+        bc = cert.extensions.get_extension_for_class(x509.BasicConstraints).value
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound as exc:
+        raise CertError(f"{where}: {exc}") from None
+    if bc.ca:
+        raise CertError(f"{where}: a CA certificate cannot sign CP")
+    uris = san.get_values_for_type(x509.UniformResourceIdentifier)
+    if len(uris) != 1:
+        raise CertError(f"{where}: expected one SAN URI {_URI_PREFIX}<id>:<numeric>, got {uris!r}")
+    try:
+        rid, num = parse_rsu_uri(uris[0])
+    except ValueError as exc:
+        raise CertError(f"{where}: {exc}") from None
+    key = cert.public_key()
+    if not isinstance(key, Ed25519PublicKey):
+        raise CertError(f"{where}: the key is {type(key).__name__}, CP signatures are Ed25519")
+    return RsuCert(rid, num, key, hashed_id8(cert), int(nb * 1e9), int(na * 1e9))
+
+
+def _read_cert(path: str | Path, what: str) -> x509.Certificate:
+    try:
+        return x509.load_pem_x509_certificate(Path(path).read_bytes())
+    except (OSError, ValueError) as exc:
+        raise CertError(f"{what} {path}: cannot be read as a PEM certificate ({exc})") from None
+
+
+def load_certs(root: x509.Certificate | str | Path, certs: Sequence[x509.Certificate | str | Path],
+               now_s: float) -> dict[bytes, RsuCert]:
+    """The RSU certificates that chain to ``root``, by :func:`hashed_id8`; a CertError for any that
+    does not, is not valid at ``now_s``, or names an RSU twice. The root must be a valid self-signed CA."""
+    root_c = root if isinstance(root, x509.Certificate) else _read_cert(root, "CP root")
+    try:
+        root_c.verify_directly_issued_by(root_c)
+        bc = root_c.extensions.get_extension_for_class(x509.BasicConstraints).value
+    except (ValueError, TypeError, InvalidSignature, x509.ExtensionNotFound) as exc:
+        raise CertError(f"CP root: not a self-signed CA ({type(exc).__name__}: {exc})") from None
+    if not bc.ca:
+        raise CertError("CP root: not a CA certificate")
+    if not root_c.not_valid_before_utc.timestamp() <= now_s <= root_c.not_valid_after_utc.timestamp():
+        raise CertError("CP root: not valid now")
+    out: dict[bytes, RsuCert] = {}
+    named: set[str] = set()
+    for i, c in enumerate(certs):
+        where = f"RSU certificate {c}" if not isinstance(c, x509.Certificate) else f"RSU certificate [{i}]"
+        cert = c if isinstance(c, x509.Certificate) else _read_cert(c, "RSU certificate")
+        rc = _check_rsu_cert(cert, root_c, now_s, where)
+        if rc.rsu in named:
+            raise CertError(f"{where}: a second certificate for {rc.rsu}")
+        named.add(rc.rsu)
+        out[rc.digest] = rc
+    return out
+
+
+# ----------------------------------------------------------------------------- signing
+
+class CpSigner:
+    """The RSU's signer: fills the trailer of a ``FLAG_SIGNED`` message (``cp_message.encode(signed=True)``)."""
+
+    def __init__(self, key: Ed25519PrivateKey, cert: x509.Certificate) -> None:
+        if cert.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw) != \
+                key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw):
+            raise CertError("CP signer: the certificate is not for this key")
+        self.key = key
+        self.cert = cert
+        self.digest = hashed_id8(cert)
+        self._prefix = cpm.TRAILER.pack(cpm.TRAILER_MAGIC, cpm.TRAILER_VERSION, cpm.SIG_ED25519, 0, self.digest,
+                                        bytes(cpm.SIGNATURE_BYTES))[:cpm.TRAILER_SIGNED_PREFIX]
+
+    def sign_into(self, buf: bytearray) -> None:
+        """Write the trailer into the last 80 bytes of ``buf`` and sign everything before the signature.
+        Call it after ``cp_message.stamp``: the signature covers the stamp."""
+        n = len(buf)
+        if n < cpm.HEADER_BYTES + cpm.TRAILER_BYTES or not buf[cpm.FLAGS_OFFSET] & cpm.FLAG_SIGNED:
+            raise ValueError("sign_into: not a message encoded with signed=True")
+        start = n - cpm.TRAILER_BYTES
+        buf[start:start + cpm.TRAILER_SIGNED_PREFIX] = self._prefix
+        end = n - cpm.SIGNATURE_BYTES
+        buf[end:] = self.key.sign(bytes(memoryview(buf)[:end]))
+
+
+def load_signer(key_path: str | Path, cert_path: str | Path) -> CpSigner:
+    """The RSU's signer from its private key (PEM, PKCS#8) and its certificate (PEM)."""
+    try:
+        key = serialization.load_pem_private_key(Path(key_path).read_bytes(), password=None)
+    except (OSError, ValueError, TypeError) as exc:
+        raise CertError(f"CP signing key {key_path}: cannot be read ({exc})") from None
+    if not isinstance(key, Ed25519PrivateKey):
+        raise CertError(f"CP signing key {key_path}: not an Ed25519 key")
+    return CpSigner(key, _read_cert(cert_path, "RSU certificate"))
+
+
+# ----------------------------------------------------------------------------- the replay window
+
+class ReplayWindow:
+    """RFC 4303 section 3.4.3's anti-replay window over sequence numbers, as a sliding bitmap.
+
+    ``top`` is the highest number accepted; bit ``i`` of the bitmap says ``top - i`` was accepted.
+    A number above ``top`` is new; one at or below ``top - size`` is too old (refused, as RFC 4303
+    does: it cannot be told from a replay); one inside is new if its bit is clear. :meth:`check`
+    only looks; :meth:`update` records an accepted number (after the message passed every other
+    check, so that a forgery never moves the window)."""
+
+    def __init__(self, size: int = DEFAULT_REPLAY_WINDOW) -> None:
+        if not 1 <= int(size) <= 4096:
+            raise ValueError(f"replay window size {size}: 1 to 4096")
+        self.size = int(size)
+        self.top = -1  # nothing accepted yet
+        self.bits = 0
+
+    def check(self, seq: int) -> str | None:
+        """None if ``seq`` is new, else why not (a line)."""
+        if self.top < 0 or seq > self.top:
+            return None
+        if seq <= self.top - self.size:
+            return f"seq {seq} is below the replay window ({self.top - self.size + 1}..{self.top})"
+        if self.bits >> (self.top - seq) & 1:
+            return f"seq {seq} was accepted before"
+        return None
+
+    def update(self, seq: int) -> None:
+        if self.top < 0:
+            self.top, self.bits = seq, 1
+        elif seq > self.top:
+            shift = seq - self.top
+            self.bits = ((self.bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size else 1
+            self.top = seq
+        else:
+            self.bits |= 1 << (self.top - seq)
+
+
+# ----------------------------------------------------------------------------- the verifier
+
+@dataclass(frozen=True)
+class VerifierConfig:
+    """What one CAV's CP checks depend on (from the plan)."""
+
+    rsu: str
+    """The RSU the CAV is associated with (its ``rsu`` in the plan)."""
+    numeric_id: int | None = None
+    """That RSU's numeric id (the header's ``rsu_id``); None: not checked (plain mode without a plan)."""
+    signed: bool = True
+    """``security.cp: signed``: only messages signed by the RSU's certificate are accepted."""
+    origin_xy: tuple[float, float] | None = None
+    """The RSU's map position; None: the header's origin is not checked."""
+    range_m: float | None = None
+    """The RSU's sensor range (its twin profile's ``rsu.sensor_range_m``); None: positions not checked."""
+    accept_age_s: float = DEFAULT_ACCEPT_AGE_S
+    skew_s: float = DEFAULT_SKEW_S
+    replay_window: int = DEFAULT_REPLAY_WINDOW
+    margin_m: float = DEFAULT_MARGIN_M
+    max_bytes: int | None = None
+    """The largest message accepted (checked first); None: the decoder's limits (16 MiB raw, else an
+    object list of 1000 objects and the trailer)."""
+
+
+@dataclass
+class CpVerifier:
+    """One CAV's CP checks (module docstring): :meth:`check` accepts a message or raises :class:`CpRejected`.
+
+    ``certs``: the RSU certificates that chain to the root (:func:`load_certs`); required when signed."""
+
+    cfg: VerifierConfig
+    certs: Mapping[bytes, RsuCert] = field(default_factory=dict)
+    windows: dict[str, ReplayWindow] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        c = self.cfg
+        if c.accept_age_s <= 0 or c.skew_s < 0 or c.margin_m < 0:
+            raise ValueError(f"verifier: accept_age_s {c.accept_age_s} > 0, skew_s {c.skew_s} >= 0, "
+                             f"margin_m {c.margin_m} >= 0")
+        self.own: RsuCert | None = None
+        if c.signed:
+            mine = [rc for rc in self.certs.values() if rc.rsu == c.rsu]
+            if not mine:
+                raise CertError(f"no certificate that chains to the CP root names {c.rsu}")
+            self.own = mine[0]
+            if c.numeric_id is not None and self.own.numeric_id != c.numeric_id:
+                raise CertError(f"the certificate of {c.rsu} binds numeric id {self.own.numeric_id}, the plan "
+                                f"says {c.numeric_id}")
+        self._numeric = self.own.numeric_id if self.own is not None else c.numeric_id
+        self._accept_ns = int(round((c.accept_age_s + c.skew_s) * 1e9))
+        self._skew_ns = int(round(c.skew_s * 1e9))
+        self._max_r2 = None if c.range_m is None else (c.range_m + c.margin_m) ** 2
+
+    def check(self, data: bytes | bytearray | memoryview, recv_ns: int, run_t: float | None = None) -> cpm.CpMessage:
+        """The decoded message if it passes every check at receipt ``recv_ns`` (the CAV's clock);
+        ``run_t``: the CAV's run time at ``recv_ns`` (None before its first world frame: ``t`` is not
+        checked). Raises :class:`CpRejected` with the first reason that fails."""
+        mv = memoryview(data)
+        c = self.cfg
+        limit = cpm.MAX_RAW_MESSAGE_BYTES if c.max_bytes is None else c.max_bytes
+        if mv.nbytes > limit:
+            raise CpRejected("oversize", f"{mv.nbytes} bytes is more than the {limit} allowed")
+        if c.signed:
+            self._check_signature(mv, recv_ns)
+        try:
+            msg = cpm.decode(mv, max_bytes=c.max_bytes)
+        except cpm.CpDecodeError as exc:
+            raise CpRejected(exc.reason, str(exc)) from None
+        if self._numeric is not None and msg.rsu_id != self._numeric:
+            raise CpRejected("wrong_rsu", f"header rsu_id {msg.rsu_id}, {c.rsu} is {self._numeric}")
+        age = recv_ns - msg.send_time_ns
+        if age > self._accept_ns:
+            raise CpRejected("stale", f"generated {age / 1e9:.3f} s before its receipt (accepted: "
+                                      f"{c.accept_age_s:g} s + {c.skew_s:g} s skew)")
+        if age < -self._skew_ns:
+            raise CpRejected("future", f"generated {-age / 1e9:.3f} s after its receipt (skew: {c.skew_s:g} s)")
+        self._check_plausible(msg, recv_ns, run_t)
+        w = self.windows.get(c.rsu)
+        if w is None:
+            w = self.windows[c.rsu] = ReplayWindow(c.replay_window)
+        why = w.check(msg.seq)
+        if why:
+            raise CpRejected("replay", why)
+        w.update(msg.seq)
+        return msg
+
+    def _check_signature(self, mv: memoryview, recv_ns: int) -> None:
+        n = len(mv)
+        if n < cpm.HEADER_BYTES + cpm.TRAILER_BYTES or n < cpm.FLAGS_OFFSET + 1 \
+                or not mv[cpm.FLAGS_OFFSET] & cpm.FLAG_SIGNED:
+            raise CpRejected("unsigned", "no signature trailer (FLAG_SIGNED); this run accepts signed CP only")
+        magic, version, alg, reserved, signer, sig = cpm.TRAILER.unpack_from(mv, n - cpm.TRAILER_BYTES)
+        if magic != cpm.TRAILER_MAGIC or version != cpm.TRAILER_VERSION or alg != cpm.SIG_ED25519 or reserved:
+            raise CpRejected("signature", f"trailer magic {magic!r}, version {version}, algorithm {alg}, "
+                                          f"reserved {reserved}: not an Ed25519 trailer of version 1")
+        rc = self.certs.get(signer)
+        if rc is None:
+            raise CpRejected("unknown_signer", f"signer {signer.hex()} is no certificate of the CP root")
+        if rc is not self.own:
+            raise CpRejected("wrong_rsu", f"signed by {rc.rsu}'s certificate; this CAV takes CP from {self.cfg.rsu}")
+        if not rc.not_before_ns <= recv_ns <= rc.not_after_ns:
+            raise CpRejected("expired", f"{rc.rsu}'s certificate is not valid at the receipt")
+        try:
+            rc.public_key.verify(sig, mv[:n - cpm.SIGNATURE_BYTES])
+        except InvalidSignature:
+            raise CpRejected("signature", f"the signature of {rc.rsu} does not verify over these bytes") from None
+
+    def _check_plausible(self, msg: cpm.CpMessage, recv_ns: int, run_t: float | None) -> None:
+        c = self.cfg
+        if c.origin_xy is not None and math.hypot(msg.origin_x - c.origin_xy[0],
+                                                  msg.origin_y - c.origin_xy[1]) > ORIGIN_TOLERANCE_M:
+            raise CpRejected("implausible", f"header origin ({msg.origin_x:.1f}, {msg.origin_y:.1f}) is not "
+                                            f"{c.rsu}'s position {c.origin_xy}")
+        if run_t is not None:
+            # the frame was perceived at most accept_age before its generation, never after it
+            gen_t = run_t - (recv_ns - msg.send_time_ns) / 1e9
+            if not gen_t - c.accept_age_s - T_TOLERANCE_S <= msg.t <= gen_t + c.skew_s + T_TOLERANCE_S:
+                raise CpRejected("implausible", f"t = {msg.t:.6g} s, but it was generated at {gen_t:.3f} s of the "
+                                                f"run")
+        if not len(msg) or msg.points is not None:
+            return
+        x = msg.x.astype(np.float64)
+        y = msg.y.astype(np.float64)
+        if self._max_r2 is not None:
+            r2 = x * x + y * y
+            if r2.max() > self._max_r2:
+                i = int(np.argmax(r2))
+                raise CpRejected("implausible", f"object {i} at {math.sqrt(float(r2[i])):.1f} m from {c.rsu}, "
+                                                f"outside its range {c.range_m:g} m + {c.margin_m:g} m")
+        b = _BOUNDS[cpm.label_to_category(msg.label).astype(np.intp)]
+        speed = np.hypot(msg.v_lon.astype(np.float64), msg.v_lat.astype(np.float64))
+        bad = (speed > b[:, 0]) | (msg.length > b[:, 1]) | (msg.width > b[:, 2])
+        if bad.any():
+            i = int(np.argmax(bad))
+            cat = CATEGORIES[int(cpm.label_to_category(msg.label[i]))]
+            raise CpRejected("implausible", f"object {i} ({cat}): {float(speed[i]):.1f} m/s, {float(msg.length[i]):.1f}"
+                                            f" x {float(msg.width[i]):.1f} m is past the {cat} bounds "
+                                            f"{CLASS_BOUNDS[cat]}")
+
+    def check_signed_only(self, data: bytes, recv_ns: int) -> cpm.CpMessage | None:
+        """The message if its signature and signer are good (the direct path's measurement rows: no
+        freshness or replay state); None otherwise."""
+        try:
+            mv = memoryview(data)
+            if self.cfg.signed:
+                self._check_signature(mv, recv_ns)
+            msg = cpm.decode(mv, max_bytes=self.cfg.max_bytes)
+        except (CpRejected, cpm.CpDecodeError):
+            return None
+        if self._numeric is not None and msg.rsu_id != self._numeric:
+            return None
+        return msg
+
+
+# ----------------------------------------------------------------------------- staging
+
+@dataclass(frozen=True)
+class StagedPki:
+    """What :func:`stage_cp_pki` wrote: public certificates in the run folder, keys in the secrets folder."""
+
+    root_cert: Path
+    certs: dict[str, Path]
+    keys: dict[str, Path]
+
+
+def stage_cp_pki(rsus: Mapping[str, int], public_dir: str | Path, secret_dir: str | Path, now_s: float,
+                 valid_s: float) -> StagedPki:
+    """Make a CP root in memory, a key and certificate per RSU (``rsus``: id -> numeric id), valid for
+    ``valid_s`` from ``now_s``. Certificates go to ``public_dir`` (``root.crt``, ``<rsu>.crt``), each RSU's
+    private key to ``secret_dir`` (``cp-<rsu>.key``, mode 0600; the folder must be the run's secrets
+    folder, never the run folder). The root's private key is dropped when this returns."""
+    public_dir, secret_dir = Path(public_dir), Path(secret_dir)
+    public_dir.mkdir(parents=True, exist_ok=True)
+    root_key, root = make_root(now_s, valid_s)
+    pem = serialization.Encoding.PEM
+    root_path = public_dir / "root.crt"
+    root_path.write_bytes(root.public_bytes(pem))
+    certs, keys = {}, {}
+    for rid, num in rsus.items():
+        key = Ed25519PrivateKey.generate()
+        cert = issue_rsu_cert(root_key, root, rid, num, key.public_key(), now_s, valid_s)
+        certs[rid] = public_dir / f"{rid}.crt"
+        certs[rid].write_bytes(cert.public_bytes(pem))
+        keys[rid] = secret_dir / f"cp-{rid}.key"
+        fd = os.open(keys[rid], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+    return StagedPki(root_path, certs, keys)
