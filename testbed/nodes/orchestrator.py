@@ -74,6 +74,7 @@ from testbed.runs.plan import (
     DownloadPlan,
     DrivePlan,
     FaultPlan,
+    LimitsPlan,
     LinkPlan,
     Plan,
     RsuPlan,
@@ -170,7 +171,7 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
         rsus=rsus, cavs=cavs, links=tuple(links),
         cav_processes={f"cavs-{n + 1}" if scn.cavs_per_process > 1 else g[0]: g for n, g in enumerate(groups)},
         faults=tuple(FaultPlan(**dataclasses.asdict(f)) for f in scn.faults),
-        links_realtime=load_realtime(scn.links.realtime))
+        links_realtime=load_realtime(scn.links.realtime), limits=LimitsPlan(**dataclasses.asdict(scn.limits)))
 
 
 def _resolve_agents_dir(path: str) -> Path:

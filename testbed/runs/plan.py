@@ -190,6 +190,32 @@ class CpPlan:
 
 
 @dataclass(frozen=True)
+class LimitsPlan:
+    """The scenario's ``security.limits`` (``testbed.runs.scenario.LimitsSpec`` field by field, resolved)."""
+
+    probe_concurrent: int = 1
+    """Capacity probes running at once, all clients together."""
+    probe_per_client: int = 1
+    """Capacity probes running at once for one client (the probe's ``cav=``)."""
+    probe_max_s: float = 1.0
+    """A probe's ``seconds`` is cut to this (0: the RSU refuses every probe); default ``cp.probe_seconds``."""
+    probe_max_mbps: float = 60.0
+    """A probe's ``mbps`` is cut to this; default ``cp.probe_mbps``."""
+    probe_duty: float = 0.1
+    """Probe seconds refilled per second, all clients together: the share of time probes may run
+    after the first (a token bucket of ``probe_max_s``)."""
+    queries_concurrent: int = 32
+    """Agent queries being answered at once, all clients together."""
+    queries_per_client: int = 16
+    """Agent queries being answered at once for one client (its ``cav=``, else its source id, else
+    one anonymous client)."""
+    queries_per_s: float = 2000.0
+    """Agent queries admitted per second, all clients together (2,000 chunks of 256 KiB: 4 Gbit/s)."""
+    queries_burst: int = 400
+    """Agent queries admitted at once after a quiet spell (the bucket's size)."""
+
+
+@dataclass(frozen=True)
 class DownloadPlan:
     """The scenario's ``download`` block (``DownloadSpec``)."""
 
@@ -294,6 +320,8 @@ class Plan:
     links_realtime: RealtimeConfig
     """How the links process's relay thread asks to be timed (the scenario's ``links.realtime``, resolved);
     what the kernel granted is in ``RUN/links/counters.json`` (``timing``). Since plan version 2."""
+    limits: LimitsPlan = field(default_factory=LimitsPlan)
+    """The RSUs' bounds on their probe and agents queryable (``testbed.nodes.limits``)."""
     plan_version: int = PLAN_VERSION
     source: str = field(default=PLAN_FILE, compare=False, repr=False, metadata={"json": False})
     """The file this plan was read from (error messages name it); not part of the JSON."""

@@ -179,6 +179,34 @@ class FaultSpec:
 
 
 @dataclass(frozen=True)
+class LimitsSpec:
+    """The scenario's ``security.limits``: what the RSU's capacity probe and agents queryable take
+    from any one client and from all of them (``testbed.nodes.limits``); a request past them gets
+    an error reply at once and an ``rsu_refused`` row."""
+
+    probe_concurrent: int = 1
+    """Capacity probes running at once, all clients together."""
+    probe_per_client: int = 1
+    """Capacity probes running at once for one client (the probe's ``cav=``)."""
+    probe_max_s: float = 1.0
+    """A probe's ``seconds`` is cut to this (0: the RSU refuses every probe); default ``cp.probe_seconds``."""
+    probe_max_mbps: float = 60.0
+    """A probe's ``mbps`` is cut to this; default ``cp.probe_mbps``."""
+    probe_duty: float = 0.1
+    """Probe seconds refilled per second, all clients together: the share of time probes may run
+    after the first (a token bucket of ``probe_max_s``)."""
+    queries_concurrent: int = 32
+    """Agent queries being answered at once, all clients together."""
+    queries_per_client: int = 16
+    """Agent queries being answered at once for one client (its ``cav=``, else its source id, else
+    one anonymous client)."""
+    queries_per_s: float = 2000.0
+    """Agent queries admitted per second, all clients together (2,000 chunks of 256 KiB: 4 Gbit/s)."""
+    queries_burst: int = 400
+    """Agent queries admitted at once after a quiet spell (the bucket's size)."""
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     source: str
@@ -199,6 +227,7 @@ class Scenario:
     trust_key: str | None = None
     """Public key the CAVs trust; None: the operator key's (a test of refusal names another)."""
     cavs_per_process: int = 1
+    limits: LimitsSpec = field(default_factory=LimitsSpec)
     raw: dict = field(default_factory=dict, repr=False)
 
     def rsu(self, rsu_id: str) -> RsuSpec:
@@ -403,18 +432,21 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
                 fr.finish(("kind", "at_s", "cav", "link", "duration_s", "after_bytes"))
 
     key = trust = None
+    limits = LimitsSpec(probe_max_s=cp.probe_seconds, probe_max_mbps=cp.probe_mbps)
     if r.has("security"):
         sr = r.sub("security")
         key = _optional_text(sr, "operator_key")
         trust = _optional_text(sr, "trust_key")
-        sr.finish(("operator_key", "trust_key"))
+        if sr.has("limits"):
+            limits = _limits(sr.sub("limits"), limits, cp)
+        sr.finish(("operator_key", "trust_key", "limits"))
 
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
               "cp", "download", "drive", "faults", "security"))
     return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
                     warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl, drive=drive,
                     faults=tuple(faults), operator_key=key, trust_key=trust, cavs_per_process=per_process,
-                    raw=data if isinstance(data, dict) else {})
+                    limits=limits, raw=data if isinstance(data, dict) else {})
 
 
 def _raw_points(pr: Reader, default: int) -> int:
@@ -425,6 +457,36 @@ def _raw_points(pr: Reader, default: int) -> int:
         # at most 1000 Mbit/s: 781,246 points a frame, within raw_points' 1,000,000
         return raw_points_for_rate(pr.number("rate_mbps", 25.0, minimum=0.0, min_exclusive=True, maximum=1000.0))
     return pr.integer("raw_points", default, minimum=1, maximum=1_000_000)
+
+
+def _limits(lr: Reader, base: LimitsSpec, cp: CpSpec) -> LimitsSpec:
+    """``security.limits``; ``base`` holds the defaults (the probe's caps: the scenario's own probe)."""
+    spec = LimitsSpec(
+        probe_concurrent=lr.integer("probe_concurrent", base.probe_concurrent, minimum=1, maximum=64),
+        probe_per_client=lr.integer("probe_per_client", base.probe_per_client, minimum=1, maximum=64),
+        probe_max_s=lr.number("probe_max_s", base.probe_max_s, minimum=0.0, maximum=30.0),
+        probe_max_mbps=lr.number("probe_max_mbps", base.probe_max_mbps, minimum=0.0, min_exclusive=True,
+                                 maximum=10_000.0),
+        probe_duty=lr.number("probe_duty", base.probe_duty, minimum=0.0, maximum=1.0),
+        queries_concurrent=lr.integer("queries_concurrent", base.queries_concurrent, minimum=1, maximum=1024),
+        queries_per_client=lr.integer("queries_per_client", base.queries_per_client, minimum=1, maximum=1024),
+        queries_per_s=lr.number("queries_per_s", base.queries_per_s, minimum=0.0, min_exclusive=True,
+                                maximum=1_000_000.0),
+        queries_burst=lr.integer("queries_burst", base.queries_burst, minimum=1, maximum=1_000_000),
+    )
+    lr.finish(tuple(f.name for f in dataclasses.fields(LimitsSpec)))
+    if spec.probe_per_client > spec.probe_concurrent:
+        lr.fail("probe_per_client", f"{spec.probe_per_client} is above probe_concurrent {spec.probe_concurrent}")
+    if spec.queries_per_client > spec.queries_concurrent:
+        lr.fail("queries_per_client", f"{spec.queries_per_client} is above queries_concurrent "
+                                      f"{spec.queries_concurrent}")
+    if spec.probe_max_s < cp.probe_seconds:
+        lr.fail("probe_max_s", f"{spec.probe_max_s:g} is below cp.probe_seconds {cp.probe_seconds:g}: the "
+                               "scenario's own probe would be cut short")
+    if spec.probe_max_mbps < cp.probe_mbps:
+        lr.fail("probe_max_mbps", f"{spec.probe_max_mbps:g} is below cp.probe_mbps {cp.probe_mbps:g}: the "
+                                  "scenario's own probe would be slowed")
+    return spec
 
 
 def _bool(r: Reader, key: str, default: bool) -> bool:
