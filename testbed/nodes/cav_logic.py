@@ -21,8 +21,20 @@ The decisions, as the CAV has always made them:
   ``testbed.net.range.in_range``; CP is subscribed while in the Wi-Fi range; the download starts
   once, on entering the first of the Wi-Fi and mmWave ranges (the V2I range), unless the
   scenario says ``agent: none``.
-* **CP freshness**: the newest CP message is fresh while its receipt is at most
-  ``max_age_s`` old; fusion drops messages perceived longer ago than that too.
+* **CP acceptance** (:mod:`testbed.nodes.cp_auth`, ``cfg.cp_verifier``): a datagram becomes a
+  ``cp_rx`` row only if it is signed by the certificate of the CAV's own RSU (``security.cp:
+  signed``), verifies over its exact bytes, was generated inside the freshness window of the
+  CAV's clock, is plausible and has a new sequence number; otherwise it is a ``cp_rejects`` row
+  with the first reason that failed (:data:`cp_auth.REJECT_REASONS`), counted in
+  :attr:`CavLogic.rejects`, and it touches nothing else: not the newest CP, not the watchdog.
+* **CP freshness**, judged by generation time (the header's ``send_time_ns``, the RSU's clock),
+  not by receipt: the newest accepted message is fresh while it was generated at most
+  ``max_age_s`` (+ the verifier's skew) ago; fusion drops messages perceived longer ago than
+  ``max_age_s`` too, or later than the CAV's frame (``fusion``). ``cav_state.cp_state`` says
+  what the stream is: ``none`` (nothing accepted yet), ``stale`` (the newest is too old: the
+  stream stopped), ``empty`` (fresh, with no object) or ``fresh``; ``truth_in_cp_range`` counts
+  the ground-truth objects (not the ego) inside the RSU's sensor range, so that an empty stream
+  while the RSU had objects to see shows in the KPIs (``runs.measure``).
 * **Mode**: ``local`` (the downloaded agent drives) inside the 15 m local range with a verified
   agent and fresh CP; ``conventional`` (the onboard planner) otherwise.
 * **Fusion in the CAV's frame**: the CAV's pose and its onboard objects are in its RSU's frame
@@ -54,6 +66,7 @@ happened to the session meanwhile.
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -61,6 +74,7 @@ from typing import Protocol
 import numpy as np
 
 from testbed.net.range import in_range
+from testbed.nodes import cp_auth
 from testbed.nodes import cp_message as cpm
 from testbed.nodes.fusion import SOURCE_ONBOARD, SOURCES, FusedObjects, fuse
 from testbed.rl.kinematics import BicycleState
@@ -68,7 +82,7 @@ from testbed.twin.frame import GroundTruthFrame, PerceivedFrame
 
 __all__ = [
     "LOCAL_RANGE_M", "RESUBSCRIBE_S", "SILENCE_S", "RESUBSCRIBE_MAX_S", "REARM_S", "DEAD_REOPEN_S", "V2I_LINKS",
-    "RADIO_LINK", "CAR_LENGTH_M", "CAR_WIDTH_M", "CavConfig", "Control", "StepOut", "CavLogic", "radio_wants",
+    "RADIO_LINK", "CAR_LENGTH_M", "CAR_WIDTH_M", "CP_STATES", "CavConfig", "Control", "StepOut", "CavLogic", "radio_wants",
     "ego_state",
 ]
 
@@ -86,6 +100,8 @@ V2I_LINKS = ("wifi", "mmwave")
 #: which link's range each range-following radio obeys
 RADIO_LINK = {"wifi": "wifi", "wifi_tcp": "wifi", "mmwave": "mmwave"}
 RADIOS = ("wifi", "wifi_tcp", "mmwave", "cellular")
+#: ``cav_state.cp_state``: what the accepted CP stream is at a step (module docstring)
+CP_STATES = ("none", "stale", "empty", "fresh")
 
 
 def radio_wants(distance_m: float, ranges: Mapping[str, float | None]) -> dict[str, bool]:
@@ -138,6 +154,10 @@ class CavConfig:
     dead_reopen_s: float = DEAD_REOPEN_S
     record_fused: bool = True
     """Write ``cp_fused`` rows (the fused CP objects against the ground truth) every step."""
+    cp_verifier: cp_auth.CpVerifier | None = None
+    """Accepts or rejects each CP datagram (``cp_auth``; the node builds it from the plan: signed,
+    the RSU's certificate, its origin and range). None: an unsigned verifier of ``rsu`` with the
+    default windows and no origin or range check (tests of the other decisions)."""
 
 
 @dataclass(frozen=True)
@@ -192,7 +212,15 @@ class CavLogic:
         self.perception = perception
         self.planner = planner
         self.closed_loop = closed_loop
-        self.max_age_ns = int(cfg.max_age_s * 1e9)
+        self.verifier = cfg.cp_verifier if cfg.cp_verifier is not None else \
+            cp_auth.CpVerifier(cp_auth.VerifierConfig(rsu=cfg.rsu, signed=False))
+        vc = self.verifier.cfg
+        # fresh: generated at most max_age ago on the CAV's clock, the RSU's clock allowed its skew
+        self.max_age_ns = int(round((cfg.max_age_s + vc.skew_s) * 1e9))
+        self._truth_r2 = None if vc.range_m is None else vc.range_m ** 2
+        #: CP datagrams rejected so far, by reason (each is a cp_rejects row too)
+        self.rejects: Counter[str] = Counter()
+        self._run_clock: tuple[int, float] | None = None  # (wall_ns, t) of the last world frame
         self.driver: Driver | None = None
         self.agent_loaded_ns: int | None = None
         self.pose: tuple | None = None
@@ -240,29 +268,40 @@ class CavLogic:
         return None if was == alive else f"RSU {self.cfg.rsu} liveliness: {'alive' if alive else 'gone'}"
 
     def on_cp(self, data: bytes, recv_ns: int, gen: int = 0) -> tuple[str, dict]:
-        """One CP datagram received at ``recv_ns``: the ``cp_rx`` row, or the ``cp_rejects`` row of a
-        datagram that does not decode (dropped, counted by the decoder's reason)."""
+        """One CP datagram received at ``recv_ns``: the ``cp_rx`` row of an accepted message, or the
+        ``cp_rejects`` row of one the verifier refused (dropped, counted by its reason). Only an
+        accepted message becomes the newest CP and feeds the watchdog."""
         c = self.cfg
         try:
-            msg = cpm.decode(data)
-        except cpm.CpDecodeError as exc:
+            msg = self.verifier.check(data, recv_ns, self.run_t_at(recv_ns))
+        except cp_auth.CpRejected as exc:
+            self.rejects[exc.reason] += 1
             return "cp_rejects", {"cav": c.cav_id, "rsu": c.rsu, "recv_ns": recv_ns, "bytes": len(data),
                                   "reason": exc.reason, "detail": str(exc)[:200]}
         if not gen or gen >= self.wifi_gen:
             self._last_rx_ns = max(self._last_rx_ns, recv_ns)
             self._silent_tries = 0
-        self.last_cp = (msg, recv_ns)
+        if self.last_cp is None or msg.send_time_ns >= self.last_cp[0].send_time_ns:
+            self.last_cp = (msg, recv_ns)  # the newest by generation: a late one does not replace it
         d = math.hypot(self.pose[0], self.pose[1]) if self.pose else None
         return "cp_rx", {"cav": c.cav_id, "rsu": c.rsu, "seq": msg.seq, "frame": msg.frame,
                          "send_ns": msg.send_time_ns, "recv_ns": recv_ns,
                          "latency_ms": (recv_ns - msg.send_time_ns) / 1e6, "bytes": len(data),
                          "objects": len(msg), "distance_m": d}
 
+    def run_t_at(self, wall_ns: int) -> float | None:
+        """The run time (s, the twin's clock, as ``CpMessage.t``) at ``wall_ns`` on this CAV's clock,
+        from its last world frame (None before the first)."""
+        if self._run_clock is None:
+            return None
+        w, t = self._run_clock
+        return t + (wall_ns - w) / 1e9
+
     def cp_direct_row(self, data: bytes, recv_ns: int) -> dict | None:
-        """The ``cp_direct`` row of a message over the direct path (None: it does not decode)."""
-        try:
-            msg = cpm.decode(data)
-        except cpm.CpDecodeError:
+        """The ``cp_direct`` row of a message over the direct path (None: it does not decode, or is not
+        signed by the CAV's RSU; the direct path only measures, so no freshness or replay state)."""
+        msg = self.verifier.check_signed_only(data, recv_ns)
+        if msg is None:
             return None
         return {"cav": self.cfg.cav_id, "rsu": self.cfg.rsu, "seq": msg.seq, "send_ns": msg.send_time_ns,
                 "recv_ns": recv_ns, "latency_ms": (recv_ns - msg.send_time_ns) / 1e6, "bytes": len(data)}
@@ -320,11 +359,13 @@ class CavLogic:
             else:
                 out.start_download = self.download_started = True
         now = self.clock_ns()
+        self._run_clock = (int(wall_ns), float(gt.t))
         self._watch(now, out)
         onboard = self.perception.perceive(gt, (x, y))
         last = self.last_cp
-        cp_age_ms = (now - last[1]) / 1e6 if last else None
-        fresh = last is not None and now - last[1] <= self.max_age_ns
+        cp_age_ms = (now - last[0].send_time_ns) / 1e6 if last else None  # since its generation
+        fresh = last is not None and now - last[0].send_time_ns <= self.max_age_ns
+        cp_state = "none" if last is None else "stale" if not fresh else "empty" if not len(last[0]) else "fresh"
         fused = fuse(onboard, [last[0]] if fresh else [], (x, y), gt.t, max_age_s=c.max_age_s,
                      origin_xy=c.frame_origin_xy)
         out.fused = fused
@@ -350,7 +391,8 @@ class CavLogic:
             "cav": c.cav_id, "rsu": c.rsu, "run_t": run_t, "wall_ns": wall_ns, "x": x, "y": y, "yaw": yaw, "v": v,
             "driving": bool(driving), "distance_m": d, "in_range": self.in_range,
             "wifi_open": self.radio_open["wifi"], "mmwave_open": self.radio_open["mmwave"], "cp_age_ms": cp_age_ms,
-            "cp_fresh": fresh, "rsu_alive": self.rsu_alive, "resubscribes": self.resubscribes,
+            "cp_fresh": fresh, "cp_state": cp_state, "truth_in_cp_range": self._truth_in_range(gt),
+            "rsu_alive": self.rsu_alive, "resubscribes": self.resubscribes,
             "n_onboard": fused.n_onboard, "n_cp": fused.n_cp, "n_matched": fused.n_matched,
             "n_cp_only": fused.n_cp_only, "agent_loaded": self.driver is not None, "in_local_range": in_local,
             "mode": mode, "inference_ms": infer_ms, "planner_ms": control_ms, "closed_loop": self.closed_loop,
@@ -358,6 +400,14 @@ class CavLogic:
         if c.record_fused:
             out.rows += [("cp_fused", r) for r in self.fused_rows(fused, gt, (x, y), k, wall_ns)]
         return out
+
+    def _truth_in_range(self, gt: GroundTruthFrame) -> int | None:
+        """Ground-truth objects other than the ego inside the RSU's sensor range (None: range unknown)."""
+        if self._truth_r2 is None:
+            return None
+        gx, gy = np.asarray(gt.x, dtype=float), np.asarray(gt.y, dtype=float)
+        inside = gx * gx + gy * gy <= self._truth_r2
+        return int(inside.sum()) - sum(1 for i, s in enumerate(gt.sumo_id) if s == self.cfg.cav_id and inside[i])
 
     def fused_rows(self, fused: FusedObjects, gt: GroundTruthFrame, ego_xy: tuple[float, float], k: int,
                    wall_ns: int) -> list[dict]:

@@ -83,6 +83,8 @@ WIFI_OPEN = "wifi_open"
 MMWAVE_OPEN = "mmwave_open"
 CP_AGE_MS = "cp_age_ms"
 CP_FRESH = "cp_fresh"
+CP_STATE = "cp_state"
+TRUTH_IN_CP_RANGE = "truth_in_cp_range"
 RSU_ALIVE = "rsu_alive"
 RESUBSCRIBES = "resubscribes"
 N_ONBOARD, N_CP, N_MATCHED, N_CP_ONLY = "n_onboard", "n_cp", "n_matched", "n_cp_only"
@@ -318,12 +320,15 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (LATENCY_MS, "float", "ms", "the middleware's own cost: recv_ns - send_ns without a link"),
         (BYTES, "int", "B", "message size"),
     )),
-    TableSchema(CP_REJECTS, "CAV node", "CP message that did not decode, dropped", _cols(
+    TableSchema(CP_REJECTS, "CAV node", "CP message the CAV refused (it did not decode or failed a check), dropped",
+                _cols(
         _CAV, _RSU,
         (RECV_NS, "int", "ns", "receipt stamp"),
         (BYTES, "int", "B", "datagram size"),
-        (REASON, "str", "", "the decoder's reason (truncated, magic, version, length, oversize, absurd, flags)"),
-        (DETAIL, "str", "", "the decoder's message (200 characters at most)"),
+        (REASON, "str", "", "the first check that failed (testbed.nodes.cp_auth.REJECT_REASONS): the decoder's "
+                            "truncated, magic, version, length, oversize, absurd, flags; unsigned, signature, "
+                            "unknown_signer, expired, wrong_rsu, stale, future, implausible, replay"),
+        (DETAIL, "str", "", "the check's message (200 characters at most)"),
     )),
     TableSchema(CAPACITY, "CAV node (the probing CAV)", "capacity probe datagram received", _cols(
         _CAV, _RSU,
@@ -347,8 +352,13 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (IN_RANGE, "bool", "", "inside the Wi-Fi link's range (the CAV's own view)"),
         (WIFI_OPEN, "bool", "", "the Wi-Fi session is open"),
         (MMWAVE_OPEN, "bool", "", "the mmWave session is open"),
-        (CP_AGE_MS, "float", "ms", "age of the newest CP message (None before the first)"),
-        (CP_FRESH, "bool", "", "the newest CP message is younger than cp.max_age_s"),
+        (CP_AGE_MS, "float", "ms", "time since the newest accepted CP message was generated (its send_ns; None "
+                                   "before the first)"),
+        (CP_FRESH, "bool", "", "the newest accepted CP message was generated within cp.max_age_s (+ cp.skew_ms)"),
+        (CP_STATE, "str", "", "the accepted CP stream: none (nothing yet), stale (stopped), empty (fresh, no "
+                              "object), fresh", False),
+        (TRUTH_IN_CP_RANGE, "int", "", "ground-truth objects other than the ego inside the RSU's sensor range "
+                                       "(None: range unknown)", False),
         (RSU_ALIVE, "bool", "", "the RSU's liveliness token is seen"),
         (RESUBSCRIBES, "int", "", "Wi-Fi sessions reopened because no CP came (so far)"),
         (N_ONBOARD, "int", "", "objects of the CAV's own sensor"),

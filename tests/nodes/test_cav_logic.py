@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -14,8 +16,12 @@ ORIGIN = (9.0, 9.0)  # intersection 1's RSU in the map frame
 
 
 class Clock:
+    #: the clock of the test running now: what cp_bytes stamps by default (the RSU's clock is the CAV's)
+    current: Clock | None = None
+
     def __init__(self, t_s: float = 100.0) -> None:
         self.ns = int(t_s * S)
+        Clock.current = self
 
     def __call__(self) -> int:
         return self.ns
@@ -57,9 +63,15 @@ def gt_frame(objs: dict[str, tuple[float, float]], t: float = 10.0, k: int = 100
                             y=np.array([p[1] for p in objs.values()]), yaw=z, v=z, v_lon=z, v_lat=z)
 
 
-def cp_bytes(objs: dict[str, tuple[float, float]], *, origin=ORIGIN, t: float = 10.0, seq: int = 1,
-             rsu_id: int = 1, sent_ns: int = 0) -> bytes:
-    """What the RSU sends: its tracks in its own frame, its map origin in the header."""
+_SEQ = itertools.count(1)
+
+
+def cp_bytes(objs: dict[str, tuple[float, float]], *, origin=ORIGIN, t: float = 10.0, seq: int | None = None,
+             rsu_id: int = 1, sent_ns: int | None = None) -> bytes:
+    """What the RSU sends: its tracks in its own frame, its map origin in the header, generated now
+    (``Clock.current``) with the next sequence number unless told otherwise."""
+    seq = next(_SEQ) if seq is None else seq
+    sent_ns = Clock.current() if sent_ns is None else sent_ns
     n = len(objs)
     z = np.zeros(n)
     pf = PerceivedFrame(t=t, frame=int(t * 10), rsu_id="rsu", track_id=np.arange(n, dtype=np.int64),
@@ -156,7 +168,7 @@ def test_local_mode_needs_the_local_range_an_agent_and_fresh_cp():
     state = dict(out.rows)["cav_state"]
     assert state["cp_fresh"] and state["cp_age_ms"] == pytest.approx(100.0) and state["inference_ms"] == 0.0
     assert state["control_latency_ms"] == pytest.approx(2.0)
-    clock.advance(0.06)  # 160 ms after the receipt: stale, over max_age_s = 0.15 s
+    clock.advance(0.07)  # generated 170 ms ago: stale, over max_age_s + skew = 0.15 + 0.01 s
     out = cav.step(pose, gt, 0.2, clock())
     assert out.mode == "conventional" and not dict(out.rows)["cav_state"]["cp_fresh"]
     assert out.control.v_r == 5.0 and len(planner.seen[-1]) == 0  # stale CP is not fused
