@@ -82,8 +82,8 @@ from testbed.twin.frame import GroundTruthFrame, PerceivedFrame
 
 __all__ = [
     "LOCAL_RANGE_M", "RESUBSCRIBE_S", "SILENCE_S", "RESUBSCRIBE_MAX_S", "REARM_S", "DEAD_REOPEN_S", "V2I_LINKS",
-    "RADIO_LINK", "CAR_LENGTH_M", "CAR_WIDTH_M", "CP_STATES", "CavConfig", "Control", "StepOut", "CavLogic", "radio_wants",
-    "ego_state",
+    "RADIO_LINK", "CAR_LENGTH_M", "CAR_WIDTH_M", "CP_STATES", "CavConfig", "Control", "StepOut", "CavLogic",
+    "radio_wants", "ego_state",
 ]
 
 LOCAL_RANGE_M = 15.0  # the paper's local driving range

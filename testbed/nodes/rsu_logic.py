@@ -14,10 +14,10 @@ The RSU process (``rsu_node``) moves messages; this decides what they are. Per p
 
 The size limit: zenoh's low-latency transport (``cp.lowlatency``) carries messages up to
 ``max_bytes`` (``bus.LOWLATENCY_MAX_BYTES``) and **drops a larger one without a word**, so the
-RSU never hands it one (its size is the signed message's, trailer included). A refused frame is counted, by reason (:attr:`RsuLogic.refused`, and its
-``cp_tx`` row: ``sent`` false, ``reason`` :data:`REASON_OVER_LOWLATENCY`), and logged (the
-first, then every 100th: a 10 Hz stream of refusals must not flood the log). Every refusal is in
-the table; none is silent.
+RSU never hands it one (its size is the signed message's, trailer included). A refused frame is
+counted, by reason (:attr:`RsuLogic.refused`, and its ``cp_tx`` row: ``sent`` false, ``reason``
+:data:`REASON_OVER_LOWLATENCY`), and logged (the first, then every 100th: a 10 Hz stream of
+refusals must not flood the log). Every refusal is in the table; none is silent.
 
 **A stall of the RSU itself** (:class:`StallWatch`): a process frozen (SIGSTOP, a hung host) past
 zenoh's lease loses every transport its peers held to it. The RSU cannot see the freeze, only

@@ -164,9 +164,9 @@ def _pki(tmp_path):
 def test_a_signed_message_is_signed_over_the_stamp_and_verifies(tmp_path):
     """The RSU signs after the stamp (the signature covers send_time_ns): the CAV's verifier accepts
     exactly the bytes sent, and the stamp patched afterwards breaks the signature."""
-    from testbed.nodes import cp_auth
-
     import time
+
+    from testbed.nodes import cp_auth
 
     signer, certs = _pki(tmp_path)
     logic = RsuLogic(RsuConfig(numeric_id=1, origin_xy=(9.0, 9.0), signer=signer))
