@@ -38,9 +38,18 @@ fetch over a 1 ms RTT mmWave hop spends ~1/3 of the time waiting at 256 KiB);
 the downloader's rate figure shows it, and the zenoh layer may pipeline.
 
 Bundle names are their folder names (the manifest's ``name`` field is
-informative); a name must match ``[A-Za-z0-9][A-Za-z0-9._-]*`` so that it is a
-safe zenoh key chunk and file name. Hidden folders (``.x``, e.g. the
-temporary folders ``save_bundle`` renames into place) are ignored.
+informative); a name must match ``[A-Za-z0-9][A-Za-z0-9._-]{0,99}`` (at most
+``MAX_NAME`` characters, no ``/``, not starting with a dot, so no ``..``) so
+that it is a safe zenoh key chunk and file name. Hidden folders (``.x``, e.g.
+the temporary folders ``save_bundle`` renames into place) are ignored.
+
+TUF metadata: the folder ``tuf/`` of a store (``TUF_DIR``; written by
+``testbed.bundles.tuf_repo.publish_store``) is no bundle; its files
+(``root.json``, ``<n>.root.json``, ``timestamp.json``, ``snapshot.json``,
+``targets.json``) are answered as ``"tuf/<file>"``, read from disk at each
+request (a few kB; a republished repository is served at once), at most
+``MAX_METADATA_BYTES``. The CAV trusts nothing of them before python-tuf
+verified them against its trusted root.
 
 Thread-safe: a zenoh queryable answers from its own threads.
 """
@@ -73,6 +82,10 @@ __all__ = [
     "INDEX_FORMAT",
     "INDEX_VERSION",
     "NAME_RE",
+    "MAX_NAME",
+    "TUF_DIR",
+    "METADATA_RE",
+    "MAX_METADATA_BYTES",
     "StoreError",
     "AgentStore",
     "image_order",
@@ -87,7 +100,15 @@ MIN_CHUNK_SIZE = 1024
 MAX_CHUNK_SIZE = 64 * 1024 * 1024
 INDEX_FORMAT = "ldt-agent-transfer-index"
 INDEX_VERSION = 1
-NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+#: the longest bundle name (a zenoh key chunk, a file name)
+MAX_NAME = 100
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,%d}" % (MAX_NAME - 1))
+#: the store's folder of TUF metadata (never a bundle)
+TUF_DIR = "tuf"
+#: the metadata files a store answers under ``tuf/``
+METADATA_RE = re.compile(r"(?:[1-9][0-9]{0,9}\.)?(?:root|timestamp|snapshot|targets)\.json")
+#: a metadata file larger than this is not served (targets.json of 50 bundles of 50 chunks: ~200 kB)
+MAX_METADATA_BYTES = 4 * 1024 * 1024
 _CHUNK_RE = re.compile(r"0|[1-9][0-9]{0,9}")
 
 
@@ -158,11 +179,12 @@ class AgentStore:
         #: bundle folders that were not loaded, and why
         self.skipped: dict[str, str] = {}
         self._bad_requests = 0
+        self._metadata_served = 0
         for p in sorted(self.directory.iterdir(), key=lambda q: q.name):
-            if p.name.startswith(".") or not p.is_dir():
+            if p.name.startswith(".") or not p.is_dir() or p.name == TUF_DIR:
                 continue
             if not NAME_RE.fullmatch(p.name):
-                self._skip(p.name, f"name {p.name!r} is not [A-Za-z0-9][A-Za-z0-9._-]*")
+                self._skip(p.name, f"name {p.name!r} is not [A-Za-z0-9][A-Za-z0-9._-]* of at most {MAX_NAME} characters")
                 continue
             try:
                 checked = check_bundle(p)
@@ -318,6 +340,13 @@ class AgentStore:
         e = self._entry(name)
         return None if e.prepared_ns is None else (e.prepared_ns, str(e.prepared_by))
 
+    def image(self, name: str) -> bytes:
+        """The transfer image of ``name`` (every chunk joined; what a TUF target's length and hash cover)."""
+        e = self._entry(name)
+        with self._lock:
+            self._build(e, "request")
+            return b"".join(e.chunks or [])
+
     def index(self, name: str) -> dict[str, Any]:
         """The transfer index of ``name`` as a dict (builds the image on first use)."""
         e = self._entry(name)
@@ -328,11 +357,14 @@ class AgentStore:
     # ------------------------------------------------------------------ serving
 
     def answer(self, path: str) -> bytes:
-        """The reply to ``"<name>/index"`` or ``"<name>/chunk/<k>"`` (k decimal, 0-based); ``StoreError`` otherwise."""
+        """The reply to ``"<name>/index"``, ``"<name>/chunk/<k>"`` (k decimal, 0-based) or ``"tuf/<file>"``;
+        ``StoreError`` otherwise."""
         if not isinstance(path, str):
             raise StoreError(f"agent store: request path must be a string, got {type(path).__name__}")
         parts = path.split("/")
         try:
+            if len(parts) == 2 and parts[0] == TUF_DIR:
+                return self._metadata(parts[1])
             if len(parts) == 2 and parts[1] == "index":
                 e = self._entry(parts[0])
                 with self._lock:
@@ -361,6 +393,23 @@ class AgentStore:
                 self._bad_requests += 1
             raise
 
+    def _metadata(self, file: str) -> bytes:
+        """``tuf/<file>``: one TUF metadata file of this store, read now; ``StoreError`` if absent."""
+        if not METADATA_RE.fullmatch(file):
+            raise StoreError(f"agent store: {TUF_DIR}/{file[:80]!r} is no TUF metadata file")
+        p = self.directory / TUF_DIR / file
+        try:
+            if p.is_symlink() or not p.is_file():
+                raise StoreError(f"agent store {self.directory}: no {TUF_DIR}/{file}")
+            if p.stat().st_size > MAX_METADATA_BYTES:
+                raise StoreError(f"agent store {self.directory}: {TUF_DIR}/{file} is over {MAX_METADATA_BYTES} B")
+            data = p.read_bytes()
+        except OSError as e:
+            raise StoreError(f"agent store {self.directory}: {TUF_DIR}/{file}: {e}") from None
+        with self._lock:
+            self._metadata_served += len(data)
+        return data
+
     def stats(self) -> dict[str, Any]:
         """What was served: per bundle, index requests, chunks (total and per chunk), bytes; and bad requests."""
         with self._lock:
@@ -379,4 +428,5 @@ class AgentStore:
                 for name, e in sorted(self._entries.items())
             }
             return {"bundles": bundles, "bad_requests": self._bad_requests, "skipped": dict(self.skipped),
+                    "metadata_bytes_served": self._metadata_served,
                     "chunk_size": self.chunk_size}

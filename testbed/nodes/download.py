@@ -1,26 +1,60 @@
-"""The CAV's agent download: chunks over prioritised links, signature first, resume, fail-over, verified load.
+"""The CAV's agent download: TUF metadata first, chunks over prioritised links, resume, fail-over, verified load.
 
-Who does what: a ``Transport`` fetches one store path (``"<name>/index"``,
-``"<name>/chunk/<k>"``, see ``testbed.bundles.store``) over one radio
-link; the zenoh layer implements it (one session per radio) and prefixes the
-key. ``Downloader(transports, trusted_key, out_dir=...)`` runs
-``download(name)``, which returns a ``DownloadResult``: the loaded agent, or
-a refusal (the CAV keeps its onboard planner), or an incomplete download that
-a later call resumes. ``StoreTransport`` serves an ``AgentStore`` in process.
+Who does what: a ``Transport`` fetches one store path (``"tuf/<file>"``,
+``"<name>/index"``, ``"<name>/chunk/<k>"``, see ``testbed.bundles.store``) over
+one radio link, with a cap on the reply's size that it checks before reading the
+reply; the zenoh layer implements it (one session per radio) and prefixes the
+key. ``Downloader(transports, TufRoot(...), out_dir=..., route=..., state_dir=...)``
+runs ``download(name)``, which returns a ``DownloadResult``: the loaded agent, or
+a refusal (the CAV keeps its onboard planner), or a download stopped by its
+deadline or minimum rate, or an incomplete one that a later call resumes. It
+never raises for a bad bundle, a bad name or a bad link. ``StoreTransport``
+serves an ``AgentStore`` in process.
 
-Order of work in ``download(name)``:
+Order of work in ``download(name)`` with a ``TufRoot`` (the distribution of a run):
 
-1. the index, from the first transport that answers;
-2. the head chunks (those holding ``manifest.json`` and ``manifest.sig``),
-   each checked against the index's sha256; then the signature is verified
-   against the trusted key(s) and the index against the signed manifest
-   (file list, sizes, intersection, direction) BEFORE anything else is
-   fetched. An index without a signature is refused before any chunk;
-3. the other chunks in order, each checked against its sha256;
-4. the whole image against the index's sha256, every file against the signed
-   manifest (``manifest.verify_bytes``); the files are written to a hidden
-   folder in ``out_dir``, loaded with ``load_bundle`` there, and only then
-   renamed to ``out_dir/<name>/`` (a refused bundle never appears there).
+1. the name: ``NAME_RE`` (at most 100 characters, no ``/``, no leading dot,
+   so no ``..``), else a ``bad_name`` result;
+2. the trusted root (bootstrap, ``RUN/keys/root.json``) must be signed by the
+   pinned key (``security.trust_key``, else the operator's), else ``wrong_key``;
+3. python-tuf's ``Updater.refresh`` over ``TufFetcher`` (python-tuf's
+   ``FetcherInterface`` over these transports: fail-over, timeouts, caps):
+   root, timestamp, snapshot, targets, each verified and persisted in
+   ``state_dir`` (the CAV's own folder), so versions only go forward. Refusals:
+   ``rollback`` (an older validly signed version), ``expired`` (a frozen or
+   old repository), ``mix_and_match`` (metadata of different versions),
+   ``bad_signature``, ``hash_mismatch``, ``oversize`` (over the role's cap),
+   ``metadata_invalid``;
+4. the target ``<name>/image`` (``unknown_target`` if absent) and its custom
+   metadata (``testbed.bundles.tuf_repo``): intersection and direction must be
+   the CAV's own route (``route``: the plan's CavPlan, not what the RSU's
+   selection said), else ``wrong_target``, before any chunk; an agent version
+   lower than one installed before (``state_dir/installed.json``) is
+   ``rollback``;
+5. ``Updater.download_target``: the fetcher yields the chunks in order, each
+   fetched with its signed size as the reply cap and checked against its
+   signed sha256 (held chunks of an earlier call come from the partial);
+   python-tuf stops at the target's length and checks the image's sha256;
+6. every file against the manifest it ships with (``manifest.verify_bytes``)
+   and the manifest against the signed custom metadata; the files are written
+   to a hidden folder in ``out_dir``, loaded with ``load_bundle`` there, and
+   only then renamed to ``out_dir/<name>/`` (a refused bundle never appears
+   there).
+
+With Ed25519 public key(s) instead of a ``TufRoot`` the downloader runs the
+earlier path (``ldt node bench``'s A/B, unit tests of the chunk machinery):
+the unsigned index, then the head chunks holding ``manifest.json`` and
+``manifest.sig``, whose signature is checked before anything else is fetched.
+It binds no route and no version: a run does not use it.
+
+Limits, in every mode: each reply is capped before it is read (a chunk at its
+size, a metadata file at its role's cap, the index at ``MAX_INDEX_BYTES``; an
+over-size reply is ``oversize``, fetched again elsewhere and refused when it
+keeps coming); ``deadline_s`` bounds a download from its first call until it
+ends (``deadline``), and after ``min_rate_after_s`` a call whose bytes
+delivered fall under ``min_rate_kbps`` stops (``too_slow``): a replier that
+trickles each reply just under the chunk timeout cannot hold the CAV. Both
+stops keep the verified chunks for a later call.
 
 Links and fail-over: ``transports`` are in priority order (mmWave, Wi-Fi,
 cellular). Every request goes to the best transport not in hold-off: a
@@ -33,7 +67,8 @@ standing again, so a download returns to mmWave when mmWave comes back
 fetched again (a retry); the same chunk bad ``max_bad_chunk`` times in all is
 refused (``hash_mismatch``, or ``truncated`` when every bad copy was short).
 An error reply from the store (``kind="remote"``) goes straight to the next
-transport.
+transport; for a metadata file it is final (python-tuf reads it as "no such
+file": no newer root).
 
 Outages and resume: chunks that passed their sha256 are kept (in memory,
 and under ``out_dir/.partial/<name>/`` unless ``persist_partial=False``) and
@@ -41,22 +76,21 @@ never fetched again. When no transport is left for a chunk, ``download``
 keeps trying (sleeping until the next hold-off ends) for ``outage_wait_s``
 seconds (default 0: it returns at once), then returns ``ok=False``,
 ``reason="incomplete"``, ``resumable=True``; calling ``download(name)``
-again (each call starts with every transport in good standing) fetches the
-index again and, when it is unchanged, continues with the missing chunks only.
-A partial on disk is re-checked chunk by chunk, so a restarted CAV process
-resumes too. A changed index (a new bundle version) starts over. On disk a
-partial is its index, a state file and one sparse ``image`` file that each
-chunk is written into at its offset: a chunk torn by a crash, or a hole,
-fails its sha256 on reading and is fetched again, so no write needs a
+again (each call starts with every transport in good standing) refreshes the
+metadata and, when the signed index is unchanged, continues with the missing
+chunks only. A partial on disk is re-checked chunk by chunk, so a restarted
+CAV process resumes too. A changed index (a new bundle version) starts over.
+On disk a partial is its index, a state file and one sparse ``image`` file
+that each chunk is written into at its offset: a chunk torn by a crash, or a
+hole, fails its sha256 on reading and is fetched again, so no write needs a
 rename. One ``pwrite`` per chunk also costs less CPU than a file per chunk
-written and renamed (both measured in docs/nodes.md); at 1.3 Gbps a 256 KiB
-chunk arrives every 1.6 ms, and on a small host that CPU is shared with the
-relay and the RSU.
+written and renamed (both measured in docs/nodes.md).
 
-Measured per call (``DownloadResult``): request, index, last-byte and loaded
-stamps (``clock()``, ns; ``time.time_ns`` by default), bytes received per
-link, verified chunks per link, retries, fail-overs, re-requested chunks,
-and one log row per request (``CHUNK_LOG_COLUMNS``) for Parquet.
+Measured per call (``DownloadResult``): request, index (TUF: metadata
+verified), last-byte and loaded stamps (``clock()``, ns; ``time.time_ns`` by
+default), bytes received per link, verified chunks per link, retries,
+fail-overs, re-requested chunks, and one log row per request
+(``CHUNK_LOG_COLUMNS``; ``chunk`` -1 for the index and metadata) for Parquet.
 
 A ``Downloader`` runs one download at a time (not thread-safe).
 """
@@ -70,13 +104,18 @@ import math
 import os
 import re
 import shutil
+import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from securesystemslib.signer import SSlibKey
+from tuf.api import exceptions as tuf_errors
+from tuf.api.metadata import Metadata, Root
+from tuf.ngclient import FetcherInterface, Updater, UpdaterConfig
 
 from testbed.bundles.manifest import (
     MANIFEST,
@@ -94,10 +133,14 @@ from testbed.bundles.signing import (
 from testbed.bundles.store import (
     INDEX_FORMAT,
     INDEX_VERSION,
+    MAX_NAME,
     NAME_RE,
+    TUF_DIR,
     StoreError,
     image_order,
+    normalize_intersection,
 )
+from testbed.bundles.tuf_repo import custom_of, target_path
 from testbed.errors import UserError
 from testbed.rl.bundle import LoadedAgent, load_bundle
 
@@ -106,25 +149,42 @@ __all__ = [
     "TransportError",
     "TransportTimeout",
     "StoreTransport",
+    "TufRoot",
+    "TufFetcher",
     "Downloader",
     "DownloadResult",
     "REFUSALS",
+    "STOPS",
+    "REASONS",
     "CHUNK_LOG_COLUMNS",
 ]
 
 log = logging.getLogger(__name__)
 
-#: reasons that mean "do not use this bundle" (the CAV keeps its onboard planner)
+#: reasons that mean "do not use this bundle" (the CAV keeps its onboard planner); see the module doc
 REFUSALS = ("unsigned", "malformed_signature", "wrong_key", "bad_signature", "hash_mismatch", "truncated",
-            "index_inconsistent", "load_failed")
+            "index_inconsistent", "load_failed", "rollback", "expired", "mix_and_match", "metadata_invalid",
+            "unknown_target", "wrong_target", "oversize", "bad_name")
+#: reasons of a download stopped by its limits (verified chunks kept; not retried by this call's caller)
+STOPS = ("deadline", "too_slow")
 #: reasons of a download that did not finish but may be resumed
 INCOMPLETE = ("unavailable", "incomplete")
+#: reason of a download that failed inside the downloader itself (a bug: the row says so, the thread lives)
+INTERNAL = "internal_error"
+#: every reason a ``DownloadResult`` (and the ``downloads`` table) may carry
+REASONS = (*REFUSALS, *STOPS, *INCOMPLETE, INTERNAL)
 #: columns of ``DownloadResult.chunk_log``; ``chunk`` is -1 for the index
 CHUNK_LOG_COLUMNS = ("name", "chunk", "key", "transport", "bytes", "t_request_ns", "t_done_ns", "attempt", "outcome")
 #: outcomes in the chunk log
-OUTCOMES = ("ok", "timeout", "unreachable", "error", "remote", "bad_hash", "short")
+OUTCOMES = ("ok", "timeout", "unreachable", "error", "remote", "bad_hash", "short", "oversize")
 
 MAX_MANIFEST_BYTES = 1024 * 1024
+#: the (unsigned) transfer index of the Ed25519 path: 50 chunks are ~4 kB; a larger reply is not read
+MAX_INDEX_BYTES = 1024 * 1024
+#: caps per TUF metadata file (python-tuf's own defaults are 512 kB..5 MB; a run's files are a few kB)
+METADATA_CAPS = {"root": 64 * 1024, "timestamp": 16 * 1024, "snapshot": 64 * 1024, "targets": 2 * 1024 * 1024}
+#: where the fetcher finds metadata and targets (store paths; see ``testbed.bundles.store``)
+METADATA_BASE, TARGET_BASE = f"{TUF_DIR}/", "targets/"
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _SIG_REASON = {"unsigned": "unsigned", "malformed": "malformed_signature", "wrong_key": "wrong_key",
                "bad_signature": "bad_signature"}
@@ -136,9 +196,10 @@ _SIG_REASON = {"unsigned": "unsigned", "malformed": "malformed_signature", "wron
 
 class TransportError(Exception):
     """A fetch that returned no bytes. ``kind``: ``timeout``, ``unreachable`` (link down, no route),
-    ``remote`` (the store answered with an error, e.g. unknown bundle) or ``error`` (anything else)."""
+    ``remote`` (the store answered with an error, e.g. unknown bundle), ``oversize`` (the reply is
+    larger than the cap the caller gave; it was not read) or ``error`` (anything else)."""
 
-    KINDS = ("timeout", "unreachable", "remote", "error")
+    KINDS = ("timeout", "unreachable", "remote", "error", "oversize")
 
     def __init__(self, message: str, *, kind: str = "error") -> None:
         if kind not in self.KINDS:
@@ -164,8 +225,9 @@ class Transport(Protocol):
 
     name: str
 
-    def fetch(self, key: str, timeout_s: float) -> bytes:
-        """The store's reply to ``key``; ``TransportError`` on timeout, no route or an error reply."""
+    def fetch(self, key: str, timeout_s: float, max_bytes: int | None = None) -> bytes:
+        """The store's reply to ``key``; ``TransportError`` on timeout, no route or an error reply,
+        kind ``oversize`` (unread) for a reply over ``max_bytes``."""
         ...
 
 
@@ -176,11 +238,14 @@ class StoreTransport:
         self.store = store
         self.name = name
 
-    def fetch(self, key: str, timeout_s: float) -> bytes:
+    def fetch(self, key: str, timeout_s: float, max_bytes: int | None = None) -> bytes:
         try:
-            return self.store.answer(key)
+            data = self.store.answer(key)
         except StoreError as e:
             raise TransportError(str(e), kind="remote") from None
+        if max_bytes is not None and len(data) > max_bytes:
+            raise TransportError(f"{self.name}: reply of {len(data)} B over the cap of {max_bytes} B", kind="oversize")
+        return data
 
 
 # --------------------------------------------------------------------------
@@ -193,9 +258,10 @@ class DownloadResult:
 
     name: str
     ok: bool
-    reason: str | None  # None when ok; one of REFUSALS or INCOMPLETE
+    reason: str | None  # None when ok; one of REASONS
     detail: str = ""
     refused: bool = False  # a security or integrity refusal: do not retry this bundle as is
+    stopped: bool = False  # the deadline or the minimum rate ended it (reason in STOPS)
     resumable: bool = False  # incomplete: call download(name) again to continue
     t_request_ns: int = 0
     t_first_request_ns: int = 0  # the first call of a resumed download
@@ -237,7 +303,7 @@ class DownloadResult:
     def summary(self) -> dict[str, Any]:
         """One flat row (no agent, no log) for a results table."""
         row = {k: getattr(self, k) for k in (
-            "name", "ok", "reason", "detail", "refused", "resumable", "t_request_ns", "t_first_request_ns",
+            "name", "ok", "reason", "detail", "refused", "stopped", "resumable", "t_request_ns", "t_first_request_ns",
             "t_index_ns", "t_last_byte_ns", "t_loaded_ns", "bytes_total", "image_bytes", "chunk_count",
             "chunks_resumed", "retries", "failovers", "failbacks", "refetched_chunks", "key_id")}
         row["path"] = None if self.path is None else str(self.path)
@@ -266,6 +332,17 @@ class _Incomplete(Exception):
         super().__init__(f"{reason}: {detail}")
 
 
+class _Stopped(Exception):
+    def __init__(self, reason: str, detail: str) -> None:
+        assert reason in STOPS, reason
+        self.reason, self.detail = reason, detail
+        super().__init__(f"{reason}: {detail}")
+
+
+class _Remote(Exception):
+    """A store's error reply to a request whose error is an answer (a metadata file it does not have)."""
+
+
 @dataclass
 class _Partial:
     index: dict[str, Any]
@@ -278,6 +355,7 @@ class _Partial:
 class _Run:
     name: str
     result: DownloadResult
+    started_ns: int = 0  # the first call of this download (the deadline runs from it)
     requested: dict[int, int] = field(default_factory=dict)
     last_failed: str | None = None
     last_ok: str | None = None
@@ -357,13 +435,125 @@ def _expected_timeout(timeouts: float | Mapping[str, float], name: str) -> float
 
 
 # --------------------------------------------------------------------------
+# TUF
+
+
+@dataclass(frozen=True)
+class TufRoot:
+    """What a CAV trusts before it has seen the repository: the bootstrap ``root.json`` and the key(s)
+    that must have signed it (``pinned``; empty: the root's own signature is the trust)."""
+
+    root: bytes
+    pinned: tuple[Ed25519PublicKey, ...] = ()
+
+    @classmethod
+    def load(cls, root_path: str | Path, pinned_key: str | Path | None = None) -> TufRoot:
+        """The root metadata file at ``root_path``, pinned to the public key file ``pinned_key``."""
+        p = Path(root_path)
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise UserError(f"trusted TUF root {p}: {e}") from None
+        return cls(data, () if pinned_key is None else (load_public_key(pinned_key),))
+
+
+def _check_root(trust: TufRoot) -> None:
+    """``_Refused`` unless the bootstrap root parses and a pinned key signed it."""
+    try:
+        md = Metadata[Root].from_bytes(trust.root)
+        if not isinstance(md.signed, Root):
+            raise ValueError("not root metadata")
+    except Exception as e:  # noqa: BLE001 - whatever the parser raises, the root is unusable
+        raise _Refused("metadata_invalid", f"the trusted root cannot be read: {e}") from None
+    if not trust.pinned:
+        return
+    keyids = set(md.signed.roles[Root.type].keyids)
+    for pub in trust.pinned:
+        kid = SSlibKey.from_crypto(pub).keyid
+        if kid in keyids and kid in md.signatures:
+            try:
+                md.signed.get_key(kid).verify_signature(md.signatures[kid], md.signed_bytes)
+                return
+            except Exception:  # noqa: BLE001 - securesystemslib's verification errors
+                continue
+    raise _Refused("wrong_key", "the trusted root is not signed by the pinned key "
+                   f"({', '.join(SSlibKey.from_crypto(k).keyid[:16] + '...' for k in trust.pinned)})")
+
+
+_MIX = re.compile(r"^Expected (snapshot version|\S+ v\d+, got v\d+)")
+
+
+def _tuf_refusal(e: Exception) -> _Refused | _Incomplete | None:
+    """python-tuf's verdict as a refusal (or, for a missing file, a resumable ``unavailable``)."""
+    if isinstance(e, tuf_errors.ExpiredMetadataError):
+        return _Refused("expired", str(e))
+    if isinstance(e, tuf_errors.BadVersionNumberError):
+        return _Refused("mix_and_match" if _MIX.match(str(e)) else "rollback", str(e))
+    if isinstance(e, tuf_errors.UnsignedMetadataError):
+        return _Refused("bad_signature", str(e))
+    if isinstance(e, tuf_errors.LengthOrHashMismatchError):
+        return _Refused("hash_mismatch", str(e))
+    if isinstance(e, tuf_errors.DownloadLengthMismatchError):
+        return _Refused("oversize", str(e))
+    if isinstance(e, tuf_errors.DownloadHTTPError):
+        return _Incomplete("unavailable", f"the store has no such metadata: {e}")
+    if isinstance(e, tuf_errors.RepositoryError):
+        return _Refused("metadata_invalid", str(e))
+    if isinstance(e, tuf_errors.DownloadError):
+        cause = e.__cause__
+        if isinstance(cause, (_Refused, _Incomplete, _Stopped)):
+            return cause  # type: ignore[return-value]
+        return _Incomplete("unavailable", str(e))
+    return None
+
+
+class TufFetcher(FetcherInterface):
+    """python-tuf's fetcher over the downloader's transports: a metadata URL (``tuf/<file>``) is one
+    request with fail-over and its role's cap; a target URL (``targets/<name>/image``) yields the image's
+    chunks in order, each fetched (or taken from the partial) and checked against its signed sha256.
+
+    Generators, so that the downloader's own verdicts (``_Refused``, ``_Stopped``, ...) pass through
+    python-tuf unwrapped; a store's error reply to a metadata file is python-tuf's 404."""
+
+    def __init__(self, downloader: Downloader, run: _Run) -> None:
+        self.dl, self.run = downloader, run
+        self.part: _Partial | None = None
+
+    def _fetch(self, url: str) -> Iterator[bytes]:
+        if url.startswith(METADATA_BASE):
+            file = url[len(METADATA_BASE):]
+            role = file.rsplit(".", 2)[-2] if file.count(".") >= 1 else ""
+            cap = METADATA_CAPS.get(role, METADATA_CAPS["timestamp"])
+            try:
+                data, _ = self.dl._get(self.run, url, -1, None, cap=cap, remote_final=True)
+            except _Remote as e:
+                raise tuf_errors.DownloadHTTPError(str(e), 404) from None
+            yield data
+            return
+        if url == TARGET_BASE + target_path(self.run.name) and self.part is not None:
+            part = self.part
+            for k in range(part.index["chunk_count"]):
+                if k not in part.chunks:
+                    self.dl._chunk(self.run, part, k)
+                yield part.chunks[k]
+            return
+        raise tuf_errors.DownloadHTTPError(f"no such path {url[:120]!r}", 404)
+
+
+# --------------------------------------------------------------------------
 # the downloader
 
 
 class Downloader:
-    """Downloads agent bundles over ``transports`` (priority order) and loads what ``trusted_key`` signed.
+    """Downloads agent bundles over ``transports`` (priority order) and loads what ``trusted`` vouches for.
 
-    ``trusted_key``: an Ed25519 public key, several (key rotation), or the path of a public key file.
+    ``trusted``: a ``TufRoot`` (TUF: the distribution of a run), or, for the Ed25519 path (see the module
+    doc), an Ed25519 public key, several (key rotation), or the path of a public key file.
+    ``route``: (intersection, direction) the CAV is about to drive; with TUF an agent for another route is
+    refused (None: not checked). ``state_dir``: the CAV's own folder for the trusted TUF metadata and the
+    installed agent versions (default ``out_dir/.tuf-state``; a folder that outlives runs keeps versions
+    going forward across runs). ``deadline_s``: a download's limit from its first call (None: none).
+    ``min_rate_kbps``: after ``min_rate_after_s`` of a call, the rate under which it stops (None: none).
     ``out_dir``: where verified bundles are written (``out_dir/<name>/``) and partials kept.
     ``chunk_timeout_s``: the timeout handed to ``Transport.fetch`` per request (s), one value or one per
     transport name (cellular is slower). ``retries_per_transport``: further attempts at one request on
@@ -378,9 +568,14 @@ class Downloader:
     def __init__(
         self,
         transports: Sequence[Transport],
-        trusted_key: Ed25519PublicKey | Sequence[Ed25519PublicKey] | str | Path,
+        trusted: TufRoot | Ed25519PublicKey | Sequence[Ed25519PublicKey] | str | Path,
         *,
         out_dir: str | Path,
+        route: tuple[Any, str] | None = None,
+        state_dir: str | Path | None = None,
+        deadline_s: float | None = None,
+        min_rate_kbps: float | None = None,
+        min_rate_after_s: float = 3.0,
         chunk_timeout_s: float | Mapping[str, float] = 2.0,
         retries_per_transport: int = 1,
         retry_after_s: float = 1.0,
@@ -397,10 +592,20 @@ class Downloader:
         names = [t.name for t in self.transports]
         if len(set(names)) != len(names):
             raise UserError(f"Downloader: transport names must be unique, got {names}")
-        if isinstance(trusted_key, (str, Path)):
-            trusted_key = load_public_key(trusted_key)
-        self.trusted_key = trusted_key
+        if isinstance(trusted, (str, Path)):
+            trusted = load_public_key(trusted)
+        self.tuf = trusted if isinstance(trusted, TufRoot) else None
+        self.trusted_key = None if self.tuf is not None else trusted
         self.out_dir = Path(out_dir)
+        self.route = None if route is None else (normalize_intersection(route[0]), str(route[1]).strip().lower())
+        self.state_dir = Path(state_dir) if state_dir is not None else self.out_dir / ".tuf-state"
+        if (deadline_s is not None and not deadline_s > 0) or (min_rate_kbps is not None and not min_rate_kbps > 0) \
+                or min_rate_after_s < 0:
+            raise UserError("Downloader: deadline_s and min_rate_kbps must be > 0 (or None), min_rate_after_s >= 0")
+        self.deadline_s = deadline_s
+        self.min_rate_kbps = min_rate_kbps
+        self.min_rate_after_s = float(min_rate_after_s)
+        self._started: dict[str, int] = {}  # name -> the first call's stamp of a download not yet ended
         if isinstance(chunk_timeout_s, Mapping):
             missing = sorted(set(names) - set(chunk_timeout_s))
             if missing:
@@ -498,51 +703,88 @@ class Downloader:
         run.result.chunk_log.append({"name": run.name, "chunk": chunk, "key": key, "transport": tr, "bytes": nbytes,
                                      "t_request_ns": t0, "t_done_ns": t1, "attempt": attempt, "outcome": outcome})
 
-    def _get(self, run: _Run, key: str, chunk: int, expect: tuple[int, str] | None) -> tuple[bytes, str]:
-        """Fetch ``key`` over the best transport, failing over; check (size, sha256) when given."""
+    def _pace(self, run: _Run) -> float:
+        """``_Stopped`` past the deadline or under the minimum rate; else the seconds left (inf: no deadline)."""
+        now = self.clock()
+        left = math.inf
+        if self.deadline_s is not None:
+            spent = (now - run.started_ns) / 1e9
+            left = self.deadline_s - spent
+            if left <= 0:
+                raise _Stopped("deadline", f"{run.name}: not done {spent:.1f} s after its first request "
+                               f"(deadline {self.deadline_s:g} s)")
+        if self.min_rate_kbps is not None:
+            call_s = (now - run.result.t_request_ns) / 1e9
+            if call_s > self.min_rate_after_s:
+                kbps = run.result.bytes_total * 8 / call_s / 1e3
+                if kbps < self.min_rate_kbps:
+                    raise _Stopped("too_slow", f"{run.name}: {kbps:.1f} kbit/s over {call_s:.1f} s, under the "
+                                   f"minimum of {self.min_rate_kbps:g} kbit/s")
+        return left
+
+    def _get(self, run: _Run, key: str, chunk: int, expect: tuple[int, str] | None, *, cap: int | None = None,
+             remote_final: bool = False) -> tuple[bytes, str]:
+        """Fetch ``key`` over the best transport, failing over; check (size, sha256) when given.
+
+        ``cap``: the largest reply read (default: the expected size); a store's error reply raises
+        ``_Remote`` at once when ``remote_final``."""
         res = run.result
+        cap = expect[0] if expect is not None else cap
         spent: set[str] = set()
         attempt = bad = 0
-        all_short = True
+        all_short = all_oversize = True
         last_error = "no transport tried"
         run.requested[chunk] = run.requested.get(chunk, 0)
         while True:
+            left = self._pace(run)
             now = self.clock()
             cands = [t for t in self.transports if t.name not in spent and self._eligible(t.name, now)]
             if not cands:
+                if bad and all_oversize:
+                    raise _Refused("oversize", f"every reply to {key[:120]} was over its cap of {cap} B")
                 if run.outage_since is None:
                     run.outage_since = now
                 run.outage_rounds += 1
                 waited_s = (now - run.outage_since) / 1e9
-                cap = 10 + math.ceil(self.outage_wait_s / max(self.retry_after_s, 1e-3))
-                if waited_s >= self.outage_wait_s or run.outage_rounds > cap:
+                cap_rounds = 10 + math.ceil(self.outage_wait_s / max(self.retry_after_s, 1e-3))
+                if waited_s >= self.outage_wait_s or run.outage_rounds > cap_rounds:
                     what = "the index" if chunk < 0 else f"chunk {chunk}"
                     raise _Incomplete("unavailable" if chunk < 0 else "incomplete",
                                       f"no transport delivered {what} of {run.name} ({last_error})")
                 ends = [t + self.retry_after_s * 1e9 for t in self._failed_at.values() if t is not None]
                 wait_s = max(0.0, (min(ends) - now) / 1e9) if ends else self.retry_after_s
-                wait_s = min(max(wait_s, 1e-3), max(self.outage_wait_s - waited_s, 1e-3))
+                wait_s = min(max(wait_s, 1e-3), max(self.outage_wait_s - waited_s, 1e-3), max(left, 1e-3))
                 self.sleep(wait_s)
                 spent.clear()
                 continue
             tr = cands[0]
             budget = 1 if self._failed_at[tr.name] is not None else 1 + self.retries_per_transport
             for _ in range(budget):
+                left = self._pace(run)
                 attempt += 1
                 if run.last_failed is not None and run.last_failed != tr.name:
                     res.failovers += 1
                     run.last_failed = None
                 run.requested[chunk] += 1
-                timeout = _expected_timeout(self.chunk_timeout_s, tr.name)
+                timeout = min(_expected_timeout(self.chunk_timeout_s, tr.name), max(left, 1e-3))
                 t0 = self.clock()
                 try:
-                    data = tr.fetch(key, timeout)
+                    data = tr.fetch(key, timeout, max_bytes=cap)
                 except TransportError as e:
                     t1 = self.clock()
                     self._row(run, chunk, key, tr.name, 0, t0, t1, attempt, e.kind)
+                    if e.kind == "remote" and remote_final:  # an answer ("no such file"), not a failure
+                        raise _Remote(str(e)) from None
                     res.retries += 1
                     run.last_failed = tr.name
                     last_error = f"{tr.name}: {e.kind}: {e}"
+                    if e.kind == "oversize":
+                        bad += 1
+                        all_short = False
+                        if bad >= self.max_bad_chunk:
+                            raise _Refused("oversize", f"{key[:120]}: {bad} replies over the cap of {cap} B") from None
+                        continue
+                    all_oversize = False
                     if e.kind == "remote":
                         break
                     continue
@@ -551,7 +793,9 @@ class Downloader:
                 res.bytes_total += len(data)
                 res.bytes_per_transport[tr.name] = res.bytes_per_transport.get(tr.name, 0) + len(data)
                 outcome = "ok"
-                if expect is not None:
+                if cap is not None and len(data) > cap:
+                    outcome = "oversize"  # a transport that did not apply the cap: refused all the same
+                elif expect is not None:
                     size, sha = expect
                     if len(data) < size:
                         outcome = "short"
@@ -571,9 +815,12 @@ class Downloader:
                 res.retries += 1
                 bad += 1
                 all_short = all_short and outcome == "short"
+                all_oversize = all_oversize and outcome == "oversize"
                 run.last_failed = tr.name
                 last_error = f"{tr.name}: {outcome}"
                 if bad >= self.max_bad_chunk:
+                    if all_oversize:
+                        raise _Refused("oversize", f"{key[:120]}: {bad} replies over the cap of {cap} B")
                     if all_short:
                         raise _Refused("truncated", f"chunk {chunk} of {run.name} arrived short {bad} times "
                                        f"({len(data)} of {expect[0]} bytes)")  # type: ignore[index]
@@ -594,40 +841,57 @@ class Downloader:
     # ------------------------------------------------------------------ download
 
     def download(self, name: str) -> DownloadResult:
-        """Download, verify and load bundle ``name`` (see the module doc); never raises for a bad bundle or link."""
+        """Download, verify and load bundle ``name`` (see the module doc); never raises for a bad bundle,
+        name or link: every outcome is a ``DownloadResult`` with its reason."""
         t_request = self.clock()
-        res = DownloadResult(name=name, ok=False, reason=None, t_request_ns=t_request, t_first_request_ns=t_request)
+        res = DownloadResult(name=name if isinstance(name, str) else repr(name)[:MAX_NAME], ok=False, reason=None,
+                             t_request_ns=t_request, t_first_request_ns=t_request)
         if not isinstance(name, str) or not NAME_RE.fullmatch(name):
-            raise UserError(f"download: bundle name {name!r} is not [A-Za-z0-9][A-Za-z0-9._-]*")
+            shown = repr(name)[:60] + ("..." if len(repr(name)) > 60 else "")
+            res.name = name[:MAX_NAME] if isinstance(name, str) else res.name
+            res.reason, res.refused = "bad_name", True
+            res.detail = (f"bundle name {shown} ({len(name) if isinstance(name, str) else '?'} characters) is not "
+                          f"[A-Za-z0-9][A-Za-z0-9._-]* of at most {MAX_NAME} characters")
+            log.warning("agent download refused: %s", res.detail)
+            return res
         self._failed_at = {t.name: None for t in self.transports}  # each call starts with every link in good standing
-        run = _Run(name=name, result=res)
+        run = _Run(name=name, result=res, started_ns=self._started.setdefault(name, t_request))
         try:
-            self._download(run)
+            if self.tuf is not None:
+                self._download_tuf(run)
+            else:
+                self._download_signed(run)
         except _Refused as e:
             res.ok, res.reason, res.detail, res.refused = False, e.reason, e.detail, True
             self.forget(name)
+            self._started.pop(name, None)
             log.warning("agent download %s refused: %s: %s", name, e.reason, e.detail)
+        except _Stopped as e:
+            res.ok, res.reason, res.detail, res.stopped = False, e.reason, e.detail, True
+            self._started.pop(name, None)
+            log.warning("agent download %s stopped: %s: %s", name, e.reason, e.detail)
         except _Incomplete as e:
             res.ok, res.reason, res.detail, res.resumable = False, e.reason, e.detail, True
             log.warning("agent download %s %s: %s (%d chunk(s) held)", name, e.reason, e.detail,
                         len(self._partials[name].chunks) if name in self._partials else 0)
+        except Exception as e:  # noqa: BLE001 - a bug must end in a row, not kill the CAV's download thread
+            res.ok, res.reason, res.detail = False, INTERNAL, f"{type(e).__name__}: {e}"
+            self._started.pop(name, None)
+            log.exception("agent download %s failed inside the downloader", name)
+        if res.ok:
+            self._started.pop(name, None)
         res.refetched_chunks = sum(1 for k, n in run.requested.items() if k >= 0 and n > 1)
         return res
 
-    def _download(self, run: _Run) -> None:
-        name, res = run.name, run.result
-        self._prefetch_head(run)
-        index_bytes, _ = self._get(run, f"{name}/index", -1, None)
-        res.t_index_ns = self.clock()
-        ix = _parse_index(name, index_bytes, self.max_bundle_bytes)
-        res.chunk_count, res.image_bytes = ix["chunk_count"], ix["total_bytes"]
+    def _tell_chunk_count(self, name: str, count: int) -> None:
         for t in self.transports:  # a pipelining transport asks for no chunk past the last
             tell = getattr(t, "chunk_count", None)
             if tell is not None:
-                tell(name, ix["chunk_count"])
-        files = {f["name"]: f for f in ix["files"]}
-        if SIGNATURE not in files or not ix.get("signed", True):
-            raise _Refused("unsigned", f"the index of {name} lists no {SIGNATURE}: the bundle is not signed")
+                tell(name, count)
+
+    def _partial_for(self, run: _Run, ix: dict[str, Any], index_bytes: bytes) -> _Partial:
+        """The partial of this download: the held one when its index is ``ix``, else a fresh one."""
+        name, res = run.name, run.result
         part = self._partials.get(name) or self._load_partial(name)
         if part is not None and part.index != ix:
             log.info("agent download %s: the index changed since the partial download; starting over", name)
@@ -639,6 +903,137 @@ class Downloader:
             self._save_index(name, part)
         res.t_first_request_ns = part.t_first_request_ns
         res.chunks_resumed = len(part.chunks)
+        return part
+
+    # ------------------------------------------------------------------ TUF
+
+    def _installed_path(self) -> Path:
+        return self.state_dir / "installed.json"
+
+    def _installed(self) -> dict[str, int]:
+        try:
+            data = json.loads(self._installed_path().read_text())
+            return {str(k): int(v) for k, v in data.items()} if isinstance(data, dict) else {}
+        except (OSError, ValueError, TypeError):
+            return {}
+
+    def _download_tuf(self, run: _Run) -> None:
+        name, res = run.name, run.result
+        assert self.tuf is not None
+        _check_root(self.tuf)
+        meta_dir = self.state_dir / "metadata"
+        meta_dir.mkdir(parents=True, exist_ok=True)
+        fetcher = TufFetcher(self, run)
+        self._prefetch_tuf(run, meta_dir)
+        config = UpdaterConfig(root_max_length=METADATA_CAPS["root"], timestamp_max_length=METADATA_CAPS["timestamp"],
+                               snapshot_max_length=METADATA_CAPS["snapshot"],
+                               targets_max_length=METADATA_CAPS["targets"], prefix_targets_with_hash=False)
+        try:
+            updater = Updater(str(meta_dir), METADATA_BASE, target_base_url=TARGET_BASE, fetcher=fetcher,
+                              config=config, bootstrap=self.tuf.root)
+            updater.refresh()
+            info = updater.get_targetinfo(target_path(name))
+        except (_Refused, _Incomplete, _Stopped):
+            raise
+        except Exception as e:  # noqa: BLE001 - python-tuf's verdicts, mapped; anything else is a bug
+            mapped = _tuf_refusal(e)
+            if mapped is None:
+                raise
+            raise mapped from None
+        finally:
+            for t in self.transports:  # metadata queries sent ahead and not needed (a cached snapshot)
+                drop = getattr(t, "discard", None)
+                if drop is not None:
+                    drop(METADATA_BASE)
+        res.t_index_ns = self.clock()
+        if info is None:
+            raise _Refused("unknown_target", f"the signed targets list no {target_path(name)}")
+        custom = custom_of(info)
+        if custom is None:
+            raise _Refused("metadata_invalid", f"target {info.path} carries no custom['ldt'] metadata")
+        index_bytes = json.dumps(custom, sort_keys=True, separators=(",", ":")).encode()
+        ix = _parse_index(name, index_bytes, self.max_bundle_bytes)
+        if ix["total_bytes"] != info.length or ix["image_sha256"] != info.hashes.get("sha256"):
+            raise _Refused("metadata_invalid", f"target {info.path}: custom metadata disagrees with its length/hash")
+        if self.route is not None:
+            got = (normalize_intersection(ix.get("intersection")), str(ix.get("direction") or "").strip().lower())
+            if got != self.route:
+                raise _Refused("wrong_target", f"{name} is signed for {got[0]} {got[1]}, this CAV drives "
+                               f"{self.route[0]} {self.route[1]}")
+        version = ix.get("agent_version")
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise _Refused("metadata_invalid", f"target {info.path}: agent_version {version!r}")
+        installed = self._installed().get(name)
+        if installed is not None and version < installed:
+            raise _Refused("rollback", f"{name} version {version} is older than the installed version {installed}")
+        res.chunk_count, res.image_bytes = ix["chunk_count"], ix["total_bytes"]
+        self._tell_chunk_count(name, ix["chunk_count"])
+        part = self._partial_for(run, ix, index_bytes)
+        fetcher.part = part
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=f".{name}.image-", dir=self.out_dir) as tmp:
+            try:
+                path = updater.download_target(info, filepath=str(Path(tmp) / "image"))
+            except (_Refused, _Incomplete, _Stopped):
+                raise
+            except Exception as e:  # noqa: BLE001
+                mapped = _tuf_refusal(e)
+                if mapped is None:
+                    raise
+                raise mapped from None
+            image = Path(path).read_bytes()
+        if res.t_last_byte_ns is None:
+            res.t_last_byte_ns = self.clock()
+        blobs = {f["name"]: image[f["offset"]: f["offset"] + f["bytes"]] for f in ix["files"]}
+        try:
+            manifest = read_manifest(Path(name), blobs[MANIFEST])
+        except BundleError as e:
+            raise _Refused("load_failed", f"manifest refused: {e.detail}") from None
+        self._check_index(name, ix, manifest)
+        self._finish(run, manifest, blobs)
+        inst = self._installed()
+        inst[name] = max(version, inst.get(name, 0))
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        tmp_path = self._installed_path().with_suffix(".tmp")
+        tmp_path.write_text(json.dumps(inst, sort_keys=True))
+        tmp_path.replace(self._installed_path())
+
+    def _prefetch_tuf(self, run: _Run, meta_dir: Path) -> None:
+        """Let the first transport send the four metadata queries (and, on a fresh download, chunk 0 and
+        the ones after it) in one round trip (``ZenohTransport.prefetch``). Nothing is trusted earlier
+        for it: python-tuf verifies the metadata, each chunk is checked against its signed hash."""
+        now = self.clock()
+        first = next((t for t in self.transports if self._eligible(t.name, now)), None)
+        prefetch = getattr(first, "prefetch", None)
+        if prefetch is None:
+            return
+        try:
+            version = Metadata[Root].from_file(str(meta_dir / "root.json")).signed.version
+        except Exception:  # noqa: BLE001 - no cached root yet: the bootstrap one's
+            try:
+                version = Metadata[Root].from_bytes(self.tuf.root).signed.version  # type: ignore[union-attr]
+            except Exception:  # noqa: BLE001
+                return
+        timeout = _expected_timeout(self.chunk_timeout_s, first.name)
+        for f in (f"{version + 1}.root.json", "timestamp.json", "snapshot.json", "targets.json"):
+            prefetch(METADATA_BASE + f, timeout)
+        if run.name not in self._partials and not self._partial_on_disk(run.name):
+            prefetch(f"{run.name}/chunk/0", timeout)
+
+    # ------------------------------------------------------------------ the Ed25519 path
+
+    def _download_signed(self, run: _Run) -> None:
+        name, res = run.name, run.result
+        self._prefetch_head(run)
+        index_bytes, _ = self._get(run, f"{name}/index", -1, None, cap=MAX_INDEX_BYTES)
+        res.t_index_ns = self.clock()
+        ix = _parse_index(name, index_bytes, self.max_bundle_bytes)
+        res.chunk_count, res.image_bytes = ix["chunk_count"], ix["total_bytes"]
+        self._tell_chunk_count(name, ix["chunk_count"])
+        files = {f["name"]: f for f in ix["files"]}
+        if SIGNATURE not in files or not ix.get("signed", True):
+            raise _Refused("unsigned", f"the index of {name} lists no {SIGNATURE}: the bundle is not signed")
+        part = self._partial_for(run, ix, index_bytes)
 
         # head: manifest + signature, verified before anything else is fetched
         size = ix["chunk_size"]
@@ -651,7 +1046,7 @@ class Downloader:
         manifest_bytes = head_bytes[: files[MANIFEST]["bytes"]]
         sig_bytes = head_bytes[files[SIGNATURE]["offset"]: head_end]
         try:
-            res.key_id = verify_manifest_signature(manifest_bytes, sig_bytes, self.trusted_key)
+            res.key_id = verify_manifest_signature(manifest_bytes, sig_bytes, self.trusted_key)  # type: ignore[arg-type]
         except SignatureError as e:
             raise _Refused(_SIG_REASON[e.reason], e.detail) from None
         try:
@@ -670,6 +1065,11 @@ class Downloader:
         if hashlib.sha256(image).hexdigest() != ix["image_sha256"]:
             raise _Refused("hash_mismatch", f"the image of {name} does not match the index's image_sha256")
         blobs = {f["name"]: image[f["offset"]: f["offset"] + f["bytes"]] for f in ix["files"]}
+        self._finish(run, manifest, blobs)
+
+    def _finish(self, run: _Run, manifest: dict[str, Any], blobs: dict[str, bytes]) -> None:
+        """Every file against the manifest, then install and load."""
+        name, res = run.name, run.result
         for n in manifest["files"]:
             try:
                 verify_bytes(manifest, n, blobs[n])
@@ -680,7 +1080,7 @@ class Downloader:
         res.ok, res.agent, res.path = True, agent, agent.path
         self.forget(name)
         log.info("agent download %s: loaded, %d bytes, %.1f ms to the last byte, %.1f ms to loaded", name,
-                 ix["total_bytes"], res.latency_to_last_byte_ms or 0.0, res.latency_to_loaded_ms or 0.0)
+                 res.image_bytes or 0, res.latency_to_last_byte_ms or 0.0, res.latency_to_loaded_ms or 0.0)
 
     def _prefetch_head(self, run: _Run) -> None:
         """On a fresh download, let the transport the index will come from send the index query
@@ -697,11 +1097,13 @@ class Downloader:
             prefetch(f"{run.name}/chunk/0", timeout)
 
     def _check_index(self, name: str, ix: dict[str, Any], manifest: dict[str, Any]) -> None:
-        """The (unsigned) index against the signed manifest."""
-        want = image_order([MANIFEST, SIGNATURE, *manifest["files"]])
+        """The index (unsigned on the Ed25519 path, signed with TUF) against the manifest it carries."""
+        sig = [SIGNATURE] if any(f["name"] == SIGNATURE for f in ix["files"]) or self.tuf is None else []
+        want = image_order([MANIFEST, *sig, *manifest["files"]])
         got = [f["name"] for f in ix["files"]]
         sizes = {f["name"]: f["bytes"] for f in ix["files"]}
-        want_total = sizes[MANIFEST] + sizes[SIGNATURE] + sum(int(e["bytes"]) for e in manifest["files"].values())
+        want_total = (sizes[MANIFEST] + sizes.get(SIGNATURE, 0)
+                      + sum(int(e["bytes"]) for e in manifest["files"].values()))
         short = [n for n in manifest["files"] if sizes.get(n, 0) < manifest["files"][n]["bytes"]]
         if ix["total_bytes"] < want_total and short:
             raise _Refused("truncated", f"the index of {name} holds {ix['total_bytes']} bytes, the signed manifest "
@@ -713,7 +1115,12 @@ class Downloader:
                 raise _Refused("index_inconsistent", f"the index of {name} gives {n} {sizes[n]} bytes, the signed "
                                f"manifest {manifest['files'][n]['bytes']}")
         for key in ("intersection", "direction", "manifest_sha256"):
-            if ix.get(key) != manifest.get(key):
+            a, b = ix.get(key), manifest.get(key)
+            if key == "intersection":
+                a, b = normalize_intersection(a), normalize_intersection(b)
+            elif key == "direction":
+                a, b = str(a or "").strip().lower(), str(b or "").strip().lower()
+            if a != b:
                 raise _Refused("index_inconsistent", f"the index of {name} says {key} {ix.get(key)!r}, the signed "
                                f"manifest {manifest.get(key)!r}")
 

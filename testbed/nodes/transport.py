@@ -36,6 +36,13 @@ final message has arrived, and on a link that final message can sit behind
 the next chunk's first 64 KB batch, so the index reached the downloader
 milliseconds after the relay had delivered it (docs/nodes.md). Each key here
 has one queryable (its RSU), so there is nothing to consolidate.
+
+Reply sizes: ``fetch(key, timeout_s, max_bytes)`` looks at a reply's length
+(zenoh's ``ZBytes`` knows it) before it copies or parses a byte of it, and
+answers an over-size reply with ``TransportError(kind="oversize")``: a chunk
+padded to hundreds of MB, or an index or metadata file of 512 MB, is dropped
+unread (zenoh itself still received it; its own ``max_message_size`` bounds
+that, on the session's configuration).
 """
 
 from __future__ import annotations
@@ -127,7 +134,12 @@ class ZenohTransport:
                 # timeout starts: zenoh must not give up on it first
                 self._pending[nxt] = (session, self._issue(session, nxt, timeout_s * (self.depth + 1)))
 
-    def fetch(self, key: str, timeout_s: float) -> bytes:
+    def discard(self, prefix: str) -> None:
+        """Drop the queries sent ahead for keys under ``prefix`` (their replies are not wanted)."""
+        for k in [k for k in self._pending if k.startswith(prefix)]:
+            del self._pending[k]
+
+    def fetch(self, key: str, timeout_s: float, max_bytes: int | None = None) -> bytes:
         deadline = time.monotonic() + timeout_s
         session = self.session_of(min(timeout_s, 0.5))
         if session is None:
@@ -156,7 +168,11 @@ class ZenohTransport:
                                  kind="unreachable")
         if reply is not None:
             if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
+                payload = reply.ok.payload
+                if max_bytes is not None and len(payload) > max_bytes:
+                    raise TransportError(f"{self.name}: reply of {len(payload)} B to {key[:120]} is over its cap "
+                                         f"of {max_bytes} B; not read", kind="oversize")
+                return payload.to_bytes()
             why = reply.err.payload.to_string()
             if why != ZENOH_TIMEOUT_REPLY:
                 raise TransportError(f"{self.name}: error reply: {why}", kind="remote")

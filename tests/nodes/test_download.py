@@ -28,6 +28,7 @@ from testbed.bundles.signing import (
     sign_manifest,
 )
 from testbed.bundles.store import AgentStore, StoreError
+from testbed.bundles.tuf_repo import TufKeys, publish_store
 from testbed.errors import UserError
 from testbed.nodes.download import (
     CHUNK_LOG_COLUMNS,
@@ -37,6 +38,7 @@ from testbed.nodes.download import (
     Transport,
     TransportError,
     TransportTimeout,
+    TufRoot,
 )
 from testbed.rl.bundle import load_bundle
 
@@ -86,7 +88,7 @@ class FakeLink:
         self.requests: list[str] = []
         self.delivered: list[str] = []
 
-    def fetch(self, key: str, timeout_s: float) -> bytes:
+    def fetch(self, key: str, timeout_s: float, max_bytes: int | None = None) -> bytes:
         self.requests.append(key)
         chunks = sum("/chunk/" in k for k in self.delivered)
         dead = self.die_after_chunks is not None and chunks >= self.die_after_chunks
@@ -98,16 +100,23 @@ class FakeLink:
         except StoreError as e:
             self.clock.advance(self.rtt_ms / 1e3)
             raise TransportError(str(e), kind="remote") from None
-        self.clock.advance(self.rtt_ms / 1e3 + len(data) * 8 / (self.rate_mbps * 1e6))
         if self.mutate is not None:
             data = self.mutate(key, data)
+        if max_bytes is not None and len(data) > max_bytes:  # as zenoh's reply: its length is known unread
+            self.clock.advance(self.rtt_ms / 1e3)
+            raise TransportError(f"{self.name}: {len(data)} B over the cap {max_bytes}", kind="oversize")
+        self.clock.advance(self.rtt_ms / 1e3 + len(data) * 8 / (self.rate_mbps * 1e6))
         self.delivered.append(key)
         return data
 
 
 @pytest.fixture
-def env(tmp_path):
-    """Signed copies of the shipped bundles, a store over them, a fake clock and three links."""
+def env(tmp_path, request):
+    """Signed copies of the shipped bundles, a store over them, a fake clock and three links.
+
+    Parametrised (indirect) with "tuf", the store also carries TUF metadata and the downloader trusts its
+    root (the distribution of a run); by default it trusts the Ed25519 key (the signed-index path)."""
+    mode = getattr(request, "param", "signed")
     d = tmp_path / "agents"
     d.mkdir()
     keys = generate_key(tmp_path / "operator.key", tmp_path / "operator.pub")
@@ -115,6 +124,8 @@ def env(tmp_path):
     for name in ("intersection-1-right", "intersection-2-right"):
         shutil.copytree(AGENTS / name, d / name)
         sign_bundle(d / name, priv)
+    tuf_keys = TufKeys.generate()
+    tuf_files = publish_store(d, tuf_keys, chunk_size=CHUNK) if mode == "tuf" else None
     store = AgentStore(d, chunk_size=CHUNK)
     clock = Clock()
     links = {
@@ -129,12 +140,14 @@ def env(tmp_path):
     e = Env()
     e.tmp, e.dir, e.store, e.clock, e.links, e.priv = tmp_path, d, store, clock, links, priv
     e.pub = load_public_key(keys.public)
+    e.mode, e.tuf_keys = mode, tuf_keys
+    e.trusted = TufRoot(tuf_files["root.json"]) if tuf_files else e.pub
     e.out = tmp_path / "cav"
 
     def downloader(transports=None, **kw) -> Downloader:
         kw.setdefault("chunk_timeout_s", 0.05)
         kw.setdefault("retry_after_s", 0.5)
-        return Downloader(list(links.values()) if transports is None else transports, kw.pop("trusted", e.pub),
+        return Downloader(list(links.values()) if transports is None else transports, kw.pop("trusted", e.trusted),
                           out_dir=kw.pop("out_dir", e.out), clock=clock, sleep=clock.sleep, **kw)
 
     e.downloader = downloader
@@ -211,6 +224,7 @@ def test_in_process_store_transport(env):
     assert e.value.kind == "remote"
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_mmwave_dying_mid_download_fails_over_to_wifi(env):
     env.links["mmwave"].die_after_chunks = 5
     res = env.downloader().download(NAME)
@@ -221,7 +235,7 @@ def test_mmwave_dying_mid_download_fails_over_to_wifi(env):
     assert _chunk_requests(env) == {k: 1 for k in range(env.n)}  # the store sent every chunk once
     assert res.refetched_chunks == 1  # only chunk 5, in flight when mmWave died
     assert res.failovers == 1 and res.retries == 2  # two timeouts on mmWave (1 + retries_per_transport)
-    failed = [r for r in res.chunk_log if r["outcome"] != "ok"]
+    failed = [r for r in res.chunk_log if r["outcome"] != "ok" and r["chunk"] >= 0]
     assert [(r["chunk"], r["transport"], r["outcome"]) for r in failed] == [(5, "mmwave", "timeout")] * 2
     # Wi-Fi finished the other 15 chunks (~130 ms) inside mmWave's hold-off (retry_after_s 0.5 s): no probe of mmWave
     assert not [r for r in res.chunk_log if r["transport"] == "mmwave" and r["chunk"] > 5]
@@ -229,6 +243,7 @@ def test_mmwave_dying_mid_download_fails_over_to_wifi(env):
                                   load_bundle(AGENTS / NAME).act(np.zeros(36, np.float32)))
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_a_failed_link_is_probed_once_per_hold_off(env):
     env.links["mmwave"].die_after_chunks = 5
     res = env.downloader(retry_after_s=0.02).download(NAME)
@@ -242,8 +257,9 @@ def test_a_failed_link_is_probed_once_per_hold_off(env):
     assert _chunk_requests(env) == {k: 1 for k in range(env.n)}
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_download_returns_to_mmwave_when_it_comes_back(env):
-    t0 = env.clock.ns
+    t0 = env.clock.ns + (4_000_000 if env.mode == "tuf" else 0)  # after the four metadata requests
     # mmWave blocked (a truck in the way) from 3 ms to 100 ms after the request
     env.links["mmwave"].blocked = lambda now: 3_000_000 <= now - t0 < 100_000_000
     res = env.downloader(retry_after_s=0.02).download(NAME)
@@ -255,6 +271,7 @@ def test_download_returns_to_mmwave_when_it_comes_back(env):
     assert _chunk_requests(env) == {k: 1 for k in range(env.n)}
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_total_outage_then_resume_fetches_only_the_missing_chunks(env):
     for link in env.links.values():
         link.die_after_chunks = 0
@@ -278,6 +295,7 @@ def test_total_outage_then_resume_fetches_only_the_missing_chunks(env):
     assert not (env.out / ".partial" / NAME).exists()
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_a_restarted_cav_resumes_from_disk(env):
     env.links["mmwave"].die_after_chunks = 4
     env.links["wifi"].down = env.links["cellular"].down = True
@@ -315,17 +333,21 @@ def test_outage_wait_rides_out_a_short_total_outage(env):
     assert short.reason == "incomplete" and short.resumable
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_a_changed_bundle_starts_over(env):
     env.links["mmwave"].die_after_chunks = 6
     env.links["wifi"].down = env.links["cellular"].down = True
     dl = env.downloader()
     assert dl.download(NAME).reason == "incomplete" and len(dl.held_chunks(NAME)) == 6
+    if env.mode == "tuf":  # the operator republished with another chunk size
+        publish_store(env.dir, env.tuf_keys, chunk_size=2 * CHUNK, version=2)
     store2 = AgentStore(env.dir, chunk_size=2 * CHUNK)  # the RSU restarted with another chunk size
     links = [FakeLink("mmwave", store2.answer, env.clock, rate_mbps=1000 * RATE, rtt_ms=1)]
     res = env.downloader(links).download(NAME)
     assert res.ok and res.chunks_resumed == 0 and res.chunk_count == math.ceil(env.n / 2)
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_a_corrupted_chunk_is_fetched_again(env):
     hits = []
 
@@ -338,17 +360,19 @@ def test_a_corrupted_chunk_is_fetched_again(env):
     env.links["mmwave"].mutate = flip_once
     res = env.downloader().download(NAME)
     assert res.ok and res.retries == 1 and res.refetched_chunks == 1 and res.failovers == 0
-    bad = [r for r in res.chunk_log if r["outcome"] != "ok"]
+    bad = [r for r in res.chunk_log if r["outcome"] != "ok" and r["chunk"] >= 0]
     assert [(r["chunk"], r["transport"], r["outcome"], r["attempt"]) for r in bad] == [(9, "mmwave", "bad_hash", 1)]
     assert res.chunks_per_transport == {"mmwave": env.n}
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_a_link_that_keeps_corrupting_is_failed_over(env):
     env.links["mmwave"].mutate = lambda key, data: data[:-1] + bytes([data[-1] ^ 1]) if "/chunk/12" in key else data
     res = env.downloader(max_bad_chunk=3).download(NAME)
     assert res.ok and res.failovers == 1 and res.chunks_per_transport["wifi"] >= 1
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_the_same_chunk_bad_everywhere_is_refused(env):
     for link in env.links.values():
         link.mutate = lambda key, data: data[:-1] + bytes([data[-1] ^ 1]) if "/chunk/12" in key else data
@@ -519,17 +543,18 @@ def test_unknown_bundle_is_unavailable_not_refused(env):
     assert not res.ok and res.reason == "unavailable" and res.resumable and not res.refused
     assert "no bundle 'no-such-agent'" in res.detail
     assert [r["outcome"] for r in res.chunk_log] == ["remote"] * 3  # one definite answer per link, no retries
-    with pytest.raises(UserError, match="bundle name"):
-        env.downloader().download("../etc")
+    bad = env.downloader().download("../etc")  # a row, not an exception (it killed the CAV's download thread)
+    assert not bad.ok and bad.refused and bad.reason == "bad_name" and not bad.chunk_log
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_a_new_download_replaces_an_old_one(env):
     dl = env.downloader()
     assert dl.download(NAME).ok
     (env.out / NAME / "stale").write_text("x")
     res = dl.download(NAME)
     assert res.ok and not (env.out / NAME / "stale").exists()
-    assert sorted(p.name for p in env.out.iterdir()) == [NAME]
+    assert sorted(p.name for p in env.out.iterdir() if p.name != ".tuf-state") == [NAME]
 
 
 def test_per_transport_timeouts_and_settings(env):
@@ -568,6 +593,7 @@ def test_a_fresh_download_lets_its_first_transport_prefetch_and_a_resumed_one_do
     assert calls == []  # it holds chunks 0-6 already: nothing asked for ahead of time
 
 
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
 def test_every_transport_hears_the_chunk_count_from_the_index(env):
     """A pipelining transport stops its speculative queries at the last chunk (ZenohTransport.chunk_count)."""
     heard: list[tuple[str, str, int]] = []
