@@ -27,6 +27,9 @@ The run folder::
     RUN/store/<rsu>/        the bundles each RSU served, signed
     RUN/keys/operator.pub   the key the CAVs trusted (a run folder never holds a private key:
                             one made for the run lives in memory only)
+    RUN/keys/bus/           on a closed bus: the run CA's and every node's certificate (public);
+                            their private keys and passwords are in the run's secrets folder
+                            (testbed.nodes.pki.RunSecrets, outside the run folder, removed at the end)
 
 Anything that goes wrong once the run folder exists (bad input found while staging, a stop
 request at any moment, a second one during the stop, a crashed node, a full disk) ends in
@@ -66,7 +69,7 @@ from testbed.config import REPO_ROOT, json_default
 from testbed.errors import UserError
 from testbed.interrupts import StopSignals
 from testbed.net.realtime import load_config as load_realtime
-from testbed.nodes import bus
+from testbed.nodes import bus, pki
 from testbed.nodes.faults import FaultAction, FaultSchedule
 from testbed.runs.plan import (
     CavPlan,
@@ -75,6 +78,7 @@ from testbed.runs.plan import (
     DrivePlan,
     FaultPlan,
     LimitsPlan,
+    BusPlan,
     LinkPlan,
     Plan,
     RsuPlan,
@@ -106,6 +110,7 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
     (written to RUN/plan.json; ``testbed.runs.plan`` says what each field means)."""
     tcp, udp = bus.free_port, bus.free_udp_port
     ep = bus.endpoint
+    stream = "tls" if scn.bus == "closed" else "tcp"  # zenoh's TCP endpoints: TLS on a closed bus
     cloud_port = tcp()
     profiles = {role: resolve_link_profile(scn.links.of(role)) for role in LINK_ROLES}
     rsus: dict[str, RsuPlan] = {}
@@ -123,11 +128,11 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
         quic_port = udp() if quic else None
         rsus[r.id] = RsuPlan(
             id=r.id, numeric_id=i + 1, intersection=r.intersection, density=r.density,
-            seed=scn.seed * 1000 + i, world_listen=ep("tcp", world_port),
-            world_connect=ep("tcp", world_port), cp_listen=ep("udp", cp_port),
-            agents_listen=ep("tcp", agents_port), direct_listen=ep("tcp", direct_port),
+            seed=scn.seed * 1000 + i, world_listen=ep(stream, world_port),
+            world_connect=ep(stream, world_port), cp_listen=ep("udp", cp_port),
+            agents_listen=ep(stream, agents_port), direct_listen=ep(stream, direct_port),
             quic_listen=ep("udp", quic_port, reliable_udp=True) if quic else None,
-            backhaul_connect=ep("tcp", backhaul), store=str(run_dir / "store" / r.id),
+            backhaul_connect=ep(stream, backhaul), store=str(run_dir / "store" / r.id),
             agents_source=r.agents)
         link(f"{r.id}.backhaul", "backhaul", scn.seed * 7919 + i,
              tcp_pairs=[(f"127.0.0.1:{backhaul}", f"127.0.0.1:{cloud_port}")])
@@ -144,9 +149,9 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
             speed_kmh=c.speed_kmh, time_of_day=c.time_of_day, weather=c.weather, drive=c.drive,
             agent=c.agent, episode=c.episode, stopped_car_m=c.stopped_car_m,
             start_before_range_m=c.start_before_range_m, seed=scn.seed * 100_003 + j,
-            wifi_connect=ep("udp", wifi_udp), wifi_tcp_connect=ep("tcp", wifi_tcp),
-            mmwave_connect=ep("udp", mm, reliable_udp=True) if quic else ep("tcp", mm),
-            cellular_connect=ep("tcp", cell), probe=first and j == 0,
+            wifi_connect=ep("udp", wifi_udp), wifi_tcp_connect=ep(stream, wifi_tcp),
+            mmwave_connect=ep("udp", mm, reliable_udp=True) if quic else ep(stream, mm),
+            cellular_connect=ep(stream, cell), probe=first and j == 0,
             direct_connect=rsu.direct_listen if (first and scn.cp.direct_mirror) else None)
         base = scn.seed * 104_729 + 10 * j
         link(f"{c.id}.wifi", "wifi", base + 1, follow_cav=c.id,
@@ -164,13 +169,14 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
     groups = [tuple(ids[k:k + scn.cavs_per_process]) for k in range(0, len(ids), scn.cavs_per_process)]
     return Plan(
         run_dir=str(run_dir), scenario=scn.name, seed=scn.seed, duration_s=scn.duration_s, warmup_s=scn.warmup_s,
-        cloud_listen=ep("tcp", cloud_port), trust=str(run_dir / "keys" / "operator.pub"),
+        cloud_listen=ep(stream, cloud_port), trust=str(run_dir / "keys" / "operator.pub"),
         cp=CpPlan(**dataclasses.asdict(scn.cp)),
         download=DownloadPlan(**{**dataclasses.asdict(scn.download), "prefer": tuple(scn.download.prefer)}),
         drive=DrivePlan(**dataclasses.asdict(scn.drive)),
         rsus=rsus, cavs=cavs, links=tuple(links),
         cav_processes={f"cavs-{n + 1}" if scn.cavs_per_process > 1 else g[0]: g for n, g in enumerate(groups)},
         faults=tuple(FaultPlan(**dataclasses.asdict(f)) for f in scn.faults),
+        bus=BusPlan(mode=scn.bus),
         links_realtime=load_realtime(scn.links.realtime), limits=LimitsPlan(**dataclasses.asdict(scn.limits)))
 
 
@@ -464,6 +470,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     lost: list[dict] = []  # nodes the run goes on without (the cloud): logged and counted
     stop_signals = StopSignals(signal.SIGINT, signal.SIGTERM, once=True).install()
     display = _Display(progress, echo, scn.duration_s)
+    secrets: pki.RunSecrets | None = None
     try:
         try:
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -481,6 +488,9 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             "orchestrator_pid": os.getpid(), "orchestrator_host": socket.gethostname(),
         }
         _write_json_file(run_dir / "run.json", meta)
+        # the bus's private keys and passwords: outside the run folder, removed when the run ends
+        secrets = pki.RunSecrets.create(run_dir.name)
+        plan = pki.stage_bus(plan, secrets, valid_s=scn.warmup_s + scn.duration_s + 3600.0)
         plan, staged = stage_store(plan, scn, run_dir)
         meta["agents_served"] = staged
         plan_path = plan.write(run_dir)  # written after staging: it may name another trusted key
@@ -591,6 +601,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             for action in faults.undo(time.monotonic() - t_go):
                 fire(action, time.monotonic() - t_go)
         _stop_children(children)
+        if secrets is not None:  # every node is gone: no private key is needed any more
+            secrets.remove()
         _drain(events, display)  # the last events (a restart's ready) before run.json is written
         if meta is None:  # stopped before run.json: leave nothing
             if created:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from testbed.config import json_default
+from testbed.nodes import bus
 from testbed.runs.plan import Plan, load_plan
 
 __all__ = ["NodeContext", "pack_arrays", "unpack_arrays", "die_with_parent"]
@@ -87,6 +88,9 @@ class NodeContext:
         root = logging.getLogger()
         root.handlers[:] = [handler]
         root.setLevel(logging.INFO)
+        # on a closed bus every session this process opens presents this node's credentials, and
+        # its listeners enforce the run's access control (bus.use_identity)
+        bus.use_identity(bus.identity_for(self.plan, role, node_id))
         self.stop = threading.Event()
         self.go = threading.Event()
         self._out_lock = threading.Lock()

@@ -41,12 +41,12 @@ from testbed.net.realtime import RealtimeConfig
 
 __all__ = [
     "PLAN_VERSION", "PLAN_FILE", "PlanError", "TraceFile", "ResolvedProfile", "resolve_link_profile",
-    "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "Plan",
+    "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "BusPlan", "Plan",
     "read_plan", "load_plan",
 ]
 
 #: bumped whenever a field is added, removed or changes meaning; a plan of another version is refused
-PLAN_VERSION = 2
+PLAN_VERSION = 3
 PLAN_FILE = "plan.json"
 
 
@@ -297,6 +297,18 @@ CAV_LINK_ROLES = ("wifi", "mmwave", "cellular")
 
 
 @dataclass(frozen=True)
+class BusPlan:
+    """How the run's zenoh sessions are secured (the scenario's ``security.bus``). Since plan version 3."""
+
+    mode: str = "open"
+    """closed: mutual TLS on every TCP endpoint (``tls/``), user/password on every session, access
+    control per role (``testbed.nodes.bus``); open: plain ``tcp/`` and ``udp/``, anyone may connect."""
+    certs: str | None = None
+    """The folder of the run CA's certificate (``ca.pem``) and each node's (``<name>.pem``): public,
+    in the run folder (``RUN/keys/bus``); None on an open bus."""
+
+
+@dataclass(frozen=True)
 class Plan:
     """Everything the nodes of one run are told. Written once to RUN/plan.json."""
 
@@ -322,6 +334,11 @@ class Plan:
     what the kernel granted is in ``RUN/links/counters.json`` (``timing``). Since plan version 2."""
     limits: LimitsPlan = field(default_factory=LimitsPlan)
     """The RSUs' bounds on their probe and agents queryable (``testbed.nodes.limits``)."""
+    bus: BusPlan = field(default_factory=BusPlan)
+    """The bus's security (``BusPlan``). Since plan version 3."""
+    secrets_dir: str | None = None
+    """The run's secrets folder (``testbed.nodes.pki.RunSecrets``), outside the run folder: private keys
+    and passwords, removed when the run ends; None when no run staged it. Since plan version 3."""
     plan_version: int = PLAN_VERSION
     source: str = field(default=PLAN_FILE, compare=False, repr=False, metadata={"json": False})
     """The file this plan was read from (error messages name it); not part of the JSON."""

@@ -226,6 +226,10 @@ class Scenario:
     public half is written, ``RUN/keys/operator.pub``)."""
     trust_key: str | None = None
     """Public key the CAVs trust; None: the operator key's (a test of refusal names another)."""
+    bus: str = "closed"
+    """``security.bus``: closed (mutual TLS, passwords and access control per role: a run's endpoints
+    take only its own nodes, each in its role; testbed.nodes.bus) or open (plain transport, for a
+    side-by-side measurement)."""
     cavs_per_process: int = 1
     limits: LimitsSpec = field(default_factory=LimitsSpec)
     raw: dict = field(default_factory=dict, repr=False)
@@ -433,20 +437,22 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
 
     key = trust = None
     limits = LimitsSpec(probe_max_s=cp.probe_seconds, probe_max_mbps=cp.probe_mbps)
+    bus_mode = "closed"
     if r.has("security"):
         sr = r.sub("security")
         key = _optional_text(sr, "operator_key")
         trust = _optional_text(sr, "trust_key")
+        bus_mode = sr.choice("bus", "closed", ("closed", "open"))
         if sr.has("limits"):
             limits = _limits(sr.sub("limits"), limits, cp)
-        sr.finish(("operator_key", "trust_key", "limits"))
+        sr.finish(("operator_key", "trust_key", "bus", "limits"))
 
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
               "cp", "download", "drive", "faults", "security"))
     return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
                     warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl, drive=drive,
                     faults=tuple(faults), operator_key=key, trust_key=trust, cavs_per_process=per_process,
-                    limits=limits, raw=data if isinstance(data, dict) else {})
+                    limits=limits, bus=bus_mode, raw=data if isinstance(data, dict) else {})
 
 
 def _raw_points(pr: Reader, default: int) -> int:

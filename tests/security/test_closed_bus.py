@@ -1,0 +1,216 @@
+"""The closed bus: a run's endpoints take only its own nodes, each only in its role.
+
+The run is staged as ``ldt run`` stages it (``make_plan`` and ``pki.stage_bus`` on a temporary run
+folder: its ports, certificates, passwords and access control) and its listening sessions are
+opened in this process, each with its node's identity, as the nodes open them: the world peer, the
+RSU peer (CP on ``udp/``, agents and direct on ``tls/``) and the cloud router the RSU is connected
+to. No SUMO, no relays: a hostile process reaches the nodes' own endpoints directly.
+
+Every test runs twice: on the closed bus, and on ``security.bus: open``, today's plain transport,
+where the same attack goes through (how the old code accepted it), so each assertion can fail.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from testbed.nodes import bus, pki
+from testbed.nodes.orchestrator import make_plan, plan_ports
+from testbed.runs.scenario import parse_scenario
+from tests.waiting import wait_until
+
+DEADLINE_S = 10.0
+RSU = "rsu-1"
+
+
+def _scenario(mode: str):
+    return parse_scenario({
+        "name": "closed-bus", "seed": 5, "duration_s": 10.0, "warmup_s": 1.0,
+        "rsus": [{"id": RSU, "intersection": 1, "density": "low"}],
+        "cavs": [{"id": "cav-1", "rsu": RSU}, {"id": "cav-2", "rsu": RSU}],
+        "security": {"bus": mode}}, source="test.yaml")
+
+
+class Run:
+    """A staged run's listening sessions, opened as its nodes open them."""
+
+    def __init__(self, tmp_path: Path, mode: str) -> None:
+        self.mode = mode
+        self.secrets = pki.RunSecrets.create("test-closed-bus")
+        plan = make_plan(_scenario(mode), tmp_path / "run")
+        self.plan = pki.stage_bus(plan, self.secrets, valid_s=600.0)
+        self.rsu_plan = self.plan.rsus[RSU]
+        self.sessions: list[zenoh.Session] = []
+        self.lock = threading.Lock()
+        self.rsu_got: list[bytes] = []  # what the RSU's own subscriber on its CP key received
+        self.cloud = self.open(("cloud", "cloud"), lambda: bus.router([self.plan.cloud_listen]))
+        self.world = self.open(("world", f"world-{RSU}"), lambda: bus.peer([self.rsu_plan.world_listen]))
+        r = self.rsu_plan
+        self.rsu = self.open(("rsu", RSU), lambda: bus.peer([r.cp_listen, r.agents_listen, r.direct_listen],
+                                                            connect=[self.plan.cloud_listen]))
+        self.rsu.declare_queryable(bus.K.agents(RSU) + "/**", lambda q: q.reply(q.key_expr, b"genuine"))
+        self.rsu.declare_subscriber(bus.K.cp(RSU), self._on_rsu_cp)
+        self.cp_pub = bus.datagram_publisher(self.rsu, bus.K.cp(RSU))
+        self.poses_pub = self.world.declare_publisher(bus.K.cavs(RSU))
+        self.truth_pub = self.world.declare_publisher(bus.K.truth(RSU))
+        # the RSU has reached the cloud: a CAV's query over the cloud finds the RSU's queryable
+        cav = self.client(("cav", "cav-1"), self.plan.cloud_listen)
+        wait_until(lambda: self.replies(cav, "select"), DEADLINE_S, "the RSU's agents to be reachable via the cloud")
+
+    def _on_rsu_cp(self, sample) -> None:
+        with self.lock:
+            self.rsu_got.append(sample.payload.to_bytes())
+
+    def open(self, who: tuple[str, str] | None, opener):
+        bus.use_identity(bus.identity_for(self.plan, *who) if who else None)
+        try:
+            s = opener()
+        finally:
+            bus.use_identity(None)
+        self.sessions.append(s)
+        return s
+
+    def client(self, who: tuple[str, str] | None, endpoint: str) -> zenoh.Session:
+        return self.open(who, lambda: bus.client_via(endpoint, timeout_ms=1500))
+
+    def replies(self, session: zenoh.Session, what: str) -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in session.get(f"{bus.K.agents(RSU)}/{what}", timeout=2.0,
+                                                              consolidation=zenoh.ConsolidationMode.NONE) if r.ok]
+
+    def close(self) -> None:
+        for s in reversed(self.sessions):
+            s.close()
+        self.secrets.remove()
+        bus.release_ports(plan_ports(self.plan))
+
+
+@pytest.fixture(params=["closed", "open"])
+def run(request, tmp_path, monkeypatch):
+    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
+    r = Run(tmp_path, request.param)
+    yield r
+    r.close()
+
+
+def _collector():
+    got: list[bytes] = []
+    lock = threading.Lock()
+
+    def on(sample) -> None:
+        with lock:
+            got.append(sample.payload.to_bytes())
+
+    def now() -> list[bytes]:
+        with lock:
+            return list(got)
+    return on, now
+
+
+def test_without_credentials_no_endpoint_takes_a_session(run, tmp_path):
+    """On the old, open bus an anonymous client opened a session on each of these endpoints, then
+    published, subscribed and queried as it liked (issue 17: 60 fake poses made links flap 32 times)."""
+    p, r = run.plan, run.rsu_plan
+    endpoints = {"rsu cp (udp)": r.cp_listen, "rsu agents": r.agents_listen, "rsu direct": r.direct_listen,
+                 "world": r.world_listen, "cloud": p.cloud_listen}
+    # credentials of another run (its own CA, its own passwords), for the same names
+    with pki.RunSecrets(tmp_path / "other-secrets") as other:
+        other.dir.mkdir(mode=0o700)
+        pki.issue(["cav.cav-1"], other, tmp_path / "other-certs", valid_s=600)
+        foreign = bus.Identity(pki.credentials(other, tmp_path / "other-certs", "cav.cav-1"))
+        opened = {}
+        for what, ep in endpoints.items():
+            tries = [("none", None, ep), ("foreign", foreign, ep)]
+            if ep.startswith("tls/"):
+                tries.append(("plain tcp", None, "tcp/" + ep.removeprefix("tls/")))
+            for how, ident, endpoint in tries:
+                bus.use_identity(ident)
+                try:
+                    s = bus.client_via(endpoint, timeout_ms=800)
+                except zenoh.ZError:
+                    continue
+                finally:
+                    bus.use_identity(None)
+                run.sessions.append(s)
+                opened[(what, how)] = s
+    if run.mode == "closed":
+        assert opened == {}
+        return
+    # the open bus: an anonymous session on every endpoint, and what it puts on CP reaches the RSU
+    assert {what for what, how in opened if how == "none"} == set(endpoints)
+    anon = opened[("rsu cp (udp)", "none")]
+    pub = anon.declare_publisher(bus.K.cp(RSU))
+    wait_until(lambda: pub.put(b"anonymous") or b"anonymous" in run.rsu_got, DEADLINE_S, "anonymous CP to arrive",
+               poll_s=0.02)
+
+
+def test_a_cav_subscribes_and_queries_but_cannot_publish_cp_or_poses(run):
+    """With a CAV's own credentials: CP, poses and truth come in; its own CP, poses and truth get
+    nowhere. The old bus delivered all three (issue 17: fake poses, forged CP)."""
+    r = run.rsu_plan
+    cav1 = run.client(("cav", "cav-1"), r.cp_listen)
+    on_cp, cp_got = _collector()
+    cav1.declare_subscriber(bus.K.cp(RSU), on_cp)
+    links = run.client(("links", "links"), r.world_listen)
+    on_poses, poses_got = _collector()
+    links.declare_subscriber(bus.K.cavs(RSU), on_poses)
+    rsu_side = run.client(("rsu", RSU), r.world_listen)
+    on_truth, truth_got = _collector()
+    rsu_side.declare_subscriber(bus.K.truth(RSU), on_truth)
+    hostile_udp = run.client(("cav", "cav-2"), r.cp_listen)
+    hostile_tls = run.client(("cav", "cav-2"), r.agents_listen)
+    hostile_world = run.client(("cav", "cav-2"), r.world_listen)
+    # the CAV's own subscriptions work: genuine CP, poses and truth arrive
+    wait_until(lambda: run.cp_pub.put(b"genuine cp") or b"genuine cp" in cp_got(), DEADLINE_S, "genuine CP",
+               poll_s=0.02)
+    on_h, hostile_cp = _collector()
+    hostile_world.declare_subscriber(bus.K.cavs(RSU), on_h)
+    wait_until(lambda: run.poses_pub.put(b"genuine poses") or b"genuine poses" in poses_got()
+               and b"genuine poses" in hostile_cp(), DEADLINE_S, "genuine poses at links and at the CAV", poll_s=0.02)
+    wait_until(lambda: run.truth_pub.put(b"genuine truth") or b"genuine truth" in truth_got(), DEADLINE_S,
+               "genuine truth at the RSU", poll_s=0.02)
+    forged = [(hostile_udp, bus.K.cp(RSU), b"forged cp udp"), (hostile_tls, bus.K.cp(RSU), b"forged cp tls"),
+              (hostile_world, bus.K.cavs(RSU), b"fake poses"), (hostile_world, bus.K.truth(RSU), b"fake truth")]
+    pubs = [(s.declare_publisher(k), data) for s, k, data in forged]
+
+    def round_() -> None:
+        for pub, data in pubs:
+            pub.put(data)
+        run.cp_pub.put(b"marker")
+        run.poses_pub.put(b"marker")
+        run.truth_pub.put(b"marker")
+
+    def seen() -> set[bytes]:
+        return set(cp_got() + poses_got() + truth_got() + run.rsu_got)
+
+    if run.mode == "closed":
+        # the forged ones go first, each round; a marker sent after them arrives, they never do
+        for _ in range(20):
+            wait_until(lambda: round_() or {b"marker"} <= set(cp_got()) & set(poses_got()) & set(truth_got()),
+                       DEADLINE_S, "the markers", poll_s=0.02)
+        assert not seen() & {data for _, _, data in forged}
+    else:
+        wait_until(lambda: round_() or {data for _, _, data in forged} <= seen(), DEADLINE_S,
+                   "every forged message to arrive on the open bus", poll_s=0.02, detail=seen)
+
+
+def test_a_cav_cannot_answer_agent_queries(run):
+    """The agent-hijack race's root: on the old bus a CAV's queryable on the RSU's agents key got
+    every CAV's queries, at the RSU and via the cloud, and its answer could win (issue 17)."""
+    r, p = run.rsu_plan, run.plan
+    hijacker = [run.client(("cav", "cav-2"), r.agents_listen), run.client(("cav", "cav-2"), p.cloud_listen)]
+    for s in hijacker:
+        s.declare_queryable(bus.K.agents(RSU) + "/**", lambda q: q.reply(q.key_expr, b"hijack"))
+        # a query after the declaration, on the same session: the declaration has been handled by then
+        wait_until(lambda s=s: b"genuine" in run.replies(s, "select"), DEADLINE_S, "the hijacker's own query")
+    victims = [run.client(("cav", "cav-1"), r.agents_listen), run.client(("cav", "cav-1"), p.cloud_listen)]
+    for v in victims:
+        if run.mode == "closed":
+            got = [x for _ in range(5) for x in run.replies(v, "select")]
+            assert got == [b"genuine"] * 5  # the CAV can query, and only the RSU answers
+        else:
+            wait_until(lambda v=v: b"hijack" in run.replies(v, "select"), DEADLINE_S,
+                       "the hijacker's answer on the open bus")
