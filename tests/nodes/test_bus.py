@@ -9,7 +9,7 @@ import pytest
 import zenoh
 
 from testbed.net import LinkRelay, load_profile
-from testbed.nodes import bus
+from testbed.nodes import bus, pki
 from tests.waiting import wait_matched, wait_until
 
 #: bound on every wait below: each returns as soon as what it waits for happens
@@ -147,17 +147,41 @@ def test_key_expressions_are_distinct():
     assert not zenoh.KeyExpr(bus.K.cp("r")).intersects(zenoh.KeyExpr(bus.K.cp_direct("r")))
 
 
-def test_large_replies_cross_the_link_not_shared_memory():
-    """zenoh would move >= 3 KiB between local processes through shared memory; bus turns it off."""
+@pytest.fixture
+def identities(tmp_path, monkeypatch):
+    """``bus.Identity`` by name, from credentials issued by a CA of this test's own (no access control)."""
+    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
+    names = ["rsu.rsu-1", "cav.cav-1"]
+    with pki.RunSecrets.create("test-bus") as sec:
+        pki.issue(names, sec, tmp_path / "certs", valid_s=600)
+        yield {n: bus.Identity(pki.credentials(sec, tmp_path / "certs", n)) for n in names}
+    bus.use_identity(None)
+
+
+def _as(identity: bus.Identity | None, opener):
+    bus.use_identity(identity)
+    try:
+        return opener()
+    finally:
+        bus.use_identity(None)
+
+
+@pytest.mark.parametrize("proto", ["tcp", "tls"])
+def test_large_replies_cross_the_link_not_shared_memory(proto, identities):
+    """zenoh would move >= 3 KiB between local processes through shared memory; bus turns it off.
+    Over ``tls/`` (the closed bus) the TCP relay forwards the TLS records unchanged, so the same
+    shaping holds: the link's serialisation time and at least the payload's bytes."""
     import os
 
+    tls = proto == "tls"
     port = bus.free_port()
-    rsu = bus.peer([bus.endpoint("tcp", port)])
+    rsu = _as(identities["rsu.rsu-1"] if tls else None, lambda: bus.peer([bus.endpoint(proto, port)]))
     q = rsu.declare_queryable("ag/**", lambda query: query.reply(query.key_expr, os.urandom(32768)))
     profile = load_profile(str(__import__("pathlib").Path(__file__).parent / "profiles" / "mmwave-slow.yaml"))
     relay = LinkRelay(profile, tcp=[(("127.0.0.1", 0), ("127.0.0.1", port))]).start()
     try:
-        cav = bus.client_via(bus.endpoint("tcp", relay.tcp_addresses[0][1]))
+        cav = _as(identities["cav.cav-1"] if tls else None,
+                  lambda: bus.client_via(bus.endpoint(proto, relay.tcp_addresses[0][1])))
         for k in range(4):
             before = relay.counters()["down"]["delivered"]["bytes"]
             t0 = time.perf_counter()
