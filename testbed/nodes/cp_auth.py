@@ -58,11 +58,11 @@ staging helpers are told to write.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import hashlib
 import math
-import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,6 +75,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from testbed.errors import UserError
 from testbed.nodes import cp_message as cpm
+from testbed.runs.plan import Plan
 from testbed.twin.frame import CATEGORIES
 
 __all__ = [
@@ -82,7 +83,7 @@ __all__ = [
     "DEFAULT_REPLAY_WINDOW", "DEFAULT_MARGIN_M", "ORIGIN_TOLERANCE_M", "T_TOLERANCE_S", "CERT_HOURS",
     "CpRejected", "CertError", "RsuCert", "CpSigner", "ReplayWindow", "VerifierConfig", "CpVerifier",
     "make_root", "issue_rsu_cert", "rsu_uri", "parse_rsu_uri", "hashed_id8", "load_certs", "stage_cp_pki",
-    "StagedPki", "load_signer",
+    "StagedPki", "load_signer", "key_name", "stage_plan", "signer_for", "verifier_for", "CERTS_DIR",
 ]
 
 #: the reasons this module adds to the decoder's
@@ -506,7 +507,17 @@ class CpVerifier:
         return msg
 
 
-# ----------------------------------------------------------------------------- staging
+# ----------------------------------------------------------------------------- staging, and the nodes' view
+
+#: the folder of the run's CP certificates (public): ``RUN/keys/cp``
+CERTS_DIR = ("keys", "cp")
+ROOT_FILE = "root.crt"
+
+
+def key_name(rsu_id: str) -> str:
+    """The name of an RSU's CP signing key in the run's secrets folder (``pki.RunSecrets``)."""
+    return f"cp-{rsu_id}.key"
+
 
 @dataclass(frozen=True)
 class StagedPki:
@@ -517,17 +528,18 @@ class StagedPki:
     keys: dict[str, Path]
 
 
-def stage_cp_pki(rsus: Mapping[str, int], public_dir: str | Path, secret_dir: str | Path, now_s: float,
-                 valid_s: float) -> StagedPki:
+def stage_cp_pki(rsus: Mapping[str, int], public_dir: str | Path, write_secret: Callable[[str, bytes], Path],
+                 now_s: float, valid_s: float) -> StagedPki:
     """Make a CP root in memory, a key and certificate per RSU (``rsus``: id -> numeric id), valid for
-    ``valid_s`` from ``now_s``. Certificates go to ``public_dir`` (``root.crt``, ``<rsu>.crt``), each RSU's
-    private key to ``secret_dir`` (``cp-<rsu>.key``, mode 0600; the folder must be the run's secrets
-    folder, never the run folder). The root's private key is dropped when this returns."""
-    public_dir, secret_dir = Path(public_dir), Path(secret_dir)
+    ``valid_s`` from ``now_s``. Certificates go to ``public_dir`` (``root.crt``, ``<rsu>.crt``); each RSU's
+    private key (PEM, PKCS#8) is handed to ``write_secret(name, bytes)`` (``pki.RunSecrets.write``: the
+    run's 0700 secrets folder, never the run folder). The root's private key is dropped when this returns:
+    nothing can be issued later."""
+    public_dir = Path(public_dir)
     public_dir.mkdir(parents=True, exist_ok=True)
     root_key, root = make_root(now_s, valid_s)
     pem = serialization.Encoding.PEM
-    root_path = public_dir / "root.crt"
+    root_path = public_dir / ROOT_FILE
     root_path.write_bytes(root.public_bytes(pem))
     certs, keys = {}, {}
     for rid, num in rsus.items():
@@ -535,8 +547,59 @@ def stage_cp_pki(rsus: Mapping[str, int], public_dir: str | Path, secret_dir: st
         cert = issue_rsu_cert(root_key, root, rid, num, key.public_key(), now_s, valid_s)
         certs[rid] = public_dir / f"{rid}.crt"
         certs[rid].write_bytes(cert.public_bytes(pem))
-        keys[rid] = secret_dir / f"cp-{rid}.key"
-        fd = os.open(keys[rid], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+        keys[rid] = write_secret(key_name(rid), key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                                  serialization.NoEncryption()))
     return StagedPki(root_path, certs, keys)
+
+
+def stage_plan(plan: Plan, secrets, now_s: float, valid_s: float) -> Plan:
+    """Staging's step for CP (``security.cp: signed``): the root and each planned RSU's certificate to
+    ``RUN/keys/cp``, their keys to ``secrets`` (a ``pki.RunSecrets``), and the plan naming the folder
+    (``cp_certs``). Plain CP: the plan as it is, nothing written."""
+    if plan.cp.auth != "signed":
+        return plan
+    public = Path(plan.run_dir).joinpath(*CERTS_DIR)
+    stage_cp_pki({rid: r.numeric_id for rid, r in plan.rsus.items()}, public, secrets.write, now_s, valid_s)
+    return dataclasses.replace(plan, cp_certs=str(public))
+
+
+def _signed(plan: Plan) -> bool:
+    if plan.cp.auth not in MODES:
+        raise CertError(f"{plan.source}: cp.auth: {plan.cp.auth!r}, expected one of {', '.join(MODES)}")
+    if plan.cp.auth == "signed" and not plan.cp_certs:
+        raise CertError(f"{plan.source}: cp_certs: signed CP, but the plan names no certificate folder")
+    return plan.cp.auth == "signed"
+
+
+def signer_for(plan: Plan, rsu_id: str) -> CpSigner | None:
+    """The RSU's signer (its key from the run's secrets folder, its certificate from ``cp_certs``);
+    None for plain CP."""
+    if not _signed(plan):
+        return None
+    from testbed.nodes.pki import RunSecrets
+
+    return load_signer(RunSecrets.of(plan).path(key_name(rsu_id)), Path(plan.cp_certs) / f"{rsu_id}.crt")
+
+
+def verifier_for(plan: Plan, cav_id: str, now_s: float) -> CpVerifier:
+    """The CAV's verifier from the plan: its RSU, that RSU's numeric id, map position and sensor range,
+    the ``cp`` block's windows, and (signed CP) every RSU certificate checked against the root at
+    ``now_s``."""
+    from testbed.twin.traffic import load_twin_profile
+    from testbed.twin.world import resolve_intersection
+
+    cav = plan.cavs[cav_id]
+    rsu = plan.rsus[cav.rsu]
+    twin = load_twin_profile(resolve_intersection(rsu.intersection)).rsu
+    signed = _signed(plan)
+    certs: dict[bytes, RsuCert] = {}
+    if signed:
+        folder = Path(plan.cp_certs)
+        certs = load_certs(folder / ROOT_FILE, [folder / f"{rid}.crt" for rid in plan.rsus], now_s)
+    cp = plan.cp
+    cfg = VerifierConfig(rsu=cav.rsu, numeric_id=rsu.numeric_id, signed=signed,
+                         origin_xy=(float(twin.x_m), float(twin.y_m)), range_m=float(twin.sensor_range_m),
+                         accept_age_s=cp.accept_age_s, skew_s=cp.skew_ms / 1e3, replay_window=cp.replay_window,
+                         margin_m=cp.plausibility_margin_m,
+                         max_bytes=None if cp.mode == "raw" else cpm.MAX_OBJECT_MESSAGE_BYTES + cpm.TRAILER_BYTES)
+    return CpVerifier(cfg, certs)

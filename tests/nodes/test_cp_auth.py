@@ -107,8 +107,11 @@ def test_the_signer_refuses_a_certificate_of_another_key_and_an_unsigned_buffer(
 
 
 def test_staging_writes_public_certificates_apart_from_private_keys(tmp_path):
-    (tmp_path / "secrets").mkdir(mode=0o700)  # the run's secrets folder (pki.RunSecrets) exists already
-    staged = A.stage_cp_pki({"rsu-1": 1}, tmp_path / "run" / "keys" / "cp", tmp_path / "secrets", NOW, 3600.0)
+    from testbed.nodes.pki import RunSecrets
+
+    secrets = RunSecrets(tmp_path / "secrets")
+    (tmp_path / "secrets").mkdir(mode=0o700)  # the run's secrets folder (RunSecrets.create makes it)
+    staged = A.stage_cp_pki({"rsu-1": 1}, tmp_path / "run" / "keys" / "cp", secrets.write, NOW, 3600.0)
     assert staged.root_cert.parent == staged.certs["rsu-1"].parent == tmp_path / "run" / "keys" / "cp"
     assert staged.keys["rsu-1"].parent == tmp_path / "secrets"
     assert staged.keys["rsu-1"].stat().st_mode & 0o777 == 0o600

@@ -155,8 +155,9 @@ def _pki(tmp_path):
     import time
 
     from testbed.nodes import cp_auth
+    from testbed.nodes.pki import RunSecrets
 
-    staged = cp_auth.stage_cp_pki({"rsu-1": 1}, tmp_path / "pub", tmp_path, time.time(), 3600.0)
+    staged = cp_auth.stage_cp_pki({"rsu-1": 1}, tmp_path / "pub", RunSecrets(tmp_path).write, time.time(), 3600.0)
     certs = cp_auth.load_certs(staged.root_cert, list(staged.certs.values()), time.time())
     return cp_auth.load_signer(staged.keys["rsu-1"], staged.certs["rsu-1"]), certs
 
