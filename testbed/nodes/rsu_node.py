@@ -27,6 +27,12 @@ stdout and log files; every zenoh socket is close-on-exec, so the endpoints are 
 its tables are flushed, not closed (the new life appends to them), the orchestrator is told
 (``restart`` event, then ``ready`` again) and the state that must go on goes across in
 ``rsu_logic.Resume`` (rsu_logic's docstring says why a rebuild in the process does not do).
+
+What a client may ask of the capacity probe and the agents queryable is bounded
+(``testbed.nodes.limits``, the scenario's ``security.limits``): probes and queries in progress per
+client and in total, a rate, a probe's seconds and Mbit/s. One past them gets an error reply at once
+and is counted in ``tables/rsu_refused``. A probe's sender paces itself by 1 ms slots (no busy wait:
+it leaves the GIL to the CP loop) and ends at its deadline or at the node's stop, which waits for it.
 """
 
 from __future__ import annotations
@@ -44,12 +50,24 @@ import zenoh
 
 from testbed.bundles.store import AgentStore
 from testbed.nodes import bus
+from testbed.nodes.limits import ProbeRequest, Refused, RsuServices, Ticket, probe_due
 from testbed.nodes.rsu_logic import RESUME_ENV, Resume, RsuConfig, RsuLogic, Stall, StallWatch, rsu_map_origin
 from testbed.nodes.runtime import STOP_BUDGET_S, NodeContext, end_process
 from testbed.nodes.world_node import truth_from_message
 from testbed.runs.tables import Table
 
 PROBE_PAYLOAD = 1200  # bytes per probe message: one Wi-Fi MTU-sized datagram with zenoh's header
+PROBE_SLOT_S = 0.001  # the probe sender's pacing slot: it puts the messages due, then sleeps this long
+REFUSED_EVERY_S = 1.0  # rsu_refused rows: at most one per service, client and reason this often
+
+
+def source_id(query: zenoh.Query) -> str | None:
+    """The session id a query says it comes from (None: it says nothing, zenoh's default)."""
+    try:
+        info = query.source_info
+        return None if info is None else str(info.source_id.zid)
+    except Exception:  # noqa: BLE001 - an unstable API of zenoh's: no id rather than no answer
+        return None
 
 
 def answer_agents(store, query: zenoh.Query, prefix: str) -> tuple[str, int, str | None]:
@@ -100,6 +118,12 @@ class RsuNode:
         self.cp_tx = Table(ctx.run_dir, "cp_tx", ctx.id)
         self.served = Table(ctx.run_dir, "agent_served", ctx.id)
         self.stalls = Table(ctx.run_dir, "rsu_stalls", ctx.id)
+        self.refusals = Table(ctx.run_dir, "rsu_refused", ctx.id)
+        self.services = RsuServices(plan.limits, time.monotonic())
+        self.probes: list[threading.Thread] = []
+        self._probe_stop = threading.Event()
+        self._probes_lock = threading.Lock()
+        self._refused_at = time.monotonic()
         self.frames: queue.Queue = queue.Queue(maxsize=4)
 
     # ---- zenoh callbacks (zenoh's threads: keep them short)
@@ -115,40 +139,80 @@ class RsuNode:
 
     def _on_agents(self, query: zenoh.Query) -> None:
         t_ns = time.time_ns()
-        path, nbytes, error = answer_agents(self.store, query, bus.K.agents(self.ctx.id) + "/")
+        ticket = self.services.admit_query(query.parameters, source_id(query), time.monotonic())
+        if isinstance(ticket, Refused):
+            query.reply_err(ticket.message())
+            return
+        try:
+            path, nbytes, error = answer_agents(self.store, query, bus.K.agents(self.ctx.id) + "/")
+        finally:
+            self.services.agents.release(ticket)
         self.served.add(t_ns=t_ns, path=path, bytes=nbytes, ok=error is None, error=(error or "")[:200])
 
     def _on_probe(self, query: zenoh.Query) -> None:
-        p = query.parameters
-        try:
-            cav = p.get("cav") or ""
-            seconds = min(30.0, float(p.get("seconds") or 1.0))
-            mbps = min(10_000.0, float(p.get("mbps") or 60.0))
-        except ValueError as exc:
-            query.reply_err(f"bad probe parameters: {exc}")
+        got = self.services.admit_probe(query.parameters, time.monotonic())
+        if isinstance(got, Refused):
+            query.reply_err(got.message())
             return
-        query.reply(query.key_expr, b"ok")
-        threading.Thread(target=self._probe, args=(cav, seconds, mbps), daemon=True, name="probe").start()
+        req, ticket = got
+        try:
+            thread = threading.Thread(target=self._probe, args=(req, ticket), daemon=True, name=f"probe-{req.cav}")
+            with self._probes_lock:
+                self.probes = [t for t in self.probes if t.is_alive()] + [thread]
+            thread.start()
+        except BaseException:
+            self.services.probe.release(ticket)
+            raise
+        query.reply(query.key_expr, f"ok seconds={req.seconds:g} mbps={req.mbps:g}".encode())
 
-    def _probe(self, cav: str, seconds: float, mbps: float) -> None:
-        """A saturating flow towards one CAV: PROBE_PAYLOAD-byte messages at ``mbps`` offered."""
-        pub = bus.datagram_publisher(self.session, bus.K.probe_data(self.ctx.id, cav))
-        gap = PROBE_PAYLOAD * 8 / (mbps * 1e6)
-        n = int(seconds / gap)
-        body = bytearray(PROBE_PAYLOAD)
-        t0 = time.perf_counter()
-        sent = 0
-        for i in range(n):
-            due = t0 + i * gap
-            while time.perf_counter() < due:
-                pass
-            body[0:8] = i.to_bytes(8, "little")
-            body[8:16] = time.time_ns().to_bytes(8, "little")
-            pub.put(bytes(body))
-            sent += 1
-        pub.undeclare()
-        self.ctx.log.info("probe to %s: %d messages of %d B in %.2f s (offered %.1f Mbps)", cav, sent,
-                          PROBE_PAYLOAD, time.perf_counter() - t0, mbps)
+    def _probe(self, req: ProbeRequest, ticket: Ticket) -> None:
+        """A saturating flow towards one CAV: PROBE_PAYLOAD-byte messages at ``req.mbps`` offered,
+        put as they fall due each PROBE_SLOT_S; it ends at ``req.seconds`` or the node's stop."""
+        try:
+            pub = bus.datagram_publisher(self.session, bus.K.probe_data(self.ctx.id, req.cav))
+            gap = PROBE_PAYLOAD * 8 / (req.mbps * 1e6)
+            n = int(req.seconds / gap)
+            body = bytearray(PROBE_PAYLOAD)
+            t0 = time.perf_counter()
+            deadline = t0 + req.seconds
+            sent = 0
+            try:
+                while sent < n and not (self._probe_stop.is_set() or self.ctx.stop.is_set()):
+                    now = time.perf_counter()
+                    if now >= deadline:
+                        break
+                    for i in range(sent, probe_due(now - t0, gap, n)):
+                        body[0:8] = i.to_bytes(8, "little")
+                        body[8:16] = time.time_ns().to_bytes(8, "little")
+                        pub.put(bytes(body))
+                        sent += 1
+                    self._probe_stop.wait(PROBE_SLOT_S)
+            finally:
+                pub.undeclare()
+            self.ctx.log.info("probe to %s: %d messages of %d B in %.2f s (offered %.1f Mbps)", req.cav, sent,
+                              PROBE_PAYLOAD, time.perf_counter() - t0, req.mbps)
+        except zenoh.ZError as exc:  # the session closed under it (the node stops)
+            self.ctx.log.info("probe to %s ended: %s", req.cav, exc)
+        finally:
+            self.services.probe.release(ticket)
+
+    def _end_probes(self, deadline: float) -> list[str]:
+        """Refuse every request from now on and end the probes (each at its next slot) by
+        ``deadline`` (monotonic); the names of those still running after it."""
+        self.services.close()
+        self._probe_stop.set()
+        with self._probes_lock:
+            probes = list(self.probes)
+        for thread in probes:
+            thread.join(max(0.0, deadline - time.monotonic()))
+        return [t.name for t in probes if t.is_alive()]
+
+    def _count_refusals(self, now: float, force: bool = False) -> None:
+        """The refusals since the last rows, as ``rsu_refused`` rows (every REFUSED_EVERY_S)."""
+        if force or now - self._refused_at >= REFUSED_EVERY_S:
+            self._refused_at = now
+            for row in self.services.rows(time.time_ns()):
+                self.refusals.add(**row)
 
     def _on_plan(self, sample: zenoh.Sample) -> None:
         import json
@@ -191,7 +255,7 @@ class RsuNode:
             # re-executed while the run was being stopped: the world is gone, and so is the work
             ctx.log.info("stopped while it re-executed itself, before the world could be reached (%s)", exc)
             closers = bus.start_closing([self.session])
-            for table in (self.cp_tx, self.served, self.stalls):
+            for table in (self.cp_tx, self.served, self.stalls, self.refusals):
                 table.close()
             self.left_behind = bus.still_closing(closers, time.monotonic() + STOP_BUDGET_S)
             return 0
@@ -211,6 +275,7 @@ class RsuNode:
             watch = StallWatch(time.monotonic(), count=self.resume.stalls if self.resume else 0)
             self._continued = False
             while not ctx.stop.is_set():
+                self._count_refusals(time.monotonic())
                 stall = self._check_stall(watch)
                 if stall is not None and stall.restart and not ctx.stop.is_set():
                     self._reexec(stall, restarts + 1)  # returns only if the exec failed
@@ -225,11 +290,14 @@ class RsuNode:
         finally:
             # bounded, as the CAV's: a close to a peer that is frozen or gone blocks ~10 s (bus.start_closing)
             deadline = time.monotonic() + STOP_BUDGET_S
+            self.left_behind = self._end_probes(min(deadline, time.monotonic() + 0.5))
             closers = bus.start_closing([world, self.session])
+            self._count_refusals(time.monotonic(), force=True)
             self.cp_tx.close()
             self.served.close()
             self.stalls.close()
-            self.left_behind = bus.still_closing(closers, deadline)
+            self.refusals.close()
+            self.left_behind += bus.still_closing(closers, deadline)
 
     def _check_stall(self, watch: StallWatch) -> Stall | None:
         continued, self._continued = self._continued, False
@@ -248,7 +316,8 @@ class RsuNode:
         Its zenoh sessions are not closed: a close of a wedged peer blocks for zenoh's 10 s and may
         keep the port, while exec closes every socket (close-on-exec) at once. The tables are
         flushed, not closed: the new life appends to their JSON lines."""
-        for table in (self.cp_tx, self.served, self.stalls):
+        self._count_refusals(time.monotonic(), force=True)
+        for table in (self.cp_tx, self.served, self.stalls, self.refusals):
             table.flush()
         state = Resume(seq=self.logic.seq, stalls=stall.count, restarts=restarts, refused=dict(self.logic.refused),
                        prefetched=tuple(sorted(self._prefetched)))
