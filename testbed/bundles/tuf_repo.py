@@ -28,6 +28,11 @@ Why these choices (python-tuf's own habits, one line each):
 * timestamp and snapshot expire soon (``Expiry``; an hour by default, longer
   than a run), targets and root later: a frozen or replayed repository stops
   being accepted once its timestamp has expired.
+* snapshot and timestamp name the files below them by version and length,
+  without hashes (optional in the specification): every file is signed, so an
+  edited one fails its signature (``bad_signature``) and a validly signed one
+  of another version fails its version (``mix_and_match``); the length caps
+  the download.
 * no private key is written anywhere: the signers live in memory for the
   staging and go with it; only public metadata reaches the run folder.
 """
@@ -173,10 +178,10 @@ def make_metadata(keys: TufKeys, targets: Mapping[str, TargetFile], *, version: 
     files[f"{root_version}.root.json"] = files["root.json"]
     tg = Targets(version=version, expires=_expires(now, expiry.targets_s), targets=dict(targets))
     files["targets.json"] = signed(Metadata(tg), Targets.type)
-    tmeta = MetaFile.from_data(version, files["targets.json"], ["sha256"])
+    tmeta = MetaFile(version=version, length=len(files["targets.json"]))
     sn = Snapshot(version=version, expires=_expires(now, expiry.snapshot_s), meta={"targets.json": tmeta})
     files["snapshot.json"] = signed(Metadata(sn), Snapshot.type)
-    smeta = MetaFile.from_data(version, files["snapshot.json"], ["sha256"])
+    smeta = MetaFile(version=version, length=len(files["snapshot.json"]))
     ts = Timestamp(version=version, expires=_expires(now, expiry.timestamp_s), snapshot_meta=smeta)
     files["timestamp.json"] = signed(Metadata(ts), Timestamp.type)
     return files

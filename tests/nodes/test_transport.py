@@ -159,3 +159,33 @@ def test_a_query_nobody_can_answer_is_unreachable_at_once():
         assert e.value.kind == "unreachable" and time.monotonic() - t0 < 2.5
     finally:
         session.close()
+
+
+class _HugePayload:
+    """A reply zenoh holds whose length is known: reading it would copy 512 MB."""
+
+    def __len__(self) -> int:
+        return 512 * 1024 * 1024
+
+    def to_bytes(self) -> bytes:
+        raise AssertionError("an over-size reply was read")
+
+
+class _HugeSession(_Session):
+    def get(self, key: str, handler, timeout: float, consolidation=None) -> None:
+        self.asked.append(key)
+        reply = _Reply(b"")
+        reply.ok.payload = _HugePayload()
+        handler(reply)
+        handler.drop()
+
+
+def test_an_over_size_reply_is_refused_unread():
+    """The index padded to 512 MB: the transport looks at the reply's length before it reads a byte
+    (the old fetch called ``payload.to_bytes()`` on whatever came, and the index was parsed after)."""
+    s = _HugeSession()
+    tr = ZenohTransport("mmwave", lambda _t: s, "ldt/rsu/r/agents", depth=0)
+    with pytest.raises(TransportError) as e:
+        tr.fetch("a/index", 1.0, max_bytes=1024 * 1024)
+    assert e.value.kind == "oversize" and "not read" in str(e.value)
+

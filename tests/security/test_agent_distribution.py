@@ -1,0 +1,336 @@
+"""Agent distribution on TUF: every download attack of issue 17, refused, with its reason in the result row.
+
+In process: the operator's store with its TUF metadata (``tuf_repo.publish_store``), links that answer
+from it (an attacker's link answers what the test gives it), a fake clock, and the CAV's ``Downloader``
+with the run's settings (trusted root pinned to the operator key, the CAV's own route, its state
+folder). Each test asserts the refusal, the row's reason (``DownloadResult.summary()`` is what the CAV
+writes to ``downloads``), and that no agent reached the CAV: nothing installed, so ``Cav._download``
+does not call ``CavLogic.on_agent`` and the onboard planner keeps driving. The docstrings say how
+the code before TUF accepted each attack (the unsigned index plus an Ed25519 ``manifest.sig``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from testbed.bundles.store import AgentStore, StoreError, normalize_intersection
+from testbed.bundles.tuf_repo import Expiry, TufKeys, make_metadata, publish_store, store_targets, write_metadata
+from testbed.nodes.download import REASONS, Downloader, TransportError, TufRoot
+
+AGENTS = Path(__file__).resolve().parents[2] / "agents"
+NAME = "intersection-1-right"
+OTHER = "intersection-2-right"
+CHUNK = 16 * 1024  # the shipped 0.31 MB bundle in ~20 chunks
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.ns = 1_700_000_000_000_000_000
+
+    def __call__(self) -> int:
+        return self.ns
+
+    def advance(self, s: float) -> None:
+        self.ns += int(round(s * 1e9))
+
+
+class Link:
+    """A link to the store, 1 ms and 100 Mbit/s; ``serve`` overrides replies by key (an attacker on
+    the path, or the store replaced). ``sizes``: a reply's length as the transport would see it
+    before reading it (zenoh's ``len(payload)``), for replies too large to build in a test."""
+
+    def __init__(self, store: AgentStore, clock: Clock, name: str = "mmwave") -> None:
+        self.store, self.clock, self.name = store, clock, name
+        self.serve: dict[str, bytes] = {}
+        self.sizes: dict[str, int] = {}
+        self.mutate: Callable[[str, bytes], bytes] | None = None
+        self.delay_s: float | None = None  # a replier that trickles: each reply this late
+        self.requests: list[str] = []
+        self.read_bytes = 0
+
+    def fetch(self, key: str, timeout_s: float, max_bytes: int | None = None) -> bytes:
+        self.requests.append(key)
+        if key in self.sizes:
+            size = self.sizes[key]
+            if max_bytes is not None and size > max_bytes:
+                self.clock.advance(0.001)
+                raise TransportError(f"{self.name}: {size} B over {max_bytes}", kind="oversize")
+            data = b" " * size
+        elif key in self.serve:
+            data = self.serve[key]
+        else:
+            try:
+                data = self.store.answer(key)
+            except StoreError as e:
+                self.clock.advance(0.001)
+                raise TransportError(str(e), kind="remote") from None
+        if self.mutate is not None:
+            data = self.mutate(key, data)
+        if max_bytes is not None and len(data) > max_bytes:
+            self.clock.advance(0.001)
+            raise TransportError(f"{self.name}: {len(data)} B over {max_bytes}", kind="oversize")
+        self.clock.advance(self.delay_s if self.delay_s is not None else 0.001 + len(data) * 8 / 100e6)
+        self.read_bytes += len(data)
+        return data
+
+
+class Env:
+    pass
+
+
+@pytest.fixture
+def env(tmp_path):
+    """The operator's store (both shipped bundles, TUF metadata v1), one link, a CAV at intersection 1
+    turning right."""
+    e = Env()
+    e.dir = tmp_path / "store"
+    e.dir.mkdir()
+    for n in (NAME, OTHER):
+        shutil.copytree(AGENTS / n, e.dir / n)
+    e.operator = Ed25519PrivateKey.generate()
+    e.keys = TufKeys.generate(e.operator)
+    e.v1 = publish_store(e.dir, e.keys, chunk_size=CHUNK)
+    e.store = AgentStore(e.dir, chunk_size=CHUNK)
+    e.clock = Clock()
+    e.link = Link(e.store, e.clock)
+    e.trust = TufRoot(e.v1["root.json"], (e.operator.public_key(),))
+    e.out, e.state = tmp_path / "cav-agents", tmp_path / "cav-state"
+
+    def downloader(route=(1, "right"), **kw) -> Downloader:
+        kw.setdefault("chunk_timeout_s", 1.0)
+        return Downloader([kw.pop("link", e.link)], kw.pop("trust", e.trust), out_dir=e.out, state_dir=e.state,
+                          route=route, clock=e.clock, sleep=e.clock.advance, **kw)
+
+    e.downloader = downloader
+    return e
+
+
+def _refused(env, res, reason: str, *, installed: bool = False) -> dict:
+    """The refusal, its row, and no agent for the CAV; returns the row."""
+    assert reason in REASONS
+    assert not res.ok and res.reason == reason, (res.reason, res.detail)
+    assert res.agent is None and res.path is None and not res.resumable
+    row = res.summary()
+    assert row["reason"] == reason and row["ok"] is False
+    assert (env.out / NAME).exists() == installed  # a refused bundle is never installed
+    assert not list(env.out.glob(".*tmp*")) if env.out.exists() else True
+    return row
+
+
+def _chunks_asked(link: Link) -> list[str]:
+    return [k for k in link.requests if "/chunk/" in k]
+
+
+def test_the_genuine_agent_loads_over_tuf(env):
+    res = env.downloader().download(NAME)
+    assert res.ok, res.detail
+    assert normalize_intersection(res.agent.manifest["intersection"]) == "intersection-1"
+    assert json.loads((env.state / "installed.json").read_text()) == {NAME: 1}
+    assert (env.state / "metadata" / "timestamp.json").is_file()  # trusted metadata persisted by the CAV
+
+
+@pytest.mark.parametrize("route", [(2, "right"), (1, "left")])
+def test_agent_hijack_a_valid_bundle_for_another_route_is_refused(env, route):
+    """Agent hijack: a validly signed bundle for another intersection or movement, offered (the RSU's
+    selection, or an attacker's queryable that won the race, named it). Before: the index was checked
+    against the signed manifest but the manifest never against the CAV's route, so intersection-2-right
+    loaded at intersection 1. Now the route is the CAV's own (CavPlan), refused before any chunk."""
+    res = env.downloader(route=route).download(NAME)
+    row = _refused(env, res, "wrong_target")
+    assert "intersection-1 right" in row["detail"]
+    assert _chunks_asked(env.link) == []
+    res2 = env.downloader().download(OTHER)  # the other bundle for this CAV at intersection 1
+    _refused(env, res2, "wrong_target")
+
+
+def test_rollback_to_an_older_signed_version_is_refused_also_after_a_restart(env):
+    """Rollback: the operator's v1 metadata (validly signed, not expired) served again after the CAV has
+    trusted and installed v2. Before: nothing recorded what was installed, any validly signed manifest
+    replaced the newer copy."""
+    assert env.downloader().download(NAME).ok
+    v2 = publish_store(env.dir, env.keys, chunk_size=CHUNK, version=2)
+    res = env.downloader().download(NAME)
+    assert res.ok and json.loads((env.state / "installed.json").read_text()) == {NAME: 2}
+    installed = (env.out / NAME / "manifest.json").read_bytes()
+    env.link.serve = {f"tuf/{f}": env.v1[f] for f in ("timestamp.json", "snapshot.json", "targets.json")}
+    for dl in (env.downloader(), env.downloader()):  # the same CAV, and one restarted over its state folder
+        row = _refused(env, dl.download(NAME), "rollback", installed=True)
+        assert "must be >= 2" in row["detail"]
+    assert (env.out / NAME / "manifest.json").read_bytes() == installed  # the newer copy stays
+    # an older agent version in newer, validly signed metadata: the installed version still wins
+    env.link.serve = {}
+    publish_store(env.dir, env.keys, chunk_size=CHUNK, version=3, versions={NAME: 1})
+    row = _refused(env, env.downloader().download(NAME), "rollback", installed=True)
+    assert "older than the installed version 2" in row["detail"]
+    assert v2["timestamp.json"] != env.v1["timestamp.json"]
+
+
+@pytest.mark.parametrize("case", ["timestamp_expired", "from_2019"])
+def test_freeze_expired_metadata_is_refused(env, case):
+    """Freeze: a repository whose timestamp expired (an attacker replays a stale one, or the RSU is
+    stuck), and one signed in 2019. Before: a manifest had no expiry; one created in 2019 loaded."""
+    if case == "timestamp_expired":
+        now = datetime.now(timezone.utc) - timedelta(hours=2)
+        files = publish_store(env.dir, env.keys, chunk_size=CHUNK, expiry=Expiry(timestamp_s=3600), now=now)
+        assert json.loads(files["snapshot.json"])["signed"]["expires"] < datetime.now(timezone.utc).isoformat()
+    else:
+        files = publish_store(env.dir, env.keys, chunk_size=CHUNK, now=datetime(2019, 3, 1, tzinfo=timezone.utc),
+                              expiry=Expiry(timestamp_s=86400, snapshot_s=86400, targets_s=30 * 86400,
+                                            root_s=10 * 365 * 86400))
+    trust = TufRoot(files["root.json"], (env.operator.public_key(),))
+    row = _refused(env, env.downloader(trust=trust).download(NAME), "expired")
+    assert "expired" in row["detail"] and _chunks_asked(env.link) == []
+
+
+def test_mix_and_match_metadata_of_different_versions_is_refused(env):
+    """Mix-and-match: timestamp and snapshot of v2 with the targets of v1 (each validly signed), and a
+    v2 timestamp with the v1 snapshot. Before: there was one signed file per bundle and nothing tied
+    bundles or versions together."""
+    v2 = publish_store(env.dir, env.keys, chunk_size=CHUNK, version=2)
+    env.link.serve = {"tuf/targets.json": env.v1["targets.json"]}
+    row = _refused(env, env.downloader().download(NAME), "mix_and_match")
+    assert "Expected targets v2, got v1" in row["detail"]
+    shutil.rmtree(env.state)
+    env.link.serve = {"tuf/snapshot.json": env.v1["snapshot.json"]}
+    row = _refused(env, env.downloader().download(NAME), "mix_and_match")
+    assert "Expected snapshot version 2, got 1" in row["detail"]
+    assert _chunks_asked(env.link) == [] and v2
+
+
+@pytest.mark.parametrize("pad", [200 * 1024 * 1024, 64])
+def test_endless_data_stops_at_the_declared_length(env, pad):
+    """Endless data: every chunk 200 MB (or a few bytes) over its signed size. Before: a chunk 200 MB
+    over its size was refused only after 629 MB had been received. Now each reply is capped at its
+    signed size before it is read; a transport that reads it anyway has it refused at the same cap."""
+    for k in range(env.store.index(NAME)["chunk_count"]):
+        key = f"{NAME}/chunk/{k}"
+        env.link.sizes[key] = len(env.store.answer(key)) + pad
+    res = env.downloader().download(NAME)
+    _refused(env, res, "oversize")
+    metadata = sum(len(env.store.answer(f"tuf/{f}")) for f in ("timestamp.json", "snapshot.json", "targets.json"))
+    assert res.bytes_total == metadata and env.link.read_bytes == metadata  # no byte of an over-size chunk
+    bad = [r["outcome"] for r in res.chunk_log if r["chunk"] >= 0]
+    assert bad and set(bad) == {"oversize"} and len(bad) <= 3  # the link's attempts, then refused
+
+
+def test_a_target_longer_than_signed_stops_at_its_length(env):
+    """python-tuf's own length cap on the whole image: a fetcher that yields more than the target's
+    length is stopped there (DownloadLengthMismatchError), whatever the chunks said."""
+    from testbed.nodes import download as dl_mod
+
+    real = dl_mod.TufFetcher._fetch
+
+    def longer(self, url):
+        yield from real(self, url)
+        if url.startswith(dl_mod.TARGET_BASE):
+            yield b"x" * 4096
+
+    dl_mod.TufFetcher._fetch = longer
+    try:
+        _refused(env, env.downloader().download(NAME), "oversize")
+    finally:
+        dl_mod.TufFetcher._fetch = real
+
+
+@pytest.mark.parametrize("limit", ["deadline", "too_slow"])
+def test_slow_retrieval_is_stopped_by_the_deadline_or_the_minimum_rate(env, limit):
+    """Slow retrieval: a replier that trickles, each reply 0.9 s late (under the 1 s chunk timeout, so
+    no timeout fires). Before: no overall deadline, no minimum rate: the ~20-chunk download took 20 s
+    and a larger bundle as long as the attacker liked."""
+    env.link.delay_s = 0.9
+    kw = {"deadline_s": 5.0} if limit == "deadline" else {"min_rate_kbps": 500.0, "min_rate_after_s": 3.0}
+    t0 = env.clock.ns
+    res = env.downloader(**kw).download(NAME)
+    assert not res.ok and res.reason == limit and res.stopped and not res.refused and res.agent is None
+    assert res.summary()["reason"] == limit and not (env.out / NAME).exists()
+    spent_s = (env.clock.ns - t0) / 1e9
+    assert spent_s <= (5.0 + 1.0 if limit == "deadline" else 3.0 + 0.9 + 0.9)  # one reply past the bound at most
+    assert len(_chunks_asked(env.link)) < env.store.index(NAME)["chunk_count"]
+
+
+@pytest.mark.parametrize("file", ["targets.json", "timestamp.json", "snapshot.json"])
+def test_oversized_metadata_is_never_read(env, file):
+    """The index padded to 512 MB: with TUF the index is signed targets metadata; a 512 MB reply in
+    its place is refused by its cap before it is read. Before: the index reply was read whole and
+    parsed (json.loads of 512 MB)."""
+    env.link.sizes[f"tuf/{file}"] = 512 * 1024 * 1024
+    res = env.downloader().download(NAME)
+    _refused(env, res, "oversize")
+    assert env.link.read_bytes < 64 * 1024
+
+
+def test_oversized_index_on_the_signed_path_is_never_read(env, tmp_path):
+    """The Ed25519 path (bench's A/B) caps its unsigned index too."""
+    from testbed.bundles.signing import generate_key, load_private_key, load_public_key, sign_bundle
+
+    keys = generate_key(tmp_path / "op.key", tmp_path / "op.pub")
+    sign_bundle(env.dir / NAME, load_private_key(keys.private))
+    env.link.sizes[f"{NAME}/index"] = 512 * 1024 * 1024
+    res = env.downloader(trust=load_public_key(keys.public)).download(NAME)
+    assert res.reason == "oversize" and env.link.read_bytes == 0
+
+
+@pytest.mark.parametrize("name", ["a" * 5000, "..", "../etc", "a/b", "/abs", "", ".hidden", "a\x00b",
+                                  "intersection-1-right/../../x"])
+def test_bad_names_give_a_row_not_an_exception(env, name):
+    """Bad names (from a hostile selection reply). Before: ``download()`` raised UserError for them,
+    which killed the CAV's download thread without a ``downloads`` row."""
+    res = env.downloader().download(name)
+    row = _refused(env, res, "bad_name")
+    assert len(row["name"]) <= 100 and len(row["detail"]) < 300
+    assert env.link.requests == []
+
+
+def test_tampered_chunk_is_refused(env):
+    env.link.mutate = lambda key, data: data[:-1] + bytes([data[-1] ^ 1]) if key.endswith("/chunk/3") else data
+    _refused(env, env.downloader(retries_per_transport=2).download(NAME), "hash_mismatch")
+
+
+def test_tampered_targets_metadata_is_refused(env):
+    """An edited targets.json (another chunk hash): its signature no longer verifies."""
+    t = json.loads(env.v1["targets.json"])
+    t["signed"]["targets"][f"{NAME}/image"]["custom"]["ldt"]["chunk_sha256"][0] = "0" * 64
+    env.link.serve = {"tuf/targets.json": json.dumps(t, separators=(",", ":")).encode()}
+    _refused(env, env.downloader().download(NAME), "bad_signature")
+    assert _chunks_asked(env.link) == []
+
+
+def test_metadata_signed_by_unknown_keys_is_refused(env):
+    """A repository of another operator (its own keys, all metadata valid on its own) against the CAV's
+    trusted root: refused; and a root not signed by the pinned key is refused before any request."""
+    rogue = TufKeys.generate()
+    files = make_metadata(rogue, store_targets(env.store))
+    env.link.serve = {f"tuf/{f}": b for f, b in files.items()}
+    _refused(env, env.downloader().download(NAME), "bad_signature")
+    env.link.serve, env.link.requests = {}, []
+    res = env.downloader(trust=TufRoot(files["root.json"], (env.operator.public_key(),))).download(NAME)
+    _refused(env, res, "wrong_key")
+    assert env.link.requests == []
+
+
+def test_a_stopped_download_keeps_its_chunks_for_a_later_call(env):
+    """A stop (deadline) is not a refusal: the verified chunks stay, a later call resumes."""
+    env.link.delay_s = 0.9
+    dl = env.downloader(deadline_s=6.0)
+    first = dl.download(NAME)
+    held = len(dl.held_chunks(NAME))
+    assert first.reason == "deadline" and held > 0
+    env.link.delay_s = None
+    second = dl.download(NAME)
+    assert second.ok and second.chunks_resumed == held
+
+
+def test_written_metadata_is_served_by_the_store(env):
+    assert env.store.answer("tuf/timestamp.json") == env.v1["timestamp.json"]
+    for bad in ("tuf/../x", "tuf/secret.key", "tuf/" + "9" * 20 + ".root.json"):
+        with pytest.raises(StoreError):
+            env.store.answer(bad)
+    write_metadata(env.dir, {"timestamp.json": b"{}"})
+    assert env.store.answer("tuf/timestamp.json") == b"{}"  # read at each request
