@@ -3,11 +3,14 @@ with an injected clock."""
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import threading
 from dataclasses import dataclass
 
 import pytest
 
+from testbed.errors import ProfileError, UserError
 from testbed.nodes.limits import (
     ANONYMOUS,
     INVALID,
@@ -22,6 +25,8 @@ from testbed.nodes.limits import (
     parse_probe,
     probe_due,
 )
+from testbed.runs.plan import LimitsPlan
+from testbed.runs.scenario import load_scenario, parse_scenario
 
 
 @dataclass(frozen=True)
@@ -194,3 +199,40 @@ def test_bounds_are_checked() -> None:
         ServiceBounds(concurrent=1, per_client=1, rate_per_s=float("nan"), burst=1.0)
     with pytest.raises(ValueError):
         ServiceBounds(concurrent=1, per_client=1, rate_per_s=1.0, burst=0.0)
+
+
+# ---- the scenario's security.limits
+
+
+def _scenario(limits: dict | None = None, cp: dict | None = None):
+    data = copy.deepcopy(load_scenario("default").raw)
+    if cp is not None:
+        data["cp"] = {**data.get("cp", {}), **cp}
+    if limits is not None:
+        data.setdefault("security", {})
+        data["security"] = {**(data["security"] or {}), "limits": limits}
+    return parse_scenario(data, source="s.yaml")
+
+
+def test_the_probe_caps_default_to_the_scenarios_own_probe_and_reach_the_plan() -> None:
+    scn = _scenario(cp={"probe_seconds": 2.0, "probe_mbps": 80.0})
+    assert (scn.limits.probe_max_s, scn.limits.probe_max_mbps) == (2.0, 80.0)
+    assert _scenario(cp={"probe_seconds": 0.0}).limits.probe_max_s == 0.0  # no probe: every probe refused
+    scn = _scenario({"probe_max_s": 3, "queries_per_client": 4})
+    assert scn.limits.probe_max_s == 3.0 and scn.limits.queries_per_client == 4
+    assert [f.name for f in dataclasses.fields(LimitsPlan)] == [f.name for f in dataclasses.fields(scn.limits)]
+
+
+@pytest.mark.parametrize("limits, key", [
+    ({"probe_flood": 1}, "security.limits.probe_flood"),
+    ({"probe_concurrent": 0}, "security.limits.probe_concurrent"),
+    ({"probe_concurrent": 1, "probe_per_client": 2}, "security.limits.probe_per_client"),
+    ({"queries_concurrent": 4, "queries_per_client": 8}, "security.limits.queries_per_client"),
+    ({"probe_max_s": 0.5}, "security.limits.probe_max_s"),  # below cp.probe_seconds (1 s)
+    ({"probe_max_mbps": 10}, "security.limits.probe_max_mbps"),
+    ({"probe_duty": 2}, "security.limits.probe_duty"),
+    ({"queries_per_s": 0}, "security.limits.queries_per_s"),
+])
+def test_bad_limits_are_refused_with_their_key(limits, key) -> None:
+    with pytest.raises((ProfileError, UserError), match=key.replace(".", r"\.")):
+        _scenario(limits)
