@@ -129,7 +129,7 @@ def test_without_credentials_no_endpoint_takes_a_session(run, tmp_path):
             for how, ident, endpoint in tries:
                 bus.use_identity(ident)
                 try:
-                    s = bus.client_via(endpoint, timeout_ms=800)
+                    s = bus.client_via(endpoint, timeout_ms=300)
                 except zenoh.ZError:
                     continue
                 finally:
@@ -214,3 +214,40 @@ def test_a_cav_cannot_answer_agent_queries(run):
         else:
             wait_until(lambda v=v: b"hijack" in run.replies(v, "select"), DEADLINE_S,
                        "the hijacker's answer on the open bus")
+
+
+@pytest.mark.parametrize("stop", [RuntimeError("a bug mid-run"), KeyboardInterrupt(), "failed"],
+                         ids=["bug", "ctrl-c", "failed"])
+def test_private_keys_live_outside_the_run_folder_and_are_gone_after_the_run(stop, tmp_path, monkeypatch):
+    """The run's secrets folder exists while its nodes run, holds every node's key, is not under
+    the run folder, and is gone when the run ends: by a bug's exception, by Ctrl-C, by a node that
+    failed. (Before the closed bus there were no bus keys; the test stands for the new ones.)"""
+    from testbed.nodes import orchestrator
+    from testbed.runs.plan import load_plan
+
+    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
+    seen: dict = {}
+
+    def start_child(role, node_id, plan_path, run_dir, events, extra=()):
+        plan = load_plan(plan_path)
+        sec = Path(plan.secrets_dir)
+        seen.update(secrets=sec, keys=sorted(p.name for p in sec.glob("*.key")),
+                    inside=sec.resolve().is_relative_to(run_dir.resolve()),
+                    private_in_run=[p for p in run_dir.rglob("*") if p.is_file() and b"PRIVATE KEY" in p.read_bytes()])
+        if stop == "failed":
+            raise orchestrator.RunFailed(f"{node_id} exited (code 1) before it was ready")
+        raise stop
+
+    monkeypatch.setattr(orchestrator, "_start_child", start_child)
+    scn = _scenario("closed")
+    if isinstance(stop, RuntimeError):
+        with pytest.raises(RuntimeError):
+            orchestrator.run_scenario(scn, tmp_path / "run", progress=False)
+    else:
+        result = orchestrator.run_scenario(scn, tmp_path / "run", progress=False)
+        assert result.status == ("interrupted" if isinstance(stop, KeyboardInterrupt) else "failed")
+    assert {"cav.cav-1.key", "cav.cav-2.key", "cloud.cloud.key", "links.links.key", f"rsu.{RSU}.key",
+            f"world.world-{RSU}.key"} <= set(seen["keys"])  # and the other keys of the run (CP signing...)
+    assert not seen["inside"] and seen["private_in_run"] == []
+    assert not seen["secrets"].exists()
+    assert list((tmp_path / "secrets").rglob("*.key")) == []
