@@ -38,7 +38,8 @@ is closed on a thread of its own and left running at the deadline, and the proce
 
 Tables: ``cp_rx`` (one row per CP message received: latency, seq, bytes),
 ``cp_direct`` (the same messages over the direct path: the middleware's own
-cost), ``cp_rejects`` (malformed messages, by reason), ``cav_state`` (one row
+cost), ``cp_rejects`` (messages refused, by reason: malformed, unsigned, badly signed, another
+RSU's, stale, from the future, implausible, replayed; ``cp_auth``), ``cav_state`` (one row
 per CAV and step), ``cp_fused`` (each fused CP object against ground truth, per
 step), ``downloads`` / ``download_chunks``, ``capacity``.
 """
@@ -53,7 +54,7 @@ import time
 import numpy as np
 import zenoh
 
-from testbed.nodes import bus
+from testbed.nodes import bus, cp_auth
 from testbed.nodes.cav_logic import (
     CAR_LENGTH_M,
     CAR_WIDTH_M,
@@ -290,7 +291,8 @@ class Cav:
         self.planner = planner
         # the CAV's pose is in its RSU's frame: CP is fused into the frame whose map origin is that RSU's
         cfg = CavConfig(cav_id=self.id, rsu=self.rsu, ranges=cav_ranges(plan, self.id), max_age_s=plan.cp.max_age_s,
-                        frame_origin_xy=rsu_map_origin(plan.rsus[self.rsu].intersection), agent=spec.agent)
+                        frame_origin_xy=rsu_map_origin(plan.rsus[self.rsu].intersection), agent=spec.agent,
+                        cp_verifier=cp_auth.verifier_for(plan, self.id, time.time()))
         self.logic = CavLogic(cfg, clock_ns=time.time_ns, timer_ns=time.perf_counter_ns, perception=onboard,
                               planner=planner, closed_loop=spec.drive == "closed")
         self.lock = threading.Lock()  # one event at a time into the logic (zenoh's, the radios' and the step's threads)

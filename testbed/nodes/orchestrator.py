@@ -25,6 +25,8 @@ The run folder::
     RUN/links/<link>.parquet  per-packet log of every link; counters.json
     RUN/tables/<table>/<node>.parquet  measurements (cp_rx, cp_tx, downloads, ...)
     RUN/store/<rsu>/        the bundles each RSU served, signed
+    RUN/keys/cp/            the CP root's and each RSU's certificate (testbed.nodes.cp_auth; the RSUs'
+                            signing keys are in the run's secrets folder)
     RUN/keys/operator.pub   the key the CAVs trusted (a run folder never holds a private key:
                             one made for the run lives in memory only)
     RUN/keys/bus/           on a closed bus: the run CA's and every node's certificate (public);
@@ -69,7 +71,7 @@ from testbed.config import REPO_ROOT, json_default
 from testbed.errors import UserError
 from testbed.interrupts import StopSignals
 from testbed.net.realtime import load_config as load_realtime
-from testbed.nodes import bus, pki
+from testbed.nodes import bus, cp_auth, pki
 from testbed.nodes.faults import FaultAction, FaultSchedule
 from testbed.runs.plan import (
     CavPlan,
@@ -491,6 +493,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         # the bus's private keys and passwords: outside the run folder, removed when the run ends
         secrets = pki.RunSecrets.create(run_dir.name)
         plan = pki.stage_bus(plan, secrets, valid_s=scn.warmup_s + scn.duration_s + 3600.0)
+        # CP signed per message: a CP root, each RSU's certificate (public) and key (to the secrets folder)
+        plan = cp_auth.stage_plan(plan, secrets, time.time(), valid_s=scn.warmup_s + scn.duration_s + 3600.0)
         plan, staged = stage_store(plan, scn, run_dir)
         meta["agents_served"] = staged
         plan_path = plan.write(run_dir)  # written after staging: it may name another trusted key

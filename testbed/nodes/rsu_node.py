@@ -49,7 +49,7 @@ import numpy as np
 import zenoh
 
 from testbed.bundles.store import AgentStore
-from testbed.nodes import bus
+from testbed.nodes import bus, cp_auth
 from testbed.nodes.limits import ProbeRequest, Refused, RsuServices, Ticket, probe_due
 from testbed.nodes.rsu_logic import RESUME_ENV, Resume, RsuConfig, RsuLogic, Stall, StallWatch, rsu_map_origin
 from testbed.nodes.runtime import STOP_BUDGET_S, NodeContext, end_process
@@ -112,7 +112,8 @@ class RsuNode:
         self.resume = Resume.from_json(resumed) if resumed is not None else None
         self.logic = RsuLogic(RsuConfig(numeric_id=self.numeric_id, origin_xy=self.origin, cp_mode=plan.cp.mode,
                                         raw_points=plan.cp.raw_points, lowlatency=plan.cp.lowlatency,
-                                        max_bytes=bus.LOWLATENCY_MAX_BYTES, direct_mirror=plan.cp.direct_mirror),
+                                        max_bytes=bus.LOWLATENCY_MAX_BYTES, direct_mirror=plan.cp.direct_mirror,
+                                        signer=cp_auth.signer_for(plan, ctx.id)),
                               np.random.default_rng([self.spec.seed, 8]), resume=self.resume)
         self.store = AgentStore(self.spec.store, chunk_size=plan.download.chunk_kib * 1024)
         self.cp_tx = Table(ctx.run_dir, "cp_tx", ctx.id)

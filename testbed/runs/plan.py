@@ -187,6 +187,16 @@ class CpPlan:
     probe_mbps: float
     direct_mirror: bool
     lowlatency: bool
+    skew_ms: float = 10.0
+    """The clock skew allowed between an RSU and a CAV (``testbed.nodes.cp_auth``). Since plan version 3."""
+    accept_age_s: float = 1.0
+    """A CP message generated longer ago than this (+ the skew) is refused as stale."""
+    replay_window: int = 64
+    """Sequence numbers of the CAV's replay window, per RSU."""
+    plausibility_margin_m: float = 10.0
+    """How far past its RSU's sensor range a CP object may lie."""
+    auth: str = "signed"
+    """``security.cp``: signed (each message signed by its RSU's certificate) or plain."""
 
 
 @dataclass(frozen=True)
@@ -339,6 +349,9 @@ class Plan:
     secrets_dir: str | None = None
     """The run's secrets folder (``testbed.nodes.pki.RunSecrets``), outside the run folder: private keys
     and passwords, removed when the run ends; None when no run staged it. Since plan version 3."""
+    cp_certs: str | None = None
+    """The folder of the CP root's and every RSU's certificate (``RUN/keys/cp``; ``cp.auth: signed``;
+    ``testbed.nodes.cp_auth``); the RSUs' keys are in ``secrets_dir``. Since plan version 3."""
     plan_version: int = PLAN_VERSION
     source: str = field(default=PLAN_FILE, compare=False, repr=False, metadata={"json": False})
     """The file this plan was read from (error messages name it); not part of the JSON."""

@@ -140,6 +140,19 @@ class CpSpec:
     delay per message (``ldt node bench``; docs/nodes.md), messages up to 48,000 B (705 objects; a
     larger frame is logged and not sent).
     Default: on for "objects", off for "raw", whose frames it cannot carry."""
+    skew_ms: float = 10.0
+    """The clock skew allowed between an RSU and a CAV (ms): a CP message generated more than this after
+    its receipt is refused as from the future (``testbed.nodes.cp_auth``; one host here: 0 in fact)."""
+    accept_age_s: float = 1.0
+    """A CP message generated longer ago than this (+ skew) is refused as stale (at least ``max_age_s``:
+    a late genuine message still counts in the latency KPI; driving uses only ``max_age_s``)."""
+    replay_window: int = 64
+    """Sequence numbers in the CAV's replay window per RSU (RFC 4303's sliding bitmap)."""
+    plausibility_margin_m: float = 10.0
+    """How far past its RSU's sensor range a CP object may lie before the message is refused."""
+    auth: str = "signed"
+    """``security.cp``: signed (each message signed by its RSU's certificate, checked by the CAV) or
+    plain (the same checks without the signature: for a side-by-side measurement)."""
 
 
 @dataclass(frozen=True)
@@ -356,7 +369,15 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             probe_seconds=pr.number("probe_seconds", cp.probe_seconds, minimum=0.0, maximum=30.0),
             probe_mbps=pr.number("probe_mbps", cp.probe_mbps, minimum=0.0, min_exclusive=True, maximum=10_000.0),
             direct_mirror=_bool(pr, "direct_mirror", cp.direct_mirror),
+            skew_ms=pr.number("skew_ms", cp.skew_ms, minimum=0.0, maximum=1000.0),
+            accept_age_s=pr.number("accept_age_s", cp.accept_age_s, minimum=0.0, min_exclusive=True, maximum=60.0),
+            replay_window=pr.integer("replay_window", cp.replay_window, minimum=1, maximum=4096),
+            plausibility_margin_m=pr.number("plausibility_margin_m", cp.plausibility_margin_m, minimum=0.0,
+                                            maximum=1000.0),
         )
+        if cp.accept_age_s < cp.max_age_s:
+            pr.fail("accept_age_s", f"{cp.accept_age_s:g} s is shorter than max_age_s {cp.max_age_s:g} s: CP fresh "
+                                    "enough to drive with would be refused")
         raw_mode = cp.mode == "raw"
         if pr.has("rate_mbps") and not raw_mode:
             pr.fail("rate_mbps", "sizes raw point-cloud frames: it needs mode: raw (object lists are as large as "
@@ -367,7 +388,7 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
                                   "low-latency transport carries; leave it out or set it to false with mode: raw")
         cp = dataclasses.replace(cp, lowlatency=lowlatency)
         pr.finish(("mode", "raw_points", "rate_mbps", "max_age_s", "probe_seconds", "probe_mbps", "direct_mirror",
-                   "lowlatency"))
+                   "lowlatency", "skew_ms", "accept_age_s", "replay_window", "plausibility_margin_m"))
 
     dl = DownloadSpec()
     if r.has("download"):
@@ -443,9 +464,10 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         key = _optional_text(sr, "operator_key")
         trust = _optional_text(sr, "trust_key")
         bus_mode = sr.choice("bus", "closed", ("closed", "open"))
+        cp = dataclasses.replace(cp, auth=sr.choice("cp", cp.auth, ("signed", "plain")))
         if sr.has("limits"):
             limits = _limits(sr.sub("limits"), limits, cp)
-        sr.finish(("operator_key", "trust_key", "bus", "limits"))
+        sr.finish(("operator_key", "trust_key", "bus", "limits", "cp"))
 
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
               "cp", "download", "drive", "faults", "security"))
