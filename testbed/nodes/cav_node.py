@@ -428,7 +428,9 @@ class Cav:
 
     # ---- the download (its own thread)
     def _download(self) -> None:
-        from testbed.nodes.download import Downloader, TransportError
+        from pathlib import Path
+
+        from testbed.nodes.download import Downloader, TransportError, TufRoot
         from testbed.rl.driver import LocalAgentDriver
 
         plan = self.node.ctx.plan
@@ -451,8 +453,8 @@ class Cav:
         forced = self.spec.agent
         name = "" if forced == "auto" else forced  # the scenario names the agent: no selection
         for t in transports if not name else ():
-            try:
-                name = t.fetch(sel, 1.0).decode()
+            try:  # a name is short: a longer reply is refused unread, a bad one gets its row from download()
+                name = t.fetch(sel, 1.0, max_bytes=256).decode("utf-8", "replace")
                 break
             except TransportError as exc:
                 self.log.warning("agent select over %s failed: %s", t.name, exc)
@@ -462,7 +464,12 @@ class Cav:
                                     t_request_ns=t_req)
             return
         out = self.node.ctx.run_dir / "cav-agents" / self.id
-        dl = Downloader(transports, plan.trust, out_dir=out, chunk_timeout_s=plan.download.chunk_timeout_s)
+        state = (Path(plan.download.state_dir) if plan.download.state_dir else self.node.ctx.run_dir / "cav-state")
+        dl = Downloader(transports, TufRoot.load(plan.trust_root, plan.trust), out_dir=out,
+                        route=(self.spec.intersection, self.spec.direction), state_dir=state / self.id,
+                        chunk_timeout_s=plan.download.chunk_timeout_s, deadline_s=plan.download.deadline_s,
+                        min_rate_kbps=plan.download.min_rate_kbps or None,
+                        min_rate_after_s=plan.download.min_rate_after_s)
         attempt = 0
         while True:  # an outage of every link ends a call "incomplete": resume while the CAV is in range
             attempt += 1

@@ -66,7 +66,8 @@ from pathlib import Path
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from testbed.bundles.signing import load_private_key, load_public_key, sign_bundle
+from testbed.bundles.signing import load_private_key, load_public_key
+from testbed.bundles.tuf_repo import Expiry, TufKeys, publish_store
 from testbed.config import REPO_ROOT, json_default
 from testbed.errors import UserError
 from testbed.interrupts import StopSignals
@@ -218,12 +219,14 @@ def check_inputs(scn: Scenario, plan: Plan) -> None:
 
 
 def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[str, list[str]]]:
-    """Copy each RSU's bundles into the run folder and sign them with the operator key.
+    """Copy each RSU's bundles into the run folder and publish their TUF metadata (``RUN/store/<rsu>/tuf/``).
 
-    A run folder never holds a private key: without ``security.operator_key`` the key is made
-    in memory for this run and only its public half is written (``keys/operator.pub``); a run
-    killed at any moment leaves no key behind. Returns the plan (with another trusted key when
-    the scenario names one) and the bundles staged per RSU."""
+    The operator key signs root and targets, per-run keys snapshot and timestamp
+    (``testbed.bundles.tuf_repo``). A run folder never holds a private key: the signers live in
+    memory for the staging only; without ``security.operator_key`` the operator key is made in
+    memory too and only its public half is written (``keys/operator.pub``); a run killed at any
+    moment leaves no key behind. The CAVs start from ``keys/root.json`` (``plan.trust_root``) and
+    pin ``plan.trust``. Returns the plan and the bundles staged per RSU."""
     keys = run_dir / "keys"
     keys.mkdir(parents=True, exist_ok=True)
     if scn.operator_key:
@@ -234,7 +237,12 @@ def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[st
         key = Ed25519PrivateKey.generate()
         (keys / "operator.pub").write_bytes(key.public_key().public_bytes(
             serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+    signers = TufKeys.generate(key)
+    expiry = Expiry(timestamp_s=plan.download.timestamp_expiry_s, snapshot_s=plan.download.timestamp_expiry_s,
+                    targets_s=plan.download.targets_expiry_s)
+    now = _dt.datetime.now(_dt.timezone.utc)  # one signing time: every store's root is the same bytes
     staged: dict[str, list[str]] = {}
+    root = b""
     for rid, rsu in plan.rsus.items():
         dst = Path(rsu.store)
         dst.mkdir(parents=True, exist_ok=True)
@@ -242,11 +250,14 @@ def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[st
         for bundle in _bundles_of(rsu):
             target = dst / bundle.name
             shutil.copytree(bundle, target, dirs_exist_ok=True)
-            sig = target / "manifest.sig"
+            sig = target / "manifest.sig"  # TUF vouches for the image; an old detached signature is dropped
             if sig.exists():
                 sig.unlink()
-            sign_bundle(target, key)
             staged[rid].append(bundle.name)
+        files = publish_store(dst, signers, chunk_size=plan.download.chunk_kib * 1024, expiry=expiry, now=now)
+        root = files["root.json"]
+    (keys / "root.json").write_bytes(root)
+    plan = dataclasses.replace(plan, trust_root=str(keys / "root.json"))
     if scn.trust_key:  # the CAVs trust another key than the one that signed (a refusal test)
         shutil.copyfile(scn.trust_key, keys / "trusted.pub")
         plan = dataclasses.replace(plan, trust=str(keys / "trusted.pub"))

@@ -234,6 +234,14 @@ class DownloadPlan:
     chunk_timeout_s: float
     prefer: tuple[str, ...]
     pipeline: int
+    deadline_s: float = 30.0
+    min_rate_kbps: float = 500.0
+    """0: no minimum rate."""
+    min_rate_after_s: float = 3.0
+    timestamp_expiry_s: float = 3600.0
+    targets_expiry_s: float = 7 * 86400.0
+    state_dir: str | None = None
+    """Where each CAV keeps its trusted TUF metadata (``<state_dir>/<cav>``); None: ``RUN/cav-state/<cav>``."""
 
 
 @dataclass(frozen=True)
@@ -329,7 +337,7 @@ class Plan:
     warmup_s: float
     cloud_listen: str
     trust: str
-    """The public key the CAVs trust."""
+    """The public key the CAVs pin: the trusted TUF root (``trust_root``) must be signed by it."""
     cp: CpPlan
     download: DownloadPlan
     drive: DrivePlan
@@ -352,6 +360,9 @@ class Plan:
     cp_certs: str | None = None
     """The folder of the CP root's and every RSU's certificate (``RUN/keys/cp``; ``cp.auth: signed``;
     ``testbed.nodes.cp_auth``); the RSUs' keys are in ``secrets_dir``. Since plan version 3."""
+    trust_root: str = ""
+    """The TUF root metadata the CAVs start from (``RUN/keys/root.json``, written at staging;
+    ``testbed.bundles.tuf_repo``)."""
     plan_version: int = PLAN_VERSION
     source: str = field(default=PLAN_FILE, compare=False, repr=False, metadata={"json": False})
     """The file this plan was read from (error messages name it); not part of the JSON."""

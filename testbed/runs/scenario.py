@@ -164,6 +164,20 @@ class DownloadSpec:
     prefer: tuple[str, ...] = ("mmwave", "wifi", "cellular")
     pipeline: int = 6
     """Chunk queries in flight beyond the one asked for (``transport.ZenohTransport``)."""
+    deadline_s: float = 30.0
+    """A download's limit from its first request (resumed calls included) to its end: a replier that
+    trickles cannot hold the CAV (``download.Downloader``; reason ``deadline``)."""
+    min_rate_kbps: float = 500.0
+    """After ``min_rate_after_s`` of a call, the rate under which it stops (reason ``too_slow``); 0: off.
+    The shipped 0.31 MB bundle crosses the slowest link (cellular, 20 Mbit/s) at ~40x this."""
+    min_rate_after_s: float = 3.0
+    timestamp_expiry_s: float = 3600.0
+    """TUF timestamp and snapshot expiry after staging (s): short; longer than a run."""
+    targets_expiry_s: float = 7 * 86400.0
+    """TUF targets expiry after staging (s); root: a year."""
+    state_dir: str | None = None
+    """A folder that outlives runs for each CAV's trusted TUF metadata and installed versions
+    (``<state_dir>/<cav>``); None: ``RUN/cav-state/<cav>`` (versions go forward within the run)."""
 
 
 @dataclass(frozen=True)
@@ -235,10 +249,14 @@ class Scenario:
     drive: DriveSpec = field(default_factory=DriveSpec)
     faults: tuple[FaultSpec, ...] = ()
     operator_key: str | None = None
-    """Private key that signs the served bundles; None: a fresh key per run, made in memory (only its
-    public half is written, ``RUN/keys/operator.pub``)."""
+    """The operator's Ed25519 private key: it signs the TUF root and targets metadata of the agent
+    stores (``testbed.bundles.tuf_repo``); None: a fresh key per run, made in memory (only its public
+    half is written, ``RUN/keys/operator.pub``). Snapshot and timestamp keys are always per run."""
     trust_key: str | None = None
-    """Public key the CAVs trust; None: the operator key's (a test of refusal names another)."""
+    """Public key the CAVs pin: the trusted TUF root must be signed by it; None: the operator key's
+    (a test of refusal names another)."""
+    agents: str = "tuf"
+    """``security.agents``: how agents are distributed; ``tuf`` (python-tuf metadata, the only one)."""
     bus: str = "closed"
     """``security.bus``: closed (mutual TLS, passwords and access control per role: a run's endpoints
     take only its own nodes, each in its role; testbed.nodes.bus) or open (plain transport, for a
@@ -406,8 +424,17 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             chunk_timeout_s=dr.number("chunk_timeout_s", dl.chunk_timeout_s, minimum=0.01, maximum=60.0),
             prefer=prefer,
             pipeline=dr.integer("pipeline", dl.pipeline, minimum=0, maximum=64),
+            deadline_s=dr.number("deadline_s", dl.deadline_s, minimum=0.1, maximum=3600.0),
+            min_rate_kbps=dr.number("min_rate_kbps", dl.min_rate_kbps, minimum=0.0, maximum=1e7),
+            min_rate_after_s=dr.number("min_rate_after_s", dl.min_rate_after_s, minimum=0.0, maximum=3600.0),
+            timestamp_expiry_s=dr.number("timestamp_expiry_s", dl.timestamp_expiry_s, minimum=1.0,
+                                         maximum=366 * 86400.0),
+            targets_expiry_s=dr.number("targets_expiry_s", dl.targets_expiry_s, minimum=1.0,
+                                       maximum=10 * 366 * 86400.0),
+            state_dir=_optional_text(dr, "state_dir"),
         )
-        dr.finish(("transport", "chunk_kib", "chunk_timeout_s", "prefer", "pipeline"))
+        dr.finish(("transport", "chunk_kib", "chunk_timeout_s", "prefer", "pipeline", "deadline_s", "min_rate_kbps",
+                   "min_rate_after_s", "timestamp_expiry_s", "targets_expiry_s", "state_dir"))
 
     drive = DriveSpec()
     if r.has("drive"):
@@ -463,11 +490,12 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         sr = r.sub("security")
         key = _optional_text(sr, "operator_key")
         trust = _optional_text(sr, "trust_key")
+        sr.choice("agents", "tuf", ("tuf",))
         bus_mode = sr.choice("bus", "closed", ("closed", "open"))
         cp = dataclasses.replace(cp, auth=sr.choice("cp", cp.auth, ("signed", "plain")))
         if sr.has("limits"):
             limits = _limits(sr.sub("limits"), limits, cp)
-        sr.finish(("operator_key", "trust_key", "bus", "limits", "cp"))
+        sr.finish(("operator_key", "trust_key", "bus", "limits", "cp", "agents"))
 
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
               "cp", "download", "drive", "faults", "security"))

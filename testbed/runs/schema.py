@@ -391,7 +391,10 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         _CAV, _RSU,
         (NAME, "str", "", "the bundle ('' when no agent was offered)"),
         (OK, "bool", "", "verified and loaded"),
-        (REASON, "str", "", "why not ('' when ok)"),
+        (REASON, "str", "", "why not ('' when ok): a refusal (rollback, expired, mix_and_match, wrong_target, "
+         "unknown_target, wrong_key, bad_signature, metadata_invalid, oversize, bad_name, hash_mismatch, "
+         "truncated, index_inconsistent, load_failed), a stop (deadline, too_slow), incomplete, unavailable, "
+         "internal_error, 'no agent offered' (testbed.nodes.download.REASONS)"),
         (T_REQUEST_NS, "int", "ns", "the first request"),
         (DETAIL, "str", "", "the failure's detail", False),
         (CALLS, "int", "", "download calls (resumed after an outage of every link)", False),
