@@ -7,6 +7,16 @@ all take their numbers from :class:`RunMeasures`; none computes its own.
 
 Definitions (``docs/nodes.md`` and the design notes' "Measurement definitions"):
 
+* Which CP counts: only the messages the CAV accepted (``cp_rx``: signed by its own RSU's
+  certificate, fresh, plausible, not a replay: ``testbed.nodes.cp_auth``), and of those only the
+  rows whose sequence number and send stamp are a message its RSU stamped (``cp_tx``): a
+  row nothing sent explains is no measurement and is counted apart (``unmatched_rx``), so no
+  hostile row can move the latency or the PDR, even in a run with ``security.cp: plain``.
+  Refused messages are counted by reason (``cp_rejects``: ``rejected``), never measured.
+* CP stream state (``cav_state.cp_state`` per step in range): steps with CP fresh, empty (a
+  fresh message with no object), stale (the newest accepted one too old: the stream stopped)
+  or none; ``empty_with_truth``: empty steps while ground-truth objects were inside the RSU's
+  sensor range (docs/kpi.md).
 * CP latency: one-way, the RSU's publish stamp to the CAV subscriber's receipt stamp
   (``time.time_ns()`` on one host), per message received.
 * CP reliability (PDR): distinct sequence numbers received over those the CAV's RSU
@@ -171,6 +181,8 @@ class CavCp:
     """CP bytes received while in range."""
     offered_bytes_in_range: int = 0
     """CP bytes the CAV's RSU sent (``cp_tx.sent``) while the CAV was in range."""
+    unmatched_rx: int = 0
+    """``cp_rx`` rows that no message of the CAV's RSU (``cp_tx``) explains: left out of every CP KPI."""
 
     @property
     def rate_mean_mbps(self) -> float | None:
@@ -286,7 +298,7 @@ class RunMeasures:
         for cav_id, c in self.cavs.items():
             d: dict[str, Any] = {"in_range_s": c.in_range_s, "sent_in_range": c.sent_in_range,
                                  "received_in_range": c.received_in_range, "pdr": c.pdr,
-                                 "latency_ms": stats(c.latency_ms)}
+                                 "latency_ms": stats(c.latency_ms), "unmatched_rx": c.unmatched_rx}
             if len(c.rate_windows_mbps):
                 d["data_rate_mbps"] = {"mean": c.rate_mean_mbps, "peak": float(c.rate_windows_mbps.max()),
                                        "windows": len(c.rate_windows_mbps)}
@@ -626,7 +638,7 @@ def measure(run: RunFolder) -> RunMeasures:
     rx_all, tx_all = run.table(S.CP_RX), run.table(S.CP_TX)
     cavs: dict[str, CavCp] = {}
     for cav_id, cav in run.cavs.items():
-        rx = rx_all[rx_all[S.CAV] == cav_id]
+        rx, unmatched = _explained(rx_all[rx_all[S.CAV] == cav_id], tx_all, cav.rsu)
         intervals = run.cp_intervals(cav_id)
         sent = run.cp_sent_in_range(cav_id)
         got = set(rx[S.SEQ].tolist()) & sent
@@ -643,7 +655,7 @@ def measure(run: RunFolder) -> RunMeasures:
                              link_delays(run.path, f"{cav_id}.wifi", intervals),
                              rate_windows_mbps=sliding_rates_mbps(t, nbytes, intervals),
                              received_bytes_in_range=int(nbytes[within(t, intervals)].sum()),
-                             offered_bytes_in_range=offered)
+                             offered_bytes_in_range=offered, unmatched_rx=unmatched)
     direct = run.table(S.CP_DIRECT)
     rejects = run.table(S.CP_REJECTS)
     ticks = run.table(S.WORLD_TICKS)
@@ -665,6 +677,7 @@ def measure(run: RunFolder) -> RunMeasures:
                    "local_mode_steps": int((cs[S.MODE] == "local").sum()),
                    "inference_ms": stats(cs[S.INFERENCE_MS]),
                    "cp_silent_steps_in_range": int((_bools(cs[S.IN_RANGE]) & ~_bools(cs[S.CP_FRESH])).sum())}
+        control["cp_stream"] = _cp_stream(cs)
     dls = run.table(S.DOWNLOADS)
     downloads = _records(dls)
     return RunMeasures(
@@ -675,6 +688,31 @@ def measure(run: RunFolder) -> RunMeasures:
         inference_ms=cs[S.INFERENCE_MS].dropna().to_numpy(dtype=float), deadline_misses=misses,
         world_frames=len(ticks), cp_traffic=_traffic(run, tx_all, cavs), emulator=emulator_error(run),
         kpi_paths=_kpi_paths(run, downloads))
+
+
+def _explained(rx: pd.DataFrame, tx: pd.DataFrame, rsu: str) -> tuple[pd.DataFrame, int]:
+    """The ``cp_rx`` rows a message ``rsu`` stamped explains (same seq and send stamp), and how many it does not."""
+    if not len(rx):
+        return rx, 0
+    sent = tx[tx[S.NODE] == rsu] if len(tx) else tx
+    if not len(sent):
+        return rx.iloc[:0], len(rx)
+    keys = set(zip(sent[S.SEQ].astype("int64").tolist(), sent[S.SEND_NS].astype("int64").tolist()))
+    ok = np.array([(int(q), int(n)) in keys for q, n in zip(rx[S.SEQ].tolist(), rx[S.SEND_NS].tolist())], dtype=bool)
+    return rx[ok], int((~ok).sum())
+
+
+def _cp_stream(cs: pd.DataFrame) -> dict[str, Any]:
+    """Steps in range per ``cp_state`` and the empty ones while the truth had objects in the RSU's range
+    ({} for a run from before the column)."""
+    if S.CP_STATE not in cs or cs[S.CP_STATE].isna().all():
+        return {}
+    inr = cs[_bools(cs[S.IN_RANGE])]
+    states = inr[S.CP_STATE].fillna("none").astype(str)
+    out: dict[str, Any] = {state: int((states == state).sum()) for state in ("fresh", "empty", "stale", "none")}
+    truth = pd.to_numeric(inr[S.TRUTH_IN_CP_RANGE], errors="coerce") if S.TRUTH_IN_CP_RANGE in inr else None
+    out["empty_with_truth"] = int(((states == "empty") & (truth > 0)).sum()) if truth is not None else None
+    return out
 
 
 def _traffic(run: RunFolder, tx: pd.DataFrame, cavs: dict[str, CavCp]) -> CpTraffic:
