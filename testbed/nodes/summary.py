@@ -52,7 +52,16 @@ def format_summary(s: dict[str, Any]) -> str:
                      f"{c['sent_in_range']} in range, {c['in_range_s']:.1f} s)  link delay p50 "
                      f"{_f(ld.get('p50'))} ms  rate mean {_f(rate.get('mean'))} peak {_f(rate.get('peak'))} Mbps")
     if cp.get("rejected"):
-        lines.append(f"  rejected messages: {cp['rejected']}")
+        rej = ", ".join(f"{k} {v}" for k, v in sorted(cp["rejected"].items(), key=lambda kv: (-kv[1], kv[0])))
+        lines.append(f"  refused messages (not measured): {rej}")
+    unmatched = sum(c.get("unmatched_rx", 0) for c in s.get("cavs", {}).values())
+    if unmatched:
+        lines.append(f"  cp_rx rows no message of the RSU explains (left out of every CP KPI): {unmatched}")
+    stream = (s.get("control") or {}).get("cp_stream")
+    if stream:
+        lines.append(f"  stream in range  fresh {stream['fresh']}  empty {stream['empty']} (with objects in the "
+                     f"RSU's range {stream.get('empty_with_truth', '-')})  stale {stream['stale']}  none "
+                     f"{stream['none']} steps")
     cap = s.get("capacity")
     if cap:
         lines.append(f"  capacity probe  {_f(cap['mbps'])} Mbps (100 ms windows {_f(cap['window_min_mbps'])}-"
