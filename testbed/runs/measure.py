@@ -326,11 +326,26 @@ class RunMeasures:
             out["emulator"] = self.emulator.rows()
         return out
 
+    def _cp_trust_note(self) -> str:
+        """What the CP KPIs leave out, said beside them: refused messages by reason, unexplained rows,
+        empty steps while the RSU had objects to see (empty when there is nothing to say)."""
+        parts = []
+        if self.rejected:
+            parts.append("refused, not measured: " + ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items())))
+        unmatched = sum(c.unmatched_rx for c in self.cavs.values())
+        if unmatched:
+            parts.append(f"{unmatched} cp_rx rows no RSU message explains, left out")
+        stream = (self.control or {}).get("cp_stream") or {}
+        if stream.get("empty_with_truth"):
+            parts.append(f"{stream['empty_with_truth']} steps in range with an empty CP stream while the RSU's "
+                         "range held objects")
+        return f" ({'; '.join(parts)})" if parts else ""
+
     # ---- one Measurement per KPI
     def kpis(self) -> dict[str, Measurement]:
         out: dict[str, Measurement] = {}
         pdrs = [c.pdr * 100 for c in self.cavs.values() if c.pdr is not None]
-        traffic = self.cp_traffic.text
+        traffic = self.cp_traffic.text + self._cp_trust_note()
         out["cp.reliability"] = Measurement(np.array(pdrs), None if self.pdr is None else self.pdr * 100,
                                             self.sent_in_range, f"PDR over the messages sent in range: {traffic}")
         lat = self.cp_latency_ms
