@@ -56,7 +56,7 @@ import zenoh
 
 from testbed.nodes.download import TransportError
 
-__all__ = ["ZenohTransport"]
+__all__ = ["ZenohTransport", "bench_distribution"]
 
 _CHUNK = re.compile(r"^(?P<head>.+/chunk/)(?P<k>\d+)$")
 #: the error reply zenoh itself gives a query that outlived its timeout
@@ -178,3 +178,94 @@ class ZenohTransport:
                 raise TransportError(f"{self.name}: error reply: {why}", kind="remote")
         self._pending.clear()
         raise TransportError(f"{self.name}: no reply within {timeout_s:g} s", kind="timeout")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 256, depth: int = 6) -> dict:
+    """Download one bundle ``repeat`` times per path over a real zenoh session on loopback (no link
+    emulation, so the figures are the paths' own cost): TUF (``TufRoot``: four metadata files, then the
+    image through python-tuf) and the Ed25519 signed-index path, interleaved (ABBA) so that both see the
+    same host. Each download starts from an empty CAV state (the first download of a run). Returns the
+    per-path latencies (to the last byte, to loaded, ms), bytes and requests."""
+    import shutil
+    import statistics
+    import tempfile
+    from pathlib import Path
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from testbed.bundles.signing import sign_bundle
+    from testbed.bundles.store import AgentStore, StoreError
+    from testbed.bundles.tuf_repo import TufKeys, publish_store
+    from testbed.nodes.download import Downloader, TufRoot
+
+    src = Path(bundle_dir)
+    name = src.name
+    out: dict = {"bundle": name, "repeat": repeat, "chunk_kib": chunk_kib, "depth": depth, "paths": {}}
+    with tempfile.TemporaryDirectory(prefix="ldt-dist-bench-") as tmp:
+        tmp_p = Path(tmp)
+        store_dir = tmp_p / "store"
+        store_dir.mkdir()
+        shutil.copytree(src, store_dir / name)
+        op = Ed25519PrivateKey.generate()
+        sign_bundle(store_dir / name, op)
+        files = publish_store(store_dir, TufKeys.generate(op), chunk_size=chunk_kib * 1024)
+        store = AgentStore(store_dir, chunk_size=chunk_kib * 1024)
+        prefix = "ldt/bench/agents"
+        port = _free_port()
+
+        def answer(query: zenoh.Query) -> None:
+            key = str(query.key_expr)
+            try:
+                query.reply(query.key_expr, store.answer(key[len(prefix) + 1:]))
+            except StoreError as e:
+                query.reply_err(str(e))
+
+        def conf(**kv: str) -> zenoh.Config:
+            c = zenoh.Config()
+            for k, v in kv.items():
+                c.insert_json5(k.replace("__", "/"), v)
+            c.insert_json5("scouting/multicast/enabled", "false")
+            return c
+
+        server = zenoh.open(conf(mode='"peer"', listen__endpoints=f'["tcp/127.0.0.1:{port}"]'))
+        try:
+            q = server.declare_queryable(prefix + "/**", answer)
+            client = zenoh.open(conf(mode='"client"', connect__endpoints=f'["tcp/127.0.0.1:{port}"]'))
+            try:
+                trusted = {"tuf": TufRoot(files["root.json"], (op.public_key(),)), "signed": op.public_key()}
+                rows: dict[str, list] = {"tuf": [], "signed": []}
+                for i in range(repeat + 1):  # the first round warms zenoh's route and python's imports
+                    for mode in (("tuf", "signed") if i % 2 == 0 else ("signed", "tuf")):
+                        tr = ZenohTransport("mmwave", lambda _t: client, prefix, depth=depth)
+                        d = tmp_p / f"{mode}-{i}"
+                        res = Downloader([tr], trusted[mode], out_dir=d / "agents", state_dir=d / "state",
+                                         chunk_timeout_s=5.0).download(name)
+                        if not res.ok:
+                            raise RuntimeError(f"bench download {mode}: {res.reason}: {res.detail}")
+                        if i:
+                            rows[mode].append(res)
+                        shutil.rmtree(d, ignore_errors=True)
+            finally:
+                client.close()
+            q.undeclare()
+        finally:
+            server.close()
+    for mode, rs in rows.items():
+        last = sorted(r.latency_to_last_byte_ms for r in rs)
+        loaded = sorted(r.latency_to_loaded_ms for r in rs)
+        out["paths"][mode] = {
+            "n": len(rs), "bytes": rs[0].bytes_total, "image_bytes": rs[0].image_bytes,
+            "requests": len(rs[0].chunk_log),
+            "last_byte_p50_ms": statistics.median(last), "last_byte_max_ms": last[-1],
+            "loaded_p50_ms": statistics.median(loaded), "loaded_max_ms": loaded[-1],
+        }
+    return out
+

@@ -16,7 +16,7 @@ FORBIDDEN = ("torch", "testbed.rl", "testbed.nodes", "testbed.kpi", "testbed.dri
 
 
 @pytest.mark.parametrize("module", ["testbed.bundles", "testbed.bundles.manifest", "testbed.bundles.signing",
-                                    "testbed.bundles.store"])
+                                    "testbed.bundles.store", "testbed.bundles.tuf_repo"])
 def test_importing_bundles_loads_no_torch_rl_or_nodes(module):
     code = (
         f"import sys, {module}\n"

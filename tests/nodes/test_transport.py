@@ -189,3 +189,16 @@ def test_an_over_size_reply_is_refused_unread():
         tr.fetch("a/index", 1.0, max_bytes=1024 * 1024)
     assert e.value.kind == "oversize" and "not read" in str(e.value)
 
+
+
+def test_the_distribution_bench_downloads_over_both_paths():
+    """``ldt agents download-bench``'s library call, once per path over a real zenoh session."""
+    from pathlib import Path
+
+    from testbed.nodes.transport import bench_distribution
+
+    res = bench_distribution(str(Path(__file__).resolve().parents[2] / "agents" / "intersection-1-right"), repeat=1)
+    tuf, signed = res["paths"]["tuf"], res["paths"]["signed"]
+    assert tuf["n"] == signed["n"] == 1 and tuf["image_bytes"] == signed["image_bytes"]
+    assert tuf["requests"] > signed["requests"]  # the metadata files
+    assert 0 < tuf["last_byte_p50_ms"] <= tuf["loaded_p50_ms"]
