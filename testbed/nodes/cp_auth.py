@@ -603,3 +603,54 @@ def verifier_for(plan: Plan, cav_id: str, now_s: float) -> CpVerifier:
                          margin_m=cp.plausibility_margin_m,
                          max_bytes=None if cp.mode == "raw" else cpm.MAX_OBJECT_MESSAGE_BYTES + cpm.TRAILER_BYTES)
     return CpVerifier(cfg, certs)
+
+
+# ----------------------------------------------------------------------------- the cost
+
+def bench(messages: int = 2000, objects: Sequence[int] = (0, 10, 50)) -> list[dict]:
+    """Sign and verify costs per message (us: median over ``messages``), a fresh PKI in memory:
+    ``python3 -m testbed.nodes.cp_auth`` prints them (docs/kpi.md has this host's figures)."""
+    import time
+
+    from testbed.twin.frame import PerceivedFrame
+
+    now = time.time()
+    root_key, root = make_root(now, 600.0)
+    key = Ed25519PrivateKey.generate()
+    cert = issue_rsu_cert(root_key, root, "rsu-1", 1, key.public_key(), now, 600.0)
+    signer = CpSigner(key, cert)
+    out = []
+    for n in objects:
+        z = np.zeros(n)
+        pf = PerceivedFrame(t=1.0, frame=10, rsu_id="rsu-1", track_id=np.arange(n, dtype=np.int64),
+                            category=np.zeros(n, np.int8), length=z + 4.5, width=z + 1.8, x=z + 1.0, y=z, yaw=z,
+                            v=z, v_lon=z, v_lat=z)
+        msg = cpm.from_perceived(pf, rsu_id=1, seq=1, origin_xy=(0.0, 0.0))
+        v = CpVerifier(VerifierConfig(rsu="rsu-1", numeric_id=1, origin_xy=(0.0, 0.0), range_m=50.0),
+                       {signer.digest: _check_rsu_cert(cert, root, now, "bench")})
+        sign_us, check_us, plain_us = [], [], []
+        for i in range(messages):
+            msg.seq = i + 1  # a new number each time: none is a replay
+            buf = cpm.encode(msg, signed=True)
+            t_ns = time.time_ns()
+            cpm.stamp(buf, t_ns)
+            t0 = time.perf_counter_ns()
+            signer.sign_into(buf)
+            t1 = time.perf_counter_ns()
+            data = bytes(buf)
+            t2 = time.perf_counter_ns()
+            v.check(data, t_ns + 1000)
+            t3 = time.perf_counter_ns()
+            cpm.decode(data)
+            t4 = time.perf_counter_ns()
+            sign_us.append((t1 - t0) / 1e3)
+            check_us.append((t3 - t2) / 1e3)
+            plain_us.append((t4 - t3) / 1e3)
+        out.append({"objects": n, "bytes": len(data), "sign_us": float(np.median(sign_us)),
+                    "verify_all_checks_us": float(np.median(check_us)), "decode_only_us": float(np.median(plain_us))})
+    return out
+
+
+if __name__ == "__main__":
+    for row in bench():
+        print(row)
