@@ -41,6 +41,21 @@ mid-download. Every session here queues up to ``TX_DATA_BATCHES`` (16,
 zenoh's maximum) at its data priority, so a chunk reply is handed over whole
 (the downloads' figures with 2 and with 16: docs/nodes.md).
 
+The closed bus (the scenario's ``security.bus: closed``, the default): a run's endpoints take
+only its own nodes, each only in its role. Every TCP endpoint is ``tls/`` with **mutual** TLS:
+certificates of a CA made for the run (``testbed.nodes.pki``), so a client without one is
+refused in the handshake; the link relays forward the TLS records as they forwarded TCP, so the
+emulated link still shapes every byte. zenoh has no TLS for ``udp/`` (CP over Wi-Fi, and
+``udp/...?rel=1``), and QUIC would bring its own loss recovery and congestion control into
+what the link measures: there, and on every other session too, zenoh's user/password
+authentication admits a node (``transport/auth/usrpwd``; a listener refuses an opener without a
+valid password), and CP's integrity is per message (signed, as ETSI/IEEE 1609.2 CP is: not
+encrypted). On top, each listening session (world peer, RSU peer, cloud router) enforces zenoh's
+``access_control``, default deny, per node name (``access_control``). A process sets its
+identity once (``use_identity``: ``runtime.NodeContext`` does it), so ``peer``, ``client_via``
+and ``router`` callers do not change; without one (tests' helpers, ``ldt node bench``,
+``security.bus: open``) sessions are plain, as before.
+
 Ports: a plan's loopback ports are reserved host-wide (``reserve_ports``: a registry file under
 an ``flock``, each port with its owner's pid), drawn outside the kernel's ephemeral range, and
 given back when the run ends or its owner is dead. Binding port 0 and closing it, as this module

@@ -6,7 +6,8 @@ JSON object per line on stdout (``{"event": "ready"}``, progress, ``done``),
 takes commands one per line on stdin (``go``, ``outage LINK on|off``), and
 stops cleanly on SIGTERM or SIGINT (tables flushed and closed, sessions
 closed). It also dies with the orchestrator (``PR_SET_PDEATHSIG``), so a
-killed orchestrator leaves no node behind.
+killed orchestrator leaves no node behind. On a closed bus its sessions present the node's
+credentials (``bus.use_identity``, set here from the plan and the node's role and id).
 """
 
 from __future__ import annotations
