@@ -32,6 +32,7 @@ def _scenario(mode: str):
         "name": "closed-bus", "seed": 5, "duration_s": 10.0, "warmup_s": 1.0,
         "rsus": [{"id": RSU, "intersection": 1, "density": "low"}],
         "cavs": [{"id": "cav-1", "rsu": RSU}, {"id": "cav-2", "rsu": RSU}],
+        "download": {"transport": "quic"},  # the RSU listens on udp/...?rel=1 too
         "security": {"bus": mode}}, source="test.yaml")
 
 
@@ -50,8 +51,8 @@ class Run:
         self.cloud = self.open(("cloud", "cloud"), lambda: bus.router([self.plan.cloud_listen]))
         self.world = self.open(("world", f"world-{RSU}"), lambda: bus.peer([self.rsu_plan.world_listen]))
         r = self.rsu_plan
-        self.rsu = self.open(("rsu", RSU), lambda: bus.peer([r.cp_listen, r.agents_listen, r.direct_listen],
-                                                            connect=[self.plan.cloud_listen]))
+        self.rsu = self.open(("rsu", RSU), lambda: bus.peer([r.cp_listen, r.agents_listen, r.direct_listen,
+                                                             r.quic_listen], connect=[self.plan.cloud_listen]))
         self.rsu.declare_queryable(bus.K.agents(RSU) + "/**", lambda q: q.reply(q.key_expr, b"genuine"))
         self.rsu.declare_subscriber(bus.K.cp(RSU), self._on_rsu_cp)
         self.cp_pub = bus.datagram_publisher(self.rsu, bus.K.cp(RSU))
@@ -115,7 +116,7 @@ def test_without_credentials_no_endpoint_takes_a_session(run, tmp_path):
     published, subscribed and queried as it liked (issue 17: 60 fake poses made links flap 32 times)."""
     p, r = run.plan, run.rsu_plan
     endpoints = {"rsu cp (udp)": r.cp_listen, "rsu agents": r.agents_listen, "rsu direct": r.direct_listen,
-                 "world": r.world_listen, "cloud": p.cloud_listen}
+                 "rsu quic (udp rel=1)": r.quic_listen, "world": r.world_listen, "cloud": p.cloud_listen}
     # credentials of another run (its own CA, its own passwords), for the same names
     with pki.RunSecrets(tmp_path / "other-secrets") as other:
         other.dir.mkdir(mode=0o700)
@@ -206,7 +207,7 @@ def test_a_cav_cannot_answer_agent_queries(run):
         s.declare_queryable(bus.K.agents(RSU) + "/**", lambda q: q.reply(q.key_expr, b"hijack"))
         # a query after the declaration, on the same session: the declaration has been handled by then
         wait_until(lambda s=s: b"genuine" in run.replies(s, "select"), DEADLINE_S, "the hijacker's own query")
-    victims = [run.client(("cav", "cav-1"), r.agents_listen), run.client(("cav", "cav-1"), p.cloud_listen)]
+    victims = [run.client(("cav", "cav-1"), ep) for ep in (r.agents_listen, r.quic_listen, p.cloud_listen)]
     for v in victims:
         if run.mode == "closed":
             got = [x for _ in range(5) for x in run.replies(v, "select")]
