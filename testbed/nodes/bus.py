@@ -312,7 +312,8 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
         for pid, cavs in cav_procs.items():
             mine = [c for c in cavs if c.rsu == rid]
             if mine:
-                _serve(acl, name("cav", pid), pub=[K.cp(rid), K.cp_direct(rid)] + [K.probe_data(rid, c.id) for c in mine],
+                probes = [K.probe_data(rid, c.id) for c in mine]
+                _serve(acl, name("cav", pid), pub=[K.cp(rid), K.cp_direct(rid), *probes],
                        queryables=[agents, K.probe(rid)], liveliness=[K.alive(rid)])
         # the session to the cloud router: agents for the CAVs' cellular fallback, the cloud's plans
         acl.allow(name("cloud", "cloud"), "egress", ["declare_queryable", "reply"], [agents])
