@@ -75,13 +75,13 @@ from testbed.net.realtime import load_config as load_realtime
 from testbed.nodes import bus, cp_auth, pki
 from testbed.nodes.faults import FaultAction, FaultSchedule
 from testbed.runs.plan import (
+    BusPlan,
     CavPlan,
     CpPlan,
     DownloadPlan,
     DrivePlan,
     FaultPlan,
     LimitsPlan,
-    BusPlan,
     LinkPlan,
     Plan,
     RsuPlan,
