@@ -37,7 +37,7 @@ import secrets as _secrets
 import shutil
 import tempfile
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,8 +55,8 @@ __all__ = ["RunSecrets", "Credentials", "SECRETS_BASE_ENV", "secrets_base", "swe
 SECRETS_BASE_ENV = "LDT_SECRETS_BASE"
 #: the file in a secrets folder that names its owner: ``pid start``
 OWNER_FILE = "owner"
-#: zenoh's user/password dictionary in a secrets folder
-DICTIONARY_FILE = "users.txt"
+#: zenoh's user/password dictionary of the listener ``<name>`` in a secrets folder: the names it admits
+DICTIONARY_FILE = "users.{}.txt"
 #: a secrets folder without an owner file is left alone this long (it is being made)
 _YOUNG_S = 60.0
 _NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,120}")
@@ -204,10 +204,14 @@ def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
                              serialization.NoEncryption())
 
 
-def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: float) -> None:
+def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: float,
+          admits: Mapping[str, Iterable[str]] | None = None) -> None:
     """A fresh CA, and for each name a certificate (``public_dir/<name>.pem``), a private key
-    (``<name>.key``) and a password (``<name>.pwd``) in ``secrets``, plus zenoh's dictionary of
-    every name's password. The CA's key lives only in this call."""
+    (``<name>.key``), a password (``<name>.pwd``) and zenoh's dictionary for its listeners
+    (``users.<name>.txt``) in ``secrets``. ``admits``: per name, the names its listeners take (the
+    others' passwords are not in its dictionary, so a node that is not meant to reach it cannot
+    open a session there, and a node's dictionary gives away only those passwords); None: every
+    name. The CA's key lives only in this call."""
     names = list(names)
     for n in names:
         if ":" in n or not _NAME_RE.fullmatch(n):
@@ -228,7 +232,7 @@ def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: 
           .sign(ca_key, hashes.SHA256()))
     (public_dir / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
     san = x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))])
-    lines = []
+    passwords: dict[str, str] = {}
     for n in names:
         key = _key()
         cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, n)]))
@@ -246,10 +250,11 @@ def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: 
                 .sign(ca_key, hashes.SHA256()))
         (public_dir / f"{n}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
         secrets.write(f"{n}.key", _pem_key(key))
-        password = _secrets.token_urlsafe(24)
-        secrets.write(f"{n}.pwd", password.encode("ascii"))
-        lines.append(f"{n}:{password}\n")
-    secrets.write(DICTIONARY_FILE, "".join(lines).encode("ascii"))
+        passwords[n] = _secrets.token_urlsafe(24)
+        secrets.write(f"{n}.pwd", passwords[n].encode("ascii"))
+    for n in names:
+        taken = names if admits is None else [m for m in names if m in set(admits.get(n, ()))]
+        secrets.write(DICTIONARY_FILE.format(n), "".join(f"{m}:{passwords[m]}\n" for m in taken).encode("ascii"))
     del ca_key  # nothing more is issued for this run
 
 
@@ -259,9 +264,15 @@ def stage_bus(plan: Plan, secrets: RunSecrets, valid_s: float, extra: Iterable[t
     plan = dataclasses.replace(plan, secrets_dir=str(secrets.dir))
     if plan.bus.mode != "closed":
         return plan
+    from testbed.nodes.bus import access_control  # who may reach each listener (bus imports this module)
+
     certs = Path(plan.run_dir) / "keys" / "bus"
     ids = node_identities(plan) + list(extra)
-    issue([identity_name(r, i) for r, i in ids], secrets, certs, valid_s)
+    admits = {}
+    for role, node_id in ids:
+        acl = access_control(plan, role, node_id) or {"subjects": []}
+        admits[identity_name(role, node_id)] = {u for subj in acl["subjects"] for u in subj.get("usernames", ())}
+    issue([identity_name(r, i) for r, i in ids], secrets, certs, valid_s, admits)
     return dataclasses.replace(plan, bus=dataclasses.replace(plan.bus, certs=str(certs)))
 
 
@@ -292,7 +303,7 @@ def credentials(secrets: RunSecrets, certs: Path, name: str) -> Credentials:
     except FileNotFoundError:
         raise FileNotFoundError(f"{pwd_path}: no bus password for {name} (the run's secrets are gone?)") from None
     out = Credentials(name=name, ca=certs / "ca.pem", cert=certs / f"{name}.pem", key=secrets.path(f"{name}.key"),
-                      password=password, dictionary=secrets.path(DICTIONARY_FILE))
+                      password=password, dictionary=secrets.path(DICTIONARY_FILE.format(name)))
     for p in (out.ca, out.cert, out.key, out.dictionary):
         if not p.is_file():
             raise FileNotFoundError(f"{p}: missing bus credential of {name}")

@@ -97,3 +97,16 @@ def test_a_name_zenoh_cannot_carry_is_refused(base, tmp_path):
     with pytest.raises(ValueError):
         pki.identity_name("attacker", "x")
     assert pki.identity_name("cav", "cav-1") == "cav.cav-1"
+
+
+def test_a_listener_s_dictionary_holds_only_the_names_it_admits(base, tmp_path):
+    """A listener's dictionary is what zenoh checks an opener's password against: a name it does
+    not admit cannot open a session there, and the file gives away no other password."""
+    names = ["world.world-r", "rsu.r", "links.links"]
+    admits = {"world.world-r": ["rsu.r", "links.links"], "rsu.r": []}
+    with pki.RunSecrets.create("r") as sec:
+        pki.issue(names, sec, tmp_path / "pub", valid_s=60, admits=admits)
+        cred = {n: pki.credentials(sec, tmp_path / "pub", n) for n in names}
+        assert cred["world.world-r"].dictionary.read_text() == (
+            f"rsu.r:{cred['rsu.r'].password}\nlinks.links:{cred['links.links'].password}\n")
+        assert cred["rsu.r"].dictionary.read_text() == "" and cred["links.links"].dictionary.read_text() == ""

@@ -252,3 +252,22 @@ def test_private_keys_live_outside_the_run_folder_and_are_gone_after_the_run(sto
     assert not seen["inside"] and seen["private_in_run"] == []
     assert not seen["secrets"].exists()
     assert list((tmp_path / "secrets").rglob("*.key")) == []
+
+
+def test_a_node_opens_sessions_only_where_its_role_connects(run):
+    """A listener's password dictionary holds only the nodes its access control grants something,
+    so a node's credentials open no session elsewhere (the links process's at the RSU or the cloud,
+    the world's at the RSU), and a listener's dictionary gives away no other password. On the old
+    bus every one of these opened."""
+    r, p = run.rsu_plan, run.plan
+    tries = [(("links", "links"), r.cp_listen), (("links", "links"), r.agents_listen),
+             (("links", "links"), p.cloud_listen), (("world", f"world-{RSU}"), r.cp_listen),
+             (("cloud", "cloud"), r.world_listen)]
+    opened = []
+    for who, ep in tries:
+        try:
+            run.open(who, lambda ep=ep: bus.client_via(ep, timeout_ms=300))
+            opened.append((who, ep))
+        except zenoh.ZError:
+            pass
+    assert opened == ([] if run.mode == "closed" else [(who, ep) for who, ep in tries])
