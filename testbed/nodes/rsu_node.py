@@ -31,7 +31,7 @@ its tables are flushed, not closed (the new life appends to them), the orchestra
 What a client may ask of the capacity probe and the agents queryable is bounded
 (``testbed.nodes.limits``, the scenario's ``security.limits``): probes and queries in progress per
 client and in total, a rate, a probe's seconds and Mbit/s. One past them gets an error reply at once
-and is counted in ``tables/rsu_refused``. A probe's sender paces itself by 1 ms slots (no busy wait:
+and is counted in ``tables/rsu_refused``. A probe's sender paces itself by 0.25 ms slots (no busy wait:
 it leaves the GIL to the CP loop) and ends at its deadline or at the node's stop, which waits for it.
 """
 
@@ -57,7 +57,7 @@ from testbed.nodes.world_node import truth_from_message
 from testbed.runs.tables import Table
 
 PROBE_PAYLOAD = 1200  # bytes per probe message: one Wi-Fi MTU-sized datagram with zenoh's header
-PROBE_SLOT_S = 0.001  # the probe sender's pacing slot: it puts the messages due, then sleeps this long
+PROBE_SLOT_S = 0.00025  # the probe sender's slot: it puts the messages due (~2 at 60 Mbit/s), then sleeps
 REFUSED_EVERY_S = 1.0  # rsu_refused rows: at most one per service, client and reason this often
 
 
