@@ -31,7 +31,9 @@ Order of work in ``download(name)`` with a ``TufRoot`` (the distribution of a ru
    selection said), else ``wrong_target``, before any chunk; an agent version
    lower than one installed before (``state_dir/installed.json``) is
    ``rollback``;
-5. ``Updater.download_target``: the fetcher yields the chunks in order, each
+5. the image through the fetcher (python-tuf's ``download_bytes`` with the
+   target's length as its cap, then ``TargetFile.verify_length_and_hashes``,
+   what ``Updater.download_target`` does, without its two temporary files): the fetcher yields the chunks in order, each
    fetched with its signed size as the reply cap and checked against its
    signed sha256 (held chunks of an earlier call come from the partial);
    python-tuf stops at the target's length and checks the image's sha256;
@@ -104,7 +106,6 @@ import math
 import os
 import re
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -606,6 +607,7 @@ class Downloader:
         self.min_rate_kbps = min_rate_kbps
         self.min_rate_after_s = float(min_rate_after_s)
         self._started: dict[str, int] = {}  # name -> the first call's stamp of a download not yet ended
+        self._root_checked = False
         if isinstance(chunk_timeout_s, Mapping):
             missing = sorted(set(names) - set(chunk_timeout_s))
             if missing:
@@ -920,7 +922,9 @@ class Downloader:
     def _download_tuf(self, run: _Run) -> None:
         name, res = run.name, run.result
         assert self.tuf is not None
-        _check_root(self.tuf)
+        if not self._root_checked:  # the bootstrap root is fixed for this downloader: once is enough
+            _check_root(self.tuf)
+            self._root_checked = True
         meta_dir = self.state_dir / "metadata"
         meta_dir.mkdir(parents=True, exist_ok=True)
         fetcher = TufFetcher(self, run)
@@ -970,18 +974,18 @@ class Downloader:
         self._tell_chunk_count(name, ix["chunk_count"])
         part = self._partial_for(run, ix, index_bytes)
         fetcher.part = part
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(prefix=f".{name}.image-", dir=self.out_dir) as tmp:
-            try:
-                path = updater.download_target(info, filepath=str(Path(tmp) / "image"))
-            except (_Refused, _Incomplete, _Stopped):
+        try:
+            # what Updater.download_target does (python-tuf's length cap while reading, then the target's
+            # length and hashes), without its round trip through two files: the image stays in memory
+            image = fetcher.download_bytes(TARGET_BASE + info.path, info.length)
+            info.verify_length_and_hashes(image)
+        except (_Refused, _Incomplete, _Stopped):
+            raise
+        except Exception as e:  # noqa: BLE001
+            mapped = _tuf_refusal(e)
+            if mapped is None:
                 raise
-            except Exception as e:  # noqa: BLE001
-                mapped = _tuf_refusal(e)
-                if mapped is None:
-                    raise
-                raise mapped from None
-            image = Path(path).read_bytes()
+            raise mapped from None
         if res.t_last_byte_ns is None:
             res.t_last_byte_ns = self.clock()
         blobs = {f["name"]: image[f["offset"]: f["offset"] + f["bytes"]] for f in ix["files"]}
