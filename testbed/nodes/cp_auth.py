@@ -2,10 +2,10 @@
 
 Who holds what:
 
-* **the operator's CP root**: an Ed25519 X.509 CA (:func:`make_root`), made in memory at staging
+* **the operator's CP root**: an ECDSA P-256 X.509 CA (:func:`make_root`), made in memory at staging
   for each run; only its certificate is written (``RUN/keys/cp/root.crt``); its private key is
   never written anywhere.
-* **each RSU**: an Ed25519 key of its own and a certificate the root issued for it
+* **each RSU**: an ECDSA P-256 key of its own and a certificate the root issued for it
   (:func:`issue_rsu_cert`) that binds the RSU's id and numeric id to that key: subject CN and a
   SAN URI ``ldt:rsu:<id>:<numeric_id>`` (:func:`rsu_uri`), short validity (the run's length plus
   an hour), key usage digitalSignature only. Certificates are public (``RUN/keys/cp/<rsu>.crt``);
@@ -15,7 +15,9 @@ Who holds what:
   the SAN) and then every CP message (:class:`CpVerifier`).
 
 The RSU signs each message (:class:`CpSigner`) right after the send stamp is patched in: an
-Ed25519 signature (RFC 8032) over every byte before the signature, in the trailer that
+ECDSA signature over NIST P-256 with SHA-256 (IEEE 1609.2's and ETSI TS 103 097's
+ecdsaNistP256; on this host it signs in ~2/3 and verifies in ~1/2 of Ed25519's time,
+docs/kpi.md) over every byte before the signature, in the trailer that
 ``cp_message`` lays out (magic, version, algorithm, the signer's ``HashedId8``: the first 8 bytes
 of sha256 of its certificate's DER, then the 64-byte signature).
 
@@ -69,8 +71,9 @@ from pathlib import Path
 import numpy as np
 from cryptography import x509
 from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.utils import decode_dss_signature, encode_dss_signature
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from testbed.errors import UserError
@@ -83,7 +86,7 @@ __all__ = [
     "DEFAULT_REPLAY_WINDOW", "DEFAULT_MARGIN_M", "ORIGIN_TOLERANCE_M", "T_TOLERANCE_S", "CERT_HOURS",
     "CpRejected", "CertError", "RsuCert", "CpSigner", "ReplayWindow", "VerifierConfig", "CpVerifier",
     "make_root", "issue_rsu_cert", "rsu_uri", "parse_rsu_uri", "hashed_id8", "load_certs", "stage_cp_pki",
-    "StagedPki", "load_signer", "key_name", "stage_plan", "signer_for", "verifier_for", "CERTS_DIR",
+    "StagedPki", "load_signer", "key_name", "new_key", "stage_plan", "signer_for", "verifier_for", "CERTS_DIR",
 ]
 
 #: the reasons this module adds to the decoder's
@@ -121,6 +124,10 @@ CLASS_BOUNDS: dict[str, tuple[float, float, float]] = {
 }
 _BOUNDS = np.array([CLASS_BOUNDS[c] for c in CATEGORIES], dtype=np.float64)
 _URI_PREFIX = "ldt:rsu:"
+_ECDSA = ec.ECDSA(hashes.SHA256())
+#: the order of P-256's group (FIPS 186-4 D.1.2.3), and its half: signatures are kept low-s
+_N = 0xFFFFFFFF00000000FFFFFFFFFFFFFFFFBCE6FAADA7179E84F3B9CAC2FC632551
+_HALF_N = _N // 2
 
 
 class CpRejected(UserError):
@@ -165,10 +172,16 @@ def _utc(t_s: float) -> _dt.datetime:
     return _dt.datetime.fromtimestamp(t_s, _dt.UTC)
 
 
-def make_root(now_s: float, valid_s: float, *, name: str = "ldt operator CP root") -> tuple[Ed25519PrivateKey,
-                                                                                                 x509.Certificate]:
-    """A fresh Ed25519 CA: key and self-signed certificate, valid from a minute before ``now_s`` for ``valid_s``."""
-    key = Ed25519PrivateKey.generate()
+def new_key() -> ec.EllipticCurvePrivateKey:
+    """A fresh ECDSA P-256 key (the RSUs' and the root's)."""
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def make_root(now_s: float, valid_s: float, *, name: str = "ldt operator CP root") -> tuple[
+        ec.EllipticCurvePrivateKey, x509.Certificate]:
+    """A fresh ECDSA P-256 CA: key and self-signed certificate, valid from a minute before ``now_s`` for
+    ``valid_s``."""
+    key = new_key()
     subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
     cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
             .serial_number(x509.random_serial_number())
@@ -177,12 +190,12 @@ def make_root(now_s: float, valid_s: float, *, name: str = "ldt operator CP root
             .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
                                          data_encipherment=False, key_agreement=False, key_cert_sign=True,
                                          crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
-            .sign(key, None))
+            .sign(key, hashes.SHA256()))
     return key, cert
 
 
-def issue_rsu_cert(root_key: Ed25519PrivateKey, root_cert: x509.Certificate, rsu_id: str, numeric_id: int,
-                   public_key: Ed25519PublicKey, now_s: float, valid_s: float) -> x509.Certificate:
+def issue_rsu_cert(root_key: ec.EllipticCurvePrivateKey, root_cert: x509.Certificate, rsu_id: str, numeric_id: int,
+                   public_key: ec.EllipticCurvePublicKey, now_s: float, valid_s: float) -> x509.Certificate:
     """The root's certificate for one RSU's key: CN and SAN URI :func:`rsu_uri`, signing only, not a CA."""
     uri = rsu_uri(rsu_id, numeric_id)
     return (x509.CertificateBuilder()
@@ -195,7 +208,7 @@ def issue_rsu_cert(root_key: Ed25519PrivateKey, root_cert: x509.Certificate, rsu
                                          crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CODE_SIGNING]), critical=False)
             .add_extension(x509.SubjectAlternativeName([x509.UniformResourceIdentifier(uri)]), critical=False)
-            .sign(root_key, None))
+            .sign(root_key, hashes.SHA256()))
 
 
 @dataclass(frozen=True)
@@ -204,7 +217,7 @@ class RsuCert:
 
     rsu: str
     numeric_id: int
-    public_key: Ed25519PublicKey
+    public_key: ec.EllipticCurvePublicKey
     digest: bytes
     """:func:`hashed_id8` of the certificate."""
     not_before_ns: int
@@ -236,8 +249,8 @@ def _check_rsu_cert(cert: x509.Certificate, root: x509.Certificate, now_s: float
     except ValueError as exc:
         raise CertError(f"{where}: {exc}") from None
     key = cert.public_key()
-    if not isinstance(key, Ed25519PublicKey):
-        raise CertError(f"{where}: the key is {type(key).__name__}, CP signatures are Ed25519")
+    if not isinstance(key, ec.EllipticCurvePublicKey) or not isinstance(key.curve, ec.SECP256R1):
+        raise CertError(f"{where}: the key is {type(key).__name__}, CP signatures are ECDSA P-256")
     return RsuCert(rid, num, key, hashed_id8(cert), int(nb * 1e9), int(na * 1e9))
 
 
@@ -280,14 +293,16 @@ def load_certs(root: x509.Certificate | str | Path, certs: Sequence[x509.Certifi
 class CpSigner:
     """The RSU's signer: fills the trailer of a ``FLAG_SIGNED`` message (``cp_message.encode(signed=True)``)."""
 
-    def __init__(self, key: Ed25519PrivateKey, cert: x509.Certificate) -> None:
-        if cert.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw) != \
-                key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw):
+    def __init__(self, key: ec.EllipticCurvePrivateKey, cert: x509.Certificate) -> None:
+        fmt = (serialization.Encoding.X962, serialization.PublicFormat.UncompressedPoint)
+        if not isinstance(key, ec.EllipticCurvePrivateKey) or not isinstance(key.curve, ec.SECP256R1) \
+                or not isinstance(cert.public_key(), ec.EllipticCurvePublicKey) \
+                or cert.public_key().public_bytes(*fmt) != key.public_key().public_bytes(*fmt):
             raise CertError("CP signer: the certificate is not for this key")
         self.key = key
         self.cert = cert
         self.digest = hashed_id8(cert)
-        self._prefix = cpm.TRAILER.pack(cpm.TRAILER_MAGIC, cpm.TRAILER_VERSION, cpm.SIG_ED25519, 0, self.digest,
+        self._prefix = cpm.TRAILER.pack(cpm.TRAILER_MAGIC, cpm.TRAILER_VERSION, cpm.SIG_ECDSA_P256, 0, self.digest,
                                         bytes(cpm.SIGNATURE_BYTES))[:cpm.TRAILER_SIGNED_PREFIX]
 
     def sign_into(self, buf: bytearray) -> None:
@@ -299,7 +314,10 @@ class CpSigner:
         start = n - cpm.TRAILER_BYTES
         buf[start:start + cpm.TRAILER_SIGNED_PREFIX] = self._prefix
         end = n - cpm.SIGNATURE_BYTES
-        buf[end:] = self.key.sign(bytes(memoryview(buf)[:end]))
+        r, s = decode_dss_signature(self.key.sign(bytes(memoryview(buf)[:end]), _ECDSA))
+        if s > _HALF_N:  # the low-s form: (r, n - s) verifies too, and a message has one signature
+            s = _N - s
+        buf[end:] = r.to_bytes(32, "big") + s.to_bytes(32, "big")
 
 
 def load_signer(key_path: str | Path, cert_path: str | Path) -> CpSigner:
@@ -308,8 +326,8 @@ def load_signer(key_path: str | Path, cert_path: str | Path) -> CpSigner:
         key = serialization.load_pem_private_key(Path(key_path).read_bytes(), password=None)
     except (OSError, ValueError, TypeError) as exc:
         raise CertError(f"CP signing key {key_path}: cannot be read ({exc})") from None
-    if not isinstance(key, Ed25519PrivateKey):
-        raise CertError(f"CP signing key {key_path}: not an Ed25519 key")
+    if not isinstance(key, ec.EllipticCurvePrivateKey) or not isinstance(key.curve, ec.SECP256R1):
+        raise CertError(f"CP signing key {key_path}: not an ECDSA P-256 key")
     return CpSigner(key, _read_cert(cert_path, "RSU certificate"))
 
 
@@ -445,9 +463,9 @@ class CpVerifier:
                 or not mv[cpm.FLAGS_OFFSET] & cpm.FLAG_SIGNED:
             raise CpRejected("unsigned", "no signature trailer (FLAG_SIGNED); this run accepts signed CP only")
         magic, version, alg, reserved, signer, sig = cpm.TRAILER.unpack_from(mv, n - cpm.TRAILER_BYTES)
-        if magic != cpm.TRAILER_MAGIC or version != cpm.TRAILER_VERSION or alg != cpm.SIG_ED25519 or reserved:
+        if magic != cpm.TRAILER_MAGIC or version != cpm.TRAILER_VERSION or alg != cpm.SIG_ECDSA_P256 or reserved:
             raise CpRejected("signature", f"trailer magic {magic!r}, version {version}, algorithm {alg}, "
-                                          f"reserved {reserved}: not an Ed25519 trailer of version 1")
+                                          f"reserved {reserved}: not an ECDSA P-256 trailer of version 1")
         rc = self.certs.get(signer)
         if rc is None:
             raise CpRejected("unknown_signer", f"signer {signer.hex()} is no certificate of the CP root")
@@ -455,8 +473,11 @@ class CpVerifier:
             raise CpRejected("wrong_rsu", f"signed by {rc.rsu}'s certificate; this CAV takes CP from {self.cfg.rsu}")
         if not rc.not_before_ns <= recv_ns <= rc.not_after_ns:
             raise CpRejected("expired", f"{rc.rsu}'s certificate is not valid at the receipt")
+        r, s = int.from_bytes(sig[:32], "big"), int.from_bytes(sig[32:], "big")
+        if not (0 < r < _N and 0 < s <= _HALF_N):
+            raise CpRejected("signature", "r or s out of range, or s not in its lower half")
         try:
-            rc.public_key.verify(sig, mv[:n - cpm.SIGNATURE_BYTES])
+            rc.public_key.verify(encode_dss_signature(r, s), mv[:n - cpm.SIGNATURE_BYTES], _ECDSA)
         except InvalidSignature:
             raise CpRejected("signature", f"the signature of {rc.rsu} does not verify over these bytes") from None
 
@@ -543,7 +564,7 @@ def stage_cp_pki(rsus: Mapping[str, int], public_dir: str | Path, write_secret: 
     root_path.write_bytes(root.public_bytes(pem))
     certs, keys = {}, {}
     for rid, num in rsus.items():
-        key = Ed25519PrivateKey.generate()
+        key = new_key()
         cert = issue_rsu_cert(root_key, root, rid, num, key.public_key(), now_s, valid_s)
         certs[rid] = public_dir / f"{rid}.crt"
         certs[rid].write_bytes(cert.public_bytes(pem))
@@ -616,7 +637,7 @@ def bench(messages: int = 2000, objects: Sequence[int] = (0, 10, 50)) -> list[di
 
     now = time.time()
     root_key, root = make_root(now, 600.0)
-    key = Ed25519PrivateKey.generate()
+    key = new_key()
     cert = issue_rsu_cert(root_key, root, "rsu-1", 1, key.public_key(), now, 600.0)
     signer = CpSigner(key, cert)
     out = []

@@ -68,20 +68,23 @@ Why these choices:
 
 Signature trailer (``FLAG_SIGNED``; ``TRAILER_BYTES = 80``; struct ``<4sBBH8s64s``): the last bytes
 of a signed message, after the objects and points. :mod:`testbed.nodes.cp_auth` writes and checks
-it (the idea of IEEE 1609.2's signed data: the signer's certificate digest and a signature over
-the exact bytes); this module only knows its place and size:
+it (the idea of IEEE 1609.2's signed data: the signer's certificate digest and an ECDSA P-256
+signature over the exact bytes); this module only knows its place and size:
 
 ====== ===== ======== ==========================================================================
 offset bytes type     field (offsets from the trailer's start)
 ====== ===== ======== ==========================================================================
 0      4     char[4]  magic ``b"LDSG"`` (:data:`TRAILER_MAGIC`)
 4      1     u8       trailer version (:data:`TRAILER_VERSION` = 1)
-5      1     u8       algorithm: 1 = Ed25519 (RFC 8032; :data:`SIG_ED25519`)
+5      1     u8       algorithm: 2 = ECDSA over NIST P-256 with SHA-256 (:data:`SIG_ECDSA_P256`;
+                      IEEE 1609.2's ecdsaNistP256Signature); other codes are refused
 6      2     u16      reserved, 0
 8      8     u8[8]    signer: the first 8 bytes of sha256(the signer's X.509 certificate, DER),
                       as 1609.2's HashedId8
-16     64    u8[64]   signature over every byte of the message before it: header (flags with
-                      ``FLAG_SIGNED`` set, the send stamp), objects, points and trailer bytes 0..15
+16     64    u8[64]   signature ``r || s`` (32 bytes each, big-endian, ``s`` in the lower half of
+                      the group order: one encoding per signature) over every byte of the
+                      message before it: header (flags with ``FLAG_SIGNED`` set, the send
+                      stamp), objects, points and trailer bytes 0..15
 ====== ===== ======== ==========================================================================
 
 The signature covers the stamp, so the RSU signs after :func:`stamp`; a message signed is never
@@ -163,7 +166,7 @@ TRAILER = struct.Struct("<4sBBH8s64s")
 TRAILER_BYTES = TRAILER.size  # 80
 TRAILER_MAGIC = b"LDSG"
 TRAILER_VERSION = 1
-SIG_ED25519 = 1
+SIG_ECDSA_P256 = 2
 SIGNATURE_BYTES = 64
 #: the trailer's bytes before the signature (covered by it)
 TRAILER_SIGNED_PREFIX = TRAILER_BYTES - SIGNATURE_BYTES  # 16

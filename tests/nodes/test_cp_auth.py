@@ -8,7 +8,6 @@ import time
 import numpy as np
 import pytest
 from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from testbed.nodes import cp_auth as A
 from testbed.nodes import cp_message as cpm
@@ -21,7 +20,7 @@ S = 1_000_000_000
 @pytest.fixture(scope="module")
 def pki():
     root_key, root = A.make_root(NOW, 3600.0)
-    keys = {r: Ed25519PrivateKey.generate() for r in ("rsu-1", "rsu-2")}
+    keys = {r: A.new_key() for r in ("rsu-1", "rsu-2")}
     certs = {r: A.issue_rsu_cert(root_key, root, r, i + 1, k.public_key(), NOW, 3600.0)
              for i, (r, k) in enumerate(keys.items())}
     return root_key, root, keys, certs
@@ -192,3 +191,25 @@ def test_plausibility_range_class_bounds_origin_and_t(pki):
     assert r(t=1e9) == "implausible"
     assert r(t=5.0 - 1.0 - A.T_TOLERANCE_S + 0.01) is None
     assert reason(v, signed_bytes(signer, seq=next(seq), t=1e9)) is None  # before the first frame: t unknown
+
+
+def test_one_encoding_per_signature_high_s_and_other_algorithms_are_refused(pki):
+    """ECDSA's (r, n - s) verifies as well as (r, s): the signer writes the low-s form and the verifier
+    takes no other, so a message has exactly one valid signature. An algorithm code other than
+    ECDSA P-256's is refused before any key is used."""
+    from cryptography.hazmat.primitives.asymmetric.utils import encode_dss_signature
+
+    _, _, keys, certs = pki
+    signer = A.CpSigner(keys["rsu-1"], certs["rsu-1"])
+    good = signed_bytes(signer, seq=1)
+    r, s = int.from_bytes(good[-64:-32], "big"), int.from_bytes(good[-32:], "big")
+    assert s <= A._HALF_N
+    high = good[:-32] + (A._N - s).to_bytes(32, "big")
+    # the high-s twin is a valid ECDSA signature over the same bytes, by the library's own check
+    certs["rsu-1"].public_key().verify(encode_dss_signature(r, A._N - s), high[:-64], A._ECDSA)
+    v = verifier(pki)
+    assert reason(v, high) == "signature"
+    other_alg = bytearray(good)
+    other_alg[-80 + 5] = 1
+    assert reason(v, bytes(other_alg)) == "signature"
+    assert reason(v, good) is None

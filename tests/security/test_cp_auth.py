@@ -211,9 +211,7 @@ def test_another_rsus_cp_and_a_swapped_rsu_id_are_refused(pki):
     _, signers = pki
     rsu2 = RsuLogic(RsuConfig(numeric_id=2, origin_xy=ORIGIN, signer=signers["rsu-2"]))
     evil_key, evil_root = A.make_root(T0 / S, 3600.0)
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-
-    k_evil = Ed25519PrivateKey.generate()
+    k_evil = A.new_key()
     evil = A.CpSigner(k_evil, A.issue_rsu_cert(evil_key, evil_root, "rsu-1", 1, k_evil.public_key(), T0 / S, 3600.0))
     got = []
 
