@@ -155,6 +155,7 @@ __all__ = [
     "Downloader",
     "DownloadResult",
     "REFUSALS",
+    "warm_up",
     "STOPS",
     "REASONS",
     "CHUNK_LOG_COLUMNS",
@@ -1154,3 +1155,41 @@ class Downloader:
             shutil.rmtree(tmp, ignore_errors=True)
         agent.path = final
         return agent
+
+
+def warm_up() -> float:
+    """Run the TUF path once against a throwaway repository in memory (no target, no link, no file
+    outside a temporary folder); returns the milliseconds it took.
+
+    Why: the first metadata refresh of a process pays one-time costs (python-tuf's and
+    securesystemslib's lazy imports and first parses, ~10 ms on a small host), which otherwise land
+    inside the CAV's first download; ``CavNode`` calls this at start, off the download path."""
+    import tempfile
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from testbed.bundles.tuf_repo import TufKeys, make_metadata
+
+    t0 = time.perf_counter()
+    op = Ed25519PrivateKey.generate()
+    files = make_metadata(TufKeys.generate(op), {})
+
+    class _Local:
+        name = "warm-up"
+
+        def fetch(self, key: str, timeout_s: float, max_bytes: int | None = None) -> bytes:
+            data = files.get(key[len(METADATA_BASE):]) if key.startswith(METADATA_BASE) else None
+            if data is None:
+                raise TransportError(f"no {key}", kind="remote")
+            return data
+
+    with tempfile.TemporaryDirectory(prefix="ldt-tuf-warm-") as d:
+        dl = Downloader([_Local()], TufRoot(files["root.json"], (op.public_key(),)), out_dir=d)
+        res = DownloadResult(name="warm-up", ok=False, reason=None)
+        try:
+            dl._download_tuf(_Run(name="warm-up", result=res, started_ns=dl.clock()))
+        except _Refused as e:  # no target in it: the refusal is the expected end
+            if e.reason != "unknown_target":
+                raise RuntimeError(f"TUF warm-up: {e}") from None
+    return (time.perf_counter() - t0) * 1e3
+

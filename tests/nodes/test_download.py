@@ -602,3 +602,15 @@ def test_every_transport_hears_the_chunk_count_from_the_index(env):
     res = env.downloader().download(NAME)
     assert res.ok
     assert sorted(heard) == sorted((n, NAME, res.chunk_count) for n in env.links)
+
+
+def test_warm_up_runs_the_tuf_path_offline(tmp_path, monkeypatch):
+    """The CAV process's warm-up: a whole metadata refresh against a throwaway repository, nothing left."""
+    from testbed.nodes.download import warm_up
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    assert warm_up() > 0
+    assert list(tmp_path.iterdir()) == []
