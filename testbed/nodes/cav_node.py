@@ -528,8 +528,11 @@ class CavNode:
     def __init__(self, ctx: NodeContext, cav_ids: list[str]) -> None:
         # imported now, not when the first agent arrives: importing torch holds the GIL for
         # hundreds of ms, which would delay every CP receipt stamp of that moment
-        import testbed.nodes.download  # noqa: F401
+        import testbed.nodes.download
         import testbed.rl.driver  # noqa: F401
+
+        # and the TUF path run once offline: its one-time costs (~10 ms) stay out of the first download
+        ctx.log.info("TUF warm-up: %.1f ms", testbed.nodes.download.warm_up())
 
         self.ctx = ctx
         run = ctx.run_dir
