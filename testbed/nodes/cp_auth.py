@@ -24,8 +24,9 @@ of sha256 of its certificate's DER, then the 64-byte signature).
 The CAV accepts a message only if each check passes, in this order; the first that fails is the
 ``cp_rejects`` reason (:data:`REJECT_REASONS`):
 
-1. ``oversize`` .. ``flags``: the decoder's own reasons (:data:`testbed.nodes.cp_message.DECODE_REASONS`),
-   checked on the size first, on the rest once the signature is good;
+1. ``oversize`` .. ``flags``: the decoder's own reasons (:data:`testbed.nodes.cp_message.DECODE_REASONS`):
+   the decoder is the hardened parser of any bytes (it raises only its own error), so it runs
+   first, and a malformed datagram is named for what is wrong with it;
 2. ``unsigned``: no ``FLAG_SIGNED``, or no room for the trailer (signed mode only);
 3. ``signature``: a trailer that is not this format (magic, version, algorithm), or a signature
    that does not verify over the exact bytes (one flipped bit anywhere);
@@ -433,12 +434,12 @@ class CpVerifier:
         limit = cpm.MAX_RAW_MESSAGE_BYTES if c.max_bytes is None else c.max_bytes
         if mv.nbytes > limit:
             raise CpRejected("oversize", f"{mv.nbytes} bytes is more than the {limit} allowed")
-        if c.signed:
-            self._check_signature(mv, recv_ns)
-        try:
+        try:  # the decoder is the hardened parser of any bytes; its reasons say what the bytes are
             msg = cpm.decode(mv, max_bytes=c.max_bytes)
         except cpm.CpDecodeError as exc:
             raise CpRejected(exc.reason, str(exc)) from None
+        if c.signed:
+            self._check_signature(mv, recv_ns)
         if self._numeric is not None and msg.rsu_id != self._numeric:
             raise CpRejected("wrong_rsu", f"header rsu_id {msg.rsu_id}, {c.rsu} is {self._numeric}")
         age = recv_ns - msg.send_time_ns
@@ -518,9 +519,9 @@ class CpVerifier:
         freshness or replay state); None otherwise."""
         try:
             mv = memoryview(data)
+            msg = cpm.decode(mv, max_bytes=self.cfg.max_bytes)
             if self.cfg.signed:
                 self._check_signature(mv, recv_ns)
-            msg = cpm.decode(mv, max_bytes=self.cfg.max_bytes)
         except (CpRejected, cpm.CpDecodeError):
             return None
         if self._numeric is not None and msg.rsu_id != self._numeric:

@@ -317,7 +317,8 @@ def test_thousands_of_bit_flips_of_valid_signed_messages_are_all_refused(pki):
         reasons.append(row["reason"] if table == "cp_rejects" else "ACCEPTED")
     elapsed = time.perf_counter() - t0
     assert "ACCEPTED" not in reasons and len(reasons) == 4000
-    assert set(reasons) <= set(A.REJECT_REASONS) and reasons.count("signature") > 3000
+    # a flip the decoder sees (a bound, a length, the magic) is named by it; the rest only the signature catches
+    assert set(reasons) <= set(A.REJECT_REASONS) and reasons.count("signature") > 2500
     assert old_accepted > 1000  # most flips keep a message that today's decoder took
     assert sum(d.cav.rejects.values()) == 4000 and len(d.rx()) == 5
     assert elapsed < 10.0, f"{elapsed:.1f} s for 4,000 mutated messages"
