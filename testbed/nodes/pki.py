@@ -13,7 +13,8 @@ certificate's CN and the zenoh user name; zenoh's dictionary file is ``user:pass
 so a user name may hold no ``:`` (zenoh 1.10 refused every session of a ``rsu:rsu-1``).
 
 Where things live: certificates are public and go to the run folder (``RUN/keys/bus/``); private
-keys, passwords and zenoh's password dictionary go to ``RunSecrets``, a 0700 folder per run under
+keys, passwords and each listener's zenoh password dictionary (only the nodes that listener admits,
+from ``bus.access_control``) go to ``RunSecrets``, a 0700 folder per run under
 ``$XDG_RUNTIME_DIR`` (else ``/dev/shm``, else the temp folder), never under the run folder (a run
 folder is shared, archived, uploaded). The orchestrator removes it when the run ends, however it
 ends; the folder of a run whose orchestrator died (``kill -9``) is swept by the next run, by its
