@@ -589,7 +589,8 @@ def _signed(plan: Plan) -> bool:
     if plan.cp.auth not in MODES:
         raise CertError(f"{plan.source}: cp.auth: {plan.cp.auth!r}, expected one of {', '.join(MODES)}")
     if plan.cp.auth == "signed" and not plan.cp_certs:
-        raise CertError(f"{plan.source}: cp_certs: signed CP, but the plan names no certificate folder")
+        raise CertError(f"{plan.source}: cp_certs: signed CP, but the plan names no certificate folder (staging makes "
+                        "it: cp_auth.stage_plan; or security.cp: plain)")
     return plan.cp.auth == "signed"
 
 
