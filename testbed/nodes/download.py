@@ -459,8 +459,8 @@ class TufRoot:
         return cls(data, () if pinned_key is None else (load_public_key(pinned_key),))
 
 
-def _check_root(trust: TufRoot) -> None:
-    """``_Refused`` unless the bootstrap root parses and a pinned key signed it."""
+def _check_root(trust: TufRoot) -> int:
+    """The bootstrap root's version; ``_Refused`` unless it parses and a pinned key signed it."""
     try:
         md = Metadata[Root].from_bytes(trust.root)
         if not isinstance(md.signed, Root):
@@ -468,14 +468,14 @@ def _check_root(trust: TufRoot) -> None:
     except Exception as e:  # noqa: BLE001 - whatever the parser raises, the root is unusable
         raise _Refused("metadata_invalid", f"the trusted root cannot be read: {e}") from None
     if not trust.pinned:
-        return
+        return md.signed.version
     keyids = set(md.signed.roles[Root.type].keyids)
     for pub in trust.pinned:
         kid = SSlibKey.from_crypto(pub).keyid
         if kid in keyids and kid in md.signatures:
             try:
                 md.signed.get_key(kid).verify_signature(md.signatures[kid], md.signed_bytes)
-                return
+                return md.signed.version
             except Exception:  # noqa: BLE001 - securesystemslib's verification errors
                 continue
     raise _Refused("wrong_key", "the trusted root is not signed by the pinned key "
@@ -608,7 +608,14 @@ class Downloader:
         self.min_rate_kbps = min_rate_kbps
         self.min_rate_after_s = float(min_rate_after_s)
         self._started: dict[str, int] = {}  # name -> the first call's stamp of a download not yet ended
-        self._root_checked = False
+        # the bootstrap root is fixed for this downloader: checked once, here, before any request (a
+        # refusal is kept for download() to report as a row)
+        self._root: int | _Refused | None = None
+        if self.tuf is not None:
+            try:
+                self._root = _check_root(self.tuf)
+            except _Refused as e:
+                self._root = e
         if isinstance(chunk_timeout_s, Mapping):
             missing = sorted(set(names) - set(chunk_timeout_s))
             if missing:
@@ -923,13 +930,12 @@ class Downloader:
     def _download_tuf(self, run: _Run) -> None:
         name, res = run.name, run.result
         assert self.tuf is not None
-        if not self._root_checked:  # the bootstrap root is fixed for this downloader: once is enough
-            _check_root(self.tuf)
-            self._root_checked = True
+        if isinstance(self._root, _Refused):
+            raise self._root
+        self._prefetch_tuf(run, int(self._root or 1))  # first: the CPU work below overlaps the round trip
         meta_dir = self.state_dir / "metadata"
         meta_dir.mkdir(parents=True, exist_ok=True)
         fetcher = TufFetcher(self, run)
-        self._prefetch_tuf(run, meta_dir)
         config = UpdaterConfig(root_max_length=METADATA_CAPS["root"], timestamp_max_length=METADATA_CAPS["timestamp"],
                                snapshot_max_length=METADATA_CAPS["snapshot"],
                                targets_max_length=METADATA_CAPS["targets"], prefix_targets_with_hash=False)
@@ -1003,22 +1009,16 @@ class Downloader:
         tmp_path.write_text(json.dumps(inst, sort_keys=True))
         tmp_path.replace(self._installed_path())
 
-    def _prefetch_tuf(self, run: _Run, meta_dir: Path) -> None:
+    def _prefetch_tuf(self, run: _Run, version: int) -> None:
         """Let the first transport send the four metadata queries (and, on a fresh download, chunk 0 and
-        the ones after it) in one round trip (``ZenohTransport.prefetch``). Nothing is trusted earlier
-        for it: python-tuf verifies the metadata, each chunk is checked against its signed hash."""
+        the ones after it) in one round trip (``ZenohTransport.prefetch``); ``version``: the bootstrap
+        root's (python-tuf asks for the next one first). Nothing is trusted earlier for it: python-tuf
+        verifies the metadata, each chunk is checked against its signed hash."""
         now = self.clock()
         first = next((t for t in self.transports if self._eligible(t.name, now)), None)
         prefetch = getattr(first, "prefetch", None)
         if prefetch is None:
             return
-        try:
-            version = Metadata[Root].from_file(str(meta_dir / "root.json")).signed.version
-        except Exception:  # noqa: BLE001 - no cached root yet: the bootstrap one's
-            try:
-                version = Metadata[Root].from_bytes(self.tuf.root).signed.version  # type: ignore[union-attr]
-            except Exception:  # noqa: BLE001
-                return
         timeout = _expected_timeout(self.chunk_timeout_s, first.name)
         for f in (f"{version + 1}.root.json", "timestamp.json", "snapshot.json", "targets.json"):
             prefetch(METADATA_BASE + f, timeout)
