@@ -57,6 +57,8 @@ faults: []
 #   - {kind: outage, cav: cav-1, link: mmwave+wifi, after_bytes: 150000, duration_s: 3.0}
 #     (starts once the first link has delivered that many bytes down: mid-download)
 security:
+  cp: signed                # each CP message signed by its RSU's certificate, checked by the CAV
+                            # (testbed/nodes/cp_auth.py); plain: unsigned, for a side-by-side run
   operator_key: null        # null: a fresh Ed25519 key per run (RUN/keys/operator.pub)
   trust_key: null           # the public key CAVs trust; null: the operator key's
 cavs_per_process: 1         # CAVs hosted by one cav process (each keeps its own radio sessions)
