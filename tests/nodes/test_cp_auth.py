@@ -213,3 +213,27 @@ def test_one_encoding_per_signature_high_s_and_other_algorithms_are_refused(pki)
     other_alg[-80 + 5] = 1
     assert reason(v, bytes(other_alg)) == "signature"
     assert reason(v, good) is None
+
+
+# ---------------------------------------------------------------- the scenario's switch
+
+def _scenario(**blocks) -> dict:
+    return {"name": "cp-auth", "rsus": [{"id": "rsu-1", "intersection": 1, "density": "low"}],
+            "cavs": [{"id": "cav-1", "rsu": "rsu-1"}], **blocks}
+
+
+def test_security_cp_is_signed_by_default_and_its_keys_are_validated_by_name():
+    from testbed.errors import UserError
+    from testbed.runs.scenario import parse_scenario
+
+    scn = parse_scenario(_scenario(), source="s.yaml")
+    assert scn.cp.auth == "signed" and scn.cp.accept_age_s == A.DEFAULT_ACCEPT_AGE_S
+    assert scn.cp.skew_ms == A.DEFAULT_SKEW_S * 1e3 and scn.cp.replay_window == A.DEFAULT_REPLAY_WINDOW
+    assert parse_scenario(_scenario(security={"cp": "plain"}), source="s.yaml").cp.auth == "plain"
+    for blocks, where in (({"security": {"cp": "none"}}, "security.cp"),
+                          ({"cp": {"accept_age_s": 0.1}}, "cp.accept_age_s"),
+                          ({"cp": {"replay_window": 0}}, "cp.replay_window"),
+                          ({"cp": {"skew_ms": -1}}, "cp.skew_ms"),
+                          ({"cp": {"skew": 5}}, "skew")):
+        with pytest.raises(UserError, match=where.replace(".", r"\.")):
+            parse_scenario(_scenario(**blocks), source="s.yaml")
