@@ -394,3 +394,26 @@ def test_plain_cp_keeps_the_checks_that_need_no_signature(pki):
     assert d.deliver(unsigned(perceived(10), seq=900, sent_ns=now + S), now)[1]["reason"] == "future"
     assert d.deliver(unsigned(perceived(10), seq=901, sent_ns=now, rsu_id=2), now)[1]["reason"] == "wrong_rsu"
     assert d.deliver(unsigned(perceived(10), seq=902, sent_ns=now), now)[0] == "cp_rx"
+
+
+def test_rows_in_cp_rx_that_no_rsu_message_explains_are_left_out_of_every_cp_kpi(tmp_path):
+    """The table level, behind the CAV's checks (a run with ``security.cp: plain``, or rows written by
+    anything but the CAV's verifier): today's main measured every cp_rx row, so rows claiming sent
+    numbers with stamps 3.386 s old made the latency p50 3,386 ms, and rows with numbers the RSU
+    sent but the CAV never got raised the PDR. ``runs.measure`` now keeps only rows whose seq and
+    send stamp are a cp_tx row of the CAV's RSU: the KPIs are those of the genuine rows."""
+    from testbed.runs.measure import measure
+    from testbed.runs.reader import open_run
+    from tests.runs.test_measure import SEC, build_run, rx
+    from tests.runs.test_measure import T0 as RUN_T0
+
+    genuine = [rx(s, RUN_T0 + s * SEC // 10, 5.0) for s in range(20, 40) if s % 5]  # 16 of 20 in range
+    hostile = [rx(s, RUN_T0 + s * SEC // 10 - 3386 * MS, 3391.0) for s in range(20, 40)]  # stamps made up
+    hostile += [rx(s, RUN_T0 + s * SEC // 10 + 1, 5.0) for s in range(20, 40) if not s % 5]  # the lost ones, forged
+    clean = measure(open_run(build_run(tmp_path / "clean", cp_rx=genuine)))
+    attacked = measure(open_run(build_run(tmp_path / "attacked", cp_rx=genuine + hostile)))
+    assert attacked.cavs["cav-1"].unmatched_rx == len(hostile) == 24 and clean.cavs["cav-1"].unmatched_rx == 0
+    assert attacked.pdr == clean.pdr == 16 / 20
+    assert np.median(attacked.cp_latency_ms) == np.median(clean.cp_latency_ms) == 5.0
+    assert attacked.kpis()["cp.latency_ms"].stats() == clean.kpis()["cp.latency_ms"].stats()
+    assert "24 cp_rx rows no RSU message explains, left out" in attacked.kpis()["cp.latency_ms"].note
