@@ -334,3 +334,28 @@ def test_written_metadata_is_served_by_the_store(env):
             env.store.answer(bad)
     write_metadata(env.dir, {"timestamp.json": b"{}"})
     assert env.store.answer("tuf/timestamp.json") == b"{}"  # read at each request
+
+
+def _scenario(**over) -> dict:
+    return {"name": "t", "rsus": [{"id": "rsu-1", "intersection": 1, "density": "middle", "agents": "agents"}],
+            "cavs": [{"id": "cav-1", "rsu": "rsu-1", "direction": "right", "start_before_m": 45.0}], **over}
+
+
+def test_the_scenario_switch_and_limits_are_validated_on_load():
+    """``security.agents`` (tuf, the only distribution) and the download limits, with the key named."""
+    from testbed.errors import UserError
+    from testbed.runs.scenario import parse_scenario
+
+    scn = parse_scenario(_scenario())
+    assert scn.agents == "tuf" and scn.download.deadline_s == 30.0 and scn.download.min_rate_kbps == 500.0
+    assert scn.download.state_dir is None and scn.download.timestamp_expiry_s == 3600.0
+    scn = parse_scenario(_scenario(download={"deadline_s": 5, "min_rate_kbps": 0, "state_dir": "/var/lib/cav"},
+                                   security={"agents": "tuf"}))
+    assert scn.download.deadline_s == 5.0 and scn.download.min_rate_kbps == 0.0
+    assert scn.download.state_dir == "/var/lib/cav"
+    with pytest.raises(UserError, match="agents"):
+        parse_scenario(_scenario(security={"agents": "signed"}))
+    with pytest.raises(UserError, match="deadline_s"):
+        parse_scenario(_scenario(download={"deadline_s": 0}))
+    with pytest.raises(UserError, match="deadline"):
+        parse_scenario(_scenario(download={"deadlines": 3}))
