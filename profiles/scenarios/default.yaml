@@ -15,7 +15,7 @@ rsus:
   - id: rsu-1
     intersection: 1
     density: middle
-    agents: agents          # the shipped bundles; the RSU serves them signed with this run's operator key
+    agents: agents          # the shipped bundles; the RSU serves them with this run's TUF metadata
 cavs:                       # count: N and spacing_s: S replicate an entry as cav-1..cav-N
   - id: cav-1
     rsu: rsu-1
