@@ -421,14 +421,15 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (BUNDLE, "str", "", "the bundle asked for"),
         (CALL, "int", "", "the download call (1, and more when resumed)"),
         (NAME, "str", "", "the bundle (as the downloader names it)"),
-        (CHUNK, "int", "", "chunk number; -1 for the index"),
+        (CHUNK, "int", "", "chunk number; -1 for the index and each TUF metadata file (its key names it)"),
         (KEY, "str", "", "the key expression asked"),
         (TRANSPORT, "str", "", "the link that carried it"),
         (BYTES, "int", "B", "bytes received"),
         (T_REQUEST_NS, "int", "ns", "request"),
         (T_DONE_NS, "int", "ns", "reply complete (or given up)"),
         (ATTEMPT, "int", "", "attempt at this chunk"),
-        (OUTCOME, "str", "", "ok, timeout, unreachable, error, remote, bad_hash, short"),
+        (OUTCOME, "str", "", "ok, timeout, unreachable, error, remote, bad_hash, short, oversize (over its cap, "
+         "not read)"),
     )),
     TableSchema(LINK_STATE, "links node (node id: links)", "link state change", _cols(
         (T_NS, "int", "ns", "when it changed"),
