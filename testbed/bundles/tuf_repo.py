@@ -1,8 +1,8 @@
 """The operator's TUF repository for the agent stores: root, targets, snapshot, timestamp (python-tuf).
 
 Who does what: ``TufKeys.generate`` makes the four roles' Ed25519 signers
-(securesystemslib's ``CryptoSigner``; the operator's own key signs root and
-targets when the scenario names one); ``store_targets`` turns the bundles of an
+(securesystemslib's ``CryptoSigner``; the operator's own key signs every role
+when the caller gives one, see below); ``store_targets`` turns the bundles of an
 ``AgentStore`` into TUF targets; ``make_metadata`` signs the four metadata files
 (pure: bytes out, nothing written); ``publish_store`` writes them into the
 store's ``tuf/`` folder, where ``AgentStore.answer("tuf/<file>")`` serves them.
@@ -33,6 +33,12 @@ Why these choices (python-tuf's own habits, one line each):
   edited one fails its signature (``bad_signature``) and a validly signed one
   of another version fails its version (``mix_and_match``); the length caps
   the download.
+* with the operator's key, one key signs all four roles: the testbed signs
+  every role at staging, in one process, so separate keys would sit in the
+  same memory at the same moment and add nothing; a kept operator key makes
+  the same root each run, so a CAV's state folder that outlives runs keeps its
+  versions going forward across them (the orchestrator numbers each staging's
+  metadata by its time, in seconds). Without it, four fresh keys per run.
 * no private key is written anywhere: the signers live in memory for the
   staging and go with it; only public metadata reaches the run folder.
 """
@@ -112,9 +118,11 @@ class TufKeys:
 
     @classmethod
     def generate(cls, operator: Ed25519PrivateKey | None = None) -> TufKeys:
-        """Fresh Ed25519 signers in memory; ``operator`` (the operator's own key) signs root and targets."""
-        op = CryptoSigner(operator) if operator is not None else None
-        return cls(root=op or CryptoSigner.generate_ed25519(), targets=op or CryptoSigner.generate_ed25519(),
+        """Signers in memory: ``operator`` (the operator's own key) for every role, else four fresh keys."""
+        if operator is not None:
+            op = CryptoSigner(operator)
+            return cls(root=op, targets=op, snapshot=op, timestamp=op)
+        return cls(root=CryptoSigner.generate_ed25519(), targets=CryptoSigner.generate_ed25519(),
                    snapshot=CryptoSigner.generate_ed25519(), timestamp=CryptoSigner.generate_ed25519())
 
     def of(self, role: str) -> Signer:

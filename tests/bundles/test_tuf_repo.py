@@ -48,15 +48,16 @@ def test_targets_carry_length_hash_and_the_signed_chunk_index(store_dir):
         assert (store_dir / "tuf" / f).read_bytes() == data == store.answer(f"tuf/{f}")
 
 
-def test_the_operator_key_signs_root_and_targets_and_expiries_are_per_role(store_dir):
+def test_the_operator_key_signs_every_role_and_expiries_are_per_role(store_dir):
     op = Ed25519PrivateKey.generate()
     now = datetime(2026, 1, 1, tzinfo=timezone.utc)
     files = publish_store(store_dir, TufKeys.generate(op), chunk_size=16 * 1024, now=now,
                           expiry=Expiry(timestamp_s=60, snapshot_s=120, targets_s=3600, root_s=86400))
     root = Metadata[Root].from_bytes(files["root.json"])
     kid = SSlibKey.from_crypto(op.public_key()).keyid
-    assert root.signed.roles["root"].keyids == [kid] == root.signed.roles["targets"].keyids
-    assert kid not in root.signed.roles["timestamp"].keyids + root.signed.roles["snapshot"].keyids
+    assert all(root.signed.roles[r].keyids == [kid] for r in ("root", "targets", "snapshot", "timestamp"))
+    fresh = Metadata[Root].from_bytes(publish_store(store_dir, TufKeys.generate(), chunk_size=16 * 1024)["root.json"])
+    assert len({k for r in fresh.signed.roles.values() for k in r.keyids}) == 4  # no operator key: four fresh
     root.signed.verify_delegate("root", root.signed_bytes, root.signatures)  # self-signed
     assert not root.signed.consistent_snapshot
     exp = {f: json.loads(files[f])["signed"]["expires"] for f in ("timestamp.json", "snapshot.json",

@@ -359,3 +359,21 @@ def test_the_scenario_switch_and_limits_are_validated_on_load():
         parse_scenario(_scenario(download={"deadline_s": 0}))
     with pytest.raises(UserError, match="deadline"):
         parse_scenario(_scenario(download={"deadlines": 3}))
+
+
+def test_versions_go_forward_across_runs_with_a_kept_operator_key(env):
+    """``security.operator_key`` with ``download.state_dir``: each run's staging makes a new root of the
+    same key and numbers its metadata by its time; the CAV's state from run 1 accepts run 2, and run 1's
+    metadata replayed during run 2 is refused. Before: nothing was kept between runs."""
+    t1 = datetime.now(timezone.utc) - timedelta(minutes=30)
+    run1 = publish_store(env.dir, TufKeys.generate(env.operator), chunk_size=CHUNK, version=int(t1.timestamp()),
+                         now=t1)
+    assert env.downloader(trust=TufRoot(run1["root.json"], (env.operator.public_key(),))).download(NAME).ok
+    t2 = datetime.now(timezone.utc)
+    run2 = publish_store(env.dir, TufKeys.generate(env.operator), chunk_size=CHUNK, version=int(t2.timestamp()),
+                         now=t2)
+    trust2 = TufRoot(run2["root.json"], (env.operator.public_key(),))
+    assert run2["root.json"] != run1["root.json"] and env.downloader(trust=trust2).download(NAME).ok
+    env.link.serve = {f"tuf/{f}": run1[f] for f in ("timestamp.json", "snapshot.json", "targets.json")}
+    row = _refused(env, env.downloader(trust=trust2).download(NAME), "rollback", installed=True)
+    assert f"must be >= {int(t2.timestamp())}" in row["detail"]
