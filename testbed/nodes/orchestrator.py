@@ -221,8 +221,7 @@ def check_inputs(scn: Scenario, plan: Plan) -> None:
 def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[str, list[str]]]:
     """Copy each RSU's bundles into the run folder and publish their TUF metadata (``RUN/store/<rsu>/tuf/``).
 
-    The operator key signs root and targets, per-run keys snapshot and timestamp
-    (``testbed.bundles.tuf_repo``). A run folder never holds a private key: the signers live in
+    The operator key signs every role (``testbed.bundles.tuf_repo``). A run folder never holds a private key: the signers live in
     memory for the staging only; without ``security.operator_key`` the operator key is made in
     memory too and only its public half is written (``keys/operator.pub``); a run killed at any
     moment leaves no key behind. The CAVs start from ``keys/root.json`` (``plan.trust_root``) and
@@ -254,7 +253,10 @@ def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[st
             if sig.exists():
                 sig.unlink()
             staged[rid].append(bundle.name)
-        files = publish_store(dst, signers, chunk_size=plan.download.chunk_kib * 1024, expiry=expiry, now=now)
+        # numbered by the staging time (s): with a kept operator key, a CAV state folder that outlives
+        # runs sees versions go forward from run to run (testbed.bundles.tuf_repo)
+        files = publish_store(dst, signers, chunk_size=plan.download.chunk_kib * 1024, expiry=expiry, now=now,
+                              version=max(1, int(now.timestamp())))
         root = files["root.json"]
     (keys / "root.json").write_bytes(root)
     plan = dataclasses.replace(plan, trust_root=str(keys / "root.json"))
