@@ -249,9 +249,9 @@ class Scenario:
     drive: DriveSpec = field(default_factory=DriveSpec)
     faults: tuple[FaultSpec, ...] = ()
     operator_key: str | None = None
-    """The operator's Ed25519 private key: it signs the TUF root and targets metadata of the agent
-    stores (``testbed.bundles.tuf_repo``); None: a fresh key per run, made in memory (only its public
-    half is written, ``RUN/keys/operator.pub``). Snapshot and timestamp keys are always per run."""
+    """The operator's Ed25519 private key: it signs the TUF metadata of the agent stores, every role
+    (``testbed.bundles.tuf_repo``); None: a fresh key per run, made in memory (only its public half is
+    written, ``RUN/keys/operator.pub``)."""
     trust_key: str | None = None
     """Public key the CAVs pin: the trusted TUF root must be signed by it; None: the operator key's
     (a test of refusal names another)."""
