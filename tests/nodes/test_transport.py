@@ -202,3 +202,14 @@ def test_the_distribution_bench_downloads_over_both_paths():
     assert tuf["n"] == signed["n"] == 1 and tuf["image_bytes"] == signed["image_bytes"]
     assert tuf["requests"] > signed["requests"]  # the metadata files
     assert 0 < tuf["last_byte_p50_ms"] <= tuf["loaded_p50_ms"]
+
+
+def test_the_download_bench_command_runs(capsys):
+    import json as _json
+
+    from testbed.cli import main
+
+    assert main(["agents", "download-bench", "--repeat", "1", "--json"]) == 0
+    out = _json.loads(capsys.readouterr().out)
+    assert set(out["paths"]) == {"tuf", "signed"} and out["repeat"] == 1
+    assert main(["agents", "download-bench", "--repeat", "0"]) == 2
