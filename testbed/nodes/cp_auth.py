@@ -306,6 +306,12 @@ class CpSigner:
         self._prefix = cpm.TRAILER.pack(cpm.TRAILER_MAGIC, cpm.TRAILER_VERSION, cpm.SIG_ECDSA_P256, 0, self.digest,
                                         bytes(cpm.SIGNATURE_BYTES))[:cpm.TRAILER_SIGNED_PREFIX]
 
+    def warm(self) -> None:
+        """Sign a throwaway: after 100 ms idle (a 10 Hz RSU) a P-256 signature costs ~200 us on this host,
+        right after another ~40 (OpenSSL's tables are back in the cache; docs/kpi.md). The RSU calls this
+        before it stamps a message, so the signature inside the measured latency is the warm one."""
+        self.key.sign(b"warm", _ECDSA)
+
     def sign_into(self, buf: bytearray) -> None:
         """Write the trailer into the last 80 bytes of ``buf`` and sign everything before the signature.
         Call it after ``cp_message.stamp``: the signature covers the stamp."""
@@ -674,6 +680,94 @@ def bench(messages: int = 2000, objects: Sequence[int] = (0, 10, 50)) -> list[di
     return out
 
 
+def bench_cold(messages: int = 100, idle_s: float = 0.05) -> dict:
+    """The signature after ``idle_s`` of idleness (a 10 Hz RSU's case), without and with
+    :meth:`CpSigner.warm` just before it (us, medians over ``messages``)."""
+    import time
+
+    now = time.time()
+    root_key, root = make_root(now, 600.0)
+    key = new_key()
+    signer = CpSigner(key, issue_rsu_cert(root_key, root, "rsu-1", 1, key.public_key(), now, 600.0))
+    msg = cpm.CpMessage(rsu_id=1, frame=1, seq=1, t=1.0)
+    cold, warmed = [], []
+    for _ in range(messages):
+        for out, warm in ((cold, False), (warmed, True)):
+            time.sleep(idle_s)
+            buf = cpm.encode(msg, signed=True)
+            if warm:
+                signer.warm()
+            t0 = time.perf_counter_ns()
+            signer.sign_into(buf)
+            out.append((time.perf_counter_ns() - t0) / 1e3)
+    return {"idle_s": idle_s, "sign_cold_us": float(np.median(cold)), "sign_after_warm_us": float(np.median(warmed))}
+
+
+def bench_paired(messages: int = 1000, objects: int = 10, gap_s: float = 0.05) -> dict:
+    """CP latency signed against plain, message by message over one zenoh ``udp/`` session pair on
+    loopback (no emulated link; the low-latency transport, as default CP), through the RSU's real send
+    path (``RsuLogic.send``, a signer or none), alternating which goes first: publish stamp to receipt,
+    p50 of each and their difference (ms). Needs zenoh (imported here: the module stays pure)."""
+    import tempfile
+    import time
+
+    from testbed.nodes import bus
+    from testbed.nodes.pki import RunSecrets
+    from testbed.nodes.rsu_logic import RsuConfig, RsuLogic
+    from testbed.twin.frame import PerceivedFrame
+
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "s").mkdir(mode=0o700)
+        st = stage_cp_pki({"rsu-1": 1}, Path(tmp) / "p", RunSecrets(Path(tmp) / "s").write, time.time(), 600.0)
+        signer = load_signer(st.keys["rsu-1"], st.certs["rsu-1"])
+    ports = bus.reserve_ports(1)
+    ep = bus.endpoint("udp", ports[0])
+    lat: dict[bool, list[float]] = {True: [], False: []}
+
+    def on_cp(sample) -> None:
+        t = time.time_ns()
+        b = sample.payload.to_bytes()
+        lat[bool(b[cpm.FLAGS_OFFSET] & cpm.FLAG_SIGNED)].append(
+            (t - int.from_bytes(b[cpm.SEND_TIME_OFFSET:cpm.SEND_TIME_OFFSET + 8], "little")) / 1e6)
+
+    pub_s = bus.peer([ep], lowlatency=True)
+    sub_s = bus.client_via(ep, lowlatency=True)
+    try:
+        sub = sub_s.declare_subscriber("ldt/bench/cp", on_cp)
+        pub = bus.datagram_publisher(pub_s, "ldt/bench/cp")
+        time.sleep(1.0)
+        z = np.zeros(objects)
+        f = PerceivedFrame(t=1.0, frame=1, rsu_id="rsu-1", track_id=np.arange(objects, dtype=np.int64),
+                           category=np.zeros(objects, np.int8), length=z + 4.5, width=z + 1.8, x=z + 1.0, y=z,
+                           yaw=z, v=z, v_lon=z, v_lat=z)
+        logics = {True: RsuLogic(RsuConfig(numeric_id=1, origin_xy=(0.0, 0.0), signer=signer)),
+                  False: RsuLogic(RsuConfig(numeric_id=1, origin_xy=(0.0, 0.0)))}
+        for i in range(messages):
+            for signed in ((True, False) if i % 2 else (False, True)):
+                lg = logics[signed]
+                out = lg.encode(f)
+                t = time.time_ns()
+                pub.put(lg.send(out, t, world_frame=1, run_t=1.0, world_wall_ns=t).data)
+                time.sleep(gap_s)
+        time.sleep(0.5)
+        sub.undeclare()
+        pub.undeclare()
+    finally:
+        sub_s.close()
+        pub_s.close()
+        bus.release_ports(ports)
+    p50 = {k: float(np.median(v)) if v else None for k, v in lat.items()}
+    return {"messages": messages, "objects": objects, "received_signed": len(lat[True]),
+            "received_plain": len(lat[False]), "p50_signed_ms": p50[True], "p50_plain_ms": p50[False],
+            "delta_p50_ms": None if None in p50.values() else p50[True] - p50[False]}
+
+
 if __name__ == "__main__":
-    for row in bench():
-        print(row)
+    import sys
+
+    if "--paired" in sys.argv:
+        print(bench_paired())
+    else:
+        for row in bench():
+            print(row)
+        print(bench_cold())

@@ -150,6 +150,8 @@ class RsuLogic:
                                  origin_xy=c.origin_xy, signed=signed)
         else:
             buf = cpm.encode(msg, signed=signed)
+        if signed:
+            c.signer.warm()  # before the stamp: the signature after it is the warm one (cp_auth.CpSigner.warm)
         return CpOut(seq=self.seq, frame=msg.frame, objects=len(frame), buf=buf)
 
     def send(self, out: CpOut, send_ns: int, *, world_frame: int, run_t: float, world_wall_ns: int) -> Send:
