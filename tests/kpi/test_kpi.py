@@ -479,10 +479,10 @@ def test_a_real_run_at_25_mbps_is_judged_on_its_sensor_stream(tmp_path, capsys):
     v = {x["id"]: x for x in data["verdicts"]}
     rate = v["ssms.peak_data_rate"]
     assert rate["kpi"] == "cp.data_rate_mbps" and rate["verdict"] in (PASS, FAIL) and rate["measured_n"] > 0
-    assert "sensor data frames (312,504 B) at" in rate["measured_what"]
+    assert "sensor data frames (312,584 B) at" in rate["measured_what"]
     offered = float(rate["measured_what"].split(" B) at ")[1].split(" Mbit/s offered")[0])
     assert offered > 20.0  # 25 Mbit/s less the frames a late world step did not make
     assert rate["information"].startswith("link.wifi_capacity_mbps ")
     for rid in ("ssms.latency", "ssms.reliability"):
-        assert "sensor data frames (312,504 B)" in v[rid]["measured_what"]
+        assert "sensor data frames (312,584 B)" in v[rid]["measured_what"]
     print({k: (x["verdict"], x["judged"], x["reason"]) for k, x in v.items()}, rate["information"])

@@ -36,6 +36,8 @@ SCENARIO = {
     "rsus": [{"id": "rsu-1", "intersection": 1, "density": "low"}],
     "cavs": [{"id": "cav-1", "rsu": "rsu-1", "depart_s": 0.0, "start_before_m": 26.0}],
     "cp": {"probe_seconds": 0.0, "direct_mirror": False},
+    # the test plays the RSU and the world with sessions of its own: an open bus, plain CP
+    "security": {"bus": "open", "cp": "plain"},
 }
 
 #: the frozen peer: the Wi-Fi radio's far end, the RSU's liveliness token and CP (empty) at 10 Hz

@@ -90,11 +90,18 @@ def hostile_publisher(run_dir: Path, sent: list) -> None:
     plan = read_plan(run_dir)
     rsu = plan.rsus["rsu-1"]
     session = None
+    # a closed bus (the default) refuses a session without the run's credentials: a few tries, then
+    # the publisher records that it never got in
+    if plan.bus.mode == "closed":
+        end = min(end, time.monotonic() + 5.0)
     while session is None and time.monotonic() < end:
         try:
             session = bus.client_via(rsu.direct_listen, timeout_ms=500)
         except zenoh.ZError:
             time.sleep(0.3)
+    if session is None:
+        sent.append("refused")
+        return
     rng = np.random.default_rng(0)
     good = cpm.encode(cpm.CpMessage(rsu_id=1, frame=1, seq=1, t=0.0, origin_x=0.0, origin_y=0.0, send_time_ns=1))
     bad_version = bytearray(good)
@@ -156,12 +163,12 @@ def test_default_like_run_measures_cp_and_downloads_the_agent(tmp_path):
     down_udp = log[(log["direction"] == "down") & (log["fate"] == "delivered") & log["flow"].str.startswith("udp")]
     rx = read_table(run_dir, "cp_rx")
     assert len(rx) <= len(down_udp[down_udp["bytes"] >= cpm.HEADER_BYTES])
-    # malformed CP from a hostile publisher: dropped and counted, the subscriber kept going
-    rej = read_table(run_dir, "cp_rejects")
-    assert sent and len(rej) > 0
-    assert set(rej["reason"]) <= set(cpm.DECODE_REASONS)
-    assert {"truncated", "version", "magic"} <= set(rej["reason"])
-    assert rx["recv_ns"].max() > rej["recv_ns"].min()
+    # a publisher without the run's credentials never got a session (the closed bus), so nothing it
+    # made reached the CAV: no CP refused, none unexplained (malformed CP from a credentialed peer:
+    # tests/security/test_cp_auth.py, at the CAV's checks)
+    assert sent == ["refused"]
+    assert not (run_dir / "tables" / "cp_rejects").exists() or read_table(run_dir, "cp_rejects").empty
+    assert s["cavs"]["cav-1"].get("unmatched_rx", 0) == 0
     # the capacity probe measured the Wi-Fi link (trace mean 32.1 Mbps; its 1 s windows >= 26)
     assert 18.0 < s["capacity"]["mbps"] < 40.0
     # the agent came over mmWave, verified and loaded, and drove inside the local range
@@ -205,7 +212,7 @@ def test_faults_outage_mid_download_rsu_killed(tmp_path):
     # nothing fetched twice beyond what was in flight when the links went down
     chunks = read_table(run_dir, "download_chunks")
     ok = chunks[chunks["outcome"] == "ok"]
-    assert ok["chunk"].is_unique
+    assert ok[ok["chunk"] >= 0]["chunk"].is_unique  # chunk -1: the TUF metadata, asked again per call
     # the RSU was killed mid-stream: the CAV noticed within one control period and fell back
     kill_ns = next(f["t_ns"] for f in meta["faults_fired"] if f.get("node") == "rsu-1")
     st = read_table(run_dir, "cav_state").sort_values("wall_ns")
@@ -229,7 +236,7 @@ def test_a_bundle_signed_by_another_key_is_refused(tmp_path):
     result = run(tmp_path, data)
     assert result.status == "completed", result.error
     rx = read_table(result.run_dir, "cp_rx")
-    assert len(rx) > 5 and (rx["bytes"] == cpm.HEADER_BYTES + 2000 * cpm.POINT_BYTES).all()
+    assert len(rx) > 5 and (rx["bytes"] == cpm.HEADER_BYTES + 2000 * cpm.POINT_BYTES + cpm.TRAILER_BYTES).all()
     (dl,) = result.summary["downloads"]
     assert not dl["ok"] and dl["reason"] == "wrong_key"
     assert result.summary["control"]["local_mode_steps"] == 0  # stayed on the onboard planner
