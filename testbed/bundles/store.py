@@ -102,7 +102,7 @@ INDEX_FORMAT = "ldt-agent-transfer-index"
 INDEX_VERSION = 1
 #: the longest bundle name (a zenoh key chunk, a file name)
 MAX_NAME = 100
-NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,%d}" % (MAX_NAME - 1))
+NAME_RE = re.compile(rf"[A-Za-z0-9][A-Za-z0-9._-]{{0,{MAX_NAME - 1}}}")
 #: the store's folder of TUF metadata (never a bundle)
 TUF_DIR = "tuf"
 #: the metadata files a store answers under ``tuf/``
@@ -184,7 +184,8 @@ class AgentStore:
             if p.name.startswith(".") or not p.is_dir() or p.name == TUF_DIR:
                 continue
             if not NAME_RE.fullmatch(p.name):
-                self._skip(p.name, f"name {p.name!r} is not [A-Za-z0-9][A-Za-z0-9._-]* of at most {MAX_NAME} characters")
+                self._skip(p.name,
+                           f"name {p.name!r} is not [A-Za-z0-9][A-Za-z0-9._-]* of at most {MAX_NAME} characters")
                 continue
             try:
                 checked = check_bundle(p)

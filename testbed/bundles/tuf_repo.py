@@ -48,15 +48,15 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from securesystemslib.signer import CryptoSigner, Signer, SSlibKey
 from tuf.api.metadata import (
-    MetaFile,
     Metadata,
+    MetaFile,
     Root,
     Snapshot,
     TargetFile,
@@ -171,7 +171,7 @@ def make_metadata(keys: TufKeys, targets: Mapping[str, TargetFile], *, version: 
     are the same bytes). ``version``: of targets, snapshot and timestamp; ``now``: the signing time (UTC)."""
     if version < 1 or root_version < 1:
         raise UserError(f"make_metadata: versions start at 1 (version {version}, root_version {root_version})")
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     root = Root(version=root_version, expires=_expires(now, expiry.root_s), consistent_snapshot=False)
     for role in ROLES:
         root.add_key(public_key_of(keys.of(role)), role)

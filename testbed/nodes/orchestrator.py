@@ -221,8 +221,8 @@ def check_inputs(scn: Scenario, plan: Plan) -> None:
 def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[str, list[str]]]:
     """Copy each RSU's bundles into the run folder and publish their TUF metadata (``RUN/store/<rsu>/tuf/``).
 
-    The operator key signs every role (``testbed.bundles.tuf_repo``). A run folder never holds a private key: the signers live in
-    memory for the staging only; without ``security.operator_key`` the operator key is made in
+    The operator key signs every role (``testbed.bundles.tuf_repo``). A run folder never holds a
+    private key: the signers live in memory for the staging only; without ``security.operator_key`` the operator key is made in
     memory too and only its public half is written (``keys/operator.pub``); a run killed at any
     moment leaves no key behind. The CAVs start from ``keys/root.json`` (``plan.trust_root``) and
     pin ``plan.trust``. Returns the plan and the bundles staged per RSU."""
@@ -239,7 +239,7 @@ def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[st
     signers = TufKeys.generate(key)
     expiry = Expiry(timestamp_s=plan.download.timestamp_expiry_s, snapshot_s=plan.download.timestamp_expiry_s,
                     targets_s=plan.download.targets_expiry_s)
-    now = _dt.datetime.now(_dt.timezone.utc)  # one signing time: every store's root is the same bytes
+    now = _dt.datetime.now(_dt.UTC)  # one signing time: every store's root is the same bytes
     staged: dict[str, list[str]] = {}
     root = b""
     for rid, rsu in plan.rsus.items():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
@@ -50,7 +50,7 @@ def test_targets_carry_length_hash_and_the_signed_chunk_index(store_dir):
 
 def test_the_operator_key_signs_every_role_and_expiries_are_per_role(store_dir):
     op = Ed25519PrivateKey.generate()
-    now = datetime(2026, 1, 1, tzinfo=timezone.utc)
+    now = datetime(2026, 1, 1, tzinfo=UTC)
     files = publish_store(store_dir, TufKeys.generate(op), chunk_size=16 * 1024, now=now,
                           expiry=Expiry(timestamp_s=60, snapshot_s=120, targets_s=3600, root_s=86400))
     root = Metadata[Root].from_bytes(files["root.json"])
