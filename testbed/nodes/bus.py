@@ -102,7 +102,7 @@ from testbed.runs.scenario import LOWLATENCY_MAX_BYTES
 
 __all__ = ["peer", "client_via", "router", "start_closing", "still_closing", "free_port", "free_udp_port",
            "reserve_ports", "release_ports", "endpoint", "K", "LOWLATENCY_MAX_BYTES", "Identity",
-           "use_identity", "current_identity", "identity_for", "access_control"]
+           "use_identity", "current_identity", "identity_for", "access_control", "RX_MAX_MESSAGE_BYTES"]
 
 
 
@@ -148,6 +148,13 @@ class K:
 
 #: batches of the transmission queue at the data priority (zenoh's maximum; its default is 2)
 TX_DATA_BATCHES = 16
+
+#: the largest message a CAV's client session reassembles (zenoh's ``transport/link/rx/max_message_size``,
+#: its defragmentation buffer; default 1 GiB): a larger fragmented message is dropped by zenoh as its
+#: fragments arrive, not buffered whole. It must exceed every legitimate reply or put a CAV receives: a
+#: download chunk (``download.chunk_kib``, at most 16 MiB by the scenario's validation; 256 KiB by default)
+#: and a raw point-cloud CP frame (``cp_message.MAX_RAW_MESSAGE_BYTES``, 16 MiB, plus its signature).
+RX_MAX_MESSAGE_BYTES = 32 * 1024 * 1024
 
 
 def _config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (),
@@ -341,12 +348,17 @@ def router(listen: Iterable[str]) -> zenoh.Session:
     return zenoh.open(_config("router", listen))
 
 
-def client_via(endpoint_: str, timeout_ms: int = 2000, lowlatency: bool = False) -> zenoh.Session:
+def client_via(endpoint_: str, timeout_ms: int = 2000, lowlatency: bool = False,
+               max_message_bytes: int = RX_MAX_MESSAGE_BYTES) -> zenoh.Session:
     """A client session whose only path is ``endpoint_`` (a link relay's listen address).
 
     ``lowlatency``: ask for the low-latency transport (messages up to ``LOWLATENCY_MAX_BYTES``).
+    ``max_message_bytes``: the largest message it reassembles (``RX_MAX_MESSAGE_BYTES``): a reply
+    padded to hundreds of MB is dropped fragment by fragment instead of filling the CAV's memory
+    before the transport's own reply cap (``ZenohTransport.fetch``'s ``max_bytes``) sees its length.
     Raises zenoh.ZError when it cannot connect (the link is down or the far end is not up)."""
     c = _config("client", (), [endpoint_], lowlatency)
+    c.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
     c.insert_json5("connect/timeout_ms", str(int(timeout_ms)))
     c.insert_json5("connect/exit_on_failure", "true")
     return zenoh.open(c)

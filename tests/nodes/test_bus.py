@@ -231,3 +231,36 @@ def test_lowlatency_is_per_transport_and_does_not_fragment():
     finally:
         for s in reversed(sessions):
             s.close()
+
+
+def test_a_cav_session_drops_a_reply_over_its_receive_bound():
+    """A reply larger than the client's ``max_message_bytes`` never reaches the caller: zenoh drops
+    the fragmented message at reassembly instead of buffering it whole. Before the bound, a CAV's
+    session took zenoh's default of 1 GiB, so a store padding a chunk to 200 MB had it received in
+    full (629 MB for the issue's over-size chunk) before the transport's own cap could refuse it.
+    The default bound is above every legitimate reply (a chunk of up to 16 MiB, a raw CP frame)."""
+    import os
+
+    from testbed.nodes.cp_message import MAX_RAW_MESSAGE_BYTES
+
+    assert bus.RX_MAX_MESSAGE_BYTES > MAX_RAW_MESSAGE_BYTES + 64 * 1024  # a signed raw frame fits
+    assert bus.RX_MAX_MESSAGE_BYTES > 16384 * 1024 + 64 * 1024  # the scenario's largest chunk_kib fits
+    port = bus.free_port()
+    sizes = {"small": 300 * 1024, "big": 3 * 1024 * 1024}
+    rsu = bus.peer([bus.endpoint("tcp", port)])
+    q = rsu.declare_queryable("ag/**", lambda query: query.reply(
+        query.key_expr, os.urandom(sizes[str(query.key_expr).rsplit("/", 1)[-1]])))
+    try:
+        cav = bus.client_via(bus.endpoint("tcp", port), max_message_bytes=1024 * 1024)
+        try:
+            (reply,) = list(cav.get("ag/small", timeout=5.0))
+            assert len(reply.ok.payload.to_bytes()) == sizes["small"]  # under the bound: delivered
+            got = [r for r in cav.get("ag/big", timeout=1.0) if r.ok is not None]
+            assert got == []  # over it: dropped while reassembling
+            (reply,) = list(cav.get("ag/small", timeout=5.0))  # and the session still serves
+            assert len(reply.ok.payload.to_bytes()) == sizes["small"]
+        finally:
+            cav.close()
+    finally:
+        q.undeclare()
+        rsu.close()
