@@ -31,8 +31,10 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
                              description="Run one node of a planned run: world (SUMO twin), links (every relay), "
                              "cloud, rsu or cav; ldt run starts these (by hand, give the plan.json of a run folder). "
                              "'ldt node bench' measures CP latency, PDR and download time against the configured "
-                             "links for 1-20 CAVs and 1-50 objects per frame, and prints a table.")
-    node.add_argument("role", choices=ROLES + ("bench",))
+                             "links for 1-20 CAVs and 1-50 objects per frame, with issue 17's security on and off side by side, and "
+                             "prints a table. 'ldt node download-bench' downloads a bundle over TUF and over the "
+                             "signed index on loopback (no link), interleaved.")
+    node.add_argument("role", choices=ROLES + ("bench", "download-bench"))
     node.add_argument("--plan", help="the run's plan.json (roles)")
     node.add_argument("--id", help="node id (world-<rsu>, links, cloud, <rsu>, <cav or cav group>)")
     node.add_argument("--cavs", help="cav role: comma-separated CAV ids this process hosts (default: --id); "
@@ -48,7 +50,10 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
                       "for (default 6)")
     node.add_argument("--warm-probe-hz", type=float, default=200.0,
                       help="bench: rate of the extra 1-CAV CP row that keeps the host awake (0: none; default 200)")
-    node.add_argument("--json", action="store_true", help="bench: print the result as JSON")
+    node.add_argument("--json", action="store_true", help="bench, download-bench: print the result as JSON")
+    node.add_argument("--bundle", default="agents/intersection-1-right",
+                      help="download-bench: bundle folder (default: %(default)s)")
+    node.add_argument("--repeat", type=int, default=20, help="download-bench: downloads per path (default 20)")
     node.set_defaults(handler=cmd_node)
 
 
@@ -115,11 +120,33 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_download_bench(args: argparse.Namespace) -> int:
+    """TUF against the signed index on loopback (``transport.bench_distribution``): the paths' own cost."""
+    from testbed.nodes.transport import bench_distribution
+
+    if args.repeat < 1:
+        raise UserError(f"--repeat {args.repeat}: at least 1")
+    if not 4 <= args.chunk_kib <= 16384:
+        raise UserError(f"--chunk-kib {args.chunk_kib}: allowed 4-16384")
+    res = bench_distribution(args.bundle, repeat=args.repeat, chunk_kib=args.chunk_kib)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print(f"{res['bundle']}: {args.repeat} downloads per path, {res['chunk_kib']} KiB chunks, zenoh on loopback")
+    print(f"{'path':8} {'requests':>8} {'bytes':>8} {'last byte p50':>14} {'max':>8} {'loaded p50':>11} {'max':>8}")
+    for mode, r in res["paths"].items():
+        print(f"{mode:8} {r['requests']:8d} {r['bytes']:8d} {r['last_byte_p50_ms']:11.2f} ms {r['last_byte_max_ms']:8.2f} "
+              f"{r['loaded_p50_ms']:8.2f} ms {r['loaded_max_ms']:8.2f}")
+    return 0
+
+
 def cmd_node(args: argparse.Namespace) -> int:
     from testbed.nodes.runtime import NodeContext
 
     if args.role == "bench":
         return cmd_bench(args)
+    if args.role == "download-bench":
+        return cmd_download_bench(args)
     if not args.plan or not args.id:
         raise UserError(f"ldt node {args.role} needs --plan and --id (ldt run gives them)")
     ctx = NodeContext(args.plan, args.id, args.role)

@@ -118,17 +118,6 @@ def register(groups: argparse._SubParsersAction) -> None:
     sg.add_argument("--json", action="store_true")
     sg.set_defaults(handler=cmd_sign)
 
-    db = sub.add_parser("download-bench", help="an agent download over TUF and over the signed index, side by side",
-                        description="Download a bundle REPEAT times per path over a real zenoh session on "
-                        "loopback (no link emulation: the paths' own cost): TUF (root, timestamp, snapshot, "
-                        "targets, then the image through python-tuf) and the Ed25519 signed-index path, "
-                        "interleaved; each from an empty CAV state.")
-    db.add_argument("--bundle", default="agents/intersection-1-right", help="bundle folder (default: %(default)s)")
-    db.add_argument("--repeat", type=int, default=20)
-    db.add_argument("--chunk-kib", type=int, default=256)
-    db.add_argument("--json", action="store_true")
-    db.set_defaults(handler=cmd_download_bench)
-
     bench = sub.add_parser("bench", help="TD3+BC training throughput against d3rlpy, inference latency",
                            description="Gradient steps per second (batch 256, 256x256, obs 36, act 3) of this "
                            "TD3+BC and d3rlpy's TD3PlusBC side by side in one run, and the CAV's inference time.")
@@ -397,23 +386,6 @@ def cmd_sign(args: argparse.Namespace) -> int:
     else:
         for s in signed:
             print(f"signed {s['bundle']}: {s['signature']} (key id {kid[:16]}...)")
-    return 0
-
-
-def cmd_download_bench(args: argparse.Namespace) -> int:
-    from testbed.nodes.transport import bench_distribution
-
-    if args.repeat < 1:
-        raise UserError(f"--repeat {args.repeat}: at least 1")
-    res = bench_distribution(args.bundle, repeat=args.repeat, chunk_kib=args.chunk_kib)
-    if args.json:
-        print(json.dumps(res, indent=2))
-        return 0
-    print(f"{res['bundle']}: {args.repeat} downloads per path, {res['chunk_kib']} KiB chunks, zenoh on loopback")
-    print(f"{'path':8} {'requests':>8} {'bytes':>8} {'last byte p50':>14} {'max':>8} {'loaded p50':>11} {'max':>8}")
-    for mode, r in res["paths"].items():
-        print(f"{mode:8} {r['requests']:8d} {r['bytes']:8d} {r['last_byte_p50_ms']:11.2f} ms {r['last_byte_max_ms']:8.2f} "
-              f"{r['loaded_p50_ms']:8.2f} ms {r['loaded_max_ms']:8.2f}")
     return 0
 
 

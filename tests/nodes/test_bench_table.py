@@ -93,3 +93,14 @@ def test_table_shows_the_paired_figure_beside_the_difference_of_medians():
     result = {"cp": [row], "downloads": [], "wifi": "w", "mmwave": "m", "seconds": 5.0}
     (line,) = [ln for ln in format_table(result).splitlines() if "+0.52" in ln]
     assert "+0.43" in line.split()
+
+
+def test_the_download_bench_is_a_node_command_and_no_longer_an_agents_one(capsys):
+    """It measures the nodes' transport, so it lives in the node CLI (rl never imports nodes)."""
+    from testbed.cli import main
+
+    assert main(["node", "download-bench", "--repeat", "0"]) == 2
+    assert "--repeat 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["agents", "download-bench", "--repeat", "1"])
+    assert e.value.code == 2
