@@ -57,6 +57,9 @@ faults: []
 #   - {kind: outage, cav: cav-1, link: mmwave+wifi, after_bytes: 150000, duration_s: 3.0}
 #     (starts once the first link has delivered that many bytes down: mid-download)
 security:
+  bus: closed               # mutual TLS, passwords and access control per role on every endpoint
+                            # (testbed/nodes/pki.py, bus.py); open: today's plain transport, to compare
+  agents: tuf               # agents over The Update Framework (testbed/bundles/tuf_repo.py)
   cp: signed                # each CP message signed by its RSU's certificate, checked by the CAV
                             # (testbed/nodes/cp_auth.py); plain: unsigned, for a side-by-side run
   operator_key: null        # null: a fresh Ed25519 key per run (RUN/keys/operator.pub)
