@@ -42,7 +42,13 @@ Reply sizes: ``fetch(key, timeout_s, max_bytes)`` looks at a reply's length
 answers an over-size reply with ``TransportError(kind="oversize")``: a chunk
 padded to hundreds of MB, or an index or metadata file of 512 MB, is dropped
 unread (zenoh itself still received it; its own ``max_message_size`` bounds
-that, on the session's configuration).
+that, on the session's configuration: ``bus.RX_MAX_MESSAGE_BYTES``).
+
+Who asks: with ``client`` (the CAV's id) every query carries ``?cav=<id>``
+(index, chunks, TUF metadata), so that the RSU's per-client bound on
+concurrent queries (``testbed.nodes.limits``) counts each CAV on its own;
+without it all CAVs would be one anonymous client and share one bound. The
+parameter is not part of the key: the store answers the same path.
 """
 
 from __future__ import annotations
@@ -88,8 +94,10 @@ class ZenohTransport:
     """``download.Transport`` over ``session_of()`` (None while the radio is down)."""
 
     def __init__(self, name: str, session_of: Callable[[float], zenoh.Session | None], prefix: str,
-                 depth: int = 2, why_down: Callable[[], str] = lambda: "no session") -> None:
+                 depth: int = 2, why_down: Callable[[], str] = lambda: "no session",
+                 client: str | None = None) -> None:
         self.name = name
+        self.client = client  # the CAV's id, named in every query (``cav=``; see the module doc)
         self.session_of = session_of
         self.prefix = prefix
         self.depth = int(depth)
@@ -99,7 +107,10 @@ class ZenohTransport:
 
     def _issue(self, session: zenoh.Session, key: str, timeout_s: float) -> _Replies:
         replies = _Replies()
-        session.get(f"{self.prefix}/{key}", replies.handler(), timeout=timeout_s,
+        selector = f"{self.prefix}/{key}"
+        if self.client:
+            selector += (";" if "?" in key else "?") + f"cav={self.client}"
+        session.get(selector, replies.handler(), timeout=timeout_s,
                     consolidation=zenoh.ConsolidationMode.NONE)
         return replies
 

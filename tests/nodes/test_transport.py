@@ -213,3 +213,49 @@ def test_the_download_bench_command_runs(capsys):
     out = _json.loads(capsys.readouterr().out)
     assert set(out["paths"]) == {"tuf", "signed"} and out["repeat"] == 1
     assert main(["agents", "download-bench", "--repeat", "0"]) == 2
+
+
+def test_every_query_names_its_cav_so_the_rsu_bounds_each_cav_apart():
+    """With ``client`` each query (TUF metadata, index, chunks, pipelined ones too) carries
+    ``cav=<id>``, and the RSU's limiter (what ``RsuNode._on_agents`` calls with the query's
+    parameters) sees two CAVs as two clients. Before, queries named nobody: every CAV was the one
+    anonymous client, and one CAV's download could use up the per-client bound of all."""
+    from testbed.nodes.limits import ANONYMOUS, RsuServices
+    from testbed.runs.plan import LimitsPlan
+
+    session = bus.peer([bus.endpoint("tcp", bus.free_port())])
+    services = RsuServices(LimitsPlan(), now=0.0)
+    seen: list[tuple[str, str]] = []
+    lock = threading.Lock()
+
+    def on_query(query) -> None:
+        ticket = services.admit_query(query.parameters, None, 0.0)
+        client = getattr(ticket, "client", "refused")
+        if hasattr(ticket, "client"):
+            services.agents.release(ticket)
+        with lock:
+            seen.append((str(query.key_expr), client))
+        query.reply(query.key_expr, b"x")
+
+    queryable = session.declare_queryable("ldt/rsu/r/agents/**", on_query)
+    try:
+        cavs = {c: ZenohTransport("mmwave", lambda _t: session, "ldt/rsu/r/agents", depth=1, client=c)
+                for c in ("cav-1", "cav-2")}
+        anon = ZenohTransport("mmwave", lambda _t: session, "ldt/rsu/r/agents", depth=0)
+        for c, tr in cavs.items():
+            assert tr.fetch("tuf/timestamp.json", 2.0) == b"x"
+            assert tr.fetch("a/index", 2.0) == b"x"
+            assert tr.fetch("a/chunk/0", 2.0) == b"x"  # and chunk 1, sent ahead
+        assert anon.fetch("a/index", 2.0) == b"x"
+        wait_until(lambda: len(seen) == 9, 10.0, "every query to reach the queryable")
+        with lock:
+            got = list(seen)
+        p = "ldt/rsu/r/agents/"
+        # the parameter is not part of the key: the store answers the same paths
+        assert sorted(k for k, _ in got) == sorted([p + "tuf/timestamp.json", p + "a/index", p + "a/chunk/0",
+                                                    p + "a/chunk/1"] * 2 + [p + "a/index"])
+        assert sorted(c for _, c in got) == ["-"] + ["cav-1"] * 4 + ["cav-2"] * 4
+        assert ANONYMOUS == "-"
+    finally:
+        queryable.undeclare()
+        session.close()
