@@ -43,6 +43,15 @@ Order of work in ``download(name)`` with a ``TufRoot`` (the distribution of a ru
    only then renamed to ``out_dir/<name>/`` (a refused bundle never appears
    there).
 
+The selection step, ``select()`` (what a CAV runs first): steps 2-4 on their own, the
+metadata refresh and the target chosen from the signed targets' custom metadata for the
+CAV's route (``choose_target``: the rule of the RSU's store, applied to signed data), or the
+name the scenario forces, checked the same way. It returns a ``Selection`` (the chosen name,
+or the refusal's reason, ``NO_AGENT`` when nothing is signed for the route, and its own
+stamps: ``metadata_ms``); the next ``download(name)`` then starts at step 5 with that
+verified target, so a download's latency runs from the image's request. A later call of
+``download`` (a resume) refreshes the metadata itself, as above.
+
 With Ed25519 public key(s) instead of a ``TufRoot`` the downloader runs the
 earlier path (``ldt node bench``'s A/B, unit tests of the chunk machinery):
 the unsigned index, then the head chunks holding ``manifest.json`` and
@@ -154,6 +163,9 @@ __all__ = [
     "TufFetcher",
     "Downloader",
     "DownloadResult",
+    "Selection",
+    "choose_target",
+    "NO_AGENT",
     "REFUSALS",
     "warm_up",
     "STOPS",
@@ -173,6 +185,8 @@ STOPS = ("deadline", "too_slow")
 INCOMPLETE = ("unavailable", "incomplete")
 #: reason of a download that failed inside the downloader itself (a bug: the row says so, the thread lives)
 INTERNAL = "internal_error"
+#: reason of a selection whose signed targets hold no agent for the CAV's route (``Downloader.select``)
+NO_AGENT = "no agent offered"
 #: every reason a ``DownloadResult`` (and the ``downloads`` table) may carry
 REASONS = (*REFUSALS, *STOPS, *INCOMPLETE, INTERNAL)
 #: columns of ``DownloadResult.chunk_log``; ``chunk`` is -1 for the index
@@ -315,6 +329,75 @@ class DownloadResult:
         row["latency_to_loaded_ms"] = self.latency_to_loaded_ms
         row["rate_mbps"] = self.rate_mbps
         return row
+
+
+@dataclass
+class Selection:
+    """One ``Downloader.select`` call: the TUF metadata refresh and the target chosen from it.
+
+    ``name``: the bundle chosen (the signed targets' entry for the CAV's route), None when there is
+    none or the metadata was refused; ``reason``: None when chosen, else one of ``REASONS`` or
+    ``NO_AGENT`` (the signed targets offer nothing for this route). Stamps in ns of the downloader's
+    clock; ``chunk_log``: one row per metadata request (``CHUNK_LOG_COLUMNS``, chunk -1)."""
+
+    name: str | None
+    reason: str | None
+    detail: str = ""
+    refused: bool = False
+    t_start_ns: int = 0
+    t_done_ns: int = 0
+    bytes_total: int = 0
+    chunk_log: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+    @property
+    def metadata_ms(self) -> float:
+        """The selection step: metadata refreshed and verified, target chosen and checked (ms)."""
+        return (self.t_done_ns - self.t_start_ns) / 1e6
+
+
+def _tag_set(value: Any) -> set[str] | None:
+    """A condition's value as lowercase tags (a string or a list of them); None when absent."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple, set)):
+        return {str(v).strip().lower() for v in value}
+    return {str(value).strip().lower()}
+
+
+def choose_target(indexes: Mapping[str, Mapping[str, Any]], route: tuple[Any, str],
+                  time_of_day: str | None = None, weather: str | None = None) -> str | None:
+    """The bundle for ``route`` (intersection, direction) among ``indexes`` (name -> the signed custom
+    metadata of its target), by the rule the RSU's store applies (``AgentStore.select``): the route
+    must be equal; a requested condition (None: unknown) matches a target whose ``conditions`` lack
+    the key or list the value; the most specific wins (most conditions named explicitly, then fewest
+    keys the request left unknown, then the name). None when nothing is signed for the route."""
+    want_i, want_d = normalize_intersection(route[0]), str(route[1]).strip().lower()
+    request = {"time_of_day": time_of_day, "weather": weather}
+    ranked = []
+    for name, ix in indexes.items():
+        if normalize_intersection(ix.get("intersection")) != want_i or str(ix.get("direction") or "").lower() != want_d:
+            continue
+        conds = ix.get("conditions") or {}
+        if not isinstance(conds, Mapping):
+            continue
+        explicit, ok = 0, True
+        for key, value in request.items():
+            if value is None:
+                continue
+            tags = _tag_set(conds.get(key))
+            if tags is None:
+                continue
+            if str(value).strip().lower() not in tags:
+                ok = False
+                break
+            explicit += 1
+        if ok:
+            ranked.append((-explicit, sum(1 for key in conds if request.get(key) is None), name))
+    return min(ranked)[2] if ranked else None
 
 
 # --------------------------------------------------------------------------
@@ -635,6 +718,10 @@ class Downloader:
         self._priority = {n: i for i, n in enumerate(names)}
         self._failed_at: dict[str, int | None] = {n: None for n in names}
         self._partials: dict[str, _Partial] = {}
+        # the target the last ``select`` verified, for the next ``download`` of it (name -> (TargetFile,
+        # generation)); a later ``select`` makes the older choice stale
+        self._selected: dict[str, tuple[Any, int]] = {}
+        self._generation = 0
 
     # ------------------------------------------------------------------ partial state
 
@@ -848,6 +935,68 @@ class Downloader:
         res.chunks_per_transport[tr] = res.chunks_per_transport.get(tr, 0) + 1
         res.t_last_byte_ns = self.clock()
 
+    # ------------------------------------------------------------------ selection
+
+    def select(self, name: str | None = None, *, time_of_day: str | None = None,
+               weather: str | None = None) -> Selection:
+        """The selection step of a TUF download, before the image is asked for: refresh the metadata
+        (python-tuf, as ``download`` does) and choose the target from the signed targets' custom
+        metadata: the one for this downloader's ``route`` (``choose_target``), or ``name`` when the
+        scenario names the agent; then the checks ``download`` makes before any chunk (route,
+        version, custom metadata). Why: the signed metadata is what says which agent is offered for
+        the CAV's route, so no unsigned answer (the RSU's ``select?`` query) is needed; and the
+        refresh's CPU (~5 ms of python-tuf) stays out of the download's latency. The next
+        ``download`` of the chosen name uses this verified target without a second refresh.
+        Never raises for bad metadata, names or links: the reason is in the ``Selection``."""
+        t0 = self.clock()
+        sel = Selection(name=None, reason=None, t_start_ns=t0)
+        self._generation += 1
+        self._selected.clear()
+        self._failed_at = {t.name: None for t in self.transports}  # as each download call starts
+        res = DownloadResult(name=name or "", ok=False, reason=None, t_request_ns=t0, t_first_request_ns=t0)
+        try:
+            if self.tuf is None:
+                raise UserError("Downloader.select: only with a TufRoot (TUF metadata names the targets)")
+            if name is not None and (not isinstance(name, str) or not NAME_RE.fullmatch(name)):
+                raise _Refused("bad_name", f"bundle name {repr(name)[:60]} is not [A-Za-z0-9][A-Za-z0-9._-]* of at "
+                               f"most {MAX_NAME} characters")
+            run = _Run(name=name or "", result=res, started_ns=t0)
+            updater = self._refresh(run, TufFetcher(self, run), prefetch_chunk=False)
+            if name is None:
+                # python-tuf exposes one target at a time (get_targetinfo); the verified targets role
+                # is its trusted set's (tuf 7: ``_trusted_set.targets``), here to list what is offered
+                targets = updater._trusted_set.targets.targets  # noqa: SLF001
+                offered = {}
+                for path, info in targets.items():
+                    n = path[: -len("/image")] if path.endswith("/image") else None
+                    custom = custom_of(info) if n and NAME_RE.fullmatch(n) else None
+                    if isinstance(custom, Mapping):
+                        offered[n] = custom
+                if self.route is None:
+                    raise UserError("Downloader.select: a route is needed to choose a target")
+                name = choose_target(offered, self.route, time_of_day, weather)
+                if name is None:
+                    sel.reason = NO_AGENT
+                    sel.detail = (f"the signed targets offer no agent for {self.route[0]} {self.route[1]} "
+                                  f"({len(offered)} target(s))")
+            if name is not None:
+                info = updater.get_targetinfo(target_path(name))
+                self._check_target(name, info)
+                sel.name = name
+                self._selected[name] = (info, self._generation)
+        except _Refused as e:
+            sel.reason, sel.detail, sel.refused = e.reason, e.detail, True
+            log.warning("agent selection refused: %s: %s", e.reason, e.detail)
+        except (_Stopped, _Incomplete) as e:
+            sel.reason, sel.detail = e.reason, e.detail
+            log.warning("agent selection %s: %s", e.reason, e.detail)
+        except Exception as e:  # noqa: BLE001 - a bug must end in a row, not kill the CAV's download thread
+            sel.reason, sel.detail = INTERNAL, f"{type(e).__name__}: {e}"
+            log.exception("agent selection failed inside the downloader")
+        sel.t_done_ns = self.clock()
+        sel.bytes_total, sel.chunk_log = res.bytes_total, res.chunk_log
+        return sel
+
     # ------------------------------------------------------------------ download
 
     def download(self, name: str) -> DownloadResult:
@@ -927,15 +1076,16 @@ class Downloader:
         except (OSError, ValueError, TypeError):
             return {}
 
-    def _download_tuf(self, run: _Run) -> None:
-        name, res = run.name, run.result
+    def _refresh(self, run: _Run, fetcher: TufFetcher, *, prefetch_chunk: bool) -> Updater:
+        """python-tuf's metadata refresh over ``fetcher`` (root, timestamp, snapshot, targets: each
+        verified and persisted in ``state_dir``); its refusals mapped to ours."""
         assert self.tuf is not None
         if isinstance(self._root, _Refused):
             raise self._root
-        self._prefetch_tuf(run, int(self._root or 1))  # first: the CPU work below overlaps the round trip
+        # first: the CPU work below overlaps the round trip
+        self._prefetch_tuf(run, int(self._root or 1), chunk=prefetch_chunk)
         meta_dir = self.state_dir / "metadata"
         meta_dir.mkdir(parents=True, exist_ok=True)
-        fetcher = TufFetcher(self, run)
         config = UpdaterConfig(root_max_length=METADATA_CAPS["root"], timestamp_max_length=METADATA_CAPS["timestamp"],
                                snapshot_max_length=METADATA_CAPS["snapshot"],
                                targets_max_length=METADATA_CAPS["targets"], prefix_targets_with_hash=False)
@@ -943,7 +1093,6 @@ class Downloader:
             updater = Updater(str(meta_dir), METADATA_BASE, target_base_url=TARGET_BASE, fetcher=fetcher,
                               config=config, bootstrap=self.tuf.root)
             updater.refresh()
-            info = updater.get_targetinfo(target_path(name))
         except (_Refused, _Incomplete, _Stopped):
             raise
         except Exception as e:  # noqa: BLE001 - python-tuf's verdicts, mapped; anything else is a bug
@@ -956,7 +1105,12 @@ class Downloader:
                 drop = getattr(t, "discard", None)
                 if drop is not None:
                     drop(METADATA_BASE)
-        res.t_index_ns = self.clock()
+        return updater
+
+    def _check_target(self, name: str, info: Any) -> tuple[dict[str, Any], bytes, int]:
+        """The signed target of ``name`` (python-tuf's ``TargetFile``, verified by the refresh) checked
+        before any chunk: its custom metadata (the transfer index), the CAV's route, the version
+        against the installed one. Returns (index, its bytes, agent version); ``_Refused`` otherwise."""
         if info is None:
             raise _Refused("unknown_target", f"the signed targets list no {target_path(name)}")
         custom = custom_of(info)
@@ -977,6 +1131,21 @@ class Downloader:
         installed = self._installed().get(name)
         if installed is not None and version < installed:
             raise _Refused("rollback", f"{name} version {version} is older than the installed version {installed}")
+        return ix, index_bytes, version
+
+    def _download_tuf(self, run: _Run) -> None:
+        name, res = run.name, run.result
+        assert self.tuf is not None
+        fetcher = TufFetcher(self, run)
+        held = self._selected.pop(name, None)
+        if held is not None and held[1] == self._generation:
+            # the selection step verified the metadata just before this call: straight to the image
+            info = held[0]
+            self._prefetch_image(run)
+        else:
+            info = self._refresh(run, fetcher, prefetch_chunk=True).get_targetinfo(target_path(name))
+        res.t_index_ns = self.clock()
+        ix, index_bytes, version = self._check_target(name, info)
         res.chunk_count, res.image_bytes = ix["chunk_count"], ix["total_bytes"]
         self._tell_chunk_count(name, ix["chunk_count"])
         part = self._partial_for(run, ix, index_bytes)
@@ -1009,11 +1178,11 @@ class Downloader:
         tmp_path.write_text(json.dumps(inst, sort_keys=True))
         tmp_path.replace(self._installed_path())
 
-    def _prefetch_tuf(self, run: _Run, version: int) -> None:
-        """Let the first transport send the four metadata queries (and, on a fresh download, chunk 0 and
-        the ones after it) in one round trip (``ZenohTransport.prefetch``); ``version``: the bootstrap
-        root's (python-tuf asks for the next one first). Nothing is trusted earlier for it: python-tuf
-        verifies the metadata, each chunk is checked against its signed hash."""
+    def _prefetch_tuf(self, run: _Run, version: int, chunk: bool = True) -> None:
+        """Let the first transport send the four metadata queries (and, with ``chunk`` on a fresh
+        download, chunk 0 and the ones after it) in one round trip (``ZenohTransport.prefetch``);
+        ``version``: the bootstrap root's (python-tuf asks for the next one first). Nothing is trusted
+        earlier for it: python-tuf verifies the metadata, each chunk is checked against its signed hash."""
         now = self.clock()
         first = next((t for t in self.transports if self._eligible(t.name, now)), None)
         prefetch = getattr(first, "prefetch", None)
@@ -1022,8 +1191,18 @@ class Downloader:
         timeout = _expected_timeout(self.chunk_timeout_s, first.name)
         for f in (f"{version + 1}.root.json", "timestamp.json", "snapshot.json", "targets.json"):
             prefetch(METADATA_BASE + f, timeout)
-        if run.name not in self._partials and not self._partial_on_disk(run.name):
-            prefetch(f"{run.name}/chunk/0", timeout)
+        if chunk:
+            self._prefetch_image(run)
+
+    def _prefetch_image(self, run: _Run) -> None:
+        """On a fresh download, let the first transport send chunk 0 (and the ones after it) now."""
+        if run.name in self._partials or self._partial_on_disk(run.name):
+            return
+        now = self.clock()
+        first = next((t for t in self.transports if self._eligible(t.name, now)), None)
+        prefetch = getattr(first, "prefetch", None)
+        if prefetch is not None:
+            prefetch(f"{run.name}/chunk/0", _expected_timeout(self.chunk_timeout_s, first.name))
 
     # ------------------------------------------------------------------ the Ed25519 path
 

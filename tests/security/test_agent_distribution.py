@@ -377,3 +377,92 @@ def test_versions_go_forward_across_runs_with_a_kept_operator_key(env):
     env.link.serve = {f"tuf/{f}": run1[f] for f in ("timestamp.json", "snapshot.json", "targets.json")}
     row = _refused(env, env.downloader(trust=trust2).download(NAME), "rollback", installed=True)
     assert f"must be >= {int(t2.timestamp())}" in row["detail"]
+
+
+# ---------------------------------------------------------------- the selection step (Downloader.select)
+
+
+def test_the_selection_chooses_the_route_s_target_from_signed_metadata_and_the_download_starts_at_the_image(env):
+    """The CAV's selection step: the metadata refresh, then the target whose signed custom metadata is
+    the CAV's own route (no unsigned ``select?`` answer of the RSU, which an attacker's queryable could
+    give: the hijack race). Then ``download`` of that name asks for no metadata again: its latency runs
+    from the image's first chunk. Before, the refresh ran inside ``download`` (its ~5 ms of python-tuf
+    counted as download latency) and the name came from the RSU's unsigned reply."""
+    for route, want in (((1, "right"), NAME), ((2, "right"), OTHER)):
+        env.link.requests.clear()
+        dl = env.downloader(route=route)
+        sel = dl.select()
+        assert sel.ok and sel.name == want and sel.reason is None, (sel.reason, sel.detail)
+        assert sel.t_done_ns > sel.t_start_ns and sel.metadata_ms > 0
+        assert all(r["chunk"] == -1 and r["key"].startswith("tuf/") for r in sel.chunk_log) and sel.chunk_log
+        assert not any("/chunk/" in k or k.endswith("/index") for k in env.link.requests)  # metadata only
+        asked = len(env.link.requests)
+        res = dl.download(want)
+        assert res.ok, res.detail
+        assert all(k.startswith(f"{want}/chunk/") for k in env.link.requests[asked:])  # no metadata refresh
+        assert res.t_index_ns == res.t_request_ns  # metadata verified before the call: nothing in between
+        assert res.t_request_ns >= sel.t_done_ns
+        shutil.rmtree(env.out)
+    # a route nothing is signed for: no agent, a row with its reason, no chunk asked
+    env.link.requests.clear()
+    sel = env.downloader(route=(1, "left")).select()
+    assert not sel.ok and sel.name is None and sel.reason == "no agent offered" and not sel.refused
+    assert _chunks_asked(env.link) == []
+
+
+def test_a_download_without_a_selection_still_refreshes_its_metadata(env):
+    """A resume (the second call of ``download``), or a caller that did not select, refreshes the
+    metadata itself: no call ever uses unverified or stale metadata."""
+    dl = env.downloader()
+    assert dl.select().name == NAME
+    assert dl.select(OTHER).reason == "wrong_target"  # a later selection drops the earlier choice
+    env.link.requests.clear()
+    res = dl.download(NAME)
+    assert res.ok and any(k.startswith("tuf/") for k in env.link.requests)
+    assert res.t_index_ns > res.t_request_ns
+
+
+@pytest.mark.parametrize("attack", ["forced_other_route", "rollback", "expired", "bad_name", "unknown"])
+def test_every_refusal_of_the_selection_has_its_reason_and_loads_nothing(env, attack):
+    """The selection step refuses what the download refused (the CAV writes the reason in its
+    ``downloads`` row and keeps its planner): a forced name signed for another route, an agent older
+    than the installed one, expired metadata, a bad name, a name the targets do not list."""
+    name, want = NAME, {"forced_other_route": "wrong_target", "rollback": "rollback", "expired": "expired",
+                        "bad_name": "bad_name", "unknown": "unknown_target"}[attack]
+    kw = {}
+    if attack == "forced_other_route":
+        name = OTHER
+    elif attack == "rollback":
+        assert env.downloader().download(NAME).ok
+        publish_store(env.dir, env.keys, chunk_size=CHUNK, version=2, versions={NAME: 1})
+        (env.state / "installed.json").write_text(json.dumps({NAME: 2}))
+    elif attack == "expired":
+        files = publish_store(env.dir, env.keys, chunk_size=CHUNK, now=datetime(2019, 3, 1, tzinfo=timezone.utc),
+                              expiry=Expiry(timestamp_s=86400, snapshot_s=86400, targets_s=30 * 86400,
+                                            root_s=10 * 365 * 86400))
+        kw["trust"] = TufRoot(files["root.json"], (env.operator.public_key(),))
+    elif attack == "bad_name":
+        name = "../" + "x" * 5000
+    else:
+        name = "intersection-9-right"
+    env.link.requests.clear()
+    sel = env.downloader(**kw).select(name)
+    assert sel.reason == want and sel.name is None and sel.refused, (sel.reason, sel.detail)
+    assert sel.reason in REASONS
+    assert _chunks_asked(env.link) == []
+    assert (env.out / NAME).exists() == (attack == "rollback")  # only the earlier, genuine install
+
+
+def test_the_choice_among_signed_targets_follows_the_store_s_rule():
+    """``choose_target`` applies the RSU store's rule (``AgentStore.select``) to signed metadata."""
+    from testbed.nodes.download import choose_target
+
+    ix = {"general": {"intersection": "intersection-1", "direction": "right"},
+          "night": {"intersection": "intersection-1", "direction": "right", "conditions": {"time_of_day": "night"}},
+          "rain": {"intersection": "intersection-1", "direction": "right", "conditions": {"weather": ["rain"]}},
+          "left": {"intersection": "intersection-1", "direction": "left"}}
+    assert choose_target(ix, (1, "right")) == "general"  # unknown conditions: the general agent
+    assert choose_target(ix, (1, "right"), time_of_day="night") == "night"
+    assert choose_target(ix, (1, "right"), time_of_day="day", weather="rain") == "rain"
+    assert choose_target(ix, ("intersection-1", "LEFT")) == "left"
+    assert choose_target(ix, (2, "right")) is None
