@@ -114,6 +114,7 @@ REFETCHED_CHUNKS = "refetched_chunks"
 CHUNKS_RESUMED = "chunks_resumed"
 ENTERED_RANGE_NS = "entered_range_ns"
 ASSOCIATE_MS = "associate_ms"
+METADATA_MS = "metadata_ms"
 BYTES_PER_TRANSPORT = {t: f"bytes_{t}" for t in ("mmwave", "wifi", "cellular")}
 BUNDLE = "bundle"
 CALL = "call"
@@ -395,17 +396,21 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
          "unknown_target, wrong_key, bad_signature, metadata_invalid, oversize, bad_name, hash_mismatch, "
          "truncated, index_inconsistent, load_failed), a stop (deadline, too_slow), incomplete, unavailable, "
          "internal_error, 'no agent offered' (testbed.nodes.download.REASONS)"),
-        (T_REQUEST_NS, "int", "ns", "the first request"),
+        (T_REQUEST_NS, "int", "ns", "the image's first request (after the selection step; a selection that "
+         "refused: its start)"),
         (DETAIL, "str", "", "the failure's detail", False),
         (CALLS, "int", "", "download calls (resumed after an outage of every link)", False),
-        (T_SELECT_NS, "int", "ns", "the agent selection query", False),
+        (T_SELECT_NS, "int", "ns", "the selection step's start: TUF metadata refresh and target choice", False),
+        (METADATA_MS, "float", "ms", "the selection step: metadata refreshed and verified, the route's target "
+         "chosen from the signed custom metadata (not counted as download)", False),
         (T_LAST_BYTE_NS, "int", "ns", "the last byte arrived", False),
         (T_LOADED_NS, "int", "ns", "the agent was verified and loaded", False),
-        (BYTES, "int", "B", "bytes fetched (chunks and index)", False),
+        (BYTES, "int", "B", "bytes the download fetched (chunks; a resumed call's metadata too; the selection "
+         "step's metadata not)", False),
         (IMAGE_BYTES, "int", "B", "the bundle's transfer image", False),
-        (LATENCY_TO_LAST_BYTE_MS, "float", "ms", "request to last byte", False),
-        (LATENCY_TO_LOADED_MS, "float", "ms", "request to a verified, loaded agent", False),
-        (RATE_MBPS, "float", "Mbit/s", "bytes over request to last byte", False),
+        (LATENCY_TO_LAST_BYTE_MS, "float", "ms", "image request to last byte", False),
+        (LATENCY_TO_LOADED_MS, "float", "ms", "image request to a verified, loaded agent", False),
+        (RATE_MBPS, "float", "Mbit/s", "bytes over image request to last byte", False),
         (RETRIES, "int", "", "chunk requests repeated", False),
         (FAILOVERS, "int", "", "switches to a worse link", False),
         (FAILBACKS, "int", "", "switches back to a better link", False),
