@@ -79,10 +79,43 @@ def _ms(t_ns: int | None, t0_ns: int | None) -> float | None:
     return None if t_ns is None or not t0_ns else (t_ns - t0_ns) / 1e6
 
 
+def _rtt_ms(plan: Plan, cav_id: str, role: str) -> float:
+    """The base round trip (ms) of the CAV's link of ``role``, from its profile (jitter left out)."""
+    prof = plan.link_profile(plan.cav_link(cav_id, role).name)
+    return prof.down.delay.base_ms + prof.up.delay.base_ms
+
+
 def cav_ranges(plan: Plan, cav_id: str) -> dict[str, float | None]:
     """The range (m) of the CAV's Wi-Fi and mmWave links, from the profiles the plan carries
     (None: that link has no range, it is always in range)."""
     return {role: plan.link_profile(plan.cav_link(cav_id, role).name).range_m for role in V2I_LINKS}
+
+
+#: a radio's connect attempts: the first waits ``connect_first_ms`` (its link's handshake round trips
+#: and a floor for the session open's CPU), each failed one doubles it, up to ``CONNECT_MAX_MS``
+CONNECT_MIN_MS = 100
+CONNECT_RTTS = 6  # TCP, TLS and zenoh's InitSyn/OpenSyn are ~4 round trips; 2 more for jitter
+CONNECT_MAX_MS = 1000
+#: the least time between two connect attempts (a refused connect returns at once)
+CONNECT_PAUSE_S = 0.1
+
+
+def connect_first_ms(rtt_ms: float) -> int:
+    """The first connect attempt's timeout over a link of round trip ``rtt_ms`` (base delays).
+
+    Why not zenoh's usual 1 s: a lost handshake datagram (the Wi-Fi session's InitSyn at the range
+    edge, where the link loses most) held the radio for the whole timeout before the next try, and
+    the CAV missed ~10 CP messages of its pass; a timeout of a few round trips costs one short retry."""
+    return int(min(CONNECT_MAX_MS, CONNECT_MIN_MS + CONNECT_RTTS * max(0.0, rtt_ms)))
+
+
+def connect_timeouts_ms(first_ms: int) -> list[int]:
+    """The timeouts of successive failed attempts, from ``first_ms`` doubling to ``CONNECT_MAX_MS``
+    (the last value repeats)."""
+    out = [max(1, min(int(first_ms), CONNECT_MAX_MS))]
+    while out[-1] < CONNECT_MAX_MS:
+        out.append(min(out[-1] * 2, CONNECT_MAX_MS))
+    return out
 
 
 class Radio:
@@ -90,11 +123,20 @@ class Radio:
 
     Each session it opens has a generation number (1, 2, ...); ``on_open(session, gen)`` declares
     what the session carries and ``on_event(is_open, gen)`` tells the CAV's logic, so an event of
-    an older session (a late callback) is told apart from the current one's."""
+    an older session (a late callback) is told apart from the current one's.
+
+    Connect attempts time out after ``connect_timeouts_ms(connect_first_ms)``: a short first one,
+    doubled after each failure up to ``CONNECT_MAX_MS``, back to the first once a session opened.
+    ``opener(endpoint, timeout_ms, lowlatency)`` opens one session (``bus.client_via``; a test's
+    stand-in) and raises ``zenoh.ZError`` when it cannot."""
 
     def __init__(self, name: str, endpoint: str, log, on_open=None, lowlatency: bool = False,
-                 on_event=None) -> None:
+                 on_event=None, connect_first_ms: int = CONNECT_MAX_MS, opener=None) -> None:
         self.name = name
+        self.timeouts_ms = connect_timeouts_ms(connect_first_ms)
+        self.attempts: list[int] = []  # each connect attempt's timeout, in order (what the radio did)
+        self._opener = opener or (lambda ep, timeout_ms, lowlatency: bus.client_via(
+            ep, timeout_ms=timeout_ms, lowlatency=lowlatency))
         self.endpoint = endpoint
         self.lowlatency = lowlatency  # zenoh's low-latency transport (bus module doc): the CP radio
         self.log = log
@@ -141,6 +183,7 @@ class Radio:
             return True
 
     def _loop(self) -> None:
+        failed = 0  # failed attempts since the last session opened
         while True:
             with self._cv:
                 self._cv.wait_for(lambda: self._stop or self._reopen
@@ -153,13 +196,20 @@ class Radio:
                 self._close()
                 continue
             if want:
+                timeout_ms = self.timeouts_ms[min(failed, len(self.timeouts_ms) - 1)]
+                self.attempts.append(timeout_ms)
+                t0 = time.monotonic()
                 try:
-                    s = bus.client_via(self.endpoint, timeout_ms=1000, lowlatency=self.lowlatency)
+                    s = self._opener(self.endpoint, timeout_ms, self.lowlatency)
                 except zenoh.ZError as exc:
-                    self.why_down = f"connect failed: {exc}"
-                    with self._cv:  # a pause before the next try, cut short by the stop
-                        self._cv.wait_for(lambda: self._stop, timeout=0.1)
+                    failed += 1
+                    self.why_down = f"connect failed ({timeout_ms} ms): {exc}"
+                    pause = CONNECT_PAUSE_S - (time.monotonic() - t0)  # a timed-out attempt waited already
+                    if pause > 0:
+                        with self._cv:  # a pause before the next try, cut short by the stop
+                            self._cv.wait_for(lambda: self._stop, timeout=pause)
                     continue
+                failed = 0
                 gen = self.gen + 1
                 handles = self.on_open(s, gen) if self.on_open else []
                 with self._cv:
@@ -217,7 +267,7 @@ class Radio:
     def begin_stop(self) -> None:
         """Stop the radio without waiting for anything: no new session opens, the open one is let
         go (closed on a thread of its own). A session being opened right now is closed by the
-        radio's thread once its open returns (at most the connect timeout, 1 s)."""
+        radio's thread once its open returns (at most the attempt's timeout, ``CONNECT_MAX_MS``)."""
         with self._cv:
             self._stop = True
             self._cv.notify_all()
@@ -297,14 +347,17 @@ class Cav:
                               planner=planner, closed_loop=spec.drive == "closed")
         self.lock = threading.Lock()  # one event at a time into the logic (zenoh's, the radios' and the step's threads)
         self._live = None  # the Wi-Fi session's liveliness subscriber (re-armed by the watchdog)
+        first = {role: connect_first_ms(_rtt_ms(plan, self.id, role)) for role in ("wifi", "mmwave", "cellular")}
         self.radios = {
             "wifi": Radio(f"{self.id}.wifi", spec.wifi_connect, self.log, self._on_wifi_open,
-                          lowlatency=plan.cp.lowlatency, on_event=self._radio_event("wifi")),
+                          lowlatency=plan.cp.lowlatency, on_event=self._radio_event("wifi"),
+                          connect_first_ms=first["wifi"]),
             "wifi_tcp": Radio(f"{self.id}.wifi_tcp", spec.wifi_tcp_connect, self.log,
-                              on_event=self._radio_event("wifi_tcp")),
-            "mmwave": Radio(f"{self.id}.mmwave", spec.mmwave_connect, self.log, on_event=self._radio_event("mmwave")),
+                              on_event=self._radio_event("wifi_tcp"), connect_first_ms=first["wifi"]),
+            "mmwave": Radio(f"{self.id}.mmwave", spec.mmwave_connect, self.log, on_event=self._radio_event("mmwave"),
+                            connect_first_ms=first["mmwave"]),
             "cellular": Radio(f"{self.id}.cellular", spec.cellular_connect, self.log,
-                              on_event=self._radio_event("cellular")),
+                              on_event=self._radio_event("cellular"), connect_first_ms=first["cellular"]),
         }
         self.radios["cellular"].want(True)  # wide-area coverage: always wanted
 
@@ -430,7 +483,7 @@ class Cav:
     def _download(self) -> None:
         from pathlib import Path
 
-        from testbed.nodes.download import Downloader, TransportError, TufRoot
+        from testbed.nodes.download import INCOMPLETE, Downloader, TufRoot
         from testbed.rl.driver import LocalAgentDriver
 
         plan = self.node.ctx.plan
@@ -438,31 +491,14 @@ class Cav:
         prefix = bus.K.agents(self.rsu)
         radio_of = {"mmwave": "mmwave", "wifi": "wifi_tcp", "cellular": "cellular"}
         transports = [ZenohTransport(p, self.radios[radio_of[p]].wait_open, prefix, depth=plan.download.pipeline,
-                                     why_down=lambda r=self.radios[radio_of[p]]: r.why_down) for p in prefer]
-        rsu = plan.rsus[self.rsu]
+                                     why_down=lambda r=self.radios[radio_of[p]]: r.why_down, client=self.id)
+                      for p in prefer]
         # the request goes out once the first-choice radio has its session (association), or after
         # a second without one (then the fallbacks carry it); the wait is reported, not counted as download
         first = self.radios[radio_of[prefer[0]]]
         t_wait = time.time_ns()
         first.wait_open(1.0)
         associate_ms = (time.time_ns() - t_wait) / 1e6
-        sel = (f"select?intersection={rsu.intersection};direction={self.spec.direction}"
-               + (f";time_of_day={self.spec.time_of_day}" if self.spec.time_of_day else "")
-               + (f";weather={self.spec.weather}" if self.spec.weather else ""))
-        t_req = time.time_ns()
-        forced = self.spec.agent
-        name = "" if forced == "auto" else forced  # the scenario names the agent: no selection
-        for t in transports if not name else ():
-            try:  # a name is short: a longer reply is refused unread, a bad one gets its row from download()
-                name = t.fetch(sel, 1.0, max_bytes=256).decode("utf-8", "replace")
-                break
-            except TransportError as exc:
-                self.log.warning("agent select over %s failed: %s", t.name, exc)
-        if not name:
-            self.log.warning("no agent for this route at %s: staying on the onboard planner", self.rsu)
-            self.node.downloads.add(cav=self.id, rsu=self.rsu, name="", ok=False, reason="no agent offered",
-                                    t_request_ns=t_req)
-            return
         out = self.node.ctx.run_dir / "cav-agents" / self.id
         state = (Path(plan.download.state_dir) if plan.download.state_dir else self.node.ctx.run_dir / "cav-state")
         dl = Downloader(transports, TufRoot.load(plan.trust_root, plan.trust), out_dir=out,
@@ -470,6 +506,32 @@ class Cav:
                         chunk_timeout_s=plan.download.chunk_timeout_s, deadline_s=plan.download.deadline_s,
                         min_rate_kbps=plan.download.min_rate_kbps or None,
                         min_rate_after_s=plan.download.min_rate_after_s)
+        # the selection step: TUF metadata refreshed and verified, the target for this CAV's route chosen
+        # from its signed custom metadata (or the one the scenario names, checked the same way); its time
+        # is metadata_ms, and the download's latency runs from the image's request
+        forced = self.spec.agent
+        while True:  # no link delivered the metadata: try again while the CAV is in range
+            sel = dl.select(None if forced == "auto" else forced, time_of_day=self.spec.time_of_day or None,
+                            weather=self.spec.weather or None)
+            for row in sel.chunk_log:
+                self.node.download_chunks.add(**{"cav": self.id, "rsu": self.rsu, "bundle": sel.name or "",
+                                                 "call": 0, **row})
+            if sel.reason not in INCOMPLETE or self.node.ctx.stop.is_set() or not self.logic.in_v2i_range:
+                break
+            self.log.info("agent selection %s (%s): trying again", sel.reason, sel.detail)
+            self.node.ctx.stop.wait(0.1)
+        if not sel.ok:
+            self.log.warning("no agent for this route at %s (%s: %s): staying on the onboard planner", self.rsu,
+                             sel.reason, sel.detail)
+            asked = "" if forced == "auto" else forced[:100]
+            self.node.downloads.add(cav=self.id, rsu=self.rsu, name=sel.name or asked, ok=False,
+                                    reason=sel.reason or "", detail=sel.detail[:300], calls=0,
+                                    t_select_ns=sel.t_start_ns, t_request_ns=sel.t_start_ns,
+                                    metadata_ms=sel.metadata_ms, entered_range_ns=self.logic.entered_ns,
+                                    associate_ms=associate_ms)
+            self.node.ctx.emit("download", cav=self.id, ok=False, reason=sel.reason or "", ms=None, bytes=0)
+            return
+        name = sel.name
         attempt = 0
         while True:  # an outage of every link ends a call "incomplete": resume while the CAV is in range
             attempt += 1
@@ -483,7 +545,7 @@ class Cav:
             self.node.ctx.stop.wait(0.1)
         self.node.downloads.add(
             cav=self.id, rsu=self.rsu, name=name, ok=result.ok, reason=result.reason or "",
-            detail=(result.detail or "")[:300], calls=attempt, t_select_ns=t_req,
+            detail=(result.detail or "")[:300], calls=attempt, t_select_ns=sel.t_start_ns, metadata_ms=sel.metadata_ms,
             t_request_ns=result.t_first_request_ns or result.t_request_ns, t_last_byte_ns=result.t_last_byte_ns,
             t_loaded_ns=result.t_loaded_ns, bytes=result.bytes_total, image_bytes=result.image_bytes,
             latency_to_last_byte_ms=_ms(result.t_last_byte_ns, result.t_first_request_ns or result.t_request_ns),

@@ -424,7 +424,7 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
     TableSchema(DOWNLOAD_CHUNKS, "CAV node", "chunk request (and the index's, chunk -1)", _cols(
         _CAV, _RSU,
         (BUNDLE, "str", "", "the bundle asked for"),
-        (CALL, "int", "", "the download call (1, and more when resumed)"),
+        (CALL, "int", "", "the download call (1, and more when resumed); 0: the selection step's metadata"),
         (NAME, "str", "", "the bundle (as the downloader names it)"),
         (CHUNK, "int", "", "chunk number; -1 for the index and each TUF metadata file (its key names it)"),
         (KEY, "str", "", "the key expression asked"),
