@@ -45,6 +45,23 @@
   (``raw_tcp_transfer``): what the link emulator alone costs a transfer,
   against the same window yardstick.
 
+* **Security on and off, side by side** (``security``, default both): each
+  case above runs in each mode, interleaved row by row (on, off; then off,
+  on), over links of the same profiles and seeds. *On* is issue 17's
+  security as ``ldt run`` has it by default: the closed bus (a CA of the
+  bench's own, ``pki.stage_bus``; mutual TLS on the TCP endpoints, a
+  password on every session, the RSU's access control of
+  ``bus.access_control``), CP signed by the RSU (``cp_auth.CpSigner``) and
+  verified by each CAV session (``cp_auth.CpVerifier``), and the agent
+  download over TUF (``tuf_repo.publish_store``; the CAV's route, deadline
+  and minimum rate). *Off*: open ``tcp/``/``udp/`` sessions, plain CP (the
+  CAV's checks without a signature), the signed-index download. A CAV's CP
+  latency runs to the message its checks accepted, in both modes (a refused
+  message counts as lost and in the ``refused`` column). Each mode has its
+  RSU process; its private keys and passwords live in a secrets folder
+  outside the bench's temporary folder (``pki.RunSecrets``), deleted at the
+  end.
+
 Three processes, as in ``ldt run``: the links (every relay, one reactor),
 the RSU, and this one with every CAV session and downloader (their GIL is
 shared, and all three share the host's cores), so the numbers are what this
@@ -57,6 +74,7 @@ an idle copy of the link's rate server; the figures: docs/nodes.md).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -76,16 +94,34 @@ import zenoh
 from testbed.bundles.signing import generate_key, load_private_key, sign_bundle
 from testbed.net.realtime import DEFAULT_PRESET
 from testbed.net.realtime import load_config as load_realtime
-from testbed.nodes import bus
+from testbed.nodes import bus, pki
 from testbed.nodes import cp_message as cpm
-from testbed.nodes.bench_rsu import RSU_ID
+from testbed.nodes.bench_rsu import RSU_ID, RSU_NUMERIC_ID
+from testbed.nodes.cp_auth import CpRejected, CpVerifier, VerifierConfig, load_certs, stage_cp_pki
 from testbed.nodes.summary import link_packets
-from testbed.runs.plan import CpPlan, DownloadPlan, DrivePlan, LinkPlan, Plan, resolve_link_profile
+from testbed.runs.plan import (
+    BusPlan,
+    CavPlan,
+    CpPlan,
+    DownloadPlan,
+    DrivePlan,
+    LinkPlan,
+    Plan,
+    RsuPlan,
+    resolve_link_profile,
+)
 from testbed.runs.scenario import CpSpec, DownloadSpec, DriveSpec
 
-__all__ = ["run_bench", "format_table", "paper_size_bundle", "CP_RATE_HZ"]
+__all__ = ["run_bench", "format_table", "paper_size_bundle", "CP_RATE_HZ", "SECURITY_MODES", "interleave",
+           "security_plan"]
 
 CP_RATE_HZ = 10.0  # the RSU's CP rate, the rate the fidelity target is judged at
+CP_TARGET_MS = 0.5  # CP p50 over the link's delay at CP_RATE_HZ (issue 5; issue 17: with security on)
+DOWNLOAD_TARGET_X = 1.10  # a download over a link: time to the last byte / what the link offered ("window")
+SECURITY_MODES = ("on", "off")  # issue 17's security: all of it, none of it
+CAV_PROCESS = "bench-cavs"  # the bench's CAV sessions, one CAV process on the closed bus
+BENCH_RANGE_M = 60.0  # the plausibility range the CAVs check: objects_message puts objects within 30 m a side
+CREDENTIALS_VALID_S = 6 * 3600.0  # the bench's CA and CP certificates (a 20-CAV bench takes minutes)
 
 
 def paper_size_bundle(directory: Path, private_key, hidden: int = 1700) -> Path:
@@ -101,6 +137,88 @@ def paper_size_bundle(directory: Path, private_key, hidden: int = 1700) -> Path:
     path = save_bundle(directory / "paper-size", agent, {"intersection": "intersection-1", "direction": "right"})
     sign_bundle(path, private_key)
     return path
+
+
+def interleave(modes: tuple[str, ...], row: int) -> tuple[str, ...]:
+    """The order the security modes take for the ``row``-th case: on, off; then off, on; ... so that
+    neither always goes first (onto a host the other one has just loaded, or into caches it warmed)."""
+    return tuple(modes) if row % 2 == 0 else tuple(reversed(modes))
+
+
+def _record(cls, **given):
+    """A plan record with ``given`` and None elsewhere (fields no reader of the bench's plan uses)."""
+    return cls(**{f.name: None for f in dataclasses.fields(cls)} | given)
+
+
+def security_plan(run_dir: Path, cav_ids: list[str]) -> Plan:
+    """The bench as the closed bus sees it: one RSU (``RSU_ID``) and the bench's CAV sessions as one
+    CAV process (``CAV_PROCESS``) of that RSU. ``pki.stage_bus`` issues the credentials from it and
+    ``bus.access_control`` grants what ``ldt run``'s RSU grants its CAVs; only the ids are real, the
+    bench starts no node from it."""
+    return dataclasses.replace(
+        links_only_plan(run_dir, []), bus=BusPlan(mode="closed"),
+        rsus={RSU_ID: _record(RsuPlan, id=RSU_ID, numeric_id=RSU_NUMERIC_ID)},
+        cavs={c: _record(CavPlan, id=c, rsu=RSU_ID) for c in cav_ids}, cav_processes={CAV_PROCESS: tuple(cav_ids)})
+
+
+@dataclasses.dataclass
+class Security:
+    """What one security mode of the bench gives its RSU and its CAV sessions."""
+
+    mode: str
+    cav_identity: bus.Identity | None = None
+    """The CAV sessions' credentials on the closed bus; None: open sessions."""
+    rsu_args: tuple[str, ...] = ()
+    """The RSU process's credentials and CP signing key (``bench_rsu``'s options)."""
+    cp_certs: dict = dataclasses.field(default_factory=dict)
+    """The RSU certificates that chain to the CP root (signed CP); empty: plain CP."""
+    trust: Any = None
+    """The downloader's trust: a ``download.TufRoot`` (TUF), else the operator's public key (signed index)."""
+
+    @property
+    def tcp(self) -> str:
+        """The TCP endpoints' protocol: ``tls`` on the closed bus."""
+        return "tls" if self.cav_identity is not None else "tcp"
+
+    def verifier(self) -> CpVerifier:
+        """A CAV session's CP checks (its own replay window), as ``cp_auth.verifier_for`` makes them."""
+        return CpVerifier(VerifierConfig(rsu=RSU_ID, numeric_id=RSU_NUMERIC_ID, signed=bool(self.cp_certs),
+                                         origin_xy=(0.0, 0.0), range_m=BENCH_RANGE_M,
+                                         max_bytes=cpm.MAX_OBJECT_MESSAGE_BYTES + cpm.TRAILER_BYTES),
+                          dict(self.cp_certs))
+
+
+def stage_security(tmp: Path, secrets: pki.RunSecrets, store_dir: Path, operator_key, chunk_kib: int,
+                   cav_ids: list[str]) -> Security:
+    """Issue 17's security for the bench, staged as ``ldt run`` stages it: the closed bus's
+    credentials (certificates to ``tmp/keys/bus``, keys and passwords to ``secrets``), the RSU's CP
+    key and certificate, and the store's TUF metadata signed by ``operator_key``."""
+    from testbed.bundles.tuf_repo import TufKeys, publish_store
+    from testbed.nodes.download import TufRoot
+
+    plan = pki.stage_bus(security_plan(tmp, cav_ids), secrets, valid_s=CREDENTIALS_VALID_S)
+    acl = tmp / "rsu-acl.json"
+    acl.write_text(json.dumps(bus.access_control(plan, "rsu", RSU_ID)), encoding="utf-8")
+    now = time.time()
+    cp = stage_cp_pki({RSU_ID: RSU_NUMERIC_ID}, tmp / "keys" / "cp", secrets.write, now, CREDENTIALS_VALID_S)
+    files = publish_store(store_dir, TufKeys.generate(operator_key), chunk_size=chunk_kib * 1024)
+    certs = Path(plan.bus.certs)  # type: ignore[arg-type]
+    return Security(
+        "on", bus.Identity(pki.credentials(secrets, certs, pki.identity_name("cav", CAV_PROCESS))),
+        ("--bus-certs", str(certs), "--secrets", str(secrets.dir), "--acl", str(acl),
+         "--cp-key", str(cp.keys[RSU_ID]), "--cp-cert", str(cp.certs[RSU_ID])),
+        load_certs(cp.root_cert, [cp.certs[RSU_ID]], now), TufRoot(files["root.json"], (operator_key.public_key(),)))
+
+
+@contextlib.contextmanager
+def _as(identity: bus.Identity | None):
+    """Sessions opened inside present ``identity`` (the bus's identity is the process's)."""
+    before = bus.current_identity()
+    bus.use_identity(identity)
+    try:
+        yield
+    finally:
+        bus.use_identity(before)
 
 
 class _Child:
@@ -208,12 +326,14 @@ def links_only_plan(run_dir: Path, links: list[LinkPlan]) -> Plan:
 class RsuProcess(_Child):
     """The bench's RSU in a separate process (``testbed.nodes.bench_rsu``): CP publisher and agent store."""
 
-    def __init__(self, run_dir: Path, store_dir: Path, chunk_kib: int, listen: list[str]) -> None:
+    def __init__(self, run_dir: Path, store_dir: Path, chunk_kib: int, listen: list[str], mode: str = "off",
+                 extra: tuple[str, ...] = ()) -> None:
         argv = [sys.executable, "-m", "testbed.nodes.bench_rsu", "--store", str(store_dir), "--chunk-kib",
-                str(chunk_kib), "--lowlatency"]
+                str(chunk_kib), "--lowlatency", *extra]
         for ep in listen:
             argv += ["--listen", ep]
-        super().__init__("RSU", argv, run_dir / "rsu.stderr", json.dumps({"op": "stop"}) + "\n")
+        super().__init__(f"RSU (security {mode})", argv, run_dir / f"rsu-{mode}.stderr",
+                         json.dumps({"op": "stop"}) + "\n")
 
 
 def paired_excess_ms(messages: list[tuple[int, int]], ingress_ns: np.ndarray, egress_ns: np.ndarray,
@@ -279,38 +399,95 @@ def raw_tcp_transfer(via_port: int, server: socket.socket, payload: bytes, timeo
     return t0, t1
 
 
+class _Side:
+    """One security mode's half of the bench: its RSU process and ports, its CAVs' relays and sessions."""
+
+    def __init__(self, sec: Security, nmax: int) -> None:
+        self.sec, self.mode = sec, sec.mode
+        self.cp_port, self.tcp_port = bus.free_udp_port(), bus.free_port()
+        self.quic_port, self.direct_port = bus.free_udp_port(), bus.free_port()
+        self.ports = [(bus.free_udp_port(), bus.free_port(), bus.free_udp_port()) for _ in range(nmax)]
+        self.rsu: RsuProcess | None = None
+        # per CAV session (-1: the direct session): (seq, send ns, accepted ns) of what it took
+        self.recv: dict[int, list[tuple[int, int, int]]] = {i: [] for i in range(-1, nmax)}
+        self.verifiers = [sec.verifier() for _ in range(nmax)]
+        self.refused = 0
+        self.check_ns: list[int] = []  # how long each accepted message's checks took
+        self.cav_sessions: list[zenoh.Session] = []
+
+    def link(self, i: int, role: str) -> str:
+        return f"{self.mode}.cav-{i + 1}.{role}"
+
+    def links(self, wifi_profile, mmwave_profile) -> list[LinkPlan]:
+        """Its CAVs' links: the same profiles and seeds in either mode."""
+        out = []
+        for i, (w, m, q) in enumerate(self.ports):
+            out.append(LinkPlan(name=self.link(i, "wifi"), role="wifi", profile=wifi_profile, seed=100 + i,
+                                udp=((f"127.0.0.1:{w}", f"127.0.0.1:{self.cp_port}"),), tcp=()))
+            out.append(LinkPlan(name=self.link(i, "mmwave"), role="mmwave", profile=mmwave_profile, seed=200 + i,
+                                udp=((f"127.0.0.1:{q}", f"127.0.0.1:{self.quic_port}"),),
+                                tcp=((f"127.0.0.1:{m}", f"127.0.0.1:{self.tcp_port}"),)))
+        return out
+
+    def listen(self) -> list[str]:
+        return [bus.endpoint("udp", self.cp_port), bus.endpoint(self.sec.tcp, self.tcp_port),
+                bus.endpoint("udp", self.quic_port, reliable_udp=True), bus.endpoint(self.sec.tcp, self.direct_port)]
+
+    def on_cp(self, i: int):
+        """CAV session ``i``'s CP callback: the CAV's checks, then the receipt (-1: the direct session,
+        the middleware alone: no checks). The RSU's 16-byte hello is recorded unchecked (seq 0)."""
+        verifier = self.verifiers[i] if i >= 0 else None
+
+        def cb(sample):
+            t = time.time_ns()
+            b = sample.payload.to_bytes()
+            if verifier is None or len(b) == 16:
+                self.recv[i].append((int.from_bytes(b[12:16], "little"),
+                                     int.from_bytes(b[cpm.SEND_TIME_OFFSET:cpm.SEND_TIME_OFFSET + 8], "little"), t))
+                return
+            try:
+                msg = verifier.check(b, t)
+            except CpRejected:
+                self.refused += 1
+                return
+            done = time.time_ns()
+            self.check_ns.append(done - t)
+            self.recv[i].append((msg.seq, msg.send_time_ns, done))
+        return cb
+
+
 def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds: float = 5.0,
               download_counts=(1, 5, 10, 20), transports=("tcp", "quic", "direct", "raw"), wifi: str = "wifi-5ghz",
               mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6, warm_probe_hz: float | None = 200.0,
-              progress=None) -> dict[str, Any]:
+              security: tuple[str, ...] = SECURITY_MODES, progress=None) -> dict[str, Any]:
+    """The bench (module doc); ``security``: the modes each case runs in, interleaved (``SECURITY_MODES``)."""
     from testbed.nodes.download import Downloader
     from testbed.nodes.transport import ZenohTransport
 
+    if not security or set(security) - set(SECURITY_MODES) or len(set(security)) != len(security):
+        raise ValueError(f"security {security!r}: one or both of {SECURITY_MODES}")
     sys.setswitchinterval(0.0005)
     say = progress or (lambda s: None)
     nmax = max(max(cav_counts), max(download_counts) if download_counts else 0)
     result: dict[str, Any] = {"cp": [], "cp_warm": [], "downloads": [], "wifi": wifi, "mmwave": mmwave,
-                              "seconds": seconds, "warm_probe_hz": warm_probe_hz}
-    with tempfile.TemporaryDirectory(prefix="ldt-node-bench-") as tmp:
+                              "seconds": seconds, "warm_probe_hz": warm_probe_hz, "security": list(security)}
+    dl_spec = DownloadSpec()
+    with tempfile.TemporaryDirectory(prefix="ldt-node-bench-") as tmp, \
+            pki.RunSecrets.create("node-bench") as secrets:
         tmp = Path(tmp)
         keys = generate_key(tmp / "op.key", tmp / "op.pub")
         store_dir = tmp / "store"
         store_dir.mkdir()
-        bundle = paper_size_bundle(store_dir, load_private_key(keys.private))
+        operator_key = load_private_key(keys.private)
+        bundle = paper_size_bundle(store_dir, operator_key)
         size = sum(p.stat().st_size for p in bundle.iterdir())
-        cp_port, tcp_port = bus.free_udp_port(), bus.free_port()
-        quic_port, direct_port = bus.free_udp_port(), bus.free_port()
-        links: list[LinkPlan] = []
-        ports = []
+        secs = {"off": Security("off", trust=keys.public)}
+        if "on" in security:
+            secs["on"] = stage_security(tmp, secrets, store_dir, operator_key, chunk_kib,
+                                        [f"cav-{i + 1}" for i in range(nmax)])
+        sides = [_Side(secs[m], nmax) for m in security]
         wifi_profile, mmwave_profile = resolve_link_profile(wifi), resolve_link_profile(mmwave)
-        for i in range(nmax):
-            w, m, q = bus.free_udp_port(), bus.free_port(), bus.free_udp_port()
-            ports.append((w, m, q))
-            links.append(LinkPlan(name=f"cav-{i + 1}.wifi", role="wifi", profile=wifi_profile, seed=100 + i,
-                                  udp=((f"127.0.0.1:{w}", f"127.0.0.1:{cp_port}"),), tcp=()))
-            links.append(LinkPlan(name=f"cav-{i + 1}.mmwave", role="mmwave", profile=mmwave_profile, seed=200 + i,
-                                  udp=((f"127.0.0.1:{q}", f"127.0.0.1:{quic_port}"),),
-                                  tcp=((f"127.0.0.1:{m}", f"127.0.0.1:{tcp_port}"),)))
+        links: list[LinkPlan] = [lk for side in sides for lk in side.links(wifi_profile, mmwave_profile)]
         raw_server = raw_port = None
         if "raw" in transports:  # one more mmWave link, as CAV 1's, in front of a plain TCP server
             raw_server = socket.create_server(("127.0.0.1", 0))
@@ -324,92 +501,96 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                 raw_server.close()
             raise
         sessions: list[zenoh.Session] = []
-        rsu: RsuProcess | None = None
         try:
             # as ldt run's object-mode RSU and CAVs: the CP sessions on zenoh's low-latency transport,
             # the download clients on the normal one (bus module doc)
-            rsu = RsuProcess(tmp, store_dir, chunk_kib, [
-                bus.endpoint("udp", cp_port), bus.endpoint("tcp", tcp_port),
-                bus.endpoint("udp", quic_port, reliable_udp=True), bus.endpoint("tcp", direct_port)])
-            say(f"links up: {len(links)} relays; RSU up; bundle {size / 1e6:.2f} MB")
+            for side in sides:
+                side.rsu = RsuProcess(tmp, store_dir, chunk_kib, side.listen(), side.mode, side.sec.rsu_args)
+            say(f"links up: {len(links)} relays; RSU up (security {', '.join(security)}); bundle {size / 1e6:.2f} MB")
             # ---- CP
-            recv: dict[int, list[tuple[int, int, int]]] = {i: [] for i in range(-1, nmax)}
+            for side in sides:
+                with _as(side.sec.cav_identity):
+                    direct = bus.client_via(bus.endpoint(side.sec.tcp, side.direct_port), lowlatency=True)
+                sessions.append(direct)
+                direct.declare_subscriber(bus.K.cp_direct(RSU_ID), side.on_cp(-1))  # the mirror, put after the CAVs'
 
-            def on(i):
-                def cb(sample):
-                    t = time.time_ns()
-                    b = sample.payload.to_bytes()
-                    recv[i].append((int.from_bytes(b[12:16], "little"),
-                                    int.from_bytes(b[cpm.SEND_TIME_OFFSET:cpm.SEND_TIME_OFFSET + 8], "little"), t))
-                return cb
-
-            direct = bus.client_via(bus.endpoint("tcp", direct_port), lowlatency=True)
-            sessions.append(direct)
-            direct.declare_subscriber(bus.K.cp_direct(RSU_ID), on(-1))  # the RSU's mirror, put after the CAVs'
-            cav_sessions: list[zenoh.Session] = []
-
-            def open_cav(i: int) -> zenoh.Session:
+            def open_cav(side: _Side, i: int) -> zenoh.Session:
                 # the handshake and the first declarations are best-effort datagrams over a lossy link:
                 # a session that did not open, or opened deaf, is opened again (as ldt run's CAVs do)
                 for _attempt in range(6):
                     try:
-                        s = bus.client_via(bus.endpoint("udp", ports[i][0]), timeout_ms=1000, lowlatency=True)
+                        with _as(side.sec.cav_identity):
+                            s = bus.client_via(bus.endpoint("udp", side.ports[i][0]), timeout_ms=1000,
+                                               lowlatency=True)
                     except zenoh.ZError:
                         continue
-                    s.declare_subscriber(bus.K.cp(RSU_ID), on(i))
-                    recv[i].clear()
+                    s.declare_subscriber(bus.K.cp(RSU_ID), side.on_cp(i))
+                    side.recv[i].clear()
                     for _ in range(8):
                         time.sleep(0.05)
-                        rsu.ask({"op": "hello"}, timeout_s=10.0)
+                        side.rsu.ask({"op": "hello"}, timeout_s=10.0)  # type: ignore[union-attr]
                     time.sleep(0.1)
-                    if recv[i]:
+                    if side.recv[i]:
                         return s
                     s.close()
-                raise RuntimeError(f"CAV {i + 1}: no working session through its Wi-Fi link after 6 tries")
+                raise RuntimeError(f"CAV {i + 1} (security {side.mode}): no working session through its Wi-Fi "
+                                   "link after 6 tries")
 
-            def cp_row(n: int, k: int, rate_hz: float, duration_s: float) -> dict[str, Any]:
-                for v in recv.values():
+            def cp_row(side: _Side, n: int, k: int, rate_hz: float, duration_s: float) -> dict[str, Any]:
+                for v in side.recv.values():
                     v.clear()
+                side.refused = 0
+                side.check_ns.clear()
                 m = max(1, int(round(duration_s * rate_hz)))
                 t0 = time.time_ns()
-                sent = rsu.ask({"op": "cp", "objects": k, "rate_hz": rate_hz, "messages": m},
-                               timeout_s=duration_s + 30.0)
+                sent = side.rsu.ask({"op": "cp", "objects": k, "rate_hz": rate_hz, "messages": m},  # type: ignore
+                                    timeout_s=duration_s + 30.0)
                 first_seq = sent["first_seq"]
                 time.sleep(0.3)
                 t1 = time.time_ns()
                 lat, pdrs, msgs = [], [], {}
                 for i in range(n):
-                    rows = [r for r in recv[i] if r[0] >= first_seq]
+                    rows = [r for r in side.recv[i] if r[0] >= first_seq]
                     pdrs.append(len({r[0] for r in rows}) / m)
                     lat.extend((r[2] - r[1]) / 1e6 for r in rows)
                     msgs[i] = sorted((r[1], r[2]) for r in rows)
-                dlat = [(r[2] - r[1]) / 1e6 for r in recv[-1] if r[0] >= first_seq]
+                dlat = [(r[2] - r[1]) / 1e6 for r in side.recv[-1] if r[0] >= first_seq]
                 return {
-                    "cavs": n, "objects": k, "rate_hz": rate_hz, "bytes": sent["bytes"], "messages": m,
-                    "latency_p50_ms": _pct(lat, 50), "latency_p99_ms": _pct(lat, 99),
-                    "pdr_mean": float(np.mean(pdrs)), "pdr_min": float(np.min(pdrs)),
+                    "security": side.mode, "cavs": n, "objects": k, "rate_hz": rate_hz, "bytes": sent["bytes"],
+                    "messages": m, "latency_p50_ms": _pct(lat, 50), "latency_p99_ms": _pct(lat, 99),
+                    "pdr_mean": float(np.mean(pdrs)), "pdr_min": float(np.min(pdrs)), "refused": side.refused,
+                    "check_p50_us": _pct(np.asarray(side.check_ns) / 1e3, 50),
                     "direct_p50_ms": _pct(dlat, 50), "direct_p99_ms": _pct(dlat, 99),
-                    "t0_ns": t0, "t1_ns": t1, "_messages": msgs}
+                    "t0_ns": t0, "t1_ns": t1, "_links": [side.link(i, "wifi") for i in range(n)], "_messages": msgs}
 
+            by_mode = {side.mode: side for side in sides}
+            case = 0
             for n in cav_counts:
-                while len(cav_sessions) < n:
-                    s = open_cav(len(cav_sessions))
-                    cav_sessions.append(s)
-                    sessions.append(s)
+                for side in sides:
+                    while len(side.cav_sessions) < n:
+                        s = open_cav(side, len(side.cav_sessions))
+                        side.cav_sessions.append(s)
+                        sessions.append(s)
                 time.sleep(0.5)
                 for k in object_counts:
-                    row = cp_row(n, k, CP_RATE_HZ, seconds)
-                    result["cp"].append(row)
-                    say(f"CP {n} CAVs x {k} objects: p50 {row['latency_p50_ms']:.2f} ms, PDR {row['pdr_mean']:.3f}")
+                    for mode in interleave(security, case):
+                        row = cp_row(by_mode[mode], n, k, CP_RATE_HZ, seconds)
+                        result["cp"].append(row)
+                        say(f"CP {n} CAVs x {k} objects, security {mode}: p50 {row['latency_p50_ms']:.2f} ms, "
+                            f"PDR {row['pdr_mean']:.3f}")
+                    case += 1
                 if warm_probe_hz and n == cav_counts[0]:
                     # the same path with the host kept awake by the message rate itself: the
                     # difference to the 10 Hz row is what waking idle CPUs costs on the host
-                    row = cp_row(n, object_counts[0], warm_probe_hz, min(seconds, 3.0))
-                    result["cp_warm"].append(row)
-                    say(f"CP {n} CAVs at {warm_probe_hz:g} Hz: p50 {row['latency_p50_ms']:.2f} ms")
-            for s in cav_sessions:
-                s.close()
-                sessions.remove(s)
+                    for mode in interleave(security, case):
+                        row = cp_row(by_mode[mode], n, object_counts[0], warm_probe_hz, min(seconds, 3.0))
+                        result["cp_warm"].append(row)
+                        say(f"CP {n} CAVs at {warm_probe_hz:g} Hz, security {mode}: p50 {row['latency_p50_ms']:.2f} ms")
+                    case += 1
+            for side in sides:
+                for s in side.cav_sessions:
+                    s.close()
+                    sessions.remove(s)
             # ---- downloads
             wprof = mmwave_profile.build()  # the profile the links process runs, as planned
             r_spec = wprof.down.rate
@@ -431,10 +612,19 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                         "x_window_max": float(np.max(x)) if x else None,
                         "max_ms": float(np.max(times)) if times else None, **more}
 
-            def download_into(results: list, i: int, session: zenoh.Session, transport: str, n: int) -> None:
-                """Download the paper-size bundle over one CAV session into results[i] (one thread each)."""
+            def download_into(results: list, i: int, session: zenoh.Session, side: _Side, transport: str,
+                              n: int) -> None:
+                """Download the paper-size bundle over one CAV session into results[i] (one thread each):
+                over TUF with the CAV's route and limits (security on), else the signed index."""
                 tr = ZenohTransport("mmwave", lambda _t: session, bus.K.agents(RSU_ID), depth=depth)
-                d = Downloader([tr], keys.public, out_dir=tmp / f"dl-{transport}-{n}-{i}", chunk_timeout_s=10.0)
+                where = tmp / f"dl-{side.mode}-{transport}-{n}-{i}"
+                if isinstance(side.sec.trust, (str, Path)):
+                    d = Downloader([tr], side.sec.trust, out_dir=where, chunk_timeout_s=10.0)
+                else:
+                    d = Downloader([tr], side.sec.trust, out_dir=where, route=(1, "right"), state_dir=where / "state",
+                                   chunk_timeout_s=10.0, deadline_s=dl_spec.deadline_s,
+                                   min_rate_kbps=dl_spec.min_rate_kbps or None,
+                                   min_rate_after_s=dl_spec.min_rate_after_s)
                 results[i] = d.download("paper-size")
 
             for transport in transports:
@@ -443,41 +633,49 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     t0, t1 = raw_tcp_transfer(raw_port, raw_server, payload)  # type: ignore[arg-type]
                     ms = (t1 - t0) / 1e6
                     result["downloads"].append(row_of("raw", 1, [ms], [window_expected_ms("raw.mmwave", t0)],
-                                                      loaded_mean_ms=None, rate_mbps_mean=size * 8 / (ms * 1e3),
-                                                      retries=0))
+                                                      security=None, loaded_mean_ms=None,
+                                                      rate_mbps_mean=size * 8 / (ms * 1e3), retries=0))
                     say(f"raw TCP through the relay: {ms:.1f} ms (expected {expected_ms:.1f})")
                     continue
                 for n in download_counts:
-                    dl_sessions = []
-                    for i in range(n):
-                        ep = {"tcp": bus.endpoint("tcp", ports[i][1]),
-                              "quic": bus.endpoint("udp", ports[i][2], reliable_udp=True),
-                              "direct": bus.endpoint("tcp", direct_port)}[transport]
-                        dl_sessions.append(bus.client_via(ep, timeout_ms=3000))
-                    results: list = [None] * n
-                    ths = [threading.Thread(target=download_into, args=(results, i, dl_sessions[i], transport, n))
-                           for i in range(n)]
-                    [t.start() for t in ths]
-                    [t.join() for t in ths]
-                    for s in dl_sessions:
-                        s.close()
-                    ok_at = [i for i, r in enumerate(results) if r is not None and r.ok]
-                    ok = [results[i] for i in ok_at]
-                    times = [r.latency_to_last_byte_ms for r in ok]
-                    # the direct session has no link: the mean-rate figure is its only yardstick
-                    windows = [window_expected_ms(f"cav-{i + 1}.mmwave", results[i].t_request_ns)
-                               if transport != "direct" else expected_ms for i in ok_at]
-                    row = row_of(transport, n, times, windows,
-                                 loaded_mean_ms=float(np.mean([r.latency_to_loaded_ms for r in ok])) if ok else None,
-                                 rate_mbps_mean=float(np.mean([r.rate_mbps for r in ok])) if ok else None,
-                                 retries=int(sum(r.retries for r in results if r is not None)))
-                    result["downloads"].append(row)
-                    say(f"download {transport} x {n}: mean {row['mean_ms']} ms (expected {expected_ms:.1f})")
+                    for mode in interleave(security, case):
+                        side = by_mode[mode]
+                        dl_sessions = []
+                        with _as(side.sec.cav_identity):
+                            for i in range(n):
+                                ep = {"tcp": bus.endpoint(side.sec.tcp, side.ports[i][1]),
+                                      "quic": bus.endpoint("udp", side.ports[i][2], reliable_udp=True),
+                                      "direct": bus.endpoint(side.sec.tcp, side.direct_port)}[transport]
+                                dl_sessions.append(bus.client_via(ep, timeout_ms=3000))
+                        results: list = [None] * n
+                        ths = [threading.Thread(target=download_into,
+                                                args=(results, i, dl_sessions[i], side, transport, n))
+                               for i in range(n)]
+                        [t.start() for t in ths]
+                        [t.join() for t in ths]
+                        for s in dl_sessions:
+                            s.close()
+                        ok_at = [i for i, r in enumerate(results) if r is not None and r.ok]
+                        ok = [results[i] for i in ok_at]
+                        times = [r.latency_to_last_byte_ms for r in ok]
+                        # the direct session has no link: the mean-rate figure is its only yardstick
+                        windows = [window_expected_ms(side.link(i, "mmwave"), results[i].t_request_ns)
+                                   if transport != "direct" else expected_ms for i in ok_at]
+                        reasons = sorted({str(r.reason) for r in results if r is not None and not r.ok})
+                        loaded = float(np.mean([r.latency_to_loaded_ms for r in ok])) if ok else None
+                        row = row_of(transport, n, times, windows, security=mode, loaded_mean_ms=loaded,
+                                     rate_mbps_mean=float(np.mean([r.rate_mbps for r in ok])) if ok else None,
+                                     retries=int(sum(r.retries for r in results if r is not None)), failed=reasons)
+                        result["downloads"].append(row)
+                        say(f"download {transport} x {n}, security {mode}: mean {row['mean_ms']} ms "
+                            f"(expected {expected_ms:.1f}){' failed: ' + ', '.join(reasons) if reasons else ''}")
+                    case += 1
         finally:
             for s in sessions:
                 s.close()
-            if rsu is not None:
-                rsu.stop()
+            for side in sides:
+                if side.rsu is not None:
+                    side.rsu.stop()
             lp.stop()
             if raw_server is not None:
                 raw_server.close()
@@ -486,8 +684,8 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             window = [(row.pop("t0_ns"), row.pop("t1_ns"))]
             messages = row.pop("_messages")
             delays, added = [], []
-            for i in range(row["cavs"]):
-                pk = link_packets(tmp, f"cav-{i + 1}.wifi", window, min_bytes=cpm.HEADER_BYTES)
+            for i, link in enumerate(row.pop("_links")):
+                pk = link_packets(tmp, link, window, min_bytes=cpm.HEADER_BYTES)
                 ingress, egress = pk["ingress_ns"].to_numpy(np.int64), pk["egress_ns"].to_numpy(np.int64)
                 delays.append((egress - ingress) / 1e6)
                 added.append(paired_excess_ms(messages[i], ingress, egress))
@@ -526,38 +724,61 @@ def _f(x, fmt=".2f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
+def _verdict(value: float | None, limit: float) -> str:
+    return "-" if value is None else "ok" if value <= limit else "MISS"
+
+
 def format_table(r: dict[str, Any]) -> str:
+    """The bench's table: a row per case and security mode, side by side, each with its target's verdict
+    (CP: p50 over the link's delay at most ``CP_TARGET_MS`` at ``CP_RATE_HZ``; a download over a link:
+    at most ``DOWNLOAD_TARGET_X`` times what the link offered it)."""
     lines = [f"CP over {r['wifi']} ({CP_RATE_HZ:g} Hz, {r['seconds']:g} s per row); link = delay the links applied to "
              "the same datagrams; over link = p50 latency - p50 link delay; added = p50 over messages of latency - "
              "the delay the link applied to that message; direct = a session with no link (middleware + Python "
-             "only)", "",
-             f"{'CAVs':>4} {'objects':>7} {'Hz':>5} {'bytes':>6} {'p50 ms':>7} {'p99 ms':>7} {'link p50':>8} "
-             f"{'over link':>9} {'added':>6} {'direct p50':>10} {'direct p99':>10} {'PDR mean':>8} {'PDR min':>7}"]
+             "only); latency to the message the CAV's checks accepted; check us = p50 of those checks' own time; "
+             "refused = messages they refused"]
+    if r.get("security"):
+        lines.append("security on = closed bus (mutual TLS on TCP, a password on every session, the RSU's access "
+                     "control), CP signed by the RSU and verified by each CAV, agent download over TUF; off = open "
+                     "bus, plain CP, the signed-index download")
+    lines += ["", f"{'sec':>3} {'CAVs':>4} {'objects':>7} {'Hz':>5} {'bytes':>6} {'p50 ms':>7} {'p99 ms':>7} "
+              f"{'link p50':>8} {'over link':>9} {'added':>6} {'direct p50':>10} {'direct p99':>10} {'PDR mean':>8} "
+              f"{'PDR min':>7} {'check us':>8} {'refused':>7} {'target':>6}"]
     for c in r["cp"] + r.get("cp_warm", []):
         over = (c["latency_p50_ms"] - c["link_delay_p50_ms"]) if c["latency_p50_ms"] is not None and \
             c["link_delay_p50_ms"] is not None else None
-        lines.append(f"{c['cavs']:>4} {c['objects']:>7} {c.get('rate_hz', CP_RATE_HZ):>5g} {c['bytes']:>6} "
+        rate = c.get("rate_hz", CP_RATE_HZ)
+        lines.append(f"{c.get('security') or '-':>3} {c['cavs']:>4} {c['objects']:>7} {rate:>5g} {c['bytes']:>6} "
                      f"{_f(c['latency_p50_ms']):>7} {_f(c['latency_p99_ms']):>7} {_f(c['link_delay_p50_ms']):>8} "
                      f"{_f(over, '+.2f'):>9} {_f(c.get('added_p50_ms'), '+.2f'):>6} "
                      f"{_f(c['direct_p50_ms'], '.3f'):>10} {_f(c['direct_p99_ms'], '.3f'):>10} "
-                     f"{c['pdr_mean']:>8.3f} {c['pdr_min']:>7.3f}")
+                     f"{c['pdr_mean']:>8.3f} {c['pdr_min']:>7.3f} {_f(c.get('check_p50_us'), '.0f'):>8} "
+                     f"{c.get('refused', 0):>7} "
+                     f"{_verdict(over, CP_TARGET_MS) if rate == CP_RATE_HZ else '-':>6}")
     if r.get("cp_warm"):
         lines.append(f"(the {r['warm_probe_hz']:g} Hz row: the same path while the message rate keeps the host's CPUs "
                      f"awake; at {CP_RATE_HZ:g} Hz every message wakes an idle CPU first, which on a virtual machine "
                      "costs a VM exit; the target is judged on the 10 Hz rows)")
+    lines.append(f"target: over link <= {CP_TARGET_MS:g} ms at {CP_RATE_HZ:g} Hz")
     lines += ["", f"agent download over {r['mmwave']}: expected = size / mean rate (IP bytes) + base delay; "
               "window = the bundle as TCP/IP packets through the link's capacity trace from each download's "
               "request on + base delay (what the link offered then: a blockage in the trace makes it longer)", "",
-              f"{'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'window':>7} {'mean ms':>8} "
-              f"{'max ms':>8} {'x expected':>10} {'x window':>8} {'loaded ms':>9} {'Mbps':>7} {'retries':>7}"]
+              f"{'sec':>3} {'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'window':>7} "
+              f"{'mean ms':>8} {'max ms':>8} {'x expected':>10} {'x window':>8} {'loaded ms':>9} {'Mbps':>7} "
+              f"{'retries':>7} {'target':>6}"]
     for d in r["downloads"]:
         ratio = d["mean_ms"] / d["expected_ms"] if d["mean_ms"] else None
-        lines.append(f"{d['transport']:>9} {d['cavs']:>4} {d['ok']:>3} {d['bytes'] / 1e6:>6.2f} "
-                     f"{d['expected_ms']:>8.1f} {_f(d.get('window_expected_ms'), '.1f'):>7} "
+        verdict = "-" if d["transport"] == "direct" else "MISS" if d["ok"] < d["cavs"] else \
+            _verdict(d.get("x_window_max"), DOWNLOAD_TARGET_X)
+        lines.append(f"{d.get('security') or '-':>3} {d['transport']:>9} {d['cavs']:>4} {d['ok']:>3} "
+                     f"{d['bytes'] / 1e6:>6.2f} {d['expected_ms']:>8.1f} {_f(d.get('window_expected_ms'), '.1f'):>7} "
                      f"{_f(d['mean_ms'], '.1f'):>8} {_f(d['max_ms'], '.1f'):>8} "
                      f"{_f(ratio):>10} {_f(d.get('x_window_mean')):>8} {_f(d['loaded_mean_ms'], '.1f'):>9} "
-                     f"{_f(d['rate_mbps_mean'], '.0f'):>7} {d['retries']:>7}")
+                     f"{_f(d['rate_mbps_mean'], '.0f'):>7} {d['retries']:>7} {verdict:>6}"
+                     + (f"  failed: {', '.join(d['failed'])}" if d.get("failed") else ""))
+    lines.append(f"target: every download of a link transport done, its slowest at most {DOWNLOAD_TARGET_X:.2f}x its "
+                 "window (direct: no link, no target)")
     lines.append("")
-    lines.append("The CAVs and their downloads share one process (GIL); the RSU and the links run in two others; "
+    lines.append("The CAVs and their downloads share one process (GIL); the RSUs and the links run in others; "
                  "all share the host's cores: the figures are this testbed's, not the radio's.")
     return "\n".join(lines)

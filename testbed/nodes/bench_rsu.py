@@ -24,6 +24,15 @@ line on stdin, one JSON answer a line on stdout:
   "t1_ns"}``.
 * ``{"op": "stop"}`` or the end of stdin: close and exit 0.
 
+With issue 17's security on (the bench's ``--security on``) it is started with
+the closed bus's credentials (``--bus-certs``, ``--secrets``: its certificate
+and key of the bench's run CA, its password, its listeners' dictionary;
+``--acl``: the access control its listeners enforce, ``bus.access_control``
+of the bench's plan) and an RSU's CP signing key and certificate
+(``--cp-key``, ``--cp-cert``): it then signs each message after its stamp,
+as ``rsu_logic`` does, and serves the store's TUF metadata beside the
+bundles. Without them its session is open and its CP plain.
+
 A malformed command is answered ``{"error": "..."}`` and the process goes on.
 SIGTERM, SIGINT or the bench's death (``PR_SET_PDEATHSIG``) close the session
 and end it.
@@ -43,11 +52,13 @@ import numpy as np
 
 from testbed.bundles.store import AgentStore
 from testbed.interrupts import raise_interrupt
-from testbed.nodes import bus
+from testbed.nodes import bus, pki
 from testbed.nodes import cp_message as cpm
+from testbed.nodes.cp_auth import CpSigner, load_signer
 from testbed.nodes.runtime import die_with_parent
 
 RSU_ID = "bench"  # the bench RSU's id in every key expression (``bus.K``)
+RSU_NUMERIC_ID = 1  # its id in the CP header (``objects_message``), bound to its key by its CP certificate
 
 
 def objects_message(k: int, seq: int, rng: np.random.Generator) -> cpm.CpMessage:
@@ -58,11 +69,12 @@ def objects_message(k: int, seq: int, rng: np.random.Generator) -> cpm.CpMessage
                        length=np.full(k, 4.5), width=np.full(k, 1.8), x=rng.uniform(-30, 30, k),
                        y=rng.uniform(-30, 30, k), yaw=rng.uniform(-3, 3, k), v=np.full(k, 5.0), v_lon=np.full(k, 5.0),
                        v_lat=np.zeros(k))
-    return cpm.from_perceived(f, rsu_id=1, seq=seq, origin_xy=(0.0, 0.0))
+    return cpm.from_perceived(f, rsu_id=RSU_NUMERIC_ID, seq=seq, origin_xy=(0.0, 0.0))
 
 
 class BenchRsu:
-    def __init__(self, store_dir: Path, chunk_kib: int, listen: list[str], lowlatency: bool) -> None:
+    def __init__(self, store_dir: Path, chunk_kib: int, listen: list[str], lowlatency: bool,
+                 signer: CpSigner | None = None) -> None:
         from testbed.nodes.rsu_node import answer_agents
 
         self.store = AgentStore(store_dir, chunk_size=chunk_kib * 1024)
@@ -76,6 +88,7 @@ class BenchRsu:
         self.mirror = bus.datagram_publisher(self.session, bus.K.cp_direct(RSU_ID))
         self.rng = np.random.default_rng(1)
         self.seq = 0
+        self.signer = signer
 
     def cp(self, objects: int, rate_hz: float, messages: int) -> dict[str, Any]:
         if not (1 <= objects <= 10_000 and 0 < rate_hz <= 10_000 and 1 <= messages <= 1_000_000):
@@ -88,8 +101,12 @@ class BenchRsu:
         for j in range(messages):
             time.sleep(max(0.0, start + j * period - time.monotonic()))
             self.seq += 1
-            buf = cpm.encode(objects_message(objects, self.seq, self.rng))
+            buf = cpm.encode(objects_message(objects, self.seq, self.rng), signed=self.signer is not None)
+            if self.signer is not None:
+                self.signer.warm()  # as rsu_logic: the signature inside the latency is the warm one
             cpm.stamp(buf, time.time_ns())
+            if self.signer is not None:
+                self.signer.sign_into(buf)  # after the stamp: the signature covers it
             nbytes = len(buf)
             data = bytes(buf)
             self.pub.put(data)
@@ -130,11 +147,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chunk-kib", type=int, default=256)
     ap.add_argument("--listen", action="append", required=True, help="zenoh endpoint (repeatable)")
     ap.add_argument("--lowlatency", action="store_true", help="offer zenoh's low-latency transport (CP)")
+    ap.add_argument("--bus-certs", type=Path, help="closed bus: the folder of the run CA's certificates")
+    ap.add_argument("--secrets", type=Path, help="closed bus: the secrets folder of its key and password")
+    ap.add_argument("--acl", type=Path, help="closed bus: a JSON file of the access control its listeners enforce")
+    ap.add_argument("--cp-key", type=Path, help="signed CP: its signing key (PEM)")
+    ap.add_argument("--cp-cert", type=Path, help="signed CP: its certificate (PEM)")
     args = ap.parse_args(argv)
+    closed = (args.bus_certs, args.secrets, args.acl)
+    if any(closed) and not all(closed):
+        ap.error("a closed bus needs --bus-certs, --secrets and --acl together")
+    if (args.cp_key is None) != (args.cp_cert is None):
+        ap.error("signed CP needs --cp-key and --cp-cert together")
+    if all(closed):  # every session this process opens presents these credentials
+        creds = pki.credentials(pki.RunSecrets(args.secrets), args.bus_certs, pki.identity_name("rsu", RSU_ID))
+        bus.use_identity(bus.Identity(creds, json.loads(args.acl.read_text(encoding="utf-8"))))
+    signer = load_signer(args.cp_key, args.cp_cert) if args.cp_key is not None else None
     die_with_parent()  # SIGTERM, and with it SIGINT, end it as Ctrl-C would: the session is closed
     signal.signal(signal.SIGTERM, raise_interrupt)
     sys.setswitchinterval(0.0005)
-    rsu = BenchRsu(args.store, args.chunk_kib, args.listen, args.lowlatency)
+    rsu = BenchRsu(args.store, args.chunk_kib, args.listen, args.lowlatency, signer)
     try:
         _say({"event": "ready", "agents": list(rsu.store.names)})
         for line in sys.stdin:

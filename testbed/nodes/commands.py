@@ -31,9 +31,9 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
                              description="Run one node of a planned run: world (SUMO twin), links (every relay), "
                              "cloud, rsu or cav; ldt run starts these (by hand, give the plan.json of a run folder). "
                              "'ldt node bench' measures CP latency, PDR and download time against the configured "
-                             "links for 1-20 CAVs and 1-50 objects per frame, with issue 17's security on and off side by side, and "
-                             "prints a table. 'ldt node download-bench' downloads a bundle over TUF and over the "
-                             "signed index on loopback (no link), interleaved.")
+                             "links for 1-20 CAVs and 1-50 objects per frame, with issue 17's security on and off side "
+                             "by side, and prints a table. 'ldt node download-bench' downloads a bundle over TUF "
+                             "and over the signed index on loopback (no link), interleaved.")
     node.add_argument("role", choices=ROLES + ("bench", "download-bench"))
     node.add_argument("--plan", help="the run's plan.json (roles)")
     node.add_argument("--id", help="node id (world-<rsu>, links, cloud, <rsu>, <cav or cav group>)")
@@ -50,6 +50,9 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
                       "for (default 6)")
     node.add_argument("--warm-probe-hz", type=float, default=200.0,
                       help="bench: rate of the extra 1-CAV CP row that keeps the host awake (0: none; default 200)")
+    node.add_argument("--security", default="both", choices=("on", "off", "both"),
+                      help="bench: issue 17's security (closed bus, signed CP, TUF download) on, off, or both "
+                           "side by side, interleaved row by row (default both)")
     node.add_argument("--json", action="store_true", help="bench, download-bench: print the result as JSON")
     node.add_argument("--bundle", default="agents/intersection-1-right",
                       help="download-bench: bundle folder (default: %(default)s)")
@@ -99,6 +102,17 @@ def _counts(text: str, what: str) -> tuple[int, ...]:
     return out
 
 
+def security_modes(text: str) -> tuple[str, ...]:
+    """``--security``'s modes, in the order the bench's first case takes them: on, off (``both``)."""
+    from testbed.nodes.bench import SECURITY_MODES
+
+    if text == "both":
+        return SECURITY_MODES
+    if text not in SECURITY_MODES:
+        raise UserError(f"--security {text!r}: allowed on, off, both")
+    return (text,)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from testbed.nodes.bench import format_table, run_bench
 
@@ -112,9 +126,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UserError(f"--seconds {args.seconds:g}: allowed 0.5-120")
     if args.warm_probe_hz and not 10 < args.warm_probe_hz <= 2000:
         raise UserError(f"--warm-probe-hz {args.warm_probe_hz:g}: allowed 0 (none) or above 10 up to 2000")
+    security = security_modes(getattr(args, "security", "both"))
     result = run_bench(cavs, _counts(args.objects, "--objects"), args.seconds,
                        _counts(args.downloads, "--downloads") if args.downloads else cavs, transports,
                        chunk_kib=args.chunk_kib, depth=args.depth, warm_probe_hz=args.warm_probe_hz or None,
+                       security=security,
                        progress=None if args.json else (lambda s: print(s, file=sys.stderr)))
     print(json.dumps(result, indent=1) if args.json else format_table(result))
     return 0
@@ -135,8 +151,8 @@ def cmd_download_bench(args: argparse.Namespace) -> int:
     print(f"{res['bundle']}: {args.repeat} downloads per path, {res['chunk_kib']} KiB chunks, zenoh on loopback")
     print(f"{'path':8} {'requests':>8} {'bytes':>8} {'last byte p50':>14} {'max':>8} {'loaded p50':>11} {'max':>8}")
     for mode, r in res["paths"].items():
-        print(f"{mode:8} {r['requests']:8d} {r['bytes']:8d} {r['last_byte_p50_ms']:11.2f} ms {r['last_byte_max_ms']:8.2f} "
-              f"{r['loaded_p50_ms']:8.2f} ms {r['loaded_max_ms']:8.2f}")
+        print(f"{mode:8} {r['requests']:8d} {r['bytes']:8d} {r['last_byte_p50_ms']:11.2f} ms "
+              f"{r['last_byte_max_ms']:8.2f} {r['loaded_p50_ms']:8.2f} ms {r['loaded_max_ms']:8.2f}")
     return 0
 
 

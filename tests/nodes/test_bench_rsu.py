@@ -122,3 +122,56 @@ def test_sigterm_closes_the_rsu_and_it_exits_cleanly(rsu):
     proc = rsu[0]
     proc.proc.send_signal(signal.SIGTERM)
     assert proc.proc.wait(timeout=20) == 0
+
+
+def test_with_security_on_the_rsu_is_on_the_closed_bus_signs_cp_and_serves_tuf(tmp_path):
+    """``--security on``: the bench's RSU as ``ldt run``'s (issue 17). A session without the bench's
+    credentials is refused; the CAV's credentials open one over TLS, its checks accept the signed CP
+    (the same messages unsigned: refused), and the TUF download for the CAV's route is loaded."""
+    import zenoh
+
+    from testbed.nodes import pki
+    from testbed.nodes.bench import Security, _as, stage_security
+    from testbed.nodes.cp_auth import CpRejected
+
+    keys = generate_key(tmp_path / "op.key", tmp_path / "op.pub")
+    store = tmp_path / "store"
+    store.mkdir()
+    op = load_private_key(keys.private)
+    paper_size_bundle(store, op, hidden=32)
+    with pki.RunSecrets.create("bench-test") as secrets:
+        sec = stage_security(tmp_path, secrets, store, op, 4, ["cav-1"])
+        assert not secrets.dir.is_relative_to(tmp_path)  # private keys outside the bench's folder
+        cp_port, tls_port = bus.free_udp_port(), bus.free_port()
+        proc = RsuProcess(tmp_path, store, 4, [bus.endpoint("udp", cp_port), bus.endpoint("tls", tls_port)], "on",
+                          sec.rsu_args)
+        try:
+            with pytest.raises(zenoh.ZError):  # no credentials: refused at open (udp: no password)
+                bus.client_via(bus.endpoint("udp", cp_port), timeout_ms=1000).close()
+            with _as(sec.cav_identity):
+                cav = bus.client_via(bus.endpoint("tls", tls_port), lowlatency=True)
+            try:
+                got: list[bytes] = []
+                cav.declare_subscriber(bus.K.cp(RSU_ID), lambda s: got.append(s.payload.to_bytes()))
+                wait_until(lambda: proc.ask({"op": "hello"}, timeout_s=10) and bool(got), DEADLINE_S,
+                           "the CAV to hear the RSU's hello", poll_s=0.02)
+                proc.ask({"op": "cp", "objects": 3, "rate_hz": 200, "messages": 5}, timeout_s=10)
+                wait_until(lambda: len([b for b in got if len(b) > 16]) >= 5, DEADLINE_S, "5 CP messages")
+                frames = [b for b in got if len(b) > 16]
+                checks = sec.verifier()
+                assert [checks.check(b, cpm.decode(b).send_time_ns + 1_000_000).seq for b in frames] == \
+                    sorted(cpm.decode(b).seq for b in frames)
+                unsigned = cpm.encode(cpm.decode(frames[0]), signed=False)
+                with pytest.raises(CpRejected) as no:
+                    sec.verifier().check(unsigned, cpm.decode(unsigned).send_time_ns + 1_000_000)
+                assert no.value.reason == "unsigned"
+                assert Security("off").verifier().check(unsigned, cpm.decode(unsigned).send_time_ns + 1_000_000)
+                tr = ZenohTransport("direct", lambda _t: cav, bus.K.agents(RSU_ID), depth=3)
+                res = Downloader([tr], sec.trust, out_dir=tmp_path / "dl", route=(1, "right"),
+                                 state_dir=tmp_path / "state", chunk_timeout_s=5.0).download("paper-size")
+                assert res.ok, (res.reason, res.detail)
+                assert any("timestamp" in str(c) for c in res.chunk_log)  # over TUF: its metadata first
+            finally:
+                cav.close()
+        finally:
+            proc.stop()

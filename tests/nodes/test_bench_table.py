@@ -23,7 +23,7 @@ def test_table_shows_each_rows_rate_and_its_excess_over_the_link():
     lines = format_table(result).splitlines()
     (ten,) = [ln for ln in lines if "+0.52" in ln]
     (warm,) = [ln for ln in lines if "+0.25" in ln]
-    assert ten.split()[2] == "10" and warm.split()[2] == "200"
+    assert ten.split()[3] == "10" and warm.split()[3] == "200"
     assert any("judged on the 10 Hz rows" in ln for ln in lines)
 
 
@@ -67,7 +67,7 @@ def test_table_shows_both_download_yardsticks():
          "mean_ms": 108.0, "max_ms": 108.0, "x_window_mean": 1.04, "x_window_max": 1.04, "loaded_mean_ms": 200.0,
          "rate_mbps_mean": 877.0, "retries": 0}
     text = format_table({"cp": [], "downloads": [d], "wifi": "w", "mmwave": "mmwave-60ghz", "seconds": 5.0})
-    (line,) = [ln for ln in text.splitlines() if ln.strip().startswith("tcp")]
+    (line,) = [ln for ln in text.splitlines() if ln.split()[1:2] == ["tcp"]]
     assert "104.0" in line and "1.40" in line and "1.04" in line  # window, x expected, x window
 
 
@@ -104,3 +104,57 @@ def test_the_download_bench_is_a_node_command_and_no_longer_an_agents_one(capsys
     with pytest.raises(SystemExit) as e:
         main(["agents", "download-bench", "--repeat", "1"])
     assert e.value.code == 2
+
+
+def test_security_modes_alternate_which_goes_first_row_by_row():
+    from testbed.nodes.bench import SECURITY_MODES, interleave
+
+    assert [interleave(SECURITY_MODES, j) for j in range(4)] == [("on", "off"), ("off", "on")] * 2
+    assert [interleave(("off",), j) for j in range(2)] == [("off",), ("off",)]
+
+
+def test_the_security_option_is_on_off_or_both_and_nothing_else():
+    from testbed.cli import main
+    from testbed.nodes.commands import security_modes
+
+    assert security_modes("both") == ("on", "off") and security_modes("on") == ("on",)
+    assert security_modes("off") == ("off",)
+    with pytest.raises(UserError, match="--security 'tls'"):
+        security_modes("tls")
+    with pytest.raises(SystemExit) as e:  # the parser refuses it before anything starts
+        main(["node", "bench", "--security", "tls"])
+    assert e.value.code == 2
+
+
+def test_run_bench_refuses_an_unknown_or_doubled_security_mode():
+    from testbed.nodes.bench import run_bench
+
+    for bad in ((), ("on", "on"), ("closed",)):
+        with pytest.raises(ValueError, match="security"):
+            run_bench(security=bad)
+
+
+def test_table_has_a_row_per_security_mode_with_its_own_verdict():
+    on, off = {**_row(CP_RATE_HZ, 7.21, 6.60), "security": "on", "refused": 0}, \
+        {**_row(CP_RATE_HZ, 6.95, 6.61), "security": "off", "refused": 0}
+    warm = {**_row(200.0, 7.9, 6.6), "security": "on"}  # over by 1.3 ms, but not a 10 Hz row: no verdict
+    dl = {"transport": "tcp", "cavs": 1, "ok": 1, "bytes": 11_840_000, "expected_ms": 76.9, "window_expected_ms": 100.0,
+          "mean_ms": 108.0, "max_ms": 108.0, "x_window_mean": 1.08, "x_window_max": 1.08, "loaded_mean_ms": 200.0,
+          "rate_mbps_mean": 877.0, "retries": 0}
+    downloads = [{**dl, "security": "on", "mean_ms": 115.0, "x_window_max": 1.15},
+                 {**dl, "security": "off"},
+                 {**dl, "security": "on", "ok": 0, "mean_ms": None, "max_ms": None, "x_window_max": None,
+                  "failed": ["wrong_target"]}]
+    text = format_table({"cp": [on, off], "cp_warm": [warm], "downloads": downloads, "wifi": "w", "mmwave": "m",
+                         "seconds": 5.0, "warm_probe_hz": 200.0, "security": ["on", "off"]})
+    lines = text.splitlines()
+    (cp_on,) = [ln for ln in lines if "+0.61" in ln]
+    (cp_off,) = [ln for ln in lines if "+0.34" in ln]
+    (cp_warm,) = [ln for ln in lines if "+1.30" in ln]
+    assert cp_on.split()[0] == "on" and cp_on.split()[-1] == "MISS"
+    assert cp_off.split()[0] == "off" and cp_off.split()[-1] == "ok"
+    assert cp_warm.split()[-1] == "-"
+    dl_rows = [ln.split() for ln in lines if ln.split()[1:2] == ["tcp"]]
+    assert [(r[0], r[-1]) for r in dl_rows[:2]] == [("on", "MISS"), ("off", "ok")]
+    assert dl_rows[2][0] == "on" and dl_rows[2][-3:] == ["MISS", "failed:", "wrong_target"]
+    assert "closed bus" in text and "signed-index" in text
