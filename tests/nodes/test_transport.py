@@ -242,7 +242,7 @@ def test_every_query_names_its_cav_so_the_rsu_bounds_each_cav_apart():
         cavs = {c: ZenohTransport("mmwave", lambda _t: session, "ldt/rsu/r/agents", depth=1, client=c)
                 for c in ("cav-1", "cav-2")}
         anon = ZenohTransport("mmwave", lambda _t: session, "ldt/rsu/r/agents", depth=0)
-        for c, tr in cavs.items():
+        for tr in cavs.values():
             assert tr.fetch("tuf/timestamp.json", 2.0) == b"x"
             assert tr.fetch("a/index", 2.0) == b"x"
             assert tr.fetch("a/chunk/0", 2.0) == b"x"  # and chunk 1, sent ahead
