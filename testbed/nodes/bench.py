@@ -408,8 +408,8 @@ class _Side:
         self.quic_port, self.direct_port = bus.free_udp_port(), bus.free_port()
         self.ports = [(bus.free_udp_port(), bus.free_port(), bus.free_udp_port()) for _ in range(nmax)]
         self.rsu: RsuProcess | None = None
-        # per CAV session (-1: the direct session): (seq, send ns, accepted ns) of what it took
-        self.recv: dict[int, list[tuple[int, int, int]]] = {i: [] for i in range(-1, nmax)}
+        # per CAV session (-1: the direct session): (seq, send ns, receipt ns, accepted ns) of what it took
+        self.recv: dict[int, list[tuple[int, int, int, int]]] = {i: [] for i in range(-1, nmax)}
         self.verifiers = [sec.verifier() for _ in range(nmax)]
         self.refused = 0
         self.check_ns: list[int] = []  # how long each accepted message's checks took
@@ -434,8 +434,9 @@ class _Side:
                 bus.endpoint("udp", self.quic_port, reliable_udp=True), bus.endpoint(self.sec.tcp, self.direct_port)]
 
     def on_cp(self, i: int):
-        """CAV session ``i``'s CP callback: the CAV's checks, then the receipt (-1: the direct session,
-        the middleware alone: no checks). The RSU's 16-byte hello is recorded unchecked (seq 0)."""
+        """CAV session ``i``'s CP callback: the receipt (as ``ldt run``'s CAV stamps ``cp_rx.recv_ns``),
+        then the CAV's checks; a message they accept is recorded with both instants (-1: the direct
+        session, the middleware alone: no checks). The RSU's 16-byte hello is recorded unchecked (seq 0)."""
         verifier = self.verifiers[i] if i >= 0 else None
 
         def cb(sample):
@@ -443,7 +444,7 @@ class _Side:
             b = sample.payload.to_bytes()
             if verifier is None or len(b) == 16:
                 self.recv[i].append((int.from_bytes(b[12:16], "little"),
-                                     int.from_bytes(b[cpm.SEND_TIME_OFFSET:cpm.SEND_TIME_OFFSET + 8], "little"), t))
+                                     int.from_bytes(b[cpm.SEND_TIME_OFFSET:cpm.SEND_TIME_OFFSET + 8], "little"), t, t))
                 return
             try:
                 msg = verifier.check(b, t)
@@ -452,7 +453,7 @@ class _Side:
                 return
             done = time.time_ns()
             self.check_ns.append(done - t)
-            self.recv[i].append((msg.seq, msg.send_time_ns, done))
+            self.recv[i].append((msg.seq, msg.send_time_ns, t, done))
         return cb
 
 
@@ -548,16 +549,18 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                 first_seq = sent["first_seq"]
                 time.sleep(0.3)
                 t1 = time.time_ns()
-                lat, pdrs, msgs = [], [], {}
+                lat, acc, pdrs, msgs = [], [], [], {}
                 for i in range(n):
                     rows = [r for r in side.recv[i] if r[0] >= first_seq]
                     pdrs.append(len({r[0] for r in rows}) / m)
                     lat.extend((r[2] - r[1]) / 1e6 for r in rows)
+                    acc.extend((r[3] - r[1]) / 1e6 for r in rows)
                     msgs[i] = sorted((r[1], r[2]) for r in rows)
                 dlat = [(r[2] - r[1]) / 1e6 for r in side.recv[-1] if r[0] >= first_seq]
                 return {
                     "security": side.mode, "cavs": n, "objects": k, "rate_hz": rate_hz, "bytes": sent["bytes"],
                     "messages": m, "latency_p50_ms": _pct(lat, 50), "latency_p99_ms": _pct(lat, 99),
+                    "accepted_p50_ms": _pct(acc, 50),
                     "pdr_mean": float(np.mean(pdrs)), "pdr_min": float(np.min(pdrs)), "refused": side.refused,
                     "check_p50_us": _pct(np.asarray(side.check_ns) / 1e3, 50),
                     "direct_p50_ms": _pct(dlat, 50), "direct_p99_ms": _pct(dlat, 99),
@@ -735,31 +738,35 @@ def format_table(r: dict[str, Any]) -> str:
     lines = [f"CP over {r['wifi']} ({CP_RATE_HZ:g} Hz, {r['seconds']:g} s per row); link = delay the links applied to "
              "the same datagrams; over link = p50 latency - p50 link delay; added = p50 over messages of latency - "
              "the delay the link applied to that message; direct = a session with no link (middleware + Python "
-             "only); latency to the message the CAV's checks accepted; check us = p50 of those checks' own time; "
-             "refused = messages they refused"]
+             "only); latency to the receipt, as ldt run's cp_rx; accepted = p50 over the link's delay to the "
+             "message the CAV's checks accepted (cp_auth.CpVerifier, after the receipt); check us = p50 of those "
+             "checks; refused = messages they refused"]
     if r.get("security"):
         lines.append("security on = closed bus (mutual TLS on TCP, a password on every session, the RSU's access "
                      "control), CP signed by the RSU and verified by each CAV, agent download over TUF; off = open "
                      "bus, plain CP, the signed-index download")
     lines += ["", f"{'sec':>3} {'CAVs':>4} {'objects':>7} {'Hz':>5} {'bytes':>6} {'p50 ms':>7} {'p99 ms':>7} "
               f"{'link p50':>8} {'over link':>9} {'added':>6} {'direct p50':>10} {'direct p99':>10} {'PDR mean':>8} "
-              f"{'PDR min':>7} {'check us':>8} {'refused':>7} {'target':>6}"]
+              f"{'PDR min':>7} {'accepted':>8} {'check us':>8} {'refused':>7} {'target':>9}"]
     for c in r["cp"] + r.get("cp_warm", []):
         over = (c["latency_p50_ms"] - c["link_delay_p50_ms"]) if c["latency_p50_ms"] is not None and \
             c["link_delay_p50_ms"] is not None else None
         rate = c.get("rate_hz", CP_RATE_HZ)
+        accepted = (c["accepted_p50_ms"] - c["link_delay_p50_ms"]) if c.get("accepted_p50_ms") is not None and \
+            c["link_delay_p50_ms"] is not None else None
+        verdict = f"{_verdict(over, CP_TARGET_MS)}/{_verdict(accepted, CP_TARGET_MS)}" if rate == CP_RATE_HZ else "-"
         lines.append(f"{c.get('security') or '-':>3} {c['cavs']:>4} {c['objects']:>7} {rate:>5g} {c['bytes']:>6} "
                      f"{_f(c['latency_p50_ms']):>7} {_f(c['latency_p99_ms']):>7} {_f(c['link_delay_p50_ms']):>8} "
                      f"{_f(over, '+.2f'):>9} {_f(c.get('added_p50_ms'), '+.2f'):>6} "
                      f"{_f(c['direct_p50_ms'], '.3f'):>10} {_f(c['direct_p99_ms'], '.3f'):>10} "
-                     f"{c['pdr_mean']:>8.3f} {c['pdr_min']:>7.3f} {_f(c.get('check_p50_us'), '.0f'):>8} "
-                     f"{c.get('refused', 0):>7} "
-                     f"{_verdict(over, CP_TARGET_MS) if rate == CP_RATE_HZ else '-':>6}")
+                     f"{c['pdr_mean']:>8.3f} {c['pdr_min']:>7.3f} {_f(accepted, '+.2f'):>8} "
+                     f"{_f(c.get('check_p50_us'), '.0f'):>8} {c.get('refused', 0):>7} {verdict:>9}")
     if r.get("cp_warm"):
         lines.append(f"(the {r['warm_probe_hz']:g} Hz row: the same path while the message rate keeps the host's CPUs "
                      f"awake; at {CP_RATE_HZ:g} Hz every message wakes an idle CPU first, which on a virtual machine "
                      "costs a VM exit; the target is judged on the 10 Hz rows)")
-    lines.append(f"target: over link <= {CP_TARGET_MS:g} ms at {CP_RATE_HZ:g} Hz")
+    lines.append(f"target: over link <= {CP_TARGET_MS:g} ms at {CP_RATE_HZ:g} Hz, judged at the receipt / at the "
+                 "accepted message")
     lines += ["", f"agent download over {r['mmwave']}: expected = size / mean rate (IP bytes) + base delay; "
               "window = the bundle as TCP/IP packets through the link's capacity trace from each download's "
               "request on + base delay (what the link offered then: a blockage in the trace makes it longer)", "",

@@ -151,9 +151,14 @@ def test_table_has_a_row_per_security_mode_with_its_own_verdict():
     (cp_on,) = [ln for ln in lines if "+0.61" in ln]
     (cp_off,) = [ln for ln in lines if "+0.34" in ln]
     (cp_warm,) = [ln for ln in lines if "+1.30" in ln]
-    assert cp_on.split()[0] == "on" and cp_on.split()[-1] == "MISS"
-    assert cp_off.split()[0] == "off" and cp_off.split()[-1] == "ok"
+    assert cp_on.split()[0] == "on" and cp_on.split()[-1] == "MISS/-"  # no accepted figure in these rows
+    assert cp_off.split()[0] == "off" and cp_off.split()[-1] == "ok/-"
     assert cp_warm.split()[-1] == "-"
+    # at the receipt within the target, the checks after it past it: each verdict says its own
+    checked = {**off, "accepted_p50_ms": 7.20, "check_p50_us": 260.0}
+    (line,) = [ln for ln in format_table({"cp": [checked], "downloads": [], "wifi": "w", "mmwave": "m",
+                                          "seconds": 5.0}).splitlines() if "+0.34" in ln]
+    assert line.split()[-4:] == ["+0.59", "260", "0", "ok/MISS"]
     dl_rows = [ln.split() for ln in lines if ln.split()[1:2] == ["tcp"]]
     assert [(r[0], r[-1]) for r in dl_rows[:2]] == [("on", "MISS"), ("off", "ok")]
     assert dl_rows[2][0] == "on" and dl_rows[2][-3:] == ["MISS", "failed:", "wrong_target"]
