@@ -71,6 +71,9 @@ Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 ``ldt/rsu/<rsu>/probe``                query: start a saturating probe towards the asking CAV
 ``ldt/rsu/<rsu>/probe/<cav>``          the probe's datagrams
 ``ldt/rsu/<rsu>/agents/select``        query ``?intersection=..;direction=..``: the agent's name
+                                       (the store's answer; a run's CAVs choose from the signed TUF
+                                       targets instead, ``Downloader.select``)
+``ldt/rsu/<rsu>/agents/tuf/<file>``    query: TUF metadata (root, timestamp, snapshot, targets)
 ``ldt/rsu/<rsu>/agents/<name>/index``  query: the transfer index of a bundle
 ``ldt/rsu/<rsu>/agents/<name>/chunk/<k>``  query: one chunk of its transfer image
 ``ldt/rsu/<rsu>/alive``                liveliness token of the RSU
