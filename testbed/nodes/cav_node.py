@@ -46,6 +46,7 @@ step), ``downloads`` / ``download_chunks``, ``capacity``.
 
 from __future__ import annotations
 
+import collections
 import json
 import queue
 import threading
@@ -134,7 +135,8 @@ class Radio:
                  on_event=None, connect_first_ms: int = CONNECT_MAX_MS, opener=None) -> None:
         self.name = name
         self.timeouts_ms = connect_timeouts_ms(connect_first_ms)
-        self.attempts: list[int] = []  # each connect attempt's timeout, in order (what the radio did)
+        # the latest connect attempts' timeouts, in order (what the radio did; bounded for a long outage)
+        self.attempts: collections.deque[int] = collections.deque(maxlen=64)
         self._opener = opener or (lambda ep, timeout_ms, lowlatency: bus.client_via(
             ep, timeout_ms=timeout_ms, lowlatency=lowlatency))
         self.endpoint = endpoint
@@ -226,6 +228,7 @@ class Radio:
                     self.on_event(True, gen)
                 self.log.info("%s: session %d open via %s", self.name, gen, self.endpoint)
             else:
+                failed = 0  # out of range: the next entry starts from the first timeout again
                 self._close()
 
     def _close(self) -> None:

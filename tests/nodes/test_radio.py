@@ -66,7 +66,7 @@ def test_a_lost_handshake_costs_one_short_retry_and_the_schedule_resets_after_an
         radio.want(True)
         assert radio.wait_open(DEADLINE_S) is not None
         assert opener.seen() == [170, 340, 680]  # two failures, then the third attempt opened
-        assert radio.attempts == opener.seen() and radio.why_down == ""
+        assert list(radio.attempts) == opener.seen() and radio.why_down == ""
         radio.want(False)
         wait_until(lambda: radio.session is None, DEADLINE_S, "the radio to let go of its session")
         opener.fail = 4  # the next session: one more lost handshake
