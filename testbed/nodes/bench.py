@@ -56,8 +56,10 @@
   download over TUF (``tuf_repo.publish_store``; the CAV's route, deadline
   and minimum rate). *Off*: open ``tcp/``/``udp/`` sessions, plain CP (the
   CAV's checks without a signature), the signed-index download. A CAV's CP
-  latency runs to the message its checks accepted, in both modes (a refused
-  message counts as lost and in the ``refused`` column). Each mode has its
+  latency runs to its receipt, as ``ldt run``'s ``cp_rx`` (the CAV checks a
+  message after it); the checks' own time and the latency to the accepted
+  message are given beside it, and a refused message counts as lost (and in
+  the ``refused`` column). Each mode has its
   RSU process; its private keys and passwords live in a secrets folder
   outside the bench's temporary folder (``pki.RunSecrets``), deleted at the
   end.
