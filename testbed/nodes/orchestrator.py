@@ -222,10 +222,11 @@ def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[st
     """Copy each RSU's bundles into the run folder and publish their TUF metadata (``RUN/store/<rsu>/tuf/``).
 
     The operator key signs every role (``testbed.bundles.tuf_repo``). A run folder never holds a
-    private key: the signers live in memory for the staging only; without ``security.operator_key`` the operator key is made in
-    memory too and only its public half is written (``keys/operator.pub``); a run killed at any
-    moment leaves no key behind. The CAVs start from ``keys/root.json`` (``plan.trust_root``) and
-    pin ``plan.trust``. Returns the plan and the bundles staged per RSU."""
+    private key: the signers live in memory for the staging only; without
+    ``security.operator_key`` the operator key is made in memory too and only its public half is
+    written (``keys/operator.pub``); a run killed at any moment leaves no key behind. The CAVs
+    start from ``keys/root.json`` (``plan.trust_root``) and pin ``plan.trust``. Returns the plan
+    and the bundles staged per RSU."""
     keys = run_dir / "keys"
     keys.mkdir(parents=True, exist_ok=True)
     if scn.operator_key:
