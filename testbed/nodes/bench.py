@@ -617,10 +617,12 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                         "x_window_max": float(np.max(x)) if x else None,
                         "max_ms": float(np.max(times)) if times else None, **more}
 
-            def download_into(results: list, i: int, session: zenoh.Session, side: _Side, transport: str,
-                              n: int) -> None:
+            def download_into(results: list, selections: list, i: int, session: zenoh.Session, side: _Side,
+                              transport: str, n: int) -> None:
                 """Download the paper-size bundle over one CAV session into results[i] (one thread each):
-                over TUF with the CAV's route and limits (security on), else the signed index."""
+                over TUF with the CAV's route and limits (security on), its selection step first as
+                ``ldt run``'s CAV takes it (selections[i]: the metadata refreshed and the route's target
+                chosen; the download's latency then runs from the image request); else the signed index."""
                 tr = ZenohTransport("mmwave", lambda _t: session, bus.K.agents(RSU_ID), depth=depth)
                 where = tmp / f"dl-{side.mode}-{transport}-{n}-{i}"
                 if isinstance(side.sec.trust, (str, Path)):
@@ -630,6 +632,9 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                                    chunk_timeout_s=10.0, deadline_s=dl_spec.deadline_s,
                                    min_rate_kbps=dl_spec.min_rate_kbps or None,
                                    min_rate_after_s=dl_spec.min_rate_after_s)
+                    selections[i] = sel = d.select()
+                    if not sel.ok or sel.name != "paper-size":
+                        return
                 results[i] = d.download("paper-size")
 
             for transport in transports:
@@ -653,8 +658,9 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                                       "direct": bus.endpoint(side.sec.tcp, side.direct_port)}[transport]
                                 dl_sessions.append(bus.client_via(ep, timeout_ms=3000))
                         results: list = [None] * n
+                        selections: list = [None] * n
                         ths = [threading.Thread(target=download_into,
-                                                args=(results, i, dl_sessions[i], side, transport, n))
+                                                args=(results, selections, i, dl_sessions[i], side, transport, n))
                                for i in range(n)]
                         [t.start() for t in ths]
                         [t.join() for t in ths]
@@ -666,11 +672,15 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                         # the direct session has no link: the mean-rate figure is its only yardstick
                         windows = [window_expected_ms(side.link(i, "mmwave"), results[i].t_request_ns)
                                    if transport != "direct" else expected_ms for i in ok_at]
-                        reasons = sorted({str(r.reason) for r in results if r is not None and not r.ok})
+                        reasons = sorted({str(r.reason) for r in results if r is not None and not r.ok} |
+                                         {f"select: {sel.reason or sel.name}" for sel in selections
+                                          if sel is not None and (not sel.ok or sel.name != "paper-size")})
+                        chosen = [sel.metadata_ms for sel in selections if sel is not None and sel.ok]
                         loaded = float(np.mean([r.latency_to_loaded_ms for r in ok])) if ok else None
                         row = row_of(transport, n, times, windows, security=mode, loaded_mean_ms=loaded,
                                      rate_mbps_mean=float(np.mean([r.rate_mbps for r in ok])) if ok else None,
-                                     retries=int(sum(r.retries for r in results if r is not None)), failed=reasons)
+                                     retries=int(sum(r.retries for r in results if r is not None)), failed=reasons,
+                                     metadata_mean_ms=float(np.mean(chosen)) if chosen else None)
                         result["downloads"].append(row)
                         say(f"download {transport} x {n}, security {mode}: mean {row['mean_ms']} ms "
                             f"(expected {expected_ms:.1f}){' failed: ' + ', '.join(reasons) if reasons else ''}")
@@ -771,10 +781,13 @@ def format_table(r: dict[str, Any]) -> str:
                  "accepted message")
     lines += ["", f"agent download over {r['mmwave']}: expected = size / mean rate (IP bytes) + base delay; "
               "window = the bundle as TCP/IP packets through the link's capacity trace from each download's "
-              "request on + base delay (what the link offered then: a blockage in the trace makes it longer)", "",
+              "request on + base delay (what the link offered then: a blockage in the trace makes it longer); "
+              "mean ms, from the image request to the last byte; select ms = TUF's selection step before it "
+              "(metadata refreshed and verified, the route's target chosen: Downloader.select, as ldt run's CAV)",
+              "",
               f"{'sec':>3} {'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'window':>7} "
               f"{'mean ms':>8} {'max ms':>8} {'x expected':>10} {'x window':>8} {'loaded ms':>9} {'Mbps':>7} "
-              f"{'retries':>7} {'target':>6}"]
+              f"{'retries':>7} {'select ms':>9} {'target':>6}"]
     for d in r["downloads"]:
         ratio = d["mean_ms"] / d["expected_ms"] if d["mean_ms"] else None
         verdict = "-" if d["transport"] == "direct" else "MISS" if d["ok"] < d["cavs"] else \
@@ -783,7 +796,8 @@ def format_table(r: dict[str, Any]) -> str:
                      f"{d['bytes'] / 1e6:>6.2f} {d['expected_ms']:>8.1f} {_f(d.get('window_expected_ms'), '.1f'):>7} "
                      f"{_f(d['mean_ms'], '.1f'):>8} {_f(d['max_ms'], '.1f'):>8} "
                      f"{_f(ratio):>10} {_f(d.get('x_window_mean')):>8} {_f(d['loaded_mean_ms'], '.1f'):>9} "
-                     f"{_f(d['rate_mbps_mean'], '.0f'):>7} {d['retries']:>7} {verdict:>6}"
+                     f"{_f(d['rate_mbps_mean'], '.0f'):>7} {d['retries']:>7} {_f(d.get('metadata_mean_ms'), '.1f'):>9} "
+                     f"{verdict:>6}"
                      + (f"  failed: {', '.join(d['failed'])}" if d.get("failed") else ""))
     lines.append(f"target: every download of a link transport done, its slowest at most {DOWNLOAD_TARGET_X:.2f}x its "
                  "window (direct: no link, no target)")

@@ -167,10 +167,13 @@ def test_with_security_on_the_rsu_is_on_the_closed_bus_signs_cp_and_serves_tuf(t
                 assert no.value.reason == "unsigned"
                 assert Security("off").verifier().check(unsigned, cpm.decode(unsigned).send_time_ns + 1_000_000)
                 tr = ZenohTransport("direct", lambda _t: cav, bus.K.agents(RSU_ID), depth=3)
-                res = Downloader([tr], sec.trust, out_dir=tmp_path / "dl", route=(1, "right"),
-                                 state_dir=tmp_path / "state", chunk_timeout_s=5.0).download("paper-size")
+                d = Downloader([tr], sec.trust, out_dir=tmp_path / "dl", route=(1, "right"),
+                               state_dir=tmp_path / "state", chunk_timeout_s=5.0)
+                sel = d.select()  # as the bench and ldt run's CAV: the route's target from signed metadata
+                assert sel.ok and sel.name == "paper-size", (sel.reason, sel.detail)
+                assert any("timestamp" in str(c) for c in sel.chunk_log)  # over TUF: its metadata first
+                res = d.download("paper-size")
                 assert res.ok, (res.reason, res.detail)
-                assert any("timestamp" in str(c) for c in res.chunk_log)  # over TUF: its metadata first
             finally:
                 cav.close()
         finally:
