@@ -272,12 +272,14 @@ class CavLogic:
         ``cp_rejects`` row of one the verifier refused (dropped, counted by its reason). Only an
         accepted message becomes the newest CP and feeds the watchdog."""
         c = self.cfg
+        t0 = self.timer_ns()
         try:
             msg = self.verifier.check(data, recv_ns, self.run_t_at(recv_ns))
         except cp_auth.CpRejected as exc:
             self.rejects[exc.reason] += 1
             return "cp_rejects", {"cav": c.cav_id, "rsu": c.rsu, "recv_ns": recv_ns, "bytes": len(data),
                                   "reason": exc.reason, "detail": str(exc)[:200]}
+        check_ms = (self.timer_ns() - t0) / 1e6  # the CAV's checks: after the receipt, before any use
         if not gen or gen >= self.wifi_gen:
             self._last_rx_ns = max(self._last_rx_ns, recv_ns)
             self._silent_tries = 0
@@ -287,7 +289,7 @@ class CavLogic:
         return "cp_rx", {"cav": c.cav_id, "rsu": c.rsu, "seq": msg.seq, "frame": msg.frame,
                          "send_ns": msg.send_time_ns, "recv_ns": recv_ns,
                          "latency_ms": (recv_ns - msg.send_time_ns) / 1e6, "bytes": len(data),
-                         "objects": len(msg), "distance_m": d}
+                         "objects": len(msg), "distance_m": d, "check_ms": check_ms}
 
     def run_t_at(self, wall_ns: int) -> float | None:
         """The run time (s, the twin's clock, as ``CpMessage.t``) at ``wall_ns`` on this CAV's clock,

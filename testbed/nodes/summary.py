@@ -51,6 +51,10 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  {cav:<10} PDR {_f(c.get('pdr') and 100 * c['pdr'])} % ({c['received_in_range']}/"
                      f"{c['sent_in_range']} in range, {c['in_range_s']:.1f} s)  link delay p50 "
                      f"{_f(ld.get('p50'))} ms  rate mean {_f(rate.get('mean'))} peak {_f(rate.get('peak'))} Mbps")
+        chk = c.get("check_ms")
+        if chk:
+            lines.append(f"  {'':<10} checks ms p50 {_f(chk.get('p50'), '.3f')}  p99 {_f(chk.get('p99'), '.3f')}"
+                         f"  (receipt to acceptance, after the latency's end)")
     if cp.get("rejected"):
         rej = ", ".join(f"{k} {v}" for k, v in sorted(cp["rejected"].items(), key=lambda kv: (-kv[1], kv[0])))
         lines.append(f"  refused messages (not measured): {rej}")

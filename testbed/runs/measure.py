@@ -183,6 +183,9 @@ class CavCp:
     """CP bytes the CAV's RSU sent (``cp_tx.sent``) while the CAV was in range."""
     unmatched_rx: int = 0
     """``cp_rx`` rows that no message of the CAV's RSU (``cp_tx``) explains: left out of every CP KPI."""
+    check_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """The CAV's checks per accepted message (receipt to acceptance): the latency ends at the receipt,
+    so what the checks add before a message is used is said beside it."""
 
     @property
     def rate_mean_mbps(self) -> float | None:
@@ -299,6 +302,8 @@ class RunMeasures:
             d: dict[str, Any] = {"in_range_s": c.in_range_s, "sent_in_range": c.sent_in_range,
                                  "received_in_range": c.received_in_range, "pdr": c.pdr,
                                  "latency_ms": stats(c.latency_ms), "unmatched_rx": c.unmatched_rx}
+            if len(c.check_ms):
+                d["check_ms"] = stats(c.check_ms)
             if len(c.rate_windows_mbps):
                 d["data_rate_mbps"] = {"mean": c.rate_mean_mbps, "peak": float(c.rate_windows_mbps.max()),
                                        "windows": len(c.rate_windows_mbps)}
@@ -670,7 +675,9 @@ def measure(run: RunFolder) -> RunMeasures:
                              link_delays(run.path, f"{cav_id}.wifi", intervals),
                              rate_windows_mbps=sliding_rates_mbps(t, nbytes, intervals),
                              received_bytes_in_range=int(nbytes[within(t, intervals)].sum()),
-                             offered_bytes_in_range=offered, unmatched_rx=unmatched)
+                             offered_bytes_in_range=offered, unmatched_rx=unmatched,
+                             check_ms=(rx[S.CHECK_MS].dropna().to_numpy(dtype=float) if S.CHECK_MS in rx
+                                       else np.zeros(0)))
     direct = run.table(S.CP_DIRECT)
     rejects = run.table(S.CP_REJECTS)
     ticks = run.table(S.WORLD_TICKS)

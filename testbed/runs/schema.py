@@ -66,6 +66,7 @@ RUN_T = "run_t"
 SEND_NS = "send_ns"
 RECV_NS = "recv_ns"
 LATENCY_MS = "latency_ms"
+CHECK_MS = "check_ms"
 BYTES = "bytes"
 OBJECTS = "objects"
 DISTANCE_M = "distance_m"
@@ -313,6 +314,8 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (BYTES, "int", "B", "message size"),
         (OBJECTS, "int", "", "objects in the message"),
         (DISTANCE_M, "float", "m", "the CAV's distance from the RSU at receipt (None before its first pose)"),
+        (CHECK_MS, "float", "ms", "the CAV's checks of the message (decode, signature, freshness, plausibility, "
+                                  "replay), from its receipt to its acceptance; absent in runs before them", False),
     )),
     TableSchema(CP_DIRECT, "CAV node", "the same CP message over the direct, unemulated path", _cols(
         _CAV, _RSU, _SEQ,

@@ -188,6 +188,19 @@ def test_cp_rows_and_rejects():
     assert cav.cp_direct_row(b"junk", clock()) is None
 
 
+def test_an_accepted_message_says_how_long_the_cavs_checks_took():
+    """The latency ends at the receipt; the checks come after it, before the message is used, so each
+    ``cp_rx`` row carries their time (the timer is read before and after the verifier)."""
+    clock = Clock()
+    cav = logic(clock)
+    cav.step((3.0, 4.0, 0.0, 5.0, True), gt_frame({}), 0.0, clock())
+    ticks = iter([1_000_000, 1_250_000])
+    cav.timer_ns = lambda: next(ticks)
+    table, row = cav.on_cp(cp_bytes({"a": (1.0, 1.0)}, seq=3, sent_ns=clock() - 7_000_000), clock(), 1)
+    assert table == "cp_rx" and row["check_ms"] == pytest.approx(0.25)
+    assert row["latency_ms"] == pytest.approx(7.0)  # not moved by the checks
+
+
 # ---------------------------------------------------------------- the CP watchdog
 
 def in_range_steps(cav: CavLogic, clock: Clock, seconds: float, *, cp_every: int = 0, gen=None) -> list:
