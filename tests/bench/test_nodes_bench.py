@@ -1,7 +1,8 @@
 """The V2I services against the configured links (issue 5's fidelity targets); not in CI.
 
 Run: python3 -m pytest -m bench tests/bench/test_nodes_bench.py -s
-(the same as ``ldt node bench --cavs 1 --downloads 1``, with the targets asserted).
+(the same as ``ldt node bench --cavs 1 --downloads 1``, with the targets asserted, with issue 17's
+security on and off: the targets hold with it on).
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ def single():
     return result
 
 
-def test_cp_latency_within_half_a_millisecond_of_the_link_at_p50(single):
-    for row in single["cp"]:
+@pytest.mark.parametrize("mode", ["on", "off"])
+def test_cp_latency_within_half_a_millisecond_of_the_link_at_p50(single, mode):
+    for row in (r for r in single["cp"] if r["security"] == mode):
         assert row["latency_p50_ms"] - row["link_delay_p50_ms"] <= 0.5, row
 
 
-def test_download_within_ten_percent_of_size_over_rate_plus_delay(single):
-    (tcp,) = [d for d in single["downloads"] if d["transport"] == "tcp"]
+@pytest.mark.parametrize("mode", ["on", "off"])
+def test_download_within_ten_percent_of_size_over_rate_plus_delay(single, mode):
+    (tcp,) = [d for d in single["downloads"] if d["transport"] == "tcp" and d["security"] == mode]
     assert tcp["ok"] == 1
     # rate: what the link's capacity trace offered during this download (a blockage in the
     # mmWave trace lowers it for 250-450 ms twice per 5 s); the mean-rate figure is printed beside it

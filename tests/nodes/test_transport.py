@@ -192,7 +192,7 @@ def test_an_over_size_reply_is_refused_unread():
 
 
 def test_the_distribution_bench_downloads_over_both_paths():
-    """``ldt agents download-bench``'s library call, once per path over a real zenoh session."""
+    """``ldt node download-bench``'s library call, once per path over a real zenoh session."""
     from pathlib import Path
 
     from testbed.nodes.transport import bench_distribution
@@ -209,10 +209,10 @@ def test_the_download_bench_command_runs(capsys):
 
     from testbed.cli import main
 
-    assert main(["agents", "download-bench", "--repeat", "1", "--json"]) == 0
+    assert main(["node", "download-bench", "--repeat", "1", "--json"]) == 0
     out = _json.loads(capsys.readouterr().out)
     assert set(out["paths"]) == {"tuf", "signed"} and out["repeat"] == 1
-    assert main(["agents", "download-bench", "--repeat", "0"]) == 2
+    assert main(["node", "download-bench", "--repeat", "0"]) == 2
 
 
 def test_every_query_names_its_cav_so_the_rsu_bounds_each_cav_apart():

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Callable
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
@@ -177,11 +177,11 @@ def test_freeze_expired_metadata_is_refused(env, case):
     """Freeze: a repository whose timestamp expired (an attacker replays a stale one, or the RSU is
     stuck), and one signed in 2019. Before: a manifest had no expiry; one created in 2019 loaded."""
     if case == "timestamp_expired":
-        now = datetime.now(timezone.utc) - timedelta(hours=2)
+        now = datetime.now(UTC) - timedelta(hours=2)
         files = publish_store(env.dir, env.keys, chunk_size=CHUNK, expiry=Expiry(timestamp_s=3600), now=now)
-        assert json.loads(files["snapshot.json"])["signed"]["expires"] < datetime.now(timezone.utc).isoformat()
+        assert json.loads(files["snapshot.json"])["signed"]["expires"] < datetime.now(UTC).isoformat()
     else:
-        files = publish_store(env.dir, env.keys, chunk_size=CHUNK, now=datetime(2019, 3, 1, tzinfo=timezone.utc),
+        files = publish_store(env.dir, env.keys, chunk_size=CHUNK, now=datetime(2019, 3, 1, tzinfo=UTC),
                               expiry=Expiry(timestamp_s=86400, snapshot_s=86400, targets_s=30 * 86400,
                                             root_s=10 * 365 * 86400))
     trust = TufRoot(files["root.json"], (env.operator.public_key(),))
@@ -365,11 +365,11 @@ def test_versions_go_forward_across_runs_with_a_kept_operator_key(env):
     """``security.operator_key`` with ``download.state_dir``: each run's staging makes a new root of the
     same key and numbers its metadata by its time; the CAV's state from run 1 accepts run 2, and run 1's
     metadata replayed during run 2 is refused. Before: nothing was kept between runs."""
-    t1 = datetime.now(timezone.utc) - timedelta(minutes=30)
+    t1 = datetime.now(UTC) - timedelta(minutes=30)
     run1 = publish_store(env.dir, TufKeys.generate(env.operator), chunk_size=CHUNK, version=int(t1.timestamp()),
                          now=t1)
     assert env.downloader(trust=TufRoot(run1["root.json"], (env.operator.public_key(),))).download(NAME).ok
-    t2 = datetime.now(timezone.utc)
+    t2 = datetime.now(UTC)
     run2 = publish_store(env.dir, TufKeys.generate(env.operator), chunk_size=CHUNK, version=int(t2.timestamp()),
                          now=t2)
     trust2 = TufRoot(run2["root.json"], (env.operator.public_key(),))
@@ -437,7 +437,7 @@ def test_every_refusal_of_the_selection_has_its_reason_and_loads_nothing(env, at
         publish_store(env.dir, env.keys, chunk_size=CHUNK, version=2, versions={NAME: 1})
         (env.state / "installed.json").write_text(json.dumps({NAME: 2}))
     elif attack == "expired":
-        files = publish_store(env.dir, env.keys, chunk_size=CHUNK, now=datetime(2019, 3, 1, tzinfo=timezone.utc),
+        files = publish_store(env.dir, env.keys, chunk_size=CHUNK, now=datetime(2019, 3, 1, tzinfo=UTC),
                               expiry=Expiry(timestamp_s=86400, snapshot_s=86400, targets_s=30 * 86400,
                                             root_s=10 * 365 * 86400))
         kw["trust"] = TufRoot(files["root.json"], (env.operator.public_key(),))
