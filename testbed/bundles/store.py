@@ -140,6 +140,44 @@ def _tags(value: Any) -> set[str] | None:
     return {str(value).strip().lower()}
 
 
+def choose_target(candidates: Mapping[str, Mapping[str, Any]], route: tuple[Any, str],
+                  time_of_day: str | None = None, weather: str | None = None) -> str | None:
+    """The bundle for ``route`` (intersection, direction) among ``candidates`` (name -> its manifest,
+    or the signed custom metadata of its TUF target: the same keys), by one rule for the RSU's store
+    (``AgentStore.select``) and the CAV's choice from signed metadata (``download.Downloader.select``).
+
+    The route must be equal (intersection by ``normalize_intersection``). A requested condition
+    (``time_of_day``, ``weather``; None = unknown) matches when the candidate's ``conditions`` has no
+    such key (a general agent) or lists the value (a string or a list of strings, case-insensitive).
+    Among matches the most specific wins: most requested conditions named explicitly, then fewest
+    condition keys the request left unknown (no rain agent when the weather is unknown if a general
+    one exists), then the name. None when nothing is for the route."""
+    want_i, want_d = normalize_intersection(route[0]), str(route[1]).strip().lower()
+    request = {"time_of_day": time_of_day, "weather": weather}
+    ranked = []
+    for name, meta in candidates.items():
+        if normalize_intersection(meta.get("intersection")) != want_i \
+                or str(meta.get("direction") or "").lower() != want_d:
+            continue
+        conds = meta.get("conditions") or {}
+        if not isinstance(conds, Mapping):
+            continue
+        explicit, ok = 0, True
+        for key, value in request.items():
+            if value is None:
+                continue
+            tags = _tags(conds.get(key))
+            if tags is None:
+                continue
+            if str(value).strip().lower() not in tags:
+                ok = False
+                break
+            explicit += 1
+        if ok:
+            ranked.append((-explicit, sum(1 for key in conds if request.get(key) is None), name))
+    return min(ranked)[2] if ranked else None
+
+
 @dataclass
 class _Entry:
     name: str
@@ -221,45 +259,10 @@ class AgentStore:
 
     def select(self, intersection: Any, direction: str, time_of_day: str | None = None,
                weather: str | None = None) -> str | None:
-        """The bundle for a CAV that will take ``direction`` at ``intersection``, or None.
-
-        Rule: intersection (compared by ``normalize_intersection``) and
-        direction must equal the manifest's. A requested condition
-        (``time_of_day``, ``weather``; None = unknown) matches when the
-        manifest's ``conditions`` has no such key (a general agent) or lists
-        the value (a string or a list of strings, case-insensitive); a
-        manifest that names another value does not match. Among matches the
-        most specific wins: most requested conditions named explicitly, then
-        fewest condition keys the request left unknown (no rain agent when the
-        weather is unknown if a general one exists), then the name.
-        """
-        want_i, want_d = normalize_intersection(intersection), str(direction).strip().lower()
-        request = {"time_of_day": time_of_day, "weather": weather}
-        ranked = []
-        for name, e in self._entries.items():
-            m = e.manifest
-            if normalize_intersection(m.get("intersection")) != want_i or str(m.get("direction", "")).lower() != want_d:
-                continue
-            conds = m.get("conditions") or {}
-            if not isinstance(conds, Mapping):
-                continue
-            explicit, ok = 0, True
-            for key, value in request.items():
-                if value is None:
-                    continue
-                tags = _tags(conds.get(key))
-                if tags is None:
-                    continue
-                if str(value).strip().lower() in tags:
-                    explicit += 1
-                else:
-                    ok = False
-                    break
-            if not ok:
-                continue
-            unasked = sum(1 for key in conds if request.get(key) is None)
-            ranked.append((-explicit, unasked, name))
-        return min(ranked)[2] if ranked else None
+        """The bundle for a CAV that will take ``direction`` at ``intersection``, or None
+        (the rule: ``choose_target``)."""
+        return choose_target({name: e.manifest for name, e in self._entries.items()}, (intersection, direction),
+                             time_of_day, weather)
 
     # ------------------------------------------------------------------ images
 

@@ -147,6 +147,7 @@ from testbed.bundles.store import (
     NAME_RE,
     TUF_DIR,
     StoreError,
+    choose_target,
     image_order,
     normalize_intersection,
 )
@@ -357,47 +358,6 @@ class Selection:
     def metadata_ms(self) -> float:
         """The selection step: metadata refreshed and verified, target chosen and checked (ms)."""
         return (self.t_done_ns - self.t_start_ns) / 1e6
-
-
-def _tag_set(value: Any) -> set[str] | None:
-    """A condition's value as lowercase tags (a string or a list of them); None when absent."""
-    if value is None:
-        return None
-    if isinstance(value, (list, tuple, set)):
-        return {str(v).strip().lower() for v in value}
-    return {str(value).strip().lower()}
-
-
-def choose_target(indexes: Mapping[str, Mapping[str, Any]], route: tuple[Any, str],
-                  time_of_day: str | None = None, weather: str | None = None) -> str | None:
-    """The bundle for ``route`` (intersection, direction) among ``indexes`` (name -> the signed custom
-    metadata of its target), by the rule the RSU's store applies (``AgentStore.select``): the route
-    must be equal; a requested condition (None: unknown) matches a target whose ``conditions`` lack
-    the key or list the value; the most specific wins (most conditions named explicitly, then fewest
-    keys the request left unknown, then the name). None when nothing is signed for the route."""
-    want_i, want_d = normalize_intersection(route[0]), str(route[1]).strip().lower()
-    request = {"time_of_day": time_of_day, "weather": weather}
-    ranked = []
-    for name, ix in indexes.items():
-        if normalize_intersection(ix.get("intersection")) != want_i or str(ix.get("direction") or "").lower() != want_d:
-            continue
-        conds = ix.get("conditions") or {}
-        if not isinstance(conds, Mapping):
-            continue
-        explicit, ok = 0, True
-        for key, value in request.items():
-            if value is None:
-                continue
-            tags = _tag_set(conds.get(key))
-            if tags is None:
-                continue
-            if str(value).strip().lower() not in tags:
-                ok = False
-                break
-            explicit += 1
-        if ok:
-            ranked.append((-explicit, sum(1 for key in conds if request.get(key) is None), name))
-    return min(ranked)[2] if ranked else None
 
 
 # --------------------------------------------------------------------------
