@@ -49,7 +49,7 @@
   case above runs in each mode, interleaved row by row (on, off; then off,
   on), over links of the same profiles and seeds. *On* is issue 17's
   security as ``ldt run`` has it by default: the closed bus (a CA of the
-  bench's own, ``pki.stage_bus``; mutual TLS on the TCP endpoints, a
+  bench's own, ``bus.stage_bus``; mutual TLS on the TCP endpoints, a
   password on every session, the RSU's access control of
   ``bus.access_control``), CP signed by the RSU (``cp_auth.CpSigner``) and
   verified by each CAV session (``cp_auth.CpVerifier``), and the agent
@@ -154,7 +154,7 @@ def _record(cls, **given):
 
 def security_plan(run_dir: Path, cav_ids: list[str]) -> Plan:
     """The bench as the closed bus sees it: one RSU (``RSU_ID``) and the bench's CAV sessions as one
-    CAV process (``CAV_PROCESS``) of that RSU. ``pki.stage_bus`` issues the credentials from it and
+    CAV process (``CAV_PROCESS``) of that RSU. ``bus.stage_bus`` issues the credentials from it and
     ``bus.access_control`` grants what ``ldt run``'s RSU grants its CAVs; only the ids are real, the
     bench starts no node from it."""
     return dataclasses.replace(
@@ -198,7 +198,7 @@ def stage_security(tmp: Path, secrets: pki.RunSecrets, store_dir: Path, operator
     from testbed.bundles.tuf_repo import TufKeys, publish_store
     from testbed.nodes.download import TufRoot
 
-    plan = pki.stage_bus(security_plan(tmp, cav_ids), secrets, valid_s=CREDENTIALS_VALID_S)
+    plan = bus.stage_bus(security_plan(tmp, cav_ids), secrets, valid_s=CREDENTIALS_VALID_S)
     acl = tmp / "rsu-acl.json"
     acl.write_text(json.dumps(bus.access_control(plan, "rsu", RSU_ID)), encoding="utf-8")
     now = time.time()

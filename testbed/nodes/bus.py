@@ -83,6 +83,7 @@ Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import json
 import os
@@ -105,7 +106,7 @@ from testbed.runs.scenario import LOWLATENCY_MAX_BYTES
 
 __all__ = ["peer", "client_via", "router", "start_closing", "still_closing", "free_port", "free_udp_port",
            "reserve_ports", "release_ports", "endpoint", "K", "LOWLATENCY_MAX_BYTES", "Identity",
-           "use_identity", "current_identity", "identity_for", "access_control", "RX_MAX_MESSAGE_BYTES"]
+           "use_identity", "current_identity", "identity_for", "access_control", "stage_bus", "RX_MAX_MESSAGE_BYTES"]
 
 
 
@@ -338,6 +339,22 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
     else:
         return None
     return acl.config()
+
+
+def stage_bus(plan: Plan, secrets: pki.RunSecrets, valid_s: float, extra: Iterable[tuple[str, str]] = ()) -> Plan:
+    """The plan with its secrets folder and, on a closed bus, every node's credentials issued
+    (certificates to ``RUN/keys/bus``). ``extra``: more (role, id) identities (tests)."""
+    plan = dataclasses.replace(plan, secrets_dir=str(secrets.dir))
+    if plan.bus.mode != "closed":
+        return plan
+    certs = Path(plan.run_dir) / "keys" / "bus"
+    ids = pki.node_identities(plan) + list(extra)
+    admits = {}
+    for role, node_id in ids:
+        acl = access_control(plan, role, node_id) or {"subjects": []}
+        admits[pki.identity_name(role, node_id)] = {u for subj in acl["subjects"] for u in subj.get("usernames", ())}
+    pki.issue([pki.identity_name(r, i) for r, i in ids], secrets, certs, valid_s, admits)
+    return dataclasses.replace(plan, bus=dataclasses.replace(plan.bus, certs=str(certs)))
 
 
 def peer(listen: Iterable[str], connect: Iterable[str] = (), lowlatency: bool = False) -> zenoh.Session:

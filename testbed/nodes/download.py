@@ -364,24 +364,27 @@ class Selection:
 # internals
 
 
-class _Refused(Exception):
+class _Ended(Exception):
+    """A download call ended with ``reason`` (one of ``REASONS``, when the subclass names them)."""
+
+    REASONS: frozenset[str] | None = None
+
     def __init__(self, reason: str, detail: str) -> None:
-        assert reason in REFUSALS, reason
+        assert self.REASONS is None or reason in self.REASONS, reason
         self.reason, self.detail = reason, detail
         super().__init__(f"{reason}: {detail}")
 
 
-class _Incomplete(Exception):
-    def __init__(self, reason: str, detail: str) -> None:
-        self.reason, self.detail = reason, detail
-        super().__init__(f"{reason}: {detail}")
+class _Refused(_Ended):
+    REASONS = frozenset(REFUSALS)
 
 
-class _Stopped(Exception):
-    def __init__(self, reason: str, detail: str) -> None:
-        assert reason in STOPS, reason
-        self.reason, self.detail = reason, detail
-        super().__init__(f"{reason}: {detail}")
+class _Incomplete(_Ended):
+    pass
+
+
+class _Stopped(_Ended):
+    REASONS = frozenset(STOPS)
 
 
 class _Remote(Exception):
@@ -1053,7 +1056,7 @@ class Downloader:
             updater = Updater(str(meta_dir), METADATA_BASE, target_base_url=TARGET_BASE, fetcher=fetcher,
                               config=config, bootstrap=self.tuf.root)
             updater.refresh()
-        except (_Refused, _Incomplete, _Stopped):
+        except _Ended:
             raise
         except Exception as e:  # noqa: BLE001 - python-tuf's verdicts, mapped; anything else is a bug
             mapped = _tuf_refusal(e)
@@ -1115,7 +1118,7 @@ class Downloader:
             # length and hashes), without its round trip through two files: the image stays in memory
             image = fetcher.download_bytes(TARGET_BASE + info.path, info.length)
             info.verify_length_and_hashes(image)
-        except (_Refused, _Incomplete, _Stopped):
+        except _Ended:
             raise
         except Exception as e:  # noqa: BLE001
             mapped = _tuf_refusal(e)

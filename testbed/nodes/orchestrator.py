@@ -506,7 +506,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         _write_json_file(run_dir / "run.json", meta)
         # the bus's private keys and passwords: outside the run folder, removed when the run ends
         secrets = pki.RunSecrets.create(run_dir.name)
-        plan = pki.stage_bus(plan, secrets, valid_s=scn.warmup_s + scn.duration_s + 3600.0)
+        plan = bus.stage_bus(plan, secrets, valid_s=scn.warmup_s + scn.duration_s + 3600.0)
         # CP signed per message: a CP root, each RSU's certificate (public) and key (to the secrets folder)
         plan = cp_auth.stage_plan(plan, secrets, time.time(), valid_s=scn.warmup_s + scn.duration_s + 3600.0)
         plan, staged = stage_store(plan, scn, run_dir)

@@ -14,7 +14,7 @@ so a user name may hold no ``:`` (zenoh 1.10 refused every session of a ``rsu:rs
 
 Where things live: certificates are public and go to the run folder (``RUN/keys/bus/``); private
 keys, passwords and each listener's zenoh password dictionary (only the nodes that listener admits,
-from ``bus.access_control``) go to ``RunSecrets``, a 0700 folder per run under
+from ``bus.access_control``, at ``bus.stage_bus``) go to ``RunSecrets``, a 0700 folder per run under
 ``$XDG_RUNTIME_DIR`` (else ``/dev/shm``, else the temp folder), never under the run folder (a run
 folder is shared, archived, uploaded). The orchestrator removes it when the run ends, however it
 ends; the folder of a run whose orchestrator died (``kill -9``) is swept by the next run, by its
@@ -29,7 +29,6 @@ is the trust boundary (docs/security.md).
 from __future__ import annotations
 
 import atexit
-import dataclasses
 import datetime as _dt
 import ipaddress
 import os
@@ -50,7 +49,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from testbed.runs.plan import Plan
 
 __all__ = ["RunSecrets", "Credentials", "SECRETS_BASE_ENV", "secrets_base", "sweep", "identity_name",
-           "node_identities", "issue", "stage_bus", "load_credentials", "credentials", "proc_start"]
+           "node_identities", "issue", "load_credentials", "credentials", "proc_start"]
 
 #: overrides where the runs' secrets folders are made (tests)
 SECRETS_BASE_ENV = "LDT_SECRETS_BASE"
@@ -257,24 +256,6 @@ def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: 
         taken = names if admits is None else [m for m in names if m in set(admits.get(n, ()))]
         secrets.write(DICTIONARY_FILE.format(n), "".join(f"{m}:{passwords[m]}\n" for m in taken).encode("ascii"))
     del ca_key  # nothing more is issued for this run
-
-
-def stage_bus(plan: Plan, secrets: RunSecrets, valid_s: float, extra: Iterable[tuple[str, str]] = ()) -> Plan:
-    """The plan with its secrets folder and, on a closed bus, every node's credentials issued
-    (certificates to ``RUN/keys/bus``). ``extra``: more (role, id) identities (tests)."""
-    plan = dataclasses.replace(plan, secrets_dir=str(secrets.dir))
-    if plan.bus.mode != "closed":
-        return plan
-    from testbed.nodes.bus import access_control  # who may reach each listener (bus imports this module)
-
-    certs = Path(plan.run_dir) / "keys" / "bus"
-    ids = node_identities(plan) + list(extra)
-    admits = {}
-    for role, node_id in ids:
-        acl = access_control(plan, role, node_id) or {"subjects": []}
-        admits[identity_name(role, node_id)] = {u for subj in acl["subjects"] for u in subj.get("usernames", ())}
-    issue([identity_name(r, i) for r, i in ids], secrets, certs, valid_s, admits)
-    return dataclasses.replace(plan, bus=dataclasses.replace(plan.bus, certs=str(certs)))
 
 
 @dataclass(frozen=True)

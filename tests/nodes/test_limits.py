@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import threading
-from dataclasses import dataclass
 
 import pytest
 
@@ -28,18 +28,9 @@ from testbed.nodes.limits import (
 from testbed.runs.plan import LimitsPlan
 from testbed.runs.scenario import load_scenario, parse_scenario
 
-
-@dataclass(frozen=True)
-class Limits:
-    probe_concurrent: int = 1
-    probe_per_client: int = 1
-    probe_max_s: float = 1.0
-    probe_max_mbps: float = 60.0
-    probe_duty: float = 0.1
-    queries_concurrent: int = 4
-    queries_per_client: int = 2
-    queries_per_s: float = 100.0
-    queries_burst: int = 10
+#: ``security.limits`` as the plan carries it, with bounds small enough for a test
+Limits = functools.partial(LimitsPlan, queries_concurrent=4, queries_per_client=2, queries_per_s=100.0,
+                           queries_burst=10)
 
 
 def test_concurrency_is_bounded_per_client_and_in_total_and_freed_on_release() -> None:

@@ -14,6 +14,7 @@ constructor is skipped (no twin, store or world needed): ``bare_rsu`` sets what 
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -29,25 +30,16 @@ from testbed.nodes import cp_message as cpm
 from testbed.nodes.bench_rsu import objects_message
 from testbed.nodes.limits import RsuServices
 from testbed.nodes.rsu_node import PROBE_PAYLOAD, RsuNode
+from testbed.runs.plan import LimitsPlan
 from testbed.runs.tables import Table
 from tests.waiting import wait_until
 
 RSU = "rsu1"
 
 
-@dataclass(frozen=True)
-class Limits:
-    """``security.limits`` as the plan carries it (``LimitsPlan``), small enough for a test."""
-
-    probe_concurrent: int = 1
-    probe_per_client: int = 1
-    probe_max_s: float = 1.0
-    probe_max_mbps: float = 60.0
-    probe_duty: float = 0.1
-    queries_concurrent: int = 4
-    queries_per_client: int = 2
-    queries_per_s: float = 1000.0
-    queries_burst: int = 100
+#: ``security.limits`` as the plan carries it, with bounds small enough for a test
+Limits = functools.partial(LimitsPlan, queries_concurrent=4, queries_per_client=2, queries_per_s=1000.0,
+                           queries_burst=100)
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """The closed bus: a run's endpoints take only its own nodes, each only in its role.
 
-The run is staged as ``ldt run`` stages it (``make_plan`` and ``pki.stage_bus`` on a temporary run
+The run is staged as ``ldt run`` stages it (``make_plan`` and ``bus.stage_bus`` on a temporary run
 folder: its ports, certificates, passwords and access control) and its listening sessions are
 opened in this process, each with its node's identity, as the nodes open them: the world peer, the
 RSU peer (CP on ``udp/``, agents and direct on ``tls/``) and the cloud router the RSU is connected
@@ -43,7 +43,7 @@ class Run:
         self.mode = mode
         self.secrets = pki.RunSecrets.create("test-closed-bus")
         plan = make_plan(_scenario(mode), tmp_path / "run")
-        self.plan = pki.stage_bus(plan, self.secrets, valid_s=600.0)
+        self.plan = bus.stage_bus(plan, self.secrets, valid_s=600.0)
         self.rsu_plan = self.plan.rsus[RSU]
         self.sessions: list[zenoh.Session] = []
         self.lock = threading.Lock()
