@@ -70,7 +70,8 @@ from testbed.twin.traffic import (
 )
 
 __all__ = ["SumoWorld", "IntersectionInfo", "WorldError", "WorldSnapshot", "load_twin_profile",
-           "intersection_geometry", "resolve_intersection", "DENSITIES"]
+           "intersection_geometry", "resolve_intersection", "DENSITIES", "profile_network", "intersection_info",
+           "DENSITY_CLASSES", "density_class"]
 
 BACKENDS = ("libsumo", "traci")
 #: SUMO vehicle classes as frame categories
@@ -170,10 +171,17 @@ def intersection_info(profile: TwinProfile, net_path: Path) -> IntersectionInfo:
                             profile.rsu.area_radius_m, profile.rsu.sensor_range_m, width, speed)
 
 
+def profile_network(profile: TwinProfile) -> Path:
+    """The built network of a twin profile, on the profile's traffic side when it names one
+    (the one place the world, the lane map and the replay build a profile's network)."""
+    side = getattr(profile, "traffic_side", None)
+    return build_network(profile.network) if side is None else build_network(profile.network, side)
+
+
 def intersection_geometry(name: str | int) -> tuple[Path, tuple[float, float], float]:
     """(built network path, RSU position in network coordinates, sensor range) of an intersection."""
     profile = load_twin_profile(resolve_intersection(name))
-    return build_network(profile.network), (profile.rsu.x_m, profile.rsu.y_m), profile.rsu.sensor_range_m
+    return profile_network(profile), (profile.rsu.x_m, profile.rsu.y_m), profile.rsu.sensor_range_m
 
 
 class SumoWorld:
@@ -207,7 +215,7 @@ class SumoWorld:
         self.backend = backend
         self.end_s = end_s
         self.keep_run_dir = keep_run_dir
-        self.net_path = build_network(self.profile.network)
+        self.net_path = profile_network(self.profile)
         self.intersection = intersection_info(self.profile, self.net_path)
         traffic = self.profile.traffic
         self.warmup_s = traffic.warmup_s
