@@ -50,9 +50,10 @@ def register(groups: argparse._SubParsersAction) -> None:
                         "episodes (then the best normalized reward) becomes the bundle at --out.")
     tr.add_argument("dataset")
     tr.add_argument("--lambda", dest="lambda_", type=float, default=0.05,
-                    help="the paper's lambda (alpha of lambda_eff = alpha / mean|Q| in the normalized form)")
-    tr.add_argument("--form", choices=("normalized", "raw"), default="normalized",
-                    help="normalized: Fujimoto and Gu's lambda / mean|Q| (default); raw: the paper's eq. as printed")
+                    help="the paper's lambda: lambda * Q - (pi - a)^2 in the raw form, alpha of lambda / mean|Q| in "
+                    "the normalized form")
+    tr.add_argument("--form", choices=("raw", "normalized"), default="raw",
+                    help="raw: the paper's eq. 9 as printed (default); normalized: Fujimoto and Gu's lambda / mean|Q|")
     tr.add_argument("--seeds", default="1", help="number of seeds, or a comma-separated list (default 1)")
     tr.add_argument("--steps", type=int, default=20000)
     tr.add_argument("--eval-every", type=int, default=400)
@@ -74,7 +75,8 @@ def register(groups: argparse._SubParsersAction) -> None:
     sw.add_argument("--eval-every", type=int, default=400)
     sw.add_argument("--episodes", type=int, default=5)
     sw.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
-    sw.add_argument("--form", choices=("normalized", "raw"), default="normalized")
+    sw.add_argument("--form", choices=("raw", "normalized"), default="raw",
+                    help="raw: the paper's eq. 9 as printed (default); normalized: lambda / mean|Q|")
     sw.add_argument("--jobs", type=int, default=2)
     _add_network_args(sw)
     sw.add_argument("--out", required=True, help="sweep folder (runs, sweep_curves.csv, sweep_summary.csv, sweep.png)")

@@ -57,8 +57,8 @@ class SweepSpec:
     #: closed-loop episodes per evaluation point (same starts at every point)
     episodes: int = 5
     density: str = "mixed"
-    #: "normalized" (lambda_eff = lambda / mean|Q|, Fujimoto and Gu) or "raw" (the paper's eq. 9 as printed)
-    form: str = "normalized"
+    #: "raw" (the paper's eq. 9 as printed, lambda_eff = lambda) or "normalized" (lambda / mean|Q|, Fujimoto and Gu)
+    form: str = "raw"
     #: runs side by side (each is one process with one torch thread and one SUMO world)
     jobs: int = 2
     #: hidden layer widths of the actor and of each critic (TD3BCConfig.hidden_sizes)

@@ -26,11 +26,13 @@ One gradient step, as in the paper (actions scaled to [-1, 1]):
   pi(s)) + mean((pi(s) - a)^2)``, Adam lr 3e-4, then soft target updates
   ``theta' <- tau * theta + (1 - tau) * theta'`` (tau 0.005) of both critics
   and the actor;
-* ``form="normalized"`` (default): ``lambda_eff = lambda / mean|Q_1(s,
-  pi(s))|`` (detached), where the LDT paper's lambda plays TD3+BC's alpha
-  (Fujimoto and Gu's normalisation); ``form="raw"``: ``lambda_eff = lambda``,
-  the paper's Eq. 9 ``pi = argmax E[lambda * Q(s, pi(s)) - (pi(s) - a)^2]``
-  as printed.
+* ``form="raw"`` (default): ``lambda_eff = lambda``, the LDT paper's Eq. 9
+  ``pi = argmax E[lambda * Q(s, pi(s)) - (pi(s) - a)^2]`` as printed, the form
+  in which the paper's best values (0.05 at RSU #1, 0.5 at RSU #2) were found;
+  ``form="normalized"``: ``lambda_eff = lambda / mean|Q_1(s, pi(s))|``
+  (detached), where the paper's lambda plays TD3+BC's alpha (Fujimoto and Gu's
+  normalisation). With Q of order 10-20 on this reward the normalised form at
+  lambda 0.05 weighs Q about 300 times less than the raw form does.
 
 Weights leave an agent (``actor_tensors``, ``critic_tensors``) in the bundle
 layout ``x @ W + b`` with W shaped (in, out), whichever engine trained it.
@@ -93,12 +95,13 @@ class TD3BCConfig:
     actor train at a fraction of a wide critic's cost per step."""
 
     lambda_: float = 2.5
-    """The paper's lambda. In form "normalized" it plays TD3+BC's alpha
-    (``lambda_eff = lambda_ / mean|Q|``; 2.5 in Fujimoto and Gu, 0.05 / 0.5 in the
-    LDT paper); in form "raw" it multiplies Q directly."""
+    """The paper's lambda. In form "raw" it multiplies Q directly (the LDT paper's
+    Eq. 9; 0.05 / 0.5 there); in form "normalized" it plays TD3+BC's alpha
+    (``lambda_eff = lambda_ / mean|Q|``; 2.5 in Fujimoto and Gu)."""
 
-    form: Literal["normalized", "raw"] = "normalized"
-    """How lambda_ enters the actor loss: "normalized" or "raw" (see module doc)."""
+    form: Literal["normalized", "raw"] = "raw"
+    """How lambda_ enters the actor loss: "raw" (default, the paper's Eq. 9) or
+    "normalized" (TD3+BC's lambda / mean|Q|); see the module doc."""
 
     gamma: float = 0.99
     """Discount factor per control step (10 Hz), dimensionless."""

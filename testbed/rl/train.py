@@ -366,7 +366,7 @@ def train(
     dataset_path: str | Path,
     out_dir: str | Path,
     lambda_: float = 0.05,
-    form: str = "normalized",
+    form: str = "raw",
     seed: int = 0,
     steps: int = 20000,
     eval_every: int = 400,

@@ -79,7 +79,7 @@ def test_round_trip_acts_identically(saved):
     # and the agent's torch forward pass, up to float32 rounding (other summation order in the products)
     np.testing.assert_allclose(loaded.act(obs), ag.act(obs), rtol=1e-5, atol=1e-5)
     m = loaded.manifest
-    assert m["lambda"] == 0.05 and m["lambda_form"] == "normalized"
+    assert m["lambda"] == 0.05 and m["lambda_form"] == "raw"
     assert m["intersection"] == "i1" and m["direction"] == "left"
     assert m["network"]["hidden_sizes"] == [256, 256] and m["network"]["actor_parameters"] == 76_035
     assert m["evaluation"] == {"normalized_reward": 0.5, "holdout_action_mse": None}

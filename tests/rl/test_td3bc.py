@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -556,3 +558,39 @@ def test_a_manifest_naming_critic_widths_gets_critic_shapes_of_those_widths():
     assert critic_tensor_shapes(narrow) == dict(critic_param_shapes(cfg))
     with pytest.raises(BundleError, match="critic.hidden_sizes must be a non-empty list of positive integers"):
         network_shape("b", {"network": net | {"critic": {"n": 2, "hidden_sizes": [16, 0]}}})
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_raw_actor_loss_is_the_papers_eq_9_by_hand(engine):
+    """The raw form's actor loss on a 4-transition batch of a 2-3-1 network, computed here in numpy from
+    the weights: ``-lambda * mean Q_1(s, pi(s)) + mean((pi(s) - a)^2)`` (the paper's Eq. 9 as a loss),
+    with the actor before the step and the critics after their step of the same update."""
+    S2, A1, lam = 2, 1, 0.5
+    cfg = TD3BCConfig(obs_dim=S2, act_dim=A1, hidden_sizes=(3,), lambda_=lam, policy_freq=1, batch_size=4,
+                      engine=engine)
+    assert cfg.form == "raw"  # the default
+    norm = Normalizer(np.zeros(S2, np.float32), np.ones(S2, np.float32), -np.ones(A1, np.float32),
+                      np.ones(A1, np.float32))
+    ag = make_agent(cfg, norm, seed=3)
+    s = torch.tensor([[0.5, -1.0], [1.5, 0.25], [-0.75, 0.0], [0.1, 2.0]])
+    a = torch.tensor([[0.2], [-0.6], [0.9], [0.0]])
+    batch = Batch(observations=s, actions=a, rewards=torch.tensor([[1.0], [0.0], [0.5], [-1.0]]),
+                  next_observations=s.flip(0), not_done=torch.ones(4, 1))
+    actor = {k: v.double().numpy() for k, v in ag.actor_tensors().items() if k.startswith("actor.")}
+    out = ag.update(batch, noise=torch.zeros(4, A1))
+    critic = {k: v.double().numpy() for k, v in ag.critic_tensors().items()}
+    x = s.double().numpy()
+    relu = lambda z: np.maximum(z, 0.0)  # noqa: E731
+    pi = np.tanh(relu(x @ actor["actor.0.weight"] + actor["actor.0.bias"]) @ actor["actor.1.weight"]
+                 + actor["actor.1.bias"])
+    h = relu(np.concatenate([x, pi], 1) @ critic["critic.0.weight"][0] + critic["critic.0.bias"][0])
+    q1 = h @ critic["critic.1.weight"][0] + critic["critic.1.bias"][0]
+    bc = float(np.mean((pi - a.double().numpy()) ** 2))
+    want = -lam * float(q1.mean()) + bc
+    assert out["actor_updated"] == 1.0
+    assert out["lambda_eff"] == pytest.approx(lam)
+    assert out["bc_mse"] == pytest.approx(bc, rel=1e-5)
+    assert out["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
+    # the normalised form on the same step differs by the 1 / mean|Q| factor
+    norm_out = make_agent(replace(cfg, form="normalized"), norm, seed=3).update(batch, noise=torch.zeros(4, A1))
+    assert norm_out["lambda_eff"] == pytest.approx(lam / float(np.abs(q1).mean()), rel=1e-5)

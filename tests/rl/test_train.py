@@ -123,10 +123,10 @@ def test_holdout_split_is_by_episode_and_seeded():
 
 
 def test_training_improves_the_toy_policy_over_untrained_and_behaviour(toy, tmp_path):
-    """On the reference engine, the default."""
+    """On the reference engine, the default; TD3+BC's normalised form with its alpha 2.5."""
     path, behaviour = toy
-    res = train(path, tmp_path / "run", lambda_=2.5, steps=1000, eval_every=250, evaluate=toy_evaluate,
-                progress=False, config=SMALL, seed=0)
+    res = train(path, tmp_path / "run", lambda_=2.5, form="normalized", steps=1000, eval_every=250,
+                evaluate=toy_evaluate, progress=False, config=SMALL, seed=0)
     rows = _curve(res.curve_path)
     assert [int(r["step"]) for r in rows] == [0, 250, 500, 750, 1000]
     first, last = float(rows[0]["normalized_reward"]), float(rows[-1]["normalized_reward"])
@@ -207,8 +207,8 @@ def test_a_different_config_in_out_dir_is_refused_naming_the_field(toy, tmp_path
     train(path, tmp_path / "run", lambda_=0.05, **kw)
     with pytest.raises(UserError, match=r"td3bc\.lambda_ is 0\.05 there, 0\.5 now"):
         train(path, tmp_path / "run", lambda_=0.5, **kw)
-    with pytest.raises(UserError, match=r"td3bc\.form is 'normalized' there, 'raw' now"):
-        train(path, tmp_path / "run", lambda_=0.05, form="raw", **kw)
+    with pytest.raises(UserError, match=r"td3bc\.form is 'raw' there, 'normalized' now"):
+        train(path, tmp_path / "run", lambda_=0.05, form="normalized", **kw)
     with pytest.raises(UserError, match=r"seed is 0 there, 1 now"):
         train(path, tmp_path / "run", lambda_=0.05, seed=1, **kw)
     with pytest.raises(UserError, match=r"td3bc\.engine is 'reference' there, 'fast' now"):
@@ -257,13 +257,18 @@ def test_a_run_from_before_the_engine_field_resumes_as_the_fast_engine(toy, tmp_
     assert res.resumed_from == 20 and res.steps == 40
 
 
-def test_raw_form_is_recorded(toy, tmp_path):
+def test_the_raw_form_is_the_default_and_is_recorded(toy, tmp_path):
+    """The paper's Eq. 9 as printed (lambda * Q - (pi - a)^2) unless told otherwise: the form and lambda
+    are in every curve row and in the bundle's manifest."""
     path, _ = toy
-    res = train(path, tmp_path / "raw", lambda_=0.5, form="raw", steps=100, eval_every=50, progress=False, config=SMALL)
+    res = train(path, tmp_path / "raw", lambda_=0.5, steps=100, eval_every=50, progress=False,
+                config=replace(SMALL, form="normalized"))  # the train() argument wins over the config's
     rows = _curve(res.curve_path)
-    assert {r["form"] for r in rows} == {"raw"}
+    assert {r["form"] for r in rows} == {"raw"} and {float(r["lambda"]) for r in rows} == {0.5}
     assert float(rows[-1]["lambda_eff"]) == pytest.approx(0.5)
-    assert load_bundle(res.bundle_path).manifest["lambda_form"] == "raw"
+    m = load_bundle(res.bundle_path).manifest
+    assert m["lambda_form"] == "raw" and m["lambda"] == 0.5 and m["td3bc_config"]["form"] == "raw"
+    assert TD3BCConfig().form == "raw"
 
 
 def test_missing_or_bad_dataset_is_a_user_error(tmp_path):
