@@ -32,6 +32,29 @@ Perception: ``truth`` (default: the other objects' ground truth within the RSU's
 range, fast and noise-free) or ``rsu`` (``RsuPerception`` of the twin profile, with the ego
 in the scene as the RSU would see it, and the track that is the ego dropped).
 
+Traffic (``traffic``): ``reactive`` (default) is SUMO's human drivers, who see the ego as a
+vehicle and react to it; ``replay`` is the paper's HiL, "real traffic data perceived by RSUs and a
+simulated vehicle": the objects of a recorded RSU object log (``log``, default the cached
+30-minute mixed recording of the world seed, ``testbed.twin.replay.ensure_replay_log``) replayed
+frame by frame around the ego, non-reactive (``testbed.twin.replay.ReplayWorld``). In replay the
+log's objects are the ground truth: collisions, TTC and near misses are measured against them,
+the perception is ``truth`` (the log already is what the RSU perceived; ``rsu`` is refused), and
+no simulator reports collisions (``sumo_collisions`` is 0). The start rule is the same, on the
+log's frames: the density class of the log's objects in the intersection area and a free start
+spot, searched from a seeded time; the seeded time is drawn among the log's frames of the class
+asked for (``density`` names the class wanted, not the log's demand; ``mixed`` cycles the
+classes over the episode seeds), and the search runs through the whole log (wrapping round)
+rather than giving up after ``max_start_search_s``, which in the reactive mode bounds SUMO's
+time. A start leaves room for the longest approach and episode before the log's end. The
+recording's own vehicle on the ego's spot: a matched start has none (the rule keeps the spot
+free); on an unmatched start (no frame of the class with a free spot), the tracks whose box
+overlaps the ego's start box grown by 1 m at the ego's first frame are left out of the episode
+(``excluded_tracks`` in ``start_info``), as if that vehicle were the ego (a matched start can
+also have one when an object reaches the spot in the 0.1 s between the judged frame and the
+ego's first). Every
+``EpisodeResult`` says which traffic made it (``traffic``); ``traffic_info()`` adds the log and
+its sha256.
+
 KPIs (``EpisodeResult``): mean per-step reward ``total`` over the episode (the normalized
 reward of the TD3+BC evaluation), mean safety / efficiency / deviation terms, travel time
 inside the range, minimum TTC (the reward's TTC to the LF / MF / RF objects), collisions
@@ -58,14 +81,17 @@ from testbed.rl.lanes import LaneMap, Route, default_route
 from testbed.rl.observation import DEFAULT_MAX_RANGE_M, encode_observation
 from testbed.rl.reward import REWARD_DIRECTIONS, RewardConfig, RewardTerms, load_reward_config, reward_from_observation
 from testbed.twin.frame import CATEGORY_CODE, FRAME_PERIOD_S, UNKNOWN_DIRECTION, GroundTruthFrame
+from testbed.twin.replay import ReplayWorld, ensure_replay_log
 from testbed.twin.traffic import DENSITIES
-from testbed.twin.world import SumoWorld, WorldSnapshot, density_class
+from testbed.twin.world import DENSITY_CLASSES, SumoWorld, WorldSnapshot, density_class
 
 __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluate_policy", "boxes_overlap",
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
-           "truth_objects", "range_crossings", "find_start"]
+           "truth_objects", "range_crossings", "find_start", "TRAFFIC_MODES"]
 
 PERCEPTION_MODES = ("truth", "rsu")
+#: reactive: SUMO's drivers around the ego; replay: a recorded RSU object log, non-reactive
+TRAFFIC_MODES = ("reactive", "replay")
 RANGE_REFERENCES = ("rsu", "centre")
 _CAR = CATEGORY_CODE["car"]
 _PEDESTRIAN = CATEGORY_CODE["pedestrian"]
@@ -193,6 +219,8 @@ class EpisodeResult:
     start_density_class: str
     #: distinct objects SUMO itself reported colliding with the ego (lanes only, not inside the junction)
     sumo_collisions: int
+    #: the traffic around the ego: "reactive" (SUMO's drivers) or "replay" (a recorded object log)
+    traffic: str = "reactive"
     #: the policy call's time per step, milliseconds
     inference_ms_mean: float = field(default=0.0, compare=False)
     inference_ms_max: float = field(default=0.0, compare=False)
@@ -207,10 +235,13 @@ class EpisodeResult:
 
 @dataclass(frozen=True)
 class _Start:
-    snapshot: WorldSnapshot
+    snapshot: WorldSnapshot | None  # reactive: SUMO's state at the start
     objects_in_area: int
     density_class: str
     matched: bool
+    frame: int | None = None  # replay: the log frame the start rule chose
+    search_from_s: float | None = None  # replay: the seeded time the search began at
+    excluded: tuple[str, ...] = ()  # replay: the recording's tracks on the ego's start spot, left out
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -445,17 +476,31 @@ class LocalDrivingEnv:
     (``low`` / ``middle`` / ``high`` / ``mixed``); ``seed``: the world's traffic seed (demand
     and SUMO), episode seeds pick starts in that traffic; ``reward_cfg``: default
     ``load_reward_config("default")``.
+
+    ``traffic``: ``reactive`` (SUMO) or ``replay`` (``log``, a recorded object log of this
+    intersection; default the cached recording of world seed ``seed``, made on first use). In
+    replay, ``density`` is the class the starts wait for and ``seed`` seeds the starts (and
+    names the default log).
     """
 
     def __init__(self, intersection: int | str, route: Route | None = None, density: str = "mixed", seed: int = 0,
                  reward_cfg: RewardConfig | None = None, config: EnvConfig = EnvConfig(),
-                 backend: str = "libsumo") -> None:
-        self._world: SumoWorld | None = None
+                 backend: str = "libsumo", traffic: str = "reactive", log: str | None = None) -> None:
+        self._world: SumoWorld | ReplayWorld | None = None
         self._closed = False
         if density not in DENSITIES:
             raise EnvError(f"density {density!r} is not allowed; allowed: {', '.join(DENSITIES)}")
         if not isinstance(config, EnvConfig):
             raise EnvError(f"config must be an EnvConfig, got {type(config).__name__}")
+        if traffic not in TRAFFIC_MODES:
+            raise EnvError(f"traffic {traffic!r} is not allowed; allowed: {', '.join(TRAFFIC_MODES)}")
+        if traffic == "reactive" and log is not None:
+            raise EnvError(f"log {str(log)!r} given with traffic 'reactive': a log is replayed only with "
+                           "traffic 'replay'")
+        if traffic == "replay" and config.perception != "truth":
+            raise EnvError(f"perception {config.perception!r} with traffic 'replay': the log already is what the "
+                           "RSU perceived; allowed: truth")
+        self.traffic = traffic
         self.intersection_name = intersection
         self.route = route if route is not None else default_route(intersection)
         if self.route.direction not in REWARD_DIRECTIONS:
@@ -469,7 +514,11 @@ class LocalDrivingEnv:
         self.planner = ConventionalPlanner(self.route, l_base_m=config.l_base_m, ego_length_m=config.ego_length_m,
                                            ego_width_m=config.ego_width_m)
         try:
-            self._world = SumoWorld(intersection, density, seed=self.seed, backend=backend, snapshots=True)
+            if traffic == "replay":
+                self._world = ReplayWorld(intersection, log if log is not None
+                                          else ensure_replay_log(intersection, self.seed))
+            else:
+                self._world = SumoWorld(intersection, density, seed=self.seed, backend=backend, snapshots=True)
             world = self._world
             self.intersection = world.intersection
             self.lane_width_m = float(self.intersection.lane_width_m)
@@ -480,7 +529,7 @@ class LocalDrivingEnv:
             self.start_pose = self.route.point_at(self.s_start_m)
             v0 = config.initial_speed_mps
             self.initial_speed_mps = float(min(self.route.speed_limit_mps, 20.0 / 3.6) if v0 is None else v0)
-            self._base = world.save_state(world.run_dir / "base.state.xml")
+            self._base = (world.save_state(world.run_dir / "base.state.xml") if traffic == "reactive" else None)
         except BaseException:
             self.close()
             raise
@@ -496,7 +545,7 @@ class LocalDrivingEnv:
     # -- properties -----------------------------------------------------------------------------
 
     @property
-    def world(self) -> SumoWorld:
+    def world(self) -> SumoWorld | ReplayWorld:
         if self._world is None or self._closed:
             raise EnvError("the environment is closed")
         return self._world
@@ -514,6 +563,14 @@ class LocalDrivingEnv:
     def objects(self) -> np.ndarray:
         """(N, 9) states of the other objects the ego perceived at the last step."""
         return self._objects
+
+    def traffic_info(self) -> dict[str, Any]:
+        """Which traffic made this environment's results, for every output: the mode and the world
+        seed; in replay also the log, its sha256, seed, density and length."""
+        info: dict[str, Any] = {"traffic": self.traffic, "world_seed": self.seed}
+        if self.traffic == "replay":
+            info |= self.world.info()
+        return info
 
     # -- starts ---------------------------------------------------------------------------------
 
@@ -533,6 +590,9 @@ class LocalDrivingEnv:
         world.remove_ego()  # the search moves the world away: an episode under way is over
         self._active = False
         self._done = True
+        if self.traffic == "replay":
+            self._prepare_replay(todo)
+            return
         targets = {k: self._target(k) for k in todo}
         order = sorted(todo, key=lambda k: (targets[k][0], k))
         world.load_state(self._base)
@@ -568,12 +628,71 @@ class LocalDrivingEnv:
                     self._starts[k] = _Start(snap, count, klass, ok)
                     active.remove(k)
 
+    def _replay_span(self) -> tuple[int, int]:
+        """(first, last) log frame a replay episode may start at: after ``settle_s`` (the tracker's
+        start), with room for the longest approach and episode before the log ends."""
+        world, cfg = self.world, self.config
+        lo = int(round(cfg.settle_s / self.dt))
+        need = int(math.ceil((cfg.max_approach_s + cfg.max_episode_s) / self.dt - 1e-9)) + 2
+        hi = world.n_frames - 1 - need
+        if hi < lo:
+            raise EnvError(f"{world.log_path}: {world.duration_s:g} s of log; a replay episode needs settle_s + "
+                           f"max_approach_s + max_episode_s + 0.2 s = "
+                           f"{cfg.settle_s + (need + 1) * self.dt:g} s")
+        return lo, hi
+
+    def _prepare_replay(self, todo: list[int]) -> None:
+        """The start rule on the log's frames (see the module docstring): from a seeded time drawn
+        among the frames of the wanted class, the first frame of that class with a free start spot."""
+        world, cfg = self.world, self.config
+        lo, hi = self._replay_span()
+        counts = world.area_counts
+        classes = np.full(len(counts), "", dtype=object)
+        for name, a, b in DENSITY_CLASSES:
+            classes[(counts >= a) & (counts <= b)] = name
+        cycle = world.profile.traffic.mixed_cycle
+        frames = np.arange(lo, hi + 1)
+        for k in todo:
+            wanted = (cycle[k % len(cycle)] if self.density == "mixed" else self.density) if cfg.match_density \
+                else None
+            rng = np.random.default_rng([self.seed, k, 0x5E91A7])
+            pool = frames if wanted is None else frames[classes[lo:hi + 1] == wanted]
+            if cfg.start_times_s is not None:
+                i0 = min(max(int(round(cfg.start_times_s[k % len(cfg.start_times_s)] / self.dt)), lo), hi)
+            else:
+                pool_or_all = pool if len(pool) else frames
+                i0 = int(pool_or_all[int(rng.integers(len(pool_or_all)))])
+            found = None
+            for i in np.concatenate([pool[pool >= i0], pool[pool < i0]]).tolist():
+                if start_is_clear(world.frame_at(i), self.start_pose, cfg):
+                    found = i
+                    break
+            i = i0 if found is None else found
+            self._starts[k] = _Start(None, int(counts[i]), density_class(int(counts[i])), found is not None,
+                                     frame=i, search_from_s=round(i0 * self.dt, 9),
+                                     excluded=self._on_start_spot(world.frame_at(i + 1)))
+
+    def _on_start_spot(self, gt: GroundTruthFrame) -> tuple[str, ...]:
+        """Ids of the objects whose box overlaps the ego's start box grown by 1 m (``start_is_clear``'s box)."""
+        cfg = self.config
+        x0, y0, h0 = self.start_pose
+        hit = boxes_overlap((x0, y0, h0, cfg.ego_length_m + 2.0, cfg.ego_width_m + 2.0), gt.x, gt.y, gt.yaw,
+                            gt.length, gt.width)
+        return tuple(sorted(gt.sumo_id[i] for i in np.flatnonzero(hit)))
+
     def start_info(self, episode_seed: int) -> dict[str, Any]:
-        """Where episode ``episode_seed`` starts: frame time, objects in the area, class, matched."""
+        """Where episode ``episode_seed`` starts: frame time, objects in the area, class, matched
+        (replay: also the log frame, the log's own t there, the seeded time the search began at)."""
         self.prepare([episode_seed])
         st = self._starts[int(episode_seed)]
+        if st.frame is not None:
+            world = self.world
+            return {"start_time_s": round((st.frame + 1) * self.dt, 9), "objects_in_area": st.objects_in_area,
+                    "density_class": st.density_class, "matched": st.matched, "traffic": "replay",
+                    "log_frame": world.frame_first + st.frame, "log_t": world.log_time(st.frame),
+                    "search_from_s": st.search_from_s, "excluded_tracks": list(st.excluded)}
         return {"start_time_s": st.snapshot.frame * self.dt, "objects_in_area": st.objects_in_area,
-                "density_class": st.density_class, "matched": st.matched}
+                "density_class": st.density_class, "matched": st.matched, "traffic": "reactive"}
 
     # -- observing ------------------------------------------------------------------------------
 
@@ -625,7 +744,10 @@ class LocalDrivingEnv:
         k = int(episode_seed)
         self.prepare([k])
         start = self._starts[k]
-        world.load_state(start.snapshot)
+        if start.frame is not None:
+            world.seek(start.frame + 1)  # the frame after the one the start rule judged, as a SUMO snapshot
+        else:
+            world.load_state(start.snapshot)
         self._active = False
         cfg = self.config
         if cfg.perception == "rsu":
@@ -644,6 +766,9 @@ class LocalDrivingEnv:
         self.planner.reset()
         self._state = BicycleState(x0, y0, h0, self.initial_speed_mps)
         world.move_ego(x0, y0, h0)
+        if start.excluded:
+            # the recording's own vehicle where the ego appears is taken for the ego: left out of the episode
+            world.exclude_tracks(start.excluded)
         self._gt = world.step()
         self._objects = self._perceive(self._gt)
         self._approach_steps = 0
@@ -695,7 +820,7 @@ class LocalDrivingEnv:
         return EpisodeResult(
             episode_seed=int(self._episode_seed), **self._meter.kpis(), approach_steps=self._approach_steps,
             start_time_s=round(self._t_start, 9), start_objects_in_area=int(self._start.objects_in_area),
-            start_density_class=self._start.density_class, inference_ms_mean=float(np.mean(inf)),
+            start_density_class=self._start.density_class, traffic=self.traffic, inference_ms_mean=float(np.mean(inf)),
             inference_ms_max=float(np.max(inf)), wall_s=float(wall_s))
 
     def run_episode(self, policy: Policy | ConventionalPlanner, episode_seed: int = 0) -> EpisodeResult:
