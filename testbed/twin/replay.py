@@ -121,7 +121,7 @@ def replay_log_path(intersection: int | str, seed: int, minutes: float = REPLAY_
     name = resolve_intersection(intersection)
     key = _recording_key(name)
     stem = Path(name).stem if ("/" in name or name.endswith(".yaml")) else name
-    return cache_root() / "replay" / f"{stem}-{density}-{minutes:g}min-seed{int(seed)}-{key}.parquet"
+    return cache_root().parent / "replay" / f"{stem}-{density}-{minutes:g}min-seed{int(seed)}-{key}.parquet"
 
 
 def ensure_replay_log(intersection: int | str, seed: int, minutes: float = REPLAY_MINUTES,

@@ -59,7 +59,9 @@ def free_start(intervals, after_s: float = 20.0, free_s: float = 25.0) -> float:
     raise AssertionError("no parked-free window")
 
 
-def parked_start(intervals, after_s: float = 20.0, stays_s: float = 40.0) -> float:
+def parked_start(intervals, after_s: float = 20.0, stays_s: float = 12.0) -> float:
+    """A frame time at which the parked car stands for at least stays_s more (the approach and the
+    ~16 m to the car take ~8 s at 20 km/h)."""
     for start, end in intervals:
         t = max(start + 1.0, after_s)
         if end - t >= stays_s:
