@@ -13,7 +13,10 @@ What a transition is
   row at t and the row at t+1: ``(x' - x) / dt``, ``(y' - y) / dt``, ``wrap(yaw' - yaw) / dt`` with
   ``dt = t' - t`` the rows' actual time step.
 - ``r_t`` is the reward of ``o_{t+1}`` (:mod:`testbed.rl.reward`: the state the action led to), with
-  ``lateral_offset`` = Delta at t+1 (default :meth:`testbed.rl.lanes.LaneMap.lateral_offset`).
+  ``lateral_offset`` = Delta at t+1: by default the distance to the centreline of the track's own
+  movement (:meth:`testbed.rl.lanes.LaneMap.movement_offset`: the route of the requested direction
+  from the approach the track fits best), the reference the closed-loop evaluation uses too; and
+  r_effi's v_max the speed limit of that route when the reward profile says ``v_max_kmh: route``.
   ``reward_terms`` = (r_safety, r_effi, r_dev) of the same state; the reward is computed from the
   float32 values that are stored, so it can be recomputed from the file exactly.
 - ``terminals`` = 1 on the last transition of a track that *drove out*: its last row is within
@@ -68,7 +71,13 @@ from testbed.rl.observation import (
     empty_slots,
     encode_frames,
 )
-from testbed.rl.reward import REWARD_DIRECTIONS, RewardConfig, load_reward_config, reward_from_observation
+from testbed.rl.reward import (
+    REWARD_DIRECTIONS,
+    RewardConfig,
+    crossing_turn,
+    load_reward_config,
+    reward_from_observation,
+)
 from testbed.twin.frame import CATEGORIES, CATEGORY_CODE, DIRECTIONS, VEHICLE_CATEGORIES, wrap_angle
 
 FORMAT = "ldt-rl-transitions"
@@ -354,6 +363,39 @@ def _lane_width_of(resolved: str) -> float:
     return float(intersection_info(load_twin_profile(resolved), net_path).lane_width_m)
 
 
+def _traffic_side_of(resolved: str) -> str:
+    """The twin profile's traffic side (``traffic_side``; profiles before the key drove on the right)."""
+    from testbed.twin.traffic import load_twin_profile
+
+    return str(getattr(load_twin_profile(resolved), "traffic_side", "right"))
+
+
+class _MovementOffset:
+    """Delta and v_max of transitions from their tracks' own routes (``LaneMap.movement_offset``)."""
+
+    def __init__(self, lane_map: Any, direction: str, cfg: RewardConfig) -> None:
+        self.lane_map, self.direction, self.cfg = lane_map, direction, cfg
+        self.used: dict[str, int] = {}
+        self.kmh: dict[str, float] = {}
+
+    def __call__(self, x: np.ndarray, y: np.ndarray, track: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(|Delta| per point, v_max in m/s per point or None for the profile's number)."""
+        off, idx, routes = self.lane_map.movement_offset(x, y, self.direction, track)
+        for k, r in enumerate(routes):
+            n = int(len(np.unique(np.asarray(track)[idx == k])))
+            if n:
+                self.used[r.name] = self.used.get(r.name, 0) + n
+                self.kmh[r.name] = self.cfg.for_route(r).v_max_kmh
+        if not self.cfg.v_max_from_route:
+            return off, None
+        per_route = np.array([self.cfg.for_route(r).v_max_mps for r in routes])
+        return off, per_route[idx]
+
+    def v_max_summary(self) -> dict[str, Any]:
+        return {"from": "route speed limit (network)" if self.cfg.v_max_from_route else "reward profile",
+                "kmh_per_route": dict(sorted(self.kmh.items())), "tracks_per_route": dict(sorted(self.used.items()))}
+
+
 def _condition_filter(conditions: Mapping[str, Any] | None) -> dict[str, tuple[str, ...]]:
     if not conditions:
         return {}
@@ -409,14 +451,19 @@ def build_dataset(
             where = log.source["path"] or f"log {i} (DataFrame)"
             raise UserError(f"{where}: recorded at {at}, not {name}; build one dataset per intersection")
 
+    traffic_side = _traffic_side_of(resolved)
+    cfg.check_traffic_side(traffic_side, f"reward profile (for {name}, {traffic_side}-hand traffic)")
     if lateral_offset is None:
         from testbed.rl.lanes import LaneMap
 
         lane_map = LaneMap.for_intersection(intersection)
-        offset_fn: LateralOffset = lane_map.lateral_offset
-        offset_name = "testbed.rl.lanes.LaneMap.lateral_offset"
+        offset_fn: LateralOffset | _MovementOffset = _MovementOffset(lane_map, direction, cfg)
+        offset_name = "testbed.rl.lanes.LaneMap.movement_offset"
         width = float(lane_width_m) if lane_width_m is not None else float(lane_map.lane_width_m)
     else:
+        if cfg.v_max_from_route:
+            raise UserError("reward profile: v_max_kmh is 'route', which needs the network's routes: leave "
+                            "lateral_offset at its default (the movement's centreline) or give v_max_kmh in km/h")
         offset_fn = lateral_offset
         offset_name = getattr(lateral_offset, "__qualname__", type(lateral_offset).__name__)
         width = float(lane_width_m) if lane_width_m is not None else _lane_width_of(resolved)
@@ -475,6 +522,13 @@ def build_dataset(
                    "method": "finite differences of x, y and wrap(yaw) between consecutive frames over the rows' dt"},
         "lane_width_m": width,
         "lateral_offset": offset_name,
+        "lane_reference": ("the centreline of each track's own movement (approach lane, junction-internal "
+                           "lane(s), exit lane), as the closed-loop evaluation measures it"
+                           if isinstance(offset_fn, _MovementOffset) else offset_name),
+        "traffic_side": traffic_side,
+        "crossing_turn": crossing_turn(traffic_side),
+        "v_max": (offset_fn.v_max_summary() if isinstance(offset_fn, _MovementOffset)
+                  else {"kmh": float(cfg.v_max_kmh), "from": "reward profile"}),
         "terminal_rule": {"sensor_range_m": sensor_range, "exit_margin_m": float(exit_margin_m),
                           "rule": "last row within exit_margin_m of the sensor range's edge, moved out by at least "
                                   "exit_margin_m, and not at the end of the log; other episode ends are timeouts"},
@@ -489,7 +543,7 @@ def build_dataset(
 
 
 def _transitions_of(df: pd.DataFrame, direction: str, cfg: RewardConfig, max_range_m: float,
-                    offset_fn: LateralOffset, lane_width_m: float, sensor_range_m: float, exit_margin_m: float,
+                    offset_fn: Any, lane_width_m: float, sensor_range_m: float, exit_margin_m: float,
                     cond_cols: list[str], wanted: dict[str, tuple[str, ...]], episode0: int,
                     where: str) -> tuple[dict[str, np.ndarray] | None, dict[str, int], int]:
     """One log's transitions (or None), vehicle tracks per direction, and how many tracks matched."""
@@ -560,13 +614,18 @@ def _transitions_of(df: pd.DataFrame, direction: str, cfg: RewardConfig, max_ran
     dt = t[i1] - t[i0]
     actions = np.column_stack([(states[i1, 3] - states[i0, 3]) / dt, (states[i1, 4] - states[i0, 4]) / dt,
                                np.asarray(wrap_angle(states[i1, 5] - states[i0, 5])) / dt]).astype(np.float32)
-    delta = np.asarray(offset_fn(states[i1, 3], states[i1, 4], states[i1, 5]), dtype=np.float64).reshape(-1)
+    v_max = None
+    if isinstance(offset_fn, _MovementOffset):
+        delta, v_max = offset_fn(states[i1, 3], states[i1, 4], track[i1])
+    else:
+        delta = offset_fn(states[i1, 3], states[i1, 4], states[i1, 5])
+    delta = np.asarray(delta, dtype=np.float64).reshape(-1)
     if delta.shape != (len(k),) or not np.isfinite(delta).all():
         bad = int(np.sum(~np.isfinite(delta))) if delta.shape == (len(k),) else -1
         raise UserError(f"{where}: the lateral offset function gave "
                         + (f"{bad} non-finite value(s)" if bad >= 0 else f"shape {delta.shape} for {len(k)} points"))
     delta32 = np.abs(delta).astype(np.float32)
-    terms = reward_from_observation(nxt, direction, delta32.astype(np.float64), lane_width_m, cfg)
+    terms = reward_from_observation(nxt, direction, delta32.astype(np.float64), lane_width_m, cfg, v_max_mps=v_max)
     end_of_track = i1 == last_row[track[i1]]
     terminal = last & end_of_track & drove_out[track[i1]]
     timeout = last & ~terminal

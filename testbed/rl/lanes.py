@@ -15,6 +15,9 @@ coordinates minus the RSU position of the twin profile). It answers two question
   width), as it should. The value
   is geometric only: it is defined everywhere, inside or outside the RSU's sensor range,
   and is never NaN; clipping or masking by range is the caller's business.
+- ``movement_offset(x, y, direction, track)``: the same Delta measured against each recorded
+  track's own movement (the route of its approach), the reference of the datasets and of the
+  closed-loop evaluation (see its docstring for why);
 - ``route(direction, approach)``: a ``Route`` through the junction for one movement, with the
   SUMO edges to give a vehicle and a densely resampled centreline from the start of the
   approach lane, through the junction-internal lane(s), to the end of the exit lane.
@@ -161,6 +164,18 @@ class Route:
             return float(s_out[0]), float(cross[0])
         return s_out.reshape(shape), cross.reshape(shape)
 
+    def offset(self, x, y) -> np.ndarray:
+        """|lateral| (m) of many points from this route's centreline (``project`` in chunks, so a
+        dataset's points never build one huge array); a float64 array of the inputs' broadcast shape."""
+        px, py = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        shape = px.shape
+        px, py = px.ravel(), py.ravel()
+        out = np.empty(len(px))
+        for i0 in range(0, len(px), _CHUNK_POINTS):
+            sl = slice(i0, i0 + _CHUNK_POINTS)
+            out[sl] = np.abs(self.project(px[sl], py[sl])[1])
+        return out.reshape(shape)
+
     def point_at(self, s_m):
         """``(x, y, heading)`` at arc length(s) ``s_m``; beyond either end, along the end tangent."""
         s = np.asarray(s_m, dtype=float)
@@ -277,6 +292,36 @@ class LaneMap:
         Inputs broadcast (floats or arrays); the result is a float64 array of their shape.
         """
         return self.nearest_lane(x, y, yaw)[0]
+
+    def movement_offset(self, x, y, direction: str, track) -> tuple[np.ndarray, np.ndarray, list[Route]]:
+        """Delta for r_dev against each track's own movement: ``(|Delta| (m) per point, route index
+        per point, the candidate routes)``.
+
+        Every point of a track (``track``: an integer id per point) is measured against the one
+        route of ``direction`` (``routes(direction)``: one per approach) that the whole track fits
+        best (least mean squared offset over its points): the centreline from its approach lane
+        through the junction-internal lane(s) to its exit lane. That is what the paper's "lane
+        centreline" means for a turn, and it is the reference the closed-loop evaluation measures
+        (``testbed.rl.env.PassMeter``: ``route.project`` of the ego's route), so training and
+        evaluation score lane keeping against one reference. The nearest lane of any movement
+        (``lateral_offset``) would instead reward a turning car for lying on a crossing lane."""
+        candidates = self.routes(direction)
+        if not candidates:
+            raise RouteError(f"{self.name}: no {direction} route")
+        px, py = (np.asarray(v, dtype=float).ravel() for v in (x, y))
+        tr = np.asarray(track).ravel()
+        if not (len(px) == len(py) == len(tr)):
+            raise ValueError(f"x, y and track must have one value per point, got {len(px)}, {len(py)}, {len(tr)}")
+        if len(px) == 0:
+            return np.zeros(0), np.zeros(0, dtype=np.int64), candidates
+        off = np.stack([r.offset(px, py) for r in candidates])  # (R, N)
+        _, inv = np.unique(tr, return_inverse=True)
+        inv = inv.reshape(-1)
+        n_tracks = int(inv.max()) + 1
+        counts = np.bincount(inv, minlength=n_tracks)
+        score = np.stack([np.bincount(inv, weights=o * o, minlength=n_tracks) for o in off]) / counts
+        choice = np.argmin(score, axis=0)[inv]  # ties: the first route by approach id
+        return off[choice, np.arange(len(px))], choice.astype(np.int64), candidates
 
     # -- routes ---------------------------------------------------------------------------------
 

@@ -9,8 +9,11 @@ Terms (Sec. III "Reward"; every function is vectorised over leading axes):
   Distances are between centre points, as in the paper (``distance: centre``).
 - :func:`safety_reward` (eq. 8): ``sum_i beta_i min(tau_i, tau_thr) / tau_thr`` over LF, MF, RF, with
   the betas of the ego's movement (straight / left / right) and tau_thr = 3 s (Japanese rule).
-- :func:`efficiency_reward`: ``v / v_max`` up to the limit, ``-(v - v_max) / v_max`` past it
-  (v_max = 20 km/h, the test field's limit). Note the paper's step from +1 to 0 at v = v_max.
+- :func:`efficiency_reward`: ``v / v_max`` up to the limit, ``-(v - v_max) / v_max`` past it. v_max
+  is "the speed limit" (the paper): ``v_max_kmh: route`` (the default) takes it from the SUMO
+  network, the speed limit of the movement's route (the lower of its approach and exit lanes':
+  20 km/h everywhere at #1, the paper's test field; 30 km/h on #2's turns, 40 km/h on its main-road
+  straights); a number fixes one v_max for every route. Note the paper's step from +1 to 0 at v = v_max.
 - :func:`deviation_reward`: ``1 - 2 Delta / w`` (Delta: lateral distance from the lane centreline, m;
   w: lane width, m). 1 on the centreline, 0 at the lane edge, negative beyond; not clipped (paper).
 
@@ -27,14 +30,27 @@ Profile (``profiles/rl/reward.yaml``, :func:`load_reward_config`)::
       left:     {LF: 0.5, MF: 0.3, RF: 0.2}   # LF > MF > RF
       right:    {LF: 0.2, MF: 0.3, RF: 0.5}   # RF > MF > LF (mirror of left)
     tau_thr_s: 3.0
-    v_max_kmh: 20.0
+    v_max_kmh: route                       # or a number (km/h)
     distance: centre
 
-The orderings are the paper's and are checked on load; unknown keys are errors (testbed.config.Reader).
+Unknown keys are errors (testbed.config.Reader). The weights' values are this testbed's: the paper
+fixes only the beta orderings, checked on load (:func:`beta_orderings`):
+
+- The paper (Japan, left-hand traffic) states two: a left turn ``LF > MF > RF`` ("its expected
+  trajectory is in the LF region") and straight ``MF > LF = RF``.
+- A right turn: its expected trajectory is in the RF region, so by the paper's own reason
+  ``RF > MF > LF``, the mirror image of the left turn. In left-hand traffic the right turn is the
+  one that crosses the oncoming lanes, and those lie to the ego's right front too: the oncoming
+  traffic it must yield to is in RF, which only strengthens RF first. In right-hand traffic the
+  left turn is the crossing one (oncoming lanes to the left front: LF first, the same ordering).
+- So the traffic side decides which turn crosses oncoming traffic (:func:`crossing_turn`), not
+  the orderings: they come out the same on both sides, and ``beta_orderings(side)`` says why per
+  movement. A profile whose right-turn betas copy the left turn's is refused on either side.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Mapping
@@ -50,25 +66,63 @@ from testbed.rl.observation import AREAS, EMPTY_CATEGORY, OBS_DIM, SLOTS, STATE_
 
 REWARD_DIRECTIONS = ("straight", "left", "right")
 DISTANCE_MEASURES = ("centre",)
-#: how each direction's betas must be ordered (LF, MF, RF), as the paper states them
-BETA_ORDERING = {"straight": "MF > LF = RF", "left": "LF > MF > RF", "right": "RF > MF > LF"}
+TRAFFIC_SIDES = ("left", "right")
+#: ``v_max_kmh: route``: r_effi's v_max is the speed limit of the movement's route (SUMO network)
+V_MAX_FROM_ROUTE = "route"
 KMH = 1.0 / 3.6  # m/s per km/h
+_TURN_SIDE_FIRST = {"left": "LF > MF > RF", "right": "RF > MF > LF"}
 
 
-def _ordering_ok(direction: str, lf: float, mf: float, rf: float) -> bool:
-    if direction == "straight":
+def crossing_turn(traffic_side: str) -> str:
+    """The turn that crosses the oncoming lanes: ``right`` in left-hand traffic (the paper's Japan),
+    ``left`` in right-hand traffic."""
+    if traffic_side not in TRAFFIC_SIDES:
+        raise UserError(f"traffic side {traffic_side!r} is not allowed; allowed: {', '.join(TRAFFIC_SIDES)}")
+    return "right" if traffic_side == "left" else "left"
+
+
+def beta_orderings(traffic_side: str = "left") -> dict[str, tuple[str, str]]:
+    """``{direction: (ordering of beta LF, MF, RF, why)}`` for ``traffic_side`` (see the module doc).
+
+    Straight and the kerb-side turn are the paper's statements (its left turn is Japan's kerb-side
+    turn); the crossing turn is derived: its path and the oncoming lanes it crosses both lie on
+    the side it turns to, so that side's front area comes first, as for the kerb-side turn."""
+    crossing = crossing_turn(traffic_side)
+    kerb = "left" if crossing == "right" else "right"
+    return {
+        "straight": ("MF > LF = RF", "the paper: a straight-moving vehicle's path is in MF"),
+        kerb: (_TURN_SIDE_FIRST[kerb], f"kerb-side turn in {traffic_side}-hand traffic: the path is in "
+               f"{kerb[0].upper()}F (the paper's left turn in Japan, mirrored when the turn is to the right)"),
+        crossing: (_TURN_SIDE_FIRST[crossing], f"crossing turn in {traffic_side}-hand traffic: the path and the "
+                   f"oncoming lanes it crosses are both in {crossing[0].upper()}F (derived, mirror of the paper's "
+                   "left turn)"),
+    }
+
+
+#: how each direction's betas must be ordered (LF, MF, RF); the same on both traffic sides (see beta_orderings)
+BETA_ORDERING = {d: beta_orderings("left")[d][0] for d in REWARD_DIRECTIONS}
+
+
+def _ordering_ok(ordering: str, lf: float, mf: float, rf: float) -> bool:
+    if ordering == "MF > LF = RF":
         return mf > lf and math.isclose(lf, rf, rel_tol=1e-9, abs_tol=1e-12)
-    if direction == "left":
+    if ordering == "LF > MF > RF":
         return lf > mf > rf
-    if direction == "right":
+    if ordering == "RF > MF > LF":
         return rf > mf > lf
     return False
 
 
-def reward_problem(values: Mapping[str, Any]) -> tuple[str, str] | None:
+def _v_max_ok(v: Any) -> bool:
+    return v == V_MAX_FROM_ROUTE or (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+                                     and math.isfinite(v))
+
+
+def reward_problem(values: Mapping[str, Any], traffic_side: str | None = None) -> tuple[str, str] | None:
     """The first problem of a reward configuration as (key path, message), or None when it is valid.
 
     ``values``: the fields of :class:`RewardConfig`. Shared by the dataclass and the profile loader.
+    ``traffic_side``: check the beta orderings of that side (:func:`beta_orderings`); None: of both.
     """
     for key in ("alpha_safety", "alpha_effi", "alpha_dev"):
         v = values[key]
@@ -81,15 +135,17 @@ def reward_problem(values: Mapping[str, Any]) -> tuple[str, str] | None:
         for area, v in zip(AREAS, b):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 return f"beta.{d}.{area}", f"{v!r} is not allowed; allowed: a finite number >= 0"
-        if not _ordering_ok(d, *b):
-            return (f"beta.{d}", f"the paper's ordering {BETA_ORDERING[d]} does not hold for LF={b[0]:g}, "
-                                 f"MF={b[1]:g}, RF={b[2]:g}")
+        for side in (TRAFFIC_SIDES if traffic_side is None else (traffic_side,)):
+            ordering, why = beta_orderings(side)[d]
+            if not _ordering_ok(ordering, *b):
+                return (f"beta.{d}", f"the ordering {ordering} ({why}) does not hold for LF={b[0]:g}, "
+                                     f"MF={b[1]:g}, RF={b[2]:g}")
     if not (isinstance(values["tau_thr_s"], (int, float)) and values["tau_thr_s"] > 0
             and math.isfinite(values["tau_thr_s"])):
         return "tau_thr_s", f"{values['tau_thr_s']!r} is not allowed; allowed: > 0 (seconds)"
-    if not (isinstance(values["v_max_kmh"], (int, float)) and values["v_max_kmh"] > 0
-            and math.isfinite(values["v_max_kmh"])):
-        return "v_max_kmh", f"{values['v_max_kmh']!r} is not allowed; allowed: > 0 (km/h)"
+    if not _v_max_ok(values["v_max_kmh"]):
+        return "v_max_kmh", (f"{values['v_max_kmh']!r} is not allowed; allowed: {V_MAX_FROM_ROUTE!r} (the route's "
+                             "speed limit from the network) or a number > 0 (km/h)")
     if values["distance"] not in DISTANCE_MEASURES:
         return "distance", f"{values['distance']!r} is not allowed; allowed: {', '.join(DISTANCE_MEASURES)}"
     return None
@@ -114,8 +170,9 @@ class RewardConfig:
     beta_right: tuple[float, float, float] = (0.2, 0.3, 0.5)
     #: TTC threshold, s (the paper: 3 s, Japanese traffic rule)
     tau_thr_s: float = 3.0
-    #: speed limit for r_effi, km/h (the paper's test field: 20 km/h)
-    v_max_kmh: float = 20.0
+    #: speed limit for r_effi, km/h, or "route": the speed limit of the movement's route in the SUMO
+    #: network (20 km/h at #1, the paper's test field; 30 / 40 km/h at #2), set by ``for_route``
+    v_max_kmh: float | str = 20.0
     #: how the relative distance is measured: between centre points (the paper's Fig. 4)
     distance: str = "centre"
 
@@ -127,9 +184,30 @@ class RewardConfig:
             raise ValueError(f"RewardConfig: {problem[0]}: {problem[1]}")
 
     @property
+    def v_max_from_route(self) -> bool:
+        """True when v_max is the route's speed limit (``v_max_kmh: route``), still to be resolved."""
+        return self.v_max_kmh == V_MAX_FROM_ROUTE
+
+    @property
     def v_max_mps(self) -> float:
-        """The speed limit in m/s."""
-        return self.v_max_kmh * KMH
+        """The speed limit in m/s; a UserError while it is still "route" (resolve with ``for_route``)."""
+        if self.v_max_from_route:
+            raise UserError("reward: v_max_kmh is 'route' (the route's speed limit): resolve it with "
+                            "RewardConfig.for_route(route), or pass v_max_mps to reward_from_observation")
+        return float(self.v_max_kmh) * KMH
+
+    def for_route(self, route: Any) -> RewardConfig:
+        """This config with v_max the speed limit of ``route`` (a ``testbed.rl.lanes.Route``: its
+        ``speed_limit_mps``) when ``v_max_kmh`` is "route"; unchanged when it is a number."""
+        if not self.v_max_from_route:
+            return self
+        return dataclasses.replace(self, v_max_kmh=route_v_max_kmh(route))
+
+    def check_traffic_side(self, traffic_side: str, source: str = "reward profile") -> None:
+        """Refuse betas whose orderings do not hold for ``traffic_side`` (:func:`beta_orderings`)."""
+        problem = reward_problem(asdict(self), traffic_side)
+        if problem:
+            raise ProfileError(source, problem[0], problem[1])
 
     @property
     def beta(self) -> dict[str, tuple[float, float, float]]:
@@ -188,7 +266,9 @@ def _parse(data: Any, source: str) -> RewardConfig:
         _reject_unknown(bd, AREAS)
         betas[d] = tuple(bd.number(area, required=True, minimum=0.0) for area in AREAS)
     tau = r.number("tau_thr_s", required=True, minimum=0.0, min_exclusive=True)
-    vmax = r.number("v_max_kmh", required=True, minimum=0.0, min_exclusive=True)
+    _require(r, "v_max_kmh", f"{V_MAX_FROM_ROUTE!r} or a number > 0, km/h")
+    vmax = (V_MAX_FROM_ROUTE if r.raw("v_max_kmh") == V_MAX_FROM_ROUTE
+            else r.number("v_max_kmh", required=True, minimum=0.0, min_exclusive=True))
     _require(r, "distance", f"one of {', '.join(DISTANCE_MEASURES)}")
     distance = r.choice("distance", "centre", DISTANCE_MEASURES)
     values = dict(alpha_safety=alphas["safety"], alpha_effi=alphas["effi"], alpha_dev=alphas["dev"],
@@ -210,6 +290,16 @@ def load_reward_config(name_or_path: str | Path = "default") -> RewardConfig:
     """Read and validate a reward profile (see the module docstring); :class:`ProfileError` names the key."""
     path = reward_profile_path(name_or_path)
     return _parse(read_yaml(path), str(path))
+
+
+def route_v_max_kmh(route: Any) -> float:
+    """The speed limit of ``route`` in km/h (its ``speed_limit_mps``: the lower of its approach and
+    exit lanes' in the SUMO network), checked to be a positive number, to 0.1 km/h: a network
+    stores m/s to 2 decimals (20 km/h is written 5.56 m/s, 20.016 km/h)."""
+    v = getattr(route, "speed_limit_mps", None)
+    if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+        raise UserError(f"route {getattr(route, 'name', route)!r}: speed limit {v!r} m/s is not a positive number")
+    return round(float(v) / KMH, 1)
 
 
 @functools.lru_cache(maxsize=1)
@@ -253,6 +343,11 @@ def efficiency_reward(v: float | np.ndarray, v_max: float) -> float | np.ndarray
     s = np.asarray(v, dtype=np.float64)
     r = np.where(s <= v_max, s / v_max, -(s - v_max) / v_max)
     return float(r) if np.ndim(r) == 0 else r
+
+
+def _efficiency(v: np.ndarray, v_max: float | np.ndarray) -> np.ndarray:
+    s = np.asarray(v, dtype=np.float64)
+    return np.where(s <= v_max, s / v_max, -(s - v_max) / v_max)
 
 
 def deviation_reward(delta_m: float | np.ndarray, lane_width_m: float) -> float | np.ndarray:
@@ -307,17 +402,23 @@ def slot_ttc(obs: np.ndarray) -> np.ndarray:
 
 
 def reward_from_observation(obs: np.ndarray, direction: str, lateral_offset_m: float | np.ndarray,
-                            lane_width_m: float, cfg: RewardConfig | None = None) -> RewardTerms:
+                            lane_width_m: float, cfg: RewardConfig | None = None,
+                            v_max_mps: float | np.ndarray | None = None) -> RewardTerms:
     """The reward of state(s) ``obs`` ((36,) or (N, 36); for a transition: o_{t+1}).
 
     ``direction``: the ego's movement (straight / left / right, picks the betas); ``lateral_offset_m``:
-    Delta, m, scalar or (N,); ``lane_width_m``: w, m; ``cfg``: default ``load_reward_config()``.
+    Delta, m, scalar or (N,); ``lane_width_m``: w, m; ``cfg``: default ``load_reward_config()``;
+    ``v_max_mps``: r_effi's v_max, m/s, scalar or (N,) (each state's route's limit); default
+    ``cfg.v_max_mps`` (refused while the config says "route": resolve it with ``cfg.for_route``).
     """
     cfg = cfg or _default_config()
     o = np.asarray(obs, dtype=np.float64)
     taus = slot_ttc(o)
     safety = np.asarray(safety_reward(taus, direction, cfg))
-    effi = np.asarray(efficiency_reward(o[..., V], cfg.v_max_mps))
+    vmax = cfg.v_max_mps if v_max_mps is None else np.asarray(v_max_mps, dtype=np.float64)
+    if not np.all(vmax > 0):
+        raise ValueError(f"v_max_mps must be > 0, got {v_max_mps!r}")
+    effi = np.asarray(_efficiency(o[..., V], vmax))
     dev = np.broadcast_to(np.asarray(deviation_reward(lateral_offset_m, lane_width_m)), safety.shape)
     total = cfg.alpha_safety * safety + cfg.alpha_effi * effi + cfg.alpha_dev * dev
     if o.ndim == 1:

@@ -175,7 +175,7 @@ def test_recorded_dataset_shapes_and_meta(straight, recorded):
     m = ds.meta
     assert m["intersection"] == "intersection-1" and m["direction"] == "straight"
     assert m["sources"][0]["path"] == str(recorded.resolve()) and len(m["sources"][0]["sha256"]) == 64
-    assert m["lateral_offset"].endswith("LaneMap.lateral_offset") and m["lane_width_m"] > 2
+    assert m["lateral_offset"].endswith("LaneMap.movement_offset") and m["lane_width_m"] > 2
     assert m["observation"]["max_range_m"] == 30.0 and len(m["observation"]["fields"]) == 36
     assert m["action"]["fields"] == ["v_x", "v_y", "yaw_rate"]
     assert m["counts"]["transitions"] == len(ds) and m["reward"] == RewardConfig().to_dict()
@@ -234,12 +234,15 @@ def test_recorded_rewards_recompute_from_the_file(straight):
     np.testing.assert_array_equal(r.terms().astype(np.float32), ds.reward_terms)
     terms = ds.reward_terms.astype(np.float64)
     np.testing.assert_allclose(ds.rewards, terms @ [0.5, 0.3, 0.2], rtol=1e-5, atol=1e-6)
-    # Delta is the LaneMap's at t+1
+    # Delta at t+1 is the distance to one straight route's centreline, the same all along an episode
     from testbed.rl.lanes import LaneMap
 
-    e = slot(ds.next_observations[:200], "ego").astype(np.float64)
-    np.testing.assert_allclose(ds.lateral_offset[:200], LaneMap.for_intersection(1).lateral_offset(e[:, 3], e[:, 4],
-                                                                                                 e[:, 5]), atol=1e-3)
+    routes = LaneMap.for_intersection(1).routes("straight")
+    for ep in np.unique(ds.episode)[:8]:
+        rows = ds.episode == ep
+        e = slot(ds.next_observations[rows], "ego").astype(np.float64)
+        per_route = [np.abs(r.offset(e[:, 3], e[:, 4]) - ds.lateral_offset[rows]).max() for r in routes]
+        assert min(per_route) < 1e-3, ep
 
 
 def test_recorded_log_must_be_of_the_intersection(recorded):
@@ -332,3 +335,79 @@ def test_files_that_are_not_datasets(tmp_path):
         load_dataset(npy)
     with pytest.raises(UserError, match="directory"):
         load_dataset(tmp_path)
+
+
+# ----------------------------------------------------------------------------- one lane reference for r_dev
+
+def _turning_log(shift_m: float) -> pd.DataFrame:
+    """Two right-turning cars at intersection 1, each on its own approach's right-turn centreline shifted
+    ``shift_m`` to its left, 0.5 m a frame (5 m/s), from 25 m before the junction to 25 m after it."""
+    from testbed.rl.lanes import LaneMap
+
+    rows = []
+    for tid, route in enumerate(LaneMap.for_intersection(1).routes("right")[:2], start=1):
+        s_mid = float(np.argmin(np.hypot(*route.centreline.T)) * (route.s_m[1] - route.s_m[0]))
+        for f, s in enumerate(np.arange(s_mid - 25.0, s_mid + 25.0, 0.5)):
+            x, y, h = route.point_at(s)
+            rows.append(_row(f, tid, "car", x - shift_m * math.sin(h), y + shift_m * math.cos(h), h, 5.0, "right"))
+    return pd.DataFrame(rows).drop(columns="weather")
+
+
+def test_delta_is_measured_against_the_tracks_own_movement_as_in_the_evaluation():
+    """Training and evaluation score lane keeping against one reference: the centreline of the
+    movement (approach lane, junction-internal lane, exit lane), as PassMeter's route.project; not the
+    nearest lane of any movement, which inside the junction is often another movement's lane."""
+    from testbed.rl.lanes import LaneMap
+
+    lm = LaneMap.for_intersection(1)
+    shift = 0.8
+    log = _turning_log(shift)
+    ds = build_dataset([log], 1, "right", RewardConfig())
+    assert ds.meta["lateral_offset"].endswith("LaneMap.movement_offset")
+    assert ds.meta["traffic_side"] in ("left", "right") and ds.meta["crossing_turn"] in ("left", "right")
+    assert sum(ds.meta["v_max"]["tracks_per_route"].values()) == 2
+    np.testing.assert_allclose(ds.lateral_offset, shift, atol=5e-3)  # every point (0.5 m polyline), junction too
+    # the nearest-lane reference the datasets used before disagrees inside the junction
+    e = slot(ds.next_observations, "ego").astype(np.float64)
+    nearest = lm.lateral_offset(e[:, 3], e[:, 4], e[:, 5])
+    assert np.max(np.abs(nearest - shift)) > 0.3
+    # r_dev of the dataset is the evaluation's: 1 - 2 |route.project| / w
+    np.testing.assert_allclose(ds.reward_terms[:, 2], 1 - 2 * shift / lm.lane_width_m, atol=5e-3)
+
+
+def test_movement_offset_gives_each_track_its_own_route():
+    from testbed.rl.lanes import LaneMap
+
+    lm = LaneMap.for_intersection(1)
+    routes = lm.routes("right")
+    pts = [r.point_at(np.linspace(0, r.length_m, 40)) for r in routes[:3]]
+    x = np.concatenate([p[0] for p in pts]) + 0.25
+    y = np.concatenate([p[1] for p in pts])
+    track = np.repeat([7, 3, 11], 40)
+    off, idx, cand = lm.movement_offset(x, y, "right", track)
+    assert [r.name for r in cand] == [r.name for r in routes]
+    np.testing.assert_array_equal(idx, np.repeat([0, 1, 2], 40))
+    for k in range(3):
+        np.testing.assert_allclose(off[idx == k], routes[k].offset(x[idx == k], y[idx == k]))
+    assert off.max() <= 0.25 + 1e-9
+
+
+def test_v_max_from_the_route_per_intersection():
+    """v_max_kmh: route gives r_effi the speed limit of the track's route from the network: 20 km/h on #1's
+    right turns, 30 km/h on #2's (whose roads are 40 / 30 km/h); a number stays one v_max for all."""
+    from testbed.rl.lanes import LaneMap
+
+    route_cfg = RewardConfig(v_max_kmh="route")
+    assert {route_cfg.for_route(r).v_max_kmh for r in LaneMap.for_intersection(1).routes("right")} == {20.0}
+    two = LaneMap.for_intersection(2)
+    assert {route_cfg.for_route(r).v_max_kmh for r in two.routes("right")} == {30.0}
+    assert {route_cfg.for_route(r).v_max_kmh for r in two.routes("straight")} >= {40.0}
+    assert RewardConfig(v_max_kmh=25.0).for_route(two.routes("right")[0]).v_max_kmh == 25.0
+    with pytest.raises(UserError, match="for_route"):
+        route_cfg.v_max_mps  # noqa: B018
+    # the dataset: 5 m/s is 0.9 of 20 km/h at #1
+    ds = build_dataset([_turning_log(0.0)], 1, "right", route_cfg)
+    np.testing.assert_allclose(ds.reward_terms[:, 1], 5.0 / (20.0 / 3.6), rtol=1e-5)
+    assert set(ds.meta["v_max"]["kmh_per_route"].values()) == {20.0}
+    with pytest.raises(UserError, match="lateral_offset"):
+        build_dataset([_turning_log(0.0)], 1, "right", route_cfg, lateral_offset=offset_abs_y_plus)

@@ -33,9 +33,12 @@ def test_cached_per_process_and_in_the_rsu_frame():
         assert lm.rsu_xy == rsu_xy and lm.net_path == net_path
         assert lm.lane_width_m == intersection_info(load_twin_profile(f"intersection-{n}"), net_path).lane_width_m
     assert LaneMap.for_intersection(1).lane_width_m == 3.5
-    # the junction centre (network origin) sits at minus the RSU position
+    # the junction centre (network origin) sits at minus the RSU position; the approach lane is half a
+    # lane width off the road's axis, to the right in right-hand traffic and to the left in left-hand
     r = default_route(1)
-    assert r.centreline[:, 0].min() > -9.0 - 1e-9 + 1.0 and r.centreline[0] == pytest.approx((1.75 - 9, -70 - 9))
+    kerb = 1.75 if getattr(load_twin_profile("intersection-1"), "traffic_side", "right") == "right" else -1.75
+    assert r.centreline[0] == pytest.approx((kerb - 9, -70 - 9))
+    assert r.centreline[:, 0].min() > -9.0 - 1.75 - 1e-9
 
 
 def test_routes_exist_for_every_movement(lane_map):
@@ -97,7 +100,7 @@ def test_project_and_point_at_agree():
     s = np.linspace(0.0, r.length_m, 57)
     x, y, heading = r.point_at(s)
     s2, lat = r.project(x, y)
-    np.testing.assert_allclose(s2, s, atol=1e-6)
+    np.testing.assert_allclose(s2, s, atol=2e-3)  # at the resampled polyline's corners: within 2 mm
     np.testing.assert_allclose(lat, 0.0, atol=1e-9)
     # 1.2 m to the left and right of the straight parts (the middle of the turn bends the normal)
     for d in (1.2, -0.7):

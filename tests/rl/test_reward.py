@@ -11,6 +11,8 @@ from testbed.errors import ProfileError, UserError
 from testbed.rl.observation import encode_observation
 from testbed.rl.reward import (
     RewardConfig,
+    beta_orderings,
+    crossing_turn,
     deviation_reward,
     efficiency_reward,
     load_reward_config,
@@ -221,3 +223,54 @@ def test_dataclass_checks_the_orderings_too():
         RewardConfig(alpha_dev=math.nan)
     with pytest.raises(UserError, match="direction 'unknown' has no reward"):
         reward_from_observation(_obs_hand(), "unknown", 0.0, 3.5, RewardConfig())
+
+
+# ----------------------------------------------------------------------------- traffic side, v_max from the route
+
+def test_beta_orderings_by_traffic_side():
+    """The paper states the left turn (Japan's kerb-side turn) and straight; the crossing turn is derived
+    (its path and the oncoming lanes are both on the side it turns to): the orderings come out the same
+    on both sides, what changes is which turn crosses."""
+    assert crossing_turn("left") == "right" and crossing_turn("right") == "left"
+    left, right = beta_orderings("left"), beta_orderings("right")
+    assert left["right"][0] == right["right"][0] == "RF > MF > LF"
+    assert left["left"][0] == right["left"][0] == "LF > MF > RF"
+    assert left["straight"][0] == right["straight"][0] == "MF > LF = RF"
+    assert "crossing" in left["right"][1] and "kerb-side" in left["left"][1]
+    assert "crossing" in right["left"][1] and "kerb-side" in right["right"][1]
+    with pytest.raises(UserError, match="traffic side 'middle'"):
+        crossing_turn("middle")
+    cfg = RewardConfig()
+    for side in ("left", "right"):
+        cfg.check_traffic_side(side)
+
+
+def test_a_right_turn_weighted_as_a_left_turn_is_refused_on_either_side(tmp_path):
+    """Copying the left turn's betas onto the (left-hand traffic) crossing right turn is refused, naming
+    the key and the ordering that fails."""
+    bad = GOOD.replace("right: {LF: 0.1, MF: 0.3, RF: 0.6}", "right: {LF: 0.6, MF: 0.3, RF: 0.1}")
+    with pytest.raises(ProfileError) as e:
+        load_reward_config(_write(tmp_path, bad))
+    assert e.value.key_path == "beta.right" and "RF > MF > LF" in str(e.value)
+
+
+def test_v_max_route_in_a_profile(tmp_path):
+    cfg = load_reward_config(_write(tmp_path, GOOD.replace("v_max_kmh: 30", "v_max_kmh: route")))
+    assert cfg.v_max_kmh == "route" and cfg.v_max_from_route
+    assert RewardConfig.from_dict(cfg.to_dict()) == cfg
+
+    class R:
+        name, speed_limit_mps = "E2C-right-C2N", 30 / 3.6
+
+    assert cfg.for_route(R()).v_max_kmh == 30.0 and cfg.for_route(R()).v_max_mps == pytest.approx(30 / 3.6)
+    with pytest.raises(UserError, match="for_route"):
+        reward_from_observation(_obs_hand(), "right", 0.0, 3.5, cfg)
+    # an explicit v_max per state: (N,) values, one per state
+    obs = np.stack([_obs_hand(), _obs_hand()])
+    r = reward_from_observation(obs, "right", 0.0, 3.5, cfg, v_max_mps=np.array([10 / 3.6, 20 / 3.6]))
+    v = float(obs[0, 6])
+    np.testing.assert_allclose(r.effi, [efficiency_reward(v, 10 / 3.6), efficiency_reward(v, 20 / 3.6)])
+    for bad in ("routes", "-5", "0"):
+        with pytest.raises(ProfileError) as e:
+            load_reward_config(_write(tmp_path, GOOD.replace("v_max_kmh: 30", f"v_max_kmh: {bad}")))
+        assert e.value.key_path == "v_max_kmh"
