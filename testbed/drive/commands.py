@@ -9,7 +9,8 @@ from testbed.errors import UserError
 
 
 def _common(p: argparse.ArgumentParser, out: str) -> None:
-    p.add_argument("--seed", type=int, default=0, help="traffic seed of every cell (default 0)")
+    p.add_argument("--seed", type=int, default=1000,
+                   help="world (traffic) seed of every cell, >= 1000: seeds below are training's (default 1000)")
     p.add_argument("--workers", type=int, default=None,
                    help="tests (networked) or cells (fast) side by side (default: networked 1, fast 2)")
     p.add_argument("--base", default=None, help="networked: base scenario of a test (default: experiment-pass)")
@@ -36,6 +37,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     hil.add_argument("--densities", default="low,middle,high", help="default low,middle,high")
     hil.add_argument("--agents", default="local1,local2,conventional", help="default local1,local2,conventional")
     hil.add_argument("--runs", type=int, default=10, help="runs per (route, density, agent) (default 10)")
+    hil.add_argument("--agent", action="append", default=[], metavar="NAME=PATH",
+                     help="fast: local agent NAME (local1, local2) from PATH, a bundle or a folder of bundles (one "
+                     "per training seed, e.g. ldt agents train's runs folder): every seed runs the matrix; repeatable")
     hil.add_argument("--quick", action="store_true",
                      help="route 1, low density, local1 and conventional, 1 run (networked) or 2 runs (fast)")
     _common(hil, "runs/hil")
@@ -57,12 +61,24 @@ def _list(text: str, cast=str) -> tuple:
 
 
 def _run(spec, args: argparse.Namespace) -> int:
-    from testbed.drive.experiment import MODES, format_summary, run_matrix, summarize
+    import json
+    from pathlib import Path
 
-    print(f"{spec.n_tests} tests, mode: {MODES[spec.mode]}", file=sys.stderr)
+    import pandas as pd
+
+    from testbed.drive.experiment import MODES, format_summary, run_matrix
+
+    print(f"{spec.n_tests} tests per training seed of each local agent, mode: {MODES[spec.mode]}", file=sys.stderr)
     df = run_matrix(spec, args.out, workers=args.workers, progress=not args.no_progress)
-    print(format_summary(summarize(df)))
-    print(f"results: {args.out}/results.csv, summary.csv, fig-route-*.png ({len(df)} tests)")
+    out = Path(args.out)
+    summary = pd.read_csv(out / "summary.csv") if (out / "summary.csv").stat().st_size > 1 else pd.DataFrame()
+    verdict = json.loads((out / "verdict.json").read_text(encoding="utf-8"))
+    meta = json.loads((out / "matrix.json").read_text(encoding="utf-8"))
+    print(format_summary(summary, verdict))
+    print(f"world seed {spec.seed}; duplicate starts removed: {meta.get('duplicates_removed', 0)}"
+          + (f"; fewer distinct starts than runs in {meta['fewer_distinct_starts']}"
+             if meta.get("fewer_distinct_starts") else ""))
+    print(f"results: {args.out}/results.csv, summary.csv, power.csv, verdict.json, fig-route-*.png ({len(df)} tests)")
     return 0
 
 
@@ -76,8 +92,14 @@ def cmd_hil(args: argparse.Namespace) -> int:
         spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
                           runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode, **extra)
     else:
+        paths = []
+        for item in args.agent:
+            name, sep, path = item.partition("=")
+            if not sep or not name.strip() or not path.strip():
+                raise UserError(f"--agent {item!r}: expected NAME=PATH, e.g. local1=runs/agents/i1")
+            paths.append((name.strip(), path.strip()))
         spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
-                          runs=args.runs, seed=args.seed, mode=args.mode, **extra)
+                          runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths), **extra)
     return _run(spec, args)
 
 

@@ -48,10 +48,13 @@ import numpy as np
 import pandas as pd
 
 from testbed.config import REPO_ROOT, json_default
+from testbed.drive import protocol as P
+from testbed.drive import stats as ST
 from testbed.errors import UserError
 from testbed.interrupts import StopSignals
 
-__all__ = ["MatrixSpec", "run_matrix", "summarize", "plot_matrix", "AGENTS", "ROUTES", "PAPER", "MODES", "POC"]
+__all__ = ["MatrixSpec", "run_matrix", "summarize", "plot_matrix", "AGENTS", "ROUTES", "PAPER", "MODES", "POC",
+           "power_table", "format_power", "matrix_verdict", "format_verdict", "CONVENTIONAL_SEED"]
 
 #: the paper's agents: RSU #1's and RSU #2's right-turn agents, and the conventional planner
 AGENTS = {"local1": "agents/intersection-1-right", "local2": "agents/intersection-2-right", "conventional": None}
@@ -69,6 +72,8 @@ MODES = {
 POC = {"routes": (1,), "densities": DENSITIES, "agents": ("local1", "local2", "conventional"), "runs": 1}
 KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "travel_time_s", "min_ttc_s",
                "collisions", "near_misses", "completed", "timed_out", "inference_ms_mean", "inference_ms_max")
+#: the conventional planner's ``train_seed`` (it has none; one entry, paired with every seed of a local agent)
+CONVENTIONAL_SEED = -1
 
 
 @dataclass(frozen=True)
@@ -77,8 +82,9 @@ class MatrixSpec:
     densities: tuple[str, ...] = DENSITIES
     agents: tuple[str, ...] = ("local1", "local2", "conventional")
     runs: int = 10
-    seed: int = 0
-    """World seed of every cell (traffic); run k uses episode seed k."""
+    seed: int = P.DEFAULT_HIL_SEED
+    """World seed of every cell (traffic), >= ``protocol.HIL_SEED_MIN``: never a training seed. Run k of a
+    cell uses the k-th episode seed with a start of its own (``protocol.distinct_starts``)."""
     mode: str = "networked"
     """"networked" (real time, over the links) or "fast" (no network)."""
     experiment: str = "hil"
@@ -87,23 +93,37 @@ class MatrixSpec:
     """Networked: the base scenario (name or path; None: ``experiment-pass``)."""
     max_pass_s: float | None = None
     """Networked: override the base scenario's ``drive.max_pass_s`` (None: keep it)."""
+    agent_paths: tuple[tuple[str, str], ...] = ()
+    """Fast: (local agent name, bundle or folder of bundles) replacing ``AGENTS``' shipped bundle; a folder's
+    every bundle (one per training seed) runs the matrix (``protocol.resolve_agent``)."""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "agent_paths", tuple((str(a), str(p)) for a, p in self.agent_paths))
         bad = [r for r in self.routes if r not in ROUTES]
         if bad or not self.routes:
             raise UserError(f"--routes {list(self.routes)}: allowed: {', '.join(map(str, ROUTES))}")
         bad = [d for d in self.densities if d not in DENSITIES]
         if bad or not self.densities:
             raise UserError(f"--densities {list(self.densities)}: allowed: {', '.join(DENSITIES)}")
-        bad = [a for a in self.agents if a not in AGENTS]
+        paths = dict(self.agent_paths)
+        bad = [a for a in paths if P.own_intersection(a) not in {i for i, _ in ROUTES.values()}]
+        if bad:
+            raise UserError(f"--agent {bad[0]}=...: a local agent is named local<N>, N its intersection "
+                            f"({', '.join(f'local{i}' for i, _ in ROUTES.values())})")
+        bad = [a for a in self.agents if a not in AGENTS and a not in paths]
         if bad or not self.agents:
-            raise UserError(f"--agents {list(self.agents)}: allowed: {', '.join(AGENTS)}")
+            raise UserError(f"--agents {list(self.agents)}: allowed: {', '.join(AGENTS)} (or one given by --agent)")
+        if paths and self.mode != "fast":
+            raise UserError("--agent (a bundle or a folder of seed bundles) applies to the fast mode only; the "
+                            "networked RSU serves the shipped bundles by name")
         if not 1 <= self.runs <= 1000:
             raise UserError(f"--runs {self.runs}: allowed 1-1000")
         if self.mode not in MODES:
             raise UserError(f"--mode {self.mode!r}: allowed: {', '.join(MODES)}")
         if self.experiment not in ("hil", "poc"):
             raise UserError(f"experiment {self.experiment!r}: allowed: hil, poc")
+        if int(self.seed) < P.HIL_SEED_MIN:
+            P.check_world_seed(self.seed, {})
         if self.mode == "fast" and (self.base is not None or self.max_pass_s is not None):
             raise UserError("--base and --max-pass-s apply to the networked mode only")
         if self.max_pass_s is not None and not 1.0 <= self.max_pass_s <= 3600.0:
@@ -118,7 +138,27 @@ class MatrixSpec:
         return len(self.cells) * len(self.agents) * self.runs
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        d["agent_paths"] = [list(x) for x in self.agent_paths]
+        if not d["agent_paths"]:
+            del d["agent_paths"]  # a matrix of the shipped agents reads as before
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MatrixSpec:
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        kw["agent_paths"] = tuple(tuple(x) for x in d.get("agent_paths", ()))
+        return cls(**kw)
+
+    def bundles(self) -> dict[str, list[P.AgentBundle]]:
+        """Each local agent's bundles: one per training seed (the shipped agents: one)."""
+        paths = dict(self.agent_paths)
+        out = {}
+        for a in self.agents:
+            path = paths.get(a) or AGENTS.get(a)
+            if path is not None:
+                out[a] = P.resolve_agent(a, path if Path(path).is_absolute() else REPO_ROOT / path)
+        return out
 
 
 def _cell_name(route: int, density: str) -> str:
@@ -129,7 +169,8 @@ def _test_name(route: int, density: str, agent: str, run: int) -> str:
     return f"{_cell_name(route, density)}-{agent}-{run}"
 
 
-def _done(path: Path) -> set[tuple[str, int]]:
+def _done(path: Path) -> set[tuple[str, int, int]]:
+    """(agent, training seed, run) of every finished row of a cell's file."""
     out = set()
     if path.is_file():
         for line in path.read_text(encoding="utf-8").splitlines():
@@ -137,8 +178,29 @@ def _done(path: Path) -> set[tuple[str, int]]:
                 row = json.loads(line)
             except ValueError:
                 continue  # a line cut by an interrupt
-            out.add((row["agent"], int(row["run"])))
+            out.add((row["agent"], int(row.get("train_seed", CONVENTIONAL_SEED)), int(row["run"])))
     return out
+
+
+def cell_starts(env, runs: int, path: Path | None = None) -> P.DistinctStarts:
+    """The cell's ``runs`` distinct starts (``protocol.distinct_starts`` over ``env.start_info``'s start
+    frame), saved to / read back from ``path`` (the cell's ``.starts.json``) so a resumed cell keeps them."""
+    if path is not None and path.is_file():
+        d = json.loads(path.read_text(encoding="utf-8"))
+        return P.DistinctStarts(tuple(d["episode_seeds"]), tuple(d["start_times_s"]),
+                                tuple((x["episode_seed"], x["start_time_s"], x["same_as"]) for x in d["duplicates"]),
+                                int(d["searched"]))
+
+    def keys(seeds: list[int]) -> dict[int, float]:
+        env.prepare(seeds)
+        return {k: round(float(env.start_info(k)["start_time_s"]), 6) for k in seeds}
+
+    starts = P.distinct_starts(runs, keys)
+    if path is not None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(starts.to_dict(), indent=1), encoding="utf-8")
+        tmp.replace(path)
+    return starts
 
 
 _CANCEL = None  # the fast mode's workers: set by the parent on Ctrl-C (``_init_fast_worker``)
@@ -165,11 +227,16 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
     from testbed.rl.sweep import worker_init
 
     worker_init()
-    spec = MatrixSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})
+    spec = MatrixSpec.from_dict(spec_dict)
     path = Path(out_dir) / "cells" / f"{_cell_name(route, density)}.jsonl"
     done = _done(path)
-    todo = [(a, k) for k in range(spec.runs) for a in spec.agents if (a, k) not in done]
-    if not todo:
+    bundles = spec.bundles()
+    units = [(a, CONVENTIONAL_SEED if b is None else (b.train_seed if b.train_seed is not None else 0), b)
+             for a in spec.agents for b in (bundles.get(a) or [None])]
+    todo = [(a, s, b, k) for k in range(spec.runs) for a, s, b in units
+            if (a, s if b is not None else CONVENTIONAL_SEED, k) not in done]
+    starts_path = Path(out_dir) / "cells" / f"{_cell_name(route, density)}.starts.json"
+    if not todo and starts_path.is_file():
         return 0
     intersection, _direction = ROUTES[route]
     if path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
@@ -177,21 +244,32 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
             fh.write("\n")
     n = 0
     with LocalDrivingEnv(intersection, density=density, seed=spec.seed) as env, open(path, "a", encoding="utf-8") as fh:
-        env.prepare(sorted({k for _, k in todo}))
+        starts = cell_starts(env, spec.runs, starts_path)
+        env.prepare(list(starts.episode_seeds))
         policies = {}
-        for a in spec.agents:
-            if AGENTS[a] is None:
-                policies[a] = ConventionalPlanner(env.route, l_base_m=env.config.l_base_m,
-                                                  ego_length_m=env.config.ego_length_m,
-                                                  ego_width_m=env.config.ego_width_m)
+        for a, s, b in units:
+            if b is None:
+                policies[(a, CONVENTIONAL_SEED)] = ConventionalPlanner(env.route, l_base_m=env.config.l_base_m,
+                                                                       ego_length_m=env.config.ego_length_m,
+                                                                       ego_width_m=env.config.ego_width_m)
             else:
-                policies[a] = load_bundle(REPO_ROOT / AGENTS[a]).act
-        for agent, k in todo:
+                policies[(a, s)] = load_bundle(b.path).act
+        for agent, s, b, k in todo:
             if _cancelled():
                 break
-            res = env.run_episode(policies[agent], k)
+            seed_key = s if b is not None else CONVENTIONAL_SEED
+            episode = starts.episode_seeds[k] if k < len(starts.episode_seeds) else None
+            if episode is None:  # fewer distinct starts than runs (matrix.json says so): no such run
+                continue
+            res = env.run_episode(policies[(agent, seed_key)], episode)
             row = {"mode": "fast", "experiment": spec.experiment, "route": route, "intersection": intersection,
-                   "density": density, "agent": agent, "run": k, **{c: getattr(res, c) for c in KPI_COLUMNS},
+                   "density": density, "agent": agent, "train_seed": seed_key,
+                   "bundle": str(Path(b.path).relative_to(REPO_ROOT)) if b is not None and
+                   Path(b.path).is_relative_to(REPO_ROOT) else (b.path if b is not None else ""),
+                   "run": k, "episode_seed": int(episode), "world_seed": int(spec.seed),
+                   "start_frame_s": float(starts.start_keys[k]),
+                   "traffic": str(getattr(res, "traffic", "reactive")),
+                   **{c: getattr(res, c) for c in KPI_COLUMNS},
                    "start_density_class": res.start_density_class, "start_objects": res.start_objects_in_area,
                    "steps": res.steps, "wall_s": res.wall_s}
             fh.write(json.dumps(row, default=float) + "\n")
@@ -221,10 +299,17 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
         from testbed.drive.networked import load_base
 
         load_base(spec.base)  # a bad base scenario fails here, before anything is written
+    bundles = spec.bundles()
+    P.check_world_seed(spec.seed, bundles)  # never the traffic an agent was trained or selected on
     out = Path(out_dir)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     meta_path = out / "matrix.json"
-    meta = {"spec": spec.to_dict(), "mode": MODES[spec.mode]}
+    meta = {"spec": spec.to_dict(), "mode": MODES[spec.mode],
+            "world_seed": {"hil": int(spec.seed), "rule": f"training, its evaluation and seed selection use world "
+                           f"seeds < {P.HIL_SEED_MIN}; the HiL matrix seeds >= {P.HIL_SEED_MIN}"},
+            "bundles": {a: [{"path": b.path, "train_seed": b.train_seed, "recorded_world_seeds": list(b.world_seeds),
+                             "intersection": b.intersection, "lambda": b.lambda_} for b in bs]
+                        for a, bs in bundles.items()}}
     if meta_path.is_file():
         old = json.loads(meta_path.read_text(encoding="utf-8"))
         if old.get("spec") != meta["spec"]:
@@ -237,7 +322,8 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
         bar = Progress(TextColumn(f"[bold]{spec.experiment.upper()} matrix ({spec.mode} mode)"), BarColumn(),
                        MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[status]}"))
         bar.start()
-        task = bar.add_task("tests", total=spec.n_tests, completed=_count_rows(out / "cells"), status="")
+        task = bar.add_task("tests", total=spec.n_tests * _units(bundles, spec) // len(spec.agents),
+                            completed=_count_rows(out / "cells"), status="")
     try:
         with StopSignals(signal.SIGINT):  # Ctrl-C stops the matrix, even started with SIGINT ignored
             if spec.mode == "networked":
@@ -250,13 +336,34 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
     df = load_results(out)
     df.to_csv(out / "results.csv", index=False)
     df.to_parquet(out / "results.parquet", index=False)
-    summary = summarize(df)
+    starts = {}
+    for r, d in spec.cells:
+        sp = out / "cells" / f"{_cell_name(r, d)}.starts.json"
+        if sp.is_file():
+            starts[_cell_name(r, d)] = json.loads(sp.read_text(encoding="utf-8"))
+    meta["starts"] = starts
+    meta["duplicates_removed"] = int(sum(v["duplicates_removed"] for v in starts.values()))
+    short = {c: v["distinct"] for c, v in starts.items() if v["distinct"] < spec.runs}
+    if short:
+        meta["fewer_distinct_starts"] = short
+    meta_path.write_text(json.dumps(meta, indent=1), encoding="utf-8")
+    summary = summarize(df, starts=starts)
     summary.to_csv(out / "summary.csv", index=False)
+    power = power_table(summary)
+    power.to_csv(out / "power.csv", index=False)
+    v = matrix_verdict(summary, power)
+    (out / "verdict.json").write_text(json.dumps(v, indent=1, default=json_default) + "\n", encoding="utf-8")
+    (out / "verdict.txt").write_text(format_verdict(v) + "\n", encoding="utf-8")
     plot_matrix(df, out)
     if failed:
         raise UserError(f"{len(failed)} test(s) failed (their run folders are kept; the same command runs them "
                         f"again): " + "; ".join(failed[:5]))
     return df
+
+
+def _units(bundles: dict, spec: MatrixSpec) -> int:
+    """(agent, training seed) units: each local agent's bundles, the planner once."""
+    return sum(len(bundles.get(a) or [None]) for a in spec.agents)
 
 
 def _run_fast(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
@@ -288,7 +395,8 @@ _APPEND = threading.Lock()  # two tests of one cell append to its file from two 
 
 
 def networked_test(route: int, density: str, agent: str, run: int, spec_dict: dict, out_dir: str,
-                   cancel: threading.Event | None = None) -> str | None:
+                   cancel: threading.Event | None = None, episode: int | None = None,
+                   train_seed: int = CONVENTIONAL_SEED) -> str | None:
     """One networked test: its row appended to the cell's file; returns an error or None.
 
     ``cancel`` set (Ctrl-C in the matrix): a test not started yet is not started; a running one's
@@ -300,8 +408,9 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
 
     from testbed.drive.networked import load_base, pass_scenario, run_test
 
-    spec = MatrixSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})
+    spec = MatrixSpec.from_dict(spec_dict)
     out = Path(out_dir)
+    episode = run if episode is None else int(episode)
     name = _test_name(route, density, agent, run)
     run_dir = out / "runs" / name
     if run_dir.exists():  # left by a failed or interrupted call: kept aside (named by its status), run again
@@ -312,7 +421,8 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
         status = status if status in ("failed", "interrupted") else "incomplete"
         run_dir.rename(out / "runs" / f"{name}.{status}-{time.strftime('%Y%m%d-%H%M%S')}")
     base, base_path = load_base(spec.base)
-    data = pass_scenario(base, route, density, agent, run, spec.seed, spec.max_pass_s)
+    data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s)
+    data["name"] = name
     cells = out / "cells"
     try:
         row = run_test(data, run_dir, cancel)
@@ -322,7 +432,8 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
         return f"{name}: {exc}"
     intersection, _ = ROUTES[route]
     row = {"mode": "networked", "experiment": spec.experiment, "route": route, "intersection": intersection,
-           "density": density, "agent": agent, "run": run, **row, "base": base_path}
+           "density": density, "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
+           "world_seed": int(spec.seed), **row, "base": base_path}
     path = cells / f"{_cell_name(route, density)}.jsonl"
     with _APPEND:
         cut = path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n")
@@ -346,14 +457,17 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
 
     (out / "runs").mkdir(exist_ok=True)
     done = {cell: _done(out / "cells" / f"{_cell_name(*cell)}.jsonl") for cell in spec.cells}
+    seeds = {a: (bs[0].train_seed if bs[0].train_seed is not None else 0) for a, bs in spec.bundles().items()}
+    episodes = _networked_starts(spec, out)
     todo = [(r, d, a, k) for k in range(spec.runs) for (r, d) in spec.cells for a in spec.agents
-            if (a, k) not in done[(r, d)]]
+            if k < len(episodes[(r, d)]) and (a, seeds.get(a, CONVENTIONAL_SEED), k) not in done[(r, d)]]
     failed: list[str] = []
     if workers == 1:  # in this thread: Ctrl-C reaches run_test's wait, which passes one SIGTERM on
         for r, d, a, k in todo:
             if update is not None:
                 update(status=_test_name(r, d, a, k))
-            err = networked_test(r, d, a, k, spec.to_dict(), str(out))
+            err = networked_test(r, d, a, k, spec.to_dict(), str(out), episode=episodes[(r, d)][k],
+                                 train_seed=seeds.get(a, CONVENTIONAL_SEED))
             if err:
                 failed.append(err)
             if update is not None:
@@ -363,7 +477,8 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
     stop_signals = StopSignals(signal.SIGTERM).install()
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="test")
     try:
-        futures = [pool.submit(networked_test, r, d, a, k, spec.to_dict(), str(out), cancel) for r, d, a, k in todo]
+        futures = [pool.submit(networked_test, r, d, a, k, spec.to_dict(), str(out), cancel, episodes[(r, d)][k],
+                               seeds.get(a, CONVENTIONAL_SEED)) for r, d, a, k in todo]
         pending = set(futures)
         while pending:
             finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
@@ -383,6 +498,22 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
     return failed
 
 
+def _networked_starts(spec: MatrixSpec, out: Path) -> dict[tuple[int, str], tuple[int, ...]]:
+    """Each cell's distinct starts for the networked tests, found by the fast mode's search (the same start
+    rule: the networked ego starts at that moment or a little later, when its own spot is free)."""
+    from testbed.rl.env import LocalDrivingEnv
+
+    got = {}
+    for r, d in spec.cells:
+        path = out / "cells" / f"{_cell_name(r, d)}.starts.json"
+        if path.is_file():
+            got[(r, d)] = cell_starts(None, spec.runs, path).episode_seeds
+            continue
+        with LocalDrivingEnv(ROUTES[r][0], density=d, seed=spec.seed) as env:
+            got[(r, d)] = cell_starts(env, spec.runs, path).episode_seeds
+    return got
+
+
 def load_results(out_dir: str | Path) -> pd.DataFrame:
     rows = []
     for p in _cell_files(Path(out_dir) / "cells"):
@@ -393,64 +524,211 @@ def load_results(out_dir: str | Path) -> pd.DataFrame:
                 continue
     df = pd.DataFrame(rows)
     if len(df):
-        df = df.drop_duplicates(["route", "density", "agent", "run"], keep="last")
-        df = df.sort_values(["route", "density", "agent", "run"]).reset_index(drop=True)
+        if "train_seed" not in df:
+            df["train_seed"] = CONVENTIONAL_SEED
+        df["train_seed"] = df["train_seed"].fillna(CONVENTIONAL_SEED).astype(int)
+        key = ["route", "density", "agent", "train_seed", "run"]
+        df = df.drop_duplicates(key, keep="last")
+        df = df.sort_values(key).reset_index(drop=True)
     return df
 
 
-def _paired_change(local: np.ndarray, conv: np.ndarray, rng: np.random.Generator, n_boot: int = 10_000):
-    """Change of the mean, % of the conventional mean, with a 95 % percentile bootstrap over pairs."""
-    ok = np.isfinite(local) & np.isfinite(conv)
-    local, conv = local[ok], conv[ok]
-    if len(local) < 2 or conv.mean() == 0:
-        return math.nan, math.nan, math.nan, int(len(local))
-    est = 100.0 * (local.mean() - conv.mean()) / abs(conv.mean())
-    idx = rng.integers(0, len(local), size=(n_boot, len(local)))
-    lm, cm = local[idx].mean(axis=1), conv[idx].mean(axis=1)
-    boot = 100.0 * (lm - cm) / np.abs(cm)
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return float(est), float(lo), float(hi), int(len(local))
+def _prepared(df: pd.DataFrame, cap_s: float | None) -> tuple[pd.DataFrame, float]:
+    """The rows with the columns the summary needs, old result folders included; the censoring cap."""
+    d = df.copy()
+    if "train_seed" not in d:
+        d["train_seed"] = CONVENTIONAL_SEED
+    d["train_seed"] = d["train_seed"].fillna(CONVENTIONAL_SEED).astype(int)
+    d["has_pass"] = d["pass_started"].fillna(False).astype(bool) if "pass_started" in d else True
+    for col, default in (("near_misses", 0), ("min_ttc_s", math.inf), ("timed_out", False), ("collisions", 0)):
+        if col not in d:
+            d[col] = default
+    d["completed"] = d["completed"].fillna(False).astype(bool)
+    d["timed_out"] = d["timed_out"].fillna(False).astype(bool)
+    d["collided"] = d["collisions"].fillna(0).astype(float) > 0
+    tt = pd.to_numeric(d["travel_time_s"], errors="coerce")
+    if cap_s is None:
+        timed = tt[d["timed_out"] & d["has_pass"]]
+        cap_s = float(timed.max()) if len(timed.dropna()) else 60.0
+    # every pass counts: completed = an event at its travel time; otherwise censored at the pass cap
+    d["tt_obs"] = np.where(d["completed"], tt, np.maximum(tt.fillna(cap_s), cap_s))
+    return d, float(cap_s)
 
 
-def summarize(df: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
-    """Each local agent against the conventional planner, per route: safety reward, travel time, reward."""
+def _compare(loc: pd.DataFrame, conv: pd.DataFrame, rng: np.random.Generator, n_boot: int) -> dict:
+    """One local agent's rows against the planner's on the same starts: every measure of the summary."""
+    key = ["density", "run"]
+    c = conv.set_index(key)
+    c = c[~c.index.duplicated(keep="last")]
+    by_seed = []  # per training seed: (local rows, planner rows) of the starts where both had a pass
+    for _, ls in loc.groupby("train_seed", sort=True):
+        ls = ls.set_index(key)
+        both = ls.index.intersection(c.index)
+        ok = ls.loc[both, "has_pass"].to_numpy(bool) & c.loc[both, "has_pass"].to_numpy(bool)
+        both = both[ok]
+        if len(both):
+            by_seed.append((ls.loc[both], c.loc[both]))
+    row: dict = {"seeds": int(loc["train_seed"].nunique()), "pairs": int(sum(len(a) for a, _ in by_seed))}
+
+    def boot(col: str, stat: str, where=None):
+        lv, cv = [], []
+        for a, b in by_seed:
+            x, y = a[col].astype(float).to_numpy(), b[col].astype(float).to_numpy()
+            if where is not None:
+                m = where(a, b)
+                x, y = np.where(m, x, np.nan), np.where(m, y, np.nan)
+            lv.append(x)
+            cv.append(y)
+        return ST.hierarchical_bootstrap(lv, cv, rng, n_boot, stat)
+
+    for col, name in (("mean_safety", "safety"), ("normalized_reward", "combined_reward")):
+        est, lo, hi, n, _ = boot(col, "pct")
+        row |= {f"{name}_change_pct": est, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi, f"{name}_pairs": n}
+    # the old comparison, over pairs where both completed (kept beside the censored one below)
+    est, lo, hi, n, _ = boot("travel_time_s", "pct",
+                             lambda a, b: a["completed"].to_numpy(bool) & b["completed"].to_numpy(bool))
+    row |= {"travel_time_change_pct": est, "travel_time_ci_lo": lo, "travel_time_ci_hi": hi, "travel_time_pairs": n}
+    for col, name in (("collided", "collision_rate"), ("near_misses", "near_misses")):
+        est, lo, hi, _, _ = boot(col, "diff")
+        row |= {f"{name}_diff": est, f"{name}_diff_ci_lo": lo, f"{name}_diff_ci_hi": hi}
+    lp, cp = loc[loc["has_pass"]], conv[conv["has_pass"]]
+    row |= {"passes_local": int(len(lp)), "passes_conventional": int(len(cp)),
+            "no_pass_local": int((~loc["has_pass"]).sum()), "no_pass_conventional": int((~conv["has_pass"]).sum()),
+            "completed_local": float(lp["completed"].mean()) if len(lp) else math.nan,
+            "completed_conventional": float(cp["completed"].mean()) if len(cp) else math.nan,
+            "collisions_local": int(lp["collisions"].fillna(0).sum()),
+            "collisions_conventional": int(cp["collisions"].fillna(0).sum()),
+            "collision_rate_local": float(lp["collided"].mean()) if len(lp) else math.nan,
+            "collision_rate_conventional": float(cp["collided"].mean()) if len(cp) else math.nan,
+            "near_misses_per_pass_local": float(lp["near_misses"].astype(float).mean()) if len(lp) else math.nan,
+            "near_misses_per_pass_conventional": float(cp["near_misses"].astype(float).mean()) if len(cp) else math.nan,
+            "min_ttc_median_local": float(np.median(lp["min_ttc_s"].astype(float))) if len(lp) else math.nan,
+            "min_ttc_median_conventional": float(np.median(cp["min_ttc_s"].astype(float))) if len(cp) else math.nan}
+    for who, rows_ in (("local", lp), ("conventional", cp)):
+        if len(rows_):
+            km = ST.kaplan_meier(rows_["tt_obs"].to_numpy(float), rows_["completed"].to_numpy(bool))
+            row |= {f"km_median_{who}": km.median, f"km_median_{who}_lo": km.median_lo,
+                    f"km_median_{who}_hi": km.median_hi}
+        else:
+            row |= {f"km_median_{who}": math.nan, f"km_median_{who}_lo": math.nan, f"km_median_{who}_hi": math.nan}
+    lr = ST.logrank(lp["tt_obs"], lp["completed"], cp["tt_obs"], cp["completed"], lp["density"], cp["density"]) \
+        if len(lp) and len(cp) else ST.LogRank(math.nan, math.nan, math.nan, 0.0, 0.0, 0.0)
+    row |= {"logrank_z": lr.z, "logrank_chi2": lr.chi2, "logrank_p": lr.pvalue}
+    # power: runs per cell that detect a 5 % change of the mean safety reward (two-sided 0.05, 80 %)
+    diffs = [a["mean_safety"].astype(float).to_numpy() - b["mean_safety"].astype(float).to_numpy() for a, b in by_seed]
+    conv_mean = float(np.nanmean(np.concatenate([b["mean_safety"].astype(float).to_numpy() for _, b in by_seed]))) \
+        if by_seed else math.nan
+    pw = ST.runs_for_power(diffs, POWER_CHANGE * abs(conv_mean)) if by_seed and math.isfinite(conv_mean) else None
+    cells = int(loc["density"].nunique()) or 1
+    row |= {"power_sd_within": pw.sd_within if pw else math.nan, "power_sd_between": pw.sd_between if pw else math.nan,
+            "power_delta": pw.delta if pw else math.nan,
+            "power_runs_per_seed": pw.runs if pw else math.nan,
+            "power_runs_per_cell": (math.ceil(pw.runs / cells) if pw and math.isfinite(pw.runs) else
+                                    (pw.runs if pw else math.nan)),
+            "runs_per_cell": int(loc["run"].nunique())}
+    return row
+
+
+#: the change of the mean safety reward the power analysis sizes the matrix for (5 %)
+POWER_CHANGE = 0.05
+
+
+def summarize(df: pd.DataFrame, seed: int = 0, starts: dict | None = None, n_boot: int = 10_000,
+              cap_s: float | None = None) -> pd.DataFrame:
+    """Each local agent against the conventional planner, per route, per density and pooled over densities.
+
+    Safety reward, combined reward: change of the mean in % of the planner's, 95 % hierarchical
+    bootstrap (training seeds, then runs, each paired with the planner's run at the same start;
+    over the starts where both had a pass). Collision rate (share of passes with a collision) and
+    near misses per pass: differences, same bootstrap. Completion: over the tests that had a pass
+    (those without are counted apart). Travel time: every pass, a pass that did not complete
+    censored at the pass cap (``cap_s``; default the longest timed-out pass, else 60 s):
+    Kaplan-Meier medians with 95 % intervals and the log-rank test (stratified by density when
+    pooled). Power: runs per cell for a 5 % change of the mean safety reward
+    (``stats.runs_for_power``). The old travel-time change over pairs where both completed stays."""
     rows = []
     if not len(df) or "conventional" not in set(df["agent"]):
         return pd.DataFrame(rows)
+    d, cap = _prepared(df, cap_s)
     rng = np.random.default_rng(seed)
-    key = ["route", "density", "run"]
-    for route in sorted(df["route"].unique()):
-        conv = df[(df["route"] == route) & (df["agent"] == "conventional")].set_index(key)
-        for agent in sorted(a for a in df["agent"].unique() if a != "conventional"):
-            loc = df[(df["route"] == route) & (df["agent"] == agent)].set_index(key)
-            both = loc.index.intersection(conv.index)
-            if not len(both):
+    starts = starts or {}
+    for route in sorted(d["route"].unique()):
+        conv_r = d[(d["route"] == route) & (d["agent"] == "conventional")]
+        for agent in sorted(a for a in d["agent"].unique() if a != "conventional"):
+            loc_r = d[(d["route"] == route) & (d["agent"] == agent)]
+            if not len(loc_r):
                 continue
-            mode = str(loc["mode"].iloc[0]) if "mode" in loc else "fast"
-            experiment = str(loc["experiment"].iloc[0]) if "experiment" in loc else "hil"
-            row = {"route": int(route), "agent": agent, "pairs": int(len(both)), "mode": mode,
-                   "experiment": experiment}
-            for col, name in (("mean_safety", "safety"), ("travel_time_s", "travel_time"),
-                              ("normalized_reward", "combined_reward")):
-                lv = loc.loc[both, col].to_numpy(dtype=float)
-                cv = conv.loc[both, col].to_numpy(dtype=float)
-                if col == "travel_time_s":  # a pass that did not complete has no travel time
-                    done = (loc.loc[both, "completed"].to_numpy(bool) & conv.loc[both, "completed"].to_numpy(bool))
-                    lv, cv = np.where(done, lv, np.nan), np.where(done, cv, np.nan)
-                est, lo, hi, n = _paired_change(lv, cv, rng)
-                row |= {f"{name}_change_pct": est, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi, f"{name}_pairs": n}
-            paper = PAPER.get((experiment, agent, int(route)))
-            row |= {"paper_safety_pct": paper[0] if paper else None,
-                    "paper_travel_time_pct": paper[1] if paper else None}
-            row |= {"collisions_local": int(loc.loc[both, "collisions"].sum()),
-                    "collisions_conventional": int(conv.loc[both, "collisions"].sum()),
-                    "completed_local": float(loc.loc[both, "completed"].mean()),
-                    "completed_conventional": float(conv.loc[both, "completed"].mean())}
-            if "pass_started" in loc:  # networked: a pass needs the ego to reach the local range
-                row |= {"passes_local": int(loc.loc[both, "pass_started"].astype(bool).sum()),
-                        "passes_conventional": int(conv.loc[both, "pass_started"].astype(bool).sum())}
-            rows.append(row)
+            dens = [x for x in DENSITIES if x in set(loc_r["density"])]
+            dens += sorted(set(loc_r["density"]) - set(dens))
+            for density in [*dens, "pooled"]:
+                loc = loc_r if density == "pooled" else loc_r[loc_r["density"] == density]
+                conv = conv_r if density == "pooled" else conv_r[conv_r["density"] == density]
+                if not len(conv):
+                    continue
+                mode = str(loc["mode"].iloc[0]) if "mode" in loc else "fast"
+                experiment = str(loc["experiment"].iloc[0]) if "experiment" in loc else "hil"
+                row = {"route": int(route), "agent": agent, "density": density, "mode": mode,
+                       "experiment": experiment, **_compare(loc, conv, rng, n_boot), "censor_cap_s": cap}
+                cells = [_cell_name(int(route), x) for x in (dens if density == "pooled" else [density])]
+                row["duplicates_removed"] = int(sum(starts.get(c, {}).get("duplicates_removed", 0) for c in cells))
+                paper = PAPER.get((experiment, agent, int(route)))
+                row |= {"paper_safety_pct": paper[0] if paper else None,
+                        "paper_travel_time_pct": paper[1] if paper else None}
+                rows.append(row)
     return pd.DataFrame(rows)
+
+
+def power_table(summary: pd.DataFrame) -> pd.DataFrame:
+    """The power analysis's columns of the summary: runs per cell for a 5 % change of the mean safety reward."""
+    cols = ["route", "agent", "density", "seeds", "pairs", "runs_per_cell", "power_delta", "power_sd_within",
+            "power_sd_between", "power_runs_per_seed", "power_runs_per_cell"]
+    if not len(summary):
+        return pd.DataFrame(columns=cols)
+    return summary[cols].copy()
+
+
+def format_power(summary: pd.DataFrame) -> str:
+    if not len(summary):
+        return ""
+    lines = [f"power: runs per cell to detect a {100 * POWER_CHANGE:g} % change of the mean safety reward (two-sided "
+             f"alpha 0.05, power 80 %), from the measured paired differences:", f"  {ST.POWER_FORMULA}",
+             "  (pooled rows: the runs per seed over the densities pooled, divided by the number of cells)",
+             f"  {'route':>5} {'agent':<8} {'density':<8} {'runs':>5} {'delta':>7} {'sd_w':>7} {'sd_b':>7} "
+             f"{'runs/cell needed':>16}"]
+    for _, r in summary.iterrows():
+        need = float(r["power_runs_per_cell"])
+        need_s = "-" if math.isnan(need) else ("more seeds" if math.isinf(need) else str(int(need)))
+        lines.append(f"  {int(r['route']):>5} {r['agent']:<8} {r['density']:<8} {int(r['runs_per_cell']):>5} "
+                     f"{r['power_delta']:>7.4f} {r['power_sd_within']:>7.4f} {r['power_sd_between']:>7.4f} "
+                     f"{need_s:>16}")
+    return "\n".join(lines)
+
+
+def matrix_verdict(summary: pd.DataFrame, power: pd.DataFrame | None = None) -> dict:
+    """The claim's verdict (``protocol.verdict``) with the power it was reached at."""
+    rows = summary.to_dict(orient="records") if len(summary) else []
+    v = P.verdict(rows, {r: i for r, (i, _) in ROUTES.items()})
+    for a, info in v["agents"].items():
+        own = [r for r in rows if r["agent"] == a and r["density"] == "pooled"
+               and ROUTES.get(int(r["route"]), (None,))[0] == info["own_intersection"]]
+        if own:
+            info["runs_per_cell"] = int(own[0]["runs_per_cell"])
+            info["seeds"] = int(own[0]["seeds"])
+            info["power_runs_per_cell_needed"] = own[0]["power_runs_per_cell"]
+    return v
+
+
+def format_verdict(v: dict) -> str:
+    lines = [f"verdict on the claim: {v['claim'].upper()}"]
+    for a, info in v["agents"].items():
+        need = info.get("power_runs_per_cell_needed")
+        at = (f" ({info.get('seeds', '?')} seed(s), {info.get('runs_per_cell', '?')} runs per cell; a 5 % safety "
+              f"change needs {need if need is None or not np.isfinite(need) else int(need)} runs per cell)")
+        lines.append(f"  {a} (own intersection {info['own_intersection']}): {info['result']}: "
+                     f"{'; '.join(info['why'])}{at}")
+    lines.append("rule:")
+    lines += ["  " + ln for ln in v["rule"].splitlines()]
+    return "\n".join(lines)
 
 
 def plot_matrix(df: pd.DataFrame, out_dir: str | Path) -> list[Path]:
@@ -483,27 +761,66 @@ def plot_matrix(df: pd.DataFrame, out_dir: str | Path) -> list[Path]:
     return paths
 
 
-def format_summary(summary: pd.DataFrame) -> str:
+def _num(x, fmt: str = "+.1f") -> str:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return "-"
+    if math.isnan(x):
+        return "-"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return format(x, fmt)
+
+
+def _ci(est, lo, hi, scale: float = 1.0) -> str:
+    return f"{_num(scale * est)} [{_num(scale * lo)}, {_num(scale * hi)}]"
+
+
+def _lc(a, b, fmt: str, suffix: str = "") -> str:
+    return f"{_num(a, fmt)}{suffix}/{_num(b, fmt)}{suffix}"
+
+
+def format_summary(summary: pd.DataFrame, verdict: dict | None = None) -> str:
+    """The summary as two text tables (safety; completion and travel time), then the power and the verdict."""
     if not len(summary):
         return "no local agent / conventional pairs to compare"
     mode = str(summary["mode"].iloc[0])
     lines = [f"mode: {MODES.get(mode, mode)}",
-             f"{'route':>5} {'agent':<8} {'pairs':>5} {'safety %':>9} {'95 % CI':>17} {'paper':>6} "
-             f"{'travel time %':>13} {'95 % CI':>17} {'paper':>6} {'reward %':>9} {'done loc/conv':>13}"
-             + (f" {'passes loc/conv':>15}" if "passes_local" in summary else "")]
-
-    def pv(x):
-        return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:+.1f}"
-
+             "safety (local vs conventional; 95 % hierarchical bootstrap: training seeds, then paired runs)",
+             f"{'route':>5} {'agent':<8} {'density':<8} {'seeds':>5} {'pairs':>5} {'safety %':>8} {'95 % CI':>16} "
+             f"{'paper':>6} {'coll/pass l/c':>13} {'diff pp [95 % CI]':>22} {'near/pass l/c':>13} "
+             f"{'minTTC med l/c':>14} {'dup':>4}"]
     for _, r in summary.iterrows():
-        def ci(name, r=r):
-            return f"[{r[name + '_ci_lo']:+.1f}, {r[name + '_ci_hi']:+.1f}]" if np.isfinite(r[name + "_ci_lo"]) else "-"
-
-        lines.append(f"{int(r['route']):>5} {r['agent']:<8} {int(r['pairs']):>5} {r['safety_change_pct']:>+9.1f} "
-                     f"{ci('safety'):>17} {pv(r['paper_safety_pct']):>6} {r['travel_time_change_pct']:>+13.1f} "
-                     f"{ci('travel_time'):>17} {pv(r['paper_travel_time_pct']):>6} "
-                     f"{r['combined_reward_change_pct']:>+9.1f} "
-                     f"{r['completed_local']:>6.0%}/{r['completed_conventional']:<6.0%}"
-                     + (f" {int(r['passes_local']):>7}/{int(r['passes_conventional']):<7}"
-                        if "passes_local" in summary and np.isfinite(r["passes_local"]) else ""))
+        safety_ci = f"[{_num(r['safety_ci_lo'])}, {_num(r['safety_ci_hi'])}]"
+        lines.append(
+            f"{int(r['route']):>5} {r['agent']:<8} {r['density']:<8} {int(r['seeds']):>5} {int(r['pairs']):>5} "
+            f"{_num(r['safety_change_pct']):>8} {safety_ci:>16} "
+            f"{_num(r['paper_safety_pct']):>6} "
+            f"{_lc(r['collision_rate_local'], r['collision_rate_conventional'], '.2f'):>13} "
+            f"{_ci(r['collision_rate_diff'], r['collision_rate_diff_ci_lo'], r['collision_rate_diff_ci_hi'], 100):>22} "
+            f"{_lc(r['near_misses_per_pass_local'], r['near_misses_per_pass_conventional'], '.2f'):>13} "
+            f"{_lc(r['min_ttc_median_local'], r['min_ttc_median_conventional'], '.1f'):>14} "
+            f"{int(r['duplicates_removed']):>4}")
+    lines += ["", f"completion (over tests with a pass; no pass: counted apart) and travel time in the range "
+              f"(every pass; not completed = censored at {_num(summary['censor_cap_s'].iloc[0], '.0f')} s: "
+              f"Kaplan-Meier median [95 % CI], log-rank)",
+              f"{'route':>5} {'agent':<8} {'density':<8} {'done loc/conv':>13} {'no pass l/c':>11} "
+              f"{'KM median local':>20} {'KM median conv':>20} {'log-rank z':>10} {'p':>7} {'paper tt':>8} "
+              f"{'tt % both done (n)':>19} {'reward % [95 % CI]':>24}"]
+    for _, r in summary.iterrows():
+        def km(who, r=r):
+            return (f"{_num(r[f'km_median_{who}'], '.1f')} [{_num(r[f'km_median_{who}_lo'], '.1f')}, "
+                    f"{_num(r[f'km_median_{who}_hi'], '.1f')}]")
+        lines.append(
+            f"{int(r['route']):>5} {r['agent']:<8} {r['density']:<8} "
+            f"{_lc(100 * r['completed_local'], 100 * r['completed_conventional'], '.0f', '%'):>13} "
+            f"{_lc(r['no_pass_local'], r['no_pass_conventional'], '.0f'):>11} "
+            f"{km('local'):>20} {km('conventional'):>20} {_num(r['logrank_z'], '+.2f'):>10} "
+            f"{_num(r['logrank_p'], '.3f'):>7} {_num(r['paper_travel_time_pct']):>8} "
+            f"{_num(r['travel_time_change_pct']) + ' (' + str(int(r['travel_time_pairs'])) + ')':>19} "
+            f"{_ci(r['combined_reward_change_pct'], r['combined_reward_ci_lo'], r['combined_reward_ci_hi']):>24}")
+    lines += ["", format_power(summary)]
+    if verdict is not None:
+        lines += ["", format_verdict(verdict)]
     return "\n".join(lines)

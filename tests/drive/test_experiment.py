@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -21,7 +23,17 @@ def test_quick_matrix_end_to_end_and_resume(tmp_path):
         assert col in df
     assert (tmp_path / "fig-route-1.png").stat().st_size > 10_000
     summary = pd.read_csv(tmp_path / "summary.csv")
-    assert list(summary["agent"]) == ["local1"] and summary["pairs"].iloc[0] == 2
+    assert list(summary["agent"]) == ["local1", "local1"] and list(summary["density"]) == ["low", "pooled"]
+    assert (summary["pairs"] == 2).all() and (summary["seeds"] == 1).all()
+    # the protocol's records: the HiL world seed (disjoint from training's), the distinct starts, the verdict
+    meta = json.loads((tmp_path / "matrix.json").read_text())
+    assert meta["world_seed"]["hil"] == spec.seed >= 1000 and (df["world_seed"] == spec.seed).all()
+    starts = meta["starts"]["route-1-low"]
+    assert starts["distinct"] == 2 and len(set(starts["start_times_s"])) == 2
+    assert sorted(set(df["episode_seed"])) == sorted(starts["episode_seeds"])
+    assert meta["duplicates_removed"] == starts["duplicates_removed"] == len(starts["duplicates"])
+    assert json.loads((tmp_path / "verdict.json").read_text())["claim"] in ("supported", "refuted", "undetermined")
+    assert "power_runs_per_cell" in pd.read_csv(tmp_path / "power.csv")
     # resume: nothing to do again; a lost row (an interrupted test) is run again, the others are not
     cell = tmp_path / "cells" / "route-1-low.jsonl"
     lines = cell.read_text().splitlines()
@@ -49,7 +61,7 @@ def test_paired_summary_against_the_conventional_planner():
         for agent, safety, tt in (("conventional", base, 10.0 + k % 3), ("local1", base * 1.10, (10.0 + k % 3) * 0.9)):
             rows.append({"route": 1, "density": "low", "run": k, "agent": agent, "mean_safety": safety,
                          "travel_time_s": tt, "normalized_reward": safety, "completed": True, "collisions": 0})
-    s = summarize(pd.DataFrame(rows)).iloc[0]
+    s = summarize(pd.DataFrame(rows)).set_index("density").loc["pooled"]
     assert s["safety_change_pct"] == pytest.approx(10.0, abs=1e-9)
     assert s["safety_ci_lo"] <= 10.0 <= s["safety_ci_hi"] and s["safety_ci_hi"] - s["safety_ci_lo"] < 1e-6 + 1.0
     assert s["travel_time_change_pct"] == pytest.approx(-10.0, abs=1e-9)

@@ -54,8 +54,10 @@ def test_quick_networked_matrix_end_to_end_and_resume(tmp_path):
         starts.append((p["start_start_time_s"], p["start_objects_in_area"]))
     from testbed.rl.env import LocalDrivingEnv
 
-    with LocalDrivingEnv(1, density="low", seed=0) as env:
-        fast = env.start_info(0)
+    (episode,) = json.loads((tmp_path / "cells" / "route-1-low.starts.json").read_text())["episode_seeds"]
+    assert local["episode_seed"] == conv["episode_seed"] == episode and local["world_seed"] == spec.seed >= 1000
+    with LocalDrivingEnv(1, density="low", seed=spec.seed) as env:
+        fast = env.start_info(episode)
     assert starts[0] == starts[1]
     assert fast["start_time_s"] <= starts[0][0] < fast["start_time_s"] + 120.0
     assert (tmp_path / "fig-route-1.png").stat().st_size > 10_000
