@@ -564,6 +564,11 @@ class LocalDrivingEnv:
         """(N, 9) states of the other objects the ego perceived at the last step."""
         return self._objects
 
+    @property
+    def frame(self) -> GroundTruthFrame | None:
+        """The ground truth of the last step (the other objects, RSU frame; in replay, the log's)."""
+        return self._gt
+
     def traffic_info(self) -> dict[str, Any]:
         """Which traffic made this environment's results, for every output: the mode and the world
         seed; in replay also the log, its sha256, seed, density and length."""

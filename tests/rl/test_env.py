@@ -145,6 +145,7 @@ def test_planner_completes_the_default_route_at_low_density(parked_low_0):
     assert 0.5 < r.normalized_reward <= 1.0
     assert r.mean_dev > 0.8 and 0.2 < r.mean_effi <= 1.0 and r.mean_safety > 0.8
     assert r.inference_ms_mean > 0
+    assert r.traffic == "reactive" and env.traffic_info() == {"traffic": "reactive", "world_seed": 0}
 
 
 def test_driving_blindly_into_the_parked_car_is_a_collision(parked_low_0):
