@@ -10,38 +10,51 @@ import pytest
 
 from testbed.drive.experiment import MatrixSpec, run_matrix, summarize
 from testbed.errors import UserError
+from tests.drive.seed_bundles import seed_bundle
 from tests.waiting import wait_until
 
 TIMING = ("wall_s", "inference_ms_mean", "inference_ms_max")
+KPIS = ("normalized_reward", "mean_safety", "travel_time_s", "min_ttc_s", "collisions", "near_misses", "completed",
+        "episode_seed", "start_frame_s")
 
 
 def test_quick_matrix_end_to_end_and_resume(tmp_path):
-    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=2, mode="fast")
-    df = run_matrix(spec, tmp_path, workers=1, progress=False)
-    assert len(df) == 4 and set(df["agent"]) == {"local1", "conventional"} and (df["mode"] == "fast").all()
+    """Local #1 as a set of two training seeds (copies of the shipped bundle: they drive alike) and the
+    planner, two starts: every seed runs every start, each paired with the planner's run there."""
+    seeds = tmp_path / "agent" / "lambda-0.05"
+    for s in (7, 3):
+        seed_bundle(seeds / f"seed_{s}" / "bundle", s)
+    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=2, mode="fast",
+                      agent_paths=(("local1", str(tmp_path / "agent")),))
+    out = tmp_path / "m"
+    df = run_matrix(spec, out, workers=1, progress=False)
+    assert len(df) == 6 and set(df["agent"]) == {"local1", "conventional"} and (df["mode"] == "fast").all()
+    assert sorted(df["train_seed"]) == [-1, -1, 3, 3, 7, 7]
     for col in ("normalized_reward", "mean_safety", "travel_time_s", "min_ttc_s", "collisions", "near_misses"):
         assert col in df
-    assert (tmp_path / "fig-route-1.png").stat().st_size > 10_000
-    summary = pd.read_csv(tmp_path / "summary.csv")
+    by_seed = {s: d.set_index("run")[list(KPIS)] for s, d in df[df["agent"] == "local1"].groupby("train_seed")}
+    pd.testing.assert_frame_equal(by_seed[3], by_seed[7])  # one policy, one start: one pass
+    assert (out / "fig-route-1.png").stat().st_size > 10_000
+    summary = pd.read_csv(out / "summary.csv")
     assert list(summary["agent"]) == ["local1", "local1"] and list(summary["density"]) == ["low", "pooled"]
-    assert (summary["pairs"] == 2).all() and (summary["seeds"] == 1).all()
+    assert (summary["pairs"] == 4).all() and (summary["seeds"] == 2).all()
     # the protocol's records: the HiL world seed (disjoint from training's), the distinct starts, the verdict
-    meta = json.loads((tmp_path / "matrix.json").read_text())
+    meta = json.loads((out / "matrix.json").read_text())
     assert meta["world_seed"]["hil"] == spec.seed >= 1000 and (df["world_seed"] == spec.seed).all()
     starts = meta["starts"]["route-1-low"]
     assert starts["distinct"] == 2 and len(set(starts["start_times_s"])) == 2
     assert sorted(set(df["episode_seed"])) == sorted(starts["episode_seeds"])
     assert meta["duplicates_removed"] == starts["duplicates_removed"] == len(starts["duplicates"])
-    assert json.loads((tmp_path / "verdict.json").read_text())["claim"] in ("supported", "refuted", "undetermined")
-    assert "power_runs_per_cell" in pd.read_csv(tmp_path / "power.csv")
+    assert json.loads((out / "verdict.json").read_text())["claim"] in ("supported", "refuted", "undetermined")
+    assert "power_runs_per_cell" in pd.read_csv(out / "power.csv")
     # resume: nothing to do again; a lost row (an interrupted test) is run again, the others are not
-    cell = tmp_path / "cells" / "route-1-low.jsonl"
+    cell = out / "cells" / "route-1-low.jsonl"
     lines = cell.read_text().splitlines()
     cell.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:10])  # the last row cut mid-line
-    again = run_matrix(spec, tmp_path, workers=1, progress=False)
+    again = run_matrix(spec, out, workers=1, progress=False)
     pd.testing.assert_frame_equal(again.drop(columns=list(TIMING)), df.drop(columns=list(TIMING)))
     with pytest.raises(UserError, match="another matrix"):
-        run_matrix(MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=3, mode="fast"), tmp_path,
+        run_matrix(MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=3, mode="fast"), out,
                    progress=False)
 
 
