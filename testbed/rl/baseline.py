@@ -46,6 +46,7 @@ import numpy as np
 
 from testbed.rl.kinematics import L_BASE_M, MAX_STEER_RAD, BicycleState
 from testbed.rl.lanes import Route
+from testbed.rl.planner_rules import STOP_STATES, Conflict, JunctionRules, Link
 from testbed.twin.frame import CATEGORY_CODE
 
 __all__ = ["ConventionalPlanner", "PlannerConfig", "PlannerStatus", "V_MAX_MPS"]
@@ -53,6 +54,9 @@ __all__ = ["ConventionalPlanner", "PlannerConfig", "PlannerStatus", "V_MAX_MPS"]
 #: the paper's speed limit for the experiments (20 km/h), m/s
 V_MAX_MPS = 20.0 / 3.6
 _VRU_CODES = (CATEGORY_CODE["pedestrian"], CATEGORY_CODE["bicycle"])
+_PEDESTRIAN = CATEGORY_CODE["pedestrian"]
+#: time step of the pedestrians' constant-velocity prediction over a crosswalk, seconds
+_CROSSWALK_STEP_S = 0.25
 #: spacing of the points sampled on each object box's outline, metres (well under the corridor width)
 _BOX_SAMPLE_M = 0.5
 
@@ -104,6 +108,41 @@ class PlannerConfig:
     stop_at_end: bool = True
     #: ``status.done`` once the front is this close to the route's end (and stands, with stop_at_end), metres
     end_tolerance_m: float = 1.0
+    # -- right of way (``testbed.rl.planner_rules``; the module docstring says how they are used) --
+    #: give way by the junction's right of way and at its crosswalks (False: the corridor rule only)
+    right_of_way: bool = True
+    #: critical gap: a priority object predicted to reach its conflict area sooner than this is not a gap
+    #: the ego takes from the stop line, seconds. Gap-acceptance studies put the critical gap of a turn
+    #: from a stop- or yield-controlled minor road at about 4-7 s (the US Highway Capacity Manual's base
+    #: values run from 4.1 s for a major-road left turn to 7.1 s for a minor-road turn across traffic);
+    #: 5 s is the middle of the 4-6 s range quoted for a minor-road turn across one stream of traffic
+    critical_gap_s: float = 5.0
+    #: the ego's rear must have left a conflict area this long before a priority object enters it (a
+    #: post-encroachment time: traffic-conflict studies count a PET under 1 s as a serious conflict), s
+    clear_margin_s: float = 1.0
+    #: the same margin between the ego and a pedestrian or cyclist on a crosswalk, seconds
+    crosswalk_margin_s: float = 1.0
+    #: half the width of a priority vehicle when its conflict area is drawn: half the widest class of the
+    #: twin's vehicle mix (a bus, 2.5 m; ``testbed.twin.traffic``), metres
+    foe_half_width_m: float = 1.25
+    #: an object is on a lane when the lane runs within this of its yaw (lane matching), radians (45 deg)
+    lane_heading_tolerance_rad: float = math.pi / 4.0
+    #: ... and its centre is within half the lane's width plus this, metres
+    lane_match_margin_m: float = 0.5
+    #: where lanes coincide (a junction's entry), every lane within this of the nearest counts, metres
+    lane_tie_m: float = 0.3
+    #: the ego's front stops this far before the stop line (the end of the approach lane), metres; it is
+    #: committed to the junction once its front is half of this past the stop point
+    stop_line_margin_m: float = 1.0
+    #: a stop sign (link state ``s`` / ``w``) needs a full stop with the front within this of the stop point
+    #: before the ego may go, metres (False for ``stop_sign_full_stop``: treat it as a yield sign)
+    stop_line_reach_m: float = 2.0
+    stop_sign_full_stop: bool = True
+    #: right of way is checked once the stop line is this close ahead of the front, metres
+    decision_distance_m: float = 40.0
+    #: a corridor object slower than this whose stop point would leave the ego's rear inside the
+    #: junction blocks the exit: the ego waits at the stop line instead (Autoware's stuck-vehicle check), m/s
+    stuck_speed_mps: float = 1.0
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -117,7 +156,7 @@ class PlannerConfig:
 
 _POSITIVE = {"l_base_m", "v_max_mps", "ego_length_m", "ego_width_m", "max_steer_rad", "lookahead_min_m",
              "lookahead_max_m", "accel_mps2", "decel_mps2", "emergency_decel_mps2", "max_lateral_accel_mps2",
-             "prediction_step_s"}
+             "prediction_step_s", "lane_heading_tolerance_rad"}
 
 
 @dataclass(frozen=True)
@@ -143,28 +182,62 @@ class PlannerStatus:
     lookahead_m: float = 0.0
     #: the front is within ``end_tolerance_m`` of the route's end (and, with ``stop_at_end``, stands)
     done: bool = False
+    #: why the right of way stops the ego at the stop line: "" (it does not), "stop_sign", "exit_blocked",
+    #: "yield" (a priority vehicle) or "crosswalk" (a pedestrian or cyclist on a crossing it passes)
+    rule: str = ""
+    #: the foe link (SUMO link index) the ego gives way to, -1 when none
+    yield_link: int = -1
+    #: the front has passed the stop line (or can no longer stop before it): the ego clears the junction
+    committed: bool = False
 
 
 class ConventionalPlanner:
     """Pure pursuit on a route with conservative stop-and-wait for objects (see the module docstring)."""
 
     def __init__(self, route: Route, l_base_m: float = L_BASE_M, v_max_mps: float = V_MAX_MPS,
-                 **params: float) -> None:
-        """``params``: any other ``PlannerConfig`` field (a misspelt name is a TypeError)."""
+                 rules: JunctionRules | None | bool = None, **params: float) -> None:
+        """``params``: any other ``PlannerConfig`` field (a misspelt name is a TypeError).
+
+        ``rules``: the right of way of the junction the route passes; None: looked up from the
+        route (``JunctionRules.for_route``, which knows every route ``LaneMap`` makes); False:
+        none. Without rules (or with ``right_of_way=False``) only the corridor rule acts."""
         self.route = route
         self.config = PlannerConfig(l_base_m=l_base_m, v_max_mps=v_max_mps, **params)
         self._speed_profile = self._curve_profile()
         self._rear_path = self._rear_axle_path()
+        self.rules: JunctionRules | None = None
+        self.link: Link | None = None
+        self.conflicts: list[Conflict] = []
+        if self.config.right_of_way and rules is not False:
+            self.rules = JunctionRules.for_route(route) if rules is None or rules is True else rules
+            self._setup_rules()
         self.reset()
 
     @classmethod
-    def from_config(cls, route: Route, config: PlannerConfig) -> ConventionalPlanner:
-        return cls(route, **asdict(config))
+    def from_config(cls, route: Route, config: PlannerConfig,
+                    rules: JunctionRules | None | bool = None) -> ConventionalPlanner:
+        return cls(route, rules=rules, **asdict(config))
 
     def reset(self) -> None:
-        """Forget the waiting time and the last status (a new run on the same route)."""
+        """Forget the waiting time, the junction's state and the last status (a new run on the same route)."""
         self._waited_s = 0.0
+        self._committed = False
+        self._stopped_at_line = False
+        self._gap_accepted = False
         self.status = PlannerStatus()
+
+    def _setup_rules(self) -> None:
+        """The ego's link, its stop line and junction exit on the route, and its conflict areas."""
+        cfg, route = self.config, self.route
+        self.link = self.rules.link_of(route) if self.rules is not None else None
+        if self.link is None:
+            return
+        link = self.link
+        entry = link.path[min(int(np.searchsorted(link.s_m, link.entry_s_m)), len(link.s_m) - 1)]
+        self.s_stop_line_m = float(route.project(entry[0], entry[1])[0])
+        self.s_junction_exit_m = float(route.project(link.path[-1, 0], link.path[-1, 1])[0])
+        half = 0.5 * cfg.ego_width_m + cfg.corridor_margin_m
+        self.conflicts = self.rules.conflicts(link, route, half, cfg.foe_half_width_m)
 
     @property
     def waiting(self) -> bool:
@@ -296,6 +369,10 @@ class ConventionalPlanner:
         stop = math.inf
         if blocker >= 0:
             stop = s_hit - cfg.stop_gap_m - s_front
+        rule_stop, rule, rule_obj, rule_link = self._right_of_way(s_ego, s_front, v_now, objects, s_hit, blocker,
+                                                                  dt)
+        if rule_stop < stop:
+            stop, blocker = rule_stop, rule_obj
         if cfg.stop_at_end:
             stop = min(stop, route.length_m - s_front)
         if stop < math.inf:
@@ -307,7 +384,7 @@ class ConventionalPlanner:
             v_cmd = max(v_target, v_now - cfg.emergency_decel_mps2 * dt)
         v_cmd = max(v_cmd, 0.0)
 
-        blocked = blocker >= 0
+        blocked = blocker >= 0 or bool(rule)
         waiting = blocked and abs(v_now) < cfg.standstill_mps and v_cmd < cfg.standstill_mps
         if waiting:
             self._waited_s += dt
@@ -315,5 +392,138 @@ class ConventionalPlanner:
             s_m=s_ego, lateral_m=lat, target_speed_mps=v_target, command_speed_mps=v_cmd, stop_distance_m=stop,
             blocked=blocked, waiting=waiting, waited_s=self._waited_s, blocking_object=blocker, lookahead_m=look,
             done=route.length_m - s_front <= cfg.end_tolerance_m
-            and (not cfg.stop_at_end or abs(v_now) < cfg.standstill_mps))
+            and (not cfg.stop_at_end or abs(v_now) < cfg.standstill_mps),
+            rule=rule, yield_link=rule_link, committed=self._committed)
         return v_cmd, delta
+
+    # -- right of way -----------------------------------------------------------------------------
+
+    def _time_to(self, s_from: float, v0: float, s_to: float) -> float:
+        """Seconds for the ego's midpoint to go from ``s_from`` to ``s_to`` starting at ``v0``,
+        accelerating at ``accel_mps2`` up to the slowest allowed speed on the way."""
+        d = s_to - s_from
+        if d <= 0.0:
+            return 0.0
+        route, a = self.route, self.config.accel_mps2
+        i0, i1 = np.searchsorted(route.s_m, [s_from, s_to])
+        v_cap = float(self._speed_profile[max(0, min(i0, len(route.s_m) - 1)):max(i1, i0 + 1)].min())
+        v_cap = max(v_cap, 0.5)
+        v0 = min(max(float(v0), 0.0), v_cap)
+        d_acc = (v_cap * v_cap - v0 * v0) / (2.0 * a)
+        if d <= d_acc:
+            return (-v0 + math.sqrt(v0 * v0 + 2.0 * a * d)) / a
+        return (v_cap - v0) / a + (d - d_acc) / v_cap
+
+    def _right_of_way(self, s_ego: float, s_front: float, v_now: float, objects, s_hit: float,
+                      blocker: int, dt: float) -> tuple[float, str, int, int]:
+        """(distance from the front to the stop point, rule, object row, foe link) of the junction's
+        rules; ``(inf, "", -1, -1)`` when they let the ego go.
+
+        Before the stop line only: once the front is ``stop_line_margin_m / 2`` past the stop
+        point, or can no longer stop by then braking at ``emergency_decel_mps2``, the ego is
+        committed and clears the junction (only the corridor rule, an imminent collision, stops it
+        there)."""
+        cfg = self.config
+        none = (math.inf, "", -1, -1)
+        if self.link is None or self._committed:
+            return none
+        line = self.s_stop_line_m - cfg.stop_line_margin_m
+        dist = line - s_front
+        # committed once the front is half the margin past the stop point, or cannot stop by then (the
+        # braking distance at emergency_decel_mps2 plus one step at the current speed): while it yields,
+        # its front stays that far before the stop line, so that it still stands on the approach lane
+        # (SUMO then keeps it there, and the vehicles behind it queue behind it)
+        slack = dist + 0.5 * cfg.stop_line_margin_m
+        v = max(v_now, 0.0)
+        if slack < 0.0 or (v > cfg.standstill_mps and v * v / (2.0 * cfg.emergency_decel_mps2) + v * dt > slack):
+            self._committed = True
+            return none
+        if dist > cfg.decision_distance_m:
+            return none
+        dist = max(dist, 0.0)
+        standing = abs(v_now) < cfg.standstill_mps
+        if self.link.state in STOP_STATES and cfg.stop_sign_full_stop and not self._stopped_at_line:
+            if standing and dist <= cfg.stop_line_reach_m:
+                self._stopped_at_line = True
+            else:
+                return dist, "stop_sign", -1, -1
+        obj = None if objects is None or len(objects) == 0 else np.asarray(objects, dtype=float)
+        if blocker >= 0 and obj is not None and s_hit > self.s_stop_line_m \
+                and s_hit - cfg.stop_gap_m - cfg.ego_length_m < self.s_junction_exit_m \
+                and math.hypot(obj[blocker, 7], obj[blocker, 8]) < cfg.stuck_speed_mps:
+            return dist, "exit_blocked", blocker, -1
+        if obj is None or not self.conflicts:
+            self._gap_accepted = True
+            return none
+        found = self._priority_object(s_ego, v_now, obj)
+        if found is None:
+            self._gap_accepted = True
+            return none
+        self._gap_accepted = False
+        row, link, rule = found
+        return dist, rule, row, link
+
+    def _priority_object(self, s_ego: float, v_now: float, obj: np.ndarray) -> tuple[int, int, str] | None:
+        """(object row, foe link, rule) of the first object with priority that would be in a conflict
+        area while the ego passes it, or None.
+
+        The ego passes conflict area k from when its front reaches ``ego_s_m[0]`` until its rear
+        has left ``ego_s_m[1]`` (``_time_to`` from the current state), plus ``clear_margin_s``
+        (``crosswalk_margin_s`` on a crossing); until the ego has accepted a gap, the window
+        lasts at least ``critical_gap_s``. Objects move at constant velocity: a vehicle along its
+        lane's path, a pedestrian or cyclist in the plane."""
+        cfg, rules = self.config, self.rules
+        half_l = 0.5 * cfg.ego_length_m
+        cat, length, width, x, y, yaw, _, v_lon, v_lat = obj[:, :9].T
+        c, s = np.cos(yaw), np.sin(yaw)
+        vx, vy = v_lon * c - v_lat * s, v_lon * s + v_lat * c
+        vehicles = np.flatnonzero(cat.astype(int) != _PEDESTRIAN)
+        vrus = np.flatnonzero(np.isin(cat.astype(int), _VRU_CODES))
+        lanes = None
+        for conf in self.conflicts:
+            t_in = self._time_to(s_ego, v_now, conf.ego_s_m[0] - half_l)
+            t_out = self._time_to(s_ego, v_now, conf.ego_s_m[1] + half_l)
+            link = conf.link
+            u_a, u_b = conf.foe_u_m
+            if link.kind == "crossing":
+                if len(vrus) == 0:
+                    continue
+                t_lo, t_hi = max(0.0, t_in - cfg.crosswalk_margin_s), t_out + cfg.crosswalk_margin_s
+                a, b = link.path[0], link.path[-1]
+                axis = (b - a) / max(math.hypot(*(b - a)), 1e-9)
+                times = np.arange(t_lo, t_hi + 1e-9, _CROSSWALK_STEP_S)
+                px = x[vrus, None] + vx[vrus, None] * times[None, :] - a[0]
+                py = y[vrus, None] + vy[vrus, None] * times[None, :] - a[1]
+                u = px * axis[0] + py * axis[1]
+                v = -px * axis[1] + py * axis[0]
+                r = 0.5 * np.maximum(length[vrus], width[vrus])[:, None] + cfg.vru_margin_m
+                inside = (u >= u_a - r) & (u <= u_b + r) & (np.abs(v) <= link.half_width_m + r)
+                hit = np.flatnonzero(inside.any(axis=1))
+                if len(hit):
+                    return int(vrus[hit[0]]), link.index, "crosswalk"
+                continue
+            if len(vehicles) == 0:
+                continue
+            if lanes is None:
+                lanes = rules.match_lanes(x[vehicles], y[vehicles], yaw[vehicles], cfg.lane_heading_tolerance_rad,
+                                          cfg.lane_match_margin_m, cfg.lane_tie_m)
+            on = [k for k, ls in enumerate(lanes) if ls & set(link.lanes)]
+            if not on:
+                continue
+            rows = vehicles[on]
+            u, _, hd = link.project(x[rows], y[rows])
+            front = u + 0.5 * length[rows]
+            rear = u - 0.5 * length[rows]
+            vp = vx[rows] * np.cos(hd) + vy[rows] * np.sin(hd)
+            moving = vp > cfg.standstill_mps
+            with np.errstate(divide="ignore", invalid="ignore"):
+                foe_in = np.where(front >= u_a, 0.0, np.where(moving, (u_a - front) / vp, np.inf))
+                foe_out = np.where(rear > u_b, -np.inf, np.where(moving, (u_b - rear) / vp, np.inf))
+            t_hi = t_out + cfg.clear_margin_s
+            if not self._gap_accepted:
+                t_hi = max(t_hi, cfg.critical_gap_s)
+            clash = (foe_in <= t_hi) & (foe_out >= t_in - cfg.clear_margin_s)
+            if clash.any():
+                k = int(np.flatnonzero(clash)[np.argmin(foe_in[clash])])
+                return int(rows[k]), link.index, "yield"
+        return None

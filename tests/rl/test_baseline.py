@@ -12,6 +12,7 @@ import pytest
 from testbed.rl.baseline import V_MAX_MPS, ConventionalPlanner, PlannerConfig
 from testbed.rl.kinematics import BicycleState, KinematicBicycle, state_vector
 from testbed.rl.lanes import LaneMap, Route, default_route
+from testbed.rl.planner_rules import STOP_STATES
 from testbed.twin.frame import CATEGORY_CODE
 
 DT_S = 0.1
@@ -44,6 +45,16 @@ def _lane_starts(r: Route, lm: LaneMap):
         s += np.hypot(*np.diff(shape, axis=0).T).sum()
 
 
+def _lane_points(lane_id: str, intersection: int = 1) -> np.ndarray:
+    """A lane's centreline in the RSU frame, densely resampled."""
+    import sumolib
+
+    lm = LaneMap.for_intersection(intersection)
+    net = sumolib.net.readNet(str(lm.net_path), withInternal=True)
+    shape = np.asarray(net.getLane(lane_id).getShape())[:, :2] - np.asarray(lm.rsu_xy)
+    return Route.from_polyline(lane_id, "", "", "straight", [lane_id], shape, 10.0, step_m=0.25).centreline
+
+
 def drive(route: Route, objects_at: Callable[[int, BicycleState], np.ndarray] = lambda k, ego: NO_OBJECTS,
           steps: int = 1500, planner: ConventionalPlanner | None = None, stop_when_done: bool = True):
     """Close the loop planner -> bicycle at 10 Hz from the route start, standing; per-step records."""
@@ -70,20 +81,33 @@ def front_gap(ego: BicycleState, target: np.ndarray, route: Route, ego_length_m:
     return s_obj - 0.5 * target[1] - (s_ego + 0.5 * ego_length_m)
 
 
+def object_blocked(status) -> bool:
+    """An object (not a rule of the junction) stops the ego."""
+    return status.blocking_object >= 0
+
+
 @pytest.mark.parametrize("n", [1, 2])
 def test_drives_the_default_route_alone(n):
     r = default_route(n)
-    ego, log = drive(r)
+    planner = ConventionalPlanner(r)
+    ego, log = drive(r, planner=planner)
     status = log[-1][4]
-    assert status.done and not any(rec[4].blocked for rec in log)
+    assert status.done and not any(object_blocked(rec[4]) for rec in log)
+    # alone, the only rule that stops it is a stop sign on its approach, where the network has one
+    # (intersection #1's north-south road), and there it stands still at the stop line once
+    rules = {rec[4].rule for rec in log} - {""}
+    assert rules == ({"stop_sign"} if planner.link.state in STOP_STATES else set())
+    if rules:
+        stood = [rec for rec in log if abs(rec[3]) < 0.1 and 5.0 < rec[1] < r.length_m - 5.0]
+        assert stood and all(abs(rec[1] + 2.25 - (planner.s_stop_line_m - planner.config.stop_line_margin_m)) < 0.3 for rec in stood)
     lat = np.array([rec[2] for rec in log])
     v = np.array([rec[3] for rec in log])
     assert np.abs(lat).max() < 0.3
     assert v.max() == pytest.approx(V_MAX_MPS, abs=1e-6) and v.max() <= V_MAX_MPS + 1e-9
-    # most of the way at the limit: it only slows for the turn and the stop at the end
-    assert np.mean(v > V_MAX_MPS - 0.05) > 0.6
+    # most of the way at the limit: it only slows for the turn, the stop sign and the stop at the end
+    assert np.mean(v > V_MAX_MPS - 0.05) > (0.45 if rules else 0.6)
     assert abs(r.length_m - (log[-1][1] + 2.25)) < 1.0 and abs(ego.v) < 0.1
-    assert len(log) * DT_S < r.length_m / V_MAX_MPS + 12.0
+    assert len(log) * DT_S < r.length_m / V_MAX_MPS + (18.0 if rules else 12.0)
 
 
 def test_stops_for_an_object_on_the_path_waits_and_resumes():
@@ -115,12 +139,15 @@ def test_ignores_an_object_beside_the_road():
     h = beside[5]
     beside[3] += 2.5 * math.sin(h)  # 2.5 m further right: on the sidewalk, clear of the corridor
     beside[4] -= 2.5 * math.cos(h)
-    oncoming = obj("car", *r.point_at(30.0)[:2], yaw=r.point_at(30.0)[2] + math.pi)
-    oncoming[3] -= 3.5  # the other lane of S2C (the route runs north there: left is west)
+    # on the other lane of the S2C road (C2S, whichever side the network drives on), driving south
+    x, y, h = r.point_at(30.0)
+    other = _lane_points("C2S_1")
+    ox, oy = other[np.argmin(np.hypot(other[:, 0] - x, other[:, 1] - y))]
+    oncoming = obj("car", ox, oy, yaw=h + math.pi)
     _, alone = drive(r)
     _, with_objects = drive(r, lambda k, ego: np.stack([beside, oncoming]))
     assert len(with_objects) == len(alone)
-    assert not any(rec[4].blocked for rec in with_objects)
+    assert not any(object_blocked(rec[4]) for rec in with_objects)
     np.testing.assert_allclose([rec[1] for rec in with_objects], [rec[1] for rec in alone])
 
 
@@ -166,7 +193,7 @@ def test_follows_a_slower_car_ahead_and_ignores_a_follower_and_itself():
         return np.stack([obj("car", lx, ly, lh, v=2.5 if s_lead < 60 else 0.0), obj("car", fx, fy, fh, v=8.0), me])
 
     ego, log = drive(r, traffic, steps=300, stop_when_done=False)
-    blockers = {rec[4].blocking_object for rec in log if rec[4].blocked}
+    blockers = {rec[4].blocking_object for rec in log if object_blocked(rec[4])}
     assert blockers == {0}
     for k, s, _lat, v, _status in log:
         lead = traffic(k + 1, BicycleState(*r.point_at(s), v))[0]
