@@ -394,7 +394,8 @@ class PassMeter:
         self.range_centre = (float(range_centre[0]), float(range_centre[1]))
         self.s_exit_m = float(s_exit_m)
         self.lane_width_m = float(lane_width_m)
-        self.reward_cfg = reward_cfg
+        # v_max of r_effi: the route's speed limit when the profile says "route" (testbed.rl.reward)
+        self.reward_cfg = reward_cfg.for_route(route)
         self.config = config
         self.steps = 0
         self.sums = np.zeros(4)  # total, safety, effi, dev
@@ -508,7 +509,7 @@ class LocalDrivingEnv:
         self.density = density
         self.seed = int(seed)
         self.config = config
-        self.reward_cfg = reward_cfg or load_reward_config("default")
+        self.reward_cfg = (reward_cfg or load_reward_config("default")).for_route(self.route)
         self.dt = FRAME_PERIOD_S
         self.bicycle = KinematicBicycle(l_base_m=config.l_base_m)
         self.planner = ConventionalPlanner(self.route, l_base_m=config.l_base_m, ego_length_m=config.ego_length_m,

@@ -108,7 +108,7 @@ def test_step_moves_the_ego_in_sumo_and_rewards_the_new_observation():
         # the episode starts where the route enters the local range (15 m around the RSU)
         assert math.hypot(st.x, st.y) <= 15.0 and env.start_info(3)["matched"]
         assert env.s_start_m == pytest.approx(env.s_enter_m - 10.0)
-        cfg = load_reward_config()
+        cfg = load_reward_config().for_route(env.route)
         for _ in range(5):
             before = env.state
             action = np.array([4.0 * math.cos(before.yaw), 4.0 * math.sin(before.yaw), 0.0])
@@ -146,6 +146,20 @@ def test_planner_completes_the_default_route_at_low_density(parked_low_0):
     assert r.mean_dev > 0.8 and 0.2 < r.mean_effi <= 1.0 and r.mean_safety > 0.8
     assert r.inference_ms_mean > 0
     assert r.traffic == "reactive" and env.traffic_info() == {"traffic": "reactive", "world_seed": 0}
+
+
+def test_the_pass_meter_takes_v_max_from_the_route_when_the_profile_says_route():
+    import dataclasses
+
+    from testbed.rl.env import PassMeter
+
+    cfg = dataclasses.replace(load_reward_config(), v_max_kmh="route")
+    for number, kmh in ((1, 20.0), (2, 30.0)):
+        route = default_route(number)
+        meter = PassMeter(route, (0.0, 0.0), 50.0, 3.2, cfg, EnvConfig())
+        assert meter.reward_cfg.v_max_kmh == pytest.approx(kmh, abs=0.05)  # the network's limit (5.56 m/s at #1)
+    fixed = dataclasses.replace(cfg, v_max_kmh=25.0)
+    assert PassMeter(default_route(2), (0.0, 0.0), 50.0, 3.2, fixed, EnvConfig()).reward_cfg.v_max_kmh == 25.0
 
 
 def test_driving_blindly_into_the_parked_car_is_a_collision(parked_low_0):
