@@ -40,6 +40,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     hil.add_argument("--agent", action="append", default=[], metavar="NAME=PATH",
                      help="fast: local agent NAME (local1, local2) from PATH, a bundle or a folder of bundles (one "
                      "per training seed, e.g. ldt agents train's runs folder): every seed runs the matrix; repeatable")
+    hil.add_argument("--traffic", default="reactive", choices=("reactive", "replay"),
+                     help="fast: SUMO's reactive drivers (default) or the paper's HiL: a recorded RSU object log "
+                     "replayed around the ego, non-reactive")
     hil.add_argument("--quick", action="store_true",
                      help="route 1, low density, local1 and conventional, 1 run (networked) or 2 runs (fast)")
     _common(hil, "runs/hil")
@@ -90,7 +93,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
         raise UserError("--base and --max-pass-s apply to the networked mode only")
     if args.quick:
         spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
-                          runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode, **extra)
+                          runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode,
+                          traffic=args.traffic, **extra)
     else:
         paths = []
         for item in args.agent:
@@ -99,7 +103,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
                 raise UserError(f"--agent {item!r}: expected NAME=PATH, e.g. local1=runs/agents/i1")
             paths.append((name.strip(), path.strip()))
         spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
-                          runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths), **extra)
+                          runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths),
+                          traffic=args.traffic, **extra)
     return _run(spec, args)
 
 

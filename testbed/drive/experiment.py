@@ -68,6 +68,8 @@ MODES = {
     "networked": "networked (real time: the CAV process drives over zenoh, CP and the agent across the emulated "
                  "links; the world measures each pass on ground truth)",
 }
+TRAFFIC = {"reactive": "reactive (SUMO's drivers react to the ego)",
+           "replay": "replay (a recorded RSU object log around the ego, non-reactive: the paper's HiL)"}
 #: the paper's PoC field trial: 9 tests on route #1, 3 agents x 3 densities, one run each
 POC = {"routes": (1,), "densities": DENSITIES, "agents": ("local1", "local2", "conventional"), "runs": 1}
 KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "travel_time_s", "min_ttc_s",
@@ -96,6 +98,9 @@ class MatrixSpec:
     agent_paths: tuple[tuple[str, str], ...] = ()
     """Fast: (local agent name, bundle or folder of bundles) replacing ``AGENTS``' shipped bundle; a folder's
     every bundle (one per training seed) runs the matrix (``protocol.resolve_agent``)."""
+    traffic: str = "reactive"
+    """Fast: the traffic around the ego: "reactive" (SUMO's drivers) or "replay" (the paper's HiL: the cached
+    recorded RSU object log of the world seed, non-reactive; ``testbed.rl.env``)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "agent_paths", tuple((str(a), str(p)) for a, p in self.agent_paths))
@@ -122,6 +127,10 @@ class MatrixSpec:
             raise UserError(f"--mode {self.mode!r}: allowed: {', '.join(MODES)}")
         if self.experiment not in ("hil", "poc"):
             raise UserError(f"experiment {self.experiment!r}: allowed: hil, poc")
+        if self.traffic not in ("reactive", "replay"):
+            raise UserError(f"--traffic {self.traffic!r}: allowed: reactive, replay")
+        if self.traffic != "reactive" and self.mode != "fast":
+            raise UserError("--traffic replay applies to the fast mode only (the networked world runs SUMO)")
         if int(self.seed) < P.HIL_SEED_MIN:
             P.check_world_seed(self.seed, {})
         if self.mode == "fast" and (self.base is not None or self.max_pass_s is not None):
@@ -142,6 +151,8 @@ class MatrixSpec:
         d["agent_paths"] = [list(x) for x in self.agent_paths]
         if not d["agent_paths"]:
             del d["agent_paths"]  # a matrix of the shipped agents reads as before
+        if d["traffic"] == "reactive":
+            del d["traffic"]
         return d
 
     @classmethod
@@ -198,7 +209,9 @@ def cell_starts(env, runs: int, path: Path | None = None) -> P.DistinctStarts:
     starts = P.distinct_starts(runs, keys)
     if path is not None:
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(starts.to_dict(), indent=1), encoding="utf-8")
+        info = env.traffic_info() if hasattr(env, "traffic_info") else {"traffic": "reactive"}
+        tmp.write_text(json.dumps(starts.to_dict() | {"traffic_info": info}, indent=1, default=json_default),
+                       encoding="utf-8")
         tmp.replace(path)
     return starts
 
@@ -243,7 +256,9 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
         with open(path, "a", encoding="utf-8") as fh:  # a row cut by an interrupt: start on a new line
             fh.write("\n")
     n = 0
-    with LocalDrivingEnv(intersection, density=density, seed=spec.seed) as env, open(path, "a", encoding="utf-8") as fh:
+    traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
+    with LocalDrivingEnv(intersection, density=density, seed=spec.seed, **traffic) as env, \
+            open(path, "a", encoding="utf-8") as fh:
         starts = cell_starts(env, spec.runs, starts_path)
         env.prepare(list(starts.episode_seeds))
         policies = {}
@@ -667,7 +682,8 @@ def summarize(df: pd.DataFrame, seed: int = 0, starts: dict | None = None, n_boo
                     continue
                 mode = str(loc["mode"].iloc[0]) if "mode" in loc else "fast"
                 experiment = str(loc["experiment"].iloc[0]) if "experiment" in loc else "hil"
-                row = {"route": int(route), "agent": agent, "density": density, "mode": mode,
+                traffic = str(loc["traffic"].iloc[0]) if "traffic" in loc else "reactive"
+                row = {"route": int(route), "agent": agent, "density": density, "mode": mode, "traffic": traffic,
                        "experiment": experiment, **_compare(loc, conv, rng, n_boot), "censor_cap_s": cap}
                 cells = [_cell_name(int(route), x) for x in (dens if density == "pooled" else [density])]
                 row["duplicates_removed"] = int(sum(starts.get(c, {}).get("duplicates_removed", 0) for c in cells))
@@ -786,7 +802,8 @@ def format_summary(summary: pd.DataFrame, verdict: dict | None = None) -> str:
     if not len(summary):
         return "no local agent / conventional pairs to compare"
     mode = str(summary["mode"].iloc[0])
-    lines = [f"mode: {MODES.get(mode, mode)}",
+    traffic = str(summary["traffic"].iloc[0]) if "traffic" in summary else "reactive"
+    lines = [f"mode: {MODES.get(mode, mode)}; traffic: {TRAFFIC.get(traffic, traffic)}",
              "safety (local vs conventional; 95 % hierarchical bootstrap: training seeds, then paired runs)",
              f"{'route':>5} {'agent':<8} {'density':<8} {'seeds':>5} {'pairs':>5} {'safety %':>8} {'95 % CI':>16} "
              f"{'paper':>6} {'coll/pass l/c':>13} {'diff pp [95 % CI]':>22} {'near/pass l/c':>13} "
