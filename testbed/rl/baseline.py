@@ -365,6 +365,10 @@ class ConventionalPlanner:
         # speed: road and curve limits, then the nearest stop point
         v_target = float(np.interp(s_ego, route.s_m, self._speed_profile))
         horizon = self.horizon_m(v_now)
+        if self.link is not None and not self._committed \
+                and self.s_stop_line_m - s_front <= cfg.decision_distance_m:
+            # before the junction the corridor reaches past its exit, room for the ego included (exit_blocked)
+            horizon = max(horizon, self.s_junction_exit_m + cfg.ego_length_m + cfg.stop_gap_m + 1.0 - s_front)
         s_hit, blocker = self._first_conflict(ego, s_ego, s_front, objects, horizon)
         stop = math.inf
         if blocker >= 0:
@@ -373,6 +377,8 @@ class ConventionalPlanner:
                                                                   dt)
         if rule_stop < stop:
             stop, blocker = rule_stop, rule_obj
+        else:  # an object stops it before the stop line: that is what it waits for
+            rule, rule_link = "", -1
         if cfg.stop_at_end:
             stop = min(stop, route.length_m - s_front)
         if stop < math.inf:
@@ -448,20 +454,17 @@ class ConventionalPlanner:
             else:
                 return dist, "stop_sign", -1, -1
         obj = None if objects is None or len(objects) == 0 else np.asarray(objects, dtype=float)
+        found = None if obj is None or not self.conflicts else self._priority_object(s_ego, v_now, obj)
+        if found is not None:
+            self._gap_accepted = False
+            row, link, rule = found
+            return dist, rule, row, link
+        self._gap_accepted = True
         if blocker >= 0 and obj is not None and s_hit > self.s_stop_line_m \
                 and s_hit - cfg.stop_gap_m - cfg.ego_length_m < self.s_junction_exit_m \
                 and math.hypot(obj[blocker, 7], obj[blocker, 8]) < cfg.stuck_speed_mps:
             return dist, "exit_blocked", blocker, -1
-        if obj is None or not self.conflicts:
-            self._gap_accepted = True
-            return none
-        found = self._priority_object(s_ego, v_now, obj)
-        if found is None:
-            self._gap_accepted = True
-            return none
-        self._gap_accepted = False
-        row, link, rule = found
-        return dist, rule, row, link
+        return none
 
     def _priority_object(self, s_ego: float, v_now: float, obj: np.ndarray) -> tuple[int, int, str] | None:
         """(object row, foe link, rule) of the first object with priority that would be in a conflict
