@@ -1,12 +1,13 @@
 name: intersection-2
 description: >
-  A larger, busier, skewed four-arm junction (route #2): the 40 km/h main road
-  (W-E, two lanes each way, bending 5 deg) is crossed at 105/75 deg by a 30 km/h
-  minor road with two approach lanes. Signalised (actuated): at these flows an
-  unsignalised priority junction starves the minor approaches and gridlocks, and
-  a junction of this size would carry signals in reality. Heavier through
-  traffic, more trucks and buses, fewer pedestrians than at the school.
+  A larger, busier, skewed four-arm junction (route #2): left-hand traffic as in
+  Japan; the 40 km/h main road (W-E, two lanes each way, bending 5 deg) is
+  crossed at 105/75 deg by a 30 km/h minor road with two approach lanes.
+  Unsignalised, as the paper's RSU sites: the main road has priority, the minor
+  road gives way (SUMO priority junction), zebra crossings on all four arms.
+  Heavier and faster through traffic, more trucks and buses than at the school.
 network: intersection-2
+traffic_side: left     # left (the paper's Japanese field; netconvert --lefthand) or right
 
 rsu:
   # SUMO network coordinates; the junction centre is the origin (0, 0)
@@ -21,26 +22,30 @@ traffic:
   horizon_s: 3600.0
   vehicle_mix: {car: 0.78, truck: 0.08, bus: 0.04, motorcycle: 0.10}
   drivers:
+    # jm_timegap_minor_s: gap acceptance when yielding (SUMO jmTimegapMinor, the margin left ahead
+    # of a priority vehicle after crossing its path; SUMO's default is 1 s); impatience grows with
+    # the wait and shrinks the gap a minor-road driver insists on
     careful:    {share: 0.30, speed_factor_mean: 0.95, speed_factor_dev: 0.08, sigma: 0.3, tau_s: 1.3,
-                 action_step_s: 0.3, impatience: 0.0, lc_assertive: 0.8, lc_sublane: 1.0, min_gap_m: 2.5}
+                 action_step_s: 0.3, impatience: 0.2, jm_timegap_minor_s: 1.5, lc_assertive: 0.8, lc_sublane: 1.0,
+                 min_gap_m: 2.5}
     normal:     {share: 0.50, speed_factor_mean: 1.05, speed_factor_dev: 0.10, sigma: 0.5, tau_s: 1.0,
-                 action_step_s: 0.2, impatience: 0.3, jm_ignore_foe_prob: 0.0, lc_assertive: 1.2, lc_sublane: 1.5,
-                 min_gap_m: 2.0}
+                 action_step_s: 0.2, impatience: 0.4, jm_ignore_foe_prob: 0.0, jm_timegap_minor_s: 1.2,
+                 lc_assertive: 1.2, lc_sublane: 1.5, min_gap_m: 2.0}
     aggressive: {share: 0.20, speed_factor_mean: 1.15, speed_factor_dev: 0.10, sigma: 0.7, tau_s: 0.7,
-                 action_step_s: 0.2, impatience: 0.7, jm_ignore_foe_prob: 0.05, lc_assertive: 2.0, lc_sublane: 2.0,
-                 lc_pushy: 0.4, min_gap_m: 1.5}
+                 action_step_s: 0.2, impatience: 0.7, jm_ignore_foe_prob: 0.05, jm_timegap_minor_s: 0.8,
+                 lc_assertive: 2.0, lc_sublane: 2.0, lc_pushy: 0.4, min_gap_m: 1.5}
   cyclist: {speed_factor_mean: 0.85, speed_factor_dev: 0.12, max_speed_mps: 7.0, sigma: 0.5, tau_s: 1.0,
             action_step_s: 0.3}
   pedestrian: {speed_mps: 1.35, speed_dev: 0.15, jm_crossing_gap_m: 10.0, near_junction_m: 30.0}
   approaches:
     W2C: {share: 0.34, straight: 0.70, left: 0.15, right: 0.15}
     E2C: {share: 0.34, straight: 0.70, left: 0.15, right: 0.15}
-    N2C: {share: 0.16, straight: 0.40, left: 0.30, right: 0.30}
-    S2C: {share: 0.16, straight: 0.40, left: 0.30, right: 0.30}
+    N2C: {share: 0.14, straight: 0.45, left: 0.35, right: 0.20}
+    S2C: {share: 0.14, straight: 0.45, left: 0.35, right: 0.20}
   densities:
     low:    {vehicles_per_h: 200, cyclists_per_h: 15, pedestrians_per_h: 30}
-    middle: {vehicles_per_h: 600, cyclists_per_h: 40, pedestrians_per_h: 90}
-    high:   {vehicles_per_h: 1300, cyclists_per_h: 80, pedestrians_per_h: 200}
+    middle: {vehicles_per_h: 600, cyclists_per_h: 50, pedestrians_per_h: 300}
+    high:   {vehicles_per_h: 800, cyclists_per_h: 80, pedestrians_per_h: 700}
   mixed: {block_s: 300.0, cycle: [low, middle, high]}
 
 # RSU perception (testbed/twin/perception.py; docs/twin.md "RSU perception"). Roadside

@@ -1,13 +1,22 @@
 """The twin's SUMO networks: plain XML sources in the repo, built with netconvert on first use.
 
 Each intersection is a folder under ``testbed/twin/networks/<name>/`` holding plain
-XML (``*.nod.xml``, ``*.edg.xml``, ``*.con.xml`` with the crossings) and a netconvert
-configuration ``build.netccfg``. ``build_network(name)`` runs
-``netconvert -c build.netccfg`` once and keeps the result in a cache folder keyed by
-a hash of every source file and the SUMO version::
+XML (``*.nod.xml``, ``*.edg.xml``, the connections and crossings) and a netconvert
+configuration ``build.netccfg``. ``build_network(name, traffic_side)`` runs
+``netconvert -c build.netccfg`` once per traffic side and keeps the result in a cache
+folder keyed by the side and a hash of every source file and the SUMO version::
 
-    $LDT_CACHE_DIR/networks/<name>-<hash>/<name>.net.xml     (LDT_CACHE_DIR defaults
-                                                              to ~/.cache/ldt-testbed)
+    $LDT_CACHE_DIR/networks/<name>-<side>-<hash>/<name>.net.xml   (LDT_CACHE_DIR defaults
+                                                                    to ~/.cache/ldt-testbed)
+
+Traffic side. ``left`` (the default: the paper's field is in Japan) adds netconvert's
+``--lefthand``: the same nodes and edges, every road mirrored so that vehicles keep
+left. Lane 0 is still the kerbside lane (the sidewalk in every twin network), so on a
+left-hand road lane 0 lies on the left. The connections file names lanes by index, and
+which lane turns to the near side differs between the sides, so a network may hold one
+connections file per side, ``connections.<side>.con.xml``; the chosen one replaces the
+configuration's ``connection-files``. Without them the configuration's own file serves
+both sides (intersection #1: one road lane each way).
 
 A build writes to a temporary file in that folder and renames it into place, so two
 processes building at once both end with the same complete file. The built
@@ -31,6 +40,9 @@ from testbed.errors import UserError
 
 NETWORKS_DIR = Path(__file__).resolve().parent / "networks"
 CONFIG_NAME = "build.netccfg"
+#: which side of the road vehicles keep to; ``left`` is the paper's (Japanese) setting
+TRAFFIC_SIDES = ("left", "right")
+DEFAULT_TRAFFIC_SIDE = "left"
 
 
 class NetworkError(UserError):
@@ -66,31 +78,56 @@ def sumo_version() -> str:
         return (out.stdout.splitlines() or ["unknown"])[0].strip()
 
 
-def source_hash(name: str) -> str:
-    """Hash of every file of the network's source folder (names and bytes) and the SUMO version."""
+def check_side(traffic_side: str) -> str:
+    if traffic_side not in TRAFFIC_SIDES:
+        raise NetworkError(f"traffic side {traffic_side!r} is not allowed; allowed: {', '.join(TRAFFIC_SIDES)}")
+    return traffic_side
+
+
+def side_connections(name: str, traffic_side: str) -> Path | None:
+    """The side's own connections file (``connections.<side>.con.xml``), or None: the configuration's."""
+    path = source_dir(name) / f"connections.{check_side(traffic_side)}.con.xml"
+    return path if path.is_file() else None
+
+
+def source_hash(name: str, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> str:
+    """Hash of the traffic side, every file of the network's source folder (names and bytes) and the
+    SUMO version."""
     digest = hashlib.sha256()
     digest.update(sumo_version().encode())
+    digest.update(b"\0side=" + check_side(traffic_side).encode())
     for path in sorted(p for p in source_dir(name).rglob("*") if p.is_file()):
         digest.update(b"\0" + str(path.relative_to(source_dir(name))).encode() + b"\0")
         digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
 
-def cached_network_path(name: str) -> Path:
-    return cache_root() / f"{name}-{source_hash(name)}" / f"{name}.net.xml"
+def cached_network_path(name: str, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> Path:
+    side = check_side(traffic_side)
+    return cache_root() / f"{name}-{side}-{source_hash(name, side)}" / f"{name}.net.xml"
 
 
-def build_network(name: str) -> Path:
-    """Path of the built ``.net.xml`` of network ``name``; runs netconvert only when not cached."""
-    target = cached_network_path(name)
+def netconvert_command(name: str, traffic_side: str, output: Path) -> list[str]:
+    """The netconvert command line that builds ``name`` for ``traffic_side`` into ``output``."""
+    cmd = ["netconvert", "-c", str(source_dir(name) / CONFIG_NAME), "--output-file", str(output),
+           "--no-warnings", "true", "--lefthand", "true" if check_side(traffic_side) == "left" else "false"]
+    connections = side_connections(name, traffic_side)
+    if connections is not None:
+        cmd += ["--connection-files", str(connections)]
+    return cmd
+
+
+def build_network(name: str, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> Path:
+    """Path of the built ``.net.xml`` of network ``name`` driven on ``traffic_side``; runs netconvert
+    only when not cached (each side has its own cache entry, so both coexist)."""
+    target = cached_network_path(name, traffic_side)
     if target.is_file():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", suffix=".net.xml.tmp", dir=target.parent)
     os.close(fd)
     tmp = Path(tmp_name)
-    cmd = ["netconvert", "-c", str(source_dir(name) / CONFIG_NAME), "--output-file", str(tmp),
-           "--no-warnings", "true"]
+    cmd = netconvert_command(name, traffic_side, tmp)
     try:
         try:
             result = subprocess.run(cmd, capture_output=True, text=True, check=False)

@@ -6,12 +6,20 @@ A profile has these top-level keys, each validated with ``testbed.config.Reader`
     name: intersection-1
     description: free text
     network: intersection-1          # folder under testbed/twin/networks/
+    traffic_side: left               # left (default, the paper's Japan) or right; netconvert --lefthand
     rsu: {x_m, y_m, sensor_range_m, area_radius_m}
     traffic: {...}                   # see parse_traffic below, and the shipped profiles
     perception: {...}                # optional; parsed by testbed.twin.perception
 
 RSU coordinates are SUMO network coordinates; offset normalisation is off in every
 network build, so the junction centre node is the origin (0, 0).
+
+A variant profile names a ``base`` profile and overrides some of its keys (mappings are
+merged key by key, anything else replaced), with a ``variant`` label that says what it
+changes, e.g. ``profiles/twin/intersection-1.parked-long.yaml`` (the long-parked car):
+``base: intersection-1``, ``variant: parked-long``, ``traffic: {parked: {duration_s: ...}}``.
+The merged profile is validated as a whole, and its ``name`` stays the base's
+intersection (``intersection-1``): it is the same junction in another scenario.
 
 Demand (``generate_demand``) is drawn with a numpy Generator seeded by the run's seed:
 Poisson arrivals of motor vehicles, cyclists and pedestrians at the rates of the asked
@@ -32,6 +40,7 @@ import numpy as np
 
 from testbed.config import Reader, read_yaml, resolve_profile
 from testbed.errors import ProfileError
+from testbed.twin.network import DEFAULT_TRAFFIC_SIDE, TRAFFIC_SIDES
 
 DENSITY_LEVELS = ("low", "middle", "high")
 DENSITIES = DENSITY_LEVELS + ("mixed",)
@@ -40,12 +49,12 @@ VEHICLE_CLASSES = ("car", "truck", "bus", "motorcycle")
 #: SUMO connection directions (sumolib / net.xml ``dir``) as the twin's movements; 't' (U-turn) is not used
 SUMO_DIR_TO_MOVEMENT = {"s": "straight", "l": "left", "L": "left", "r": "right", "R": "right"}
 
-TOP_KEYS = ("name", "description", "network", "rsu", "traffic", "perception")
+TOP_KEYS = ("name", "description", "network", "traffic_side", "variant", "base", "rsu", "traffic", "perception")
 RSU_KEYS = ("x_m", "y_m", "sensor_range_m", "area_radius_m")
 TRAFFIC_KEYS = ("lateral_resolution_m", "warmup_s", "horizon_s", "vehicle_mix", "drivers", "cyclist", "pedestrian",
                 "approaches", "densities", "mixed", "parked")
 DRIVER_KEYS = ("share", "speed_factor_mean", "speed_factor_dev", "sigma", "tau_s", "action_step_s", "impatience",
-               "jm_ignore_foe_prob", "lc_assertive", "lc_sublane", "lc_pushy", "min_gap_m")
+               "jm_ignore_foe_prob", "jm_ignore_foe_speed_mps", "jm_timegap_minor_s", "time_to_impatience_s", "lc_assertive", "lc_sublane", "lc_pushy", "min_gap_m")
 CYCLIST_KEYS = ("speed_factor_mean", "speed_factor_dev", "max_speed_mps", "sigma", "tau_s", "action_step_s",
                 "jm_ignore_foe_prob")
 PEDESTRIAN_KEYS = ("speed_mps", "speed_dev", "jm_crossing_gap_m", "near_junction_m")
@@ -88,6 +97,16 @@ class DriverSpec:
     action_step_s: float = 0.2
     impatience: float = 0.0
     jm_ignore_foe_prob: float = 0.0
+    #: the foes ``jm_ignore_foe_prob`` applies to: those slower than this (SUMO's jmIgnoreFoeSpeed);
+    #: at walking pace and below it is a driver crossing in front of a standing queue
+    jm_ignore_foe_speed_mps: float = 3.0
+    #: gap acceptance on a minor link (SUMO's jmTimegapMinor): the time gap a yielding driver
+    #: leaves to a priority foe after passing its conflict point; None: max(0.5, 1 - impatience)
+    jm_timegap_minor_s: float | None = None
+    #: seconds of waiting after which the driver's impatience has grown by 1 (SUMO's
+    #: timeToImpatience, default 180 s): an impatient driver assumes priority foes will brake
+    #: for it, so a long wait ends by forcing a gap as humans do
+    time_to_impatience_s: float = 180.0
     lc_assertive: float = 1.0
     lc_sublane: float = 1.0
     lc_pushy: float = 0.0
@@ -166,6 +185,11 @@ class TwinProfile:
     perception: Any = None
     source: str = "<memory>"
     raw_perception: Any = field(default=None, repr=False)
+    #: which side vehicles keep to: ``left`` (the paper's setting) or ``right``; the network is
+    #: built for it (``build_network(profile.network, profile.traffic_side)``)
+    traffic_side: str = DEFAULT_TRAFFIC_SIDE
+    #: the scenario label of a variant profile (``parked-long``); "" for a shipped base profile
+    variant: str = ""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -204,6 +228,11 @@ def _parse_driver(r: Reader) -> DriverSpec:
         action_step_s=r.number("action_step_s", d.action_step_s, minimum=0.1, maximum=2.0),
         impatience=r.number("impatience", d.impatience, minimum=0.0, maximum=1.0),
         jm_ignore_foe_prob=r.number("jm_ignore_foe_prob", d.jm_ignore_foe_prob, minimum=0.0, maximum=1.0),
+        jm_ignore_foe_speed_mps=r.number("jm_ignore_foe_speed_mps", d.jm_ignore_foe_speed_mps, minimum=0.0,
+                                         maximum=20.0),
+        jm_timegap_minor_s=(r.number("jm_timegap_minor_s", 1.0, minimum=0.0, maximum=10.0)
+                            if r.has("jm_timegap_minor_s") else None),
+        time_to_impatience_s=r.number("time_to_impatience_s", d.time_to_impatience_s, minimum=1.0, maximum=3600.0),
         lc_assertive=r.number("lc_assertive", d.lc_assertive, minimum=0.1, maximum=10.0),
         lc_sublane=r.number("lc_sublane", d.lc_sublane, minimum=0.0, maximum=10.0),
         lc_pushy=r.number("lc_pushy", d.lc_pushy, minimum=0.0, maximum=1.0),
@@ -325,9 +354,13 @@ def parse_traffic(r: Reader) -> TrafficSpec:
 
 def parse_twin_profile(data: Any, source: str = "<memory>") -> TwinProfile:
     r = Reader(source, "", data)
+    if r.has("base"):
+        r.fail("base", "is resolved by load_twin_profile (a variant profile's file); parse the merged data")
     name = r.text("name", required=True)
     description = r.text("description", "")
     network = r.text("network", required=True)
+    traffic_side = r.choice("traffic_side", DEFAULT_TRAFFIC_SIDE, TRAFFIC_SIDES)
+    variant = r.text("variant", "")
     from testbed.twin.network import available_networks
 
     if network not in available_networks():
@@ -347,7 +380,8 @@ def parse_twin_profile(data: Any, source: str = "<memory>") -> TwinProfile:
     traffic = parse_traffic(r.sub("traffic"))
     raw_perception = r.raw("perception") if r.has("perception") else None
     r.finish(TOP_KEYS)
-    profile = TwinProfile(name, description, network, rsu, traffic, None, source, raw_perception)
+    profile = TwinProfile(name, description, network, rsu, traffic, None, source, raw_perception, traffic_side,
+                          variant)
     profile.perception = _parse_perception(raw_perception, source, rsu.sensor_range_m)
     return profile
 
@@ -366,10 +400,39 @@ def _parse_perception(raw: Any, source: str, sensor_range_m: float) -> Any:
     return parse_perception(data, source=source, path="perception")
 
 
-def load_twin_profile(name_or_path: str | Path) -> TwinProfile:
-    """Load and validate a twin profile by bare name (``intersection-1``, looked up in profiles/twin/) or path."""
+def merge_profile_data(base: Any, override: Any) -> Any:
+    """``override`` laid over ``base``: mappings merged key by key, anything else replaced."""
+    if isinstance(base, dict) and isinstance(override, dict):
+        out = dict(base)
+        for key, value in override.items():
+            out[key] = merge_profile_data(base[key], value) if key in base else value
+        return out
+    return override
+
+
+def read_twin_profile_data(name_or_path: str | Path, _seen: tuple[str, ...] = ()) -> tuple[Any, Path]:
+    """The profile's data with its ``base`` chain merged in (a variant over its base), and its path."""
     path = resolve_profile(name_or_path, "twin", "twin profile")
-    return parse_twin_profile(read_yaml(path), source=str(path))
+    data = read_yaml(path)
+    if not isinstance(data, dict) or "base" not in data:
+        return data, path
+    base = data["base"]
+    if not isinstance(base, str) or not base:
+        raise ProfileError(str(path), "base", f"expected a twin profile name or path, got {base!r}")
+    if str(path.resolve()) in _seen or len(_seen) >= 4:
+        raise ProfileError(str(path), "base", "profiles base on each other in a loop (or deeper than 4)")
+    base_data, _ = read_twin_profile_data(base, _seen + (str(path.resolve()),))
+    if not isinstance(base_data, dict):
+        raise ProfileError(str(path), "base", f"{base!r} is not a mapping")
+    variant = {k: v for k, v in data.items() if k != "base"}
+    return merge_profile_data({k: v for k, v in base_data.items() if k != "variant"}, variant), path
+
+
+def load_twin_profile(name_or_path: str | Path) -> TwinProfile:
+    """Load and validate a twin profile by bare name (``intersection-1``, looked up in profiles/twin/) or path;
+    a variant (``intersection-1.parked-long``) is merged over its ``base`` first."""
+    data, path = read_twin_profile_data(name_or_path)
+    return parse_twin_profile(data, source=str(path))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -464,10 +527,12 @@ def _vtypes(spec: TrafficSpec) -> list[str]:
             extra = dict(
                 speedFactor=f"normc({_fmt(d.speed_factor_mean)},{_fmt(d.speed_factor_dev)},{_fmt(lo)},{_fmt(hi)})",
                 sigma=d.sigma, tau=d.tau_s, actionStepLength=d.action_step_s, impatience=d.impatience,
-                jmIgnoreFoeProb=d.jm_ignore_foe_prob, jmIgnoreFoeSpeed=3.0, lcAssertive=d.lc_assertive,
+                jmIgnoreFoeProb=d.jm_ignore_foe_prob, jmIgnoreFoeSpeed=d.jm_ignore_foe_speed_mps, lcAssertive=d.lc_assertive,
                 lcSublane=d.lc_sublane * (2.0 if cls == "motorcycle" else 1.0), lcPushy=d.lc_pushy,
                 minGap=d.min_gap_m if cls != "motorcycle" else min(d.min_gap_m, 1.5), lcSpeedGain=1.0,
-                jmTimegapMinor=max(0.5, 1.0 - d.impatience),
+                jmTimegapMinor=(d.jm_timegap_minor_s if d.jm_timegap_minor_s is not None
+                                else max(0.5, 1.0 - d.impatience)),
+                timeToImpatience=d.time_to_impatience_s,
             )
             out.append(vtype_xml(f"{cls}.{style}", cls, extra))
     c = spec.cyclist

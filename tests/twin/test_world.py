@@ -61,7 +61,7 @@ def test_the_two_networks_differ():
         gaps = [(b - a) for a, b in zip(bearings, bearings[1:] + [bearings[0] + 360])]
         info[n] = dict(type=centre.getType(), lanes=road_lanes, gaps=gaps,
                        speed=max(e.getSpeed() for e in centre.getIncoming()))
-    assert info[1]["type"] == "priority_stop" and info[2]["type"] == "traffic_light"
+    assert info[1]["type"] == "priority_stop" and info[2]["type"] == "priority"  # both unsignalised
     assert info[1]["lanes"] == [1, 1, 1, 1] and info[2]["lanes"] == [2, 2, 2, 2]
     assert all(abs(g - 90) < 1 for g in info[1]["gaps"])  # orthogonal
     assert max(abs(g - 90) for g in info[2]["gaps"]) > 10  # skewed
@@ -137,21 +137,24 @@ def test_every_movement_appears_and_true_direction_matches_route(intersection):
 
 
 def test_pedestrians_cyclists_and_parked_vehicle_at_intersection_1():
-    with SumoWorld(1, "middle", seed=2, end_s=200) as w:
+    with SumoWorld(1, "middle", seed=2, end_s=300) as w:
         rx, ry = w.intersection.rsu_xy
-        peds_in_area = bikes = parked_frames = 0
+        peds_in_area = bikes = parked_frames = run = longest_run = 0
         parked_xy = None
         behind: dict[str, float] = {}
         passed = []
-        for _ in range(2000):
+        for _ in range(3000):
             f = w.step()
             inside = (f.x - w.intersection.centre_rsu[0]) ** 2 + (f.y - w.intersection.centre_rsu[1]) ** 2 < 100
             peds_in_area += int(np.any(inside & (f.category == CATEGORY_CODE["pedestrian"])))
             bikes += int(np.any(f.category == CATEGORY_CODE["bicycle"]))
             if not f.parked.any():
                 behind.clear()
+                run = 0
                 continue
             parked_frames += 1
+            run += 1
+            longest_run = max(longest_run, run)
             k = int(np.flatnonzero(f.parked)[0])
             assert f.sumo_id[k].startswith("parked.") and f.v[k] < 0.01
             assert f.true_direction[k] == DIRECTION_CODE["unknown"]
@@ -166,17 +169,20 @@ def test_pedestrians_cyclists_and_parked_vehicle_at_intersection_1():
                     passed.append(sid)
                     behind.pop(sid)
                 elif sid in behind and abs(x - parked_xy[0]) < 1:
-                    # alongside the stopped car: swerved left by at least its width
-                    assert y - parked_xy[1] > 1.8, (sid, y, parked_xy)
+                    # alongside the stopped car: swerved away from the kerb (north of the centreline in
+                    # left-hand traffic, south in right-hand) by at least its width
+                    assert (parked_xy[1] - y) * math.copysign(1.0, parked_xy[1]) > 1.8, (sid, y, parked_xy)
         assert peds_in_area > 100 and bikes > 100
-        assert parked_frames > 1000 and parked_xy is not None
+        # a drop-off: stops of 10-40 s (the profile's duration_s), then the car drives on
+        assert parked_frames > 300 and parked_xy is not None and longest_run <= 401
         assert 18 < parked_xy[0] < 27  # just past the junction on C2E
-        assert len(passed) >= 3
+        assert len(passed) >= 2
 
 
 def test_yaw_and_velocity_conventions():
     with SumoWorld(1, "middle", seed=1, end_s=200) as w:
         rx, ry = w.intersection.rsu_xy
+        keep = 1.0 if w.profile.traffic_side == "left" else -1.0  # the side of the centreline lanes lie on
         prev = None
         east, north, checked = [], [], 0
         for _ in range(1500):
@@ -185,9 +191,9 @@ def test_yaw_and_velocity_conventions():
                 if not sid.startswith("veh.") or f.v[i] < 2:
                     continue
                 x, y = f.x[i] + rx, f.y[i] + ry
-                if x < -20 and -3.5 < y < 0:  # on W2C, heading east
+                if x < -20 and 0 < keep * y < 3.5:  # on W2C, heading east
                     east.append(f.yaw[i])
-                if y < -20 and 0 < x < 3.5:  # on S2C, heading north
+                if y < -20 and 0 < -keep * x < 3.5:  # on S2C, heading north
                     north.append(f.yaw[i])
                 if prev is not None and sid in prev and abs(f.v_lat[i]) < 0.05:
                     j = prev[sid]

@@ -1,0 +1,30 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- Intersection #2 lane use, left-hand traffic (netconvert lefthand; lane 0, the sidewalk,
+     and lane 1 lie on the left, at the kerb). Main approaches: kerbside lane 1 straight +
+     left (the near-side turn), inner lane 2 straight + right (the far-side turn, across the
+     oncoming main road). Minor approaches: lane 1 straight + left, lane 2 right only.
+     No U-turns. Unsignalised: zebra crossings on all four arms (drivers yield). -->
+<connections>
+    <connection from="W2C" to="C2E" fromLane="1" toLane="1"/>
+    <connection from="W2C" to="C2E" fromLane="2" toLane="2"/>
+    <connection from="W2C" to="C2N" fromLane="1" toLane="1"/>
+    <connection from="W2C" to="C2S" fromLane="2" toLane="1"/>
+
+    <connection from="E2C" to="C2W" fromLane="1" toLane="1"/>
+    <connection from="E2C" to="C2W" fromLane="2" toLane="2"/>
+    <connection from="E2C" to="C2S" fromLane="1" toLane="1"/>
+    <connection from="E2C" to="C2N" fromLane="2" toLane="1"/>
+
+    <connection from="N2C" to="C2S" fromLane="1" toLane="1"/>
+    <connection from="N2C" to="C2E" fromLane="1" toLane="1"/>
+    <connection from="N2C" to="C2W" fromLane="2" toLane="2"/>
+
+    <connection from="S2C" to="C2N" fromLane="1" toLane="1"/>
+    <connection from="S2C" to="C2W" fromLane="1" toLane="1"/>
+    <connection from="S2C" to="C2E" fromLane="2" toLane="2"/>
+
+    <crossing node="C" edges="N2C C2N" priority="1" width="4.0"/>
+    <crossing node="C" edges="E2C C2E" priority="1" width="4.0"/>
+    <crossing node="C" edges="S2C C2S" priority="1" width="4.0"/>
+    <crossing node="C" edges="W2C C2W" priority="1" width="4.0"/>
+</connections>
