@@ -24,7 +24,16 @@ def _add_network_args(parser: argparse.ArgumentParser) -> None:
                         "bundle)")
 
 
+def _add_eval_seed_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--eval-seed", type=int, default=0, metavar="SEED",
+                        help="world (traffic) seed of the closed-loop evaluation and of the seed selection, 0-999 "
+                        "(default 0; seeds from 1000 on are the HiL matrix's); recorded in run.json, every curve row "
+                        "and the bundle manifest")
+
+
 def register(groups: argparse._SubParsersAction) -> None:
+    from testbed.rl.sweep import DEFAULT_LAMBDAS
+
     agents = groups.add_parser("agents", help="local driving agents: datasets, TD3+BC training, evaluation, bundles",
                                description="Local driving agents learned offline (TD3+BC) from the human driving "
                                "an RSU recorded, evaluated in closed loop in the SUMO twin.")
@@ -54,12 +63,14 @@ def register(groups: argparse._SubParsersAction) -> None:
                     "the normalized form")
     tr.add_argument("--form", choices=("raw", "normalized"), default="raw",
                     help="raw: the paper's eq. 9 as printed (default); normalized: Fujimoto and Gu's lambda / mean|Q|")
-    tr.add_argument("--seeds", default="1", help="number of seeds, or a comma-separated list (default 1)")
+    tr.add_argument("--seeds", default="10", help="number of seeds, or a comma-separated list (default 10, the "
+                    "paper's)")
     tr.add_argument("--steps", type=int, default=20000)
     tr.add_argument("--eval-every", type=int, default=400)
     tr.add_argument("--episodes", type=int, default=5, help="closed-loop episodes per evaluation (default 5)")
     tr.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
     tr.add_argument("--jobs", type=int, default=2, help="seeds trained side by side (default 2)")
+    _add_eval_seed_arg(tr)
     tr.add_argument("--out", required=True, help="bundle folder, e.g. agents/intersection-1-right")
     tr.add_argument("--runs", help="where the per-seed runs go (default runs/agents/<bundle name>)")
     _add_network_args(tr)
@@ -69,19 +80,33 @@ def register(groups: argparse._SubParsersAction) -> None:
                         description="Train every (lambda, seed) with closed-loop evaluation, resumable, and "
                         "plot the mean normalized reward per lambda with its 95 %% interval.")
     sw.add_argument("dataset")
-    sw.add_argument("--lambdas", default="0.05,0.1,0.5,1,2.5")
+    sw.add_argument("--lambdas", default=",".join(f"{x:g}" for x in DEFAULT_LAMBDAS),
+                    help="the lambda grid (default: around the paper's 0.05 and 0.5, and TD3+BC's 2.5)")
     sw.add_argument("--seeds", default="10", help="number of seeds, or a comma-separated list (default 10)")
     sw.add_argument("--steps", type=int, default=20000)
     sw.add_argument("--eval-every", type=int, default=400)
     sw.add_argument("--episodes", type=int, default=5)
     sw.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
-    sw.add_argument("--form", choices=("raw", "normalized"), default="raw",
-                    help="raw: the paper's eq. 9 as printed (default); normalized: lambda / mean|Q|")
+    sw.add_argument("--form", default="raw,normalized",
+                    help="raw (the paper's eq. 9 as printed), normalized (lambda / mean|Q|), or both comma-separated "
+                    "(default: both, into OUT/raw and OUT/normalized, with the lambda selection and Fig. 7 of both)")
     sw.add_argument("--jobs", type=int, default=2)
+    _add_eval_seed_arg(sw)
     _add_network_args(sw)
     sw.add_argument("--out", required=True, help="sweep folder (runs, sweep_curves.csv, sweep_summary.csv, sweep.png)")
     sw.add_argument("--json", action="store_true")
     sw.set_defaults(handler=cmd_sweep)
+
+    sel = sub.add_parser("select-lambda", help="lambda per intersection from finished sweeps, beside the paper's; "
+                         "Fig. 7 with both forms", description="Read finished sweeps (one folder per intersection, "
+                         "each holding one form or raw/ and normalized/), select the lambda of the highest converged "
+                         "normalized reward per intersection and form, and write lambda_selection.csv / .md (beside "
+                         "the paper's 0.05 at #1 and 0.5 at #2) and fig7.png (one row per intersection, raw and "
+                         "normalized side by side).")
+    sel.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep folders (ldt agents sweep --out)")
+    sel.add_argument("--out", required=True, help="folder for lambda_selection.csv, lambda_selection.md, fig7.png")
+    sel.add_argument("--json", action="store_true")
+    sel.set_defaults(handler=cmd_select_lambda)
 
     ev = sub.add_parser("eval", help="drive an agent (or the conventional planner) through the twin in closed loop",
                         description="Closed-loop episodes in the SUMO twin: normalized reward, safety, travel time, "
@@ -230,7 +255,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     spec = SweepSpec(dataset=args.dataset, out_dir=str(runs), lambdas=(args.lambda_,), seeds=seeds_of(args.seeds),
                      steps=args.steps, eval_every=args.eval_every, episodes=args.episodes, density=args.density,
                      form=args.form, jobs=args.jobs, hidden_sizes=hidden, engine=args.engine,
-                     **widths)
+                     eval_world_seed=args.eval_seed, **widths)
     summary = run_sweep(spec, progress=True)
     curves = collect_curves(spec)
     best_seed, per_seed = choose_seed(curves, args.lambda_)  # fewest collisions, then reward
@@ -251,7 +276,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     selection = {"bundle": str(out), "best_seed": best_seed, "lambda": args.lambda_, "form": args.form,
                  "hidden_sizes": list(hidden), "critic_hidden_sizes": list(critic or hidden), "engine": args.engine,
                  "chosen_by": "fewest converged collisions per episode, then converged normalized reward "
-                 "(the sweep's evaluation episodes)",
+                 "(the sweep's evaluation episodes)", "evaluation_seeds": spec.evaluation_seeds(),
                  "final_normalized_reward_per_seed": {int(k): float(v) for k, v in last.items()},
                  "final_collisions_per_seed": {int(k): float(v) for k, v in per_seed["collisions"].items()},
                  "runs": str(runs)}
@@ -266,33 +291,54 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from testbed.rl.sweep import SweepSpec, final_table, parse_floats, run_sweep, seeds_of
+    from testbed.rl.sweep import (
+        SweepSpec,
+        _read_sweep,
+        form_specs,
+        parse_floats,
+        plan_sweep,
+        run_form_sweeps,
+        seeds_of,
+        select_lambda,
+        selection_markdown,
+    )
 
     hidden, critic = network_widths_of(args)  # a bad --hidden is refused before any folder is made
     widths = _spec_widths(critic)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    forms = [f.strip() for f in args.form.split(",") if f.strip()]
     spec = SweepSpec(dataset=args.dataset, out_dir=str(out), lambdas=parse_floats(args.lambdas, "--lambdas"),
                      seeds=seeds_of(args.seeds), steps=args.steps, eval_every=args.eval_every, episodes=args.episodes,
-                     density=args.density, form=args.form, jobs=args.jobs, hidden_sizes=hidden,
-                     engine=args.engine, **widths)
-    summary = run_sweep(spec, progress=not args.json)
-    table = final_table(summary)
+                     density=args.density, form=forms[0] if forms else "raw", jobs=args.jobs, hidden_sizes=hidden,
+                     engine=args.engine, eval_world_seed=args.eval_seed, **widths)
+    specs = form_specs(spec, forms)  # a bad --form is refused before any folder is made
+    plan_sweep(spec)  # and so are bad lambdas, seeds, --eval-seed
+    out.mkdir(parents=True, exist_ok=True)
+    rows = run_form_sweeps(spec, forms, progress=not args.json)
     if args.json:
-        print(json.dumps({"out": str(out), "form": args.form, "engine": args.engine,
-                          "final": table.to_dict(orient="records")}, indent=2))
+        tables = {}
+        for sp in specs:
+            tables[sp.form] = select_lambda(_read_sweep(sp.out_dir)[1])[1].reset_index().to_dict(orient="records")
+        print(json.dumps({"out": str(out), "forms": [sp.form for sp in specs], "engine": args.engine,
+                          "selection": rows, "per_lambda": tables}, indent=2, default=str))
         return 0
-    from rich.console import Console
-    from rich.table import Table
+    print(selection_markdown(rows), end="")
+    print(f"wrote {out / 'lambda_selection.csv'}, {out / 'lambda_selection.md'}, {out / 'fig7.png'}; per form "
+          f"sweep.png, sweep_summary.csv, sweep_curves.csv in {', '.join(sp.out_dir for sp in specs)}")
+    return 0
 
-    t = Table(title=f"lambda sweep ({args.form} form): converged normalized reward (last 5 points), 95 % interval")
-    for col in ("lambda", "seeds", "mean", "95 % interval"):
-        t.add_column(col, justify="right")
-    for r in table.to_dict(orient="records"):
-        t.add_row(f"{r['lambda']:g}", str(r["seeds"]), f"{r['final_mean']:.4f}",
-                  f"[{r['final_ci95_low']:.4f}, {r['final_ci95_high']:.4f}]")
-    Console().print(t)
-    print(f"wrote {out / 'sweep.png'}, {out / 'sweep_summary.csv'}, {out / 'sweep_curves.csv'}")
+
+def cmd_select_lambda(args: argparse.Namespace) -> int:
+    from testbed.rl.sweep import selection_markdown, selection_rows, sweep_folders, write_selection
+
+    folders = [f for s in args.sweeps for f in sweep_folders(s)]
+    rows = selection_rows(folders)
+    paths = write_selection(rows, Path(args.out), folders)
+    if args.json:
+        print(json.dumps({"selection": rows, "files": {k: str(v) for k, v in paths.items()}}, indent=2, default=str))
+    else:
+        print(selection_markdown(rows), end="")
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
 
 

@@ -91,6 +91,9 @@ CONDITION_COLUMNS = ("time_of_day", "weather")
 CONDITION_PREFIX = "condition_"
 #: a track drove out when it ended within this of the sensor range's edge (m), moving out
 DEFAULT_EXIT_MARGIN_M = 5.0
+#: simulated logs recorded with a world seed from here on are the HiL matrix's traffic, never training data
+#: (the same limit as testbed.rl.sweep.TRAINING_WORLD_SEED_LIMIT and testbed.drive.protocol.HIL_SEED_MIN)
+TRAINING_WORLD_SEED_LIMIT = 1000
 
 #: every array of a dataset file: (dtype, shape after N)
 ARRAYS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
@@ -445,11 +448,19 @@ def build_dataset(
     sensor_range = float(sensor_range_m) if sensor_range_m is not None else profile_range
     wanted = _condition_filter(conditions)
     logs_in = _read_logs(logs)
+    world_seeds: list[int] = []
     for i, log in enumerate(logs_in):
+        where = log.source["path"] or f"log {i} (DataFrame)"
         at = log.source["metadata"].get("intersection")
         if at is not None and at != name:
-            where = log.source["path"] or f"log {i} (DataFrame)"
             raise UserError(f"{where}: recorded at {at}, not {name}; build one dataset per intersection")
+        seed = log.source["metadata"].get("seed")
+        if isinstance(seed, int) and not isinstance(seed, bool):
+            if not 0 <= seed < TRAINING_WORLD_SEED_LIMIT:
+                raise UserError(f"{where}: recorded with world seed {seed}; training data uses world seeds "
+                                f"0..{TRAINING_WORLD_SEED_LIMIT - 1} (seeds from {TRAINING_WORLD_SEED_LIMIT} on are "
+                                "the HiL matrix's traffic)")
+            world_seeds.append(seed)
 
     traffic_side = _traffic_side_of(resolved)
     cfg.check_traffic_side(traffic_side, f"reward profile (for {name}, {traffic_side}-hand traffic)")
@@ -510,6 +521,7 @@ def build_dataset(
         "conditions": {k: list(v) for k, v in wanted.items()},
         "condition_columns": cond_cols,
         "sources": [log.source for log in logs_in],
+        "world_seeds": sorted(set(world_seeds)),
         "reward": cfg.to_dict(),
         "reward_on": "o_{t+1}: the reward of a transition is that of the state the action led to",
         "reward_terms": list(REWARD_TERMS),

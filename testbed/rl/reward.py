@@ -153,8 +153,8 @@ def reward_problem(values: Mapping[str, Any], traffic_side: str | None = None) -
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """The reward's weights and limits (defaults: ``profiles/rl/reward.yaml``; the paper gives no numbers
-    for alpha and beta, only the beta orderings)."""
+    """The reward's weights and limits (defaults: ``profiles/rl/reward.yaml``'s, but v_max, which the
+    profile takes from the route; the paper gives no numbers for alpha and beta, only the beta orderings)."""
 
     #: weight of r_safety (safety first: half of the total weight)
     alpha_safety: float = 0.5
@@ -170,8 +170,9 @@ class RewardConfig:
     beta_right: tuple[float, float, float] = (0.2, 0.3, 0.5)
     #: TTC threshold, s (the paper: 3 s, Japanese traffic rule)
     tau_thr_s: float = 3.0
-    #: speed limit for r_effi, km/h, or "route": the speed limit of the movement's route in the SUMO
-    #: network (20 km/h at #1, the paper's test field; 30 / 40 km/h at #2), set by ``for_route``
+    #: speed limit for r_effi, km/h, or "route" (the default profile's): the speed limit of the movement's
+    #: route in the SUMO network (20 km/h at #1, the paper's test field; 30 / 40 km/h at #2), set by
+    #: ``for_route``; the dataclass's default is #1's 20 km/h, for a config used without a network
     v_max_kmh: float | str = 20.0
     #: how the relative distance is measured: between centre points (the paper's Fig. 4)
     distance: str = "centre"

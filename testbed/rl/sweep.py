@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import csv
+import dataclasses
+import json
 import math
 import multiprocessing as mp
 import os
@@ -34,13 +36,27 @@ from scipy import stats
 
 from testbed.errors import UserError
 from testbed.interrupts import StopSignals, raise_interrupt
+from testbed.rl.dataset import TRAINING_WORLD_SEED_LIMIT as DATASET_SEED_LIMIT
 
-#: the paper's sweep (Fig. 7 names 0.05 best at intersection 1 and 0.5 at intersection 2;
-#: 2.5 is Fujimoto and Gu's default alpha)
-DEFAULT_LAMBDAS = (0.05, 0.1, 0.5, 1.0, 2.5)
+#: the lambda grid: around the paper's choices (Fig. 7 names 0.05 best at intersection 1 and 0.5 at
+#: intersection 2), about 2-2.5x apart, and 2.5, Fujimoto and Gu's default alpha
+DEFAULT_LAMBDAS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.5)
+#: world seeds below this are training's: dataset recording, training-time evaluation, seed selection
+#: (the HiL matrix uses seeds from here on: testbed.drive.protocol.HIL_SEED_MIN)
+TRAINING_WORLD_SEED_LIMIT = DATASET_SEED_LIMIT
+#: the traffic seed of the training-time closed-loop evaluation (episode seeds 0..episodes-1 in it)
+DEFAULT_EVAL_WORLD_SEED = 0
 SUMMARY_FILE = "sweep_summary.csv"
 CURVES_FILE = "sweep_curves.csv"
 PLOT_FILE = "sweep.png"
+#: what a sweep folder is: its settings, intersection and direction (read by ``select-lambda``)
+SWEEP_FILE = "sweep.json"
+SELECTION_CSV = "lambda_selection.csv"
+SELECTION_MD = "lambda_selection.md"
+FIG7_FILE = "fig7.png"
+FORMS = ("raw", "normalized")
+#: the paper's choices (Fig. 7, in its Eq. 9's raw form): lambda per intersection
+PAPER_LAMBDA = {"intersection-1": 0.05, "intersection-2": 0.5}
 
 
 @dataclass(frozen=True)
@@ -67,6 +83,16 @@ class SweepSpec:
     critic_hidden_sizes: tuple[int, ...] | None = None
     #: TD3BCConfig.engine: "reference" (autograd) or "fast" (hand-written passes, same steps)
     engine: str = "reference"
+    #: world (traffic) seed of the closed-loop evaluation, < TRAINING_WORLD_SEED_LIMIT; its episodes are
+    #: episode seeds 0..episodes-1, recorded in run.json, every curve row and the bundle manifest
+    eval_world_seed: int = DEFAULT_EVAL_WORLD_SEED
+
+    def evaluation_seeds(self) -> dict[str, Any]:
+        """The training-time evaluation's traffic, as run.json and the manifest record it."""
+        return {"eval_world_seed": int(self.eval_world_seed), "episode_seeds": list(range(self.episodes)),
+                "density": self.density,
+                "rule": f"training-time evaluation and seed selection use world seeds < {TRAINING_WORLD_SEED_LIMIT}; "
+                        f"the HiL matrix uses seeds >= {TRAINING_WORLD_SEED_LIMIT}"}
 
 
 @dataclass(frozen=True)
@@ -86,9 +112,22 @@ def plan_sweep(spec: SweepSpec) -> list[SweepRun]:
         raise UserError("sweep: lambdas and seeds must not repeat")
     if spec.jobs < 1:
         raise UserError(f"sweep: jobs must be >= 1, got {spec.jobs}")
+    check_training_world_seed(spec.eval_world_seed, "--eval-seed")
+    if spec.episodes < 1:
+        raise UserError(f"sweep: episodes must be >= 1, got {spec.episodes}")
     out = Path(spec.out_dir)
     return [SweepRun(float(lam), int(s), out / f"lambda-{lam:g}" / f"seed_{s}") for lam in spec.lambdas
             for s in spec.seeds]
+
+
+def check_training_world_seed(seed: Any, what: str = "world seed") -> int:
+    """``seed`` as an int, refused unless ``0 <= seed < TRAINING_WORLD_SEED_LIMIT``: training's traffic is
+    disjoint from the HiL matrix's (seeds from the limit on), so an agent is never judged on the traffic
+    it was selected on."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < TRAINING_WORLD_SEED_LIMIT:
+        raise UserError(f"{what} {seed!r}: training uses world seeds 0..{TRAINING_WORLD_SEED_LIMIT - 1}; seeds from "
+                        f"{TRAINING_WORLD_SEED_LIMIT} on are the HiL matrix's")
+    return int(seed)
 
 
 def _dataset_target(dataset: str) -> tuple[str, str]:
@@ -106,14 +145,19 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
     from testbed.rl.train import train
 
     def evaluate(act: Callable[[np.ndarray], np.ndarray]) -> dict[str, float]:
-        res = evaluate_policy(act, intersection, direction=direction, episodes=spec.episodes, seed=0,
-                              density=spec.density)
-        return {k: v for k, v in res.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        res = evaluate_policy(act, intersection, direction=direction, episodes=spec.episodes,
+                              seed=spec.eval_world_seed, density=spec.density)
+        out = {k: v for k, v in res.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        return out | {"eval_world_seed": float(spec.eval_world_seed)}
 
+    seeds = spec.evaluation_seeds()
     result = train(spec.dataset, run.folder, lambda_=run.lambda_, form=spec.form, seed=run.seed, steps=spec.steps,
                    eval_every=spec.eval_every, evaluate=evaluate, progress=False, resume=True, threads=1,
                    config=TD3BCConfig(hidden_sizes=spec.hidden_sizes, critic_hidden_sizes=spec.critic_hidden_sizes,
-                                      engine=spec.engine))
+                                      engine=spec.engine),
+                   run_fields={"evaluation": seeds},
+                   manifest_fields={"evaluation": {"seeds": seeds,
+                                                   "selection_world_seed": int(spec.eval_world_seed)}})
     return {"lambda": run.lambda_, "seed": run.seed, **{k: v for k, v in result.final.items()
                                                         if isinstance(v, (int, float))}}
 
@@ -149,22 +193,28 @@ def _finished(run: SweepRun, steps: int) -> bool:
 
 def run_sweep(spec: SweepSpec, progress: bool = True) -> pd.DataFrame:
     """Train every unfinished run, ``spec.jobs`` at a time; returns the summary (see ``summarize``)."""
+    return _run_specs([spec], progress)[0]
+
+
+def _run_specs(specs: Sequence[SweepSpec], progress: bool) -> list[pd.DataFrame]:
+    """Every unfinished run of every spec in one pool of ``specs[0].jobs`` workers (so the forms of a
+    two-form sweep share the workers and their cached SUMO worlds), then each spec's outputs."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    runs = plan_sweep(spec)
-    intersection, direction = _dataset_target(spec.dataset)
-    todo = [r for r in runs if not _finished(r, spec.steps)]
+    targets = {sp.dataset: _dataset_target(sp.dataset) for sp in specs}
+    planned = [(sp, r) for sp in specs for r in plan_sweep(sp)]
+    todo = [(sp, r) for sp, r in planned if not _finished(r, sp.steps)]
+    label = " + ".join(f"{len(sp.lambdas)} lambdas x {len(sp.seeds)} seeds ({sp.form})" for sp in specs)
     with Progress(TextColumn("[bold]sweep[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), disable=not progress) as bar:
-        task = bar.add_task(f"{len(spec.lambdas)} lambdas x {len(spec.seeds)} seeds", total=len(runs),
-                            completed=len(runs) - len(todo))
+        task = bar.add_task(label, total=len(planned), completed=len(planned) - len(todo))
         if todo:
             ctx = mp.get_context("spawn")  # fresh interpreters: no inherited SUMO or torch state
             stop_signals = StopSignals(signal.SIGTERM).install()  # `kill` stops the workers too
-            pool = cf.ProcessPoolExecutor(max_workers=min(spec.jobs, len(todo)), mp_context=ctx,
+            pool = cf.ProcessPoolExecutor(max_workers=min(specs[0].jobs, len(todo)), mp_context=ctx,
                                           initializer=worker_init)
             try:
-                futures = {pool.submit(run_one, spec, r, intersection, direction): r for r in todo}
+                futures = {pool.submit(run_one, sp, r, *targets[sp.dataset]): r for sp, r in todo}
                 for fut in cf.as_completed(futures):
                     fut.result()  # a failed run stops the sweep; finished runs stay on disk
                     bar.advance(task)
@@ -177,14 +227,207 @@ def run_sweep(spec: SweepSpec, progress: bool = True) -> pd.DataFrame:
             finally:
                 stop_signals.restore()
             pool.shutdown(wait=True)
-    curves = collect_curves(spec)
-    summary = summarize(curves)
-    out = Path(spec.out_dir)
-    curves.to_csv(out / CURVES_FILE, index=False)
-    summary.to_csv(out / SUMMARY_FILE, index=False)
-    plot_sweep(summary, out / PLOT_FILE, title=f"TD3+BC lambda sweep: {intersection}, {direction} "
-               f"({spec.form} form, {len(spec.seeds)} seeds)")
-    return summary
+    summaries = []
+    for sp in specs:
+        intersection, direction = targets[sp.dataset]
+        curves = collect_curves(sp)
+        summary = summarize(curves)
+        out = Path(sp.out_dir)
+        (out / SWEEP_FILE).write_text(json.dumps({"intersection": intersection, "direction": direction,
+                                                  "spec": _spec_json(sp)}, indent=2) + "\n")
+        curves.to_csv(out / CURVES_FILE, index=False)
+        summary.to_csv(out / SUMMARY_FILE, index=False)
+        plot_sweep(summary, out / PLOT_FILE, title=f"TD3+BC lambda sweep: {intersection}, {direction} "
+                   f"({sp.form} form, {len(sp.seeds)} seeds)")
+        summaries.append(summary)
+    return summaries
+
+
+def _spec_json(spec: SweepSpec) -> dict[str, Any]:
+    d = dataclasses.asdict(spec)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def form_specs(spec: SweepSpec, forms: Sequence[str]) -> list[SweepSpec]:
+    """One sweep per lambda form: ``spec`` itself for one form, else ``OUT/<form>`` each (raw first)."""
+    forms = list(dict.fromkeys(forms))
+    bad = [f for f in forms if f not in FORMS]
+    if not forms or bad:
+        raise UserError(f"--form {','.join(forms)}: allowed: {', '.join(FORMS)} (one, or both comma-separated)")
+    if len(forms) == 1:
+        return [dataclasses.replace(spec, form=forms[0])]
+    forms = [f for f in FORMS if f in forms]
+    return [dataclasses.replace(spec, form=f, out_dir=str(Path(spec.out_dir) / f)) for f in forms]
+
+
+def run_form_sweeps(spec: SweepSpec, forms: Sequence[str], progress: bool = True) -> list[dict[str, Any]]:
+    """The sweep in each form (``form_specs``), then the lambda selection of each
+    (``select_lambda``), written beside them: ``lambda_selection.csv`` / ``.md`` and the Fig. 7
+    plot with the forms side by side (``fig7.png``). Resumable like ``run_sweep``."""
+    specs = form_specs(spec, forms)
+    for sp in specs:
+        Path(sp.out_dir).mkdir(parents=True, exist_ok=True)
+    _run_specs(specs, progress)
+    rows = selection_rows([sp.out_dir for sp in specs])
+    write_selection(rows, Path(spec.out_dir), [sp.out_dir for sp in specs])
+    return rows
+
+
+def select_lambda(curves: pd.DataFrame, metric: str = "normalized_reward") -> tuple[float, pd.DataFrame]:
+    """The paper's choice of lambda for one intersection and form: the highest converged ``metric``.
+
+    Per lambda: each seed's converged value (``converged_per_seed``, the mean of its last
+    ``CONVERGED_POINTS`` evaluation points), then their mean over seeds with a 95 % t-interval
+    (``seeds``, ``mean``, ``sd``, ``ci95_low``, ``ci95_high``). Returns (the lambda of the highest
+    mean, that table by lambda); a tie goes to the smaller lambda (more behaviour cloning)."""
+    if metric not in curves.columns:
+        raise UserError(f"sweep: the learning curves have no {metric!r} column (was the evaluation off?)")
+    rows = []
+    for lam in sorted(curves["lambda_sweep"].unique()):
+        v = converged_per_seed(curves, lam, metric).to_numpy(dtype=float)
+        v = v[np.isfinite(v)]
+        n = len(v)
+        mean = float(v.mean()) if n else math.nan
+        sd = float(v.std(ddof=1)) if n > 1 else math.nan
+        half = float(stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n)) if n > 1 else math.nan
+        rows.append({"lambda": float(lam), "seeds": n, "mean": mean, "sd": sd, "ci95_low": mean - half,
+                     "ci95_high": mean + half})
+    table = pd.DataFrame(rows).set_index("lambda")
+    if table["mean"].notna().sum() == 0:
+        raise UserError(f"sweep: no finite converged {metric} for any lambda")
+    best = table["mean"].idxmax()  # first (smallest lambda) of equal maxima
+    return float(best), table
+
+
+def _read_sweep(folder: str | Path) -> tuple[dict[str, Any], pd.DataFrame]:
+    folder = Path(folder)
+    meta_path, curves_path = folder / SWEEP_FILE, folder / CURVES_FILE
+    if not meta_path.is_file() or not curves_path.is_file():
+        raise UserError(f"{folder}: not a finished sweep folder (no {SWEEP_FILE} or {CURVES_FILE}); run "
+                        "ldt agents sweep into it first")
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except ValueError as e:
+        raise UserError(f"{meta_path}: not valid JSON ({e})") from None
+    return meta, pd.read_csv(curves_path)
+
+
+def sweep_folders(folder: str | Path) -> list[Path]:
+    """The sweep folders under ``folder``: itself (one form) or its ``raw`` / ``normalized`` sub-folders."""
+    folder = Path(folder)
+    if (folder / SWEEP_FILE).is_file():
+        return [folder]
+    subs = [folder / f for f in FORMS if (folder / f / SWEEP_FILE).is_file()]
+    if not subs:
+        raise UserError(f"{folder}: holds no sweep ({SWEEP_FILE}, or raw/ and normalized/ holding one)")
+    return subs
+
+
+def selection_rows(folders: Sequence[str | Path]) -> list[dict[str, Any]]:
+    """One row per sweep folder (an intersection in one form): the selected lambda and its converged
+    value, the paper's lambda for that intersection and its converged value here, and whether the
+    paper's lambda lies within the selected one's 95 % interval (then this sweep cannot tell them apart)."""
+    rows = []
+    for folder in folders:
+        meta, curves = _read_sweep(folder)
+        best, table = select_lambda(curves)
+        spec = meta.get("spec", {})
+        inter = str(meta.get("intersection"))
+        paper = PAPER_LAMBDA.get(inter)
+        b = table.loc[best]
+        row = {"intersection": inter, "direction": meta.get("direction"), "form": spec.get("form"),
+               "seeds": int(b["seeds"]), "steps": spec.get("steps"), "episodes": spec.get("episodes"),
+               "eval_world_seed": spec.get("eval_world_seed", DEFAULT_EVAL_WORLD_SEED),
+               "lambdas": ",".join(f"{x:g}" for x in table.index),
+               "selected_lambda": best, "selected_mean": float(b["mean"]), "selected_ci95_low": float(b["ci95_low"]),
+               "selected_ci95_high": float(b["ci95_high"]), "paper_lambda": paper}
+        if paper is not None and paper in table.index:
+            pb = table.loc[paper]
+            row |= {"paper_lambda_mean": float(pb["mean"]), "paper_lambda_ci95_low": float(pb["ci95_low"]),
+                    "paper_lambda_ci95_high": float(pb["ci95_high"]),
+                    "paper_within_selected_ci": bool(b["ci95_low"] <= pb["mean"] <= b["ci95_high"])}
+        else:
+            row |= {"paper_lambda_mean": math.nan, "paper_lambda_ci95_low": math.nan,
+                    "paper_lambda_ci95_high": math.nan, "paper_within_selected_ci": None}
+        row["folder"] = str(folder)
+        rows.append(row)
+    return rows
+
+
+def _fmt_ci(mean: float, lo: float, hi: float) -> str:
+    if not math.isfinite(mean):
+        return "-"
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return f"{mean:.3f} (1 seed)"
+    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def selection_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The selection table as Markdown: ours beside the paper's lambda, per intersection and form."""
+    lines = ["| intersection | form | selected lambda | converged reward | paper's lambda | converged reward at "
+             "paper's lambda | paper's within the selected's 95 % interval | seeds x steps |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        within = {True: "yes", False: "no", None: "-"}[r["paper_within_selected_ci"]]
+        paper = "-" if r["paper_lambda"] is None else f"{r['paper_lambda']:g}"
+        lines.append(f"| {r['intersection']} | {r['form']} | {r['selected_lambda']:g} | "
+                     f"{_fmt_ci(r['selected_mean'], r['selected_ci95_low'], r['selected_ci95_high'])} | {paper} | "
+                     f"{_fmt_ci(r['paper_lambda_mean'], r['paper_lambda_ci95_low'], r['paper_lambda_ci95_high'])} | "
+                     f"{within} | {r['seeds']} x {r['steps']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_selection(rows: Sequence[dict[str, Any]], out: Path, folders: Sequence[str | Path]) -> dict[str, Path]:
+    """``lambda_selection.csv``, ``lambda_selection.md`` and ``fig7.png`` into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(list(rows)).to_csv(out / SELECTION_CSV, index=False)
+    (out / SELECTION_MD).write_text(
+        "Lambda per intersection, selected as the paper does (the highest converged normalized reward: each "
+        f"seed's mean over its last {CONVERGED_POINTS} evaluation points, then the mean over seeds with a 95 % "
+        "t-interval), beside the paper's (0.05 at RSU #1, 0.5 at RSU #2, raw form).\n\n"
+        + selection_markdown(rows), encoding="utf-8")
+    plot_fig7(folders, out / FIG7_FILE)
+    return {"csv": out / SELECTION_CSV, "md": out / SELECTION_MD, "plot": out / FIG7_FILE}
+
+
+def plot_fig7(folders: Sequence[str | Path], path: str | Path) -> Path:
+    """The paper's Fig. 7 for every sweep folder: one row per intersection, one column per form (raw
+    left, normalized right), mean normalized reward per lambda against steps with its 95 % interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = []
+    for folder in folders:
+        meta, curves = _read_sweep(folder)
+        entries.append((str(meta.get("intersection")), str(meta.get("spec", {}).get("form")), summarize(curves)))
+    inters = list(dict.fromkeys(e[0] for e in entries))
+    forms = [f for f in FORMS if any(e[1] == f for e in entries)] or list(dict.fromkeys(e[1] for e in entries))
+    fig, axes = plt.subplots(len(inters), len(forms), figsize=(6.2 * len(forms), 3.8 * len(inters)), dpi=110,
+                             squeeze=False, sharey="row")
+    for inter, form, summary in entries:
+        ax = axes[inters.index(inter)][forms.index(form)]
+        for lam, g in summary.groupby("lambda", sort=True):
+            g = g.sort_values("step")
+            line, = ax.plot(g["step"], g["mean"], label=f"lambda = {lam:g}")
+            ax.fill_between(g["step"], g["ci95_low"], g["ci95_high"], color=line.get_color(), alpha=0.18,
+                            linewidth=0)
+        paper = PAPER_LAMBDA.get(inter)
+        ax.set_title(f"{inter}, {form} form" + (f" (paper: lambda {paper:g}, raw)" if paper else ""), fontsize=9)
+        ax.set_xlabel("training step")
+        ax.set_ylabel("normalized reward")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for i, inter in enumerate(inters):
+        for j, form in enumerate(forms):
+            if not any(e[0] == inter and e[1] == form for e in entries):
+                axes[i][j].set_axis_off()
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def collect_curves(spec: SweepSpec) -> pd.DataFrame:

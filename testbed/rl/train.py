@@ -383,6 +383,7 @@ def train(
     manifest_fields: Mapping[str, Any] | None = None,
     include_critic: bool = False,
     chunk_steps: int = 100,
+    run_fields: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Train one seed of TD3+BC on ``dataset_path`` into ``out_dir`` (see module doc).
 
@@ -397,6 +398,9 @@ def train(
     its resume; use it with ``threads=1``).
     ``split_seed`` (default ``seed``) seeds the held-out split. On Ctrl-C the
     checkpoint is written and KeyboardInterrupt raised; rerun to continue.
+    ``run_fields`` (JSON-ready) join the run's settings in ``run.json``, checked like them on a
+    rerun: the sweep records its evaluation's world seed, episodes and density there, so a resumed
+    run's later curve rows are measured on the same traffic as its earlier ones.
     """
     out_dir = Path(out_dir)
     if steps < 0 or eval_every < 1 or chunk_steps < 1:
@@ -426,6 +430,11 @@ def train(
         "dataset_sha256": data.sha256,
         "evaluate": evaluate is not None,
     }
+    if run_fields:
+        clash = sorted(set(run_fields) & set(run))
+        if clash:
+            raise UserError(f"run_fields {clash}: names run.json already uses")
+        run.update(json.loads(json.dumps(dict(run_fields))))
     out_dir.mkdir(parents=True, exist_ok=True)
     run_path, curve_path, ckpt_path = out_dir / RUN_FILE, out_dir / CURVE_FILE, out_dir / CHECKPOINT_FILE
     if run_path.exists():
@@ -537,6 +546,8 @@ def train(
 
         final = dict(rows[-1]) if rows else {}
         evaluation = {k: _num(v) for k, v in final.items() if k not in ("form",)}
+        # the traffic the dataset was recorded in (simulated logs name their world seed; a real RSU's none)
+        evaluation["dataset_world_seeds"] = list(data.meta.get("world_seeds", []))
         fields = {
             "intersection": data.meta.get("intersection"),
             "direction": data.meta.get("direction"),
@@ -549,7 +560,10 @@ def train(
             # the CAV must encode its observation exactly as the training data was encoded
             "observation": data.meta.get("observation", {}),
         }
-        fields.update(manifest_fields or {})
+        extra = dict(manifest_fields or {})
+        if isinstance(extra.get("evaluation"), Mapping):  # the caller's evaluation facts join the figures
+            fields["evaluation"] = evaluation | dict(extra.pop("evaluation"))
+        fields.update(extra)
         bpath = Path(bundle_path) if bundle_path is not None else out_dir / BUNDLE_DIR
         save_bundle(bpath, agent, fields, include_critic=include_critic)
         return TrainResult(

@@ -133,10 +133,12 @@ def test_terminal_rule_uses_the_sensor_range():
 
 def test_no_track_of_that_direction_says_what_there_is():
     with pytest.raises(UserError) as e:
-        build_dataset([tiny_log()], 1, "right", lateral_offset=offset_abs_y_plus, lane_width_m=3.0)
+        build_dataset([tiny_log()], 1, "right", RewardConfig(), lateral_offset=offset_abs_y_plus,
+                      lane_width_m=3.0)
     assert "straight 3" in str(e.value) and "left 1" in str(e.value) and "right 0" in str(e.value)
     with pytest.raises(UserError, match="direction 'unknown'"):
-        build_dataset([tiny_log()], 1, "unknown", lateral_offset=offset_abs_y_plus, lane_width_m=3.0)
+        build_dataset([tiny_log()], 1, "unknown", RewardConfig(), lateral_offset=offset_abs_y_plus,
+                      lane_width_m=3.0)
 
 
 def test_bad_lateral_offset_is_refused():
@@ -145,7 +147,8 @@ def test_bad_lateral_offset_is_refused():
 
 
 def test_two_logs_number_episodes_on():
-    ds = build_dataset([tiny_log(), tiny_log()], 1, "straight", lateral_offset=offset_abs_y_plus, lane_width_m=3.0)
+    ds = build_dataset([tiny_log(), tiny_log()], 1, "straight", RewardConfig(), lateral_offset=offset_abs_y_plus,
+                       lane_width_m=3.0)
     assert ds.episode.tolist() == [0, 0, 0, 1, 1, 2, 3, 3, 3, 4, 4, 5]
     assert len(ds.meta["sources"]) == 2 and ds.meta["sources"][0]["kind"] == "dataframe"
 
@@ -178,7 +181,8 @@ def test_recorded_dataset_shapes_and_meta(straight, recorded):
     assert m["lateral_offset"].endswith("LaneMap.movement_offset") and m["lane_width_m"] > 2
     assert m["observation"]["max_range_m"] == 30.0 and len(m["observation"]["fields"]) == 36
     assert m["action"]["fields"] == ["v_x", "v_y", "yaw_rate"]
-    assert m["counts"]["transitions"] == len(ds) and m["reward"] == RewardConfig().to_dict()
+    assert m["counts"]["transitions"] == len(ds) and m["reward"] == RewardConfig(v_max_kmh="route").to_dict()
+    assert m["v_max"]["from"] == "route speed limit (network)" and set(m["v_max"]["kmh_per_route"].values()) == {20.0}
     s = ds.summary()
     assert s["transitions"] == len(ds) and s["episodes"] == ds.n_episodes
     assert s["terminals"] + s["timeouts"] == ds.n_episodes
@@ -411,3 +415,16 @@ def test_v_max_from_the_route_per_intersection():
     assert set(ds.meta["v_max"]["kmh_per_route"].values()) == {20.0}
     with pytest.raises(UserError, match="lateral_offset"):
         build_dataset([_turning_log(0.0)], 1, "right", route_cfg, lateral_offset=offset_abs_y_plus)
+
+
+def test_hil_traffic_is_never_training_data():
+    """A simulated log recorded with a world seed >= 1000 (the HiL matrix's traffic) is refused; the
+    seeds of the logs used are in the dataset's meta (and from there in the bundle's manifest)."""
+    log = tiny_log()
+    log.attrs["metadata"] = {"seed": 1000}
+    with pytest.raises(UserError, match="world seed 1000; training data uses world seeds 0..999"):
+        build_dataset([log], 1, "straight", RewardConfig(), lateral_offset=offset_abs_y_plus, lane_width_m=3.0)
+    log.attrs["metadata"] = {"seed": 21}
+    ds = build_dataset([log, tiny_log()], 1, "straight", RewardConfig(), lateral_offset=offset_abs_y_plus,
+                       lane_width_m=3.0)
+    assert ds.meta["world_seeds"] == [21]

@@ -153,10 +153,11 @@ def test_empty_slots_are_infinite_whatever_their_geometry():
 # ----------------------------------------------------------------------------- the profile
 
 def test_default_profile_is_the_dataclass_default():
+    """Weights and limits as the dataclass's; v_max from the route (the dataclass: #1's 20 km/h)."""
     cfg = load_reward_config()
-    assert cfg == RewardConfig()
-    assert cfg.tau_thr_s == 3.0 and cfg.v_max_kmh == 20.0 and cfg.distance == "centre"
-    assert cfg.v_max_mps == pytest.approx(V_MAX)
+    assert cfg == RewardConfig(v_max_kmh="route")
+    assert cfg.tau_thr_s == 3.0 and cfg.v_max_kmh == "route" and cfg.distance == "centre"
+    assert RewardConfig().v_max_mps == pytest.approx(V_MAX)
     assert RewardConfig.from_dict(cfg.to_dict()) == cfg
     b = cfg.beta
     assert b["left"][0] > b["left"][1] > b["left"][2]

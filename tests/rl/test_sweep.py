@@ -14,13 +14,21 @@ from testbed.errors import UserError
 from testbed.rl.sweep import (
     CONVERGED_POINTS,
     SweepSpec,
+    check_training_world_seed,
     choose_seed,
     collect_curves,
     final_table,
+    form_specs,
     plan_sweep,
+    run_form_sweeps,
+    run_one,
     run_sweep,
     seeds_of,
+    select_lambda,
+    selection_rows,
     summarize,
+    sweep_folders,
+    write_selection,
 )
 from tests.waiting import wait_until
 
@@ -133,24 +141,97 @@ def test_interval_covers_the_mean_at_the_nominal_rate():
     assert abs(hits - 1900) <= 32
 
 
-def test_sweep_runs_resumes_and_plots(straight_dataset, tmp_path):
-    spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(tmp_path), lambdas=(0.05, 2.5), seeds=(0, 1),
-                     steps=20, eval_every=10, episodes=1, jobs=2)
-    summary = run_sweep(spec, progress=False)
-    assert sorted(summary["lambda"].unique()) == [0.05, 2.5]
-    assert sorted(summary["step"].unique()) == [0, 10, 20]
-    assert (summary["seeds"] == 2).all() and summary["mean"].notna().all()
-    for name in ("sweep.png", "sweep_summary.csv", "sweep_curves.csv"):
+def test_sweep_in_both_forms_runs_resumes_selects_and_plots(straight_dataset, tmp_path):
+    """A tiny sweep (2 forms x 2 lambdas x 1 seed, 20 steps, 1 episode): each form in its folder, the
+    runs resumable, the lambda selection table beside the paper's and Fig. 7 with both forms; the
+    evaluation's world seed (< 1000) in run.json, every curve row and the manifest."""
+    spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(tmp_path), lambdas=(0.05, 2.5), seeds=(0,),
+                     steps=20, eval_every=10, episodes=1, jobs=2, eval_world_seed=7)
+    rows = run_form_sweeps(spec, ["normalized", "raw"], progress=False)
+    assert [r["form"] for r in rows] == ["raw", "normalized"]  # raw first, whatever the order asked
+    for form in ("raw", "normalized"):
+        sub = tmp_path / form
+        summary = pd.read_csv(sub / "sweep_summary.csv")
+        assert sorted(summary["lambda"].unique()) == [0.05, 2.5] and sorted(summary["step"].unique()) == [0, 10, 20]
+        for name in ("sweep.png", "sweep_summary.csv", "sweep_curves.csv", "sweep.json"):
+            assert (sub / name).stat().st_size > 0
+        run = json.loads((sub / "lambda-2.5" / "seed_0" / "run.json").read_text())
+        assert run["td3bc"]["engine"] == "reference" and run["td3bc"]["form"] == form
+        assert run["evaluation"]["eval_world_seed"] == 7 and run["evaluation"]["episode_seeds"] == [0]
+        curve = pd.read_csv(sub / "lambda-2.5" / "seed_0" / "learning_curve.csv")
+        assert (curve["eval_world_seed"] == 7).all()
+        m = json.loads((sub / "lambda-2.5" / "seed_0" / "bundle" / "manifest.json").read_text())
+        ev = m["evaluation"]
+        assert m["lambda_form"] == form and ev["seeds"]["eval_world_seed"] == 7 and ev["eval_world_seed"] == 7
+        assert ev["selection_world_seed"] == 7 and ev["dataset_world_seeds"] == [5]  # the fixture's recording
+    for name in ("lambda_selection.csv", "lambda_selection.md", "fig7.png"):
         assert (tmp_path / name).stat().st_size > 0
-    curve = tmp_path / "lambda-0.05" / "seed_1" / "learning_curve.csv"
+    table = pd.read_csv(tmp_path / "lambda_selection.csv")
+    assert set(table["selected_lambda"]) <= {0.05, 2.5} and (table["paper_lambda"] == 0.05).all()
+    assert "| intersection-1 | raw |" in (tmp_path / "lambda_selection.md").read_text()
+    curve = tmp_path / "raw" / "lambda-0.05" / "seed_0" / "learning_curve.csv"
     stamp = os.stat(curve).st_mtime_ns
-    again = run_sweep(spec, progress=False)  # every run is finished: read back, not retrained
+    again = run_form_sweeps(spec, ["raw", "normalized"], progress=False)  # finished: read back, not retrained
     assert os.stat(curve).st_mtime_ns == stamp
-    pd.testing.assert_frame_equal(summary, again)
-    assert len(collect_curves(spec)) == 2 * 2 * 3
-    assert list(final_table(summary)["lambda"]) == [0.05, 2.5]
-    run = json.loads((tmp_path / "lambda-2.5" / "seed_0" / "run.json").read_text())
-    assert run["td3bc"]["engine"] == "reference"  # the default engine trains every run
+    pd.testing.assert_frame_equal(pd.DataFrame(again), pd.DataFrame(rows))
+    raw = SweepSpec(**{**spec.__dict__, "out_dir": str(tmp_path / "raw"), "form": "raw"})
+    assert len(collect_curves(raw)) == 2 * 3
+    assert list(final_table(summarize(collect_curves(raw)))["lambda"]) == [0.05, 2.5]
+    # another evaluation seed is another run: refused, naming the field
+    with pytest.raises(UserError, match="eval_world_seed is 7 there, 8 now"):
+        run_one(SweepSpec(**{**raw.__dict__, "eval_world_seed": 8, "steps": 30}), plan_sweep(raw)[0],
+                "intersection-1", "straight")
+
+
+def _selection_curves(values: dict[float, list[float]]) -> pd.DataFrame:
+    """Curves of several lambdas whose seeds sit at a constant reward (one value per seed)."""
+    return pd.DataFrame([{"lambda_sweep": lam, "seed": s, "step": 10 * i, "normalized_reward": v}
+                         for lam, per_seed in values.items() for s, v in enumerate(per_seed)
+                         for i in range(CONVERGED_POINTS + 2)])
+
+
+def test_lambda_selection_is_the_highest_converged_mean_with_its_interval():
+    best, table = select_lambda(_selection_curves({0.05: [0.6, 0.7, 0.8], 0.5: [0.65, 0.75, 0.85], 2.5: [0.2] * 3}))
+    assert best == 0.5
+    assert table.loc[0.5, "mean"] == pytest.approx(0.75) and table.loc[0.5, "seeds"] == 3
+    # sd 0.1, n 3: half width t(0.975, 2) * 0.1 / sqrt(3)
+    assert table.loc[0.5, "ci95_high"] - 0.75 == pytest.approx(4.302653 * 0.1 / math.sqrt(3), rel=1e-6)
+    # only the last CONVERGED_POINTS points count: an early lead does not win
+    early = _selection_curves({0.05: [0.5], 0.1: [0.6]})
+    early.loc[(early["lambda_sweep"] == 0.05) & (early["step"] == 0), "normalized_reward"] = 9.0
+    assert select_lambda(early)[0] == 0.1
+    # a tie goes to the smaller lambda
+    assert select_lambda(_selection_curves({0.05: [0.5], 0.5: [0.5]}))[0] == 0.05
+
+
+def test_selection_rows_put_ours_beside_the_papers(tmp_path):
+    for inter, values in (("intersection-1", {0.05: [0.6, 0.61, 0.62], 0.5: [0.7, 0.71, 0.72]}),
+                          ("intersection-2", {0.05: [0.3, 0.4, 0.5], 0.5: [0.45, 0.5, 0.55]})):
+        folder = tmp_path / inter / "raw"
+        folder.mkdir(parents=True)
+        _selection_curves(values).to_csv(folder / "sweep_curves.csv", index=False)
+        (folder / "sweep.json").write_text(json.dumps({"intersection": inter, "direction": "right",
+                                                       "spec": {"form": "raw", "steps": 70, "episodes": 1}}))
+    folders = [f for i in (1, 2) for f in sweep_folders(tmp_path / f"intersection-{i}")]
+    rows = selection_rows(folders)
+    one, two = rows
+    assert (one["selected_lambda"], one["paper_lambda"], one["paper_within_selected_ci"]) == (0.5, 0.05, False)
+    assert (two["selected_lambda"], two["paper_lambda"]) == (0.5, 0.5) and two["paper_within_selected_ci"]
+    paths = write_selection(rows, tmp_path / "out", folders)
+    md = paths["md"].read_text()
+    assert "| intersection-1 | raw | 0.5 | 0.710 [" in md and "| intersection-2 | raw | 0.5 |" in md
+    assert paths["plot"].stat().st_size > 0
+    with pytest.raises(UserError, match="holds no sweep"):
+        sweep_folders(tmp_path)
+
+
+def test_training_world_seeds_stay_below_the_hil_seeds(tmp_path):
+    for bad in (1000, -1, 5000):
+        with pytest.raises(UserError, match="seeds from 1000 on are the HiL matrix's"):
+            plan_sweep(SweepSpec(dataset="d.npz", out_dir=str(tmp_path), eval_world_seed=bad))
+    assert check_training_world_seed(999) == 999
+    with pytest.raises(UserError, match="form"):
+        form_specs(SweepSpec(dataset="d.npz", out_dir=str(tmp_path)), ["raw", "scaled"])
 
 
 def _children(pid: int) -> list[int]:
@@ -176,7 +257,8 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
 
     out = tmp_path / "sweep"
     argv = [sys.executable, "-m", "testbed.cli", "agents", "sweep", str(straight_dataset), "--lambdas", "0.05",
-            "--seeds", "2", "--steps", "600", "--eval-every", "50", "--episodes", "1", "--out", str(out), "--json"]
+            "--form", "raw", "--seeds", "2", "--steps", "600", "--eval-every", "50", "--episodes", "1",
+            "--out", str(out), "--json"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     curve = out / "lambda-0.05" / "seed_0" / "learning_curve.csv"
     deadline = time.monotonic() + 120
