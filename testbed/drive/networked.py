@@ -76,7 +76,7 @@ def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, se
     data = copy.deepcopy(base)
     data["name"] = f"route-{route}-{density}-{agent}-{run}"
     data["seed"] = int(seed)
-    data["rsus"][0] |= {"intersection": intersection, "density": density}
+    data["rsus"][0] |= {"intersection": intersection, "density": density, "world_seed": int(seed)}
     bundle = AGENTS[agent]
     data["cavs"][0] |= {"direction": direction, "drive": "closed", "episode": int(run),
                         "agent": Path(bundle).name if bundle else "none"}

@@ -131,7 +131,7 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
         quic_port = udp() if quic else None
         rsus[r.id] = RsuPlan(
             id=r.id, numeric_id=i + 1, intersection=r.intersection, density=r.density,
-            seed=scn.seed * 1000 + i, world_listen=ep(stream, world_port),
+            seed=r.world_seed if r.world_seed is not None else scn.seed * 1000 + i, world_listen=ep(stream, world_port),
             world_connect=ep(stream, world_port), cp_listen=ep("udp", cp_port),
             agents_listen=ep(stream, agents_port), direct_listen=ep(stream, direct_port),
             quic_listen=ep("udp", quic_port, reliable_udp=True) if quic else None,

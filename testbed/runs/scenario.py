@@ -86,6 +86,9 @@ class RsuSpec:
     density: str = "middle"
     agents: str = "agents"
     """Folder of agent bundles this RSU serves (relative paths: to the repository)."""
+    world_seed: int | None = None
+    """Traffic seed of this RSU's SUMO twin (None: the scenario's seed x 1000 + the RSU's index). The HiL
+    matrix sets it to its world seed, so that a networked test meets the fast mode's traffic."""
 
 
 @dataclass(frozen=True)
@@ -325,8 +328,9 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             intersection=rr.integer("intersection", 1, minimum=1, maximum=2),
             density=rr.choice("density", "middle", DENSITIES),
             agents=rr.text("agents", "agents"),
+            world_seed=rr.integer("world_seed", None, minimum=0, maximum=2**31 - 1),
         )
-        rr.finish(("id", "intersection", "density", "agents"))
+        rr.finish(("id", "intersection", "density", "agents", "world_seed"))
         if any(s.id == spec.id for s in rsus):
             rr.fail("id", f"{spec.id!r} is used twice")
         if any(s.intersection == spec.intersection for s in rsus):

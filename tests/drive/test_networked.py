@@ -119,13 +119,30 @@ def test_the_scenario_can_force_an_agent_or_none(tmp_path):
         parse_scenario(_stopped_car_scenario(drive={"max_pas_s": 3}), "s.yaml")
 
 
+def test_a_networked_test_meets_the_fast_modes_world_seed(tmp_path):
+    """The RSU's twin takes the matrix's world seed, not the scenario seed x 1000 (which made seed 1000's
+    networked traffic seed 1,000,000's: its start 60.2 s against the fast mode's 198.8 s)."""
+    from testbed.nodes.orchestrator import make_plan
+
+    base, _ = load_base()
+    data = pass_scenario(base, 1, "low", "local1", 0, seed=1000)
+    plan = make_plan(parse_scenario(data), tmp_path)
+    assert [r.seed for r in plan.rsus.values()] == [1000]
+    del data["rsus"][0]["world_seed"]  # a scenario without it keeps the old derivation
+    assert [r.seed for r in make_plan(parse_scenario(data), tmp_path / "b").rsus.values()] == [1000 * 1000]
+    data["rsus"][0]["world_seed"] = -1
+    with pytest.raises(ProfileError, match=r"rsus\[0\]\.world_seed"):
+        parse_scenario(data, "w.yaml")
+
+
 def test_poc_is_the_papers_nine_field_tests():
     spec = MatrixSpec(mode="networked", experiment="poc", **POC)
     assert spec.n_tests == 9 and spec.routes == (1,)
     rows = [{"route": 1, "density": d, "run": 0, "agent": a, "mode": "networked", "experiment": "poc",
              "mean_safety": 0.9, "travel_time_s": 5.0, "normalized_reward": 0.8, "completed": True, "collisions": 0}
             for d in ("low", "middle", "high") for a in POC["agents"]]
-    s = summarize(pd.DataFrame(rows)).set_index("agent")
+    s = summarize(pd.DataFrame(rows))
+    s = s[s["density"] == "pooled"].set_index("agent")
     assert s.loc["local1", "paper_safety_pct"] == 9.3 and s.loc["local1", "paper_travel_time_pct"] == -14.6
     assert s.loc["local1", "mode"] == "networked"
     with pytest.raises(UserError, match="networked mode only"):
