@@ -365,16 +365,11 @@ class ConventionalPlanner:
         # speed: road and curve limits, then the nearest stop point
         v_target = float(np.interp(s_ego, route.s_m, self._speed_profile))
         horizon = self.horizon_m(v_now)
-        if self.link is not None and not self._committed \
-                and self.s_stop_line_m - s_front <= cfg.decision_distance_m:
-            # before the junction the corridor reaches past its exit, room for the ego included (exit_blocked)
-            horizon = max(horizon, self.s_junction_exit_m + cfg.ego_length_m + cfg.stop_gap_m + 1.0 - s_front)
         s_hit, blocker = self._first_conflict(ego, s_ego, s_front, objects, horizon)
         stop = math.inf
         if blocker >= 0:
             stop = s_hit - cfg.stop_gap_m - s_front
-        rule_stop, rule, rule_obj, rule_link = self._right_of_way(s_ego, s_front, v_now, objects, s_hit, blocker,
-                                                                  dt)
+        rule_stop, rule, rule_obj, rule_link = self._right_of_way(s_ego, s_front, v_now, objects, dt)
         if rule_stop < stop:
             stop, blocker = rule_stop, rule_obj
         else:  # an object stops it before the stop line: that is what it waits for
@@ -420,8 +415,8 @@ class ConventionalPlanner:
             return (-v0 + math.sqrt(v0 * v0 + 2.0 * a * d)) / a
         return (v_cap - v0) / a + (d - d_acc) / v_cap
 
-    def _right_of_way(self, s_ego: float, s_front: float, v_now: float, objects, s_hit: float,
-                      blocker: int, dt: float) -> tuple[float, str, int, int]:
+    def _right_of_way(self, s_ego: float, s_front: float, v_now: float, objects,
+                      dt: float) -> tuple[float, str, int, int]:
         """(distance from the front to the stop point, rule, object row, foe link) of the junction's
         rules; ``(inf, "", -1, -1)`` when they let the ego go.
 
@@ -460,11 +455,29 @@ class ConventionalPlanner:
             row, link, rule = found
             return dist, rule, row, link
         self._gap_accepted = True
-        if blocker >= 0 and obj is not None and s_hit > self.s_stop_line_m \
-                and s_hit - cfg.stop_gap_m - cfg.ego_length_m < self.s_junction_exit_m \
-                and math.hypot(obj[blocker, 7], obj[blocker, 8]) < cfg.stuck_speed_mps:
-            return dist, "exit_blocked", blocker, -1
+        stuck = -1 if obj is None else self._exit_blocker(obj)
+        if stuck >= 0:
+            return dist, "exit_blocked", stuck, -1
         return none
+
+    def _exit_blocker(self, obj: np.ndarray) -> int:
+        """Row of a standing object on the ego's path past the stop line that would leave the ego's
+        rear inside the junction if it stopped behind it (its rear less than ``ego_length_m +
+        stop_gap_m`` past the junction's exit), or -1. Centres only: a cheap look beyond the
+        corridor's horizon, which at a standstill ends 10 m ahead."""
+        cfg = self.config
+        speed = np.hypot(obj[:, 7], obj[:, 8])
+        rows = np.flatnonzero(speed < cfg.stuck_speed_mps)
+        if len(rows) == 0:
+            return -1
+        lo, hi = self.s_stop_line_m, self.s_junction_exit_m + cfg.ego_length_m + cfg.stop_gap_m
+        s_c, lat_c = self.route.project(obj[rows, 3], obj[rows, 4], near_s_m=0.5 * (lo + hi),
+                                        window_m=0.5 * (hi - lo) + 10.0)
+        rear = s_c - 0.5 * obj[rows, 1]
+        half_w = 0.5 * cfg.ego_width_m + cfg.corridor_margin_m
+        on_path = (np.abs(lat_c) <= half_w + 0.5 * obj[rows, 2]) & (rear > lo) & (rear < hi)
+        hit = np.flatnonzero(on_path)
+        return int(rows[hit[np.argmin(rear[hit])]]) if len(hit) else -1
 
     def _priority_object(self, s_ego: float, v_now: float, obj: np.ndarray) -> tuple[int, int, str] | None:
         """(object row, foe link, rule) of the first object with priority that would be in a conflict

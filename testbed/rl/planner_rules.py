@@ -171,7 +171,8 @@ class JunctionRules:
                     rows[int(r.get("index"))] = (r.get("response"), r.get("foes"))
         n = len(rows)
         if n == 0 or sorted(rows) != list(range(n)):
-            raise RulesError(f"{net_path}: junction {junction_id!r} has no complete request rows (found {sorted(rows)})")
+            raise RulesError(f"{net_path}: junction {junction_id!r} has no complete request rows "
+                             f"(found {sorted(rows)})")
         self.response = np.zeros((n, n), dtype=bool)
         self.foes = np.zeros((n, n), dtype=bool)
         for i, (resp, foes) in rows.items():

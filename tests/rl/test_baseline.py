@@ -99,7 +99,8 @@ def test_drives_the_default_route_alone(n):
     assert rules == ({"stop_sign"} if planner.link.state in STOP_STATES else set())
     if rules:
         stood = [rec for rec in log if abs(rec[3]) < 0.1 and 5.0 < rec[1] < r.length_m - 5.0]
-        assert stood and all(abs(rec[1] + 2.25 - (planner.s_stop_line_m - planner.config.stop_line_margin_m)) < 0.3 for rec in stood)
+        stop_point = planner.s_stop_line_m - planner.config.stop_line_margin_m
+        assert stood and all(abs(rec[1] + 2.25 - stop_point) < 0.3 for rec in stood)
     lat = np.array([rec[2] for rec in log])
     v = np.array([rec[3] for rec in log])
     assert np.abs(lat).max() < 0.3
