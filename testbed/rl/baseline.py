@@ -1,8 +1,9 @@
-"""The conventional planner the local agents are compared with: OpenPlanner-style stop-and-wait + pure pursuit.
+"""The conventional planner the local agents are compared with: Autoware-style rules + pure pursuit.
 
-The paper's CAV drives with Autoware (OpenPlanner for planning, pure pursuit for control)
-and the local agents are measured against it. This is a planner in that spirit, small
-enough to read in one sitting:
+The paper's CAV drives with Autoware (its behaviour path planner, pure pursuit for control)
+and the local agents are measured against it; the paper calls it "relatively conservative
+... refrains from actively overtaking obstacles and instead opts to wait for their leaving".
+This is a planner in that spirit, small enough to read in one sitting:
 
 - **Path**: the route centreline (``testbed.rl.lanes.Route``). It never leaves it: no
   swerving, no lane change.
@@ -17,22 +18,52 @@ enough to read in one sitting:
   already brakes at ``decel_mps2`` before each curve), and by stop points, which are
   approached on ``v = sqrt(2 decel_mps2 d)``; the command moves towards the target by at
   most ``accel_mps2 * dt`` up and ``emergency_decel_mps2 * dt`` down.
-- **Objects** (conservative, the behaviour the paper reports of Autoware): the corridor is
-  the centreline from the ego's front bumper to a stopping-distance horizon, as wide as the
-  ego plus ``corridor_margin_m`` each side. Any object whose oriented box (pedestrians and
-  cyclists inflated by ``vru_margin_m``) overlaps it now, or will within
+- **Objects in the path** (the corridor rule, also the collision guard everywhere): the
+  corridor is the centreline from the ego's front bumper to a stopping-distance horizon, as
+  wide as the ego plus ``corridor_margin_m`` each side. Any object whose oriented box
+  (pedestrians and cyclists inflated by ``vru_margin_m``) overlaps it now, or will within
   ``prediction_time_s`` at constant velocity, puts a stop point ``stop_gap_m`` before the
   first overlap. The planner stops there and **waits until the object has left**: it never
-  drives around it. With the car parked past intersection 1's right turn (route #1) it waits
-  as long as the car stands, however long that is; there is deliberately no give-up
-  timeout (the paper's Autoware waits too). ``status.waiting`` / ``status.waited_s`` expose
-  the waiting so callers can count it and end a run on their own terms. A moving object
-  ahead in the corridor gives a moving stop point, i.e. plain car following.
-- Objects behind the ego in its own lane (a follower) are ignored, so a faster follower's
-  predicted path never stops it; an object whose centre is within
-  ``self_exclusion_radius_m`` of the ego's is taken to be the ego's own track (the RSU sees
-  the CAV too) and ignored. Traffic rules (stop signs, signals, right of way) are not
-  modelled beyond this: the stop-and-wait rule is what keeps it safe.
+  drives around it, and there is deliberately no give-up timeout (the paper's Autoware
+  waits too). ``status.waiting`` / ``status.waited_s`` expose the waiting so callers can
+  count it and end a run on their own terms. A moving object ahead in the corridor gives a
+  moving stop point, i.e. plain car following. Objects behind the ego in its own lane (a
+  follower) are ignored, so a faster follower's predicted path never stops it; an object
+  whose centre is within ``self_exclusion_radius_m`` of the ego's is taken to be the ego's
+  own track (the RSU sees the CAV too) and ignored.
+- **Right of way** (``right_of_way``; ``testbed.rl.planner_rules``), as Autoware's
+  intersection, crosswalk and stop-line modules do it, read from the SUMO network the route
+  was made from (either traffic side), never hard-coded. The ego's link at the junction it
+  approaches and the links its ``<request response>`` row says it yields to (vehicle
+  movements and pedestrian crossings) give conflict areas: the stretch of the route and of
+  the foe's path where the two bodies would overlap. The stop line is the end of the
+  approach lane; the front stops ``stop_line_margin_m`` before it. Until the ego is
+  committed it stops there when
+
+  1. its link is a stop sign (state ``s`` / ``w``) and it has not yet stood still at the
+     line (``stop_line_reach_m``): ``rule = "stop_sign"``;
+  2. a vehicle on a lane of a priority movement (objects are put on lanes by position and
+     heading: the nearest lane whose direction is within ``lane_heading_tolerance_rad``),
+     moving along its path at constant velocity, would be in that movement's conflict area
+     while the ego passes it: from when the ego's front gets there until ``clear_margin_s``
+     after its rear has left, accelerating at ``accel_mps2`` from its current speed; until it
+     has accepted a gap the window lasts at least ``critical_gap_s``, the gap a driver waiting
+     at the line takes (``rule = "yield"``). An object on an approach lane counts for every
+     movement from that lane (its turn is not known);
+  3. a pedestrian or cyclist, predicted at constant velocity, would be on the part of a
+     crossing the ego drives over while it passes, ``crosswalk_margin_s`` either side
+     (``rule = "crosswalk"``): one standing on the crosswalk in its way, or walking into it,
+     not one standing at the far kerb;
+  4. a standing object on its path past the line would leave the ego's rear inside the
+     junction if it stopped behind it (``rule = "exit_blocked"``, Autoware's stuck-vehicle
+     check), e.g. a queue behind the car parked past intersection 1's exit.
+
+  It goes when none holds. It is committed once its front is ``stop_line_margin_m / 2`` past
+  the stop point, or when it could no longer stop by then braking at
+  ``emergency_decel_mps2``; from then on it clears the junction and only the corridor rule (a
+  collision ahead) stops it there. ``status.rule``, ``status.yield_link`` and
+  ``status.committed`` say what it did. Signals are not modelled (the twin's junctions have
+  none; at a signalised junction it would apply the yield rows as if every link were green).
 - At the route end it stops with its front at the end (``stop_at_end``); ``status.done``
   says it has arrived. It drives forwards only.
 """
