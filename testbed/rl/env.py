@@ -41,11 +41,19 @@ log's objects are the ground truth: collisions, TTC and near misses are measured
 the perception is ``truth`` (the log already is what the RSU perceived; ``rsu`` is refused), and
 no simulator reports collisions (``sumo_collisions`` is 0). The start rule is the same, on the
 log's frames: the density class of the log's objects in the intersection area and a free start
-spot, searched from a seeded time; the seeded time is drawn among the log's frames of the class
-asked for (``density`` names the class wanted, not the log's demand; ``mixed`` cycles the
-classes over the episode seeds), and the search runs through the whole log (wrapping round)
-rather than giving up after ``max_start_search_s``, which in the reactive mode bounds SUMO's
-time. A start leaves room for the longest approach and episode before the log's end. The
+spot. ``density`` names the class wanted, not the log's demand (``mixed`` cycles the classes over
+the episode seeds). The log is known whole, so instead of stepping forward from a seeded time
+and giving up after ``max_start_search_s`` (which in the reactive mode bounds SUMO's time), the
+start is drawn among every frame of the wanted class with a free start spot (``eligible_frames``
+in ``start_info``, in time order): episode seed *k* takes the one at quantile
+``frac(u0 + k * 0.618...)`` (``u0`` seeded by the world seed; the golden-ratio recurrence spreads
+any run of seeds evenly over the log, so starts are distinct and apart). The first-match rule
+would give every seed that lands in one blocked stretch the same start, and a queue on the
+start spot makes such stretches long (at #1 high density, 10 seeds gave 3 distinct starts that
+way; independent uniform draws still gave near-twins a frame apart). With ``start_times_s`` it
+is the first such frame from that time on. Each seed's start is its own, whatever other seeds
+were asked for. A start leaves room for the longest approach and episode
+before the log's end. The
 recording's own vehicle on the ego's spot: a matched start has none (the rule keeps the spot
 free); on an unmatched start (no frame of the class with a free spot), the tracks whose box
 overlaps the ego's start box grown by 1 m at the ego's first frame are left out of the episode
@@ -87,9 +95,12 @@ from testbed.twin.world import DENSITY_CLASSES, SumoWorld, WorldSnapshot, densit
 
 __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluate_policy", "boxes_overlap",
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
-           "truth_objects", "range_crossings", "find_start", "TRAFFIC_MODES"]
+           "truth_objects", "range_crossings", "find_start", "TRAFFIC_MODES", "start_blockers",
+           "drove_into_ego"]
 
 PERCEPTION_MODES = ("truth", "rsu")
+#: 1 / golden ratio: the replay's starts of successive episode seeds, an additive recurrence mod 1
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 #: reactive: SUMO's drivers around the ego; replay: a recorded RSU object log, non-reactive
 TRAFFIC_MODES = ("reactive", "replay")
 RANGE_REFERENCES = ("rsu", "centre")
@@ -219,6 +230,10 @@ class EpisodeResult:
     start_density_class: str
     #: distinct objects SUMO itself reported colliding with the ego (lanes only, not inside the junction)
     sumo_collisions: int
+    #: of ``collisions``, those the object drove into: the ego was standing (< 0.5 m/s) at the first
+    #: contact, or the object came from behind it, faster (``PassMeter``); in replay, mostly the
+    #: non-reactive recording's doing
+    passive_collisions: int = 0
     #: the traffic around the ego: "reactive" (SUMO's drivers) or "replay" (a recorded object log)
     traffic: str = "reactive"
     #: the policy call's time per step, milliseconds
@@ -240,7 +255,7 @@ class _Start:
     density_class: str
     matched: bool
     frame: int | None = None  # replay: the log frame the start rule chose
-    search_from_s: float | None = None  # replay: the seeded time the search began at
+    eligible: int | None = None  # replay: frames of the wanted class with a free spot the start was drawn from
     excluded: tuple[str, ...] = ()  # replay: the recording's tracks on the ego's start spot, left out
 
 
@@ -331,17 +346,20 @@ def start_search(seed: int, episode_seed: int, density: str, traffic, config: En
     return round(t / dt) * dt, (level if cfg.match_density else None)
 
 
-def start_is_clear(gt: GroundTruthFrame, pose: tuple[float, float, float], config: EnvConfig) -> bool:
-    """No vehicle within ``start_clearance_m`` of the ego's start pose and no object on its box (+1 m)."""
+def start_blockers(gt: GroundTruthFrame, pose: tuple[float, float, float], config: EnvConfig) -> np.ndarray:
+    """(N,) bool: the objects that keep the start spot from being free: a vehicle (anything but a
+    pedestrian) within ``start_clearance_m`` of the ego's start pose, or any object on its box (+1 m)."""
     x0, y0, h0 = pose
     if not len(gt):
-        return True
-    d = np.hypot(gt.x - x0, gt.y - y0)
-    vehicles = gt.category != _PEDESTRIAN
-    if np.any(vehicles & (d < config.start_clearance_m)):
-        return False
-    return not boxes_overlap((x0, y0, h0, config.ego_length_m + 2.0, config.ego_width_m + 2.0),
-                             gt.x, gt.y, gt.yaw, gt.length, gt.width).any()
+        return np.zeros(0, dtype=bool)
+    near = (gt.category != _PEDESTRIAN) & (np.hypot(gt.x - x0, gt.y - y0) < config.start_clearance_m)
+    return near | boxes_overlap((x0, y0, h0, config.ego_length_m + 2.0, config.ego_width_m + 2.0),
+                                gt.x, gt.y, gt.yaw, gt.length, gt.width)
+
+
+def start_is_clear(gt: GroundTruthFrame, pose: tuple[float, float, float], config: EnvConfig) -> bool:
+    """No vehicle within ``start_clearance_m`` of the ego's start pose and no object on its box (+1 m)."""
+    return not start_blockers(gt, pose, config).any()
 
 
 def find_start(world: SumoWorld, seed: int, episode_seed: int, density: str, pose: tuple[float, float, float],
@@ -374,6 +392,23 @@ def truth_objects(gt: GroundTruthFrame, sensor_range_m: float) -> np.ndarray:
                             gt.v_lon, gt.v_lat])[keep]
 
 
+#: at a first contact below this speed the ego was standing: the object drove into it, m/s
+PASSIVE_EGO_SPEED_MPS = 0.5
+
+
+def drove_into_ego(state: BicycleState, gt: GroundTruthFrame, i: int) -> bool:
+    """Did object ``i`` of ``gt`` drive into the ego at this first contact? Yes when the ego was
+    standing (|v| < ``PASSIVE_EGO_SPEED_MPS``), or when the object's centre is behind the ego's and
+    it moves faster than the ego along the ego's heading (a rear-end by a follower). A rule of
+    thumb, not a blame: it separates the non-reactive replay's objects running into the ego from
+    the ego running into them."""
+    if abs(state.v) < PASSIVE_EGO_SPEED_MPS:
+        return True
+    c, s = math.cos(state.yaw), math.sin(state.yaw)
+    behind = (gt.x[i] - state.x) * c + (gt.y[i] - state.y) * s < 0.0
+    return bool(behind and gt.v[i] * math.cos(gt.yaw[i] - state.yaw) > state.v)
+
+
 class PassMeter:
     """The KPIs of one pass through the local range, one 0.1 s step at a time.
 
@@ -402,6 +437,8 @@ class PassMeter:
         self.min_ttc = math.inf
         self.near_misses = 0
         self.hit: set[str] = set()
+        #: of ``hit``: the objects that drove into the ego (``drove_into_ego`` at the first contact)
+        self.passive: set[str] = set()
         self.sumo_hit: set[str] = set()
         self.completed = False
         self.timed_out = False
@@ -433,8 +470,10 @@ class PassMeter:
         self._below = below
         hit = boxes_overlap((state.x, state.y, state.yaw, cfg.ego_length_m, cfg.ego_width_m), gt.x, gt.y, gt.yaw,
                             gt.length, gt.width)
-        new_hits = [gt.sumo_id[i] for i in np.flatnonzero(hit) if gt.sumo_id[i] not in self.hit]
+        new_idx = [i for i in np.flatnonzero(hit) if gt.sumo_id[i] not in self.hit]
+        new_hits = [gt.sumo_id[i] for i in new_idx]
         self.hit.update(new_hits)
+        self.passive.update(gt.sumo_id[i] for i in new_idx if drove_into_ego(state, gt, i))
         self.sumo_hit.update(sumo_collisions)
         inside = self.inside(state.x, state.y)
         done = False
@@ -648,34 +687,35 @@ class LocalDrivingEnv:
         return lo, hi
 
     def _prepare_replay(self, todo: list[int]) -> None:
-        """The start rule on the log's frames (see the module docstring): from a seeded time drawn
-        among the frames of the wanted class, the first frame of that class with a free start spot."""
+        """The start rule on the log's frames (see the module docstring): a seeded draw among the
+        frames of the wanted class with a free start spot (or, with ``start_times_s``, the first
+        such frame from that time on, wrapping round)."""
         world, cfg = self.world, self.config
         lo, hi = self._replay_span()
         counts = world.area_counts
         classes = np.full(len(counts), "", dtype=object)
         for name, a, b in DENSITY_CLASSES:
             classes[(counts >= a) & (counts <= b)] = name
+        rel, rows = world.rows()
+        blocked = np.bincount(rel[start_blockers(rows, self.start_pose, cfg)], minlength=world.n_frames) > 0
         cycle = world.profile.traffic.mixed_cycle
         frames = np.arange(lo, hi + 1)
+        free = frames[~blocked[lo:hi + 1]]
+        u0 = float(np.random.default_rng([self.seed, 0x5E91A7]).random())
         for k in todo:
             wanted = (cycle[k % len(cycle)] if self.density == "mixed" else self.density) if cfg.match_density \
                 else None
-            rng = np.random.default_rng([self.seed, k, 0x5E91A7])
-            pool = frames if wanted is None else frames[classes[lo:hi + 1] == wanted]
+            of_class = frames if wanted is None else frames[classes[lo:hi + 1] == wanted]
+            eligible = free if wanted is None else free[classes[free] == wanted]
+            pool = eligible if len(eligible) else (of_class if len(of_class) else frames)
             if cfg.start_times_s is not None:
-                i0 = min(max(int(round(cfg.start_times_s[k % len(cfg.start_times_s)] / self.dt)), lo), hi)
-            else:
-                pool_or_all = pool if len(pool) else frames
-                i0 = int(pool_or_all[int(rng.integers(len(pool_or_all)))])
-            found = None
-            for i in np.concatenate([pool[pool >= i0], pool[pool < i0]]).tolist():
-                if start_is_clear(world.frame_at(i), self.start_pose, cfg):
-                    found = i
-                    break
-            i = i0 if found is None else found
-            self._starts[k] = _Start(None, int(counts[i]), density_class(int(counts[i])), found is not None,
-                                     frame=i, search_from_s=round(i0 * self.dt, 9),
+                t0 = min(max(int(round(cfg.start_times_s[k % len(cfg.start_times_s)] / self.dt)), lo), hi)
+                later = pool[pool >= t0]
+                i = int(later[0] if len(later) else pool[0])
+            else:  # episode k at quantile frac(u0 + k / golden ratio) of the pool: seeds spread over the log
+                i = int(pool[min(int(((u0 + k * _GOLDEN) % 1.0) * len(pool)), len(pool) - 1)])
+            self._starts[k] = _Start(None, int(counts[i]), density_class(int(counts[i])), bool(len(eligible)),
+                                     frame=i, eligible=int(len(eligible)),
                                      excluded=self._on_start_spot(world.frame_at(i + 1)))
 
     def _on_start_spot(self, gt: GroundTruthFrame) -> tuple[str, ...]:
@@ -688,7 +728,8 @@ class LocalDrivingEnv:
 
     def start_info(self, episode_seed: int) -> dict[str, Any]:
         """Where episode ``episode_seed`` starts: frame time, objects in the area, class, matched
-        (replay: also the log frame, the log's own t there, the seeded time the search began at)."""
+        (replay: also the log frame, the log's own t there, how many frames the start was drawn
+        from, the recording's tracks left out)."""
         self.prepare([episode_seed])
         st = self._starts[int(episode_seed)]
         if st.frame is not None:
@@ -696,7 +737,7 @@ class LocalDrivingEnv:
             return {"start_time_s": round((st.frame + 1) * self.dt, 9), "objects_in_area": st.objects_in_area,
                     "density_class": st.density_class, "matched": st.matched, "traffic": "replay",
                     "log_frame": world.frame_first + st.frame, "log_t": world.log_time(st.frame),
-                    "search_from_s": st.search_from_s, "excluded_tracks": list(st.excluded)}
+                    "eligible_frames": st.eligible, "excluded_tracks": list(st.excluded)}
         return {"start_time_s": st.snapshot.frame * self.dt, "objects_in_area": st.objects_in_area,
                 "density_class": st.density_class, "matched": st.matched, "traffic": "reactive"}
 
@@ -826,7 +867,8 @@ class LocalDrivingEnv:
         return EpisodeResult(
             episode_seed=int(self._episode_seed), **self._meter.kpis(), approach_steps=self._approach_steps,
             start_time_s=round(self._t_start, 9), start_objects_in_area=int(self._start.objects_in_area),
-            start_density_class=self._start.density_class, traffic=self.traffic, inference_ms_mean=float(np.mean(inf)),
+            start_density_class=self._start.density_class, passive_collisions=len(self._meter.passive),
+            traffic=self.traffic, inference_ms_mean=float(np.mean(inf)),
             inference_ms_max=float(np.max(inf)), wall_s=float(wall_s))
 
     def run_episode(self, policy: Policy | ConventionalPlanner, episode_seed: int = 0) -> EpisodeResult:

@@ -312,6 +312,16 @@ class ReplayWorld:
             v=take(c["v"]), v_lon=take(c["v_lon"]), v_lat=take(c["v_lat"]),
             true_direction=take(self._direction), parked=np.zeros(n, dtype=bool))
 
+    def rows(self) -> tuple[np.ndarray, GroundTruthFrame]:
+        """(replay frame of each row, every row of the log as one frame): for checks over the whole log."""
+        c = self._cols
+        n = len(self._ids)
+        rel = np.repeat(np.arange(self.n_frames), np.diff(self._bounds))
+        return rel, GroundTruthFrame(
+            t=0.0, frame=-1, sumo_id=self._ids.tolist(), category=self._category, length=c["length"],
+            width=c["width"], x=c["x"], y=c["y"], yaw=c["yaw"], v=c["v"], v_lon=c["v_lon"], v_lat=c["v_lat"],
+            true_direction=self._direction, parked=np.zeros(n, dtype=bool))
+
     def step(self) -> GroundTruthFrame:
         """The next frame of the log (the ego's pose takes effect at it); raises at the log's end."""
         if self._closed:

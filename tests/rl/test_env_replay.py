@@ -49,16 +49,26 @@ def away_from_route(n: int, radius: float) -> list[tuple[float, float]]:
     return pts[:n]
 
 
-def block_log(path, on_spot: range = range(0), on_route_s: float | None = None):
+def block_log(path, on_spot: range = range(0), on_route_s: float | None = None, stream: bool = False):
     """150 s at intersection 1: frames 0-499 low (no one in the area; a car parked outside it), 500-999
     high (8 pedestrians standing in the area, off the route), 1000-1499 middle (4); a car on the ego's
-    start spot (inside the area) in
-    ``on_spot``'s frames; a car standing on the route ``on_route_s`` m into the range, throughout."""
+    start spot (inside the area) in ``on_spot``'s frames; a car standing on the route ``on_route_s`` m
+    into the range, throughout; with ``stream``, a car every 8 s driving the route at 6 m/s."""
     s_in, _ = range_crossings(ROUTE, (0.0, 0.0), 15.0)
     x0, y0, h0 = ROUTE.point_at(s_in - 10.0)
     peds = away_from_route(8, 12.0)
     on_route = ROUTE.point_at(s_in + on_route_s) if on_route_s is not None else None
     rows = []
+    if stream:
+        for j in range(1500 // 80):
+            f = np.arange(80 * j, 1500)
+            s = 0.6 * (f - 80 * j)
+            f, s = f[s < ROUTE.s_m[-1] - 1.0], s[s < ROUTE.s_m[-1] - 1.0]
+            x, y = (np.interp(s, ROUTE.s_m, ROUTE.centreline[:, i]) for i in (0, 1))
+            yaw = np.arctan2(np.interp(s + 0.5, ROUTE.s_m, ROUTE.centreline[:, 1]) - y,
+                             np.interp(s + 0.5, ROUTE.s_m, ROUTE.centreline[:, 0]) - x)
+            rows += [rows_of(int(a), 200 + j, "car", float(b), float(c), float(d)) | {"v": 6.0, "v_lon": 6.0}
+                     for a, b, c, d in zip(f, x, y, yaw) if math.hypot(b, c) < 48.0]  # inside the sensor range
     for f in range(1500):
         n = 0 if f < 500 else 8 if f < 1000 else 4
         rows.append(rows_of(f, 90, "car", 30.0, 30.0))  # outside the area, so that every frame has a row
@@ -114,7 +124,9 @@ def test_the_start_rule_picks_a_frame_of_the_class_with_a_free_spot(tmp_path):
         for info in infos:
             assert info["matched"] and info["density_class"] == "high" and info["objects_in_area"] == 8
             assert 750 <= info["log_frame"] < 1000  # the car stands on the spot before 750
-        assert len({i["log_frame"] for i in infos}) > 1
+        frames = sorted(i["log_frame"] for i in infos)
+        assert min(np.diff(frames)) >= 10  # distinct and apart: the seeds spread over the 250 eligible frames
+        assert {i["eligible_frames"] for i in infos} == {250}
         r = env.run_episode(ConventionalPlanner(env.route), 0)
         assert r.start_density_class == "high" and r.collisions == 0
     with LocalDrivingEnv(1, density="mixed", seed=1000, config=SHORT, traffic="replay", log=str(path)) as env:
@@ -127,6 +139,14 @@ def test_a_collision_with_a_replayed_object_is_counted(tmp_path):
         r = env.run_episode(follow_route(5.0), 0)
     assert r.collided_with == ("60",) and r.collisions == 1 and r.sumo_collisions == 0
     assert r.min_ttc_s < 1.0 and r.near_misses >= 1
+    assert r.passive_collisions == 0  # the ego drove into the standing car
+
+
+def test_replayed_cars_driving_into_a_standing_ego_are_passive_collisions(tmp_path):
+    path = block_log(tmp_path / "stream.parquet", stream=True)
+    with LocalDrivingEnv(1, density="low", seed=1000, config=SHORT, traffic="replay", log=str(path)) as env:
+        r = env.run_episode(lambda obs: np.zeros(3), 0)  # stands still once inside the range
+    assert r.collisions >= 1 and r.passive_collisions == r.collisions and r.timed_out
 
 
 def test_the_recordings_car_on_the_start_spot_is_left_out(tmp_path):
@@ -138,6 +158,24 @@ def test_the_recordings_car_on_the_start_spot_is_left_out(tmp_path):
         assert "50" not in env.frame.sumo_id
         r = env.run_episode(follow_route(5.0), 0)
         assert r.collisions == 0
+
+
+def test_drove_into_ego_separates_who_ran_into_whom():
+    from testbed.rl.env import drove_into_ego
+    from testbed.rl.kinematics import BicycleState
+    from testbed.twin.frame import GroundTruthFrame
+
+    def one(x, y, yaw, v):
+        a = lambda val: np.array([val], dtype=float)  # noqa: E731
+        return GroundTruthFrame(t=0.0, frame=0, sumo_id=["o"], category=np.array([0], np.int8), length=a(4.5),
+                                width=a(1.8), x=a(x), y=a(y), yaw=a(yaw), v=a(v), v_lon=a(v), v_lat=a(0.0))
+
+    moving, standing = BicycleState(0.0, 0.0, 0.0, 5.0), BicycleState(0.0, 0.0, 0.0, 0.1)
+    assert drove_into_ego(standing, one(3.0, 0.0, math.pi, 4.0), 0)  # anything hitting a standing ego
+    assert drove_into_ego(moving, one(-3.0, 0.0, 0.0, 8.0), 0)  # a faster follower from behind
+    assert not drove_into_ego(moving, one(3.0, 0.0, 0.0, 2.0), 0)  # the ego rear-ends a slower car
+    assert not drove_into_ego(moving, one(-3.0, 0.0, 0.0, 3.0), 0)  # a slower car behind: the ego reversed?
+    assert not drove_into_ego(moving, one(1.0, 2.0, -math.pi / 2, 6.0), 0)  # crossing, beside the ego's front
 
 
 def test_replay_arguments_are_checked(tmp_path, short_log):
