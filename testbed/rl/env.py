@@ -96,7 +96,7 @@ from testbed.twin.world import DENSITY_CLASSES, SumoWorld, WorldSnapshot, densit
 __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluate_policy", "boxes_overlap",
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
            "truth_objects", "range_crossings", "find_start", "TRAFFIC_MODES", "start_blockers",
-           "drove_into_ego"]
+           "drove_into_ego", "replay_starts", "on_start_spot"]
 
 PERCEPTION_MODES = ("truth", "rsu")
 #: 1 / golden ratio: the replay's starts of successive episode seeds, an additive recurrence mod 1
@@ -362,14 +362,25 @@ def start_is_clear(gt: GroundTruthFrame, pose: tuple[float, float, float], confi
     return not start_blockers(gt, pose, config).any()
 
 
-def find_start(world: SumoWorld, seed: int, episode_seed: int, density: str, pose: tuple[float, float, float],
-               config: EnvConfig) -> dict[str, Any]:
+def find_start(world: SumoWorld | ReplayWorld, seed: int, episode_seed: int, density: str,
+               pose: tuple[float, float, float], config: EnvConfig,
+               rule_pose: tuple[float, float, float] | None = None) -> dict[str, Any]:
     """Run ``world`` forward to episode ``episode_seed``'s start and stop there (no snapshot).
 
     The networked loop's form of ``LocalDrivingEnv.prepare`` for one seed: from
     ``start_search``'s time, step until the density class of the objects in the intersection
     area is the one asked for and ``pose`` is free, or ``max_start_search_s`` has passed.
-    Returns what ``LocalDrivingEnv.start_info`` returns."""
+    Returns what ``LocalDrivingEnv.start_info`` returns.
+
+    A ``ReplayWorld`` goes to the frame after the start ``replay_starts`` picks (judged at
+    ``rule_pose``, default ``pose``: the networked world passes the fast mode's start spot, so that
+    both modes start run *k* at the same log frame), with the objects on ``pose`` left out."""
+    if isinstance(world, ReplayWorld):
+        st = replay_starts(world, seed, [episode_seed], density, rule_pose or pose, config, ego_pose=pose)[
+            int(episode_seed)]
+        world.seek(st.frame + 1)
+        world.exclude_tracks(st.excluded)
+        return replay_start_info(world, st)
     t, wanted = start_search(seed, episode_seed, density, world.profile.traffic, config, world.step_s)
     if t > world.time_s + 1e-9:
         world.advance(t - world.time_s)
@@ -382,6 +393,71 @@ def find_start(world: SumoWorld, seed: int, episode_seed: int, density: str, pos
         if ok or gt.t >= deadline - 1e-9:
             return {"start_time_s": round(world.time_s, 9), "objects_in_area": count, "density_class": klass,
                     "matched": bool(ok)}
+
+
+def _replay_span(world: ReplayWorld, config: EnvConfig) -> tuple[int, int]:
+    """(first, last) replay frame an episode may start at: after ``settle_s`` (the tracker's start),
+    with room for the longest approach and episode before the log ends."""
+    dt = world.step_s
+    lo = int(round(config.settle_s / dt))
+    need = int(math.ceil((config.max_approach_s + config.max_episode_s) / dt - 1e-9)) + 2
+    hi = world.n_frames - 1 - need
+    if hi < lo:
+        raise EnvError(f"{world.log_path}: {world.duration_s:g} s of log; a replay episode needs settle_s + "
+                       f"max_approach_s + max_episode_s + 0.2 s = {config.settle_s + (need + 1) * dt:g} s")
+    return lo, hi
+
+
+def on_start_spot(gt: GroundTruthFrame, pose: tuple[float, float, float], config: EnvConfig) -> tuple[str, ...]:
+    """Ids of the objects whose box overlaps the ego's start box grown by 1 m (``start_is_clear``'s box)."""
+    x0, y0, h0 = pose
+    hit = boxes_overlap((x0, y0, h0, config.ego_length_m + 2.0, config.ego_width_m + 2.0), gt.x, gt.y, gt.yaw,
+                        gt.length, gt.width)
+    return tuple(sorted(gt.sumo_id[i] for i in np.flatnonzero(hit)))
+
+
+def replay_starts(world: ReplayWorld, seed: int, episode_seeds, density: str, pose: tuple[float, float, float],
+                  config: EnvConfig, ego_pose: tuple[float, float, float] | None = None) -> dict[int, _Start]:
+    """The start rule on a log's frames (see the module docstring), for each of ``episode_seeds``:
+    the eligible frames (the wanted class, ``pose`` free) and episode seed *k*'s pick among them.
+    ``ego_pose`` (default ``pose``) is where the ego appears: the objects on it at the next frame
+    are the ones left out. The networked world judges the rule at the fast mode's spot and places
+    its ego at its own (``find_start``), so run *k* starts at the same log frame in both modes."""
+    lo, hi = _replay_span(world, config)
+    counts = world.area_counts
+    classes = np.full(len(counts), "", dtype=object)
+    for name, a, b in DENSITY_CLASSES:
+        classes[(counts >= a) & (counts <= b)] = name
+    rel, rows = world.rows()
+    blocked = np.bincount(rel[start_blockers(rows, pose, config)], minlength=world.n_frames) > 0
+    cycle = world.profile.traffic.mixed_cycle
+    frames = np.arange(lo, hi + 1)
+    free = frames[~blocked[lo:hi + 1]]
+    u0 = float(np.random.default_rng([int(seed), 0x5E91A7]).random())
+    out: dict[int, _Start] = {}
+    for k in (int(v) for v in episode_seeds):
+        wanted = (cycle[k % len(cycle)] if density == "mixed" else density) if config.match_density else None
+        of_class = frames if wanted is None else frames[classes[lo:hi + 1] == wanted]
+        eligible = free if wanted is None else free[classes[free] == wanted]
+        pool = eligible if len(eligible) else (of_class if len(of_class) else frames)
+        if config.start_times_s is not None:
+            t0 = min(max(int(round(config.start_times_s[k % len(config.start_times_s)] / world.step_s)), lo), hi)
+            later = pool[pool >= t0]
+            i = int(later[0] if len(later) else pool[0])
+        else:  # episode k at quantile frac(u0 + k / golden ratio) of the pool: seeds spread over the log
+            i = int(pool[min(int(((u0 + k * _GOLDEN) % 1.0) * len(pool)), len(pool) - 1)])
+        out[k] = _Start(None, int(counts[i]), density_class(int(counts[i])), bool(len(eligible)), frame=i,
+                        eligible=int(len(eligible)),
+                        excluded=on_start_spot(world.frame_at(i + 1), ego_pose or pose, config))
+    return out
+
+
+def replay_start_info(world: ReplayWorld, st: _Start) -> dict[str, Any]:
+    """``start_info``'s dict of a replay start."""
+    return {"start_time_s": round((st.frame + 1) * world.step_s, 9), "objects_in_area": st.objects_in_area,
+            "density_class": st.density_class, "matched": st.matched, "traffic": "replay",
+            "log_frame": world.frame_first + st.frame, "log_t": world.log_time(st.frame),
+            "eligible_frames": st.eligible, "excluded_tracks": list(st.excluded)}
 
 
 def truth_objects(gt: GroundTruthFrame, sensor_range_m: float) -> np.ndarray:
@@ -673,58 +749,9 @@ class LocalDrivingEnv:
                     self._starts[k] = _Start(snap, count, klass, ok)
                     active.remove(k)
 
-    def _replay_span(self) -> tuple[int, int]:
-        """(first, last) log frame a replay episode may start at: after ``settle_s`` (the tracker's
-        start), with room for the longest approach and episode before the log ends."""
-        world, cfg = self.world, self.config
-        lo = int(round(cfg.settle_s / self.dt))
-        need = int(math.ceil((cfg.max_approach_s + cfg.max_episode_s) / self.dt - 1e-9)) + 2
-        hi = world.n_frames - 1 - need
-        if hi < lo:
-            raise EnvError(f"{world.log_path}: {world.duration_s:g} s of log; a replay episode needs settle_s + "
-                           f"max_approach_s + max_episode_s + 0.2 s = "
-                           f"{cfg.settle_s + (need + 1) * self.dt:g} s")
-        return lo, hi
-
     def _prepare_replay(self, todo: list[int]) -> None:
-        """The start rule on the log's frames (see the module docstring): a seeded draw among the
-        frames of the wanted class with a free start spot (or, with ``start_times_s``, the first
-        such frame from that time on, wrapping round)."""
-        world, cfg = self.world, self.config
-        lo, hi = self._replay_span()
-        counts = world.area_counts
-        classes = np.full(len(counts), "", dtype=object)
-        for name, a, b in DENSITY_CLASSES:
-            classes[(counts >= a) & (counts <= b)] = name
-        rel, rows = world.rows()
-        blocked = np.bincount(rel[start_blockers(rows, self.start_pose, cfg)], minlength=world.n_frames) > 0
-        cycle = world.profile.traffic.mixed_cycle
-        frames = np.arange(lo, hi + 1)
-        free = frames[~blocked[lo:hi + 1]]
-        u0 = float(np.random.default_rng([self.seed, 0x5E91A7]).random())
-        for k in todo:
-            wanted = (cycle[k % len(cycle)] if self.density == "mixed" else self.density) if cfg.match_density \
-                else None
-            of_class = frames if wanted is None else frames[classes[lo:hi + 1] == wanted]
-            eligible = free if wanted is None else free[classes[free] == wanted]
-            pool = eligible if len(eligible) else (of_class if len(of_class) else frames)
-            if cfg.start_times_s is not None:
-                t0 = min(max(int(round(cfg.start_times_s[k % len(cfg.start_times_s)] / self.dt)), lo), hi)
-                later = pool[pool >= t0]
-                i = int(later[0] if len(later) else pool[0])
-            else:  # episode k at quantile frac(u0 + k / golden ratio) of the pool: seeds spread over the log
-                i = int(pool[min(int(((u0 + k * _GOLDEN) % 1.0) * len(pool)), len(pool) - 1)])
-            self._starts[k] = _Start(None, int(counts[i]), density_class(int(counts[i])), bool(len(eligible)),
-                                     frame=i, eligible=int(len(eligible)),
-                                     excluded=self._on_start_spot(world.frame_at(i + 1)))
-
-    def _on_start_spot(self, gt: GroundTruthFrame) -> tuple[str, ...]:
-        """Ids of the objects whose box overlaps the ego's start box grown by 1 m (``start_is_clear``'s box)."""
-        cfg = self.config
-        x0, y0, h0 = self.start_pose
-        hit = boxes_overlap((x0, y0, h0, cfg.ego_length_m + 2.0, cfg.ego_width_m + 2.0), gt.x, gt.y, gt.yaw,
-                            gt.length, gt.width)
-        return tuple(sorted(gt.sumo_id[i] for i in np.flatnonzero(hit)))
+        """The start rule on the log's frames (``replay_starts``)."""
+        self._starts |= replay_starts(self.world, self.seed, todo, self.density, self.start_pose, self.config)
 
     def start_info(self, episode_seed: int) -> dict[str, Any]:
         """Where episode ``episode_seed`` starts: frame time, objects in the area, class, matched
@@ -733,11 +760,7 @@ class LocalDrivingEnv:
         self.prepare([episode_seed])
         st = self._starts[int(episode_seed)]
         if st.frame is not None:
-            world = self.world
-            return {"start_time_s": round((st.frame + 1) * self.dt, 9), "objects_in_area": st.objects_in_area,
-                    "density_class": st.density_class, "matched": st.matched, "traffic": "replay",
-                    "log_frame": world.frame_first + st.frame, "log_t": world.log_time(st.frame),
-                    "eligible_frames": st.eligible, "excluded_tracks": list(st.excluded)}
+            return replay_start_info(self.world, st)
         return {"start_time_s": st.snapshot.frame * self.dt, "objects_in_area": st.objects_in_area,
                 "density_class": st.density_class, "matched": st.matched, "traffic": "reactive"}
 

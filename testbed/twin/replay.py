@@ -196,6 +196,7 @@ class ReplayWorld:
         self._ego_prev: tuple[float, float] | None = None
         self._ego_speed = 0.0
         self._excluded: set[str] = set()
+        self._stopped: list[tuple[str, float, float, float, float, float]] = []
         self._closed = False
 
     # -- loading --------------------------------------------------------------------------------
@@ -329,6 +330,8 @@ class ReplayWorld:
         if self._frame >= self.n_frames:
             raise ReplayError(f"{self.log_path}: the log ends at {self.duration_s:g} s; nothing left to replay")
         gt = self.frame_at(self._frame, self._excluded)
+        if self._stopped:
+            gt = _with_objects(gt, self._stopped)
         self._frame += 1
         if self._ego_pose is not None:
             x, y, _ = self._ego_pose
@@ -351,6 +354,7 @@ class ReplayWorld:
         if not 0 <= int(index) <= self.n_frames:
             raise ReplayError(f"{self.log_path}: frame {index} is outside the log (0 .. {self.n_frames})")
         self.remove_ego()
+        self._stopped = []
         self._frame = int(index)
 
     def objects_in_area(self, frame: GroundTruthFrame) -> int:
@@ -405,6 +409,15 @@ class ReplayWorld:
     def excluded_tracks(self) -> tuple[str, ...]:
         return tuple(sorted(self._excluded))
 
+    def add_stopped_vehicle(self, vehicle_id: str, route_edges: list[str] | None, x: float, y: float, yaw: float,
+                            length_m: float = 4.5, width_m: float = 1.8) -> None:
+        """A car standing at ``(x, y, yaw)`` (RSU frame, centre) in every frame ``step()`` returns from
+        now on (``SumoWorld.add_stopped_vehicle``: a scenario's obstacle; the log's objects pass
+        through it, as they pass through the ego). Not part of ``frame_at`` / ``rows`` (the log)."""
+        if self._closed:
+            raise ReplayError("the replay world is closed")
+        self._stopped.append((str(vehicle_id), float(x), float(y), float(yaw), float(length_m), float(width_m)))
+
     def ego_collisions(self) -> list[str]:
         """Always empty: no simulator checks collisions in a replay (the environment's box overlap does)."""
         return []
@@ -427,3 +440,18 @@ class ReplayWorld:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _with_objects(gt: GroundTruthFrame, extra: list[tuple[str, float, float, float, float, float]]) -> GroundTruthFrame:
+    """``gt`` with standing cars ``(id, x, y, yaw, length, width)`` appended."""
+    n = len(extra)
+    col = np.array([e[1:] for e in extra], dtype=float).reshape(n, 5)
+    zeros = np.zeros(n)
+    return GroundTruthFrame(
+        t=gt.t, frame=gt.frame, sumo_id=list(gt.sumo_id) + [e[0] for e in extra],
+        category=np.r_[gt.category, np.full(n, CATEGORY_CODE["car"], dtype=np.int8)].astype(np.int8),
+        length=np.r_[gt.length, col[:, 3]], width=np.r_[gt.width, col[:, 4]], x=np.r_[gt.x, col[:, 0]],
+        y=np.r_[gt.y, col[:, 1]], yaw=np.r_[gt.yaw, col[:, 2]], v=np.r_[gt.v, zeros], v_lon=np.r_[gt.v_lon, zeros],
+        v_lat=np.r_[gt.v_lat, zeros],
+        true_direction=np.r_[gt.true_direction, np.full(n, DIRECTION_CODE["unknown"], dtype=np.int8)].astype(np.int8),
+        parked=np.r_[gt.parked, np.ones(n, dtype=bool)])

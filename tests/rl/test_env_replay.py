@@ -189,3 +189,22 @@ def test_replay_arguments_are_checked(tmp_path, short_log):
     with LocalDrivingEnv(1, traffic="replay", log=str(short_log), config=EnvConfig(max_episode_s=120.0)) as env:
         with pytest.raises(EnvError, match=r"s of log; a replay episode needs"):
             env.prepare([0])
+
+
+def test_the_networked_start_on_a_replay_is_the_fast_modes_frame(tmp_path):
+    """find_start (the networked world's) judges the rule at the fast mode's spot: the same log frame."""
+    from testbed.rl.env import find_start
+    from testbed.twin.replay import ReplayWorld
+
+    path = block_log(tmp_path / "b.parquet", on_spot=range(500, 750))
+    with LocalDrivingEnv(1, density="high", seed=1000, config=SHORT, traffic="replay", log=str(path)) as env:
+        fast = [env.start_info(k) for k in range(3)]
+        fast_pose = env.start_pose
+    s_in, _ = range_crossings(ROUTE, (0.0, 0.0), 15.0)
+    with ReplayWorld(1, path) as w:
+        for k in range(3):
+            info = find_start(w, 1000, k, "high", ROUTE.point_at(s_in - 20.0), SHORT, rule_pose=fast_pose)
+            assert info == fast[k] and w.frame_index == info["log_frame"] + 1  # this log's frames start at 0
+        w.add_stopped_vehicle("stopped", None, -10.75, -30.0, math.pi / 2)  # a scenario's obstacle, in every step
+        gt = w.step()
+        assert gt.sumo_id[-1] == "stopped" and gt.parked[-1] and not gt.parked[:-1].any()
