@@ -45,21 +45,28 @@ def test_quick_networked_matrix_end_to_end_and_resume(tmp_path):
         assert 5.0 < r["cp_latency_ms_p50"] < 12.0  # the link's ~6.6 ms plus the middleware's own
         assert r["inference_ms_p99"] > 0 and r["control_misses"] <= 2
         assert r["collisions"] == 0 and r["drive_collisions"] == 0
-    assert local["completed"] and 0 < local["travel_time_s"] < 8.0
+    # the pass ends by leaving the range or at the 8 s cap (whether this agent completes at this start is the
+    # agent's business, not the pipeline's: tests do not depend on the shipped agents driving well)
+    for r in (local, conv):
+        assert r["completed"] or r["timed_out"] or r["ended_by"] == "left the range", r["ended_by"]
+        assert 0 < r["travel_time_s"] <= 8.0 + 0.11
     # run k of both agents met the same traffic; the search is the fast mode's (same seeded time, same
-    # density rule), with the networked ego's own start spot, so it ends at or after the fast mode's start
+    # density rule), each mode waiting for its own start spot to be free: both starts lie in the search's
+    # window, a few seconds apart either way (seed 1000: 196.2 s networked, 198.8 s fast)
     starts = []
     for r in (local, conv):
         (p,) = read_table(r["run_dir"], "passes").to_dict(orient="records")
         starts.append((p["start_start_time_s"], p["start_objects_in_area"]))
-    from testbed.rl.env import LocalDrivingEnv
+    from testbed.rl.env import LocalDrivingEnv, start_search
 
     (episode,) = json.loads((tmp_path / "cells" / "route-1-low.starts.json").read_text())["episode_seeds"]
     assert local["episode_seed"] == conv["episode_seed"] == episode and local["world_seed"] == spec.seed >= 1000
     with LocalDrivingEnv(1, density="low", seed=spec.seed) as env:
         fast = env.start_info(episode)
-    assert starts[0] == starts[1]
-    assert fast["start_time_s"] <= starts[0][0] < fast["start_time_s"] + 120.0
+        t0, wanted = start_search(spec.seed, episode, "low", env.world.profile.traffic, env.config, env.dt)
+    assert starts[0] == starts[1] and wanted == "low"
+    for t in (fast["start_time_s"], starts[0][0]):
+        assert t0 <= t <= t0 + env.config.max_start_search_s + 0.11, (t0, t)
     assert (tmp_path / "fig-route-1.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "matrix.json").read_text())["mode"].startswith("networked")
     # resume: nothing left to run, no new run folder
