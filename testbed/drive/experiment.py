@@ -64,7 +64,7 @@ DENSITIES = ("low", "middle", "high")
 #: the paper's changes against the conventional planner: (experiment, agent, route) -> (safety %, travel time %)
 PAPER = {("hil", "local1", 1): (5.8, -8.9), ("hil", "local2", 2): (4.1, -9.1), ("poc", "local1", 1): (9.3, -14.6)}
 MODES = {
-    "fast": "fast (no network; closed loop in the SUMO twin, faster than real time)",
+    "fast": "fast (no network; closed loop in the twin, faster than real time)",
     "networked": "networked (real time: the CAV process drives over zenoh, CP and the agent across the emulated "
                  "links; the world measures each pass on ground truth)",
 }
