@@ -343,9 +343,11 @@ def selection_rows(folders: Sequence[str | Path]) -> list[dict[str, Any]]:
                "selected_ci95_high": float(b["ci95_high"]), "paper_lambda": paper}
         if paper is not None and paper in table.index:
             pb = table.loc[paper]
+            lo, hi = float(b["ci95_low"]), float(b["ci95_high"])
+            # the same lambda: within; one seed (no interval): unknown
+            within = True if paper == best else (bool(lo <= pb["mean"] <= hi) if math.isfinite(lo) else None)
             row |= {"paper_lambda_mean": float(pb["mean"]), "paper_lambda_ci95_low": float(pb["ci95_low"]),
-                    "paper_lambda_ci95_high": float(pb["ci95_high"]),
-                    "paper_within_selected_ci": bool(b["ci95_low"] <= pb["mean"] <= b["ci95_high"])}
+                    "paper_lambda_ci95_high": float(pb["ci95_high"]), "paper_within_selected_ci": within}
         else:
             row |= {"paper_lambda_mean": math.nan, "paper_lambda_ci95_low": math.nan,
                     "paper_lambda_ci95_high": math.nan, "paper_within_selected_ci": None}
@@ -368,7 +370,9 @@ def selection_markdown(rows: Sequence[dict[str, Any]]) -> str:
              "paper's lambda | paper's within the selected's 95 % interval | seeds x steps |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        within = {True: "yes", False: "no", None: "-"}[r["paper_within_selected_ci"]]
+        within = {True: "yes", False: "no", None: "- (1 seed)"}[r["paper_within_selected_ci"]]
+        if r["paper_lambda"] is not None and r["paper_lambda"] == r["selected_lambda"]:
+            within = "the same lambda"
         paper = "-" if r["paper_lambda"] is None else f"{r['paper_lambda']:g}"
         lines.append(f"| {r['intersection']} | {r['form']} | {r['selected_lambda']:g} | "
                      f"{_fmt_ci(r['selected_mean'], r['selected_ci95_low'], r['selected_ci95_high'])} | {paper} | "

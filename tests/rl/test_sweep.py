@@ -220,6 +220,7 @@ def test_selection_rows_put_ours_beside_the_papers(tmp_path):
     paths = write_selection(rows, tmp_path / "out", folders)
     md = paths["md"].read_text()
     assert "| intersection-1 | raw | 0.5 | 0.710 [" in md and "| intersection-2 | raw | 0.5 |" in md
+    assert "the same lambda" in md.splitlines()[-1] and "| no |" in md
     assert paths["plot"].stat().st_size > 0
     with pytest.raises(UserError, match="holds no sweep"):
         sweep_folders(tmp_path)
