@@ -103,7 +103,8 @@ class MatrixSpec:
     recorded RSU object log of the world seed, non-reactive; ``testbed.rl.env``)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "agent_paths", tuple((str(a), str(p)) for a, p in self.agent_paths))
+        # a user's path is relative to where the command runs (the workers run there too): kept absolute
+        object.__setattr__(self, "agent_paths", tuple((str(a), str(Path(p).resolve())) for a, p in self.agent_paths))
         bad = [r for r in self.routes if r not in ROUTES]
         if bad or not self.routes:
             raise UserError(f"--routes {list(self.routes)}: allowed: {', '.join(map(str, ROUTES))}")
@@ -166,9 +167,10 @@ class MatrixSpec:
         paths = dict(self.agent_paths)
         out = {}
         for a in self.agents:
-            path = paths.get(a) or AGENTS.get(a)
-            if path is not None:
-                out[a] = P.resolve_agent(a, path if Path(path).is_absolute() else REPO_ROOT / path)
+            if a in paths:
+                out[a] = P.resolve_agent(a, paths[a])
+            elif AGENTS.get(a) is not None:  # the shipped agents: relative to the repository
+                out[a] = P.resolve_agent(a, REPO_ROOT / AGENTS[a])
         return out
 
 

@@ -65,12 +65,17 @@ def test_hil_seeds_are_disjoint_from_training_seeds(tmp_path):
     assert not out.exists()  # refused before anything was written
 
 
-def test_a_folder_of_seed_bundles_is_one_agent(tmp_path):
+def test_a_folder_of_seed_bundles_is_one_agent(tmp_path, monkeypatch):
     runs = tmp_path / "runs" / "lambda-0.05"
     for s in (4, 1):
         seed_bundle(runs / f"seed_{s}" / "bundle", s)
     got = resolve_agent("local1", tmp_path / "runs")
     assert [b.train_seed for b in got] == [1, 4]
+    # --agent local1=runs: relative to where the command runs, not to the repository
+    monkeypatch.chdir(tmp_path)
+    spec = MatrixSpec(mode="fast", agents=("local1",), agent_paths=(("local1", "runs"),))
+    assert [b.train_seed for b in spec.bundles()["local1"]] == [1, 4]
+    assert MatrixSpec.from_dict(spec.to_dict()) == spec
     bad = tmp_path / "mixed"
     seed_bundle(bad / "a", 1)
     seed_bundle(bad / "b", 1)
