@@ -119,8 +119,10 @@ def test_kpi_sets_and_a_user_path_from_another_folder(venv: Path, elsewhere: Pat
 
 
 def test_a_short_run_from_another_folder(venv: Path, elsewhere: Path) -> None:
+    """The default scenario, found among the installed files, staged and run by every node: 3 s of
+    drive are enough (what is asserted is the status; the drive itself: tests/nodes/test_run.py)."""
     out = elsewhere / "run"
-    r = _run(venv, elsewhere, "ldt", "run", "--duration", "12", "--out", str(out), "--no-progress", timeout=300)
+    r = _run(venv, elsewhere, "ldt", "run", "--duration", "3", "--out", str(out), "--no-progress", timeout=300)
     assert r.returncode == 0, f"stdout:\n{r.stdout[-3000:]}\nstderr:\n{r.stderr[-3000:]}"
     meta = json.loads((out / "run.json").read_text(encoding="utf-8"))
     assert meta.get("status") == "completed", meta.get("status")

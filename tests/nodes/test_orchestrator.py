@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 
@@ -185,66 +184,20 @@ def stop(proc: subprocess.Popen) -> None:
         proc.wait(timeout=10)
 
 
-def test_a_crashed_cloud_is_counted_and_the_run_goes_on(tmp_path):
-    """Not a scenario fault: the cloud dies from outside during the drive. RSUs and CAVs carry on."""
-    from testbed.nodes.orchestrator import run_scenario
-    from testbed.runs.scenario import parse_scenario
-
-    out = tmp_path / "run"
-    killed: list[int] = []
-
-    def crash_the_cloud() -> None:
-        ticks = out / "tables" / "world_ticks" / "world-rsu-1.jsonl"
-        end = time.monotonic() + 120
-        while time.monotonic() < end and not (ticks.is_file() and ticks.stat().st_size > 0):
-            time.sleep(0.1)
-        pids = subprocess.run(["pgrep", "-f", f"node cloud --plan {out / 'plan.json'}"], capture_output=True,
-                              text=True).stdout.split()
-        for pid in pids:
-            os.kill(int(pid), signal.SIGKILL)
-            killed.append(int(pid))
-
-    th = threading.Thread(target=crash_the_cloud, daemon=True)
-    th.start()
-    result = run_scenario(parse_scenario(scenario(), source="orch.yaml"), out, progress=False)
-    th.join(timeout=10)
-    assert len(killed) == 1
+def test_a_crashed_cloud_is_counted_and_the_run_goes_on(default_like_run):
+    """Not a scenario fault: the cloud dies from outside (SIGKILL) as the drive begins. RSUs and CAVs
+    carry on. The run is the shared default-like run (tests/nodes/shared_run.py, 12 s of drive)."""
+    result, out = default_like_run.result, default_like_run.run_dir
+    assert len(default_like_run.cloud_killed) == 1
     assert result.status == "completed", result.error
     meta = json.loads((out / "run.json").read_text())
     assert meta["status"] == "completed" and meta["killed_by_fault"] == []
     assert [x["node"] for x in meta["nodes_lost"]] == ["cloud"] and meta["nodes_lost"][0]["code"] == -9
     assert any("cloud died" in n and "carried on" in n for n in meta["notes"])
-    assert result.summary["world"]["frames"] == 100  # the drive ran to its end
+    assert result.summary["world"]["frames"] == 120  # the drive ran to its end
     assert_no_private_key(out)
     assert wait_gone(out) == []
-    plan = json.loads((out / "plan.json").read_text())
-    lines = bus.ports_file().read_text().splitlines() if bus.ports_file().exists() else []
-    mine = {int(x) for line in lines if line.split()[:1] == [str(os.getpid())] for x in line.split()[2:]}
-    assert not (_plan_ports(json.dumps(plan)) & mine)  # the run gave its ports back
-
-
-def test_a_second_ctrl_c_during_the_stop_cannot_cut_it(tmp_path):
-    proc = start_ldt_run(scenario_file(tmp_path, duration_s=60.0), tmp_path / "run")
-    out = tmp_path / "run"
-    try:
-        wait_for_drive(proc, out)
-        os.kill(proc.pid, signal.SIGINT)
-        end = time.monotonic() + 60
-        while proc.poll() is None and time.monotonic() < end:  # Ctrl-C again and again while it stops
-            os.kill(proc.pid, signal.SIGINT)
-            time.sleep(0.05)
-        stdout, stderr = proc.communicate(timeout=10)
-    finally:
-        stop(proc)
-    assert proc.returncode == 130, stderr + stdout
-    assert "Traceback" not in stderr
-    meta = json.loads((out / "run.json").read_text())
-    assert meta["status"] == "interrupted"
-    assert meta["summary"] and "error" not in meta["summary"]  # the summary was made in full
-    assert all(code is not None for code in meta["exit_codes"].values())  # every node was reaped
-    assert not list(out.glob("tables/*/*.jsonl"))  # every table converted
-    assert_no_private_key(out)
-    assert wait_gone(out, 5.0) == []
+    assert default_like_run.ports_still_reserved == set()  # the run gave its ports back
 
 
 def test_kill_9_of_ldt_run_leaves_no_node_and_kpi_check_says_the_orchestrator_died(tmp_path):

@@ -12,7 +12,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from testbed.runs.plan import read_plan
 from testbed.runs.scenario import load_scenario, parse_scenario
 from testbed.runs.tables import read_table
 from tests.nodes.freeze_repro import FROZEN_RSU
+from tests.nodes.test_orchestrator import assert_no_private_key
 
 HERE = Path(__file__).parent
 
@@ -45,17 +45,8 @@ def scenario(**over) -> dict:
     return base
 
 
-def run(tmp_path: Path, data: dict, during=None):
-    scn = parse_scenario(data, source="test.yaml")
-    out = tmp_path / "run"
-    th = None
-    if during is not None:
-        th = threading.Thread(target=during, args=(out,), daemon=True)
-        th.start()
-    result = run_scenario(scn, out, progress=False)
-    if th is not None:
-        th.join(timeout=30)
-    return result
+def run(tmp_path: Path, data: dict):
+    return run_scenario(parse_scenario(data, source="test.yaml"), tmp_path / "run", progress=False)
 
 
 def assert_nothing_left(run_dir: Path) -> None:
@@ -133,16 +124,18 @@ def _running(run_dir: Path) -> bool:
         return True
 
 
-def test_default_like_run_measures_cp_and_downloads_the_agent(tmp_path):
-    sent: list = []
-    # the cloud dies early: RSUs and CAVs keep serving from what they have
-    data = scenario(faults=[{"kind": "kill", "at_s": 0.5, "node": "cloud"}])
-    result = run(tmp_path, data, during=lambda d: hostile_publisher(d, sent))
+def test_default_like_run_measures_cp_and_downloads_the_agent(default_like_run):
+    """The shared run (tests/nodes/shared_run.py): the cloud crashes as the drive begins, RSUs and CAVs
+    keep serving from what they have; a publisher without credentials and the hostile process of
+    tests/security/test_hostile_run.py are beside it."""
+    sent = default_like_run.sent
+    result = default_like_run.result
     run_dir = result.run_dir
     assert result.status == "completed", result.error
     meta = json.loads((run_dir / "run.json").read_text())
     assert meta["status"] == "completed" and meta["versions"]["eclipse-zenoh"]
-    assert meta["killed_by_fault"] == ["cloud"]
+    # a crash, not a scenario fault (killed_by_fault of a kill fault: test_faults_outage_mid_download_rsu_killed)
+    assert default_like_run.cloud_killed and meta["killed_by_fault"] == []
     # who ran it, where: a reader can tell later that a "running" run's orchestrator died
     assert meta["orchestrator_pid"] == os.getpid() and meta["orchestrator_host"] == socket.gethostname()
     for node in ("world-rsu-1", "links", "cloud", "rsu-1", "cav-1"):
@@ -177,7 +170,7 @@ def test_default_like_run_measures_cp_and_downloads_the_agent(tmp_path):
     assert dl["t_loaded_ns"] > dl["t_request_ns"]
     assert s["control"]["local_mode_steps"] > 0
     assert s["world"]["frames"] == 120
-    assert_nothing_left(run_dir)
+    assert default_like_run.left_behind is None, default_like_run.left_behind  # assert_nothing_left
 
 
 def test_faults_outage_mid_download_rsu_killed(tmp_path):
@@ -328,10 +321,20 @@ def _where_it_hangs(proc: subprocess.Popen, out: Path) -> str:
 
 @pytest.mark.parametrize("sigint_ignored", [False, True], ids=["from-a-terminal", "started-with-sigint-ignored"])
 def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path, sigint_ignored):
+    """From a terminal, Ctrl-C reaches the whole process group, and again and again while ``ldt run``
+    stops: the later SIGINTs cannot cut the stop. A background job started with SIGINT ignored gets
+    it as a script's ``kill -INT`` sends it, to ``ldt run`` alone, which stops every node itself."""
     proc, out = _ldt_run_during_drive(tmp_path, sigint_ignored)
     try:
         _wait_for_rows(out / "tables" / "world_ticks" / "world-rsu-1.jsonl", 11, proc)  # measured, then Ctrl-C
-        os.killpg(proc.pid, signal.SIGINT)
+        if sigint_ignored:
+            os.kill(proc.pid, signal.SIGINT)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
+            end = time.monotonic() + 60
+            while proc.poll() is None and time.monotonic() < end:  # Ctrl-C again and again while it stops
+                os.kill(proc.pid, signal.SIGINT)
+                time.sleep(0.05)
         try:
             stdout, stderr = proc.communicate(timeout=60)
         except subprocess.TimeoutExpired:
@@ -339,10 +342,15 @@ def test_ctrl_c_stops_every_node_and_keeps_the_results(tmp_path, sigint_ignored)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == 130, stderr + stdout
+    assert "Traceback" not in stderr
     meta = json.loads((out / "run.json").read_text())
     assert meta["status"] == "interrupted"
     assert read_table(out, "world_ticks").shape[0] > 10  # what was measured is kept
+    assert meta["summary"] and "error" not in meta["summary"]  # the summary was made in full
+    assert all(code is not None for code in meta["exit_codes"].values())  # every node was reaped
+    assert not list(out.glob("tables/*/*.jsonl"))  # every table converted
+    assert_no_private_key(out)
     assert_nothing_left(out)
 
 
@@ -449,7 +457,11 @@ def test_cp_comes_back_after_the_rsu_was_frozen(tmp_path):
     assert back_s <= DEAD_REOPEN_S + 1.0 + RESUBSCRIBE_S + 1.0, back_s
     # and it keeps coming to the end of the drive (the restart's length is the host's: on a loaded one
     # it took up to 6.3 s, docs/nodes.md, so a count of messages after it would be the host's too)
-    assert len(after) >= 5 and (st["wall_ns"].max() - after["recv_ns"].max()) / 1e9 <= 1.0
+    end_gap_s = (st["wall_ns"].max() - after["recv_ns"].max()) / 1e9
+    assert len(after) >= 5 and end_gap_s <= 1.0, (
+        f"{len(after)} CP messages after the SIGCONT, the last {end_gap_s:.2f} s before the drive's end; the RSU "
+        f"was ready {(ready_ns - cont_ns) / 1e9:.2f} s after the SIGCONT, CP back {back_s:.2f} s after that, "
+        f"{(st['wall_ns'].max() - after['recv_ns'].min()) / 1e9:.2f} s before the drive's end")
     assert st["rsu_alive"].iloc[-1]
     # the CP numbering went on across the restart: no number twice (the CAV's PDR counts over them)
     tx = read_table(result.run_dir, "cp_tx").sort_values("send_ns")

@@ -2,6 +2,7 @@
 
 A short default-like run (``ldt run``'s code: ``run_scenario``; 12 s of drive) with a hostile
 process beside it, started as a process of its own (``python -m tests.security.test_hostile_run``).
+The run is shared with two tests that read the same kind of run (``tests/nodes/shared_run.py``).
 It tries, as issue 17's attacker did from a plain zenoh client on loopback:
 
 1. **without credentials**, on every endpoint of the run (the RSU's CP ``udp/``, agents and direct
@@ -31,8 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -251,33 +250,17 @@ if __name__ == "__main__":
 # ----------------------------------------------------------------------------- the test
 
 
-def test_a_hostile_process_changes_nothing_in_a_run(tmp_path, monkeypatch) -> None:
+def test_a_hostile_process_changes_nothing_in_a_run(default_like_run) -> None:
+    """The hostile process beside the shared default-like run (tests/nodes/shared_run.py: its cloud
+    crashes as the drive begins, which the KPIs below do not depend on)."""
     import pandas as pd
 
-    from testbed.nodes import pki
-    from testbed.nodes.orchestrator import run_scenario
     from testbed.runs.plan import read_plan
-    from testbed.runs.scenario import parse_scenario
     from testbed.runs.tables import read_table
-    from tests.nodes.test_run import assert_nothing_left, scenario
 
-    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
-    run_dir = tmp_path / "run"
-    report_path = tmp_path / "hostile.json"
-    root = Path(__file__).resolve().parents[2]
-    hostile = subprocess.Popen([sys.executable, "-m", "tests.security.test_hostile_run", str(run_dir),
-                                str(report_path), "--stolen", CAV], cwd=root,
-                               env=dict(os.environ, PYTHONPATH=str(root)), stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
-    try:
-        result = run_scenario(parse_scenario(scenario(), source="test.yaml"), run_dir, progress=False)
-        out, _ = hostile.communicate(timeout=HOSTILE_LIFE_S)
-    finally:
-        if hostile.poll() is None:
-            hostile.kill()
-            hostile.wait()
-    assert hostile.returncode == 0, out
-    report = json.loads(report_path.read_text())
+    result, run_dir = default_like_run.result, default_like_run.run_dir
+    assert default_like_run.hostile_returncode == 0, default_like_run.hostile_output
+    report = default_like_run.hostile_report
 
     # 1. without credentials: no endpoint takes it, so nothing it sent or offered arrived
     none = report["none"]
@@ -317,7 +300,8 @@ def test_a_hostile_process_changes_nothing_in_a_run(tmp_path, monkeypatch) -> No
     flooded = tx[tx["send_ns"] >= report["flood_t_ns"]]
     assert len(flooded) >= 20 and float(pd.Series(flooded["world_to_send_ms"]).quantile(0.99)) < 50.0
 
-    # 4. nothing left: node processes, ports, the run's secrets folder
-    assert_nothing_left(run_dir)
+    # 4. nothing left: node processes, ports (test_run.assert_nothing_left, right after the run), the run's
+    # secrets folder
+    assert default_like_run.left_behind is None, default_like_run.left_behind
     plan = read_plan(run_dir)
     assert plan.secrets_dir and not Path(plan.secrets_dir).exists()
