@@ -173,6 +173,15 @@ def _scenario(tmp_path, **over) -> str:
     return str(path)
 
 
+def run_here(capsys: pytest.CaptureFixture, *args: str) -> subprocess.CompletedProcess:
+    """``ldt`` run in this process (``main``, as ``sys.exit(main())`` runs it), with what it printed:
+    an error that stops ``ldt run`` before any node starts costs no interpreter start and imports."""
+    capsys.readouterr()
+    code = main(list(args))
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(["ldt", *args], code, out.out, out.err)
+
+
 def _one_line_error(proc: subprocess.CompletedProcess, code: int, *expected: str) -> None:
     assert proc.returncode == code, proc.stderr
     assert "Traceback" not in proc.stderr
@@ -202,33 +211,33 @@ def tiny_mount(tmp_path):
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 
 
-def test_run_out_is_a_file_is_one_line(tmp_path):
+def test_run_out_is_a_file_is_one_line(tmp_path, capsys):
     out = tmp_path / "a-file"
     out.write_text("x")
-    proc = run_ldt("run", _scenario(tmp_path), "--out", str(out), "--no-progress")
+    proc = run_here(capsys, "run", _scenario(tmp_path), "--out", str(out), "--no-progress")
     _one_line_error(proc, 2, str(out), "is a file")
-    proc = run_ldt("run", _scenario(tmp_path), "--out", str(out / "run"), "--no-progress")
+    proc = run_here(capsys, "run", _scenario(tmp_path), "--out", str(out / "run"), "--no-progress")
     _one_line_error(proc, 2, "is a file")
 
 
-def test_run_in_a_read_only_folder_is_one_line(tmp_path, tiny_mount):
+def test_run_in_a_read_only_folder_is_one_line(tmp_path, tiny_mount, capsys):
     ro = tiny_mount("ro")
-    proc = run_ldt("run", _scenario(tmp_path), "--out", str(ro / "run"), "--no-progress")
+    proc = run_here(capsys, "run", _scenario(tmp_path), "--out", str(ro / "run"), "--no-progress")
     _one_line_error(proc, 2, str(ro / "run"), "Read-only file system")
 
 
-def test_run_on_a_full_disk_is_one_line_and_the_run_says_failed(tmp_path, tiny_mount):
+def test_run_on_a_full_disk_is_one_line_and_the_run_says_failed(tmp_path, tiny_mount, capsys):
     full = tiny_mount("rw")  # 64 KiB: run.json and plan.json fit, the signed bundles do not
-    proc = run_ldt("run", _scenario(tmp_path), "--out", str(full / "run"), "--no-progress", timeout=120)
+    proc = run_here(capsys, "run", _scenario(tmp_path), "--out", str(full / "run"), "--no-progress")
     _one_line_error(proc, 1, "No space left on device")
     meta = json.loads((full / "run" / "run.json").read_text())
     assert meta["status"] == "failed" and "No space left on device" in meta["error"]
 
 
-def test_run_with_a_missing_trust_key_is_one_line_and_makes_nothing(tmp_path):
+def test_run_with_a_missing_trust_key_is_one_line_and_makes_nothing(tmp_path, capsys):
     out = tmp_path / "run"
-    proc = run_ldt("run", _scenario(tmp_path, security={"trust_key": str(tmp_path / "nope.pub")}),
-                   "--out", str(out), "--no-progress")
+    proc = run_here(capsys, "run", _scenario(tmp_path, security={"trust_key": str(tmp_path / "nope.pub")}),
+                    "--out", str(out), "--no-progress")
     _one_line_error(proc, 2, "security.trust_key", "nope.pub", "does not exist")
     assert not out.exists()
 
