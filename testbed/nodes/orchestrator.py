@@ -129,14 +129,23 @@ def make_plan(scn: Scenario, run_dir: Path) -> Plan:
     for i, r in enumerate(scn.rsus):
         world_port, cp_port, agents_port, direct_port, backhaul = tcp(), udp(), tcp(), tcp(), tcp()
         quic_port = udp() if quic else None
+        world_seed = r.world_seed if r.world_seed is not None else scn.seed * 1000 + i
+        replay: dict = {}
+        if r.traffic == "replay":  # the log is resolved and checked here, before any node starts
+            from testbed.twin.replay import ReplayWorld, ensure_replay_log
+
+            log = str(Path(r.traffic_log).expanduser().resolve()) if r.traffic_log else \
+                str(ensure_replay_log(r.intersection, world_seed))
+            with ReplayWorld(r.intersection, log) as rw:
+                replay = {"traffic_log": log, "traffic_log_sha256": rw.sha256}
         rsus[r.id] = RsuPlan(
             id=r.id, numeric_id=i + 1, intersection=r.intersection, density=r.density,
-            seed=r.world_seed if r.world_seed is not None else scn.seed * 1000 + i, world_listen=ep(stream, world_port),
+            seed=world_seed, world_listen=ep(stream, world_port),
             world_connect=ep(stream, world_port), cp_listen=ep("udp", cp_port),
             agents_listen=ep(stream, agents_port), direct_listen=ep(stream, direct_port),
             quic_listen=ep("udp", quic_port, reliable_udp=True) if quic else None,
             backhaul_connect=ep(stream, backhaul), store=str(run_dir / "store" / r.id),
-            agents_source=r.agents)
+            agents_source=r.agents, traffic=r.traffic, **replay)
         link(f"{r.id}.backhaul", "backhaul", scn.seed * 7919 + i,
              tcp_pairs=[(f"127.0.0.1:{backhaul}", f"127.0.0.1:{cloud_port}")])
     first_of: set[str] = set()
@@ -502,6 +511,9 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             "status": "running",
             # who runs it, where: a reader that finds "running" can tell that this process died (kill -9)
             "orchestrator_pid": os.getpid(), "orchestrator_host": socket.gethostname(),
+            # which traffic each RSU's world runs: reactive SUMO, or a replayed log (and its sha256)
+            "traffic": {rid: {"traffic": r.traffic, "world_seed": r.seed, "log": r.traffic_log,
+                              "log_sha256": r.traffic_log_sha256} for rid, r in plan.rsus.items()},
         }
         _write_json_file(run_dir / "run.json", meta)
         # the bus's private keys and passwords: outside the run folder, removed when the run ends

@@ -23,6 +23,14 @@ ego's pass through the local range on ground truth (``ClosedLoopCav``,
 
 Real time: step *k* is due at ``t0 + k * 0.1 s``; a step that ends after its
 deadline is a deadline miss (``tables/world_ticks``).
+
+Traffic (the RSU's ``traffic``): ``reactive`` is SUMO's; ``replay`` replays the plan's object
+log instead (``testbed.twin.replay.ReplayWorld``, its sha256 checked against the plan's): the
+same truth messages, the ego still moved by the CAV's control through the bicycle model, the
+recorded objects non-reactive and the ground truth of the pass's KPIs. Run *k* starts at the
+log frame the fast mode starts it at (``find_start``'s ``rule_pose``: the rule is judged at the
+fast mode's start spot; the objects on the networked ego's own spot are left out). The run
+ends early, logged, when the log does.
 """
 
 from __future__ import annotations
@@ -114,7 +122,12 @@ class ClosedLoopCav:
         x, y, yaw = self.route.point_at(s0)
         self.start = {"episode": spec.episode}
         if spec.episode is not None:
-            self.start |= env.find_start(world, seed, spec.episode, density, (x, y, yaw), cfg)
+            # a replay judges the start rule at the fast mode's spot (the same log frame as the fast mode)
+            fast_pose = self.route.point_at(s_enter - cfg.start_before_m)
+            info = env.find_start(world, seed, spec.episode, density, (x, y, yaw), cfg, rule_pose=fast_pose)
+            # the passes table's start columns (a replay's log frame etc. are in the world's log)
+            self.start |= {key: info[key] for key in ("start_time_s", "objects_in_area", "density_class", "matched")}
+            self.replay_start = {key: v for key, v in info.items() if key not in self.start}
         else:
             self.start |= {"start_time_s": round(world.time_s, 9), "objects_in_area": None, "density_class": None,
                            "matched": None}
@@ -245,8 +258,19 @@ def main(ctx: NodeContext) -> int:
     rsu_id = ctx.id.removeprefix("world-")
     rsu = plan.rsus[rsu_id]
     duration = plan.duration_s
-    ctx.log.info("SUMO twin of intersection %d, density %s, seed %d", rsu.intersection, rsu.density, rsu.seed)
-    world = SumoWorld(rsu.intersection, rsu.density, seed=rsu.seed)
+    if rsu.traffic == "replay":
+        from testbed.errors import UserError
+        from testbed.twin.replay import ReplayWorld
+
+        world = ReplayWorld(rsu.intersection, rsu.traffic_log)
+        if world.sha256 != rsu.traffic_log_sha256:
+            raise UserError(f"{rsu.traffic_log}: changed since the run was planned (sha256 {world.sha256[:12]}, "
+                            f"planned {str(rsu.traffic_log_sha256)[:12]})")
+        ctx.log.info("replayed traffic at intersection %d: %s (sha256 %s, %d frames), density %s, seed %d",
+                     rsu.intersection, rsu.traffic_log, world.sha256[:12], world.n_frames, rsu.density, rsu.seed)
+    else:
+        ctx.log.info("SUMO twin of intersection %d, density %s, seed %d", rsu.intersection, rsu.density, rsu.seed)
+        world = SumoWorld(rsu.intersection, rsu.density, seed=rsu.seed)
     ticks = Table(ctx.run_dir, "world_ticks", ctx.id)
     session = None
     ego = None
@@ -266,6 +290,8 @@ def main(ctx: NodeContext) -> int:
                     ctx.log.info("episode %d: start at frame time %.1f s, %s objects in the area (%s, matched: %s)",
                                  ego.start["episode"], ego.start["start_time_s"], ego.start["objects_in_area"],
                                  ego.start["density_class"], ego.start["matched"])
+                    if getattr(ego, "replay_start", None):
+                        ctx.log.info("replay start: %s", ego.replay_start)
                 session.declare_subscriber(f"ldt/world/{rsu_id}/control/{c.id}", ego.on_control)
         pub_truth = session.declare_publisher(bus.K.truth(rsu_id))
         pub_cavs = session.declare_publisher(bus.K.cavs(rsu_id))
@@ -279,6 +305,9 @@ def main(ctx: NodeContext) -> int:
         k, misses = 0, 0
         n_frames = int(round(duration / FRAME_S))
         while k < n_frames and not ctx.stop.is_set():
+            if rsu.traffic == "replay" and world.frame_index >= world.n_frames:
+                ctx.log.warning("the replayed log ended after %d frames of the run", k)
+                break
             due = t0 + k * FRAME_S
             now = time.monotonic()
             if due > now:

@@ -89,7 +89,7 @@ from testbed.rl.lanes import LaneMap, Route, default_route
 from testbed.rl.observation import DEFAULT_MAX_RANGE_M, encode_observation
 from testbed.rl.reward import REWARD_DIRECTIONS, RewardConfig, RewardTerms, load_reward_config, reward_from_observation
 from testbed.twin.frame import CATEGORY_CODE, FRAME_PERIOD_S, UNKNOWN_DIRECTION, GroundTruthFrame
-from testbed.twin.replay import ReplayWorld, ensure_replay_log
+from testbed.twin.replay import TRAFFIC_MODES, ReplayWorld, ensure_replay_log
 from testbed.twin.traffic import DENSITIES
 from testbed.twin.world import DENSITY_CLASSES, SumoWorld, WorldSnapshot, density_class
 
@@ -101,8 +101,7 @@ __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluat
 PERCEPTION_MODES = ("truth", "rsu")
 #: 1 / golden ratio: the replay's starts of successive episode seeds, an additive recurrence mod 1
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
-#: reactive: SUMO's drivers around the ego; replay: a recorded RSU object log, non-reactive
-TRAFFIC_MODES = ("reactive", "replay")
+
 RANGE_REFERENCES = ("rsu", "centre")
 _CAR = CATEGORY_CODE["car"]
 _PEDESTRIAN = CATEGORY_CODE["pedestrian"]

@@ -282,6 +282,11 @@ class RsuPlan:
     backhaul_connect: str
     store: str
     agents_source: str
+    #: reactive (SUMO's drivers) or replay (traffic_log replayed, non-reactive: testbed.twin.replay)
+    traffic: str = "reactive"
+    #: replay: the object log and its sha256 (checked by the world node before it replays it)
+    traffic_log: str | None = None
+    traffic_log_sha256: str | None = None
 
 
 @dataclass(frozen=True)

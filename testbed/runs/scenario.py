@@ -25,6 +25,7 @@ from testbed.net.profile import load_profile
 from testbed.net.realtime import DEFAULT_PRESET
 from testbed.net.realtime import load_config as load_realtime
 from testbed.twin.frame import FRAME_PERIOD_S
+from testbed.twin.replay import TRAFFIC_MODES
 
 __all__ = [
     "Scenario", "RsuSpec", "CavSpec", "CpSpec", "DownloadSpec", "DriveSpec", "FaultSpec", "LinkChoice",
@@ -89,6 +90,12 @@ class RsuSpec:
     world_seed: int | None = None
     """Traffic seed of this RSU's SUMO twin (None: the scenario's seed x 1000 + the RSU's index). The HiL
     matrix sets it to its world seed, so that a networked test meets the fast mode's traffic."""
+    traffic: str = "reactive"
+    """reactive: SUMO's drivers, who see the ego; replay: a recorded RSU object log replayed around the
+    ego, non-reactive (``testbed.twin.replay``; the paper's HiL)."""
+    traffic_log: str | None = None
+    """replay: the object log (Parquet or CSV, this intersection's); None: the cached 30-minute mixed
+    recording of the world seed (recorded when the run is planned, the first time)."""
 
 
 @dataclass(frozen=True)
@@ -329,8 +336,15 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             density=rr.choice("density", "middle", DENSITIES),
             agents=rr.text("agents", "agents"),
             world_seed=rr.integer("world_seed", None, minimum=0, maximum=2**31 - 1),
+            traffic=rr.choice("traffic", "reactive", TRAFFIC_MODES),
+            traffic_log=rr.text("traffic_log", "") or None,
         )
-        rr.finish(("id", "intersection", "density", "agents", "world_seed"))
+        rr.finish(("id", "intersection", "density", "agents", "world_seed", "traffic", "traffic_log"))
+        if spec.traffic_log is not None:
+            if spec.traffic != "replay":
+                rr.fail("traffic_log", "is a replayed log: only with traffic: replay")
+            if not Path(spec.traffic_log).expanduser().is_file():
+                rr.fail("traffic_log", f"{spec.traffic_log!r}: no such file")
         if any(s.id == spec.id for s in rsus):
             rr.fail("id", f"{spec.id!r} is used twice")
         if any(s.intersection == spec.intersection for s in rsus):

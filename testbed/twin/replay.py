@@ -63,9 +63,11 @@ from testbed.twin.world import (
     resolve_intersection,
 )
 
-__all__ = ["ReplayWorld", "ReplayError", "ensure_replay_log", "replay_log_path", "file_sha256", "HIL_SEED_MIN",
+__all__ = ["ReplayWorld", "ReplayError", "TRAFFIC_MODES", "ensure_replay_log", "replay_log_path", "file_sha256", "HIL_SEED_MIN",
            "REPLAY_MINUTES", "REPLAY_DENSITY"]
 
+#: the traffic around the ego: reactive (SUMO's drivers) or replay (a recorded object log, non-reactive)
+TRAFFIC_MODES = ("reactive", "replay")
 #: the HiL's world seeds start here; training and seed selection use the seeds below
 HIL_SEED_MIN = 1000
 #: the cached replay log: this many minutes of this demand
