@@ -346,9 +346,20 @@ class ConventionalPlanner:
         rows = np.flatnonzero(keep)
         if len(rows) == 0:
             return math.inf, -1
+        times = np.arange(0.0, cfg.prediction_time_s + 1e-9, cfg.prediction_step_s)
+        near, window = s_front + 0.5 * horizon, 0.5 * horizon + 5.0
+        # a box can only meet the corridor where its centre passes within half its diagonal of it: the
+        # centres' tracks, projected on the same stretch of the route, drop the rest before the outlines
+        # (exact: the in-window nearest distance is at most the distance to the corridor point it meets)
+        _, lat_c = self.route.project(x[rows, None] + vx[rows, None] * times[None, :],
+                                      y[rows, None] + vy[rows, None] * times[None, :], near_s_m=near, window_m=window)
+        reach_lat = half_w + 0.5 * np.hypot(length[rows], width[rows]) + 1e-6
         # outline of each box (a unit-square template scaled per object), at each prediction time
         n_l = int(math.ceil(length[rows].max() / _BOX_SAMPLE_M)) + 1
         n_w = int(math.ceil(width[rows].max() / _BOX_SAMPLE_M)) + 1
+        rows = rows[(np.abs(lat_c) <= reach_lat[:, None]).any(axis=1)]
+        if len(rows) == 0:
+            return math.inf, -1
         u = np.linspace(-0.5, 0.5, n_l)
         w = np.linspace(-0.5, 0.5, n_w)
         tu = np.r_[u, u, np.full(n_w, -0.5), np.full(n_w, 0.5)]
@@ -358,10 +369,9 @@ class ConventionalPlanner:
         by = tw[None, :] * width[rows, None]
         px = x[rows, None] + bx * c[:, None] - by * s[:, None]
         py = y[rows, None] + bx * s[:, None] + by * c[:, None]
-        times = np.arange(0.0, cfg.prediction_time_s + 1e-9, cfg.prediction_step_s)
         px = px[:, None, :] + vx[rows, None, None] * times[None, :, None]
         py = py[:, None, :] + vy[rows, None, None] * times[None, :, None]
-        s_p, lat_p = self.route.project(px, py, near_s_m=s_front + 0.5 * horizon, window_m=0.5 * horizon + 5.0)
+        s_p, lat_p = self.route.project(px, py, near_s_m=near, window_m=window)
         inside = (np.abs(lat_p) <= half_w) & (s_p >= s_front) & (s_p <= s_front + horizon)
         if not inside.any():
             return math.inf, -1
