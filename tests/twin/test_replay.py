@@ -147,3 +147,38 @@ def test_cached_log_is_recorded_once_per_seed_and_keyed_by_it(tmp_path, monkeypa
     with pytest.raises(ReplayError, match="replay seed"):
         ensure_replay_log(1, -1)
     assert replay_mod.HIL_SEED_MIN == 1000
+
+
+def _scenario(**rsu):
+    import copy
+
+    from testbed.config import read_yaml, resolve_profile
+
+    data = copy.deepcopy(read_yaml(resolve_profile("experiment-pass", "scenarios", "scenario")))
+    data["rsus"][0].update(rsu)
+    return data
+
+
+def test_a_scenario_replays_a_log_named_and_hashed_in_the_plan(log_file, tmp_path):
+    from testbed.nodes.orchestrator import make_plan
+    from testbed.runs.scenario import parse_scenario
+
+    scn = parse_scenario(_scenario(traffic="replay", traffic_log=str(log_file), world_seed=1000), "s.yaml")
+    rsu = make_plan(scn, tmp_path / "run").rsus["rsu-1"]
+    assert (rsu.traffic, rsu.traffic_log, rsu.traffic_log_sha256) == ("replay", str(log_file), file_sha256(log_file))
+    assert make_plan(parse_scenario(_scenario(), "s.yaml"), tmp_path / "run2").rsus["rsu-1"].traffic == "reactive"
+    other = write_log(moving_log(), tmp_path / "i2.parquet", metadata={"intersection": "intersection-2"})
+    with pytest.raises(ReplayError, match="metadata key 'intersection' is 'intersection-2'"):
+        make_plan(parse_scenario(_scenario(traffic="replay", traffic_log=str(other)), "s.yaml"), tmp_path / "run3")
+
+
+@pytest.mark.parametrize("rsu, match", [
+    ({"traffic": "recorded"}, r"s\.yaml: rsus\[0\]\.traffic: 'recorded' is not allowed; allowed: reactive, replay"),
+    ({"traffic_log": "x.parquet"}, r"rsus\[0\]\.traffic_log: is a replayed log: only with traffic: replay"),
+    ({"traffic": "replay", "traffic_log": "/no/such.parquet"}, r"rsus\[0\]\.traffic_log: '/no/such.parquet': no such"),
+])
+def test_the_scenarios_traffic_keys_are_validated(rsu, match):
+    from testbed.runs.scenario import parse_scenario
+
+    with pytest.raises(UserError, match=match):
+        parse_scenario(_scenario(**rsu), "s.yaml")
