@@ -63,8 +63,8 @@ from testbed.twin.world import (
     resolve_intersection,
 )
 
-__all__ = ["ReplayWorld", "ReplayError", "TRAFFIC_MODES", "ensure_replay_log", "replay_log_path", "file_sha256", "HIL_SEED_MIN",
-           "REPLAY_MINUTES", "REPLAY_DENSITY"]
+__all__ = ["ReplayWorld", "ReplayError", "TRAFFIC_MODES", "ensure_replay_log", "replay_log_path", "file_sha256",
+           "HIL_SEED_MIN", "REPLAY_MINUTES", "REPLAY_DENSITY"]
 
 #: the traffic around the ego: reactive (SUMO's drivers) or replay (a recorded object log, non-reactive)
 TRAFFIC_MODES = ("reactive", "replay")
