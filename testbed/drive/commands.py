@@ -41,8 +41,8 @@ def register(groups: argparse._SubParsersAction) -> None:
                      help="fast: local agent NAME (local1, local2) from PATH, a bundle or a folder of bundles (one "
                      "per training seed, e.g. ldt agents train's runs folder): every seed runs the matrix; repeatable")
     hil.add_argument("--traffic", default="reactive", choices=("reactive", "replay"),
-                     help="fast: SUMO's reactive drivers (default) or the paper's HiL: a recorded RSU object log "
-                     "replayed around the ego, non-reactive")
+                     help="SUMO's reactive drivers (default) or the paper's HiL: a recorded RSU object log "
+                     "(the cached recording of the world seed) replayed around the ego, non-reactive")
     hil.add_argument("--quick", action="store_true",
                      help="route 1, low density, local1 and conventional, 1 run (networked) or 2 runs (fast)")
     _common(hil, "runs/hil")

@@ -99,8 +99,8 @@ class MatrixSpec:
     """Fast: (local agent name, bundle or folder of bundles) replacing ``AGENTS``' shipped bundle; a folder's
     every bundle (one per training seed) runs the matrix (``protocol.resolve_agent``)."""
     traffic: str = "reactive"
-    """Fast: the traffic around the ego: "reactive" (SUMO's drivers) or "replay" (the paper's HiL: the cached
-    recorded RSU object log of the world seed, non-reactive; ``testbed.rl.env``)."""
+    """The traffic around the ego: "reactive" (SUMO's drivers) or "replay" (the paper's HiL: the cached
+    recorded RSU object log of the world seed, non-reactive; ``testbed.rl.env``, networked: ``rsus[].traffic``)."""
 
     def __post_init__(self) -> None:
         # a user's path is relative to where the command runs (the workers run there too): kept absolute
@@ -130,8 +130,6 @@ class MatrixSpec:
             raise UserError(f"experiment {self.experiment!r}: allowed: hil, poc")
         if self.traffic not in ("reactive", "replay"):
             raise UserError(f"--traffic {self.traffic!r}: allowed: reactive, replay")
-        if self.traffic != "reactive" and self.mode != "fast":
-            raise UserError("--traffic replay applies to the fast mode only (the networked world runs SUMO)")
         if int(self.seed) < P.HIL_SEED_MIN:
             P.check_world_seed(self.seed, {})
         if self.mode == "fast" and (self.base is not None or self.max_pass_s is not None):
@@ -438,7 +436,7 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
         status = status if status in ("failed", "interrupted") else "incomplete"
         run_dir.rename(out / "runs" / f"{name}.{status}-{time.strftime('%Y%m%d-%H%M%S')}")
     base, base_path = load_base(spec.base)
-    data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s)
+    data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic)
     data["name"] = name
     cells = out / "cells"
     try:
@@ -450,7 +448,7 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
     intersection, _ = ROUTES[route]
     row = {"mode": "networked", "experiment": spec.experiment, "route": route, "intersection": intersection,
            "density": density, "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
-           "world_seed": int(spec.seed), **row, "base": base_path}
+           "world_seed": int(spec.seed), "traffic": spec.traffic, **row, "base": base_path}
     path = cells / f"{_cell_name(route, density)}.jsonl"
     with _APPEND:
         cut = path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n")
@@ -526,7 +524,8 @@ def _networked_starts(spec: MatrixSpec, out: Path) -> dict[tuple[int, str], tupl
         if path.is_file():
             got[(r, d)] = cell_starts(None, spec.runs, path).episode_seeds
             continue
-        with LocalDrivingEnv(ROUTES[r][0], density=d, seed=spec.seed) as env:
+        traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
+        with LocalDrivingEnv(ROUTES[r][0], density=d, seed=spec.seed, **traffic) as env:
             got[(r, d)] = cell_starts(env, spec.runs, path).episode_seeds
     return got
 

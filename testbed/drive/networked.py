@@ -68,8 +68,9 @@ def load_base(name_or_path: str | None = None) -> tuple[dict, str]:
 
 
 def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, seed: int,
-                  max_pass_s: float | None = None) -> dict:
-    """The scenario data of one test (validated by ``parse_scenario`` when it runs)."""
+                  max_pass_s: float | None = None, traffic: str = "reactive") -> dict:
+    """The scenario data of one test (validated by ``parse_scenario`` when it runs); ``traffic`` "replay":
+    the RSU's world replays the cached recorded log of world seed ``seed`` around the ego."""
     from testbed.drive.experiment import AGENTS, ROUTES
 
     intersection, direction = ROUTES[route]
@@ -77,6 +78,8 @@ def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, se
     data["name"] = f"route-{route}-{density}-{agent}-{run}"
     data["seed"] = int(seed)
     data["rsus"][0] |= {"intersection": intersection, "density": density, "world_seed": int(seed)}
+    if traffic != "reactive":
+        data["rsus"][0]["traffic"] = traffic
     bundle = AGENTS[agent]
     data["cavs"][0] |= {"direction": direction, "drive": "closed", "episode": int(run),
                         "agent": Path(bundle).name if bundle else "none"}

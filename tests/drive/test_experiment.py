@@ -84,7 +84,7 @@ def test_paired_summary_against_the_conventional_planner():
 def test_bad_matrix_options_are_named():
     for kw, what in ((dict(routes=(3,)), "--routes"), (dict(densities=("rush",)), "--densities"),
                      (dict(agents=("local9",)), "--agents"), (dict(runs=0), "--runs"),
-                     (dict(traffic="recorded", mode="fast"), "--traffic"), (dict(traffic="replay"), "fast mode only")):
+                     (dict(traffic="recorded", mode="fast"), "--traffic")):
         with pytest.raises(UserError, match=what):
             MatrixSpec(**kw)
 

@@ -113,6 +113,9 @@ def test_the_scenario_can_force_an_agent_or_none(tmp_path):
     assert data["cavs"][0]["agent"] == "intersection-2-right" and data["cavs"][0]["episode"] == 4
     assert data["rsus"][0]["intersection"] == 1 and data["drive"]["end_after_pass_s"] == 1.0
     assert pass_scenario(base, 2, "high", "conventional", 0, seed=0)["cavs"][0]["agent"] == "none"
+    replay = pass_scenario(base, 1, "low", "local1", 0, seed=1000, traffic="replay")
+    assert replay["rsus"][0]["traffic"] == "replay" and "traffic" not in data["rsus"][0]
+    assert parse_scenario(replay).rsus[0].traffic == "replay"
     parse_scenario(data)
     bad = pass_scenario(base, 1, "low", "local1", 0, seed=0)
     bad["cavs"][0]["agent"] = "intersection-9-left"
