@@ -1,10 +1,12 @@
-"""One real-time run that three tests read: the default-like run of ``tests/nodes/test_run.py``.
+"""One real-time run that four tests read: the default-like run of ``tests/nodes/test_run.py``.
 
 A real run costs 25-60 s of the suite, most of it the nodes' start and stop, so the tests that read
 the same kind of run share one (the ``default_like_run`` fixture of ``tests/conftest.py``):
 
 - ``tests/nodes/test_run.py::test_default_like_run_measures_cp_and_downloads_the_agent``: CP, the
   capacity probe and the agent download of a short run whose cloud is gone;
+- ``tests/nodes/test_run.py::test_cp_is_fused_where_the_ground_truth_is``: the CAV fuses the RSU's CP
+  in its own frame (defect 1);
 - ``tests/nodes/test_orchestrator.py::test_a_crashed_cloud_is_counted_and_the_run_goes_on``: the cloud
   crashes (SIGKILL from outside, not a scenario fault) as the drive begins, and the run carries on;
 - ``tests/security/test_hostile_run.py::test_a_hostile_process_changes_nothing_in_a_run``: a hostile

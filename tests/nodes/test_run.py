@@ -5,7 +5,6 @@ Each run is a short real-time scenario (10-16 s of drive); the CAV starts close 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -25,7 +24,7 @@ from testbed.nodes import cp_message as cpm
 from testbed.nodes.cav_logic import DEAD_REOPEN_S, RESUBSCRIBE_S
 from testbed.nodes.orchestrator import run_scenario
 from testbed.runs.plan import read_plan
-from testbed.runs.scenario import load_scenario, parse_scenario
+from testbed.runs.scenario import parse_scenario
 from testbed.runs.tables import read_table
 from tests.nodes.freeze_repro import FROZEN_RSU
 from tests.nodes.test_orchestrator import assert_no_private_key
@@ -395,10 +394,13 @@ def _fused_on_the_ground_truth(fused, ego_in_the_world: bool) -> None:
         assert (near["gt_error_m"] < 1.0).all(), near
 
 
-def test_cp_is_fused_where_the_ground_truth_is(tmp_path):
-    """Defect 1, over the default scenario (15 s of drive): the CAV fuses the RSU's CP in its own frame."""
-    scn = dataclasses.replace(load_scenario("default"), duration_s=15.0)
-    result = run_scenario(scn, tmp_path / "run", progress=False)
+def test_cp_is_fused_where_the_ground_truth_is(default_like_run):
+    """Defect 1: the CAV fuses the RSU's CP in its own frame. Over the shared default-like run (a scripted
+    CAV through intersection 1 on route #1, 12 s of drive, low density; tests/nodes/shared_run.py): in one
+    run at load ~10, 223 fused CP objects, median error 0.08 m, 96 % within 1 m, 89 % matched; fused in
+    the wrong frame (12.7 m off) none would be within 1 m but by chance. Before, a run of the default
+    scenario of its own (middle density, 15 s of drive); the default scenario's run: test_packaging.py."""
+    result = default_like_run.result
     assert result.status == "completed", result.error
     fused = read_table(result.run_dir, "cp_fused")
     st = read_table(result.run_dir, "cav_state")
