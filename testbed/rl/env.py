@@ -576,7 +576,7 @@ class PassMeter:
                 "travel_time_s": round(self.steps * FRAME_PERIOD_S, 9), "min_ttc_s": float(self.min_ttc),
                 "collisions": len(self.hit), "collided_with": tuple(sorted(self.hit)),
                 "near_misses": self.near_misses, "completed": self.completed, "timed_out": self.timed_out,
-                "sumo_collisions": len(self.sumo_hit)}
+                "sumo_collisions": len(self.sumo_hit), "passive_collisions": len(self.passive)}
 
 
 # ----------------------------------------------------------------------------- the environment
@@ -889,8 +889,7 @@ class LocalDrivingEnv:
         return EpisodeResult(
             episode_seed=int(self._episode_seed), **self._meter.kpis(), approach_steps=self._approach_steps,
             start_time_s=round(self._t_start, 9), start_objects_in_area=int(self._start.objects_in_area),
-            start_density_class=self._start.density_class, passive_collisions=len(self._meter.passive),
-            traffic=self.traffic, inference_ms_mean=float(np.mean(inf)),
+            start_density_class=self._start.density_class, traffic=self.traffic, inference_ms_mean=float(np.mean(inf)),
             inference_ms_max=float(np.max(inf)), wall_s=float(wall_s))
 
     def run_episode(self, policy: Policy | ConventionalPlanner, episode_seed: int = 0) -> EpisodeResult:

@@ -157,6 +157,7 @@ NEAR_MISSES = "near_misses"
 COMPLETED = "completed"
 TIMED_OUT = "timed_out"
 SUMO_COLLISIONS = "sumo_collisions"
+PASSIVE_COLLISIONS = "passive_collisions"
 LOCAL_STEPS = "local_steps"
 CONTROL_MISSES = "control_misses"
 DRIVE_COLLISIONS = "drive_collisions"
@@ -499,6 +500,8 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (COMPLETED, "bool", "", "left the range at its exit without a collision", False),
         (TIMED_OUT, "bool", "", "the pass hit max_pass_s", False),
         (SUMO_COLLISIONS, "int", "", "SUMO's own collisions of the ego in the pass", False),
+        (PASSIVE_COLLISIONS, "int", "", "of collisions, those the object drove into: the ego standing (< 0.5 m/s) "
+         "or hit from behind by a faster object (testbed.rl.env.drove_into_ego)", False),
     )),
     TableSchema(AGENT_SERVED, "RSU node", "agent query the RSU answered", _cols(
         (T_NS, "int", "ns", "when the query came"),
