@@ -200,7 +200,7 @@ def test_a_crashed_cloud_is_counted_and_the_run_goes_on(default_like_run):
     assert default_like_run.ports_still_reserved == set()  # the run gave its ports back
 
 
-def test_kill_9_of_ldt_run_leaves_no_node_and_kpi_check_says_the_orchestrator_died(tmp_path):
+def test_kill_9_of_ldt_run_leaves_no_node_and_kpi_check_says_the_orchestrator_died(tmp_path, capsys):
     out = tmp_path / "run"
     proc = start_ldt_run(scenario_file(tmp_path, duration_s=60.0), out)
     try:
@@ -214,9 +214,13 @@ def test_kill_9_of_ldt_run_leaves_no_node_and_kpi_check_says_the_orchestrator_di
             os.kill(int(pid), signal.SIGKILL)
     assert left == [], "node processes outlived a kill -9 of ldt run"
     assert json.loads((out / "run.json").read_text())["status"] == "running"
-    check = subprocess.run([*LDT, "kpi", "check", str(out)], capture_output=True, text=True, timeout=120)
-    assert check.returncode == 2, check.stdout + check.stderr
-    assert "orchestrator died" in check.stderr and check.stderr.count("\n") == 1, check.stderr
+    from testbed.cli import main
+
+    capsys.readouterr()
+    code = main(["kpi", "check", str(out)])  # in this process: the same exit code and lines, no interpreter start
+    check = capsys.readouterr()
+    assert code == 2, check.out + check.err
+    assert "orchestrator died" in check.err and check.err.count("\n") == 1, check.err
     assert_no_private_key(out)
 
 
@@ -236,7 +240,8 @@ def test_a_full_disk_in_finalize_keeps_the_rows_readable_and_fails_the_run_in_on
 
     monkeypatch.setattr(pd.DataFrame, "to_parquet", full)
     out = tmp_path / "run"
-    data = scenario(faults=[{"kind": "kill", "at_s": 5.0, "node": "rsu-1"}])
+    # 5 s of drive, the RSU killed at 3 s: >= 20 of its cp_tx rows flushed (10 Hz, once a second) before it
+    data = scenario(duration_s=5.0, faults=[{"kind": "kill", "at_s": 3.0, "node": "rsu-1"}])
     result = run_scenario(parse_scenario(data, source="orch.yaml"), out, progress=False)
     assert result.status == "failed"
     assert "No space left on device" in result.error and "\n" not in result.error
