@@ -100,12 +100,11 @@ def file_sha256(path: str | Path) -> str:
 # ----------------------------------------------------------------------------- the cached log
 
 def _recording_key(profile_name: str) -> str:
-    """Hash of what a recording depends on: the twin profile file, the built network and the code."""
+    """Hash of what a recording depends on: the twin profile (its resolved values), the built network
+    and the code."""
     profile = load_twin_profile(profile_name)
     digest = hashlib.sha256()
-    src = Path(profile.source) if getattr(profile, "source", None) else None
-    if src is not None and src.is_file():
-        digest.update(src.read_bytes())
+    digest.update(repr(profile).encode())  # every resolved value (a variant's base included)
     digest.update(b"\0net\0" + file_sha256(profile_network(profile)).encode())
     here = Path(__file__).resolve().parent
     for name in _RECORDING_MODULES:
