@@ -47,7 +47,7 @@ traffic:
   densities:
     low:    {vehicles_per_h: 120, cyclists_per_h: 30, pedestrians_per_h: 60}
     middle: {vehicles_per_h: 520, cyclists_per_h: 120, pedestrians_per_h: 300}
-    high:   {vehicles_per_h: 700, cyclists_per_h: 150, pedestrians_per_h: 480}
+    high:   {vehicles_per_h: 680, cyclists_per_h: 160, pedestrians_per_h: 480}
   mixed: {block_s: 300.0, cycle: [low, middle, high]}
   parked:
     enabled: true

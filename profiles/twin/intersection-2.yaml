@@ -45,7 +45,7 @@ traffic:
   densities:
     low:    {vehicles_per_h: 200, cyclists_per_h: 15, pedestrians_per_h: 30}
     middle: {vehicles_per_h: 600, cyclists_per_h: 50, pedestrians_per_h: 300}
-    high:   {vehicles_per_h: 800, cyclists_per_h: 80, pedestrians_per_h: 700}
+    high:   {vehicles_per_h: 900, cyclists_per_h: 120, pedestrians_per_h: 700}
   mixed: {block_s: 300.0, cycle: [low, middle, high]}
 
 # RSU perception (testbed/twin/perception.py; docs/twin.md "RSU perception"). Roadside

@@ -24,7 +24,10 @@ SIDES = ("left", "right")
 def net(n: int, side: str):
     import sumolib
 
-    return sumolib.net.readNet(str(build_network(f"intersection-{n}", side)), withInternal=True)
+    path = build_network(f"intersection-{n}", side)
+    network = sumolib.net.readNet(str(path), withInternal=True)
+    network.path = str(path)
+    return network
 
 
 def cross(ax: float, ay: float, bx: float, by: float) -> float:
@@ -54,15 +57,19 @@ def test_every_road_lane_lies_on_its_sides_half_of_the_road(n, side):
 
 
 def _path(net_, conn) -> list[tuple[float, float]]:
-    """The connection's path through the junction: its internal lanes' shapes, end to end."""
+    """The connection's path through the junction: its internal lanes' shapes, end to end (a turn
+    that waits inside the junction has two: SUMO chains them by the internal connections' via)."""
+    import xml.etree.ElementTree as ET
+
+    via_of = {}
+    for c in ET.parse(net_.path).getroot().iter("connection"):
+        if c.get("from", "").startswith(":") and c.get("via"):
+            via_of[f"{c.get('from')}_{c.get('fromLane')}"] = c.get("via")
     points: list[tuple[float, float]] = []
-    lane = net_.getLane(conn.getViaLaneID())
-    while lane.getID().startswith(":"):
-        points += [tuple(p) for p in lane.getShape()]
-        nxt = [c for c in lane.getOutgoing()]
-        if not nxt:
-            break
-        lane = nxt[0].getToLane()
+    lane_id = conn.getViaLaneID()
+    while lane_id:
+        points += [tuple(p) for p in net_.getLane(lane_id).getShape()]
+        lane_id = via_of.get(lane_id)
     return points
 
 
@@ -229,3 +236,20 @@ def test_a_variant_profile_is_validated_after_the_merge(tmp_path):
     side.write_text("base: intersection-2\ntraffic_side: right\nvariant: right-hand\n")
     p = load_twin_profile(side)
     assert (p.name, p.traffic_side, p.variant) == ("intersection-2", "right", "right-hand")
+
+
+# -- flow -----------------------------------------------------------------------------------------
+
+
+def test_unsignalised_intersection_2_flows_at_high_density():
+    # five minutes of #2 at high density: no vehicle removed by SUMO's stuck-vehicle breaker, none
+    # standing for 2 minutes, nobody left waiting to enter, the throughput near the demand. With
+    # pedestrian priority on #2's crossings (its first unsignalised form) this seed locks up within
+    # these five minutes: a 208 s standstill and a teleport (docs/twin.md, "Junction control")
+    from testbed.twin.flow import measure_flow
+
+    flow = measure_flow(2, "high", seed=3, minutes=5.0)
+    assert flow["teleports"] == 0 and flow["backlog_end"] == 0, flow
+    assert flow["max_stop_s"] < 120.0, flow
+    assert flow["throughput_per_h"] > 0.9 * flow["demand_per_h"], flow
+    assert max(flow["shares"], key=flow["shares"].get) == "high", flow

@@ -119,7 +119,7 @@ def collect(intersection, density, seed, steps):
 
 @pytest.mark.parametrize("intersection", [1, 2])
 def test_every_movement_appears_and_true_direction_matches_route(intersection):
-    w, seen, last_frame, _ = collect(intersection, "high", 3, 4000)
+    w, seen, last_frame, _ = collect(intersection, "high", 4, 4000)
     routes = w.demand.route_of
     observed = {(routes[s][0], w.demand.movement_of[s]) for s in seen if s in routes}
     expected = {(m.incoming, m.movement) for m in w.layout.movements}

@@ -3,7 +3,9 @@
      and lane 1 lie on the left, at the kerb). Main approaches: kerbside lane 1 straight +
      left (the near-side turn), inner lane 2 straight + right (the far-side turn, across the
      oncoming main road). Minor approaches: lane 1 straight + left, lane 2 right only.
-     No U-turns. Unsignalised: zebra crossings on all four arms (drivers yield). -->
+     No U-turns. Unsignalised: crossings on all four arms where pedestrians wait for a
+     gap (no priority; with priority the near-side turners' waits for a stream of
+     pedestrians hold the main road still and the minor road locks behind it). -->
 <connections>
     <connection from="W2C" to="C2E" fromLane="1" toLane="1"/>
     <connection from="W2C" to="C2E" fromLane="2" toLane="2"/>
@@ -23,8 +25,8 @@
     <connection from="S2C" to="C2W" fromLane="1" toLane="1"/>
     <connection from="S2C" to="C2E" fromLane="2" toLane="2"/>
 
-    <crossing node="C" edges="N2C C2N" priority="1" width="4.0"/>
-    <crossing node="C" edges="E2C C2E" priority="1" width="4.0"/>
-    <crossing node="C" edges="S2C C2S" priority="1" width="4.0"/>
-    <crossing node="C" edges="W2C C2W" priority="1" width="4.0"/>
+    <crossing node="C" edges="N2C C2N" width="4.0"/>
+    <crossing node="C" edges="E2C C2E" width="4.0"/>
+    <crossing node="C" edges="S2C C2S" width="4.0"/>
+    <crossing node="C" edges="W2C C2W" width="4.0"/>
 </connections>
