@@ -410,7 +410,7 @@ class ConventionalPlanner:
         stop = math.inf
         if blocker >= 0:
             stop = s_hit - cfg.stop_gap_m - s_front
-        rule_stop, rule, rule_obj, rule_link = self._right_of_way(s_ego, s_front, v_now, objects, dt)
+        rule_stop, rule, rule_obj, rule_link = self._right_of_way(ego, s_ego, s_front, v_now, objects, dt)
         if rule_stop < stop:
             stop, blocker = rule_stop, rule_obj
         else:  # an object stops it before the stop line: that is what it waits for
@@ -456,7 +456,7 @@ class ConventionalPlanner:
             return (-v0 + math.sqrt(v0 * v0 + 2.0 * a * d)) / a
         return (v_cap - v0) / a + (d - d_acc) / v_cap
 
-    def _right_of_way(self, s_ego: float, s_front: float, v_now: float, objects,
+    def _right_of_way(self, ego: BicycleState, s_ego: float, s_front: float, v_now: float, objects,
                       dt: float) -> tuple[float, str, int, int]:
         """(distance from the front to the stop point, rule, object row, foe link) of the junction's
         rules; ``(inf, "", -1, -1)`` when they let the ego go.
@@ -489,16 +489,21 @@ class ConventionalPlanner:
                 self._stopped_at_line = True
             else:
                 return dist, "stop_sign", -1, -1
-        obj = None if objects is None or len(objects) == 0 else np.asarray(objects, dtype=float)
+        obj, rows = None, None
+        if objects is not None and len(objects):
+            obj = np.asarray(objects, dtype=float)
+            # the ego's own track (the RSU sees the CAV too) is no foe
+            rows = np.flatnonzero(np.hypot(obj[:, 3] - ego.x, obj[:, 4] - ego.y) >= cfg.self_exclusion_radius_m)
+            obj = obj[rows] if len(rows) else None
         found = None if obj is None or not self.conflicts else self._priority_object(s_ego, v_now, obj)
         if found is not None:
             self._gap_accepted = False
             row, link, rule = found
-            return dist, rule, row, link
+            return dist, rule, int(rows[row]), link
         self._gap_accepted = True
         stuck = -1 if obj is None else self._exit_blocker(obj)
         if stuck >= 0:
-            return dist, "exit_blocked", stuck, -1
+            return dist, "exit_blocked", int(rows[stuck]), -1
         return none
 
     def _exit_blocker(self, obj: np.ndarray) -> int:
