@@ -223,11 +223,12 @@ def test_does_not_yield_to_a_movement_that_does_not_conflict(side):
 def test_waits_behind_a_standing_obstacle_and_goes_once_it_has_gone(side):
     route, rules = world(side)
     planner = ConventionalPlanner(route, rules=rules)
-    gone = 150
+    gone = 100
     # on its approach lane, 20 m before the stop line: it stops 3 m behind it, then follows the route
     x, y, h = route.point_at(planner.s_stop_line_m - 20.0)
     ahead = obj("car", x, y, h)[None]
-    log = drive(route, planner, lambda k: ahead if k < gone else np.zeros((0, 9)), 0.0, steps=1200)
+    log = drive(route, planner, lambda k: ahead if k < gone else np.zeros((0, 9)), planner.s_stop_line_m - 45.0,
+                v0=5.0, steps=1200)
     waiting = [rec for rec in log if rec[0] < gone and rec[3].waiting]
     assert waiting and all(rec[3].blocking_object == 0 and rec[3].rule == "" for rec in waiting)
     assert all(rec[1] + HALF_EGO_M < planner.s_stop_line_m - 20.0 - HALF_EGO_M for rec in log if rec[0] < gone)
