@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -410,6 +411,44 @@ def test_cp_is_fused_where_the_ground_truth_is(default_like_run):
     assert seen["n_matched"].sum() >= 0.3 * seen["n_cp"].sum()
 
 
+def _rows(path: Path) -> list[dict]:
+    """The whole rows of a table's JSON lines file that a node is still writing (a cut last line is left out)."""
+    try:
+        lines = path.read_bytes().splitlines()
+    except OSError:
+        return []
+    rows = []
+    for line in lines:
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            pass
+    return rows
+
+
+def _end_after_the_comeback(out: Path, cancel: threading.Event, cont_run_t: float, after_s: float,
+                            ended_ns: list[int]) -> None:
+    """Stop the run (``run_scenario``'s ``cancel``, as Ctrl-C would) once CP has come back after the SIGCONT
+    at ``cont_run_t`` s of the drive and the drive has gone on ``after_s`` s more. The restart's length is
+    the host's (2-8 s); with a fixed end the time left for CP after it was too (1 in ~10 runs left fewer
+    than 5 messages); now the end follows the comeback, and the scenario's duration_s only caps it.
+    ``ended_ns``: when it stopped the run (the nodes' rows after it are of the stop, not of the drive)."""
+    rx_path = out / "tables" / "cp_rx" / "cav-1.jsonl"
+    st_path = out / "tables" / "cav_state" / "cav-1.jsonl"
+    end = time.monotonic() + 180
+    while time.monotonic() < end and not cancel.is_set():
+        if (out / "run.json").exists() and not _running(out):
+            return
+        st = _rows(st_path)
+        cont = next((r["wall_ns"] for r in st if r.get("run_t", 0.0) >= cont_run_t), None)
+        back = [r["recv_ns"] for r in _rows(rx_path) if cont is not None and r.get("recv_ns", 0) > cont]
+        if back and st[-1]["wall_ns"] - min(back) >= after_s * 1e9:
+            ended_ns.append(time.time_ns())
+            cancel.set()
+            return
+        time.sleep(0.2)
+
+
 def test_cp_comes_back_after_the_rsu_was_frozen(tmp_path):
     """Defect 8: the RSU is frozen (SIGSTOP) for 5 s while the CAV is in range, then SIGCONT. Its sessions'
     1 s lease runs out. Before, the CAV re-subscribed only when nothing had come since subscribing: it
@@ -422,14 +461,23 @@ def test_cp_comes_back_after_the_rsu_was_frozen(tmp_path):
     row, the freeze's length, ``restarted``) and re-executes itself: same pid, fresh sockets, its CP
     numbering going on. CP is back within the restart (run.json ``restarts``: when it was ready again)
     plus one CAV re-open period, the open's connect, and one deaf session's RESUBSCRIBE_S and re-open."""
-    result = run(tmp_path, FROZEN_RSU)  # a 5 s stall at 6 s of 20 s; the CAV stays in range
-    assert result.status == "completed", result.error
+    # a 5 s stall at 6 s; the drive ends 2 s after CP came back, by 22 s at the latest (the CAV leaves the
+    # Wi-Fi range at ~23 s)
+    out, cancel, ended_ns = tmp_path / "run", threading.Event(), []
+    watcher = threading.Thread(target=_end_after_the_comeback, args=(out, cancel, 11.0, 2.0, ended_ns), daemon=True)
+    watcher.start()
+    result = run_scenario(parse_scenario(FROZEN_RSU | {"duration_s": 22.0}, source="test.yaml"), out, progress=False,
+                          cancel=cancel)
+    watcher.join(timeout=10)
+    assert result.status == ("interrupted" if cancel.is_set() else "completed"), result.error
     meta = json.loads((result.run_dir / "run.json").read_text())
     fired = meta["faults_fired"]
     stop_ns = next(f["t_ns"] for f in fired if f["kind"] == "stall" and f["on"])
     cont_ns = next(f["t_ns"] for f in fired if f["kind"] == "stall" and not f["on"])
     rx = read_table(result.run_dir, "cp_rx")
     st = read_table(result.run_dir, "cav_state").sort_values("wall_ns")
+    if ended_ns:  # the drive is what came before the test stopped it (in the stop, the RSU may go first)
+        st = st[st["wall_ns"] <= ended_ns[0]]
     # (on a busy host the Wi-Fi session may take 2 s to open, leaving a few messages before the freeze)
     assert (rx["recv_ns"] < stop_ns).sum() >= 1, "CP did not flow before the stall"
     assert st[st["wall_ns"] >= cont_ns]["in_range"].all(), "the CAV left the range: the test proves nothing"
@@ -457,8 +505,8 @@ def test_cp_comes_back_after_the_rsu_was_frozen(tmp_path):
     assert len(after), "CP never came back after the RSU resumed"
     back_s = (after["recv_ns"].min() - ready_ns) / 1e9
     assert back_s <= DEAD_REOPEN_S + 1.0 + RESUBSCRIBE_S + 1.0, back_s
-    # and it keeps coming to the end of the drive (the restart's length is the host's: on a loaded one
-    # it took up to 6.3 s, docs/nodes.md, so a count of messages after it would be the host's too)
+    # and it keeps coming to the end of the drive, which the test put 2 s after the comeback (the restart's
+    # length is the host's: on a loaded one it took up to 6.3 s, docs/nodes.md, 7.8 s at load ~10)
     end_gap_s = (st["wall_ns"].max() - after["recv_ns"].max()) / 1e9
     assert len(after) >= 5 and end_gap_s <= 1.0, (
         f"{len(after)} CP messages after the SIGCONT, the last {end_gap_s:.2f} s before the drive's end; the RSU "
