@@ -105,7 +105,12 @@ class RsuNode:
         self.numeric_id = self.spec.numeric_id
         profile = load_twin_profile(resolve_intersection(self.spec.intersection))
         self.origin = rsu_map_origin(self.spec.intersection)
-        self.perception = RsuPerception(profile.perception, ctx.id, np.random.default_rng([self.spec.seed, 7]))
+        if self.spec.traffic == "replay":  # the replayed log already is an RSU's perception: passed through
+            from testbed.twin.replay import ReplayPerception
+
+            self.perception = ReplayPerception(ctx.id, profile.perception.sensor_range_m)
+        else:
+            self.perception = RsuPerception(profile.perception, ctx.id, np.random.default_rng([self.spec.seed, 7]))
         self.lowlatency = plan.cp.lowlatency
         # an earlier life of this process re-executed itself after a freeze: go on from its state
         resumed = os.environ.pop(RESUME_ENV, None)

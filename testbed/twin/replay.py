@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from testbed.twin.frame import CATEGORY_CODE, DIRECTION_CODE, FRAME_PERIOD_S, GroundTruthFrame
+from testbed.twin.frame import CATEGORY_CODE, DIRECTION_CODE, FRAME_PERIOD_S, GroundTruthFrame, PerceivedFrame
 from testbed.twin.world import (
     IntersectionInfo,
     WorldError,
@@ -63,8 +63,8 @@ from testbed.twin.world import (
     resolve_intersection,
 )
 
-__all__ = ["ReplayWorld", "ReplayError", "TRAFFIC_MODES", "ensure_replay_log", "replay_log_path", "file_sha256",
-           "HIL_SEED_MIN", "REPLAY_MINUTES", "REPLAY_DENSITY"]
+__all__ = ["ReplayWorld", "ReplayError", "ReplayPerception", "TRAFFIC_MODES", "ensure_replay_log", "replay_log_path",
+           "file_sha256", "HIL_SEED_MIN", "REPLAY_MINUTES", "REPLAY_DENSITY"]
 
 #: the traffic around the ego: reactive (SUMO's drivers) or replay (a recorded object log, non-reactive)
 TRAFFIC_MODES = ("reactive", "replay")
@@ -456,3 +456,31 @@ def _with_objects(gt: GroundTruthFrame, extra: list[tuple[str, float, float, flo
         v_lat=np.r_[gt.v_lat, zeros],
         true_direction=np.r_[gt.true_direction, np.full(n, DIRECTION_CODE["unknown"], dtype=np.int8)].astype(np.int8),
         parked=np.r_[gt.parked, np.ones(n, dtype=bool)])
+
+
+class ReplayPerception:
+    """The RSU's perception of replayed traffic: the log already is what an RSU perceived, so its
+    objects pass through as they are (``RsuPerception``'s interface: ``perceive(gt)`` ->
+    ``PerceivedFrame``), without a second sensor model on top. Track ids are the log's; an object
+    that is not a log track (a scenario's stopped car) gets an id above every log id, kept for the run."""
+
+    def __init__(self, rsu_id: str, sensor_range_m: float) -> None:
+        self.rsu_id = rsu_id
+        self.sensor_range_m = float(sensor_range_m)
+        self._extra: dict[str, int] = {}
+
+    def _track_id(self, sid: str) -> int:
+        if sid.isdigit():
+            return int(sid)
+        if sid not in self._extra:
+            self._extra[sid] = 2**62 + len(self._extra)
+        return self._extra[sid]
+
+    def perceive(self, gt: GroundTruthFrame, known=None) -> PerceivedFrame:  # noqa: ARG002 - RsuPerception's signature
+        keep = gt.x * gt.x + gt.y * gt.y <= self.sensor_range_m ** 2
+        ids = [sid for sid, k in zip(gt.sumo_id, keep.tolist()) if k]
+        return PerceivedFrame(
+            t=gt.t, frame=gt.frame, rsu_id=self.rsu_id,
+            track_id=np.array([self._track_id(sid) for sid in ids], dtype=np.int64),
+            category=gt.category[keep], length=gt.length[keep], width=gt.width[keep], x=gt.x[keep], y=gt.y[keep],
+            yaw=gt.yaw[keep], v=gt.v[keep], v_lon=gt.v_lon[keep], v_lat=gt.v_lat[keep], sumo_id=ids)

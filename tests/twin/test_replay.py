@@ -182,3 +182,18 @@ def test_the_scenarios_traffic_keys_are_validated(rsu, match):
 
     with pytest.raises(UserError, match=match):
         parse_scenario(_scenario(**rsu), "s.yaml")
+
+
+def test_the_rsus_perception_of_a_replay_passes_the_log_through(log_file):
+    from testbed.twin.replay import ReplayPerception
+
+    with ReplayWorld(1, log_file) as w:
+        w.seek(12)
+        w.add_stopped_vehicle("cav-1.stopped-car", None, 5.0, 5.0, 0.0)
+        gt = w.step()
+        pf = ReplayPerception("rsu-1", 30.0).perceive(gt)
+    # track 3 (38 m away at frame 12) is beyond 30 m; 7, 12 and the stopped car are kept as they are
+    assert pf.sumo_id == ["7", "12", "cav-1.stopped-car"] and pf.track_id[:2].tolist() == [7, 12]
+    assert pf.track_id[2] >= 2**62 and pf.rsu_id == "rsu-1"
+    np.testing.assert_array_equal(pf.x, gt.x[[1, 2, 3]])
+    np.testing.assert_array_equal(pf.yaw, gt.yaw[[1, 2, 3]])
