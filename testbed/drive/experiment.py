@@ -284,6 +284,7 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
                    "run": k, "episode_seed": int(episode), "world_seed": int(spec.seed),
                    "start_frame_s": float(starts.start_keys[k]),
                    "traffic": str(getattr(res, "traffic", "reactive")),
+                   "passive_collisions": int(getattr(res, "passive_collisions", 0)),
                    **{c: getattr(res, c) for c in KPI_COLUMNS},
                    "start_density_class": res.start_density_class, "start_objects": res.start_objects_in_area,
                    "steps": res.steps, "wall_s": res.wall_s}
@@ -561,7 +562,13 @@ def _prepared(df: pd.DataFrame, cap_s: float | None) -> tuple[pd.DataFrame, floa
             d[col] = default
     d["completed"] = d["completed"].fillna(False).astype(bool)
     d["timed_out"] = d["timed_out"].fillna(False).astype(bool)
-    d["collided"] = d["collisions"].fillna(0).astype(float) > 0
+    coll = d["collisions"].fillna(0).astype(float)
+    passive = d["passive_collisions"].fillna(0).astype(float) if "passive_collisions" in d else 0.0 * coll
+    d["passive_collisions"] = passive
+    replay = d["traffic"].eq("replay") if "traffic" in d else False
+    # the collision rate counts the passes with a collision; in replay only those the ego drove into: the
+    # recording cannot brake for the ego, so its objects running into a waiting ego are the replay's doing
+    d["collided"] = np.where(replay, coll - passive > 0, coll > 0)
     tt = pd.to_numeric(d["travel_time_s"], errors="coerce")
     if cap_s is None:
         timed = tt[d["timed_out"] & d["has_pass"]]
@@ -614,6 +621,8 @@ def _compare(loc: pd.DataFrame, conv: pd.DataFrame, rng: np.random.Generator, n_
             "completed_conventional": float(cp["completed"].mean()) if len(cp) else math.nan,
             "collisions_local": int(lp["collisions"].fillna(0).sum()),
             "collisions_conventional": int(cp["collisions"].fillna(0).sum()),
+            "passive_collisions_local": int(lp["passive_collisions"].sum()),
+            "passive_collisions_conventional": int(cp["passive_collisions"].sum()),
             "collision_rate_local": float(lp["collided"].mean()) if len(lp) else math.nan,
             "collision_rate_conventional": float(cp["collided"].mean()) if len(cp) else math.nan,
             "near_misses_per_pass_local": float(lp["near_misses"].astype(float).mean()) if len(lp) else math.nan,
@@ -655,7 +664,8 @@ def summarize(df: pd.DataFrame, seed: int = 0, starts: dict | None = None, n_boo
 
     Safety reward, combined reward: change of the mean in % of the planner's, 95 % hierarchical
     bootstrap (training seeds, then runs, each paired with the planner's run at the same start;
-    over the starts where both had a pass). Collision rate (share of passes with a collision) and
+    over the starts where both had a pass). Collision rate (share of passes with a collision; in
+    replay a collision the ego drove into, the passive ones counted apart) and
     near misses per pass: differences, same bootstrap. Completion: over the tests that had a pass
     (those without are counted apart). Travel time: every pass, a pass that did not complete
     censored at the pass cap (``cap_s``; default the longest timed-out pass, else 60 s):
@@ -794,6 +804,13 @@ def _ci(est, lo, hi, scale: float = 1.0) -> str:
     return f"{_num(scale * est)} [{_num(scale * lo)}, {_num(scale * hi)}]"
 
 
+def _coll(r, who: str) -> str:
+    """Collisions, with the passive ones (objects that drove into the ego) in brackets."""
+    p = r.get(f"passive_collisions_{who}", 0)
+    p = 0 if p is None or (isinstance(p, float) and math.isnan(p)) else int(p)
+    return f"{int(r[f'collisions_{who}'])} ({p})"
+
+
 def _lc(a, b, fmt: str, suffix: str = "") -> str:
     return f"{_num(a, fmt)}{suffix}/{_num(b, fmt)}{suffix}"
 
@@ -808,7 +825,7 @@ def format_summary(summary: pd.DataFrame, verdict: dict | None = None) -> str:
              "safety (local vs conventional; 95 % hierarchical bootstrap: training seeds, then paired runs)",
              f"{'route':>5} {'agent':<8} {'density':<8} {'seeds':>5} {'pairs':>5} {'safety %':>8} {'95 % CI':>16} "
              f"{'paper':>6} {'coll/pass l/c':>13} {'diff pp [95 % CI]':>22} {'near/pass l/c':>13} "
-             f"{'minTTC med l/c':>14} {'dup':>4}"]
+             f"{'minTTC med l/c':>14} {'coll (passive) l/c':>18} {'dup':>4}"]
     for _, r in summary.iterrows():
         safety_ci = f"[{_num(r['safety_ci_lo'])}, {_num(r['safety_ci_hi'])}]"
         lines.append(
@@ -819,6 +836,7 @@ def format_summary(summary: pd.DataFrame, verdict: dict | None = None) -> str:
             f"{_ci(r['collision_rate_diff'], r['collision_rate_diff_ci_lo'], r['collision_rate_diff_ci_hi'], 100):>22} "
             f"{_lc(r['near_misses_per_pass_local'], r['near_misses_per_pass_conventional'], '.2f'):>13} "
             f"{_lc(r['min_ttc_median_local'], r['min_ttc_median_conventional'], '.1f'):>14} "
+            f"{_coll(r, 'local') + '/' + _coll(r, 'conventional'):>18} "
             f"{int(r['duplicates_removed']):>4}")
     lines += ["", f"completion (over tests with a pass; no pass: counted apart) and travel time in the range "
               f"(every pass; not completed = censored at {_num(summary['censor_cap_s'].iloc[0], '.0f')} s: "

@@ -189,6 +189,8 @@ VERDICT_RULE = """\
 Claim: "local agents drive more safely and faster than the conventional planner at their own
 intersection, and only there". For each local agent (local N belongs to intersection N), from
 the summary's rows pooled over densities (alpha = 0.05, 95 % intervals):
+  collision rate:     share of passes with a collision (replay: one the ego drove into; objects of the
+                      non-reactive recording running into a waiting ego are counted apart, as passive)
   safer at a route:   safety-reward change CI above 0 AND collision-rate difference CI upper <= 0
   less safe:          safety-reward change CI below 0 OR collision-rate difference CI lower > 0
   faster:             log-rank p < 0.05 with the local agent completing sooner (z > 0)

@@ -120,6 +120,21 @@ def test_completion_is_over_tests_with_a_pass_and_travel_time_keeps_every_pass()
     # the old rule (a no-pass test counts against every agent) would give 3/4 and 2/4
 
 
+def test_in_replay_the_recordings_objects_running_into_the_ego_are_counted_apart():
+    """The replayed recording cannot brake: a waiting planner rear-ended by it has a passive collision,
+    counted and shown, but not in the collision rate the verdict reads. Reactive traffic: every collision."""
+    rows = []
+    for traffic in ("replay", "reactive"):
+        rows += [_rows("conventional", k, traffic=traffic, collisions=1, passive_collisions=1) for k in range(4)]
+        rows += [_rows("local1", k, traffic=traffic, collisions=int(k == 0), passive_collisions=0) for k in range(4)]
+    df = pd.DataFrame(rows)
+    replay = summarize(df[df["traffic"] == "replay"]).set_index("density").loc["pooled"]
+    assert replay["collision_rate_conventional"] == 0.0 and replay["collision_rate_local"] == 0.25
+    assert replay["collisions_conventional"] == 4 and replay["passive_collisions_conventional"] == 4
+    reactive = summarize(df[df["traffic"] == "reactive"]).set_index("density").loc["pooled"]
+    assert reactive["collision_rate_conventional"] == 1.0 and reactive["collision_rate_diff"] == -0.75
+
+
 def _summary(route, agent, safety=(1.0, 2.0), coll=(-0.1, 0.0), p=0.01, z=2.5):
     return {"route": route, "agent": agent, "density": "pooled", "safety_ci_lo": safety[0],
             "safety_ci_hi": safety[1], "collision_rate_diff_ci_lo": coll[0], "collision_rate_diff_ci_hi": coll[1],
