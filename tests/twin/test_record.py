@@ -129,19 +129,25 @@ def test_parallel_recording_equals_in_process(tmp_path):
     pd.testing.assert_frame_equal(load_log(tmp_path / "p.parquet"), load_log(tmp_path / "s.parquet"))
 
 
-def test_world_stream_stopped_early_leaves_nothing_behind():
+def test_world_stream_stopped_early_leaves_nothing_behind(tmp_path, monkeypatch):
     import glob
     import tempfile
 
     from testbed.twin.stream import WorldStream
 
-    pattern = f"{tempfile.gettempdir()}/ldt-world-*"
+    # a temp folder of its own: other SUMO worlds on a shared host come and go in /tmp meanwhile
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    pattern = f"{tmp_path}/ldt-world-*"
     before = set(glob.glob(pattern))
     source = WorldStream(3000, intersection=1, density="low", seed=1, end_s=301)
+    during: set[str] = set()
     for i, _ in enumerate(source):
         if i == 60:
+            during = set(glob.glob(pattern)) - before
             break
     source.close()
     source.close()
+    assert during, "the child's SUMO run folder was not where the test looks"
     assert source.proc.poll() is not None
     assert set(glob.glob(pattern)) <= before
