@@ -236,6 +236,22 @@ def test_a_variant_profile_is_validated_after_the_merge(tmp_path):
     side.write_text("base: intersection-2\ntraffic_side: right\nvariant: right-hand\n")
     p = load_twin_profile(side)
     assert (p.name, p.traffic_side, p.variant) == ("intersection-2", "right", "right-hand")
+    # and the world runs it on the right-hand network: westbound main-road traffic north of the centreline
+    from testbed.twin.world import SumoWorld
+
+    with SumoWorld(str(side), "middle", seed=1, end_s=31) as w:
+        assert "intersection-2-right-" in str(w.net_path) and w.intersection.number == 2
+        rx, ry = w.intersection.rsu_xy
+        westbound = 0
+        for _ in range(300):
+            f = w.step()
+            for i, sid in enumerate(f.sumo_id):
+                x, y = f.x[i] + rx, f.y[i] + ry
+                if sid.startswith("veh.") and x > 25 and f.v[i] > 1.0 and math.cos(f.yaw[i] - math.radians(200)) > 0.9:
+                    # the main road runs at 20 deg east of C: north of the line through C means left of it
+                    assert cross(math.cos(math.radians(20)), math.sin(math.radians(20)), x, y) > 0, (sid, x, y)
+                    westbound += 1
+        assert westbound > 20
 
 
 # -- flow -----------------------------------------------------------------------------------------
