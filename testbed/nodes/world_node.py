@@ -123,7 +123,8 @@ class ClosedLoopCav:
         self.start = {"episode": spec.episode}
         if spec.episode is not None:
             # a replay judges the start rule at the fast mode's spot (the same log frame as the fast mode)
-            fast_pose = self.route.point_at(s_enter - cfg.start_before_m)
+            fast_pose = self.route.point_at(env.start_s(self.route, self.range_centre, cfg,
+                                                        env.route_stop_line_m(self.route)))
             info = env.find_start(world, seed, spec.episode, density, (x, y, yaw), cfg, rule_pose=fast_pose)
             # the passes table's start columns (a replay's log frame etc. are in the world's log)
             self.start |= {key: info[key] for key in ("start_time_s", "objects_in_area", "density_class", "matched")}

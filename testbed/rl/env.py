@@ -7,7 +7,12 @@ episodes on it, at 10 Hz and much faster than real time. One episode:
    episode seed; the ego (``ego_length_m`` x ``ego_width_m``) is put on the route
    ``start_before_m`` before the point where the route enters the *local range* (a circle
    of ``local_range_m`` around the RSU, the RSU frame's origin, or around the junction
-   centre: ``range_reference``), at ``initial_speed_mps``.
+   centre: ``range_reference``), and at least ``start_before_stop_line_m`` before the stop line
+   of the route's junction (``start_s``), at ``initial_speed_mps``. Where the range begins
+   inside the junction (route #1), 10 m before the range is at the stop line at 20 km/h: the
+   ego could not stop there any more, and the planner's stop sign, gap acceptance and entry
+   crosswalk would never act; from 20 m before the line the approach holds that decision,
+   driven by the planner for every agent alike.
 2. **Approach**: the conventional planner drives until the ego's centre is inside the range
    (at most ``max_approach_s``; then the policy takes over wherever the ego is).
 3. **Episode**: the policy drives; ``step(action)`` decodes ``a = [v_x, v_y, yaw_rate]`` at the
@@ -96,7 +101,8 @@ from testbed.twin.world import DENSITY_CLASSES, SumoWorld, WorldSnapshot, densit
 __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluate_policy", "boxes_overlap",
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
            "truth_objects", "range_crossings", "find_start", "TRAFFIC_MODES", "start_blockers",
-           "drove_into_ego", "replay_starts", "on_start_spot"]
+           "drove_into_ego", "replay_starts", "on_start_spot",
+           "start_s", "route_stop_line_m"]
 
 PERCEPTION_MODES = ("truth", "rsu")
 #: 1 / golden ratio: the replay's starts of successive episode seeds, an additive recurrence mod 1
@@ -121,6 +127,9 @@ class EnvConfig:
     range_reference: str = "rsu"
     #: the ego starts this far along the route before the point where the route enters the range, metres
     start_before_m: float = 10.0
+    #: ... and at least this far before the stop line of the route's junction (the planner's
+    #: ``s_stop_line_m``), metres; None: no such bound
+    start_before_stop_line_m: float | None = 20.0
     #: the ego's speed at the start, m/s; None: the route's speed limit, at most 20 km/h
     initial_speed_mps: float | None = None
     #: longest episode (the part inside the range), seconds; then it ends as timed out
@@ -176,6 +185,9 @@ class EnvConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise EnvError(f"EnvConfig.{name} = {v!r}: allowed: a finite number >= 0")
+        v = self.start_before_stop_line_m
+        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise EnvError(f"EnvConfig.start_before_stop_line_m = {v!r}: allowed: None or a finite number >= 0")
         if self.initial_speed_mps is not None and not (0 <= self.initial_speed_mps < 50):
             raise EnvError(f"EnvConfig.initial_speed_mps = {self.initial_speed_mps!r}: allowed: None or 0-50")
         if self.start_times_s is not None:
@@ -296,6 +308,23 @@ def boxes_overlap(box: tuple[float, float, float, float, float], x, y, yaw, leng
         separated |= (pe.max(axis=1) < po.min(axis=1)) | (po.max(axis=1) < pe.min(axis=1))
     out[idx] = ~separated
     return out
+
+
+def route_stop_line_m(route: Route) -> float | None:
+    """Arc length of the stop line of the route's junction (the conventional planner's), or None."""
+    return getattr(ConventionalPlanner(route), "s_stop_line_m", None)
+
+
+def start_s(route: Route, range_centre: tuple[float, float], config: EnvConfig,
+            s_stop_line_m: float | None = None) -> float:
+    """Arc length of the fast mode's start on ``route``: ``start_before_m`` before the range entry,
+    and at least ``start_before_stop_line_m`` before ``s_stop_line_m`` when both are given; not
+    before the route's first point. One definition for the env and the networked world's replay rule."""
+    s_enter, _ = range_crossings(route, range_centre, config.local_range_m)
+    s = s_enter - config.start_before_m
+    if config.start_before_stop_line_m is not None and s_stop_line_m is not None:
+        s = min(s, float(s_stop_line_m) - config.start_before_stop_line_m)
+    return max(s, float(route.s_m[0]))
 
 
 def range_crossings(route: Route, centre: tuple[float, float], radius: float) -> tuple[float, float]:
@@ -640,7 +669,8 @@ class LocalDrivingEnv:
             self.range_centre = (0.0, 0.0) if config.range_reference == "rsu" else tuple(
                 float(v) for v in self.intersection.centre_rsu)
             self.s_enter_m, self.s_exit_m = range_crossings(self.route, self.range_centre, config.local_range_m)
-            self.s_start_m = self.s_enter_m - config.start_before_m
+            stop_line = getattr(self.planner, "s_stop_line_m", None)
+            self.s_start_m = start_s(self.route, self.range_centre, config, stop_line)
             self.start_pose = self.route.point_at(self.s_start_m)
             v0 = config.initial_speed_mps
             self.initial_speed_mps = float(min(self.route.speed_limit_mps, 20.0 / 3.6) if v0 is None else v0)

@@ -107,7 +107,7 @@ def test_step_moves_the_ego_in_sumo_and_rewards_the_new_observation():
         st = env.state
         # the episode starts where the route enters the local range (15 m around the RSU)
         assert math.hypot(st.x, st.y) <= 15.0 and env.start_info(3)["matched"]
-        assert env.s_start_m == pytest.approx(env.s_enter_m - 10.0)
+        assert env.s_start_m == pytest.approx(min(env.s_enter_m - 10.0, env.planner.s_stop_line_m - 20.0))
         cfg = load_reward_config().for_route(env.route)
         for _ in range(5):
             before = env.state
@@ -139,7 +139,8 @@ def test_planner_completes_the_default_route_at_low_density(parked_low_0):
     with LocalDrivingEnv(1, density="low", seed=0, config=EnvConfig(start_times_s=(t0,))) as env:
         r = env.run_episode(ConventionalPlanner(env.route), 0)
     assert r.completed and not r.timed_out and r.collisions == 0
-    assert r.approach_steps == pytest.approx(10.0 / env.initial_speed_mps / 0.1, abs=5)
+    # at least the drive to the range at full speed (from 20 m before the stop line: it may stop there)
+    assert r.approach_steps * 0.1 >= (env.s_enter_m - env.s_start_m) / env.initial_speed_mps - 0.5
     # the route's 16 m inside the range at up to 20 km/h, slower in the turn
     assert 16.0 / (20 / 3.6) - 0.2 <= r.travel_time_s <= 15.0 and r.steps == round(r.travel_time_s / 0.1)
     assert 0.5 < r.normalized_reward <= 1.0
@@ -160,6 +161,24 @@ def test_the_pass_meter_takes_v_max_from_the_route_when_the_profile_says_route()
         assert meter.reward_cfg.v_max_kmh == pytest.approx(kmh, abs=0.05)  # the network's limit (5.56 m/s at #1)
     fixed = dataclasses.replace(cfg, v_max_kmh=25.0)
     assert PassMeter(default_route(2), (0.0, 0.0), 50.0, 3.2, fixed, EnvConfig()).reward_cfg.v_max_kmh == 25.0
+
+
+def test_the_start_is_before_the_stop_line_where_the_range_begins_in_the_junction():
+    from testbed.rl.env import range_crossings, route_stop_line_m, start_s
+
+    for number in (1, 2):
+        route = default_route(number)
+        s_enter, _ = range_crossings(route, (0.0, 0.0), 15.0)
+        line = route_stop_line_m(route)
+        s0 = start_s(route, (0.0, 0.0), EnvConfig(), line)
+        assert s0 == pytest.approx(min(s_enter - 10.0, line - 20.0))
+        assert line - s0 >= 20.0 - 1e-9 and s_enter - s0 >= 10.0 - 1e-9
+        assert start_s(route, (0.0, 0.0), EnvConfig(start_before_stop_line_m=None), line) == pytest.approx(s_enter - 10)
+    # route #1's range begins past its stop line: 10 m before it would put the ego on the line
+    route = default_route(1)
+    assert range_crossings(route, (0.0, 0.0), 15.0)[0] - 10.0 > route_stop_line_m(route) - 20.0
+    with pytest.raises(EnvError, match="start_before_stop_line_m"):
+        EnvConfig(start_before_stop_line_m=-1.0)
 
 
 def test_driving_blindly_into_the_parked_car_is_a_collision(parked_low_0):

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from testbed.rl.baseline import ConventionalPlanner
-from testbed.rl.env import EnvConfig, EnvError, LocalDrivingEnv, range_crossings
+from testbed.rl.env import EnvConfig, EnvError, LocalDrivingEnv, range_crossings, route_stop_line_m, start_s
 from testbed.rl.lanes import default_route
 from testbed.twin.frame import wrap_angle
 from testbed.twin.replay import file_sha256
@@ -55,7 +55,7 @@ def block_log(path, on_spot: range = range(0), on_route_s: float | None = None, 
     start spot (inside the area) in ``on_spot``'s frames; a car standing on the route ``on_route_s`` m
     into the range, throughout; with ``stream``, a car every 8 s driving the route at 6 m/s."""
     s_in, _ = range_crossings(ROUTE, (0.0, 0.0), 15.0)
-    x0, y0, h0 = ROUTE.point_at(s_in - 10.0)
+    x0, y0, h0 = ROUTE.point_at(start_s(ROUTE, (0.0, 0.0), SHORT, route_stop_line_m(ROUTE)))  # the ego's start
     peds = away_from_route(8, 12.0)
     on_route = ROUTE.point_at(s_in + on_route_s) if on_route_s is not None else None
     rows = []
