@@ -54,7 +54,8 @@ RSU_KEYS = ("x_m", "y_m", "sensor_range_m", "area_radius_m")
 TRAFFIC_KEYS = ("lateral_resolution_m", "warmup_s", "horizon_s", "vehicle_mix", "drivers", "cyclist", "pedestrian",
                 "approaches", "densities", "mixed", "parked")
 DRIVER_KEYS = ("share", "speed_factor_mean", "speed_factor_dev", "sigma", "tau_s", "action_step_s", "impatience",
-               "jm_ignore_foe_prob", "jm_ignore_foe_speed_mps", "jm_timegap_minor_s", "time_to_impatience_s", "lc_assertive", "lc_sublane", "lc_pushy", "min_gap_m")
+               "jm_ignore_foe_prob", "jm_ignore_foe_speed_mps", "jm_timegap_minor_s", "time_to_impatience_s",
+               "lc_assertive", "lc_sublane", "lc_pushy", "min_gap_m")
 CYCLIST_KEYS = ("speed_factor_mean", "speed_factor_dev", "max_speed_mps", "sigma", "tau_s", "action_step_s",
                 "jm_ignore_foe_prob")
 PEDESTRIAN_KEYS = ("speed_mps", "speed_dev", "jm_crossing_gap_m", "near_junction_m")
@@ -527,7 +528,8 @@ def _vtypes(spec: TrafficSpec) -> list[str]:
             extra = dict(
                 speedFactor=f"normc({_fmt(d.speed_factor_mean)},{_fmt(d.speed_factor_dev)},{_fmt(lo)},{_fmt(hi)})",
                 sigma=d.sigma, tau=d.tau_s, actionStepLength=d.action_step_s, impatience=d.impatience,
-                jmIgnoreFoeProb=d.jm_ignore_foe_prob, jmIgnoreFoeSpeed=d.jm_ignore_foe_speed_mps, lcAssertive=d.lc_assertive,
+                jmIgnoreFoeProb=d.jm_ignore_foe_prob, jmIgnoreFoeSpeed=d.jm_ignore_foe_speed_mps,
+                lcAssertive=d.lc_assertive,
                 lcSublane=d.lc_sublane * (2.0 if cls == "motorcycle" else 1.0), lcPushy=d.lc_pushy,
                 minGap=d.min_gap_m if cls != "motorcycle" else min(d.min_gap_m, 1.5), lcSpeedGain=1.0,
                 jmTimegapMinor=(d.jm_timegap_minor_s if d.jm_timegap_minor_s is not None
