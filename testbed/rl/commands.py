@@ -32,8 +32,6 @@ def _add_eval_seed_arg(parser: argparse.ArgumentParser) -> None:
 
 
 def register(groups: argparse._SubParsersAction) -> None:
-    from testbed.rl.sweep import DEFAULT_LAMBDAS
-
     agents = groups.add_parser("agents", help="local driving agents: datasets, TD3+BC training, evaluation, bundles",
                                description="Local driving agents learned offline (TD3+BC) from the human driving "
                                "an RSU recorded, evaluated in closed loop in the SUMO twin.")
@@ -80,8 +78,11 @@ def register(groups: argparse._SubParsersAction) -> None:
                         description="Train every (lambda, seed) with closed-loop evaluation, resumable, and "
                         "plot the mean normalized reward per lambda with its 95 %% interval.")
     sw.add_argument("dataset")
-    sw.add_argument("--lambdas", default=",".join(f"{x:g}" for x in DEFAULT_LAMBDAS),
-                    help="the lambda grid (default: around the paper's 0.05 and 0.5, and TD3+BC's 2.5)")
+    # no default here: the grid lives in testbed.rl.sweep, which pulls in scipy and pandas, and
+    # every `ldt` process (each node of a run too) builds this parser
+    sw.add_argument("--lambdas", default=None,
+                    help="the lambda grid (default: testbed.rl.sweep.DEFAULT_LAMBDAS, 0.02-2.5 around the "
+                    "paper's 0.05 and 0.5, and TD3+BC's 2.5)")
     sw.add_argument("--seeds", default="10", help="number of seeds, or a comma-separated list (default 10)")
     sw.add_argument("--steps", type=int, default=20000)
     sw.add_argument("--eval-every", type=int, default=400)
@@ -292,6 +293,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from testbed.rl.sweep import (
+        DEFAULT_LAMBDAS,
         SweepSpec,
         _read_sweep,
         form_specs,
@@ -307,7 +309,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     widths = _spec_widths(critic)
     out = Path(args.out)
     forms = [f.strip() for f in args.form.split(",") if f.strip()]
-    spec = SweepSpec(dataset=args.dataset, out_dir=str(out), lambdas=parse_floats(args.lambdas, "--lambdas"),
+    spec = SweepSpec(dataset=args.dataset, out_dir=str(out), lambdas=(DEFAULT_LAMBDAS if args.lambdas is None
+                                                               else parse_floats(args.lambdas, "--lambdas")),
                      seeds=seeds_of(args.seeds), steps=args.steps, eval_every=args.eval_every, episodes=args.episodes,
                      density=args.density, form=forms[0] if forms else "raw", jobs=args.jobs, hidden_sizes=hidden,
                      engine=args.engine, eval_world_seed=args.eval_seed, **widths)

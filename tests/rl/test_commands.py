@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import pytest
 
@@ -17,6 +19,33 @@ def test_every_agents_command_has_help(args, capsys):
         main([*args, "--help"])
     assert exc.value.code == 0
     assert "usage: ldt agents" in capsys.readouterr().out
+
+
+def test_building_the_parser_loads_no_training_stack():
+    """Every node process of a run builds the whole `ldt` parser before it starts; the parser once
+    imported testbed.rl.sweep for the lambda grid's default, and with it pandas and the dataset code,
+    seconds per node on a loaded host."""
+    code = ("import sys; from testbed.cli import build_parser; build_parser(); "
+            "print(' '.join(sorted(m for m in sys.modules if m in ('pandas', 'torch') "
+            "or m.startswith(('testbed.rl.sweep', 'testbed.rl.dataset', 'testbed.rl.train')))))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert r.stdout.split() == []
+
+
+def test_sweep_default_lambda_grid_is_the_sweep_modules(tmp_path, monkeypatch):
+    """`--lambdas` left out means testbed.rl.sweep.DEFAULT_LAMBDAS (the parser no longer holds it)."""
+    import testbed.rl.sweep as sweep
+
+    seen = {}
+
+    def fake_plan(spec):
+        seen["lambdas"] = spec.lambdas
+        raise SystemExit(0)
+
+    monkeypatch.setattr(sweep, "plan_sweep", fake_plan)
+    with pytest.raises(SystemExit):
+        main(["agents", "sweep", str(tmp_path / "d.npz"), "--out", str(tmp_path / "o")])
+    assert seen["lambdas"] == sweep.DEFAULT_LAMBDAS
 
 
 @pytest.fixture(scope="module")

@@ -23,8 +23,11 @@ def test_training_improves_the_closed_loop_reward(right_turns, tmp_path):
     from testbed.rl.td3bc import TD3BCConfig
 
     try:
-        # the fast engine: 8,000 steps; it takes the reference's steps (tests/rl/test_td3bc.py) in fewer seconds
-        result = train(right_turns, tmp_path / "run", lambda_=0.05, seed=0, steps=8000, eval_every=8000,
+        # the fast engine: 8,000 steps; it takes the reference's steps (tests/rl/test_td3bc.py) in fewer seconds.
+        # TD3+BC's normalised form, in which the bound below was measured: on one hour of data the raw
+        # form's lambda 0.05 pulls the actor off the recorded actions (0.44 -> 0.30, docs/agents.md)
+        result = train(right_turns, tmp_path / "run", lambda_=0.05, form="normalized", seed=0, steps=8000,
+                       eval_every=8000,
                        evaluate=evaluate, progress=False, config=TD3BCConfig(engine="fast"))
     finally:
         close_cached_envs()
