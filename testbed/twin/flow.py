@@ -52,9 +52,7 @@ def measure_flow(intersection: int | str, density: str, seed: int, minutes: floa
     previous: set[str] = set()
     teleports = 0
     with SumoWorld(intersection, density, seed=seed, end_s=minutes * 60 + 1) as world:
-        # SumoWorld exposes no SUMO handle; the teleports and the insertion backlog are read
-        # through its private one
-        api = world._api
+        api = world.sumo  # the teleports and the insertion backlog are not in the frames
         for _ in range(steps):
             frame = world.step()
             teleports += int(api.simulation.getStartingTeleportNumber())  # this step's

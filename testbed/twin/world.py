@@ -370,6 +370,15 @@ class SumoWorld:
         return self._run_dir
 
     @property
+    def sumo(self) -> object:
+        """The running SUMO's API (libsumo, or this world's traci connection), for measurements that
+        read what the frames do not carry (teleports, the insertion backlog). Step only through
+        :meth:`step`: a step taken on this handle would not be a frame."""
+        if self._closed:
+            raise WorldError("the world is closed")
+        return self._api
+
+    @property
     def time_s(self) -> float:
         """Frame time of the last step (seconds after the warm-up)."""
         return self._frame * self.step_s
