@@ -43,6 +43,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     hil.add_argument("--traffic", default="reactive", choices=("reactive", "replay"),
                      help="SUMO's reactive drivers (default) or the paper's HiL: a recorded RSU object log "
                      "(the cached recording of the world seed) replayed around the ego, non-reactive")
+    hil.add_argument("--twin-variant", default=None, metavar="VARIANT",
+                     help="fast: every route's twin is its labelled variant profile intersection-N.VARIANT (e.g. "
+                     "parked-long: the parent's car at #1 stands 60-300 s) instead of the standard one")
     hil.add_argument("--quick", action="store_true",
                      help="route 1, low density, local1 and conventional, 1 run (networked) or 2 runs (fast)")
     _common(hil, "runs/hil")
@@ -94,7 +97,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
     if args.quick:
         spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
                           runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode,
-                          traffic=args.traffic, **extra)
+                          traffic=args.traffic, twin_variant=args.twin_variant, **extra)
     else:
         paths = []
         for item in args.agent:
@@ -104,7 +107,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
             paths.append((name.strip(), path.strip()))
         spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
                           runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths),
-                          traffic=args.traffic, **extra)
+                          traffic=args.traffic, twin_variant=args.twin_variant, **extra)
     return _run(spec, args)
 
 

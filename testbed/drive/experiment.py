@@ -78,6 +78,20 @@ KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "tra
 CONVENTIONAL_SEED = -1
 
 
+def twin_variant_profile(route: int, variant: str) -> Path | None:
+    """The variant profile of a route's intersection (``profiles/twin/intersection-N.<variant>.yaml``), if there
+    is one; it is loaded, so a malformed one is refused here, naming its file and key."""
+    from testbed.config import list_profile_files
+    from testbed.twin.traffic import load_twin_profile
+
+    name = f"intersection-{ROUTES[route][0]}.{variant}"
+    path = next((p for p in list_profile_files("twin") if p.stem == name), None)
+    if path is None:
+        return None
+    load_twin_profile(path)
+    return path
+
+
 @dataclass(frozen=True)
 class MatrixSpec:
     routes: tuple[int, ...] = (1, 2)
@@ -101,6 +115,10 @@ class MatrixSpec:
     traffic: str = "reactive"
     """The traffic around the ego: "reactive" (SUMO's drivers) or "replay" (the paper's HiL: the cached
     recorded RSU object log of the world seed, non-reactive; ``testbed.rl.env``, networked: ``rsus[].traffic``)."""
+
+    twin_variant: str | None = None
+    """Fast: a labelled variant of every route's twin profile (``profiles/twin/intersection-N.<variant>.yaml``,
+    e.g. ``parked-long``: the parent's car at #1 standing 60-300 s, docs/twin.md) instead of the standard one."""
 
     def __post_init__(self) -> None:
         # a user's path is relative to where the command runs (the workers run there too): kept absolute
@@ -136,6 +154,24 @@ class MatrixSpec:
             raise UserError("--base and --max-pass-s apply to the networked mode only")
         if self.max_pass_s is not None and not 1.0 <= self.max_pass_s <= 3600.0:
             raise UserError(f"--max-pass-s {self.max_pass_s}: allowed 1-3600")
+        if self.twin_variant is not None:
+            if self.mode != "fast":
+                raise UserError(f"--twin-variant {self.twin_variant}: applies to the fast mode only (a networked "
+                                "RSU's twin is its intersection's standard profile)")
+            missing = [r for r in self.routes if twin_variant_profile(r, self.twin_variant) is None]
+            if missing:
+                raise UserError(f"--twin-variant {self.twin_variant}: no profile "
+                                f"profiles/twin/intersection-{ROUTES[missing[0]][0]}.{self.twin_variant}.yaml for "
+                                f"route #{missing[0]} (give --routes of the intersections that have it)")
+
+    def twin_label(self, route: int) -> str:
+        """The twin's name in outputs: ``intersection-N``, or ``intersection-N.<variant>``."""
+        return f"intersection-{ROUTES[route][0]}" + ("" if self.twin_variant is None else f".{self.twin_variant}")
+
+    def twin(self, route: int) -> int | str:
+        """The twin a route's passes run in: its intersection number, or the variant profile's name."""
+        intersection = ROUTES[route][0]
+        return intersection if self.twin_variant is None else f"intersection-{intersection}.{self.twin_variant}"
 
     @property
     def cells(self) -> list[tuple[int, str]]:
@@ -152,6 +188,8 @@ class MatrixSpec:
             del d["agent_paths"]  # a matrix of the shipped agents reads as before
         if d["traffic"] == "reactive":
             del d["traffic"]
+        if d["twin_variant"] is None:
+            del d["twin_variant"]  # a matrix of the standard twins reads as before
         return d
 
     @classmethod
@@ -257,7 +295,7 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
             fh.write("\n")
     n = 0
     traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
-    with LocalDrivingEnv(intersection, density=density, seed=spec.seed, **traffic) as env, \
+    with LocalDrivingEnv(spec.twin(route), density=density, seed=spec.seed, **traffic) as env, \
             open(path, "a", encoding="utf-8") as fh:
         starts = cell_starts(env, spec.runs, starts_path)
         env.prepare(list(starts.episode_seeds))
@@ -283,7 +321,7 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
                    Path(b.path).is_relative_to(REPO_ROOT) else (b.path if b is not None else ""),
                    "run": k, "episode_seed": int(episode), "world_seed": int(spec.seed),
                    "start_frame_s": float(starts.start_keys[k]),
-                   "traffic": str(getattr(res, "traffic", "reactive")),
+                   "traffic": str(getattr(res, "traffic", "reactive")), "twin": spec.twin_label(route),
                    "passive_collisions": int(getattr(res, "passive_collisions", 0)),
                    **{c: getattr(res, c) for c in KPI_COLUMNS},
                    "start_density_class": res.start_density_class, "start_objects": res.start_objects_in_area,

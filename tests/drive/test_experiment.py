@@ -89,6 +89,24 @@ def test_bad_matrix_options_are_named():
             MatrixSpec(**kw)
 
 
+def test_a_twin_variant_is_a_labelled_scenario_of_its_own():
+    """The parked-long case (the parent's car standing 60-300 s) is its own scenario, not the standard cells'."""
+    spec = MatrixSpec(routes=(1,), mode="fast", twin_variant="parked-long")
+    assert spec.twin(1) == "intersection-1.parked-long" and spec.twin_label(1) == "intersection-1.parked-long"
+    assert MatrixSpec.from_dict(spec.to_dict()) == spec
+    standard = MatrixSpec(mode="fast")
+    assert standard.twin(1) == 1 and "twin_variant" not in standard.to_dict()
+    with pytest.raises(UserError, match=r"intersection-2\.parked-long\.yaml for route #2"):
+        MatrixSpec(routes=(1, 2), mode="fast", twin_variant="parked-long")
+    with pytest.raises(UserError, match="fast mode only"):
+        MatrixSpec(routes=(1,), mode="networked", twin_variant="parked-long")
+    from testbed.twin.traffic import load_twin_profile
+
+    long, short = (load_twin_profile(n).traffic.parked.duration_s
+                   for n in ("intersection-1.parked-long", "intersection-1"))
+    assert long[0] >= 60.0 and short[1] <= 60.0  # the standard car leaves within a pass's 60 s cap
+
+
 def test_ctrl_c_stops_both_workers_and_a_rerun_finishes(tmp_path):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) with two workers: both stop
     after their current test, no queued cell starts, SUMO's temporary folders go, rows stay."""
