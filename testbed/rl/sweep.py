@@ -35,11 +35,13 @@ import pandas as pd
 from scipy import stats
 
 from testbed.errors import UserError
-from testbed.interrupts import StopSignals, raise_interrupt
+from testbed.interrupts import StopSignals
 from testbed.rl.dataset import TRAINING_WORLD_SEED_LIMIT as DATASET_SEED_LIMIT
 
 #: the lambda grid: around the paper's choices (Fig. 7 names 0.05 best at intersection 1 and 0.5 at
 #: intersection 2), about 2-2.5x apart, and 2.5, Fujimoto and Gu's default alpha
+#: seconds a worker has to unwind after SIGTERM (write its checkpoint, remove SUMO's folder) before SIGKILL
+STOP_GRACE_S = 20.0
 DEFAULT_LAMBDAS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.5)
 #: world seeds below this are training's: dataset recording, training-time evaluation, seed selection
 #: (the HiL matrix uses seeds from here on: testbed.drive.protocol.HIL_SEED_MIN)
@@ -140,6 +142,9 @@ def _dataset_target(dataset: str) -> tuple[str, str]:
 
 def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -> dict[str, Any]:
     """Train (or finish) one run with the closed-loop evaluation; returns its final figures."""
+    if _worker_stopping:
+        # the pool hands a worker the next queued run after the one a stop signal unwound
+        raise KeyboardInterrupt("the sweep is stopping: this run was queued, not started")
     from testbed.rl.env import evaluate_policy
     from testbed.rl.td3bc import TD3BCConfig
     from testbed.rl.train import train
@@ -162,6 +167,16 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
                                                         if isinstance(v, (int, float))}}
 
 
+#: set in a worker by the first SIGTERM or Ctrl-C (``worker_init``); ``run_one`` then starts no run
+_worker_stopping = False
+
+
+def _stop_worker(signum, frame) -> None:  # noqa: ANN001
+    global _worker_stopping
+    _worker_stopping = True
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def worker_init() -> None:
     """Set up a worker process of a sweep or an experiment matrix: one torch thread, Ctrl-C and
     SIGTERM unwind it (its files and SUMO folder cleaned up), and it dies with its parent."""
@@ -171,9 +186,11 @@ def worker_init() -> None:
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     # SIGTERM from the sweep (or from Linux when the sweep process dies, even by SIGKILL) unwinds
-    # the run like Ctrl-C: the checkpoint of the last evaluation stays, SUMO's run folder is removed
-    signal.signal(signal.SIGTERM, raise_interrupt)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # the run like Ctrl-C: the checkpoint of the last evaluation stays, SUMO's run folder is removed.
+    # The pool catches that KeyboardInterrupt as the run's result and gives the worker its next
+    # queued run: the flag makes that one refuse to start
+    signal.signal(signal.SIGTERM, _stop_worker)
+    signal.signal(signal.SIGINT, _stop_worker)
     try:
         import ctypes
 
@@ -220,8 +237,13 @@ def _run_specs(specs: Sequence[SweepSpec], progress: bool) -> list[pd.DataFrame]
                     bar.advance(task)
             except BaseException:
                 # Ctrl-C, SIGTERM or a failed run: stop the workers now; every run keeps its last checkpoint
-                for proc in list(getattr(pool, "_processes", {}).values()):
+                procs = list(getattr(pool, "_processes", {}).values())
+                for proc in procs:
                     proc.terminate()
+                for proc in procs:  # a worker deaf to SIGTERM (stuck in C code) does not hold the stop
+                    proc.join(timeout=STOP_GRACE_S)
+                    if proc.is_alive():
+                        proc.kill()
                 pool.shutdown(wait=True, cancel_futures=True)
                 raise
             finally:

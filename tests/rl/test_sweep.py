@@ -251,6 +251,9 @@ def _alive(pid: int) -> bool:
 
 
 def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_path):
+    """One worker, two runs: the pool has already queued seed 1 behind seed 0. It once caught the
+    KeyboardInterrupt that SIGTERM raised in seed 0 as that run's result and started seed 1 in the same
+    worker, which trained on while the sweep waited for it (a stopped `ldt agents train` went on)."""
     import signal
     import subprocess
     import sys
@@ -259,7 +262,7 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
     out = tmp_path / "sweep"
     argv = [sys.executable, "-m", "testbed.cli", "agents", "sweep", str(straight_dataset), "--lambdas", "0.05",
             "--form", "raw", "--seeds", "2", "--steps", "600", "--eval-every", "50", "--episodes", "1",
-            "--out", str(out), "--json"]
+            "--jobs", "1", "--out", str(out), "--json"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     curve = out / "lambda-0.05" / "seed_0" / "learning_curve.csv"
     deadline = time.monotonic() + 120
@@ -275,6 +278,7 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
                poll_s=0.05, detail=lambda: [w for w in workers if _alive(w)])
     rows = len(curve.read_text().splitlines())
     assert rows >= 3
+    assert not (out / "lambda-0.05" / "seed_1" / "learning_curve.csv").is_file(), "the queued run started"
     # the rerun continues from the checkpoints and finishes
     spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(out), lambdas=(0.05,), seeds=(0, 1), steps=600,
                      eval_every=50, episodes=1, jobs=2)
