@@ -85,6 +85,12 @@ def _main(argv: Sequence[str] | None) -> int:
     except KeyboardInterrupt:
         print("ldt: interrupted", file=sys.stderr)
         return 130
+    except ImportError as exc:
+        # a Ctrl-C while a C extension (scipy's) runs its import comes out as an ImportError caused by it
+        if not isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+            raise
+        print("ldt: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         return 1
     finally:

@@ -242,6 +242,34 @@ def test_run_with_a_missing_trust_key_is_one_line_and_makes_nothing(tmp_path, ca
     assert not out.exists()
 
 
+def test_a_ctrl_c_inside_an_extensions_import_is_an_interrupt(monkeypatch, capsys):
+    """SIGINT during scipy's C-extension import surfaces as an ImportError caused by KeyboardInterrupt;
+    `ldt` once let it out as a traceback and exit 1 instead of 130 (seen in the SIGINT test below)."""
+    import argparse
+
+    import testbed.cli as cli
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise ImportError("scipy.special._ufuncs") from e
+
+    def broken_import(args):
+        raise ImportError("no module named nothing")
+
+    for handler, expected in ((interrupted_import, 130), (broken_import, None)):
+        parser = argparse.ArgumentParser()
+        parser.set_defaults(handler=handler)
+        monkeypatch.setattr(cli, "build_parser", lambda p=parser: p)
+        if expected is None:
+            with pytest.raises(ImportError, match="no module named nothing"):
+                cli.main([])
+        else:
+            assert cli.main([]) == expected
+            assert "ldt: interrupted" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("after_s", [0.5, 2.0])
 def test_a_sigint_at_any_moment_stops_a_run_started_with_sigint_ignored(tmp_path, after_s):
     """A script's background job has SIGINT ignored; ``ldt run`` must hear it from its first instant
