@@ -65,6 +65,19 @@ class RouteError(UserError):
     """A route was asked for a movement or approach the intersection does not have."""
 
 
+def internal_lanes(net, conn) -> list:
+    """The internal lanes a sumolib connection drives through the junction, in order (its ``via`` chain)."""
+    to_lane, via, chain = conn.getToLane(), conn.getViaLaneID(), []
+    for _ in range(16):  # an internal chain has a few lanes at most
+        if not via:
+            break
+        internal = net.getLane(via)
+        chain.append(internal)
+        nxt = [c for c in internal.getOutgoing() if c.getToLane() == to_lane]
+        via = nxt[0].getViaLaneID() if nxt else ""
+    return chain
+
+
 @dataclass(eq=False)
 class Route:
     """One movement through the junction, in the RSU frame.
@@ -355,17 +368,8 @@ class LaneMap:
         return routes
 
     def _route_of(self, net, approach: str, exit_id: str, direction: str, conn) -> Route:
-        lanes = [conn.getFromLane()]
         to_lane = conn.getToLane()
-        via = conn.getViaLaneID()
-        for _ in range(16):  # an internal chain has a few lanes at most
-            if not via:
-                break
-            internal = net.getLane(via)
-            lanes.append(internal)
-            nxt = [c for c in internal.getOutgoing() if c.getToLane() == to_lane]
-            via = nxt[0].getViaLaneID() if nxt else ""
-        lanes.append(to_lane)
+        lanes = [conn.getFromLane(), *internal_lanes(net, conn), to_lane]
         points = np.concatenate([self._shape(lane) for lane in lanes])
         speed = min(lanes[0].getSpeed(), to_lane.getSpeed())
         return Route.from_polyline(f"{approach}-{direction}-{exit_id}", approach, exit_id, direction,

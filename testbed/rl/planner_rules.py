@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from testbed.rl.lanes import internal_lanes
+
 __all__ = ["JunctionRules", "Link", "Conflict", "RulesError", "LINK_STATES", "STOP_STATES"]
 
 #: SUMO link states (sumo.dlr.de "Networks/SUMO Road Networks", "Connections": state)
@@ -212,14 +214,7 @@ class JunctionRules:
                         path, s, 0.0, 0.5 * float(to_lane.getWidth()))
         if from_lane.getEdge().getFunction() not in ("", "normal"):
             return None
-        via, chain = conn.getViaLaneID(), []
-        for _ in range(16):  # an internal chain has a few lanes at most
-            if not via:
-                break
-            internal = net.getLane(via)
-            chain.append(internal)
-            nxt = [c for c in internal.getOutgoing() if c.getToLane() == to_lane]
-            via = nxt[0].getViaLaneID() if nxt else ""
+        chain = internal_lanes(net, conn)
         approach = self._shape(from_lane)
         parts = [approach] + [self._shape(lane) for lane in chain]
         path, s = _resample(np.concatenate(parts))
