@@ -244,6 +244,9 @@ def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 25
             for k, v in kv.items():
                 c.insert_json5(k.replace("__", "/"), v)
             c.insert_json5("scouting/multicast/enabled", "false")
+            # as every session of a run (bus._config): the replies cross the socket, not shared memory,
+            # and zenoh's shared-memory segment (/dev/shm/<n>.zenoh) outlived the process that made it
+            c.insert_json5("transport/shared_memory/enabled", "false")
             return c
 
         server = zenoh.open(conf(mode='"peer"', listen__endpoints=f'["tcp/127.0.0.1:{port}"]'))

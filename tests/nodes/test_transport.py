@@ -192,12 +192,17 @@ def test_an_over_size_reply_is_refused_unread():
 
 
 def test_the_distribution_bench_downloads_over_both_paths():
-    """``ldt node download-bench``'s library call, once per path over a real zenoh session."""
+    """``ldt node download-bench``'s library call, once per path over a real zenoh session. Its sessions
+    once had zenoh's shared memory on: the replies skipped the socket, and each run of the bench left a
+    /dev/shm/<n>.zenoh segment behind after the process ended."""
     from pathlib import Path
 
     from testbed.nodes.transport import bench_distribution
 
+    shm = Path("/dev/shm")
+    before = set(shm.glob("*.zenoh")) if shm.is_dir() else set()
     res = bench_distribution(str(Path(__file__).resolve().parents[2] / "agents" / "intersection-1-right"), repeat=1)
+    assert (set(shm.glob("*.zenoh")) if shm.is_dir() else set()) == before, "a zenoh shared-memory segment"
     tuf, signed = res["paths"]["tuf"], res["paths"]["signed"]
     assert tuf["n"] == signed["n"] == 1 and tuf["image_bytes"] == signed["image_bytes"]
     assert tuf["requests"] > signed["requests"]  # the metadata files
