@@ -65,6 +65,16 @@ class RouteError(UserError):
     """A route was asked for a movement or approach the intersection does not have."""
 
 
+def resample_polyline(points: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(line, s)``: an (n, 2) polyline (repeated points allowed) resampled evenly every ~``step_m``,
+    with the arc length of every point."""
+    pts = np.asarray(points, dtype=float)
+    pts = pts[np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]]
+    cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+    s = np.linspace(0.0, cum[-1], max(2, int(math.ceil(cum[-1] / step_m)) + 1))
+    return np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])]), s
+
+
 def internal_lanes(net, conn) -> list:
     """The internal lanes a sumolib connection drives through the junction, in order (its ``via`` chain)."""
     to_lane, via, chain = conn.getToLane(), conn.getViaLaneID(), []
@@ -103,13 +113,7 @@ class Route:
     def from_polyline(cls, name: str, approach: str, exit: str, direction: str, lanes: list[str],
                       points: np.ndarray, speed_limit_mps: float, step_m: float = RESAMPLE_STEP_M) -> Route:
         """Resample ``points`` (an (n, 2) polyline, duplicates allowed) every ~``step_m``."""
-        pts = np.asarray(points, dtype=float)
-        keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]
-        pts = pts[keep]
-        cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-        k = max(2, int(math.ceil(cum[-1] / step_m)) + 1)
-        s = np.linspace(0.0, cum[-1], k)
-        line = np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])])
+        line, s = resample_polyline(points, step_m)
         d = np.gradient(line, axis=0)
         return cls(name, approach, exit, direction, [approach, exit], list(lanes), line, float(speed_limit_mps),
                    s, np.arctan2(d[:, 1], d[:, 0]))

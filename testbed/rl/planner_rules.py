@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from testbed.rl.lanes import internal_lanes
+from testbed.rl.lanes import internal_lanes, resample_polyline
 
 __all__ = ["JunctionRules", "Link", "Conflict", "RulesError", "LINK_STATES", "STOP_STATES"]
 
@@ -103,16 +103,6 @@ class Conflict:
     link: Link
     ego_s_m: tuple[float, float]
     foe_u_m: tuple[float, float]
-
-
-def _resample(points: np.ndarray, step: float = _STEP_M) -> tuple[np.ndarray, np.ndarray]:
-    pts = np.asarray(points, dtype=float)
-    keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]
-    pts = pts[keep]
-    cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-    k = max(2, int(math.ceil(cum[-1] / step)) + 1)
-    s = np.linspace(0.0, cum[-1], k)
-    return np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])]), s
 
 
 def _project(line: np.ndarray, s: np.ndarray, px: np.ndarray, py: np.ndarray):
@@ -209,7 +199,7 @@ class JunctionRules:
         from_lane = conn.getFromLane()
         if to_lane.getEdge().getFunction() == "crossing":
             shape = self._shape(to_lane)
-            path, s = _resample(shape)
+            path, s = resample_polyline(shape, _STEP_M)
             return Link(idx, "crossing", conn.getState(), conn.getDirection(), "", (to_lane.getID(),), "",
                         path, s, 0.0, 0.5 * float(to_lane.getWidth()))
         if from_lane.getEdge().getFunction() not in ("", "normal"):
@@ -217,7 +207,7 @@ class JunctionRules:
         chain = internal_lanes(net, conn)
         approach = self._shape(from_lane)
         parts = [approach] + [self._shape(lane) for lane in chain]
-        path, s = _resample(np.concatenate(parts))
+        path, s = resample_polyline(np.concatenate(parts), _STEP_M)
         entry, _, _ = _project(path, s, approach[-1:, 0], approach[-1:, 1])
         return Link(idx, "vehicle", conn.getState(), conn.getDirection(), from_lane.getID(),
                     tuple(lane.getID() for lane in chain), to_lane.getID(), path, s, float(entry[0]),
