@@ -79,6 +79,7 @@ from testbed.rl.reward import (
     reward_from_observation,
 )
 from testbed.twin.frame import CATEGORIES, CATEGORY_CODE, DIRECTIONS, VEHICLE_CATEGORIES, wrap_angle
+from testbed.twin.replay import file_sha256
 
 FORMAT = "ldt-rl-transitions"
 FORMAT_VERSION = 1
@@ -201,15 +202,6 @@ def _content_sha256(arrays: Mapping[str, np.ndarray]) -> str:
         a = np.ascontiguousarray(arrays[key])
         h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
         h.update(a.tobytes())
-    return h.hexdigest()
-
-
-def file_sha256(path: str | Path) -> str:
-    """sha256 of a file's bytes (for the source logs)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
     return h.hexdigest()
 
 
