@@ -39,6 +39,7 @@ from pathlib import Path
 
 from testbed.config import ldt_home, looked_in
 from testbed.errors import UserError
+from testbed.twin.folder import DISCOVERED, SOURCES, TWIN_PROFILE
 
 NETWORKS_DIR = Path(__file__).resolve().parent / "networks"
 CONFIG_NAME = "build.netccfg"
@@ -62,13 +63,33 @@ def available_networks() -> list[str]:
     return sorted({p.name for d in network_dirs() if d.is_dir() for p in d.iterdir() if (p / CONFIG_NAME).is_file()})
 
 
-def source_dir(name: str) -> Path:
+def _as_dir(name: str | Path) -> Path | None:
+    """A network given as a folder (a twin folder's own, ``network: .``) rather than by name."""
+    if isinstance(name, Path) or "/" in str(name):
+        return Path(name).expanduser()
+    return None
+
+
+def source_dir(name: str | Path) -> Path:
+    """The network's source folder: ``name`` itself when it is a folder path, else looked up by name."""
+    folder = _as_dir(name)
+    if folder is not None:
+        if (folder / CONFIG_NAME).is_file():
+            return folder
+        raise NetworkError(f"network folder {str(folder)!r} has no {CONFIG_NAME} (a twin folder holds its "
+                           f"network's netconvert sources; ldt twin import writes them)")
     dirs = network_dirs()
     for directory in (d / name for d in dirs):
         if (directory / CONFIG_NAME).is_file():
             return directory
     raise NetworkError(f"unknown network {name!r}; known: {', '.join(available_networks()) or 'none'}; "
                        f"{looked_in(dirs)}")
+
+
+def _is_network_input(rel: Path) -> bool:
+    """A file of a network folder that the build reads: not a twin folder's profile, discoveries or map
+    sources (a twin folder holds its network at its top level, beside those)."""
+    return not (rel.parts[0] == SOURCES or (len(rel.parts) == 1 and rel.name in (TWIN_PROFILE, DISCOVERED)))
 
 
 def cache_root() -> Path:
@@ -95,30 +116,38 @@ def check_side(traffic_side: str) -> str:
     return traffic_side
 
 
-def side_connections(name: str, traffic_side: str) -> Path | None:
+def side_connections(name: str | Path, traffic_side: str) -> Path | None:
     """The side's own connections file (``connections.<side>.con.xml``), or None: the configuration's."""
     path = source_dir(name) / f"connections.{check_side(traffic_side)}.con.xml"
     return path if path.is_file() else None
 
 
-def source_hash(name: str, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> str:
+def source_hash(name: str | Path, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> str:
     """Hash of the traffic side, every file of the network's source folder (names and bytes) and the
     SUMO version."""
     digest = hashlib.sha256()
     digest.update(sumo_version().encode())
     digest.update(b"\0side=" + check_side(traffic_side).encode())
-    for path in sorted(p for p in source_dir(name).rglob("*") if p.is_file()):
-        digest.update(b"\0" + str(path.relative_to(source_dir(name))).encode() + b"\0")
+    folder = source_dir(name)
+    for path in sorted(p for p in folder.rglob("*") if p.is_file() and _is_network_input(p.relative_to(folder))):
+        digest.update(b"\0" + str(path.relative_to(folder)).encode() + b"\0")
         digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
 
-def cached_network_path(name: str, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> Path:
+def network_label(name: str | Path) -> str:
+    """The name a network's cache entry and built file carry: the name, or a folder's own name."""
+    folder = _as_dir(name)
+    return name if folder is None else (folder.resolve().name or "network")  # type: ignore[return-value]
+
+
+def cached_network_path(name: str | Path, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> Path:
     side = check_side(traffic_side)
-    return cache_root() / f"{name}-{side}-{source_hash(name, side)}" / f"{name}.net.xml"
+    label = network_label(name)
+    return cache_root() / f"{label}-{side}-{source_hash(name, side)}" / f"{label}.net.xml"
 
 
-def netconvert_command(name: str, traffic_side: str, output: Path) -> list[str]:
+def netconvert_command(name: str | Path, traffic_side: str, output: Path) -> list[str]:
     """The netconvert command line that builds ``name`` for ``traffic_side`` into ``output``."""
     cmd = ["netconvert", "-c", str(source_dir(name) / CONFIG_NAME), "--output-file", str(output),
            "--no-warnings", "true", "--lefthand", "true" if check_side(traffic_side) == "left" else "false"]
@@ -128,14 +157,14 @@ def netconvert_command(name: str, traffic_side: str, output: Path) -> list[str]:
     return cmd
 
 
-def build_network(name: str, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> Path:
+def build_network(name: str | Path, traffic_side: str = DEFAULT_TRAFFIC_SIDE) -> Path:
     """Path of the built ``.net.xml`` of network ``name`` driven on ``traffic_side``; runs netconvert
     only when not cached (each side has its own cache entry, so both coexist)."""
     target = cached_network_path(name, traffic_side)
     if target.is_file():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", suffix=".net.xml.tmp", dir=target.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{network_label(name)}.", suffix=".net.xml.tmp", dir=target.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     cmd = netconvert_command(name, traffic_side, tmp)

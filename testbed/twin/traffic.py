@@ -5,7 +5,8 @@ A profile has these top-level keys, each validated with ``testbed.config.Reader`
 
     name: intersection-1
     description: free text
-    network: intersection-1          # folder under testbed/twin/networks/
+    network: intersection-1          # a network's name (testbed/twin/networks/, $LDT_HOME/networks/), or a
+                                     # folder relative to the profile: ``.`` in a twin folder (twin.folder)
     traffic_side: left               # left (default, the paper's Japan) or right; netconvert --lefthand
     rsu: {x_m, y_m, sensor_range_m, area_radius_m}
     traffic: {...}                   # see parse_traffic below, and the shipped profiles
@@ -44,6 +45,7 @@ from testbed.config import Reader, looked_in, read_yaml, resolve_profile
 from testbed.errors import ProfileError
 from testbed.twin.direction import parse_classifier
 from testbed.twin.fit import parse_fit
+from testbed.twin.folder import network_dir_of, profile_path_of
 from testbed.twin.network import DEFAULT_TRAFFIC_SIDE, TRAFFIC_SIDES
 
 DENSITY_LEVELS = ("low", "middle", "high")
@@ -372,9 +374,15 @@ def parse_twin_profile(data: Any, source: str = "<memory>") -> TwinProfile:
     network = r.text("network", required=True)
     traffic_side = r.choice("traffic_side", DEFAULT_TRAFFIC_SIDE, TRAFFIC_SIDES)
     variant = r.text("variant", "")
-    from testbed.twin.network import available_networks, network_dirs
+    from testbed.twin.network import CONFIG_NAME, available_networks, network_dirs
 
-    if network not in available_networks():
+    folder = network_dir_of(source, network)
+    if folder is not None:
+        if not (folder / CONFIG_NAME).is_file():
+            r.fail("network", f"{network!r} names the folder {str(folder)!r}, which has no {CONFIG_NAME}: a twin "
+                              f"folder holds its network's netconvert sources (ldt twin import writes them)")
+        network = str(folder.resolve())
+    elif network not in available_networks():
         r.fail("network", f"{network!r} is not a known network; allowed: {', '.join(available_networks()) or 'none'}; "
                           f"{looked_in(network_dirs())}")
     if not r.has("rsu"):
@@ -426,7 +434,7 @@ def merge_profile_data(base: Any, override: Any) -> Any:
 
 def read_twin_profile_data(name_or_path: str | Path, _seen: tuple[str, ...] = ()) -> tuple[Any, Path]:
     """The profile's data with its ``base`` chain merged in (a variant over its base), and its path."""
-    path = resolve_profile(name_or_path, "twin", "twin profile")
+    path = resolve_profile(profile_path_of(name_or_path), "twin", "twin profile")
     data = read_yaml(path)
     if not isinstance(data, dict) or "base" not in data:
         return data, path
@@ -443,7 +451,8 @@ def read_twin_profile_data(name_or_path: str | Path, _seen: tuple[str, ...] = ()
 
 
 def load_twin_profile(name_or_path: str | Path) -> TwinProfile:
-    """Load and validate a twin profile by bare name (``intersection-1``, looked up in profiles/twin/) or path;
+    """Load and validate a twin profile by bare name (``intersection-1``, looked up in profiles/twin/), path or
+    twin folder (its ``twin.yaml``);
     a variant (``intersection-1.parked-long``) is merged over its ``base`` first."""
     data, path = read_twin_profile_data(name_or_path)
     return parse_twin_profile(data, source=str(path))

@@ -66,6 +66,7 @@ from pathlib import Path
 import numpy as np
 
 from testbed.errors import UserError
+from testbed.twin.folder import profile_path_of
 from testbed.twin.frame import CATEGORY_CODE, DIRECTION_CODE, FRAME_PERIOD_S, UNKNOWN_DIRECTION, GroundTruthFrame
 from testbed.twin.network import build_network, junction_centre
 from testbed.twin.traffic import (
@@ -164,13 +165,14 @@ class WorldSnapshot:
     frame: int
 
 
-def resolve_intersection(intersection: int | str) -> str:
-    """``1`` / ``"1"`` / ``"intersection-1"`` / a profile path -> the profile's name or path."""
+def resolve_intersection(intersection: int | str | Path) -> str:
+    """``1`` / ``"1"`` / ``"intersection-1"`` / a profile path / a twin folder -> the profile's name or path
+    (a twin folder's ``twin.yaml``: ``testbed.twin.folder``)."""
     if isinstance(intersection, bool):
-        raise WorldError(f"intersection {intersection!r}: expected a number or a profile name")
+        raise WorldError(f"intersection {intersection!r}: expected a number, a profile name or a twin folder")
     if isinstance(intersection, int) or (isinstance(intersection, str) and intersection.isdigit()):
         return f"intersection-{int(intersection)}"
-    return str(intersection)
+    return str(profile_path_of(intersection))
 
 
 def _number_of(name: str) -> int | None:

@@ -1,0 +1,1 @@
+../../../../profiles/twin/intersection-1.yaml
