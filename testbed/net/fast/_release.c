@@ -1,0 +1,561 @@
+/*
+ * The compiled release path of the UDP relay: a native thread that sends admitted datagrams at
+ * their egress times without the GIL.
+ *
+ * The Python link model (testbed/net/link.py) still decides each datagram's fate and its
+ * scheduled egress time; the relay hands (deadline, socket, destination, bytes) to a Releaser.
+ * Its thread sleeps on the earliest deadline (pthread_cond_timedwait: an absolute
+ * CLOCK_REALTIME time, the clock time.time_ns and the kernel's SO_TIMESTAMPNS use), busy-waits
+ * the last spin_ns before it (bounded to max_spin_share of each 100 ms window), and sends every
+ * datagram then due with sendmmsg, one call per run of datagrams for the same socket. The actual
+ * send time of each is kept with it; the reactor collects them (drain) for the packet log and the
+ * link's counters, off the timing path. A Python thread holding the GIL (zenoh callbacks, the
+ * packet-log writer, the reader itself) therefore no longer delays a send that is due.
+ *
+ * Payloads are not copied: the Releaser keeps a reference to each bytes object, whose buffer is
+ * immutable, and reads it without the GIL. References are dropped only with the GIL (drain,
+ * cancel, dealloc).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <arpa/inet.h>
+#include <errno.h>
+#include <netinet/in.h>
+#include <pthread.h>
+#include <sched.h>
+#include <stdint.h>
+#include <string.h>
+#include <sys/prctl.h>
+#include <sys/socket.h>
+#include <time.h>
+
+#define BATCH 64
+#define WINDOW_NS 100000000LL
+
+typedef struct {
+    int64_t deadline;
+    uint64_t seq;
+    int fd;
+    socklen_t alen;
+    struct sockaddr_storage addr;
+    const char *buf;
+    Py_ssize_t len;
+    PyObject *payload; /* owned */
+    PyObject *owner;   /* owned */
+    PyObject *item;    /* owned */
+    int64_t t_out;
+    int result; /* bytes sent, or -errno */
+} entry_t;
+
+typedef struct {
+    PyObject_HEAD
+    pthread_mutex_t mu;
+    pthread_cond_t cv;      /* wakes the thread: new head, stop */
+    pthread_cond_t idle_cv; /* signalled when a batch in flight is done (cancel waits for it) */
+    pthread_t thread;
+    int started, stopping, sending;
+    entry_t **heap;
+    Py_ssize_t n, cap;
+    entry_t **done;
+    Py_ssize_t ndone, capdone;
+    uint64_t seq;
+    int64_t spin_ns, late_ns;
+    double max_spin_share;
+    int fifo_priority;
+    int ncpus;
+    int cpus[64];
+    /* outcomes and counters */
+    int fifo_errno;     /* -1: not asked; 0: on; else errno */
+    int affinity_errno; /* -1: not asked; 0: on; else errno */
+    unsigned long long sent, send_errors, late, sleeps, spins, spin_capped, batches, calls;
+} Releaser;
+
+static inline int64_t now_ns(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_REALTIME, &ts);
+    return (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+}
+
+static inline int before(const entry_t *a, const entry_t *b) {
+    return a->deadline < b->deadline || (a->deadline == b->deadline && a->seq < b->seq);
+}
+
+static void heap_up(entry_t **h, Py_ssize_t i) {
+    entry_t *e = h[i];
+    while (i > 0) {
+        Py_ssize_t p = (i - 1) / 2;
+        if (!before(e, h[p])) break;
+        h[i] = h[p];
+        i = p;
+    }
+    h[i] = e;
+}
+
+static void heap_down(entry_t **h, Py_ssize_t n, Py_ssize_t i) {
+    entry_t *e = h[i];
+    for (;;) {
+        Py_ssize_t c = 2 * i + 1;
+        if (c >= n) break;
+        if (c + 1 < n && before(h[c + 1], h[c])) c++;
+        if (!before(h[c], e)) break;
+        h[i] = h[c];
+        i = c;
+    }
+    h[i] = e;
+}
+
+static entry_t *heap_pop(Releaser *r) {
+    entry_t *top = r->heap[0];
+    r->n--;
+    if (r->n > 0) {
+        r->heap[0] = r->heap[r->n];
+        heap_down(r->heap, r->n, 0);
+    }
+    return top;
+}
+
+/* Send entries[0..count) (all due), one sendmmsg per run of the same socket; stamps t_out/result. */
+static void send_batch(Releaser *r, entry_t **entries, int count) {
+    struct mmsghdr msgs[BATCH];
+    struct iovec iov[BATCH];
+    int i = 0;
+    while (i < count) {
+        int j = i;
+        while (j < count && entries[j]->fd == entries[i]->fd) j++;
+        for (int k = i; k < j; k++) {
+            entry_t *e = entries[k];
+            iov[k].iov_base = (void *)e->buf;
+            iov[k].iov_len = (size_t)e->len;
+            memset(&msgs[k], 0, sizeof(msgs[k]));
+            msgs[k].msg_hdr.msg_name = e->alen ? (void *)&e->addr : NULL;
+            msgs[k].msg_hdr.msg_namelen = e->alen;
+            msgs[k].msg_hdr.msg_iov = &iov[k];
+            msgs[k].msg_hdr.msg_iovlen = 1;
+        }
+        int k = i;
+        while (k < j) {
+            int64_t t_out = now_ns();
+            int rc = sendmmsg(entries[i]->fd, &msgs[k], (unsigned int)(j - k), MSG_DONTWAIT);
+            r->calls++;
+            if (rc < 0) {
+                if (errno == EINTR) continue;
+                entries[k]->t_out = t_out;
+                entries[k]->result = -errno;
+                k++;
+                continue;
+            }
+            for (int m = k; m < k + rc; m++) {
+                entries[m]->t_out = t_out;
+                entries[m]->result = (int)msgs[m].msg_len;
+            }
+            k += rc;
+        }
+        i = j;
+    }
+}
+
+static void *run(void *arg) {
+    Releaser *r = (Releaser *)arg;
+    prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0);
+    if (r->ncpus > 0) {
+        cpu_set_t set;
+        CPU_ZERO(&set);
+        for (int i = 0; i < r->ncpus; i++) CPU_SET(r->cpus[i], &set);
+        r->affinity_errno = pthread_setaffinity_np(pthread_self(), sizeof(set), &set);
+    }
+    if (r->fifo_priority > 0) {
+        struct sched_param sp;
+        memset(&sp, 0, sizeof(sp));
+        sp.sched_priority = r->fifo_priority;
+        r->fifo_errno = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
+    }
+    int64_t budget = (int64_t)(r->max_spin_share * (double)WINDOW_NS);
+    int64_t window_end = now_ns() + WINDOW_NS, spun = 0;
+    entry_t *batch[BATCH];
+    pthread_mutex_lock(&r->mu);
+    while (!r->stopping) {
+        if (r->n == 0) {
+            pthread_cond_wait(&r->cv, &r->mu);
+            continue;
+        }
+        int64_t d = r->heap[0]->deadline;
+        int64_t now = now_ns();
+        if (now >= window_end) {
+            window_end = now + WINDOW_NS;
+            spun = 0;
+        }
+        int64_t lead = r->spin_ns;
+        if (lead && spun >= budget) {
+            lead = 0; /* the spin's budget is spent: sleep to the deadline itself */
+        }
+        if (d - now > lead) {
+            if (lead == 0 && r->spin_ns) r->spin_capped++;
+            struct timespec ts;
+            int64_t wake = d - lead;
+            ts.tv_sec = (time_t)(wake / 1000000000LL);
+            ts.tv_nsec = (long)(wake % 1000000000LL);
+            r->sleeps++;
+            pthread_cond_timedwait(&r->cv, &r->mu, &ts);
+            continue;
+        }
+        if (d > now) {
+            pthread_mutex_unlock(&r->mu);
+            int64_t t = now;
+            while (t < d) t = now_ns();
+            spun += t - now;
+            r->spins++;
+            pthread_mutex_lock(&r->mu);
+            if (r->stopping) break;
+        }
+        now = now_ns();
+        int count = 0;
+        while (r->n > 0 && r->heap[0]->deadline <= now && count < BATCH) batch[count++] = heap_pop(r);
+        if (count == 0) continue;
+        r->sending = 1;
+        pthread_mutex_unlock(&r->mu);
+        send_batch(r, batch, count);
+        pthread_mutex_lock(&r->mu);
+        r->sending = 0;
+        r->batches++;
+        if (r->ndone + count > r->capdone) {
+            Py_ssize_t cap = r->capdone ? r->capdone : 1024;
+            while (cap < r->ndone + count) cap *= 2;
+            entry_t **grown = realloc(r->done, (size_t)cap * sizeof(entry_t *));
+            if (grown == NULL) { /* cannot keep them: they were sent, their records are lost */
+                for (int k = 0; k < count; k++) batch[k]->result = -ENOMEM;
+                count = (int)(r->capdone - r->ndone);
+            } else {
+                r->done = grown;
+                r->capdone = cap;
+            }
+        }
+        for (int k = 0; k < count; k++) {
+            entry_t *e = batch[k];
+            if (e->result < 0) r->send_errors++;
+            else r->sent++;
+            if (e->t_out - e->deadline > r->late_ns) r->late++;
+            r->done[r->ndone++] = e;
+        }
+        pthread_cond_broadcast(&r->idle_cv);
+    }
+    pthread_mutex_unlock(&r->mu);
+    return NULL;
+}
+
+static void free_entry(entry_t *e) {
+    Py_XDECREF(e->payload);
+    Py_XDECREF(e->owner);
+    Py_XDECREF(e->item);
+    PyMem_RawFree(e);
+}
+
+static int Releaser_init(Releaser *self, PyObject *args, PyObject *kwds) {
+    static char *kwlist[] = {"spin_ns", "max_spin_share", "fifo_priority", "cpus", "late_ns", NULL};
+    long long spin_ns = 0, late_ns = -1;
+    double share = 1.0;
+    int prio = 0;
+    PyObject *cpus = NULL;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "|LdiOL", kwlist, &spin_ns, &share, &prio, &cpus, &late_ns))
+        return -1;
+    if (spin_ns < 0 || share <= 0 || share > 1 || prio < 0 || prio > 99) {
+        PyErr_SetString(PyExc_ValueError, "spin_ns >= 0, 0 < max_spin_share <= 1, fifo_priority 0-99");
+        return -1;
+    }
+    self->spin_ns = spin_ns;
+    self->late_ns = late_ns < 0 ? spin_ns : late_ns;
+    self->max_spin_share = share;
+    self->fifo_priority = prio;
+    self->fifo_errno = prio > 0 ? -2 : -1; /* -2: asked, thread not started yet */
+    self->ncpus = 0;
+    self->affinity_errno = -1;
+    if (cpus != NULL && cpus != Py_None) {
+        PyObject *seq = PySequence_Fast(cpus, "cpus: a sequence of CPU numbers");
+        if (seq == NULL) return -1;
+        Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+        if (n > 64) {
+            Py_DECREF(seq);
+            PyErr_SetString(PyExc_ValueError, "cpus: at most 64");
+            return -1;
+        }
+        for (Py_ssize_t i = 0; i < n; i++) {
+            long c = PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, i));
+            if (c < 0 || c >= CPU_SETSIZE) {
+                Py_DECREF(seq);
+                if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "cpus: CPU numbers >= 0");
+                return -1;
+            }
+            self->cpus[self->ncpus++] = (int)c;
+        }
+        Py_DECREF(seq);
+        if (self->ncpus) self->affinity_errno = -2;
+    }
+    return 0;
+}
+
+static PyObject *Releaser_new(PyTypeObject *type, PyObject *args, PyObject *kwds) {
+    Releaser *self = (Releaser *)type->tp_alloc(type, 0);
+    if (self == NULL) return NULL;
+    pthread_mutex_init(&self->mu, NULL);
+    pthread_cond_init(&self->cv, NULL);
+    pthread_cond_init(&self->idle_cv, NULL);
+    return (PyObject *)self;
+}
+
+static void stop_thread(Releaser *self) {
+    if (!self->started) return;
+    Py_BEGIN_ALLOW_THREADS
+    pthread_mutex_lock(&self->mu);
+    self->stopping = 1;
+    pthread_cond_broadcast(&self->cv);
+    pthread_mutex_unlock(&self->mu);
+    pthread_join(self->thread, NULL);
+    Py_END_ALLOW_THREADS
+    self->started = 0;
+}
+
+static void Releaser_dealloc(Releaser *self) {
+    stop_thread(self);
+    for (Py_ssize_t i = 0; i < self->n; i++) free_entry(self->heap[i]);
+    for (Py_ssize_t i = 0; i < self->ndone; i++) free_entry(self->done[i]);
+    free(self->heap);
+    free(self->done);
+    pthread_mutex_destroy(&self->mu);
+    pthread_cond_destroy(&self->cv);
+    pthread_cond_destroy(&self->idle_cv);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *Releaser_start(Releaser *self, PyObject *Py_UNUSED(ignored)) {
+    if (self->started) Py_RETURN_NONE;
+    self->stopping = 0;
+    int rc = pthread_create(&self->thread, NULL, run, self);
+    if (rc != 0) {
+        errno = rc;
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    self->started = 1;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Releaser_stop(Releaser *self, PyObject *Py_UNUSED(ignored)) {
+    stop_thread(self);
+    Py_RETURN_NONE;
+}
+
+/* push(deadline_ns, fd, address: bytes | None, payload: bytes, owner, item) */
+static PyObject *Releaser_push(Releaser *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "push(deadline_ns, fd, address, payload, owner, item)");
+        return NULL;
+    }
+    long long deadline = PyLong_AsLongLong(args[0]);
+    if (deadline == -1 && PyErr_Occurred()) return NULL;
+    int fd = (int)PyLong_AsLong(args[1]);
+    if (fd == -1 && PyErr_Occurred()) return NULL;
+    if (fd < 0) {
+        PyErr_SetString(PyExc_ValueError, "push: a closed socket (fd < 0)");
+        return NULL;
+    }
+    PyObject *addr = args[2], *payload = args[3];
+    if (!PyBytes_Check(payload)) {
+        PyErr_SetString(PyExc_TypeError, "push: payload must be bytes");
+        return NULL;
+    }
+    if (addr != Py_None && (!PyBytes_Check(addr) || PyBytes_GET_SIZE(addr) > (Py_ssize_t)sizeof(struct sockaddr_storage))) {
+        PyErr_SetString(PyExc_TypeError, "push: address must be None or a packed sockaddr (pack_address)");
+        return NULL;
+    }
+    entry_t *e = PyMem_RawCalloc(1, sizeof(entry_t));
+    if (e == NULL) return PyErr_NoMemory();
+    e->deadline = deadline;
+    e->fd = fd;
+    if (addr != Py_None) {
+        e->alen = (socklen_t)PyBytes_GET_SIZE(addr);
+        memcpy(&e->addr, PyBytes_AS_STRING(addr), e->alen);
+    }
+    e->buf = PyBytes_AS_STRING(payload);
+    e->len = PyBytes_GET_SIZE(payload);
+    Py_INCREF(payload);
+    e->payload = payload;
+    Py_INCREF(args[4]);
+    e->owner = args[4];
+    Py_INCREF(args[5]);
+    e->item = args[5];
+    pthread_mutex_lock(&self->mu);
+    if (self->n == self->cap) {
+        Py_ssize_t cap = self->cap ? self->cap * 2 : 1024;
+        entry_t **grown = realloc(self->heap, (size_t)cap * sizeof(entry_t *));
+        if (grown == NULL) {
+            pthread_mutex_unlock(&self->mu);
+            free_entry(e);
+            return PyErr_NoMemory();
+        }
+        self->heap = grown;
+        self->cap = cap;
+    }
+    e->seq = self->seq++;
+    self->heap[self->n] = e;
+    heap_up(self->heap, self->n);
+    self->n++;
+    if (self->heap[0] == e) pthread_cond_signal(&self->cv); /* a new earliest deadline */
+    pthread_mutex_unlock(&self->mu);
+    Py_RETURN_NONE;
+}
+
+/* drain() -> list of (owner, item, t_out_ns, result): the datagrams sent since the last drain. */
+static PyObject *Releaser_drain(Releaser *self, PyObject *Py_UNUSED(ignored)) {
+    entry_t **done;
+    Py_ssize_t n;
+    pthread_mutex_lock(&self->mu);
+    done = self->done;
+    n = self->ndone;
+    self->done = NULL;
+    self->ndone = 0;
+    self->capdone = 0;
+    pthread_mutex_unlock(&self->mu);
+    PyObject *out = PyList_New(n);
+    if (out == NULL) {
+        for (Py_ssize_t i = 0; i < n; i++) free_entry(done[i]);
+        free(done);
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        entry_t *e = done[i];
+        PyObject *t = Py_BuildValue("(OOLi)", e->owner, e->item, (long long)e->t_out, e->result);
+        free_entry(e);
+        if (t == NULL) {
+            for (Py_ssize_t k = i + 1; k < n; k++) free_entry(done[k]);
+            free(done);
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, i, t);
+    }
+    free(done);
+    return out;
+}
+
+/* cancel(owner) -> int: drop every queued datagram of owner (its sockets are about to close) and wait
+   for a batch in flight to finish, so no send can reach a descriptor number after it is reused. */
+static PyObject *Releaser_cancel(Releaser *self, PyObject *owner) {
+    Py_ssize_t dropped = 0, keep = 0;
+    entry_t **gone = NULL;
+    pthread_mutex_lock(&self->mu);
+    if (self->n) gone = malloc((size_t)self->n * sizeof(entry_t *));
+    for (Py_ssize_t i = 0; i < self->n; i++) {
+        entry_t *e = self->heap[i];
+        if (e->owner == owner && gone != NULL) gone[dropped++] = e;
+        else self->heap[keep++] = e;
+    }
+    self->n = keep;
+    for (Py_ssize_t i = keep / 2; i-- > 0;) heap_down(self->heap, self->n, i);
+    pthread_cond_signal(&self->cv);
+    while (self->sending) pthread_cond_wait(&self->idle_cv, &self->mu);
+    pthread_mutex_unlock(&self->mu);
+    for (Py_ssize_t i = 0; i < dropped; i++) free_entry(gone[i]);
+    free(gone);
+    return PyLong_FromSsize_t(dropped);
+}
+
+static PyObject *Releaser_queued(Releaser *self, PyObject *Py_UNUSED(ignored)) {
+    pthread_mutex_lock(&self->mu);
+    Py_ssize_t n = self->n + self->ndone + (self->sending ? 1 : 0);
+    pthread_mutex_unlock(&self->mu);
+    return PyLong_FromSsize_t(n);
+}
+
+static PyObject *outcome(int err) {
+    if (err == -1) return PyUnicode_FromString("off");
+    if (err == -2) return PyUnicode_FromString("pending");
+    if (err == 0) return PyUnicode_FromString("on");
+    const char *name = err == EPERM ? "EPERM" : err == EINVAL ? "EINVAL" : NULL;
+    if (name) return PyUnicode_FromFormat("refused: %s", name);
+    return PyUnicode_FromFormat("refused: errno %d", err);
+}
+
+static PyObject *Releaser_stats(Releaser *self, PyObject *Py_UNUSED(ignored)) {
+    pthread_mutex_lock(&self->mu);
+    unsigned long long sent = self->sent, errs = self->send_errors, late = self->late, sleeps = self->sleeps,
+                       spins = self->spins, capped = self->spin_capped, batches = self->batches, calls = self->calls;
+    int fifo = self->fifo_errno, aff = self->affinity_errno;
+    pthread_mutex_unlock(&self->mu);
+    PyObject *f = outcome(fifo), *a = outcome(aff);
+    PyObject *d = Py_BuildValue("{sKsKsKsKsKsKsKsKsNsN}", "sent", sent, "send_errors", errs, "late", late,
+                                "sleeps", sleeps, "spins", spins, "spin_capped", capped, "batches", batches,
+                                "sendmmsg_calls", calls, "sched_fifo", f, "cpu_affinity", a);
+    return d;
+}
+
+static PyMethodDef Releaser_methods[] = {
+    {"start", (PyCFunction)Releaser_start, METH_NOARGS, "Start the release thread."},
+    {"stop", (PyCFunction)Releaser_stop, METH_NOARGS, "Stop and join the release thread; queued datagrams stay queued."},
+    {"push", (PyCFunction)(void (*)(void))Releaser_push, METH_FASTCALL,
+     "push(deadline_ns, fd, address, payload, owner, item): send payload on fd at deadline_ns."},
+    {"drain", (PyCFunction)Releaser_drain, METH_NOARGS, "The sent datagrams: [(owner, item, t_out_ns, result)]."},
+    {"cancel", (PyCFunction)Releaser_cancel, METH_O, "Drop owner's queued datagrams; wait for a batch in flight."},
+    {"queued", (PyCFunction)Releaser_queued, METH_NOARGS, "Datagrams queued or sent but not drained yet."},
+    {"stats", (PyCFunction)Releaser_stats, METH_NOARGS, "Counters and the thread's scheduling outcomes."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject ReleaserType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "testbed.net.fast._release.Releaser",
+    .tp_basicsize = sizeof(Releaser),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "A native thread sending datagrams at absolute CLOCK_REALTIME deadlines, without the GIL.",
+    .tp_new = Releaser_new,
+    .tp_init = (initproc)Releaser_init,
+    .tp_dealloc = (destructor)Releaser_dealloc,
+    .tp_methods = Releaser_methods,
+};
+
+/* pack_address(host, port) -> bytes: the sockaddr_in / sockaddr_in6 of a numeric address. */
+static PyObject *pack_address(PyObject *mod, PyObject *args) {
+    const char *host;
+    int port;
+    if (!PyArg_ParseTuple(args, "si", &host, &port)) return NULL;
+    if (port < 0 || port > 65535) {
+        PyErr_SetString(PyExc_ValueError, "port 0-65535");
+        return NULL;
+    }
+    struct sockaddr_in a4;
+    struct sockaddr_in6 a6;
+    memset(&a4, 0, sizeof(a4));
+    memset(&a6, 0, sizeof(a6));
+    if (inet_pton(AF_INET, host, &a4.sin_addr) == 1) {
+        a4.sin_family = AF_INET;
+        a4.sin_port = htons((uint16_t)port);
+        return PyBytes_FromStringAndSize((const char *)&a4, sizeof(a4));
+    }
+    if (inet_pton(AF_INET6, host, &a6.sin6_addr) == 1) {
+        a6.sin6_family = AF_INET6;
+        a6.sin6_port = htons((uint16_t)port);
+        return PyBytes_FromStringAndSize((const char *)&a6, sizeof(a6));
+    }
+    PyErr_Format(PyExc_ValueError, "%s: not a numeric IPv4 or IPv6 address", host);
+    return NULL;
+}
+
+static PyMethodDef module_methods[] = {
+    {"pack_address", pack_address, METH_VARARGS, "pack_address(host, port) -> packed sockaddr bytes"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_release", "The UDP relay's compiled release thread.", -1, module_methods,
+};
+
+PyMODINIT_FUNC PyInit__release(void) {
+    if (PyType_Ready(&ReleaserType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) return NULL;
+    Py_INCREF(&ReleaserType);
+    if (PyModule_AddObject(m, "Releaser", (PyObject *)&ReleaserType) < 0) {
+        Py_DECREF(&ReleaserType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
