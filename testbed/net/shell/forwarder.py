@@ -292,9 +292,12 @@ class ShellLink:
     def __init__(self, profile: LinkProfile, inside_fd: int, outside_fd: int, *, seed: int = 0,
                  log_path: str | Path | None = None, pcap_path: str | Path | None = None,
                  control: socket.socket | None = None, realtime: RealtimeConfig | None = None,
-                 capture: str = "egress", vnet: bool = False) -> None:
+                 capture: str = "egress", vnet: bool = False, reactor: Reactor | None = None) -> None:
         """``control``: a bound UDP socket for the control port (bound by the caller, in the namespace
-        whose address it should have); it is closed with the link."""
+        whose address it should have); it is closed with the link. ``reactor``: a reactor shared with
+        other links (``ldt run --isolation netns``: every link of the run on the links process's one
+        reactor, as the socket relays are), which the caller starts and closes; None: one of its own.
+        ``stop_all`` of the socket relays (``LinkRelay.stop_all``) stops a set of these too."""
         self.profile = profile
         self.seed = seed
         self.inside_fd = inside_fd
@@ -303,7 +306,8 @@ class ShellLink:
         self.pcap_path = Path(pcap_path) if pcap_path else None
         self.capture = capture
         self.vnet = vnet
-        self.reactor = Reactor(realtime=realtime)
+        self._own_reactor = reactor is None
+        self.reactor = Reactor(realtime=realtime) if reactor is None else reactor
         self.link: Link | None = None
         self.forwarder: TunForwarder | None = None
         self.packet_log = None
@@ -327,7 +331,8 @@ class ShellLink:
             self.forwarder = TunForwarder(self.reactor, self.link, self.inside_fd, self.outside_fd,
                                           self.packet_log, self.pcap, self.capture, self.vnet)
             self.reactor.run_sync(self._register)
-            self.reactor.start(name=f"ldt-shell-{self.profile.name}")
+            if self._own_reactor:
+                self.reactor.start(name=f"ldt-shell-{self.profile.name}")
         except BaseException:
             self.stop()
             raise
@@ -347,8 +352,14 @@ class ShellLink:
     def control_bound(self) -> Address | None:
         return self._control.getsockname()[:2] if self._control is not None else None
 
+    def _stop_ingress(self) -> None:
+        """Take no more packets (on the reactor thread); those in flight still leave."""
+        if self.forwarder is not None:
+            self.forwarder.stop_ingress()
+
     def stop(self, drain_s: float = 0.2) -> None:
-        """Stop reading, let packets in flight leave (up to ``drain_s``), stop the reactor, close sinks."""
+        """Stop reading, let packets in flight leave (up to ``drain_s``), stop the reactor (if its own),
+        close sinks."""
         if self._stopped:
             return
         self._stopped = True
@@ -362,22 +373,46 @@ class ShellLink:
             except (TimeoutError, OSError):
                 pass
         try:
-            self.reactor.stop()
-            if fwd is not None:
-                fwd.close()
+            if self._own_reactor:
+                self.reactor.stop()
+                if fwd is not None:
+                    fwd.close()
+            elif fwd is not None:  # a shared reactor goes on for the other links
+                try:
+                    self.reactor.run_sync(fwd.close)
+                except (TimeoutError, OSError, RuntimeError):
+                    fwd._closed = True
             if self._control is not None:
                 self._control.close()
         finally:
-            self.reactor.close()
+            if self._own_reactor:
+                self.reactor.close()
             for sink in (self.packet_log, self.pcap):
                 if sink is not None:
                     sink.close()
 
     def counters(self) -> dict:
+        """Packets and bytes per direction and fate (read on the reactor thread while it runs), and how
+        the reactor was timed (``timing``), as ``LinkRelay.counters`` gives them."""
         assert self.link is not None
         if self.reactor.error is not None or self._stopped:
-            return self.link.counters.as_dict()
-        return self.reactor.run_sync(self.link.counters.as_dict)
+            return {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()}
+        return self.reactor.run_sync(lambda: {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()})
+
+    def timing_rows(self, link: str | None = None) -> list[dict[str, Any]]:
+        """The emulator's own timing error and faults of this link (rows of ``link_timing``), from the
+        closed packet log: [] without one. The packets are real, so a lost TCP segment entered the link
+        (the kernel resends it as a new one), and the TUN queues' kernel drops are the ``ip`` row's."""
+        if not self._stopped:
+            raise RuntimeError("timing_rows() reads the closed packet log: stop() the link first")
+        if self.log_path is None or self.link is None:
+            return []
+        from testbed.net.packet_log import read_packet_log
+        from testbed.net.timing import timing_rows
+
+        return timing_rows(read_packet_log(self.log_path), self.link.counters.kernel_drops_by_direction,
+                           link=self.profile.name if link is None else link, model_retransmits=False,
+                           kernel_drops_transport="ip")
 
     # ------------------------------------------------------------------ control port
 
