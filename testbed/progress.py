@@ -81,7 +81,7 @@ class JobProgress:
     def __init__(self, description: str, total: float, *, unit: str = "", stream: TextIO | None = None,
                  enabled: bool = True, every_s: float = 10.0, tty: bool | None = None,
                  clock: Callable[[], float] = time.monotonic, ticker: bool = True,
-                 prefix: str = "ldt: ", count: bool = True) -> None:
+                 prefix: str = "ldt: ", count: bool = True, step: str = "") -> None:
         self.description = description
         self.total = float(total)
         self.unit = unit
@@ -93,7 +93,7 @@ class JobProgress:
         self.prefix = prefix
         self.count = count  # show done/total (False: only the share, for weighted steps)
         self.done = 0.0
-        self.step = ""  # what runs now, shown after the description
+        self.step = step  # what runs now, shown after the description (the first line names the first)
         self._ticker = ticker
         self._started = clock()
         self._last_line = self._started

@@ -36,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +59,50 @@ CHECKS = ("delay", "loss", "rate")
 #: the goodput share of the wire rate: TCP payload per IP packet (shell: 20 IP + 32 TCP with timestamps)
 SHELL_PAYLOAD_SHARE = 1448 / 1500
 RELAY_PAYLOAD_SHARE = 1460 / 1500
+LOSS_RATE_PPS = 10_000
+
+#: Seconds a run costs beyond its packets' own time, measured on this busy 2-core host: a relay child
+#: starts in ~1 s, a link shell child (an interpreter, a namespace, a TUN device) in ~2 s; a direct run
+#: only waits for its receiver to settle. They weigh the progress display's steps (``expected_s``),
+#: so its estimate holds from the first run on; only the shares matter.
+RUN_OVERHEAD_S = {"direct": 0.5, "relay": 1.0, "shell": 2.0}
+
+#: ``advance(seconds)``: a check reports each run it finished, weighed in its expected seconds.
+Advance = Callable[[float], None]
+
+
+def _no_advance(_seconds: float) -> None:
+    return None
+
+
+def run_s(path: str, seconds: float) -> float:
+    """The expected wall time of one run on ``path`` (direct, relay, shell) whose traffic lasts ``seconds``."""
+    return seconds + RUN_OVERHEAD_S[path]
+
+
+def _delay_counts(quick: bool) -> list[tuple[int, int]]:
+    return [(rate, int(rate * (1.5 if quick else 5.0))) for rate in (1000, 10_000)]
+
+
+def _loss_count(quick: bool) -> int:
+    return 20_000 if quick else 100_000
+
+
+def _rate_plan(quick: bool) -> tuple[int, tuple[float, ...]]:
+    return (2 if quick else 4), ((1.0, 10.0) if quick else (1.0, 10.0, 100.0, 1000.0))
+
+
+def expected_s(name: str, quick: bool) -> float:
+    """About how long one pass of check ``name`` runs (the sum of what it reports through ``advance``)."""
+    if name == "delay":
+        return sum(run_s(p, count / rate) for rate, count in _delay_counts(quick) for p in ("direct", "relay", "shell"))
+    if name == "loss":
+        t = _loss_count(quick) / LOSS_RATE_PPS
+        return run_s("direct", t) + 2 * (run_s("relay", t) + run_s("shell", t))
+    seconds, rates = _rate_plan(quick)
+    t = seconds + 1  # iperf3's -O 1: one second omitted before the measured ones
+    return run_s("direct", t) + 2 * run_s("shell", t) + len(rates) * (run_s("relay", t) + 2 * run_s("shell", t))
+
 
 # CMD of a delay or loss run: send paced stamped datagrams to $LDT_SHELL_PEER:PORT, write the count sent.
 _SENDER = ("import os, sys; from testbed.net.bench import send_udp; "
@@ -107,16 +152,19 @@ def _q(a: np.ndarray, q: float) -> float:
     return float(np.quantile(a, q)) if len(a) else float("nan")
 
 
-def check_delay(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeConfig | None) -> list[dict]:
+def check_delay(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeConfig | None,
+                advance: Advance = _no_advance) -> list[dict]:
     base_ms = profile.up.delay.base_ms or 5.0
     p = only_impairments(profile, "delay-only", delay=DelaySpec(base_ms=base_ms))
     out = []
-    for rate in (1000, 10_000):
-        count = int(rate * (1.5 if quick else 5.0))
+    for rate, count in _delay_counts(quick):
         steal0 = host_steal_ms()
         direct, _ = udp_run(count, rate, 200)
+        advance(run_s("direct", count / rate))
         relay, rstats = udp_run(count, rate, 200, profile=p, seed=seed)
+        advance(run_s("relay", count / rate))
         shell, sstats = shell_udp_run(p, count, rate, 200, seed, realtime)
+        advance(run_s("shell", count / rate))
         direct_ms = (direct[:, 2] - direct[:, 1]) / 1e6
         floor = float(np.median(direct_ms)) if len(direct_ms) else 0.0
         row: dict[str, Any] = {"check": "delay", "rate_pps": rate, "configured_ms": base_ms, "count": count,
@@ -141,7 +189,8 @@ def _lost_mask(rows: np.ndarray, sent: int) -> np.ndarray:
     return ~got
 
 
-def check_loss(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeConfig | None) -> list[dict]:
+def check_loss(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeConfig | None,
+               advance: Advance = _no_advance) -> list[dict]:
     """Bernoulli loss against its 99 % binomial interval, and Gilbert-Elliott bursts against 1/r,
     for the relay and the shell over the same count of datagrams."""
     from scipy import stats
@@ -150,17 +199,20 @@ def check_loss(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeC
     pr = loss.p if loss.model == "bernoulli" and loss.p > 0 else 0.01
     # the simple Gilbert model (1-h = 1, 1-k = 0): every bad-state visit is one burst, of mean length 1/r
     ge = LossSpec(model="gilbert-elliott", p=0.01, r=0.3)
-    count = 20_000 if quick else 100_000
-    rate = 10_000
+    count = _loss_count(quick)
+    rate = LOSS_RATE_PPS
     out = []
     direct, dstats = udp_run(count, rate, 200)
+    advance(run_s("direct", count / rate))
     direct_loss = 1 - len(direct) / max(dstats["sent"], 1)
     for spec in (LossSpec(model="bernoulli", p=pr), ge):
         p = only_impairments(profile, f"loss-{spec.model}", loss=spec)
         row: dict[str, Any] = {"check": "loss", "model": spec.model, "configured_p": spec.p, "count": count,
                                "rate_pps": rate, "direct_loss": direct_loss}
         relay, rstats = udp_run(count, rate, 200, profile=p, seed=seed)
+        advance(run_s("relay", count / rate))
         shell, sstats = shell_udp_run(p, count, rate, 200, seed, realtime)
+        advance(run_s("shell", count / rate))
         row["relay_kernel_drops"] = (rstats.get("counters", {}).get("kernel_drops", 0)
                                      + rstats.get("receiver_kernel_drops", 0))
         row["shell_kernel_drops"] = sstats["kernel_drops"]
@@ -169,7 +221,7 @@ def check_loss(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeC
             if spec.model == "gilbert-elliott":
                 bursts = burst_lengths(_lost_mask(rows, sent))
                 row[f"{name}_mean_burst"] = float(bursts.mean()) if len(bursts) else float("nan")
-                row[f"{name}burst_lengths"] = int(len(bursts))
+                row[f"{name}_bursts"] = int(len(bursts))
         if spec.model == "bernoulli":
             lo, hi = (float(x) / count for x in stats.binom.interval(0.99, count, spec.p))
             row["interval_99"] = [lo, hi]
@@ -233,29 +285,36 @@ def shell_iperf3(profile: LinkProfile, port: int, seconds: float, seed: int,
     return _received_mbps(json.loads(text))
 
 
-def check_rate(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeConfig | None) -> list[dict]:
+def check_rate(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeConfig | None,
+               advance: Advance = _no_advance) -> list[dict]:
     if shutil.which("iperf3") is None:
         raise UserError("the rate check needs iperf3 (apt-get install iperf3; install.sh installs it)")
-    seconds = 2 if quick else 4
-    rates = (1.0, 10.0) if quick else (1.0, 10.0, 100.0, 1000.0)
+    seconds, rates = _rate_plan(quick)
+    t = seconds + 1  # a run's traffic: -O 1 omits the first second
     server = _Iperf3Server()
     out = []
     try:
         direct = _received_mbps(_iperf3(["iperf3", "-c", "127.0.0.1", "-p", str(server.port), "-t", str(seconds),
                                          "-O", "1", "-J"], seconds + 20))
+        advance(run_s("direct", t))
         unshaped = only_impairments(profile, "unshaped")
+        shell_plain = shell_iperf3(unshaped, server.port, seconds, seed, realtime, False)
+        advance(run_s("shell", t))
+        shell_unshaped = shell_iperf3(unshaped, server.port, seconds, seed, realtime, True)
+        advance(run_s("shell", t))
         out.append({"check": "rate", "configured_mbps": None, "direct_mbps": direct, "relay_mbps": None,
-                    "shell_plain_mbps": shell_iperf3(unshaped, server.port, seconds, seed, realtime, False),
-                    "shell_mbps": shell_iperf3(unshaped, server.port, seconds, seed, realtime, True),
-                    "verdict": "info"})
+                    "shell_plain_mbps": shell_plain, "shell_mbps": shell_unshaped, "verdict": "info"})
         for mbps in rates:
             queue = max(65_536, int(mbps * 1e6 / 8 * 0.05))  # 50 ms at the rate
             p = only_impairments(profile, f"rate-{mbps:g}", rate=RateSpec(mbps=mbps, queue_bytes=queue))
             with RelayChild(p, tcp_targets=[("127.0.0.1", server.port)], seed=seed) as child:
                 relay = _received_mbps(_iperf3(["iperf3", "-c", child.tcp[0][0], "-p", str(child.tcp[0][1]), "-t",
                                                 str(seconds), "-O", "1", "-J"], seconds + 20))
+            advance(run_s("relay", t))
             plain = shell_iperf3(p, server.port, seconds, seed, realtime, False)
+            advance(run_s("shell", t))
             shell = shell_iperf3(p, server.port, seconds, seed, realtime, True)
+            advance(run_s("shell", t))
             wire = shell / SHELL_PAYLOAD_SHARE
             out.append({"check": "rate", "configured_mbps": mbps, "direct_mbps": None,
                         "relay_mbps": relay, "relay_wire_mbps": relay / RELAY_PAYLOAD_SHARE,
@@ -269,14 +328,16 @@ def check_rate(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeC
 
 def run_shell_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed: int = 1,
                     realtime: RealtimeConfig | None = None, loads: tuple[str, ...] = ("as-is",),
-                    timings: dict[str, RealtimeConfig] | None = None) -> dict:
+                    timings: dict[str, RealtimeConfig] | None = None, progress: bool = True) -> dict:
     """Every check asked for, with the host's state: load, steal, date.
 
     The delay check runs once per host load (``as-is``; ``busy``: one CPU-bound worker per core,
     ``testbed.net.bench.BackgroundLoad``) and per forwarder timing in ``timings`` (name -> config;
-    default ``realtime`` alone); the other checks once, as-is, with ``realtime``.
+    default ``realtime`` alone); the other checks once, as-is, with ``realtime``. ``progress``: the
+    share done and the time left on stderr (``testbed.progress``), each run weighed by ``expected_s``.
     """
     from testbed.net.bench import BackgroundLoad
+    from testbed.progress import JobProgress
 
     timings = timings or {"default": realtime}
     profile = load_profile(profile_name)
@@ -286,17 +347,23 @@ def run_shell_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed:
     t0 = time.time()
     load0 = os.getloadavg()
     results = []
-    for name in checks:
-        if name != "delay":
-            results.extend({"loss": check_loss, "rate": check_rate}[name](profile, quick, seed, realtime))
-            continue
-        for load in loads:
-            for timing, config in timings.items():
-                with BackgroundLoad() if load == "busy" else contextlib.nullcontext():
-                    rows = check_delay(profile, quick, seed, config)
-                for row in rows:
-                    row["load"], row["timing"] = load, timing
-                results.extend(rows)
+    total = sum(expected_s(name, quick) * (len(loads) * len(timings) if name == "delay" else 1) for name in checks)
+    first = f"delay ({loads[0]}, {next(iter(timings))})" if checks[:1] == ("delay",) else "".join(checks[:1])
+    with JobProgress("link bench --mode shell", total=total, enabled=progress, count=False, step=first) as bar:
+        for name in checks:
+            if name != "delay":
+                bar.update(step=name)
+                results.extend({"loss": check_loss, "rate": check_rate}[name](profile, quick, seed, realtime,
+                                                                              bar.advance))
+                continue
+            for load in loads:
+                for timing, config in timings.items():
+                    bar.update(step=f"delay ({load}, {timing})")
+                    with BackgroundLoad() if load == "busy" else contextlib.nullcontext():
+                        rows = check_delay(profile, quick, seed, config, bar.advance)
+                    for row in rows:
+                        row["load"], row["timing"] = load, timing
+                    results.extend(rows)
     return {"mode": "shell", "profile": profile.name, "quick": quick, "seed": seed,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t0)), "elapsed_s": time.time() - t0,
             "loadavg_before": load0, "loadavg_after": os.getloadavg(), "cpus": os.cpu_count(),
@@ -373,6 +440,7 @@ def cmd_bench_shell(args: Any) -> int:
     # --variant names the forwarder's timings to compare (presets or YAML files: rt, off); --load the host loads
     timings = {v: load_config(v) for v in args.variant} or None
     report = run_shell_bench(args.profile, checks=tuple(args.only) or CHECKS, quick=args.quick, seed=args.seed,
-                             realtime=realtime, loads=tuple(args.load) or ("as-is",), timings=timings)
+                             realtime=realtime, loads=tuple(args.load) or ("as-is",), timings=timings,
+                             progress=not args.json)
     print(json.dumps(report, indent=2) if args.json else markdown(report))
     return 0 if all(r["verdict"] != "FAIL" for r in report["results"]) else 1

@@ -1,0 +1,142 @@
+"""Progress of the long jobs that report through ``testbed.progress``, driven with fakes (no link,
+no namespace, no world): each job reports every unit it planned, so its display ends at 100 %
+and its estimate is the planned share of the time."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from testbed.net.profile import load_profile
+from testbed.net.shell import bench as shell_bench
+
+
+def _rows(count: int, lost: np.ndarray | None = None) -> np.ndarray:
+    """Receiver rows (seq, sent_ns, received_ns) of ``count`` datagrams, 5 ms apart in flight."""
+    seq = np.arange(count)
+    if lost is not None:
+        seq = seq[~lost[:count]]
+    sent = seq * 100_000
+    return np.column_stack([seq, sent, sent + 5_000_000]).astype(np.int64)
+
+
+@pytest.fixture
+def fake_udp(monkeypatch):
+    """udp_run and shell_udp_run without sockets: every datagram arrives, except a Gilbert-Elliott
+    profile's, which loses bursts of 3 (1 in 100 datagrams starts one)."""
+
+    def lost_of(profile, count):
+        lost = np.zeros(count, dtype=bool)
+        if profile is not None and profile.up.loss is not None and profile.up.loss.model == "gilbert-elliott":
+            for start in range(0, count - 3, 100):
+                lost[start:start + 3] = True
+        return lost
+
+    def udp_run(count, rate, size, profile=None, seed=1, **_):
+        return _rows(count, lost_of(profile, count)), {"sent": count, "receiver_kernel_drops": 0, "counters": {}}
+
+    def shell_udp_run(profile, count, rate, size, seed, realtime):
+        return _rows(count, lost_of(profile, count)), {"sent": count, "counters": {}, "receiver_kernel_drops": 0,
+                                                      "kernel_drops": 0}
+
+    monkeypatch.setattr(shell_bench, "udp_run", udp_run)
+    monkeypatch.setattr(shell_bench, "shell_udp_run", shell_udp_run)
+    monkeypatch.setattr(shell_bench, "host_steal_ms", lambda: 0.0)
+
+
+class _FakeRelay:
+    def __init__(self, *_a, **_k) -> None:
+        self.tcp = [("127.0.0.1", 1)]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+
+@pytest.fixture
+def fake_iperf3(monkeypatch):
+    """The rate check's iperf3 runs, each giving the goodput the shaper would (or 900 Mbps unshaped)."""
+    wire = {"mbps": 900.0}
+
+    class Server:
+        port = 1
+
+        def close(self) -> None:
+            return None
+
+    def result(mbps: float) -> dict:
+        return {"end": {"sum_received": {"bits_per_second": mbps * 1e6}}}
+
+    def relay_child(profile, **kw):
+        wire["mbps"] = profile.up.rate.mbps * shell_bench.RELAY_PAYLOAD_SHARE
+        return _FakeRelay()
+
+    def shell_iperf3(profile, port, seconds, seed, realtime, offload):
+        rate = profile.up.rate
+        return 900.0 if rate is None else rate.mbps * shell_bench.SHELL_PAYLOAD_SHARE
+
+    monkeypatch.setattr(shell_bench.shutil, "which", lambda _name: "/usr/bin/iperf3")
+    monkeypatch.setattr(shell_bench, "_Iperf3Server", Server)
+    monkeypatch.setattr(shell_bench, "_iperf3", lambda args, timeout: result(wire["mbps"]))
+    monkeypatch.setattr(shell_bench, "RelayChild", relay_child)
+    monkeypatch.setattr(shell_bench, "shell_iperf3", shell_iperf3)
+
+
+@pytest.mark.parametrize("quick", [True, False])
+def test_shell_bench_checks_report_every_planned_second(fake_udp, fake_iperf3, quick):
+    """Each check's runs, weighed as it reports them, add up to what the display planned
+    (``expected_s``): the bar reaches 100 % at the end, not before, and its shares are the runs'."""
+    profile = load_profile("wifi-5ghz")
+    for name, check in (("delay", shell_bench.check_delay), ("loss", shell_bench.check_loss),
+                        ("rate", shell_bench.check_rate)):
+        reported: list[float] = []
+        check(profile, quick, 1, None, reported.append)
+        assert len(reported) > 1, name  # the estimate moves within a check, not only between checks
+        assert sum(reported) == pytest.approx(shell_bench.expected_s(name, quick)), name
+
+
+def test_shell_bench_loss_rows_print_as_markdown(fake_udp):
+    """The Gilbert-Elliott row names its burst counts as the Markdown table reads them (it read
+    ``relay_bursts`` while the check wrote ``relayburst_lengths``: a KeyError after the whole run)."""
+    profile = load_profile("wifi-5ghz")
+    rows = shell_bench.check_loss(profile, True, 1, None)
+    ge = next(r for r in rows if r["model"] == "gilbert-elliott")
+    n = shell_bench._loss_count(True)
+    assert ge["relay_bursts"] == ge["shell_bursts"] == len(range(0, n - 3, 100))
+    assert ge["shell_mean_burst"] == pytest.approx(3.0)
+    report = {"profile": profile.name, "quick": True, "date": "2026-12-21 07:00 UTC", "cpus": 2,
+              "loadavg_before": (1.0, 1.0, 1.0), "loadavg_after": (1.0, 1.0, 1.0), "elapsed_s": 10.0,
+              "results": rows}
+    text = shell_bench.markdown(report)
+    assert f"| 3.000 ({ge['shell_bursts']})" in text
+
+
+def test_run_shell_bench_shows_progress_and_ends_at_100_percent(fake_udp, fake_iperf3, capsys):
+    """``ldt link bench --mode shell``: a line at the start with the step, a last line with the whole
+    share; ``progress=False`` (``--json``) writes nothing on stderr."""
+    report = shell_bench.run_shell_bench("wifi-5ghz", checks=("delay", "loss"), quick=True,
+                                         loads=("as-is",), progress=True)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("ldt: link bench --mode shell: delay (as-is, default): 0 %")
+    assert err[-1].startswith("ldt: link bench --mode shell: done, 100 % in ")
+    assert {r["check"] for r in report["results"]} == {"delay", "loss"}
+    shell_bench.run_shell_bench("wifi-5ghz", checks=("loss",), quick=True, progress=False)
+    assert capsys.readouterr().err == ""
+
+
+def test_estimate_from_weights_is_the_planned_share():
+    """After the first run, taking just what was planned, the estimate left is the rest of the plan."""
+    from testbed.progress import JobProgress, format_duration
+
+    now = [0.0]
+    total = shell_bench.expected_s("loss", True)
+    first = shell_bench.run_s("direct", shell_bench._loss_count(True) / shell_bench.LOSS_RATE_PPS)
+    with JobProgress("x", total=total, stream=io.StringIO(), tty=False, ticker=False, clock=lambda: now[0],
+                     count=False) as bar:
+        now[0] = first
+        bar.advance(first)
+        assert bar.line().endswith(f"about {format_duration(total - first)} left")
