@@ -25,7 +25,9 @@ A bundle is a folder (``agents/<name>/``) holding exactly:
   downloader checks it before it fetches the weights). It is left out of
   ``bundle_sha256_tree``: the tree names the content, and signing (or
   re-signing with another key) does not change what the agent is;
-* ``manifest.json``: format and version; intersection, direction, conditions;
+* ``manifest.json``: format and version; intersection, direction (the
+  movement), approach and route (the route its training evaluated and
+  selected the seed on, ``S2C-right``; see ``route_problem``), conditions;
   the traffic side the agent was trained in (``traffic_side``: left or right,
   from the dataset; bundles made before the key have none and are refused
   wherever a side is known, see ``traffic_side_problem``); lambda and its
@@ -98,6 +100,7 @@ __all__ = [
     "check_bundle",
     "traffic_side_problem",
     "require_traffic_side",
+    "route_problem",
 ]
 
 BUNDLE_FORMAT = "ldt-agent-bundle"
@@ -124,6 +127,8 @@ CALLER_FIELDS = {
     "name": "bundle name, e.g. 'i1-left-clear'",
     "intersection": "intersection id the agent was trained for",
     "direction": "movement: straight / left / right",
+    "approach": "incoming edge of the route its training evaluated and selected on (e.g. 'S2C'); absent: any",
+    "route": "that route's key, approach-movement (e.g. 'S2C-right', testbed.rl.lanes.Route.key)",
     "traffic_side": "the side of the road the training data drove on: left / right (the dataset's traffic_side)",
     "conditions": "condition tags of the training data, e.g. {'weather': 'rain'}",
     "dataset": "dataset file name or path (informative)",
@@ -286,6 +291,42 @@ def require_traffic_side(path: str | Path, manifest: Mapping[str, Any], traffic_
     problem = traffic_side_problem(manifest, traffic_side)
     if problem is not None:
         raise BundleError(path, MANIFEST, problem)
+
+
+def _twin_id(value: Any) -> str | None:
+    """``1``, ``"1"`` and ``"intersection-1"`` as one id (``testbed.bundles.store.normalize_intersection``)."""
+    if value is None:
+        return None
+    s = str(value).strip().lower()
+    return f"intersection-{int(s)}" if s.isdigit() else s
+
+
+def route_problem(meta: Mapping[str, Any], direction: str, approach: str | None = None,
+                  intersection: Any = None) -> str | None:
+    """Why an agent described by ``meta`` (its manifest, or a TUF target's custom metadata, which
+    carries the same keys) must not drive the ``direction`` movement from ``approach``; None when it may.
+
+    Why: an agent learns one movement's path, so a right-turn agent given a left turn steers for the
+    wrong exit; nothing at run time would say so. The movement (``direction``) must always be equal.
+    The approach binds at the agent's own twin only (``intersection`` equal to the manifest's; not
+    given: assumed the same): another twin's edge of the same name is another road, and driving an
+    agent at a twin it was not trained at is the paper's cross-check (local #1 on route #2). A
+    bundle that names no approach (made before bundles recorded one) serves every approach of its
+    movement."""
+    trained = str(meta.get("direction") or "").strip().lower()
+    want = str(direction).strip().lower()
+    if trained != want:
+        return (f"was trained for the {trained or 'unnamed'} movement ({meta.get('route') or 'no route named'}); "
+                f"this route is a {want} movement")
+    own = meta.get("approach")
+    if approach is None or own is None:
+        return None
+    if intersection is not None and _twin_id(meta.get("intersection")) != _twin_id(intersection):
+        return None
+    if str(own) != str(approach):
+        return (f"was trained for route {meta.get('route') or f'{own}-{trained}'} at {meta.get('intersection')}; "
+                f"this route is {approach}-{want}")
+    return None
 
 
 @dataclass(frozen=True)
