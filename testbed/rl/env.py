@@ -90,7 +90,7 @@ from testbed.errors import UserError
 from testbed.rl.baseline import ConventionalPlanner
 from testbed.rl.decoder import action_to_control
 from testbed.rl.kinematics import L_BASE_M, BicycleState, KinematicBicycle, state_vector
-from testbed.rl.lanes import LaneMap, Route, default_route
+from testbed.rl.lanes import Route, default_route, resolve_route
 from testbed.rl.observation import DEFAULT_MAX_RANGE_M, encode_observation
 from testbed.rl.reward import REWARD_DIRECTIONS, RewardConfig, RewardTerms, load_reward_config, reward_from_observation
 from testbed.twin.frame import CATEGORY_CODE, FRAME_PERIOD_S, UNKNOWN_DIRECTION, GroundTruthFrame
@@ -985,13 +985,13 @@ atexit.register(close_cached_envs)
 
 
 def _cached_env(intersection: int | str, direction: str, density: str, seed: int,
-                config: EnvConfig) -> LocalDrivingEnv:
-    key = (str(intersection), direction, density, int(seed), config)
+                config: EnvConfig, route_name: str | None = None) -> LocalDrivingEnv:
+    key = (str(intersection), direction, route_name, density, int(seed), config)
     env = _CACHE.get(key)
     if env is not None and not env.closed:
         return env
+    route = resolve_route(intersection, route_name, direction)  # a bad name is refused before the world closes
     close_cached_envs()  # libsumo: one world per process
-    route = LaneMap.for_intersection(intersection).route(direction)
     env = LocalDrivingEnv(intersection, route=route, density=density, seed=seed, config=config)
     _CACHE[key] = env
     return env
@@ -999,8 +999,11 @@ def _cached_env(intersection: int | str, direction: str, density: str, seed: int
 
 def evaluate_policy(act: Policy, intersection: int | str, direction: str = "right", episodes: int = 5,
                     seed: int = 0, density: str = "mixed", env: LocalDrivingEnv | None = None,
-                    config: EnvConfig | None = None) -> dict[str, Any]:
+                    config: EnvConfig | None = None, route: str | None = None) -> dict[str, Any]:
     """Run ``episodes`` episodes (episode seeds 0..episodes-1) of ``act`` and average their KPIs.
+
+    ``route``: the route's key (``S2C-right``, ``LaneMap.route_named``); without it the route of
+    ``direction`` from the intersection's default approach (``testbed.rl.lanes.resolve_route``).
 
     The TD3+BC evaluation callback: ``normalized_reward`` (mean over episodes of the mean per-step
     reward) and ``normalized_reward_sd`` (population sd over episodes), the means of the other
@@ -1011,7 +1014,8 @@ def evaluate_policy(act: Policy, intersection: int | str, direction: str = "righ
     if episodes < 1:
         raise EnvError(f"episodes {episodes!r}: allowed: >= 1")
     if env is None:
-        env = _cached_env(intersection, direction, density, seed, config or EnvConfig())
+        env = _cached_env(intersection, direction if route is None else None, density, seed, config or EnvConfig(),
+                          route)
     env.prepare(range(episodes))
     results = [env.run_episode(act, k) for k in range(episodes)]
     rewards = np.array([r.normalized_reward for r in results])
@@ -1031,6 +1035,7 @@ def evaluate_policy(act: Policy, intersection: int | str, direction: str = "righ
         "steps": int(sum(r.steps for r in results)),
         "inference_ms_mean": float(np.mean([r.inference_ms_mean for r in results])),
         "episodes": len(results),
+        "route": env.route.key,
         "episodes_detail": [r.to_dict() for r in results],
     }
     return out

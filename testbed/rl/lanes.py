@@ -49,7 +49,8 @@ from testbed.twin.frame import wrap_angle
 from testbed.twin.traffic import MOVEMENTS, SUMO_DIR_TO_MOVEMENT, load_twin_profile
 from testbed.twin.world import intersection_geometry, intersection_info, resolve_intersection
 
-__all__ = ["LaneMap", "Route", "default_route", "DIRECTION_TOLERANCE_RAD", "RESAMPLE_STEP_M", "DEFAULT_ROUTES"]
+__all__ = ["LaneMap", "Route", "RouteError", "default_route", "resolve_route", "DIRECTION_TOLERANCE_RAD",
+           "RESAMPLE_STEP_M", "DEFAULT_ROUTES"]
 
 #: a lane counts for ``lateral_offset`` when its direction is within this of the object's yaw
 DIRECTION_TOLERANCE_RAD = math.radians(60.0)
@@ -117,6 +118,12 @@ class Route:
         d = np.gradient(line, axis=0)
         return cls(name, approach, exit, direction, [approach, exit], list(lanes), line, float(speed_limit_mps),
                    s, np.arctan2(d[:, 1], d[:, 0]))
+
+    @property
+    def key(self) -> str:
+        """``S2C-right``: approach and movement, the name ``--route`` takes and a bundle's manifest records
+        (``name`` adds the exit edge; one approach has one exit per movement, so the key is unique)."""
+        return f"{self.approach}-{self.direction}"
 
     @property
     def length_m(self) -> float:
@@ -409,6 +416,22 @@ class LaneMap:
         raise RouteError(f"{self.name}: no {intersection_direction} route from approach {approach!r}; "
                          f"allowed: {allowed}")
 
+    @property
+    def route_keys(self) -> list[str]:
+        """Every route's ``key`` (``S2C-right``, ...), in approach order: what ``--route`` allows."""
+        return [r.key for r in sorted(self._routes, key=lambda r: (r.approach, MOVEMENTS.index(r.direction)))]
+
+    def route_named(self, name: str) -> Route:
+        """The route ``name`` names: its key (``S2C-right``: approach and movement) or its full name
+        (``S2C-right-C2E``). Anything else is a ``RouteError`` listing every key this twin has, so a
+        bad ``--route`` is refused, with the valid ones, before any world starts."""
+        text = str(name).strip()
+        for r in self._routes:
+            if text in (r.key, r.name):
+                return r
+        raise RouteError(f"route {name!r}: {self.name} has no such route; allowed: {', '.join(self.route_keys)} "
+                         "(approach edge-movement)")
+
     def default_route(self) -> Route:
         """The paper's right-turn route of this intersection (see the module docstring)."""
         if self.number not in DEFAULT_ROUTES:
@@ -428,3 +451,18 @@ def _lane_map_cached(resolved: str) -> LaneMap:
 def default_route(intersection: int | str) -> Route:
     """The paper's right-turn route: S2C -> C2E at intersection 1, E2C -> C2N at intersection 2."""
     return LaneMap.for_intersection(intersection).default_route()
+
+
+def resolve_route(intersection: int | str, route: str | None = None, direction: str | None = None) -> Route:
+    """The route ``--route`` / ``--direction`` name at ``intersection``: ``route`` (``S2C-right``) when
+    given, else ``direction``'s route from the default approach (``LaneMap.route``; right when neither).
+    Both given and disagreeing (``--route S2C-left --direction right``) is refused, not resolved
+    silently one way."""
+    lanes = LaneMap.for_intersection(intersection)
+    if route is None:
+        return lanes.route(direction or "right")
+    chosen = lanes.route_named(route)
+    if direction is not None and direction != chosen.direction:
+        raise RouteError(f"--route {route} is a {chosen.direction} route, --direction says {direction}: give one "
+                         "of them (or both agreeing)")
+    return chosen
