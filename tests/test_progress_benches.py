@@ -5,6 +5,7 @@ and its estimate is the planned share of the time."""
 from __future__ import annotations
 
 import io
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -140,3 +141,44 @@ def test_estimate_from_weights_is_the_planned_share():
         now[0] = first
         bar.advance(first)
         assert bar.line().endswith(f"about {format_duration(total - first)} left")
+
+
+def _episode(seed: int):
+    from testbed.rl.env import EpisodeResult
+
+    return EpisodeResult(episode_seed=seed, steps=50 + seed, normalized_reward=0.5, mean_safety=1.0, mean_effi=0.3,
+                         mean_dev=0.9, travel_time_s=5.0, min_ttc_s=2.0, collisions=0, collided_with=(),
+                         near_misses=0, completed=True, timed_out=False, approach_steps=3, start_time_s=1.0,
+                         start_objects_in_area=2, start_density_class="low", sumo_collisions=0)
+
+
+class _FakeEnv:
+    """What evaluate_policy asks of an environment, without a world."""
+
+    def __init__(self) -> None:
+        self.prepared: list[int] = []
+        self.route = SimpleNamespace(key="1/right", name="the wrapped env's")
+
+    def prepare(self, seeds) -> None:
+        self.prepared = list(seeds)
+
+    def run_episode(self, policy, episode_seed: int = 0):
+        return _episode(episode_seed)
+
+
+def test_agents_eval_counts_episodes_through_the_real_evaluation_loop():
+    """``ldt agents eval``: evaluate_policy drives its episodes through EpisodeProgress, which
+    counts each one and names the next; the result is the wrapped env's, unchanged."""
+    from testbed.progress import JobProgress
+    from testbed.rl.driver import EpisodeProgress
+    from testbed.rl.env import evaluate_policy
+
+    stream = io.StringIO()
+    env = _FakeEnv()
+    with JobProgress("agents eval", total=3, unit="episodes", stream=stream, tty=False, ticker=False) as bar:
+        wrapped = EpisodeProgress(env, bar)
+        res = evaluate_policy(lambda obs: obs, 1, episodes=3, env=wrapped)
+        assert bar.done == 3 and bar.step == ""
+    assert env.prepared == [0, 1, 2] and wrapped.route.name == "the wrapped env's"
+    assert res["episodes"] == 3 and res["steps"] == 50 + 51 + 52
+    assert stream.getvalue().splitlines()[-1].startswith("ldt: agents eval: done, 3/3 episodes in ")

@@ -45,6 +45,29 @@ class LocalAgentDriver:
         return action_to_control(v_x, v_y, yaw_rate, float(ego[5]), self.l_base_m, self.max_steer_rad)
 
 
+class EpisodeProgress:
+    """An evaluation environment that reports each finished episode to a progress display.
+
+    ``evaluate_policy(..., env=EpisodeProgress(env, bar))`` drives the episodes through this
+    object; ``run_episode`` advances ``bar`` (a ``testbed.progress.JobProgress`` counting episodes)
+    and names the next one, everything else is the wrapped environment's. Episodes end when the
+    ego leaves the range or times out, so their lengths differ (49-600 steps at intersection 1):
+    the count is what a reader can check, and the display's timer lines show the wait within one.
+    """
+
+    def __init__(self, env: Any, bar: Any) -> None:
+        self._env = env
+        self._bar = bar
+
+    def run_episode(self, policy: Any, episode_seed: int = 0) -> Any:
+        result = self._env.run_episode(policy, episode_seed)
+        self._bar.advance(1, step=f"episode {episode_seed + 2}" if self._bar.done + 1 < self._bar.total else "")
+        return result
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+
 def measure_inference(driver: LocalAgentDriver, calls: int = 5000, objects: int = 20, seed: int = 0) -> dict[str, Any]:
     """Wall time of one ``control`` call (encode + policy + decode) over ``calls`` calls on random
     scenes of ``objects`` objects around the ego: p50, p99, max in ms. Run with one thread
