@@ -182,3 +182,18 @@ def test_agents_eval_counts_episodes_through_the_real_evaluation_loop():
     assert env.prepared == [0, 1, 2] and wrapped.route.name == "the wrapped env's"
     assert res["episodes"] == 3 and res["steps"] == 50 + 51 + 52
     assert stream.getvalue().splitlines()[-1].startswith("ldt: agents eval: done, 3/3 episodes in ")
+
+
+def test_agents_dataset_reports_every_part_of_its_work():
+    """``ldt agents dataset``: reading each log, the fit checks, each log's transitions: as many
+    parts as ``dataset_steps`` plans, each naming the next, the last naming none."""
+    from testbed.rl.dataset import build_dataset, dataset_steps
+    from testbed.rl.reward import RewardConfig
+    from tests.rl.test_dataset import offset_abs_y_plus, tiny_log
+
+    parts: list[tuple[float, str]] = []
+    build_dataset([tiny_log(), tiny_log()], 1, "straight", RewardConfig(), lateral_offset=offset_abs_y_plus,
+                  lane_width_m=3.0, advance=lambda amount, step: parts.append((amount, step)))
+    assert sum(a for a, _ in parts) == dataset_steps(2) == 5
+    assert [s for _, s in parts] == ["reading log 2 of 2", "fit checks", "transitions of log 1 of 2",
+                                     "transitions of log 2 of 2", ""]

@@ -293,7 +293,23 @@ class _Log:
     source: dict[str, Any]
 
 
-def _read_logs(logs: Sequence[pd.DataFrame | str | Path] | pd.DataFrame | str | Path) -> list[_Log]:
+#: ``advance(amount, step)``: ``build_dataset`` reports each part of its work done (``dataset_steps``)
+Advance = Callable[[float, str], None]
+
+
+def _no_advance(_amount: float, _step: str) -> None:
+    return None
+
+
+def dataset_steps(n_logs: int) -> int:
+    """The parts of ``build_dataset``'s work over ``n_logs`` logs, as it reports them to ``advance``:
+    reading each log, the fit checks of all of them, then each log's transitions. Reading and
+    transitions both scale with a log's rows, so the parts are of one order of size."""
+    return 2 * n_logs + 1
+
+
+def _read_logs(logs: Sequence[pd.DataFrame | str | Path] | pd.DataFrame | str | Path,
+               advance: Advance = _no_advance) -> list[_Log]:
     from testbed.twin.schema import load_log_with_metadata, validate_log
 
     if isinstance(logs, (pd.DataFrame, str, Path)):
@@ -312,6 +328,7 @@ def _read_logs(logs: Sequence[pd.DataFrame | str | Path] | pd.DataFrame | str | 
                                  "rows": len(df), "metadata": meta}))
         else:
             raise UserError(f"log {i}: expected a DataFrame or a log file path, got {type(log).__name__}")
+        advance(1, f"reading log {i + 2} of {len(logs)}" if i + 1 < len(logs) else "fit checks")
     if not out:
         raise UserError("no logs given")
     return out
@@ -428,6 +445,7 @@ def build_dataset(
     max_range_m: float = DEFAULT_MAX_RANGE_M,
     sensor_range_m: float | None = None,
     exit_margin_m: float = DEFAULT_EXIT_MARGIN_M,
+    advance: Advance = _no_advance,
 ) -> Dataset:
     """Transitions of the ``direction`` tracks of ``logs`` recorded at ``intersection`` (module docstring).
 
@@ -437,7 +455,8 @@ def build_dataset(
     default ``LaneMap.for_intersection(intersection).lateral_offset``; ``lane_width_m``: w for r_dev
     (default: the LaneMap's, or the intersection's median approach lane width); ``max_range_m``: the
     observation range; ``sensor_range_m``: the RSU's range for the terminal rule (default: the twin
-    profile's); ``exit_margin_m``: the terminal rule's margin.
+    profile's); ``exit_margin_m``: the terminal rule's margin; ``advance(amount, step)``: each part of
+    the work done, ``dataset_steps(len(logs))`` in all (a progress display: ``ldt agents dataset``).
     """
     started = time.perf_counter()
     if direction not in REWARD_DIRECTIONS:
@@ -450,7 +469,7 @@ def build_dataset(
     resolved, name, profile_range = _intersection_facts(intersection)
     sensor_range = float(sensor_range_m) if sensor_range_m is not None else profile_range
     wanted = _condition_filter(conditions)
-    logs_in = _read_logs(logs)
+    logs_in = _read_logs(logs, advance)
     world_seeds: list[int] = []
     for i, log in enumerate(logs_in):
         where = log.source["path"] or f"log {i} (DataFrame)"
@@ -466,6 +485,7 @@ def build_dataset(
             world_seeds.append(seed)
     # the data must fit the twin (rate, units, axes, lanes) before anything is learned from it
     check_logs([(log.df, log.source["path"] or f"log {i} (DataFrame)") for i, log in enumerate(logs_in)], resolved)
+    advance(1, f"transitions of log 1 of {len(logs_in)}")
 
     traffic_side = _traffic_side_of(resolved)
     cfg.check_traffic_side(traffic_side, f"reward profile (for {name}, {traffic_side}-hand traffic)")
@@ -504,6 +524,7 @@ def build_dataset(
             direction_tracks[d] += c
         matched_tracks += n_tracks
         log.source["tracks_used"] = n_tracks
+        advance(1, f"transitions of log {i + 2} of {len(logs_in)}" if i + 1 < len(logs_in) else "")
         if part is not None:
             parts.append(part)
             episodes_so_far = int(part["episode"][-1]) + 1
