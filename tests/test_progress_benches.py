@@ -135,7 +135,7 @@ def test_estimate_from_weights_is_the_planned_share():
 
     now = [0.0]
     total = shell_bench.expected_s("loss", True)
-    first = shell_bench.run_s("direct", shell_bench._loss_count(True) / shell_bench.LOSS_RATE_PPS)
+    first = shell_bench.run_s("direct", shell_bench.udp_s(shell_bench._loss_count(True), shell_bench.LOSS_RATE_PPS))
     with JobProgress("x", total=total, stream=io.StringIO(), tty=False, ticker=False, clock=lambda: now[0],
                      count=False) as bar:
         now[0] = first

@@ -61,11 +61,16 @@ SHELL_PAYLOAD_SHARE = 1448 / 1500
 RELAY_PAYLOAD_SHARE = 1460 / 1500
 LOSS_RATE_PPS = 10_000
 
-#: Seconds a run costs beyond its packets' own time, measured on this busy 2-core host: a relay child
-#: starts in ~1 s, a link shell child (an interpreter, a namespace, a TUN device) in ~2 s; a direct run
-#: only waits for its receiver to settle. They weigh the progress display's steps (``expected_s``),
-#: so its estimate holds from the first run on; only the shares matter.
-RUN_OVERHEAD_S = {"direct": 0.5, "relay": 1.0, "shell": 2.0}
+#: Seconds a run costs beyond its traffic's own time on a busy 2-core host: a relay child starts and
+#: stops in ~1.5 s, a link shell child (an interpreter, a namespace, a TUN device) in ~3 s; a direct
+#: run only waits for its receiver to settle. With ``SEND_S_PER_DATAGRAM`` they weigh the progress
+#: display's steps (``expected_s``), so its estimate holds from the first run on. Only the shares
+#: matter: ``--quick`` at load 3-7 took 174 s against 109 s planned, in shares delay 17 / loss 35 /
+#: rate 49 % against 24 / 32 / 45 % planned.
+RUN_OVERHEAD_S = {"direct": 0.5, "relay": 1.5, "shell": 3.0}
+#: A Python sender's own cost per datagram on that host (~4,000/s): at 10,000/s it, not the pacing,
+#: sets a run's length.
+SEND_S_PER_DATAGRAM = 2.5e-4
 
 #: ``advance(seconds)``: a check reports each run it finished, weighed in its expected seconds.
 Advance = Callable[[float], None]
@@ -78,6 +83,11 @@ def _no_advance(_seconds: float) -> None:
 def run_s(path: str, seconds: float) -> float:
     """The expected wall time of one run on ``path`` (direct, relay, shell) whose traffic lasts ``seconds``."""
     return seconds + RUN_OVERHEAD_S[path]
+
+
+def udp_s(count: int, rate_pps: float) -> float:
+    """The traffic time of a run of ``count`` datagrams paced at ``rate_pps``: the pacing or the sender's cost."""
+    return max(count / rate_pps, count * SEND_S_PER_DATAGRAM)
 
 
 def _delay_counts(quick: bool) -> list[tuple[int, int]]:
@@ -95,9 +105,10 @@ def _rate_plan(quick: bool) -> tuple[int, tuple[float, ...]]:
 def expected_s(name: str, quick: bool) -> float:
     """About how long one pass of check ``name`` runs (the sum of what it reports through ``advance``)."""
     if name == "delay":
-        return sum(run_s(p, count / rate) for rate, count in _delay_counts(quick) for p in ("direct", "relay", "shell"))
+        return sum(run_s(p, udp_s(count, rate)) for rate, count in _delay_counts(quick)
+                   for p in ("direct", "relay", "shell"))
     if name == "loss":
-        t = _loss_count(quick) / LOSS_RATE_PPS
+        t = udp_s(_loss_count(quick), LOSS_RATE_PPS)
         return run_s("direct", t) + 2 * (run_s("relay", t) + run_s("shell", t))
     seconds, rates = _rate_plan(quick)
     t = seconds + 1  # iperf3's -O 1: one second omitted before the measured ones
@@ -160,11 +171,11 @@ def check_delay(profile: LinkProfile, quick: bool, seed: int, realtime: Realtime
     for rate, count in _delay_counts(quick):
         steal0 = host_steal_ms()
         direct, _ = udp_run(count, rate, 200)
-        advance(run_s("direct", count / rate))
+        advance(run_s("direct", udp_s(count, rate)))
         relay, rstats = udp_run(count, rate, 200, profile=p, seed=seed)
-        advance(run_s("relay", count / rate))
+        advance(run_s("relay", udp_s(count, rate)))
         shell, sstats = shell_udp_run(p, count, rate, 200, seed, realtime)
-        advance(run_s("shell", count / rate))
+        advance(run_s("shell", udp_s(count, rate)))
         direct_ms = (direct[:, 2] - direct[:, 1]) / 1e6
         floor = float(np.median(direct_ms)) if len(direct_ms) else 0.0
         row: dict[str, Any] = {"check": "delay", "rate_pps": rate, "configured_ms": base_ms, "count": count,
@@ -203,16 +214,16 @@ def check_loss(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeC
     rate = LOSS_RATE_PPS
     out = []
     direct, dstats = udp_run(count, rate, 200)
-    advance(run_s("direct", count / rate))
+    advance(run_s("direct", udp_s(count, rate)))
     direct_loss = 1 - len(direct) / max(dstats["sent"], 1)
     for spec in (LossSpec(model="bernoulli", p=pr), ge):
         p = only_impairments(profile, f"loss-{spec.model}", loss=spec)
         row: dict[str, Any] = {"check": "loss", "model": spec.model, "configured_p": spec.p, "count": count,
                                "rate_pps": rate, "direct_loss": direct_loss}
         relay, rstats = udp_run(count, rate, 200, profile=p, seed=seed)
-        advance(run_s("relay", count / rate))
+        advance(run_s("relay", udp_s(count, rate)))
         shell, sstats = shell_udp_run(p, count, rate, 200, seed, realtime)
-        advance(run_s("shell", count / rate))
+        advance(run_s("shell", udp_s(count, rate)))
         row["relay_kernel_drops"] = (rstats.get("counters", {}).get("kernel_drops", 0)
                                      + rstats.get("receiver_kernel_drops", 0))
         row["shell_kernel_drops"] = sstats["kernel_drops"]
