@@ -209,3 +209,33 @@ def test_the_cp_offset_is_the_mean_distance_to_the_nearest_truth() -> None:
     truth = [_obj("a", 0.0, 0.0), _obj("b", 10.0, 0.0)]
     assert cp_offset_m([_obj("x", 0.0, 3.0), _obj("y", 10.0, 1.0)], truth) == pytest.approx(2.0)
     assert cp_offset_m([], truth) is None and cp_offset_m([_obj("x", 0, 0)], []) is None
+
+
+def test_the_tap_builds_the_view_of_a_planned_run(tmp_path) -> None:
+    """``sink_for_run`` (the tap's factory): every RSU's twin, each CAV's RSU, each link's CAV, from the plan."""
+    pytest.importorskip("zenoh")
+    pytest.importorskip("sumolib")
+    from testbed.nodes import bus
+    from testbed.nodes.orchestrator import make_plan
+    from testbed.nodes.rsu_logic import rsu_map_origin
+    from testbed.nodes.tap import SINK_FACTORIES, TapSink
+    from testbed.runs.scenario import load_scenario
+    from testbed.view.foxglove_view import sink_for_run
+
+    assert SINK_FACTORIES["view"] == "testbed.view.foxglove_view:sink_for_run"
+    plan = make_plan(load_scenario(None), tmp_path / "run")
+    port = bus.free_port()
+    view = sink_for_run(str(port), plan)
+    try:
+        assert isinstance(view, TapSink) and view.port == port
+        layout = view.layout
+        assert dict(layout.cav_rsu) == {cav: spec.rsu for cav, spec in plan.cavs.items()}
+        for rsu_id, rsu in plan.rsus.items():
+            assert layout.rsus[rsu_id].origin == rsu_map_origin(rsu.intersection)
+            assert sum(lane.kind == "road" for lane in layout.rsus[rsu_id].geometry.lanes) >= 4
+        cav = next(iter(plan.cavs))
+        assert layout.link_cav[f"{cav}.wifi"] == cav and layout.link_rsu[f"{cav}.wifi"] == plan.cavs[cav].rsu
+        assert view.tables is not None and view.tables.cp.cav_rsu == dict(layout.cav_rsu)
+    finally:
+        view.close()
+    assert not _port_open(port)
