@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 from testbed.errors import UserError
+from testbed.twin.folder import add_twin_option, args_twin
 
 
 def _add_network_args(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +44,8 @@ def register(groups: argparse._SubParsersAction) -> None:
                         description="Build the transitions of one intersection and movement from recorded "
                         "object logs (ldt twin record, or a real RSU's log in the same schema).")
     ds.add_argument("logs", nargs="+", metavar="LOG", help="object logs (.parquet or .csv)")
-    ds.add_argument("--intersection", required=True, help="intersection number or twin profile")
+    ds.add_argument("--intersection", help="intersection number or twin profile")
+    add_twin_option(ds)
     ds.add_argument("--direction", required=True, choices=("right", "left", "straight"))
     ds.add_argument("--out", required=True, help="dataset file (.npz)")
     ds.add_argument("--condition", action="append", default=[], metavar="COLUMN=VALUE",
@@ -114,7 +116,8 @@ def register(groups: argparse._SubParsersAction) -> None:
                         description="Closed-loop episodes in the SUMO twin: normalized reward, safety, travel time, "
                         "collisions, for a bundle or for the conventional planner.")
     ev.add_argument("agent", help="bundle folder, or 'conventional'")
-    ev.add_argument("--intersection", required=True, help="intersection number or twin profile")
+    ev.add_argument("--intersection", help="intersection number or twin profile")
+    add_twin_option(ev)
     ev.add_argument("--direction", default="right", choices=("right", "left", "straight"))
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
@@ -209,7 +212,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     from testbed.rl.reward import load_reward_config
 
     out = _out_file(args.out)
-    ds = build_dataset(args.logs, args.intersection, args.direction, reward_cfg=load_reward_config(args.reward),
+    ds = build_dataset(args.logs, args_twin(args), args.direction, reward_cfg=load_reward_config(args.reward),
                        conditions=_conditions(args.condition) or None)
     ds.save(out)
     summary = ds.summary()
@@ -369,6 +372,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise UserError(f"--episodes {args.episodes}: allowed: >= 1")
+    args.intersection = args_twin(args)  # --intersection N or --twin DIR: one reference from here on
     from testbed.rl.env import LocalDrivingEnv, close_cached_envs
     from testbed.rl.lanes import LaneMap
 
@@ -399,7 +403,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"agent": args.agent, **res}, default=str, indent=2))
     else:
-        _print_mapping(f"{label} at intersection {args.intersection}, {args.direction}, {args.density} density", flat)
+        _print_mapping(f"{label} at {args.intersection}, {args.direction}, {args.density} density", flat)
     return 0
 
 

@@ -22,10 +22,10 @@ import numpy as np
 TARGET_REALTIME = 200.0
 
 
-def _one(intersection: int, minutes: float, seed: int) -> dict[str, Any]:
+def _one(intersection: int | str, minutes: float, seed: int) -> dict[str, Any]:
     code = (
         "import json; from testbed.twin.record import record; "
-        f"r = record({intersection}, 'mixed', {minutes}, {seed}, None, progress=False); "
+        f"r = record({intersection!r}, 'mixed', {minutes}, {seed}, None, progress=False); "
         "print(json.dumps({'wall_s': r.wall_s, 'sim_s': r.sim_s, 'rows': r.rows, "
         "'accuracy': r.accuracy.get('accuracy'), 'tracks': r.accuracy.get('tracks')}))"
     )
@@ -35,7 +35,7 @@ def _one(intersection: int, minutes: float, seed: int) -> dict[str, Any]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def run_bench(intersection: int = 1, quick: bool = False, progress: bool = True, seed: int = 1) -> dict[str, Any]:
+def run_bench(intersection: int | str = 1, quick: bool = False, progress: bool = True, seed: int = 1) -> dict[str, Any]:
     # mixed density cycles low/middle/high in 5-minute blocks: whole 15-minute cycles keep the
     # traffic mix the same in every run, so the wall time can be compared per simulated minute
     durations = (1.0, 2.0, 4.0) if quick else (15.0, 30.0, 60.0)

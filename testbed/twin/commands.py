@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from testbed.errors import UserError
+from testbed.twin.folder import TWIN_PROFILE, add_twin_option, args_twin, is_twin_folder
 
 
 def register(groups: argparse._SubParsersAction) -> None:
@@ -20,7 +21,8 @@ def register(groups: argparse._SubParsersAction) -> None:
     rec = sub.add_parser("record", help="record RSU-perceived traffic to Parquet or CSV",
                          description="Run an intersection's SUMO twin at 10 Hz, perceive it as its RSU does "
                          "and write one row per object per frame.")
-    rec.add_argument("--intersection", type=int, required=True, choices=(1, 2), help="intersection number")
+    rec.add_argument("--intersection", type=int, choices=(1, 2), help="a shipped intersection's number")
+    add_twin_option(rec)
     rec.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"),
                      help="traffic density class (objects in the intersection area: <3, 3-6, >6; mixed cycles them)")
     rec.add_argument("--minutes", type=float, default=10.0, help="simulated minutes (default 10)")
@@ -38,6 +40,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     load.add_argument("file")
     load.add_argument("--intersection", type=int, choices=(1, 2),
                       help="check the log against this twin's lanes (default: the one its metadata names)")
+    add_twin_option(load)
     load.add_argument("--json", action="store_true")
     load.set_defaults(handler=cmd_load, extra=None)
 
@@ -68,6 +71,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     conv.add_argument("--delimiter", help="the CSV's separator (default ,)")
     conv.add_argument("--intersection", type=int, choices=(1, 2),
                       help="the twin: its classifier thresholds and junction; the result must fit it")
+    add_twin_option(conv)
     conv.add_argument("--json", action="store_true")
     conv.set_defaults(handler=cmd_convert, extra=None)
 
@@ -76,7 +80,8 @@ def register(groups: argparse._SubParsersAction) -> None:
                            "moving vehicle tracks onto the twin's lanes; report the residual and the ldt twin "
                            "convert options that apply it, and with --out write the moved log.")
     align.add_argument("file")
-    align.add_argument("--intersection", type=int, required=True, choices=(1, 2), help="the twin")
+    align.add_argument("--intersection", type=int, choices=(1, 2), help="the twin (a shipped one's number)")
+    add_twin_option(align)
     align.add_argument("--no-mirror", action="store_true", help="do not try the mirrored (y-flipped) log")
     align.add_argument("--out", help="write the aligned log here (.parquet or .csv)")
     align.add_argument("--json", action="store_true")
@@ -89,6 +94,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     show.add_argument("--out", help="PNG path (default: FILE with .png)")
     show.add_argument("--intersection", type=int, choices=(1, 2),
                       help="draw this intersection's roads (default: the one the log's metadata names)")
+    add_twin_option(show)
     show.add_argument("--t-start", type=float, help="first second to show (default: the busiest stretch)")
     show.add_argument("--seconds", type=float, default=3.0)
     show.set_defaults(handler=cmd_show)
@@ -96,10 +102,38 @@ def register(groups: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="recording speed against real time, and its growth with simulated time",
                            description="Record mixed-density traffic for growing durations and report the "
                            "real-time factor and how the wall time grows with the simulated time.")
-    bench.add_argument("--intersection", type=int, choices=(1, 2), default=1)
+    bench.add_argument("--intersection", type=int, choices=(1, 2), help="default 1")
+    add_twin_option(bench)
     bench.add_argument("--quick", action="store_true", help="short durations (a smoke run, not a verdict)")
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(handler=cmd_bench)
+
+
+def _twin_label(twin: str) -> str:
+    """``intersection 1`` for a shipped twin, ``twin DIR`` for a twin folder's profile."""
+    if twin.startswith("intersection-") and twin[len("intersection-"):].isdigit():
+        return f"intersection {twin[len('intersection-'):]}"
+    path = Path(twin)
+    return f"twin {path.parent}" if path.name == TWIN_PROFILE else f"twin profile {twin}"
+
+
+def _twin_meta(twin: str) -> dict:
+    """The log metadata that names the twin: ``intersection`` (a profile name), and ``twin`` (its folder) for
+    one's own, so that load and show find it again without --twin."""
+    from testbed.twin.traffic import load_twin_profile
+
+    profile = load_twin_profile(twin)
+    path = Path(twin)
+    return {"intersection": profile.name, **({"twin": str(path.parent.resolve())} if path.name == TWIN_PROFILE else {})}
+
+
+def _meta_twin(meta: dict) -> str | None:
+    """The twin a log's metadata names: its twin folder when it has one and it is still there, else its
+    ``intersection`` (a shipped twin's or a profile's name)."""
+    folder = meta.get("twin")
+    if folder and is_twin_folder(folder):
+        return str(Path(folder) / TWIN_PROFILE)
+    return meta.get("intersection")
 
 
 def _print_summary(title: str, info: dict) -> None:
@@ -121,9 +155,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     from testbed.twin.record import record
 
     out = Path(args.out)
+    twin = args_twin(args)
     interrupted = False
     try:
-        result = record(args.intersection, args.density, args.minutes, args.seed, out, fmt=args.format,
+        result = record(twin, args.density, args.minutes, args.seed, out, fmt=args.format,
                         progress=not args.json, backend=args.backend)
     except KeyboardInterrupt as exc:
         if not exc.args:
@@ -141,7 +176,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_json_safe(info)))
     else:
-        _print_summary(f"ldt twin record: intersection {args.intersection}, {args.density}, seed {args.seed}", info)
+        _print_summary(f"ldt twin record: {_twin_label(twin)}, {args.density}, seed {args.seed}", info)
     if interrupted:
         print(f"ldt: interrupted after {result.sim_s:.0f} simulated s; what was recorded is in {out}", file=sys.stderr)
         return 130
@@ -166,10 +201,11 @@ def cmd_load(args: argparse.Namespace) -> int:
     from testbed.twin.fit import check_fit
     from testbed.twin.schema import load_log_with_metadata, summary
 
-    if args.intersection is not None:
-        require("twin", "ldt twin load --intersection")  # the lanes come from the SUMO network
+    asked = args_twin(args, required=False)
+    if asked is not None:
+        require("twin", "ldt twin load --intersection/--twin")  # the lanes come from the SUMO network
     df, meta = load_log_with_metadata(args.file)
-    twin = args.intersection if args.intersection is not None else meta.get("intersection")
+    twin = asked if asked is not None else _meta_twin(meta)
     if twin is not None and importlib.util.find_spec("sumolib") is None:
         twin = None  # the core install: no network to check the lanes against (the report says so)
     fit = check_fit(df, twin, args.file)
@@ -185,19 +221,20 @@ def cmd_load(args: argparse.Namespace) -> int:
 def cmd_convert(args: argparse.Namespace) -> int:
     from testbed.twin.convert import convert_file, parse_pairs, parse_xy, preset_spec
 
-    if args.centre is not None and args.intersection is None:
-        raise UserError("--centre needs --intersection: the point is put on that twin's junction centre")
-    if args.intersection is not None:
+    twin = args_twin(args, required=False)
+    if args.centre is not None and twin is None:
+        raise UserError("--centre needs --intersection or --twin: the point is put on that twin's junction centre")
+    if twin is not None:
         from testbed.extras import require
 
-        require("twin", "ldt twin convert --intersection")
+        require("twin", "ldt twin convert --intersection/--twin")
     spec = preset_spec(args.preset, columns=parse_pairs(args.columns, "--columns") or None, units=args.units,
                        speed_units=args.speed_units, time_units=args.time_units, heading_units=args.heading_units,
                        rate_hz=args.rate, axes=args.axes, rotate_deg=args.rotate_deg,
                        translate=parse_xy(args.translate, "--translate"), centre=parse_xy(args.centre, "--centre"),
                        classes=parse_pairs(args.classes, "--classes") or None, delimiter=args.delimiter,
                        meta=args.meta)
-    out, info = convert_file(args.file, args.out, spec, intersection=args.intersection)
+    out, info = convert_file(args.file, args.out, spec, intersection=twin)
     fit = info["fit"]
     summary = {"file": str(out), "rows": info["rows"], "tracks": info["tracks"], "twin": fit["twin"],
                "frame period s": fit["frame_period_s"], "speed ratio (FD / v)": fit["speed_ratio"],
@@ -217,18 +254,19 @@ def cmd_align(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and not out.parent.is_dir():
         raise UserError(f"--out {str(out)!r}: folder {str(out.parent)!r} does not exist")
+    twin = args_twin(args)
     df, meta = load_log_with_metadata(args.file)
-    al = align_log(df, args.intersection, allow_mirror=not args.no_mirror)
+    al = align_log(df, twin, allow_mirror=not args.no_mirror)
     info = al.to_dict()
     if out is not None:
         moved = apply_alignment(df, al.rotate_deg, al.translate, al.mirror)
-        check_fit(moved, args.intersection, f"{args.file} (aligned)")
-        write_log(moved, out, metadata={**meta, "aligned": info, "intersection": f"intersection-{args.intersection}"})
+        check_fit(moved, twin, f"{args.file} (aligned)")
+        write_log(moved, out, metadata={**meta, "aligned": info, **_twin_meta(twin)})
         info["out"] = str(out)
     if args.json:
         print(json.dumps(_json_safe(info), default=str))
     else:
-        _print_summary(f"ldt twin align: {args.file} onto intersection {args.intersection}", info)
+        _print_summary(f"ldt twin align: {args.file} onto {_twin_label(twin)}", info)
     return 0
 
 
@@ -240,7 +278,8 @@ def cmd_show(args: argparse.Namespace) -> int:
     if not out.parent.is_dir():  # before the log is read: the folder is not made for you
         raise UserError(f"--out {str(out)!r}: folder {str(out.parent)!r} does not exist")
     df, meta = load_log_with_metadata(args.file)
-    name = f"intersection-{args.intersection}" if args.intersection else meta.get("intersection")
+    asked = args_twin(args, required=False)
+    name = asked if asked is not None else _meta_twin(meta)
     net_path, rsu_xy, sensor_range = None, (0.0, 0.0), None
     if name:
         from testbed.twin.world import intersection_geometry
@@ -257,7 +296,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from testbed.twin.bench import print_bench, run_bench
 
-    report = run_bench(args.intersection, quick=args.quick, progress=not args.json)
+    twin = args_twin(args, required=False) or "intersection-1"
+    report = run_bench(twin, quick=args.quick, progress=not args.json)
     if args.json:
         print(json.dumps(report, indent=2))
     else:

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.twin.folder import add_twin_option, args_twin
 from testbed.twin.world import SumoWorld, density_class
 
 STOP_SPEED_MPS = 0.1
@@ -101,15 +102,17 @@ def measure_flow(intersection: int | str, density: str, seed: int, minutes: floa
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python3 -m testbed.twin.flow", description=__doc__.splitlines()[0])
-    parser.add_argument("--intersection", required=True, help="1, 2 or a twin profile name")
+    parser.add_argument("--intersection", help="1, 2 or a twin profile name")
+    add_twin_option(parser)
     parser.add_argument("--density", nargs="+", default=["low", "middle", "high"],
                         choices=("low", "middle", "high", "mixed"))
     parser.add_argument("--seed", type=int, nargs="+", default=[1])
     parser.add_argument("--minutes", type=float, default=30.0)
     args = parser.parse_args(argv)
+    twin = args_twin(args)
     for density in args.density:
         for seed in args.seed:
-            print(json.dumps(measure_flow(args.intersection, density, seed, args.minutes)), flush=True)
+            print(json.dumps(measure_flow(twin, density, seed, args.minutes)), flush=True)
     return 0
 
 

@@ -20,6 +20,7 @@ import pandas as pd
 
 from testbed.errors import UserError
 from testbed.progress import JobProgress
+from testbed.twin.folder import is_twin_folder, shipped_twin_folders
 from testbed.twin.frame import CATEGORIES, DIRECTIONS, FRAME_PERIOD_S, VEHICLE_CATEGORIES
 from testbed.twin.traffic import DENSITIES
 from testbed.twin.world import DENSITY_CLASSES
@@ -113,7 +114,7 @@ def _in_process(frames: int, **world_args: Any):
 
 
 def record(
-    intersection: int,
+    intersection: int | str,
     density: str = "mixed",
     minutes: float = 10.0,
     seed: int = 0,
@@ -149,7 +150,6 @@ def record(
     done = 0
     unknown = DIRECTIONS.index("unknown")
     started = time.perf_counter()
-    rsu_id = f"rsu-{intersection}"
     if parallel:
         source = WorldStream(frames, **world_args)  # SUMO in a child process, perception here
         stream = iter(source)
@@ -157,8 +157,10 @@ def record(
         source, stream = _in_process(frames, **world_args)
     with source:
         profile, info = source.profile, source.intersection
+        # rsu-1 / rsu-2 for the shipped twins, rsu-<profile name> for one's own (never a path)
+        rsu_id = f"rsu-{info.number if info.number is not None else info.name}"
         perception = RsuPerception(profile.perception, rsu_id, np.random.default_rng([seed, 1]))
-        bar = JobProgress(f"twin record: intersection {intersection} ({density})", total=frames * FRAME_PERIOD_S,
+        bar = JobProgress(f"twin record: intersection {info.name} ({density})", total=frames * FRAME_PERIOD_S,
                           unit="simulated s", enabled=progress)
         bar.start()
         try:
@@ -178,6 +180,9 @@ def record(
             bar.close(finished=not interrupted and done == frames)
     meta = {"intersection": info.name, "density": density, "seed": seed,
             "minutes": done * FRAME_PERIOD_S / 60.0, "rsu_id": rsu_id, "source": "ldt twin record (SUMO)"}
+    twin_dir = Path(profile.source).parent
+    if is_twin_folder(twin_dir) and twin_dir.resolve() not in [p.resolve() for p in shipped_twin_folders()]:
+        meta["twin"] = str(twin_dir.resolve())  # one's own twin: where ldt twin load/show find it again
     df = columns.frame(rsu_id)
     _attach_directions(df, intersection)
     wall = time.perf_counter() - started
