@@ -160,6 +160,8 @@ _MINUS: dict[str, dict[str, Any]] = {
     "fifo": {"sched_fifo_priority": 0}, "mlock": {"lock_memory": False}, "timerfd": {"timerfd": False},
     "busypoll": {"busy_poll_us": 0}, "switch": {"switch_interval_us": 0.0}, "affinity": {"cpus": ()},
     "spin": {"spin_us": 0.0}, "gcfreeze": {"gc_freeze": False},
+    # rt-compiled: the UDP relay's sends on reactor timers (Python) instead of the compiled release thread
+    "compiled": {"release": "python"},
 }
 
 
@@ -987,6 +989,8 @@ def _timing_row(kind: str, rate: float, load: str, variant: Variant, direct: np.
         "load": load,
         "variant": variant.name,
         "in_effect": timing.get("in_effect", []),
+        # which path sent the UDP datagrams: "compiled" (testbed.net.fast) or "python" (reactor timers)
+        "release": timing.get("release", "python"),
         "mechanisms": timing.get("mechanisms", {}),
         "values": {"err_p50_ms": _q(err, 0.5), "err_p99_ms": _q(err, 0.99), "err_max_ms": _q(err, 1.0),
                    "direct_p50_ms": _q(direct_ms, 0.5), "direct_p99_ms": direct_p99, "target_ms": target,

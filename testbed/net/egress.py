@@ -6,6 +6,11 @@ costs one timer and one callback, not one each. A packet due before the FIFO's t
 one) gets a timer of its own. Never early: a packet leaves only once the clock has reached its
 time. The reactor counts the head's lateness; the rest of a late batch is counted here, by the
 same rule (later than the spin lead).
+
+A holder that sets ``COMPILED_RELEASE`` hands its items to the reactor's compiled release thread
+instead, where the reactor runs one (``Reactor.releaser``, ``release: compiled``): that thread
+sends each at its egress time without the GIL, and the reactor hands the actual send time back
+(``_released``). The order and never-early rules are the thread's (one heap by egress time).
 """
 
 from __future__ import annotations
@@ -31,6 +36,9 @@ class EgressQueue:
     link: Link
     _closed: bool
     DIRECTION_AT: int
+    #: hand items to the reactor's compiled release thread where it runs one; the holder then gives
+    #: ``_release_args(item) -> (fd, packed address or None, payload)`` and ``_released(item, t_out, result)``
+    COMPILED_RELEASE = False
 
     def __init__(self) -> None:
         self._due: tuple[deque[tuple], deque[tuple]] = (deque(), deque())
@@ -41,8 +49,19 @@ class EgressQueue:
     def _packets(self, item: tuple) -> int:
         return 1
 
+    def _release_args(self, item: tuple) -> tuple[int, bytes | None, bytes]:
+        raise NotImplementedError
+
+    def _released(self, item: tuple, t_out: int, result: int) -> None:
+        raise NotImplementedError
+
     def _schedule(self, direction: int, item: tuple) -> None:
         """Queue ``item`` for its egress time (see the module doc)."""
+        reactor = self.reactor
+        if self.COMPILED_RELEASE and reactor.releaser is not None:
+            fd, address, payload = self._release_args(item)
+            reactor.release_at(item[0], fd, address, payload, self, item)
+            return
         due = self._due[direction]
         if due:
             if item[0] >= due[-1][0]:

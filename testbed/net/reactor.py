@@ -16,6 +16,13 @@ How the loop's thread is scheduled and how it waits (SCHED_FIFO, affinity,
 memory lock, timerfd, SO_BUSY_POLL, the spin and its bound) comes from one
 :class:`testbed.net.realtime.RealtimeConfig`; ``timing_info()`` says which of
 them took effect, so a run can say how it was timed.
+
+With ``release: compiled`` the reactor also runs the native release thread of
+:mod:`testbed.net.fast`: a holder hands it a datagram with its egress time
+(``release_at``) instead of arming a timer, and the loop collects what it sent
+every ``RELEASE_DRAIN_NS`` (``_released`` on the holder: packet log, pcap,
+counters), off the timing path. Where the extension is missing the holders keep
+their timers and ``timing_info()["release"]`` says ``python``.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from testbed.net.fast import UNAVAILABLE, releaser_module
 from testbed.net.realtime import (
     RealtimeConfig,
     RealtimeState,
@@ -51,6 +59,8 @@ log = logging.getLogger(__name__)
 FD_SETSIZE = 1024
 #: the window over which the spin's share of wall time is bounded (RealtimeConfig.max_spin_share).
 SPIN_WINDOW_NS = 100_000_000
+#: how often the loop collects the compiled release thread's sends (log and counters lag by this much)
+RELEASE_DRAIN_NS = 2_000_000
 
 
 class Reactor:
@@ -85,6 +95,11 @@ class Reactor:
         self.spin_capped = 0  # waits that slept instead of spinning because the spin budget was spent
         self._busy_poll: dict[int, str] = {}
         self._ready = threading.Event()
+        #: the compiled release thread while the loop runs with ``release: compiled`` (else None)
+        self.releaser: Any = None
+        self._release_inflight = 0  # handed to the releaser, not collected yet
+        self._release_stats: dict[str, Any] = {}
+        self._release_state = "off" if realtime.release != "compiled" else "pending"
 
     # ------------------------------------------------------------------ registration (reactor thread)
 
@@ -121,7 +136,66 @@ class Reactor:
         self._idle_hooks.append(hook)
 
     def pending_timers(self) -> int:
-        return len(self._timers)
+        """Timers, plus datagrams handed to the release thread and not collected yet."""
+        return len(self._timers) + self._release_inflight
+
+    # ------------------------------------------------------------------ compiled release (reactor thread)
+
+    def release_at(self, deadline_ns: int, fd: int, address: bytes | None, payload: bytes, owner: Any,
+                   item: Any) -> None:
+        """Have the release thread send ``payload`` on ``fd`` (to ``address``, a packed sockaddr, or
+        connected) at ``deadline_ns``; ``owner._released(item, t_out_ns, result)`` runs on this
+        thread once it went (result: bytes sent or -errno). Only while ``releaser`` is set."""
+        self.releaser.push(deadline_ns, fd, address, payload, owner, item)
+        self._release_inflight += 1
+
+    def release_cancel(self, owner: Any) -> int:
+        """Drop ``owner``'s datagrams not sent yet and collect those sent (its sockets are about to
+        close: no send may reach their descriptor numbers afterwards); the number dropped."""
+        if self.releaser is None:
+            return 0
+        dropped = self.releaser.cancel(owner)
+        self._release_inflight -= dropped
+        self.collect_released()
+        return dropped
+
+    def collect_released(self) -> None:
+        """Hand what the release thread sent since the last call to its holders (log, counters); the
+        loop does it every RELEASE_DRAIN_NS, a reader of counters first. A no-op without one."""
+        if self.releaser is None:
+            return
+        done = self.releaser.drain()
+        if done:
+            self._release_inflight -= len(done)
+            for owner, item, t_out, result in done:
+                owner._released(item, t_out, result)
+
+    def _start_releaser(self) -> None:
+        if self.realtime.release != "compiled":
+            return
+        module = releaser_module()
+        if module is None:
+            self._release_state = f"refused: {UNAVAILABLE}"
+            log.warning("realtime: compiled release not in effect (%s); Python timers instead", UNAVAILABLE)
+            return
+        cfg = self.realtime
+        # one priority above the reactor, so a due send preempts the reading it shares a core with
+        prio = min(cfg.sched_fifo_priority + 1, 99) if cfg.sched_fifo_priority else 0
+        releaser = module.Releaser(spin_ns=int(cfg.spin_us * 1000), max_spin_share=cfg.max_spin_share,
+                                   fifo_priority=prio, cpus=list(cfg.cpus))
+        releaser.start()
+        self.releaser = releaser
+        self._release_state = "on"
+
+    def _stop_releaser(self) -> None:
+        releaser = self.releaser
+        if releaser is None:
+            return
+        releaser.stop()
+        self.collect_released()  # what it sent before it stopped; the rest is dropped, as timers are
+        self._release_stats = releaser.stats()
+        self.releaser = None
+        self._release_inflight = 0
 
     def timing_info(self) -> dict[str, Any]:
         """How this loop was timed: the config, each mechanism's outcome, late and spin-capped waits."""
@@ -130,9 +204,14 @@ class Reactor:
             outcomes = set(self._busy_poll.values())
             refused = sorted(o for o in outcomes if o != "on")
             state["mechanisms"]["busy_poll"] = refused[0] if refused else ("on" if outcomes else "pending")
+        state["mechanisms"]["compiled_release"] = self._release_state
         state["in_effect"] = [k for k, v in state["mechanisms"].items() if v == "on"]
-        state["late_timers"] = self.late_timers
-        state["spin_capped"] = self.spin_capped
+        stats = self.releaser.stats() if self.releaser is not None else self._release_stats
+        state["release"] = "compiled" if stats else "python"
+        if stats:
+            state["release_thread"] = stats
+        state["late_timers"] = self.late_timers + int(stats.get("late", 0))
+        state["spin_capped"] = self.spin_capped + int(stats.get("spin_capped", 0))
         return state
 
     def _rebuild(self) -> None:
@@ -226,6 +305,7 @@ class Reactor:
             affinity = None
         try:
             self.realtime_state = apply_thread_policy(self.realtime)
+            self._start_releaser()
         finally:
             self._ready.set()
         if self.realtime_state.mechanisms and self.realtime != RealtimeConfig(spin_us=self.realtime.spin_us,
@@ -244,6 +324,7 @@ class Reactor:
         try:
             self._loop(timerfd)
         finally:
+            self._stop_releaser()
             if timerfd is not None:
                 self._readers.pop(timerfd.fileno(), None)
                 self._rebuild()
@@ -272,6 +353,7 @@ class Reactor:
         window_end = idle_after + SPIN_WINDOW_NS
         spun = 0
         self._armed = 0
+        next_collect = 0
         while not self._stop:
             while calls:
                 fn, args = calls.popleft()
@@ -286,6 +368,9 @@ class Reactor:
                     fn(arg)
                     if not timers or timers[0][0] > now:
                         now = now_ns()
+            if self._release_inflight and now >= next_collect:
+                self.collect_released()
+                next_collect = now + RELEASE_DRAIN_NS
             if now >= window_end:
                 window_end = now + SPIN_WINDOW_NS
                 spun = 0
@@ -315,6 +400,10 @@ class Reactor:
                     timeout = (wait_ns - lead) / 1e9
             else:
                 timeout = 0.0
+            if self._release_inflight:  # wake to collect the release thread's sends; never a spin
+                collect_s = max(next_collect - now, 0) / 1e9
+                if timeout is None or timeout > collect_s:
+                    timeout = collect_s
             try:
                 readable, writable, _ = select.select(self._rlist, self._wlist, [], timeout)
             except (ValueError, OSError):

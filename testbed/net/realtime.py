@@ -25,7 +25,13 @@ stop a relay:
 - ``spin_us`` / ``max_spin_share``: how long before a deadline the loop busy-waits,
   and the share of wall time it may spend spinning before it sleeps instead
   (a SCHED_FIFO thread that spins without end starves the host and then meets
-  the kernel's RT throttling, 950 ms per 1 s, which would stall it for 50 ms).
+  the kernel's RT throttling, 950 ms per 1 s, which would stall it for 50 ms);
+- ``release``: who sends a UDP datagram at its egress time. ``python``: a reactor timer
+  per deadline, on the reactor thread, so any Python thread holding the GIL delays it;
+  ``compiled``: the native release thread of :mod:`testbed.net.fast` (its own SCHED_FIFO
+  priority one above the reactor's, the same CPUs, spin and spin bound), which sends without
+  the GIL; the model still decides every fate and egress time in Python. Where the extension
+  was not built the relay falls back to ``python`` and records why (``release`` in the state).
 
 The settings live in one validated place (:class:`RealtimeConfig`, from YAML or
 a preset name); :func:`apply_thread_policy` applies them to the calling thread
@@ -77,6 +83,8 @@ class RealtimeConfig:
     gc_freeze: bool = False
     spin_us: float = 150.0
     max_spin_share: float = 1.0  # 1.0: unbounded, the loop as it was before these settings
+    # who sends a UDP datagram at its time (module doc); absent from plans written before it: "python"
+    release: str = field(default="python", metadata={"absent_ok": True})
 
     def __post_init__(self) -> None:
         problems = validate_config(self)
@@ -104,8 +112,13 @@ def validate_config(cfg: RealtimeConfig) -> list[str]:
         problems.append(f"spin_us {cfg.spin_us}: allowed 0-10000")
     if not 0 < cfg.max_spin_share <= 1:
         problems.append(f"max_spin_share {cfg.max_spin_share}: allowed > 0 and <= 1")
+    if cfg.release not in RELEASE_PATHS:
+        problems.append(f"release {cfg.release!r}: allowed {', '.join(RELEASE_PATHS)}")
     return problems
 
+
+#: Who sends a UDP datagram at its egress time (``RealtimeConfig.release``).
+RELEASE_PATHS = ("python", "compiled")
 
 #: Named configurations for ``--realtime NAME``; a YAML file may name one as its base.
 PRESETS: dict[str, RealtimeConfig] = {
@@ -113,7 +126,8 @@ PRESETS: dict[str, RealtimeConfig] = {
     # every mechanism; the spin is bounded to 30 % of the thread's time so that it and the forwarding
     # work stay under the kernel's RT throttling (95 % of each second)
     "rt": RealtimeConfig(sched_fifo_priority=50, lock_memory=True, timerfd=True, busy_poll_us=50,
-                         switch_interval_us=200.0, gc_freeze=True, spin_us=150.0, max_spin_share=0.3),
+                         switch_interval_us=200.0, gc_freeze=True, spin_us=150.0, max_spin_share=0.3,
+                         release="compiled"),
 }
 
 #: The preset every relay of the testbed runs with unless told otherwise (``ldt run``'s links process
@@ -126,7 +140,7 @@ DEFAULT_PRESET = "rt"
 _TYPES: dict[str, tuple[type, ...]] = {
     "sched_fifo_priority": (int,), "lock_memory": (bool,), "cpus": (list,), "timerfd": (bool,),
     "busy_poll_us": (int,), "switch_interval_us": (int, float), "gc_freeze": (bool,), "spin_us": (int, float),
-    "max_spin_share": (int, float),
+    "max_spin_share": (int, float), "release": (str,),
 }
 
 

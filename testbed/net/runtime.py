@@ -245,7 +245,12 @@ class LinkRelay:
         assert self.link is not None, "start() the relay first"
         if self.reactor.error is not None:
             return {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()}
-        return self.reactor.run_sync(lambda: {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()})
+
+        def read() -> dict:
+            self.reactor.collect_released()  # the sends of the last RELEASE_DRAIN_NS count too
+            return {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()}
+
+        return self.reactor.run_sync(read)
 
     # ------------------------------------------------------------------ control port
 

@@ -1,6 +1,8 @@
 """UDP datagram relay: LISTEN -> link (up) -> TARGET, and replies back through the down direction.
 
-Each client address gets its own upstream socket connected to the target, so the
+Admitted datagrams leave at their egress times through ``EgressQueue``: on the reactor's
+compiled release thread where it runs one (``release: compiled``, sent without the GIL), else on
+reactor timers. Each client address gets its own upstream socket connected to the target, so the
 target sees one peer per client and its replies find their way back. Arrival
 times come from the kernel (SO_TIMESTAMPNS), so a datagram read late by the loop
 still gets its delay from the moment it really arrived.
@@ -9,11 +11,13 @@ still gets its delay from the moment it really arrived.
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import time
 from typing import TYPE_CHECKING
 
 from testbed.net.egress import EgressQueue
+from testbed.net.fast import releaser_module
 from testbed.net.impairments import flip_bit
 from testbed.net.link import Fate, Link
 from testbed.net.reactor import Reactor
@@ -56,6 +60,7 @@ class UdpRelay(EgressQueue):
     egress times through ``EgressQueue`` (items: egress, socket, destination, payload, direction, ...)."""
 
     DIRECTION_AT = 4
+    COMPILED_RELEASE = True
 
     def __init__(
         self,
@@ -79,6 +84,7 @@ class UdpRelay(EgressQueue):
         self._kernel_drops_listen = 0
         self._closed = False
         self._rejected_clients = 0
+        self._packed: dict[Address, bytes] = {}  # a client's address as the release thread sends to it
         super().__init__()  # per direction, the datagrams waiting for their egress time (``_schedule``)
 
     def start(self) -> None:
@@ -189,11 +195,35 @@ class UdpRelay(EgressQueue):
             log.debug("udp relay %s: send error %s", self.address, exc)
             self._count(direction, ERROR, len(payload), t_in, flow, -1, copy)
             return -1
+        self._log_sent(item, t_out)
+        return len(payload)
+
+    def _log_sent(self, item: tuple, t_out: int) -> None:
+        t_sched, _sock, _dest, payload, direction, t_in, copy, corrupted, flow, src, dst = item
         if self.packet_log is not None:
             self.packet_log.record(t_in, t_out, len(payload), direction, DELIVERED, flow, copy, corrupted, t_sched)
         if self.pcap is not None:
             self.pcap.udp(t_out, src, dst, payload, self.link.directions[direction].spec.mtu)
-        return len(payload)
+
+    def _release_args(self, item: tuple) -> tuple[int, bytes | None, bytes]:
+        dest = item[2]
+        packed = None
+        if dest is not None:
+            packed = self._packed.get(dest)
+            if packed is None:
+                packed = self._packed[dest] = releaser_module().pack_address(dest[0], dest[1])
+        return item[1].fileno(), packed, item[3]
+
+    def _released(self, item: tuple, t_out: int, result: int) -> None:
+        """The release thread sent ``item`` at ``t_out`` (``result``: bytes, or -errno): log and count it
+        as ``_transmit`` does."""
+        direction = item[4]
+        if result < 0:
+            log.debug("udp relay %s: send error %s", self.address, os.strerror(-result))
+            self._count(direction, ERROR, len(item[3]), item[5], item[8], -1, item[6])
+            return
+        self._log_sent(item, t_out)
+        self.link.counters.add(direction, DELIVERED, result, 1)
 
     def _count(self, direction: int, fate: int, nbytes: int, t_in: int, flow: int, t_out: int, copy: int = 0) -> None:
         self.link.counters.add(direction, fate, nbytes)
@@ -206,6 +236,7 @@ class UdpRelay(EgressQueue):
         """Unregister and close every socket; safe to call twice."""
         if self._closed:
             return
+        self.reactor.release_cancel(self)  # before the sockets close: their numbers may be reused
         self._closed = True
         for sock in [self.sock] + [c.upstream for c in self.clients.values()]:
             try:
