@@ -15,6 +15,8 @@ topic                                   type                                   p
 ``/ldt/<cav>/agent_download``           ``ldt_msgs/msg/AgentDownload``         the CAV, at each download state
 ``/ldt/<rsu>/truth``                    ``autoware_perception_msgs/msg/        the world, every frame (10 Hz)
                                         TrackedObjects``
+``/ldt/<rsu>/objects``                  ``autoware_perception_msgs/msg/        the RSU (``cp.encoding: ros2``;
+                                        TrackedObjects``                       recordings: every encoding)
 ``/ldt/links/<link>/state``             ``ldt_msgs/msg/LinkState``             the tap (MCAP and view only)
 ======================================  =====================================  ===========================
 
@@ -58,6 +60,7 @@ TOPICS = {
     "mode": ("/ldt/{id}/mode", MODE),
     "agent_download": ("/ldt/{id}/agent_download", DOWNLOAD),
     "truth": ("/ldt/{id}/truth", TRUTH),
+    "objects": ("/ldt/{id}/objects", TRUTH),  # an RSU's CP (cp_message.ros2_topic), as recordings write it
     "link": ("/ldt/links/{id}/state", LINK),
 }
 #: the topics a CAV publishes (the bus's access control admits them for that CAV only)
@@ -65,6 +68,8 @@ CAV_TOPICS = ("odometry", "control", "mode", "agent_download")
 #: :attr:`AgentDownload.state` codes, by name (the .msg's STATE_* constants)
 DOWNLOAD_STATES = ("selecting", "downloading", "loaded", "failed")
 FRAME_ID = "map"
+#: Autoware ``ObjectClassification`` labels by code
+LABELS = ("unknown", "car", "truck", "bus", "trailer", "motorcycle", "bicycle", "pedestrian")
 DECODE_REASONS = ("malformed", "absurd")
 _CONTROL_MSGS = ("Lateral", "Longitudinal", "Control")
 _LDT_MSGS = ("AgentDownload", "LinkState")
@@ -272,6 +277,11 @@ def decode_link(buf: bytes | bytearray | memoryview) -> dict[str, Any]:
     m = _de(buf, LINK)
     d = float(m.distance_m)
     return {"t": _t(m.header.stamp), "link": m.link, "up": bool(m.up), "distance_m": None if math.isnan(d) else d}
+
+
+def label_of(category: str) -> int:
+    """Autoware's label code of a twin category name (``car`` 1, ..., ``pedestrian`` 7; unknown 0)."""
+    return LABELS.index(category) if category in LABELS else 0
 
 
 def object_uuid(object_id: str) -> np.ndarray:

@@ -113,6 +113,41 @@ def _in_process(frames: int, **world_args: Any):
     return world, frames_of()
 
 
+class _McapLog:
+    """``record``'s MCAP file: truth and perceived objects of each frame as ROS 2 messages."""
+
+    def __init__(self, path: Path, rsu_id: str, origin_xy: tuple[float, float], intersection: str) -> None:
+        from testbed.messages import ego
+        from testbed.messages.recording import McapRecorder
+        from testbed.twin.perception import CATEGORY_HEIGHT_M
+
+        self.ego = ego
+        self.rec = McapRecorder(path, metadata={"source": "ldt twin record (SUMO)", "rsu_id": rsu_id,
+                                                "intersection": str(intersection),
+                                                "clock": "log_time and header stamps: the twin's time"})
+        self.ox, self.oy = float(origin_xy[0]), float(origin_xy[1])
+        self.truth_topic, self.objects_topic = ego.topic("truth", rsu_id), ego.topic("objects", rsu_id)
+        self.labels = np.array([ego.label_of(c) for c in CATEGORIES])
+        self.heights = np.array([CATEGORY_HEIGHT_M[c] for c in CATEGORIES])
+
+    def _objects(self, t: float, ids: list, f: Any) -> bytes:
+        cat = np.asarray(f.category, dtype=np.intp)
+        return self.ego.encode_objects(
+            t, ids, self.labels[cat].tolist(), (np.asarray(f.x, dtype=float) + self.ox).tolist(),
+            (np.asarray(f.y, dtype=float) + self.oy).tolist(), np.asarray(f.yaw, dtype=float).tolist(),
+            np.asarray(f.length, dtype=float).tolist(), np.asarray(f.width, dtype=float).tolist(),
+            self.heights[cat].tolist(), np.asarray(f.v_lon, dtype=float).tolist(),
+            np.asarray(f.v_lat, dtype=float).tolist())
+
+    def add(self, gt: Any, pf: Any) -> None:
+        t = float(gt.t)
+        self.rec.write(self.truth_topic, self.ego.TRUTH, t, self._objects(t, [str(s) for s in gt.sumo_id], gt))
+        self.rec.write(self.objects_topic, self.ego.TRUTH, t, self._objects(t, [int(i) for i in pf.track_id], pf))
+
+    def close(self) -> None:
+        self.rec.close()
+
+
 def record(
     intersection: int | str,
     density: str = "mixed",
@@ -123,11 +158,15 @@ def record(
     progress: bool = True,
     backend: str = "libsumo",
     parallel: bool | None = None,
+    mcap: str | Path | None = None,
 ) -> Recording:
     """Record ``minutes`` of traffic at an intersection; write the log to ``out`` if given.
 
     ``parallel`` (default: when the machine has two cores or more) runs SUMO in a
     child process next to perception (``testbed.twin.stream``); the frames are the same.
+    ``mcap``: also an MCAP file (``ldt twin record --mcap``) with, per frame, the ground truth on
+    ``/ldt/<rsu>/truth`` and what the RSU perceived on ``/ldt/<rsu>/objects``, both Autoware
+    ``TrackedObjects`` in the map frame stamped with the twin's time (:class:`_McapLog`).
     """
     from testbed.twin.perception import RsuPerception
     from testbed.twin.stream import WorldStream
@@ -138,6 +177,10 @@ def record(
         raise UserError(f"minutes {minutes!r}: allowed: > 0")
     if out is not None and not Path(out).parent.exists():
         raise UserError(f"output {str(out)!r}: folder {str(Path(out).parent)!r} does not exist")
+    if mcap is not None:
+        from testbed.messages.recording import check_output
+
+        mcap = check_output(mcap)
     if parallel is None:
         parallel = (os.cpu_count() or 1) >= 2
     frames = int(round(minutes * 60.0 / FRAME_PERIOD_S))
@@ -163,13 +206,17 @@ def record(
         bar = JobProgress(f"twin record: intersection {info.name} ({density})", total=frames * FRAME_PERIOD_S,
                           unit="simulated s", enabled=progress)
         bar.start()
+        mlog = _McapLog(mcap, rsu_id, (profile.rsu.x_m, profile.rsu.y_m), info.name) if mcap is not None else None
         try:
             for gt, in_area, known in stream:
                 counts[done] = in_area
                 for sid, d, parked in zip(gt.sumo_id, gt.true_direction.tolist(), gt.parked.tolist()):
                     if d != unknown and not parked:
                         truth[sid] = DIRECTIONS[d]
-                columns.add(perception.perceive(gt, known))
+                pf = perception.perceive(gt, known)
+                columns.add(pf)
+                if mlog is not None:
+                    mlog.add(gt, pf)
                 done += 1
                 if done % 200 == 0:
                     bar.update(done * FRAME_PERIOD_S)
@@ -178,6 +225,8 @@ def record(
         finally:
             bar.update(done * FRAME_PERIOD_S)
             bar.close(finished=not interrupted and done == frames)
+            if mlog is not None:
+                mlog.close()
     meta = {"intersection": info.name, "density": density, "seed": seed,
             "minutes": done * FRAME_PERIOD_S / 60.0, "rsu_id": rsu_id, "source": "ldt twin record (SUMO)"}
     twin_dir = Path(profile.source).parent
