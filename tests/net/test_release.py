@@ -1,0 +1,257 @@
+"""The compiled release path (testbed/net/fast/_release.c): the UDP relay's sends at their egress
+times on a native thread, without the GIL, with the Python model still deciding every fate.
+
+Behaviour only: order, never early, what a cancel drops, what is recorded; the one timing claim
+(a send does not wait for a thread holding the GIL) is shown by the order of events, with the
+kernel's own receive stamps."""
+
+from __future__ import annotations
+
+import ctypes
+import socket
+import struct
+import time
+
+import pytest
+
+from testbed.errors import UserError
+from testbed.net import fast
+from testbed.net.packet_log import read_packet_log
+from testbed.net.reactor import Reactor
+from testbed.net.realtime import PRESETS, RealtimeConfig, config_from_mapping
+from testbed.net.runtime import LinkRelay
+from testbed.net.sockets import ANCILLARY_BYTES, enable_rx_stamps, parse_ancillary
+from tests.net.conftest import make_profile
+from tests.waiting import wait_until
+
+release = fast.releaser_module()
+needs_compiled = pytest.mark.skipif(release is None, reason=f"compiled release path {fast.UNAVAILABLE}")
+LOCAL = ("127.0.0.1", 0)
+
+
+def stamped_sink() -> socket.socket:
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+    sink.bind(("127.0.0.1", 0))
+    enable_rx_stamps(sink)
+    sink.settimeout(2.0)
+    return sink
+
+
+def receive(sink: socket.socket, count: int) -> list[tuple[bytes, int]]:
+    """``count`` datagrams with the kernel's arrival stamps."""
+    out = []
+    for _ in range(count):
+        data, anc, _flags, _addr = sink.recvmsg(2048, ANCILLARY_BYTES)
+        out.append((data, parse_ancillary(anc, -1)[0]))
+    return out
+
+
+_PYDLL = ctypes.PyDLL(None)
+
+
+def hold_gil(seconds: float) -> int:
+    """Sleep in a C call that keeps the GIL (a PyDLL call does not release it): no Python thread
+    runs meanwhile, as behind a long zenoh callback or a gc pass. Returns a time before which the
+    GIL was held throughout (the hold's start plus its length; a stamp taken after the return could
+    come after another thread already ran)."""
+    start = time.time_ns()
+    _PYDLL.usleep(int(seconds * 1e6))
+    return start + int(seconds * 1e9)
+
+
+# ----------------------------------------------------------------------------- the native releaser
+
+
+@needs_compiled
+def test_sends_in_deadline_order_never_early_and_reports_each_send():
+    sink, out = stamped_sink(), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    r = release.Releaser(spin_ns=50_000)
+    r.start()
+    try:
+        dest = release.pack_address(*sink.getsockname())
+        base = time.time_ns() + 20_000_000
+        offsets = [9, 3, 7, 1, 5, 5, 0, 8]  # pushed out of order; two due at the same time
+        for i, off in enumerate(offsets):
+            r.push(base + off * 1_000_000, out.fileno(), dest, struct.pack("<I", i), "owner", ("item", i))
+        got = receive(sink, len(offsets))
+        done: list = []
+        wait_until(lambda: done.extend(r.drain()) or len(done) == len(offsets), 2.0, "every send reported")
+    finally:
+        r.stop()
+        sink.close()
+        out.close()
+    order = [struct.unpack("<I", d)[0] for d, _ in got]
+    # by deadline, and among equal deadlines in push order
+    assert order == sorted(range(len(offsets)), key=lambda i: (offsets[i], i))
+    for (owner, item, t_out, result), i in zip(sorted(done, key=lambda d: d[2]), order):
+        assert owner == "owner" and item == ("item", i) and result == 4
+        assert t_out >= base + offsets[i] * 1_000_000  # never before its time
+    stats = r.stats()
+    assert stats["sent"] == len(offsets) and stats["send_errors"] == 0
+
+
+@needs_compiled
+def test_sends_while_another_thread_holds_the_gil():
+    """Every datagram reaches the kernel at its time although this thread holds the GIL until after
+    the last deadline: the kernel's stamps all precede the end of the hold. Sent by reactor timers
+    (the Python path), none could leave before the hold ended."""
+    sink, out = stamped_sink(), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    r = release.Releaser(spin_ns=0)
+    r.start()
+    try:
+        dest = release.pack_address(*sink.getsockname())
+        deadlines = [time.time_ns() + (20 + 2 * i) * 1_000_000 for i in range(10)]
+        for i, d in enumerate(deadlines):
+            r.push(d, out.fileno(), dest, struct.pack("<I", i), None, i)
+        hold_start = time.time_ns()
+        hold_end = hold_gil(0.08)
+        got = receive(sink, len(deadlines))
+    finally:
+        r.stop()
+        sink.close()
+        out.close()
+    assert hold_start < deadlines[0] and hold_end > deadlines[-1]
+    stamps = [t for _, t in got]
+    assert all(d <= t < hold_end for d, t in zip(deadlines, stamps))
+
+
+def test_reactor_timers_wait_for_the_gil():
+    """The contrast: the same sends on reactor timers (the Python release path) all leave after the hold."""
+    sink, out = stamped_sink(), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    reactor = Reactor(realtime=RealtimeConfig(release="python"))
+    reactor.start()
+    try:
+        address = sink.getsockname()
+        deadlines = [time.time_ns() + (20 + 2 * i) * 1_000_000 for i in range(10)]
+        reactor.run_sync(lambda: [reactor.call_at(d, lambda i: out.sendto(struct.pack("<I", i), address), i)
+                                  for i, d in enumerate(deadlines)])
+        hold_start = time.time_ns()
+        hold_end = hold_gil(0.08)
+        got = receive(sink, len(deadlines))
+    finally:
+        reactor.close()
+        sink.close()
+        out.close()
+    assert hold_start < deadlines[0] and hold_end > deadlines[-1]
+    assert all(t >= hold_end for _, t in got)
+
+
+@needs_compiled
+def test_cancel_drops_only_the_owners_queued_datagrams():
+    sink, out = stamped_sink(), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    r = release.Releaser()
+    r.start()
+    try:
+        dest = release.pack_address(*sink.getsockname())
+        later = time.time_ns() + 10_000_000_000
+        a, b = object(), object()
+        for i in range(5):
+            r.push(later, out.fileno(), dest, b"a", a, i)
+        r.push(time.time_ns() + 5_000_000, out.fileno(), dest, b"b", b, 0)
+        assert r.cancel(a) == 5
+        assert receive(sink, 1)[0][0] == b"b"
+        wait_until(lambda: r.queued() == 1, 2.0, "b's send")  # b's send, waiting to be drained
+        assert [(owner is b, item) for owner, item, _t, _res in r.drain()] == [(True, 0)]
+        assert r.queued() == 0
+    finally:
+        r.stop()
+        sink.close()
+        out.close()
+
+
+@needs_compiled
+def test_a_failed_send_is_reported_with_its_errno():
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    r = release.Releaser()
+    r.start()
+    try:
+        # a datagram larger than UDP allows: EMSGSIZE, reported, not raised on the thread
+        r.push(time.time_ns(), out.fileno(), release.pack_address("127.0.0.1", 9), b"x" * 70_000, None, 1)
+        done: list = []
+        wait_until(lambda: done.extend(r.drain()) or done, 2.0, "the failed send reported")
+    finally:
+        r.stop()
+        out.close()
+    assert done[0][3] < 0 and r.stats()["send_errors"] == 1
+
+
+@needs_compiled
+def test_pack_address_and_bad_input_refused():
+    assert len(release.pack_address("127.0.0.1", 80)) == 16
+    assert len(release.pack_address("::1", 80)) == 28
+    with pytest.raises(ValueError):
+        release.pack_address("localhost", 80)  # names are not resolved on the send path
+    with pytest.raises(ValueError):
+        release.pack_address("127.0.0.1", 70_000)
+    r = release.Releaser()
+    with pytest.raises(TypeError):
+        r.push(0, 3, None, "text, not bytes", None, None)
+    with pytest.raises(ValueError):
+        r.push(0, -1, None, b"x", None, None)
+    with pytest.raises(ValueError):
+        release.Releaser(max_spin_share=0)
+
+
+# ----------------------------------------------------------------------------- the relay on it
+
+
+def relay_log(tmp_path, realtime: RealtimeConfig, count: int = 100):
+    sink = stamped_sink()
+    log_path = tmp_path / f"{realtime.release}.parquet"
+    with LinkRelay(make_profile(delay={"base_ms": 5.0}), udp=[(LOCAL, sink.getsockname())], log_path=log_path,
+                   realtime=realtime) as relay:
+        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for i in range(count):
+            sender.sendto(struct.pack("<I", i) + b"x" * 96, relay.udp_addresses[0])
+            time.sleep(0.0005)
+        got = receive(sink, count)
+        counters = relay.counters()
+        sender.close()
+    sink.close()
+    return read_packet_log(log_path), counters, got
+
+
+@pytest.mark.parametrize("path", ["python", "compiled"])
+def test_the_relay_logs_the_models_schedule_and_its_sends_on_either_path(tmp_path, path, no_leaks):
+    if path == "compiled" and release is None:
+        pytest.skip(f"compiled release path {fast.UNAVAILABLE}")
+    log, counters, got = relay_log(tmp_path, RealtimeConfig(release=path))
+    assert [struct.unpack("<I", d[:4])[0] for d, _ in got] == list(range(100))
+    up = log[(log.direction == "up") & (log.fate == "delivered")]
+    assert len(up) == 100
+    assert ((up.scheduled_ns - up.ingress_ns) == 5_000_000).all()  # the model decided, as before
+    assert (up.egress_ns >= up.scheduled_ns).all()  # never early
+    assert counters["up"]["delivered"]["packets"] == 100  # counted at once, not one collection later
+    assert counters["timing"]["release"] == path
+    assert counters["timing"]["mechanisms"]["compiled_release"] == ("on" if path == "compiled" else "off")
+
+
+def test_without_the_extension_the_relay_falls_back_and_says_why(tmp_path, monkeypatch, no_leaks):
+    import testbed.net.reactor as reactor_module
+
+    monkeypatch.setattr(reactor_module, "releaser_module", lambda: None)
+    monkeypatch.setattr(reactor_module, "UNAVAILABLE", "not built (test)")
+    log, counters, _got = relay_log(tmp_path, RealtimeConfig(release="compiled"), count=20)
+    assert counters["up"]["delivered"]["packets"] == 20
+    assert counters["timing"]["release"] == "python"
+    assert counters["timing"]["mechanisms"]["compiled_release"] == "refused: not built (test)"
+
+
+def test_release_is_validated_and_rt_asks_for_the_compiled_path():
+    assert PRESETS["rt"].release == "compiled" and PRESETS["off"].release == "python"
+    with pytest.raises(UserError, match="release"):
+        config_from_mapping({"base": "rt", "release": "asm"}, "x.yaml")
+    with pytest.raises(UserError, match="release"):
+        config_from_mapping({"release": 1}, "x.yaml")
+    assert config_from_mapping({"base": "rt", "release": "python"}).release == "python"
+
+
+@needs_compiled
+def test_a_stopped_reactor_leaves_no_release_thread_and_counts_its_sends():
+    reactor = Reactor(realtime=RealtimeConfig(release="compiled"))
+    reactor.start()
+    assert reactor.run_sync(lambda: reactor.releaser is not None)
+    reactor.close()
+    info = reactor.timing_info()
+    assert reactor.releaser is None and info["release"] == "compiled" and info["release_thread"]["sent"] == 0
