@@ -57,6 +57,9 @@ from testbed.runs.plan import Plan
 
 #: the samples the queue holds at most: beyond, a sample is dropped and counted (a sink too slow)
 QUEUE_MAX = 10_000
+#: after the stop: samples are taken until none came for DRAIN_QUIET_S, at most DRAIN_MAX_S (the
+#: node's stop budget is 4 s before the orchestrator's SIGTERM)
+DRAIN_QUIET_S, DRAIN_MAX_S = 0.3, 1.5
 
 
 class Tap:
@@ -256,11 +259,20 @@ def main(ctx: NodeContext, sink_specs: Sequence[str]) -> None:
             sessions.append(s)
             handles += [s.declare_subscriber(key, handler(kind, arg)) for key, kind, arg in subs]
         ctx.emit("ready", sinks=[k for k, _ in specs])
-        while not ctx.stop.is_set() or not samples.empty():
+        while not ctx.stop.is_set():
             try:
                 item = samples.get(timeout=0.2)
             except queue.Empty:
                 continue
+            _dispatch(tap, *item)
+        # told to stop last (the orchestrator stops in reverse start order): what the others sent
+        # as they stopped is still on its way; take it until the bus is quiet for DRAIN_QUIET_S
+        end = time.monotonic() + DRAIN_MAX_S
+        while time.monotonic() < end:
+            try:
+                item = samples.get(timeout=DRAIN_QUIET_S)
+            except queue.Empty:
+                break
             _dispatch(tap, *item)
     finally:
         for h in handles:
