@@ -135,7 +135,7 @@ class JobProgress:
             self._bar.start()
             self._task = self._bar.add_task(self._label(), total=self.total)
             return
-        self._write(self.line())
+        self._write(self.line(), status=True)
         if self._ticker and self.every_s > 0:
             self._thread = threading.Thread(target=self._run_ticker, name="ldt-progress", daemon=True)
             self._thread.start()
@@ -175,7 +175,8 @@ class JobProgress:
             self._bar.update(self._task, completed=self.done, description=self._label())
 
     def note(self, text: str) -> None:
-        """A line above the bar (or among the plain lines)."""
+        """A line above the bar (or among the plain lines). A note does not stand in for the status
+        line: a job that notes every row still shows its share and estimate every ``every_s``."""
         if not self.enabled:
             return
         if self._bar is not None:
@@ -193,7 +194,7 @@ class JobProgress:
         """Write the plain line if ``every_s`` passed since the last one (what the timer thread calls)."""
         if not self.enabled or self.tty or self.clock() - self._last_line < self.every_s:
             return False
-        self._write(self.line())
+        self._write(self.line(), status=True)
         return True
 
     def _label(self) -> str:
@@ -203,8 +204,9 @@ class JobProgress:
         while not self._stop.wait(min(1.0, self.every_s)):
             self.tick()
 
-    def _write(self, text: str) -> None:
-        self._last_line = self.clock()
+    def _write(self, text: str, status: bool = False) -> None:
+        if status:
+            self._last_line = self.clock()
         try:
             self.stream.write(f"{self.prefix}{text}\n")
             self.stream.flush()

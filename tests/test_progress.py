@@ -77,3 +77,18 @@ def test_the_timer_thread_writes_while_a_step_advances_nothing() -> None:
     with JobProgress("link bench", total=2, stream=Stream(), every_s=0.05):
         assert wrote.wait(5.0)  # a second line came with no advance()
     assert out.getvalue().splitlines()[-1].startswith("ldt: link bench: done, 0/2")
+
+
+def test_notes_do_not_hold_back_the_status_line() -> None:
+    """A job that notes a line per row (``ldt node bench``: one every 2 s) still shows its share and
+    estimate every period: a note is no status line (it used to reset the period, so the share and
+    the time left never showed between the first line and the last)."""
+    clock, out = Clock(), io.StringIO()
+    with JobProgress("node bench", total=10, stream=out, tty=False, every_s=10.0, clock=clock, ticker=False) as p:
+        for _ in range(5):
+            clock.t += 2
+            p.advance(1)
+            p.note("a row")
+        assert p.tick()
+    lines = out.getvalue().splitlines()
+    assert lines[-2] == "ldt: node bench: 5/10 (50 %), 0:10 elapsed, about 0:10 left"

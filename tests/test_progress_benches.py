@@ -197,3 +197,19 @@ def test_agents_dataset_reports_every_part_of_its_work():
     assert sum(a for a, _ in parts) == dataset_steps(2) == 5
     assert [s for _, s in parts] == ["reading log 2 of 2", "fit checks", "transitions of log 1 of 2",
                                      "transitions of log 2 of 2", ""]
+
+
+def test_node_bench_plan_counts_every_row_and_session():
+    """``ldt node bench``'s weights: every CAV session of each security mode, every CP row (and the
+    warm rows at the first CAV count), every download row by its CAV count, the raw transfer once."""
+    from testbed.nodes.bench import PLAN_S, download_s, planned_s
+
+    plan = planned_s((1, 5), (1, 25), 2.0, (1, 5), ("tcp", "quic", "direct", "raw"), ("on", "off"), 200.0)
+    assert plan["sessions"] == pytest.approx(5 * 2 * PLAN_S["session"])
+    assert plan["cp"] == pytest.approx(8 * (2.0 + PLAN_S["cp_row_extra"]) + 2 * (2.0 + PLAN_S["cp_row_extra"]))
+    assert plan["downloads"] == pytest.approx(3 * 2 * (download_s(1) + download_s(5)) + PLAN_S["raw"])
+    assert plan["end"] == pytest.approx(PLAN_S["end"] + 10 * PLAN_S["end_per_cp_row"])
+    assert plan["total"] == pytest.approx(sum(v for k, v in plan.items() if k != "total"))
+    # no warm rows, one mode, no raw transfer
+    lean = planned_s((1,), (1,), 1.0, (1,), ("direct",), ("off",), None)
+    assert lean["cp"] == pytest.approx(1.0 + PLAN_S["cp_row_extra"]) and lean["downloads"] == download_s(1)

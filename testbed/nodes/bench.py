@@ -125,6 +125,39 @@ CAV_PROCESS = "bench-cavs"  # the bench's CAV sessions, one CAV process on the c
 BENCH_RANGE_M = 60.0  # the plausibility range the CAVs check: objects_message puts objects within 30 m a side
 CREDENTIALS_VALID_S = 6 * 3600.0  # the bench's CA and CP certificates (a 20-CAV bench takes minutes)
 
+#: Seconds the bench's parts take on a busy 2-core host (``--cavs 1,5 --objects 1,25 --seconds 2
+#: --downloads 1,5``, both security modes, at load 4-8: 68 s in all, 24 s of it the start): the start
+#: (keys, the paper-size bundle, the links and RSU processes), each CAV session opened through its
+#: lossy Wi-Fi link, what a CP row adds to its own seconds, a download row (n downloads at once) and
+#: the end (stopping, reading the packet logs). They weigh the progress display's steps
+#: (``planned_s``), so its estimate holds from the first row on; only the shares matter.
+PLAN_S = {"start": 20.0, "session": 0.9, "cp_row_extra": 0.3, "download": 0.4, "download_per_cav": 0.5,
+          "raw": 0.5, "end": 1.0, "end_per_cp_row": 0.1}
+
+
+def planned_s(cav_counts, object_counts, seconds: float, download_counts, transports, security,
+              warm_probe_hz: float | None) -> dict[str, float]:
+    """The expected seconds of each kind of the bench's parts, in all (``PLAN_S``): ``start``,
+    ``sessions``, ``cp``, ``downloads``, ``end`` and ``total``, as ``run_bench`` reports them."""
+    modes = len(security)
+    cp_rows = len(cav_counts) * len(object_counts) * modes
+    warm_rows = modes if warm_probe_hz else 0
+    dl = [t for t in transports if t != "raw"]
+    out = {"start": PLAN_S["start"],
+           "sessions": PLAN_S["session"] * max(cav_counts) * modes,
+           "cp": cp_rows * (seconds + PLAN_S["cp_row_extra"])
+           + warm_rows * (min(seconds, 3.0) + PLAN_S["cp_row_extra"]),
+           "downloads": len(dl) * modes * sum(download_s(n) for n in download_counts)
+           + (PLAN_S["raw"] if "raw" in transports else 0.0),
+           "end": PLAN_S["end"] + PLAN_S["end_per_cp_row"] * (cp_rows + warm_rows)}
+    out["total"] = sum(out.values())
+    return out
+
+
+def download_s(n: int) -> float:
+    """The expected seconds of a download row of ``n`` CAVs downloading at once."""
+    return PLAN_S["download"] + PLAN_S["download_per_cav"] * n
+
 
 def paper_size_bundle(directory: Path, private_key, hidden: int = 1700) -> Path:
     """An untrained agent of the paper's size (11-13 MB), saved and signed as a real bundle."""
@@ -462,15 +495,28 @@ class _Side:
 def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds: float = 5.0,
               download_counts=(1, 5, 10, 20), transports=("tcp", "quic", "direct", "raw"), wifi: str = "wifi-5ghz",
               mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6, warm_probe_hz: float | None = 200.0,
-              security: tuple[str, ...] = SECURITY_MODES, progress=None) -> dict[str, Any]:
-    """The bench (module doc); ``security``: the modes each case runs in, interleaved (``SECURITY_MODES``)."""
-    from testbed.nodes.download import Downloader
-    from testbed.nodes.transport import ZenohTransport
+              security: tuple[str, ...] = SECURITY_MODES, progress: bool = False) -> dict[str, Any]:
+    """The bench (module doc); ``security``: the modes each case runs in, interleaved (``SECURITY_MODES``);
+    ``progress``: on stderr, the share done and the time left (``testbed.progress``, weighed by
+    ``planned_s``), and a line per row."""
+    from testbed.progress import JobProgress
 
     if not security or set(security) - set(SECURITY_MODES) or len(set(security)) != len(security):
         raise ValueError(f"security {security!r}: one or both of {SECURITY_MODES}")
+    with JobProgress("node bench", total=planned_s(cav_counts, object_counts, seconds, download_counts, transports,
+                                                   security, warm_probe_hz)["total"],
+                     enabled=progress, count=False, step="start") as bar:
+        return _run_bench(cav_counts, object_counts, seconds, download_counts, transports, wifi, mmwave,
+                          chunk_kib, depth, warm_probe_hz, security, bar)
+
+
+def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, wifi, mmwave, chunk_kib, depth,
+               warm_probe_hz, security, bar) -> dict[str, Any]:
+    from testbed.nodes.download import Downloader
+    from testbed.nodes.transport import ZenohTransport
+
     sys.setswitchinterval(0.0005)
-    say = progress or (lambda s: None)
+    say = bar.note
     nmax = max(max(cav_counts), max(download_counts) if download_counts else 0)
     result: dict[str, Any] = {"cp": [], "cp_warm": [], "downloads": [], "wifi": wifi, "mmwave": mmwave,
                               "seconds": seconds, "warm_probe_hz": warm_probe_hz, "security": list(security)}
@@ -510,6 +556,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             for side in sides:
                 side.rsu = RsuProcess(tmp, store_dir, chunk_kib, side.listen(), side.mode, side.sec.rsu_args)
             say(f"links up: {len(links)} relays; RSU up (security {', '.join(security)}); bundle {size / 1e6:.2f} MB")
+            bar.advance(PLAN_S["start"], step="CP")
             # ---- CP
             for side in sides:
                 with _as(side.sec.cav_identity):
@@ -576,10 +623,13 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                         s = open_cav(side, len(side.cav_sessions))
                         side.cav_sessions.append(s)
                         sessions.append(s)
+                        bar.advance(PLAN_S["session"])
                 time.sleep(0.5)
                 for k in object_counts:
                     for mode in interleave(security, case):
+                        bar.update(step=f"CP {n} CAVs x {k} objects, security {mode}")
                         row = cp_row(by_mode[mode], n, k, CP_RATE_HZ, seconds)
+                        bar.advance(seconds + PLAN_S["cp_row_extra"])
                         result["cp"].append(row)
                         say(f"CP {n} CAVs x {k} objects, security {mode}: p50 {row['latency_p50_ms']:.2f} ms, "
                             f"PDR {row['pdr_mean']:.3f}")
@@ -589,6 +639,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                     # difference to the 10 Hz row is what waking idle CPUs costs on the host
                     for mode in interleave(security, case):
                         row = cp_row(by_mode[mode], n, object_counts[0], warm_probe_hz, min(seconds, 3.0))
+                        bar.advance(min(seconds, 3.0) + PLAN_S["cp_row_extra"])
                         result["cp_warm"].append(row)
                         say(f"CP {n} CAVs at {warm_probe_hz:g} Hz, security {mode}: p50 {row['latency_p50_ms']:.2f} ms")
                     case += 1
@@ -646,9 +697,11 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                                                       security=None, loaded_mean_ms=None,
                                                       rate_mbps_mean=size * 8 / (ms * 1e3), retries=0))
                     say(f"raw TCP through the relay: {ms:.1f} ms (expected {expected_ms:.1f})")
+                    bar.advance(PLAN_S["raw"])
                     continue
                 for n in download_counts:
                     for mode in interleave(security, case):
+                        bar.update(step=f"download {transport} x {n}, security {mode}")
                         side = by_mode[mode]
                         dl_sessions = []
                         with _as(side.sec.cav_identity):
@@ -682,10 +735,12 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
                                      retries=int(sum(r.retries for r in results if r is not None)), failed=reasons,
                                      metadata_mean_ms=float(np.mean(chosen)) if chosen else None)
                         result["downloads"].append(row)
+                        bar.advance(download_s(n))
                         say(f"download {transport} x {n}, security {mode}: mean {row['mean_ms']} ms "
                             f"(expected {expected_ms:.1f}){' failed: ' + ', '.join(reasons) if reasons else ''}")
                     case += 1
         finally:
+            bar.update(step="stopping; link delays from the packet logs")
             for s in sessions:
                 s.close()
             for side in sides:
@@ -710,6 +765,7 @@ def run_bench(cav_counts=(1, 5, 10, 20), object_counts=(1, 10, 25, 50), seconds:
             a = np.concatenate(added)
             row["added_p50_ms"] = _pct(a, 50)
             row["added_matched"] = int(len(a))
+    bar.update(bar.total, step="")
     return result
 
 
