@@ -479,6 +479,15 @@ class NetworkLayout:
     outgoing: list[str]
     #: incoming edge -> the outgoing edge of the same arm (the other side of the road)
     arm_pair: dict[str, str]
+    #: incoming edge -> the edges before it along its arm, outermost first; outgoing edge -> the edges
+    #: after it (an imported map's arm may be several edges: a change of speed limit or lanes splits it);
+    #: empty for the shipped twins, whose arms are one edge each
+    upstream: dict[str, list[str]] = field(default_factory=dict)
+    downstream: dict[str, list[str]] = field(default_factory=dict)
+
+    def route_edges(self, incoming: str, outgoing: str) -> list[str]:
+        """The whole route of a movement: from the arm's outer end through the junction to the exit's."""
+        return [*self.upstream.get(incoming, []), incoming, outgoing, *self.downstream.get(outgoing, [])]
 
 
 def read_layout(net_path: str | Path) -> NetworkLayout:
@@ -502,7 +511,29 @@ def read_layout(net_path: str | Path) -> NetworkLayout:
             if e_out.getToNode() == e_in.getFromNode():
                 arm_pair[e_in.getID()] = e_out.getID()
     lengths = {e.getID(): e.getLength() for e in net.getEdges()}
-    return NetworkLayout(movements, lengths, incoming, outgoing, arm_pair)
+    upstream = {e.getID(): _along_arm(e, upstream=True) for e in centre.getIncoming()}
+    downstream = {e.getID(): _along_arm(e, upstream=False) for e in centre.getOutgoing()}
+    return NetworkLayout(movements, lengths, incoming, outgoing, arm_pair,
+                         {k: v for k, v in upstream.items() if v}, {k: v for k, v in downstream.items() if v})
+
+
+def _along_arm(edge: Any, upstream: bool, limit: int = 50) -> list[str]:
+    """The edges that continue ``edge`` away from the junction while the road goes on unbranched (one
+    connected edge that is not the U-turn back), outermost first for ``upstream``."""
+    out: list[str] = []
+    seen = {edge.getID()}
+    current = edge
+    while len(out) < limit:
+        if upstream:
+            nxt = [e for e in current.getIncoming() if e.getFromNode() != current.getToNode()]
+        else:
+            nxt = [e for e in current.getOutgoing() if e.getToNode() != current.getFromNode()]
+        if len(nxt) != 1 or nxt[0].getID() in seen:
+            break
+        current = nxt[0]
+        seen.add(current.getID())
+        out.append(current.getID())
+    return out[::-1] if upstream else out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -647,10 +678,10 @@ def generate_demand(spec: TrafficSpec, layout: NetworkLayout, density: str, seed
     classes = _pick(rng, spec.vehicle_mix, len(vt))
     styles = _pick(rng, {k: d.share for k, d in spec.drivers.items()}, len(vt))
     n_vehicles = _routed(rng, spec, vt, "veh", [f"{c}.{s}" for c, s in zip(classes, styles)], events,
-                         movement_of, route_of, routes, approach_p)
+                         movement_of, route_of, routes, approach_p, layout)
     ct = schedule("cyclists_per_h")
     n_cyclists = _routed(rng, spec, ct, "bike", ["bicycle"] * len(ct), events, movement_of, route_of,
-                         routes, approach_p)
+                         routes, approach_p, layout)
 
     # pedestrians: from a sidewalk near the junction on one arm to a sidewalk on another (or across the same arm)
     pt = schedule("pedestrians_per_h")
@@ -708,7 +739,7 @@ def _road_lane(layout: NetworkLayout, edge: str) -> int:
     return 1
 
 
-def _routed(rng, spec, times, prefix, vtypes, events, movement_of, route_of, routes, approach_p) -> int:
+def _routed(rng, spec, times, prefix, vtypes, events, movement_of, route_of, routes, approach_p, layout) -> int:
     """Vehicles (or cyclists) departing at ``times``: approach by share, movement by the approach's turns."""
     n = len(times)
     edges = _pick(rng, approach_p, n)
@@ -728,5 +759,6 @@ def _routed(rng, spec, times, prefix, vtypes, events, movement_of, route_of, rou
         route_of[vid] = (m.incoming, m.outgoing)
         events.append((float(times[i]), 0, f'    <vehicle id="{vid}" type="{vtypes[i]}" depart="{times[i]:.1f}" '
                                             f'departLane="best" departSpeed="desired">'
-                                            f'<route edges="{m.incoming} {m.outgoing}"/></vehicle>'))
+                                            f'<route edges="{" ".join(layout.route_edges(m.incoming, m.outgoing))}"/>'
+                                            f'</vehicle>'))
     return n
