@@ -213,3 +213,45 @@ def test_node_bench_plan_counts_every_row_and_session():
     # no warm rows, one mode, no raw transfer
     lean = planned_s((1,), (1,), 1.0, (1,), ("direct",), ("off",), None)
     assert lean["cp"] == pytest.approx(1.0 + PLAN_S["cp_row_extra"]) and lean["downloads"] == download_s(1)
+
+
+class _FakeWorld:
+    """What measure_flow reads of a SumoWorld: frames of one car passing, then gone."""
+
+    step_s = 0.1
+
+    def __init__(self, *_a, **_k) -> None:
+        self.t = 0.0
+        self.sumo = SimpleNamespace(simulation=SimpleNamespace(getStartingTeleportNumber=lambda: 0,
+                                                               getPendingVehicles=lambda: ()))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def step(self):
+        self.t += self.step_s
+        here = self.t < 2.0
+        return SimpleNamespace(t=self.t, sumo_id=["veh.1"] if here else [], v=np.array([5.0] if here else []))
+
+    def objects_in_area(self, frame) -> int:
+        return len(frame.sumo_id)
+
+
+def test_twin_flow_reports_its_simulated_minutes(monkeypatch, capsys):
+    """``python3 -m testbed.twin.flow``: a second of simulated time at a time, and the rest at the
+    end, so the display counts exactly the minutes asked for, over every density and seed."""
+    from testbed.twin import flow
+
+    monkeypatch.setattr(flow, "SumoWorld", _FakeWorld)
+    reported: list[float] = []
+    res = flow.measure_flow(1, "low", 1, 0.0575, reported.append)  # 34.5 -> 34 frames: 3 seconds and 4 frames
+    assert len(reported) == 4 and sum(reported) == pytest.approx(34 / 600)
+    assert res["demand_per_h"] > 0
+    assert flow.main(["--intersection", "1", "--density", "low", "high", "--seed", "1", "--minutes", "0.05"]) == 0
+    out, err = capsys.readouterr()
+    assert len(out.splitlines()) == 2
+    assert err.splitlines()[0].startswith("ldt: twin flow: low density, seed 1: 0/0.1 simulated min (0 %)")
+    assert err.splitlines()[-1].startswith("ldt: twin flow: done, 0.1/0.1 simulated min in ")

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -38,10 +39,15 @@ from testbed.twin.world import SumoWorld, density_class
 
 STOP_SPEED_MPS = 0.1
 ROAD_USER_PREFIXES = ("veh.", "bike.")
+#: frames between two reports to ``advance`` (one simulated second)
+ADVANCE_EVERY = 10
 
 
-def measure_flow(intersection: int | str, density: str, seed: int, minutes: float) -> dict[str, Any]:
-    """The flow figures of one run (see the module docstring); deterministic in ``seed``."""
+def measure_flow(intersection: int | str, density: str, seed: int, minutes: float,
+                 advance: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """The flow figures of one run (see the module docstring); deterministic in ``seed``.
+    ``advance(minutes)``: the simulated minutes done since the last call, every ``ADVANCE_EVERY``
+    frames and at the end, ``minutes`` in all (a progress display's units)."""
     steps = int(round(minutes * 600))
     classes = {"low": 0, "middle": 0, "high": 0}
     stopped_since: dict[str, float] = {}
@@ -54,7 +60,9 @@ def measure_flow(intersection: int | str, density: str, seed: int, minutes: floa
     teleports = 0
     with SumoWorld(intersection, density, seed=seed, end_s=minutes * 60 + 1) as world:
         api = world.sumo  # the teleports and the insertion backlog are not in the frames
-        for _ in range(steps):
+        for n in range(steps):
+            if advance is not None and n and n % ADVANCE_EVERY == 0:
+                advance(ADVANCE_EVERY / 600)
             frame = world.step()
             teleports += int(api.simulation.getStartingTeleportNumber())  # this step's
             classes[density_class(world.objects_in_area(frame))] += 1
@@ -75,6 +83,8 @@ def measure_flow(intersection: int | str, density: str, seed: int, minutes: floa
             seen |= now
             in_network.append(len(now))
             previous = now
+        if advance is not None and steps:
+            advance((steps - ADVANCE_EVERY * ((steps - 1) // ADVANCE_EVERY)) / 600)
         t_end = steps * world.step_s
         for sid, t0 in stopped_since.items():
             longest[sid] = max(longest.get(sid, 0.0), t_end - t0)
@@ -108,11 +118,17 @@ def main(argv: list[str] | None = None) -> int:
                         choices=("low", "middle", "high", "mixed"))
     parser.add_argument("--seed", type=int, nargs="+", default=[1])
     parser.add_argument("--minutes", type=float, default=30.0)
+    parser.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     args = parser.parse_args(argv)
     twin = args_twin(args)
-    for density in args.density:
-        for seed in args.seed:
-            print(json.dumps(measure_flow(twin, density, seed, args.minutes)), flush=True)
+    from testbed.progress import JobProgress
+
+    runs = [(d, s) for d in args.density for s in args.seed]
+    with JobProgress("twin flow", total=len(runs) * args.minutes, unit="simulated min",
+                     enabled=not args.no_progress, step=f"{runs[0][0]} density, seed {runs[0][1]}") as bar:
+        for density, seed in runs:
+            bar.update(step=f"{density} density, seed {seed}")
+            print(json.dumps(measure_flow(twin, density, seed, args.minutes, bar.advance)), flush=True)
     return 0
 
 
