@@ -7,10 +7,9 @@ who wants the link emulator does not download torch and SUMO:
 - ``twin``: the SUMO twin (``ldt twin record|show|bench``);
 - ``agents``: the local driving agents (``ldt agents ...``): torch, bundles, and the twin;
 - ``run``: whole runs (``ldt run``, ``ldt node``, ``ldt experiment``): zenoh, TUF, and the agents;
+- ``cluster``: Ray, for ``--executor ray`` of the experiment matrix and the sweeps (``testbed.executors``
+  asks for it when that option is given, not on the command's parser: the local executor needs none);
 - ``all``: every one of them; ``dev``: the tests' tools (and d3rlpy, the baseline of ``ldt agents bench``).
-
-There is no ``cluster`` extra: nothing in the testbed runs on a cluster yet, and an extra that
-installs nothing would promise what is not there.
 
 A command module declares its extra on its parser (``set_defaults(extra="twin")``); the CLI asks
 :func:`require` before the handler runs, so a missing part is one line naming what to install, before
@@ -38,6 +37,7 @@ EXTRAS: dict[str, tuple[tuple[str, str], ...]] = {
     "twin": _TWIN,
     "agents": _AGENTS,
     "run": _RUN,
+    "cluster": (("ray", "ray"),),
     "dev": (("d3rlpy", "d3rlpy"),),
 }
 

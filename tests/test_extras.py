@@ -55,9 +55,9 @@ def test_the_checked_modules_are_the_extras_of_pyproject() -> None:
             assert dists <= _resolved("dev")
         else:
             assert dists == _resolved(extra), extra
-    assert _resolved("all") == _resolved("twin") | _resolved("agents") | _resolved("run")
+    assert _resolved("all") == _resolved("twin") | _resolved("agents") | _resolved("run") | _resolved("cluster")
     assert "torch==2.13.0" in PYPROJECT["optional-dependencies"]["agents"]  # the CPU build on this disk
-    assert "cluster" not in PYPROJECT["optional-dependencies"]  # nothing uses a cluster: no empty promise
+    assert _resolved("cluster") == {"ray"}  # --executor ray (testbed/executors.py)
     assert 'pip install --quiet -e ".[all,dev]"' in (ROOT / "install.sh").read_text(encoding="utf-8")
 
 

@@ -31,6 +31,14 @@ skips what is there. ``OUT/results.csv`` and ``.parquet`` hold every row,
 planner with 95 % bootstrap intervals, ``OUT/fig-route-<n>.png`` the box plots
 (the paper's Figs. 8 and 9). A networked test's run folder stays in ``OUT/runs/<test>``; a test
 whose run failed is logged in ``OUT/cells/<cell>.failed.jsonl`` and run again by the next call.
+
+Where the tests run (``testbed.executors``): here (the default: ``--workers`` processes or threads), or
+on Ray (``--executor ray [--address ADDR]``): one Ray task per fast cell (1 CPU) or per networked test
+(``cpus_per_test``, default ``NETWORKED_TEST_CPUS``: the cores of its processes). A Ray task may run on
+another host, so it works in a scratch folder of its own and returns its rows (and, for a networked
+test, its run folder, unless ``--storage`` names a folder every host shares); this process writes them
+into the same ``cells/*.jsonl``, keyed by (agent, training seed, run), so a matrix started with one
+executor is finished with the other and a task run twice (a retried one) counts once.
 """
 
 from __future__ import annotations
@@ -38,9 +46,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
+import tempfile
 import threading
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -54,6 +64,7 @@ from testbed.drive import stats as ST
 from testbed.drive.figures import paper_table
 from testbed.drive.protocol import AGENTS, DENSITIES, MODES, ROUTES
 from testbed.errors import UserError
+from testbed.executors import EXECUTORS, Task, make_executor, pack_folder, unpack_folder
 from testbed.interrupts import StopSignals
 from testbed.progress import JobProgress
 
@@ -71,6 +82,10 @@ KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "tra
                "collisions", "near_misses", "completed", "timed_out", "inference_ms_mean", "inference_ms_max")
 #: the conventional planner's ``train_seed`` (it has none; one entry, paired with every seed of a local agent)
 CONVENTIONAL_SEED = -1
+#: the CPUs a networked test reserves on Ray: one per process of its run (the world, the RSU, the CAV, the
+#: four links' relays), so tests side by side never share a core one of them needs for real time; a node with
+#: fewer runs one test at a time, all of it (the local executor's default, ``--workers 1``)
+NETWORKED_TEST_CPUS = 7
 
 
 def twin_variant_profile(route: int, variant: str) -> Path | None:
@@ -223,6 +238,11 @@ def _test_name(route: int, density: str, agent: str, run: int) -> str:
     return f"{_cell_name(route, density)}-{agent}-{run}"
 
 
+def _row_key(row: dict) -> tuple[str, int, int]:
+    """What makes a row one test: (agent, training seed, run)."""
+    return row["agent"], int(row.get("train_seed", CONVENTIONAL_SEED)), int(row["run"])
+
+
 def _done(path: Path) -> set[tuple[str, int, int]]:
     """(agent, training seed, run) of every finished row of a cell's file."""
     out = set()
@@ -232,8 +252,28 @@ def _done(path: Path) -> set[tuple[str, int, int]]:
                 row = json.loads(line)
             except ValueError:
                 continue  # a line cut by an interrupt
-            out.add((row["agent"], int(row.get("train_seed", CONVENTIONAL_SEED)), int(row["run"])))
+            out.add(_row_key(row))
     return out
+
+
+def _append_rows(path: Path, rows: Sequence[dict]) -> int:
+    """Append to a cell's file the rows whose test is not in it yet (a test run twice, by a retried Ray task
+    or two executors, counts once); each flushed to disk. Returns how many were new."""
+    with _APPEND:
+        done = _done(path)
+        new = []
+        for row in rows:
+            if _row_key(row) not in done:
+                done.add(_row_key(row))
+                new.append(row)
+        if not new:
+            return 0
+        cut = path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n")
+        with open(path, "a", encoding="utf-8") as fh:
+            fh.write(("\n" if cut else "") + "".join(json.dumps(r, default=json_default) + "\n" for r in new))
+            fh.flush()
+            os.fsync(fh.fileno())
+    return len(new)
 
 
 def cell_starts(env, runs: int, path: Path | None = None) -> P.DistinctStarts:
@@ -272,17 +312,22 @@ def _cancelled() -> bool:
     return _CANCEL is not None and _CANCEL.is_set()
 
 
-def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
+def run_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: bool = True) -> int:
     """One (route, density) cell in this process: every agent x run not yet in the cell's file.
 
     Stops between tests once the parent's cancel event is set (Ctrl-C): SUMO is closed and its
-    temporary folder removed on the way out, the finished rows are on disk."""
+    temporary folder removed on the way out, the finished rows are on disk. ``init``: set this
+    process up as a local pool's worker (``sweep.worker_init``: its signals too); a Ray worker
+    keeps Ray's own signal handling (``sweep.worker_threads`` only)."""
     from testbed.rl.baseline import ConventionalPlanner
     from testbed.rl.bundle import load_bundle
     from testbed.rl.env import LocalDrivingEnv
-    from testbed.rl.sweep import worker_init
+    from testbed.rl.sweep import worker_init, worker_threads
 
-    worker_init()
+    if init:
+        worker_init()
+    else:
+        worker_threads()
     spec = MatrixSpec.from_dict(spec_dict)
     path = Path(out_dir) / "cells" / f"{_cell_name(route, density)}.jsonl"
     done = _done(path)
@@ -338,6 +383,52 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str) -> int:
     return n
 
 
+def remote_cell(route: int, density: str, spec_dict: dict, seed: dict[str, str | None]) -> dict[str, Any]:
+    """A fast cell as a Ray task, on any host: ``run_cell`` in a scratch folder of its own, seeded with the
+    driver's rows and starts of the cell (``_cell_seed``: only the missing tests run, from the same starts);
+    returns the rows it added and the starts. Ray's cancel (a KeyboardInterrupt here) ends it after SUMO
+    closed; the scratch folder goes either way. The folder's name holds this worker's process id."""
+    name = _cell_name(route, density)
+    with tempfile.TemporaryDirectory(prefix=f"ldt-task-{os.getpid()}-") as tmp:
+        cells = Path(tmp) / "cells"
+        cells.mkdir()
+        if seed.get("rows"):
+            (cells / f"{name}.jsonl").write_text(seed["rows"], encoding="utf-8")
+        if seed.get("starts"):
+            (cells / f"{name}.starts.json").write_text(seed["starts"], encoding="utf-8")
+        before = _done(cells / f"{name}.jsonl")
+        run_cell(route, density, spec_dict, tmp, init=False)
+        rows = []
+        for line in (cells / f"{name}.jsonl").read_text(encoding="utf-8").splitlines():
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            if _row_key(row) not in before:
+                rows.append(row)
+        starts = cells / f"{name}.starts.json"
+        return {"rows": rows, "starts": starts.read_text(encoding="utf-8") if starts.is_file() else None}
+
+
+def _cell_seed(out: Path, route: int, density: str) -> dict[str, str | None]:
+    """What a remote cell needs of the driver's files: the cell's rows so far and its saved starts."""
+    name = _cell_name(route, density)
+    rows, starts = out / "cells" / f"{name}.jsonl", out / "cells" / f"{name}.starts.json"
+    return {"rows": rows.read_text(encoding="utf-8") if rows.is_file() else None,
+            "starts": starts.read_text(encoding="utf-8") if starts.is_file() else None}
+
+
+def _land_cell(out: Path, route: int, density: str, value: dict[str, Any]) -> None:
+    """A remote cell's result into the driver's files: its starts (once) and its new rows."""
+    name = _cell_name(route, density)
+    starts = out / "cells" / f"{name}.starts.json"
+    if value.get("starts") and not starts.is_file():
+        tmp = starts.with_suffix(".tmp")
+        tmp.write_text(value["starts"], encoding="utf-8")
+        tmp.replace(starts)
+    _append_rows(out / "cells" / f"{name}.jsonl", value["rows"])
+
+
 def _cell_files(cells_dir: Path) -> list[Path]:
     """The cells' result files (not their ``.failed.jsonl`` logs)."""
     return sorted(p for p in cells_dir.glob("*.jsonl") if not p.name.endswith(".failed.jsonl"))
@@ -348,12 +439,32 @@ def _count_rows(cells_dir: Path) -> int:
 
 
 def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None,
-               progress: bool = True) -> pd.DataFrame:
-    """Run every test of ``spec`` not in ``out_dir`` yet; write results, summary and figures."""
+               progress: bool = True, executor: str = "local", address: str | None = None,
+               storage: str | Path | None = None, cpus_per_test: float | None = None) -> pd.DataFrame:
+    """Run every test of ``spec`` not in ``out_dir`` yet; write results, summary and figures.
+
+    ``executor``: "local" (``workers`` side by side here) or "ray" (``address``: a Ray cluster; None: a
+    local Ray instance); Ray only: ``storage``, a folder every host shares where networked run folders stay
+    (None: they come back into ``OUT/runs``), and ``cpus_per_test``, what a networked test reserves."""
+    if executor not in EXECUTORS:
+        raise UserError(f"--executor {executor!r}: allowed: {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        if workers is not None:
+            raise UserError("--workers applies to the local executor; on Ray the CPUs a test declares decide "
+                            "what runs side by side (networked: --cpus-per-test)")
+        if storage is not None and spec.mode != "networked":
+            raise UserError("--storage applies to the networked mode (the fast mode keeps no run folders)")
+        if cpus_per_test is not None and (spec.mode != "networked" or not 0 < cpus_per_test <= 256):
+            raise UserError(f"--cpus-per-test {cpus_per_test}: a networked test's CPUs, 0-256")
+    elif address is not None or storage is not None or cpus_per_test is not None:
+        raise UserError("--address, --storage and --cpus-per-test apply to --executor ray only")
     if workers is None:
         workers = 2 if spec.mode == "fast" else 1
     if not 1 <= workers <= 8:
         raise UserError(f"--workers {workers}: allowed 1-8")
+    if storage is not None:
+        storage = Path(storage).resolve()
+        storage.mkdir(parents=True, exist_ok=True)
     if spec.mode == "networked":
         from testbed.drive.networked import load_base
 
@@ -378,11 +489,15 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
     total = spec.n_tests * _units(bundles, spec) // len(spec.agents)
     bar = MatrixProgress(f"{spec.experiment.upper()} matrix ({spec.mode} mode)", total,
                          before=_count_rows(out / "cells"), enabled=progress)
+    meta["executor"] = {"kind": executor, "address": address, "storage": None if storage is None else str(storage)}
+    meta_path.write_text(json.dumps(meta, indent=1), encoding="utf-8")
+    where = {"kind": executor, "address": address}
     with bar, StopSignals(signal.SIGINT):  # Ctrl-C stops the matrix, even started with SIGINT ignored
         if spec.mode == "networked":
-            failed = _run_networked(spec, out, workers, bar.report if progress else None)
+            failed = _run_networked(spec, out, workers, bar.report if progress else None, **where,
+                                    storage=storage, cpus_per_test=cpus_per_test)
         else:
-            failed = _run_fast(spec, out, workers, bar.report if progress else None)
+            failed = _run_fast(spec, out, workers, bar.report if progress else None, **where)
     df = load_results(out)
     df.to_csv(out / "results.csv", index=False)
     df.to_parquet(out / "results.parquet", index=False)
@@ -436,85 +551,135 @@ def _units(bundles: dict, spec: MatrixSpec) -> int:
     return sum(len(bundles.get(a) or [None]) for a in spec.agents)
 
 
-def _run_fast(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
+def _run_fast(spec: MatrixSpec, out: Path, workers: int, update, kind: str = "local",
+              address: str | None = None) -> list[str]:
+    """One task per cell. Local: ``workers`` processes writing the cells' files themselves; on a stop, each
+    ends after its current test (the cancel event). Ray: ``remote_cell`` tasks, their rows written here. A
+    cell's error is raised once the others are stopped; the rows on disk stay."""
     import multiprocessing as mp
 
-    cells = spec.cells
-    ctx = mp.get_context("spawn")
-    cancel = ctx.Event()
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=ctx,
-                               initializer=_init_fast_worker, initargs=(cancel,))
-    try:
-        futures = {pool.submit(run_cell, r, d, spec.to_dict(), str(out)): (r, d) for r, d in cells}
-        pending = set(futures)
-        while pending:
-            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-            for f in finished:
-                f.result()  # a worker's error surfaces here, naming nothing lost: rows are on disk
-            if update is not None:
-                update(completed=_count_rows(out / "cells"))
-    except BaseException:
-        cancel.set()  # each worker ends after its current test; queued cells do not start
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
+    cancel = mp.get_context("spawn").Event()
+    tick = None if update is None else (lambda: update(completed=_count_rows(out / "cells")))
+    with make_executor(kind, workers, address, pool="process", initializer=_init_fast_worker, initargs=(cancel,),
+                       abort=cancel.set) as ex:
+        if ex.remote:
+            tasks = [Task(_cell_name(r, d), remote_cell, (r, d, spec.to_dict(), _cell_seed(out, r, d)))
+                     for r, d in spec.cells]
+            ex.run(tasks, lambda t, v: _land_cell(out, t.args[0], t.args[1], v), tick)
+        else:
+            ex.run([Task(_cell_name(r, d), run_cell, (r, d, spec.to_dict(), str(out))) for r, d in spec.cells],
+                   lambda t, v: None, tick)
     return []
 
 
 _APPEND = threading.Lock()  # two tests of one cell append to its file from two threads
 
 
-def networked_test(route: int, density: str, agent: str, run: int, spec_dict: dict, out_dir: str,
-                   cancel: threading.Event | None = None, episode: int | None = None,
-                   train_seed: int = CONVENTIONAL_SEED) -> str | None:
-    """One networked test: its row appended to the cell's file; returns an error or None.
+def _set_aside(run_dir: Path) -> None:
+    """A run folder left by a failed or interrupted call: kept aside (named by its status), to be run again."""
+    import time
+
+    if not run_dir.exists():
+        return
+    try:
+        status = json.loads((run_dir / "run.json").read_text(encoding="utf-8")).get("status", "incomplete")
+    except (OSError, ValueError):
+        status = "incomplete"
+    status = status if status in ("failed", "interrupted") else "incomplete"
+    run_dir.rename(run_dir.with_name(f"{run_dir.name}.{status}-{time.strftime('%Y%m%d-%H%M%S')}"))
+
+
+def networked_result(route: int, density: str, agent: str, run: int, spec_dict: dict, runs_dir: str | Path,
+                     cancel: threading.Event | None = None, episode: int | None = None,
+                     train_seed: int = CONVENTIONAL_SEED) -> tuple[dict | None, dict | None]:
+    """One networked test, its run folder ``runs_dir/<test>``: (its row, None), or (None, the failure's record)
+    when its run failed. Writes no cell file: ``networked_test`` (here) or the driver of a Ray task does.
 
     ``cancel`` set (Ctrl-C in the matrix): a test not started yet is not started; a running one's
     ``ldt run`` process gets one SIGTERM (``networked.run_test``), stops its nodes and records
     ``interrupted``, and KeyboardInterrupt is raised here once it has ended."""
     if cancel is not None and cancel.is_set():
         raise KeyboardInterrupt
-    import time
-
     from testbed.drive.networked import load_base, pass_scenario, run_test
 
     spec = MatrixSpec.from_dict(spec_dict)
-    out = Path(out_dir)
     episode = run if episode is None else int(episode)
     name = _test_name(route, density, agent, run)
-    run_dir = out / "runs" / name
-    if run_dir.exists():  # left by a failed or interrupted call: kept aside (named by its status), run again
-        try:
-            status = json.loads((run_dir / "run.json").read_text(encoding="utf-8")).get("status", "incomplete")
-        except (OSError, ValueError):
-            status = "incomplete"
-        status = status if status in ("failed", "interrupted") else "incomplete"
-        run_dir.rename(out / "runs" / f"{name}.{status}-{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir = Path(runs_dir) / name
+    _set_aside(run_dir)
     base, base_path = load_base(spec.base)
     data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic)
     data["name"] = name
-    cells = out / "cells"
     try:
         row = run_test(data, run_dir, cancel)
     except UserError as exc:
-        with _APPEND, open(cells / f"{_cell_name(route, density)}.failed.jsonl", "a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}) + "\n")
-        return f"{name}: {exc}"
+        return None, {"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}
     intersection, _ = ROUTES[route]
     row = {"mode": "networked", "experiment": spec.experiment, "route": route, "intersection": intersection,
            "density": density, "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
            "world_seed": int(spec.seed), "traffic": spec.traffic, **row, "base": base_path}
-    path = cells / f"{_cell_name(route, density)}.jsonl"
-    with _APPEND:
-        cut = path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n")
-        with open(path, "a", encoding="utf-8") as fh:
-            fh.write(("\n" if cut else "") + json.dumps(row, default=json_default) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+    return row, None
+
+
+def _log_failure(out: Path, route: int, density: str, failure: dict) -> None:
+    with _APPEND, open(out / "cells" / f"{_cell_name(route, density)}.failed.jsonl", "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(failure) + "\n")
+
+
+def networked_test(route: int, density: str, agent: str, run: int, spec_dict: dict, out_dir: str,
+                   cancel: threading.Event | None = None, episode: int | None = None,
+                   train_seed: int = CONVENTIONAL_SEED) -> str | None:
+    """One networked test here (``networked_result`` into ``OUT/runs``): its row appended to the cell's file,
+    or its failure logged in the cell's ``.failed.jsonl``; returns the error or None."""
+    out = Path(out_dir)
+    row, failure = networked_result(route, density, agent, run, spec_dict, out / "runs", cancel, episode,
+                                    train_seed)
+    if failure is not None:
+        _log_failure(out, route, density, failure)
+        return f"{_test_name(route, density, agent, run)}: {failure['error']}"
+    _append_rows(out / "cells" / f"{_cell_name(route, density)}.jsonl", [row])
     return None
 
 
-def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[str]:
+def remote_networked_test(route: int, density: str, agent: str, run: int, spec_dict: dict, storage: str | None,
+                          episode: int, train_seed: int) -> dict[str, Any]:
+    """A networked test as a Ray task, on any host: ``networked_result`` with its run folder in
+    ``storage/runs`` (a folder every host shares: it stays there) or in a scratch folder of this worker,
+    packed into the result (``executors.pack_folder``) and removed. Ray's cancel (a KeyboardInterrupt here)
+    stops its ``ldt run`` as Ctrl-C does."""
+    if storage is not None:
+        row, failure = networked_result(route, density, agent, run, spec_dict, Path(storage) / "runs",
+                                        None, episode, train_seed)
+        return {"row": row, "failure": failure, "folder": None}
+    tmp = Path(tempfile.mkdtemp(prefix=f"ldt-task-{os.getpid()}-"))
+    try:
+        row, failure = networked_result(route, density, agent, run, spec_dict, tmp, None, episode, train_seed)
+        folder = tmp / _test_name(route, density, agent, run)
+        return {"row": row, "failure": failure, "folder": pack_folder(folder) if folder.is_dir() else None}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _land_networked(out: Path, task: Task, value: dict[str, Any], failed: list[str]) -> None:
+    """A remote networked test's result into the driver's files: its run folder into ``OUT/runs`` (unless it
+    stays on the shared storage), then its row (naming where its run folder is) or its failure."""
+    route, density = task.args[0], task.args[1]
+    result = value["row"] if value["row"] is not None else value["failure"]
+    if value["folder"] is not None:
+        run_dir = out / "runs" / task.key
+        _set_aside(run_dir)
+        unpack_folder(value["folder"], run_dir)
+        result = result | {"run_dir": str(run_dir)}
+    if value["row"] is None:
+        _log_failure(out, route, density, result)
+        failed.append(f"{task.key}: {result['error']}")
+    else:
+        _append_rows(out / "cells" / f"{_cell_name(route, density)}.jsonl", [result])
+
+
+def _run_networked(spec: MatrixSpec, out: Path, workers: int, update, kind: str = "local",
+                   address: str | None = None, storage: Path | None = None,
+                   cpus_per_test: float | None = None) -> list[str]:
     """Every test not done yet, run k of every cell and agent before run k + 1 (partial results stay paired).
 
     Each test is its own ``ldt run`` child process in a session of its own
@@ -522,9 +687,10 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
     A Ctrl-C or SIGTERM reaches this process only, and each running test gets it as one SIGTERM:
     with one worker, the wait in this thread passes it on; with more, it sets ``cancel``, and each
     test's waiting thread passes one SIGTERM to its ``ldt run``, which stops its nodes and records
-    ``interrupted``. No queued test starts after it."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    ``interrupted``. No queued test starts after it. On Ray each test is a ``remote_networked_test``
+    task reserving ``cpus_per_test`` (default ``NETWORKED_TEST_CPUS``, at most a node's CPUs); Ray's
+    cancel stops a running one the same way. A test lost on the cluster more than Ray retries it is
+    logged as failed, as a failed run is, and run again by the next call."""
     (out / "runs").mkdir(exist_ok=True)
     done = {cell: _done(out / "cells" / f"{_cell_name(*cell)}.jsonl") for cell in spec.cells}
     seeds = {a: (bs[0].train_seed if bs[0].train_seed is not None else 0) for a, bs in spec.bundles().items()}
@@ -532,39 +698,35 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update) -> list[st
     todo = [(r, d, a, k) for k in range(spec.runs) for (r, d) in spec.cells for a in spec.agents
             if k < len(episodes[(r, d)]) and (a, seeds.get(a, CONVENTIONAL_SEED), k) not in done[(r, d)]]
     failed: list[str] = []
-    if workers == 1:  # in this thread: Ctrl-C reaches run_test's wait, which passes one SIGTERM on
-        for r, d, a, k in todo:
-            if update is not None:
-                update(status=_test_name(r, d, a, k))
-            err = networked_test(r, d, a, k, spec.to_dict(), str(out), episode=episodes[(r, d)][k],
-                                 train_seed=seeds.get(a, CONVENTIONAL_SEED))
-            if err:
-                failed.append(err)
-            if update is not None:
-                update(completed=_count_rows(out / "cells"))
-        return failed
     cancel = threading.Event()
-    stop_signals = StopSignals(signal.SIGTERM).install()
-    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="test")
-    try:
-        futures = [pool.submit(networked_test, r, d, a, k, spec.to_dict(), str(out), cancel, episodes[(r, d)][k],
-                               seeds.get(a, CONVENTIONAL_SEED)) for r, d, a, k in todo]
-        pending = set(futures)
-        while pending:
-            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-            for f in finished:
-                err = f.result()
-                if err:
-                    failed.append(err)
-            if update is not None:
-                update(completed=_count_rows(out / "cells"))
-    except BaseException:
-        cancel.set()  # running tests stop their nodes; queued ones do not start
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    finally:
-        stop_signals.restore()
-    pool.shutdown(wait=True)
+
+    def tick() -> None:
+        if update is not None:
+            update(completed=_count_rows(out / "cells"))
+
+    def on_error(task: Task, exc: BaseException) -> None:
+        if not isinstance(exc, UserError):
+            raise exc
+        r, d, a, k = task.args[:4]  # a test lost on the cluster: logged as a failed run is
+        _log_failure(out, r, d, {"agent": a, "run": k, "error": str(exc), "run_dir": str(out / "runs" / task.key)})
+        failed.append(f"{task.key}: {exc}")
+
+    # one worker: in this thread, so Ctrl-C reaches run_test's wait, which passes one SIGTERM on; more:
+    # threads, told by ``cancel``
+    with make_executor(kind, workers, address, pool="inline" if workers == 1 else "thread",
+                       abort=cancel.set) as ex:
+        if ex.remote:
+            cpus = cpus_per_test if cpus_per_test is not None else min(NETWORKED_TEST_CPUS, ex.largest_node_cpus())
+            tasks = [Task(_test_name(r, d, a, k), remote_networked_test,
+                          (r, d, a, k, spec.to_dict(), None if storage is None else str(storage), episodes[(r, d)][k],
+                           seeds.get(a, CONVENTIONAL_SEED)), num_cpus=cpus) for r, d, a, k in todo]
+            ex.run(tasks, lambda t, v: _land_networked(out, t, v, failed), tick, on_error)
+        else:
+            tasks = [Task(_test_name(r, d, a, k), networked_test,
+                          (r, d, a, k, spec.to_dict(), str(out), cancel if workers > 1 else None, episodes[(r, d)][k],
+                           seeds.get(a, CONVENTIONAL_SEED))) for r, d, a, k in todo]
+            ex.run(tasks, lambda t, err: failed.append(err) if err else None, tick, on_error,
+                   on_start=None if update is None else (lambda t: update(status=t.key)))
     return failed
 
 

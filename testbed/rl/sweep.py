@@ -9,6 +9,12 @@ curve back and ``summarize`` gives, per lambda and step, the mean normalized
 reward over seeds with its 95 % t-interval; ``plot_sweep`` draws it;
 ``choose_seed`` picks the seed ``ldt agents train`` bundles (fewest collisions, then reward).
 
+Where the runs train (``testbed.executors``): ``jobs`` spawned processes here (the default), or Ray
+tasks of one CPU each (``executor="ray"``, ``ldt agents sweep --executor ray [--address ADDR]``). A
+Ray task may run on another host: it gets the dataset (stored once in Ray's object store) and the
+run's folder as it is (its checkpoint), trains in a scratch folder, and returns the folder, which
+lands in ``OUT/lambda-<l>/seed_<s>`` here; the progress then moves as runs end.
+
 Resuming is the train module's: an interrupted run continues from its last
 checkpoint, a finished one is read, not retrained. The closed-loop
 evaluation starts every episode from the same saved traffic state
@@ -17,14 +23,13 @@ evaluation starts every episode from the same saved traffic state
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import csv
 import dataclasses
 import json
 import math
-import multiprocessing as mp
 import os
 import signal
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +40,7 @@ import pandas as pd
 from scipy import stats
 
 from testbed.errors import UserError
-from testbed.interrupts import StopSignals
+from testbed.executors import Task, make_executor, pack_folder, unpack_folder
 from testbed.progress import JobProgress
 from testbed.rl.dataset import TRAINING_WORLD_SEED_LIMIT as DATASET_SEED_LIMIT
 
@@ -226,14 +231,19 @@ def _stop_worker(signum, frame) -> None:  # noqa: ANN001
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def worker_init() -> None:
-    """Set up a worker process of a sweep or an experiment matrix: one torch thread, Ctrl-C and
-    SIGTERM unwind it (its files and SUMO folder cleaned up), and it dies with its parent."""
-    # one thread per run: two runs on two cores beat one run with two threads (small networks)
+def worker_threads() -> None:
+    """One torch thread in this process: two runs on two cores beat one run with two threads (small
+    networks). What a Ray worker gets (Ray keeps its own signal handling there)."""
     import torch
 
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def worker_init() -> None:
+    """Set up a worker process of a sweep or an experiment matrix: one torch thread, Ctrl-C and
+    SIGTERM unwind it (its files and SUMO folder cleaned up), and it dies with its parent."""
+    worker_threads()
     # SIGTERM from the sweep (or from Linux when the sweep process dies, even by SIGKILL) unwinds
     # the run like Ctrl-C: the checkpoint of the last evaluation stays, SUMO's run folder is removed.
     # The pool catches that KeyboardInterrupt as the run's result and gives the worker its next
@@ -339,46 +349,71 @@ class SweepProgress(JobProgress):
         self.update(done, self._step_text())
 
 
-def run_sweep(spec: SweepSpec, progress: bool = True) -> pd.DataFrame:
-    """Train every unfinished run, ``spec.jobs`` at a time; returns the summary (see ``summarize``)."""
-    return _run_specs([spec], progress)[0]
+def run_sweep(spec: SweepSpec, progress: bool = True, executor: str = "local",
+              address: str | None = None) -> pd.DataFrame:
+    """Train every unfinished run, ``spec.jobs`` at a time here or as Ray tasks (``executor="ray"`` at
+    ``address``, None: a local Ray instance); returns the summary (see ``summarize``)."""
+    return _run_specs([spec], progress, executor, address)[0]
 
 
-def _run_specs(specs: Sequence[SweepSpec], progress: bool) -> list[pd.DataFrame]:
+def remote_run(spec: SweepSpec, run: SweepRun, intersection: str, direction: str, dataset: bytes,
+               folder: bytes | None) -> bytes:
+    """One run as a Ray task, on any host: the dataset's bytes and the run's folder so far (``folder``,
+    packed; None: a new run) into a scratch folder of this worker, ``run_one`` there (it resumes from the
+    folder's checkpoint), and the folder packed back. ``run.json`` keeps naming the driver's dataset."""
+    worker_threads()
+    with tempfile.TemporaryDirectory(prefix=f"ldt-task-{os.getpid()}-") as tmp:
+        data = Path(tmp) / Path(spec.dataset).name
+        data.write_bytes(dataset)
+        here = Path(tmp) / "run"
+        if folder is not None:
+            unpack_folder(folder, here)
+        run_one(dataclasses.replace(spec, dataset=str(data), out_dir=tmp), dataclasses.replace(run, folder=here),
+                intersection, direction)
+        meta = here / "run.json"
+        if meta.is_file():  # train() records the dataset it read: the driver's path, not this scratch copy
+            info = json.loads(meta.read_text(encoding="utf-8"))
+            info["dataset"] = str(spec.dataset)
+            meta.write_text(json.dumps(info, indent=2, sort_keys=True), encoding="utf-8")
+        return pack_folder(here)
+
+
+def _land_run(run: SweepRun, packed: bytes) -> None:
+    """A remote run's folder into its place here, replacing what was there (the remote run resumed from it)."""
+    import shutil
+
+    tmp = run.folder.with_name(run.folder.name + ".landing")
+    shutil.rmtree(tmp, ignore_errors=True)
+    unpack_folder(packed, tmp)
+    shutil.rmtree(run.folder, ignore_errors=True)
+    tmp.rename(run.folder)
+
+
+def _run_specs(specs: Sequence[SweepSpec], progress: bool, executor: str = "local",
+               address: str | None = None) -> list[pd.DataFrame]:
     """Every unfinished run of every spec in one pool of ``specs[0].jobs`` workers (so the forms of a
-    two-form sweep share the workers and their cached SUMO worlds), then each spec's outputs."""
+    two-form sweep share the workers and their cached SUMO worlds), or as Ray tasks (``remote_run``),
+    then each spec's outputs. A failed run stops the sweep (finished runs stay on disk); Ctrl-C,
+    SIGTERM or a failed run stop the workers now (local: SIGTERM, then SIGKILL after ``STOP_GRACE_S``;
+    every run keeps its last checkpoint; Ray: cancelled, a remote run's progress since it started lost)."""
     targets = {sp.dataset: _dataset_target(sp.dataset) for sp in specs}
     planned = [(sp, r) for sp in specs for r in plan_sweep(sp)]
     todo = [(sp, r) for sp, r in planned if not _finished(r, sp.steps)]
     label = " + ".join(f"{len(sp.lambdas)} lambdas x {len(sp.seeds)} seeds ({sp.form})" for sp in specs)
     with SweepProgress(StepCounter(planned), label, enabled=progress) as bar:
         if todo:
-            ctx = mp.get_context("spawn")  # fresh interpreters: no inherited SUMO or torch state
-            stop_signals = StopSignals(signal.SIGTERM).install()  # `kill` stops the workers too
-            pool = cf.ProcessPoolExecutor(max_workers=min(specs[0].jobs, len(todo)), mp_context=ctx,
-                                          initializer=worker_init)
-            try:
-                futures = {pool.submit(run_one, sp, r, *targets[sp.dataset]): r for sp, r in todo}
-                pending = set(futures)
-                while pending:
-                    finished, pending = cf.wait(pending, timeout=PROGRESS_POLL_S, return_when=cf.FIRST_COMPLETED)
-                    for fut in finished:
-                        fut.result()  # a failed run stops the sweep; finished runs stay on disk
-                    bar.refresh()
-            except BaseException:
-                # Ctrl-C, SIGTERM or a failed run: stop the workers now; every run keeps its last checkpoint
-                procs = list(getattr(pool, "_processes", {}).values())
-                for proc in procs:
-                    proc.terminate()
-                for proc in procs:  # a worker deaf to SIGTERM (stuck in C code) does not hold the stop
-                    proc.join(timeout=STOP_GRACE_S)
-                    if proc.is_alive():
-                        proc.kill()
-                pool.shutdown(wait=True, cancel_futures=True)
-                raise
-            finally:
-                stop_signals.restore()
-            pool.shutdown(wait=True)
+            # local: fresh interpreters (spawn), no inherited SUMO or torch state
+            with make_executor(executor, specs[0].jobs, address, pool="process", initializer=worker_init,
+                               terminate_grace_s=STOP_GRACE_S, poll_s=PROGRESS_POLL_S) as ex:
+                if ex.remote:
+                    data = {d: ex.put(Path(d).read_bytes()) for d in targets}
+                    tasks = [Task(str(r.folder), remote_run,
+                                  (sp, r, *targets[sp.dataset], data[sp.dataset],
+                                   pack_folder(r.folder) if r.folder.is_dir() else None)) for sp, r in todo]
+                    ex.run(tasks, lambda t, v: _land_run(t.args[1], v), bar.refresh)
+                else:
+                    ex.run([Task(str(r.folder), run_one, (sp, r, *targets[sp.dataset])) for sp, r in todo],
+                           lambda t, v: None, bar.refresh)
     summaries = []
     for sp in specs:
         intersection, direction = targets[sp.dataset]
