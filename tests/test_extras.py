@@ -128,6 +128,7 @@ def test_a_core_install_is_told_the_first_three_missing_modules(monkeypatch) -> 
         monkeypatch.setitem(sys.modules, module, None)
     with pytest.raises(extras.MissingExtra) as info:
         extras.require("run", "ldt run")
-    assert str(info.value) == ("ldt run needs the 'run' extra (libsumo, traci, sumolib and 10 more not installed): "
-                               "pip install 'ldt-testbed[run]'")
+    more = len(extras.EXTRAS["run"]) - 3
+    assert str(info.value) == ("ldt run needs the 'run' extra (libsumo, traci, sumolib and "
+                               f"{more} more not installed): pip install 'ldt-testbed[run]'")
     extras.require(None, "ldt link list")  # a core command needs nothing
