@@ -307,7 +307,7 @@ class FoxgloveView(NullSink):
 
     def _truth_at(self, rsu: str, t: float) -> list[ObjectRecord] | None:
         for t_truth, objects in reversed(self._truth.get(rsu, ())):
-            if abs(t_truth - t) < 1e-3:
+            if abs(t_truth - t) < 0.02:  # frames are 0.1 s apart; a CPM carries its time in ms
                 return objects
         return None
 
