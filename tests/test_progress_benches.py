@@ -255,3 +255,30 @@ def test_twin_flow_reports_its_simulated_minutes(monkeypatch, capsys):
     assert len(out.splitlines()) == 2
     assert err.splitlines()[0].startswith("ldt: twin flow: low density, seed 1: 0/0.1 simulated min (0 %)")
     assert err.splitlines()[-1].startswith("ldt: twin flow: done, 0.1/0.1 simulated min in ")
+
+
+class _FakeDownloader:
+    """A download that is done at once: what bench_distribution reads of its result."""
+
+    def __init__(self, *_a, **_k) -> None:
+        return None
+
+    def download(self, name: str):
+        return SimpleNamespace(ok=True, latency_to_last_byte_ms=10.0, latency_to_loaded_ms=20.0, bytes_total=100,
+                               image_bytes=90, chunk_log=[1, 2])
+
+
+def test_download_bench_reports_each_download(monkeypatch):
+    """``ldt node download-bench``: one report per download, the warm-up round first (``--repeat 1``:
+    2 rounds of both paths), the downloads themselves faked."""
+    from pathlib import Path
+
+    from testbed.nodes import download
+    from testbed.nodes.transport import bench_distribution
+
+    monkeypatch.setattr(download, "Downloader", _FakeDownloader)
+    steps: list[str] = []
+    res = bench_distribution(str(Path(__file__).resolve().parents[1] / "agents" / "intersection-1-right"), repeat=1,
+                             advance=lambda amount, step: steps.append(step))
+    assert steps == ["round 1 of 2 (warm-up)"] * 2 + ["round 2 of 2"] * 2
+    assert res["paths"]["tuf"]["n"] == res["paths"]["signed"]["n"] == 1

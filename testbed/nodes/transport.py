@@ -199,12 +199,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 256, depth: int = 6) -> dict:
+def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 256, depth: int = 6,
+                       advance=None) -> dict:
     """Download one bundle ``repeat`` times per path over a real zenoh session on loopback (no link
     emulation, so the figures are the paths' own cost): TUF (``TufRoot``: four metadata files, then the
     image through python-tuf) and the Ed25519 signed-index path, interleaved (ABBA) so that both see the
     same host. Each download starts from an empty CAV state (the first download of a run). Returns the
-    per-path latencies (to the last byte, to loaded, ms), bytes and requests."""
+    per-path latencies (to the last byte, to loaded, ms), bytes and requests. ``advance(1, step)``
+    after each download, ``2 * (repeat + 1)`` in all (``ldt node download-bench``'s progress)."""
     import shutil
     import statistics
     import tempfile
@@ -267,6 +269,8 @@ def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 25
                         if i:
                             rows[mode].append(res)
                         shutil.rmtree(d, ignore_errors=True)
+                        if advance is not None:
+                            advance(1, f"round {i + 1} of {repeat + 1}" + (" (warm-up)" if not i else ""))
             finally:
                 client.close()
             q.undeclare()
