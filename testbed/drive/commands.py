@@ -18,6 +18,17 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
                    help="networked: a pass longer than this times out (default: the base scenario's, 60 s)")
     p.add_argument("--out", default=out, help=f"output folder (default {out})")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--executor", default="local", choices=("local", "ray"),
+                   help="where the tests run: here, --workers side by side (default), or as Ray tasks (a local Ray "
+                   "instance, or the cluster at --address; needs the cluster extra). Either finishes a matrix the "
+                   "other started")
+    p.add_argument("--address", default=None, help="ray: the Ray cluster (e.g. ray://head:10001, auto)")
+    p.add_argument("--storage", default=None, metavar="DIR",
+                   help="ray, networked: a folder every host shares; the run folders stay there (default: they "
+                   "come back into OUT/runs)")
+    p.add_argument("--cpus-per-test", type=float, default=None,
+                   help="ray, networked: the CPUs a test reserves (default 7, one per process of its run, at most "
+                   "a node's)")
 
 
 def register(groups: argparse._SubParsersAction) -> None:
@@ -76,7 +87,8 @@ def _run(spec, args: argparse.Namespace) -> int:
     from testbed.drive.experiment import MODES, format_summary, run_matrix
 
     print(f"{spec.n_tests} tests per training seed of each local agent, mode: {MODES[spec.mode]}", file=sys.stderr)
-    df = run_matrix(spec, args.out, workers=args.workers, progress=not args.no_progress)
+    df = run_matrix(spec, args.out, workers=args.workers, progress=not args.no_progress, executor=args.executor,
+                    address=args.address, storage=args.storage, cpus_per_test=args.cpus_per_test)
     out = Path(args.out)
     summary = pd.read_csv(out / "summary.csv") if (out / "summary.csv").stat().st_size > 1 else pd.DataFrame()
     verdict = json.loads((out / "verdict.json").read_text(encoding="utf-8"))

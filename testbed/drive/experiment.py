@@ -64,7 +64,7 @@ from testbed.drive import stats as ST
 from testbed.drive.figures import paper_table
 from testbed.drive.protocol import AGENTS, DENSITIES, MODES, ROUTES
 from testbed.errors import UserError
-from testbed.executors import EXECUTORS, Task, make_executor, pack_folder, unpack_folder
+from testbed.executors import EXECUTORS, Task, make_executor, pack_folder, require_ray, unpack_folder
 from testbed.interrupts import StopSignals
 from testbed.progress import JobProgress
 
@@ -449,6 +449,7 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
     if executor not in EXECUTORS:
         raise UserError(f"--executor {executor!r}: allowed: {', '.join(EXECUTORS)}")
     if executor == "ray":
+        require_ray()  # not installed: one line naming the extra, before anything is written
         if workers is not None:
             raise UserError("--workers applies to the local executor; on Ray the CPUs a test declares decide "
                             "what runs side by side (networked: --cpus-per-test)")

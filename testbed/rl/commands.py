@@ -94,7 +94,11 @@ def register(groups: argparse._SubParsersAction) -> None:
     sw.add_argument("--form", default="raw,normalized",
                     help="raw (the paper's eq. 9 as printed), normalized (lambda / mean|Q|), or both comma-separated "
                     "(default: both, into OUT/raw and OUT/normalized, with the lambda selection and Fig. 7 of both)")
-    sw.add_argument("--jobs", type=int, default=2)
+    sw.add_argument("--jobs", type=int, default=2, help="runs side by side here (default 2; not with ray)")
+    sw.add_argument("--executor", default="local", choices=("local", "ray"),
+                    help="where the runs train: here, --jobs side by side (default), or as Ray tasks of one CPU "
+                    "(a local Ray instance, or the cluster at --address; needs the cluster extra)")
+    sw.add_argument("--address", default=None, help="ray: the Ray cluster (e.g. ray://head:10001, auto)")
     _add_eval_seed_arg(sw)
     _add_network_args(sw)
     sw.add_argument("--out", required=True, help="sweep folder (runs, sweep_curves.csv, sweep_summary.csv, sweep.png)")
@@ -324,7 +328,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     specs = form_specs(spec, forms)  # a bad --form is refused before any folder is made
     plan_sweep(spec)  # and so are bad lambdas, seeds, --eval-seed
     out.mkdir(parents=True, exist_ok=True)
-    rows = run_form_sweeps(spec, forms, progress=not args.json)
+    rows = run_form_sweeps(spec, forms, progress=not args.json, executor=args.executor, address=args.address)
     if args.json:
         tables = {}
         for sp in specs:

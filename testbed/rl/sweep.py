@@ -40,7 +40,7 @@ import pandas as pd
 from scipy import stats
 
 from testbed.errors import UserError
-from testbed.executors import Task, make_executor, pack_folder, unpack_folder
+from testbed.executors import EXECUTORS, Task, make_executor, pack_folder, require_ray, unpack_folder
 from testbed.progress import JobProgress
 from testbed.rl.dataset import TRAINING_WORLD_SEED_LIMIT as DATASET_SEED_LIMIT
 
@@ -389,6 +389,16 @@ def _land_run(run: SweepRun, packed: bytes) -> None:
     tmp.rename(run.folder)
 
 
+def _check_executor(executor: str, address: str | None) -> None:
+    """A bad --executor / --address, or Ray not installed: one line, before any folder is made."""
+    if executor not in EXECUTORS:
+        raise UserError(f"--executor {executor!r}: allowed: {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        require_ray()
+    elif address is not None:
+        raise UserError("--address applies to --executor ray only")
+
+
 def _run_specs(specs: Sequence[SweepSpec], progress: bool, executor: str = "local",
                address: str | None = None) -> list[pd.DataFrame]:
     """Every unfinished run of every spec in one pool of ``specs[0].jobs`` workers (so the forms of a
@@ -396,6 +406,7 @@ def _run_specs(specs: Sequence[SweepSpec], progress: bool, executor: str = "loca
     then each spec's outputs. A failed run stops the sweep (finished runs stay on disk); Ctrl-C,
     SIGTERM or a failed run stop the workers now (local: SIGTERM, then SIGKILL after ``STOP_GRACE_S``;
     every run keeps its last checkpoint; Ray: cancelled, a remote run's progress since it started lost)."""
+    _check_executor(executor, address)
     targets = {sp.dataset: _dataset_target(sp.dataset) for sp in specs}
     planned = [(sp, r) for sp in specs for r in plan_sweep(sp)]
     todo = [(sp, r) for sp, r in planned if not _finished(r, sp.steps)]
@@ -447,14 +458,16 @@ def form_specs(spec: SweepSpec, forms: Sequence[str]) -> list[SweepSpec]:
     return [dataclasses.replace(spec, form=f, out_dir=str(Path(spec.out_dir) / f)) for f in forms]
 
 
-def run_form_sweeps(spec: SweepSpec, forms: Sequence[str], progress: bool = True) -> list[dict[str, Any]]:
+def run_form_sweeps(spec: SweepSpec, forms: Sequence[str], progress: bool = True, executor: str = "local",
+                    address: str | None = None) -> list[dict[str, Any]]:
     """The sweep in each form (``form_specs``), then the lambda selection of each
     (``select_lambda``), written beside them: ``lambda_selection.csv`` / ``.md`` and the Fig. 7
-    plot with the forms side by side (``fig7.png``). Resumable like ``run_sweep``."""
+    plot with the forms side by side (``fig7.png``). Resumable like ``run_sweep``, on either executor."""
     specs = form_specs(spec, forms)
+    _check_executor(executor, address)
     for sp in specs:
         Path(sp.out_dir).mkdir(parents=True, exist_ok=True)
-    _run_specs(specs, progress)
+    _run_specs(specs, progress, executor, address)
     rows = selection_rows([sp.out_dir for sp in specs])
     write_selection(rows, Path(spec.out_dir), [sp.out_dir for sp in specs])
     return rows
