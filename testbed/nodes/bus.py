@@ -78,6 +78,10 @@ Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 ``ldt/rsu/<rsu>/agents/<name>/chunk/<k>``  query: one chunk of its transfer image
 ``ldt/rsu/<rsu>/alive``                liveliness token of the RSU
 ``ldt/cloud/plan/<rsu>``               the cloud's plan for an RSU: which CAVs need which agent
+``0/ldt/<cav>/odometry/...``           a CAV's ROS 2 topics (odometry, control, mode, agent_download)
+                                       on rmw_zenoh's keys, on its world session
+                                       (``testbed.messages.ego``, ``ros2_pub``)
+``0/ldt/<rsu>/truth/...``              the world's ground truth as a ROS 2 topic (map frame)
 =====================================  =====================================================
 """
 
@@ -329,7 +333,15 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
             mine = [c for c in cavs if c.rsu == rid]
             if mine:
                 _serve(acl, name("cav", pid), pub=[K.truth(rid), K.cavs(rid)])
-                _feed(acl, name("cav", pid), puts=[f"ldt/world/{rid}/control/{c.id}" for c in mine])
+                _feed(acl, name("cav", pid), puts=[f"ldt/world/{rid}/control/{c.id}" for c in mine]
+                      + [k for c in mine for k in _ego_keys(c.id)])
+                # its ROS 2 node's liveliness tokens (ros2_pub): under its own node name only
+                acl.allow(name("cav", pid), "ingress", ["liveliness_token"], [_ego_tokens_key(c.id) for c in mine])
+        # the bus tap (tap_node): subscribes to all of this twin, the CAVs' ego topics, the ROS 2
+        # tokens; it cannot put, reply or declare anything
+        _serve(acl, name("tap", "tap"), pub=[K.truth(rid), K.cavs(rid), _ego_key("truth", rid),
+                                             *[k for c in plan.cavs.values() if c.rsu == rid for k in _ego_keys(c.id)]],
+               liveliness=[_ros2_tokens_key()])
     elif role == "rsu":
         rid = node_id
         agents = K.agents(rid) + "/**"
@@ -343,6 +355,9 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
                 ros2_lv = [_ros2_tokens_key()] if ros2 else []
                 _serve(acl, name("cav", pid), pub=[K.cp(rid), K.cp_direct(rid), *ros2_cp, *probes],
                        queryables=[agents, K.probe(rid)], liveliness=[K.alive(rid), *ros2_lv])
+        ros2 = plan.cp.encoding == "ros2"  # the bus tap (tap_node): this RSU's CP, subscribe only
+        _serve(acl, name("tap", "tap"), pub=[K.cp_for(rid, plan.cp.encoding)],
+               liveliness=[K.alive(rid), *([_ros2_tokens_key()] if ros2 else [])])
         # the session to the cloud router: agents for the CAVs' cellular fallback, the cloud's plans
         acl.allow(name("cloud", "cloud"), "egress", ["declare_queryable", "reply"], [agents])
         acl.allow(name("cloud", "cloud"), "ingress", ["query"], [agents])
@@ -362,6 +377,25 @@ def _ros2_tokens_key() -> str:
     from testbed.nodes.cp_message import ros2_tokens_key
 
     return ros2_tokens_key()
+
+
+def _ego_key(kind: str, entity: str) -> str:
+    """rmw_zenoh's key of a CAV's or world's ROS 2 topic (``testbed.messages.ego``)."""
+    from testbed.messages import ego
+
+    return ego.keyexpr(kind, entity)
+
+
+def _ego_keys(cav: str) -> list[str]:
+    from testbed.messages import ego
+
+    return [ego.keyexpr(kind, cav) for kind in ego.CAV_TOPICS]
+
+
+def _ego_tokens_key(cav: str) -> str:
+    from testbed.messages import ego
+
+    return ego.tokens_key(cav)
 
 
 def stage_bus(plan: Plan, secrets: pki.RunSecrets, valid_s: float, extra: Iterable[tuple[str, str]] = ()) -> Plan:

@@ -331,6 +331,10 @@ class Cav:
         # closed loop: this CAV's control moves it in the world (drive: closed); the planner drives
         # outside the local range and whenever no verified agent has arrived
         self.control_pub = None
+        self.ros2 = None  # its ROS 2 topics on the world session (ros2_pub.Ros2Topics), put only when watched
+        self.run_t = 0.0  # the run clock of the last step (the download's states are stamped with it)
+        self._mode = ""
+        self.origin = rsu_map_origin(plan.rsus[self.rsu].intersection)  # its pose is in the RSU's frame
         planner = None
         if spec.drive == "closed":
             from testbed.nodes.world_node import cav_route
@@ -470,6 +474,8 @@ class Cav:
             out = self.logic.step(pose, gt, run_t, wall_ns, k)
         if out.control is not None and self.control_pub is not None:
             self.control_pub.put(json.dumps(out.control.message()).encode())
+        self.run_t = run_t
+        self._ros2_step(pose, run_t, out)
         for name, want in out.radios.items():
             self.radios[name].want(want)
         for line in out.log:
@@ -484,6 +490,34 @@ class Cav:
         for table, row in out.rows:
             self.node.tables[table].add(**row)
         return out
+
+    # ---- the ROS 2 topics (testbed.messages.ego)
+    def _ros2_step(self, pose: list, run_t: float, out: StepOut) -> None:
+        """Odometry every step, the control command of a closed-loop step, the mode when it changes."""
+        from testbed.messages import ego
+
+        x, y = float(pose[0]) + self.origin[0], float(pose[1]) + self.origin[1]
+        self._ros2("odometry", lambda: ego.encode_odometry(run_t, self.id, x, y, float(pose[2]), float(pose[3])))
+        if out.control is not None:
+            c = out.control
+            self._ros2("control", lambda: ego.encode_control(run_t, c.v_r, c.delta))
+        if out.mode != self._mode and self._ros2("mode", lambda: ego.encode_mode(out.mode)):
+            self._mode = out.mode
+
+    def _ros2_download(self, state: str, agent: str = "", done: int = 0, total: int = 0, detail: str = "") -> None:
+        from testbed.messages import ego
+
+        t = self.run_t
+        self._ros2("agent_download", lambda: ego.encode_download(t, state, agent, done, total, detail[:300]))
+
+    def _ros2(self, kind: str, make) -> bool:  # noqa: ANN001
+        if self.ros2 is None:
+            return False
+        try:
+            return self.ros2.put(kind, make)
+        except zenoh.ZError as exc:  # the world session is closing
+            self.log.info("ROS 2 %s not put: %s", kind, exc)
+            return False
 
     # ---- the download (its own thread)
     def _download(self) -> None:
@@ -519,6 +553,7 @@ class Cav:
         # from its signed custom metadata (or the one the scenario names, checked the same way); its time
         # is metadata_ms, and the download's latency runs from the image's request
         forced = self.spec.agent
+        self._ros2_download("selecting")
         while True:  # no link delivered the metadata: try again while the CAV is in range
             sel = dl.select(None if forced == "auto" else forced, time_of_day=self.spec.time_of_day or None,
                             weather=self.spec.weather or None)
@@ -538,9 +573,11 @@ class Cav:
                                     t_select_ns=sel.t_start_ns, t_request_ns=sel.t_start_ns,
                                     metadata_ms=sel.metadata_ms, entered_range_ns=self.logic.entered_ns,
                                     associate_ms=associate_ms)
+            self._ros2_download("failed", sel.name or "", detail=sel.reason or "")
             self.node.ctx.emit("download", cav=self.id, ok=False, reason=sel.reason or "", ms=None, bytes=0)
             return
         name = sel.name
+        self._ros2_download("downloading", name)
         attempt = 0
         while True:  # an outage of every link ends a call "incomplete": resume while the CAV is in range
             attempt += 1
@@ -563,6 +600,8 @@ class Cav:
             failbacks=result.failbacks, refetched_chunks=result.refetched_chunks,
             chunks_resumed=result.chunks_resumed, entered_range_ns=self.logic.entered_ns, associate_ms=associate_ms,
             **{f"bytes_{k}": v for k, v in result.bytes_per_transport.items()})
+        self._ros2_download("loaded" if result.ok else "failed", name, result.bytes_total, result.bytes_total,
+                            "" if result.ok else result.reason or "")
         if result.ok:
             self.agent = result.agent
             driver = LocalAgentDriver(result.agent)
@@ -651,6 +690,12 @@ class CavNode:
                 handles.append(w.declare_subscriber(bus.K.truth(rid), on_truth))
                 handles.append(w.declare_subscriber(bus.K.cavs(rid), on_cavs))
                 for cav in self.cavs:
+                    if cav.rsu == rid:  # its ROS 2 topics go on the world session: watched, not a radio's traffic
+                        from testbed.messages.ego import CAV_TOPICS
+                        from testbed.nodes.ros2_pub import Ros2Topics
+
+                        cav.ros2 = Ros2Topics(w, cav.id, CAV_TOPICS)
+                        handles += cav.ros2.handles()
                     if cav.rsu == rid and cav.planner is not None:  # drive: closed
                         cav.control_pub = w.declare_publisher(f"ldt/world/{rid}/control/{cav.id}")
                         handles.append(cav.control_pub)

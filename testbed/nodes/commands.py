@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 from testbed.errors import UserError
 
-ROLES = ("world", "links", "cloud", "rsu", "cav")
+ROLES = ("world", "links", "cloud", "rsu", "cav", "tap")
 
 
 def register(groups: argparse._SubParsersAction, conformance: Callable[[str], str] | None = None) -> None:
@@ -31,6 +31,9 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
     run.add_argument("--live-world", type=int, metavar="PORT",
                      help="the SUMO world takes a TraCI client of your own on 127.0.0.1:PORT (the k-th RSU's "
                      "world on PORT+k; docs/twin.md): traci instead of libsumo")
+    run.add_argument("--mcap", metavar="FILE",
+                     help="record every topic of the run as ROS 2 messages in an MCAP file (Foxglove, rosbags, "
+                     "ros2 bag read it; a read-only bus tap node writes it): docs/nodes.md, 'ROS 2 topics and MCAP'")
     run.set_defaults(handler=cmd_run, conformance=conformance, extra="run")  # testbed/extras.py
 
     node = groups.add_parser("node", help="one node process (started by ldt run), or the V2I bench",
@@ -43,6 +46,8 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
     node.add_argument("role", choices=ROLES + ("bench", "download-bench"))
     node.add_argument("--plan", help="the run's plan.json (roles)")
     node.add_argument("--id", help="node id (world-<rsu>, links, cloud, <rsu>, <cav or cav group>)")
+    node.add_argument("--sink", action="append", default=[], metavar="KIND=ARG",
+                      help="tap role: a sink for the bus tap's records (mcap=FILE, view=PORT); repeatable")
     node.add_argument("--cavs", help="cav role: comma-separated CAV ids this process hosts (default: --id); "
                       "bench: CAV counts (default 1,5,10,20)")
     node.add_argument("--objects", default="1,10,25,50", help="bench: objects per CP message (default 1,10,25,50)")
@@ -82,8 +87,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     if live is not None and not 1024 <= live <= 65535 - len(scn.rsus) + 1:
         raise UserError(f"--live-world {live}: allowed 1024-{65535 - len(scn.rsus) + 1} "
                         f"(one port per RSU's world, from PORT on)")
+    tap: list[tuple[str, str]] = []
+    if getattr(args, "mcap", None):
+        from testbed.messages.recording import check_output
+
+        tap.append(("mcap", str(check_output(args.mcap))))
     result = run_scenario(scn, args.out, progress=not args.no_progress and not args.json,
-                          echo=lambda s: print(s, file=sys.stderr), pcap=args.pcap, live_world=live)
+                          echo=lambda s: print(s, file=sys.stderr), pcap=args.pcap, live_world=live, tap=tap)
     if args.json:
         print(json.dumps({"run_dir": str(result.run_dir), "status": result.status, "error": result.error,
                           "summary": result.summary}, indent=1, default=str))
@@ -185,10 +195,14 @@ def cmd_node(args: argparse.Namespace) -> int:
         from testbed.nodes.cloud_node import main
     elif args.role == "rsu":
         from testbed.nodes.rsu_node import main
+    elif args.role == "tap":
+        from testbed.nodes.tap_node import main
     else:
         from testbed.nodes.cav_node import main
     ctx = NodeContext(args.plan, args.id, args.role)
     try:
+        if args.role == "tap":
+            return main(ctx, args.sink) if ctx.wait_start() else 0
         if args.role != "cav":
             return main(ctx) if ctx.wait_start() else 0
         ids = (args.cavs or args.id).split(",")

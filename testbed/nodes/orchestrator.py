@@ -66,6 +66,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,10 +102,10 @@ __all__ = ["make_plan", "run_scenario", "RunResult"]
 
 #: the most a node may take from its ``start`` to its ``ready`` (s); its loading before the
 #: ``start`` overlaps the earlier stages and is not counted
-READY_TIMEOUT_S = {"world": 180.0, "links": 30.0, "cloud": 30.0, "rsu": 60.0, "cav": 60.0}
+READY_TIMEOUT_S = {"world": 180.0, "links": 30.0, "cloud": 30.0, "rsu": 60.0, "cav": 60.0, "tap": 60.0}
 #: which roles are told ``start`` together, in order: a stage starts once every node of the
 #: previous ones is ready (what each stage connects to: the module's docstring)
-START_STAGES: tuple[tuple[str, ...], ...] = (("world", "cloud"), ("links",), ("rsu",), ("cav",))
+START_STAGES: tuple[tuple[str, ...], ...] = (("world", "cloud"), ("links",), ("rsu",), ("cav", "tap"))
 STOP_GRACE_S = 8.0
 
 
@@ -520,11 +521,13 @@ def _finalize_tables(run_dir: Path) -> str:
 
 def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = True,
                  echo=print, cancel: threading.Event | None = None, pcap: bool = False,
-                 live_world: int | None = None) -> RunResult:
+                 live_world: int | None = None, tap: Sequence[tuple[str, str]] = ()) -> RunResult:
     """Run ``scn`` in real time. ``cancel``: set from another thread, it stops the run as Ctrl-C
     would (status ``interrupted``): how the experiment stops runs it drives from threads. ``pcap``:
     each link writes ``RUN/links/<link>.pcap`` too (``ldt run --pcap``). ``live_world``: the worlds take
-    a user's TraCI client from that port on (``ldt run --live-world``).
+    a user's TraCI client from that port on (``ldt run --live-world``). ``tap``: the bus tap's sinks,
+    (kind, arg) pairs of ``testbed.nodes.tap.SINK_FACTORIES`` (``ldt run --mcap FILE``: ``("mcap", FILE)``):
+    with any, the read-only tap node runs beside the others (``_start_tap``).
 
     Whatever happens once the run folder exists (bad input found while staging, a stop request,
     a crashed node, a full disk), ``run.json`` ends with the run's status and the nodes are
@@ -614,6 +617,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
 
         display.note(f"run folder {run_dir}")
         t_spawn = time.monotonic()
+        _start_tap(start, tap)
         worlds = [start("world", f"world-{rid}") for rid in plan.rsus]
         links = start("links", "links")
         start("cloud", "cloud")
@@ -745,6 +749,16 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     if stop_signals.received and status != "interrupted":
         raise KeyboardInterrupt  # asked to stop while the run was ending: the run is recorded, then the stop
     return RunResult(run_dir, status, summary if meta is not None else {}, error)
+
+
+def _start_tap(start: Callable[..., Child], tap: Sequence[tuple[str, str]]) -> Child | None:
+    """The bus tap (``tap_node``) with its sinks, if the run asks for any. Spawned first, so that it
+    is the last told to stop (``_stop_children`` goes in reverse) and hears the others' last
+    messages; told to start with the CAVs (``START_STAGES``), once the worlds and RSUs it connects
+    to are ready, so it listens before the drive begins."""
+    from testbed.nodes.tap import sink_args
+
+    return start("tap", "tap", sink_args(tap)) if tap else None
 
 
 def startup_times(children: list[Child], t0: float, t_go: float) -> dict:

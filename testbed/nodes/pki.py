@@ -60,7 +60,7 @@ DICTIONARY_FILE = "users.{}.txt"
 #: a secrets folder without an owner file is left alone this long (it is being made)
 _YOUNG_S = 60.0
 _NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,120}")
-ROLES = ("world", "links", "cloud", "rsu", "cav")
+ROLES = ("world", "links", "cloud", "rsu", "cav", "tap")
 
 
 def proc_start(pid: int) -> int | None:
@@ -192,6 +192,9 @@ def node_identities(plan: Plan) -> list[tuple[str, str]]:
     out += [("links", "links"), ("cloud", "cloud")]
     out += [("rsu", rid) for rid in plan.rsus]
     out += [("cav", pid) for pid in plan.cav_processes]
+    # the read-only bus tap (tap_node), started only when a run asks for a recording or a view: its
+    # identity is issued for every run, so the plan need not say whether it runs
+    out.append(("tap", "tap"))
     return out
 
 

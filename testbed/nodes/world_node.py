@@ -309,6 +309,10 @@ def main(ctx: NodeContext) -> int:
                 session.declare_subscriber(f"ldt/world/{rsu_id}/control/{c.id}", ego.on_control)
         pub_truth = session.declare_publisher(bus.K.truth(rsu_id))
         pub_cavs = session.declare_publisher(bus.K.cavs(rsu_id))
+        from testbed.nodes.ros2_pub import Ros2Topics, truth_cdr
+        from testbed.nodes.rsu_logic import rsu_map_origin
+
+        ros2, origin = Ros2Topics(session, rsu_id, ("truth",)), rsu_map_origin(rsu.intersection)
         ctx.emit("ready", cavs=len(cavs))
         ctx.go.wait()
         if ctx.stop.is_set():
@@ -343,6 +347,7 @@ def main(ctx: NodeContext) -> int:
                     if end_after is not None:
                         n_frames = min(n_frames, k + 1 + int(round(end_after / FRAME_S)))
             pub_truth.put(truth_message(gt, t_run, wall_ns))
+            ros2.put("truth", lambda gt=gt, t=t_run: truth_cdr(gt, t, origin))  # built only while someone listens
             pub_cavs.put(pack_arrays({"run_t": t_run, "wall_ns": wall_ns, "frame": gt.frame, "k": k,
                                       "cavs": {cid: list(p) for cid, p in poses.items()}}, {}))
             end = time.monotonic()

@@ -29,6 +29,8 @@ def register(groups: argparse._SubParsersAction) -> None:
     rec.add_argument("--seed", type=int, default=0, help="seed of traffic and perception (default 0)")
     rec.add_argument("--out", required=True, help="output file (.parquet or .csv)")
     rec.add_argument("--format", choices=("parquet", "csv"), help="override the format the suffix implies")
+    rec.add_argument("--mcap", metavar="FILE", help="also an MCAP file: per frame the ground truth and the RSU's "
+                     "objects as ROS 2 messages (Foxglove, rosbags read it; needs the run extra)")
     rec.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo",
                      help="SUMO binding (default libsumo)")
     rec.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -159,7 +161,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     interrupted = False
     try:
         result = record(twin, args.density, args.minutes, args.seed, out, fmt=args.format,
-                        progress=not args.json, backend=args.backend)
+                        progress=not args.json, backend=args.backend, mcap=getattr(args, "mcap", None))
     except KeyboardInterrupt as exc:
         if not exc.args:
             raise
