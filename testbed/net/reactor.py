@@ -98,6 +98,7 @@ class Reactor:
         #: the compiled release thread while the loop runs with ``release: compiled`` (else None)
         self.releaser: Any = None
         self._release_inflight = 0  # handed to the releaser, not collected yet
+        self._release_watch: list[Callable[[], bool]] = []
         self._release_stats: dict[str, Any] = {}
         self._release_state = "off" if realtime.release != "compiled" else "pending"
 
@@ -142,22 +143,28 @@ class Reactor:
     # ------------------------------------------------------------------ compiled release (reactor thread)
 
     def release_at(self, deadline_ns: int, fd: int, address: bytes | None, payload: bytes, owner: Any,
-                   item: Any) -> None:
+                   item: Any, stream: bool = False) -> None:
         """Have the release thread send ``payload`` on ``fd`` (to ``address``, a packed sockaddr, or
         connected) at ``deadline_ns``; ``owner._released(item, t_out_ns, result)`` runs on this
-        thread once it went (result: bytes sent or -errno). Only while ``releaser`` is set."""
-        self.releaser.push(deadline_ns, fd, address, payload, owner, item)
+        thread once it went (result: bytes sent, -errno, or ``SKIPPED``: a stream entry after a short
+        write to its socket, not written). Only while ``releaser`` is set."""
+        self.releaser.push(deadline_ns, fd, address, payload, owner, item, stream)
         self._release_inflight += 1
 
-    def release_cancel(self, owner: Any) -> int:
-        """Drop ``owner``'s datagrams not sent yet and collect those sent (its sockets are about to
-        close: no send may reach their descriptor numbers afterwards); the number dropped."""
+    def release_cancel(self, owner: Any) -> list[tuple[Any, int, int]]:
+        """Drop ``owner``'s entries not sent yet (its sockets are about to close, or its stream takes
+        them back: no send may reach those descriptors afterwards) and return, in send order, its
+        entries sent and not collected yet, as ``(item, t_out_ns, result)``, for the owner to account."""
         if self.releaser is None:
-            return 0
-        dropped = self.releaser.cancel(owner)
-        self._release_inflight -= dropped
-        self.collect_released()
-        return dropped
+            return []
+        dropped, sent = self.releaser.cancel(owner)
+        self._release_inflight -= dropped + len(sent)
+        return sent
+
+    def watch_release(self, check: Callable[[], bool]) -> None:
+        """``check()`` runs after each collection while it returns True (a TCP pipe watching its link
+        for an outage while the release thread holds bytes of it)."""
+        self._release_watch.append(check)
 
     def collect_released(self) -> None:
         """Hand what the release thread sent since the last call to its holders (log, counters); the
@@ -169,6 +176,8 @@ class Reactor:
             self._release_inflight -= len(done)
             for owner, item, t_out, result in done:
                 owner._released(item, t_out, result)
+        if self._release_watch:
+            self._release_watch = [check for check in self._release_watch if check()]
 
     def _start_releaser(self) -> None:
         if self.realtime.release != "compiled":
@@ -196,6 +205,7 @@ class Reactor:
         self._release_stats = releaser.stats()
         self.releaser = None
         self._release_inflight = 0
+        self._release_watch = []
 
     def timing_info(self) -> dict[str, Any]:
         """How this loop was timed: the config, each mechanism's outcome, late and spin-capped waits."""

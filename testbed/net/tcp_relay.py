@@ -30,12 +30,23 @@ at the rate or trace of then, each keeping its first arrival as its ingress
 time, so the packet log shows what the outage cost. The relay reads ahead up
 to ``max(queue_bytes, CHUNK_BYTES)`` and stops reading while that much waits
 in the emulated link (backpressure).
+
+Where the reactor runs the compiled release thread (``release: compiled``), a chunk
+that is one segment at a fixed delay (``DirectionModel.admit_segment_fast``: small
+records) is handed to it and written at its egress time without the GIL. Order
+holds: the thread writes a stream's records in egress order, stops writing to it
+after a short write (the peer's window is full), and the pipe then takes back
+what the thread still held, writes the rest itself once the socket is writable,
+and hands records over again only when the thread holds none of its bytes. A link
+that goes down is seen within one collection (``Reactor.RELEASE_DRAIN_NS``): what
+the thread still holds then is taken back and held like the rest.
 """
 
 from __future__ import annotations
 
 import errno
 import logging
+import os
 import socket
 import time
 from bisect import bisect_right
@@ -44,6 +55,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from testbed.net.fast import releaser_module
 from testbed.net.link import DirectionModel, Fate, Link
 from testbed.net.profile import TCP_IPV4_OVERHEAD_BYTES
 from testbed.net.reactor import Reactor
@@ -72,6 +84,9 @@ STALL_RECHECK_NS = 5_000_000
 UNSHAPED_WATERMARK_BYTES = 4 * 1024 * 1024
 DELIVERED = int(Fate.DELIVERED)
 LOST = int(Fate.LOST)
+_release = releaser_module()
+#: a record the release thread did not write (an earlier write to its socket fell short)
+SKIPPED = _release.SKIPPED if _release is not None else None
 
 
 class _Block:
@@ -106,6 +121,9 @@ class _Pipe:
         self.timer_at = -1
         self.admitted_ns = 0  # the latest admission time: admissions never go back in time
         self.held = False  # the link went down with bytes of this pipe scheduled and not written
+        self.released: deque[_Block] = deque()  # handed to the compiled release thread, in order
+        self.release_gen = 0  # bumped when those are taken back: their late reports are stale
+        self.watched = False
 
     @property
     def model(self) -> DirectionModel:
@@ -233,11 +251,24 @@ class _Pipe:
         while self.pending:
             now = time.time_ns()
             if not self.model.state.is_up(now):
+                self._take_back()
                 self._hold(now)
                 return
             if self.held:
                 self._readmit(now)
             block = self.pending[0]
+            if type(block.egress) is tuple and not block.sent and relay.reactor.releaser is not None:
+                # one segment at a fixed delay: the release thread writes it at its time, without the GIL
+                self.pending.popleft()
+                self.released.append(block)
+                relay.reactor.release_at(block.egress[0], self.dst.fileno(), None, block.data, self,
+                                         (self.release_gen, block), True)
+                if not self.watched:
+                    self.watched = True
+                    relay.reactor.watch_release(self._watch)
+                continue
+            if self.released:
+                return  # this thread writes only once the release thread holds none of ours (order)
             if type(block.egress) is tuple:
                 k = bisect_right(block.egress, now + COALESCE_NS)
             else:
@@ -267,6 +298,80 @@ class _Pipe:
             relay.reactor.call_at(self.timer_at, self.flush, self.timer_at)
             return
         self._maybe_shutdown()
+
+    # ------------------------------------------------------------------ compiled release
+
+    def _released(self, item: tuple, t_out: int, result: int) -> None:
+        """The release thread wrote a record handed to it (``result``: bytes, -errno or SKIPPED)."""
+        gen, block = item
+        if gen != self.release_gen:
+            return  # taken back before this report came
+        if result == len(block.data):
+            self._written(block, t_out, result)
+            if not self.conn.closed and not self.released:
+                if self.pending:
+                    self.flush()
+                else:
+                    self._maybe_shutdown()
+            return
+        if self.conn.closed:
+            return
+        if result < 0 and result not in (SKIPPED, -errno.EAGAIN, -errno.EWOULDBLOCK):
+            self.conn.abort(f"send: {os.strerror(-result)}")
+            return
+        if result > 0:  # short: the rest is this thread's, once the socket can take it
+            block.sent = result
+            self._delivered(block, t_out)
+        self._take_back()
+        if result == SKIPPED:
+            self.flush()
+        else:
+            self.waiting_write = True
+            self.conn.relay.reactor.add_writer(self.dst, self.on_writable)
+
+    def _written(self, block: _Block, t_out: int, n: int) -> None:
+        if self.released and self.released[0] is block:
+            self.released.popleft()
+        else:
+            self.released.remove(block)
+        block.sent = n
+        self._delivered(block, t_out)
+        self.pending_bytes -= n
+        if not self.conn.closed and not self.reading and not self.eof and self.pending_bytes < self.watermark() // 2:
+            self.resume()
+
+    def _take_back(self) -> None:
+        """What the release thread still holds of this pipe comes back to the front of ``pending``, in
+        order (what it wrote meanwhile is accounted first); it writes nothing more to this socket."""
+        if not self.released:
+            return
+        reactor = self.conn.relay.reactor
+        for (gen, block), t_out, result in reactor.release_cancel(self):
+            if gen != self.release_gen:
+                continue
+            if result == len(block.data):
+                self._written(block, t_out, result)
+            elif result > 0:
+                block.sent = result
+                self._delivered(block, t_out)
+        self.release_gen += 1
+        self.pending.extendleft(reversed(self.released))
+        self.released.clear()
+        if reactor.releaser is not None and self.dst.fileno() >= 0:
+            reactor.releaser.unblock(self.dst.fileno())
+
+    def _watch(self) -> bool:
+        """After each collection: a link gone down takes back what the release thread holds of ours."""
+        if self.conn.closed or not self.released:
+            self.watched = False
+            return False
+        now = time.time_ns()
+        if not self.model.state.is_up(now):
+            self._take_back()
+            self._hold(now)
+            self.watched = False
+            return False
+        return True
 
     def on_writable(self) -> None:
         self.waiting_write = False
@@ -322,7 +427,7 @@ class _Pipe:
                 relay.pcap.tcp_data(self.conn.id, direction, t_out, view[off : off + size])
 
     def _maybe_shutdown(self) -> None:
-        if self.eof and not self.pending and not self.shut:
+        if self.eof and not self.pending and not self.released and not self.shut:
             self.shut = True
             try:
                 self.dst.shutdown(socket.SHUT_WR)
@@ -387,8 +492,10 @@ class _Connection:
     def close(self) -> None:
         if self.closed:
             return
-        self.closed = True
         reactor = self.relay.reactor
+        for pipe in (self.up, self.down):
+            pipe._take_back()  # before the sockets close: the release thread writes nothing more to them
+        self.closed = True
         for s in (self.client, self.upstream):
             reactor.remove_reader(s)
             reactor.remove_writer(s)

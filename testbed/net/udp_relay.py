@@ -236,7 +236,8 @@ class UdpRelay(EgressQueue):
         """Unregister and close every socket; safe to call twice."""
         if self._closed:
             return
-        self.reactor.release_cancel(self)  # before the sockets close: their numbers may be reused
+        for item, t_out, result in self.reactor.release_cancel(self):  # before the sockets close (their
+            self._released(item, t_out, result)  # numbers may be reused); what it sent is logged
         self._closed = True
         for sock in [self.sock] + [c.upstream for c in self.clients.values()]:
             try:

@@ -138,7 +138,7 @@ def test_reactor_timers_wait_for_the_gil():
 
 
 @needs_compiled
-def test_cancel_drops_only_the_owners_queued_datagrams():
+def test_cancel_drops_only_the_owners_queued_datagrams_and_returns_its_sent_ones():
     sink, out = stamped_sink(), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     r = release.Releaser()
     r.start()
@@ -149,11 +149,13 @@ def test_cancel_drops_only_the_owners_queued_datagrams():
         for i in range(5):
             r.push(later, out.fileno(), dest, b"a", a, i)
         r.push(time.time_ns() + 5_000_000, out.fileno(), dest, b"b", b, 0)
-        assert r.cancel(a) == 5
+        assert r.cancel(a) == (5, [])
         assert receive(sink, 1)[0][0] == b"b"
         wait_until(lambda: r.queued() == 1, 2.0, "b's send")  # b's send, waiting to be drained
-        assert [(owner is b, item) for owner, item, _t, _res in r.drain()] == [(True, 0)]
-        assert r.queued() == 0
+        # a cancel hands back what was already sent of the owner's, for it to account; drain has none left
+        dropped, sent = r.cancel(b)
+        assert dropped == 0 and [(item, result) for item, _t, result in sent] == [(0, 1)]
+        assert r.drain() == [] and r.queued() == 0
     finally:
         r.stop()
         sink.close()
@@ -255,3 +257,67 @@ def test_a_stopped_reactor_leaves_no_release_thread_and_counts_its_sends():
     reactor.close()
     info = reactor.timing_info()
     assert reactor.releaser is None and info["release"] == "compiled" and info["release_thread"]["sent"] == 0
+
+
+# ----------------------------------------------------------------------------- TCP records on it
+
+
+def tcp_through(tmp_path, records: list[bytes], stall_s: float = 0.0, pace_s: float = 0.0005):
+    """``records`` sent one by one through a compiled-release relay (5 ms) to a target that reads
+    nothing for ``stall_s`` with a 4 KB window (the relay's writes fall short meanwhile); what the
+    target received, the packet log, and the release thread's counters."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    log_path = tmp_path / "tcp.parquet"
+    received = bytearray()
+    with LinkRelay(make_profile(delay={"base_ms": 5.0}), tcp=[(LOCAL, server.getsockname())], log_path=log_path,
+                   realtime=RealtimeConfig(release="compiled")) as relay:
+        client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
+        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        server.settimeout(5)
+        conn, _ = server.accept()
+        conn.settimeout(5)
+        # the relay's side of the target connection: a small send buffer too, so writes fall short soon
+        relay.reactor.run_sync(lambda: [c.upstream.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+                                        for c in relay.tcp_relays[0].connections.values()])
+        t_read = time.monotonic() + stall_s
+        for record in records:
+            client.sendall(record)
+            time.sleep(pace_s)
+        time.sleep(max(t_read - time.monotonic(), 0))
+        client.shutdown(socket.SHUT_WR)
+        while chunk := conn.recv(1 << 16):
+            received.extend(chunk)
+        conn.close()
+        client.close()
+        info = relay.counters()["timing"]
+    server.close()
+    return bytes(received), read_packet_log(log_path), info
+
+
+@needs_compiled
+def test_tcp_records_leave_on_the_release_thread_at_their_time(tmp_path, no_leaks):
+    records = [struct.pack("<I", i) + bytes(196) for i in range(80)]
+    received, log, info = tcp_through(tmp_path, records)
+    assert received == b"".join(records)
+    up = log[(log.direction == "up") & (log.fate == "delivered")]
+    assert len(up) == 80 and (up["bytes"] == 200).all()
+    assert ((up.scheduled_ns - up.ingress_ns) == 5_000_000).all()
+    assert (up.egress_ns >= up.scheduled_ns).all()  # written at its time, not coalesced early
+    assert info["release_thread"]["sent"] >= 80
+
+
+@needs_compiled
+def test_a_tcp_target_that_stops_reading_gets_the_stream_intact_and_in_order(tmp_path, no_leaks):
+    """The release thread's writes fall short while the target reads nothing: it stops writing to that
+    socket, the relay takes back what it held and writes the rest itself, in order. Without the block
+    after a short write, a later record would go out before the rest of the short one."""
+    records = [struct.pack("<I", i) + bytes([i % 251]) * 996 for i in range(300)]
+    received, log, info = tcp_through(tmp_path, records, stall_s=0.3, pace_s=0.0002)
+    assert info["release_thread"]["short_writes"] >= 1
+    assert len(received) == len(records) * 1000
+    assert received == b"".join(records)
+    up = log[(log.direction == "up") & (log.fate == "delivered")]
+    assert up["bytes"].sum() == len(received)

@@ -15,6 +15,12 @@
  * Payloads are not copied: the Releaser keeps a reference to each bytes object, whose buffer is
  * immutable, and reads it without the GIL. References are dropped only with the GIL (drain,
  * cancel, dealloc).
+ *
+ * Stream entries (the TCP relay's one-segment records) are written one send() each. A stream write
+ * that is short or refused (the peer's window is full: EAGAIN) blocks that descriptor: the thread
+ * writes nothing more to it and reports its later entries as SKIPPED, so the relay can take them
+ * back (cancel), write the rest of the short one itself once the socket is writable, and unblock.
+ * Bytes of one stream thus never go out of order.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -32,6 +38,9 @@
 
 #define BATCH 64
 #define WINDOW_NS 100000000LL
+#define MAX_BLOCKED 256
+/* result of a stream entry not written because an earlier write to its descriptor fell short */
+#define SKIPPED (-1000000)
 
 typedef struct {
     int64_t deadline;
@@ -45,7 +54,8 @@ typedef struct {
     PyObject *owner;   /* owned */
     PyObject *item;    /* owned */
     int64_t t_out;
-    int result; /* bytes sent, or -errno */
+    int result; /* bytes sent, -errno, or SKIPPED */
+    int stream;
 } entry_t;
 
 typedef struct {
@@ -63,12 +73,14 @@ typedef struct {
     int64_t spin_ns, late_ns;
     double max_spin_share;
     int fifo_priority;
+    int blocked[MAX_BLOCKED]; /* stream descriptors written short: nothing more goes to them */
+    int nblocked;
     int ncpus;
     int cpus[64];
     /* outcomes and counters */
     int fifo_errno;     /* -1: not asked; 0: on; else errno */
     int affinity_errno; /* -1: not asked; 0: on; else errno */
-    unsigned long long sent, send_errors, late, sleeps, spins, spin_capped, batches, calls;
+    unsigned long long sent, send_errors, skipped, short_writes, late, sleeps, spins, spin_capped, batches, calls;
 } Releaser;
 
 static inline int64_t now_ns(void) {
@@ -115,14 +127,42 @@ static entry_t *heap_pop(Releaser *r) {
     return top;
 }
 
-/* Send entries[0..count) (all due), one sendmmsg per run of the same socket; stamps t_out/result. */
-static void send_batch(Releaser *r, entry_t **entries, int count) {
+static int is_blocked(const int *fds, int n, int fd) {
+    for (int i = 0; i < n; i++)
+        if (fds[i] == fd) return 1;
+    return 0;
+}
+
+/* Send entries[0..count) (all due): datagrams one sendmmsg per run of the same socket, stream
+   entries one send() each, never to a descriptor in blocked or newly (those written short in this
+   batch, appended here); stamps t_out/result. */
+static void send_batch(Releaser *r, entry_t **entries, int count, const int *blocked, const int *nblocked,
+                       int *newly, int *nnewly) {
     struct mmsghdr msgs[BATCH];
     struct iovec iov[BATCH];
     int i = 0;
     while (i < count) {
+        if (entries[i]->stream) {
+            entry_t *e = entries[i++];
+            e->t_out = now_ns();
+            if (is_blocked(blocked, *nblocked, e->fd) || is_blocked(newly, *nnewly, e->fd)) {
+                e->result = SKIPPED;
+                continue;
+            }
+            ssize_t n;
+            do {
+                n = send(e->fd, e->buf, (size_t)e->len, MSG_DONTWAIT | MSG_NOSIGNAL);
+            } while (n < 0 && errno == EINTR);
+            r->calls++;
+            e->result = n < 0 ? -errno : (int)n;
+            if (n < (ssize_t)e->len) {
+                r->short_writes++;
+                if (*nnewly < BATCH) newly[(*nnewly)++] = e->fd;
+            }
+            continue;
+        }
         int j = i;
-        while (j < count && entries[j]->fd == entries[i]->fd) j++;
+        while (j < count && entries[j]->fd == entries[i]->fd && !entries[j]->stream) j++;
         for (int k = i; k < j; k++) {
             entry_t *e = entries[k];
             iov[k].iov_base = (void *)e->buf;
@@ -213,9 +253,14 @@ static void *run(void *arg) {
         while (r->n > 0 && r->heap[0]->deadline <= now && count < BATCH) batch[count++] = heap_pop(r);
         if (count == 0) continue;
         r->sending = 1;
+        int blocked[MAX_BLOCKED], nblocked = r->nblocked, newly[BATCH], nnewly = 0;
+        memcpy(blocked, r->blocked, sizeof(int) * (size_t)nblocked);
         pthread_mutex_unlock(&r->mu);
-        send_batch(r, batch, count);
+        send_batch(r, batch, count, blocked, &nblocked, newly, &nnewly);
         pthread_mutex_lock(&r->mu);
+        for (int k = 0; k < nnewly; k++)
+            if (!is_blocked(r->blocked, r->nblocked, newly[k]) && r->nblocked < MAX_BLOCKED)
+                r->blocked[r->nblocked++] = newly[k];
         r->sending = 0;
         r->batches++;
         if (r->ndone + count > r->capdone) {
@@ -232,9 +277,10 @@ static void *run(void *arg) {
         }
         for (int k = 0; k < count; k++) {
             entry_t *e = batch[k];
-            if (e->result < 0) r->send_errors++;
+            if (e->result == SKIPPED) r->skipped++;
+            else if (e->result < 0) r->send_errors++;
             else r->sent++;
-            if (e->t_out - e->deadline > r->late_ns) r->late++;
+            if (e->result != SKIPPED && e->t_out - e->deadline > r->late_ns) r->late++;
             r->done[r->ndone++] = e;
         }
         pthread_cond_broadcast(&r->idle_cv);
@@ -343,10 +389,16 @@ static PyObject *Releaser_stop(Releaser *self, PyObject *Py_UNUSED(ignored)) {
     Py_RETURN_NONE;
 }
 
-/* push(deadline_ns, fd, address: bytes | None, payload: bytes, owner, item) */
+/* push(deadline_ns, fd, address: bytes | None, payload: bytes, owner, item[, stream]) */
 static PyObject *Releaser_push(Releaser *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "push(deadline_ns, fd, address, payload, owner, item)");
+    if (nargs != 6 && nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "push(deadline_ns, fd, address, payload, owner, item[, stream])");
+        return NULL;
+    }
+    int stream = nargs == 7 ? PyObject_IsTrue(args[6]) : 0;
+    if (stream < 0) return NULL;
+    if (stream && args[2] != Py_None) {
+        PyErr_SetString(PyExc_ValueError, "push: a stream entry goes to its connected socket (address None)");
         return NULL;
     }
     long long deadline = PyLong_AsLongLong(args[0]);
@@ -370,6 +422,7 @@ static PyObject *Releaser_push(Releaser *self, PyObject *const *args, Py_ssize_t
     if (e == NULL) return PyErr_NoMemory();
     e->deadline = deadline;
     e->fd = fd;
+    e->stream = stream;
     if (addr != Py_None) {
         e->alen = (socklen_t)PyBytes_GET_SIZE(addr);
         memcpy(&e->addr, PyBytes_AS_STRING(addr), e->alen);
@@ -436,11 +489,13 @@ static PyObject *Releaser_drain(Releaser *self, PyObject *Py_UNUSED(ignored)) {
     return out;
 }
 
-/* cancel(owner) -> int: drop every queued datagram of owner (its sockets are about to close) and wait
-   for a batch in flight to finish, so no send can reach a descriptor number after it is reused. */
+/* cancel(owner) -> (dropped, [(item, t_out_ns, result)]): drop every queued entry of owner (its
+   sockets are about to close, or its stream takes them back), wait for a batch in flight to finish,
+   so no send can reach a descriptor number after it is reused, and hand back, in send order, the
+   owner's entries already sent but not drained. */
 static PyObject *Releaser_cancel(Releaser *self, PyObject *owner) {
-    Py_ssize_t dropped = 0, keep = 0;
-    entry_t **gone = NULL;
+    Py_ssize_t dropped = 0, keep = 0, taken = 0;
+    entry_t **gone = NULL, **mine = NULL;
     pthread_mutex_lock(&self->mu);
     if (self->n) gone = malloc((size_t)self->n * sizeof(entry_t *));
     for (Py_ssize_t i = 0; i < self->n; i++) {
@@ -452,10 +507,49 @@ static PyObject *Releaser_cancel(Releaser *self, PyObject *owner) {
     for (Py_ssize_t i = keep / 2; i-- > 0;) heap_down(self->heap, self->n, i);
     pthread_cond_signal(&self->cv);
     while (self->sending) pthread_cond_wait(&self->idle_cv, &self->mu);
+    if (self->ndone) mine = malloc((size_t)self->ndone * sizeof(entry_t *));
+    if (mine != NULL) {
+        keep = 0;
+        for (Py_ssize_t i = 0; i < self->ndone; i++) {
+            entry_t *e = self->done[i];
+            if (e->owner == owner) mine[taken++] = e;
+            else self->done[keep++] = e;
+        }
+        self->ndone = keep;
+    }
     pthread_mutex_unlock(&self->mu);
     for (Py_ssize_t i = 0; i < dropped; i++) free_entry(gone[i]);
     free(gone);
-    return PyLong_FromSsize_t(dropped);
+    PyObject *list = PyList_New(taken);
+    for (Py_ssize_t i = 0; i < taken; i++) {
+        entry_t *e = mine[i];
+        if (list != NULL) {
+            PyObject *t = Py_BuildValue("(OLi)", e->item, (long long)e->t_out, e->result);
+            if (t == NULL) Py_CLEAR(list);
+            else PyList_SET_ITEM(list, i, t);
+        }
+        free_entry(e);
+    }
+    free(mine);
+    if (list == NULL) return NULL;
+    return Py_BuildValue("(nN)", dropped, list);
+}
+
+/* unblock(fd): stream writes to fd may go again (after the relay took back its skipped entries). */
+static PyObject *Releaser_unblock(Releaser *self, PyObject *arg) {
+    int fd = (int)PyLong_AsLong(arg);
+    if (fd == -1 && PyErr_Occurred()) return NULL;
+    int found = 0;
+    pthread_mutex_lock(&self->mu);
+    for (int i = 0; i < self->nblocked; i++) {
+        if (self->blocked[i] == fd) {
+            self->blocked[i] = self->blocked[--self->nblocked];
+            found = 1;
+            break;
+        }
+    }
+    pthread_mutex_unlock(&self->mu);
+    return PyBool_FromLong(found);
 }
 
 static PyObject *Releaser_queued(Releaser *self, PyObject *Py_UNUSED(ignored)) {
@@ -476,12 +570,16 @@ static PyObject *outcome(int err) {
 
 static PyObject *Releaser_stats(Releaser *self, PyObject *Py_UNUSED(ignored)) {
     pthread_mutex_lock(&self->mu);
-    unsigned long long sent = self->sent, errs = self->send_errors, late = self->late, sleeps = self->sleeps,
+    unsigned long long sent = self->sent, errs = self->send_errors, skipped = self->skipped, late = self->late,
+                       short_writes = self->short_writes,
+                       sleeps = self->sleeps,
                        spins = self->spins, capped = self->spin_capped, batches = self->batches, calls = self->calls;
     int fifo = self->fifo_errno, aff = self->affinity_errno;
     pthread_mutex_unlock(&self->mu);
     PyObject *f = outcome(fifo), *a = outcome(aff);
-    PyObject *d = Py_BuildValue("{sKsKsKsKsKsKsKsKsNsN}", "sent", sent, "send_errors", errs, "late", late,
+    PyObject *d = Py_BuildValue("{sKsKsKsKsKsKsKsKsKsKsNsN}", "sent", sent, "send_errors", errs, "skipped", skipped,
+                                "short_writes", short_writes,
+                                "late", late,
                                 "sleeps", sleeps, "spins", spins, "spin_capped", capped, "batches", batches,
                                 "sendmmsg_calls", calls, "sched_fifo", f, "cpu_affinity", a);
     return d;
@@ -493,7 +591,8 @@ static PyMethodDef Releaser_methods[] = {
     {"push", (PyCFunction)(void (*)(void))Releaser_push, METH_FASTCALL,
      "push(deadline_ns, fd, address, payload, owner, item): send payload on fd at deadline_ns."},
     {"drain", (PyCFunction)Releaser_drain, METH_NOARGS, "The sent datagrams: [(owner, item, t_out_ns, result)]."},
-    {"cancel", (PyCFunction)Releaser_cancel, METH_O, "Drop owner's queued datagrams; wait for a batch in flight."},
+    {"cancel", (PyCFunction)Releaser_cancel, METH_O, "cancel(owner) -> (dropped, [(item, t_out, result)]): drop owner's queued entries, return its sent ones."},
+    {"unblock", (PyCFunction)Releaser_unblock, METH_O, "unblock(fd): stream writes to fd may go again."},
     {"queued", (PyCFunction)Releaser_queued, METH_NOARGS, "Datagrams queued or sent but not drained yet."},
     {"stats", (PyCFunction)Releaser_stats, METH_NOARGS, "Counters and the thread's scheduling outcomes."},
     {NULL, NULL, 0, NULL},
@@ -551,6 +650,10 @@ PyMODINIT_FUNC PyInit__release(void) {
     if (PyType_Ready(&ReleaserType) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
+    if (PyModule_AddIntConstant(m, "SKIPPED", SKIPPED) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
     Py_INCREF(&ReleaserType);
     if (PyModule_AddObject(m, "Releaser", (PyObject *)&ReleaserType) < 0) {
         Py_DECREF(&ReleaserType);
