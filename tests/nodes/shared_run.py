@@ -13,6 +13,8 @@ the same kind of run share one (the ``default_like_run`` fixture of ``tests/conf
   process beside the run (with a CAV's stolen credentials too) changes none of its KPIs.
 - ``tests/test_dissector.py::test_tshark_reads_the_cp_of_a_real_run_off_its_wifi_pcap``: the run is
   made with ``pcap=True`` (``ldt run --pcap``), and tools/ldt_cp.lua reads its CP off the wifi pcap.
+- ``tests/nodes/test_mcap_run.py::test_the_mcap_of_a_run_opens_and_counts_what_its_tables_count``: the
+  run is recorded by the bus tap too (``ldt run --mcap``: ``tap=[("mcap", FILE)]``).
 
 What can only be seen right after the run (node processes, ports, the port registry) is taken here,
 at once, and the tests assert on it: a later run of the same pytest session, or another user's, may
@@ -60,6 +62,8 @@ class DefaultLikeRun:
     left_behind: str | None
     #: ports of the run's plan still reserved to this pid in the registry right after the run
     ports_still_reserved: set[int] = field(default_factory=set)
+    #: the run's MCAP recording (``ldt run --mcap``), beside the run folder
+    mcap: Path | None = None
 
 
 def _crash_the_cloud(out: Path, killed: list[int]) -> None:
@@ -97,7 +101,7 @@ def default_like_run(base: Path) -> DefaultLikeRun:
             for th in helpers:
                 th.start()
             result = run_scenario(parse_scenario(scenario(), source="test.yaml"), run_dir, progress=False,
-                                  pcap=True)
+                                  pcap=True, tap=[("mcap", str(base / "run.mcap"))])
             out, _ = hostile.communicate(timeout=HOSTILE_LIFE_S)
         finally:
             if hostile.poll() is None:
@@ -117,4 +121,4 @@ def default_like_run(base: Path) -> DefaultLikeRun:
     return DefaultLikeRun(result=result, run_dir=result.run_dir, secrets_base=secrets_base, sent=sent,
                           cloud_killed=killed, hostile_returncode=hostile.returncode, hostile_output=out or "",
                           hostile_report=report, left_behind=left,
-                          ports_still_reserved=_plan_ports(plan_json) & mine)
+                          ports_still_reserved=_plan_ports(plan_json) & mine, mcap=base / "run.mcap")
