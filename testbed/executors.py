@@ -34,7 +34,7 @@ import signal
 import tarfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from testbed.errors import UserError
@@ -141,6 +141,7 @@ class LocalExecutor(Executor):
         else:
             pool = cf.ThreadPoolExecutor(max_workers=n, thread_name_prefix="task")
         stop_signals = StopSignals(signal.SIGTERM).install()  # `kill` stops the tasks as Ctrl-C does
+        futures: dict[cf.Future, Task] = {}
         try:
             futures = {pool.submit(t.fn, *t.args): t for t in tasks}
             pending = set(futures)
@@ -157,17 +158,19 @@ class LocalExecutor(Executor):
                 if tick is not None:
                     tick()
         except BaseException:
-            self._stop(pool)
+            self._stop(pool, futures)
             raise
         finally:
             stop_signals.restore()
         pool.shutdown(wait=True)
 
-    def _stop(self, pool: cf.Executor) -> None:
+    def _stop(self, pool: cf.Executor, futures: dict[cf.Future, Task]) -> None:
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        for f in futures:  # queued tasks never start (before the running ones are told: none takes their place)
+            f.cancel()
         if self.abort is not None:
-            self.abort()  # running tasks end after their current step; queued ones do not start
+            self.abort()  # running tasks end after their current step
         if self.terminate_grace_s is not None:
-            procs = list((getattr(pool, "_processes", None) or {}).values())
             for proc in procs:
                 proc.terminate()
             for proc in procs:  # a worker deaf to SIGTERM (stuck in C code) does not hold the stop
@@ -328,11 +331,16 @@ def pack_folder(folder: str | Path) -> bytes:
 
 def unpack_folder(data: bytes, dest: str | Path) -> Path:
     """:func:`pack_folder`'s bytes into ``dest`` (made). Only plain files and folders inside ``dest`` are
-    written (tarfile's ``data`` filter): a member naming ``..``, an absolute path or a link out is refused."""
+    written: a member naming ``..`` or an absolute path, a link or a device is refused before anything is
+    written (and tarfile's ``data`` filter stands behind that)."""
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     try:
         with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as tar:
+            for m in tar.getmembers():
+                parts = PurePosixPath(m.name).parts
+                if m.name.startswith("/") or ".." in parts or not (m.isfile() or m.isdir()):
+                    raise tarfile.TarError(f"member {m.name!r}: only files and folders inside it")
             tar.extractall(dest, filter="data")
     except (tarfile.TarError, OSError) as exc:
         raise UserError(f"{dest}: a task's folder could not be unpacked ({exc})") from None
