@@ -188,7 +188,8 @@ def test_the_real_nodes_of_the_shared_run_started_in_stages(default_like_run):
     of the earlier stages was ready (run.json's ``startup``, the orchestrator's record)."""
     meta = json.loads((default_like_run.run_dir / "run.json").read_text())
     nodes = meta["startup"]["nodes"]
-    roles = {"world-rsu-1": "world", "links": "links", "cloud": "cloud", "rsu-1": "rsu", "cav-1": "cav"}
+    # the shared run is recorded (--mcap), so the bus tap runs too
+    roles = {"world-rsu-1": "world", "links": "links", "cloud": "cloud", "rsu-1": "rsu", "cav-1": "cav", "tap": "tap"}
     assert set(nodes) == set(roles)
     assert max(t["spawned_s"] for t in nodes.values()) < min(t["ready_s"] for t in nodes.values())
     assert all(t["loaded_s"] is not None for t in nodes.values())  # each said ``loaded`` at its gate
