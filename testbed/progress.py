@@ -76,12 +76,15 @@ class JobProgress:
 
     ``enabled=False`` shows nothing (``--json`` output, tests). ``tty`` defaults to whether ``stream``
     is a terminal; ``clock`` and ``ticker=False`` let a test drive the plain lines by hand (``tick()``).
+    ``first_line=False``: no plain line at the start, the first comes with the first ``advance`` or
+    tick, and a job that fails before it writes nothing at all, so that a bad input found while the
+    job reads it (a missing log) is still the one line of its error.
     """
 
     def __init__(self, description: str, total: float, *, unit: str = "", stream: TextIO | None = None,
                  enabled: bool = True, every_s: float = 10.0, tty: bool | None = None,
                  clock: Callable[[], float] = time.monotonic, ticker: bool = True,
-                 prefix: str = "ldt: ", count: bool = True, step: str = "") -> None:
+                 prefix: str = "ldt: ", count: bool = True, step: str = "", first_line: bool = True) -> None:
         self.description = description
         self.total = float(total)
         self.unit = unit
@@ -103,6 +106,8 @@ class JobProgress:
         self._bar = None
         self._task = None
         self._closed = False
+        self._first_line = first_line
+        self._wrote = False  # a plain line is out: a failure then says "stopped"
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> JobProgress:
@@ -135,7 +140,8 @@ class JobProgress:
             self._bar.start()
             self._task = self._bar.add_task(self._label(), total=self.total)
             return
-        self._write(self.line(), status=True)
+        if self._first_line:
+            self._write(self.line(), status=True)
         if self._ticker and self.every_s > 0:
             self._thread = threading.Thread(target=self._run_ticker, name="ldt-progress", daemon=True)
             self._thread.start()
@@ -154,6 +160,8 @@ class JobProgress:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
+        elif not finished and not self._wrote:
+            return
         elapsed = self.clock() - self._started
         end = "done" if finished else "stopped"
         shown = (f"{_num(self.done)}/{_num(self.total)}" + (f" {self.unit}" if self.unit else "") if self.count
@@ -173,6 +181,8 @@ class JobProgress:
                 self.step = step
         if self._bar is not None:
             self._bar.update(self._task, completed=self.done, description=self._label())
+        elif self.enabled and not self.tty and not self._wrote and done is not None:
+            self._write(self.line(), status=True)  # first_line=False: the first line comes with the first step
 
     def note(self, text: str) -> None:
         """A line above the bar (or among the plain lines). A note does not stand in for the status
@@ -205,6 +215,7 @@ class JobProgress:
             self.tick()
 
     def _write(self, text: str, status: bool = False) -> None:
+        self._wrote = True
         if status:
             self._last_line = self.clock()
         try:

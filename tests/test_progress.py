@@ -92,3 +92,22 @@ def test_notes_do_not_hold_back_the_status_line() -> None:
         assert p.tick()
     lines = out.getvalue().splitlines()
     assert lines[-2] == "ldt: node bench: 5/10 (50 %), 0:10 elapsed, about 0:10 left"
+
+
+def test_without_a_first_line_a_job_failing_at_once_writes_nothing() -> None:
+    """``first_line=False`` (``ldt agents dataset``): a bad input found while the job reads it stays
+    the one line of its error; once the first step is done the lines are as usual."""
+    clock, out = Clock(), io.StringIO()
+    try:
+        with JobProgress("agents dataset", total=5, stream=out, tty=False, clock=clock, ticker=False,
+                         first_line=False):
+            raise ValueError("the log is missing")
+    except ValueError:
+        pass
+    assert out.getvalue() == ""
+    with JobProgress("agents dataset", total=5, stream=out, tty=False, clock=clock, ticker=False,
+                     first_line=False) as p:
+        clock.t += 1
+        p.advance(1, step="fit checks")
+    assert out.getvalue().splitlines() == ["ldt: agents dataset: fit checks: 1/5 (20 %), 0:01 elapsed, about 0:04 left",
+                                           "ldt: agents dataset: done, 1/5 in 0:01"]

@@ -282,3 +282,28 @@ def test_download_bench_reports_each_download(monkeypatch):
                              advance=lambda amount, step: steps.append(step))
     assert steps == ["round 1 of 2 (warm-up)"] * 2 + ["round 2 of 2"] * 2
     assert res["paths"]["tuf"]["n"] == res["paths"]["signed"]["n"] == 1
+
+
+def test_ldt_run_drive_shows_seconds_and_time_left_on_a_pipe(capsys):
+    """``ldt run``'s drive on a pipe: a line on stderr at the start and at the end with the seconds
+    driven (the rich bar it had printed nothing there until the run was over); the notes stay
+    plain lines through ``echo``."""
+    from testbed.nodes.orchestrator import _Display
+
+    echoed: list[str] = []
+    d = _Display(True, echoed.append, 10.0)
+    d.start()
+    d.event({"event": "tick", "objects": 3, "misses": 0})
+    d.update(4.0)
+    assert d.progress.line().startswith("drive: objects 3 · deadline misses 0: 4/10 s (40 %)")
+    d.note("cav-1: pass over")
+    d.stop(finished=True)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("ldt: drive: 0/10 s (0 %), 0:00 elapsed")
+    assert err[-1].startswith("ldt: drive: done, 10/10 s in ")
+    assert echoed == ["cav-1: pass over"]
+    stopped = _Display(True, echoed.append, 10.0)
+    stopped.start()
+    stopped.update(2.5)
+    stopped.stop(finished=False)
+    assert capsys.readouterr().err.splitlines()[-1].startswith("ldt: drive: stopped, 2.5/10 s in ")

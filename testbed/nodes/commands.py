@@ -150,8 +150,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     result = run_bench(cavs, _counts(args.objects, "--objects"), args.seconds,
                        _counts(args.downloads, "--downloads") if args.downloads else cavs, transports,
                        chunk_kib=args.chunk_kib, depth=args.depth, warm_probe_hz=args.warm_probe_hz or None,
-                       security=security,
-                       progress=None if args.json else (lambda s: print(s, file=sys.stderr)))
+                       security=security, progress=not args.json)
     print(json.dumps(result, indent=1) if args.json else format_table(result))
     return 0
 
@@ -164,7 +163,11 @@ def cmd_download_bench(args: argparse.Namespace) -> int:
         raise UserError(f"--repeat {args.repeat}: at least 1")
     if not 4 <= args.chunk_kib <= 16384:
         raise UserError(f"--chunk-kib {args.chunk_kib}: allowed 4-16384")
-    res = bench_distribution(args.bundle, repeat=args.repeat, chunk_kib=args.chunk_kib)
+    from testbed.progress import JobProgress
+
+    with JobProgress("node download-bench", total=2 * (args.repeat + 1), unit="downloads", enabled=not args.json,
+                     step=f"round 1 of {args.repeat + 1} (warm-up)") as bar:
+        res = bench_distribution(args.bundle, repeat=args.repeat, chunk_kib=args.chunk_kib, advance=bar.advance)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

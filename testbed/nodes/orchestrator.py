@@ -699,7 +699,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         display.note(f"failed: {error}")
     finally:
         stop_signals.defer()  # the stop, the tables and the summary run to their end
-        display.stop()
+        display.stop(finished=status == "completed")
         if faults is not None:  # a stalled node resumes and an outage ends before the stop is told
             for action in faults.undo(time.monotonic() - t_go):
                 fire(action, time.monotonic() - t_go)
@@ -792,7 +792,9 @@ def _drain(events: queue.Queue, display: _Display) -> None:
 
 
 class _Display:
-    """Live progress: a rich bar on a terminal, plain lines otherwise."""
+    """Live progress of the drive (``testbed.progress``): a bar on a terminal, on stderr; elsewhere a
+    line on stderr every 10 s with the seconds driven and the time left. The notes (nodes ready,
+    passes, faults) go above the bar, or through ``echo`` as plain lines."""
 
     def __init__(self, enabled: bool, echo, duration_s: float) -> None:
         self.enabled = enabled
@@ -807,20 +809,18 @@ class _Display:
     def note(self, text: str) -> None:
         if not self.enabled:
             return
-        if self.progress is not None:
-            self.progress.console.print(text)
+        if self.progress is not None and self.progress.tty:
+            self.progress.note(text)
         else:
             self.echo(text)
 
     def start(self) -> None:
         if not self.enabled:
             return
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from testbed.progress import JobProgress
 
-        self.progress = Progress(TextColumn("[bold]drive"), BarColumn(), TextColumn("{task.completed:.0f}/"
-                                 "{task.total:.0f} s"), TimeElapsedColumn(), TextColumn("{task.fields[status]}"))
+        self.progress = JobProgress("drive", total=self.duration, unit="s")
         self.progress.start()
-        self.task = self.progress.add_task("drive", total=self.duration, status="")
 
     def event(self, ev: dict) -> None:
         kind = ev.get("event")
@@ -850,9 +850,12 @@ class _Display:
 
     def update(self, now: float) -> None:
         if self.progress is not None:
-            self.progress.update(self.task, completed=min(now, self.duration), status=self.status)
+            self.progress.update(min(now, self.duration), step=self.status)
 
-    def stop(self) -> None:
+    def stop(self, finished: bool = True) -> None:
+        """The last line: the whole drive when the run completed, else where it stopped."""
         if self.progress is not None:
-            self.progress.stop()
+            if finished:
+                self.progress.update(self.progress.total)
+            self.progress.close(finished=finished)
             self.progress = None

@@ -212,12 +212,17 @@ def _out_file(path: str) -> Path:
 
 
 def cmd_dataset(args: argparse.Namespace) -> int:
-    from testbed.rl.dataset import build_dataset
+    from testbed.progress import JobProgress
+    from testbed.rl.dataset import build_dataset, dataset_steps
     from testbed.rl.reward import load_reward_config
 
     out = _out_file(args.out)
-    ds = build_dataset(args.logs, args_twin(args), args.direction, reward_cfg=load_reward_config(args.reward),
-                       conditions=_conditions(args.condition) or None)
+    twin, reward, conditions = args_twin(args), load_reward_config(args.reward), _conditions(args.condition) or None
+    # no line before the first log is read: a log that is missing or malformed stays a one-line error
+    with JobProgress("agents dataset", total=dataset_steps(len(args.logs)), count=False, enabled=not args.json,
+                     step=f"reading log 1 of {len(args.logs)}", first_line=False) as bar:
+        ds = build_dataset(args.logs, twin, args.direction, reward_cfg=reward, conditions=conditions,
+                           advance=bar.advance)
     ds.save(out)
     summary = ds.summary()
     if args.json:
@@ -400,9 +405,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         policy = agent.act
         label = f"agent {args.agent} (lambda {agent.manifest.get('lambda')}, {agent.manifest.get('lambda_form')} form)"
-    with LocalDrivingEnv(args.intersection, route=route, density=args.density, seed=args.seed) as env:
+    from testbed.progress import JobProgress
+    from testbed.rl.driver import EpisodeProgress
+
+    with LocalDrivingEnv(args.intersection, route=route, density=args.density, seed=args.seed) as env, \
+            JobProgress("agents eval", total=args.episodes, unit="episodes", enabled=not args.json,
+                        step="episode 1") as bar:
         res = evaluate_policy(policy, args.intersection, direction=args.direction, episodes=args.episodes,
-                              env=env)
+                              env=EpisodeProgress(env, bar))
     flat = {k: v for k, v in res.items() if not isinstance(v, (list, dict))}
     if args.json:
         print(json.dumps({"agent": args.agent, **res}, default=str, indent=2))
