@@ -97,11 +97,23 @@ def child_main() -> None:
         burner.stop()
     relay.stop(drain_s=0.2)
     reactor.close()
+    own = None
     if tmp is not None:
+        own = _relay_own_delays(os.path.join(tmp.name, "link.parquet"))
         tmp.cleanup()
     cpu = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
-    print(json.dumps({"counters": counters, "cpu_s": cpu, "late_timers": timing["late_timers"], "timing": timing}),
-          flush=True)
+    print(json.dumps({"counters": counters, "cpu_s": cpu, "late_timers": timing["late_timers"], "timing": timing,
+                      **({"relay_log": own} if own is not None else {})}), flush=True)
+
+
+def _relay_own_delays(path: str) -> dict[str, list[int]]:
+    """From the child's packet log, per delivered UP datagram in arrival order: the kernel's arrival
+    stamp, the model's scheduled egress and the actual send (what the relay alone did to each)."""
+    from testbed.net.packet_log import read_packet_log
+
+    log = read_packet_log(path)
+    up = log[(log.direction == "up") & (log.fate == "delivered")].sort_values("ingress_ns", kind="stable")
+    return {k: up[f"{k}_ns"].astype("int64").tolist() for k in ("ingress", "scheduled", "egress")}
 
 
 class GilBurner:
@@ -401,7 +413,9 @@ def check_delay(profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
     return results
 
 
-def check_distribution(profile: LinkProfile, quick: bool, seed: int) -> list[dict]:
+def check_distribution(profile: LinkProfile, quick: bool, seed: int, variant: Variant | None = None) -> list[dict]:
+    """The sampler's shape (KS), lag-1 correlation and order through the relay (``variant``: how the relay
+    child is timed; None: the default preset)."""
     from scipy import stats as st
 
     from testbed.net.distributions import cdf, moments
@@ -417,11 +431,14 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int) -> list[dic
     # same base delay and no jitter at the same packet rate, is subtracted so that the KS
     # distance judges the shape of the distribution; the delay check reports the offset.
     flat = only_impairments(profile, "jitter-off", delay=DelaySpec(base_ms=d.base_ms))
-    base_rows, _ = udp_run(max(count // 3, 300), rate, 200, profile=flat, seed=seed)
+    base_rows, _ = udp_run(max(count // 3, 300), rate, 200, profile=flat, seed=seed, variant=variant)
     base_rows = base_rows[np.argsort(base_rows[:, 0], kind="stable")]  # send order: the noise's lag-1
     base_err_ms = (base_rows[:, 2] - base_rows[:, 1]) / 1e6 - d.base_ms
     offset_ms = float(np.median(base_err_ms)) if len(base_err_ms) else 0.0
     rho_check = d.correlation if d.correlation > 0 else 0.5
+    # the relay child keeps its packet log, so that each pass can also be judged on the relay's own
+    # delays (kernel arrival to send), apart from the host's paths around it (sender, loopback)
+    logged = dataclasses.replace(variant or Variant(), packet_log=True)
     passes = (
         ("wide gap", d, rate, True),
         ("wide gap, correlated", dataclasses.replace(d, correlation=rho_check), rate, True),
@@ -429,7 +446,8 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int) -> list[dic
     )
     results = []
     for label, spec, pps, judged in passes:
-        rows, stats = udp_run(count, pps, 200, profile=only_impairments(profile, "jitter-only", delay=spec), seed=seed)
+        rows, stats = udp_run(count, pps, 200, profile=only_impairments(profile, "jitter-only", delay=spec), seed=seed,
+                              variant=logged)
         order = rows[np.argsort(rows[:, 2], kind="stable"), 0]
         reordered = int(np.sum(np.diff(order) < 0))
         rows = rows[np.argsort(rows[:, 0])]
@@ -450,11 +468,9 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int) -> list[dic
         host_noise = (base_err_ms - offset_ms) / spec.jitter_ms
         host_d = noise_ks_distance(spec_cdf, host_noise, x)
         lag1_host = noisy_lag1(spec.correlation, float(np.var(x - np.mean(x))), host_noise)
-        verdict, why = _verdict(ok), ""
-        if not ok and judged and reordered == 0 and ks.statistic - host_d <= critical \
-                and min(abs(lag1 - spec.correlation), abs(lag1 - lag1_host)) <= lag1_tol:
-            verdict, why = "void", (f"the host's timing spread alone (no-jitter run) moves D by {host_d:.4f} "
-                                    f"and lag-1 to {lag1_host:.3f}")
+        own = relay_own_shape(stats.get("relay_log"), spec, spec_cdf, min_gap_ns=int(0.5e9 / pps))
+        verdict, why = distribution_verdict(ok, judged, reordered, float(ks.statistic), critical, lag1,
+                                            spec.correlation, lag1_tol, host_d, lag1_host, own, len(x))
         results.append({
             "check": "distribution",
             "what": f"delay {spec.dist} {spec.base_ms:g}+-{spec.jitter_ms:g} ms, rho {spec.correlation:g}, "
@@ -467,6 +483,7 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int) -> list[dic
                        else "0 reordered (order-keeping bends the shape: reported)") + (f" [{why}]" if why else ""),
             "values": {"ks_d": float(ks.statistic), "ks_d_uncorrected": ks_raw, "offset_ms": offset_ms,
                        "ks_d_host": host_d, "lag1_host": lag1_host,
+                       "relay_log": {k: v for k, v in own.items()},
                        "ks_critical": critical, "lag1": lag1, "reordered": reordered,
                        "received": len(rows), "mean_ms": float(delay_ms.mean()),
                        "configured_mean_ms": spec.base_ms + spec.jitter_ms * mean},
@@ -475,6 +492,79 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int) -> list[dic
             "why": why,
         })
     return results
+
+
+def distribution_verdict(ok: bool, judged: bool, reordered: int, ks_d: float, critical: float, lag1: float,
+                         rho: float, lag1_tol: float, host_d: float, lag1_host: float, own: dict,
+                         received: int) -> tuple[str, str]:
+    """PASS/FAIL of a distribution pass, or void where the host, not the relay, bent the shape.
+
+    Void needs one of two measured facts, never a guess: the no-jitter run's spread alone explains
+    the excess (D minus its share ``host_d`` within the critical distance, lag-1 within tolerance
+    of the configured or the noisy value), or the relay's own delays, from its packet log (kernel
+    arrival to send: the model's draw plus its send error, ``relay_own_shape``, logged for at least
+    90 % of the received datagrams), over the datagrams that reached it with the row's gap (at least
+    half of them; a burst from a descheduled sender is order-kept, rightly), have the configured
+    shape and lag-1 while the end-to-end figure does not: then the deviation lies in the sender's
+    pacing, its stamp-to-kernel path or the loopback, which the relay cannot touch. A relay whose own
+    delays fail stays FAIL, and says so: that is the emulator degrading.
+    """
+    if ok:
+        return "pass", ""
+    if not judged or reordered:
+        return "FAIL", ""
+    if ks_d - host_d <= critical and min(abs(lag1 - rho), abs(lag1 - lag1_host)) <= lag1_tol:
+        return "void", (f"the host's timing spread alone (no-jitter run) moves D by {host_d:.4f} "
+                        f"and lag-1 to {lag1_host:.3f}")
+    n = own.get("n_spaced", 0)
+    if own.get("n", 0) < 0.9 * received or n < 0.5 * received:
+        return "FAIL", ""
+    crit_s = 1.63 / math.sqrt(n * (1 - rho) / (1 + rho))
+    tol_s = 4.0 * (1 - rho**2) / math.sqrt(n)
+    if own["ks_d_spaced"] > crit_s or not abs(own["lag1_spaced"] - rho) <= tol_s:
+        return "FAIL", (f"the relay's own delays (its log) fail too: D {own['ks_d_spaced']:.4f} > {crit_s:.4f} or "
+                        f"lag-1 {own['lag1_spaced']:.3f}, over the {n} datagrams that kept the gap")
+    bunched = own.get("bunched", 0)
+    return "void", ((f"{bunched} of {own['n']} datagrams reached the relay closer than the row's gap (the sender "
+                     "sent in bursts), and order-keeping bent their delays; " if bunched else "")
+                    + f"the relay's own delays (its log) of the {n} that kept the gap pass: D "
+                    f"{own['ks_d_spaced']:.4f} <= {crit_s:.4f}, lag-1 {own['lag1_spaced']:.3f}; the end-to-end shape "
+                    "was bent outside the relay (sender, loopback)")
+
+
+def relay_own_shape(log: dict | None, spec: DelaySpec, spec_cdf: Callable[[np.ndarray], np.ndarray],
+                    min_gap_ns: int = 0) -> dict:
+    """What the relay alone did to the delays, from its packet log (UP datagrams in arrival order).
+
+    ``ks_d``/``lag1``: of its own delays (send minus kernel arrival: the model's draw plus the send
+    error), ``ks_d_model``/``lag1_model``: of the model's draws alone (scheduled minus arrival). The
+    end-to-end figure adds the sender's stamp-to-kernel time and the loopback, the host's paths.
+    ``bunched``: datagrams that reached the relay less than ``min_gap_ns`` after the one before (a
+    sender descheduled under load sends what it owes in a burst; order-keeping then rightly bends
+    their delays, as the "gap below jitter" row shows). ``*_spaced``: the same figures over the
+    datagrams that kept the gap (the lag-1 over consecutive pairs that both did). n 0 without a log.
+    """
+    from scipy import stats as st
+
+    nan = float("nan")
+    if not log or len(log.get("ingress", ())) < 3:
+        return {"n": 0, "ks_d": nan, "lag1": nan, "ks_d_model": nan, "lag1_model": nan, "bunched": 0,
+                "n_spaced": 0, "ks_d_spaced": nan, "lag1_spaced": nan}
+    ingress = np.asarray(log["ingress"], dtype=np.int64)
+    x = ((np.asarray(log["egress"], dtype=np.int64) - ingress) / 1e6 - spec.base_ms) / spec.jitter_ms
+    xm = ((np.asarray(log["scheduled"], dtype=np.int64) - ingress) / 1e6 - spec.base_ms) / spec.jitter_ms
+    spaced = np.concatenate([[True], np.diff(ingress) >= min_gap_ns])
+
+    def lag1(v: np.ndarray, keep: np.ndarray) -> float:
+        pairs = keep[1:] & keep[:-1]
+        return float(np.corrcoef(v[:-1][pairs], v[1:][pairs])[0, 1]) if pairs.sum() > 2 else nan
+
+    every = np.ones(len(x), dtype=bool)
+    return {"n": len(x), "ks_d": float(st.kstest(x, spec_cdf).statistic), "lag1": lag1(x, every),
+            "ks_d_model": float(st.kstest(xm, spec_cdf).statistic), "lag1_model": lag1(xm, every),
+            "bunched": int((~spaced).sum()), "n_spaced": int(spaced.sum()),
+            "ks_d_spaced": float(st.kstest(x[spaced], spec_cdf).statistic) if spaced.sum() > 2 else nan,
+            "lag1_spaced": lag1(x, spaced)}
 
 
 def noise_ks_distance(spec_cdf: Callable[[np.ndarray], np.ndarray], noise: np.ndarray, x: np.ndarray) -> float:
