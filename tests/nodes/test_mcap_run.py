@@ -2,7 +2,7 @@
 tap; its MCAP opens with mcap's reader and with a plain rosbags, and its counts match the run's tables.
 
 The tap listens before the drive begins and is the last node told to stop, so it hears every message
-the tables count: CP (``cp_tx`` rows of the RSU), truth (``world_ticks`` rows), odometry
+the tables count: CP (``cp_tx`` rows of the RSU that were sent), truth (``world_ticks`` rows), odometry
 (``cav_state`` rows), the download's final state (``downloads`` rows), one link state per frame.
 """
 
@@ -32,7 +32,7 @@ def test_the_mcap_of_a_run_opens_and_counts_what_its_tables_count(default_like_r
     (cav,) = plan.cavs
     cp_tx, ticks = read_table(run.run_dir, "cp_tx"), read_table(run.run_dir, "world_ticks")
     states, downloads = read_table(run.run_dir, "cav_state"), read_table(run.run_dir, "downloads")
-    assert len(cp_tx) > 50 and counts[ros2_topic(rsu)] == len(cp_tx[cp_tx["node"] == rsu])
+    assert len(cp_tx) > 50 and counts[ros2_topic(rsu)] == len(cp_tx[(cp_tx["node"] == rsu) & cp_tx["sent"]])
     assert counts[ego.topic("truth", rsu)] == len(ticks)
     assert counts[ego.topic("odometry", cav)] == len(states[states["cav"] == cav])
     links = [ln.name for ln in plan.links if ln.follow_cav == cav]
