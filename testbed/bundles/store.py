@@ -73,6 +73,7 @@ from testbed.bundles.manifest import (
     SIGNATURE,
     BundleError,
     check_bundle,
+    route_problem,
     verify_bytes,
 )
 from testbed.errors import UserError
@@ -143,7 +144,7 @@ def _tags(value: Any) -> set[str] | None:
 def choose_target(candidates: Mapping[str, Mapping[str, Any]], route: tuple[Any, str],
                   time_of_day: str | None = None, weather: str | None = None,
                   traffic_side: str | None = None) -> str | None:
-    """The bundle for ``route`` (intersection, direction) among ``candidates`` (name -> its manifest,
+    """The bundle for ``route`` (intersection, direction[, approach]) among ``candidates`` (name -> its manifest,
     or the signed custom metadata of its TUF target: the same keys), by one rule for the RSU's store
     (``AgentStore.select``) and the CAV's choice from signed metadata (``download.Downloader.select``).
 
@@ -154,14 +155,17 @@ def choose_target(candidates: Mapping[str, Mapping[str, Any]], route: tuple[Any,
     condition keys the request left unknown (no rain agent when the weather is unknown if a general
     one exists), then the name. With ``traffic_side`` (the CAV's world's side) an agent of that
     side comes before every other (a wrong-side one is still chosen when it is all there is: the
-    downloader then refuses it, so the attempt shows as a refusal, not as "no agent"). None when
-    nothing is for the route."""
+    downloader then refuses it, so the attempt shows as a refusal, not as "no agent"). With an
+    approach in ``route``, an agent trained for another approach is not for the route
+    (``manifest.route_problem``) and one trained for this approach comes before one naming none.
+    None when nothing is for the route."""
     want_i, want_d = normalize_intersection(route[0]), str(route[1]).strip().lower()
+    want_a = route[2] if len(route) > 2 else None
     request = {"time_of_day": time_of_day, "weather": weather}
     ranked = []
     for name, meta in candidates.items():
         if normalize_intersection(meta.get("intersection")) != want_i \
-                or str(meta.get("direction") or "").lower() != want_d:
+                or route_problem(meta, want_d, want_a, want_i) is not None:
             continue
         conds = meta.get("conditions") or {}
         if not isinstance(conds, Mapping):
@@ -179,7 +183,9 @@ def choose_target(candidates: Mapping[str, Mapping[str, Any]], route: tuple[Any,
             explicit += 1
         if ok:
             other_side = traffic_side is not None and meta.get("traffic_side") != traffic_side
-            ranked.append((other_side, -explicit, sum(1 for key in conds if request.get(key) is None), name))
+            general = want_a is not None and meta.get("approach") is None
+            ranked.append((other_side, general, -explicit, sum(1 for key in conds if request.get(key) is None),
+                           name))
     return min(ranked)[-1] if ranked else None
 
 
@@ -326,6 +332,8 @@ class AgentStore:
             "traffic_side": e.manifest.get("traffic_side"),
             "conditions": e.manifest.get("conditions") or {},
         }
+        if e.manifest.get("approach") is not None:  # the route a CAV's approach is checked against (absent: any)
+            index["approach"] = e.manifest.get("approach")
         e.chunks, e.image_bytes = chunks, len(image)
         e.index_bytes = json.dumps(index, sort_keys=True, separators=(",", ":")).encode()
         e.prepared_ns, e.prepared_by = self._clock(), by

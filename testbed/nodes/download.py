@@ -135,6 +135,7 @@ from testbed.bundles.manifest import (
     TRAFFIC_SIDES,
     BundleError,
     read_manifest,
+    route_problem,
     traffic_side_problem,
     verify_bytes,
 )
@@ -601,8 +602,9 @@ class Downloader:
 
     ``trusted``: a ``TufRoot`` (TUF: the distribution of a run), or, for the Ed25519 path (see the module
     doc), an Ed25519 public key, several (key rotation), or the path of a public key file.
-    ``route``: (intersection, direction) the CAV is about to drive; with TUF an agent for another route is
-    refused (None: not checked). ``traffic_side``: the side of the road the CAV's world drives on
+    ``route``: (intersection, direction[, approach]) the CAV is about to drive; with TUF an agent for another
+    route is refused (None: not checked; the approach binds only an agent that names one,
+    ``manifest.route_problem``). ``traffic_side``: the side of the road the CAV's world drives on
     (its twin profile's ``traffic_side``); with TUF an agent signed for the other side, or naming
     none, is refused (``wrong_target``; None: not checked). ``state_dir``: the CAV's own folder for
     the trusted TUF metadata and the installed agent versions (default ``out_dir/.tuf-state``; a
@@ -653,7 +655,8 @@ class Downloader:
         self.tuf = trusted if isinstance(trusted, TufRoot) else None
         self.trusted_key = None if self.tuf is not None else trusted
         self.out_dir = Path(out_dir)
-        self.route = None if route is None else (normalize_intersection(route[0]), str(route[1]).strip().lower())
+        self.route = None if route is None else (normalize_intersection(route[0]), str(route[1]).strip().lower(),
+                                                 *(() if len(route) < 3 or route[2] is None else (str(route[2]),)))
         if traffic_side is not None and traffic_side not in TRAFFIC_SIDES:
             raise UserError(f"Downloader: traffic_side {traffic_side!r}; allowed: {', '.join(TRAFFIC_SIDES)}")
         self.traffic_side = traffic_side
@@ -1096,9 +1099,13 @@ class Downloader:
             raise _Refused("metadata_invalid", f"target {info.path}: custom metadata disagrees with its length/hash")
         if self.route is not None:
             got = (normalize_intersection(ix.get("intersection")), str(ix.get("direction") or "").strip().lower())
-            if got != self.route:
-                raise _Refused("wrong_target", f"{name} is signed for {got[0]} {got[1]}, this CAV drives "
-                               f"{self.route[0]} {self.route[1]}")
+            approach = self.route[2] if len(self.route) > 2 else None
+            problem = route_problem(ix, self.route[1], approach, self.route[0])
+            if got[0] != self.route[0] or problem is not None:
+                drives = f"{self.route[0]} {self.route[1]}" + (f" from {approach}" if approach else "")
+                raise _Refused("wrong_target", f"{name} is signed for {got[0]} {got[1]}"
+                               + (f" from {ix['approach']}" if ix.get("approach") else "")
+                               + f", this CAV drives {drives}")
         if self.traffic_side is not None:
             problem = traffic_side_problem(ix, self.traffic_side)
             if problem is not None:
@@ -1276,7 +1283,7 @@ class Downloader:
             if sizes[n] != manifest["files"][n]["bytes"]:
                 raise _Refused("index_inconsistent", f"the index of {name} gives {n} {sizes[n]} bytes, the signed "
                                f"manifest {manifest['files'][n]['bytes']}")
-        for key in ("intersection", "direction", "traffic_side", "manifest_sha256"):
+        for key in ("intersection", "direction", "approach", "traffic_side", "manifest_sha256"):
             if key == "traffic_side" and key not in ix:
                 continue  # an index of before the key: the side, when the CAV checks one, was checked signed
             a, b = ix.get(key), manifest.get(key)
