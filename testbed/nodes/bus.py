@@ -410,7 +410,10 @@ def stage_bus(plan: Plan, secrets: pki.RunSecrets, valid_s: float, extra: Iterab
     for role, node_id in ids:
         acl = access_control(plan, role, node_id) or {"subjects": []}
         admits[pki.identity_name(role, node_id)] = {u for subj in acl["subjects"] for u in subj.get("usernames", ())}
-    pki.issue([pki.identity_name(r, i) for r, i in ids], secrets, certs, valid_s, admits)
+    from testbed.nodes.isolation import run_addresses  # --isolation netns: the servers' namespace addresses
+
+    pki.issue([pki.identity_name(r, i) for r, i in ids], secrets, certs, valid_s, admits,
+              addresses=run_addresses(plan))
     return dataclasses.replace(plan, bus=dataclasses.replace(plan.bus, certs=str(certs)))
 
 

@@ -34,6 +34,10 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
     run.add_argument("--mcap", metavar="FILE",
                      help="record every topic of the run as ROS 2 messages in an MCAP file (Foxglove, rosbags, "
                      "ros2 bag read it; a read-only bus tap node writes it): docs/nodes.md, 'ROS 2 topics and MCAP'")
+    run.add_argument("--isolation", choices=("relays", "netns"),
+                     help="how the nodes are kept apart: relays (socket relays on loopback; the default) or netns "
+                     "(root: a network namespace per node, each radio a TUN interface behind its emulated link, "
+                     "so zenoh's own UDP and TCP meet the link; docs/nodes.md); overrides the scenario's isolation")
     run.set_defaults(handler=cmd_run, conformance=conformance, extra="run")  # testbed/extras.py
 
     node = groups.add_parser("node", help="one node process (started by ldt run), or the V2I bench",
@@ -83,6 +87,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not 1.0 <= args.duration <= 3600.0:
             raise UserError(f"--duration {args.duration:g}: allowed 1-3600 s")
         scn = dataclasses.replace(scn, duration_s=float(args.duration))
+    if getattr(args, "isolation", None):
+        scn = dataclasses.replace(scn, isolation=args.isolation)
     live = getattr(args, "live_world", None)
     if live is not None and not 1024 <= live <= 65535 - len(scn.rsus) + 1:
         raise UserError(f"--live-world {live}: allowed 1024-{65535 - len(scn.rsus) + 1} "

@@ -48,8 +48,14 @@ def _addr(s: str) -> tuple[str, int]:
 
 
 def build_relay(spec: LinkPlan, profile: LinkProfile, links_dir: Path, reactor: Reactor, pcap: bool) -> LinkRelay:
-    """The link's relay (not started): its packet log beside the other links', and its pcap when asked."""
+    """The link's relay (not started): its packet log beside the other links', and its pcap when asked.
+    Under ``--isolation netns`` (``spec.tun``), the link's TUN pair instead, which stands where a relay does."""
     from testbed.net.runtime import LinkRelay
+
+    if spec.tun is not None:
+        from testbed.nodes.isolation import tun_link
+
+        return tun_link(spec, profile, links_dir, reactor, pcap)
 
     return LinkRelay(profile, udp=[(_addr(a), _addr(b)) for a, b in spec.udp],
                      tcp=[(_addr(a), _addr(b)) for a, b in spec.tcp], seed=spec.seed,

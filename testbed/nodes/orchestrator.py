@@ -79,7 +79,7 @@ from testbed.config import find_data, json_default
 from testbed.errors import UserError
 from testbed.interrupts import StopSignals
 from testbed.net.realtime import load_config as load_realtime
-from testbed.nodes import bus, cp_auth, pki
+from testbed.nodes import bus, cp_auth, isolation, pki
 from testbed.nodes.faults import FaultAction, FaultSchedule
 from testbed.nodes.runtime import START_GATE_ENV
 from testbed.runs.plan import (
@@ -291,7 +291,7 @@ def stage_store(plan: Plan, scn: Scenario, run_dir: Path) -> tuple[Plan, dict[st
 
 #: the scenario's top-level values a caller may change on the parsed scenario (``ldt run --duration``,
 #: an experiment's names and seeds): run.json's ``scenario`` says the ones the run used
-RUN_KEYS = ("name", "seed", "duration_s", "warmup_s", "cavs_per_process")
+RUN_KEYS = ("name", "seed", "duration_s", "warmup_s", "cavs_per_process", "isolation")
 
 
 def scenario_as_run(scn: Scenario) -> tuple[dict, dict]:
@@ -341,19 +341,24 @@ def node_argv(role: str, node_id: str, plan_path: Path, extra: list[str] = ()) -
 
 
 def _start_child(role: str, node_id: str, plan_path: Path, run_dir: Path, events: queue.Queue,
-                 extra: list[str] = ()) -> Child:
+                 extra: list[str] = (), netns: isolation.NetnsRun | None = None) -> Child:
+    """``netns``: the node starts in its own network namespace (``--isolation netns``)."""
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     stderr = open(logs / f"{node_id}.stderr", "wb")
     argv = node_argv(role, node_id, plan_path, list(extra))
+    pass_fds: tuple[int, ...] = ()
+    netns_env: dict[str, str] = {}
+    if netns is not None:
+        argv, pass_fds, netns_env = netns.argv(node_id, argv)
     # LDT_ORCHESTRATOR_PID: a node whose parent is already gone when it arms PR_SET_PDEATHSIG stops
     # START_GATE_ENV: the node loads its code, then waits for ``start`` (testbed.nodes.runtime)
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", LDT_ORCHESTRATOR_PID=str(os.getpid()),
-               **{START_GATE_ENV: "1"})
+               **{START_GATE_ENV: "1"}, **netns_env)
     proc = None
     try:
         proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, env=env,
-                                start_new_session=True, text=True, bufsize=1)
+                                start_new_session=True, text=True, bufsize=1, pass_fds=pass_fds)
         child = Child(node_id, role, proc, events)
     except BaseException:
         # a stop (Ctrl-C, SIGTERM) landing here would leave a node the caller never heard of: its own
@@ -541,8 +546,17 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
 
     run_dir = Path(run_dir or default_run_dir(scn)).resolve()
     _check_out(run_dir)
+    if scn.isolation == "netns":  # before anything is made: one line where root or /dev/net/tun is missing
+        why = isolation.missing_privileges()
+        if why:
+            raise UserError(why)
+        if live_world is not None:
+            raise UserError("--live-world with --isolation netns: the world's TraCI port would be inside its "
+                            "namespace, out of your client's reach; use the socket relays")
     plan = make_plan(scn, run_dir, pcap=pcap, live_world=live_world)
     ports = plan_ports(plan)
+    if scn.isolation == "netns":
+        plan = isolation.isolate_plan(plan)
     try:
         check_inputs(scn, plan)
     except BaseException:
@@ -560,6 +574,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     stop_signals = StopSignals(signal.SIGINT, signal.SIGTERM, once=True).install()
     display = _Display(progress, echo, scn.duration_s)
     secrets: pki.RunSecrets | None = None
+    netns_run: isolation.NetnsRun | None = None
     try:
         try:
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -580,6 +595,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             # which traffic each RSU's world runs: reactive SUMO, or a replayed log (and its sha256)
             "traffic": {rid: {"traffic": r.traffic, "world_seed": r.seed, "log": r.traffic_log,
                               "log_sha256": r.traffic_log_sha256} for rid, r in plan.rsus.items()},
+            # which isolation made the run: socket relays, or a network namespace per node
+            "isolation": {"mode": plan.isolation},
         }
         _write_json_file(run_dir / "run.json", meta)
         # the bus's private keys and passwords: outside the run folder, removed when the run ends
@@ -592,8 +609,13 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         plan_path = plan.write(run_dir)  # written after staging: it may name another trusted key
         _write_json_file(run_dir / "run.json", meta)
 
+        if plan.isolation == "netns":  # every namespace, the harness and the links' TUN devices
+            netns_run = isolation.NetnsRun.make(plan)
+            meta["isolation"] = netns_run.meta()
+            _write_json_file(run_dir / "run.json", meta)
+
         def start(role: str, node_id: str, extra: list[str] = ()) -> Child:
-            child = _start_child(role, node_id, plan_path, run_dir, events, list(extra))
+            child = _start_child(role, node_id, plan_path, run_dir, events, list(extra), netns=netns_run)
             children.append(child)
             return child
 
@@ -620,6 +642,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         _start_tap(start, tap)
         worlds = [start("world", f"world-{rid}") for rid in plan.rsus]
         links = start("links", "links")
+        if netns_run is not None:
+            netns_run.handed_over()  # the TUN devices live as long as the links process
         start("cloud", "cloud")
         for rid in plan.rsus:
             start("rsu", rid)
@@ -685,6 +709,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             display.update(now)
             check_cancel()
             time.sleep(0.05)
+        if netns_run is not None:  # the devices' own counters and the routes, before the stop
+            meta["isolation"]["at_end_of_drive"] = {"t_ns": time.time_ns(), "namespaces": netns_run.snapshot()}
         status = "completed"
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted (Ctrl-C or SIGTERM)"
@@ -704,6 +730,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             for action in faults.undo(time.monotonic() - t_go):
                 fire(action, time.monotonic() - t_go)
         _stop_children(children)
+        if netns_run is not None:  # every node is gone: the namespaces go with these descriptors
+            netns_run.close()
         if secrets is not None:  # every node is gone: no private key is needed any more
             secrets.remove()
         _drain(events, display)  # the last events (a restart's ready) before run.json is written

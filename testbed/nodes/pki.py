@@ -208,13 +208,14 @@ def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
 
 
 def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: float,
-          admits: Mapping[str, Iterable[str]] | None = None) -> None:
+          admits: Mapping[str, Iterable[str]] | None = None, addresses: Iterable[str] = ()) -> None:
     """A fresh CA, and for each name a certificate (``public_dir/<name>.pem``), a private key
     (``<name>.key``), a password (``<name>.pwd``) and zenoh's dictionary for its listeners
     (``users.<name>.txt``) in ``secrets``. ``admits``: per name, the names its listeners take (the
     others' passwords are not in its dictionary, so a node that is not meant to reach it cannot
     open a session there, and a node's dictionary gives away only those passwords); None: every
-    name. The CA's key lives only in this call."""
+    name. ``addresses``: more IP addresses every certificate names (``--isolation netns``: the servers
+    are reached at the run's namespace addresses, not at 127.0.0.1). The CA's key lives only in this call."""
     names = list(names)
     for n in names:
         if ":" in n or not _NAME_RE.fullmatch(n):
@@ -234,7 +235,8 @@ def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: 
           .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
           .sign(ca_key, hashes.SHA256()))
     (public_dir / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
-    san = x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))])
+    san = x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+                                       *(x509.IPAddress(ipaddress.ip_address(a)) for a in addresses)])
     passwords: dict[str, str] = {}
     for n in names:
         key = _key()

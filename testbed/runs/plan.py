@@ -41,7 +41,7 @@ from testbed.net.realtime import RealtimeConfig
 
 __all__ = [
     "PLAN_VERSION", "PLAN_FILE", "PlanError", "TraceFile", "ResolvedProfile", "resolve_link_profile",
-    "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "BusPlan", "Plan",
+    "TunPlan", "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "BusPlan", "Plan",
     "read_plan", "load_plan",
 ]
 
@@ -152,6 +152,24 @@ def resolve_link_profile(ref: str) -> ResolvedProfile:
 
 
 @dataclass(frozen=True)
+class TunPlan:
+    """``ldt run --isolation netns``: a link as two TUN devices, point to point (``testbed.nodes.isolation``).
+
+    ``inside`` is the connecting side (a CAV's radio, an RSU's backhaul): its up direction's packets
+    come out of that device; ``outside`` is the far end, in the server's namespace."""
+
+    inside_ns: str
+    """The node (and namespace) of the inside device: a CAV process, or an RSU for a backhaul."""
+    outside_ns: str
+    """The node of the far end: the CAV's RSU, or the cloud."""
+    inside_dev: str
+    outside_dev: str
+    inside_addr: str
+    outside_addr: str
+    """Where the inside node's clients connect: the server's address on this link."""
+
+
+@dataclass(frozen=True)
 class LinkPlan:
     """One emulated link: its resolved profile, its seed and the relay pairs (listen, target)."""
 
@@ -166,6 +184,9 @@ class LinkPlan:
     tcp: tuple[tuple[str, str], ...]
     follow_cav: str | None = None
     """The CAV whose distance to its RSU the link follows (its range); None: always in range."""
+    tun: TunPlan | None = field(default=None, metadata={"absent_ok": True})
+    """``--isolation netns``: the link's TUN devices and addresses (its relay pairs then only say which
+    server port each flow targets); None: socket relays. A plan.json written before this field reads as None."""
 
     def link_profile(self, where: str = "") -> LinkProfile:
         return self.profile.build(where or f"plan.json: links.{self.name}.profile.content")
@@ -377,6 +398,13 @@ class Plan:
     """``ldt run --live-world PORT``: the SUMO world of the k-th RSU (in the order of ``rsus``) takes a
     TraCI client of the user's own on ``127.0.0.1:PORT+k`` (``testbed.twin.world.SumoWorld(live_port=)``,
     docs/twin.md); None: libsumo, no port. A plan.json written before this field reads as None."""
+    isolation: str = field(default="relays", metadata={"absent_ok": True})
+    """How the nodes are kept apart: ``relays`` (one loopback, the links as socket relays) or ``netns`` (a
+    network namespace per node, the links as TUN pairs: ``testbed.nodes.isolation``). A plan.json
+    written before this field reads as relays."""
+    namespaces: Mapping[str, str] = field(default_factory=dict, metadata={"absent_ok": True})
+    """``netns``: node id -> its address on the harness network (the world bus, the direct mirror); {}
+    with the relays."""
     plan_version: int = PLAN_VERSION
     source: str = field(default=PLAN_FILE, compare=False, repr=False, metadata={"json": False})
     """The file this plan was read from (error messages name it); not part of the JSON."""

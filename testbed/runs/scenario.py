@@ -278,6 +278,10 @@ class Scenario:
     take only its own nodes, each in its role; testbed.nodes.bus) or open (plain transport, for a
     side-by-side measurement)."""
     cavs_per_process: int = 1
+    isolation: str = "relays"
+    """How the nodes are kept apart: relays (socket relays on one loopback, no root) or netns (a
+    network namespace per node, each radio a TUN interface behind its link; root:
+    testbed.nodes.isolation). ``ldt run --isolation`` overrides it."""
     limits: LimitsSpec = field(default_factory=LimitsSpec)
     raw: dict = field(default_factory=dict, repr=False)
 
@@ -315,6 +319,7 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
     duration = r.number("duration_s", 30.0, minimum=1.0, maximum=3600.0)
     warmup = r.number("warmup_s", 20.0, minimum=0.0, maximum=3600.0)
     per_process = r.integer("cavs_per_process", 1, minimum=1, maximum=64)
+    isolation = r.choice("isolation", "relays", ("relays", "netns"))
 
     links = LinkChoice()
     if r.has("links"):
@@ -524,12 +529,13 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             limits = _limits(sr.sub("limits"), limits, cp)
         sr.finish(("operator_key", "trust_key", "bus", "limits", "cp", "agents"))
 
-    r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "links", "rsus", "cavs",
+    r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "isolation", "links",
+              "rsus", "cavs",
               "cp", "download", "drive", "faults", "security"))
     return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
                     warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl, drive=drive,
                     faults=tuple(faults), operator_key=key, trust_key=trust, cavs_per_process=per_process,
-                    limits=limits, bus=bus_mode, raw=data if isinstance(data, dict) else {})
+                    limits=limits, bus=bus_mode, isolation=isolation, raw=data if isinstance(data, dict) else {})
 
 
 def _raw_points(pr: Reader, default: int) -> int:

@@ -1,0 +1,221 @@
+"""``ldt run --isolation netns`` (testbed.nodes.isolation): the plan's endpoints and links in namespaces, the
+one-line refusal without root, and one real run whose every V2I byte crossed its link.
+
+The run test needs root, /dev/net/tun and namespaces; it is skipped with the reason where they are
+missing. It is a real-time run of its own (~45-60 s on this loaded host: the start and stop of every node, 8 s of
+drive): the suite's shared run is a socket-relay run, and what is checked here exists only in netns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import ipaddress
+import json
+import re
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from testbed.errors import UserError
+from testbed.nodes import bus, isolation
+from testbed.nodes.orchestrator import make_plan, plan_ports, run_scenario
+from testbed.runs.plan import Plan
+from testbed.runs.scenario import load_scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _plan(tmp_path: Path, **changes) -> Plan:
+    scn = dataclasses.replace(load_scenario("default"), **changes)
+    plan = make_plan(scn, tmp_path / "run")
+    bus.release_ports(plan_ports(plan))
+    return plan
+
+
+def _host_port(ep: str) -> tuple[str, int]:
+    m = re.match(r"^[a-z]+/([^:]+):(\d+)", ep)
+    assert m, ep
+    return m[1], int(m[2])
+
+
+def test_an_isolated_plan_reaches_each_server_only_at_its_links_far_end(tmp_path) -> None:
+    """Each CAV client connects to its own link's far end at the port the relay targeted, servers listen
+    on 0.0.0.0, the world bus and the direct mirror are on the harness, no endpoint is left on loopback,
+    every link has its own /30, and the plan reads back as it was written."""
+    relays = _plan(tmp_path)
+    plan = isolation.isolate_plan(relays)
+    assert plan.isolation == "netns" and relays.isolation == "relays"
+    assert set(plan.namespaces) == {"world-rsu-1", "links", "cloud", "rsu-1", "cav-1"}
+    tun = {lk.name: lk.tun for lk in plan.links}
+    target = {lk.name: int((lk.udp or lk.tcp)[0][1].rsplit(":", 1)[1]) for lk in relays.links}
+    cav, old = plan.cavs["cav-1"], relays.cavs["cav-1"]
+    for field_, link in (("wifi_connect", "cav-1.wifi"), ("mmwave_connect", "cav-1.mmwave"),
+                         ("cellular_connect", "cav-1.cellular")):
+        host, port = _host_port(getattr(cav, field_))
+        assert host == tun[link].outside_addr and port == target[link], field_
+        assert getattr(cav, field_).split("/")[0] == getattr(old, field_).split("/")[0]  # same transport
+    assert _host_port(cav.wifi_tcp_connect) == (tun["cav-1.wifi"].outside_addr, _host_port(relays.rsus["rsu-1"]
+                                                                                            .agents_listen)[1])
+    rsu = plan.rsus["rsu-1"]
+    assert _host_port(rsu.backhaul_connect)[0] == tun["rsu-1.backhaul"].outside_addr
+    assert tun["rsu-1.backhaul"].inside_ns == "rsu-1" and tun["rsu-1.backhaul"].outside_ns == "cloud"
+    assert (tun["cav-1.wifi"].inside_ns, tun["cav-1.wifi"].outside_ns, tun["cav-1.wifi"].inside_dev) == \
+        ("cav-1", "rsu-1", "wifi")
+    assert tun["cav-1.cellular"].outside_ns == "cloud"
+    for ep in (rsu.cp_listen, rsu.agents_listen, rsu.direct_listen, rsu.world_listen, plan.cloud_listen):
+        assert _host_port(ep)[0] == "0.0.0.0"
+    assert _host_port(rsu.world_connect)[0] == plan.namespaces["world-rsu-1"]
+    assert _host_port(cav.direct_connect)[0] == plan.namespaces["rsu-1"]
+    blocks = [ipaddress.IPv4Network(f"{t.outside_addr}/30", strict=False) for t in tun.values()]
+    assert len(set(blocks)) == len(blocks) == 4
+    endpoints = [v for r in plan.rsus.values() for k, v in dataclasses.asdict(r).items()
+                 if k.endswith(("_listen", "_connect")) and v]
+    endpoints += [v for k, v in dataclasses.asdict(cav).items() if k.endswith("_connect") and v]
+    assert endpoints and not [e for e in endpoints if "127.0.0.1" in e]
+    assert Plan.from_json(plan.to_json()) == plan
+    assert isolation.run_addresses(relays) == []
+    assert set(isolation.run_addresses(plan)) == set(plan.namespaces.values()) | {t.outside_addr for t in tun.values()}
+
+
+def test_cavs_sharing_a_process_get_their_own_devices(tmp_path) -> None:
+    scn = load_scenario("default")
+    two = dataclasses.replace(scn, cavs=(scn.cavs[0], dataclasses.replace(scn.cavs[0], id="cav-2")),
+                              cavs_per_process=2)
+    plan = isolation.isolate_plan(_plan(tmp_path, cavs=two.cavs, cavs_per_process=2))
+    devs = [(lk.tun.inside_ns, lk.tun.inside_dev) for lk in plan.links]
+    assert len(set(devs)) == len(devs)
+    assert ("cavs-1", "cav-2-mmwave") in devs
+    assert all(len(d) <= 15 for _, d in devs)
+
+
+def test_the_scenario_says_which_isolation_and_refuses_others() -> None:
+    data = {"name": "x", "rsus": [{"id": "rsu-1", "intersection": 1}],
+            "cavs": [{"id": "cav-1", "rsu": "rsu-1", "direction": "right"}]}
+    assert parse_scenario(data).isolation == "relays"
+    assert parse_scenario({**data, "isolation": "netns"}).isolation == "netns"
+    with pytest.raises(UserError, match="isolation"):
+        parse_scenario({**data, "isolation": "docker"}, "s.yaml")
+
+
+def test_without_root_netns_is_refused_in_one_line_before_anything_is_made(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr("os.geteuid", lambda: 1000)
+    scn = dataclasses.replace(load_scenario("default"), isolation="netns")
+    with pytest.raises(UserError) as err:
+        run_scenario(scn, tmp_path / "run", progress=False)
+    assert "need root" in str(err.value) and "\n" not in str(err.value)
+    assert not (tmp_path / "run").exists()
+
+
+# ----------------------------------------------------------------------------- the real run
+
+from tests.net.test_shell_namespaces import needs_netns  # noqa: E402 - the same probe as the link shell's
+
+
+def _counters(run_dir: Path) -> dict:
+    return json.loads((run_dir / "links" / "counters.json").read_text())
+
+
+@needs_netns
+def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None:
+    """``ldt run --isolation netns`` on the default scenario (8 s of drive after a 10 s warm-up): it completes, run.json says netns;
+    the CAV's namespace has no default route and reaches each link's far end only through that link's
+    device; what the CAV's kernel sent on each radio device is what its link took in, and what the
+    device received is what the link delivered (every byte crossed the link); CP arrived and the agent
+    came down over the links; afterwards no namespace, device or node process is left."""
+    from testbed.net.shell.namespaces import namespaces_alive
+    from testbed.runs.reader import open_run
+
+    scn = dataclasses.replace(load_scenario("default"), isolation="netns", duration_s=8.0, warmup_s=10.0)
+    before = {n for _, n in socket.if_nameindex()}
+    result = run_scenario(scn, tmp_path / "run", progress=False)
+    run_dir = result.run_dir
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert result.status == "completed", result.error
+    assert meta["isolation"]["mode"] == "netns"
+    inodes = meta["isolation"]["namespace_inodes"]
+    assert set(inodes) >= {"cav-1", "rsu-1", "cloud", "links", "world-rsu-1", "hub"}
+    end = meta["isolation"]["at_end_of_drive"]["namespaces"]
+    links = meta["isolation"]["links"]
+    routes = [tuple(r) for r in end["cav-1"]["routes"]]
+    assert not [r for r in routes if r[0] == "0.0.0.0/0"]
+    for name in ("cav-1.wifi", "cav-1.mmwave", "cav-1.cellular"):
+        far = links[name]["outside_addr"]
+        assert [r for r in routes if r[0].startswith(far + "/") or r[0] == f"{far}/32"] == \
+            [(f"{far}/32", links[name]["inside_dev"])], name
+    # the harness reaches no link address: 10.202.0.0/16 is routed only per link device
+    assert not [r for r in routes if r[1] == isolation.HARNESS_DEVICE and r[0].startswith("10.202.")]
+    counters = _counters(run_dir)
+    devices = end["cav-1"]["devices"]
+    for name in ("cav-1.wifi", "cav-1.mmwave"):
+        dev = devices[links[name]["inside_dev"]]
+        up, down = counters[name]["up"], counters[name]["down"]
+        entered_up = sum(v["packets"] for v in up.values())
+        delivered_down = down["delivered"]["packets"]
+        assert entered_up > 0 and delivered_down > 0, name
+        # the snapshot is taken at the end of the drive, the counters at the links' stop a few seconds later:
+        # the device's counts up to the snapshot are at most the link's, and within what the stop added
+        assert dev["tx_packets"] <= entered_up + dev["tx_dropped"], name
+        assert dev["rx_packets"] <= delivered_down, name
+        assert dev["tx_packets"] >= 0.9 * entered_up and dev["rx_packets"] >= 0.9 * delivered_down, name
+        assert dev["tx_bytes"] <= sum(v["bytes"] for v in up.values()), name
+        assert dev["rx_bytes"] <= down["delivered"]["bytes"], name
+    run = open_run(run_dir)
+    assert len(run.table("cp_rx")) > 0
+    downloads = run.table("downloads")
+    assert len(downloads) >= 1 and bool(downloads["ok"].all()), downloads.to_dict("records")
+    # the agent's bytes came down the mmWave link: it delivered at least as many IP bytes
+    assert counters["cav-1.mmwave"]["down"]["delivered"]["bytes"] >= int(downloads["bytes_mmwave"].sum()) > 0
+    time.sleep(0.2)
+    assert namespaces_alive(inodes) == {}
+    assert {n for _, n in socket.if_nameindex()} <= before
+
+
+@needs_netns
+def test_a_kill_9_of_an_isolated_run_leaves_no_namespace_device_or_node(tmp_path) -> None:
+    """``kill -9`` of ``ldt run --isolation netns`` once its namespaces and devices exist and its nodes are
+    started: the kernel takes it all (the namespaces were held by its descriptors and its nodes, which die
+    with it; the TUN devices by the links process). No namespace, device or node process is left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from testbed.net.shell.namespaces import namespaces_alive
+
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "run", "--isolation", "netns", "--duration", "5",
+                             "--out", str(run_dir), "--no-progress"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    inodes: dict = {}
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                meta = json.loads((run_dir / "run.json").read_text())
+            except (OSError, ValueError):
+                meta = {}
+            inodes = meta.get("isolation", {}).get("namespace_inodes", {})
+            logs = run_dir / "logs"
+            if inodes and logs.is_dir() and (logs / "cav-1.stderr").exists():
+                break
+            time.sleep(0.1)
+        assert inodes and proc.poll() is None, "the run never made its namespaces"
+        time.sleep(1.0)  # the nodes are in their namespaces, loading
+        assert namespaces_alive(inodes)  # the probe sees them while they live
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    deadline = time.monotonic() + 20
+    while namespaces_alive(inodes) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert namespaces_alive(inodes) == {}
+    orphans = []
+    for entry in os.listdir("/proc"):
+        try:
+            if entry.isdigit() and str(run_dir) in Path(f"/proc/{entry}/cmdline").read_text():
+                orphans.append(entry)
+        except OSError:
+            pass
+    assert orphans == []
