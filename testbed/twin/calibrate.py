@@ -18,9 +18,10 @@ movement each track of the log made.
    routes (``S2C C2E``), and routeSampler samples vehicles that reproduce them (``--seed``). Its
    mismatch output gives the GEH of every count.
 3. **Routes to the demand file.** The sampled vehicles per movement and class, per hour of the
-   log's span, are written as ``movements: {S2C-right: {car: 120.0, ...}}`` (the keys are
-   ``testbed.rl.lanes.Route.key``), with ``pedestrians_per_h`` from the pedestrian tracks.
-   routeSampler's route file is kept beside it (``<out>.rou.xml``).
+   log's span, are written as a counts file (``testbed.twin.traffic.CountsSpec``: ``counts:
+   {S2C-right: {car: 120.0, ...}}``, the keys ``testbed.rl.lanes.Route.key``), the file a twin's
+   ``traffic.demand`` names, with ``pedestrians_per_h`` from the pedestrian tracks (stitched:
+   ``stitched_tracks``). routeSampler's route file is kept beside it (``<out>.rou.xml``).
 4. **Densities, recorded against the log's** (``check``): SUMO drives the sampled routes on the
    twin's network for the log's span, and the mean number of objects per class within the twin's
    ``rsu.area_radius_m`` of the junction centre (the twin's density count) and the flow per movement
@@ -490,7 +491,7 @@ def calibrate(log: str | Path | pd.DataFrame, intersection: int | str, work_dir:
               check: bool = True) -> Calibration:
     """Steps 1-4 of the module docstring; routeSampler's files go to ``work_dir``."""
     from testbed.twin.schema import load_log
-    from testbed.twin.traffic import load_twin_profile, read_layout
+    from testbed.twin.traffic import counts_data, load_twin_profile, read_layout
     from testbed.twin.world import intersection_geometry, resolve_intersection
 
     df = log if isinstance(log, pd.DataFrame) else load_log(log)
@@ -511,8 +512,9 @@ def calibrate(log: str | Path | pd.DataFrame, intersection: int | str, work_dir:
     for cls, by_route in sampled.sampled.items():
         for key, n in by_route.items():
             movements.setdefault(key, {})[cls] = round(n * per_h, 3)
-    demand = {"movements": {k: movements[k] for k in sorted(movements)},
-              "pedestrians_per_h": round(tm.pedestrians * per_h, 3)}
+    source = (log if not isinstance(log, pd.DataFrame) else "a log") + f", {tm.duration_s:.0f} s, routeSampler"
+    demand = counts_data({tuple(k.rsplit("-", 1)): v for k, v in movements.items()},
+                         pedestrians_per_h=round(tm.pedestrians * per_h, 3), source=f"ldt twin calibrate: {source}")
     flows = []
     for key in sorted(set(movements) | {r for c in counts.values() for r in c}):
         logged = sum(c.get(key, 0) for c in counts.values())
@@ -530,7 +532,8 @@ def calibrate(log: str | Path | pd.DataFrame, intersection: int | str, work_dir:
 
 
 def write_demand(cal: Calibration, out: Path, source: str) -> Path:
-    """The demand file (``movements``, ``pedestrians_per_h``) with a comment header saying where it came from."""
+    """The counts file (``testbed.twin.traffic.CountsSpec``: ``counts``, ``pedestrians_per_h``, ``source``)
+    with a comment header saying where it came from; a twin reads it as ``traffic.demand``."""
     import yaml
 
     s = cal.summary()

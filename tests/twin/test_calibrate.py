@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-import yaml
 
 from testbed.rl.lanes import LaneMap
 from testbed.twin.calibrate import calibrate, density_table, route_sampler_path, stitched_tracks, write_demand
+from testbed.twin.traffic import load_counts
 
 SPAN_S = 60.0
 
@@ -70,9 +70,9 @@ def test_tracks_become_movement_counts_and_routesampler_reproduces_them(tmp_path
     short = t[(t["approach"] == "E2C")]
     assert len(short) == 1 and not short["matched"].iat[0] and short["why"].iat[0]  # counted apart, with a reason
     per_h = 3600.0 / SPAN_S
-    assert cal.demand["movements"] == {"N2C-left": {"bicycle": pytest.approx(1 * per_h, rel=1e-3)},
-                                       "S2C-right": {"car": pytest.approx(3 * per_h, rel=1e-3)},
-                                       "W2C-straight": {"car": pytest.approx(2 * per_h, rel=1e-3)}}
+    assert cal.demand["counts"] == {"N2C-left": {"bicycle": pytest.approx(1 * per_h, rel=1e-3)},
+                                    "S2C-right": {"car": pytest.approx(3 * per_h, rel=1e-3)},
+                                    "W2C-straight": {"car": pytest.approx(2 * per_h, rel=1e-3)}}
     assert cal.summary()["geh_max"] == 0.0  # routeSampler matched every count exactly
     # the pedestrian cut by the occlusion is one walker; the two still ones at the corners two more
     assert cal.tracks.pedestrians == 3
@@ -82,8 +82,9 @@ def test_tracks_become_movement_counts_and_routesampler_reproduces_them(tmp_path
     routes = (tmp_path / "work" / "sampled.rou.xml").read_text()
     assert routes.count("<vehicle ") == 6 and 'edges="S2C C2E"' in routes
     out = write_demand(cal, tmp_path / "demand.yaml", "test log")
-    again = yaml.safe_load(out.read_text())
-    assert again["movements"]["S2C-right"]["car"] == pytest.approx(180.0, rel=1e-3)
+    again = load_counts(out)  # the counts file a twin's traffic.demand reads, validated
+    assert again.movements[("S2C", "right")]["car"] == pytest.approx(180.0, rel=1e-3)
+    assert again.pedestrians_per_h == pytest.approx(3 * per_h, rel=1e-3)
     assert out.read_text().startswith("# ldt twin calibrate: test log; 6 of 7")
 
 
