@@ -101,6 +101,30 @@ def register(groups: argparse._SubParsersAction) -> None:
     show.add_argument("--seconds", type=float, default=3.0)
     show.set_defaults(handler=cmd_show)
 
+    imp = sub.add_parser("import", help="a twin of your own intersection from OpenStreetMap, OpenDRIVE or a SUMO net",
+                         description="Import a map through netconvert into a twin folder (the network centred on "
+                         "the junction, named like the shipped twins, the twin profile, the map, and what was "
+                         "discovered: approaches, movements, signals, crosswalks, speed limits, traffic side). Use "
+                         "the folder with --twin DIR on every twin and agents command.")
+    imp.add_argument("map", metavar="MAP", help="the map: .osm / .osm.xml, .xodr or .net.xml")
+    imp.add_argument("--out", required=True, help="the twin folder to write")
+    imp.add_argument("--junction", help="the junction to centre on (default: the proposed one; the candidates "
+                     "are listed)")
+    imp.add_argument("--rsu", metavar="X,Y", help="the RSU's position, metres from the junction centre "
+                     "(default: 2 m off the junction's north-east corner)")
+    imp.add_argument("--rsu-height", type=float, default=5.0, help="the RSU sensor's height, m (default 5)")
+    imp.add_argument("--range", type=float, default=50.0, help="the RSU sensor's range, m (default 50)")
+    imp.add_argument("--traffic-side", choices=("left", "right"),
+                     help="override the map's traffic side (default: from the map, else right)")
+    imp.add_argument("--name", help="the twin's name (default: the folder's)")
+    imp.add_argument("--counts", metavar="FILE", help="demand from counts: vehicles per hour per movement and "
+                     "class (YAML: counts: {S2C-right: {car: 120, bicycle: 10}, ...}); copied into the folder")
+    imp.add_argument("--crop", type=float, help="keep the roads within this many metres of the junction "
+                     "(default: 3 x the range, at least 200)")
+    imp.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
+    imp.add_argument("--json", action="store_true")
+    imp.set_defaults(handler=cmd_import)
+
     bench = sub.add_parser("bench", help="recording speed against real time, and its growth with simulated time",
                            description="Record mixed-density traffic for growing durations and report the "
                            "real-time factor and how the wall time grows with the simulated time.")
@@ -292,6 +316,38 @@ def cmd_show(args: argparse.Namespace) -> int:
     render_top_view(df, out, net_path=net_path, rsu_xy=rsu_xy, sensor_range_m=sensor_range,
                     t_start=args.t_start, seconds=args.seconds)
     print(out)
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from testbed.twin.convert import parse_xy
+    from testbed.twin.importer import import_map
+
+    rsu = parse_xy(args.rsu, "--rsu")  # bad option values are refused before netconvert runs
+    res = import_map(args.map, args.out, junction=args.junction, rsu_xy=rsu, rsu_height_m=args.rsu_height,
+                     sensor_range_m=args.range, traffic_side=args.traffic_side, name=args.name, crop_m=args.crop,
+                     counts=args.counts, force=args.force)
+    d = res.discovered
+    if args.json:
+        print(json.dumps(_json_safe({"folder": str(res.folder), "net": str(res.net_path), **d}), default=str))
+        return 0
+    proposed = "asked for" if args.junction else "proposed: most incoming road lanes, nearest the map's centre"
+    info = {
+        "twin folder": f"{res.folder} (use: --twin {res.folder})",
+        "junction": f"{res.junction.id} ({proposed})",
+        "candidates": "; ".join(f"{c['id']}: {c['incoming_lanes']} lanes in, {c['arms']} arms, "
+                                f"{c['distance_to_map_centre_m']:g} m from centre" for c in d["candidates"][:5]),
+        "traffic side": f"{res.traffic_side} ({res.traffic_side_from})",
+        "approaches": "; ".join(f"{a['edge']} {a['speed_limit_kmh']:g} km/h, {a['lanes']} lane(s)"
+                                for a in d["approaches"]),
+        "movements": ", ".join(m["key"] for m in d["movements"]),
+        "signals": "; ".join(f"{s['id']} ({s['phases']} phases, {s['cycle_s']:g} s"
+                             f"{', the junction' if s['controls_centre'] else ''})" for s in d["signals"]) or "none",
+        "crosswalks": "; ".join(f"across {'/'.join(c['crosses'])} at {c['distance_m']:g} m"
+                                for c in d["crosswalks"]) or "none",
+        "notes": "; ".join(d.get("notes") or []) or "-",
+    }
+    _print_summary(f"ldt twin import: {args.map}", info)
     return 0
 
 

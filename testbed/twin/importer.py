@@ -66,6 +66,8 @@ PLAIN_FILES = {"node-files": "nod", "edge-files": "edg", "connection-files": "co
 COMPASS4 = ("E", "N", "W", "S")
 #: a map crossing this close to the junction (its midpoint, m) is the crossing of the arm it lies on
 CROSSING_SNAP_M = 25.0
+#: the counts file's name in a twin folder (``--counts``; ``traffic.demand`` names it)
+COUNTS_FILE = "demand.yaml"
 COMPASS8 = ("E", "NE", "N", "NW", "W", "SW", "S", "SE")
 
 
@@ -533,7 +535,8 @@ def default_rsu_xy(net_path: Path, junction_id: str) -> tuple[float, float]:
 def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = None,
                rsu_xy: tuple[float, float] | None = None, rsu_height_m: float = 5.0, sensor_range_m: float = 50.0,
                traffic_side: str | None = None, name: str | None = None, crop_m: float | None = None,
-               area_radius_m: float | None = None, force: bool = False) -> ImportResult:
+               area_radius_m: float | None = None, counts: str | Path | None = None,
+               force: bool = False) -> ImportResult:
     """Import ``map_path`` into the twin folder ``out`` (see the module docstring)."""
     src = Path(map_path).expanduser()
     if not src.is_file():
@@ -545,6 +548,11 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         raise ImportError_(f"--range {sensor_range_m!r}: allowed: > 0 and <= 1000 m")
     if not 0 < rsu_height_m <= 100:
         raise ImportError_(f"--rsu-height {rsu_height_m!r}: allowed: > 0 and <= 100 m")
+    counts_src = Path(counts).expanduser() if counts is not None else None
+    if counts_src is not None:
+        from testbed.twin.traffic import load_counts
+
+        load_counts(counts_src)  # a bad file is refused before netconvert runs
     folder = Path(out).expanduser()
     if folder.exists() and any(folder.iterdir()) and not force:
         raise ImportError_(f"--out {str(folder)!r} exists and is not empty (pass --force to replace it)")
@@ -616,12 +624,19 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
             f"traffic side {side} ({side_from}). Traffic: the shipped intersection-1's drivers and densities "
             f"with equal approach shares, until counts or a calibration replace them.")
     data = profile_data(twin_name, discovered, side, rsu, sensor_range_m, rsu_height_m, area, desc)
+    if counts_src is not None:
+        shutil.copy2(counts_src, folder / COUNTS_FILE)
+        data["traffic"]["demand"] = COUNTS_FILE
     (folder / TWIN_PROFILE).write_text("# ldt twin import: the twin profile (schema: profiles/twin/*.yaml)\n"
                                        + yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
     (folder / DISCOVERED).write_text("# ldt twin import: read off the built network (testbed.twin.importer)\n"
                                      + yaml.safe_dump(discovered, sort_keys=False), encoding="utf-8")
     from testbed.twin.traffic import load_twin_profile, read_layout, validate_against_network
 
-    profile = load_twin_profile(folder)
-    validate_against_network(profile.traffic, read_layout(net), str(folder / TWIN_PROFILE))
+    try:
+        profile = load_twin_profile(folder)
+        validate_against_network(profile.traffic, read_layout(net), str(folder / TWIN_PROFILE))
+    except UserError as exc:
+        raise ImportError_(f"{exc} (the twin folder {str(folder)!r} is written; fix the file and load it again, "
+                           f"or import again with --force)") from None
     return ImportResult(folder, chosen, candidates, side, side_from, discovered, net, notes)
