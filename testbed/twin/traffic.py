@@ -59,7 +59,10 @@ TOP_KEYS = ("name", "description", "network", "traffic_side", "variant", "base",
             "fit", "classifier")
 RSU_KEYS = ("x_m", "y_m", "sensor_range_m", "area_radius_m")
 TRAFFIC_KEYS = ("lateral_resolution_m", "warmup_s", "horizon_s", "vehicle_mix", "drivers", "cyclist", "pedestrian",
-                "approaches", "densities", "mixed", "parked")
+                "approaches", "densities", "mixed", "parked", "demand")
+#: what a counts file gives per movement: the motor classes and bicycles (counts per hour)
+COUNT_CLASSES = VEHICLE_CLASSES + ("bicycle",)
+COUNTS_KEYS = ("counts", "pedestrians_per_h", "levels", "source")
 DRIVER_KEYS = ("share", "speed_factor_mean", "speed_factor_dev", "sigma", "tau_s", "action_step_s", "impatience",
                "jm_ignore_foe_prob", "jm_ignore_foe_speed_mps", "jm_timegap_minor_s", "time_to_impatience_s",
                "lc_assertive", "lc_sublane", "lc_pushy", "min_gap_m")
@@ -180,6 +183,88 @@ class TrafficSpec:
     mixed_block_s: float
     mixed_cycle: tuple[str, ...]
     parked: ParkedSpec
+    #: demand from counts (``traffic.demand``: a counts file); None: the densities, shares and turn ratios
+    counts: CountsSpec | None = None
+
+
+@dataclass(frozen=True)
+class CountsSpec:
+    """Demand from counts the user gives (or a calibration writes): vehicles per hour per movement and class.
+
+    The counts file (YAML, validated by ``parse_counts``)::
+
+        counts:                      # route key (approach edge - movement): class -> per hour
+          S2C-right: {car: 120, truck: 6, bicycle: 20}
+          S2C-straight: {car: 300, motorcycle: 15}
+        pedestrians_per_h: 150       # optional; default: the density level's pedestrians_per_h
+        levels: {low: 0.5, middle: 1.0, high: 1.5}   # optional factor per density level; default 1 each
+        source: "counted 2026-05-12 08:00-09:00"    # optional, free text
+
+    Each (movement, class) is its own Poisson stream at its rate times the level's factor, drawn from the
+    run's seed, so the same seed and file give the same traffic. Classes: car, truck, bus, motorcycle
+    (motor vehicles, their drivers drawn by ``traffic.drivers``' shares) and bicycle (cyclists)."""
+
+    movements: dict[tuple[str, str], dict[str, float]]
+    pedestrians_per_h: float | None = None
+    levels: dict[str, float] = field(default_factory=lambda: {k: 1.0 for k in DENSITY_LEVELS})
+    source: str = ""
+    path: str = "<memory>"
+
+
+def parse_counts(data: Any, source: str = "<memory>") -> CountsSpec:
+    """Validate a counts file's data (see ``CountsSpec``); errors name the file and key."""
+    r = Reader(source, "", data)
+    if not r.has("counts"):
+        r.fail("counts", "is required: route key (e.g. S2C-right) -> {class: vehicles per hour}")
+    c = r.sub("counts")
+    if not isinstance(c.data, dict) or not c.data:
+        r.fail("counts", "expected a non-empty mapping of route key -> {class: vehicles per hour}")
+    movements: dict[tuple[str, str], dict[str, float]] = {}
+    for key in c.data:
+        text = str(key)
+        approach, _, movement = text.rpartition("-")
+        if not approach or movement not in MOVEMENTS:
+            c.fail(text, f"expected a route key APPROACH-MOVEMENT (movement one of {', '.join(MOVEMENTS)}), "
+                         f"e.g. S2C-right")
+        m = c.sub(text)
+        if not isinstance(m.data, dict):
+            c.fail(text, f"expected a mapping of class ({', '.join(COUNT_CLASSES)}) -> vehicles per hour")
+        rates = {k: m.number(k, 0.0, minimum=0.0, maximum=20000.0) for k in COUNT_CLASSES if m.has(k)}
+        m.finish(COUNT_CLASSES)
+        movements[(approach, movement)] = {k: v for k, v in rates.items() if v > 0}
+    if not any(movements.values()):
+        r.fail("counts", "every count is zero: nothing would drive")
+    peds = r.number("pedestrians_per_h", minimum=0.0, maximum=20000.0) if r.has("pedestrians_per_h") else None
+    levels = {k: 1.0 for k in DENSITY_LEVELS}
+    if r.has("levels"):
+        lv = r.sub("levels")
+        levels = {k: lv.number(k, 1.0, minimum=0.0, maximum=100.0) for k in DENSITY_LEVELS}
+        lv.finish(DENSITY_LEVELS)
+    note = r.text("source", "")
+    r.finish(COUNTS_KEYS)
+    return CountsSpec(movements, peds, levels, note, source)
+
+
+def load_counts(path: str | Path) -> CountsSpec:
+    """Read and validate a counts file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ProfileError(str(p), "", "counts file does not exist")
+    return parse_counts(read_yaml(p), str(p))
+
+
+def counts_data(movements: dict[tuple[str, str], dict[str, float]], pedestrians_per_h: float | None = None,
+                levels: dict[str, float] | None = None, source: str = "") -> dict[str, Any]:
+    """A counts file's data (what ``parse_counts`` reads back), for writers such as a calibration."""
+    data: dict[str, Any] = {"counts": {f"{a}-{m}": {k: float(v) for k, v in rates.items()}
+                                       for (a, m), rates in sorted(movements.items())}}
+    if pedestrians_per_h is not None:
+        data["pedestrians_per_h"] = float(pedestrians_per_h)
+    if levels is not None:
+        data["levels"] = {k: float(levels[k]) for k in DENSITY_LEVELS}
+    if source:
+        data["source"] = source
+    return data
 
 
 @dataclass
@@ -360,9 +445,19 @@ def parse_traffic(r: Reader) -> TrafficSpec:
         pk.finish(PARKED_KEYS)
         if parked.duration_s[1] <= 0:
             pk.fail("duration_s", "the stop must last > 0 s")
+    counts = None
+    if r.has("demand"):
+        name = r.text("demand")
+        counts_path = Path(name).expanduser()
+        if not counts_path.is_absolute():
+            counts_path = Path(r.source).parent / counts_path
+        if not counts_path.is_file():
+            r.fail("demand", f"{name!r}: counts file {str(counts_path)!r} does not exist (relative paths are the "
+                             f"profile's folder's)")
+        counts = load_counts(counts_path)
     r.finish(TRAFFIC_KEYS)
     return TrafficSpec(lat_res, warmup, horizon, mix, drivers, cyc, ped, tuple(approaches), levels, block_s, cycle,
-                       parked)
+                       parked, counts)
 
 
 def parse_twin_profile(data: Any, source: str = "<memory>") -> TwinProfile:
@@ -637,6 +732,17 @@ def validate_against_network(spec: TrafficSpec, layout: NetworkLayout, source: s
                 raise ProfileError(source, f"traffic.approaches.{a.edge}.{movement}",
                                    f"the network has no {movement} movement from {a.edge}; "
                                    f"allowed: {', '.join(sorted(have))}")
+    if spec.counts is not None:
+        for (approach, movement) in spec.counts.movements:
+            if approach not in layout.incoming:
+                raise ProfileError(spec.counts.path, f"counts.{approach}-{movement}",
+                                   f"{approach!r} is not an edge into the junction; allowed: "
+                                   f"{', '.join(layout.incoming)}")
+            have = {m.movement for m in layout.movements if m.incoming == approach}
+            if movement not in have:
+                raise ProfileError(spec.counts.path, f"counts.{approach}-{movement}",
+                                   f"the network has no {movement} movement from {approach}; allowed: "
+                                   f"{', '.join(f'{approach}-{h}' for h in sorted(have))}")
     pk = spec.parked
     if pk.enabled:
         if pk.edge not in layout.edge_length:
@@ -674,17 +780,25 @@ def generate_demand(spec: TrafficSpec, layout: NetworkLayout, density: str, seed
              _arrivals(rng, rate(kind), warm, t_end, block)])
         return times
 
-    vt = schedule("vehicles_per_h")
-    classes = _pick(rng, spec.vehicle_mix, len(vt))
-    styles = _pick(rng, {k: d.share for k, d in spec.drivers.items()}, len(vt))
-    n_vehicles = _routed(rng, spec, vt, "veh", [f"{c}.{s}" for c, s in zip(classes, styles)], events,
-                         movement_of, route_of, routes, approach_p, layout)
-    ct = schedule("cyclists_per_h")
-    n_cyclists = _routed(rng, spec, ct, "bike", ["bicycle"] * len(ct), events, movement_of, route_of,
-                         routes, approach_p, layout)
+    if spec.counts is None:
+        vt = schedule("vehicles_per_h")
+        classes = _pick(rng, spec.vehicle_mix, len(vt))
+        styles = _pick(rng, {k: d.share for k, d in spec.drivers.items()}, len(vt))
+        n_vehicles = _routed(rng, spec, vt, "veh", [f"{c}.{s}" for c, s in zip(classes, styles)], events,
+                             movement_of, route_of, routes, approach_p, layout)
+        ct = schedule("cyclists_per_h")
+        n_cyclists = _routed(rng, spec, ct, "bike", ["bicycle"] * len(ct), events, movement_of, route_of,
+                             routes, approach_p, layout)
+    else:
+        n_vehicles, n_cyclists = _counted(rng, spec, density, warm, t_end, block, events, movement_of, route_of,
+                                          routes, layout)
 
     # pedestrians: from a sidewalk near the junction on one arm to a sidewalk on another (or across the same arm)
-    pt = schedule("pedestrians_per_h")
+    if spec.counts is not None and spec.counts.pedestrians_per_h is not None:
+        peds, factors = spec.counts.pedestrians_per_h, spec.counts.levels
+        pt = _stream(rng, lambda t: peds * factors[level_at(spec, density, t - warm)], density, warm, t_end, block)
+    else:
+        pt = schedule("pedestrians_per_h")
     sides = layout.incoming + layout.outgoing
     near = spec.pedestrian.near_junction_m
     for i, t in enumerate(pt):
@@ -737,6 +851,51 @@ def generate_demand(spec: TrafficSpec, layout: NetworkLayout, density: str, seed
 def _road_lane(layout: NetworkLayout, edge: str) -> int:
     """Lane index of the parked vehicle: 1 (lane 0 is the sidewalk in every twin network)."""
     return 1
+
+
+def _stream(rng: np.random.Generator, rate_of, density: str, warm: float, t_end: float, block: float) -> np.ndarray:
+    """Arrival times of one stream, blocked as ``generate_demand``'s own (aligned to frame time for mixed)."""
+    if density != "mixed":
+        return _arrivals(rng, rate_of, 0.0, t_end, block)
+    return np.concatenate([_arrivals(rng, rate_of, 0.0, warm, max(warm, 1.0)) if warm > 0 else np.zeros(0),
+                           _arrivals(rng, rate_of, warm, t_end, block)])
+
+
+def _counted(rng, spec, density, warm, t_end, block, events, movement_of, route_of, routes, layout) -> tuple[int, int]:
+    """Vehicles and cyclists from counts: one Poisson stream per (movement, class) at its rate times the
+    density level's factor; ids in departure order. Returns (motor vehicles, cyclists)."""
+    counts = spec.counts
+    styles = {k: d.share for k, d in spec.drivers.items()}
+    drawn: list[tuple[float, str, str, str]] = []  # (depart, class, approach, movement)
+    for (approach, movement), rates in sorted(counts.movements.items()):
+        for cls in COUNT_CLASSES:
+            rate = rates.get(cls, 0.0)
+            if rate <= 0:
+                continue
+
+            def rate_of(t: float, rate: float = rate) -> float:
+                return rate * counts.levels[level_at(spec, density, t - warm)]
+
+            times = _stream(rng, rate_of, density, warm, t_end, block)
+            drawn += [(float(t), cls, approach, movement) for t in times]
+    drawn.sort(key=lambda d: (d[0], d[2], d[3], d[1]))
+    motor = [d for d in drawn if d[1] != "bicycle"]
+    picked = iter(_pick(rng, styles, len(motor)))
+    n_veh = n_bike = 0
+    for t, cls, approach, movement in drawn:
+        if cls == "bicycle":
+            vid, vtype = f"bike.{n_bike}", "bicycle"
+            n_bike += 1
+        else:
+            vid, vtype = f"veh.{n_veh}", f"{cls}.{next(picked)}"
+            n_veh += 1
+        m = routes[(approach, movement)]
+        movement_of[vid] = movement
+        route_of[vid] = (m.incoming, m.outgoing)
+        edges = " ".join(layout.route_edges(m.incoming, m.outgoing))
+        events.append((t, 0, f'    <vehicle id="{vid}" type="{vtype}" depart="{t:.1f}" departLane="best" '
+                             f'departSpeed="desired"><route edges="{edges}"/></vehicle>'))
+    return n_veh, n_bike
 
 
 def _routed(rng, spec, times, prefix, vtypes, events, movement_of, route_of, routes, approach_p, layout) -> int:
