@@ -336,12 +336,16 @@ class Cav:
         self._mode = ""
         self.origin = rsu_map_origin(plan.rsus[self.rsu].intersection)  # its pose is in the RSU's frame
         planner = None
+        #: the approach an agent must be trained for (None: any; ``manifest.route_problem``): the scenario's,
+        #: else the closed loop's route's (an open-loop CAV without one checks the movement only)
+        self.route_approach = spec.approach
         if spec.drive == "closed":
             from testbed.nodes.world_node import cav_route
             from testbed.rl.baseline import ConventionalPlanner
 
             route = cav_route(spec.intersection, spec.direction, spec.approach)
             planner = ConventionalPlanner(route)
+            self.route_approach = route.approach
             x0, y0, h0 = route.point_at(0.0)  # warm-up: the first call builds the planner's route tables
             planner.control(BicycleState(x0, y0, h0, 5.0), np.zeros((0, 9)), 0.1)
             planner.reset()
@@ -543,7 +547,8 @@ class Cav:
         out = self.node.ctx.run_dir / "cav-agents" / self.id
         state = (Path(plan.download.state_dir) if plan.download.state_dir else self.node.ctx.run_dir / "cav-state")
         dl = Downloader(transports, TufRoot.load(plan.trust_root, plan.trust), out_dir=out,
-                        route=(self.spec.intersection, self.spec.direction), state_dir=state / self.id,
+                        route=(self.spec.intersection, self.spec.direction, self.route_approach),
+                        state_dir=state / self.id,
                         # the world's side: an agent trained for the other side of the road is refused
                         traffic_side=twin_traffic_side(self.spec.intersection),
                         chunk_timeout_s=plan.download.chunk_timeout_s, deadline_s=plan.download.deadline_s,
