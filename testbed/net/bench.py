@@ -277,15 +277,34 @@ class UdpReceiver:
         return np.array(self.rows, dtype=np.int64).reshape(-1, 4)
 
 
-def send_udp(address, count: int, rate_pps: float, size: int) -> int:
+#: SCHED_FIFO priority of the pacing sender where a check asks for it: below the TCP receiver's and
+#: the relay's, above the CPU-bound load, so that a busy host does not turn its gaps into bursts.
+SENDER_FIFO_PRIORITY = 30
+
+
+def send_udp(address, count: int, rate_pps: float, size: int, fifo_priority: int = 0) -> int:
     """Paced datagrams carrying sequence number and send time; returns the number sent.
 
     Pacing sleeps (it does not spin, so the relay and the receiver keep their CPU
     on this 2-core machine) and sends whatever is due on each wake-up: the mean
     rate is exact, gaps below the sleep resolution come as small bursts. Each
     datagram carries its own send stamp, so delay figures do not depend on pacing.
+    ``fifo_priority``: pace at SCHED_FIFO (where granted; undone after): at normal priority under
+    one CPU-bound worker per core the sender loses its core for milliseconds and then sends what it
+    owes at once, and a check that needs its gaps (the distribution's "wide gap") measures the
+    sender's bursts (docs/links.md, "The distribution check under load").
     """
     set_timer_slack_ns(1)
+    if fifo_priority:
+        apply_thread_policy(RealtimeConfig(sched_fifo_priority=fifo_priority))
+    try:
+        return _send_paced(address, count, rate_pps, size)
+    finally:
+        if fifo_priority:
+            reset_thread_policy()
+
+
+def _send_paced(address, count: int, rate_pps: float, size: int) -> int:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     grow_buffers(sock, 32 * 1024 * 1024)
     pad = b"\0" * (size - PROBE_HEADER.size)
@@ -305,16 +324,18 @@ def send_udp(address, count: int, rate_pps: float, size: int) -> int:
     return sent
 
 
-def udp_run(count: int, rate_pps: float, size: int, via=None, profile=None, seed=1, variant=None):
-    """Send through a relay child (when ``profile`` is given) or directly; returns rows and relay stats."""
+def udp_run(count: int, rate_pps: float, size: int, via=None, profile=None, seed=1, variant=None,
+            sender_fifo: int = 0):
+    """Send through a relay child (when ``profile`` is given) or directly; returns rows and relay stats.
+    ``sender_fifo``: the sender's SCHED_FIFO priority (``send_udp``)."""
     receiver = UdpReceiver()
     stats: dict[str, Any] = {}
     if profile is None:
-        sent = send_udp(receiver.address, count, rate_pps, size)
+        sent = send_udp(receiver.address, count, rate_pps, size, sender_fifo)
         rows = receiver.finish()
     else:
         with RelayChild(profile, udp_targets=[receiver.address], seed=seed, variant=variant) as child:
-            sent = send_udp(child.udp[0], count, rate_pps, size)
+            sent = send_udp(child.udp[0], count, rate_pps, size, sender_fifo)
             rows = receiver.finish(settle_s=_settle_s(profile))
             stats = child.stop()
     stats["sent"] = sent
@@ -431,7 +452,8 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int, variant: Va
     # same base delay and no jitter at the same packet rate, is subtracted so that the KS
     # distance judges the shape of the distribution; the delay check reports the offset.
     flat = only_impairments(profile, "jitter-off", delay=DelaySpec(base_ms=d.base_ms))
-    base_rows, _ = udp_run(max(count // 3, 300), rate, 200, profile=flat, seed=seed, variant=variant)
+    base_rows, _ = udp_run(max(count // 3, 300), rate, 200, profile=flat, seed=seed, variant=variant,
+                           sender_fifo=SENDER_FIFO_PRIORITY)
     base_rows = base_rows[np.argsort(base_rows[:, 0], kind="stable")]  # send order: the noise's lag-1
     base_err_ms = (base_rows[:, 2] - base_rows[:, 1]) / 1e6 - d.base_ms
     offset_ms = float(np.median(base_err_ms)) if len(base_err_ms) else 0.0
@@ -447,7 +469,7 @@ def check_distribution(profile: LinkProfile, quick: bool, seed: int, variant: Va
     results = []
     for label, spec, pps, judged in passes:
         rows, stats = udp_run(count, pps, 200, profile=only_impairments(profile, "jitter-only", delay=spec), seed=seed,
-                              variant=logged)
+                              variant=logged, sender_fifo=SENDER_FIFO_PRIORITY)
         order = rows[np.argsort(rows[:, 2], kind="stable"), 0]
         reordered = int(np.sum(np.diff(order) < 0))
         rows = rows[np.argsort(rows[:, 0])]
