@@ -202,7 +202,7 @@ def test_a_kill_9_of_an_isolated_run_leaves_no_namespace_device_or_node(tmp_path
                 break
             time.sleep(0.1)
         assert inodes and proc.poll() is None, "the run never made its namespaces"
-        time.sleep(1.0)  # the nodes are in their namespaces, loading
+        time.sleep(0.5)  # the nodes are in their namespaces, loading their code
         assert namespaces_alive(inodes)  # the probe sees them while they live
     finally:
         proc.send_signal(signal.SIGKILL)

@@ -117,11 +117,14 @@ class NamespaceSet:
         finally:
             os.close(back)
 
-    def enter_argv(self, name: str, argv: list[str]) -> tuple[list[str], int]:
+    def enter_argv(self, name: str, argv: list[str], death_signal: str | None = "TERM") -> tuple[list[str], int]:
         """``argv`` run in namespace ``name`` (``nsenter``; pass the descriptor on with ``pass_fds``),
-        and that descriptor."""
+        and that descriptor. ``death_signal``: the process gets it when its parent dies, from its first
+        instruction on (``setpriv --pdeathsig``; it survives the exec): a process still loading its code
+        when its parent is killed would otherwise hold the namespace for as long as its imports take."""
         fd = self._fds[name]
-        return ["nsenter", f"--net=/proc/self/fd/{fd}", "--", *argv], fd
+        death = ["setpriv", f"--pdeathsig={death_signal}"] if death_signal else []
+        return ["nsenter", f"--net=/proc/self/fd/{fd}", "--", *death, *argv], fd
 
     # ------------------------------------------------------------------ wires
 
