@@ -55,6 +55,8 @@ POLL_S = 1.0
 #: run-clock seconds between two re-sends of the map (a client that joined late has it by then)
 MAP_EVERY_S = 10.0
 MODE_TEXT = {"local": "local agent", "conventional": "planner"}
+#: seconds ``close`` waits for the server's port to be free again
+STOP_WAIT_S = 3.0
 
 _ROAD = (0.32, 0.33, 0.36, 1.0)
 _WALK = (0.55, 0.55, 0.50, 1.0)
@@ -189,6 +191,8 @@ class FoxgloveView(NullSink):
         self.host = host
         self.port = int(self._server.port)
         self._closed = False
+        self.port_freed: bool | None = None
+        """After :meth:`close`: whether the port was free again within ``STOP_WAIT_S``."""
         self._pose: dict[str, Odometry] = {}
         self._mode: dict[str, str] = {}
         self._download: dict[str, DownloadState] = {}
@@ -443,6 +447,32 @@ class FoxgloveView(NullSink):
                 self._publish_tables(*self.tables.poll(math.inf))
         finally:
             self._server.stop()
+            self.port_freed = _wait_port_free(self.host, self.port, STOP_WAIT_S)
+
+
+def _port_free(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a TIME_WAIT left by a client is no listener
+        try:
+            probe.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _wait_port_free(host: str, port: int, timeout_s: float) -> bool:
+    """Wait until nothing listens on ``host:port`` (the SDK's ``stop`` returns before its server thread has
+    let the socket go); False at the timeout."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while not _port_free(host, port):
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def layout_for_plan(plan) -> ViewLayout:

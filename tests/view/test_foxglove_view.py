@@ -211,31 +211,77 @@ def test_the_cp_offset_is_the_mean_distance_to_the_nearest_truth() -> None:
     assert cp_offset_m([], truth) is None and cp_offset_m([_obj("x", 0, 0)], []) is None
 
 
-def test_the_tap_builds_the_view_of_a_planned_run(tmp_path) -> None:
-    """``sink_for_run`` (the tap's factory): every RSU's twin, each CAV's RSU, each link's CAV, from the plan."""
+def test_the_tap_builds_the_view_of_a_planned_run_and_feeds_it(tmp_path) -> None:
+    """``sink_for_run`` (the tap's factory) lays out the plan's twins, CAVs and links; the tap's own decoding
+    (``tap_node.Tap``, fed the bytes a world and a CAV put on the bus) then reaches a client as scenes."""
     pytest.importorskip("zenoh")
     pytest.importorskip("sumolib")
+    import numpy as np
+
+    from testbed.messages import ego
     from testbed.nodes import bus
-    from testbed.nodes.orchestrator import make_plan
+    from testbed.nodes.orchestrator import make_plan, plan_ports
     from testbed.nodes.rsu_logic import rsu_map_origin
+    from testbed.nodes.runtime import pack_arrays
     from testbed.nodes.tap import SINK_FACTORIES, TapSink
-    from testbed.runs.scenario import load_scenario
+    from testbed.nodes.tap_node import Tap
+    from testbed.nodes.world_node import truth_message
+    from testbed.runs.scenario import parse_scenario
+    from testbed.twin.frame import GroundTruthFrame
     from testbed.view.foxglove_view import sink_for_run
 
     assert SINK_FACTORIES["view"] == "testbed.view.foxglove_view:sink_for_run"
-    plan = make_plan(load_scenario(None), tmp_path / "run")
+    scn = parse_scenario({"name": "view", "seed": 1, "duration_s": 10.0, "rsus": [{"id": RSU, "intersection": 1}],
+                          "cavs": [{"id": CAV, "rsu": RSU}],
+                          "faults": [{"kind": "outage", "at_s": 1.0, "duration_s": 1.0, "cav": CAV, "link": "wifi"}]},
+                         source="t.yaml")
+    plan = make_plan(scn, tmp_path / "run")
     port = bus.free_port()
-    view = sink_for_run(str(port), plan)
+    try:
+        view = sink_for_run(str(port), plan)
+    finally:
+        bus.release_ports(plan_ports(plan))
+    ox, oy = rsu_map_origin(1)
+    topics = ["/truth", "/cavs", "/links"]
+
+    class _Log:
+        def exception(self, fmt: str, *args: object) -> None:
+            raise AssertionError(fmt % args)
+
+    async def scenario():
+        client = await Client.connect(view.url)
+        try:
+            await client.wait_channels(topics)
+            await client.subscribe(topics)
+            assert await asyncio.to_thread(view.wait_subscribed, topics, 5.0)
+            tap = Tap(plan, [view], _Log())
+            gt = GroundTruthFrame(t=61.5, frame=615, sumo_id=["veh0"], category=np.array([0], np.int8),
+                                  length=np.array([4.5]), width=np.array([1.8]), x=np.array([5.0]),
+                                  y=np.array([1.0]), yaw=np.array([0.5]), v=np.array([3.0]), v_lon=np.array([3.0]),
+                                  v_lat=np.zeros(1))
+            tap.on_truth(RSU, truth_message(gt, run_t=1.5, wall_ns=0))
+            tap.on_ego(CAV, "mode", ego.encode_mode("local"))
+            tap.on_ego(CAV, "odometry", ego.encode_odometry(1.5, CAV, ox - 30.0, oy + 40.0, 0.0, 4.0))
+            tap.on_cavs(RSU, pack_arrays({"run_t": 1.5, "cavs": {CAV: [-30.0, 40.0, 0.0, 4.0, True]}}, {}))
+            return await _collect(client, {"/truth": 1, "/cavs": 1, "/links": 2})
+        finally:
+            await client.close()
+
     try:
         assert isinstance(view, TapSink) and view.port == port
         layout = view.layout
-        assert dict(layout.cav_rsu) == {cav: spec.rsu for cav, spec in plan.cavs.items()}
-        for rsu_id, rsu in plan.rsus.items():
-            assert layout.rsus[rsu_id].origin == rsu_map_origin(rsu.intersection)
-            assert sum(lane.kind == "road" for lane in layout.rsus[rsu_id].geometry.lanes) >= 4
-        cav = next(iter(plan.cavs))
-        assert layout.link_cav[f"{cav}.wifi"] == cav and layout.link_rsu[f"{cav}.wifi"] == plan.cavs[cav].rsu
-        assert view.tables is not None and view.tables.cp.cav_rsu == dict(layout.cav_rsu)
+        assert dict(layout.cav_rsu) == {CAV: RSU} and layout.rsus[RSU].origin == (ox, oy)
+        assert sum(lane.kind == "road" for lane in layout.rsus[RSU].geometry.lanes) >= 4
+        assert layout.link_cav[f"{CAV}.wifi"] == CAV and layout.link_rsu[f"{CAV}.wifi"] == RSU
+        assert view.tables is not None and view.tables.cp.cav_rsu == {CAV: RSU}
+        got = asyncio.run(scenario())
     finally:
         view.close()
+    (cube,) = _by_id(got["/truth"][0])[f"truth/{RSU}"].cubes
+    assert (cube.pose.position.x, cube.pose.position.y) == (5.0 + ox, 1.0 + oy)  # the RSU's frame on the map
+    cav = _by_id(got["/cavs"][0])[f"cav/{CAV}"]
+    assert "local agent" in cav.texts[0].text and cav.cubes[0].pose.position.y == pytest.approx(oy + 40.0)
+    links = {e.id: e for u in got["/links"] for e in u.entities}
+    assert "DOWN 50.0 m" in links[f"link/{CAV}.wifi"].texts[0].text  # the outage fault holds it at 1.5 s
+    assert "up 50.0 m" in links[f"link/{CAV}.mmwave"].texts[0].text
     assert not _port_open(port)
