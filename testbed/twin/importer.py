@@ -129,6 +129,27 @@ def map_traffic_side(path: str | Path, fmt: str | None = None) -> tuple[str | No
         raise ImportError_(f"{str(path)!r}: not readable XML ({exc})") from None
 
 
+def decide_traffic_side(override: str | None, map_side: str | None, map_from: str) -> tuple[str, str]:
+    """(side, why): the override, else the map's, else right (OpenDRIVE's default and most of the world's)."""
+    if override is not None:
+        differs = map_side is not None and map_side != override
+        return override, "--traffic-side" + (f" (the map says {map_side}: {map_from})" if differs else "")
+    if map_side is not None:
+        return map_side, map_from
+    return "right", f"default right ({map_from}; pass --traffic-side left for a left-hand map)"
+
+
+def has_osm_crossings(path: str | Path) -> bool:
+    """Whether an OSM file tags any crossing (``highway=crossing``, ``footway=crossing``, ``crossing=*``)."""
+    for _, elem in ET.iterparse(str(path)):
+        if elem.tag == "tag" and ((elem.get("k") in ("highway", "footway") and elem.get("v") == "crossing")
+                                  or elem.get("k") == "crossing"):
+            return True
+        if elem.tag in ("node", "way", "relation"):
+            elem.clear()
+    return False
+
+
 def read_options(fmt: str, traffic_side: str) -> list[str]:
     """netconvert options of the first pass (the whole map into one network)."""
     common = ["--junctions.join", "true", "--geometry.remove", "true", "--tls.guess-signals", "true",
@@ -558,15 +579,9 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         raise ImportError_(f"--out {str(folder)!r} exists and is not empty (pass --force to replace it)")
     if not folder.parent.is_dir():
         raise ImportError_(f"--out {str(folder)!r}: folder {str(folder.parent)!r} does not exist")
-    side_map, side_from = map_traffic_side(src, fmt)
-    notes = []
-    if traffic_side is not None:
-        side, side_from = traffic_side, "--traffic-side" + (f" (the map says {side_map}: {side_from})"
-                                                            if side_map and side_map != traffic_side else "")
-    elif side_map is not None:
-        side = side_map
-    else:
-        side, side_from = "right", f"default right ({side_from}; pass --traffic-side left for a left-hand map)"
+    notes: list[str] = []
+    side, side_from = decide_traffic_side(traffic_side, *map_traffic_side(src, fmt))
+    if traffic_side is None and side_from.startswith("default"):
         notes.append(side_from)
     crop = crop_m if crop_m is not None else max(3.0 * sensor_range_m, 200.0)
     with tempfile.TemporaryDirectory(prefix="ldt-import-") as tmp_name:
@@ -575,7 +590,7 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         flag = {"osm": "--osm-files", "xodr": "--opendrive-files", "net": "--sumo-net-file"}[fmt]
         _netconvert([flag, str(src), *read_options(fmt, side), "--output-file", str(whole)], str(src))
         crossings: list[tuple[float, float]] = []
-        if fmt == "osm":
+        if fmt == "osm" and has_osm_crossings(src):
             with_crossings = tmp / "crossings.net.xml"
             _netconvert([flag, str(src), *read_options(fmt, side), "--osm.crossings", "true",
                          "--output-file", str(with_crossings)], f"{src} (its crossings)")
