@@ -316,8 +316,9 @@ def route_problem(meta: Mapping[str, Any], direction: str, approach: str | None 
     trained = str(meta.get("direction") or "").strip().lower()
     want = str(direction).strip().lower()
     if trained != want:
+        asked = f" ({approach}-{want})" if approach is not None else ""
         return (f"was trained for the {trained or 'unnamed'} movement ({meta.get('route') or 'no route named'}); "
-                f"this route is a {want} movement")
+                f"this route{asked} is a {want} movement")
     own = meta.get("approach")
     if approach is None or own is None:
         return None

@@ -32,6 +32,44 @@ def _add_eval_seed_arg(parser: argparse.ArgumentParser) -> None:
                         "and the bundle manifest")
 
 
+def _add_route_arg(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--route", metavar="APPROACH-MOVEMENT",
+                        help=f"{what}: the approach edge and the movement, e.g. S2C-right or W2C-left (a bad name is "
+                        "refused with the twin's routes); default: the movement's route from the twin's default "
+                        "approach")
+
+
+def _add_eval_twin_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--intersection", help="the twin the evaluation drives (default: the dataset's; it must be "
+                        "the dataset's twin)")
+    add_twin_option(parser)
+
+
+def eval_target(dataset: str, args: argparse.Namespace) -> tuple[str | None, str | None]:
+    """(twin, route key) a train / sweep evaluates on, checked before any folder is made: the twin of
+    --intersection / --twin (None: the dataset's), which must be the one the dataset was built at, and
+    --route (None: the default), which must be a route of that twin and of the dataset's movement."""
+    twin = args_twin(args, required=False)
+    if twin is None and args.route is None:
+        return None, None
+    from testbed.rl.dataset import load_dataset
+    from testbed.rl.lanes import LaneMap
+
+    meta = load_dataset(dataset).meta
+    lanes = LaneMap.for_intersection(twin if twin is not None else meta.get("intersection"))
+    if twin is not None and lanes.name != meta.get("intersection"):
+        raise UserError(f"{dataset} was built at {meta.get('intersection')}, the twin given is {lanes.name}: give "
+                        "that dataset's twin")
+    if args.route is None:
+        return twin, None
+    route = lanes.route_named(args.route)
+    if route.direction != meta.get("direction"):
+        same = [k for k in lanes.route_keys if k.endswith(f"-{meta.get('direction')}")]
+        raise UserError(f"--route {args.route} is a {route.direction} route; {dataset} holds {meta.get('direction')} "
+                        f"transitions: allowed: {', '.join(same)}")
+    return twin, route.key
+
+
 def register(groups: argparse._SubParsersAction) -> None:
     agents = groups.add_parser("agents", help="local driving agents: datasets, TD3+BC training, evaluation, bundles",
                                description="Local driving agents learned offline (TD3+BC) from the human driving "
@@ -72,6 +110,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     tr.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
     tr.add_argument("--jobs", type=int, default=2, help="seeds trained side by side (default 2)")
     _add_eval_seed_arg(tr)
+    _add_route_arg(tr, "the route the closed-loop evaluation drives and the seed is selected on (recorded in the "
+                   "bundle: a CAV on another approach of this twin refuses it)")
+    _add_eval_twin_args(tr)
     tr.add_argument("--out", required=True, help="bundle folder, e.g. agents/intersection-1-right")
     tr.add_argument("--runs", help="where the per-seed runs go (default runs/agents/<bundle name>)")
     _add_network_args(tr)
@@ -101,6 +142,8 @@ def register(groups: argparse._SubParsersAction) -> None:
     sw.add_argument("--address", default=None, help="ray: the Ray cluster (e.g. ray://head:10001, auto)")
     _add_eval_seed_arg(sw)
     _add_network_args(sw)
+    _add_route_arg(sw, "the route every run's closed-loop evaluation drives")
+    _add_eval_twin_args(sw)
     sw.add_argument("--out", required=True, help="sweep folder (runs, sweep_curves.csv, sweep_summary.csv, sweep.png)")
     sw.add_argument("--json", action="store_true")
     sw.set_defaults(handler=cmd_sweep)
@@ -122,7 +165,10 @@ def register(groups: argparse._SubParsersAction) -> None:
     ev.add_argument("agent", help="bundle folder, or 'conventional'")
     ev.add_argument("--intersection", help="intersection number or twin profile")
     add_twin_option(ev)
-    ev.add_argument("--direction", default="right", choices=("right", "left", "straight"))
+    _add_route_arg(ev, "the route to drive")
+    ev.add_argument("--direction", default=None, choices=("right", "left", "straight"),
+                    help="the movement, from the intersection's default approach (default right; --route names "
+                    "the approach too)")
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
     ev.add_argument("--seed", type=int, default=0)
@@ -258,7 +304,15 @@ def _short(v) -> str:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from testbed.rl.bundle import load_bundle
-    from testbed.rl.sweep import SweepSpec, choose_seed, collect_curves, run_sweep, seeds_of
+    from testbed.rl.sweep import (
+        CONVERGED_POINTS,
+        SweepSpec,
+        choose_seed,
+        collect_curves,
+        plan_sweep,
+        run_sweep,
+        seeds_of,
+    )
 
     hidden, critic = network_widths_of(args)
     widths = _spec_widths(critic)
@@ -268,11 +322,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     if not out.parent.exists():
         raise UserError(f"--out {args.out!r}: folder {str(out.parent)!r} does not exist")
     runs = Path(args.runs) if args.runs else Path("runs") / "agents" / out.name
-    runs.mkdir(parents=True, exist_ok=True)
+    twin, route = eval_target(args.dataset, args)  # a bad --route / --twin: refused before any folder is made
     spec = SweepSpec(dataset=args.dataset, out_dir=str(runs), lambdas=(args.lambda_,), seeds=seeds_of(args.seeds),
                      steps=args.steps, eval_every=args.eval_every, episodes=args.episodes, density=args.density,
                      form=args.form, jobs=args.jobs, hidden_sizes=hidden, engine=args.engine,
-                     eval_world_seed=args.eval_seed, **widths)
+                     eval_world_seed=args.eval_seed, route=route, twin=twin, **widths)
+    plan_sweep(spec)  # and so are bad --episodes, seeds, --eval-seed
+    runs.mkdir(parents=True, exist_ok=True)
     summary = run_sweep(spec, progress=True)
     curves = collect_curves(spec)
     best_seed, per_seed = choose_seed(curves, args.lambda_)  # fewest collisions, then reward
@@ -299,10 +355,14 @@ def cmd_train(args: argparse.Namespace) -> int:
                  "runs": str(runs)}
     (runs / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
     final = summary.sort_values("step").iloc[-1]
-    print(f"agent bundle {out}: lambda {args.lambda_:g} ({args.form} form, {args.engine} engine), seed {best_seed} of "
-          f"{len(spec.seeds)} (fewest collisions, then reward), final collisions/episode "
-          f"{per_seed['collisions'][best_seed]:.3f}, normalized reward {last[best_seed]:.4f} "
-          f"(all seeds: mean {final['mean']:.4f}); "
+    mine = curves[(curves["lambda_sweep"] == args.lambda_) & (curves["seed"] == best_seed)]
+    steps = sorted(int(x) for x in mine.sort_values("step").tail(CONVERGED_POINTS)["step"])
+    window = (f"the mean of its last {len(steps)} evaluation points, steps {steps[0]}-{steps[-1]}"
+              + (", step 0 (untrained) among them: train longer for a converged figure" if 0 in steps else ""))
+    print(f"agent bundle {out}: lambda {args.lambda_:g} ({args.form} form, {args.engine} engine), route "
+          f"{agent.manifest.get('route')}, seed {best_seed} of {len(spec.seeds)} (fewest collisions, then reward): "
+          f"collisions/episode {per_seed['collisions'][best_seed]:.3f} and normalized reward {last[best_seed]:.4f}, "
+          f"{window}; every seed's mean normalized reward at step {int(final['step'])}: {final['mean']:.4f}; "
           f"{sum(agent.manifest['files'][f]['bytes'] for f in agent.manifest['files'])} bytes")
     return 0
 
@@ -329,7 +389,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                                                                else parse_floats(args.lambdas, "--lambdas")),
                      seeds=seeds_of(args.seeds), steps=args.steps, eval_every=args.eval_every, episodes=args.episodes,
                      density=args.density, form=forms[0] if forms else "raw", jobs=args.jobs, hidden_sizes=hidden,
-                     engine=args.engine, eval_world_seed=args.eval_seed, **widths)
+                     engine=args.engine, eval_world_seed=args.eval_seed,
+                     **dict(zip(("twin", "route"), eval_target(args.dataset, args))), **widths)
     specs = form_specs(spec, forms)  # a bad --form is refused before any folder is made
     plan_sweep(spec)  # and so are bad lambdas, seeds, --eval-seed
     out.mkdir(parents=True, exist_ok=True)
@@ -383,20 +444,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise UserError(f"--episodes {args.episodes}: allowed: >= 1")
     args.intersection = args_twin(args)  # --intersection N or --twin DIR: one reference from here on
     from testbed.rl.env import LocalDrivingEnv, close_cached_envs
-    from testbed.rl.lanes import LaneMap
+    from testbed.rl.lanes import LaneMap, resolve_route
+
+    route = resolve_route(args.intersection, args.route, args.direction)  # a bad --route: refused before any work
 
     agent = None
     if args.agent != "conventional":
-        from testbed.bundles.manifest import require_traffic_side
+        from testbed.bundles.manifest import MANIFEST, BundleError, require_traffic_side, route_problem
         from testbed.rl.bundle import load_bundle
         from testbed.rl.dataset import twin_traffic_side
 
         agent = load_bundle(agent_path(args.agent))
         # an agent of the other side of the road would drive this twin mirrored: refused before any world
         require_traffic_side(args.agent, agent.manifest, twin_traffic_side(args.intersection))
+        # and one of another movement (or, at its own twin, another approach) would drive a path it never learned
+        problem = route_problem(agent.manifest, route.direction, route.approach,
+                                LaneMap.for_intersection(args.intersection).name)
+        if problem is not None:
+            raise BundleError(args.agent, MANIFEST, f"{problem}; give --route {agent.manifest.get('route')} or "
+                              "another agent" if agent.manifest.get("route") else problem)
     close_cached_envs()  # libsumo holds one world per process
-
-    route = LaneMap.for_intersection(args.intersection).route(args.direction)
     if agent is None:
         from testbed.rl.baseline import ConventionalPlanner
 
@@ -411,13 +478,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     with LocalDrivingEnv(args.intersection, route=route, density=args.density, seed=args.seed) as env, \
             JobProgress("agents eval", total=args.episodes, unit="episodes", enabled=not args.json,
                         step="episode 1") as bar:
-        res = evaluate_policy(policy, args.intersection, direction=args.direction, episodes=args.episodes,
+        res = evaluate_policy(policy, args.intersection, direction=route.direction, episodes=args.episodes,
                               env=EpisodeProgress(env, bar))
     flat = {k: v for k, v in res.items() if not isinstance(v, (list, dict))}
     if args.json:
         print(json.dumps({"agent": args.agent, **res}, default=str, indent=2))
     else:
-        _print_mapping(f"{label} at {args.intersection}, {args.direction}, {args.density} density", flat)
+        _print_mapping(f"{label} at {args.intersection}, route {route.key}, {args.density} density", flat)
     return 0
 
 

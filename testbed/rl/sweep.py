@@ -142,6 +142,13 @@ class SweepSpec:
     #: world (traffic) seed of the closed-loop evaluation, < TRAINING_WORLD_SEED_LIMIT; its episodes are
     #: episode seeds 0..episodes-1, recorded in run.json, every curve row and the bundle manifest
     eval_world_seed: int = DEFAULT_EVAL_WORLD_SEED
+    #: the route the closed-loop evaluation drives and the seed is selected on, as its key (``S2C-right``,
+    #: ``testbed.rl.lanes.Route.key``); None: the dataset's movement from the twin's default approach.
+    #: The bundle's manifest records it (``approach``, ``route``): a CAV on another approach refuses it.
+    route: str | None = None
+    #: the twin the evaluation drives, as ``testbed.twin.folder.twin_ref`` gives it (a twin folder's
+    #: ``twin.yaml``); None: the dataset's intersection by name (a shipped twin)
+    twin: str | None = None
 
     def evaluation_seeds(self) -> dict[str, Any]:
         """The training-time evaluation's traffic, as run.json and the manifest record it."""
@@ -200,12 +207,16 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
         # the pool hands a worker the next queued run after the one a stop signal unwound
         raise KeyboardInterrupt("the sweep is stopping: this run was queued, not started")
     from testbed.rl.env import evaluate_policy
+    from testbed.rl.lanes import resolve_route
     from testbed.rl.td3bc import TD3BCConfig
     from testbed.rl.train import train
 
+    intersection = spec.twin or intersection
+    route = resolve_route(intersection, spec.route, direction)
+
     def evaluate(act: Callable[[np.ndarray], np.ndarray]) -> dict[str, float]:
         res = evaluate_policy(act, intersection, direction=direction, episodes=spec.episodes,
-                              seed=spec.eval_world_seed, density=spec.density)
+                              seed=spec.eval_world_seed, density=spec.density, route=route.key)
         out = {k: v for k, v in res.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         return out | {"eval_world_seed": float(spec.eval_world_seed)}
 
@@ -215,7 +226,8 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
                    config=TD3BCConfig(hidden_sizes=spec.hidden_sizes, critic_hidden_sizes=spec.critic_hidden_sizes,
                                       engine=spec.engine),
                    run_fields={"evaluation": seeds},
-                   manifest_fields={"evaluation": {"seeds": seeds,
+                   manifest_fields={"approach": route.approach, "route": route.key,
+                                    "evaluation": {"seeds": seeds,
                                                    "selection_world_seed": int(spec.eval_world_seed)}})
     return {"lambda": run.lambda_, "seed": run.seed, **{k: v for k, v in result.final.items()
                                                         if isinstance(v, (int, float))}}

@@ -125,6 +125,21 @@ def register(groups: argparse._SubParsersAction) -> None:
     imp.add_argument("--json", action="store_true")
     imp.set_defaults(handler=cmd_import)
 
+    cal = sub.add_parser("calibrate", help="demand per movement and class from a real log, via SUMO's routeSampler",
+                         description="Classify the log's vehicle and cyclist tracks into the twin's movements "
+                         "(approach x straight/left/right), feed the counts to SUMO's routeSampler, and write the "
+                         "demand file (vehicles/h per movement and class) with routeSampler's route file beside it "
+                         "(OUT with .rou.xml); then drive those routes in SUMO and report the densities against "
+                         "the log's.")
+    cal.add_argument("file", metavar="LOG", help="object log (.parquet or .csv), fitting the twin (ldt twin load)")
+    cal.add_argument("--intersection", type=int, choices=(1, 2), help="the twin (a shipped one's number)")
+    add_twin_option(cal)
+    cal.add_argument("--out", required=True, help="demand file to write (.yaml), e.g. DIR/demand.yaml")
+    cal.add_argument("--seed", type=int, default=0, help="routeSampler's and SUMO's seed (default 0)")
+    cal.add_argument("--no-check", action="store_true", help="skip the SUMO run that compares the densities")
+    cal.add_argument("--json", action="store_true")
+    cal.set_defaults(handler=cmd_calibrate)
+
     bench = sub.add_parser("bench", help="recording speed against real time, and its growth with simulated time",
                            description="Record mixed-density traffic for growing durations and report the "
                            "real-time factor and how the wall time grows with the simulated time.")
@@ -293,6 +308,51 @@ def cmd_align(args: argparse.Namespace) -> int:
         print(json.dumps(_json_safe(info), default=str))
     else:
         _print_summary(f"ldt twin align: {args.file} onto {_twin_label(twin)}", info)
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import shutil
+    import tempfile
+
+    from testbed.twin.calibrate import calibrate, write_demand
+
+    out = Path(args.out)
+    if out.suffix not in (".yaml", ".yml"):
+        raise UserError(f"--out {args.out!r}: a demand file ends in .yaml")
+    if not out.parent.is_dir():
+        raise UserError(f"--out {str(out)!r}: folder {str(out.parent)!r} does not exist")
+    twin = args_twin(args)  # a bad --twin is refused before the log is read
+    with tempfile.TemporaryDirectory(prefix="ldt-calibrate-") as tmp:
+        cal = calibrate(args.file, twin, Path(tmp), seed=args.seed, check=not args.no_check)
+        routes = out.with_suffix(".rou.xml")
+        shutil.copyfile(cal.sampled.routes_path, routes)
+    write_demand(cal, out, args.file)
+    summary = {**cal.summary(), "out": str(out), "routes": str(routes)}
+    if args.json:
+        print(json.dumps({"summary": summary, "demand": cal.demand, "flows": cal.flows,
+                          "densities": cal.densities}, default=str))
+        return 0
+    _print_summary(f"ldt twin calibrate: {args.file} onto {_twin_label(twin)}", summary)
+    from rich.table import Table
+
+    from testbed.progress import output_console
+
+    flows = Table(title="vehicles/h per movement: the log's matched tracks, routeSampler's sample")
+    for c in ("route", "log", "sampled"):
+        flows.add_column(c, justify="left" if c == "route" else "right")
+    for r in cal.flows:
+        flows.add_row(r["route"], f"{r['log_per_h']:.1f}", f"{r['sampled_per_h']:.1f}")
+    output_console().print(flows)
+    if cal.densities:
+        dens = Table(title="objects in the density area per frame: the log (perceived) and SUMO on the sampled "
+                     "routes (every object)")
+        for c in ("class", "log", "recorded", "recorded / log"):
+            dens.add_column(c, justify="left" if c == "class" else "right")
+        for r in cal.densities:
+            dens.add_row(r["class"], f"{r['log']:.3f}", "-" if r["recorded"] is None else f"{r['recorded']:.3f}",
+                         "-" if r["ratio"] is None else f"{r['ratio']:.2f}")
+        output_console().print(dens)
     return 0
 
 

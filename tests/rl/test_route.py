@@ -1,0 +1,95 @@
+"""``--route``: any approach and movement, by the route's key (``S2C-right``), and agents bound to theirs.
+
+Before, ``ldt agents eval`` always drove the south approach's right turn (``--direction`` picked the
+movement, never the approach), and nothing stopped a right-turn agent from being driven on a left
+turn. Now ``--route APPROACH-MOVEMENT`` picks the route, a bad name is refused with the valid ones
+before any world starts, and a bundle whose manifest names another movement (or, at its own twin,
+another approach) is refused (``testbed.bundles.manifest.route_problem``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from testbed.bundles.manifest import MANIFEST, SIGNATURE, manifest_sha256, route_problem
+from testbed.cli import main
+from testbed.rl.lanes import LaneMap, RouteError, resolve_route
+
+AGENTS = Path(__file__).resolve().parents[2] / "agents"
+
+
+def test_every_route_has_a_key_of_approach_and_movement():
+    lanes = LaneMap.for_intersection(1)
+    keys = lanes.route_keys
+    assert len(keys) == len(set(keys)) == 12  # 4 approaches x straight / left / right
+    assert {"S2C-right", "S2C-left", "S2C-straight", "E2C-left"} <= set(keys)
+    r = lanes.route_named("S2C-right")
+    assert (r.approach, r.direction, r.exit) == ("S2C", "right", "C2E")
+    assert lanes.route_named("S2C-right-C2E") is r  # the full name too
+    assert lanes.route_named("N2C-left").approach == "N2C"
+
+
+def test_a_bad_route_names_the_valid_ones():
+    with pytest.raises(RouteError) as e:
+        LaneMap.for_intersection(2).route_named("X2C-right")
+    assert "X2C-right" in str(e.value) and "allowed: E2C-straight, E2C-left, E2C-right" in str(e.value)
+
+
+def test_route_and_direction_agree_or_are_refused():
+    assert resolve_route(1).key == "S2C-right"  # neither: the paper's route #1
+    assert resolve_route(2, direction="right").key == "E2C-right"  # the default approach of the movement
+    assert resolve_route(1, "W2C-left", "left").key == "W2C-left"
+    with pytest.raises(RouteError, match="is a left route, --direction says right"):
+        resolve_route(1, "W2C-left", "right")
+
+
+def test_route_problem_binds_the_movement_always_and_the_approach_at_its_own_twin():
+    meta = {"intersection": "intersection-1", "direction": "right", "approach": "S2C", "route": "S2C-right"}
+    assert route_problem(meta, "right", "S2C", "intersection-1") is None
+    assert "right movement" in route_problem(meta, "left", "S2C", "intersection-1")
+    assert "trained for route S2C-right" in route_problem(meta, "right", "E2C", 1)
+    assert route_problem(meta, "right", "E2C", "intersection-2") is None  # another twin: the paper's cross-check
+    general = {"intersection": "intersection-1", "direction": "right"}  # made before bundles named an approach
+    assert route_problem(general, "right", "E2C", "intersection-1") is None
+    assert route_problem(general, "left", "E2C", "intersection-1") is not None
+
+
+def _bundle(tmp_path: Path, **fields) -> Path:
+    dst = tmp_path / "agent"
+    shutil.copytree(AGENTS / "intersection-1-right", dst)
+    m = json.loads((dst / MANIFEST).read_text())
+    m.update(fields)
+    m["manifest_sha256"] = manifest_sha256(m)
+    (dst / MANIFEST).write_text(json.dumps(m, indent=2, sort_keys=True))
+    (dst / SIGNATURE).unlink(missing_ok=True)
+    return dst
+
+
+@pytest.fixture
+def no_world(monkeypatch):
+    import testbed.rl.env as env
+
+    def refuse(*a, **k):
+        raise AssertionError("a SUMO world was started for a refused request")
+
+    monkeypatch.setattr(env, "LocalDrivingEnv", refuse)
+
+
+def test_eval_refuses_a_bad_route_before_any_world(no_world, capsys):
+    assert main(["agents", "eval", "conventional", "--intersection", "1", "--route", "S2C-uturn",
+                 "--episodes", "1"]) != 0
+    err = capsys.readouterr().err
+    assert "S2C-uturn" in err and "S2C-right" in err and "W2C-left" in err
+
+
+@pytest.mark.parametrize("route, says", [("S2C-left", "was trained for the right movement"),
+                                         ("E2C-right", "was trained for route S2C-right")])
+def test_eval_refuses_an_agent_of_another_route_before_driving(tmp_path, no_world, capsys, route, says):
+    agent = _bundle(tmp_path, approach="S2C", route="S2C-right")
+    assert main(["agents", "eval", str(agent), "--intersection", "1", "--route", route, "--episodes", "1"]) != 0
+    err = capsys.readouterr().err
+    assert says in err and route in err
