@@ -10,6 +10,8 @@ from collections.abc import Callable
 from testbed.errors import UserError
 
 ROLES = ("world", "links", "cloud", "rsu", "cav", "tap")
+#: ``ldt run --view``'s port without a value (Foxglove's own default)
+VIEW_PORT = 8765
 
 
 def register(groups: argparse._SubParsersAction, conformance: Callable[[str], str] | None = None) -> None:
@@ -34,6 +36,10 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
     run.add_argument("--mcap", metavar="FILE",
                      help="record every topic of the run as ROS 2 messages in an MCAP file (Foxglove, rosbags, "
                      "ros2 bag read it; a read-only bus tap node writes it): docs/nodes.md, 'ROS 2 topics and MCAP'")
+    run.add_argument("--view", nargs="?", const=str(VIEW_PORT), metavar="PORT",
+                     help=f"serve the run live on a Foxglove WebSocket, ws://127.0.0.1:PORT (default {VIEW_PORT}): "
+                     "the twin, each RSU's CP, each CAV's mode and fused view, the links, CP per second (a read-only "
+                     "bus tap node serves it): docs/nodes.md, 'Live view'")
     run.add_argument("--isolation", choices=("relays", "netns"),
                      help="how the nodes are kept apart: relays (socket relays on loopback; the default) or netns "
                      "(root: a network namespace per node, each radio a TUN interface behind its emulated link, "
@@ -98,6 +104,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         from testbed.messages.recording import check_output
 
         tap.append(("mcap", str(check_output(args.mcap))))
+    if getattr(args, "view", None) is not None:
+        tap.append(("view", str(view_port(args.view))))
+        print(f"live view: ws://127.0.0.1:{tap[-1][1]} (in Foxglove: Open connection, Foxglove WebSocket)",
+              file=sys.stderr)
     result = run_scenario(scn, args.out, progress=not args.no_progress and not args.json,
                           echo=lambda s: print(s, file=sys.stderr), pcap=args.pcap, live_world=live, tap=tap)
     if args.json:
@@ -116,6 +126,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"ldt: error: {result.error}", file=sys.stderr)
         return 1
     return 130 if result.status == "interrupted" else 0
+
+
+def view_port(text: str) -> int:
+    """``--view PORT``: 1024-65535 on loopback (the tap's view checks the same: ``testbed.view.foxglove_view``;
+    this check only comes first, before any run folder is made)."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise UserError(f"--view {text!r}: a port number, 1024-65535") from None
+    if not 1024 <= port <= 65535:
+        raise UserError(f"--view {port}: allowed 1024-65535")
+    return port
 
 
 def _counts(text: str, what: str) -> tuple[int, ...]:
