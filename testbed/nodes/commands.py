@@ -78,6 +78,9 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
     node.add_argument("--bundle", default="agents/intersection-1-right",
                       help="download-bench: bundle folder (default: %(default)s)")
     node.add_argument("--repeat", type=int, default=20, help="download-bench: downloads per path (default 20)")
+    node.add_argument("--isolation", choices=("relays", "netns"), default="relays",
+                      help="bench: netns (root) measures CP and the download over TUN links between network "
+                      "namespaces, kernel UDP/TCP meeting the link, beside the socket relays' figures (default relays)")
     node.set_defaults(handler=cmd_node, extra="run")
 
 
@@ -163,6 +166,11 @@ def security_modes(text: str) -> tuple[str, ...]:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from testbed.nodes.bench import format_table, run_bench
+
+    if getattr(args, "isolation", "relays") == "netns":
+        from testbed.nodes.bench_netns import cmd_bench_netns
+
+        return cmd_bench_netns(args)
 
     cavs = _counts(args.cavs or "1,5,10,20", "--cavs")
     transports = tuple(t for t in args.transports.split(",") if t)
