@@ -17,7 +17,8 @@ topic                 what
 ``/cavs``             each CAV, coloured by who drives (green: the local agent, blue: the onboard
                       planner), with its speed, download state and last second's CP figures
 ``/fused``            what CP gave (magenta) or confirmed (violet) in each CAV's fused view
-``/links``            each V2I link: a line RSU-CAV, green up, red down, with the distance
+``/links``            each V2I link: a line RSU-CAV, green up, red down (an outage), grey out of its
+                      range (the profile's ``range_m``), with the distance
 ``/kpi/<cav>``        JSON per second of the run clock: CP sent, received, delivery, latency
                       p50/max (a Plot panel plots ``/kpi/<cav>.latency_p50_ms``)
 ``/rsu/<rsu>/cp``     JSON per CP message: seq, objects, bytes, encoding, tap latency, offset
@@ -67,7 +68,7 @@ _CP = (1.0, 0.55, 0.1, 0.55)
 _FUSED = {"cp": (0.9, 0.2, 0.8, 0.9), "both": (0.55, 0.3, 0.95, 0.9)}
 _MODE = {"local": (0.1, 0.8, 0.3, 1.0), "conventional": (0.2, 0.45, 1.0, 1.0)}
 _UNKNOWN_MODE = (0.6, 0.6, 0.6, 1.0)
-_UP, _DOWN = (0.1, 0.85, 0.3, 0.9), (0.95, 0.15, 0.15, 0.9)
+_UP, _DOWN, _OUT_OF_RANGE = (0.1, 0.85, 0.3, 0.9), (0.95, 0.15, 0.15, 0.9), (0.6, 0.6, 0.6, 0.7)
 _RSU = (0.95, 0.85, 0.2, 1.0)
 _EGO_SIZE = (4.5, 1.8, 1.5)  # metres: the box a CAV is drawn as (its truth box is drawn too)
 
@@ -119,6 +120,8 @@ class ViewLayout:
     link_cav: Mapping[str, str | None] = field(default_factory=dict)
     """Link name -> the CAV whose distance it follows (None: a backhaul, always in range)."""
     link_rsu: Mapping[str, str] = field(default_factory=dict)
+    link_range_m: Mapping[str, float | None] = field(default_factory=dict)
+    """Link name -> its profile's range (None or absent: no range, always in range)."""
 
 
 def yaw_quaternion(yaw: float):
@@ -364,10 +367,20 @@ class FoxgloveView(NullSink):
         self._tick(t)
         before = self._link.get(link)
         self._link[link] = (bool(up), distance_m)
-        if before is None or before[0] != bool(up):
-            self._event(f"{link} {'up' if up else 'down'}"
-                        + ("" if distance_m is None else f" at {distance_m:.1f} m"), "Info" if up else "Warning")
+        state = self._link_state(link)
+        if before is None or self._link_state(link, before) != state:
+            self._event(f"{link} {state}" + ("" if distance_m is None else f" at {distance_m:.1f} m"),
+                        "Warning" if state == "down" else "Info")
         self._draw_link(link)
+
+    def _link_state(self, link: str, value: tuple[bool, float | None] | None = None) -> str:
+        """``down`` (an outage), ``out of range`` (the range rule of ``testbed.net.range``) or ``up``."""
+        from testbed.net.range import in_range
+
+        up, distance = self._link[link] if value is None else value
+        if not up:
+            return "down"
+        return "up" if in_range(distance, self.layout.link_range_m.get(link)) else "out of range"
 
     # ------------------------------------------------------------------ drawn from the state
     def _draw_cav(self, cav: str) -> None:
@@ -395,16 +408,17 @@ class FoxgloveView(NullSink):
             texts=[self._text(odo.x, odo.y, 4.0, "\n".join(lines))])))
 
     def _draw_link(self, link: str) -> None:
-        up, distance = self._link[link]
+        _, distance = self._link[link]
+        state = self._link_state(link)
         rsu_id = self.layout.link_rsu.get(link)
         rsu = self.layout.rsus.get(rsu_id) if rsu_id is not None else None
         if rsu is None:
             return
         cav = self.layout.link_cav.get(link)
         ox, oy = rsu.origin
-        text = f"{link} {'up' if up else 'DOWN'}" + ("" if distance is None else f" {distance:.1f} m")
+        text = f"{link} {'DOWN' if state == 'down' else state}" + ("" if distance is None else f" {distance:.1f} m")
         pose = self._pose.get(cav) if cav is not None else None
-        rgba = _UP if up else _DOWN
+        rgba = {"up": _UP, "down": _DOWN}.get(state, _OUT_OF_RANGE)
         role = link.rsplit(".", 1)[-1]
         z = {"wifi": 3.0, "mmwave": 3.5, "cellular": 4.0}.get(role, 4.5)
         if pose is not None:
@@ -438,13 +452,15 @@ class FoxgloveView(NullSink):
             self.ch_fused.log(self._update(self._entity(f"fused/{f.cav}", rsu.frame, 1.5, spheres=spheres)))
 
     def close(self) -> None:
-        """The last seconds of the tables, then the server stops (its port is free again)."""
+        """The tables' last settled seconds, then the server stops (its port is free again)."""
         if self._closed:
             return
         self._closed = True
         try:
             if self.tables is not None:
-                self._publish_tables(*self.tables.poll(math.inf))
+                # the seconds settled by the run's last record: later ones would count rows that the
+                # nodes, stopping, turned into Parquet before this tail read them
+                self._publish_tables(*self.tables.poll(self._t))
         finally:
             self._server.stop()
             self.port_freed = _wait_port_free(self.host, self.port, STOP_WAIT_S)
@@ -495,7 +511,8 @@ def layout_for_plan(plan) -> ViewLayout:
         else:
             owner = lk.name.rsplit(".", 1)[0]
             link_rsu[lk.name] = owner if owner in rsus else cav_rsu.get(owner, next(iter(rsus), ""))
-    return ViewLayout(rsus, cav_rsu, link_cav, link_rsu)
+    link_range = {lk.name: lk.range_m for lk in plan.links}
+    return ViewLayout(rsus, cav_rsu, link_cav, link_rsu, link_range)
 
 
 def parse_port(text: str | int | None) -> int:

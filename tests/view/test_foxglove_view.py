@@ -44,7 +44,7 @@ ORIGIN = (9.0, 9.0)
 
 def _layout() -> ViewLayout:
     rsu = RsuView(RSU, ORIGIN, 50.0, parse_network(NET))
-    return ViewLayout({RSU: rsu}, {CAV: RSU}, {f"{CAV}.wifi": CAV}, {f"{CAV}.wifi": RSU})
+    return ViewLayout({RSU: rsu}, {CAV: RSU}, {f"{CAV}.wifi": CAV}, {f"{CAV}.wifi": RSU}, {f"{CAV}.wifi": 50.0})
 
 
 def _obj(oid: str, x: float, y: float, yaw: float = 0.0) -> ObjectRecord:
@@ -91,8 +91,9 @@ def test_the_server_sends_scene_updates_to_a_client_and_frees_its_port() -> None
             view.ego(1.1, CAV, Odometry(-29.2, -1.6, 0.0, 8.0), "local")
             view.download(1.1, CAV, DownloadState("loaded", "intersection-1-right", 2_490_000, 2_490_000))
             view.link(1.1, f"{CAV}.wifi", False, 40.1)
-            return await _collect(client, {"/map": 1, "/truth": 1, "/cp": 1, "/cavs": 3, "/links": 1,
-                                           "/events": 3, f"/rsu/{RSU}/cp": 1})
+            view.link(1.2, f"{CAV}.wifi", True, 50.5)  # the outage is over, but the CAV left the 50 m range
+            return await _collect(client, {"/map": 1, "/truth": 1, "/cp": 1, "/cavs": 3, "/links": 2,
+                                           "/events": 4, f"/rsu/{RSU}/cp": 1})
         finally:
             await client.close()
 
@@ -132,13 +133,15 @@ def test_the_server_sends_scene_updates_to_a_client_and_frees_its_port() -> None
     events = [e.message for e in got["/events"]]
     assert any(f"{CAV}: planner -> local agent drives" in e for e in events), events
     assert any(f"{CAV}.wifi down at 40.1 m" in e for e in events), events
+    assert any(f"{CAV}.wifi out of range at 50.5 m" in e for e in events), events
     assert any(f"{CAV}: download loaded intersection-1-right" in e for e in events), events
     assert "agent intersection-1-right: loaded 2.49/2.49 MB" in _by_id(got["/cavs"][2])[f"cav/{CAV}"].texts[0].text
 
-    # the link: a red line from the RSU to the CAV
-    link = _by_id(got["/links"][-1])[f"link/{CAV}.wifi"]
-    assert [(p.x, p.y) for p in link.lines[0].points] == [ORIGIN, (-29.2, -1.6)]
-    assert link.lines[0].color.r > 0.9 and "DOWN 40.1 m" in link.texts[0].text
+    # the link: a red line from the RSU to the CAV in the outage, grey out of range
+    down, away = (_by_id(u)[f"link/{CAV}.wifi"] for u in got["/links"][:2])
+    assert [(p.x, p.y) for p in down.lines[0].points] == [ORIGIN, (-29.2, -1.6)]
+    assert down.lines[0].color.r > 0.9 > down.lines[0].color.g and "DOWN 40.1 m" in down.texts[0].text
+    assert "out of range 50.5 m" in away.texts[0].text and away.lines[0].color.r < 0.9
 
     assert not _port_open(port), "the view's port is still open after close()"
 
@@ -261,8 +264,8 @@ def test_the_tap_builds_the_view_of_a_planned_run_and_feeds_it(tmp_path) -> None
                                   v_lat=np.zeros(1))
             tap.on_truth(RSU, truth_message(gt, run_t=1.5, wall_ns=0))
             tap.on_ego(CAV, "mode", ego.encode_mode("local"))
-            tap.on_ego(CAV, "odometry", ego.encode_odometry(1.5, CAV, ox - 30.0, oy + 40.0, 0.0, 4.0))
-            tap.on_cavs(RSU, pack_arrays({"run_t": 1.5, "cavs": {CAV: [-30.0, 40.0, 0.0, 4.0, True]}}, {}))
+            tap.on_ego(CAV, "odometry", ego.encode_odometry(1.5, CAV, ox - 12.0, oy + 16.0, 0.0, 4.0))
+            tap.on_cavs(RSU, pack_arrays({"run_t": 1.5, "cavs": {CAV: [-12.0, 16.0, 0.0, 4.0, True]}}, {}))
             return await _collect(client, {"/truth": 1, "/cavs": 1, "/links": 2})
         finally:
             await client.close()
@@ -280,8 +283,8 @@ def test_the_tap_builds_the_view_of_a_planned_run_and_feeds_it(tmp_path) -> None
     (cube,) = _by_id(got["/truth"][0])[f"truth/{RSU}"].cubes
     assert (cube.pose.position.x, cube.pose.position.y) == (5.0 + ox, 1.0 + oy)  # the RSU's frame on the map
     cav = _by_id(got["/cavs"][0])[f"cav/{CAV}"]
-    assert "local agent" in cav.texts[0].text and cav.cubes[0].pose.position.y == pytest.approx(oy + 40.0)
+    assert "local agent" in cav.texts[0].text and cav.cubes[0].pose.position.y == pytest.approx(oy + 16.0)
     links = {e.id: e for u in got["/links"] for e in u.entities}
-    assert "DOWN 50.0 m" in links[f"link/{CAV}.wifi"].texts[0].text  # the outage fault holds it at 1.5 s
-    assert "up 50.0 m" in links[f"link/{CAV}.mmwave"].texts[0].text
+    assert "DOWN 20.0 m" in links[f"link/{CAV}.wifi"].texts[0].text  # the outage fault holds it at 1.5 s
+    assert "up 20.0 m" in links[f"link/{CAV}.mmwave"].texts[0].text  # inside its 30 m
     assert not _port_open(port)
