@@ -307,3 +307,23 @@ def test_ldt_run_drive_shows_seconds_and_time_left_on_a_pipe(capsys):
     stopped.update(2.5)
     stopped.stop(finished=False)
     assert capsys.readouterr().err.splitlines()[-1].startswith("ldt: drive: stopped, 2.5/10 s in ")
+
+
+def test_ldt_report_counts_its_parts(tmp_path, capsys):
+    """``ldt report``: the verdicts, the measures, the tables and each plot, then done; a folder that
+    is not a run stays a one-line error (no progress line before it)."""
+    from pathlib import Path
+
+    from testbed.errors import UserError
+    from testbed.kpi.report import REPORT_PARTS, write_report
+
+    run = Path(__file__).parent / "fixtures" / "run-small"
+    write_report(run, tmp_path / "r", progress=True)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith(f"ldt: report: {REPORT_PARTS[1]}: 1/{len(REPORT_PARTS)} parts")
+    assert err[-1].startswith(f"ldt: report: done, {len(REPORT_PARTS)}/{len(REPORT_PARTS)} parts in ")
+    with pytest.raises(UserError, match="not a run folder"):
+        write_report(tmp_path, tmp_path / "r2", progress=True)
+    with pytest.raises(UserError, match="no results.csv"):
+        write_report(run, tmp_path / "r3", experiment=tmp_path, progress=True)
+    assert capsys.readouterr().err == ""

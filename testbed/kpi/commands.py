@@ -155,6 +155,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     from testbed.kpi.report import write_report
 
     out = Path(args.out) if args.out else Path("reports") / Path(args.run_dir).resolve().name
-    path = write_report(args.run_dir, out, args.experiment)
+    path = write_report(args.run_dir, out, args.experiment, progress=True)
     print(f"report: {path}")
     return 0

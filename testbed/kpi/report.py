@@ -631,23 +631,42 @@ def _cp_table(m) -> str:
     return (_table(rows, left=(S.CAV,)) + "".join(f"<p class='note'>{html.escape(n)}</p>" for n in notes))
 
 
-def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Path | None = None) -> Path:
+#: the parts of ``write_report`` its progress display counts: the verdicts, the measures, the tables, each plot
+REPORT_PARTS = ("verdicts", "measures", "tables", "plot: CP latency CDF", "plot: CP latency over time",
+                "plot: PDR and data rate", "plot: download timeline", "plot: inference")
+
+
+def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Path | None = None,
+                 progress: bool = False) -> Path:
     """Write ``out_dir/index.html`` and a CSV of every table of the run folder; return the page's path.
 
     The run is read once (``testbed.runs.reader.open_run``); the verdicts are the rows ``ldt kpi check`` judges
     (``testbed.kpi.commands.evaluate``). An incomplete run still gets its page, under an INCOMPLETE banner that
-    names what is missing.
+    names what is missing. ``progress``: the parts done (``REPORT_PARTS``) and the time left on stderr
+    (``testbed.progress``; ~10 s here, several times that on a loaded host).
     """
+    from testbed.progress import JobProgress
+
+    if experiment is not None and not (Path(experiment) / "results.csv").is_file():
+        raise UserError(f"--experiment {Path(experiment)}: no results.csv (an ldt experiment hil output folder?)")
+    # no line before the run folder is read: a folder that is not a run stays a one-line error
+    with JobProgress("report", total=len(REPORT_PARTS), unit="parts", enabled=progress, step=REPORT_PARTS[0],
+                     first_line=False) as bar:
+        return _write_report(Path(run_dir), Path(out_dir), experiment, bar)
+
+
+def _write_report(run_dir: Path, out: Path, experiment: str | Path | None, bar) -> Path:
     from testbed.kpi.commands import evaluate
     from testbed.runs.measure import LinkTiming, measure
     from testbed.runs.reader import open_run
 
-    run_dir, out = Path(run_dir), Path(out_dir)
     run = open_run(run_dir)  # UserError for a folder that is not a run
     done = run.completeness()
     verdicts, cons = evaluate(run)
+    bar.advance(1, step=REPORT_PARTS[1])
     out.mkdir(parents=True, exist_ok=True)
     measured = measure(run)
+    bar.advance(1, step=REPORT_PARTS[2])
     names = (S.CP_RX, S.CP_TX, S.CP_DIRECT, S.CP_REJECTS, S.CAV_STATE, S.DOWNLOADS, S.DOWNLOAD_CHUNKS, S.CAPACITY,
              S.WORLD_TICKS, S.PASSES, S.LINK_STATE)
     tables = {name: run.table(name) for name in names}
@@ -658,16 +677,14 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
     pd.DataFrame(cons).to_csv(out / "consistency.csv", index=False)
     for name, df in tables.items():
         df.to_csv(out / f"{name}.csv", index=False)
+    bar.advance(1, step=REPORT_PARTS[3])
     meta = run.meta or {}
     verdict = replace(overall([r["verdict"] for r in rows], done.missing),
                       exit_code=2 if done.missing else exit_code(verdicts))
     drive_html = "<p class='note'>no experiment folder given (<code>ldt report RUN --experiment runs/hil</code>)</p>"
     if experiment is not None:
         exp = Path(experiment)
-        res = exp / "results.csv"
-        if not res.is_file():
-            raise UserError(f"--experiment {exp}: no results.csv (an ldt experiment hil output folder?)")
-        df = pd.read_csv(res)
+        df = pd.read_csv(exp / "results.csv")  # write_report checked that it is there
         df.to_csv(out / "experiment_results.csv", index=False)
         parts = []
         for p in sorted(exp.glob("fig-route-*.png")):
@@ -705,13 +722,18 @@ def write_report(run_dir: str | Path, out_dir: str | Path, experiment: str | Pat
         pd.concat([b.assign(cav=cav) for cav, b in bins.items()]).to_csv(out / "cp_pdr_per_second.csv", index=False)
     first = [float(b["t_s"].min()) for b in bins.values() if len(b)]
     span = (min([0.0, *first]), max(1.0, (end - origin[0]) / 1e9 if origin[0] is not None and end else 1.0))
-    plots = {
-        "cdf": _cp_cdf(rx_all, tables[S.CP_DIRECT]),
-        "series": _cp_series(rx_all, tables[S.CAV_STATE], ranges, origin, span),
-        "pdr": _pdr_rate(bins, rx_all, ranges, origin, span, end or None),
-        "download": _download_timeline(tables[S.DOWNLOAD_CHUNKS], tables[S.DOWNLOADS], tables[S.CAV_STATE], origin),
-        "inference": _inference(tables[S.CAV_STATE]),
+    makers = {
+        "cdf": lambda: _cp_cdf(rx_all, tables[S.CP_DIRECT]),
+        "series": lambda: _cp_series(rx_all, tables[S.CAV_STATE], ranges, origin, span),
+        "pdr": lambda: _pdr_rate(bins, rx_all, ranges, origin, span, end or None),
+        "download": lambda: _download_timeline(tables[S.DOWNLOAD_CHUNKS], tables[S.DOWNLOADS], tables[S.CAV_STATE],
+                                               origin),
+        "inference": lambda: _inference(tables[S.CAV_STATE]),
     }
+    plots = {}
+    for i, (key, make) in enumerate(makers.items()):
+        plots[key] = make()
+        bar.advance(1, step=REPORT_PARTS[4 + i] if 4 + i < len(REPORT_PARTS) else "the page")
     dls = tables[S.DOWNLOADS]
     dl_cols = [c for c in (S.CAV, S.NAME, S.OK, S.REASON, S.BYTES, S.LATENCY_TO_LAST_BYTE_MS, S.LATENCY_TO_LOADED_MS,
                            S.RATE_MBPS, S.RETRIES, S.FAILOVERS) if c in dls]
