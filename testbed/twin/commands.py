@@ -363,8 +363,8 @@ def cmd_show(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.file).with_suffix(".png")
     if not out.parent.is_dir():  # before the log is read: the folder is not made for you
         raise UserError(f"--out {str(out)!r}: folder {str(out.parent)!r} does not exist")
+    asked = args_twin(args, required=False)  # a bad --twin is refused before the log is read
     df, meta = load_log_with_metadata(args.file)
-    asked = args_twin(args, required=False)
     name = asked if asked is not None else _meta_twin(meta)
     net_path, rsu_xy, sensor_range = None, (0.0, 0.0), None
     if name:
