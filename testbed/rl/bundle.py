@@ -149,6 +149,9 @@ def save_bundle(
         "testbed_version": TESTBED_VERSION,
         "torch_version": torch.__version__,
     }
+    for key in ("approach", "route"):  # the route its evaluation and selection drove; absent: not named
+        if fields.get(key) is not None:
+            manifest[key] = str(fields.pop(key))
     manifest = json.loads(json.dumps(_finite(manifest), default=json_default, allow_nan=False))
     manifest["manifest_sha256"] = manifest_sha256(manifest)
 

@@ -93,3 +93,21 @@ def test_eval_refuses_an_agent_of_another_route_before_driving(tmp_path, no_worl
     assert main(["agents", "eval", str(agent), "--intersection", "1", "--route", route, "--episodes", "1"]) != 0
     err = capsys.readouterr().err
     assert says in err and route in err
+
+
+def test_a_bundle_records_the_route_it_was_trained_for(tmp_path):
+    """``save_bundle`` used to drop the caller's approach and route silently (only the fields it
+    named reached the manifest), so every trained agent looked general."""
+    import numpy as np
+
+    from testbed.rl.bundle import load_bundle, save_bundle
+    from testbed.rl.td3bc import TD3BC, TD3BCConfig
+
+    rng = np.random.default_rng(0)
+    agent = TD3BC.from_dataset(TD3BCConfig(hidden_sizes=(8,)), rng.normal(size=(50, 36)).astype(np.float32),
+                               rng.normal(size=(50, 3)).astype(np.float32), 0)
+    save_bundle(tmp_path / "a", agent, {"intersection": "intersection-1", "direction": "right", "approach": "E2C",
+                                        "route": "E2C-right", "traffic_side": "left"})
+    m = load_bundle(tmp_path / "a").manifest
+    assert (m["approach"], m["route"]) == ("E2C", "E2C-right")
+    assert route_problem(m, "right", "S2C", "intersection-1") is not None
