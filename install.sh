@@ -12,6 +12,11 @@ if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
     command -v chromium >/dev/null 2>&1 || missing="$missing chromium"
     command -v stress-ng >/dev/null 2>&1 || missing="$missing stress-ng"
     command -v iperf3 >/dev/null 2>&1 || missing="$missing iperf3"
+    # a C compiler and the Python headers build the UDP/TCP relays' compiled release thread
+    # (testbed/net/fast/_release.c, setup.py); without them the relays use their Python release path
+    command -v gcc >/dev/null 2>&1 || missing="$missing gcc"
+    python3 -c 'import os, sysconfig, sys; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))' \
+        || missing="$missing python3-dev"
     if [ -n "$missing" ]; then
         export DEBIAN_FRONTEND=noninteractive
         apt-get update -qq
@@ -24,3 +29,5 @@ python3 -m pip install --quiet "setuptools>=70.1"
 # every extra (testbed/extras.py: the twin, the agents, whole runs) and the tests' tools; torch is pinned
 # to its CPU build in pyproject.toml. The core alone (links, KPI, reports) is `pip install .`
 python3 -m pip install --quiet -e ".[all,dev]"
+# the relays' compiled release thread is optional at build time: say so when it is missing
+python3 -c 'from testbed.net.fast import UNAVAILABLE; UNAVAILABLE and print("note: compiled release path", UNAVAILABLE, "- the relays use the Python one")'
