@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable
 
@@ -35,7 +36,8 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
                      "world on PORT+k; docs/twin.md): traci instead of libsumo")
     run.add_argument("--mcap", metavar="FILE",
                      help="record every topic of the run as ROS 2 messages in an MCAP file (Foxglove, rosbags, "
-                     "ros2 bag read it; a read-only bus tap node writes it): docs/nodes.md, 'ROS 2 topics and MCAP'")
+                     "ros2 bag read it; a read-only bus tap node writes it): docs/nodes.md, "
+                     "'ROS 2 topics, the bus tap and MCAP recordings'")
     run.add_argument("--view", nargs="?", const=str(VIEW_PORT), metavar="PORT",
                      help=f"serve the run live on a Foxglove WebSocket, ws://127.0.0.1:PORT (default {VIEW_PORT}): "
                      "the twin, each RSU's CP, each CAV's mode and fused view, the links, CP per second (a read-only "
@@ -125,6 +127,12 @@ def cmd_run(args: argparse.Namespace) -> int:
             except UserError as exc:
                 print(f"KPI conformance: {exc}")
         print(f"run folder: {result.run_dir} ({result.status})")
+        mcap = next((arg for kind, arg in tap if kind == "mcap"), None)
+        if mcap is not None and os.path.isfile(mcap):
+            from testbed.messages.recording import read_counts
+
+            counts = read_counts(mcap)
+            print(f"MCAP: {mcap} ({sum(counts.values())} messages on {len(counts)} topics)")
     if result.status == "failed":
         print(f"ldt: error: {result.error}", file=sys.stderr)
         return 1
