@@ -315,17 +315,28 @@ def road_names(nodes: ET.Element, edges: ET.Element,
     pos = {n.get("id"): (float(n.get("x")), float(n.get("y"))) for n in nodes.iter("node")}
     road = {e.get("id"): (e.get("from"), e.get("to")) for e in edges.iter("edge") if _edge_is_road(e)}
     cx, cy = pos[centre]
-    arms = sorted({f for f, t in road.values() if t == centre} | {t for f, t in road.values() if f == centre})
-    bearing = {a: (pos[a][0] - cx, pos[a][1] - cy) for a in arms}
-    names4 = [_sector(*bearing[a], COMPASS4) for a in arms]
-    names = names4 if len(set(names4)) == len(names4) else [_sector(*bearing[a], COMPASS8) for a in arms]
-    seen: dict[str, int] = {}
-    arm_name = {}
-    for a, n in zip(arms, names):
-        seen[n] = seen.get(n, 0) + 1
-        arm_name[a] = n if names.count(n) == 1 else f"{n}{seen[n]}"
-    rename: dict[str, str] = {}
-    arm_bearing = {arm_name[a]: math.degrees(math.atan2(bearing[a][1], bearing[a][0])) for a in arms}
+    # each edge at the junction is named by the compass sector of its far end (an arm's two directions
+    # may end at different nodes, as OpenDRIVE's roads do), unique among the edges in and among those out
+    inc = sorted(e for e, (f, t) in road.items() if t == centre and f != centre)
+    out = sorted(e for e, (f, t) in road.items() if f == centre and t != centre)
+    vec = {e: (pos[road[e][0]][0] - cx, pos[road[e][0]][1] - cy) for e in inc}
+    vec.update({e: (pos[road[e][1]][0] - cx, pos[road[e][1]][1] - cy) for e in out})
+
+    def sector_names(group: list[str]) -> dict[str, str]:
+        for compass in (COMPASS4, COMPASS8):
+            names = [_sector(*vec[e], compass) for e in group]
+            if len(set(names)) == len(names):
+                return dict(zip(group, names))
+        seen: dict[str, int] = {}
+        out_names = {}
+        for e, n in zip(group, names):
+            seen[n] = seen.get(n, 0) + 1
+            out_names[e] = n if names.count(n) == 1 else f"{n}{seen[n]}"
+        return out_names
+
+    inc_name, out_name = sector_names(inc), sector_names(out)
+    rename: dict[str, str] = {e: f"{n}2C" for e, n in inc_name.items()}
+    rename.update({e: f"C2{n}" for e, n in out_name.items()})
 
     def chain(edge_id: str, base: str, upstream: bool) -> None:
         """Name the edges further out along an arm (``S2C.1``, ...) while the way goes on unbranched."""
@@ -344,20 +355,15 @@ def road_names(nodes: ET.Element, edges: ET.Element,
             rename[nxt[0]] = f"{base}.{k}"
             current = nxt[0]
 
-    for eid, (f, t) in sorted(road.items()):
-        if t == centre and f in arm_name:
-            rename[eid] = f"{arm_name[f]}2C" if f"{arm_name[f]}2C" not in rename.values() else f"{arm_name[f]}2C_{eid}"
-        elif f == centre and t in arm_name:
-            rename[eid] = f"C2{arm_name[t]}" if f"C2{arm_name[t]}" not in rename.values() else f"C2{arm_name[t]}_{eid}"
     for eid, new in list(rename.items()):
-        if "." not in new:
-            chain(eid, new, upstream=new.endswith("2C") or "2C_" in new)
-    arm_edges = {}
-    for a, n in arm_name.items():
-        e_in = next((rename[e] for e, (f, t) in road.items() if f == a and t == centre and e in rename), "")
-        e_out = next((rename[e] for e, (f, t) in road.items() if f == centre and t == a and e in rename), "")
-        arm_edges[n] = (e_in, e_out, arm_bearing[n])
-    return rename, arm_edges
+        chain(eid, new, upstream=new.endswith("2C"))
+    arms: dict[str, tuple[str, str, float]] = {}
+    for n in sorted(set(inc_name.values()) | set(out_name.values())):
+        e_in = next((e for e, m in inc_name.items() if m == n), None)
+        e_out = next((e for e, m in out_name.items() if m == n), None)
+        dx, dy = vec[e_in if e_in is not None else e_out]
+        arms[n] = (rename[e_in] if e_in else "", rename[e_out] if e_out else "", math.degrees(math.atan2(dy, dx)))
+    return rename, arms
 
 
 def _rename_attr(elem: ET.Element, key: str, rename: dict[str, str], sep: str | None = None) -> None:
@@ -655,3 +661,37 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         raise ImportError_(f"{exc} (the twin folder {str(folder)!r} is written; fix the file and load it again, "
                            f"or import again with --force)") from None
     return ImportResult(folder, chosen, candidates, side, side_from, discovered, net, notes)
+
+
+# ------------------------------------------------------------------------------ the shipped twins
+
+
+def shipped_discovered(folder: Path) -> dict[str, Any]:
+    """What ``discovered.yaml`` of a shipped twin folder holds: its network read the way an import reads one."""
+    from testbed.twin.traffic import load_twin_profile
+    from testbed.twin.world import profile_network
+
+    profile = load_twin_profile(folder)
+    data = discover(profile_network(profile))
+    data["traffic_side"] = {"side": profile.traffic_side, "from": f"the twin profile ({TWIN_PROFILE})"}
+    data["map"] = {"file": None, "format": "plain", "junction": data["junction"]["id"],
+                   "note": "hand-written netconvert sources (this folder); no map"}
+    return data
+
+
+def write_shipped_discovered() -> list[Path]:
+    """Regenerate the shipped twin folders' ``discovered.yaml`` (``python3 -m testbed.twin.importer``)."""
+    from testbed.twin.folder import shipped_twin_folders
+
+    written = []
+    for folder in shipped_twin_folders():
+        path = folder / DISCOVERED
+        path.write_text("# generated by python3 -m testbed.twin.importer: the network read as ldt twin import "
+                        "reads one\n" + yaml.safe_dump(shipped_discovered(folder), sort_keys=False), encoding="utf-8")
+        written.append(path)
+    return written
+
+
+if __name__ == "__main__":
+    for p in write_shipped_discovered():
+        print(p)

@@ -225,3 +225,20 @@ def test_an_unknown_junction_lists_the_candidates_and_counts_for_a_missing_movem
         validate_against_network(spec, read_layout(net), "p.yaml")
     spec = replace(profile.traffic, counts=CountsSpec({("E2C", "right"): {"car": 10.0}}, path="c.yaml"))
     validate_against_network(spec, read_layout(net), "p.yaml")
+
+
+def test_an_opendrive_map_imports_with_the_shipped_names(tmp_path: Path) -> None:
+    """OpenDRIVE (written by netconvert from the shipped #1): each direction of a road ends at a node of its
+    own, and the edges are still named by their compass sector; the traffic side is the override."""
+    import subprocess
+
+    from testbed.twin.world import intersection_geometry
+
+    net, _, _ = intersection_geometry(1)
+    xodr = tmp_path / "one.xodr"
+    subprocess.run(["netconvert", "--sumo-net-file", str(net), "--opendrive-output", str(xodr),
+                    "--no-warnings", "true"], check=True, capture_output=True)
+    res = import_map(xodr, tmp_path / "from-xodr", traffic_side="left")
+    keys = {m["key"]: m["exit"] for m in res.discovered["movements"]}
+    assert len(keys) == 12 and keys["S2C-right"] == "C2E" and keys["N2C-left"] == "C2E"
+    assert res.traffic_side_from == "--traffic-side" and res.discovered["map"]["format"] == "xodr"

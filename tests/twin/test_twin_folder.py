@@ -109,3 +109,34 @@ def test_a_profile_naming_a_network_folder_without_sources_names_the_key(tmp_pat
     (folder / TWIN_PROFILE).write_text(yaml.safe_dump(data), encoding="utf-8")
     with pytest.raises(ProfileError, match=r"network.*'\./roads' names the folder .*roads.*no build.netccfg"):
         load_twin_profile(folder)
+
+
+def test_the_shipped_folders_discoveries_are_current() -> None:
+    """``discovered.yaml`` of a shipped twin is what the import's discovery reads off its network now (after
+    a change to a network: ``python3 -m testbed.twin.importer``)."""
+    from testbed.twin.importer import shipped_discovered
+
+    for folder in shipped_twin_folders():
+        on_disk = yaml.safe_load((folder / "discovered.yaml").read_text(encoding="utf-8"))
+        assert on_disk == yaml.safe_load(yaml.safe_dump(shipped_discovered(folder), sort_keys=False)), folder.name
+    one = yaml.safe_load((shipped_twin_folder(1) / "discovered.yaml").read_text(encoding="utf-8"))
+    assert {m["key"] for m in one["movements"]} >= {"S2C-right", "W2C-left"} and len(one["crosswalks"]) == 4
+
+
+def test_every_twin_command_refuses_a_folder_that_is_not_a_twin_before_any_work(tmp_path: Path, capsys) -> None:
+    from testbed.cli import main
+
+    log = tmp_path / "x.csv"
+    log.write_text("t\n")
+    for argv in (["twin", "record", "--twin", str(tmp_path), "--out", str(tmp_path / "o.parquet")],
+                 ["twin", "align", str(log), "--twin", str(tmp_path)],
+                 ["twin", "load", str(log), "--twin", str(tmp_path)],
+                 ["twin", "show", str(log), "--twin", str(tmp_path)],
+                 ["twin", "convert", str(log), "--out", str(tmp_path / "o.csv"), "--twin", str(tmp_path)],
+                 ["agents", "dataset", str(log), "--twin", str(tmp_path), "--direction", "right",
+                  "--out", str(tmp_path / "d.npz")],
+                 ["agents", "eval", "conventional", "--twin", str(tmp_path)],
+                 ["twin", "record", "--intersection", "1", "--twin", str(tmp_path), "--out", str(tmp_path / "o.csv")]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "is not a twin folder: it has no twin.yaml" in err or "not both" in err, (argv, err)
