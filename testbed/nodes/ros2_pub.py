@@ -26,9 +26,12 @@ from testbed.messages import ego, rmw_zenoh
 class Ros2Topics:
     """The ROS 2 publishers of ``entity`` (topic kinds ``kinds``, ``ego.TOPICS`` keys) on ``session``."""
 
-    def __init__(self, session: zenoh.Session, entity: str, kinds: Sequence[str], domain_id: int = 0) -> None:
+    def __init__(self, session: zenoh.Session, entity: str, kinds: Sequence[str], domain_id: int = 0,
+                 node: str | None = None) -> None:
+        """``node``: the ROS 2 node's name (default ``ldt_<entity>``; a world's is ``ldt_world_<rsu>``,
+        so that it does not take its RSU's node name)."""
         self.entity = entity
-        names, self.gids = ego.tokens(entity, kinds, str(session.zid()), domain_id)
+        names, self.gids = ego.tokens(entity, kinds, str(session.zid()), domain_id, node=node)
         self._tokens = [session.liveliness().declare_token(n) for n in names]
         self._pubs = {k: session.declare_publisher(ego.keyexpr(k, entity, domain_id)) for k in kinds}
         self._seq = dict.fromkeys(kinds, 0)
