@@ -148,6 +148,15 @@ def view_port(text: str) -> int:
         raise UserError(f"--view {text!r}: a port number, 1024-65535") from None
     if not 1024 <= port <= 65535:
         raise UserError(f"--view {port}: allowed 1024-65535")
+    import socket
+
+    with socket.socket() as probe:  # a taken port, said in one line now rather than by the tap node later
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise UserError(f"--view {port}: 127.0.0.1:{port} is taken ({exc.strerror}); pick another port") \
+                from None
     return port
 
 
