@@ -274,6 +274,8 @@ class RayExecutor(Executor):
         try:
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=self.poll_s)
+                if ready:  # and every other one done by now
+                    ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=0)
                 for ref in ready:
                     t = refs.pop(ref)
                     try:

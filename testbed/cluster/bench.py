@@ -2,16 +2,18 @@
 
 Three measurements, on this machine, each printed as a row:
 
-1. Ray's start-up: ``ray.init`` of a local instance until a first task has returned, and its shutdown.
+1. The start-up: ``ray.init`` of a local instance until a first task has returned, and its shutdown;
+   a local pool of ``--cpus`` spawned processes until each has done one empty task.
 2. The per-task overhead: ``--tasks`` tasks that do nothing, returning a small value or ``--payload-kib``
    of bytes (a run folder coming back), through a local pool of ``--cpus`` spawned processes and through
-   Ray with ``--cpus`` CPUs; the overhead is the wall time over the tasks, divided by their number, times
-   the workers (what each task costs a worker).
+   Ray with ``--cpus`` CPUs, once their workers are up; the overhead is the wall time over the tasks,
+   divided by their number, times the workers (what each task costs a worker).
 3. The same small fast matrix (route #1, low and middle density, the conventional planner, ``--runs`` runs
    per cell) through both executors, Ray's start-up included.
 
 From them, the matrix size from which Ray pays off: local, n tests of d seconds on k cores take
-n d / k; Ray on K cores takes S + n (d + o) / K (S its start-up, o its per-task overhead). With K = k
+n d / k (its pool's start-up is paid by both: a Ray worker imports the same modules); Ray on K cores
+takes S + n (d + o) / K (S its start-up and shutdown, o its per-task overhead). With K = k
 (this machine alone) Ray never pays off; on K > k cores it does from n > S / (d / k - (d + o) / K).
 The figures of a run belong in docs/driving.md with the command that measured them.
 """
@@ -56,24 +58,30 @@ def ray_startup(cpus: int, temp_dir: str) -> tuple[float, float, float]:
     return t1 - t0, t2 - t1, time.perf_counter() - t2
 
 
+def _timeline(ex, warm: Sequence[Task], work: Sequence[Task]) -> tuple[float, float]:
+    """(seconds until every warm task has returned, seconds per ``work`` task and worker after that), from one
+    ``run`` of both: the warm tasks (one per worker) bring the workers up, the others are measured."""
+    stamps: list[float] = []
+    t0 = time.perf_counter()
+    ex.run([*warm, *work], lambda t, v: stamps.append(time.perf_counter()))
+    up = stamps[len(warm) - 1]
+    return up - t0, (stamps[-1] - up) * len(warm) / len(work)
+
+
 def task_overhead(cpus: int, tasks: int, kib: int, temp_dir: str) -> dict[str, float]:
-    """Seconds per task and worker for ``tasks`` empty tasks returning ``kib`` KiB: local pool and Ray, each
-    measured once its workers are up (a first round warms them)."""
-    out = {}
+    """Each executor's start-up and its seconds per task and worker for ``tasks`` empty tasks returning
+    ``kib`` KiB once its workers are up (local: a pool of spawned processes, as every matrix and sweep
+    starts one; Ray: a local instance already started, its workers started by the first tasks)."""
     work = [Task(f"t{i}", payload, (kib,)) for i in range(tasks)]
     warm = [Task(f"w{i}", payload, (0,)) for i in range(cpus)]
-    # the local pool: one pool for the warm round and the measured one (as a matrix keeps its pool)
-    t0 = time.perf_counter()
-    ex = LocalExecutor(cpus, pool="process")
-    ex.run(warm + work, lambda t, v: None)
-    out["local"] = (time.perf_counter() - t0) * cpus / (tasks + cpus)
+    out = {}
+    out["local_startup"], out["local"] = _timeline(LocalExecutor(cpus, pool="process", poll_s=0.001), warm, work)
     ray = require_ray("the bench")
     ray.init(num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
              _temp_dir=temp_dir)
     try:
-        with RayExecutor() as rex:
-            _through(rex, warm)
-            out["ray"] = _through(rex, work) * cpus / tasks
+        with RayExecutor(poll_s=0.001) as rex:
+            out["ray_workers"], out["ray"] = _timeline(rex, warm, work)
     finally:
         ray.shutdown()
     return out
@@ -118,9 +126,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         init_s, first_s, down_s = ray_startup(args.cpus, temp)
         small = task_overhead(args.cpus, args.tasks, 0, temp)
         big = task_overhead(args.cpus, args.tasks, args.payload_kib, temp)
-        rows = [("Ray start-up: ray.init (local instance)", f"{init_s:.2f} s", ""),
-                ("Ray start-up: first task", f"{first_s:.2f} s", ""),
-                ("Ray shutdown", f"{down_s:.2f} s", ""),
+        rows = [("start-up: pool / ray.init (local instance)", f"{small['local_startup']:.2f} s", f"{init_s:.2f} s"),
+                ("start-up: Ray's first task", "", f"{first_s:.2f} s"),
+                ("start-up: workers' first tasks", "", f"{small['ray_workers']:.2f} s"),
+                ("shutdown", "", f"{down_s:.2f} s"),
                 ("per task, empty result", f"{1e3 * small['local']:.1f} ms", f"{1e3 * small['ray']:.1f} ms"),
                 (f"per task, {args.payload_kib} KiB result", f"{1e3 * big['local']:.1f} ms",
                  f"{1e3 * big['ray']:.1f} ms")]
