@@ -38,8 +38,9 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from testbed.errors import UserError
@@ -148,7 +149,8 @@ class FoxgloveView(NullSink):
     tables (None: no fused view, no per-second CP figures; unit tests feed records only)."""
 
     def __init__(self, layout: ViewLayout, port: int = DEFAULT_PORT, host: str = "127.0.0.1",
-                 tables: LiveTables | None = None, name: str = "ldt run") -> None:
+                 tables: LiveTables | None = None, name: str = "ldt run",
+                 clock_ns: Callable[[], int] = time.time_ns) -> None:
         import foxglove
         from foxglove import channels as ch
         from foxglove.websocket import ServerListener
@@ -205,6 +207,8 @@ class FoxgloveView(NullSink):
         self._last_poll = -math.inf
         self._last_map = -math.inf
         self._t = 0.0
+        self._clock_ns = clock_ns
+        self._now_ns = clock_ns()
 
     @property
     def url(self) -> str:
@@ -217,6 +221,15 @@ class FoxgloveView(NullSink):
             return self._sub_cond.wait_for(lambda: set(topics) <= self._subscribed, timeout_s)
 
     # ------------------------------------------------------------------ scene pieces
+    def _log(self, channel, message) -> None:
+        """``message`` on ``channel``, logged at the current record's wall time (the entities' stamp)."""
+        channel.log(message, log_time=self._now_ns)
+
+    def _stamp(self):
+        from foxglove.messages import Timestamp
+
+        return Timestamp(self._now_ns // 1_000_000_000, self._now_ns % 1_000_000_000)
+
     def _frame(self, rsu: str) -> str:
         view = self.layout.rsus.get(rsu)
         return view.frame if view is not None else f"map-{rsu}"
@@ -251,7 +264,8 @@ class FoxgloveView(NullSink):
         from foxglove.messages import Duration, SceneEntity
 
         life = None if lifetime_s is None else Duration.from_secs(lifetime_s)
-        return SceneEntity(frame_id=frame, id=entity_id, lifetime=life, **primitives)
+        # stamped: Foxglove counts an entity's lifetime from its timestamp (0 would be 1970: gone at once)
+        return SceneEntity(timestamp=self._stamp(), frame_id=frame, id=entity_id, lifetime=life, **primitives)
 
     @staticmethod
     def _update(*entities):
@@ -262,7 +276,8 @@ class FoxgloveView(NullSink):
     def _event(self, text: str, level: str = "Info") -> None:
         from foxglove.messages import Log, LogLevel
 
-        self.ch_events.log(Log(level=getattr(LogLevel, level), message=f"t={self._t:.1f} s: {text}", name="ldt run"))
+        self._log(self.ch_events, Log(timestamp=self._stamp(), level=getattr(LogLevel, level),
+                                      message=f"t={self._t:.1f} s: {text}", name="ldt run"))
 
     # ------------------------------------------------------------------ the map
     def publish_map(self) -> None:
@@ -287,16 +302,17 @@ class FoxgloveView(NullSink):
             entities.append(self._entity(f"map/{rsu.id}", rsu.frame, lines=lines,
                                          cubes=[self._box(ox, oy, 0.0, (1.0, 1.0, 4.0), _RSU)],
                                          texts=[self._text(ox, oy, 5.0, rsu.id, _RSU, 16.0)]))
-            transforms.append(FrameTransform(parent_frame_id="world", child_frame_id=rsu.frame,
+            transforms.append(FrameTransform(timestamp=self._stamp(), parent_frame_id="world", child_frame_id=rsu.frame,
                                              translation=Vector3(x=rsu.offset_x_m, y=0.0, z=0.0),
                                              rotation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)))
-        self.ch_tf.log(FrameTransforms(transforms=transforms))
-        self.ch_map.log(self._update(*entities))
+        self._log(self.ch_tf, FrameTransforms(transforms=transforms))
+        self._log(self.ch_map, self._update(*entities))
 
     def _tick(self, t: float) -> None:
         """Once per record: the map when a client asked for it (or every ``MAP_EVERY_S``), the tables once a
         second of run clock."""
         self._t = max(self._t, t)
+        self._now_ns = self._clock_ns()
         if self._map_due.is_set() or t - self._last_map >= MAP_EVERY_S:
             self._map_due.clear()
             self._last_map = t
@@ -310,7 +326,7 @@ class FoxgloveView(NullSink):
         self._tick(t)
         self._truth.setdefault(rsu, deque(maxlen=30)).append((round(t, 3), list(objects)))
         boxes = [self._box(o.x, o.y, o.yaw, (o.length, o.width, o.height or 1.5), _TRUTH) for o in objects]
-        self.ch_truth.log(self._update(self._entity(f"truth/{rsu}", self._frame(rsu), 0.5, cubes=boxes)))
+        self._log(self.ch_truth, self._update(self._entity(f"truth/{rsu}", self._frame(rsu), 0.5, cubes=boxes)))
 
     def _truth_at(self, rsu: str, t: float) -> list[ObjectRecord] | None:
         for t_truth, objects in reversed(self._truth.get(rsu, ())):
@@ -328,13 +344,13 @@ class FoxgloveView(NullSink):
         label = (f"{rsu} CP #{meta.seq}: {len(objects)} objects, {meta.nbytes} B {encoding}, "
                  f"tap {tap_ms:.1f} ms" + ("" if offset is None else f", offset {offset:.2f} m"))
         frame = self._frame(rsu)
-        self.ch_cp.log(self._update(
+        self._log(self.ch_cp, self._update(
             self._entity(f"cp/{rsu}", frame, 0.5, cubes=boxes),
             self._entity(f"cp-label/{rsu}", frame, 1.0,
                          texts=[self._text(meta.origin_x, meta.origin_y, 7.0, label, (1.0, 0.7, 0.3, 1.0))])))
         channel = self.ch_rsu.get(rsu)
         if channel is not None:
-            channel.log({"t": t, "rsu": rsu, "seq": meta.seq, "objects": len(objects), "bytes": meta.nbytes,
+            self._log(channel, {"t": t, "rsu": rsu, "seq": meta.seq, "objects": len(objects), "bytes": meta.nbytes,
                          "encoding": encoding, "tap_latency_ms": tap_ms, "offset_m": offset})
 
     def ego(self, t: float, cav: str, odometry: Odometry, mode: str) -> None:
@@ -402,7 +418,7 @@ class FoxgloveView(NullSink):
                                shaft_length=3.0, shaft_diameter=0.2, head_length=1.0, head_diameter=0.5,
                                color=self._color(_MODE.get(mode, _UNKNOWN_MODE)))
         rsu = self.layout.cav_rsu.get(cav, "")
-        self.ch_cavs.log(self._update(self._entity(
+        self._log(self.ch_cavs, self._update(self._entity(
             f"cav/{cav}", self._frame(rsu), 1.0,
             cubes=[self._box(odo.x, odo.y, odo.yaw, _EGO_SIZE, _MODE.get(mode, _UNKNOWN_MODE))], arrows=[arrow],
             texts=[self._text(odo.x, odo.y, 4.0, "\n".join(lines))])))
@@ -427,14 +443,14 @@ class FoxgloveView(NullSink):
                                   texts=[self._text((ox + pose.x) / 2, (oy + pose.y) / 2, z + 0.5, text, rgba)])
         else:
             entity = self._entity(f"link/{link}", rsu.frame, texts=[self._text(ox, oy, z + 4.0, text, rgba)])
-        self.ch_links.log(self._update(entity))
+        self._log(self.ch_links, self._update(entity))
 
     def _publish_tables(self, seconds: list[CpSecond], fused: list[FusedFrame]) -> None:
         for s in seconds:
             self._kpi[s.cav] = s
             channel = self.ch_kpi.get(s.cav)
             if channel is not None:
-                channel.log({"t": float(s.second + 1), "cav": s.cav, "rsu": s.rsu, "second": s.second,
+                self._log(channel, {"t": float(s.second + 1), "cav": s.cav, "rsu": s.rsu, "second": s.second,
                              "sent": s.sent, "received": s.received, "delivery": s.delivery,
                              "latency_p50_ms": s.latency_p50_ms, "latency_max_ms": s.latency_max_ms})
         for f in fused:
@@ -449,7 +465,7 @@ class FoxgloveView(NullSink):
                                        size=Vector3(x=1.0, y=1.0, z=1.0),
                                        color=self._color(_FUSED.get(src, _FUSED["cp"])))
                        for src, x, y in f.objects]
-            self.ch_fused.log(self._update(self._entity(f"fused/{f.cav}", rsu.frame, 1.5, spheres=spheres)))
+            self._log(self.ch_fused, self._update(self._entity(f"fused/{f.cav}", rsu.frame, 1.5, spheres=spheres)))
 
     def close(self) -> None:
         """The tables' last settled seconds, then the server stops (its port is free again)."""
@@ -481,8 +497,6 @@ def _port_free(host: str, port: int) -> bool:
 def _wait_port_free(host: str, port: int, timeout_s: float) -> bool:
     """Wait until nothing listens on ``host:port`` (the SDK's ``stop`` returns before its server thread has
     let the socket go); False at the timeout."""
-    import time
-
     end = time.monotonic() + timeout_s
     while not _port_free(host, port):
         if time.monotonic() > end:

@@ -70,8 +70,11 @@ async def _collect(client: Client, wanted: dict[str, int], timeout_s: float = 5.
     return got
 
 
+NOW_NS = 1_766_300_000_123_456_789  # the injected wall clock
+
+
 def test_the_server_sends_scene_updates_to_a_client_and_frees_its_port() -> None:
-    view = FoxgloveView(_layout(), port=0)
+    view = FoxgloveView(_layout(), port=0, clock_ns=lambda: NOW_NS)
     port = view.port
     topics = ["/map", "/truth", "/cp", "/cavs", "/links", "/events", f"/rsu/{RSU}/cp"]
 
@@ -112,6 +115,9 @@ def test_the_server_sends_scene_updates_to_a_client_and_frees_its_port() -> None
     # ground truth: one box per object, where the record put it, turned by its yaw
     truth = _by_id(got["/truth"][0])[f"truth/{RSU}"]
     assert truth.frame_id == f"map-{RSU}"
+    # stamped now: Foxglove counts the 0.5 s lifetime from the stamp (an unstamped entity would be gone at once)
+    assert (truth.timestamp.seconds, truth.timestamp.nanos) == divmod(NOW_NS, 10**9)
+    assert (truth.lifetime.seconds, truth.lifetime.nanos) == (0, 500_000_000)
     assert [(c.pose.position.x, c.pose.position.y) for c in truth.cubes] == [(1.0, 2.0), (-20.0, -1.6)]
     assert truth.cubes[0].size.x == pytest.approx(4.4) and truth.cubes[0].size.y == pytest.approx(1.8)
     q = truth.cubes[0].pose.orientation
