@@ -1,0 +1,91 @@
+"""Issue 19's done-when, first sentence: your own intersection, from a map to an agent on a chosen route.
+
+A third intersection, imported from an OSM file this test writes (a small four-arm junction with a
+signal and a zebra crossing, right-hand traffic), is recorded with demand from counts, a dataset is
+built from the recording, an agent is trained briefly on a chosen route (``--route S2C-right``) and
+evaluated there; the agent is refused on another approach. Every step is the ``ldt`` command a user
+types, with ``--twin DIR``.
+
+Cost: this is the one end-to-end test of the chain, about 1-2.5 min on a loaded 2-core host (import
+~12 s of netconvert, a 1-minute recording, a training run in a worker process with two closed-loop
+evaluations, one evaluation episode). It is marked ``slow`` and left out of the default run (the
+suite's 15-minute budget); run it with ``python3 -m pytest -m slow tests/test_byo_intersection.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import yaml
+
+from testbed.cli import main
+
+pytestmark = pytest.mark.slow
+
+LAT0, LON0 = 48.137, 11.575  # a residential crossing; no driving_side tag: right-hand by default
+
+
+def write_osm(path: Path) -> Path:
+    """Four 120 m arms of a residential street (30 km/h, sidewalks) meeting at a signalised node, and a
+    zebra crossing 12 m down the south arm."""
+    m_lat = 111_320.0
+    m_lon = m_lat * math.cos(math.radians(LAT0))
+    nodes = {1: (0, 0), 2: (0, 120), 3: (120, 0), 4: (0, -120), 5: (-120, 0), 6: (0, -12)}
+    tags = {1: {"highway": "traffic_signals"}, 6: {"highway": "crossing", "crossing": "zebra"}}
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6" generator="ldt-testbed test">']
+    for i, (x, y) in nodes.items():
+        lat, lon = LAT0 + y / m_lat, LON0 + x / m_lon
+        t = tags.get(i, {})
+        lines.append(f'  <node id="{i}" lat="{lat:.7f}" lon="{lon:.7f}" version="1"' + (">" if t else "/>"))
+        if t:
+            lines += [f'    <tag k="{k}" v="{v}"/>' for k, v in t.items()] + ["  </node>"]
+    for w, nds in {10: [2, 1], 11: [1, 3], 12: [1, 6, 4], 13: [5, 1]}.items():
+        lines.append(f'  <way id="{w}" version="1">')
+        lines += [f'    <nd ref="{n}"/>' for n in nds]
+        lines += [f'    <tag k="{k}" v="{v}"/>' for k, v in
+                  {"highway": "residential", "maxspeed": "30", "sidewalk": "both", "name": "Teststrasse"}.items()]
+        lines.append("  </way>")
+    path.write_text("\n".join(lines + ["</osm>", ""]), encoding="utf-8")
+    return path
+
+
+def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_route(tmp_path, capsys):
+    osm = write_osm(tmp_path / "junction.osm")
+    counts = tmp_path / "counts.yaml"  # most traffic on the route the agent learns
+    counts.write_text(yaml.safe_dump({"counts": {"S2C-right": {"car": 1200}, "W2C-straight": {"car": 200},
+                                                 "N2C-left": {"car": 100}}, "pedestrians_per_h": 100}))
+    twin = tmp_path / "twin"
+    assert main(["twin", "import", str(osm), "--out", str(twin), "--counts", str(counts), "--json"]) == 0
+    discovered = yaml.safe_load((twin / "discovered.yaml").read_text())
+    text = json.dumps(discovered)
+    assert "S2C-right" in text and "signal" in text and "cross" in text
+    capsys.readouterr()
+
+    log = tmp_path / "rec.parquet"
+    assert main(["twin", "record", "--twin", str(twin), "--density", "high", "--minutes", "1", "--out", str(log),
+                 "--json"]) == 0
+    ds = tmp_path / "right.npz"
+    assert main(["agents", "dataset", str(log), "--twin", str(twin), "--direction", "right", "--out", str(ds),
+                 "--json"]) == 0
+    capsys.readouterr()
+
+    agent = tmp_path / "agent"
+    assert main(["agents", "train", str(ds), "--twin", str(twin), "--route", "S2C-right", "--seeds", "1",
+                 "--steps", "20", "--eval-every", "20", "--episodes", "1", "--jobs", "1", "--hidden", "8",
+                 "--density", "low", "--out", str(agent), "--runs", str(tmp_path / "runs")]) == 0
+    manifest = json.loads((agent / "manifest.json").read_text())
+    assert (manifest["intersection"], manifest["route"], manifest["approach"]) == ("twin", "S2C-right", "S2C")
+    assert manifest["traffic_side"] == "right"
+    capsys.readouterr()
+
+    assert main(["agents", "eval", str(agent), "--twin", str(twin), "--route", "S2C-right", "--episodes", "1",
+                 "--density", "low", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["route"] == "S2C-right" and res["episodes"] == 1 and math.isfinite(res["normalized_reward"])
+
+    # the same agent on another approach of its twin is refused before any world starts
+    assert main(["agents", "eval", str(agent), "--twin", str(twin), "--route", "E2C-right", "--episodes", "1"]) != 0
+    assert "was trained for route S2C-right" in capsys.readouterr().err
