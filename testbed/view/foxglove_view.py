@@ -191,7 +191,7 @@ class FoxgloveView(NullSink):
         try:
             self._server = foxglove.start_server(name=name, host=host, port=port, context=ctx,
                                                  server_listener=self._listener)
-        except Exception as exc:  # noqa: BLE001 - the SDK raises a bare RuntimeError for a taken port
+        except Exception as exc:  # noqa: BLE001 - the SDK raises its own FoxgloveError (a taken port)
             raise UserError(f"--view {port}: cannot serve the live view on {host}:{port}: {exc}") from None
         self.host = host
         self.port = int(self._server.port)
