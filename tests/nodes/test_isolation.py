@@ -2,7 +2,7 @@
 one-line refusal without root, and one real run whose every V2I byte crossed its link.
 
 The run test needs root, /dev/net/tun and namespaces; it is skipped with the reason where they are
-missing. It is a real-time run of its own (~45-60 s on this loaded host: the start and stop of every node, 8 s of
+missing. It is a real-time run of its own (~45-60 s on this loaded host: the start and stop of every node, 9 s of
 drive): the suite's shared run is a socket-relay run, and what is checked here exists only in netns.
 """
 
@@ -112,6 +112,9 @@ def test_without_root_netns_is_refused_in_one_line_before_anything_is_made(tmp_p
 
 from tests.net.test_shell_namespaces import needs_netns  # noqa: E402 - the same probe as the link shell's
 
+#: the Wi-Fi outage of the run test, seconds after the drive's start
+OUTAGE = (6.5, 7.5)
+
 
 def _counters(run_dir: Path) -> dict:
     return json.loads((run_dir / "links" / "counters.json").read_text())
@@ -119,17 +122,25 @@ def _counters(run_dir: Path) -> dict:
 
 @needs_netns
 def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None:
-    """``ldt run --isolation netns`` on the default scenario (8 s of drive after a 10 s warm-up): it completes, run.json says netns;
+    """``ldt run --isolation netns --pcap`` on the default scenario (9 s of drive after a 10 s warm-up, a 1 s Wi-Fi
+    outage): it completes, run.json says netns;
     the CAV's namespace has no default route and reaches each link's far end only through that link's
     device; what the CAV's kernel sent on each radio device is what its link took in, and what the
-    device received is what the link delivered (every byte crossed the link); CP arrived and the agent
-    came down over the links; afterwards no namespace, device or node process is left."""
+    device received is what the link delivered (every byte crossed the link); CP arrived, but none while
+    the Wi-Fi link was out; the agent came down over mmWave; the pcap holds the real IP packets;
+    afterwards no namespace, device or node process is left."""
+    from testbed.config import read_yaml, resolve_profile
     from testbed.net.shell.namespaces import namespaces_alive
     from testbed.runs.reader import open_run
 
-    scn = dataclasses.replace(load_scenario("default"), isolation="netns", duration_s=8.0, warmup_s=10.0)
+    data = read_yaml(resolve_profile("default", "scenarios", "scenario"))
+    # the CAV is in range from ~5.3 s on: a second of Wi-Fi outage in the middle of its CP
+    data.update(isolation="netns", duration_s=9.0, warmup_s=10.0,
+                faults=[{"kind": "outage", "at_s": OUTAGE[0], "cav": "cav-1", "link": "wifi",
+                         "duration_s": OUTAGE[1] - OUTAGE[0]}])
+    scn = parse_scenario(data, "default.yaml + a Wi-Fi outage")
     before = {n for _, n in socket.if_nameindex()}
-    result = run_scenario(scn, tmp_path / "run", progress=False)
+    result = run_scenario(scn, tmp_path / "run", progress=False, pcap=True)
     run_dir = result.run_dir
     meta = json.loads((run_dir / "run.json").read_text())
     assert result.status == "completed", result.error
@@ -162,7 +173,24 @@ def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None
         assert dev["tx_bytes"] <= sum(v["bytes"] for v in up.values()), name
         assert dev["rx_bytes"] <= down["delivered"]["bytes"], name
     run = open_run(run_dir)
-    assert len(run.table("cp_rx")) > 0
+    cp = run.table("cp_rx")
+    t = (cp["recv_ns"].to_numpy() - meta["go_ns"]) / 1e9
+    assert (t < OUTAGE[0]).sum() > 0 and (t > OUTAGE[1] + 0.05).sum() > 0, t
+    # with the Wi-Fi link out nothing arrived: the RSU's CP met the outage, and took no other path
+    assert ((t > OUTAGE[0] + 0.05) & (t < OUTAGE[1])).sum() == 0, t
+    assert counters["cav-1.wifi"]["down"]["outage"]["packets"] > 0
+    # the pcap holds the real IP packets the link delivered (LINKTYPE_RAW), one record per delivered packet
+    raw = (run_dir / "links" / "cav-1.wifi.pcap").read_bytes()
+    order = "little" if raw[:4] in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1") else "big"
+    assert int.from_bytes(raw[20:24], order) in (101, 228)
+    records, off = [], 24
+    while off + 16 <= len(raw):
+        n = int.from_bytes(raw[off + 8:off + 12], order)
+        records.append(raw[off + 16:off + 16 + n])
+        off += 16 + n
+    wifi = counters["cav-1.wifi"]
+    assert len(records) == wifi["up"]["delivered"]["packets"] + wifi["down"]["delivered"]["packets"]
+    assert all(r[0] >> 4 == 4 for r in records)
     downloads = run.table("downloads")
     assert len(downloads) >= 1 and bool(downloads["ok"].all()), downloads.to_dict("records")
     # the agent's bytes came down the mmWave link: it delivered at least as many IP bytes
