@@ -333,7 +333,7 @@ class Cav:
         self.control_pub = None
         self.ros2 = None  # its ROS 2 topics on the world session (ros2_pub.Ros2Topics), put only when watched
         self.run_t = 0.0  # the run clock of the last step (the download's states are stamped with it)
-        self._mode = ""
+        self._mode, self._mode_steps = "", 0
         self.origin = rsu_map_origin(plan.rsus[self.rsu].intersection)  # its pose is in the RSU's frame
         planner = None
         #: the approach an agent must be trained for (None: any; ``manifest.route_problem``): the scenario's,
@@ -505,8 +505,11 @@ class Cav:
         if out.control is not None:
             c = out.control
             self._ros2("control", lambda: ego.encode_control(run_t, c.v_r, c.delta))
-        if out.mode != self._mode and self._ros2("mode", lambda: ego.encode_mode(out.mode)):
-            self._mode = out.mode
+        # on a change, and once a second for whoever joined since (the topic is volatile, as rmw's default)
+        self._mode_steps += 1
+        if (out.mode != self._mode or self._mode_steps >= 10) and self._ros2(
+                "mode", lambda: ego.encode_mode(out.mode)):
+            self._mode, self._mode_steps = out.mode, 0
 
     def _ros2_download(self, state: str, agent: str = "", done: int = 0, total: int = 0, detail: str = "") -> None:
         from testbed.messages import ego

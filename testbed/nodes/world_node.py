@@ -312,7 +312,8 @@ def main(ctx: NodeContext) -> int:
         from testbed.nodes.ros2_pub import Ros2Topics, truth_cdr
         from testbed.nodes.rsu_logic import rsu_map_origin
 
-        ros2, origin = Ros2Topics(session, rsu_id, ("truth",)), rsu_map_origin(rsu.intersection)
+        ros2 = Ros2Topics(session, rsu_id, ("truth",), node="ldt_world_" + rsu_id.replace("-", "_"))
+        origin = rsu_map_origin(rsu.intersection)
         ctx.emit("ready", cavs=len(cavs))
         ctx.go.wait()
         if ctx.stop.is_set():
