@@ -553,6 +553,9 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         if live_world is not None:
             raise UserError("--live-world with --isolation netns: the world's TraCI port would be inside its "
                             "namespace, out of your client's reach; use the socket relays")
+        if tap:
+            raise UserError("--mcap/--view with --isolation netns: the bus tap has no namespace of its own yet "
+                            "(it reads the RSUs' endpoints on loopback); use the socket relays for a tapped run")
     plan = make_plan(scn, run_dir, pcap=pcap, live_world=live_world)
     ports = plan_ports(plan)
     if scn.isolation == "netns":

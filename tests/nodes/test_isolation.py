@@ -247,3 +247,25 @@ def test_a_kill_9_of_an_isolated_run_leaves_no_namespace_device_or_node(tmp_path
         except OSError:
             pass
     assert orphans == []
+
+
+def test_quic_downloads_go_to_the_rsus_quic_port_through_the_mmwave_link(tmp_path) -> None:
+    scn = load_scenario("default")
+    relays = _plan(tmp_path, download=dataclasses.replace(scn.download, transport="quic"))
+    plan = isolation.isolate_plan(relays)
+    rsu, cav = plan.rsus["rsu-1"], plan.cavs["cav-1"]
+    mm = plan.link("cav-1.mmwave").tun
+    assert cav.mmwave_connect == f"udp/{mm.outside_addr}:{_host_port(rsu.quic_listen)[1]}?rel=1"
+    assert rsu.quic_listen.startswith("udp/0.0.0.0:") and rsu.quic_listen.endswith("?rel=1")
+
+
+def test_a_tapped_or_live_world_run_is_refused_under_netns(tmp_path) -> None:
+    """The bus tap and a user's TraCI client have no namespace of their own yet: one line, nothing made."""
+    if isolation.missing_privileges() is not None:
+        pytest.skip(isolation.missing_privileges())
+    scn = dataclasses.replace(load_scenario("default"), isolation="netns")
+    for kwargs, word in (({"tap": [("mcap", str(tmp_path / "x.mcap"))]}, "--mcap"), ({"live_world": 9000},
+                                                                                     "--live-world")):
+        with pytest.raises(UserError, match=word):
+            run_scenario(scn, tmp_path / "run", progress=False, **kwargs)
+        assert not (tmp_path / "run").exists()
