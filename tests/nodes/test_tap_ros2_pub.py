@@ -45,3 +45,20 @@ def test_a_topic_is_encoded_and_put_only_while_a_subscriber_matches() -> None:
     finally:
         for s in reversed(sessions):
             s.close()
+
+
+def test_the_worlds_truth_topic_is_the_frame_in_the_map_frame() -> None:
+    import numpy as np
+
+    from testbed.nodes.ros2_pub import truth_cdr
+    from testbed.twin.frame import GroundTruthFrame
+
+    gt = GroundTruthFrame(t=61.0, frame=610, sumo_id=["veh0", "ped3"], category=np.array([2, 5], np.int8),
+                          length=np.array([9.0, 0.5]), width=np.array([2.5, 0.5]), x=np.array([5.0, -3.0]),
+                          y=np.array([1.0, 2.0]), yaw=np.array([0.5, -1.0]), v=np.ones(2), v_lon=np.array([3.0, 1.0]),
+                          v_lat=np.zeros(2))
+    d = ego.decode_objects(truth_cdr(gt, 1.0, (100.0, -50.0)))
+    assert d["t"] == 1.0 and d["x"] == [105.0, 97.0] and d["y"] == [-49.0, -48.0]
+    assert d["label"] == [3, 7]  # bus, pedestrian (Autoware's codes)
+    assert d["uuid"] == [ego.object_uuid("veh0").tobytes().hex(), ego.object_uuid("ped3").tobytes().hex()]
+    assert d["height"] == [3.2, 1.75] and d["yaw"] == [0.5, -1.0]
