@@ -327,3 +327,27 @@ def test_ldt_report_counts_its_parts(tmp_path, capsys):
     with pytest.raises(UserError, match="no results.csv"):
         write_report(run, tmp_path / "r3", experiment=tmp_path, progress=True)
     assert capsys.readouterr().err == ""
+
+
+def test_ldt_run_start_up_counts_the_nodes_ready(capsys):
+    """``ldt run``'s start-up (8-30 s here) before the drive: the nodes ready of all, then the drive;
+    a run that fails while starting says how far it got."""
+    from testbed.nodes.orchestrator import _Display
+
+    echoed: list[str] = []
+    d = _Display(True, echoed.append, 5.0)
+    d.start_up(3)
+    for node in ("world-rsu-1", "links", "cav-1"):
+        d.ready(node)
+    d.start()
+    d.stop(finished=True)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("ldt: start-up: 0/3 nodes ready (0 %)")
+    assert err[1].startswith("ldt: start-up: done, 3/3 nodes ready in ")
+    assert err[2].startswith("ldt: drive: 0/5 s") and err[-1].startswith("ldt: drive: done, 5/5 s")
+    assert echoed == ["world-rsu-1 ready", "links ready", "cav-1 ready"]
+    failed = _Display(True, echoed.append, 5.0)
+    failed.start_up(3)
+    failed.ready("world-rsu-1")
+    failed.stop(finished=False)
+    assert capsys.readouterr().err.splitlines()[-1].startswith("ldt: start-up: stopped, 1/3 nodes ready in ")

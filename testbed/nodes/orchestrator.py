@@ -638,7 +638,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                     _drain(events, display)
                     check_cancel()
                     time.sleep(0.05)
-                display.note(f"{child.id} ready")
+                display.ready(child.id)
 
         display.note(f"run folder {run_dir}")
         t_spawn = time.monotonic()
@@ -652,6 +652,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             start("rsu", rid)
         for pid, ids in plan.cav_processes.items():
             start("cav", pid, ["--cavs", ",".join(ids)])
+        display.start_up(sum(1 for c in children if any(c.role in stage for stage in START_STAGES)))
         for stage in START_STAGES:
             group = [c for c in children if c.role in stage]
             for child in group:
@@ -823,9 +824,11 @@ def _drain(events: queue.Queue, display: _Display) -> None:
 
 
 class _Display:
-    """Live progress of the drive (``testbed.progress``): a bar on a terminal, on stderr; elsewhere a
-    line on stderr every 10 s with the seconds driven and the time left. The notes (nodes ready,
-    passes, faults) go above the bar, or through ``echo`` as plain lines."""
+    """Live progress of the start-up and the drive (``testbed.progress``): a bar on a terminal, on
+    stderr; elsewhere a line on stderr every 10 s with the nodes ready, then the seconds driven, and
+    the time left. The nodes load at once and are released in stages, so the start-up's estimate (at
+    the rate nodes got ready so far) is rough; the drive's is the seconds left. The notes (nodes
+    ready, passes, faults) go above the bar, or through ``echo`` as plain lines."""
 
     def __init__(self, enabled: bool, echo, duration_s: float) -> None:
         self.enabled = enabled
@@ -845,11 +848,28 @@ class _Display:
         else:
             self.echo(text)
 
-    def start(self) -> None:
+    def start_up(self, nodes: int) -> None:
+        """The start-up's display: ``nodes`` to get ready."""
         if not self.enabled:
             return
         from testbed.progress import JobProgress
 
+        self.progress = JobProgress("start-up", total=nodes, unit="nodes ready")
+        self.progress.start()
+
+    def ready(self, node_id: str) -> None:
+        if self.progress is not None:
+            self.progress.advance(1)
+        self.note(f"{node_id} ready")
+
+    def start(self) -> None:
+        """The drive's display, in place of the start-up's."""
+        if not self.enabled:
+            return
+        from testbed.progress import JobProgress
+
+        if self.progress is not None:
+            self.progress.close(finished=True)
         self.progress = JobProgress("drive", total=self.duration, unit="s")
         self.progress.start()
 
