@@ -294,3 +294,21 @@ def test_the_tap_builds_the_view_of_a_planned_run_and_feeds_it(tmp_path) -> None
     assert "DOWN 20.0 m" in links[f"link/{CAV}.wifi"].texts[0].text  # the outage fault holds it at 1.5 s
     assert "up 20.0 m" in links[f"link/{CAV}.mmwave"].texts[0].text  # inside its 30 m
     assert not _port_open(port)
+
+
+def test_views_leave_no_thread_behind() -> None:
+    """The SDK runs every server on one runtime of its own (its threads start with the first server and
+    end at the interpreter's exit, ``foxglove``'s atexit): a view that closes leaves no thread of its own."""
+    import os
+
+    def threads() -> set[str]:
+        return set(os.listdir("/proc/self/task"))
+
+    FoxgloveView(ViewLayout({}, {}), port=0).close()
+    baseline = threads()
+    for _ in range(3):
+        view = FoxgloveView(_layout(), port=0)
+        view.truth(0.0, RSU, [_obj("veh0", 0.0, 0.0)])
+        view.close()
+        assert view.port_freed and not _port_open(view.port)
+    assert threads() <= baseline, "a closed view left a thread running"
