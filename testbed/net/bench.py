@@ -1101,8 +1101,8 @@ def _timing_row(kind: str, rate: float, load: str, variant: Variant, direct: np.
         "load": load,
         "variant": variant.name,
         "in_effect": timing.get("in_effect", []),
-        # which path sent the UDP datagrams: "compiled" (testbed.net.fast) or "python" (reactor timers)
-        "release": timing.get("release", "python"),
+        # which path sent the packets: "compiled" (testbed.net.fast) or "python" (reactor timers)
+        "release": timing.get("release", "python") if kind == "udp" or timing.get("release_tcp") else "python",
         "mechanisms": timing.get("mechanisms", {}),
         "values": {"err_p50_ms": _q(err, 0.5), "err_p99_ms": _q(err, 0.99), "err_max_ms": _q(err, 1.0),
                    "direct_p50_ms": _q(direct_ms, 0.5), "direct_p99_ms": direct_p99, "target_ms": target,

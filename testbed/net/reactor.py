@@ -100,7 +100,9 @@ class Reactor:
         self._release_inflight = 0  # handed to the releaser, not collected yet
         self._release_watch: list[Callable[[], bool]] = []
         self._release_stats: dict[str, Any] = {}
-        self._release_state = "off" if realtime.release != "compiled" else "pending"
+        self._release_state = "off" if realtime.release == "python" else "pending"
+        #: the TCP relay hands its one-segment records to the release thread too (``compiled-tcp``)
+        self.release_tcp = realtime.release == "compiled-tcp"
 
     # ------------------------------------------------------------------ registration (reactor thread)
 
@@ -180,7 +182,7 @@ class Reactor:
             self._release_watch = [check for check in self._release_watch if check()]
 
     def _start_releaser(self) -> None:
-        if self.realtime.release != "compiled":
+        if self.realtime.release == "python":
             return
         module = releaser_module()
         if module is None:
@@ -218,6 +220,7 @@ class Reactor:
         state["in_effect"] = [k for k, v in state["mechanisms"].items() if v == "on"]
         stats = self.releaser.stats() if self.releaser is not None else self._release_stats
         state["release"] = "compiled" if stats else "python"
+        state["release_tcp"] = bool(stats) and self.release_tcp
         if stats:
             state["release_thread"] = stats
         state["late_timers"] = self.late_timers + int(stats.get("late", 0))

@@ -30,7 +30,9 @@ stop a relay:
   per deadline, on the reactor thread, so any Python thread holding the GIL delays it;
   ``compiled``: the native release thread of :mod:`testbed.net.fast` (its own SCHED_FIFO
   priority one above the reactor's, the same CPUs, spin and spin bound), which sends without
-  the GIL; the model still decides every fate and egress time in Python. Where the extension
+  the GIL; the model still decides every fate and egress time in Python. ``compiled-tcp``:
+  the TCP relay's one-segment records too (measured against the Python path, docs/links.md,
+  "The compiled release path": not a gain there, so not in ``rt``). Where the extension
   was not built the relay falls back to ``python`` and records why (``release`` in the state).
 
 The settings live in one validated place (:class:`RealtimeConfig`, from YAML or
@@ -118,7 +120,7 @@ def validate_config(cfg: RealtimeConfig) -> list[str]:
 
 
 #: Who sends a UDP datagram at its egress time (``RealtimeConfig.release``).
-RELEASE_PATHS = ("python", "compiled")
+RELEASE_PATHS = ("python", "compiled", "compiled-tcp")
 
 #: Named configurations for ``--realtime NAME``; a YAML file may name one as its base.
 PRESETS: dict[str, RealtimeConfig] = {

@@ -31,7 +31,7 @@ time, so the packet log shows what the outage cost. The relay reads ahead up
 to ``max(queue_bytes, CHUNK_BYTES)`` and stops reading while that much waits
 in the emulated link (backpressure).
 
-Where the reactor runs the compiled release thread (``release: compiled``), a chunk
+Where the reactor runs the compiled release thread for TCP too (``release: compiled-tcp``), a chunk
 that is one segment at a fixed delay (``DirectionModel.admit_segment_fast``: small
 records) is handed to it and written at its egress time without the GIL. Order
 holds: the thread writes a stream's records in egress order, stops writing to it
@@ -257,7 +257,8 @@ class _Pipe:
             if self.held:
                 self._readmit(now)
             block = self.pending[0]
-            if type(block.egress) is tuple and not block.sent and relay.reactor.releaser is not None:
+            if type(block.egress) is tuple and not block.sent and relay.reactor.releaser is not None \
+                    and relay.reactor.release_tcp:
                 # one segment at a fixed delay: the release thread writes it at its time, without the GIL
                 self.pending.popleft()
                 self.released.append(block)

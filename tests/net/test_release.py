@@ -262,7 +262,8 @@ def test_a_stopped_reactor_leaves_no_release_thread_and_counts_its_sends():
 # ----------------------------------------------------------------------------- TCP records on it
 
 
-def tcp_through(tmp_path, records: list[bytes], stall_s: float = 0.0, pace_s: float = 0.0005):
+def tcp_through(tmp_path, records: list[bytes], stall_s: float = 0.0, pace_s: float = 0.0005,
+                release_path: str = "compiled-tcp"):
     """``records`` sent one by one through a compiled-release relay (5 ms) to a target that reads
     nothing for ``stall_s`` with a 4 KB window (the relay's writes fall short meanwhile); what the
     target received, the packet log, and the release thread's counters."""
@@ -273,7 +274,7 @@ def tcp_through(tmp_path, records: list[bytes], stall_s: float = 0.0, pace_s: fl
     log_path = tmp_path / "tcp.parquet"
     received = bytearray()
     with LinkRelay(make_profile(delay={"base_ms": 5.0}), tcp=[(LOCAL, server.getsockname())], log_path=log_path,
-                   realtime=RealtimeConfig(release="compiled")) as relay:
+                   realtime=RealtimeConfig(release=release_path)) as relay:
         client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         server.settimeout(5)
@@ -306,7 +307,15 @@ def test_tcp_records_leave_on_the_release_thread_at_their_time(tmp_path, no_leak
     assert len(up) == 80 and (up["bytes"] == 200).all()
     assert ((up.scheduled_ns - up.ingress_ns) == 5_000_000).all()
     assert (up.egress_ns >= up.scheduled_ns).all()  # written at its time, not coalesced early
-    assert info["release_thread"]["sent"] >= 80
+    assert info["release_thread"]["sent"] >= 80 and info["release_tcp"]
+
+
+@needs_compiled
+def test_plain_compiled_leaves_tcp_records_on_reactor_timers(tmp_path, no_leaks):
+    records = [struct.pack("<I", i) + bytes(196) for i in range(20)]
+    received, _log, info = tcp_through(tmp_path, records, release_path="compiled")
+    assert received == b"".join(records)
+    assert info["release"] == "compiled" and not info["release_tcp"] and info["release_thread"]["sent"] == 0
 
 
 @needs_compiled
