@@ -58,6 +58,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     hil.add_argument("--twin-variant", default=None, metavar="VARIANT",
                      help="fast: every route's twin is its labelled variant profile intersection-N.VARIANT (e.g. "
                      "parked-long: the parent's car at #1 stands 60-300 s) instead of the standard one")
+    _route_arg(hil)
     hil.add_argument("--quick", action="store_true",
                      help="route 1, low density, local1 and conventional, 1 run (networked) or 2 runs (fast)")
     _common(hil, "runs/hil")
@@ -67,8 +68,28 @@ def register(groups: argparse._SubParsersAction) -> None:
                          "middle / high density, local #1, local #2 and the conventional planner, one run each, over "
                          "the link profiles calibrated to the field test (wifi-5ghz, mmwave-60ghz: the base "
                          "scenario's links). Resumable.")
+    _route_arg(poc)
     _common(poc, "runs/poc")
     poc.set_defaults(handler=cmd_poc)
+
+
+def _route_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--route", action="append", default=[], metavar="N=APPROACH-MOVEMENT",
+                   help="drive route N's twin on this approach and movement instead of the paper's right turn, e.g. "
+                   "1=W2C-left (a bad key is refused with the twin's routes); repeatable; a bare APPROACH-MOVEMENT "
+                   "applies to route 1")
+
+
+def _route_keys(items: list[str]) -> tuple[tuple[int, str], ...]:
+    out = []
+    for item in items:
+        number, sep, key = item.partition("=")
+        if not sep:
+            number, key = "1", item
+        if not number.strip().isdigit() or not key.strip():
+            raise UserError(f"--route {item!r}: expected N=APPROACH-MOVEMENT, e.g. 1=W2C-left")
+        out.append((int(number), key.strip()))
+    return tuple(out)
 
 
 def _list(text: str, cast=str) -> tuple:
@@ -110,7 +131,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
     if args.quick:
         spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
                           runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode,
-                          traffic=args.traffic, twin_variant=args.twin_variant, **extra)
+                          traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
+                          **extra)
     else:
         paths = []
         for item in args.agent:
@@ -120,7 +142,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
             paths.append((name.strip(), path.strip()))
         spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
                           runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths),
-                          traffic=args.traffic, twin_variant=args.twin_variant, **extra)
+                          traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
+                          **extra)
     return _run(spec, args)
 
 
@@ -128,5 +151,5 @@ def cmd_poc(args: argparse.Namespace) -> int:
     from testbed.drive.experiment import POC, MatrixSpec
 
     spec = MatrixSpec(mode="networked", experiment="poc", seed=args.seed, base=args.base, max_pass_s=args.max_pass_s,
-                      **POC)
+                      route_keys=_route_keys(args.route), **POC)
     return _run(spec, args)

@@ -129,6 +129,10 @@ class MatrixSpec:
     twin_variant: str | None = None
     """Fast: a labelled variant of every route's twin profile (``profiles/twin/intersection-N.<variant>.yaml``,
     e.g. ``parked-long``: the parent's car at #1 standing 60-300 s, docs/twin.md) instead of the standard one."""
+    route_keys: tuple[tuple[int, str], ...] = ()
+    """(route number, route key ``APPROACH-MOVEMENT``) replacing that route's default (the paper's right turn:
+    #1 S2C-right, #2 E2C-right), ``--route 1=W2C-left``; a local agent of another movement (or of another
+    approach at its own twin) is refused before any test (``protocol.check_agent_routes``)."""
 
     def __post_init__(self) -> None:
         # a user's path is relative to where the command runs (the workers run there too): kept absolute
@@ -164,6 +168,13 @@ class MatrixSpec:
             raise UserError("--base and --max-pass-s apply to the networked mode only")
         if self.max_pass_s is not None and not 1.0 <= self.max_pass_s <= 3600.0:
             raise UserError(f"--max-pass-s {self.max_pass_s}: allowed 1-3600")
+        object.__setattr__(self, "route_keys", tuple((int(r), str(k)) for r, k in self.route_keys))
+        keys = dict(self.route_keys)
+        if len(keys) != len(self.route_keys) or any(r not in self.routes for r in keys):
+            raise UserError(f"--route {', '.join(f'{r}={k}' for r, k in self.route_keys)}: one key per route of "
+                            f"the matrix (--routes {','.join(map(str, self.routes))})")
+        for r in keys:
+            self.route_of(r)  # a bad key is refused here, naming the twin's routes
         if self.twin_variant is not None:
             if self.mode != "fast":
                 raise UserError(f"--twin-variant {self.twin_variant}: applies to the fast mode only (a networked "
@@ -182,6 +193,27 @@ class MatrixSpec:
         """The twin a route's passes run in: its intersection number, or the variant profile's name."""
         intersection = ROUTES[route][0]
         return intersection if self.twin_variant is None else f"intersection-{intersection}.{self.twin_variant}"
+
+    def route_of(self, route: int):
+        """The ``testbed.rl.lanes.Route`` route ``route`` drives: its ``--route`` key, else the twin's default."""
+        from testbed.rl.lanes import LaneMap
+
+        lanes = LaneMap.for_intersection(self.twin(route))
+        key = dict(self.route_keys).get(route)
+        if key is None:
+            return lanes.route(ROUTES[route][1])
+        try:
+            return lanes.route_named(key)
+        except UserError as e:
+            raise UserError(f"--route {route}={key}: {e}") from None
+
+    def routes_driven(self) -> dict[str, tuple[str, str, str]]:
+        """Each route's twin label -> (twin name, movement, approach): what a local agent must be for."""
+        out = {}
+        for r in self.routes:
+            rt = self.route_of(r)
+            out[f"#{r} {self.twin_label(r)} {rt.key}"] = (f"intersection-{ROUTES[r][0]}", rt.direction, rt.approach)
+        return out
 
     def traffic_sides(self) -> dict[str, str]:
         """The side of the road of each twin the matrix drives in (twin label -> left / right)."""
@@ -208,12 +240,17 @@ class MatrixSpec:
             del d["traffic"]
         if d["twin_variant"] is None:
             del d["twin_variant"]  # a matrix of the standard twins reads as before
+        if d["route_keys"]:
+            d["route_keys"] = [list(x) for x in self.route_keys]
+        else:
+            del d["route_keys"]  # a matrix of the paper's routes reads as before
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> MatrixSpec:
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         kw["agent_paths"] = tuple(tuple(x) for x in d.get("agent_paths", ()))
+        kw["route_keys"] = tuple(tuple(x) for x in d.get("route_keys", ()))
         return cls(**kw)
 
     def bundles(self) -> dict[str, list[P.AgentBundle]]:
@@ -345,7 +382,8 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: bool
             fh.write("\n")
     n = 0
     traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
-    with LocalDrivingEnv(spec.twin(route), density=density, seed=spec.seed, **traffic) as env, \
+    with LocalDrivingEnv(spec.twin(route), route=spec.route_of(route), density=density, seed=spec.seed,
+                         **traffic) as env, \
             open(path, "a", encoding="utf-8") as fh:
         starts = cell_starts(env, spec.runs, starts_path)
         env.prepare(list(starts.episode_seeds))
@@ -473,6 +511,7 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
     bundles = spec.bundles()
     P.check_world_seed(spec.seed, bundles)  # never the traffic an agent was trained or selected on
     P.check_traffic_sides(bundles, spec.traffic_sides())
+    P.check_agent_routes(bundles, spec.routes_driven())  # a right-turn agent is not run on a left turn
     out = Path(out_dir)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     meta_path = out / "matrix.json"
@@ -609,7 +648,8 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
     run_dir = Path(runs_dir) / name
     _set_aside(run_dir)
     base, base_path = load_base(spec.base)
-    data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic)
+    data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
+                         dict(spec.route_keys).get(route))
     data["name"] = name
     try:
         row = run_test(data, run_dir, cancel)
@@ -743,7 +783,7 @@ def _networked_starts(spec: MatrixSpec, out: Path) -> dict[tuple[int, str], tupl
             got[(r, d)] = cell_starts(None, spec.runs, path).episode_seeds
             continue
         traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
-        with LocalDrivingEnv(ROUTES[r][0], density=d, seed=spec.seed, **traffic) as env:
+        with LocalDrivingEnv(ROUTES[r][0], route=spec.route_of(r), density=d, seed=spec.seed, **traffic) as env:
             got[(r, d)] = cell_starts(env, spec.runs, path).episode_seeds
     return got
 

@@ -68,9 +68,10 @@ def load_base(name_or_path: str | None = None) -> tuple[dict, str]:
 
 
 def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, seed: int,
-                  max_pass_s: float | None = None, traffic: str = "reactive") -> dict:
+                  max_pass_s: float | None = None, traffic: str = "reactive", route_key: str | None = None) -> dict:
     """The scenario data of one test (validated by ``parse_scenario`` when it runs); ``traffic`` "replay":
-    the RSU's world replays the cached recorded log of world seed ``seed`` around the ego."""
+    the RSU's world replays the cached recorded log of world seed ``seed`` around the ego; ``route_key``
+    (``W2C-left``): the ego's approach and movement instead of the route's default."""
     from testbed.drive.experiment import AGENTS, ROUTES
 
     intersection, direction = ROUTES[route]
@@ -84,6 +85,9 @@ def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, se
     data["cavs"][0] |= {"direction": direction, "drive": "closed", "episode": int(run),
                         "agent": Path(bundle).name if bundle else "none"}
     data["cavs"][0].pop("approach", None)
+    if route_key is not None:
+        approach, _, movement = route_key.rpartition("-")
+        data["cavs"][0] |= {"direction": movement, "approach": approach}
     drive = dict(data.get("drive") or {})
     drive.setdefault("end_after_pass_s", 1.0)
     if max_pass_s is not None:

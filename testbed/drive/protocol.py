@@ -32,7 +32,8 @@ from testbed.errors import UserError
 
 __all__ = ["AGENTS", "ROUTES", "DENSITIES", "MODES", "HIL_SEED_MIN", "DEFAULT_HIL_SEED", "AgentBundle",
            "resolve_agent", "recorded_world_seeds",
-           "check_world_seed", "check_traffic_sides", "distinct_starts", "DistinctStarts", "VERDICT_RULE", "verdict",
+           "check_world_seed", "check_traffic_sides",
+           "check_agent_routes", "distinct_starts", "DistinctStarts", "VERDICT_RULE", "verdict",
            "ALPHA"]
 
 #: the paper's agents: RSU #1's and RSU #2's right-turn agents, and the conventional planner
@@ -65,6 +66,9 @@ class AgentBundle:
     lambda_: float | None
     #: the side of the road its training data drove on (manifest ``traffic_side``; None: not recorded)
     traffic_side: str | None = None
+    #: the movement and approach it was trained for (manifest ``direction``, ``approach``; None: not recorded)
+    direction: str | None = None
+    approach: str | None = None
 
 
 def recorded_world_seeds(manifest: Mapping[str, Any]) -> set[int]:
@@ -109,7 +113,7 @@ def _bundle(manifest_path: Path) -> AgentBundle:
     return AgentBundle(path=str(manifest_path.parent), train_seed=int(seed) if isinstance(seed, int) else None,
                        world_seeds=tuple(sorted(recorded_world_seeds(m))), intersection=m.get("intersection"),
                        lambda_=float(lam) if isinstance(lam, (int, float)) else None,
-                       traffic_side=m.get("traffic_side"))
+                       traffic_side=m.get("traffic_side"), direction=m.get("direction"), approach=m.get("approach"))
 
 
 def resolve_agent(name: str, path: str | Path) -> list[AgentBundle]:
@@ -151,6 +155,25 @@ def check_traffic_sides(agents: Mapping[str, list[AgentBundle]], sides: Mapping[
                                "names no traffic side (made before bundles recorded it)")
                     raise UserError(f"agent {name}: bundle {b.path} {trained}; the twin {twin} drives on the "
                                     f"{side} (a CAV would refuse it): give --agent {name}=<bundles of that side>")
+
+
+def check_agent_routes(agents: Mapping[str, list[AgentBundle]], routes: Mapping[str, tuple[str, str, str]]) -> None:
+    """Refuse a local agent whose bundles were trained for another movement than a route the matrix drives
+    it on (or, at its own twin, another approach): ``routes``: route label -> (twin, movement, approach).
+
+    Why: the agents learn one movement's path; a right-turn agent put on a left turn would be measured
+    on a path it never saw, and its rows would say nothing about the paper's claim. Across twins only
+    the movement binds (the paper runs local #1 on route #2: ``manifest.route_problem``)."""
+    from testbed.bundles.manifest import route_problem
+
+    for name, bundles in agents.items():
+        for b in bundles:
+            meta = {"intersection": b.intersection, "direction": b.direction, "approach": b.approach}
+            for label, (twin, movement, approach) in routes.items():
+                problem = route_problem(meta, movement, approach, twin)
+                if problem is not None:
+                    raise UserError(f"agent {name}: bundle {b.path} {problem} (route {label}): give --agent "
+                                    f"{name}=<bundles of that route> or another --route")
 
 
 def check_world_seed(seed: int, agents: Mapping[str, list[AgentBundle]]) -> None:
