@@ -269,3 +269,35 @@ def test_a_tapped_or_live_world_run_is_refused_under_netns(tmp_path) -> None:
         with pytest.raises(UserError, match=word):
             run_scenario(scn, tmp_path / "run", progress=False, **kwargs)
         assert not (tmp_path / "run").exists()
+
+
+def test_the_netns_bench_table_puts_each_mode_beside_the_other() -> None:
+    from testbed.nodes.bench_netns import format_netns_table
+
+    netns = {"wifi": "wifi-5ghz", "mmwave": "mmwave-60ghz",
+             "cp": [{"objects": 1, "latency_p50_ms": 6.7, "latency_p99_ms": 8.2, "link_delay_p50_ms": 6.2,
+                     "added_p50_ms": 0.43, "direct_p50_ms": 0.68, "pdr": 0.96}],
+             "downloads": [{"ok": True, "reason": "", "bytes": 11_840_000, "ms": 145.6, "window_ms": 73.2,
+                            "x_window": 1.99, "expected_ms": 76.9},
+                           {"ok": False, "reason": "deadline", "bytes": 11_840_000, "ms": None, "window_ms": None,
+                            "x_window": None, "expected_ms": 76.9}]}
+    relays = {"cp": [{"objects": 1, "latency_p50_ms": 7.1, "latency_p99_ms": 11.7, "link_delay_p50_ms": 6.8,
+                      "added_p50_ms": 0.29, "direct_p50_ms": 0.35, "pdr_mean": 0.96}],
+              "downloads": [{"bytes": 11_840_000, "mean_ms": 280.8, "window_expected_ms": 71.7,
+                             "x_window_mean": 3.92, "expected_ms": 76.9}]}
+    lines = format_netns_table(netns, relays).splitlines()
+    cp = [ln.split() for ln in lines if ln.strip().split()[:1] in (["1"], ["relays"]) and "." in ln]
+    assert cp[0][:6] == ["1", "netns", "6.70", "8.20", "6.20", "0.50"]  # over link: 6.7 - 6.2
+    assert cp[1][:5] == ["relays", "7.10", "11.70", "6.80", "0.30"]
+    dl = [ln.split() for ln in lines if ln.split()[:1] in (["netns"], ["relays"]) and "11.84" in ln]
+    assert dl[0][2:5] == ["145.6", "73.2", "1.99"] and dl[2][2:5] == ["280.8", "71.7", "3.92"]
+    assert any("failed: deadline" in ln for ln in lines)
+
+
+def test_the_netns_bench_is_refused_in_one_line_without_root(monkeypatch, capsys) -> None:
+    from testbed.cli import main
+
+    monkeypatch.setattr("os.geteuid", lambda: 1000)
+    assert main(["node", "bench", "--isolation", "netns"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "need root" in err[0]
