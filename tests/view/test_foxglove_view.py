@@ -312,3 +312,29 @@ def test_views_leave_no_thread_behind() -> None:
         view.close()
         assert view.port_freed and not _port_open(view.port)
     assert threads() <= baseline, "a closed view left a thread running"
+
+
+def test_a_client_that_joins_late_gets_the_map() -> None:
+    """The map goes out when it changes hands, not only at the start: a client subscribing mid-run has it
+    with the next record (long before the 10 s re-send)."""
+    view = FoxgloveView(_layout(), port=0)
+    view.truth(0.0, RSU, [])  # the map's first send, to nobody
+
+    async def scenario():
+        client = await Client.connect(view.url)
+        try:
+            await client.wait_channels(["/map", "/tf"])
+            await client.subscribe(["/map", "/tf"])
+            assert await asyncio.to_thread(view.wait_subscribed, ["/map", "/tf"], 5.0)
+            view.truth(0.1, RSU, [])
+            return await _collect(client, {"/map": 1, "/tf": 1})
+        finally:
+            await client.close()
+
+    try:
+        got = asyncio.run(scenario())
+    finally:
+        view.close()
+    assert [e.id for e in got["/map"][0].entities] == [f"map/{RSU}"]
+    (tf,) = got["/tf"][0].transforms
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("world", f"map-{RSU}")
