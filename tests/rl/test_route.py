@@ -111,3 +111,35 @@ def test_a_bundle_records_the_route_it_was_trained_for(tmp_path):
     m = load_bundle(tmp_path / "a").manifest
     assert (m["approach"], m["route"]) == ("E2C", "E2C-right")
     assert route_problem(m, "right", "S2C", "intersection-1") is not None
+
+
+def _dataset(tmp_path: Path, direction: str = "right") -> Path:
+    import numpy as np
+
+    from testbed.rl.dataset import Dataset
+
+    rng = np.random.default_rng(0)
+    n = 20
+    obs = rng.normal(size=(n, 36)).astype(np.float32)
+    path = tmp_path / "d.npz"
+    Dataset(observations=obs, actions=rng.normal(size=(n, 3)).astype(np.float32),
+            rewards=np.zeros(n, np.float32), next_observations=obs, terminals=np.zeros(n, np.float32),
+            timeouts=(np.arange(n) % 10 == 9).astype(np.float32), episode=np.repeat(np.arange(2), 10),
+            t=np.tile(np.arange(10) * 0.1, 2), lateral_offset=np.zeros(n, np.float32),
+            reward_terms=np.zeros((n, 3), np.float32),
+            meta={"intersection": "intersection-1", "direction": direction, "conditions": {},
+                  "traffic_side": "left"}).save(path)
+    return path
+
+
+@pytest.mark.parametrize("extra, says", [(["--route", "S2C-left"], "is a left route; "),
+                                         (["--route", "Q-right"], "allowed: E2C-straight"),
+                                         (["--intersection", "2"], "was built at intersection-1"),
+                                         (["--episodes", "0"], "episodes must be >= 1")])
+def test_train_refuses_a_bad_route_twin_or_value_before_any_folder(tmp_path, capsys, extra, says):
+    """Before, ``agents train`` made its runs folder first; a bad ``--episodes`` was refused after it."""
+    runs = tmp_path / "runs"
+    assert main(["agents", "train", str(_dataset(tmp_path)), "--out", str(tmp_path / "agent"), "--runs", str(runs),
+                 "--seeds", "1", *extra]) != 0
+    assert says in capsys.readouterr().err
+    assert not runs.exists()
