@@ -224,23 +224,26 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
     return result
 
 
-def run_relay_side(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3) -> dict[str, Any]:
-    """The socket-relay figures of the same cases (``ldt node bench`` with security off, 1 CAV, the TCP
-    download ``repeat`` times one at a time), in a process of its own."""
-    argv = [sys.executable, "-m", "testbed.cli", "node", "bench", "--cavs", "1", "--objects",
-            ",".join(str(k) for k in object_counts), "--seconds", str(seconds),
-            "--downloads", ",".join(["1"] * max(1, repeat)), "--transports", "tcp", "--security", "off",
-            "--warm-probe-hz", "0", "--json"]
-    out = subprocess.run(argv, capture_output=True, text=True, timeout=900)
+def run_relay_side(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3,
+                   mmwave: str = "mmwave-60ghz") -> dict[str, Any]:
+    """The socket-relay figures of the same cases (``bench.run_bench`` with security off, 1 CAV, the TCP
+    download ``repeat`` times one at a time, over the same ``mmwave`` profile), in a process of its own."""
+    code = ("import json, sys; from testbed.nodes.bench import run_bench; "
+            "a = json.loads(sys.argv[1]); print(json.dumps(run_bench(**a)))")
+    kwargs = {"cav_counts": [1], "object_counts": list(object_counts), "seconds": seconds,
+              "download_counts": [1] * max(1, repeat), "transports": ["tcp"], "mmwave": mmwave,
+              "warm_probe_hz": None, "security": ["off"]}
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True, text=True,
+                         timeout=900)
     if out.returncode != 0:
-        raise RuntimeError(f"ldt node bench (socket relays) failed: {out.stderr[-1000:]}")
-    data = json.loads(out.stdout)
+        raise RuntimeError(f"the socket-relay bench failed: {out.stderr[-1000:]}")
+    data = json.loads(out.stdout.strip().splitlines()[-1])
     return {"cp": data["cp"], "downloads": [r for r in data["downloads"] if r["transport"] == "tcp"]}
 
 
 def cmd_bench_netns(args) -> int:
     """``ldt node bench --isolation netns``: the netns figures, the socket relays' beside them (``--objects``,
-    ``--seconds``; the download 3 times each way)."""
+    ``--seconds``, ``--mmwave``: the download's link profile; the download 3 times each way)."""
     from testbed.nodes.commands import _counts
 
     if not 0.5 <= args.seconds <= 120:
@@ -253,10 +256,11 @@ def cmd_bench_netns(args) -> int:
         raise UserError(why)
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
     say("socket relays first (ldt node bench, security off, in a process of its own) ...")
-    relays = run_relay_side(objects, args.seconds, repeat=REPEAT)
+    mmwave = getattr(args, "mmwave", None) or "mmwave-60ghz"
+    relays = run_relay_side(objects, args.seconds, repeat=REPEAT, mmwave=mmwave)
     say("then the same in network namespaces ...")
-    netns_r = run_netns_bench(objects, args.seconds, repeat=REPEAT, chunk_kib=args.chunk_kib, depth=args.depth,
-                              echo=say)
+    netns_r = run_netns_bench(objects, args.seconds, repeat=REPEAT, mmwave=mmwave, chunk_kib=args.chunk_kib,
+                              depth=args.depth, echo=say)
     if args.json:
         print(json.dumps({"netns": netns_r, "relays": relays}, indent=1, default=str))
     else:

@@ -83,6 +83,8 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
     node.add_argument("--isolation", choices=("relays", "netns"), default="relays",
                       help="bench: netns (root) measures CP and the download over TUN links between network "
                       "namespaces, kernel UDP/TCP meeting the link, beside the socket relays' figures (default relays)")
+    node.add_argument("--mmwave", metavar="PROFILE",
+                      help="bench --isolation netns: the download link's profile, name or path (default mmwave-60ghz)")
     node.set_defaults(handler=cmd_node, extra="run")
 
 
