@@ -27,16 +27,21 @@ def _ll(dx: float, dy: float) -> tuple[float, float]:
     return LAT0 + dy / 111320.0, LON0 + dx / (111320.0 * math.cos(math.radians(LAT0)))
 
 
-def write_osm_junction(path: Path, driving_side: str | None = "left", country: str | None = None) -> Path:
-    """A four-arm signalised junction as OSM XML: arms of 120 m, the signal on the junction node, a zebra
-    crossing node 8 m out on the south arm, sidewalks on every road, and the east road split 60 m out
-    where its speed limit goes from 30 to 50 km/h."""
+def write_osm_junction(path: Path, driving_side: str | None = "left", country: str | None = None,
+                       stop_line_signals: bool = False) -> Path:
+    """A four-arm signalised junction as OSM XML: arms of 120 m, the signal on the junction node (or, as
+    OSM often maps it, on each arm's stop line 12 m out), a zebra crossing node 8 m out on the south
+    arm, sidewalks on every road, and the east road split 60 m out where its speed limit goes from 30
+    to 50 km/h."""
     nodes = {1: (0, 0), 2: (0, -120), 3: (120, 0), 4: (0, 120), 5: (-120, 0), 6: (0, -8), 7: (0, -60),
-             8: (60, 0), 9: (0, 60), 10: (-60, 0)}
-    node_tags = {1: {"highway": "traffic_signals"}, 6: {"highway": "crossing", "crossing": "zebra"}}
-    ways = {101: ([2, 7, 6, 1], "Minami-dori", "secondary", "40"), 102: ([1, 8], "Higashi-dori", "residential", "30"),
-            105: ([8, 3], "Higashi-dori", "residential", "50"), 103: ([1, 9, 4], "Kita-dori", "secondary", "40"),
-            104: ([5, 10, 1], "Nishi-dori", "residential", "30")}
+             8: (60, 0), 9: (0, 60), 10: (-60, 0), 21: (0, -12), 22: (12, 0), 23: (0, 12), 24: (-12, 0)}
+    signal = {"highway": "traffic_signals"}
+    node_tags = {6: {"highway": "crossing", "crossing": "zebra"}}
+    node_tags.update({n: signal for n in (21, 22, 23, 24)} if stop_line_signals else {1: signal})
+    ways = {101: ([2, 7, 21, 6, 1], "Minami-dori", "secondary", "40"),
+            102: ([1, 22, 8], "Higashi-dori", "residential", "30"),
+            105: ([8, 3], "Higashi-dori", "residential", "50"), 103: ([1, 23, 9, 4], "Kita-dori", "secondary", "40"),
+            104: ([5, 10, 24, 1], "Nishi-dori", "residential", "30")}
     out = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6" generator="ldt-testbed tests">']
     for n, (x, y) in nodes.items():
         lat, lon = _ll(x, y)
@@ -225,6 +230,15 @@ def test_an_unknown_junction_lists_the_candidates_and_counts_for_a_missing_movem
         validate_against_network(spec, read_layout(net), "p.yaml")
     spec = replace(profile.traffic, counts=CountsSpec({("E2C", "right"): {"car": 10.0}}, path="c.yaml"))
     validate_against_network(spec, read_layout(net), "p.yaml")
+
+
+def test_signals_mapped_on_the_stop_lines_become_the_junctions_signal(tmp_path: Path) -> None:
+    """OSM often maps a signal on each approach's stop line, not on the junction node: netconvert's
+    --tls.guess-signals makes them one program of the junction."""
+    res = import_map(write_osm_junction(tmp_path / "s.osm", stop_line_signals=True), tmp_path / "s")
+    (signal,) = res.discovered["signals"]
+    assert signal["controls_centre"] and res.discovered["junction"]["type"] == "traffic_light"
+    assert len(res.discovered["movements"]) == 12
 
 
 def test_an_opendrive_map_imports_with_the_shipped_names(tmp_path: Path) -> None:
