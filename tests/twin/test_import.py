@@ -224,6 +224,8 @@ def test_an_unknown_junction_lists_the_candidates_and_counts_for_a_missing_movem
     assert choose_junction(candidates, None).id == "1"
     with pytest.raises(UserError, match=r"--junction 'nope' is not a junction .*candidates \(best first\): 1"):
         choose_junction(candidates, "nope")
+    with pytest.raises(UserError, match="the map has no junction with three or more road arms"):
+        choose_junction([], None)
     spec = replace(profile.traffic, counts=CountsSpec({("S2C", "right"): {"car": 10.0}, ("X2C", "left"): {"car": 5.0}},
                                                       path="c.yaml"))
     with pytest.raises(ProfileError, match=r"c.yaml.*X2C-left.*not an edge into the junction; allowed: E2C, N2C"):
