@@ -64,6 +64,9 @@ class Task:
     fn: Callable[..., Any]
     args: tuple[Any, ...] = ()
     num_cpus: float = 1.0
+    stream: bool = False
+    """``fn`` is a generator: each value it yields is a result of its own (``on_result`` per value). Ray
+    streams them back as they come (a Ray generator task); a local pool hands them over at the task's end."""
 
 
 OnResult = Callable[[Task, Any], None]
@@ -125,12 +128,12 @@ class LocalExecutor(Executor):
                     on_start(t)
                 try:
                     value = t.fn(*t.args)
+                    for v in (value if t.stream else (value,)):
+                        on_result(t, v)
                 except Exception as exc:  # noqa: BLE001 - the caller's on_error decides
                     if on_error is None:
                         raise
                     on_error(t, exc)
-                else:
-                    on_result(t, value)
                 if tick is not None:
                     tick()
             return
@@ -143,14 +146,17 @@ class LocalExecutor(Executor):
         stop_signals = StopSignals(signal.SIGTERM).install()  # `kill` stops the tasks as Ctrl-C does
         futures: dict[cf.Future, Task] = {}
         try:
-            futures = {pool.submit(t.fn, *t.args): t for t in tasks}
+            futures = {(pool.submit(_drain, t.fn, t.args) if t.stream else pool.submit(t.fn, *t.args)): t
+                       for t in tasks}
             pending = set(futures)
             while pending:
                 finished, pending = cf.wait(pending, timeout=self.poll_s, return_when=cf.FIRST_COMPLETED)
                 for f in finished:
                     exc = f.exception()
                     if exc is None:
-                        on_result(futures[f], f.result())
+                        t = futures[f]
+                        for v in (f.result() if t.stream else (f.result(),)):
+                            on_result(t, v)
                     elif on_error is not None and isinstance(exc, Exception):
                         on_error(futures[f], exc)
                     else:
@@ -180,6 +186,11 @@ class LocalExecutor(Executor):
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _drain(fn: Callable[..., Any], args: tuple[Any, ...]) -> list[Any]:
+    """A stream task in a local worker process: its values as one list (a generator cannot travel back)."""
+    return list(fn(*args))
+
+
 def require_ray(command: str = "--executor ray") -> Any:
     """The ``ray`` module, or :class:`MissingExtra`: one line naming the extra to install."""
     try:
@@ -198,6 +209,15 @@ def _call(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
     import ray
 
     return fn(*(ray.get(a) if isinstance(a, ray.ObjectRef) else a for a in args))
+
+
+def _call_stream(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
+    """``_call`` for a stream task: a generator, so Ray runs it as a generator task, each value sent on yield."""
+    import ray
+
+    # a plain loop, not ``yield from``: Ray drives this generator with send(), which a mere iterator lacks
+    for value in fn(*(ray.get(a) if isinstance(a, ray.ObjectRef) else a for a in args)):
+        yield value
 
 
 class RayExecutor(Executor):
@@ -267,9 +287,10 @@ class RayExecutor(Executor):
             # Ray would queue it for ever, waiting for a node that large
             raise UserError(f"task {big.key} needs {big.num_cpus:g} CPUs; the largest node of the Ray cluster has "
                             f"{most:g} (give a smaller --cpus-per-test, or a cluster with larger nodes)")
-        remote = ray.remote(_call)
-        refs = {remote.options(num_cpus=t.num_cpus, max_retries=self.max_retries, retry_exceptions=False,
-                               name=t.key).remote(t.fn, t.args): t for t in tasks}
+        plain, stream = ray.remote(_call), ray.remote(_call_stream)
+        refs = {(stream if t.stream else plain).options(num_cpus=t.num_cpus, max_retries=self.max_retries,
+                                                        retry_exceptions=False, name=t.key).remote(t.fn, t.args): t
+                for t in tasks}
         stop_signals = StopSignals(signal.SIGTERM).install()
         try:
             while refs:
@@ -277,10 +298,20 @@ class RayExecutor(Executor):
                 if ready:  # and every other one done by now
                     ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=0)
                 for ref in ready:
-                    t = refs.pop(ref)
+                    t = refs[ref]
+                    if t.stream:  # a generator: its next value is there, or its end
+                        try:
+                            item = next(ref)
+                        except StopIteration:
+                            refs.pop(ref)
+                            continue
+                    else:
+                        refs.pop(ref)
+                        item = ref
                     try:
-                        value = ray.get(ref)
+                        value = ray.get(item)
                     except ray.exceptions.RayError as exc:
+                        refs.pop(ref, None)
                         err = _cause(ray, exc, t, self.max_retries)
                         if on_error is None or not isinstance(err, Exception):
                             raise err from None

@@ -35,8 +35,9 @@ whose run failed is logged in ``OUT/cells/<cell>.failed.jsonl`` and run again by
 Where the tests run (``testbed.executors``): here (the default: ``--workers`` processes or threads), or
 on Ray (``--executor ray [--address ADDR]``): one Ray task per fast cell (1 CPU) or per networked test
 (``cpus_per_test``, default ``NETWORKED_TEST_CPUS``: the cores of its processes). A Ray task may run on
-another host, so it works in a scratch folder of its own and returns its rows (and, for a networked
-test, its run folder, unless ``--storage`` names a folder every host shares); this process writes them
+another host, so it works in a scratch folder of its own and returns its rows (a cell's stream back
+test by test; a networked test's comes with its run folder, unless ``--storage`` names a folder every
+host shares); this process writes them
 into the same ``cells/*.jsonl``, keyed by (agent, training seed, run), so a matrix started with one
 executor is finished with the other and a task run twice (a retried one) counts once.
 """
@@ -50,7 +51,7 @@ import shutil
 import signal
 import tempfile
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -350,7 +351,13 @@ def _cancelled() -> bool:
 
 
 def run_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: bool = True) -> int:
-    """One (route, density) cell in this process: every agent x run not yet in the cell's file.
+    """One (route, density) cell in this process (``iter_cell``); returns the tests it ran."""
+    return sum(1 for _ in iter_cell(route, density, spec_dict, out_dir, init))
+
+
+def iter_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: bool = True) -> Iterator[dict]:
+    """One (route, density) cell in this process: every agent x run not yet in the cell's file, each row
+    yielded once it is on disk.
 
     Stops between tests once the parent's cancel event is set (Ctrl-C): SUMO is closed and its
     temporary folder removed on the way out, the finished rows are on disk. ``init``: set this
@@ -375,12 +382,11 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: bool
             if (a, s if b is not None else CONVENTIONAL_SEED, k) not in done]
     starts_path = Path(out_dir) / "cells" / f"{_cell_name(route, density)}.starts.json"
     if not todo and starts_path.is_file():
-        return 0
+        return
     intersection, _direction = ROUTES[route]
     if path.is_file() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
         with open(path, "a", encoding="utf-8") as fh:  # a row cut by an interrupt: start on a new line
             fh.write("\n")
-    n = 0
     traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
     with LocalDrivingEnv(spec.twin(route), route=spec.route_of(route), density=density, seed=spec.seed,
                          **traffic) as env, \
@@ -417,14 +423,14 @@ def run_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: bool
             fh.write(json.dumps(row, default=float) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
-            n += 1
-    return n
+            yield row
 
 
-def remote_cell(route: int, density: str, spec_dict: dict, seed: dict[str, str | None]) -> dict[str, Any]:
-    """A fast cell as a Ray task, on any host: ``run_cell`` in a scratch folder of its own, seeded with the
+def remote_cell(route: int, density: str, spec_dict: dict, seed: dict[str, str | None]) -> Iterator[dict[str, Any]]:
+    """A fast cell as a Ray task, on any host: ``iter_cell`` in a scratch folder of its own, seeded with the
     driver's rows and starts of the cell (``_cell_seed``: only the missing tests run, from the same starts);
-    returns the rows it added and the starts. Ray's cancel (a KeyboardInterrupt here) ends it after SUMO
+    yields each new row with the cell's starts as it is measured (a Ray generator task streams them back),
+    and the starts once more at the end. Ray's cancel (a KeyboardInterrupt here) ends it after SUMO
     closed; the scratch folder goes either way. The folder's name holds this worker's process id."""
     name = _cell_name(route, density)
     with tempfile.TemporaryDirectory(prefix=f"ldt-task-{os.getpid()}-") as tmp:
@@ -434,18 +440,10 @@ def remote_cell(route: int, density: str, spec_dict: dict, seed: dict[str, str |
             (cells / f"{name}.jsonl").write_text(seed["rows"], encoding="utf-8")
         if seed.get("starts"):
             (cells / f"{name}.starts.json").write_text(seed["starts"], encoding="utf-8")
-        before = _done(cells / f"{name}.jsonl")
-        run_cell(route, density, spec_dict, tmp, init=False)
-        rows = []
-        for line in (cells / f"{name}.jsonl").read_text(encoding="utf-8").splitlines():
-            try:
-                row = json.loads(line)
-            except ValueError:
-                continue
-            if _row_key(row) not in before:
-                rows.append(row)
         starts = cells / f"{name}.starts.json"
-        return {"rows": rows, "starts": starts.read_text(encoding="utf-8") if starts.is_file() else None}
+        for row in iter_cell(route, density, spec_dict, tmp, init=False):
+            yield {"rows": [row], "starts": starts.read_text(encoding="utf-8") if starts.is_file() else None}
+        yield {"rows": [], "starts": starts.read_text(encoding="utf-8") if starts.is_file() else None}
 
 
 def _cell_seed(out: Path, route: int, density: str) -> dict[str, str | None]:
@@ -603,7 +601,7 @@ def _run_fast(spec: MatrixSpec, out: Path, workers: int, update, kind: str = "lo
     with make_executor(kind, workers, address, pool="process", initializer=_init_fast_worker, initargs=(cancel,),
                        abort=cancel.set) as ex:
         if ex.remote:
-            tasks = [Task(_cell_name(r, d), remote_cell, (r, d, spec.to_dict(), _cell_seed(out, r, d)))
+            tasks = [Task(_cell_name(r, d), remote_cell, (r, d, spec.to_dict(), _cell_seed(out, r, d)), stream=True)
                      for r, d in spec.cells]
             ex.run(tasks, lambda t, v: _land_cell(out, t.args[0], t.args[1], v), tick)
         else:
