@@ -30,7 +30,8 @@ _TWIN = (("libsumo", "libsumo"), ("traci", "traci"), ("sumolib", "sumolib"), ("s
          ("numba", "numba"))
 _AGENTS = _TWIN + (("torch", "torch"), ("safetensors", "safetensors"), ("cryptography", "cryptography"))
 _RUN = _AGENTS + (("zenoh", "eclipse-zenoh"), ("tuf", "tuf"), ("rosbags", "rosbags"), ("asn1tools", "asn1tools"),
-                  ("xxhash", "xxhash"), ("foxglove", "foxglove-sdk"))
+                  ("xxhash", "xxhash"), ("mcap", "mcap"), ("mcap_ros2", "mcap-ros2-support"),
+                  ("foxglove", "foxglove-sdk"))
 
 #: extra -> ((module, distribution), ...): what a command of that extra needs importable
 EXTRAS: dict[str, tuple[tuple[str, str], ...]] = {
