@@ -499,7 +499,8 @@ def cmd_show(args: argparse.Namespace) -> int:
         print(json.dumps({"verified": True, "tree_sha256": agent.tree_sha256, "signature": signature, "manifest": m},
                          indent=2))
         return 0
-    info = {k: m[k] for k in ("intersection", "direction", "conditions", "lambda", "lambda_form", "seed",
+    info = {k: m[k] for k in ("intersection", "direction", "approach", "route", "conditions", "lambda", "lambda_form",
+                              "seed",
                               "training_steps",
                               "dataset_sha256") if k in m}
     # bundles made before the config named its engine were trained by the fast one
