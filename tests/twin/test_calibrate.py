@@ -55,7 +55,9 @@ def _log() -> pd.DataFrame:
     edge["t"], edge["frame"], edge["track_id"], edge["category"] = frames["t"].to_numpy(), [0, 599], [900, 901], \
         "pedestrian"
     edge["x"], edge["y"] = [-40.0, -40.0], [-40.0, 40.0]
-    return pd.concat([df, edge], ignore_index=True).sort_values(["t", "track_id"]).reset_index(drop=True)
+    df = pd.concat([df, edge], ignore_index=True)
+    df["t"] = df["frame"] / 10.0  # one time per frame, as a log has it
+    return df.sort_values(["frame", "track_id"]).reset_index(drop=True)
 
 
 def test_routesampler_is_sumos_own():
@@ -109,3 +111,23 @@ def test_density_table_puts_each_class_beside_the_logs():
     rows = density_table({"car": 2.0, "bicycle": 0.0, "pedestrian": 1.0}, {"car": 1.0, "bicycle": 0.0})
     assert rows == [{"class": "car", "log": 2.0, "recorded": 1.0, "ratio": 0.5},
                     {"class": "pedestrian", "log": 1.0, "recorded": None, "ratio": None}]
+
+
+def test_the_command_writes_the_counts_and_routes_and_refuses_a_bad_out_first(tmp_path, capsys):
+    import json
+
+    from testbed.cli import main
+    from testbed.twin.schema import write_log
+
+    log = tmp_path / "log.parquet"
+    write_log(_log(), log)
+    assert main(["twin", "calibrate", str(tmp_path / "missing.parquet"), "--intersection", "1",
+                 "--out", str(tmp_path / "demand.txt")]) != 0
+    assert "a demand file ends in .yaml" in capsys.readouterr().err  # before the (missing) log is read
+    out = tmp_path / "demand.yaml"
+    assert main(["twin", "calibrate", str(log), "--intersection", "1", "--out", str(out), "--no-check",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["summary"]["matched"] == 6 and res["densities"] == []
+    assert load_counts(out).movements[("W2C", "straight")]["car"] == pytest.approx(120.0, rel=1e-3)
+    assert (tmp_path / "demand.rou.xml").read_text().count("<vehicle ") == 6
