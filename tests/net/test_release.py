@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import socket
 import struct
+import threading
 import time
 
 import pytest
@@ -330,3 +331,55 @@ def test_a_tcp_target_that_stops_reading_gets_the_stream_intact_and_in_order(tmp
     assert received == b"".join(records)
     up = log[(log.direction == "up") & (log.fate == "delivered")]
     assert up["bytes"].sum() == len(received)
+
+
+@needs_compiled
+def test_an_outage_takes_back_what_the_release_thread_holds(tmp_path, no_leaks):
+    """Records 0.5 ms apart through a 20 ms link, then the link goes down for 0.2 s: within a
+    collection the pipe takes back the ~40 records the release thread held, none reaches the target
+    while the link is down, and all arrive, in order, after it."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    arrivals: list[tuple[int, bytes]] = []
+    with LinkRelay(make_profile(delay={"base_ms": 20.0}), tcp=[(LOCAL, server.getsockname())],
+                   realtime=RealtimeConfig(release="compiled-tcp")) as relay:
+        client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
+        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        server.settimeout(5)
+        conn, _ = server.accept()
+        conn.settimeout(5)
+        enable_rx_stamps(conn)
+
+        def read() -> None:  # the kernel's stamp of each read's newest segment: when it reached the target
+            while True:
+                data, anc, _flags, _addr = conn.recvmsg(1 << 16, ANCILLARY_BYTES)
+                if not data:
+                    return
+                arrivals.append((parse_ancillary(anc, time.time_ns())[0], data))
+
+        reader = threading.Thread(target=read)
+        reader.start()
+        records = [struct.pack("<I", i) + bytes(96) for i in range(200)]
+        for record in records[:100]:
+            client.sendall(record)
+            time.sleep(0.0005)
+        relay.link.set_outage(True)
+        t_on = time.time_ns()
+        time.sleep(0.2)  # deliberate: the stimulus, a 200 ms outage with records in the thread
+        t_off = time.time_ns()
+        relay.link.set_outage(False)
+        for record in records[100:]:
+            client.sendall(record)
+        client.shutdown(socket.SHUT_WR)
+        reader.join(10)
+        conn.close()
+        client.close()
+        info = relay.counters()["timing"]
+    server.close()
+    assert b"".join(c for _, c in arrivals) == b"".join(records)
+    assert any(t < t_on for t, _ in arrivals) and any(t > t_off for t, _ in arrivals)
+    # the grace: one collection (2 ms) for the pipe to see the outage, and this thread's own lateness
+    grace = 10_000_000
+    assert not [n for t, n in arrivals if t_on + grace < t < t_off], "records reached the target during the outage"
+    assert info["release_thread"]["sent"] >= 1
