@@ -150,6 +150,15 @@ def test_inline_tasks_report_errors_or_raise_them():
         LocalExecutor(1, pool="inline").run([Task("b", int, ("x",))], lambda t, v: None)
 
 
+@pytest.mark.parametrize("pool", ["inline", "thread"])
+def test_each_value_of_a_stream_task_is_a_result(pool):
+    """A stream task (a fast cell on Ray yields its rows one by one) gives one result per value here too."""
+    got = []
+    LocalExecutor(2, pool=pool).run([Task("s", range, (3,), stream=True), Task("p", int, ("7",))],
+                                    lambda t, v: got.append((t.key, v)))
+    assert sorted(got) == [("p", 7), ("s", 0), ("s", 1), ("s", 2)]
+
+
 def test_ray_options_are_checked_before_anything_is_written(tmp_path):
     spec = E.MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=1, mode="fast")
     for kw, what in ((dict(executor="ray", workers=2), "--workers applies to the local executor"),
