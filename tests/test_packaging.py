@@ -168,6 +168,10 @@ def test_a_short_run_from_another_folder(venv: Path, elsewhere: Path) -> None:
     assert r.returncode == 0, f"stdout:\n{r.stdout[-3000:]}\nstderr:\n{r.stderr[-3000:]}"
     meta = json.loads((out / "run.json").read_text(encoding="utf-8"))
     assert meta.get("status") == "completed", meta.get("status")
+    # and its verdict, from the installed package's requirement tables (not the repository's)
+    r = _run(venv, elsewhere, "ldt", "kpi", "check", str(out))
+    assert r.returncode in (0, 1, 3), f"stdout:\n{r.stdout[-3000:]}\nstderr:\n{r.stderr[-3000:]}"
+    assert re.search(r"\d+ pass, \d+ fail", r.stdout) and not re.search(r"\b0 pass, 0 fail", r.stdout), r.stdout
 
 
 def test_the_core_install_runs_links_kpi_and_reports(venv: Path, elsewhere: Path) -> None:
