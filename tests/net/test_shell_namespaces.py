@@ -100,3 +100,16 @@ def test_a_tun_pair_carries_every_byte_through_the_link_and_nothing_around_it(tm
     time.sleep(0.05)
     assert namespaces_alive(inodes) == {}
     assert not [n for _, n in socket.if_nameindex() if n in ("wifi", "cav-wifi", "br0")]
+
+
+def test_missing_tools_or_root_are_said_in_one_line(monkeypatch) -> None:
+    import shutil
+
+    monkeypatch.setattr("os.geteuid", lambda: 0)
+    monkeypatch.setattr("os.path.exists", lambda p: True)
+    real = shutil.which
+    monkeypatch.setattr(shutil, "which", lambda t: None if t == "setpriv" else real(t) or "/usr/bin/" + t)
+    assert missing_privileges() == "starting processes in network namespaces needs setpriv (util-linux), not found"
+    monkeypatch.setattr("os.geteuid", lambda: 1000)
+    why = missing_privileges()
+    assert "need root" in why and "\n" not in why

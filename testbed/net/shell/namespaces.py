@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import ipaddress
 import os
+import shutil
 import socket
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -43,6 +44,9 @@ def missing_privileges() -> str | None:
                 "(the default isolation), which need none")
     if not os.path.exists("/dev/net/tun"):
         return "network namespaces with emulated links need /dev/net/tun (modprobe tun), which this host lacks"
+    missing = [tool for tool in ("nsenter", "setpriv") if shutil.which(tool) is None]
+    if missing:
+        return f"starting processes in network namespaces needs {' and '.join(missing)} (util-linux), not found"
     return None
 
 
