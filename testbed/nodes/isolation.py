@@ -88,8 +88,15 @@ def _port(ep: str) -> int:
     return int(m["port"])
 
 
-def _device(name: str, fallback: str) -> str:
-    return name if len(name) <= 15 else fallback
+#: a role's short name, where ``<owner>-<role>`` is longer than a device name may be
+_SHORT = {"wifi": "wifi", "mmwave": "mmw", "cellular": "cell", "backhaul": "bh"}
+
+
+def _device(owner: str | None, role: str, fallback: str) -> str:
+    """``role`` alone (``owner`` None), else ``<owner>-<role>``, else ``<owner>-<short role>``, else
+    ``fallback``: the first that fits IFNAMSIZ."""
+    names = [role] if owner is None else [f"{owner}-{role}", f"{owner}-{_SHORT.get(role, role)}"]
+    return next((n for n in names if len(n) <= 15), fallback)
 
 
 def isolate_plan(plan: Plan) -> Plan:
@@ -118,8 +125,8 @@ def isolate_plan(plan: Plan) -> Plan:
             inside_ns = process_of[owner]
             outside_ns = "cloud" if role == "cellular" else plan.cavs[owner].rsu
         shared = role != "backhaul" and len(plan.cav_processes[inside_ns]) > 1
-        inside_dev = _device(f"{owner}-{role}" if shared else role, f"l{k}i")
-        outside_dev = _device(f"{owner}-{role}", f"l{k}o")
+        inside_dev = _device(owner if shared else None, role, f"l{k}i")
+        outside_dev = _device(owner, role, f"l{k}o")
         tun = TunPlan(inside_ns=inside_ns, outside_ns=outside_ns, inside_dev=inside_dev, outside_dev=outside_dev,
                       inside_addr=str(block.network_address + 2), outside_addr=str(block.network_address + 1))
         links.append(dataclasses.replace(lk, tun=tun))

@@ -88,6 +88,11 @@ def test_cavs_sharing_a_process_get_their_own_devices(tmp_path) -> None:
     assert len(set(devs)) == len(devs)
     assert ("cavs-1", "cav-2-mmwave") in devs
     assert all(len(d) <= 15 for _, d in devs)
+    # a longer CAV id: the role's short name, then a numbered name, never over IFNAMSIZ
+    long = isolation.isolate_plan(_plan(tmp_path / "b", cavs=(dataclasses.replace(scn.cavs[0], id="cav-1-1"),)))
+    assert long.link("cav-1-1.cellular").tun.outside_dev == "cav-1-1-cell"
+    longer = isolation.isolate_plan(_plan(tmp_path / "c", cavs=(dataclasses.replace(scn.cavs[0], id="a" * 14),)))
+    assert longer.link(f"{'a' * 14}.wifi").tun.outside_dev == "l1o"  # link 0 is the backhaul
 
 
 def test_the_scenario_says_which_isolation_and_refuses_others() -> None:
