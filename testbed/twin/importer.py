@@ -71,7 +71,7 @@ COUNTS_FILE = "demand.yaml"
 COMPASS8 = ("E", "NE", "N", "NW", "W", "SW", "S", "SE")
 
 
-class ImportError_(UserError):  # noqa: N801 - ImportError is a builtin
+class MapImportError(UserError):
     """A map could not be imported: unknown format, netconvert failed, no junction, a bad option."""
 
 
@@ -87,7 +87,7 @@ def map_format(path: str | Path) -> str:
         return "xodr"
     if name.endswith(".net.xml"):
         return "net"
-    raise ImportError_(f"{str(path)!r}: not a map this imports; allowed: .osm / .osm.xml (OpenStreetMap), "
+    raise MapImportError(f"{str(path)!r}: not a map this imports; allowed: .osm / .osm.xml (OpenStreetMap), "
                        f".xodr (OpenDRIVE), .net.xml (SUMO)")
 
 
@@ -126,7 +126,7 @@ def map_traffic_side(path: str | Path, fmt: str | None = None) -> tuple[str | No
             return side, f"the map's country {country}"
         return None, "no driving_side or country tag"
     except ET.ParseError as exc:
-        raise ImportError_(f"{str(path)!r}: not readable XML ({exc})") from None
+        raise MapImportError(f"{str(path)!r}: not readable XML ({exc})") from None
 
 
 def decide_traffic_side(override: str | None, map_side: str | None, map_from: str) -> tuple[str, str]:
@@ -173,10 +173,10 @@ def _netconvert(args: Sequence[str], what: str) -> None:
         result = subprocess.run(["netconvert", "--no-warnings", "true", *args], capture_output=True, text=True,
                                 check=False)
     except FileNotFoundError:
-        raise ImportError_("netconvert is not on PATH (install eclipse-sumo)") from None
+        raise MapImportError("netconvert is not on PATH (install eclipse-sumo)") from None
     if result.returncode != 0:
         detail = (result.stderr or result.stdout).strip().splitlines()[-4:]
-        raise ImportError_(f"netconvert failed on {what}: " + " | ".join(detail))
+        raise MapImportError(f"netconvert failed on {what}: " + " | ".join(detail))
 
 
 # ------------------------------------------------------------------------------------ the junction
@@ -238,14 +238,14 @@ def junction_candidates(net_path: str | Path) -> list[Candidate]:
 
 def choose_junction(candidates: list[Candidate], junction: str | None) -> Candidate:
     if not candidates:
-        raise ImportError_("the map has no junction with three or more road arms to centre the twin on")
+        raise MapImportError("the map has no junction with three or more road arms to centre the twin on")
     if junction is None:
         return candidates[0]
     for c in candidates:
         if c.id == junction:
             return c
     listed = ", ".join(c.id for c in candidates[:10])
-    raise ImportError_(f"--junction {junction!r} is not a junction with three or more road arms; candidates "
+    raise MapImportError(f"--junction {junction!r} is not a junction with three or more road arms; candidates "
                        f"(best first): {listed}")
 
 
@@ -300,12 +300,10 @@ def _sector(dx: float, dy: float, names: tuple[str, ...]) -> str:
 
 
 def _edge_is_road(edge: ET.Element) -> bool:
+    """A plain edge that carries motor vehicles: by its lanes' ``allow`` where they say, else the edge's."""
     lanes = edge.findall("lane")
-    if edge.get("allow") and not lanes:
-        return _is_road_lane(edge)
-    if lanes:
-        return any(_is_road_lane(ln) for ln in lanes) if any(ln.get("allow") for ln in lanes) else \
-            _is_road_lane(edge)
+    if any(ln.get("allow") for ln in lanes):
+        return any(_is_road_lane(ln) for ln in lanes)
     return _is_road_lane(edge)
 
 
@@ -567,14 +565,14 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
     """Import ``map_path`` into the twin folder ``out`` (see the module docstring)."""
     src = Path(map_path).expanduser()
     if not src.is_file():
-        raise ImportError_(f"map {str(src)!r} does not exist")
+        raise MapImportError(f"map {str(src)!r} does not exist")
     fmt = map_format(src)
     if traffic_side is not None and traffic_side not in TRAFFIC_SIDES:
-        raise ImportError_(f"--traffic-side {traffic_side!r}: allowed: {', '.join(TRAFFIC_SIDES)}")
+        raise MapImportError(f"--traffic-side {traffic_side!r}: allowed: {', '.join(TRAFFIC_SIDES)}")
     if not 0 < sensor_range_m <= 1000:
-        raise ImportError_(f"--range {sensor_range_m!r}: allowed: > 0 and <= 1000 m")
+        raise MapImportError(f"--range {sensor_range_m!r}: allowed: > 0 and <= 1000 m")
     if not 0 < rsu_height_m <= 100:
-        raise ImportError_(f"--rsu-height {rsu_height_m!r}: allowed: > 0 and <= 100 m")
+        raise MapImportError(f"--rsu-height {rsu_height_m!r}: allowed: > 0 and <= 100 m")
     counts_src = Path(counts).expanduser() if counts is not None else None
     if counts_src is not None:
         from testbed.twin.traffic import load_counts
@@ -582,9 +580,9 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         load_counts(counts_src)  # a bad file is refused before netconvert runs
     folder = Path(out).expanduser()
     if folder.exists() and any(folder.iterdir()) and not force:
-        raise ImportError_(f"--out {str(folder)!r} exists and is not empty (pass --force to replace it)")
+        raise MapImportError(f"--out {str(folder)!r} exists and is not empty (pass --force to replace it)")
     if not folder.parent.is_dir():
-        raise ImportError_(f"--out {str(folder)!r}: folder {str(folder.parent)!r} does not exist")
+        raise MapImportError(f"--out {str(folder)!r}: folder {str(folder.parent)!r} does not exist")
     notes: list[str] = []
     side, side_from = decide_traffic_side(traffic_side, *map_traffic_side(src, fmt))
     if traffic_side is None and side_from.startswith("default"):
@@ -658,7 +656,7 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         profile = load_twin_profile(folder)
         validate_against_network(profile.traffic, read_layout(net), str(folder / TWIN_PROFILE))
     except UserError as exc:
-        raise ImportError_(f"{exc} (the twin folder {str(folder)!r} is written; fix the file and load it again, "
+        raise MapImportError(f"{exc} (the twin folder {str(folder)!r} is written; fix the file and load it again, "
                            f"or import again with --force)") from None
     return ImportResult(folder, chosen, candidates, side, side_from, discovered, net, notes)
 
