@@ -25,7 +25,9 @@ movement each track of the log made.
 4. **Densities, recorded against the log's** (``check``): SUMO drives the sampled routes on the
    twin's network for the log's span, and the mean number of objects per class within the twin's
    ``rsu.area_radius_m`` of the junction centre (the twin's density count) and the flow per movement
-   are put beside the log's own (``density_table``).
+   are put beside the log's own (``density_table``). That count is every object; the like-with-like
+   check (``recorded_densities``, ``--record MINUTES``) records a copy of the twin whose profile names
+   the written counts, RSU-perceived as the log is.
 """
 
 from __future__ import annotations
@@ -446,6 +448,51 @@ def density_table(log: dict[str, float], recorded: dict[str, float]) -> list[dic
         rows.append({"class": c, "log": a, "recorded": b,
                      "ratio": (b / a if (b is not None and a > 0) else None)})
     return rows
+
+
+def twin_with_counts(twin: str, counts: Path, work_dir: Path) -> Path:
+    """A copy of ``twin``'s folder (a shipped twin's, or a twin folder's) in ``work_dir`` whose profile names
+    ``counts`` as its ``traffic.demand``: the twin as the calibration would make it, the original untouched.
+    The network is not rebuilt (its cache key ignores the profile)."""
+    import shutil
+
+    import yaml
+
+    from testbed.twin.folder import TWIN_PROFILE, shipped_twin_folder
+
+    ref = Path(str(twin))
+    if ref.name == TWIN_PROFILE and ref.is_file():
+        src = ref.parent
+    elif str(twin).startswith("intersection-") and str(twin)[len("intersection-"):].isdigit():
+        src = shipped_twin_folder(int(str(twin)[len("intersection-"):]))
+    else:
+        raise CalibrationError(f"{twin}: recording with the calibrated counts needs a twin folder or a shipped "
+                               "twin (give --twin DIR)")
+    dst = work_dir / "twin"
+    shutil.copytree(src, dst, symlinks=False)
+    data = yaml.safe_load((dst / TWIN_PROFILE).read_text(encoding="utf-8"))
+    data.setdefault("traffic", {})["demand"] = str(Path(counts).resolve())
+    (dst / TWIN_PROFILE).write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    return dst
+
+
+def recorded_densities(twin: str, counts: Path, df: pd.DataFrame, minutes: float,
+                       seed: int = 0) -> list[dict[str, Any]]:
+    """The like-with-like check: the twin recorded (``testbed.twin.record``, RSU-perceived) for ``minutes``
+    with ``counts`` as its demand, its objects in the density area per class beside ``df``'s (the log,
+    perceived too). Density level ``middle``: a counts file's factor 1 unless it says otherwise."""
+    from testbed.twin.record import record
+    from testbed.twin.schema import load_log
+    from testbed.twin.traffic import load_twin_profile
+
+    with tempfile.TemporaryDirectory(prefix="ldt-calibrate-record-") as tmp:
+        folder = twin_with_counts(twin, counts, Path(tmp))
+        profile = load_twin_profile(folder)
+        rec = record(folder, density="middle", minutes=minutes, seed=seed, progress=False,
+                     out=Path(tmp) / "recorded.parquet")
+        centre = (-profile.rsu.x_m, -profile.rsu.y_m)
+        return density_table(log_densities(df, centre, profile.rsu.area_radius_m),
+                             log_densities(load_log(rec.path), centre, profile.rsu.area_radius_m))
 
 
 # --------------------------------------------------------------------------------- the whole step

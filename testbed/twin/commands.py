@@ -137,6 +137,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     cal.add_argument("--out", required=True, help="demand file to write (.yaml), e.g. DIR/demand.yaml")
     cal.add_argument("--seed", type=int, default=0, help="routeSampler's and SUMO's seed (default 0)")
     cal.add_argument("--no-check", action="store_true", help="skip the SUMO run that compares the densities")
+    cal.add_argument("--record", type=float, metavar="MINUTES",
+                     help="also record a copy of the twin with the written counts for MINUTES and put its "
+                     "perceived densities beside the log's (like with like; the twin itself is not changed)")
     cal.add_argument("--json", action="store_true")
     cal.set_defaults(handler=cmd_calibrate)
 
@@ -322,16 +325,24 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UserError(f"--out {args.out!r}: a demand file ends in .yaml")
     if not out.parent.is_dir():
         raise UserError(f"--out {str(out)!r}: folder {str(out.parent)!r} does not exist")
+    if args.record is not None and not 0 < args.record <= 600:
+        raise UserError(f"--record {args.record:g}: allowed: > 0 and <= 600 minutes")
     twin = args_twin(args)  # a bad --twin is refused before the log is read
     with tempfile.TemporaryDirectory(prefix="ldt-calibrate-") as tmp:
         cal = calibrate(args.file, twin, Path(tmp), seed=args.seed, check=not args.no_check)
         routes = out.with_suffix(".rou.xml")
         shutil.copyfile(cal.sampled.routes_path, routes)
     write_demand(cal, out, args.file)
+    recorded = []
+    if args.record is not None:
+        from testbed.twin.calibrate import recorded_densities
+        from testbed.twin.schema import load_log
+
+        recorded = recorded_densities(twin, out, load_log(args.file), args.record, seed=args.seed)
     summary = {**cal.summary(), "out": str(out), "routes": str(routes)}
     if args.json:
         print(json.dumps({"summary": summary, "demand": cal.demand, "flows": cal.flows,
-                          "densities": cal.densities}, default=str))
+                          "densities": cal.densities, "recorded": recorded}, default=str))
         return 0
     _print_summary(f"ldt twin calibrate: {args.file} onto {_twin_label(twin)}", summary)
     from rich.table import Table
@@ -353,6 +364,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             dens.add_row(r["class"], f"{r['log']:.3f}", "-" if r["recorded"] is None else f"{r['recorded']:.3f}",
                          "-" if r["ratio"] is None else f"{r['ratio']:.2f}")
         output_console().print(dens)
+    if recorded:
+        rec = Table(title=f"objects in the density area per frame: the log and the twin recorded with these counts "
+                    f"for {args.record:g} min (both RSU-perceived)")
+        for c in ("class", "log", "recorded", "recorded / log"):
+            rec.add_column(c, justify="left" if c == "class" else "right")
+        for r in recorded:
+            rec.add_row(r["class"], f"{r['log']:.3f}", f"{r['recorded']:.3f}",
+                        "-" if r["ratio"] is None else f"{r['ratio']:.2f}")
+        output_console().print(rec)
     return 0
 
 

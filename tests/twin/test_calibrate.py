@@ -131,3 +131,20 @@ def test_the_command_writes_the_counts_and_routes_and_refuses_a_bad_out_first(tm
     assert res["summary"]["matched"] == 6 and res["densities"] == []
     assert load_counts(out).movements[("W2C", "straight")]["car"] == pytest.approx(120.0, rel=1e-3)
     assert (tmp_path / "demand.rou.xml").read_text().count("<vehicle ") == 6
+
+
+def test_the_like_with_like_check_records_a_copy_of_the_twin_with_the_counts(tmp_path):
+    """``--record``: the twin recorded with the written counts is a copy whose profile names them; the
+    shipped twin itself is not touched (recording it is the slow part, left to the command)."""
+    from testbed.twin.calibrate import twin_with_counts
+    from testbed.twin.folder import shipped_twin_folder
+    from testbed.twin.traffic import load_twin_profile
+
+    counts = tmp_path / "demand.yaml"
+    counts.write_text("counts:\n  S2C-right: {car: 60}\n")
+    before = (shipped_twin_folder(1) / "twin.yaml").read_text()
+    copy = twin_with_counts("intersection-1", counts, tmp_path / "work")
+    p = load_twin_profile(copy)
+    assert p.name == "intersection-1" and p.traffic.counts.movements == {("S2C", "right"): {"car": 60.0}}
+    assert load_twin_profile("intersection-1").traffic.counts is None
+    assert (shipped_twin_folder(1) / "twin.yaml").read_text() == before
