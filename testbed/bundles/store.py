@@ -28,6 +28,27 @@ The index is transport metadata, not trusted: the CAV checks it against the
 signed manifest (file list, sizes, intersection, direction, traffic side) once it holds the
 manifest, and every file against the manifest's sha256 at the end.
 
+Chunk replies (``"<name>/chunk/<k>"``) are self-describing: a 32-byte little-endian header
+(``CHUNK_HEADER``, magic ``LDCK``) in front of the chunk's bytes, so that a capture of an open bus
+(``security.bus: open``) shows which chunk of which bundle each reply carries (``tools/ldt_chunk.lua``)::
+
+    offset  bytes  field
+    0       4      magic "LDCK"
+    4       1      version (1)
+    5       1      flags (0; reserved)
+    6       2      header bytes (32)
+    8       4      chunk index k (0-based)
+    12      4      chunk count of the bundle
+    16      4      payload bytes that follow (the chunk's own length)
+    20      4      the bundle's chunk size (k * chunk size: the chunk's offset in the image)
+    24      8      the first 8 bytes of sha256(bundle name)
+
+The header is transport framing, not trusted: the receiver (``unframe_chunk``, called by the
+downloader) checks every field against what it asked for and what the index says, and strips it;
+the index's ``chunk_sha256``, the TUF target's hash and the per-chunk hashes in its custom metadata
+all stay over the chunk's own bytes (``image``, ``index``). 32 bytes per 256 KiB chunk is 0.012 %
+of the bytes on the wire. The index and the ``tuf/`` replies carry no header (JSON, readable as is).
+
 Chunk size: 256 KiB by default (``DEFAULT_CHUNK_SIZE``). The shipped #1 bundle
 (2.49 MB) is 10 chunks, a paper-sized one (11-13 MB) about 50, so the index
 stays small (64 hex digits a chunk). It is the unit of resumption: an outage
@@ -61,6 +82,7 @@ import json
 import logging
 import math
 import re
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -88,7 +110,13 @@ __all__ = [
     "METADATA_RE",
     "MAX_METADATA_BYTES",
     "StoreError",
+    "ChunkHeaderError",
     "AgentStore",
+    "CHUNK_MAGIC",
+    "CHUNK_HEADER_BYTES",
+    "frame_chunk",
+    "unframe_chunk",
+    "name_hash",
     "image_order",
     "normalize_intersection",
 ]
@@ -111,10 +139,53 @@ METADATA_RE = re.compile(r"(?:[1-9][0-9]{0,9}\.)?(?:root|timestamp|snapshot|targ
 #: a metadata file larger than this is not served (targets.json of 50 bundles of 50 chunks: ~200 kB)
 MAX_METADATA_BYTES = 4 * 1024 * 1024
 _CHUNK_RE = re.compile(r"0|[1-9][0-9]{0,9}")
+#: the chunk reply's header (see the module doc): magic, version, flags, header bytes, index, count,
+#: payload bytes, chunk size, name hash; little-endian
+CHUNK_HEADER = struct.Struct("<4sBBHIIII8s")
+CHUNK_MAGIC = b"LDCK"
+CHUNK_VERSION = 1
+CHUNK_HEADER_BYTES = CHUNK_HEADER.size
+assert CHUNK_HEADER_BYTES == 32
 
 
 class StoreError(UserError):
     """A request the store cannot answer: unknown bundle, chunk out of range, bad path."""
+
+
+class ChunkHeaderError(ValueError):
+    """A chunk reply whose header is not the one asked for (``unframe_chunk``); the message names the field."""
+
+
+def name_hash(name: str) -> bytes:
+    """The 8 bytes of a chunk header that name its bundle: the head of sha256(name)."""
+    return hashlib.sha256(name.encode()).digest()[:8]
+
+
+def frame_chunk(name: str, k: int, count: int, chunk_size: int, data: bytes) -> bytes:
+    """Chunk ``k`` of ``count`` of bundle ``name`` as the store sends it: its header, then ``data``."""
+    return CHUNK_HEADER.pack(CHUNK_MAGIC, CHUNK_VERSION, 0, CHUNK_HEADER_BYTES, k, count, len(data), chunk_size,
+                             name_hash(name)) + data
+
+
+def unframe_chunk(reply: bytes, name: str, k: int, count: int, chunk_size: int, size: int) -> bytes:
+    """The chunk bytes of ``reply``, once its header says it is chunk ``k`` of ``count`` of bundle ``name``
+    (cut at ``chunk_size``) and declares ``size`` payload bytes; ``ChunkHeaderError`` otherwise. A payload
+    shorter than declared is returned as it is (the caller's size check calls it short, as a truncated
+    chunk); one longer than declared is refused here."""
+    if len(reply) < CHUNK_HEADER_BYTES:
+        raise ChunkHeaderError(f"{len(reply)} B, shorter than the {CHUNK_HEADER_BYTES}-byte chunk header")
+    magic, version, flags, hbytes, got_k, got_count, length, got_cs, got_name = CHUNK_HEADER.unpack_from(reply)
+    want = (("magic", magic, CHUNK_MAGIC), ("version", version, CHUNK_VERSION), ("flags", flags, 0),
+            ("header bytes", hbytes, CHUNK_HEADER_BYTES), ("chunk index", got_k, k),
+            ("chunk count", got_count, count), ("payload bytes", length, size), ("chunk size", got_cs, chunk_size),
+            ("bundle name hash", got_name, name_hash(name)))
+    for field_name, got, expected in want:
+        if got != expected:
+            raise ChunkHeaderError(f"chunk header's {field_name} is {got!r}, expected {expected!r}")
+    payload = reply[CHUNK_HEADER_BYTES:]
+    if len(payload) > length:
+        raise ChunkHeaderError(f"{len(payload)} payload bytes after a header that declares {length}")
+    return payload
 
 
 def image_order(names: Iterable[str]) -> list[str]:
@@ -375,8 +446,8 @@ class AgentStore:
     # ------------------------------------------------------------------ serving
 
     def answer(self, path: str) -> bytes:
-        """The reply to ``"<name>/index"``, ``"<name>/chunk/<k>"`` (k decimal, 0-based) or ``"tuf/<file>"``;
-        ``StoreError`` otherwise."""
+        """The reply to ``"<name>/index"``, ``"<name>/chunk/<k>"`` (k decimal, 0-based; the chunk behind its
+        header, ``frame_chunk``) or ``"tuf/<file>"``; ``StoreError`` otherwise."""
         if not isinstance(path, str):
             raise StoreError(f"agent store: request path must be a string, got {type(path).__name__}")
         parts = path.split("/")
@@ -401,10 +472,10 @@ class AgentStore:
                     chunks = e.chunks or []
                     if k >= len(chunks):
                         raise StoreError(f"agent store: bundle {e.name} has chunks 0..{len(chunks) - 1}, not {k}")
-                    data = chunks[k]
+                    raw, count = chunks[k], len(chunks)
                     e.chunk_requests[k] = e.chunk_requests.get(k, 0) + 1
-                    e.bytes_served += len(data)
-                return data
+                    e.bytes_served += CHUNK_HEADER_BYTES + len(raw)
+                return frame_chunk(e.name, k, count, self.chunk_size, raw)  # one copy, outside the lock
             raise StoreError(f"agent store: bad request path {path!r}; expected '<name>/index' or '<name>/chunk/<k>'")
         except StoreError:
             with self._lock:

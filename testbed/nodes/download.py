@@ -79,6 +79,11 @@ standing again, so a download returns to mmWave when mmWave comes back
 (``failbacks`` counts those returns). A chunk that fails its sha256 is
 fetched again (a retry); the same chunk bad ``max_bad_chunk`` times in all is
 refused (``hash_mismatch``, or ``truncated`` when every bad copy was short).
+A chunk reply starts with its header (``store.frame_chunk``: magic ``LDCK``, index, count,
+payload length, chunk size, the bundle name's hash), checked against the chunk asked for and the
+index before the sha256, and stripped: a wrong one is a bad copy too (outcome ``bad_header``),
+refused as ``bad_chunk_header`` when every bad copy had one. Byte counts (``bytes_total``, per
+transport, the log's ``bytes``) are what the link carried, the 32-byte header included.
 An error reply from the store (``kind="remote"``) goes straight to the next
 transport; for a metadata file it is final (python-tuf reads it as "no such
 file": no newer root).
@@ -146,15 +151,18 @@ from testbed.bundles.signing import (
     verify_manifest_signature,
 )
 from testbed.bundles.store import (
+    CHUNK_HEADER_BYTES,
     INDEX_FORMAT,
     INDEX_VERSION,
     MAX_NAME,
     NAME_RE,
     TUF_DIR,
+    ChunkHeaderError,
     StoreError,
     choose_target,
     image_order,
     normalize_intersection,
+    unframe_chunk,
 )
 from testbed.bundles.tuf_repo import custom_of, target_path
 from testbed.errors import UserError
@@ -184,7 +192,7 @@ log = logging.getLogger(__name__)
 #: reasons that mean "do not use this bundle" (the CAV keeps its onboard planner); see the module doc
 REFUSALS = ("unsigned", "malformed_signature", "wrong_key", "bad_signature", "hash_mismatch", "truncated",
             "index_inconsistent", "load_failed", "rollback", "expired", "mix_and_match", "metadata_invalid",
-            "unknown_target", "wrong_target", "oversize", "bad_name")
+            "unknown_target", "wrong_target", "oversize", "bad_name", "bad_chunk_header")
 #: reasons of a download stopped by its limits (verified chunks kept; not retried by this call's caller)
 STOPS = ("deadline", "too_slow")
 #: reasons of a download that did not finish but may be resumed
@@ -198,7 +206,7 @@ REASONS = (*REFUSALS, *STOPS, *INCOMPLETE, INTERNAL)
 #: columns of ``DownloadResult.chunk_log``; ``chunk`` is -1 for the index
 CHUNK_LOG_COLUMNS = ("name", "chunk", "key", "transport", "bytes", "t_request_ns", "t_done_ns", "attempt", "outcome")
 #: outcomes in the chunk log
-OUTCOMES = ("ok", "timeout", "unreachable", "error", "remote", "bad_hash", "short", "oversize")
+OUTCOMES = ("ok", "timeout", "unreachable", "error", "remote", "bad_hash", "short", "oversize", "bad_header")
 
 MAX_MANIFEST_BYTES = 1024 * 1024
 #: the (unsigned) transfer index of the Ed25519 path: 50 chunks are ~4 kB; a larger reply is not read
@@ -290,7 +298,7 @@ class DownloadResult:
     t_index_ns: int | None = None
     t_last_byte_ns: int | None = None
     t_loaded_ns: int | None = None
-    bytes_total: int = 0  # payload bytes received in this call over all links (index, bad chunks included)
+    bytes_total: int = 0  # reply bytes received in this call over all links (index, bad chunks, chunk headers included)
     image_bytes: int | None = None  # the transfer image: the bundle's files
     bytes_per_transport: dict[str, int] = field(default_factory=dict)
     chunks_per_transport: dict[str, int] = field(default_factory=dict)  # verified chunks
@@ -797,16 +805,19 @@ class Downloader:
         return left
 
     def _get(self, run: _Run, key: str, chunk: int, expect: tuple[int, str] | None, *, cap: int | None = None,
-             remote_final: bool = False) -> tuple[bytes, str]:
+             remote_final: bool = False, frame: tuple[int, int] | None = None) -> tuple[bytes, str]:
         """Fetch ``key`` over the best transport, failing over; check (size, sha256) when given.
 
-        ``cap``: the largest reply read (default: the expected size); a store's error reply raises
-        ``_Remote`` at once when ``remote_final``."""
+        ``cap``: the largest reply read (default: the expected size, plus the chunk header with
+        ``frame``); a store's error reply raises ``_Remote`` at once when ``remote_final``. ``frame``:
+        (chunk count, chunk size) of a chunk reply, whose header (``store.unframe_chunk``) must name
+        chunk ``chunk`` of ``run.name`` and the expected size; it is stripped (the sha256 is over the
+        chunk's own bytes) and a wrong one is a bad reply (``bad_header``), as a bad hash is."""
         res = run.result
-        cap = expect[0] if expect is not None else cap
+        cap = expect[0] + (CHUNK_HEADER_BYTES if frame is not None else 0) if expect is not None else cap
         spent: set[str] = set()
         attempt = bad = 0
-        all_short = all_oversize = True
+        all_short = all_oversize = all_header = True
         last_error = "no transport tried"
         run.requested[chunk] = run.requested.get(chunk, 0)
         while True:
@@ -854,7 +865,7 @@ class Downloader:
                     last_error = f"{tr.name}: {e.kind}: {e}"
                     if e.kind == "oversize":
                         bad += 1
-                        all_short = False
+                        all_short = all_header = False
                         if bad >= self.max_bad_chunk:
                             raise _Refused("oversize", f"{key[:120]}: {bad} replies over the cap of {cap} B") from None
                         continue
@@ -864,18 +875,26 @@ class Downloader:
                     continue
                 t1 = self.clock()
                 data = bytes(data)
-                res.bytes_total += len(data)
-                res.bytes_per_transport[tr.name] = res.bytes_per_transport.get(tr.name, 0) + len(data)
+                received = len(data)  # on the link: a chunk's header included
+                res.bytes_total += received
+                res.bytes_per_transport[tr.name] = res.bytes_per_transport.get(tr.name, 0) + received
                 outcome = "ok"
                 if cap is not None and len(data) > cap:
                     outcome = "oversize"  # a transport that did not apply the cap: refused all the same
                 elif expect is not None:
                     size, sha = expect
-                    if len(data) < size:
+                    if frame is not None:
+                        try:
+                            data = unframe_chunk(data, run.name, chunk, frame[0], frame[1], size)
+                        except ChunkHeaderError as e:
+                            outcome, header_error = "bad_header", str(e)
+                    if outcome != "ok":
+                        pass
+                    elif len(data) < size:
                         outcome = "short"
                     elif len(data) != size or hashlib.sha256(data).hexdigest() != sha:
                         outcome = "bad_hash"
-                self._row(run, chunk, key, tr.name, len(data), t0, t1, attempt, outcome)
+                self._row(run, chunk, key, tr.name, received, t0, t1, attempt, outcome)
                 if outcome == "ok":
                     if self._failed_at[tr.name] is not None:
                         self._failed_at[tr.name] = None
@@ -890,11 +909,15 @@ class Downloader:
                 bad += 1
                 all_short = all_short and outcome == "short"
                 all_oversize = all_oversize and outcome == "oversize"
+                all_header = all_header and outcome == "bad_header"
                 run.last_failed = tr.name
-                last_error = f"{tr.name}: {outcome}"
+                last_error = f"{tr.name}: {outcome}" + (f" ({header_error})" if outcome == "bad_header" else "")
                 if bad >= self.max_bad_chunk:
                     if all_oversize:
                         raise _Refused("oversize", f"{key[:120]}: {bad} replies over the cap of {cap} B")
+                    if all_header:
+                        raise _Refused("bad_chunk_header", f"chunk {chunk} of {run.name}: {bad} replies whose "
+                                       f"header is not the chunk asked for (last: {header_error})")
                     if all_short:
                         raise _Refused("truncated", f"chunk {chunk} of {run.name} arrived short {bad} times "
                                        f"({len(data)} of {expect[0]} bytes)")  # type: ignore[index]
@@ -905,7 +928,8 @@ class Downloader:
     def _chunk(self, run: _Run, part: _Partial, k: int) -> None:
         ix = part.index
         offset, size = _chunk_span(ix, k)
-        data, tr = self._get(run, f"{run.name}/chunk/{k}", k, (size, ix["chunk_sha256"][k]))
+        data, tr = self._get(run, f"{run.name}/chunk/{k}", k, (size, ix["chunk_sha256"][k]),
+                             frame=(ix["chunk_count"], ix["chunk_size"]))
         part.chunks[k] = data
         self._save_chunk(run.name, offset, data)
         res = run.result

@@ -18,11 +18,14 @@ from testbed.bundles.signing import (
     sign_bundle,
 )
 from testbed.bundles.store import (
+    CHUNK_HEADER_BYTES,
+    CHUNK_MAGIC,
     DEFAULT_CHUNK_SIZE,
     AgentStore,
     StoreError,
     image_order,
     normalize_intersection,
+    unframe_chunk,
 )
 from testbed.errors import UserError
 
@@ -94,7 +97,10 @@ def test_index_and_chunks_rebuild_the_files(agents_dir):
     image = b"".join((src / n).read_bytes() for n in order)
     assert ix["total_bytes"] == len(image) == sum(f["bytes"] for f in ix["files"])
     assert ix["chunk_size"] == 16 * 1024 and ix["chunk_count"] == -(-len(image) // (16 * 1024)) >= 2
-    chunks = [store.answer(f"{name}/chunk/{k}") for k in range(ix["chunk_count"])]
+    n = ix["chunk_count"]
+    replies = [store.answer(f"{name}/chunk/{k}") for k in range(n)]
+    assert all(r[:4] == CHUNK_MAGIC for r in replies)  # each chunk behind its header
+    chunks = [unframe_chunk(r, name, k, n, 16 * 1024, len(r) - CHUNK_HEADER_BYTES) for k, r in enumerate(replies)]
     assert all(len(c) == 16 * 1024 for c in chunks[:-1]) and 0 < len(chunks[-1]) <= 16 * 1024
     assert b"".join(chunks) == image
     assert [hashlib.sha256(c).hexdigest() for c in chunks] == ix["chunk_sha256"]
@@ -215,7 +221,7 @@ def test_concurrent_answers(agents_dir):
     def worker(i: int) -> None:
         try:
             for k in range(i, n, 8):
-                got[k] = store.answer(f"{name}/chunk/{k}")
+                got[k] = store.answer(f"{name}/chunk/{k}")[CHUNK_HEADER_BYTES:]
         except BaseException as e:  # noqa: BLE001
             errors.append(e)
 

@@ -27,7 +27,7 @@ from testbed.bundles.signing import (
     sign_bundle,
     sign_manifest,
 )
-from testbed.bundles.store import AgentStore, StoreError
+from testbed.bundles.store import CHUNK_HEADER_BYTES, AgentStore, StoreError, frame_chunk
 from testbed.bundles.tuf_repo import TufKeys, publish_store
 from testbed.errors import UserError
 from testbed.nodes.download import (
@@ -183,7 +183,7 @@ def test_clean_download_loads_the_same_agent(env):
     index_len = len(env.store.answer(f"{NAME}/index"))
     n = ix["chunk_count"]
     assert n == math.ceil(ix["total_bytes"] / CHUNK) and res.chunk_count == n and res.image_bytes == ix["total_bytes"]
-    assert res.bytes_total == index_len + ix["total_bytes"]
+    assert res.bytes_total == index_len + ix["total_bytes"] + n * CHUNK_HEADER_BYTES  # what the link carried
     assert res.bytes_per_transport == {"mmwave": res.bytes_total} and res.chunks_per_transport == {"mmwave": n}
     assert res.retries == res.failovers == res.failbacks == res.refetched_chunks == res.chunks_resumed == 0
     assert res.key_id and _chunk_requests(env) == {k: 1 for k in range(n)}
@@ -457,7 +457,7 @@ def _crafted(files: list[tuple[str, bytes]], chunk: int = CHUNK, **index_edits) 
         if rest == "index":
             return index
         k = int(rest.split("/")[1])
-        return image[k * chunk:(k + 1) * chunk]
+        return frame_chunk(NAME, k, count, chunk, image[k * chunk:(k + 1) * chunk])  # as the store frames it
 
     return answer
 
