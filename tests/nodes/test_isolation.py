@@ -306,3 +306,19 @@ def test_the_netns_bench_is_refused_in_one_line_without_root(monkeypatch, capsys
     assert main(["node", "bench", "--isolation", "netns"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "need root" in err[0]
+
+
+@needs_netns
+@pytest.mark.bench
+def test_the_netns_bench_measures_cp_over_the_link_and_the_download_against_its_window() -> None:
+    """A short ``ldt node bench --isolation netns`` half (root; ~25 s, so with ``-m bench``): CP crossed the
+    Wi-Fi TUN link (its delay is in the latency) and the 11.8 MB came down the mmWave link's TCP."""
+    from testbed.nodes.bench_netns import run_netns_bench
+
+    r = run_netns_bench(object_counts=(1,), seconds=1.0, repeat=1)
+    cp = r["cp"][0]
+    assert cp["pdr"] > 0.5 and cp["link_delay_p50_ms"] > 1.0
+    assert cp["latency_p50_ms"] >= cp["link_delay_p50_ms"]
+    dl = r["downloads"][0]
+    assert dl["ok"] and dl["bytes"] > 11_000_000 and dl["ms"] >= dl["window_ms"] * 0.9
+    assert r["link_counters"]["cav-1.mmwave"]["down"]["delivered"]["bytes"] > dl["bytes"]
