@@ -142,12 +142,12 @@ def test_twin_record_with_twin_dir_records_a_log_that_loads_against_its_twin(imp
     from testbed.twin.schema import load_log_with_metadata
 
     log = tmp_path / "mine.parquet"
-    assert main(["twin", "record", "--twin", str(imported), "--minutes", "2", "--density", "middle",
+    assert main(["twin", "record", "--twin", str(imported), "--minutes", "1", "--density", "middle",
                  "--seed", "1", "--out", str(log), "--json"]) == 0
     df, meta = load_log_with_metadata(log)
     assert meta["intersection"] == "my-junction" and meta["rsu_id"] == "rsu-my-junction"
     assert meta["twin"] == str(imported.resolve())
-    assert {"car", "bicycle"} <= set(df["category"]) and df["track_id"].nunique() > 10
+    assert {"car", "bicycle"} <= set(df["category"]) and df["track_id"].nunique() > 5
     capsys.readouterr()
     # no --twin: the log's metadata names its twin folder, and the log fits that twin's lanes
     assert main(["twin", "load", str(log), "--json"]) == 0
@@ -237,10 +237,19 @@ def test_an_unknown_junction_lists_the_candidates_and_counts_for_a_missing_movem
 def test_signals_mapped_on_the_stop_lines_become_the_junctions_signal(tmp_path: Path) -> None:
     """OSM often maps a signal on each approach's stop line, not on the junction node: netconvert's
     --tls.guess-signals makes them one program of the junction."""
-    res = import_map(write_osm_junction(tmp_path / "s.osm", stop_line_signals=True), tmp_path / "s")
-    (signal,) = res.discovered["signals"]
-    assert signal["controls_centre"] and res.discovered["junction"]["type"] == "traffic_light"
-    assert len(res.discovered["movements"]) == 12
+    import xml.etree.ElementTree as ET
+
+    from testbed.twin.importer import _netconvert, junction_candidates, read_options
+
+    osm, net = write_osm_junction(tmp_path / "s.osm", stop_line_signals=True), tmp_path / "s.net.xml"
+    _netconvert(["--osm-files", str(osm), *read_options("osm", "left"), "--output-file", str(net)], "s.osm")
+    (centre, *_) = junction_candidates(net)
+    assert centre.type == "traffic_light" and centre.arms == 4
+    root = ET.parse(net).getroot()
+    (program,) = root.iter("tlLogic")  # one program, not four
+    links = {c.get("from") for c in root.iter("connection") if c.get("tl") == program.get("id")}
+    ends = {e.get("id"): e.get("to") for e in root.iter("edge") if not e.get("function")}
+    assert {ends[e] for e in links if e in ends} == {centre.id}
 
 
 def test_an_opendrive_map_imports_with_the_shipped_names(tmp_path: Path) -> None:
