@@ -85,3 +85,143 @@ def test_tshark_reads_the_cp_of_a_real_run_off_its_wifi_pcap(default_like_run):
     assert seen <= sent, sorted(seen - sent)[:5]  # and nothing the RSU did not send
     assert {x["ldcp.rsu_id"] for x in rows} == {"1"}
     assert run.plan.cp.auth != "signed" or {x["ldcp.sig.magic"] for x in rows} == {"LDSG"}
+
+
+# ---------------------------------------------------------------------- the download's chunks (LDCK)
+
+CHUNK_LUA = LUA.with_name("ldt_chunk.lua")
+CHUNK_FIELDS = ("ldck.index", "ldck.count", "ldck.length", "ldck.chunk_size", "ldck.offset", "ldck.name_hash",
+                "ldck.head", "ldck.captured")
+
+
+def _tshark_chunks(pcap: Path, *extra: str) -> list[dict[str, list[str]]]:
+    """One dict per packet with a chunk header: field -> its values in that packet (one per header)."""
+    r = subprocess.run(["tshark", "-n", "-X", f"lua_script:{CHUNK_LUA}", *extra, "-r", str(pcap), "-Y", "ldck",
+                        "-T", "fields", "-E", "separator=;", *[a for f in CHUNK_FIELDS for a in ("-e", f)]],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return [{f: v.split(",") for f, v in zip(CHUNK_FIELDS, line.split(";"))} for line in r.stdout.splitlines()]
+
+
+def test_tshark_reads_every_chunk_header_inside_zenoh_like_tcp_framing(tmp_path):
+    """Chunk replies as the store frames them, behind a zenoh-like batch prefix (2-byte length, a few
+    message bytes) on a TCP stream the project's PcapWriter writes: a chunk spread over segments, a
+    segment with two headers, a header cut in two by a segment boundary, and a decoy "LDCK" with
+    implausible fields. tshark's fields are what frame_chunk wrote."""
+    from testbed.bundles.store import CHUNK_HEADER_BYTES, frame_chunk, name_hash
+
+    name, size = "intersection-1-right", 4096
+    image = bytes((7 * i) % 251 for i in range(4 * size + 100))
+    count = 5
+    chunks = [image[k * size:(k + 1) * size] for k in range(count)]
+    replies = [frame_chunk(name, k, count, size, c) for k, c in enumerate(chunks)]
+
+    def batch(body: bytes) -> bytes:  # zenoh 1.x on TCP: a little-endian batch length, then its messages
+        return len(body).to_bytes(2, "little") + b"\x05\x00\x1f" + body
+
+    s0, s1, s2, s3, s4 = (batch(r) for r in replies)
+    cut = 3 + 2 + 10  # inside chunk 2's header
+    segments = [s0[:1000], s0[1000:] + b"LDCK\x09" + b"\x00" * 40,  # chunk 0 over two segments; a decoy
+                s1 + s2[:cut], s2[cut:],  # chunk 2's header across a segment boundary
+                s3 + s4]  # two headers in one segment (the last chunk is the short one)
+    pcap = tmp_path / "chunks.pcap"
+    t = 1_700_000_000_000_000_000
+    with PcapWriter(pcap) as w:
+        w.tcp_open(1, ("10.0.0.2", 40000), ("10.0.0.1", 7447), t)
+        w.tcp_data(1, "up", t + 1000, b"query bytes LDCK")
+        for i, seg in enumerate(segments):
+            w.tcp_data(1, "down", t + 2000 * (i + 1), seg)
+        w.tcp_close(1, t + 100_000)
+    rows = _tshark_chunks(pcap)
+    assert [row["ldck.index"] for row in rows] == [["0"], ["1"], ["2"], ["3", "4"]], rows
+    got = {int(k): {f: row[f][j] for f in CHUNK_FIELDS} for row in rows for j, k in enumerate(row["ldck.index"])}
+    for k in range(count):
+        assert (got[k]["ldck.count"], got[k]["ldck.length"], got[k]["ldck.chunk_size"]) == (
+            str(count), str(len(chunks[k])), str(size))
+        assert int(got[k]["ldck.offset"]) == k * size and got[k]["ldck.name_hash"] == name_hash(name).hex()
+        assert got[k]["ldck.head"] == chunks[k][:16].hex()
+    # the chunk bytes each packet holds: chunk 0's first segment; the header cut in two, then the rest
+    assert [got[k]["ldck.captured"] for k in range(count)] == [
+        str(1000 - 5 - CHUNK_HEADER_BYTES), str(size), str(len(s2) - 5 - CHUNK_HEADER_BYTES), str(size), "100"]
+
+
+def _bindable(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a connection in TIME_WAIT is no listener
+        try:
+            s.bind(("127.0.0.1", port))
+            s.listen()
+        except OSError:
+            return False
+    return True
+
+
+def test_tshark_finds_every_chunk_of_a_real_open_bus_download_through_the_tcp_relay(tmp_path):
+    """A real transfer: the store's chunks answered by a zenoh queryable on plain ``tcp/`` (an open
+    bus), fetched by the downloader's zenoh transport through the TCP relay, which writes the pcap
+    (as ``ldt run --pcap`` does). tshark finds every chunk index 0..n-1 with the header the store
+    wrote; zenoh cut each 256 KiB reply into 64 KiB batches and the relay into MSS segments, so each
+    header is in one packet (or across two: the dissector joins them). Every socket is closed after."""
+    import zenoh
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from testbed.bundles.signing import sign_bundle
+    from testbed.bundles.store import AgentStore, StoreError, name_hash
+    from testbed.net.runtime import LinkRelay
+    from testbed.nodes.download import Downloader
+    from testbed.nodes.transport import ZenohTransport, _free_port
+    from tests.net.conftest import make_profile
+
+    name = "intersection-1-right"
+    store_dir = tmp_path / "store"
+    store_dir.mkdir()
+    shutil.copytree(Path(__file__).resolve().parents[1] / "agents" / name, store_dir / name)
+    op = Ed25519PrivateKey.generate()
+    sign_bundle(store_dir / name, op)
+    store = AgentStore(store_dir)
+    ix = store.index(name)
+    n = ix["chunk_count"]
+    assert n >= 5
+    prefix, port = "ldt/rsu/rsu-1/agents", _free_port()
+
+    def answer(query: zenoh.Query) -> None:
+        try:
+            query.reply(query.key_expr, store.answer(str(query.key_expr)[len(prefix) + 1:]))
+        except StoreError as e:
+            query.reply_err(str(e))
+
+    def conf(**kv: str) -> zenoh.Config:
+        c = zenoh.Config()
+        for k, v in kv.items():
+            c.insert_json5(k.replace("__", "/"), v)
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("transport/shared_memory/enabled", "false")
+        return c
+
+    pcap = tmp_path / "mmwave.pcap"
+    server = zenoh.open(conf(mode='"peer"', listen__endpoints=f'["tcp/127.0.0.1:{port}"]'))
+    try:
+        q = server.declare_queryable(prefix + "/**", answer)
+        with LinkRelay(make_profile(), tcp=[(("127.0.0.1", 0), ("127.0.0.1", port))], pcap_path=pcap) as relay:
+            relay_port = relay.tcp_addresses[0][1]
+            client = zenoh.open(conf(mode='"client"', connect__endpoints=f'["tcp/127.0.0.1:{relay_port}"]'))
+            try:
+                tr = ZenohTransport("mmwave", lambda _t: client, prefix, depth=2)
+                res = Downloader([tr], op.public_key(), out_dir=tmp_path / "cav", chunk_timeout_s=5.0).download(name)
+            finally:
+                client.close()
+        q.undeclare()
+    finally:
+        server.close()
+    assert res.ok, res.detail
+    assert _bindable(port) and _bindable(relay_port)  # the store's and the relay's ports are free again
+    rows = _tshark_chunks(pcap)
+    got = {int(k): {f: row[f][j] for f in CHUNK_FIELDS} for row in rows for j, k in enumerate(row["ldck.index"])}
+    assert sorted(got) == list(range(n)), sorted(got)
+    for k, row in got.items():
+        size = min(ix["chunk_size"], ix["total_bytes"] - k * ix["chunk_size"])
+        assert (row["ldck.count"], row["ldck.length"], row["ldck.chunk_size"], row["ldck.offset"]) == (
+            str(n), str(size), str(ix["chunk_size"]), str(k * ix["chunk_size"]))
+        assert row["ldck.name_hash"] == name_hash(name).hex()
