@@ -193,8 +193,13 @@ def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None
         n = int.from_bytes(raw[off + 8:off + 12], order)
         records.append(raw[off + 16:off + 16 + n])
         off += 16 + n
-    wifi = counters["cav-1.wifi"]
-    assert len(records) == wifi["up"]["delivered"]["packets"] + wifi["down"]["delivered"]["packets"]
+    # (counters.json is read before the stop's drain, the log and the pcap after it: they are held to each other)
+    from testbed.net.packet_log import read_packet_log
+
+    log = read_packet_log(run_dir / "links" / "cav-1.wifi.parquet")
+    delivered = log[log["fate"] == "delivered"]
+    assert len(records) == len(delivered) > 0
+    assert sorted(len(r) for r in records) == sorted(delivered["bytes"].tolist())
     assert all(r[0] >> 4 == 4 for r in records)
     downloads = run.table("downloads")
     assert len(downloads) >= 1 and bool(downloads["ok"].all()), downloads.to_dict("records")
