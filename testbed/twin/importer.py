@@ -260,6 +260,32 @@ def map_crossings(net_path: str | Path) -> list[tuple[float, float]]:
     return out
 
 
+def osm_crossing_ways(path: str | Path) -> list[list[str]]:
+    """Node ids of the OSM ways mapped as crossings (``footway=crossing``, or a footway/path with a
+    ``crossing`` tag): netconvert builds no crossing for them, only a footway across the road."""
+    out = []
+    for _, elem in ET.iterparse(str(path)):
+        if elem.tag == "way":
+            tags = {t.get("k"): t.get("v") for t in elem.iter("tag")}
+            if tags.get("footway") == "crossing" or (tags.get("highway") in ("footway", "path", "cycleway")
+                                                     and "crossing" in tags):
+                out.append([nd.get("ref") for nd in elem.iter("nd")])
+            elem.clear()
+    return out
+
+
+def way_midpoints(net_path: str | Path, ways: list[list[str]]) -> list[tuple[float, float]]:
+    """The mean position of each way's nodes that the network keeps as junctions (a crossing way's ends)."""
+    pos = {j.get("id"): (float(j.get("x")), float(j.get("y"))) for j in ET.parse(net_path).getroot().iter("junction")
+           if j.get("type") != "internal"}
+    out = []
+    for refs in ways:
+        pts = [pos[r] for r in refs if r in pos]
+        if pts:
+            out.append((sum(p[0] for p in pts) / len(pts), sum(p[1] for p in pts) / len(pts)))
+    return out
+
+
 def add_crossings(folder: Path, centre: str, arms: dict[str, tuple[str, str, float]],
                   crossings: list[tuple[float, float]], snap_m: float) -> tuple[list[str], list[float]]:
     """Put each map crossing within ``snap_m`` of the centre on the arm it lies along (the nearest bearing)
@@ -455,6 +481,8 @@ def discover(net_path: str | Path) -> dict[str, Any]:
 
     approaches, movements = [], []
     for eid in layout.incoming:
+        if not road_lanes(eid):
+            continue  # a footway into the junction: not an approach
         moves = {m.movement: m.outgoing for m in layout.movements if m.incoming == eid}
         approaches.append({"edge": eid, "lanes": len(road_lanes(eid)), "speed_limit_mps": round(speed(eid), 2),
                            "speed_limit_kmh": round(speed(eid) * 3.6, 1),
@@ -486,7 +514,7 @@ def discover(net_path: str | Path) -> dict[str, Any]:
                            "distance_m": round(math.hypot(mid[0] - cx, mid[1] - cy), 1),
                            "signalled": node in signalled})
     crosswalks.sort(key=lambda c: (c["distance_m"], c["id"]))
-    speed_limits = {eid: round(speed(eid), 2) for eid in layout.incoming + layout.outgoing}
+    speed_limits = {eid: round(speed(eid), 2) for eid in layout.incoming + layout.outgoing if road_lanes(eid)}
     return {"junction": {"id": centre_id, "type": centre.get("type"), "x_m": round(cx, 2), "y_m": round(cy, 2),
                          "incoming_lanes": inc_lanes[centre_id]},
             "approaches": approaches, "movements": movements, "exits": list(layout.outgoing),
@@ -598,7 +626,7 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
             with_crossings = tmp / "crossings.net.xml"
             _netconvert([flag, str(src), *read_options(fmt, side), "--osm.crossings", "true",
                          "--output-file", str(with_crossings)], f"{src} (its crossings)")
-            crossings = map_crossings(with_crossings)
+            crossings = map_crossings(with_crossings) + way_midpoints(whole, osm_crossing_ways(src))
         candidates = junction_candidates(whole)
         chosen = choose_junction(candidates, junction)
         plain = tmp / "plain"

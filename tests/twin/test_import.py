@@ -267,3 +267,23 @@ def test_an_opendrive_map_imports_with_the_shipped_names(tmp_path: Path) -> None
     keys = {m["key"]: m["exit"] for m in res.discovered["movements"]}
     assert len(keys) == 12 and keys["S2C-right"] == "C2E" and keys["N2C-left"] == "C2E"
     assert res.traffic_side_from == "--traffic-side" and res.discovered["map"]["format"] == "xodr"
+
+
+def test_crossings_mapped_as_footway_ways_are_found_where_their_ends_lie(tmp_path: Path) -> None:
+    """OSM also maps a crossing as a short footway way across the road (``footway=crossing``); netconvert
+    builds no crossing for it, so the import takes the mean of its end junctions as the crossing's
+    position (then put on the nearest arm like a crossing node)."""
+    from testbed.twin.importer import osm_crossing_ways, way_midpoints
+
+    osm = tmp_path / "w.osm"
+    osm.write_text('<osm><node id="31" lat="0" lon="0"/><node id="6" lat="0" lon="0"/><node id="32" lat="0" lon="0"/>'
+                   '<way id="300"><nd ref="31"/><nd ref="6"/><nd ref="32"/><tag k="highway" v="footway"/>'
+                   '<tag k="footway" v="crossing"/></way>'
+                   '<way id="301"><nd ref="40"/><nd ref="41"/><tag k="highway" v="footway"/></way>'
+                   '<way id="302"><nd ref="50"/><nd ref="51"/><tag k="highway" v="path"/>'
+                   '<tag k="crossing" v="traffic_signals"/></way></osm>')
+    assert osm_crossing_ways(osm) == [["31", "6", "32"], ["50", "51"]]
+    net = tmp_path / "w.net.xml"
+    net.write_text('<net><junction id="31" type="dead_end" x="-10" y="-8"/><junction id="32" type="dead_end" '
+                   'x="10" y="-8"/><junction id=":1_0" type="internal" x="0" y="0"/></net>')
+    assert way_midpoints(net, osm_crossing_ways(osm)) == [(0.0, -8.0)]
