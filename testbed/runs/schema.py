@@ -405,7 +405,7 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (OK, "bool", "", "verified and loaded"),
         (REASON, "str", "", "why not ('' when ok): a refusal (rollback, expired, mix_and_match, wrong_target, "
          "unknown_target, wrong_key, bad_signature, metadata_invalid, oversize, bad_name, hash_mismatch, "
-         "truncated, index_inconsistent, load_failed), a stop (deadline, too_slow), incomplete, unavailable, "
+         "truncated, bad_chunk_header, index_inconsistent, load_failed), a stop (deadline, too_slow), incomplete, unavailable, "
          "internal_error, 'no agent offered' (testbed.nodes.download.REASONS)"),
         (T_REQUEST_NS, "int", "ns", "the image's first request (after the selection step; a selection that "
          "refused: its start)"),
@@ -445,7 +445,7 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (T_DONE_NS, "int", "ns", "reply complete (or given up)"),
         (ATTEMPT, "int", "", "attempt at this chunk"),
         (OUTCOME, "str", "", "ok, timeout, unreachable, error, remote, bad_hash, short, oversize (over its cap, "
-         "not read)"),
+         "not read), bad_header (a chunk reply whose LDCK header is not the chunk asked for)"),
     )),
     TableSchema(LINK_STATE, "links node (node id: links)", "link state change", _cols(
         (T_NS, "int", "ns", "when it changed"),
