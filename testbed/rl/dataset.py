@@ -178,6 +178,7 @@ class Dataset:
         return {
             "intersection": self.meta.get("intersection"),
             "direction": self.meta.get("direction"),
+            "route": self.meta.get("route") or "every approach",
             "episodes": int(self.n_episodes),
             "transitions": n,
             "terminals": int(self.terminals.sum()),
@@ -368,6 +369,17 @@ def _intersection_facts(intersection: int | str) -> tuple[str, str, float]:
     return resolved, profile.name, float(profile.rsu.sensor_range_m)
 
 
+def _twin_folder_of(resolved: str) -> str | None:
+    """The absolute folder of a twin folder's profile (``DIR/twin.yaml``), None for a shipped twin's name:
+    what a dataset records so that training and evaluation find an imported twin without ``--twin``."""
+    from testbed.twin.folder import TWIN_PROFILE
+
+    p = Path(resolved)
+    if p.name != TWIN_PROFILE or not p.is_file():
+        return None
+    return str(p.parent.resolve())
+
+
 def _lane_width_of(resolved: str) -> float:
     from testbed.twin.traffic import load_twin_profile
     from testbed.twin.world import intersection_geometry, intersection_info
@@ -400,19 +412,29 @@ class _MovementOffset:
         self.lane_map, self.direction, self.cfg = lane_map, direction, cfg
         self.used: dict[str, int] = {}
         self.kmh: dict[str, float] = {}
+        self.seen: dict[str, int] = {}  # tracks with a transition, per approach of their best-fit route
 
-    def __call__(self, x: np.ndarray, y: np.ndarray, track: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """(|Delta| per point, v_max in m/s per point or None for the profile's number)."""
+    def __call__(self, x: np.ndarray, y: np.ndarray, track: np.ndarray,
+                 approach: str | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """(|Delta| per point, v_max in m/s per point or None for the profile's number, keep per point).
+
+        ``keep``: the point's track fits best a route from ``approach`` (all True when None). The fit
+        that picks a track's route for Delta is the one that picks its approach, so a per-approach
+        dataset holds exactly the tracks whose Delta was measured against that approach's route."""
         off, idx, routes = self.lane_map.movement_offset(x, y, self.direction, track)
+        route_ok = np.array([approach is None or r.approach == approach for r in routes], dtype=bool)
+        keep = route_ok[idx] if len(idx) else np.zeros(0, dtype=bool)
         for k, r in enumerate(routes):
             n = int(len(np.unique(np.asarray(track)[idx == k])))
             if n:
+                self.seen[r.approach] = self.seen.get(r.approach, 0) + n
+            if n and route_ok[k]:
                 self.used[r.name] = self.used.get(r.name, 0) + n
                 self.kmh[r.name] = self.cfg.for_route(r).v_max_kmh
         if not self.cfg.v_max_from_route:
-            return off, None
+            return off, None, keep
         per_route = np.array([self.cfg.for_route(r).v_max_mps for r in routes])
-        return off, per_route[idx]
+        return off, per_route[idx], keep
 
     def v_max_summary(self) -> dict[str, Any]:
         return {"from": "route speed limit (network)" if self.cfg.v_max_from_route else "reward profile",
@@ -445,6 +467,7 @@ def build_dataset(
     max_range_m: float = DEFAULT_MAX_RANGE_M,
     sensor_range_m: float | None = None,
     exit_margin_m: float = DEFAULT_EXIT_MARGIN_M,
+    approach: str | None = None,
     advance: Advance = _no_advance,
 ) -> Dataset:
     """Transitions of the ``direction`` tracks of ``logs`` recorded at ``intersection`` (module docstring).
@@ -455,7 +478,10 @@ def build_dataset(
     default ``LaneMap.for_intersection(intersection).lateral_offset``; ``lane_width_m``: w for r_dev
     (default: the LaneMap's, or the intersection's median approach lane width); ``max_range_m``: the
     observation range; ``sensor_range_m``: the RSU's range for the terminal rule (default: the twin
-    profile's); ``exit_margin_m``: the terminal rule's margin; ``advance(amount, step)``: each part of
+    profile's); ``exit_margin_m``: the terminal rule's margin; ``approach``: keep only the
+    transitions of tracks whose best-fit route of ``direction`` comes from this approach edge
+    (``S2C``: a dataset for one route, ``S2C-right``), while every track of the log stays in the
+    observations as surrounding traffic (so the log is not filtered beforehand); ``advance(amount, step)``: each part of
     the work done, ``dataset_steps(len(logs))`` in all (a progress display: ``ldt agents dataset``).
     """
     started = time.perf_counter()
@@ -489,10 +515,16 @@ def build_dataset(
 
     traffic_side = _traffic_side_of(resolved)
     cfg.check_traffic_side(traffic_side, f"reward profile (for {name}, {traffic_side}-hand traffic)")
+    if approach is not None and lateral_offset is not None:
+        raise UserError(f"approach {approach!r} needs the network's routes to place each track on its approach: "
+                        "leave lateral_offset at its default (the movement's centreline)")
     if lateral_offset is None:
         from testbed.rl.lanes import LaneMap
 
         lane_map = LaneMap.for_intersection(intersection)
+        if approach is not None and approach not in {r.approach for r in lane_map.routes(direction)}:
+            allowed = ", ".join(f"{r.approach} ({r.key})" for r in lane_map.routes(direction)) or "none"
+            raise UserError(f"approach {approach!r}: {name} has no {direction} route from it; allowed: {allowed}")
         offset_fn: LateralOffset | _MovementOffset = _MovementOffset(lane_map, direction, cfg)
         offset_name = "testbed.rl.lanes.LaneMap.movement_offset"
         width = float(lane_width_m) if lane_width_m is not None else float(lane_map.lane_width_m)
@@ -519,7 +551,7 @@ def build_dataset(
     for i, log in enumerate(logs_in):
         part, per_dir, n_tracks = _transitions_of(
             log.df, direction, cfg, max_range_m, offset_fn, width, sensor_range, exit_margin_m, cond_cols,
-            wanted, episodes_so_far, f"log {i}")
+            wanted, episodes_so_far, f"log {i}", approach)
         for d, c in per_dir.items():
             direction_tracks[d] += c
         matched_tracks += n_tracks
@@ -528,6 +560,11 @@ def build_dataset(
         if part is not None:
             parts.append(part)
             episodes_so_far = int(part["episode"][-1]) + 1
+    if not parts and approach is not None and isinstance(offset_fn, _MovementOffset) and direction_tracks[direction]:
+        seen = ", ".join(f"{a} {c}" for a, c in sorted(offset_fn.seen.items())) or "none"
+        raise UserError(f"no {direction} vehicle track from approach {approach} ({approach}-{direction}) with two "
+                        f"consecutive frames" + (f" matching the conditions {wanted}" if wanted else "")
+                        + f"; {direction} tracks per approach: {seen}")
     if matched_tracks == 0:
         counts = ", ".join(f"{d} {c}" for d, c in direction_tracks.items())
         raise UserError(f"no {direction} vehicle tracks in the logs ({len(logs_in)} log(s)); vehicle tracks per "
@@ -544,6 +581,12 @@ def build_dataset(
         "format_version": FORMAT_VERSION,
         "intersection": name,
         "direction": direction,
+        # the one route the transitions are of (None: every approach of the movement); an agent trained on it
+        # records it in its manifest (testbed.bundles.manifest.route_problem binds it at this twin)
+        "approach": approach,
+        "route": f"{approach}-{direction}" if approach is not None else None,
+        # a twin folder (ldt twin import) by path, so training needs no --twin; None: a shipped twin by name
+        "twin": _twin_folder_of(resolved),
         "conditions": {k: list(v) for k, v in wanted.items()},
         "condition_columns": cond_cols,
         "sources": [log.source for log in logs_in],
@@ -572,7 +615,9 @@ def build_dataset(
                                   "exit_margin_m, and not at the end of the log; other episode ends are timeouts"},
         "counts": {"transitions": len(ds), "episodes": ds.n_episodes, "tracks": matched_tracks,
                    "terminals": int(ds.terminals.sum()), "timeouts": int(ds.timeouts.sum()),
-                   "vehicle_tracks_per_direction": direction_tracks},
+                   "vehicle_tracks_per_direction": direction_tracks,
+                   **({"tracks_per_approach": dict(sorted(offset_fn.seen.items()))}
+                      if isinstance(offset_fn, _MovementOffset) else {})},
         "built_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "build_s": round(build_s, 3),
         "testbed_version": __version__,
@@ -583,8 +628,10 @@ def build_dataset(
 def _transitions_of(df: pd.DataFrame, direction: str, cfg: RewardConfig, max_range_m: float,
                     offset_fn: Any, lane_width_m: float, sensor_range_m: float, exit_margin_m: float,
                     cond_cols: list[str], wanted: dict[str, tuple[str, ...]], episode0: int,
-                    where: str) -> tuple[dict[str, np.ndarray] | None, dict[str, int], int]:
-    """One log's transitions (or None), vehicle tracks per direction, and how many tracks matched."""
+                    where: str, approach: str | None = None
+                    ) -> tuple[dict[str, np.ndarray] | None, dict[str, int], int]:
+    """One log's transitions (or None), vehicle tracks per direction, and how many tracks matched
+    (with ``approach``: how many of the direction's tracks with a transition fit that approach's route)."""
     n_rows = len(df)
     per_dir = {d: 0 for d in DIRECTIONS}
     if n_rows == 0:
@@ -642,6 +689,22 @@ def _transitions_of(df: pd.DataFrame, direction: str, cfg: RewardConfig, max_ran
         return None, per_dir, n_chosen
     k = np.flatnonzero(step)  # transition k: ego row egos[k] -> egos[k + 1]
     i0, i1 = egos[k], egos[k + 1]
+    v_max = None
+    if isinstance(offset_fn, _MovementOffset):
+        delta, v_max, keep = offset_fn(states[i1, 3], states[i1, 4], track[i1], approach)
+        if approach is not None:  # whole tracks go (one route per track): the others stay as context only
+            n_chosen = int(len(np.unique(track[i1][keep])))
+            if not keep.any():
+                return None, per_dir, n_chosen
+            k, i0, i1, delta = k[keep], i0[keep], i1[keep], np.asarray(delta)[keep]
+            v_max = v_max[keep] if v_max is not None else None
+    else:
+        delta = offset_fn(states[i1, 3], states[i1, 4], states[i1, 5])
+    delta = np.asarray(delta, dtype=np.float64).reshape(-1)
+    if delta.shape != (len(k),) or not np.isfinite(delta).all():
+        bad = int(np.sum(~np.isfinite(delta))) if delta.shape == (len(k),) else -1
+        raise UserError(f"{where}: the lateral offset function gave "
+                        + (f"{bad} non-finite value(s)" if bad >= 0 else f"shape {delta.shape} for {len(k)} points"))
     new_ep = np.r_[True, k[1:] != k[:-1] + 1]
     episode = np.cumsum(new_ep).astype(np.int64) - 1 + episode0
     last = np.r_[new_ep[1:], True]  # last transition of its episode
@@ -652,16 +715,6 @@ def _transitions_of(df: pd.DataFrame, direction: str, cfg: RewardConfig, max_ran
     dt = t[i1] - t[i0]
     actions = np.column_stack([(states[i1, 3] - states[i0, 3]) / dt, (states[i1, 4] - states[i0, 4]) / dt,
                                np.asarray(wrap_angle(states[i1, 5] - states[i0, 5])) / dt]).astype(np.float32)
-    v_max = None
-    if isinstance(offset_fn, _MovementOffset):
-        delta, v_max = offset_fn(states[i1, 3], states[i1, 4], track[i1])
-    else:
-        delta = offset_fn(states[i1, 3], states[i1, 4], states[i1, 5])
-    delta = np.asarray(delta, dtype=np.float64).reshape(-1)
-    if delta.shape != (len(k),) or not np.isfinite(delta).all():
-        bad = int(np.sum(~np.isfinite(delta))) if delta.shape == (len(k),) else -1
-        raise UserError(f"{where}: the lateral offset function gave "
-                        + (f"{bad} non-finite value(s)" if bad >= 0 else f"shape {delta.shape} for {len(k)} points"))
     delta32 = np.abs(delta).astype(np.float32)
     terms = reward_from_observation(nxt, direction, delta32.astype(np.float64), lane_width_m, cfg, v_max_mps=v_max)
     end_of_track = i1 == last_row[track[i1]]
