@@ -607,8 +607,15 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
 
         load_counts(counts_src)  # a bad file is refused before netconvert runs
     folder = Path(out).expanduser()
-    if folder.exists() and any(folder.iterdir()) and not force:
-        raise MapImportError(f"--out {str(folder)!r} exists and is not empty (pass --force to replace it)")
+    if folder.exists() and not folder.is_dir():
+        raise MapImportError(f"--out {str(folder)!r} is a file, not a folder")
+    if folder.exists() and any(folder.iterdir()):
+        if not force:
+            raise MapImportError(f"--out {str(folder)!r} exists and is not empty (pass --force to replace it)")
+        if not (folder / TWIN_PROFILE).is_file():
+            # --force deletes the folder: only a twin folder (an earlier import) is ever replaced
+            raise MapImportError(f"--out {str(folder)!r} is not a twin folder (no {TWIN_PROFILE}); --force "
+                                 f"replaces only an earlier import, never another folder")
     if not folder.parent.is_dir():
         raise MapImportError(f"--out {str(folder)!r}: folder {str(folder.parent)!r} does not exist")
     notes: list[str] = []

@@ -202,6 +202,9 @@ def test_bad_input_is_refused_before_netconvert_runs(tmp_path: Path, monkeypatch
     (tmp_path / "full" / "x").write_text("x")
     with pytest.raises(UserError, match=r"exists and is not empty \(pass --force"):
         import_map(osm, tmp_path / "full")
+    with pytest.raises(UserError, match=r"is not a twin folder \(no twin.yaml\); --force replaces only"):
+        import_map(osm, tmp_path / "full", force=True)
+    assert (tmp_path / "full" / "x").is_file()  # --force never deleted a folder that is not a twin
     bad = tmp_path / "counts.yaml"
     bad.write_text("counts: {S2C-right: {car: 10, tram: 3}}\n")
     with pytest.raises(ProfileError, match=r"counts\.yaml.*counts\.S2C-right\.tram"):
