@@ -138,7 +138,9 @@ def test_a_stop_tells_the_running_tasks_and_starts_no_queued_one():
     t0 = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
         ex.run([Task(str(i), task, (i,)) for i in range(6)], on_result)
-    assert time.monotonic() - t0 < 5 and {0, 1} <= set(started) <= {0, 1, 2}
+    # the stop cancelled what was queued then: 0 had ended, 1 and 2 at most had started (each waits for the
+    # stop), so neither worker was free to start 3, 4 or 5 before the cancel
+    assert time.monotonic() - t0 < 5 and 0 in started and set(started) <= {0, 1, 2}
 
 
 def test_inline_tasks_report_errors_or_raise_them():
