@@ -49,7 +49,7 @@ import yaml
 
 from testbed.errors import UserError
 from testbed.twin.folder import DISCOVERED, HERE, SOURCES, TWIN_PROFILE
-from testbed.twin.network import CONFIG_NAME, TRAFFIC_SIDES, build_network
+from testbed.twin.network import CENTRE_NODE, CONFIG_NAME, TRAFFIC_SIDES, build_network
 
 FORMATS = ("osm", "xodr", "net")
 #: turn ratios of an imported approach before any counts: straight, left, right (renormalised over the
@@ -400,8 +400,13 @@ def _rename_attr(elem: ET.Element, key: str, rename: dict[str, str], sep: str | 
         elem.set(key, sep.join(rename.get(v, v) for v in value.split(sep)))
 
 
-def apply_names(folder: Path, rename: dict[str, str]) -> None:
-    """Rewrite the plain XML's edge ids (edges, connections, crossings, prohibitions, signal links)."""
+def apply_names(folder: Path, rename: dict[str, str], centre_node: str | None = None) -> None:
+    """Rewrite the plain XML's edge ids (edges, connections, crossings, prohibitions, signal links), and
+    name the centre junction ``C`` (a map's own node ``C``, if any, becomes ``C.map``) so that every
+    reader of the network finds the twin's junction among several."""
+    nodes = {}
+    if centre_node is not None and centre_node != CENTRE_NODE:
+        nodes = {centre_node: CENTRE_NODE, CENTRE_NODE: f"{CENTRE_NODE}.map"}
     for kind in ("edg", "con", "tll", "nod"):
         path = folder / f"{PLAIN}.{kind}.xml"
         if not path.is_file():
@@ -410,6 +415,8 @@ def apply_names(folder: Path, rename: dict[str, str]) -> None:
         for elem in tree.getroot().iter():
             if kind == "edg" and elem.tag == "edge":
                 _rename_attr(elem, "id", rename)
+                _rename_attr(elem, "from", nodes)
+                _rename_attr(elem, "to", nodes)
             elif kind == "edg" and elem.tag == "roundabout":
                 _rename_attr(elem, "edges", rename, " ")
             elif elem.tag == "connection":
@@ -417,6 +424,7 @@ def apply_names(folder: Path, rename: dict[str, str]) -> None:
                 _rename_attr(elem, "to", rename)
             elif elem.tag in ("crossing", "walkingArea"):
                 _rename_attr(elem, "edges", rename, " ")
+                _rename_attr(elem, "node", nodes)
             elif elem.tag == "prohibition":
                 for key in ("prohibitor", "prohibited"):
                     value = elem.get(key)
@@ -424,6 +432,7 @@ def apply_names(folder: Path, rename: dict[str, str]) -> None:
                         a, b = value.split("->", 1)
                         elem.set(key, f"{rename.get(a, a)}->{rename.get(b, b)}")
             elif kind == "nod" and elem.tag == "node":
+                _rename_attr(elem, "id", nodes)
                 _rename_attr(elem, "controlledInner", rename, " ")
         tree.write(path, encoding="UTF-8", xml_declaration=True)
 
@@ -469,7 +478,7 @@ def discover(net_path: str | Path) -> dict[str, Any]:
     edges = {e.get("id"): e for e in root.iter("edge")}
     inc_lanes = {j: len((e.get("incLanes") or "").split()) for j, e in junctions.items()
                  if e.get("type") not in ("internal", "dead_end")}
-    centre_id = max(inc_lanes, key=inc_lanes.get)
+    centre_id = CENTRE_NODE if CENTRE_NODE in inc_lanes else max(inc_lanes, key=inc_lanes.get)
     centre = junctions[centre_id]
     cx, cy = float(centre.get("x")), float(centre.get("y"))
 
@@ -649,9 +658,9 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         nodes = ET.parse(plain / f"{PLAIN}.nod.xml").getroot()
         edges = ET.parse(plain / f"{PLAIN}.edg.xml").getroot()
         rename, arms = road_names(nodes, edges, chosen.id)
-        apply_names(plain, rename)
+        apply_names(plain, rename, centre_node=chosen.id)
         centred = [(x - chosen.x, y - chosen.y) for x, y in crossings]
-        crossing_arms, far = add_crossings(plain, chosen.id, arms, centred, snap_m=CROSSING_SNAP_M)
+        crossing_arms, far = add_crossings(plain, CENTRE_NODE, arms, centred, snap_m=CROSSING_SNAP_M)
         if crossing_arms and fmt == "osm":
             # the map has no signal programs: netconvert's own, rebuilt with the crossings' pedestrian phases
             (plain / f"{PLAIN}.tll.xml").unlink(missing_ok=True)

@@ -43,6 +43,10 @@ from testbed.twin.folder import DISCOVERED, SOURCES, TWIN_PROFILE
 
 NETWORKS_DIR = Path(__file__).resolve().parent / "networks"
 CONFIG_NAME = "build.netccfg"
+#: the junction a twin is centred on: every twin network names its centre node ``C`` (the shipped
+#: ones by hand, an import by renaming the chosen junction); without one, the junction with the most
+#: incoming lanes
+CENTRE_NODE = "C"
 #: which side of the road vehicles keep to; ``left`` is the paper's (Japanese) setting
 TRAFFIC_SIDES = ("left", "right")
 DEFAULT_TRAFFIC_SIDE = "left"
@@ -189,6 +193,8 @@ def _centre(net_path: str, mtime: float) -> tuple[float, float]:
     for _, elem in ET.iterparse(net_path, events=("end",)):
         if elem.tag == "junction" and elem.get("type") not in ("internal", "dead_end"):
             n_in = len((elem.get("incLanes") or "").split())
+            if elem.get("id") == CENTRE_NODE:
+                n_in = 1 << 30  # the named centre wins
             if best is None or n_in > best[0]:
                 best = (n_in, float(elem.get("x")), float(elem.get("y")))
         elif elem.tag == "edge":
@@ -199,6 +205,7 @@ def _centre(net_path: str, mtime: float) -> tuple[float, float]:
 
 
 def junction_centre(net_path: str | Path) -> tuple[float, float]:
-    """(x, y) of the network's main junction (the one with most incoming lanes), network coordinates."""
+    """(x, y) of the network's centre junction (``C``, else the one with most incoming lanes), network
+    coordinates."""
     path = Path(net_path)
     return _centre(str(path), path.stat().st_mtime)

@@ -68,7 +68,7 @@ import numpy as np
 from testbed.errors import UserError
 from testbed.twin.folder import profile_path_of
 from testbed.twin.frame import CATEGORY_CODE, DIRECTION_CODE, FRAME_PERIOD_S, UNKNOWN_DIRECTION, GroundTruthFrame
-from testbed.twin.network import build_network, junction_centre
+from testbed.twin.network import CENTRE_NODE, build_network, junction_centre
 from testbed.twin.traffic import (
     DENSITIES,
     TwinProfile,
@@ -187,7 +187,8 @@ def _lane_stats(net_path: Path, centre_node: str | None = None) -> tuple[float, 
     widths, speeds = [], []
     root = ET.parse(net_path).getroot()
     junctions = [j for j in root.iter("junction") if j.get("type") not in ("internal", "dead_end")]
-    main = max(junctions, key=lambda j: len((j.get("incLanes") or "").split()))
+    main = next((j for j in junctions if j.get("id") == CENTRE_NODE), None) or max(
+        junctions, key=lambda j: len((j.get("incLanes") or "").split()))
     incoming = {lane.rsplit("_", 1)[0] for lane in (main.get("incLanes") or "").split() if not lane.startswith(":")}
     for edge in root.iter("edge"):
         if edge.get("id") in incoming:

@@ -224,8 +224,8 @@ def test_an_unknown_junction_lists_the_candidates_and_counts_for_a_missing_movem
     profile = load_twin_profile(imported)
     net = profile_network(profile)
     candidates = junction_candidates(net)
-    assert choose_junction(candidates, None).id == "1"
-    with pytest.raises(UserError, match=r"--junction 'nope' is not a junction .*candidates \(best first\): 1"):
+    assert choose_junction(candidates, None).id == "C"  # the twin's junction is named C in its network
+    with pytest.raises(UserError, match=r"--junction 'nope' is not a junction .*candidates \(best first\): C"):
         choose_junction(candidates, "nope")
     with pytest.raises(UserError, match="the map has no junction with three or more road arms"):
         choose_junction([], None)
@@ -290,3 +290,30 @@ def test_crossings_mapped_as_footway_ways_are_found_where_their_ends_lie(tmp_pat
     net.write_text('<net><junction id="31" type="dead_end" x="-10" y="-8"/><junction id="32" type="dead_end" '
                    'x="10" y="-8"/><junction id=":1_0" type="internal" x="0" y="0"/></net>')
     assert way_midpoints(net, osm_crossing_ways(osm)) == [(0.0, -8.0)]
+
+
+def test_of_two_junctions_the_one_asked_for_is_the_twins_everywhere(tmp_path: Path) -> None:
+    """Two equal junctions 100 m apart: the twin is centred on the one asked for, which is named C, so the
+    demand, the world's centre and the discovery all use it, not the other (they once took the junction
+    with the most incoming lanes, a tie here)."""
+    from testbed.twin.network import junction_centre
+    from testbed.twin.traffic import read_layout
+
+    nodes = {1: (0, 0), 2: (100, 0), 3: (-100, 0), 4: (200, 0), 5: (0, -100), 6: (0, 100), 7: (100, -100),
+             8: (100, 100)}
+    out = ['<osm version="0.6">']
+    for n, (x, y) in nodes.items():
+        lat, lon = _ll(x, y)
+        out.append(f'<node id="{n}" lat="{lat:.7f}" lon="{lon:.7f}"/>')
+    for w, refs in {1: [3, 1, 2, 4], 2: [5, 1, 6], 3: [7, 2, 8]}.items():
+        out.append(f'<way id="{w}">' + "".join(f'<nd ref="{r}"/>' for r in refs)
+                   + '<tag k="highway" v="residential"/><tag k="addr:country" v="JP"/></way>')
+    osm = tmp_path / "two.osm"
+    osm.write_text("\n".join(out + ["</osm>"]), encoding="utf-8")
+    res = import_map(osm, tmp_path / "east", junction="2")
+    assert sorted(c.id for c in res.candidates) == ["1", "2"] and res.discovered["map"]["junction"] == "2"
+    assert res.traffic_side == "left"  # the country tag
+    assert np.allclose(junction_centre(res.net_path), (0.0, 0.0), atol=0.01)
+    assert read_layout(res.net_path).incoming == ["E2C", "N2C", "S2C", "W2C"]
+    keys = {m["key"]: m["exit"] for m in res.discovered["movements"]}
+    assert res.discovered["junction"]["id"] == "C" and keys["W2C-straight"] == "C2E"
