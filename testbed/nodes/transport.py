@@ -43,6 +43,10 @@ answers an over-size reply with ``TransportError(kind="oversize")``: a chunk
 padded to hundreds of MB, or an index or metadata file of 512 MB, is dropped
 unread (zenoh itself still received it; its own ``max_message_size`` bounds
 that, on the session's configuration: ``bus.RX_MAX_MESSAGE_BYTES``).
+The transport hands a reply over as it came: a chunk reply starts with the
+store's 32-byte ``LDCK`` header (``store.frame_chunk``), which the downloader
+checks against the chunk it asked for and strips (its cap for a chunk is the
+chunk's signed size plus that header).
 
 Who asks: with ``client`` (the CAV's id) every query carries ``?cav=<id>``
 (index, chunks, TUF metadata), so that the RSU's per-client bound on
