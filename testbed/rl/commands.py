@@ -50,23 +50,35 @@ def eval_target(dataset: str, args: argparse.Namespace) -> tuple[str | None, str
     --intersection / --twin (None: the dataset's), which must be the one the dataset was built at, and
     --route (None: the default), which must be a route of that twin and of the dataset's movement."""
     twin = args_twin(args, required=False)
-    if twin is None and args.route is None:
-        return None, None
+    if twin is None and args.route is None and not Path(dataset).is_file():
+        return None, None  # nothing to read the route or twin from; the missing dataset is refused where it is read
     from testbed.rl.dataset import load_dataset
     from testbed.rl.lanes import LaneMap
+    from testbed.twin.folder import twin_ref
 
     meta = load_dataset(dataset).meta
+    if twin is None and meta.get("twin"):  # an imported twin's dataset names its folder: no --twin needed
+        try:
+            twin = twin_ref(None, meta["twin"])
+        except UserError as e:
+            raise UserError(f"{dataset} was built at the twin folder {meta['twin']}: {e}; give --twin DIR") from None
+    route_key = args.route if args.route is not None else meta.get("route")  # a one-route dataset: its route
+    if twin is None and route_key is None:
+        return None, None
     lanes = LaneMap.for_intersection(twin if twin is not None else meta.get("intersection"))
     if twin is not None and lanes.name != meta.get("intersection"):
         raise UserError(f"{dataset} was built at {meta.get('intersection')}, the twin given is {lanes.name}: give "
                         "that dataset's twin")
-    if args.route is None:
+    if route_key is None:
         return twin, None
-    route = lanes.route_named(args.route)
+    route = lanes.route_named(route_key)
     if route.direction != meta.get("direction"):
         same = [k for k in lanes.route_keys if k.endswith(f"-{meta.get('direction')}")]
-        raise UserError(f"--route {args.route} is a {route.direction} route; {dataset} holds {meta.get('direction')} "
+        raise UserError(f"--route {route_key} is a {route.direction} route; {dataset} holds {meta.get('direction')} "
                         f"transitions: allowed: {', '.join(same)}")
+    if meta.get("approach") is not None and route.approach != meta["approach"]:
+        raise UserError(f"--route {route_key}: {dataset} holds only route {meta.get('route')}'s transitions; evaluate "
+                        f"on that route (leave --route out) or build a dataset of {route_key}")
     return twin, route.key
 
 
@@ -84,7 +96,12 @@ def register(groups: argparse._SubParsersAction) -> None:
     ds.add_argument("logs", nargs="+", metavar="LOG", help="object logs (.parquet or .csv)")
     ds.add_argument("--intersection", help="intersection number or twin profile")
     add_twin_option(ds)
-    ds.add_argument("--direction", required=True, choices=("right", "left", "straight"))
+    ds.add_argument("--direction", choices=("right", "left", "straight"),
+                    help="the movement, every approach's tracks (give this or --route)")
+    ds.add_argument("--route", metavar="APPROACH-MOVEMENT",
+                    help="one route, e.g. S2C-right: only the tracks that fit it are egos, every other track stays "
+                    "as surrounding traffic; recorded in the dataset, and from it in the bundle an agent trained on "
+                    "it makes")
     ds.add_argument("--out", required=True, help="dataset file (.npz)")
     ds.add_argument("--condition", action="append", default=[], metavar="COLUMN=VALUE",
                     help="keep only transitions with this condition tag (repeatable), e.g. weather=rain")
@@ -264,17 +281,26 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
     out = _out_file(args.out)
     twin, reward, conditions = args_twin(args), load_reward_config(args.reward), _conditions(args.condition) or None
+    direction, approach = args.direction, None
+    if args.route is not None:  # a bad or disagreeing --route: refused before any log is read
+        from testbed.rl.lanes import resolve_route
+
+        route = resolve_route(twin, args.route, args.direction)
+        direction, approach = route.direction, route.approach
+    elif direction is None:
+        raise UserError("give --direction MOVEMENT (every approach's tracks) or --route APPROACH-MOVEMENT (one route)")
     # no line before the first log is read: a log that is missing or malformed stays a one-line error
     with JobProgress("agents dataset", total=dataset_steps(len(args.logs)), count=False, enabled=not args.json,
                      step=f"reading log 1 of {len(args.logs)}", first_line=False) as bar:
-        ds = build_dataset(args.logs, twin, args.direction, reward_cfg=reward, conditions=conditions,
-                           advance=bar.advance)
+        ds = build_dataset(args.logs, twin, direction, reward_cfg=reward, conditions=conditions,
+                           approach=approach, advance=bar.advance)
     ds.save(out)
     summary = ds.summary()
     if args.json:
         print(json.dumps({"out": str(out), "sha256": ds.sha256(), **summary}, default=str, indent=2))
     else:
-        _print_mapping(f"dataset {out} ({args.direction}, {summary.get('intersection')})",
+        _print_mapping(f"dataset {out} ({summary.get('route') if approach else direction}, "
+                       f"{summary.get('intersection')})",
                        {"sha256": ds.sha256(), **summary})
     return 0
 
