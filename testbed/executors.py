@@ -216,7 +216,7 @@ def _call_stream(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
     import ray
 
     # a plain loop, not ``yield from``: Ray drives this generator with send(), which a mere iterator lacks
-    for value in fn(*(ray.get(a) if isinstance(a, ray.ObjectRef) else a for a in args)):
+    for value in fn(*(ray.get(a) if isinstance(a, ray.ObjectRef) else a for a in args)):  # noqa: UP028
         yield value
 
 
