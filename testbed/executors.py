@@ -283,8 +283,9 @@ class RayExecutor(Executor):
         ray = self._ray
         most = self.largest_node_cpus()
         big = max(tasks, key=lambda t: t.num_cpus)
-        if big.num_cpus > most:
-            # Ray would queue it for ever, waiting for a node that large
+        if 0 < most < big.num_cpus:
+            # Ray would queue it for ever, waiting for a node that large (a cluster of no CPU yet, an
+            # autoscaling one whose head does no work, is left to add nodes)
             raise UserError(f"task {big.key} needs {big.num_cpus:g} CPUs; the largest node of the Ray cluster has "
                             f"{most:g} (give a smaller --cpus-per-test, or a cluster with larger nodes)")
         plain, stream = ray.remote(_call), ray.remote(_call_stream)

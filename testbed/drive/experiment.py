@@ -755,7 +755,9 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update, kind: str 
     with make_executor(kind, workers, address, pool="inline" if workers == 1 else "thread",
                        abort=cancel.set) as ex:
         if ex.remote:
-            cpus = cpus_per_test if cpus_per_test is not None else min(NETWORKED_TEST_CPUS, ex.largest_node_cpus())
+            most = ex.largest_node_cpus()  # 0: no worker node up yet (an autoscaling cluster adds them)
+            cpus = cpus_per_test if cpus_per_test is not None else \
+                (min(NETWORKED_TEST_CPUS, most) if most > 0 else NETWORKED_TEST_CPUS)
             tasks = [Task(_test_name(r, d, a, k), remote_networked_test,
                           (r, d, a, k, spec.to_dict(), None if storage is None else str(storage), episodes[(r, d)][k],
                            seeds.get(a, CONVENTIONAL_SEED)), num_cpus=cpus) for r, d, a, k in todo]
