@@ -27,7 +27,7 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
                    help="ray, networked: a folder every host shares; the run folders stay there (default: they "
                    "come back into OUT/runs)")
     p.add_argument("--cpus-per-test", type=float, default=None,
-                   help="ray, networked: the CPUs a test reserves (default 7, one per process of its run, at most "
+                   help="ray, networked: the CPUs a test reserves (default 7, one per process of the test, at most "
                    "a node's)")
 
 

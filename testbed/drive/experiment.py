@@ -83,9 +83,10 @@ KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "tra
                "collisions", "near_misses", "completed", "timed_out", "inference_ms_mean", "inference_ms_max")
 #: the conventional planner's ``train_seed`` (it has none; one entry, paired with every seed of a local agent)
 CONVENTIONAL_SEED = -1
-#: the CPUs a networked test reserves on Ray: one per process of its run (the world, the RSU, the CAV, the
-#: four links' relays), so tests side by side never share a core one of them needs for real time; a node with
-#: fewer runs one test at a time, all of it (the local executor's default, ``--workers 1``)
+#: the CPUs a networked test reserves on Ray: one per process of the test (the Ray worker waiting on it, its
+#: ``ldt run`` and that run's five nodes: world, links, cloud, RSU, CAV), so tests side by side never share a
+#: core one of them needs for real time; a node with fewer runs one test at a time, all of it (the local
+#: executor's default, ``--workers 1``)
 NETWORKED_TEST_CPUS = 7
 
 
