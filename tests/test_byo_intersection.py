@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -52,7 +53,22 @@ def write_osm(path: Path) -> Path:
     return path
 
 
+class _Phases:
+    """Wall time per step, printed (pytest -s) to see where the test's time goes."""
+
+    def __init__(self) -> None:
+        import time
+
+        self.clock, self.last = time.perf_counter, time.perf_counter()
+
+    def mark(self, name: str) -> None:
+        now = self.clock()
+        print(f"[byo] {name}: {now - self.last:.1f} s", file=sys.__stderr__)
+        self.last = now
+
+
 def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_route(tmp_path, capsys):
+    T = _Phases()
     osm = write_osm(tmp_path / "junction.osm")
     counts = tmp_path / "counts.yaml"  # most traffic on the route the agent learns
     counts.write_text(yaml.safe_dump({"counts": {"S2C-right": {"car": 1200}, "W2C-straight": {"car": 200},
@@ -63,19 +79,26 @@ def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_rou
     text = json.dumps(discovered)
     assert "S2C-right" in text and "signal" in text and "cross" in text
     capsys.readouterr()
+    T.mark("import")
 
     log = tmp_path / "rec.parquet"
     assert main(["twin", "record", "--twin", str(twin), "--density", "high", "--minutes", "1", "--out", str(log),
                  "--json"]) == 0
-    ds = tmp_path / "right.npz"
-    assert main(["agents", "dataset", str(log), "--twin", str(twin), "--direction", "right", "--out", str(ds),
-                 "--json"]) == 0
+    ds = tmp_path / "s2c-right.npz"  # the chosen route's dataset: its tracks are the egos, the rest is traffic
     capsys.readouterr()
+    T.mark("record")
+    assert main(["agents", "dataset", str(log), "--twin", str(twin), "--route", "S2C-right", "--out", str(ds),
+                 "--json"]) == 0
+    built = json.loads(capsys.readouterr().out)
+    assert built["route"] == "S2C-right" and built["episodes"] >= 1
+    T.mark("dataset")
 
+    # the route and the twin folder come from the dataset: no --route, no --twin
     agent = tmp_path / "agent"
-    assert main(["agents", "train", str(ds), "--twin", str(twin), "--route", "S2C-right", "--seeds", "1",
-                 "--steps", "20", "--eval-every", "20", "--episodes", "1", "--jobs", "1", "--hidden", "8",
-                 "--density", "low", "--out", str(agent), "--runs", str(tmp_path / "runs")]) == 0
+    assert main(["agents", "train", str(ds), "--seeds", "1", "--steps", "20", "--eval-every", "20", "--episodes",
+                 "1", "--jobs", "1", "--hidden", "8", "--density", "low", "--out", str(agent),
+                 "--runs", str(tmp_path / "runs")]) == 0
+    T.mark("train")
     manifest = json.loads((agent / "manifest.json").read_text())
     assert (manifest["intersection"], manifest["route"], manifest["approach"]) == ("twin", "S2C-right", "S2C")
     assert manifest["traffic_side"] == "right"
@@ -85,6 +108,7 @@ def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_rou
                  "--density", "low", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["route"] == "S2C-right" and res["episodes"] == 1 and math.isfinite(res["normalized_reward"])
+    T.mark("eval")
 
     # the same agent on another approach of its twin is refused before any world starts
     assert main(["agents", "eval", str(agent), "--twin", str(twin), "--route", "E2C-right", "--episodes", "1"]) != 0
