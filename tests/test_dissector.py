@@ -225,3 +225,15 @@ def test_tshark_finds_every_chunk_of_a_real_open_bus_download_through_the_tcp_re
         assert (row["ldck.count"], row["ldck.length"], row["ldck.chunk_size"], row["ldck.offset"]) == (
             str(n), str(size), str(ix["chunk_size"]), str(k * ix["chunk_size"]))
         assert row["ldck.name_hash"] == name_hash(name).hex()
+
+
+def test_a_default_runs_chunks_are_ciphertext_on_its_pcap(default_like_run):
+    """The shared run's bus is closed (``tls/``): the agent came over mmWave, and that link's pcap
+    holds no readable chunk header: the header says nothing on the wire of a default run."""
+    from testbed.runs.reader import open_run
+
+    run = open_run(default_like_run.run_dir)
+    dl = run.table("downloads")
+    assert run.plan.bus.mode == "closed" and run.plan.links_pcap
+    assert len(dl) == 1 and bool(dl.ok.iloc[0]) and int(dl.bytes_mmwave.iloc[0]) > 0
+    assert _tshark_chunks(default_like_run.run_dir / "links" / "cav-1.mmwave.pcap") == []
