@@ -107,6 +107,7 @@ class JobProgress:
         self._task = None
         self._closed = False
         self._first_line = first_line
+        self._running = False  # an update before start() (a subclass setting its step) writes nothing
         self._wrote = False  # a plain line is out: a failure then says "stopped"
 
     # ------------------------------------------------------------------ lifecycle
@@ -119,6 +120,7 @@ class JobProgress:
 
     def start(self) -> None:
         self._started = self._last_line = self.clock()
+        self._running = True
         if not self.enabled:
             return
         if self.tty:
@@ -181,7 +183,8 @@ class JobProgress:
                 self.step = step
         if self._bar is not None:
             self._bar.update(self._task, completed=self.done, description=self._label())
-        elif self.enabled and not self.tty and not self._wrote and done is not None:
+        elif (self.enabled and not self.tty and not self._first_line and self._running and not self._wrote
+              and done is not None):
             self._write(self.line(), status=True)  # first_line=False: the first line comes with the first step
 
     def note(self, text: str) -> None:
