@@ -46,6 +46,7 @@ import numpy as np
 
 from testbed.errors import UserError
 from testbed.twin.frame import wrap_angle
+from testbed.twin.network import centre_node
 from testbed.twin.traffic import MOVEMENTS, SUMO_DIR_TO_MOVEMENT, load_twin_profile
 from testbed.twin.world import intersection_geometry, intersection_info, resolve_intersection
 
@@ -349,15 +350,8 @@ class LaneMap:
 
     # -- routes ---------------------------------------------------------------------------------
 
-    def _centre_node(self, net):
-        def normal_incoming(node):
-            return [e for e in node.getIncoming() if e.getFunction() in ("", "normal")]
-
-        return max((n for n in net.getNodes() if n.getType() not in ("dead_end", "internal")),
-                   key=lambda n: len(normal_incoming(n)))
-
     def _build_routes(self, net) -> list[Route]:
-        centre = self._centre_node(net)
+        centre = centre_node(net)
         routes = []
         for e_in in sorted((e for e in centre.getIncoming() if e.getFunction() in ("", "normal")),
                            key=lambda e: e.getID()):

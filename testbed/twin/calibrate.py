@@ -165,8 +165,9 @@ def _junction_edges(net_path: Path) -> tuple[dict[str, np.ndarray], dict[str, np
     import sumolib
 
     net = sumolib.net.readNet(str(net_path), withInternal=False, withPedestrianConnections=False)
-    centre = max((n for n in net.getNodes() if n.getType() not in ("dead_end", "internal")),
-                 key=lambda n: len(n.getIncoming()))
+    from testbed.twin.network import centre_node
+
+    centre = centre_node(net)
 
     def shapes(edges) -> dict[str, np.ndarray]:
         out = {}

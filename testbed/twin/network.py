@@ -209,3 +209,14 @@ def junction_centre(net_path: str | Path) -> tuple[float, float]:
     coordinates."""
     path = Path(net_path)
     return _centre(str(path), path.stat().st_mtime)
+
+
+def centre_node(net):
+    """The centre junction of a sumolib network: node ``C`` where it has one (every twin folder's
+    junction, shipped or imported), else the non-dead-end node with most incoming normal edges. One rule
+    for the world, the demand, the routes and the calibration, so that on a map of two equally busy
+    junctions they all pick the same one."""
+    if net.hasNode(CENTRE_NODE):
+        return net.getNode(CENTRE_NODE)
+    return max((n for n in net.getNodes() if n.getType() not in ("dead_end", "internal")),
+               key=lambda n: len([e for e in n.getIncoming() if e.getFunction() in ("", "normal")]))

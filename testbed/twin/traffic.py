@@ -46,7 +46,7 @@ from testbed.errors import ProfileError
 from testbed.twin.direction import parse_classifier
 from testbed.twin.fit import parse_fit
 from testbed.twin.folder import network_dir_of, profile_path_of
-from testbed.twin.network import CENTRE_NODE, DEFAULT_TRAFFIC_SIDE, TRAFFIC_SIDES
+from testbed.twin.network import DEFAULT_TRAFFIC_SIDE, TRAFFIC_SIDES, centre_node
 
 DENSITY_LEVELS = ("low", "middle", "high")
 DENSITIES = DENSITY_LEVELS + ("mixed",)
@@ -589,8 +589,7 @@ def read_layout(net_path: str | Path) -> NetworkLayout:
     import sumolib
 
     net = sumolib.net.readNet(str(net_path), withInternal=False, withPedestrianConnections=False)
-    centre = net.getNode(CENTRE_NODE) if net.hasNode(CENTRE_NODE) else max(
-        (n for n in net.getNodes() if n.getType() not in ("dead_end", "internal")), key=lambda n: len(n.getIncoming()))
+    centre = centre_node(net)
     movements: list[Movement] = []
     for e_in in centre.getIncoming():
         for e_out, conns in e_in.getOutgoing().items():
