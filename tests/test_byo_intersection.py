@@ -6,10 +6,15 @@ built from the recording, an agent is trained briefly on a chosen route (``--rou
 evaluated there; the agent is refused on another approach. Every step is the ``ldt`` command a user
 types, with ``--twin DIR``.
 
-Cost: this is the one end-to-end test of the chain, about 1-2.5 min on a loaded 2-core host (import
-~12 s of netconvert, a 1-minute recording, a training run in a worker process with two closed-loop
-evaluations, one evaluation episode). It is marked ``slow`` and left out of the default run (the
-suite's 15-minute budget); run it with ``python3 -m pytest -m slow tests/test_byo_intersection.py``.
+The dataset is the chosen route's (``agents dataset --route S2C-right``), and ``agents train`` takes the
+route and the twin folder from it, so the bundle names the approach without a ``--route`` or
+``--twin`` at training.
+
+Cost: the one end-to-end test of the chain, so it is in the default run and made cheap: one minute
+recorded (half a minute holds no complete right turn), 20 training steps of the smallest net (hidden
+8), one evaluation episode, and the training run in this process rather than a spawned worker (the
+sweep's own tests cover the worker). Measured figures are in the report of the change that brought it
+into the default run; the import's netconvert (~5-12 s cold) is most of what is left.
 """
 
 from __future__ import annotations
@@ -23,8 +28,6 @@ import pytest
 import yaml
 
 from testbed.cli import main
-
-pytestmark = pytest.mark.slow
 
 LAT0, LON0 = 48.137, 11.575  # a residential crossing; no driving_side tag: right-hand by default
 
@@ -67,7 +70,23 @@ class _Phases:
         self.last = now
 
 
-def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_route(tmp_path, capsys):
+@pytest.fixture
+def inline_training(monkeypatch):
+    """The training run in this process, not a spawned worker: a worker pays its own torch import and
+    start (~10-20 s here), which the sweep's own tests (tests/rl/test_sweep*.py) already cover; what
+    this test checks is the chain's data and refusals, which do not depend on the process it trains in."""
+    import testbed.rl.sweep as sweep
+
+    real = sweep.make_executor
+
+    def inline(kind, workers, address=None, **local):
+        return real(kind, workers, address, **{**local, "pool": "inline"})
+
+    monkeypatch.setattr(sweep, "make_executor", inline)
+
+
+def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_route(tmp_path, capsys,
+                                                                                   inline_training):
     T = _Phases()
     osm = write_osm(tmp_path / "junction.osm")
     counts = tmp_path / "counts.yaml"  # most traffic on the route the agent learns
@@ -91,6 +110,10 @@ def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_rou
                  "--json"]) == 0
     built = json.loads(capsys.readouterr().out)
     assert built["route"] == "S2C-right" and built["episodes"] >= 1
+    from testbed.rl.dataset import load_dataset
+
+    meta = load_dataset(ds).meta
+    assert (meta["approach"], meta["twin"]) == ("S2C", str(twin.resolve()))
     T.mark("dataset")
 
     # the route and the twin folder come from the dataset: no --route, no --twin
