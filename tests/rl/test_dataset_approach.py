@@ -93,3 +93,27 @@ def test_agents_dataset_route_builds_that_routes_dataset(tmp_path, capsys):
     assert main(["agents", "dataset", str(log), "--intersection", "1", "--out", str(tmp_path / "y.npz")]) != 0
     assert "--direction" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists() and not (tmp_path / "y.npz").exists()
+
+
+def test_training_takes_the_datasets_route_and_refuses_another_approach(tmp_path, capsys):
+    """eval_target: a one-route dataset's agent evaluates, selects and is bundled on that route with no
+    --route; a --route of another approach is refused before any runs folder is made."""
+    import argparse
+
+    from testbed.rl.commands import eval_target
+
+    first, second = _routes()
+    ds = tmp_path / "one.npz"
+    build_dataset([_turning_log(0.0)], 1, "right", RewardConfig(), approach=first.approach).save(ds)
+    every = tmp_path / "every.npz"
+    build_dataset([_turning_log(0.0)], 1, "right", RewardConfig()).save(every)
+    ns = argparse.Namespace(intersection=None, twin=None, route=None)
+    assert eval_target(str(ds), ns) == (None, first.key)
+    assert eval_target(str(every), ns) == (None, None)  # every approach: the twin's default route, as before
+    assert eval_target(str(every), argparse.Namespace(intersection=None, twin=None, route=second.key)) == \
+        (None, second.key)
+    runs = tmp_path / "runs"
+    assert main(["agents", "train", str(ds), "--route", second.key, "--steps", "2", "--out", str(tmp_path / "a"),
+                 "--runs", str(runs)]) != 0
+    assert f"holds only route {first.key}" in capsys.readouterr().err
+    assert not runs.exists()
