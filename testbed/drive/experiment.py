@@ -410,8 +410,8 @@ def iter_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: boo
             if episode is None:  # fewer distinct starts than runs (matrix.json says so): no such run
                 continue
             res = env.run_episode(policies[(agent, seed_key)], episode)
-            row = {"mode": "fast", "experiment": spec.experiment, "route": route, "intersection": intersection,
-                   "density": density, "agent": agent, "train_seed": seed_key,
+            row = {"mode": "fast", "experiment": spec.experiment, "route": route, "route_key": env.route.key,
+                   "intersection": intersection, "density": density, "agent": agent, "train_seed": seed_key,
                    "bundle": str(Path(b.path).relative_to(REPO_ROOT)) if b is not None and
                    Path(b.path).is_relative_to(REPO_ROOT) else (b.path if b is not None else ""),
                    "run": k, "episode_seed": int(episode), "world_seed": int(spec.seed),
@@ -655,8 +655,9 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
     except UserError as exc:
         return None, {"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}
     intersection, _ = ROUTES[route]
-    row = {"mode": "networked", "experiment": spec.experiment, "route": route, "intersection": intersection,
-           "density": density, "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
+    row = {"mode": "networked", "experiment": spec.experiment, "route": route,
+           "route_key": spec.route_of(route).key, "intersection": intersection, "density": density,
+           "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
            "world_seed": int(spec.seed), "traffic": spec.traffic, **row, "base": base_path}
     return row, None
 

@@ -73,3 +73,53 @@ def test_the_fast_cell_drives_the_named_route(tmp_path, monkeypatch):
     with pytest.raises(Stop):
         run_cell(1, "low", spec.to_dict(), str(tmp_path), init=False)
     assert seen == {"twin": 1, "route": "E2C-left"}
+
+
+class _FakeEnv:
+    """The fast cell's environment, minus SUMO: distinct starts, one result per episode."""
+
+    def __init__(self, twin, route=None, **kw):
+        from types import SimpleNamespace
+
+        self.route = route
+        self.config = SimpleNamespace(l_base_m=5.0, ego_length_m=4.5, ego_width_m=1.8)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def prepare(self, seeds):
+        pass
+
+    def start_info(self, k):
+        return {"start_time_s": float(k)}
+
+    def run_episode(self, policy, episode):
+        from types import SimpleNamespace
+
+        from testbed.drive.experiment import KPI_COLUMNS
+
+        return SimpleNamespace(**{c: 0.0 for c in KPI_COLUMNS}, start_density_class="low", start_objects_in_area=0,
+                               steps=1, wall_s=0.0)
+
+
+def test_a_fast_rows_names_the_route_key_it_drove(tmp_path, monkeypatch):
+    """Result rows carry the route's key (``route_key``), not only the route number: with ``--route`` a
+    route number no longer says which approach and movement the row drove."""
+    import json
+
+    import testbed.rl.env as env_mod
+
+    monkeypatch.setattr(env_mod, "LocalDrivingEnv", _FakeEnv)
+    (tmp_path / "cells").mkdir()
+    for keys, want in ((((1, "E2C-left"),), "E2C-left"), ((), "S2C-right")):
+        spec = MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=1, mode="fast",
+                          route_keys=keys)
+        cell = tmp_path / "cells" / "route-1-low.jsonl"
+        for p in (cell, tmp_path / "cells" / "route-1-low.starts.json"):
+            p.unlink(missing_ok=True)
+        run_cell(1, "low", spec.to_dict(), str(tmp_path), init=False)
+        (row,) = [json.loads(line) for line in cell.read_text().splitlines()]
+        assert (row["route"], row["route_key"]) == (1, want)
