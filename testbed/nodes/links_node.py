@@ -18,54 +18,173 @@ has delivered ``after_bytes`` down) it fires itself, from the one fault schedule
 direction and transport, the emulator's own timing error (actual minus
 scheduled egress, from the closed packet logs), late packets and kernel drops
 (``testbed.net.timing``), which every latency of the run sits on.
+
+The relays run in a child process (``testbed.nodes.links_relays``), so that no thread of this one
+(zenoh's callbacks, the pose subscriber) shares a GIL with the reader that stamps each packet: this
+process keeps the bus work, and steers each link's model there over ``apply_control``'s protocol.
+The child writes the packet logs, pcaps, ``counters.json`` and ``link_timing``. ``$LDT_LINKS_RELAYS``
+``inline`` runs the relays here, on one reactor, as before; the TUN links of ``--isolation netns``
+(descriptors this process was handed) always do.
 """
 
 from __future__ import annotations
 
-import json
 import math
+import os
+import threading
 import time
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from testbed.net.range import in_range
 from testbed.nodes import bus
 from testbed.nodes.faults import FaultSchedule
+from testbed.nodes.links_relays import RelaysProcess, build_relay, close_relays, write_timing
 from testbed.nodes.runtime import NodeContext, unpack_arrays
-from testbed.runs.schema import LINK_TIMING
 from testbed.runs.tables import Table
 
 if TYPE_CHECKING:
-    from testbed.net.profile import LinkProfile
-    from testbed.net.reactor import Reactor
-    from testbed.net.runtime import LinkRelay
-    from testbed.runs.plan import LinkPlan
-
-
-def _addr(s: str) -> tuple[str, int]:
-    host, port = s.rsplit(":", 1)
-    return host, int(port)
-
-
-def build_relay(spec: LinkPlan, profile: LinkProfile, links_dir: Path, reactor: Reactor, pcap: bool) -> LinkRelay:
-    """The link's relay (not started): its packet log beside the other links', and its pcap when asked.
-    Under ``--isolation netns`` (``spec.tun``), the link's TUN pair instead, which stands where a relay does."""
     from testbed.net.runtime import LinkRelay
 
-    if spec.tun is not None:
-        from testbed.nodes.isolation import tun_link
 
-        return tun_link(spec, profile, links_dir, reactor, pcap)
-
-    return LinkRelay(profile, udp=[(_addr(a), _addr(b)) for a, b in spec.udp],
-                     tcp=[(_addr(a), _addr(b)) for a, b in spec.tcp], seed=spec.seed,
-                     log_path=links_dir / f"{spec.name}.parquet",
-                     pcap_path=links_dir / f"{spec.name}.pcap" if pcap else None, reactor=reactor)
+#: ``inline``: the relays on a reactor in this process (the way before the relays process)
+RELAYS_ENV = "LDT_LINKS_RELAYS"
+#: a measurement hook: ``1`` starts a pure-Python busy thread in this process (the worst a bus
+#: callback can do to the relays' timing; ``docs/links.md``)
+BUSY_THREAD_ENV = "LDT_LINKS_BUSY_THREAD"
+#: the most the node waits for the relays process's ready line (imports on a loaded host)
+RELAYS_READY_S = 25.0
+#: the most the node waits for the relays process's stop (drain, logs, tables): inside the 4 s the
+#: orchestrator gives after ``stop`` before its SIGTERM
+RELAYS_STOP_S = 3.5
 
 
 def main(ctx: NodeContext) -> int:
+    """The links node: its relays in a child process, or here (``$LDT_LINKS_RELAYS=inline``, TUN links)."""
+    if os.environ.get(BUSY_THREAD_ENV) == "1":
+        _start_busy_thread(ctx)
+    if os.environ.get(RELAYS_ENV) == "inline" or any(spec.tun is not None for spec in ctx.plan.links):
+        return _main_inline(ctx)
+    return _main_child(ctx)
+
+
+def _start_busy_thread(ctx: NodeContext) -> None:
+    import threading
+
+    def spin() -> None:
+        x = 0
+        while not ctx.stop.is_set():
+            x += 1
+
+    ctx.log.warning("%s=1: a busy Python thread runs beside the links (a measurement)", BUSY_THREAD_ENV)
+    threading.Thread(target=spin, name="busy", daemon=True).start()
+
+
+def _main_child(ctx: NodeContext) -> int:
+    plan = ctx.plan
+    profiles = {spec.name: plan.link_profile(spec.name) for spec in plan.links}  # all refusals before any relay
+    child = RelaysProcess(ctx.plan_path, ctx.id)
+    state = None
+    sessions = []
+    try:
+        # the bus's sessions open while the relays process loads
+        clients = [bus.client_via(rsu.world_connect, timeout_ms=10_000) for rsu in plan.rsus.values()]
+        sessions.extend(clients)
+        try:
+            ready = child.wait_ready(RELAYS_READY_S, ctx.stop)
+        except RuntimeError:
+            if ctx.stop.is_set():  # stopped while the relays started: not a failure
+                return 0
+            raise
+        ctx.log.info("relays process %d ready; relay timing (links.realtime): %s", child.proc.pid, ready["timing"])
+        names = list(ready["links"])
+        state = Table(ctx.run_dir, "link_state", ctx.id)
+        follow: dict[str, list[str]] = {}  # cav -> its links that follow its distance
+        for spec in plan.links:
+            if spec.follow_cav:
+                follow.setdefault(spec.follow_cav, []).append(spec.name)
+        up = {name: True for name in names}
+        outage = {name: False for name in names}
+        t0 = time.time_ns()
+        for name in names:
+            state.add(t_ns=t0, link=name, in_range=True, up=True, distance_m=None, why="start")
+
+        def set_outage(args: list[str]) -> None:
+            name, value = args[0], args[1]
+            if name not in up or value not in ("on", "off"):
+                raise ValueError(f"outage {name} {value}: unknown link or not on/off; links: {sorted(up)}")
+            child.request(name, outage=value == "on")
+            outage[name] = value == "on"
+            # up = in range and not in outage (what the PDR's "inside the link's range" needs)
+            state.add(t_ns=time.time_ns(), link=name, in_range=up[name], up=up[name] and not outage[name],
+                      distance_m=None, why=f"outage {value}")
+            ctx.log.info("%s: outage %s", name, value)
+
+        ctx.on_command("outage", set_outage)
+
+        # the bus's callback never waits for the relays process (a zenoh callback that blocks holds
+        # back the publisher, and with it the world and the RSUs): it notes each link's newest
+        # distance, and this thread's loop hands them over
+        distances: dict[str, float] = {}
+        lock = threading.Lock()
+        wake = threading.Event()
+
+        def on_cavs(sample) -> None:
+            meta, _ = unpack_arrays(sample.payload.to_bytes())
+            t_ns = int(meta["wall_ns"])
+            for cav, pose in meta["cavs"].items():
+                d = math.hypot(pose[0], pose[1])
+                for name in follow.get(cav, ()):
+                    with lock:
+                        distances[name] = d
+                    now_up = in_range(d, profiles[name].range_m)
+                    if now_up != up[name]:
+                        up[name] = now_up
+                        state.add(t_ns=t_ns, link=name, in_range=now_up, up=now_up and not outage[name],
+                                  distance_m=d, why="range")
+            wake.set()
+
+        def hand_over() -> None:
+            with lock:
+                todo = list(distances.items())
+                distances.clear()
+            for name, d in todo:
+                child.request(name, distance_m=d)
+
+        for rid, s in zip(plan.rsus, clients):
+            sessions.append(s.declare_subscriber(bus.K.cavs(rid), on_cavs))
+        faults = FaultSchedule(plan.faults, by="bytes")
+
+        def delivered(name: str) -> int:
+            return child.request(name, counters=True)["counters"]["down"]["delivered"]["bytes"]
+
+        ctx.emit("ready", links=sorted(names), epochs_ns=ready["epochs_ns"])
+        t0_mono = time.monotonic()
+        while not ctx.stop.is_set():
+            if child.proc.poll() is not None:
+                raise RuntimeError(f"the relays process exited during the run (exit {child.proc.returncode})")
+            hand_over()
+            for a in faults.poll(time.monotonic() - t0_mono, delivered if faults.watched_links() else None):
+                on = a.kind == "outage_on"
+                set_outage([a.link, "on" if on else "off"])
+                ctx.emit("fault", link=a.link, outage=on, **({"after_bytes": a.after_bytes} if on else {}))
+            wake.wait(0.002 if not faults.done else 0.05)
+            wake.clear()
+        return 0
+    finally:
+        for s in reversed(sessions):
+            try:
+                (s.undeclare if hasattr(s, "undeclare") else s.close)()
+            except Exception:  # noqa: BLE001
+                pass
+        if not child.stop(timeout_s=RELAYS_STOP_S):
+            ctx.log.error("the relays process did not stop cleanly (exit %s): its logs may be short",
+                          child.proc.returncode)
+        if state is not None:
+            state.close()
+
+
+def _main_inline(ctx: NodeContext) -> int:
     from testbed.net.reactor import Reactor
-    from testbed.net.runtime import LinkRelay
 
     plan = ctx.plan
     links_dir = ctx.run_dir / "links"
@@ -147,32 +266,9 @@ def main(ctx: NodeContext) -> int:
                 (s.undeclare if hasattr(s, "undeclare") else s.close)()
             except Exception:  # noqa: BLE001
                 pass
-        counters = {}
-        for name, relay in relays.items():
-            try:
-                counters[name] = relay.counters() if relay.link is not None else {}
-            except Exception as exc:  # noqa: BLE001
-                counters[name] = {"error": str(exc)}
-        # one drain for all relays: 60 relays draining one after another outlasted the grace period
-        LinkRelay.stop_all(relays.values(), drain_s=0.5)
-        reactor.close()
-        (links_dir / "counters.json").write_text(json.dumps(counters, indent=1), encoding="utf-8")
+        close_relays(ctx, relays, reactor)
         state.close()
-        _write_timing(ctx, relays)
 
 
-def _write_timing(ctx: NodeContext, relays: dict) -> None:
-    """``tables/link_timing`` from every link's closed packet log; a link whose log cannot be read
-    is logged and left out (its rows would be guesses), the others are still written."""
-    timing = Table(ctx.run_dir, LINK_TIMING, ctx.id)
-    try:
-        for name, relay in relays.items():
-            try:
-                rows = relay.timing_rows(name)
-            except Exception as exc:  # noqa: BLE001
-                ctx.log.warning("%s: no link_timing rows: %s", name, exc)
-                continue
-            for row in rows:
-                timing.add(**row)
-    finally:
-        timing.close()
+#: kept for its callers: the relays' table writer lives with the relays
+_write_timing = write_timing

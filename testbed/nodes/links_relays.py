@@ -341,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     try:
         return serve(plan, args.id, sys.stdin, sys.stdout)
+    except _Stop:  # SIGTERM while the relays' code still loaded: nothing was opened
+        return 0
     finally:
         log.info("relays process ends after %.1f s", time.monotonic() - started)
         logging.shutdown()
