@@ -130,14 +130,19 @@ def test_a_relays_process_that_cannot_start_says_why(tmp_path) -> None:
 
 def test_the_relays_process_dies_with_a_killed_parent_and_still_writes_its_logs(tmp_path) -> None:
     plan, spec, sink = _plan(tmp_path)
+    # the parent: a bare interpreter that starts the relays as the links node does (without a second
+    # load of the testbed); the child's stdin is the parent's, which this test holds open, so that
+    # only the death signal can end it (a closed stdin would stop it too)
     parent = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
-        import sys, time
-        from testbed.nodes.links_relays import RelaysProcess
-        child = RelaysProcess({str(tmp_path / "run" / "plan.json")!r}, "links")
-        child.wait_ready(60.0)
-        print(child.proc.pid, flush=True)
+        import os, subprocess, sys, time
+        child = subprocess.Popen([sys.executable, "-m", "testbed.nodes.links_relays", "--plan",
+                                  {str(tmp_path / "run" / "plan.json")!r}, "--id", "links",
+                                  "--parent-pid", str(os.getpid())],
+                                 stdout=subprocess.PIPE, text=True)
+        assert '"ready": true' in child.stdout.readline()
+        print(child.pid, flush=True)
         time.sleep(600)
-        """)], stdout=subprocess.PIPE, text=True)
+        """)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         pid = int(parent.stdout.readline())
         parent.send_signal(signal.SIGKILL)
@@ -148,6 +153,7 @@ def test_the_relays_process_dies_with_a_killed_parent_and_still_writes_its_logs(
             parent.kill()
             parent.wait()
         parent.stdout.close()
+        parent.stdin.close()
         sink.close()
     # its SIGTERM stop ran: the counters and the log are there (its death signal was SIGTERM, not SIGKILL)
     assert json.loads((tmp_path / "run" / "links" / "counters.json").read_text())[spec.name]["up"]
