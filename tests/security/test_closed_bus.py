@@ -229,7 +229,7 @@ def test_private_keys_live_outside_the_run_folder_and_are_gone_after_the_run(sto
     monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
     seen: dict = {}
 
-    def start_child(role, node_id, plan_path, run_dir, events, extra=()):
+    def start_child(role, node_id, plan_path, run_dir, events, extra=(), netns=None):
         plan = load_plan(plan_path)
         sec = Path(plan.secrets_dir)
         seen.update(secrets=sec, keys=sorted(p.name for p in sec.glob("*.key")),
