@@ -405,7 +405,8 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (OK, "bool", "", "verified and loaded"),
         (REASON, "str", "", "why not ('' when ok): a refusal (rollback, expired, mix_and_match, wrong_target, "
          "unknown_target, wrong_key, bad_signature, metadata_invalid, oversize, bad_name, hash_mismatch, "
-         "truncated, bad_chunk_header, index_inconsistent, load_failed), a stop (deadline, too_slow), incomplete, unavailable, "
+         "truncated, bad_chunk_header, index_inconsistent, load_failed), a stop (deadline, too_slow), incomplete, "
+         "unavailable, "
          "internal_error, 'no agent offered' (testbed.nodes.download.REASONS)"),
         (T_REQUEST_NS, "int", "ns", "the image's first request (after the selection step; a selection that "
          "refused: its start)"),
