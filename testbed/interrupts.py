@@ -19,7 +19,12 @@ import signal
 import threading
 from types import TracebackType
 
-__all__ = ["raise_interrupt", "StopSignals"]
+__all__ = ["raise_interrupt", "StopSignals", "PARENT_PID_ENV"]
+
+#: set by a program that starts ``ldt run`` as its child (the experiment's networked tests, on a Ray
+#: worker too) to its own pid: the run then ends with it (SIGTERM: its nodes are stopped, its folder
+#: kept), even when it is SIGKILLed (``testbed.nodes.runtime.die_with_parent``)
+PARENT_PID_ENV = "LDT_PARENT_PID"
 
 
 def raise_interrupt(signum, frame) -> None:  # noqa: ANN001

@@ -43,7 +43,7 @@ import yaml
 
 from testbed.config import read_yaml, resolve_profile
 from testbed.errors import UserError
-from testbed.interrupts import StopSignals
+from testbed.interrupts import PARENT_PID_ENV, StopSignals
 from testbed.runs import schema as S
 from testbed.runs.measure import measure
 from testbed.runs.reader import open_run
@@ -168,7 +168,8 @@ def run_test(data: dict, run_dir: Path, cancel: threading.Event | None = None) -
         scenario.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
         proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "run", str(scenario), "--out", str(run_dir),
                                  "--no-progress", "--json"], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+                                stderr=subprocess.PIPE, text=True, start_new_session=True,
+                                env=dict(os.environ, **{PARENT_PID_ENV: str(os.getpid())}))
         interrupted, err = _wait(proc, cancel)
     meta = _meta(run_dir)
     if meta is None:  # ldt run refused the scenario (or could not write the folder): its one-line error

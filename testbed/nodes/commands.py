@@ -91,10 +91,14 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
 def cmd_run(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from testbed.interrupts import PARENT_PID_ENV
     from testbed.nodes.orchestrator import run_scenario
+    from testbed.nodes.runtime import die_with_parent
     from testbed.nodes.summary import format_summary
     from testbed.runs.scenario import load_scenario
 
+    if os.environ.get(PARENT_PID_ENV):  # started by a program that may be killed (a Ray worker): end with it
+        die_with_parent(PARENT_PID_ENV)
     scn = load_scenario(args.scenario)
     if args.duration is not None:
         if not 1.0 <= args.duration <= 3600.0:

@@ -67,17 +67,18 @@ def end_process(ctx: NodeContext, code: int, left_behind: list[str]) -> typing.N
     os._exit(code)
 
 
-def die_with_parent() -> None:
+def die_with_parent(pid_env: str = "LDT_ORCHESTRATOR_PID") -> None:
     """SIGTERM this process when its parent dies (Linux; a no-op elsewhere).
 
-    The death signal is armed only once the node runs, so a parent killed before that (``kill
-    -9`` of ``ldt run`` while its nodes start) would never send it: the orchestrator's pid comes
-    in ``LDT_ORCHESTRATOR_PID``, and a node whose parent is no longer that process stops now."""
+    The death signal is armed only once the process runs, so a parent killed before that (``kill
+    -9`` of ``ldt run`` while its nodes start) would never send it: the parent's pid comes in
+    ``pid_env`` (a node: ``LDT_ORCHESTRATOR_PID``; ``ldt run`` itself: ``testbed.interrupts.PARENT_PID_ENV``), and a
+    process whose parent is no longer that one stops now."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         return
-    expected = os.environ.get("LDT_ORCHESTRATOR_PID", "")
+    expected = os.environ.get(pid_env, "")
     if expected.isdigit() and os.getppid() != int(expected):
         os.kill(os.getpid(), signal.SIGTERM)
 
