@@ -38,6 +38,7 @@ from typing import Any
 
 from testbed.errors import UserError
 from testbed.net.profile import LinkProfile, parse_profile
+from testbed.progress import JobProgress
 
 #: Mathis's constant for periodic loss and delayed ACKs off: sqrt(3/2).
 C_MATHIS = math.sqrt(1.5)
@@ -277,17 +278,22 @@ def run_points(rtts: tuple[float, ...] = RTTS_MS, losses: tuple[float, ...] = LO
     t0 = time.monotonic()
     rows: list[dict[str, Any]] = []
     server = _Iperf3Server()
+    points = len(rtts) * len(losses) * (len(ccs) + (1 if relay else 0))
+    # each point runs 1 s (iperf3's -O 1) plus ``seconds``: one unit a point, and each point's row as a note
     try:
-        for rtt in rtts:
-            for p in losses:
-                for cc in ccs:
-                    rows.append(shell_point(rtt, p, seconds, seed, cc, server.port))
-                    if progress:
-                        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-                if relay:
-                    rows.append(relay_point(rtt, p, seconds, seed))
-                    if progress:
-                        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+        with JobProgress("link bench --mode tcp-loss", total=points, unit="points", enabled=progress) as bar:
+            for rtt in rtts:
+                for p in losses:
+                    for cc in ccs:
+                        bar.update(step=f"shell {cc}, RTT {rtt:g} ms, p {p:g}")
+                        rows.append(shell_point(rtt, p, seconds, seed, cc, server.port))
+                        bar.advance(1)
+                        bar.note(json.dumps(rows[-1]))
+                    if relay:
+                        bar.update(step=f"relay, RTT {rtt:g} ms, p {p:g}")
+                        rows.append(relay_point(rtt, p, seconds, seed))
+                        bar.advance(1)
+                        bar.note(json.dumps(rows[-1]))
     finally:
         server.close()
     return {"started": started, "elapsed_s": round(time.monotonic() - t0, 1), "cpus": os.cpu_count(),
