@@ -58,11 +58,27 @@ RELAYS_READY_S = 25.0
 RELAYS_STOP_S = 3.5
 
 
+_preloaded: RelaysProcess | None = None
+
+
+def _relays_inline(ctx: NodeContext) -> bool:
+    return os.environ.get(RELAYS_ENV) == "inline" or any(spec.tun is not None for spec in ctx.plan.links)
+
+
+def preload(ctx: NodeContext) -> None:
+    """Start the relays process now, before the node's turn (``ldt node links`` calls it before
+    ``NodeContext.wait_start``): it loads its code meanwhile and opens nothing until :func:`main`.
+    A stop before the turn ends it too (its stdin closes with this process)."""
+    global _preloaded
+    if not _relays_inline(ctx) and _preloaded is None:
+        _preloaded = RelaysProcess(ctx.plan_path, ctx.id, wait_start=True)
+
+
 def main(ctx: NodeContext) -> int:
     """The links node: its relays in a child process, or here (``$LDT_LINKS_RELAYS=inline``, TUN links)."""
     if os.environ.get(BUSY_THREAD_ENV) == "1":
         _start_busy_thread(ctx)
-    if os.environ.get(RELAYS_ENV) == "inline" or any(spec.tun is not None for spec in ctx.plan.links):
+    if _relays_inline(ctx):
         return _main_inline(ctx)
     return _main_child(ctx)
 
@@ -82,10 +98,12 @@ def _start_busy_thread(ctx: NodeContext) -> None:
 def _main_child(ctx: NodeContext) -> int:
     plan = ctx.plan
     profiles = {spec.name: plan.link_profile(spec.name) for spec in plan.links}  # all refusals before any relay
-    child = RelaysProcess(ctx.plan_path, ctx.id)
+    global _preloaded
+    child, _preloaded = _preloaded or RelaysProcess(ctx.plan_path, ctx.id, wait_start=True), None
     state = None
     sessions = []
     try:
+        child.start()
         # the bus's sessions open while the relays process loads
         clients = [bus.client_via(rsu.world_connect, timeout_ms=10_000) for rsu in plan.rsus.values()]
         sessions.extend(clients)

@@ -209,7 +209,9 @@ class RelaysProcess:
     at a time, each reply matched by its sequence number, so a reply that came after its request
     timed out is never taken for the next one's."""
 
-    def __init__(self, plan_path: str | Path, node_id: str) -> None:
+    def __init__(self, plan_path: str | Path, node_id: str, wait_start: bool = False) -> None:
+        """``wait_start``: the process loads its code and waits for :meth:`start` before it opens
+        anything (so that it loads while the node waits for its turn)."""
         import queue
         import subprocess
         import threading
@@ -219,10 +221,19 @@ class RelaysProcess:
         self._lines: queue.Queue[str] = queue.Queue()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "testbed.nodes.links_relays", "--plan", str(plan_path), "--id", node_id,
-             "--parent-pid", str(os.getpid())],
+             "--parent-pid", str(os.getpid()), *(["--wait-start"] if wait_start else [])],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         self._reader = threading.Thread(target=self._read, name="links-relays-out", daemon=True)
         self._reader.start()
+
+    def start(self) -> None:
+        """Let a process started with ``wait_start`` open its relays (then :meth:`wait_ready`)."""
+        try:
+            assert self.proc.stdin is not None
+            self.proc.stdin.write("start\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError, OSError) as exc:
+            raise RuntimeError(f"the relays process is gone: {exc}") from None
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
@@ -320,6 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plan", required=True, type=Path)
     ap.add_argument("--id", required=True, help="the links node's id (it names the log and the tables)")
     ap.add_argument("--parent-pid", type=int, default=0)
+    ap.add_argument("--wait-start", action="store_true",
+                    help="load the relays' code, then wait for 'start' on stdin before opening anything")
     args = ap.parse_args(argv)
 
     def on_term(signum, frame) -> None:  # noqa: ANN001
@@ -340,6 +353,14 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(0.0005)
     started = time.monotonic()
     try:
+        if args.wait_start:
+            # the code of the relays, their logs and the tables, loaded before the node's turn
+            import testbed.net.packet_log
+            import testbed.net.pcap
+            import testbed.net.runtime  # noqa: F401
+            log.info("loaded in %.1f s; waiting for start", time.monotonic() - started)
+            if sys.stdin.readline().strip() != "start":
+                return 0  # stopped (or the node gone) before its turn: nothing was opened
         return serve(plan, args.id, sys.stdin, sys.stdout)
     except _Stop:  # SIGTERM while the relays' code still loaded: nothing was opened
         return 0

@@ -158,3 +158,20 @@ def test_the_relays_process_dies_with_a_killed_parent_and_still_writes_its_logs(
     # its SIGTERM stop ran: the counters and the log are there (its death signal was SIGTERM, not SIGKILL)
     assert json.loads((tmp_path / "run" / "links" / "counters.json").read_text())[spec.name]["up"]
     assert (tmp_path / "run" / "links" / f"{spec.name}.parquet").is_file()
+
+
+def test_a_relays_process_waiting_for_its_turn_opens_nothing_and_a_stop_ends_it(tmp_path) -> None:
+    plan, spec, sink = _plan(tmp_path)
+    sink.close()
+    child = RelaysProcess(tmp_path / "run" / "plan.json", "links", wait_start=True)
+    try:
+        wait_until(lambda: "waiting for start" in ((tmp_path / "run" / "logs" / "links.relays.log").read_text()
+                                                  if (tmp_path / "run" / "logs" / "links.relays.log").exists()
+                                                  else "") or None, 60.0, "the relays' code loaded")
+        host, port = spec.udp[0][0].rsplit(":", 1)
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind((host, int(port)))  # the relay's port is still free: nothing bound before start
+        probe.close()
+    finally:
+        assert child.stop()
+    assert not (tmp_path / "run" / "links").exists()
