@@ -263,6 +263,10 @@ def cmd_node(args: argparse.Namespace) -> int:
         from testbed.nodes.cav_node import main
     ctx = NodeContext(args.plan, args.id, args.role)
     try:
+        if args.role == "links":  # its relays process loads while this node waits for its turn
+            from testbed.nodes.links_node import preload
+
+            preload(ctx)
         if args.role == "tap":
             return main(ctx, args.sink) if ctx.wait_start() else 0
         if args.role != "cav":
