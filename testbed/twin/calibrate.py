@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed.config import read_yaml
 from testbed.errors import UserError
 from testbed.twin.frame import FRAME_PERIOD_S
 
@@ -471,7 +472,7 @@ def twin_with_counts(twin: str, counts: Path, work_dir: Path) -> Path:
                                "twin (give --twin DIR)")
     dst = work_dir / "twin"
     shutil.copytree(src, dst, symlinks=False)
-    data = yaml.safe_load((dst / TWIN_PROFILE).read_text(encoding="utf-8"))
+    data = read_yaml(dst / TWIN_PROFILE)
     data.setdefault("traffic", {})["demand"] = str(Path(counts).resolve())
     (dst / TWIN_PROFILE).write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
     return dst
