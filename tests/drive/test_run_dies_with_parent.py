@@ -33,6 +33,12 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _of_run(out: Path) -> list[str]:
+    """The processes whose command line names the run folder (its nodes and their children)."""
+    found = subprocess.run(["pgrep", "-af", str(out)], capture_output=True, text=True).stdout.splitlines()
+    return [line for line in found if "pgrep" not in line]
+
+
 def test_ldt_run_stops_with_its_nodes_when_the_parent_is_killed(tmp_path: Path) -> None:
     out = tmp_path / "run"
     parent_code = textwrap.dedent(f"""
@@ -56,8 +62,10 @@ def test_ldt_run_stops_with_its_nodes_when_the_parent_is_killed(tmp_path: Path) 
         wait_until(lambda: not _alive(run_pid), 60.0, "ldt run to end after its parent's SIGKILL", poll_s=0.1)
         meta = json.loads((out / "run.json").read_text())
         assert meta["status"] == "interrupted", meta.get("status")
-        left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
-        assert not left, f"processes of the run left: {left}"
+        # a node's own child (the links node's relays process) ends by its death signal, a moment after
+        # ldt run: every process of the run is gone within seconds, by itself
+        wait_until(lambda: not _of_run(out), 15.0, "every process of the run to end", poll_s=0.1,
+                   detail=lambda: _of_run(out))
     finally:
         if parent.poll() is None:
             parent.kill()
