@@ -95,6 +95,15 @@ def _start_busy_thread(ctx: NodeContext) -> None:
     threading.Thread(target=spin, name="busy", daemon=True).start()
 
 
+def _fire_faults(ctx: NodeContext, faults: FaultSchedule, run_t: float, delivered, set_outage) -> None:
+    """The outages due at ``run_t`` (by time, or by the bytes a link has delivered down), applied
+    and reported to the orchestrator: one schedule for both ways of running the relays."""
+    for a in faults.poll(run_t, delivered if faults.watched_links() else None):
+        on = a.kind == "outage_on"
+        set_outage([a.link, "on" if on else "off"])
+        ctx.emit("fault", link=a.link, outage=on, **({"after_bytes": a.after_bytes} if on else {}))
+
+
 def _main_child(ctx: NodeContext) -> int:
     plan = ctx.plan
     profiles = {spec.name: plan.link_profile(spec.name) for spec in plan.links}  # all refusals before any relay
@@ -181,10 +190,7 @@ def _main_child(ctx: NodeContext) -> int:
             if child.proc.poll() is not None:
                 raise RuntimeError(f"the relays process exited during the run (exit {child.proc.returncode})")
             hand_over()
-            for a in faults.poll(time.monotonic() - t0_mono, delivered if faults.watched_links() else None):
-                on = a.kind == "outage_on"
-                set_outage([a.link, "on" if on else "off"])
-                ctx.emit("fault", link=a.link, outage=on, **({"after_bytes": a.after_bytes} if on else {}))
+            _fire_faults(ctx, faults, time.monotonic() - t0_mono, delivered, set_outage)
             wake.wait(0.002 if not faults.done else 0.05)
             wake.clear()
         return 0
@@ -272,10 +278,7 @@ def _main_inline(ctx: NodeContext) -> int:
         ctx.emit("ready", links=sorted(relays), epochs_ns={n: r.link.start_ns for n, r in relays.items()})
         t0_mono = time.monotonic()
         while not ctx.stop.is_set():
-            for a in faults.poll(time.monotonic() - t0_mono, delivered if faults.watched_links() else None):
-                on = a.kind == "outage_on"
-                set_outage([a.link, "on" if on else "off"])
-                ctx.emit("fault", link=a.link, outage=on, **({"after_bytes": a.after_bytes} if on else {}))
+            _fire_faults(ctx, faults, time.monotonic() - t0_mono, delivered, set_outage)
             ctx.stop.wait(0.002 if not faults.done else 0.5)
         return 0
     finally:
