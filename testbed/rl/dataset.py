@@ -79,6 +79,7 @@ from testbed.rl.reward import (
     reward_from_observation,
 )
 from testbed.twin.fit import check_logs
+from testbed.twin.folder import TWIN_PROFILE
 from testbed.twin.frame import CATEGORIES, CATEGORY_CODE, DIRECTIONS, VEHICLE_CATEGORIES, wrap_angle
 from testbed.twin.replay import file_sha256
 
@@ -372,8 +373,6 @@ def _intersection_facts(intersection: int | str) -> tuple[str, str, float]:
 def _twin_folder_of(resolved: str) -> str | None:
     """The absolute folder of a twin folder's profile (``DIR/twin.yaml``), None for a shipped twin's name:
     what a dataset records so that training and evaluation find an imported twin without ``--twin``."""
-    from testbed.twin.folder import TWIN_PROFILE
-
     p = Path(resolved)
     if p.name != TWIN_PROFILE or not p.is_file():
         return None

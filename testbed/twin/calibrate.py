@@ -47,7 +47,19 @@ import pandas as pd
 
 from testbed.config import read_yaml
 from testbed.errors import UserError
+from testbed.twin.direction import classify_tracks, twin_classifier
+from testbed.twin.folder import TWIN_PROFILE, shipped_twin_folder
 from testbed.twin.frame import FRAME_PERIOD_S
+from testbed.twin.network import centre_node
+from testbed.twin.schema import load_log
+from testbed.twin.traffic import (
+    DemandLevel,
+    counts_data,
+    generate_demand,
+    load_twin_profile,
+    read_layout,
+    vehicle_types,
+)
 
 __all__ = ["TrackMovements", "assign_movements", "route_sampler_path", "sample_routes", "Calibration", "calibrate",
            "log_densities", "simulated_densities", "density_table", "CLASSES"]
@@ -166,8 +178,6 @@ def _junction_edges(net_path: Path) -> tuple[dict[str, np.ndarray], dict[str, np
     import sumolib
 
     net = sumolib.net.readNet(str(net_path), withInternal=False, withPedestrianConnections=False)
-    from testbed.twin.network import centre_node
-
     centre = centre_node(net)
 
     def shapes(edges) -> dict[str, np.ndarray]:
@@ -222,8 +232,6 @@ def stitched_tracks(track: np.ndarray, t: np.ndarray, x: np.ndarray, y: np.ndarr
 def assign_movements(df: pd.DataFrame, intersection: int | str) -> TrackMovements:
     """Classify every vehicle and cyclist track of ``df`` (a validated log) and place it on the twin's
     approaches and movements (module docstring, step 1)."""
-    from testbed.twin.direction import classify_tracks, twin_classifier
-    from testbed.twin.traffic import read_layout
     from testbed.twin.world import intersection_geometry, resolve_intersection
 
     if df.empty:
@@ -381,7 +389,6 @@ def _pedestrians(spec: Any, net_path: Path, per_h: float, end_s: float, seed: in
     log's pedestrian rate: they make drivers wait at the crossings, as the log's pedestrians did."""
     import dataclasses
 
-    from testbed.twin.traffic import DemandLevel, generate_demand, read_layout
 
     only = dataclasses.replace(spec, densities={"low": DemandLevel(0.0, 0.0, per_h)}, warmup_s=0.0,
                                parked=dataclasses.replace(spec.parked, enabled=False))
@@ -460,8 +467,6 @@ def twin_with_counts(twin: str, counts: Path, work_dir: Path) -> Path:
 
     import yaml
 
-    from testbed.twin.folder import TWIN_PROFILE, shipped_twin_folder
-
     ref = Path(str(twin))
     if ref.name == TWIN_PROFILE and ref.is_file():
         src = ref.parent
@@ -484,8 +489,6 @@ def recorded_densities(twin: str, counts: Path, df: pd.DataFrame, minutes: float
     with ``counts`` as its demand, its objects in the density area per class beside ``df``'s (the log,
     perceived too). Density level ``middle``: a counts file's factor 1 unless it says otherwise."""
     from testbed.twin.record import record
-    from testbed.twin.schema import load_log
-    from testbed.twin.traffic import load_twin_profile
 
     with tempfile.TemporaryDirectory(prefix="ldt-calibrate-record-") as tmp:
         folder = twin_with_counts(twin, counts, Path(tmp))
@@ -504,9 +507,7 @@ def twin_vtypes(spec: Any) -> list[str]:
     """The twin's own vehicle types (``testbed.twin.traffic``: one per class and driver style) and, per
     vehicle class, a ``vTypeDistribution`` named by the class over its styles by their shares, so the
     sampled vehicles drive as the twin's do."""
-    from testbed.twin.traffic import _vtypes
-
-    out = [x.strip() for x in _vtypes(spec) if 'id="pedestrian"' not in x]
+    out = [x.strip() for x in vehicle_types(spec) if 'id="pedestrian"' not in x]
     styles = list(spec.drivers)
     shares = " ".join(f"{spec.drivers[k].share:g}" for k in styles)
     for cls in CLASSES:
@@ -539,8 +540,6 @@ class Calibration:
 def calibrate(log: str | Path | pd.DataFrame, intersection: int | str, work_dir: Path, seed: int = 0,
               check: bool = True) -> Calibration:
     """Steps 1-4 of the module docstring; routeSampler's files go to ``work_dir``."""
-    from testbed.twin.schema import load_log
-    from testbed.twin.traffic import counts_data, load_twin_profile, read_layout
     from testbed.twin.world import intersection_geometry, resolve_intersection
 
     df = log if isinstance(log, pd.DataFrame) else load_log(log)

@@ -48,7 +48,7 @@ from typing import Any
 import yaml
 
 from testbed.errors import UserError
-from testbed.twin.folder import DISCOVERED, HERE, SOURCES, TWIN_PROFILE
+from testbed.twin.folder import DISCOVERED, HERE, SOURCES, TWIN_PROFILE, shipped_twin_folders
 from testbed.twin.network import CENTRE_NODE, CONFIG_NAME, TRAFFIC_SIDES, build_network
 
 FORMATS = ("osm", "xodr", "net")
@@ -723,8 +723,6 @@ def shipped_discovered(folder: Path) -> dict[str, Any]:
 
 def write_shipped_discovered() -> list[Path]:
     """Regenerate the shipped twin folders' ``discovered.yaml`` (``python3 -m testbed.twin.importer``)."""
-    from testbed.twin.folder import shipped_twin_folders
-
     written = []
     for folder in shipped_twin_folders():
         path = folder / DISCOVERED

@@ -666,7 +666,7 @@ def vtype_xml(tid: str, cls: str, extra: dict[str, Any]) -> str:
     return f'    <vType id="{tid}" {body}/>'
 
 
-def _vtypes(spec: TrafficSpec) -> list[str]:
+def vehicle_types(spec: TrafficSpec) -> list[str]:
     out = []
     for cls in VEHICLE_CLASSES:
         for style, d in spec.drivers.items():
@@ -829,7 +829,7 @@ def generate_demand(spec: TrafficSpec, layout: NetworkLayout, density: str, seed
             t += dur + float(rng.uniform(*pk.gap_s)) + 5.0
 
     events.sort(key=lambda e: (e[0], e[1]))
-    vtypes = _vtypes(spec)
+    vtypes = vehicle_types(spec)
     if pk.enabled:
         vtypes.append(vtype_xml(f"{pk.vehicle_class}.parked", pk.vehicle_class,
                                 dict(sigma=0.2, tau=1.0, latAlignment="right")))
