@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING
 from testbed.net.range import in_range
 from testbed.nodes import bus
 from testbed.nodes.faults import FaultSchedule
-from testbed.nodes.links_relays import RelaysProcess, build_relay, close_relays, write_timing
+from testbed.nodes.links_relays import RelaysProcess, build_relay, close_relays
 from testbed.nodes.runtime import NodeContext, unpack_arrays
 from testbed.runs.tables import Table
 
@@ -102,6 +102,15 @@ def _fire_faults(ctx: NodeContext, faults: FaultSchedule, run_t: float, delivere
         on = a.kind == "outage_on"
         set_outage([a.link, "on" if on else "off"])
         ctx.emit("fault", link=a.link, outage=on, **({"after_bytes": a.after_bytes} if on else {}))
+
+
+def _close_sessions(sessions: list) -> None:
+    """The pose subscriber and the session, last declared first; a stop must not fail on one."""
+    for s in reversed(sessions):
+        try:
+            (s.undeclare if hasattr(s, "undeclare") else s.close)()
+        except Exception:  # noqa: BLE001
+            pass
 
 
 def _main_child(ctx: NodeContext) -> int:
@@ -195,11 +204,7 @@ def _main_child(ctx: NodeContext) -> int:
             wake.clear()
         return 0
     finally:
-        for s in reversed(sessions):
-            try:
-                (s.undeclare if hasattr(s, "undeclare") else s.close)()
-            except Exception:  # noqa: BLE001
-                pass
+        _close_sessions(sessions)
         if not child.stop(timeout_s=RELAYS_STOP_S):
             ctx.log.error("the relays process did not stop cleanly (exit %s): its logs may be short",
                           child.proc.returncode)
@@ -282,14 +287,6 @@ def _main_inline(ctx: NodeContext) -> int:
             ctx.stop.wait(0.002 if not faults.done else 0.5)
         return 0
     finally:
-        for s in reversed(sessions):
-            try:
-                (s.undeclare if hasattr(s, "undeclare") else s.close)()
-            except Exception:  # noqa: BLE001
-                pass
+        _close_sessions(sessions)
         close_relays(ctx, relays, reactor)
         state.close()
-
-
-#: kept for its callers: the relays' table writer lives with the relays
-_write_timing = write_timing

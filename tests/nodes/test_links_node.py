@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 from testbed.net.reactor import Reactor
 from testbed.net.runtime import LinkRelay
-from testbed.nodes.links_node import _write_timing
+from testbed.nodes.links_relays import write_timing
 from testbed.runs import schema as S
 from testbed.runs.tables import read_table
 from tests.net.conftest import make_profile
@@ -44,7 +44,7 @@ def test_link_timing_rows_of_every_link_that_carried_traffic(tmp_path, caplog) -
 
     ctx = SimpleNamespace(run_dir=tmp_path / "run", id="links", log=logging.getLogger("test-links"))
     with caplog.at_level(logging.WARNING):
-        _write_timing(ctx, links)
+        write_timing(ctx, links)
     assert any("cav-2.wifi" in r.getMessage() for r in caplog.records)
     df = S.TABLES[S.LINK_TIMING].typed(read_table(ctx.run_dir, S.LINK_TIMING))
     # cav-1.mmwave carried nothing: no row; cav-2.wifi's log is gone: no row
