@@ -168,10 +168,10 @@ def test_tshark_finds_every_chunk_of_a_real_open_bus_download_through_the_tcp_re
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
     from testbed.bundles.signing import sign_bundle
-    from testbed.bundles.store import AgentStore, StoreError, name_hash
+    from testbed.bundles.store import AgentStore, name_hash
     from testbed.net.runtime import LinkRelay
     from testbed.nodes.download import Downloader
-    from testbed.nodes.transport import ZenohTransport, _free_port
+    from testbed.nodes.transport import ZenohTransport, _free_port, plain_config, store_answerer
     from tests.net.conftest import make_profile
 
     name = "intersection-1-right"
@@ -186,19 +186,7 @@ def test_tshark_finds_every_chunk_of_a_real_open_bus_download_through_the_tcp_re
     assert n >= 5
     prefix, port = "ldt/rsu/rsu-1/agents", _free_port()
 
-    def answer(query: zenoh.Query) -> None:
-        try:
-            query.reply(query.key_expr, store.answer(str(query.key_expr)[len(prefix) + 1:]))
-        except StoreError as e:
-            query.reply_err(str(e))
-
-    def conf(**kv: str) -> zenoh.Config:
-        c = zenoh.Config()
-        for k, v in kv.items():
-            c.insert_json5(k.replace("__", "/"), v)
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("transport/shared_memory/enabled", "false")
-        return c
+    answer, conf = store_answerer(store, prefix), plain_config
 
     pcap = tmp_path / "mmwave.pcap"
     server = zenoh.open(conf(mode='"peer"', listen__endpoints=f'["tcp/127.0.0.1:{port}"]'))

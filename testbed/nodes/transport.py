@@ -203,6 +203,32 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def plain_config(**kv: str) -> zenoh.Config:
+    """A loopback session's config without the run's security: ``listen__endpoints=...`` sets
+    ``listen/endpoints``. No scouting, and as every session of a run (bus._config) the replies cross
+    the socket, not shared memory: zenoh's segment (/dev/shm/<n>.zenoh) outlived the process that made it."""
+    c = zenoh.Config()
+    for k, v in kv.items():
+        c.insert_json5(k.replace("__", "/"), v)
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("transport/shared_memory/enabled", "false")
+    return c
+
+
+def store_answerer(store, prefix: str) -> Callable[[zenoh.Query], None]:
+    """A queryable callback that answers ``<prefix>/<path>`` from an ``AgentStore`` as the RSU does,
+    a StoreError as an error reply."""
+    from testbed.bundles.store import StoreError
+
+    def answer(query: zenoh.Query) -> None:
+        try:
+            query.reply(query.key_expr, store.answer(str(query.key_expr)[len(prefix) + 1:]))
+        except StoreError as e:
+            query.reply_err(str(e))
+
+    return answer
+
+
 def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 256, depth: int = 6,
                        advance=None) -> dict:
     """Download one bundle ``repeat`` times per path over a real zenoh session on loopback (no link
@@ -219,7 +245,7 @@ def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 25
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
     from testbed.bundles.signing import sign_bundle
-    from testbed.bundles.store import AgentStore, StoreError
+    from testbed.bundles.store import AgentStore
     from testbed.bundles.tuf_repo import TufKeys, publish_store
     from testbed.nodes.download import Downloader, TufRoot
 
@@ -238,22 +264,7 @@ def bench_distribution(bundle_dir: str, *, repeat: int = 20, chunk_kib: int = 25
         prefix = "ldt/bench/agents"
         port = _free_port()
 
-        def answer(query: zenoh.Query) -> None:
-            key = str(query.key_expr)
-            try:
-                query.reply(query.key_expr, store.answer(key[len(prefix) + 1:]))
-            except StoreError as e:
-                query.reply_err(str(e))
-
-        def conf(**kv: str) -> zenoh.Config:
-            c = zenoh.Config()
-            for k, v in kv.items():
-                c.insert_json5(k.replace("__", "/"), v)
-            c.insert_json5("scouting/multicast/enabled", "false")
-            # as every session of a run (bus._config): the replies cross the socket, not shared memory,
-            # and zenoh's shared-memory segment (/dev/shm/<n>.zenoh) outlived the process that made it
-            c.insert_json5("transport/shared_memory/enabled", "false")
-            return c
+        answer, conf = store_answerer(store, prefix), plain_config
 
         server = zenoh.open(conf(mode='"peer"', listen__endpoints=f'["tcp/127.0.0.1:{port}"]'))
         try:
