@@ -305,7 +305,8 @@ def test_tcp_records_leave_on_the_release_thread_at_their_time(tmp_path, no_leak
     received, log, info = tcp_through(tmp_path, records)
     assert received == b"".join(records)
     up = log[(log.direction == "up") & (log.fate == "delivered")]
-    assert len(up) == 80 and (up["bytes"] == 200).all()
+    # TCP keeps no record boundaries: on a busy host the relay reads two records at once (76 reads of 80)
+    assert 0 < len(up) <= 80 and up["bytes"].sum() == 80 * 200
     assert ((up.scheduled_ns - up.ingress_ns) == 5_000_000).all()
     assert (up.egress_ns >= up.scheduled_ns).all()  # written at its time, not coalesced early
     assert info["release_thread"]["sent"] >= 80 and info["release_tcp"]

@@ -117,8 +117,10 @@ def test_without_root_netns_is_refused_in_one_line_before_anything_is_made(tmp_p
 
 from tests.net.test_shell_namespaces import needs_netns  # noqa: E402 - the same probe as the link shell's
 
-#: the Wi-Fi outage of the run test, seconds after the drive's start
-OUTAGE = (6.5, 7.5)
+#: the Wi-Fi outage of the run test, seconds after the drive's start. Half a second, with 3 s of drive
+#: after it: zenoh's TCP over the link recovers only at its next retransmission, and Linux's RTO
+#: backoff (0.2, 0.4, 0.8, 1.6 s) put that past the end of a 9 s drive after a 1 s outage on a busy CI host
+OUTAGE = (6.5, 7.0)
 
 
 def _counters(run_dir: Path) -> dict:
@@ -127,7 +129,7 @@ def _counters(run_dir: Path) -> dict:
 
 @needs_netns
 def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None:
-    """``ldt run --isolation netns --pcap`` on the default scenario (9 s of drive after a 10 s warm-up, a 1 s Wi-Fi
+    """``ldt run --isolation netns --pcap`` on the default scenario (10 s of drive after a 10 s warm-up, a 0.5 s Wi-Fi
     outage): it completes, run.json says netns;
     the CAV's namespace has no default route and reaches each link's far end only through that link's
     device; what the CAV's kernel sent on each radio device is what its link took in, and what the
@@ -139,8 +141,8 @@ def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None
     from testbed.runs.reader import open_run
 
     data = read_yaml(resolve_profile("default", "scenarios", "scenario"))
-    # the CAV is in range from ~5.3 s on: a second of Wi-Fi outage in the middle of its CP
-    data.update(isolation="netns", duration_s=9.0, warmup_s=10.0,
+    # the CAV is in range from ~5.3 s on: half a second of Wi-Fi outage in the middle of its CP
+    data.update(isolation="netns", duration_s=10.0, warmup_s=10.0,
                 faults=[{"kind": "outage", "at_s": OUTAGE[0], "cav": "cav-1", "link": "wifi",
                          "duration_s": OUTAGE[1] - OUTAGE[0]}])
     scn = parse_scenario(data, "default.yaml + a Wi-Fi outage")
