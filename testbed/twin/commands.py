@@ -117,6 +117,10 @@ def register(groups: argparse._SubParsersAction) -> None:
     imp.add_argument("--traffic-side", choices=("left", "right"),
                      help="override the map's traffic side (default: from the map, else right)")
     imp.add_argument("--name", help="the twin's name (default: the folder's)")
+    imp.add_argument("--calibration", default="intersection-1", metavar="PROFILE",
+                     help="whose calibrated drivers, cyclists and pedestrians the twin borrows: a twin profile's "
+                     "name or path, or none (SUMO's default driver); written as traffic.calibration "
+                     "(default intersection-1)")
     imp.add_argument("--counts", metavar="FILE", help="demand from counts: vehicles per hour per movement and "
                      "class (YAML: counts: {S2C-right: {car: 120, bicycle: 10}, ...}); copied into the folder")
     imp.add_argument("--crop", type=float, help="keep the roads within this many metres of the junction "
@@ -406,7 +410,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     rsu = parse_xy(args.rsu, "--rsu")  # bad option values are refused before netconvert runs
     res = import_map(args.map, args.out, junction=args.junction, rsu_xy=rsu, rsu_height_m=args.rsu_height,
                      sensor_range_m=args.range, traffic_side=args.traffic_side, name=args.name, crop_m=args.crop,
-                     counts=args.counts, force=args.force)
+                     counts=args.counts, force=args.force, calibration=args.calibration)
     d = res.discovered
     if args.json:
         print(json.dumps(_json_safe({"folder": str(res.folder), "net": str(res.net_path), **d}), default=str))

@@ -561,13 +561,20 @@ def _turns(available: dict[str, str]) -> dict[str, float]:
     return {k: round(DEFAULT_TURNS[k] / total, 4) for k in ("straight", "left", "right") if k in available}
 
 
+#: whose calibrated driver, cyclist and pedestrian behaviour an imported twin borrows (``traffic.calibration``)
+DEFAULT_CALIBRATION = "intersection-1"
+
+
 def profile_data(name: str, discovered: dict[str, Any], traffic_side: str, rsu_xy: tuple[float, float],
                  sensor_range_m: float, rsu_height_m: float, area_radius_m: float,
-                 description: str) -> dict[str, Any]:
-    """The imported twin's profile (validated on load like every twin profile)."""
+                 description: str, calibration: str = DEFAULT_CALIBRATION) -> dict[str, Any]:
+    """The imported twin's profile (validated on load like every twin profile). Its road users'
+    behaviour is named, not copied: ``traffic.calibration`` (a shipped twin, by default #1) lends its
+    drivers, cyclists and pedestrians, so the profile says whose they are and one key changes them."""
     template = _template_profile()
-    traffic = {k: template["traffic"][k] for k in ("lateral_resolution_m", "warmup_s", "horizon_s", "vehicle_mix",
-                                                   "drivers", "cyclist", "pedestrian", "densities", "mixed")}
+    traffic: dict[str, Any] = {"calibration": calibration}
+    traffic |= {k: template["traffic"][k] for k in ("lateral_resolution_m", "warmup_s", "horizon_s", "vehicle_mix",
+                                                    "densities", "mixed")}
     approaches = [a for a in discovered["approaches"] if a["movements"]]
     share = round(1.0 / len(approaches), 4) if approaches else 1.0
     traffic["approaches"] = {a["edge"]: {"share": share, **_turns(a["movements"])} for a in approaches}
@@ -598,7 +605,7 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
                rsu_xy: tuple[float, float] | None = None, rsu_height_m: float = 5.0, sensor_range_m: float = 50.0,
                traffic_side: str | None = None, name: str | None = None, crop_m: float | None = None,
                area_radius_m: float | None = None, counts: str | Path | None = None,
-               force: bool = False) -> ImportResult:
+               force: bool = False, calibration: str = DEFAULT_CALIBRATION) -> ImportResult:
     """Import ``map_path`` into the twin folder ``out`` (see the module docstring)."""
     src = Path(map_path).expanduser()
     if not src.is_file():
@@ -610,6 +617,14 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
         raise MapImportError(f"--range {sensor_range_m!r}: allowed: > 0 and <= 1000 m")
     if not 0 < rsu_height_m <= 100:
         raise MapImportError(f"--rsu-height {rsu_height_m!r}: allowed: > 0 and <= 100 m")
+    if calibration != "none":
+        from testbed.twin.traffic import read_twin_profile_data
+
+        try:
+            read_twin_profile_data(calibration)  # an unknown one is refused before netconvert runs
+        except UserError as exc:
+            raise MapImportError(f"--calibration {calibration!r}: {exc}; allowed: a twin profile (name or path) "
+                                 "whose drivers the twin borrows, or none") from None
     counts_src = Path(counts).expanduser() if counts is not None else None
     if counts_src is not None:
         from testbed.twin.traffic import load_counts
@@ -684,9 +699,11 @@ def import_map(map_path: str | Path, out: str | Path, *, junction: str | None = 
     rsu = rsu_xy if rsu_xy is not None else default_rsu_xy(net, discovered["junction"]["id"])
     area = area_radius_m if area_radius_m is not None else min(15.0, sensor_range_m)
     desc = (f"Imported by ldt twin import from {src.name} ({fmt}), centred on junction {chosen.id}; "
-            f"traffic side {side} ({side_from}). Traffic: the shipped intersection-1's drivers and densities "
-            f"with equal approach shares, until counts or a calibration replace them.")
-    data = profile_data(twin_name, discovered, side, rsu, sensor_range_m, rsu_height_m, area, desc)
+            f"traffic side {side} ({side_from}). Traffic: the drivers, cyclists and pedestrians of "
+            f"{calibration} (traffic.calibration), intersection-1's densities with equal approach shares, "
+            f"until counts or a calibration of the demand replace them.")
+    data = profile_data(twin_name, discovered, side, rsu, sensor_range_m, rsu_height_m, area, desc,
+                        calibration=calibration)
     if counts_src is not None:
         shutil.copy2(counts_src, folder / COUNTS_FILE)
         data["traffic"]["demand"] = COUNTS_FILE

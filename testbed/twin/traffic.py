@@ -42,7 +42,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from testbed.config import Reader, looked_in, read_yaml, resolve_profile
-from testbed.errors import ProfileError
+from testbed.errors import ProfileError, UserError
 from testbed.twin.direction import parse_classifier
 from testbed.twin.fit import parse_fit
 from testbed.twin.folder import network_dir_of, profile_path_of
@@ -59,7 +59,11 @@ TOP_KEYS = ("name", "description", "network", "traffic_side", "variant", "base",
             "fit", "classifier")
 RSU_KEYS = ("x_m", "y_m", "sensor_range_m", "area_radius_m")
 TRAFFIC_KEYS = ("lateral_resolution_m", "warmup_s", "horizon_s", "vehicle_mix", "drivers", "cyclist", "pedestrian",
-                "approaches", "densities", "mixed", "parked", "demand")
+                "approaches", "densities", "mixed", "parked", "demand", "calibration")
+#: the behaviour sections a ``traffic.calibration`` profile lends: how its road users drive, cycle and walk
+CALIBRATED_KEYS = ("drivers", "cyclist", "pedestrian")
+#: ``traffic.calibration: none``: no calibrated behaviour, SUMO's default driver (one ``normal`` style)
+NO_CALIBRATION = "none"
 #: what a counts file gives per movement: the motor classes and bicycles (counts per hour)
 COUNT_CLASSES = VEHICLE_CLASSES + ("bicycle",)
 COUNTS_KEYS = ("counts", "pedestrians_per_h", "levels", "source")
@@ -185,6 +189,9 @@ class TrafficSpec:
     parked: ParkedSpec
     #: demand from counts (``traffic.demand``: a counts file); None: the densities, shares and turn ratios
     counts: CountsSpec | None = None
+    #: whose calibrated behaviour (``CALIBRATED_KEYS``) the road users have: ``traffic.calibration`` as given
+    #: (a twin profile's name or path, or ``none``); None: the profile's own sections (a shipped twin's)
+    calibration: str | None = None
 
 
 @dataclass(frozen=True)
@@ -340,7 +347,44 @@ def _parse_driver(r: Reader) -> DriverSpec:
     return spec
 
 
+def _calibrated(r: Reader) -> tuple[Reader, str | None]:
+    """``r`` with the behaviour sections of the profile its ``calibration`` names laid under its own.
+
+    Why a key: an imported twin has no observed drivers of its own until someone fits them, so it
+    borrows a calibrated twin's (``ldt twin import`` writes ``calibration: intersection-1``); the key
+    says which, and the user changes it (or gives ``drivers`` / ``cyclist`` / ``pedestrian`` here,
+    which win section by section). Only the behaviour is borrowed: demand, approaches and densities
+    stay this profile's."""
+    if not r.has("calibration"):
+        return r, None
+    ref = r.text("calibration", required=True)
+    if ref == NO_CALIBRATION:
+        return r, ref
+    target = Path(ref).expanduser()
+    looks_like_path = "/" in ref or ref.endswith((".yaml", ".yml")) or ref.startswith(".")
+    if looks_like_path and not target.is_absolute():
+        target = Path(r.source).parent / target  # relative paths are the profile's folder's
+    try:
+        data, path = read_twin_profile_data(target if looks_like_path else ref)
+    except UserError as exc:
+        r.fail("calibration", f"{ref!r}: {exc}; allowed: a twin profile's name (intersection-1, intersection-2), "
+                              f"its path or twin folder, or {NO_CALIBRATION}")
+    if Path(r.source).resolve() == Path(path).resolve():
+        r.fail("calibration", f"{ref!r} is this profile: name another twin's profile, or {NO_CALIBRATION}")
+    lent = data.get("traffic") if isinstance(data, dict) else None
+    if not isinstance(lent, dict):
+        r.fail("calibration", f"{ref!r} ({path}) has no traffic section to lend")
+    if isinstance(lent.get("calibration"), str) and lent["calibration"] != NO_CALIBRATION:
+        r.fail("calibration", f"{ref!r} ({path}) borrows its own behaviour ({lent['calibration']!r}): name the "
+                              "profile that holds the calibration")
+    merged = {**{k: lent[k] for k in CALIBRATED_KEYS if k in lent}, **r.data}
+    out = Reader(r.source, r.path, merged)
+    out.used.add("calibration")
+    return out, ref
+
+
 def parse_traffic(r: Reader) -> TrafficSpec:
+    r, calibration = _calibrated(r)
     lat_res = r.number("lateral_resolution_m", 0.8, minimum=0.1, maximum=3.5)
     warmup = r.number("warmup_s", 60.0, minimum=0.0, maximum=3600.0)
     horizon = r.number("horizon_s", 3600.0, minimum=10.0, maximum=86400.0)
@@ -457,7 +501,7 @@ def parse_traffic(r: Reader) -> TrafficSpec:
         counts = load_counts(counts_path)
     r.finish(TRAFFIC_KEYS)
     return TrafficSpec(lat_res, warmup, horizon, mix, drivers, cyc, ped, tuple(approaches), levels, block_s, cycle,
-                       parked, counts)
+                       parked, counts, calibration)
 
 
 def parse_twin_profile(data: Any, source: str = "<memory>") -> TwinProfile:
