@@ -68,14 +68,16 @@ Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 ``ldt/world/<rsu>/cavs``               the CAVs' poses in that twin (world bus)
 ``ldt/rsu/<rsu>/cp``                   CP object lists (Wi-Fi, UDP, best effort)
 ``ldt/rsu/<rsu>/cp/direct``            the same messages on a direct path (middleware cost)
-``ldt/rsu/<rsu>/probe``                query: start a saturating probe towards the asking CAV
+``ldt/rsu/<rsu>/probe/<cav>/start``   query: start a saturating probe towards CAV ``<cav>``
 ``ldt/rsu/<rsu>/probe/<cav>``          the probe's datagrams
-``ldt/rsu/<rsu>/agents/select``        query ``?intersection=..;direction=..``: the agent's name
+``ldt/rsu/<rsu>/agents/<cav>/...``     CAV ``<cav>``'s agent queries (``K.agents_for``), each of the
+                                       store's paths below it:
+``.../select``                         query ``?intersection=..;direction=..``: the agent's name
                                        (the store's answer; a run's CAVs choose from the signed TUF
                                        targets instead, ``Downloader.select``)
-``ldt/rsu/<rsu>/agents/tuf/<file>``    query: TUF metadata (root, timestamp, snapshot, targets)
-``ldt/rsu/<rsu>/agents/<name>/index``  query: the transfer index of a bundle
-``ldt/rsu/<rsu>/agents/<name>/chunk/<k>``  query: one chunk of its transfer image
+``.../tuf/<file>``                     query: TUF metadata (root, timestamp, snapshot, targets)
+``.../<name>/index``                   query: the transfer index of a bundle
+``.../<name>/chunk/<k>``               query: one chunk of its transfer image
 ``ldt/rsu/<rsu>/alive``                liveliness token of the RSU
 ``ldt/cloud/plan/<rsu>``               the cloud's plan for an RSU: which CAVs need which agent
 ``0/ldt/<cav>/odometry/...``           a CAV's ROS 2 topics (odometry, control, mode, agent_download)
@@ -155,8 +157,22 @@ class K:
         return f"ldt/rsu/{rsu}/probe/{cav}"
 
     @staticmethod
+    def probe_start(rsu: str, cav: str) -> str:
+        """Where CAV ``cav`` asks RSU ``rsu`` for a probe: a key of its own, so that the access control
+        lets only that CAV's identity ask there and the RSU bounds probes per CAV (``nodes.limits``)."""
+        return f"ldt/rsu/{rsu}/probe/{cav}/start"
+
+    @staticmethod
     def agents(rsu: str) -> str:
+        """The root of every agents key of RSU ``rsu`` (the store's own paths sit below
+        :meth:`agents_for`; a store served outside a run, as the benches do, answers right below it)."""
         return f"ldt/rsu/{rsu}/agents"
+
+    @staticmethod
+    def agents_for(rsu: str, cav: str) -> str:
+        """CAV ``cav``'s agent queries to RSU ``rsu`` (the store's paths below it): as
+        :meth:`probe_start`, a key only that CAV's identity may query."""
+        return f"ldt/rsu/{rsu}/agents/{cav}"
 
     @staticmethod
     def alive(rsu: str) -> str:
@@ -320,8 +336,10 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
     """zenoh's ``access_control`` for the listening session of node (role, id), default deny: who
     of the run may do what there. Only the world publishes poses and truth, only an RSU publishes
     CP and answers agent and probe queries on its own keys, only the cloud publishes plans; a CAV
-    subscribes and queries (and puts its own control to the world, in closed loop). None for the
-    roles that only open clients (links, CAVs)."""
+    subscribes and queries (and puts its own control to the world, in closed loop). A CAV process
+    queries only the keys of the CAVs it hosts (``K.probe_start``, ``K.agents_for``), at the RSU and
+    at the cloud: with one CAV's credentials nobody can ask in another CAV's name, so the RSU's
+    bounds per CAV hold (``nodes.limits``). None for the roles that only open clients (links, CAVs)."""
     name = pki.identity_name
     acl = _Acl()
     cav_procs = {pid: [plan.cavs[c] for c in ids] for pid, ids in plan.cav_processes.items()}
@@ -353,8 +371,10 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
                 ros2 = plan.cp.encoding == "ros2"
                 ros2_cp = [K.cp_ros2(rid)] if ros2 else []
                 ros2_lv = [_ros2_tokens_key()] if ros2 else []
+                # its own CAVs' keys only: a query in another CAV's name is denied here
+                asks = [k for c in mine for k in (K.agents_for(rid, c.id) + "/**", K.probe_start(rid, c.id))]
                 _serve(acl, name("cav", pid), pub=[K.cp(rid), K.cp_direct(rid), *ros2_cp, *probes],
-                       queryables=[agents, K.probe(rid)], liveliness=[K.alive(rid), *ros2_lv])
+                       queryables=asks, liveliness=[K.alive(rid), *ros2_lv])
         ros2 = plan.cp.encoding == "ros2"  # the bus tap (tap_node): this RSU's CP, subscribe only
         _serve(acl, name("tap", "tap"), pub=[K.cp_for(rid, plan.cp.encoding)],
                liveliness=[K.alive(rid), *([_ros2_tokens_key()] if ros2 else [])])
@@ -367,7 +387,7 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
         for rid in plan.rsus:
             _feed(acl, name("rsu", rid), queryables=[K.agents(rid) + "/**"], subscribes=[K.plan(rid)])
         for pid, cavs in cav_procs.items():
-            _serve(acl, name("cav", pid), queryables=sorted({K.agents(c.rsu) + "/**" for c in cavs}))
+            _serve(acl, name("cav", pid), queryables=sorted({K.agents_for(c.rsu, c.id) + "/**" for c in cavs}))
     else:
         return None
     return acl.config()

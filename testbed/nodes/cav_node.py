@@ -457,8 +457,9 @@ class Cav:
         sub = session.declare_subscriber(bus.K.probe_data(self.rsu, self.id), on_probe)
         time.sleep(0.2)
         t0 = time.time_ns()
-        for reply in session.get(f"{bus.K.probe(self.rsu)}?cav={self.id};seconds={seconds};mbps={mbps}",
-                                 timeout=2.0):
+        # its own key: the RSU bounds probes per CAV, and only this CAV's identity may ask there
+        ask = f"{bus.K.probe_start(self.rsu, self.id)}?cav={self.id};seconds={seconds};mbps={mbps}"
+        for reply in session.get(ask, timeout=2.0):
             if reply.ok is None:
                 self.log.error("probe refused: %s", reply.err.payload.to_string())
         time.sleep(seconds + 0.5)
@@ -536,7 +537,7 @@ class Cav:
 
         plan = self.node.ctx.plan
         prefer = plan.download.prefer
-        prefix = bus.K.agents(self.rsu)
+        prefix = bus.K.agents_for(self.rsu, self.id)  # its own keys (bus.access_control, nodes.limits)
         radio_of = {"mmwave": "mmwave", "wifi": "wifi_tcp", "cellular": "cellular"}
         transports = [ZenohTransport(p, self.radios[radio_of[p]].wait_open, prefix, depth=plan.download.pipeline,
                                      why_down=lambda r=self.radios[radio_of[p]]: r.why_down, client=self.id)

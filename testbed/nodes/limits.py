@@ -15,12 +15,20 @@ passed in:
   refuses what is not a finite positive number or a CAV id that can be a key expression chunk.
 
 Who is the client: zenoh 1.10's Python ``Query`` says nothing about the querier (``source_info`` is
-None unless the querier chose to send one, and then it says what the querier chose), so the client
-is what the query names itself: the probe's ``cav=`` (the CAV the probe is for), a query's ``cav=``
-or ``source_info`` if it has one, else one anonymous client. A name is forgeable, which is why the
-total bounds exist: they hold whatever names a flood uses. With the closed bus (zenoh's access
-control) only the run's CAVs can query at all. The limiter remembers at most ``max_clients`` names;
-the others share one overflow client (``OVERFLOW``), so a flood of fresh names cannot grow its state.
+None unless the querier chose to send one, and then it says what the querier chose). So the RSU
+gives each of its CAVs keys of its own (``bus.K.probe_start(rsu, cav)``, ``bus.K.agents_for(rsu,
+cav)/**``), one queryable per CAV, and the client of a request is the CAV whose key it reached. On
+the closed bus zenoh's access control lets identity ``cav.<process>`` query only the keys of the
+CAVs that process hosts (``bus.access_control``), so the key says who asks: a thief with one CAV's
+credentials can take that CAV's slots only. Such a limiter (``Limiter(..., clients=..., shared=False)``)
+knows its clients (any other name is a ``bad_request``) and gives each its own concurrency and its
+own token bucket; there is no bound in total to exhaust, and the total is ``per_client`` times the
+RSU's CAVs, fixed by the plan. On the open bus anyone may query any CAV's key, so the names are
+forgeable again and the bounds also hold in total (``shared=True``: ``concurrent`` and one bucket
+for all, as before the per-CAV keys). A limiter without ``clients`` (the store's own queryable in
+tests and benches) takes what the query names itself (``cav=``, its ``source_info``, else one
+anonymous client), remembers at most ``max_clients`` names, and the others share one overflow
+client (``OVERFLOW``), so a flood of fresh names cannot grow its state.
 
 A refusal is counted per (service, client, reason); ``Limiter.drain`` hands the counts out once
 (the RSU writes them as ``rsu_refused`` rows).
@@ -31,7 +39,7 @@ from __future__ import annotations
 import math
 import re
 import threading
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -115,21 +123,33 @@ class Limiter:
     """Admission for one service (``probe``, ``agents``): concurrency per client and in total, a
     total token bucket. Thread-safe (zenoh calls queryables from several threads)."""
 
-    def __init__(self, service: str, bounds: ServiceBounds, now: float, max_clients: int = 64) -> None:
+    def __init__(self, service: str, bounds: ServiceBounds, now: float, max_clients: int = 64,
+                 clients: Iterable[str] | None = None, shared: bool = True) -> None:
+        """``clients``: the only clients there are (an RSU's CAVs, each on a key of its own); None: any
+        name, at most ``max_clients`` of them. ``shared``: the bounds also hold in total (``concurrent``
+        and one token bucket for all); False (only with ``clients``): each client has its own bucket
+        and nothing is shared, so no client can use up another's."""
+        if not shared and clients is None:
+            raise ValueError(f"{service}: bounds per client only need a fixed set of clients")
         self.service = service
         self.bounds = bounds
         self.max_clients = max_clients
+        self.shared = shared
+        self._fixed = None if clients is None else frozenset(clients)
         self._lock = threading.Lock()
         self._running: dict[str, int] = {}
         self._total = 0
         self._tokens = bounds.burst
         self._t = now
+        self._buckets: dict[str, list[float]] = {}  # not shared: per client [tokens, t]
         self._known: set[str] = set()
         self._refused: dict[tuple[str, str], int] = {}
         self._refused_total = 0
         self._closed = False
 
     def _client(self, client: str) -> str:
+        if self._fixed is not None:
+            return client if client in self._fixed else INVALID
         if client in self._known:
             return client
         if len(self._known) < self.max_clients:
@@ -137,24 +157,40 @@ class Limiter:
             return client
         return OVERFLOW
 
+    def _bucket(self, who: str, now: float) -> list[float]:
+        """The token bucket ``who`` draws from (shared: the one of all), refilled to ``now``."""
+        b = self.bounds
+        if self.shared:
+            self._tokens = min(b.burst, self._tokens + max(0.0, now - self._t) * b.rate_per_s)
+            self._t = max(self._t, now)
+            return [self._tokens, self._t]
+        own = self._buckets.setdefault(who, [b.burst, now])
+        own[0] = min(b.burst, own[0] + max(0.0, now - own[1]) * b.rate_per_s)
+        own[1] = max(own[1], now)
+        return own
+
     def admit(self, client: str, now: float, cost: float = 1.0) -> Ticket | Refused:
         """Admit one request of ``client`` costing ``cost`` tokens at time ``now`` (s, monotonic), or
         refuse it (counted)."""
         b = self.bounds
         with self._lock:
             who = self._client(client)
-            self._tokens = min(b.burst, self._tokens + max(0.0, now - self._t) * b.rate_per_s)
-            self._t = max(self._t, now)
+            bucket = self._bucket(who, now)
             if self._closed:
                 return self._refuse(who, STOPPING, "the node is stopping")
-            if self._total >= b.concurrent:
+            if who == INVALID and self._fixed is not None:
+                return self._refuse(who, BAD_REQUEST, f"{str(client)[:40]!r} is no client of this {self.service}")
+            if self.shared and self._total >= b.concurrent:
                 return self._refuse(who, TOTAL, f"{self._total} running, at most {b.concurrent}")
             if self._running.get(who, 0) >= b.per_client:
                 return self._refuse(who, PER_CLIENT, f"{self._running[who]} running for {who}, at most {b.per_client}")
-            if cost > self._tokens + 1e-9:
-                return self._refuse(who, RATE, f"needs {cost:g}, {self._tokens:.3g} left of {b.burst:g} "
-                                               f"(refilled at {b.rate_per_s:g}/s)")
-            self._tokens -= cost
+            if cost > bucket[0] + 1e-9:
+                return self._refuse(who, RATE, f"needs {cost:g}, {bucket[0]:.3g} left of {b.burst:g} "
+                                               f"(refilled at {b.rate_per_s:g}/s{'' if self.shared else ' for ' + who})")
+            if self.shared:
+                self._tokens -= cost
+            else:
+                bucket[0] -= cost
             self._total += 1
             self._running[who] = self._running.get(who, 0) + 1
             return Ticket(self.service, who)
@@ -266,20 +302,30 @@ AGENTS = "agents"
 
 
 class RsuServices:
-    """An RSU's two limiters, the probe's and the agents queryable's, as the RSU node uses them."""
+    """An RSU's two limiters, the probe's and the agents queryable's, as the RSU node uses them.
 
-    def __init__(self, limits: LimitsLike, now: float, max_clients: int = 64) -> None:
+    ``clients``: the RSU's CAVs, each asking on keys of its own (the key names the client, not the
+    query's ``cav=``); ``shared``: the bounds hold in total too (the open bus, where anyone may ask
+    on any CAV's key). Without ``clients``: the client is what the query names, bounded in total."""
+
+    def __init__(self, limits: LimitsLike, now: float, max_clients: int = 64, clients: Iterable[str] | None = None,
+                 shared: bool = True) -> None:
         self.limits = limits
+        clients = None if clients is None else tuple(clients)
         self.probe = Limiter(PROBE, ServiceBounds(limits.probe_concurrent, limits.probe_per_client, limits.probe_duty,
-                                                  max(limits.probe_max_s, 1e-6)), now, max_clients)
+                                                  max(limits.probe_max_s, 1e-6)), now, max_clients, clients, shared)
         self.agents = Limiter(AGENTS, ServiceBounds(limits.queries_concurrent, limits.queries_per_client,
                                                     limits.queries_per_s, float(limits.queries_burst)), now,
-                              max_clients)
+                              max_clients, clients, shared)
 
-    def admit_probe(self, params: Mapping[str, str], now: float) -> tuple[ProbeRequest, Ticket] | Refused:
+    def admit_probe(self, params: Mapping[str, str], now: float,
+                    cav: str | None = None) -> tuple[ProbeRequest, Ticket] | Refused:
         """A probe query's admission: its request within the caps and the slot it holds, or why not.
-        Its cost is its seconds: ``probe_duty`` is the share of the time probes may run."""
+        Its cost is its seconds: ``probe_duty`` is the share of the time probes may run. ``cav``: the
+        CAV whose key the query reached (the probe is for it, whatever ``cav=`` says); None: ``cav=``."""
         lim = self.limits
+        if cav is not None:
+            params = {**params, "cav": cav}
         if lim.probe_max_s <= 0:
             return self.probe.refuse(client_name(params.get("cav")), DISABLED, "this scenario has no probe")
         try:
@@ -289,9 +335,12 @@ class RsuServices:
         got = self.probe.admit(req.cav, now, cost=req.seconds)
         return got if isinstance(got, Refused) else (req, got)
 
-    def admit_query(self, params: Mapping[str, str], source: str | None, now: float) -> Ticket | Refused:
-        """An agents query's admission: the client is its ``cav=``, else the session id it sent as its
-        source (``source``), else the anonymous one."""
+    def admit_query(self, params: Mapping[str, str], source: str | None, now: float,
+                    cav: str | None = None) -> Ticket | Refused:
+        """An agents query's admission: the client is ``cav`` (the CAV whose key the query reached),
+        else its ``cav=``, else the session id it sent as its source (``source``), else the anonymous one."""
+        if cav is not None:
+            return self.agents.admit(cav, now)
         named = params.get("cav")
         client = client_name(named) if named else client_name(source[:32] if source else None)
         return self.agents.admit(client, now)

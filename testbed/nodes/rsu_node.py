@@ -32,7 +32,11 @@ its tables are flushed, not closed (the new life appends to them), the orchestra
 
 What a client may ask of the capacity probe and the agents queryable is bounded
 (``testbed.nodes.limits``, the scenario's ``security.limits``): probes and queries in progress per
-client and in total, a rate, a probe's seconds and Mbit/s. One past them gets an error reply at once
+client, a rate, a probe's seconds and Mbit/s. Each of the RSU's CAVs asks on keys of its own
+(``bus.K.probe_start``, ``bus.K.agents_for``: one queryable per CAV, ``declare_services``), which on
+the closed bus only that CAV's identity may query (``bus.access_control``): the key is the client,
+and each CAV has its own slots and rate, which no other CAV's credentials can use up. On the open
+bus, where any key can be asked, the bounds also hold in total. One past them gets an error reply at once
 and is counted in ``tables/rsu_refused``. A probe's sender paces itself by 0.25 ms slots (no busy wait:
 it leaves the GIL to the CP loop) and ends at its deadline or at the node's stop, which waits for it.
 """
@@ -136,7 +140,10 @@ class RsuNode:
         self.served = Table(ctx.run_dir, "agent_served", ctx.id)
         self.stalls = Table(ctx.run_dir, "rsu_stalls", ctx.id)
         self.refusals = Table(ctx.run_dir, "rsu_refused", ctx.id)
-        self.services = RsuServices(plan.limits, time.monotonic())
+        #: the CAVs this RSU serves, each on keys of its own (``declare_services``)
+        self.cav_ids = tuple(sorted(c.id for c in plan.cavs.values() if c.rsu == ctx.id))
+        self.services = RsuServices(plan.limits, time.monotonic(), clients=self.cav_ids,
+                                    shared=plan.bus.mode != "closed")
         self.probes: list[threading.Thread] = []
         self._probe_stop = threading.Event()
         self._probes_lock = threading.Lock()
@@ -154,20 +161,35 @@ class RsuNode:
                 pass
             self.frames.put_nowait(sample.payload.to_bytes())
 
-    def _on_agents(self, query: zenoh.Query) -> None:
+    def declare_services(self, session: zenoh.Session) -> list[zenoh.Queryable]:
+        """The agents and probe queryables on ``session``: one of each per CAV of this RSU, on that
+        CAV's own keys, so that the key a query reached names its client (``nodes.limits``)."""
+        out = []
+        for cav in self.cav_ids:
+            out.append(session.declare_queryable(bus.K.agents_for(self.ctx.id, cav) + "/**",
+                                                 lambda q, cav=cav: self._on_agents(q, cav)))
+            out.append(session.declare_queryable(bus.K.probe_start(self.ctx.id, cav),
+                                                 lambda q, cav=cav: self._on_probe(q, cav)))
+        return out
+
+    def _on_agents(self, query: zenoh.Query, cav: str | None = None) -> None:
+        """One agents query; ``cav``: the CAV whose key it reached (None: a query under ``K.agents``
+        that names its client itself, as outside a run)."""
         t_ns = time.time_ns()
-        ticket = self.services.admit_query(query.parameters, source_id(query), time.monotonic())
+        ticket = self.services.admit_query(query.parameters, source_id(query), time.monotonic(), cav=cav)
         if isinstance(ticket, Refused):
             query.reply_err(ticket.message())
             return
+        prefix = (bus.K.agents(self.ctx.id) if cav is None else bus.K.agents_for(self.ctx.id, cav)) + "/"
         try:
-            path, nbytes, error = answer_agents(self.store, query, bus.K.agents(self.ctx.id) + "/")
+            path, nbytes, error = answer_agents(self.store, query, prefix)
         finally:
             self.services.agents.release(ticket)
         self.served.add(t_ns=t_ns, path=path, bytes=nbytes, ok=error is None, error=(error or "")[:200])
 
-    def _on_probe(self, query: zenoh.Query) -> None:
-        got = self.services.admit_probe(query.parameters, time.monotonic())
+    def _on_probe(self, query: zenoh.Query, cav: str | None = None) -> None:
+        """One probe query; ``cav``: the CAV whose key it reached, the probe's only possible target."""
+        got = self.services.admit_probe(query.parameters, time.monotonic(), cav=cav)
         if isinstance(got, Refused):
             query.reply_err(got.message())
             return
@@ -284,8 +306,7 @@ class RsuNode:
             ros2_tokens = [self.session.liveliness().declare_token(n) for n in names]
             pub = bus.datagram_publisher(self.session, bus.K.cp_for(ctx.id, encoding))
             mirror = bus.datagram_publisher(self.session, bus.K.cp_direct(ctx.id))
-            q_agents = self.session.declare_queryable(bus.K.agents(ctx.id) + "/**", self._on_agents)
-            q_probe = self.session.declare_queryable(bus.K.probe(ctx.id), self._on_probe)
+            services = self.declare_services(self.session)
             s_plan = self.session.declare_subscriber(bus.K.plan(ctx.id), self._on_plan)
             s_truth = world.declare_subscriber(bus.K.truth(ctx.id), self._on_truth)
             restarts = self.resume.restarts if self.resume else 0
@@ -305,7 +326,7 @@ class RsuNode:
                 except queue.Empty:
                     continue
                 self._publish(payload, pub, mirror)
-            for e in (s_truth, s_plan, q_probe, q_agents, mirror, pub, *ros2_tokens, token):
+            for e in (s_truth, s_plan, *services, mirror, pub, *ros2_tokens, token):
                 e.undeclare()
             return 0
         finally:

@@ -78,8 +78,9 @@ class Run:
     def client(self, who: tuple[str, str] | None, endpoint: str) -> zenoh.Session:
         return self.open(who, lambda: bus.client_via(endpoint, timeout_ms=1500))
 
-    def replies(self, session: zenoh.Session, what: str) -> list[bytes]:
-        return [r.ok.payload.to_bytes() for r in session.get(f"{bus.K.agents(RSU)}/{what}", timeout=2.0,
+    def replies(self, session: zenoh.Session, what: str, cav: str = "cav-1") -> list[bytes]:
+        """The answers to a query on CAV ``cav``'s agents key (``bus.K.agents_for``)."""
+        return [r.ok.payload.to_bytes() for r in session.get(f"{bus.K.agents_for(RSU, cav)}/{what}", timeout=2.0,
                                                               consolidation=zenoh.ConsolidationMode.NONE) if r.ok]
 
     def close(self) -> None:
@@ -206,7 +207,8 @@ def test_a_cav_cannot_answer_agent_queries(run):
     for s in hijacker:
         s.declare_queryable(bus.K.agents(RSU) + "/**", lambda q: q.reply(q.key_expr, b"hijack"))
         # a query after the declaration, on the same session: the declaration has been handled by then
-        wait_until(lambda s=s: b"genuine" in run.replies(s, "select"), DEADLINE_S, "the hijacker's own query")
+        wait_until(lambda s=s: b"genuine" in run.replies(s, "select", cav="cav-2"), DEADLINE_S,
+                   "the hijacker's own query")
     victims = [run.client(("cav", "cav-1"), ep) for ep in (r.agents_listen, r.quic_listen, p.cloud_listen)]
     for v in victims:
         if run.mode == "closed":
