@@ -107,13 +107,16 @@ def child_main() -> None:
 
 
 def _relay_own_delays(path: str) -> dict[str, list[int]]:
-    """From the child's packet log, per delivered UP datagram in arrival order: the kernel's arrival
-    stamp, the model's scheduled egress and the actual send (what the relay alone did to each)."""
+    """From the child's packet log, per delivered UP datagram (or TCP segment) in arrival order: the
+    kernel's arrival stamp, the model's scheduled egress, the actual send (what the relay alone did
+    to each) and its bytes."""
     from testbed.net.packet_log import read_packet_log
 
     log = read_packet_log(path)
     up = log[(log.direction == "up") & (log.fate == "delivered")].sort_values("ingress_ns", kind="stable")
-    return {k: up[f"{k}_ns"].astype("int64").tolist() for k in ("ingress", "scheduled", "egress")}
+    out = {k: up[f"{k}_ns"].astype("int64").tolist() for k in ("ingress", "scheduled", "egress")}
+    out["bytes"] = up["bytes"].astype("int64").tolist()  # a TCP row is a segment: records map by their bytes
+    return out
 
 
 class GilBurner:
@@ -1027,27 +1030,59 @@ class TcpRecordReceiver:
         return np.array(self.rows, dtype=np.int64).reshape(-1, 4)
 
 
-def tcp_records_run(count: int, rate_pps: float, size: int, profile=None, seed=1, variant=None):
-    """Paced records (seq, send stamp) over one TCP connection with Nagle off; direct or via a relay."""
+def send_tcp_records(address, count: int, rate_pps: float, size: int) -> int:
+    """Paced records (seq, send stamp) over one new TCP connection with Nagle off; returns the count.
+
+    Run in a process of its own by :func:`tcp_records_run`: in the receiver's process this loop
+    holds the GIL between its sleeps, and the receiver thread, however high its priority, waits for
+    it whenever the kernel preempts the sender holding it (a priority inversion). A receiver that
+    wakes late reads several records at once and stamps them all with the newest one's arrival (the
+    kernel merges queued segments and their stamps), which entered both paths' figures as error.
+    """
+    sock = socket.create_connection(tuple(address))
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    set_timer_slack_ns(1)
+    pad = b"\0" * (size - PROBE_HEADER.size)
+    gap = 1e9 / rate_pps
+    start = time.time_ns() + 5_000_000
+    for seq in range(count):
+        ahead = start + int(seq * gap) - time.time_ns()
+        if ahead > 0:
+            time.sleep(ahead / 1e9)
+        sock.sendall(PROBE_HEADER.pack(seq, time.time_ns()) + pad)
+    return count
+
+
+def tcp_records_run(count: int, rate_pps: float, size: int, profile=None, seed=1, variant=None,
+                    sender_process: bool = True):
+    """Paced records over one TCP connection (``send_tcp_records``), direct or via a relay child.
+
+    ``sender_process``: the sender in a child interpreter (the default), not a thread of this
+    process beside the receiver (see ``send_tcp_records``; False: the bench as it was before)."""
     receiver = TcpRecordReceiver(size)
     stats: dict[str, Any] = {}
     child = RelayChild(profile, tcp_targets=[receiver.address], seed=seed, variant=variant).__enter__() \
         if profile else None
     try:
         address = child.tcp[0] if child else receiver.address
-        sock = socket.create_connection(address)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        set_timer_slack_ns(1)
-        pad = b"\0" * (size - PROBE_HEADER.size)
-        gap = 1e9 / rate_pps
-        start = time.time_ns() + 5_000_000
-        for seq in range(count):
-            ahead = start + int(seq * gap) - time.time_ns()
-            if ahead > 0:
-                time.sleep(ahead / 1e9)
-            sock.sendall(PROBE_HEADER.pack(seq, time.time_ns()) + pad)
+        if sender_process:
+            subprocess.run([sys.executable, "-c", "from testbed.net.bench import send_tcp_records; "
+                            f"send_tcp_records({tuple(address)!r}, {count}, {rate_pps!r}, {size})"],
+                           check=True, timeout=count / rate_pps + 60)
+        else:
+            sock = socket.create_connection(address)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            set_timer_slack_ns(1)
+            pad = b"\0" * (size - PROBE_HEADER.size)
+            gap = 1e9 / rate_pps
+            start = time.time_ns() + 5_000_000
+            for seq in range(count):
+                ahead = start + int(seq * gap) - time.time_ns()
+                if ahead > 0:
+                    time.sleep(ahead / 1e9)
+                sock.sendall(PROBE_HEADER.pack(seq, time.time_ns()) + pad)
+            sock.close()
         time.sleep(_settle_s(profile) if profile else 0.1)
-        sock.close()
         rows = receiver.finish()
     finally:
         if child:

@@ -23,6 +23,12 @@ With ``release: compiled`` the reactor also runs the native release thread of
 every ``RELEASE_DRAIN_NS`` (``_released`` on the holder: packet log, pcap,
 counters), off the timing path. Where the extension is missing the holders keep
 their timers and ``timing_info()["release"]`` says ``python``.
+
+With ``release: compiled-reader`` the loop also runs the extension's TCP reader thread: a TCP
+pipe hands it its source socket (``read_with``) instead of registering a readiness callback, the
+thread reads each socket as soon as the kernel has bytes and stamps the read, and the loop drains
+those reads when the thread's eventfd says so (``_read_item`` on the pipe), so the ingress stamp no
+longer waits for this thread to get the GIL and a core.
 """
 
 from __future__ import annotations
@@ -101,8 +107,15 @@ class Reactor:
         self._release_watch: list[Callable[[], bool]] = []
         self._release_stats: dict[str, Any] = {}
         self._release_state = "off" if realtime.release == "python" else "pending"
-        #: the TCP relay hands its one-segment records to the release thread too (``compiled-tcp``)
-        self.release_tcp = realtime.release == "compiled-tcp"
+        #: the TCP relay hands its one-segment records to the release thread too (``compiled-tcp``,
+        #: ``compiled-reader``)
+        self.release_tcp = realtime.release in ("compiled-tcp", "compiled-reader")
+        #: the compiled TCP reader while the loop runs with ``release: compiled-reader`` (else None)
+        self.tcp_reader: Any = None
+        self._read_owners: dict[int, Any] = {}
+        self._read_tokens = itertools.count(1)
+        self._reader_stats: dict[str, Any] = {}
+        self._reader_state = "pending" if realtime.release == "compiled-reader" else "off"
 
     # ------------------------------------------------------------------ registration (reactor thread)
 
@@ -181,12 +194,62 @@ class Reactor:
         if self._release_watch:
             self._release_watch = [check for check in self._release_watch if check()]
 
+    # ------------------------------------------------------------------ compiled TCP reader (reactor thread)
+
+    def read_with(self, sock: socket.socket, owner: Any) -> None:
+        """Have the reader thread read ``sock`` from now on; each read, in order, comes back as
+        ``owner._read_item(stamp_ns, data, err)`` on this thread (data b"" at EOF, err -errno of a
+        failed read; either ends the watch). Only while ``tcp_reader`` is set."""
+        token = getattr(owner, "read_token", None)
+        if token is None:
+            token = next(self._read_tokens)
+            owner.read_token = token
+            self._read_owners[token] = owner
+        self.tcp_reader.add(sock.fileno(), token)
+
+    def read_stop(self, sock: socket.socket) -> None:
+        """The reader thread reads ``sock`` no more once this returns (pause); reads it made before
+        still come to the owner."""
+        if self.tcp_reader is not None and sock.fileno() >= 0:
+            self.tcp_reader.remove(sock.fileno())
+
+    def read_forget(self, sock: socket.socket, owner: Any) -> None:
+        """``sock`` is about to close: stop reading it and drop whatever it read for ``owner`` and not
+        delivered yet (a later socket may get the same descriptor number)."""
+        self.read_stop(sock)
+        token = getattr(owner, "read_token", None)
+        if token is not None:
+            self._read_owners.pop(token, None)
+
+    def _collect_reads(self) -> None:
+        reader = self.tcp_reader
+        if reader is None:
+            return
+        owners = self._read_owners
+        for token, stamp, data, err in reader.drain():
+            owner = owners.get(token)
+            if owner is not None:
+                owner._read_item(stamp, data, err)
+
+    def _start_reader(self, module: Any, prio: int) -> None:
+        if self.realtime.release != "compiled-reader":
+            return
+        # one above the release thread: a read stamps the ingress time, so it must not wait for a send
+        reader = module.Reader(fifo_priority=min(prio + 1, 99) if prio else 0, cpus=list(self.realtime.cpus))
+        reader.start()
+        self.tcp_reader = reader
+        self._readers[reader.fileno()] = self._collect_reads
+        self._rebuild()
+        self._reader_state = "on"
+
     def _start_releaser(self) -> None:
         if self.realtime.release == "python":
             return
         module = releaser_module()
         if module is None:
             self._release_state = f"refused: {UNAVAILABLE}"
+            if self._reader_state == "pending":
+                self._reader_state = f"refused: {UNAVAILABLE}"
             log.warning("realtime: compiled release not in effect (%s); Python timers instead", UNAVAILABLE)
             return
         cfg = self.realtime
@@ -197,8 +260,21 @@ class Reactor:
         releaser.start()
         self.releaser = releaser
         self._release_state = "on"
+        self._start_reader(module, prio)
+
+    def _stop_reader(self) -> None:
+        reader = self.tcp_reader
+        if reader is None:
+            return
+        reader.stop()
+        self._readers.pop(reader.fileno(), None)
+        self._rebuild()
+        self._reader_stats = reader.stats()
+        self.tcp_reader = None
+        self._read_owners.clear()
 
     def _stop_releaser(self) -> None:
+        self._stop_reader()
         releaser = self.releaser
         if releaser is None:
             return
@@ -217,12 +293,22 @@ class Reactor:
             refused = sorted(o for o in outcomes if o != "on")
             state["mechanisms"]["busy_poll"] = refused[0] if refused else ("on" if outcomes else "pending")
         state["mechanisms"]["compiled_release"] = self._release_state
+        if self.realtime.release == "compiled-reader":
+            state["mechanisms"]["compiled_reader"] = self._reader_state
         state["in_effect"] = [k for k, v in state["mechanisms"].items() if v == "on"]
         stats = self.releaser.stats() if self.releaser is not None else self._release_stats
         state["release"] = "compiled" if stats else "python"
         state["release_tcp"] = bool(stats) and self.release_tcp
+        reader = self.tcp_reader.stats() if self.tcp_reader is not None else self._reader_stats
+        state["tcp_reader"] = "compiled" if reader else "python"
+        #: the path that ran, per transport: the ``release`` column of ``link_timing``
+        state["release_path"] = {"udp": state["release"],
+                                 "tcp": ("compiled-reader" if reader else "compiled-tcp" if state["release_tcp"]
+                                         else "python")}
         if stats:
             state["release_thread"] = stats
+        if reader:
+            state["reader_thread"] = reader
         state["late_timers"] = self.late_timers + int(stats.get("late", 0))
         state["spin_capped"] = self.spin_capped + int(stats.get("spin_capped", 0))
         return state

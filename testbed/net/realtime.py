@@ -32,7 +32,10 @@ stop a relay:
   priority one above the reactor's, the same CPUs, spin and spin bound), which sends without
   the GIL; the model still decides every fate and egress time in Python. ``compiled-tcp``:
   the TCP relay's one-segment records too (measured against the Python path, docs/links.md,
-  "The compiled release path": not a gain there, so not in ``rt``). Where the extension
+  "The compiled release path": not a gain there, so not in ``rt``). ``compiled-reader``: that,
+  and the TCP relay's sockets read by the extension's reader thread (SCHED_FIFO one above the
+  release thread), which stamps each read when the kernel has the bytes instead of when the
+  reactor gets to them (docs/links.md, "The compiled TCP reader"). Where the extension
   was not built the relay falls back to ``python`` and records why (``release`` in the state).
 
 The settings live in one validated place (:class:`RealtimeConfig`, from YAML or
@@ -120,7 +123,7 @@ def validate_config(cfg: RealtimeConfig) -> list[str]:
 
 
 #: Who sends a UDP datagram at its egress time (``RealtimeConfig.release``).
-RELEASE_PATHS = ("python", "compiled", "compiled-tcp")
+RELEASE_PATHS = ("python", "compiled", "compiled-tcp", "compiled-reader")
 
 #: Named configurations for ``--realtime NAME``; a YAML file may name one as its base.
 PRESETS: dict[str, RealtimeConfig] = {

@@ -40,6 +40,14 @@ what the thread still held, writes the rest itself once the socket is writable,
 and hands records over again only when the thread holds none of its bytes. A link
 that goes down is seen within one collection (``Reactor.RELEASE_DRAIN_NS``): what
 the thread still holds then is taken back and held like the rest.
+
+With ``release: compiled-reader`` the reactor's native reader thread reads the sockets too
+(``Reactor.read_with``): it reads as soon as the kernel has bytes and stamps each read (the
+kernel's ``SO_TIMESTAMPNS`` of its newest segment, else its clock right after the read), and the
+pipe gets the read later, when the reactor drains the thread (``_read_item``). The admission is the
+same as on the Python path, from that stamp. A pipe that pauses (backpressure, link down) stops the
+thread reading its socket; reads it made before the pause wait in ``unread`` and enter the link when
+the pipe resumes, as bytes left in the kernel would.
 """
 
 from __future__ import annotations
@@ -124,6 +132,9 @@ class _Pipe:
         self.released: deque[_Block] = deque()  # handed to the compiled release thread, in order
         self.release_gen = 0  # bumped when those are taken back: their late reports are stale
         self.watched = False
+        #: the compiled reader's reads that came while this pipe was paused, in order (stamp, data, err)
+        self.unread: deque[tuple[int, bytes, int]] = deque()
+        self.read_token: int | None = None  # this pipe's token with the compiled reader (Reactor.read_with)
 
     @property
     def model(self) -> DirectionModel:
@@ -140,12 +151,54 @@ class _Pipe:
         # the link now, not when they arrived
         self.admitted_ns = max(self.admitted_ns, time.time_ns())
         self.reading = True
-        self.conn.relay.reactor.add_reader(self.src, self.on_readable)
+        reactor = self.conn.relay.reactor
+        if reactor.tcp_reader is None:
+            reactor.add_reader(self.src, self.on_readable)
+            return
+        while self.unread and self.reading:  # what the reader thread read before the pause, first
+            self._take(*self.unread.popleft())
+        if self.reading and not self.conn.closed:
+            reactor.read_with(self.src, self)
 
     def pause(self) -> None:
         if self.reading:
             self.reading = False
-            self.conn.relay.reactor.remove_reader(self.src)
+            reactor = self.conn.relay.reactor
+            if reactor.tcp_reader is None:
+                reactor.remove_reader(self.src)
+            else:
+                reactor.read_stop(self.src)
+
+    def _read_item(self, stamp_ns: int, data: bytes, err: int) -> None:
+        """A read of the compiled reader thread (``Reactor.read_with``): data at ``stamp_ns``, b"" at
+        EOF, ``err`` -errno of a failed read. Kept in order behind the reads of a pause."""
+        if self.conn.closed:
+            return
+        if not self.reading or self.unread:
+            self.unread.append((stamp_ns, data, err))
+            return
+        self._take(stamp_ns, data, err)
+
+    def _take(self, stamp_ns: int, data: bytes, err: int) -> None:
+        """One read of the reader thread enters the link, as ``on_readable`` does with its own read."""
+        if err:
+            self.conn.abort(f"recv: {os.strerror(-err)}")
+            return
+        if not data:
+            self.eof = True
+            self.pause()
+            self._maybe_shutdown()
+            return
+        relay = self.conn.relay
+        now = time.time_ns()
+        if not self.model.state.is_up(now):
+            # the link is down: the bytes wait, as they would have in the kernel, and enter when it is back
+            self.unread.appendleft((stamp_ns, data, err))
+            self.pause()
+            relay.stalls += 1
+            relay.reactor.call_at(now + STALL_RECHECK_NS, self.resume)
+            return
+        self._enter(data, stamp_ns, now)
 
     def on_readable(self) -> None:
         relay = self.conn.relay
@@ -173,6 +226,10 @@ class _Pipe:
         # core would otherwise let the link's opportunities pass with the bytes already there
         now = time.time_ns()
         arrived, _ = parse_ancillary(anc, now)
+        self._enter(data, arrived, now)
+
+    def _enter(self, data: bytes, arrived: int, now: int) -> None:
+        """Admit a read that the kernel had complete at ``arrived``; never back in time, never later than now."""
         t_ns = min(now, max(arrived, self.admitted_ns))
         self.admitted_ns = t_ns
         self.pending.append(self._admit(data, t_ns, t_ns))
@@ -496,6 +553,8 @@ class _Connection:
         reactor = self.relay.reactor
         for pipe in (self.up, self.down):
             pipe._take_back()  # before the sockets close: the release thread writes nothing more to them
+            if pipe.read_token is not None:  # and the reader thread reads nothing more from them
+                reactor.read_forget(pipe.src, pipe)
         self.closed = True
         for s in (self.client, self.upstream):
             reactor.remove_reader(s)

@@ -299,17 +299,27 @@ def tcp_through(tmp_path, records: list[bytes], stall_s: float = 0.0, pace_s: fl
     return bytes(received), read_packet_log(log_path), info
 
 
+#: the TCP paths on the release thread: read by the reactor (Python), or by the compiled reader thread
+TCP_COMPILED = ["compiled-tcp", "compiled-reader"]
+
+
 @needs_compiled
-def test_tcp_records_leave_on_the_release_thread_at_their_time(tmp_path, no_leaks):
+@pytest.mark.parametrize("path", TCP_COMPILED)
+def test_tcp_records_leave_on_the_release_thread_at_their_time(tmp_path, path, no_leaks):
     records = [struct.pack("<I", i) + bytes(196) for i in range(80)]
-    received, log, info = tcp_through(tmp_path, records)
+    received, log, info = tcp_through(tmp_path, records, release_path=path)
     assert received == b"".join(records)
     up = log[(log.direction == "up") & (log.fate == "delivered")]
     # TCP keeps no record boundaries: on a busy host the relay reads two records at once (76 reads of 80)
     assert 0 < len(up) <= 80 and up["bytes"].sum() == 80 * 200
     assert ((up.scheduled_ns - up.ingress_ns) == 5_000_000).all()
     assert (up.egress_ns >= up.scheduled_ns).all()  # written at its time, not coalesced early
-    assert info["release_thread"]["sent"] >= 80 and info["release_tcp"]
+    # one write per segment read (coalesced reads are one segment), every one on the release thread
+    assert info["release_thread"]["sent"] == len(up) and info["release_tcp"]
+    assert info["release_path"] == {"udp": "compiled", "tcp": path}
+    if path == "compiled-reader":  # every byte came through the reader thread, with the kernel's stamps
+        assert info["reader_thread"]["bytes"] == 80 * 200 and info["reader_thread"]["eofs"] == 1
+        assert info["reader_thread"]["kernel_stamps"] == info["reader_thread"]["reads"]
 
 
 @needs_compiled
@@ -318,15 +328,17 @@ def test_plain_compiled_leaves_tcp_records_on_reactor_timers(tmp_path, no_leaks)
     received, _log, info = tcp_through(tmp_path, records, release_path="compiled")
     assert received == b"".join(records)
     assert info["release"] == "compiled" and not info["release_tcp"] and info["release_thread"]["sent"] == 0
+    assert info["release_path"] == {"udp": "compiled", "tcp": "python"} and info["tcp_reader"] == "python"
 
 
 @needs_compiled
-def test_a_tcp_target_that_stops_reading_gets_the_stream_intact_and_in_order(tmp_path, no_leaks):
+@pytest.mark.parametrize("path", TCP_COMPILED)
+def test_a_tcp_target_that_stops_reading_gets_the_stream_intact_and_in_order(tmp_path, path, no_leaks):
     """The release thread's writes fall short while the target reads nothing: it stops writing to that
     socket, the relay takes back what it held and writes the rest itself, in order. Without the block
     after a short write, a later record would go out before the rest of the short one."""
     records = [struct.pack("<I", i) + bytes([i % 251]) * 996 for i in range(300)]
-    received, log, info = tcp_through(tmp_path, records, stall_s=0.3, pace_s=0.0002)
+    received, log, info = tcp_through(tmp_path, records, stall_s=0.3, pace_s=0.0002, release_path=path)
     assert info["release_thread"]["short_writes"] >= 1
     assert len(received) == len(records) * 1000
     assert received == b"".join(records)
@@ -335,7 +347,8 @@ def test_a_tcp_target_that_stops_reading_gets_the_stream_intact_and_in_order(tmp
 
 
 @needs_compiled
-def test_an_outage_takes_back_what_the_release_thread_holds(tmp_path, no_leaks):
+@pytest.mark.parametrize("path", TCP_COMPILED)
+def test_an_outage_takes_back_what_the_release_thread_holds(tmp_path, path, no_leaks):
     """Records 0.5 ms apart through a 20 ms link, then the link goes down for 0.2 s: within a
     collection the pipe takes back the ~40 records the release thread held, none reaches the target
     while the link is down, and all arrive, in order, after it."""
@@ -344,7 +357,7 @@ def test_an_outage_takes_back_what_the_release_thread_holds(tmp_path, no_leaks):
     server.listen(1)
     arrivals: list[tuple[int, bytes]] = []
     with LinkRelay(make_profile(delay={"base_ms": 20.0}), tcp=[(LOCAL, server.getsockname())],
-                   realtime=RealtimeConfig(release="compiled-tcp")) as relay:
+                   realtime=RealtimeConfig(release=path)) as relay:
         client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         server.settimeout(5)

@@ -610,6 +610,413 @@ static PyTypeObject ReleaserType = {
     .tp_methods = Releaser_methods,
 };
 
+
+/* ================================================================ the compiled TCP reader
+ *
+ * A native thread that reads the TCP relay's sockets as soon as the kernel has bytes for them and
+ * stamps each read, so the ingress time the link model admits a chunk at no longer depends on when
+ * the Python reactor gets the GIL and a core. A TCP read carries one stamp (the kernel merges queued
+ * segments, and their stamps, while nobody reads), so a reader that wakes late admits the bytes that
+ * waited with the newest one's arrival: only a prompt reader keeps the stamps honest. The thread
+ * epolls the registered descriptors, reads each ready one once (recvmsg, SO_TIMESTAMPNS where the
+ * socket has it, else clock_gettime right after the read), and queues (token, stamp, bytes); it
+ * signals an eventfd when the queue was empty, which the reactor selects on and drains. The model,
+ * in Python, still decides every fate and egress time. A descriptor leaves the epoll set at EOF or a
+ * read error (reported once), or when Python removes it (pause, close): once remove() returns the
+ * thread reads it no more, so a descriptor number reused later is never read for a closed owner.
+ */
+#include <sys/epoll.h>
+#include <sys/eventfd.h>
+#include <unistd.h>
+
+#define MAX_WATCHED 1024
+
+typedef struct {
+    uint64_t token;
+    int64_t stamp;
+    Py_ssize_t n; /* > 0 bytes; 0 EOF; < 0 -errno */
+    char *buf;
+} read_t;
+
+typedef struct {
+    PyObject_HEAD
+    pthread_mutex_t mu;
+    pthread_t thread;
+    int started, stopping;
+    int epfd, notify_fd, wake_fd;
+    int fds[MAX_WATCHED];
+    uint64_t tokens[MAX_WATCHED];
+    int nwatched;
+    read_t *items;
+    Py_ssize_t nitems, capitems;
+    size_t chunk;
+    char *rbuf;
+    int fifo_priority, ncpus, cpus[64];
+    int fifo_errno, affinity_errno;
+    unsigned long long reads, bytes, eofs, errors, wakeups, kernel_stamps;
+} Reader;
+
+static int watched_index(Reader *r, int fd) {
+    for (int i = 0; i < r->nwatched; i++)
+        if (r->fds[i] == fd) return i;
+    return -1;
+}
+
+static void unwatch_locked(Reader *r, int i) {
+    epoll_ctl(r->epfd, EPOLL_CTL_DEL, r->fds[i], NULL);
+    r->nwatched--;
+    r->fds[i] = r->fds[r->nwatched];
+    r->tokens[i] = r->tokens[r->nwatched];
+}
+
+static void *reader_run(void *arg) {
+    Reader *r = (Reader *)arg;
+    prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0);
+    if (r->ncpus > 0) {
+        cpu_set_t set;
+        CPU_ZERO(&set);
+        for (int i = 0; i < r->ncpus; i++) CPU_SET(r->cpus[i], &set);
+        r->affinity_errno = pthread_setaffinity_np(pthread_self(), sizeof(set), &set);
+    }
+    if (r->fifo_priority > 0) {
+        struct sched_param sp;
+        memset(&sp, 0, sizeof(sp));
+        sp.sched_priority = r->fifo_priority;
+        r->fifo_errno = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
+    }
+    struct epoll_event evs[64];
+    char control[CMSG_SPACE(sizeof(struct timespec)) + 64];
+    for (;;) {
+        int n = epoll_wait(r->epfd, evs, 64, -1);
+        if (n < 0) {
+            if (errno == EINTR) continue;
+            break;
+        }
+        pthread_mutex_lock(&r->mu);
+        if (r->stopping) {
+            pthread_mutex_unlock(&r->mu);
+            break;
+        }
+        r->wakeups++;
+        int notify = 0;
+        for (int k = 0; k < n; k++) {
+            int fd = evs[k].data.fd;
+            if (fd == r->wake_fd) continue;
+            int i = watched_index(r, fd);
+            if (i < 0) continue; /* removed since epoll_wait returned */
+            struct iovec iov = {r->rbuf, r->chunk};
+            struct msghdr msg;
+            memset(&msg, 0, sizeof(msg));
+            msg.msg_iov = &iov;
+            msg.msg_iovlen = 1;
+            msg.msg_control = control;
+            msg.msg_controllen = sizeof(control);
+            ssize_t got;
+            do {
+                got = recvmsg(fd, &msg, MSG_DONTWAIT);
+            } while (got < 0 && errno == EINTR);
+            int64_t now = now_ns();
+            if (got < 0 && (errno == EAGAIN || errno == EWOULDBLOCK)) continue;
+            int64_t stamp = now;
+            if (got > 0) {
+                for (struct cmsghdr *c = CMSG_FIRSTHDR(&msg); c != NULL; c = CMSG_NXTHDR(&msg, c)) {
+                    if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SCM_TIMESTAMPNS &&
+                        c->cmsg_len >= CMSG_LEN(sizeof(struct timespec))) {
+                        struct timespec ts;
+                        memcpy(&ts, CMSG_DATA(c), sizeof(ts));
+                        int64_t k_ns = (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+                        if (k_ns > 0 && k_ns <= now) {
+                            stamp = k_ns;
+                            r->kernel_stamps++;
+                        }
+                    }
+                }
+            }
+            if (r->nitems == r->capitems) {
+                Py_ssize_t cap = r->capitems ? r->capitems * 2 : 256;
+                read_t *grown = realloc(r->items, (size_t)cap * sizeof(read_t));
+                if (grown == NULL) break; /* keep the bytes in the kernel: read again later */
+                r->items = grown;
+                r->capitems = cap;
+            }
+            read_t *it = &r->items[r->nitems];
+            it->token = r->tokens[i];
+            it->stamp = stamp;
+            it->buf = NULL;
+            if (got > 0) {
+                it->buf = malloc((size_t)got);
+                if (it->buf == NULL) {
+                    got = -ENOMEM;
+                } else {
+                    memcpy(it->buf, r->rbuf, (size_t)got);
+                }
+                r->reads++;
+                r->bytes += got > 0 ? (unsigned long long)got : 0;
+                it->n = got;
+            } else {
+                it->n = got == 0 ? 0 : -errno;
+            }
+            if (it->n <= 0) { /* EOF or an error: reported once, the descriptor leaves the set */
+                if (it->n == 0) r->eofs++;
+                else r->errors++;
+                unwatch_locked(r, i);
+            }
+            if (r->nitems == 0) notify = 1;
+            r->nitems++;
+        }
+        pthread_mutex_unlock(&r->mu);
+        if (notify) {
+            uint64_t one = 1;
+            ssize_t w = write(r->notify_fd, &one, sizeof(one));
+            (void)w;
+        }
+    }
+    return NULL;
+}
+
+static int Reader_init(Reader *self, PyObject *args, PyObject *kwds) {
+    static char *kwlist[] = {"fifo_priority", "cpus", "chunk", NULL};
+    int prio = 0;
+    Py_ssize_t chunk = 256 * 1024;
+    PyObject *cpus = NULL;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "|iOn", kwlist, &prio, &cpus, &chunk)) return -1;
+    if (prio < 0 || prio > 99 || chunk < 1 || chunk > (1 << 26)) {
+        PyErr_SetString(PyExc_ValueError, "fifo_priority 0-99, 1 <= chunk <= 64 MiB");
+        return -1;
+    }
+    if (self->started) {
+        PyErr_SetString(PyExc_RuntimeError, "Reader already started");
+        return -1;
+    }
+    self->fifo_priority = prio;
+    self->fifo_errno = prio > 0 ? -2 : -1;
+    self->affinity_errno = -1;
+    self->ncpus = 0;
+    if (cpus != NULL && cpus != Py_None) {
+        PyObject *seq = PySequence_Fast(cpus, "cpus: a sequence of CPU numbers");
+        if (seq == NULL) return -1;
+        Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+        if (n > 64) {
+            Py_DECREF(seq);
+            PyErr_SetString(PyExc_ValueError, "cpus: at most 64");
+            return -1;
+        }
+        for (Py_ssize_t i = 0; i < n; i++) {
+            long c = PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, i));
+            if (c < 0 || c >= CPU_SETSIZE) {
+                Py_DECREF(seq);
+                if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "cpus: CPU numbers >= 0");
+                return -1;
+            }
+            self->cpus[self->ncpus++] = (int)c;
+        }
+        Py_DECREF(seq);
+        if (self->ncpus) self->affinity_errno = -2;
+    }
+    free(self->rbuf);
+    self->chunk = (size_t)chunk;
+    self->rbuf = malloc(self->chunk);
+    if (self->rbuf == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *Reader_new(PyTypeObject *type, PyObject *args, PyObject *kwds) {
+    Reader *self = (Reader *)type->tp_alloc(type, 0);
+    if (self == NULL) return NULL;
+    pthread_mutex_init(&self->mu, NULL);
+    self->epfd = epoll_create1(EPOLL_CLOEXEC);
+    self->notify_fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
+    self->wake_fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
+    if (self->epfd < 0 || self->notify_fd < 0 || self->wake_fd < 0) {
+        PyErr_SetFromErrno(PyExc_OSError);
+        if (self->epfd >= 0) close(self->epfd);
+        if (self->notify_fd >= 0) close(self->notify_fd);
+        if (self->wake_fd >= 0) close(self->wake_fd);
+        pthread_mutex_destroy(&self->mu);
+        Py_TYPE(self)->tp_free((PyObject *)self);
+        return NULL;
+    }
+    struct epoll_event ev;
+    memset(&ev, 0, sizeof(ev));
+    ev.events = EPOLLIN;
+    ev.data.fd = self->wake_fd;
+    epoll_ctl(self->epfd, EPOLL_CTL_ADD, self->wake_fd, &ev);
+    return (PyObject *)self;
+}
+
+static void reader_stop_thread(Reader *self) {
+    if (!self->started) return;
+    Py_BEGIN_ALLOW_THREADS
+    pthread_mutex_lock(&self->mu);
+    self->stopping = 1;
+    pthread_mutex_unlock(&self->mu);
+    uint64_t one = 1;
+    ssize_t w = write(self->wake_fd, &one, sizeof(one));
+    (void)w;
+    pthread_join(self->thread, NULL);
+    Py_END_ALLOW_THREADS
+    self->started = 0;
+}
+
+static void Reader_dealloc(Reader *self) {
+    reader_stop_thread(self);
+    for (Py_ssize_t i = 0; i < self->nitems; i++) free(self->items[i].buf);
+    free(self->items);
+    free(self->rbuf);
+    close(self->epfd);
+    close(self->notify_fd);
+    close(self->wake_fd);
+    pthread_mutex_destroy(&self->mu);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *Reader_start(Reader *self, PyObject *Py_UNUSED(ignored)) {
+    if (self->started) Py_RETURN_NONE;
+    if (self->rbuf == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "Reader not initialised");
+        return NULL;
+    }
+    self->stopping = 0;
+    int rc = pthread_create(&self->thread, NULL, reader_run, self);
+    if (rc != 0) {
+        errno = rc;
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    self->started = 1;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Reader_stop(Reader *self, PyObject *Py_UNUSED(ignored)) {
+    reader_stop_thread(self);
+    Py_RETURN_NONE;
+}
+
+/* add(fd, token): read fd from now on; its reads come back with token. */
+static PyObject *Reader_add(Reader *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "add(fd, token)");
+        return NULL;
+    }
+    int fd = (int)PyLong_AsLong(args[0]);
+    if (fd == -1 && PyErr_Occurred()) return NULL;
+    unsigned long long token = PyLong_AsUnsignedLongLong(args[1]);
+    if (token == (unsigned long long)-1 && PyErr_Occurred()) return NULL;
+    if (fd < 0) {
+        PyErr_SetString(PyExc_ValueError, "add: a closed socket (fd < 0)");
+        return NULL;
+    }
+    pthread_mutex_lock(&self->mu);
+    int i = watched_index(self, fd);
+    if (i >= 0) {
+        self->tokens[i] = token;
+        pthread_mutex_unlock(&self->mu);
+        Py_RETURN_NONE;
+    }
+    if (self->nwatched >= MAX_WATCHED) {
+        pthread_mutex_unlock(&self->mu);
+        PyErr_SetString(PyExc_OSError, "add: too many descriptors watched");
+        return NULL;
+    }
+    struct epoll_event ev;
+    memset(&ev, 0, sizeof(ev));
+    ev.events = EPOLLIN | EPOLLRDHUP;
+    ev.data.fd = fd;
+    if (epoll_ctl(self->epfd, EPOLL_CTL_ADD, fd, &ev) < 0) {
+        int err = errno;
+        pthread_mutex_unlock(&self->mu);
+        errno = err;
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    self->fds[self->nwatched] = fd;
+    self->tokens[self->nwatched] = token;
+    self->nwatched++;
+    pthread_mutex_unlock(&self->mu);
+    Py_RETURN_NONE;
+}
+
+/* remove(fd) -> bool: fd is read no more once this returns (False: it was not watched). */
+static PyObject *Reader_remove(Reader *self, PyObject *arg) {
+    int fd = (int)PyLong_AsLong(arg);
+    if (fd == -1 && PyErr_Occurred()) return NULL;
+    pthread_mutex_lock(&self->mu);
+    int i = watched_index(self, fd);
+    if (i >= 0) unwatch_locked(self, i);
+    pthread_mutex_unlock(&self->mu);
+    return PyBool_FromLong(i >= 0);
+}
+
+/* drain() -> [(token, stamp_ns, data: bytes (b"" at EOF), err: 0 or -errno)] in read order. */
+static PyObject *Reader_drain(Reader *self, PyObject *Py_UNUSED(ignored)) {
+    uint64_t count;
+    ssize_t rd = read(self->notify_fd, &count, sizeof(count));
+    (void)rd;
+    read_t *items;
+    Py_ssize_t n;
+    pthread_mutex_lock(&self->mu);
+    items = self->items;
+    n = self->nitems;
+    self->items = NULL;
+    self->nitems = 0;
+    self->capitems = 0;
+    pthread_mutex_unlock(&self->mu);
+    PyObject *out = PyList_New(n);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        read_t *it = &items[i];
+        if (out != NULL) {
+            PyObject *t = Py_BuildValue("(KLy#i)", (unsigned long long)it->token, (long long)it->stamp,
+                                        it->buf ? it->buf : "", it->n > 0 ? it->n : (Py_ssize_t)0,
+                                        it->n < 0 ? (int)it->n : 0);
+            if (t == NULL) Py_CLEAR(out);
+            else PyList_SET_ITEM(out, i, t);
+        }
+        free(it->buf);
+    }
+    free(items);
+    return out;
+}
+
+static PyObject *Reader_fileno(Reader *self, PyObject *Py_UNUSED(ignored)) {
+    return PyLong_FromLong(self->notify_fd);
+}
+
+static PyObject *Reader_stats(Reader *self, PyObject *Py_UNUSED(ignored)) {
+    pthread_mutex_lock(&self->mu);
+    unsigned long long reads = self->reads, bytes = self->bytes, eofs = self->eofs, errs = self->errors,
+                       wakeups = self->wakeups, kstamps = self->kernel_stamps;
+    int fifo = self->fifo_errno, aff = self->affinity_errno, watched = self->nwatched;
+    Py_ssize_t queued = self->nitems;
+    pthread_mutex_unlock(&self->mu);
+    return Py_BuildValue("{sKsKsKsKsKsKsisnsNsN}", "reads", reads, "bytes", bytes, "eofs", eofs, "read_errors", errs,
+                         "wakeups", wakeups, "kernel_stamps", kstamps, "watched", watched, "queued", queued,
+                         "sched_fifo", outcome(fifo), "cpu_affinity", outcome(aff));
+}
+
+static PyMethodDef Reader_methods[] = {
+    {"start", (PyCFunction)Reader_start, METH_NOARGS, "Start the reader thread."},
+    {"stop", (PyCFunction)Reader_stop, METH_NOARGS, "Stop and join the reader thread."},
+    {"add", (PyCFunction)(void (*)(void))Reader_add, METH_FASTCALL, "add(fd, token): read fd; reads carry token."},
+    {"remove", (PyCFunction)Reader_remove, METH_O, "remove(fd) -> bool: fd is read no more once this returns."},
+    {"drain", (PyCFunction)Reader_drain, METH_NOARGS, "The reads since the last drain: [(token, stamp_ns, data, err)]."},
+    {"fileno", (PyCFunction)Reader_fileno, METH_NOARGS, "An eventfd readable while reads wait to be drained."},
+    {"stats", (PyCFunction)Reader_stats, METH_NOARGS, "Counters and the thread's scheduling outcomes."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject ReaderType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "testbed.net.fast._release.Reader",
+    .tp_basicsize = sizeof(Reader),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "A native thread reading stream sockets as data arrives and stamping each read, without the GIL.",
+    .tp_new = Reader_new,
+    .tp_init = (initproc)Reader_init,
+    .tp_dealloc = (destructor)Reader_dealloc,
+    .tp_methods = Reader_methods,
+};
+
 /* pack_address(host, port) -> bytes: the sockaddr_in / sockaddr_in6 of a numeric address. */
 static PyObject *pack_address(PyObject *mod, PyObject *args) {
     const char *host;
@@ -643,11 +1050,11 @@ static PyMethodDef module_methods[] = {
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_release", "The UDP relay's compiled release thread.", -1, module_methods,
+    PyModuleDef_HEAD_INIT, "_release", "The relays' compiled release thread and TCP reader.", -1, module_methods,
 };
 
 PyMODINIT_FUNC PyInit__release(void) {
-    if (PyType_Ready(&ReleaserType) < 0) return NULL;
+    if (PyType_Ready(&ReleaserType) < 0 || PyType_Ready(&ReaderType) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
     if (PyModule_AddIntConstant(m, "SKIPPED", SKIPPED) < 0) {
@@ -657,6 +1064,12 @@ PyMODINIT_FUNC PyInit__release(void) {
     Py_INCREF(&ReleaserType);
     if (PyModule_AddObject(m, "Releaser", (PyObject *)&ReleaserType) < 0) {
         Py_DECREF(&ReleaserType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&ReaderType);
+    if (PyModule_AddObject(m, "Reader", (PyObject *)&ReaderType) < 0) {
+        Py_DECREF(&ReaderType);
         Py_DECREF(m);
         return NULL;
     }
