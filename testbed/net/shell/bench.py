@@ -56,6 +56,8 @@ from testbed.net.realtime import RealtimeConfig
 from testbed.net.shell.command import LinkShell
 
 CHECKS = ("delay", "loss", "rate")
+#: the checks run once per host load and forwarder timing (``run_shell_bench``)
+PER_LOAD = ("delay", "loss")
 #: the goodput share of the wire rate: TCP payload per IP packet (shell: 20 IP + 32 TCP with timestamps)
 SHELL_PAYLOAD_SHARE = 1448 / 1500
 RELAY_PAYLOAD_SHARE = 1460 / 1500
@@ -188,10 +190,24 @@ def check_delay(profile: LinkProfile, quick: bool, seed: int, realtime: Realtime
             row[f"{name}_received"] = len(rows)
             row[f"{name}_sent"] = sent
         row["shell_kernel_drops"] = sstats["kernel_drops"]
-        row["verdict"] = ("pass" if row["shell_err_p50_ms"] <= 0.1 and row["shell_err_p99_ms"] <= 0.3
-                          and row["shell_received"] == row["shell_sent"] else "FAIL")
+        row["relay_kernel_drops"] = (rstats.get("counters", {}).get("kernel_drops", 0)
+                                     + rstats.get("receiver_kernel_drops", 0))
+        row["verdict"] = verdict(row["shell_err_p50_ms"] <= 0.1 and row["shell_err_p99_ms"] <= 0.3
+                                 and row["shell_received"] == row["shell_sent"], row["shell_kernel_drops"])
         out.append(row)
     return out
+
+
+#: a verdict where the host's kernel dropped packets the link never saw: the host could not keep up
+VOID = "void (kernel drops: the host, not the link)"
+
+
+def verdict(ok: bool, kernel_drops: int) -> str:
+    """pass or FAIL, or void where the host's kernel dropped datagrams (a full TUN queue or socket buffer):
+    then what the receiver missed is partly the host's, and the link's figure cannot be judged."""
+    if kernel_drops:
+        return VOID
+    return "pass" if ok else "FAIL"
 
 
 def _lost_mask(rows: np.ndarray, sent: int) -> np.ndarray:
@@ -242,10 +258,7 @@ def check_loss(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeC
             row["expected_burst"] = 1.0 / spec.r
             simple = spec.one_minus_h == 1.0 and spec.one_minus_k == 0.0
             ok = not simple or abs(row["shell_mean_burst"] - row["expected_burst"]) <= 0.05 * row["expected_burst"]
-        if row["shell_kernel_drops"]:
-            row["verdict"] = "void (kernel drops: the host, not the link)"
-        else:
-            row["verdict"] = "pass" if ok else "FAIL"
+        row["verdict"] = verdict(ok, row["shell_kernel_drops"])
         out.append(row)
     return out
 
@@ -342,10 +355,11 @@ def run_shell_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed:
                     timings: dict[str, RealtimeConfig] | None = None, progress: bool = True) -> dict:
     """Every check asked for, with the host's state: load, steal, date.
 
-    The delay check runs once per host load (``as-is``; ``busy``: one CPU-bound worker per core,
+    The delay and loss checks run once per host load (``as-is``; ``busy``: one CPU-bound worker per core,
     ``testbed.net.bench.BackgroundLoad``) and per forwarder timing in ``timings`` (name -> config;
-    default ``realtime`` alone); the other checks once, as-is, with ``realtime``. ``progress``: the
-    share done and the time left on stderr (``testbed.progress``), each run weighed by ``expected_s``.
+    default ``realtime`` alone): the fidelity under CPU contention, with and without real-time
+    scheduling; the rate check once, as-is, with ``realtime``. ``progress``: the share done and the
+    time left on stderr (``testbed.progress``), each run weighed by ``expected_s``.
     """
     from testbed.net.bench import BackgroundLoad
     from testbed.progress import JobProgress
@@ -358,20 +372,20 @@ def run_shell_bench(profile_name: str, checks=CHECKS, quick: bool = False, seed:
     t0 = time.time()
     load0 = os.getloadavg()
     results = []
-    total = sum(expected_s(name, quick) * (len(loads) * len(timings) if name == "delay" else 1) for name in checks)
-    first = f"delay ({loads[0]}, {next(iter(timings))})" if checks[:1] == ("delay",) else "".join(checks[:1])
+    total = sum(expected_s(name, quick) * (len(loads) * len(timings) if name in PER_LOAD else 1) for name in checks)
+    first = f"{checks[0]} ({loads[0]}, {next(iter(timings))})" if checks[0] in PER_LOAD else checks[0]
     with JobProgress("link bench --mode shell", total=total, enabled=progress, count=False, step=first) as bar:
         for name in checks:
-            if name != "delay":
+            if name not in PER_LOAD:
                 bar.update(step=name)
-                results.extend({"loss": check_loss, "rate": check_rate}[name](profile, quick, seed, realtime,
-                                                                              bar.advance))
+                results.extend(check_rate(profile, quick, seed, realtime, bar.advance))
                 continue
+            check = {"delay": check_delay, "loss": check_loss}[name]
             for load in loads:
                 for timing, config in timings.items():
-                    bar.update(step=f"delay ({load}, {timing})")
+                    bar.update(step=f"{name} ({load}, {timing})")
                     with BackgroundLoad() if load == "busy" else contextlib.nullcontext():
-                        rows = check_delay(profile, quick, seed, config, bar.advance)
+                        rows = check(profile, quick, seed, config, bar.advance)
                     for row in rows:
                         row["load"], row["timing"] = load, timing
                     results.extend(rows)
@@ -408,21 +422,29 @@ def markdown(report: dict) -> str:
                          f"{_f(r['shell_err_p50_ms'])} / {_f(r['shell_err_p99_ms'])} ms | "
                          f"{r['shell_received']} / {r['shell_sent']} | {r['verdict']} |")
         lines.append("")
-    for r in (r for r in rows if r["check"] == "loss" and r.get("model", "bernoulli") == "bernoulli"):
-        lo, hi = r["interval_99"]
-        lines += ["| loss | datagrams | 99 % interval | direct | relay | shell (receiver) | shell kernel drops "
-                  "| verdict |", "|---|---|---|---|---|---|---|---|",
-                  f"| Bernoulli {r['configured_p']:g} | {r['count']} at {r['rate_pps']}/s | {lo:.5f} - {hi:.5f} | "
-                  f"{r['direct_loss']:.5f} | {r['relay_loss']:.5f} | {r['shell_loss']:.5f} | {r['shell_kernel_drops']} "
-                  f"| {r['verdict']} |", ""]
-    for r in (r for r in rows if r["check"] == "loss" and r.get("model") == "gilbert-elliott"):
-        lines += ["| Gilbert-Elliott | datagrams | 1/r | relay: mean burst (bursts), loss "
+    bern = [r for r in rows if r["check"] == "loss" and r.get("model", "bernoulli") == "bernoulli"]
+    if bern:
+        lines += ["| load | shell timing | loss | datagrams | 99 % interval | direct | relay (kernel drops) "
+                  "| shell (receiver) | shell kernel drops | verdict |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in bern:
+            lo, hi = r["interval_99"]
+            lines.append(f"| {r.get('load', 'as-is')} | {r.get('timing', 'default')} | Bernoulli {r['configured_p']:g} "
+                         f"| {r['count']} at {r['rate_pps']}/s | {lo:.5f} - {hi:.5f} | {r['direct_loss']:.5f} | "
+                         f"{r['relay_loss']:.5f} ({r.get('relay_kernel_drops', 0)}) | {r['shell_loss']:.5f} | "
+                         f"{r['shell_kernel_drops']} | {r['verdict']} |")
+        lines.append("")
+    ge = [r for r in rows if r["check"] == "loss" and r.get("model") == "gilbert-elliott"]
+    if ge:
+        lines += ["| load | shell timing | Gilbert-Elliott | datagrams | 1/r | relay: mean burst (bursts), loss "
                   "| shell: mean burst (bursts), loss | shell kernel drops | verdict |",
-                  "|---|---|---|---|---|---|---|",
-                  f"| p {r['configured_p']:g}, r {r['r']:g} | {r['count']} at {r['rate_pps']}/s | "
-                  f"{r['expected_burst']:.3f} | {r['relay_mean_burst']:.3f} ({r['relay_bursts']}), "
-                  f"{r['relay_loss']:.5f} | {r['shell_mean_burst']:.3f} ({r['shell_bursts']}), {r['shell_loss']:.5f} "
-                  f"| {r['shell_kernel_drops']} | {r['verdict']} |", ""]
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for r in ge:
+            lines.append(f"| {r.get('load', 'as-is')} | {r.get('timing', 'default')} | p {r['configured_p']:g}, "
+                         f"r {r['r']:g} | {r['count']} at {r['rate_pps']}/s | "
+                         f"{r['expected_burst']:.3f} | {r['relay_mean_burst']:.3f} ({r['relay_bursts']}), "
+                         f"{r['relay_loss']:.5f} | {r['shell_mean_burst']:.3f} ({r['shell_bursts']}), "
+                         f"{r['shell_loss']:.5f} | {r['shell_kernel_drops']} | {r['verdict']} |")
+        lines.append("")
     rate = [r for r in rows if r["check"] == "rate"]
     if rate:
         lines += ["| configured | direct | relay goodput (wire) | shell, no offload: goodput (wire) "
