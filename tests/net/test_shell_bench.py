@@ -69,3 +69,25 @@ def test_the_loss_table_shows_the_load_the_timing_and_both_kinds_of_drops():
     assert line.startswith("| busy | off | Bernoulli 0.01 |")
     assert "0.01010 (7)" in line and "| 412 |" in line and bench.VOID in line
     assert next(x for x in text.splitlines() if "p 0.01, r 0.3" in x).startswith("| busy | rt |")
+
+
+def test_the_shapers_idle_time_is_split_into_forwarder_and_sender_stalls():
+    import numpy as np
+    import pandas as pd
+
+    ser = 12_000  # a 1500 B packet at 1 Gbps, in ns
+    sched = np.arange(3000, dtype=np.int64) * ser
+    sched[1000:] += 5_000_000  # 5 ms with nothing scheduled after packet 999 ...
+    sched[2000:] += 3_000_000  # ... and 3 ms after packet 1999
+    egress = sched + 20_000
+    egress[999] += 5_000_000  # packet 999 left 5 ms late: the forwarder had stalled
+    log = pd.DataFrame({"direction": "up", "fate": "delivered", "bytes": 1500, "scheduled_ns": sched,
+                        "egress_ns": egress})
+    out = bench.shaper_idle(log, 1000.0, skip_s=0.0)
+    assert out["forwarder_stalls"] == 1 and out["forwarder_stall_ms"] == 5.0
+    assert out["sender_stalls"] == 1 and out["sender_stall_ms"] == 3.0
+    span = 2999 * ser + 8_000_000
+    assert out["idle_share"] == 8_000_000 / span
+    assert abs(out["schedule_mbps"] - 2999 * 1500 * 8e3 / span) < 1e-9
+    down = bench.shaper_idle(log.assign(direction="down"), 1000.0, skip_s=0.0)
+    assert down == {"packets": 0}

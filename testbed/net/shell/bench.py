@@ -309,6 +309,43 @@ def shell_iperf3(profile: LinkProfile, port: int, seconds: float, seed: int,
     return _received_mbps(json.loads(text))
 
 
+#: an idle gap of the shaper this long is a stall of someone, not the spacing of a steady flow
+STALL_NS = 1_000_000
+
+
+def shaper_idle(log: Any, mbps: float, direction: str = "up", skip_s: float = 1.0) -> dict[str, Any]:
+    """Where a shaped TCP flow's missing rate went, from a link shell's packet log (``--log``).
+
+    A constant-rate shaper that always has a packet queued schedules one every ``bytes * 8 / rate``:
+    its schedule's own rate is the configured one. Every gap in ``scheduled_ns`` beyond that is time the
+    link had nothing to send. A gap of ``STALL_NS`` or more has one of two causes, told apart by the
+    packet before it: the forwarder stalled (that packet left late by about the gap: the shell's
+    thread had no CPU, so it neither wrote nor read) or the sender stalled (it left on time and nothing
+    came: TCP had nothing to send, its process had no CPU or its window was shut). The first
+    ``skip_s`` (slow start; iperf3's omitted second) is left out. Returns the schedule's rate, the idle
+    share, and the two kinds of stall (count and ms)."""
+    d = log[(log["direction"] == direction) & (log["fate"] == "delivered")]
+    s = d["scheduled_ns"].to_numpy(np.int64)
+    order = np.argsort(s, kind="stable")
+    s, size = s[order], d["bytes"].to_numpy(np.int64)[order]
+    late = d["egress_ns"].to_numpy(np.int64)[order] - s
+    keep = s >= s[0] + int(skip_s * 1e9) if len(s) else s.astype(bool)
+    s, size, late = s[keep], size[keep], late[keep]
+    out: dict[str, Any] = {"packets": int(len(s))}
+    if len(s) < 2:
+        return out
+    span = int(s[-1] - s[0])
+    idle = np.diff(s) - (size[1:] * 8e3 / mbps).astype(np.int64)  # each packet's serialization: bits / (bits/ns)
+    gaps = np.flatnonzero(idle >= STALL_NS)
+    forwarder = gaps[late[gaps] >= idle[gaps] // 2]
+    sender = np.setdiff1d(gaps, forwarder)
+    out.update({"span_ms": span / 1e6, "schedule_mbps": float(size[1:].sum() * 8e3 / span),
+                "idle_share": float(idle[idle > 0].sum() / span),
+                "forwarder_stalls": int(len(forwarder)), "forwarder_stall_ms": float(idle[forwarder].sum() / 1e6),
+                "sender_stalls": int(len(sender)), "sender_stall_ms": float(idle[sender].sum() / 1e6)})
+    return out
+
+
 def check_rate(profile: LinkProfile, quick: bool, seed: int, realtime: RealtimeConfig | None,
                advance: Advance = _no_advance) -> list[dict]:
     if shutil.which("iperf3") is None:
