@@ -17,7 +17,7 @@ topic                                   type                                   p
                                         TrackedObjects``
 ``/ldt/<rsu>/objects``                  ``autoware_perception_msgs/msg/        the RSU (``cp.encoding: ros2``;
                                         TrackedObjects``                       recordings: every encoding)
-``/ldt/links/<link>/state``             ``ldt_msgs/msg/LinkState``             the tap (MCAP and view only)
+``/ldt/links/<link>/state``             ``ldt_msgs/msg/LinkState``             the links node, at each change
 ======================================  =====================================  ===========================
 
 Conventions: every position is in the **map** frame (``header.frame_id = "map"``: SUMO's network
@@ -267,16 +267,32 @@ def decode_download(buf: bytes | bytearray | memoryview) -> dict[str, Any]:
             "bytes_done": int(m.bytes_done), "bytes_total": int(m.bytes_total), "detail": m.detail}
 
 
-def encode_link(t: float, link: str, up: bool, distance_m: float | None) -> bytes:
-    """A link's state as ``ldt_msgs/LinkState`` (distance NaN when not known)."""
+def encode_link(t: float, link: str, up: bool, distance_m: float | None, in_range: bool = True,
+                outage: bool | None = None, cause: str = "", link_time_ns: int = 0) -> bytes:
+    """A link's state as ``ldt_msgs/LinkState`` (distance NaN when not known; ``outage`` defaults
+    to "not up though in range"; ``link_time_ns`` 0: not known)."""
     d = math.nan if distance_m is None else float(distance_m)
-    return _ser(typestore().types[LINK](header=_header(t), link=str(link), up=bool(up), distance_m=d), LINK)
+    outage = (bool(in_range) and not up) if outage is None else bool(outage)
+    m = typestore().types[LINK](header=_header(t), link=str(link), up=bool(up), in_range=bool(in_range),
+                                outage=outage, distance_m=d, cause=str(cause), link_time_ns=int(link_time_ns))
+    return _ser(m, LINK)
 
 
 def decode_link(buf: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """``t, link, up, in_range, outage, distance_m`` (None: not known), ``cause``, ``link_time_ns``
+    (None: not known) of a ``LinkState``; ``up`` must be ``in_range and not outage``."""
     m = _de(buf, LINK)
     d = float(m.distance_m)
-    return {"t": _t(m.header.stamp), "link": m.link, "up": bool(m.up), "distance_m": None if math.isnan(d) else d}
+    if math.isinf(d) or (not math.isnan(d) and d < 0):
+        raise MessageDecodeError("ros2", "absurd", f"link distance {d!r} m")
+    if bool(m.up) != (bool(m.in_range) and not bool(m.outage)):
+        raise MessageDecodeError("ros2", "absurd", f"link {m.link!r}: up={m.up} but in_range={m.in_range}, "
+                                 f"outage={m.outage}")
+    if m.link_time_ns < 0:
+        raise MessageDecodeError("ros2", "absurd", f"link_time_ns {m.link_time_ns} is negative")
+    return {"t": _t(m.header.stamp), "link": m.link, "up": bool(m.up), "in_range": bool(m.in_range),
+            "outage": bool(m.outage), "distance_m": None if math.isnan(d) else d, "cause": m.cause,
+            "link_time_ns": int(m.link_time_ns) or None}
 
 
 def label_of(category: str) -> int:

@@ -84,6 +84,8 @@ Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
                                        on rmw_zenoh's keys, on its world session
                                        (``testbed.messages.ego``, ``ros2_pub``)
 ``0/ldt/<rsu>/truth/...``              the world's ground truth as a ROS 2 topic (map frame)
+``0/ldt/links/<link>/state/...``       a link's state at each change (links node, on the world of the
+                                       link's RSU: ``K.link_state``, ``link_world``)
 =====================================  =====================================================
 """
 
@@ -112,7 +114,8 @@ from testbed.runs.scenario import LOWLATENCY_MAX_BYTES
 
 __all__ = ["peer", "client_via", "router", "start_closing", "still_closing", "free_port", "free_udp_port",
            "reserve_ports", "release_ports", "endpoint", "K", "LOWLATENCY_MAX_BYTES", "Identity",
-           "use_identity", "current_identity", "identity_for", "access_control", "stage_bus", "RX_MAX_MESSAGE_BYTES"]
+           "use_identity", "current_identity", "identity_for", "access_control", "stage_bus", "RX_MAX_MESSAGE_BYTES",
+           "link_world"]
 
 
 
@@ -181,6 +184,28 @@ class K:
     @staticmethod
     def plan(rsu: str) -> str:
         return f"ldt/cloud/plan/{rsu}"
+
+    @staticmethod
+    def link_state(link: str) -> str:
+        """A link's state as the links node puts it at each change: the ROS 2 topic
+        ``/ldt/links/<link>/state`` (``ldt_msgs/LinkState``) on rmw_zenoh's key, on the world of the
+        link's RSU (:func:`link_world`)."""
+        from testbed.messages import ego
+
+        return ego.keyexpr("link", link)
+
+
+def link_world(plan: Plan, link: str) -> str | None:
+    """The RSU whose world session carries ``link``'s state: a CAV's link (``<cav>.wifi``,
+    ``.mmwave``, ``.cellular``) its CAV's RSU, an RSU's own (``<rsu>.backhaul``) that RSU; None in a
+    plan without RSUs (a bench's links alone)."""
+    spec = plan.link(link)
+    owner = spec.follow_cav or link.rsplit(".", 1)[0]
+    if owner in plan.cavs:
+        return plan.cavs[owner].rsu
+    if owner in plan.rsus:
+        return owner
+    return next(iter(plan.rsus), None)
 
 
 #: batches of the transmission queue at the data priority (zenoh's maximum; its default is 2)
@@ -347,6 +372,11 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
         rid = node_id.removeprefix("world-")
         _serve(acl, name("rsu", rid), pub=[K.truth(rid)])
         _serve(acl, name("links", "links"), pub=[K.cavs(rid)])
+        # the links node's link states (links_node, link_states): its links of this twin, and their
+        # ROS 2 tokens; only the links node may put there
+        here = [ln.name for ln in plan.links if link_world(plan, ln.name) == rid]
+        _feed(acl, name("links", "links"), puts=[K.link_state(n) for n in here])
+        acl.allow(name("links", "links"), "ingress", ["liveliness_token"], [_ego_tokens_key(n) for n in here])
         for pid, cavs in cav_procs.items():
             mine = [c for c in cavs if c.rsu == rid]
             if mine:
@@ -358,7 +388,8 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
         # the bus tap (tap_node): subscribes to all of this twin, the CAVs' ego topics, the ROS 2
         # tokens; it cannot put, reply or declare anything
         _serve(acl, name("tap", "tap"), pub=[K.truth(rid), K.cavs(rid), _ego_key("truth", rid),
-                                             *[k for c in plan.cavs.values() if c.rsu == rid for k in _ego_keys(c.id)]],
+                                             *[k for c in plan.cavs.values() if c.rsu == rid for k in _ego_keys(c.id)],
+                                             *[K.link_state(n) for n in here]],
                liveliness=[_ros2_tokens_key()])
     elif role == "rsu":
         rid = node_id

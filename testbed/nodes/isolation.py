@@ -20,7 +20,8 @@ namespace of its own, made by the orchestrator (``testbed.net.shell.namespaces``
 * a harness network (``HARNESS_SPACE``, veth wires on a bridge in the namespace ``hub``) carries
   what is not V2I traffic: the world bus (every node reads the simulator there) and the first
   CAV's direct mirror (``cp.direct_mirror``, the unemulated reference path, by design around the
-  link). Each node has one harness address;
+  link), and the bus tap's subscriptions (``ldt run --mcap``: the tap has a namespace on the
+  harness and no link). Each node has one harness address;
 * servers listen on ``0.0.0.0`` (a reply leaves by the route to its client: the link it came in on);
   on a closed bus every certificate also names the run's addresses (``bus.stage_bus``).
 
@@ -43,7 +44,8 @@ from dataclasses import dataclass, field
 from testbed.errors import UserError
 from testbed.runs.plan import LinkPlan, Plan, TunPlan
 
-__all__ = ["ISOLATION_MODES", "isolate_plan", "NetnsRun", "TUN_FDS_ENV", "missing_privileges", "tun_fds"]
+__all__ = ["ISOLATION_MODES", "isolate_plan", "NetnsRun", "TUN_FDS_ENV", "missing_privileges", "tun_fds",
+           "harness_endpoint"]
 
 #: ``ldt run --isolation``: socket relays on loopback (default, no root) or network namespaces (root)
 ISOLATION_MODES = ("relays", "netns")
@@ -69,9 +71,17 @@ def missing_privileges() -> str | None:
     return None if reason is None else f"--isolation netns: {reason}"
 
 
-def node_ids(plan: Plan) -> list[str]:
-    """Every node process of the plan, in the orchestrator's start order: each gets a namespace."""
-    return [*(f"world-{rid}" for rid in plan.rsus), "links", "cloud", *plan.rsus, *plan.cav_processes]
+def node_ids(plan: Plan, tap: bool = False) -> list[str]:
+    """Every node process of the plan, in the orchestrator's start order: each gets a namespace
+    (``tap``: the bus tap too, last, so that the others' harness addresses stay as they are)."""
+    return [*(f"world-{rid}" for rid in plan.rsus), "links", "cloud", *plan.rsus, *plan.cav_processes,
+            *(["tap"] if tap else [])]
+
+
+def harness_endpoint(plan: Plan, node: str, ep: str) -> str:
+    """``ep`` (a server's endpoint, e.g. one it listens on at 0.0.0.0) at ``node``'s harness address:
+    how a node that has no link to it reaches it around the emulated links (the bus tap, the world bus)."""
+    return _endpoint(ep, plan.namespaces[node])
 
 
 def _endpoint(ep: str, host: str | None = None, port: int | None = None) -> str:
@@ -99,13 +109,14 @@ def _device(owner: str | None, role: str, fallback: str) -> str:
     return next((n for n in names if len(n) <= 15), fallback)
 
 
-def isolate_plan(plan: Plan) -> Plan:
+def isolate_plan(plan: Plan, tap: bool = False) -> Plan:
     """The plan for ``--isolation netns`` (pure: nothing is made here): each link's TUN devices and
     addresses (``LinkPlan.tun``), each node's harness address (``Plan.namespaces``), and every
     endpoint moved off loopback: a client connects to its link's far end at the server's own port
     (what the relay targeted), a server listens on 0.0.0.0, the world bus and the direct mirror
-    are on the harness."""
-    ids = node_ids(plan)
+    are on the harness. ``tap``: the run has a bus tap (``ldt run --mcap``), which gets a namespace
+    on the harness and no link (``tap_node.rsu_endpoint``)."""
+    ids = node_ids(plan, tap)
     if len(ids) + 1 >= HARNESS_SPACE.num_addresses - 2:
         raise UserError(f"--isolation netns: {len(ids)} nodes do not fit {HARNESS_SPACE}")
     harness = {node: str(HARNESS_SPACE.network_address + 1 + k) for k, node in enumerate(ids)}

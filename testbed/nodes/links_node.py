@@ -9,8 +9,10 @@ planned), never a profile loaded again by name. A CAV's Wi-Fi and mmWave links
 follow its distance to its RSU: the process subscribes to the world bus's CAV
 poses and calls ``Link.set_distance``; ``tables/link_state`` records every
 up/down change by the one range rule (``testbed.net.range.in_range``; the PDR's
-"inside the link's range" comes from it). Before the drive starts (no pose
-yet) every link is up. Commands on stdin:
+"inside the link's range" comes from it), and puts the same change on the bus, on
+the link's ROS 2 topic ``/ldt/links/<link>/state`` (``testbed.nodes.link_states``: the
+bus tap and a ROS 2 user hear every change, the byte faults' outages too). Before the drive
+starts (no pose yet) every link is up. Commands on stdin:
 ``outage LINK on|off`` (the orchestrator's time faults). The byte faults (an outage once a link
 has delivered ``after_bytes`` down) it fires itself, from the one fault schedule
 (``testbed.nodes.faults.FaultSchedule``, ``by="bytes"``). On stop: relays drained and closed, logs flushed,
@@ -38,6 +40,7 @@ from typing import TYPE_CHECKING
 from testbed.net.range import in_range
 from testbed.nodes import bus
 from testbed.nodes.faults import FaultSchedule
+from testbed.nodes.link_states import LinkStates
 from testbed.nodes.links_relays import RelaysProcess, build_relay, close_relays
 from testbed.nodes.runtime import NodeContext, unpack_arrays
 from testbed.runs.tables import Table
@@ -100,7 +103,9 @@ def _fire_faults(ctx: NodeContext, faults: FaultSchedule, run_t: float, delivere
     and reported to the orchestrator: one schedule for both ways of running the relays."""
     for a in faults.poll(run_t, delivered if faults.watched_links() else None):
         on = a.kind == "outage_on"
-        set_outage([a.link, "on" if on else "off"])
+        # a byte fault's outage says so on the bus (link_states): what made the link go down
+        cause = [f"outage on after {a.after_bytes} B"] if on and a.after_bytes is not None else []
+        set_outage([a.link, "on" if on else "off", *cause])
         ctx.emit("fault", link=a.link, outage=on, **({"after_bytes": a.after_bytes} if on else {}))
 
 
@@ -119,6 +124,7 @@ def _main_child(ctx: NodeContext) -> int:
     global _preloaded
     child, _preloaded = _preloaded or RelaysProcess(ctx.plan_path, ctx.id, wait_start=True), None
     state = None
+    states: LinkStates | None = None
     sessions = []
     try:
         child.start()
@@ -138,21 +144,17 @@ def _main_child(ctx: NodeContext) -> int:
         for spec in plan.links:
             if spec.follow_cav:
                 follow.setdefault(spec.follow_cav, []).append(spec.name)
-        up = {name: True for name in names}
-        outage = {name: False for name in names}
-        t0 = time.time_ns()
-        for name in names:
-            state.add(t_ns=t0, link=name, in_range=True, up=True, distance_m=None, why="start")
+        world_of = dict(zip(plan.rsus, clients))
+        states = LinkStates(state, names, {n: world_of.get(bus.link_world(plan, n)) for n in names})
+        states.start()
 
         def set_outage(args: list[str]) -> None:
             name, value = args[0], args[1]
-            if name not in up or value not in ("on", "off"):
-                raise ValueError(f"outage {name} {value}: unknown link or not on/off; links: {sorted(up)}")
+            if name not in states.in_range or value not in ("on", "off"):
+                raise ValueError(f"outage {name} {value}: unknown link or not on/off; links: {sorted(states.in_range)}")
             child.request(name, outage=value == "on")
-            outage[name] = value == "on"
             # up = in range and not in outage (what the PDR's "inside the link's range" needs)
-            state.add(t_ns=time.time_ns(), link=name, in_range=up[name], up=up[name] and not outage[name],
-                      distance_m=None, why=f"outage {value}")
+            states.set_outage(name, value == "on", " ".join(args[2:]) or None)
             ctx.log.info("%s: outage %s", name, value)
 
         ctx.on_command("outage", set_outage)
@@ -167,16 +169,13 @@ def _main_child(ctx: NodeContext) -> int:
         def on_cavs(sample) -> None:
             meta, _ = unpack_arrays(sample.payload.to_bytes())
             t_ns = int(meta["wall_ns"])
+            states.note_frame(float(meta["run_t"]), t_ns)
             for cav, pose in meta["cavs"].items():
                 d = math.hypot(pose[0], pose[1])
                 for name in follow.get(cav, ()):
                     with lock:
                         distances[name] = d
-                    now_up = in_range(d, profiles[name].range_m)
-                    if now_up != up[name]:
-                        up[name] = now_up
-                        state.add(t_ns=t_ns, link=name, in_range=now_up, up=now_up and not outage[name],
-                                  distance_m=d, why="range")
+                    states.set_range(name, in_range(d, profiles[name].range_m), d, t_ns)
             wake.set()
 
         def hand_over() -> None:
@@ -200,10 +199,13 @@ def _main_child(ctx: NodeContext) -> int:
                 raise RuntimeError(f"the relays process exited during the run (exit {child.proc.returncode})")
             hand_over()
             _fire_faults(ctx, faults, time.monotonic() - t0_mono, delivered, set_outage)
+            states.poll()
             wake.wait(0.002 if not faults.done else 0.05)
             wake.clear()
         return 0
     finally:
+        if states is not None:
+            states.close()
         _close_sessions(sessions)
         if not child.stop(timeout_s=RELAYS_STOP_S):
             ctx.log.error("the relays process did not stop cleanly (exit %s): its logs may be short",
@@ -222,7 +224,7 @@ def _main_inline(ctx: NodeContext) -> int:
     relays: dict[str, LinkRelay] = {}
     state = Table(ctx.run_dir, "link_state", ctx.id)
     follow: dict[str, list[str]] = {}  # cav -> its links that follow its distance
-    up: dict[str, bool] = {}
+    states: LinkStates | None = None
     sessions = []
     try:
         profiles = {spec.name: plan.link_profile(spec.name) for spec in plan.links}  # all refusals before any relay
@@ -230,26 +232,22 @@ def _main_inline(ctx: NodeContext) -> int:
             relay = build_relay(spec, profiles[spec.name], links_dir, reactor, plan.links_pcap)
             relay.start()
             relays[spec.name] = relay
-            up[spec.name] = True
             if spec.follow_cav:
                 follow.setdefault(spec.follow_cav, []).append(spec.name)
         reactor.start(name="ldt-links")
         ctx.log.info("relay timing (links.realtime): %s", reactor.realtime_state.summary())
-        t0 = time.time_ns()
-        for name in relays:
-            state.add(t_ns=t0, link=name, in_range=True, up=True, distance_m=None, why="start")
-
-        outage: dict[str, bool] = {name: False for name in relays}
+        world_of = {rid: bus.client_via(rsu.world_connect, timeout_ms=10_000) for rid, rsu in plan.rsus.items()}
+        sessions.extend(world_of.values())
+        states = LinkStates(state, list(relays), {n: world_of.get(bus.link_world(plan, n)) for n in relays})
+        states.start()
 
         def set_outage(args: list[str]) -> None:
             name, value = args[0], args[1]
             if name not in relays or value not in ("on", "off"):
                 raise ValueError(f"outage {name} {value}: unknown link or not on/off; links: {sorted(relays)}")
-            outage[name] = value == "on"
-            relays[name].link.set_outage(outage[name])
+            relays[name].link.set_outage(value == "on")
             # up = in range and not in outage (what the PDR's "inside the link's range" needs)
-            state.add(t_ns=time.time_ns(), link=name, in_range=up[name], up=up[name] and not outage[name],
-                      distance_m=None, why=f"outage {value}")
+            states.set_outage(name, value == "on", " ".join(args[2:]) or None)
             ctx.log.info("%s: outage %s", name, value)
 
         ctx.on_command("outage", set_outage)
@@ -257,20 +255,15 @@ def _main_inline(ctx: NodeContext) -> int:
         def on_cavs(sample) -> None:
             meta, _ = unpack_arrays(sample.payload.to_bytes())
             t_ns = int(meta["wall_ns"])
+            states.note_frame(float(meta["run_t"]), t_ns)
             for cav, pose in meta["cavs"].items():
                 d = math.hypot(pose[0], pose[1])
                 for name in follow.get(cav, ()):
                     relay = relays[name]
                     relay.link.set_distance(d)
-                    now_up = in_range(d, relay.profile.range_m)
-                    if now_up != up[name]:
-                        up[name] = now_up
-                        state.add(t_ns=t_ns, link=name, in_range=now_up, up=now_up and not outage[name],
-                                  distance_m=d, why="range")
+                    states.set_range(name, in_range(d, relay.profile.range_m), d, t_ns)
 
-        for rid, rsu in plan.rsus.items():
-            s = bus.client_via(rsu.world_connect, timeout_ms=10_000)
-            sessions.append(s)
+        for rid, s in world_of.items():
             sessions.append(s.declare_subscriber(bus.K.cavs(rid), on_cavs))
         # outages that start once a link has delivered N bytes down (mid-download, whatever the
         # timing): the one fault schedule (testbed.nodes.faults), the byte faults are this process's
@@ -284,9 +277,12 @@ def _main_inline(ctx: NodeContext) -> int:
         t0_mono = time.monotonic()
         while not ctx.stop.is_set():
             _fire_faults(ctx, faults, time.monotonic() - t0_mono, delivered, set_outage)
-            ctx.stop.wait(0.002 if not faults.done else 0.5)
+            states.poll()
+            ctx.stop.wait(0.002 if not faults.done else 0.1)
         return 0
     finally:
+        if states is not None:
+            states.close()
         _close_sessions(sessions)
         close_relays(ctx, relays, reactor)
         state.close()

@@ -553,13 +553,13 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         if live_world is not None:
             raise UserError("--live-world with --isolation netns: the world's TraCI port would be inside its "
                             "namespace, out of your client's reach; use the socket relays")
-        if tap:
-            raise UserError("--mcap/--view with --isolation netns: the bus tap has no namespace of its own yet "
-                            "(it reads the RSUs' endpoints on loopback); use the socket relays for a tapped run")
+        if any(kind == "view" for kind, _ in tap):
+            raise UserError("--view with --isolation netns: the view's server would listen inside the tap's "
+                            "namespace, out of your browser's reach; use --mcap, or the socket relays")
     plan = make_plan(scn, run_dir, pcap=pcap, live_world=live_world)
     ports = plan_ports(plan)
     if scn.isolation == "netns":
-        plan = isolation.isolate_plan(plan)
+        plan = isolation.isolate_plan(plan, tap=bool(tap))
     try:
         check_inputs(scn, plan)
     except BaseException:

@@ -2,7 +2,7 @@
 
 The tap node (:mod:`testbed.nodes.tap_node`) subscribes to everything a run carries on its bus
 (the worlds' ground truth, each RSU's CP in its encoding, each CAV's ego topics, the agent
-downloads' state, the link states), decodes it and calls its sinks: an MCAP writer
+downloads' state, the links node's link states), decodes it and calls its sinks: an MCAP writer
 (:mod:`testbed.nodes.tap_mcap`), a live viewer, a test's list. A sink sees no zenoh, no CDR and
 no plan: only the records below, so that it can be written and tested without a run.
 
@@ -25,6 +25,10 @@ Conventions, the same for every method:
 
 Changing this interface breaks sinks written against it: a change is written down at the top of
 ``/work/notes/s30/M-interface.md`` (during the session that made it) and in this docstring.
+
+Changes: s31, ``link(t, link, up, distance_m)`` became ``link(t, link, state)`` with a
+:class:`LinkState` (in range, outage, the cause, the links node's time, where the state came from),
+and it is called for every link of the plan, those that follow no CAV too.
 """
 
 from __future__ import annotations
@@ -110,6 +114,32 @@ class DownloadState:
     """Why it failed (the downloads table's ``reason``), '' otherwise."""
 
 
+@dataclass(frozen=True)
+class LinkState:
+    """One emulated link's state at a world frame (its ``ldt_msgs/LinkState`` topic)."""
+
+    up: bool
+    """The link carries traffic: in range and not in an outage."""
+    in_range: bool
+    """Its CAV is inside the link's range (True for a link that follows no CAV)."""
+    outage: bool
+    """An outage fault holds it down (by time, or after a number of delivered bytes)."""
+    distance_m: float | None
+    """Its CAV's distance to its RSU at the frame (None: a link that follows no CAV)."""
+    cause: str = ""
+    """What made this state (the links node's: start, range, outage on, outage off, outage on after <N> B)."""
+    since_ns: int | None = None
+    """When the links node made that change (its wall clock, ns); None: not known."""
+    source: str = "links"
+    """One of :data:`LINK_SOURCES`."""
+
+
+#: :attr:`LinkState.source`: ``links``, the links node's own stream (every change it makes, byte
+#: faults included); ``plan``, where that stream was not heard: derived by the tap from the plan's
+#: time faults and the range rule (an outage after bytes then does not show)
+LINK_SOURCES = ("links", "plan")
+
+
 #: :attr:`DownloadState.state`: selecting (TUF metadata), downloading, loaded (the agent drives when
 #: in its range), failed (the CAV stays on its planner)
 DOWNLOAD_STATES = ("selecting", "downloading", "loaded", "failed")
@@ -134,8 +164,8 @@ class TapSink(Protocol):
     def download(self, t: float, cav: str, state: DownloadState) -> None:
         """A change of a CAV's agent download."""
 
-    def link(self, t: float, link: str, up: bool, distance_m: float | None) -> None:
-        """A link's state at ``t``: up or in outage, and its CAV's distance to its RSU (None: not known)."""
+    def link(self, t: float, link: str, state: LinkState) -> None:
+        """A link's state at world frame ``t`` (one call per link per frame of the link's twin)."""
 
     def close(self) -> None:
         """The run is over: flush and let go."""
@@ -159,7 +189,7 @@ class NullSink:
     def download(self, t: float, cav: str, state: DownloadState) -> None:
         pass
 
-    def link(self, t: float, link: str, up: bool, distance_m: float | None) -> None:
+    def link(self, t: float, link: str, state: LinkState) -> None:
         pass
 
     def close(self) -> None:
@@ -188,8 +218,8 @@ class ListSink(NullSink):
     def download(self, t: float, cav: str, state: DownloadState) -> None:
         self.calls.append(("download", t, cav, state))
 
-    def link(self, t: float, link: str, up: bool, distance_m: float | None) -> None:
-        self.calls.append(("link", t, link, up, distance_m))
+    def link(self, t: float, link: str, state: LinkState) -> None:
+        self.calls.append(("link", t, link, state))
 
     def close(self) -> None:
         self.closed = True

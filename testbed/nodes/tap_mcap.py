@@ -5,7 +5,10 @@ every encoding is written as the ROS 2 encoding's ``TrackedObjects`` in the map 
 ``/ldt/<rsu>/objects`` (the topic ``cp.encoding: ros2`` publishes), so one recording reads the
 same whatever the run's encoding was (the encoding is in the file's ``ldt`` metadata; the bytes
 it took on the bus are the run's ``cp_tx`` table's). One message per record: the counts per topic
-equal the records the tap decoded (``RUN/tap.json``'s ``records``).
+equal the records the tap decoded (``RUN/tap.json``'s ``records``). A link's state is written once per
+world frame of its twin (``/ldt/links/<link>/state``), as the links node last published it (its cause
+and its own time in the message) or, where that was not heard, as the plan gives it (``tap.json``'s
+``link_sources``).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from pathlib import Path
 from testbed.messages import ego
 from testbed.messages.recording import McapRecorder
 from testbed.nodes.cp_message import ros2_topic
-from testbed.nodes.tap import ControlCommand, CpMeta, DownloadState, NullSink, ObjectRecord, Odometry
+from testbed.nodes.tap import ControlCommand, CpMeta, DownloadState, LinkState, NullSink, ObjectRecord, Odometry
 from testbed.runs.plan import Plan
 
 
@@ -57,9 +60,12 @@ class McapSink(NullSink):
                        ego.encode_download(t, state.state, state.agent, state.bytes_done, state.bytes_total,
                                            state.detail))
 
-    def link(self, t: float, link: str, up: bool, distance_m: float | None) -> None:
+    def link(self, t: float, link: str, state: LinkState) -> None:
         t = max(0.0, t)  # a ROS 2 stamp cannot be negative
-        self.rec.write(ego.topic("link", link), ego.LINK, t, ego.encode_link(t, link, up, distance_m))
+        s = state
+        self.rec.write(ego.topic("link", link), ego.LINK, t,
+                       ego.encode_link(t, link, s.up, s.distance_m, in_range=s.in_range, outage=s.outage,
+                                       cause=s.cause, link_time_ns=s.since_ns or 0))
 
     def close(self) -> None:
         self.rec.close()

@@ -24,10 +24,20 @@ records (``testbed.nodes.tap``) and calls the sinks in order, so a sink sees one
 A sink that raises is logged and dropped; the others go on. At the stop the queue is drained, every
 sink is closed, and ``RUN/tap.json`` says what was decoded, refused and dropped per kind.
 
-Link states: every world frame, one ``link`` record per link that follows a CAV (Wi-Fi, mmWave):
-its CAV's distance to the RSU (the CAV's pose is in its RSU's frame) and whether a time fault of the
-plan holds it in an outage at that run time (``faults.FaultSchedule``; an outage after bytes is
-fired by the links node, which the tap does not hear: it shows up).
+Link states: the links node publishes every change of a link's state (``ldt_msgs/LinkState`` on
+the link's rmw_zenoh key, ``bus.K.link_state``, on the world of the link's RSU, ``bus.link_world``:
+in range or not, outage or not, what made the change, by time or after N bytes, and the links
+node's own time of it), and the tap subscribes. Every world frame it makes one ``link`` record per
+link of that twin (a link that follows a CAV: when the frame has the CAV's pose, with its distance
+to the RSU), its state the links node's newest; where no state of that link was heard (a links
+node that does not publish, a tap that joined late and missed it), the state is derived from the
+plan as before: the time faults (``faults.FaultSchedule``) and the range rule, so an outage after
+bytes does not show there. Each record says which (``LinkState.source``), and ``RUN/tap.json``'s
+``link_sources`` counts them per link.
+
+Under ``--isolation netns`` the tap runs in a namespace of its own on the harness network (no
+emulated link), and reaches each RSU's peer at the RSU's harness address
+(``isolation.harness_endpoint``), as the world bus is reached.
 """
 
 from __future__ import annotations
@@ -48,6 +58,7 @@ from testbed.nodes.tap import (
     ControlCommand,
     CpMeta,
     DownloadState,
+    LinkState,
     ObjectRecord,
     Odometry,
     TapSink,
@@ -81,9 +92,18 @@ class Tap:
         self.cav_rsu = {c.id: c.rsu for c in plan.cavs.values()}
         self.mode = {cid: "conventional" for cid in plan.cavs}
         self._offset: dict[str, float] = {}  # per RSU: the twin's time minus the run clock (CP's t is the twin's)
-        self._follow = [(ln.name, ln.follow_cav) for ln in plan.links if ln.follow_cav]
+        self._follow = {ln.name: ln.follow_cav for ln in plan.links if ln.follow_cav}
+        self._range = {ln.name: ln.range_m for ln in plan.links}
+        self._links_of: dict[str, list[str]] = {rid: [] for rid in plan.rsus}
+        for ln in plan.links:
+            self._links_of.setdefault(bus.link_world(plan, ln.name) or "", []).append(ln.name)
         self._faults = FaultSchedule(plan.faults, by="time")
         self._outages: set[str] = set()
+        self._stream: dict[str, dict[str, Any]] = {}  # link -> the links node's newest state (ego.decode_link)
+        self._derived: dict[str, tuple[bool, bool]] = {}  # link -> (in range, outage) the plan gave last
+        self._derived_cause: dict[str, str] = {}
+        self.link_sources: dict[str, Counter[str]] = {ln.name: Counter() for ln in plan.links}
+        """Link records per link and source (``LinkState.source``)."""
         self.records: Counter[str] = Counter()
         """Records handed to the sinks, per method."""
         self.rejected: Counter[str] = Counter()
@@ -135,8 +155,28 @@ class Tap:
                    for i in range(len(gt.sumo_id))]
         self._call("truth", t, rsu, objects)
 
+    def on_link_state(self, link: str, payload: bytes) -> None:
+        """One ``LinkState`` of the links node on ``link``'s key: that link's state from now on."""
+        from testbed.messages import MessageDecodeError, ego
+
+        try:
+            d = ego.decode_link(payload)
+        except MessageDecodeError as exc:
+            self._reject("link_state", exc.reason)
+            return
+        if d["link"] != link:  # the key names the link: a message about another is not this link's
+            self._reject("link_state", "wrong_link")
+            return
+        held = self._stream.get(link)
+        if held is not None and (d["link_time_ns"] or 0) < (held["link_time_ns"] or 0):
+            self._reject("link_state", "stale")  # older than the state held (sent again to a new subscriber)
+            return
+        self._stream[link] = d
+
     def on_cavs(self, rsu: str, payload: bytes) -> None:
-        """The world's CAV poses of one frame: the link states of the links that follow those CAVs."""
+        """The world's CAV poses of one frame: a link record for each link of this twin."""
+        from testbed.net.range import in_range
+
         try:
             meta, _ = unpack_arrays(payload)
             t, poses = float(meta["run_t"]), meta["cavs"]
@@ -148,10 +188,32 @@ class Tap:
                 self._outages.add(a.link)
             elif a.kind == "outage_off" and a.link:
                 self._outages.discard(a.link)
-        for name, cav in self._follow:
-            if cav in poses and self.cav_rsu.get(cav) == rsu:
+        for name in self._links_of.get(rsu, ()):
+            cav = self._follow.get(name)
+            distance = None
+            if cav is not None:
+                if cav not in poses:
+                    continue
                 p = poses[cav]
-                self._call("link", t, name, name not in self._outages, float(math.hypot(p[0], p[1])))
+                distance = float(math.hypot(p[0], p[1]))
+            s = self._stream.get(name)
+            if s is not None:
+                state = LinkState(up=s["up"], in_range=s["in_range"], outage=s["outage"], distance_m=distance,
+                                  cause=s["cause"], since_ns=s["link_time_ns"], source="links")
+            else:
+                now = (in_range(distance, self._range[name]), name in self._outages)
+                before = self._derived.get(name)
+                if before is None:
+                    self._derived_cause[name] = "start"
+                elif now[1] != before[1]:
+                    self._derived_cause[name] = "outage on" if now[1] else "outage off"
+                elif now[0] != before[0]:
+                    self._derived_cause[name] = "range"
+                self._derived[name] = now
+                state = LinkState(up=now[0] and not now[1], in_range=now[0], outage=now[1], distance_m=distance,
+                                  cause=self._derived_cause[name], source="plan")
+            self.link_sources[name][state.source] += 1
+            self._call("link", t, name, state)
 
     def on_cp(self, rsu: str, payload: bytes, attachment: bytes | None, recv_ns: int) -> None:
         from testbed.nodes import cp_message as cpm
@@ -205,7 +267,8 @@ class Tap:
         self.rejected[f"{kind}:{reason}"] += 1
 
     def summary(self) -> dict[str, Any]:
-        return {"records": dict(self.records), "rejected": dict(self.rejected), "dropped_sinks": self.dropped_sinks}
+        return {"records": dict(self.records), "rejected": dict(self.rejected), "dropped_sinks": self.dropped_sinks,
+                "link_sources": {name: dict(c) for name, c in self.link_sources.items()}}
 
 
 def make_sinks(specs: Sequence[tuple[str, str]], plan: Plan) -> list[TapSink]:
@@ -224,12 +287,25 @@ def subscriptions(plan: Plan) -> dict[str, list[tuple[str, str, str]]]:
     out: dict[str, list[tuple[str, str, str]]] = {}
     for rid in plan.rsus:
         w = [(bus.K.truth(rid), "truth", rid), (bus.K.cavs(rid), "cavs", rid)]
+        w += [(bus.K.link_state(ln.name), "link_state", ln.name) for ln in plan.links
+              if bus.link_world(plan, ln.name) == rid]
         for c in plan.cavs.values():
             if c.rsu == rid:
                 w += [(ego.keyexpr(kind, c.id), kind, c.id) for kind in ego.CAV_TOPICS]
         out[f"world:{rid}"] = w
         out[f"rsu:{rid}"] = [(bus.K.cp_for(rid, plan.cp.encoding), "cp", rid)]
     return out
+
+
+def rsu_endpoint(plan: Plan, rsu: str) -> str:
+    """Where the tap reaches ``rsu``'s peer: its agents endpoint (TCP, direct: no emulated link), on
+    loopback, or under ``--isolation netns`` at the RSU's harness address (it listens on 0.0.0.0)."""
+    ep = plan.rsus[rsu].agents_listen
+    if plan.isolation == "netns":
+        from testbed.nodes.isolation import harness_endpoint
+
+        return harness_endpoint(plan, rsu, ep)
+    return ep
 
 
 def main(ctx: NodeContext, sink_specs: Sequence[str]) -> None:
@@ -254,7 +330,7 @@ def main(ctx: NodeContext, sink_specs: Sequence[str]) -> None:
     try:
         for where, subs in subscriptions(plan).items():
             role, rid = where.split(":")
-            endpoint = plan.rsus[rid].world_connect if role == "world" else plan.rsus[rid].agents_listen
+            endpoint = plan.rsus[rid].world_connect if role == "world" else rsu_endpoint(plan, rid)
             s = bus.client_via(endpoint, timeout_ms=10_000)
             sessions.append(s)
             handles += [s.declare_subscriber(key, handler(kind, arg)) for key, kind, arg in subs]
@@ -298,5 +374,7 @@ def _dispatch(tap: Tap, kind: str, arg: str, payload: bytes, att: bytes | None, 
         tap.on_cavs(arg, payload)
     elif kind == "cp":
         tap.on_cp(arg, payload, att, recv)
+    elif kind == "link_state":
+        tap.on_link_state(arg, payload)
     else:
         tap.on_ego(arg, kind, payload)

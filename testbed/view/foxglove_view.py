@@ -44,7 +44,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from testbed.errors import UserError
-from testbed.nodes.tap import ControlCommand, CpMeta, DownloadState, NullSink, ObjectRecord, Odometry
+from testbed.nodes.tap import ControlCommand, CpMeta, DownloadState, LinkState, NullSink, ObjectRecord, Odometry
 from testbed.view.live_tables import CpSecond, FusedFrame, LiveTables
 from testbed.view.mapgeo import MapGeometry
 
@@ -201,7 +201,7 @@ class FoxgloveView(NullSink):
         self._pose: dict[str, Odometry] = {}
         self._mode: dict[str, str] = {}
         self._download: dict[str, DownloadState] = {}
-        self._link: dict[str, tuple[bool, float | None]] = {}
+        self._link: dict[str, LinkState] = {}
         self._kpi: dict[str, CpSecond] = {}
         self._truth: dict[str, deque] = {rsu: deque(maxlen=30) for rsu in layout.rsus}
         self._last_poll = -math.inf
@@ -379,24 +379,24 @@ class FoxgloveView(NullSink):
         if cav in self._pose:
             self._draw_cav(cav)
 
-    def link(self, t: float, link: str, up: bool, distance_m: float | None) -> None:
+    def link(self, t: float, link: str, state: LinkState) -> None:
         self._tick(t)
         before = self._link.get(link)
-        self._link[link] = (bool(up), distance_m)
-        state = self._link_state(link)
-        if before is None or self._link_state(link, before) != state:
-            self._event(f"{link} {state}" + ("" if distance_m is None else f" at {distance_m:.1f} m"),
-                        "Warning" if state == "down" else "Info")
+        self._link[link] = state
+        now = self._link_state(link)
+        if before is None or self._link_state(link, before) != now:
+            d = state.distance_m
+            why = f" ({state.cause})" if state.cause and state.cause != "start" else ""
+            self._event(f"{link} {now}{why}" + ("" if d is None else f" at {d:.1f} m"),
+                        "Warning" if now == "down" else "Info")
         self._draw_link(link)
 
-    def _link_state(self, link: str, value: tuple[bool, float | None] | None = None) -> str:
-        """``down`` (an outage), ``out of range`` (the range rule of ``testbed.net.range``) or ``up``."""
-        from testbed.net.range import in_range
-
-        up, distance = self._link[link] if value is None else value
-        if not up:
+    def _link_state(self, link: str, value: LinkState | None = None) -> str:
+        """``down`` (an outage), ``out of range`` (the links node's range rule) or ``up``."""
+        s = self._link[link] if value is None else value
+        if s.outage:
             return "down"
-        return "up" if in_range(distance, self.layout.link_range_m.get(link)) else "out of range"
+        return "up" if s.in_range else "out of range"
 
     # ------------------------------------------------------------------ drawn from the state
     def _draw_cav(self, cav: str) -> None:
@@ -424,7 +424,7 @@ class FoxgloveView(NullSink):
             texts=[self._text(odo.x, odo.y, 4.0, "\n".join(lines))])))
 
     def _draw_link(self, link: str) -> None:
-        _, distance = self._link[link]
+        distance = self._link[link].distance_m
         state = self._link_state(link)
         rsu_id = self.layout.link_rsu.get(link)
         rsu = self.layout.rsus.get(rsu_id) if rsu_id is not None else None

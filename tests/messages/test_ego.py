@@ -37,9 +37,13 @@ def test_download_mode_and_link_round_trip() -> None:
     m = ego.typestore().deserialize_cdr(ego.encode_download(1.0, "loaded"), ego.DOWNLOAD)
     assert m.state == 2  # the .msg's STATE_LOADED
     assert ego.decode_mode(ego.encode_mode("local")) == "local"
-    assert ego.decode_link(ego.encode_link(2.0, "wifi-cav-1", False, 35.5)) == {
-        "t": 2.0, "link": "wifi-cav-1", "up": False, "distance_m": 35.5}
-    assert ego.decode_link(ego.encode_link(2.0, "x", True, None))["distance_m"] is None
+    assert ego.decode_link(ego.encode_link(2.0, "wifi-cav-1", False, 35.5, in_range=True, outage=True,
+                                           cause="outage on after 120000 B", link_time_ns=17)) == {
+        "t": 2.0, "link": "wifi-cav-1", "up": False, "in_range": True, "outage": True, "distance_m": 35.5,
+        "cause": "outage on after 120000 B", "link_time_ns": 17}
+    d = ego.decode_link(ego.encode_link(2.0, "x", True, None))
+    assert d["distance_m"] is None and d["link_time_ns"] is None and d["outage"] is False
+    assert ego.decode_link(ego.encode_link(2.0, "x", False, 80.0, in_range=False))["outage"] is False
     with pytest.raises(ValueError, match="download state"):
         ego.encode_download(1.0, "half-done")
 
@@ -104,3 +108,28 @@ def test_every_schema_text_parses_with_mcap_ros2_support() -> None:
     for kind in ego.TOPICS:
         ros_type = ego.type_of(kind)
         assert ros_type in generate_dynamic(ros_type, ego.msgdef(ros_type))
+
+
+def test_a_link_state_that_contradicts_itself_is_refused() -> None:
+    """``up`` is "in range and not in an outage": a message that says otherwise, or a negative distance
+    or time, is not a state the links node makes."""
+    from testbed.messages import MessageDecodeError
+
+    T = ego.typestore().types
+
+    def raw(**changes) -> bytes:
+        fields = dict(header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0),
+                                                      frame_id="map"),
+                      link="cav-1.wifi", up=True, in_range=True, outage=False, distance_m=3.0, cause="range",
+                      link_time_ns=5)
+        fields.update(changes)
+        return bytes(ego.typestore().serialize_cdr(T[ego.LINK](**fields), ego.LINK))
+
+    assert ego.decode_link(raw())["up"] is True
+    for bad in ({"outage": True}, {"in_range": False}, {"up": False}, {"distance_m": -1.0},
+                {"distance_m": float("inf")}, {"link_time_ns": -3}):
+        with pytest.raises(MessageDecodeError) as err:
+            ego.decode_link(raw(**bad))
+        assert err.value.reason == "absurd", bad
+    with pytest.raises(MessageDecodeError):
+        ego.decode_link(raw()[:-6])

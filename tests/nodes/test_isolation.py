@@ -79,6 +79,21 @@ def test_an_isolated_plan_reaches_each_server_only_at_its_links_far_end(tmp_path
     assert set(isolation.run_addresses(plan)) == set(plan.namespaces.values()) | {t.outside_addr for t in tun.values()}
 
 
+def test_a_tapped_plan_gives_the_tap_a_harness_address_and_the_rsus_there(tmp_path) -> None:
+    """``--mcap`` under netns: the tap's namespace comes last (every other address as without it), and the
+    tap reaches each RSU at the RSU's harness address, the world at the world's: no link, no loopback."""
+    from testbed.nodes.tap_node import rsu_endpoint
+
+    relays = _plan(tmp_path)
+    plain, tapped = isolation.isolate_plan(relays), isolation.isolate_plan(relays, tap=True)
+    assert {k: v for k, v in tapped.namespaces.items() if k != "tap"} == dict(plain.namespaces)
+    assert ipaddress.IPv4Address(tapped.namespaces["tap"]) in isolation.HARNESS_SPACE
+    host, port = _host_port(rsu_endpoint(tapped, "rsu-1"))
+    assert (host, port) == (tapped.namespaces["rsu-1"], _host_port(relays.rsus["rsu-1"].agents_listen)[1])
+    assert rsu_endpoint(relays, "rsu-1") == relays.rsus["rsu-1"].agents_listen
+    assert _host_port(tapped.rsus["rsu-1"].world_connect)[0] == tapped.namespaces["world-rsu-1"]
+
+
 def test_cavs_sharing_a_process_get_their_own_devices(tmp_path) -> None:
     scn = load_scenario("default")
     two = dataclasses.replace(scn, cavs=(scn.cavs[0], dataclasses.replace(scn.cavs[0], id="cav-2")),
@@ -135,7 +150,8 @@ def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None
     device; what the CAV's kernel sent on each radio device is what its link took in, and what the
     device received is what the link delivered (every byte crossed the link); CP arrived, but none while
     the Wi-Fi link was out; the agent came down over mmWave; the pcap holds the real IP packets;
-    afterwards no namespace, device or node process is left."""
+    afterwards no namespace, device or node process is left. The bus tap records it (``--mcap``, in a
+    namespace of its own on the harness): its MCAP opens and holds every CP message the RSU sent."""
     from testbed.config import read_yaml, resolve_profile
     from testbed.net.shell.namespaces import namespaces_alive
     from testbed.runs.reader import open_run
@@ -147,13 +163,14 @@ def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None
                          "duration_s": OUTAGE[1] - OUTAGE[0]}])
     scn = parse_scenario(data, "default.yaml + a Wi-Fi outage")
     before = {n for _, n in socket.if_nameindex()}
-    result = run_scenario(scn, tmp_path / "run", progress=False, pcap=True)
+    mcap = tmp_path / "run.mcap"
+    result = run_scenario(scn, tmp_path / "run", progress=False, pcap=True, tap=[("mcap", str(mcap))])
     run_dir = result.run_dir
     meta = json.loads((run_dir / "run.json").read_text())
     assert result.status == "completed", result.error
     assert meta["isolation"]["mode"] == "netns"
     inodes = meta["isolation"]["namespace_inodes"]
-    assert set(inodes) >= {"cav-1", "rsu-1", "cloud", "links", "world-rsu-1", "hub"}
+    assert set(inodes) >= {"cav-1", "rsu-1", "cloud", "links", "world-rsu-1", "hub", "tap"}
     end = meta["isolation"]["at_end_of_drive"]["namespaces"]
     links = meta["isolation"]["links"]
     routes = [tuple(r) for r in end["cav-1"]["routes"]]
@@ -203,6 +220,17 @@ def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None
     assert len(records) == len(delivered) > 0
     assert sorted(len(r) for r in records) == sorted(delivered["bytes"].tolist())
     assert all(r[0] >> 4 == 4 for r in records)
+    # the tap's recording: every CP message the RSU sent, and the links node's own link states
+    from testbed.messages import ego
+    from testbed.messages.recording import read_counts
+    from testbed.nodes.cp_message import ros2_topic
+
+    counts = read_counts(mcap)
+    cp_tx = run.table("cp_tx")
+    assert counts[ros2_topic("rsu-1")] == int(((cp_tx["node"] == "rsu-1") & cp_tx["sent"]).sum()) > 0
+    tap = json.loads((run_dir / "tap.json").read_text())
+    assert tap["rejected"] == {} and tap["link_sources"]["cav-1.wifi"].get("links", 0) > 0, tap
+    assert counts[ego.topic("link", "cav-1.wifi")] > 0
     downloads = run.table("downloads")
     assert len(downloads) >= 1 and bool(downloads["ok"].all()), downloads.to_dict("records")
     # the agent's bytes came down the mmWave link: it delivered at least as many IP bytes
@@ -271,13 +299,14 @@ def test_quic_downloads_go_to_the_rsus_quic_port_through_the_mmwave_link(tmp_pat
     assert rsu.quic_listen.startswith("udp/0.0.0.0:") and rsu.quic_listen.endswith("?rel=1")
 
 
-def test_a_tapped_or_live_world_run_is_refused_under_netns(tmp_path) -> None:
-    """The bus tap and a user's TraCI client have no namespace of their own yet: one line, nothing made."""
+def test_a_viewed_or_live_world_run_is_refused_under_netns(tmp_path) -> None:
+    """The view's server and a user's TraCI client would be inside a namespace, out of the user's reach:
+    one line, nothing made (``--mcap`` is allowed: the tap has a namespace on the harness)."""
     if isolation.missing_privileges() is not None:
         pytest.skip(isolation.missing_privileges())
     scn = dataclasses.replace(load_scenario("default"), isolation="netns")
-    for kwargs, word in (({"tap": [("mcap", str(tmp_path / "x.mcap"))]}, "--mcap"), ({"live_world": 9000},
-                                                                                     "--live-world")):
+    for kwargs, word in (({"tap": [("mcap", str(tmp_path / "x.mcap")), ("view", "8765")]}, "--view"),
+                         ({"live_world": 9000}, "--live-world")):
         with pytest.raises(UserError, match=word):
             run_scenario(scn, tmp_path / "run", progress=False, **kwargs)
         assert not (tmp_path / "run").exists()

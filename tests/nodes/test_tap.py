@@ -129,15 +129,73 @@ def test_bad_samples_are_counted_not_raised(plan_of) -> None:
     assert sink.calls == []
 
 
-def test_link_states_follow_the_cav_and_the_outage_faults(plan_of) -> None:
+def _cavs(t: float, x: float = 30.0, y: float = 40.0) -> bytes:
+    return pack_arrays({"run_t": t, "cavs": {"cav-1": [x, y, 0.0, 5.0, True]}}, {})
+
+
+def test_without_the_links_nodes_stream_link_states_follow_the_cav_and_the_time_faults(plan_of) -> None:
+    """The fallback: no link state heard from the links node; the plan's time faults and the range rule."""
     plan = plan_of(faults=[{"kind": "outage", "at_s": 1.0, "duration_s": 1.0, "cav": "cav-1", "link": "wifi"}])
     sink = ListSink()
     tap = Tap(plan, [sink], _Log())
     for t in (0.5, 1.5, 2.5):
-        tap.on_cavs(RSU, pack_arrays({"run_t": t, "cavs": {"cav-1": [30.0, 40.0, 0.0, 5.0, True]}}, {}))
+        tap.on_cavs(RSU, _cavs(t, 12.0, 16.0))  # 20 m from the RSU
+    tap.on_cavs(RSU, _cavs(3.5))  # 50 m: out of the Wi-Fi's 30 m
     wifi = [c for c in sink.of("link") if c[2] == "cav-1.wifi"]
-    assert [(c[1], c[3], c[4]) for c in wifi] == [(0.5, True, 50.0), (1.5, False, 50.0), (2.5, True, 50.0)]
-    assert {c[2] for c in sink.of("link")} <= {ln.name for ln in plan.links if ln.follow_cav == "cav-1"}
+    assert [(c[1], c[3].up, c[3].in_range, c[3].outage, c[3].distance_m, c[3].cause) for c in wifi] == [
+        (0.5, True, True, False, 20.0, "start"), (1.5, False, True, True, 20.0, "outage on"),
+        (2.5, True, True, False, 20.0, "outage off"), (3.5, False, False, False, 50.0, "range")]
+    assert {c[3].source for c in sink.of("link")} == {"plan"}
+    mm = [c[3] for c in sink.of("link") if c[2] == "cav-1.mmwave"]  # no fault on it
+    assert [(s.up, s.outage) for s in mm] == [(True, False)] * 3 + [(False, False)]
+    # every link of the twin, once per frame; those that follow no CAV without a distance
+    assert {c[2] for c in sink.of("link")} == {ln.name for ln in plan.links}
+    assert all(c[3].distance_m is None for c in sink.of("link") if c[2] in ("cav-1.cellular", f"{RSU}.backhaul"))
+    assert tap.summary()["link_sources"]["cav-1.wifi"] == {"plan": 4}
+
+
+def test_the_links_nodes_stream_gives_the_link_states_a_byte_outage_included(plan_of) -> None:
+    """An outage the links node fired after N bytes is in no time fault of the plan: heard on the bus, the
+    tap's records show it, with its cause and the links node's time; the links it did not hear of fall back."""
+    plan = plan_of(faults=[{"kind": "outage", "after_bytes": 120_000, "duration_s": 2.0, "cav": "cav-1",
+                            "link": "mmwave+wifi"}])
+    sink = ListSink()
+    tap = Tap(plan, [sink], _Log())
+
+    def heard(name: str, **state) -> None:
+        tap.on_link_state(name, ego.encode_link(0.0, name, **state))
+
+    heard("cav-1.wifi", up=True, distance_m=None, cause="start", link_time_ns=100)
+    tap.on_cavs(RSU, _cavs(0.5))
+    heard("cav-1.wifi", up=False, distance_m=None, in_range=True, outage=True, cause="outage on after 120044 B",
+          link_time_ns=200)
+    tap.on_cavs(RSU, _cavs(0.6))
+    heard("cav-1.wifi", up=True, distance_m=None, cause="outage off", link_time_ns=300)
+    tap.on_cavs(RSU, _cavs(0.7))
+    wifi = [c for c in sink.of("link") if c[2] == "cav-1.wifi"]
+    assert [(c[1], c[3].up, c[3].outage, c[3].cause, c[3].since_ns, c[3].source) for c in wifi] == [
+        (0.5, True, False, "start", 100, "links"), (0.6, False, True, "outage on after 120044 B", 200, "links"),
+        (0.7, True, False, "outage off", 300, "links")]
+    assert all(c[3].distance_m == 50.0 for c in wifi)  # the frame's distance
+    # mmWave: nothing heard of it; the plan has no time fault for it, so it shows no outage
+    mm = [c[3] for c in sink.of("link") if c[2] == "cav-1.mmwave"]
+    assert [s.source for s in mm] == ["plan"] * 3 and not any(s.outage for s in mm)
+    sources = tap.summary()["link_sources"]
+    assert sources["cav-1.wifi"] == {"links": 3} and sources["cav-1.mmwave"] == {"plan": 3}
+
+
+def test_bad_or_stale_link_states_are_counted_and_change_nothing(plan_of) -> None:
+    plan = plan_of()
+    sink = ListSink()
+    tap = Tap(plan, [sink], _Log())
+    tap.on_link_state("cav-1.wifi", ego.encode_link(0.0, "cav-1.wifi", True, None, cause="start", link_time_ns=500))
+    tap.on_link_state("cav-1.wifi", b"\x00\x01\x00\x00")  # not CDR of a LinkState
+    tap.on_link_state("cav-1.wifi", ego.encode_link(0.0, "cav-1.mmwave", False, None, outage=True, link_time_ns=600))
+    tap.on_link_state("cav-1.wifi", ego.encode_link(0.0, "cav-1.wifi", False, None, outage=True, link_time_ns=400))
+    assert tap.rejected == {"link_state:malformed": 1, "link_state:wrong_link": 1, "link_state:stale": 1}
+    tap.on_cavs(RSU, _cavs(0.5))
+    (wifi,) = [c[3] for c in sink.of("link") if c[2] == "cav-1.wifi"]
+    assert wifi.up and wifi.source == "links" and wifi.since_ns == 500
 
 
 def test_a_failing_sink_is_dropped_and_the_others_go_on(plan_of) -> None:
@@ -162,7 +220,10 @@ def test_the_tap_subscribes_to_every_source_of_the_run(plan_of) -> None:
     assert set(subs) == {f"world:{RSU}", f"rsu:{RSU}"}
     assert [k for k, _, _ in subs[f"rsu:{RSU}"]] == [cpm.ros2_keyexpr(RSU)]
     kinds = {kind for _, kind, _ in subs[f"world:{RSU}"]}
-    assert kinds == {"truth", "cavs", *ego.CAV_TOPICS}
+    assert kinds == {"truth", "cavs", "link_state", *ego.CAV_TOPICS}
+    # each link's state, on its rmw_zenoh key, on the world of its RSU
+    assert sorted((k, arg) for k, kind, arg in subs[f"world:{RSU}"] if kind == "link_state") == \
+        sorted((ego.keyexpr("link", ln.name), ln.name) for ln in plan.links)
 
 
 def test_the_mcap_sink_writes_what_mcap_and_a_plain_rosbags_read(plan_of, tmp_path) -> None:
@@ -192,7 +253,7 @@ def test_the_mcap_sink_writes_what_mcap_and_a_plain_rosbags_read(plan_of, tmp_pa
     counts = read_counts(path)
     assert counts == {"/ldt/rsu_1/truth": 3, "/ldt/cav_1/odometry": 3, "/ldt/cav_1/mode": 1,
                       "/ldt/rsu_1/objects": 1, "/ldt/cav_1/agent_download": 1,
-                      **{ego.topic("link", ln.name): 1 for ln in plan.links if ln.follow_cav}}
+                      **{ego.topic("link", ln.name): 1 for ln in plan.links}}
     assert sum(counts.values()) == sum(tap.records.values()) + 1  # + the mode message
     with open(path, "rb") as fh:
         decoded = {ch.topic: m for _, ch, _, m in make_reader(fh, decoder_factories=[DecoderFactory()])

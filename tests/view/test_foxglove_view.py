@@ -19,7 +19,7 @@ pytest.importorskip("websockets")
 pytest.importorskip("google.protobuf")
 
 from testbed.errors import UserError  # noqa: E402
-from testbed.nodes.tap import CpMeta, DownloadState, ObjectRecord, Odometry  # noqa: E402
+from testbed.nodes.tap import CpMeta, DownloadState, LinkState, ObjectRecord, Odometry  # noqa: E402
 from testbed.view.foxglove_view import (  # noqa: E402
     FoxgloveView,
     RsuView,
@@ -93,8 +93,11 @@ def test_the_server_sends_scene_updates_to_a_client_and_frees_its_port() -> None
             view.ego(1.0, CAV, Odometry(-30.0, -1.6, 0.0, 8.0), "conventional")
             view.ego(1.1, CAV, Odometry(-29.2, -1.6, 0.0, 8.0), "local")
             view.download(1.1, CAV, DownloadState("loaded", "intersection-1-right", 2_490_000, 2_490_000))
-            view.link(1.1, f"{CAV}.wifi", False, 40.1)
-            view.link(1.2, f"{CAV}.wifi", True, 50.5)  # the outage is over, but the CAV left the 50 m range
+            view.link(1.1, f"{CAV}.wifi", LinkState(up=False, in_range=True, outage=True, distance_m=40.1,
+                                                    cause="outage on after 120000 B"))
+            # the outage is over, but the CAV left the 50 m range
+            view.link(1.2, f"{CAV}.wifi", LinkState(up=False, in_range=False, outage=False, distance_m=50.5,
+                                                    cause="range"))
             return await _collect(client, {"/map": 1, "/truth": 1, "/cp": 1, "/cavs": 3, "/links": 2,
                                            "/events": 4, f"/rsu/{RSU}/cp": 1})
         finally:
@@ -138,8 +141,8 @@ def test_the_server_sends_scene_updates_to_a_client_and_frees_its_port() -> None
     assert second.cubes[0].color.g > 0.7 > first.cubes[0].color.g  # green: the agent drives
     events = [e.message for e in got["/events"]]
     assert any(f"{CAV}: planner -> local agent drives" in e for e in events), events
-    assert any(f"{CAV}.wifi down at 40.1 m" in e for e in events), events
-    assert any(f"{CAV}.wifi out of range at 50.5 m" in e for e in events), events
+    assert any(f"{CAV}.wifi down (outage on after 120000 B) at 40.1 m" in e for e in events), events
+    assert any(f"{CAV}.wifi out of range (range) at 50.5 m" in e for e in events), events
     assert any(f"{CAV}: download loaded intersection-1-right" in e for e in events), events
     assert "agent intersection-1-right: loaded 2.49/2.49 MB" in _by_id(got["/cavs"][2])[f"cav/{CAV}"].texts[0].text
 
@@ -272,7 +275,7 @@ def test_the_tap_builds_the_view_of_a_planned_run_and_feeds_it(tmp_path) -> None
             tap.on_ego(CAV, "mode", ego.encode_mode("local"))
             tap.on_ego(CAV, "odometry", ego.encode_odometry(1.5, CAV, ox - 12.0, oy + 16.0, 0.0, 4.0))
             tap.on_cavs(RSU, pack_arrays({"run_t": 1.5, "cavs": {CAV: [-12.0, 16.0, 0.0, 4.0, True]}}, {}))
-            return await _collect(client, {"/truth": 1, "/cavs": 1, "/links": 2})
+            return await _collect(client, {"/truth": 1, "/cavs": 1, "/links": 4})
         finally:
             await client.close()
 
@@ -293,6 +296,9 @@ def test_the_tap_builds_the_view_of_a_planned_run_and_feeds_it(tmp_path) -> None
     links = {e.id: e for u in got["/links"] for e in u.entities}
     assert "DOWN 20.0 m" in links[f"link/{CAV}.wifi"].texts[0].text  # the outage fault holds it at 1.5 s
     assert "up 20.0 m" in links[f"link/{CAV}.mmwave"].texts[0].text  # inside its 30 m
+    # the links that follow no CAV: a label at their RSU, no distance
+    assert links[f"link/{CAV}.cellular"].texts[0].text == f"{CAV}.cellular up"
+    assert links[f"link/{RSU}.backhaul"].texts[0].text == f"{RSU}.backhaul up"
     assert not _port_open(port)
 
 
