@@ -15,10 +15,13 @@ in another, a Wi-Fi and an mmWave link between them as TUN pairs forwarded by th
   times one after another: time to the last byte against what the link's trace offered in that very
   window (``bench.download_window_ms``, from the link's clock origin), and against size / mean rate.
 
-Security is off here (open ``tcp/`` and ``udp/``, plain CP, the signed index): the comparison is the
-link's, not the checks'. The socket-relay figures to hold these against come from ``ldt node bench``
-with the same profiles (``run_relay_side`` runs it in a process of its own: this process's zenoh
-lives in the CAV's namespace once the netns part has begun).
+``security``: ``off`` (open ``tcp/`` and ``udp/``, plain CP, the signed index) or ``on`` (issue 17's, as
+``ldt node bench --security on``: the closed bus's TLS and mTLS, signed CP checked at the CAV, the download
+over TUF with its selection step). On, the bus certificates also name the TUN links' far ends and the
+harness addresses (``netns_security_plan``): zenoh's TLS verifies the name it connected to, and under
+netns that is a namespace's address, not 127.0.0.1. The socket-relay figures to hold these against come
+from ``ldt node bench`` with the same profiles and security (``run_relay_side`` runs it in a process of
+its own: this process's zenoh lives in the CAV's namespace once the netns part has begun).
 """
 
 from __future__ import annotations
@@ -73,14 +76,50 @@ def _child(bench, what: str, argv: list[str], stderr_path: Path, stop_line: str,
     return Spawned()
 
 
+def netns_security_plan(run_dir: Path, links: list, cav_ids: list[str]):
+    """The bench's closed-bus plan (``bench.security_plan``) with its TUN links and harness addresses: the
+    certificates ``bus.stage_bus`` issues from it name every address a CAV session connects to here
+    (``isolation.run_addresses``: each link's far end, each namespace's harness address)."""
+    import dataclasses
+
+    from testbed.nodes import bench
+
+    return dataclasses.replace(bench.security_plan(run_dir, cav_ids), links=tuple(links), namespaces=dict(HARNESS))
+
+
+def stage_netns_security(tmp: Path, secrets, store_dir: Path, operator_key, chunk_kib: int, links: list):
+    """``bench.stage_security`` for the namespaces: the same credentials, CP key and TUF metadata, from
+    ``netns_security_plan`` so that zenoh's TLS name check passes on the TUN and harness addresses."""
+    from testbed.bundles.tuf_repo import TufKeys, publish_store
+    from testbed.nodes import bench, bus, pki
+    from testbed.nodes.bench_rsu import RSU_ID
+    from testbed.nodes.download import TufRoot
+
+    plan = bus.stage_bus(netns_security_plan(tmp, links, ["cav-1"]), secrets, valid_s=bench.CREDENTIALS_VALID_S)
+    acl = tmp / "rsu-acl.json"
+    acl.write_text(json.dumps(bus.access_control(plan, "rsu", RSU_ID)), encoding="utf-8")
+    now = time.time()
+    cp = bench.stage_cp_pki({RSU_ID: bench.RSU_NUMERIC_ID}, tmp / "keys" / "cp", secrets.write, now,
+                            bench.CREDENTIALS_VALID_S)
+    files = publish_store(store_dir, TufKeys.generate(operator_key), chunk_size=chunk_kib * 1024)
+    certs = Path(plan.bus.certs)  # type: ignore[arg-type]
+    return bench.Security(
+        "on", bus.Identity(pki.credentials(secrets, certs, pki.identity_name("cav", bench.CAV_PROCESS))),
+        ("--bus-certs", str(certs), "--secrets", str(secrets.dir), "--acl", str(acl),
+         "--cp-key", str(cp.keys[RSU_ID]), "--cp-cert", str(cp.certs[RSU_ID])),
+        bench.load_certs(cp.root_cert, [cp.certs[RSU_ID]], now),
+        TufRoot(files["root.json"], (operator_key.public_key(),)))
+
+
 def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3, wifi: str = "wifi-5ghz",
                     mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6,
-                    echo=lambda s: None) -> dict[str, Any]:
-    """The bench (module doc); needs root. Returns ``{"cp": [...], "downloads": [...], ...}``."""
+                    echo=lambda s: None, security: str = "off") -> dict[str, Any]:
+    """The bench (module doc) with ``security`` ``off`` or ``on``; needs root. Returns ``{"cp": [...],
+    "downloads": [...], ...}``."""
     from testbed.bundles.signing import generate_key, load_private_key
     from testbed.net.shell import netns
     from testbed.net.shell.namespaces import NamespaceSet
-    from testbed.nodes import bench, bus, isolation
+    from testbed.nodes import bench, bus, isolation, pki
     from testbed.nodes import cp_message as cpm
     from testbed.nodes.bench_rsu import RSU_ID
     from testbed.nodes.download import Downloader
@@ -88,22 +127,24 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
     from testbed.runs.measure import link_packets
     from testbed.runs.plan import LinkPlan, TunPlan, resolve_link_profile
 
+    if security not in ("on", "off"):
+        raise UserError(f"security {security!r}: allowed on, off")
     why = isolation.missing_privileges()
     if why:
         raise UserError(why)
     sys.setswitchinterval(0.0005)
     result: dict[str, Any] = {"cp": [], "downloads": [], "wifi": wifi, "mmwave": mmwave, "seconds": seconds,
-                              "isolation": "netns", "security": "off"}
+                              "isolation": "netns", "security": security}
     home = os.open("/proc/thread-self/ns/net", os.O_RDONLY | os.O_CLOEXEC)
-    with tempfile.TemporaryDirectory(prefix="ldt-node-bench-netns-") as tmp_s, NamespaceSet() as ns:
+    with tempfile.TemporaryDirectory(prefix="ldt-node-bench-netns-") as tmp_s, NamespaceSet() as ns, \
+            pki.RunSecrets.create("node-bench-netns") as secrets:
         tmp = Path(tmp_s)
         keys = generate_key(tmp / "op.key", tmp / "op.pub")
         store_dir = tmp / "store"
         store_dir.mkdir()
-        bundle = bench.paper_size_bundle(store_dir, load_private_key(keys.private))
+        operator_key = load_private_key(keys.private)
+        bundle = bench.paper_size_bundle(store_dir, operator_key)
         size = sum(p.stat().st_size for p in bundle.iterdir())
-        sec = bench.Security("off", trust=keys.public)
-        side = bench._Side(sec, 1)  # its CP receipt bookkeeping; its loopback ports are not used here
         for name in ("cav", "rsu"):
             ns.add(name)
         ns.bridge("hub", HARNESS, 24)
@@ -116,6 +157,12 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
                                           mtu=(built.up.mtu, built.down.mtu), offload=isolation.OFFLOAD)
             links.append(LinkPlan(name=name, role=role, profile=profile, seed=seed, udp=(), tcp=(),
                                   tun=TunPlan("cav", "rsu", role, f"cav-{role}", p.inside_addr, p.outside_addr)))
+        if security == "on":
+            sec = stage_netns_security(tmp, secrets, store_dir, operator_key, chunk_kib, links)
+        else:
+            sec = bench.Security("off", trust=keys.public)
+        side = bench._Side(sec, 1)  # its CP receipt bookkeeping and checks; its loopback ports are not used here
+        dl_spec = bench.DownloadSpec()
         plan_path = bench.links_only_plan(tmp, links).write(tmp)
         fds = {n: [p.inside_fd, p.outside_fd] for n, p in pairs.items()}
         lp = _child(bench, "links", [sys.executable, "-m", "testbed.cli", "node", "links", "--plan", str(plan_path),
@@ -127,21 +174,24 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
         cp_port, tcp_port, direct_port = 7450, 7451, 7452  # the RSU's own namespace: no other listener there
         rsu_argv = [sys.executable, "-m", "testbed.nodes.bench_rsu", "--store", str(store_dir), "--chunk-kib",
                     str(chunk_kib), "--lowlatency", "--listen", f"udp/0.0.0.0:{cp_port}",
-                    "--listen", f"tcp/0.0.0.0:{tcp_port}", "--listen", f"tcp/0.0.0.0:{direct_port}"]
+                    "--listen", f"{sec.tcp}/0.0.0.0:{tcp_port}", "--listen", f"{sec.tcp}/0.0.0.0:{direct_port}",
+                    *sec.rsu_args]
         argv, ns_fd = ns.enter_argv("rsu", rsu_argv)
         rsu = _child(bench, "RSU", argv, tmp / "rsu.stderr", json.dumps({"op": "stop"}) + "\n", pass_fds=[ns_fd])
         side.rsu = rsu
         sessions = []
         netns.setns(ns.fd("cav"), netns.CLONE_NEWNET)  # from here on, this process's zenoh is the CAV's
         try:
-            direct = bus.client_via(f"tcp/{HARNESS['rsu']}:{direct_port}", lowlatency=True)
+            with bench._as(sec.cav_identity):
+                direct = bus.client_via(f"{sec.tcp}/{HARNESS['rsu']}:{direct_port}", lowlatency=True)
             sessions.append(direct)
             direct.declare_subscriber(bus.K.cp_direct(RSU_ID), side.on_cp(-1))
             cav = None
             for _attempt in range(6):  # the handshake is best-effort datagrams over a lossy link
                 try:
-                    s = bus.client_via(f"udp/{pairs['cav-1.wifi'].outside_addr}:{cp_port}", timeout_ms=1000,
-                                       lowlatency=True)
+                    with bench._as(sec.cav_identity):
+                        s = bus.client_via(f"udp/{pairs['cav-1.wifi'].outside_addr}:{cp_port}", timeout_ms=1000,
+                                           lowlatency=True)
                 except Exception:  # noqa: BLE001 - zenoh.ZError: try again
                     continue
                 s.declare_subscriber(bus.K.cp(RSU_ID), side.on_cp(0))
@@ -160,6 +210,7 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
             for k in object_counts:
                 for v in side.recv.values():
                     v.clear()
+                side.refused = 0
                 m = max(1, int(round(seconds * bench.CP_RATE_HZ)))
                 t0 = time.time_ns()
                 sent = rsu.ask({"op": "cp", "objects": k, "rate_hz": bench.CP_RATE_HZ, "messages": m},
@@ -170,7 +221,7 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
                 lat = [(r[2] - r[1]) / 1e6 for r in rows]
                 dlat = [(r[2] - r[1]) / 1e6 for r in side.recv[-1] if r[0] >= sent["first_seq"]]
                 result["cp"].append({"objects": k, "messages": m, "bytes": sent["bytes"],
-                                     "pdr": len({r[0] for r in rows}) / m,
+                                     "pdr": len({r[0] for r in rows}) / m, "refused": side.refused,
                                      "latency_p50_ms": bench._pct(lat, 50), "latency_p99_ms": bench._pct(lat, 99),
                                      "direct_p50_ms": bench._pct(dlat, 50), "t0_ns": t0, "t1_ns": t1,
                                      "_messages": sorted((r[1], r[2]) for r in rows)})
@@ -182,11 +233,12 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
             delay_ms = wprof.down.delay.base_ms if wprof.down.delay else 0.0
             expected_ms = size * 8 / (rate * 1e6) * 1e3 + delay_ms
             for i in range(repeat):
-                session = bus.client_via(f"tcp/{pairs['cav-1.mmwave'].outside_addr}:{tcp_port}", timeout_ms=3000)
+                with bench._as(sec.cav_identity):
+                    session = bus.client_via(f"{sec.tcp}/{pairs['cav-1.mmwave'].outside_addr}:{tcp_port}",
+                                             timeout_ms=3000)
                 try:
                     tr = ZenohTransport("mmwave", lambda _t, s=session: s, bus.K.agents(RSU_ID), depth=depth)
-                    d = Downloader([tr], sec.trust, out_dir=tmp / f"dl-{i}", chunk_timeout_s=10.0)
-                    res = d.download("paper-size")
+                    res = _download(Downloader, tr, sec, tmp / f"dl-{i}", dl_spec)
                 finally:
                     session.close()
                 window = bench.download_window_ms(wprof, size, epochs["cav-1.mmwave"], res.t_request_ns) \
@@ -224,15 +276,31 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
     return result
 
 
+def _download(downloader, transport, sec, where: Path, dl_spec):
+    """The paper-size bundle over ``transport``, as ``ldt node bench`` takes it: over TUF with the CAV's route,
+    limits and selection step first (security on; the latency runs from the image request), else over the
+    signed index. A selection that fails or picks another target is the result's reason."""
+    if isinstance(sec.trust, (str, Path)):
+        return downloader([transport], sec.trust, out_dir=where, chunk_timeout_s=10.0).download("paper-size")
+    d = downloader([transport], sec.trust, out_dir=where, route=(1, "right"), state_dir=where / "state",
+                   chunk_timeout_s=10.0, deadline_s=dl_spec.deadline_s, min_rate_kbps=dl_spec.min_rate_kbps or None,
+                   min_rate_after_s=dl_spec.min_rate_after_s)
+    sel = d.select()
+    if not sel.ok or sel.name != "paper-size":
+        raise RuntimeError(f"TUF selection through the netns link failed: {sel}")
+    return d.download("paper-size")
+
+
 def run_relay_side(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3,
-                   mmwave: str = "mmwave-60ghz") -> dict[str, Any]:
-    """The socket-relay figures of the same cases (``bench.run_bench`` with security off, 1 CAV, the TCP
-    download ``repeat`` times one at a time, over the same ``mmwave`` profile), in a process of its own."""
+                   mmwave: str = "mmwave-60ghz", security: tuple[str, ...] = ("off",)) -> dict[str, Any]:
+    """The socket-relay figures of the same cases (``bench.run_bench`` with the same ``security`` modes,
+    1 CAV, the TCP download ``repeat`` times one at a time, over the same ``mmwave`` profile), in a process
+    of its own."""
     code = ("import json, sys; from testbed.nodes.bench import run_bench; "
             "a = json.loads(sys.argv[1]); print(json.dumps(run_bench(**a)))")
     kwargs = {"cav_counts": [1], "object_counts": list(object_counts), "seconds": seconds,
               "download_counts": [1] * max(1, repeat), "transports": ["tcp"], "mmwave": mmwave,
-              "warm_probe_hz": None, "security": ["off"]}
+              "warm_probe_hz": None, "security": list(security)}
     out = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True, text=True,
                          timeout=900)
     if out.returncode != 0:
@@ -243,28 +311,32 @@ def run_relay_side(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3,
 
 def cmd_bench_netns(args) -> int:
     """``ldt node bench --isolation netns``: the netns figures, the socket relays' beside them (``--objects``,
-    ``--seconds``, ``--mmwave``: the download's link profile; the download 3 times each way)."""
-    from testbed.nodes.commands import _counts
+    ``--seconds``, ``--mmwave``: the download's link profile; ``--security on|off|both``: each mode's half,
+    in namespaces of its own; the download 3 times each way)."""
+    from testbed.nodes.commands import _counts, security_modes
 
     if not 0.5 <= args.seconds <= 120:
         raise UserError(f"--seconds {args.seconds:g}: allowed 0.5-120")
     objects = _counts(args.objects, "--objects")
+    modes = security_modes(getattr(args, "security", "off") or "off")
     from testbed.nodes import isolation
 
     why = isolation.missing_privileges()
     if why:
         raise UserError(why)
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    say("socket relays first (ldt node bench, security off, in a process of its own) ...")
+    say(f"socket relays first (ldt node bench, security {', '.join(modes)}, in a process of its own) ...")
     mmwave = getattr(args, "mmwave", None) or "mmwave-60ghz"
-    relays = run_relay_side(objects, args.seconds, repeat=REPEAT, mmwave=mmwave)
-    say("then the same in network namespaces ...")
-    netns_r = run_netns_bench(objects, args.seconds, repeat=REPEAT, mmwave=mmwave, chunk_kib=args.chunk_kib,
-                              depth=args.depth, echo=say)
+    relays = run_relay_side(objects, args.seconds, repeat=REPEAT, mmwave=mmwave, security=modes)
+    netns_r = {}
+    for mode in modes:
+        say(f"then the same in network namespaces, security {mode} ...")
+        netns_r[mode] = run_netns_bench(objects, args.seconds, repeat=REPEAT, mmwave=mmwave,
+                                        chunk_kib=args.chunk_kib, depth=args.depth, echo=say, security=mode)
     if args.json:
         print(json.dumps({"netns": netns_r, "relays": relays}, indent=1, default=str))
     else:
-        print(format_netns_table(netns_r, relays))
+        print("\n\n".join(format_netns_table(r, relays) for r in netns_r.values()))
     return 0
 
 
@@ -272,10 +344,16 @@ def _f(x, fmt=".2f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
+def _same_security(rows: list[dict[str, Any]], mode: str) -> list[dict[str, Any]]:
+    """The relay rows of one security mode (a row without the key is security off, as before it had one)."""
+    return [row for row in rows if row.get("security", "off") in (mode, None)]
+
+
 def format_netns_table(r: dict[str, Any], relays: dict[str, Any] | None = None) -> str:
-    """The netns figures, and the socket relays' beside them where given."""
-    by_k = {row["objects"]: row for row in (relays or {}).get("cp", [])}
-    lines = [f"CP, 1 CAV, 10 Hz, over {r['wifi']} (security off); ms",
+    """The netns figures of one security mode, and the socket relays' of the same mode beside them."""
+    mode = r.get("security", "off")
+    by_k = {row["objects"]: row for row in _same_security((relays or {}).get("cp", []), mode)}
+    lines = [f"CP, 1 CAV, 10 Hz, over {r['wifi']} (security {mode}); ms",
              f"{'objects':>7} {'mode':>7} {'p50':>7} {'p99':>7} {'link p50':>8} {'over link':>9} {'added p50':>9} "
              f"{'direct':>7} {'PDR':>6}"]
     for row in r["cp"]:
@@ -283,7 +361,8 @@ def format_netns_table(r: dict[str, Any], relays: dict[str, Any] | None = None) 
             row["latency_p50_ms"] - row["link_delay_p50_ms"]
         lines.append(f"{row['objects']:>7} {'netns':>7} {_f(row['latency_p50_ms']):>7} {_f(row['latency_p99_ms']):>7} "
                      f"{_f(row['link_delay_p50_ms']):>8} {_f(over):>9} {_f(row['added_p50_ms']):>9} "
-                     f"{_f(row['direct_p50_ms']):>7} {row['pdr']:>6.3f}")
+                     f"{_f(row['direct_p50_ms']):>7} {row['pdr']:>6.3f}"
+                     + (f"  {row['refused']} refused" if row.get("refused") else ""))
         rel = by_k.get(row["objects"])
         if rel is not None:
             over = None if rel["latency_p50_ms"] is None or rel.get("link_delay_p50_ms") is None else \
@@ -291,13 +370,13 @@ def format_netns_table(r: dict[str, Any], relays: dict[str, Any] | None = None) 
             lines.append(f"{'':>7} {'relays':>7} {_f(rel['latency_p50_ms']):>7} {_f(rel['latency_p99_ms']):>7} "
                          f"{_f(rel.get('link_delay_p50_ms')):>8} {_f(over):>9} {_f(rel.get('added_p50_ms')):>9} "
                          f"{_f(rel.get('direct_p50_ms')):>7} {rel['pdr_mean']:>6.3f}")
-    lines += ["", f"download of the paper-size bundle over {r['mmwave']} TCP, 1 CAV; ms",
+    lines += ["", f"download of the paper-size bundle over {r['mmwave']} TCP, 1 CAV (security {mode}); ms",
               f"{'mode':>7} {'MB':>6} {'to last byte':>12} {'trace window':>12} {'x window':>8} {'mean-rate':>9}"]
     for row in r["downloads"]:
         lines.append(f"{'netns':>7} {row['bytes'] / 1e6:>6.2f} {_f(row['ms'], '.1f'):>12} "
                      f"{_f(row['window_ms'], '.1f'):>12} {_f(row['x_window']):>8} {_f(row['expected_ms'], '.1f'):>9}"
                      + ("" if row["ok"] else f"  failed: {row['reason']}"))
-    for row in (relays or {}).get("downloads", []):
+    for row in _same_security((relays or {}).get("downloads", []), mode):
         lines.append(f"{'relays':>7} {row['bytes'] / 1e6:>6.2f} {_f(row['mean_ms'], '.1f'):>12} "
                      f"{_f(row['window_expected_ms'], '.1f'):>12} {_f(row['x_window_mean']):>8} "
                      f"{_f(row['expected_ms'], '.1f'):>9}")
