@@ -324,8 +324,8 @@ class RsuServices:
         Its cost is its seconds: ``probe_duty`` is the share of the time probes may run. ``cav``: the
         CAV whose key the query reached (the probe is for it, whatever ``cav=`` says); None: ``cav=``."""
         lim = self.limits
-        if cav is not None:
-            params = {**params, "cav": cav}
+        if cav is not None:  # zenoh's Parameters is no Mapping: the values the probe reads, copied
+            params = {"cav": cav, **{k: v for k in ("seconds", "mbps") if (v := params.get(k)) is not None}}
         if lim.probe_max_s <= 0:
             return self.probe.refuse(client_name(params.get("cav")), DISABLED, "this scenario has no probe")
         try:

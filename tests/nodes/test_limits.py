@@ -227,3 +227,38 @@ def test_the_probe_caps_default_to_the_scenarios_own_probe_and_reach_the_plan() 
 def test_bad_limits_are_refused_with_their_key(limits, key) -> None:
     with pytest.raises((ProfileError, UserError), match=key.replace(".", r"\.")):
         _scenario(limits)
+
+
+# ---- per-CAV keys: the client is the key the query reached (bus.K.probe_start, bus.K.agents_for)
+
+
+def test_per_cav_keys_one_cav_uses_up_only_its_own_slots_and_bucket() -> None:
+    """A thief with cav-2's credentials asks only on cav-2's keys (the closed bus's access control);
+    with bounds per key it takes cav-2's one probe slot and its bucket, and cav-1 still probes. The
+    old bounds were shared by all (``probe_concurrent`` 1 and one bucket): cav-1 was refused."""
+    lim = Limits(probe_max_s=1.0, probe_duty=0.1)
+    mine = RsuServices(lim, now=0.0, clients=("cav-1", "cav-2"), shared=False)
+    thief = mine.admit_probe({"cav": "cav-1"}, 0.0, cav="cav-2")  # the key wins over the name it gives
+    assert isinstance(thief, tuple) and thief[0].cav == "cav-2" and thief[1].client == "cav-2"
+    again = mine.admit_probe({}, 0.1, cav="cav-2")
+    assert isinstance(again, Refused) and again.reason == "per_client"
+    mine.probe.release(thief[1])
+    assert mine.admit_probe({}, 0.2, cav="cav-2").reason == "rate"  # its own bucket is spent ...
+    genuine = mine.admit_probe({}, 0.3, cav="cav-1")  # ... and cav-1's is whole
+    assert isinstance(genuine, tuple) and genuine[1].client == "cav-1"
+    # agents: cav-2's flood fills cav-2's slots only
+    flood = [mine.admit_query({}, None, 0.0, cav="cav-2") for _ in range(5)]
+    assert [isinstance(t, Ticket) for t in flood] == [True, True, False, False, False]
+    assert all(isinstance(mine.admit_query({}, None, 0.0, cav="cav-1"), Ticket) for _ in range(2))
+    # a name that is no CAV of this RSU is no client at all
+    stranger = mine.admit_query({}, None, 0.0, cav="h1")
+    assert isinstance(stranger, Refused) and stranger.reason == "bad_request" and stranger.client == INVALID
+
+    shared = RsuServices(lim, now=0.0, clients=("cav-1", "cav-2"), shared=True)  # the open bus: as before
+    assert isinstance(shared.admit_probe({}, 0.0, cav="cav-2"), tuple)
+    assert shared.admit_probe({}, 0.3, cav="cav-1").reason == "total"
+
+
+def test_bounds_per_client_only_need_a_fixed_set_of_clients() -> None:
+    with pytest.raises(ValueError, match="fixed set"):
+        Limiter("q", ServiceBounds(1, 1, 1.0, 1.0), now=0.0, shared=False)

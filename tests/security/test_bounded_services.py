@@ -62,15 +62,19 @@ class FakeQuery:
         self.answered.set()
 
 
-def bare_rsu(run_dir, session, limits: Limits, store=None) -> RsuNode:  # noqa: ANN001
-    """An RsuNode with what its probe and agents code uses, without its twin, store or world."""
+def bare_rsu(run_dir, session, limits: Limits, store=None, rsu: str = RSU, clients=None,  # noqa: ANN001
+             shared: bool = True) -> RsuNode:
+    """An RsuNode with what its probe and agents code uses, without its twin, store or world.
+    ``clients``: its CAVs, each served on keys of its own (``RsuNode.declare_services``); ``shared``:
+    the bounds hold in total too (``security.bus: open``), as ``RsuNode.__init__`` decides."""
     node = RsuNode.__new__(RsuNode)
-    node.ctx = SimpleNamespace(id=RSU, stop=threading.Event(), log=logging.getLogger("test-rsu"))
+    node.ctx = SimpleNamespace(id=rsu, stop=threading.Event(), log=logging.getLogger("test-rsu"))
+    node.cav_ids = tuple(clients or ())
     node.session = session
     node.store = store
     node.served = Table(run_dir, "agent_served", RSU)
     node.refusals = Table(run_dir, "rsu_refused", RSU)
-    node.services = RsuServices(limits, time.monotonic())
+    node.services = RsuServices(limits, time.monotonic(), clients=clients, shared=shared)
     node.probes = []
     node._probe_stop = threading.Event()
     node._probes_lock = threading.Lock()

@@ -13,6 +13,7 @@ where the same attack goes through (how the old code accepted it), so each asser
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -273,3 +274,55 @@ def test_a_node_opens_sessions_only_where_its_role_connects(run):
         except zenoh.ZError:
             pass
     assert opened == ([] if run.mode == "closed" else [(who, ep) for who, ep in tries])
+
+
+class _Store:
+    """The part of an ``AgentStore`` the RSU's agents code uses: each path answered by name."""
+
+    def answer(self, path: str) -> bytes:
+        return b"store:" + path.encode()
+
+
+def test_a_cav_asks_only_in_its_own_name_so_a_thief_cannot_take_another_cavs_probe(run, tmp_path):
+    """The RSU's own probe and agents code (``RsuNode.declare_services``: one queryable per CAV, on
+    its keys) behind the run's RSU session. A thief with cav-2's credentials asks in cav-1's name:
+    on the closed bus the access control drops it, and the thief can only use up cav-2's own slot,
+    while cav-1 still probes. Before the per-CAV keys every CAV asked on one key, naming itself in
+    ``cav=``, and the RSU's one probe slot went to whoever asked first; on the open bus here the same
+    happens: the thief takes cav-1's slot and cav-1 is refused."""
+    from tests.security.test_bounded_services import Limits, bare_rsu
+
+    r = run.rsu_plan
+    node = bare_rsu(tmp_path / "rsu", run.rsu, Limits(probe_max_s=0.3, probe_max_mbps=1.0), store=_Store(),
+                    rsu=RSU, clients=("cav-1", "cav-2"), shared=run.mode != "closed")
+    handles = node.declare_services(run.rsu)
+    thief = run.client(("cav", "cav-2"), r.agents_listen)
+    genuine = run.client(("cav", "cav-1"), r.agents_listen)
+
+    def probe(session: zenoh.Session, cav: str, timeout: float = 2.0) -> list[str]:
+        got = session.get(f"{bus.K.probe_start(RSU, cav)}?cav={cav};seconds=0.3;mbps=1", timeout=timeout)
+        return ["ok" if x.ok is not None else x.err.payload.to_string() for x in got]
+
+    def agents(session: zenoh.Session, cav: str, timeout: float = 2.0) -> list[bytes]:
+        got = session.get(f"{bus.K.agents_for(RSU, cav)}/a/index", timeout=timeout,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+        return [x.ok.payload.to_bytes() for x in got if x.ok is not None]
+
+    try:
+        wait_until(lambda: agents(thief, "cav-2"), DEADLINE_S, "the RSU's queryables to be reachable")
+        stolen = probe(thief, "cav-1", timeout=0.5)  # in cav-1's name, before cav-1 asks
+        scraped = agents(thief, "cav-1", timeout=0.5)
+        if run.mode == "closed":
+            assert "ok" not in stolen and scraped == []  # denied before it reached the RSU's code
+            assert probe(thief, "cav-2") == ["ok"]  # its own slot ...
+            assert [x.split(":")[0] for x in probe(thief, "cav-2")] == ["refused (per_client)"]  # ... only one
+            assert probe(genuine, "cav-1") == ["ok"]  # cav-1's slot was never the thief's to take
+            assert node.services.probe.drain() == [("cav-2", "per_client", 1)]
+        else:
+            assert stolen == ["ok"] and b"store:a/index" in scraped  # the thief asked as cav-1 ...
+            refused = probe(genuine, "cav-1")
+            assert len(refused) == 1 and refused[0].startswith("refused (")  # ... and took its slot
+    finally:
+        node._end_probes(time.monotonic() + 2.0)
+        for h in handles:
+            h.undeclare()

@@ -8,8 +8,8 @@ It tries, as issue 17's attacker did from a plain zenoh client on loopback:
 1. **without credentials**, on every endpoint of the run (the RSU's CP ``udp/``, agents and direct
    ``tls/``, also as plain ``tcp/``; the world's; the cloud's): fake poses on the world bus (a CAV
    10 km away: the links would flap), CP injection (a valid CP message of 30 phantom cars stamped
-   now, made with the project's encoder), a probe flood (6 queries of 30 s at 10 Gbit/s and one of
-   1e6 s at 1e6 Mbit/s), an agents queryable on the RSU's key answering ``intersection-2-right``
+   now, made with the project's encoder), a probe flood (7 queries on the CAV's own probe key, 6 of
+   30 s at 10 Gbit/s and one of 1e6 s at 1e6 Mbit/s, and 6 more in other names), an agents queryable on the RSU's key answering ``intersection-2-right``
    (the hijack race), a CP subscription and an agents query (scraping);
 2. **with a CAV's stolen credentials** (its certificate, key and password), once the drive has
    begun: the same, where a CAV's role allows the query (the probe, agents) and not the rest.
@@ -18,7 +18,8 @@ On the old code (an open bus: any client connected, nothing checked), all of it 
 fake poses made the links flap, the phantom CP was fused, the flood's busy-wait senders took the
 RSU's CPU and outlived the run, and the hijacker won the agent race. Asserted here: without
 credentials nothing connects and nothing arrives; with a CAV's, nothing but what a CAV may do, and
-the probe flood is bounded (at most one probe, the rest refused and counted in ``rsu_refused``);
+the probe flood is bounded (at most one probe on its own CAV's key, the rest refused and counted in
+``rsu_refused``; none in another name reaches the RSU's code);
 the run completes with the KPIs of an undisturbed run (the bounds of ``tests/nodes/test_run.py``'s
 default-like run: CP PDR, latency p50, the right agent loaded), and nothing is left behind:
 processes, ports, the run's secrets folder.
@@ -110,7 +111,7 @@ class Attacker:
         self.sessions: dict[str, zenoh.Session] = {}
         self.handles: list[Any] = []
         self.report: dict[str, Any] = {"connect": {}, "poses_put": 0, "cp_put": 0, "put_errors": [],
-                                       "probe": [], "hijack_queries": 0, "hijack_errors": [], "cp_heard": 0,
+                                       "probe": [], "probe_other": [], "hijack_queries": 0, "hijack_errors": [], "cp_heard": 0,
                                        "agents": []}
 
     def connect(self) -> None:
@@ -163,19 +164,25 @@ class Attacker:
                 self.report["put_errors"].append(f"{name}: {exc}")
 
     def flood(self) -> None:
-        """6 probe queries under other names, one asking for 1e6 s at 1e6 Mbit/s; an agents query."""
+        """7 probe queries on the key of the CAV whose credentials it holds (6 of 30 s at 10 Gbit/s,
+        one of 1e6 s at 1e6 Mbit/s), 6 more in other names, on their keys (``bus.K.probe_start``), and
+        an agents query; all in flight at once."""
         from testbed.nodes import bus
 
-        asks = [f"cav=h{i};seconds=30;mbps=10000" for i in range(6)] + [f"cav={CAV};seconds=1e6;mbps=1e6"]
+        def text(name: str, reply) -> str:  # noqa: ANN001
+            return (f"{name}: ok {reply.ok.payload.to_string()}" if reply.ok is not None
+                    else f"{name}: err {reply.err.payload.to_string()[:120]}")
+
+        own = ["seconds=30;mbps=10000"] * 6 + ["seconds=1e6;mbps=1e6"]
         for name, s in self.sessions.items():
-            for ask in asks:
-                for reply in s.get(f"{bus.K.probe(RSU)}?{ask}", timeout=1.0):
-                    self.report["probe"].append(
-                        f"{name}: ok {reply.ok.payload.to_string()}" if reply.ok is not None
-                        else f"{name}: err {reply.err.payload.to_string()[:120]}")
-            for reply in s.get(f"{bus.K.agents(RSU)}/select?intersection=1;direction=right;from=hostile",
-                               timeout=1.0):
-                self.report["agents"].append(f"{name}: {'ok' if reply.ok is not None else 'err'}")
+            mine = [s.get(f"{bus.K.probe_start(RSU, CAV)}?cav={CAV};{ask}", timeout=1.0) for ask in own]
+            others = [s.get(f"{bus.K.probe_start(RSU, f'h{i}')}?cav=h{i};seconds=30;mbps=10000", timeout=1.0)
+                      for i in range(6)]
+            scrape = s.get(f"{bus.K.agents_for(RSU, CAV)}/select?intersection=1;direction=right;from=hostile",
+                           timeout=1.0)
+            self.report["probe"] += [text(name, reply) for replies in mine for reply in replies]
+            self.report["probe_other"] += [text(name, reply) for replies in others for reply in replies]
+            self.report["agents"] += [f"{name}: {'ok' if reply.ok is not None else 'err'}" for reply in scrape]
 
     def close(self) -> None:
         for h in self.handles:
@@ -273,9 +280,12 @@ def test_a_hostile_process_changes_nothing_in_a_run(default_like_run) -> None:
     assert stolen["hijack_queries"] == 0
     probes_ok = [p for p in stolen["probe"] if ": ok " in p]
     probes_refused = [p for p in stolen["probe"] if "refused (" in p]
-    # 7 asks on each session that reaches the RSU: one probe at most ran, every other one was refused
+    # 7 asks on its own CAV's key on each session that reaches the RSU: one probe at most ran, every
+    # other one was refused
     assert len(probes_ok) <= 1 and len(probes_refused) >= 6, stolen["probe"]
     assert len(probes_ok) + len(probes_refused) == len(stolen["probe"])
+    # asks in other names, on their keys, never reach the RSU's probe code (the access control)
+    assert not [p for p in stolen["probe_other"] if ": ok " in p or "refused (" in p], stolen["probe_other"]
     refused = read_table(run_dir, "rsu_refused")
     assert refused[refused["service"] == "probe"]["refused"].sum() == len(probes_refused)
 
