@@ -59,6 +59,7 @@ def register(groups: argparse._SubParsersAction) -> None:
                      help="fast: every route's twin is its labelled variant profile intersection-N.VARIANT (e.g. "
                      "parked-long: the parent's car at #1 stands 60-300 s) instead of the standard one")
     _route_arg(hil)
+    _twin_arg(hil)
     hil.add_argument("--quick", action="store_true",
                      help="route 1, low density, local1 and conventional, 1 run (networked) or 2 runs (fast)")
     _common(hil, "runs/hil")
@@ -69,6 +70,7 @@ def register(groups: argparse._SubParsersAction) -> None:
                          "the link profiles calibrated to the field test (wifi-5ghz, mmwave-60ghz: the base "
                          "scenario's links). Resumable.")
     _route_arg(poc)
+    _twin_arg(poc)
     _common(poc, "runs/poc")
     poc.set_defaults(handler=cmd_poc)
 
@@ -78,6 +80,25 @@ def _route_arg(p: argparse.ArgumentParser) -> None:
                    help="drive route N's twin on this approach and movement instead of the paper's right turn, e.g. "
                    "1=W2C-left (a bad key is refused with the twin's routes); repeatable; a bare APPROACH-MOVEMENT "
                    "applies to route 1")
+
+
+def _twin_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--twin", action="append", default=[], metavar="N=DIR",
+                   help="run route N in a twin folder of your own (ldt twin import) instead of its shipped "
+                   "intersection, e.g. 1=./mytwin; repeatable; a bare DIR applies to route 1; with --route N=... "
+                   "for its approach and movement")
+
+
+def _twin_dirs(items: list[str]) -> tuple[tuple[int, str], ...]:
+    out = []
+    for item in items:
+        number, sep, folder = item.partition("=")
+        if not sep:
+            number, folder = "1", item
+        if not number.strip().isdigit() or not folder.strip():
+            raise UserError(f"--twin {item!r}: expected N=DIR, e.g. 1=./mytwin")
+        out.append((int(number), folder.strip()))
+    return tuple(out)
 
 
 def _route_keys(items: list[str]) -> tuple[tuple[int, str], ...]:
@@ -132,7 +153,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
                           runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode,
                           traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
-                          **extra)
+                          twins=_twin_dirs(args.twin), **extra)
     else:
         paths = []
         for item in args.agent:
@@ -143,7 +164,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
                           runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths),
                           traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
-                          **extra)
+                          twins=_twin_dirs(args.twin), **extra)
     return _run(spec, args)
 
 
@@ -151,5 +172,5 @@ def cmd_poc(args: argparse.Namespace) -> int:
     from testbed.drive.experiment import POC, MatrixSpec
 
     spec = MatrixSpec(mode="networked", experiment="poc", seed=args.seed, base=args.base, max_pass_s=args.max_pass_s,
-                      route_keys=_route_keys(args.route), **POC)
+                      route_keys=_route_keys(args.route), twins=_twin_dirs(args.twin), **POC)
     return _run(spec, args)

@@ -135,6 +135,10 @@ class MatrixSpec:
     """(route number, route key ``APPROACH-MOVEMENT``) replacing that route's default (the paper's right turn:
     #1 S2C-right, #2 E2C-right), ``--route 1=W2C-left``; a local agent of another movement (or of another
     approach at its own twin) is refused before any test (``protocol.check_agent_routes``)."""
+    twins: tuple[tuple[int, str], ...] = ()
+    """(route number, twin folder) replacing that route's shipped twin by a twin of one's own (``ldt twin
+    import``), ``--twin 1=DIR``: the passes run in its network with its traffic; its route is ``--route``'s
+    key, else its first approach with the route's movement. Networked: the RSU's ``twin: DIR``."""
 
     def __post_init__(self) -> None:
         # a user's path is relative to where the command runs (the workers run there too): kept absolute
@@ -175,6 +179,14 @@ class MatrixSpec:
         if len(keys) != len(self.route_keys) or any(r not in self.routes for r in keys):
             raise UserError(f"--route {', '.join(f'{r}={k}' for r, k in self.route_keys)}: one key per route of "
                             f"the matrix (--routes {','.join(map(str, self.routes))})")
+        object.__setattr__(self, "twins", tuple((int(r), _twin_folder(r, d)) for r, d in self.twins))
+        folders = dict(self.twins)
+        if len(folders) != len(self.twins) or any(r not in self.routes for r in folders):
+            raise UserError(f"--twin {', '.join(f'{r}={d}' for r, d in self.twins)}: one twin folder per route of "
+                            f"the matrix (--routes {','.join(map(str, self.routes))})")
+        if folders and self.twin_variant is not None:
+            raise UserError(f"--twin-variant {self.twin_variant}: a variant of the shipped twins; with --twin, "
+                            "make the variant a twin folder of its own")
         for r in keys:
             self.route_of(r)  # a bad key is refused here, naming the twin's routes
         if self.twin_variant is not None:
@@ -188,11 +200,30 @@ class MatrixSpec:
                                 f"route #{missing[0]} (give --routes of the intersections that have it)")
 
     def twin_label(self, route: int) -> str:
-        """The twin's name in outputs: ``intersection-N``, or ``intersection-N.<variant>``."""
+        """The twin's name in outputs: ``intersection-N``, ``intersection-N.<variant>``, or the name of the twin
+        folder's profile (``--twin``)."""
+        if route in dict(self.twins):
+            return self.twin_name(route)
         return f"intersection-{ROUTES[route][0]}" + ("" if self.twin_variant is None else f".{self.twin_variant}")
 
+    def twin_name(self, route: int) -> str:
+        """What an agent trained at the route's twin names as its ``intersection``: ``intersection-N``, or the
+        twin folder's profile's name."""
+        folder = dict(self.twins).get(route)
+        if folder is None:
+            return f"intersection-{ROUTES[route][0]}"
+        from testbed.twin.traffic import load_twin_profile
+
+        return load_twin_profile(folder).name
+
     def twin(self, route: int) -> int | str:
-        """The twin a route's passes run in: its intersection number, or the variant profile's name."""
+        """The twin a route's passes run in: its intersection number, the variant profile's name, or the twin
+        folder's profile (``DIR/twin.yaml``)."""
+        folder = dict(self.twins).get(route)
+        if folder is not None:
+            from testbed.twin.folder import TWIN_PROFILE
+
+            return str(Path(folder) / TWIN_PROFILE)
         intersection = ROUTES[route][0]
         return intersection if self.twin_variant is None else f"intersection-{intersection}.{self.twin_variant}"
 
@@ -214,7 +245,7 @@ class MatrixSpec:
         out = {}
         for r in self.routes:
             rt = self.route_of(r)
-            out[f"#{r} {self.twin_label(r)} {rt.key}"] = (f"intersection-{ROUTES[r][0]}", rt.direction, rt.approach)
+            out[f"#{r} {self.twin_label(r)} {rt.key}"] = (self.twin_name(r), rt.direction, rt.approach)
         return out
 
     def traffic_sides(self) -> dict[str, str]:
@@ -246,6 +277,10 @@ class MatrixSpec:
             d["route_keys"] = [list(x) for x in self.route_keys]
         else:
             del d["route_keys"]  # a matrix of the paper's routes reads as before
+        if d["twins"]:
+            d["twins"] = [list(x) for x in self.twins]
+        else:
+            del d["twins"]  # a matrix of the shipped twins reads as before
         return d
 
     @classmethod
@@ -253,6 +288,7 @@ class MatrixSpec:
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         kw["agent_paths"] = tuple(tuple(x) for x in d.get("agent_paths", ()))
         kw["route_keys"] = tuple(tuple(x) for x in d.get("route_keys", ()))
+        kw["twins"] = tuple(tuple(x) for x in d.get("twins", ()))
         return cls(**kw)
 
     def bundles(self) -> dict[str, list[P.AgentBundle]]:
@@ -267,6 +303,34 @@ class MatrixSpec:
                 # package's data (a non-editable install has no repository root); missing: where it looked
                 out[a] = P.resolve_agent(a, find_data(AGENTS[a], f"agent {a}: agents folder", folder=True))
         return out
+
+
+def _twin_folder(route: int, folder: str) -> str:
+    """A ``--twin N=DIR`` folder, absolute (the workers run elsewhere), or a one-line error naming the option."""
+    from testbed.twin.folder import check_twin_folder
+    from testbed.twin.traffic import load_twin_profile
+
+    try:
+        path = check_twin_folder(folder).resolve()
+        load_twin_profile(path)
+    except UserError as e:
+        raise UserError(f"--twin {route}={folder}: {e}") from None
+    return str(path)
+
+
+def on_own_twin(data: dict, spec: MatrixSpec, route: int) -> dict:
+    """A networked test's scenario data (``networked.pass_scenario``) with its RSU watching the route's twin
+    folder (``--twin N=DIR``: the scenario's ``rsus[].twin``) and its CAV on the matrix's route there
+    (``route_of``); unchanged for a shipped twin."""
+    folder = dict(spec.twins).get(route)
+    if folder is None:
+        return data
+    data = {**data, "rsus": [dict(r) for r in data["rsus"]], "cavs": [dict(c) for c in data["cavs"]]}
+    data["rsus"][0].pop("intersection", None)
+    data["rsus"][0]["twin"] = folder
+    rt = spec.route_of(route)
+    data["cavs"][0] |= {"direction": rt.direction, "approach": rt.approach}
+    return data
 
 
 def _cell_name(route: int, density: str) -> str:
@@ -650,14 +714,15 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
     data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
                          dict(spec.route_keys).get(route))
     data["name"] = name
+    data = on_own_twin(data, spec, route)
     try:
         row = run_test(data, run_dir, cancel)
     except UserError as exc:
         return None, {"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}
     intersection, _ = ROUTES[route]
     row = {"mode": "networked", "experiment": spec.experiment, "route": route,
-           "route_key": spec.route_of(route).key, "intersection": intersection, "density": density,
-           "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
+           "route_key": spec.route_of(route).key, "intersection": intersection, "twin": spec.twin_label(route),
+           "density": density, "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
            "world_seed": int(spec.seed), "traffic": spec.traffic, **row, "base": base_path}
     return row, None
 

@@ -551,7 +551,7 @@ class Cav:
         out = self.node.ctx.run_dir / "cav-agents" / self.id
         state = (Path(plan.download.state_dir) if plan.download.state_dir else self.node.ctx.run_dir / "cav-state")
         dl = Downloader(transports, TufRoot.load(plan.trust_root, plan.trust), out_dir=out,
-                        route=(self.spec.intersection, self.spec.direction, self.route_approach),
+                        route=(plan.rsus[self.rsu].twin_id, self.spec.direction, self.route_approach),
                         state_dir=state / self.id,
                         # the world's side: an agent trained for the other side of the road is refused
                         traffic_side=twin_traffic_side(self.spec.intersection),

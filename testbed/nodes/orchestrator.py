@@ -94,6 +94,7 @@ from testbed.runs.plan import (
     Plan,
     RsuPlan,
     resolve_link_profile,
+    twin_plan,
 )
 from testbed.runs.scenario import LINK_ROLES, Scenario
 from testbed.runs.tables import TABLES_DIR, finalize
@@ -160,7 +161,8 @@ def make_plan(scn: Scenario, run_dir: Path, pcap: bool = False, live_world: int 
             agents_listen=ep(stream, agents_port), direct_listen=ep(stream, direct_port),
             quic_listen=ep("udp", quic_port, reliable_udp=True) if quic else None,
             backhaul_connect=ep(stream, backhaul), store=str(run_dir / "store" / r.id),
-            agents_source=r.agents, traffic=r.traffic, **replay)
+            agents_source=r.agents, traffic=r.traffic, **replay,
+            twin=twin_plan(r.twin) if r.twin is not None else None)  # a folder of one's own: what it holds
         link(f"{r.id}.backhaul", "backhaul", scn.seed * 7919 + i,
              tcp_pairs=[(f"127.0.0.1:{backhaul}", f"127.0.0.1:{cloud_port}")])
     first_of: set[str] = set()

@@ -94,7 +94,7 @@ def answer_agents(store, query: zenoh.Query, prefix: str) -> tuple[str, int, str
     try:
         if path == "select":
             p = query.parameters
-            name = store.select(int(p.get("intersection") or 0), p.get("direction") or "",
+            name = store.select(p.get("intersection") or "", p.get("direction") or "",
                                 p.get("time_of_day") or None, p.get("weather") or None)
             data = (name or "").encode()
         else:
@@ -260,7 +260,9 @@ class RsuNode:
             plan = json.loads(sample.payload.to_bytes())
             names = []
             for need in plan.get("needs", []):
-                name = need.get("agent") or self.store.select(int(need["intersection"]), str(need["direction"]),
+                # this RSU's own twin by what agents' manifests name it (an imported twin: its name, not its path)
+                at = self.spec.twin_id if need["intersection"] == self.spec.intersection else need["intersection"]
+                name = need.get("agent") or self.store.select(at, str(need["direction"]),
                                                               need.get("time_of_day"), need.get("weather"))
                 if name:
                     names.append(name)

@@ -62,11 +62,45 @@ def truth_from_message(payload: bytes):
                                   **{f: a[f] for f in TRUTH_FIELDS})
 
 
-def cav_route(intersection: int, direction: str, approach: str | None):
-    from testbed.rl.lanes import LaneMap
+def cav_route(intersection: int | str, direction: str, approach: str | None):
+    """A CAV's route at its twin (a number or a twin's profile path): the paper's default right turn at a
+    shipped twin when no approach is named, else ``direction`` from ``approach`` (``LaneMap.route``)."""
+    from testbed.rl.lanes import DEFAULT_ROUTES, LaneMap
 
     lanes = LaneMap.for_intersection(intersection)
-    return lanes.default_route() if approach is None and direction == "right" else lanes.route(direction, approach)
+    if approach is None and direction == "right" and lanes.number in DEFAULT_ROUTES:
+        return lanes.default_route()
+    return lanes.route(direction, approach)
+
+
+def open_world(plan, rsu_id: str):
+    """The world of ``rsu_id``'s twin as the plan says: its replayed log (checked against its sha256) or
+    its SUMO twin (for a twin folder of one's own: its profile, checked against the plan's sha256, whose
+    network and demand SUMO drives). What ``main`` steps; a test opens it without a run."""
+    from testbed.errors import UserError
+
+    rsu = plan.rsus[rsu_id]
+    if rsu.twin is not None:
+        import hashlib
+        from pathlib import Path
+
+        path = Path(rsu.twin.profile)
+        sha = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "missing"
+        if sha != rsu.twin.profile_sha256:
+            raise UserError(f"{path}: the twin's profile changed since the run was planned (sha256 {sha[:12]}, "
+                            f"planned {rsu.twin.profile_sha256[:12]}): plan the run again")
+    if rsu.traffic == "replay":
+        from testbed.twin.replay import ReplayWorld
+
+        world = ReplayWorld(rsu.intersection, rsu.traffic_log)
+        if world.sha256 != rsu.traffic_log_sha256:
+            world.close()
+            raise UserError(f"{rsu.traffic_log}: changed since the run was planned (sha256 {world.sha256[:12]}, "
+                            f"planned {str(rsu.traffic_log_sha256)[:12]})")
+        return world
+    from testbed.twin.world import SumoWorld
+
+    return SumoWorld(rsu.intersection, rsu.density, seed=rsu.seed, live_port=live_port_of(plan, rsu_id))
 
 
 class ScriptedCav:
@@ -261,29 +295,22 @@ def live_port_of(plan, rsu_id: str) -> int | None:
 
 
 def main(ctx: NodeContext) -> int:
-    from testbed.twin.world import SumoWorld
-
     plan = ctx.plan
     rsu_id = ctx.id.removeprefix("world-")
     rsu = plan.rsus[rsu_id]
     duration = plan.duration_s
+    where = (f"twin {rsu.twin.name} ({rsu.twin.folder})" if rsu.twin is not None
+             else f"intersection {rsu.intersection}")
+    world = open_world(plan, rsu_id)
     if rsu.traffic == "replay":
-        from testbed.errors import UserError
-        from testbed.twin.replay import ReplayWorld
-
-        world = ReplayWorld(rsu.intersection, rsu.traffic_log)
-        if world.sha256 != rsu.traffic_log_sha256:
-            raise UserError(f"{rsu.traffic_log}: changed since the run was planned (sha256 {world.sha256[:12]}, "
-                            f"planned {str(rsu.traffic_log_sha256)[:12]})")
-        ctx.log.info("replayed traffic at intersection %d: %s (sha256 %s, %d frames), density %s, seed %d",
-                     rsu.intersection, rsu.traffic_log, world.sha256[:12], world.n_frames, rsu.density, rsu.seed)
+        ctx.log.info("replayed traffic at %s: %s (sha256 %s, %d frames), density %s, seed %d",
+                     where, rsu.traffic_log, world.sha256[:12], world.n_frames, rsu.density, rsu.seed)
         if plan.live_world_port is not None:
             ctx.log.warning("live world: a replayed log has no SUMO to attach a TraCI client to")
     else:
-        ctx.log.info("SUMO twin of intersection %d, density %s, seed %d", rsu.intersection, rsu.density, rsu.seed)
-        live = live_port_of(plan, rsu_id)
-        world = SumoWorld(rsu.intersection, rsu.density, seed=rsu.seed, live_port=live)
-        if live is not None:
+        ctx.log.info("SUMO twin of %s, density %s, seed %d, network %s, demand %s", where, rsu.density, rsu.seed,
+                     world.net_path, world.demand.path)
+        if world.live_port is not None:
             ctx.log.info("live world: a TraCI client of your own may attach at %s:%d", *world.live_address)
     ticks = Table(ctx.run_dir, "world_ticks", ctx.id)
     session = None

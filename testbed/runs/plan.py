@@ -40,7 +40,8 @@ from testbed.net.profile import LinkProfile, parse_profile, resolve_profile_path
 from testbed.net.realtime import RealtimeConfig
 
 __all__ = [
-    "PLAN_VERSION", "PLAN_FILE", "PlanError", "TraceFile", "ResolvedProfile", "resolve_link_profile",
+    "PLAN_VERSION", "PLAN_FILE", "PlanError", "TraceFile", "ResolvedProfile", "resolve_link_profile", "TwinPlan",
+    "twin_plan",
     "TunPlan", "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "BusPlan", "Plan",
     "read_plan", "load_plan",
 ]
@@ -290,10 +291,67 @@ class FaultPlan:
 
 
 @dataclass(frozen=True)
+class TwinPlan:
+    """An RSU's own twin folder (a scenario RSU's ``twin: DIR``; ``ldt twin import``), as the run planned it:
+    the network the world drives, the profile its traffic, perception and RSU pose come from, and what an
+    agent must name to be this twin's. A shipped intersection has none (its number says it all)."""
+
+    folder: str
+    """The twin folder (absolute)."""
+    profile: str
+    """Its profile, ``DIR/twin.yaml`` (absolute): the reference every node passes on (``RsuPlan.intersection``)."""
+    profile_sha256: str
+    """sha256 of the profile's bytes at planning time: the world refuses a profile changed since."""
+    name: str
+    """The profile's ``name``: what an agent trained at this twin names as its manifest's ``intersection``."""
+    network: str
+    """The built SUMO network (``.net.xml``, for ``traffic_side``) the world drives."""
+    traffic_side: str
+    rsu_xy: tuple[float, float]
+    """The RSU's position in the network (m): the origin of the RSU frame of its truth, CP and CAV poses."""
+    rsu_height_m: float | None
+    """The sensor's height (``perception.occlusion.sensor_height_m``); None: no height test."""
+    sensor_range_m: float
+    area_radius_m: float
+    calibration: str | None
+    """``traffic.calibration``: whose calibrated drivers the twin borrows; None: its own."""
+    demand: str | None
+    """The counts file its demand comes from (``traffic.demand``); None: the profile's densities."""
+    routes: tuple[str, ...]
+    """Its routes, ``APPROACH-MOVEMENT`` (``discovered.yaml``): what a CAV there may drive."""
+
+
+def twin_plan(folder: str | Path) -> TwinPlan:
+    """The ``TwinPlan`` of the twin folder ``folder``: its profile loaded and validated, its network built
+    (cached: the world node finds it built), its routes read from ``discovered.yaml``."""
+    from testbed.twin.folder import DISCOVERED, TWIN_PROFILE, check_twin_folder
+    from testbed.twin.traffic import load_twin_profile
+    from testbed.twin.world import profile_network
+
+    root = check_twin_folder(folder).resolve()
+    profile_path = root / TWIN_PROFILE
+    profile = load_twin_profile(root)
+    discovered = read_yaml(root / DISCOVERED) if (root / DISCOVERED).is_file() else {}
+    routes = tuple(str(m["key"]) for m in (discovered or {}).get("movements") or () if isinstance(m, Mapping))
+    counts = profile.traffic.counts
+    height = getattr(getattr(profile.perception, "occlusion", None), "sensor_height_m", None)
+    return TwinPlan(
+        folder=str(root), profile=str(profile_path),
+        profile_sha256=hashlib.sha256(profile_path.read_bytes()).hexdigest(), name=profile.name,
+        network=str(profile_network(profile)), traffic_side=str(profile.traffic_side),
+        rsu_xy=(float(profile.rsu.x_m), float(profile.rsu.y_m)),
+        rsu_height_m=None if height is None else float(height), sensor_range_m=float(profile.rsu.sensor_range_m),
+        area_radius_m=float(profile.rsu.area_radius_m), calibration=profile.traffic.calibration,
+        demand=None if counts is None else str(counts.path), routes=routes)
+
+
+@dataclass(frozen=True)
 class RsuPlan:
     id: str
     numeric_id: int
-    intersection: int
+    intersection: int | str
+    """The twin this RSU watches, as every node passes it on: a shipped intersection's number, or an
+    imported twin's profile path (``twin.profile``)."""
     density: str
     seed: int
     world_listen: str
@@ -310,13 +368,23 @@ class RsuPlan:
     #: replay: the object log and its sha256 (checked by the world node before it replays it)
     traffic_log: str | None = None
     traffic_log_sha256: str | None = None
+    twin: TwinPlan | None = field(default=None, metadata={"absent_ok": True})
+    """The RSU's own twin folder (``TwinPlan``); None: a shipped intersection. A plan.json written before
+    this field reads as None."""
+
+    @property
+    def twin_id(self) -> int | str:
+        """What an agent's manifest names this twin as (``intersection``): the number of a shipped one, the
+        profile's name of an imported one (``bundles.store.choose_target`` compares them)."""
+        return self.twin.name if self.twin is not None else self.intersection
 
 
 @dataclass(frozen=True)
 class CavPlan:
     id: str
     rsu: str
-    intersection: int
+    intersection: int | str
+    """Its RSU's ``intersection`` (a number, or an imported twin's profile path)."""
     direction: str
     approach: str | None
     depart_s: float
@@ -476,6 +544,12 @@ def _check(plan: Plan, source: str) -> None:
     for key, rsu in plan.rsus.items():
         if rsu.id != key:
             raise PlanError(source, f"rsus.{key}.id", f"{rsu.id!r} is not its key {key!r}")
+        if rsu.twin is not None and rsu.intersection != rsu.twin.profile:
+            raise PlanError(source, f"rsus.{key}.intersection", f"{rsu.intersection!r} is not its twin's profile "
+                                                                f"{rsu.twin.profile!r}")
+        if rsu.twin is None and not isinstance(rsu.intersection, int):
+            raise PlanError(source, f"rsus.{key}.intersection", f"{rsu.intersection!r}: a twin by path needs its "
+                                                                "twin (TwinPlan)")
     names = [lk.name for lk in plan.links]
     for i, lk in enumerate(plan.links):
         if lk.name in names[:i]:
@@ -487,6 +561,9 @@ def _check(plan: Plan, source: str) -> None:
             raise PlanError(source, f"cavs.{key}.id", f"{cav.id!r} is not its key {key!r}")
         if cav.rsu not in plan.rsus:
             raise PlanError(source, f"cavs.{key}.rsu", f"{cav.rsu!r} is not a planned RSU")
+        if cav.intersection != plan.rsus[cav.rsu].intersection:
+            raise PlanError(source, f"cavs.{key}.intersection", f"{cav.intersection!r} is not its RSU's "
+                                                                f"{plan.rsus[cav.rsu].intersection!r}")
         for role in CAV_LINK_ROLES:
             if f"{key}.{role}" not in names:
                 raise PlanError(source, "links", f"CAV {key!r} has no {role} link ({key}.{role})")
@@ -535,10 +612,16 @@ def _decode(tp: Any, value: Any, source: str, path: str) -> Any:
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
-        if len(inner) != 1:  # only X | None is used
-            fail(f"cannot read a value of {tp}")
         if value is None:
-            fail(f"expected {inner[0].__name__ if isinstance(inner[0], type) else inner[0]}, got null")
+            fail(f"expected {' or '.join(a.__name__ if isinstance(a, type) else str(a) for a in inner)}, got null")
+        if len(inner) > 1:  # int | str: the first type the value is one of (a bool is neither)
+            for option in inner:
+                try:
+                    return _decode(option, value, source, path)
+                except PlanError:
+                    continue
+            fail(f"expected {' or '.join(a.__name__ if isinstance(a, type) else str(a) for a in inner)}, got "
+                 f"{_kind(value)} {value!r}")
         return _decode(inner[0], value, source, path)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):

@@ -9,6 +9,11 @@ One RSU watches one intersection and has one world process (SUMO) of its own:
 the twins of different intersections are different SUMO networks. A CAV
 passes one RSU, on a route through its intersection; ``count`` replicates a
 CAV entry (``cav-1`` .. ``cav-N``) departing ``spacing_s`` apart.
+
+An RSU's twin is a shipped intersection (``intersection: 1``) or a twin folder of
+one's own (``twin: DIR``, from ``ldt twin import``; relative to the scenario file).
+A CAV's route is ``direction`` and ``approach``, or ``route: APPROACH-MOVEMENT``;
+both are checked against the twin's routes (its folder's ``discovered.yaml``).
 """
 
 from __future__ import annotations
@@ -85,7 +90,8 @@ class LinkChoice:
 @dataclass(frozen=True)
 class RsuSpec:
     id: str
-    intersection: int
+    intersection: int | str
+    """A shipped intersection's number, or the profile (``DIR/twin.yaml``, absolute) of ``twin``."""
     density: str = "middle"
     agents: str = "agents"
     """Folder of agent bundles this RSU serves (relative paths: to the repository)."""
@@ -98,6 +104,13 @@ class RsuSpec:
     traffic_log: str | None = None
     """replay: the object log (Parquet or CSV, this intersection's); None: the cached 30-minute mixed
     recording of the world seed (recorded when the run is planned, the first time)."""
+    twin: str | None = None
+    """``twin: DIR``: the twin folder of one's own this RSU watches (absolute); None: a shipped intersection."""
+
+    @property
+    def twin_label(self) -> str:
+        """The twin in messages: ``intersection 1``, or ``twin DIR``."""
+        return f"twin {self.twin}" if self.twin is not None else f"intersection {self.intersection}"
 
 
 @dataclass(frozen=True)
@@ -311,6 +324,78 @@ def _optional_text(r: Reader, key: str) -> str | None:
     return r.text(key, required=True)
 
 
+def _rsu_twin(rr: Reader) -> tuple[int | str, str | None]:
+    """An RSU's twin: ``intersection: N`` (shipped), or ``twin: DIR`` (a twin folder; relative paths are the
+    scenario file's folder's), or both naming the same shipped twin. Returns (intersection, twin folder):
+    a shipped twin folder given as ``twin`` is its number, so it plans as ``intersection: N`` does."""
+    from testbed.twin.folder import TWIN_PROFILE, check_twin_folder, shipped_twin_folder
+    from testbed.twin.traffic import load_twin_profile
+
+    number = rr.integer("intersection", 1, minimum=1, maximum=2) if rr.has("intersection") or not rr.has("twin") \
+        else None
+    if not rr.has("twin"):
+        return number, None
+    raw = rr.text("twin", required=True)
+    folder = Path(raw).expanduser()
+    if not folder.is_absolute():
+        here = Path(rr.source)
+        folder = (here.parent if here.is_file() else Path.cwd()) / folder
+    try:
+        folder = check_twin_folder(folder).resolve()
+        load_twin_profile(folder)  # a broken profile is refused here, naming its own file and key
+    except UserError as exc:
+        rr.fail("twin", f"{raw!r}: {exc}")
+    shipped = next((n for n in (1, 2) if shipped_twin_folder(n).resolve() == folder), None)
+    if number is not None and shipped != number:
+        rr.fail("twin", f"{raw!r} is not intersection {number}'s folder: give intersection or twin, not both")
+    if shipped is not None:
+        return shipped, None
+    return str(folder / TWIN_PROFILE), str(folder)
+
+
+def _twin_routes(rsu: RsuSpec) -> dict[str, tuple[str, str]] | None:
+    """The routes of an RSU's twin, key -> (approach, movement), from its folder's ``discovered.yaml``
+    (the shipped folders have one too); None when the folder has none (nothing to check against)."""
+    from testbed.twin.folder import DISCOVERED, shipped_twin_folder
+
+    folder = Path(rsu.twin) if rsu.twin is not None else shipped_twin_folder(int(rsu.intersection))
+    if not (folder / DISCOVERED).is_file():
+        return None
+    found = read_yaml(folder / DISCOVERED) or {}
+    return {str(m["key"]): (str(m["approach"]), str(m["movement"])) for m in found.get("movements") or ()
+            if isinstance(m, dict) and {"key", "approach", "movement"} <= set(m)}
+
+
+def _cav_route(cr: Reader, rsu: RsuSpec) -> tuple[str, str | None]:
+    """A CAV's (direction, approach): ``route: APPROACH-MOVEMENT``, or ``direction`` and ``approach``, checked
+    against the twin's routes. At a twin of one's own a missing approach is its first approach (by edge
+    id) with that movement, so the plan names the route the CAV drives and the agent it needs."""
+    routes = _twin_routes(rsu)
+    if cr.has("route"):
+        if cr.has("direction") or cr.has("approach"):
+            cr.fail("route", "names the approach and movement: give route, or direction and approach, not both")
+        key = cr.text("route", required=True)
+        approach, _, movement = key.rpartition("-")
+        if routes is not None and key not in routes:
+            cr.fail("route", f"{key!r} is not a route of {rsu.twin_label}; allowed: {', '.join(sorted(routes))}")
+        if movement not in DIRECTIONS or not approach:
+            cr.fail("route", f"{key!r}: expected APPROACH-MOVEMENT, the movement one of {', '.join(DIRECTIONS)}")
+        return movement, approach
+    direction = cr.choice("direction", "right", DIRECTIONS)
+    approach = _optional_text(cr, "approach")
+    if routes is None:
+        return direction, approach
+    mine = sorted(a for a, m in routes.values() if m == direction)
+    if approach is not None and approach not in mine:
+        cr.fail("approach", f"{approach!r}: {rsu.twin_label} has no {direction} route from it; allowed: "
+                            f"{', '.join(mine) or 'none'}")
+    if not mine:
+        cr.fail("direction", f"{rsu.twin_label} has no {direction} route")
+    if approach is None and rsu.twin is not None:
+        approach = mine[0]
+    return direction, approach
+
+
 def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
     r = Reader(source, "", data)
     name = r.text("name", required=True)
@@ -341,16 +426,18 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         r.fail("rsus", "is required: a list of at least one RSU (id, intersection)")
     for i, item in enumerate(r.raw("rsus")):
         rr = Reader(source, f"rsus[{i}]", item)
+        intersection, twin = _rsu_twin(rr)
         spec = RsuSpec(
             id=_ident(rr, "id"),
-            intersection=rr.integer("intersection", 1, minimum=1, maximum=2),
+            intersection=intersection,
+            twin=twin,
             density=rr.choice("density", "middle", DENSITIES),
             agents=rr.text("agents", "agents"),
             world_seed=rr.integer("world_seed", None, minimum=0, maximum=2**31 - 1),
             traffic=rr.choice("traffic", "reactive", TRAFFIC_MODES),
             traffic_log=rr.text("traffic_log", "") or None,
         )
-        rr.finish(("id", "intersection", "density", "agents", "world_seed", "traffic", "traffic_log"))
+        rr.finish(("id", "intersection", "twin", "density", "agents", "world_seed", "traffic", "traffic_log"))
         if spec.traffic_log is not None:
             if spec.traffic != "replay":
                 rr.fail("traffic_log", "is a replayed log: only with traffic: replay")
@@ -359,7 +446,8 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         if any(s.id == spec.id for s in rsus):
             rr.fail("id", f"{spec.id!r} is used twice")
         if any(s.intersection == spec.intersection for s in rsus):
-            rr.fail("intersection", f"intersection {spec.intersection} has an RSU already (one RSU per twin)")
+            rr.fail("twin" if spec.twin is not None else "intersection",
+                    f"{spec.twin_label} has an RSU already (one RSU per twin)")
         rsus.append(spec)
 
     cavs: list[CavSpec] = []
@@ -373,10 +461,11 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             cr.fail("rsu", f"{rsu!r} is not one of the RSUs: {', '.join(s.id for s in rsus)}")
         count = cr.integer("count", 1, minimum=1, maximum=100)
         spacing = cr.number("spacing_s", 0.0, minimum=0.0, maximum=600.0)
+        direction, approach = _cav_route(cr, next(s for s in rsus if s.id == rsu))
         common = dict(
             rsu=rsu,
-            direction=cr.choice("direction", "right", DIRECTIONS),
-            approach=_optional_text(cr, "approach"),
+            direction=direction,
+            approach=approach,
             start_before_m=cr.number("start_before_m", 50.0, minimum=0.0, maximum=500.0),
             speed_kmh=cr.number("speed_kmh", 20.0, minimum=1.0, maximum=130.0),
             time_of_day=_optional_text(cr, "time_of_day"),
@@ -397,7 +486,7 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         if common["drive"] == "closed" and (count > 1 or any(c.drive == "closed" and c.rsu == rsu for c in cavs)):
             cr.fail("drive", "one closed-loop CAV per twin (SUMO's ego): the others must be scripted")
         depart = cr.number("depart_s", 1.0, minimum=0.0, maximum=3600.0)
-        cr.finish(("id", "rsu", "count", "spacing_s", "direction", "approach", "start_before_m", "speed_kmh",
+        cr.finish(("id", "rsu", "count", "spacing_s", "direction", "approach", "route", "start_before_m", "speed_kmh",
                    "time_of_day", "weather", "depart_s", "drive", "agent", "episode", "stopped_car_m",
                    "start_before_range_m"))
         for k in range(count):
