@@ -243,7 +243,8 @@ def convert_frame(df: pd.DataFrame, spec: ConvertSpec, source: str | Path = "<Da
     tx, ty = spec.translate
     if spec.centre is not None:
         if intersection is None:
-            raise UserError("--centre needs a twin (--intersection): the point is put on its junction centre")
+            raise UserError("--centre needs a twin (--intersection N or --twin DIR): the point is put on its "
+                            "junction centre")
         (jx, jy), _ = _twin_frame_centre(intersection)
         cx, cy = spec.centre
         tx, ty = jx - (math.cos(a) * cx - math.sin(a) * cy), jy - (math.sin(a) * cx + math.cos(a) * cy)
