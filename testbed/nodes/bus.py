@@ -475,8 +475,14 @@ def peer(listen: Iterable[str], connect: Iterable[str] = (), lowlatency: bool = 
     return zenoh.open(_config("peer", listen, connect, lowlatency))
 
 
-def router(listen: Iterable[str]) -> zenoh.Session:
-    return zenoh.open(_config("router", listen))
+def router(listen: Iterable[str], connect: Iterable[str] = ()) -> zenoh.Session:
+    """A router that listens where told; ``connect``: endpoints it keeps trying (other routers, a peer not
+    up yet: every 0.1-0.5 s, so that a namespace host's router meets its world as soon as it listens)."""
+    c = _config("router", listen, connect)
+    if connect:
+        c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500,
+                                                    "period_increase_factor": 1.5}))
+    return zenoh.open(c)
 
 
 def client_via(endpoint_: str, timeout_ms: int = 2000, lowlatency: bool = False,

@@ -22,6 +22,9 @@ namespace of its own, made by the orchestrator (``testbed.net.shell.namespaces``
   CAV's direct mirror (``cp.direct_mirror``, the unemulated reference path, by design around the
   link), and the bus tap's subscriptions (``ldt run --mcap``: the tap has a namespace on the
   harness and no link). Each node has one harness address;
+* with the scenario's ``hosts`` the nodes are on a few namespace hosts instead of one harness
+  bridge: each host's LAN, its zenoh router, the routers on a backbone, the world bus through them
+  (``testbed.nodes.hosts``); the links stay where they are, at each CAV's side;
 * servers listen on ``0.0.0.0`` (a reply leaves by the route to its client: the link it came in on);
   on a closed bus every certificate also names the run's addresses (``bus.stage_bus``).
 
@@ -39,6 +42,7 @@ import ipaddress
 import json
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from testbed.errors import UserError
@@ -109,17 +113,26 @@ def _device(owner: str | None, role: str, fallback: str) -> str:
     return next((n for n in names if len(n) <= 15), fallback)
 
 
-def isolate_plan(plan: Plan, tap: bool = False) -> Plan:
+def isolate_plan(plan: Plan, tap: bool = False, hosts: Mapping[str, tuple[str, ...]] | None = None) -> Plan:
     """The plan for ``--isolation netns`` (pure: nothing is made here): each link's TUN devices and
     addresses (``LinkPlan.tun``), each node's harness address (``Plan.namespaces``), and every
     endpoint moved off loopback: a client connects to its link's far end at the server's own port
     (what the relay targeted), a server listens on 0.0.0.0, the world bus and the direct mirror
     are on the harness. ``tap``: the run has a bus tap (``ldt run --mcap``), which gets a namespace
-    on the harness and no link (``tap_node.rsu_endpoint``)."""
+    on the harness and no link (``tap_node.rsu_endpoint``). ``hosts`` (the scenario's): the nodes on
+    namespace hosts (``Plan.hosts``), each node's world session to its own host's router
+    (``testbed.nodes.hosts``)."""
     ids = node_ids(plan, tap)
-    if len(ids) + 1 >= HARNESS_SPACE.num_addresses - 2:
-        raise UserError(f"--isolation netns: {len(ids)} nodes do not fit {HARNESS_SPACE}")
-    harness = {node: str(HARNESS_SPACE.network_address + 1 + k) for k, node in enumerate(ids)}
+    host_plans: dict = {}
+    if hosts:
+        from testbed.nodes.hosts import plan_hosts
+
+        host_plans, harness = plan_hosts(hosts, ids, plan.cav_processes, list(plan.rsus),
+                                         {rid: _endpoint(r.world_listen, "0.0.0.0") for rid, r in plan.rsus.items()})
+    else:
+        if len(ids) + 1 >= HARNESS_SPACE.num_addresses - 2:
+            raise UserError(f"--isolation netns: {len(ids)} nodes do not fit {HARNESS_SPACE}")
+        harness = {node: str(HARNESS_SPACE.network_address + 1 + k) for k, node in enumerate(ids)}
     process_of = {cav: pid for pid, cavs in plan.cav_processes.items() for cav in cavs}
     blocks = LINK_SPACE.subnets(new_prefix=30)
     links: list[LinkPlan] = []
@@ -150,7 +163,12 @@ def isolate_plan(plan: Plan, tap: bool = False) -> Plan:
 
     rsus = {}
     for rid, r in plan.rsus.items():
-        world = _endpoint(r.world_connect, harness[f"world-{rid}"])
+        if host_plans:  # every node's world session goes to its own host's router, at the world's port
+            from testbed.nodes.hosts import ROUTER_ADDR
+
+            world = _endpoint(r.world_connect, ROUTER_ADDR)
+        else:
+            world = _endpoint(r.world_connect, harness[f"world-{rid}"])
         rsus[rid] = dataclasses.replace(
             r, world_listen=_endpoint(r.world_listen, "0.0.0.0"), world_connect=world,
             cp_listen=_endpoint(r.cp_listen, "0.0.0.0"), agents_listen=_endpoint(r.agents_listen, "0.0.0.0"),
@@ -168,7 +186,7 @@ def isolate_plan(plan: Plan, tap: bool = False) -> Plan:
             direct_connect=direct)
     return dataclasses.replace(plan, rsus=rsus, cavs=cavs, links=tuple(links),
                                cloud_listen=_endpoint(plan.cloud_listen, "0.0.0.0"), isolation="netns",
-                               namespaces=harness)
+                               namespaces=harness, hosts=host_plans)
 
 
 def run_addresses(plan: Plan) -> list[str]:
@@ -200,8 +218,13 @@ class NetnsRun:
         try:
             for node in plan.namespaces:
                 run.ns.add(node)
-            run.ns.bridge(HUB, {n: a for n, a in plan.namespaces.items()}, HARNESS_SPACE.prefixlen,
-                          HARNESS_DEVICE)
+            if plan.hosts:  # a LAN per namespace host, its router's namespace, the backbone between them
+                from testbed.nodes.hosts import make_network
+
+                make_network(run.ns, plan.hosts, plan.namespaces, HARNESS_DEVICE)
+            else:
+                run.ns.bridge(HUB, {n: a for n, a in plan.namespaces.items()}, HARNESS_SPACE.prefixlen,
+                              HARNESS_DEVICE)
             for lk in plan.links:
                 t = lk.tun
                 profile = plan.link_profile(lk.name)
@@ -229,9 +252,10 @@ class NetnsRun:
         self.ns.handed_over([fd for p in self.pairs.values() for fd in (p.inside_fd, p.outside_fd)])
 
     def snapshot(self) -> dict:
-        """Each namespace's devices with their counters and its routes (run.json's ``isolation``)."""
+        """Each namespace's devices with their counters and its routes (run.json's ``isolation``); with
+        namespace hosts, each host's namespace too (its backbone wire's counters)."""
         out = {}
-        for node in self.plan.namespaces:
+        for node in [*self.plan.namespaces, *(hp.namespace for hp in self.plan.hosts.values())]:
             try:
                 out[node] = {"devices": self.ns.devices(node), "routes": self.ns.routes(node)}
             except OSError as exc:

@@ -548,6 +548,12 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
 
     run_dir = Path(run_dir or default_run_dir(scn)).resolve()
     _check_out(run_dir)
+    if scn.hosts and scn.isolation != "netns":
+        raise UserError("the scenario's hosts are network namespaces: they need --isolation netns, not "
+                        f"{scn.isolation}")
+    if scn.hosts and tap:
+        raise UserError("--mcap/--view with namespace hosts: the bus tap is not placed on a host yet; "
+                        "record a run on one host")
     if scn.isolation == "netns":  # before anything is made: one line where root or /dev/net/tun is missing
         why = isolation.missing_privileges()
         if why:
@@ -561,7 +567,11 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     plan = make_plan(scn, run_dir, pcap=pcap, live_world=live_world)
     ports = plan_ports(plan)
     if scn.isolation == "netns":
-        plan = isolation.isolate_plan(plan, tap=bool(tap))
+        try:
+            plan = isolation.isolate_plan(plan, tap=bool(tap), hosts=scn.hosts)
+        except BaseException:
+            bus.release_ports(ports)
+            raise
     try:
         check_inputs(scn, plan)
     except BaseException:
@@ -580,6 +590,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     display = _Display(progress, echo, scn.duration_s)
     secrets: pki.RunSecrets | None = None
     netns_run: isolation.NetnsRun | None = None
+    routers = None  # the namespace hosts' zenoh routers (testbed.nodes.hosts)
     try:
         try:
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -618,6 +629,12 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             netns_run = isolation.NetnsRun.make(plan)
             meta["isolation"] = netns_run.meta()
             _write_json_file(run_dir / "run.json", meta)
+            if plan.hosts:  # each host's router, up and on the backbone, its clock probed, before any node
+                from testbed.nodes.hosts import Routers
+
+                routers = Routers.start(plan, plan_path, netns_run.ns, run_dir / "logs")
+                meta["hosts"] = routers.meta(plan)
+                _write_json_file(run_dir / "run.json", meta)
 
         def start(role: str, node_id: str, extra: list[str] = ()) -> Child:
             child = _start_child(role, node_id, plan_path, run_dir, events, list(extra), netns=netns_run)
@@ -736,6 +753,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             for action in faults.undo(time.monotonic() - t_go):
                 fire(action, time.monotonic() - t_go)
         _stop_children(children)
+        if routers is not None:  # the nodes are gone: their hosts' routers go
+            routers.stop()
         if netns_run is not None:  # every node is gone: the namespaces go with these descriptors
             netns_run.close()
         if secrets is not None:  # every node is gone: no private key is needed any more

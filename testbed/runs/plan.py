@@ -42,7 +42,7 @@ from testbed.net.realtime import RealtimeConfig
 __all__ = [
     "PLAN_VERSION", "PLAN_FILE", "PlanError", "TraceFile", "ResolvedProfile", "resolve_link_profile", "TwinPlan",
     "twin_plan",
-    "TunPlan", "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "BusPlan", "Plan",
+    "TunPlan", "HostPlan", "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "BusPlan", "Plan",
     "read_plan", "load_plan",
 ]
 
@@ -168,6 +168,27 @@ class TunPlan:
     inside_addr: str
     outside_addr: str
     """Where the inside node's clients connect: the server's address on this link."""
+
+
+@dataclass(frozen=True)
+class HostPlan:
+    """One namespace "host" of a run spread over hosts (the scenario's ``hosts``; ``testbed.nodes.hosts``)."""
+
+    nodes: tuple[str, ...]
+    """The node processes (namespaces) on this host, wired to its LAN."""
+    namespace: str
+    """The host's own namespace: its LAN's bridge, its zenoh router, its backbone wire."""
+    lan: str
+    """The host's harness /24 (its nodes' addresses)."""
+    router_addr: str
+    """The router's address on the LAN (its nodes' gateway to the other hosts)."""
+    backbone_addr: str
+    listen: tuple[str, ...]
+    """The router's listen endpoints: the backbone, and each world's port (where this host's nodes reach the world bus)."""
+    connect: tuple[str, ...]
+    """The routers of the hosts before this one, over the backbone."""
+    worlds: tuple[str, ...]
+    """The worlds on this host, at their LAN address: the router connects to each world's peer."""
 
 
 @dataclass(frozen=True)
@@ -473,6 +494,9 @@ class Plan:
     namespaces: Mapping[str, str] = field(default_factory=dict, metadata={"absent_ok": True})
     """``netns``: node id -> its address on the harness network (the world bus, the direct mirror); {}
     with the relays."""
+    hosts: Mapping[str, HostPlan] = field(default_factory=dict, metadata={"absent_ok": True})
+    """``netns`` over namespace hosts (the scenario's ``hosts``): host -> its plan, the first host first;
+    {} for one machine as before (every node on the one harness bridge, no router)."""
     plan_version: int = PLAN_VERSION
     source: str = field(default=PLAN_FILE, compare=False, repr=False, metadata={"json": False})
     """The file this plan was read from (error messages name it); not part of the JSON."""

@@ -295,6 +295,10 @@ class Scenario:
     """How the nodes are kept apart: relays (socket relays on one loopback, no root) or netns (a
     network namespace per node, each radio a TUN interface behind its link; root:
     testbed.nodes.isolation). ``ldt run --isolation`` overrides it."""
+    hosts: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """``hosts``: host name -> the nodes on it (``world-<rsu>``, ``links``, ``cloud``, RSU ids, CAV ids; a
+    node not named is on the first host): each host a network namespace with a zenoh router, the routers
+    on a backbone (testbed.nodes.hosts). {}: one host, as before. Needs isolation netns."""
     limits: LimitsSpec = field(default_factory=LimitsSpec)
     raw: dict = field(default_factory=dict, repr=False)
 
@@ -618,13 +622,50 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             limits = _limits(sr.sub("limits"), limits, cp)
         sr.finish(("operator_key", "trust_key", "bus", "limits", "cp", "agents"))
 
+    hosts = _hosts(r, rsus, cavs) if r.has("hosts") else {}
+    if hosts and isolation != "netns":
+        if r.has("isolation"):
+            r.fail("hosts", "each host is a network namespace: needs isolation: netns")
+        isolation = "netns"
+    if hosts and bus_mode == "closed":
+        r.fail("hosts", "the hosts' zenoh routers have no identity on a closed bus yet: set security.bus: open")
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "isolation", "links",
-              "rsus", "cavs",
+              "rsus", "cavs", "hosts",
               "cp", "download", "drive", "faults", "security"))
     return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
                     warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl, drive=drive,
                     faults=tuple(faults), operator_key=key, trust_key=trust, cavs_per_process=per_process,
-                    limits=limits, bus=bus_mode, isolation=isolation, raw=data if isinstance(data, dict) else {})
+                    limits=limits, bus=bus_mode, isolation=isolation, hosts=hosts, raw=data if isinstance(data, dict) else {})
+
+
+def _hosts(r: Reader, rsus: list, cavs: list) -> dict[str, tuple[str, ...]]:
+    """``hosts``: {name: [node, ...]}: names of lowercase letters and digits (at most 8), every node a
+    node of this scenario, none named twice."""
+    raw = r.raw("hosts")
+    if not isinstance(raw, dict) or not raw:
+        r.fail("hosts", "a mapping of host name -> list of nodes, e.g. {a: [world-rsu-1, rsu-1], b: [cav-1]}")
+    known = {"links", "cloud", *(x.id for x in rsus), *(f"world-{x.id}" for x in rsus), *(c.id for c in cavs)}
+    out: dict[str, tuple[str, ...]] = {}
+    seen: dict[str, str] = {}
+    hr = r.sub("hosts")
+    for name, nodes in raw.items():
+        if not isinstance(name, str) or not 0 < len(name) <= 8 or \
+                not all(ch in "abcdefghijklmnopqrstuvwxyz0123456789" for ch in name):
+            hr.fail(str(name), "a host name is lowercase letters and digits, at most 8")
+        if nodes is None:
+            nodes = []
+        if not isinstance(nodes, list) or not all(isinstance(n, str) for n in nodes):
+            hr.fail(name, "a list of node names")
+        for n in nodes:
+            if n not in known:
+                hr.fail(name, f"{n!r} is not a node of this scenario (one of {', '.join(sorted(known))})")
+            if n in seen:
+                hr.fail(name, f"{n!r} is on host {seen[n]!r} already")
+            seen[n] = name
+        out[name] = tuple(nodes)
+    if len(out) > 16:
+        r.fail("hosts", f"{len(out)} hosts; at most 16")
+    return out
 
 
 def _raw_points(pr: Reader, default: int) -> int:

@@ -166,14 +166,30 @@ class NamespaceSet:
                 nl.close()
         return out
 
-    def add_route(self, name: str, destination: str, device: str) -> None:
-        """In namespace ``name``, route ``destination`` (a prefix) out of ``device``."""
+    def add_route(self, name: str, destination: str, device: str, gateway: str | None = None) -> None:
+        """In namespace ``name``, route ``destination`` (a prefix) out of ``device`` (through ``gateway``,
+        an address on that device's network, when given)."""
         with self.inside(name):
             nl = netns.NetlinkConfig()
             try:
-                nl.ipr.route("add", dst=destination, oif=nl.index(device))
+                extra = {"gateway": gateway} if gateway else {}
+                nl.ipr.route("add", dst=destination, oif=nl.index(device), **extra)
             finally:
                 nl.close()
+
+    def address(self, name: str, device: str, address: str, prefixlen: int) -> None:
+        """In namespace ``name``, one more address on ``device`` (a bridge's own address: the hub as a host)."""
+        with self.inside(name):
+            nl = netns.NetlinkConfig()
+            try:
+                nl.ipr.addr("add", index=nl.index(device), address=address, prefixlen=prefixlen)
+            finally:
+                nl.close()
+
+    def forwarding(self, name: str) -> None:
+        """Namespace ``name`` forwards IPv4 between its devices (a router; nothing else does)."""
+        with self.inside(name):
+            netns.sysctl("net/ipv4/ip_forward", "1")
 
     def tun_pair(self, name: str, inside_ns: str, outside_ns: str, inside_dev: str, outside_dev: str,
                  block: ipaddress.IPv4Network, mtu: tuple[int, int] = (1500, 1500), offload: bool = True) -> TunPair:

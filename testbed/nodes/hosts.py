@@ -1,0 +1,324 @@
+"""A run's nodes across hosts: each host a network namespace with its own zenoh router, the routers joined by a backbone.
+
+The scenario's ``hosts`` (host name -> the nodes on it; a node not named is on the first host) places
+the nodes of an ``--isolation netns`` run (``testbed.nodes.isolation``) on a few namespace "hosts" of
+this machine, so that the path a run over several real machines takes is the one that runs:
+
+* each host is a namespace ``host-<name>``: a bridge (``br0``) that is the host's LAN, to which each of
+  its nodes' namespaces is wired (veth, ``h0``) with an address of the host's /24 (``lan``), and a
+  zenoh **router** (a process of this module, ``python -m testbed.nodes.hosts``) listening there;
+* the hosts' namespaces are wired to one bridge in the namespace ``backbone`` (``bb0``, an address of
+  ``BACKBONE_SPACE`` each), as a site LAN would join the machines; each router connects to the routers
+  of the hosts before it, so they form one zenoh routing domain over the backbone;
+* the world bus crosses the routers: a node connects to its host's router at ``ROUTER_ADDR`` (the same
+  address on every host, as ``tcp/localhost:7447`` is a machine's own zenoh router), at the port its
+  world listens on; the router of the world's host connects to the world's peer. A world's truth
+  published on host a reaches an RSU on host b through router a, the backbone and router b;
+* the V2I flows do not: each CAV radio is still the TUN pair of ``isolation`` between the CAV's
+  namespace and its RSU's (or the cloud's), through the link model. The link sits at the CAV's side,
+  as a real radio does; nothing of CP or a download goes over the backbone or a router, which the
+  run's counters show (``tests/nodes/test_isolation.py``);
+* the direct mirror (the unemulated reference path) is routed over IP: a host namespace forwards
+  between its LAN and the backbone, and a node routes ``HARNESS_SPACE`` to its host's router address.
+
+Clocks: every namespace of one machine shares CLOCK_REALTIME and CLOCK_MONOTONIC, so the run's
+per-message timestamps compare as they are; run.json says so (``hosts.clock.shared``). A run over real
+machines could not assume that, so each router of a host but the first measures its clock's offset to
+the first host's router the way NTP does, over the backbone: ``PROBES`` queries of the first router's
+clock, each stamped when sent (t0) and when its answer came (t3); the answer carries the far clock
+(t1). The sample with the least round trip gives offset = t1 - (t0 + t3) / 2, uncertain by half that
+round trip (the far clock was read somewhere within it). Here the offset is a measure of the method
+(it must come out within its uncertainty of 0); docs/nodes.md says how latency is corrected with it.
+
+Nothing outlives the run: the routers start in their host's namespace with a parent-death signal, read
+their stdin and stop at its end; the namespaces are held only by the orchestrator's descriptors and
+the processes in them (``testbed.net.shell.namespaces``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from testbed.errors import UserError
+from testbed.runs.plan import HostPlan, Plan
+
+__all__ = ["BACKBONE_SPACE", "ROUTER_ADDR", "PROBES", "plan_hosts", "host_namespace", "make_network",
+           "Routers", "clock_offset", "router_main"]
+
+#: the harness space every host's LAN is a /24 of (``isolation.HARNESS_SPACE``)
+HARNESS_SPACE = ipaddress.IPv4Network("10.201.0.0/16")
+#: the backbone between the hosts' namespaces
+BACKBONE_SPACE = ipaddress.IPv4Network("10.203.0.0/24")
+BACKBONE_NS = "backbone"
+BACKBONE_DEVICE = "bb0"
+#: where every node reaches its own host's router (on each host's router namespace, as a /32)
+ROUTER_ADDR = "10.201.255.254"
+#: the port the routers meet on over the backbone (inside the namespaces: no host port is taken)
+BACKBONE_PORT = 7447
+#: clock probes per router, and how long one waits for its answer
+PROBES = 32
+PROBE_TIMEOUT_S = 0.5
+#: how long a router waits for the first router's first answer (the backbone session coming up)
+CONNECT_TIMEOUT_S = 15.0
+MAX_HOSTS = 16
+
+
+def host_namespace(host: str) -> str:
+    return f"host-{host}"
+
+
+def lan(k: int) -> ipaddress.IPv4Network:
+    """Host number ``k`` (0-based)'s LAN: 10.201.(k+1).0/24."""
+    return ipaddress.IPv4Network(f"{HARNESS_SPACE.network_address + 256 * (k + 1)}/24")
+
+
+def clock_key(host: str) -> str:
+    return f"ldt/hosts/{host}/clock"
+
+
+def plan_hosts(hosts: Mapping[str, tuple[str, ...]], node_ids: list[str], cav_processes: Mapping[str, tuple[str, ...]],
+               rsu_ids: list[str], world_listen: Mapping[str, str]) -> tuple[dict[str, HostPlan], dict[str, str]]:
+    """Each host's plan and each node's harness address (pure). ``hosts``: host -> the scenario's names
+    of its nodes (``world-<rsu>``, ``links``, ``cloud``, an RSU id, a CAV id; the rest go to the first
+    host); ``world_listen``: RSU id -> its world's listen endpoint (``proto/0.0.0.0:port``).
+    A CAV process's CAVs must share a host (they share a namespace)."""
+    names = list(hosts)
+    if not names:
+        raise ValueError("no hosts")
+    if len(names) > MAX_HOSTS:
+        raise UserError(f"hosts: {len(names)} hosts; at most {MAX_HOSTS}")
+    process_of = {cav: pid for pid, cavs in cav_processes.items() for cav in cavs}
+    place: dict[str, str] = {}
+    for h in names:
+        for n in hosts[h]:
+            node = process_of.get(n, n)
+            if node not in node_ids:
+                raise UserError(f"hosts.{h}: {n!r} is not a node of this run (one of world-<rsu>, links, cloud, "
+                                f"an RSU id, a CAV id)")
+            if place.get(node, h) != h:
+                raise UserError(f"hosts.{h}: {n!r} shares the process {node} with a CAV on host {place[node]} "
+                                f"(cavs_per_process); put them on one host")
+            place[node] = h
+    for node in node_ids:
+        place.setdefault(node, names[0])
+    out: dict[str, HostPlan] = {}
+    addresses: dict[str, str] = {}
+    world_ports = {rid: world_listen[rid].split("/", 1)[0] + ":" + world_listen[rid].rsplit(":", 1)[1]
+                   for rid in rsu_ids}
+    for k, h in enumerate(names):
+        net = lan(k)
+        mine = [n for n in node_ids if place[n] == h]
+        if len(mine) > net.num_addresses - 3:
+            raise UserError(f"hosts.{h}: {len(mine)} nodes do not fit its LAN {net}")
+        for i, n in enumerate(mine):
+            addresses[n] = str(net.network_address + 1 + i)
+        router = str(net.broadcast_address - 1)
+        backbone = str(BACKBONE_SPACE.network_address + 1 + k)
+        listen = [f"tcp/0.0.0.0:{BACKBONE_PORT}"]
+        listen += [f"{pp.split(':')[0]}/0.0.0.0:{pp.split(':')[1]}" for pp in world_ports.values()]
+        connect = [f"tcp/{BACKBONE_SPACE.network_address + 1 + j}:{BACKBONE_PORT}" for j in range(k)]
+        # the router of a world's host connects to that world's peer, at the world's address on the LAN
+        worlds = [rid for rid in rsu_ids if place[f"world-{rid}"] == h]
+        out[h] = HostPlan(nodes=tuple(mine), namespace=host_namespace(h), lan=str(net), router_addr=router,
+                          backbone_addr=backbone, listen=tuple(listen), connect=tuple(connect),
+                          worlds=tuple(f"{world_ports[rid].split(':')[0]}/{addresses[f'world-{rid}']}:"
+                                       f"{world_ports[rid].split(':')[1]}" for rid in worlds))
+    return out, addresses
+
+
+def make_network(ns, hosts: Mapping[str, HostPlan], harness: Mapping[str, str], device: str) -> None:
+    """In the namespace set ``ns`` (the node namespaces made already): each host's namespace with its
+    LAN bridge to its nodes (their ``device``), the router address, IP forwarding and the routes to the
+    other hosts' LANs over the backbone; the backbone bridge to every host's namespace."""
+    for h, hp in hosts.items():
+        net = ipaddress.IPv4Network(hp.lan)
+        ns.add(hp.namespace)
+        ns.bridge(hp.namespace, {n: harness[n] for n in hp.nodes}, net.prefixlen, device)
+        ns.address(hp.namespace, "br0", hp.router_addr, net.prefixlen)
+        ns.address(hp.namespace, "br0", ROUTER_ADDR, 32)
+        ns.forwarding(hp.namespace)
+        for n in hp.nodes:  # the other hosts' LANs and the router address: through this host's router
+            ns.add_route(n, str(HARNESS_SPACE), device, gateway=hp.router_addr)
+    ns.bridge(BACKBONE_NS, {hp.namespace: hp.backbone_addr for hp in hosts.values()}, BACKBONE_SPACE.prefixlen,
+              BACKBONE_DEVICE)
+    for h, hp in hosts.items():
+        for other, op in hosts.items():
+            if other != h:
+                ns.add_route(hp.namespace, op.lan, BACKBONE_DEVICE, gateway=op.backbone_addr)
+
+
+# ----------------------------------------------------------------------------- the clock
+
+
+def clock_offset(samples: list[tuple[int, int, int]]) -> dict:
+    """NTP's estimate from (t0 sent, t1 far clock, t3 answered) samples, ns: the offset of the far clock
+    from this one by the sample of least round trip, and its uncertainty (half that round trip: the far
+    clock was read somewhere within it)."""
+    if not samples:
+        raise ValueError("no clock samples")
+    t0, t1, t3 = min(samples, key=lambda s: s[2] - s[0])
+    rtts = sorted(s[2] - s[0] for s in samples)
+    return {"offset_ns": t1 - (t0 + t3) // 2, "uncertainty_ns": (t3 - t0 + 1) // 2, "samples": len(samples),
+            "rtt_min_ns": t3 - t0, "rtt_p50_ns": rtts[len(rtts) // 2]}
+
+
+def _probe(session, host: str, probes: int, clock=time.time_ns) -> list[tuple[int, int, int]]:
+    samples = []
+    deadline = time.monotonic() + CONNECT_TIMEOUT_S
+    while len(samples) < probes and time.monotonic() < deadline:
+        t0 = clock()
+        far = None
+        for reply in session.get(clock_key(host), timeout=PROBE_TIMEOUT_S):
+            if reply.ok is not None:
+                far = int(reply.ok.payload.to_bytes())
+        t3 = clock()
+        if far is None:
+            time.sleep(0.05)  # the backbone session is not up yet
+            continue
+        samples.append((t0, far, t3))
+    return samples
+
+
+def router_main(argv: list[str] | None = None) -> int:
+    """One host's router: ``python -m testbed.nodes.hosts PLAN HOST`` in the host's namespace. Says
+    ``{"event": "ready", ...}`` on stdout (with the clock offset to the first host) once its router is
+    open and, past the first host, the backbone answers; stops at the end of stdin or at SIGTERM."""
+    from testbed.nodes import bus
+    from testbed.nodes.runtime import die_with_parent
+    from testbed.runs.plan import load_plan
+
+    argv = sys.argv[1:] if argv is None else argv
+    plan_path, host = argv
+    die_with_parent()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    plan = load_plan(plan_path)
+    hp = plan.hosts[host]
+    first = next(iter(plan.hosts))
+    session = bus.router(list(hp.listen), connect=[*hp.connect, *hp.worlds])
+    try:
+        queryable = session.declare_queryable(clock_key(host), lambda q: q.reply(q.key_expr, str(time.time_ns())))
+        clock: dict = {"to": first, "offset_ns": 0, "uncertainty_ns": 0, "samples": 0, "self": True}
+        if host != first:
+            samples = _probe(session, first, PROBES)
+            if not samples:
+                print(json.dumps({"event": "error", "error": f"router {host}: no answer from router {first} over "
+                                  f"the backbone within {CONNECT_TIMEOUT_S:.0f} s"}), flush=True)
+                return 1
+            clock = {"to": first, **clock_offset(samples)}
+        print(json.dumps({"event": "ready", "host": host, "clock": clock}), flush=True)
+
+        def watch_stdin() -> None:
+            for line in sys.stdin:
+                if line.strip() == "stop":
+                    break
+            stop.set()
+
+        threading.Thread(target=watch_stdin, daemon=True).start()
+        stop.wait()
+        queryable.undeclare()
+    finally:
+        bus.start_closing([session], "router-close")
+    return 0
+
+
+# ----------------------------------------------------------------------------- the orchestrator's side
+
+
+@dataclass
+class Routers:
+    """The routers of a run's hosts, one process each in its host's namespace (``start``, ``stop``)."""
+
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    clocks: dict[str, dict] = field(default_factory=dict)
+
+    @classmethod
+    def start(cls, plan: Plan, plan_path: Path, ns, logs: Path, timeout_s: float = 30.0) -> Routers:
+        """Every host's router started and ready (its backbone up, its clock probed); on a failure what was
+        started stops and the error names the host."""
+        out = cls()
+        logs.mkdir(parents=True, exist_ok=True)
+        try:
+            for h, hp in plan.hosts.items():
+                argv, fd = ns.enter_argv(hp.namespace, [sys.executable, "-m", "testbed.nodes.hosts",
+                                                        str(plan_path), h])
+                with open(logs / f"router-{h}.stderr", "wb") as err:
+                    out.procs[h] = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
+                                                    pass_fds=(fd,), text=True, start_new_session=True,
+                                                    env=dict(os.environ, LDT_ORCHESTRATOR_PID=str(os.getpid())))
+            deadline = time.monotonic() + timeout_s
+            for h, proc in out.procs.items():
+                ev = _first_event(proc, deadline)
+                if ev.get("event") != "ready":
+                    tail = (logs / f"router-{h}.stderr").read_text(errors="replace").strip().splitlines()[-4:]
+                    raise UserError(f"router of host {h}: {ev.get('error') or 'not ready'}"
+                                    + (f": {' / '.join(tail)}" if tail else ""))
+                out.clocks[h] = ev["clock"]
+        except BaseException:
+            out.stop()
+            raise
+        return out
+
+    def stop(self, grace_s: float = 3.0) -> None:
+        for proc in self.procs.values():
+            try:
+                if proc.poll() is None and proc.stdin is not None:
+                    proc.stdin.write("stop\n")
+                    proc.stdin.close()
+            except (BrokenPipeError, OSError, ValueError):
+                pass
+        deadline = time.monotonic() + grace_s
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self.procs.clear()
+
+    def meta(self, plan: Plan) -> dict:
+        """run.json's ``hosts``: each host's nodes, LAN, router and backbone addresses, and the clocks."""
+        return {"hosts": {h: {"nodes": list(hp.nodes), "namespace": hp.namespace, "lan": hp.lan,
+                              "router": hp.router_addr, "backbone": hp.backbone_addr}
+                          for h, hp in plan.hosts.items()},
+                "clock": {"shared": True,
+                          "why": "every namespace of one machine reads the same CLOCK_REALTIME and CLOCK_MONOTONIC: "
+                                 "timestamps of nodes on different hosts compare as they are",
+                          "offsets": dict(self.clocks)}}
+
+
+def _first_event(proc: subprocess.Popen, deadline: float) -> dict:
+    """The router's first JSON line on stdout, or an error event (it exited, or the deadline passed)."""
+    box: list[dict] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            try:
+                box.append(json.loads(line))
+                return
+            except ValueError:
+                continue
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(timeout=max(0.0, deadline - time.monotonic()))
+    if box:
+        return box[0]
+    if proc.poll() is not None:
+        return {"event": "error", "error": f"exited (code {proc.returncode})"}
+    return {"event": "error", "error": "not ready in time"}
+
+
+if __name__ == "__main__":
+    sys.exit(router_main())
