@@ -90,6 +90,11 @@ COALESCE_NS = 100_000
 #: how often a stalled stream (link down) checks whether the link is back.
 STALL_RECHECK_NS = 5_000_000
 UNSHAPED_WATERMARK_BYTES = 4 * 1024 * 1024
+#: a chunk of up to this many segments goes to the compiled release thread one segment an entry (a
+#: few records read at once); a larger one (a bulk transfer) stays on this thread's timers
+SPLIT_SEGMENTS = 8
+#: how soon a block that waits for the release thread to finish this pipe's records looks again
+RELEASED_RECHECK_NS = 50_000
 DELIVERED = int(Fate.DELIVERED)
 LOST = int(Fate.LOST)
 _release = releaser_module()
@@ -314,8 +319,14 @@ class _Pipe:
             if self.held:
                 self._readmit(now)
             block = self.pending[0]
-            if type(block.egress) is tuple and not block.sent and relay.reactor.releaser is not None \
-                    and relay.reactor.release_tcp:
+            compiled = relay.reactor.releaser is not None and relay.reactor.release_tcp
+            if compiled and not block.sent and type(block.egress) is not tuple and block.sizes is not None \
+                    and len(block.egress) <= SPLIT_SEGMENTS:
+                # a few records read at once: each segment on its own to the release thread, at its time
+                self.pending.popleft()
+                self.pending.extendleft(reversed(self._split(block)))
+                continue
+            if type(block.egress) is tuple and not block.sent and compiled:
                 # one segment at a fixed delay: the release thread writes it at its time, without the GIL
                 self.pending.popleft()
                 self.released.append(block)
@@ -326,7 +337,13 @@ class _Pipe:
                     relay.reactor.watch_release(self._watch)
                 continue
             if self.released:
-                return  # this thread writes only once the release thread holds none of ours (order)
+                # this thread writes only once the release thread holds none of ours (order): look again
+                # at this block's time, collecting the thread's sends first, not one collection later
+                due = max(int(block.egress[0]) if not block.sent else now, now + RELEASED_RECHECK_NS)
+                if self.timer_at < 0 or self.timer_at > due:
+                    self.timer_at = due
+                    relay.reactor.call_at(due, self._recheck_released, due)
+                return
             if type(block.egress) is tuple:
                 k = bisect_right(block.egress, now + COALESCE_NS)
             else:
@@ -358,6 +375,23 @@ class _Pipe:
         self._maybe_shutdown()
 
     # ------------------------------------------------------------------ compiled release
+
+    @staticmethod
+    def _split(block: _Block) -> list[_Block]:
+        """``block`` (not written yet) as one-segment blocks, each with its own scheduled egress."""
+        out = []
+        for off, end, size, egress in zip((block.end - block.sizes).tolist(), block.end.tolist(),
+                                          block.sizes.tolist(), block.egress.tolist()):
+            out.append(_Block(block.data[off:end], block.t_in, (egress,), (size,), (size,)))
+        return out
+
+    def _recheck_released(self, deadline: int) -> None:
+        if deadline != self.timer_at:
+            return  # superseded
+        self.timer_at = -1
+        self.conn.relay.reactor.collect_released()  # may already flush us (_released)
+        if self.timer_at < 0 and not self.conn.closed:
+            self.flush()
 
     def _released(self, item: tuple, t_out: int, result: int) -> None:
         """The release thread wrote a record handed to it (``result``: bytes, -errno or SKIPPED)."""

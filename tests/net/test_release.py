@@ -318,7 +318,8 @@ def test_tcp_records_leave_on_the_release_thread_at_their_time(tmp_path, path, n
     assert info["release_thread"]["sent"] == len(up) and info["release_tcp"]
     assert info["release_path"] == {"udp": "compiled", "tcp": path}
     if path == "compiled-reader":  # every byte came through the reader thread, with the kernel's stamps
-        assert info["reader_thread"]["bytes"] == 80 * 200 and info["reader_thread"]["eofs"] == 1
+        # the client's EOF; the target's close may come before the relay stops, or after
+        assert info["reader_thread"]["bytes"] == 80 * 200 and info["reader_thread"]["eofs"] in (1, 2)
         assert info["reader_thread"]["kernel_stamps"] == info["reader_thread"]["reads"]
 
 
