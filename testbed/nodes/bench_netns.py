@@ -87,6 +87,20 @@ def netns_security_plan(run_dir: Path, links: list, cav_ids: list[str]):
     return dataclasses.replace(bench.security_plan(run_dir, cav_ids), links=tuple(links), namespaces=dict(HARNESS))
 
 
+def bench_store_acl(acl: dict[str, Any], cav_ids: list[str]) -> dict[str, Any]:
+    """The RSU's access control with each CAV's agents keys (``K.agents_for(rsu, cav)/**``, where a run's
+    RSU serves that CAV's store) moved to where the bench's RSU serves its one store: right below
+    ``K.agents(rsu)`` (``bench_rsu``). The same CAV identity, the same messages; nothing else changes."""
+    from testbed.nodes import bus
+    from testbed.nodes.bench_rsu import RSU_ID
+
+    own = {bus.K.agents_for(RSU_ID, c) + "/**" for c in cav_ids}
+    out = json.loads(json.dumps(acl))
+    for rule in out.get("rules", []):
+        rule["key_exprs"] = [bus.K.agents(RSU_ID) + "/**" if k in own else k for k in rule["key_exprs"]]
+    return out
+
+
 def stage_netns_security(tmp: Path, secrets, store_dir: Path, operator_key, chunk_kib: int, links: list):
     """``bench.stage_security`` for the namespaces: the same credentials, CP key and TUF metadata, from
     ``netns_security_plan`` so that zenoh's TLS name check passes on the TUN and harness addresses."""
@@ -97,7 +111,7 @@ def stage_netns_security(tmp: Path, secrets, store_dir: Path, operator_key, chun
 
     plan = bus.stage_bus(netns_security_plan(tmp, links, ["cav-1"]), secrets, valid_s=bench.CREDENTIALS_VALID_S)
     acl = tmp / "rsu-acl.json"
-    acl.write_text(json.dumps(bus.access_control(plan, "rsu", RSU_ID)), encoding="utf-8")
+    acl.write_text(json.dumps(bench_store_acl(bus.access_control(plan, "rsu", RSU_ID), ["cav-1"])), encoding="utf-8")
     now = time.time()
     cp = bench.stage_cp_pki({RSU_ID: bench.RSU_NUMERIC_ID}, tmp / "keys" / "cp", secrets.write, now,
                             bench.CREDENTIALS_VALID_S)
