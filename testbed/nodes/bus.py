@@ -91,6 +91,7 @@ Key expressions (``<rsu>``, ``<cav>`` are scenario ids):
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import fcntl
 import json
@@ -277,18 +278,46 @@ def identity_for(plan: Plan, role: str, node_id: str) -> Identity | None:
     return Identity(pki.load_credentials(plan, role, node_id), access_control(plan, role, node_id))
 
 
+#: the memfd holding each identity's listener dictionary, by name (one per process and identity)
+_DICTIONARIES: dict[tuple[str, bytes], int] = {}
+
+
+def _dictionary_file(cr: pki.Credentials) -> str:
+    """zenoh's ``usrpwd/dictionary_file`` for ``cr``'s listeners: zenoh reads it only from a path, so
+    the lines go to a sealed ``memfd`` (memory, no file system) read at ``/proc/self/fd/<n>``, which no
+    other process of the user can open once the node is non-dumpable (``pki.seal_process``)."""
+    key = (cr.name, cr.dictionary)
+    fd = _DICTIONARIES.get(key)
+    if fd is None:
+        flags = os.MFD_CLOEXEC | getattr(os, "MFD_ALLOW_SEALING", 0)
+        fd = os.memfd_create(f"ldt-users-{cr.name}", flags)
+        os.write(fd, cr.dictionary)
+        try:  # F_SEAL_SEAL | F_SEAL_SHRINK | F_SEAL_GROW | F_SEAL_WRITE: it stays what was written
+            fcntl.fcntl(fd, getattr(fcntl, "F_ADD_SEALS", 1033), 0x1 | 0x2 | 0x4 | 0x8)
+        except OSError:
+            pass
+        _DICTIONARIES[key] = fd
+    return f"/proc/self/fd/{fd}"
+
+
 def _secure(c: zenoh.Config, ident: Identity, listening: bool) -> None:
     """Mutual TLS (the run CA; a peer without a certificate of it is refused in the handshake),
     user/password on every session (zenoh has no TLS for ``udp/``: there the password is what
-    admits a node; a listener refuses an opener that has none), access control on listeners."""
+    admits a node; a listener refuses an opener that has none), access control on listeners.
+    Every secret goes to zenoh inline (its ``*_base64`` TLS settings, the password itself; the
+    dictionary as a memfd): none is read from a file system (``pki``)."""
     cr = ident.credentials
+
+    def b64(data: bytes) -> str:
+        return base64.b64encode(data).decode("ascii")
+
     c.insert_json5("transport/link/tls", json.dumps({
-        "root_ca_certificate": str(cr.ca), "enable_mtls": True, "verify_name_on_connect": True,
-        "listen_private_key": str(cr.key), "listen_certificate": str(cr.cert),
-        "connect_private_key": str(cr.key), "connect_certificate": str(cr.cert)}))
+        "root_ca_certificate_base64": b64(cr.ca_pem), "enable_mtls": True, "verify_name_on_connect": True,
+        "listen_private_key_base64": b64(cr.key_pem), "listen_certificate_base64": b64(cr.cert_pem),
+        "connect_private_key_base64": b64(cr.key_pem), "connect_certificate_base64": b64(cr.cert_pem)}))
     usrpwd = {"user": cr.name, "password": cr.password}
     if listening:
-        usrpwd["dictionary_file"] = str(cr.dictionary)
+        usrpwd["dictionary_file"] = _dictionary_file(cr)
     c.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     if listening and ident.acl is not None:
         c.insert_json5("access_control", json.dumps(ident.acl))
@@ -449,10 +478,12 @@ def _ego_tokens_key(cav: str) -> str:
     return ego.tokens_key(cav)
 
 
-def stage_bus(plan: Plan, secrets: pki.RunSecrets, valid_s: float, extra: Iterable[tuple[str, str]] = ()) -> Plan:
-    """The plan with its secrets folder and, on a closed bus, every node's credentials issued
-    (certificates to ``RUN/keys/bus``). ``extra``: more (role, id) identities (tests)."""
-    plan = dataclasses.replace(plan, secrets_dir=str(secrets.dir))
+def stage_bus(plan: Plan, secrets: pki.RunSecrets | pki.MemorySecrets, valid_s: float,
+              extra: Iterable[tuple[str, str]] = ()) -> Plan:
+    """The plan with its secrets folder (none for ``pki.MemorySecrets``: the nodes get theirs over a
+    socket) and, on a closed bus, every node's credentials issued (certificates to ``RUN/keys/bus``).
+    ``extra``: more (role, id) identities (tests)."""
+    plan = dataclasses.replace(plan, secrets_dir=None if secrets.dir is None else str(secrets.dir))
     if plan.bus.mode != "closed":
         return plan
     certs = Path(plan.run_dir) / "keys" / "bus"

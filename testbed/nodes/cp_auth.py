@@ -352,11 +352,20 @@ class CpSigner:
 def load_signer(key_path: str | Path, cert_path: str | Path) -> CpSigner:
     """The RSU's signer from its private key (PEM, PKCS#8) and its certificate (PEM)."""
     try:
-        key = serialization.load_pem_private_key(Path(key_path).read_bytes(), password=None)
-    except (OSError, ValueError, TypeError) as exc:
+        pem = Path(key_path).read_bytes()
+    except OSError as exc:
         raise CertError(f"CP signing key {key_path}: cannot be read ({exc})") from None
+    return signer_from_pem(pem, cert_path, str(key_path))
+
+
+def signer_from_pem(key_pem: bytes, cert_path: str | Path, where: str = "in memory") -> CpSigner:
+    """The RSU's signer from its private key's PEM bytes (as a node holds it: ``pki.NodeSecrets``)."""
+    try:
+        key = serialization.load_pem_private_key(key_pem, password=None)
+    except (ValueError, TypeError) as exc:
+        raise CertError(f"CP signing key {where}: cannot be read ({exc})") from None
     if not isinstance(key, ec.EllipticCurvePrivateKey) or not isinstance(key.curve, ec.SECP256R1):
-        raise CertError(f"CP signing key {key_path}: not an ECDSA P-256 key")
+        raise CertError(f"CP signing key {where}: not an ECDSA P-256 key")
     return CpSigner(key, _read_cert(cert_path, "RSU certificate"))
 
 
@@ -660,13 +669,20 @@ def _signed(plan: Plan) -> bool:
 
 
 def signer_for(plan: Plan, rsu_id: str) -> CpSigner | None:
-    """The RSU's signer (its key from the run's secrets folder, its certificate from ``cp_certs``);
-    None for plain CP."""
+    """The RSU's signer (its key from what the orchestrator handed this process, ``pki.NodeSecrets``,
+    else from the run's secrets folder; its certificate from ``cp_certs``); None for plain CP."""
     if not _signed(plan):
         return None
-    from testbed.nodes.pki import RunSecrets
+    from testbed.nodes import pki
 
-    return load_signer(RunSecrets.of(plan).path(key_name(rsu_id)), Path(plan.cp_certs) / f"{rsu_id}.crt")
+    cert = Path(plan.cp_certs) / f"{rsu_id}.crt"
+    held = pki.node_secrets()
+    if held is not None:
+        try:
+            return signer_from_pem(held.read(key_name(rsu_id)), cert, key_name(rsu_id))
+        except FileNotFoundError as exc:
+            raise CertError(f"CP signing key of {rsu_id}: {exc}") from None
+    return load_signer(pki.RunSecrets.of(plan).path(key_name(rsu_id)), cert)
 
 
 def verifier_for(plan: Plan, cav_id: str, now_s: float) -> CpVerifier:

@@ -31,13 +31,15 @@ The run folder::
     RUN/links/<link>.parquet  per-packet log of every link; counters.json
     RUN/tables/<table>/<node>.parquet  measurements (cp_rx, cp_tx, downloads, ...)
     RUN/store/<rsu>/        the bundles each RSU served, signed
-    RUN/keys/cp/            the CP root's and each RSU's certificate (testbed.nodes.cp_auth; the RSUs'
-                            signing keys are in the run's secrets folder)
+    RUN/keys/cp/            the CP root's and each RSU's certificate (testbed.nodes.cp_auth; each RSU's
+                            signing key reaches it over a socket, never a file: testbed.nodes.pki)
     RUN/keys/operator.pub   the key the CAVs trusted (a run folder never holds a private key:
                             one made for the run lives in memory only)
     RUN/keys/bus/           on a closed bus: the run CA's and every node's certificate (public);
-                            their private keys and passwords are in the run's secrets folder
-                            (testbed.nodes.pki.RunSecrets, outside the run folder, removed at the end)
+                            their private keys and passwords live in this process's memory
+                            (testbed.nodes.pki.MemorySecrets) and each node's own in that node's
+                            (handed over on an inherited socket, the node non-dumpable): none is
+                            ever written to a file system
 
 Anything that goes wrong once the run folder exists (bad input found while staging, a stop
 request at any moment, a second one during the stop, a crashed node, a full disk) ends in
@@ -343,8 +345,11 @@ def node_argv(role: str, node_id: str, plan_path: Path, extra: list[str] = ()) -
 
 
 def _start_child(role: str, node_id: str, plan_path: Path, run_dir: Path, events: queue.Queue,
-                 extra: list[str] = (), netns: isolation.NetnsRun | None = None) -> Child:
-    """``netns``: the node starts in its own network namespace (``--isolation netns``)."""
+                 extra: list[str] = (), netns: isolation.NetnsRun | None = None,
+                 secrets: bytes | None = None) -> Child:
+    """``netns``: the node starts in its own network namespace (``--isolation netns``). ``secrets``:
+    the node's own secrets (``pki.MemorySecrets.bundle``), handed over on an inherited socket
+    (``pki.hand_over``; its number in ``pki.SECRETS_FD_ENV``), never a path, argv or the environment."""
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     stderr = open(logs / f"{node_id}.stderr", "wb")
@@ -357,6 +362,12 @@ def _start_child(role: str, node_id: str, plan_path: Path, run_dir: Path, events
     # START_GATE_ENV: the node loads its code, then waits for ``start`` (testbed.nodes.runtime)
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", LDT_ORCHESTRATOR_PID=str(os.getpid()),
                **{START_GATE_ENV: "1"}, **netns_env)
+    env.pop(pki.SECRETS_FD_ENV, None)
+    secrets_fd = None
+    if secrets is not None:
+        secrets_fd = pki.hand_over(secrets)
+        pass_fds = (*pass_fds, secrets_fd)
+        env[pki.SECRETS_FD_ENV] = str(secrets_fd)
     proc = None
     try:
         proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, env=env,
@@ -371,6 +382,8 @@ def _start_child(role: str, node_id: str, plan_path: Path, run_dir: Path, events
         raise
     finally:
         stderr.close()
+        if secrets_fd is not None:  # the child has its copy (or none was started): ours goes
+            os.close(secrets_fd)
 
     def reader() -> None:
         assert proc.stdout is not None
@@ -588,7 +601,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
     lost: list[dict] = []  # nodes the run goes on without (the cloud): logged and counted
     stop_signals = StopSignals(signal.SIGINT, signal.SIGTERM, once=True).install()
     display = _Display(progress, echo, scn.duration_s)
-    secrets: pki.RunSecrets | None = None
+    secrets: pki.MemorySecrets | None = None
+    secrets_folder: pki.RunSecrets | None = None
     netns_run: isolation.NetnsRun | None = None
     routers = None  # the namespace hosts' zenoh routers (testbed.nodes.hosts)
     try:
@@ -615,11 +629,17 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             "isolation": {"mode": plan.isolation},
         }
         _write_json_file(run_dir / "run.json", meta)
-        # the bus's private keys and passwords: outside the run folder, removed when the run ends
-        secrets = pki.RunSecrets.create(run_dir.name)
+        # the bus's private keys and passwords: in this process's memory only; each node gets its own
+        # over a socket when it starts (pki.hand_over), and they are forgotten when the run ends
+        secrets = pki.MemorySecrets(run_dir.name)
         plan = bus.stage_bus(plan, secrets, valid_s=scn.warmup_s + scn.duration_s + 3600.0)
-        # CP signed per message: a CP root, each RSU's certificate (public) and key (to the secrets folder)
+        # CP signed per message: a CP root, each RSU's certificate (public) and key (to the secrets)
         plan = cp_auth.stage_plan(plan, secrets, time.time(), valid_s=scn.warmup_s + scn.duration_s + 3600.0)
+        if os.environ.get(pki.SECRETS_BASE_ENV):  # tests that play a node of the run from outside
+            secrets_folder = pki.RunSecrets.create(run_dir.name)
+            for name in secrets.names():
+                secrets_folder.write(name, secrets.read(name))
+            plan = dataclasses.replace(plan, secrets_dir=str(secrets_folder.dir))
         plan, staged = stage_store(plan, scn, run_dir)
         meta["agents_served"] = staged
         plan_path = plan.write(run_dir)  # written after staging: it may name another trusted key
@@ -637,7 +657,11 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
                 _write_json_file(run_dir / "run.json", meta)
 
         def start(role: str, node_id: str, extra: list[str] = ()) -> Child:
-            child = _start_child(role, node_id, plan_path, run_dir, events, list(extra), netns=netns_run)
+            # the node's own secrets only: its bus key, password and dictionary (an RSU: its CP key too)
+            mine = pki.identity_secrets(pki.identity_name(role, node_id))
+            mine += [cp_auth.key_name(node_id)] if role == "rsu" else []
+            child = _start_child(role, node_id, plan_path, run_dir, events, list(extra), netns=netns_run,
+                                 secrets=secrets.bundle(mine))
             children.append(child)
             return child
 
@@ -759,6 +783,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             netns_run.close()
         if secrets is not None:  # every node is gone: no private key is needed any more
             secrets.remove()
+        if secrets_folder is not None:
+            secrets_folder.remove()
         _drain(events, display)  # the last events (a restart's ready) before run.json is written
         if meta is None:  # stopped before run.json: leave nothing
             if created:

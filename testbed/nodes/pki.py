@@ -12,33 +12,51 @@ Names: ``<role>.<node id>`` (``world.world-rsu-1``, ``links.links``, ``cloud.clo
 certificate's CN and the zenoh user name; zenoh's dictionary file is ``user:password`` per line,
 so a user name may hold no ``:`` (zenoh 1.10 refused every session of a ``rsu:rsu-1``).
 
-Where things live: certificates are public and go to the run folder (``RUN/keys/bus/``); private
+Where things live: certificates are public and go to the run folder (``RUN/keys/bus/``). Private
 keys, passwords and each listener's zenoh password dictionary (only the nodes that listener admits,
-from ``bus.access_control``, at ``bus.stage_bus``) go to ``RunSecrets``, a 0700 folder per run under
-``$XDG_RUNTIME_DIR`` (else ``/dev/shm``, else the temp folder), never under the run folder (a run
-folder is shared, archived, uploaded). The orchestrator removes it when the run ends, however it
-ends; the folder of a run whose orchestrator died (``kill -9``) is swept by the next run, by its
-owner's pid and start time, as ``bus.reserve_ports`` does with ports. Other pieces of the run keep
-their private keys there too (``RunSecrets.path``).
+from ``bus.access_control``, at ``bus.stage_bus``) never touch a file system in ``ldt run``: staging
+makes them in the orchestrator's memory (``MemorySecrets``), and each node gets its own, and nothing
+else, over an inherited ``AF_UNIX`` socket (``hand_over``; its descriptor's number in
+``SECRETS_FD_ENV``: never a path, never argv or the environment). The node first makes itself
+non-dumpable (``seal_process``: ``prctl(PR_SET_DUMPABLE, 0)``, so a process of the same user, not
+root, can neither ptrace it nor open its ``/proc/<pid>/{mem,fd,environ}``), then reads the socket
+(``take_node_secrets``) and keeps what it got in memory (``NodeSecrets``). zenoh takes it inline:
+TLS keys and certificates as its ``*_base64`` settings, the password as ``usrpwd``'s ``password``;
+only the listener's dictionary must be a file for zenoh (``usrpwd/dictionary_file``), so it is a
+``memfd`` read at ``/proc/self/fd/<n>`` (``bus``): memory, reachable only through the sealed
+process's own ``/proc``. A socket, unlike a pipe, cannot be reopened through ``/proc/<pid>/fd``
+either, so the bytes in flight are no easier to reach than the process. An RSU that re-executes
+itself after a freeze hands its secrets to its next life the same way (``handover_env``).
 
-Who this keeps out: processes of other users (the folder and the keys are 0700/0600) and any
-process without the run's secrets. A process of the same user can read them: the host's user
-is the trust boundary (docs/security.md).
+``RunSecrets`` is the older home, a 0700 folder per run under ``$XDG_RUNTIME_DIR`` (else
+``/dev/shm``, else the temp folder), never under the run folder: ``ldt node bench`` and tests that
+stage a bus of their own keep theirs there, and a run makes one too (beside the sockets) only when
+``SECRETS_BASE_ENV`` is set, for a test that plays a node of the run from outside. It is removed
+when its run ends, however it ends; the folder of a run whose orchestrator died (``kill -9``) is
+swept by the next run, by its owner's pid and start time, as ``bus.reserve_ports`` does with ports.
+
+Who this keeps out: processes of other users, and (with the socket hand-over) processes of the same
+user that are not root. Root can read any process's memory: the host's root is the trust boundary
+(docs/security.md).
 """
 
 from __future__ import annotations
 
 import atexit
+import base64
+import ctypes
 import datetime as _dt
 import ipaddress
+import json
 import os
 import re
 import secrets as _secrets
 import shutil
+import socket
 import tempfile
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cryptography import x509
@@ -48,11 +66,19 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from testbed.runs.plan import Plan
 
-__all__ = ["RunSecrets", "Credentials", "SECRETS_BASE_ENV", "secrets_base", "sweep", "identity_name",
-           "node_identities", "issue", "load_credentials", "credentials", "proc_start"]
+__all__ = ["RunSecrets", "MemorySecrets", "NodeSecrets", "Credentials", "SECRETS_BASE_ENV", "SECRETS_FD_ENV",
+           "secrets_base", "sweep", "identity_name", "node_identities", "issue", "load_credentials", "credentials",
+           "proc_start", "identity_secrets", "hand_over", "seal_process", "take_node_secrets", "node_secrets",
+           "handover_env"]
 
-#: overrides where the runs' secrets folders are made (tests)
+#: overrides where the runs' secrets folders are made (tests); set, ``ldt run`` also keeps its secrets there
 SECRETS_BASE_ENV = "LDT_SECRETS_BASE"
+#: the number of the inherited descriptor a node reads its secrets from (``hand_over``); the number is no secret
+SECRETS_FD_ENV = "LDT_SECRETS_FD"
+#: what a node's secrets start with on their socket: then 8 digits of length, then JSON
+BUNDLE_MAGIC = b"LDT-NODE-SECRETS-1\n"
+#: the most a node reads from its secrets socket
+BUNDLE_MAX_BYTES = 1 << 20
 #: the file in a secrets folder that names its owner: ``pid start``
 OWNER_FILE = "owner"
 #: zenoh's user/password dictionary of the listener ``<name>`` in a secrets folder: the names it admits
@@ -154,9 +180,7 @@ class RunSecrets:
 
     def path(self, name: str) -> Path:
         """Where the secret ``name`` lives (a plain file name: no folders, no leading dot)."""
-        if not _NAME_RE.fullmatch(name) or name == OWNER_FILE:
-            raise ValueError(f"secret name {name!r}: letters, digits, '.', '-', '_' only, not {OWNER_FILE!r}")
-        return self.dir / name
+        return self.dir / _check_name(name)
 
     def write(self, name: str, data: bytes) -> Path:
         """Write the secret ``name`` (0600; an existing one is refused: secrets are made once)."""
@@ -166,6 +190,15 @@ class RunSecrets:
             fh.write(data)
         return p
 
+    def read(self, name: str) -> bytes:
+        """The secret ``name`` (FileNotFoundError naming its path when it is not there)."""
+        return self.path(name).read_bytes()
+
+    @property
+    def label(self) -> str:
+        """What tells this run's secrets from another's (the CA's OU): the folder's name."""
+        return self.dir.name
+
     def remove(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
 
@@ -174,6 +207,158 @@ class RunSecrets:
 
     def __exit__(self, *exc: object) -> None:
         self.remove()
+
+
+def _check_name(name: str) -> str:
+    if not _NAME_RE.fullmatch(name) or name == OWNER_FILE:
+        raise ValueError(f"secret name {name!r}: letters, digits, '.', '-', '_' only, not {OWNER_FILE!r}")
+    return name
+
+
+class MemorySecrets:
+    """One run's private keys and passwords in the orchestrator's memory only: staging writes them
+    here as it would to ``RunSecrets`` (``write``), and each node gets its own share over a socket
+    (``bundle``, ``hand_over``). ``dir`` is None: there is no folder."""
+
+    dir = None
+
+    def __init__(self, label: str = "run") -> None:
+        self.label = re.sub(r"[^A-Za-z0-9_.-]", "_", label)[:40] or "run"
+        self._data: dict[str, bytes] = {}
+
+    def write(self, name: str, data: bytes) -> Path:
+        """Keep the secret ``name`` (refused if it exists: secrets are made once); its name as a Path."""
+        if _check_name(name) in self._data:
+            raise FileExistsError(f"secret {name}: made once, not overwritten")
+        self._data[name] = bytes(data)
+        return Path(name)
+
+    def read(self, name: str) -> bytes:
+        try:
+            return self._data[_check_name(name)]
+        except KeyError:
+            raise FileNotFoundError(f"secret {name}: not among this run's secrets") from None
+
+    def names(self) -> list[str]:
+        return sorted(self._data)
+
+    def bundle(self, names: Iterable[str]) -> bytes:
+        """The secrets ``names`` (those of them there are), as one node receives them."""
+        picked = {n: base64.b64encode(self._data[n]).decode("ascii") for n in names if n in self._data}
+        body = json.dumps({"label": self.label, "secrets": picked}, sort_keys=True).encode("ascii")
+        return BUNDLE_MAGIC + f"{len(body):08d}".encode("ascii") + body
+
+    def remove(self) -> None:
+        """Forget every secret (the run ended)."""
+        self._data.clear()
+
+
+class NodeSecrets:
+    """What a node received from its orchestrator (``take_node_secrets``), in its memory only. The
+    received bytes are kept whole (``raw``): an RSU that re-executes itself hands them over again."""
+
+    dir = None
+
+    def __init__(self, raw: bytes) -> None:
+        head = len(BUNDLE_MAGIC) + 8
+        if not raw.startswith(BUNDLE_MAGIC) or not raw[len(BUNDLE_MAGIC):head].isdigit():
+            raise ValueError("node secrets: not a bundle of the orchestrator's")
+        n = int(raw[len(BUNDLE_MAGIC):head])
+        if len(raw) != head + n:
+            raise ValueError(f"node secrets: {len(raw) - head} bytes where the bundle says {n}")
+        body = json.loads(raw[head:])
+        self.raw = raw
+        self.label = str(body.get("label", ""))
+        self._data = {k: base64.b64decode(v) for k, v in body["secrets"].items()}
+
+    def read(self, name: str) -> bytes:
+        try:
+            return self._data[name]
+        except KeyError:
+            raise FileNotFoundError(f"secret {name}: not among the secrets this node was given") from None
+
+    def names(self) -> list[str]:
+        return sorted(self._data)
+
+
+def identity_secrets(name: str) -> list[str]:
+    """The secrets of bus identity ``name`` that its node needs: its key, its password, its listeners'
+    dictionary (what ``issue`` writes for it)."""
+    return [f"{name}.key", f"{name}.pwd", DICTIONARY_FILE.format(name)]
+
+
+def hand_over(bundle: bytes) -> int:
+    """A descriptor (inheritable) of a socket that holds ``bundle`` and then ends: the child that
+    inherits it reads its secrets from it (``take_node_secrets``). The caller passes it to the child
+    (``pass_fds``, ``SECRETS_FD_ENV``) and closes its own copy after the start. A socket, unlike a
+    pipe, cannot be opened again through ``/proc/<pid>/fd/<n>``."""
+    if len(bundle) > BUNDLE_MAX_BYTES:
+        raise ValueError(f"node secrets of {len(bundle)} B: more than {BUNDLE_MAX_BYTES}")
+    mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        mine.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, max(len(bundle) * 2, 65536))
+        mine.sendall(bundle)  # queued at the other end: the reader finds it all, then the end
+    finally:
+        mine.close()
+    fd = theirs.detach()
+    os.set_inheritable(fd, True)
+    return fd
+
+
+#: prctl(2)'s PR_SET_DUMPABLE
+_PR_SET_DUMPABLE = 4
+
+
+def seal_process() -> bool:
+    """Make this process non-dumpable: a process of the same user that is not root can no longer
+    ptrace it nor open its ``/proc/<pid>/{mem,fd/*,environ,maps}`` (their owner becomes root). No core
+    dump either. False where the call is not there (not Linux)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_DUMPABLE, 0, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+_NODE: NodeSecrets | None = None
+
+
+def take_node_secrets() -> NodeSecrets | None:
+    """The secrets this node process was handed (``SECRETS_FD_ENV``), read once: the process is sealed
+    first (``seal_process``), the socket read to its end and closed, the variable dropped. None when
+    it was handed none (an open bus, a test's helper)."""
+    global _NODE
+    raw_fd = os.environ.pop(SECRETS_FD_ENV, "")
+    if not raw_fd:
+        return _NODE
+    if not raw_fd.isdigit():
+        raise ValueError(f"{SECRETS_FD_ENV}={raw_fd[:20]!r}: not a descriptor number")
+    seal_process()
+    chunks, n = [], 0
+    with socket.socket(fileno=int(raw_fd)) as s:
+        while n <= BUNDLE_MAX_BYTES:
+            b = s.recv(65536)
+            if not b:
+                break
+            chunks.append(b)
+            n += len(b)
+    if n > BUNDLE_MAX_BYTES:
+        raise ValueError(f"node secrets: more than {BUNDLE_MAX_BYTES} B on descriptor {raw_fd}")
+    _NODE = NodeSecrets(b"".join(chunks))
+    return _NODE
+
+
+def node_secrets() -> NodeSecrets | None:
+    """What ``take_node_secrets`` received in this process (None: nothing)."""
+    return _NODE
+
+
+def handover_env() -> dict[str, str]:
+    """For a node that replaces itself (``os.execve``): its secrets on a fresh inheritable socket and the
+    variable that names it; {} when it holds none."""
+    if _NODE is None:
+        return {}
+    return {SECRETS_FD_ENV: str(hand_over(_NODE.raw))}
 
 
 # ----------------------------------------------------------------------------- identities
@@ -207,7 +392,7 @@ def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
                              serialization.NoEncryption())
 
 
-def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: float,
+def issue(names: Iterable[str], secrets: RunSecrets | MemorySecrets, public_dir: Path, valid_s: float,
           admits: Mapping[str, Iterable[str]] | None = None, addresses: Iterable[str] = ()) -> None:
     """A fresh CA, and for each name a certificate (``public_dir/<name>.pem``), a private key
     (``<name>.key``), a password (``<name>.pwd``) and zenoh's dictionary for its listeners
@@ -225,7 +410,7 @@ def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: 
     start, end = now - _dt.timedelta(minutes=5), now + _dt.timedelta(seconds=valid_s)
     ca_key = _key()
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "ldt run CA"),
-                         x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, secrets.dir.name)])
+                         x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, secrets.label)])
     ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
           .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
           .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
@@ -265,33 +450,45 @@ def issue(names: Iterable[str], secrets: RunSecrets, public_dir: Path, valid_s: 
 
 @dataclass(frozen=True)
 class Credentials:
-    """What one node's zenoh sessions present and check (paths; the password itself)."""
+    """What one node's zenoh sessions present and check: public certificates (paths and bytes) and,
+    in memory, its private key, its password and its listeners' dictionary (``bus`` gives zenoh all
+    of it inline; the secrets never appear in a repr)."""
 
     name: str
     ca: Path
     cert: Path
-    key: Path
-    password: str
-    dictionary: Path
+    ca_pem: bytes = field(repr=False)
+    cert_pem: bytes = field(repr=False)
+    key_pem: bytes = field(repr=False)
+    password: str = field(repr=False)
+    dictionary: bytes = field(repr=False)
+    """zenoh's ``user:password`` lines of the names this node's listeners admit."""
 
 
 def load_credentials(plan: Plan, role: str, node_id: str) -> Credentials:
-    """The credentials of (role, node id) of the plan's closed bus; a missing file names itself."""
+    """The credentials of (role, node id) of the plan's closed bus: from what this process was handed
+    (``take_node_secrets``), else from the plan's secrets folder; a missing one names itself."""
     if plan.bus.mode != "closed" or not plan.bus.certs:
         raise ValueError(f"{plan.source}: bus: mode {plan.bus.mode!r}: no credentials on an open bus")
-    return credentials(RunSecrets.of(plan), Path(plan.bus.certs), identity_name(role, node_id))
+    held = node_secrets()
+    return credentials(held if held is not None else RunSecrets.of(plan), Path(plan.bus.certs),
+                       identity_name(role, node_id))
 
 
-def credentials(secrets: RunSecrets, certs: Path, name: str) -> Credentials:
+def credentials(secrets: RunSecrets | MemorySecrets | NodeSecrets, certs: Path, name: str) -> Credentials:
     """The credentials ``issue`` made for ``name``: certificates from ``certs``, the rest from ``secrets``."""
-    pwd_path = secrets.path(f"{name}.pwd")
     try:
-        password = pwd_path.read_text(encoding="ascii").strip()
+        password = secrets.read(f"{name}.pwd").decode("ascii").strip()
     except FileNotFoundError:
-        raise FileNotFoundError(f"{pwd_path}: no bus password for {name} (the run's secrets are gone?)") from None
-    out = Credentials(name=name, ca=certs / "ca.pem", cert=certs / f"{name}.pem", key=secrets.path(f"{name}.key"),
-                      password=password, dictionary=secrets.path(DICTIONARY_FILE.format(name)))
-    for p in (out.ca, out.cert, out.key, out.dictionary):
-        if not p.is_file():
-            raise FileNotFoundError(f"{p}: missing bus credential of {name}")
-    return out
+        raise FileNotFoundError(f"no bus password for {name} (the run's secrets are gone?)") from None
+    got: dict[str, bytes] = {}
+    for what, read in (("ca", lambda: (certs / "ca.pem").read_bytes()),
+                       ("cert", lambda: (certs / f"{name}.pem").read_bytes()),
+                       ("key", lambda: secrets.read(f"{name}.key")),
+                       ("dictionary", lambda: secrets.read(DICTIONARY_FILE.format(name)))):
+        try:
+            got[what] = read()
+        except FileNotFoundError as exc:
+            raise FileNotFoundError(f"missing bus credential of {name}: {exc}") from None
+    return Credentials(name=name, ca=certs / "ca.pem", cert=certs / f"{name}.pem", ca_pem=got["ca"],
+                       cert_pem=got["cert"], key_pem=got["key"], password=password, dictionary=got["dictionary"])

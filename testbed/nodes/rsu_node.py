@@ -55,7 +55,7 @@ import numpy as np
 import zenoh
 
 from testbed.bundles.store import AgentStore
-from testbed.nodes import bus, cp_auth
+from testbed.nodes import bus, cp_auth, pki
 from testbed.nodes.limits import ProbeRequest, Refused, RsuServices, Ticket, probe_due
 from testbed.nodes.rsu_logic import (
     RESUME_ENV,
@@ -369,7 +369,8 @@ class RsuNode:
         for handler in logging.getLogger().handlers:  # the log's last lines; the new life appends to it
             handler.flush()
         sys.stderr.flush()
-        env = dict(os.environ, **{RESUME_ENV: state.to_json()})
+        # its secrets go to the next life as they came: on an inherited socket (pki.handover_env)
+        env = dict(os.environ, **{RESUME_ENV: state.to_json()}, **pki.handover_env())
         try:
             os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
         except OSError as exc:  # carry on as before: the stall is recorded, CP may not come back

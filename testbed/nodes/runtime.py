@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from testbed.config import json_default
-from testbed.nodes import bus
+from testbed.nodes import bus, pki
 from testbed.runs.plan import Plan, load_plan
 
 __all__ = ["NodeContext", "pack_arrays", "unpack_arrays", "die_with_parent", "START_GATE_ENV"]
@@ -87,6 +87,9 @@ class NodeContext:
     """The running node: plan, id, logger, stop event, events out, commands in."""
 
     def __init__(self, plan_path: str | Path, node_id: str, role: str) -> None:
+        # the secrets the orchestrator handed over (a socket, pki.SECRETS_FD_ENV): the process is made
+        # non-dumpable first, so no other process of the user reads them from its /proc or memory
+        pki.take_node_secrets()
         self.plan_path = Path(plan_path)
         self.plan: Plan = load_plan(self.plan_path)
         self.id = node_id

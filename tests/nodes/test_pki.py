@@ -81,7 +81,7 @@ def test_issue_makes_a_ca_per_run_whose_key_is_nowhere(base, tmp_path):
             key = serialization.load_pem_private_key(sec.path(f"{n}.key").read_bytes(), None)
             assert key.public_key() == cert.public_key()
             c = pki.credentials(sec, public, n)
-            assert c.password and f"{n}:{c.password}\n" in c.dictionary.read_text()
+            assert c.password and f"{n}:{c.password}\n" in c.dictionary.decode()
         # no private key in the public folder, and none of the secrets is the CA's
         assert not any(b"PRIVATE KEY" in p.read_bytes() for p in public.iterdir())
         keys = [serialization.load_pem_private_key(p.read_bytes(), None) for p in sec.dir.glob("*.key")]
@@ -107,6 +107,6 @@ def test_a_listener_s_dictionary_holds_only_the_names_it_admits(base, tmp_path):
     with pki.RunSecrets.create("r") as sec:
         pki.issue(names, sec, tmp_path / "pub", valid_s=60, admits=admits)
         cred = {n: pki.credentials(sec, tmp_path / "pub", n) for n in names}
-        assert cred["world.world-r"].dictionary.read_text() == (
+        assert cred["world.world-r"].dictionary.decode() == (
             f"rsu.r:{cred['rsu.r'].password}\nlinks.links:{cred['links.links'].password}\n")
-        assert cred["rsu.r"].dictionary.read_text() == "" and cred["links.links"].dictionary.read_text() == ""
+        assert cred["rsu.r"].dictionary.decode() == "" and cred["links.links"].dictionary.decode() == ""

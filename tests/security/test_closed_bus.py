@@ -222,22 +222,34 @@ def test_a_cav_cannot_answer_agent_queries(run):
 
 @pytest.mark.parametrize("stop", [RuntimeError("a bug mid-run"), KeyboardInterrupt(), "failed"],
                          ids=["bug", "ctrl-c", "failed"])
-def test_private_keys_live_outside_the_run_folder_and_are_gone_after_the_run(stop, tmp_path, monkeypatch):
-    """The run's secrets folder exists while its nodes run, holds every node's key, is not under
-    the run folder, and is gone when the run ends: by a bug's exception, by Ctrl-C, by a node that
-    failed. (Before the closed bus there were no bus keys; the test stands for the new ones.)"""
+def test_private_keys_never_touch_a_file_system_and_each_node_gets_only_its_own(stop, tmp_path, monkeypatch):
+    """``ldt run``'s staging keeps every private key and password in memory: the plan names no secrets
+    folder, no file anywhere (the run folder, ``/dev/shm``, ``$XDG_RUNTIME_DIR``, the temp folder) holds
+    a private key, and each node is handed its own secrets on a socket, none of another node's. Before,
+    they were files in a 0700 folder, which any process of the same user could read. The run ends by a
+    bug's exception, by Ctrl-C, by a node that failed: the secrets go with it."""
     from testbed.nodes import orchestrator
     from testbed.runs.plan import load_plan
 
-    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
+    monkeypatch.delenv(pki.SECRETS_BASE_ENV, raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
+    (tmp_path / "xdg").mkdir(mode=0o700)
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    shm_before = set(Path("/dev/shm").iterdir()) if Path("/dev/shm").is_dir() else set()
     seen: dict = {}
 
-    def start_child(role, node_id, plan_path, run_dir, events, extra=(), netns=None):
+    def start_child(role, node_id, plan_path, run_dir, events, extra=(), netns=None, secrets=None):
         plan = load_plan(plan_path)
-        sec = Path(plan.secrets_dir)
-        seen.update(secrets=sec, keys=sorted(p.name for p in sec.glob("*.key")),
-                    inside=sec.resolve().is_relative_to(run_dir.resolve()),
-                    private_in_run=[p for p in run_dir.rglob("*") if p.is_file() and b"PRIVATE KEY" in p.read_bytes()])
+        fd = pki.hand_over(secrets)  # what the node reads from its socket
+        monkeypatch.setenv(pki.SECRETS_FD_ENV, str(fd))
+        monkeypatch.setattr(pki, "_NODE", None)
+        got = pki.take_node_secrets()
+        places = [run_dir, tmp_path / "xdg", tmp_path / "tmp"]  # /dev/shm: its new entries, below
+        seen.update(secrets_dir=plan.secrets_dir, names=got.names(), role=(role, node_id),
+                    key=pki.credentials(got, Path(plan.bus.certs), pki.identity_name(role, node_id)).key_pem,
+                    files_with_keys=[p for place in places if place.is_dir() for p in place.rglob("*")
+                                     if p.is_file() and not p.is_symlink() and _holds_private_key(p)])
         if stop == "failed":
             raise orchestrator.RunFailed(f"{node_id} exited (code 1) before it was ready")
         raise stop
@@ -250,11 +262,19 @@ def test_private_keys_live_outside_the_run_folder_and_are_gone_after_the_run(sto
     else:
         result = orchestrator.run_scenario(scn, tmp_path / "run", progress=False)
         assert result.status == ("interrupted" if isinstance(stop, KeyboardInterrupt) else "failed")
-    assert {"cav.cav-1.key", "cav.cav-2.key", "cloud.cloud.key", "links.links.key", f"rsu.{RSU}.key",
-            f"world.world-{RSU}.key"} <= set(seen["keys"])  # and the other keys of the run (CP signing...)
-    assert not seen["inside"] and seen["private_in_run"] == []
-    assert not seen["secrets"].exists()
-    assert list((tmp_path / "secrets").rglob("*.key")) == []
+    role, node_id = seen["role"]  # the first node the orchestrator starts: a world
+    me = pki.identity_name(role, node_id)
+    assert seen["secrets_dir"] is None and seen["files_with_keys"] == []
+    assert seen["names"] == sorted(pki.identity_secrets(me)) and b"PRIVATE KEY" in seen["key"]
+    shm_after = set(Path("/dev/shm").iterdir()) if Path("/dev/shm").is_dir() else set()
+    assert [p for p in shm_after - shm_before if p.name.startswith("ldt-secrets")] == []
+
+
+def _holds_private_key(p: Path) -> bool:
+    try:
+        return b"PRIVATE KEY" in p.read_bytes()
+    except OSError:
+        return False
 
 
 def test_a_node_opens_sessions_only_where_its_role_connects(run):
