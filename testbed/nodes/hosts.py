@@ -1,4 +1,4 @@
-"""A run's nodes across hosts: each host a network namespace with its own zenoh router, the routers joined by a backbone.
+"""A run's nodes across hosts: each host a network namespace with a zenoh router, the routers on a backbone.
 
 The scenario's ``hosts`` (host name -> the nodes on it; a node not named is on the first host) places
 the nodes of an ``--isolation netns`` run (``testbed.nodes.isolation``) on a few namespace "hosts" of
@@ -140,7 +140,7 @@ def make_network(ns, hosts: Mapping[str, HostPlan], harness: Mapping[str, str], 
     """In the namespace set ``ns`` (the node namespaces made already): each host's namespace with its
     LAN bridge to its nodes (their ``device``), the router address, IP forwarding and the routes to the
     other hosts' LANs over the backbone; the backbone bridge to every host's namespace."""
-    for h, hp in hosts.items():
+    for hp in hosts.values():
         net = ipaddress.IPv4Network(hp.lan)
         ns.add(hp.namespace)
         ns.bridge(hp.namespace, {n: harness[n] for n in hp.nodes}, net.prefixlen, device)
@@ -206,6 +206,7 @@ def router_main(argv: list[str] | None = None) -> int:
     hp = plan.hosts[host]
     first = next(iter(plan.hosts))
     session = bus.router(list(hp.listen), connect=[*hp.connect, *hp.worlds])
+    code = 0
     try:
         queryable = session.declare_queryable(clock_key(host), lambda q: q.reply(q.key_expr, str(time.time_ns())))
         clock: dict = {"to": first, "offset_ns": 0, "uncertainty_ns": 0, "samples": 0, "self": True}
@@ -214,7 +215,8 @@ def router_main(argv: list[str] | None = None) -> int:
             if not samples:
                 print(json.dumps({"event": "error", "error": f"router {host}: no answer from router {first} over "
                                   f"the backbone within {CONNECT_TIMEOUT_S:.0f} s"}), flush=True)
-                return 1
+                code = 1
+                return code
             clock = {"to": first, **clock_offset(samples)}
         print(json.dumps({"event": "ready", "host": host, "clock": clock}), flush=True)
 
@@ -228,8 +230,12 @@ def router_main(argv: list[str] | None = None) -> int:
         stop.wait()
         queryable.undeclare()
     finally:
-        bus.start_closing([session], "router-close")
-    return 0
+        closing = bus.start_closing([session], "router-close")
+        bus.still_closing(closing, time.monotonic() + 2.0)
+    # a zenoh thread still closing when the interpreter finalizes aborts it ("exception not rethrown"):
+    # the router's work is done, its state is nobody's
+    sys.stdout.flush()
+    os._exit(code)
 
 
 # ----------------------------------------------------------------------------- the orchestrator's side

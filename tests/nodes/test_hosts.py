@@ -20,7 +20,7 @@ from testbed.errors import UserError
 from testbed.nodes import bus, hosts, isolation
 from testbed.nodes.orchestrator import make_plan, plan_ports, run_scenario
 from testbed.runs.plan import Plan
-from testbed.runs.scenario import load_scenario, parse_scenario
+from testbed.runs.scenario import parse_scenario
 
 BASE = {"name": "x", "rsus": [{"id": "rsu-1", "intersection": 1}],
         "cavs": [{"id": "cav-1", "rsu": "rsu-1", "direction": "right"},
