@@ -13,7 +13,9 @@ spreads the flows over them by their hash (``tun_select_queue``), so the measure
 The shell's forwarder adds the link model's Python work per packet to this copy; if two threads do not
 speed up the copy, they cannot speed up the forwarder (both hold the GIL for all but the syscalls).
 
-``python3 -m testbed.net.shell.multiqueue [--seconds S]`` (root): the table docs/links.md quotes.
+The copying threads run with ``SCHED_FIFO`` (priority 10), as the shell's forwarder does with its
+default ``rt`` timing. ``python3 -m testbed.net.shell.multiqueue [--seconds S] [--rounds N]`` (root):
+the table docs/links.md quotes.
 """
 
 from __future__ import annotations
@@ -58,8 +60,8 @@ class CopyPair:
     """A namespace with device ``ldtmqi`` and ``ldtmqo`` outside, ``queues`` queues each, and as many
     threads copying queue k of one to queue k of the other. ``close`` removes all of it."""
 
-    def __init__(self, queues: int) -> None:
-        self.queues = queues
+    def __init__(self, queues: int, fifo: int = 10) -> None:
+        self.queues, self.fifo = queues, fifo
         self.ns = f"ldtmq{os.getpid()}"
         self.fds: list[int] = []
         self._stop = False
@@ -93,6 +95,8 @@ class CopyPair:
             raise
 
     def _copy(self, a: int, b: int) -> None:
+        if self.fifo:  # as the shell's forwarder with `rt`: SCHED_FIFO, this thread only
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo))
         other = {a: b, b: a}
         while not self._stop:
             ready, _, _ = select.select([a, b], [], [], 0.2)
@@ -147,7 +151,7 @@ def udp_one_way_ms(pair: CopyPair, rate_pps: float, seconds: float) -> np.ndarra
     return (rows[:, 2] - rows[:, 1]) / 1e6
 
 
-def measure(seconds: float = 3.0, rate_pps: float = 10_000) -> list[dict[str, Any]]:
+def measure(seconds: float = 3.0, rate_pps: float = 10_000, rounds: int = 3) -> list[dict[str, Any]]:
     """Each case with one queue and with two, alternated so that both meet the same host."""
     if os.geteuid() != 0 or shutil.which("iperf3") is None or shutil.which("ip") is None:
         raise UserError("the multi-queue measurement needs root, iperf3 and ip (iproute2)")
@@ -156,7 +160,7 @@ def measure(seconds: float = 3.0, rate_pps: float = 10_000) -> list[dict[str, An
                               stderr=subprocess.DEVNULL)
     rows: dict[int, dict[str, Any]] = {q: {"queues": q, "mbps_p1": [], "mbps_p2": [], "udp_ms": []} for q in (1, 2)}
     try:
-        for _round in range(2):
+        for _round in range(rounds):
             for q in (1, 2):
                 pair = CopyPair(q)
                 try:
@@ -182,9 +186,10 @@ def measure(seconds: float = 3.0, rate_pps: float = 10_000) -> list[dict[str, An
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python3 -m testbed.net.shell.multiqueue", description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--rounds", type=int, default=3, help="each case this many times, the cases alternated")
     args = ap.parse_args(argv)
     t0, load0 = time.gmtime(), os.getloadavg()[0]
-    rows = measure(args.seconds)
+    rows = measure(args.seconds, rounds=args.rounds)
     print(f"{time.strftime('%Y-%m-%d %H:%M UTC', t0)}, load average {load0:.1f} before / "
           f"{os.getloadavg()[0]:.1f} after, {os.cpu_count()} CPUs")
     print("| queues = threads | iperf3 -P 1 Mbps | iperf3 -P 2 Mbps | 2 x 5,000/s UDP one-way p50 / p99 |")
