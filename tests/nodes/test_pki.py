@@ -110,3 +110,64 @@ def test_a_listener_s_dictionary_holds_only_the_names_it_admits(base, tmp_path):
         assert cred["world.world-r"].dictionary.decode() == (
             f"rsu.r:{cred['rsu.r'].password}\nlinks.links:{cred['links.links'].password}\n")
         assert cred["rsu.r"].dictionary.decode() == "" and cred["links.links"].dictionary.decode() == ""
+
+
+# ---- secrets in memory, handed to a node on a socket (no file system)
+
+
+def _memory_run(tmp_path):
+    mem = pki.MemorySecrets("r")
+    pki.issue(["rsu.r", "cav.c"], mem, tmp_path / "pub", valid_s=60, admits={"rsu.r": ["cav.c"]})
+    return mem
+
+
+def test_memory_secrets_make_no_folder_and_a_node_gets_only_its_own(tmp_path, monkeypatch):
+    monkeypatch.delenv(pki.SECRETS_BASE_ENV, raising=False)
+    mem = _memory_run(tmp_path)
+    assert mem.dir is None and not list(tmp_path.rglob("*.key")) and not list(tmp_path.rglob("*.pwd"))
+    with pytest.raises(FileExistsError):
+        mem.write("rsu.r.key", b"other")
+    raw = mem.bundle(pki.identity_secrets("rsu.r"))
+    got = pki.NodeSecrets(raw)
+    assert got.names() == sorted(pki.identity_secrets("rsu.r"))  # nothing of cav.c's
+    c = pki.credentials(got, tmp_path / "pub", "rsu.r")
+    assert c.password == mem.read("rsu.r.pwd").decode() and b"PRIVATE KEY" in c.key_pem
+    assert c.password not in repr(c) and "PRIVATE" not in repr(c)  # a log line never carries a secret
+    with pytest.raises(FileNotFoundError):
+        pki.credentials(got, tmp_path / "pub", "cav.c")
+    for bad in (raw[:-1], b"x" + raw[1:], raw + b"}"):
+        with pytest.raises(ValueError):
+            pki.NodeSecrets(bad)
+    mem.remove()
+    with pytest.raises(FileNotFoundError):
+        mem.read("rsu.r.key")
+
+
+_CHILD = """
+import json, os, sys
+from testbed.nodes import pki
+held = pki.take_node_secrets()
+if sys.argv[1] == "exec":  # replace itself, as the RSU does after a freeze, handing its secrets on
+    env = dict(os.environ, **pki.handover_env())
+    os.execve(sys.executable, [sys.executable, "-c", sys.argv[2], "done", sys.argv[2]], env)
+dumpable = __import__("ctypes").CDLL(None).prctl(3, 0, 0, 0, 0)  # PR_GET_DUMPABLE
+print(json.dumps({"names": held.names(), "fd_env": os.environ.get(pki.SECRETS_FD_ENV), "dumpable": dumpable}))
+"""
+
+
+def test_a_node_reads_its_secrets_from_the_socket_sealed_and_hands_them_to_its_next_life(tmp_path):
+    """The orchestrator's side (``hand_over``) and the node's (``take_node_secrets``) in a child
+    process that re-executes itself (``handover_env``): after the exec it still has its secrets,
+    from a socket again, and it is non-dumpable; the variable is gone from its environment."""
+    mem = _memory_run(tmp_path)
+    fd = pki.hand_over(mem.bundle(pki.identity_secrets("rsu.r")))
+    try:
+        out = subprocess.run([sys.executable, "-c", _CHILD, "exec", _CHILD], pass_fds=(fd,), capture_output=True,
+                             text=True, timeout=60, env=dict(os.environ, **{pki.SECRETS_FD_ENV: str(fd)}))
+    finally:
+        os.close(fd)
+    assert out.returncode == 0, out.stderr
+    import json
+
+    got = json.loads(out.stdout)
+    assert got == {"names": sorted(pki.identity_secrets("rsu.r")), "fd_env": None, "dumpable": 0}
