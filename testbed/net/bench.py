@@ -1136,8 +1136,9 @@ def _timing_row(kind: str, rate: float, load: str, variant: Variant, direct: np.
         "load": load,
         "variant": variant.name,
         "in_effect": timing.get("in_effect", []),
-        # which path sent the packets: "compiled" (testbed.net.fast) or "python" (reactor timers)
-        "release": timing.get("release", "python") if kind == "udp" or timing.get("release_tcp") else "python",
+        # which path read and sent the packets (Reactor.timing_info()["release_path"]): "python" (reactor
+        # timers), "compiled" (UDP on the release thread), "compiled-tcp", "compiled-reader" (TCP)
+        "release": timing.get("release_path", {}).get(kind, "python"),
         "mechanisms": timing.get("mechanisms", {}),
         "values": {"err_p50_ms": _q(err, 0.5), "err_p99_ms": _q(err, 0.99), "err_max_ms": _q(err, 1.0),
                    "direct_p50_ms": _q(direct_ms, 0.5), "direct_p99_ms": direct_p99, "target_ms": target,

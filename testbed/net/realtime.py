@@ -134,6 +134,9 @@ PRESETS: dict[str, RealtimeConfig] = {
                          switch_interval_us=200.0, gc_freeze=True, spin_us=150.0, max_spin_share=0.3,
                          release="compiled"),
 }
+# rt with the TCP relay read by the compiled reader and written by the release thread (docs/links.md,
+# "The compiled TCP reader"): ``--variant rt-reader``
+PRESETS["rt-reader"] = dataclasses.replace(PRESETS["rt"], release="compiled-reader")
 
 #: The preset every relay of the testbed runs with unless told otherwise (``ldt run``'s links process
 #: through the scenario's ``links.realtime``, ``ldt link run --realtime``, ``ldt link bench``): on a
