@@ -364,7 +364,8 @@ def test_ldt_run_drives_an_imported_twin_end_to_end(tmp_path, capsys, inline_tra
                  "--json"]) == 0
     assert main(["agents", "dataset", str(log), "--twin", str(twin), "--route", "S2C-right", "--out", str(ds),
                  "--json"]) == 0
-    agents = tmp_path / "agents"
+    agents = tmp_path / "agents"  # the RSU's bundle folder: this twin's agent only
+    agents.mkdir()
     assert main(["agents", "train", str(ds), "--seeds", "1", "--steps", "20", "--eval-every", "20", "--episodes",
                  "1", "--jobs", "1", "--hidden", "8", "--density", "low", "--out", str(agents / "twin-S2C-right"),
                  "--runs", str(tmp_path / "runs")]) == 0
