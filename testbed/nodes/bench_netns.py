@@ -393,5 +393,6 @@ def format_netns_table(r: dict[str, Any], relays: dict[str, Any] | None = None) 
     for row in _same_security((relays or {}).get("downloads", []), mode):
         lines.append(f"{'relays':>7} {row['bytes'] / 1e6:>6.2f} {_f(row['mean_ms'], '.1f'):>12} "
                      f"{_f(row['window_expected_ms'], '.1f'):>12} {_f(row['x_window_mean']):>8} "
-                     f"{_f(row['expected_ms'], '.1f'):>9}")
+                     f"{_f(row['expected_ms'], '.1f'):>9}"
+                     + (f"  failed: {', '.join(row['failed'])}" if row.get("failed") else ""))
     return "\n".join(lines)

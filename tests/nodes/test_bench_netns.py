@@ -51,13 +51,16 @@ def test_the_table_holds_each_mode_beside_the_relays_of_the_same_mode():
                      for m, p in (("on", 7.7), ("off", 6.6))],
               "downloads": [{"security": m, "bytes": 11_800_000, "mean_ms": ms, "window_expected_ms": 800.0,
                              "x_window_mean": ms / 800, "expected_ms": 780.0}
-                            for m, ms in (("on", 1111.0), ("off", 999.0))]}
+                            for m, ms in (("on", 1111.0), ("off", 999.0))]
+                            + [{"security": "on", "bytes": 11_800_000, "mean_ms": None, "window_expected_ms": None,
+                                "x_window_mean": None, "expected_ms": 780.0, "failed": ["select: unavailable"]}]}
     on = bench_netns.format_netns_table(_netns_result("on"), relays)
-    assert "(security on)" in on and "2 refused" in on
+    assert "(security on)" in on and "2 refused" in on and "failed: select: unavailable" in on
     assert "7.70" in on and "1111.0" in on  # the relays' on figures ...
     assert "6.60" not in on and "999.0" not in on  # ... and not the off ones
     off = bench_netns.format_netns_table(_netns_result("off"), relays)
     assert "6.60" in off and "999.0" in off and "7.70" not in off and "refused" not in off
+    assert "failed" not in off
 
 
 def test_the_cavs_agents_grant_moves_to_where_the_bench_serves_its_store(tmp_path):
