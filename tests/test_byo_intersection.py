@@ -208,6 +208,9 @@ def test_a_scenario_rsu_on_an_imported_twin_plans_its_network_pose_range_and_rou
     assert t.name == profile.name == rsu.twin_id == "twin"  # what an agent trained there names
     assert Path(t.network) == profile_network(profile) and Path(t.network).is_file()
     assert t.rsu_xy == (profile.rsu.x_m, profile.rsu.y_m) and t.sensor_range_m == profile.rsu.sensor_range_m
+    from testbed.nodes.rsu_logic import rsu_map_origin
+
+    assert rsu_map_origin(rsu.intersection) == t.rsu_xy  # the RSU frame's origin every node uses
     assert (t.traffic_side, t.calibration, Path(t.demand).name) == ("right", "intersection-1", "demand.yaml")
     assert {"S2C-right", "E2C-left", "W2C-straight"} <= set(t.routes)
     assert Plan.from_json(plan.to_json()) == plan  # the typed boundary carries it to the nodes
