@@ -164,6 +164,25 @@ def test_cancel_drops_only_the_owners_queued_datagrams_and_returns_its_sent_ones
 
 
 @needs_compiled
+def test_an_entry_handed_over_after_its_deadline_counts_as_the_callers_lateness():
+    """pushed_late tells the Python side's lateness (a record admitted after its egress time had
+    passed) apart from the thread's own: only the entry already due at the push is counted."""
+    sink, out = stamped_sink(), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    r = release.Releaser(late_ns=1_000_000)
+    r.start()
+    address = release.pack_address(*sink.getsockname())
+    now = time.time_ns()
+    r.push(now - 50_000_000, out.fileno(), address, b"late", None, 0)
+    r.push(now + 200_000_000, out.fileno(), address, b"on time", None, 1)
+    assert [d for d, _ in receive(sink, 2)] == [b"late", b"on time"]
+    r.stop()
+    stats = r.stats()
+    assert stats["pushed_late"] == 1 and stats["sent"] == 2
+    sink.close()
+    out.close()
+
+
+@needs_compiled
 def test_a_failed_send_is_reported_with_its_errno():
     out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     r = release.Releaser()

@@ -81,6 +81,9 @@ typedef struct {
     int fifo_errno;     /* -1: not asked; 0: on; else errno */
     int affinity_errno; /* -1: not asked; 0: on; else errno */
     unsigned long long sent, send_errors, skipped, short_writes, late, sleeps, spins, spin_capped, batches, calls;
+    /* entries handed over already later than late_ns past their deadline: the Python side's lateness,
+       which no send can make up (a thread that held the GIL, a reactor that waited for a core) */
+    unsigned long long pushed_late;
 } Releaser;
 
 static inline int64_t now_ns(void) {
@@ -448,6 +451,7 @@ static PyObject *Releaser_push(Releaser *self, PyObject *const *args, Py_ssize_t
         self->cap = cap;
     }
     e->seq = self->seq++;
+    if (now_ns() - deadline > self->late_ns) self->pushed_late++;
     self->heap[self->n] = e;
     heap_up(self->heap, self->n);
     self->n++;
@@ -571,13 +575,14 @@ static PyObject *outcome(int err) {
 static PyObject *Releaser_stats(Releaser *self, PyObject *Py_UNUSED(ignored)) {
     pthread_mutex_lock(&self->mu);
     unsigned long long sent = self->sent, errs = self->send_errors, skipped = self->skipped, late = self->late,
-                       short_writes = self->short_writes,
+                       short_writes = self->short_writes, pushed_late = self->pushed_late,
                        sleeps = self->sleeps,
                        spins = self->spins, capped = self->spin_capped, batches = self->batches, calls = self->calls;
     int fifo = self->fifo_errno, aff = self->affinity_errno;
     pthread_mutex_unlock(&self->mu);
     PyObject *f = outcome(fifo), *a = outcome(aff);
-    PyObject *d = Py_BuildValue("{sKsKsKsKsKsKsKsKsKsKsNsN}", "sent", sent, "send_errors", errs, "skipped", skipped,
+    PyObject *d = Py_BuildValue("{sKsKsKsKsKsKsKsKsKsKsKsNsN}", "sent", sent, "send_errors", errs, "skipped", skipped,
+                                "pushed_late", pushed_late,
                                 "short_writes", short_writes,
                                 "late", late,
                                 "sleeps", sleeps, "spins", spins, "spin_capped", capped, "batches", batches,
