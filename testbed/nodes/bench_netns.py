@@ -76,6 +76,25 @@ def _child(bench, what: str, argv: list[str], stderr_path: Path, stop_line: str,
     return Spawned()
 
 
+def namespace_tcp_cc(ns_fd: int, home_fd: int, name: str | None = None) -> str:
+    """Set (``name``) and read the TCP congestion control of the network namespace ``ns_fd``: the
+    calling thread enters it and goes back to ``home_fd`` (/proc/sys/net is the thread's namespace's)."""
+    from testbed.net.shell import netns
+
+    path = Path("/proc/sys/net/ipv4/tcp_congestion_control")
+    netns.setns(ns_fd, netns.CLONE_NEWNET)
+    try:
+        if name is not None:
+            try:
+                path.write_text(name)
+            except OSError as exc:
+                allowed = Path("/proc/sys/net/ipv4/tcp_available_congestion_control").read_text().split()
+                raise UserError(f"--tcp-cc {name!r}: {exc.strerror}; this kernel has {', '.join(allowed)}") from None
+        return path.read_text().strip()
+    finally:
+        netns.setns(home_fd, netns.CLONE_NEWNET)
+
+
 def netns_security_plan(run_dir: Path, links: list, cav_ids: list[str]):
     """The bench's closed-bus plan (``bench.security_plan``) with its TUN links and harness addresses: the
     certificates ``bus.stage_bus`` issues from it name every address a CAV session connects to here
@@ -127,9 +146,11 @@ def stage_netns_security(tmp: Path, secrets, store_dir: Path, operator_key, chun
 
 def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3, wifi: str = "wifi-5ghz",
                     mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6,
-                    echo=lambda s: None, security: str = "off") -> dict[str, Any]:
-    """The bench (module doc) with ``security`` ``off`` or ``on``; needs root. Returns ``{"cp": [...],
-    "downloads": [...], ...}``."""
+                    echo=lambda s: None, security: str = "off", tcp_cc: str | None = None) -> dict[str, Any]:
+    """The bench (module doc) with ``security`` ``off`` or ``on``; needs root. ``tcp_cc``: the TCP
+    congestion control of both namespaces (their ``net.ipv4.tcp_congestion_control``; None: what a new
+    namespace inherits from the host, which may be BBR, which takes little notice of random loss).
+    Returns ``{"cp": [...], "downloads": [...], "tcp_cc": {namespace: name}, ...}``."""
     from testbed.bundles.signing import generate_key, load_private_key
     from testbed.net.shell import netns
     from testbed.net.shell.namespaces import NamespaceSet
@@ -161,6 +182,7 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
         size = sum(p.stat().st_size for p in bundle.iterdir())
         for name in ("cav", "rsu"):
             ns.add(name)
+        result["tcp_cc"] = {name: namespace_tcp_cc(ns.fd(name), home, tcp_cc) for name in ("cav", "rsu")}
         ns.bridge("hub", HARNESS, 24)
         wifi_p, mm_p = resolve_link_profile(wifi), resolve_link_profile(mmwave)
         links, pairs = [], {}
@@ -346,7 +368,8 @@ def cmd_bench_netns(args) -> int:
     for mode in modes:
         say(f"then the same in network namespaces, security {mode} ...")
         netns_r[mode] = run_netns_bench(objects, args.seconds, repeat=REPEAT, mmwave=mmwave,
-                                        chunk_kib=args.chunk_kib, depth=args.depth, echo=say, security=mode)
+                                        chunk_kib=args.chunk_kib, depth=args.depth, echo=say, security=mode,
+                                        tcp_cc=getattr(args, "tcp_cc", None))
     if args.json:
         print(json.dumps({"netns": netns_r, "relays": relays}, indent=1, default=str))
     else:
@@ -384,7 +407,9 @@ def format_netns_table(r: dict[str, Any], relays: dict[str, Any] | None = None) 
             lines.append(f"{'':>7} {'relays':>7} {_f(rel['latency_p50_ms']):>7} {_f(rel['latency_p99_ms']):>7} "
                          f"{_f(rel.get('link_delay_p50_ms')):>8} {_f(over):>9} {_f(rel.get('added_p50_ms')):>9} "
                          f"{_f(rel.get('direct_p50_ms')):>7} {rel['pdr_mean']:>6.3f}")
-    lines += ["", f"download of the paper-size bundle over {r['mmwave']} TCP, 1 CAV (security {mode}); ms",
+    cc = ", ".join(sorted(set((r.get("tcp_cc") or {}).values()))) or "the host's"
+    lines += ["", f"download of the paper-size bundle over {r['mmwave']} TCP ({cc} in the namespaces), 1 CAV "
+              f"(security {mode}); ms",
               f"{'mode':>7} {'MB':>6} {'to last byte':>12} {'trace window':>12} {'x window':>8} {'mean-rate':>9}"]
     for row in r["downloads"]:
         lines.append(f"{'netns':>7} {row['bytes'] / 1e6:>6.2f} {_f(row['ms'], '.1f'):>12} "

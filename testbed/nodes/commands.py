@@ -85,6 +85,9 @@ def register(groups: argparse._SubParsersAction, conformance: Callable[[str], st
                       "namespaces, kernel UDP/TCP meeting the link, beside the socket relays' figures (default relays)")
     node.add_argument("--mmwave", metavar="PROFILE",
                       help="bench --isolation netns: the download link's profile, name or path (default mmwave-60ghz)")
+    node.add_argument("--tcp-cc", metavar="NAME",
+                      help="bench --isolation netns: the namespaces' TCP congestion control (cubic, reno, bbr; "
+                           "default: what they inherit from the host)")
     node.set_defaults(handler=cmd_node, extra="run")
 
 

@@ -77,3 +77,9 @@ def test_the_cavs_agents_grant_moves_to_where_the_bench_serves_its_store(tmp_pat
     assert keys.count(root) == before.count(root) + before.count(bus.K.agents_for(RSU_ID, "cav-1") + "/**")
     assert len(keys) == len(before) and out["default_permission"] == "deny"
     assert out["subjects"] == acl["subjects"] and out["policies"] == acl["policies"]
+
+
+def test_the_download_table_says_which_congestion_control_the_namespaces_ran():
+    r = {**_netns_result("off"), "tcp_cc": {"cav": "cubic", "rsu": "cubic"}}
+    assert "TCP (cubic in the namespaces)" in bench_netns.format_netns_table(r)
+    assert "TCP (the host's in the namespaces)" in bench_netns.format_netns_table(_netns_result("off"))
