@@ -1091,6 +1091,30 @@ def tcp_records_run(count: int, rate_pps: float, size: int, profile=None, seed=1
     return rows, stats
 
 
+def record_parts(rows: np.ndarray, relay_log: dict, size: int, direct_median_ms: float) -> dict[str, np.ndarray]:
+    """Each TCP record's delay error split where the relay's packet log can split it, in ms.
+
+    ``rows`` are a receiver's (seq, sender stamp, receiver stamp, size) of ``size``-byte records,
+    ``relay_log`` the relay child's ``_relay_own_delays`` (with ``+log``): its delivered segments in
+    stream order. Record i is in the segment holding its last byte (offset ``size * (i + 1)``). Parts:
+    ``ingress`` relay stamp minus sender stamp, ``send`` actual minus scheduled egress, ``out``
+    receiver stamp minus actual egress; ``ingress`` and ``out`` less ``direct_median_ms`` (the direct
+    path's one-way median, what a hop costs). Records past the log's end are left out.
+    """
+    sizes = np.asarray(relay_log.get("bytes", []), dtype=np.int64)
+    if not len(rows) or not len(sizes):
+        return {k: np.zeros(0) for k in ("ingress", "send", "out")}
+    ends = np.cumsum(sizes)
+    idx = np.searchsorted(ends, size * (rows[:, 0] + 1), side="left")
+    keep = idx < len(ends)
+    idx, r = idx[keep], rows[keep]
+    ingress = np.asarray(relay_log["ingress"], dtype=np.int64)[idx]
+    scheduled = np.asarray(relay_log["scheduled"], dtype=np.int64)[idx]
+    egress = np.asarray(relay_log["egress"], dtype=np.int64)[idx]
+    return {"ingress": (ingress - r[:, 1]) / 1e6 - direct_median_ms, "send": (egress - scheduled) / 1e6,
+            "out": (r[:, 2] - egress) / 1e6 - direct_median_ms}
+
+
 def measure_noise(rates: tuple[float, ...], seconds: float, realtime: RealtimeConfig | None) -> dict:
     """The host's noise now: steal share, the direct UDP path's one-way p99 at each rate, timer lateness."""
     steal0, t0 = host_steal_ms(), time.monotonic()

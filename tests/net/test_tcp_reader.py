@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from testbed.net import fast
@@ -240,3 +241,19 @@ def test_records_that_arrive_while_the_gil_is_held_keep_their_own_ingress(tmp_pa
         assert (up.ingress_ns < held_until).all()  # stamped while the GIL was held
     else:
         assert len(up) < 4  # read together after the hold: fewer stamps than records
+
+
+def test_record_parts_puts_each_record_in_the_segment_that_holds_its_last_byte():
+    from testbed.net.bench import record_parts
+
+    # 3 records of 100 B in 2 segments (150 B, 150 B): records 0 and 1 end in segment 0 and 1
+    # (offsets 100 and 200), record 2 at 300 in segment 1; record 3 is past the log's end
+    log = {"bytes": [150, 150], "ingress": [1_000_000, 3_000_000], "scheduled": [6_000_000, 8_000_000],
+           "egress": [6_100_000, 8_500_000]}
+    rows = np.array([[0, 0, 6_200_000, 100], [1, 1_000_000, 8_600_000, 100], [2, 2_000_000, 8_700_000, 100],
+                     [3, 3_000_000, 9_000_000, 100]], dtype=np.int64)
+    parts = record_parts(rows, log, 100, direct_median_ms=0.05)
+    assert np.allclose(parts["ingress"], [1.0 - 0.05, 2.0 - 0.05, 1.0 - 0.05])
+    assert np.allclose(parts["send"], [0.1, 0.5, 0.5])
+    assert np.allclose(parts["out"], [0.1 - 0.05, 0.1 - 0.05, 0.2 - 0.05])
+    assert all(len(v) == 0 for v in record_parts(rows[:0], log, 100, 0.0).values())
