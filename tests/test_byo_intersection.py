@@ -390,6 +390,8 @@ def test_ldt_run_drives_an_imported_twin_end_to_end(tmp_path, capsys, inline_tra
     assert run.plan.rsus["rsu-a"].twin.folder == str(twin.resolve())
     world_log = (run_dir / "logs" / "world-rsu-a.log").read_text()
     assert f"SUMO twin of twin twin ({twin.resolve()})" in world_log
+    # the cloud's plan names the twin by its profile path; the RSU prefetched the agent its manifest names
+    assert "cloud plan: prefetched ['twin-S2C-right']" in (run_dir / "logs" / "rsu-a.log").read_text()
     downloads = run.table("downloads")
     assert list(downloads["name"]) == ["twin-S2C-right"] and bool(downloads["ok"].iloc[0]), downloads.to_dict("records")
     passes = run.table("passes")
