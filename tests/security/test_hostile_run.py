@@ -236,10 +236,14 @@ def hostile_main(argv: list[str] | None = None) -> int:
         phases.append(("stolen" if args.stolen else "plain", a))
         a.connect()
         report["flood_t_ns"] = time.time_ns()
+        # the flood first, then the hijack and the injection. The other order, with the cloud crashed
+        # as the drive begins (tests/nodes/shared_run.py), got no reply at all to the flood's queries
+        # on the CAV's own probe key (3 of 3 shared runs on a loaded host; not with the cloud alive, not
+        # flooding first, not reproduced in one process; the cause is not known)
+        a.flood()
         if not args.flood_only:
             a.hijack_and_listen()
             a.inject()
-        a.flood()
         time.sleep(2.0)  # the hijacker stays up a while; what was heard is counted
     finally:
         for name, a in phases:
