@@ -326,6 +326,35 @@ def test_the_experiment_runs_a_route_in_a_twin_folder(twin_dir, tmp_path):
         _twin_dirs(["one=" + str(twin_dir)])
 
 
+def test_a_networked_test_serves_an_agent_bundle_of_ones_own(twin_dir, tmp_path):
+    """``--agent local1=BUNDLE`` in the networked mode: the test's RSU serves that bundle (its folder's
+    parent), and its CAV asks for it by name; before, --agent was the fast mode's only, so a twin of one's
+    own could be run networked with the shipped agents alone (and a right-hand twin refuses them)."""
+    import shutil
+
+    from testbed.config import REPO_ROOT
+    from testbed.drive.experiment import MatrixSpec, on_own_twin, with_agent_bundle
+    from testbed.drive.networked import load_base, pass_scenario
+    from testbed.runs.scenario import parse_scenario
+
+    mine = tmp_path / "bundles" / "mine-S2C-right"  # a real bundle, copied: the scenario only names it
+    shutil.copytree(REPO_ROOT / "agents" / "intersection-1-right", mine)
+    kw = dict(mode="networked", routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=1,
+              twins=((1, str(twin_dir)),), route_keys=((1, "S2C-right"),))
+    spec = MatrixSpec(**kw, agent_paths=(("local1", str(mine)),))
+    base, _ = load_base(None)
+    data = pass_scenario(base, 1, "low", "local1", 0, spec.seed, None, "reactive", "S2C-right")
+    scn = parse_scenario(with_agent_bundle(on_own_twin(data, spec, 1), spec, "local1"))
+    assert (scn.rsus[0].agents, scn.cavs[0].agent) == (str(mine.parent), "mine-S2C-right")
+    assert with_agent_bundle(data, spec, "conventional") == data
+    second = mine.parent / "mine-2"  # a folder of two seeds' bundles: which one would the RSU serve?
+    shutil.copytree(mine, second)
+    manifest = json.loads((second / "manifest.json").read_text())
+    (second / "manifest.json").write_text(json.dumps({**manifest, "seed": 2}))
+    with pytest.raises(UserError, match="serves one bundle"):
+        MatrixSpec(**kw, agent_paths=(("local1", str(mine.parent)),))
+
+
 def test_every_command_that_takes_intersection_takes_twin():
     import argparse
 

@@ -157,9 +157,11 @@ class MatrixSpec:
         bad = [a for a in self.agents if a not in AGENTS and a not in paths]
         if bad or not self.agents:
             raise UserError(f"--agents {list(self.agents)}: allowed: {', '.join(AGENTS)} (or one given by --agent)")
-        if paths and self.mode != "fast":
-            raise UserError("--agent (a bundle or a folder of seed bundles) applies to the fast mode only; the "
-                            "networked RSU serves the shipped bundles by name")
+        if paths and self.mode != "fast":  # networked: the RSU serves the one bundle (``with_agent_bundle``)
+            many = [a for a, p in paths.items() if len(P.resolve_agent(a, p)) != 1]
+            if many:
+                raise UserError(f"--agent {many[0]}=...: a networked test's RSU serves one bundle; give one "
+                                "seed's bundle folder (a folder of seed bundles runs in --mode fast)")
         if not 1 <= self.runs <= 1000:
             raise UserError(f"--runs {self.runs}: allowed 1-1000")
         if self.mode not in MODES:
@@ -330,6 +332,21 @@ def on_own_twin(data: dict, spec: MatrixSpec, route: int) -> dict:
     data["rsus"][0]["twin"] = folder
     rt = spec.route_of(route)
     data["cavs"][0] |= {"direction": rt.direction, "approach": rt.approach}
+    return data
+
+
+def with_agent_bundle(data: dict, spec: MatrixSpec, agent: str) -> dict:
+    """A networked test's scenario data with its RSU serving ``--agent``'s bundle (a bundle of one's own,
+    e.g. one trained at a ``--twin``): the bundle's folder's parent as ``rsus[].agents``, its name as the
+    CAV's ``agent``; unchanged for a shipped agent (the RSU's own folder serves it by name)."""
+    path = dict(spec.agent_paths).get(agent)
+    if path is None:
+        return data
+    (bundle,) = P.resolve_agent(agent, path)  # one bundle: MatrixSpec refuses more for the networked mode
+    folder = Path(bundle.path)
+    data = {**data, "rsus": [dict(r) for r in data["rsus"]], "cavs": [dict(c) for c in data["cavs"]]}
+    data["rsus"][0]["agents"] = str(folder.parent)
+    data["cavs"][0]["agent"] = folder.name
     return data
 
 
@@ -714,7 +731,7 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
     data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
                          dict(spec.route_keys).get(route))
     data["name"] = name
-    data = on_own_twin(data, spec, route)
+    data = with_agent_bundle(on_own_twin(data, spec, route), spec, agent)
     try:
         row = run_test(data, run_dir, cancel)
     except UserError as exc:
