@@ -88,8 +88,10 @@ def namespace_tcp_cc(ns_fd: int, home_fd: int, name: str | None = None) -> str:
             try:
                 path.write_text(name)
             except OSError as exc:
-                allowed = Path("/proc/sys/net/ipv4/tcp_available_congestion_control").read_text().split()
-                raise UserError(f"--tcp-cc {name!r}: {exc.strerror}; this kernel has {', '.join(allowed)}") from None
+                # a namespace other than the host's may take only an algorithm the host allows to all
+                allowed = Path("/proc/sys/net/ipv4/tcp_allowed_congestion_control").read_text().split()
+                raise UserError(f"--tcp-cc {name!r}: {exc.strerror}; a namespace may take one of the host's "
+                                f"net.ipv4.tcp_allowed_congestion_control: {', '.join(allowed)}") from None
         return path.read_text().strip()
     finally:
         netns.setns(home_fd, netns.CLONE_NEWNET)
