@@ -7,7 +7,8 @@ message crosses the backbone and both routers, every CP and download byte still 
 and prints one row per run: CP latency p50/p99, its part over the link's own delay (latency p50 - the
 link's delay p50, per CAV, then the median), PDR, the downloads (ok / all, p50 and max time to the last
 byte), and what says where the CPU is the bound: the world's missed deadlines, the share of the link
-packets the relays sent late, the load average. ``--json FILE`` keeps the rows. The figures and the
+packets the relays sent late, the RSU's stalls past zenoh's lease (each re-executes it: its CP and downloads
+stop for seconds), the load average. ``--json FILE`` keeps the rows. The figures and the
 command are in docs/nodes.md ("Scale over namespace hosts"); the code cites none of them.
 """
 
@@ -68,6 +69,12 @@ def run_point(cavs: int, hosts: int, duration_s: float = 20.0, per_process: int 
         load = os.getloadavg()[0]
         s = summarize(run_dir)
         meta = json.loads((run_dir / "run.json").read_text())
+        from testbed.runs.reader import open_run
+
+        try:  # an RSU frozen past zenoh's lease (the CPU's bound) is re-executed: its CP and downloads stop
+            stalls = len(open_run(run_dir).table("rsu_stalls"))
+        except Exception:  # noqa: BLE001 - a run without the table
+            stalls = 0
     finally:
         if keep is None:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -90,7 +97,7 @@ def run_point(cavs: int, hosts: int, duration_s: float = 20.0, per_process: int 
             "dl_p50_ms": _p(dl_ms, 0.5), "dl_max_ms": max(dl_ms) if dl_ms else None,
             "world_deadline_misses": s.get("world", {}).get("deadline_misses"),
             "world_frames": s.get("world", {}).get("frames"),
-            "late_share": late / packets if packets else None, "load1": round(load, 2),
+            "late_share": late / packets if packets else None, "load1": round(load, 2), "rsu_stalls": stalls,
             "clock_offset_us": clock.get("offset_ns", 0) / 1e3 if clock else None,
             "clock_uncertainty_us": clock.get("uncertainty_ns", 0) / 1e3 if clock else None}
 
@@ -102,7 +109,7 @@ def _f(v, fmt: str = ".2f") -> str:
 def format_rows(rows: list[dict]) -> str:
     """The table docs/nodes.md shows: one line per (CAVs, hosts)."""
     head = (f"{'CAVs':>4} {'hosts':>5} {'CP p50':>7} {'CP p99':>7} {'over':>6} {'PDR':>5} {'dl ok':>6} "
-            f"{'dl p50':>7} {'dl max':>7} {'missed':>7} {'late':>6} {'load':>5} {'clock':>13}")
+            f"{'dl p50':>7} {'dl max':>7} {'missed':>7} {'late':>6} {'stall':>5} {'load':>5} {'clock':>13}")
     lines = [head, "-" * len(head)]
     for r in rows:
         if r["status"] != "completed":
@@ -114,7 +121,7 @@ def format_rows(rows: list[dict]) -> str:
                      f"{_f(r['over_link_p50_ms']):>6} {_f(r['pdr']):>5} {r['downloads_ok']:>3}/{r['downloads']:<2} "
                      f"{_f(r['dl_p50_ms'], '.0f'):>7} {_f(r['dl_max_ms'], '.0f'):>7} "
                      f"{r['world_deadline_misses'] or 0:>3}/{r['world_frames'] or 0:<3} "
-                     f"{_f(r['late_share'], '.3f'):>6} "
+                     f"{_f(r['late_share'], '.3f'):>6} {r.get('rsu_stalls', 0):>5} "
                      f"{r['load1']:>5.1f} {clock:>13}")
     return "\n".join(lines)
 

@@ -204,6 +204,9 @@ def router_main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     plan = load_plan(plan_path)
     hp = plan.hosts[host]
+    import zenoh
+
+    zenoh.init_log_from_env_or("warn")  # the router's own warnings (a session lost, a lease expired) to its stderr
     first = next(iter(plan.hosts))
     session = bus.router(list(hp.listen), connect=[*hp.connect, *hp.worlds])
     code = 0

@@ -42,7 +42,8 @@ from testbed.net.realtime import RealtimeConfig
 __all__ = [
     "PLAN_VERSION", "PLAN_FILE", "PlanError", "TraceFile", "ResolvedProfile", "resolve_link_profile", "TwinPlan",
     "twin_plan",
-    "TunPlan", "HostPlan", "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan", "BusPlan", "Plan",
+    "TunPlan", "HostPlan", "LinkPlan", "CpPlan", "DownloadPlan", "DrivePlan", "FaultPlan", "RsuPlan", "CavPlan",
+    "BusPlan", "Plan",
     "read_plan", "load_plan",
 ]
 
@@ -184,7 +185,7 @@ class HostPlan:
     """The router's address on the LAN (its nodes' gateway to the other hosts)."""
     backbone_addr: str
     listen: tuple[str, ...]
-    """The router's listen endpoints: the backbone, and each world's port (where this host's nodes reach the world bus)."""
+    """The router's listen endpoints: the backbone, and each world's port (its nodes' world bus)."""
     connect: tuple[str, ...]
     """The routers of the hosts before this one, over the backbone."""
     worlds: tuple[str, ...]

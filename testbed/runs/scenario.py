@@ -635,7 +635,8 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
     return Scenario(name=name, source=source, description=description, seed=seed, duration_s=duration,
                     warmup_s=warmup, rsus=tuple(rsus), cavs=tuple(cavs), links=links, cp=cp, download=dl, drive=drive,
                     faults=tuple(faults), operator_key=key, trust_key=trust, cavs_per_process=per_process,
-                    limits=limits, bus=bus_mode, isolation=isolation, hosts=hosts, raw=data if isinstance(data, dict) else {})
+                    limits=limits, bus=bus_mode, isolation=isolation, hosts=hosts,
+                    raw=data if isinstance(data, dict) else {})
 
 
 def _hosts(r: Reader, rsus: list, cavs: list) -> dict[str, tuple[str, ...]]:
@@ -658,7 +659,8 @@ def _hosts(r: Reader, rsus: list, cavs: list) -> dict[str, tuple[str, ...]]:
             hr.fail(name, "a list of node names")
         for n in nodes:
             if n not in known:
-                hr.fail(name, f"{n!r} is not a node of this scenario (one of {', '.join(sorted(known))})")
+                hr.fail(name, f"{n!r} is not a node of this scenario (world-<rsu>, links, cloud, an RSU id or a "
+                              "CAV id, as count names them: <id>-1..<id>-N)")
             if n in seen:
                 hr.fail(name, f"{n!r} is on host {seen[n]!r} already")
             seen[n] = name
