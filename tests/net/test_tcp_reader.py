@@ -7,6 +7,7 @@ shown by the order of events, as in test_release."""
 
 from __future__ import annotations
 
+import os
 import select
 import socket
 import struct
@@ -107,6 +108,33 @@ def test_eof_is_reported_once_and_the_socket_leaves_the_set(reader):
     stats = reader.stats()
     assert stats["eofs"] == 1 and stats["watched"] == 0
     receiver.close()
+
+
+@needs_compiled
+def test_a_descriptor_number_closed_without_remove_and_reused_is_read_again(reader):
+    """A socket closed without remove() leaves the epoll set by itself; a new socket on the same
+    number, added again, is watched (not taken for the old one still listed) and read with its token."""
+    sender, receiver = tcp_pair()
+    fd = receiver.fileno()
+    reader.add(fd, 1)
+    receiver.close()
+    sender.close()
+    sender2, receiver2 = tcp_pair()
+    if receiver2.fileno() != fd:  # (the kernel may have given it that number already)
+        os.dup2(receiver2.fileno(), fd)  # the same number, now the new connection's socket
+        receiver2.close()
+    try:
+        reader.add(fd, 2)
+        sender2.sendall(b"new")
+        got = drain_until(reader, 1)
+        assert [(t, d) for t, _, d, _ in got] == [(2, b"new")]
+    finally:
+        reader.remove(fd)
+        if receiver2.fileno() == fd:
+            receiver2.close()
+        else:
+            os.close(fd)
+        sender2.close()
 
 
 @needs_compiled

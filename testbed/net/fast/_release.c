@@ -709,6 +709,13 @@ static void *reader_run(void *arg) {
             if (fd == r->wake_fd) continue;
             int i = watched_index(r, fd);
             if (i < 0) continue; /* removed since epoll_wait returned */
+            if (r->nitems == r->capitems) { /* room first: bytes once read must not be lost */
+                Py_ssize_t cap = r->capitems ? r->capitems * 2 : 256;
+                read_t *grown = realloc(r->items, (size_t)cap * sizeof(read_t));
+                if (grown == NULL) continue; /* they stay in the kernel: read again at the next wake */
+                r->items = grown;
+                r->capitems = cap;
+            }
             struct iovec iov = {r->rbuf, r->chunk};
             struct msghdr msg;
             memset(&msg, 0, sizeof(msg));
@@ -736,13 +743,6 @@ static void *reader_run(void *arg) {
                         }
                     }
                 }
-            }
-            if (r->nitems == r->capitems) {
-                Py_ssize_t cap = r->capitems ? r->capitems * 2 : 256;
-                read_t *grown = realloc(r->items, (size_t)cap * sizeof(read_t));
-                if (grown == NULL) break; /* keep the bytes in the kernel: read again later */
-                r->items = grown;
-                r->capitems = cap;
             }
             read_t *it = &r->items[r->nitems];
             it->token = r->tokens[i];
@@ -914,9 +914,17 @@ static PyObject *Reader_add(Reader *self, PyObject *const *args, Py_ssize_t narg
         return NULL;
     }
     pthread_mutex_lock(&self->mu);
+    struct epoll_event ev;
+    memset(&ev, 0, sizeof(ev));
+    ev.events = EPOLLIN | EPOLLRDHUP;
+    ev.data.fd = fd;
     int i = watched_index(self, fd);
     if (i >= 0) {
+        /* still listed: the same socket (a new token), or a new one on a number closed without
+           remove() (the kernel dropped that one from the set): watch it either way */
         self->tokens[i] = token;
+        if (epoll_ctl(self->epfd, EPOLL_CTL_MOD, fd, &ev) < 0 && errno == ENOENT)
+            epoll_ctl(self->epfd, EPOLL_CTL_ADD, fd, &ev);
         pthread_mutex_unlock(&self->mu);
         Py_RETURN_NONE;
     }
@@ -925,10 +933,6 @@ static PyObject *Reader_add(Reader *self, PyObject *const *args, Py_ssize_t narg
         PyErr_SetString(PyExc_OSError, "add: too many descriptors watched");
         return NULL;
     }
-    struct epoll_event ev;
-    memset(&ev, 0, sizeof(ev));
-    ev.events = EPOLLIN | EPOLLRDHUP;
-    ev.data.fd = fd;
     if (epoll_ctl(self->epfd, EPOLL_CTL_ADD, fd, &ev) < 0) {
         int err = errno;
         pthread_mutex_unlock(&self->mu);
