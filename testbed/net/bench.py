@@ -974,8 +974,12 @@ def timer_lateness_ms(realtime: RealtimeConfig | None, waits: int = 400, period_
     return {"p50_ms": _q(a, 0.5), "p99_ms": _q(a, 0.99), "max_ms": float(a.max()) if len(a) else float("nan")}
 
 
-#: SCHED_FIFO priority of the bench's TCP receiver thread (below the relay's 50 of preset rt).
-RECEIVER_FIFO_PRIORITY = 40
+#: SCHED_FIFO priority of the bench's TCP receiver thread: above the relay's threads (reactor 50,
+#: release thread 51, TCP reader 52 of preset rt). The receiver is the instrument: below them it
+#: waited while they ran, read several of the relay's segments at once, and stamped them all with
+#: the newest one's arrival (the kernel merges queued segments and their stamps), which counted as
+#: the relay's error (docs/links.md, "The compiled TCP reader": p99 0.15-0.39 ms of it at 40).
+RECEIVER_FIFO_PRIORITY = 60
 
 
 class TcpRecordReceiver:
@@ -984,8 +988,8 @@ class TcpRecordReceiver:
     A TCP read carries one stamp, that of the newest segment it returned, so a receiver
     that wakes late stamps every record that waited with the last one's arrival: the
     receiver's own lateness would enter both paths' figures. The thread therefore asks
-    for SCHED_FIFO (below the relay's priority); where that is refused it runs as is
-    and ``fifo`` says so.
+    for SCHED_FIFO (above the relay's threads, RECEIVER_FIFO_PRIORITY); where that is refused
+    it runs as is and ``fifo`` says so.
     """
 
     def __init__(self, size: int) -> None:
