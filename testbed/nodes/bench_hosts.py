@@ -2,8 +2,8 @@
 
 ``python3 -m testbed.nodes.bench_hosts --cavs 1,5,10,20 --hosts 1,2`` runs the default scenario with its
 CAV replicated N times (``count``, ``spacing_s``), ``cavs_per_process`` CAVs per process, on one namespace
-host (every node on host a, behind its router) or two (the CAVs on host b, the rest on host a: every world
-message crosses the backbone and both routers, every CP and download byte still only the CAV's links),
+host (every node on host a, behind its router) or more (the CAVs on hosts b, c, ..., the rest on host a: every
+world message crosses the backbone and two routers, every CP and download byte still only the CAV's links),
 and prints one row per run: CP latency p50/p99, its part over the link's own delay (latency p50 - the
 link's delay p50, per CAV, then the median), PDR, the downloads (ok / all, p50 and max time to the last
 byte), and what says where the CPU is the bound: the world's missed deadlines, the share of the link
@@ -28,7 +28,8 @@ __all__ = ["scenario_data", "run_point", "format_rows", "main"]
 
 
 def scenario_data(cavs: int, hosts: int, duration_s: float, per_process: int, spacing_s: float) -> dict:
-    """The default scenario with ``cavs`` CAVs over ``hosts`` (1 or 2) namespace hosts, open bus."""
+    """The default scenario with ``cavs`` CAVs over ``hosts`` namespace hosts, open bus: host a has the
+    world, links, cloud and RSU (and the CAVs when it is the only one), hosts b, c, ... the CAVs."""
     from testbed.config import read_yaml, resolve_profile
 
     data = read_yaml(resolve_profile("default", "scenarios", "scenario"))
@@ -40,7 +41,13 @@ def scenario_data(cavs: int, hosts: int, duration_s: float, per_process: int, sp
     from testbed.runs.scenario import parse_scenario
 
     names = [c.id for c in parse_scenario(data).cavs]  # as ``count`` names them
-    data["hosts"] = {"a": []} if hosts == 1 else {"a": [], "b": names}
+    # the CAVs on hosts b, c, ... (a process's CAVs together, the processes dealt out in turn)
+    per = data["cavs_per_process"]
+    spread: dict[str, list[str]] = {chr(ord("b") + k): [] for k in range(hosts - 1)}
+    for g in range(0, len(names), per):
+        if spread:
+            spread[chr(ord("b") + (g // per) % (hosts - 1))] += names[g:g + per]
+    data["hosts"] = {"a": [], **spread}
     return data
 
 
@@ -87,7 +94,8 @@ def run_point(cavs: int, hosts: int, duration_s: float = 20.0, per_process: int 
     em = s.get("emulator", [])
     packets = sum(e.get("packets", 0) for e in em)
     late = sum(e.get("late", 0) for e in em)
-    clock = meta.get("hosts", {}).get("clock", {}).get("offsets", {}).get("b", {})
+    offsets = meta.get("hosts", {}).get("clock", {}).get("offsets", {})
+    clock = max((o for h, o in offsets.items() if h != "a"), key=lambda o: abs(o.get("offset_ns", 0)), default={})
     return {"cavs": cavs, "hosts": hosts, "status": result.status, "error": result.error, "wall_s": round(wall, 1),
             "go_s": meta.get("startup", {}).get("go_s"),
             "cp_p50_ms": cp.get("latency_ms", {}).get("p50"), "cp_p99_ms": cp.get("latency_ms", {}).get("p99"),
@@ -129,7 +137,7 @@ def format_rows(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python3 -m testbed.nodes.bench_hosts", description=__doc__.split("\n")[0])
     ap.add_argument("--cavs", default="1,5,10,20", help="CAV counts, comma-separated")
-    ap.add_argument("--hosts", default="1,2", help="namespace host counts (1, 2), comma-separated")
+    ap.add_argument("--hosts", default="1,2", help="namespace host counts (1, 2, 3, ...), comma-separated")
     ap.add_argument("--duration", type=float, default=20.0, help="real-time seconds of drive per run")
     ap.add_argument("--per-process", type=int, default=5, help="CAVs per CAV process")
     ap.add_argument("--spacing", type=float, default=1.0, help="seconds between the CAVs' departures")

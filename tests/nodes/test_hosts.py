@@ -194,3 +194,17 @@ def test_nodes_split_over_two_namespace_hosts_complete_the_default_scenario(tmp_
         except OSError:
             pass
     assert leftovers == []
+
+
+def test_three_hosts_form_a_mesh_of_routers_and_the_bench_deals_cav_processes_out_to_them(tmp_path) -> None:
+    """Host c's router connects to a's and b's; the bench puts the infrastructure on a and each CAV process,
+    whole, on b or c in turn (a process's CAVs share a namespace)."""
+    from testbed.nodes.bench_hosts import scenario_data
+
+    data = scenario_data(10, 3, 10.0, per_process=5, spacing_s=1.0)
+    assert data["hosts"]["a"] == [] and len(data["hosts"]["b"]) == len(data["hosts"]["c"]) == 5
+    plan = _plan(tmp_path, data)
+    a, b, c = (plan.hosts[h] for h in "abc")
+    assert c.connect == tuple(f"tcp/{h.backbone_addr}:{hosts.BACKBONE_PORT}" for h in (a, b))
+    assert b.nodes == ("cavs-1",) and c.nodes == ("cavs-2",) and "rsu-1" in a.nodes
+    assert len({a.lan, b.lan, c.lan}) == 3
