@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import ipaddress
 import json
+import re
 import socket
 import time
 from pathlib import Path
@@ -184,7 +185,9 @@ def test_nodes_split_over_two_namespace_hosts_complete_the_default_scenario(tmp_
     assert counters["cav-1.mmwave"]["down"]["delivered"]["bytes"] >= int(downloads["bytes_mmwave"].sum()) > 0
     time.sleep(0.2)
     assert namespaces_alive(meta["isolation"]["namespace_inodes"]) == {}
-    assert {n for _, n in socket.if_nameindex()} <= before
+    # (a link shell of another process may come and go meanwhile: ``ldt<pid>o``; this run makes none of those)
+    shells = re.compile(r"^ldt\d+[io]$")
+    assert not [n for _, n in socket.if_nameindex() if n not in before and not shells.match(n)]
     leftovers = []
     for entry in Path("/proc").iterdir():
         try:
