@@ -339,7 +339,9 @@ def test_tcp_records_leave_on_the_release_thread_at_their_time(tmp_path, path, n
     if path == "compiled-reader":  # every byte came through the reader thread, with the kernel's stamps
         # the client's EOF; the target's close may come before the relay stops, or after
         assert info["reader_thread"]["bytes"] == 80 * 200 and info["reader_thread"]["eofs"] in (1, 2)
-        assert info["reader_thread"]["kernel_stamps"] == info["reader_thread"]["reads"]
+        # bytes that reached the accepted socket before the relay turned its stamps on have none:
+        # the first record or two, read with the thread's own clock
+        assert 0 < info["reader_thread"]["reads"] - 2 <= info["reader_thread"]["kernel_stamps"]
 
 
 @needs_compiled
