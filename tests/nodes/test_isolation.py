@@ -237,7 +237,8 @@ def test_an_isolated_run_sends_every_v2i_byte_through_its_link(tmp_path) -> None
     assert counters["cav-1.mmwave"]["down"]["delivered"]["bytes"] >= int(downloads["bytes_mmwave"].sum()) > 0
     time.sleep(0.2)
     assert namespaces_alive(inodes) == {}
-    assert {n for _, n in socket.if_nameindex()} <= before
+    # (a link shell of another process may come and go meanwhile: ``ldt<pid>o``; this run makes none of those)
+    assert not [n for _, n in socket.if_nameindex() if n not in before and not re.match(r"^ldt\d+[io]$", n)]
 
 
 @needs_netns
