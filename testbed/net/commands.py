@@ -59,7 +59,7 @@ def register(groups: argparse._SubParsersAction) -> None:
                        "(e.g. rt-fifo); +log adds the packet log, +gil a GIL-holding thread (default: rt, as runs)")
     bench.add_argument("--load", action="append", default=[], choices=("as-is", "busy"),
                        help="host loads of the timing check, and of --mode shell's delay and loss checks "
-                       "(repeatable; default both: as-is and busy, one CPU-bound worker per core)")
+                       "(repeatable; busy: one CPU-bound worker per core; default both, for --mode shell as-is)")
     bench.add_argument("--seed", type=int, default=1)
     bench.add_argument("--mode", choices=("relay", "shell", "tcp-loss"), default="relay",
                        help="relay: the socket relays (default); shell: a link shell (root) beside the relay and "
