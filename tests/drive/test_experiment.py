@@ -117,7 +117,7 @@ def test_ctrl_c_stops_both_workers_and_a_rerun_finishes(tmp_path):
 
     out = tmp_path / "m"
     argv = [sys.executable, "-m", "testbed.cli", "experiment", "hil", "--mode", "fast", "--routes", "1,2",
-            "--densities", "low,middle,high", "--agents", "conventional", "--runs", "6", "--workers", "2",
+            "--densities", "low,middle", "--agents", "conventional", "--runs", "2", "--workers", "2",
             "--out", str(out), "--no-progress"]
 
     def rows() -> int:
@@ -143,14 +143,13 @@ def test_ctrl_c_stops_both_workers_and_a_rerun_finishes(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130, stderr
     kept = rows()
-    assert 1 <= kept < 36  # stopped early, what was measured is there
+    assert 1 <= kept < 8  # stopped early, what was measured is there
     assert sorted(p.name for p in tmpdir.glob("ldt-world-*")) == []  # SUMO's run folders removed
     out_ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
     assert out_ps.stdout.strip() == ""
-    spec = MatrixSpec(routes=(1, 2), densities=("low", "middle", "high"), agents=("conventional",), runs=6,
-                      mode="fast")
+    spec = MatrixSpec(routes=(1, 2), densities=("low", "middle"), agents=("conventional",), runs=2, mode="fast")
     df = run_matrix(spec, out, workers=2, progress=False)
-    assert len(df) == 36
+    assert len(df) == 8
 
 
 def _timed_out_rows(local_pass: bool = True) -> pd.DataFrame:

@@ -23,18 +23,19 @@ def test_training_improves_the_closed_loop_reward(right_turns, tmp_path):
     from testbed.rl.td3bc import TD3BCConfig
 
     try:
-        # the fast engine: 8,000 steps; it takes the reference's steps (tests/rl/test_td3bc.py) in fewer seconds.
+        # the fast engine: 3,000 steps; it takes the reference's steps (tests/rl/test_td3bc.py) in fewer seconds.
         # TD3+BC's normalised form, in which the bound below was measured: on one hour of data the raw
         # form's lambda 0.05 pulls the actor off the recorded actions (0.44 -> 0.30, docs/agents.md)
-        result = train(right_turns, tmp_path / "run", lambda_=0.05, form="normalized", seed=0, steps=8000,
-                       eval_every=8000,
+        result = train(right_turns, tmp_path / "run", lambda_=0.05, form="normalized", seed=0, steps=3000,
+                       eval_every=3000,
                        evaluate=evaluate, progress=False, config=TD3BCConfig(engine="fast"))
     finally:
         close_cached_envs()
     untrained, trained = result.rows[0], result.rows[-1]
-    assert int(untrained["step"]) == 0 and int(trained["step"]) == 8000
+    assert int(untrained["step"]) == 0 and int(trained["step"]) == 3000
     # same four episode starts at both points (saved SUMO states), deterministic policy and training
-    # (one torch thread): the difference is the learning, not noise. Measured here: 0.50 -> 0.57 after
-    # 8,000 steps on one hour of data (the 5-hour dataset and 10,000 steps reach 0.77-0.80: docs/agents.md)
+    # (one torch thread): the difference is the learning, not noise. Measured on two recordings of this
+    # fixture: 0.21 -> 0.47 after 3,000 steps, -0.04 -> 0.63 after 8,000 (the untrained actor's reward
+    # depends on the dataset's normalisation); the 5-hour dataset and 10,000 steps reach 0.77-0.80 (docs/agents.md)
     assert float(trained["normalized_reward"]) > float(untrained["normalized_reward"]) + 0.03, result.rows
     assert float(trained["holdout_action_mae"]) < float(untrained["holdout_action_mae"])

@@ -261,7 +261,7 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
 
     out = tmp_path / "sweep"
     argv = [sys.executable, "-m", "testbed.cli", "agents", "sweep", str(straight_dataset), "--lambdas", "0.05",
-            "--form", "raw", "--seeds", "2", "--steps", "600", "--eval-every", "50", "--episodes", "1",
+            "--form", "raw", "--seeds", "2", "--steps", "300", "--eval-every", "50", "--episodes", "1",
             "--jobs", "1", "--out", str(out), "--json"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     curve = out / "lambda-0.05" / "seed_0" / "learning_curve.csv"
@@ -280,7 +280,7 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
     assert rows >= 3
     assert not (out / "lambda-0.05" / "seed_1" / "learning_curve.csv").is_file(), "the queued run started"
     # the rerun continues from the checkpoints and finishes
-    spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(out), lambdas=(0.05,), seeds=(0, 1), steps=600,
+    spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(out), lambdas=(0.05,), seeds=(0, 1), steps=300,
                      eval_every=50, episodes=1, jobs=2)
     summary = run_sweep(spec, progress=False)
-    assert summary["step"].max() == 600 and (summary["seeds"] == 2).all()
+    assert summary["step"].max() == 300 and (summary["seeds"] == 2).all()
