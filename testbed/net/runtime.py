@@ -212,7 +212,8 @@ class LinkRelay:
         from testbed.net.timing import timing_rows
 
         return timing_rows(read_packet_log(self.log_path), self.link.counters.kernel_drops_by_direction,
-                           self.late_after_ns, link=self.profile.name if link is None else link)
+                           self.late_after_ns, link=self.profile.name if link is None else link,
+                           release_paths=self.reactor.timing_info()["release_path"])
 
     def _stop_ingress(self) -> None:
         for relay in (*self.udp_relays, *self.tcp_relays):

@@ -31,7 +31,7 @@ from testbed.net.packet_log import DIRECTIONS, FATES
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["COLUMNS", "EMULATED_DROP_FATES", "LATE_AFTER_NS", "TRANSPORTS", "timing_rows"]
+__all__ = ["COLUMNS", "EMULATED_DROP_FATES", "LATE_AFTER_NS", "RELEASE_PATHS", "TRANSPORTS", "timing_rows"]
 
 #: A delivered packet sent more than this after its scheduled egress is *late*.
 #: 0.3 ms is the floor of issue 23's target for the emulator's |error| p99
@@ -48,8 +48,13 @@ EMULATED_DROP_FATES = ("lost", "queue_drop", "outage", "mtu_drop")
 #: IP protocol, N its number) and "ip other" (not IPv4) all count as ``ip``.
 TRANSPORTS = ("udp", "tcp", "ip")
 #: Keys of every row timing_rows returns, in table order.
-COLUMNS = ("link", "direction", "transport", "packets", "delivered", "emulated_drops", "kernel_drops",
+COLUMNS = ("link", "direction", "transport", "release", "packets", "delivered", "emulated_drops", "kernel_drops",
            "send_errors", "late", "late_after_ms", "err_p50_ms", "err_p99_ms", "err_max_ms")
+#: Which path read and sent a transport's packets (``Reactor.timing_info()["release_path"]``, the
+#: ``release`` column): reactor timers, the compiled release thread, that thread for TCP records
+#: read by the reactor, or the compiled TCP reader with it. The same error figure means different
+#: things on different paths, so a row names its own.
+RELEASE_PATHS = ("python", "compiled", "compiled-tcp", "compiled-reader")
 
 
 def _kernel_drops(by_direction: Mapping[str, int] | Sequence[int] | None) -> dict[str, int]:
@@ -109,7 +114,8 @@ def _stamps(series: pd.Series) -> np.ndarray:
 
 def timing_rows(log: pd.DataFrame, kernel_drops_by_direction: Mapping[str, int] | Sequence[int] | None = None,
                 late_after_ns: int = LATE_AFTER_NS, *, link: str = "", model_retransmits: bool = True,
-                kernel_drops_transport: str = "udp") -> list[dict[str, Any]]:
+                kernel_drops_transport: str = "udp",
+                release_paths: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
     """Rows of ``link_timing`` for one link: one per (direction, transport) that carried traffic.
 
     ``log`` is a packet-log frame (``read_packet_log``); ``kernel_drops_by_direction``
@@ -123,7 +129,10 @@ def timing_rows(log: pd.DataFrame, kernel_drops_by_direction: Mapping[str, int] 
     segment is then a packet that entered and was lost (the sender's kernel resends it as a new
     one), not a transmission the socket relay's model repeated. ``kernel_drops_transport`` names
     the row that gets the kernel drops: the shell's TUN queues drop IP packets of any protocol,
-    before anything reads their header, so it passes ``"ip"``.
+    before anything reads their header, so it passes ``"ip"``. ``release_paths``: the path that read
+    and sent each transport's packets, ``{"udp": "compiled", "tcp": "python"}``
+    (``Reactor.timing_info()["release_path"]``), the ``release`` column; None where the writer does
+    not say (the link shell has no such paths).
 
     Per row: ``packets`` entered the link (originals: a duplicate the link made
     is not one more packet in; a TCP segment counts once, its lost
@@ -140,6 +149,11 @@ def timing_rows(log: pd.DataFrame, kernel_drops_by_direction: Mapping[str, int] 
         raise ValueError(f"kernel_drops_transport must be one of {', '.join(TRANSPORTS)}, "
                          f"got {kernel_drops_transport!r}")
     drops = _kernel_drops(kernel_drops_by_direction)
+    paths = dict(release_paths or {})
+    bad = {t: p for t, p in paths.items() if t not in TRANSPORTS or p not in RELEASE_PATHS}
+    if bad:
+        raise ValueError(f"release_paths {bad}: transports {', '.join(TRANSPORTS)}, "
+                         f"paths {', '.join(RELEASE_PATHS)}")
     n = len(log)
     if n:
         direction = _codes(log["direction"], DIRECTIONS, "direction")
@@ -170,7 +184,7 @@ def timing_rows(log: pd.DataFrame, kernel_drops_by_direction: Mapping[str, int] 
                 entered &= ~lost_all
             delivered = sel & delivered_all
             rows.append({
-                "link": link, "direction": d, "transport": t,
+                "link": link, "direction": d, "transport": t, "release": paths.get(t),
                 "packets": int(entered.sum()),
                 "delivered": int(delivered.sum()),
                 "emulated_drops": int((sel & emulated_all).sum()),

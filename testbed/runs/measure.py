@@ -458,6 +458,8 @@ class LinkTiming:
     link: str
     direction: str
     transport: str
+    release: str | None
+    """The path that read and sent them (``testbed.net.timing.RELEASE_PATHS``; None: the writer did not say)."""
     packets: int
     delivered: int
     emulated_drops: int
@@ -592,7 +594,11 @@ def link_timings(df: pd.DataFrame) -> list[LinkTiming]:
         x = _num(v)
         return float("nan") if x is None else x
 
-    return [LinkTiming(str(r[S.LINK]), str(r[S.DIRECTION]), str(r[S.TRANSPORT]), i(r[S.PACKETS]),
+    def text(v: Any) -> str | None:
+        return None if v is None or (isinstance(v, float) and v != v) else str(v)
+
+    return [LinkTiming(str(r[S.LINK]), str(r[S.DIRECTION]), str(r[S.TRANSPORT]), text(r.get(S.RELEASE)),
+                       i(r[S.PACKETS]),
                        i(r[S.DELIVERED]), i(r[S.EMULATED_DROPS]), i(r[S.KERNEL_DROPS]), i(r[S.SEND_ERRORS]),
                        maybe(r[S.LATE]), f(r[S.LATE_AFTER_MS]), f(r[S.ERR_P50_MS]), f(r[S.ERR_P99_MS]),
                        f(r[S.ERR_MAX_MS]))

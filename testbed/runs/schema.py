@@ -190,6 +190,7 @@ KERNEL_DROPS = "kernel_drops"
 SEND_ERRORS = "send_errors"
 LATE = "late"
 LATE_AFTER_MS = "late_after_ms"
+RELEASE = "release"
 ERR_P50_MS, ERR_P99_MS, ERR_MAX_MS = "err_p50_ms", "err_p99_ms", "err_max_ms"
 
 KINDS = ("float", "int", "bool", "str")
@@ -542,6 +543,9 @@ TABLES: dict[str, TableSchema] = {t.name: t for t in (
         (DIRECTION, "str", "", "down (RSU side to the CAV) or up"),
         (TRANSPORT, "str", "", "udp or tcp (socket relays), or ip (a link shell's other IP packets, and its "
                                "TUN devices' kernel drops)"),
+        (RELEASE, "str", "", "the path that read and sent them: python (reactor timers), compiled (the release "
+         "thread), compiled-tcp (TCP records on it, read by the reactor), compiled-reader (TCP read by the "
+         "compiled reader and written by the release thread); None where the writer does not say (link shell)"),
         (PACKETS, "int", "", "datagrams, or TCP segments, that entered the emulated link (duplicates not counted)"),
         (DELIVERED, "int", "", "sent on by the relay"),
         (EMULATED_DROPS, "int", "", "dropped by the link model (lost, queue_drop, outage, mtu_drop): the emulated "

@@ -41,8 +41,8 @@ def rows():
 def timing(link: str = "cav-1.wifi", direction: str = "down", transport: str = "udp", p50: float = 0.05,
            p99: float = 0.5, mx: float = 2.0, kernel_drops: int = 0, send_errors: int = 0, late: int = 0,
            packets: int = 1000) -> LinkTiming:
-    return LinkTiming(link, direction, transport, packets, packets - kernel_drops - send_errors, 0, kernel_drops,
-                      send_errors, late, 1.0, p50, p99, mx)
+    return LinkTiming(link, direction, transport, "compiled", packets, packets - kernel_drops - send_errors, 0,
+                      kernel_drops, send_errors, late, 1.0, p50, p99, mx)
 
 
 def cp_error(*links: LinkTiming):

@@ -231,6 +231,8 @@ def relay_log(tmp_path, realtime: RealtimeConfig, count: int = 100):
         counters = relay.counters()
         sender.close()
     sink.close()
+    # the run's link_timing rows name the path that ran (the release column)
+    counters["timing_rows_release"] = {(r["direction"], r["transport"]): r["release"] for r in relay.timing_rows()}
     return read_packet_log(log_path), counters, got
 
 
@@ -247,6 +249,7 @@ def test_the_relay_logs_the_models_schedule_and_its_sends_on_either_path(tmp_pat
     assert counters["up"]["delivered"]["packets"] == 100  # counted at once, not one collection later
     assert counters["timing"]["release"] == path
     assert counters["timing"]["mechanisms"]["compiled_release"] == ("on" if path == "compiled" else "off")
+    assert counters["timing_rows_release"] == {("up", "udp"): path}
 
 
 def test_without_the_extension_the_relay_falls_back_and_says_why(tmp_path, monkeypatch, no_leaks):

@@ -64,7 +64,7 @@ def test_errors_late_and_fates_per_direction_and_transport(tmp_path: Path) -> No
 
     delivered_err = np.array(errors_ns + [0])
     assert up == {
-        "link": "cav-1.wifi", "direction": "up", "transport": "udp",
+        "link": "cav-1.wifi", "direction": "up", "transport": "udp", "release": None,
         "packets": 10, "delivered": 6, "emulated_drops": 4, "kernel_drops": 7, "send_errors": 1, "late": 1,
         "late_after_ms": LATE_AFTER_NS / 1e6,
         "err_p50_ms": float(np.percentile(delivered_err, 50)) / 1e6,
@@ -74,6 +74,13 @@ def test_errors_late_and_fates_per_direction_and_transport(tmp_path: Path) -> No
     assert down["packets"] == 2 and down["delivered"] == 2 and down["emulated_drops"] == 1
     assert down["kernel_drops"] == 0 and down["late"] == 0
     assert down["err_max_ms"] == pytest.approx(0.001) and down["err_p50_ms"] == pytest.approx(-0.0245)
+
+    # each row names the path that read and sent its transport; an unknown path or transport is refused
+    paths = by_key(timing_rows(read_packet_log(tmp_path / "l.parquet"), [0, 7],
+                               release_paths={"udp": "compiled", "tcp": "compiled-reader"}))
+    assert (paths[("up", "udp")]["release"], paths[("down", "tcp")]["release"]) == ("compiled", "compiled-reader")
+    with pytest.raises(ValueError, match="release_paths"):
+        timing_rows(read_packet_log(tmp_path / "l.parquet"), [0, 7], release_paths={"udp": "asm"})
 
     # the threshold is a parameter: at 10 us three of the UDP packets are late
     strict = by_key(timing_rows(read_packet_log(tmp_path / "l.parquet"), [0, 7], 10_000))[("up", "udp")]

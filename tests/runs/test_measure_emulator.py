@@ -15,8 +15,8 @@ from tests.run_folders import fixture_with_link_timing
 
 
 def row(link: str, direction: str, transport: str, **over) -> dict:
-    return {S.LINK: link, S.DIRECTION: direction, S.TRANSPORT: transport, S.PACKETS: 100, S.DELIVERED: 97,
-            S.EMULATED_DROPS: 2, S.KERNEL_DROPS: 1, S.SEND_ERRORS: 0, S.LATE: 4, S.LATE_AFTER_MS: 1.0,
+    return {S.LINK: link, S.DIRECTION: direction, S.TRANSPORT: transport, S.RELEASE: "compiled", S.PACKETS: 100,
+            S.DELIVERED: 97, S.EMULATED_DROPS: 2, S.KERNEL_DROPS: 1, S.SEND_ERRORS: 0, S.LATE: 4, S.LATE_AFTER_MS: 1.0,
             S.ERR_P50_MS: 0.05, S.ERR_P99_MS: 0.4, S.ERR_MAX_MS: 1.5} | over
 
 
