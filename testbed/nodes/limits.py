@@ -185,8 +185,9 @@ class Limiter:
             if self._running.get(who, 0) >= b.per_client:
                 return self._refuse(who, PER_CLIENT, f"{self._running[who]} running for {who}, at most {b.per_client}")
             if cost > bucket[0] + 1e-9:
+                whose = "" if self.shared else " for " + who
                 return self._refuse(who, RATE, f"needs {cost:g}, {bucket[0]:.3g} left of {b.burst:g} "
-                                               f"(refilled at {b.rate_per_s:g}/s{'' if self.shared else ' for ' + who})")
+                                               f"(refilled at {b.rate_per_s:g}/s{whose})")
             if self.shared:
                 self._tokens -= cost
             else:

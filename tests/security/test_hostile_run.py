@@ -9,8 +9,9 @@ It tries, as issue 17's attacker did from a plain zenoh client on loopback:
    ``tls/``, also as plain ``tcp/``; the world's; the cloud's): fake poses on the world bus (a CAV
    10 km away: the links would flap), CP injection (a valid CP message of 30 phantom cars stamped
    now, made with the project's encoder), a probe flood (7 queries on the CAV's own probe key, 6 of
-   30 s at 10 Gbit/s and one of 1e6 s at 1e6 Mbit/s, and 6 more in other names), an agents queryable on the RSU's key answering ``intersection-2-right``
-   (the hijack race), a CP subscription and an agents query (scraping);
+   30 s at 10 Gbit/s and one of 1e6 s at 1e6 Mbit/s, and 6 more in other names), an agents queryable
+   on the RSU's key answering ``intersection-2-right`` (the hijack race), a CP subscription and an
+   agents query (scraping);
 2. **with a CAV's stolen credentials** (its certificate, key and password), once the drive has
    begun: the same, where a CAV's role allows the query (the probe, agents) and not the rest.
 
@@ -111,7 +112,8 @@ class Attacker:
         self.sessions: dict[str, zenoh.Session] = {}
         self.handles: list[Any] = []
         self.report: dict[str, Any] = {"connect": {}, "poses_put": 0, "cp_put": 0, "put_errors": [],
-                                       "probe": [], "probe_other": [], "hijack_queries": 0, "hijack_errors": [], "cp_heard": 0,
+                                       "probe": [], "probe_other": [], "hijack_queries": 0, "hijack_errors": [],
+                                       "cp_heard": 0,
                                        "agents": []}
 
     def connect(self) -> None:

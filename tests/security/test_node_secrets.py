@@ -7,14 +7,15 @@ the orchestrator hands each node its own over an inherited socket, and the node 
 non-dumpable before it reads them (``pki.take_node_secrets``), so a process of the same uid that is
 not root can neither open ``/proc/<pid>/{mem,environ,fd/*}`` nor ptrace it.
 
-The stand-in node (``tests/security/node_standin.py``) runs the node's own code path (``pki.take_node_secrets``, ``pki.credentials``,
-``bus.peer`` with the identity: TLS and the password inline, the dictionary a memfd) and listens; it
-and the attacker run as one unprivileged uid (65534). The project's Python lives under root's 0700
-home, so the stand-in starts as root, imports what it needs, then drops to that uid and makes itself
-dumpable again, as any process that uid starts is; only then does the code under test run. The
-attacker is the system's ``python3`` under ``setpriv``, with nothing of the project. ``[folder]`` is
-the old way, the secrets in a folder of that uid beside a process of it: the attacker reads the key
-file, and that process's ``/proc`` too.
+The stand-in node (``tests/security/node_standin.py``) runs the node's own code path
+(``pki.take_node_secrets``, ``pki.credentials``, ``bus.peer`` with the identity: TLS and the
+password inline, the dictionary a memfd) and listens; it and the attacker run as one unprivileged
+uid (65534). The project's Python lives under root's 0700 home, so the stand-in starts as root,
+imports what it needs, then drops to that uid and makes itself dumpable again, as any process that
+uid starts is; only then does the code under test run. The attacker is the system's ``python3``
+under ``setpriv``, with nothing of the project. ``[folder]`` is the old way, the secrets in a folder
+of that uid beside a process of it: the attacker reads the key file, and that process's ``/proc``
+too.
 """
 
 from __future__ import annotations
