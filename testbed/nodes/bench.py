@@ -223,17 +223,30 @@ class Security:
                           dict(self.cp_certs))
 
 
+def store_acl(acl: dict[str, Any], cav_ids: list[str]) -> dict[str, Any]:
+    """The RSU's access control with each CAV's agents keys (``K.agents_for(rsu, cav)/**``, where a run's
+    RSU serves that CAV's store) moved to where the bench's RSU serves its one store: right below
+    ``K.agents(rsu)`` (``bench_rsu``). The same CAV identity, the same messages; nothing else changes."""
+    own = {bus.K.agents_for(RSU_ID, c) + "/**" for c in cav_ids}
+    out = json.loads(json.dumps(acl))
+    for rule in out.get("rules", []):
+        rule["key_exprs"] = [bus.K.agents(RSU_ID) + "/**" if k in own else k for k in rule["key_exprs"]]
+    return out
+
+
 def stage_security(tmp: Path, secrets: pki.RunSecrets, store_dir: Path, operator_key, chunk_kib: int,
-                   cav_ids: list[str]) -> Security:
+                   cav_ids: list[str], plan: Plan | None = None) -> Security:
     """Issue 17's security for the bench, staged as ``ldt run`` stages it: the closed bus's
     credentials (certificates to ``tmp/keys/bus``, keys and passwords to ``secrets``), the RSU's CP
-    key and certificate, and the store's TUF metadata signed by ``operator_key``."""
+    key and certificate, and the store's TUF metadata signed by ``operator_key``. ``plan``: the
+    bench's plan to issue the certificates from (default ``security_plan``; the netns bench's names
+    its TUN and harness addresses)."""
     from testbed.bundles.tuf_repo import TufKeys, publish_store
     from testbed.nodes.download import TufRoot
 
-    plan = bus.stage_bus(security_plan(tmp, cav_ids), secrets, valid_s=CREDENTIALS_VALID_S)
+    plan = bus.stage_bus(plan or security_plan(tmp, cav_ids), secrets, valid_s=CREDENTIALS_VALID_S)
     acl = tmp / "rsu-acl.json"
-    acl.write_text(json.dumps(bus.access_control(plan, "rsu", RSU_ID)), encoding="utf-8")
+    acl.write_text(json.dumps(store_acl(bus.access_control(plan, "rsu", RSU_ID), cav_ids)), encoding="utf-8")
     now = time.time()
     cp = stage_cp_pki({RSU_ID: RSU_NUMERIC_ID}, tmp / "keys" / "cp", secrets.write, now, CREDENTIALS_VALID_S)
     files = publish_store(store_dir, TufKeys.generate(operator_key), chunk_size=chunk_kib * 1024)

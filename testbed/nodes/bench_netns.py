@@ -108,44 +108,6 @@ def netns_security_plan(run_dir: Path, links: list, cav_ids: list[str]):
     return dataclasses.replace(bench.security_plan(run_dir, cav_ids), links=tuple(links), namespaces=dict(HARNESS))
 
 
-def bench_store_acl(acl: dict[str, Any], cav_ids: list[str]) -> dict[str, Any]:
-    """The RSU's access control with each CAV's agents keys (``K.agents_for(rsu, cav)/**``, where a run's
-    RSU serves that CAV's store) moved to where the bench's RSU serves its one store: right below
-    ``K.agents(rsu)`` (``bench_rsu``). The same CAV identity, the same messages; nothing else changes."""
-    from testbed.nodes import bus
-    from testbed.nodes.bench_rsu import RSU_ID
-
-    own = {bus.K.agents_for(RSU_ID, c) + "/**" for c in cav_ids}
-    out = json.loads(json.dumps(acl))
-    for rule in out.get("rules", []):
-        rule["key_exprs"] = [bus.K.agents(RSU_ID) + "/**" if k in own else k for k in rule["key_exprs"]]
-    return out
-
-
-def stage_netns_security(tmp: Path, secrets, store_dir: Path, operator_key, chunk_kib: int, links: list):
-    """``bench.stage_security`` for the namespaces: the same credentials, CP key and TUF metadata, from
-    ``netns_security_plan`` so that zenoh's TLS name check passes on the TUN and harness addresses."""
-    from testbed.bundles.tuf_repo import TufKeys, publish_store
-    from testbed.nodes import bench, bus, pki
-    from testbed.nodes.bench_rsu import RSU_ID
-    from testbed.nodes.download import TufRoot
-
-    plan = bus.stage_bus(netns_security_plan(tmp, links, ["cav-1"]), secrets, valid_s=bench.CREDENTIALS_VALID_S)
-    acl = tmp / "rsu-acl.json"
-    acl.write_text(json.dumps(bench_store_acl(bus.access_control(plan, "rsu", RSU_ID), ["cav-1"])), encoding="utf-8")
-    now = time.time()
-    cp = bench.stage_cp_pki({RSU_ID: bench.RSU_NUMERIC_ID}, tmp / "keys" / "cp", secrets.write, now,
-                            bench.CREDENTIALS_VALID_S)
-    files = publish_store(store_dir, TufKeys.generate(operator_key), chunk_size=chunk_kib * 1024)
-    certs = Path(plan.bus.certs)  # type: ignore[arg-type]
-    return bench.Security(
-        "on", bus.Identity(pki.credentials(secrets, certs, pki.identity_name("cav", bench.CAV_PROCESS))),
-        ("--bus-certs", str(certs), "--secrets", str(secrets.dir), "--acl", str(acl),
-         "--cp-key", str(cp.keys[RSU_ID]), "--cp-cert", str(cp.certs[RSU_ID])),
-        bench.load_certs(cp.root_cert, [cp.certs[RSU_ID]], now),
-        TufRoot(files["root.json"], (operator_key.public_key(),)))
-
-
 def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3, wifi: str = "wifi-5ghz",
                     mmwave: str = "mmwave-60ghz", chunk_kib: int = 256, depth: int = 6,
                     echo=lambda s: None, security: str = "off", tcp_cc: str | None = None) -> dict[str, Any]:
@@ -196,7 +158,8 @@ def run_netns_bench(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3
             links.append(LinkPlan(name=name, role=role, profile=profile, seed=seed, udp=(), tcp=(),
                                   tun=TunPlan("cav", "rsu", role, f"cav-{role}", p.inside_addr, p.outside_addr)))
         if security == "on":
-            sec = stage_netns_security(tmp, secrets, store_dir, operator_key, chunk_kib, links)
+            sec = bench.stage_security(tmp, secrets, store_dir, operator_key, chunk_kib, ["cav-1"],
+                                       plan=netns_security_plan(tmp, links, ["cav-1"]))
         else:
             sec = bench.Security("off", trust=keys.public)
         side = bench._Side(sec, 1)  # its CP receipt bookkeeping and checks; its loopback ports are not used here

@@ -64,11 +64,11 @@ def test_the_table_holds_each_mode_beside_the_relays_of_the_same_mode():
 
 
 def test_the_cavs_agents_grant_moves_to_where_the_bench_serves_its_store(tmp_path):
-    from testbed.nodes import bus
+    from testbed.nodes import bench, bus
     from testbed.nodes.bench_rsu import RSU_ID
 
     acl = bus.access_control(bench_netns.netns_security_plan(tmp_path, _links(), ["cav-1"]), "rsu", RSU_ID)
-    out = bench_netns.bench_store_acl(acl, ["cav-1"])
+    out = bench.store_acl(acl, ["cav-1"])
     keys = [k for r in out["rules"] for k in r["key_exprs"]]
     before = [k for r in acl["rules"] for k in r["key_exprs"]]
     assert bus.K.agents_for(RSU_ID, "cav-1") + "/**" in before  # a run's RSU serves the CAV's own keys
