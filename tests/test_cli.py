@@ -336,9 +336,11 @@ def test_twin_show_refuses_a_missing_output_folder_and_makes_none(tmp_path, caps
     assert not (tmp_path / "nope").exists()
 
 
-def test_a_piped_table_keeps_its_headers_whole(capsys):
+def test_a_piped_table_keeps_its_headers_whole(capsys, monkeypatch):
     from testbed.net.commands import print_counters
     from testbed.net.link import FATE_NAMES
+
+    monkeypatch.delenv("COLUMNS", raising=False)  # a pipe with no $COLUMNS (pytest-xdist's workers set 80)
 
     cell = {"packets": 123456, "bytes": 987654321}
     print_counters("wifi-5ghz", {d: {f: cell for f in FATE_NAMES} for d in ("down", "up")}, 1.0)

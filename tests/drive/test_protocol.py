@@ -92,7 +92,8 @@ def test_a_folder_of_seed_bundles_is_one_agent(tmp_path, monkeypatch):
     (tmp_path / "empty").mkdir()
     with pytest.raises(UserError, match="no agent bundle"):
         resolve_agent("local1", tmp_path / "empty")
-    with pytest.raises(UserError, match="fast mode only"):
+    # a networked test's RSU serves one bundle: a folder of seeds is the fast mode's
+    with pytest.raises(UserError, match="a folder of seed bundles runs in --mode fast"):
         MatrixSpec(agent_paths=(("local1", str(tmp_path / "runs")),))
     with pytest.raises(UserError, match="local<N>"):
         MatrixSpec(mode="fast", agents=("mine",), agent_paths=(("mine", str(tmp_path / "runs")),))
