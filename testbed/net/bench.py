@@ -1043,17 +1043,17 @@ def send_tcp_records(address, count: int, rate_pps: float, size: int) -> int:
     wakes late reads several records at once and stamps them all with the newest one's arrival (the
     kernel merges queued segments and their stamps), which entered both paths' figures as error.
     """
-    sock = socket.create_connection(tuple(address))
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    set_timer_slack_ns(1)
-    pad = b"\0" * (size - PROBE_HEADER.size)
-    gap = 1e9 / rate_pps
-    start = time.time_ns() + 5_000_000
-    for seq in range(count):
-        ahead = start + int(seq * gap) - time.time_ns()
-        if ahead > 0:
-            time.sleep(ahead / 1e9)
-        sock.sendall(PROBE_HEADER.pack(seq, time.time_ns()) + pad)
+    with socket.create_connection(tuple(address)) as sock:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        set_timer_slack_ns(1)
+        pad = b"\0" * (size - PROBE_HEADER.size)
+        gap = 1e9 / rate_pps
+        start = time.time_ns() + 5_000_000
+        for seq in range(count):
+            ahead = start + int(seq * gap) - time.time_ns()
+            if ahead > 0:
+                time.sleep(ahead / 1e9)
+            sock.sendall(PROBE_HEADER.pack(seq, time.time_ns()) + pad)
     return count
 
 
@@ -1074,18 +1074,7 @@ def tcp_records_run(count: int, rate_pps: float, size: int, profile=None, seed=1
                             f"send_tcp_records({tuple(address)!r}, {count}, {rate_pps!r}, {size})"],
                            check=True, timeout=count / rate_pps + 60)
         else:
-            sock = socket.create_connection(address)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            set_timer_slack_ns(1)
-            pad = b"\0" * (size - PROBE_HEADER.size)
-            gap = 1e9 / rate_pps
-            start = time.time_ns() + 5_000_000
-            for seq in range(count):
-                ahead = start + int(seq * gap) - time.time_ns()
-                if ahead > 0:
-                    time.sleep(ahead / 1e9)
-                sock.sendall(PROBE_HEADER.pack(seq, time.time_ns()) + pad)
-            sock.close()
+            send_tcp_records(address, count, rate_pps, size)
         time.sleep(_settle_s(profile) if profile else 0.1)
         rows = receiver.finish()
     finally:
