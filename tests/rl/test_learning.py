@@ -34,8 +34,9 @@ def test_training_improves_the_closed_loop_reward(right_turns, tmp_path):
     untrained, trained = result.rows[0], result.rows[-1]
     assert int(untrained["step"]) == 0 and int(trained["step"]) == 3000
     # same four episode starts at both points (saved SUMO states), deterministic policy and training
-    # (one torch thread): the difference is the learning, not noise. Measured on two recordings of this
-    # fixture: 0.21 -> 0.47 after 3,000 steps, -0.04 -> 0.63 after 8,000 (the untrained actor's reward
-    # depends on the dataset's normalisation); the 5-hour dataset and 10,000 steps reach 0.77-0.80 (docs/agents.md)
+    # (one torch thread): the difference is the learning, not noise. Measured on one recording of this
+    # fixture: 0.21 -> 0.47 after 3,000 steps, 0.21 -> 0.68 after 8,000; one made in another process
+    # (a 60-minute recording differs past ~25 min across processes) gave -0.04 -> 0.63 after 8,000.
+    # The 5-hour dataset and 10,000 steps reach 0.77-0.80 (docs/agents.md)
     assert float(trained["normalized_reward"]) > float(untrained["normalized_reward"]) + 0.03, result.rows
     assert float(trained["holdout_action_mae"]) < float(untrained["holdout_action_mae"])
