@@ -86,6 +86,51 @@ typedef struct {
     unsigned long long pushed_late;
 } Releaser;
 
+/* A thread's scheduling, set by the thread itself as it starts (the release thread's and the TCP
+ * reader's alike): timer slack 1 ns, the CPUs it may run on, SCHED_FIFO at ``prio``; each outcome
+ * (0 or an errno) where the stats report it. */
+static void apply_thread_policy(int ncpus, const int *cpus, int prio, int *affinity_errno, int *fifo_errno) {
+    prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0);
+    if (ncpus > 0) {
+        cpu_set_t set;
+        CPU_ZERO(&set);
+        for (int i = 0; i < ncpus; i++) CPU_SET(cpus[i], &set);
+        *affinity_errno = pthread_setaffinity_np(pthread_self(), sizeof(set), &set);
+    }
+    if (prio > 0) {
+        struct sched_param sp;
+        memset(&sp, 0, sizeof(sp));
+        sp.sched_priority = prio;
+        *fifo_errno = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
+    }
+}
+
+/* ``cpus`` (None or a sequence of CPU numbers, at most 64) into ``out``/``n``; ``affinity_errno``
+ * becomes -2 (asked, thread not started) when any is given. -1 with a Python error set. */
+static int parse_cpus(PyObject *cpus, int *out, int *n, int *affinity_errno) {
+    if (cpus == NULL || cpus == Py_None) return 0;
+    PyObject *seq = PySequence_Fast(cpus, "cpus: a sequence of CPU numbers");
+    if (seq == NULL) return -1;
+    Py_ssize_t len = PySequence_Fast_GET_SIZE(seq);
+    if (len > 64) {
+        Py_DECREF(seq);
+        PyErr_SetString(PyExc_ValueError, "cpus: at most 64");
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < len; i++) {
+        long c = PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, i));
+        if (c < 0 || c >= CPU_SETSIZE) {
+            Py_DECREF(seq);
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "cpus: CPU numbers >= 0");
+            return -1;
+        }
+        out[(*n)++] = (int)c;
+    }
+    Py_DECREF(seq);
+    if (*n) *affinity_errno = -2;
+    return 0;
+}
+
 static inline int64_t now_ns(void) {
     struct timespec ts;
     clock_gettime(CLOCK_REALTIME, &ts);
@@ -200,19 +245,7 @@ static void send_batch(Releaser *r, entry_t **entries, int count, const int *blo
 
 static void *run(void *arg) {
     Releaser *r = (Releaser *)arg;
-    prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0);
-    if (r->ncpus > 0) {
-        cpu_set_t set;
-        CPU_ZERO(&set);
-        for (int i = 0; i < r->ncpus; i++) CPU_SET(r->cpus[i], &set);
-        r->affinity_errno = pthread_setaffinity_np(pthread_self(), sizeof(set), &set);
-    }
-    if (r->fifo_priority > 0) {
-        struct sched_param sp;
-        memset(&sp, 0, sizeof(sp));
-        sp.sched_priority = r->fifo_priority;
-        r->fifo_errno = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
-    }
+    apply_thread_policy(r->ncpus, r->cpus, r->fifo_priority, &r->affinity_errno, &r->fifo_errno);
     int64_t budget = (int64_t)(r->max_spin_share * (double)WINDOW_NS);
     int64_t window_end = now_ns() + WINDOW_NS, spun = 0;
     entry_t *batch[BATCH];
@@ -318,27 +351,7 @@ static int Releaser_init(Releaser *self, PyObject *args, PyObject *kwds) {
     self->fifo_errno = prio > 0 ? -2 : -1; /* -2: asked, thread not started yet */
     self->ncpus = 0;
     self->affinity_errno = -1;
-    if (cpus != NULL && cpus != Py_None) {
-        PyObject *seq = PySequence_Fast(cpus, "cpus: a sequence of CPU numbers");
-        if (seq == NULL) return -1;
-        Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
-        if (n > 64) {
-            Py_DECREF(seq);
-            PyErr_SetString(PyExc_ValueError, "cpus: at most 64");
-            return -1;
-        }
-        for (Py_ssize_t i = 0; i < n; i++) {
-            long c = PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, i));
-            if (c < 0 || c >= CPU_SETSIZE) {
-                Py_DECREF(seq);
-                if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "cpus: CPU numbers >= 0");
-                return -1;
-            }
-            self->cpus[self->ncpus++] = (int)c;
-        }
-        Py_DECREF(seq);
-        if (self->ncpus) self->affinity_errno = -2;
-    }
+    if (parse_cpus(cpus, self->cpus, &self->ncpus, &self->affinity_errno) < 0) return -1;
     return 0;
 }
 
@@ -676,19 +689,7 @@ static void unwatch_locked(Reader *r, int i) {
 
 static void *reader_run(void *arg) {
     Reader *r = (Reader *)arg;
-    prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0);
-    if (r->ncpus > 0) {
-        cpu_set_t set;
-        CPU_ZERO(&set);
-        for (int i = 0; i < r->ncpus; i++) CPU_SET(r->cpus[i], &set);
-        r->affinity_errno = pthread_setaffinity_np(pthread_self(), sizeof(set), &set);
-    }
-    if (r->fifo_priority > 0) {
-        struct sched_param sp;
-        memset(&sp, 0, sizeof(sp));
-        sp.sched_priority = r->fifo_priority;
-        r->fifo_errno = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
-    }
+    apply_thread_policy(r->ncpus, r->cpus, r->fifo_priority, &r->affinity_errno, &r->fifo_errno);
     struct epoll_event evs[64];
     char control[CMSG_SPACE(sizeof(struct timespec)) + 64];
     for (;;) {
@@ -797,27 +798,7 @@ static int Reader_init(Reader *self, PyObject *args, PyObject *kwds) {
     self->fifo_errno = prio > 0 ? -2 : -1;
     self->affinity_errno = -1;
     self->ncpus = 0;
-    if (cpus != NULL && cpus != Py_None) {
-        PyObject *seq = PySequence_Fast(cpus, "cpus: a sequence of CPU numbers");
-        if (seq == NULL) return -1;
-        Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
-        if (n > 64) {
-            Py_DECREF(seq);
-            PyErr_SetString(PyExc_ValueError, "cpus: at most 64");
-            return -1;
-        }
-        for (Py_ssize_t i = 0; i < n; i++) {
-            long c = PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, i));
-            if (c < 0 || c >= CPU_SETSIZE) {
-                Py_DECREF(seq);
-                if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "cpus: CPU numbers >= 0");
-                return -1;
-            }
-            self->cpus[self->ncpus++] = (int)c;
-        }
-        Py_DECREF(seq);
-        if (self->ncpus) self->affinity_errno = -2;
-    }
+    if (parse_cpus(cpus, self->cpus, &self->ncpus, &self->affinity_errno) < 0) return -1;
     free(self->rbuf);
     self->chunk = (size_t)chunk;
     self->rbuf = malloc(self->chunk);
