@@ -190,29 +190,32 @@ class _Pipe:
             self.conn.abort(f"recv: {os.strerror(-err)}")
             return
         if not data:
-            self.eof = True
-            self.pause()
-            self._maybe_shutdown()
+            self._end_of_stream()
             return
-        relay = self.conn.relay
         now = time.time_ns()
         if not self.model.state.is_up(now):
             # the link is down: the bytes wait, as they would have in the kernel, and enter when it is back
             self.unread.appendleft((stamp_ns, data, err))
-            self.pause()
-            relay.stalls += 1
-            relay.reactor.call_at(now + STALL_RECHECK_NS, self.resume)
+            self._stall(now)
             return
         self._enter(data, stamp_ns, now)
 
-    def on_readable(self) -> None:
+    def _stall(self, now_ns: int) -> None:
+        """The link is down: stop reading and look again in ``STALL_RECHECK_NS``."""
+        self.pause()
         relay = self.conn.relay
-        model = self.model
+        relay.stalls += 1
+        relay.reactor.call_at(now_ns + STALL_RECHECK_NS, self.resume)
+
+    def _end_of_stream(self) -> None:
+        self.eof = True
+        self.pause()
+        self._maybe_shutdown()
+
+    def on_readable(self) -> None:
         t_ns = time.time_ns()
-        if not model.state.is_up(t_ns):
-            self.pause()
-            relay.stalls += 1
-            relay.reactor.call_at(t_ns + STALL_RECHECK_NS, self.resume)
+        if not self.model.state.is_up(t_ns):
+            self._stall(t_ns)
             return
         try:
             data, anc, _flags, _addr = self.src.recvmsg(CHUNK_BYTES, ANCILLARY_BYTES)
@@ -222,9 +225,7 @@ class _Pipe:
             self.conn.abort(f"recv: {exc}")
             return
         if not data:
-            self.eof = True
-            self.pause()
-            self._maybe_shutdown()
+            self._end_of_stream()
             return
         # admitted when the kernel had the last of these bytes (SO_TIMESTAMPNS: the newest segment
         # read), not when this thread got round to reading them: a relay thread that waited for a

@@ -118,6 +118,28 @@ def _close_sessions(sessions: list) -> None:
             pass
 
 
+def _followers(plan) -> dict[str, list[str]]:
+    """CAV -> its links that follow its distance (``follow_cav``), in plan order."""
+    follow: dict[str, list[str]] = {}
+    for spec in plan.links:
+        if spec.follow_cav:
+            follow.setdefault(spec.follow_cav, []).append(spec.name)
+    return follow
+
+
+def _link_distances(sample, follow: dict[str, list[str]], states: LinkStates):
+    """A world's CAV poses (one ``cavs`` sample): the frame noted in ``states``, then (link, the CAV's
+    distance to its RSU, the frame's wall time) for every link that follows a CAV of it. Both relay
+    modes' pose callbacks start from this."""
+    meta, _ = unpack_arrays(sample.payload.to_bytes())
+    t_ns = int(meta["wall_ns"])
+    states.note_frame(float(meta["run_t"]), t_ns)
+    for cav, pose in meta["cavs"].items():
+        d = math.hypot(pose[0], pose[1])
+        for name in follow.get(cav, ()):
+            yield name, d, t_ns
+
+
 def _main_child(ctx: NodeContext) -> int:
     plan = ctx.plan
     profiles = {spec.name: plan.link_profile(spec.name) for spec in plan.links}  # all refusals before any relay
@@ -140,10 +162,7 @@ def _main_child(ctx: NodeContext) -> int:
         ctx.log.info("relays process %d ready; relay timing (links.realtime): %s", child.proc.pid, ready["timing"])
         names = list(ready["links"])
         state = Table(ctx.run_dir, "link_state", ctx.id)
-        follow: dict[str, list[str]] = {}  # cav -> its links that follow its distance
-        for spec in plan.links:
-            if spec.follow_cav:
-                follow.setdefault(spec.follow_cav, []).append(spec.name)
+        follow = _followers(plan)
         world_of = dict(zip(plan.rsus, clients))
         states = LinkStates(state, names, {n: world_of.get(bus.link_world(plan, n)) for n in names})
         states.start()
@@ -167,15 +186,10 @@ def _main_child(ctx: NodeContext) -> int:
         wake = threading.Event()
 
         def on_cavs(sample) -> None:
-            meta, _ = unpack_arrays(sample.payload.to_bytes())
-            t_ns = int(meta["wall_ns"])
-            states.note_frame(float(meta["run_t"]), t_ns)
-            for cav, pose in meta["cavs"].items():
-                d = math.hypot(pose[0], pose[1])
-                for name in follow.get(cav, ()):
-                    with lock:
-                        distances[name] = d
-                    states.set_range(name, in_range(d, profiles[name].range_m), d, t_ns)
+            for name, d, t_ns in _link_distances(sample, follow, states):
+                with lock:
+                    distances[name] = d
+                states.set_range(name, in_range(d, profiles[name].range_m), d, t_ns)
             wake.set()
 
         def hand_over() -> None:
@@ -223,7 +237,7 @@ def _main_inline(ctx: NodeContext) -> int:
     reactor = Reactor(realtime=plan.links_realtime)
     relays: dict[str, LinkRelay] = {}
     state = Table(ctx.run_dir, "link_state", ctx.id)
-    follow: dict[str, list[str]] = {}  # cav -> its links that follow its distance
+    follow = _followers(plan)
     states: LinkStates | None = None
     sessions = []
     try:
@@ -232,8 +246,6 @@ def _main_inline(ctx: NodeContext) -> int:
             relay = build_relay(spec, profiles[spec.name], links_dir, reactor, plan.links_pcap)
             relay.start()
             relays[spec.name] = relay
-            if spec.follow_cav:
-                follow.setdefault(spec.follow_cav, []).append(spec.name)
         reactor.start(name="ldt-links")
         ctx.log.info("relay timing (links.realtime): %s", reactor.realtime_state.summary())
         world_of = {rid: bus.client_via(rsu.world_connect, timeout_ms=10_000) for rid, rsu in plan.rsus.items()}
@@ -253,15 +265,10 @@ def _main_inline(ctx: NodeContext) -> int:
         ctx.on_command("outage", set_outage)
 
         def on_cavs(sample) -> None:
-            meta, _ = unpack_arrays(sample.payload.to_bytes())
-            t_ns = int(meta["wall_ns"])
-            states.note_frame(float(meta["run_t"]), t_ns)
-            for cav, pose in meta["cavs"].items():
-                d = math.hypot(pose[0], pose[1])
-                for name in follow.get(cav, ()):
-                    relay = relays[name]
-                    relay.link.set_distance(d)
-                    states.set_range(name, in_range(d, relay.profile.range_m), d, t_ns)
+            for name, d, t_ns in _link_distances(sample, follow, states):
+                relay = relays[name]
+                relay.link.set_distance(d)
+                states.set_range(name, in_range(d, relay.profile.range_m), d, t_ns)
 
         for rid, s in world_of.items():
             sessions.append(s.declare_subscriber(bus.K.cavs(rid), on_cavs))
