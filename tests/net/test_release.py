@@ -285,6 +285,17 @@ def test_a_stopped_reactor_leaves_no_release_thread_and_counts_its_sends():
 # ----------------------------------------------------------------------------- TCP records on it
 
 
+def connect_through(relay: LinkRelay, server: socket.socket) -> tuple[socket.socket, socket.socket]:
+    """A client connected through ``relay``'s first TCP relay (no Nagle) to ``server``, and the
+    server's side of it, both with a 5 s timeout."""
+    client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
+    client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    server.settimeout(5)
+    conn, _ = server.accept()
+    conn.settimeout(5)
+    return client, conn
+
+
 def tcp_through(tmp_path, records: list[bytes], stall_s: float = 0.0, pace_s: float = 0.0005,
                 release_path: str = "compiled-tcp"):
     """``records`` sent one by one through a compiled-release relay (5 ms) to a target that reads
@@ -298,11 +309,7 @@ def tcp_through(tmp_path, records: list[bytes], stall_s: float = 0.0, pace_s: fl
     received = bytearray()
     with LinkRelay(make_profile(delay={"base_ms": 5.0}), tcp=[(LOCAL, server.getsockname())], log_path=log_path,
                    realtime=RealtimeConfig(release=release_path)) as relay:
-        client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
-        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        server.settimeout(5)
-        conn, _ = server.accept()
-        conn.settimeout(5)
+        client, conn = connect_through(relay, server)
         # the relay's side of the target connection: a small send buffer too, so writes fall short soon
         relay.reactor.run_sync(lambda: [c.upstream.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
                                         for c in relay.tcp_relays[0].connections.values()])
@@ -383,11 +390,7 @@ def test_an_outage_takes_back_what_the_release_thread_holds(tmp_path, path, no_l
     arrivals: list[tuple[int, bytes]] = []
     with LinkRelay(make_profile(delay={"base_ms": 20.0}), tcp=[(LOCAL, server.getsockname())],
                    realtime=RealtimeConfig(release=path)) as relay:
-        client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
-        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        server.settimeout(5)
-        conn, _ = server.accept()
-        conn.settimeout(5)
+        client, conn = connect_through(relay, server)
         enable_rx_stamps(conn)
 
         def read() -> None:  # the kernel's stamp of each read's newest segment: when it reached the target

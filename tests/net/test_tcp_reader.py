@@ -25,7 +25,7 @@ from testbed.net.realtime import RealtimeConfig
 from testbed.net.runtime import LinkRelay
 from testbed.net.sockets import ANCILLARY_BYTES, SO_TIMESTAMPNS, enable_rx_stamps, parse_ancillary
 from tests.net.conftest import make_profile
-from tests.net.test_release import hold_gil
+from tests.net.test_release import connect_through, hold_gil
 
 release = fast.releaser_module()
 needs_compiled = pytest.mark.skipif(release is None, reason=f"compiled reader {fast.UNAVAILABLE}")
@@ -196,11 +196,7 @@ def test_records_sent_during_an_outage_wait_and_arrive_in_order_after_it(no_leak
     arrivals: list[tuple[int, bytes]] = []
     with LinkRelay(make_profile(delay={"base_ms": 2.0}), tcp=[(("127.0.0.1", 0), server.getsockname())],
                    realtime=RealtimeConfig(release="compiled-reader")) as relay:
-        client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
-        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        server.settimeout(5)
-        conn, _ = server.accept()
-        conn.settimeout(5)
+        client, conn = connect_through(relay, server)
         enable_rx_stamps(conn)
         records = [struct.pack("<I", i) + bytes(60) for i in range(30)]
         client.sendall(records[0])
@@ -246,11 +242,7 @@ def test_records_that_arrive_while_the_gil_is_held_keep_their_own_ingress(tmp_pa
     log_path = tmp_path / "tcp.parquet"
     with LinkRelay(make_profile(delay={"base_ms": 1.0}), tcp=[(("127.0.0.1", 0), server.getsockname())],
                    log_path=log_path, realtime=RealtimeConfig(release=path)) as relay:
-        client = socket.create_connection(relay.tcp_addresses[0], timeout=5)
-        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        server.settimeout(5)
-        conn, _ = server.accept()
-        conn.settimeout(5)
+        client, conn = connect_through(relay, server)
         child = subprocess.Popen([sys.executable, "-S", "-c", _SENDER.replace("fileno=3", f"fileno={client.fileno()}")],
                                  pass_fds=[client.fileno()])
         held_until = hold_gil(0.8)  # the child sends all 4 meanwhile

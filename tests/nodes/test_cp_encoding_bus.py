@@ -11,12 +11,12 @@ from __future__ import annotations
 import threading
 
 import pytest
-import zenoh
 
-from testbed.nodes import bus, pki
+from testbed.nodes import bus
 from testbed.nodes import cp_message as cpm
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
+from tests.nodes.staged_bus import StagedBus
 from tests.waiting import wait_until
 
 RSU = "rsu-1"
@@ -42,28 +42,13 @@ def test_the_access_control_adds_the_ros2_keys_only_for_the_ros2_encoding(tmp_pa
 
 @pytest.mark.parametrize("mode", ["closed", "open"])
 def test_a_cav_sees_ros2_cp_and_tokens_but_cannot_put_cp_or_tokens_there(tmp_path, monkeypatch, mode):
-    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
-    scn = parse_scenario({"name": "ros2-bus", "seed": 5, "duration_s": 10.0, "warmup_s": 1.0,
-                          "rsus": [{"id": RSU, "intersection": 1, "density": "low"}],
-                          "cavs": [{"id": "cav-1", "rsu": RSU}, {"id": "cav-2", "rsu": RSU}],
-                          "cp": {"encoding": "ros2"}, "security": {"bus": mode}}, source="test.yaml")
-    secrets = pki.RunSecrets.create("test-ros2-bus")
-    plan = bus.stage_bus(make_plan(scn, tmp_path / "run"), secrets, valid_s=600.0)
+    sb = StagedBus(tmp_path, monkeypatch, "ros2-bus", ["cav-1", "cav-2"], mode, cp={"encoding": "ros2"})
+    plan, sessions, open_as = sb.plan, sb.sessions, sb.open_as
     r = plan.rsus[RSU]
     key = bus.K.cp_ros2(RSU)
-    sessions: list[zenoh.Session] = []
     lock = threading.Lock()
     rsu_got: list[bytes] = []
     tokens_seen: list[str] = []
-
-    def open_as(who, opener):
-        bus.use_identity(bus.identity_for(plan, *who))
-        try:
-            s = opener()
-        finally:
-            bus.use_identity(None)
-        sessions.append(s)
-        return s
 
     try:
         rsu = open_as(("rsu", RSU), lambda: bus.peer([r.cp_listen]))
@@ -101,7 +86,4 @@ def test_a_cav_sees_ros2_cp_and_tokens_but_cannot_put_cp_or_tokens_there(tmp_pat
             wait_until(lambda: round_() or b"forged" in rsu_got, DEADLINE_S, "forged CP on the open bus", poll_s=0.02)
             wait_until(lambda: fake_token in tokens_seen, DEADLINE_S, "the forged token on the open bus")
     finally:
-        for s in reversed(sessions):
-            (s.close if isinstance(s, zenoh.Session) else s.undeclare)()
-        secrets.remove()
-        bus.release_ports(plan_ports(plan))
+        sb.close()

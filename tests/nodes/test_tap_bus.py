@@ -9,12 +9,12 @@ The same attacks on ``security.bus: open`` go through, so each refusal can fail.
 from __future__ import annotations
 
 import pytest
-import zenoh
 
 from testbed.messages import ego
 from testbed.nodes import bus, pki
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
+from tests.nodes.staged_bus import StagedBus
 from tests.waiting import wait_until
 
 RSU = "rsu-1"
@@ -43,25 +43,10 @@ def test_the_access_control_gives_the_tap_subscriptions_only(tmp_path):
 
 @pytest.mark.parametrize("mode", ["closed", "open"])
 def test_a_cav_cannot_put_another_cavs_odometry_and_the_tap_cannot_put(tmp_path, monkeypatch, mode):
-    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
-    scn = parse_scenario({"name": "ego-bus", "seed": 5, "duration_s": 10.0, "warmup_s": 1.0,
-                          "rsus": [{"id": RSU, "intersection": 1, "density": "low"}],
-                          "cavs": [{"id": "cav-1", "rsu": RSU}, {"id": "cav-2", "rsu": RSU}],
-                          "security": {"bus": mode}}, source="test.yaml")
-    secrets = pki.RunSecrets.create("test-ego-bus")
-    plan = bus.stage_bus(make_plan(scn, tmp_path / "run"), secrets, valid_s=600.0)
+    sb = StagedBus(tmp_path, monkeypatch, "ego-bus", ["cav-1", "cav-2"], mode)
+    plan, sessions, open_as = sb.plan, sb.sessions, sb.open_as
     r = plan.rsus[RSU]
     odom1 = ego.keyexpr("odometry", "cav-1")
-    sessions: list = []
-
-    def open_as(who, opener):
-        bus.use_identity(bus.identity_for(plan, *who))
-        try:
-            s = opener()
-        finally:
-            bus.use_identity(None)
-        sessions.append(s)
-        return s
 
     try:
         world = open_as(("world", f"world-{RSU}"), lambda: bus.peer([r.world_listen]))
@@ -107,7 +92,4 @@ def test_a_cav_cannot_put_another_cavs_odometry_and_the_tap_cannot_put(tmp_path,
             wait_until(lambda: b"tap-put" in world_got, DEADLINE_S, "the tap's put on the open bus")
             wait_until(lambda: fake_token in tokens, DEADLINE_S, "the forged token on the open bus")
     finally:
-        for s in reversed(sessions):
-            (s.close if isinstance(s, zenoh.Session) else s.undeclare)()
-        secrets.remove()
-        bus.release_ports(plan_ports(plan))
+        sb.close()

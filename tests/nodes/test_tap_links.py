@@ -10,13 +10,13 @@ tap receives, a CAV's identity cannot put one, nor declare the links node's ROS 
 from __future__ import annotations
 
 import pytest
-import zenoh
 
 from testbed.messages import ego, rmw_zenoh
 from testbed.nodes import bus, pki
 from testbed.nodes.link_states import MATCH_POLL_S, LinkStates
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
+from tests.nodes.staged_bus import StagedBus
 from tests.waiting import wait_until
 
 RSU = "rsu-1"
@@ -131,24 +131,10 @@ def test_the_access_control_lets_only_the_links_node_put_link_states(tmp_path) -
 
 @pytest.mark.parametrize("mode", ["closed", "open"])
 def test_a_cav_cannot_put_a_link_state_the_links_node_can(tmp_path, monkeypatch, mode):
-    monkeypatch.setenv(pki.SECRETS_BASE_ENV, str(tmp_path / "secrets"))
-    scn = parse_scenario({"name": "link-bus", "seed": 5, "duration_s": 10.0, "warmup_s": 1.0,
-                          "rsus": [{"id": RSU, "intersection": 1, "density": "low"}],
-                          "cavs": [{"id": "cav-1", "rsu": RSU}], "security": {"bus": mode}}, source="test.yaml")
-    secrets = pki.RunSecrets.create("test-link-bus")
-    plan = bus.stage_bus(make_plan(scn, tmp_path / "run"), secrets, valid_s=600.0)
+    sb = StagedBus(tmp_path, monkeypatch, "link-bus", ["cav-1"], mode)
+    plan, sessions, open_as = sb.plan, sb.sessions, sb.open_as
     r = plan.rsus[RSU]
     key = bus.K.link_state("cav-1.wifi")
-    sessions: list = []
-
-    def open_as(who, opener):
-        bus.use_identity(bus.identity_for(plan, *who))
-        try:
-            s = opener()
-        finally:
-            bus.use_identity(None)
-        sessions.append(s)
-        return s
 
     try:
         open_as(("world", f"world-{RSU}"), lambda: bus.peer([r.world_listen]))
@@ -179,7 +165,4 @@ def test_a_cav_cannot_put_a_link_state_the_links_node_can(tmp_path, monkeypatch,
                        poll_s=0.02)
             wait_until(lambda: fake_token in tokens, DEADLINE_S, "the forged token on the open bus")
     finally:
-        for s in reversed(sessions):
-            (s.close if isinstance(s, zenoh.Session) else s.undeclare)()
-        secrets.remove()
-        bus.release_ports(plan_ports(plan))
+        sb.close()
