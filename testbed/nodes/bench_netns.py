@@ -43,7 +43,7 @@ import numpy as np
 
 from testbed.errors import UserError
 
-__all__ = ["run_netns_bench", "format_netns_table", "run_relay_side", "cmd_bench_netns"]
+__all__ = ["REPEAT", "format_netns_table", "run_netns_bench", "run_relay_side"]
 
 WIFI_BLOCK = ipaddress.IPv4Network("10.202.0.0/30")
 MMWAVE_BLOCK = ipaddress.IPv4Network("10.202.0.4/30")
@@ -308,38 +308,6 @@ def run_relay_side(object_counts=(1, 25), seconds: float = 5.0, repeat: int = 3,
         raise RuntimeError(f"the socket-relay bench failed: {out.stderr[-1000:]}")
     data = json.loads(out.stdout.strip().splitlines()[-1])
     return {"cp": data["cp"], "downloads": [r for r in data["downloads"] if r["transport"] == "tcp"]}
-
-
-def cmd_bench_netns(args) -> int:
-    """``ldt node bench --isolation netns``: the netns figures, the socket relays' beside them (``--objects``,
-    ``--seconds``, ``--mmwave``: the download's link profile; ``--security on|off|both``: each mode's half,
-    in namespaces of its own; the download 3 times each way)."""
-    from testbed.nodes.commands import _counts, security_modes
-
-    if not 0.5 <= args.seconds <= 120:
-        raise UserError(f"--seconds {args.seconds:g}: allowed 0.5-120")
-    objects = _counts(args.objects, "--objects")
-    modes = security_modes(getattr(args, "security", "off") or "off")
-    from testbed.nodes import isolation
-
-    why = isolation.missing_privileges()
-    if why:
-        raise UserError(why)
-    say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    say(f"socket relays first (ldt node bench, security {', '.join(modes)}, in a process of its own) ...")
-    mmwave = getattr(args, "mmwave", None) or "mmwave-60ghz"
-    relays = run_relay_side(objects, args.seconds, repeat=REPEAT, mmwave=mmwave, security=modes)
-    netns_r = {}
-    for mode in modes:
-        say(f"then the same in network namespaces, security {mode} ...")
-        netns_r[mode] = run_netns_bench(objects, args.seconds, repeat=REPEAT, mmwave=mmwave,
-                                        chunk_kib=args.chunk_kib, depth=args.depth, echo=say, security=mode,
-                                        tcp_cc=getattr(args, "tcp_cc", None))
-    if args.json:
-        print(json.dumps({"netns": netns_r, "relays": relays}, indent=1, default=str))
-    else:
-        print("\n\n".join(format_netns_table(r, relays) for r in netns_r.values()))
-    return 0
 
 
 def _f(x, fmt=".2f") -> str:

@@ -190,13 +190,42 @@ def security_modes(text: str) -> tuple[str, ...]:
     return (text,)
 
 
+def _cmd_bench_netns(args: argparse.Namespace) -> int:
+    """``ldt node bench --isolation netns``: the netns figures, the socket relays' beside them (``--objects``,
+    ``--seconds``, ``--mmwave``: the download's link profile; ``--security on|off|both``: each mode's half,
+    in namespaces of its own; the download 3 times each way)."""
+    from testbed.nodes import bench_netns, isolation
+
+    if not 0.5 <= args.seconds <= 120:
+        raise UserError(f"--seconds {args.seconds:g}: allowed 0.5-120")
+    objects = _counts(args.objects, "--objects")
+    modes = security_modes(getattr(args, "security", "off") or "off")
+    why = isolation.missing_privileges()
+    if why:
+        raise UserError(why)
+    say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    say(f"socket relays first (ldt node bench, security {', '.join(modes)}, in a process of its own) ...")
+    mmwave = getattr(args, "mmwave", None) or "mmwave-60ghz"
+    relays = bench_netns.run_relay_side(objects, args.seconds, repeat=bench_netns.REPEAT, mmwave=mmwave,
+                                        security=modes)
+    netns_r = {}
+    for mode in modes:
+        say(f"then the same in network namespaces, security {mode} ...")
+        netns_r[mode] = bench_netns.run_netns_bench(objects, args.seconds, repeat=bench_netns.REPEAT,
+                                                    mmwave=mmwave, chunk_kib=args.chunk_kib, depth=args.depth,
+                                                    echo=say, security=mode, tcp_cc=getattr(args, "tcp_cc", None))
+    if args.json:
+        print(json.dumps({"netns": netns_r, "relays": relays}, indent=1, default=str))
+    else:
+        print("\n\n".join(bench_netns.format_netns_table(r, relays) for r in netns_r.values()))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from testbed.nodes.bench import format_table, run_bench
 
     if getattr(args, "isolation", "relays") == "netns":
-        from testbed.nodes.bench_netns import cmd_bench_netns
-
-        return cmd_bench_netns(args)
+        return _cmd_bench_netns(args)
 
     cavs = _counts(args.cavs or "1,5,10,20", "--cavs")
     transports = tuple(t for t in args.transports.split(",") if t)
