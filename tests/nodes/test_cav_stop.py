@@ -40,19 +40,24 @@ SCENARIO = {
     "security": {"bus": "open", "cp": "plain"},
 }
 
-#: the frozen peer: the Wi-Fi radio's far end, the RSU's liveliness token and CP (empty) at 10 Hz
+#: the frozen peer: the Wi-Fi radio's far end, the RSU's liveliness token and CP (empty) at 10 Hz. Its
+#: CP's run time ``t`` is the wall clock since the test's epoch (argv 4), as the test's world's is: two
+#: loops counting their own 0.1 s ticks drift apart on a busy host, and past the CAV's 1 s freshness
+#: window it rejects every message as implausible (a CI run saw no CP at all)
 FROZEN_PEER = """
 import sys, time
 from testbed.nodes import bus, cp_message as cpm
 s = bus.peer([sys.argv[1]], lowlatency=sys.argv[2] == "1")
+epoch_ns = int(sys.argv[4])
 token = s.liveliness().declare_token(bus.K.alive(sys.argv[3]))
 pub = bus.datagram_publisher(s, bus.K.cp(sys.argv[3]))
 print("ready", flush=True)
 k = 0
 while True:
     k += 1
-    pub.put(bytes(cpm.encode(cpm.CpMessage(rsu_id=1, frame=k, seq=k, t=0.1 * k, origin_x=9.0, origin_y=9.0,
-                                           send_time_ns=time.time_ns()))))
+    now_ns = time.time_ns()
+    pub.put(bytes(cpm.encode(cpm.CpMessage(rsu_id=1, frame=k, seq=k, t=(now_ns - epoch_ns) / 1e9, origin_x=9.0,
+                                           origin_y=9.0, send_time_ns=now_ns))))
     time.sleep(0.1)
 """
 
@@ -83,8 +88,10 @@ def test_cav_stops_within_the_grace_while_reopening_to_a_frozen_rsu(tmp_path: Pa
     plan.write(run)
     cav, rsu = plan.cavs["cav-1"], plan.rsus["rsu-1"]
     live = bus.peer([rsu.world_listen, cav.wifi_tcp_connect, cav.mmwave_connect, cav.cellular_connect])
+    epoch_ns = time.time_ns()  # run time 0 of both the world and the frozen RSU's CP
     frozen = subprocess.Popen([sys.executable, "-c", FROZEN_PEER, cav.wifi_connect, "1" if plan.cp.lowlatency else "0",
-                               "rsu-1"], stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parents[2])
+                               "rsu-1", str(epoch_ns)], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).parents[2])
     node = None
     stop_world = threading.Event()
 
@@ -93,7 +100,7 @@ def test_cav_stops_within_the_grace_while_reopening_to_a_frozen_rsu(tmp_path: Pa
         gt, k = _truth(), 0
         while not stop_world.wait(0.1):
             wall_ns = time.time_ns()
-            gt.t, gt.frame = 0.1 * k, k
+            gt.t, gt.frame = (wall_ns - epoch_ns) / 1e9, k
             pub_truth.put(truth_message(gt, gt.t, wall_ns))
             pub_cavs.put(pack_arrays({"run_t": gt.t, "wall_ns": wall_ns, "frame": k, "k": k,
                                       "cavs": {"cav-1": [10.0, 0.0, 0.0, 0.0, True]}}, {}))
@@ -112,7 +119,9 @@ def test_cav_stops_within_the_grace_while_reopening_to_a_frozen_rsu(tmp_path: Pa
         end = time.monotonic() + 10.0
         while not (rx.is_file() and rx.stat().st_size) and time.monotonic() < end and node.poll() is None:
             time.sleep(0.05)
-        assert rx.is_file() and rx.stat().st_size, "no CP reached the CAV"
+        rejects = run / "tables" / "cp_rejects" / "cav-1.jsonl"
+        assert rx.is_file() and rx.stat().st_size, \
+            f"no CP reached the CAV; its rejects: {rejects.read_text()[-1500:] if rejects.is_file() else 'none'}"
         frozen.send_signal(signal.SIGSTOP)
         # the re-open to the frozen RSU is under way: asked by whichever watch fired first, the CP silence
         # while its token was still alive or its token gone (cav_logic._watch); either way the radio is
