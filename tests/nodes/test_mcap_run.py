@@ -32,7 +32,8 @@ def test_the_mcap_of_a_run_opens_and_counts_what_its_tables_count(default_like_r
     (cav,) = plan.cavs
     cp_tx, ticks = read_table(run.run_dir, "cp_tx"), read_table(run.run_dir, "world_ticks")
     states, downloads = read_table(run.run_dir, "cav_state"), read_table(run.run_dir, "downloads")
-    assert len(cp_tx) > 50 and counts[ros2_topic(rsu)] == len(cp_tx[(cp_tx["node"] == rsu) & cp_tx["sent"]])
+    # > 20 CP messages: a slow CI host's RSU sent 40 of the 120 frames (it skips frames it is late for)
+    assert len(cp_tx) > 20 and counts[ros2_topic(rsu)] == len(cp_tx[(cp_tx["node"] == rsu) & cp_tx["sent"]])
     assert counts[ego.topic("truth", rsu)] == len(ticks)
     assert counts[ego.topic("odometry", cav)] == len(states[states["cav"] == cav])
     links = [ln.name for ln in plan.links if ln.follow_cav == cav]

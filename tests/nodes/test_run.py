@@ -142,11 +142,13 @@ def test_default_like_run_measures_cp_and_downloads_the_agent(default_like_run):
         assert (run_dir / "logs" / f"{node}.log").is_file()
     s = result.summary
     cav = s["cavs"]["cav-1"]
-    # CP: delivered over the Wi-Fi link, PDR computed over the messages sent while in range
-    assert cav["sent_in_range"] >= 40
+    # CP: delivered over the Wi-Fi link, PDR computed over the messages sent while in range. ~50 are
+    # sent in range on a quiet host; a slow CI host's RSU got one frame in three through (world to send
+    # 89 ms: it sends the newest frame and skips the rest), 36 in range, so the floors are 20 and 15
+    assert cav["sent_in_range"] >= 20
     assert 0.8 <= cav["pdr"] <= 1.0
     lat = cav["latency_ms"]
-    assert lat["n"] >= 30 and 5.5 < lat["p50"] < 12.0  # the wifi-5ghz profile's ~6.6 ms plus the stack
+    assert lat["n"] >= 15 and 5.5 < lat["p50"] < 12.0  # the wifi-5ghz profile's ~6.6 ms plus the stack
     assert s["cp"]["direct_latency_ms"]["p50"] < lat["p50"] - 4.0  # the direct path has no link delay
     # every CP message the CAV accepted crossed its link: at most as many as the link delivered down
     import pandas as pd
