@@ -386,6 +386,49 @@ def _feed(acl: _Acl, who: str, puts: Iterable[str] = (), queryables: Iterable[st
     acl.allow(who, "egress", ["put"], subscribes)
 
 
+def _world_grants(acl: _Acl, plan: Plan, rid: str) -> None:
+    """What each node of the run may do on the world bus of RSU ``rid`` (at its world's peer, and at every
+    namespace host's router): only the world publishes poses and truth, the links node only puts its link
+    states, a CAV process subscribes and puts only its own CAVs' control and ego topics, the tap only
+    subscribes."""
+    name = pki.identity_name
+    cav_procs = {pid: [plan.cavs[c] for c in ids] for pid, ids in plan.cav_processes.items()}
+    _serve(acl, name("rsu", rid), pub=[K.truth(rid)])
+    _serve(acl, name("links", "links"), pub=[K.cavs(rid)])
+    # the links node's link states (links_node, link_states): its links of this twin, and their
+    # ROS 2 tokens; only the links node may put there
+    here = [ln.name for ln in plan.links if link_world(plan, ln.name) == rid]
+    _feed(acl, name("links", "links"), puts=[K.link_state(n) for n in here])
+    acl.allow(name("links", "links"), "ingress", ["liveliness_token"], [_ego_tokens_key(n) for n in here])
+    for pid, cavs in cav_procs.items():
+        mine = [c for c in cavs if c.rsu == rid]
+        if mine:
+            _serve(acl, name("cav", pid), pub=[K.truth(rid), K.cavs(rid)])
+            _feed(acl, name("cav", pid), puts=[f"ldt/world/{rid}/control/{c.id}" for c in mine]
+                  + [k for c in mine for k in _ego_keys(c.id)])
+            # its ROS 2 node's liveliness tokens (ros2_pub): under its own node name only
+            acl.allow(name("cav", pid), "ingress", ["liveliness_token"], [_ego_tokens_key(c.id) for c in mine])
+    # the bus tap (tap_node): subscribes to all of this twin, the CAVs' ego topics, the ROS 2
+    # tokens; it cannot put, reply or declare anything
+    _serve(acl, name("tap", "tap"), pub=[K.truth(rid), K.cavs(rid), _ego_key("truth", rid),
+                                         *[k for c in plan.cavs.values() if c.rsu == rid for k in _ego_keys(c.id)],
+                                         *[K.link_state(n) for n in here]],
+           liveliness=[_ros2_tokens_key()])
+
+
+def _trusted(acl: _Acl, who: str) -> None:
+    """``who`` may send and receive every kind of message on every key: a router of the run's hosts, or
+    a world behind one (the infrastructure of the world bus, never a node that a hostile process can
+    reach with another node's credentials: its certificate and password are its own)."""
+    acl.allow(who, "ingress", sorted(_MSG), ["**"])
+    acl.allow(who, "egress", sorted(_MSG), ["**"])
+
+
+def _host_of(plan: Plan, node: str) -> str | None:
+    """The namespace host that node process ``node`` is on (None: a run on one host)."""
+    return next((h for h, hp in plan.hosts.items() if node in hp.nodes), None)
+
+
 def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None:
     """zenoh's ``access_control`` for the listening session of node (role, id), default deny: who
     of the run may do what there. Only the world publishes poses and truth, only an RSU publishes
@@ -393,33 +436,34 @@ def access_control(plan: Plan, role: str, node_id: str) -> dict[str, Any] | None
     subscribes and queries (and puts its own control to the world, in closed loop). A CAV process
     queries only the keys of the CAVs it hosts (``K.probe_start``, ``K.agents_for``), at the RSU and
     at the cloud: with one CAV's credentials nobody can ask in another CAV's name, so the RSU's
-    bounds per CAV hold (``nodes.limits``). None for the roles that only open clients (links, CAVs)."""
+    bounds per CAV hold (``nodes.limits``). On namespace hosts (``Plan.hosts``) a host's ``router``
+    enforces each world's grants on whoever attaches to it, and trusts only the other routers and its
+    host's worlds (``_trusted``); a world trusts its host's router. None for the roles that only open
+    clients (links, CAVs)."""
     name = pki.identity_name
     acl = _Acl()
     cav_procs = {pid: [plan.cavs[c] for c in ids] for pid, ids in plan.cav_processes.items()}
     if role == "world":
         rid = node_id.removeprefix("world-")
-        _serve(acl, name("rsu", rid), pub=[K.truth(rid)])
-        _serve(acl, name("links", "links"), pub=[K.cavs(rid)])
-        # the links node's link states (links_node, link_states): its links of this twin, and their
-        # ROS 2 tokens; only the links node may put there
-        here = [ln.name for ln in plan.links if link_world(plan, ln.name) == rid]
-        _feed(acl, name("links", "links"), puts=[K.link_state(n) for n in here])
-        acl.allow(name("links", "links"), "ingress", ["liveliness_token"], [_ego_tokens_key(n) for n in here])
-        for pid, cavs in cav_procs.items():
-            mine = [c for c in cavs if c.rsu == rid]
-            if mine:
-                _serve(acl, name("cav", pid), pub=[K.truth(rid), K.cavs(rid)])
-                _feed(acl, name("cav", pid), puts=[f"ldt/world/{rid}/control/{c.id}" for c in mine]
-                      + [k for c in mine for k in _ego_keys(c.id)])
-                # its ROS 2 node's liveliness tokens (ros2_pub): under its own node name only
-                acl.allow(name("cav", pid), "ingress", ["liveliness_token"], [_ego_tokens_key(c.id) for c in mine])
-        # the bus tap (tap_node): subscribes to all of this twin, the CAVs' ego topics, the ROS 2
-        # tokens; it cannot put, reply or declare anything
-        _serve(acl, name("tap", "tap"), pub=[K.truth(rid), K.cavs(rid), _ego_key("truth", rid),
-                                             *[k for c in plan.cavs.values() if c.rsu == rid for k in _ego_keys(c.id)],
-                                             *[K.link_state(n) for n in here]],
-               liveliness=[_ros2_tokens_key()])
+        _world_grants(acl, plan, rid)
+        host = _host_of(plan, node_id)
+        if host is not None:  # namespace hosts: the world's bus reaches it through its host's router
+            _trusted(acl, name("router", host))
+    elif role == "router":
+        # a namespace host's router (testbed.nodes.hosts) carries every world's bus: whoever attaches to
+        # it gets exactly the grants each world gives that node, so a rule holds at whichever router a
+        # client reaches; the other routers and the worlds of this host are the bus's own infrastructure,
+        # and what they forward was checked where it entered (at the router its sender attached to)
+        if node_id not in plan.hosts:
+            raise ValueError(f"router {node_id!r}: not a host of this run ({', '.join(plan.hosts) or 'none'})")
+        for rid in plan.rsus:
+            _world_grants(acl, plan, rid)
+        for other in plan.hosts:
+            if other != node_id:
+                _trusted(acl, name("router", other))
+        for rid in plan.rsus:
+            if _host_of(plan, f"world-{rid}") == node_id:
+                _trusted(acl, name("world", f"world-{rid}"))
     elif role == "rsu":
         rid = node_id
         agents = K.agents(rid) + "/**"
@@ -494,9 +538,18 @@ def stage_bus(plan: Plan, secrets: pki.RunSecrets | pki.MemorySecrets, valid_s: 
         admits[pki.identity_name(role, node_id)] = {u for subj in acl["subjects"] for u in subj.get("usernames", ())}
     from testbed.nodes.isolation import run_addresses  # --isolation netns: the servers' namespace addresses
 
+    # a namespace host's router is reached at the router address of its LAN (its nodes), at its own LAN
+    # address and at its backbone address (the other routers): its certificate alone names them
+    routers = {pki.identity_name("router", h): _router_addresses(hp) for h, hp in plan.hosts.items()}
     pki.issue([pki.identity_name(r, i) for r, i in ids], secrets, certs, valid_s, admits,
-              addresses=run_addresses(plan))
+              addresses=run_addresses(plan), own_addresses=routers)
     return dataclasses.replace(plan, bus=dataclasses.replace(plan.bus, certs=str(certs)))
+
+
+def _router_addresses(hp) -> list[str]:  # noqa: ANN001 - a runs.plan.HostPlan
+    from testbed.nodes.hosts import ROUTER_ADDR
+
+    return [ROUTER_ADDR, hp.router_addr, hp.backbone_addr]
 
 
 def peer(listen: Iterable[str], connect: Iterable[str] = (), lowlatency: bool = False) -> zenoh.Session:

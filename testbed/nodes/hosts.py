@@ -21,6 +21,17 @@ this machine, so that the path a run over several real machines takes is the one
 * the direct mirror (the unemulated reference path) is routed over IP: a host namespace forwards
   between its LAN and the backbone, and a node routes ``HARNESS_SPACE`` to its host's router address.
 
+The closed bus (``security.bus: closed``, the default) holds across the hosts: each router has a bus
+identity of its own (``router.<host>``, ``pki``), its key and password handed over on an inherited
+socket as a node's are (``pki.hand_over``; never a file), and its certificate names the router address,
+its LAN and backbone addresses. The backbone and the nodes' world sessions are ``tls/`` with mutual TLS
+plus usrpwd, as every TCP endpoint of the run. Each router enforces every world's access control on
+whoever attaches to it (``bus.access_control``, role ``router``): a node gets exactly the grants the
+world's peer gives it on one host, at whichever router it attaches, and only the other routers and the
+router's own worlds are trusted with everything (what they forward was checked at the router where it
+entered). ``tests/security/test_hosts_closed_bus.py`` attacks router b with none and with a CAV's
+credentials.
+
 Clocks: every namespace of one machine shares CLOCK_REALTIME and CLOCK_MONOTONIC, so the run's
 per-message timestamps compare as they are; run.json says so (``hosts.clock.shared``). A run over real
 machines could not assume that, so each router of a host but the first measures its clock's offset to
@@ -115,6 +126,9 @@ def plan_hosts(hosts: Mapping[str, tuple[str, ...]], node_ids: list[str], cav_pr
     addresses: dict[str, str] = {}
     world_ports = {rid: world_listen[rid].split("/", 1)[0] + ":" + world_listen[rid].rsplit(":", 1)[1]
                    for rid in rsu_ids}
+    # the backbone speaks what the world bus speaks: tls/ on a closed bus (mutual TLS, as every TCP
+    # endpoint of it), tcp/ on an open one
+    stream = next((pp.split(":")[0] for pp in world_ports.values()), "tcp")
     for k, h in enumerate(names):
         net = lan(k)
         mine = [n for n in node_ids if place[n] == h]
@@ -124,9 +138,9 @@ def plan_hosts(hosts: Mapping[str, tuple[str, ...]], node_ids: list[str], cav_pr
             addresses[n] = str(net.network_address + 1 + i)
         router = str(net.broadcast_address - 1)
         backbone = str(BACKBONE_SPACE.network_address + 1 + k)
-        listen = [f"tcp/0.0.0.0:{BACKBONE_PORT}"]
+        listen = [f"{stream}/0.0.0.0:{BACKBONE_PORT}"]
         listen += [f"{pp.split(':')[0]}/0.0.0.0:{pp.split(':')[1]}" for pp in world_ports.values()]
-        connect = [f"tcp/{BACKBONE_SPACE.network_address + 1 + j}:{BACKBONE_PORT}" for j in range(k)]
+        connect = [f"{stream}/{BACKBONE_SPACE.network_address + 1 + j}:{BACKBONE_PORT}" for j in range(k)]
         # the router of a world's host connects to that world's peer, at the world's address on the LAN
         worlds = [rid for rid in rsu_ids if place[f"world-{rid}"] == h]
         out[h] = HostPlan(nodes=tuple(mine), namespace=host_namespace(h), lan=str(net), router_addr=router,
@@ -193,17 +207,23 @@ def router_main(argv: list[str] | None = None) -> int:
     """One host's router: ``python -m testbed.nodes.hosts PLAN HOST`` in the host's namespace. Says
     ``{"event": "ready", ...}`` on stdout (with the clock offset to the first host) once its router is
     open and, past the first host, the backbone answers; stops at the end of stdin or at SIGTERM."""
-    from testbed.nodes import bus
+    from testbed.nodes import bus, pki
     from testbed.nodes.runtime import die_with_parent
     from testbed.runs.plan import load_plan
 
     argv = sys.argv[1:] if argv is None else argv
     plan_path, host = argv
     die_with_parent()
+    # a closed bus: the router's own credentials (``router.<host>``), handed over on an inherited socket
+    # as a node's are, the process sealed before it reads them (pki.take_node_secrets); nothing on a disk
+    pki.take_node_secrets()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     plan = load_plan(plan_path)
     hp = plan.hosts[host]
+    # mutual TLS and usrpwd to the other routers and to its nodes, and the access control of every world's
+    # bus on whoever attaches here (bus.access_control, role router); None on an open bus
+    bus.use_identity(bus.identity_for(plan, "router", host))
     import zenoh
 
     zenoh.init_log_from_env_or("warn")  # the router's own warnings (a session lost, a lease expired) to its stderr
@@ -252,19 +272,35 @@ class Routers:
     clocks: dict[str, dict] = field(default_factory=dict)
 
     @classmethod
-    def start(cls, plan: Plan, plan_path: Path, ns, logs: Path, timeout_s: float = 30.0) -> Routers:
+    def start(cls, plan: Plan, plan_path: Path, ns, logs: Path, timeout_s: float = 30.0,
+              secrets=None) -> Routers:  # noqa: ANN001 - a pki.MemorySecrets
         """Every host's router started and ready (its backbone up, its clock probed); on a failure what was
-        started stops and the error names the host."""
+        started stops and the error names the host. ``secrets`` (a closed bus): the run's, of which each
+        router is handed its own identity's (``pki.identity_secrets``) on an inherited socket."""
+        from testbed.nodes import pki
+
         out = cls()
         logs.mkdir(parents=True, exist_ok=True)
         try:
             for h, hp in plan.hosts.items():
                 argv, fd = ns.enter_argv(hp.namespace, [sys.executable, "-m", "testbed.nodes.hosts",
                                                         str(plan_path), h])
-                with open(logs / f"router-{h}.stderr", "wb") as err:
-                    out.procs[h] = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
-                                                    pass_fds=(fd,), text=True, start_new_session=True,
-                                                    env=dict(os.environ, LDT_ORCHESTRATOR_PID=str(os.getpid())))
+                env = dict(os.environ, LDT_ORCHESTRATOR_PID=str(os.getpid()))
+                env.pop(pki.SECRETS_FD_ENV, None)
+                fds = [fd]
+                mine = None
+                if secrets is not None and plan.bus.mode == "closed":
+                    mine = pki.hand_over(secrets.bundle(pki.identity_secrets(pki.identity_name("router", h))))
+                    fds.append(mine)
+                    env[pki.SECRETS_FD_ENV] = str(mine)
+                try:
+                    with open(logs / f"router-{h}.stderr", "wb") as err:
+                        out.procs[h] = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                                        stderr=err, pass_fds=tuple(fds), text=True,
+                                                        start_new_session=True, env=env)
+                finally:
+                    if mine is not None:  # the router has its copy (or none was started): ours goes
+                        os.close(mine)
             deadline = time.monotonic() + timeout_s
             for h, proc in out.procs.items():
                 ev = _first_event(proc, deadline)

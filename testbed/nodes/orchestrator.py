@@ -652,7 +652,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             if plan.hosts:  # each host's router, up and on the backbone, its clock probed, before any node
                 from testbed.nodes.hosts import Routers
 
-                routers = Routers.start(plan, plan_path, netns_run.ns, run_dir / "logs")
+                routers = Routers.start(plan, plan_path, netns_run.ns, run_dir / "logs", secrets=secrets)
                 meta["hosts"] = routers.meta(plan)
                 _write_json_file(run_dir / "run.json", meta)
 

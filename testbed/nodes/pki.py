@@ -8,7 +8,9 @@ and where: ``rsu.rsu-1`` at 127.0.0.1/localhost), valid only for the run's lengt
 drops the CA's private key at once: it never touches a disk, and nothing can be issued later.
 
 Names: ``<role>.<node id>`` (``world.world-rsu-1``, ``links.links``, ``cloud.cloud``,
-``rsu.rsu-1``, ``cav.cav-1``: a CAV process, which may host several CAVs). The same name is the
+``rsu.rsu-1``, ``cav.cav-1``: a CAV process, which may host several CAVs; ``router.a``: the zenoh
+router of namespace host ``a``, ``testbed.nodes.hosts``, whose certificate alone also names the
+router's own addresses). The same name is the
 certificate's CN and the zenoh user name; zenoh's dictionary file is ``user:password`` per line,
 so a user name may hold no ``:`` (zenoh 1.10 refused every session of a ``rsu:rsu-1``).
 
@@ -86,7 +88,8 @@ DICTIONARY_FILE = "users.{}.txt"
 #: a secrets folder without an owner file is left alone this long (it is being made)
 _YOUNG_S = 60.0
 _NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,120}")
-ROLES = ("world", "links", "cloud", "rsu", "cav", "tap")
+#: ``router``: the zenoh router of a namespace host (``testbed.nodes.hosts``; ``router.<host>``)
+ROLES = ("world", "links", "cloud", "rsu", "cav", "tap", "router")
 
 
 def proc_start(pid: int) -> int | None:
@@ -380,6 +383,8 @@ def node_identities(plan: Plan) -> list[tuple[str, str]]:
     # the read-only bus tap (tap_node), started only when a run asks for a recording or a view: its
     # identity is issued for every run, so the plan need not say whether it runs
     out.append(("tap", "tap"))
+    # a run over namespace hosts: each host's zenoh router (testbed.nodes.hosts), a bus identity of its own
+    out += [("router", host) for host in plan.hosts]
     return out
 
 
@@ -393,14 +398,18 @@ def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
 
 
 def issue(names: Iterable[str], secrets: RunSecrets | MemorySecrets, public_dir: Path, valid_s: float,
-          admits: Mapping[str, Iterable[str]] | None = None, addresses: Iterable[str] = ()) -> None:
+          admits: Mapping[str, Iterable[str]] | None = None, addresses: Iterable[str] = (),
+          own_addresses: Mapping[str, Iterable[str]] | None = None) -> None:
     """A fresh CA, and for each name a certificate (``public_dir/<name>.pem``), a private key
     (``<name>.key``), a password (``<name>.pwd``) and zenoh's dictionary for its listeners
     (``users.<name>.txt``) in ``secrets``. ``admits``: per name, the names its listeners take (the
     others' passwords are not in its dictionary, so a node that is not meant to reach it cannot
     open a session there, and a node's dictionary gives away only those passwords); None: every
     name. ``addresses``: more IP addresses every certificate names (``--isolation netns``: the servers
-    are reached at the run's namespace addresses, not at 127.0.0.1). The CA's key lives only in this call."""
+    are reached at the run's namespace addresses, not at 127.0.0.1). ``own_addresses``: per name, addresses
+    only its certificate names (a namespace host's router: the router address its nodes reach, its LAN
+    and backbone addresses; no node's certificate names them, so no node can pose as a router there, the
+    peers checking the name on connect). The CA's key lives only in this call."""
     names = list(names)
     for n in names:
         if ":" in n or not _NAME_RE.fullmatch(n):
@@ -420,10 +429,13 @@ def issue(names: Iterable[str], secrets: RunSecrets | MemorySecrets, public_dir:
           .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
           .sign(ca_key, hashes.SHA256()))
     (public_dir / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
-    san = x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
-                                       *(x509.IPAddress(ipaddress.ip_address(a)) for a in addresses)])
+    addresses = list(addresses)
+    own = {n: list(a) for n, a in (own_addresses or {}).items()}
     passwords: dict[str, str] = {}
     for n in names:
+        san = x509.SubjectAlternativeName([
+            x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+            *(x509.IPAddress(ipaddress.ip_address(a)) for a in dict.fromkeys([*addresses, *own.get(n, ())]))])
         key = _key()
         cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, n)]))
                 .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())

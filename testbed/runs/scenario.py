@@ -627,8 +627,6 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         if r.has("isolation"):
             r.fail("hosts", "each host is a network namespace: needs isolation: netns")
         isolation = "netns"
-    if hosts and bus_mode == "closed":
-        r.fail("hosts", "the hosts' zenoh routers have no identity on a closed bus yet: set security.bus: open")
     r.finish(("name", "description", "seed", "duration_s", "warmup_s", "cavs_per_process", "isolation", "links",
               "rsus", "cavs", "hosts",
               "cp", "download", "drive", "faults", "security"))

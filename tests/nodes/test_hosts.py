@@ -43,9 +43,8 @@ def test_hosts_are_read_from_the_scenario_and_bad_ones_refused_naming_the_key() 
         assert "s.yaml" in str(err.value) and "hosts" in str(err.value)
     with pytest.raises(UserError, match="isolation: netns"):
         parse_scenario({**BASE, "isolation": "relays", "hosts": {"a": []}}, "s.yaml")
-    closed = {k: v for k, v in BASE.items() if k != "security"}
-    with pytest.raises(UserError, match="security.bus: open"):
-        parse_scenario({**closed, "hosts": {"a": []}}, "s.yaml")
+    closed = {k: v for k, v in BASE.items() if k != "security"}  # the closed bus (the default) takes hosts too
+    assert parse_scenario({**closed, "hosts": {"a": []}}, "s.yaml").bus == "closed"
 
 
 def _plan(tmp_path: Path, data: dict) -> Plan:
@@ -146,8 +145,11 @@ from tests.net.test_shell_namespaces import needs_netns  # noqa: E402 - the same
 
 @needs_netns
 @pytest.mark.slow
-def test_nodes_split_over_two_namespace_hosts_complete_the_default_scenario(tmp_path) -> None:
-    """The default scenario (10 s of drive, open bus) with cav-1 on host b and the rest on host a: it completes;
+@pytest.mark.parametrize("mode", ["closed", "open"])
+def test_nodes_split_over_two_namespace_hosts_complete_the_default_scenario(tmp_path, mode) -> None:
+    """The default scenario (10 s of drive; the closed bus, the default, and the open one) with cav-1 on host b
+    and the rest on host a: it completes (on the closed bus every router has its own identity: the backbone and
+    the nodes' world sessions are mutual TLS, each router enforces the worlds' access control);
     the world bus went over the backbone (host b's wire carried bytes), the clock offset of host b is in
     run.json within its uncertainty of 0; CP arrived and every CP byte crossed the CAV's Wi-Fi link (what the
     CAV's device received is at most what the link delivered, and the backbone carried less than the CP);
@@ -158,8 +160,9 @@ def test_nodes_split_over_two_namespace_hosts_complete_the_default_scenario(tmp_
 
     data = read_yaml(resolve_profile("default", "scenarios", "scenario"))
     data.update(duration_s=10.0, warmup_s=10.0, hosts={"a": [], "b": ["cav-1"]})
-    data.setdefault("security", {})["bus"] = "open"
+    data.setdefault("security", {})["bus"] = mode
     scn = parse_scenario(data, "default.yaml over two hosts")
+    assert scn.bus == mode
     before = {n for _, n in socket.if_nameindex()}
     result = run_scenario(scn, tmp_path / "run", progress=False)
     run_dir = result.run_dir
@@ -168,6 +171,9 @@ def test_nodes_split_over_two_namespace_hosts_complete_the_default_scenario(tmp_
     assert set(meta["hosts"]["hosts"]) == {"a", "b"} and meta["hosts"]["hosts"]["b"]["nodes"] == ["cav-1"]
     clock = meta["hosts"]["clock"]
     assert clock["shared"] is True and clock["offsets"]["b"]["samples"] == hosts.PROBES
+    if mode == "closed":  # the routers' certificates are public, in the run folder; their keys never were
+        assert {"router.a.pem", "router.b.pem"} <= {p.name for p in (run_dir / "keys" / "bus").iterdir()}
+        assert not [p for p in run_dir.rglob("*") if p.is_file() and b"PRIVATE KEY" in p.read_bytes()]
     assert abs(clock["offsets"]["b"]["offset_ns"]) <= clock["offsets"]["b"]["uncertainty_ns"] + 1
     end = meta["isolation"]["at_end_of_drive"]["namespaces"]
     links = meta["isolation"]["links"]
