@@ -143,11 +143,14 @@ def test_without_credentials_neither_hosts_router_takes_a_session(world_bus, tmp
         assert {ep for ep, how in opened if how == "none"} == {world_bus.a_ep, world_bus.b_ep}
 
 
-def test_a_cav_at_the_other_hosts_router_cannot_publish_cp_poses_or_truth(world_bus):
+@pytest.mark.parametrize("as_", ["client", "peer", "router"])
+def test_a_cav_at_the_other_hosts_router_cannot_publish_cp_poses_or_truth(world_bus, as_):
     """cav-1 lives on host a; its credentials, used at host b's router, subscribe as cav-1's do (truth and
     poses arrive over both routers) and put cav-1's own control to the world, but its CP, poses and truth
     reach nobody: not the links node nor the RSU (on router a), not cav-2 (on router b), not the world.
-    On the open bus all three arrive everywhere."""
+    The same when the hostile session is a peer or a router (a router joins the routers' link state, and
+    still every message it sends is checked against cav-1's grants where it enters). On the open bus all
+    three arrive everywhere."""
     wb = world_bus
     links = wb.client(("links", "links"), wb.a_ep)
     on_poses, poses_at_links = _collector()
@@ -159,7 +162,11 @@ def test_a_cav_at_the_other_hosts_router_cannot_publish_cp_poses_or_truth(world_
     on_cav2, at_cav2 = _collector()
     cav2.declare_subscriber(bus.K.truth(RSU), on_cav2)
     cav2.declare_subscriber(bus.K.cavs(RSU), on_cav2)
-    hostile = wb.client(("cav", "cav-1"), wb.b_ep)
+    if as_ == "client":
+        hostile = wb.client(("cav", "cav-1"), wb.b_ep)
+    else:
+        opener = bus.peer if as_ == "peer" else bus.router
+        hostile = wb.open(("cav", "cav-1"), lambda: opener([], connect=[wb.b_ep]))
     on_h, at_hostile = _collector()
     hostile.declare_subscriber(bus.K.cavs(RSU), on_h)
     # the genuine world bus works across the routers: poses and truth from the world on host a reach the
