@@ -8,7 +8,9 @@ and prints one row per run: CP latency p50/p99, its part over the link's own del
 link's delay p50, per CAV, then the median), PDR, the downloads (ok / all, p50 and max time to the last
 byte), and what says where the CPU is the bound: the world's missed deadlines, the share of the link
 packets the relays sent late, the RSU's stalls past zenoh's lease (each re-executes it: its CP and downloads
-stop for seconds), the load average. ``--json FILE`` keeps the rows. The figures and the
+stop for seconds), the load average, when ``go`` came (the start-up) and the machine's memory in use at
+its peak above the start (MiB). ``--bus`` (closed, the default; open) is the runs' ``security.bus``.
+``--json FILE`` keeps the rows. The figures and the
 command are in docs/nodes.md ("Scale over namespace hosts"); the code cites none of them.
 """
 
@@ -27,9 +29,11 @@ from pathlib import Path
 __all__ = ["scenario_data", "run_point", "format_rows", "main"]
 
 
-def scenario_data(cavs: int, hosts: int, duration_s: float, per_process: int, spacing_s: float) -> dict:
-    """The default scenario with ``cavs`` CAVs over ``hosts`` namespace hosts, open bus: host a has the
-    world, links, cloud and RSU (and the CAVs when it is the only one), hosts b, c, ... the CAVs."""
+def scenario_data(cavs: int, hosts: int, duration_s: float, per_process: int, spacing_s: float,
+                  bus: str = "closed") -> dict:
+    """The default scenario with ``cavs`` CAVs over ``hosts`` namespace hosts, on the ``bus`` (``closed``, the
+    default: mutual TLS, usrpwd and each router's access control; or ``open``): host a has the world, links,
+    cloud and RSU (and the CAVs when it is the only one), hosts b, c, ... the CAVs."""
     from testbed.config import read_yaml, resolve_profile
 
     data = read_yaml(resolve_profile("default", "scenarios", "scenario"))
@@ -37,7 +41,7 @@ def scenario_data(cavs: int, hosts: int, duration_s: float, per_process: int, sp
     cav.update(count=cavs, spacing_s=spacing_s)
     data["cavs"] = [cav]
     data.update(duration_s=duration_s, warmup_s=10.0, isolation="netns", cavs_per_process=min(per_process, cavs))
-    data.setdefault("security", {})["bus"] = "open"
+    data.setdefault("security", {})["bus"] = bus
     from testbed.runs.scenario import parse_scenario
 
     names = [c.id for c in parse_scenario(data).cavs]  # as ``count`` names them
@@ -58,20 +62,57 @@ def _p(values: list[float], q: float) -> float | None:
     return v[min(len(v) - 1, int(round(q * (len(v) - 1))))]
 
 
+def _used_mib() -> float:
+    """The machine's memory in use (MemTotal - MemAvailable), MiB."""
+    info = {}
+    with open("/proc/meminfo", encoding="ascii") as fh:
+        for line in fh:
+            k, v = line.split(":", 1)
+            info[k] = int(v.split()[0])
+    return (info["MemTotal"] - info["MemAvailable"]) / 1024
+
+
+class _MemoryPeak:
+    """The most memory in use above what was in use at the start, sampled each second (what a run of N
+    CAVs costs the machine; the other helpers' work on it adds noise)."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.base = _used_mib()
+        self.peak = 0.0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(1.0):
+            self.peak = max(self.peak, _used_mib() - self.base)
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._t.join()
+        return self.peak
+
+
 def run_point(cavs: int, hosts: int, duration_s: float = 20.0, per_process: int = 5, spacing_s: float = 1.0,
-              keep: Path | None = None) -> dict:
+              keep: Path | None = None, bus: str = "closed") -> dict:
     """One run and its row (see the module docstring); the run folder goes unless ``keep``."""
     from testbed.nodes.orchestrator import run_scenario
     from testbed.nodes.summary import summarize
     from testbed.runs.scenario import parse_scenario
 
-    scn = parse_scenario(scenario_data(cavs, hosts, duration_s, per_process, spacing_s),
-                         f"default x{cavs} over {hosts} host(s)")
+    scn = parse_scenario(scenario_data(cavs, hosts, duration_s, per_process, spacing_s, bus),
+                         f"default x{cavs} over {hosts} host(s), {bus} bus")
     tmp = Path(tempfile.mkdtemp(prefix="ldt-bench-hosts-"))
     run_dir = (keep or tmp) / f"cavs{cavs}-hosts{hosts}"
     t0 = time.monotonic()
+    memory = _MemoryPeak()
     try:
-        result = run_scenario(scn, run_dir, progress=False)
+        try:
+            result = run_scenario(scn, run_dir, progress=False)
+        finally:
+            mem_peak = memory.stop()
         wall = time.monotonic() - t0
         load = os.getloadavg()[0]
         s = summarize(run_dir)
@@ -96,7 +137,8 @@ def run_point(cavs: int, hosts: int, duration_s: float = 20.0, per_process: int 
     late = sum(e.get("late", 0) for e in em)
     offsets = meta.get("hosts", {}).get("clock", {}).get("offsets", {})
     clock = max((o for h, o in offsets.items() if h != "a"), key=lambda o: abs(o.get("offset_ns", 0)), default={})
-    return {"cavs": cavs, "hosts": hosts, "status": result.status, "error": result.error, "wall_s": round(wall, 1),
+    return {"cavs": cavs, "hosts": hosts, "bus": bus, "mem_peak_mib": round(mem_peak), "status": result.status,
+            "error": result.error, "wall_s": round(wall, 1),
             "go_s": meta.get("startup", {}).get("go_s"),
             "cp_p50_ms": cp.get("latency_ms", {}).get("p50"), "cp_p99_ms": cp.get("latency_ms", {}).get("p99"),
             "over_link_p50_ms": statistics.median(over) if over else None, "pdr": cp.get("pdr"),
@@ -117,7 +159,8 @@ def _f(v, fmt: str = ".2f") -> str:
 def format_rows(rows: list[dict]) -> str:
     """The table docs/nodes.md shows: one line per (CAVs, hosts)."""
     head = (f"{'CAVs':>4} {'hosts':>5} {'CP p50':>7} {'CP p99':>7} {'over':>6} {'PDR':>5} {'dl ok':>6} "
-            f"{'dl p50':>7} {'dl max':>7} {'missed':>7} {'late':>6} {'stall':>5} {'load':>5} {'clock':>13}")
+            f"{'dl p50':>7} {'dl max':>7} {'missed':>7} {'late':>6} {'stall':>5} {'load':>5} {'clock':>13} "
+            f"{'go s':>5} {'MiB':>5}")
     lines = [head, "-" * len(head)]
     for r in rows:
         if r["status"] != "completed":
@@ -130,7 +173,8 @@ def format_rows(rows: list[dict]) -> str:
                      f"{_f(r['dl_p50_ms'], '.0f'):>7} {_f(r['dl_max_ms'], '.0f'):>7} "
                      f"{r['world_deadline_misses'] or 0:>3}/{r['world_frames'] or 0:<3} "
                      f"{_f(r['late_share'], '.3f'):>6} {r.get('rsu_stalls', 0):>5} "
-                     f"{r['load1']:>5.1f} {clock:>13}")
+                     f"{r['load1']:>5.1f} {clock:>13} {_f(r.get('go_s'), '.0f'):>5} "
+                     f"{_f(r.get('mem_peak_mib'), '.0f'):>5}")
     return "\n".join(lines)
 
 
@@ -143,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spacing", type=float, default=1.0, help="seconds between the CAVs' departures")
     ap.add_argument("--json", type=Path, help="write the rows here too")
     ap.add_argument("--keep", type=Path, help="keep the run folders under this folder")
+    ap.add_argument("--bus", choices=("closed", "open"), default="closed",
+                    help="security.bus of the runs (closed: mutual TLS, usrpwd, ACL on every router)")
     args = ap.parse_args(argv)
     from testbed.nodes.isolation import missing_privileges
 
@@ -153,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for n in [int(x) for x in args.cavs.split(",")]:
         for h in [int(x) for x in args.hosts.split(",")]:
-            rows.append(run_point(n, h, args.duration, args.per_process, args.spacing, args.keep))
+            rows.append(run_point(n, h, args.duration, args.per_process, args.spacing, args.keep, args.bus))
             print(json.dumps(rows[-1]), flush=True)
             if args.json:
                 args.json.write_text(json.dumps(rows, indent=1))

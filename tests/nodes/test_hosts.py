@@ -214,6 +214,8 @@ def test_three_hosts_form_a_mesh_of_routers_and_the_bench_deals_cav_processes_ou
     assert data["hosts"]["a"] == [] and len(data["hosts"]["b"]) == len(data["hosts"]["c"]) == 5
     plan = _plan(tmp_path, data)
     a, b, c = (plan.hosts[h] for h in "abc")
-    assert c.connect == tuple(f"tcp/{h.backbone_addr}:{hosts.BACKBONE_PORT}" for h in (a, b))
+    # the bench's bus is closed by default: the backbone is mutual TLS
+    assert c.connect == tuple(f"tls/{h.backbone_addr}:{hosts.BACKBONE_PORT}" for h in (a, b))
+    assert scenario_data(1, 2, 10.0, per_process=5, spacing_s=1.0, bus="open")["security"]["bus"] == "open"
     assert b.nodes == ("cavs-1",) and c.nodes == ("cavs-2",) and "rsu-1" in a.nodes
     assert len({a.lan, b.lan, c.lan}) == 3
