@@ -30,6 +30,12 @@ def _add_eval_seed_arg(parser: argparse.ArgumentParser) -> None:
                         help="world (traffic) seed of the closed-loop evaluation and of the seed selection, 0-999 "
                         "(default 0; seeds from 1000 on are the HiL matrix's); recorded in run.json, every curve row "
                         "and the bundle manifest")
+    # the literals are testbed.rl.sweep.EVAL_TRAFFIC(_MODES): every `ldt` process builds this parser, and
+    # testbed.rl.sweep pulls in scipy and pandas (tests/rl/test_eval_traffic.py holds them equal)
+    parser.add_argument("--eval-traffic", default="replay", choices=("replay", "reactive"),
+                        help="traffic of the closed-loop evaluation: replay (default, the paper's HiL: the cached "
+                        "recording of the --eval-seed world replayed around the ego) or reactive (SUMO's drivers); "
+                        "recorded with the seeds in run.json and the bundle manifest")
 
 
 def _add_route_arg(parser: argparse.ArgumentParser, what: str) -> None:
@@ -189,6 +195,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"))
     ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--traffic", default="reactive", choices=("reactive", "replay"),
+                    help="reactive (default: SUMO's drivers) or replay (the cached recording of world --seed "
+                    "replayed around the ego, the paper's HiL)")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(handler=cmd_eval)
 
@@ -352,7 +361,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     spec = SweepSpec(dataset=args.dataset, out_dir=str(runs), lambdas=(args.lambda_,), seeds=seeds_of(args.seeds),
                      steps=args.steps, eval_every=args.eval_every, episodes=args.episodes, density=args.density,
                      form=args.form, jobs=args.jobs, hidden_sizes=hidden, engine=args.engine,
-                     eval_world_seed=args.eval_seed, route=route, twin=twin, **widths)
+                     eval_world_seed=args.eval_seed, eval_traffic=args.eval_traffic, route=route, twin=twin,
+                     **widths)
     plan_sweep(spec)  # and so are bad --episodes, seeds, --eval-seed
     runs.mkdir(parents=True, exist_ok=True)
     summary = run_sweep(spec, progress=True)
@@ -415,7 +425,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                                                                else parse_floats(args.lambdas, "--lambdas")),
                      seeds=seeds_of(args.seeds), steps=args.steps, eval_every=args.eval_every, episodes=args.episodes,
                      density=args.density, form=forms[0] if forms else "raw", jobs=args.jobs, hidden_sizes=hidden,
-                     engine=args.engine, eval_world_seed=args.eval_seed,
+                     engine=args.engine, eval_world_seed=args.eval_seed, eval_traffic=args.eval_traffic,
                      **dict(zip(("twin", "route"), eval_target(args.dataset, args))), **widths)
     specs = form_specs(spec, forms)  # a bad --form is refused before any folder is made
     plan_sweep(spec)  # and so are bad lambdas, seeds, --eval-seed
@@ -501,7 +511,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from testbed.progress import JobProgress
     from testbed.rl.driver import EpisodeProgress
 
-    with LocalDrivingEnv(args.intersection, route=route, density=args.density, seed=args.seed) as env, \
+    with LocalDrivingEnv(args.intersection, route=route, density=args.density, seed=args.seed,
+                         traffic=args.traffic) as env, \
             JobProgress("agents eval", total=args.episodes, unit="episodes", enabled=not args.json,
                         step="episode 1") as bar:
         res = evaluate_policy(policy, args.intersection, direction=route.direction, episodes=args.episodes,

@@ -102,9 +102,12 @@ __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluat
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
            "truth_objects", "range_crossings", "find_start", "TRAFFIC_MODES", "start_blockers",
            "drove_into_ego", "replay_starts", "on_start_spot",
-           "start_s", "route_stop_line_m"]
+           "start_s", "route_stop_line_m", "DEFAULT_EVAL_TRAFFIC"]
 
 PERCEPTION_MODES = ("truth", "rsu")
+#: the traffic of the training-time evaluation (``evaluate_policy``, ``ldt agents train|sweep``): the
+#: paper's HiL, recorded objects replayed around the ego (the world seed's cached log, < 1000 in training)
+DEFAULT_EVAL_TRAFFIC = "replay"
 #: 1 / golden ratio: the replay's starts of successive episode seeds, an additive recurrence mod 1
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
@@ -985,37 +988,45 @@ atexit.register(close_cached_envs)
 
 
 def _cached_env(intersection: int | str, direction: str, density: str, seed: int,
-                config: EnvConfig, route_name: str | None = None) -> LocalDrivingEnv:
-    key = (str(intersection), direction, route_name, density, int(seed), config)
+                config: EnvConfig, route_name: str | None = None, traffic: str = DEFAULT_EVAL_TRAFFIC
+                ) -> LocalDrivingEnv:
+    key = (str(intersection), direction, route_name, density, int(seed), config, traffic)
     env = _CACHE.get(key)
     if env is not None and not env.closed:
         return env
+    if traffic not in TRAFFIC_MODES:  # refused before the cached world closes
+        raise EnvError(f"traffic {traffic!r} is not allowed; allowed: {', '.join(TRAFFIC_MODES)}")
     route = resolve_route(intersection, route_name, direction)  # a bad name is refused before the world closes
     close_cached_envs()  # libsumo: one world per process
-    env = LocalDrivingEnv(intersection, route=route, density=density, seed=seed, config=config)
+    env = LocalDrivingEnv(intersection, route=route, density=density, seed=seed, config=config, traffic=traffic)
     _CACHE[key] = env
     return env
 
 
 def evaluate_policy(act: Policy, intersection: int | str, direction: str = "right", episodes: int = 5,
                     seed: int = 0, density: str = "mixed", env: LocalDrivingEnv | None = None,
-                    config: EnvConfig | None = None, route: str | None = None) -> dict[str, Any]:
+                    config: EnvConfig | None = None, route: str | None = None,
+                    traffic: str = DEFAULT_EVAL_TRAFFIC) -> dict[str, Any]:
     """Run ``episodes`` episodes (episode seeds 0..episodes-1) of ``act`` and average their KPIs.
 
     ``route``: the route's key (``S2C-right``, ``LaneMap.route_named``); without it the route of
     ``direction`` from the intersection's default approach (``testbed.rl.lanes.resolve_route``).
+    ``traffic``: ``replay`` (default, the paper's HiL: the cached recording of world ``seed``
+    replayed around the ego, non-reactive) or ``reactive`` (SUMO's drivers). Training evaluates
+    an agent on the traffic the HiL matrix will judge it on, with another world seed (< 1000).
 
     The TD3+BC evaluation callback: ``normalized_reward`` (mean over episodes of the mean per-step
     reward) and ``normalized_reward_sd`` (population sd over episodes), the means of the other
-    KPIs and the per-episode results (``episodes_detail``). Without ``env`` the environment is
-    kept between calls (one per process, replaced when the arguments change); with ``env`` its
-    intersection, route, density and seed are used and the other arguments ignored.
+    KPIs, the traffic that made them (``traffic``) and the per-episode results (``episodes_detail``).
+    Without ``env`` the environment is kept between calls (one per process, replaced when the
+    arguments change); with ``env`` its intersection, route, density, seed and traffic are used and
+    the other arguments ignored.
     """
     if episodes < 1:
         raise EnvError(f"episodes {episodes!r}: allowed: >= 1")
     if env is None:
         env = _cached_env(intersection, direction if route is None else None, density, seed, config or EnvConfig(),
-                          route)
+                          route, traffic)
     env.prepare(range(episodes))
     results = [env.run_episode(act, k) for k in range(episodes)]
     rewards = np.array([r.normalized_reward for r in results])
@@ -1036,6 +1047,7 @@ def evaluate_policy(act: Policy, intersection: int | str, direction: str = "righ
         "inference_ms_mean": float(np.mean([r.inference_ms_mean for r in results])),
         "episodes": len(results),
         "route": env.route.key,
+        "traffic": env.traffic,
         "episodes_detail": [r.to_dict() for r in results],
     }
     return out

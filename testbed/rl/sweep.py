@@ -54,6 +54,10 @@ DEFAULT_LAMBDAS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.5)
 TRAINING_WORLD_SEED_LIMIT = DATASET_SEED_LIMIT
 #: the traffic seed of the training-time closed-loop evaluation (episode seeds 0..episodes-1 in it)
 DEFAULT_EVAL_WORLD_SEED = 0
+#: the training-time evaluation's traffic (testbed.rl.env.DEFAULT_EVAL_TRAFFIC, kept here so that the
+#: CLI's parser does not import the environment) and the modes allowed (testbed.twin.replay.TRAFFIC_MODES)
+EVAL_TRAFFIC = "replay"
+EVAL_TRAFFIC_MODES = ("replay", "reactive")
 SUMMARY_FILE = "sweep_summary.csv"
 CURVES_FILE = "sweep_curves.csv"
 PLOT_FILE = "sweep.png"
@@ -149,11 +153,14 @@ class SweepSpec:
     #: the twin the evaluation drives, as ``testbed.twin.folder.twin_ref`` gives it (a twin folder's
     #: ``twin.yaml``); None: the dataset's intersection by name (a shipped twin)
     twin: str | None = None
+    #: the evaluation's traffic: "replay" (the paper's HiL: world ``eval_world_seed``'s cached recording
+    #: replayed around the ego) or "reactive" (SUMO's drivers); recorded with the seeds
+    eval_traffic: str = EVAL_TRAFFIC
 
     def evaluation_seeds(self) -> dict[str, Any]:
         """The training-time evaluation's traffic, as run.json and the manifest record it."""
         return {"eval_world_seed": int(self.eval_world_seed), "episode_seeds": list(range(self.episodes)),
-                "density": self.density,
+                "density": self.density, "traffic": self.eval_traffic,
                 "rule": f"training-time evaluation and seed selection use world seeds < {TRAINING_WORLD_SEED_LIMIT}; "
                         f"the HiL matrix uses seeds >= {TRAINING_WORLD_SEED_LIMIT}"}
 
@@ -176,6 +183,8 @@ def plan_sweep(spec: SweepSpec) -> list[SweepRun]:
     if spec.jobs < 1:
         raise UserError(f"sweep: jobs must be >= 1, got {spec.jobs}")
     check_training_world_seed(spec.eval_world_seed, "--eval-seed")
+    if spec.eval_traffic not in EVAL_TRAFFIC_MODES:
+        raise UserError(f"sweep: evaluation traffic {spec.eval_traffic!r}; allowed: {', '.join(EVAL_TRAFFIC_MODES)}")
     if spec.episodes < 1:
         raise UserError(f"sweep: episodes must be >= 1, got {spec.episodes}")
     out = Path(spec.out_dir)
@@ -216,7 +225,8 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
 
     def evaluate(act: Callable[[np.ndarray], np.ndarray]) -> dict[str, float]:
         res = evaluate_policy(act, intersection, direction=direction, episodes=spec.episodes,
-                              seed=spec.eval_world_seed, density=spec.density, route=route.key)
+                              seed=spec.eval_world_seed, density=spec.density, route=route.key,
+                              traffic=spec.eval_traffic)
         out = {k: v for k, v in res.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         return out | {"eval_world_seed": float(spec.eval_world_seed)}
 
@@ -550,6 +560,8 @@ def selection_rows(folders: Sequence[str | Path]) -> list[dict[str, Any]]:
         row = {"intersection": inter, "direction": meta.get("direction"), "form": spec.get("form"),
                "seeds": int(b["seeds"]), "steps": spec.get("steps"), "episodes": spec.get("episodes"),
                "eval_world_seed": spec.get("eval_world_seed", DEFAULT_EVAL_WORLD_SEED),
+               # a sweep made before the option evaluated among SUMO's reactive drivers
+               "eval_traffic": spec.get("eval_traffic", "reactive"),
                "lambdas": ",".join(f"{x:g}" for x in table.index),
                "selected_lambda": best, "selected_mean": float(b["mean"]), "selected_ci95_low": float(b["ci95_low"]),
                "selected_ci95_high": float(b["ci95_high"]), "paper_lambda": paper}

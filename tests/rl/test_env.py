@@ -206,9 +206,10 @@ def test_same_seed_same_result_whatever_was_prepared_or_run_before():
 
 def test_evaluate_policy_is_repeatable_and_keeps_its_env():
     try:
-        a = evaluate_policy(follow_route, 1, episodes=2, seed=1, density="low")
+        # reactive: SUMO's drivers (the default, replay, is tests/rl/test_eval_traffic.py's)
+        a = evaluate_policy(follow_route, 1, episodes=2, seed=1, density="low", traffic="reactive")
         cached = list(env_mod._CACHE.values())
-        b = evaluate_policy(follow_route, 1, episodes=2, seed=1, density="low")
+        b = evaluate_policy(follow_route, 1, episodes=2, seed=1, density="low", traffic="reactive")
         assert list(env_mod._CACHE.values()) == cached and len(cached) == 1
     finally:
         env_mod.close_cached_envs()

@@ -17,7 +17,8 @@ def test_training_improves_the_closed_loop_reward(right_turns, tmp_path):
     from testbed.rl.train import train
 
     def evaluate(act):
-        res = evaluate_policy(act, 1, direction="right", episodes=4, seed=0, density="mixed")
+        # reactive traffic, on which the bound below was measured (the default is replay)
+        res = evaluate_policy(act, 1, direction="right", episodes=4, seed=0, density="mixed", traffic="reactive")
         return {k: res[k] for k in ("normalized_reward", "collisions", "completed_rate")}
 
     from testbed.rl.td3bc import TD3BCConfig
