@@ -11,6 +11,18 @@ from testbed.errors import UserError
 from testbed.twin.folder import TWIN_PROFILE, add_twin_option, args_twin, is_twin_folder
 
 
+def intersection_arg(text: str) -> int | str:
+    """``--intersection`` of ``twin record``: a shipped intersection's number, or a twin profile's name
+    (``intersection-1.parked-long``: a variant has no number of its own, and its recording is the data of
+    that labelled scenario); a name is checked when the command runs, with the profiles listed."""
+    text = text.strip()
+    if text.isdigit():
+        return int(text)
+    if not text:
+        raise argparse.ArgumentTypeError("expected a number or a twin profile's name")
+    return text
+
+
 def register(groups: argparse._SubParsersAction) -> None:
     twin = groups.add_parser("twin", help="local digital twin: record traffic (SUMO), load and show object logs",
                              description="The local digital twin: SUMO intersections, RSU perception, object logs.")
@@ -21,7 +33,9 @@ def register(groups: argparse._SubParsersAction) -> None:
     rec = sub.add_parser("record", help="record RSU-perceived traffic to Parquet or CSV",
                          description="Run an intersection's SUMO twin at 10 Hz, perceive it as its RSU does "
                          "and write one row per object per frame.")
-    rec.add_argument("--intersection", type=int, choices=(1, 2), help="a shipped intersection's number")
+    rec.add_argument("--intersection", type=intersection_arg, metavar="N|PROFILE",
+                     help="a shipped intersection's number (1, 2) or a twin profile's name, e.g. a variant such as "
+                     "intersection-1.parked-long (profiles/twin/NAME.yaml)")
     add_twin_option(rec)
     rec.add_argument("--density", default="mixed", choices=("low", "middle", "high", "mixed"),
                      help="traffic density class (objects in the intersection area: <3, 3-6, >6; mixed cycles them)")

@@ -229,6 +229,9 @@ def record(
                 mlog.close()
     meta = {"intersection": info.name, "density": density, "seed": seed,
             "minutes": done * FRAME_PERIOD_S / 60.0, "rsu_id": rsu_id, "source": "ldt twin record (SUMO)"}
+    if profile.variant:  # a labelled scenario (intersection-1.parked-long): its network and lanes are the base's
+        meta |= {"variant": profile.variant, "profile": Path(str(intersection)).stem if str(intersection).endswith(
+            ".yaml") else str(intersection)}
     twin_dir = Path(profile.source).parent
     if is_twin_folder(twin_dir) and twin_dir.resolve() not in [p.resolve() for p in shipped_twin_folders()]:
         meta["twin"] = str(twin_dir.resolve())  # one's own twin: where ldt twin load/show find it again
