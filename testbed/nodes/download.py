@@ -33,12 +33,13 @@ Order of work in ``download(name)`` with a ``TufRoot`` (the distribution of a ru
    too), else ``wrong_target``, before any chunk; an agent version
    lower than one installed before (``state_dir/installed.json``) is
    ``rollback``;
-5. the image through the fetcher (python-tuf's ``download_bytes`` with the
-   target's length as its cap, then ``TargetFile.verify_length_and_hashes``,
-   what ``Updater.download_target`` does, without its two temporary files): the fetcher yields the chunks in order, each
+5. the image through the fetcher (``TufFetcher.download_bytes``: python-tuf's,
+   the target's length as its cap while reading, without its temporary
+   file; then ``TargetFile.verify_length_and_hashes``: what
+   ``Updater.download_target`` does, in memory): the fetcher yields the chunks in order, each
    fetched with its signed size as the reply cap and checked against its
    signed sha256 (held chunks of an earlier call come from the partial);
-   python-tuf stops at the target's length and checks the image's sha256;
+   the read stops at the target's length, and python-tuf checks its length and sha256;
 6. every file against the manifest it ships with (``manifest.verify_bytes``)
    and the manifest against the signed custom metadata; the files are written
    to a hidden folder in ``out_dir``, loaded with ``load_bundle`` there, and
@@ -422,6 +423,7 @@ class _Run:
     last_ok: str | None = None
     outage_since: int | None = None
     outage_rounds: int = 0
+    image_fd: int | None = None  # the partial's image file, open while this call writes chunks into it
 
 
 def _parse_index(name: str, data: bytes, max_bytes: int) -> dict[str, Any]:
@@ -600,6 +602,23 @@ class TufFetcher(FetcherInterface):
             return
         raise tuf_errors.DownloadHTTPError(f"no such path {url[:120]!r}", 404)
 
+    def download_bytes(self, url: str, max_length: int) -> bytes:
+        """python-tuf's ``download_bytes`` (its ``fetch`` and its length cap while reading, the same
+        errors), for metadata and the image, without its temporary file: python-tuf's
+        ``download_file`` writes every chunk to a file and reads it all back, for the image 2 x 11.8 MB
+        of copying on the CAV's download thread between chunks, behind which the chunks already
+        received queued up on a busy 2-core host (docs/nodes.md). The chunks are joined once, after
+        the last one."""
+        parts: list[bytes] = []
+        received = 0
+        for chunk in self.fetch(url):
+            received += len(chunk)
+            if received > max_length:
+                raise tuf_errors.DownloadLengthMismatchError(
+                    f"Downloaded {received} bytes exceeding the maximum allowed length of {max_length}")
+            parts.append(chunk)
+        return b"".join(parts)
+
 
 # --------------------------------------------------------------------------
 # the downloader
@@ -765,14 +784,14 @@ class Downloader:
         (d / "index.json").write_bytes(part.index_bytes)
         (d / "state.json").write_text(json.dumps({"t_first_request_ns": part.t_first_request_ns}))
 
-    def _save_chunk(self, name: str, offset: int, data: bytes) -> None:
+    def _save_chunk(self, run: _Run, offset: int, data: bytes | memoryview) -> None:
+        """One ``pwrite`` into the partial's image; the file stays open for the rest of the call
+        (``download`` closes it)."""
         if not self.persist_partial:
             return
-        fd = os.open(self._partial_dir(name) / "image", os.O_WRONLY | os.O_CREAT, 0o644)
-        try:
-            os.pwrite(fd, data, offset)
-        finally:
-            os.close(fd)
+        if run.image_fd is None:
+            run.image_fd = os.open(self._partial_dir(run.name) / "image", os.O_WRONLY | os.O_CREAT, 0o644)
+        os.pwrite(run.image_fd, data, offset)
 
     # ------------------------------------------------------------------ requests
 
@@ -885,7 +904,8 @@ class Downloader:
                     size, sha = expect
                     if frame is not None:
                         try:
-                            data = unframe_chunk(data, run.name, chunk, frame[0], frame[1], size)
+                            # a view: the payload is not copied again (hashed, written, joined as it is)
+                            data = unframe_chunk(memoryview(data), run.name, chunk, frame[0], frame[1], size)
                         except ChunkHeaderError as e:
                             outcome, header_error = "bad_header", str(e)
                     if outcome != "ok":
@@ -931,7 +951,7 @@ class Downloader:
         data, tr = self._get(run, f"{run.name}/chunk/{k}", k, (size, ix["chunk_sha256"][k]),
                              frame=(ix["chunk_count"], ix["chunk_size"]))
         part.chunks[k] = data
-        self._save_chunk(run.name, offset, data)
+        self._save_chunk(run, offset, data)
         res = run.result
         res.chunks_per_transport[tr] = res.chunks_per_transport.get(tr, 0) + 1
         res.t_last_byte_ns = self.clock()
@@ -1038,6 +1058,10 @@ class Downloader:
             res.ok, res.reason, res.detail = False, INTERNAL, f"{type(e).__name__}: {e}"
             self._started.pop(name, None)
             log.exception("agent download %s failed inside the downloader", name)
+        finally:
+            if run.image_fd is not None:
+                os.close(run.image_fd)
+                run.image_fd = None
         if res.ok:
             self._started.pop(name, None)
         res.refetched_chunks = sum(1 for k, n in run.requested.items() if k >= 0 and n > 1)

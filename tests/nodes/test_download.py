@@ -614,3 +614,73 @@ def test_warm_up_runs_the_tuf_path_offline(tmp_path, monkeypatch):
     monkeypatch.setattr(tempfile, "tempdir", None)
     assert warm_up() > 0
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("env", ["tuf"], indirect=True)
+def test_the_tuf_image_stays_in_memory(env, monkeypatch):
+    """Metadata and image are read through python-tuf's fetcher with its length cap, but not through its
+    temporary file (``download_file`` wrote every chunk to a file and read the image back: 2 x the
+    bundle copied on the download thread between chunks)."""
+    import tempfile
+
+    def no_file(*a, **k):
+        raise AssertionError("the image went through a temporary file")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", no_file)
+    res = env.downloader().download(NAME)
+    assert res.ok, (res.reason, res.detail)
+    assert load_bundle(res.path).manifest == load_bundle(AGENTS / NAME).manifest
+
+
+@pytest.mark.parametrize("env", ["tuf"], indirect=True)
+def test_the_tuf_image_read_stops_at_the_targets_length(env):
+    """The fetcher's read keeps python-tuf's length cap: a store whose image is longer than the signed
+    target's length is refused as oversize, not read to its end (here: one chunk too many)."""
+    from tuf.api import exceptions as tuf_errors
+
+    from testbed.nodes.download import TufFetcher
+
+    class Fetcher(TufFetcher):
+        def __init__(self):
+            pass
+
+        def _fetch(self, url):
+            yield from (b"x" * 100, b"y" * 100, b"z" * 100)
+
+    assert Fetcher().download_bytes("targets/x/image", 300) == b"x" * 100 + b"y" * 100 + b"z" * 100
+    with pytest.raises(tuf_errors.DownloadLengthMismatchError):
+        Fetcher().download_bytes("targets/x/image", 250)
+
+
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
+def test_the_partial_image_is_opened_once_per_call(env, monkeypatch):
+    """Each verified chunk is one ``pwrite`` into the partial's image, through one descriptor per call
+    (not an open and close per chunk), closed when the call ends, also when it ends incomplete."""
+    import os
+
+    opened, closed = [], []
+    real_open, real_close = os.open, os.close
+
+    def counting_open(path, *a, **k):
+        fd = real_open(path, *a, **k)
+        if str(path).endswith("/image"):
+            opened.append(fd)
+        return fd
+
+    def counting_close(fd):
+        if fd in opened:
+            closed.append(fd)
+        return real_close(fd)
+
+    monkeypatch.setattr(os, "open", counting_open)
+    monkeypatch.setattr(os, "close", counting_close)
+    env.links["mmwave"].die_after_chunks = 5
+    env.links["wifi"].down = env.links["cellular"].down = True
+    dl = env.downloader()
+    first = dl.download(NAME)
+    assert first.reason == "incomplete" and dl.held_chunks(NAME) == list(range(5))
+    assert len(opened) == 1 and closed == opened
+    env.links["mmwave"].die_after_chunks = None
+    opened.clear(), closed.clear()
+    assert dl.download(NAME).ok
+    assert len(opened) == 1 and closed == opened
