@@ -158,6 +158,7 @@ class _FakeEnv:
     def __init__(self) -> None:
         self.prepared: list[int] = []
         self.route = SimpleNamespace(key="1/right", name="the wrapped env's")
+        self.traffic = "reactive"  # what evaluate_policy reports the episodes were driven among
 
     def prepare(self, seeds) -> None:
         self.prepared = list(seeds)
