@@ -746,7 +746,11 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
                         row = row_of(transport, n, times, windows, security=mode, loaded_mean_ms=loaded,
                                      rate_mbps_mean=float(np.mean([r.rate_mbps for r in ok])) if ok else None,
                                      retries=int(sum(r.retries for r in results if r is not None)), failed=reasons,
-                                     metadata_mean_ms=float(np.mean(chosen)) if chosen else None)
+                                     metadata_mean_ms=float(np.mean(chosen)) if chosen else None,
+                                     work_mean_ms=float(np.mean([r.work_ms for r in ok])) if ok else None)
+                        if transport != "direct":  # each download's link and span, for its starved time below
+                            row["_spans"] = [(side.link(i, "mmwave"), results[i].t_request_ns,
+                                              results[i].t_last_byte_ns) for i in ok_at]
                         result["downloads"].append(row)
                         bar.advance(download_s(n))
                         say(f"download {transport} x {n}, security {mode}: mean {row['mean_ms']} ms "
@@ -778,6 +782,11 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
             a = np.concatenate(added)
             row["added_p50_ms"] = _pct(a, 50)
             row["added_matched"] = int(len(a))
+        for row in result["downloads"]:
+            spans = row.pop("_spans", None)
+            if spans:
+                idle = [starved_ms(tmp / "links" / f"{link}.parquet", t0, t1) for link, t0, t1 in spans]
+                row["starved_mean_ms"] = float(np.mean(idle))
     bar.update(bar.total, step="")
     return result
 
@@ -802,6 +811,28 @@ def download_window_ms(profile, nbytes: int, epoch_ns: int, t0_ns: int) -> float
     else:
         server = ConstantRateServer(down.rate.mbps, wire, epoch_ns)
     return (server.admit(t0_ns, wire) - t0_ns) / 1e6 + delay_ms
+
+
+def starved_ms(log_path: Path, t0_ns: int, t1_ns: int) -> float:
+    """Milliseconds in which a download's link could have sent but had nothing queued: from the link's
+    packet log (down direction, delivered, entered in ``t0_ns..t1_ns``), the sum of the gaps between
+    the time the link was free again (the latest scheduled egress so far) and the next packet's
+    arrival at the relay. What the bytes' late arrival from the RSU side cost a download, as against
+    the link's own pace (a queue never empty: 0). Why: a download slower than its window is either
+    the emulator holding bytes back or the endpoints not handing them over; this tells which."""
+    from testbed.net.packet_log import read_packet_log
+
+    if not log_path.exists():
+        return float("nan")
+    log = read_packet_log(log_path)
+    d = log[(log["direction"] == "down") & (log["fate"] == "delivered") & (log["ingress_ns"] >= t0_ns)
+            & (log["ingress_ns"] <= t1_ns)].sort_values("ingress_ns", kind="stable")
+    if len(d) < 2 or d["scheduled_ns"].isna().any():
+        return float("nan")
+    ingress = d["ingress_ns"].to_numpy(np.int64)
+    free = np.maximum.accumulate(d["scheduled_ns"].to_numpy(np.int64))
+    first = max(0, int(ingress[0] - t0_ns))  # the request's way up and the RSU's first reply
+    return (first + float(np.clip(ingress[1:] - free[:-1], 0, None).sum())) / 1e6
 
 
 def _f(x, fmt=".2f") -> str:
@@ -852,11 +883,14 @@ def format_table(r: dict[str, Any]) -> str:
               "window = the bundle as TCP/IP packets through the link's capacity trace from each download's "
               "request on + base delay (what the link offered then: a blockage in the trace makes it longer); "
               "mean ms, from the image request to the last byte; select ms = TUF's selection step before it "
-              "(metadata refreshed and verified, the route's target chosen: Downloader.select, as ldt run's CAV)",
+              "(metadata refreshed and verified, the route's target chosen: Downloader.select, as ldt run's CAV); "
+              "work ms = mean ms less the downloader's waits for replies (its own checks, hashing, writes); "
+              "starved ms = time the link could have sent with nothing queued (from its packet log: the "
+              "bytes came late from the RSU's side, not held back by the link)",
               "",
               f"{'sec':>3} {'transport':>9} {'CAVs':>4} {'ok':>3} {'MB':>6} {'expected':>8} {'window':>7} "
               f"{'mean ms':>8} {'max ms':>8} {'x expected':>10} {'x window':>8} {'loaded ms':>9} {'Mbps':>7} "
-              f"{'retries':>7} {'select ms':>9} {'target':>6}"]
+              f"{'retries':>7} {'select ms':>9} {'work ms':>7} {'starved':>7} {'target':>6}"]
     for d in r["downloads"]:
         ratio = d["mean_ms"] / d["expected_ms"] if d["mean_ms"] else None
         verdict = "-" if d["transport"] == "direct" else "MISS" if d["ok"] < d["cavs"] else \
@@ -866,7 +900,7 @@ def format_table(r: dict[str, Any]) -> str:
                      f"{_f(d['mean_ms'], '.1f'):>8} {_f(d['max_ms'], '.1f'):>8} "
                      f"{_f(ratio):>10} {_f(d.get('x_window_mean')):>8} {_f(d['loaded_mean_ms'], '.1f'):>9} "
                      f"{_f(d['rate_mbps_mean'], '.0f'):>7} {d['retries']:>7} {_f(d.get('metadata_mean_ms'), '.1f'):>9} "
-                     f"{verdict:>6}"
+                     f"{_f(d.get('work_mean_ms'), '.1f'):>7} {_f(d.get('starved_mean_ms'), '.1f'):>7} {verdict:>6}"
                      + (f"  failed: {', '.join(d['failed'])}" if d.get("failed") else ""))
     lines.append(f"target: every download of a link transport done, its slowest at most {DOWNLOAD_TARGET_X:.2f}x its "
                  "window (direct: no link, no target)")

@@ -309,6 +309,7 @@ class DownloadResult:
     failovers: int = 0  # moves to another transport after a failure
     failbacks: int = 0  # returns to a higher-priority transport
     refetched_chunks: int = 0  # chunks requested more than once in this call (the one in flight at a failure)
+    wait_ns: int = 0  # time inside ``Transport.fetch`` this call (waiting for replies); the rest is the CAV's own
     key_id: str | None = None
     path: Path | None = None
     agent: LoadedAgent | None = None
@@ -323,6 +324,14 @@ class DownloadResult:
     def latency_to_loaded_ms(self) -> float | None:
         """Request to a verified, loaded agent, this call."""
         return None if self.t_loaded_ns is None else (self.t_loaded_ns - self.t_request_ns) / 1e6
+
+    @property
+    def work_ms(self) -> float | None:
+        """Request to the last byte less the time spent waiting for replies (``wait_ns``): the
+        downloader's own work on this call's path (checks, hashing, writing the partial, python-tuf),
+        which adds to the link's time where the pipeline runs dry behind it (docs/nodes.md)."""
+        last = self.latency_to_last_byte_ms
+        return None if last is None else last - self.wait_ns / 1e6
 
     @property
     def rate_mbps(self) -> float | None:
@@ -876,6 +885,7 @@ class Downloader:
                     data = tr.fetch(key, timeout, max_bytes=cap)
                 except TransportError as e:
                     t1 = self.clock()
+                    res.wait_ns += t1 - t0
                     self._row(run, chunk, key, tr.name, 0, t0, t1, attempt, e.kind)
                     if e.kind == "remote" and remote_final:  # an answer ("no such file"), not a failure
                         raise _Remote(str(e)) from None
@@ -893,6 +903,7 @@ class Downloader:
                         break
                     continue
                 t1 = self.clock()
+                res.wait_ns += t1 - t0
                 data = bytes(data)
                 received = len(data)  # on the link: a chunk's header included
                 res.bytes_total += received

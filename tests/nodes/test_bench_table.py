@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 import pytest
 
@@ -163,3 +164,36 @@ def test_table_has_a_row_per_security_mode_with_its_own_verdict():
     assert [(r[0], r[-1]) for r in dl_rows[:2]] == [("on", "MISS"), ("off", "ok")]
     assert dl_rows[2][0] == "on" and dl_rows[2][-3:] == ["MISS", "failed:", "wrong_target"]
     assert "closed bus" in text and "signed-index" in text
+
+
+def test_starved_time_is_what_the_link_could_have_sent_with_nothing_queued(tmp_path):
+    """A download's starved time (``bench.starved_ms``): the gaps between the link being free again and
+    the next packet reaching the relay, plus the wait for the first one; a queue that never runs dry
+    adds nothing, whatever the link's own pace."""
+    from testbed.net.packet_log import DIRECTIONS, FATES, PacketLog
+    from testbed.nodes.bench import starved_ms
+
+    ms = 1_000_000
+    t0 = 10_000 * ms
+    down, up, ok = DIRECTIONS.index("down"), DIRECTIONS.index("up"), FATES.index("delivered")
+    path = tmp_path / "links" / "l.parquet"
+    path.parent.mkdir()
+    with PacketLog(path) as log:
+        flow = log.flow_id("tcp a>b")
+        # first packet in 2 ms after the request, busy until 5; the next one queued (in at 4): no gap;
+        # free at 7, the third in at 10: 3 ms starved; an up packet and one before t0 count for nothing
+        for ing, sch in ((2, 5), (4, 7), (10, 12)):
+            log.record(t0 + ing * ms, t0 + sch * ms, 1500, down, ok, flow, 0, False, t0 + sch * ms)
+        log.record(t0 + 8 * ms, t0 + 9 * ms, 100, up, ok, flow, 0, False, t0 + 9 * ms)
+        log.record(t0 - 50 * ms, t0 - 40 * ms, 1500, down, ok, flow, 0, False, t0 - 40 * ms)
+    assert starved_ms(path, t0, t0 + 20 * ms) == pytest.approx(2.0 + 3.0)
+    assert math.isnan(starved_ms(tmp_path / "none.parquet", t0, t0 + 20 * ms))  # no log: no figure
+
+
+def test_download_rows_show_the_downloaders_own_work_and_the_starved_link():
+    d = {"transport": "tcp", "cavs": 1, "ok": 1, "bytes": 11_840_000, "expected_ms": 76.9, "window_expected_ms": 72.0,
+         "mean_ms": 90.0, "max_ms": 90.0, "x_window_mean": 1.25, "x_window_max": 1.25, "loaded_mean_ms": 200.0,
+         "rate_mbps_mean": 877.0, "retries": 0, "work_mean_ms": 23.4, "starved_mean_ms": 17.6}
+    text = format_table({"cp": [], "downloads": [d], "wifi": "w", "mmwave": "mmwave-60ghz", "seconds": 5.0})
+    (line,) = [ln for ln in text.splitlines() if ln.split()[1:2] == ["tcp"]]
+    assert "23.4" in line and "17.6" in line and "MISS" in line

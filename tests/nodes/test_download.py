@@ -684,3 +684,15 @@ def test_the_partial_image_is_opened_once_per_call(env, monkeypatch):
     opened.clear(), closed.clear()
     assert dl.download(NAME).ok
     assert len(opened) == 1 and closed == opened
+
+
+@pytest.mark.parametrize("env", ["signed", "tuf"], indirect=True)
+def test_a_download_splits_its_time_into_waits_and_its_own_work(env):
+    """``wait_ns``: the time inside ``Transport.fetch`` (on the fake clock, every reply's RTT and bytes);
+    ``work_ms``: the rest of the way to the last byte, the downloader's own (nothing on a fake clock)."""
+    res = env.downloader().download(NAME)
+    assert res.ok
+    waited = sum(r["t_done_ns"] - r["t_request_ns"] for r in res.chunk_log)
+    assert res.wait_ns == waited > 0
+    assert res.work_ms == pytest.approx(res.latency_to_last_byte_ms - waited / 1e6)
+    assert res.work_ms == pytest.approx(0.0, abs=1e-6)
