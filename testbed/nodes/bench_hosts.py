@@ -8,8 +8,8 @@ and prints one row per run: CP latency p50/p99, its part over the link's own del
 link's delay p50, per CAV, then the median), PDR, the downloads (ok / all, p50 and max time to the last
 byte), and what says where the CPU is the bound: the world's missed deadlines, the share of the link
 packets the relays sent late, the RSU's stalls past zenoh's lease (each re-executes it: its CP and downloads
-stop for seconds), the load average, when ``go`` came (the start-up) and the machine's memory in use at
-its peak above the start (MiB). ``--bus`` (closed, the default; open) is the runs' ``security.bus``.
+stop for seconds), the load average, when ``go`` came (the start-up) and the most resident memory the run's
+processes held at once (MiB). ``--bus`` (closed, the default; open) is the runs' ``security.bus``.
 ``--json FILE`` keeps the rows. The figures and the
 command are in docs/nodes.md ("Scale over namespace hosts"); the code cites none of them.
 """
@@ -62,24 +62,33 @@ def _p(values: list[float], q: float) -> float | None:
     return v[min(len(v) - 1, int(round(q * (len(v) - 1))))]
 
 
-def _used_mib() -> float:
-    """The machine's memory in use (MemTotal - MemAvailable), MiB."""
-    info = {}
-    with open("/proc/meminfo", encoding="ascii") as fh:
-        for line in fh:
-            k, v = line.split(":", 1)
-            info[k] = int(v.split()[0])
-    return (info["MemTotal"] - info["MemAvailable"]) / 1024
+def _run_rss_mib(run_dir: Path) -> float:
+    """The resident memory of the run's processes (every process whose command line names its run folder:
+    the nodes, the links process, the routers), MiB."""
+    total = 0
+    mark = str(run_dir).encode()
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if mark not in (entry / "cmdline").read_bytes():
+                continue
+            for line in (entry / "status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+        except OSError:
+            continue
+    return total / 1024
 
 
 class _MemoryPeak:
-    """The most memory in use above what was in use at the start, sampled each second (what a run of N
-    CAVs costs the machine; the other helpers' work on it adds noise)."""
+    """The most resident memory the run's processes held at once, sampled each second (what a run of N
+    CAVs costs the machine, without the other work on it)."""
 
-    def __init__(self) -> None:
+    def __init__(self, run_dir: Path) -> None:
         import threading
 
-        self.base = _used_mib()
+        self.run_dir = run_dir
         self.peak = 0.0
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -87,7 +96,7 @@ class _MemoryPeak:
 
     def _run(self) -> None:
         while not self._stop.wait(1.0):
-            self.peak = max(self.peak, _used_mib() - self.base)
+            self.peak = max(self.peak, _run_rss_mib(self.run_dir))
 
     def stop(self) -> float:
         self._stop.set()
@@ -107,7 +116,7 @@ def run_point(cavs: int, hosts: int, duration_s: float = 20.0, per_process: int 
     tmp = Path(tempfile.mkdtemp(prefix="ldt-bench-hosts-"))
     run_dir = (keep or tmp) / f"cavs{cavs}-hosts{hosts}"
     t0 = time.monotonic()
-    memory = _MemoryPeak()
+    memory = _MemoryPeak(run_dir)
     try:
         try:
             result = run_scenario(scn, run_dir, progress=False)
