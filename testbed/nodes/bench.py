@@ -785,7 +785,7 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
         for row in result["downloads"]:
             spans = row.pop("_spans", None)
             if spans:
-                idle = [starved_ms(tmp / "links" / f"{link}.parquet", t0, t1) for link, t0, t1 in spans]
+                idle = [starved_ms(tmp / "links" / f"{link}.parquet", t0, t1, delay_ms) for link, t0, t1 in spans]
                 row["starved_mean_ms"] = float(np.mean(idle))
     bar.update(bar.total, step="")
     return result
@@ -813,11 +813,12 @@ def download_window_ms(profile, nbytes: int, epoch_ns: int, t0_ns: int) -> float
     return (server.admit(t0_ns, wire) - t0_ns) / 1e6 + delay_ms
 
 
-def starved_ms(log_path: Path, t0_ns: int, t1_ns: int) -> float:
+def starved_ms(log_path: Path, t0_ns: int, t1_ns: int, delay_ms: float = 0.0) -> float:
     """Milliseconds in which a download's link could have sent but had nothing queued: from the link's
     packet log (down direction, delivered, entered in ``t0_ns..t1_ns``), the sum of the gaps between
-    the time the link was free again (the latest scheduled egress so far) and the next packet's
-    arrival at the relay. What the bytes' late arrival from the RSU side cost a download, as against
+    the time the link was free again (the latest scheduled egress so far less the link's base delay
+    ``delay_ms``, which a packet gets after its turn on the capacity) and the next packet's arrival
+    at the relay. What the bytes' late arrival from the RSU side cost a download, as against
     the link's own pace (a queue never empty: 0). Why: a download slower than its window is either
     the emulator holding bytes back or the endpoints not handing them over; this tells which."""
     from testbed.net.packet_log import read_packet_log
@@ -830,7 +831,7 @@ def starved_ms(log_path: Path, t0_ns: int, t1_ns: int) -> float:
     if len(d) < 2 or d["scheduled_ns"].isna().any():
         return float("nan")
     ingress = d["ingress_ns"].to_numpy(np.int64)
-    free = np.maximum.accumulate(d["scheduled_ns"].to_numpy(np.int64))
+    free = np.maximum.accumulate(d["scheduled_ns"].to_numpy(np.int64) - int(round(delay_ms * 1e6)))
     first = max(0, int(ingress[0] - t0_ns))  # the request's way up and the RSU's first reply
     return (first + float(np.clip(ingress[1:] - free[:-1], 0, None).sum())) / 1e6
 

@@ -187,6 +187,8 @@ def test_starved_time_is_what_the_link_could_have_sent_with_nothing_queued(tmp_p
         log.record(t0 + 8 * ms, t0 + 9 * ms, 100, up, ok, flow, 0, False, t0 + 9 * ms)
         log.record(t0 - 50 * ms, t0 - 40 * ms, 1500, down, ok, flow, 0, False, t0 - 40 * ms)
     assert starved_ms(path, t0, t0 + 20 * ms) == pytest.approx(2.0 + 3.0)
+    # the scheduled egress includes the link's base delay: the link itself was free that much earlier
+    assert starved_ms(path, t0, t0 + 20 * ms, delay_ms=1.0) == pytest.approx(2.0 + 4.0)
     assert math.isnan(starved_ms(tmp_path / "none.parquet", t0, t0 + 20 * ms))  # no log: no figure
 
 
