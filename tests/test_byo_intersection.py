@@ -81,6 +81,11 @@ class _Phases:
         self.last = now
 
 
+#: the training's evaluation among SUMO's own drivers: the default, replayed traffic, first records a
+#: 30-minute log of the twin (~20 s here), and what these tests check (the chain's data and refusals)
+#: does not depend on the evaluation's traffic (tests/rl/test_eval_traffic.py checks the replay)
+REACTIVE_EVAL = ("--eval-traffic", "reactive")
+
 @pytest.fixture
 def inline_training(monkeypatch):
     """The training run in this process, not a spawned worker: a worker pays its own torch import and
@@ -148,7 +153,7 @@ def test_a_map_becomes_a_twin_a_recording_a_dataset_and_an_agent_on_a_chosen_rou
     agent = tmp_path / "agent"
     assert main(["agents", "train", str(ds), "--seeds", "1", "--steps", "20", "--eval-every", "20", "--episodes",
                  "1", "--jobs", "1", "--hidden", "8", "--density", "low", "--out", str(agent),
-                 "--runs", str(tmp_path / "runs")]) == 0
+                 "--runs", str(tmp_path / "runs"), *REACTIVE_EVAL]) == 0
     T.mark("train")
     manifest = json.loads((agent / "manifest.json").read_text())
     assert (manifest["intersection"], manifest["route"], manifest["approach"]) == ("twin", "S2C-right", "S2C")
@@ -400,7 +405,7 @@ def test_ldt_run_drives_an_imported_twin_end_to_end(tmp_path, capsys, inline_tra
     agents.mkdir()
     assert main(["agents", "train", str(ds), "--seeds", "1", "--steps", "20", "--eval-every", "20", "--episodes",
                  "1", "--jobs", "1", "--hidden", "8", "--density", "low", "--out", str(agents / "twin-S2C-right"),
-                 "--runs", str(tmp_path / "runs")]) == 0
+                 "--runs", str(tmp_path / "runs"), *REACTIVE_EVAL]) == 0
     T.mark("chain")
     scn = write_scenario(tmp_path / "scn" / "byo.yaml",
                          [{"id": "rsu-a", "twin": "../twin", "density": "low", "agents": str(agents)}],
