@@ -106,6 +106,11 @@ __all__ = ["make_plan", "run_scenario", "RunResult"]
 #: the most a node may take from its ``start`` to its ``ready`` (s); its loading before the
 #: ``start`` overlaps the earlier stages and is not counted
 READY_TIMEOUT_S = {"world": 180.0, "links": 30.0, "cloud": 30.0, "rsu": 60.0, "cav": 60.0, "tap": 60.0}
+#: the links process's ready timeout grows by this per link: with 100 CAVs (301 links) on 2 cores its
+#: relays were up ~50 s after it loaded, past the 30 s
+LINKS_READY_S_PER_LINK = 0.25
+#: how long the stop waits for SIGKILLed nodes to be reaped, all together (``_stop_children``)
+KILLED_REAP_S = 60.0
 #: which roles are told ``start`` together, in order: a stage starts once every node of the
 #: previous ones is ready (what each stage connects to: the module's docstring)
 START_STAGES: tuple[tuple[str, ...], ...] = (("world", "cloud"), ("links",), ("rsu",), ("cav", "tap"))
@@ -427,8 +432,21 @@ def _log_tail(run_dir: Path, node_id: str, lines: int = 8) -> str:
     return "\n    ".join(out[-lines:])
 
 
-def _stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None:
-    """Stop in reverse start order: ``stop`` on stdin, SIGTERM, then SIGKILL; reap all."""
+def ready_timeout_s(role: str, plan: Plan) -> float:
+    """How long a node of ``role`` may take from its start to ``ready``: the links process's time grows
+    with its links (each a relay and, under netns, a TUN pair)."""
+    extra = LINKS_READY_S_PER_LINK * len(plan.links) if role == "links" else 0.0
+    return READY_TIMEOUT_S[role] + extra
+
+
+def _stop_children(children: list[Child], grace_s: float = STOP_GRACE_S,
+                   reap_s: float = KILLED_REAP_S) -> list[str]:
+    """Stop in reverse start order: ``stop`` on stdin, SIGTERM, then SIGKILL; reap all.
+
+    A killed process can take long to go: its kernel tears down what it held (a links process of
+    100 CAVs, 302 TUN pairs, took longer than 5 s). Waiting on it never raises: the run's own
+    cleanup (routers, namespaces, secrets, run.json with the real error) must follow whatever
+    happens here. Returns the ids still not reaped ``reap_s`` after their SIGKILL."""
     for child in reversed(children):
         if child.proc.poll() is None:
             child.expected_exit = True
@@ -444,18 +462,27 @@ def _stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None
         except subprocess.TimeoutExpired:
             child.proc.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + grace_s / 2
+    killed: list[Child] = []
     for child in reversed(children):
         try:
             child.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             child.proc.kill()
-            child.proc.wait(timeout=5.0)
+            killed.append(child)
+    deadline = time.monotonic() + reap_s
+    unreaped = []
+    for child in killed:
+        try:
+            child.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            unreaped.append(child.id)
     for child in children:
         for stream in (child.proc.stdin, child.proc.stdout):
             try:
                 stream and stream.close()
             except OSError:
                 pass
+    return unreaped
 
 
 # ----------------------------------------------------------------------------- the run
@@ -669,14 +696,15 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             """Every node of ``group`` ready; any node started that exits first fails the run (one
             still loading, of a later stage, too)."""
             for child in group:
-                deadline = time.monotonic() + READY_TIMEOUT_S[child.role]
+                timeout_s = ready_timeout_s(child.role, plan)
+                deadline = time.monotonic() + timeout_s
                 while not child.ready.is_set():
                     for c in children:
                         if not c.ready.is_set() and c.proc.poll() is not None:
                             raise RunFailed(f"{c.id} exited (code {c.proc.returncode}) before it was ready:\n"
                                             f"    {_log_tail(run_dir, c.id)}")
                     if time.monotonic() > deadline:
-                        raise RunFailed(f"{child.id} was not ready within {READY_TIMEOUT_S[child.role]:.0f} s; "
+                        raise RunFailed(f"{child.id} was not ready within {timeout_s:.0f} s; "
                                         f"its log: {run_dir / 'logs' / (child.id + '.log')}")
                     _drain(events, display)
                     check_cancel()
@@ -776,7 +804,7 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
         if faults is not None:  # a stalled node resumes and an outage ends before the stop is told
             for action in faults.undo(time.monotonic() - t_go):
                 fire(action, time.monotonic() - t_go)
-        _stop_children(children)
+        unreaped = _stop_children(children)
         if routers is not None:  # the nodes are gone: their hosts' routers go
             routers.stop()
         if netns_run is not None:  # every node is gone: the namespaces go with these descriptors
@@ -808,6 +836,8 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             notes = [f"{x['node']} died (code {x['code']}) at {x['run_t']:.1f} s of the drive; the nodes carried "
                      "on without it" for x in lost]
             notes += [restart_note(r) for r in display.restarts]
+            notes += [f"{node} was killed at the stop and still not gone {KILLED_REAP_S:.0f} s later (its exit code "
+                      "is unknown)" for node in unreaped]
             meta.update(status=status, error=error, summary=summary, forced_stop=forced, notes=notes,
                         nodes_lost=lost, restarts=display.restarts,
                         ended=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
