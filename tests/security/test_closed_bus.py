@@ -22,6 +22,7 @@ import zenoh
 from testbed.nodes import bus, pki
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
+from tests.security.collect import collector
 from tests.waiting import wait_until
 
 DEADLINE_S = 10.0
@@ -99,20 +100,6 @@ def run(request, tmp_path, monkeypatch):
     r.close()
 
 
-def _collector():
-    got: list[bytes] = []
-    lock = threading.Lock()
-
-    def on(sample) -> None:
-        with lock:
-            got.append(sample.payload.to_bytes())
-
-    def now() -> list[bytes]:
-        with lock:
-            return list(got)
-    return on, now
-
-
 def test_without_credentials_no_endpoint_takes_a_session(run, tmp_path):
     """On the old, open bus an anonymous client opened a session on each of these endpoints, then
     published, subscribed and queried as it liked (issue 17: 60 fake poses made links flap 32 times)."""
@@ -155,13 +142,13 @@ def test_a_cav_subscribes_and_queries_but_cannot_publish_cp_or_poses(run):
     nowhere. The old bus delivered all three (issue 17: fake poses, forged CP)."""
     r = run.rsu_plan
     cav1 = run.client(("cav", "cav-1"), r.cp_listen)
-    on_cp, cp_got = _collector()
+    on_cp, cp_got = collector()
     cav1.declare_subscriber(bus.K.cp(RSU), on_cp)
     links = run.client(("links", "links"), r.world_listen)
-    on_poses, poses_got = _collector()
+    on_poses, poses_got = collector()
     links.declare_subscriber(bus.K.cavs(RSU), on_poses)
     rsu_side = run.client(("rsu", RSU), r.world_listen)
-    on_truth, truth_got = _collector()
+    on_truth, truth_got = collector()
     rsu_side.declare_subscriber(bus.K.truth(RSU), on_truth)
     hostile_udp = run.client(("cav", "cav-2"), r.cp_listen)
     hostile_tls = run.client(("cav", "cav-2"), r.agents_listen)
@@ -169,7 +156,7 @@ def test_a_cav_subscribes_and_queries_but_cannot_publish_cp_or_poses(run):
     # the CAV's own subscriptions work: genuine CP, poses and truth arrive
     wait_until(lambda: run.cp_pub.put(b"genuine cp") or b"genuine cp" in cp_got(), DEADLINE_S, "genuine CP",
                poll_s=0.02)
-    on_h, hostile_cp = _collector()
+    on_h, hostile_cp = collector()
     hostile_world.declare_subscriber(bus.K.cavs(RSU), on_h)
     wait_until(lambda: run.poses_pub.put(b"genuine poses") or b"genuine poses" in poses_got()
                and b"genuine poses" in hostile_cp(), DEADLINE_S, "genuine poses at links and at the CAV", poll_s=0.02)

@@ -25,6 +25,7 @@ import zenoh
 from testbed.nodes import bus, hosts, isolation, pki
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
+from tests.security.collect import collector
 from tests.waiting import wait_until
 
 DEADLINE_S = 10.0
@@ -101,20 +102,6 @@ def world_bus(request, tmp_path, monkeypatch):
     b.close()
 
 
-def _collector():
-    got: list[bytes] = []
-    lock = threading.Lock()
-
-    def on(sample) -> None:
-        with lock:
-            got.append(sample.payload.to_bytes())
-
-    def now() -> list[bytes]:
-        with lock:
-            return list(got)
-    return on, now
-
-
 def test_without_credentials_neither_hosts_router_takes_a_session(world_bus, tmp_path):
     """No credentials, or another run's for the same name: both routers refuse in the handshake (TLS,
     usrpwd). On the open bus an anonymous client attaches to either."""
@@ -153,13 +140,13 @@ def test_a_cav_at_the_other_hosts_router_cannot_publish_cp_poses_or_truth(world_
     three arrive everywhere."""
     wb = world_bus
     links = wb.client(("links", "links"), wb.a_ep)
-    on_poses, poses_at_links = _collector()
+    on_poses, poses_at_links = collector()
     links.declare_subscriber(bus.K.cavs(RSU), on_poses)
     rsu = wb.client(("rsu", RSU), wb.a_ep)
-    on_truth, truth_at_rsu = _collector()
+    on_truth, truth_at_rsu = collector()
     rsu.declare_subscriber(bus.K.truth(RSU), on_truth)
     cav2 = wb.client(("cav", "cav-2"), wb.b_ep)
-    on_cav2, at_cav2 = _collector()
+    on_cav2, at_cav2 = collector()
     cav2.declare_subscriber(bus.K.truth(RSU), on_cav2)
     cav2.declare_subscriber(bus.K.cavs(RSU), on_cav2)
     if as_ == "client":
@@ -167,7 +154,7 @@ def test_a_cav_at_the_other_hosts_router_cannot_publish_cp_poses_or_truth(world_
     else:
         opener = bus.peer if as_ == "peer" else bus.router
         hostile = wb.open(("cav", "cav-1"), lambda: opener([], connect=[wb.b_ep]))
-    on_h, at_hostile = _collector()
+    on_h, at_hostile = collector()
     hostile.declare_subscriber(bus.K.cavs(RSU), on_h)
     # the genuine world bus works across the routers: poses and truth from the world on host a reach the
     # links node and the RSU on router a, and cav-2 and the hostile (as cav-1) on router b
@@ -210,7 +197,7 @@ def test_the_links_credentials_put_only_link_states_and_a_cav_asks_only_for_its_
     link_state = bus.K.link_state("cav-1.wifi")
     links = wb.client(("links", "links"), wb.b_ep)
     thief = wb.client(("cav", "cav-2"), wb.b_ep)
-    on_t, at_thief = _collector()
+    on_t, at_thief = collector()
     thief.declare_subscriber(f"ldt/world/{RSU}/control/cav-1", on_t)
     cav1 = wb.client(("cav", "cav-1"), wb.a_ep)
     control = cav1.declare_publisher(f"ldt/world/{RSU}/control/cav-1")
