@@ -69,3 +69,39 @@ def test_defer_keeps_a_request_for_after_the_cleanup():
         assert stops.received == [signal.SIGUSR2]
     finally:
         stops.restore()
+
+
+def test_a_request_python_drops_inside_a_weakref_callback_is_delivered_again():
+    """CI saw a Ctrl-C land inside importlib's module-lock weakref callback: Python printed "Exception
+    ignored in ..." and dropped the KeyboardInterrupt, and with ``once`` every later Ctrl-C was only
+    recorded. Now the dropped request is delivered again and unwinds the job's own code."""
+    import sys
+    import time
+    import weakref
+
+    class Thing:
+        pass
+
+    def callback(ref) -> None:  # noqa: ANN001 - the collector calls it; the handler runs inside it
+        _signal_self(signal.SIGUSR2)
+
+    before, hook_before = signal.getsignal(signal.SIGUSR2), sys.unraisablehook
+    stops = StopSignals(signal.SIGUSR2, once=True).install()
+    where = []
+    try:
+        thing = Thing()
+        ref = weakref.ref(thing, callback)
+        try:
+            del thing  # the callback runs now, and the request raised in it is dropped by Python
+            where.append("after the callback")
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end:  # the request, delivered again, lands here
+                time.sleep(0.001)
+            where.append("never stopped")
+        except KeyboardInterrupt:
+            where.append("stopped")
+    finally:
+        stops.restore()
+    assert ref() is None and where == ["after the callback", "stopped"], where
+    assert stops.received == [signal.SIGUSR2] and stops._lost == [signal.SIGUSR2]
+    assert signal.getsignal(signal.SIGUSR2) == before and sys.unraisablehook is hook_before
