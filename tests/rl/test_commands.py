@@ -122,7 +122,7 @@ def test_train_bundles_the_seed_with_fewest_collisions_then_best_reward(straight
     out.parent.mkdir()
     assert main(["agents", "train", str(straight_dataset), "--seeds", "2", "--steps", "20", "--eval-every", "10",
                  "--episodes", "1", "--hidden", "32,16,8", "--engine", "fast", "--out", str(out),
-                 "--runs", str(tmp_path / "runs")]) == 0
+                 "--runs", str(tmp_path / "runs"), "--eval-traffic", "reactive"]) == 0  # no replay log to record
     selection = json.loads((tmp_path / "runs" / "selection.json").read_text())
     per_seed = {int(k): v for k, v in selection["final_normalized_reward_per_seed"].items()}
     collisions = {int(k): v for k, v in selection["final_collisions_per_seed"].items()}

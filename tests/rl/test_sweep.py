@@ -32,6 +32,11 @@ from testbed.rl.sweep import (
 )
 from tests.waiting import wait_until
 
+#: these tests are about the sweep (plans, resume, stops), not the evaluation's traffic: among SUMO's
+#: own drivers they need no 30-minute replay log of each evaluation seed recorded first (the replay
+#: default is tested in tests/rl/test_eval_traffic.py)
+REACTIVE_EVAL = ("--eval-traffic", "reactive")
+
 
 def test_plan_names_one_folder_per_lambda_and_seed(tmp_path):
     runs = plan_sweep(SweepSpec(dataset="d.npz", out_dir=str(tmp_path), lambdas=(0.05, 2.5), seeds=(0, 1, 2)))
@@ -107,7 +112,7 @@ def test_train_command_bundles_the_seed_with_fewest_collisions(straight_dataset,
     out = tmp_path / "agents" / "straight"
     out.parent.mkdir()
     assert main(["agents", "train", str(straight_dataset), "--seeds", "2", "--steps", "20", "--eval-every", "10",
-                 "--episodes", "1", "--hidden", "8", "--out", str(out), "--runs", str(runs)]) == 0
+                 "--episodes", "1", "--hidden", "8", "--out", str(out), "--runs", str(runs), *REACTIVE_EVAL]) == 0
     selection = json.loads((runs / "selection.json").read_text())
     assert selection["best_seed"] == 1
     assert selection["final_collisions_per_seed"] == {"0": pytest.approx(0.4), "1": 0.0}
@@ -146,7 +151,7 @@ def test_sweep_in_both_forms_runs_resumes_selects_and_plots(straight_dataset, tm
     runs resumable, the lambda selection table beside the paper's and Fig. 7 with both forms; the
     evaluation's world seed (< 1000) in run.json, every curve row and the manifest."""
     spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(tmp_path), lambdas=(0.05, 2.5), seeds=(0,),
-                     steps=20, eval_every=10, episodes=1, jobs=2, eval_world_seed=7)
+                     steps=20, eval_every=10, episodes=1, jobs=2, eval_world_seed=7, eval_traffic="reactive")
     rows = run_form_sweeps(spec, ["normalized", "raw"], progress=False)
     assert [r["form"] for r in rows] == ["raw", "normalized"]  # raw first, whatever the order asked
     for form in ("raw", "normalized"):
@@ -262,7 +267,7 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
     out = tmp_path / "sweep"
     argv = [sys.executable, "-m", "testbed.cli", "agents", "sweep", str(straight_dataset), "--lambdas", "0.05",
             "--form", "raw", "--seeds", "2", "--steps", "300", "--eval-every", "50", "--episodes", "1",
-            "--jobs", "1", "--out", str(out), "--json"]
+            "--jobs", "1", "--out", str(out), "--json", *REACTIVE_EVAL]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     curve = out / "lambda-0.05" / "seed_0" / "learning_curve.csv"
     deadline = time.monotonic() + 120
@@ -281,6 +286,6 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
     assert not (out / "lambda-0.05" / "seed_1" / "learning_curve.csv").is_file(), "the queued run started"
     # the rerun continues from the checkpoints and finishes
     spec = SweepSpec(dataset=str(straight_dataset), out_dir=str(out), lambdas=(0.05,), seeds=(0, 1), steps=300,
-                     eval_every=50, episodes=1, jobs=2)
+                     eval_every=50, episodes=1, jobs=2, eval_traffic="reactive")
     summary = run_sweep(spec, progress=False)
     assert summary["step"].max() == 300 and (summary["seeds"] == 2).all()
