@@ -22,7 +22,7 @@ import zenoh
 from testbed.nodes import bus, pki
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
-from tests.security.collect import collector
+from tests.security.collect import collector, sessions_without_credentials
 from tests.waiting import wait_until
 
 DEADLINE_S = 10.0
@@ -107,25 +107,7 @@ def test_without_credentials_no_endpoint_takes_a_session(run, tmp_path):
     endpoints = {"rsu cp (udp)": r.cp_listen, "rsu agents": r.agents_listen, "rsu direct": r.direct_listen,
                  "rsu quic (udp rel=1)": r.quic_listen, "world": r.world_listen, "cloud": p.cloud_listen}
     # credentials of another run (its own CA, its own passwords), for the same names
-    with pki.RunSecrets(tmp_path / "other-secrets") as other:
-        other.dir.mkdir(mode=0o700)
-        pki.issue(["cav.cav-1"], other, tmp_path / "other-certs", valid_s=600)
-        foreign = bus.Identity(pki.credentials(other, tmp_path / "other-certs", "cav.cav-1"))
-        opened = {}
-        for what, ep in endpoints.items():
-            tries = [("none", None, ep), ("foreign", foreign, ep)]
-            if ep.startswith("tls/"):
-                tries.append(("plain tcp", None, "tcp/" + ep.removeprefix("tls/")))
-            for how, ident, endpoint in tries:
-                bus.use_identity(ident)
-                try:
-                    s = bus.client_via(endpoint, timeout_ms=300)
-                except zenoh.ZError:
-                    continue
-                finally:
-                    bus.use_identity(None)
-                run.sessions.append(s)
-                opened[(what, how)] = s
+    opened = sessions_without_credentials(endpoints, tmp_path, run.sessions)
     if run.mode == "closed":
         assert opened == {}
         return

@@ -25,7 +25,7 @@ import zenoh
 from testbed.nodes import bus, hosts, isolation, pki
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
-from tests.security.collect import collector
+from tests.security.collect import collector, sessions_without_credentials
 from tests.waiting import wait_until
 
 DEADLINE_S = 10.0
@@ -105,25 +105,8 @@ def world_bus(request, tmp_path, monkeypatch):
 def test_without_credentials_neither_hosts_router_takes_a_session(world_bus, tmp_path):
     """No credentials, or another run's for the same name: both routers refuse in the handshake (TLS,
     usrpwd). On the open bus an anonymous client attaches to either."""
-    with pki.RunSecrets(tmp_path / "other-secrets") as other:
-        other.dir.mkdir(mode=0o700)
-        pki.issue(["cav.cav-1"], other, tmp_path / "other-certs", valid_s=600)
-        foreign = bus.Identity(pki.credentials(other, tmp_path / "other-certs", "cav.cav-1"))
-        opened = []
-        for ep in (world_bus.a_ep, world_bus.b_ep):
-            tries = [("none", None, ep), ("foreign", foreign, ep)]
-            if ep.startswith("tls/"):
-                tries.append(("plain tcp", None, "tcp/" + ep.removeprefix("tls/")))
-            for how, ident, endpoint in tries:
-                bus.use_identity(ident)
-                try:
-                    s = bus.client_via(endpoint, timeout_ms=300)
-                except zenoh.ZError:
-                    continue
-                finally:
-                    bus.use_identity(None)
-                world_bus.sessions.append(s)
-                opened.append((ep, how))
+    opened = list(sessions_without_credentials({world_bus.a_ep: world_bus.a_ep, world_bus.b_ep: world_bus.b_ep},
+                                               tmp_path, world_bus.sessions))
     if world_bus.mode == "closed":
         assert opened == []
     else:
