@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
+import time
+import weakref
 
 import pytest
 
@@ -75,10 +78,6 @@ def test_a_request_python_drops_inside_a_weakref_callback_is_delivered_again():
     """CI saw a Ctrl-C land inside importlib's module-lock weakref callback: Python printed "Exception
     ignored in ..." and dropped the KeyboardInterrupt, and with ``once`` every later Ctrl-C was only
     recorded. Now the dropped request is delivered again and unwinds the job's own code."""
-    import sys
-    import time
-    import weakref
-
     class Thing:
         pass
 

@@ -17,6 +17,15 @@ from testbed.runs.scenario import parse_scenario
 RSU = "rsu-1"
 
 
+def open_in_name_of(plan: Any, who: tuple[str, str] | None, opener: Callable[[], zenoh.Session]) -> zenoh.Session:
+    """``opener()`` with the identity ``who`` (role, id) of ``plan``'s bus, or with none (``who`` None)."""
+    bus.use_identity(bus.identity_for(plan, *who) if who else None)
+    try:
+        return opener()
+    finally:
+        bus.use_identity(None)
+
+
 class StagedBus:
     """One RSU at intersection 1 and ``cavs`` on a ``mode`` (closed or open) bus: the plan with its
     credentials, and every session or declaration a test opens, closed by :meth:`close`."""
@@ -34,11 +43,7 @@ class StagedBus:
 
     def open_as(self, who: tuple[str, str], opener: Callable[[], zenoh.Session]) -> zenoh.Session:
         """``opener()`` with the identity ``who`` (role, id) of the plan; the session is closed at the end."""
-        bus.use_identity(bus.identity_for(self.plan, *who))
-        try:
-            s = opener()
-        finally:
-            bus.use_identity(None)
+        s = open_in_name_of(self.plan, who, opener)
         self.sessions.append(s)
         return s
 

@@ -22,6 +22,7 @@ import zenoh
 from testbed.nodes import bus, pki
 from testbed.nodes.orchestrator import make_plan, plan_ports
 from testbed.runs.scenario import parse_scenario
+from tests.nodes.staged_bus import open_in_name_of
 from tests.security.collect import collector, sessions_without_credentials
 from tests.waiting import wait_until
 
@@ -69,11 +70,7 @@ class Run:
             self.rsu_got.append(sample.payload.to_bytes())
 
     def open(self, who: tuple[str, str] | None, opener):
-        bus.use_identity(bus.identity_for(self.plan, *who) if who else None)
-        try:
-            s = opener()
-        finally:
-            bus.use_identity(None)
+        s = open_in_name_of(self.plan, who, opener)
         self.sessions.append(s)
         return s
 
