@@ -110,7 +110,7 @@ import zenoh
 
 from testbed.nodes import pki
 from testbed.nodes.pki import proc_start as _proc_start
-from testbed.runs.plan import Plan
+from testbed.runs.plan import ROUTER_ADDR, Plan
 from testbed.runs.scenario import LOWLATENCY_MAX_BYTES
 
 __all__ = ["peer", "client_via", "router", "start_closing", "still_closing", "free_port", "free_udp_port",
@@ -547,8 +547,6 @@ def stage_bus(plan: Plan, secrets: pki.RunSecrets | pki.MemorySecrets, valid_s: 
 
 
 def _router_addresses(hp) -> list[str]:  # noqa: ANN001 - a runs.plan.HostPlan
-    from testbed.nodes.hosts import ROUTER_ADDR
-
     return [ROUTER_ADDR, hp.router_addr, hp.backbone_addr]
 
 

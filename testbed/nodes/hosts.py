@@ -61,7 +61,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from testbed.errors import UserError
-from testbed.runs.plan import HostPlan, Plan
+from testbed.nodes import bus, pki
+from testbed.nodes.runtime import die_with_parent
+from testbed.runs.plan import ROUTER_ADDR, HostPlan, Plan, load_plan
 
 __all__ = ["BACKBONE_SPACE", "ROUTER_ADDR", "PROBES", "plan_hosts", "host_namespace", "make_network",
            "Routers", "clock_offset", "router_main"]
@@ -72,8 +74,6 @@ HARNESS_SPACE = ipaddress.IPv4Network("10.201.0.0/16")
 BACKBONE_SPACE = ipaddress.IPv4Network("10.203.0.0/24")
 BACKBONE_NS = "backbone"
 BACKBONE_DEVICE = "bb0"
-#: where every node reaches its own host's router (on each host's router namespace, as a /32)
-ROUTER_ADDR = "10.201.255.254"
 #: the port the routers meet on over the backbone (inside the namespaces: no host port is taken)
 BACKBONE_PORT = 7447
 #: clock probes per router, and how long one waits for its answer
@@ -207,9 +207,6 @@ def router_main(argv: list[str] | None = None) -> int:
     """One host's router: ``python -m testbed.nodes.hosts PLAN HOST`` in the host's namespace. Says
     ``{"event": "ready", ...}`` on stdout (with the clock offset to the first host) once its router is
     open and, past the first host, the backbone answers; stops at the end of stdin or at SIGTERM."""
-    from testbed.nodes import bus, pki
-    from testbed.nodes.runtime import die_with_parent
-    from testbed.runs.plan import load_plan
 
     argv = sys.argv[1:] if argv is None else argv
     plan_path, host = argv
@@ -277,8 +274,6 @@ class Routers:
         """Every host's router started and ready (its backbone up, its clock probed); on a failure what was
         started stops and the error names the host. ``secrets`` (a closed bus): the run's, of which each
         router is handed its own identity's (``pki.identity_secrets``) on an inherited socket."""
-        from testbed.nodes import pki
-
         out = cls()
         logs.mkdir(parents=True, exist_ok=True)
         try:

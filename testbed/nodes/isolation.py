@@ -46,7 +46,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from testbed.errors import UserError
-from testbed.runs.plan import LinkPlan, Plan, TunPlan
+from testbed.runs.plan import ROUTER_ADDR, LinkPlan, Plan, TunPlan
 
 __all__ = ["ISOLATION_MODES", "isolate_plan", "NetnsRun", "TUN_FDS_ENV", "missing_privileges", "tun_fds",
            "harness_endpoint"]
@@ -125,7 +125,7 @@ def isolate_plan(plan: Plan, tap: bool = False, hosts: Mapping[str, tuple[str, .
     ids = node_ids(plan, tap)
     host_plans: dict = {}
     if hosts:
-        from testbed.nodes.hosts import plan_hosts
+        from testbed.nodes.hosts import plan_hosts  # hosts imports bus, which imports this module
 
         host_plans, harness = plan_hosts(hosts, ids, plan.cav_processes, list(plan.rsus),
                                          {rid: _endpoint(r.world_listen, "0.0.0.0") for rid, r in plan.rsus.items()})
@@ -164,8 +164,6 @@ def isolate_plan(plan: Plan, tap: bool = False, hosts: Mapping[str, tuple[str, .
     rsus = {}
     for rid, r in plan.rsus.items():
         if host_plans:  # every node's world session goes to its own host's router, at the world's port
-            from testbed.nodes.hosts import ROUTER_ADDR
-
             world = _endpoint(r.world_connect, ROUTER_ADDR)
         else:
             world = _endpoint(r.world_connect, harness[f"world-{rid}"])
@@ -219,7 +217,7 @@ class NetnsRun:
             for node in plan.namespaces:
                 run.ns.add(node)
             if plan.hosts:  # a LAN per namespace host, its router's namespace, the backbone between them
-                from testbed.nodes.hosts import make_network
+                from testbed.nodes.hosts import make_network  # as plan_hosts above
 
                 make_network(run.ns, plan.hosts, plan.namespaces, HARNESS_DEVICE)
             else:

@@ -83,6 +83,7 @@ from testbed.interrupts import StopSignals
 from testbed.net.realtime import load_config as load_realtime
 from testbed.nodes import bus, cp_auth, isolation, pki
 from testbed.nodes.faults import FaultAction, FaultSchedule
+from testbed.nodes.hosts import Routers
 from testbed.nodes.runtime import START_GATE_ENV
 from testbed.runs.plan import (
     BusPlan,
@@ -677,8 +678,6 @@ def run_scenario(scn: Scenario, run_dir: Path | None = None, progress: bool = Tr
             meta["isolation"] = netns_run.meta()
             _write_json_file(run_dir / "run.json", meta)
             if plan.hosts:  # each host's router, up and on the backbone, its clock probed, before any node
-                from testbed.nodes.hosts import Routers
-
                 routers = Routers.start(plan, plan_path, netns_run.ns, run_dir / "logs", secrets=secrets)
                 meta["hosts"] = routers.meta(plan)
                 _write_json_file(run_dir / "run.json", meta)

@@ -171,6 +171,11 @@ class TunPlan:
     """Where the inside node's clients connect: the server's address on this link."""
 
 
+#: where every node of a namespace host reaches its own host's router (the same address on each host's
+#: LAN, a /32 on the router's namespace: ``testbed.nodes.hosts``); certificates and endpoints name it
+ROUTER_ADDR = "10.201.255.254"
+
+
 @dataclass(frozen=True)
 class HostPlan:
     """One namespace "host" of a run spread over hosts (the scenario's ``hosts``; ``testbed.nodes.hosts``)."""
