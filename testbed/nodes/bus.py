@@ -109,6 +109,7 @@ from typing import Any
 import zenoh
 
 from testbed.nodes import pki
+from testbed.nodes.isolation import run_addresses
 from testbed.nodes.pki import proc_start as _proc_start
 from testbed.runs.plan import ROUTER_ADDR, Plan
 from testbed.runs.scenario import LOWLATENCY_MAX_BYTES
@@ -536,8 +537,6 @@ def stage_bus(plan: Plan, secrets: pki.RunSecrets | pki.MemorySecrets, valid_s: 
     for role, node_id in ids:
         acl = access_control(plan, role, node_id) or {"subjects": []}
         admits[pki.identity_name(role, node_id)] = {u for subj in acl["subjects"] for u in subj.get("usernames", ())}
-    from testbed.nodes.isolation import run_addresses  # --isolation netns: the servers' namespace addresses
-
     # a namespace host's router is reached at the router address of its LAN (its nodes), at its own LAN
     # address and at its backbone address (the other routers): its certificate alone names them
     routers = {pki.identity_name("router", h): _router_addresses(hp) for h, hp in plan.hosts.items()}

@@ -46,6 +46,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from testbed.errors import UserError
+from testbed.nodes.netns_plan import HARNESS_SPACE, make_network, plan_hosts
 from testbed.runs.plan import ROUTER_ADDR, LinkPlan, Plan, TunPlan
 
 __all__ = ["ISOLATION_MODES", "isolate_plan", "NetnsRun", "TUN_FDS_ENV", "missing_privileges", "tun_fds",
@@ -53,8 +54,6 @@ __all__ = ["ISOLATION_MODES", "isolate_plan", "NetnsRun", "TUN_FDS_ENV", "missin
 
 #: ``ldt run --isolation``: socket relays on loopback (default, no root) or network namespaces (root)
 ISOLATION_MODES = ("relays", "netns")
-#: the harness network: one address per node namespace, on the bridge in ``HUB``
-HARNESS_SPACE = ipaddress.IPv4Network("10.201.0.0/16")
 #: the links' point-to-point blocks, a /30 each
 LINK_SPACE = ipaddress.IPv4Network("10.202.0.0/16")
 HUB = "hub"
@@ -125,8 +124,6 @@ def isolate_plan(plan: Plan, tap: bool = False, hosts: Mapping[str, tuple[str, .
     ids = node_ids(plan, tap)
     host_plans: dict = {}
     if hosts:
-        from testbed.nodes.hosts import plan_hosts  # hosts imports bus, which imports this module
-
         host_plans, harness = plan_hosts(hosts, ids, plan.cav_processes, list(plan.rsus),
                                          {rid: _endpoint(r.world_listen, "0.0.0.0") for rid, r in plan.rsus.items()})
     else:
@@ -217,8 +214,6 @@ class NetnsRun:
             for node in plan.namespaces:
                 run.ns.add(node)
             if plan.hosts:  # a LAN per namespace host, its router's namespace, the backbone between them
-                from testbed.nodes.hosts import make_network  # as plan_hosts above
-
                 make_network(run.ns, plan.hosts, plan.namespaces, HARNESS_DEVICE)
             else:
                 run.ns.bridge(HUB, {n: a for n, a in plan.namespaces.items()}, HARNESS_SPACE.prefixlen,

@@ -18,9 +18,9 @@ from pathlib import Path
 import pytest
 
 from testbed.errors import UserError
-from testbed.nodes import bus, hosts, isolation
+from testbed.nodes import bus, hosts, isolation, netns_plan
 from testbed.nodes.orchestrator import make_plan, plan_ports, run_scenario
-from testbed.runs.plan import Plan
+from testbed.runs.plan import ROUTER_ADDR, Plan
 from testbed.runs.scenario import parse_scenario
 
 BASE = {"name": "x", "rsus": [{"id": "rsu-1", "intersection": 1}],
@@ -66,13 +66,13 @@ def test_a_plan_over_two_hosts_puts_each_node_on_its_hosts_lan_and_the_world_bus
         lan = ipaddress.IPv4Network(hp.lan)
         assert all(ipaddress.IPv4Address(plan.namespaces[n]) in lan for n in hp.nodes)
         assert ipaddress.IPv4Address(hp.router_addr) in lan
-        assert ipaddress.IPv4Address(hp.backbone_addr) in hosts.BACKBONE_SPACE
+        assert ipaddress.IPv4Address(hp.backbone_addr) in netns_plan.BACKBONE_SPACE
     assert a.lan != b.lan and len(set(plan.namespaces.values())) == len(plan.namespaces)
     rsu = plan.rsus["rsu-1"]
     world_port = rsu.world_listen.rsplit(":", 1)[1]
-    assert rsu.world_connect == f"tcp/{hosts.ROUTER_ADDR}:{world_port}"
+    assert rsu.world_connect == f"tcp/{ROUTER_ADDR}:{world_port}"
     assert a.worlds == (f"tcp/{plan.namespaces['world-rsu-1']}:{world_port}",) and b.worlds == ()
-    assert a.connect == () and b.connect == (f"tcp/{a.backbone_addr}:{hosts.BACKBONE_PORT}",)
+    assert a.connect == () and b.connect == (f"tcp/{a.backbone_addr}:{netns_plan.BACKBONE_PORT}",)
     assert f"tcp/0.0.0.0:{world_port}" in b.listen
     wifi = plan.link("cav-2.wifi").tun
     assert (wifi.inside_ns, wifi.outside_ns) == ("cav-2", "rsu-1")
@@ -181,7 +181,7 @@ def test_nodes_split_over_two_namespace_hosts_complete_the_default_scenario(tmp_
     wifi = end["cav-1"]["devices"][links["cav-1.wifi"]["inside_dev"]]
     down = counters["cav-1.wifi"]["down"]["delivered"]
     assert 0 < wifi["rx_bytes"] <= down["bytes"] and wifi["rx_packets"] >= 0.9 * down["packets"]
-    backbone_b = end["host-b"]["devices"][hosts.BACKBONE_DEVICE]
+    backbone_b = end["host-b"]["devices"][netns_plan.BACKBONE_DEVICE]
     assert backbone_b["rx_bytes"] > 0  # the world bus came over the backbone
     assert backbone_b["rx_bytes"] < down["bytes"]  # and CP did not
     run = open_run(run_dir)
@@ -215,7 +215,7 @@ def test_three_hosts_form_a_mesh_of_routers_and_the_bench_deals_cav_processes_ou
     plan = _plan(tmp_path, data)
     a, b, c = (plan.hosts[h] for h in "abc")
     # the bench's bus is closed by default: the backbone is mutual TLS
-    assert c.connect == tuple(f"tls/{h.backbone_addr}:{hosts.BACKBONE_PORT}" for h in (a, b))
+    assert c.connect == tuple(f"tls/{h.backbone_addr}:{netns_plan.BACKBONE_PORT}" for h in (a, b))
     assert scenario_data(1, 2, 10.0, per_process=5, spacing_s=1.0, bus="open")["security"]["bus"] == "open"
     assert b.nodes == ("cavs-1",) and c.nodes == ("cavs-2",) and "rsu-1" in a.nodes
     assert len({a.lan, b.lan, c.lan}) == 3

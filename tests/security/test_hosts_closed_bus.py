@@ -24,6 +24,7 @@ import zenoh
 
 from testbed.nodes import bus, hosts, isolation, pki
 from testbed.nodes.orchestrator import make_plan, plan_ports
+from testbed.runs.plan import ROUTER_ADDR
 from testbed.runs.scenario import parse_scenario
 from tests.nodes.staged_bus import open_in_name_of
 from tests.security.collect import collector, sessions_without_credentials
@@ -236,7 +237,7 @@ def test_routers_get_identities_of_their_own_and_certificates_naming_their_addre
             return {str(a) for a in ext.get_values_for_type(x509.IPAddress)}
 
         for h, hp in plan.hosts.items():
-            mine = {hosts.ROUTER_ADDR, hp.router_addr, hp.backbone_addr}
+            mine = {ROUTER_ADDR, hp.router_addr, hp.backbone_addr}
             assert mine <= sans(f"router.{h}")
             assert not mine & sans("cav.cav-1") and not mine & sans(f"world.world-{RSU}")
             assert all(ep.startswith("tls/") for ep in (*hp.listen, *hp.connect, *hp.worlds))
