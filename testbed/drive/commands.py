@@ -59,6 +59,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     hil.add_argument("--twin-variant", default=None, metavar="VARIANT",
                      help="fast: every route's twin is its labelled variant profile intersection-N.VARIANT (e.g. "
                      "parked-long: the parent's car at #1 stands 60-300 s) instead of the standard one")
+    _range_arg(hil)
     _route_arg(hil)
     _twin_arg(hil)
     hil.add_argument("--quick", action="store_true",
@@ -70,10 +71,17 @@ def register(groups: argparse._SubParsersAction) -> None:
                          "middle / high density, local #1, local #2 and the conventional planner, one run each, over "
                          "the link profiles calibrated to the field test (wifi-5ghz, mmwave-60ghz: the base "
                          "scenario's links). Resumable.")
+    _range_arg(poc)
     _route_arg(poc)
     _twin_arg(poc)
     _common(poc, "runs/poc")
     poc.set_defaults(handler=cmd_poc)
+
+
+def _range_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--range-reference", default="centre", choices=("centre", "rsu"),
+                   help="centre of the 15 m local driving range: the junction centre (default; the paper's range "
+                   "covers the intersection) or the RSU (the setting before 2026-12-21)")
 
 
 def _route_arg(p: argparse.ArgumentParser) -> None:
@@ -154,7 +162,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
                           runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode,
                           traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
-                          twins=_twin_dirs(args.twin), **extra)
+                          twins=_twin_dirs(args.twin), range_reference=args.range_reference, **extra)
     else:
         paths = []
         for item in args.agent:
@@ -165,7 +173,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
                           runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths),
                           traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
-                          twins=_twin_dirs(args.twin), **extra)
+                          twins=_twin_dirs(args.twin), range_reference=args.range_reference, **extra)
     return _run(spec, args)
 
 
@@ -173,5 +181,6 @@ def cmd_poc(args: argparse.Namespace) -> int:
     from testbed.drive.experiment import POC, MatrixSpec
 
     spec = MatrixSpec(mode="networked", experiment="poc", seed=args.seed, base=args.base, max_pass_s=args.max_pass_s,
-                      route_keys=_route_keys(args.route), twins=_twin_dirs(args.twin), **POC)
+                      route_keys=_route_keys(args.route), twins=_twin_dirs(args.twin),
+                      range_reference=args.range_reference, **POC)
     return _run(spec, args)

@@ -139,6 +139,11 @@ class MatrixSpec:
     """(route number, twin folder) replacing that route's shipped twin by a twin of one's own (``ldt twin
     import``), ``--twin 1=DIR``: the passes run in its network with its traffic; its route is ``--route``'s
     key, else its first approach with the route's movement. Networked: the RSU's ``twin: DIR``."""
+    range_reference: str = "centre"
+    """The local driving range's centre (``testbed.rl.env.range_centre``): ``centre`` the junction centre (the
+    paper's 15 m range covers the intersection), ``rsu`` the RSU (the setting before 2026-12-21). Fast: the
+    env's ``EnvConfig.range_reference``; networked: the scenario's ``drive.range_reference``. Always in
+    matrix.json, so a folder of the other range is not resumed into."""
 
     def __post_init__(self) -> None:
         # a user's path is relative to where the command runs (the workers run there too): kept absolute
@@ -170,6 +175,8 @@ class MatrixSpec:
             raise UserError(f"experiment {self.experiment!r}: allowed: hil, poc")
         if self.traffic not in ("reactive", "replay"):
             raise UserError(f"--traffic {self.traffic!r}: allowed: reactive, replay")
+        if self.range_reference not in ("centre", "rsu"):
+            raise UserError(f"--range-reference {self.range_reference!r}: allowed: centre, rsu")
         if int(self.seed) < P.HIL_SEED_MIN:
             P.check_world_seed(self.seed, {})
         if self.mode == "fast" and (self.base is not None or self.max_pass_s is not None):
@@ -228,6 +235,12 @@ class MatrixSpec:
             return str(Path(folder) / TWIN_PROFILE)
         intersection = ROUTES[route][0]
         return intersection if self.twin_variant is None else f"intersection-{intersection}.{self.twin_variant}"
+
+    def env_config(self):
+        """The fast mode's ``EnvConfig`` (its range centre; the rest the env's defaults)."""
+        from testbed.rl.env import EnvConfig
+
+        return EnvConfig(range_reference=self.range_reference)
 
     def route_of(self, route: int):
         """The ``testbed.rl.lanes.Route`` route ``route`` drives: its ``--route`` key, else the twin's default."""
@@ -471,7 +484,7 @@ def iter_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: boo
             fh.write("\n")
     traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
     with LocalDrivingEnv(spec.twin(route), route=spec.route_of(route), density=density, seed=spec.seed,
-                         **traffic) as env, \
+                         config=spec.env_config(), **traffic) as env, \
             open(path, "a", encoding="utf-8") as fh:
         starts = cell_starts(env, spec.runs, starts_path)
         env.prepare(list(starts.episode_seeds))
@@ -599,7 +612,10 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
             "world_seed": {"hil": int(spec.seed), "rule": f"training, its evaluation and seed selection use world "
                            f"seeds < {P.HIL_SEED_MIN}; the HiL matrix seeds >= {P.HIL_SEED_MIN}"},
             "bundles": {a: [{"path": b.path, "train_seed": b.train_seed, "recorded_world_seeds": list(b.world_seeds),
-                             "intersection": b.intersection, "lambda": b.lambda_} for b in bs]
+                             "intersection": b.intersection, "lambda": b.lambda_,
+                             # the range it was trained in: a bundle of the other centre is named as such
+                             "trained_range_reference": b.range_reference or "not recorded (before 2026-12-21: rsu)"}
+                            for b in bs]
                         for a, bs in bundles.items()}}
     if meta_path.is_file():
         old = json.loads(meta_path.read_text(encoding="utf-8"))
@@ -729,7 +745,7 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
     _set_aside(run_dir)
     base, base_path = load_base(spec.base)
     data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
-                         dict(spec.route_keys).get(route))
+                         dict(spec.route_keys).get(route), spec.range_reference)
     data["name"] = name
     data = with_agent_bundle(on_own_twin(data, spec, route), spec, agent)
     try:
@@ -867,7 +883,8 @@ def _networked_starts(spec: MatrixSpec, out: Path) -> dict[tuple[int, str], tupl
             got[(r, d)] = cell_starts(None, spec.runs, path).episode_seeds
             continue
         traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}
-        with LocalDrivingEnv(ROUTES[r][0], route=spec.route_of(r), density=d, seed=spec.seed, **traffic) as env:
+        with LocalDrivingEnv(ROUTES[r][0], route=spec.route_of(r), density=d, seed=spec.seed,
+                             config=spec.env_config(), **traffic) as env:
             got[(r, d)] = cell_starts(env, spec.runs, path).episode_seeds
     return got
 

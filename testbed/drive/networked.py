@@ -68,10 +68,12 @@ def load_base(name_or_path: str | None = None) -> tuple[dict, str]:
 
 
 def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, seed: int,
-                  max_pass_s: float | None = None, traffic: str = "reactive", route_key: str | None = None) -> dict:
+                  max_pass_s: float | None = None, traffic: str = "reactive", route_key: str | None = None,
+                  range_reference: str = "centre") -> dict:
     """The scenario data of one test (validated by ``parse_scenario`` when it runs); ``traffic`` "replay":
     the RSU's world replays the cached recorded log of world seed ``seed`` around the ego; ``route_key``
-    (``W2C-left``): the ego's approach and movement instead of the route's default."""
+    (``W2C-left``): the ego's approach and movement instead of the route's default; ``range_reference``:
+    the local range's centre (``drive.range_reference``: the world's pass and the CAV's mode switch)."""
     from testbed.drive.experiment import AGENTS, ROUTES
 
     intersection, direction = ROUTES[route]
@@ -92,6 +94,7 @@ def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, se
     drive.setdefault("end_after_pass_s", 1.0)
     if max_pass_s is not None:
         drive["max_pass_s"] = float(max_pass_s)
+    drive["range_reference"] = str(range_reference)
     data["drive"] = drive
     return data
 

@@ -69,6 +69,17 @@ class AgentBundle:
     #: the movement and approach it was trained for (manifest ``direction``, ``approach``; None: not recorded)
     direction: str | None = None
     approach: str | None = None
+    #: the local range its training evaluation drove (manifest ``evaluation.local_range.reference``: centre or
+    #: rsu; None: not recorded, a bundle made before 2026-12-21, whose range was around the RSU)
+    range_reference: str | None = None
+
+
+def trained_range_reference(manifest: Mapping[str, Any]) -> str | None:
+    """The range centre a bundle's training evaluation used (``centre`` / ``rsu``), None if not recorded."""
+    ev = manifest.get("evaluation")
+    lr = ev.get("local_range") if isinstance(ev, Mapping) else None
+    ref = lr.get("reference") if isinstance(lr, Mapping) else None
+    return str(ref) if ref is not None else None
 
 
 def recorded_world_seeds(manifest: Mapping[str, Any]) -> set[int]:
@@ -113,7 +124,8 @@ def _bundle(manifest_path: Path) -> AgentBundle:
     return AgentBundle(path=str(manifest_path.parent), train_seed=int(seed) if isinstance(seed, int) else None,
                        world_seeds=tuple(sorted(recorded_world_seeds(m))), intersection=m.get("intersection"),
                        lambda_=float(lam) if isinstance(lam, (int, float)) else None,
-                       traffic_side=m.get("traffic_side"), direction=m.get("direction"), approach=m.get("approach"))
+                       traffic_side=m.get("traffic_side"), direction=m.get("direction"), approach=m.get("approach"),
+                       range_reference=trained_range_reference(m))
 
 
 def resolve_agent(name: str, path: str | Path) -> list[AgentBundle]:

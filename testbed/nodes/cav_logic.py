@@ -35,8 +35,9 @@ The decisions, as the CAV has always made them:
   stream stopped), ``empty`` (fresh, with no object) or ``fresh``; ``truth_in_cp_range`` counts
   the ground-truth objects (not the ego) inside the RSU's sensor range, so that an empty stream
   while the RSU had objects to see shows in the KPIs (``runs.measure``).
-* **Mode**: ``local`` (the downloaded agent drives) inside the 15 m local range with a verified
-  agent and fresh CP; ``conventional`` (the onboard planner) otherwise.
+* **Mode**: ``local`` (the downloaded agent drives) inside the 15 m local range (around
+  ``range_centre``: the junction centre by default, as the world's pass) with a verified agent and
+  fresh CP; ``conventional`` (the onboard planner) otherwise.
 * **Fusion in the CAV's frame**: the CAV's pose and its onboard objects are in its RSU's frame
   (the RSU at (0, 0)); CP objects are moved into that frame, whose map origin is
   ``frame_origin_xy`` (the CAV's RSU's map position), from the frame their message's header
@@ -147,6 +148,10 @@ class CavConfig:
     agent: str = "auto"
     """``auto`` (the RSU picks), ``none`` (no download: the planner throughout) or a bundle name."""
     local_range_m: float = LOCAL_RANGE_M
+    range_centre: tuple[float, float] = (0.0, 0.0)
+    """The centre of the local driving range, RSU frame (m): the node sets the world's
+    (``testbed.rl.env.range_centre`` of the drive's ``range_reference``: the junction centre by
+    default), so that the mode switch and the world's pass agree; (0, 0) is the RSU."""
     resubscribe_s: float = RESUBSCRIBE_S
     silence_s: float = SILENCE_S
     resubscribe_max_s: float = RESUBSCRIBE_MAX_S
@@ -374,7 +379,7 @@ class CavLogic:
         fused = fuse(onboard, [last[0]] if fresh else [], (x, y), gt.t, max_age_s=c.max_age_s,
                      origin_xy=c.frame_origin_xy)
         out.fused = fused
-        in_local = d <= c.local_range_m
+        in_local = math.hypot(x - c.range_centre[0], y - c.range_centre[1]) <= c.local_range_m
         mode = "local" if (in_local and self.driver is not None and fresh) else "conventional"
         infer_ms = control_ms = None
         v_r = delta = None

@@ -92,6 +92,15 @@ def cav_ranges(plan: Plan, cav_id: str) -> dict[str, float | None]:
     return {role: plan.link_profile(plan.cav_link(cav_id, role).name).range_m for role in V2I_LINKS}
 
 
+def cav_range_centre(plan: Plan, cav_id: str) -> tuple[float, float]:
+    """The centre (RSU frame, m) of the local range the CAV's mode switch uses: its RSU's twin by the
+    drive's ``range_reference`` (``testbed.rl.env.range_centre``), the rule the world's pass follows
+    (``world_node.ClosedLoopCav``), so the CAV hands over where the world's pass begins."""
+    from testbed.rl.env import range_centre
+
+    return range_centre(plan.rsus[plan.cavs[cav_id].rsu].intersection, plan.drive.range_reference)
+
+
 #: a radio's connect attempts: the first waits ``connect_first_ms`` (its link's handshake round trips
 #: and a floor for the session open's CPU), each failed one doubles it, up to ``CONNECT_MAX_MS``
 CONNECT_MIN_MS = 100
@@ -354,6 +363,7 @@ class Cav:
         # the CAV's pose is in its RSU's frame: CP is fused into the frame whose map origin is that RSU's
         cfg = CavConfig(cav_id=self.id, rsu=self.rsu, ranges=cav_ranges(plan, self.id), max_age_s=plan.cp.max_age_s,
                         frame_origin_xy=rsu_map_origin(plan.rsus[self.rsu].intersection), agent=spec.agent,
+                        range_centre=cav_range_centre(plan, self.id),
                         cp_verifier=cp_auth.verifier_for(plan, self.id, time.time()))
         self.logic = CavLogic(cfg, clock_ns=time.time_ns, timer_ns=time.perf_counter_ns, perception=onboard,
                               planner=planner, closed_loop=spec.drive == "closed")

@@ -127,7 +127,8 @@ class ClosedLoopCav:
     The world is the referee of the drive: after each step it measures the ego against the
     ground truth (``testbed.rl.env.PassMeter``, the fast mode's definitions: the objects within
     the RSU's sensor range, not what the CAV perceived). The **pass** begins at the first frame
-    the ego's centre is inside the local driving range (15 m of the RSU) and ends when it leaves
+    the ego's centre is inside the local driving range (15 m of the junction centre by default:
+    ``testbed.rl.env.range_centre`` of the drive's ``range_reference``) and ends when it leaves
     (completed or not), after ``max_pass_s`` (timed out), or when the run ends; its row goes to
     ``tables/passes``. Collisions are also counted over the whole drive (the approach too).
     """
@@ -147,10 +148,11 @@ class ClosedLoopCav:
         scripted = ScriptedCav(spec, centre_rsu)
         self.route = scripted.route
         self.depart = scripted.depart
-        self.config = env.EnvConfig(max_episode_s=drive.max_pass_s)
+        self.config = env.EnvConfig(max_episode_s=drive.max_pass_s, range_reference=drive.range_reference)
         self.max_approach_s = drive.max_approach_s
         cfg = self.config
-        self.range_centre = (0.0, 0.0)  # the CAV switches at 15 m of the RSU, the RSU frame's origin
+        # the one rule the CAV's mode switch follows too (its CavConfig.range_centre, cav_node)
+        self.range_centre = env.range_centre(world.intersection, cfg.range_reference)
         s_enter, self.s_exit_m = env.range_crossings(self.route, self.range_centre, cfg.local_range_m)
         s0 = scripted.s0 if spec.start_before_range_m is None else s_enter - spec.start_before_range_m
         x, y, yaw = self.route.point_at(s0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 from pathlib import Path
 
 from testbed.errors import UserError
@@ -479,7 +480,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UserError(f"--episodes {args.episodes}: allowed: >= 1")
     args.intersection = args_twin(args)  # --intersection N or --twin DIR: one reference from here on
-    from testbed.rl.env import LocalDrivingEnv, close_cached_envs
+    from testbed.rl.env import EnvConfig, LocalDrivingEnv, close_cached_envs
     from testbed.rl.lanes import LaneMap, resolve_route
 
     route = resolve_route(args.intersection, args.route, args.direction)  # a bad --route: refused before any work
@@ -508,6 +509,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         policy = agent.act
         label = f"agent {args.agent} (lambda {agent.manifest.get('lambda')}, {agent.manifest.get('lambda_form')} form)"
+        trained = ((agent.manifest.get("evaluation") or {}).get("local_range") or {}).get("reference")
+        if trained != EnvConfig().range_reference:  # named, not refused: it still drives (issue 18)
+            print(f"note: {args.agent} was trained in the local range around "
+                  f"{trained or 'the RSU (not recorded: made before 2026-12-21)'}; this evaluation's range is "
+                  f"around {EnvConfig().range_reference} (testbed.rl.env.range_centre)", file=sys.stderr)
     from testbed.progress import JobProgress
     from testbed.rl.driver import EpisodeProgress
 

@@ -6,12 +6,14 @@ episodes on it, at 10 Hz and much faster than real time. One episode:
 1. **Start** (``reset(episode_seed)``): the world goes back to the traffic snapshot of that
    episode seed; the ego (``ego_length_m`` x ``ego_width_m``) is put on the route
    ``start_before_m`` before the point where the route enters the *local range* (a circle
-   of ``local_range_m`` around the RSU, the RSU frame's origin, or around the junction
-   centre: ``range_reference``), and at least ``start_before_stop_line_m`` before the stop line
-   of the route's junction (``start_s``), at ``initial_speed_mps``. Where the range begins
-   inside the junction (route #1), 10 m before the range is at the stop line at 20 km/h: the
-   ego could not stop there any more, and the planner's stop sign, gap acceptance and entry
-   crosswalk would never act; from 20 m before the line the approach holds that decision,
+   of ``local_range_m`` around the junction centre, by default, or around the RSU, the RSU
+   frame's origin: ``range_reference``; ``range_centre`` is the one rule), and at least
+   ``start_before_stop_line_m`` before the stop line of the route's junction (``start_s``), at
+   ``initial_speed_mps``. Where the range begins near or inside the junction (route #1: 7.7 m
+   before the stop line around the junction centre, inside the junction around the RSU), 10 m
+   before the range is too close to the line at 20 km/h: the ego could not stop there any more,
+   and the planner's stop sign, gap acceptance and entry crosswalk would never act; from 20 m
+   before the line the approach holds that decision,
    driven by the planner for every agent alike.
 2. **Approach**: the conventional planner drives until the ego's centre is inside the range
    (at most ``max_approach_s``; then the policy takes over wherever the ego is).
@@ -102,7 +104,8 @@ __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluat
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
            "truth_objects", "range_crossings", "find_start", "TRAFFIC_MODES", "start_blockers",
            "drove_into_ego", "replay_starts", "on_start_spot",
-           "start_s", "route_stop_line_m", "DEFAULT_EVAL_TRAFFIC"]
+           "start_s", "route_stop_line_m", "DEFAULT_EVAL_TRAFFIC", "DEFAULT_RANGE_REFERENCE", "range_centre",
+           "local_range_facts"]
 
 PERCEPTION_MODES = ("truth", "rsu")
 #: the traffic of the training-time evaluation (``evaluate_policy``, ``ldt agents train|sweep``): the
@@ -112,6 +115,10 @@ DEFAULT_EVAL_TRAFFIC = "replay"
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 RANGE_REFERENCES = ("rsu", "centre")
+#: the local driving range is centred on the junction centre: the paper's 15 m range "is sufficient to
+#: cover the entire intersection" (Sec. IV); around the RSU (#2's stands 19.8 m from the centre) it
+#: held no turn at #2. "rsu" is the setting before 2026-12-21 (docs/agents.md, "The local range")
+DEFAULT_RANGE_REFERENCE = "centre"
 _CAR = CATEGORY_CODE["car"]
 _PEDESTRIAN = CATEGORY_CODE["pedestrian"]
 
@@ -126,8 +133,11 @@ class EnvConfig:
 
     #: radius of the local driving range (the paper: 15 m), metres
     local_range_m: float = 15.0
-    #: centre of the local range: "rsu" (the RSU, origin of the RSU frame) or "centre" (the junction centre)
-    range_reference: str = "rsu"
+    #: centre of the local range: "centre" (the junction centre, default: the paper defines the 15 m range
+    #: as one that "is sufficient to cover the entire intersection", so it is centred on the intersection,
+    #: wherever the RSU stands) or "rsu" (the RSU, origin of the RSU frame: the setting before 2026-12-21,
+    #: whose range held no turn at #2). ``range_centre`` gives the point
+    range_reference: str = DEFAULT_RANGE_REFERENCE
     #: the ego starts this far along the route before the point where the route enters the range, metres
     start_before_m: float = 10.0
     #: ... and at least this far before the stop line of the route's junction (the planner's
@@ -328,6 +338,38 @@ def start_s(route: Route, range_centre: tuple[float, float], config: EnvConfig,
     if config.start_before_stop_line_m is not None and s_stop_line_m is not None:
         s = min(s, float(s_stop_line_m) - config.start_before_stop_line_m)
     return max(s, float(route.s_m[0]))
+
+
+def range_centre(intersection: Any, reference: str = DEFAULT_RANGE_REFERENCE) -> tuple[float, float]:
+    """The centre of a twin's local driving range, RSU frame (m): the one rule for the fast mode's
+    episode, the networked world's pass, the CAV's mode switch and a bundle's manifest.
+
+    ``intersection``: the world's ``IntersectionInfo`` (anything with ``centre_rsu``), or what names a
+    twin (``1``, ``"intersection-2"``, a profile path or twin folder: its profile and built network are
+    read). ``reference``: ``"centre"`` the junction centre (``centre_rsu``), ``"rsu"`` the RSU (0, 0).
+    """
+    if reference not in RANGE_REFERENCES:
+        raise EnvError(f"range_reference {reference!r} is not allowed; allowed: {', '.join(RANGE_REFERENCES)}")
+    if reference == "rsu":
+        return (0.0, 0.0)
+    centre = getattr(intersection, "centre_rsu", None)
+    if centre is None:
+        from testbed.twin.traffic import load_twin_profile
+        from testbed.twin.world import intersection_info, profile_network, resolve_intersection
+
+        profile = load_twin_profile(resolve_intersection(intersection))
+        centre = intersection_info(profile, profile_network(profile)).centre_rsu
+    return (float(centre[0]), float(centre[1]))
+
+
+def local_range_facts(intersection: Any, config: EnvConfig | None = None) -> dict[str, Any]:
+    """What a bundle's manifest records of the local range its training evaluation drove
+    (``evaluation.local_range``): reference, radius and centre (RSU frame), so that an agent trained
+    in another range is named as such."""
+    cfg = config or EnvConfig()
+    cx, cy = range_centre(intersection, cfg.range_reference)
+    return {"reference": cfg.range_reference, "radius_m": float(cfg.local_range_m),
+            "centre_rsu_m": [round(cx, 3), round(cy, 3)]}
 
 
 def range_crossings(route: Route, centre: tuple[float, float], radius: float) -> tuple[float, float]:
@@ -669,8 +711,7 @@ class LocalDrivingEnv:
             world = self._world
             self.intersection = world.intersection
             self.lane_width_m = float(self.intersection.lane_width_m)
-            self.range_centre = (0.0, 0.0) if config.range_reference == "rsu" else tuple(
-                float(v) for v in self.intersection.centre_rsu)
+            self.range_centre = range_centre(self.intersection, config.range_reference)
             self.s_enter_m, self.s_exit_m = range_crossings(self.route, self.range_centre, config.local_range_m)
             stop_line = getattr(self.planner, "s_stop_line_m", None)
             self.s_start_m = start_s(self.route, self.range_centre, config, stop_line)

@@ -215,7 +215,7 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
     if _worker_stopping:
         # the pool hands a worker the next queued run after the one a stop signal unwound
         raise KeyboardInterrupt("the sweep is stopping: this run was queued, not started")
-    from testbed.rl.env import evaluate_policy
+    from testbed.rl.env import evaluate_policy, local_range_facts
     from testbed.rl.lanes import resolve_route
     from testbed.rl.td3bc import TD3BCConfig
     from testbed.rl.train import train
@@ -238,7 +238,9 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
                    run_fields={"evaluation": seeds},
                    manifest_fields={"approach": route.approach, "route": route.key,
                                     "evaluation": {"seeds": seeds,
-                                                   "selection_world_seed": int(spec.eval_world_seed)}})
+                                                   "selection_world_seed": int(spec.eval_world_seed),
+                                                   # the range its evaluation drove (EnvConfig's default)
+                                                   "local_range": local_range_facts(intersection)}})
     return {"lambda": run.lambda_, "seed": run.seed, **{k: v for k, v in result.final.items()
                                                         if isinstance(v, (int, float))}}
 

@@ -302,6 +302,8 @@ class DrivePlan:
     max_pass_s: float
     max_approach_s: float
     end_after_pass_s: float | None
+    range_reference: str = "centre"
+    """``centre`` or ``rsu``: the local range's centre, for the world's pass and the CAV's mode switch"""
 
 
 @dataclass(frozen=True)

@@ -219,6 +219,10 @@ class DriveSpec:
     """No pass began this long after the CAV departed: the run records that it never arrived."""
     end_after_pass_s: float | None = None
     """End the run this long after every closed-loop pass is over (None: run for ``duration_s``)."""
+    range_reference: str = "centre"
+    """Centre of the 15 m local driving range, for the world's pass and the CAV's mode switch alike
+    (``testbed.rl.env.range_centre``): ``centre`` the junction centre (the paper's range "covers the
+    entire intersection"), ``rsu`` the RSU (the setting before 2026-12-21)."""
 
 
 @dataclass(frozen=True)
@@ -570,8 +574,9 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
         drive = DriveSpec(
             max_pass_s=vr.number("max_pass_s", drive.max_pass_s, minimum=1.0, maximum=3600.0),
             max_approach_s=vr.number("max_approach_s", drive.max_approach_s, minimum=1.0, maximum=3600.0),
-            end_after_pass_s=end)
-        vr.finish(("max_pass_s", "max_approach_s", "end_after_pass_s"))
+            end_after_pass_s=end,
+            range_reference=vr.choice("range_reference", drive.range_reference, ("centre", "rsu")))
+        vr.finish(("max_pass_s", "max_approach_s", "end_after_pass_s", "range_reference"))
 
     faults: list[FaultSpec] = []
     if r.has("faults"):

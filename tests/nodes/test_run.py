@@ -242,7 +242,7 @@ def test_a_bundle_signed_by_another_key_is_refused(tmp_path):
 
 
 def test_closed_loop_switches_at_the_local_range_and_counts_control_deadline_misses(tmp_path):
-    """The CAV's control moves it in SUMO; the agent drives inside 15 m only; a frozen CAV process
+    """The CAV's control moves it in SUMO; the agent drives inside the 15 m range only; a frozen CAV process
     (SIGSTOP for 0.5 s, after the pass) leaves the world without control: counted misses."""
     data = scenario(duration_s=15.0, cp={"probe_seconds": 0.0},
                     cavs=[{"id": "cav-1", "rsu": "rsu-1", "depart_s": 0.0, "start_before_m": 26.0, "drive": "closed"}],
@@ -252,14 +252,20 @@ def test_closed_loop_switches_at_the_local_range_and_counts_control_deadline_mis
     st = read_table(result.run_dir, "cav_state").sort_values("k")
     local = st[st["mode"] == "local"]
     assert len(local) > 10, "the downloaded agent never drove"
-    assert (local["distance_m"] <= 15.0).all() and local["agent_loaded"].all()
+    # the local range: 15 m around the junction centre (RSU frame; the world's pass uses the same one)
+    from testbed.rl.env import range_centre
+
+    cx, cy = range_centre(1)
+    to_centre = np.hypot(st["x"] - cx, st["y"] - cy)
+    assert (to_centre[local.index] <= 15.0).all() and local["agent_loaded"].all()
+    assert (st["in_local_range"] == (to_centre <= 15.0)).all()
     modes = st["mode"].tolist()
     first, last = modes.index("local"), len(modes) - 1 - modes[::-1].index("local")
     assert set(modes[:first]) == {"conventional"} and set(modes[last + 1:]) == {"conventional"}
     # it left the local range on the planner; how far it then gets depends on where the agent left it:
     # with the car parked past route #1's right turn in view, the planner waits behind it as long as it
     # stands (testbed/rl/baseline.py), as seen here once CP was fused in the right frame
-    assert (st.iloc[last + 1:]["distance_m"] > 15.0).all() and st["distance_m"].iloc[-1] > 15.0
+    assert (to_centre.iloc[last + 1:] > 15.0).all() and to_centre.iloc[-1] > 15.0
     ticks = read_table(result.run_dir, "world_ticks").sort_values("frame")
     missed = ticks[~ticks["control_on_time"].astype(bool)]
     in_stall = missed[(missed["run_t"] >= 12.9) & (missed["run_t"] <= 13.8)]

@@ -105,8 +105,10 @@ def test_step_moves_the_ego_in_sumo_and_rewards_the_new_observation():
         obs = env.reset(3)
         assert obs.shape == (36,) and obs.dtype == np.float32
         st = env.state
-        # the episode starts where the route enters the local range (15 m around the RSU)
-        assert math.hypot(st.x, st.y) <= 15.0 and env.start_info(3)["matched"]
+        # the episode starts where the route enters the local range (15 m around the junction centre)
+        cx, cy = env.range_centre
+        assert env.range_centre == env.intersection.centre_rsu
+        assert math.hypot(st.x - cx, st.y - cy) <= 15.0 and env.start_info(3)["matched"]
         assert env.s_start_m == pytest.approx(min(env.s_enter_m - 10.0, env.planner.s_stop_line_m - 20.0))
         cfg = load_reward_config().for_route(env.route)
         for _ in range(5):
@@ -183,7 +185,10 @@ def test_the_start_is_before_the_stop_line_where_the_range_begins_in_the_junctio
 
 def test_driving_blindly_into_the_parked_car_is_a_collision(parked_low_0):
     t0 = parked_start(parked_low_0)
-    with LocalDrivingEnv(1, density="low", seed=0, config=EnvConfig(start_times_s=(t0,))) as env:
+    # the car stands at route s 89.8-94.3: inside the RSU-centred range (s 67.5-92.4), past the exit of
+    # the junction-centred one (s 84.6), so this test of the collision count keeps the old range
+    cfg = EnvConfig(start_times_s=(t0,), range_reference="rsu")
+    with LocalDrivingEnv(1, density="low", seed=0, config=cfg) as env:
         r = env.run_episode(follow_route, 0)
     assert any(sid.startswith("parked.") for sid in r.collided_with)
     assert r.collisions == len(r.collided_with) >= 1

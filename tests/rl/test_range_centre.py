@@ -1,0 +1,63 @@
+"""The local driving range is centred on the junction centre by default (issue 18): the paper's 15 m
+range "is sufficient to cover the entire intersection", so it must hold each route's turn."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from testbed.rl.env import (
+    DEFAULT_RANGE_REFERENCE,
+    EnvConfig,
+    EnvError,
+    local_range_facts,
+    range_centre,
+    range_crossings,
+)
+from testbed.rl.lanes import default_route
+
+
+def turn_span(route) -> tuple[float, float]:
+    """Arc lengths of the route's turn: where its heading differs from both its entry and its exit
+    heading by more than 10 degrees (docs/agents.md measured the turn so)."""
+    h = np.unwrap(np.array([route.point_at(s)[2] for s in route.s_m]))
+    turn = (np.abs(h - h[0]) > np.radians(10.0)) & (np.abs(h - h[-1]) > np.radians(10.0))
+    return float(route.s_m[turn].min()), float(route.s_m[turn].max())
+
+
+def test_the_default_range_is_around_the_junction_centre():
+    assert DEFAULT_RANGE_REFERENCE == "centre" and EnvConfig().range_reference == "centre"
+
+
+@pytest.mark.parametrize("intersection", [1, 2])
+def test_the_default_range_holds_the_routes_turn(intersection):
+    route = default_route(intersection)
+    s_in, s_out = range_crossings(route, range_centre(intersection, EnvConfig().range_reference),
+                                  EnvConfig().local_range_m)
+    t0, t1 = turn_span(route)
+    assert s_in < t0 and t1 < s_out, (route.key, (s_in, s_out), (t0, t1))
+
+
+@pytest.mark.parametrize(("intersection", "crossings"), [(1, (67.5, 92.4)), (2, (100.9, 123.9))])
+def test_rsu_still_gives_the_old_crossings(intersection, crossings):
+    """The setting before 2026-12-21 (docs/agents.md): at #2 the RSU-centred range ends before the turn."""
+    assert range_centre(intersection, "rsu") == (0.0, 0.0)
+    route = default_route(intersection)
+    got = range_crossings(route, range_centre(intersection, "rsu"), 15.0)
+    assert got == pytest.approx(crossings, abs=0.05)
+    if intersection == 2:
+        assert got[1] < turn_span(route)[0]
+
+
+def test_one_rule_for_a_world_and_a_name():
+    class Info:  # what a world's IntersectionInfo gives
+        centre_rsu = (-14.0, -14.0)
+
+    assert range_centre(Info()) == (-14.0, -14.0)
+    assert range_centre(2) == range_centre("intersection-2") == pytest.approx((-14.0, -14.0))
+    assert range_centre(Info(), "rsu") == (0.0, 0.0)
+    with pytest.raises(EnvError, match="range_reference"):
+        range_centre(1, "junction")
+    facts = local_range_facts(2)
+    assert facts == {"reference": "centre", "radius_m": 15.0, "centre_rsu_m": [-14.0, -14.0]}
+    assert local_range_facts(2, EnvConfig(range_reference="rsu"))["centre_rsu_m"] == [0.0, 0.0]
