@@ -4,8 +4,11 @@ asyncio's epoll selector rounds timeouts up to whole milliseconds and a bare
 ``time.sleep`` wakes 0.1-0.3 ms late, both too coarse for a link emulator. This
 loop waits in ``select.select`` (microsecond timeouts) with the thread's timer
 slack set to 1 ns, wakes ``spin_us`` before the next deadline and busy-waits the
-rest. Arrival times do not depend on when the loop reads a socket: the UDP and
-TCP relays take them from the kernel (SO_TIMESTAMPNS).
+rest. A timer armed with ``spin=False`` is not spun for: the loop sleeps to its deadline itself
+(a bulk TCP flush, whose bytes are written ``COALESCE_NS`` at a time anyway): under SCHED_FIFO
+that spin took a core's time from the endpoints of the download it was timing (docs/nodes.md,
+"Where the download's excess over its window goes"). Arrival times do not depend on when the
+loop reads a socket: the UDP and TCP relays take them from the kernel (SO_TIMESTAMPNS).
 
 One reactor owns every socket and timer of the relays in a process, so the relay
 path never contends for the GIL with another relay thread. Clock: ``time.time_ns``
@@ -81,7 +84,8 @@ class Reactor:
         self.realtime_state = RealtimeState(realtime)
         self.spin_ns = int(realtime.spin_us * 1000)
         self.idle_s = idle_s
-        self._timers: list[tuple[int, int, Callable[[Any], None], Any]] = []
+        #: (deadline, seq, fn, arg, spin): ``spin`` False for a timer that is not spun for (``call_at``)
+        self._timers: list[tuple[int, int, Callable[[Any], None], Any, bool]] = []
         self._seq = itertools.count()
         self._readers: dict[int, Callable[[], None]] = {}
         self._writers: dict[int, Callable[[], None]] = {}
@@ -97,7 +101,8 @@ class Reactor:
         self._stop = False
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
-        self.late_timers = 0  # timers fired more than spin_ns after their deadline
+        self.late_timers = 0  # spun-for timers fired more than spin_ns after their deadline
+        self.spun_ns = 0  # time spent busy-waiting for deadlines, in all
         self.spin_capped = 0  # waits that slept instead of spinning because the spin budget was spent
         self._busy_poll: dict[int, str] = {}
         self._ready = threading.Event()
@@ -119,8 +124,11 @@ class Reactor:
 
     # ------------------------------------------------------------------ registration (reactor thread)
 
-    def call_at(self, deadline_ns: int, fn: Callable[[Any], None], arg: Any = None) -> None:
-        heapq.heappush(self._timers, (deadline_ns, next(self._seq), fn, arg))
+    def call_at(self, deadline_ns: int, fn: Callable[[Any], None], arg: Any = None, spin: bool = True) -> None:
+        """``fn(arg)`` at ``deadline_ns``. ``spin=False``: the loop sleeps to the deadline instead of
+        busy-waiting its last ``spin_us`` (a timer that tolerates the kernel's wake-up latency; it is
+        not counted in ``late_timers``)."""
+        heapq.heappush(self._timers, (deadline_ns, next(self._seq), fn, arg, spin))
 
     def add_reader(self, sock: socket.socket | int, callback: Callable[[], None]) -> None:
         fd = sock if isinstance(sock, int) else sock.fileno()
@@ -311,6 +319,7 @@ class Reactor:
             state["reader_thread"] = reader
         state["late_timers"] = self.late_timers + int(stats.get("late", 0))
         state["spin_capped"] = self.spin_capped + int(stats.get("spin_capped", 0))
+        state["spun_ms"] = round(self.spun_ns / 1e6, 3)  # the loop's own busy-waits (not the release thread's)
         return state
 
     def _rebuild(self) -> None:
@@ -461,8 +470,8 @@ class Reactor:
             if timers and timers[0][0] <= now:
                 # Fire everything due; the clock is re-read so that a long batch does not fire early.
                 while timers and timers[0][0] <= now:
-                    deadline, _, fn, arg = heappop(timers)
-                    if now - deadline > spin_ns:
+                    deadline, _, fn, arg, spin = heappop(timers)
+                    if spin and now - deadline > spin_ns:
                         self.late_timers += 1
                     fn(arg)
                     if not timers or timers[0][0] > now:
@@ -482,8 +491,8 @@ class Reactor:
                     hook(now)
                 idle_after = now + 100_000_000
                 continue
-            lead = spin_ns
-            if spun >= spin_budget and spin_ns:
+            lead = spin_ns if not timers or timers[0][4] else 0  # a timer armed with spin=False: none
+            if spun >= spin_budget and lead:
                 lead = 0  # spin budget spent: sleep to the deadline itself
                 self.spin_capped += 1
             timeout: float | None
@@ -525,6 +534,7 @@ class Reactor:
                     while t < deadline:
                         t = now_ns()
                     spun += t - t0
+                    self.spun_ns += t - t0
 
     def _prune(self) -> None:
         for table in (self._readers, self._writers):

@@ -93,6 +93,14 @@ UNSHAPED_WATERMARK_BYTES = 4 * 1024 * 1024
 #: a chunk of up to this many segments goes to the compiled release thread one segment an entry (a
 #: few records read at once); a larger one (a bulk transfer) stays on this thread's timers
 SPLIT_SEGMENTS = 8
+#: a block of more segments than this, or one with others queued behind it, is a bulk transfer: its
+#: flush timers are not spun for
+#: (``Reactor.call_at(spin=False)``). Its writes are ``COALESCE_NS`` apart at Gbps rates, so the
+#: reactor's spin lead (150 us in ``rt``) covered the whole gap: under SCHED_FIFO it spun its 30 %
+#: budget through every download and took that core's time from the download's own endpoints
+#: (docs/nodes.md, "Where the download's excess over its window goes"). A one-segment record (the
+#: link bench's TCP segment rows) and a small read are still spun for.
+BULK_SEGMENTS = SPLIT_SEGMENTS
 #: how soon a block that waits for the release thread to finish this pipe's records looks again
 RELEASED_RECHECK_NS = 50_000
 DELIVERED = int(Fate.DELIVERED)
@@ -205,7 +213,7 @@ class _Pipe:
         self.pause()
         relay = self.conn.relay
         relay.stalls += 1
-        relay.reactor.call_at(now_ns + STALL_RECHECK_NS, self.resume)
+        relay.reactor.call_at(now_ns + STALL_RECHECK_NS, self.resume, spin=False)
 
     def _end_of_stream(self) -> None:
         self.eof = True
@@ -268,7 +276,7 @@ class _Pipe:
             self.model.hold(t_ns)
             self.conn.relay.stalls += 1
         self.timer_at = t_ns + STALL_RECHECK_NS
-        self.conn.relay.reactor.call_at(self.timer_at, self.flush, self.timer_at)
+        self.conn.relay.reactor.call_at(self.timer_at, self.flush, self.timer_at, spin=False)
 
     def _readmit(self, t_ns: int) -> None:
         """The link is back: what it held crosses it again from now, in order."""
@@ -371,7 +379,9 @@ class _Pipe:
                     self.resume()
                 continue
             self.timer_at = int(block.egress[k])
-            relay.reactor.call_at(self.timer_at, self.flush, self.timer_at)
+            # a bulk transfer (a big block, or blocks queued behind this one) is not spun for
+            spin = len(block.egress) <= BULK_SEGMENTS and len(self.pending) == 1
+            relay.reactor.call_at(self.timer_at, self.flush, self.timer_at, spin=spin)
             return
         self._maybe_shutdown()
 

@@ -119,3 +119,28 @@ def test_a_refused_busy_poll_is_recorded_and_the_socket_still_read():
         reactor.stop()
         sock.close()
     assert reactor.timing_info()["mechanisms"]["busy_poll"] == "refused: EPERM"
+
+
+def _spun_after(spin: bool, timers: int = 5) -> int:
+    """The loop's busy-wait (ns) over ``timers`` timers 20 ms apart, each armed with ``spin``, a 5 ms lead."""
+    reactor = Reactor(realtime=RealtimeConfig(spin_us=5_000, max_spin_share=1.0))
+    done = threading.Event()
+    t0 = time.time_ns() + 20_000_000
+    for k in range(timers):
+        reactor.call_at(t0 + k * 20_000_000, lambda _: None, spin=spin)
+    reactor.call_at(t0 + timers * 20_000_000, lambda _: done.set(), spin=spin)
+    reactor.start()
+    try:
+        assert done.wait(10.0), "timers never fired"
+    finally:
+        reactor.stop()
+    assert reactor.error is None
+    assert reactor.timing_info()["spun_ms"] == round(reactor.spun_ns / 1e6, 3)
+    return reactor.spun_ns
+
+
+def test_a_timer_armed_without_spin_is_slept_to_not_spun_for():
+    # the bulk TCP flush's timers (tcp_relay.BULK_SEGMENTS): under SCHED_FIFO their spin took a core
+    # from the download's own endpoints
+    assert _spun_after(spin=False) == 0
+    assert _spun_after(spin=True) > 0  # a 5 ms lead: at least one of the 6 waits ends in a spin

@@ -644,3 +644,31 @@ def test_tcp_small_records_take_one_segment_each_and_leave_at_their_time(tmp_pat
         assert (segments["bytes"] == 200).all() and len(segments) == len(records)
         assert ((segments.scheduled_ns - segments.ingress_ns) == 5_000_000).all()
         assert err.min() >= -COALESCE_NS
+
+
+def _armed_spins(relay: LinkRelay) -> list[bool]:
+    """Record the ``spin`` flag of every timer the relay arms (``Reactor.call_at``)."""
+    armed: list[bool] = []
+    call_at = relay.reactor.call_at
+
+    def recording(deadline_ns, fn, arg=None, spin=True):
+        armed.append(spin)
+        call_at(deadline_ns, fn, arg, spin=spin)
+
+    relay.reactor.call_at = recording
+    return armed
+
+
+def test_a_bulk_tcp_transfer_arms_its_flushes_without_spin_a_small_record_with(tcp_echo, no_leaks):
+    # a bulk stream is written COALESCE_NS at a time: spinning for each write took the core the
+    # download's endpoints needed (docs/nodes.md); a one-segment record keeps its precise release
+    profile = make_profile(delay={"base_ms": 1.0}, rate={"mbps": 200.0, "queue_bytes": 262144})
+    payload = os.urandom(1_000_000)
+    with LinkRelay(profile, tcp=[(LOCAL, tcp_echo.address)]) as relay:
+        armed = _armed_spins(relay)
+        assert tcp_exchange(relay.tcp_addresses[0], payload) == payload
+    assert armed.count(False) > 0.9 * len(armed), (armed.count(False), len(armed))
+    with LinkRelay(make_profile(delay={"base_ms": 1.0}), tcp=[(LOCAL, tcp_echo.address)]) as relay:
+        armed = _armed_spins(relay)
+        assert tcp_exchange(relay.tcp_addresses[0], b"x" * 200) == b"x" * 200
+    assert armed and all(armed)
