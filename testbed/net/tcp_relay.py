@@ -98,8 +98,9 @@ SPLIT_SEGMENTS = 8
 #: (``Reactor.call_at(spin=False)``). Its writes are ``COALESCE_NS`` apart at Gbps rates, so the
 #: reactor's spin lead (150 us in ``rt``) covered the whole gap: under SCHED_FIFO it spun its 30 %
 #: budget through every download and took that core's time from the download's own endpoints
-#: (docs/nodes.md, "Where the download's excess over its window goes"). A one-segment record (the
-#: link bench's TCP segment rows) and a small read are still spun for.
+#: (docs/nodes.md, "Where the download's excess over its window goes"). A one-segment record at a
+#: fixed delay (the link bench's TCP segment rows, however many wait) and a lone small read are still
+#: spun for.
 BULK_SEGMENTS = SPLIT_SEGMENTS
 #: how soon a block that waits for the release thread to finish this pipe's records looks again
 RELEASED_RECHECK_NS = 50_000
@@ -379,8 +380,9 @@ class _Pipe:
                     self.resume()
                 continue
             self.timer_at = int(block.egress[k])
-            # a bulk transfer (a big block, or blocks queued behind this one) is not spun for
-            spin = len(block.egress) <= BULK_SEGMENTS and len(self.pending) == 1
+            # a bulk transfer (a big block, or blocks queued behind this one) is not spun for; a
+            # one-segment record at a fixed delay always is (the link bench's TCP segment rows)
+            spin = type(block.egress) is tuple or (len(block.egress) <= BULK_SEGMENTS and len(self.pending) == 1)
             relay.reactor.call_at(self.timer_at, self.flush, self.timer_at, spin=spin)
             return
         self._maybe_shutdown()

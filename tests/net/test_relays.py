@@ -672,3 +672,20 @@ def test_a_bulk_tcp_transfer_arms_its_flushes_without_spin_a_small_record_with(t
         armed = _armed_spins(relay)
         assert tcp_exchange(relay.tcp_addresses[0], b"x" * 200) == b"x" * 200
     assert armed and all(armed)
+
+
+def test_one_segment_records_queued_at_a_fixed_delay_keep_their_spin(tcp_echo, no_leaks):
+    # the link bench's TCP segment rows: records of one segment each, many in flight at once
+    with LinkRelay(make_profile(delay={"base_ms": 5.0}), tcp=[(LOCAL, tcp_echo.address)]) as relay:
+        armed = _armed_spins(relay)
+        sock = socket.create_connection(relay.tcp_addresses[0], timeout=DEADLINE_S)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        for _ in range(40):
+            sock.sendall(b"r" * 200)
+            time.sleep(0.0005)
+        received = b""
+        while len(received) < 40 * 200:
+            received += sock.recv(65536)
+        sock.close()
+    assert received == b"r" * 8000
+    assert armed and all(armed), (armed.count(False), len(armed))
