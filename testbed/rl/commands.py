@@ -511,9 +511,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         label = f"agent {args.agent} (lambda {agent.manifest.get('lambda')}, {agent.manifest.get('lambda_form')} form)"
         trained = ((agent.manifest.get("evaluation") or {}).get("local_range") or {}).get("reference")
         if trained != EnvConfig().range_reference:  # named, not refused: it still drives (issue 18)
+            where = {"centre": "the junction centre", "rsu": "the RSU"}
             print(f"note: {args.agent} was trained in the local range around "
-                  f"{trained or 'the RSU (not recorded: made before 2026-12-21)'}; this evaluation's range is "
-                  f"around {EnvConfig().range_reference} (testbed.rl.env.range_centre)", file=sys.stderr)
+                  f"{where.get(trained, trained) if trained else 'the RSU (not recorded: made before 2026-12-21)'}; "
+                  f"this evaluation's range is around {where[EnvConfig().range_reference]}", file=sys.stderr)
     from testbed.progress import JobProgress
     from testbed.rl.driver import EpisodeProgress
 
