@@ -160,6 +160,8 @@ def config_from_mapping(data: Mapping[str, Any], source: str = "realtime config"
     if not isinstance(data, Mapping):
         raise UserError(f"{source}: expected a mapping of realtime settings")
     base_name = data.get("base", "off")
+    if base_name is False:  # YAML 1.1 reads an unquoted ``base: off`` as false
+        base_name = "off"
     if base_name not in PRESETS:
         raise UserError(f"{source}: base {base_name!r}: allowed: {', '.join(PRESETS)}")
     values = PRESETS[base_name].as_dict()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import os
 
@@ -43,6 +44,13 @@ def test_yaml_file_overrides_its_base(tmp_path):
     assert load_config("off") == RealtimeConfig()
     with pytest.raises(UserError, match="no such preset or file"):
         load_config(tmp_path / "missing.yaml")
+
+
+def test_an_unquoted_base_off_in_yaml_is_the_off_preset(tmp_path):
+    # YAML 1.1 reads `off` as false: the file said the preset's name and was refused as "base False"
+    path = tmp_path / "fifo.yaml"
+    path.write_text("base: off\nsched_fifo_priority: 50\n")
+    assert load_config(path) == dataclasses.replace(PRESETS["off"], sched_fifo_priority=50)
 
 
 def test_refused_calls_are_recorded_not_raised(monkeypatch):
