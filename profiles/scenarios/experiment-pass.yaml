@@ -22,8 +22,9 @@ cavs:
     agent: intersection-1-right   # the experiment sets it: local1, local2 or none (conventional)
     episode: 0              # run k: the start of episode seed k (density class, free start spot)
     depart_s: 0.0
-    start_before_range_m: 20.0  # at rest, 20 m before the 15 m range: ~35 m from the RSU, outside the
-                                #  30 m V2I range, so CP and the download start on the way in
+    start_before_range_m: 20.0  # at rest, 20 m before the 15 m range (centred on the junction:
+                                #  drive.range_reference); on route #1 that is outside the 30 m V2I
+                                #  range, so CP and the download start on the way in
 links: {wifi: wifi-5ghz, mmwave: mmwave-60ghz, cellular: cellular, backhaul: backhaul}
 cp: {mode: objects, max_age_s: 0.15, probe_seconds: 1.0, probe_mbps: 60.0, direct_mirror: true}
 download: {transport: tcp, chunk_kib: 256, chunk_timeout_s: 1.0, prefer: [mmwave, wifi, cellular], pipeline: 6}
