@@ -231,16 +231,18 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
         return out | {"eval_world_seed": float(spec.eval_world_seed)}
 
     seeds = spec.evaluation_seeds()
+    # the range its evaluation drives (EnvConfig's default): in run.json too, so that a run begun in
+    # another range (before 2026-12-21: around the RSU) is refused on resume rather than mixed
+    local_range = local_range_facts(intersection)
     result = train(spec.dataset, run.folder, lambda_=run.lambda_, form=spec.form, seed=run.seed, steps=spec.steps,
                    eval_every=spec.eval_every, evaluate=evaluate, progress=False, resume=True, threads=1,
                    config=TD3BCConfig(hidden_sizes=spec.hidden_sizes, critic_hidden_sizes=spec.critic_hidden_sizes,
                                       engine=spec.engine),
-                   run_fields={"evaluation": seeds},
+                   run_fields={"evaluation": seeds, "local_range": local_range},
                    manifest_fields={"approach": route.approach, "route": route.key,
                                     "evaluation": {"seeds": seeds,
                                                    "selection_world_seed": int(spec.eval_world_seed),
-                                                   # the range its evaluation drove (EnvConfig's default)
-                                                   "local_range": local_range_facts(intersection)}})
+                                                   "local_range": local_range}})
     return {"lambda": run.lambda_, "seed": run.seed, **{k: v for k, v in result.final.items()
                                                         if isinstance(v, (int, float))}}
 

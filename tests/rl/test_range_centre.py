@@ -61,3 +61,42 @@ def test_one_rule_for_a_world_and_a_name():
     facts = local_range_facts(2)
     assert facts == {"reference": "centre", "radius_m": 15.0, "centre_rsu_m": [-14.0, -14.0]}
     assert local_range_facts(2, EnvConfig(range_reference="rsu"))["centre_rsu_m"] == [0.0, 0.0]
+
+
+def test_a_training_run_begun_in_another_range_is_refused_on_resume(straight_dataset, tmp_path):
+    """run.json holds the range the evaluation drives: a run folder of the RSU-centred range (every run
+    before 2026-12-21) is not resumed into the junction-centred one, which would mix two ranges in one
+    learning curve. (The sweep's run_one passes ``local_range_facts`` so; a run without it is refused too.)"""
+    from testbed.errors import UserError
+    from testbed.rl.train import train
+
+    folder = tmp_path / "run"
+    old = local_range_facts(1, EnvConfig(range_reference="rsu"))
+    train(straight_dataset, folder, steps=2, eval_every=2, progress=False, chunk_steps=2,
+          run_fields={"local_range": old})
+    with pytest.raises(UserError, match="local_range"):
+        train(straight_dataset, folder, steps=4, eval_every=2, progress=False, chunk_steps=2,
+              run_fields={"local_range": local_range_facts(1)})
+    train(straight_dataset, folder, steps=4, eval_every=2, progress=False, chunk_steps=2,
+          run_fields={"local_range": old})  # the same range resumes
+
+
+def test_the_sweep_records_its_range_for_the_resume_check(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    import testbed.rl.env as env_mod
+    from testbed.rl import sweep as sweep_mod
+
+    recorded = {}
+
+    def fake_train(dataset, folder, evaluate=None, run_fields=None, manifest_fields=None, **kw):
+        recorded.update(run=run_fields, manifest=manifest_fields)
+        return SimpleNamespace(final={})
+
+    monkeypatch.setattr(env_mod, "evaluate_policy", lambda *a, **k: {})
+    monkeypatch.setattr("testbed.rl.train.train", fake_train)
+    spec = sweep_mod.SweepSpec("d.npz", str(tmp_path), lambdas=(0.05,), seeds=(0,), eval_traffic="reactive")
+    sweep_mod.run_one(spec, sweep_mod.plan_sweep(spec)[0], "intersection-2", "right")
+    assert recorded["run"]["local_range"] == local_range_facts("intersection-2")
+    assert recorded["run"]["local_range"]["reference"] == "centre"
+    assert recorded["manifest"]["evaluation"]["local_range"] == recorded["run"]["local_range"]
