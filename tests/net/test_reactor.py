@@ -23,6 +23,16 @@ CONFIGS = {
 }
 
 
+def run_until(reactor: Reactor, done: threading.Event) -> None:
+    """Start the loop, wait for ``done`` (set by its last timer), stop it: it must have raised nothing."""
+    reactor.start()
+    try:
+        assert done.wait(10.0), "timers never fired"
+    finally:
+        reactor.stop()
+    assert reactor.error is None
+
+
 @pytest.mark.parametrize("name", CONFIGS)
 def test_timers_fire_in_deadline_order_and_the_loop_stops(name):
     reactor = Reactor(realtime=CONFIGS[name])
@@ -34,12 +44,7 @@ def test_timers_fire_in_deadline_order_and_the_loop_stops(name):
     for i, d in enumerate(deadlines):
         reactor.call_at(d, lambda arg: fired.append(arg), (d, i))
     reactor.call_at(t0 + 3_000_000, lambda _: done.set())
-    reactor.start()
-    try:
-        assert done.wait(10.0), "timers never fired"
-    finally:
-        reactor.stop()
-    assert reactor.error is None
+    run_until(reactor, done)
     assert not reactor._thread.is_alive()
     assert fired == sorted(fired)
     assert len(fired) == len(deadlines)
@@ -129,12 +134,7 @@ def _spun_after(spin: bool, timers: int = 5) -> int:
     for k in range(timers):
         reactor.call_at(t0 + k * 20_000_000, lambda _: None, spin=spin)
     reactor.call_at(t0 + timers * 20_000_000, lambda _: done.set(), spin=spin)
-    reactor.start()
-    try:
-        assert done.wait(10.0), "timers never fired"
-    finally:
-        reactor.stop()
-    assert reactor.error is None
+    run_until(reactor, done)
     assert reactor.timing_info()["spun_ms"] == round(reactor.spun_ns / 1e6, 3)
     return reactor.spun_ns
 

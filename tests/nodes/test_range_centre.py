@@ -14,7 +14,8 @@ from testbed.nodes.cav_logic import CavConfig, CavLogic
 from testbed.nodes.cav_node import cav_range_centre
 from testbed.nodes.orchestrator import make_plan
 from testbed.runs.scenario import parse_scenario
-from testbed.twin.frame import GroundTruthFrame, PerceivedFrame
+from testbed.twin.frame import GroundTruthFrame
+from tests.nodes.test_cav_logic import NoSensor
 
 BASE = {"name": "t", "rsus": [{"id": "rsu-1", "intersection": 2}],
         "cavs": [{"id": "cav", "rsu": "rsu-1", "drive": "closed"}]}
@@ -49,14 +50,6 @@ def empty_gt() -> GroundTruthFrame:
     z = np.zeros(0)
     return GroundTruthFrame(t=0.0, frame=0, sumo_id=[], category=np.zeros(0, np.int8), length=z, width=z, x=z,
                             y=z, yaw=z, v=z, v_lon=z, v_lat=z)
-
-
-class NoSensor:
-    def perceive(self, gt, ego_xy) -> PerceivedFrame:
-        e = np.zeros(0)
-        return PerceivedFrame(t=gt.t, frame=gt.frame, rsu_id="cav", track_id=np.zeros(0, np.int64),
-                              category=np.zeros(0, np.int8), length=e, width=e, x=e, y=e, yaw=e, v=e, v_lon=e,
-                              v_lat=e)
 
 
 def world_cav(plan):

@@ -25,6 +25,7 @@ from testbed.nodes.cav_logic import CavConfig, CavLogic
 from testbed.nodes.pki import RunSecrets
 from testbed.nodes.rsu_logic import Resume, RsuConfig, RsuLogic
 from testbed.twin.frame import CATEGORY_CODE, GroundTruthFrame, PerceivedFrame
+from tests.nodes.test_cav_logic import NoSensor
 
 S = 1_000_000_000
 MS = 1_000_000
@@ -51,16 +52,6 @@ class Clock:
 
     def __call__(self) -> int:
         return self.ns
-
-
-class NoSensor:
-    """An onboard sensor that sees nothing: every fused object is CP's."""
-
-    def perceive(self, gt, ego_xy) -> PerceivedFrame:
-        e = np.zeros(0)
-        return PerceivedFrame(t=gt.t, frame=gt.frame, rsu_id="cav", track_id=np.zeros(0, np.int64),
-                              category=np.zeros(0, np.int8), length=e, width=e, x=e, y=e, yaw=e, v=e, v_lon=e,
-                              v_lat=e)
 
 
 def cars(k: int) -> tuple[np.ndarray, np.ndarray]:
