@@ -93,12 +93,13 @@ def cav_ranges(plan: Plan, cav_id: str) -> dict[str, float | None]:
 
 
 def cav_range_centre(plan: Plan, cav_id: str) -> tuple[float, float]:
-    """The centre (RSU frame, m) of the local range the CAV's mode switch uses: its RSU's twin by the
-    drive's ``range_reference`` (``testbed.rl.env.range_centre``), the rule the world's pass follows
-    (``world_node.ClosedLoopCav``), so the CAV hands over where the world's pass begins."""
-    from testbed.rl.env import range_centre
-
-    return range_centre(plan.rsus[plan.cavs[cav_id].rsu].intersection, plan.drive.range_reference)
+    """The centre (RSU frame, m) of the local range the CAV's mode switch uses, as the run was planned
+    (``CavPlan.range_centre``: ``testbed.rl.env.range_centre`` of its RSU's twin by the drive's
+    ``range_reference``, the rule the world's pass follows in ``world_node.ClosedLoopCav``), so the CAV
+    hands over where the world's pass begins. Read from the plan: importing the RL environment (and
+    the twin behind it) into the CAV's process cost the Wi-Fi capacity probe half its rate (the
+    default-like run measured 10-15 Mbps of the trace's 32)."""
+    return (float(plan.cavs[cav_id].range_centre[0]), float(plan.cavs[cav_id].range_centre[1]))
 
 
 #: a radio's connect attempts: the first waits ``connect_first_ms`` (its link's handshake round trips

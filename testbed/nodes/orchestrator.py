@@ -173,6 +173,10 @@ def make_plan(scn: Scenario, run_dir: Path, pcap: bool = False, live_world: int 
             twin=twin_plan(r.twin) if r.twin is not None else None)  # a folder of one's own: what it holds
         link(f"{r.id}.backhaul", "backhaul", scn.seed * 7919 + i,
              tcp_pairs=[(f"127.0.0.1:{backhaul}", f"127.0.0.1:{cloud_port}")])
+    from testbed.rl.env import range_centre
+
+    # the local range's centre per RSU, the one rule the world's pass follows too (world_node)
+    centres = {rid: range_centre(r.intersection, scn.drive.range_reference) for rid, r in rsus.items()}
     first_of: set[str] = set()
     for j, c in enumerate(scn.cavs):
         rsu = rsus[c.rsu]
@@ -189,7 +193,8 @@ def make_plan(scn: Scenario, run_dir: Path, pcap: bool = False, live_world: int 
             wifi_connect=ep("udp", wifi_udp), wifi_tcp_connect=ep(stream, wifi_tcp),
             mmwave_connect=ep("udp", mm, reliable_udp=True) if quic else ep(stream, mm),
             cellular_connect=ep(stream, cell), probe=first and j == 0,
-            direct_connect=rsu.direct_listen if (first and scn.cp.direct_mirror) else None)
+            direct_connect=rsu.direct_listen if (first and scn.cp.direct_mirror) else None,
+            range_centre=centres[c.rsu])
         base = scn.seed * 104_729 + 10 * j
         link(f"{c.id}.wifi", "wifi", base + 1, follow_cav=c.id,
              udp_pairs=[(f"127.0.0.1:{wifi_udp}", f"127.0.0.1:{rsu_cp}")],

@@ -433,6 +433,11 @@ class CavPlan:
     cellular_connect: str
     probe: bool
     direct_connect: str | None
+    range_centre: tuple[float, float] = field(default=(0.0, 0.0), metadata={"absent_ok": True})
+    """The centre of its local driving range, RSU frame (m), worked out when the run is planned
+    (``testbed.rl.env.range_centre`` of its RSU's twin and ``drive.range_reference``): the CAV's mode
+    switch reads it here instead of loading the twin in its own process. (0, 0), the RSU, in a plan
+    written before 2026-12-21."""
 
 
 #: the links every planned CAV has, by role (``<cav>.<role>``)
