@@ -13,12 +13,19 @@ def right_turns(tmp_path_factory):
 
 
 def test_training_improves_the_closed_loop_reward(right_turns, tmp_path):
-    from testbed.rl.env import close_cached_envs, evaluate_policy
+    from testbed.rl.env import EnvConfig, close_cached_envs, evaluate_policy
     from testbed.rl.train import train
+
+    # the range around the RSU, on which the bound below was measured: the junction-centred range (the
+    # default since 2026-12-21) begins 7.7 m before #1's stop line, and an untrained actor that stands
+    # there scores the waiting ego's safety reward (0.67 at step 0 against 0.59 after 3,000 steps, with 0
+    # and 1 of 4 passes completed; docs/driving.md, "Caveat of the paper's safety reward")
+    rsu_range = EnvConfig(range_reference="rsu")
 
     def evaluate(act):
         # reactive traffic, on which the bound below was measured (the default is replay)
-        res = evaluate_policy(act, 1, direction="right", episodes=4, seed=0, density="mixed", traffic="reactive")
+        res = evaluate_policy(act, 1, direction="right", episodes=4, seed=0, density="mixed", traffic="reactive",
+                              config=rsu_range)
         return {k: res[k] for k in ("normalized_reward", "collisions", "completed_rate")}
 
     from testbed.rl.td3bc import TD3BCConfig
