@@ -74,10 +74,16 @@ def test_cp_crosses_the_link_and_stops_in_an_outage(rsu_peer):
         assert len(cav.info.peers_zid()) + len(cav.info.routers_zid()) == 1
 
         relay.link.set_outage(True)
+        into_outage = relay.counters()["down"]
         during = b"x" * 1000  # a payload of its own: stragglers from above cannot be mistaken for it
         for _ in range(50):
             pub.put(during)
             time.sleep(0.002)  # deliberate: the same stream, now into the outage
+        # the outage ends only once the link has had all 50 (an express put is one datagram): a put that
+        # left the RSU's zenoh late, on a busy host, would otherwise cross after the outage and count as
+        # a bypass (it did once in CI: "1 CP messages reached the CAV while its link was in outage")
+        wait_until(lambda: dropped(into_outage) >= 50, DEADLINE_S, "the 50 CP messages put in the outage to reach "
+                   "the link", detail=lambda: f"{dropped(into_outage)} dropped by it so far")
         relay.link.set_outage(False)
         # absence shown by an event, not a fixed wait: a message sent after the outage crosses the link
         # (5 ms); had the 50 above a way around the link, they would be at the CAV before it
