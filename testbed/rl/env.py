@@ -97,8 +97,16 @@ from testbed.rl.observation import DEFAULT_MAX_RANGE_M, encode_observation
 from testbed.rl.reward import REWARD_DIRECTIONS, RewardConfig, RewardTerms, load_reward_config, reward_from_observation
 from testbed.twin.frame import CATEGORY_CODE, FRAME_PERIOD_S, UNKNOWN_DIRECTION, GroundTruthFrame
 from testbed.twin.replay import TRAFFIC_MODES, ReplayWorld, ensure_replay_log
-from testbed.twin.traffic import DENSITIES
-from testbed.twin.world import DENSITY_CLASSES, SumoWorld, WorldSnapshot, density_class
+from testbed.twin.traffic import DENSITIES, load_twin_profile
+from testbed.twin.world import (
+    DENSITY_CLASSES,
+    SumoWorld,
+    WorldSnapshot,
+    density_class,
+    intersection_info,
+    profile_network,
+    resolve_intersection,
+)
 
 __all__ = ["EnvConfig", "LocalDrivingEnv", "EpisodeResult", "EnvError", "evaluate_policy", "boxes_overlap",
            "close_cached_envs", "PERCEPTION_MODES", "RANGE_REFERENCES", "PassMeter", "start_search", "start_is_clear",
@@ -354,9 +362,6 @@ def range_centre(intersection: Any, reference: str = DEFAULT_RANGE_REFERENCE) ->
         return (0.0, 0.0)
     centre = getattr(intersection, "centre_rsu", None)
     if centre is None:
-        from testbed.twin.traffic import load_twin_profile
-        from testbed.twin.world import intersection_info, profile_network, resolve_intersection
-
         profile = load_twin_profile(resolve_intersection(intersection))
         centre = intersection_info(profile, profile_network(profile)).centre_rsu
     return (float(centre[0]), float(centre[1]))
