@@ -58,7 +58,7 @@ from testbed.net.realtime import (
 )
 from testbed.net.realtime import load_config as load_realtime
 from testbed.net.runtime import LinkRelay
-from testbed.net.sockets import ANCILLARY_BYTES, SO_TIMESTAMPNS, enable_rx_stamps, grow_buffers, parse_ancillary
+from testbed.net.sockets import ANCILLARY_BYTES, enable_rx_stamps, grow_buffers, parse_ancillary
 
 CHECKS = ("delay", "distribution", "loss", "rate", "capacity", "timing")
 #: The probes' header: sequence number, sender's time_ns (the link shell's bench sends the same probes).
@@ -1011,7 +1011,7 @@ class TcpRecordReceiver:
             conn, _ = self.server.accept()
         except OSError:
             return
-        conn.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        enable_rx_stamps(conn)
         buf = b""
         with conn:
             while True:

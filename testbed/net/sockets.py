@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import socket
 import struct
+import threading
+import time
 
 from testbed.errors import UserError
 
@@ -60,8 +62,52 @@ def grow_buffers(sock: socket.socket, nbytes: int = RELAY_BUFFER_BYTES) -> None:
                 pass
 
 
+_stamping_lock = threading.Lock()
+_stamping_holder: socket.socket | None = None
+_stamping_seen = False
+
+
+def keep_kernel_stamping(timeout: float = 2.0) -> bool:
+    """Keep the kernel stamping every packet it receives, from before this process's first measured one.
+
+    Linux stamps arriving packets only while some socket on the host asks for stamps, and the first
+    socket to ask switches stamping on later, from a kernel worker. Until then a TCP read has no stamp
+    and a UDP read is stamped when it is read, not when it arrived: the first packets of a link would
+    be timed by the relay's loop (on this VM, half of the first reads after switching on). So once per
+    process a socket that asks for stamps is held open for good, and a datagram is sent to itself
+    over loopback until it comes back stamped before it was read. False if that did not happen within
+    ``timeout`` (no loopback, e.g. a namespace whose ``lo`` is down): stamping then starts when the
+    kernel gets to it, and the relays count each read without a kernel stamp.
+    """
+    global _stamping_holder, _stamping_seen
+    with _stamping_lock:
+        if _stamping_holder is not None:
+            return _stamping_seen
+        # the holder is never bound, so it takes no packet from anyone; the probe is closed after
+        _stamping_holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        _stamping_holder.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                probe.bind(("127.0.0.1", 0))
+                probe.settimeout(0.5)
+                deadline = time.monotonic() + timeout
+                while time.monotonic() < deadline:
+                    probe.sendto(b"stamp?", probe.getsockname())
+                    time.sleep(0.001)  # a stamp taken on arrival is then older than the read
+                    read_at = time.time_ns()
+                    _, ancdata, _, _ = probe.recvmsg(16, ANCILLARY_BYTES)
+                    if parse_ancillary(ancdata, read_at)[0] < read_at:
+                        _stamping_seen = True
+                        break
+            except OSError:
+                pass
+        return _stamping_seen
+
+
 def enable_rx_stamps(sock: socket.socket) -> None:
-    """Ask the kernel for each datagram's arrival time and the socket's drop counter."""
+    """Ask the kernel for each packet's arrival time and, for a datagram socket, its drop counter."""
+    keep_kernel_stamping()
     sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
     try:
         sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)

@@ -69,8 +69,8 @@ from testbed.net.profile import TCP_IPV4_OVERHEAD_BYTES
 from testbed.net.reactor import Reactor
 from testbed.net.sockets import (
     ANCILLARY_BYTES,
-    SO_TIMESTAMPNS,
     Address,
+    enable_rx_stamps,
     format_address,
     grow_buffers,
     listen_tcp,
@@ -553,7 +553,7 @@ class _Connection:
         for s in (client, self.upstream):
             s.setblocking(False)
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            enable_rx_stamps(s)
             grow_buffers(s, 4 * 1024 * 1024)
         self.flow = -1
         if relay.packet_log is not None:

@@ -9,6 +9,7 @@ import threading
 import pytest
 
 from testbed.net.profile import parse_profile
+from testbed.net.sockets import keep_kernel_stamping
 
 
 def make_profile(name: str = "test", **both) -> object:
@@ -119,7 +120,11 @@ def open_fds() -> set[int]:
 
 @pytest.fixture
 def no_leaks():
-    """Fails the test if it leaves a file descriptor or a thread behind."""
+    """Fails the test if it leaves a file descriptor or a thread behind.
+
+    The socket that keeps the kernel stamping packets is held for the process's life, on purpose.
+    """
+    keep_kernel_stamping()
     before_fds = open_fds()
     before_threads = set(threading.enumerate())
     yield

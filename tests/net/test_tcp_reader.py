@@ -23,7 +23,7 @@ from testbed.net.packet_log import read_packet_log
 from testbed.net.reactor import Reactor
 from testbed.net.realtime import RealtimeConfig
 from testbed.net.runtime import LinkRelay
-from testbed.net.sockets import ANCILLARY_BYTES, SO_TIMESTAMPNS, enable_rx_stamps, parse_ancillary
+from testbed.net.sockets import ANCILLARY_BYTES, enable_rx_stamps, parse_ancillary
 from tests.net.conftest import make_profile
 from tests.net.test_release import connect_through, hold_gil
 
@@ -42,7 +42,7 @@ def tcp_pair(stamps: bool = True) -> tuple[socket.socket, socket.socket]:
     server.close()
     receiver.setblocking(False)
     if stamps:
-        receiver.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        enable_rx_stamps(receiver)
     return sender, receiver
 
 
