@@ -100,3 +100,33 @@ def test_the_sweep_records_its_range_for_the_resume_check(tmp_path, monkeypatch)
     assert recorded["run"]["local_range"] == local_range_facts("intersection-2")
     assert recorded["run"]["local_range"]["reference"] == "centre"
     assert recorded["manifest"]["evaluation"]["local_range"] == recorded["run"]["local_range"]
+
+
+def parked_rear_s(profile_name: str) -> float:
+    """Route #1's arc length at the rear of the profile's parked car (its lane, pos_m less its length)."""
+    import sumolib
+
+    from testbed.twin.traffic import CLASS_PARAMS, load_twin_profile
+    from testbed.twin.world import intersection_geometry
+
+    parked = load_twin_profile(profile_name).traffic.parked
+    net_path, rsu, _ = intersection_geometry(profile_name)
+    lane = sumolib.net.readNet(str(net_path)).getLane(f"{parked.edge}_1")
+    shape = np.array(lane.getShape()) - np.array(rsu)
+    along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(shape, axis=0).T))]
+    rear = parked.pos_m - CLASS_PARAMS[parked.vehicle_class]["length"]
+    s, _ = default_route(1).project(np.interp(rear, along, shape[:, 0]), np.interp(rear, along, shape[:, 1]))
+    return float(s)
+
+
+def test_the_long_parked_car_is_waited_for_inside_the_range():
+    """The labelled parked-long scenario is there for a driver that waits behind the car: that wait
+    must fall inside the pass. Its car stood where the standard drop-off stands, 5.2 m past the exit of
+    the junction-centred range, so a waiting driver had already ended its pass (2026-12-21)."""
+    route = default_route(1)
+    _, s_out = range_crossings(route, range_centre(1), EnvConfig().local_range_m)
+    ego_half_length = 4.5 / 2
+    stopped_behind = parked_rear_s("intersection-1.parked-long") - 1.0 - ego_half_length  # 1 m gap
+    assert stopped_behind < s_out - 1.0, (stopped_behind, s_out)
+    # the standard drop-off (10-40 s) stands past the range: the standard passes do not wait for it
+    assert parked_rear_s("intersection-1") > s_out
