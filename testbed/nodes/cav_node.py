@@ -719,7 +719,7 @@ class CavNode:
                     if cav.rsu == rid and cav.planner is not None:  # drive: closed
                         cav.control_pub = w.declare_publisher(f"ldt/world/{rid}/control/{cav.id}")
                         handles.append(cav.control_pub)
-            ctx.emit("ready", cavs=[c.id for c in self.cavs])
+            ctx.ready(cavs=[c.id for c in self.cavs])
             decoded: dict[str, tuple[int, object]] = {}
             while not ctx.stop.is_set():
                 try:

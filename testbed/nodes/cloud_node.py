@@ -40,7 +40,7 @@ def main(ctx: NodeContext) -> int:
     try:
         pubs = {rid: session.declare_publisher(bus.K.plan(rid)) for rid in ctx.plan.rsus}
         content = plans(ctx.plan)
-        ctx.emit("ready")
+        ctx.ready()
         n = 0
         while not ctx.stop.is_set():
             for rid, pub in pubs.items():

@@ -311,3 +311,5 @@ def cmd_node(args: argparse.Namespace) -> int:
     except BaseException:
         ctx.log.exception("node %s failed", args.id)
         raise
+    finally:  # a node that ends by end_process (CAV, RSU, tap) has logged it there
+        ctx.log.info(ctx.gc.summary())

@@ -206,7 +206,7 @@ def _main_child(ctx: NodeContext) -> int:
         def delivered(name: str) -> int:
             return child.request(name, counters=True)["counters"]["down"]["delivered"]["bytes"]
 
-        ctx.emit("ready", links=sorted(names), epochs_ns=ready["epochs_ns"])
+        ctx.ready(links=sorted(names), epochs_ns=ready["epochs_ns"])
         t0_mono = time.monotonic()
         while not ctx.stop.is_set():
             if child.proc.poll() is not None:
@@ -280,7 +280,7 @@ def _main_inline(ctx: NodeContext) -> int:
             return relays[name].link.counters.as_dict()["down"]["delivered"]["bytes"]
 
         # each link's clock origin: where its capacity trace and outage schedule start (time.time_ns)
-        ctx.emit("ready", links=sorted(relays), epochs_ns={n: r.link.start_ns for n, r in relays.items()})
+        ctx.ready(links=sorted(relays), epochs_ns={n: r.link.start_ns for n, r in relays.items()})
         t0_mono = time.monotonic()
         while not ctx.stop.is_set():
             _fire_faults(ctx, faults, time.monotonic() - t0_mono, delivered, set_outage)

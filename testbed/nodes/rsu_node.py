@@ -312,7 +312,7 @@ class RsuNode:
             s_plan = self.session.declare_subscriber(bus.K.plan(ctx.id), self._on_plan)
             s_truth = world.declare_subscriber(bus.K.truth(ctx.id), self._on_truth)
             restarts = self.resume.restarts if self.resume else 0
-            ctx.emit("ready", agents=list(self.store.names), restarts=restarts)
+            ctx.ready(agents=list(self.store.names), restarts=restarts)
             if restarts:
                 ctx.log.info("re-executed after a freeze (%d so far): sessions open again, CP from seq %d",
                              restarts, self.logic.seq + 1)

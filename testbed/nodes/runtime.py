@@ -13,11 +13,18 @@ Started by ``ldt run``, a node loads its code first and then waits for ``start``
 (:data:`START_GATE_ENV`, :meth:`NodeContext.wait_start`): the orchestrator starts every process at
 once, so their seconds of imports (zenoh, SUMO, torch, pandas) overlap, and lets each one go only
 once the nodes it connects to are ready.
+
+What a node has built by then lives for the whole run, so it is frozen out of the garbage collector
+(:class:`GcWatch`): a node holds 70,000-330,000 objects after its imports, and a full collection
+walked them all, stopping every thread of the process for 37-319 ms (measured in a default run on
+a loaded host). One such pass fell inside the CAV's Wi-Fi capacity probe, whose receipt stamps then
+held the stop as if the link had been silent. Each node logs its collections' pauses at its stop.
 """
 
 from __future__ import annotations
 
 import ctypes
+import gc
 import json
 import logging
 import os
@@ -36,7 +43,7 @@ from testbed.config import json_default
 from testbed.nodes import bus, pki
 from testbed.runs.plan import Plan, load_plan
 
-__all__ = ["NodeContext", "pack_arrays", "unpack_arrays", "die_with_parent", "START_GATE_ENV"]
+__all__ = ["NodeContext", "GcWatch", "pack_arrays", "unpack_arrays", "die_with_parent", "START_GATE_ENV"]
 
 #: set (to "1") by ``ldt run`` for the nodes it starts: :meth:`NodeContext.wait_start` waits for
 #: ``start`` on stdin. Taken out of the environment when read, so a process that re-executes itself
@@ -50,6 +57,46 @@ START_GATE_ENV = "LDT_START_GATE"
 STOP_BUDGET_S = 2.0
 
 
+class GcWatch:
+    """Times the cyclic garbage collector's passes in this process and freezes what must not be walked.
+
+    ``freeze()`` moves every object alive now into the collector's permanent generation
+    (``gc.freeze``), where no pass looks at it again: a node calls it once its code is loaded and once
+    it is ready. The pauses are timed from the collector's own callbacks, per generation, so a run's
+    logs say what the process's stops were (``summary``)."""
+
+    def __init__(self) -> None:
+        self._started_ns = 0
+        self.count = [0, 0, 0]
+        self.longest_ms = [0.0, 0.0, 0.0]
+        self.total_ms = [0.0, 0.0, 0.0]
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._started_ns = time.perf_counter_ns()
+            return
+        gen = info["generation"]
+        ms = (time.perf_counter_ns() - self._started_ns) / 1e6
+        self.count[gen] += 1
+        self.total_ms[gen] += ms
+        self.longest_ms[gen] = max(self.longest_ms[gen], ms)
+
+    def freeze(self) -> int:
+        """Freeze every object alive now; the number frozen so far."""
+        gc.freeze()
+        return gc.get_freeze_count()
+
+    def close(self) -> None:
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
+
+    def summary(self) -> str:
+        gens = ", ".join(f"generation {g}: {self.count[g]}, longest {self.longest_ms[g]:.1f} ms, "
+                         f"total {self.total_ms[g]:.1f} ms" for g in range(3))
+        return f"garbage collector ({gc.get_freeze_count()} objects frozen): {gens}"
+
+
 def end_process(ctx: NodeContext, code: int, left_behind: list[str]) -> typing.NoReturn:
     """End a node's process at once after its normal return, tables closed and logs flushed.
 
@@ -60,6 +107,7 @@ def end_process(ctx: NodeContext, code: int, left_behind: list[str]) -> typing.N
     if left_behind:
         ctx.log.warning("stopped with %s still running (a session to a peer that is gone): left to the "
                         "process's end", ", ".join(left_behind))
+    ctx.log.info(ctx.gc.summary())
     ctx.log.info("stopped: exit %d", code)
     logging.shutdown()
     sys.stdout.flush()
@@ -113,6 +161,7 @@ class NodeContext:
         self._out_lock = threading.Lock()
         self._commands: dict[str, Callable[[list[str]], None]] = {}
         die_with_parent()
+        self.gc = GcWatch()
         # a receive callback must not wait 5 ms (Python's default) for the GIL: its stamp is the receipt time
         sys.setswitchinterval(0.0005)
         signal.signal(signal.SIGTERM, self._on_signal)
@@ -136,6 +185,7 @@ class NodeContext:
             self.emit("loaded")
             while not self._start.wait(0.2):  # a timeout: the signal handler runs between the waits
                 pass
+        self.gc.freeze()  # the imports and the plan: the bulk of what the process will ever hold
         return not self.stop.is_set()
 
     def on_command(self, name: str, fn: Callable[[list[str]], None]) -> None:
@@ -165,6 +215,12 @@ class NodeContext:
         self.stop.set()
         self.go.set()
         self._start.set()
+
+    def ready(self, **fields: Any) -> None:
+        """Tell the orchestrator the node is set up (its sessions, tables, twin), frozen first: what
+        was built to get here lives for the run and is not the collector's to walk."""
+        self.gc.freeze()
+        self.emit("ready", **fields)
 
     def emit(self, event: str, **fields: Any) -> None:
         """One JSON line to the orchestrator."""

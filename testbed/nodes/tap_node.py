@@ -334,7 +334,7 @@ def main(ctx: NodeContext, sink_specs: Sequence[str]) -> None:
             s = bus.client_via(endpoint, timeout_ms=10_000)
             sessions.append(s)
             handles += [s.declare_subscriber(key, handler(kind, arg)) for key, kind, arg in subs]
-        ctx.emit("ready", sinks=[k for k, _ in specs])
+        ctx.ready(sinks=[k for k, _ in specs])
         while not ctx.stop.is_set():
             try:
                 item = samples.get(timeout=0.2)

@@ -343,7 +343,7 @@ def main(ctx: NodeContext) -> int:
 
         ros2 = Ros2Topics(session, rsu_id, ("truth",), node="ldt_world_" + rsu_id.replace("-", "_"))
         origin = rsu_map_origin(rsu.intersection)
-        ctx.emit("ready", cavs=len(cavs))
+        ctx.ready(cavs=len(cavs))
         ctx.go.wait()
         if ctx.stop.is_set():
             return 0

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -140,6 +141,11 @@ def test_default_like_run_measures_cp_and_downloads_the_agent(default_like_run):
     assert meta["orchestrator_pid"] == os.getpid() and meta["orchestrator_host"] == socket.gethostname()
     for node in ("world-rsu-1", "links", "cloud", "rsu-1", "cav-1"):
         assert (run_dir / "logs" / f"{node}.log").is_file()
+    # each node froze what it built before its work (tests/nodes/test_gc_watch.py), and said so at its
+    # stop; the cloud is killed, so it says nothing
+    for node in ("world-rsu-1", "links", "rsu-1", "cav-1"):
+        said = re.search(r"garbage collector \((\d+) objects frozen\)", (run_dir / "logs" / f"{node}.log").read_text())
+        assert said and int(said.group(1)) > 10_000, node
     s = result.summary
     cav = s["cavs"]["cav-1"]
     # CP: delivered over the Wi-Fi link, PDR computed over the messages sent while in range. ~50 are
