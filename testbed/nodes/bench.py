@@ -100,6 +100,7 @@ from testbed.nodes import bus, pki
 from testbed.nodes import cp_message as cpm
 from testbed.nodes.bench_rsu import RSU_ID, RSU_NUMERIC_ID
 from testbed.nodes.cp_auth import CpRejected, CpVerifier, VerifierConfig, load_certs, stage_cp_pki
+from testbed.nodes.runtime import GcWatch
 from testbed.nodes.summary import link_packets
 from testbed.runs.plan import (
     BusPlan,
@@ -529,6 +530,10 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
     from testbed.nodes.transport import ZenohTransport
 
     sys.setswitchinterval(0.0005)
+    # the CAVs' process: its imports' objects frozen out of the collector before anything is timed (a
+    # full pass over them took 244 ms here), and every pass timed (testbed.nodes.runtime.GcWatch)
+    gc_watch = GcWatch()
+    gc_watch.freeze()
     say = bar.note
     nmax = max(max(cav_counts), max(download_counts) if download_counts else 0)
     result: dict[str, Any] = {"cp": [], "cp_warm": [], "downloads": [], "wifi": wifi, "mmwave": mmwave,
@@ -569,6 +574,7 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
             for side in sides:
                 side.rsu = RsuProcess(tmp, store_dir, chunk_kib, side.listen(), side.mode, side.sec.rsu_args)
             say(f"links up: {len(links)} relays; RSU up (security {', '.join(security)}); bundle {size / 1e6:.2f} MB")
+            gc_watch.freeze()
             bar.advance(PLAN_S["start"], step="CP")
             # ---- CP
             for side in sides:
@@ -661,6 +667,7 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
                     s.close()
                     sessions.remove(s)
             # ---- downloads
+            gc_watch.freeze()
             wprof = mmwave_profile.build()  # the profile the links process runs, as planned
             r_spec = wprof.down.rate
             rate = (math.inf if r_spec is None else r_spec.mbps if r_spec.mbps is not None
@@ -787,6 +794,8 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
             if spans:
                 idle = [starved_ms(tmp / "links" / f"{link}.parquet", t0, t1, delay_ms) for link, t0, t1 in spans]
                 row["starved_mean_ms"] = float(np.mean(idle))
+    gc_watch.close()
+    result["gc"] = {"passes": gc_watch.count, "longest_ms": gc_watch.longest_ms, "total_ms": gc_watch.total_ms}
     bar.update(bar.total, step="")
     return result
 
@@ -908,4 +917,9 @@ def format_table(r: dict[str, Any]) -> str:
     lines.append("")
     lines.append("The CAVs and their downloads share one process (GIL); the RSUs and the links run in others; "
                  "all share the host's cores: the figures are this testbed's, not the radio's.")
+    if r.get("gc"):  # that process's own stops
+        g = r["gc"]
+        lines.append("Its garbage collector (start-up objects frozen): "
+                     + ", ".join(f"generation {k}: {g['passes'][k]} passes, longest {g['longest_ms'][k]:.1f} ms"
+                                 for k in range(3)) + ".")
     return "\n".join(lines)

@@ -41,6 +41,7 @@ and end it.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -166,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, raise_interrupt)
     sys.setswitchinterval(0.0005)
     rsu = BenchRsu(args.store, args.chunk_kib, args.listen, args.lowlatency, signer)
+    gc.freeze()  # what it built to get here lives for the bench: no collector pass walks it (runtime.GcWatch)
     try:
         _say({"event": "ready", "agents": list(rsu.store.names)})
         for line in sys.stdin:

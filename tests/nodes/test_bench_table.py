@@ -199,3 +199,11 @@ def test_download_rows_show_the_downloaders_own_work_and_the_starved_link():
     text = format_table({"cp": [], "downloads": [d], "wifi": "w", "mmwave": "mmwave-60ghz", "seconds": 5.0})
     (line,) = [ln for ln in text.splitlines() if ln.split()[1:2] == ["tcp"]]
     assert "23.4" in line and "17.6" in line and "MISS" in line
+
+
+def test_table_names_the_collectors_passes_of_the_measuring_process():
+    result = {"cp": [], "downloads": [], "wifi": "w", "mmwave": "m", "seconds": 5.0,
+              "gc": {"passes": [311, 27, 0], "longest_ms": [0.9, 2.5, 0.0], "total_ms": [40.0, 30.0, 0.0]}}
+    text = format_table(result)
+    assert "generation 1: 27 passes, longest 2.5 ms" in text and "generation 2: 0 passes" in text
+    assert "garbage collector" not in format_table({k: v for k, v in result.items() if k != "gc"})
