@@ -824,6 +824,20 @@ def plot_sweep(summary: pd.DataFrame, path: str | Path, title: str = "TD3+BC lam
     return path
 
 
+#: the lambdas a sweep is likely to hold, each with its own colour in every panel and figure, so that
+#: the raw and normalized panels of Fig. 7 (and two intersections' rows) can be read across
+_COLOURED_LAMBDAS = (0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+def lambda_colour(lam: float) -> Any:
+    """The colour of ``lam`` in every sweep figure: tab20's, by its place among the usual lambdas
+    (the nearest on a log scale for another value)."""
+    import matplotlib
+
+    place = int(np.argmin([abs(math.log(lam / c)) for c in _COLOURED_LAMBDAS]))
+    return matplotlib.colormaps["tab20"](2 * (place % 10) + place // 10)
+
+
 def _draw_curves(ax, summary: pd.DataFrame) -> None:
     """Each lambda's mean over seeds and its band, the 95 % t-interval of that mean over seeds, named in the
     legend once (the bands share one entry: the interval is of the same kind for every lambda)."""
@@ -831,7 +845,8 @@ def _draw_curves(ax, summary: pd.DataFrame) -> None:
     for i, (lam, g) in enumerate(summary.groupby("lambda", sort=True)):
         g = g.sort_values("step")
         n = int(g["seeds"].min())
-        line, = ax.plot(g["step"], g["mean"], label=f"lambda = {lam:g} (mean of {n} seed{'s' * (n != 1)})")
+        line, = ax.plot(g["step"], g["mean"], color=lambda_colour(float(lam)),
+                        label=f"lambda = {lam:g} (mean of {n} seed{'s' * (n != 1)})")
         ax.fill_between(g["step"], g["ci95_low"], g["ci95_high"], color=line.get_color(), alpha=0.2, linewidth=0,
                         label=f"95 % t-interval of the mean over seeds ({seeds} seeds)" if i == 0 else None)
     ax.set_xlabel("training step")

@@ -132,3 +132,22 @@ def test_the_fig7_values_are_the_papers_words(tmp_path):
     bad.write_text(PAPER_FIG7_FILE.read_text().replace("    form: raw\n", "    from: raw\n"))
     with pytest.raises(UserError, match=r"p\.yaml: converged\[0\]\.f"):
         paper_fig7(bad)
+
+
+def test_a_lambda_has_one_colour_in_every_panel():
+    """Fig. 7's raw and normalized panels hold different grids (here 0.05, 0.5 and 0.5, 2.5): the same
+    lambda must be drawn in the same colour in both, and different lambdas in different ones."""
+    def colours(lambdas):
+        curves = pd.DataFrame([{"lambda_sweep": lam, "seed": s, "step": 400 * i, "normalized_reward": 0.5}
+                               for lam in lambdas for s in range(2) for i in range(3)])
+        fig = sweep_figure(summarize(curves))
+        got = {line.get_label().split(" ")[2]: line.get_color() for line in fig.axes[0].get_lines()
+               if line.get_label().startswith("lambda = ")}
+        plt.close(fig)
+        return got
+
+    left, right = colours((0.05, 0.5)), colours((0.5, 2.5))
+    assert left["0.5"] == right["0.5"]
+    assert len({left["0.05"], left["0.5"], right["2.5"]}) == 3
+    wide = colours((0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2.5, 5, 10))
+    assert len(set(map(str, wide.values()))) == 12
