@@ -104,6 +104,10 @@ def test_reserved_ports_are_never_handed_out_and_a_dead_owners_come_back(tmp_pat
     registry = tmp_path / "ports.txt"
     monkeypatch.setenv(bus.PORTS_FILE_ENV, str(registry))
     monkeypatch.setenv(bus.PORT_RANGE_ENV, "23100-23109")
+    # the registry's bookkeeping is under test, not the kernel's: these ports lie in the default range,
+    # where a run of another xdist worker may hold one of them now (CI, 2026-12-21: 23107 was taken
+    # between release and reserve, and the last reserve found no free port)
+    monkeypatch.setattr(bus, "_bindable", lambda port: True)
     live = (os.getppid(), bus._proc_start(os.getppid()))  # a process that outlives this test
     dead_pid, dead_start = _one_shot_pid()
     registry.write_text(f"{live[0]} {live[1]} " + " ".join(str(23100 + i) for i in range(6)) + "\n"
