@@ -530,17 +530,16 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
     from testbed.nodes.transport import ZenohTransport
 
     sys.setswitchinterval(0.0005)
-    # the CAVs' process: its imports' objects frozen out of the collector before anything is timed (a
-    # full pass over them took 244 ms here), and every pass timed (testbed.nodes.runtime.GcWatch)
-    gc_watch = GcWatch()
-    gc_watch.freeze()
     say = bar.note
     nmax = max(max(cav_counts), max(download_counts) if download_counts else 0)
     result: dict[str, Any] = {"cp": [], "cp_warm": [], "downloads": [], "wifi": wifi, "mmwave": mmwave,
                               "seconds": seconds, "warm_probe_hz": warm_probe_hz, "security": list(security)}
     dl_spec = DownloadSpec()
-    with tempfile.TemporaryDirectory(prefix="ldt-node-bench-") as tmp, \
+    # the CAVs' process: its imports' objects frozen out of the collector before anything is timed (a
+    # full pass over them took 244 ms here), and every pass timed until the bench ends, also on an error
+    with GcWatch() as gc_watch, tempfile.TemporaryDirectory(prefix="ldt-node-bench-") as tmp, \
             pki.RunSecrets.create("node-bench") as secrets:
+        gc_watch.freeze()
         tmp = Path(tmp)
         keys = generate_key(tmp / "op.key", tmp / "op.pub")
         store_dir = tmp / "store"
@@ -794,7 +793,6 @@ def _run_bench(cav_counts, object_counts, seconds, download_counts, transports, 
             if spans:
                 idle = [starved_ms(tmp / "links" / f"{link}.parquet", t0, t1, delay_ms) for link, t0, t1 in spans]
                 row["starved_mean_ms"] = float(np.mean(idle))
-    gc_watch.close()
     result["gc"] = {"passes": gc_watch.count, "longest_ms": gc_watch.longest_ms, "total_ms": gc_watch.total_ms}
     bar.update(bar.total, step="")
     return result

@@ -97,8 +97,8 @@ def cav_range_centre(plan: Plan, cav_id: str) -> tuple[float, float]:
     (``CavPlan.range_centre``: ``testbed.rl.env.range_centre`` of its RSU's twin by the drive's
     ``range_reference``, the rule the world's pass follows in ``world_node.ClosedLoopCav``), so the CAV
     hands over where the world's pass begins. Read from the plan: importing the RL environment (and
-    the twin behind it) into the CAV's process cost the Wi-Fi capacity probe half its rate (the
-    default-like run measured 10-15 Mbps of the trace's 32)."""
+    the twin behind it) into the CAV's process gave its garbage collector more to walk, and a full
+    pass then cost the Wi-Fi capacity probe half its rate (runtime.GcWatch now freezes them)."""
     return (float(plan.cavs[cav_id].range_centre[0]), float(plan.cavs[cav_id].range_centre[1]))
 
 

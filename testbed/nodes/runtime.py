@@ -91,6 +91,12 @@ class GcWatch:
         if self._on_gc in gc.callbacks:
             gc.callbacks.remove(self._on_gc)
 
+    def __enter__(self) -> GcWatch:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def summary(self) -> str:
         gens = ", ".join(f"generation {g}: {self.count[g]}, longest {self.longest_ms[g]:.1f} ms, "
                          f"total {self.total_ms[g]:.1f} ms" for g in range(3))
