@@ -189,12 +189,14 @@ class Reactor:
         for an outage while the release thread holds bytes of it)."""
         self._release_watch.append(check)
 
-    def collect_released(self) -> None:
+    def collect_released(self, settle: bool = False) -> None:
         """Hand what the release thread sent since the last call to its holders (log, counters); the
-        loop does it every RELEASE_DRAIN_NS, a reader of counters first. A no-op without one."""
+        loop does it every RELEASE_DRAIN_NS, a reader of counters first. ``settle`` (the reader of
+        counters) first waits for a batch the thread is sending: its datagrams may have reached their
+        receiver, who then asks for counters, before the thread recorded them. A no-op without one."""
         if self.releaser is None:
             return
-        done = self.releaser.drain()
+        done = self.releaser.drain(settle=settle)
         if done:
             self._release_inflight -= len(done)
             for owner, item, t_out, result in done:

@@ -248,7 +248,7 @@ class LinkRelay:
             return {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()}
 
         def read() -> dict:
-            self.reactor.collect_released()  # the sends of the last RELEASE_DRAIN_NS count too
+            self.reactor.collect_released(settle=True)  # every send made so far counts, also one in flight
             return {**self.link.counters.as_dict(), "timing": self.reactor.timing_info()}
 
         return self.reactor.run_sync(read)
@@ -260,8 +260,11 @@ class LinkRelay:
         answer_control_requests(self._control, self.apply_command)
 
     def apply_command(self, command: Any) -> dict:
-        """Apply one control command to this relay's link (``apply_control``)."""
+        """Apply one control command to this relay's link (``apply_control``); a reply with counters
+        counts every send made so far, as ``counters()`` does."""
         assert self.link is not None
+        if isinstance(command, dict) and command.get("counters"):
+            self.reactor.collect_released(settle=True)
         return apply_control(self.link, command)
 
 

@@ -252,6 +252,77 @@ def test_the_relay_logs_the_models_schedule_and_its_sends_on_either_path(tmp_pat
     assert counters["timing_rows_release"] == {("up", "udp"): path}
 
 
+class _RecordsLate:
+    """The compiled module, with a release thread that waits ``hold_ns`` between a batch's sends and
+    their record: the window in which a receiver already holds a datagram the thread has not
+    recorded, which a loaded host opens now and then (CI once counted 99 of 100)."""
+
+    def __init__(self, module, hold_ns: int):
+        self._module, self._hold_ns = module, hold_ns
+
+    def __getattr__(self, name):
+        return getattr(self._module, name)
+
+    def Releaser(self, **kwargs):  # noqa: N802 (the module's class name)
+        return self._module.Releaser(record_delay_ns=self._hold_ns, **kwargs)
+
+
+@needs_compiled
+def test_counters_read_after_the_last_arrival_count_every_send(tmp_path, monkeypatch, no_leaks):
+    import testbed.net.reactor as reactor_module
+
+    monkeypatch.setattr(reactor_module, "releaser_module", lambda: _RecordsLate(release, 30_000_000))
+    _log, counters, got = relay_log(tmp_path, RealtimeConfig(release="compiled"), count=10)
+    assert len(got) == 10
+    assert counters["up"]["delivered"]["packets"] == 10  # the batch in flight was waited for
+
+
+@needs_compiled
+def test_the_control_ports_counters_count_every_send(monkeypatch, no_leaks):
+    import json
+
+    import testbed.net.reactor as reactor_module
+
+    monkeypatch.setattr(reactor_module, "releaser_module", lambda: _RecordsLate(release, 30_000_000))
+    sink = stamped_sink()
+    ctl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ctl.settimeout(5.0)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        with LinkRelay(make_profile(delay={"base_ms": 5.0}), udp=[(LOCAL, sink.getsockname())], control=LOCAL,
+                       realtime=RealtimeConfig(release="compiled")) as relay:
+            for i in range(10):
+                sender.sendto(struct.pack("<I", i), relay.udp_addresses[0])
+                time.sleep(0.0005)
+            receive(sink, 10)
+            ctl.sendto(json.dumps({"counters": True}).encode(), relay.control_bound)
+            reply = json.loads(ctl.recvfrom(65536)[0])
+    finally:
+        for sock in (sink, ctl, sender):
+            sock.close()
+    assert reply["counters"]["up"]["delivered"]["packets"] == 10
+
+
+@needs_compiled
+def test_a_settled_drain_waits_for_the_batch_in_flight(no_leaks):
+    sink = stamped_sink()
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    r = release.Releaser(record_delay_ns=200_000_000)
+    r.start()
+    try:
+        r.push(time.time_ns(), out.fileno(), release.pack_address(*sink.getsockname()), b"x", None, 1)
+        sink.recv(16)  # arrived: the thread now holds it unrecorded for 200 ms
+        assert r.drain() == []  # the plain drain does not wait (the loop's own, every 2 ms)
+        settled = r.drain(settle=True)
+    finally:
+        r.stop()
+        out.close()
+        sink.close()
+    assert [(item, result) for _owner, item, _t, result in settled] == [(1, 1)]
+    with pytest.raises(ValueError, match="record_delay_ns"):
+        release.Releaser(record_delay_ns=-1)
+
+
 def test_without_the_extension_the_relay_falls_back_and_says_why(tmp_path, monkeypatch, no_leaks):
     import testbed.net.reactor as reactor_module
 

@@ -65,6 +65,7 @@ typedef struct {
     pthread_cond_t idle_cv; /* signalled when a batch in flight is done (cancel waits for it) */
     pthread_t thread;
     int started, stopping, sending;
+    int64_t record_delay_ns; /* tests only: the thread waits this long between a batch's sends and their record */
     entry_t **heap;
     Py_ssize_t n, cap;
     entry_t **done;
@@ -293,6 +294,10 @@ static void *run(void *arg) {
         memcpy(blocked, r->blocked, sizeof(int) * (size_t)nblocked);
         pthread_mutex_unlock(&r->mu);
         send_batch(r, batch, count, blocked, &nblocked, newly, &nnewly);
+        if (r->record_delay_ns) {
+            struct timespec hold = {(time_t)(r->record_delay_ns / 1000000000LL), (long)(r->record_delay_ns % 1000000000LL)};
+            while (nanosleep(&hold, &hold) != 0 && errno == EINTR) {}
+        }
         pthread_mutex_lock(&r->mu);
         for (int k = 0; k < nnewly; k++)
             if (!is_blocked(r->blocked, r->nblocked, newly[k]) && r->nblocked < MAX_BLOCKED)
@@ -333,17 +338,20 @@ static void free_entry(entry_t *e) {
 }
 
 static int Releaser_init(Releaser *self, PyObject *args, PyObject *kwds) {
-    static char *kwlist[] = {"spin_ns", "max_spin_share", "fifo_priority", "cpus", "late_ns", NULL};
-    long long spin_ns = 0, late_ns = -1;
+    static char *kwlist[] = {"spin_ns", "max_spin_share", "fifo_priority", "cpus", "late_ns", "record_delay_ns", NULL};
+    long long spin_ns = 0, late_ns = -1, record_delay_ns = 0;
     double share = 1.0;
     int prio = 0;
     PyObject *cpus = NULL;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "|LdiOL", kwlist, &spin_ns, &share, &prio, &cpus, &late_ns))
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "|LdiOLL", kwlist, &spin_ns, &share, &prio, &cpus, &late_ns,
+                                     &record_delay_ns))
         return -1;
-    if (spin_ns < 0 || share <= 0 || share > 1 || prio < 0 || prio > 99) {
-        PyErr_SetString(PyExc_ValueError, "spin_ns >= 0, 0 < max_spin_share <= 1, fifo_priority 0-99");
+    if (spin_ns < 0 || share <= 0 || share > 1 || prio < 0 || prio > 99 || record_delay_ns < 0) {
+        PyErr_SetString(PyExc_ValueError,
+                        "spin_ns >= 0, 0 < max_spin_share <= 1, fifo_priority 0-99, record_delay_ns >= 0");
         return -1;
     }
+    self->record_delay_ns = record_delay_ns;
     self->spin_ns = spin_ns;
     self->late_ns = late_ns < 0 ? spin_ns : late_ns;
     self->max_spin_share = share;
@@ -473,10 +481,23 @@ static PyObject *Releaser_push(Releaser *self, PyObject *const *args, Py_ssize_t
     Py_RETURN_NONE;
 }
 
-/* drain() -> list of (owner, item, t_out_ns, result): the datagrams sent since the last drain. */
-static PyObject *Releaser_drain(Releaser *self, PyObject *Py_UNUSED(ignored)) {
+/* drain(settle=False) -> list of (owner, item, t_out_ns, result): the datagrams sent since the last
+   drain. With settle, a batch in flight is waited for first: its datagrams may already have reached
+   their receiver while the thread has not recorded them yet, and a reader of counters who saw them
+   arrive must find them counted. */
+static PyObject *Releaser_drain(Releaser *self, PyObject *args, PyObject *kwds) {
+    static char *kwlist[] = {"settle", NULL};
+    int settle = 0;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "|p", kwlist, &settle)) return NULL;
     entry_t **done;
     Py_ssize_t n;
+    if (settle) { /* the GIL is let go only here: the loop's own drains never hand it away */
+        Py_BEGIN_ALLOW_THREADS
+        pthread_mutex_lock(&self->mu);
+        while (self->sending) pthread_cond_wait(&self->idle_cv, &self->mu);
+        pthread_mutex_unlock(&self->mu);
+        Py_END_ALLOW_THREADS
+    }
     pthread_mutex_lock(&self->mu);
     done = self->done;
     n = self->ndone;
@@ -608,7 +629,8 @@ static PyMethodDef Releaser_methods[] = {
     {"stop", (PyCFunction)Releaser_stop, METH_NOARGS, "Stop and join the release thread; queued datagrams stay queued."},
     {"push", (PyCFunction)(void (*)(void))Releaser_push, METH_FASTCALL,
      "push(deadline_ns, fd, address, payload, owner, item): send payload on fd at deadline_ns."},
-    {"drain", (PyCFunction)Releaser_drain, METH_NOARGS, "The sent datagrams: [(owner, item, t_out_ns, result)]."},
+    {"drain", (PyCFunction)(void (*)(void))Releaser_drain, METH_VARARGS | METH_KEYWORDS,
+     "drain(settle=False): the sent datagrams, [(owner, item, t_out_ns, result)]; settle waits for a batch in flight."},
     {"cancel", (PyCFunction)Releaser_cancel, METH_O, "cancel(owner) -> (dropped, [(item, t_out, result)]): drop owner's queued entries, return its sent ones."},
     {"unblock", (PyCFunction)Releaser_unblock, METH_O, "unblock(fd): stream writes to fd may go again."},
     {"queued", (PyCFunction)Releaser_queued, METH_NOARGS, "Datagrams queued or sent but not drained yet."},
