@@ -49,10 +49,8 @@ def register(groups: argparse._SubParsersAction) -> None:
     hil.add_argument("--densities", default="low,middle,high", help="default low,middle,high")
     hil.add_argument("--agents", default="local1,local2,conventional", help="default local1,local2,conventional")
     hil.add_argument("--runs", type=int, default=10, help="runs per (route, density, agent) (default 10)")
-    hil.add_argument("--agent", action="append", default=[], metavar="NAME=PATH",
-                     help="local agent NAME (local1, local2) from PATH, a bundle or (fast) a folder of bundles (one "
-                     "per training seed, e.g. ldt agents train's runs folder): every seed runs the matrix; networked: "
-                     "one bundle, which the test's RSU serves; repeatable")
+    _agent_arg(hil, "a bundle or (fast) a folder of bundles (one per training seed, e.g. ldt agents train's runs "
+               "folder): every seed runs the matrix; networked: one bundle, which the test's RSU serves")
     hil.add_argument("--traffic", default="reactive", choices=("reactive", "replay"),
                      help="SUMO's reactive drivers (default) or the paper's HiL: a recorded RSU object log "
                      "(the cached recording of the world seed) replayed around the ego, non-reactive")
@@ -71,11 +69,27 @@ def register(groups: argparse._SubParsersAction) -> None:
                          "middle / high density, local #1, local #2 and the conventional planner, one run each, over "
                          "the link profiles calibrated to the field test (wifi-5ghz, mmwave-60ghz: the base "
                          "scenario's links). Resumable.")
+    _agent_arg(poc, "a bundle, which the test's RSU serves, in place of the shipped one")
     _range_arg(poc)
     _route_arg(poc)
     _twin_arg(poc)
     _common(poc, "runs/poc")
     poc.set_defaults(handler=cmd_poc)
+
+
+def _agent_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--agent", action="append", default=[], metavar="NAME=PATH",
+                   help=f"local agent NAME (local1, local2) from PATH, {what}; repeatable")
+
+
+def _agent_paths(items: list[str]) -> tuple[tuple[str, str], ...]:
+    out = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise UserError(f"--agent {item!r}: expected NAME=PATH, e.g. local1=runs/agents/i1")
+        out.append((name.strip(), path.strip()))
+    return tuple(out)
 
 
 def _range_arg(p: argparse.ArgumentParser) -> None:
@@ -161,17 +175,12 @@ def cmd_hil(args: argparse.Namespace) -> int:
     if args.quick:
         spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"),
                           runs=1 if args.mode == "networked" else 2, seed=args.seed, mode=args.mode,
-                          traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
+                          agent_paths=_agent_paths(args.agent), traffic=args.traffic,
+                          twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
                           twins=_twin_dirs(args.twin), range_reference=args.range_reference, **extra)
     else:
-        paths = []
-        for item in args.agent:
-            name, sep, path = item.partition("=")
-            if not sep or not name.strip() or not path.strip():
-                raise UserError(f"--agent {item!r}: expected NAME=PATH, e.g. local1=runs/agents/i1")
-            paths.append((name.strip(), path.strip()))
         spec = MatrixSpec(routes=_list(args.routes, int), densities=_list(args.densities), agents=_list(args.agents),
-                          runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=tuple(paths),
+                          runs=args.runs, seed=args.seed, mode=args.mode, agent_paths=_agent_paths(args.agent),
                           traffic=args.traffic, twin_variant=args.twin_variant, route_keys=_route_keys(args.route),
                           twins=_twin_dirs(args.twin), range_reference=args.range_reference, **extra)
     return _run(spec, args)
@@ -181,6 +190,6 @@ def cmd_poc(args: argparse.Namespace) -> int:
     from testbed.drive.experiment import POC, MatrixSpec
 
     spec = MatrixSpec(mode="networked", experiment="poc", seed=args.seed, base=args.base, max_pass_s=args.max_pass_s,
-                      route_keys=_route_keys(args.route), twins=_twin_dirs(args.twin),
-                      range_reference=args.range_reference, **POC)
+                      agent_paths=_agent_paths(args.agent), route_keys=_route_keys(args.route),
+                      twins=_twin_dirs(args.twin), range_reference=args.range_reference, **POC)
     return _run(spec, args)

@@ -203,3 +203,18 @@ def test_an_agent_of_the_other_traffic_side_is_refused_before_the_matrix(tmp_pat
     check_traffic_sides(spec.bundles(), spec.traffic_sides())
     left = {"local1": resolve_agent("local1", seed_bundle(tmp_path / "left", 5, traffic_side="left"))}
     check_traffic_sides(left, {"intersection-1": "left", "intersection-2": "left"})  # the side asked: no refusal
+
+
+@pytest.mark.parametrize("argv", [["poc"], ["hil", "--quick"], ["hil", "--quick", "--mode", "fast"]])
+def test_poc_and_the_quick_matrix_run_the_agent_they_are_given(tmp_path, monkeypatch, argv):
+    """--agent once went unread by ``hil --quick`` (the shipped agent ran instead) and did not exist for
+    ``poc``: both now take it into the spec."""
+    import testbed.drive.commands as commands
+    from testbed.cli import main
+
+    bundle = seed_bundle(tmp_path / "b", 3)
+    specs: list = []
+    monkeypatch.setattr(commands, "_run", lambda spec, args: specs.append(spec) or 0)
+    assert main(["experiment", *argv, "--agent", f"local1={bundle}", "--out", str(tmp_path / "m")]) == 0
+    assert specs[0].agent_paths == (("local1", str(bundle.resolve())),)
+    assert main(["experiment", *argv, "--agent", "local1", "--out", str(tmp_path / "m")]) == 2  # NAME=PATH asked
