@@ -215,7 +215,7 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
     if _worker_stopping:
         # the pool hands a worker the next queued run after the one a stop signal unwound
         raise KeyboardInterrupt("the sweep is stopping: this run was queued, not started")
-    from testbed.rl.env import evaluate_policy, local_range_facts
+    from testbed.rl.env import close_cached_envs, evaluate_policy, local_range_facts
     from testbed.rl.lanes import resolve_route
     from testbed.rl.td3bc import TD3BCConfig
     from testbed.rl.train import train
@@ -234,15 +234,21 @@ def run_one(spec: SweepSpec, run: SweepRun, intersection: str, direction: str) -
     # the range its evaluation drives (EnvConfig's default): in run.json too, so that a run begun in
     # another range (before 2026-12-21: around the RSU) is refused on resume rather than mixed
     local_range = local_range_facts(intersection)
-    result = train(spec.dataset, run.folder, lambda_=run.lambda_, form=spec.form, seed=run.seed, steps=spec.steps,
-                   eval_every=spec.eval_every, evaluate=evaluate, progress=False, resume=True, threads=1,
-                   config=TD3BCConfig(hidden_sizes=spec.hidden_sizes, critic_hidden_sizes=spec.critic_hidden_sizes,
-                                      engine=spec.engine),
-                   run_fields={"evaluation": seeds, "local_range": local_range},
-                   manifest_fields={"approach": route.approach, "route": route.key,
-                                    "evaluation": {"seeds": seeds,
-                                                   "selection_world_seed": int(spec.eval_world_seed),
-                                                   "local_range": local_range}})
+    try:
+        result = train(spec.dataset, run.folder, lambda_=run.lambda_, form=spec.form, seed=run.seed, steps=spec.steps,
+                       eval_every=spec.eval_every, evaluate=evaluate, progress=False, resume=True, threads=1,
+                       config=TD3BCConfig(hidden_sizes=spec.hidden_sizes, critic_hidden_sizes=spec.critic_hidden_sizes,
+                                          engine=spec.engine),
+                       run_fields={"evaluation": seeds, "local_range": local_range},
+                       manifest_fields={"approach": route.approach, "route": route.key,
+                                        "evaluation": {"seeds": seeds,
+                                                       "selection_world_seed": int(spec.eval_world_seed),
+                                                       "local_range": local_range}})
+    finally:
+        # the evaluation's world (its SUMO folder) ends with the run: a worker the sweep stops
+        # unwinds through here, but did not reach atexit's close (the pool signals it again and
+        # kills it after STOP_GRACE_S); tests/rl/test_sweep.py's SIGTERM test found its folder left
+        close_cached_envs()
     return {"lambda": run.lambda_, "seed": run.seed, **{k: v for k, v in result.final.items()
                                                         if isinstance(v, (int, float))}}
 

@@ -268,7 +268,10 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
     argv = [sys.executable, "-m", "testbed.cli", "agents", "sweep", str(straight_dataset), "--lambdas", "0.05",
             "--form", "raw", "--seeds", "2", "--steps", "300", "--eval-every", "50", "--episodes", "1",
             "--jobs", "1", "--out", str(out), "--json", *REACTIVE_EVAL]
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    tmp = tmp_path / "tmp"  # the sweep's own temporary folders, to see that none stays
+    tmp.mkdir()
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "TMPDIR": str(tmp)})
     curve = out / "lambda-0.05" / "seed_0" / "learning_curve.csv"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not (curve.is_file() and len(curve.read_text().splitlines()) >= 3):
@@ -281,6 +284,7 @@ def test_sigterm_stops_every_worker_and_the_sweep_resumes(straight_dataset, tmp_
     proc.stderr.close()
     wait_until(lambda: not [w for w in workers if _alive(w)], 10.0, "every worker to exit with the sweep",
                poll_s=0.05, detail=lambda: [w for w in workers if _alive(w)])
+    assert not list(tmp.glob("ldt-world-*")), "the stopped worker left its evaluation world's SUMO folder"
     rows = len(curve.read_text().splitlines())
     assert rows >= 3
     assert not (out / "lambda-0.05" / "seed_1" / "learning_curve.csv").is_file(), "the queued run started"
