@@ -363,6 +363,22 @@ def with_agent_bundle(data: dict, spec: MatrixSpec, agent: str) -> dict:
     return data
 
 
+def on_other_route(data: dict, spec: MatrixSpec, route: int, agent: str) -> dict:
+    """A networked test's scenario data with its CAV told which intersection the agent is for when
+    the test drives local N on another route than N's (the paper's cross-check): the CAV takes only
+    an agent signed for its own intersection, so without this it refused the agent and drove the
+    planner, and the row measured the planner under the agent's name. Unchanged on its own route."""
+    own = P.own_intersection(agent)
+    if own is None or own == ROUTES[route][0]:
+        return data
+    from testbed.bundles.store import normalize_intersection
+
+    (bundle,) = spec.bundles()[agent][:1]
+    data = {**data, "cavs": [dict(c) for c in data["cavs"]]}
+    data["cavs"][0]["agent_intersection"] = normalize_intersection(bundle.intersection or own)
+    return data
+
+
 def _cell_name(route: int, density: str) -> str:
     return f"route-{route}-{density}"
 
@@ -747,7 +763,7 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
     data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
                          dict(spec.route_keys).get(route), spec.range_reference)
     data["name"] = name
-    data = with_agent_bundle(on_own_twin(data, spec, route), spec, agent)
+    data = on_other_route(with_agent_bundle(on_own_twin(data, spec, route), spec, agent), spec, route, agent)
     try:
         row = run_test(data, run_dir, cancel)
     except UserError as exc:

@@ -111,6 +111,16 @@ CONNECT_MAX_MS = 1000
 CONNECT_PAUSE_S = 0.1
 
 
+def agent_route(twin_id: str, spec: CavPlan, approach: str | None) -> tuple[str, str, str | None]:
+    """(intersection, movement, approach) that the agent this CAV takes must be signed for: its RSU's
+    twin and its own route, or, for the paper's cross-check (``spec.agent_intersection``), the named
+    agent's own intersection and no approach (an approach binds only at the agent's own twin,
+    ``manifest.route_problem``). The plan is the operator's, so no reply can widen what is taken."""
+    if spec.agent_intersection is not None:
+        return spec.agent_intersection, spec.direction, None
+    return twin_id, spec.direction, approach
+
+
 def connect_first_ms(rtt_ms: float) -> int:
     """The first connect attempt's timeout over a link of round trip ``rtt_ms`` (base delays).
 
@@ -562,7 +572,7 @@ class Cav:
         out = self.node.ctx.run_dir / "cav-agents" / self.id
         state = (Path(plan.download.state_dir) if plan.download.state_dir else self.node.ctx.run_dir / "cav-state")
         dl = Downloader(transports, TufRoot.load(plan.trust_root, plan.trust), out_dir=out,
-                        route=(plan.rsus[self.rsu].twin_id, self.spec.direction, self.route_approach),
+                        route=agent_route(plan.rsus[self.rsu].twin_id, self.spec, self.route_approach),
                         state_dir=state / self.id,
                         # the world's side: an agent trained for the other side of the road is refused
                         traffic_side=twin_traffic_side(self.spec.intersection),

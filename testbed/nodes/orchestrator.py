@@ -188,7 +188,7 @@ def make_plan(scn: Scenario, run_dir: Path, pcap: bool = False, live_world: int 
             id=c.id, rsu=c.rsu, intersection=rsu.intersection, direction=c.direction,
             approach=c.approach, depart_s=c.depart_s, start_before_m=c.start_before_m,
             speed_kmh=c.speed_kmh, time_of_day=c.time_of_day, weather=c.weather, drive=c.drive,
-            agent=c.agent, episode=c.episode, stopped_car_m=c.stopped_car_m,
+            agent=c.agent, agent_intersection=c.agent_intersection, episode=c.episode, stopped_car_m=c.stopped_car_m,
             start_before_range_m=c.start_before_range_m, seed=scn.seed * 100_003 + j,
             wifi_connect=ep("udp", wifi_udp), wifi_tcp_connect=ep(stream, wifi_tcp),
             mmwave_connect=ep("udp", mm, reliable_udp=True) if quic else ep(stream, mm),

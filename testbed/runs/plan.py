@@ -433,6 +433,9 @@ class CavPlan:
     cellular_connect: str
     probe: bool
     direct_connect: str | None
+    agent_intersection: str | None = field(default=None, metadata={"absent_ok": True})
+    """The intersection its named agent must be signed for, when not its RSU's (the scenario's
+    ``cavs[].agent_intersection``: the paper's cross-check); None: its RSU's own."""
     range_centre: tuple[float, float] = field(default=(0.0, 0.0), metadata={"absent_ok": True})
     """The centre of its local driving range, RSU frame (m), worked out when the run is planned
     (``testbed.rl.env.range_centre`` of its RSU's twin and ``drive.range_reference``): the CAV's mode

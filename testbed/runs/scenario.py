@@ -134,6 +134,11 @@ class CavSpec:
     """"auto": the RSU picks the agent for the CAV's route; "none": no download, the conventional
     planner throughout; a bundle name (``intersection-2-right``): that agent, whatever the route
     (the experiment matrix drives local #2 through intersection #1)."""
+    agent_intersection: str | None = None
+    """With a bundle name as ``agent``: the intersection that agent's signed metadata must name
+    (``intersection-1``), when it is another than the one this CAV drives: the paper's cross-check,
+    local #1 on route #2. None: its RSU's own, as any agent the CAV takes (a signed agent of another
+    intersection is refused, ``wrong_target``)."""
     episode: int | None = None
     """Closed loop only: start like run *k* of the experiment matrix: the world searches the
     traffic from episode seed *k*'s time for the density class and a free start spot (as the fast
@@ -326,6 +331,23 @@ def _ident(r: Reader, key: str, default: str | None = None) -> str:
     return value
 
 
+def _agent_intersection(r: Reader) -> str | None:
+    """``cavs[].agent_intersection``: an intersection's id (``intersection-1``, or ``1``), and only
+    beside a named agent: the RSU's own choice (``auto``) is always for the CAV's own intersection."""
+    from testbed.bundles.store import normalize_intersection
+
+    if not r.has("agent_intersection") or r.raw("agent_intersection") is None:
+        return None
+    raw = r.raw("agent_intersection")
+    text = str(raw).strip() if isinstance(raw, (int, str)) and not isinstance(raw, bool) else ""
+    if not text or not text.replace("-", "").replace("_", "").isalnum() or len(text) > 64:
+        r.fail("agent_intersection", f"{raw!r}: an intersection's id, e.g. intersection-1 (or 1)")
+    value = normalize_intersection(text)
+    if r.text("agent", "auto") in ("auto", "none"):
+        r.fail("agent_intersection", "applies to an agent named by its bundle (agent: intersection-1-right)")
+    return value
+
+
 def _optional_text(r: Reader, key: str) -> str | None:
     if not r.has(key) or r.raw(key) is None:
         return None
@@ -480,6 +502,7 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             weather=_optional_text(cr, "weather"),
             drive=cr.choice("drive", "scripted", ("scripted", "closed")),
             agent=_ident(cr, "agent", "auto"),
+            agent_intersection=_agent_intersection(cr),
         )
         closed_only = {}
         if cr.has("episode") and cr.raw("episode") is not None:
@@ -495,7 +518,8 @@ def parse_scenario(data: Any, source: str = "<memory>") -> Scenario:
             cr.fail("drive", "one closed-loop CAV per twin (SUMO's ego): the others must be scripted")
         depart = cr.number("depart_s", 1.0, minimum=0.0, maximum=3600.0)
         cr.finish(("id", "rsu", "count", "spacing_s", "direction", "approach", "route", "start_before_m", "speed_kmh",
-                   "time_of_day", "weather", "depart_s", "drive", "agent", "episode", "stopped_car_m",
+                   "time_of_day", "weather", "depart_s", "drive", "agent", "agent_intersection", "episode",
+                   "stopped_car_m",
                    "start_before_range_m"))
         for k in range(count):
             cid = base if count == 1 else f"{base}-{k + 1}"
