@@ -44,6 +44,7 @@ sha256 (``ReplayWorld.sha256``) goes into every output made with it.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import math
 import os
@@ -104,7 +105,10 @@ def _recording_key(profile_name: str) -> str:
     and the code."""
     profile = load_twin_profile(profile_name)
     digest = hashlib.sha256()
-    digest.update(repr(profile).encode())  # every resolved value (a variant's base included)
+    # every resolved value (a variant's base included), but not where the file lies: a second
+    # checkout of the same profile would record anew, and a long recording does not repeat
+    # (docs/twin.md, Determinism); a twin folder's own path is still in its ``network``
+    digest.update(repr(dataclasses.replace(profile, source="")).encode())
     digest.update(b"\0net\0" + file_sha256(profile_network(profile)).encode())
     here = Path(__file__).resolve().parent
     for name in _RECORDING_MODULES:

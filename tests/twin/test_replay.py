@@ -149,6 +149,26 @@ def test_cached_log_is_recorded_once_per_seed_and_keyed_by_it(tmp_path, monkeypa
     assert replay_mod.HIL_SEED_MIN == 1000
 
 
+def test_the_cache_key_is_the_profiles_content_not_where_the_checkout_lies(tmp_path, monkeypatch):
+    """A fresh clone (CI's /tmp/fresh) keyed the same profile, network and code anew, because the
+    profile's file path was part of the key, and recorded world seed 1000 again; SUMO's striping
+    model does not repeat a long recording (docs/twin.md, Determinism), so that clone replayed other
+    traffic than the checkout beside it (143,867 against 144,193 rows at #1)."""
+    import shutil
+
+    from testbed.config import resolve_profile
+
+    shipped = resolve_profile("intersection-1", "twin", "twin profile")
+    elsewhere = tmp_path / "another-checkout" / "profiles" / "twin"
+    elsewhere.mkdir(parents=True)
+    copy = shutil.copy(shipped, elsewhere / "intersection-1.yaml")
+    monkeypatch.setenv("LDT_CACHE_DIR", str(tmp_path / "cache"))
+    assert replay_log_path(copy, 1000).name == replay_log_path(1, 1000).name
+    edited = elsewhere / "intersection-1.yaml"
+    edited.write_text(edited.read_text().replace("warmup_s: 60.0", "warmup_s: 61.0"))
+    assert replay_log_path(edited, 1000).name != replay_log_path(1, 1000).name  # its content still counts
+
+
 def _scenario(**rsu):
     import copy
 
