@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed.bundles.store import normalize_intersection
 from testbed.config import REPO_ROOT, find_data, json_default
 from testbed.drive import protocol as P
 from testbed.drive import stats as ST
@@ -308,16 +309,16 @@ class MatrixSpec:
 
     def bundles(self) -> dict[str, list[P.AgentBundle]]:
         """Each local agent's bundles: one per training seed (the shipped agents: one)."""
-        paths = dict(self.agent_paths)
-        out = {}
-        for a in self.agents:
-            if a in paths:
-                out[a] = P.resolve_agent(a, paths[a])
-            elif AGENTS.get(a) is not None:
-                # the shipped agents, found as every other shipped file is: ./, then $LDT_HOME, then the
-                # package's data (a non-editable install has no repository root); missing: where it looked
-                out[a] = P.resolve_agent(a, find_data(AGENTS[a], f"agent {a}: agents folder", folder=True))
-        return out
+        return {a: self.bundles_of(a) for a in self.agents if a in dict(self.agent_paths) or AGENTS.get(a)}
+
+    def bundles_of(self, agent: str) -> list[P.AgentBundle]:
+        """``agent``'s bundles: its ``--agent`` path's, else the shipped one, found as every other
+        shipped file is: ./, then $LDT_HOME, then the package's data (a non-editable install has no
+        repository root); missing: where it looked."""
+        path = dict(self.agent_paths).get(agent)
+        if path is not None:
+            return P.resolve_agent(agent, path)
+        return P.resolve_agent(agent, find_data(AGENTS[agent], f"agent {agent}: agents folder", folder=True))
 
 
 def _twin_folder(route: int, folder: str) -> str:
@@ -371,9 +372,7 @@ def on_other_route(data: dict, spec: MatrixSpec, route: int, agent: str) -> dict
     own = P.own_intersection(agent)
     if own is None or own == ROUTES[route][0]:
         return data
-    from testbed.bundles.store import normalize_intersection
-
-    (bundle,) = spec.bundles()[agent][:1]
+    bundle = spec.bundles_of(agent)[0]
     data = {**data, "cavs": [dict(c) for c in data["cavs"]]}
     data["cavs"][0]["agent_intersection"] = normalize_intersection(bundle.intersection or own)
     return data

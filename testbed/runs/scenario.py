@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from testbed.bundles.store import normalize_intersection
 from testbed.config import Reader, kind, read_yaml, resolve_profile
 from testbed.errors import ProfileError, UserError
 from testbed.net.profile import load_profile
@@ -334,15 +335,11 @@ def _ident(r: Reader, key: str, default: str | None = None) -> str:
 def _agent_intersection(r: Reader) -> str | None:
     """``cavs[].agent_intersection``: an intersection's id (``intersection-1``, or ``1``), and only
     beside a named agent: the RSU's own choice (``auto``) is always for the CAV's own intersection."""
-    from testbed.bundles.store import normalize_intersection
-
     if not r.has("agent_intersection") or r.raw("agent_intersection") is None:
         return None
     raw = r.raw("agent_intersection")
-    text = str(raw).strip() if isinstance(raw, (int, str)) and not isinstance(raw, bool) else ""
-    if not text or not text.replace("-", "").replace("_", "").isalnum() or len(text) > 64:
-        r.fail("agent_intersection", f"{raw!r}: an intersection's id, e.g. intersection-1 (or 1)")
-    value = normalize_intersection(text)
+    number = isinstance(raw, int) and not isinstance(raw, bool)
+    value = normalize_intersection(raw if number else _ident(r, "agent_intersection"))
     if r.text("agent", "auto") in ("auto", "none"):
         r.fail("agent_intersection", "applies to an agent named by its bundle (agent: intersection-1-right)")
     return value
