@@ -424,25 +424,56 @@ def _append_rows(path: Path, rows: Sequence[dict]) -> int:
     return len(new)
 
 
+def _saved_starts(path: Path) -> tuple[P.DistinctStarts, int]:
+    """A cell's saved starts and the runs they were searched for (a file older than the key: its starts)."""
+    return _parse_starts(path.read_text(encoding="utf-8"))
+
+
+def _parse_starts(text: str) -> tuple[P.DistinctStarts, int]:
+    d = json.loads(text)
+    starts = P.DistinctStarts(tuple(d["episode_seeds"]), tuple(d["start_times_s"]),
+                              tuple((x["episode_seed"], x["start_time_s"], x["same_as"]) for x in d["duplicates"]),
+                              int(d["searched"]))
+    return starts, int(d.get("runs", len(starts.episode_seeds)))
+
+
+def starts_cover(path: Path, runs: int) -> bool:
+    """Whether the cell's saved starts (``path``) were searched for at least ``runs`` runs."""
+    return path.is_file() and _saved_starts(path)[1] >= runs
+
+
 def cell_starts(env, runs: int, path: Path | None = None) -> P.DistinctStarts:
     """The cell's ``runs`` distinct starts (``protocol.distinct_starts`` over ``env.start_info``'s start
-    frame), saved to / read back from ``path`` (the cell's ``.starts.json``) so a resumed cell keeps them."""
+    frame), saved to / read back from ``path`` (the cell's ``.starts.json``) so a resumed cell keeps them.
+
+    A matrix grown to more runs searches again, and its first starts must be the saved ones: the
+    runs already measured keep their starts, else the traffic is not the one they drove in
+    (a ``UserError``). ``env`` may be None only where the saved starts cover ``runs``."""
+    saved = None
     if path is not None and path.is_file():
-        d = json.loads(path.read_text(encoding="utf-8"))
-        return P.DistinctStarts(tuple(d["episode_seeds"]), tuple(d["start_times_s"]),
-                                tuple((x["episode_seed"], x["start_time_s"], x["same_as"]) for x in d["duplicates"]),
-                                int(d["searched"]))
+        saved, saved_runs = _saved_starts(path)
+        if saved_runs >= runs:
+            return saved
+    if env is None:
+        raise ValueError(f"cell_starts: {path} holds starts for fewer than {runs} runs; give the cell's env")
 
     def keys(seeds: list[int]) -> dict[int, float]:
         env.prepare(seeds)
         return {k: round(float(env.start_info(k)["start_time_s"]), 6) for k in seeds}
 
     starts = P.distinct_starts(runs, keys)
+    if saved is not None:
+        n = len(saved.episode_seeds)
+        if (starts.episode_seeds[:n], starts.start_keys[:n]) != (saved.episode_seeds, saved.start_keys):
+            raise UserError(f"{path}: growing the cell to {runs} runs found other first starts "
+                            f"({list(zip(starts.episode_seeds[:n], starts.start_keys[:n]))} against the saved "
+                            f"{list(zip(saved.episode_seeds, saved.start_keys))}): the traffic is not the one the "
+                            "measured runs drove in; give a new --out")
     if path is not None:
         tmp = path.with_suffix(".tmp")
         info = env.traffic_info() if hasattr(env, "traffic_info") else {"traffic": "reactive"}
-        tmp.write_text(json.dumps(starts.to_dict() | {"traffic_info": info}, indent=1, default=json_default),
-                       encoding="utf-8")
+        tmp.write_text(json.dumps(starts.to_dict() | {"runs": int(runs), "traffic_info": info}, indent=1,
+                                  default=json_default), encoding="utf-8")
         tmp.replace(path)
     return starts
 
@@ -568,7 +599,8 @@ def _land_cell(out: Path, route: int, density: str, value: dict[str, Any]) -> No
     """A remote cell's result into the driver's files: its starts (once) and its new rows."""
     name = _cell_name(route, density)
     starts = out / "cells" / f"{name}.starts.json"
-    if value.get("starts") and not starts.is_file():
+    if value.get("starts") and (not starts.is_file() or  # the first, or a grown cell's
+                                _parse_starts(value["starts"])[1] > _saved_starts(starts)[1]):
         tmp = starts.with_suffix(".tmp")
         tmp.write_text(value["starts"], encoding="utf-8")
         tmp.replace(starts)
@@ -635,7 +667,12 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
     if meta_path.is_file():
         old = json.loads(meta_path.read_text(encoding="utf-8"))
         if old.get("spec") != meta["spec"]:
-            raise UserError(f"{out} holds another matrix ({old.get('spec')}); give a new --out or the same options")
+            if not _grows(old.get("spec"), meta["spec"]):
+                raise UserError(f"{out} holds another matrix ({old.get('spec')}); give a new --out, the same "
+                                "options, or the same with more --runs (the matrix grows)")
+            meta["grown_from_runs"] = [*old.get("grown_from_runs", []), int(old["spec"]["runs"])]
+        elif "grown_from_runs" in old:
+            meta["grown_from_runs"] = old["grown_from_runs"]
     meta_path.write_text(json.dumps(meta, indent=1), encoding="utf-8")
     total = spec.n_tests * _units(bundles, spec) // len(spec.agents)
     bar = MatrixProgress(f"{spec.experiment.upper()} matrix ({spec.mode} mode)", total,
@@ -695,6 +732,15 @@ class MatrixProgress(JobProgress):
     def report(self, completed: int | None = None, status: str | None = None) -> None:
         """What the matrix's loops call: ``completed`` rows on disk in all, ``status`` the test running now."""
         self.update(None if completed is None else completed - self.before, status)
+
+
+def _grows(old: dict | None, new: dict) -> bool:
+    """Whether ``new`` is ``old`` with more runs per cell: a matrix that grows keeps its measured runs (the
+    power analysis asked for more), and their starts (``cell_starts``)."""
+    if not isinstance(old, dict) or set(old) != set(new):
+        return False
+    rest = [k for k in new if k != "runs"]
+    return all(old[k] == new[k] for k in rest) and int(new["runs"]) > int(old["runs"])
 
 
 def _units(bundles: dict, spec: MatrixSpec) -> int:
@@ -894,7 +940,7 @@ def _networked_starts(spec: MatrixSpec, out: Path) -> dict[tuple[int, str], tupl
     got = {}
     for r, d in spec.cells:
         path = out / "cells" / f"{_cell_name(r, d)}.starts.json"
-        if path.is_file():
+        if starts_cover(path, spec.runs):
             got[(r, d)] = cell_starts(None, spec.runs, path).episode_seeds
             continue
         traffic = {} if spec.traffic == "reactive" else {"traffic": spec.traffic}

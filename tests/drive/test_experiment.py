@@ -178,3 +178,35 @@ def test_a_summary_cell_without_a_completed_pass_says_why():
     text = format_summary(summarize(_timed_out_rows(local_pass=False), n_boot=200))
     assert "no pass (0 of 4 tests)" in text and "no pair: local had no pass" in text
     assert "nan" not in text.split("power:")[0]
+
+
+def test_a_matrix_grows_to_more_runs_and_keeps_the_runs_it_measured(tmp_path):
+    """The power analysis asks for more runs: the same options with more --runs resume into the folder,
+    measure only the new runs, and give the rows a fresh matrix of that size gives."""
+    small = MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=2, mode="fast")
+    big = MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=3, mode="fast")
+    out = tmp_path / "m"
+    first = run_matrix(small, out, workers=1, progress=False)
+    cell = out / "cells" / "route-1-low.jsonl"
+    measured = cell.read_text().splitlines()
+    grown = run_matrix(big, out, workers=1, progress=False)
+    assert len(first) == 2 and len(grown) == 3
+    assert cell.read_text().splitlines()[:2] == measured  # the two runs were not run again
+    fresh = run_matrix(big, tmp_path / "fresh", workers=1, progress=False)
+    pd.testing.assert_frame_equal(grown.drop(columns=list(TIMING)), fresh.drop(columns=list(TIMING)))
+    meta = json.loads((out / "matrix.json").read_text())
+    assert meta["spec"]["runs"] == 3 and meta["grown_from_runs"] == [2]
+    assert meta["starts"]["route-1-low"]["episode_seeds"] == \
+        json.loads((tmp_path / "fresh" / "matrix.json").read_text())["starts"]["route-1-low"]["episode_seeds"]
+    with pytest.raises(UserError, match="another matrix"):  # fewer runs is another matrix, not a part of it
+        run_matrix(small, out, workers=1, progress=False)
+    # growing searches the starts again: where the measured runs' starts are not found first (the traffic
+    # changed), the new runs would not pair with them, and the matrix says so
+    path = out / "cells" / "route-1-low.starts.json"
+    d = json.loads(path.read_text())
+    d["start_times_s"][0] += 1.0
+    path.write_text(json.dumps(d))
+    with pytest.raises(UserError, match="found other first starts"):
+        run_matrix(MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=4, mode="fast"), out,
+                   workers=1, progress=False)
+
