@@ -976,6 +976,7 @@ def _prepared(df: pd.DataFrame, cap_s: float | None) -> tuple[pd.DataFrame, floa
         d["train_seed"] = CONVENTIONAL_SEED
     d["train_seed"] = d["train_seed"].fillna(CONVENTIONAL_SEED).astype(int)
     d["has_pass"] = d["pass_started"].fillna(False).astype(bool) if "pass_started" in d else True
+    d["agent_drove"] = d.apply(P.agent_drove, axis=1).astype(bool) if len(d) else True
     for col, default in (("near_misses", 0), ("min_ttc_s", math.inf), ("timed_out", False), ("collisions", 0)):
         if col not in d:
             d[col] = default
@@ -998,7 +999,15 @@ def _prepared(df: pd.DataFrame, cap_s: float | None) -> tuple[pd.DataFrame, floa
 
 
 def _compare(loc: pd.DataFrame, conv: pd.DataFrame, rng: np.random.Generator, n_boot: int) -> dict:
-    """One local agent's rows against the planner's on the same starts: every measure of the summary."""
+    """One local agent's rows against the planner's on the same starts: every measure of the summary.
+
+    A pass the agent did not drive (``protocol.agent_drove``) is left out of every measure and counted apart
+    (``not_driven_local``), with the passes its download reached only inside the range
+    (``late_download_local``: the agent drove the rest of them)."""
+    not_driven = int((~loc["agent_drove"]).sum())
+    late = int((loc["agent_drove"] & loc["has_pass"] & loc["download_before_range"].eq(False)).sum()) \
+        if "download_before_range" in loc else 0
+    loc = loc[loc["agent_drove"]]
     key = ["density", "run"]
     c = conv.set_index(key)
     c = c[~c.index.duplicated(keep="last")]
@@ -1010,7 +1019,8 @@ def _compare(loc: pd.DataFrame, conv: pd.DataFrame, rng: np.random.Generator, n_
         both = both[ok]
         if len(both):
             by_seed.append((ls.loc[both], c.loc[both]))
-    row: dict = {"seeds": int(loc["train_seed"].nunique()), "pairs": int(sum(len(a) for a, _ in by_seed))}
+    row: dict = {"seeds": int(loc["train_seed"].nunique()), "pairs": int(sum(len(a) for a, _ in by_seed)),
+                 "not_driven_local": not_driven, "late_download_local": late}
 
     def boot(col: str, stat: str, where=None):
         lv, cv = [], []
@@ -1252,6 +1262,19 @@ def _why_no_pair(r) -> str | None:
     return "no pair: " + (f"{who[0]} had no pass" if len(who) == 1 else "no pass" if who else "no common start")
 
 
+def _fallback_lines(summary: pd.DataFrame) -> list[str]:
+    """The pooled rows whose local agent did not drive some passes, or reached the CAV only inside the range."""
+    out = []
+    for _, r in summary.iterrows():
+        nd, late = _count(r, "not_driven_local") or 0, _count(r, "late_download_local") or 0
+        if r["density"] == "pooled" and (nd or late):
+            out.append(f"  route {int(r['route'])} {r['agent']}: " + "; ".join(
+                ([f"{nd} pass(es) driven by the planner, left out above"] if nd else [])
+                + ([f"{late} driven from a download that came inside the range"] if late else [])))
+    return ["", "local agent not driving (networked: its download failed, was refused or came after the pass):",
+            *out] if out else []
+
+
 def format_summary(summary: pd.DataFrame, verdict: dict | None = None) -> str:
     """The summary as two text tables (safety; completion and travel time), then the power and the verdict."""
     if not len(summary):
@@ -1299,6 +1322,7 @@ def format_summary(summary: pd.DataFrame, verdict: dict | None = None) -> str:
             f"{km('local'):>30} {km('conventional'):>30} {_num(r['logrank_z'], '+.2f'):>10} "
             f"{_num(r['logrank_p'], '.3f'):>7} {_num(r['paper_travel_time_pct']):>8} "
             f"{both:>22} {reward:>26}")
+    lines += _fallback_lines(summary)
     lines += ["", format_power(summary)]
     if verdict is not None:
         lines += ["", format_verdict(verdict)]

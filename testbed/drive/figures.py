@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from testbed.drive.protocol import AGENTS, MODES, ROUTES
+from testbed.drive.protocol import AGENTS, MODES, ROUTES, agent_drove
 from testbed.errors import UserError
 
 __all__ = ["PaperChange", "NotPrinted", "PaperFigures", "load_paper_figures", "paper_table", "box_figure",
@@ -142,10 +142,13 @@ def paper_table(figures: PaperFigures | None = None) -> dict[tuple[str, str, int
 
 
 def _box_rows(d: pd.DataFrame, agent: str, column: str) -> pd.Series:
-    """One box's values: the agent's passes (a test without a pass has none), travel time of completed ones only."""
+    """One box's values: the agent's passes (a test without a pass has none; nor one the agent did not drive,
+    ``protocol.agent_drove``), travel time of completed ones only."""
     rows = d[d["agent"] == agent]
     if "pass_started" in rows:
         rows = rows[rows["pass_started"].fillna(False).astype(bool)]
+    if len(rows):
+        rows = rows[rows.apply(agent_drove, axis=1).astype(bool)]
     if column == "travel_time_s":
         rows = rows[rows["completed"].fillna(False).astype(bool)]
     return pd.to_numeric(rows[column], errors="coerce").dropna()

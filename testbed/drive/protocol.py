@@ -289,6 +289,30 @@ def route_judgement(row: Mapping[str, Any], alpha: float = ALPHA) -> dict[str, b
             "faster": bool(sig and z > 0), "slower": bool(sig and z < 0)}
 
 
+def agent_drove(row: Mapping[str, Any]) -> bool:
+    """Whether a result row's named agent drove its pass. A networked local agent drives only once the CAV
+    has it: where its download failed, was refused or came after the pass, the CAV's planner drove, and
+    the row holds the planner's pass under the agent's name (0 local steps). The fast mode runs the
+    agent itself, and a row without a pass has nothing to drive."""
+    if row.get("mode") != "networked" or row.get("agent") == "conventional" or "local_steps" not in row:
+        return True
+    if not _flag(row.get("pass_started")):
+        return True
+    try:
+        steps = float(row.get("local_steps"))  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
+    return math.isfinite(steps) and steps > 0
+
+
+def _flag(v: Any) -> bool:
+    """A result's yes/no (Python's, numpy's, or a missing value: no)."""
+    try:
+        return not math.isnan(float(v)) and bool(v)
+    except (TypeError, ValueError):
+        return False
+
+
 def own_intersection(agent: str) -> int | None:
     """local N -> intersection N (the paper's agents are named by their RSU)."""
     tail = agent.removeprefix("local")

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from testbed.drive.experiment import MatrixSpec, run_matrix, summarize
+from testbed.drive.experiment import MatrixSpec, format_summary, run_matrix, summarize
 from testbed.errors import UserError
 from tests.drive.seed_bundles import seed_bundle
 from tests.waiting import wait_until
@@ -210,3 +211,28 @@ def test_a_matrix_grows_to_more_runs_and_keeps_the_runs_it_measured(tmp_path):
         run_matrix(MatrixSpec(routes=(1,), densities=("low",), agents=("conventional",), runs=4, mode="fast"), out,
                    workers=1, progress=False)
 
+
+
+def test_a_networked_pass_the_agent_did_not_drive_is_left_out_and_counted():
+    """A networked local agent whose download failed leaves the CAV's planner to drive: that row holds the
+    planner's pass under the agent's name (0 local steps) and must not be summarised as the agent's."""
+    rows = []
+    for k in range(20):
+        fallback = k < 5
+        conv = {"route": 1, "density": "low", "run": k, "mode": "networked", "agent": "conventional",
+                "pass_started": True, "mean_safety": 0.9, "travel_time_s": 10.0, "normalized_reward": 0.8,
+                "completed": True, "collisions": 0, "local_steps": 0}
+        rows.append(conv)
+        # the agent, when it drives: slower and always colliding; the planner's pass when it did not
+        rows.append(conv | {"agent": "local1", "local_steps": 0, "download_ok": False,
+                            "download_before_range": False} if fallback else
+                    conv | {"agent": "local1", "local_steps": 80, "mean_safety": 0.6, "travel_time_s": 20.0,
+                            "collisions": 1, "download_ok": True, "download_before_range": k != 7})
+    df = pd.DataFrame(rows)
+    df = pd.read_csv(io.StringIO(df.to_csv(index=False)))  # as results.csv gives them back: numpy's types
+    summary = summarize(df, n_boot=200)
+    s = summary.set_index("density").loc["pooled"]
+    assert s["passes_local"] == 15 and s["pairs"] == 15 and s["collision_rate_local"] == 1.0
+    assert s["not_driven_local"] == 5 and s["late_download_local"] == 1
+    assert s["safety_change_pct"] == pytest.approx(-100 / 3, abs=1e-9)
+    assert "5 pass(es) driven by the planner" in format_summary(summary)

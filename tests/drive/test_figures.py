@@ -70,6 +70,15 @@ def test_every_panel_has_labels_with_units_and_n_per_box(figure):
     assert "route #1" in fig._suptitle.get_text()
 
 
+def test_a_networked_pass_the_agent_did_not_drive_has_no_place_in_its_box(figure):
+    """A local agent whose download failed left the planner to drive (0 local steps): not the agent's box."""
+    df = _results()
+    df["mode"], df["local_steps"] = "networked", np.where(df["agent"] == "conventional", 0, 50)
+    df.loc[(df["agent"] == "local1") & (df["run"] < 3), "local_steps"] = 0
+    ticks = [t.get_text() for t in figure(df, 1).axes[0].get_xticklabels()]
+    assert ticks == ["local1\nn=1", "local2\nn=4", "conventional\nn=4"]
+
+
 def test_legend_entries_are_the_artists_drawn(figure):
     for route in (1, 2):
         fig = figure(_results(), route)
