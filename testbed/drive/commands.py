@@ -50,7 +50,7 @@ def register(groups: argparse._SubParsersAction) -> None:
     hil.add_argument("--agents", default="local1,local2,conventional", help="default local1,local2,conventional")
     hil.add_argument("--runs", type=int, default=10, help="runs per (route, density, agent) (default 10)")
     _agent_arg(hil, "a bundle or (fast) a folder of bundles (one per training seed, e.g. ldt agents train's runs "
-               "folder): every seed runs the matrix; networked: one bundle, which the test's RSU serves")
+               "folder): every seed runs the matrix (networked: each test's RSU serves its seed's bundle)")
     hil.add_argument("--traffic", default="reactive", choices=("reactive", "replay"),
                      help="SUMO's reactive drivers (default) or the paper's HiL: a recorded RSU object log "
                      "(the cached recording of the world seed) replayed around the ego, non-reactive")

@@ -163,11 +163,6 @@ class MatrixSpec:
         bad = [a for a in self.agents if a not in AGENTS and a not in paths]
         if bad or not self.agents:
             raise UserError(f"--agents {list(self.agents)}: allowed: {', '.join(AGENTS)} (or one given by --agent)")
-        if paths and self.mode != "fast":  # networked: the RSU serves the one bundle (``with_agent_bundle``)
-            many = [a for a, p in paths.items() if len(P.resolve_agent(a, p)) != 1]
-            if many:
-                raise UserError(f"--agent {many[0]}=...: a networked test's RSU serves one bundle; give one "
-                                "seed's bundle folder (a folder of seed bundles runs in --mode fast)")
         if not 1 <= self.runs <= 1000:
             raise UserError(f"--runs {self.runs}: allowed 1-1000")
         if self.mode not in MODES:
@@ -349,15 +344,15 @@ def on_own_twin(data: dict, spec: MatrixSpec, route: int) -> dict:
     return data
 
 
-def with_agent_bundle(data: dict, spec: MatrixSpec, agent: str) -> dict:
-    """A networked test's scenario data with its RSU serving ``--agent``'s bundle (a bundle of one's own,
-    e.g. one trained at a ``--twin``): the bundle's folder's parent as ``rsus[].agents``, its name as the
-    CAV's ``agent``; unchanged for a shipped agent (the RSU's own folder serves it by name)."""
+def with_agent_bundle(data: dict, spec: MatrixSpec, agent: str, train_seed: int | None = None) -> dict:
+    """A networked test's scenario data with its RSU serving ``--agent``'s bundle of ``train_seed`` (a
+    bundle of one's own, e.g. one trained at a ``--twin``; a folder of seed bundles: that seed's): the
+    bundle's folder's parent as ``rsus[].agents``, its name as the CAV's ``agent``; unchanged for a
+    shipped agent (the RSU's own folder serves it by name)."""
     path = dict(spec.agent_paths).get(agent)
     if path is None:
         return data
-    (bundle,) = P.resolve_agent(agent, path)  # one bundle: MatrixSpec refuses more for the networked mode
-    folder = Path(bundle.path)
+    folder = Path(_seed_bundle(spec.bundles_of(agent), agent, train_seed).path)
     data = {**data, "rsus": [dict(r) for r in data["rsus"]], "cavs": [dict(c) for c in data["cavs"]]}
     data["rsus"][0]["agents"] = str(folder.parent)
     data["cavs"][0]["agent"] = folder.name
@@ -378,12 +373,31 @@ def on_other_route(data: dict, spec: MatrixSpec, route: int, agent: str) -> dict
     return data
 
 
+def _seed_bundle(bundles: list[P.AgentBundle], agent: str, train_seed: int | None) -> P.AgentBundle:
+    """The bundle of ``train_seed`` among an agent's (None, or a one-bundle agent: its only one)."""
+    if len(bundles) == 1 and train_seed in (None, bundles[0].train_seed, 0):
+        return bundles[0]
+    for b in bundles:
+        if b.train_seed == train_seed:
+            return b
+    raise UserError(f"--agent {agent}=...: no bundle of training seed {train_seed} "
+                    f"(it has {sorted(str(b.train_seed) for b in bundles)})")
+
+
+def _seed_of(bundle: P.AgentBundle | None) -> int:
+    """A row's ``train_seed``: the bundle's (0 where it names none), the planner's ``CONVENTIONAL_SEED``."""
+    if bundle is None:
+        return CONVENTIONAL_SEED
+    return bundle.train_seed if bundle.train_seed is not None else 0
+
+
 def _cell_name(route: int, density: str) -> str:
     return f"route-{route}-{density}"
 
 
-def _test_name(route: int, density: str, agent: str, run: int) -> str:
-    return f"{_cell_name(route, density)}-{agent}-{run}"
+def _test_name(route: int, density: str, agent: str, run: int, seed: int | None = None) -> str:
+    """A networked test's run folder: ``seed`` named where the agent runs more than one training seed."""
+    return f"{_cell_name(route, density)}-{agent}-{'' if seed is None else f'seed{seed}-'}{run}"
 
 
 def _row_key(row: dict) -> tuple[str, int, int]:
@@ -517,8 +531,7 @@ def iter_cell(route: int, density: str, spec_dict: dict, out_dir: str, init: boo
     path = Path(out_dir) / "cells" / f"{_cell_name(route, density)}.jsonl"
     done = _done(path)
     bundles = spec.bundles()
-    units = [(a, CONVENTIONAL_SEED if b is None else (b.train_seed if b.train_seed is not None else 0), b)
-             for a in spec.agents for b in (bundles.get(a) or [None])]
+    units = [(a, _seed_of(b), b) for a in spec.agents for b in (bundles.get(a) or [None])]
     todo = [(a, s, b, k) for k in range(spec.runs) for a, s, b in units
             if (a, s if b is not None else CONVENTIONAL_SEED, k) not in done]
     starts_path = Path(out_dir) / "cells" / f"{_cell_name(route, density)}.starts.json"
@@ -801,14 +814,15 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
 
     spec = MatrixSpec.from_dict(spec_dict)
     episode = run if episode is None else int(episode)
-    name = _test_name(route, density, agent, run)
+    name = _test_name(route, density, agent, run, _named_seed(spec, agent, train_seed))
     run_dir = Path(runs_dir) / name
     _set_aside(run_dir)
     base, base_path = load_base(spec.base)
     data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
                          dict(spec.route_keys).get(route), spec.range_reference)
     data["name"] = name
-    data = on_other_route(with_agent_bundle(on_own_twin(data, spec, route), spec, agent), spec, route, agent)
+    data = on_other_route(with_agent_bundle(on_own_twin(data, spec, route), spec, agent, train_seed), spec,
+                          route, agent)
     try:
         row = run_test(data, run_dir, cancel)
     except UserError as exc:
@@ -819,6 +833,13 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
            "density": density, "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
            "world_seed": int(spec.seed), "traffic": spec.traffic, **row, "base": base_path}
     return row, None
+
+
+def _named_seed(spec: MatrixSpec, agent: str, train_seed: int) -> int | None:
+    """The training seed a test's name carries: only an agent of several bundles' (``_test_name``)."""
+    if agent not in dict(spec.agent_paths):
+        return None
+    return train_seed if len(spec.bundles_of(agent)) > 1 else None
 
 
 def _log_failure(out: Path, route: int, density: str, failure: dict) -> None:
@@ -836,7 +857,8 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
                                     train_seed)
     if failure is not None:
         _log_failure(out, route, density, failure)
-        return f"{_test_name(route, density, agent, run)}: {failure['error']}"
+        seed = _named_seed(MatrixSpec.from_dict(spec_dict), agent, train_seed)
+        return f"{_test_name(route, density, agent, run, seed)}: {failure['error']}"
     _append_rows(out / "cells" / f"{_cell_name(route, density)}.jsonl", [row])
     return None
 
@@ -854,7 +876,8 @@ def remote_networked_test(route: int, density: str, agent: str, run: int, spec_d
     tmp = Path(tempfile.mkdtemp(prefix=f"ldt-task-{os.getpid()}-"))
     try:
         row, failure = networked_result(route, density, agent, run, spec_dict, tmp, None, episode, train_seed)
-        folder = tmp / _test_name(route, density, agent, run)
+        folder = tmp / _test_name(route, density, agent, run,
+                                  _named_seed(MatrixSpec.from_dict(spec_dict), agent, train_seed))
         return {"row": row, "failure": failure, "folder": pack_folder(folder) if folder.is_dir() else None}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -893,10 +916,13 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update, kind: str 
     logged as failed, as a failed run is, and run again by the next call."""
     (out / "runs").mkdir(exist_ok=True)
     done = {cell: _done(out / "cells" / f"{_cell_name(*cell)}.jsonl") for cell in spec.cells}
-    seeds = {a: (bs[0].train_seed if bs[0].train_seed is not None else 0) for a, bs in spec.bundles().items()}
+    bundles = spec.bundles()
+    # (agent, training seed, the seed its test names carry): every seed of a local agent, the planner once
+    units = [(a, _seed_of(b), _seed_of(b) if len(bundles.get(a) or []) > 1 and a in dict(spec.agent_paths) else None)
+             for a in spec.agents for b in (bundles.get(a) or [None])]
     episodes = _networked_starts(spec, out)
-    todo = [(r, d, a, k) for k in range(spec.runs) for (r, d) in spec.cells for a in spec.agents
-            if k < len(episodes[(r, d)]) and (a, seeds.get(a, CONVENTIONAL_SEED), k) not in done[(r, d)]]
+    todo = [(r, d, a, s, named, k) for k in range(spec.runs) for (r, d) in spec.cells for a, s, named in units
+            if k < len(episodes[(r, d)]) and (a, s, k) not in done[(r, d)]]
     failed: list[str] = []
     cancel = threading.Event()
 
@@ -919,14 +945,14 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update, kind: str 
             most = ex.largest_node_cpus()  # 0: no worker node up yet (an autoscaling cluster adds them)
             cpus = cpus_per_test if cpus_per_test is not None else \
                 (min(NETWORKED_TEST_CPUS, most) if most > 0 else NETWORKED_TEST_CPUS)
-            tasks = [Task(_test_name(r, d, a, k), remote_networked_test,
+            tasks = [Task(_test_name(r, d, a, k, named), remote_networked_test,
                           (r, d, a, k, spec.to_dict(), None if storage is None else str(storage), episodes[(r, d)][k],
-                           seeds.get(a, CONVENTIONAL_SEED)), num_cpus=cpus) for r, d, a, k in todo]
+                           s), num_cpus=cpus) for r, d, a, s, named, k in todo]
             ex.run(tasks, lambda t, v: _land_networked(out, t, v, failed), tick, on_error)
         else:
-            tasks = [Task(_test_name(r, d, a, k), networked_test,
+            tasks = [Task(_test_name(r, d, a, k, named), networked_test,
                           (r, d, a, k, spec.to_dict(), str(out), cancel if workers > 1 else None, episodes[(r, d)][k],
-                           seeds.get(a, CONVENTIONAL_SEED))) for r, d, a, k in todo]
+                           s)) for r, d, a, s, named, k in todo]
             ex.run(tasks, lambda t, err: failed.append(err) if err else None, tick, on_error,
                    on_start=None if update is None else (lambda t: update(status=t.key)))
     return failed

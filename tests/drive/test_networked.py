@@ -188,6 +188,39 @@ def test_a_failed_test_is_logged_the_matrix_goes_on_and_the_next_call_runs_it(tm
     assert any(k.startswith("route-1-low-conventional-0.incomplete-") for k in kept)  # no run.json: a fake run
 
 
+def test_every_training_seed_of_a_networked_agent_runs_the_matrix(tmp_path, monkeypatch):
+    """A folder of seed bundles in the networked mode: each seed's tests have their RSU serve that seed's
+    bundle, are named by it, and the summary's bootstrap sees the seeds (the issue's "every trained seed
+    runs through the matrix"; before, a networked matrix took one bundle only)."""
+    import testbed.drive.networked as networked
+    from tests.drive.seed_bundles import seed_bundle
+
+    seeds = tmp_path / "agent" / "lambda-0.05"
+    for s in (3, 7):
+        seed_bundle(seeds / f"seed_{s}" / "bundle", s)
+    served = {}
+
+    def fake_run(data, run_dir, cancel=None):
+        run_dir.mkdir(parents=True)
+        served[run_dir.name] = (data["rsus"][0].get("agents"), data["cavs"][0]["agent"])
+        return {"pass_started": True, "normalized_reward": 0.8, "mean_safety": 0.9, "mean_effi": 0.5,
+                "mean_dev": 0.9, "travel_time_s": 4.0, "min_ttc_s": 2.0, "collisions": 0, "near_misses": 0,
+                "completed": True, "timed_out": False, "local_steps": 0 if data["cavs"][0]["agent"] == "none" else 40}
+
+    monkeypatch.setattr(networked, "run_test", fake_run)
+    spec = MatrixSpec(routes=(1,), densities=("low",), agents=("local1", "conventional"), runs=1,
+                      agent_paths=(("local1", str(tmp_path / "agent")),))
+    df = run_matrix(spec, tmp_path / "m", progress=False)
+    assert sorted(df["train_seed"]) == [-1, 3, 7]
+    assert served["route-1-low-local1-seed3-0"] == (str(seeds / "seed_3"), "bundle")
+    assert served["route-1-low-local1-seed7-0"] == (str(seeds / "seed_7"), "bundle")
+    assert served["route-1-low-conventional-0"][1] == "none" and len(served) == 3
+    summary = pd.read_csv(tmp_path / "m" / "summary.csv").set_index("density")
+    assert summary.loc["pooled", "seeds"] == 2 and summary.loc["pooled", "pairs"] == 2
+    run_matrix(spec, tmp_path / "m", progress=False)  # resumed: every seed's test is done
+    assert len(served) == 3
+
+
 def test_a_bad_base_scenario_or_worker_count_writes_nothing(tmp_path):
     out = tmp_path / "matrix"
     with pytest.raises((UserError, ProfileError), match="nope.yaml"):

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from testbed.bundles.manifest import manifest_sha256
-from testbed.drive.experiment import MatrixSpec, run_matrix, summarize
+from testbed.drive.experiment import MatrixSpec, run_matrix, summarize, with_agent_bundle
 from testbed.drive.protocol import (
     HIL_SEED_MIN,
     check_traffic_sides,
@@ -92,9 +93,14 @@ def test_a_folder_of_seed_bundles_is_one_agent(tmp_path, monkeypatch):
     (tmp_path / "empty").mkdir()
     with pytest.raises(UserError, match="no agent bundle"):
         resolve_agent("local1", tmp_path / "empty")
-    # a networked test's RSU serves one bundle: a folder of seeds is the fast mode's
-    with pytest.raises(UserError, match="a folder of seed bundles runs in --mode fast"):
-        MatrixSpec(agent_paths=(("local1", str(tmp_path / "runs")),))
+    # networked: each test's RSU serves its seed's bundle (the matrix: tests/drive/test_networked.py)
+    spec = MatrixSpec(agent_paths=(("local1", str(tmp_path / "runs")),))
+    base = {"rsus": [{}], "cavs": [{}]}
+    for b in spec.bundles_of("local1"):
+        data = with_agent_bundle(base, spec, "local1", b.train_seed)
+        assert Path(data["rsus"][0]["agents"]) / data["cavs"][0]["agent"] == Path(b.path)
+    with pytest.raises(UserError, match="no bundle of training seed 9"):
+        with_agent_bundle(base, spec, "local1", 9)
     with pytest.raises(UserError, match="local<N>"):
         MatrixSpec(mode="fast", agents=("mine",), agent_paths=(("mine", str(tmp_path / "runs")),))
     # the matrix with a seed set: tests/drive/test_experiment.py's quick matrix
