@@ -227,7 +227,9 @@ def box_figure(df: pd.DataFrame, route: int, experiment: str | None = None, agen
                 notes.append(f"{what}: not drawn (the conventional agent has no value here)")
                 continue
             y = float(conv.mean()) * (1 + c.change_pct / 100)
-            line, = ax.plot([positions[i]], [y], label=what + ", on ours", gid="paper", **PAPER_MARKER)
+            # two lines: one would run past the figure's right edge under panel (c)
+            line, = ax.plot([positions[i]], [y], label=what.replace(" on the ", "\non the ") + ", on ours",
+                            gid="paper", **PAPER_MARKER)
             handles.append(line)
         if not any(figures.change(experiment, int(route), a, col) for a in agents):
             notes += [f"paper {n.figure}: {n.why}" for n in figures.missing(int(route), col)]
@@ -237,7 +239,8 @@ def box_figure(df: pd.DataFrame, route: int, experiment: str | None = None, agen
             ax.legend(handles=handles, labels=[h.get_label() for h in handles], fontsize=7, loc="upper left",
                       bbox_to_anchor=(0.0, -0.2), frameon=False)
         if notes:
-            ax.text(0.0, -0.2 - 0.075 * (len(handles) + 0.6), "\n".join(_wrap(n, 62) for n in notes),
+            lines = sum(h.get_label().count("\n") + 1 for h in handles)
+            ax.text(0.0, -0.2 - 0.075 * (lines + 0.6), "\n".join(_wrap(n, 62) for n in notes),
                     transform=ax.transAxes, fontsize=7, va="top", ha="left", color="#555", gid="paper-note")
     mode = str(d["mode"].iloc[0]) if "mode" in d and len(d) else "fast"
     general = next((n.why for n in figures.not_printed if n.route is None), "")

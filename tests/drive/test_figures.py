@@ -97,6 +97,18 @@ def test_legend_entries_are_the_artists_drawn(figure):
             assert labels.count("median") == 1  # one entry per kind, not one per box
 
 
+def test_every_legend_lies_inside_the_figure(figure):
+    """Panel (c)'s legend ran past the figure's right edge and was cut ("... on the conventional mean,")."""
+    for experiment in ("hil", "poc"):
+        for route in (1, 2):
+            fig = figure(_results(experiment=experiment), route)
+            renderer = fig.canvas.get_renderer()
+            width = fig.bbox.x1
+            for ax in fig.axes:
+                box = ax.get_legend().get_window_extent(renderer)
+                assert 0 <= box.x0 and box.x1 <= width, (experiment, route, ax.get_title(), box.x1, width)
+
+
 def test_the_papers_printed_changes_are_drawn_on_our_conventional_mean(figure):
     df = _results()
     fig = figure(df, 1)
