@@ -977,13 +977,24 @@ def _networked_starts(spec: MatrixSpec, out: Path) -> dict[tuple[int, str], tupl
 
 
 def load_results(out_dir: str | Path) -> pd.DataFrame:
+    """Every cell's rows (the last of a test's, if it ran twice). A networked row made before 2026-12-22
+    lacks ``passive_collisions``: it is read from the test's run folder, where it is kept (its ``run_dir``,
+    else ``OUT/runs/`` of that name: a relative ``run_dir`` is relative to where the matrix ran)."""
+    from testbed.drive.networked import passive_collisions
+
     rows = []
     for p in _cell_files(Path(out_dir) / "cells"):
         for line in p.read_text(encoding="utf-8").splitlines():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except ValueError:
                 continue
+            if row.get("mode") == "networked" and "passive_collisions" not in row and row.get("run_dir"):
+                where = Path(row["run_dir"])
+                found = passive_collisions(where if where.is_dir() else Path(out_dir) / "runs" / where.name)
+                if found is not None:
+                    row["passive_collisions"] = found
+            rows.append(row)
     df = pd.DataFrame(rows)
     if len(df):
         if "train_seed" not in df:

@@ -11,7 +11,9 @@ The test's row is read back from that folder:
 - **driving** from ``tables/passes`` (the world's ground-truth measure of the pass, the fast
   mode's ``PassMeter``): rewards, travel time inside the local range, minimum TTC, collisions,
   near misses, completed / timed out, the steps the local agent drove, the control deadline
-  misses inside the pass, and the collisions over the whole drive;
+  misses inside the pass, and the collisions over the whole drive; of the pass's collisions, the
+  passive ones (an object that drove into the ego, ``env.drove_into_ego``), which the summary
+  counts apart in replayed traffic as in the fast mode;
 - **download** from ``tables/downloads``: the agent, whether it was verified and loaded before
   the ego entered the local range (``download_before_range``), latency to the last byte;
 - **CP during the pass** from ``tables/cp_tx`` / ``cp_rx``: what the CAV's RSU sent between the
@@ -105,6 +107,21 @@ def _pct(values, q: float) -> float:
     return float(np.percentile(v, q)) if len(v) else math.nan
 
 
+def passive_collisions(run_dir: str | Path) -> int | None:
+    """The first pass's passive collisions, read from a test's run folder (None: no such folder or pass).
+    Rows of matrices made before 2026-12-22 lack the column (``pass_row`` dropped it): their folders hold it."""
+    from testbed.runs.tables import read_table
+
+    try:
+        t = read_table(Path(run_dir), S.PASSES)
+    except (OSError, UserError, ValueError):
+        return None
+    if not len(t) or S.PASSIVE_COLLISIONS not in t:
+        return None
+    v = t.iloc[0][S.PASSIVE_COLLISIONS]
+    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else int(v)
+
+
 def pass_row(run_dir: str | Path) -> dict[str, Any]:
     """The KPIs of one finished test, read from its run folder (see the module docstring): the numbers are
     ``testbed.runs.measure``'s (the first pass's ``PassMeasure``); this only names them as the matrix does."""
@@ -119,8 +136,8 @@ def pass_row(run_dir: str | Path) -> dict[str, Any]:
         "pass_started": bool(p[S.STARTED]),
     }
     for col in (S.NORMALIZED_REWARD, S.MEAN_SAFETY, S.MEAN_EFFI, S.MEAN_DEV, S.TRAVEL_TIME_S, S.MIN_TTC_S,
-                S.COLLISIONS, S.NEAR_MISSES, S.COMPLETED, S.TIMED_OUT, S.STEPS, S.LOCAL_STEPS, S.CONTROL_MISSES,
-                S.DRIVE_COLLISIONS):
+                S.COLLISIONS, S.PASSIVE_COLLISIONS, S.NEAR_MISSES, S.COMPLETED, S.TIMED_OUT, S.STEPS, S.LOCAL_STEPS,
+                S.CONTROL_MISSES, S.DRIVE_COLLISIONS):
         v = p.get(col)
         row[col] = None if v is None or (isinstance(v, float) and not math.isfinite(v) and col != S.MIN_TTC_S) else v
     row["completed"] = bool(row["completed"]) if row["completed"] is not None else False

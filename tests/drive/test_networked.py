@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from scipy.stats import binom
 
-from testbed.drive.experiment import POC, MatrixSpec, run_matrix, summarize
+from testbed.drive.experiment import POC, MatrixSpec, load_results, run_matrix, summarize
 from testbed.drive.networked import load_base, pass_scenario
 from testbed.errors import ProfileError, UserError
 from testbed.nodes.orchestrator import run_scenario
@@ -219,6 +219,40 @@ def test_every_training_seed_of_a_networked_agent_runs_the_matrix(tmp_path, monk
     assert summary.loc["pooled", "seeds"] == 2 and summary.loc["pooled", "pairs"] == 2
     run_matrix(spec, tmp_path / "m", progress=False)  # resumed: every seed's test is done
     assert len(served) == 3
+
+
+def test_a_networked_row_keeps_the_passive_collisions_the_summary_counts_apart(tmp_path):
+    """The world's pass row counts the collisions where an object drove into the ego (``passive_collisions``),
+    but the networked row dropped them: in replayed traffic the summary then counted a recorded car running
+    into the waiting planner as the planner's collision, which the fast mode does not (networked, 2026-12-22:
+    the planner at #2 had 7 passes with a collision, 1 with one it drove into)."""
+    from testbed.drive.networked import pass_row
+    from testbed.runs import schema as S
+    from tests.runs.test_measure import SEC, T0, build_run, write
+
+    run = build_run(tmp_path / "run")
+    write(run, S.PASSES, "world-rsu-1", [{
+        S.CAV: "cav-1", S.RSU: "rsu-1", S.STARTED: True, S.ENDED_BY: "left the range", S.ENTER_FRAME: 30,
+        S.ENTER_RUN_T: 3.0, S.ENTER_WALL_NS: T0 + 3 * SEC, S.EXIT_FRAME: 35, S.EXIT_RUN_T: 3.5,
+        S.EXIT_WALL_NS: T0 + 3 * SEC + SEC // 2, S.COLLISIONS: 2, S.PASSIVE_COLLISIONS: 2, S.COLLIDED_WITH: "a,b",
+        S.LOCAL_STEPS: 0, S.CONTROL_MISSES: 0, S.DRIVE_COLLISIONS: 2, S.DRIVE_COLLIDED_WITH: "a,b",
+        S.START_EPISODE: None, S.START_START_TIME_S: 5.0, S.START_OBJECTS_IN_AREA: None,
+        S.START_DENSITY_CLASS: None, S.START_MATCHED: None}])
+    row = pass_row(run)
+    assert row["collisions"] == 2 and row["passive_collisions"] == 2
+    rows = [{"route": 1, "density": "low", "run": 0, "mode": "networked", "traffic": "replay", "agent": a,
+             "pass_started": True, "mean_safety": 0.9, "normalized_reward": 0.8, "travel_time_s": 5.0,
+             "completed": True, "local_steps": 0 if a == "conventional" else 40,
+             "collisions": row["collisions"] if a == "conventional" else 0,
+             "passive_collisions": row["passive_collisions"] if a == "conventional" else 0}
+            for a in ("conventional", "local1")]
+    s = summarize(pd.DataFrame(rows), n_boot=100).set_index("density").loc["pooled"]
+    assert s["collision_rate_conventional"] == 0.0 and s["passive_collisions_conventional"] == 2
+    # a row written before the fix has no passive count: it is read back from the test's run folder
+    old = {k: v for k, v in rows[0].items() if k != "passive_collisions"} | {"run_dir": str(run)}
+    (tmp_path / "m" / "cells").mkdir(parents=True)
+    (tmp_path / "m" / "cells" / "route-1-low.jsonl").write_text(json.dumps(old) + "\n")
+    assert load_results(tmp_path / "m")["passive_collisions"].tolist() == [2]
 
 
 def test_a_bad_base_scenario_or_worker_count_writes_nothing(tmp_path):
