@@ -45,6 +45,7 @@ executor is finished with the other and a task run twice (a retried one) counts 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import shutil
@@ -82,6 +83,8 @@ TRAFFIC = {"reactive": "reactive (SUMO's drivers react to the ego)",
 POC = {"routes": (1,), "densities": DENSITIES, "agents": ("local1", "local2", "conventional"), "runs": 1}
 KPI_COLUMNS = ("normalized_reward", "mean_safety", "mean_effi", "mean_dev", "travel_time_s", "min_ttc_s",
                "collisions", "near_misses", "completed", "timed_out", "inference_ms_mean", "inference_ms_max")
+log = logging.getLogger(__name__)
+
 #: the conventional planner's ``train_seed`` (it has none; one entry, paired with every seed of a local agent)
 CONVENTIONAL_SEED = -1
 #: the CPUs a networked test reserves on Ray: one per process of the test (the Ray worker waiting on it, its
@@ -982,19 +985,24 @@ def load_results(out_dir: str | Path) -> pd.DataFrame:
     else ``OUT/runs/`` of that name: a relative ``run_dir`` is relative to where the matrix ran)."""
     from testbed.drive.networked import passive_collisions
 
-    rows = []
+    rows, unknown = [], 0
     for p in _cell_files(Path(out_dir) / "cells"):
         for line in p.read_text(encoding="utf-8").splitlines():
             try:
                 row = json.loads(line)
             except ValueError:
                 continue
-            if row.get("mode") == "networked" and "passive_collisions" not in row and row.get("run_dir"):
-                where = Path(row["run_dir"])
+            if row.get("mode") == "networked" and "passive_collisions" not in row:
+                where = Path(row.get("run_dir") or "")
                 found = passive_collisions(where if where.is_dir() else Path(out_dir) / "runs" / where.name)
                 if found is not None:
                     row["passive_collisions"] = found
+                else:
+                    unknown += row.get("traffic") == "replay" and bool(row.get("collisions"))
             rows.append(row)
+    if unknown:
+        log.warning("%s: %d networked replay row(s) with a collision have no passive_collisions and no run folder "
+                    "to read it from: every collision of theirs counts as the ego's", out_dir, unknown)
     df = pd.DataFrame(rows)
     if len(df):
         if "train_seed" not in df:

@@ -221,7 +221,7 @@ def test_every_training_seed_of_a_networked_agent_runs_the_matrix(tmp_path, monk
     assert len(served) == 3
 
 
-def test_a_networked_row_keeps_the_passive_collisions_the_summary_counts_apart(tmp_path):
+def test_a_networked_row_keeps_the_passive_collisions_the_summary_counts_apart(tmp_path, caplog):
     """The world's pass row counts the collisions where an object drove into the ego (``passive_collisions``),
     but the networked row dropped them: in replayed traffic the summary then counted a recorded car running
     into the waiting planner as the planner's collision, which the fast mode does not (networked, 2026-12-22:
@@ -253,6 +253,11 @@ def test_a_networked_row_keeps_the_passive_collisions_the_summary_counts_apart(t
     (tmp_path / "m" / "cells").mkdir(parents=True)
     (tmp_path / "m" / "cells" / "route-1-low.jsonl").write_text(json.dumps(old) + "\n")
     assert load_results(tmp_path / "m")["passive_collisions"].tolist() == [2]
+    # without its run folder the count is unknown: said, not taken as 0 silently
+    (tmp_path / "m" / "cells" / "route-1-low.jsonl").write_text(json.dumps(old | {"run_dir": "gone"}) + "\n")
+    with caplog.at_level("WARNING", logger="testbed.drive.experiment"):
+        assert "passive_collisions" not in load_results(tmp_path / "m")
+    assert "1 networked replay row(s) with a collision have no passive_collisions" in caplog.text
 
 
 def test_a_bad_base_scenario_or_worker_count_writes_nothing(tmp_path):
