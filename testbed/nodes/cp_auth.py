@@ -782,6 +782,58 @@ def bench_cold(messages: int = 100, idle_s: float = 0.05) -> dict:
     return {"idle_s": idle_s, "sign_cold_us": float(np.median(cold)), "sign_after_warm_us": float(np.median(warmed))}
 
 
+def bench_verify_cold(messages: int = 40, idle_s: float = 0.1, objects: int = 10) -> dict:
+    """The CAV's checks stage by stage (us, medians over ``messages``), back to back and after ``idle_s``
+    of idleness (a 10 Hz CAV meets every message so): the decode, the signature check, the
+    plausibility bounds, and one bare ECDSA verify. On a shared VM the idle gap, not our code, sets
+    most of it (docs/nodes.md)."""
+    import time
+
+    from testbed.twin.frame import PerceivedFrame
+
+    now = time.time()
+    root_key, root = make_root(now, 600.0)
+    key = new_key()
+    cert = issue_rsu_cert(root_key, root, "rsu-1", 1, key.public_key(), now, 600.0)
+    signer = CpSigner(key, cert)
+    z = np.zeros(objects)
+    pf = PerceivedFrame(t=1.0, frame=10, rsu_id="rsu-1", track_id=np.arange(objects, dtype=np.int64),
+                        category=np.zeros(objects, np.int8), length=z + 4.5, width=z + 1.8, x=z + 1.0, y=z, yaw=z,
+                        v=z, v_lon=z, v_lat=z)
+    msg = cpm.from_perceived(pf, rsu_id=1, seq=1, origin_xy=(0.0, 0.0))
+    v = CpVerifier(VerifierConfig(rsu="rsu-1", numeric_id=1, origin_xy=(0.0, 0.0), range_m=50.0),
+                   {signer.digest: _check_rsu_cert(cert, root, now, "bench")})
+    assert v.own is not None
+    out: dict = {"idle_s": idle_s, "objects": objects}
+    for label, gap in (("warm", 0.0), ("after_idle", idle_s)):
+        st: dict[str, list[float]] = {"decode": [], "signature": [], "bounds": [], "ecdsa_verify": []}
+        for i in range(messages):
+            msg.seq = i + 1
+            buf = cpm.encode(msg, signed=True)
+            t_ns = time.time_ns()
+            cpm.stamp(buf, t_ns)
+            signer.sign_into(buf)
+            data = bytes(buf)
+            der = encode_dss_signature(int.from_bytes(data[-64:-32], "big"), int.from_bytes(data[-32:], "big"))
+            mv = memoryview(data)
+            time.sleep(gap)
+            t0 = time.perf_counter_ns()
+            m = v._decode(mv, None)
+            t1 = time.perf_counter_ns()
+            v._check_signature(mv, t_ns + 1000)
+            t2 = time.perf_counter_ns()
+            v._check_plausible(m, t_ns + 1000, None)
+            t3 = time.perf_counter_ns()
+            time.sleep(gap)
+            t4 = time.perf_counter_ns()
+            v.own.public_key.verify(der, data[:-cpm.SIGNATURE_BYTES], _ECDSA)
+            t5 = time.perf_counter_ns()
+            for k, a, b in (("decode", t0, t1), ("signature", t1, t2), ("bounds", t2, t3), ("ecdsa_verify", t4, t5)):
+                st[k].append((b - a) / 1e3)
+        out |= {f"{k}_{label}_us": float(np.median(x)) for k, x in st.items()}
+    return out
+
+
 def bench_paired(messages: int = 1000, objects: int = 10, gap_s: float = 0.05) -> dict:
     """CP latency signed against plain, message by message over one zenoh ``udp/`` session pair on
     loopback (no emulated link; the low-latency transport, as default CP), through the RSU's real send
@@ -846,6 +898,8 @@ if __name__ == "__main__":
 
     if "--paired" in sys.argv:
         print(bench_paired())
+    elif "--verify-cold" in sys.argv:
+        print(bench_verify_cold())
     else:
         for row in bench():
             print(row)

@@ -237,3 +237,14 @@ def test_security_cp_is_signed_by_default_and_its_keys_are_validated_by_name():
                           ({"cp": {"skew": 5}}, "skew")):
         with pytest.raises(UserError, match=where.replace(".", r"\.")):
             parse_scenario(_scenario(**blocks), source="s.yaml")
+
+
+def test_the_cold_verify_bench_times_every_stage_of_a_message_that_verifies():
+    """``python3 -m testbed.nodes.cp_auth --verify-cold`` (docs/nodes.md): each stage of a real check, both
+    ways; a message that failed a check would raise here, so every figure is of an accepted message."""
+    from testbed.nodes.cp_auth import bench_verify_cold
+
+    got = bench_verify_cold(messages=3, idle_s=0.001, objects=2)
+    stages = ("decode", "signature", "bounds", "ecdsa_verify")
+    assert {f"{k}_{w}_us" for k in stages for w in ("warm", "after_idle")} <= set(got)
+    assert all(got[f"{k}_{w}_us"] > 0 for k in stages for w in ("warm", "after_idle"))
