@@ -921,7 +921,7 @@ def _run_networked(spec: MatrixSpec, out: Path, workers: int, update, kind: str 
     done = {cell: _done(out / "cells" / f"{_cell_name(*cell)}.jsonl") for cell in spec.cells}
     bundles = spec.bundles()
     # (agent, training seed, the seed its test names carry): every seed of a local agent, the planner once
-    units = [(a, _seed_of(b), _seed_of(b) if len(bundles.get(a) or []) > 1 and a in dict(spec.agent_paths) else None)
+    units = [(a, _seed_of(b), _named_seed(spec, a, _seed_of(b)))
              for a in spec.agents for b in (bundles.get(a) or [None])]
     episodes = _networked_starts(spec, out)
     todo = [(r, d, a, s, named, k) for k in range(spec.runs) for (r, d) in spec.cells for a, s, named in units
