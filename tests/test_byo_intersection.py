@@ -341,6 +341,7 @@ def test_a_networked_test_serves_an_agent_bundle_of_ones_own(twin_dir, tmp_path)
     from testbed.drive.experiment import MatrixSpec, on_own_twin, with_agent_bundle
     from testbed.drive.networked import load_base, pass_scenario
     from testbed.runs.scenario import parse_scenario
+    from tests.drive.seed_bundles import seed_bundle
 
     mine = tmp_path / "bundles" / "mine-S2C-right"  # a real bundle, copied: the scenario only names it
     shutil.copytree(REPO_ROOT / "agents" / "intersection-1-right", mine)
@@ -352,12 +353,14 @@ def test_a_networked_test_serves_an_agent_bundle_of_ones_own(twin_dir, tmp_path)
     scn = parse_scenario(with_agent_bundle(on_own_twin(data, spec, 1), spec, "local1"))
     assert (scn.rsus[0].agents, scn.cavs[0].agent) == (str(mine.parent), "mine-S2C-right")
     assert with_agent_bundle(data, spec, "conventional") == data
-    second = mine.parent / "mine-2"  # a folder of two seeds' bundles: which one would the RSU serve?
-    shutil.copytree(mine, second)
-    manifest = json.loads((second / "manifest.json").read_text())
-    (second / "manifest.json").write_text(json.dumps({**manifest, "seed": 2}))
-    with pytest.raises(UserError, match="serves one bundle"):
-        MatrixSpec(**kw, agent_paths=(("local1", str(mine.parent)),))
+    # a folder of two seeds' bundles: each seed's test has its RSU serve that seed's bundle
+    seed_bundle(mine.parent / "mine-2", 2)
+    seeds = MatrixSpec(**kw, agent_paths=(("local1", str(mine.parent)),))
+    served = set()
+    for b in seeds.bundles_of("local1"):
+        got = parse_scenario(with_agent_bundle(on_own_twin(data, seeds, 1), seeds, "local1", b.train_seed))
+        served.add((got.rsus[0].agents, got.cavs[0].agent))
+    assert served == {(str(mine.parent), "mine-S2C-right"), (str(mine.parent), "mine-2")}
 
 
 def test_every_command_that_takes_intersection_takes_twin():
