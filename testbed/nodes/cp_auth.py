@@ -715,9 +715,8 @@ def verifier_for(plan: Plan, cav_id: str, now_s: float) -> CpVerifier:
 
 # ----------------------------------------------------------------------------- the cost
 
-def bench(messages: int = 2000, objects: Sequence[int] = (0, 10, 50)) -> list[dict]:
-    """Sign and verify costs per message (us: median over ``messages``), a fresh PKI in memory:
-    ``python3 -m testbed.nodes.cp_auth`` prints them (docs/kpi.md has this host's figures)."""
+def _bench_pair(objects: int) -> tuple[CpSigner, CpVerifier, cpm.CpMessage]:
+    """The benches' RSU signer and CAV verifier (a fresh PKI in memory) and a message of ``objects`` cars."""
     import time
 
     from testbed.twin.frame import PerceivedFrame
@@ -727,15 +726,24 @@ def bench(messages: int = 2000, objects: Sequence[int] = (0, 10, 50)) -> list[di
     key = new_key()
     cert = issue_rsu_cert(root_key, root, "rsu-1", 1, key.public_key(), now, 600.0)
     signer = CpSigner(key, cert)
+    z = np.zeros(objects)
+    pf = PerceivedFrame(t=1.0, frame=10, rsu_id="rsu-1", track_id=np.arange(objects, dtype=np.int64),
+                        category=np.zeros(objects, np.int8), length=z + 4.5, width=z + 1.8, x=z + 1.0, y=z, yaw=z,
+                        v=z, v_lon=z, v_lat=z)
+    msg = cpm.from_perceived(pf, rsu_id=1, seq=1, origin_xy=(0.0, 0.0))
+    v = CpVerifier(VerifierConfig(rsu="rsu-1", numeric_id=1, origin_xy=(0.0, 0.0), range_m=50.0),
+                   {signer.digest: _check_rsu_cert(cert, root, now, "bench")})
+    return signer, v, msg
+
+
+def bench(messages: int = 2000, objects: Sequence[int] = (0, 10, 50)) -> list[dict]:
+    """Sign and verify costs per message (us: median over ``messages``), a fresh PKI in memory:
+    ``python3 -m testbed.nodes.cp_auth`` prints them (docs/kpi.md has this host's figures)."""
+    import time
+
     out = []
     for n in objects:
-        z = np.zeros(n)
-        pf = PerceivedFrame(t=1.0, frame=10, rsu_id="rsu-1", track_id=np.arange(n, dtype=np.int64),
-                            category=np.zeros(n, np.int8), length=z + 4.5, width=z + 1.8, x=z + 1.0, y=z, yaw=z,
-                            v=z, v_lon=z, v_lat=z)
-        msg = cpm.from_perceived(pf, rsu_id=1, seq=1, origin_xy=(0.0, 0.0))
-        v = CpVerifier(VerifierConfig(rsu="rsu-1", numeric_id=1, origin_xy=(0.0, 0.0), range_m=50.0),
-                       {signer.digest: _check_rsu_cert(cert, root, now, "bench")})
+        signer, v, msg = _bench_pair(n)
         sign_us, check_us, plain_us = [], [], []
         for i in range(messages):
             msg.seq = i + 1  # a new number each time: none is a replay
@@ -789,20 +797,7 @@ def bench_verify_cold(messages: int = 40, idle_s: float = 0.1, objects: int = 10
     most of it (docs/nodes.md)."""
     import time
 
-    from testbed.twin.frame import PerceivedFrame
-
-    now = time.time()
-    root_key, root = make_root(now, 600.0)
-    key = new_key()
-    cert = issue_rsu_cert(root_key, root, "rsu-1", 1, key.public_key(), now, 600.0)
-    signer = CpSigner(key, cert)
-    z = np.zeros(objects)
-    pf = PerceivedFrame(t=1.0, frame=10, rsu_id="rsu-1", track_id=np.arange(objects, dtype=np.int64),
-                        category=np.zeros(objects, np.int8), length=z + 4.5, width=z + 1.8, x=z + 1.0, y=z, yaw=z,
-                        v=z, v_lon=z, v_lat=z)
-    msg = cpm.from_perceived(pf, rsu_id=1, seq=1, origin_xy=(0.0, 0.0))
-    v = CpVerifier(VerifierConfig(rsu="rsu-1", numeric_id=1, origin_xy=(0.0, 0.0), range_m=50.0),
-                   {signer.digest: _check_rsu_cert(cert, root, now, "bench")})
+    signer, v, msg = _bench_pair(objects)
     assert v.own is not None
     out: dict = {"idle_s": idle_s, "objects": objects}
     for label, gap in (("warm", 0.0), ("after_idle", idle_s)):
