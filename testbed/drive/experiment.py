@@ -62,6 +62,7 @@ import pandas as pd
 
 from testbed.bundles.store import normalize_intersection
 from testbed.config import REPO_ROOT, find_data, json_default
+from testbed.drive import networked as N
 from testbed.drive import protocol as P
 from testbed.drive import stats as ST
 from testbed.drive.figures import paper_table
@@ -661,9 +662,7 @@ def run_matrix(spec: MatrixSpec, out_dir: str | Path, workers: int | None = None
         storage = Path(storage).resolve()
         storage.mkdir(parents=True, exist_ok=True)
     if spec.mode == "networked":
-        from testbed.drive.networked import load_base
-
-        load_base(spec.base)  # a bad base scenario fails here, before anything is written
+        N.load_base(spec.base)  # a bad base scenario fails here, before anything is written
     bundles = spec.bundles()
     P.check_world_seed(spec.seed, bundles)  # never the traffic an agent was trained or selected on
     P.check_traffic_sides(bundles, spec.traffic_sides())
@@ -813,28 +812,26 @@ def networked_result(route: int, density: str, agent: str, run: int, spec_dict: 
     ``interrupted``, and KeyboardInterrupt is raised here once it has ended."""
     if cancel is not None and cancel.is_set():
         raise KeyboardInterrupt
-    from testbed.drive.networked import load_base, pass_scenario, run_test
-
     spec = MatrixSpec.from_dict(spec_dict)
     episode = run if episode is None else int(episode)
     name = _test_name(route, density, agent, run, _named_seed(spec, agent, train_seed))
     run_dir = Path(runs_dir) / name
     _set_aside(run_dir)
-    base, base_path = load_base(spec.base)
-    data = pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
+    base, base_path = N.load_base(spec.base)
+    data = N.pass_scenario(base, route, density, agent, episode, spec.seed, spec.max_pass_s, spec.traffic,
                          dict(spec.route_keys).get(route), spec.range_reference)
     data["name"] = name
     data = on_other_route(with_agent_bundle(on_own_twin(data, spec, route), spec, agent, train_seed), spec,
                           route, agent)
     try:
-        row = run_test(data, run_dir, cancel)
+        row = N.run_test(data, run_dir, cancel)
     except UserError as exc:
         return None, {"agent": agent, "run": run, "error": str(exc), "run_dir": str(run_dir)}
     intersection, _ = ROUTES[route]
     row = {"mode": "networked", "experiment": spec.experiment, "route": route,
            "route_key": spec.route_of(route).key, "intersection": intersection, "twin": spec.twin_label(route),
            "density": density, "agent": agent, "train_seed": int(train_seed), "run": run, "episode_seed": episode,
-           "world_seed": int(spec.seed), "traffic": spec.traffic, **row, "base": base_path}
+           "world_seed": int(spec.seed), "traffic": spec.traffic, **row, "run_dir": str(run_dir), "base": base_path}
     return row, None
 
 
@@ -860,8 +857,7 @@ def networked_test(route: int, density: str, agent: str, run: int, spec_dict: di
                                     train_seed)
     if failure is not None:
         _log_failure(out, route, density, failure)
-        seed = _named_seed(MatrixSpec.from_dict(spec_dict), agent, train_seed)
-        return f"{_test_name(route, density, agent, run, seed)}: {failure['error']}"
+        return f"{Path(failure['run_dir']).name}: {failure['error']}"  # the test's name
     _append_rows(out / "cells" / f"{_cell_name(route, density)}.jsonl", [row])
     return None
 
@@ -879,8 +875,7 @@ def remote_networked_test(route: int, density: str, agent: str, run: int, spec_d
     tmp = Path(tempfile.mkdtemp(prefix=f"ldt-task-{os.getpid()}-"))
     try:
         row, failure = networked_result(route, density, agent, run, spec_dict, tmp, None, episode, train_seed)
-        folder = tmp / _test_name(route, density, agent, run,
-                                  _named_seed(MatrixSpec.from_dict(spec_dict), agent, train_seed))
+        folder = Path((row or failure)["run_dir"])  # tmp / the test's name
         return {"row": row, "failure": failure, "folder": pack_folder(folder) if folder.is_dir() else None}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -983,8 +978,6 @@ def load_results(out_dir: str | Path) -> pd.DataFrame:
     """Every cell's rows (the last of a test's, if it ran twice). A networked row made before 2026-12-22
     lacks ``passive_collisions``: it is read from the test's run folder, where it is kept (its ``run_dir``,
     else ``OUT/runs/`` of that name: a relative ``run_dir`` is relative to where the matrix ran)."""
-    from testbed.drive.networked import passive_collisions
-
     rows, unknown = [], 0
     for p in _cell_files(Path(out_dir) / "cells"):
         for line in p.read_text(encoding="utf-8").splitlines():
@@ -994,7 +987,7 @@ def load_results(out_dir: str | Path) -> pd.DataFrame:
                 continue
             if row.get("mode") == "networked" and "passive_collisions" not in row:
                 where = Path(row.get("run_dir") or "")
-                found = passive_collisions(where if where.is_dir() else Path(out_dir) / "runs" / where.name)
+                found = N.passive_collisions(where if where.is_dir() else Path(out_dir) / "runs" / where.name)
                 if found is not None:
                     row["passive_collisions"] = found
                 else:

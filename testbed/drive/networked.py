@@ -44,12 +44,14 @@ import numpy as np
 import yaml
 
 from testbed.config import read_yaml, resolve_profile
+from testbed.drive.protocol import AGENTS, ROUTES
 from testbed.errors import UserError
 from testbed.interrupts import PARENT_PID_ENV, StopSignals
 from testbed.runs import schema as S
 from testbed.runs.measure import measure
 from testbed.runs.reader import open_run
 from testbed.runs.scenario import parse_scenario
+from testbed.runs.tables import read_table
 
 __all__ = ["BASE_SCENARIO", "load_base", "pass_row", "pass_scenario", "run_test"]
 
@@ -76,8 +78,6 @@ def pass_scenario(base: dict, route: int, density: str, agent: str, run: int, se
     the RSU's world replays the cached recorded log of world seed ``seed`` around the ego; ``route_key``
     (``W2C-left``): the ego's approach and movement instead of the route's default; ``range_reference``:
     the local range's centre (``drive.range_reference``: the world's pass and the CAV's mode switch)."""
-    from testbed.drive.experiment import AGENTS, ROUTES
-
     intersection, direction = ROUTES[route]
     data = copy.deepcopy(base)
     data["name"] = f"route-{route}-{density}-{agent}-{run}"
@@ -110,8 +110,6 @@ def _pct(values, q: float) -> float:
 def passive_collisions(run_dir: str | Path) -> int | None:
     """The first pass's passive collisions, read from a test's run folder (None: no such folder or pass).
     Rows of matrices made before 2026-12-22 lack the column (``pass_row`` dropped it): their folders hold it."""
-    from testbed.runs.tables import read_table
-
     try:
         t = read_table(Path(run_dir), S.PASSES)
     except (OSError, UserError, ValueError):
